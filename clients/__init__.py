@@ -1,0 +1,1 @@
+"""Simulated robots and their sensors. Imports ``server.protocol`` only, never ``server.core``."""

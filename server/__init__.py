@@ -1,0 +1,1 @@
+"""BeaconLoc localization server: estimation core, wire protocol, service and adapters."""

@@ -1,0 +1,44 @@
+"""Health of a filter: tracking, uncertain or lost, from spread, fit and ESS."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+
+class Health(StrEnum):
+    TRACKING = "tracking"
+    UNCERTAIN = "uncertain"
+    LOST = "lost"
+
+
+@dataclass(frozen=True, kw_only=True)
+class HealthConfig:
+    """Thresholds. ``fit`` is the smoothed per-reading fit of :func:`observation_fit`."""
+
+    tracking_std: float = 0.3
+    lost_std: float = 2.0
+    tracking_fit: float = float(math.exp(-4.0))
+    lost_fit: float = float(math.exp(-8.0))
+    min_ess_fraction: float = 0.02
+
+
+def classify_health(
+    *, position_std: float, fit: float | None, ess_fraction: float, config: HealthConfig
+) -> Health:
+    """``fit`` is None when no reading has been seen yet (the fit then does not count).
+
+    lost: spread past ``lost_std`` or readings that fit worse than ``lost_fit``;
+    tracking: spread under ``tracking_std``, fit at least ``tracking_fit`` (if known), ESS
+    not collapsed; uncertain otherwise.
+    """
+    if position_std > config.lost_std or (fit is not None and fit < config.lost_fit):
+        return Health.LOST
+    if (
+        position_std <= config.tracking_std
+        and (fit is None or fit >= config.tracking_fit)
+        and ess_fraction >= config.min_ess_fraction
+    ):
+        return Health.TRACKING
+    return Health.UNCERTAIN

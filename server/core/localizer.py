@@ -1,0 +1,389 @@
+"""Monte Carlo localization with beacon strategy control: the filter loop.
+
+One :class:`Localizer` is one robot's particle filter on one map. Each call to
+:meth:`Localizer.step` consumes one time step's gyro-odometry increment, landmark
+readings and beacon detections and returns a :class:`StepResult`. The parts that the
+paper describes and the parts beyond it are switched by :class:`LocalizerConfig`; the
+presets of :func:`config_for_strategy` are the ones the experiments compare:
+
+``none``   plain MCL (Table 1): uniform start over the room, beacons ignored.
+``paper``  the paper's strategy control (§4.3, Figs. 9-10):
+           (a) initialization uniform over the room when no beacon is detected, uniform
+               inside the detected beacon's disc when one is;
+           (b) consistency control: when the position spread exceeds a threshold (half the
+               beacon radius) and a beacon is detected, the particles are re-spread
+               uniformly inside that beacon's scope.
+``full``   everything the project has: (a) and (b), beacon detections and non-detections
+           as a likelihood, sensor resetting and augmented-MCL injection, KLD-adaptive
+           particle count, and a mode-seeking estimate for multi-modal clouds.
+
+Reading of the paper's ambiguous sentence. §4.3 says that after the re-spread "its new
+mean position is the same as the last mean position". We read it as: the particles are
+re-drawn uniformly inside the detected beacon's scope, each keeping the heading of a
+particle drawn from the previous set (so the heading belief survives), and the pose
+*reported for that step* is the last (pre-spread) mean; the re-spread particles take
+over from the next step on. ``StepResult.respread`` marks such steps.
+
+Position spread is ``PoseEstimate.position_std``: the standard deviation along the
+cloud's major axis, which is exactly r/2 for particles uniform in a disc of radius r.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_log_likelihood
+from .health import Health, HealthConfig, classify_health
+from .kld import KldConfig, kld_resample
+from .landmark_model import RangeBearingSensor, log_likelihood
+from .maps import BeaconMap, LandmarkMap, Room
+from .motion import OdometryNoise, sample_motion_model
+from .particles import (
+    PoseEstimate,
+    estimate,
+    in_room,
+    uniform_in_disc,
+    uniform_in_room,
+)
+from .recovery import AugmentedMcl, observation_fit, sample_poses_from_readings
+from .resampling import normalize_log_weights, systematic_resample
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+Strategy = Literal["none", "paper", "full"]
+STRATEGIES: tuple[Strategy, ...] = ("none", "paper", "full")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LocalizerConfig:
+    """Every tunable of the filter. Defaults are the ``paper`` preset at 1000 particles."""
+
+    n_particles: int = 1000
+    odometry: OdometryNoise = field(default_factory=OdometryNoise)
+    sensor: RangeBearingSensor = field(default_factory=RangeBearingSensor)
+    ir: IrBeaconModel = field(default_factory=IrBeaconModel)
+    radio: RadioBeaconModel = field(default_factory=RadioBeaconModel)
+    resample_ess_fraction: float = 0.5
+    """Resample when ESS < this fraction of the particle count."""
+
+    beacon_init: bool = True
+    """(a) initialize inside a detected beacon's disc."""
+    beacon_respread: bool = True
+    """(b) consistency control: re-spread inside a detected beacon's scope."""
+    respread_threshold: float = 0.5
+    """(b) fires when position_std > respread_threshold × the beacon's radius."""
+
+    beacon_likelihood: bool = False
+    """Weight particles by beacon detections and non-detections."""
+    augmented_mcl: bool = False
+    alpha_slow: float = 0.001
+    alpha_fast: float = 0.1
+    sensor_resetting: bool = False
+    reset_fit_threshold: float = float(np.exp(-6.0))
+    """Sensor resetting replaces particles while the per-reading fit is below this."""
+    max_reset_fraction: float = 0.5
+    kld: KldConfig | None = None
+    mode_estimate: bool = False
+    """Report the mean of the densest mode instead of the global mean when spread."""
+    health: HealthConfig = field(default_factory=HealthConfig)
+
+
+def config_for_strategy(
+    strategy: Strategy, n_particles: int, *, base: LocalizerConfig | None = None
+) -> LocalizerConfig:
+    """The preset for ``strategy`` (see the module docstring) with ``n_particles``."""
+    cfg = replace(base or LocalizerConfig(), n_particles=n_particles)
+    if strategy == "none":
+        return replace(cfg, beacon_init=False, beacon_respread=False, beacon_likelihood=False)
+    if strategy == "paper":
+        return replace(cfg, beacon_init=True, beacon_respread=True, beacon_likelihood=False)
+    if strategy == "full":
+        return replace(
+            cfg,
+            beacon_init=True,
+            beacon_respread=True,
+            beacon_likelihood=True,
+            augmented_mcl=True,
+            sensor_resetting=True,
+            kld=KldConfig(n_min=min(n_particles, max(100, n_particles // 4))),
+            mode_estimate=True,
+        )
+    raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LandmarkReadings:
+    """One step's landmark readings. ``index``: (K,) rows of the LandmarkMap; ``z``: (K, 2)."""
+
+    index: IntArray
+    z: FloatArray
+
+    @classmethod
+    def empty(cls) -> LandmarkReadings:
+        return cls(index=np.zeros(0, dtype=np.int64), z=np.zeros((0, 2)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class BeaconReadings:
+    """One step's beacon readings: ``detected`` (B,) bool; ``rssi`` (B,) dBm, NaN if none."""
+
+    detected: BoolArray
+    rssi: FloatArray
+
+    @classmethod
+    def none_detected(cls, n_beacons: int) -> BeaconReadings:
+        return cls(detected=np.zeros(n_beacons, dtype=bool), rssi=np.full(n_beacons, np.nan))
+
+
+@dataclass(frozen=True, kw_only=True)
+class StepResult:
+    """What one step produced. ``estimate`` is the reported pose (see the module doc)."""
+
+    estimate: PoseEstimate
+    health: Health
+    n_particles: int
+    fit: float | None
+    """Per-reading fit of this step's landmark readings (None without readings)."""
+    initialized: str | None = None
+    """'room' or 'beacon:<id>' on the step that seeded the particles."""
+    respread: str | None = None
+    """'<beacon id>' when consistency control re-spread the particles this step."""
+    injected: int = 0
+    """Particles replaced by sensor resetting or random injection."""
+    resampled: bool = False
+
+
+class Localizer:
+    """One robot's particle filter. Mutable; not thread-safe; every draw uses ``rng``.
+
+    landmarks and beacons are the map; room bounds the uniform start. Particles are
+    created on the first :meth:`step` (so the paper's beacon initialization can see that
+    step's detections) or by :meth:`reset`.
+    """
+
+    def __init__(
+        self,
+        config: LocalizerConfig,
+        *,
+        landmarks: LandmarkMap,
+        beacons: BeaconMap,
+        room: Room,
+        rng: np.random.Generator,
+    ) -> None:
+        self.config = config
+        self.landmarks = landmarks
+        self.beacons = beacons
+        self.room = room
+        self.rng = rng
+        self.poses: FloatArray | None = None
+        self.log_w: FloatArray = np.zeros(0)
+        self._mcl = AugmentedMcl(alpha_slow=config.alpha_slow, alpha_fast=config.alpha_fast)
+        self._fit_ema: float | None = None
+
+    # ------------------------------------------------------------------ seeding
+    def reset(self, poses: FloatArray | None = None) -> None:
+        """Seed with ``poses`` (N, 3), or forget the particles (re-seeded on the next step)."""
+        self.poses = None if poses is None else np.array(poses, dtype=np.float64)
+        n = 0 if poses is None else len(poses)
+        self.log_w = np.full(n, -np.log(max(n, 1)))
+        self._mcl = AugmentedMcl(
+            alpha_slow=self.config.alpha_slow, alpha_fast=self.config.alpha_fast
+        )
+        self._fit_ema = None
+
+    def _initialize(self, beacons: BeaconReadings) -> str:
+        n = self.config.n_particles
+        k = self._detected_beacon(beacons, near=None) if self.config.beacon_init else -1
+        if k >= 0:
+            xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
+            poses = np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
+            label = f"beacon:{self.beacons.ids[k]}"
+        else:
+            poses = uniform_in_room(self.room, n, self.rng)
+            label = "room"
+        self.reset(poses)
+        return label
+
+    def _detected_beacon(self, beacons: BeaconReadings, near: FloatArray | None) -> int:
+        """Row of the detected beacon to use: the one nearest ``near``, else the smallest."""
+        rows = np.flatnonzero(beacons.detected)
+        if rows.size == 0:
+            return -1
+        if near is None:
+            return int(rows[np.argmin(self.beacons.radius[rows])])
+        d = np.hypot(*(self.beacons.xy[rows] - near[:2]).T)
+        return int(rows[np.argmin(d)])
+
+    # ------------------------------------------------------------------ the step
+    def step(
+        self,
+        odometry: FloatArray | None,
+        readings: LandmarkReadings,
+        beacons: BeaconReadings,
+    ) -> StepResult:
+        """Predict with ``odometry`` (3,) (None: no motion), weight, recover, resample."""
+        cfg = self.config
+        initialized = None
+        if self.poses is None:
+            initialized = self._initialize(beacons)
+        elif odometry is not None:
+            self.poses = sample_motion_model(self.poses, odometry, cfg.odometry, self.rng)
+        poses = self.poses
+        assert poses is not None
+        n = poses.shape[0]
+
+        # --- weight (Table 1, step 2)
+        keep = readings.index >= 0
+        index, z = readings.index[keep], readings.z[keep]
+        lm_xy = self.landmarks.xy[index]
+        ll = np.zeros(n)
+        fit = None
+        if z.shape[0] > 0:
+            ll = log_likelihood(poses, lm_xy, z, cfg.sensor)
+            fit = observation_fit(ll, z.shape[0], cfg.sensor)
+            self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
+        detected_any = bool(beacons.detected.any())
+        if cfg.beacon_likelihood and len(self.beacons) > 0:
+            ll = ll + beacon_log_likelihood(
+                poses[:, :2],
+                self.beacons,
+                beacons.detected,
+                beacons.rssi,
+                ir=cfg.ir,
+                radio=cfg.radio,
+            )
+        self.log_w = normalize_log_weights(self.log_w + ll)
+
+        # --- recovery: how many particles to replace
+        inject_fraction = 0.0
+        if fit is not None:
+            if cfg.augmented_mcl:
+                inject_fraction = self._mcl.update(fit)
+            if cfg.sensor_resetting and fit < cfg.reset_fit_threshold:
+                srl = cfg.max_reset_fraction * (1.0 - fit / cfg.reset_fit_threshold)
+                inject_fraction = max(inject_fraction, srl)
+        n_target = cfg.n_particles
+        n_inject = round(min(inject_fraction, cfg.max_reset_fraction) * n_target)
+
+        # --- resample (Table 1, second loop), with injection where asked
+        resampled = False
+        w = np.exp(self.log_w)
+        ess = 1.0 / float(np.dot(w, w))
+        if n_inject > 0:
+            keep_idx = systematic_resample(w, n_target - n_inject, self.rng)
+            new = self._injection_poses(n_inject, lm_xy, z, beacons)
+            self.poses = np.concatenate([poses[keep_idx], new])
+            self.log_w = np.full(n_target, -np.log(n_target))
+            resampled = True
+        elif ess < cfg.resample_ess_fraction * n:
+            if cfg.kld is not None:
+                idx = kld_resample(poses, w, n_target, cfg.kld, self.rng)
+            else:
+                idx = systematic_resample(w, n_target, self.rng)
+            self.poses = poses[idx]
+            self.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
+            resampled = True
+
+        est = self._estimate()
+        # --- (b) consistency control
+        respread = None
+        if cfg.beacon_respread and detected_any:
+            k = self._detected_beacon(beacons, near=est.mean)
+            if est.position_std > cfg.respread_threshold * float(self.beacons.radius[k]):
+                self._respread(k)
+                respread = self.beacons.ids[k]
+
+        health = classify_health(
+            position_std=est.position_std,
+            fit=self._fit_ema,
+            ess_fraction=est.ess / max(self.log_w.shape[0], 1),
+            config=cfg.health,
+        )
+        return StepResult(
+            estimate=est,
+            health=health,
+            n_particles=int(self.log_w.shape[0]),
+            fit=fit,
+            initialized=initialized,
+            respread=respread,
+            injected=n_inject,
+            resampled=resampled,
+        )
+
+    # ------------------------------------------------------------------ parts
+    def _respread(self, k: int) -> None:
+        """Re-draw every particle uniformly in beacon k's scope, headings from the old set."""
+        assert self.poses is not None
+        n = self.config.n_particles
+        w = np.exp(self.log_w)
+        heading_idx = systematic_resample(w, n, self.rng)
+        xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
+        self.poses = np.column_stack([xy, self.poses[heading_idx, 2]])
+        self.log_w = np.full(n, -np.log(n))
+
+    def _injection_poses(
+        self, n: int, lm_xy: FloatArray, z: FloatArray, beacons: BeaconReadings
+    ) -> FloatArray:
+        """Poses for recovery: from the readings (sensor resetting) when there are any,
+        else uniform in a detected beacon's scope, else uniform over the room."""
+        cfg = self.config
+        if cfg.sensor_resetting and z.shape[0] > 0:
+
+            def cues(candidates: FloatArray) -> FloatArray:
+                extra = np.where(in_room(candidates[:, :2], self.room), 0.0, -np.inf)
+                if cfg.beacon_likelihood and len(self.beacons) > 0:
+                    extra = extra + beacon_log_likelihood(
+                        candidates[:, :2],
+                        self.beacons,
+                        beacons.detected,
+                        beacons.rssi,
+                        ir=cfg.ir,
+                        radio=cfg.radio,
+                    )
+                return extra
+
+            return sample_poses_from_readings(
+                lm_xy, z, cfg.sensor, n, self.rng, extra_log_weight=cues
+            )
+        k = self._detected_beacon(beacons, near=None) if cfg.beacon_init else -1
+        if k >= 0:
+            xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
+            return np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
+        return uniform_in_room(self.room, n, self.rng)
+
+    def _estimate(self) -> PoseEstimate:
+        assert self.poses is not None
+        est = estimate(self.poses, self.log_w)
+        if not self.config.mode_estimate or est.position_std < 0.3:
+            return est
+        return mode_estimate(self.poses, self.log_w, full=est)
+
+
+def mode_estimate(
+    poses: FloatArray, log_w: FloatArray, *, full: PoseEstimate, cell: float = 0.5
+) -> PoseEstimate:
+    """Estimate from the densest mode: the weighted mean of the particles within 1.5 cells
+    of the heaviest cell of a ``cell``-metre grid, refined once around that mean. The
+    spread, covariance and ESS stay those of the whole set (they describe the belief)."""
+    w = np.exp(normalize_log_weights(log_w))
+    ij = np.floor(poses[:, :2] / cell).astype(np.int64)
+    ij -= ij.min(axis=0)
+    ncols = int(ij[:, 1].max()) + 1
+    flat = ij[:, 0] * ncols + ij[:, 1]
+    best = int(np.argmax(np.bincount(flat, weights=w)))
+    centre = (np.array([best // ncols, best % ncols]) + 0.5) * cell
+    centre = centre + np.floor(poses[:, :2].min(axis=0) / cell) * cell
+    for _ in range(2):
+        near = np.hypot(*(poses[:, :2] - centre).T) <= 1.5 * cell
+        wn = w[near]
+        if wn.sum() <= 0.0:
+            return full
+        centre = (wn[:, None] * poses[near, :2]).sum(axis=0) / wn.sum()
+    heading = float(np.arctan2(wn @ np.sin(poses[near, 2]), wn @ np.cos(poses[near, 2])))
+    return replace(full, mean=np.array([centre[0], centre[1], heading]))

@@ -1,0 +1,79 @@
+"""The maps the filter localizes on: point landmarks and artificial beacons (world frame)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+Room = tuple[float, float, float, float]
+"""Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` in metres."""
+
+
+@dataclass(frozen=True)
+class LandmarkMap:
+    """Point landmarks. ``ids``: (L,) int64; ``xy``: (L, 2) world frame, metres."""
+
+    ids: IntArray
+    xy: FloatArray
+    _index: dict[int, int] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_index", {int(i): k for k, i in enumerate(self.ids)})
+
+    @classmethod
+    def from_arrays(cls, ids: ArrayLike, xy: ArrayLike) -> LandmarkMap:
+        return cls(np.asarray(ids, dtype=np.int64), np.asarray(xy, dtype=np.float64)[:, :2])
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def indices(self, ids: ArrayLike) -> IntArray:
+        """Row index of each id; -1 where the id is not in the map."""
+        return np.array([self._index.get(int(i), -1) for i in np.asarray(ids)], dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class BeaconMap:
+    """Artificial beacons with circular scopes.
+
+    ``ids``: B names; ``xy``: (B, 2) mount positions projected on the floor (world frame);
+    ``radius``: (B,) scope radius in metres; ``is_radio``: (B,) True for radio (RSSI)
+    beacons, False for IR beacons (a detection disc).
+    """
+
+    ids: tuple[str, ...]
+    xy: FloatArray
+    radius: FloatArray
+    is_radio: BoolArray
+    _index: dict[str, int] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_index", {b: k for k, b in enumerate(self.ids)})
+
+    @classmethod
+    def empty(cls) -> BeaconMap:
+        return cls((), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool))
+
+    @classmethod
+    def from_arrays(
+        cls, ids: tuple[str, ...], xy: ArrayLike, radius: ArrayLike, kind: tuple[str, ...]
+    ) -> BeaconMap:
+        return cls(
+            tuple(ids),
+            np.asarray(xy, dtype=np.float64).reshape(-1, 2),
+            np.asarray(radius, dtype=np.float64).reshape(-1),
+            np.array([k == "radio" for k in kind], dtype=bool),
+        )
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def index(self, beacon_id: str) -> int:
+        """Row of ``beacon_id``, or -1 if it is not on the map."""
+        return self._index.get(beacon_id, -1)

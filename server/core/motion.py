@@ -1,0 +1,85 @@
+"""Odometry motion model ``p(x_k | x_{k-1}, u_k)`` (the paper's eq. 2, Table 1 step 1).
+
+The control ``u = (dx, dy, dtheta)`` is a gyro-odometry increment from pose k-1 to pose k,
+expressed in the robot frame of pose k-1. The noise model is additive on the increment:
+``u_true = u + e``, ``e ~ N(0, diag(sigma_xy², sigma_xy², sigma_theta²))`` per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .se2 import wrap_angle
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, kw_only=True)
+class OdometryNoise:
+    """Per-step odometry noise sigmas. Defaults: the paper's 0.005 m and 2 deg (§5.1)."""
+
+    sigma_xy: float = 0.005
+    sigma_theta: float = float(np.deg2rad(2.0))
+
+    def covariance(self) -> FloatArray:
+        """Covariance of the increment noise, shape (3, 3)."""
+        return np.diag([self.sigma_xy**2, self.sigma_xy**2, self.sigma_theta**2])
+
+
+def motion_model(pose: ArrayLike, u: ArrayLike) -> FloatArray:
+    """Noise-free motion ``f(x, u) = x ⊕ u``. ``pose``: (..., 3); ``u``: (3,) or (..., 3)."""
+    x = np.asarray(pose, dtype=np.float64)
+    d = np.asarray(u, dtype=np.float64)
+    c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
+    return np.stack(
+        [
+            x[..., 0] + c * d[..., 0] - s * d[..., 1],
+            x[..., 1] + s * d[..., 0] + c * d[..., 1],
+            wrap_angle(x[..., 2] + d[..., 2]),
+        ],
+        axis=-1,
+    )
+
+
+def jacobian_motion(pose: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Jacobians of :func:`motion_model` at one pose: ``(F_x, F_u)``, each (3, 3).
+
+    F_x = ∂f/∂x = [[1, 0, -s dx - c dy], [0, 1, c dx - s dy], [0, 0, 1]]
+    F_u = ∂f/∂u = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    """
+    x = np.asarray(pose, dtype=np.float64)
+    d = np.asarray(u, dtype=np.float64)
+    c, s = float(np.cos(x[2])), float(np.sin(x[2]))
+    F_x = np.array(
+        [[1.0, 0.0, -s * d[0] - c * d[1]], [0.0, 1.0, c * d[0] - s * d[1]], [0.0, 0.0, 1.0]]
+    )
+    F_u = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return F_x, F_u
+
+
+def sample_motion_model(
+    poses: FloatArray, u: ArrayLike, noise: OdometryNoise, rng: np.random.Generator
+) -> FloatArray:
+    """Draw ``x_k ~ p(x_k | x_{k-1}, u)`` for every particle (Table 1, step 1).
+
+    poses: particle poses at k-1, shape (N, 3), world frame. Returns a new (N, 3) array.
+    """
+    d = np.asarray(u, dtype=np.float64)
+    n = poses.shape[0]
+    e = rng.standard_normal((3, n))
+    dx = d[0] + noise.sigma_xy * e[0]
+    dy = d[1] + noise.sigma_xy * e[1]
+    theta = poses[:, 2]
+    c, s = np.cos(theta), np.sin(theta)
+    out = np.empty_like(poses)
+    out[:, 0] = poses[:, 0] + c * dx - s * dy
+    out[:, 1] = poses[:, 1] + s * dx + c * dy
+    t = theta + (d[2] + noise.sigma_theta * e[2])
+    # Cheap wrap into (-pi, pi] (the increment is small, so one fold suffices).
+    t[t > np.pi] -= 2.0 * np.pi
+    t[t <= -np.pi] += 2.0 * np.pi
+    out[:, 2] = t
+    return out

@@ -1,0 +1,99 @@
+"""Particle-set statistics and the samplers that seed a particle set.
+
+Particles are poses (N, 3) of (x, y, theta) in the world frame with log-weights (N,).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .maps import Room
+from .resampling import normalize_log_weights
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, kw_only=True)
+class PoseEstimate:
+    """Summary of a weighted particle set.
+
+    mean: (3,) with the circular mean heading; cov: (3, 3) with the heading residuals
+    wrapped about the mean; position_std: sqrt of the largest eigenvalue of the 2×2
+    position covariance (the spread along the cloud's major axis, metres) — for particles
+    uniform in a disc of radius r it is r/2; heading_std: circular std (rad); ess: the
+    effective sample size.
+    """
+
+    mean: FloatArray
+    cov: FloatArray
+    position_std: float
+    heading_std: float
+    ess: float
+
+
+def estimate(poses: FloatArray, log_w: FloatArray) -> PoseEstimate:
+    """Weighted mean, covariance and spread of the particle set."""
+    w = np.exp(normalize_log_weights(log_w))
+    mx = float(w @ poses[:, 0])
+    my = float(w @ poses[:, 1])
+    sin_m = float(w @ np.sin(poses[:, 2]))
+    cos_m = float(w @ np.cos(poses[:, 2]))
+    mt = float(np.arctan2(sin_m, cos_m))
+    e = np.empty_like(poses)
+    e[:, 0] = poses[:, 0] - mx
+    e[:, 1] = poses[:, 1] - my
+    e[:, 2] = np.mod(poses[:, 2] - mt + np.pi, 2.0 * np.pi) - np.pi
+    cov = (e * w[:, None]).T @ e
+    a, b, c = cov[0, 0], cov[0, 1], cov[1, 1]
+    lam_max = 0.5 * (a + c) + np.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
+    resultant = min(np.hypot(sin_m, cos_m), 1.0)
+    heading_std = float(np.sqrt(-2.0 * np.log(resultant))) if resultant > 0.0 else np.pi
+    return PoseEstimate(
+        mean=np.array([mx, my, mt]),
+        cov=cov,
+        position_std=float(np.sqrt(max(lam_max, 0.0))),
+        heading_std=heading_std,
+        ess=float(1.0 / np.dot(w, w)),
+    )
+
+
+def uniform_in_room(room: Room, n: int, rng: np.random.Generator) -> FloatArray:
+    """n poses uniform over the room's rectangle and over headings: (n, 3)."""
+    xmin, ymin, xmax, ymax = room
+    u = rng.random((n, 3))
+    return np.column_stack(
+        [
+            xmin + (xmax - xmin) * u[:, 0],
+            ymin + (ymax - ymin) * u[:, 1],
+            np.pi - 2 * np.pi * u[:, 2],
+        ]
+    )
+
+
+def uniform_in_disc(
+    center: FloatArray, radius: float, n: int, rng: np.random.Generator
+) -> FloatArray:
+    """n positions uniform in the disc (area-uniform: r = R sqrt(u)): shape (n, 2)."""
+    u = rng.random((n, 2))
+    r = radius * np.sqrt(u[:, 0])
+    phi = 2.0 * np.pi * u[:, 1]
+    return np.column_stack([center[0] + r * np.cos(phi), center[1] + r * np.sin(phi)])
+
+
+def uniform_headings(n: int, rng: np.random.Generator) -> FloatArray:
+    """n headings uniform in (-pi, pi]."""
+    return np.pi - 2.0 * np.pi * rng.random(n)
+
+
+def in_room(positions: FloatArray, room: Room) -> NDArray[np.bool_]:
+    """Which positions (N, 2) lie inside the room: (N,) bool."""
+    xmin, ymin, xmax, ymax = room
+    return np.asarray(
+        (positions[:, 0] >= xmin)
+        & (positions[:, 0] <= xmax)
+        & (positions[:, 1] >= ymin)
+        & (positions[:, 1] <= ymax)
+    )

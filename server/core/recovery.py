@@ -1,0 +1,125 @@
+"""Recovery from a wrong or lost estimate: augmented MCL and sensor resetting.
+
+Augmented MCL (Thrun, Burgard & Fox, *Probabilistic Robotics*, Table 8.3) tracks a slow
+and a fast average of the measurement likelihood and injects random particles with
+probability ``max(0, 1 - w_fast / w_slow)``. Here the "likelihood" is the per-reading
+*fit* (see :func:`observation_fit`), which, unlike a raw product of densities, does not
+change scale with the number of readings in view.
+
+Sensor resetting (Lenser & Veloso 2000; Mixture-MCL, Thrun et al. 2001) draws new
+particles from the poses that the current readings allow: one landmark seen at range r
+and bearing b puts the robot on a circle of radius r around it with heading fixed by b;
+a second reading (or a beacon's scope) picks the right arc.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .landmark_model import RangeBearingSensor, log_likelihood_matrix, peak_log_likelihood
+from .resampling import normalize_log_weights, systematic_resample
+
+FloatArray = NDArray[np.float64]
+
+
+def observation_fit(
+    joint_log_likelihood: FloatArray, n_readings: int, sensor: RangeBearingSensor
+) -> float:
+    """Per-reading fit q in (0, 1] of the best particle to this step's readings.
+
+    ``q = exp((max_i log p(z | x_i) - K log p_peak) / K)``: the geometric-mean ratio of the
+    best particle's likelihood to the best one a reading can have. Near e^-1 to e^-3 when
+    some particle sits at the true pose (each residual 1-2σ); about e^-12 for the paper's
+    sensor when every reading falls on the uniform floor, i.e. when no particle explains
+    them. Using the best particle rather than the weighted mean keeps q independent of
+    the cloud's width, which after a landmark-free stretch is far wider than the sensor's
+    noise although the cloud still holds the truth.
+    """
+    best = float(np.max(joint_log_likelihood))
+    return float(np.exp((best - n_readings * peak_log_likelihood(sensor)) / n_readings))
+
+
+@dataclass
+class AugmentedMcl:
+    """Slow/fast likelihood averages; :meth:`update` returns the injection fraction."""
+
+    alpha_slow: float = 0.001
+    alpha_fast: float = 0.1
+    w_slow: float = 0.0
+    w_fast: float = 0.0
+
+    def update(self, fit: float) -> float:
+        if self.w_slow == 0.0:
+            self.w_slow = self.w_fast = fit
+        else:
+            self.w_slow += self.alpha_slow * (fit - self.w_slow)
+            self.w_fast += self.alpha_fast * (fit - self.w_fast)
+        if self.w_slow <= 0.0:
+            return 0.0
+        return max(0.0, 1.0 - self.w_fast / self.w_slow)
+
+
+def reading_candidates(
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    sensor: RangeBearingSensor,
+    n_candidates: int,
+    rng: np.random.Generator,
+) -> tuple[FloatArray, FloatArray]:
+    """Candidate poses (M, 3) drawn from the readings, with importance log-weights (M,).
+
+    landmarks_xy: (K, 2) the map landmark of each reading; z: (K, 2) (range, bearing).
+    Each candidate picks one reading k at random (the *anchor*), perturbs its range and
+    bearing by the sensor noise and a uniform world bearing phi, which gives the position
+    ``l_k - r (cos phi, sin phi)`` and the heading ``phi - b``. In pose space that proposal
+    has density ``(1/K) Σ_k p(z_k | x) / (2π r_k)`` (the Jacobian of (r, phi, b) → (x, y,
+    theta) is r), so the importance weight towards ``Π_k p(z_k | x)`` is
+
+        log w = Σ_k log p(z_k | x) - logsumexp_k(log p(z_k | x) - log r_k)   (+ const).
+
+    With one reading the weights are uniform. The caller may add log-weights for other
+    cues (a beacon's scope, the room) before normalizing and resampling.
+    """
+    k = z.shape[0]
+    m = n_candidates
+    anchor = rng.integers(0, k, size=m)
+    r = np.maximum(z[anchor, 0] + sensor.sigma_range * rng.standard_normal(m), 0.0)
+    b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
+    phi = np.pi - 2.0 * np.pi * rng.random(m)  # world bearing from robot to landmark
+    poses = np.empty((m, 3))
+    poses[:, 0] = landmarks_xy[anchor, 0] - r * np.cos(phi)
+    poses[:, 1] = landmarks_xy[anchor, 1] - r * np.sin(phi)
+    poses[:, 2] = np.mod(phi - b + np.pi, 2.0 * np.pi) - np.pi
+    if k == 1:
+        return poses, np.zeros(m)
+    llm = log_likelihood_matrix(poses, landmarks_xy, z, sensor)
+    log_proposal = llm - np.log(np.maximum(z[:, 0], 1e-3))
+    mx = log_proposal.max(axis=1)
+    log_proposal_sum = mx + np.log(np.exp(log_proposal - mx[:, None]).sum(axis=1))
+    return poses, llm.sum(axis=1) - log_proposal_sum
+
+
+def sample_poses_from_readings(
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    sensor: RangeBearingSensor,
+    n: int,
+    rng: np.random.Generator,
+    *,
+    extra_log_weight: Callable[[FloatArray], FloatArray] | None = None,
+    n_candidates: int = 4096,
+) -> FloatArray:
+    """Draw n poses (n, 3) from ``p(x | z) ∝ p(z | x)`` under a uniform prior.
+
+    ``extra_log_weight(candidates (M, 3)) -> (M,)`` adds other cues (e.g. the scope of a
+    detected beacon, or -inf outside the room).
+    """
+    poses, log_q = reading_candidates(landmarks_xy, z, sensor, n_candidates, rng)
+    if extra_log_weight is not None:
+        log_q = log_q + extra_log_weight(poses)
+    w = np.exp(normalize_log_weights(log_q))
+    return poses[systematic_resample(w, n, rng)]

@@ -1,0 +1,59 @@
+"""Resamplers. Each returns indices into the particle set; the filter gathers.
+
+All take normalized weights ``w`` of shape (N,) (sum 1) and return ``n`` indices, (n,) int.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+def normalize_log_weights(log_w: FloatArray) -> FloatArray:
+    """Shift log-weights so that ``logsumexp(log_w) == 0``."""
+    m = float(np.max(log_w))
+    if not np.isfinite(m):
+        return np.full_like(log_w, -np.log(log_w.shape[0]))
+    return log_w - (m + np.log(np.exp(log_w - m).sum()))
+
+
+def logsumexp(values: FloatArray) -> float:
+    """``log Σ exp(values)``, stable; -inf for an empty or all -inf input."""
+    if values.size == 0:
+        return float("-inf")
+    m = float(np.max(values))
+    if not np.isfinite(m):
+        return m
+    return m + float(np.log(np.exp(values - m).sum()))
+
+
+def effective_sample_size(log_w: FloatArray) -> float:
+    """ESS = 1 / Σ w² of the normalized weights, in [1, N]."""
+    w = np.exp(normalize_log_weights(log_w))
+    return float(1.0 / np.dot(w, w))
+
+
+def systematic_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:
+    """Systematic resampling: one uniform offset, n evenly spaced pointers (low variance)."""
+    positions = (rng.random() + np.arange(n)) / n
+    cumulative = np.cumsum(w)
+    cumulative[-1] = 1.0  # guard against round-off below 1
+    return np.searchsorted(cumulative, positions, side="right").astype(np.intp)
+
+
+def stratified_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:
+    """Stratified resampling: one uniform pointer in each of n equal strata."""
+    positions = (rng.random(n) + np.arange(n)) / n
+    cumulative = np.cumsum(w)
+    cumulative[-1] = 1.0
+    return np.searchsorted(cumulative, positions, side="right").astype(np.intp)
+
+
+def multinomial_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:
+    """Multinomial resampling: n independent draws (the textbook baseline)."""
+    cumulative = np.cumsum(w)
+    cumulative[-1] = 1.0
+    return np.searchsorted(cumulative, rng.random(n), side="right").astype(np.intp)

@@ -1,0 +1,51 @@
+"""``beaconloc evaluate SCENARIO_DIR``: run one strategy over a scenario, print metrics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from server.core.localizer import STRATEGIES
+from server.protocol.scenario import ScenarioError, read_scenario
+from server.service.evaluate import evaluate, prepare
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", metavar="SCENARIO_DIR")
+    p.add_argument("--particles", type=int, default=1000)
+    p.add_argument("--strategy", choices=STRATEGIES, default="full")
+    p.add_argument("--seed", type=int, default=0, help="seed of the filter's random draws")
+    p.add_argument(
+        "--no-beacons", action="store_true", help="withhold the beacons (strategy none always does)"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.particles < 1:
+        print("error: --particles must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        scenario = read_scenario(args.scenario)
+    except (ScenarioError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if scenario.groundtruth is None:
+        print(f"error: {args.scenario} has no groundtruth.csv to score against", file=sys.stderr)
+        return 2
+    metrics, _ = evaluate(
+        prepare(scenario),
+        strategy=args.strategy,
+        n_particles=args.particles,
+        seed=args.seed,
+        use_beacons=False if args.no_beacons else None,
+    )
+    if args.json:
+        print(json.dumps(metrics, sort_keys=True))
+        return 0
+    width = max(len(k) for k in metrics)
+    for key, value in metrics.items():
+        shown = f"{value:.4f}" if isinstance(value, float) else value
+        print(f"{key:<{width}}  {shown}")
+    return 0

@@ -1,0 +1,1 @@
+"""Service layer: runs the estimation core over scenarios and (later) live robot sessions."""

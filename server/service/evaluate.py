@@ -1,0 +1,216 @@
+"""Run a localizer over a recorded scenario and score it against the ground truth."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.core.beacon_model import IrBeaconModel, RadioBeaconModel
+from server.core.landmark_model import RangeBearingSensor
+from server.core.localizer import (
+    BeaconReadings,
+    LandmarkReadings,
+    Localizer,
+    LocalizerConfig,
+    Strategy,
+    config_for_strategy,
+)
+from server.core.maps import BeaconMap, LandmarkMap
+from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
+from server.core.motion import OdometryNoise
+from server.protocol.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PreparedScenario:
+    """A scenario cut into per-step filter inputs (done once, reused across runs)."""
+
+    scenario: Scenario
+    landmarks: LandmarkMap
+    beacons: BeaconMap
+    readings: list[LandmarkReadings]
+    detections: list[BeaconReadings]
+    unknown_landmark_readings: int
+
+
+def prepare(scenario: Scenario) -> PreparedScenario:
+    lm = LandmarkMap.from_arrays(scenario.landmarks.ids, scenario.landmarks.xyz[:, :2])
+    b = scenario.beacons
+    beacons = BeaconMap.from_arrays(b.ids, b.xy, b.radius, b.kind)
+    n = scenario.n_steps
+    obs = scenario.observations
+    rows = lm.indices(obs.landmark_id)
+    z = np.column_stack([obs.range, obs.bearing])
+    bounds = np.searchsorted(obs.step, np.arange(n + 1))
+    readings = [
+        LandmarkReadings(index=rows[bounds[k] : bounds[k + 1]], z=z[bounds[k] : bounds[k + 1]])
+        for k in range(n)
+    ]
+    det = scenario.detections
+    detected = np.zeros((n, len(beacons)), dtype=bool)
+    rssi = np.full((n, len(beacons)), np.nan)
+    for step, bid, value in zip(det.step, det.beacon_id, det.rssi, strict=True):
+        k = beacons.index(bid)
+        if k >= 0:
+            detected[step, k] = True
+            rssi[step, k] = value
+    detections = [BeaconReadings(detected=detected[k], rssi=rssi[k]) for k in range(n)]
+    return PreparedScenario(
+        scenario=scenario,
+        landmarks=lm,
+        beacons=beacons,
+        readings=readings,
+        detections=detections,
+        unknown_landmark_readings=int((rows < 0).sum()),
+    )
+
+
+def base_config(scenario: Scenario) -> LocalizerConfig:
+    """Filter models taken from the scenario's declared sensors (the filter's prior knowledge
+    of its own sensors, as a deployment would configure them)."""
+    s, o = scenario.sensor, scenario.odometry_noise
+    model = scenario.meta.get("beacon_model", {}) if isinstance(scenario.meta, dict) else {}
+    ir_meta = model.get("ir", {}) if isinstance(model, dict) else {}
+    radio_meta = model.get("radio", {}) if isinstance(model, dict) else {}
+    ir = IrBeaconModel(
+        miss_rate=max(float(ir_meta.get("miss_rate", 0.05)), 0.01),
+        false_rate=max(float(ir_meta.get("false_rate", 0.0)), 0.005),
+    )
+    radio = RadioBeaconModel(
+        tx_power_dbm=float(radio_meta.get("tx_power_dbm", -40.0)),
+        path_loss_exponent=float(radio_meta.get("path_loss_exponent", 2.0)),
+        sigma_db=float(radio_meta.get("sigma_db", 3.0)),
+    )
+    return LocalizerConfig(
+        odometry=OdometryNoise(
+            sigma_xy=o.sigma_xy, sigma_theta=float(np.deg2rad(o.sigma_theta_deg))
+        ),
+        sensor=RangeBearingSensor(
+            max_range=s.max_range,
+            min_range=s.min_range,
+            fov=float(np.deg2rad(s.fov_deg)),
+            sigma_range=s.sigma_range,
+            sigma_bearing=float(np.deg2rad(s.sigma_bearing_deg)),
+        ),
+        ir=ir,
+        radio=radio,
+    )
+
+
+@dataclass
+class RunTrace:
+    """Per-step record of one filter run. Arrays have n_steps rows."""
+
+    mean: FloatArray
+    std: FloatArray
+    """(T, 3): standard deviations of x, y (m) and theta (rad) per step."""
+    position_std: FloatArray
+    n_particles: NDArray[np.int64]
+    step_ms: FloatArray
+    health: list[str]
+    respread_steps: list[int] = field(default_factory=list)
+    injected: NDArray[np.int64] | None = None
+
+
+def run(
+    prepared: PreparedScenario,
+    config: LocalizerConfig,
+    *,
+    seed: int,
+    use_beacons: bool = True,
+) -> RunTrace:
+    """Run the filter over every step. With use_beacons False the beacons are withheld."""
+    sc = prepared.scenario
+    beacons = prepared.beacons if use_beacons else BeaconMap.empty()
+    loc = Localizer(
+        config,
+        landmarks=prepared.landmarks,
+        beacons=beacons,
+        room=sc.room,
+        rng=np.random.default_rng(seed),
+    )
+    n = sc.n_steps
+    no_beacons = BeaconReadings.none_detected(0)
+    mean = np.zeros((n, 3))
+    std = np.zeros((n, 3))
+    pos_std = np.zeros(n)
+    n_particles = np.zeros(n, dtype=np.int64)
+    injected = np.zeros(n, dtype=np.int64)
+    step_ms = np.zeros(n)
+    health: list[str] = []
+    respread: list[int] = []
+    for k in range(n):
+        u = sc.odometry[k] if k > 0 else None
+        det = prepared.detections[k] if use_beacons else no_beacons
+        t0 = time.perf_counter()
+        res = loc.step(u, prepared.readings[k], det)
+        step_ms[k] = (time.perf_counter() - t0) * 1e3
+        est = res.estimate
+        mean[k] = est.mean
+        std[k] = np.sqrt(np.maximum(np.diag(est.cov), 0.0))
+        pos_std[k] = est.position_std
+        n_particles[k] = res.n_particles
+        injected[k] = res.injected
+        health.append(res.health.value)
+        if res.respread is not None:
+            respread.append(k)
+    return RunTrace(
+        mean=mean,
+        std=std,
+        position_std=pos_std,
+        n_particles=n_particles,
+        step_ms=step_ms,
+        health=health,
+        respread_steps=respread,
+        injected=injected,
+    )
+
+
+def evaluate(
+    prepared: PreparedScenario,
+    *,
+    strategy: Strategy,
+    n_particles: int,
+    seed: int,
+    use_beacons: bool | None = None,
+) -> tuple[dict[str, Any], RunTrace]:
+    """Run ``strategy`` and return (metrics as a JSON-ready dict, the trace).
+
+    ``use_beacons`` defaults to False for ``none`` and True otherwise.
+    """
+    sc = prepared.scenario
+    if sc.groundtruth is None:
+        raise ValueError("the scenario has no groundtruth.csv: nothing to score against")
+    beacons_on = (strategy != "none") if use_beacons is None else use_beacons
+    config = config_for_strategy(strategy, n_particles, base=base_config(sc))
+    t0 = time.perf_counter()
+    trace = run(prepared, config, seed=seed, use_beacons=beacons_on)
+    wall = time.perf_counter() - t0
+    m = trajectory_metrics(trace.mean, sc.groundtruth.poses, dt=sc.dt)
+    out: dict[str, Any] = asdict(m)
+    kidnaps = [int(k) for k in sc.meta.get("kidnap_steps", [])]
+    if kidnaps:
+        errors = position_errors(trace.mean, sc.groundtruth.poses)
+        out["kidnap_recovery_s"] = kidnap_recovery_times(errors, kidnaps, dt=sc.dt)
+    out.update(
+        strategy=strategy,
+        particles=n_particles,
+        seed=seed,
+        beacons_used=beacons_on and len(prepared.beacons) > 0,
+        step_ms_mean=float(trace.step_ms.mean()),
+        step_ms_median=float(np.median(trace.step_ms)),
+        wall_s=wall,
+        respreads=len(trace.respread_steps),
+        mean_particles=float(trace.n_particles.mean()),
+        health_fraction={
+            h: trace.health.count(h) / len(trace.health) for h in ("tracking", "uncertain", "lost")
+        },
+        unknown_landmark_readings=prepared.unknown_landmark_readings,
+    )
+    return out, trace

@@ -1,0 +1,1 @@
+"""The viser 3D viewer of BeaconLoc (built in a later issue)."""
