@@ -1,0 +1,5 @@
+"""``python -m clients.sim OUT_DIR ...`` runs ``beaconloc simulate`` without the server CLI."""
+
+from clients.sim.cli import main
+
+raise SystemExit(main())

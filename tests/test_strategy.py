@@ -1,0 +1,221 @@
+"""Each branch of the beacon strategy control and of the recovery parts, one test each."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from server.core.beacon_model import IrBeaconModel, RadioBeaconModel, beacon_log_likelihood
+from server.core.health import Health, HealthConfig, classify_health
+from server.core.landmark_model import RangeBearingSensor, measure
+from server.core.localizer import (
+    BeaconReadings,
+    LandmarkReadings,
+    Localizer,
+    config_for_strategy,
+)
+from server.core.maps import BeaconMap, LandmarkMap
+from server.core.recovery import AugmentedMcl, sample_poses_from_readings
+
+ROOM = (0.0, 0.0, 16.0, 12.0)
+BEACONS = BeaconMap.from_arrays(
+    ("b0", "b1"), np.array([[4.0, 4.0], [12.0, 8.0]]), np.array([1.0, 1.5]), ("ir", "ir")
+)
+LANDMARKS = LandmarkMap.from_arrays(np.arange(3), np.array([[8.0, 6.0], [10.0, 3.0], [6.0, 9.0]]))
+NO_READINGS = LandmarkReadings.empty()
+
+
+def detect(*rows: int) -> BeaconReadings:
+    mask = np.zeros(len(BEACONS), dtype=bool)
+    mask[list(rows)] = True
+    return BeaconReadings(detected=mask, rssi=np.full(len(BEACONS), np.nan))
+
+
+def make(strategy: str = "paper", n: int = 2000, seed: int = 0, **kw: object) -> Localizer:
+    cfg = replace(config_for_strategy(strategy, n), **kw)  # type: ignore[arg-type]
+    return Localizer(
+        cfg, landmarks=LANDMARKS, beacons=BEACONS, room=ROOM, rng=np.random.default_rng(seed)
+    )
+
+
+def cross_cloud(center: tuple[float, float], a: float, n: int = 2000) -> np.ndarray:
+    """Particles at centre ± a along x and y: position_std is exactly a / sqrt(2)."""
+    offsets = np.array([[a, 0.0], [-a, 0.0], [0.0, a], [0.0, -a]])
+    xy = np.asarray(center) + np.tile(offsets, (n // 4, 1))
+    return np.column_stack([xy, np.full(len(xy), 0.3)])
+
+
+def test_initialization_without_beacon_is_uniform_over_room() -> None:
+    loc = make()
+    res = loc.step(None, NO_READINGS, detect())
+    assert res.initialized == "room"
+    p = loc.poses
+    assert p is not None
+    assert p[:, 0].min() < 1.0 and p[:, 0].max() > 15.0
+    assert p[:, 1].min() < 1.0 and p[:, 1].max() > 11.0
+    assert res.estimate.position_std > 3.0
+
+
+def test_initialization_with_beacon_is_inside_its_disc() -> None:
+    loc = make()
+    res = loc.step(None, NO_READINGS, detect(1))
+    assert res.initialized == "beacon:b1"
+    p = loc.poses
+    assert p is not None
+    d = np.hypot(p[:, 0] - 12.0, p[:, 1] - 8.0)
+    assert np.all(d <= 1.5)
+    assert d.max() > 1.4  # the whole disc, not a point
+
+
+def test_none_strategy_ignores_detected_beacon_at_start() -> None:
+    res = make("none").step(None, NO_READINGS, detect(0))
+    assert res.initialized == "room"
+
+
+@pytest.mark.parametrize(("std", "fires"), [(0.49, False), (0.51, True)])
+def test_consistency_respread_fires_past_half_radius_and_not_before(
+    std: float, fires: bool
+) -> None:
+    loc = make()
+    cloud = cross_cloud((4.2, 4.1), std * np.sqrt(2))
+    loc.reset(cloud)
+    res = loc.step(None, NO_READINGS, detect(0))
+    assert res.estimate.position_std == pytest.approx(std)
+    assert (res.respread == "b0") is fires
+    p = loc.poses
+    assert p is not None
+    if fires:
+        assert not np.array_equal(p, cloud)
+        assert np.all(np.hypot(p[:, 0] - 4.0, p[:, 1] - 4.0) <= 1.0)
+    else:
+        assert np.array_equal(p, cloud)
+
+
+def test_respread_places_all_particles_in_scope_and_reports_last_mean() -> None:
+    loc = make()
+    loc.reset(cross_cloud((4.6, 3.2), 2.0))
+    res = loc.step(None, NO_READINGS, detect(0))
+    assert res.respread == "b0"
+    p = loc.poses
+    assert p is not None
+    assert np.all(np.hypot(p[:, 0] - 4.0, p[:, 1] - 4.0) <= 1.0)
+    # The paper's reading: the pose reported for this step is the last (pre-spread) mean.
+    assert np.allclose(res.estimate.mean[:2], [4.6, 3.2])
+    # Headings are kept from the previous set (all were 0.3).
+    assert np.allclose(p[:, 2], 0.3)
+
+
+def test_no_respread_without_detection_or_when_disabled() -> None:
+    loc = make()
+    loc.reset(cross_cloud((4.0, 4.0), 3.0))
+    assert loc.step(None, NO_READINGS, detect()).respread is None
+    off = make(beacon_respread=False)
+    off.reset(cross_cloud((4.0, 4.0), 3.0))
+    assert off.step(None, NO_READINGS, detect(0)).respread is None
+
+
+def test_respread_uses_detected_beacon_nearest_the_estimate() -> None:
+    loc = make()
+    loc.reset(cross_cloud((11.0, 8.0), 3.0))
+    assert loc.step(None, NO_READINGS, detect(0, 1)).respread == "b1"
+
+
+def test_beacon_likelihood_detection_pulls_in_and_absence_pushes_out() -> None:
+    pos = np.array([[4.0, 4.0], [4.5, 4.0], [6.0, 4.0], [12.0, 8.0]])
+    ir, radio = IrBeaconModel(), RadioBeaconModel()
+    seen = beacon_log_likelihood(
+        pos, BEACONS, np.array([True, False]), np.full(2, np.nan), ir=ir, radio=radio
+    )
+    assert seen[0] > seen[2] + 3 and seen[1] > seen[2] + 3
+    assert seen[3] < seen[2]  # inside b1 but b1 not detected
+    unseen = beacon_log_likelihood(
+        pos, BEACONS, np.array([False, False]), np.full(2, np.nan), ir=ir, radio=radio
+    )
+    assert unseen[2] > unseen[0] + 2
+
+
+def test_radio_rssi_likelihood_peaks_at_the_matching_distance() -> None:
+    radio = RadioBeaconModel()
+    beacons = BeaconMap.from_arrays(("r",), np.array([[0.0, 0.0]]), np.array([5.0]), ("radio",))
+    d = np.linspace(0.5, 8.0, 200)
+    pos = np.column_stack([d, np.zeros_like(d)])
+    rssi = float(radio.mean_rssi(np.array([3.0]))[0])
+    ll = beacon_log_likelihood(
+        pos, beacons, np.array([True]), np.array([rssi]), ir=IrBeaconModel(), radio=radio
+    )
+    assert abs(d[np.argmax(ll)] - 3.0) < 0.1
+    miss = beacon_log_likelihood(
+        pos, beacons, np.array([False]), np.array([np.nan]), ir=IrBeaconModel(), radio=radio
+    )
+    assert miss[-1] > miss[0]  # not hearing it is likelier far away
+
+
+def test_sensor_resetting_draws_poses_that_explain_two_readings() -> None:
+    rng = np.random.default_rng(3)
+    truth = np.array([7.0, 4.0, 0.6])
+    lms = LANDMARKS.xy[:2]
+    sensor = RangeBearingSensor()
+    z = measure(truth, lms)
+    poses = sample_poses_from_readings(lms, z, sensor, 500, rng)
+    err = np.hypot(poses[:, 0] - truth[0], poses[:, 1] - truth[1])
+    assert np.median(err) < 0.1
+    one = sample_poses_from_readings(lms[:1], z[:1], sensor, 500, rng)
+    r = np.hypot(one[:, 0] - lms[0, 0], one[:, 1] - lms[0, 1])
+    assert np.allclose(r, z[0, 0], atol=0.05)  # one reading: a circle around the landmark
+    assert np.hypot(*(one[:, :2] - truth[:2]).T).max() > 2.0
+
+
+def test_full_strategy_recovers_a_lost_filter_from_readings() -> None:
+    truth = np.array([7.0, 4.0, 0.6])
+    z = measure(truth, LANDMARKS.xy)
+    loc = make("full", n=1000)
+    loc.reset(np.tile([14.0, 10.0, -2.0], (1000, 1)))  # confidently wrong
+    readings = LandmarkReadings(index=np.arange(3), z=z)
+    first = loc.step(np.zeros(3), readings, detect())
+    assert first.injected > 0
+    for _ in range(5):
+        res = loc.step(np.zeros(3), readings, detect())
+    assert np.hypot(*(res.estimate.mean[:2] - truth[:2])) < 0.1
+    paper = make("paper", n=1000)
+    paper.reset(np.tile([14.0, 10.0, -2.0], (1000, 1)))
+    for _ in range(5):
+        stuck = paper.step(np.zeros(3), readings, detect())
+    assert stuck.injected == 0 and np.hypot(*(stuck.estimate.mean[:2] - truth[:2])) > 5.0
+
+
+def test_augmented_mcl_injects_only_after_a_drop() -> None:
+    mcl = AugmentedMcl(alpha_slow=0.01, alpha_fast=0.3)
+    assert all(mcl.update(0.3) == 0.0 for _ in range(50))
+    fractions = [mcl.update(1e-4) for _ in range(5)]
+    assert fractions[0] > 0.0 and fractions[-1] > fractions[0]
+
+
+def test_health_states() -> None:
+    cfg = HealthConfig()
+    assert (
+        classify_health(position_std=0.05, fit=0.3, ess_fraction=0.5, config=cfg) is Health.TRACKING
+    )
+    assert (
+        classify_health(position_std=0.8, fit=0.3, ess_fraction=0.5, config=cfg) is Health.UNCERTAIN
+    )
+    assert classify_health(position_std=5.0, fit=None, ess_fraction=0.5, config=cfg) is Health.LOST
+    assert classify_health(position_std=0.05, fit=1e-6, ess_fraction=0.5, config=cfg) is Health.LOST
+
+
+def test_unknown_strategy_is_rejected() -> None:
+    with pytest.raises(ValueError, match="unknown strategy"):
+        config_for_strategy("magic", 10)  # type: ignore[arg-type]
+
+
+def test_same_seed_same_result() -> None:
+    def run(seed: int) -> np.ndarray:
+        loc = make("full", n=500, seed=seed)
+        z = measure(np.array([7.0, 4.0, 0.6]), LANDMARKS.xy)
+        for _ in range(3):
+            res = loc.step(
+                np.array([0.01, 0.0, 0.0]), LandmarkReadings(index=np.arange(3), z=z), detect()
+            )
+        return res.estimate.mean
+
+    assert np.array_equal(run(1), run(1))
+    assert not np.array_equal(run(1), run(2))
