@@ -131,4 +131,23 @@ def test_log_likelihood_matches_gaussian_density_near_truth() -> None:
     lm = np.array([[3.0, 0.0]])
     z = np.array([[3.0 + sensor.sigma_range, sensor.sigma_bearing]])
     expected = -1.0 - np.log(2 * np.pi * sensor.sigma_range * sensor.sigma_bearing)
-    assert log_likelihood(pose, lm, z, sensor)[0] == pytest.approx(expected, abs=1e-6)
+    # von Mises bearing term and float32 evaluation: within 1e-3 nats of the Gaussian.
+    assert log_likelihood(pose, lm, z, sensor)[0] == pytest.approx(expected, abs=1e-3)
+
+
+def test_log_likelihood_matches_exact_gaussian_over_random_poses() -> None:
+    rng = np.random.default_rng(11)
+    sensor = RangeBearingSensor(outlier_prob=0.0, sigma_range=0.05, sigma_bearing=np.deg2rad(3))
+    lms = rng.uniform(-5, 5, (4, 2))
+    truth = np.array([0.3, -0.2, 0.4])
+    z = measure(truth, lms)
+    poses = truth + rng.normal(0, [0.05, 0.05, 0.03], (200, 3))
+    pred = measure(poses, lms)
+    e_r = (pred[..., 0] - z[:, 0]) / sensor.sigma_range
+    e_b = wrap_angle(pred[..., 1] - z[:, 1]) / sensor.sigma_bearing
+    exact = (-0.5 * (e_r**2 + e_b**2)).sum(axis=1) - 4 * np.log(
+        2 * np.pi * sensor.sigma_range * sensor.sigma_bearing
+    )
+    got = log_likelihood(poses, lms, z, sensor)
+    # The von Mises term differs from the Gaussian by (Δb/σ)² · Δb²/12: tiny near the truth.
+    assert np.allclose(got, exact, rtol=2e-3, atol=0.05)

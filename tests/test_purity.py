@@ -61,3 +61,13 @@ def test_clients_never_import_the_estimator() -> None:
             if mod.startswith("server") and not mod.startswith("server.protocol"):
                 problems.append(f"{path.relative_to(ROOT)}:{line} imports {mod}")
     assert not problems, "\n".join(problems)
+
+
+def test_server_layers_below_the_harness_never_import_clients() -> None:
+    problems = []
+    for layer in ("core", "protocol", "service"):
+        for path in sorted((ROOT / "server" / layer).rglob("*.py")):
+            for line, mod in _imports(path):
+                if mod.split(".")[0] == "clients":
+                    problems.append(f"{path.relative_to(ROOT)}:{line} imports {mod}")
+    assert not problems, "\n".join(problems)

@@ -185,9 +185,14 @@ def test_full_strategy_recovers_a_lost_filter_from_readings() -> None:
 
 def test_augmented_mcl_injects_only_after_a_drop() -> None:
     mcl = AugmentedMcl(alpha_slow=0.01, alpha_fast=0.3)
-    assert all(mcl.update(0.3) == 0.0 for _ in range(50))
-    fractions = [mcl.update(1e-4) for _ in range(5)]
-    assert fractions[0] > 0.0 and fractions[-1] > fractions[0]
+    # A fit that fluctuates by a factor of 3 step to step is noise, not a kidnap.
+    assert all(mcl.update(0.15 if k % 2 else 0.45) == 0.0 for k in range(200))
+    fractions = [mcl.update(1e-5) for _ in range(6)]
+    assert fractions[0] == 0.0  # one bad step is not enough
+    assert fractions[-1] > 0.5 and np.all(np.diff(fractions[1:]) > 0)
+    thrun = AugmentedMcl(alpha_slow=0.01, alpha_fast=0.3, ratio_threshold=1.0)
+    thrun.update(0.3)
+    assert thrun.update(0.1) > 0.0  # Thrun's rule reacts to any dip
 
 
 def test_health_states() -> None:

@@ -51,15 +51,13 @@ def kld_resample(
     idx = systematic_resample(w, n_max, rng)
     idx = idx[rng.permutation(n_max)]
     p = poses[idx]
-    bins = np.stack(
-        [
-            np.floor(p[:, 0] / config.bin_xy),
-            np.floor(p[:, 1] / config.bin_xy),
-            np.floor(p[:, 2] / config.bin_theta),
-        ],
-        axis=1,
-    ).astype(np.int64)
-    _, first = np.unique(bins, axis=0, return_index=True)
+    bx = np.floor(p[:, 0] / config.bin_xy).astype(np.int64)
+    by = np.floor(p[:, 1] / config.bin_xy).astype(np.int64)
+    bt = np.floor(p[:, 2] / config.bin_theta).astype(np.int64)
+    # One int64 key per bin (21 bits per axis, offset to be non-negative: ample for rooms
+    # of up to 2^20 bins a side), so that np.unique sorts a flat array.
+    key = ((bx + (1 << 20)) << 42) | ((by + (1 << 20)) << 21) | (bt + (1 << 20))
+    _, first = np.unique(key, return_index=True)
     is_first = np.zeros(n_max, dtype=np.int64)
     is_first[first] = 1
     k_prefix = np.cumsum(is_first)

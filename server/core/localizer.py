@@ -44,7 +44,9 @@ from .maps import BeaconMap, LandmarkMap, Room
 from .motion import OdometryNoise, sample_motion_model
 from .particles import (
     PoseEstimate,
-    estimate,
+    as_particles,
+    estimate_weighted,
+    gather,
     in_room,
     uniform_in_disc,
     uniform_in_room,
@@ -185,17 +187,20 @@ class Localizer:
         self.log_w: FloatArray = np.zeros(0)
         self._mcl = AugmentedMcl(alpha_slow=config.alpha_slow, alpha_fast=config.alpha_fast)
         self._fit_ema: float | None = None
+        self._cos_sin: tuple[FloatArray, FloatArray] | None = None
+        """cos and sin of the current particles' headings, when known."""
 
     # ------------------------------------------------------------------ seeding
     def reset(self, poses: FloatArray | None = None) -> None:
         """Seed with ``poses`` (N, 3), or forget the particles (re-seeded on the next step)."""
-        self.poses = None if poses is None else np.array(poses, dtype=np.float64)
+        self.poses = None if poses is None else as_particles(poses)
         n = 0 if poses is None else len(poses)
         self.log_w = np.full(n, -np.log(max(n, 1)))
         self._mcl = AugmentedMcl(
             alpha_slow=self.config.alpha_slow, alpha_fast=self.config.alpha_fast
         )
         self._fit_ema = None
+        self._cos_sin = None
 
     def _initialize(self, beacons: BeaconReadings) -> str:
         n = self.config.n_particles
@@ -233,10 +238,13 @@ class Localizer:
         if self.poses is None:
             initialized = self._initialize(beacons)
         elif odometry is not None:
-            self.poses = sample_motion_model(self.poses, odometry, cfg.odometry, self.rng)
+            self.poses = sample_motion_model(
+                self.poses, odometry, cfg.odometry, self.rng, cos_sin=self._cos_sin
+            )
         poses = self.poses
         assert poses is not None
         n = poses.shape[0]
+        cos_sin = (np.cos(poses[:, 2]), np.sin(poses[:, 2]))
 
         # --- weight (Table 1, step 2)
         keep = readings.index >= 0
@@ -245,7 +253,7 @@ class Localizer:
         ll = np.zeros(n)
         fit = None
         if z.shape[0] > 0:
-            ll = log_likelihood(poses, lm_xy, z, cfg.sensor)
+            ll = log_likelihood(poses, lm_xy, z, cfg.sensor, cos_sin=cos_sin)
             fit = observation_fit(ll, z.shape[0], cfg.sensor)
             self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
         detected_any = bool(beacons.detected.any())
@@ -278,25 +286,29 @@ class Localizer:
         if n_inject > 0:
             keep_idx = systematic_resample(w, n_target - n_inject, self.rng)
             new = self._injection_poses(n_inject, lm_xy, z, beacons)
-            self.poses = np.concatenate([poses[keep_idx], new])
+            self.poses = as_particles(np.concatenate([poses[keep_idx], new]))
             self.log_w = np.full(n_target, -np.log(n_target))
+            cos_sin = None
             resampled = True
         elif ess < cfg.resample_ess_fraction * n:
             if cfg.kld is not None:
                 idx = kld_resample(poses, w, n_target, cfg.kld, self.rng)
             else:
                 idx = systematic_resample(w, n_target, self.rng)
-            self.poses = poses[idx]
+            self.poses = gather(poses, idx)
             self.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
+            cos_sin = (cos_sin[0][idx], cos_sin[1][idx])
             resampled = True
 
-        est = self._estimate()
+        est = self._estimate(cos_sin, None if resampled else w)
+        self._cos_sin = cos_sin
         # --- (b) consistency control
         respread = None
         if cfg.beacon_respread and detected_any:
             k = self._detected_beacon(beacons, near=est.mean)
             if est.position_std > cfg.respread_threshold * float(self.beacons.radius[k]):
                 self._respread(k)
+                self._cos_sin = None
                 respread = self.beacons.ids[k]
 
         health = classify_health(
@@ -324,7 +336,7 @@ class Localizer:
         w = np.exp(self.log_w)
         heading_idx = systematic_resample(w, n, self.rng)
         xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
-        self.poses = np.column_stack([xy, self.poses[heading_idx, 2]])
+        self.poses = as_particles(np.column_stack([xy, self.poses[heading_idx, 2]]))
         self.log_w = np.full(n, -np.log(n))
 
     def _injection_poses(
@@ -357,9 +369,15 @@ class Localizer:
             return np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
         return uniform_in_room(self.room, n, self.rng)
 
-    def _estimate(self) -> PoseEstimate:
+    def _estimate(
+        self, cos_sin: tuple[FloatArray, FloatArray] | None, w: FloatArray | None
+    ) -> PoseEstimate:
+        """Estimate of the current set; ``w`` its normalized weights (None: uniform)."""
         assert self.poses is not None
-        est = estimate(self.poses, self.log_w)
+        if w is None:
+            n = self.log_w.shape[0]
+            w = np.full(n, 1.0 / n)
+        est = estimate_weighted(self.poses, w, cos_sin=cos_sin)
         if not self.config.mode_estimate or est.position_std < 0.3:
             return est
         return mode_estimate(self.poses, self.log_w, full=est)

@@ -15,6 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from .se2 import wrap_angle
 
 FloatArray = NDArray[np.float64]
+_TWO_PI = 2.0 * np.pi
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,25 +62,37 @@ def jacobian_motion(pose: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArr
 
 
 def sample_motion_model(
-    poses: FloatArray, u: ArrayLike, noise: OdometryNoise, rng: np.random.Generator
+    poses: FloatArray,
+    u: ArrayLike,
+    noise: OdometryNoise,
+    rng: np.random.Generator,
+    *,
+    cos_sin: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
     """Draw ``x_k ~ p(x_k | x_{k-1}, u)`` for every particle (Table 1, step 1).
 
-    poses: particle poses at k-1, shape (N, 3), world frame. Returns a new (N, 3) array.
+    poses: particle poses at k-1, shape (N, 3), world frame. ``cos_sin`` may pass the
+    cos and sin of their headings, each (N,). Returns a new (N, 3) array.
     """
     d = np.asarray(u, dtype=np.float64)
     n = poses.shape[0]
     e = rng.standard_normal((3, n))
-    dx = d[0] + noise.sigma_xy * e[0]
-    dy = d[1] + noise.sigma_xy * e[1]
+    e[0] *= noise.sigma_xy
+    e[0] += d[0]
+    e[1] *= noise.sigma_xy
+    e[1] += d[1]
+    e[2] *= noise.sigma_theta
+    e[2] += d[2]
     theta = poses[:, 2]
-    c, s = np.cos(theta), np.sin(theta)
-    out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + c * dx - s * dy
-    out[:, 1] = poses[:, 1] + s * dx + c * dy
-    t = theta + (d[2] + noise.sigma_theta * e[2])
-    # Cheap wrap into (-pi, pi] (the increment is small, so one fold suffices).
-    t[t > np.pi] -= 2.0 * np.pi
-    t[t <= -np.pi] += 2.0 * np.pi
+    c, s = (np.cos(theta), np.sin(theta)) if cos_sin is None else cos_sin
+    # Column-major (N, 3): each coordinate is one contiguous row of a (3, N) block, which
+    # is what every vectorized pass over the particles reads.
+    out = np.empty((3, n)).T
+    out[:, 0] = poses[:, 0] + c * e[0] - s * e[1]
+    out[:, 1] = poses[:, 1] + s * e[0] + c * e[1]
+    t = theta + e[2]
+    # Cheap wrap into (-pi, pi]: the increment is small, so one fold suffices.
+    t -= _TWO_PI * (t > np.pi)
+    t += _TWO_PI * (t <= -np.pi)
     out[:, 2] = t
     return out

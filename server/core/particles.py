@@ -14,6 +14,7 @@ from .maps import Room
 from .resampling import normalize_log_weights
 
 FloatArray = NDArray[np.float64]
+_TWO_PI = 2.0 * np.pi
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -34,21 +35,39 @@ class PoseEstimate:
     ess: float
 
 
-def estimate(poses: FloatArray, log_w: FloatArray) -> PoseEstimate:
-    """Weighted mean, covariance and spread of the particle set."""
-    w = np.exp(normalize_log_weights(log_w))
-    mx = float(w @ poses[:, 0])
-    my = float(w @ poses[:, 1])
-    sin_m = float(w @ np.sin(poses[:, 2]))
-    cos_m = float(w @ np.cos(poses[:, 2]))
+def estimate(
+    poses: FloatArray,
+    log_w: FloatArray,
+    *,
+    cos_sin: tuple[FloatArray, FloatArray] | None = None,
+) -> PoseEstimate:
+    """Weighted mean, covariance and spread of the particle set.
+
+    ``cos_sin`` may pass precomputed cos and sin of the headings, each (N,).
+    """
+    return estimate_weighted(poses, np.exp(normalize_log_weights(log_w)), cos_sin=cos_sin)
+
+
+def estimate_weighted(
+    poses: FloatArray,
+    w: FloatArray,
+    *,
+    cos_sin: tuple[FloatArray, FloatArray] | None = None,
+) -> PoseEstimate:
+    """:func:`estimate` from normalized weights ``w`` (N,) (sum 1)."""
+    x, y, theta = poses[:, 0], poses[:, 1], poses[:, 2]
+    c, s = (np.cos(theta), np.sin(theta)) if cos_sin is None else cos_sin
+    mx, my = float(w @ x), float(w @ y)
+    sin_m, cos_m = float(w @ s), float(w @ c)
     mt = float(np.arctan2(sin_m, cos_m))
-    e = np.empty_like(poses)
-    e[:, 0] = poses[:, 0] - mx
-    e[:, 1] = poses[:, 1] - my
-    e[:, 2] = np.mod(poses[:, 2] - mt + np.pi, 2.0 * np.pi) - np.pi
-    cov = (e * w[:, None]).T @ e
-    a, b, c = cov[0, 0], cov[0, 1], cov[1, 1]
-    lam_max = 0.5 * (a + c) + np.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
+    e = np.empty((3, poses.shape[0]))
+    np.subtract(x, mx, out=e[0])
+    np.subtract(y, my, out=e[1])
+    np.subtract(theta, mt, out=e[2])
+    e[2] -= _TWO_PI * np.round(e[2] * (1.0 / _TWO_PI))
+    cov = (e * w) @ e.T
+    a, b, cc = cov[0, 0], cov[0, 1], cov[1, 1]
+    lam_max = 0.5 * (a + cc) + np.sqrt(max(0.25 * (a - cc) ** 2 + b * b, 0.0))
     resultant = min(np.hypot(sin_m, cos_m), 1.0)
     heading_std = float(np.sqrt(-2.0 * np.log(resultant))) if resultant > 0.0 else np.pi
     return PoseEstimate(
@@ -58,6 +77,16 @@ def estimate(poses: FloatArray, log_w: FloatArray) -> PoseEstimate:
         heading_std=heading_std,
         ess=float(1.0 / np.dot(w, w)),
     )
+
+
+def gather(poses: FloatArray, idx: NDArray[np.intp]) -> FloatArray:
+    """``poses[idx]`` as a column-major (n, 3) array (contiguous coordinate rows)."""
+    return np.ascontiguousarray(poses.T[:, idx]).T
+
+
+def as_particles(poses: FloatArray) -> FloatArray:
+    """A column-major float64 copy of poses (N, 3), the layout the filter works in."""
+    return np.asfortranarray(np.array(poses, dtype=np.float64, copy=True))
 
 
 def uniform_in_room(room: Room, n: int, rng: np.random.Generator) -> FloatArray:

@@ -45,10 +45,17 @@ def observation_fit(
 
 @dataclass
 class AugmentedMcl:
-    """Slow/fast likelihood averages; :meth:`update` returns the injection fraction."""
+    """Slow/fast fit averages; :meth:`update` returns the injection fraction.
+
+    Thrun's rule injects ``max(0, 1 - w_fast/w_slow)``, which with a noisy per-step fit
+    trickles random particles in all the time. Here the ratio must fall below
+    ``ratio_threshold`` first: the fraction is ``max(0, 1 - (w_fast/w_slow)/ratio_threshold)``
+    (``ratio_threshold = 1`` gives Thrun's rule).
+    """
 
     alpha_slow: float = 0.001
     alpha_fast: float = 0.1
+    ratio_threshold: float = 0.5
     w_slow: float = 0.0
     w_fast: float = 0.0
 
@@ -60,7 +67,7 @@ class AugmentedMcl:
             self.w_fast += self.alpha_fast * (fit - self.w_fast)
         if self.w_slow <= 0.0:
             return 0.0
-        return max(0.0, 1.0 - self.w_fast / self.w_slow)
+        return max(0.0, 1.0 - (self.w_fast / self.w_slow) / self.ratio_threshold)
 
 
 def reading_candidates(

@@ -37,11 +37,22 @@ def effective_sample_size(log_w: FloatArray) -> float:
 
 
 def systematic_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:
-    """Systematic resampling: one uniform offset, n evenly spaced pointers (low variance)."""
-    positions = (rng.random() + np.arange(n)) / n
+    """Systematic resampling: one uniform offset u, n evenly spaced pointers (u + j)/n.
+
+    Particle i is drawn ``ceil(n C_i - u) - ceil(n C_{i-1} - u)`` times, where C is the
+    cumulative weight: an O(N) count-and-repeat instead of a binary search per pointer.
+    The output is sorted by particle index.
+    """
+    u = rng.random()
     cumulative = np.cumsum(w)
-    cumulative[-1] = 1.0  # guard against round-off below 1
-    return np.searchsorted(cumulative, positions, side="right").astype(np.intp)
+    cumulative *= n
+    cumulative -= u
+    upto = np.ceil(cumulative).astype(np.intp)
+    upto[-1] = n  # guard against round-off in the total weight
+    np.clip(upto, 0, n, out=upto)
+    counts = np.diff(upto, prepend=0)
+    np.maximum(counts, 0, out=counts)
+    return np.repeat(np.arange(w.shape[0], dtype=np.intp), counts)
 
 
 def stratified_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:

@@ -15,6 +15,7 @@ from dataclasses import replace
 import numpy as np
 
 from server.core.landmark_model import RangeBearingSensor, measure
+from server.core.motion import motion_model
 from server.core.localizer import (
     BeaconReadings,
     LandmarkReadings,
@@ -61,7 +62,7 @@ def time_steps(n_particles: int, strategy: str, steps: int, seed: int = 0) -> np
     for k in range(steps):
         # Jitter in place: the robot wiggles, the landmarks stay in view.
         u = np.array([0.002 * np.sin(k), 0.0, 0.01 * np.cos(k)])
-        truth = truth + np.array([u[0], 0.0, u[2]])
+        truth = motion_model(truth, u)
         z = measure(truth, landmarks.xy) + rng.normal(
             0, [sensor.sigma_range, sensor.sigma_bearing], (5, 2)
         )

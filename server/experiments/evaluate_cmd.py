@@ -19,12 +19,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-beacons", action="store_true", help="withhold the beacons (strategy none always does)"
     )
+    p.add_argument(
+        "--sensor-sigma-scale",
+        type=float,
+        default=1.0,
+        help="multiply the filter's range and bearing sigmas (the scenario's are the truth)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.particles < 1:
         print("error: --particles must be at least 1", file=sys.stderr)
+        return 2
+    if not args.sensor_sigma_scale > 0:
+        print("error: --sensor-sigma-scale must be positive", file=sys.stderr)
         return 2
     try:
         scenario = read_scenario(args.scenario)
@@ -40,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         n_particles=args.particles,
         seed=args.seed,
         use_beacons=False if args.no_beacons else None,
+        sensor_sigma_scale=args.sensor_sigma_scale,
     )
     if args.json:
         print(json.dumps(metrics, sort_keys=True))

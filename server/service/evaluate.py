@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -179,16 +179,29 @@ def evaluate(
     n_particles: int,
     seed: int,
     use_beacons: bool | None = None,
+    sensor_sigma_scale: float = 1.0,
 ) -> tuple[dict[str, Any], RunTrace]:
     """Run ``strategy`` and return (metrics as a JSON-ready dict, the trace).
 
     ``use_beacons`` defaults to False for ``none`` and True otherwise.
+    ``sensor_sigma_scale`` widens the filter's landmark likelihood (the scenario's
+    sigmas stay the truth): a diagnostic for over-confident likelihoods.
     """
     sc = prepared.scenario
     if sc.groundtruth is None:
         raise ValueError("the scenario has no groundtruth.csv: nothing to score against")
     beacons_on = (strategy != "none") if use_beacons is None else use_beacons
-    config = config_for_strategy(strategy, n_particles, base=base_config(sc))
+    base = base_config(sc)
+    if sensor_sigma_scale != 1.0:
+        base = replace(
+            base,
+            sensor=replace(
+                base.sensor,
+                sigma_range=base.sensor.sigma_range * sensor_sigma_scale,
+                sigma_bearing=base.sensor.sigma_bearing * sensor_sigma_scale,
+            ),
+        )
+    config = config_for_strategy(strategy, n_particles, base=base)
     t0 = time.perf_counter()
     trace = run(prepared, config, seed=seed, use_beacons=beacons_on)
     wall = time.perf_counter() - t0
@@ -203,6 +216,7 @@ def evaluate(
         particles=n_particles,
         seed=seed,
         beacons_used=beacons_on and len(prepared.beacons) > 0,
+        sensor_sigma_scale=sensor_sigma_scale,
         step_ms_mean=float(trace.step_ms.mean()),
         step_ms_median=float(np.median(trace.step_ms)),
         wall_s=wall,

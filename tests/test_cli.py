@@ -1,0 +1,137 @@
+"""The ``beaconloc`` commands, end to end on small inputs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from server.cli import main
+
+REQUIRED_KEYS = {
+    "mean_position_error_m",
+    "median_position_error_m",
+    "rmse_position_m",
+    "final_position_error_m",
+    "mean_heading_error_deg",
+    "converged_step",
+    "steps",
+    "step_ms_mean",
+    "wall_s",
+}
+
+
+@pytest.fixture(scope="module")
+def scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sc") / "run"
+    assert (
+        main(
+            [
+                "simulate",
+                str(out),
+                "--landmarks",
+                "20",
+                "--beacons",
+                "3",
+                "--seed",
+                "1",
+                "--steps",
+                "150",
+            ]
+        )
+        == 0
+    )
+    return out
+
+
+def test_entry_point_lists_commands() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "server", "--help"], capture_output=True, text=True, check=True
+    )
+    for cmd in ("simulate", "evaluate", "reproduce", "bench"):
+        assert cmd in out.stdout
+
+
+def test_simulate_writes_the_scenario_files(scenario_dir: Path) -> None:
+    names = {p.name for p in scenario_dir.iterdir()}
+    assert {
+        "scenario.json",
+        "landmarks.csv",
+        "odometry.csv",
+        "observations.csv",
+        "groundtruth.csv",
+    } <= names
+    assert "beacons.csv" in names
+
+
+@pytest.mark.parametrize("strategy", ["none", "paper", "full"])
+def test_evaluate_json_has_the_documented_keys(
+    scenario_dir: Path, strategy: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = main(
+        ["evaluate", str(scenario_dir), "--particles", "300", "--strategy", strategy, "--json"]
+    )
+    assert rc == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert REQUIRED_KEYS <= metrics.keys()
+    assert metrics["steps"] == 150 and metrics["strategy"] == strategy
+    assert metrics["beacons_used"] is (strategy != "none")
+
+
+def test_evaluate_reports_malformed_scenario_with_file_and_line(
+    scenario_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for p in scenario_dir.iterdir():
+        (broken / p.name).write_bytes(p.read_bytes())
+    lines = (broken / "observations.csv").read_text().splitlines()
+    fields = lines[3].split(",")
+    fields[2] = "far"
+    lines[3] = ",".join(fields)
+    (broken / "observations.csv").write_text("\n".join(lines) + "\n")
+    assert main(["evaluate", str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert "observations.csv line 4" in err and "'far'" in err
+
+
+def test_evaluate_missing_directory_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["evaluate", str(tmp_path / "nope")]) == 2
+    assert "nope: not a directory" in capsys.readouterr().err
+
+
+def test_reproduce_writes_table_json_and_figures(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    rc = main(
+        [
+            "reproduce",
+            "--seeds",
+            "2",
+            "--steps",
+            "80",
+            "--jobs",
+            "1",
+            "--cases",
+            "t2-800-yes",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    table = (out / "table2.md").read_text()
+    assert "0.4248 m" in table and "Fig. 13(b)" in table
+    data = json.loads((out / "reproduce.json").read_text())
+    assert len(data["runs"]) == 4  # 2 seeds × (paper, full)
+    (row,) = data["summary"]
+    assert row["paper"]["seeds"] == 2 and row["full"]["seeds"] == 2
+    png = out / "fig13_landmarks20_particles800.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_pf_prints_a_row_per_size(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "pf", "--particles", "500", "1000", "--steps", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "| 500 |" in out and "| 1,000 |" in out
