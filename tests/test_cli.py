@@ -74,7 +74,7 @@ def test_evaluate_json_has_the_documented_keys(
     )
     assert rc == 0
     metrics = json.loads(capsys.readouterr().out)
-    assert REQUIRED_KEYS <= metrics.keys()
+    assert metrics.keys() >= REQUIRED_KEYS
     assert metrics["steps"] == 150 and metrics["strategy"] == strategy
     assert metrics["beacons_used"] is (strategy != "none")
 

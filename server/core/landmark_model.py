@@ -5,9 +5,10 @@ A reading ``z = (r, b)`` of landmark ``l = (lx, ly)`` from pose ``x = (px, py, t
     r = ‖l - p‖,   b = atan2(ly - py, lx - px) - theta    (wrapped)
 
 The sensor is the paper's RGB-D camera (§5.1): r ≤ 6 m, |b| ≤ 45 deg, sigma_r = 0.008 m,
-sigma_b = 1 deg (the bearing term in von Mises form, κ = 1/σ_b²). The likelihood is a mixture of that Gaussian with a uniform floor over
-the sensor's range × field of view, so that a wrong match or a clutter reading costs a
-bounded amount instead of annihilating every particle.
+sigma_b = 1 deg (the bearing term in von Mises form, κ = 1/σ_b²). The likelihood is a
+mixture of that Gaussian with a uniform floor over the sensor's range × field of view,
+so that a wrong match or a clutter reading costs a bounded amount instead of
+annihilating every particle.
 """
 
 from __future__ import annotations

@@ -244,7 +244,7 @@ class Localizer:
         poses = self.poses
         assert poses is not None
         n = poses.shape[0]
-        cos_sin = (np.cos(poses[:, 2]), np.sin(poses[:, 2]))
+        cos_sin: tuple[FloatArray, FloatArray] | None = (np.cos(poses[:, 2]), np.sin(poses[:, 2]))
 
         # --- weight (Table 1, step 2)
         keep = readings.index >= 0
@@ -297,6 +297,7 @@ class Localizer:
                 idx = systematic_resample(w, n_target, self.rng)
             self.poses = gather(poses, idx)
             self.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
+            assert cos_sin is not None
             cos_sin = (cos_sin[0][idx], cos_sin[1][idx])
             resampled = True
 

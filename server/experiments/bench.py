@@ -15,7 +15,6 @@ from dataclasses import replace
 import numpy as np
 
 from server.core.landmark_model import RangeBearingSensor, measure
-from server.core.motion import motion_model
 from server.core.localizer import (
     BeaconReadings,
     LandmarkReadings,
@@ -23,6 +22,7 @@ from server.core.localizer import (
     config_for_strategy,
 )
 from server.core.maps import BeaconMap, LandmarkMap
+from server.core.motion import motion_model
 
 
 def _pin_one_core() -> str:
