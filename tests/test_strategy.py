@@ -7,6 +7,7 @@ import pytest
 
 from server.core.beacon_model import IrBeaconModel, RadioBeaconModel, beacon_log_likelihood
 from server.core.health import Health, HealthConfig, classify_health
+from server.core.kld import KldConfig
 from server.core.landmark_model import RangeBearingSensor, measure
 from server.core.localizer import (
     BeaconReadings,
@@ -118,6 +119,27 @@ def test_respread_uses_detected_beacon_nearest_the_estimate() -> None:
     loc = make()
     loc.reset(cross_cloud((11.0, 8.0), 3.0))
     assert loc.step(None, NO_READINGS, detect(0, 1)).respread == "b1"
+
+
+def test_full_respreads_only_when_the_cloud_contradicts_the_detection() -> None:
+    # Spread wider than half the radius but centred on the detected beacon: consistent.
+    consistent = make("full")
+    consistent.reset(cross_cloud((4.0, 4.0), 0.9))
+    assert consistent.step(None, NO_READINGS, detect(0)).respread is None
+    # The same spread far from the detected beacon: the detection contradicts the cloud.
+    wrong = make("full")
+    wrong.reset(cross_cloud((9.0, 6.0), 0.9))
+    assert wrong.step(None, NO_READINGS, detect(0)).respread == "b0"
+
+
+def test_kld_switch_adapts_the_particle_count() -> None:
+    loc = make("paper", n=2000, kld=KldConfig(n_min=100))
+    truth = np.array([7.0, 4.0, 0.6])
+    z = measure(truth, LANDMARKS.xy)
+    loc.reset(np.tile(truth, (2000, 1)) + np.random.default_rng(0).normal(0, 0.01, (2000, 3)))
+    for _ in range(3):
+        res = loc.step(np.zeros(3), LandmarkReadings(index=np.arange(3), z=z), detect())
+    assert res.resampled and res.n_particles < 500
 
 
 def test_beacon_likelihood_detection_pulls_in_and_absence_pushes_out() -> None:

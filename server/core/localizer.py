@@ -13,9 +13,12 @@ presets of :func:`config_for_strategy` are the ones the experiments compare:
            (b) consistency control: when the position spread exceeds a threshold (half the
                beacon radius) and a beacon is detected, the particles are re-spread
                uniformly inside that beacon's scope.
-``full``   everything the project has: (a) and (b), beacon detections and non-detections
-           as a likelihood, sensor resetting and augmented-MCL injection, KLD-adaptive
-           particle count, and a mode-seeking estimate for multi-modal clouds.
+``full``   the most accurate combination the project has: (a), and (b) only when the
+           cloud contradicts the detection, beacon detections and non-detections as a
+           likelihood, sensor resetting and augmented-MCL injection, and a mode-seeking
+           estimate for multi-modal clouds. KLD-adaptive sampling (``kld=KldConfig()``) is
+           a switch of its own: measured on the Table 2 world it saves time at 2000
+           particles but costs accuracy, so ``full`` leaves it off.
 
 Reading of the paper's ambiguous sentence. §4.3 says that after the re-spread "its new
 mean position is the same as the last mean position". We read it as: the particles are
@@ -80,6 +83,10 @@ class LocalizerConfig:
     """(b) consistency control: re-spread inside a detected beacon's scope."""
     respread_threshold: float = 0.5
     """(b) fires when position_std > respread_threshold × the beacon's radius."""
+    respread_max_inside: float | None = None
+    """If set, (b) also needs the cloud to contradict the detection: at most this fraction
+    of the weight inside the beacon's scope (and no injection on the same step). None is
+    the paper's rule."""
 
     beacon_likelihood: bool = False
     """Weight particles by beacon detections and non-detections."""
@@ -113,8 +120,8 @@ def config_for_strategy(
             beacon_likelihood=True,
             augmented_mcl=True,
             sensor_resetting=True,
-            kld=KldConfig(n_min=min(n_particles, max(100, n_particles // 4))),
             mode_estimate=True,
+            respread_max_inside=0.5,
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 
@@ -307,7 +314,9 @@ class Localizer:
         respread = None
         if cfg.beacon_respread and detected_any:
             k = self._detected_beacon(beacons, near=est.mean)
-            if est.position_std > cfg.respread_threshold * float(self.beacons.radius[k]):
+            if est.position_std > cfg.respread_threshold * float(
+                self.beacons.radius[k]
+            ) and self._contradicts(k, n_inject):
                 self._respread(k)
                 self._cos_sin = None
                 respread = self.beacons.ids[k]
@@ -330,6 +339,17 @@ class Localizer:
         )
 
     # ------------------------------------------------------------------ parts
+    def _contradicts(self, k: int, n_inject: int) -> bool:
+        """Whether the cloud contradicts beacon k's detection enough to re-spread."""
+        limit = self.config.respread_max_inside
+        if limit is None:
+            return True
+        if n_inject > 0:
+            return False
+        assert self.poses is not None
+        inside = np.hypot(*(self.poses[:, :2] - self.beacons.xy[k]).T) <= self.beacons.radius[k]
+        return float(np.exp(self.log_w)[inside].sum()) <= limit
+
     def _respread(self, k: int) -> None:
         """Re-draw every particle uniformly in beacon k's scope, headings from the old set."""
         assert self.poses is not None
