@@ -112,7 +112,7 @@ def summarize(results: list[dict[str, Any]], cases: tuple[Case, ...]) -> list[di
 def markdown_table(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| Case | Landmarks | Particles | Beacons | Paper (published) | `paper` (ours) "
-        "| `full` (ours) | `full` converged ≤ 40 steps |",
+        "| `full` (ours) | converged ≤ 40 steps (`paper` / `full`) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
@@ -125,8 +125,10 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
                 if st is None
                 else f"{st['mean_m']:.4f} ± {st['sd_m']:.4f} m (worst {st['worst_m']:.3f})"
             )
-        full = row["by_strategy"].get("full")
-        conv = "—" if full is None else f"{full['converged_by_40']}/{full['seeds']}"
+        conv = " / ".join(
+            f"{st['converged_by_40']}/{st['seeds']}" if st else "—"
+            for st in (row["by_strategy"].get(x) for x in STRATEGIES)
+        )
         pub = "—" if c.published_m is None else f"{c.published_m:.4f} m"
         beacons = "yes" if c.beacons else "no"
         lines.append(
