@@ -1,0 +1,56 @@
+"""The bus interface the service is written against.
+
+Callbacks and handlers may run on the bus's own threads (Zenoh's, for the real bus):
+whatever they touch must be thread-safe, and they must return quickly (hand work to a
+queue). Key expressions follow Zenoh's rules: ``*`` matches one chunk, ``**`` any number
+of chunks (including none).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One message: its concrete key, payload bytes and encoding string."""
+
+    key: str
+    payload: bytes
+    encoding: str = ""
+
+
+class Closeable(Protocol):
+    """A declaration (subscriber, queryable, token) that is undone by ``close()``."""
+
+    def close(self) -> None: ...
+
+
+QueryHandler = Callable[[str], list[Sample]]
+"""Called with the query's key expression; returns the replies (each with its own key)."""
+
+
+class Bus(Protocol):
+    def publish(self, key: str, payload: bytes, *, encoding: str = "") -> None:
+        """Publish one sample on a concrete key."""
+
+    def subscribe(self, key_expr: str, callback: Callable[[Sample], None]) -> Closeable:
+        """Call ``callback`` for every sample published on a key matching ``key_expr``."""
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
+        """Answer queries intersecting ``key_expr`` with ``handler``'s samples."""
+
+    def get(self, selector: str, *, timeout: float = 2.0) -> list[Sample]:
+        """Query every queryable that intersects ``selector``; gather replies until timeout."""
+
+    def liveliness_token(self, key: str) -> Closeable:
+        """Declare this process alive on ``key`` until the token is closed or the process dies."""
+
+    def watch_liveliness(self, key_expr: str, callback: Callable[[str, bool], None]) -> Closeable:
+        """Call ``callback(key, alive)`` for tokens matching ``key_expr``: first for those
+        already alive, then on every appearance and disappearance."""
+
+    def close(self) -> None:
+        """Undeclare everything and close the session. Idempotent."""

@@ -1,0 +1,225 @@
+"""Bus messages: typed, versioned structs encoded as MessagePack.
+
+Every message is a MessagePack *map* (field name → value), so a client in any language
+can build it with a stock MessagePack library. Every message has ``v`` (the protocol
+version, :data:`PROTOCOL_VERSION`), ``robot_id``, ``seq`` (a per-robot, per-topic
+counter that starts anywhere and increases by one per message) and ``t`` (seconds on the
+robot's clock, the time the reading was taken). Arrays travel as raw little-endian
+bytes (``bin``): ``float64`` ("<f8") or ``int64`` ("<i8"), K elements each, all of one
+message's arrays of the same K. The Zenoh encoding of each sample is
+``application/msgpack;beaconloc.<Type>/<v>`` (see :func:`encoding_of`).
+
+Units and frames are those of ``docs/conventions.md``: metres, radians, world frame.
+``docs/protocol.md`` is the full reference for client authors.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, TypeVar
+
+import msgspec
+import numpy as np
+from numpy.typing import NDArray
+
+from .keys import ID_PATTERN
+
+PROTOCOL_VERSION = 1
+MAX_READINGS = 4096
+"""Upper bound on K in one message (larger messages are rejected)."""
+
+
+class ProtocolError(ValueError):
+    """A payload is not a valid message. The text says which field is wrong and why."""
+
+
+class Odometry(msgspec.Struct, frozen=True, kw_only=True):
+    """Gyro-odometry increment from the previous odometry message's pose to the pose at t,
+    in the robot frame of the previous pose (dx, dy in m; dtheta in rad)."""
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    dx: float
+    dy: float
+    dtheta: float
+
+
+class LandmarkObservations(msgspec.Struct, frozen=True, kw_only=True):
+    """Landmark readings taken at t. ``ids``: "<i8" × K map landmark ids (-1: unknown);
+    ``ranges``: "<f8" × K metres; ``bearings``: "<f8" × K radians in the robot frame."""
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    ids: bytes
+    ranges: bytes
+    bearings: bytes
+
+
+class BeaconObservations(msgspec.Struct, frozen=True, kw_only=True):
+    """Beacons detected at t (an empty list: none detected, which is information too).
+    ``rssi``: "<f8" × len(ids) in dBm, NaN where the beacon reports no signal strength."""
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    ids: list[str]
+    rssi: bytes
+
+
+class Truth(msgspec.Struct, frozen=True, kw_only=True):
+    """The simulator's true pose at t (for evaluation and the viewer, never the filter)."""
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    x: float
+    y: float
+    theta: float
+
+
+class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
+    """The server's estimate after the last message it applied (robot time t).
+
+    ``mean``: "<f8" × 3 (x, y, theta); ``cov``: "<f8" × 9, the row-major 3×3 covariance;
+    ``health``: "tracking" | "uncertain" | "lost"; ``map_id``: the map localized on;
+    ``server_time``: the server's wall clock (Unix s) when the estimate was made.
+    """
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    mean: bytes
+    cov: bytes
+    position_std: float
+    heading_std: float
+    health: str
+    n_particles: int
+    map_id: str
+    server_time: float
+
+
+class RobotCommand(msgspec.Struct, frozen=True, kw_only=True):
+    """A command to a simulated robot. ``kind``: "kidnap" (teleport to (x, y, theta), or
+    to a random free pose when they are omitted)."""
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    kind: str
+    x: float | None = None
+    y: float | None = None
+    theta: float | None = None
+
+
+Message = Odometry | LandmarkObservations | BeaconObservations | Truth | PoseReport | RobotCommand
+M = TypeVar(
+    "M", Odometry, LandmarkObservations, BeaconObservations, Truth, PoseReport, RobotCommand
+)
+
+_encoder = msgspec.msgpack.Encoder()
+_decoders: dict[type, msgspec.msgpack.Decoder[Any]] = {}
+
+
+def encoding_of(message_type: type) -> str:
+    """The Zenoh encoding of a type, e.g. ``application/msgpack;beaconloc.Odometry/1``."""
+    return f"application/msgpack;beaconloc.{message_type.__name__}/{PROTOCOL_VERSION}"
+
+
+def encode(message: Message) -> bytes:
+    """MessagePack bytes of ``message``."""
+    return _encoder.encode(message)
+
+
+def decode(message_type: type[M], payload: bytes) -> M:
+    """Decode and validate ``payload`` as ``message_type``; raise :class:`ProtocolError`."""
+    dec = _decoders.get(message_type)
+    if dec is None:
+        dec = _decoders[message_type] = msgspec.msgpack.Decoder(message_type)
+    try:
+        msg = dec.decode(payload)
+    except msgspec.DecodeError as err:  # ValidationError is a subclass
+        raise ProtocolError(f"{message_type.__name__}: {err}") from None
+    _validate(msg)
+    return msg
+
+
+def f64(values: Any) -> bytes:
+    """Little-endian float64 bytes of a 1-D sequence."""
+    return np.ascontiguousarray(values, dtype="<f8").tobytes()
+
+
+def i64(values: Any) -> bytes:
+    """Little-endian int64 bytes of a 1-D sequence."""
+    return np.ascontiguousarray(values, dtype="<i8").tobytes()
+
+
+def f64_array(name: str, raw: bytes) -> NDArray[np.float64]:
+    if len(raw) % 8:
+        raise ProtocolError(f"field {name!r}: {len(raw)} bytes is not a whole number of float64")
+    return np.frombuffer(raw, dtype="<f8").astype(np.float64)
+
+
+def i64_array(name: str, raw: bytes) -> NDArray[np.int64]:
+    if len(raw) % 8:
+        raise ProtocolError(f"field {name!r}: {len(raw)} bytes is not a whole number of int64")
+    return np.frombuffer(raw, dtype="<i8").astype(np.int64)
+
+
+def _finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ProtocolError(f"field {name!r}: {value} is not finite")
+
+
+def _validate(msg: Message) -> None:
+    if msg.v != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"{type(msg).__name__}: protocol version {msg.v} is not supported "
+            f"(expected {PROTOCOL_VERSION})"
+        )
+    if not ID_PATTERN.match(msg.robot_id):
+        raise ProtocolError(f"field 'robot_id': {msg.robot_id!r} must match [A-Za-z0-9_-]{{1,64}}")
+    if msg.seq < 0:
+        raise ProtocolError(f"field 'seq': {msg.seq} is negative")
+    _finite("t", msg.t)
+    if isinstance(msg, Odometry):
+        for name in ("dx", "dy", "dtheta"):
+            _finite(name, getattr(msg, name))
+    elif isinstance(msg, LandmarkObservations):
+        ids = i64_array("ids", msg.ids)
+        ranges = f64_array("ranges", msg.ranges)
+        bearings = f64_array("bearings", msg.bearings)
+        if not (len(ids) == len(ranges) == len(bearings)):
+            raise ProtocolError(
+                f"fields 'ids', 'ranges', 'bearings' have {len(ids)}, {len(ranges)}, "
+                f"{len(bearings)} elements; they must be equal"
+            )
+        if len(ids) > MAX_READINGS:
+            raise ProtocolError(f"{len(ids)} readings exceed the limit of {MAX_READINGS}")
+        if not (np.isfinite(ranges).all() and np.isfinite(bearings).all()):
+            raise ProtocolError("fields 'ranges'/'bearings' contain NaN or infinity")
+        if (ranges < 0).any():
+            raise ProtocolError("field 'ranges' has a negative range")
+    elif isinstance(msg, BeaconObservations):
+        rssi = f64_array("rssi", msg.rssi)
+        if len(rssi) != len(msg.ids):
+            raise ProtocolError(f"field 'rssi' has {len(rssi)} values for {len(msg.ids)} ids")
+        if len(msg.ids) > MAX_READINGS:
+            raise ProtocolError(f"{len(msg.ids)} detections exceed the limit of {MAX_READINGS}")
+        if np.isinf(rssi).any():
+            raise ProtocolError("field 'rssi' contains infinity (use NaN for 'not measured')")
+    elif isinstance(msg, Truth):
+        for name in ("x", "y", "theta"):
+            _finite(name, getattr(msg, name))
+    elif isinstance(msg, PoseReport):
+        if len(msg.mean) != 24 or len(msg.cov) != 72:
+            raise ProtocolError("fields 'mean'/'cov' must hold 3 and 9 float64")
+    elif isinstance(msg, RobotCommand) and msg.kind not in ("kidnap",):
+        raise ProtocolError(f"field 'kind': {msg.kind!r} is not a known command")
