@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from clients.sim.config import BEACON_KINDS, SimConfig
 from clients.sim.world import simulate
@@ -16,13 +17,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = SimConfig()
     parser.add_argument("out_dir", metavar="OUT_DIR", help="directory to write the scenario to")
     parser.add_argument(
-        "--landmarks", type=int, default=defaults.n_landmarks, metavar="N", help="landmarks"
+        "--landmarks",
+        type=int,
+        default=defaults.n_landmarks,
+        metavar="N",
+        help="number of point landmarks",
     )
     parser.add_argument(
-        "--beacons", type=int, default=defaults.n_beacons, metavar="B", help="beacons"
+        "--beacons",
+        type=int,
+        default=defaults.n_beacons,
+        metavar="B",
+        help="number of beacons along the loop",
     )
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="noise seed")
-    parser.add_argument("--steps", type=int, default=defaults.n_steps, metavar="N")
+    parser.add_argument(
+        "--steps", type=int, default=defaults.n_steps, metavar="N", help="time steps of dt s"
+    )
+    parser.add_argument("--force", action="store_true", help="overwrite an existing scenario")
     parser.add_argument(
         "--layout-seed",
         type=int,
@@ -32,12 +44,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--beacon-kind", choices=BEACON_KINDS, default=defaults.beacon_kind)
     parser.add_argument(
-        "--beacon-radius", type=float, default=defaults.beacon_radius, metavar="R", help="m"
+        "--beacon-radius",
+        type=float,
+        default=defaults.beacon_radius,
+        metavar="R",
+        help="beacon scope radius, m",
     )
-    parser.add_argument("--miss-rate", type=float, default=defaults.miss_rate, metavar="P")
-    parser.add_argument("--false-rate", type=float, default=defaults.false_rate, metavar="P")
-    parser.add_argument("--outlier-rate", type=float, default=defaults.outlier_rate, metavar="P")
-    parser.add_argument("--dropout-rate", type=float, default=defaults.dropout_rate, metavar="P")
+    parser.add_argument(
+        "--miss-rate",
+        type=float,
+        default=defaults.miss_rate,
+        metavar="P",
+        help="probability a beacon is not detected inside its scope",
+    )
+    parser.add_argument(
+        "--false-rate",
+        type=float,
+        default=defaults.false_rate,
+        metavar="P",
+        help="probability per step of a false detection of each out-of-scope beacon",
+    )
+    parser.add_argument(
+        "--outlier-rate",
+        type=float,
+        default=defaults.outlier_rate,
+        metavar="P",
+        help="probability a landmark reading is replaced by clutter",
+    )
+    parser.add_argument(
+        "--dropout-rate",
+        type=float,
+        default=defaults.dropout_rate,
+        metavar="P",
+        help="probability a visible landmark is not reported",
+    )
     parser.add_argument(
         "--kidnap-step",
         type=int,
@@ -74,9 +114,13 @@ def run(args: argparse.Namespace) -> int:
         config = config_from_args(args)
         scenario = simulate(config, args.seed)
     except ValueError as exc:
-        print(f"beaconloc simulate: error: {exc}", file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
-    write_scenario(args.out_dir, scenario)
+    out = Path(args.out_dir)
+    if (out / "scenario.json").exists() and not args.force:
+        print(f"error: {out} already holds a scenario; pass --force to overwrite", file=sys.stderr)
+        return 2
+    write_scenario(out, scenario)
     print(
         f"wrote {args.out_dir}: {scenario.n_steps} steps, {len(scenario.landmarks.ids)} "
         f"landmarks, {len(scenario.beacons.ids)} beacons, "

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from dataclasses import replace
 
@@ -84,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if min(args.particles) < 1 or args.steps < 0:
+        print("error: --particles must be ≥ 1 and --steps ≥ 0", file=sys.stderr)
+        return 2
     pinned = _pin_one_core()
     print(f"bench pf: 5 landmarks in view, median of timed steps, {pinned}")
     header = "| particles | " + " | ".join(f"{s} ms/step (median)" for s in args.strategies) + " |"

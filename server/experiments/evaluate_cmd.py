@@ -12,9 +12,14 @@ from server.service.evaluate import evaluate, prepare
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", metavar="SCENARIO_DIR")
-    p.add_argument("--particles", type=int, default=1000)
-    p.add_argument("--strategy", choices=STRATEGIES, default="full")
+    p.add_argument("scenario", metavar="SCENARIO_DIR", help="a scenario directory")
+    p.add_argument("--particles", type=int, default=1000, help="particle count")
+    p.add_argument(
+        "--strategy",
+        choices=STRATEGIES,
+        default="full",
+        help="none: plain MCL; paper: the paper's strategy control; full: the project's best",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the filter's random draws")
     p.add_argument(
         "--no-beacons", action="store_true", help="withhold the beacons (strategy none always does)"

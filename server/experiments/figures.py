@@ -37,7 +37,7 @@ def _panel(ax_traj: Any, ax_std: Any, trace: dict[str, Any], title: str) -> None
     ax_traj.set_xlim(xmin - 0.5, xmax + 0.5)
     ax_traj.set_ylim(ymin - 0.5, ymax + 0.5)
     ax_traj.set_aspect("equal")
-    ax_traj.set_title(f"{title}: mean error {err.mean():.3f} m", fontsize=9)
+    ax_traj.set_title(f"{title}, seed 0: mean error {err.mean():.3f} m", fontsize=9)
     ax_traj.legend(fontsize=6, loc="upper right")
     t = np.arange(len(std))
     ax_std.plot(t, std[:, 0], color="tab:blue", lw=0.7, label="σx (m)")

@@ -112,7 +112,7 @@ def summarize(results: list[dict[str, Any]], cases: tuple[Case, ...]) -> list[di
 def markdown_table(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| Case | Landmarks | Particles | Beacons | Paper (published) | `paper` (ours) "
-        "| `full` (ours) | converged ≤ 40 steps (`paper` / `full`) |",
+        "| `full` (ours) | seeds converged ≤ 40 steps |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
@@ -125,9 +125,10 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
                 if st is None
                 else f"{st['mean_m']:.4f} ± {st['sd_m']:.4f} m (worst {st['worst_m']:.3f})"
             )
-        conv = " / ".join(
-            f"{st['converged_by_40']}/{st['seeds']}" if st else "—"
-            for st in (row["by_strategy"].get(x) for x in STRATEGIES)
+        conv = ", ".join(
+            f"{x} {st['converged_by_40']}/{st['seeds']}"
+            for x, st in ((x, row["by_strategy"].get(x)) for x in STRATEGIES)
+            if st
         )
         pub = "—" if c.published_m is None else f"{c.published_m:.4f} m"
         beacons = "yes" if c.beacons else "no"
@@ -144,17 +145,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=10, help="seeds per case (0..N-1)")
     p.add_argument("--steps", type=int, default=2500, help="time steps per run (paper: 2500)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
-    p.add_argument("--cases", nargs="+", choices=[c.key for c in CASES], help="a subset of cases")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument(
+        "--cases",
+        nargs="+",
+        choices=[c.key for c in CASES],
+        metavar="CASE",
+        help=f"a subset of cases: {', '.join(c.key for c in CASES)}",
+    )
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     cases = tuple(c for c in CASES if not args.cases or c.key in args.cases)
-    if args.seeds < 1 or args.steps < 2:
-        print("error: --seeds must be ≥ 1 and --steps ≥ 2", file=sys.stderr)
-        return 2
+    for flag, value, least in (
+        ("--seeds", args.seeds, 1),
+        ("--steps", args.steps, 2),
+        ("--jobs", args.jobs, 1),
+    ):
+        if value < least:
+            print(f"error: {flag} must be at least {least}, got {value}", file=sys.stderr)
+            return 2
     jobs = [(c, s, seed) for seed in range(args.seeds) for c in cases for s in STRATEGIES]
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -171,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
     table = markdown_table(rows)
     header = (
         f"Mean position error over {args.seeds} seeds × {args.steps} steps "
-        f"(mean ± sd over seeds, worst seed); wall {wall:.0f} s with {args.jobs} workers.\n\n"
+        "(mean ± sd over seeds, worst seed).\n\n"
     )
     (args.out / "table2.md").write_text(header + table + "\n")
     summary = [
@@ -206,5 +218,6 @@ def run(args: argparse.Namespace) -> int:
         written = write_figures(traces, cases, args.out)
         print(f"figures: {', '.join(str(p) for p in written)}")
     print(header + table)
+    print(f"wall {wall:.0f} s with {args.jobs} workers")
     print(f"wrote {args.out / 'table2.md'} and {args.out / 'reproduce.json'}")
     return 0
