@@ -10,17 +10,52 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-# name -> (module with add_arguments/run, help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("clients.sim.cli", "simulate a robot in the paper's world and write a scenario"),
-    "evaluate": ("server.experiments.evaluate_cmd", "run the filter over a scenario and score it"),
+# name -> (module, its add-arguments function, its run function, help)
+COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    "demo": (
+        "server.demo",
+        "add_arguments",
+        "run",
+        "router, server and three robots; Ctrl-C stops",
+    ),
+    "router": ("server.bus.router", "add_arguments", "run", "a Zenoh router (local stand-in)"),
+    "server": ("server.runner", "add_arguments", "run", "the localization server (REST + bus)"),
+    "robot": ("clients.robot", "add_robot_arguments", "run_robot", "one simulated robot, live"),
+    "robots": ("clients.robot", "add_robots_arguments", "run_robots_cmd", "N simulated robots"),
+    "kidnap": ("clients.robot", "add_kidnap_arguments", "run_kidnap", "teleport a simulated robot"),
+    "replay": ("clients.replay", "add_arguments", "run", "publish a recorded scenario live"),
+    "record": (
+        "clients.record",
+        "add_arguments",
+        "run",
+        "record a robot from the bus to a scenario",
+    ),
+    "simulate": (
+        "clients.sim.cli",
+        "add_arguments",
+        "run",
+        "simulate a robot in the paper's world and write a scenario",
+    ),
+    "evaluate": (
+        "server.experiments.evaluate_cmd",
+        "add_arguments",
+        "run",
+        "run the filter over a scenario and score it",
+    ),
     "reproduce": (
         "server.experiments.reproduce",
+        "add_arguments",
+        "run",
         "reproduce the paper's Table 2 and Figs. 11, 13, 14 over many seeds",
     ),
 }
-BENCH: dict[str, tuple[str, str]] = {
-    "pf": ("server.experiments.bench", "particle-filter step time against particle count"),
+BENCH: dict[str, tuple[str, str, str, str]] = {
+    "pf": (
+        "server.experiments.bench",
+        "add_arguments",
+        "run",
+        "particle-filter step time against particle count",
+    ),
 }
 
 
@@ -29,19 +64,26 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="beaconloc", description=__doc__, formatter_class=fmt)
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=fmt)
-        mod = importlib.import_module(module)
-        mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+    for name, spec in COMMANDS.items():
+        _add(sub, name, spec, fmt)
     bench = sub.add_parser("bench", help="benchmarks", description="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    for name, (module, help_text) in BENCH.items():
-        p = bench_sub.add_parser(name, help=help_text, description=help_text, formatter_class=fmt)
-        mod = importlib.import_module(module)
-        mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+    for name, spec in BENCH.items():
+        _add(bench_sub, name, spec, fmt)
     return parser
+
+
+def _add(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
+    name: str,
+    spec: tuple[str, str, str, str],
+    fmt: type[argparse.HelpFormatter],
+) -> None:
+    module, add_fn, run_fn, help_text = spec
+    p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=fmt)
+    mod = importlib.import_module(module)
+    getattr(mod, add_fn)(p)
+    p.set_defaults(_run=getattr(mod, run_fn))
 
 
 def _version() -> str:

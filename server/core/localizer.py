@@ -233,6 +233,44 @@ class Localizer:
         return int(rows[np.argmin(d)])
 
     # ------------------------------------------------------------------ the step
+    @property
+    def initialized(self) -> bool:
+        """Whether the particles exist (they are seeded on the first :meth:`step`)."""
+        return self.poses is not None
+
+    def predict(self, odometry: FloatArray) -> None:
+        """Motion update alone (for odometry that arrives between observations).
+
+        Before the particles exist there is nothing to move, and the increment is dropped.
+        """
+        if self.poses is None:
+            return
+        self.poses = sample_motion_model(
+            self.poses, odometry, self.config.odometry, self.rng, cos_sin=self._cos_sin
+        )
+        self._cos_sin = None
+
+    def relocalize(self, poses: FloatArray | None) -> None:
+        """Start over: from ``poses`` (N, 3) (a region or an initial pose, drawn by the
+        caller), or with None from scratch on the next step (uniform over the room, or in
+        a detected beacon's disc, as the strategy says)."""
+        self.reset(poses)
+
+    def set_maps(
+        self,
+        *,
+        landmarks: LandmarkMap | None = None,
+        beacons: BeaconMap | None = None,
+        room: Room | None = None,
+    ) -> None:
+        """Swap the map under a running filter (a beacon registered, a map edited)."""
+        if landmarks is not None:
+            self.landmarks = landmarks
+        if beacons is not None:
+            self.beacons = beacons
+        if room is not None:
+            self.room = room
+
     def step(
         self,
         odometry: FloatArray | None,

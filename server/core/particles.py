@@ -126,3 +126,51 @@ def in_room(positions: FloatArray, room: Room) -> NDArray[np.bool_]:
         & (positions[:, 1] >= ymin)
         & (positions[:, 1] <= ymax)
     )
+
+
+def uniform_in_polygon(
+    vertices: FloatArray, n: int, rng: np.random.Generator, *, max_rounds: int = 64
+) -> FloatArray:
+    """n positions uniform inside a simple polygon ``vertices`` (V, 2): shape (n, 2).
+
+    Rejection sampling in the bounding box with an even-odd point-in-polygon test.
+    Raises ValueError for a polygon of (nearly) zero area.
+    """
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    x, y = vertices[:, 0], vertices[:, 1]
+    area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+    if area <= 1e-9:
+        raise ValueError("polygon has zero area")
+    box = float(np.prod(hi - lo))
+    out: list[FloatArray] = []
+    have = 0
+    for _ in range(max_rounds):
+        m = int((n - have) * box / area * 1.2) + 16
+        cand = lo + (hi - lo) * rng.random((m, 2))
+        keep = cand[points_in_polygon(cand, vertices)]
+        out.append(keep)
+        have += len(keep)
+        if have >= n:
+            return np.concatenate(out)[:n]
+    raise ValueError("polygon too thin to sample")
+
+
+def points_in_polygon(points: FloatArray, vertices: FloatArray) -> NDArray[np.bool_]:
+    """Even-odd rule: which points (N, 2) lie inside the polygon (V, 2). (N,) bool."""
+    px, py = points[:, 0, None], points[:, 1, None]
+    x0, y0 = vertices[:, 0], vertices[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    crosses = (y0 > py) != (y1 > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+    inside = crosses & (px < x_at)
+    return np.asarray(inside.sum(axis=1) % 2 == 1)
+
+
+def gaussian_poses(
+    mean: FloatArray, cov: FloatArray, n: int, rng: np.random.Generator
+) -> FloatArray:
+    """n poses from N(mean, cov) (the initial-pose convention of nav2): (n, 3), wrapped."""
+    poses = rng.multivariate_normal(np.asarray(mean, dtype=np.float64), cov, size=n)
+    poses[:, 2] = np.mod(poses[:, 2] + np.pi, _TWO_PI) - np.pi
+    return poses

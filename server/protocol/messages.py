@@ -124,7 +124,15 @@ M = TypeVar(
     "M", Odometry, LandmarkObservations, BeaconObservations, Truth, PoseReport, RobotCommand
 )
 
-_encoder = msgspec.msgpack.Encoder()
+
+def _enc_hook(value: Any) -> Any:
+    """numpy scalars (np.float64 is a float subclass msgspec will not take) → Python."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise NotImplementedError(f"cannot encode {type(value).__name__}")
+
+
+_encoder = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 _decoders: dict[type, msgspec.msgpack.Decoder[Any]] = {}
 
 

@@ -1,0 +1,437 @@
+"""The REST API: ``create_app(service, ...)`` builds the FastAPI app (no module globals).
+
+Routes live under ``/api/v1`` (maps, beacons, robots); ``/healthz``, ``/readyz`` and
+``/metrics`` at the root; OpenAPI at ``/docs``. Every 4xx body is ``{"detail": "..."}``
+saying what is wrong and where.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Annotated, Any
+
+import anyio
+import numpy as np
+from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse
+
+from server.api import schemas as s
+from server.service.service import LocalizationService, UnknownRobot
+from server.service.session import Snapshot
+from server.store.base import (
+    BeaconRecord,
+    Conflict,
+    InvalidRecord,
+    LandmarkRecord,
+    MapRecord,
+    NotFound,
+    StoreError,
+)
+
+API_PREFIX = "/api/v1"
+
+
+def _service(request: Request) -> LocalizationService:
+    svc: LocalizationService = request.app.state.service
+    return svc
+
+
+Service = Annotated[LocalizationService, Depends(_service)]
+
+
+async def run_sync(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """Run blocking work (store I/O, waiting for a worker) off the event loop."""
+    return await anyio.to_thread.run_sync(lambda: fn(*args, **kwargs))
+
+
+def pose_public(snap: Snapshot) -> s.PosePublic:
+    return s.PosePublic(
+        robot_id=snap.robot_id,
+        t=snap.t,
+        server_time=snap.server_time,
+        x=float(snap.mean[0]),
+        y=float(snap.mean[1]),
+        theta=float(snap.mean[2]),
+        cov=snap.cov.tolist(),
+        position_std=snap.position_std,
+        heading_std=snap.heading_std,
+        health=snap.health,  # type: ignore[arg-type]
+        n_particles=snap.n_particles,
+        map_id=snap.map_id,
+    )
+
+
+def _room(values: list[float] | None) -> tuple[float, float, float, float] | None:
+    if values is None:
+        return None
+    if len(values) != 4:
+        raise ValueError(f"room: needs 4 numbers [xmin, ymin, xmax, ymax], got {len(values)}")
+    return (values[0], values[1], values[2], values[3])
+
+
+def _landmark_record(lm: s.LandmarkIn) -> LandmarkRecord:
+    cov = None if lm.cov is None else tuple(v for row in lm.cov for v in row)
+    return LandmarkRecord(id=lm.id, x=lm.x, y=lm.y, z=lm.z, cov=cov, observations=lm.observations)  # type: ignore[arg-type]
+
+
+def _landmark_public(lm: LandmarkRecord) -> s.LandmarkPublic:
+    cov = None if lm.cov is None else [[lm.cov[0], lm.cov[1]], [lm.cov[2], lm.cov[3]]]
+    return s.LandmarkPublic(id=lm.id, x=lm.x, y=lm.y, z=lm.z, cov=cov, observations=lm.observations)
+
+
+def _map_summary(svc: LocalizationService, m: MapRecord) -> s.MapSummary:
+    return s.MapSummary(
+        id=m.id,
+        name=m.name,
+        frame=m.frame,
+        room=None if m.room is None else list(m.room),
+        source=m.source,
+        landmark_count=svc.store.count_landmarks(m.id),
+        beacon_count=svc.store.count_beacons(m.id),
+        revision=svc.store.revision(m.id),
+        created_at=m.created_at,
+        updated_at=m.updated_at,
+    )
+
+
+def _beacon_public(map_id: str, b: BeaconRecord) -> s.BeaconPublic:
+    return s.BeaconPublic(
+        map_id=map_id,
+        id=b.id,
+        x=b.x,
+        y=b.y,
+        z=b.z,
+        radius=b.radius,
+        kind=b.kind,
+        tx_power_dbm=b.tx_power_dbm,
+        path_loss_exponent=b.path_loss_exponent,
+        sigma_db=b.sigma_db,
+        created_at=b.created_at,
+        updated_at=b.updated_at,
+    )
+
+
+# ---------------------------------------------------------------------- maps
+maps = APIRouter(prefix="/maps", tags=["maps"])
+
+
+@maps.get("", response_model=s.MapList)
+async def list_maps(
+    svc: Service,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> s.MapList:
+    def work() -> s.MapList:
+        items = [_map_summary(svc, m) for m in svc.store.list_maps(limit=limit, offset=offset)]
+        return s.MapList(items=items, total=svc.store.count_maps(), limit=limit, offset=offset)
+
+    result: s.MapList = await run_sync(work)
+    return result
+
+
+@maps.post("", response_model=s.MapPublic, status_code=201)
+async def create_map(body: s.MapCreate, svc: Service) -> s.MapPublic:
+    record = MapRecord(id=body.id, name=body.name, room=_room(body.room))
+    landmarks = [_landmark_record(lm) for lm in body.landmarks]
+    await run_sync(svc.create_map, record, landmarks)
+    return await read_map(body.id, svc)
+
+
+@maps.post("/import", response_model=s.MapPublic, status_code=201)
+async def import_map(body: s.MapFile, svc: Service) -> s.MapPublic:
+    record = MapRecord(
+        id=body.id,
+        name=body.name,
+        frame=body.frame,
+        room=_room(body.room),
+        source=body.source,
+    )
+    await run_sync(svc.create_map, record, [_landmark_record(lm) for lm in body.landmarks])
+    return await read_map(body.id, svc)
+
+
+@maps.get("/{map_id}", response_model=s.MapPublic)
+async def read_map(map_id: str, svc: Service) -> s.MapPublic:
+    def work() -> s.MapPublic:
+        m = svc.store.get_map(map_id)
+        summary = _map_summary(svc, m)
+        lms = [_landmark_public(lm) for lm in svc.store.get_landmarks(map_id)]
+        return s.MapPublic(**summary.model_dump(), landmarks=lms)
+
+    result: s.MapPublic = await run_sync(work)
+    return result
+
+
+@maps.delete("/{map_id}", status_code=204)
+async def delete_map(map_id: str, svc: Service) -> Response:
+    await run_sync(svc.delete_map, map_id)
+    return Response(status_code=204)
+
+
+@maps.put("/{map_id}/landmarks", response_model=s.MapSummary)
+async def upload_landmarks(map_id: str, body: s.LandmarksUpload, svc: Service) -> s.MapSummary:
+    await run_sync(svc.replace_landmarks, map_id, [_landmark_record(lm) for lm in body.landmarks])
+    result: s.MapSummary = await run_sync(lambda: _map_summary(svc, svc.store.get_map(map_id)))
+    return result
+
+
+# ---------------------------------------------------------------------- beacons
+beacons = APIRouter(prefix="/maps/{map_id}/beacons", tags=["beacons"])
+
+
+@beacons.get("", response_model=s.BeaconList)
+async def list_beacons(
+    map_id: str,
+    svc: Service,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> s.BeaconList:
+    def work() -> s.BeaconList:
+        svc.store.get_map(map_id)  # 404 for an unknown map
+        items = svc.store.list_beacons(map_id, limit=limit, offset=offset)
+        return s.BeaconList(
+            items=[_beacon_public(map_id, b) for b in items],
+            total=svc.store.count_beacons(map_id),
+            limit=limit,
+            offset=offset,
+        )
+
+    result: s.BeaconList = await run_sync(work)
+    return result
+
+
+@beacons.post("", response_model=s.BeaconPublic, status_code=201)
+async def create_beacon(map_id: str, body: s.BeaconCreate, svc: Service) -> s.BeaconPublic:
+    record = BeaconRecord(**body.model_dump())
+    out: BeaconRecord = await run_sync(svc.create_beacon, map_id, record)
+    return _beacon_public(map_id, out)
+
+
+@beacons.get("/{beacon_id}", response_model=s.BeaconPublic)
+async def read_beacon(map_id: str, beacon_id: str, svc: Service) -> s.BeaconPublic:
+    out: BeaconRecord = await run_sync(svc.store.get_beacon, map_id, beacon_id)
+    return _beacon_public(map_id, out)
+
+
+@beacons.patch("/{beacon_id}", response_model=s.BeaconPublic)
+async def update_beacon(
+    map_id: str, beacon_id: str, body: s.BeaconUpdate, svc: Service
+) -> s.BeaconPublic:
+    changes = body.model_dump(exclude_unset=True)
+    out: BeaconRecord = await run_sync(svc.update_beacon, map_id, beacon_id, **changes)
+    return _beacon_public(map_id, out)
+
+
+@beacons.delete("/{beacon_id}", status_code=204)
+async def delete_beacon(map_id: str, beacon_id: str, svc: Service) -> Response:
+    await run_sync(svc.delete_beacon, map_id, beacon_id)
+    return Response(status_code=204)
+
+
+# ---------------------------------------------------------------------- robots
+robots = APIRouter(prefix="/robots", tags=["robots"])
+
+
+def _robot_public(st: Any) -> s.RobotPublic:
+    return s.RobotPublic(
+        robot_id=st.robot_id,
+        online=st.online,
+        map_id=st.map_id,
+        health=st.health,
+        last_seen=st.last_seen,
+        counters=st.counters,
+        pose=None if st.pose is None else pose_public(st.pose),
+    )
+
+
+@robots.get("", response_model=s.RobotList)
+async def list_robots(svc: Service) -> s.RobotList:
+    return s.RobotList(items=[_robot_public(r) for r in svc.robots()])
+
+
+@robots.get("/{robot_id}", response_model=s.RobotPublic)
+async def read_robot(robot_id: str, svc: Service) -> s.RobotPublic:
+    return _robot_public(svc.robot(robot_id))
+
+
+@robots.get("/{robot_id}/pose", response_model=s.PosePublic)
+async def read_pose(robot_id: str, svc: Service) -> s.PosePublic | JSONResponse:
+    snap = svc.pose(robot_id)
+    if snap is None:
+        return JSONResponse(
+            status_code=404, content={"detail": f"robot {robot_id!r} has no estimate yet"}
+        )
+    return pose_public(snap)
+
+
+@robots.get("/{robot_id}/trajectory", response_model=s.TrajectoryPublic)
+async def read_trajectory(
+    robot_id: str,
+    svc: Service,
+    since: Annotated[float, Query(description="robot time (s); only later points")] = -1e300,
+    limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
+) -> s.TrajectoryPublic:
+    points = svc.trajectory(robot_id, since)[-limit:]
+    return s.TrajectoryPublic(robot_id=robot_id, points=[list(p) for p in points])
+
+
+@robots.get("/{robot_id}/particles", response_model=s.ParticlesPublic)
+async def read_particles(
+    robot_id: str, svc: Service, n: Annotated[int, Query(ge=1, le=10_000)] = 500
+) -> s.ParticlesPublic:
+    snap = svc.pose(robot_id)
+    if snap is None:
+        return s.ParticlesPublic(robot_id=robot_id, particles=[])
+    p = snap.particles
+    step = max(1, len(p) // n)
+    return s.ParticlesPublic(robot_id=robot_id, particles=np.asarray(p[::step][:n]).tolist())
+
+
+@robots.put("/{robot_id}/map", response_model=s.RobotPublic)
+async def set_robot_map(robot_id: str, body: s.RobotMapSet, svc: Service) -> s.RobotPublic:
+    await run_sync(svc.set_robot_map, robot_id, body.map_id)
+    try:
+        return _robot_public(svc.robot(robot_id))
+    except UnknownRobot:
+        return s.RobotPublic(
+            robot_id=robot_id,
+            online=False,
+            map_id=body.map_id,
+            health=None,
+            last_seen=0.0,
+            counters={},
+            pose=None,
+        )
+
+
+@robots.post("/{robot_id}/relocalize", status_code=202)
+async def relocalize(robot_id: str, body: s.Relocalize, svc: Service) -> dict[str, str]:
+    kwargs: dict[str, Any] = {}
+    if body.circle is not None:
+        kwargs.update(center=(body.circle.x, body.circle.y), radius=body.circle.radius)
+    if body.polygon is not None:
+        kwargs["polygon"] = [(p[0], p[1]) for p in body.polygon]
+    if body.pose is not None:
+        kwargs.update(pose=tuple(body.pose), cov=body.cov)
+    await run_sync(svc.relocalize, robot_id, body.mode, **kwargs)
+    return {"status": "relocalizing", "mode": body.mode}
+
+
+# ---------------------------------------------------------------------- health
+def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
+    m = svc.metrics()
+    lines = [
+        "# HELP beaconloc_messages_received_total Bus messages accepted, by topic.",
+        "# TYPE beaconloc_messages_received_total counter",
+    ]
+    for topic, n in m["messages_received"].items():
+        lines.append(f'beaconloc_messages_received_total{{topic="{topic}"}} {n}')
+    lines += [
+        "# HELP beaconloc_messages_rejected_total Bus messages refused, by reason.",
+        "# TYPE beaconloc_messages_rejected_total counter",
+    ]
+    for reason, n in sorted(m["messages_rejected"].items()):
+        lines.append(f'beaconloc_messages_rejected_total{{reason="{reason}"}} {n}')
+    counters = m["session_counters"]
+    dropped = (
+        counters.get("late_observations", 0)
+        + counters.get("duplicates", 0)
+        + sum(m["messages_rejected"].values())
+    )
+    lines += [
+        "# HELP beaconloc_messages_dropped_total Messages not applied (late, duplicate, rejected).",
+        "# TYPE beaconloc_messages_dropped_total counter",
+        f"beaconloc_messages_dropped_total {dropped}",
+        "# HELP beaconloc_session_events_total Per-session message accounting, summed.",
+        "# TYPE beaconloc_session_events_total counter",
+    ]
+    for k, v in sorted(counters.items()):
+        lines.append(f'beaconloc_session_events_total{{event="{k}"}} {v}')
+    lines += [
+        "# HELP beaconloc_filter_update_seconds Time spent in filter updates.",
+        "# TYPE beaconloc_filter_update_seconds summary",
+        f"beaconloc_filter_update_seconds_sum {m['filter_update_seconds_sum']:.6f}",
+        f"beaconloc_filter_update_seconds_count {m['filter_updates']}",
+        "# HELP beaconloc_robots Robots known to this server, by state.",
+        "# TYPE beaconloc_robots gauge",
+        f'beaconloc_robots{{state="online"}} {m["robots_online"]}',
+        f'beaconloc_robots{{state="offline"}} {m["robots_offline"]}',
+        "# HELP beaconloc_queue_depth Messages waiting for a worker.",
+        "# TYPE beaconloc_queue_depth gauge",
+        f"beaconloc_queue_depth {m['queue_depth']}",
+    ]
+    for name, value in extra.items():
+        lines += [f"# TYPE beaconloc_{name} gauge", f"beaconloc_{name} {value}"]
+    return "\n".join(lines) + "\n"
+
+
+def create_app(
+    service: LocalizationService,
+    *,
+    bus_connected: Callable[[], bool] = lambda: True,
+    extra_metrics: Callable[[], dict[str, float]] = dict,
+) -> FastAPI:
+    """The API over ``service``. ``bus_connected`` feeds ``/readyz``."""
+    app = FastAPI(
+        title="BeaconLoc",
+        version="1",
+        description="Maps, beacons and robot poses of the BeaconLoc localization service.",
+    )
+    app.state.service = service
+    for router in (maps, beacons, robots):
+        app.include_router(router, prefix=API_PREFIX)
+
+    @app.exception_handler(NotFound)
+    async def _not_found(_: Request, err: NotFound) -> JSONResponse:
+        return JSONResponse(status_code=404, content={"detail": str(err)})
+
+    @app.exception_handler(UnknownRobot)
+    async def _unknown_robot(_: Request, err: UnknownRobot) -> JSONResponse:
+        return JSONResponse(status_code=404, content={"detail": str(err.args[0])})
+
+    @app.exception_handler(Conflict)
+    async def _conflict(_: Request, err: Conflict) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(err)})
+
+    @app.exception_handler(InvalidRecord)
+    async def _invalid(_: Request, err: InvalidRecord) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": str(err)})
+
+    @app.exception_handler(ValueError)
+    async def _value(_: Request, err: ValueError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": str(err)})
+
+    @app.exception_handler(StoreError)
+    async def _store(_: Request, err: StoreError) -> JSONResponse:
+        return JSONResponse(status_code=503, content={"detail": f"store unavailable: {err}"})
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, err: RequestValidationError) -> JSONResponse:
+        parts = []
+        for e in err.errors():
+            where = ".".join(str(x) for x in e.get("loc", ()))
+            parts.append(f"{where}: {e.get('msg')}")
+        return JSONResponse(status_code=422, content={"detail": "; ".join(parts)})
+
+    @app.get("/healthz", tags=["health"])
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["health"])
+    async def readyz() -> JSONResponse:
+        store_ok = await run_sync(service.store.ping)
+        bus_ok = bus_connected()
+        ok = bool(store_ok and bus_ok)
+        return JSONResponse(
+            status_code=200 if ok else 503,
+            content={"ready": ok, "store": bool(store_ok), "bus": bus_ok},
+        )
+
+    @app.get("/metrics", tags=["health"], response_class=PlainTextResponse)
+    async def metrics() -> PlainTextResponse:
+        return PlainTextResponse(
+            _prometheus(service, extra_metrics()), media_type="text/plain; version=0.0.4"
+        )
+
+    return app

@@ -1,0 +1,142 @@
+"""``beaconloc server``: the localization server process.
+
+One process: the SQLite store, the filter workers, a Zenoh session (client mode; it
+waits for the router if the router is not up yet, and the REST API answers meanwhile,
+with ``/readyz`` at 503 until the bus is connected), and the REST API under uvicorn.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+from typing import Any
+
+from server.settings import Settings
+
+log = logging.getLogger("beaconloc.server")
+
+
+class BusHolder:
+    """Opens the Zenoh bus in the background and wires it to the service once open."""
+
+    def __init__(self, settings: Settings, service: Any) -> None:
+        self.settings = settings
+        self.service = service
+        self.bus: Any = None
+        self.bridge: Any = None
+        self.error: str | None = None
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._open, name="beaconloc-bus", daemon=True)
+        self._thread.start()
+
+    def _open(self) -> None:
+        from server.bus.bridge import BusBridge
+        from server.bus.zenoh_bus import ZenohBus
+        from server.protocol.keys import Keys
+
+        try:
+            bus = ZenohBus.open(connect=list(self.settings.zenoh_connect))
+        except Exception as err:  # a bad endpoint string, say
+            self.error = str(err)
+            log.error("cannot open the Zenoh session: %s", err)
+            return
+        if self._closed.is_set():
+            bus.close()
+            return
+        self.bus = bus
+        self.bridge = BusBridge(
+            bus, self.service, keys=Keys(self.settings.key_prefix), instance=self.settings.instance
+        )
+        log.info("connected to zenoh at %s", ", ".join(self.settings.zenoh_connect))
+
+    @property
+    def connected(self) -> bool:
+        return self.bridge is not None
+
+    def close(self) -> None:
+        self._closed.set()
+        if self.bridge is not None:
+            self.bridge.close()
+        if self.bus is not None:
+            self.bus.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", help="REST bind address (BEACONLOC_HTTP_HOST)")
+    p.add_argument("--port", type=int, help="REST port (BEACONLOC_HTTP_PORT)")
+    p.add_argument("--db", help="SQLite file (BEACONLOC_DB_PATH)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        help="Zenoh router endpoint, repeatable (BEACONLOC_ZENOH_CONNECT)",
+    )
+    p.add_argument("--default-map", help="map new robots localize on (BEACONLOC_DEFAULT_MAP)")
+    p.add_argument("--particles", type=int, help="particles per robot (BEACONLOC_PARTICLES)")
+    p.add_argument("--strategy", choices=["none", "paper", "full"], help="(BEACONLOC_STRATEGY)")
+    p.add_argument("--workers", type=int, help="filter worker threads (BEACONLOC_WORKERS)")
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    pairs = {
+        "http_host": args.host,
+        "http_port": args.port,
+        "db_path": args.db,
+        "zenoh_connect": args.connect,
+        "default_map": args.default_map,
+        "particles": args.particles,
+        "strategy": args.strategy,
+        "workers": args.workers,
+    }
+    return {k: v for k, v in pairs.items() if v is not None}
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from server.api.app import create_app
+    from server.service.service import LocalizationService, ServiceConfig
+    from server.store.sqlite import SqliteStore
+
+    try:
+        settings = Settings.load(**_overrides(args))
+    except (ValidationError, ValueError, OSError) as err:
+        print(f"error: bad settings: {err}")
+        return 2
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    store = SqliteStore(settings.db_path)
+    service = LocalizationService(
+        store,
+        ServiceConfig(
+            strategy=settings.strategy,
+            n_particles=settings.particles,
+            default_map=settings.default_map,
+            workers=settings.workers,
+            hold_s=settings.hold_s,
+            trajectory_length=settings.trajectory_length,
+            offline_after_s=settings.offline_after_s,
+            seed=settings.seed,
+        ),
+    )
+    service.start()
+    holder = BusHolder(settings, service)
+    app = create_app(service, bus_connected=lambda: holder.connected)
+    config = uvicorn.Config(
+        app, host=settings.http_host, port=settings.http_port, log_level="warning", access_log=False
+    )
+    server = uvicorn.Server(config)
+    print(
+        f"beaconloc server: REST http://{settings.http_host}:{settings.http_port}/api/v1 "
+        f"(docs at /docs), db {settings.db_path}, zenoh {', '.join(settings.zenoh_connect)}",
+        flush=True,
+    )
+    try:
+        server.run()
+    finally:
+        holder.close()
+        service.stop()
+        store.close()
+    return 0

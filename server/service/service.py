@@ -1,0 +1,510 @@
+"""The localization service: robot sessions, maps and beacons, and the worker threads.
+
+Knows nothing of HTTP or Zenoh: the bus adapter calls :meth:`LocalizationService.ingest`
+with raw payloads and subscribes to snapshots; the REST API calls the other methods.
+
+Threads. Every robot belongs to one worker thread (by a hash of its id); only that
+thread touches the robot's session, so a filter step needs no lock, and one robot's
+burst or bad data delays only the robots sharing its worker. Reads (poses, trajectories)
+take immutable snapshots. Control calls (bind a map, relocalize) are queued to the
+robot's worker and waited for.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import zlib
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.core.localizer import Localizer, LocalizerConfig, Strategy, config_for_strategy
+from server.core.particles import gaussian_poses, uniform_in_disc, uniform_in_polygon
+from server.protocol.keys import check_id
+from server.protocol.messages import (
+    BeaconObservations,
+    LandmarkObservations,
+    Odometry,
+    ProtocolError,
+    decode,
+)
+from server.service.maps import MapModel
+from server.service.session import RobotSession, Snapshot
+from server.store.base import BeaconRecord, LandmarkRecord, MapRecord, NotFound, Store
+
+log = logging.getLogger("beaconloc.service")
+FloatArray = NDArray[np.float64]
+
+TOPIC_TYPES: dict[str, type] = {
+    "odom": Odometry,
+    "landmarks": LandmarkObservations,
+    "beacons": BeaconObservations,
+}
+
+
+class UnknownRobot(LookupError):
+    """No robot with that id has been seen."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceConfig:
+    """Service tunables (the server's settings fill these in)."""
+
+    strategy: Strategy = "full"
+    n_particles: int = 1000
+    default_map: str | None = None
+    """Map new robots localize on; None: the only map if exactly one exists."""
+    workers: int = 1
+    hold_s: float = 0.05
+    trajectory_length: int = 3000
+    particle_sample: int = 500
+    offline_after_s: float = 5.0
+    """A robot silent this long is marked offline (liveliness may say so sooner)."""
+    seed: int | None = None
+    """Seed of every filter's RNG (with the robot id); None: fresh entropy."""
+    base: LocalizerConfig = field(default_factory=LocalizerConfig)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotStatus:
+    robot_id: str
+    online: bool
+    map_id: str | None
+    health: str | None
+    last_seen: float
+    counters: dict[str, int]
+    pose: Snapshot | None
+
+
+RelocalizeMode = Literal["global", "circle", "polygon", "pose"]
+
+
+class _RateLimitedLog:
+    """Logs each kind of problem at most once per ``period`` seconds."""
+
+    def __init__(self, period: float = 10.0) -> None:
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def warn(self, kind: str, message: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(kind, -1e9) < self.period:
+                return
+            self._last[kind] = now
+        log.warning("%s: %s", kind, message)
+
+
+class _Worker(threading.Thread):
+    def __init__(self, service: LocalizationService, index: int) -> None:
+        super().__init__(name=f"beaconloc-worker-{index}", daemon=True)
+        self.service = service
+        self.inbox: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.sessions: dict[str, RobotSession] = {}
+        self.busy_s = 0.0
+
+    def run(self) -> None:
+        svc = self.service
+        tick = svc.config.hold_s
+        next_tick = time.monotonic() + tick
+        while True:
+            timeout = max(0.0, next_tick - time.monotonic())
+            try:
+                item = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            if item is not None and item[0] == "stop":
+                return
+            t0 = time.perf_counter()
+            if item is not None:
+                try:
+                    self._handle(item)
+                except Exception:  # one robot's failure must not stop the others
+                    log.exception("worker failed on %s", item[:2])
+            if time.monotonic() >= next_tick:
+                self._tick()
+                next_tick = time.monotonic() + tick
+            self.busy_s += time.perf_counter() - t0
+
+    def _handle(self, item: tuple[Any, ...]) -> None:
+        svc = self.service
+        if item[0] == "msg":
+            _, robot_id, topic, payload, received = item
+            svc._process(self, robot_id, topic, payload, received)
+        elif item[0] == "call":
+            _, fn, fut = item
+            try:
+                fut.set_result(fn(self))
+            except Exception as err:
+                fut.set_exception(err)
+
+    def _tick(self) -> None:
+        now = self.service.clock()
+        for session in self.sessions.values():
+            if session.pending_frames():
+                self.service._publish(session.release(now))
+            if session.online and now - session.last_seen > self.service.config.offline_after_s:
+                session.online = False
+
+
+class LocalizationService:
+    """Maps, beacons and one particle filter per robot."""
+
+    def __init__(
+        self, store: Store, config: ServiceConfig, *, clock: Callable[[], float] = time.time
+    ) -> None:
+        self.store = store
+        self.config = config
+        self.clock = clock
+        self._listeners: list[Callable[[Snapshot], None]] = []
+        self._workers = [_Worker(self, i) for i in range(max(1, config.workers))]
+        self._sessions: dict[str, RobotSession] = {}
+        self._robot_maps: dict[str, str] = {}
+        self._models: dict[str, MapModel] = {}
+        self._lock = threading.Lock()
+        self._warn = _RateLimitedLog()
+        self.rejected: dict[str, int] = {}
+        """Messages refused before reaching a session, by reason."""
+        self.received: dict[str, int] = {t: 0 for t in TOPIC_TYPES}
+        self.step_s_sum = 0.0
+        self.steps = 0
+        self.latency_s: list[float] = []
+        self._started = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        if not self._started:
+            for w in self._workers:
+                w.start()
+            self._started = True
+
+    def stop(self) -> None:
+        if self._started:
+            for w in self._workers:
+                w.inbox.put(("stop",))
+            for w in self._workers:
+                w.join(timeout=5.0)
+            self._started = False
+
+    def add_listener(self, callback: Callable[[Snapshot], None]) -> None:
+        """Call ``callback(snapshot)`` after every update (on a worker thread; be quick)."""
+        self._listeners.append(callback)
+
+    # ------------------------------------------------------------------ ingestion
+    def _worker_of(self, robot_id: str) -> _Worker:
+        return self._workers[zlib.crc32(robot_id.encode()) % len(self._workers)]
+
+    def ingest(self, robot_id: str, topic: str, payload: bytes) -> None:
+        """Queue one raw bus payload (thread-safe, returns at once)."""
+        self._worker_of(robot_id).inbox.put(("msg", robot_id, topic, payload, self.clock()))
+
+    def _reject(self, reason: str, detail: str) -> None:
+        with self._lock:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self._warn.warn(reason, detail)
+
+    def _process(
+        self, worker: _Worker, robot_id: str, topic: str, payload: bytes, received: float
+    ) -> None:
+        message_type = TOPIC_TYPES.get(topic)
+        if message_type is None:
+            self._reject("unknown_topic", f"robot {robot_id!r}: topic {topic!r}")
+            return
+        try:
+            msg = decode(message_type, payload)
+        except ProtocolError as err:
+            self._reject("malformed", f"robot {robot_id!r} {topic}: {err}")
+            return
+        if msg.robot_id != robot_id:
+            self._reject(
+                "robot_id_mismatch", f"key says {robot_id!r}, message says {msg.robot_id!r}"
+            )
+            return
+        self.received[topic] += 1
+        session = worker.sessions.get(robot_id) or self._create_session(worker, robot_id)
+        if session is None:
+            self._reject("no_map", f"robot {robot_id!r}: no map to localize on")
+            return
+        session.online = True
+        t0 = time.perf_counter()
+        if isinstance(msg, Odometry):
+            snaps = session.on_odometry(msg, received)
+        elif isinstance(msg, LandmarkObservations):
+            snaps = session.on_landmarks(msg, received)
+        else:
+            snaps = session.on_beacons(msg, received)
+        if snaps:
+            self.step_s_sum += time.perf_counter() - t0
+            self.steps += len(snaps)
+        self._publish(snaps)
+
+    def _publish(self, snaps: Sequence[Snapshot]) -> None:
+        for snap in snaps:
+            for cb in self._listeners:
+                try:
+                    cb(snap)
+                except Exception:
+                    log.exception("snapshot listener failed")
+
+    def _create_session(self, worker: _Worker, robot_id: str) -> RobotSession | None:
+        map_id = self._robot_maps.get(robot_id) or self._default_map()
+        if map_id is None:
+            return None
+        try:
+            model = self.map_model(map_id)
+        except NotFound:
+            return None
+        session = RobotSession(
+            robot_id,
+            localizer=self._new_localizer(robot_id, model),
+            map_model=model,
+            hold_s=self.config.hold_s,
+            trajectory_length=self.config.trajectory_length,
+            particle_sample=self.config.particle_sample,
+        )
+        worker.sessions[robot_id] = session
+        with self._lock:
+            self._sessions[robot_id] = session
+        log.info("robot %s appeared; localizing on map %s", robot_id, map_id)
+        return session
+
+    def _new_localizer(self, robot_id: str, model: MapModel) -> Localizer:
+        cfg = config_for_strategy(
+            self.config.strategy, self.config.n_particles, base=self.config.base
+        )
+        if self.config.seed is None:
+            rng = np.random.default_rng()
+        else:
+            rng = np.random.default_rng([self.config.seed, zlib.crc32(robot_id.encode())])
+        return Localizer(
+            cfg, landmarks=model.landmarks, beacons=model.beacons, room=model.room, rng=rng
+        )
+
+    def _default_map(self) -> str | None:
+        if self.config.default_map is not None:
+            return self.config.default_map
+        maps = self.store.list_maps(limit=2)
+        return maps[0].id if len(maps) == 1 else None
+
+    def robot_liveliness(self, robot_id: str, alive: bool) -> None:
+        """A robot's liveliness token appeared or vanished."""
+        try:
+            check_id(robot_id)
+        except ValueError:
+            self._reject("bad_robot_id", f"liveliness key with robot id {robot_id!r}")
+            return
+
+        def apply(worker: _Worker) -> None:
+            session = worker.sessions.get(robot_id)
+            if session is None and alive:
+                session = self._create_session(worker, robot_id)
+            if session is not None:
+                session.online = alive
+                session.last_seen = self.clock()
+
+        self._worker_of(robot_id).inbox.put(("call", apply, Future()))
+
+    # ------------------------------------------------------------------ control
+    def _call(self, robot_id: str, fn: Callable[[_Worker], Any], timeout: float = 10.0) -> Any:
+        fut: Future[Any] = Future()
+        self._worker_of(robot_id).inbox.put(("call", fn, fut))
+        return fut.result(timeout=timeout)
+
+    def _session(self, robot_id: str) -> RobotSession:
+        with self._lock:
+            session = self._sessions.get(robot_id)
+        if session is None:
+            raise UnknownRobot(f"robot {robot_id!r} has not been seen")
+        return session
+
+    def set_robot_map(self, robot_id: str, map_id: str) -> None:
+        """Localize ``robot_id`` on ``map_id`` from now on (relocalizing globally)."""
+        check_id(robot_id)
+        model = self.map_model(map_id)
+        self._robot_maps[robot_id] = map_id
+
+        def apply(worker: _Worker) -> None:
+            session = worker.sessions.get(robot_id)
+            if session is not None:
+                session.rebind(model)
+
+        self._call(robot_id, apply)
+
+    def relocalize(
+        self,
+        robot_id: str,
+        mode: RelocalizeMode,
+        *,
+        center: tuple[float, float] | None = None,
+        radius: float | None = None,
+        polygon: Sequence[tuple[float, float]] | None = None,
+        pose: tuple[float, float, float] | None = None,
+        cov: Sequence[Sequence[float]] | None = None,
+    ) -> None:
+        """Start the robot's filter over: globally, in a circle or polygon (uniform
+        headings), or around a pose with a 3×3 covariance (nav2's initial pose)."""
+        self._session(robot_id)
+
+        def apply(worker: _Worker) -> None:
+            session = worker.sessions[robot_id]
+            loc = session.localizer
+            n = loc.config.n_particles
+            rng = loc.rng
+            headings = np.pi - 2.0 * np.pi * rng.random(n)
+            if mode == "global":
+                loc.relocalize(None)
+            elif mode == "circle":
+                assert center is not None and radius is not None
+                xy = uniform_in_disc(np.asarray(center, dtype=float), radius, n, rng)
+                loc.relocalize(np.column_stack([xy, headings]))
+            elif mode == "polygon":
+                assert polygon is not None
+                xy = uniform_in_polygon(np.asarray(polygon, dtype=float), n, rng)
+                loc.relocalize(np.column_stack([xy, headings]))
+            else:
+                assert pose is not None and cov is not None
+                loc.relocalize(gaussian_poses(np.asarray(pose), np.asarray(cov), n, rng))
+
+        self._call(robot_id, apply)
+
+    # ------------------------------------------------------------------ reads
+    def robot_ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._sessions)
+
+    def robot(self, robot_id: str) -> RobotStatus:
+        s = self._session(robot_id)
+        return RobotStatus(
+            robot_id=robot_id,
+            online=s.online,
+            map_id=s.map.map_id,
+            health=None if s.latest is None else s.latest.health,
+            last_seen=s.last_seen,
+            counters=s.counters.as_dict(),
+            pose=s.latest,
+        )
+
+    def robots(self) -> list[RobotStatus]:
+        return [self.robot(r) for r in self.robot_ids()]
+
+    def pose(self, robot_id: str) -> Snapshot | None:
+        return self._session(robot_id).latest
+
+    def trajectory(
+        self, robot_id: str, since: float = -np.inf
+    ) -> list[tuple[float, float, float, float]]:
+        points = list(self._session(robot_id).trajectory)
+        return [p for p in points if p[0] >= since]
+
+    # ------------------------------------------------------------------ maps
+    def map_model(self, map_id: str) -> MapModel:
+        """The current revision of a stored map (cached until the store's revision moves)."""
+        revision = self.store.revision(map_id)  # NotFound for an unknown map
+        with self._lock:
+            cached = self._models.get(map_id)
+        if cached is not None and cached.revision == revision:
+            return cached
+        record = self.store.get_map(map_id)
+        landmarks = self.store.get_landmarks(map_id)
+        beacons = self.store.list_beacons(map_id, limit=100_000)
+        model = MapModel.build(
+            map_id,
+            revision=revision,
+            landmark_ids=[lm.id for lm in landmarks],
+            landmark_xy=[(lm.x, lm.y) for lm in landmarks],
+            beacon_ids=[b.id for b in beacons],
+            beacon_xy=[(b.x, b.y) for b in beacons],
+            beacon_radius=[b.radius for b in beacons],
+            beacon_kind=[b.kind for b in beacons],
+            room=record.room,
+        )
+        with self._lock:
+            self._models[map_id] = model
+        return model
+
+    def map_changed(self, map_id: str) -> None:
+        """Push the stored map's new revision to every running filter on it, at once."""
+        try:
+            model = self.map_model(map_id)
+        except NotFound:
+            return
+        for w in self._workers:
+
+            def apply(worker: _Worker, model: MapModel = model) -> None:
+                for session in worker.sessions.values():
+                    if session.map.map_id == model.map_id:
+                        session.rebind(model)
+
+            fut: Future[Any] = Future()
+            w.inbox.put(("call", apply, fut))
+            if self._started:
+                fut.result(timeout=10.0)
+
+    # Write-through helpers used by the API: the store commits first (acknowledged =
+    # durable), then running filters see the change.
+    def create_beacon(self, map_id: str, record: BeaconRecord) -> BeaconRecord:
+        out = self.store.create_beacon(map_id, record)
+        self.map_changed(map_id)
+        return out
+
+    def update_beacon(self, map_id: str, beacon_id: str, **changes: object) -> BeaconRecord:
+        out = self.store.update_beacon(map_id, beacon_id, **changes)
+        self.map_changed(map_id)
+        return out
+
+    def delete_beacon(self, map_id: str, beacon_id: str) -> None:
+        self.store.delete_beacon(map_id, beacon_id)
+        self.map_changed(map_id)
+
+    def replace_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
+        n = self.store.replace_landmarks(map_id, landmarks)
+        self.map_changed(map_id)
+        return n
+
+    def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
+        out = self.store.create_map(record)
+        if landmarks:
+            self.store.replace_landmarks(record.id, landmarks)
+        return out
+
+    def delete_map(self, map_id: str) -> None:
+        in_use = [s.robot_id for s in list(self._sessions.values()) if s.map.map_id == map_id]
+        self.store.delete_map(map_id)
+        with self._lock:
+            self._models.pop(map_id, None)
+        if in_use:
+            log.warning("map %s deleted while robots %s localize on it", map_id, in_use)
+
+    # ------------------------------------------------------------------ metrics
+    def metrics(self) -> dict[str, Any]:
+        robots = list(self._sessions.values())
+        return {
+            "messages_received": dict(self.received),
+            "messages_rejected": dict(self.rejected),
+            "robots_online": sum(1 for s in robots if s.online),
+            "robots_offline": sum(1 for s in robots if not s.online),
+            "filter_updates": self.steps,
+            "filter_update_seconds_sum": self.step_s_sum,
+            "queue_depth": sum(w.inbox.qsize() for w in self._workers),
+            "worker_busy_seconds": [w.busy_s for w in self._workers],
+            "session_counters": _sum_counters(robots),
+        }
+
+
+def _sum_counters(sessions: list[RobotSession]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for s in sessions:
+        for k, v in s.counters.as_dict().items():
+            total[k] = total.get(k, 0) + v
+    return total
+
+
+__all__ = ["LocalizationService", "RobotStatus", "ServiceConfig", "UnknownRobot", "replace"]

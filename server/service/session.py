@@ -1,0 +1,299 @@
+"""One robot's localization session: its filter, fed in time order from bus messages.
+
+Ordering rules (per robot, on the robot's clock ``t``):
+
+* Odometry is applied as soon as it arrives (a motion update). Odometry older than the
+  last applied observation is *late*: it is still integrated (increments nearly commute)
+  and counted.
+* Landmark and beacon messages with the same ``t`` form one observation *frame*, applied
+  as one filter update once the odometry has reached ``t`` and the frame is complete
+  (landmarks, plus beacons unless this robot's first frame came without them). A frame
+  that stays incomplete is applied anyway after ``hold_s`` of wall time, so a lost
+  message costs latency, not the update.
+* An observation older than the last applied frame is *late* and dropped (counted).
+* A message whose ``seq`` was already seen on its topic is a *duplicate* and dropped; one
+  whose ``seq`` is lower than the last seen is *out of order* (counted, then handled by
+  its ``t`` as above).
+
+A session is not thread-safe: the service gives each robot to one worker thread.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
+from server.protocol.messages import (
+    BeaconObservations,
+    LandmarkObservations,
+    Odometry,
+    f64_array,
+    i64_array,
+)
+from server.service.maps import MapModel
+
+FloatArray = NDArray[np.float64]
+T_EPS = 1e-6
+"""Two message times closer than this (s) are the same time."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Snapshot:
+    """An immutable view of one robot's estimate after one update (safe to share).
+
+    mean: (3,) world frame; cov: (3, 3); particles: (M, 3) a subsample of the set.
+    ``t`` is the robot time of the update, ``server_time`` the wall clock (Unix s).
+    """
+
+    robot_id: str
+    seq: int
+    t: float
+    server_time: float
+    mean: FloatArray
+    cov: FloatArray
+    position_std: float
+    heading_std: float
+    health: str
+    n_particles: int
+    map_id: str
+    particles: FloatArray
+    respread: str | None = None
+    injected: int = 0
+
+
+@dataclass
+class Counters:
+    """Message accounting of one session (all monotone)."""
+
+    received: int = 0
+    applied_odometry: int = 0
+    applied_frames: int = 0
+    late_odometry: int = 0
+    late_observations: int = 0
+    duplicates: int = 0
+    out_of_order: int = 0
+    incomplete_frames: int = 0
+    unknown_landmark_readings: int = 0
+    unknown_beacon_detections: int = 0
+    beacon_detections_used: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class _Frame:
+    t: float
+    first_seen: float
+    landmarks: LandmarkObservations | None = None
+    beacons: BeaconObservations | None = None
+
+
+@dataclass
+class _SeqTracker:
+    """Recent sequence numbers of one topic (duplicates and reordering)."""
+
+    last: int = -1
+    recent: deque[int] = field(default_factory=lambda: deque(maxlen=64))
+    recent_set: set[int] = field(default_factory=set)
+
+    def classify(self, seq: int) -> str:
+        """'new', 'duplicate' or 'out_of_order' (and records the seq)."""
+        if seq in self.recent_set:
+            return "duplicate"
+        if len(self.recent) == self.recent.maxlen:
+            self.recent_set.discard(self.recent[0])
+        self.recent.append(seq)
+        self.recent_set.add(seq)
+        if seq < self.last:
+            return "out_of_order"
+        self.last = seq
+        return "new"
+
+
+class RobotSession:
+    """Feeds one robot's messages to its :class:`Localizer` in time order."""
+
+    def __init__(
+        self,
+        robot_id: str,
+        *,
+        localizer: Localizer,
+        map_model: MapModel,
+        hold_s: float = 0.05,
+        trajectory_length: int = 3000,
+        particle_sample: int = 500,
+    ) -> None:
+        self.robot_id = robot_id
+        self.localizer = localizer
+        self.map = map_model
+        self.hold_s = hold_s
+        self.particle_sample = particle_sample
+        self.counters = Counters()
+        self.latest: Snapshot | None = None
+        self.trajectory: deque[tuple[float, float, float, float]] = deque(maxlen=trajectory_length)
+        """(t, x, y, theta) of each update, oldest first."""
+        self.online = True
+        self.last_seen = 0.0
+        self._seq: dict[str, _SeqTracker] = {}
+        self._frames: dict[float, _Frame] = {}
+        self._odom_t = -math.inf
+        self._applied_t = -math.inf
+        self._sends_beacons: bool | None = None
+        """Whether this robot sends beacon messages (None until its first frame tells)."""
+        self._sends_odometry = False
+        self._steps = 0
+
+    # ----------------------------------------------------------------- messages
+    def _check_seq(self, topic: str, seq: int) -> bool:
+        kind = self._seq.setdefault(topic, _SeqTracker()).classify(seq)
+        if kind == "duplicate":
+            self.counters.duplicates += 1
+            return False
+        if kind == "out_of_order":
+            self.counters.out_of_order += 1
+        return True
+
+    def on_odometry(self, msg: Odometry, now: float) -> list[Snapshot]:
+        self.counters.received += 1
+        self.last_seen = now
+        if not self._check_seq("odom", msg.seq):
+            return []
+        self._sends_odometry = True
+        if msg.t < self._applied_t - T_EPS:
+            self.counters.late_odometry += 1
+        self.localizer.predict(np.array([msg.dx, msg.dy, msg.dtheta]))
+        self.counters.applied_odometry += 1
+        self._odom_t = max(self._odom_t, msg.t)
+        return self.release(now)
+
+    def on_landmarks(self, msg: LandmarkObservations, now: float) -> list[Snapshot]:
+        return self._on_observation(msg, now)
+
+    def on_beacons(self, msg: BeaconObservations, now: float) -> list[Snapshot]:
+        self._sends_beacons = True
+        return self._on_observation(msg, now)
+
+    def _on_observation(
+        self, msg: LandmarkObservations | BeaconObservations, now: float
+    ) -> list[Snapshot]:
+        self.counters.received += 1
+        self.last_seen = now
+        topic = "landmarks" if isinstance(msg, LandmarkObservations) else "beacons"
+        if not self._check_seq(topic, msg.seq):
+            return []
+        if msg.t <= self._applied_t + T_EPS:  # its frame's time has been applied already
+            self.counters.late_observations += 1
+            return []
+        frame = self._frame(msg.t, now)
+        if isinstance(msg, LandmarkObservations):
+            frame.landmarks = msg
+        else:
+            frame.beacons = msg
+        return self.release(now)
+
+    def _frame(self, t: float, now: float) -> _Frame:
+        for key, frame in self._frames.items():
+            if abs(key - t) <= T_EPS:
+                return frame
+        frame = self._frames[t] = _Frame(t=t, first_seen=now)
+        return frame
+
+    # ----------------------------------------------------------------- frames
+    def release(self, now: float) -> list[Snapshot]:
+        """Apply every frame that is ready (or has waited ``hold_s``), oldest first."""
+        out: list[Snapshot] = []
+        for t in sorted(self._frames):
+            frame = self._frames[t]
+            complete = frame.landmarks is not None and (
+                frame.beacons is not None or self._sends_beacons is False
+            )
+            moved = self._odom_t >= t - T_EPS or not self._sends_odometry
+            expired = now - frame.first_seen >= self.hold_s
+            if not ((complete and moved) or expired):
+                break  # later frames wait for this one: time order
+            del self._frames[t]
+            if not complete:
+                if self._sends_beacons is None and frame.beacons is None:
+                    self._sends_beacons = False  # its first frame came without beacons
+                else:
+                    self.counters.incomplete_frames += 1
+            out.append(self._apply(frame, now))
+        return out
+
+    def _apply(self, frame: _Frame, now: float) -> Snapshot:
+        readings = LandmarkReadings.empty()
+        if frame.landmarks is not None:
+            ids = i64_array("ids", frame.landmarks.ids)
+            rows = self.map.landmarks.indices(ids)
+            self.counters.unknown_landmark_readings += int((rows < 0).sum())
+            z = np.column_stack(
+                [
+                    f64_array("ranges", frame.landmarks.ranges),
+                    f64_array("bearings", frame.landmarks.bearings),
+                ]
+            )
+            readings = LandmarkReadings(index=rows, z=z)
+        beacons = BeaconReadings.none_detected(len(self.map.beacons))
+        if frame.beacons is not None:
+            detected = beacons.detected.copy()
+            rssi = beacons.rssi.copy()
+            values = f64_array("rssi", frame.beacons.rssi)
+            for bid, value in zip(frame.beacons.ids, values, strict=True):
+                k = self.map.beacons.index(bid)
+                if k < 0:
+                    self.counters.unknown_beacon_detections += 1
+                    continue
+                detected[k] = True
+                rssi[k] = value
+                self.counters.beacon_detections_used += 1
+            beacons = BeaconReadings(detected=detected, rssi=rssi)
+        result = self.localizer.step(None, readings, beacons)
+        self._applied_t = max(self._applied_t, frame.t)
+        self.counters.applied_frames += 1
+        return self._snapshot(result, frame.t, now)
+
+    def _snapshot(self, result: StepResult, t: float, now: float) -> Snapshot:
+        self._steps += 1
+        est = result.estimate
+        poses = self.localizer.poses
+        assert poses is not None
+        step = max(1, poses.shape[0] // self.particle_sample)
+        snap = Snapshot(
+            robot_id=self.robot_id,
+            seq=self._steps,
+            t=t,
+            server_time=now,
+            mean=est.mean.copy(),
+            cov=est.cov.copy(),
+            position_std=est.position_std,
+            heading_std=est.heading_std,
+            health=result.health.value,
+            n_particles=result.n_particles,
+            map_id=self.map.map_id,
+            particles=np.array(poses[::step]),
+            respread=result.respread,
+            injected=result.injected,
+        )
+        self.latest = snap
+        self.trajectory.append((t, float(est.mean[0]), float(est.mean[1]), float(est.mean[2])))
+        return snap
+
+    # ----------------------------------------------------------------- control
+    def pending_frames(self) -> int:
+        return len(self._frames)
+
+    def rebind(self, map_model: MapModel) -> None:
+        """Localize on another map (or a new revision of this one) from now on."""
+        same_map = map_model.map_id == self.map.map_id
+        self.map = map_model
+        self.localizer.set_maps(
+            landmarks=map_model.landmarks, beacons=map_model.beacons, room=map_model.room
+        )
+        if not same_map:
+            self.localizer.relocalize(None)

@@ -1,0 +1,75 @@
+"""Server settings: environment variables ``BEACONLOC_<NAME>`` and an optional config file.
+
+Precedence: explicit arguments > environment > the file named by ``BEACONLOC_CONFIG_FILE``
+(JSON or TOML) > defaults. Lists (``zenoh_connect``) are JSON in the environment
+(``BEACONLOC_ZENOH_CONNECT='["tcp/zenoh:7447"]'``) or comma-separated.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+def _file_values() -> dict[str, Any]:
+    path = os.environ.get("BEACONLOC_CONFIG_FILE")
+    if not path:
+        return {}
+    p = Path(path)
+    text = p.read_text()
+    data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: the config file must hold a table/object of settings")
+    return data
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="BEACONLOC_", extra="ignore")
+
+    zenoh_connect: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Zenoh router endpoints the server connects to (client mode).",
+    )
+    key_prefix: str = Field("beaconloc", description="Prefix of every Zenoh key.")
+    instance: str = Field(
+        default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[:64],
+        description="This server's name (its liveliness token).",
+    )
+    http_host: str = Field("127.0.0.1", description="Address the REST API binds to.")
+    http_port: int = Field(8080, ge=0, le=65535, description="Port of the REST API.")
+    db_path: str = Field("data/beaconloc.db", description="SQLite file of maps and beacons.")
+    default_map: str | None = Field(None, description="Map that new robots localize on.")
+    strategy: Literal["none", "paper", "full"] = Field("full", description="Filter strategy.")
+    particles: int = Field(1000, ge=10, le=1_000_000, description="Particles per robot.")
+    workers: int = Field(1, ge=1, le=64, description="Filter worker threads.")
+    hold_s: float = Field(0.05, gt=0, description="Max wait for an incomplete frame (s).")
+    trajectory_length: int = Field(3000, ge=1, description="Poses kept per robot.")
+    offline_after_s: float = Field(5.0, gt=0, description="Silence that marks a robot offline.")
+    seed: int | None = Field(None, description="Seed of the filters' RNG (None: entropy).")
+    log_level: str = Field("INFO", description="Python logging level.")
+
+    @field_validator("zenoh_connect", mode="before")
+    @classmethod
+    def _split(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [v.strip() for v in text.split(",") if v.strip()]
+        return value
+
+    @classmethod
+    def load(cls, **overrides: Any) -> Settings:
+        """Settings from defaults, the config file, the environment, then ``overrides``."""
+        file_values = _file_values()
+        from_file = {
+            k: v for k, v in file_values.items() if f"BEACONLOC_{k.upper()}" not in os.environ
+        }
+        return cls(**{**from_file, **overrides})

@@ -1,0 +1,317 @@
+"""The service against the in-memory bus: a simulated robot's messages in, poses out."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.sim.config import SimConfig
+from clients.sim.world import simulate
+from server.bus.bridge import BusBridge
+from server.bus.memory import InMemoryBus
+from server.protocol.keys import Keys
+from server.protocol.messages import (
+    BeaconObservations,
+    LandmarkObservations,
+    Odometry,
+    PoseReport,
+    decode,
+    encode,
+    encoding_of,
+    f64,
+    f64_array,
+    i64,
+)
+from server.protocol.scenario import Scenario
+from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
+from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
+from server.store.sqlite import SqliteStore
+
+KEYS = Keys()
+
+
+def t_of(service: LocalizationService, robot_id: str) -> float | None:
+    """Robot time of the latest estimate, None before the first one."""
+    try:
+        snap = service.pose(robot_id)
+    except UnknownRobot:
+        return None
+    return None if snap is None else snap.t
+
+
+def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.005)
+    raise AssertionError("condition not reached in time")
+
+
+@pytest.fixture(scope="module")
+def world() -> Scenario:
+    return simulate(SimConfig(n_landmarks=20, n_beacons=6, n_steps=400), 11)
+
+
+def make_store(path: Path, world: Scenario, *, beacons: bool = True) -> SqliteStore:
+    store = SqliteStore(path)
+    store.create_map(MapRecord(id="paper", name="paper world", room=world.room))
+    lm = world.landmarks
+    store.replace_landmarks(
+        "paper",
+        [LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1])) for i, p in zip(lm.ids, lm.xyz)],
+    )
+    if beacons:
+        b = world.beacons
+        for bid, xy, r in zip(b.ids, b.xy, b.radius):
+            store.create_beacon(
+                "paper",
+                BeaconRecord(id=bid, x=float(xy[0]), y=float(xy[1]), radius=float(r), kind="ir"),
+            )
+    return store
+
+
+class Robot:
+    """Publishes a scenario's steps on a bus like a robot client (one step per call)."""
+
+    def __init__(self, bus: InMemoryBus, robot_id: str, world: Scenario, t0: float = 1000.0):
+        self.bus, self.id, self.world, self.t0 = bus, robot_id, world, t0
+        self.k = 0
+
+    def t(self, k: int) -> float:
+        return self.t0 + k * self.world.dt
+
+    def odom(self, k: int, seq: int | None = None) -> None:
+        dx, dy, dth = self.world.odometry[k]
+        msg = Odometry(
+            robot_id=self.id, seq=k if seq is None else seq, t=self.t(k), dx=dx, dy=dy, dtheta=dth
+        )
+        self.bus.publish(KEYS.robot(self.id, "odom"), encode(msg), encoding=encoding_of(Odometry))
+
+    def landmarks(self, k: int, seq: int | None = None) -> None:
+        o = self.world.observations
+        sel = o.step == k
+        msg = LandmarkObservations(
+            robot_id=self.id,
+            seq=k if seq is None else seq,
+            t=self.t(k),
+            ids=i64(o.landmark_id[sel]),
+            ranges=f64(o.range[sel]),
+            bearings=f64(o.bearing[sel]),
+        )
+        self.bus.publish(KEYS.robot(self.id, "landmarks"), encode(msg))
+
+    def beacons(self, k: int, ids: list[str] | None = None) -> None:
+        d = self.world.detections
+        if ids is None:
+            ids = [b for s, b in zip(d.step, d.beacon_id) if s == k]
+        msg = BeaconObservations(
+            robot_id=self.id, seq=k, t=self.t(k), ids=ids, rssi=f64([np.nan] * len(ids))
+        )
+        self.bus.publish(KEYS.robot(self.id, "beacons"), encode(msg))
+
+    def run(self, steps: int) -> None:
+        for _ in range(steps):
+            self.odom(self.k)
+            self.landmarks(self.k)
+            self.beacons(self.k)
+            self.k += 1
+
+
+@contextlib.contextmanager
+def make_stack(
+    tmp_path: Path, world: Scenario, **config: object
+) -> Iterator[tuple[LocalizationService, InMemoryBus, InMemoryBus]]:
+    store = make_store(tmp_path / "db.sqlite", world)
+    cfg = ServiceConfig(**{"n_particles": 500, "seed": 1, "default_map": "paper", **config})  # type: ignore[arg-type]
+    service = LocalizationService(store, cfg)
+    service.start()
+    server_bus = InMemoryBus()
+    robot_bus = server_bus.peer()
+    bridge = BusBridge(server_bus, service, keys=KEYS, instance="test")
+    try:
+        yield service, server_bus, robot_bus
+    finally:
+        bridge.close()
+        service.stop()
+        robot_bus.close()
+        server_bus.close()
+        store.close()
+
+
+@pytest.fixture
+def stack(
+    tmp_path: Path, world: Scenario
+) -> Iterator[tuple[LocalizationService, InMemoryBus, InMemoryBus]]:
+    with make_stack(tmp_path, world) as parts:
+        yield parts
+
+
+def error_of(service: LocalizationService, robot_id: str, world: Scenario, k: int) -> float:
+    snap = service.pose(robot_id)
+    assert snap is not None
+    assert world.groundtruth is not None
+    return float(np.hypot(*(snap.mean[:2] - world.groundtruth.poses[k, :2])))
+
+
+def test_robot_messages_become_poses_on_the_bus_and_queryable(stack, world) -> None:
+    service, _, robot_bus = stack
+    poses: list[PoseReport] = []
+    robot_bus.subscribe(
+        KEYS.all_robots("pose"), lambda s: poses.append(decode(PoseReport, s.payload))
+    )
+    robot = Robot(robot_bus, "r1", world)
+    robot.run(300)
+    wait_for(lambda: t_of(service, "r1") == robot.t(299))
+    errors = [error_of(service, "r1", world, 299)]
+    assert errors[0] < 0.15
+    status = service.robot("r1")
+    assert status.online and status.map_id == "paper"
+    assert status.counters["applied_frames"] == 300
+    assert status.counters["beacon_detections_used"] > 0
+    wait_for(lambda: len(poses) == 300)
+    assert poses[-1].robot_id == "r1" and poses[-1].t == robot.t(299)
+    replies = robot_bus.get(KEYS.all_robots("pose"))
+    assert [r.key for r in replies] == [KEYS.robot("r1", "pose")]
+    report = decode(PoseReport, replies[0].payload)
+    assert np.allclose(f64_array("mean", report.mean), service.pose("r1").mean)
+
+
+def test_duplicates_late_and_out_of_order_are_counted_not_applied(stack, world) -> None:
+    service, _, robot_bus = stack
+    robot = Robot(robot_bus, "r2", world)
+    robot.run(20)
+    wait_for(lambda: t_of(service, "r2") == robot.t(19))
+    robot.landmarks(19)  # the same message again: a duplicate
+    robot.landmarks(5, seq=500)  # new seq but its time has passed: late
+    robot.odom(20, seq=25)
+    robot.odom(21, seq=24)  # an unseen but lower seq: out of order, still integrated
+    wait_for(lambda: service.robot("r2").counters["received"] >= 64)
+    c = service.robot("r2").counters
+    assert c["duplicates"] == 1, c
+    assert c["late_observations"] == 1, c
+    assert c["out_of_order"] == 1, c
+    assert c["applied_frames"] == 20 and c["applied_odometry"] == 22
+
+
+def test_frames_wait_for_odometry_then_apply_in_time_order(tmp_path, world) -> None:
+    with make_stack(tmp_path, world, hold_s=5.0) as (service, _, robot_bus):
+        robot = Robot(robot_bus, "r3", world)
+        robot.run(5)
+        wait_for(lambda: t_of(service, "r3") == robot.t(4))
+        # Step 5 arrives observation-first: the frame waits for its odometry.
+        robot.landmarks(5)
+        robot.beacons(5)
+        time.sleep(0.2)
+        assert t_of(service, "r3") == robot.t(4)
+        assert service.robot("r3").counters["applied_frames"] == 5
+        robot.odom(5)
+        wait_for(lambda: t_of(service, "r3") == robot.t(5))
+
+
+def test_an_incomplete_frame_is_applied_after_the_hold_time(stack, world) -> None:
+    service, _, robot_bus = stack
+    robot = Robot(robot_bus, "r4", world)
+    robot.run(3)
+    robot.odom(3)
+    robot.landmarks(3)  # its beacon message never comes
+    wait_for(lambda: t_of(service, "r4") == robot.t(3))
+    assert service.robot("r4").counters["incomplete_frames"] == 1
+
+
+def test_malformed_and_mismatched_messages_are_rejected_without_harm(stack, world) -> None:
+    service, _, robot_bus = stack
+    good = Robot(robot_bus, "good", world)
+    good.run(50)
+    robot_bus.publish(KEYS.robot("bad", "odom"), b"\x00garbage")
+    robot_bus.publish(
+        KEYS.robot("bad", "landmarks"),
+        encode(Odometry(robot_id="bad", seq=0, t=0, dx=0, dy=0, dtheta=0)),
+    )
+    robot_bus.publish(
+        KEYS.robot("bad", "odom"),
+        encode(Odometry(robot_id="other", seq=0, t=0, dx=0, dy=0, dtheta=0)),
+    )
+    good.run(50)
+    wait_for(lambda: t_of(service, "good") == good.t(99))
+    rejected = service.metrics()["messages_rejected"]
+    assert rejected["malformed"] == 2 and rejected["robot_id_mismatch"] == 1
+    with pytest.raises(UnknownRobot):
+        service.robot("bad")
+    assert error_of(service, "good", world, 99) < 0.15
+
+
+def test_registering_a_beacon_reaches_the_running_filter(tmp_path: Path, world: Scenario) -> None:
+    store = make_store(tmp_path / "db.sqlite", world, beacons=False)
+    service = LocalizationService(
+        store, ServiceConfig(n_particles=300, seed=2, default_map="paper")
+    )
+    service.start()
+    bus = InMemoryBus()
+    bridge = BusBridge(bus, service, keys=KEYS, instance="t")
+    try:
+        robot = Robot(bus.peer(), "r1", world)
+        robot.run(5)
+        robot.beacons(5, ids=["b0"])
+        robot.odom(5)
+        robot.landmarks(5)
+        robot.k = 6
+        wait_for(lambda: t_of(service, "r1") == robot.t(5))
+        before = service.robot("r1").counters
+        assert before["unknown_beacon_detections"] >= 1 and before["beacon_detections_used"] == 0
+        b = world.beacons
+        service.create_beacon(
+            "paper",
+            BeaconRecord(id="b0", x=float(b.xy[0, 0]), y=float(b.xy[0, 1]), radius=1.0, kind="ir"),
+        )
+        robot.beacons(6, ids=["b0"])
+        robot.odom(6)
+        robot.landmarks(6)
+        wait_for(lambda: t_of(service, "r1") == robot.t(6))
+        after = service.robot("r1").counters
+        assert after["beacon_detections_used"] == 1
+        # A restart from scratch now starts inside the beacon's disc (strategy control).
+        service.relocalize("r1", "global")
+        robot.beacons(7, ids=["b0"])
+        robot.odom(7)
+        robot.landmarks(7)
+        wait_for(lambda: t_of(service, "r1") == robot.t(7))
+        snap = service.pose("r1")
+        assert np.all(np.hypot(*(snap.particles[:, :2] - b.xy[0]).T) <= 1.5)
+    finally:
+        bridge.close()
+        service.stop()
+        store.close()
+
+
+def test_liveliness_marks_robots_offline_and_keeps_their_state(stack, world) -> None:
+    service, _, robot_bus = stack
+    token = robot_bus.liveliness_token(KEYS.robot("r5", "alive"))
+    wait_for(lambda: "r5" in service.robot_ids() and service.robot("r5").online)
+    robot = Robot(robot_bus, "r5", world)
+    robot.run(10)
+    wait_for(lambda: t_of(service, "r5") == robot.t(9))
+    token.close()
+    wait_for(lambda: not service.robot("r5").online)
+    assert service.pose("r5") is not None  # the last state stays readable
+
+
+def test_relocalize_modes_and_validation(stack, world) -> None:
+    service, _, robot_bus = stack
+    robot = Robot(robot_bus, "r6", world)
+    robot.run(30)
+    wait_for(lambda: t_of(service, "r6") == robot.t(29))
+    service.relocalize("r6", "circle", center=(5.0, 5.0), radius=0.5)
+    service.relocalize("r6", "polygon", polygon=[(1, 1), (3, 1), (3, 3), (1, 3)])
+    truth = world.groundtruth.poses[29]
+    service.relocalize("r6", "pose", pose=tuple(truth), cov=np.diag([0.01, 0.01, 0.001]).tolist())
+    robot.run(5)
+    wait_for(lambda: t_of(service, "r6") == robot.t(34))
+    assert error_of(service, "r6", world, 34) < 0.2
+    with pytest.raises(UnknownRobot):
+        service.relocalize("nobody", "global")
