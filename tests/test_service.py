@@ -64,11 +64,14 @@ def make_store(path: Path, world: Scenario, *, beacons: bool = True) -> SqliteSt
     lm = world.landmarks
     store.replace_landmarks(
         "paper",
-        [LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1])) for i, p in zip(lm.ids, lm.xyz)],
+        [
+            LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1]))
+            for i, p in zip(lm.ids, lm.xyz, strict=True)
+        ],
     )
     if beacons:
         b = world.beacons
-        for bid, xy, r in zip(b.ids, b.xy, b.radius):
+        for bid, xy, r in zip(b.ids, b.xy, b.radius, strict=True):
             store.create_beacon(
                 "paper",
                 BeaconRecord(id=bid, x=float(xy[0]), y=float(xy[1]), radius=float(r), kind="ir"),
@@ -109,7 +112,7 @@ class Robot:
     def beacons(self, k: int, ids: list[str] | None = None) -> None:
         d = self.world.detections
         if ids is None:
-            ids = [b for s, b in zip(d.step, d.beacon_id) if s == k]
+            ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
         msg = BeaconObservations(
             robot_id=self.id, seq=k, t=self.t(k), ids=ids, rssi=f64([np.nan] * len(ids))
         )

@@ -472,7 +472,11 @@ class LocalizationService:
     def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
         out = self.store.create_map(record)
         if landmarks:
-            self.store.replace_landmarks(record.id, landmarks)
+            try:
+                self.store.replace_landmarks(record.id, landmarks)
+            except Exception:
+                self.store.delete_map(record.id)  # all or nothing: no map without its landmarks
+                raise
         return out
 
     def delete_map(self, map_id: str) -> None:

@@ -1,0 +1,21 @@
+"""Persistence of maps, their landmarks and their beacons behind the ``Store`` interface.
+
+``SqliteStore`` keeps everything in one SQLite file; another database can implement the
+same ``Store`` protocol (see ``server.store.base``). Metres, world frame, Unix seconds.
+"""
+
+from .base import BEACON_FIELDS_UPDATABLE as BEACON_FIELDS_UPDATABLE
+from .base import BeaconKind as BeaconKind
+from .base import BeaconRecord as BeaconRecord
+from .base import Conflict as Conflict
+from .base import Cov2 as Cov2
+from .base import InvalidRecord as InvalidRecord
+from .base import LandmarkRecord as LandmarkRecord
+from .base import MapRecord as MapRecord
+from .base import NotFound as NotFound
+from .base import Room as Room
+from .base import SchemaVersionError as SchemaVersionError
+from .base import Store as Store
+from .base import StoreError as StoreError
+from .sqlite import SCHEMA_VERSION as SCHEMA_VERSION
+from .sqlite import SqliteStore as SqliteStore

@@ -1,0 +1,600 @@
+"""``SqliteStore``: the ``Store`` interface on one SQLite file (standard library ``sqlite3``).
+
+Durability. The file is in WAL journal mode with ``synchronous=FULL``: every mutating method
+is one ``BEGIN IMMEDIATE … COMMIT`` transaction and returns only after the COMMIT, by which
+time the WAL has been fsynced — an acknowledged write survives a crash of the process or of
+the machine. Any error rolls the whole transaction back (all or nothing).
+
+Concurrency. One ``SqliteStore`` holds a single connection (``check_same_thread=False``)
+guarded by a ``threading.Lock``: calls from different threads are serialized, which is what
+SQLite does with writers anyway and keeps ``":memory:"`` databases (one per connection)
+working. Several processes (or several ``SqliteStore`` objects) may open the same file: WAL
+lets readers proceed while one writer writes, and writers wait for each other up to
+``busy_timeout`` seconds before ``StoreError`` is raised. Do not share a store across
+``fork()``; open one per process. To run several server instances on separate machines, use
+a client-server database behind the same ``Store`` interface.
+
+Schema. ``PRAGMA user_version`` holds the schema version. ``MIGRATIONS[k]`` is the list of
+SQL statements that upgrade version ``k`` to ``k + 1``; at open, the missing ones are applied
+in order, each in its own transaction together with its version bump. A file whose version
+is newer than ``len(MIGRATIONS)`` is refused with ``SchemaVersionError``.
+
+Units and frames are those of ``server.store.base``: metres, world frame, Unix seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
+from pathlib import Path
+from typing import Any
+
+from .base import (
+    BEACON_FIELDS_UPDATABLE,
+    BeaconRecord,
+    Conflict,
+    InvalidRecord,
+    LandmarkRecord,
+    MapRecord,
+    NotFound,
+    Room,
+    SchemaVersionError,
+    StoreError,
+    check_count,
+    check_landmark_batch,
+    check_room,
+)
+
+MIGRATIONS: tuple[tuple[str, ...], ...] = (
+    # 0 -> 1: maps, landmarks, beacons and the store-wide revision counter.
+    (
+        """CREATE TABLE maps (
+            id          TEXT PRIMARY KEY NOT NULL,
+            name        TEXT NOT NULL,
+            frame       TEXT NOT NULL,
+            room_xmin   REAL,
+            room_ymin   REAL,
+            room_xmax   REAL,
+            room_ymax   REAL,
+            source      TEXT NOT NULL,
+            created_at  REAL NOT NULL,
+            updated_at  REAL NOT NULL,
+            revision    INTEGER NOT NULL,
+            CHECK ((room_xmin IS NULL AND room_ymin IS NULL
+                    AND room_xmax IS NULL AND room_ymax IS NULL)
+                OR (room_xmin < room_xmax AND room_ymin < room_ymax))
+        ) WITHOUT ROWID""",
+        """CREATE TABLE landmarks (
+            map_id        TEXT NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+            id            INTEGER NOT NULL CHECK (id >= 0),
+            x             REAL NOT NULL,
+            y             REAL NOT NULL,
+            z             REAL,
+            cov_xx        REAL,
+            cov_xy        REAL,
+            cov_yx        REAL,
+            cov_yy        REAL,
+            observations  INTEGER NOT NULL CHECK (observations >= 0),
+            descriptor    BLOB,
+            PRIMARY KEY (map_id, id),
+            CHECK ((cov_xx IS NULL AND cov_xy IS NULL AND cov_yx IS NULL AND cov_yy IS NULL)
+                OR (cov_xx IS NOT NULL AND cov_xy IS NOT NULL
+                    AND cov_yx IS NOT NULL AND cov_yy IS NOT NULL))
+        ) WITHOUT ROWID""",
+        """CREATE TABLE beacons (
+            map_id              TEXT NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+            id                  TEXT NOT NULL,
+            x                   REAL NOT NULL,
+            y                   REAL NOT NULL,
+            z                   REAL,
+            radius              REAL NOT NULL CHECK (radius > 0),
+            kind                TEXT NOT NULL CHECK (kind IN ('ir', 'radio')),
+            tx_power_dbm        REAL,
+            path_loss_exponent  REAL CHECK (path_loss_exponent > 0),
+            sigma_db            REAL CHECK (sigma_db > 0),
+            created_at          REAL NOT NULL,
+            updated_at          REAL NOT NULL,
+            PRIMARY KEY (map_id, id)
+        ) WITHOUT ROWID""",
+        """CREATE TABLE counters (
+            name   TEXT PRIMARY KEY NOT NULL,
+            value  INTEGER NOT NULL
+        ) WITHOUT ROWID""",
+        "INSERT INTO counters (name, value) VALUES ('revision', 0)",
+    ),
+)
+"""``MIGRATIONS[k]`` upgrades schema version ``k`` to ``k + 1``. Append; never edit."""
+
+SCHEMA_VERSION = len(MIGRATIONS)
+"""The schema version this code writes (and the newest it can open)."""
+
+_MAP_COLS = (
+    "id, name, frame, room_xmin, room_ymin, room_xmax, room_ymax, source, created_at, updated_at"
+)
+_LANDMARK_COLS = "id, x, y, z, cov_xx, cov_xy, cov_yx, cov_yy, observations, descriptor"
+_BEACON_COLS = (
+    "id, x, y, z, radius, kind, tx_power_dbm, path_loss_exponent, sigma_db, created_at, updated_at"
+)
+
+
+def _map_from_row(row: sqlite3.Row | tuple[Any, ...]) -> MapRecord:
+    mid, name, frame, x0, y0, x1, y1, source, created, updated = row
+    room = None if x0 is None else (x0, y0, x1, y1)
+    return MapRecord(
+        id=mid,
+        name=name,
+        frame=frame,
+        room=room,
+        source=source,
+        created_at=created,
+        updated_at=updated,
+    )
+
+
+def _landmark_from_row(row: tuple[Any, ...]) -> LandmarkRecord:
+    lid, x, y, z, cxx, cxy, cyx, cyy, obs, desc = row
+    cov = None if cxx is None else (cxx, cxy, cyx, cyy)
+    return LandmarkRecord(id=lid, x=x, y=y, z=z, cov=cov, observations=obs, descriptor=desc)
+
+
+def _landmark_row(map_id: str, lm: LandmarkRecord) -> tuple[Any, ...]:
+    cov = lm.cov if lm.cov is not None else (None, None, None, None)
+    return (map_id, lm.id, lm.x, lm.y, lm.z, *cov, lm.observations, lm.descriptor)
+
+
+def _beacon_from_row(row: tuple[Any, ...]) -> BeaconRecord:
+    bid, x, y, z, radius, kind, tx, n, sigma, created, updated = row
+    return BeaconRecord(
+        id=bid,
+        x=x,
+        y=y,
+        z=z,
+        radius=radius,
+        kind=kind,
+        tx_power_dbm=tx,
+        path_loss_exponent=n,
+        sigma_db=sigma,
+        created_at=created,
+        updated_at=updated,
+    )
+
+
+def _beacon_values(b: BeaconRecord) -> tuple[Any, ...]:
+    return (b.x, b.y, b.z, b.radius, b.kind, b.tx_power_dbm, b.path_loss_exponent, b.sigma_db)
+
+
+def _lookup_id(field: str, value: object) -> str:
+    if not isinstance(value, str):
+        raise InvalidRecord(f"{field}: must be a string, got {type(value).__name__}", field=field)
+    return value
+
+
+class SqliteStore:
+    """A ``Store`` on one SQLite file (or ``":memory:"``); see the module docstring.
+
+    ``path``: the database file; missing parent directories are created. ``busy_timeout``:
+    seconds a writer waits for another process's write lock before ``StoreError``.
+    ``migrations``: the schema steps (defaults to ``MIGRATIONS``; overridable for tests).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        busy_timeout: float = 5.0,
+        migrations: Sequence[Sequence[str]] = MIGRATIONS,
+    ) -> None:
+        self._path = str(path)
+        self._lock = threading.Lock()
+        self._migrations = tuple(tuple(step) for step in migrations)
+        in_memory = self._path == ":memory:"
+        if not in_memory:
+            Path(self._path).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            conn = sqlite3.connect(
+                self._path,
+                timeout=busy_timeout,
+                isolation_level=None,  # autocommit; transactions are explicit BEGIN … COMMIT
+                check_same_thread=False,
+            )
+        except sqlite3.Error as exc:
+            raise StoreError(f"cannot open SQLite database {self._path}: {exc}") from exc
+        try:
+            self._configure(conn, busy_timeout, in_memory)
+            self._migrate(conn)
+        except BaseException:
+            conn.close()
+            raise
+        self._conn: sqlite3.Connection | None = conn
+
+    # ------------------------------------------------------------------ opening
+
+    def _configure(self, conn: sqlite3.Connection, busy_timeout: float, in_memory: bool) -> None:
+        try:
+            conn.execute(f"PRAGMA busy_timeout = {int(busy_timeout * 1000)}")
+            self._check_version(int(conn.execute("PRAGMA user_version").fetchone()[0]))
+            mode = str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]).lower()
+            if mode != "wal" and not in_memory:
+                raise StoreError(
+                    f"{self._path}: cannot switch to WAL journal mode (got {mode!r}); "
+                    "is the file on a filesystem without shared-memory support?"
+                )
+            conn.execute("PRAGMA synchronous = FULL")
+            conn.execute("PRAGMA foreign_keys = ON")
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"cannot open {self._path} as a SQLite database: {exc}") from exc
+
+    def _check_version(self, version: int) -> None:
+        known = len(self._migrations)
+        if version > known:
+            raise SchemaVersionError(
+                f"{self._path} has schema version {version}, but this BeaconLoc knows only "
+                f"versions up to {known}; it was written by a newer BeaconLoc. Upgrade "
+                "BeaconLoc to open it (the file was left untouched)."
+            )
+
+    def _migrate(self, conn: sqlite3.Connection) -> None:
+        while True:
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    version = int(conn.execute("PRAGMA user_version").fetchone()[0])
+                    self._check_version(version)  # another process may have upgraded it
+                    if version == len(self._migrations):
+                        conn.execute("COMMIT")
+                        return
+                    for statement in self._migrations[version]:
+                        conn.execute(statement)
+                    conn.execute(f"PRAGMA user_version = {version + 1}")
+                    conn.execute("COMMIT")
+                except BaseException:
+                    if conn.in_transaction:
+                        conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self._path}: schema migration failed: {exc}") from exc
+
+    # ------------------------------------------------------------------ plumbing
+
+    @property
+    def path(self) -> str:
+        """The database path as given (``":memory:"`` for an in-memory database)."""
+        return self._path
+
+    def _live(self) -> sqlite3.Connection:
+        if self._conn is None:
+            raise StoreError(f"store {self._path} is closed")
+        return self._conn
+
+    @contextmanager
+    def _tx(self, *, write: bool) -> Iterator[sqlite3.Connection]:
+        """One transaction under the lock: committed on success, rolled back on any error.
+
+        Writes take SQLite's write lock up front (``BEGIN IMMEDIATE``) so that they wait for
+        other writers (``busy_timeout``) instead of failing half-way. ``sqlite3`` errors come
+        out as ``StoreError``.
+        """
+        with self._lock:
+            conn = self._live()
+            try:
+                conn.execute("BEGIN IMMEDIATE" if write else "BEGIN")
+                yield conn
+                conn.execute("COMMIT")
+            except BaseException as exc:
+                if conn.in_transaction:
+                    with suppress(sqlite3.Error):  # the original error is worth reporting
+                        conn.execute("ROLLBACK")
+                if isinstance(exc, sqlite3.Error):
+                    raise StoreError(f"{self._path}: {exc}") from exc
+                raise
+
+    @staticmethod
+    def _require_map(conn: sqlite3.Connection, map_id: str) -> None:
+        if conn.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
+            raise NotFound(f"map {map_id!r} not found")
+
+    @staticmethod
+    def _touch(conn: sqlite3.Connection, map_id: str, now: float) -> int:
+        """Give the map the next store-wide revision number and ``updated_at = now``."""
+        conn.execute("UPDATE counters SET value = value + 1 WHERE name = 'revision'")
+        rev = int(conn.execute("SELECT value FROM counters WHERE name = 'revision'").fetchone()[0])
+        conn.execute(
+            "UPDATE maps SET revision = ?, updated_at = ? WHERE id = ?", (rev, now, map_id)
+        )
+        return rev
+
+    # ------------------------------------------------------------------ maps
+
+    def create_map(self, record: MapRecord) -> MapRecord:
+        """Store a new map with ``created_at = updated_at = now``. ``Conflict`` if it exists."""
+        if not isinstance(record, MapRecord):
+            raise InvalidRecord("map: must be a MapRecord", field="map")
+        now = time.time()
+        rec = dataclasses.replace(record, created_at=now, updated_at=now)  # re-validates
+        room = rec.room if rec.room is not None else (None, None, None, None)
+        with self._tx(write=True) as conn:
+            if conn.execute("SELECT 1 FROM maps WHERE id = ?", (rec.id,)).fetchone():
+                raise Conflict(f"map {rec.id!r} already exists")
+            conn.execute(
+                f"INSERT INTO maps ({_MAP_COLS}, revision) VALUES (?,?,?,?,?,?,?,?,?,?,0)",
+                (rec.id, rec.name, rec.frame, *room, rec.source, now, now),
+            )
+            self._touch(conn, rec.id, now)
+        return rec
+
+    def get_map(self, map_id: str) -> MapRecord:
+        """The map's metadata. ``NotFound`` if absent."""
+        _lookup_id("map_id", map_id)
+        with self._tx(write=False) as conn:
+            row = conn.execute(f"SELECT {_MAP_COLS} FROM maps WHERE id = ?", (map_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"map {map_id!r} not found")
+        return _map_from_row(row)
+
+    def list_maps(self, *, limit: int = 100, offset: int = 0) -> list[MapRecord]:
+        """Maps ordered by id (code-point order), ``limit`` of them from ``offset``."""
+        lim, off = check_count("limit", limit), check_count("offset", offset)
+        with self._tx(write=False) as conn:
+            rows = conn.execute(
+                f"SELECT {_MAP_COLS} FROM maps ORDER BY id LIMIT ? OFFSET ?", (lim, off)
+            ).fetchall()
+        return [_map_from_row(r) for r in rows]
+
+    def count_maps(self) -> int:
+        """Number of maps."""
+        with self._tx(write=False) as conn:
+            return int(conn.execute("SELECT count(*) FROM maps").fetchone()[0])
+
+    def delete_map(self, map_id: str) -> None:
+        """Delete the map and (by cascade) its landmarks and beacons. ``NotFound`` if absent."""
+        _lookup_id("map_id", map_id)
+        with self._tx(write=True) as conn:
+            if conn.execute("DELETE FROM maps WHERE id = ?", (map_id,)).rowcount == 0:
+                raise NotFound(f"map {map_id!r} not found")
+
+    def update_map(
+        self, map_id: str, *, name: str | None = None, room: Room | None = None
+    ) -> MapRecord:
+        """Set the name and/or room (metres, world frame); None leaves a field unchanged."""
+        _lookup_id("map_id", map_id)
+        new_room = check_room("map.room", room)
+        with self._tx(write=True) as conn:
+            row = conn.execute(f"SELECT {_MAP_COLS} FROM maps WHERE id = ?", (map_id,)).fetchone()
+            if row is None:
+                raise NotFound(f"map {map_id!r} not found")
+            current = _map_from_row(row)
+            if name is None and new_room is None:
+                return current
+            now = time.time()
+            rec = dataclasses.replace(
+                current,
+                name=current.name if name is None else name,
+                room=current.room if new_room is None else new_room,
+                updated_at=now,
+            )
+            room_cols = rec.room if rec.room is not None else (None, None, None, None)
+            conn.execute(
+                "UPDATE maps SET name = ?, room_xmin = ?, room_ymin = ?, room_xmax = ?, "
+                "room_ymax = ? WHERE id = ?",
+                (rec.name, *room_cols, map_id),
+            )
+            self._touch(conn, map_id, now)
+        return rec
+
+    # ------------------------------------------------------------------ landmarks
+
+    def replace_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
+        """Replace all the map's landmarks (atomic: on any error the old ones stay)."""
+        _lookup_id("map_id", map_id)
+        batch = check_landmark_batch(landmarks)
+        with self._tx(write=True) as conn:
+            self._require_map(conn, map_id)
+            conn.execute("DELETE FROM landmarks WHERE map_id = ?", (map_id,))
+            conn.executemany(
+                f"INSERT INTO landmarks (map_id, {_LANDMARK_COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                [_landmark_row(map_id, lm) for lm in batch],
+            )
+            self._touch(conn, map_id, time.time())
+        return len(batch)
+
+    def add_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
+        """Add landmarks (atomic). ``Conflict`` naming the ids already in the map."""
+        _lookup_id("map_id", map_id)
+        batch = check_landmark_batch(landmarks)
+        if not batch:
+            with self._tx(write=False) as conn:
+                self._require_map(conn, map_id)
+            return 0
+        with self._tx(write=True) as conn:
+            self._require_map(conn, map_id)
+            try:
+                conn.executemany(
+                    f"INSERT INTO landmarks (map_id, {_LANDMARK_COLS}) "
+                    "VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                    [_landmark_row(map_id, lm) for lm in batch],
+                )
+            except sqlite3.IntegrityError:
+                existing = {
+                    int(r[0])
+                    for r in conn.execute("SELECT id FROM landmarks WHERE map_id = ?", (map_id,))
+                }
+                dup = sorted(existing & {lm.id for lm in batch})
+                if not dup:
+                    raise
+                shown = ", ".join(map(str, dup[:20])) + (", …" if len(dup) > 20 else "")
+                raise Conflict(
+                    f"map {map_id!r} already has landmark id(s) {shown} ({len(dup)} in all); "
+                    "nothing was added"
+                ) from None
+            self._touch(conn, map_id, time.time())
+        return len(batch)
+
+    def get_landmarks(self, map_id: str) -> list[LandmarkRecord]:
+        """All the map's landmarks ordered by id."""
+        _lookup_id("map_id", map_id)
+        with self._tx(write=False) as conn:
+            self._require_map(conn, map_id)
+            rows = conn.execute(
+                f"SELECT {_LANDMARK_COLS} FROM landmarks WHERE map_id = ? ORDER BY id", (map_id,)
+            ).fetchall()
+        return [_landmark_from_row(r) for r in rows]
+
+    def count_landmarks(self, map_id: str) -> int:
+        """Number of landmarks in the map."""
+        _lookup_id("map_id", map_id)
+        with self._tx(write=False) as conn:
+            self._require_map(conn, map_id)
+            q = "SELECT count(*) FROM landmarks WHERE map_id = ?"
+            return int(conn.execute(q, (map_id,)).fetchone()[0])
+
+    # ------------------------------------------------------------------ beacons
+
+    def create_beacon(self, map_id: str, record: BeaconRecord) -> BeaconRecord:
+        """Add a beacon with ``created_at = updated_at = now``. ``Conflict`` if its id exists."""
+        _lookup_id("map_id", map_id)
+        if not isinstance(record, BeaconRecord):
+            raise InvalidRecord("beacon: must be a BeaconRecord", field="beacon")
+        now = time.time()
+        rec = dataclasses.replace(record, created_at=now, updated_at=now)  # re-validates
+        with self._tx(write=True) as conn:
+            self._require_map(conn, map_id)
+            q = "SELECT 1 FROM beacons WHERE map_id = ? AND id = ?"
+            if conn.execute(q, (map_id, rec.id)).fetchone():
+                raise Conflict(f"beacon {rec.id!r} already exists in map {map_id!r}")
+            conn.execute(
+                f"INSERT INTO beacons (map_id, {_BEACON_COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+                (map_id, rec.id, *_beacon_values(rec), now, now),
+            )
+            self._touch(conn, map_id, now)
+        return rec
+
+    @staticmethod
+    def _select_beacon(conn: sqlite3.Connection, map_id: str, beacon_id: str) -> BeaconRecord:
+        row = conn.execute(
+            f"SELECT {_BEACON_COLS} FROM beacons WHERE map_id = ? AND id = ?", (map_id, beacon_id)
+        ).fetchone()
+        if row is None:
+            SqliteStore._require_map(conn, map_id)
+            raise NotFound(f"beacon {beacon_id!r} not found in map {map_id!r}")
+        return _beacon_from_row(row)
+
+    def get_beacon(self, map_id: str, beacon_id: str) -> BeaconRecord:
+        """One beacon. ``NotFound`` naming the map or the beacon that is absent."""
+        _lookup_id("map_id", map_id)
+        _lookup_id("beacon_id", beacon_id)
+        with self._tx(write=False) as conn:
+            return self._select_beacon(conn, map_id, beacon_id)
+
+    def list_beacons(
+        self, map_id: str, *, limit: int = 1000, offset: int = 0
+    ) -> list[BeaconRecord]:
+        """The map's beacons ordered by id (code-point order), ``limit`` from ``offset``."""
+        _lookup_id("map_id", map_id)
+        lim, off = check_count("limit", limit), check_count("offset", offset)
+        with self._tx(write=False) as conn:
+            self._require_map(conn, map_id)
+            rows = conn.execute(
+                f"SELECT {_BEACON_COLS} FROM beacons WHERE map_id = ? ORDER BY id LIMIT ? OFFSET ?",
+                (map_id, lim, off),
+            ).fetchall()
+        return [_beacon_from_row(r) for r in rows]
+
+    def update_beacon(self, map_id: str, beacon_id: str, **changes: object) -> BeaconRecord:
+        """Change some of ``BEACON_FIELDS_UPDATABLE`` (validated; None clears optional ones)."""
+        _lookup_id("map_id", map_id)
+        _lookup_id("beacon_id", beacon_id)
+        for key in changes:
+            if key not in BEACON_FIELDS_UPDATABLE:
+                allowed = ", ".join(sorted(BEACON_FIELDS_UPDATABLE))
+                raise InvalidRecord(
+                    f"beacon.{key}: cannot be changed by update_beacon (updatable: {allowed})",
+                    field=f"beacon.{key}",
+                )
+        with self._tx(write=True) as conn:
+            current = self._select_beacon(conn, map_id, beacon_id)
+            if not changes:
+                return current
+            now = time.time()
+            rec = dataclasses.replace(current, **changes, updated_at=now)  # type: ignore[arg-type]
+            conn.execute(
+                "UPDATE beacons SET x = ?, y = ?, z = ?, radius = ?, kind = ?, tx_power_dbm = ?, "
+                "path_loss_exponent = ?, sigma_db = ?, updated_at = ? WHERE map_id = ? AND id = ?",
+                (*_beacon_values(rec), now, map_id, beacon_id),
+            )
+            self._touch(conn, map_id, now)
+        return rec
+
+    def delete_beacon(self, map_id: str, beacon_id: str) -> None:
+        """Delete one beacon. ``NotFound`` naming the map or the beacon that is absent."""
+        _lookup_id("map_id", map_id)
+        _lookup_id("beacon_id", beacon_id)
+        with self._tx(write=True) as conn:
+            self._require_map(conn, map_id)
+            q = "DELETE FROM beacons WHERE map_id = ? AND id = ?"
+            if conn.execute(q, (map_id, beacon_id)).rowcount == 0:
+                raise NotFound(f"beacon {beacon_id!r} not found in map {map_id!r}")
+            self._touch(conn, map_id, time.time())
+
+    def count_beacons(self, map_id: str) -> int:
+        """Number of beacons in the map."""
+        _lookup_id("map_id", map_id)
+        with self._tx(write=False) as conn:
+            self._require_map(conn, map_id)
+            q = "SELECT count(*) FROM beacons WHERE map_id = ?"
+            return int(conn.execute(q, (map_id,)).fetchone()[0])
+
+    # ------------------------------------------------------------------ housekeeping
+
+    def revision(self, map_id: str) -> int:
+        """The map's revision: a store-wide counter value taken by each change to the map.
+
+        It strictly increases with every change to the map's metadata, landmarks or beacons
+        (also when made by another process on the same file) and never on reads; a map
+        deleted and created again never repeats an earlier value.
+        """
+        _lookup_id("map_id", map_id)
+        with self._tx(write=False) as conn:
+            row = conn.execute("SELECT revision FROM maps WHERE id = ?", (map_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"map {map_id!r} not found")
+        return int(row[0])
+
+    def ping(self, *, timeout: float = 2.0) -> bool:
+        """True if the database answers a query within ``timeout`` seconds. Never raises."""
+        if not self._lock.acquire(timeout=timeout):
+            return False
+        try:
+            if self._conn is None:
+                return False
+            self._conn.execute("SELECT value FROM counters WHERE name = 'revision'").fetchone()
+            return True
+        except sqlite3.Error:
+            return False
+        finally:
+            self._lock.release()
+
+    def schema_version(self) -> int:
+        """The open database's schema version (``PRAGMA user_version``)."""
+        with self._lock:
+            return int(self._live().execute("PRAGMA user_version").fetchone()[0])
+
+    def close(self) -> None:
+        """Close the connection. Idempotent; later calls (except ``ping``) raise ``StoreError``."""
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
+
+    def __enter__(self) -> SqliteStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._conn is None else "open"
+        return f"SqliteStore({self._path!r}, {state})"

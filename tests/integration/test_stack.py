@@ -1,0 +1,115 @@
+"""The whole path with real parts: router, server and robots as separate processes."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from server.bus.zenoh_bus import ZenohBus
+from server.demo import MAP_ID, http, register_world
+from server.protocol.keys import Keys
+from server.protocol.messages import PoseReport, Truth, decode, f64_array
+
+from .conftest import Stack
+
+KEYS = Keys()
+
+
+def wait_pose(stack: Stack, robot_id: str, timeout: float = 30.0) -> dict:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        status, body = http("GET", f"{stack.api}/robots/{robot_id}/pose")
+        if status == 200:
+            return body
+        time.sleep(0.2)
+    raise AssertionError(f"no pose for {robot_id}: {stack.log('server')}\n{stack.log('robots')}")
+
+
+def test_poses_reach_rest_and_zenoh_and_track_the_truth(stack: Stack) -> None:
+    stack.start_router()
+    stack.start_server()
+    register_world(stack.api, 20, 6)
+    bus = ZenohBus.open(connect=[stack.endpoint])
+    truths: dict[float, np.ndarray] = {}
+    poses: dict[float, np.ndarray] = {}
+    lock = threading.Lock()
+
+    def on_truth(sample) -> None:
+        m = decode(Truth, sample.payload)
+        with lock:
+            truths[round(m.t, 6)] = np.array([m.x, m.y])
+
+    def on_pose(sample) -> None:
+        m = decode(PoseReport, sample.payload)
+        with lock:
+            poses[round(m.t, 6)] = f64_array("mean", m.mean)[:2]
+
+    subs = [
+        bus.subscribe(KEYS.robot("r1", "truth"), on_truth),
+        bus.subscribe(KEYS.robot("r1", "pose"), on_pose),
+    ]
+    try:
+        stack.start("robots", "robots", "--count", "1", "--connect", stack.endpoint, "--rate", "3")
+        wait_pose(stack, "r1")
+        time.sleep(12.0)  # ~36 s of robot time at 3× real time
+        # REST and the Zenoh queryable agree on the latest pose.
+        status, rest = http("GET", f"{stack.api}/robots/r1/pose")
+        assert status == 200 and rest["map_id"] == MAP_ID
+        replies = bus.get(KEYS.robot("r1", "pose"), timeout=3.0)
+        assert len(replies) == 1
+        queried = decode(PoseReport, replies[0].payload)
+        assert queried.robot_id == "r1" and queried.t >= rest["t"] - 1.0
+        with lock:
+            common = sorted(set(truths) & set(poses))
+            errors = np.array([np.hypot(*(poses[t] - truths[t])) for t in common])
+        assert len(common) > 200, f"only {len(common)} matched poses"
+        steady = errors[len(errors) // 5 :]  # after the first fifth (convergence)
+        assert steady.mean() <= 0.15, f"steady-state mean error {steady.mean():.3f} m"
+        robot = http("GET", f"{stack.api}/robots/r1")[1]
+        assert robot["online"] and robot["counters"]["beacon_detections_used"] > 0
+        assert robot["counters"]["late_observations"] == 0
+    finally:
+        for s in subs:
+            s.close()
+        bus.close()
+
+
+def test_registering_a_beacon_through_rest_changes_the_filter(stack: Stack) -> None:
+    stack.start_router()
+    stack.start_server()
+    register_world(stack.api, 20, 0)  # the map without beacons
+    stack.start("robots", "robots", "--count", "1", "--connect", stack.endpoint, "--rate", "3")
+    wait_pose(stack, "r1")
+    time.sleep(3.0)
+    before = http("GET", f"{stack.api}/robots/r1")[1]["counters"]
+    assert before["unknown_beacon_detections"] > 0 and before["beacon_detections_used"] == 0
+    register_world(stack.api, 20, 6)  # now the beacons, through REST
+    time.sleep(3.0)
+    after = http("GET", f"{stack.api}/robots/r1")[1]["counters"]
+    assert after["beacon_detections_used"] > 0
+
+
+def test_a_restarted_server_keeps_every_map_and_beacon(stack: Stack) -> None:
+    stack.start_router()
+    stack.start_server()
+    register_world(stack.api, 20, 6)
+    extra = {
+        "id": "late-one",
+        "x": 3.0,
+        "y": 4.0,
+        "radius": 0.8,
+        "kind": "radio",
+        "tx_power_dbm": -42.0,
+    }
+    assert http("POST", f"{stack.api}/maps/{MAP_ID}/beacons", extra)[0] == 201
+    maps_before = http("GET", f"{stack.api}/maps")[1]["items"]
+    beacons_before = http("GET", f"{stack.api}/maps/{MAP_ID}/beacons")[1]["items"]
+    stack.stop("server", sig=9)  # SIGKILL: no clean shutdown
+    stack.start_server()
+    maps_after = http("GET", f"{stack.api}/maps")[1]["items"]
+    beacons_after = http("GET", f"{stack.api}/maps/{MAP_ID}/beacons")[1]["items"]
+    assert [m["id"] for m in maps_after] == [m["id"] for m in maps_before]
+    assert maps_after[0]["landmark_count"] == 20
+    assert beacons_after == beacons_before

@@ -1,0 +1,236 @@
+"""The REST API over a real SQLite store and a running service (FastAPI's test client)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from server.api.app import create_app
+from server.protocol.messages import (
+    BeaconObservations,
+    LandmarkObservations,
+    Odometry,
+    encode,
+    f64,
+    i64,
+)
+from server.service.service import LocalizationService, ServiceConfig
+from server.store.sqlite import SqliteStore
+
+API = "/api/v1"
+LANDMARKS = [
+    {"id": i, "x": float(x), "y": float(y)}
+    for i, (x, y) in enumerate([(3, 1), (5, -2), (8, 4), (2, 6)])
+]
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    store = SqliteStore(tmp_path / "api.sqlite")
+    service = LocalizationService(store, ServiceConfig(n_particles=200, seed=0, default_map="lab"))
+    service.start()
+    with TestClient(create_app(service)) as c:
+        yield c
+    service.stop()
+    store.close()
+
+
+def make_map(client: TestClient, map_id: str = "lab") -> None:
+    r = client.post(
+        f"{API}/maps",
+        json={"id": map_id, "name": "Lab", "room": [0, -3, 10, 8], "landmarks": LANDMARKS},
+    )
+    assert r.status_code == 201, r.text
+
+
+def test_map_lifecycle(client: TestClient) -> None:
+    make_map(client)
+    r = client.get(f"{API}/maps")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["total"] == 1 and body["items"][0]["landmark_count"] == 4
+    m = client.get(f"{API}/maps/lab").json()
+    assert [lm["id"] for lm in m["landmarks"]] == [0, 1, 2, 3]
+    r = client.put(f"{API}/maps/lab/landmarks", json={"landmarks": LANDMARKS[:2]})
+    assert r.status_code == 200 and r.json()["landmark_count"] == 2
+    assert client.delete(f"{API}/maps/lab").status_code == 204
+    assert client.get(f"{API}/maps/lab").status_code == 404
+
+
+def test_map_errors_say_what_is_wrong(client: TestClient) -> None:
+    make_map(client)
+    r = client.post(f"{API}/maps", json={"id": "lab"})
+    assert r.status_code == 409 and "lab" in r.json()["detail"]
+    r = client.post(f"{API}/maps", json={"id": "bad id!"})
+    assert r.status_code == 422 and "id" in r.json()["detail"]
+    r = client.post(f"{API}/maps", json={"id": "m2", "room": [5, 0, 1, 1]})
+    assert r.status_code == 422 and "xmin < xmax" in r.json()["detail"]
+    r = client.post(
+        f"{API}/maps",
+        json={"id": "m3", "landmarks": [{"id": 1, "x": 0, "y": 0}, {"id": 1, "x": 1, "y": 1}]},
+    )
+    assert r.status_code in (409, 422) and "1" in r.json()["detail"]
+    assert client.get(f"{API}/maps/nope").status_code == 404
+    r = client.post(
+        f"{API}/maps", content=b"{not json", headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 422
+
+
+def test_import_map_file(client: TestClient) -> None:
+    body = {
+        "format": "beaconloc.map/1",
+        "id": "built",
+        "source": "runs/r1",
+        "landmarks": [
+            {
+                "id": 7,
+                "x": 1.0,
+                "y": 2.0,
+                "z": 0.5,
+                "cov": [[0.01, 0], [0, 0.02]],
+                "observations": 12,
+            }
+        ],
+    }
+    r = client.post(f"{API}/maps/import", json=body)
+    assert r.status_code == 201, r.text
+    lm = r.json()["landmarks"][0]
+    assert lm["cov"] == [[0.01, 0.0], [0.0, 0.02]] and lm["observations"] == 12
+
+
+def test_beacon_lifecycle_and_errors(client: TestClient) -> None:
+    make_map(client)
+    b = {"id": "b1", "x": 1.0, "y": 2.0, "radius": 1.5, "kind": "ir"}
+    r = client.post(f"{API}/maps/lab/beacons", json=b)
+    assert r.status_code == 201 and r.json()["map_id"] == "lab"
+    assert client.post(f"{API}/maps/lab/beacons", json=b).status_code == 409
+    assert client.post(f"{API}/maps/nope/beacons", json=b).status_code == 404
+    bad = client.post(f"{API}/maps/lab/beacons", json={**b, "id": "b2", "radius": -1})
+    assert bad.status_code == 422 and "radius" in bad.json()["detail"]
+    r = client.patch(f"{API}/maps/lab/beacons/b1", json={"radius": 2.5})
+    assert r.status_code == 200 and r.json()["radius"] == 2.5
+    radio = {
+        "id": "r1",
+        "x": 4,
+        "y": 4,
+        "radius": 5,
+        "kind": "radio",
+        "tx_power_dbm": -45,
+        "path_loss_exponent": 2.2,
+    }
+    assert client.post(f"{API}/maps/lab/beacons", json=radio).status_code == 201
+    listing = client.get(f"{API}/maps/lab/beacons").json()
+    assert listing["total"] == 2 and {x["id"] for x in listing["items"]} == {"b1", "r1"}
+    assert client.delete(f"{API}/maps/lab/beacons/b1").status_code == 204
+    assert client.get(f"{API}/maps/lab/beacons/b1").status_code == 404
+
+
+def feed(client: TestClient, robot_id: str, steps: int) -> None:
+    svc: LocalizationService = client.app.state.service  # type: ignore[attr-defined]
+    truth = np.array([1.0, 1.0, 0.2])
+    lms = np.array([[lm["x"], lm["y"]] for lm in LANDMARKS])
+    for k in range(steps):
+        t = 100.0 + 0.1 * k
+        svc.ingest(
+            robot_id,
+            "odom",
+            encode(Odometry(robot_id=robot_id, seq=k, t=t, dx=0.0, dy=0.0, dtheta=0.0)),
+        )
+        d = lms - truth[:2]
+        z_r = np.hypot(d[:, 0], d[:, 1])
+        z_b = np.arctan2(d[:, 1], d[:, 0]) - truth[2]
+        svc.ingest(
+            robot_id,
+            "landmarks",
+            encode(
+                LandmarkObservations(
+                    robot_id=robot_id,
+                    seq=k,
+                    t=t,
+                    ids=i64(range(4)),
+                    ranges=f64(z_r),
+                    bearings=f64(z_b),
+                )
+            ),
+        )
+        svc.ingest(
+            robot_id,
+            "beacons",
+            encode(BeaconObservations(robot_id=robot_id, seq=k, t=t, ids=[], rssi=b"")),
+        )
+    end = time.monotonic() + 10
+    while time.monotonic() < end:
+        r = client.get(f"{API}/robots/{robot_id}/pose")
+        if r.status_code == 200 and abs(r.json()["t"] - (100.0 + 0.1 * (steps - 1))) < 1e-9:
+            return
+        time.sleep(0.01)
+    raise AssertionError("pose never caught up")
+
+
+def test_robot_pose_trajectory_particles_and_relocalize(client: TestClient) -> None:
+    make_map(client)
+    feed(client, "r1", 20)
+    pose = client.get(f"{API}/robots/r1/pose").json()
+    assert abs(pose["x"] - 1.0) < 0.05 and abs(pose["y"] - 1.0) < 0.05
+    assert len(pose["cov"]) == 3 and pose["health"] in ("tracking", "uncertain", "lost")
+    robots = client.get(f"{API}/robots").json()["items"]
+    assert [r["robot_id"] for r in robots] == ["r1"] and robots[0]["online"]
+    traj = client.get(f"{API}/robots/r1/trajectory", params={"since": 101.0}).json()["points"]
+    assert all(p[0] >= 101.0 for p in traj) and len(traj) == 10
+    parts = client.get(f"{API}/robots/r1/particles", params={"n": 50}).json()["particles"]
+    assert len(parts) == 50 and len(parts[0]) == 3
+    r = client.post(
+        f"{API}/robots/r1/relocalize",
+        json={"mode": "circle", "circle": {"x": 1, "y": 1, "radius": 0.5}},
+    )
+    assert r.status_code == 202
+    r = client.post(
+        f"{API}/robots/r1/relocalize",
+        json={
+            "mode": "pose",
+            "pose": [1, 1, 0.2],
+            "cov": [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]],
+        },
+    )
+    assert r.status_code == 202
+    bad = client.post(f"{API}/robots/r1/relocalize", json={"mode": "pose", "pose": [1, 1, 0.2]})
+    assert bad.status_code == 422 and "cov" in bad.json()["detail"]
+    bad = client.post(
+        f"{API}/robots/r1/relocalize", json={"mode": "polygon", "polygon": [[0, 0], [1, 1], [2, 2]]}
+    )
+    assert bad.status_code == 422 and "zero area" in bad.json()["detail"]
+    assert client.get(f"{API}/robots/ghost/pose").status_code == 404
+    assert client.post(f"{API}/robots/ghost/relocalize", json={"mode": "global"}).status_code == 404
+
+
+def test_set_robot_map(client: TestClient) -> None:
+    make_map(client)
+    make_map(client, "other")
+    feed(client, "r1", 3)
+    r = client.put(f"{API}/robots/r1/map", json={"map_id": "other"})
+    assert r.status_code == 200 and r.json()["map_id"] == "other"
+    assert client.put(f"{API}/robots/r1/map", json={"map_id": "nope"}).status_code == 404
+
+
+def test_health_ready_metrics(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    r = client.get("/readyz")
+    assert r.status_code == 200 and r.json()["store"] is True
+    make_map(client)
+    feed(client, "r1", 3)
+    text = client.get("/metrics").text
+    assert 'beaconloc_messages_received_total{topic="odom"} 3' in text
+    assert "beaconloc_filter_update_seconds_count 3" in text
+    assert 'beaconloc_robots{state="online"} 1' in text
+
+
+def test_openapi_is_served(client: TestClient) -> None:
+    spec = client.get("/openapi.json").json()
+    assert "/api/v1/maps/{map_id}/beacons" in spec["paths"]
+    assert client.get("/docs").status_code == 200
