@@ -158,10 +158,7 @@ def run(args: argparse.Namespace) -> int:
         while end is None or time.monotonic() < end:
             for p in procs:
                 if p.poll() is not None:
-                    print(
-                        f"error: {' '.join(map(str, p.args))} exited with {p.returncode}",
-                        file=sys.stderr,
-                    )
+                    print(f"error: {_name(p)} exited with {p.returncode}", file=sys.stderr)
                     return 1
             time.sleep(0.5)
         return 0
