@@ -79,41 +79,44 @@ def beacon_log_likelihood(
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
 ) -> FloatArray:
-    """Log-likelihood of one step's beacon readings for each particle: shape (N,).
+    """Log-likelihood of one step's beacon readings for each particle, up to a constant:
+    shape (N,).
 
     positions: (N, 2) particle positions; detected: (B,) which beacons were detected;
     rssi: (B,) dBm for detected radio beacons (NaN when not reported). Every beacon on
-    the map contributes: a detection pulls particles into its scope, a non-detection
-    pushes them out of it.
+    the map counts: a detection pulls particles into its scope, a non-detection pushes
+    them out of it. An IR beacon whose disc (plus its soft edge) is clear of every
+    particle adds the same constant to all of them, so it is skipped: the result is
+    exact up to an additive constant, which normalized weights ignore.
     """
     n = positions.shape[0]
-    if len(beacons) == 0:
-        return np.zeros(n)
-    d = np.hypot(
-        positions[:, 0, None] - beacons.xy[None, :, 0],
-        positions[:, 1, None] - beacons.xy[None, :, 1],
+    out = np.zeros(n)
+    if len(beacons) == 0 or n == 0:
+        return out
+    x, y = positions[:, 0], positions[:, 1]
+    lo_x, hi_x, lo_y, hi_y = x.min(), x.max(), y.min(), y.max()
+    # Distance from each beacon to the particles' bounding box.
+    gap = np.hypot(
+        np.maximum(np.maximum(lo_x - beacons.xy[:, 0], beacons.xy[:, 0] - hi_x), 0.0),
+        np.maximum(np.maximum(lo_y - beacons.xy[:, 1], beacons.xy[:, 1] - hi_y), 0.0),
     )
-    ll = np.zeros_like(d)
-    is_ir = ~beacons.is_radio
-    if is_ir.any():
-        p = ir_detection_probability(d[:, is_ir], beacons.radius[is_ir], ir)
-        det = detected[is_ir]
-        ll[:, is_ir] = np.log(np.where(det, p, 1.0 - p))
-    if beacons.is_radio.any():
-        cols = np.flatnonzero(beacons.is_radio)
-        mu = radio.mean_rssi(d[:, cols])
-        thr = radio.threshold_dbm(beacons.radius[cols])
-        det = detected[cols]
-        values = rssi[cols]
-        has_value = det & np.isfinite(values)
-        z = (values - mu) / radio.sigma_db
-        log_pdf = -0.5 * z * z - np.log(np.sqrt(2.0 * np.pi) * radio.sigma_db)
-        p_det = _normal_cdf((mu - thr) / radio.sigma_db)
-        like = np.where(
-            has_value,
-            np.exp(np.clip(log_pdf, -700.0, 700.0)),
-            np.where(det, p_det, 1.0 - p_det),
-        )
+    reach = beacons.radius + 20.0 * ir.edge_width
+    relevant = beacons.is_radio | (gap <= reach)
+    for k in np.flatnonzero(relevant):
+        bx, by = beacons.xy[k]
+        d = np.hypot(x - bx, y - by)
+        if not beacons.is_radio[k]:
+            p = ir_detection_probability(d, beacons.radius[k], ir)
+            out += np.log(p if detected[k] else 1.0 - p)
+            continue
+        mu = radio.mean_rssi(d)
+        thr = float(radio.threshold_dbm(beacons.radius[k]))
+        if detected[k] and np.isfinite(rssi[k]):
+            z = (rssi[k] - mu) / radio.sigma_db
+            like = np.exp(-0.5 * z * z) / (np.sqrt(2.0 * np.pi) * radio.sigma_db)
+        else:
+            p_det = _normal_cdf((mu - thr) / radio.sigma_db)
+            like = p_det if detected[k] else 1.0 - p_det
         # The floor keeps one reflected or jammed reading from ruling out the true pose.
-        ll[:, cols] = np.log((1.0 - radio.floor) * like + radio.floor * 0.1)
-    return np.asarray(ll.sum(axis=1), dtype=np.float64)
+        out += np.log((1.0 - radio.floor) * like + radio.floor * 0.1)
+    return out

@@ -48,10 +48,11 @@ def systematic_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntA
     cumulative *= n
     cumulative -= u
     upto = np.ceil(cumulative).astype(np.intp)
-    upto[-1] = n  # guard against round-off in the total weight
-    np.clip(upto, 0, n, out=upto)
-    counts = np.diff(upto, prepend=0)
-    np.maximum(counts, 0, out=counts)
+    np.minimum(upto, n, out=upto)  # round-off in the total weight
+    upto[-1] = n
+    counts = np.empty_like(upto)
+    counts[0] = upto[0]
+    np.subtract(upto[1:], upto[:-1], out=counts[1:])
     return np.repeat(np.arange(w.shape[0], dtype=np.intp), counts)
 
 

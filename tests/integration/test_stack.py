@@ -12,7 +12,7 @@ from server.demo import MAP_ID, http, register_world
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, Truth, decode, f64_array
 
-from .conftest import Stack
+from server.experiments.stack import LocalStack as Stack
 
 KEYS = Keys()
 
