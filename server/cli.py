@@ -56,6 +56,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "particle-filter step time against particle count",
     ),
+    "service": (
+        "server.experiments.bench_service",
+        "add_arguments",
+        "run",
+        "sensor→pose latency, drops and CPU of router + server + N robots",
+    ),
 }
 
 

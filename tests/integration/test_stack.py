@@ -9,10 +9,9 @@ import numpy as np
 
 from server.bus.zenoh_bus import ZenohBus
 from server.demo import MAP_ID, http, register_world
+from server.experiments.stack import LocalStack as Stack
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, Truth, decode, f64_array
-
-from server.experiments.stack import LocalStack as Stack
 
 KEYS = Keys()
 

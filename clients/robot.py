@@ -1,0 +1,478 @@
+"""Simulated robots on the bus (``beaconloc robot``, ``beaconloc robots``, ``beaconloc kidnap``).
+
+Each robot is a :class:`clients.sim.live.LiveRobot` in the simulator's world and publishes,
+at every step of ``dt`` (0.1 s) and in this order, on ``<prefix>/robot/<id>/...``:
+``odom`` (:class:`Odometry`), ``landmarks`` (:class:`LandmarkObservations`), ``beacons``
+(:class:`BeaconObservations`, an empty list when none is detected) and ``truth``
+(:class:`Truth`). Message time is ``t = t0 + n * dt`` with ``t0`` the Unix time at start and
+``n`` the tick count (sim seconds: a restart never goes back in time; at ``rate`` r the
+robot clock runs r times faster than the wall clock). ``seq`` counts from 0 per robot and
+topic. While running each robot holds the liveliness token ``<prefix>/robot/<id>/alive``
+and obeys :class:`RobotCommand` messages on ``<prefix>/robot/<id>/cmd`` (kind
+``kidnap``: teleport at the next step to (x, y, theta), or to a random free pose when all
+three are omitted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from clients.sim.config import BEACON_KINDS, SimConfig
+from clients.sim.live import LiveRobot, LiveStep
+from clients.transport import (
+    Publisher,
+    SessionAborted,
+    Ticker,
+    add_connect_arguments,
+    close_quietly,
+    connect_endpoints,
+    has_subscribers,
+    open_session,
+    payload_bytes,
+    stop_on_signals,
+)
+from server.protocol.keys import DEFAULT_PREFIX, Keys, check_id
+from server.protocol.messages import (
+    BeaconObservations,
+    LandmarkObservations,
+    Odometry,
+    ProtocolError,
+    RobotCommand,
+    Truth,
+    decode,
+    f64,
+    i64,
+)
+
+log = logging.getLogger(__name__)
+
+SPREAD_STEPS = 37
+SPREAD_CYCLE = 370
+"""Robot i starts (i * SPREAD_STEPS) % SPREAD_CYCLE steps into the loop (bounded start-up)."""
+PHASE_GROUPS = 10
+"""Slots per tick over which the robots' messages are spread."""
+"""Robot i (0-based) starts i * 37 steps (3.7 s) into the loop, so robots are spread out."""
+
+MAX_BURST = 3
+"""A late loop runs at most this many missed ticks back to back, then skips ahead."""
+
+Pose = tuple[float, float, float]
+
+
+@dataclass
+class RunStats:
+    """What :func:`run_robots` did: ticks run, late ticks, ticks dropped, commands obeyed
+    and commands rejected (malformed, or for a robot not run here)."""
+
+    ticks: int = 0
+    overruns: int = 0
+    skipped: int = 0
+    commands: int = 0
+    rejected: int = 0
+    per_robot_steps: dict[str, int] = field(default_factory=dict)
+
+
+def world_config(
+    *, n_landmarks: int = 20, n_beacons: int = 6, beacon_kind: str = "ir"
+) -> SimConfig:
+    """The :class:`SimConfig` of the robots' world: the paper layout with these counts
+    (the same world as ``beaconloc simulate --landmarks N --beacons B --beacon-kind K``)."""
+    return SimConfig(n_landmarks=n_landmarks, n_beacons=n_beacons, beacon_kind=beacon_kind)
+
+
+def command_pose(command: RobotCommand) -> Pose | None:
+    """The target of a kidnap command: (x, y, theta), or None for a random free pose.
+
+    Raises ValueError unless x, y and theta are all given (finite) or all omitted.
+    """
+    values = (command.x, command.y, command.theta)
+    if all(v is None for v in values):
+        return None
+    if any(v is None for v in values):
+        raise ValueError("a kidnap command needs all of x, y, theta or none of them")
+    x, y, theta = (float(v) for v in values if v is not None)
+    if not all(math.isfinite(v) for v in (x, y, theta)):
+        raise ValueError("kidnap x, y, theta must be finite")
+    return (x, y, theta)
+
+
+class _Outlet:
+    """Publishes one robot's four streams, with its own per-topic seq counters."""
+
+    def __init__(self, robot_id: str, keys: Keys, publisher: Publisher) -> None:
+        self.robot_id = robot_id
+        self._publisher = publisher
+        self._keys = {
+            topic: keys.robot(robot_id, topic)
+            for topic in ("odom", "landmarks", "beacons", "truth")
+        }
+        self._seq = dict.fromkeys(self._keys, 0)
+
+    def _next(self, topic: str) -> int:
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        return seq
+
+    def publish(self, step: LiveStep, t: float) -> None:
+        """Publish ``step`` with message time ``t`` (s): odom, landmarks, beacons, truth."""
+        rid, put = self.robot_id, self._publisher.put
+        dx, dy, dtheta = (float(v) for v in step.odometry)
+        put(
+            self._keys["odom"],
+            Odometry(robot_id=rid, seq=self._next("odom"), t=t, dx=dx, dy=dy, dtheta=dtheta),
+        )
+        put(
+            self._keys["landmarks"],
+            LandmarkObservations(
+                robot_id=rid,
+                seq=self._next("landmarks"),
+                t=t,
+                ids=i64(step.landmark_ids),
+                ranges=f64(step.ranges),
+                bearings=f64(step.bearings),
+            ),
+        )
+        put(
+            self._keys["beacons"],
+            BeaconObservations(
+                robot_id=rid,
+                seq=self._next("beacons"),
+                t=t,
+                ids=list(step.beacon_ids),
+                rssi=f64(step.rssi),
+            ),
+        )
+        x, y, theta = (float(v) for v in step.true_pose)
+        put(
+            self._keys["truth"],
+            Truth(robot_id=rid, seq=self._next("truth"), t=t, x=x, y=y, theta=theta),
+        )
+
+
+def run_robots(
+    robot_ids: list[str],
+    *,
+    connect: list[str],
+    prefix: str = DEFAULT_PREFIX,
+    rate: float = 1.0,
+    seed: int = 0,
+    n_landmarks: int = 20,
+    n_beacons: int = 6,
+    beacon_kind: str = "ir",
+    duration: float | None = None,
+    stop: threading.Event | None = None,
+) -> RunStats:
+    """Run simulated robots on the bus until stopped; return what happened.
+
+    One Zenoh session (waiting for the router at ``connect``), one :class:`LiveRobot` per id:
+    robot i uses noise seed ``seed + i`` and starts ``(i * SPREAD_STEPS) % SPREAD_CYCLE``
+    steps into the loop. A single loop ticks every ``dt / rate`` wall seconds (``rate`` 2.0
+    runs twice as fast as real time) and publishes every robot's step, the robots spread
+    over the tick in PHASE_GROUPS slots (see the module docstring).
+    Stops when ``stop`` is set, after ``duration`` wall seconds, or on SIGINT/SIGTERM (when
+    called from the main thread); then undeclares the tokens and closes the session.
+    Raises ValueError for invalid arguments (nothing is opened then).
+    """
+    ids = [check_id(r) for r in robot_ids]
+    if not ids:
+        raise ValueError("no robot ids")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"robot ids must be unique: {ids}")
+    if not (rate > 0 and math.isfinite(rate)):
+        raise ValueError(f"rate must be a positive number, got {rate!r}")
+    if duration is not None and not duration >= 0:
+        raise ValueError(f"duration must be >= 0 s, got {duration!r}")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    keys = Keys(prefix)
+    config = world_config(n_landmarks=n_landmarks, n_beacons=n_beacons, beacon_kind=beacon_kind)
+    robots: dict[str, LiveRobot] = {}
+    for i, rid in enumerate(ids):
+        robot = LiveRobot(config, seed + i)
+        for _ in range((i * SPREAD_STEPS) % SPREAD_CYCLE):
+            robot.step()
+        robots[rid] = robot
+
+    stop = stop if stop is not None else threading.Event()
+    stats = RunStats(per_robot_steps=dict.fromkeys(ids, 0))
+    commands: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+
+    def on_command(sample: zenoh.Sample) -> None:  # Zenoh thread: hand over, return
+        commands.put((str(sample.key_expr), payload_bytes(sample)))
+
+    with stop_on_signals(stop):
+        try:
+            session = open_session(connect, wait=True, stop=stop)
+        except SessionAborted:
+            return stats
+        publisher = Publisher(session)
+        tokens: list[zenoh.LivelinessToken] = []
+        subscriber = None
+        try:
+            tokens = [session.liveliness().declare_token(keys.robot(rid, "alive")) for rid in ids]
+            subscriber = session.declare_subscriber(keys.all_robots("cmd"), on_command)
+            outlets = {rid: _Outlet(rid, keys, publisher) for rid in ids}
+            ticker = Ticker(config.dt / rate, max_burst=MAX_BURST)
+            t0 = time.time()
+            start = time.monotonic()
+            period = config.dt / rate
+            groups = _phase_groups(ids)
+            while ticker.wait(stop):
+                tick_start = time.monotonic()
+                if duration is not None and tick_start - start >= duration:
+                    break
+                _apply_commands(commands, robots, keys, stats)
+                t = t0 + stats.ticks * config.dt
+                # Independent robots are not synchronized: spread their messages over the
+                # period in PHASE_GROUPS slots instead of publishing them in one burst.
+                stopping = False
+                for g, group in enumerate(groups):
+                    if g and not stopping:  # a stop mid-tick still completes the tick
+                        due = tick_start + g * period / len(groups)
+                        stopping = stop.wait(max(0.0, due - time.monotonic()))
+                    for rid in group:
+                        outlets[rid].publish(robots[rid].step(), t)
+                        stats.per_robot_steps[rid] += 1
+                stats.ticks += 1
+            stats.overruns, stats.skipped = ticker.overruns, ticker.skipped
+        finally:
+            close_quietly(subscriber, *tokens)
+            publisher.close()
+            close_quietly(session)
+    return stats
+
+
+def _phase_groups(ids: list[str]) -> list[list[str]]:
+    """The robots in at most PHASE_GROUPS round-robin groups (one per slot of a tick)."""
+    n = min(PHASE_GROUPS, len(ids))
+    return [ids[g::n] for g in range(n)]
+
+
+def _apply_commands(
+    commands: queue.SimpleQueue[tuple[str, bytes]],
+    robots: dict[str, LiveRobot],
+    keys: Keys,
+    stats: RunStats,
+) -> None:
+    """Apply the commands received since the last tick (on the loop's thread)."""
+    while True:
+        try:
+            key, payload = commands.get_nowait()
+        except queue.Empty:
+            return
+        parsed = keys.parse_robot(key)
+        if parsed is None or parsed[0] not in robots:
+            continue  # a command for a robot run elsewhere
+        rid = parsed[0]
+        try:
+            command = decode(RobotCommand, payload)
+            if command.robot_id != rid:
+                raise ValueError(f"robot_id {command.robot_id!r} does not match the key {key!r}")
+            if command.kind != "kidnap":
+                raise ValueError(f"unknown command {command.kind!r}")
+            robots[rid].kidnap(command_pose(command))
+        except (ProtocolError, ValueError) as err:
+            stats.rejected += 1
+            log.warning("ignored command on %s: %s", key, err)
+            continue
+        stats.commands += 1
+
+
+def send_kidnap(
+    connect: list[str],
+    robot_id: str,
+    pose: tuple[float, float, float] | None = None,
+    *,
+    prefix: str = DEFAULT_PREFIX,
+    wait_for_robot: float = 2.0,
+) -> bool:
+    """Publish a kidnap :class:`RobotCommand` to ``robot_id``: to ``pose`` (x m, y m,
+    theta rad, world frame), or to a random free pose when None.
+
+    Fails at once (``zenoh.ZError``) if no router is reachable at ``connect``. Waits up to
+    ``wait_for_robot`` s for the robot: its liveliness token and a subscriber of its ``cmd``
+    key. Returns whether the robot is alive (the command is sent either way).
+    """
+    keys = Keys(prefix)
+    key = keys.robot(robot_id, "cmd")
+    x, y, theta = pose if pose is not None else (None, None, None)
+    command = RobotCommand(
+        robot_id=robot_id, seq=0, t=time.time(), kind="kidnap", x=x, y=y, theta=theta
+    )
+    command_pose(command)  # validate before opening anything
+    session = open_session(connect, wait=False)
+    publisher = Publisher(session)
+    try:
+        zpub = publisher.declare(key, RobotCommand)
+        deadline = time.monotonic() + wait_for_robot
+        alive = robot_alive(session, keys, robot_id)
+        while not (alive and has_subscribers(zpub)) and time.monotonic() < deadline:
+            time.sleep(0.02)
+            alive = alive or robot_alive(session, keys, robot_id)
+        publisher.put(key, command)
+        return alive
+    finally:
+        publisher.close()
+        close_quietly(session)
+
+
+def robot_alive(session: zenoh.Session, keys: Keys, robot_id: str, timeout: float = 1.0) -> bool:
+    """Whether ``robot_id``'s liveliness token ``<prefix>/robot/<id>/alive`` is declared."""
+    replies = session.liveliness().get(keys.robot(robot_id, "alive"), timeout=timeout)
+    return any(reply.ok is not None for reply in replies)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = SimConfig()
+    add_connect_arguments(parser)
+    parser.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        metavar="R",
+        help="real-time multiplier (2.0: twice as fast as real time)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, metavar="S", help="noise seed (robot i uses S + i)"
+    )
+    parser.add_argument(
+        "--landmarks", type=int, default=defaults.n_landmarks, metavar="N", help="landmarks"
+    )
+    parser.add_argument(
+        "--beacons", type=int, default=defaults.n_beacons, metavar="B", help="beacons"
+    )
+    parser.add_argument("--beacon-kind", choices=BEACON_KINDS, default=defaults.beacon_kind)
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S wall-clock seconds (default: run until Ctrl-C)",
+    )
+
+
+def add_robot_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``beaconloc robot``: one simulated robot."""
+    parser.add_argument("--id", required=True, dest="robot_id", help="robot id")
+    _add_common_arguments(parser)
+
+
+def add_robots_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``beaconloc robots``: N simulated robots <id-prefix>1..<id-prefix>N."""
+    parser.add_argument("--count", type=int, required=True, metavar="N", help="number of robots")
+    parser.add_argument("--id-prefix", default="r", help="robot ids are <id-prefix>1..N")
+    _add_common_arguments(parser)
+
+
+def _run(ids: list[str], args: argparse.Namespace) -> int:
+    connect = connect_endpoints(args.connect)
+    try:
+        for rid in ids:
+            check_id(rid)
+        Keys(args.prefix)
+        world_config(
+            n_landmarks=args.landmarks, n_beacons=args.beacons, beacon_kind=args.beacon_kind
+        )
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(
+        f"robots {', '.join(ids)} on {', '.join(connect)} under {args.prefix}/robot/ "
+        f"at {args.rate}x real time (Ctrl-C to stop)",
+        flush=True,
+    )
+    try:
+        stats = run_robots(
+            ids,
+            connect=connect,
+            prefix=args.prefix,
+            rate=args.rate,
+            seed=args.seed,
+            n_landmarks=args.landmarks,
+            n_beacons=args.beacons,
+            beacon_kind=args.beacon_kind,
+            duration=args.duration,
+        )
+    except (ValueError, zenoh.ZError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(
+        f"stopped after {stats.ticks} steps per robot: {stats.overruns} late ticks, "
+        f"{stats.skipped} skipped, {stats.commands} commands applied, {stats.rejected} rejected"
+    )
+    return 0
+
+
+def run_robot(args: argparse.Namespace) -> int:
+    """``beaconloc robot``: run one robot until Ctrl-C or ``--duration``; 2 on bad options."""
+    return _run([args.robot_id], args)
+
+
+def run_robots_cmd(args: argparse.Namespace) -> int:
+    """``beaconloc robots``: run ``--count`` robots in one process; 2 on bad options."""
+    if args.count < 1:
+        print("error: --count must be >= 1", file=sys.stderr)
+        return 2
+    return _run([f"{args.id_prefix}{i}" for i in range(1, args.count + 1)], args)
+
+
+def add_kidnap_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``beaconloc kidnap``: teleport a simulated robot."""
+    parser.add_argument("--id", required=True, dest="robot_id", help="robot id")
+    add_connect_arguments(parser)
+    parser.add_argument("--x", type=float, default=None, help="target x, m (world frame)")
+    parser.add_argument("--y", type=float, default=None, help="target y, m (world frame)")
+    parser.add_argument(
+        "--theta", type=float, default=None, help="target heading, rad (world frame)"
+    )
+
+
+def run_kidnap(args: argparse.Namespace) -> int:
+    """``beaconloc kidnap``: send the command; 0 sent, 1 no robot listening, 2 error."""
+    values = (args.x, args.y, args.theta)
+    if any(v is None for v in values) and not all(v is None for v in values):
+        print("error: give all of --x --y --theta, or none (random pose)", file=sys.stderr)
+        return 2
+    pose = None if args.x is None else (float(args.x), float(args.y), float(args.theta))
+    try:
+        matched = send_kidnap(
+            connect_endpoints(args.connect), args.robot_id, pose, prefix=args.prefix
+        )
+    except (ValueError, zenoh.ZError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    target = "a random free pose" if pose is None else f"({pose[0]}, {pose[1]}, {pose[2]})"
+    if not matched:
+        print(f"warning: no robot {args.robot_id} is listening; sent anyway", file=sys.stderr)
+        return 1
+    print(f"kidnapped {args.robot_id} to {target}")
+    return 0
+
+
+__all__ = [
+    "SPREAD_STEPS",
+    "RunStats",
+    "add_kidnap_arguments",
+    "add_robot_arguments",
+    "add_robots_arguments",
+    "command_pose",
+    "robot_alive",
+    "run_kidnap",
+    "run_robot",
+    "run_robots",
+    "run_robots_cmd",
+    "send_kidnap",
+    "world_config",
+]

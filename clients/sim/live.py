@@ -1,0 +1,182 @@
+"""A simulated robot that steps forever: the world and noise model of :func:`simulate`, live.
+
+:class:`LiveRobot` drives the same waypoint loop (repeated forever) in the same world as
+``simulate(config, seed)`` and reports, one step at a time, what the robot's sensors give:
+the noisy odometry increment, the landmark readings and the beacon detections, plus the
+true pose. Units are metres, seconds and radians; poses are (x, y, theta) in the world
+frame (x right, y up, theta counter-clockwise from +x, wrapped to (-pi, pi]).
+
+Agreement with :func:`clients.sim.simulate` for the same ``config`` and ``seed``:
+
+- the true poses are *identical* (same controller; kidnap poses, including those of
+  ``config.kidnap_steps``, come from the same stream in the same order), as long as no
+  :meth:`LiveRobot.kidnap` is requested;
+- the odometry increments are identical too (the odometry stream is drawn three normals per
+  step, in the order ``simulate`` draws its (n, 3) block);
+- the landmark readings and beacon detections follow the same model from the same
+  streams, but are *not* the same numbers: ``simulate`` draws each kind of random number
+  for a whole block of steps at once, which a step-by-step robot cannot reproduce. Which
+  landmarks are visible is the same (it depends on the true pose only).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from clients.sim.config import SimConfig
+from clients.sim.geometry import FloatArray, relative_pose, wrap_angle, wrap_scalar
+from clients.sim.sensors import beacon_detections, landmark_readings
+from clients.sim.trajectory import Pose, advance, kidnap_pose, start_pose
+from clients.sim.world import beacon_layout, landmark_layout
+from server.protocol.scenario import Beacons, IntArray, Landmarks
+
+_RANDOM = "random"
+"""Marker of a pending kidnap to a random free pose."""
+
+
+@dataclass(frozen=True)
+class LiveStep:
+    """What the robot reports at step ``k`` (time ``t_sim = k * dt`` s since its start).
+
+    ``odometry``: shape (3,), the noisy increment (dx m, dy m, dtheta rad) from pose k-1 to
+    pose k in the robot frame of pose k-1 (zeros at k = 0; at a kidnap step, the motion the
+    robot drove, not the jump). ``landmark_ids`` (int64), ``ranges`` (m) and ``bearings``
+    (rad, robot frame, counter-clockwise from the robot's +x): shape (K,) each, in landmark
+    order. ``beacon_ids``: the B' detected beacons in beacon order; ``rssi``: shape (B',)
+    dBm, NaN for IR beacons. ``true_pose``: shape (3,), (x, y, theta) world frame.
+    """
+
+    k: int
+    t_sim: float
+    odometry: FloatArray
+    landmark_ids: IntArray
+    ranges: FloatArray
+    bearings: FloatArray
+    beacon_ids: tuple[str, ...]
+    rssi: FloatArray
+    true_pose: FloatArray
+
+
+class LiveRobot:
+    """A simulated robot in the world of ``config``, noise seeded by ``seed`` (>= 0).
+
+    ``config.n_steps`` is ignored (the robot runs forever); ``config.kidnap_steps`` are
+    honoured. Not thread-safe: call :meth:`step` and :meth:`kidnap` from one thread (or
+    under one lock).
+    """
+
+    def __init__(self, config: SimConfig, seed: int) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self._config = config
+        self._seed = seed
+        # The same four streams, in the same order, as simulate().
+        self._kidnap_rng, self._odometry_rng, self._sensor_rng, self._beacon_rng = (
+            np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
+        )
+        self._landmarks = landmark_layout(config)
+        self._landmark_xy = np.ascontiguousarray(self._landmarks.xyz[:, :2])
+        self._beacons = beacon_layout(config)
+        self._sigma = np.array(
+            [config.sigma_xy, config.sigma_xy, math.radians(config.sigma_theta_deg)]
+        )
+        self._kidnap_steps = frozenset(config.kidnap_steps)
+        self._pose: Pose = start_pose(config)
+        self._target = 1
+        self._k = -1
+        self._pending: Pose | str | None = None
+
+    @property
+    def config(self) -> SimConfig:
+        return self._config
+
+    @property
+    def seed(self) -> int:
+        return self._seed
+
+    @property
+    def landmarks(self) -> Landmarks:
+        """The landmark map: ids (L,) int64 and xyz (L, 3) world frame, m."""
+        return self._landmarks
+
+    @property
+    def beacons(self) -> Beacons:
+        """The beacons: ids, xy (B, 2) world frame m, radius (B,) m, kind."""
+        return self._beacons
+
+    @property
+    def k(self) -> int:
+        """Index of the last step taken (-1 before the first :meth:`step`)."""
+        return self._k
+
+    @property
+    def pose(self) -> Pose:
+        """The true pose at step :attr:`k` (the start pose before the first step)."""
+        return self._pose
+
+    def kidnap(self, pose: tuple[float, float, float] | None = None) -> None:
+        """Teleport the robot at the next step: to ``pose`` (x m, y m, theta rad, world frame),
+        or to a random free pose (as ``simulate``'s kidnap steps) when None.
+
+        The odometry of that step reports the motion driven, not the jump. A later call
+        before the next step replaces an earlier one. Raises ValueError if ``pose`` is not
+        finite or lies outside the room.
+        """
+        if pose is None:
+            self._pending = _RANDOM
+            return
+        x, y, theta = (float(v) for v in pose)
+        if not all(math.isfinite(v) for v in (x, y, theta)):
+            raise ValueError(f"kidnap pose {pose!r} must be finite")
+        xmin, ymin, xmax, ymax = self._config.room
+        if not (xmin <= x <= xmax and ymin <= y <= ymax):
+            raise ValueError(f"kidnap position ({x}, {y}) is outside the room {self._config.room}")
+        self._pending = (x, y, wrap_scalar(theta))
+
+    def step(self) -> LiveStep:
+        """Advance one step of ``dt`` and return what the robot senses there."""
+        config = self._config
+        k = self._k + 1
+        # Drawn at every step, including 0 (whose noise simulate() draws and discards).
+        noise = self._odometry_rng.standard_normal(3)
+        if k == 0:
+            pose = self._pose
+            odometry = np.zeros(3)
+        else:
+            previous = self._pose
+            driven, self._target = advance(config, previous, self._target)
+            pose = driven
+            if k in self._kidnap_steps:
+                pose = kidnap_pose(config, self._kidnap_rng, config.waypoints[self._target])
+            increment = relative_pose(np.array([previous]), np.array([driven]))[0]
+            odometry = increment + noise * self._sigma
+            odometry[2] = wrap_angle(odometry[2:3])[0]
+        pending, self._pending = self._pending, None
+        if pending == _RANDOM:
+            pose = kidnap_pose(config, self._kidnap_rng, config.waypoints[self._target])
+        elif isinstance(pending, tuple):
+            pose = pending
+        self._pose = pose
+        self._k = k
+        poses = np.array([pose], dtype=np.float64)
+        readings = landmark_readings(
+            poses, self._landmarks.ids, self._landmark_xy, config, self._sensor_rng
+        )
+        detections = beacon_detections(poses, self._beacons, config, self._beacon_rng)
+        return LiveStep(
+            k=k,
+            t_sim=k * config.dt,
+            odometry=odometry,
+            landmark_ids=readings.landmark_id,
+            ranges=readings.range,
+            bearings=readings.bearing,
+            beacon_ids=detections.beacon_id,
+            rssi=detections.rssi,
+            true_pose=poses[0].copy(),
+        )
+
+
+__all__ = ["LiveRobot", "LiveStep"]

@@ -1,0 +1,313 @@
+"""An in-process :class:`~server.bus.base.Bus` for unit tests of the service.
+
+Several :class:`InMemoryBus` objects on one :class:`InMemoryHub` behave like Zenoh sessions
+on one router: ``a = InMemoryBus(); b = a.peer()``. Unlike Zenoh, everything is
+synchronous: :meth:`InMemoryBus.publish` returns after every matching subscriber's
+callback has run (on the publishing thread), :meth:`InMemoryBus.get` calls the handlers on
+the calling thread, and a liveliness change is reported before the call that caused it
+returns. No lock is held while user code runs, so callbacks may publish, subscribe or
+close freely. A callback that raises is logged (logger ``beaconloc.bus``) and does not
+stop other deliveries. Key expressions are checked and matched with Zenoh's rules
+(:mod:`server.bus.keyexpr`); invalid ones raise ValueError, as in :class:`ZenohBus`.
+After :meth:`InMemoryBus.close`, publishing or declaring raises RuntimeError.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable
+
+from . import keyexpr
+from .base import Closeable, QueryHandler, Sample
+
+__all__ = ["InMemoryBus", "InMemoryHub"]
+
+logger = logging.getLogger("beaconloc.bus")
+_ids = itertools.count(1)
+
+
+class InMemoryHub:
+    """The shared "network" of several in-memory buses (the stand-in for a router)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.subscribers: dict[int, _Subscriber] = {}
+        self.queryables: dict[int, _Queryable] = {}
+        self.watchers: dict[int, _Watcher] = {}
+        self.tokens: dict[str, int] = {}
+        """Alive token keys → number of tokens declared on that key (across buses)."""
+
+    def alive(self) -> list[str]:
+        """Keys of the liveliness tokens currently alive, sorted."""
+        with self.lock:
+            return sorted(self.tokens)
+
+
+class _Decl:
+    """One declaration; ``close()`` undeclares it (idempotent)."""
+
+    def __init__(self, owner: InMemoryBus, key_expr: str) -> None:
+        self.owner = owner
+        self.key_expr = key_expr
+        self.id = next(_ids)
+        self.closed = False
+
+    def close(self) -> None:
+        self.owner._undeclare(self)
+
+
+class _Subscriber(_Decl):
+    def __init__(
+        self, owner: InMemoryBus, key_expr: str, callback: Callable[[Sample], None]
+    ) -> None:
+        super().__init__(owner, key_expr)
+        self.callback = callback
+
+
+class _Queryable(_Decl):
+    def __init__(self, owner: InMemoryBus, key_expr: str, handler: QueryHandler) -> None:
+        super().__init__(owner, key_expr)
+        self.handler = handler
+
+
+class _Token(_Decl):
+    pass
+
+
+class _Watcher(_Decl):
+    """Liveliness events go through a per-watcher queue so that each watcher sees them in
+    the order the hub's state changed, even when several threads change it at once, while
+    no lock is held during the callback."""
+
+    def __init__(
+        self, owner: InMemoryBus, key_expr: str, callback: Callable[[str, bool], None]
+    ) -> None:
+        super().__init__(owner, key_expr)
+        self.callback = callback
+        self.pending: deque[tuple[str, bool]] = deque()
+        self.draining = False
+        self.lock = threading.Lock()
+
+    def push(self, key: str, alive: bool) -> None:
+        with self.lock:
+            self.pending.append((key, alive))
+
+    def drain(self) -> None:
+        """Deliver queued events, unless another thread is already doing so."""
+        with self.lock:
+            if self.draining:
+                return  # that thread will deliver our events too
+            self.draining = True
+        while True:
+            with self.lock:
+                if self.closed:
+                    self.pending.clear()
+                if not self.pending:
+                    self.draining = False
+                    return
+                key, alive = self.pending.popleft()
+            try:
+                self.callback(key, alive)
+            except Exception:
+                logger.exception("liveliness callback for %r failed on %r", self.key_expr, key)
+            except BaseException:
+                with self.lock:
+                    self.draining = False
+                raise
+
+
+class InMemoryBus:
+    """A :class:`~server.bus.base.Bus` whose network is an :class:`InMemoryHub`."""
+
+    def __init__(self, hub: InMemoryHub | None = None) -> None:
+        self.hub = hub if hub is not None else InMemoryHub()
+        self._lock = threading.Lock()
+        self._decls: dict[int, _Decl] = {}
+        self._closed = False
+        self._published = 0
+        self._received = 0
+
+    def peer(self) -> InMemoryBus:
+        """A new bus on the same hub (another "session" on the same router)."""
+        return InMemoryBus(self.hub)
+
+    @property
+    def published(self) -> int:
+        """Samples published through this bus."""
+        return self._published
+
+    @property
+    def received(self) -> int:
+        """Samples delivered to this bus's subscribers."""
+        return self._received
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    # -- pub/sub ---------------------------------------------------------------------------
+
+    def publish(self, key: str, payload: bytes, *, encoding: str = "") -> None:
+        if not keyexpr.is_concrete(key):
+            raise ValueError(f"cannot publish on {key!r}: the key must be concrete")
+        self._check_open()
+        sample = Sample(key, bytes(payload), encoding)
+        with self._lock:
+            self._published += 1
+        with self.hub.lock:
+            targets = [s for s in self.hub.subscribers.values() if keyexpr.matches(s.key_expr, key)]
+        for sub in targets:
+            if sub.closed:
+                continue
+            with sub.owner._lock:
+                sub.owner._received += 1
+            try:
+                sub.callback(sample)
+            except Exception:
+                logger.exception("subscriber callback for %r failed on %r", sub.key_expr, key)
+
+    def subscribe(self, key_expr: str, callback: Callable[[Sample], None]) -> Closeable:
+        keyexpr.validate(key_expr)
+        sub = _Subscriber(self, key_expr, callback)
+        self._declare(sub)
+        return sub
+
+    # -- query/reply -----------------------------------------------------------------------
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
+        keyexpr.validate(key_expr)
+        q = _Queryable(self, key_expr, handler)
+        self._declare(q)
+        return q
+
+    def get(self, selector: str, *, timeout: float = 2.0) -> list[Sample]:
+        """Replies of every intersecting queryable, in declaration order. ``timeout`` is
+        accepted for compatibility: handlers run synchronously here."""
+        key_expr, _params = keyexpr.split_selector(selector)
+        self._check_open()
+        with self.hub.lock:
+            targets = [
+                q for q in self.hub.queryables.values() if keyexpr.intersects(q.key_expr, key_expr)
+            ]
+        replies: list[Sample] = []
+        for q in targets:
+            if q.closed:
+                continue
+            try:
+                answer = q.handler(key_expr)
+            except Exception:
+                logger.exception("query handler for %r failed on %r", q.key_expr, key_expr)
+                continue
+            for sample in answer:
+                # Zenoh refuses replies outside the query (without ReplyKeyExpr.ANY).
+                if keyexpr.intersects(sample.key, key_expr):
+                    replies.append(sample)
+                else:
+                    logger.error(
+                        "queryable %r replied on %r, which does not intersect query %r",
+                        q.key_expr,
+                        sample.key,
+                        key_expr,
+                    )
+        return replies
+
+    # -- liveliness ------------------------------------------------------------------------
+
+    def liveliness_token(self, key: str) -> Closeable:
+        keyexpr.validate(key)
+        token = _Token(self, key)
+        with self._lock:
+            self._check_open()
+            self._decls[token.id] = token
+        with self.hub.lock:
+            count = self.hub.tokens.get(key, 0)
+            self.hub.tokens[key] = count + 1
+            notify = self._push_locked(key, True) if count == 0 else []
+        for w in notify:
+            w.drain()
+        return token
+
+    def watch_liveliness(self, key_expr: str, callback: Callable[[str, bool], None]) -> Closeable:
+        keyexpr.validate(key_expr)
+        watcher = _Watcher(self, key_expr, callback)
+        with self._lock:
+            self._check_open()
+            self._decls[watcher.id] = watcher
+        with self.hub.lock:
+            self.hub.watchers[watcher.id] = watcher
+            for key in sorted(self.hub.tokens):
+                if keyexpr.intersects(key_expr, key):
+                    watcher.push(key, True)
+        watcher.drain()
+        return watcher
+
+    # -- closing ---------------------------------------------------------------------------
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            decls = list(self._decls.values())
+        # Stop our own callbacks first, then withdraw our tokens (others see them go).
+        decls.sort(key=lambda d: isinstance(d, _Token))
+        for d in decls:
+            self._undeclare(d)
+
+    def __enter__(self) -> InMemoryBus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("bus is closed")
+
+    def _declare(self, decl: _Subscriber | _Queryable) -> None:
+        with self._lock:
+            self._check_open()
+            self._decls[decl.id] = decl
+        with self.hub.lock:
+            if isinstance(decl, _Subscriber):
+                self.hub.subscribers[decl.id] = decl
+            else:
+                self.hub.queryables[decl.id] = decl
+
+    def _push_locked(self, key: str, alive: bool) -> list[_Watcher]:
+        """Queue a liveliness event on every matching watcher; call with the hub lock held."""
+        out = []
+        for w in self.hub.watchers.values():
+            if not w.closed and keyexpr.intersects(w.key_expr, key):
+                w.push(key, alive)
+                out.append(w)
+        return out
+
+    def _undeclare(self, decl: _Decl) -> None:
+        with self._lock:
+            if decl.closed:
+                return
+            decl.closed = True
+            self._decls.pop(decl.id, None)
+        notify: list[_Watcher] = []
+        with self.hub.lock:
+            if isinstance(decl, _Subscriber):
+                self.hub.subscribers.pop(decl.id, None)
+            elif isinstance(decl, _Queryable):
+                self.hub.queryables.pop(decl.id, None)
+            elif isinstance(decl, _Watcher):
+                self.hub.watchers.pop(decl.id, None)
+            elif isinstance(decl, _Token):
+                count = self.hub.tokens.get(decl.key_expr, 0) - 1
+                if count > 0:
+                    self.hub.tokens[decl.key_expr] = count
+                else:
+                    self.hub.tokens.pop(decl.key_expr, None)
+                    notify = self._push_locked(decl.key_expr, False)
+        for w in notify:
+            w.drain()

@@ -1,0 +1,101 @@
+"""``beaconloc router``: a Zenoh router in-process, the local stand-in for the
+``eclipse/zenoh`` docker image (``docker run -p 7447:7447 eclipse/zenoh``).
+
+Clients (the server, robots, simulators, viewers) open client sessions connected to it
+(``tcp/<host>:7447``) with multicast scouting off; see :func:`server.bus.zenoh_bus.zenoh_config`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from types import FrameType
+from typing import Any
+
+import zenoh
+
+from .zenoh_bus import at_shutdown, zenoh_config
+
+__all__ = ["DEFAULT_LISTEN", "ENV_LISTEN", "add_arguments", "listen_endpoints", "run", "run_router"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+ENV_LISTEN = "BEACONLOC_ZENOH_LISTEN"
+"""Comma-separated endpoints, used when ``--listen`` is not given."""
+
+
+def run_router(
+    listen: Sequence[str],
+    *,
+    stop: threading.Event | None = None,
+    on_open: Callable[[list[str]], None] | None = None,
+) -> None:
+    """Run a zenoh router listening on ``listen`` until ``stop`` is set, SIGINT or SIGTERM
+    arrives (signals only when called on the main thread), or the interpreter shuts down.
+
+    ``on_open(endpoints)`` is called once the router is listening. Raises ``zenoh.ZError``
+    when it cannot listen (e.g. the port is taken).
+    """
+    endpoints = list(listen)
+    if not endpoints:
+        raise ValueError("the router needs at least one listen endpoint")
+    stop = stop if stop is not None else threading.Event()
+    previous: dict[signal.Signals, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+
+        def on_signal(_signum: int, _frame: FrameType | None) -> None:
+            stop.set()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    cancel_hook = at_shutdown(stop.set)  # lets a router thread end when the program exits
+    try:
+        session = zenoh.open(zenoh_config(mode="router", listen=endpoints))
+        try:
+            if on_open is not None:
+                on_open(endpoints)
+            while not stop.wait(0.2):
+                pass
+        finally:
+            session.close()
+    finally:
+        cancel_hook()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def listen_endpoints(cli: Sequence[str] | None) -> list[str]:
+    """``--listen`` values, else :data:`ENV_LISTEN` (comma-separated), else the default."""
+    if cli:
+        return list(cli)
+    env = [e.strip() for e in os.environ.get(ENV_LISTEN, "").split(",") if e.strip()]
+    return env or [DEFAULT_LISTEN]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=(
+            f"zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default "
+            f"${ENV_LISTEN} (comma-separated) or {DEFAULT_LISTEN})"
+        ),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    endpoints = listen_endpoints(args.listen)
+
+    def announce(eps: list[str]) -> None:
+        print(f"zenoh router listening on {', '.join(eps)}", flush=True)
+
+    try:
+        run_router(endpoints, on_open=announce)
+    except zenoh.ZError as err:
+        print(f"beaconloc router: cannot listen on {', '.join(endpoints)}: {err}", file=sys.stderr)
+        return 1
+    return 0

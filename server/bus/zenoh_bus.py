@@ -1,0 +1,412 @@
+"""The :class:`~server.bus.base.Bus` on a real Zenoh (1.x) session.
+
+Deployment: one Zenoh router (``beaconloc router`` or the ``eclipse/zenoh`` image) on
+``tcp/<host>:7447``; every process opens a *client* session connected to it, with
+multicast scouting off (see :func:`zenoh_config`).
+
+Threads: zenoh-python runs the callbacks of each declaration on a dedicated Python thread
+of its own ("pyo3-closure"), which is not a daemon thread, so an unclosed session would
+keep the interpreter from exiting. Every :class:`ZenohBus` still open at interpreter
+shutdown is therefore closed by a hook that runs *before* Python joins its threads.
+User callbacks are wrapped: an exception is logged (logger ``beaconloc.bus``) and never
+reaches zenoh's thread.
+
+Semantics shared with :class:`~server.bus.memory.InMemoryBus`: invalid key expressions
+raise ValueError before anything reaches zenoh; after :meth:`ZenohBus.close`, publishing
+or declaring raises RuntimeError; an empty encoding string is sent as zenoh's default
+(``zenoh/bytes``) and received back as ``""``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import weakref
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from . import keyexpr
+from .base import Closeable, QueryHandler, Sample
+
+__all__ = ["DEFAULT_CONNECT", "ZenohBus", "at_shutdown", "zenoh_config"]
+
+logger = logging.getLogger("beaconloc.bus")
+
+DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
+MODES = ("client", "peer", "router")
+_DEFAULT_ENCODING = str(zenoh.Encoding.ZENOH_BYTES)
+
+
+def zenoh_config(
+    *,
+    mode: str = "client",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    wait_for_router: bool = True,
+) -> zenoh.Config:
+    """A zenoh configuration with explicit endpoints and multicast scouting off.
+
+    ``mode``: "client" (the normal case: talk to the router at ``connect``), "peer" or
+    "router". In client mode with ``wait_for_router``, opening the session waits (forever)
+    for the router instead of failing at once when it is not up yet.
+    """
+    if mode not in MODES:
+        raise ValueError(f"zenoh mode {mode!r} must be one of {MODES}")
+    if mode == "client" and not connect:
+        raise ValueError("a zenoh client needs at least one connect endpoint (tcp/<host>:7447)")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if mode == "client" and wait_for_router:
+        cfg.insert_json5("connect/timeout_ms", "-1")
+    return cfg
+
+
+# -- shutdown hook ----------------------------------------------------------------------------
+
+_shutdown_lock = threading.Lock()
+_shutdown_callbacks: dict[int, Callable[[], None]] = {}
+_shutdown_ids = iter(range(1, 1 << 62))
+
+
+def _run_shutdown_callbacks() -> None:
+    with _shutdown_lock:
+        callbacks = list(_shutdown_callbacks.values())
+        _shutdown_callbacks.clear()
+    for cb in reversed(callbacks):
+        try:
+            cb()
+        except Exception:  # pragma: no cover - best effort at exit
+            logger.exception("shutdown hook failed")
+
+
+def _install_shutdown_hook() -> None:
+    # threading._register_atexit runs before the interpreter joins non-daemon threads
+    # (the plain atexit module runs after, too late); fall back to atexit if it is gone.
+    register = getattr(threading, "_register_atexit", None)
+    if register is not None:
+        try:
+            register(_run_shutdown_callbacks)
+            return
+        except RuntimeError:  # interpreter already shutting down
+            return
+    import atexit
+
+    atexit.register(_run_shutdown_callbacks)
+
+
+_install_shutdown_hook()
+
+
+def at_shutdown(callback: Callable[[], None]) -> Callable[[], None]:
+    """Run ``callback`` at interpreter shutdown, before non-daemon threads are joined.
+    Returns a function that cancels the registration."""
+    with _shutdown_lock:
+        ident = next(_shutdown_ids)
+        _shutdown_callbacks[ident] = callback
+
+    def cancel() -> None:
+        with _shutdown_lock:
+            _shutdown_callbacks.pop(ident, None)
+
+    return cancel
+
+
+# -- the bus ----------------------------------------------------------------------------------
+
+
+def _encoding_str(encoding: zenoh.Encoding | None) -> str:
+    if encoding is None:
+        return ""
+    text = str(encoding)
+    return "" if text == _DEFAULT_ENCODING else text
+
+
+def _to_sample(zs: zenoh.Sample) -> Sample:
+    return Sample(str(zs.key_expr), zs.payload.to_bytes(), _encoding_str(zs.encoding))
+
+
+class _Declaration:
+    """A subscriber, queryable, liveliness token or watcher of a :class:`ZenohBus`."""
+
+    def __init__(self, bus: ZenohBus, what: str, key_expr: str) -> None:
+        self.bus = bus
+        self.what = what
+        self.key_expr = key_expr
+        self.closed = False
+        self.entity: Any = None  # the zenoh object with undeclare()
+
+    def close(self) -> None:
+        self.bus._undeclare(self)
+
+    def __repr__(self) -> str:
+        state = "closed" if self.closed else "open"
+        return f"<{self.what} {self.key_expr!r} {state}>"
+
+
+class ZenohBus:
+    """A :class:`~server.bus.base.Bus` on a zenoh session (which it owns and closes)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session = session
+        self._lock = threading.Lock()
+        self._count_lock = threading.Lock()
+        self._closed = False
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._decls: set[_Declaration] = set()
+        self._published = 0
+        self._received = 0
+        ref = weakref.ref(self)
+
+        def close_at_exit() -> None:
+            bus = ref()
+            if bus is not None:
+                bus.close()
+
+        self._cancel_hook = at_shutdown(close_at_exit)
+
+    @classmethod
+    def open(
+        cls,
+        connect: Sequence[str] = DEFAULT_CONNECT,
+        *,
+        mode: str = "client",
+        listen: Sequence[str] = (),
+        wait_for_router: bool = True,
+    ) -> ZenohBus:
+        """Open a session (see :func:`zenoh_config`); in client mode with
+        ``wait_for_router`` this blocks until the router at ``connect`` is reachable."""
+        cfg = zenoh_config(
+            mode=mode, connect=connect, listen=listen, wait_for_router=wait_for_router
+        )
+        return cls(zenoh.open(cfg))
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._session
+
+    @property
+    def published(self) -> int:
+        """Samples published through this bus."""
+        return self._published
+
+    @property
+    def received(self) -> int:
+        """Samples delivered to this bus's subscribers."""
+        return self._received
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    # -- pub/sub ---------------------------------------------------------------------------
+
+    def publish(self, key: str, payload: bytes, *, encoding: str = "") -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publisher(key)
+        try:
+            pub.put(payload, encoding=encoding or None)
+        except zenoh.ZError:
+            self._check_open()
+            raise
+        with self._count_lock:
+            self._published += 1
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        if not keyexpr.is_concrete(key):
+            raise ValueError(f"cannot publish on {key!r}: the key must be concrete")
+        with self._lock:
+            self._check_open()
+            pub = self._publishers.get(key)
+            if pub is None:
+                # BLOCK: over the router's TCP link, a burst is delayed rather than dropped.
+                pub = self._session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.BLOCK
+                )
+                self._publishers[key] = pub
+            return pub
+
+    def subscribe(self, key_expr: str, callback: Callable[[Sample], None]) -> Closeable:
+        keyexpr.validate(key_expr)
+        decl = _Declaration(self, "subscriber", key_expr)
+
+        def on_sample(zs: zenoh.Sample) -> None:
+            if decl.closed:
+                return
+            try:
+                if zs.kind != zenoh.SampleKind.PUT:
+                    return  # deletions are not part of this bus
+                sample = _to_sample(zs)
+                with self._count_lock:
+                    self._received += 1
+                callback(sample)
+            except Exception:
+                logger.exception("subscriber callback for %r failed", key_expr)
+
+        return self._declare(decl, lambda: self._session.declare_subscriber(key_expr, on_sample))
+
+    # -- query/reply -----------------------------------------------------------------------
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
+        keyexpr.validate(key_expr)
+        decl = _Declaration(self, "queryable", key_expr)
+
+        def on_query(query: zenoh.Query) -> None:
+            # The query must be dropped (finalized) promptly, or the querier waits for its
+            # timeout: ``with query`` does that, whatever happens inside.
+            try:
+                with query:
+                    if decl.closed:
+                        return
+                    asked = str(query.key_expr)
+                    try:
+                        replies = handler(asked)
+                    except Exception as err:
+                        logger.exception("query handler for %r failed on %r", key_expr, asked)
+                        query.reply_err(f"{type(err).__name__}: {err}".encode())
+                        return
+                    for sample in replies:
+                        try:
+                            query.reply(
+                                sample.key, sample.payload, encoding=sample.encoding or None
+                            )
+                        except Exception:
+                            logger.exception(
+                                "queryable %r could not reply on %r", key_expr, sample.key
+                            )
+            except Exception:
+                logger.exception("queryable %r failed", key_expr)
+
+        return self._declare(decl, lambda: self._session.declare_queryable(key_expr, on_query))
+
+    def get(self, selector: str, *, timeout: float = 2.0) -> list[Sample]:
+        """Ask every intersecting queryable (``QueryTarget.ALL``, no consolidation: two
+        queryables answering on one key give two samples). Returns as soon as all have
+        answered, or at ``timeout`` with what has arrived. Error replies are logged."""
+        keyexpr.split_selector(selector)
+        self._check_open()
+        try:
+            replies = self._session.get(
+                selector,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout,
+            )
+        except zenoh.ZError:
+            self._check_open()
+            raise
+        out: list[Sample] = []
+        for reply in replies:
+            ok = reply.ok
+            if ok is not None:
+                out.append(_to_sample(ok))
+            elif reply.err is not None:
+                logger.warning(
+                    "query %r: error reply %r", selector, reply.err.payload.to_bytes()[:200]
+                )
+        return out
+
+    # -- liveliness ------------------------------------------------------------------------
+
+    def liveliness_token(self, key: str) -> Closeable:
+        keyexpr.validate(key)
+        decl = _Declaration(self, "liveliness token", key)
+        return self._declare(decl, lambda: self._session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key_expr: str, callback: Callable[[str, bool], None]) -> Closeable:
+        keyexpr.validate(key_expr)
+        decl = _Declaration(self, "liveliness watcher", key_expr)
+
+        def on_change(zs: zenoh.Sample) -> None:
+            if decl.closed:
+                return
+            try:
+                callback(str(zs.key_expr), zs.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                logger.exception("liveliness callback for %r failed", key_expr)
+
+        return self._declare(
+            decl,
+            lambda: self._session.liveliness().declare_subscriber(
+                key_expr, on_change, history=True
+            ),
+        )
+
+    # -- closing ---------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare publishers, subscribers, queryables, watchers and tokens, then close
+        the session. Idempotent; safe from any thread, including a callback's."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            decls = sorted(self._decls, key=lambda d: d.what == "liveliness token")
+            self._decls.clear()
+            publishers = list(self._publishers.values())
+            self._publishers.clear()
+        self._cancel_hook()
+        for decl in decls:
+            decl.closed = True
+            _undeclare_quietly(decl.entity, decl)
+        for pub in publishers:
+            _undeclare_quietly(pub, "publisher")
+        try:
+            self._session.close()
+        except Exception:
+            logger.exception("closing the zenoh session failed")
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("bus is closed")
+
+    def _declare(self, decl: _Declaration, make: Callable[[], Any]) -> _Declaration:
+        # Declare outside the lock: zenoh may run callbacks (a watcher's history) before
+        # returning, and those may call back into this bus.
+        self._check_open()
+        try:
+            entity = make()
+        except zenoh.ZError:
+            self._check_open()
+            raise
+        with self._lock:
+            closed = self._closed
+            if not closed:
+                decl.entity = entity
+                self._decls.add(decl)
+        if closed:  # close() ran meanwhile: do not leak the declaration
+            decl.closed = True
+            _undeclare_quietly(entity, decl)
+            self._check_open()
+        return decl
+
+    def _undeclare(self, decl: _Declaration) -> None:
+        with self._lock:
+            if decl.closed:
+                return
+            decl.closed = True
+            self._decls.discard(decl)
+        _undeclare_quietly(decl.entity, decl)
+
+
+def _undeclare_quietly(entity: Any, what: object) -> None:
+    if entity is None:
+        return
+    try:
+        entity.undeclare()
+    except Exception:
+        logger.debug("undeclaring %r failed", what, exc_info=True)

@@ -1,0 +1,331 @@
+"""The wire contract: message round trips, decode errors that name the field, encoding
+strings, and key expressions."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgspec
+import numpy as np
+import pytest
+
+from server.protocol.keys import DEFAULT_PREFIX, ROBOT_TOPICS, Keys, check_id
+from server.protocol.messages import (
+    MAX_READINGS,
+    PROTOCOL_VERSION,
+    BeaconObservations,
+    LandmarkObservations,
+    Message,
+    Odometry,
+    PoseReport,
+    ProtocolError,
+    RobotCommand,
+    Truth,
+    decode,
+    encode,
+    encoding_of,
+    f64,
+    f64_array,
+    i64,
+    i64_array,
+)
+
+ALL_TYPES = (Odometry, LandmarkObservations, BeaconObservations, Truth, PoseReport, RobotCommand)
+
+
+def examples() -> list[Message]:
+    return [
+        Odometry(robot_id="r1", seq=7, t=0.7, dx=0.04, dy=0.0, dtheta=0.01),
+        LandmarkObservations(
+            robot_id="r1",
+            seq=3,
+            t=1.25,
+            ids=i64([4, -1, 17]),
+            ranges=f64([1.5, 2.25, 0.0]),
+            bearings=f64([0.1, -0.7, math.pi]),
+        ),
+        LandmarkObservations(robot_id="r1", seq=4, t=1.5, ids=b"", ranges=b"", bearings=b""),
+        BeaconObservations(
+            robot_id="r_2", seq=0, t=2.0, ids=["b1", "b7"], rssi=f64([-61.5, np.nan])
+        ),
+        BeaconObservations(robot_id="r-3", seq=1, t=2.1, ids=[], rssi=b""),
+        Truth(robot_id="r1", seq=9, t=0.9, x=1.0, y=-2.0, theta=3.0),
+        PoseReport(
+            robot_id="r1",
+            seq=12,
+            t=0.9,
+            mean=f64([1.0, -2.0, 0.5]),
+            cov=f64(np.eye(3).ravel() * 0.01),
+            position_std=0.14,
+            heading_std=0.1,
+            health="tracking",
+            n_particles=800,
+            map_id="paper-20",
+            server_time=1_700_000_000.25,
+        ),
+        RobotCommand(robot_id="r1", seq=0, t=5.0, kind="kidnap", x=1.0, y=2.0, theta=-1.5),
+        RobotCommand(robot_id="r1", seq=1, t=6.0, kind="kidnap"),
+    ]
+
+
+def raw(message: Message) -> dict[str, Any]:
+    """The message as the plain MessagePack map a foreign client would build."""
+    out: dict[str, Any] = msgspec.msgpack.decode(encode(message))
+    return out
+
+
+def corrupt(message: Message, **changes: Any) -> bytes:
+    """``message``'s map with fields changed (a value of ``...`` removes the field)."""
+    fields = raw(message)
+    for name, value in changes.items():
+        if value is ...:
+            fields.pop(name)
+        else:
+            fields[name] = value
+    return msgspec.msgpack.encode(fields)
+
+
+def odom() -> Odometry:
+    return Odometry(robot_id="r1", seq=7, t=0.7, dx=0.04, dy=0.0, dtheta=0.01)
+
+
+def landmarks(k: int = 2) -> LandmarkObservations:
+    return LandmarkObservations(
+        robot_id="r1",
+        seq=1,
+        t=1.0,
+        ids=i64(range(k)),
+        ranges=f64(np.full(k, 2.0)),
+        bearings=f64(np.zeros(k)),
+    )
+
+
+# -- round trips ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("message", examples(), ids=lambda m: type(m).__name__)
+def test_round_trip(message: Message) -> None:
+    message_type: type[Any] = type(message)
+    payload = encode(message)
+    back = decode(message_type, payload)
+    assert type(back) is message_type
+    assert encode(back) == payload  # bytes, because NaN != NaN
+    if not isinstance(message, BeaconObservations):  # the one example holding a NaN
+        assert back == message
+
+
+def test_every_message_is_a_map_with_version_and_header() -> None:
+    for message in examples():
+        fields = raw(message)
+        assert fields["v"] == PROTOCOL_VERSION == 1
+        assert {"robot_id", "seq", "t"} <= set(fields)
+        assert set(fields) == set(message.__struct_fields__)
+
+
+def test_arrays_are_raw_little_endian_bytes() -> None:
+    lm = examples()[1]
+    assert isinstance(lm, LandmarkObservations)
+    fields = raw(lm)
+    assert fields["ids"] == (4).to_bytes(8, "little") + (-1).to_bytes(8, "little", signed=True) + (
+        17
+    ).to_bytes(8, "little")
+    assert np.array_equal(f64_array("ranges", fields["ranges"]), [1.5, 2.25, 0.0])
+    assert np.array_equal(i64_array("ids", lm.ids), [4, -1, 17])
+    assert f64([1.0]) == b"\x00\x00\x00\x00\x00\x00\xf0\x3f"
+
+
+def test_worked_example_bytes_of_docs() -> None:
+    """docs/protocol.md quotes these bytes; keep the two in step."""
+    expected = bytes.fromhex(
+        "87a17601a8726f626f745f6964a27231a373657107a174cb3fe6666666666666"
+        "a26478cb3fa47ae147ae147ba26479cb0000000000000000"
+        "a6647468657461cb3f847ae147ae147b"
+    )
+    assert encode(odom()) == expected
+    assert decode(Odometry, expected) == odom()
+
+
+def test_foreign_client_map_decodes() -> None:
+    """Field order does not matter, ints are accepted for floats, unknown fields are ignored."""
+    payload = msgspec.msgpack.encode(
+        {"dtheta": 0, "dy": 0, "dx": 1, "t": 3, "seq": 1, "robot_id": "r1", "v": 1, "extra": "x"}
+    )
+    msg = decode(Odometry, payload)
+    assert msg == Odometry(robot_id="r1", seq=1, t=3.0, dx=1.0, dy=0.0, dtheta=0.0)
+    assert isinstance(msg.t, float)
+
+
+def test_robot_command_optional_pose_is_nil() -> None:
+    fields = raw(RobotCommand(robot_id="r1", seq=0, t=0.0, kind="kidnap"))
+    assert fields["x"] is None and fields["y"] is None and fields["theta"] is None
+
+
+# -- encoding strings -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("message_type", ALL_TYPES, ids=lambda t: t.__name__)
+def test_encoding_strings(message_type: type) -> None:
+    assert encoding_of(message_type) == f"application/msgpack;beaconloc.{message_type.__name__}/1"
+
+
+# -- decode errors name the field -------------------------------------------------------------
+
+
+def reject(message_type: type[Any], payload: bytes, *words: str) -> ProtocolError:
+    with pytest.raises(ProtocolError) as info:
+        decode(message_type, payload)
+    text = str(info.value)
+    for word in words:
+        assert word in text, f"{word!r} not in {text!r}"
+    return info.value
+
+
+def test_wrong_type_names_the_field() -> None:
+    reject(Odometry, corrupt(odom(), t="now"), "`$.t`", "float")
+    reject(Odometry, corrupt(odom(), seq=7.5), "`$.seq`", "int")
+    reject(Odometry, corrupt(odom(), robot_id=5), "`$.robot_id`")
+    reject(LandmarkObservations, corrupt(landmarks(), ids=[0, 1]), "`$.ids`", "bytes")
+    reject(BeaconObservations, corrupt(examples()[3], ids="b1"), "`$.ids`")
+
+
+def test_missing_field_is_named() -> None:
+    reject(Odometry, corrupt(odom(), dx=...), "missing required field `dx`")
+    reject(PoseReport, corrupt(examples()[6], health=...), "`health`")
+
+
+def test_not_a_map_or_garbage_is_rejected() -> None:
+    reject(Odometry, msgspec.msgpack.encode([1, "r1", 7, 0.7]), "Odometry", "object")
+    reject(Odometry, b"\xc1", "Odometry", "malformed")
+    reject(Odometry, b"", "Odometry")
+
+
+def test_wrong_version_is_rejected() -> None:
+    err = reject(Odometry, corrupt(odom(), v=2), "version 2", "expected 1")
+    assert "Odometry" in str(err)
+    reject(Truth, corrupt(examples()[5], v=0), "version 0")
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_non_finite_values_are_rejected(value: float) -> None:
+    reject(Odometry, corrupt(odom(), t=value), "'t'", "not finite")
+    reject(Odometry, corrupt(odom(), dtheta=value), "'dtheta'")
+    reject(Truth, corrupt(examples()[5], x=value), "'x'")
+    reject(LandmarkObservations, corrupt(landmarks(), ranges=f64([value, 1.0])), "'ranges'")
+    reject(LandmarkObservations, corrupt(landmarks(), bearings=f64([0.0, value])), "'bearings'")
+
+
+def test_mismatched_array_lengths_are_rejected() -> None:
+    reject(
+        LandmarkObservations,
+        corrupt(landmarks(2), bearings=f64([0.0])),
+        "'ids', 'ranges', 'bearings'",
+        "2, 2, 1",
+    )
+    reject(BeaconObservations, corrupt(examples()[3], rssi=f64([-60.0])), "'rssi'", "1 values")
+
+
+def test_odd_byte_counts_are_rejected() -> None:
+    reject(LandmarkObservations, corrupt(landmarks(1), ranges=bytes(7)), "'ranges'", "7 bytes")
+    reject(LandmarkObservations, corrupt(landmarks(1), ids=bytes(12)), "'ids'", "int64")
+    reject(BeaconObservations, corrupt(examples()[3], rssi=bytes(15)), "'rssi'")
+    reject(PoseReport, corrupt(examples()[6], mean=f64([1.0, 2.0])), "'mean'/'cov'")
+    reject(PoseReport, corrupt(examples()[6], cov=bytes(71)), "'mean'/'cov'")
+
+
+def test_negative_range_is_rejected() -> None:
+    reject(LandmarkObservations, corrupt(landmarks(2), ranges=f64([1.0, -0.5])), "'ranges'")
+
+
+def test_too_many_readings_are_rejected() -> None:
+    assert decode(LandmarkObservations, encode(landmarks(MAX_READINGS)))
+    reject(LandmarkObservations, encode(landmarks(MAX_READINGS + 1)), "limit of 4096")
+    n = MAX_READINGS + 1
+    too_many = BeaconObservations(
+        robot_id="r1", seq=0, t=0.0, ids=[f"b{i}" for i in range(n)], rssi=f64(np.zeros(n))
+    )
+    reject(BeaconObservations, encode(too_many), "limit of 4096")
+
+
+def test_infinite_rssi_is_rejected_but_nan_is_not() -> None:
+    reject(BeaconObservations, corrupt(examples()[3], rssi=f64([-60.0, -math.inf])), "'rssi'")
+    assert math.isnan(f64_array("rssi", decode(BeaconObservations, encode(examples()[3])).rssi)[1])
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "r*", "r$", "r?", "r 1", "é", "x" * 65])
+def test_bad_robot_id_is_rejected(bad: str) -> None:
+    reject(Odometry, corrupt(odom(), robot_id=bad), "'robot_id'")
+
+
+def test_negative_seq_and_unknown_command_are_rejected() -> None:
+    reject(Odometry, corrupt(odom(), seq=-1), "'seq'", "negative")
+    reject(RobotCommand, corrupt(examples()[7], kind="reboot"), "'kind'", "reboot")
+
+
+def test_protocol_error_is_a_value_error() -> None:
+    assert issubclass(ProtocolError, ValueError)
+
+
+# -- keys ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("topic", ROBOT_TOPICS)
+def test_keys_build_and_parse_round_trip(topic: str) -> None:
+    keys = Keys()
+    key = keys.robot("robot_1-a", topic)
+    assert key == f"beaconloc/robot/robot_1-a/{topic}"
+    assert keys.parse_robot(key) == ("robot_1-a", topic)
+    assert keys.all_robots(topic) == f"beaconloc/robot/*/{topic}"
+    custom = Keys("lab/floor2")
+    assert custom.parse_robot(custom.robot("r9", topic)) == ("r9", topic)
+    assert keys.parse_robot(custom.robot("r9", topic)) is None
+
+
+def test_keys_defaults_and_server_keys() -> None:
+    assert Keys().prefix == DEFAULT_PREFIX == "beaconloc"
+    assert Keys().server_alive("main") == "beaconloc/server/main/alive"
+    assert Keys().all_servers_alive() == "beaconloc/server/*/alive"
+    with pytest.raises(ValueError, match="server instance"):
+        Keys().server_alive("a/b")
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "r$*", "r?x", "r#", "x" * 65, "r 1"])
+def test_keys_reject_bad_ids(bad: str) -> None:
+    with pytest.raises(ValueError, match="robot id"):
+        Keys().robot(bad, "odom")
+    with pytest.raises(ValueError):
+        check_id(bad)
+
+
+def test_check_id_accepts_valid_ids() -> None:
+    for good in ("r1", "R", "robot_1", "a-b", "x" * 64):
+        assert check_id(good) == good
+
+
+@pytest.mark.parametrize("bad", ["", "/", "a/", "/a", "a//b", "a/*", "**", "a$b", "a?", "a#b"])
+def test_keys_reject_bad_prefixes(bad: str) -> None:
+    with pytest.raises(ValueError, match="prefix"):
+        Keys(bad)
+
+
+def test_keys_reject_unknown_topics() -> None:
+    with pytest.raises(ValueError, match="unknown topic"):
+        Keys().robot("r1", "odometry")
+    with pytest.raises(ValueError, match="unknown topic"):
+        Keys().all_robots("status")
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "beaconloc/robot/r1",  # no topic
+        "beaconloc/robot/r1/odom/extra",  # too deep
+        "beaconloc/robot/r1/status",  # unknown topic
+        "beaconloc/robot/*/odom",  # a wildcard, not an id
+        "beaconloc/server/s1/alive",
+        "other/robot/r1/odom",
+        "beaconlocx/robot/r1/odom",
+    ],
+)
+def test_parse_robot_rejects_other_keys(key: str) -> None:
+    assert Keys().parse_robot(key) is None
