@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint typecheck unit bench clean
+.PHONY: demo reproduce test lint typecheck unit bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -12,8 +12,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-## make demo: reproduce the paper's experiments (Table 2, Fig. 11) into results/
+## make demo: the live stack (router, server, three robots); Ctrl-C stops it
 demo: $(STAMP)
+	$(BIN)/beaconloc demo
+
+## make reproduce: the paper's experiments (Table 2, Figs. 11, 13, 14) into results/
+reproduce: $(STAMP)
 	$(BIN)/beaconloc reproduce --out results
 
 ## make test: lint, format check, type check, then the whole test suite

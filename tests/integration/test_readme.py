@@ -1,0 +1,99 @@
+"""A newcomer follows the README: the demo command, then its curl steps, as written."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from server.experiments.stack import free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def readme_steps() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    m = re.search(r"<!-- newcomer-steps -->\s*```sh\n(.*?)```", text, re.S)
+    assert m, "README has no newcomer-steps block"
+    commands, current = [], ""
+    for line in m.group(1).splitlines():
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        current += line.rstrip("\\").rstrip() + " "
+        if not line.endswith("\\"):
+            commands.append(current.strip())
+            current = ""
+    return commands
+
+
+def test_readme_names_the_two_setup_commands_first() -> None:
+    text = (ROOT / "README.md").read_text()
+    first_block = re.search(r"```sh\n(.*?)```", text, re.S)
+    assert first_block is not None
+    lines = [ln.split("#")[0].strip() for ln in first_block.group(1).splitlines() if ln.strip()]
+    assert lines[:2] == ["make demo", "make test"]
+    assert "make test" in (ROOT / ".ci" / "run").read_text()
+
+
+@pytest.mark.skipif(
+    subprocess.run(["which", "curl"], capture_output=True).returncode != 0,
+    reason="curl is not installed",
+)
+def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
+    port, router_port = free_port(), free_port()
+    demo = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "demo",
+            "--port",
+            str(port),
+            "--router-port",
+            str(router_port),
+            "--data",
+            str(tmp_path / "data"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    out = []
+    try:
+        end = time.monotonic() + 90
+        assert demo.stdout is not None
+        while time.monotonic() < end:
+            line = demo.stdout.readline()
+            out.append(line)
+            if "Ctrl-C stops everything" in line:
+                break
+            assert demo.poll() is None, "".join(out)
+        else:
+            raise AssertionError("demo did not come up:\n" + "".join(out))
+        time.sleep(3.0)  # let the robots publish a few frames
+        steps = readme_steps()
+        assert len(steps) >= 2
+        results = []
+        for cmd in steps:
+            cmd = cmd.replace("8080", str(port))
+            r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=20)
+            assert r.returncode == 0, f"{cmd}\n{r.stderr}"
+            results.append(json.loads(r.stdout))
+        pose = results[0]
+        assert pose["robot_id"] == "r1" and {"x", "y", "theta", "cov", "health"} <= pose.keys()
+        beacon = results[1]
+        assert beacon.get("id") == "b-door", beacon
+    finally:
+        demo.send_signal(signal.SIGINT)
+        try:
+            demo.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            demo.kill()
+            demo.wait()
+    assert demo.returncode == 0
