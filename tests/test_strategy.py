@@ -246,3 +246,16 @@ def test_same_seed_same_result() -> None:
 
     assert np.array_equal(run(1), run(1))
     assert not np.array_equal(run(1), run(2))
+
+
+def test_radio_beacon_uses_its_own_rssi_model_from_the_map() -> None:
+    default = RadioBeaconModel()  # tx -40 dBm at 1 m
+    params = np.array([[-60.0, 2.0, 3.0]])  # this beacon is 20 dB weaker
+    own = BeaconMap.from_arrays(("r",), np.array([[0.0, 0.0]]), np.array([5.0]), ("radio",), params)
+    d = np.linspace(0.3, 6.0, 300)
+    pos = np.column_stack([d, np.zeros_like(d)])
+    rssi = -60.0 - 20.0 * np.log10(2.0)  # what this beacon reads at 2 m
+    ll = beacon_log_likelihood(
+        pos, own, np.array([True]), np.array([rssi]), ir=IrBeaconModel(), radio=default
+    )
+    assert abs(d[np.argmax(ll)] - 2.0) < 0.1

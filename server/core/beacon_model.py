@@ -11,7 +11,7 @@ threshold follows from the scope radius: ``threshold = tx_power - 10 n log10(r)`
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -109,14 +109,29 @@ def beacon_log_likelihood(
             p = ir_detection_probability(d, beacons.radius[k], ir)
             out += np.log(p if detected[k] else 1.0 - p)
             continue
-        mu = radio.mean_rssi(d)
-        thr = float(radio.threshold_dbm(beacons.radius[k]))
+        model = _radio_model_of(radio, beacons, int(k))
+        mu = model.mean_rssi(d)
+        thr = float(model.threshold_dbm(beacons.radius[k]))
         if detected[k] and np.isfinite(rssi[k]):
-            z = (rssi[k] - mu) / radio.sigma_db
-            like = np.exp(-0.5 * z * z) / (np.sqrt(2.0 * np.pi) * radio.sigma_db)
+            z = (rssi[k] - mu) / model.sigma_db
+            like = np.exp(-0.5 * z * z) / (np.sqrt(2.0 * np.pi) * model.sigma_db)
         else:
-            p_det = _normal_cdf((mu - thr) / radio.sigma_db)
+            p_det = _normal_cdf((mu - thr) / model.sigma_db)
             like = p_det if detected[k] else 1.0 - p_det
         # The floor keeps one reflected or jammed reading from ruling out the true pose.
         out += np.log((1.0 - radio.floor) * like + radio.floor * 0.1)
     return out
+
+
+def _radio_model_of(default: RadioBeaconModel, beacons: BeaconMap, k: int) -> RadioBeaconModel:
+    """Beacon k's own RSSI model where its map entry gives one, else the default."""
+    params = beacons.radio_params
+    if params is None or not np.isfinite(params[k]).any():
+        return default
+    tx, n, sigma = (float(v) for v in params[k])
+    return replace(
+        default,
+        tx_power_dbm=tx if np.isfinite(tx) else default.tx_power_dbm,
+        path_loss_exponent=n if np.isfinite(n) else default.path_loss_exponent,
+        sigma_db=sigma if np.isfinite(sigma) else default.sigma_db,
+    )

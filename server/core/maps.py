@@ -44,17 +44,22 @@ class BeaconMap:
 
     ``ids``: B names; ``xy``: (B, 2) mount positions projected on the floor (world frame);
     ``radius``: (B,) scope radius in metres; ``is_radio``: (B,) True for radio (RSSI)
-    beacons, False for IR beacons (a detection disc).
+    beacons, False for IR beacons (a detection disc). ``radio_params``: (B, 3) per-beacon
+    RSSI model (tx power at 1 m in dBm, path-loss exponent, sigma in dB); NaN entries take
+    the filter's :class:`~server.core.beacon_model.RadioBeaconModel` defaults.
     """
 
     ids: tuple[str, ...]
     xy: FloatArray
     radius: FloatArray
     is_radio: BoolArray
+    radio_params: FloatArray | None = None
     _index: dict[str, int] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_index", {b: k for k, b in enumerate(self.ids)})
+        if self.radio_params is None:
+            object.__setattr__(self, "radio_params", np.full((len(self.ids), 3), np.nan))
 
     @classmethod
     def empty(cls) -> BeaconMap:
@@ -62,13 +67,21 @@ class BeaconMap:
 
     @classmethod
     def from_arrays(
-        cls, ids: tuple[str, ...], xy: ArrayLike, radius: ArrayLike, kind: tuple[str, ...]
+        cls,
+        ids: tuple[str, ...],
+        xy: ArrayLike,
+        radius: ArrayLike,
+        kind: tuple[str, ...],
+        radio_params: ArrayLike | None = None,
     ) -> BeaconMap:
         return cls(
             tuple(ids),
             np.asarray(xy, dtype=np.float64).reshape(-1, 2),
             np.asarray(radius, dtype=np.float64).reshape(-1),
             np.array([k == "radio" for k in kind], dtype=bool),
+            None
+            if radio_params is None
+            else np.asarray(radio_params, dtype=np.float64).reshape(-1, 3),
         )
 
     def __len__(self) -> int:

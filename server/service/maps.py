@@ -34,7 +34,10 @@ class MapModel:
         beacon_radius: list[float],
         beacon_kind: list[str],
         room: Room | None,
+        beacon_radio_params: list[tuple[float, float, float]] | None = None,
     ) -> MapModel:
+        """``beacon_radio_params``: per beacon (tx power dBm, path-loss exponent, sigma dB),
+        NaN where the filter's default applies."""
         lm = LandmarkMap.from_arrays(
             np.asarray(landmark_ids, dtype=np.int64), np.asarray(landmark_xy).reshape(-1, 2)
         )

@@ -425,6 +425,10 @@ class LocalizationService:
             beacon_radius=[b.radius for b in beacons],
             beacon_kind=[b.kind for b in beacons],
             room=record.room,
+            beacon_radio_params=[
+                (_or_nan(b.tx_power_dbm), _or_nan(b.path_loss_exponent), _or_nan(b.sigma_db))
+                for b in beacons
+            ],
         )
         with self._lock:
             self._models[map_id] = model
@@ -501,6 +505,10 @@ class LocalizationService:
             "worker_busy_seconds": [w.busy_s for w in self._workers],
             "session_counters": _sum_counters(robots),
         }
+
+
+def _or_nan(value: float | None) -> float:
+    return float("nan") if value is None else float(value)
 
 
 def _sum_counters(sessions: list[RobotSession]) -> dict[str, int]:
