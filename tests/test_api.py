@@ -234,3 +234,33 @@ def test_openapi_is_served(client: TestClient) -> None:
     spec = client.get("/openapi.json").json()
     assert "/api/v1/maps/{map_id}/beacons" in spec["paths"]
     assert client.get("/docs").status_code == 200
+
+
+@pytest.fixture
+def guarded(tmp_path: Path) -> Iterator[TestClient]:
+    store = SqliteStore(tmp_path / "auth.sqlite")
+    service = LocalizationService(store, ServiceConfig(n_particles=100, seed=0))
+    service.start()
+    app = create_app(service, api_token="s3cret-token", max_body_bytes=10_000)
+    with TestClient(app) as c:
+        yield c
+    service.stop()
+    store.close()
+
+
+def test_mutating_calls_need_the_bearer_token(guarded: TestClient) -> None:
+    body = {"id": "lab"}
+    r = guarded.post(f"{API}/maps", json=body)
+    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+    r = guarded.post(f"{API}/maps", json=body, headers={"Authorization": "Bearer wrong"})
+    assert r.status_code == 403
+    r = guarded.post(f"{API}/maps", json=body, headers={"Authorization": "Bearer s3cret-token"})
+    assert r.status_code == 201
+    assert guarded.get(f"{API}/maps").status_code == 200  # reads stay open by default
+    assert guarded.get("/healthz").status_code == 200
+
+
+def test_oversized_bodies_are_refused(guarded: TestClient) -> None:
+    big = {"id": "big", "landmarks": [{"id": i, "x": 0.0, "y": 0.0} for i in range(2000)]}
+    r = guarded.post(f"{API}/maps", json=big, headers={"Authorization": "Bearer s3cret-token"})
+    assert r.status_code == 413 and "limit" in r.json()["detail"]

@@ -7,13 +7,15 @@ saying what is wrong and where.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import hmac
+from collections.abc import Callable, Sequence
 from typing import Annotated, Any
 
 import anyio
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, PlainTextResponse
 
 from server.api import schemas as s
@@ -366,19 +368,67 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
     return "\n".join(lines) + "\n"
 
 
+MUTATING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
 def create_app(
     service: LocalizationService,
     *,
     bus_connected: Callable[[], bool] = lambda: True,
     extra_metrics: Callable[[], dict[str, float]] = dict,
+    api_token: str | None = None,
+    protect_reads: bool = False,
+    max_body_bytes: int = 16 * 1024 * 1024,
+    cors_origins: Sequence[str] = (),
 ) -> FastAPI:
-    """The API over ``service``. ``bus_connected`` feeds ``/readyz``."""
+    """The API over ``service``. ``bus_connected`` feeds ``/readyz``.
+
+    With ``api_token`` set, every mutating call under ``/api/v1`` needs
+    ``Authorization: Bearer <token>`` (401 when it is missing or malformed, 403 when it
+    is wrong; compared in constant time), and so do reads when ``protect_reads``.
+    Bodies over ``max_body_bytes`` get 413. CORS is closed unless ``cors_origins`` names
+    origins.
+    """
     app = FastAPI(
         title="BeaconLoc",
         version="1",
         description="Maps, beacons and robot poses of the BeaconLoc localization service.",
     )
     app.state.service = service
+    if cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(cors_origins),
+            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
+            allow_headers=["authorization", "content-type"],
+        )
+    expected = None if api_token is None else api_token.encode()
+
+    @app.middleware("http")
+    async def _guard(request: Request, call_next: Callable[[Request], Any]) -> Response:
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > max_body_bytes):
+            return JSONResponse(
+                status_code=413,
+                content={"detail": f"request body over the limit of {max_body_bytes} bytes"},
+            )
+        needs_token = request.url.path.startswith(API_PREFIX) and (
+            request.method in MUTATING or protect_reads
+        )
+        if expected is not None and needs_token:
+            header = request.headers.get("authorization", "")
+            scheme, _, given = header.partition(" ")
+            if scheme.lower() != "bearer" or not given:
+                return JSONResponse(
+                    status_code=401,
+                    content={"detail": "this call needs 'Authorization: Bearer <token>'"},
+                    headers={"WWW-Authenticate": "Bearer"},
+                )
+            if not hmac.compare_digest(given.strip().encode(), expected):
+                return JSONResponse(status_code=403, content={"detail": "the token is not valid"})
+        response: Response = await call_next(request)
+        return response
+
     for router in (maps, beacons, robots):
         app.include_router(router, prefix=API_PREFIX)
 
