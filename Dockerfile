@@ -1,0 +1,39 @@
+# The BeaconLoc image: `beaconloc` is the entrypoint, so the command picks the process:
+#   docker run --rm IMAGE server | robots --count 3 --connect tcp/zenoh:7447 | router ...
+# Nothing here assumes localhost: addresses come from BEACONLOC_* variables or flags (see
+# docker-compose.yml, which also holds the healthcheck). Two stages:
+#   runtime  the package installed with pip, run as the non-root user `beaconloc`
+#   test     runtime plus the dev extras and tests/ (the compose `tests` service)
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+
+FROM ${PYTHON_IMAGE} AS runtime
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY server ./server
+COPY clients ./clients
+COPY web ./web
+RUN pip install . \
+    && rm -rf build ./*.egg-info \
+    && useradd --system --user-group --uid 10001 --create-home --home-dir /home/beaconloc beaconloc \
+    && mkdir -p /data \
+    && chown beaconloc:beaconloc /data
+# The compose `setup` service runs `python -m deploy.register_world` from /app.
+COPY deploy ./deploy
+USER beaconloc
+# REST API, viewer (the Zenoh router is its own image, eclipse/zenoh).
+EXPOSE 8080 8081
+ENTRYPOINT ["beaconloc"]
+CMD ["--help"]
+
+FROM runtime AS test
+USER root
+RUN pip install ".[dev]" && rm -rf build ./*.egg-info
+COPY tests ./tests
+COPY Dockerfile docker-compose.yml .dockerignore ./
+USER beaconloc
+ENTRYPOINT ["python", "-m", "pytest"]
+CMD ["tests/integration/compose", "-p", "no:cacheprovider"]

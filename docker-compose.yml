@@ -1,0 +1,124 @@
+# BeaconLoc as a docker compose stack: the Zenoh router, the localization server, a one-shot
+# `setup` that registers the paper world's map and beacons through REST, and simulated robots.
+#
+#   docker compose up --build -d                     # the stack; REST on 127.0.0.1:8080
+#   docker compose --profile test run --rm tests     # the integration suite against it
+#   docker compose down                              # stop (add -v to drop the database)
+#
+# Every address, port and path below is a ${VARIABLE:-default}; deploy/README.md lists them.
+# The variables interpolated here are on purpose never named like the BEACONLOC_* settings
+# that the processes read (BEACONLOC_ZENOH_CONNECT, BEACONLOC_DB_PATH, ...): a developer's
+# shell set up for a local run cannot leak its loopback addresses into the containers.
+# tests/integration/compose/ validates this file against the Compose Specification and runs
+# it as local processes (tests/integration/compose/local.py).
+
+x-beaconloc: &beaconloc
+  image: ${BEACONLOC_IMAGE:-beaconloc:0.1.0}
+  build:
+    context: .
+    target: runtime
+  init: true
+  restart: unless-stopped
+
+services:
+  zenoh:
+    image: ${BEACONLOC_ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
+    init: true
+    restart: unless-stopped
+    command: ["--config", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_ZENOH:-7447}:7447"
+    environment:
+      RUST_LOG: ${BEACONLOC_ZENOH_LOG:-info}
+
+  server:
+    <<: *beaconloc
+    command: ["server"]
+    environment:
+      BEACONLOC_ZENOH_CONNECT: ${BEACONLOC_ROUTER:-tcp/zenoh:7447}
+      BEACONLOC_HTTP_HOST: ${BEACONLOC_BIND:-0.0.0.0}
+      BEACONLOC_HTTP_PORT: ${BEACONLOC_SERVER_REST_PORT:-8080}
+      BEACONLOC_VIEWER_PORT: ${BEACONLOC_SERVER_VIEWER_PORT:-8081}
+      BEACONLOC_DB_PATH: ${BEACONLOC_DATA_DIR:-/data}/beaconloc.db
+      BEACONLOC_DEFAULT_MAP: ${BEACONLOC_MAP:-paper-world}
+      BEACONLOC_LOG_LEVEL: ${BEACONLOC_SERVER_LOG_LEVEL:-INFO}
+    volumes:
+      - beaconloc-data:${BEACONLOC_DATA_DIR:-/data}
+    ports:
+      - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_REST:-8080}:${BEACONLOC_SERVER_REST_PORT:-8080}"
+      - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_VIEWER:-8081}:${BEACONLOC_SERVER_VIEWER_PORT:-8081}"
+    healthcheck:
+      # Slim images have no curl: ask /readyz (store and bus up) with the standard library.
+      test:
+        - CMD
+        - python
+        - -c
+        - "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('BEACONLOC_HTTP_PORT', '8080') + '/readyz', timeout=3)"
+      interval: 5s
+      timeout: 4s
+      retries: 12
+      start_period: 10s
+    depends_on:
+      zenoh:
+        condition: service_started
+
+  setup:
+    <<: *beaconloc
+    restart: "no"
+    entrypoint: ["python", "-m", "deploy.register_world"]
+    command:
+      - --api
+      - http://${BEACONLOC_SERVER_HOST:-server}:${BEACONLOC_SERVER_REST_PORT:-8080}/api/v1
+      - --map
+      - ${BEACONLOC_MAP:-paper-world}
+      - --landmarks
+      - "20"
+      - --beacons
+      - "6"
+    depends_on:
+      server:
+        condition: service_healthy
+
+  robots:
+    <<: *beaconloc
+    command:
+      - robots
+      - --count
+      - ${BEACONLOC_ROBOTS:-3}
+      - --connect
+      - ${BEACONLOC_ROUTER:-tcp/zenoh:7447}
+      - --rate
+      - ${BEACONLOC_ROBOT_RATE:-1.0}
+    depends_on:
+      zenoh:
+        condition: service_started
+      setup:
+        condition: service_completed_successfully
+
+  tests:
+    image: ${BEACONLOC_TEST_IMAGE:-beaconloc-tests:0.1.0}
+    build:
+      context: .
+      target: test
+    profiles: ["test"]
+    init: true
+    entrypoint: ["python", "-m", "pytest"]
+    command: ["tests/integration/compose", "-p", "no:cacheprovider"]
+    environment:
+      BEACONLOC_TEST_API: http://${BEACONLOC_SERVER_HOST:-server}:${BEACONLOC_SERVER_REST_PORT:-8080}/api/v1
+      BEACONLOC_TEST_ZENOH: ${BEACONLOC_ROUTER:-tcp/zenoh:7447}
+      BEACONLOC_TEST_VIEWER: http://${BEACONLOC_SERVER_HOST:-server}:${BEACONLOC_SERVER_VIEWER_PORT:-8081}
+      BEACONLOC_TEST_ROBOTS: ${BEACONLOC_ROBOTS:-3}
+      BEACONLOC_TEST_MAP: ${BEACONLOC_MAP:-paper-world}
+    depends_on:
+      server:
+        condition: service_healthy
+      setup:
+        condition: service_completed_successfully
+      robots:
+        condition: service_started
+
+volumes:
+  beaconloc-data: {}

@@ -1,0 +1,422 @@
+"""Run docker-compose.yml as local processes, where no Docker engine is at hand.
+
+:class:`LocalCompose` reads the compose file (interpolated with the defaults, or the
+variables it is given) and starts, for every enabled service in ``depends_on`` order, the
+service's *own* command and environment as a process on this machine:
+
+* **What runs.** A service built from this repository runs the Dockerfile's ENTRYPOINT
+  (``beaconloc``, here ``python -m server``) with the service's ``command``; an
+  ``entrypoint`` of ``python ...`` runs with this interpreter. The ``eclipse/zenoh`` image
+  cannot run here: its ``--config`` file is found through the service's bind mount and
+  loaded with the zenoh package (which rejects a bad file), and its listen endpoints are
+  served by ``beaconloc router --listen tcp/127.0.0.1:<port>`` instead.
+* **Addresses.** Each port a service listens on in its container (``ports`` targets,
+  ``expose``, a router's listen endpoints) gets a free port on 127.0.0.1. ``<service>:<port>``
+  anywhere in an environment value or a command argument becomes ``127.0.0.1:<local port>``
+  (``tcp/zenoh:7447``, ``http://server:8080/api/v1``); a bind address ``0.0.0.0`` becomes
+  127.0.0.1; a ``*_PORT`` variable holding one of the service's own container ports becomes
+  its local port. A ``host:port`` naming no service, or the container's loopback, is an error.
+* **Paths.** A volume's target (``/data``) maps to ``<workdir>/volumes/<volume>``, a bind
+  mount's to its source in the repository; an absolute path on no mount is an error (it
+  would be lost with the container). The container's working directory is
+  ``<workdir>/cwd``, with the repository on ``PYTHONPATH`` (the image has it in /app).
+* **Environment.** This shell's ``BEACONLOC_*`` variables are dropped: a process sees only
+  what the compose file gives it.
+* **Health.** ``depends_on`` conditions are honoured: ``service_healthy`` runs the service's
+  own healthcheck command (mapped like the rest) until it passes,
+  ``service_completed_successfully`` waits for exit 0. A service without a healthcheck is
+  up once its local ports accept connections.
+
+Every failure raises :class:`LaunchError` naming the service, with the tail of its log
+(``<workdir>/logs/<service>.log``). :meth:`LocalCompose.close` stops every process
+(SIGTERM, then SIGKILL after the grace period, as ``docker compose down``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from server.experiments.stack import free_port
+
+from . import composefile as cf
+
+BIND_ANY = ("0.0.0.0", "::", "[::]")
+
+
+class LaunchError(RuntimeError):
+    """A service of the compose file could not be started locally, or did not come up."""
+
+
+@dataclass
+class Plan:
+    """How one service runs here."""
+
+    name: str
+    argv: list[str]
+    env: dict[str, str]
+    health: list[str] | None
+    health_timeout_s: float
+    probe_timeout_s: float
+    tcp_ports: list[int]
+    depends_on: dict[str, str]
+    enabled: bool
+
+
+@dataclass
+class LocalCompose:
+    workdir: Path
+    compose_file: Path = cf.COMPOSE_FILE
+    variables: Mapping[str, str] = field(default_factory=dict)
+    profiles: tuple[str, ...] = ()
+    health_timeout_s: float | None = None
+    """Overrides the healthcheck's own budget (start_period + interval x retries)."""
+    grace_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        self.workdir = Path(self.workdir)
+        self.compose_dir = Path(self.compose_file).resolve().parent
+        try:
+            self.doc = cf.load(Path(self.compose_file), self.variables)
+        except cf.ComposeError as err:
+            raise LaunchError(f"{self.compose_file}: {err}") from err
+        self.services: dict[str, dict[str, Any]] = self.doc["services"]
+        self.ports: dict[tuple[str, int], int] = {}
+        for name, svc in self.services.items():
+            try:
+                container_ports = cf.listen_ports(name, svc, self.compose_dir)
+            except ValueError as err:
+                raise LaunchError(str(err)) from err
+            for port in sorted(container_ports):
+                self.ports[(name, port)] = free_port()
+        self.plans = {name: self._plan(name, svc) for name, svc in self.services.items()}
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.started: list[str] = []
+        self._healthy: set[str] = set()
+
+    # ------------------------------------------------------------------ mapping
+
+    def local_port(self, service: str, container_port: int) -> int:
+        return self.ports[(service, container_port)]
+
+    def _mounts(self, name: str, svc: Mapping[str, Any]) -> list[tuple[str, Path]]:
+        out = []
+        for m in cf.service_volumes(svc):
+            if m.kind == "bind":
+                local = (self.compose_dir / m.source).resolve()
+            else:
+                local = self.workdir / "volumes" / (m.source or f"{name}-anonymous")
+                local.mkdir(parents=True, exist_ok=True)
+            out.append((m.target.rstrip("/") or "/", local))
+        return sorted(out, key=lambda t: -len(t[0]))
+
+    def map_value(self, name: str, value: str, key: str = "") -> str:
+        """``value`` of service ``name`` (an environment value or an argument) as it must
+        read here; LaunchError for an address or a path that cannot work."""
+        svc = self.services[name]
+        at = f"service {name}: {key + '=' if key else ''}{value}"
+        out = value
+        if out.startswith("/"):
+            for target, local in self._mounts(name, svc):
+                if out == target or out.startswith(target + "/"):
+                    out = str(local) + out[len(target) :]
+                    break
+            else:
+                raise LaunchError(f"{at}: {value} is on no volume or bind mount of {name}")
+        if out in BIND_ANY:
+            return "127.0.0.1"
+
+        def repl(m: re.Match[str]) -> str:
+            host, port = m["host"], int(m["port"])
+            if host in self.services:
+                local = self.ports.get((host, port))
+                if local is None:
+                    raise LaunchError(f"{at}: service {host} does not listen on port {port}")
+                return f"127.0.0.1:{local}"
+            if host in cf.LOOPBACK:
+                raise LaunchError(f"{at}: {host} is the container itself, not another service")
+            if host in BIND_ANY:
+                return m.group(0)
+            if not re.fullmatch(r"[\d.]+|\[[0-9A-Fa-f:]+\]", host):
+                raise LaunchError(f"{at}: {host!r} is no service of {self.compose_file}")
+            return m.group(0)
+
+        out = cf.ADDRESS.sub(repl, out)
+        if key.endswith("_PORT") and out.isdigit() and (name, int(out)) in self.ports:
+            out = str(self.ports[(name, int(out))])
+        return out
+
+    def _program(self, name: str, argv: list[str]) -> list[str]:
+        if not argv:
+            raise LaunchError(f"service {name}: runs nothing (no entrypoint and no command)")
+        if argv[0] == "beaconloc":
+            return [sys.executable, "-m", "server", *argv[1:]]
+        if argv[0] in ("python", "python3"):
+            return [sys.executable, *argv[1:]]
+        if argv[0] == "sh":
+            return argv
+        raise LaunchError(f"service {name}: cannot run {argv[0]!r} on this machine")
+
+    def _plan(self, name: str, svc: dict[str, Any]) -> Plan:
+        env: dict[str, str] = {}
+        for key, value in cf.service_environment(svc).items():
+            if value is None:
+                raise LaunchError(f"service {name}: environment {key} has no value")
+            env[key] = self.map_value(name, value, key)
+        hc = svc.get("healthcheck") or {}
+        try:
+            health = cf.healthcheck_argv(svc)
+            budget = cf.duration_s(hc.get("start_period"), 0.0) + cf.duration_s(
+                hc.get("interval"), 30.0
+            ) * int(hc.get("retries", 3))
+            probe = cf.duration_s(hc.get("timeout"), 30.0)
+        except cf.ComposeError as err:
+            raise LaunchError(f"service {name}: {err}") from err
+        if cf.is_zenoh(svc):
+            try:
+                cfg = cf.zenoh_config_of(name, svc, self.compose_dir)
+            except ValueError as err:
+                raise LaunchError(str(err)) from err
+            if cfg["mode"] != "router":
+                raise LaunchError(f"service {name}: zenoh mode {cfg['mode']!r} is not 'router'")
+            listen = []
+            for ep in cfg["listen"]:
+                proto, _, port = cf.endpoint_port(ep)
+                if proto != "tcp":
+                    raise LaunchError(f"service {name}: cannot serve {ep} locally (TCP only)")
+                listen += ["--listen", f"tcp/127.0.0.1:{self.ports[(name, port)]}"]
+            argv = [sys.executable, "-m", "server", "router", *listen]
+        else:
+            argv = self._program(name, [self.map_value(name, a) for a in cf.full_argv(svc)])
+        mapped_health = None
+        if health is not None:
+            mapped_health = self._program(name, [self.map_value(name, a) for a in health])
+        return Plan(
+            name=name,
+            argv=argv,
+            env=env,
+            health=mapped_health,
+            health_timeout_s=min(max(budget, 10.0), 120.0),
+            probe_timeout_s=probe,
+            tcp_ports=[p for (s, _), p in self.ports.items() if s == name],
+            depends_on=cf.depends_on(svc),
+            enabled=cf.enabled(svc, self.profiles),
+        )
+
+    def environment(self, name: str) -> dict[str, str]:
+        """The full environment of service ``name``'s process."""
+        base = {k: v for k, v in os.environ.items() if not k.startswith("BEACONLOC_")}
+        path = os.pathsep.join(p for p in (str(cf.ROOT), base.get("PYTHONPATH", "")) if p)
+        return {**base, "PYTHONPATH": path, "PYTHONUNBUFFERED": "1", **self.plans[name].env}
+
+    # ------------------------------------------------------------------ processes
+
+    def order(self) -> list[str]:
+        """The enabled services, every one after what it depends on."""
+        done: list[str] = []
+        visiting: set[str] = set()
+
+        def visit(name: str, chain: tuple[str, ...]) -> None:
+            if name in done:
+                return
+            if name in visiting:
+                raise LaunchError(f"depends_on cycle: {' -> '.join((*chain, name))}")
+            if name not in self.plans:
+                raise LaunchError(f"service {chain[-1]} depends on unknown service {name}")
+            visiting.add(name)
+            for dep in self.plans[name].depends_on:
+                visit(dep, (*chain, name))
+            visiting.discard(name)
+            done.append(name)
+
+        for name, plan in self.plans.items():
+            if plan.enabled:
+                visit(name, ())
+        return done
+
+    def up(self) -> LocalCompose:
+        """Start every enabled service in order, honouring depends_on, then wait until each
+        long-running one is up (like ``docker compose up --wait``). Stops all on failure."""
+        try:
+            for name in self.order():
+                for dep, condition in self.plans[name].depends_on.items():
+                    self._satisfy(dep, condition, name)
+                self.start(name)
+            for name in self.started:
+                if self.procs[name].poll() is None:
+                    self.wait_up(name)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _satisfy(self, dep: str, condition: str, waiter: str) -> None:
+        if condition == "service_started":
+            return
+        if condition == "service_healthy":
+            self.wait_up(dep)
+        elif condition == "service_completed_successfully":
+            p = self.procs[dep]
+            try:
+                rc = p.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                raise LaunchError(
+                    f"service {dep} did not complete within 120 s ({waiter} waits for it)"
+                    f"\n{self.log(dep)}"
+                ) from None
+            if rc != 0:
+                raise LaunchError(
+                    f"service {dep} ({self.shown(dep)}) exited with {rc}; {waiter} needs it to "
+                    f"complete successfully:\n{self.log(dep)}"
+                )
+        else:
+            raise LaunchError(f"service {waiter}: unknown depends_on condition {condition!r}")
+
+    def start(self, name: str) -> subprocess.Popen[bytes]:
+        plan = self.plans[name]
+        cwd = self.workdir / "cwd"
+        logs = self.workdir / "logs"
+        cwd.mkdir(parents=True, exist_ok=True)
+        logs.mkdir(parents=True, exist_ok=True)
+        with open(logs / f"{name}.log", "ab") as log:
+            log.write(f"--- {time.strftime('%H:%M:%S')} {' '.join(plan.argv)}\n".encode())
+            log.flush()
+            p = subprocess.Popen(
+                plan.argv,
+                env=self.environment(name),
+                cwd=cwd,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+            )
+        self.procs[name] = p
+        self._healthy.discard(name)
+        if name not in self.started:
+            self.started.append(name)
+        return p
+
+    def shown(self, name: str) -> str:
+        """The command of service ``name`` as the compose file says it (``beaconloc ...``)."""
+        argv = self.plans[name].argv
+        if argv[:3] == [sys.executable, "-m", "server"]:
+            return " ".join(["beaconloc", *argv[3:]])
+        if argv[:1] == [sys.executable]:
+            return " ".join(["python", *argv[1:]])
+        return " ".join(argv)
+
+    def wait_up(self, name: str, timeout: float | None = None) -> None:
+        """Until service ``name`` passes its healthcheck (or, without one, its local ports
+        accept connections); LaunchError if it exits first or the time runs out."""
+        if name in self._healthy:
+            return
+        plan = self.plans[name]
+        p = self.procs.get(name)
+        if p is None:
+            raise LaunchError(f"service {name} was never started")
+        budget = timeout or self.health_timeout_s or plan.health_timeout_s
+        end = time.monotonic() + budget
+        last = "not tried"
+        while True:
+            rc = p.poll()
+            if rc is not None:
+                raise LaunchError(
+                    f"service {name} ({self.shown(name)}) exited with {rc} before it was "
+                    f"up:\n{self.log(name)}"
+                )
+            ok, last = self._probe(name)
+            if ok:
+                self._healthy.add(name)
+                return
+            if time.monotonic() >= end:
+                what = "healthy (its healthcheck)" if plan.health else "accepting connections"
+                raise LaunchError(
+                    f"service {name} was not {what} within {budget:.0f} s; last check: {last}"
+                    f"\n{self.log(name)}"
+                )
+            time.sleep(0.25)
+
+    def _probe(self, name: str) -> tuple[bool, str]:
+        plan = self.plans[name]
+        if plan.health is not None:
+            try:
+                r = subprocess.run(
+                    plan.health,
+                    env=self.environment(name),
+                    cwd=self.workdir / "cwd",
+                    capture_output=True,
+                    timeout=plan.probe_timeout_s,
+                )
+            except subprocess.TimeoutExpired:
+                return False, f"timed out after {plan.probe_timeout_s:g} s"
+            text = (r.stdout + r.stderr).decode(errors="replace").strip().splitlines()
+            return r.returncode == 0, (text[-1] if text else f"exit {r.returncode}")
+        for port in plan.tcp_ports:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                    pass
+            except OSError as err:
+                return False, f"127.0.0.1:{port}: {err}"
+        return True, "ok"
+
+    def stop(self, name: str, sig: int = signal.SIGTERM) -> int | None:
+        """Stop service ``name``: ``sig``, then SIGKILL after the grace period."""
+        p = self.procs.get(name)
+        if p is None:
+            return None
+        self._healthy.discard(name)
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout=self.grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        return p.returncode
+
+    def kill(self, name: str) -> int | None:
+        return self.stop(name, signal.SIGKILL)
+
+    def restart(self, name: str, sig: int = signal.SIGTERM) -> None:
+        """Stop service ``name`` and start it again (same ports, volumes and environment),
+        then wait until it is up."""
+        self.stop(name, sig)
+        self.start(name)
+        self.wait_up(name)
+
+    def running(self, name: str) -> bool:
+        p = self.procs.get(name)
+        return p is not None and p.poll() is None
+
+    def returncode(self, name: str) -> int | None:
+        p = self.procs.get(name)
+        return None if p is None else p.poll()
+
+    def log(self, name: str, chars: int = 4000) -> str:
+        path = self.workdir / "logs" / f"{name}.log"
+        text = path.read_text(errors="replace") if path.exists() else "(no log)"
+        return f"--- log of {name} (last {chars} chars) ---\n{text[-chars:]}"
+
+    def close(self) -> None:
+        """Stop every process, the last started first."""
+        for name in reversed(self.started):
+            try:
+                self.stop(name)
+            except Exception:  # keep stopping the others
+                p = self.procs.get(name)
+                if p is not None and p.poll() is None:
+                    p.kill()
+
+    def __enter__(self) -> LocalCompose:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

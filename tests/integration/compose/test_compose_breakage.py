@@ -1,0 +1,177 @@
+"""Broken copies of docker-compose.yml: the checks and the local launcher must fail on
+each, and say what is wrong and where."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+from pathlib import Path
+
+import pytest
+
+from . import composefile as cf
+from .local import LaunchError, LocalCompose
+
+
+def broken_copy(tmp_path: Path, old: str, new: str) -> Path:
+    """docker-compose.yml with the first ``old`` replaced by ``new``, in ``tmp_path`` next
+    to a copy of deploy/ (the router config is a bind mount relative to the file)."""
+    text = cf.COMPOSE_FILE.read_text()
+    assert old in text, f"{old!r} is not in docker-compose.yml any more: update this test"
+    path = tmp_path / "docker-compose.yml"
+    path.write_text(text.replace(old, new, 1))
+    shutil.copytree(cf.ROOT / "deploy", tmp_path / "deploy", dirs_exist_ok=True)
+    return path
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def test_the_intact_file_passes(tmp_path: Path) -> None:
+    assert cf.problems(broken_copy(tmp_path, "services:", "services:")) == []
+
+
+def test_a_misspelled_subcommand_fails_the_checks_and_the_launcher(tmp_path: Path) -> None:
+    path = broken_copy(tmp_path, 'command: ["server"]', 'command: ["sever"]')
+    problems = cf.problems(path)
+    assert any(
+        p.startswith("service server: command `beaconloc sever` does not parse")
+        and "invalid choice: 'sever'" in p
+        for p in problems
+    ), problems
+    stack = LocalCompose(tmp_path / "run", compose_file=path)
+    with pytest.raises(LaunchError) as err:
+        stack.up()  # the zenoh stand-in starts, then the server exits with argparse's error
+    message = str(err.value)
+    assert "service server (beaconloc sever) exited with 2 before it was up" in message
+    assert "invalid choice: 'sever'" in message  # the process's own words, from its log
+    assert not any(stack.running(n) for n in stack.started)
+
+
+def test_a_missing_required_variable_fails_the_checks_and_the_launcher(tmp_path: Path) -> None:
+    path = broken_copy(
+        tmp_path,
+        "BEACONLOC_HTTP_PORT: ${BEACONLOC_SERVER_REST_PORT:-8080}",
+        "BEACONLOC_HTTP_PORT: ${BEACONLOC_SERVER_REST_PORT:?set the REST port}",
+    )
+    expected = (
+        "services.server.environment.BEACONLOC_HTTP_PORT: required variable "
+        "BEACONLOC_SERVER_REST_PORT is missing a value: set the REST port"
+    )
+    assert cf.problems(path) == [expected]
+    with pytest.raises(LaunchError, match=expected):
+        LocalCompose(tmp_path / "run", compose_file=path)
+    # given the variable, it loads; the checks still want a default for it
+    fine = cf.problems(path, {"BEACONLOC_SERVER_REST_PORT": "8080"})
+    assert fine == [
+        "services.server.environment.BEACONLOC_HTTP_PORT: ${BEACONLOC_SERVER_REST_PORT} has no "
+        "default (write ${BEACONLOC_SERVER_REST_PORT:-...})"
+    ]
+
+
+def test_a_server_without_its_router_address_fails_the_checks_and_never_gets_healthy(
+    tmp_path: Path,
+) -> None:
+    path = broken_copy(
+        tmp_path, "      BEACONLOC_ZENOH_CONNECT: ${BEACONLOC_ROUTER:-tcp/zenoh:7447}\n", ""
+    )
+    problems = cf.problems(path)
+    assert any(
+        "services.server: `server` has neither --connect nor BEACONLOC_ZENOH_CONNECT" in p
+        for p in problems
+    ), problems
+    if not port_free(7447):
+        pytest.skip("something listens on 127.0.0.1:7447, where the broken server would look")
+    stack = LocalCompose(tmp_path / "run", compose_file=path, health_timeout_s=6.0)
+    with pytest.raises(LaunchError) as err:
+        stack.up()
+    message = str(err.value)
+    assert "service server was not healthy (its healthcheck) within 6 s" in message
+    assert "503" in message  # /readyz: the store is up, the bus is not
+    assert not any(stack.running(n) for n in stack.started)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "check", "launch"),
+    [
+        (
+            "--connect\n      - ${BEACONLOC_ROUTER:-tcp/zenoh:7447}",
+            "--connect\n      - tcp/zenoh:7448",
+            "services.robots.command: service zenoh does not listen on port 7448",
+            "service robots: tcp/zenoh:7448: service zenoh does not listen on port 7448",
+        ),
+        (
+            "BEACONLOC_ZENOH_CONNECT: ${BEACONLOC_ROUTER:-tcp/zenoh:7447}",
+            "BEACONLOC_ZENOH_CONNECT: tcp/zenho:7447",
+            "services.server.environment.BEACONLOC_ZENOH_CONNECT: zenho:7447 names no service",
+            "'zenho' is no service of",
+        ),
+        (
+            "BEACONLOC_DB_PATH: ${BEACONLOC_DATA_DIR:-/data}/beaconloc.db",
+            "BEACONLOC_DB_PATH: /var/lib/beaconloc.db",
+            "BEACONLOC_DB_PATH: /var/lib/beaconloc.db is not on a named volume",
+            "/var/lib/beaconloc.db is on no volume or bind mount of server",
+        ),
+        (
+            "BEACONLOC_HTTP_HOST: ${BEACONLOC_BIND:-0.0.0.0}",
+            "BEACONLOC_HTTP_HOST: 127.0.0.1",
+            "BEACONLOC_HTTP_HOST is 127.0.0.1: the REST API would be unreachable",
+            None,
+        ),
+        (
+            "eclipse/zenoh:1.10.2",
+            "eclipse/zenoh:latest",
+            "image 'eclipse/zenoh:latest' is not pinned",
+            None,
+        ),
+        (
+            '"enabled": false',
+            '"enabled": true',
+            None,
+            None,
+        ),
+        (
+            'command: ["--config", "/etc/zenoh/router.json5"]',
+            'command: ["--config", "/etc/zenoh/zenoh.json5"]',
+            "service zenoh: --config /etc/zenoh/zenoh.json5 is not a mounted file",
+            "service zenoh: --config /etc/zenoh/zenoh.json5 is not a mounted file",
+        ),
+        (
+            "condition: service_healthy",
+            "condition: service_ready",
+            "service_ready",
+            "unknown depends_on condition 'service_ready'",
+        ),
+    ],
+    ids=[
+        "wrong-router-port",
+        "misspelled-service",
+        "db-off-the-volume",
+        "loopback-bind",
+        "unpinned-image",
+        "multicast-on",
+        "unmounted-config",
+        "bad-condition",
+    ],
+)
+def test_a_broken_setting_is_reported(
+    tmp_path: Path, old: str, new: str, check: str | None, launch: str | None
+) -> None:
+    if old == '"enabled": false':  # the router config, not the compose file
+        path = broken_copy(tmp_path, "services:", "services:")
+        cfg = tmp_path / "deploy" / "zenoh" / "router.json5"
+        cfg.write_text(cfg.read_text().replace(old, new))
+        check = "services.zenoh: multicast scouting is on"
+    else:
+        path = broken_copy(tmp_path, old, new)
+    problems = cf.problems(path)
+    assert any(check in p for p in problems), problems
+    if launch is not None:
+        with pytest.raises(LaunchError, match=launch.replace("(", r"\(").replace(".", r"\.")):
+            LocalCompose(tmp_path / "run", compose_file=path).up()

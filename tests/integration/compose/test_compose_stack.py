@@ -1,0 +1,232 @@
+"""The compose stack end to end: the same tests under ``docker compose --profile test run
+tests`` (targets from BEACONLOC_TEST_*) and here, against docker-compose.yml started as local
+processes (see conftest.py). The restart tests need to stop processes: local stack only.
+
+Order matters: the restart tests come last, and each test leaves the stack healthy.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from server.bus.zenoh_bus import ZenohBus
+from server.protocol.messages import PoseReport, RobotCommand, decode, encode, encoding_of
+
+from .local import LocalCompose
+from .support import KEYS, Target, Tracker, http, wait_for
+
+pytestmark = pytest.mark.slow
+
+TRACKING_M = 0.5
+"""A robot is localized when its last TRACKING_N matched errors are all below this."""
+TRACKING_N = 10
+KIDNAP_TARGETS = [(3.0, 9.5, 0.0), (13.0, 9.5, math.pi), (13.0, 3.0, math.pi / 2), (8.0, 6.0, 0.0)]
+
+
+def rest_pose(target: Target, robot_id: str) -> dict | None:
+    status, body = http("GET", f"{target.api}/robots/{robot_id}/pose", timeout=3.0)
+    return body if status == 200 else None
+
+
+def pose_times(target: Target) -> dict[str, float]:
+    out = {}
+    for rid in target.robots:
+        pose = rest_pose(target, rid)
+        out[rid] = pose["t"] if pose else -math.inf
+    return out
+
+
+def world_snapshot(target: Target) -> dict[str, dict]:
+    """Every map with its landmarks and beacons, as REST returns them."""
+    status, maps = http("GET", f"{target.api}/maps?limit=100")
+    assert status == 200, maps
+    out = {}
+    for m in maps["items"]:
+        status, full = http("GET", f"{target.api}/maps/{m['id']}")
+        assert status == 200, full
+        status, beacons = http("GET", f"{target.api}/maps/{m['id']}/beacons?limit=100")
+        assert status == 200, beacons
+        out[m["id"]] = {"summary": m, "map": full, "beacons": beacons["items"]}
+    return out
+
+
+def test_the_stack_comes_up_healthy(target: Target) -> None:
+    status, body = http("GET", f"{target.base}/readyz")
+    assert status == 200 and body == {"ready": True, "store": True, "bus": True}, body
+    assert http("GET", f"{target.base}/healthz") == (200, {"status": "ok"})
+    if target.stack is not None:
+        stack = target.stack
+        for name in ("zenoh", "server", "robots"):
+            assert stack.running(name), stack.log(name)
+        assert stack.returncode("setup") == 0, stack.log("setup")
+
+
+def test_the_world_is_registered_through_rest(target: Target) -> None:
+    from clients.sim.config import SimConfig
+    from clients.sim.world import beacon_layout
+
+    status, maps = http("GET", f"{target.api}/maps")
+    assert status == 200, maps
+    summary = {m["id"]: m for m in maps["items"]}
+    assert target.map_id in summary, maps
+    assert summary[target.map_id]["landmark_count"] == 20
+    status, beacons = http("GET", f"{target.api}/maps/{target.map_id}/beacons")
+    assert status == 200, beacons
+    layout = beacon_layout(SimConfig(n_landmarks=20, n_beacons=6))
+    got = {b["id"]: b for b in beacons["items"]}
+    assert sorted(got) == sorted(layout.ids)
+    for bid, xy, radius in zip(layout.ids, layout.xy, layout.radius, strict=True):
+        assert (got[bid]["x"], got[bid]["y"]) == pytest.approx((xy[0], xy[1]))
+        assert got[bid]["radius"] == pytest.approx(radius) and got[bid]["kind"] == "ir"
+
+
+def test_the_viewer_is_served_on_its_port(target: Target) -> None:
+    from server.settings import Settings
+
+    if "viewer_port" not in Settings.model_fields:
+        pytest.skip("server/settings.py has no viewer_port yet (the viewer is being built)")
+    assert target.viewer, "no BEACONLOC_TEST_VIEWER"
+
+    def page() -> bool:
+        with urllib.request.urlopen(f"{target.viewer}/", timeout=3.0) as resp:
+            return resp.status == 200 and b"<html" in resp.read(4096).lower()
+
+    wait_for(page, 20.0, f"the viewer at {target.viewer}")
+
+
+def test_every_robot_localizes_with_its_pose_on_rest_and_zenoh(
+    target: Target, bus: ZenohBus, tracker: Tracker
+) -> None:
+    for rid in target.robots:
+        wait_for(lambda rid=rid: rest_pose(target, rid), 30.0, f"a REST pose of {rid}")
+    for rid in target.robots:
+        wait_for(
+            lambda rid=rid: tracker.tracking(rid, TRACKING_M, TRACKING_N),
+            30.0,
+            f"{rid} tracking within {TRACKING_M} m of the truth "
+            f"(last errors {[round(e, 3) for _, e in tracker.errors(rid)[-TRACKING_N:]]})",
+        )
+    for rid in target.robots:
+        status, robot = http("GET", f"{target.api}/robots/{rid}")
+        assert status == 200 and robot["online"] and robot["map_id"] == target.map_id, robot
+        rest = rest_pose(target, rid)
+        assert rest is not None and rest["map_id"] == target.map_id
+        replies = bus.get(KEYS.robot(rid, "pose"), timeout=3.0)
+        assert len(replies) == 1, f"{len(replies)} replies to the pose query of {rid}"
+        queried = decode(PoseReport, replies[0].payload)
+        assert queried.robot_id == rid and queried.map_id == target.map_id
+        assert abs(queried.t - rest["t"]) < 5.0
+
+
+def _kidnap(bus: ZenohBus, robot_id: str, pose: tuple[float, float, float]) -> None:
+    command = RobotCommand(
+        robot_id=robot_id, seq=0, t=time.time(), kind="kidnap", x=pose[0], y=pose[1], theta=pose[2]
+    )
+    bus.publish(KEYS.robot(robot_id, "cmd"), encode(command), encoding=encoding_of(RobotCommand))
+
+
+def test_a_kidnapped_robot_recovers(target: Target, bus: ZenohBus, tracker: Tracker) -> None:
+    rid = target.robots[0]
+    wait_for(lambda: tracker.tracking(rid, TRACKING_M, TRACKING_N), 30.0, f"{rid} tracking")
+    latest = tracker.latest_truth(rid)
+    assert latest is not None
+    t_before, here = latest
+    goal = max(KIDNAP_TARGETS, key=lambda p: float(np.hypot(p[0] - here[0], p[1] - here[1])))
+    jumped_at = None
+    for _ in range(5):  # a command published before the route is known may be lost: resend
+        _kidnap(bus, rid, goal)
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end and jumped_at is None:
+            near = [
+                t
+                for t, p in tracker.truths_since(rid, t_before)
+                if np.hypot(p[0] - goal[0], p[1] - goal[1]) < 0.3
+            ]
+            jumped_at = near[0] if near else None
+            time.sleep(0.05)
+        if jumped_at is not None:
+            break
+    assert jumped_at is not None, f"{rid} never reached the kidnap pose {goal}"
+    jump = float(np.hypot(goal[0] - here[0], goal[1] - here[1]))
+    assert jump > 3.0
+    recovered = wait_for(
+        lambda: tracker.tracking(rid, TRACKING_M, TRACKING_N, since=jumped_at),
+        20.0,
+        f"{rid} recovering from a {jump:.1f} m kidnap "
+        f"(errors since: {[round(e, 2) for _, e in tracker.errors(rid, jumped_at)][-20:]})",
+    )
+    assert recovered
+    errors = tracker.errors(rid, jumped_at)
+    first_ok = next(
+        t for i, (t, _) in enumerate(errors) if all(e < TRACKING_M for _, e in errors[i:])
+    )
+    print(
+        f"{rid} kidnapped {jump:.1f} m: worst error after {max(e for _, e in errors):.2f} m, "
+        f"tracking again {first_ok - jumped_at:.1f} s (robot time) after the jump"
+    )
+
+
+def test_a_restarted_server_keeps_every_map_and_beacon(
+    target: Target, local_stack: LocalCompose
+) -> None:
+    probe = {
+        "id": "restart-probe",
+        "name": "written just before the server is killed",
+        "room": [0.0, 0.0, 4.0, 4.0],
+        "landmarks": [{"id": 0, "x": 1.0, "y": 1.0}, {"id": 1, "x": 3.0, "y": 2.5, "z": 0.4}],
+    }
+    beacon = {"id": "p0", "x": 2.0, "y": 2.0, "radius": 0.5, "kind": "radio"}
+    assert http("POST", f"{target.api}/maps", probe)[0] == 201
+    try:
+        status, body = http("POST", f"{target.api}/maps/{probe['id']}/beacons", beacon)
+        assert status == 201, body
+        before = world_snapshot(target)
+        times = pose_times(target)
+        local_stack.restart("server", signal.SIGKILL)  # no clean shutdown; same volume
+        after = world_snapshot(target)
+        assert after == before
+        db = local_stack.plans["server"].env["BEACONLOC_DB_PATH"]
+        assert db.startswith(str(local_stack.workdir / "volumes")), db
+        for rid in target.robots:  # the robots are picked up again
+            wait_for(
+                lambda rid=rid: (rest_pose(target, rid) or {}).get("t", -1) > times[rid],
+                20.0,
+                f"a new pose of {rid} after the server restart",
+            )
+    finally:
+        http("DELETE", f"{target.api}/maps/{probe['id']}")
+
+
+def test_localization_resumes_after_a_router_restart(
+    target: Target, local_stack: LocalCompose
+) -> None:
+    local_stack.stop("zenoh")
+    time.sleep(1.0)
+    frozen = pose_times(target)
+    time.sleep(2.0)
+    assert pose_times(target) == frozen, "poses still arrive with the router stopped"
+    local_stack.start("zenoh")  # the same port
+    local_stack.wait_up("zenoh")
+    started = time.monotonic()
+    for rid in target.robots:
+        wait_for(
+            lambda rid=rid: (rest_pose(target, rid) or {}).get("t", -1) > frozen[rid] + 1.0,
+            15.0,
+            f"new poses of {rid} after the router restart",
+        )
+    resumed_s = time.monotonic() - started
+    assert http("GET", f"{target.base}/readyz")[0] == 200
+    with ZenohBus.open(connect=[target.zenoh], wait_for_router=False) as fresh:
+        replies = wait_for(
+            lambda: fresh.get(KEYS.robot(target.robots[0], "pose"), timeout=2.0),
+            10.0,
+            "the pose queryable after the router restart",
+        )
+        assert decode(PoseReport, replies[0].payload).robot_id == target.robots[0]
+    print(f"localization resumed {resumed_s:.1f} s after the router restart")
