@@ -36,6 +36,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "run",
         "simulate a robot in the paper's world and write a scenario",
     ),
+    "map": (
+        "server.experiments.map_build",
+        "add_map_arguments",
+        "run",
+        "landmark maps: build one from a scenario with EKF-SLAM",
+    ),
     "evaluate": (
         "server.experiments.evaluate_cmd",
         "add_arguments",
@@ -61,6 +67,18 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "add_arguments",
         "run",
         "sensor→pose latency, drops and CPU of router + server + N robots",
+    ),
+    "ekf": (
+        "server.experiments.bench_ekf",
+        "add_arguments",
+        "run",
+        "EKF-SLAM update and predict time against landmark count",
+    ),
+    "viewer": (
+        "web.bench",
+        "add_arguments",
+        "run",
+        "the viewer's cost per render pass (3 × 2000 and 1 × 20,000 particles)",
     ),
 }
 

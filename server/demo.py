@@ -97,6 +97,7 @@ def register_world(api: str, n_landmarks: int, n_beacons: int) -> tuple[int, int
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=8080, help="REST API port")
     p.add_argument("--router-port", type=int, default=7447, help="Zenoh router TCP port")
+    p.add_argument("--viewer-port", type=int, default=8081, help="3D web viewer port")
     p.add_argument("--robots", type=int, default=3, help="simulated robots")
     p.add_argument("--data", type=Path, default=Path("data/demo"), help="folder of the SQLite file")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
@@ -104,7 +105,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    for port, what in ((args.port, "--port"), (args.router_port, "--router-port")):
+    ports = (
+        (args.port, "--port"),
+        (args.router_port, "--router-port"),
+        (args.viewer_port, "--viewer-port"),
+    )
+    for port, what in ports:
         if not _free(port):
             print(f"error: port {port} ({what}) is in use; pick another", file=sys.stderr)
             return 2
@@ -116,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         **os.environ,
         "BEACONLOC_ZENOH_CONNECT": endpoint,
         "BEACONLOC_HTTP_PORT": str(args.port),
+        "BEACONLOC_VIEWER_PORT": str(args.viewer_port),
         "BEACONLOC_DB_PATH": str(args.data / "beaconloc.db"),
         "BEACONLOC_DEFAULT_MAP": MAP_ID,
     }
@@ -143,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         )
         print(
             "\nBeaconLoc demo is running:\n"
+            f"  viewer     http://127.0.0.1:{args.viewer_port}   (live 3D view, in a browser)\n"
             f"  REST API   {api}   (OpenAPI docs: {base}/docs)\n"
             f"  Zenoh      {endpoint}\n"
             f"  map        {MAP_ID}: {n_lm} landmarks, {n_b} beacons (registered through REST)\n"

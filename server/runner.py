@@ -10,19 +10,27 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from server.settings import Settings
+
+if TYPE_CHECKING:
+    from web.viewer import Viewer
 
 log = logging.getLogger("beaconloc.server")
 
 
 class BusHolder:
-    """Opens the Zenoh bus in the background and wires it to the service once open."""
+    """Opens the Zenoh bus in the background and wires it to the service once open;
+    then calls ``on_connect(bus)`` (the viewer subscribes there)."""
 
-    def __init__(self, settings: Settings, service: Any) -> None:
+    def __init__(
+        self, settings: Settings, service: Any, on_connect: Callable[[Any], None] | None = None
+    ) -> None:
         self.settings = settings
         self.service = service
+        self.on_connect = on_connect
         self.bus: Any = None
         self.bridge: Any = None
         self.error: str | None = None
@@ -48,6 +56,11 @@ class BusHolder:
         self.bridge = BusBridge(
             bus, self.service, keys=Keys(self.settings.key_prefix), instance=self.settings.instance
         )
+        if self.on_connect is not None:
+            try:
+                self.on_connect(bus)
+            except Exception:
+                log.exception("the bus hook failed")
         log.info("connected to zenoh at %s", ", ".join(self.settings.zenoh_connect))
 
     @property
@@ -122,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
         ),
     )
     service.start()
-    holder = BusHolder(settings, service)
+    viewer = _start_viewer(settings, service)
+    holder = BusHolder(settings, service, None if viewer is None else viewer.connect_bus)
     app = create_app(service, bus_connected=lambda: holder.connected)
     config = uvicorn.Config(
         app, host=settings.http_host, port=settings.http_port, log_level="warning", access_log=False
@@ -133,10 +147,34 @@ def run(args: argparse.Namespace) -> int:
         f"(docs at /docs), db {settings.db_path}, zenoh {', '.join(settings.zenoh_connect)}",
         flush=True,
     )
+    if viewer is not None:
+        print(f"beaconloc server: 3D viewer {viewer.url}", flush=True)
     try:
         server.run()
     finally:
+        if viewer is not None:
+            viewer.stop()
         holder.close()
         service.stop()
         store.close()
     return 0
+
+
+def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
+    """The 3D viewer on ``http_host:viewer_port`` (None if disabled or it cannot start)."""
+    if not settings.viewer:
+        return None
+    from server.protocol.keys import Keys
+    from web.viewer import Viewer, ViewerConfig
+
+    viewer = Viewer(
+        service,
+        ViewerConfig(host=settings.http_host, port=settings.viewer_port),
+        keys=Keys(settings.key_prefix),
+    )
+    try:
+        viewer.start()
+    except (OSError, RuntimeError) as err:
+        log.error("the 3D viewer did not start: %s", err)
+        return None
+    return viewer

@@ -44,6 +44,10 @@ class Settings(BaseSettings):
     )
     http_host: str = Field("127.0.0.1", description="Address the REST API binds to.")
     http_port: int = Field(8080, ge=0, le=65535, description="Port of the REST API.")
+    viewer: bool = Field(True, description="Serve the live 3D web viewer (viser).")
+    viewer_port: int = Field(
+        8081, ge=0, le=65535, description="Port of the 3D viewer (on http_host; 0: any)."
+    )
     db_path: str = Field("data/beaconloc.db", description="SQLite file of maps and beacons.")
     default_map: str | None = Field(None, description="Map that new robots localize on.")
     strategy: Literal["none", "paper", "full"] = Field("full", description="Filter strategy.")

@@ -46,7 +46,7 @@ def test_readme_names_the_two_setup_commands_first() -> None:
     reason="curl is not installed",
 )
 def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
-    port, router_port = free_port(), free_port()
+    port, router_port, viewer_port = free_port(), free_port(), free_port()
     demo = subprocess.Popen(
         [
             sys.executable,

@@ -1,0 +1,205 @@
+"""Pure NumPy geometry and colours of the viewer's scene (no viser, no threads).
+
+Frames and units: world frame, metres, radians, z up (the floor is z = 0). Line segments
+are ``(N, 2, 3)`` float32 arrays (start and end of each segment); colours are uint8 RGB.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+F32 = NDArray[np.float32]
+U8 = NDArray[np.uint8]
+RGB = tuple[int, int, int]
+
+ROBOT_PALETTE: tuple[RGB, ...] = (
+    (66, 165, 245),  # blue
+    (239, 83, 80),  # red
+    (102, 187, 106),  # green
+    (38, 198, 218),  # cyan
+    (236, 64, 122),  # pink
+    (205, 220, 57),  # lime
+    (0, 150, 136),  # teal
+    (255, 112, 67),  # deep orange
+    (121, 134, 203),  # indigo
+    (161, 136, 127),  # brown
+)
+"""Robot colours, in order of appearance (cycled). Amber and violet are the beacons'."""
+
+BEACON_COLOURS: dict[str, RGB] = {"ir": (255, 193, 7), "radio": (179, 136, 255)}
+"""Beacon colour by kind: IR amber, radio violet (the lit colour; unlit is dimmed)."""
+
+HEALTH_COLOURS: dict[str, RGB] = {
+    "tracking": (102, 187, 106),
+    "uncertain": (255, 193, 7),
+    "lost": (239, 83, 80),
+}
+HEALTH_MARKS: dict[str, str] = {"tracking": "🟢", "uncertain": "🟡", "lost": "🔴"}
+
+HEADING_HEIGHT_M = 2.0
+"""Fig. 8 mode: a heading of -π is drawn at z = 0, +π at this height."""
+
+
+def robot_colour(index: int) -> RGB:
+    return ROBOT_PALETTE[index % len(ROBOT_PALETTE)]
+
+
+def dim(colour: RGB, factor: float) -> RGB:
+    """``colour`` scaled towards black by ``factor`` (0 black, 1 unchanged)."""
+    r, g, b = (round(c * factor) for c in colour)
+    return (r, g, b)
+
+
+def lighten(colour: RGB, amount: float) -> RGB:
+    """``colour`` mixed with white by ``amount`` (0 unchanged, 1 white)."""
+    r, g, b = (round(c + (255 - c) * amount) for c in colour)
+    return (r, g, b)
+
+
+def yaw_wxyz(theta: float) -> tuple[float, float, float, float]:
+    """The quaternion (w, x, y, z) of a rotation by ``theta`` about +z."""
+    return (math.cos(theta / 2.0), 0.0, 0.0, math.sin(theta / 2.0))
+
+
+def wrap(theta: FloatArray) -> FloatArray:
+    """Angles wrapped to [-π, π)."""
+    return (theta + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def polyline_segments(xy: FloatArray, z: float) -> F32:
+    """Segments joining consecutive points of an (N, 2) polyline at height z: (N-1, 2, 3)."""
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    n = pts.shape[0]
+    out = np.empty((max(n - 1, 0), 2, 3), dtype=np.float32)
+    if n >= 2:
+        out[:, 0, :2] = pts[:-1]
+        out[:, 1, :2] = pts[1:]
+        out[:, :, 2] = z
+    return out
+
+
+def closed_segments(xy: FloatArray, z: float) -> F32:
+    """Segments of a closed polygon (the last point joins the first): (N, 2, 3)."""
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    return polyline_segments(np.vstack([pts, pts[:1]]), z)
+
+
+def circle_xy(center: tuple[float, float], radius: float, n: int = 64) -> FloatArray:
+    """(n, 2) points on a circle."""
+    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    return np.column_stack([center[0] + radius * np.cos(a), center[1] + radius * np.sin(a)])
+
+
+def room_xy(room: tuple[float, float, float, float]) -> FloatArray:
+    xmin, ymin, xmax, ymax = room
+    return np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]], dtype=np.float64)
+
+
+def ellipse_xy(mean: FloatArray, cov: FloatArray, n_sigma: float = 2.0, n: int = 48) -> FloatArray:
+    """(n, 2) points of the ``n_sigma`` ellipse of the xy block of a 3×3 (or 2×2) covariance."""
+    c = np.asarray(cov, dtype=np.float64)[:2, :2]
+    c = 0.5 * (c + c.T)
+    values, vectors = np.linalg.eigh(c)
+    axes = n_sigma * np.sqrt(np.clip(values, 0.0, None))
+    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    unit = np.vstack([np.cos(a), np.sin(a)])  # (2, n)
+    pts = (vectors * axes) @ unit
+    return np.asarray(mean, dtype=np.float64)[:2, None].T + pts.T
+
+
+def disc_mesh(
+    center: tuple[float, float], radius: float, z: float, n: int = 48
+) -> tuple[F32, NDArray[np.uint32]]:
+    """A flat disc as a triangle fan: vertices (n+1, 3), faces (n, 3)."""
+    ring = circle_xy(center, radius, n)
+    vertices = np.empty((n + 1, 3), dtype=np.float32)
+    vertices[0] = (center[0], center[1], z)
+    vertices[1:, :2] = ring
+    vertices[1:, 2] = z
+    k = np.arange(n, dtype=np.uint32)
+    faces = np.column_stack([np.zeros(n, dtype=np.uint32), 1 + k, 1 + (k + 1) % n])
+    return vertices, faces.astype(np.uint32)
+
+
+def arrow_mesh(
+    length: float = 0.5, width: float = 0.36, height: float = 0.1
+) -> tuple[F32, NDArray[np.uint32]]:
+    """A flat arrowhead pointing along +x, centred on the origin, ``height`` thick."""
+    tip, back, notch = 0.6 * length, -0.4 * length, -0.15 * length
+    outline = np.array(
+        [[tip, 0.0], [back, width / 2.0], [notch, 0.0], [back, -width / 2.0]], dtype=np.float64
+    )
+    bottom = np.column_stack([outline, np.zeros(4)])
+    top = np.column_stack([outline, np.full(4, height)])
+    vertices = np.vstack([bottom, top]).astype(np.float32)
+    faces = [(4, 5, 6), (4, 6, 7), (0, 2, 1), (0, 3, 2)]  # top, bottom
+    for i in range(4):
+        j = (i + 1) % 4
+        faces += [(i, j, 4 + j), (i, 4 + j, 4 + i)]
+    return vertices, np.asarray(faces, dtype=np.uint32)
+
+
+def arrow_outline(length: float = 0.5, width: float = 0.36) -> FloatArray:
+    """The arrowhead's outline (4, 2) pointing along +x (for the true pose)."""
+    tip, back, notch = 0.6 * length, -0.4 * length, -0.15 * length
+    return np.array(
+        [[tip, 0.0], [back, width / 2.0], [notch, 0.0], [back, -width / 2.0]], dtype=np.float64
+    )
+
+
+def particle_points(particles: FloatArray, z: float, heading_height: bool) -> F32:
+    """(M, 3) float32 points of (M, 3) poses: at height z, or heading as height (Fig. 8)."""
+    p = np.asarray(particles, dtype=np.float64).reshape(-1, 3)
+    out = np.empty((p.shape[0], 3), dtype=np.float32)
+    out[:, :2] = p[:, :2]
+    if heading_height:
+        out[:, 2] = (wrap(p[:, 2]) + np.pi) * (HEADING_HEIGHT_M / (2.0 * np.pi))
+    else:
+        out[:, 2] = z
+    return out
+
+
+def heading_segments(particles: FloatArray, z: float, length: float, max_count: int) -> F32:
+    """Short heading arrows (as segments) of an evenly spaced subsample of the poses."""
+    p = np.asarray(particles, dtype=np.float64).reshape(-1, 3)
+    if p.shape[0] > max_count:
+        p = p[np.linspace(0, p.shape[0] - 1, max_count).astype(np.int64)]
+    out = np.empty((p.shape[0], 2, 3), dtype=np.float32)
+    out[:, 0, :2] = p[:, :2]
+    out[:, 1, 0] = p[:, 0] + length * np.cos(p[:, 2])
+    out[:, 1, 1] = p[:, 1] + length * np.sin(p[:, 2])
+    out[:, :, 2] = z
+    return out
+
+
+def density_colours(xy: FloatArray, colour: RGB, cell: float = 0.25) -> U8:
+    """Per-point colours: ``colour`` shaded by the local density of the points (counts in
+    ``cell``-sized bins): sparse points dark, the densest ones lightened. O(N)."""
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    n = pts.shape[0]
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    inv = 1.0 / cell
+    ix = ((pts[:, 0] - pts[:, 0].min()) * inv).astype(np.int64)  # ≥ 0: truncation is floor
+    iy = ((pts[:, 1] - pts[:, 1].min()) * inv).astype(np.int64)
+    np.minimum(ix, 255, out=ix)  # a far outlier must not blow up the bin count
+    np.minimum(iy, 255, out=iy)
+    flat = ix * (int(iy.max()) + 1) + iy
+    per_point = np.bincount(flat)[flat]
+    level = np.sqrt(per_point * (1.0 / per_point.max()))
+    return shade_ramp(colour)[(level * 255.0).astype(np.int64)]
+
+
+@functools.lru_cache(maxsize=64)
+def shade_ramp(colour: RGB) -> U8:
+    """(256, 3) colours from ``colour`` darkened (0) to ``colour`` lightened (255)."""
+    base = np.asarray(colour, dtype=np.float64)[None, :]
+    s = np.linspace(0.0, 1.0, 256)[:, None]
+    dark = base * 0.45
+    bright = base + (255.0 - base) * 0.35
+    return np.clip(dark + (bright - dark) * s, 0, 255).astype(np.uint8)

@@ -1,0 +1,198 @@
+"""What the viewer remembers: the newest snapshot of every robot, a ring buffer of recent
+ones (for scrubbing back), true poses and beacon detections.
+
+Writers are the service's filter workers (:meth:`History.add_snapshot`) and the bus
+threads (truth, detections); each write is O(1) under one short lock and never blocks.
+The render thread reads. Times: ``received`` is this process's monotonic clock when the
+viewer got the item (what "seconds ago" refers to); ``t`` is the robot's clock, used to
+line the true pose up with the estimate of the same instant.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from server.service.session import Snapshot
+from web.geometry import FloatArray
+
+TruthPose = tuple[float, float, float, float]
+"""(t robot time s, x m, y m, theta rad)."""
+
+
+@dataclass
+class _Track:
+    snapshots: deque[tuple[float, Snapshot]]
+    path: deque[tuple[float, float, float]]
+    """(t, x, y) of every estimate, the last ``max_path``."""
+    truth: deque[TruthPose]
+    index: int
+    """Order of appearance (its colour)."""
+
+
+class History:
+    """Per-robot ring buffers of the last ``seconds`` of snapshots (at most
+    ``max_snapshots`` each), the last ``max_path`` estimated and true positions, and
+    beacon detections."""
+
+    def __init__(
+        self,
+        *,
+        seconds: float = 30.0,
+        max_snapshots: int = 1500,
+        max_path: int = 3000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.seconds = seconds
+        self.max_snapshots = max_snapshots
+        self.max_path = max_path
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._latest: dict[str, Snapshot] = {}
+        self._tracks: dict[str, _Track] = {}
+        self._detections: dict[str, deque[float]] = {}
+        self.snapshots_received = 0
+
+    # ----------------------------------------------------------------- writers (O(1))
+    def _track(self, robot_id: str) -> _Track:
+        track = self._tracks.get(robot_id)
+        if track is None:
+            track = self._tracks[robot_id] = _Track(
+                snapshots=deque(maxlen=self.max_snapshots),
+                path=deque(maxlen=self.max_path),
+                truth=deque(maxlen=self.max_path),
+                index=len(self._tracks),
+            )
+        return track
+
+    def add_snapshot(self, snap: Snapshot) -> None:
+        now = self.clock()
+        with self._lock:
+            self._latest[snap.robot_id] = snap
+            track = self._track(snap.robot_id)
+            track.snapshots.append((now, snap))
+            track.path.append((snap.t, float(snap.mean[0]), float(snap.mean[1])))
+            self.snapshots_received += 1
+
+    def add_truth(self, robot_id: str, t: float, x: float, y: float, theta: float) -> None:
+        with self._lock:
+            self._track(robot_id).truth.append((t, x, y, theta))
+
+    def add_detections(self, beacon_ids: list[str]) -> None:
+        if not beacon_ids:
+            return
+        now = self.clock()
+        with self._lock:
+            for bid in beacon_ids:
+                times = self._detections.get(bid)
+                if times is None:
+                    times = self._detections[bid] = deque(maxlen=256)
+                times.append(now)
+
+    # ----------------------------------------------------------------- readers
+    def robot_ids(self) -> list[str]:
+        """Robots seen, in order of appearance."""
+        with self._lock:
+            return sorted(self._tracks, key=lambda r: self._tracks[r].index)
+
+    def colour_index(self, robot_id: str) -> int:
+        with self._lock:
+            track = self._tracks.get(robot_id)
+            return 0 if track is None else track.index
+
+    def latest(self, robot_id: str) -> Snapshot | None:
+        with self._lock:
+            return self._latest.get(robot_id)
+
+    def latest_all(self) -> dict[str, Snapshot]:
+        with self._lock:
+            return dict(self._latest)
+
+    def at(self, robot_id: str, seconds_ago: float, now: float | None = None) -> Snapshot | None:
+        """The state ``seconds_ago`` back: the newest snapshot received at or before
+        ``now - seconds_ago`` (the oldest one kept if all are newer; None if none).
+        ``seconds_ago <= 0`` is the live state."""
+        if seconds_ago <= 0.0:
+            return self.latest(robot_id)
+        when = (self.clock() if now is None else now) - seconds_ago
+        with self._lock:
+            track = self._tracks.get(robot_id)
+            if track is None or not track.snapshots:
+                return None
+            items = list(track.snapshots)
+        k = bisect.bisect_right(items, when, key=lambda item: item[0])
+        return items[max(k - 1, 0)][1]
+
+    def oldest_age(self, now: float | None = None) -> float:
+        """Seconds back to the oldest snapshot kept (0 when none)."""
+        now = self.clock() if now is None else now
+        with self._lock:
+            firsts = [tr.snapshots[0][0] for tr in self._tracks.values() if tr.snapshots]
+        return max(0.0, now - min(firsts)) if firsts else 0.0
+
+    def truth_at(self, robot_id: str, t: float) -> TruthPose | None:
+        """The newest true pose with robot time ≤ ``t`` (+1 ms), or None."""
+        with self._lock:
+            track = self._tracks.get(robot_id)
+            if track is None or not track.truth:
+                return None
+            if track.truth[-1][0] <= t + 1e-3:
+                return track.truth[-1]
+            items = list(track.truth)
+        k = bisect.bisect_right(items, t + 1e-3, key=lambda item: item[0])
+        return items[k - 1] if k > 0 else None
+
+    def truth_path(self, robot_id: str, until_t: float, max_points: int) -> FloatArray:
+        """(N, 2) true positions with robot time ≤ ``until_t``, the last ``max_points``."""
+        with self._lock:
+            track = self._tracks.get(robot_id)
+            items = [] if track is None else list(track.truth)
+        return _path(items, until_t, max_points)
+
+    def path(self, robot_id: str, until_t: float, max_points: int) -> FloatArray:
+        """(N, 2) estimated positions with robot time ≤ ``until_t``, the last ``max_points``."""
+        with self._lock:
+            track = self._tracks.get(robot_id)
+            items = [] if track is None else list(track.path)
+        return _path(items, until_t, max_points)
+
+    def lit(self, window_s: float, seconds_ago: float = 0.0) -> set[str]:
+        """Beacons some robot detected within ``window_s`` before ``seconds_ago`` back."""
+        until = self.clock() - max(0.0, seconds_ago)
+        since = until - window_s
+        out = set()
+        with self._lock:
+            for bid, times in self._detections.items():
+                if not times or times[0] > until:
+                    continue
+                if times[-1] <= until:
+                    if times[-1] >= since:
+                        out.add(bid)
+                    continue
+                if any(since <= x <= until for x in times):
+                    out.add(bid)
+        return out
+
+    def trim(self) -> None:
+        """Drop snapshots older than ``seconds`` (keeping each robot's newest)."""
+        cutoff = self.clock() - self.seconds
+        with self._lock:
+            for track in self._tracks.values():
+                q = track.snapshots
+                while len(q) > 1 and q[0][0] < cutoff:
+                    q.popleft()
+
+
+def _path(items: list[Any], until_t: float, max_points: int) -> FloatArray:
+    if not items:
+        return np.zeros((0, 2))
+    arr = np.asarray([item[:3] for item in items], dtype=np.float64)
+    k = int(np.searchsorted(arr[:, 0], until_t + 1e-3, side="right"))
+    return arr[max(0, k - max_points) : k, 1:3]
