@@ -57,6 +57,8 @@ def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
             str(port),
             "--router-port",
             str(router_port),
+            "--viewer-port",
+            str(viewer_port),
             "--data",
             str(tmp_path / "data"),
         ],
