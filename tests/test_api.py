@@ -264,3 +264,29 @@ def test_oversized_bodies_are_refused(guarded: TestClient) -> None:
     big = {"id": "big", "landmarks": [{"id": i, "x": 0.0, "y": 0.0} for i in range(2000)]}
     r = guarded.post(f"{API}/maps", json=big, headers={"Authorization": "Bearer s3cret-token"})
     assert r.status_code == 413 and "limit" in r.json()["detail"]
+
+
+def test_import_of_a_built_map_file_with_descriptors(client: TestClient, tmp_path: Path) -> None:
+    import base64
+    import json
+
+    from server.protocol.mapfile import read_map_file  # the map build command's format
+
+    desc = base64.b64encode(bytes(range(16))).decode()
+    body = {
+        "format": "beaconloc.map/1",
+        "id": "sift",
+        "frame": "world",
+        "landmarks": [
+            {"id": 1, "x": 1.0, "y": 2.0, "cov": [[0.01, 0.0], [0.0, 0.01]], "descriptor": desc}
+        ],
+    }
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps(body))
+    read_map_file(path)  # the file is valid for the map tools too
+    r = client.post(f"{API}/maps/import", json=body)
+    assert r.status_code == 201, r.text
+    assert r.json()["landmarks"][0]["descriptor"] == desc
+    bad = {**body, "id": "bad", "landmarks": [{**body["landmarks"][0], "descriptor": "%%%"}]}
+    r = client.post(f"{API}/maps/import", json=bad)
+    assert r.status_code == 422 and "base64" in r.json()["detail"]

@@ -7,6 +7,7 @@ saying what is wrong and where.
 
 from __future__ import annotations
 
+import base64
 import hmac
 from collections.abc import Callable, Sequence
 from typing import Annotated, Any
@@ -74,12 +75,35 @@ def _room(values: list[float] | None) -> tuple[float, float, float, float] | Non
 
 def _landmark_record(lm: s.LandmarkIn) -> LandmarkRecord:
     cov = None if lm.cov is None else tuple(v for row in lm.cov for v in row)
+    if lm.descriptor is not None:
+        try:
+            descriptor = base64.b64decode(lm.descriptor, validate=True)
+        except ValueError:
+            raise ValueError(f"landmark {lm.id}: 'descriptor' is not valid base64") from None
+        return LandmarkRecord(
+            id=lm.id,
+            x=lm.x,
+            y=lm.y,
+            z=lm.z,
+            cov=cov,  # type: ignore[arg-type]
+            observations=lm.observations,
+            descriptor=descriptor,
+        )
     return LandmarkRecord(id=lm.id, x=lm.x, y=lm.y, z=lm.z, cov=cov, observations=lm.observations)  # type: ignore[arg-type]
 
 
 def _landmark_public(lm: LandmarkRecord) -> s.LandmarkPublic:
     cov = None if lm.cov is None else [[lm.cov[0], lm.cov[1]], [lm.cov[2], lm.cov[3]]]
-    return s.LandmarkPublic(id=lm.id, x=lm.x, y=lm.y, z=lm.z, cov=cov, observations=lm.observations)
+    descriptor = None if lm.descriptor is None else base64.b64encode(lm.descriptor).decode()
+    return s.LandmarkPublic(
+        id=lm.id,
+        x=lm.x,
+        y=lm.y,
+        z=lm.z,
+        cov=cov,
+        observations=lm.observations,
+        descriptor=descriptor,
+    )
 
 
 def _map_summary(svc: LocalizationService, m: MapRecord) -> s.MapSummary:

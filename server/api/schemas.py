@@ -27,6 +27,8 @@ class LandmarkIn(Strict):
     cov: Annotated[list[list[Finite]], Field(min_length=2, max_length=2)] | None = None
     """2×2 xy covariance (m²)."""
     observations: Annotated[int, Field(ge=0)] = 0
+    descriptor: Annotated[str, Field(max_length=4096)] | None = None
+    """Base64 of the landmark's visual descriptor (SIFT), where the map has one."""
 
     @field_validator("cov")
     @classmethod
