@@ -1,11 +1,13 @@
 """The viewer in a real browser: Debian's Chromium (headless, SwiftShader WebGL) driven by
 Playwright shows a live service with three simulated robots. Checks the page connects,
 the 3D canvas renders, the particle layer toggle changes the rendered pixels, and the
-robot selector lists the robots; writes the screenshot docs/viewer.png."""
+robot selector lists the robots; writes the screenshot results/viewer.png (and
+docs/viewer.png with BEACONLOC_UPDATE_DOCS_SCREENSHOT=1)."""
 
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -209,11 +211,13 @@ def test_a_screenshot_of_the_scene_for_the_docs(world: LiveWorld, page: object) 
     quiet_page(world, pg)
     pg.evaluate("document.activeElement && document.activeElement.blur()")  # type: ignore[attr-defined]
     png = pg.screenshot()  # type: ignore[attr-defined]
-    (ROOT / "docs").mkdir(exist_ok=True)
-    (ROOT / "docs" / "viewer.png").write_bytes(png)
+    # Every run writes results/viewer.png (ignored by git); the README's docs/viewer.png
+    # is refreshed only on request, so a test run never dirties the work tree.
     results = ROOT / "results"
     results.mkdir(exist_ok=True)
-    shutil.copyfile(ROOT / "docs" / "viewer.png", results / "viewer.png")
+    (results / "viewer.png").write_bytes(png)
+    if os.environ.get("BEACONLOC_UPDATE_DOCS_SCREENSHOT") == "1":
+        shutil.copyfile(results / "viewer.png", ROOT / "docs" / "viewer.png")
     img = scene_pixels(png)
     assert (np.abs(img - background(img)).sum(axis=2) > 30).mean() > 0.03
 
