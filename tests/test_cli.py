@@ -135,3 +135,21 @@ def test_bench_pf_prints_a_row_per_size(capsys: pytest.CaptureFixture[str]) -> N
     assert main(["bench", "pf", "--particles", "500", "1000", "--steps", "3"]) == 0
     out = capsys.readouterr().out
     assert "| 500 |" in out and "| 1,000 |" in out
+
+
+def test_evaluate_on_a_map_built_by_ekf_slam(
+    scenario_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    map_file = tmp_path / "built.json"
+    assert main(["map", "build", str(scenario_dir), "-o", str(map_file), "--json"]) == 0
+    capsys.readouterr()
+    rc = main(
+        ["evaluate", str(scenario_dir), "--particles", "300", "--map", str(map_file), "--json"]
+    )
+    assert rc == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["map_file"] == str(map_file) and metrics["mean_position_error_m"] < 0.5
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"format": "beaconloc.map/1", "id": "x", "landmarks": [{"id": 1}]}')
+    assert main(["evaluate", str(scenario_dir), "--map", str(broken)]) == 2
+    assert "broken.json" in capsys.readouterr().err

@@ -7,6 +7,8 @@ import json
 import sys
 
 from server.core.localizer import STRATEGIES
+from server.core.maps import LandmarkMap
+from server.protocol.mapfile import MapFileError, read_map_file
 from server.protocol.scenario import ScenarioError, read_scenario
 from server.service.evaluate import evaluate, prepare
 
@@ -30,6 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1.0,
         help="multiply the filter's range and bearing sigmas (the scenario's are the truth)",
     )
+    p.add_argument(
+        "--map",
+        metavar="MAP_FILE",
+        help="localize on this beaconloc.map/1 file (e.g. from `map build`) instead of the "
+        "scenario's true landmarks",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -48,14 +56,24 @@ def run(args: argparse.Namespace) -> int:
     if scenario.groundtruth is None:
         print(f"error: {args.scenario} has no groundtruth.csv to score against", file=sys.stderr)
         return 2
+    landmarks = None
+    if args.map is not None:
+        try:
+            ids, xy, _ = read_map_file(args.map).arrays()
+        except (MapFileError, OSError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        landmarks = LandmarkMap.from_arrays(ids, xy)
     metrics, _ = evaluate(
-        prepare(scenario),
+        prepare(scenario, landmarks=landmarks),
         strategy=args.strategy,
         n_particles=args.particles,
         seed=args.seed,
         use_beacons=False if args.no_beacons else None,
         sensor_sigma_scale=args.sensor_sigma_scale,
     )
+    if args.map is not None:
+        metrics["map_file"] = str(args.map)
     if args.json:
         print(json.dumps(metrics, sort_keys=True))
         return 0

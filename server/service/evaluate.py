@@ -39,8 +39,11 @@ class PreparedScenario:
     unknown_landmark_readings: int
 
 
-def prepare(scenario: Scenario) -> PreparedScenario:
-    lm = LandmarkMap.from_arrays(scenario.landmarks.ids, scenario.landmarks.xyz[:, :2])
+def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> PreparedScenario:
+    """Cut ``scenario`` into per-step filter inputs. ``landmarks`` replaces the scenario's
+    true landmarks with another map (e.g. one built by EKF-SLAM); readings of landmarks
+    that map lacks count as ``unknown_landmark_readings`` and are ignored."""
+    lm = landmarks or LandmarkMap.from_arrays(scenario.landmarks.ids, scenario.landmarks.xyz[:, :2])
     b = scenario.beacons
     beacons = BeaconMap.from_arrays(b.ids, b.xy, b.radius, b.kind)
     n = scenario.n_steps
