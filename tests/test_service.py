@@ -318,3 +318,42 @@ def test_relocalize_modes_and_validation(stack, world) -> None:
     assert error_of(service, "r6", world, 34) < 0.2
     with pytest.raises(UnknownRobot):
         service.relocalize("nobody", "global")
+
+
+def test_a_mapping_session_builds_a_map_that_localization_then_uses(tmp_path, world) -> None:
+    from fastapi.testclient import TestClient
+
+    from server.api.app import create_app
+
+    with make_stack(tmp_path, world) as (service, _, robot_bus):
+        client = TestClient(create_app(service))
+        start = list(map(float, world.groundtruth.poses[0]))
+        r = client.post(
+            "/api/v1/mapping", json={"robot_id": "m1", "map_id": "built", "start_pose": start}
+        )
+        assert r.status_code == 201, r.text
+        again = client.post("/api/v1/mapping", json={"robot_id": "m1", "map_id": "built"})
+        assert again.status_code == 409
+        robot = Robot(robot_bus, "m1", world)
+        robot.run(300)
+        wait_for(lambda: t_of(service, "m1") == robot.t(299))
+        status = client.get("/api/v1/mapping/m1").json()
+        assert status["frames"] == 300 and status["confirmed"] >= 8
+        done = client.post("/api/v1/mapping/m1/finish").json()
+        assert done["saved"] is True
+        built = client.get("/api/v1/maps/built").json()
+        assert built["landmark_count"] == done["confirmed"]
+        true_xy = {
+            int(i): p[:2] for i, p in zip(world.landmarks.ids, world.landmarks.xyz, strict=True)
+        }
+        errors = [
+            np.hypot(lm["x"] - true_xy[lm["id"]][0], lm["y"] - true_xy[lm["id"]][1])
+            for lm in built["landmarks"]
+        ]
+        assert np.sqrt(np.mean(np.square(errors))) < 0.3  # 30 s of mapping, no loop closed
+        assert client.get("/api/v1/mapping/m1").status_code == 404
+        # The robot now localizes on the map it built.
+        robot.run(50)
+        wait_for(lambda: t_of(service, "m1") == robot.t(349))
+        assert service.robot("m1").map_id == "built"
+        assert error_of(service, "m1", world, 349) < 0.4  # within the young map's own error

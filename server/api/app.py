@@ -344,6 +344,48 @@ async def relocalize(robot_id: str, body: s.Relocalize, svc: Service) -> dict[st
     return {"status": "relocalizing", "mode": body.mode}
 
 
+# ---------------------------------------------------------------------- mapping
+mapping = APIRouter(prefix="/mapping", tags=["mapping"])
+
+
+def _mapping_public(st: Any) -> s.MappingPublic:
+    return s.MappingPublic(
+        robot_id=st.robot_id,
+        map_id=st.map_id,
+        frames=st.frames,
+        landmarks=st.landmarks,
+        confirmed=st.confirmed,
+        pose=list(st.pose),
+        saved=st.saved,
+    )
+
+
+@mapping.post("", response_model=s.MappingPublic, status_code=201)
+async def start_mapping(body: s.MappingStart, svc: Service) -> s.MappingPublic:
+    """Start EKF-SLAM on a live robot's stream into a (new or existing) map."""
+    pose = (body.start_pose[0], body.start_pose[1], body.start_pose[2])
+    st = await run_sync(
+        svc.start_mapping, body.robot_id, body.map_id, start_pose=pose, name=body.name
+    )
+    return _mapping_public(st)
+
+
+@mapping.get("/{robot_id}", response_model=s.MappingPublic)
+async def read_mapping(robot_id: str, svc: Service) -> s.MappingPublic:
+    return _mapping_public(await run_sync(svc.mapping_status, robot_id))
+
+
+@mapping.post("/{robot_id}/finish", response_model=s.MappingPublic)
+async def finish_mapping(robot_id: str, svc: Service) -> s.MappingPublic:
+    """Stop mapping and store the confirmed landmarks into the map."""
+    return _mapping_public(await run_sync(svc.finish_mapping, robot_id, save=True))
+
+
+@mapping.delete("/{robot_id}", response_model=s.MappingPublic)
+async def cancel_mapping(robot_id: str, svc: Service) -> s.MappingPublic:
+    return _mapping_public(await run_sync(svc.finish_mapping, robot_id, save=False))
+
+
 # ---------------------------------------------------------------------- health
 def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
     m = svc.metrics()
@@ -453,7 +495,7 @@ def create_app(
         response: Response = await call_next(request)
         return response
 
-    for router in (maps, beacons, robots):
+    for router in (maps, beacons, robots, mapping):
         app.include_router(router, prefix=API_PREFIX)
 
     @app.exception_handler(NotFound)

@@ -247,3 +247,21 @@ class Problem(BaseModel):
     """Every 4xx body: what is wrong, and where."""
 
     detail: str
+
+
+class MappingStart(Strict):
+    robot_id: Id
+    map_id: Id
+    name: str = Field("", max_length=200)
+    start_pose: Annotated[list[Finite], Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
+    """[x, y, theta] of the robot when mapping starts (the map's anchor)."""
+
+
+class MappingPublic(BaseModel):
+    robot_id: str
+    map_id: str
+    frames: int
+    landmarks: int
+    confirmed: int
+    pose: list[float]
+    saved: bool

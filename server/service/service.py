@@ -25,6 +25,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from server.core.ekf_slam import EkfSlam
 from server.core.localizer import Localizer, LocalizerConfig, Strategy, config_for_strategy
 from server.core.particles import gaussian_poses, uniform_in_disc, uniform_in_polygon
 from server.protocol.keys import check_id
@@ -37,7 +38,14 @@ from server.protocol.messages import (
 )
 from server.service.maps import MapModel
 from server.service.session import RobotSession, Snapshot
-from server.store.base import BeaconRecord, LandmarkRecord, MapRecord, NotFound, Store
+from server.store.base import (
+    BeaconRecord,
+    Conflict,
+    LandmarkRecord,
+    MapRecord,
+    NotFound,
+    Store,
+)
 
 log = logging.getLogger("beaconloc.service")
 FloatArray = NDArray[np.float64]
@@ -84,6 +92,33 @@ class RobotStatus:
 
 
 RelocalizeMode = Literal["global", "circle", "polygon", "pose"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class MappingStatus:
+    """A mapping session: its robot, target map, frames fed, landmarks so far."""
+
+    robot_id: str
+    map_id: str
+    frames: int
+    landmarks: int
+    confirmed: int
+    pose: tuple[float, float, float]
+    saved: bool = False
+
+
+def _mapping_status(session: RobotSession) -> MappingStatus:
+    assert session.mapper is not None
+    lms = session.mapper.landmarks()
+    pose = session.mapper.pose
+    return MappingStatus(
+        robot_id=session.robot_id,
+        map_id=session.map.map_id,
+        frames=session.mapping_frames,
+        landmarks=len(lms.ids),
+        confirmed=int(np.count_nonzero(lms.confirmed)),
+        pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+    )
 
 
 class _RateLimitedLog:
@@ -374,6 +409,85 @@ class LocalizationService:
                 loc.relocalize(gaussian_poses(np.asarray(pose), np.asarray(cov), n, rng))
 
         self._call(robot_id, apply)
+
+    # ------------------------------------------------------------------ mapping
+    def start_mapping(
+        self,
+        robot_id: str,
+        map_id: str,
+        *,
+        start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        name: str = "",
+    ) -> MappingStatus:
+        """Run EKF-SLAM on ``robot_id``'s stream into ``map_id`` (created empty if new).
+
+        The robot localizes on that map meanwhile; :meth:`finish_mapping` stores the
+        confirmed landmarks, and every filter on the map picks them up at once.
+        """
+        check_id(robot_id)
+        try:
+            self.store.get_map(map_id)
+        except NotFound:
+            self.store.create_map(MapRecord(id=map_id, name=name or f"mapped by {robot_id}"))
+        model = self.map_model(map_id)
+        self._robot_maps[robot_id] = map_id
+        base = self.config.base
+
+        def apply(worker: _Worker) -> MappingStatus:
+            session = worker.sessions.get(robot_id) or self._create_session(worker, robot_id)
+            if session is None:
+                raise NotFound(f"map {map_id!r} not found")
+            if session.mapper is not None:
+                raise Conflict(f"robot {robot_id!r} already has a mapping session")
+            session.rebind(model)
+            session.mapper = EkfSlam(
+                odometry=base.odometry, sensor=base.sensor, start_pose=np.asarray(start_pose)
+            )
+            session.mapping_frames = 0
+            return _mapping_status(session)
+
+        result: MappingStatus = self._call(robot_id, apply)
+        return result
+
+    def mapping_status(self, robot_id: str) -> MappingStatus:
+        def apply(worker: _Worker) -> MappingStatus:
+            session = worker.sessions.get(robot_id)
+            if session is None or session.mapper is None:
+                raise UnknownRobot(f"robot {robot_id!r} has no mapping session")
+            return _mapping_status(session)
+
+        result: MappingStatus = self._call(robot_id, apply)
+        return result
+
+    def finish_mapping(self, robot_id: str, *, save: bool = True) -> MappingStatus:
+        """End the mapping session; with ``save`` store its confirmed landmarks."""
+
+        def detach(worker: _Worker) -> tuple[MappingStatus, EkfSlam]:
+            session = worker.sessions.get(robot_id)
+            if session is None or session.mapper is None:
+                raise UnknownRobot(f"robot {robot_id!r} has no mapping session")
+            status, mapper = _mapping_status(session), session.mapper
+            session.mapper = None
+            return status, mapper
+
+        status, mapper = self._call(robot_id, detach)
+        if save:
+            lms = mapper.landmarks()
+            keep = lms.confirmed
+            records = [
+                LandmarkRecord(
+                    id=int(i),
+                    x=float(xy[0]),
+                    y=float(xy[1]),
+                    cov=tuple(float(v) for v in c.reshape(4)),  # type: ignore[arg-type]
+                    observations=int(n),
+                )
+                for i, xy, c, n in zip(
+                    lms.ids[keep], lms.xy[keep], lms.cov[keep], lms.observations[keep], strict=True
+                )
+            ]
+            self.replace_landmarks(status.map_id, records)
+        return replace(status, saved=save)
 
     # ------------------------------------------------------------------ reads
     def robot_ids(self) -> list[str]:

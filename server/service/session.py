@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from server.core.ekf_slam import EkfSlam, SlamReadings
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
 from server.protocol.messages import (
     BeaconObservations,
@@ -81,6 +82,7 @@ class Counters:
     unknown_landmark_readings: int = 0
     unknown_beacon_detections: int = 0
     beacon_detections_used: int = 0
+    mapping_rejected_frames: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -148,6 +150,9 @@ class RobotSession:
         """Whether this robot sends beacon messages (None until its first frame tells)."""
         self._sends_odometry = False
         self._steps = 0
+        self.mapper: EkfSlam | None = None
+        """An EKF-SLAM mapping session fed by the same stream, when one runs."""
+        self.mapping_frames = 0
 
     # ----------------------------------------------------------------- messages
     def _check_seq(self, topic: str, seq: int) -> bool:
@@ -167,7 +172,10 @@ class RobotSession:
         self._sends_odometry = True
         if msg.t < self._applied_t - T_EPS:
             self.counters.late_odometry += 1
-        self.localizer.predict(np.array([msg.dx, msg.dy, msg.dtheta]))
+        u = np.array([msg.dx, msg.dy, msg.dtheta])
+        self.localizer.predict(u)
+        if self.mapper is not None:
+            self.mapper.predict(u)
         self.counters.applied_odometry += 1
         self._odom_t = max(self._odom_t, msg.t)
         return self.release(now)
@@ -228,6 +236,7 @@ class RobotSession:
 
     def _apply(self, frame: _Frame, now: float) -> Snapshot:
         readings = LandmarkReadings.empty()
+        z = np.zeros((0, 2))
         if frame.landmarks is not None:
             ids = i64_array("ids", frame.landmarks.ids)
             rows = self.map.landmarks.indices(ids)
@@ -253,6 +262,12 @@ class RobotSession:
                 rssi[k] = value
                 self.counters.beacon_detections_used += 1
             beacons = BeaconReadings(detected=detected, rssi=rssi)
+        if self.mapper is not None and frame.landmarks is not None:
+            try:
+                self.mapper.update(SlamReadings(z, i64_array("ids", frame.landmarks.ids)))
+                self.mapping_frames += 1
+            except ValueError:  # a frame the mapper refuses costs that frame only
+                self.counters.mapping_rejected_frames += 1
         result = self.localizer.step(None, readings, beacons)
         self._applied_t = max(self._applied_t, frame.t)
         self.counters.applied_frames += 1
