@@ -55,7 +55,9 @@ STRATEGIES = ("paper", "full")
 N_BEACONS = 6
 
 
-def run_job(case: Case, strategy: str, seed: int, steps: int, keep_trace: bool) -> dict[str, Any]:
+def run_job(
+    case: Case, strategy: str, seed: int, steps: int, keep_trace: bool, pipeline: bool = True
+) -> dict[str, Any]:
     scenario = simulate(
         SimConfig(n_landmarks=case.landmarks, n_beacons=N_BEACONS, n_steps=steps), seed
     )
@@ -68,6 +70,27 @@ def run_job(case: Case, strategy: str, seed: int, steps: int, keep_trace: bool) 
         use_beacons=case.beacons,
     )
     out: dict[str, Any] = {"case": case.key, "strategy": strategy, "metrics": metrics}
+    if strategy == "full" and pipeline:
+        # The paper's whole pipeline: an EKF-SLAM mapping run (its own noise, seed + 1000)
+        # builds the map; the same localization run is scored on that map.
+        from server.core.maps import LandmarkMap
+        from server.experiments.map_build import build_map
+
+        mapping_run = simulate(
+            SimConfig(n_landmarks=case.landmarks, n_beacons=N_BEACONS, n_steps=steps),
+            seed + 1000,
+        )
+        ekf, _ = build_map(mapping_run)
+        lms = ekf.landmarks()
+        built = LandmarkMap.from_arrays(lms.ids[lms.confirmed], lms.xy[lms.confirmed])
+        on_built, _ = evaluate(
+            prepare(scenario, landmarks=built),
+            strategy="full",
+            n_particles=case.particles,
+            seed=seed,
+            use_beacons=case.beacons,
+        )
+        out["built_map"] = on_built
     if keep_trace:
         assert scenario.groundtruth is not None
         out["trace"] = {
@@ -105,6 +128,19 @@ def summarize(results: list[dict[str, Any]], cases: tuple[Case, ...]) -> list[di
                 "converged_by_40": sum(c is not None and c <= 40 for c in conv),
                 "step_ms_median": float(np.median([m["step_ms_median"] for m in ms])),
             }
+        built = [
+            r["built_map"]["mean_position_error_m"]
+            for r in results
+            if r["case"] == case.key and "built_map" in r
+        ]
+        if built:
+            e = np.array(built)
+            row["built_map"] = {
+                "seeds": len(built),
+                "mean_m": float(e.mean()),
+                "sd_m": float(e.std(ddof=1)) if len(built) > 1 else 0.0,
+                "worst_m": float(e.max()),
+            }
         rows.append(row)
     return rows
 
@@ -112,8 +148,8 @@ def summarize(results: list[dict[str, Any]], cases: tuple[Case, ...]) -> list[di
 def markdown_table(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| Case | Landmarks | Particles | Beacons | Paper (published) | `paper` (ours) "
-        "| `full` (ours) | seeds converged ≤ 40 steps |",
-        "|---|---|---|---|---|---|---|---|",
+        "| `full` (ours) | `full` on an EKF-SLAM map | seeds converged ≤ 40 steps |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         c: Case = row["case"]
@@ -131,6 +167,10 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
             if st
         )
         pub = "—" if c.published_m is None else f"{c.published_m:.4f} m"
+        bm = row.get("built_map")
+        cells.append(
+            f"{bm['mean_m']:.4f} ± {bm['sd_m']:.4f} m (worst {bm['worst_m']:.3f})" if bm else "—"
+        )
         beacons = "yes" if c.beacons else "no"
         lines.append(
             f"| {c.figure} | {c.landmarks} | {c.particles} | {beacons} | {pub} | "
@@ -153,6 +193,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"a subset of cases: {', '.join(c.key for c in CASES)}",
     )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument(
+        "--no-pipeline",
+        action="store_true",
+        help="skip the EKF-SLAM mapping run (the 'full on a built map' column)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -173,7 +218,15 @@ def run(args: argparse.Namespace) -> int:
     results: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         futures = [
-            pool.submit(run_job, c, s, seed, args.steps, seed == 0 and not args.no_figures)
+            pool.submit(
+                run_job,
+                c,
+                s,
+                seed,
+                args.steps,
+                seed == 0 and not args.no_figures,
+                not args.no_pipeline,
+            )
             for c, s, seed in jobs
         ]
         for fut in tqdm(as_completed(futures), total=len(futures), desc="reproduce", unit="run"):
@@ -195,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
             "beacons": r["case"].beacons,
             "published_m": r["case"].published_m,
             **{s: v for s, v in r["by_strategy"].items()},
+            "full_on_built_map": r.get("built_map"),
         }
         for r in rows
     ]
