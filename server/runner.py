@@ -137,7 +137,16 @@ def run(args: argparse.Namespace) -> int:
     service.start()
     viewer = _start_viewer(settings, service)
     holder = BusHolder(settings, service, None if viewer is None else viewer.connect_bus)
-    app = create_app(service, bus_connected=lambda: holder.connected)
+    token = None if settings.api_token is None else settings.api_token.get_secret_value()
+    if token is None:
+        log.warning("BEACONLOC_API_TOKEN is not set: mutating REST calls are open")
+    app = create_app(
+        service,
+        bus_connected=lambda: holder.connected,
+        api_token=token,
+        protect_reads=settings.protect_reads,
+        cors_origins=settings.cors_origins,
+    )
     config = uvicorn.Config(
         app, host=settings.http_host, port=settings.http_port, log_level="warning", access_log=False
     )

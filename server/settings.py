@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
@@ -58,8 +58,15 @@ class Settings(BaseSettings):
     offline_after_s: float = Field(5.0, gt=0, description="Silence that marks a robot offline.")
     seed: int | None = Field(None, description="Seed of the filters' RNG (None: entropy).")
     log_level: str = Field("INFO", description="Python logging level.")
+    api_token: SecretStr | None = Field(
+        None, description="Bearer token that mutating REST calls must carry (unset: open)."
+    )
+    protect_reads: bool = Field(False, description="Reads need the token too.")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="Origins allowed by CORS (none by default)."
+    )
 
-    @field_validator("zenoh_connect", mode="before")
+    @field_validator("zenoh_connect", "cors_origins", mode="before")
     @classmethod
     def _split(cls, value: object) -> object:
         if isinstance(value, str):

@@ -38,3 +38,12 @@ def test_bad_values_are_refused_with_the_field_name(monkeypatch: pytest.MonkeyPa
     monkeypatch.setenv("BEACONLOC_STRATEGY", "magic")
     with pytest.raises(ValidationError, match="strategy"):
         Settings.load()
+
+
+def test_the_api_token_is_secret_in_reprs(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("BEACONLOC_API_TOKEN", "hunter2-long-token")
+    monkeypatch.setenv("BEACONLOC_CORS_ORIGINS", "https://ops.example")
+    s = Settings.load()
+    assert s.api_token is not None and s.api_token.get_secret_value() == "hunter2-long-token"
+    assert "hunter2" not in repr(s) and "hunter2" not in str(s.model_dump())
+    assert s.cors_origins == ["https://ops.example"]
