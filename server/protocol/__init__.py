@@ -1,4 +1,4 @@
-"""The contract shared with clients: scenario interchange format and (later) bus messages.
+"""The contract shared with clients: key expressions, bus messages, scenario and map files.
 
-Depends on nothing but the standard library and numpy.
+Depends on nothing but the standard library, numpy and msgspec (the encoder).
 """

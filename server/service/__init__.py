@@ -1,1 +1,1 @@
-"""Service layer: runs the estimation core over scenarios and (later) live robot sessions."""
+"""Service layer: live robot sessions, maps and beacons, and the offline scenario runner."""
