@@ -1,15 +1,33 @@
-"""The ``beaconloc simulate`` subcommand: simulate a scenario and write it to a directory."""
+"""The ``beaconloc simulate`` subcommand: simulate a scenario and write it to a directory.
+
+With ``--camera`` it also renders the RGB-D camera at the true pose every ``--frame-every``
+steps into ``OUT_DIR/camera`` (format: :mod:`clients.camera.frames`)."""
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
 
 from clients.sim.config import BEACON_KINDS, SimConfig
 from clients.sim.world import simulate
 from server.protocol.scenario import write_scenario
+
+if TYPE_CHECKING:  # the camera (and OpenCV) is imported only when --camera asks for it
+    from clients.camera.render import CameraModel, Lighting
+    from clients.camera.scene import Scene
+
+DEFAULT_FRAME_EVERY = 8
+"""A frame every 0.8 s (0.32 m of path): 2500 steps -> 313 frames, about 240 MB (a lit
+frame is about 0.52 MB of RGB and 0.25 MB of depth PNG; the sensor noise does not
+compress). ``--frame-every 5`` (2 Hz, the live camera's rate) makes about 380 MB."""
+DEFAULT_DARK_GAIN = 0.08
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,6 +104,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="K",
         help="kidnap the robot at step K (repeatable)",
     )
+    cam = parser.add_argument_group("camera (RGB-D frames, see clients.camera)")
+    cam.add_argument(
+        "--camera", action="store_true", help="also render RGB-D frames into OUT_DIR/camera"
+    )
+    cam.add_argument(
+        "--frame-every",
+        type=int,
+        default=DEFAULT_FRAME_EVERY,
+        metavar="K",
+        help="a frame every K steps (about 0.77 MB per frame)",
+    )
+    cam.add_argument(
+        "--dark-region",
+        action="append",
+        default=[],
+        metavar="XMIN,YMIN,XMAX,YMAX[,GAIN]",
+        help=f"dim surfaces seen in this world rectangle to GAIN (default {DEFAULT_DARK_GAIN}); "
+        "repeatable",
+    )
+    cam.add_argument(
+        "--scene-seed", type=int, default=0, metavar="S", help="seed of the textured scene"
+    )
+    cam.add_argument(
+        "--camera-fov", type=float, default=90.0, metavar="DEG", help="horizontal field of view"
+    )
+    cam.add_argument(
+        "--camera-max-range", type=float, default=6.0, metavar="M", help="depth range limit, m"
+    )
+
+
+def parse_dark_region(text: str) -> list[float]:
+    """``"xmin,ymin,xmax,ymax[,gain]"`` -> 5 floats (ValueError if malformed)."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(
+            f"--dark-region {text!r}: expected numbers xmin,ymin,xmax,ymax[,gain]"
+        ) from None
+    if len(values) == 4:
+        values.append(DEFAULT_DARK_GAIN)
+    if len(values) != 5:
+        raise ValueError(f"--dark-region {text!r}: expected 4 or 5 numbers")
+    return values
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
@@ -112,6 +173,9 @@ def run(args: argparse.Namespace) -> int:
     """
     try:
         config = config_from_args(args)
+        camera_setup = _camera_setup(args, config) if args.camera else None
+        if not args.camera and (args.dark_region or args.frame_every != DEFAULT_FRAME_EVERY):
+            raise ValueError("--dark-region and --frame-every need --camera")
         scenario = simulate(config, args.seed)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -121,12 +185,63 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {out} already holds a scenario; pass --force to overwrite", file=sys.stderr)
         return 2
     write_scenario(out, scenario)
-    print(
+    summary = (
         f"wrote {args.out_dir}: {scenario.n_steps} steps, {len(scenario.landmarks.ids)} "
         f"landmarks, {len(scenario.beacons.ids)} beacons, "
         f"{len(scenario.observations.step)} readings, {len(scenario.detections.step)} detections"
     )
+    stale = out / "camera"
+    if camera_setup is None:
+        if (stale / "camera.json").exists():
+            shutil.rmtree(stale)  # frames of an overwritten scenario would no longer match
+    else:
+        from clients.camera.frames import write_frames
+
+        t0 = time.perf_counter()
+        if scenario.groundtruth is None:  # the simulator always has the truth
+            raise RuntimeError("simulated scenario without ground truth")
+        n = write_frames(
+            out,
+            scenario.groundtruth.poses,
+            scene=camera_setup.scene,
+            scene_seed=args.scene_seed,
+            camera=camera_setup.camera,
+            lighting=camera_setup.lighting,
+            frame_every=args.frame_every,
+            rng=_camera_rng(args.seed),
+        )
+        summary += f", {n} camera frames ({time.perf_counter() - t0:.1f} s)"
+    print(summary)
     return 0
+
+
+class _CameraSetup(NamedTuple):
+    scene: Scene
+    camera: CameraModel
+    lighting: Lighting
+
+
+def _camera_setup(args: argparse.Namespace, config: SimConfig) -> _CameraSetup:
+    """Scene, camera and lighting the options ask for (ValueError if invalid)."""
+    from clients.camera.render import CameraModel, Lighting
+    from clients.camera.scene import make_scene
+
+    if args.frame_every < 1:
+        raise ValueError(f"--frame-every must be >= 1, got {args.frame_every}")
+    if args.scene_seed < 0:
+        raise ValueError(f"--scene-seed must be >= 0, got {args.scene_seed}")
+    lighting = Lighting.dark([parse_dark_region(r) for r in args.dark_region])
+    camera = CameraModel(hfov_deg=args.camera_fov, max_range=args.camera_max_range)
+    scene = make_scene(
+        args.scene_seed, room=config.room, waypoints=config.waypoints, max_range=camera.max_range
+    )
+    return _CameraSetup(scene=scene, camera=camera, lighting=lighting)
+
+
+def _camera_rng(seed: int) -> np.random.Generator:
+    """The camera noise stream: the 5th child of ``SeedSequence(seed)``, independent of the
+    four the simulator draws from (kidnaps, odometry, landmark sensor, beacons)."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(5)[4])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
