@@ -80,6 +80,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "the viewer's cost per render pass (3 × 2000 and 1 × 20,000 particles)",
     ),
+    "camera": (
+        "clients.camera.bench",
+        "add_arguments",
+        "run",
+        "RGB-D rendering and SIFT front-end time per 640 × 480 frame, features per frame",
+    ),
 }
 
 
