@@ -22,6 +22,7 @@ from server.protocol.messages import (
     ProtocolError,
     RobotCommand,
     Truth,
+    VisualFeatures,
     decode,
     encode,
     encoding_of,
@@ -29,9 +30,19 @@ from server.protocol.messages import (
     f64_array,
     i64,
     i64_array,
+    visual_arrays,
+    visual_fields,
 )
 
-ALL_TYPES = (Odometry, LandmarkObservations, BeaconObservations, Truth, PoseReport, RobotCommand)
+ALL_TYPES = (
+    Odometry,
+    LandmarkObservations,
+    BeaconObservations,
+    VisualFeatures,
+    Truth,
+    PoseReport,
+    RobotCommand,
+)
 
 
 def examples() -> list[Message]:
@@ -66,6 +77,13 @@ def examples() -> list[Message]:
         ),
         RobotCommand(robot_id="r1", seq=0, t=5.0, kind="kidnap", x=1.0, y=2.0, theta=-1.5),
         RobotCommand(robot_id="r1", seq=1, t=6.0, kind="kidnap"),
+        VisualFeatures(
+            robot_id="r1",
+            seq=5,
+            t=1.3,
+            **visual_fields([[2.0, 0.5, 1.2], [4.5, -1.0, 0.3]], np.arange(256) % 256),
+        ),
+        VisualFeatures(robot_id="r1", seq=6, t=1.4, points=b"", descriptors=b""),
     ]
 
 
@@ -329,3 +347,39 @@ def test_keys_reject_unknown_topics() -> None:
 )
 def test_parse_robot_rejects_other_keys(key: str) -> None:
     assert Keys().parse_robot(key) is None
+
+
+# -- visual features -----------------------------------------------------------------------------
+
+
+def features(k: int = 3) -> VisualFeatures:
+    rng = np.random.default_rng(0)
+    return VisualFeatures(
+        robot_id="r1",
+        seq=0,
+        t=1.0,
+        **visual_fields(rng.uniform(-3, 3, (k, 3)), rng.integers(0, 256, (k, 128))),
+    )
+
+
+def test_visual_features_arrays_round_trip() -> None:
+    msg = features(4)
+    points, desc = visual_arrays(decode(VisualFeatures, encode(msg)))
+    assert points.shape == (4, 3) and desc.shape == (4, 128) and desc.dtype == np.uint8
+    np.testing.assert_array_equal(desc, np.frombuffer(msg.descriptors, np.uint8).reshape(4, 128))
+    np.testing.assert_allclose(points, np.frombuffer(msg.points, "<f4").reshape(4, 3))
+
+
+def test_visual_features_inconsistent_sizes_are_rejected() -> None:
+    msg = features(3)
+    with pytest.raises(ProtocolError, match=r"'points'.*whole number"):
+        decode(VisualFeatures, corrupt(msg, points=msg.points[:-1]))
+    with pytest.raises(ProtocolError, match=r"'descriptors'.*expected 384"):
+        decode(VisualFeatures, corrupt(msg, descriptors=msg.descriptors[:-128]))
+    bad = np.frombuffer(msg.points, "<f4").copy()
+    bad[4] = np.nan
+    with pytest.raises(ProtocolError, match="NaN"):
+        decode(VisualFeatures, corrupt(msg, points=bad.tobytes()))
+    huge = visual_fields(np.zeros((3000, 3)), np.zeros((3000, 128)))
+    with pytest.raises(ProtocolError, match="exceed the limit"):
+        decode(VisualFeatures, corrupt(msg, **huge))

@@ -6,6 +6,7 @@ key                                   direction                  payload (``mess
 ``<prefix>/robot/<id>/odom``          robot → server             :class:`Odometry`
 ``<prefix>/robot/<id>/landmarks``     robot → server             :class:`LandmarkObservations`
 ``<prefix>/robot/<id>/beacons``       robot → server             :class:`BeaconObservations`
+``<prefix>/robot/<id>/features``      robot → server             :class:`VisualFeatures`
 ``<prefix>/robot/<id>/truth``         simulator → anyone         :class:`Truth` (never fed
                                                                  to the filter)
 ``<prefix>/robot/<id>/pose``          server → anyone; also a    :class:`PoseReport`
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 DEFAULT_PREFIX = "beaconloc"
-ROBOT_TOPICS = ("odom", "landmarks", "beacons", "truth", "pose", "cmd", "alive")
+ROBOT_TOPICS = ("odom", "landmarks", "beacons", "features", "truth", "pose", "cmd", "alive")
 
 
 def check_id(value: str, what: str = "robot id") -> str:

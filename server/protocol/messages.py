@@ -27,6 +27,10 @@ from .keys import ID_PATTERN
 PROTOCOL_VERSION = 1
 MAX_READINGS = 4096
 """Upper bound on K in one message (larger messages are rejected)."""
+MAX_FEATURES = 2048
+"""Upper bound on K in one :class:`VisualFeatures` message."""
+DESCRIPTOR_SIZE = 128
+"""Bytes per SIFT descriptor in :class:`VisualFeatures`."""
 
 
 class ProtocolError(ValueError):
@@ -69,6 +73,24 @@ class BeaconObservations(msgspec.Struct, frozen=True, kw_only=True):
     t: float
     ids: list[str]
     rssi: bytes
+
+
+class VisualFeatures(msgspec.Struct, frozen=True, kw_only=True):
+    """SIFT features of one RGB-D frame, from the robot's front end (``robot/<id>/features``).
+
+    ``points``: K × 3 float32 ("<f4"), row-major, each feature's 3-D point in the robot
+    frame (x forward, y left, z up; metres; origin on the floor under the robot's centre).
+    ``descriptors``: K × 128 uint8, row-major, SIFT descriptors as OpenCV scales them
+    (each component min(512·v, 255) of the unit-norm vector, rounded). The server matches
+    them against the map's descriptors; K ≤ :data:`MAX_FEATURES`.
+    """
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    points: bytes
+    descriptors: bytes
 
 
 class Truth(msgspec.Struct, frozen=True, kw_only=True):
@@ -119,9 +141,24 @@ class RobotCommand(msgspec.Struct, frozen=True, kw_only=True):
     theta: float | None = None
 
 
-Message = Odometry | LandmarkObservations | BeaconObservations | Truth | PoseReport | RobotCommand
+Message = (
+    Odometry
+    | LandmarkObservations
+    | BeaconObservations
+    | VisualFeatures
+    | Truth
+    | PoseReport
+    | RobotCommand
+)
 M = TypeVar(
-    "M", Odometry, LandmarkObservations, BeaconObservations, Truth, PoseReport, RobotCommand
+    "M",
+    Odometry,
+    LandmarkObservations,
+    BeaconObservations,
+    VisualFeatures,
+    Truth,
+    PoseReport,
+    RobotCommand,
 )
 
 
@@ -167,6 +204,22 @@ def f64(values: Any) -> bytes:
 def i64(values: Any) -> bytes:
     """Little-endian int64 bytes of a 1-D sequence."""
     return np.ascontiguousarray(values, dtype="<i8").tobytes()
+
+
+def visual_arrays(
+    msg: VisualFeatures,
+) -> tuple[NDArray[np.float64], NDArray[np.uint8]]:
+    """``(points (K, 3) float64, descriptors (K, 128) uint8)`` of a validated message."""
+    points = np.frombuffer(msg.points, dtype="<f4").reshape(-1, 3).astype(np.float64)
+    desc = np.frombuffer(msg.descriptors, dtype=np.uint8).reshape(-1, DESCRIPTOR_SIZE).copy()
+    return points, desc
+
+
+def visual_fields(points: Any, descriptors: Any) -> dict[str, bytes]:
+    """``points``/``descriptors`` bytes for :class:`VisualFeatures` from arrays."""
+    pts = np.ascontiguousarray(points, dtype="<f4").reshape(-1, 3)
+    desc = np.ascontiguousarray(descriptors, dtype=np.uint8).reshape(-1, DESCRIPTOR_SIZE)
+    return {"points": pts.tobytes(), "descriptors": desc.tobytes()}
 
 
 def f64_array(name: str, raw: bytes) -> NDArray[np.float64]:
@@ -223,6 +276,21 @@ def _validate(msg: Message) -> None:
             raise ProtocolError(f"{len(msg.ids)} detections exceed the limit of {MAX_READINGS}")
         if np.isinf(rssi).any():
             raise ProtocolError("field 'rssi' contains infinity (use NaN for 'not measured')")
+    elif isinstance(msg, VisualFeatures):
+        if len(msg.points) % 12:
+            raise ProtocolError(
+                f"field 'points': {len(msg.points)} bytes is not a whole number of 3 float32"
+            )
+        k = len(msg.points) // 12
+        if k > MAX_FEATURES:
+            raise ProtocolError(f"{k} features exceed the limit of {MAX_FEATURES}")
+        if len(msg.descriptors) != k * DESCRIPTOR_SIZE:
+            raise ProtocolError(
+                f"field 'descriptors': {len(msg.descriptors)} bytes for {k} points; "
+                f"expected {k * DESCRIPTOR_SIZE} ({DESCRIPTOR_SIZE} per feature)"
+            )
+        if not np.isfinite(np.frombuffer(msg.points, dtype="<f4")).all():
+            raise ProtocolError("field 'points' contains NaN or infinity")
     elif isinstance(msg, Truth):
         for name in ("x", "y", "theta"):
             _finite(name, getattr(msg, name))
