@@ -493,6 +493,7 @@ class EkfSlam:
                 table = np.array([self._descriptors[j] for j in rows], dtype=np.uint8)
             else:
                 f = np.array([self._descriptors[j] for j in rows], dtype=np.float64)
+                f = f.reshape(-1, length)
                 table = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-300)
             self._desc_cache[key] = (np.array(rows, dtype=np.int64), table.reshape(-1, length))
         return self._desc_cache[key]
