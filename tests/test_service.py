@@ -20,12 +20,14 @@ from server.protocol.messages import (
     LandmarkObservations,
     Odometry,
     PoseReport,
+    VisualFeatures,
     decode,
     encode,
     encoding_of,
     f64,
     f64_array,
     i64,
+    visual_fields,
 )
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
@@ -357,3 +359,92 @@ def test_a_mapping_session_builds_a_map_that_localization_then_uses(tmp_path, wo
         wait_for(lambda: t_of(service, "m1") == robot.t(349))
         assert service.robot("m1").map_id == "built"
         assert error_of(service, "m1", world, 349) < 0.4  # within the young map's own error
+
+
+# -- visual features ---------------------------------------------------------------------------
+
+
+def landmark_sift(n: int) -> np.ndarray:
+    """A random SIFT-like uint8 descriptor per landmark (fixed seed)."""
+    d = np.abs(np.random.default_rng(5).normal(size=(n, 128)))
+    return np.asarray(np.clip(255 * d / d.max(axis=1, keepdims=True), 0, 255), dtype=np.uint8)
+
+
+def features_msg(world: Scenario, robot_id: str, k: int, t: float, rng) -> VisualFeatures:
+    """Step k's landmark readings as a camera front end would send them: 3-D points and
+    noisy descriptors, plus clutter features that look like landmarks elsewhere."""
+    o = world.observations
+    sel = np.flatnonzero(o.step == k)
+    desc = landmark_sift(len(world.landmarks.ids))
+    r, b = o.range[sel], o.bearing[sel]
+    pts = np.column_stack([r * np.cos(b), r * np.sin(b), np.full(sel.size, 1.2)])
+    d = desc[o.landmark_id[sel]].astype(float) + rng.normal(scale=5, size=(sel.size, 128))
+    clutter = rng.integers(0, len(desc), 2)
+    pts = np.vstack([pts, np.column_stack([rng.uniform(1, 5, (2, 2)), np.ones(2)])])
+    d = np.vstack([d, desc[clutter]])
+    return VisualFeatures(robot_id=robot_id, seq=k, t=t, **visual_fields(pts, np.clip(d, 0, 255)))
+
+
+def test_a_robot_sending_visual_features_is_localized_by_descriptor(tmp_path, world) -> None:
+    store = make_store(tmp_path / "db.sqlite", world)
+    desc = landmark_sift(len(world.landmarks.ids))
+    lm = world.landmarks
+    store.create_map(MapRecord(id="visual", name="with descriptors", room=world.room))
+    store.replace_landmarks(
+        "visual",
+        [
+            LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1]), descriptor=desc[i].tobytes())
+            for i, p in zip(lm.ids, lm.xyz, strict=True)
+        ],
+    )
+    store.close()
+    service = LocalizationService(
+        SqliteStore(tmp_path / "db.sqlite"),
+        ServiceConfig(n_particles=500, seed=1, default_map="visual"),
+    )
+    service.start()
+    bus = InMemoryBus()
+    robot_bus = bus.peer()
+    bridge = BusBridge(bus, service, keys=KEYS, instance="test")
+    rng = np.random.default_rng(0)
+    try:
+        robot = Robot(robot_bus, "cam1", world)
+        for k in range(300):
+            robot.odom(k)
+            msg = features_msg(world, "cam1", k, robot.t(k), rng)
+            robot_bus.publish(KEYS.robot("cam1", "features"), encode(msg))
+        wait_for(lambda: t_of(service, "cam1") == robot.t(299))
+        assert error_of(service, "cam1", world, 299) < 0.2
+        c = service.robot("cam1").counters
+        assert c["visual_frames"] == 300
+        assert c["visual_inliers"] > 0.8 * (world.observations.step < 300).sum()
+        assert c["visual_matches"] - c["visual_inliers"] > 0  # clutter was rejected
+        # the same robot's features against a map without descriptors: counted, no harm
+        service.set_robot_map("cam1", "paper")
+        robot_bus.publish(
+            KEYS.robot("cam1", "features"),
+            encode(features_msg(world, "cam1", 300, robot.t(300), rng)),
+        )
+        robot.odom(300)
+        wait_for(lambda: service.robot("cam1").counters["visual_frames_without_map"] == 1)
+    finally:
+        bridge.close()
+        service.stop()
+        robot_bus.close()
+        bus.close()
+
+
+def test_radio_beacon_parameters_reach_the_filter(tmp_path, world) -> None:
+    store = make_store(tmp_path / "db.sqlite", world, beacons=False)
+    store.create_beacon(
+        "paper",
+        BeaconRecord(
+            id="wifi", x=3.0, y=4.0, radius=5.0, kind="radio", tx_power_dbm=-35.0, sigma_db=4.0
+        ),
+    )
+    store.close()
+    service = LocalizationService(SqliteStore(tmp_path / "db.sqlite"), ServiceConfig())
+    params = service.map_model("paper").beacons.radio_params
+    assert params is not None
+    np.testing.assert_array_equal(params[0, [0, 2]], [-35.0, 4.0])
+    assert np.isnan(params[0, 1])  # not given: the filter's default

@@ -22,7 +22,7 @@ from server.service.session import Snapshot
 
 log = logging.getLogger("beaconloc.bridge")
 POSE_ENCODING = encoding_of(PoseReport)
-INPUT_TOPICS = ("odom", "landmarks", "beacons")
+INPUT_TOPICS = ("odom", "landmarks", "beacons", "features")
 
 
 def pose_report(snap: Snapshot) -> PoseReport:

@@ -24,11 +24,12 @@ Pure numpy; randomness from the passed ``numpy.random.Generator``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .landmark_model import RangeBearingSensor
 from .se2 import wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -36,6 +37,22 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 SIFT_SIZE = 128
+VISUAL_SIGMA_RANGE = 0.05
+"""σ of a visual reading's range, m: RGB-D depth noise at a few metres (σ_z ≈ 0.03 m at
+4.5 m for a Kinect-like camera) plus the spread of a keypoint's 3-D point."""
+VISUAL_SIGMA_BEARING = float(np.deg2rad(0.7))
+"""σ of a visual reading's bearing: a few pixels of keypoint jitter at ~320 px focal length."""
+VISUAL_OUTLIER_PROB = 0.1
+
+
+def visual_sensor(base: RangeBearingSensor) -> RangeBearingSensor:
+    """``base``'s geometry with the noise of readings made from matched visual features."""
+    return replace(
+        base,
+        sigma_range=VISUAL_SIGMA_RANGE,
+        sigma_bearing=VISUAL_SIGMA_BEARING,
+        outlier_prob=VISUAL_OUTLIER_PROB,
+    )
 
 
 def unit_rows(descriptors: ArrayLike) -> NDArray[np.float32]:

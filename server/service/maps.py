@@ -2,13 +2,41 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from server.core.maps import BeaconMap, LandmarkMap, Room
+from server.core.visual import SIFT_SIZE, DescriptorIndex, VisualMatcher
 
 ROOM_MARGIN_M = 1.0
+
+
+def sift_descriptor(raw: bytes | None) -> np.ndarray | None:
+    """A stored descriptor as a 128-D float vector, if it is a SIFT one: 128 bytes are
+    uint8 components (as the bus carries them), 512 bytes little-endian float32 (as
+    ``map build`` writes a visual map). Anything else is not SIFT: None."""
+    if raw is None:
+        return None
+    if len(raw) == SIFT_SIZE:
+        return np.frombuffer(raw, dtype=np.uint8).astype(np.float32)
+    if len(raw) == 4 * SIFT_SIZE:
+        v = np.frombuffer(raw, dtype="<f4").astype(np.float32)
+        return v if np.isfinite(v).all() else None
+    return None
+
+
+def visual_matcher(
+    ids: np.ndarray, xy: np.ndarray, descriptors: Sequence[bytes | None]
+) -> VisualMatcher | None:
+    """A matcher over the landmarks that have SIFT descriptors (None if none has)."""
+    rows = [(k, d) for k, d in enumerate(sift_descriptor(r) for r in descriptors) if d is not None]
+    if not rows:
+        return None
+    keep = np.array([k for k, _ in rows], dtype=np.int64)
+    table = np.stack([d for _, d in rows])
+    return VisualMatcher(DescriptorIndex(ids[keep], xy[keep], table))
 
 
 @dataclass(frozen=True)
@@ -20,6 +48,9 @@ class MapModel:
     landmarks: LandmarkMap
     beacons: BeaconMap
     room: Room
+    visual: VisualMatcher | None = None
+    """Descriptor matcher over the landmarks that carry SIFT descriptors, if any do; its
+    index ids are landmark ids (map rows via ``landmarks.indices``)."""
 
     @classmethod
     def build(
@@ -35,6 +66,7 @@ class MapModel:
         beacon_kind: list[str],
         room: Room | None,
         beacon_radio_params: list[tuple[float, float, float]] | None = None,
+        landmark_descriptors: Sequence[bytes | None] | None = None,
     ) -> MapModel:
         """``beacon_radio_params``: per beacon (tx power dBm, path-loss exponent, sigma dB),
         NaN where the filter's default applies."""
@@ -46,8 +78,14 @@ class MapModel:
             np.asarray(beacon_xy).reshape(-1, 2),
             beacon_radius,
             tuple(beacon_kind),
+            None if beacon_radio_params is None else np.asarray(beacon_radio_params).reshape(-1, 3),
         )
-        return cls(map_id, revision, lm, bm, room or derive_room(lm, bm))
+        visual = None
+        if landmark_descriptors is not None:
+            if len(landmark_descriptors) != len(lm):
+                raise ValueError("landmark_descriptors must have one entry per landmark")
+            visual = visual_matcher(lm.ids, lm.xy, landmark_descriptors)
+        return cls(map_id, revision, lm, bm, room or derive_room(lm, bm), visual)
 
 
 def derive_room(landmarks: LandmarkMap, beacons: BeaconMap) -> Room:

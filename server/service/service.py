@@ -34,6 +34,7 @@ from server.protocol.messages import (
     LandmarkObservations,
     Odometry,
     ProtocolError,
+    VisualFeatures,
     decode,
 )
 from server.service.maps import MapModel
@@ -54,6 +55,7 @@ TOPIC_TYPES: dict[str, type] = {
     "odom": Odometry,
     "landmarks": LandmarkObservations,
     "beacons": BeaconObservations,
+    "features": VisualFeatures,
 }
 
 
@@ -274,6 +276,8 @@ class LocalizationService:
             snaps = session.on_odometry(msg, received)
         elif isinstance(msg, LandmarkObservations):
             snaps = session.on_landmarks(msg, received)
+        elif isinstance(msg, VisualFeatures):
+            snaps = session.on_features(msg, received)
         else:
             snaps = session.on_beacons(msg, received)
         if snaps:
@@ -534,6 +538,7 @@ class LocalizationService:
             revision=revision,
             landmark_ids=[lm.id for lm in landmarks],
             landmark_xy=[(lm.x, lm.y) for lm in landmarks],
+            landmark_descriptors=[lm.descriptor for lm in landmarks],
             beacon_ids=[b.id for b in beacons],
             beacon_xy=[(b.x, b.y) for b in beacons],
             beacon_radius=[b.radius for b in beacons],

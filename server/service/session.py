@@ -22,19 +22,22 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, SlamReadings
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
+from server.core.visual import visual_sensor
 from server.protocol.messages import (
     BeaconObservations,
     LandmarkObservations,
     Odometry,
+    VisualFeatures,
     f64_array,
     i64_array,
+    visual_arrays,
 )
 from server.service.maps import MapModel
 
@@ -83,6 +86,11 @@ class Counters:
     unknown_beacon_detections: int = 0
     beacon_detections_used: int = 0
     mapping_rejected_frames: int = 0
+    visual_frames: int = 0
+    visual_features: int = 0
+    visual_matches: int = 0
+    visual_inliers: int = 0
+    visual_frames_without_map: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -94,6 +102,11 @@ class _Frame:
     first_seen: float
     landmarks: LandmarkObservations | None = None
     beacons: BeaconObservations | None = None
+    features: VisualFeatures | None = None
+
+    @property
+    def has_readings(self) -> bool:
+        return self.landmarks is not None or self.features is not None
 
 
 @dataclass
@@ -150,6 +163,9 @@ class RobotSession:
         """Whether this robot sends beacon messages (None until its first frame tells)."""
         self._sends_odometry = False
         self._steps = 0
+        self._visual_model = False
+        self._match_rng = localizer.rng.spawn(1)[0]
+        """RANSAC's draws: a stream of their own, so features do not shift the filter's."""
         self.mapper: EkfSlam | None = None
         """An EKF-SLAM mapping session fed by the same stream, when one runs."""
         self.mapping_frames = 0
@@ -183,16 +199,34 @@ class RobotSession:
     def on_landmarks(self, msg: LandmarkObservations, now: float) -> list[Snapshot]:
         return self._on_observation(msg, now)
 
+    def on_features(self, msg: VisualFeatures, now: float) -> list[Snapshot]:
+        """A camera frame's SIFT features: matched to the map's descriptors when applied."""
+        if not self._visual_model:
+            self._use_visual_model()
+        return self._on_observation(msg, now)
+
+    def _use_visual_model(self) -> None:
+        """A robot that sends features is localized with the visual reading model (depth
+        noise and keypoint jitter, not the ideal range-bearing sensor's sigmas)."""
+        self._visual_model = True
+        cfg = self.localizer.config
+        self.localizer.config = replace(cfg, sensor=visual_sensor(cfg.sensor))
+
     def on_beacons(self, msg: BeaconObservations, now: float) -> list[Snapshot]:
         self._sends_beacons = True
         return self._on_observation(msg, now)
 
     def _on_observation(
-        self, msg: LandmarkObservations | BeaconObservations, now: float
+        self, msg: LandmarkObservations | BeaconObservations | VisualFeatures, now: float
     ) -> list[Snapshot]:
         self.counters.received += 1
         self.last_seen = now
-        topic = "landmarks" if isinstance(msg, LandmarkObservations) else "beacons"
+        if isinstance(msg, LandmarkObservations):
+            topic = "landmarks"
+        elif isinstance(msg, VisualFeatures):
+            topic = "features"
+        else:
+            topic = "beacons"
         if not self._check_seq(topic, msg.seq):
             return []
         if msg.t <= self._applied_t + T_EPS:  # its frame's time has been applied already
@@ -201,6 +235,8 @@ class RobotSession:
         frame = self._frame(msg.t, now)
         if isinstance(msg, LandmarkObservations):
             frame.landmarks = msg
+        elif isinstance(msg, VisualFeatures):
+            frame.features = msg
         else:
             frame.beacons = msg
         return self.release(now)
@@ -218,7 +254,7 @@ class RobotSession:
         out: list[Snapshot] = []
         for t in sorted(self._frames):
             frame = self._frames[t]
-            complete = frame.landmarks is not None and (
+            complete = frame.has_readings and (
                 frame.beacons is not None or self._sends_beacons is False
             )
             moved = self._odom_t >= t - T_EPS or not self._sends_odometry
@@ -248,6 +284,8 @@ class RobotSession:
                 ]
             )
             readings = LandmarkReadings(index=rows, z=z)
+        if frame.features is not None:
+            readings = self._match(frame.features, readings)
         beacons = BeaconReadings.none_detected(len(self.map.beacons))
         if frame.beacons is not None:
             detected = beacons.detected.copy()
@@ -272,6 +310,32 @@ class RobotSession:
         self._applied_t = max(self._applied_t, frame.t)
         self.counters.applied_frames += 1
         return self._snapshot(result, frame.t, now)
+
+    def _match(self, msg: VisualFeatures, readings: LandmarkReadings) -> LandmarkReadings:
+        """Readings of the map landmarks that ``msg``'s features match (RANSAC inliers),
+        appended to ``readings``; the candidates come from around the current estimate."""
+        points, desc = visual_arrays(msg)
+        self.counters.visual_frames += 1
+        self.counters.visual_features += int(points.shape[0])
+        matcher = self.map.visual
+        if matcher is None:
+            self.counters.visual_frames_without_map += 1
+            return readings
+        prior = self.latest
+        m = matcher.match(
+            points,
+            desc,
+            self._match_rng,
+            prior_xy=None if prior is None else prior.mean[:2],
+            prior_std=np.inf if prior is None else prior.position_std,
+        )
+        self.counters.visual_matches += m.n_matches
+        self.counters.visual_inliers += m.n_inliers
+        rows = self.map.landmarks.indices(matcher.index.ids[m.landmark[m.inlier]])
+        return LandmarkReadings(
+            index=np.concatenate([readings.index, rows]),
+            z=np.concatenate([readings.z, m.z[m.inlier]]),
+        )
 
     def _snapshot(self, result: StepResult, t: float, now: float) -> Snapshot:
         self._steps += 1
