@@ -21,10 +21,11 @@ Per landmark: ``id`` a unique integer in [0, 2^62]; ``x``, ``y`` finite; ``z`` f
 null; ``cov`` the 2 × 2 xy covariance (m², symmetric, positive semi-definite) or null;
 ``observations`` the number of sightings, ≥ 0; ``descriptor`` (optional) the base64 of the
 landmark's descriptor bytes (uint8 descriptors as they are, float descriptors as little-endian
-float32), or null. The writer leaves ``descriptor`` out when it is null, so that a map without
-descriptors is exactly what ``POST /api/v1/maps/import`` accepts (its landmark schema has no
-``descriptor`` field yet). Unknown top-level keys are ignored; unknown landmark keys are
-errors (as in the REST API), which catches misspelt fields.
+float32; a SIFT descriptor is 128 uint8 or 512 float32 bytes), or null. The writer leaves
+``descriptor`` out when it is null. A map file is exactly what ``POST /api/v1/maps/import``
+accepts, descriptors included, so a visual map built offline can be served live. Unknown
+top-level keys are ignored; unknown landmark keys are errors (as in the REST API), which
+catches misspelt fields.
 
 :func:`read_map_file` raises :class:`MapFileError` naming the file, the JSON line (syntax
 errors) or the field (e.g. ``landmarks[3].cov``) and the reason.
