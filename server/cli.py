@@ -54,6 +54,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "run",
         "reproduce the paper's Table 2 and Figs. 11, 13, 14 over many seeds",
     ),
+    "reproduce-visual": (
+        "server.experiments.reproduce_visual",
+        "add_arguments",
+        "run",
+        "the visual pipeline end to end: camera, SIFT, EKF-SLAM map, localization, lit vs dark",
+    ),
 }
 BENCH: dict[str, tuple[str, str, str, str]] = {
     "pf": (

@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Any
 
 from server.core.localizer import STRATEGIES
 from server.core.maps import LandmarkMap
 from server.protocol.mapfile import MapFileError, read_map_file
-from server.protocol.scenario import ScenarioError, read_scenario
+from server.protocol.scenario import Scenario, ScenarioError, read_scenario
 from server.service.evaluate import evaluate, prepare
 
 
@@ -38,6 +39,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="localize on this beaconloc.map/1 file (e.g. from `map build`) instead of the "
         "scenario's true landmarks",
     )
+    p.add_argument(
+        "--pipeline",
+        choices=("ideal", "visual"),
+        default="ideal",
+        help="ideal: the scenario's range-bearing readings with ids; visual: its camera frames "
+        "through the SIFT front end, matched to a visual map (--map, or one built from this "
+        "scenario first)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -56,6 +65,13 @@ def run(args: argparse.Namespace) -> int:
     if scenario.groundtruth is None:
         print(f"error: {args.scenario} has no groundtruth.csv to score against", file=sys.stderr)
         return 2
+    if args.pipeline == "visual":
+        try:
+            metrics = _evaluate_visual(args, scenario)
+        except (ValueError, MapFileError, OSError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        return _print(metrics, args.json)
     landmarks = None
     if args.map is not None:
         try:
@@ -74,7 +90,60 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.map is not None:
         metrics["map_file"] = str(args.map)
-    if args.json:
+    return _print(metrics, args.json)
+
+
+def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:
+    from server.experiments.visual import (
+        build_visual_map,
+        extract_frames,
+        localize_visual,
+        map_score,
+        run_metrics,
+        visual_map_from_file,
+        visual_map_of,
+    )
+
+    frames = extract_frames(args.scenario)
+    extra: dict[str, Any] = {}
+    if args.map is not None:
+        vmap = visual_map_from_file(read_map_file(args.map))
+        extra["map_file"] = str(args.map)
+    else:  # map this very run first (optimistic: the same trajectory twice)
+        build = build_visual_map(scenario, frames)
+        vmap = visual_map_of(build.ekf)
+        extra.update(map_score(vmap, build, scenario), map_file=None)
+    res = localize_visual(
+        scenario,
+        frames,
+        vmap,
+        strategy=args.strategy,
+        n_particles=args.particles,
+        seed=args.seed,
+        use_beacons=not args.no_beacons and args.strategy != "none",
+    )
+    regions = [r[:4] for r in _camera_meta(args.scenario).get("dark_regions", [])]
+    metrics = run_metrics(scenario, res, dark_regions=regions or None)
+    metrics.update(extra)
+    metrics.update(
+        pipeline="visual",
+        strategy=args.strategy,
+        particles=args.particles,
+        seed=args.seed,
+        map_landmarks=len(vmap),
+    )
+    return metrics
+
+
+def _camera_meta(scenario_dir: str) -> dict[str, Any]:
+    from clients.camera.frames import load_camera
+
+    _, meta = load_camera(scenario_dir)
+    return dict(meta)
+
+
+def _print(metrics: dict[str, Any], as_json: bool) -> int:
+    if as_json:
         print(json.dumps(metrics, sort_keys=True))
         return 0
     width = max(len(k) for k in metrics)

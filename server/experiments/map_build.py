@@ -428,6 +428,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="plain EKF for comparison: no first-estimates Jacobians, no iterated update",
     )
+    p.add_argument(
+        "--pipeline",
+        choices=("ideal", "visual"),
+        default="ideal",
+        help="ideal: the scenario's range-bearing readings; visual: its camera frames through "
+        "the SIFT front end, associated by descriptor (the map keeps each landmark's descriptor)",
+    )
     p.add_argument("--map-id", default=None, help="map id in the file (default: from MAP_FILE)")
     p.add_argument("--name", default="", help="map name in the file")
     p.add_argument("--png", metavar="FILE", default=None, help="also write a Fig. 6(a)-like PNG")
@@ -470,6 +477,8 @@ def run(args: argparse.Namespace) -> int:
         scenario = read_scenario(args.scenario)
     except (ScenarioError, FileNotFoundError) as err:
         return _fail(str(err))
+    if args.pipeline == "visual":
+        return _run_visual(args, scenario, start, output, map_id, png)
     config = EkfSlamConfig(first_estimates=False, iterations=1) if args.textbook_ekf else None
     ekf, trace = build_map(scenario, start_pose=start, unknown_ids=args.unknown_ids, config=config)
     mf = map_file_from_filter(
@@ -481,7 +490,70 @@ def run(args: argparse.Namespace) -> int:
     metrics = score(scenario, ekf, trace, unknown_ids=args.unknown_ids)
     metrics["map_file"] = str(output)
     metrics["filter"] = "textbook EKF" if args.textbook_ekf else "FEJ iterated EKF"
-    if args.json:
+    return _print(metrics, args.json)
+
+
+def _run_visual(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    start: FloatArray | None,
+    output: Path,
+    map_id: str,
+    png: Path | None,
+) -> int:
+    """``map build --pipeline visual``: EKF-SLAM on the SIFT features of the frames."""
+    from server.experiments.visual import (
+        build_visual_map,
+        extract_frames,
+        map_score,
+        visual_map_of,
+    )
+
+    try:
+        frames = extract_frames(args.scenario)
+    except (ValueError, OSError) as err:
+        return _fail(str(err))
+    build = build_visual_map(scenario, frames, start_pose=start)
+    mf = map_file_from_filter(
+        build.ekf, map_id=map_id, name=args.name, room=scenario.room, source=str(args.scenario)
+    )
+    write_map_file(output, mf)
+    vmap = visual_map_of(build.ekf)
+    metrics = map_score(vmap, build, scenario)
+    metrics.update(
+        landmarks_mapped=len(vmap),
+        frames=len(frames),
+        features_per_frame=float(build.features.mean()) if len(frames) else 0.0,
+        associated_per_frame=float(build.used.mean()) if len(frames) else 0.0,
+        frontend_ms_mean=float(frames.extract_ms.mean()) if len(frames) else 0.0,
+        step_ms_mean=float(build.step_ms.mean()),
+        wall_s=build.wall_s,
+        map_file=str(output),
+        pipeline="visual",
+    )
+    if png is not None:
+        write_png(png, scenario, build.ekf, _visual_trace(build))
+    return _print(metrics, args.json)
+
+
+def _visual_trace(build: Any) -> BuildTrace:
+    n = build.poses.shape[0]
+    return BuildTrace(
+        poses=build.poses,
+        pose_std=np.zeros((n, 3)),
+        nees=build.nees,
+        nis=np.zeros(0),
+        nis_dof=np.zeros(0, dtype=np.int64),
+        step_ms=build.step_ms,
+        true_ids=np.zeros(0, dtype=np.int64),
+        landmark_ids=np.zeros(0, dtype=np.int64),
+        kinds=np.zeros(0, dtype=np.int8),
+        wall_s=build.wall_s,
+    )
+
+
+def _print(metrics: dict[str, Any], as_json: bool) -> int:
+    if as_json:
         print(json.dumps(metrics, sort_keys=True))
         return 0
     width = max(len(k) for k in metrics)

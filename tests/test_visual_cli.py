@@ -1,0 +1,97 @@
+"""The whole visual pipeline through its commands, on a short rendered scenario:
+``simulate --camera`` → ``map build --pipeline visual`` → ``evaluate --pipeline visual``,
+and a frame rendered near a mapped pose matched against the built map."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.camera import make_scene, render
+from clients.camera.frames import load_camera
+from clients.camera.frontend import extract
+from server.cli import main
+from server.core.visual import DescriptorIndex, VisualMatcher
+from server.experiments.visual import to_world, visual_map_from_file
+from server.protocol.mapfile import read_map_file
+from server.protocol.scenario import read_scenario
+
+STEPS = 200
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("visual")
+    out = root / "run"
+    argv = ["simulate", str(out), "--camera", "--steps", str(STEPS), "--frame-every", "4"]
+    assert main([*argv, "--seed", "3"]) == 0
+    return out
+
+
+def run_json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
+    capsys.readouterr()
+    assert main(argv) == 0
+    return dict(json.loads(capsys.readouterr().out))
+
+
+def test_map_build_then_evaluate_on_the_visual_map(scenario: Path, capsys) -> None:
+    map_file = scenario.parent / "vmap.json"
+    built = run_json(
+        capsys,
+        ["map", "build", str(scenario), "-o", str(map_file), "--pipeline", "visual", "--json"],
+    )
+    assert built["pipeline"] == "visual"
+    assert built["landmarks_mapped"] > 50
+    assert built["features_per_frame"] > 50
+    assert built["mapping_path_mean_error_m"] < 0.3
+    mf = read_map_file(map_file)
+    assert all(lm.descriptor is not None and len(lm.descriptor) == 512 for lm in mf.landmarks)
+    m = run_json(
+        capsys,
+        ["evaluate", str(scenario), "--pipeline", "visual", "--map", str(map_file), "--json"],
+    )
+    for key in ("features_per_frame", "inlier_ratio", "wrong_match_rate", "frontend_ms_mean"):
+        assert key in m
+    assert m["wrong_match_rate"] < 0.05
+    assert m["inlier_ratio"] > 0.5
+    assert m["mean_position_error_m"] < 0.3
+    assert m["frames"] == STEPS // 4
+
+
+def test_a_frame_near_a_mapped_pose_matches_the_right_landmarks(scenario: Path, capsys) -> None:
+    map_file = scenario.parent / "vmap2.json"
+    run_json(
+        capsys,
+        ["map", "build", str(scenario), "-o", str(map_file), "--pipeline", "visual", "--json"],
+    )
+    vmap = visual_map_from_file(read_map_file(map_file))
+    camera, meta = load_camera(scenario)
+    sc = read_scenario(scenario)
+    assert sc.groundtruth is not None
+    pose = sc.groundtruth.poses[100] + np.array([0.1, -0.05, 0.03])
+    scene = make_scene(int(meta["scene_seed"]))
+    rgb, depth = render(scene, pose, np.random.default_rng(8), camera=camera)
+    feats = extract(rgb, depth, camera)
+    matcher = VisualMatcher(DescriptorIndex(vmap.ids, vmap.xy, vmap.descriptors))
+    m = matcher.match(
+        feats.points, feats.descriptors, np.random.default_rng(0), prior_xy=pose[:2], prior_std=0.2
+    )
+    assert m.n_inliers >= 10
+    true_xy = to_world(pose, feats.points[m.feature[m.inlier], :2])
+    err = np.hypot(*(true_xy - vmap.xy[m.landmark[m.inlier]]).T)
+    assert np.median(err) < 0.1
+    assert (err < 0.3).mean() > 0.95
+    assert m.fit.pose is not None
+    assert np.hypot(*(m.fit.pose[:2] - pose[:2])) < 0.15
+
+
+def test_a_dark_region_costs_features(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "dark"
+    argv = ["simulate", str(out), "--camera", "--steps", "60", "--frame-every", "4", "--seed", "3"]
+    assert main([*argv, "--dark-region", "0,0,16,12,0.08"]) == 0
+    m = run_json(capsys, ["evaluate", str(out), "--pipeline", "visual", "--json"])
+    assert m["features_per_frame"] < 20
+    assert m["dark_steps"] == 60
