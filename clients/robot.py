@@ -6,11 +6,16 @@ at every step of ``dt`` (0.1 s) and in this order, on ``<prefix>/robot/<id>/...`
 (:class:`BeaconObservations`, an empty list when none is detected) and ``truth``
 (:class:`Truth`). Message time is ``t = t0 + n * dt`` with ``t0`` the Unix time at start and
 ``n`` the tick count (sim seconds: a restart never goes back in time; at ``rate`` r the
-robot clock runs r times faster than the wall clock). ``seq`` counts from 0 per robot and
-topic. While running each robot holds the liveliness token ``<prefix>/robot/<id>/alive``
-and obeys :class:`RobotCommand` messages on ``<prefix>/robot/<id>/cmd`` (kind
-``kidnap``: teleport at the next step to (x, y, theta), or to a random free pose when all
-three are omitted).
+robot clock runs r times faster than the wall clock). With ``--camera`` each robot also
+renders its RGB-D camera at ``--camera-rate`` (2 Hz: every 5th step; robot i's frames are
+offset by i steps so that robots do not render in the same tick), runs the SIFT front end
+(:mod:`clients.camera`) and publishes ``features`` (:class:`VisualFeatures`, robot-frame
+points and uint8 descriptors) after ``beacons``, before ``truth``, at that step's time. A
+frame costs about 30 ms of the loop's thread (render + extract, ``beaconloc bench camera``).
+``seq`` counts from 0 per robot and topic. While running each robot holds the liveliness
+token ``<prefix>/robot/<id>/alive`` and obeys :class:`RobotCommand` messages on
+``<prefix>/robot/<id>/cmd`` (kind ``kidnap``: teleport at the next step to (x, y, theta),
+or to a random free pose when all three are omitted).
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import zenoh
 
@@ -42,6 +49,7 @@ from clients.transport import (
 )
 from server.protocol.keys import DEFAULT_PREFIX, Keys, check_id
 from server.protocol.messages import (
+    MAX_FEATURES,
     BeaconObservations,
     LandmarkObservations,
     Odometry,
@@ -52,6 +60,10 @@ from server.protocol.messages import (
     f64,
     i64,
 )
+
+if TYPE_CHECKING:  # OpenCV is loaded only when robots have a camera
+    from clients.camera.live import LiveCamera
+    from clients.camera.render import Lighting
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +78,18 @@ MAX_BURST = 3
 """A late loop runs at most this many missed ticks back to back, then skips ahead."""
 
 Pose = tuple[float, float, float]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotCamera:
+    """The robots' camera: frames at ``rate_hz``, ``dark_regions`` (xmin, ymin, xmax, ymax,
+    gain) in the world, the textured scene of ``scene_seed``, at most ``max_features``
+    features per frame."""
+
+    rate_hz: float = 2.0
+    dark_regions: tuple[tuple[float, float, float, float, float], ...] = ()
+    scene_seed: int = 0
+    max_features: int = 150
 
 
 @dataclass
@@ -113,7 +137,7 @@ class _Outlet:
         self._publisher = publisher
         self._keys = {
             topic: keys.robot(robot_id, topic)
-            for topic in ("odom", "landmarks", "beacons", "truth")
+            for topic in ("odom", "landmarks", "beacons", "features", "truth")
         }
         self._seq = dict.fromkeys(self._keys, 0)
 
@@ -123,7 +147,8 @@ class _Outlet:
         return seq
 
     def publish(self, step: LiveStep, t: float) -> None:
-        """Publish ``step`` with message time ``t`` (s): odom, landmarks, beacons, truth."""
+        """Publish ``step`` with message time ``t`` (s): odom, landmarks, beacons, the
+        features if the step has some, truth."""
         rid, put = self.robot_id, self._publisher.put
         dx, dy, dtheta = (float(v) for v in step.odometry)
         put(
@@ -151,6 +176,13 @@ class _Outlet:
                 rssi=f64(step.rssi),
             ),
         )
+        if step.features is not None:
+            from clients.camera.live import features_message
+
+            put(
+                self._keys["features"],
+                features_message(step.features, robot_id=rid, seq=self._next("features"), t=t),
+            )
         x, y, theta = (float(v) for v in step.true_pose)
         put(
             self._keys["truth"],
@@ -170,6 +202,7 @@ def run_robots(
     beacon_kind: str = "ir",
     duration: float | None = None,
     stop: threading.Event | None = None,
+    camera: RobotCamera | None = None,
 ) -> RunStats:
     """Run simulated robots on the bus until stopped; return what happened.
 
@@ -180,6 +213,7 @@ def run_robots(
     over the tick in PHASE_GROUPS slots (see the module docstring).
     Stops when ``stop`` is set, after ``duration`` wall seconds, or on SIGINT/SIGTERM (when
     called from the main thread); then undeclares the tokens and closes the session.
+    ``camera``: give every robot an RGB-D camera (see the module docstring).
     Raises ValueError for invalid arguments (nothing is opened then).
     """
     ids = [check_id(r) for r in robot_ids]
@@ -195,11 +229,14 @@ def run_robots(
         raise ValueError(f"seed must be >= 0, got {seed}")
     keys = Keys(prefix)
     config = world_config(n_landmarks=n_landmarks, n_beacons=n_beacons, beacon_kind=beacon_kind)
+    cameras = _cameras(camera, config, seed, len(ids)) if camera is not None else None
     robots: dict[str, LiveRobot] = {}
     for i, rid in enumerate(ids):
         robot = LiveRobot(config, seed + i)
         for _ in range((i * SPREAD_STEPS) % SPREAD_CYCLE):
             robot.step()
+        if cameras is not None:  # attached after the fast-forward: no frames rendered for it
+            robot.camera = cameras[i]
         robots[rid] = robot
 
     stop = stop if stop is not None else threading.Event()
@@ -249,6 +286,39 @@ def run_robots(
             publisher.close()
             close_quietly(session)
     return stats
+
+
+def _cameras(camera: RobotCamera, config: SimConfig, seed: int, n: int) -> list[LiveCamera]:
+    """One :class:`LiveCamera` per robot, sharing one scene; robot i: noise seed
+    ``seed + i``, frames offset by i steps. ValueError if the camera options are invalid."""
+    from clients.camera.live import LiveCamera, camera_rng
+    from clients.camera.scene import make_scene
+
+    every, lighting = _check_camera(camera, config.dt)
+    scene = make_scene(camera.scene_seed, room=config.room, waypoints=config.waypoints)
+    return [
+        LiveCamera(
+            scene,
+            camera_rng(seed + i),
+            frame_every=every,
+            phase=i,
+            lighting=lighting,
+            max_features=camera.max_features,
+        )
+        for i in range(n)
+    ]
+
+
+def _check_camera(camera: RobotCamera, dt: float) -> tuple[int, Lighting]:
+    """Steps between frames and the lighting of ``camera``; ValueError if invalid."""
+    from clients.camera.live import frame_period
+    from clients.camera.render import Lighting
+
+    if camera.scene_seed < 0:
+        raise ValueError(f"scene seed must be >= 0, got {camera.scene_seed}")
+    if not 0 <= camera.max_features <= MAX_FEATURES:
+        raise ValueError(f"max features must be in [0, {MAX_FEATURES}], got {camera.max_features}")
+    return frame_period(camera.rate_hz, dt), Lighting.dark(camera.dark_regions)
 
 
 def _phase_groups(ids: list[str]) -> list[list[str]]:
@@ -361,6 +431,39 @@ def _add_common_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="stop after S wall-clock seconds (default: run until Ctrl-C)",
     )
+    cam = parser.add_argument_group("camera (RGB-D + SIFT features on robot/<id>/features)")
+    cam.add_argument("--camera", action="store_true", help="render the camera, publish features")
+    cam.add_argument(
+        "--camera-rate", type=float, default=2.0, metavar="HZ", help="frames per sim second"
+    )
+    cam.add_argument(
+        "--dark-region",
+        action="append",
+        default=[],
+        metavar="XMIN,YMIN,XMAX,YMAX[,GAIN]",
+        help="dim surfaces seen in this world rectangle (gain 0.08 by default); repeatable",
+    )
+    cam.add_argument("--scene-seed", type=int, default=0, metavar="S", help="textured scene seed")
+    cam.add_argument(
+        "--max-features", type=int, default=150, metavar="N", help="features per frame"
+    )
+
+
+def _camera_from_args(args: argparse.Namespace) -> RobotCamera | None:
+    """The :class:`RobotCamera` of the options, None without ``--camera`` (ValueError)."""
+    if not args.camera:
+        if args.dark_region:
+            raise ValueError("--dark-region needs --camera")
+        return None
+    from clients.sim.cli import parse_dark_region
+
+    regions: Sequence[list[float]] = [parse_dark_region(r) for r in args.dark_region]
+    return RobotCamera(
+        rate_hz=args.camera_rate,
+        dark_regions=tuple((r[0], r[1], r[2], r[3], r[4]) for r in regions),
+        scene_seed=args.scene_seed,
+        max_features=args.max_features,
+    )
 
 
 def add_robot_arguments(parser: argparse.ArgumentParser) -> None:
@@ -382,9 +485,12 @@ def _run(ids: list[str], args: argparse.Namespace) -> int:
         for rid in ids:
             check_id(rid)
         Keys(args.prefix)
-        world_config(
+        config = world_config(
             n_landmarks=args.landmarks, n_beacons=args.beacons, beacon_kind=args.beacon_kind
         )
+        camera = _camera_from_args(args)
+        if camera is not None:
+            _check_camera(camera, config.dt)  # before connecting
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -404,6 +510,7 @@ def _run(ids: list[str], args: argparse.Namespace) -> int:
             n_beacons=args.beacons,
             beacon_kind=args.beacon_kind,
             duration=args.duration,
+            camera=camera,
         )
     except (ValueError, zenoh.ZError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -463,6 +570,7 @@ def run_kidnap(args: argparse.Namespace) -> int:
 
 __all__ = [
     "SPREAD_STEPS",
+    "RobotCamera",
     "RunStats",
     "add_kidnap_arguments",
     "add_robot_arguments",

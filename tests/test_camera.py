@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 from pathlib import Path
@@ -17,11 +18,16 @@ from clients.camera.frames import (
     write_frames,
 )
 from clients.camera.frontend import Features, extract
+from clients.camera.live import LiveCamera, camera_rng, frame_period
 from clients.camera.render import CameraModel, Lighting, depth_sigma, render
 from clients.camera.scene import Rect, Scene, driven_path, make_scene
+from clients.robot import _camera_from_args, _Outlet, add_robot_arguments
 from clients.sim import cli as sim_cli
 from clients.sim.config import SimConfig
+from clients.sim.live import LiveRobot
 from clients.sim.trajectory import drive
+from server.protocol.keys import Keys
+from server.protocol.messages import VisualFeatures, decode, encode, visual_arrays
 
 CAMERA = CameraModel()
 EXACT = CameraModel(depth_noise=False, rgb_noise_sigma=0.0)
@@ -435,3 +441,66 @@ def test_bad_frame_files_are_rejected(written: Path) -> None:
     (cam / "rgb" / "frame.png").write_bytes(b"")
     with pytest.raises(CameraFormatError, match="6-digit"):
         list(iter_frames(written))
+
+
+# --------------------------------------------------------------------------- live robots
+
+
+def test_live_robot_with_camera_takes_frames_on_its_steps(scene: Scene) -> None:
+    config = SimConfig()
+    camera = LiveCamera(scene, camera_rng(3), frame_every=5, phase=2)
+    robot = LiveRobot(config, 3, camera)
+    steps = [robot.step() for _ in range(13)]
+    assert [s.k for s in steps if s.features is not None] == [2, 7, 12]
+    # the same model as the offline frames: render + extract from the camera stream
+    rng = camera_rng(3)
+    for s in steps:
+        if s.features is None:
+            continue
+        expected = extract(*render(scene, s.true_pose, rng), CAMERA)
+        assert np.array_equal(s.features.points, expected.points)
+        assert np.array_equal(s.features.descriptors, expected.descriptors)
+        assert len(s.features) > 50
+    plain = LiveRobot(config, 3)
+    assert all(plain.step().features is None for _ in range(6))
+    assert frame_period(2.0, 0.1) == 5 and frame_period(30.0, 0.1) == 1
+    with pytest.raises(ValueError, match="camera rate"):
+        frame_period(0.0, 0.1)
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, object]] = []
+
+    def put(self, key: str, message: object) -> None:
+        self.sent.append((key, message))
+
+
+def test_robot_publishes_visual_features_on_the_bus_format(scene: Scene) -> None:
+    recorder = _Recorder()
+    outlet = _Outlet("r1", Keys("beaconloc"), recorder)  # type: ignore[arg-type]
+    robot = LiveRobot(SimConfig(), 0, LiveCamera(scene, camera_rng(0), frame_every=2))
+    for _ in range(3):
+        outlet.publish(robot.step(), 100.0)
+    topics = [key.rsplit("/", 1)[1] for key, _ in recorder.sent]
+    assert topics[:5] == ["odom", "landmarks", "beacons", "features", "truth"]
+    assert topics.count("features") == 2  # steps 0 and 2
+    key, message = next((k, m) for k, m in recorder.sent if k.endswith("/features"))
+    assert key == "beaconloc/robot/r1/features"
+    assert isinstance(message, VisualFeatures)
+    decoded = decode(VisualFeatures, encode(message))  # validates sizes and finiteness
+    points, descriptors = visual_arrays(decoded)
+    assert decoded.robot_id == "r1" and decoded.seq == 0 and decoded.t == 100.0
+    assert 50 < len(points) <= 150 and descriptors.shape == (len(points), 128)
+    assert descriptors.max() > 0
+
+
+def test_robot_camera_options() -> None:
+    parser = argparse.ArgumentParser()
+    add_robot_arguments(parser)
+    args = parser.parse_args(["--id", "r1", "--camera", "--dark-region", "0,0,4,4,0.1"])
+    cam = _camera_from_args(args)
+    assert cam is not None and cam.rate_hz == 2.0 and cam.dark_regions == ((0, 0, 4, 4, 0.1),)
+    assert _camera_from_args(parser.parse_args(["--id", "r1"])) is None
+    with pytest.raises(ValueError, match="needs --camera"):
+        _camera_from_args(parser.parse_args(["--id", "r1", "--dark-region", "0,0,1,1"]))

@@ -13,8 +13,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
-import numpy as np
-
 from clients.sim.config import BEACON_KINDS, SimConfig
 from clients.sim.world import simulate
 from server.protocol.scenario import write_scenario
@@ -196,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
             shutil.rmtree(stale)  # frames of an overwritten scenario would no longer match
     else:
         from clients.camera.frames import write_frames
+        from clients.camera.live import camera_rng
 
         t0 = time.perf_counter()
         if scenario.groundtruth is None:  # the simulator always has the truth
@@ -208,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
             camera=camera_setup.camera,
             lighting=camera_setup.lighting,
             frame_every=args.frame_every,
-            rng=_camera_rng(args.seed),
+            rng=camera_rng(args.seed),
         )
         summary += f", {n} camera frames ({time.perf_counter() - t0:.1f} s)"
     print(summary)
@@ -236,12 +235,6 @@ def _camera_setup(args: argparse.Namespace, config: SimConfig) -> _CameraSetup:
         args.scene_seed, room=config.room, waypoints=config.waypoints, max_range=camera.max_range
     )
     return _CameraSetup(scene=scene, camera=camera, lighting=lighting)
-
-
-def _camera_rng(seed: int) -> np.random.Generator:
-    """The camera noise stream: the 5th child of ``SeedSequence(seed)``, independent of the
-    four the simulator draws from (kidnaps, odometry, landmark sensor, beacons)."""
-    return np.random.default_rng(np.random.SeedSequence(seed).spawn(5)[4])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -17,12 +17,17 @@ Agreement with :func:`clients.sim.simulate` for the same ``config`` and ``seed``
   streams, but are *not* the same numbers: ``simulate`` draws each kind of random number
   for a whole block of steps at once, which a step-by-step robot cannot reproduce. Which
   landmarks are visible is the same (it depends on the true pose only).
+
+With a :class:`clients.camera.live.LiveCamera`, the robot also renders its RGB-D camera at
+the true pose on the camera's steps and runs the SIFT front end; the step then carries the
+features (``LiveStep.features``; None on the other steps and without a camera).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +37,10 @@ from clients.sim.sensors import beacon_detections, landmark_readings
 from clients.sim.trajectory import Pose, advance, kidnap_pose, start_pose
 from clients.sim.world import beacon_layout, landmark_layout
 from server.protocol.scenario import Beacons, IntArray, Landmarks
+
+if TYPE_CHECKING:  # OpenCV is loaded only by robots that have a camera
+    from clients.camera.frontend import Features
+    from clients.camera.live import LiveCamera
 
 _RANDOM = "random"
 """Marker of a pending kidnap to a random free pose."""
@@ -47,6 +56,7 @@ class LiveStep:
     (rad, robot frame, counter-clockwise from the robot's +x): shape (K,) each, in landmark
     order. ``beacon_ids``: the B' detected beacons in beacon order; ``rssi``: shape (B',)
     dBm, NaN for IR beacons. ``true_pose``: shape (3,), (x, y, theta) world frame.
+    ``features``: the camera's features at this step's true pose (robot frame), or None.
     """
 
     k: int
@@ -58,17 +68,19 @@ class LiveStep:
     beacon_ids: tuple[str, ...]
     rssi: FloatArray
     true_pose: FloatArray
+    features: Features | None = None
 
 
 class LiveRobot:
     """A simulated robot in the world of ``config``, noise seeded by ``seed`` (>= 0).
 
     ``config.n_steps`` is ignored (the robot runs forever); ``config.kidnap_steps`` are
-    honoured. Not thread-safe: call :meth:`step` and :meth:`kidnap` from one thread (or
-    under one lock).
+    honoured. ``camera``: an optional :class:`~clients.camera.live.LiveCamera` (its steps
+    then carry features). Not thread-safe: call :meth:`step` and :meth:`kidnap` from one
+    thread (or under one lock).
     """
 
-    def __init__(self, config: SimConfig, seed: int) -> None:
+    def __init__(self, config: SimConfig, seed: int, camera: LiveCamera | None = None) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self._config = config
@@ -88,6 +100,16 @@ class LiveRobot:
         self._target = 1
         self._k = -1
         self._pending: Pose | str | None = None
+        self._camera = camera
+
+    @property
+    def camera(self) -> LiveCamera | None:
+        """The robot's camera, or None; settable (e.g. after fast-forwarding without it)."""
+        return self._camera
+
+    @camera.setter
+    def camera(self, camera: LiveCamera | None) -> None:
+        self._camera = camera
 
     @property
     def config(self) -> SimConfig:
@@ -166,6 +188,8 @@ class LiveRobot:
             poses, self._landmarks.ids, self._landmark_xy, config, self._sensor_rng
         )
         detections = beacon_detections(poses, self._beacons, config, self._beacon_rng)
+        camera = self._camera
+        features = camera.capture(poses[0]) if camera is not None and camera.due(k) else None
         return LiveStep(
             k=k,
             t_sim=k * config.dt,
@@ -176,6 +200,7 @@ class LiveRobot:
             beacon_ids=detections.beacon_id,
             rssi=detections.rssi,
             true_pose=poses[0].copy(),
+            features=features,
         )
 
 
