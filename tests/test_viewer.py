@@ -8,6 +8,7 @@ import socket
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -36,7 +37,13 @@ from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
 from server.store.sqlite import SqliteStore
 from web import geometry as geo
 from web.history import History
-from web.viewer import Viewer, ViewerConfig, floor_point
+from web.viewer import (
+    CONFIRMED_COLOUR,
+    TENTATIVE_COLOUR,
+    Viewer,
+    ViewerConfig,
+    floor_point,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = Keys()
@@ -521,3 +528,161 @@ def test_bench_viewer_prints_a_row_per_case(capsys: pytest.CaptureFixture[str]) 
     assert "| 2 × 300 | none |" in out and "| 1 × 1,000 | none |" in out
     assert "listener (on_snapshot)" in out
     assert bench.run(p.parse_args(["--cases", "three"])) == 2
+
+
+# --------------------------------------------------------------------------- mapping
+
+
+def feed_scenario(service: LocalizationService, robot_id: str, world: Any, steps: range) -> None:
+    """A simulated run's steps as bus payloads (odometry, landmark readings, no beacons)."""
+    o = world.observations
+    for k in steps:
+        t = 100.0 + k * world.dt
+        dx, dy, dth = (float(v) for v in world.odometry[k])
+        odom = Odometry(robot_id=robot_id, seq=k, t=t, dx=dx, dy=dy, dtheta=dth)
+        service.ingest(robot_id, "odom", encode(odom))
+        sel = o.step == k
+        lm = LandmarkObservations(
+            robot_id=robot_id,
+            seq=k,
+            t=t,
+            ids=i64(o.landmark_id[sel]),
+            ranges=f64(o.range[sel]),
+            bearings=f64(o.bearing[sel]),
+        )
+        service.ingest(robot_id, "landmarks", encode(lm))
+        empty = BeaconObservations(robot_id=robot_id, seq=k, t=t, ids=[], rssi=f64([]))
+        service.ingest(robot_id, "beacons", encode(empty))
+
+
+def mapped_frames(viewer: Viewer, robot_id: str) -> int:
+    snap = viewer.history.latest(robot_id)
+    return -1 if snap is None or snap.mapping is None else snap.mapping.frames
+
+
+def test_a_mapping_session_grows_in_the_scene_and_its_map_is_shown_when_it_ends(
+    service: LocalizationService, clock: FakeClock
+) -> None:
+    from clients.sim.config import SimConfig
+    from clients.sim.world import simulate
+
+    world = simulate(SimConfig(n_landmarks=20, n_beacons=0, n_steps=400), 3)
+    true_xy = {int(i): p[:2] for i, p in zip(world.landmarks.ids, world.landmarks.xyz, strict=True)}
+    cap, k = 6, 24
+    viewer = Viewer(
+        service,
+        ViewerConfig(port=0, render_thread=False, mapping_ellipses=cap, mapping_ellipse_points=k),
+        clock=clock,
+    )
+    viewer.start()
+    try:
+        start = tuple(float(v) for v in world.groundtruth.poses[0])
+        service.start_mapping("m1", "built", start_pose=start)  # type: ignore[arg-type]
+        viewer.render_once()
+        assert viewer.mapping_sessions() == {"m1": "built"}
+        status = viewer.gui["status"].content
+        assert "mapping" in status and "m1" in status and "built" in status
+        assert viewer.current_map() == MAP  # the stored map stays on show while mapping
+
+        def render_after(first: int, last: int) -> tuple[Any, np.ndarray]:
+            feed_scenario(service, "m1", world, range(first, last))
+            wait_for(lambda: mapped_frames(viewer, "m1") == last)
+            clock.t += 1.0
+            viewer.render_once()
+            snap = viewer.history.latest("m1")
+            assert snap is not None and snap.mapping is not None
+            return snap.mapping, viewer.nodes["/mapping/m1/landmarks"].points
+
+        early, early_pts = render_after(0, 60)
+        lms = early.landmarks
+        assert len(lms) >= 3 and early_pts.shape == (len(lms), 3)
+        np.testing.assert_allclose(early_pts[:, :2], lms.xy, atol=1e-5)
+        for i, xy in zip(lms.ids, lms.xy, strict=True):
+            assert np.hypot(*(xy - true_xy[int(i)])) < 0.3
+        late, late_pts = render_after(60, 400)  # the map grows as frames come in
+        assert len(late.landmarks) > len(lms) and late_pts.shape == (len(late.landmarks), 3)
+        assert int(np.count_nonzero(late.landmarks.confirmed)) > int(
+            np.count_nonzero(lms.confirmed)
+        )
+        # Confirmed and tentative landmarks differ in colour.
+        colours = viewer.nodes["/mapping/m1/landmarks"].colors
+        confirmed = late.landmarks.confirmed
+        assert confirmed.any()
+        assert all(tuple(c) == CONFIRMED_COLOUR for c in colours[confirmed])
+        assert all(tuple(c) == TENTATIVE_COLOUR for c in colours[~confirmed])
+        # 2σ ellipses on the floor, at most ``cap`` of them.
+        segs = viewer.nodes["/mapping/m1/ellipses"].points
+        assert segs.shape == (min(cap, len(late.landmarks)) * k, 2, 3)
+        assert np.allclose(segs[:, :, 2], 0.02)
+        # The EKF's pose and path.
+        np.testing.assert_allclose(
+            viewer.nodes["/mapping/m1/pose"].position[:2], late.pose[:2], atol=1e-6
+        )
+        assert np.hypot(*(late.pose[:2] - world.groundtruth.poses[399][:2])) < 0.3
+        path = viewer.nodes["/mapping/m1/path"]
+        assert path.visible and path.points.shape[0] >= 100
+        assert "400" in viewer.gui["status"].content  # frames, in the session's row
+        # The layer toggle.
+        viewer.layers["mapping"] = False
+        viewer.render_once()
+        assert not viewer.nodes["/mapping"].visible
+        viewer.layers["mapping"] = True
+        # Finishing stores the confirmed landmarks; the viewer shows that map.
+        done = service.finish_mapping("m1")
+        clock.t += 1.0
+        viewer.render_once()
+        assert viewer.mapping_sessions() == {}
+        assert not any(name.startswith("/mapping/m1/") for name in viewer.nodes)
+        assert viewer.current_map() == "built"
+        stored = viewer.nodes["/landmarks/points"].points
+        assert stored.shape == (done.confirmed, 3)
+        assert "built" in viewer.gui["status"].content
+    finally:
+        viewer.stop()
+
+
+def test_the_history_shares_mapping_landmarks_between_close_snapshots() -> None:
+    from server.core.ekf_slam import LandmarkEstimates
+    from server.service.session import MappingSnapshot
+
+    clock = FakeClock(0.0)
+    h = History(seconds=30.0, mapping_keep_s=0.5, clock=clock)
+    for k in range(20):
+        clock.t = 0.1 * k
+        lms = LandmarkEstimates(
+            ids=np.arange(k),
+            xy=np.zeros((k, 2)),
+            cov=np.zeros((k, 2, 2)),
+            observations=np.ones(k, dtype=np.int64),
+            confirmed=np.ones(k, dtype=bool),
+        )
+        m = MappingSnapshot(
+            map_id="m",
+            session=1,
+            frames=k,
+            pose=np.array([0.1 * k, 0.0, 0.0]),
+            pose_cov=np.eye(3),
+            landmarks=lms,
+        )
+        h.add_snapshot(replace(snapshot("r1", k), mapping=m))
+        latest = h.latest("r1")
+        assert latest is not None and latest.mapping is m  # the newest is always fresh
+    kept = {id(s.mapping.landmarks) for _, s in h._tracks["r1"].snapshots if s.mapping}
+    assert len(kept) == 4  # at 0.0, 0.5, 1.0 and 1.5 s
+    back = h.at("r1", 0.15)  # received at 1.7 s
+    assert back is not None and back.mapping is not None and back.mapping.frames == 17
+    assert len(back.mapping.landmarks) == 15  # the copy kept at 1.5 s: never newer than it
+    np.testing.assert_allclose(h.mapping_path("r1", 1e9, 100)[:, 0], 0.1 * np.arange(20))
+
+
+def test_ellipses_segments_match_the_single_ellipse() -> None:
+    xy = np.array([[1.0, 2.0], [0.0, 0.0]])
+    cov = np.array([np.diag([4.0, 1.0]), [[1.0, 0.5], [0.5, 1.0]]])
+    segs = geo.ellipses_segments(xy, cov, 0.1, n=360)
+    assert segs.shape == (720, 2, 3) and segs.dtype == np.float32
+    assert segs[:360, :, 0].max() == pytest.approx(5.0, abs=1e-3)
+    np.testing.assert_allclose(segs[360:, 0, :2], geo.ellipse_xy(xy[1], cov[1], n=360), atol=1e-5)
+    ring = segs[:360]
+    np.testing.assert_allclose(ring[1:, 0], ring[:-1, 1])  # consecutive segments join
+    np.testing.assert_allclose(ring[0, 0], ring[-1, 1], atol=1e-5)  # and close the ellipse
+    assert geo.ellipses_segments(np.zeros((0, 2)), np.zeros((0, 2, 2)), 0.0).shape == (0, 2, 3)

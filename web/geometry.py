@@ -61,6 +61,12 @@ def lighten(colour: RGB, amount: float) -> RGB:
     return (r, g, b)
 
 
+def dim_array(colours: U8, factor: float) -> U8:
+    """(N, 3) uint8 colours scaled towards black by ``factor``."""
+    scaled = np.asarray(colours, dtype=np.float64) * factor
+    return np.clip(np.round(scaled), 0, 255).astype(np.uint8)
+
+
 def yaw_wxyz(theta: float) -> tuple[float, float, float, float]:
     """The quaternion (w, x, y, z) of a rotation by ``theta`` about +z."""
     return (math.cos(theta / 2.0), 0.0, 0.0, math.sin(theta / 2.0))
@@ -110,6 +116,31 @@ def ellipse_xy(mean: FloatArray, cov: FloatArray, n_sigma: float = 2.0, n: int =
     unit = np.vstack([np.cos(a), np.sin(a)])  # (2, n)
     pts = (vectors * axes) @ unit
     return np.asarray(mean, dtype=np.float64)[:2, None].T + pts.T
+
+
+def ellipses_segments(
+    xy: FloatArray, cov: FloatArray, z: float, n_sigma: float = 2.0, n: int = 24
+) -> F32:
+    """The ``n_sigma`` ellipses of L 2-D Gaussians (means (L, 2), covariances (L, 2, 2))
+    as one array of segments, ``n`` per ellipse: (L·n, 2, 3). Vectorized (one batched
+    eigen-decomposition)."""
+    mean = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    c = np.asarray(cov, dtype=np.float64).reshape(-1, 2, 2)
+    count = mean.shape[0]
+    out = np.empty((count * n, 2, 3), dtype=np.float32)
+    if count == 0:
+        return out
+    c = 0.5 * (c + np.swapaxes(c, 1, 2))
+    values, vectors = np.linalg.eigh(c)  # (L, 2), (L, 2, 2)
+    axes = n_sigma * np.sqrt(np.clip(values, 0.0, None))
+    a = np.linspace(0.0, 2.0 * np.pi, n + 1)
+    unit = np.stack([np.cos(a), np.sin(a)])  # (2, n+1)
+    pts = np.einsum("lij,lj,jk->lki", vectors, axes, unit) + mean[:, None, :]  # (L, n+1, 2)
+    seg = out.reshape(count, n, 2, 3)
+    seg[:, :, 0, :2] = pts[:, :-1]
+    seg[:, :, 1, :2] = pts[:, 1:]
+    seg[:, :, :, 2] = z
+    return out
 
 
 def disc_mesh(

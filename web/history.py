@@ -1,5 +1,11 @@
 """What the viewer remembers: the newest snapshot of every robot, a ring buffer of recent
-ones (for scrubbing back), true poses and beacon detections.
+ones (for scrubbing back), true poses, beacon detections and, while a robot runs a
+mapping session, the EKF's path.
+
+A mapping snapshot carries a copy of the whole landmark map. The newest snapshot always
+keeps its own; in the ring buffer, a snapshot within ``mapping_keep_s`` of the last kept
+copy shares that copy instead (the map scrubbed back is at most that much older than the
+pose), which bounds the buffer's memory at O(landmarks × seconds / mapping_keep_s).
 
 Writers are the service's filter workers (:meth:`History.add_snapshot`) and the bus
 threads (truth, detections); each write is O(1) under one short lock and never blocks.
@@ -11,15 +17,17 @@ line the true pose up with the estimate of the same instant.
 from __future__ import annotations
 
 import bisect
+import math
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from server.core.ekf_slam import LandmarkEstimates
 from server.service.session import Snapshot
 from web.geometry import FloatArray
 
@@ -35,6 +43,11 @@ class _Track:
     truth: deque[TruthPose]
     index: int
     """Order of appearance (its colour)."""
+    mapping_path: deque[tuple[float, float, float]]
+    """(t, x, y) of the EKF pose of the current (or last) mapping session."""
+    mapping_session: int = -1
+    kept_landmarks: LandmarkEstimates | None = None
+    kept_at: float = -math.inf
 
 
 class History:
@@ -48,9 +61,11 @@ class History:
         seconds: float = 30.0,
         max_snapshots: int = 1500,
         max_path: int = 3000,
+        mapping_keep_s: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.seconds = seconds
+        self.mapping_keep_s = mapping_keep_s
         self.max_snapshots = max_snapshots
         self.max_path = max_path
         self.clock = clock
@@ -69,6 +84,7 @@ class History:
                 path=deque(maxlen=self.max_path),
                 truth=deque(maxlen=self.max_path),
                 index=len(self._tracks),
+                mapping_path=deque(maxlen=self.max_path),
             )
         return track
 
@@ -77,7 +93,20 @@ class History:
         with self._lock:
             self._latest[snap.robot_id] = snap
             track = self._track(snap.robot_id)
-            track.snapshots.append((now, snap))
+            kept = snap
+            m = snap.mapping
+            if m is not None:
+                if m.session != track.mapping_session:
+                    track.mapping_session = m.session
+                    track.mapping_path.clear()
+                    track.kept_landmarks = None
+                track.mapping_path.append((snap.t, float(m.pose[0]), float(m.pose[1])))
+                if track.kept_landmarks is None or now - track.kept_at >= self.mapping_keep_s:
+                    track.kept_landmarks = m.landmarks
+                    track.kept_at = now
+                else:
+                    kept = replace(snap, mapping=replace(m, landmarks=track.kept_landmarks))
+            track.snapshots.append((now, kept))
             track.path.append((snap.t, float(snap.mean[0]), float(snap.mean[1])))
             self.snapshots_received += 1
 
@@ -161,6 +190,14 @@ class History:
         with self._lock:
             track = self._tracks.get(robot_id)
             items = [] if track is None else list(track.path)
+        return _path(items, until_t, max_points)
+
+    def mapping_path(self, robot_id: str, until_t: float, max_points: int) -> FloatArray:
+        """(N, 2) EKF positions of the robot's latest mapping session with robot time ≤
+        ``until_t``, the last ``max_points``."""
+        with self._lock:
+            track = self._tracks.get(robot_id)
+            items = [] if track is None else list(track.mapping_path)
         return _path(items, until_t, max_points)
 
     def lit(self, window_s: float, seconds_ago: float = 0.0) -> set[str]:

@@ -11,13 +11,19 @@
 * per robot, in its own colour: the particle cloud (shaded by local density), short
   heading arrows for a subsample (or, the paper's Fig. 8 view, heading as height), the
   estimated pose with its 2σ ellipse and path, the true pose and path when the robot's
-  simulator publishes ``truth``, and the health in the GUI panel.
+  simulator publishes ``truth``, and the health in the GUI panel;
+* per running mapping session (``POST /api/v1/mapping``), the map as it grows: the EKF's
+  landmark estimates (confirmed green, tentative orange) at the default landmark height,
+  their 2σ ellipses on the floor (the ``mapping_ellipses`` largest), and the EKF's robot
+  pose, 2σ ellipse and path (yellow); the sessions are listed in the GUI panel. Once a
+  session finishes, the map it saved is the one shown (in the map selector's auto mode).
 
-GUI: layer toggles, a robot selector (the camera can follow it), relocalize (global, or
-in a circle around a clicked floor point), kidnap (a ``RobotCommand`` to a simulated
-robot, over the bus), place a beacon by clicking the floor (through
-:meth:`LocalizationService.create_beacon`, the REST API's code path), and a history
-slider that shows the state up to ``history_s`` seconds back while the run goes on.
+GUI: layer toggles (the mapping layer among them), a robot selector (the camera can
+follow it), relocalize (global, or in a circle around a clicked floor point), kidnap (a
+``RobotCommand`` to a simulated robot, over the bus), place a beacon by clicking the
+floor (through :meth:`LocalizationService.create_beacon`, the REST API's code path), and
+a history slider that shows the state up to ``history_s`` seconds back while the run
+goes on.
 
 Threads. :meth:`Viewer.on_snapshot` is the service listener: it runs on a filter worker
 and only stores the snapshot (O(1), under a short lock). A render thread at
@@ -54,7 +60,7 @@ from server.protocol.messages import (
     encoding_of,
 )
 from server.service.service import LocalizationService, UnknownRobot
-from server.service.session import Snapshot
+from server.service.session import MappingSnapshot, Snapshot
 from server.store.base import BeaconKind, BeaconRecord, NotFound, StoreError
 from web import geometry as geo
 from web.history import History
@@ -66,7 +72,12 @@ HEADING_MODES: tuple[HeadingMode, ...] = ("arrows", "height (Fig. 8)", "off")
 ClickAction = Literal["beacon", "relocalize"]
 NO_ROBOT = "(no robots)"
 AUTO_MAP = "(auto)"
-LAYERS = ("particles", "landmarks", "beacons", "paths", "truth", "labels")
+LAYERS = ("particles", "landmarks", "beacons", "paths", "truth", "mapping", "labels")
+CONFIRMED_COLOUR: geo.RGB = (118, 255, 3)
+TENTATIVE_COLOUR: geo.RGB = (255, 145, 0)
+EKF_POSE_COLOUR: geo.RGB = (255, 235, 59)
+MAPPED_MAP_WAIT_S = 10.0
+"""How long after a mapping session ends the viewer waits for its map to be stored."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,6 +103,11 @@ class ViewerConfig:
     default_landmark_z: float = 0.5
     default_beacon_z: float = 2.2
     map_check_s: float = 0.5
+    mapping_ellipses: int = 150
+    """Most landmark ellipses drawn per mapping session (the largest ones)."""
+    mapping_ellipse_points: int = 24
+    mapping_keep_s: float = 0.5
+    """History: a mapping snapshot's landmarks are kept at most this often (memory)."""
     status_hz: float = 2.0
     idle_without_clients: bool = True
     render_thread: bool = True
@@ -112,6 +128,16 @@ class _RobotNodes:
     path_t: float = math.nan
     truth_path_at: float = -math.inf
     visible: bool = True
+
+
+@dataclass
+class _MappingNodes:
+    """The scene nodes of one robot's mapping session and what they last showed."""
+
+    handles: dict[str, Any] = field(default_factory=dict)
+    shown: Any = None
+    """The :class:`MappingSnapshot` last drawn."""
+    path_at: float = -math.inf
 
 
 @dataclass(frozen=True)
@@ -148,6 +174,7 @@ class Viewer:
             seconds=self.config.history_s,
             max_snapshots=self.config.max_snapshots,
             max_path=max(self.config.path_points, 1),
+            mapping_keep_s=self.config.mapping_keep_s,
             clock=clock,
         )
         self._listening = False
@@ -165,6 +192,14 @@ class Viewer:
         self.nodes: dict[str, Any] = {}
         """Every scene node the viewer made, by name (for tests and tools)."""
         self._robots: dict[str, _RobotNodes] = {}
+        self._mappers: dict[str, _MappingNodes] = {}
+        self._mapping_active: dict[str, str] = {}
+        self._mapping_revision: dict[str, tuple[str, int]] = {}
+        """Robot → (map, store revision when its session was first seen)."""
+        self._mapped_pending: list[tuple[str, int, float]] = []
+        """Ended sessions whose map may yet be stored: (map, revision at start, ended)."""
+        self.mapped_map: str | None = None
+        """The map the last finished mapping session stored (auto mode shows it)."""
         self._beacons: dict[str, tuple[BeaconRecord, dict[str, Any]]] = {}
         self._lit: set[str] = set()
         self._map_key: tuple[str, int] | None = None
@@ -562,9 +597,11 @@ class Viewer:
                 return 0.0
             now = self.clock()
             with server.atomic():
+                self._update_mapping_sessions(now)
                 self._update_map(now)
                 self._update_layers()
                 self._update_robots(now)
+                self._update_mapping(now)
                 self._update_beacon_lights()
                 self._update_status(now)
                 self._update_camera()
@@ -583,22 +620,27 @@ class Viewer:
         self._status_text = ""
         self._robot_options = ()
         self._map_options = ()
+        self._mappers.clear()
         self._layer_state = {}
         self.gui = {}
         self.armed = None
         server = self._server
         # No shadow maps: little to see on a flat floor, and they double the browser's work.
         server.scene.configure_default_lights(True, cast_shadow=False)
-        for name in ("/map", "/landmarks", "/beacons", "/particles", "/robots", "/paths", "/truth"):
+        roots = ("/map", "/landmarks", "/beacons", "/particles", "/robots", "/paths", "/truth")
+        for name in (*roots, "/mapping"):
             self.nodes[name] = server.scene.add_frame(name, show_axes=False)
 
     # --- the map
     def current_map(self) -> str | None:
-        """The map on show (see the class docstring)."""
+        """The map on show (see the class docstring; in auto mode the map the last
+        finished mapping session stored comes first)."""
         if self.fixed_map is not None:
             return self.fixed_map
         if self.map_choice != AUTO_MAP:
             return self.map_choice
+        if self.mapped_map is not None:
+            return self.mapped_map
         if self.service.config.default_map is not None:
             return self.service.config.default_map
         for snap in self.history.latest_all().values():
@@ -625,6 +667,8 @@ class Viewer:
         try:
             key = (map_id, self.service.store.revision(map_id))
         except NotFound:
+            if map_id == self.mapped_map:  # deleted since: back to the usual choice
+                self.mapped_map = None
             return
         if key == self._map_key:
             return
@@ -805,6 +849,7 @@ class Viewer:
             "/beacons": self.layers["beacons"],
             "/paths": self.layers["paths"],
             "/truth": self.layers["truth"],
+            "/mapping": self.layers["mapping"],
         }
         for name, on in wanted.items():
             if self._layer_state.get(name) != on:
@@ -988,6 +1033,156 @@ class Viewer:
         if not handle.visible:
             handle.visible = True
 
+    # --- mapping sessions
+    def mapping_sessions(self) -> dict[str, str]:
+        """The running mapping sessions the last render pass saw: robot id → map id."""
+        return dict(self._mapping_active)
+
+    def _revision(self, map_id: str) -> int:
+        try:
+            return self.service.store.revision(map_id)
+        except NotFound:
+            return -1
+
+    def _update_mapping_sessions(self, now: float) -> None:
+        """Poll the service's running sessions (a dict copy, never a worker call); a
+        session that ended and stored its map makes that map the auto choice."""
+        active = self.service.mapping_sessions()
+        for rid, map_id in active.items():
+            known = self._mapping_revision.get(rid)
+            if known is None or known[0] != map_id:
+                self._mapping_revision[rid] = (map_id, self._revision(map_id))
+        for rid in [r for r in self._mapping_revision if r not in active]:
+            map_id, revision = self._mapping_revision.pop(rid)
+            self._mapped_pending.append((map_id, revision, now))
+        self._mapping_active = active
+        pending = []
+        for map_id, revision, ended in self._mapped_pending:
+            if self._revision(map_id) > revision:  # finish stored the landmarks
+                self.mapped_map = map_id
+                self._map_checked = -math.inf  # draw it in this pass
+            elif now - ended < MAPPED_MAP_WAIT_S:
+                pending.append((map_id, revision, ended))
+        self._mapped_pending = pending
+
+    def _update_mapping(self, now: float) -> None:
+        ago = self.seconds_ago
+        drawn: set[str] = set()
+        for rid in self.history.robot_ids():
+            snap = self.history.at(rid, ago, now)
+            mapping = None if snap is None else snap.mapping
+            if snap is None or mapping is None or (ago <= 0.0 and rid not in self._mapping_active):
+                continue
+            drawn.add(rid)
+            nodes = self._mappers.get(rid)
+            if nodes is None:
+                nodes = self._mappers[rid] = self._make_mapping(rid)
+            if self.layers["mapping"]:
+                self._draw_mapping(rid, nodes, snap, mapping, now)
+        for rid in [r for r in self._mappers if r not in drawn]:  # finished: its map shows
+            for name in self._mappers.pop(rid).handles:
+                self._remove(name)
+
+    def _make_mapping(self, rid: str) -> _MappingNodes:
+        scene = self._server.scene
+        base = f"/mapping/{rid}"
+        nodes = _MappingNodes()
+        h = nodes.handles
+        h[f"{base}/landmarks"] = self._add(
+            f"{base}/landmarks",
+            scene.add_point_cloud,
+            points=np.zeros((1, 3), dtype=np.float32),
+            colors=CONFIRMED_COLOUR,
+            point_size=0.14,
+            point_shape="circle",
+            precision="float32",
+            visible=False,
+        )
+        h[f"{base}/ellipses"] = self._add(
+            f"{base}/ellipses",
+            scene.add_line_segments,
+            points=np.zeros((1, 2, 3), dtype=np.float32),
+            colors=CONFIRMED_COLOUR,
+            thickness=0.015,
+            visible=False,
+        )
+        h[f"{base}/pose"] = self._add(
+            f"{base}/pose",
+            scene.add_line_segments,
+            points=geo.closed_segments(geo.arrow_outline(0.5, 0.36), 0.16),
+            colors=EKF_POSE_COLOUR,
+            thickness=0.035,
+        )
+        h[f"{base}/pose_ellipse"] = self._add(
+            f"{base}/pose_ellipse",
+            scene.add_line_segments,
+            points=geo.closed_segments(geo.circle_xy((0.0, 0.0), 0.1), 0.05),
+            colors=EKF_POSE_COLOUR,
+            thickness=0.02,
+        )
+        h[f"{base}/path"] = self._add(
+            f"{base}/path",
+            scene.add_line_segments,
+            points=np.zeros((1, 2, 3), dtype=np.float32),
+            colors=geo.dim(EKF_POSE_COLOUR, 0.8),
+            thickness=0.025,
+            visible=False,
+        )
+        return nodes
+
+    def _draw_mapping(
+        self, rid: str, nodes: _MappingNodes, snap: Snapshot, mapping: MappingSnapshot, now: float
+    ) -> None:
+        cfg = self.config
+        base = f"/mapping/{rid}"
+        h = nodes.handles
+        if mapping is not nodes.shown:
+            lms = mapping.landmarks
+            cloud, ellipses = h[f"{base}/landmarks"], h[f"{base}/ellipses"]
+            n = len(lms)
+            if n:
+                pts = np.empty((n, 3), dtype=np.float32)
+                pts[:, :2] = lms.xy
+                pts[:, 2] = cfg.default_landmark_z
+                colours = np.where(
+                    lms.confirmed[:, None],
+                    np.array(CONFIRMED_COLOUR, dtype=np.uint8),
+                    np.array(TENTATIVE_COLOUR, dtype=np.uint8),
+                ).astype(np.uint8)
+                cloud.points = pts
+                cloud.colors = colours
+                sel = np.arange(n)
+                if n > cfg.mapping_ellipses:  # the largest: the small ones hardly show
+                    trace = lms.cov[:, 0, 0] + lms.cov[:, 1, 1]
+                    sel = np.sort(np.argsort(-trace, kind="stable")[: cfg.mapping_ellipses])
+                k = cfg.mapping_ellipse_points
+                segs = geo.ellipses_segments(lms.xy[sel], lms.cov[sel], 0.02, n=k)
+                seg_colours = np.repeat(geo.dim_array(colours[sel], 0.8), k, axis=0)
+                ellipses.points = segs
+                ellipses.colors = np.repeat(seg_colours[:, None, :], 2, axis=1)
+            for handle in (cloud, ellipses):
+                if handle.visible != bool(n):
+                    handle.visible = bool(n)
+            x, y, theta = (float(v) for v in mapping.pose)
+            h[f"{base}/pose"].position = (x, y, 0.0)
+            h[f"{base}/pose"].wxyz = geo.yaw_wxyz(theta)
+            h[f"{base}/pose_ellipse"].points = geo.closed_segments(
+                geo.ellipse_xy(mapping.pose, mapping.pose_cov), 0.05
+            )
+            nodes.shown = mapping
+        if now - nodes.path_at >= 1.0 / cfg.path_hz:
+            path = self.history.mapping_path(rid, snap.t, cfg.path_points)
+            self._set_path(h[f"{base}/path"], path, 0.03)
+            nodes.path_at = now
+
+    def mapping_rows(self, now: float | None = None) -> list[str]:
+        """The status panel's rows of the running mapping sessions."""
+        rows = []
+        for rid, map_id in self._mapping_active.items():
+            snap = self.history.at(rid, self.seconds_ago, now)
+            rows.append(mapping_row(rid, map_id, None if snap is None else snap.mapping))
+        return rows
+
     # --- status panel and camera
     def _update_status(self, now: float) -> None:
         if now - self._status_at < 1.0 / self.config.status_hz:
@@ -1013,7 +1208,9 @@ class Viewer:
                 )
             )
         map_id = self._map_key[0] if self._map_key else None
-        text = status_html(rows, map_id, len(self._beacons), self.seconds_ago)
+        text = status_html(
+            rows, map_id, len(self._beacons), self.seconds_ago, self.mapping_rows(now)
+        )
         if text != self._status_text:
             self._status_text = text
             self.gui["status"].content = text
@@ -1098,8 +1295,35 @@ def status_row(
     )
 
 
-def status_html(rows: list[str], map_id: str | None, n_beacons: int, seconds_ago: float) -> str:
-    """The status panel: the robots' health table, the map and the history position."""
+def mapping_row(robot_id: str, map_id: str, mapping: MappingSnapshot | None) -> str:
+    """One mapping session's row: robot → map, frames, confirmed + tentative landmarks,
+    the EKF's position σ."""
+    if mapping is None:
+        frames, confirmed, tentative, std = "0", "0", "0", "–"
+    else:
+        n_conf = int(np.count_nonzero(mapping.landmarks.confirmed))
+        frames, confirmed = str(mapping.frames), str(n_conf)
+        tentative = str(len(mapping.landmarks) - n_conf)
+        c = np.asarray(mapping.pose_cov)
+        std = f"{math.sqrt(max(0.0, float(c[0, 0] + c[1, 1]))):.2f} m"
+    return (
+        f"<tr><td><b>{html.escape(robot_id)}</b> &#8594; {html.escape(map_id)}</td>"
+        f'<td style="text-align:right">{frames}</td>'
+        f'<td style="text-align:right"><span style="color:{_rgb(CONFIRMED_COLOUR)}">'
+        f'{confirmed}</span> + <span style="color:{_rgb(TENTATIVE_COLOUR)}">{tentative}</span>'
+        f'</td><td style="text-align:right">{std}</td></tr>'
+    )
+
+
+def status_html(
+    rows: list[str],
+    map_id: str | None,
+    n_beacons: int,
+    seconds_ago: float,
+    mapping_rows: list[str] | None = None,
+) -> str:
+    """The status panel: the robots' health table, the running mapping sessions, the map
+    and the history position."""
     style = "width:100%;border-collapse:collapse;font-size:0.85em;line-height:1.6"
     parts = ['<div style="padding:0 0.3em">']
     if rows:
@@ -1110,6 +1334,12 @@ def status_html(rows: list[str], map_id: str | None, n_beacons: int, seconds_ago
         )
     else:
         parts.append('<p style="opacity:0.7;margin:0.3em 0">waiting for robots…</p>')
+    if mapping_rows:
+        parts.append(
+            f'<table style="{style}"><tr style="opacity:0.65"><th align="left">mapping</th>'
+            '<th align="right">frames</th><th align="right">landmarks</th>'
+            '<th align="right">σ xy</th></tr>' + "".join(mapping_rows) + "</table>"
+        )
     if map_id is not None:
         parts.append(
             f'<p style="font-size:0.85em;opacity:0.8;margin:0.3em 0">map <b>'

@@ -204,6 +204,8 @@ class LocalizationService:
         self._sessions: dict[str, RobotSession] = {}
         self._robot_maps: dict[str, str] = {}
         self._models: dict[str, MapModel] = {}
+        self._mapping: dict[str, str] = {}
+        """Robots with a running mapping session, and the map each one builds."""
         self._lock = threading.Lock()
         self._warn = _RateLimitedLog()
         self.rejected: dict[str, int] = {}
@@ -440,10 +442,13 @@ class LocalizationService:
             if session.mapper is not None:
                 raise Conflict(f"robot {robot_id!r} already has a mapping session")
             session.rebind(model)
-            session.mapper = EkfSlam(
-                odometry=base.odometry, sensor=base.sensor, start_pose=np.asarray(start_pose)
+            session.start_mapping(
+                EkfSlam(
+                    odometry=base.odometry, sensor=base.sensor, start_pose=np.asarray(start_pose)
+                )
             )
-            session.mapping_frames = 0
+            with self._lock:
+                self._mapping[robot_id] = map_id
             return _mapping_status(session)
 
         result: MappingStatus = self._call(robot_id, apply)
@@ -459,6 +464,12 @@ class LocalizationService:
         result: MappingStatus = self._call(robot_id, apply)
         return result
 
+    def mapping_sessions(self) -> dict[str, str]:
+        """The running mapping sessions: robot id → map id, in order of start (a cheap
+        read under a short lock, never waits for a worker: for the viewer)."""
+        with self._lock:
+            return dict(self._mapping)
+
     def finish_mapping(self, robot_id: str, *, save: bool = True) -> MappingStatus:
         """End the mapping session; with ``save`` store its confirmed landmarks."""
 
@@ -468,6 +479,8 @@ class LocalizationService:
                 raise UnknownRobot(f"robot {robot_id!r} has no mapping session")
             status, mapper = _mapping_status(session), session.mapper
             session.mapper = None
+            with self._lock:
+                self._mapping.pop(robot_id, None)
             return status, mapper
 
         status, mapper = self._call(robot_id, detach)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from server.core.ekf_slam import EkfSlam, SlamReadings
+from server.core.ekf_slam import EkfSlam, LandmarkEstimates, SlamReadings
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
 from server.protocol.messages import (
     BeaconObservations,
@@ -41,6 +41,24 @@ from server.service.maps import MapModel
 FloatArray = NDArray[np.float64]
 T_EPS = 1e-6
 """Two message times closer than this (s) are the same time."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class MappingSnapshot:
+    """An immutable view of a running EKF-SLAM mapping session after one frame.
+
+    ``pose`` (3,) and ``pose_cov`` (3, 3): the EKF's robot pose; ``landmarks``: copies of
+    every landmark in the state (tentative ones too, see ``confirmed``), world frame.
+    ``session`` numbers the robot's mapping sessions (a new one starts a new path).
+    Costs O(landmarks) per frame on the worker, small beside the EKF update's O(n²).
+    """
+
+    map_id: str
+    session: int
+    frames: int
+    pose: FloatArray
+    pose_cov: FloatArray
+    landmarks: LandmarkEstimates
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,6 +83,8 @@ class Snapshot:
     particles: FloatArray
     respread: str | None = None
     injected: int = 0
+    mapping: MappingSnapshot | None = None
+    """The robot's mapping session after this update, while one runs."""
 
 
 @dataclass
@@ -151,8 +171,10 @@ class RobotSession:
         self._sends_odometry = False
         self._steps = 0
         self.mapper: EkfSlam | None = None
-        """An EKF-SLAM mapping session fed by the same stream, when one runs."""
+        """An EKF-SLAM mapping session fed by the same stream, when one runs (set it
+        with :meth:`start_mapping`)."""
         self.mapping_frames = 0
+        self._mapping_session = 0
 
     # ----------------------------------------------------------------- messages
     def _check_seq(self, topic: str, seq: int) -> bool:
@@ -273,6 +295,26 @@ class RobotSession:
         self.counters.applied_frames += 1
         return self._snapshot(result, frame.t, now)
 
+    def start_mapping(self, mapper: EkfSlam) -> None:
+        """Feed ``mapper`` from this stream from now on (a new mapping session)."""
+        self.mapper = mapper
+        self.mapping_frames = 0
+        self._mapping_session += 1
+
+    def mapping_snapshot(self) -> MappingSnapshot | None:
+        """The mapping session's state now (None without one), O(landmarks)."""
+        mapper = self.mapper
+        if mapper is None:
+            return None
+        return MappingSnapshot(
+            map_id=self.map.map_id,
+            session=self._mapping_session,
+            frames=self.mapping_frames,
+            pose=mapper.pose,
+            pose_cov=mapper.pose_cov,
+            landmarks=mapper.landmarks(),
+        )
+
     def _snapshot(self, result: StepResult, t: float, now: float) -> Snapshot:
         self._steps += 1
         est = result.estimate
@@ -294,6 +336,7 @@ class RobotSession:
             particles=np.array(poses[::step]),
             respread=result.respread,
             injected=result.injected,
+            mapping=self.mapping_snapshot(),
         )
         self.latest = snap
         self.trajectory.append((t, float(est.mean[0]), float(est.mean[1]), float(est.mean[2])))
