@@ -74,6 +74,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "EKF-SLAM update and predict time against landmark count",
     ),
+    "mrpt": (
+        "server.experiments.bench_mrpt",
+        "add_arguments",
+        "run",
+        "landmark RMSE of our EKF-SLAM beside MRPT's kf-slam on the same scenarios",
+    ),
     "viewer": (
         "web.bench",
         "add_arguments",
