@@ -219,6 +219,28 @@ def test_frames_wait_for_odometry_then_apply_in_time_order(tmp_path, world) -> N
         wait_for(lambda: t_of(service, "r3") == robot.t(5))
 
 
+def test_a_waiting_frame_is_applied_before_the_next_odometry(tmp_path, world) -> None:
+    """A frame still waiting for its beacons when the next step's odometry arrives is
+    applied first: its readings are taken at its own pose, never at the moved one."""
+    with make_stack(tmp_path, world, hold_s=5.0) as (service, _, robot_bus):
+        robot = Robot(robot_bus, "r4", world)
+        robot.run(5)
+        wait_for(lambda: t_of(service, "r4") == robot.t(4))
+        session = service._session("r4")
+        calls: list[str] = []
+        predict, step = session.localizer.predict, session.localizer.step
+        session.localizer.predict = lambda u: (calls.append("predict"), predict(u))[1]  # type: ignore[method-assign]
+        session.localizer.step = lambda *a: (calls.append("step"), step(*a))[1]  # type: ignore[method-assign]
+        robot.odom(5)
+        robot.landmarks(5)  # its beacons never come
+        time.sleep(0.2)
+        assert t_of(service, "r4") == robot.t(4)  # waiting (hold 5 s)
+        robot.odom(6)
+        wait_for(lambda: t_of(service, "r4") == robot.t(5))
+        assert calls == ["predict", "step", "predict"]
+        assert service.robot("r4").counters["incomplete_frames"] == 1
+
+
 def test_an_incomplete_frame_is_applied_after_the_hold_time(stack, world) -> None:
     service, _, robot_bus = stack
     robot = Robot(robot_bus, "r4", world)
@@ -448,3 +470,48 @@ def test_radio_beacon_parameters_reach_the_filter(tmp_path, world) -> None:
     assert params is not None
     np.testing.assert_array_equal(params[0, [0, 2]], [-35.0, 4.0])
     assert np.isnan(params[0, 1])  # not given: the filter's default
+
+
+def test_a_visual_mapping_session_stores_descriptors_that_localization_matches(
+    tmp_path,
+) -> None:
+    """A camera robot maps without ids (gate + descriptor); the stored map keeps each
+    landmark's descriptor, and the robot then localizes on it from features alone."""
+    # a camera-like world: many landmarks, centimetre readings (the real front end's are)
+    world = simulate(
+        SimConfig(n_landmarks=60, n_steps=400, sigma_range=0.02, sigma_bearing_deg=0.5), 11
+    )
+    rng = np.random.default_rng(1)
+    with make_stack(tmp_path, world) as (service, _, robot_bus):
+        robot = Robot(robot_bus, "v1", world)
+
+        def step(k: int) -> None:
+            robot.odom(k)
+            msg = features_msg(world, "v1", k, robot.t(k), rng)
+            robot_bus.publish(KEYS.robot("v1", "features"), encode(msg))
+
+        robot.odom(
+            0
+        )  # the robot appears; mapping starts at its step-0 pose, before its first frame
+        wait_for(lambda: "v1" in service.robot_ids())
+        start = tuple(float(v) for v in world.groundtruth.poses[0])
+        service.start_mapping("v1", "vbuilt", start_pose=start)  # type: ignore[arg-type]
+        robot_bus.publish(
+            KEYS.robot("v1", "features"), encode(features_msg(world, "v1", 0, robot.t(0), rng))
+        )
+        for k in range(1, 300):
+            step(k)
+        wait_for(lambda: t_of(service, "v1") == robot.t(299))
+        status = service.finish_mapping("v1")
+        assert status.confirmed >= 20
+        stored = service.store.get_landmarks("vbuilt")
+        assert all(lm.descriptor is not None and len(lm.descriptor) == 512 for lm in stored)
+        true_xy = world.landmarks.xyz[:, :2]
+        gaps = [np.hypot(*(true_xy - (lm.x, lm.y)).T).min() for lm in stored]
+        assert np.median(gaps) < 0.15  # mapped where the landmarks are, ids never given
+        for k in range(300, 360):
+            step(k)
+        wait_for(lambda: t_of(service, "v1") == robot.t(359))
+        assert service.robot("v1").map_id == "vbuilt"
+        assert service.robot("v1").counters["visual_inliers"] > 0
+        assert error_of(service, "v1", world, 359) < 0.4

@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .ekf_slam import EkfSlam, SlamReadings
 from .landmark_model import RangeBearingSensor
 from .se2 import wrap_angle
 
@@ -355,3 +356,94 @@ class VisualMatcher:
         return VisualMatch(
             feature=qi, landmark=rows, inlier=inlier, z=z, fit=fit, candidates=int(cand.size)
         )
+
+
+def associate_by_descriptor(
+    ekf: EkfSlam,
+    z: FloatArray,
+    descriptors: NDArray[np.float32],
+    next_id: int,
+    *,
+    ratio: float = 0.8,
+    max_distance: float = 0.6,
+    gate_sigmas: float = 3.0,
+    min_gate: float = 0.3,
+    min_separation: float = 0.05,
+) -> tuple[IntArray, int]:
+    """Landmark ids for one frame's readings ``z`` (K, 2) with unit ``descriptors``.
+
+    Gating first, then descriptors: each reading's candidates are the landmarks within a
+    gate of its world point (``min_gate`` plus ``gate_sigmas`` of the pose's position and
+    heading uncertainty at that range). Among them the nearest descriptor wins if it is
+    within ``max_distance`` and passes the ratio test against the next candidate; each
+    landmark takes one reading (the closest descriptor). The filter's ``id_gate`` then
+    rejects a match that is implausible under the full covariance. An unmatched reading
+    gets a fresh id (a new tentative landmark) unless it lies within ``min_separation`` of
+    a landmark, where it is dropped (-1) as ambiguous.
+
+    For readings that carry a distinctive descriptor this replaces the joint-compatibility
+    search: one (K, L) distance pass instead of a tree search. Returns ``(ids, next_id)``.
+    """
+    k = z.shape[0]
+    ids = np.full(k, -1, dtype=np.int64)
+    lms = ekf.landmarks()
+    pose = ekf.pose
+    c, s_ = np.cos(pose[2] + z[:, 1]), np.sin(pose[2] + z[:, 1])
+    world = np.column_stack([pose[0] + z[:, 0] * c, pose[1] + z[:, 0] * s_])
+    has = np.array([d is not None for d in lms.descriptors], dtype=bool)
+    if k == 0:
+        return ids, next_id
+    gap = np.full(k, np.inf)
+    if has.any():
+        rows = np.flatnonzero(has)
+        dist = np.hypot(*(world[:, None, :] - lms.xy[None, rows, :]).transpose(2, 0, 1))
+        gap = dist.min(axis=1)
+        pc = ekf.pose_cov
+        sd_xy = float(np.sqrt(max(pc[0, 0] + pc[1, 1], 0.0)))
+        sd_th = float(np.sqrt(max(pc[2, 2], 0.0)))
+        gate = min_gate + gate_sigmas * (sd_xy + z[:, 0] * sd_th)
+        inside = dist < gate[:, None]
+        cols = np.flatnonzero(inside.any(axis=0))
+        if cols.size:
+            table = unit_rows(np.stack([lms.descriptors[j] for j in rows[cols].tolist()]))
+            d2 = np.maximum(2.0 - 2.0 * (descriptors @ table.T), 0.0)
+            d2 = np.where(inside[:, cols], d2, np.inf)
+            order = np.argsort(d2, axis=1)
+            best = order[:, 0]
+            d_best = np.sqrt(d2[np.arange(k), best])
+            d_next = np.sqrt(d2[np.arange(k), order[:, 1]]) if cols.size > 1 else np.full(k, np.inf)
+            ok = (d_best <= max_distance) & (d_best <= ratio * d_next)
+            qi = np.flatnonzero(ok)
+            ti = best[qi]
+            keep = np.lexsort((d_best[qi], ti))
+            first = np.ones(keep.size, dtype=bool)
+            first[1:] = ti[keep][1:] != ti[keep][:-1]
+            qi, ti = qi[keep[first]], ti[keep[first]]
+            ids[qi] = lms.ids[rows[cols[ti]]]
+    free = np.flatnonzero((ids < 0) & (gap >= min_separation))
+    ids[free] = next_id + np.arange(free.size)
+    return ids, next_id + int(free.size)
+
+
+def mapping_readings(
+    ekf: EkfSlam,
+    z: FloatArray,
+    descriptors: NDArray[np.float32],
+    next_id: int,
+    *,
+    max_matched: int = 30,
+    max_new: int = 10,
+) -> tuple[SlamReadings, int]:
+    """One frame's readings for EKF-SLAM: every re-observed landmark (the first
+    ``max_matched`` in the given order, strongest first) and up to ``max_new`` new ones
+    (the first unmatched readings), with ids from :func:`associate_by_descriptor` and
+    their descriptors. Returns ``(readings, next_id)``."""
+    ids, _ = associate_by_descriptor(ekf, z, descriptors, next_id)
+    old = np.flatnonzero((ids >= 0) & (ids < next_id))[:max_matched]
+    new = np.flatnonzero(ids >= next_id)[:max_new]
+    ids[new] = next_id + np.arange(new.size)
+    keep = np.sort(np.concatenate([old, new]))
+    readings = SlamReadings(
+        z[keep], ids[keep], list(np.asarray(descriptors[keep], dtype=np.float64))
+    )
+    return readings, next_id + int(new.size)

@@ -25,9 +25,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from server.core.ekf_slam import EkfSlam
+from server.core.ekf_slam import EkfSlam, EkfSlamConfig, chi2_quantile
 from server.core.localizer import Localizer, LocalizerConfig, Strategy, config_for_strategy
 from server.core.particles import gaussian_poses, uniform_in_disc, uniform_in_polygon
+from server.core.visual import visual_sensor
 from server.protocol.keys import check_id
 from server.protocol.messages import (
     BeaconObservations,
@@ -446,9 +447,16 @@ class LocalizationService:
             if session.mapper is not None:
                 raise Conflict(f"robot {robot_id!r} already has a mapping session")
             session.rebind(model)
+            # a robot that sends camera features is mapped with the visual reading noise
+            sensor = visual_sensor(base.sensor) if session.visual else base.sensor
             session.start_mapping(
                 EkfSlam(
-                    odometry=base.odometry, sensor=base.sensor, start_pose=np.asarray(start_pose)
+                    odometry=base.odometry,
+                    sensor=sensor,
+                    start_pose=np.asarray(start_pose),
+                    config=EkfSlamConfig(id_gate=chi2_quantile(0.999, 2))
+                    if session.visual
+                    else None,
                 )
             )
             with self._lock:
@@ -498,10 +506,18 @@ class LocalizationService:
                     y=float(xy[1]),
                     cov=tuple(float(v) for v in c.reshape(4)),  # type: ignore[arg-type]
                     observations=int(n),
+                    descriptor=None if d is None else np.asarray(d, dtype="<f4").tobytes(),
                 )
-                for i, xy, c, n in zip(
-                    lms.ids[keep], lms.xy[keep], lms.cov[keep], lms.observations[keep], strict=True
+                for i, xy, c, n, d, k in zip(
+                    lms.ids,
+                    lms.xy,
+                    lms.cov,
+                    lms.observations,
+                    lms.descriptors or (None,) * len(lms),
+                    keep,
+                    strict=True,
                 )
+                if k
             ]
             self.replace_landmarks(status.map_id, records)
         return replace(status, saved=save)

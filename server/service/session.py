@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, LandmarkEstimates, SlamReadings
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
-from server.core.visual import visual_sensor
+from server.core.visual import mapping_readings, unit_rows, visual_sensor
 from server.protocol.messages import (
     BeaconObservations,
     LandmarkObservations,
@@ -184,6 +184,7 @@ class RobotSession:
         self._sends_odometry = False
         self._steps = 0
         self._visual_model = False
+        self._mapping_next_id = 0
         self._match_rng = localizer.rng.spawn(1)[0]
         """RANSAC's draws: a stream of their own, so features do not shift the filter's."""
         self.mapper: EkfSlam | None = None
@@ -210,13 +211,16 @@ class RobotSession:
         self._sends_odometry = True
         if msg.t < self._applied_t - T_EPS:
             self.counters.late_odometry += 1
+        # Frames older than this increment are taken at a pose it moves away from: apply
+        # them first (complete or not), so that readings never meet a later pose.
+        out = self.release(now, before=msg.t - T_EPS)
         u = np.array([msg.dx, msg.dy, msg.dtheta])
         self.localizer.predict(u)
         if self.mapper is not None:
             self.mapper.predict(u)
         self.counters.applied_odometry += 1
         self._odom_t = max(self._odom_t, msg.t)
-        return self.release(now)
+        return out + self.release(now)
 
     def on_landmarks(self, msg: LandmarkObservations, now: float) -> list[Snapshot]:
         return self._on_observation(msg, now)
@@ -271,8 +275,9 @@ class RobotSession:
         return frame
 
     # ----------------------------------------------------------------- frames
-    def release(self, now: float) -> list[Snapshot]:
-        """Apply every frame that is ready (or has waited ``hold_s``), oldest first."""
+    def release(self, now: float, *, before: float = -math.inf) -> list[Snapshot]:
+        """Apply every frame that is ready (or has waited ``hold_s``, or is older than
+        ``before``), oldest first."""
         out: list[Snapshot] = []
         for t in sorted(self._frames):
             frame = self._frames[t]
@@ -280,7 +285,7 @@ class RobotSession:
                 frame.beacons is not None or self._sends_beacons is False
             )
             moved = self._odom_t >= t - T_EPS or not self._sends_odometry
-            expired = now - frame.first_seen >= self.hold_s
+            expired = now - frame.first_seen >= self.hold_s or t < before
             if not ((complete and moved) or expired):
                 break  # later frames wait for this one: time order
             del self._frames[t]
@@ -328,10 +333,34 @@ class RobotSession:
                 self.mapping_frames += 1
             except ValueError:  # a frame the mapper refuses costs that frame only
                 self.counters.mapping_rejected_frames += 1
+        if self.mapper is not None and frame.features is not None:
+            self._map_features(self.mapper, frame.features)
         result = self.localizer.step(None, readings, beacons)
         self._applied_t = max(self._applied_t, frame.t)
         self.counters.applied_frames += 1
         return self._snapshot(result, frame.t, now)
+
+    @property
+    def visual(self) -> bool:
+        """Whether this robot sends camera features (and so uses the visual noise model)."""
+        return self._visual_model
+
+    def _map_features(self, mapper: EkfSlam, msg: VisualFeatures) -> None:
+        """Feed a frame's features to the mapping session: associated by gate and
+        descriptor, in the message's order (the front end sends its strongest first)."""
+        points, desc = visual_arrays(msg)
+        r = np.hypot(points[:, 0], points[:, 1])
+        sensor = mapper.sensor
+        ok = (r > max(sensor.min_range, 1e-3)) & (r < sensor.max_range)
+        z = np.column_stack([r[ok], np.arctan2(points[ok, 1], points[ok, 0])])
+        try:
+            readings, self._mapping_next_id = mapping_readings(
+                mapper, z, unit_rows(desc[ok]), self._mapping_next_id
+            )
+            mapper.update(readings)
+            self.mapping_frames += 1
+        except ValueError:
+            self.counters.mapping_rejected_frames += 1
 
     def _match(self, msg: VisualFeatures, readings: LandmarkReadings) -> LandmarkReadings:
         """Readings of the map landmarks that ``msg``'s features match (RANSAC inliers),
@@ -363,6 +392,7 @@ class RobotSession:
         """Feed ``mapper`` from this stream from now on (a new mapping session)."""
         self.mapper = mapper
         self.mapping_frames = 0
+        self._mapping_next_id = 0
         self._mapping_session += 1
 
     def mapping_snapshot(self) -> MappingSnapshot | None:
