@@ -62,6 +62,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     ),
 }
 BENCH: dict[str, tuple[str, str, str, str]] = {
+    "frontend": (
+        "server.experiments.bench_frontend",
+        "add_arguments",
+        "run",
+        "visual front end per frame: SIFT extract + matching against a built map (one core)",
+    ),
     "pf": (
         "server.experiments.bench",
         "add_arguments",
