@@ -130,10 +130,13 @@ def command_pose(command: RobotCommand) -> Pose | None:
 
 
 class _Outlet:
-    """Publishes one robot's four streams, with its own per-topic seq counters."""
+    """Publishes one robot's streams, with its own per-topic seq counters."""
 
-    def __init__(self, robot_id: str, keys: Keys, publisher: Publisher) -> None:
+    def __init__(
+        self, robot_id: str, keys: Keys, publisher: Publisher, *, camera: bool = False
+    ) -> None:
         self.robot_id = robot_id
+        self.camera = camera
         self._publisher = publisher
         self._keys = {
             topic: keys.robot(robot_id, topic)
@@ -147,25 +150,36 @@ class _Outlet:
         return seq
 
     def publish(self, step: LiveStep, t: float) -> None:
-        """Publish ``step`` with message time ``t`` (s): odom, landmarks, beacons, the
-        features if the step has some, truth."""
+        """Publish ``step`` with message time ``t`` (s): odom; then the landmark readings
+        with ids (a robot without a camera) or the camera's features when the step has a
+        frame (a robot with one: it has no id oracle); then beacons, then truth. Features
+        go before the beacons of their step, so the server, which applies a step once its
+        beacons are in, always has them (one session keeps its publications in order)."""
         rid, put = self.robot_id, self._publisher.put
         dx, dy, dtheta = (float(v) for v in step.odometry)
         put(
             self._keys["odom"],
             Odometry(robot_id=rid, seq=self._next("odom"), t=t, dx=dx, dy=dy, dtheta=dtheta),
         )
-        put(
-            self._keys["landmarks"],
-            LandmarkObservations(
-                robot_id=rid,
-                seq=self._next("landmarks"),
-                t=t,
-                ids=i64(step.landmark_ids),
-                ranges=f64(step.ranges),
-                bearings=f64(step.bearings),
-            ),
-        )
+        if not self.camera:
+            put(
+                self._keys["landmarks"],
+                LandmarkObservations(
+                    robot_id=rid,
+                    seq=self._next("landmarks"),
+                    t=t,
+                    ids=i64(step.landmark_ids),
+                    ranges=f64(step.ranges),
+                    bearings=f64(step.bearings),
+                ),
+            )
+        if step.features is not None:
+            from clients.camera.live import features_message
+
+            put(
+                self._keys["features"],
+                features_message(step.features, robot_id=rid, seq=self._next("features"), t=t),
+            )
         put(
             self._keys["beacons"],
             BeaconObservations(
@@ -176,13 +190,6 @@ class _Outlet:
                 rssi=f64(step.rssi),
             ),
         )
-        if step.features is not None:
-            from clients.camera.live import features_message
-
-            put(
-                self._keys["features"],
-                features_message(step.features, robot_id=rid, seq=self._next("features"), t=t),
-            )
         x, y, theta = (float(v) for v in step.true_pose)
         put(
             self._keys["truth"],
@@ -257,7 +264,9 @@ def run_robots(
         try:
             tokens = [session.liveliness().declare_token(keys.robot(rid, "alive")) for rid in ids]
             subscriber = session.declare_subscriber(keys.all_robots("cmd"), on_command)
-            outlets = {rid: _Outlet(rid, keys, publisher) for rid in ids}
+            outlets = {
+                rid: _Outlet(rid, keys, publisher, camera=cameras is not None) for rid in ids
+            }
             ticker = Ticker(config.dt / rate, max_burst=MAX_BURST)
             t0 = time.time()
             start = time.monotonic()

@@ -478,13 +478,15 @@ class _Recorder:
 
 def test_robot_publishes_visual_features_on_the_bus_format(scene: Scene) -> None:
     recorder = _Recorder()
-    outlet = _Outlet("r1", Keys("beaconloc"), recorder)  # type: ignore[arg-type]
+    outlet = _Outlet("r1", Keys("beaconloc"), recorder, camera=True)  # type: ignore[arg-type]
     robot = LiveRobot(SimConfig(), 0, LiveCamera(scene, camera_rng(0), frame_every=2))
     for _ in range(3):
         outlet.publish(robot.step(), 100.0)
     topics = [key.rsplit("/", 1)[1] for key, _ in recorder.sent]
-    assert topics[:5] == ["odom", "landmarks", "beacons", "features", "truth"]
+    # no id oracle for a camera robot; features before the beacons of their step
+    assert topics[:7] == ["odom", "features", "beacons", "truth", "odom", "beacons", "truth"]
     assert topics.count("features") == 2  # steps 0 and 2
+    assert "landmarks" not in topics
     key, message = next((k, m) for k, m in recorder.sent if k.endswith("/features"))
     assert key == "beaconloc/robot/r1/features"
     assert isinstance(message, VisualFeatures)

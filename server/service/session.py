@@ -281,7 +281,9 @@ class RobotSession:
         out: list[Snapshot] = []
         for t in sorted(self._frames):
             frame = self._frames[t]
-            complete = frame.has_readings and (
+            # a camera robot's steps without a frame carry beacons only (its features
+            # come before its beacons: see docs/protocol.md)
+            complete = (frame.has_readings or self._visual_model) and (
                 frame.beacons is not None or self._sends_beacons is False
             )
             moved = self._odom_t >= t - T_EPS or not self._sends_odometry
