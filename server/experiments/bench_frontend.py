@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
                 if simulate_main([*argv, "--frame-every", "5", "--force"]) != 0:
                     return 1
         build = build_visual_map(read_scenario(mapping), extract_frames(mapping))
-        vmap = visual_map_of(build.ekf)
+        vmap = visual_map_of(build.ekf, build.origins)
         camera, _ = load_camera(run_dir)
         truth = read_scenario(run_dir).groundtruth
         assert truth is not None

@@ -111,7 +111,7 @@ def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, 
         extra["map_file"] = str(args.map)
     else:  # map this very run first (optimistic: the same trajectory twice)
         build = build_visual_map(scenario, frames)
-        vmap = visual_map_of(build.ekf)
+        vmap = visual_map_of(build.ekf, build.origins)
         extra.update(map_score(vmap, build, scenario), map_file=None)
     res = localize_visual(
         scenario,

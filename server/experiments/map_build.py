@@ -518,7 +518,7 @@ def _run_visual(
         build.ekf, map_id=map_id, name=args.name, room=scenario.room, source=str(args.scenario)
     )
     write_map_file(output, mf)
-    vmap = visual_map_of(build.ekf)
+    vmap = visual_map_of(build.ekf, build.origins)
     metrics = map_score(vmap, build, scenario)
     metrics.update(
         landmarks_mapped=len(vmap),

@@ -1,13 +1,16 @@
 """``beaconloc reproduce-visual``: the paper's claim end to end, with a camera.
 
-For a lit room and for the same room with a dark region, and for each seed:
+For each seed:
 
-1. a mapping run (noise seed ``seed + 1000``) with RGB-D frames → the robot's SIFT front end
-   → EKF-SLAM without ids → a map of visual landmarks with descriptors;
-2. a localization run (noise seed ``seed``) with frames, localized on that map by the
-   ``full`` strategy from matched features, with and without beacons;
-3. the ideal range-bearing pipeline on the same run (true landmark map, known ids), with
-   and without beacons, for reference.
+1. a mapping run in the lit room (noise seed ``seed + 1000``, a frame every
+   ``--map-frame-every`` steps) → the robot's SIFT front end → EKF-SLAM without ids → a map
+   of visual landmarks with descriptors. The map is made once, with the lights on, as a
+   site survey would be;
+2. localization runs (noise seed ``seed``, a frame every ``--frame-every`` steps) in the lit
+   room and in the same room with a dark region, localized on that map by the ``full``
+   strategy from matched features, with and without beacons;
+3. the ideal range-bearing pipeline on the same runs (true landmark map, known ids), with
+   and without beacons, for reference (light does not change it).
 
 It reports features per frame, inlier ratio, wrong-match rate, map size, front-end time
 and the localization mean error, overall and inside the dark region, as a table and as
@@ -46,7 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="results/visual", help="output directory")
     p.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1)")
     p.add_argument("--steps", type=int, default=1200, help="steps per run (1000 ≈ one lap)")
-    p.add_argument("--frame-every", type=int, default=5, help="a camera frame every K steps")
+    p.add_argument(
+        "--frame-every", type=int, default=5, help="localization runs: a frame every K steps"
+    )
+    p.add_argument(
+        "--map-frame-every", type=int, default=2, help="the mapping run: a frame every K steps"
+    )
     p.add_argument("--particles", type=int, default=1000, help="particles of the filter")
     p.add_argument("--json", action="store_true", help="print the JSON report only")
 
@@ -67,18 +75,26 @@ def _simulate(out: Path, *, seed: int, steps: int, frame_every: int, dark: bool)
     return out
 
 
-def run_one(root: Path, room: str, seed: int, args: argparse.Namespace) -> list[dict[str, Any]]:
+def build_map(root: Path, seed: int, args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """The lit mapping run of ``seed`` and its visual map (with its mapping metrics)."""
+    kw = {"steps": args.steps, "frame_every": args.map_frame_every, "dark": False}
+    map_dir = _simulate(root / f"map-{seed}", seed=seed + 1000, **kw)
+    map_sc = read_scenario(map_dir)
+    build = build_visual_map(map_sc, extract_frames(map_dir))
+    vmap = visual_map_of(build.ekf, build.origins)
+    return vmap, map_score(vmap, build, map_sc)
+
+
+def run_one(
+    root: Path, room: str, seed: int, vmap: Any, mapping: dict[str, Any], args: argparse.Namespace
+) -> list[dict[str, Any]]:
     """Every row of one (room, seed): visual and ideal pipelines, with and without beacons."""
     dark = room == "dark"
     regions = [list(DARK_REGION[:4])] if dark else None
     kw = {"steps": args.steps, "frame_every": args.frame_every, "dark": dark}
-    map_dir = _simulate(root / f"{room}-map-{seed}", seed=seed + 1000, **kw)
     run_dir = _simulate(root / f"{room}-run-{seed}", seed=seed, **kw)
-    map_sc, run_sc = read_scenario(map_dir), read_scenario(run_dir)
-    map_frames, run_frames = extract_frames(map_dir), extract_frames(run_dir)
-    build = build_visual_map(map_sc, map_frames)
-    vmap = visual_map_of(build.ekf)
-    mapping = map_score(vmap, build, map_sc)
+    run_sc = read_scenario(run_dir)
+    run_frames = extract_frames(run_dir)
     rows: list[dict[str, Any]] = []
     for beacons in (False, True):
         res = localize_visual(
@@ -118,6 +134,7 @@ COLUMNS = (
     ("inlier_ratio", "inlier ratio", "{:.2f}"),
     ("wrong_match_rate", "wrong matches", "{:.3f}"),
     ("map_landmarks", "map landmarks", "{:.0f}"),
+    ("map_error_median_m", "map error m", "{:.3f}"),
     ("frontend_ms_mean", "front end ms", "{:.1f}"),
     ("mean_position_error_m", "mean error m", "{:.3f}"),
     ("dark_mean_error_m", "error in dark m", "{:.3f}"),
@@ -164,7 +181,12 @@ def table(summary: list[dict[str, Any]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seeds < 1 or args.steps < 10 or args.frame_every < 1 or args.particles < 1:
+    if (
+        args.seeds < 1
+        or args.steps < 10
+        or min(args.frame_every, args.map_frame_every) < 1
+        or args.particles < 1
+    ):
         print(
             "error: --seeds, --frame-every, --particles must be >= 1, --steps >= 10",
             file=sys.stderr,
@@ -175,9 +197,10 @@ def run(args: argparse.Namespace) -> int:
     root.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
-    for room in ROOMS:
-        for seed in range(args.seeds):
-            rows.extend(run_one(root, room, seed, args))
+    for seed in range(args.seeds):
+        vmap, mapping = build_map(root, seed, args)
+        for room in ROOMS:
+            rows.extend(run_one(root, room, seed, vmap, mapping, args))
             if not args.json:
                 print(
                     f"{room} seed {seed} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr
@@ -186,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
     report = {
         "steps": args.steps,
         "frame_every": args.frame_every,
+        "map_frame_every": args.map_frame_every,
         "particles": args.particles,
         "dark_region": list(DARK_REGION),
         "summary": summary,

@@ -13,13 +13,17 @@ end over them (:func:`clients.camera.frontend.extract`, cached in
   map (:class:`server.core.visual.VisualMatcher`: spatial index around the cloud, ratio
   test, RANSAC) and the inliers used as landmark readings.
 
-Scoring uses the ground truth only: a match is *wrong* when the feature's true world point
-(its robot-frame point placed at the true pose) is more than :data:`WRONG_MATCH_M` from the
-landmark it matched.
+Scoring uses the ground truth only. Each landmark built here remembers the true world point
+of the feature that created it (its *origin*: which physical point it stands for). A match
+is *wrong* when the feature's true world point (its robot-frame point placed at the true
+pose) is more than :data:`WRONG_MATCH_M` from the origin of the landmark it matched (from
+the landmark's estimate, for a map without origins): a wrong identity, not map error.
+``map_error_*`` is the distance from each landmark's estimate to its origin.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -182,6 +186,9 @@ class VisualBuild:
     used: IntArray
     step_ms: FloatArray
     wall_s: float
+    origins: dict[int, tuple[float, float]]
+    """Landmark id → the true world point of the feature that created it (ground truth
+    only; scoring: which physical point a landmark stands for)."""
 
 
 def strongest(frames: FrameSet, f: int, k: int) -> IntArray:
@@ -224,6 +231,8 @@ def build_visual_map(
     used = np.zeros(len(frames), dtype=np.int64)
     step_ms = np.zeros(n)
     next_id = 0
+    origins: dict[int, tuple[float, float]] = {}
+    gt = scenario.groundtruth
     t_start = time.perf_counter()
     for k in range(n):
         t0 = time.perf_counter()
@@ -231,6 +240,7 @@ def build_visual_map(
             ekf.predict(scenario.odometry[k])
         f = at.get(k)
         if f is not None:
+            first_new = next_id
             rows = strongest(frames, f, frames.rows(f).stop - frames.rows(f).start)
             features[f] = frames.rows(f).stop - frames.rows(f).start
             p = frames.points[rows]
@@ -241,6 +251,17 @@ def build_visual_map(
             )
             res = ekf.update(readings)
             used[f] = int((res.landmark_id >= 0).sum())
+            if gt is not None:
+                new = np.flatnonzero(readings.ids >= first_new)
+                zr = readings.z[new]
+                xy = to_world(
+                    gt.poses[k],
+                    np.column_stack([zr[:, 0] * np.cos(zr[:, 1]), zr[:, 0] * np.sin(zr[:, 1])]),
+                )
+                origins.update(
+                    (int(i), (float(a), float(b)))
+                    for i, (a, b) in zip(readings.ids[new], xy, strict=True)
+                )
         step_ms[k] = (time.perf_counter() - t0) * 1e3
         poses[k] = ekf.pose
         if scenario.groundtruth is not None:
@@ -253,16 +274,19 @@ def build_visual_map(
         used=used,
         step_ms=step_ms,
         wall_s=time.perf_counter() - t_start,
+        origins=origins,
     )
 
 
 @dataclass(frozen=True)
 class VisualMap:
-    """Confirmed landmarks of a visual map: ids (L,), xy (L, 2), descriptors (L, 128)."""
+    """Confirmed landmarks of a visual map: ids (L,), xy (L, 2), descriptors (L, 128);
+    ``origin`` (L, 2): the true point each landmark stands for, NaN where unknown."""
 
     ids: IntArray
     xy: FloatArray
     descriptors: NDArray[np.float32]
+    origin: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -287,17 +311,25 @@ def visual_map_from_file(map_file: Any) -> VisualMap:
     )
 
 
-def visual_map_of(ekf: EkfSlam) -> VisualMap:
+def visual_map_of(ekf: EkfSlam, origins: dict[int, tuple[float, float]] | None = None) -> VisualMap:
     lms = ekf.landmarks()
     keep = np.flatnonzero(lms.confirmed)
     keep = np.array([k for k in keep if lms.descriptors[k] is not None], dtype=np.int64)
     desc = np.array([lms.descriptors[k] for k in keep], dtype=np.float32).reshape(-1, 128)
-    return VisualMap(ids=lms.ids[keep], xy=lms.xy[keep], descriptors=unit_rows(desc))
+    origin = None
+    if origins is not None:
+        nan = (math.nan, math.nan)
+        origin = np.array([origins.get(int(i), nan) for i in lms.ids[keep]]).reshape(-1, 2)
+    return VisualMap(ids=lms.ids[keep], xy=lms.xy[keep], descriptors=unit_rows(desc), origin=origin)
 
 
 def map_score(vmap: VisualMap, build: VisualBuild, scenario: Scenario) -> dict[str, Any]:
     """Mapping metrics: landmark count, path error, NEES band fraction, ms per frame."""
     out: dict[str, Any] = {"map_landmarks": len(vmap), "mapping_wall_s": build.wall_s}
+    if vmap.origin is not None and len(vmap):
+        err = np.hypot(*(vmap.xy - vmap.origin).T)
+        out["map_error_median_m"] = float(np.nanmedian(err))
+        out["map_error_mean_m"] = float(np.nanmean(err))
     gt = scenario.groundtruth
     if gt is not None:
         e = position_errors(build.poses, gt.poses)
@@ -392,7 +424,10 @@ def localize_visual(
             inliers[f] = m.n_inliers
             if gt is not None and m.n_matches:
                 true_xy = to_world(gt.poses[k], frames.points[sl][m.feature, :2])
-                bad = np.hypot(*(true_xy - vmap.xy[m.landmark]).T) > WRONG_MATCH_M
+                ref = vmap.xy if vmap.origin is None else vmap.origin
+                ok_ref = np.isfinite(ref[m.landmark, 0])
+                ref_xy = np.where(ok_ref[:, None], ref[m.landmark], vmap.xy[m.landmark])
+                bad = np.hypot(*(true_xy - ref_xy).T) > WRONG_MATCH_M
                 wrong_before[f] = int(bad.sum())
                 wrong[f] = int((bad & m.inlier).sum())
             keep = m.inlier
