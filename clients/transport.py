@@ -31,6 +31,14 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 CONNECT_ENV = "BEACONLOC_ZENOH_CONNECT"
 """Environment variable: comma-separated router endpoints, used when no --connect is given."""
 
+TLS_ENV = {
+    "BEACONLOC_ZENOH_TLS_ROOT_CA": "root_ca_certificate",
+    "BEACONLOC_ZENOH_TLS_CERT": "connect_certificate",
+    "BEACONLOC_ZENOH_TLS_KEY": "connect_private_key",
+}
+"""Environment variables naming the PEM files of a ``tls/...`` link: the CA that signed
+the router's certificate, and this client's certificate and key under mutual TLS."""
+
 RETRY_PERIOD_INIT_MS = 200
 RETRY_PERIOD_MAX_MS = 2000
 """While waiting for the router, reconnect attempts start 0.2 s apart and back off to 2 s."""
@@ -54,6 +62,10 @@ def client_config(connect: Sequence[str], *, wait: bool = True) -> zenoh.Config:
     config.insert_json5("connect/endpoints", json.dumps(endpoints))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
+    for env, key in TLS_ENV.items():
+        path = os.environ.get(env)
+        if path:
+            config.insert_json5(f"transport/link/tls/{key}", json.dumps(path))
     if wait:
         config.insert_json5("connect/timeout_ms", "-1")
         config.insert_json5("connect/exit_on_failure", "false")

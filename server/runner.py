@@ -40,11 +40,17 @@ class BusHolder:
 
     def _open(self) -> None:
         from server.bus.bridge import BusBridge
-        from server.bus.zenoh_bus import ZenohBus
+        from server.bus.zenoh_bus import TlsFiles, ZenohBus
         from server.protocol.keys import Keys
 
+        st = self.settings
+        tls = None
+        if st.zenoh_tls_root_ca or st.zenoh_tls_cert or st.zenoh_tls_key:
+            tls = TlsFiles(
+                root_ca=st.zenoh_tls_root_ca, cert=st.zenoh_tls_cert, key=st.zenoh_tls_key
+            )
         try:
-            bus = ZenohBus.open(connect=list(self.settings.zenoh_connect))
+            bus = ZenohBus.open(connect=list(st.zenoh_connect), tls=tls)
         except Exception as err:  # a bad endpoint string, say
             self.error = str(err)
             log.error("cannot open the Zenoh session: %s", err)
@@ -132,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
             trajectory_length=settings.trajectory_length,
             offline_after_s=settings.offline_after_s,
             seed=settings.seed,
+            max_robots=settings.max_robots,
+            forget_after_s=settings.forget_after_s,
+            max_clock_jump_s=settings.max_clock_jump_s,
         ),
     )
     service.start()
@@ -146,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         api_token=token,
         protect_reads=settings.protect_reads,
         cors_origins=settings.cors_origins,
+        max_body_bytes=settings.max_body_bytes,
     )
     config = uvicorn.Config(
         app, host=settings.http_host, port=settings.http_port, log_level="warning", access_log=False

@@ -62,6 +62,25 @@ class Settings(BaseSettings):
         None, description="Bearer token that mutating REST calls must carry (unset: open)."
     )
     protect_reads: bool = Field(False, description="Reads need the token too.")
+    max_body_bytes: int = Field(
+        16 * 1024 * 1024, ge=1024, description="Largest REST request body (bytes; 413 above)."
+    )
+    max_robots: int = Field(
+        1000, ge=1, description="Robots served at most (messages of further ones rejected)."
+    )
+    forget_after_s: float = Field(
+        3600.0, gt=0, description="An offline robot silent this long is forgotten (s)."
+    )
+    max_clock_jump_s: float = Field(
+        30.0, gt=0, description="A robot time this far from the robot's latest is a clock jump."
+    )
+    zenoh_tls_root_ca: str | None = Field(
+        None, description="CA certificate (PEM) that the router's TLS certificate must chain to."
+    )
+    zenoh_tls_cert: str | None = Field(
+        None, description="This server's client certificate (PEM) for mutual TLS."
+    )
+    zenoh_tls_key: str | None = Field(None, description="The private key (PEM) of zenoh_tls_cert.")
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Origins allowed by CORS (none by default)."
     )

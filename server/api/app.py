@@ -272,8 +272,19 @@ def _robot_public(st: Any) -> s.RobotPublic:
 
 
 @robots.get("", response_model=s.RobotList)
-async def list_robots(svc: Service) -> s.RobotList:
-    return s.RobotList(items=[_robot_public(r) for r in svc.robots()])
+async def list_robots(
+    svc: Service,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 1000,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> s.RobotList:
+    ids = svc.robot_ids()
+    items = []
+    for rid in ids[offset : offset + limit]:
+        try:
+            items.append(_robot_public(svc.robot(rid)))
+        except UnknownRobot:  # forgotten meanwhile
+            continue
+    return s.RobotList(items=items, total=len(ids), limit=limit, offset=offset)
 
 
 @robots.get("/{robot_id}", response_model=s.RobotPublic)
@@ -396,11 +407,11 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
     for topic, n in m["messages_received"].items():
         lines.append(f'beaconloc_messages_received_total{{topic="{topic}"}} {n}')
     lines += [
-        "# HELP beaconloc_messages_rejected_total Bus messages refused, by reason.",
+        "# HELP beaconloc_messages_rejected_total Bus messages refused, by reason and kind.",
         "# TYPE beaconloc_messages_rejected_total counter",
     ]
-    for reason, n in sorted(m["messages_rejected"].items()):
-        lines.append(f'beaconloc_messages_rejected_total{{reason="{reason}"}} {n}')
+    for (reason, kind), n in sorted(m["messages_rejected_by_kind"].items()):
+        lines.append(f'beaconloc_messages_rejected_total{{reason="{reason}",kind="{kind}"}} {n}')
     counters = m["session_counters"]
     dropped = (
         counters.get("late_observations", 0)
@@ -425,6 +436,9 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
         "# TYPE beaconloc_robots gauge",
         f'beaconloc_robots{{state="online"}} {m["robots_online"]}',
         f'beaconloc_robots{{state="offline"}} {m["robots_offline"]}',
+        "# HELP beaconloc_robots_forgotten_total Robots dropped after a long silence.",
+        "# TYPE beaconloc_robots_forgotten_total counter",
+        f"beaconloc_robots_forgotten_total {m['robots_forgotten']}",
         "# HELP beaconloc_queue_depth Messages waiting for a worker.",
         "# TYPE beaconloc_queue_depth gauge",
         f"beaconloc_queue_depth {m['queue_depth']}",
@@ -435,6 +449,54 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
 
 
 MUTATING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for a body over ``max_bytes``, whether it declares its length
+    (refused before it is read) or streams it in chunks (refused once the count passes)."""
+
+    def __init__(self, app: Any, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    def _detail(self) -> str:
+        return f"request body over the limit of {self.max_bytes} bytes"
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope["headers"]:
+            if name == b"content-length" and (not value.isdigit() or int(value) > self.max_bytes):
+                response = JSONResponse(status_code=413, content={"detail": self._detail()})
+                await response(scope, receive, send)
+                return
+        # Read the whole body here (FastAPI would buffer it anyway), counting as it comes.
+        chunks: list[bytes] = []
+        seen = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away
+                return
+            chunk = message.get("body", b"")
+            seen += len(chunk)
+            if seen > self.max_bytes:
+                response = JSONResponse(status_code=413, content={"detail": self._detail()})
+                await response(scope, receive, send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay() -> Any:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
 
 
 def create_app(
@@ -461,25 +523,12 @@ def create_app(
         description="Maps, beacons and robot poses of the BeaconLoc localization service.",
     )
     app.state.service = service
-    if cors_origins:
-        app.add_middleware(
-            CORSMiddleware,
-            allow_origins=list(cors_origins),
-            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
-            allow_headers=["authorization", "content-type"],
-        )
     expected = None if api_token is None else api_token.encode()
 
     @app.middleware("http")
     async def _guard(request: Request, call_next: Callable[[Request], Any]) -> Response:
-        length = request.headers.get("content-length")
-        if length is not None and (not length.isdigit() or int(length) > max_body_bytes):
-            return JSONResponse(
-                status_code=413,
-                content={"detail": f"request body over the limit of {max_body_bytes} bytes"},
-            )
         needs_token = request.url.path.startswith(API_PREFIX) and (
-            request.method in MUTATING or protect_reads
+            request.method in MUTATING or (protect_reads and request.method != "OPTIONS")
         )
         if expected is not None and needs_token:
             header = request.headers.get("authorization", "")
@@ -495,6 +544,14 @@ def create_app(
         response: Response = await call_next(request)
         return response
 
+    app.add_middleware(BodyLimit, max_bytes=max_body_bytes)  # before any read
+    if cors_origins:  # outermost, so refusals carry the CORS headers too
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(cors_origins),
+            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
+            allow_headers=["authorization", "content-type"],
+        )
     for router in (maps, beacons, robots, mapping):
         app.include_router(router, prefix=API_PREFIX)
 

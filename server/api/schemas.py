@@ -172,6 +172,9 @@ class RobotPublic(BaseModel):
 
 class RobotList(BaseModel):
     items: list[RobotPublic]
+    total: int = 0
+    limit: int = 0
+    offset: int = 0
 
 
 class TrajectoryPublic(BaseModel):

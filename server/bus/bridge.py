@@ -66,6 +66,7 @@ class BusBridge:
         if parsed is None:
             with self._lock:
                 self.unparsable_keys += 1
+            self.service.reject("bad_key", "robot_key", f"key {sample.key[:200]!r}")
             return
         robot_id, topic = parsed
         self.service.ingest(robot_id, topic, sample.payload)

@@ -24,6 +24,7 @@ import logging
 import threading
 import weakref
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -46,12 +47,14 @@ def zenoh_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     wait_for_router: bool = True,
+    tls: TlsFiles | None = None,
 ) -> zenoh.Config:
     """A zenoh configuration with explicit endpoints and multicast scouting off.
 
     ``mode``: "client" (the normal case: talk to the router at ``connect``), "peer" or
     "router". In client mode with ``wait_for_router``, opening the session waits (forever)
-    for the router instead of failing at once when it is not up yet.
+    for the router instead of failing at once when it is not up yet. ``tls`` names the
+    certificate files for ``tls/<host>:<port>`` endpoints (see ``deploy/zenoh/``).
     """
     if mode not in MODES:
         raise ValueError(f"zenoh mode {mode!r} must be one of {MODES}")
@@ -64,7 +67,37 @@ def zenoh_config(
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if mode == "client" and wait_for_router:
         cfg.insert_json5("connect/timeout_ms", "-1")
+    if tls is not None:
+        for key, value in tls.config_items():
+            cfg.insert_json5(key, json.dumps(value))
     return cfg
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM files of a client's TLS link to the router: ``root_ca`` verifies the router's
+    certificate; ``cert`` and ``key`` (both or neither) identify this client under mutual
+    TLS, where the router's access control can tell clients apart by certificate name."""
+
+    root_ca: str | None = None
+    cert: str | None = None
+    key: str | None = None
+
+    def __post_init__(self) -> None:
+        if (self.cert is None) != (self.key is None):
+            raise ValueError("TLS: a client certificate needs its key, and a key its certificate")
+
+    def config_items(self) -> list[tuple[str, str]]:
+        base = "transport/link/tls/"
+        out = []
+        if self.root_ca is not None:
+            out.append((base + "root_ca_certificate", self.root_ca))
+        if self.cert is not None and self.key is not None:
+            out += [
+                (base + "connect_certificate", self.cert),
+                (base + "connect_private_key", self.key),
+            ]
+        return out
 
 
 # -- shutdown hook ----------------------------------------------------------------------------
@@ -178,11 +211,12 @@ class ZenohBus:
         mode: str = "client",
         listen: Sequence[str] = (),
         wait_for_router: bool = True,
+        tls: TlsFiles | None = None,
     ) -> ZenohBus:
         """Open a session (see :func:`zenoh_config`); in client mode with
         ``wait_for_router`` this blocks until the router at ``connect`` is reachable."""
         cfg = zenoh_config(
-            mode=mode, connect=connect, listen=listen, wait_for_router=wait_for_router
+            mode=mode, connect=connect, listen=listen, wait_for_router=wait_for_router, tls=tls
         )
         return cls(zenoh.open(cfg))
 

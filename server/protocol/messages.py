@@ -29,8 +29,28 @@ MAX_READINGS = 4096
 """Upper bound on K in one message (larger messages are rejected)."""
 
 
+PROBLEM_KINDS = (
+    "undecodable",
+    "invalid_field",
+    "bad_version",
+    "bad_robot_id",
+    "bad_seq",
+    "non_finite",
+    "bad_array",
+    "length_mismatch",
+    "too_many_readings",
+    "bad_value",
+)
+"""The kinds of :class:`ProtocolError` (a fixed set: metrics label them by kind)."""
+
+
 class ProtocolError(ValueError):
-    """A payload is not a valid message. The text says which field is wrong and why."""
+    """A payload is not a valid message. The text says which field is wrong and why;
+    ``kind`` (one of :data:`PROBLEM_KINDS`) says what sort of problem it is."""
+
+    def __init__(self, message: str, kind: str = "bad_value") -> None:
+        super().__init__(message)
+        self.kind = kind
 
 
 class Odometry(msgspec.Struct, frozen=True, kw_only=True):
@@ -153,8 +173,10 @@ def decode(message_type: type[M], payload: bytes) -> M:
         dec = _decoders[message_type] = msgspec.msgpack.Decoder(message_type)
     try:
         msg = dec.decode(payload)
-    except msgspec.DecodeError as err:  # ValidationError is a subclass
-        raise ProtocolError(f"{message_type.__name__}: {err}") from None
+    except msgspec.ValidationError as err:  # well-formed MessagePack, wrong fields
+        raise ProtocolError(f"{message_type.__name__}: {err}", "invalid_field") from None
+    except msgspec.DecodeError as err:
+        raise ProtocolError(f"{message_type.__name__}: {err}", "undecodable") from None
     _validate(msg)
     return msg
 
@@ -171,31 +193,38 @@ def i64(values: Any) -> bytes:
 
 def f64_array(name: str, raw: bytes) -> NDArray[np.float64]:
     if len(raw) % 8:
-        raise ProtocolError(f"field {name!r}: {len(raw)} bytes is not a whole number of float64")
+        raise ProtocolError(
+            f"field {name!r}: {len(raw)} bytes is not a whole number of float64", "bad_array"
+        )
     return np.frombuffer(raw, dtype="<f8").astype(np.float64)
 
 
 def i64_array(name: str, raw: bytes) -> NDArray[np.int64]:
     if len(raw) % 8:
-        raise ProtocolError(f"field {name!r}: {len(raw)} bytes is not a whole number of int64")
+        raise ProtocolError(
+            f"field {name!r}: {len(raw)} bytes is not a whole number of int64", "bad_array"
+        )
     return np.frombuffer(raw, dtype="<i8").astype(np.int64)
 
 
 def _finite(name: str, value: float) -> None:
     if not math.isfinite(value):
-        raise ProtocolError(f"field {name!r}: {value} is not finite")
+        raise ProtocolError(f"field {name!r}: {value} is not finite", "non_finite")
 
 
 def _validate(msg: Message) -> None:
     if msg.v != PROTOCOL_VERSION:
         raise ProtocolError(
             f"{type(msg).__name__}: protocol version {msg.v} is not supported "
-            f"(expected {PROTOCOL_VERSION})"
+            f"(expected {PROTOCOL_VERSION})",
+            "bad_version",
         )
     if not ID_PATTERN.match(msg.robot_id):
-        raise ProtocolError(f"field 'robot_id': {msg.robot_id!r} must match [A-Za-z0-9_-]{{1,64}}")
+        raise ProtocolError(
+            f"field 'robot_id': {msg.robot_id!r} must match [A-Za-z0-9_-]{{1,64}}", "bad_robot_id"
+        )
     if msg.seq < 0:
-        raise ProtocolError(f"field 'seq': {msg.seq} is negative")
+        raise ProtocolError(f"field 'seq': {msg.seq} is negative", "bad_seq")
     _finite("t", msg.t)
     if isinstance(msg, Odometry):
         for name in ("dx", "dy", "dtheta"):
@@ -207,27 +236,37 @@ def _validate(msg: Message) -> None:
         if not (len(ids) == len(ranges) == len(bearings)):
             raise ProtocolError(
                 f"fields 'ids', 'ranges', 'bearings' have {len(ids)}, {len(ranges)}, "
-                f"{len(bearings)} elements; they must be equal"
+                f"{len(bearings)} elements; they must be equal",
+                "length_mismatch",
             )
         if len(ids) > MAX_READINGS:
-            raise ProtocolError(f"{len(ids)} readings exceed the limit of {MAX_READINGS}")
+            raise ProtocolError(
+                f"{len(ids)} readings exceed the limit of {MAX_READINGS}", "too_many_readings"
+            )
         if not (np.isfinite(ranges).all() and np.isfinite(bearings).all()):
-            raise ProtocolError("fields 'ranges'/'bearings' contain NaN or infinity")
+            raise ProtocolError("fields 'ranges'/'bearings' contain NaN or infinity", "non_finite")
         if (ranges < 0).any():
             raise ProtocolError("field 'ranges' has a negative range")
     elif isinstance(msg, BeaconObservations):
         rssi = f64_array("rssi", msg.rssi)
         if len(rssi) != len(msg.ids):
-            raise ProtocolError(f"field 'rssi' has {len(rssi)} values for {len(msg.ids)} ids")
+            raise ProtocolError(
+                f"field 'rssi' has {len(rssi)} values for {len(msg.ids)} ids", "length_mismatch"
+            )
         if len(msg.ids) > MAX_READINGS:
-            raise ProtocolError(f"{len(msg.ids)} detections exceed the limit of {MAX_READINGS}")
+            raise ProtocolError(
+                f"{len(msg.ids)} detections exceed the limit of {MAX_READINGS}",
+                "too_many_readings",
+            )
         if np.isinf(rssi).any():
-            raise ProtocolError("field 'rssi' contains infinity (use NaN for 'not measured')")
+            raise ProtocolError(
+                "field 'rssi' contains infinity (use NaN for 'not measured')", "non_finite"
+            )
     elif isinstance(msg, Truth):
         for name in ("x", "y", "theta"):
             _finite(name, getattr(msg, name))
     elif isinstance(msg, PoseReport):
         if len(msg.mean) != 24 or len(msg.cov) != 72:
-            raise ProtocolError("fields 'mean'/'cov' must hold 3 and 9 float64")
+            raise ProtocolError("fields 'mean'/'cov' must hold 3 and 9 float64", "bad_array")
     elif isinstance(msg, RobotCommand) and msg.kind not in ("kidnap",):
         raise ProtocolError(f"field 'kind': {msg.kind!r} is not a known command")

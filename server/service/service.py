@@ -37,7 +37,7 @@ from server.protocol.messages import (
     decode,
 )
 from server.service.maps import MapModel
-from server.service.session import RobotSession, Snapshot
+from server.service.session import RobotClock, RobotSession, Snapshot
 from server.store.base import (
     BeaconRecord,
     Conflict,
@@ -77,6 +77,18 @@ class ServiceConfig:
     """A robot silent this long is marked offline (liveliness may say so sooner)."""
     seed: int | None = None
     """Seed of every filter's RNG (with the robot id); None: fresh entropy."""
+    max_robots: int = 1000
+    """Sessions this server holds at most; messages of further robots are rejected."""
+    forget_after_s: float = 3600.0
+    """An offline robot silent this long is forgotten (its session and memory freed)."""
+    max_clock_jump_s: float = 30.0
+    """A message this far (s, robot time) from the robot's latest is a clock jump."""
+    clock_reset_after: int = 20
+    """Consecutive messages on a new robot clock (and 1 s of wall time) that reset it."""
+    max_odometry_step_m: float = 5.0
+    """Odometry increments larger than this (m, or π rad in heading) are rejected."""
+    max_range_m: float = 1000.0
+    """Landmark ranges beyond this (m) are rejected as implausible."""
     base: LocalizerConfig = field(default_factory=LocalizerConfig)
 
 
@@ -122,20 +134,25 @@ def _mapping_status(session: RobotSession) -> MappingStatus:
 
 
 class _RateLimitedLog:
-    """Logs each kind of problem at most once per ``period`` seconds."""
+    """Logs each kind of problem at most once per ``period`` seconds, with the number of
+    the same kind left unlogged since its previous line."""
 
     def __init__(self, period: float = 10.0) -> None:
         self.period = period
         self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
         self._lock = threading.Lock()
 
     def warn(self, kind: str, message: str) -> None:
         now = time.monotonic()
         with self._lock:
             if now - self._last.get(kind, -1e9) < self.period:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
                 return
             self._last[kind] = now
-        log.warning("%s: %s", kind, message)
+            suppressed = self._suppressed.pop(kind, 0)
+        more = f" (and {suppressed} more of this kind since the last report)" if suppressed else ""
+        log.warning("rejected %s: %s%s", kind, message[:300], more)
 
 
 class _Worker(threading.Thread):
@@ -188,6 +205,20 @@ class _Worker(threading.Thread):
                 self.service._publish(session.release(now))
             if session.online and now - session.last_seen > self.service.config.offline_after_s:
                 session.online = False
+                log.info(
+                    "robot %s is offline (silent for %.1f s)",
+                    session.robot_id,
+                    now - session.last_seen,
+                )
+        forget = self.service.config.forget_after_s
+        stale = [
+            rid
+            for rid, session in self.sessions.items()
+            if not session.online and now - session.last_seen > forget and session.mapper is None
+        ]
+        for rid in stale:
+            del self.sessions[rid]
+            self.service._forget(rid)
 
 
 class LocalizationService:
@@ -207,7 +238,10 @@ class LocalizationService:
         self._lock = threading.Lock()
         self._warn = _RateLimitedLog()
         self.rejected: dict[str, int] = {}
-        """Messages refused before reaching a session, by reason."""
+        """Messages refused before reaching a filter, by reason."""
+        self.rejected_kinds: dict[tuple[str, str], int] = {}
+        """The same, by (reason, kind)."""
+        self.forgotten = 0
         self.received: dict[str, int] = {t: 0 for t in TOPIC_TYPES}
         self.step_s_sum = 0.0
         self.steps = 0
@@ -241,33 +275,79 @@ class LocalizationService:
         """Queue one raw bus payload (thread-safe, returns at once)."""
         self._worker_of(robot_id).inbox.put(("msg", robot_id, topic, payload, self.clock()))
 
-    def _reject(self, reason: str, detail: str) -> None:
+    def reject(self, reason: str, kind: str, detail: str) -> None:
+        """Count a refused message by ``reason`` and ``kind`` (both from fixed sets: they
+        label metrics) and log it, at most once per kind every 10 s."""
         with self._lock:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        self._warn.warn(reason, detail)
+            self.rejected_kinds[reason, kind] = self.rejected_kinds.get((reason, kind), 0) + 1
+        self._warn.warn(f"{reason}/{kind}", detail)
+
+    def _forget(self, robot_id: str) -> None:
+        with self._lock:
+            self._sessions.pop(robot_id, None)
+            self.forgotten += 1
+        log.info("robot %s forgotten after %.0f s offline", robot_id, self.config.forget_after_s)
+
+    def _implausible(self, msg: Any) -> str | None:
+        cfg = self.config
+        if isinstance(msg, Odometry):
+            if max(abs(msg.dx), abs(msg.dy)) > cfg.max_odometry_step_m or abs(msg.dtheta) > np.pi:
+                return "odometry_step"
+        elif (
+            isinstance(msg, LandmarkObservations)
+            and msg.ranges
+            and float(np.frombuffer(msg.ranges, dtype="<f8").max()) > cfg.max_range_m
+        ):
+            return "landmark_range"
+        return None
 
     def _process(
         self, worker: _Worker, robot_id: str, topic: str, payload: bytes, received: float
     ) -> None:
         message_type = TOPIC_TYPES.get(topic)
         if message_type is None:
-            self._reject("unknown_topic", f"robot {robot_id!r}: topic {topic!r}")
+            self.reject("unknown_topic", "topic", f"robot {robot_id!r}: topic {topic[:64]!r}")
             return
         try:
             msg = decode(message_type, payload)
         except ProtocolError as err:
-            self._reject("malformed", f"robot {robot_id!r} {topic}: {err}")
+            self.reject("malformed", err.kind, f"robot {robot_id!r} {topic}: {err}")
             return
         if msg.robot_id != robot_id:
-            self._reject(
-                "robot_id_mismatch", f"key says {robot_id!r}, message says {msg.robot_id!r}"
+            self.reject(
+                "robot_id_mismatch",
+                topic,
+                f"key says {robot_id!r}, message says {msg.robot_id!r}",
+            )
+            return
+        implausible = self._implausible(msg)
+        if implausible is not None:
+            self.reject("implausible", implausible, f"robot {robot_id!r} {topic} at t={msg.t}")
+            return
+        session = worker.sessions.get(robot_id)
+        if session is None:
+            if len(worker.sessions) >= self._per_worker_limit():
+                self.reject(
+                    "robot_limit",
+                    topic,
+                    f"robot {robot_id!r}: {self.config.max_robots} robots already",
+                )
+                return
+            session = self._create_session(worker, robot_id)
+        if session is None:
+            self.reject("no_map", topic, f"robot {robot_id!r}: no map to localize on")
+            return
+        jump = session.check_clock(msg.t, received)
+        if jump is not None:
+            self.reject(
+                "clock_jump",
+                jump,
+                f"robot {robot_id!r} {topic}: t={msg.t} is over {self.config.max_clock_jump_s} s "
+                f"from its latest {session.clock.last_t}",
             )
             return
         self.received[topic] += 1
-        session = worker.sessions.get(robot_id) or self._create_session(worker, robot_id)
-        if session is None:
-            self._reject("no_map", f"robot {robot_id!r}: no map to localize on")
-            return
         session.online = True
         t0 = time.perf_counter()
         if isinstance(msg, Odometry):
@@ -289,6 +369,10 @@ class LocalizationService:
                 except Exception:
                     log.exception("snapshot listener failed")
 
+    def _per_worker_limit(self) -> int:
+        """Each worker holds its share of ``max_robots`` (sessions are per worker)."""
+        return -(-self.config.max_robots // len(self._workers))
+
     def _create_session(self, worker: _Worker, robot_id: str) -> RobotSession | None:
         map_id = self._robot_maps.get(robot_id) or self._default_map()
         if map_id is None:
@@ -304,6 +388,9 @@ class LocalizationService:
             hold_s=self.config.hold_s,
             trajectory_length=self.config.trajectory_length,
             particle_sample=self.config.particle_sample,
+            clock=RobotClock(
+                max_jump_s=self.config.max_clock_jump_s, adopt_after=self.config.clock_reset_after
+            ),
         )
         worker.sessions[robot_id] = session
         with self._lock:
@@ -334,12 +421,12 @@ class LocalizationService:
         try:
             check_id(robot_id)
         except ValueError:
-            self._reject("bad_robot_id", f"liveliness key with robot id {robot_id!r}")
+            self.reject("bad_key", "liveliness", f"liveliness key with robot id {robot_id!r}")
             return
 
         def apply(worker: _Worker) -> None:
             session = worker.sessions.get(robot_id)
-            if session is None and alive:
+            if session is None and alive and len(worker.sessions) < self._per_worker_limit():
                 session = self._create_session(worker, robot_id)
             if session is not None:
                 session.online = alive
@@ -611,6 +698,8 @@ class LocalizationService:
         return {
             "messages_received": dict(self.received),
             "messages_rejected": dict(self.rejected),
+            "messages_rejected_by_kind": dict(self.rejected_kinds),
+            "robots_forgotten": self.forgotten,
             "robots_online": sum(1 for s in robots if s.online),
             "robots_offline": sum(1 for s in robots if not s.online),
             "filter_updates": self.steps,

@@ -15,6 +15,11 @@ Ordering rules (per robot, on the robot's clock ``t``):
   whose ``seq`` is lower than the last seen is *out of order* (counted, then handled by
   its ``t`` as above).
 
+* A message whose ``t`` is more than ``max_jump_s`` (30 s) from the robot's latest, either
+  way, is a *clock jump* and is dropped before any of the above (counted); a new clock
+  that holds for ``adopt_after`` messages in a row resets the session's time base
+  (:class:`RobotClock`).
+
 A session is not thread-safe: the service gives each robot to one worker thread.
 """
 
@@ -83,6 +88,8 @@ class Counters:
     unknown_beacon_detections: int = 0
     beacon_detections_used: int = 0
     mapping_rejected_frames: int = 0
+    clock_jumps: int = 0
+    clock_resets: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -118,6 +125,44 @@ class _SeqTracker:
         return "new"
 
 
+@dataclass
+class RobotClock:
+    """Guards a session against a robot clock that jumps.
+
+    A message whose ``t`` lies more than ``max_jump_s`` from the latest accepted time
+    (either way) is a *jump* and is rejected. A robot whose clock really was reset (a
+    reboot, a resync) keeps sending in its new time base: once ``adopt_after`` messages
+    in a row, spanning at least ``adopt_wall_s`` of wall time, agree with each other and
+    no message of the old time base came in between, the new time base is adopted (a
+    *reset*). A live robot's own messages cancel any candidate, so stray or forged
+    timestamps can never move its clock.
+    """
+
+    max_jump_s: float = 30.0
+    adopt_after: int = 20
+    adopt_wall_s: float = 1.0
+    last_t: float | None = None
+    _cand_t: float | None = None
+    _cand_n: int = 0
+    _cand_since: float = 0.0
+
+    def check(self, t: float, now: float) -> str | None:
+        """None (accept), "forward"/"backward" (reject: a jump) or "reset" (adopt t)."""
+        if self.last_t is None or abs(t - self.last_t) <= self.max_jump_s:
+            self.last_t = t if self.last_t is None else max(self.last_t, t)
+            self._cand_t, self._cand_n = None, 0
+            return None
+        if self._cand_t is not None and abs(t - self._cand_t) <= self.max_jump_s:
+            self._cand_n += 1
+            self._cand_t = max(self._cand_t, t)
+        else:
+            self._cand_t, self._cand_n, self._cand_since = t, 1, now
+        if self._cand_n >= self.adopt_after and now - self._cand_since >= self.adopt_wall_s:
+            self.last_t, self._cand_t, self._cand_n = self._cand_t, None, 0
+            return "reset"
+        return "forward" if t > self.last_t else "backward"
+
+
 class RobotSession:
     """Feeds one robot's messages to its :class:`Localizer` in time order."""
 
@@ -130,8 +175,10 @@ class RobotSession:
         hold_s: float = 0.05,
         trajectory_length: int = 3000,
         particle_sample: int = 500,
+        clock: RobotClock | None = None,
     ) -> None:
         self.robot_id = robot_id
+        self.clock = clock if clock is not None else RobotClock()
         self.localizer = localizer
         self.map = map_model
         self.hold_s = hold_s
@@ -155,6 +202,23 @@ class RobotSession:
         self.mapping_frames = 0
 
     # ----------------------------------------------------------------- messages
+    def check_clock(self, t: float, now: float) -> str | None:
+        """Vet a message's robot time before it is handled: None to go on, or the kind of
+        clock jump ("forward"/"backward") for which the message must be dropped. When the
+        robot's clock was reset, the session's time state starts over (the pose stays)."""
+        verdict = self.clock.check(t, now)
+        if verdict == "reset":
+            self.counters.clock_resets += 1
+            self._seq.clear()
+            self._frames.clear()
+            self._odom_t = -math.inf
+            self._applied_t = -math.inf
+            return None
+        if verdict is not None:
+            self.counters.clock_jumps += 1
+            self.last_seen = now
+        return verdict
+
     def _check_seq(self, topic: str, seq: int) -> bool:
         kind = self._seq.setdefault(topic, _SeqTracker()).classify(seq)
         if kind == "duplicate":
