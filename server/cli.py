@@ -68,6 +68,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "sensor→pose latency, drops and CPU of router + server + N robots",
     ),
+    "soak": (
+        "server.experiments.bench_soak",
+        "add_arguments",
+        "run",
+        "router + server + N robots at 10 Hz for a long run: latency, drops, memory, errors",
+    ),
     "ekf": (
         "server.experiments.bench_ekf",
         "add_arguments",

@@ -146,7 +146,7 @@ maps = APIRouter(prefix="/maps", tags=["maps"])
 async def list_maps(
     svc: Service,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
 ) -> s.MapList:
     def work() -> s.MapList:
         items = [_map_summary(svc, m) for m in svc.store.list_maps(limit=limit, offset=offset)]
@@ -211,7 +211,7 @@ async def list_beacons(
     map_id: str,
     svc: Service,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
 ) -> s.BeaconList:
     def work() -> s.BeaconList:
         svc.store.get_map(map_id)  # 404 for an unknown map
@@ -275,7 +275,7 @@ def _robot_public(st: Any) -> s.RobotPublic:
 async def list_robots(
     svc: Service,
     limit: Annotated[int, Query(ge=1, le=1000)] = 1000,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
 ) -> s.RobotList:
     ids = svc.robot_ids()
     items = []
@@ -449,6 +449,19 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
 
 
 MUTATING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {"model": s.Problem, "description": text}
+    for code, text in {
+        401: "the token is missing or malformed (only with a token configured)",
+        403: "the token is wrong",
+        404: "no such map, beacon, robot or mapping session",
+        409: "it exists already, or conflicts with the current state",
+        413: "the request body is over the limit",
+        422: "the request is not valid (the detail says which field and why)",
+        503: "the store is unavailable",
+    }.items()
+}
+"""Every /api/v1 operation may answer these, each with a ``{"detail": "..."}`` body."""
 
 
 class BodyLimit:
@@ -553,7 +566,7 @@ def create_app(
             allow_headers=["authorization", "content-type"],
         )
     for router in (maps, beacons, robots, mapping):
-        app.include_router(router, prefix=API_PREFIX)
+        app.include_router(router, prefix=API_PREFIX, responses=ERROR_RESPONSES)
 
     @app.exception_handler(NotFound)
     async def _not_found(_: Request, err: NotFound) -> JSONResponse:

@@ -1,0 +1,361 @@
+"""``beaconloc bench soak``: the whole stack under a steady load for a long time.
+
+Router, server and one process simulating N robots at 10 Hz, all on this machine over
+loopback (``server.experiments.stack``), for ``--duration`` seconds after a warm-up. This
+command subscribes to every robot's ``landmarks`` and ``pose`` keys and measures, per
+observation frame, the time from the landmark message to the server's pose for the same
+robot and robot time (as ``bench service`` does). Every ``--sample`` seconds it records
+each process's resident memory (VmRSS from /proc) and the server's ``/metrics``. At the
+end it reports latency p50/p99/max over the whole run and per minute, frames without a
+pose (dropped), RSS at start (after the warm-up), end and its maximum, the server's
+growth between the two halves of the run, and errors: processes that died, ERROR lines
+and tracebacks in the logs, messages the server rejected or dropped.
+
+The verdict (exit status 0 either way; ``--json`` for machines): p99 ≤ 20 ms, ≤ 0.1%
+dropped, no error, and the server's RSS at the end within ``--rss-bound-mb`` of its RSS
+after the warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from server.experiments.bench_service import _cpu_seconds
+
+P99_TARGET_MS = 20.0
+DROPPED_TARGET_PCT = 0.1
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process (MB), from /proc/<pid>/status."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _metric_values(text: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            name, _, value = line.rpartition(" ")
+            try:
+                out[name] = float(value)
+            except ValueError:
+                continue
+    return out
+
+
+@dataclass
+class SoakResult:
+    robots: int
+    rate_hz: float
+    particles: int
+    duration_s: float
+    frames: int
+    poses: int
+    dropped: int
+    dropped_pct: float
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+    per_minute_p99_ms: list[float]
+    rss_mb_start: dict[str, float]
+    rss_mb_end: dict[str, float]
+    rss_mb_max: dict[str, float]
+    server_rss_growth_second_half_mb: float
+    rss_samples: list[dict[str, float]]
+    cpu_pct: dict[str, float]
+    errors: list[str]
+    rejected: float
+    dropped_by_server: float
+    robots_online_end: float
+    rss_bound_mb: float
+    verdict: dict[str, bool] = field(default_factory=dict)
+
+    @property
+    def meets_target(self) -> bool:
+        return all(self.verdict.values())
+
+
+def _log_errors(name: str, text: str) -> list[str]:
+    bad = [
+        line.strip()
+        for line in text.splitlines()
+        if re.search(r"\b(ERROR|CRITICAL)\b|Traceback \(most recent", line)
+    ]
+    return [f"{name}: {line[:200]}" for line in bad[:20]] + (
+        [f"{name}: ... {len(bad) - 20} more"] if len(bad) > 20 else []
+    )
+
+
+def soak(
+    n_robots: int,
+    *,
+    duration: float,
+    warmup: float = 10.0,
+    rate_hz: float = 10.0,
+    particles: int = 1000,
+    workers: int = 1,
+    sample_s: float = 5.0,
+    rss_bound_mb: float = 64.0,
+    tmp: Path,
+    progress: bool = True,
+) -> SoakResult:
+    from server.bus.base import Sample
+    from server.bus.zenoh_bus import ZenohBus
+    from server.demo import http, register_world
+    from server.experiments.stack import LocalStack
+    from server.protocol.keys import Keys
+    from server.protocol.messages import LandmarkObservations, PoseReport, decode
+
+    keys = Keys()
+    stack = LocalStack(
+        tmp,
+        extra_env={
+            "BEACONLOC_PARTICLES": str(particles),
+            "BEACONLOC_WORKERS": str(workers),
+            "BEACONLOC_VIEWER": "false",
+        },
+    )
+    seen_obs: dict[tuple[str, float], float] = {}
+    seen_pose: dict[tuple[str, float], float] = {}
+    lock = threading.Lock()
+    measuring = threading.Event()
+
+    def on_obs(sample: Sample) -> None:
+        now = time.perf_counter()
+        if measuring.is_set():
+            m = decode(LandmarkObservations, sample.payload)
+            with lock:
+                seen_obs[(m.robot_id, round(m.t, 6))] = now
+
+    def on_pose(sample: Sample) -> None:
+        now = time.perf_counter()
+        m = decode(PoseReport, sample.payload)
+        key = (m.robot_id, round(m.t, 6))
+        with lock:
+            if key in seen_obs:
+                seen_pose[key] = now
+
+    samples: list[dict[str, float]] = []
+    errors: list[str] = []
+    bus = None
+    metrics: dict[str, float] = {}
+    try:
+        stack.start_router()
+        stack.start_server()
+        register_world(stack.api, 20, 6)
+        bus = ZenohBus.open(connect=[stack.endpoint])
+        subs = [
+            bus.subscribe(keys.all_robots("landmarks"), on_obs),
+            bus.subscribe(keys.all_robots("pose"), on_pose),
+        ]
+        stack.start(
+            "robots",
+            "robots",
+            "--count",
+            str(n_robots),
+            "--connect",
+            stack.endpoint,
+            "--rate",
+            str(rate_hz / 10.0),  # the simulated robots step at 10 Hz of robot time
+        )
+        time.sleep(warmup)
+        pids = {name: p.pid for name, p in stack.procs.items()}
+        cpu0 = {name: _cpu_seconds(pid) for name, pid in pids.items()}
+        w0 = time.monotonic()
+        t0 = time.perf_counter()
+        measuring.set()
+        next_sample = w0
+        while True:
+            now = time.monotonic()
+            for name, p in stack.procs.items():
+                if p.poll() is not None:
+                    raise RuntimeError(f"{name} exited ({p.returncode}): {stack.log(name)}")
+            if now >= next_sample:
+                row = {"t_s": round(now - w0, 1)}
+                row.update({f"rss_{n}": round(rss_mb(pid), 1) for n, pid in pids.items()})
+                samples.append(row)
+                if progress:
+                    print(
+                        f"  [{row['t_s']:.0f} s] "
+                        + ", ".join(
+                            f"{k[4:]} {v:.0f} MB" for k, v in row.items() if k.startswith("rss_")
+                        ),
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                next_sample += sample_s
+            if now - w0 >= duration:
+                break
+            time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
+        measuring.clear()
+        wall = time.monotonic() - w0
+        cpu = {n: 100.0 * (_cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
+        end_row = {"t_s": round(wall, 1)}
+        end_row.update({f"rss_{n}": round(rss_mb(pid), 1) for n, pid in pids.items()})
+        samples.append(end_row)
+        time.sleep(2.0)  # the last poses
+        status, text = 0, ""
+        try:
+            import urllib.request
+
+            with urllib.request.urlopen(f"{stack.base}/metrics", timeout=5.0) as resp:
+                status, text = resp.status, resp.read().decode()
+        except OSError as err:
+            errors.append(f"/metrics unreachable: {err}")
+        if status == 200:
+            metrics = _metric_values(text)
+        if http("GET", f"{stack.base}/readyz")[0] != 200:
+            errors.append("server not ready at the end")
+        for s in subs:
+            s.close()
+    finally:
+        if bus is not None:
+            bus.close()
+        stack.close()
+    for name in ("server", "router", "robots"):
+        errors += _log_errors(name, _full_log(tmp / f"{name}.log"))
+
+    with lock:
+        keys_in_order = sorted(seen_obs.items(), key=lambda kv: kv[1])
+        lat = np.array([seen_pose[k] - t for k, t in keys_in_order if k in seen_pose], dtype=float)
+        when = np.array([t - t0 for k, t in keys_in_order if k in seen_pose], dtype=float)
+        frames = len(seen_obs)
+    answered = len(lat)
+    if answered == 0:
+        lat, when = np.array([np.inf]), np.array([0.0])
+    per_minute = []
+    for m0 in np.arange(0.0, max(when.max(), 1e-9), 60.0):
+        sel = (when >= m0) & (when < m0 + 60.0)
+        if sel.any():
+            per_minute.append(round(float(np.percentile(lat[sel], 99) * 1e3), 1))
+    names = [k for k in samples[0] if k.startswith("rss_")]
+    start = {k[4:]: samples[0][k] for k in names}
+    end = {k[4:]: samples[-1][k] for k in names}
+    peak = {k[4:]: max(s[k] for s in samples) for k in names}
+    half = [s["rss_server"] for s in samples if s["t_s"] >= wall / 2]
+    growth = (half[-1] - half[0]) if len(half) >= 2 else 0.0
+    rejected = sum(v for k, v in metrics.items() if k.startswith("beaconloc_messages_rejected"))
+    dropped_server = metrics.get("beaconloc_messages_dropped_total", float("nan"))
+    result = SoakResult(
+        robots=n_robots,
+        rate_hz=rate_hz,
+        particles=particles,
+        duration_s=round(wall, 1),
+        frames=frames,
+        poses=answered,
+        dropped=frames - answered,
+        dropped_pct=100.0 * (frames - answered) / max(frames, 1),
+        p50_ms=float(np.percentile(lat, 50) * 1e3),
+        p99_ms=float(np.percentile(lat, 99) * 1e3),
+        max_ms=float(lat.max() * 1e3),
+        per_minute_p99_ms=per_minute,
+        rss_mb_start=start,
+        rss_mb_end=end,
+        rss_mb_max=peak,
+        server_rss_growth_second_half_mb=round(growth, 1),
+        rss_samples=samples,
+        cpu_pct={k: round(v, 1) for k, v in cpu.items()},
+        errors=errors,
+        rejected=rejected,
+        dropped_by_server=dropped_server,
+        robots_online_end=metrics.get('beaconloc_robots{state="online"}', float("nan")),
+        rss_bound_mb=rss_bound_mb,
+    )
+    result.verdict = {
+        "p99_ms<=20": result.p99_ms <= P99_TARGET_MS,
+        "dropped<=0.1%": result.dropped_pct <= DROPPED_TARGET_PCT,
+        "no_errors": not errors and rejected == 0,
+        "rss_bounded": end.get("server", 0.0) - start.get("server", 0.0) <= rss_bound_mb,
+    }
+    return result
+
+
+def _full_log(path: Path) -> str:
+    return path.read_text(errors="replace") if path.exists() else ""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--robots", type=int, nargs="+", default=[100], help="robot counts (one run each)"
+    )
+    p.add_argument("--duration", type=float, default=600.0, help="measured seconds per run")
+    p.add_argument("--warmup", type=float, default=10.0, help="seconds before measuring")
+    p.add_argument("--rate", type=float, default=10.0, help="frames per second per robot")
+    p.add_argument("--particles", type=int, default=1000, help="particles per robot")
+    p.add_argument("--workers", type=int, default=1, help="server filter worker threads")
+    p.add_argument("--sample", type=float, default=5.0, help="seconds between RSS samples")
+    p.add_argument(
+        "--rss-bound-mb",
+        type=float,
+        default=64.0,
+        help="allowed growth of the server's RSS from the end of the warm-up to the end",
+    )
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    if min(args.robots) < 1 or args.duration <= 0 or args.rate <= 0 or args.particles < 10:
+        print("error: --robots ≥ 1, --duration > 0, --rate > 0, --particles ≥ 10", file=sys.stderr)
+        return 2
+    results = []
+    with tempfile.TemporaryDirectory(prefix="beaconloc-soak-") as tmp:
+        for n in args.robots:
+            print(
+                f"bench soak: {n} robots at {args.rate:g} Hz, {args.particles} particles, "
+                f"{args.duration:g} s after {args.warmup:g} s warm-up",
+                file=sys.stderr,
+                flush=True,
+            )
+            results.append(
+                soak(
+                    n,
+                    duration=args.duration,
+                    warmup=args.warmup,
+                    rate_hz=args.rate,
+                    particles=args.particles,
+                    workers=args.workers,
+                    sample_s=args.sample,
+                    rss_bound_mb=args.rss_bound_mb,
+                    tmp=Path(tmp) / f"n{n}",
+                )
+            )
+    if args.json:
+        print(
+            json.dumps([{**asdict(r), "meets_target": r.meets_target} for r in results], indent=1)
+        )
+        return 0
+    print(
+        "| robots | duration s | frames | p50 ms | p99 ms | max ms | dropped | server RSS MB "
+        "start → end (max) | 2nd-half growth MB | CPU % server / router / robots | errors "
+        "| target |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        cpu = " / ".join(f"{r.cpu_pct.get(k, 0.0):.0f}" for k in ("server", "router", "robots"))
+        print(
+            f"| {r.robots} | {r.duration_s:.0f} | {r.frames} | {r.p50_ms:.1f} | {r.p99_ms:.1f} "
+            f"| {r.max_ms:.1f} | {r.dropped} ({r.dropped_pct:.2f}%) "
+            f"| {r.rss_mb_start['server']:.0f} → {r.rss_mb_end['server']:.0f} "
+            f"({r.rss_mb_max['server']:.0f}) | {r.server_rss_growth_second_half_mb:+.1f} | {cpu} "
+            f"| {len(r.errors) + int(r.rejected)} | {'met' if r.meets_target else 'missed'} |"
+        )
+        print(f"  per-minute p99 ms: {r.per_minute_p99_ms}")
+        for e in r.errors:
+            print(f"  error: {e}")
+        failed = [k for k, ok in r.verdict.items() if not ok]
+        if failed:
+            print(f"  missed: {', '.join(failed)}")
+    return 0
