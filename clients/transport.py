@@ -40,8 +40,8 @@ TLS_ENV = {
 the router's certificate, and this client's certificate and key under mutual TLS."""
 
 RETRY_PERIOD_INIT_MS = 200
-RETRY_PERIOD_MAX_MS = 2000
-"""While waiting for the router, reconnect attempts start 0.2 s apart and back off to 2 s."""
+RETRY_PERIOD_MAX_MS = 1000
+"""While waiting for the router, reconnect attempts start 0.2 s apart and back off to 1 s."""
 
 
 class SessionAborted(RuntimeError):

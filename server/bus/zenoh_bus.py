@@ -67,6 +67,11 @@ def zenoh_config(
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if mode == "client" and wait_for_router:
         cfg.insert_json5("connect/timeout_ms", "-1")
+    if mode == "client":  # after losing the router, try again soon (0.2 s, backing off to 1 s)
+        cfg.insert_json5(
+            "connect/retry",
+            json.dumps({"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}),
+        )
     if tls is not None:
         for key, value in tls.config_items():
             cfg.insert_json5(key, json.dumps(value))

@@ -26,6 +26,8 @@ pytestmark = pytest.mark.slow
 TRACKING_M = 0.5
 """A robot is localized when its last TRACKING_N matched errors are all below this."""
 TRACKING_N = 10
+RESUME_WITHIN_S = 5.0
+"""After a router restart, every robot's poses resume within this (the issue's bound)."""
 KIDNAP_TARGETS = [(3.0, 9.5, 0.0), (13.0, 9.5, math.pi), (13.0, 3.0, math.pi / 2), (8.0, 6.0, 0.0)]
 
 
@@ -211,16 +213,20 @@ def test_localization_resumes_after_a_router_restart(
     frozen = pose_times(target)
     time.sleep(2.0)
     assert pose_times(target) == frozen, "poses still arrive with the router stopped"
+    launched = time.monotonic()
     local_stack.start("zenoh")  # the same port
-    local_stack.wait_up("zenoh")
+    local_stack.wait_up("zenoh")  # the router accepts connections again: the clock starts
     started = time.monotonic()
-    for rid in target.robots:
+    resumed: dict[str, float] = {}
+    for rid in target.robots:  # the issue's bound: localization resumes within 5 s
         wait_for(
             lambda rid=rid: (rest_pose(target, rid) or {}).get("t", -1) > frozen[rid] + 1.0,
-            15.0,
-            f"new poses of {rid} after the router restart",
+            max(0.1, RESUME_WITHIN_S - (time.monotonic() - started)),
+            f"new poses of {rid} within {RESUME_WITHIN_S} s of the router being back",
+            every=0.05,
         )
-    resumed_s = time.monotonic() - started
+        resumed[rid] = time.monotonic() - started
+    resumed_s = max(resumed.values())
     assert http("GET", f"{target.base}/readyz")[0] == 200
     with ZenohBus.open(connect=[target.zenoh], wait_for_router=False) as fresh:
         replies = wait_for(
@@ -229,4 +235,8 @@ def test_localization_resumes_after_a_router_restart(
             "the pose queryable after the router restart",
         )
         assert decode(PoseReport, replies[0].payload).robot_id == target.robots[0]
-    print(f"localization resumed {resumed_s:.1f} s after the router restart")
+    print(
+        f"localization resumed {resumed_s:.2f} s after the router was seen up again "
+        f"({started - launched + resumed_s:.2f} s after "
+        f"its process was started)"
+    )
