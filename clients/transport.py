@@ -66,6 +66,8 @@ def client_config(connect: Sequence[str], *, wait: bool = True) -> zenoh.Config:
         path = os.environ.get(env)
         if path:
             config.insert_json5(f"transport/link/tls/{key}", json.dumps(path))
+    if os.environ.get("BEACONLOC_ZENOH_TLS_CERT"):  # else Zenoh does not send the certificate
+        config.insert_json5("transport/link/tls/enable_mtls", "true")
     if wait:
         config.insert_json5("connect/timeout_ms", "-1")
         config.insert_json5("connect/exit_on_failure", "false")

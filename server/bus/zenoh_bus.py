@@ -92,15 +92,16 @@ class TlsFiles:
         if (self.cert is None) != (self.key is None):
             raise ValueError("TLS: a client certificate needs its key, and a key its certificate")
 
-    def config_items(self) -> list[tuple[str, str]]:
+    def config_items(self) -> list[tuple[str, object]]:
         base = "transport/link/tls/"
-        out = []
+        out: list[tuple[str, object]] = []
         if self.root_ca is not None:
             out.append((base + "root_ca_certificate", self.root_ca))
         if self.cert is not None and self.key is not None:
             out += [
                 (base + "connect_certificate", self.cert),
                 (base + "connect_private_key", self.key),
+                (base + "enable_mtls", True),  # else Zenoh does not send the certificate
             ]
         return out
 
