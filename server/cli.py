@@ -74,6 +74,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "router + server + N robots at 10 Hz for a long run: latency, drops, memory, errors",
     ),
+    "rest": (
+        "server.experiments.bench_rest",
+        "add_arguments",
+        "run",
+        "REST under load (wrk) on GET /robots/{id}/pose: requests/s and p99",
+    ),
     "ekf": (
         "server.experiments.bench_ekf",
         "add_arguments",

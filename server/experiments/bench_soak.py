@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import tempfile
@@ -42,6 +43,13 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def machine_cpu_seconds() -> float:
+    """CPU seconds spent busy on the whole machine (all cores), from /proc/stat."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
 
 
 def _metric_values(text: str) -> dict[str, float]:
@@ -76,6 +84,9 @@ class SoakResult:
     server_rss_growth_second_half_mb: float
     rss_samples: list[dict[str, float]]
     cpu_pct: dict[str, float]
+    other_cpu_pct: float
+    """CPU used meanwhile by processes outside the stack (100 = one core): a shared
+    machine's other load, which the figures above had to live with."""
     errors: list[str]
     rejected: float
     dropped_by_server: float
@@ -174,6 +185,7 @@ def soak(
         time.sleep(warmup)
         pids = {name: p.pid for name, p in stack.procs.items()}
         cpu0 = {name: _cpu_seconds(pid) for name, pid in pids.items()}
+        me0, machine0 = _cpu_seconds(os.getpid()), machine_cpu_seconds()
         w0 = time.monotonic()
         t0 = time.perf_counter()
         measuring.set()
@@ -203,6 +215,8 @@ def soak(
         measuring.clear()
         wall = time.monotonic() - w0
         cpu = {n: 100.0 * (_cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
+        cpu["bench"] = 100.0 * (_cpu_seconds(os.getpid()) - me0) / wall
+        other = 100.0 * (machine_cpu_seconds() - machine0) / wall - sum(cpu.values())
         end_row = {"t_s": round(wall, 1)}
         end_row.update({f"rss_{n}": round(rss_mb(pid), 1) for n, pid in pids.items()})
         samples.append(end_row)
@@ -268,6 +282,7 @@ def soak(
         server_rss_growth_second_half_mb=round(growth, 1),
         rss_samples=samples,
         cpu_pct={k: round(v, 1) for k, v in cpu.items()},
+        other_cpu_pct=round(max(0.0, other), 1),
         errors=errors,
         rejected=rejected,
         dropped_by_server=dropped_server,
@@ -339,12 +354,14 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(
         "| robots | duration s | frames | p50 ms | p99 ms | max ms | dropped | server RSS MB "
-        "start → end (max) | 2nd-half growth MB | CPU % server / router / robots | errors "
+        "start → end (max) | 2nd-half growth MB | CPU % server / router / robots / other "
+        "| errors "
         "| target |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         cpu = " / ".join(f"{r.cpu_pct.get(k, 0.0):.0f}" for k in ("server", "router", "robots"))
+        cpu += f" / {r.other_cpu_pct:.0f}"
         print(
             f"| {r.robots} | {r.duration_s:.0f} | {r.frames} | {r.p50_ms:.1f} | {r.p99_ms:.1f} "
             f"| {r.max_ms:.1f} | {r.dropped} ({r.dropped_pct:.2f}%) "
