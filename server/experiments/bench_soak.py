@@ -90,6 +90,10 @@ class SoakResult:
     errors: list[str]
     rejected: float
     dropped_by_server: float
+    pose_before_landmarks: int
+    """Frames whose pose reached this command before their landmark message did: this
+    command's own callbacks lagged (a loaded machine), or the server applied the frame
+    after hold_s without its landmarks. Counted as answered, left out of the latency."""
     robots_online_end: float
     rss_bound_mb: float
     verdict: dict[str, bool] = field(default_factory=dict)
@@ -155,9 +159,9 @@ def soak(
         now = time.perf_counter()
         m = decode(PoseReport, sample.payload)
         key = (m.robot_id, round(m.t, 6))
-        with lock:
-            if key in seen_obs:
-                seen_pose[key] = now
+        with lock:  # every pose (one may come before its landmark message is seen here)
+            if measuring.is_set() or key in seen_obs:
+                seen_pose.setdefault(key, now)
 
     samples: list[dict[str, float]] = []
     errors: list[str] = []
@@ -248,7 +252,10 @@ def soak(
         when = np.array([t - t0 for k, t in keys_in_order if k in seen_pose], dtype=float)
         frames = len(seen_obs)
     answered = len(lat)
-    if answered == 0:
+    early = lat < 0  # the pose was seen first (see SoakResult.pose_before_landmarks)
+    pose_before_landmarks = int(early.sum())
+    lat, when = lat[~early], when[~early]
+    if len(lat) == 0:
         lat, when = np.array([np.inf]), np.array([0.0])
     per_minute = []
     for m0 in np.arange(0.0, max(when.max(), 1e-9), 60.0):
@@ -286,6 +293,7 @@ def soak(
         errors=errors,
         rejected=rejected,
         dropped_by_server=dropped_server,
+        pose_before_landmarks=pose_before_landmarks,
         robots_online_end=metrics.get('beaconloc_robots{state="online"}', float("nan")),
         rss_bound_mb=rss_bound_mb,
     )
@@ -370,6 +378,10 @@ def run(args: argparse.Namespace) -> int:
             f"| {len(r.errors) + int(r.rejected)} | {'met' if r.meets_target else 'missed'} |"
         )
         print(f"  per-minute p99 ms: {r.per_minute_p99_ms}")
+        print(
+            f"  server: {r.dropped_by_server:.0f} messages not applied (late, duplicate or "
+            f"rejected); {r.pose_before_landmarks} poses seen before their landmark message"
+        )
         for e in r.errors:
             print(f"  error: {e}")
         failed = [k for k, ok in r.verdict.items() if not ok]
