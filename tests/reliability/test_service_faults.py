@@ -129,6 +129,8 @@ def test_a_silent_robot_goes_offline_is_not_stepped_and_is_forgotten(
             clock.advance(0.5)
         wait_for(lambda: not service.robot("quiet").online, what="quiet offline")
         assert service.robot("busy").online
+        # busy's last frames may still be in its worker's queue: wait for them
+        wait_for(lambda: applied(service, "busy") == 100, what="busy's frames")
         assert service.robot("quiet").counters["applied_frames"] == 80  # never stepped again
         assert service.metrics()["filter_updates"] == steps + 20
         assert session.pending_frames() == 0 and len(session.trajectory) == 50

@@ -19,6 +19,7 @@ import msgspec
 import numpy as np
 import pytest
 
+from server.bus.bridge import INPUT_TOPICS
 from server.bus.keyexpr import intersects
 from server.bus.zenoh_bus import ZenohBus
 from server.demo import http, register_world
@@ -232,7 +233,7 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
             except Exception:  # zenoh.ZError: not a key expression
                 refused += 1
                 continue
-            for topic in ("odom", "landmarks", "beacons"):
+            for topic in INPUT_TOPICS:
                 if intersects(key, KEYS.all_robots(topic)):
                     wild["bad_key", "robot_key"] += 1
         assert refused >= 2, refused
