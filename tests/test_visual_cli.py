@@ -95,3 +95,30 @@ def test_a_dark_region_costs_features(tmp_path: Path, capsys) -> None:
     m = run_json(capsys, ["evaluate", str(out), "--pipeline", "visual", "--json"])
     assert m["features_per_frame"] < 20
     assert m["dark_steps"] == 60
+
+
+def test_reproduce_visual_writes_the_report(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "rv"
+    argv = ["reproduce-visual", "--out", str(out), "--seeds", "1", "--steps", "250"]
+    report = run_json(capsys, [*argv, "--frame-every", "5", "--particles", "200", "--json"])
+    rows = report["summary"]
+    assert {(r["room"], r["pipeline"], r["beacons"]) for r in rows} == {
+        (room, pipeline, beacons)
+        for room in ("lit", "dark")
+        for pipeline in ("visual", "ideal")
+        for beacons in (False, True)
+    }
+    lit = next(r for r in rows if r["room"] == "lit" and r["pipeline"] == "visual")
+    dark = next(r for r in rows if r["room"] == "dark" and r["pipeline"] == "visual")
+    assert lit["features_per_frame"] > dark["features_per_frame"]  # the dark region costs
+    assert lit["map_landmarks"] > 20 and lit["map_error_median_m"] < 0.3
+    assert dark["dark_mean_error_m"] is not None
+    assert (out / "visual.json").is_file() and (out / "visual.md").read_text().startswith("|")
+
+
+def test_bench_frontend_runs(tmp_path: Path, capsys) -> None:
+    argv = ["bench", "frontend", "--frames", "3", "--steps", "60", "--tiles", "2"]
+    out = run_json(capsys, [*argv, "--work-dir", str(tmp_path), "--json"])
+    assert out["frames"] == 3 and out["tiled_landmarks"] == 2 * out["map_landmarks"]
+    assert out["total_ms"]["median"] >= out["match_ms"]["median"] > 0
+    assert out["tiled_candidates_per_frame"] <= out["map_landmarks"]  # the index: one copy

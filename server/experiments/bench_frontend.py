@@ -13,6 +13,7 @@ rooms: every copy is a candidate for a global search, only the local one for the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -65,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
                     "--seed",
                     str(seed),
                 ]
-                if simulate_main([*argv, "--frame-every", "5", "--force"]) != 0:
+                with contextlib.redirect_stdout(sys.stderr):  # stdout is for --json
+                    rc = simulate_main([*argv, "--frame-every", "5", "--force"])
+                if rc != 0:
                     return 1
         build = build_visual_map(read_scenario(mapping), extract_frames(mapping))
         vmap = visual_map_of(build.ekf, build.origins)

@@ -21,6 +21,7 @@ when present (their features are cached there too).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -69,7 +70,8 @@ def _simulate(out: Path, *, seed: int, steps: int, frame_every: int, dark: bool)
     argv += ["--frame-every", str(frame_every)]
     if dark:
         argv += ["--dark-region", ",".join(str(v) for v in DARK_REGION)]
-    rc = simulate_main(argv)
+    with contextlib.redirect_stdout(sys.stderr):  # keep stdout for the report (--json)
+        rc = simulate_main(argv)
     if rc != 0:
         raise RuntimeError(f"simulate {' '.join(argv)} failed with exit code {rc}")
     return out
