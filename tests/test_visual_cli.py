@@ -104,7 +104,7 @@ def test_reproduce_visual_writes_the_report(tmp_path: Path, capsys) -> None:
     rows = report["summary"]
     assert {(r["room"], r["pipeline"], r["beacons"]) for r in rows} == {
         (room, pipeline, beacons)
-        for room in ("lit", "dark")
+        for room in ("lit", "dark", "dark-radio")
         for pipeline in ("visual", "ideal")
         for beacons in (False, True)
     }

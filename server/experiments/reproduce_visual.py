@@ -9,6 +9,8 @@ For each seed:
 2. localization runs (noise seed ``seed``, a frame every ``--frame-every`` steps) in the lit
    room and in the same room with a dark region, localized on that map by the ``full``
    strategy from matched features, with and without beacons;
+   A third room is the dark one with the same beacons as radio beacons (RSSI, 3 m scope),
+   for how much the choice of beacon matters where the camera is blind;
 3. the ideal range-bearing pipeline on the same runs (true landmark map, known ids), with
    and without beacons, for reference (light does not change it).
 
@@ -43,7 +45,10 @@ from server.service.evaluate import evaluate, prepare
 DARK_REGION = (10.5, 0.0, 16.0, 12.0, 0.08)
 """The dark part of the room: xmin, ymin, xmax, ymax, light gain. It holds the loop's whole
 right leg and two of its beacons (b2, b3)."""
-ROOMS = ("lit", "dark")
+ROOMS = ("lit", "dark", "dark-radio")
+"""``dark-radio``: the dark room with the six beacons as radio beacons (RSSI) of
+:data:`RADIO_RADIUS` m scope instead of 1 m IR discs."""
+RADIO_RADIUS = 3.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,7 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the JSON report only")
 
 
-def _simulate(out: Path, *, seed: int, steps: int, frame_every: int, dark: bool) -> Path:
+def _simulate(
+    out: Path, *, seed: int, steps: int, frame_every: int, dark: bool, radio: bool = False
+) -> Path:
     """Write (or reuse) one camera scenario through the ``simulate`` command itself."""
     if (out / "camera" / "camera.json").is_file() and (out / "scenario.json").is_file():
         return out
@@ -70,6 +77,8 @@ def _simulate(out: Path, *, seed: int, steps: int, frame_every: int, dark: bool)
     argv += ["--frame-every", str(frame_every)]
     if dark:
         argv += ["--dark-region", ",".join(str(v) for v in DARK_REGION)]
+    if radio:
+        argv += ["--beacon-kind", "radio", "--beacon-radius", str(RADIO_RADIUS)]
     with contextlib.redirect_stdout(sys.stderr):  # keep stdout for the report (--json)
         rc = simulate_main(argv)
     if rc != 0:
@@ -91,9 +100,10 @@ def run_one(
     root: Path, room: str, seed: int, vmap: Any, mapping: dict[str, Any], args: argparse.Namespace
 ) -> list[dict[str, Any]]:
     """Every row of one (room, seed): visual and ideal pipelines, with and without beacons."""
-    dark = room == "dark"
+    dark = room.startswith("dark")
     regions = [list(DARK_REGION[:4])] if dark else None
     kw = {"steps": args.steps, "frame_every": args.frame_every, "dark": dark}
+    kw["radio"] = room == "dark-radio"
     run_dir = _simulate(root / f"{room}-run-{seed}", seed=seed, **kw)
     run_sc = read_scenario(run_dir)
     run_frames = extract_frames(run_dir)
