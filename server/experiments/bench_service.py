@@ -4,8 +4,9 @@ Every process runs on this machine and talks over loopback: a Zenoh router, the 
 (with its REST API), and one process simulating N robots at a given rate. This command
 subscribes to every robot's ``landmarks`` and ``pose`` keys through the router and
 measures, for each observation frame, the time from seeing the robot's landmark message
-to seeing the server's pose for the same robot and robot time ``t``. A frame of the
-measured window whose pose never arrives counts as dropped. CPU is read from /proc.
+to seeing the server's pose for the same robot and robot time ``t`` (:class:`LatencyProbe`,
+shared with ``bench soak``). A frame of the measured window whose pose never arrives counts
+as dropped. CPU is read from /proc.
 """
 
 from __future__ import annotations
@@ -20,6 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
+
+from server.bus.base import Sample
+from server.experiments.stack import LocalStack
+from server.protocol.messages import LandmarkObservations, PoseReport, decode
+
+FloatArray = NDArray[np.float64]
 
 
 @dataclass
@@ -45,6 +53,112 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
 
 
+class LatencyProbe:
+    """Subscribes to every robot's ``landmarks`` and ``pose`` through the router and pairs
+    them by (robot, robot time): the sensor→pose latency of each frame seen while
+    :attr:`measuring` is set. A pose may be seen before its landmark message (this
+    process's own callbacks lag on a loaded machine); it is kept, counted as answered and
+    left out of the latencies (:attr:`Pairs.pose_first`)."""
+
+    def __init__(self, endpoint: str) -> None:
+        from server.bus.zenoh_bus import ZenohBus
+        from server.protocol.keys import Keys
+
+        keys = Keys()
+        self.measuring = threading.Event()
+        self._obs: dict[tuple[str, float], float] = {}
+        self._pose: dict[tuple[str, float], float] = {}
+        self._lock = threading.Lock()
+        self._bus = ZenohBus.open(connect=[endpoint])
+        self._subs = [
+            self._bus.subscribe(keys.all_robots("landmarks"), self._on_obs),
+            self._bus.subscribe(keys.all_robots("pose"), self._on_pose),
+        ]
+
+    def _on_obs(self, sample: Sample) -> None:
+        now = time.perf_counter()
+        if self.measuring.is_set():
+            m = decode(LandmarkObservations, sample.payload)
+            with self._lock:
+                self._obs[(m.robot_id, round(m.t, 6))] = now
+
+    def _on_pose(self, sample: Sample) -> None:
+        now = time.perf_counter()
+        m = decode(PoseReport, sample.payload)
+        key = (m.robot_id, round(m.t, 6))
+        with self._lock:
+            if self.measuring.is_set() or key in self._obs:
+                self._pose.setdefault(key, now)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+        self._bus.close()
+
+    def pairs(self) -> Pairs:
+        """The frames seen so far, in the order their landmark messages were seen."""
+        with self._lock:
+            ordered = sorted(self._obs.items(), key=lambda kv: kv[1])
+            answered = [(self._pose[k] - t, t) for k, t in ordered if k in self._pose]
+        lat = np.array([a for a, _ in answered], dtype=float)
+        seen = np.array([t for _, t in answered], dtype=float)
+        first = lat < 0
+        return Pairs(
+            frames=len(ordered),
+            answered=len(answered),
+            latency_s=lat[~first],
+            seen_at=seen[~first],
+            pose_first=int(first.sum()),
+        )
+
+
+@dataclass
+class Pairs:
+    """What a :class:`LatencyProbe` saw: ``frames`` landmark messages, ``answered`` of
+    them with a pose; ``latency_s`` and ``seen_at`` (perf_counter) of the answered ones
+    whose pose came after them, oldest first; ``pose_first`` of those whose came before."""
+
+    frames: int
+    answered: int
+    latency_s: FloatArray
+    seen_at: FloatArray
+    pose_first: int
+
+    @property
+    def dropped_pct(self) -> float:
+        return 100.0 * (self.frames - self.answered) / max(self.frames, 1)
+
+    def percentiles_ms(self) -> tuple[float, float, float]:
+        """(p50, p99, max) in ms; infinite when no frame was answered."""
+        lat = self.latency_s if self.latency_s.size else np.array([np.inf])
+        return (
+            float(np.percentile(lat, 50) * 1e3),
+            float(np.percentile(lat, 99) * 1e3),
+            float(lat.max() * 1e3),
+        )
+
+
+def start_server_and_robots(stack: LocalStack, n_robots: int, rate_hz: float) -> None:
+    """The server with the paper world (20 landmarks, 6 beacons) and one process
+    simulating ``n_robots`` robots at ``rate_hz`` frames per second each (the router is
+    up already, so that a :class:`LatencyProbe` can subscribe before the first frame)."""
+    from server.demo import register_world
+
+    stack.start_server()
+    register_world(stack.api, 20, 6)
+    rate = rate_hz / 10.0  # the simulated robots step at 10 Hz in robot time
+    stack.start(
+        "robots",
+        "robots",
+        "--count",
+        str(n_robots),
+        "--connect",
+        stack.endpoint,
+        "--rate",
+        str(rate),
+    )
+
+
 def run_one(
     n_robots: int,
     *,
@@ -55,90 +169,40 @@ def run_one(
     workers: int,
     tmp: Path,
 ) -> Result:
-    from server.bus.base import Sample
-    from server.bus.zenoh_bus import ZenohBus
-    from server.demo import register_world
-    from server.experiments.stack import LocalStack
-    from server.protocol.keys import Keys
-    from server.protocol.messages import LandmarkObservations, PoseReport, decode
-
-    keys = Keys()
     stack = LocalStack(
         tmp, extra_env={"BEACONLOC_PARTICLES": str(particles), "BEACONLOC_WORKERS": str(workers)}
     )
-    seen_obs: dict[tuple[str, float], float] = {}
-    seen_pose: dict[tuple[str, float], float] = {}
-    lock = threading.Lock()
-    measuring = threading.Event()
-
-    def on_obs(sample: Sample) -> None:
-        now = time.perf_counter()
-        if measuring.is_set():
-            m = decode(LandmarkObservations, sample.payload)
-            with lock:
-                seen_obs[(m.robot_id, round(m.t, 6))] = now
-
-    def on_pose(sample: Sample) -> None:
-        now = time.perf_counter()
-        m = decode(PoseReport, sample.payload)
-        with lock:
-            seen_pose[(m.robot_id, round(m.t, 6))] = now
-
-    bus = None
+    probe = None
     try:
         stack.start_router()
-        stack.start_server()
-        register_world(stack.api, 20, 6)
-        bus = ZenohBus.open(connect=[stack.endpoint])
-        subs = [
-            bus.subscribe(keys.all_robots("landmarks"), on_obs),
-            bus.subscribe(keys.all_robots("pose"), on_pose),
-        ]
-        rate = rate_hz / 10.0  # the simulated robots step at 10 Hz in robot time
-        stack.start(
-            "robots",
-            "robots",
-            "--count",
-            str(n_robots),
-            "--connect",
-            stack.endpoint,
-            "--rate",
-            str(rate),
-        )
+        probe = LatencyProbe(stack.endpoint)
+        start_server_and_robots(stack, n_robots, rate_hz)
         time.sleep(warmup)
         pids = {name: p.pid for name, p in stack.procs.items()}
         cpu0 = {name: _cpu_seconds(pid) for name, pid in pids.items()}
         w0 = time.monotonic()
-        measuring.set()
+        probe.measuring.set()
         time.sleep(duration)
-        measuring.clear()
+        probe.measuring.clear()
         wall = time.monotonic() - w0
         cpu = {n: 100.0 * (_cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
         time.sleep(1.0)  # let the last poses arrive
-        for s in subs:
-            s.close()
+        seen = probe.pairs()
     finally:
-        if bus is not None:
-            bus.close()
+        if probe is not None:
+            probe.close()
         stack.close()
-    with lock:
-        latencies = np.array(
-            [seen_pose[k] - t for k, t in seen_obs.items() if k in seen_pose], dtype=float
-        )
-        frames = len(seen_obs)
-    answered = len(latencies)
-    if answered == 0:
-        latencies = np.array([np.inf])
+    p50, p99, worst = seen.percentiles_ms()
     return Result(
         robots=n_robots,
         rate_hz=rate_hz,
         particles=particles,
-        frames=frames,
-        poses=answered,
-        dropped_pct=100.0 * (frames - answered) / max(frames, 1),
-        p50_ms=float(np.percentile(latencies, 50) * 1e3),
-        p99_ms=float(np.percentile(latencies, 99) * 1e3),
-        max_ms=float(latencies.max() * 1e3),
+        frames=seen.frames,
+        poses=seen.answered,
+        dropped_pct=seen.dropped_pct,
+        p50_ms=p50,
+        p99_ms=p99,
+        max_ms=worst,
         cpu_pct=cpu,
     )
 

@@ -24,14 +24,15 @@ import os
 import re
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from server.experiments.bench_service import _cpu_seconds
+from server.demo import http
+from server.experiments.bench_service import LatencyProbe, _cpu_seconds, start_server_and_robots
+from server.experiments.stack import LocalStack
 
 P99_TARGET_MS = 20.0
 DROPPED_TARGET_PCT = 0.1
@@ -127,14 +128,6 @@ def soak(
     tmp: Path,
     progress: bool = True,
 ) -> SoakResult:
-    from server.bus.base import Sample
-    from server.bus.zenoh_bus import ZenohBus
-    from server.demo import http, register_world
-    from server.experiments.stack import LocalStack
-    from server.protocol.keys import Keys
-    from server.protocol.messages import LandmarkObservations, PoseReport, decode
-
-    keys = Keys()
     stack = LocalStack(
         tmp,
         extra_env={
@@ -143,56 +136,21 @@ def soak(
             "BEACONLOC_VIEWER": "false",
         },
     )
-    seen_obs: dict[tuple[str, float], float] = {}
-    seen_pose: dict[tuple[str, float], float] = {}
-    lock = threading.Lock()
-    measuring = threading.Event()
-
-    def on_obs(sample: Sample) -> None:
-        now = time.perf_counter()
-        if measuring.is_set():
-            m = decode(LandmarkObservations, sample.payload)
-            with lock:
-                seen_obs[(m.robot_id, round(m.t, 6))] = now
-
-    def on_pose(sample: Sample) -> None:
-        now = time.perf_counter()
-        m = decode(PoseReport, sample.payload)
-        key = (m.robot_id, round(m.t, 6))
-        with lock:  # every pose (one may come before its landmark message is seen here)
-            if measuring.is_set() or key in seen_obs:
-                seen_pose.setdefault(key, now)
-
     samples: list[dict[str, float]] = []
     errors: list[str] = []
-    bus = None
+    probe = None
     metrics: dict[str, float] = {}
     try:
         stack.start_router()
-        stack.start_server()
-        register_world(stack.api, 20, 6)
-        bus = ZenohBus.open(connect=[stack.endpoint])
-        subs = [
-            bus.subscribe(keys.all_robots("landmarks"), on_obs),
-            bus.subscribe(keys.all_robots("pose"), on_pose),
-        ]
-        stack.start(
-            "robots",
-            "robots",
-            "--count",
-            str(n_robots),
-            "--connect",
-            stack.endpoint,
-            "--rate",
-            str(rate_hz / 10.0),  # the simulated robots step at 10 Hz of robot time
-        )
+        probe = LatencyProbe(stack.endpoint)
+        start_server_and_robots(stack, n_robots, rate_hz)
         time.sleep(warmup)
         pids = {name: p.pid for name, p in stack.procs.items()}
         cpu0 = {name: _cpu_seconds(pid) for name, pid in pids.items()}
         me0, machine0 = _cpu_seconds(os.getpid()), machine_cpu_seconds()
         w0 = time.monotonic()
         t0 = time.perf_counter()
-        measuring.set()
+        probe.measuring.set()
         next_sample = w0
         while True:
             now = time.monotonic()
@@ -216,7 +174,7 @@ def soak(
             if now - w0 >= duration:
                 break
             time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
-        measuring.clear()
+        probe.measuring.clear()
         wall = time.monotonic() - w0
         cpu = {n: 100.0 * (_cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
         cpu["bench"] = 100.0 * (_cpu_seconds(os.getpid()) - me0) / wall
@@ -237,24 +195,15 @@ def soak(
             metrics = _metric_values(text)
         if http("GET", f"{stack.base}/readyz")[0] != 200:
             errors.append("server not ready at the end")
-        for s in subs:
-            s.close()
+        seen = probe.pairs()
     finally:
-        if bus is not None:
-            bus.close()
+        if probe is not None:
+            probe.close()
         stack.close()
     for name in ("server", "router", "robots"):
         errors += _log_errors(name, _full_log(tmp / f"{name}.log"))
 
-    with lock:
-        keys_in_order = sorted(seen_obs.items(), key=lambda kv: kv[1])
-        lat = np.array([seen_pose[k] - t for k, t in keys_in_order if k in seen_pose], dtype=float)
-        when = np.array([t - t0 for k, t in keys_in_order if k in seen_pose], dtype=float)
-        frames = len(seen_obs)
-    answered = len(lat)
-    early = lat < 0  # the pose was seen first (see SoakResult.pose_before_landmarks)
-    pose_before_landmarks = int(early.sum())
-    lat, when = lat[~early], when[~early]
+    lat, when = seen.latency_s, seen.seen_at - t0
     if len(lat) == 0:
         lat, when = np.array([np.inf]), np.array([0.0])
     per_minute = []
@@ -270,18 +219,19 @@ def soak(
     growth = (half[-1] - half[0]) if len(half) >= 2 else 0.0
     rejected = sum(v for k, v in metrics.items() if k.startswith("beaconloc_messages_rejected"))
     dropped_server = metrics.get("beaconloc_messages_dropped_total", float("nan"))
+    p50, p99, worst = seen.percentiles_ms()
     result = SoakResult(
         robots=n_robots,
         rate_hz=rate_hz,
         particles=particles,
         duration_s=round(wall, 1),
-        frames=frames,
-        poses=answered,
-        dropped=frames - answered,
-        dropped_pct=100.0 * (frames - answered) / max(frames, 1),
-        p50_ms=float(np.percentile(lat, 50) * 1e3),
-        p99_ms=float(np.percentile(lat, 99) * 1e3),
-        max_ms=float(lat.max() * 1e3),
+        frames=seen.frames,
+        poses=seen.answered,
+        dropped=seen.frames - seen.answered,
+        dropped_pct=seen.dropped_pct,
+        p50_ms=p50,
+        p99_ms=p99,
+        max_ms=worst,
         per_minute_p99_ms=per_minute,
         rss_mb_start=start,
         rss_mb_end=end,
@@ -293,7 +243,7 @@ def soak(
         errors=errors,
         rejected=rejected,
         dropped_by_server=dropped_server,
-        pose_before_landmarks=pose_before_landmarks,
+        pose_before_landmarks=seen.pose_first,
         robots_online_end=metrics.get('beaconloc_robots{state="online"}', float("nan")),
         rss_bound_mb=rss_bound_mb,
     )
