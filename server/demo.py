@@ -70,7 +70,7 @@ def wait_ready(base: str, procs: list[subprocess.Popen[bytes]], timeout: float =
 def register_world(api: str, n_landmarks: int, n_beacons: int) -> tuple[int, int]:
     """Create the paper world's map and beacons through REST (idempotent)."""
     from clients.sim.config import SimConfig
-    from clients.sim.world import beacon_layout, landmark_layout
+    from clients.sim.world import landmark_layout
 
     cfg = SimConfig(n_landmarks=n_landmarks, n_beacons=n_beacons)
     lm = landmark_layout(cfg)
@@ -85,13 +85,22 @@ def register_world(api: str, n_landmarks: int, n_beacons: int) -> tuple[int, int
     )
     if status not in (201, 409):
         raise RuntimeError(f"creating the map failed: {status} {body}")
-    b = beacon_layout(cfg)
+    return len(landmarks), register_beacons(api, MAP_ID, n_beacons)
+
+
+def register_beacons(api: str, map_id: str, n_beacons: int) -> int:
+    """Register the paper world's first ``n_beacons`` beacons on ``map_id`` through REST
+    (idempotent); returns how many."""
+    from clients.sim.config import SimConfig
+    from clients.sim.world import beacon_layout
+
+    b = beacon_layout(SimConfig(n_beacons=n_beacons))
     for bid, xy, r, kind in zip(b.ids, b.xy, b.radius, b.kind, strict=True):
         beacon = {"id": bid, "x": float(xy[0]), "y": float(xy[1]), "radius": float(r), "kind": kind}
-        status, body = http("POST", f"{api}/maps/{MAP_ID}/beacons", beacon)
+        status, body = http("POST", f"{api}/maps/{map_id}/beacons", beacon)
         if status not in (201, 409):
             raise RuntimeError(f"registering beacon {bid} failed: {status} {body}")
-    return len(landmarks), len(b.ids)
+    return len(b.ids)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

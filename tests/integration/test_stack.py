@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import threading
 import time
-
-import numpy as np
 
 from server.bus.zenoh_bus import ZenohBus
 from server.demo import MAP_ID, http, register_world
 from server.experiments.stack import LocalStack as Stack
 from server.protocol.keys import Keys
-from server.protocol.messages import PoseReport, Truth, decode, f64_array
+from server.protocol.messages import PoseReport, decode
+from tests.integration.tracking import TrackRecorder
 
 KEYS = Keys()
 
@@ -31,24 +29,7 @@ def test_poses_reach_rest_and_zenoh_and_track_the_truth(stack: Stack) -> None:
     stack.start_server()
     register_world(stack.api, 20, 6)
     bus = ZenohBus.open(connect=[stack.endpoint])
-    truths: dict[float, np.ndarray] = {}
-    poses: dict[float, np.ndarray] = {}
-    lock = threading.Lock()
-
-    def on_truth(sample) -> None:
-        m = decode(Truth, sample.payload)
-        with lock:
-            truths[round(m.t, 6)] = np.array([m.x, m.y])
-
-    def on_pose(sample) -> None:
-        m = decode(PoseReport, sample.payload)
-        with lock:
-            poses[round(m.t, 6)] = f64_array("mean", m.mean)[:2]
-
-    subs = [
-        bus.subscribe(KEYS.robot("r1", "truth"), on_truth),
-        bus.subscribe(KEYS.robot("r1", "pose"), on_pose),
-    ]
+    track = TrackRecorder(bus, "r1")
     try:
         stack.start("robots", "robots", "--count", "1", "--connect", stack.endpoint, "--rate", "3")
         wait_pose(stack, "r1")
@@ -60,18 +41,15 @@ def test_poses_reach_rest_and_zenoh_and_track_the_truth(stack: Stack) -> None:
         assert len(replies) == 1
         queried = decode(PoseReport, replies[0].payload)
         assert queried.robot_id == "r1" and queried.t >= rest["t"] - 1.0
-        with lock:
-            common = sorted(set(truths) & set(poses))
-            errors = np.array([np.hypot(*(poses[t] - truths[t])) for t in common])
-        assert len(common) > 200, f"only {len(common)} matched poses"
+        errors = track.errors()
+        assert len(errors) > 200, f"only {len(errors)} matched poses"
         steady = errors[len(errors) // 5 :]  # after the first fifth (convergence)
         assert steady.mean() <= 0.15, f"steady-state mean error {steady.mean():.3f} m"
         robot = http("GET", f"{stack.api}/robots/r1")[1]
         assert robot["online"] and robot["counters"]["beacon_detections_used"] > 0
         assert robot["counters"]["late_observations"] == 0
     finally:
-        for s in subs:
-            s.close()
+        track.close()
         bus.close()
 
 

@@ -5,22 +5,15 @@ server and a simulated robot that renders its camera and publishes ``VisualFeatu
 from __future__ import annotations
 
 import json
-import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
-from clients.sim.config import SimConfig
-from clients.sim.world import beacon_layout
 from server.bus.zenoh_bus import ZenohBus
 from server.cli import main
-from server.demo import http
+from server.demo import http, register_beacons
 from server.experiments.stack import LocalStack
-from server.protocol.keys import Keys
-from server.protocol.messages import PoseReport, Truth, decode, f64_array
+from tests.integration.tracking import TrackRecorder
 
-KEYS = Keys()
 MAP_ID = "visual-world"
 
 
@@ -37,38 +30,15 @@ def test_a_camera_robot_localizes_on_an_imported_visual_map(tmp_path: Path) -> N
     map_file = build_visual_map(tmp_path)
     stack = LocalStack(tmp_path / "stack", extra_env={"BEACONLOC_DEFAULT_MAP": MAP_ID})
     bus = None
-    subs = []
+    track = None
     try:
         stack.start_router()
         stack.start_server()
         status, body = http("POST", f"{stack.api}/maps/import", json.loads(map_file.read_text()))
         assert status == 201, body
-        b = beacon_layout(SimConfig())
-        for bid, xy, r, kind in zip(b.ids, b.xy, b.radius, b.kind, strict=True):
-            beacon = {"id": bid, "x": float(xy[0]), "y": float(xy[1]), "radius": float(r)}
-            status, body = http(
-                "POST", f"{stack.api}/maps/{MAP_ID}/beacons", {**beacon, "kind": kind}
-            )
-            assert status == 201, body
+        assert register_beacons(stack.api, MAP_ID, 6) == 6
         bus = ZenohBus.open(connect=[stack.endpoint])
-        truths: dict[float, np.ndarray] = {}
-        poses: dict[float, np.ndarray] = {}
-        lock = threading.Lock()
-
-        def on_truth(sample) -> None:
-            m = decode(Truth, sample.payload)
-            with lock:
-                truths[round(m.t, 6)] = np.array([m.x, m.y])
-
-        def on_pose(sample) -> None:
-            m = decode(PoseReport, sample.payload)
-            with lock:
-                poses[round(m.t, 6)] = f64_array("mean", m.mean)[:2]
-
-        subs = [
-            bus.subscribe(KEYS.robot("c1", "truth"), on_truth),
-            bus.subscribe(KEYS.robot("c1", "pose"), on_pose),
-        ]
+        track = TrackRecorder(bus, "c1")
         stack.start(
             "robots",
             *("robots", "--count", "1", "--id-prefix", "c", "--connect", stack.endpoint),
@@ -83,15 +53,13 @@ def test_a_camera_robot_localizes_on_an_imported_visual_map(tmp_path: Path) -> N
         assert counters["visual_frames"] > 20, stack.log("robots")
         assert counters["visual_inliers"] > 5 * counters["visual_frames"]
         assert counters["visual_frames_without_map"] == 0
-        with lock:
-            common = sorted(set(truths) & set(poses))
-            errors = np.array([np.hypot(*(poses[t] - truths[t])) for t in common])
-        assert len(common) > 100, f"only {len(common)} matched poses"
+        errors = track.errors()
+        assert len(errors) > 100, f"only {len(errors)} matched poses"
         steady = errors[len(errors) // 4 :]
         assert steady.mean() <= 0.3, f"steady-state mean error {steady.mean():.3f} m"
     finally:
-        for s in subs:
-            s.close()
+        if track is not None:
+            track.close()
         if bus is not None:
             bus.close()
         stack.close()
