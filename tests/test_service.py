@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
 from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
 from server.store.sqlite import SqliteStore
+from tests.support import make_store, wait_for
 
 KEYS = Keys()
 
@@ -46,39 +47,9 @@ def t_of(service: LocalizationService, robot_id: str) -> float | None:
     return None if snap is None else snap.t
 
 
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.005)
-    raise AssertionError("condition not reached in time")
-
-
 @pytest.fixture(scope="module")
 def world() -> Scenario:
     return simulate(SimConfig(n_landmarks=20, n_beacons=6, n_steps=400), 11)
-
-
-def make_store(path: Path, world: Scenario, *, beacons: bool = True) -> SqliteStore:
-    store = SqliteStore(path)
-    store.create_map(MapRecord(id="paper", name="paper world", room=world.room))
-    lm = world.landmarks
-    store.replace_landmarks(
-        "paper",
-        [
-            LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1]))
-            for i, p in zip(lm.ids, lm.xyz, strict=True)
-        ],
-    )
-    if beacons:
-        b = world.beacons
-        for bid, xy, r in zip(b.ids, b.xy, b.radius, strict=True):
-            store.create_beacon(
-                "paper",
-                BeaconRecord(id=bid, x=float(xy[0]), y=float(xy[1]), radius=float(r), kind="ir"),
-            )
-    return store
 
 
 class Robot:

@@ -23,8 +23,9 @@ from server.protocol.messages import (
 )
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig
-from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
-from server.store.sqlite import SqliteStore
+from tests.support import make_store, wait_for
+
+__all__ = ["KEYS", "ManualClock", "Robot", "make_stack", "make_store", "wait_for"]
 
 KEYS = Keys()
 
@@ -40,35 +41,6 @@ class ManualClock:
 
     def advance(self, dt: float) -> None:
         self.t += dt
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.005)
-    raise AssertionError(f"{what}: not reached in {timeout} s")
-
-
-def make_store(path: Path, world: Scenario) -> SqliteStore:
-    store = SqliteStore(path)
-    store.create_map(MapRecord(id="paper", name="paper world", room=world.room))
-    lm = world.landmarks
-    store.replace_landmarks(
-        "paper",
-        [
-            LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1]))
-            for i, p in zip(lm.ids, lm.xyz, strict=True)
-        ],
-    )
-    b = world.beacons
-    for bid, xy, r in zip(b.ids, b.xy, b.radius, strict=True):
-        store.create_beacon(
-            "paper",
-            BeaconRecord(id=bid, x=float(xy[0]), y=float(xy[1]), radius=float(r), kind="ir"),
-        )
-    return store
 
 
 @contextlib.contextmanager
