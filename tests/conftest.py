@@ -1,4 +1,5 @@
-"""Fixtures of the reliability tests that run real processes (see server.experiments.stack)."""
+"""Fixtures shared by the test folders: ``stack``, real processes on loopback
+(see server.experiments.stack)."""
 
 from __future__ import annotations
 
