@@ -166,3 +166,15 @@ def test_matcher_validates_its_input() -> None:
     assert empty.n_matches == 0 and empty.fit.pose is None
     with pytest.raises(ValueError, match="ratio"):
         MatcherConfig(ratio=0.0)
+
+
+def test_matching_within_allowed_candidates_only() -> None:
+    rng = np.random.default_rng(8)
+    table = random_descriptors(rng, 30)
+    query = perturb(rng, table[[3, 7]])
+    allowed = np.zeros((2, 30), dtype=bool)
+    allowed[0, [3, 4]] = True  # its true match is a candidate
+    allowed[1, [0, 1]] = True  # its true match is not: nothing close enough
+    qi, ti, _ = match_descriptors(query, table, allowed=allowed)
+    np.testing.assert_array_equal(qi, [0])
+    np.testing.assert_array_equal(ti, [3])

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .ekf_slam import EkfSlam, SlamReadings
-from .landmark_model import RangeBearingSensor
+from .landmark_model import RangeBearingSensor, inverse_measure
 from .se2 import wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -139,12 +139,15 @@ def match_descriptors(
     *,
     ratio: float = 0.8,
     max_distance: float = 0.7,
+    allowed: NDArray[np.bool_] | None = None,
 ) -> tuple[IntArray, IntArray, FloatArray]:
     """Match unit descriptors ``query`` (K, D) to ``table`` (M, D).
 
     Returns ``(query_rows, table_rows, distances)``, one entry per accepted match: nearest
     distance ≤ ``max_distance``, nearest ≤ ``ratio`` × second nearest (when M ≥ 2), and
-    each table row used at most once (the closest query keeps it).
+    each table row used at most once (the closest query keeps it). ``allowed`` (K, M), if
+    given, limits each query's candidates (e.g. to a geometric gate); the ratio test then
+    runs among its candidates only.
     """
     q = np.asarray(query, dtype=np.float32)
     t = np.asarray(table, dtype=np.float32)
@@ -152,6 +155,8 @@ def match_descriptors(
     if q.shape[0] == 0 or t.shape[0] == 0:
         return empty
     d2 = np.maximum(2.0 - 2.0 * (q @ t.T), 0.0)  # unit rows: |a-b|^2 = 2 - 2 a.b
+    if allowed is not None:
+        d2 = np.where(allowed, d2, np.inf)
     if t.shape[0] >= 2:
         two = np.argpartition(d2, 1, axis=1)[:, :2]
         rows = np.arange(q.shape[0])
@@ -387,9 +392,7 @@ def associate_by_descriptor(
     k = z.shape[0]
     ids = np.full(k, -1, dtype=np.int64)
     lms = ekf.landmarks()
-    pose = ekf.pose
-    c, s_ = np.cos(pose[2] + z[:, 1]), np.sin(pose[2] + z[:, 1])
-    world = np.column_stack([pose[0] + z[:, 0] * c, pose[1] + z[:, 0] * s_])
+    world = inverse_measure(ekf.pose, z)
     has = np.array([d is not None for d in lms.descriptors], dtype=bool)
     if k == 0:
         return ids, next_id
@@ -406,19 +409,9 @@ def associate_by_descriptor(
         cols = np.flatnonzero(inside.any(axis=0))
         if cols.size:
             table = unit_rows(np.stack([lms.descriptors[j] for j in rows[cols].tolist()]))
-            d2 = np.maximum(2.0 - 2.0 * (descriptors @ table.T), 0.0)
-            d2 = np.where(inside[:, cols], d2, np.inf)
-            order = np.argsort(d2, axis=1)
-            best = order[:, 0]
-            d_best = np.sqrt(d2[np.arange(k), best])
-            d_next = np.sqrt(d2[np.arange(k), order[:, 1]]) if cols.size > 1 else np.full(k, np.inf)
-            ok = (d_best <= max_distance) & (d_best <= ratio * d_next)
-            qi = np.flatnonzero(ok)
-            ti = best[qi]
-            keep = np.lexsort((d_best[qi], ti))
-            first = np.ones(keep.size, dtype=bool)
-            first[1:] = ti[keep][1:] != ti[keep][:-1]
-            qi, ti = qi[keep[first]], ti[keep[first]]
+            qi, ti, _ = match_descriptors(
+                descriptors, table, ratio=ratio, max_distance=max_distance, allowed=inside[:, cols]
+            )
             ids[qi] = lms.ids[rows[cols[ti]]]
     free = np.flatnonzero((ids < 0) & (gap >= min_separation))
     ids[free] = next_id + np.arange(free.size)
