@@ -120,5 +120,6 @@ def test_bench_frontend_runs(tmp_path: Path, capsys) -> None:
     argv = ["bench", "frontend", "--frames", "3", "--steps", "60", "--tiles", "2"]
     out = run_json(capsys, [*argv, "--work-dir", str(tmp_path), "--json"])
     assert out["frames"] == 3 and out["tiled_landmarks"] == 2 * out["map_landmarks"]
-    assert out["total_ms"]["median"] >= out["match_ms"]["median"] > 0
+    assert out["inliers_per_frame"] > 5  # the frames matched the built map
+    assert out["match_ms"]["median"] > 0
     assert out["tiled_candidates_per_frame"] <= out["map_landmarks"]  # the index: one copy

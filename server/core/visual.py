@@ -420,23 +420,29 @@ def associate_by_descriptor(
 
 def mapping_readings(
     ekf: EkfSlam,
-    z: FloatArray,
-    descriptors: NDArray[np.float32],
+    points: ArrayLike,
+    descriptors: ArrayLike,
     next_id: int,
     *,
     max_matched: int = 30,
     max_new: int = 10,
 ) -> tuple[SlamReadings, int]:
-    """One frame's readings for EKF-SLAM: every re-observed landmark (the first
-    ``max_matched`` in the given order, strongest first) and up to ``max_new`` new ones
-    (the first unmatched readings), with ids from :func:`associate_by_descriptor` and
-    their descriptors. Returns ``(readings, next_id)``."""
-    ids, _ = associate_by_descriptor(ekf, z, descriptors, next_id)
+    """One frame's readings for EKF-SLAM from its features (``points`` (K, 3) robot frame,
+    ``descriptors`` (K, D)), in the front end's order (strongest first): those inside the
+    filter's sensor range, associated by :func:`associate_by_descriptor`; every
+    re-observed landmark (the first ``max_matched``) and up to ``max_new`` new ones (the
+    first unmatched), with their unit descriptors. Returns ``(readings, next_id)``."""
+    z = readings_from_points(points)
+    s = ekf.sensor
+    inside = np.flatnonzero((z[:, 0] > max(s.min_range, 1e-3)) & (z[:, 0] < s.max_range))
+    desc = np.asarray(descriptors)
+    desc = desc.reshape(0, SIFT_SIZE) if desc.size == 0 else desc.reshape(desc.shape[0], -1)
+    z = z[inside]
+    d = unit_rows(desc[inside])
+    ids, _ = associate_by_descriptor(ekf, z, d, next_id)
     old = np.flatnonzero((ids >= 0) & (ids < next_id))[:max_matched]
     new = np.flatnonzero(ids >= next_id)[:max_new]
     ids[new] = next_id + np.arange(new.size)
     keep = np.sort(np.concatenate([old, new]))
-    readings = SlamReadings(
-        z[keep], ids[keep], list(np.asarray(descriptors[keep], dtype=np.float64))
-    )
+    readings = SlamReadings(z[keep], ids[keep], list(np.asarray(d[keep], dtype=np.float64)))
     return readings, next_id + int(new.size)

@@ -122,7 +122,7 @@ def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, 
         seed=args.seed,
         use_beacons=not args.no_beacons and args.strategy != "none",
     )
-    regions = [r[:4] for r in _camera_meta(args.scenario).get("dark_regions", [])]
+    regions = [list(r[:4]) for r in frames.dark_regions]
     metrics = run_metrics(scenario, res, dark_regions=regions or None)
     metrics.update(extra)
     metrics.update(
@@ -133,13 +133,6 @@ def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, 
         map_landmarks=len(vmap),
     )
     return metrics
-
-
-def _camera_meta(scenario_dir: str) -> dict[str, Any]:
-    from clients.camera.frames import load_camera
-
-    _, meta = load_camera(scenario_dir)
-    return dict(meta)
 
 
 def _print(metrics: dict[str, Any], as_json: bool) -> int:

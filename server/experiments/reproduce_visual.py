@@ -36,6 +36,7 @@ from server.experiments.visual import (
     extract_frames,
     localize_visual,
     map_score,
+    region_errors,
     run_metrics,
     visual_map_of,
 )
@@ -128,14 +129,8 @@ def run_one(
             prepared, strategy="full", n_particles=args.particles, seed=seed, use_beacons=beacons
         )
         if regions:
-            from server.core.metrics import position_errors
-            from server.experiments.visual import in_regions
-
             assert run_sc.groundtruth is not None
-            e = position_errors(trace.mean, run_sc.groundtruth.poses)
-            inside = in_regions(run_sc.groundtruth.poses[:, :2], regions)
-            m["dark_mean_error_m"] = float(e[inside].mean()) if inside.any() else None
-            m["lit_mean_error_m"] = float(e[~inside].mean()) if (~inside).any() else None
+            m.update(region_errors(trace.mean, run_sc.groundtruth.poses, regions))
         m.update(room=room, seed=seed, pipeline="ideal", beacons=beacons)
         rows.append(m)
     return rows

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, EkfSlamConfig, chi2_quantile
-from server.core.landmark_model import RangeBearingSensor
+from server.core.landmark_model import RangeBearingSensor, inverse_measure
 from server.core.localizer import (
     BeaconReadings,
     LandmarkReadings,
@@ -86,6 +86,8 @@ class FrameSet:
     max_range: float
     min_range: float
     hfov: float
+    dark_regions: tuple[tuple[float, ...], ...] = ()
+    """The scenario's dark regions (xmin, ymin, xmax, ymax, gain), from ``camera.json``."""
 
     def __len__(self) -> int:
         return int(self.steps.shape[0])
@@ -109,7 +111,8 @@ def extract_frames(scenario_dir: str | Path, *, cache: bool = True) -> FrameSet:
     from clients.camera.frontend import extract
 
     root = Path(scenario_dir)
-    camera, _meta = load_camera(root)
+    camera, meta = load_camera(root)
+    dark = tuple(tuple(float(v) for v in r) for r in meta.get("dark_regions", []))
     cache_file = root / "camera" / "features.npz"
     hfov = float(np.deg2rad(camera.hfov_deg))
     if cache and cache_file.is_file():
@@ -125,6 +128,7 @@ def extract_frames(scenario_dir: str | Path, *, cache: bool = True) -> FrameSet:
                     max_range=float(camera.max_range),
                     min_range=float(camera.min_range),
                     hfov=hfov,
+                    dark_regions=dark,
                 )
     steps: list[int] = []
     pts: list[FloatArray] = []
@@ -150,6 +154,7 @@ def extract_frames(scenario_dir: str | Path, *, cache: bool = True) -> FrameSet:
         max_range=float(camera.max_range),
         min_range=float(camera.min_range),
         hfov=hfov,
+        dark_regions=dark,
     )
     if cache:
         np.savez(
@@ -189,16 +194,6 @@ class VisualBuild:
     origins: dict[int, tuple[float, float]]
     """Landmark id → the true world point of the feature that created it (ground truth
     only; scoring: which physical point a landmark stands for)."""
-
-
-def strongest(frames: FrameSet, f: int, k: int) -> IntArray:
-    """Rows (global) of frame f's k strongest features that lie inside the sensor's reach."""
-    sl = frames.rows(f)
-    p = frames.points[sl]
-    r = np.hypot(p[:, 0], p[:, 1])
-    ok = np.flatnonzero((r > frames.min_range) & (r < frames.max_range))
-    order = ok[np.argsort(-frames.responses[sl][ok], kind="stable")][:k]
-    return np.asarray(sl.start + np.sort(order), dtype=np.int64)
 
 
 def build_visual_map(
@@ -241,23 +236,21 @@ def build_visual_map(
         f = at.get(k)
         if f is not None:
             first_new = next_id
-            rows = strongest(frames, f, frames.rows(f).stop - frames.rows(f).start)
-            features[f] = frames.rows(f).stop - frames.rows(f).start
-            p = frames.points[rows]
-            z = np.column_stack([np.hypot(p[:, 0], p[:, 1]), np.arctan2(p[:, 1], p[:, 0])])
-            d = unit_rows(frames.descriptors[rows])
+            sl = frames.rows(f)
+            features[f] = sl.stop - sl.start
             readings, next_id = mapping_readings(
-                ekf, z, d, next_id, max_matched=features_per_frame, max_new=new_per_frame
+                ekf,
+                frames.points[sl],
+                frames.descriptors[sl],
+                next_id,
+                max_matched=features_per_frame,
+                max_new=new_per_frame,
             )
             res = ekf.update(readings)
             used[f] = int((res.landmark_id >= 0).sum())
             if gt is not None:
                 new = np.flatnonzero(readings.ids >= first_new)
-                zr = readings.z[new]
-                xy = to_world(
-                    gt.poses[k],
-                    np.column_stack([zr[:, 0] * np.cos(zr[:, 1]), zr[:, 0] * np.sin(zr[:, 1])]),
-                )
+                xy = inverse_measure(gt.poses[k], readings.z[new])
                 origins.update(
                     (int(i), (float(a), float(b)))
                     for i, (a, b) in zip(readings.ids[new], xy, strict=True)
@@ -495,9 +488,18 @@ def run_metrics(
         },
     )
     if dark_regions:
-        e = position_errors(run.mean, gt.poses)
-        dark = in_regions(gt.poses[:, :2], dark_regions)
-        out["dark_steps"] = int(dark.sum())
-        out["dark_mean_error_m"] = float(e[dark].mean()) if dark.any() else None
-        out["lit_mean_error_m"] = float(e[~dark].mean()) if (~dark).any() else None
+        out.update(region_errors(run.mean, gt.poses, dark_regions))
     return out
+
+
+def region_errors(
+    estimated: FloatArray, truth: FloatArray, regions: list[list[float]]
+) -> dict[str, Any]:
+    """Mean position error inside and outside the (dark) regions, and the steps inside."""
+    e = position_errors(estimated, truth)
+    dark = in_regions(truth[:, :2], regions)
+    return {
+        "dark_steps": int(dark.sum()),
+        "dark_mean_error_m": float(e[dark].mean()) if dark.any() else None,
+        "lit_mean_error_m": float(e[~dark].mean()) if (~dark).any() else None,
+    }

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, LandmarkEstimates, SlamReadings
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
-from server.core.visual import mapping_readings, unit_rows, visual_sensor
+from server.core.visual import mapping_readings, visual_sensor
 from server.protocol.messages import (
     BeaconObservations,
     LandmarkObservations,
@@ -377,8 +377,9 @@ class RobotSession:
                 ]
             )
             readings = LandmarkReadings(index=rows, z=z)
-        if frame.features is not None:
-            readings = self._match(frame.features, readings)
+        features = None if frame.features is None else visual_arrays(frame.features)
+        if features is not None:
+            readings = self._match(*features, readings)
         beacons = BeaconReadings.none_detected(len(self.map.beacons))
         if frame.beacons is not None:
             detected = beacons.detected.copy()
@@ -399,8 +400,8 @@ class RobotSession:
                 self.mapping_frames += 1
             except ValueError:  # a frame the mapper refuses costs that frame only
                 self.counters.mapping_rejected_frames += 1
-        if self.mapper is not None and frame.features is not None:
-            self._map_features(self.mapper, frame.features)
+        if self.mapper is not None and features is not None:
+            self._map_features(self.mapper, *features)
         result = self.localizer.step(None, readings, beacons)
         self._applied_t = max(self._applied_t, frame.t)
         self.counters.applied_frames += 1
@@ -411,27 +412,23 @@ class RobotSession:
         """Whether this robot sends camera features (and so uses the visual noise model)."""
         return self._visual_model
 
-    def _map_features(self, mapper: EkfSlam, msg: VisualFeatures) -> None:
+    def _map_features(self, mapper: EkfSlam, points: FloatArray, desc: NDArray[np.uint8]) -> None:
         """Feed a frame's features to the mapping session: associated by gate and
         descriptor, in the message's order (the front end sends its strongest first)."""
-        points, desc = visual_arrays(msg)
-        r = np.hypot(points[:, 0], points[:, 1])
-        sensor = mapper.sensor
-        ok = (r > max(sensor.min_range, 1e-3)) & (r < sensor.max_range)
-        z = np.column_stack([r[ok], np.arctan2(points[ok, 1], points[ok, 0])])
         try:
             readings, self._mapping_next_id = mapping_readings(
-                mapper, z, unit_rows(desc[ok]), self._mapping_next_id
+                mapper, points, desc, self._mapping_next_id
             )
             mapper.update(readings)
             self.mapping_frames += 1
         except ValueError:
             self.counters.mapping_rejected_frames += 1
 
-    def _match(self, msg: VisualFeatures, readings: LandmarkReadings) -> LandmarkReadings:
-        """Readings of the map landmarks that ``msg``'s features match (RANSAC inliers),
+    def _match(
+        self, points: FloatArray, desc: NDArray[np.uint8], readings: LandmarkReadings
+    ) -> LandmarkReadings:
+        """Readings of the map landmarks that a frame's features match (RANSAC inliers),
         appended to ``readings``; the candidates come from around the current estimate."""
-        points, desc = visual_arrays(msg)
         self.counters.visual_frames += 1
         self.counters.visual_features += int(points.shape[0])
         matcher = self.map.visual
