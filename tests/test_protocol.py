@@ -4,7 +4,7 @@ strings, and key expressions."""
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, get_args
 
 import msgspec
 import numpy as np
@@ -34,15 +34,7 @@ from server.protocol.messages import (
     visual_fields,
 )
 
-ALL_TYPES = (
-    Odometry,
-    LandmarkObservations,
-    BeaconObservations,
-    VisualFeatures,
-    Truth,
-    PoseReport,
-    RobotCommand,
-)
+ALL_TYPES = get_args(Message)  # every message type of the protocol
 
 
 def examples() -> list[Message]:
