@@ -29,10 +29,14 @@ def classify_health(
 ) -> Health:
     """``fit`` is None when no reading has been seen yet (the fit then does not count).
 
-    lost: spread past ``lost_std`` or readings that fit worse than ``lost_fit``;
-    tracking: spread under ``tracking_std``, fit at least ``tracking_fit`` (if known), ESS
-    not collapsed; uncertain otherwise.
+    lost: spread past ``lost_std``, readings that fit worse than ``lost_fit``, or any of
+    the three not a finite number (a filter whose numbers have gone NaN or infinite knows
+    nothing); tracking: spread under ``tracking_std``, fit at least ``tracking_fit`` (if
+    known), ESS not collapsed; uncertain otherwise.
     """
+    numbers = (position_std, ess_fraction) if fit is None else (position_std, ess_fraction, fit)
+    if not all(math.isfinite(v) for v in numbers):
+        return Health.LOST
     if position_std > config.lost_std or (fit is not None and fit < config.lost_fit):
         return Health.LOST
     if (

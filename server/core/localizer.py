@@ -29,6 +29,14 @@ over from the next step on. ``StepResult.respread`` marks such steps.
 
 Position spread is ``PoseEstimate.position_std``: the standard deviation along the
 cloud's major axis, which is exactly r/2 for particles uniform in a disc of radius r.
+
+A cloud that cannot be used — no particles, a NaN or infinite coordinate or one past
+``LocalizerConfig.max_coordinate``, a NaN or infinite log-weight, or every weight zero
+(log-weight −inf) — is never reported: the step that finds it re-seeds the particles at
+once (in a detected beacon's disc as the strategy says, else over the room, see
+:meth:`Localizer.seed_region`), reports the fresh cloud as ``lost`` and names the reason in
+``StepResult.reseeded``. So every estimate a step returns is finite. Non-finite odometry
+increments and landmark readings are dropped before they reach the particles.
 """
 
 from __future__ import annotations
@@ -60,6 +68,9 @@ from .resampling import normalize_log_weights, systematic_resample
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+SEED_MARGIN_M = 1.0
+"""Margin (m) about the landmarks' bounding box when it stands in for the room."""
 
 Strategy = Literal["none", "paper", "full"]
 STRATEGIES: tuple[Strategy, ...] = ("none", "paper", "full")
@@ -101,6 +112,10 @@ class LocalizerConfig:
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
     health: HealthConfig = field(default_factory=HealthConfig)
+    max_coordinate: float = 1e6
+    """A particle with a coordinate (m; rad for the heading) larger than this in magnitude
+    is invalid, as is a room or beacon reaching past it: far beyond any indoor map, and
+    small enough that the cloud's covariance never overflows."""
 
 
 def config_for_strategy(
@@ -163,6 +178,9 @@ class StepResult:
     """'room' or 'beacon:<id>' on the step that seeded the particles."""
     respread: str | None = None
     """'<beacon id>' when consistency control re-spread the particles this step."""
+    reseeded: str | None = None
+    """Why the particle set was unusable this step (non-finite, empty, all weights zero)
+    and was re-seeded (``initialized`` says where); the step then reports ``lost``."""
     injected: int = 0
     """Particles replaced by sensor resetting or random injection."""
     resampled: bool = False
@@ -196,11 +214,24 @@ class Localizer:
         self._fit_ema: float | None = None
         self._cos_sin: tuple[FloatArray, FloatArray] | None = None
         """cos and sin of the current particles' headings, when known."""
+        self._last_beacon: str | None = None
+        """Id of the beacon detected most recently (a seed region of last resort)."""
+        self._region: tuple[Room, str] | None = None
+        self._beacon_ok: BoolArray = np.zeros(0, dtype=bool)
+        self._check_maps()
 
     # ------------------------------------------------------------------ seeding
     def reset(self, poses: FloatArray | None = None) -> None:
-        """Seed with ``poses`` (N, 3), or forget the particles (re-seeded on the next step)."""
+        """Seed with ``poses`` (N, 3), or forget the particles (re-seeded on the next step).
+
+        Headings outside (-π, π] are wrapped; poses that are unusable anyway (non-finite,
+        too far) are kept as given and re-seeded by the next :meth:`step`."""
         self.poses = None if poses is None else as_particles(poses)
+        if self.poses is not None and self.poses.shape[0] > 0:
+            theta = self.poses[:, 2]
+            out = np.abs(theta) > np.pi
+            if out.any():
+                theta[out] = np.mod(theta[out] + np.pi, 2.0 * np.pi) - np.pi
         n = 0 if poses is None else len(poses)
         self.log_w = np.full(n, -np.log(max(n, 1)))
         self._mcl = AugmentedMcl(
@@ -213,18 +244,78 @@ class Localizer:
         n = self.config.n_particles
         k = self._detected_beacon(beacons, near=None) if self.config.beacon_init else -1
         if k >= 0:
-            xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
-            poses = np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
+            poses = self._in_beacon_disc(k, n)
             label = f"beacon:{self.beacons.ids[k]}"
         else:
-            poses = uniform_in_room(self.room, n, self.rng)
-            label = "room"
+            poses, label = self.seed_region(n)
         self.reset(poses)
         return label
 
+    def _in_beacon_disc(self, k: int, n: int) -> FloatArray:
+        """n poses uniform in beacon k's scope, uniform headings: (n, 3)."""
+        xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
+        return np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
+
+    def seed_region(self, n: int) -> tuple[FloatArray, str]:
+        """n poses (n, 3) uniform over where the robot can be, with where that was: the
+        map's room (``'room'``); if the room is unusable (not finite, no area, or past
+        ``max_coordinate``), the landmarks' bounding box plus 1 m (``'landmarks'``); if no
+        landmark is usable either, the disc of the beacon detected last
+        (``'beacon:<id>'``); failing all of these, the 2 m square about the origin (the
+        room of an empty map, ``'origin'``)."""
+        if self._region is not None:
+            box, label = self._region
+            return uniform_in_room(box, n, self.rng), label
+        k = -1 if self._last_beacon is None else self.beacons.index(self._last_beacon)
+        if k >= 0 and self._beacon_ok[k]:
+            return self._in_beacon_disc(k, n), f"beacon:{self.beacons.ids[k]}"
+        return uniform_in_room((-1.0, -1.0, 1.0, 1.0), n, self.rng), "origin"
+
+    def _check_maps(self) -> None:
+        """Where the filter may seed (see :meth:`seed_region`) and which beacons' discs it
+        may seed in (finite, within ``max_coordinate``); recomputed when the maps change."""
+        lim = self.config.max_coordinate
+        room = np.asarray(self.room, dtype=np.float64)
+        if (
+            room.shape == (4,)
+            and bool(np.all(np.abs(room) <= lim))
+            and room[0] < room[2]
+            and room[1] < room[3]
+        ):
+            self._region = (self.room, "room")
+        else:
+            xy = self.landmarks.xy
+            xy = xy[np.all(np.abs(xy) <= lim - SEED_MARGIN_M, axis=1)]
+            if xy.shape[0]:
+                lo, hi = xy.min(axis=0) - SEED_MARGIN_M, xy.max(axis=0) + SEED_MARGIN_M
+                self._region = (
+                    (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
+                    "landmarks",
+                )
+            else:
+                self._region = None
+        b = self.beacons
+        self._beacon_ok = np.asarray(
+            np.all(np.abs(b.xy) <= lim, axis=1) & (b.radius > 0.0) & (b.radius <= lim)
+        ).reshape(len(b))
+
+    def unusable(self) -> str | None:
+        """Why the current particle set cannot be used, or None if it can (see the module
+        docstring). O(N): two reductions over the poses, one over the weights."""
+        poses = self.poses
+        if poses is None:
+            return None  # not seeded yet: the next step seeds it
+        if poses.shape[0] == 0 or self.log_w.shape[0] != poses.shape[0]:
+            return "empty particle set"
+        lim = self.config.max_coordinate
+        if not (float(poses.max()) <= lim and float(poses.min()) >= -lim):  # NaN fails too
+            return "non-finite or out-of-range particles"
+        return None if np.isfinite(self.log_w.max()) else "non-finite or all-zero weights"
+
     def _detected_beacon(self, beacons: BeaconReadings, near: FloatArray | None) -> int:
-        """Row of the detected beacon to use: the one nearest ``near``, else the smallest."""
-        rows = np.flatnonzero(beacons.detected)
+        """Row of the detected beacon to use: the one nearest ``near``, else the smallest
+        (among those whose disc is usable)."""
+        rows = np.flatnonzero(beacons.detected & self._beacon_ok)
         if rows.size == 0:
             return -1
         if near is None:
@@ -238,17 +329,20 @@ class Localizer:
         """Whether the particles exist (they are seeded on the first :meth:`step`)."""
         return self.poses is not None
 
-    def predict(self, odometry: FloatArray) -> None:
+    def predict(self, odometry: FloatArray) -> bool:
         """Motion update alone (for odometry that arrives between observations).
 
-        Before the particles exist there is nothing to move, and the increment is dropped.
+        ``odometry``: (3,) increment (dx, dy, dθ) in the robot frame. Before the particles
+        exist there is nothing to move, and the increment is dropped; so is a non-finite
+        one. Returns whether the increment was applied.
         """
-        if self.poses is None:
-            return
+        if self.poses is None or not np.isfinite(odometry).all():
+            return False
         self.poses = sample_motion_model(
             self.poses, odometry, self.config.odometry, self.rng, cos_sin=self._cos_sin
         )
         self._cos_sin = None
+        return True
 
     def relocalize(self, poses: FloatArray | None) -> None:
         """Start over: from ``poses`` (N, 3) (a region or an initial pose, drawn by the
@@ -270,6 +364,7 @@ class Localizer:
             self.beacons = beacons
         if room is not None:
             self.room = room
+        self._check_maps()
 
     def step(
         self,
@@ -277,15 +372,33 @@ class Localizer:
         readings: LandmarkReadings,
         beacons: BeaconReadings,
     ) -> StepResult:
-        """Predict with ``odometry`` (3,) (None: no motion), weight, recover, resample."""
+        """Predict, weight, recover, resample; returns the step's estimate and health.
+
+        Args:
+            odometry: (3,) increment (dx, dy, dθ) in the robot frame since the last
+                step; None for no motion. A non-finite increment is dropped.
+            readings: this step's landmark readings (rows of the map, range-bearing);
+                rows < 0 and non-finite readings are ignored.
+            beacons: this step's beacon detections, one entry per beacon of the map.
+
+        The returned estimate is always finite: an unusable cloud is re-seeded first
+        (see the module docstring and ``StepResult.reseeded``).
+        """
         cfg = self.config
         initialized = None
+        reseeded = None
+        if beacons.detected.any():
+            k = self._detected_beacon(beacons, near=None)
+            if k >= 0:
+                self._last_beacon = self.beacons.ids[k]
         if self.poses is None:
             initialized = self._initialize(beacons)
-        elif odometry is not None:
-            self.poses = sample_motion_model(
-                self.poses, odometry, cfg.odometry, self.rng, cos_sin=self._cos_sin
-            )
+        else:
+            if odometry is not None:
+                self.predict(odometry)
+            reseeded = self.unusable()
+            if reseeded is not None:
+                initialized = self._initialize(beacons)
         poses = self.poses
         assert poses is not None
         n = poses.shape[0]
@@ -293,6 +406,8 @@ class Localizer:
 
         # --- weight (Table 1, step 2)
         keep = readings.index >= 0
+        if readings.z.shape[0] and not np.isfinite(readings.z).all():
+            keep &= np.isfinite(readings.z).all(axis=1)
         index, z = readings.index[keep], readings.z[keep]
         lm_xy = self.landmarks.xy[index]
         ll = np.zeros(n)
@@ -311,7 +426,14 @@ class Localizer:
                 ir=cfg.ir,
                 radio=cfg.radio,
             )
-        self.log_w = normalize_log_weights(self.log_w + ll)
+        log_w = self.log_w + ll
+        if np.isfinite(log_w.max()):
+            self.log_w = normalize_log_weights(log_w)
+        else:  # a NaN or +inf weight, or every particle ruled out: start over
+            reseeded = reseeded or "non-finite or all-zero weights"
+            initialized = self._initialize(beacons)
+            assert self.poses is not None
+            poses, n, cos_sin, fit = self.poses, self.poses.shape[0], None, None
 
         # --- recovery: how many particles to replace
         inject_fraction = 0.0
@@ -347,10 +469,15 @@ class Localizer:
             resampled = True
 
         est = self._estimate(cos_sin, None if resampled else w)
+        if not _finite_estimate(est):  # a last guard: never report a non-finite pose
+            reseeded = reseeded or "non-finite estimate"
+            initialized = self._initialize(beacons)
+            cos_sin = None
+            est = self._estimate(None, None)
         self._cos_sin = cos_sin
         # --- (b) consistency control
         respread = None
-        if cfg.beacon_respread and detected_any:
+        if cfg.beacon_respread and detected_any and reseeded is None:
             k = self._detected_beacon(beacons, near=est.mean)
             if est.position_std > cfg.respread_threshold * float(
                 self.beacons.radius[k]
@@ -359,11 +486,15 @@ class Localizer:
                 self._cos_sin = None
                 respread = self.beacons.ids[k]
 
-        health = classify_health(
-            position_std=est.position_std,
-            fit=self._fit_ema,
-            ess_fraction=est.ess / max(self.log_w.shape[0], 1),
-            config=cfg.health,
+        health = (
+            Health.LOST
+            if reseeded is not None
+            else classify_health(
+                position_std=est.position_std,
+                fit=self._fit_ema,
+                ess_fraction=est.ess / max(self.log_w.shape[0], 1),
+                config=cfg.health,
+            )
         )
         return StepResult(
             estimate=est,
@@ -372,6 +503,7 @@ class Localizer:
             fit=fit,
             initialized=initialized,
             respread=respread,
+            reseeded=reseeded,
             injected=n_inject,
             resampled=resampled,
         )
@@ -405,9 +537,14 @@ class Localizer:
         else uniform in a detected beacon's scope, else uniform over the room."""
         cfg = self.config
         if cfg.sensor_resetting and z.shape[0] > 0:
+            region = self._region
 
             def cues(candidates: FloatArray) -> FloatArray:
-                extra = np.where(in_room(candidates[:, :2], self.room), 0.0, -np.inf)
+                extra = (
+                    np.zeros(candidates.shape[0])
+                    if region is None
+                    else np.where(in_room(candidates[:, :2], region[0]), 0.0, -np.inf)
+                )
                 if cfg.beacon_likelihood and len(self.beacons) > 0:
                     extra = extra + beacon_log_likelihood(
                         candidates[:, :2],
@@ -424,9 +561,8 @@ class Localizer:
             )
         k = self._detected_beacon(beacons, near=None) if cfg.beacon_init else -1
         if k >= 0:
-            xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
-            return np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
-        return uniform_in_room(self.room, n, self.rng)
+            return self._in_beacon_disc(k, n)
+        return self.seed_region(n)[0]
 
     def _estimate(
         self, cos_sin: tuple[FloatArray, FloatArray] | None, w: FloatArray | None
@@ -440,6 +576,15 @@ class Localizer:
         if not self.config.mode_estimate or est.position_std < 0.3:
             return est
         return mode_estimate(self.poses, self.log_w, full=est)
+
+
+def _finite_estimate(est: PoseEstimate) -> bool:
+    return bool(
+        np.isfinite(est.mean).all()
+        and np.isfinite(est.cov).all()
+        and np.isfinite(est.position_std)
+        and np.isfinite(est.heading_std)
+    )
 
 
 def mode_estimate(
