@@ -190,8 +190,26 @@ async def read_map(map_id: str, svc: Service) -> s.MapPublic:
 
 
 @maps.delete("/{map_id}", status_code=204)
-async def delete_map(map_id: str, svc: Service) -> Response:
-    await run_sync(svc.delete_map, map_id)
+async def delete_map(
+    map_id: str,
+    svc: Service,
+    force: Annotated[
+        bool,
+        Query(
+            description="delete even while robots localize on the map or mapping sessions "
+            "build it: the sessions are cancelled and the robots unbound"
+        ),
+    ] = False,
+) -> Response:
+    """Delete a map with its landmarks and beacons.
+
+    Refused with 409 while robots localize on it or mapping sessions build it (the
+    detail names them), unless ``force=true``. Forced, its mapping sessions are cancelled
+    and its robots are *unbound*: ``GET /robots/{id}`` shows ``map_id: null``,
+    ``health: "unbound"`` and ``unbound_reason``; they have no pose; their messages are
+    rejected and counted as ``no_map`` until ``PUT /robots/{id}/map`` binds them again.
+    """
+    await run_sync(lambda: svc.delete_map(map_id, force=force))
     return Response(status_code=204)
 
 
@@ -268,6 +286,7 @@ def _robot_public(st: Any) -> s.RobotPublic:
         last_seen=st.last_seen,
         counters=st.counters,
         pose=None if st.pose is None else pose_public(st.pose),
+        unbound_reason=st.unbound_reason,
     )
 
 
@@ -368,12 +387,23 @@ def _mapping_public(st: Any) -> s.MappingPublic:
         confirmed=st.confirmed,
         pose=list(st.pose),
         saved=st.saved,
+        map_existed=st.map_existed,
+        map_landmarks=st.map_landmarks,
+        existing=st.existing,
+        matched=st.matched,
+        added=st.added,
+        kept=st.kept,
     )
 
 
 @mapping.post("", response_model=s.MappingPublic, status_code=201)
 async def start_mapping(body: s.MappingStart, svc: Service) -> s.MappingPublic:
-    """Start EKF-SLAM on a live robot's stream into a (new or existing) map."""
+    """Start EKF-SLAM on a live robot's stream into a new or an existing map.
+
+    A new ``map_id`` is created empty; the response's ``map_existed`` says whether the
+    map was there already and ``map_landmarks`` how many landmarks it holds. Finishing
+    into a map that has landmarks then needs ``{"existing": "merge"}`` or
+    ``{"existing": "replace"}`` (see ``POST /mapping/{robot_id}/finish``)."""
     pose = (body.start_pose[0], body.start_pose[1], body.start_pose[2])
     st = await run_sync(
         svc.start_mapping, body.robot_id, body.map_id, start_pose=pose, name=body.name
@@ -387,9 +417,22 @@ async def read_mapping(robot_id: str, svc: Service) -> s.MappingPublic:
 
 
 @mapping.post("/{robot_id}/finish", response_model=s.MappingPublic)
-async def finish_mapping(robot_id: str, svc: Service) -> s.MappingPublic:
-    """Stop mapping and store the confirmed landmarks into the map."""
-    return _mapping_public(await run_sync(svc.finish_mapping, robot_id, save=True))
+async def finish_mapping(
+    robot_id: str, svc: Service, body: s.MappingFinish | None = None
+) -> s.MappingPublic:
+    """Stop mapping and store the confirmed landmarks into the map.
+
+    Into a new or empty map, no body is needed. A map that already has landmarks is
+    never overwritten silently: without a body saying what to do, the call is refused
+    with 409 (the detail says how many landmarks the map has) and the session keeps
+    running. ``{"existing": "merge"}`` keeps the map's landmarks, fuses those the session
+    saw again and adds its new ones; ``{"existing": "replace"}`` stores only the
+    session's. The response's ``existing``, ``matched``, ``added``, ``kept`` and
+    ``map_landmarks`` say what was stored.
+    """
+    existing = None if body is None else body.existing
+    st = await run_sync(lambda: svc.finish_mapping(robot_id, save=True, existing=existing))
+    return _mapping_public(st)
 
 
 @mapping.delete("/{robot_id}", response_model=s.MappingPublic)

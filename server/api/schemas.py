@@ -143,31 +143,48 @@ class BeaconList(BaseModel):
     offset: int
 
 
+FiniteOut = Annotated[float, Field(allow_inf_nan=False)]
+"""A finite number in a response (no range cap: outputs are not inputs)."""
+
+
 class PosePublic(BaseModel):
+    """A robot's latest estimate. Every number is finite, never null: a filter whose
+    particles went non-finite is re-seeded and reported ``lost`` instead (building this
+    model from a NaN raises, so it can never be served)."""
+
     robot_id: str
-    t: float
+    t: FiniteOut
     """Robot time (s) of the last update."""
-    server_time: float
-    x: float
-    y: float
-    theta: float
-    cov: list[list[float]]
+    server_time: FiniteOut
+    x: FiniteOut
+    y: FiniteOut
+    theta: FiniteOut
+    cov: Annotated[
+        list[Annotated[list[FiniteOut], Field(min_length=3, max_length=3)]],
+        Field(min_length=3, max_length=3),
+    ]
     """3×3 covariance of (x, y, theta)."""
-    position_std: float
-    heading_std: float
+    position_std: FiniteOut
+    heading_std: FiniteOut
     health: Literal["tracking", "uncertain", "lost"]
     n_particles: int
     map_id: str
 
 
 class RobotPublic(BaseModel):
+    """A robot the server knows. ``health`` is ``"unbound"`` (with ``map_id`` and ``pose``
+    null and ``unbound_reason`` saying why) after its map was deleted with
+    ``DELETE /maps/{map_id}?force=true``: its messages are then rejected (counted as
+    ``no_map``) until ``PUT /robots/{robot_id}/map`` gives it a map again."""
+
     robot_id: str
     online: bool
     map_id: str | None
-    health: str | None
+    health: Literal["tracking", "uncertain", "lost", "unbound"] | None
     last_seen: float
     counters: dict[str, int]
     pose: PosePublic | None
+    unbound_reason: str | None = None
 
 
 class RobotList(BaseModel):
@@ -260,6 +277,18 @@ class MappingStart(Strict):
     """[x, y, theta] of the robot when mapping starts (the map's anchor)."""
 
 
+class MappingFinish(Strict):
+    """What finishing does to a map that already has landmarks (ignored for a map that
+    has none). Without it such a map is refused with 409 and the session keeps running."""
+
+    existing: Literal["replace", "merge"] | None = None
+    """``"merge"``: keep the map's landmarks, fuse each one the session saw again (χ²-gated
+    nearest neighbour on both covariances, and descriptors where both have them;
+    information-weighted mean and covariance, observations summed) and append the
+    session's new ones under ids the map does not use. ``"replace"``: store only the
+    session's landmarks (the map's others are lost)."""
+
+
 class MappingPublic(BaseModel):
     robot_id: str
     map_id: str
@@ -268,3 +297,16 @@ class MappingPublic(BaseModel):
     confirmed: int
     pose: list[float]
     saved: bool
+    map_existed: bool = False
+    """Whether the target map existed before this mapping session started (False: the
+    session created it, empty)."""
+    map_landmarks: int = 0
+    """Landmarks the target map holds now (after a finish: what was stored)."""
+    existing: Literal["new", "replace", "merge"] | None = None
+    """After a finish: what was done to the map's landmarks ("new": it had none)."""
+    matched: int = 0
+    """After a merge: map landmarks the session saw again (fused)."""
+    added: int = 0
+    """After a finish: session landmarks new to the map."""
+    kept: int = 0
+    """After a merge: map landmarks the session did not see (kept unchanged)."""

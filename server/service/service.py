@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, EkfSlamConfig, chi2_quantile
 from server.core.localizer import Localizer, LocalizerConfig, Strategy, config_for_strategy
+from server.core.map_merge import MapLandmarks, MergeResult, merge_landmarks
 from server.core.particles import gaussian_poses, uniform_in_disc, uniform_in_polygon
 from server.core.visual import visual_sensor
 from server.protocol.keys import check_id
@@ -38,7 +39,7 @@ from server.protocol.messages import (
     VisualFeatures,
     decode,
 )
-from server.service.maps import MapModel
+from server.service.maps import MapModel, sift_descriptor
 from server.service.session import RobotClock, RobotSession, Snapshot
 from server.store.base import (
     BeaconRecord,
@@ -95,8 +96,15 @@ class ServiceConfig:
     base: LocalizerConfig = field(default_factory=LocalizerConfig)
 
 
+UNBOUND = "unbound"
+"""The health of a robot whose map was deleted under it (it has no map and no pose)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class RobotStatus:
+    """``map_id`` None and ``health`` :data:`UNBOUND` (with ``unbound_reason``) for a
+    robot whose map was deleted: it is fed nothing until it is given a map again."""
+
     robot_id: str
     online: bool
     map_id: str | None
@@ -104,14 +112,22 @@ class RobotStatus:
     last_seen: float
     counters: dict[str, int]
     pose: Snapshot | None
+    unbound_reason: str | None = None
 
 
 RelocalizeMode = Literal["global", "circle", "polygon", "pose"]
+ExistingLandmarks = Literal["replace", "merge"]
+"""What finishing a mapping session does to a map that already has landmarks."""
 
 
 @dataclass(frozen=True, kw_only=True)
 class MappingStatus:
-    """A mapping session: its robot, target map, frames fed, landmarks so far."""
+    """A mapping session: its robot, target map, frames fed, landmarks so far.
+
+    ``map_existed``: whether the target map was there when the session started;
+    ``map_landmarks``: landmarks the map holds now (after a save, what was stored);
+    after a save, ``existing`` says what was done to the map's landmarks ("new" when it
+    had none) and ``matched`` / ``added`` / ``kept`` count a merge's outcome."""
 
     robot_id: str
     map_id: str
@@ -120,20 +136,93 @@ class MappingStatus:
     confirmed: int
     pose: tuple[float, float, float]
     saved: bool = False
+    map_existed: bool = False
+    map_landmarks: int = 0
+    existing: Literal["new", "replace", "merge"] | None = None
+    matched: int = 0
+    added: int = 0
+    kept: int = 0
 
 
 def _mapping_status(session: RobotSession) -> MappingStatus:
-    assert session.mapper is not None
+    assert session.mapper is not None and session.mapping_map_id is not None
     lms = session.mapper.landmarks()
     pose = session.mapper.pose
     return MappingStatus(
         robot_id=session.robot_id,
-        map_id=session.map.map_id,
+        map_id=session.mapping_map_id,
         frames=session.mapping_frames,
         landmarks=len(lms.ids),
         confirmed=int(np.count_nonzero(lms.confirmed)),
         pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+        map_existed=session.mapping_map_existed,
     )
+
+
+def _session_records(mapper: EkfSlam) -> list[LandmarkRecord]:
+    """The mapping session's confirmed landmarks as records (descriptors as float32)."""
+    lms = mapper.landmarks()
+    return [
+        LandmarkRecord(
+            id=int(i),
+            x=float(xy[0]),
+            y=float(xy[1]),
+            cov=tuple(float(v) for v in c.reshape(4)),  # type: ignore[arg-type]
+            observations=int(n),
+            descriptor=None if d is None else np.asarray(d, dtype="<f4").tobytes(),
+        )
+        for i, xy, c, n, d, k in zip(
+            lms.ids,
+            lms.xy,
+            lms.cov,
+            lms.observations,
+            lms.descriptors or (None,) * len(lms),
+            lms.confirmed,
+            strict=True,
+        )
+        if k
+    ]
+
+
+def _as_map_landmarks(records: Sequence[LandmarkRecord]) -> MapLandmarks:
+    nan4 = (np.nan,) * 4
+    return MapLandmarks.build(
+        ids=[r.id for r in records],
+        xy=[(r.x, r.y) for r in records],
+        cov=[nan4 if r.cov is None else r.cov for r in records],
+        observations=[r.observations for r in records],
+        descriptors=tuple(sift_descriptor(r.descriptor) for r in records),
+    )
+
+
+def merge_records(
+    current: Sequence[LandmarkRecord], session: Sequence[LandmarkRecord]
+) -> tuple[list[LandmarkRecord], MergeResult]:
+    """The map's landmarks ``current`` with a mapping session's merged in (see
+    :mod:`server.core.map_merge`): matched ones fused (keeping the map's id, height and
+    descriptor, or the session's descriptor where the map had none), the map's unseen
+    ones unchanged, the session's new ones appended with ids the map does not use."""
+    merged = merge_landmarks(_as_map_landmarks(current), _as_map_landmarks(session))
+    out: list[LandmarkRecord] = []
+    for m in range(len(merged)):
+        e, k = int(merged.map_row[m]), int(merged.session_row[m])
+        if k < 0:
+            out.append(current[e])
+            continue
+        src = session[k]
+        base = current[e] if e >= 0 else src
+        out.append(
+            LandmarkRecord(
+                id=int(merged.ids[m]),
+                x=float(merged.xy[m, 0]),
+                y=float(merged.xy[m, 1]),
+                z=base.z,
+                cov=tuple(float(v) for v in merged.cov[m].reshape(4)),  # type: ignore[arg-type]
+                observations=int(merged.observations[m]),
+                descriptor=base.descriptor if base.descriptor is not None else src.descriptor,
+            )
+        )
+    return out, merged
 
 
 class _RateLimitedLog:
@@ -343,6 +432,10 @@ class LocalizationService:
         if session is None:
             self.reject("no_map", topic, f"robot {robot_id!r}: no map to localize on")
             return
+        if session.unbound is not None:  # its map was deleted: seen, but fed nothing
+            session.last_seen = received
+            self.reject("no_map", topic, f"robot {robot_id!r}: {session.unbound}")
+            return
         jump = session.check_clock(msg.t, received)
         if jump is not None:
             self.reject(
@@ -513,7 +606,8 @@ class LocalizationService:
         start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
         name: str = "",
     ) -> MappingStatus:
-        """Run EKF-SLAM on ``robot_id``'s stream into ``map_id`` (created empty if new).
+        """Run EKF-SLAM on ``robot_id``'s stream into ``map_id`` (created empty if new;
+        the status's ``map_existed`` and ``map_landmarks`` say which it was).
 
         The robot localizes on that map meanwhile; :meth:`finish_mapping` stores the
         confirmed landmarks, and every filter on the map picks them up at once.
@@ -521,8 +615,10 @@ class LocalizationService:
         check_id(robot_id)
         try:
             self.store.get_map(map_id)
+            existed = True
         except NotFound:
             self.store.create_map(MapRecord(id=map_id, name=name or f"mapped by {robot_id}"))
+            existed = False
         model = self.map_model(map_id)
         self._robot_maps[robot_id] = map_id
         base = self.config.base
@@ -544,14 +640,22 @@ class LocalizationService:
                     config=EkfSlamConfig(id_gate=chi2_quantile(0.999, 2))
                     if session.visual
                     else None,
-                )
+                ),
+                map_id=map_id,
+                map_existed=existed,
             )
             with self._lock:
                 self._mapping[robot_id] = map_id
             return _mapping_status(session)
 
         result: MappingStatus = self._call(robot_id, apply)
-        return result
+        return self._with_map_count(result)
+
+    def _with_map_count(self, status: MappingStatus) -> MappingStatus:
+        try:
+            return replace(status, map_landmarks=self.store.count_landmarks(status.map_id))
+        except NotFound:
+            return status
 
     def mapping_status(self, robot_id: str) -> MappingStatus:
         def apply(worker: _Worker) -> MappingStatus:
@@ -561,7 +665,7 @@ class LocalizationService:
             return _mapping_status(session)
 
         result: MappingStatus = self._call(robot_id, apply)
-        return result
+        return self._with_map_count(result)
 
     def mapping_sessions(self) -> dict[str, str]:
         """The running mapping sessions: robot id → map id, in order of start (a cheap
@@ -569,45 +673,83 @@ class LocalizationService:
         with self._lock:
             return dict(self._mapping)
 
-    def finish_mapping(self, robot_id: str, *, save: bool = True) -> MappingStatus:
-        """End the mapping session; with ``save`` store its confirmed landmarks."""
+    def finish_mapping(
+        self,
+        robot_id: str,
+        *,
+        save: bool = True,
+        existing: ExistingLandmarks | None = None,
+    ) -> MappingStatus:
+        """End the mapping session; with ``save`` store its confirmed landmarks.
 
-        def detach(worker: _Worker) -> tuple[MappingStatus, EkfSlam]:
+        A map that already has landmarks is never overwritten silently: without
+        ``existing`` the call raises ``Conflict`` (saying how many the map has) and the
+        session keeps running. ``existing="replace"`` stores the session's landmarks in
+        place of the map's; ``existing="merge"`` keeps the map's, fuses those the session
+        saw again and appends its new ones (:func:`merge_records`), stored in one
+        atomic replace. Without ``save`` (a cancel) the map is left as it is.
+        """
+
+        def detach(worker: _Worker) -> tuple[MappingStatus, EkfSlam, int]:
             session = worker.sessions.get(robot_id)
             if session is None or session.mapper is None:
                 raise UnknownRobot(f"robot {robot_id!r} has no mapping session")
             status, mapper = _mapping_status(session), session.mapper
+            have = self.store.count_landmarks(status.map_id) if save else 0
+            if have and existing is None:
+                raise Conflict(
+                    f"map {status.map_id!r} already has {have} landmarks; this mapping "
+                    f"session has {status.confirmed} confirmed ones. Say existing='merge' "
+                    "to keep the map's landmarks, fuse those the session saw again and add "
+                    "its new ones, or existing='replace' to store only the session's (the "
+                    f"map's {have} are then lost). The session keeps running meanwhile."
+                )
             session.mapper = None
+            session.mapping_map_id = None
             with self._lock:
                 self._mapping.pop(robot_id, None)
-            return status, mapper
+            return status, mapper, have
 
-        status, mapper = self._call(robot_id, detach)
-        if save:
-            lms = mapper.landmarks()
-            keep = lms.confirmed
-            records = [
-                LandmarkRecord(
-                    id=int(i),
-                    x=float(xy[0]),
-                    y=float(xy[1]),
-                    cov=tuple(float(v) for v in c.reshape(4)),  # type: ignore[arg-type]
-                    observations=int(n),
-                    descriptor=None if d is None else np.asarray(d, dtype="<f4").tobytes(),
-                )
-                for i, xy, c, n, d, k in zip(
-                    lms.ids,
-                    lms.xy,
-                    lms.cov,
-                    lms.observations,
-                    lms.descriptors or (None,) * len(lms),
-                    keep,
-                    strict=True,
-                )
-                if k
-            ]
-            self.replace_landmarks(status.map_id, records)
-        return replace(status, saved=save)
+        status, mapper, have = self._call(robot_id, detach)
+        if not save:
+            return self._with_map_count(replace(status, saved=False))
+        records = _session_records(mapper)
+        if have and existing == "merge":
+            merged, result = merge_records(self.store.get_landmarks(status.map_id), records)
+            stored = self.replace_landmarks(status.map_id, merged)
+            log.info(
+                "mapping session of %s merged into map %s: %d matched, %d added, %d kept",
+                robot_id,
+                status.map_id,
+                result.matched,
+                result.added,
+                result.kept,
+            )
+            return replace(
+                status,
+                saved=True,
+                map_landmarks=stored,
+                existing="merge",
+                matched=result.matched,
+                added=result.added,
+                kept=result.kept,
+            )
+        stored = self.replace_landmarks(status.map_id, records)
+        if have:
+            log.warning(
+                "mapping session of %s replaced the %d landmarks of map %s with %d",
+                robot_id,
+                have,
+                status.map_id,
+                stored,
+            )
+        return replace(
+            status,
+            saved=True,
+            map_landmarks=stored,
+            existing="replace" if have else "new",
+            added=stored,
+        )
 
     # ------------------------------------------------------------------ reads
     def robot_ids(self) -> list[str]:
@@ -616,14 +758,20 @@ class LocalizationService:
 
     def robot(self, robot_id: str) -> RobotStatus:
         s = self._session(robot_id)
+        unbound = s.unbound
+        if unbound is not None:
+            health: str | None = UNBOUND
+        else:
+            health = None if s.latest is None else s.latest.health
         return RobotStatus(
             robot_id=robot_id,
             online=s.online,
-            map_id=s.map.map_id,
-            health=None if s.latest is None else s.latest.health,
+            map_id=None if unbound is not None else s.map.map_id,
+            health=health,
             last_seen=s.last_seen,
             counters=s.counters.as_dict(),
-            pose=s.latest,
+            pose=None if unbound is not None else s.latest,
+            unbound_reason=unbound,
         )
 
     def robots(self) -> list[RobotStatus]:
@@ -679,7 +827,7 @@ class LocalizationService:
 
             def apply(worker: _Worker, model: MapModel = model) -> None:
                 for session in worker.sessions.values():
-                    if session.map.map_id == model.map_id:
+                    if session.map.map_id == model.map_id and session.unbound is None:
                         session.rebind(model)
 
             fut: Future[Any] = Future()
@@ -718,13 +866,70 @@ class LocalizationService:
                 raise
         return out
 
-    def delete_map(self, map_id: str) -> None:
-        in_use = [s.robot_id for s in list(self._sessions.values()) if s.map.map_id == map_id]
+    def map_users(self, map_id: str) -> tuple[list[str], list[str]]:
+        """``(robots, mappers)``: the robots localizing on ``map_id`` and those whose
+        mapping session builds it, each sorted (a cheap read; never waits for a worker)."""
+        with self._lock:
+            sessions = list(self._sessions.values())
+            mappers = sorted(r for r, m in self._mapping.items() if m == map_id)
+        robots = sorted(
+            s.robot_id for s in sessions if s.unbound is None and s.map.map_id == map_id
+        )
+        return robots, mappers
+
+    def delete_map(self, map_id: str, *, force: bool = False) -> list[str]:
+        """Delete the map with its landmarks and beacons; returns the robots unbound.
+
+        While robots localize on it or mapping sessions build it, the call raises
+        ``Conflict`` naming them, unless ``force``: then, once the store has deleted it,
+        its mapping sessions are cancelled and its robots *unbound* — they hold no pose,
+        report ``map_id`` None and health :data:`UNBOUND`, their messages are rejected as
+        ``no_map``, and :meth:`set_robot_map` binds them again. ``NotFound`` for an
+        unknown map.
+        """
+        robots, mappers = self.map_users(map_id)
+        if (robots or mappers) and not force:
+            self.store.get_map(map_id)  # an unknown map is a 404, not a conflict
+            raise Conflict(_in_use(map_id, robots, mappers))
         self.store.delete_map(map_id)
         with self._lock:
             self._models.pop(map_id, None)
-        if in_use:
-            log.warning("map %s deleted while robots %s localize on it", map_id, in_use)
+            for rid in [r for r, m in self._robot_maps.items() if m == map_id]:
+                del self._robot_maps[rid]
+        unbound = self._unbind(map_id)
+        if unbound:
+            log.warning("map %s deleted (forced); robots %s unbound", map_id, unbound)
+        return unbound
+
+    def _unbind(self, map_id: str) -> list[str]:
+        """Unbind every session on ``map_id`` and cancel every mapping session into it,
+        on each robot's worker; returns the robots unbound, sorted."""
+        reason = f"its map {map_id!r} was deleted; give it a map to localize again"
+        out: list[str] = []
+        futures: list[Future[Any]] = []
+        for w in self._workers:
+
+            def apply(worker: _Worker) -> None:
+                for session in worker.sessions.values():
+                    cancel = session.mapper is not None and session.mapping_map_id == map_id
+                    if cancel:
+                        session.mapper = None
+                        session.mapping_map_id = None
+                        with self._lock:
+                            self._mapping.pop(session.robot_id, None)
+                    if session.unbound is None and session.map.map_id == map_id:
+                        session.unbind(reason)  # which also ends any mapping session
+                        with self._lock:
+                            self._mapping.pop(session.robot_id, None)
+                        out.append(session.robot_id)
+
+            fut: Future[Any] = Future()
+            w.inbox.put(("call", apply, fut))
+            futures.append(fut)
+        if self._started:
+            for fut in futures:
+                fut.result(timeout=10.0)
+        return sorted(out)
 
     # ------------------------------------------------------------------ metrics
     def metrics(self) -> dict[str, Any]:
@@ -742,6 +947,24 @@ class LocalizationService:
             "worker_busy_seconds": [w.busy_s for w in self._workers],
             "session_counters": _sum_counters(robots),
         }
+
+
+def _in_use(map_id: str, robots: list[str], mappers: list[str]) -> str:
+    def names(ids: list[str]) -> str:
+        shown = ", ".join(repr(r) for r in ids[:20])
+        return shown + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
+
+    parts = []
+    if robots:
+        parts.append(f"robots {names(robots)} localize on it")
+    if mappers:
+        parts.append(f"mapping sessions of {names(mappers)} build it")
+    return (
+        f"map {map_id!r} is in use: {'; '.join(parts)}. Give those robots another map and "
+        "finish or cancel the mapping sessions first, or force the deletion (force=true), "
+        "which cancels the mapping sessions and leaves the robots unbound (no map, no pose) "
+        "until they are given a map."
+    )
 
 
 def _or_nan(value: float | None) -> float:

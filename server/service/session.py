@@ -19,6 +19,11 @@ Ordering rules (per robot, on the robot's clock ``t``):
   way, is a *clock jump* and is dropped before any of the above (counted); a new clock
   that holds for ``adopt_after`` messages in a row resets the session's time base
   (:class:`RobotClock`).
+* An odometry increment that is not finite moves nothing (counted as
+  ``nonfinite_odometry``); a step whose particle set had become unusable is re-seeded by
+  the filter and counted as ``reseeded_clouds`` (it reports ``lost``, never a NaN).
+* A session whose map was deleted is *unbound* (:meth:`RobotSession.unbind`): it holds no
+  estimate and is fed nothing until :meth:`RobotSession.rebind` gives it a map.
 
 A session is not thread-safe: the service gives each robot to one worker thread.
 """
@@ -118,6 +123,8 @@ class Counters:
     visual_frames_without_map: int = 0
     clock_jumps: int = 0
     clock_resets: int = 0
+    nonfinite_odometry: int = 0
+    reseeded_clouds: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -239,6 +246,12 @@ class RobotSession:
         with :meth:`start_mapping`)."""
         self.mapping_frames = 0
         self._mapping_session = 0
+        self.mapping_map_id: str | None = None
+        """The map the running mapping session builds (None without one)."""
+        self.mapping_map_existed = False
+        """Whether the running mapping session's target map existed when it started."""
+        self.unbound: str | None = None
+        """Why this session has no map (its map was deleted), or None while it has one."""
 
     # ----------------------------------------------------------------- messages
     def check_clock(self, t: float, now: float) -> str | None:
@@ -279,10 +292,13 @@ class RobotSession:
         # them first (complete or not), so that readings never meet a later pose.
         out = self.release(now, before=msg.t - T_EPS)
         u = np.array([msg.dx, msg.dy, msg.dtheta])
-        self.localizer.predict(u)
-        if self.mapper is not None:
-            self.mapper.predict(u)
-        self.counters.applied_odometry += 1
+        if np.isfinite(u).all():
+            self.localizer.predict(u)
+            if self.mapper is not None:
+                self.mapper.predict(u)
+            self.counters.applied_odometry += 1
+        else:  # it moves nothing, but its time still releases the frames it was awaited by
+            self.counters.nonfinite_odometry += 1
         self._odom_t = max(self._odom_t, msg.t)
         return out + self.release(now)
 
@@ -451,9 +467,15 @@ class RobotSession:
             z=np.concatenate([readings.z, m.z[m.inlier]]),
         )
 
-    def start_mapping(self, mapper: EkfSlam) -> None:
-        """Feed ``mapper`` from this stream from now on (a new mapping session)."""
+    def start_mapping(
+        self, mapper: EkfSlam, *, map_id: str | None = None, map_existed: bool = False
+    ) -> None:
+        """Feed ``mapper`` from this stream from now on (a new mapping session) into
+        ``map_id`` (default: the map this session localizes on); ``map_existed`` says
+        whether that map was there before the session."""
         self.mapper = mapper
+        self.mapping_map_id = self.map.map_id if map_id is None else map_id
+        self.mapping_map_existed = map_existed
         self.mapping_frames = 0
         self._mapping_next_id = 0
         self._mapping_session += 1
@@ -464,7 +486,7 @@ class RobotSession:
         if mapper is None:
             return None
         return MappingSnapshot(
-            map_id=self.map.map_id,
+            map_id=self.mapping_map_id or self.map.map_id,
             session=self._mapping_session,
             frames=self.mapping_frames,
             pose=mapper.pose,
@@ -474,6 +496,8 @@ class RobotSession:
 
     def _snapshot(self, result: StepResult, t: float, now: float) -> Snapshot:
         self._steps += 1
+        if result.reseeded is not None:
+            self.counters.reseeded_clouds += 1
         est = result.estimate
         poses = self.localizer.poses
         assert poses is not None
@@ -504,11 +528,23 @@ class RobotSession:
         return len(self._frames)
 
     def rebind(self, map_model: MapModel) -> None:
-        """Localize on another map (or a new revision of this one) from now on."""
-        same_map = map_model.map_id == self.map.map_id
+        """Localize on another map (or a new revision of this one) from now on. An unbound
+        session is bound again and starts over (globally), even on a map of the same id."""
+        same_map = map_model.map_id == self.map.map_id and self.unbound is None
         self.map = map_model
+        self.unbound = None
         self.localizer.set_maps(
             landmarks=map_model.landmarks, beacons=map_model.beacons, room=map_model.room
         )
         if not same_map:
             self.localizer.relocalize(None)
+
+    def unbind(self, reason: str) -> None:
+        """The session's map is gone: drop its estimate, its pending frames and any mapping
+        session, and take no message until :meth:`rebind` (``reason`` says why)."""
+        self.unbound = reason
+        self.latest = None
+        self.mapper = None
+        self.mapping_map_id = None
+        self._frames.clear()
+        self.localizer.relocalize(None)
