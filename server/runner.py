@@ -167,7 +167,12 @@ def run(args: argparse.Namespace) -> int:
         flush=True,
     )
     if viewer is not None:
-        print(f"beaconloc server: 3D viewer {viewer.url}", flush=True)
+        access = (
+            "read-only until a browser signs in with the API token"
+            if viewer.auth.required
+            else "open: no API token"
+        )
+        print(f"beaconloc server: 3D viewer {viewer.url} ({access})", flush=True)
     try:
         server.run()
     finally:
@@ -180,16 +185,24 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
-    """The 3D viewer on ``http_host:viewer_port`` (None if disabled or it cannot start)."""
+    """The 3D viewer on ``http_host:viewer_port`` (None if disabled or it cannot start),
+    behind the API token (read-only until a browser signs in with it) and the
+    ``viewer_origins`` allow-list."""
     if not settings.viewer:
         return None
     from server.protocol.keys import Keys
     from web.viewer import Viewer, ViewerConfig
 
+    token = None if settings.api_token is None else settings.api_token.get_secret_value()
     viewer = Viewer(
         service,
-        ViewerConfig(host=settings.http_host, port=settings.viewer_port),
+        ViewerConfig(
+            host=settings.http_host,
+            port=settings.viewer_port,
+            origins=tuple(settings.viewer_origins),
+        ),
         keys=Keys(settings.key_prefix),
+        api_token=token,
     )
     try:
         viewer.start()

@@ -48,6 +48,15 @@ class Settings(BaseSettings):
     viewer_port: int = Field(
         8081, ge=0, le=65535, description="Port of the 3D viewer (on http_host; 0: any)."
     )
+    viewer_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description=(
+            "Origins (scheme://host:port) of the pages allowed to open the viewer's "
+            "websocket (empty: the viewer's own http://http_host:viewer_port and the "
+            "loopback names for it; list the address users browse to behind a proxy or "
+            "a remapped port)."
+        ),
+    )
     db_path: str = Field("data/beaconloc.db", description="SQLite file of maps and beacons.")
     default_map: str | None = Field(None, description="Map that new robots localize on.")
     strategy: Literal["none", "paper", "full"] = Field("full", description="Filter strategy.")
@@ -59,7 +68,11 @@ class Settings(BaseSettings):
     seed: int | None = Field(None, description="Seed of the filters' RNG (None: entropy).")
     log_level: str = Field("INFO", description="Python logging level.")
     api_token: SecretStr | None = Field(
-        None, description="Bearer token that mutating REST calls must carry (unset: open)."
+        None,
+        description=(
+            "Bearer token that mutating REST calls must carry, and that a viewer browser "
+            "signs in with before it may write (unset: both open)."
+        ),
     )
     protect_reads: bool = Field(False, description="Reads need the token too.")
     max_body_bytes: int = Field(
@@ -85,7 +98,7 @@ class Settings(BaseSettings):
         default_factory=list, description="Origins allowed by CORS (none by default)."
     )
 
-    @field_validator("zenoh_connect", "cors_origins", mode="before")
+    @field_validator("zenoh_connect", "cors_origins", "viewer_origins", mode="before")
     @classmethod
     def _split(cls, value: object) -> object:
         if isinstance(value, str):

@@ -63,6 +63,7 @@ from server.service.service import LocalizationService, UnknownRobot
 from server.service.session import MappingSnapshot, Snapshot
 from server.store.base import BeaconKind, BeaconRecord, NotFound, StoreError
 from web import geometry as geo
+from web.auth import ViewerAuth, default_origins, guard_origins, origin_checker
 from web.history import History
 
 log = logging.getLogger("beaconloc.viewer")
@@ -78,6 +79,11 @@ TENTATIVE_COLOUR: geo.RGB = (255, 145, 0)
 EKF_POSE_COLOUR: geo.RGB = (255, 235, 59)
 MAPPED_MAP_WAIT_S = 10.0
 """How long after a mapping session ends the viewer waits for its map to be stored."""
+GUI_MAX_RADIUS_M = 50.0
+GUI_MAX_HEIGHT_M = 10.0
+"""Limits of the GUI's number inputs: a hint for the user only. The service and the store
+check every value (the REST API's bounds), whatever a websocket message says."""
+READ_ONLY = "read-only: sign in with the API token (the 'Sign in' folder) to"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -113,6 +119,10 @@ class ViewerConfig:
     render_thread: bool = True
     """False: no render thread (call :meth:`Viewer.render_once` yourself: tests, bench)."""
     title: str = "BeaconLoc"
+    origins: tuple[str, ...] = ()
+    """Origins (``http://host:port``) of the pages allowed to open the viewer's websocket;
+    empty: the viewer's own address and the loopback names for it (see
+    :func:`web.auth.default_origins`)."""
 
 
 @dataclass
@@ -155,6 +165,13 @@ class Viewer:
     else the map of the first robot, else the only map). Call :meth:`start` to serve it,
     :meth:`connect_bus` once a bus is open (true poses, beacon detections, kidnap), and
     :meth:`stop` at the end.
+
+    ``api_token``: the REST API's token. Set, the shared panel has only read controls;
+    each browser connection signs in with the token (a per-connection field) to get its
+    own write controls, and every write handler refuses a connection that has not (see
+    :mod:`web.auth`). None: every connection may write, as without a token on REST. The
+    methods (:meth:`relocalize`, :meth:`kidnap`, :meth:`place_beacon`, ...) are the
+    server's own calls and check nothing.
     """
 
     def __init__(
@@ -165,8 +182,10 @@ class Viewer:
         map_id: str | None = None,
         keys: Keys | None = None,
         clock: Callable[[], float] = time.monotonic,
+        api_token: str | None = None,
     ) -> None:
         self.service = service
+        self.auth = ViewerAuth(api_token)
         self.config = config or ViewerConfig()
         self.fixed_map = map_id
         self.clock = clock
@@ -219,6 +238,8 @@ class Viewer:
         self.follow = False
         self.map_choice = AUTO_MAP
         self.armed: ClickAction | None = None
+        self._armed_by: int | None = None
+        """The connection that armed the click action (None: the server itself)."""
         self.beacon_radius = 1.0
         self.beacon_kind: BeaconKind = "ir"
         self.beacon_z = self.config.default_beacon_z
@@ -230,6 +251,10 @@ class Viewer:
         self.last_render_ms = 0.0
         self.gui: dict[str, Any] = {}
         """The GUI handles by name (for tests)."""
+        self.client_gui: dict[int, dict[str, Any]] = {}
+        """Per connection (viser client id): its own GUI handles (sign-in and, once
+        signed in, write controls; only with a token)."""
+        self._origins: tuple[str, ...] = ()
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -246,6 +271,11 @@ class Viewer:
     @property
     def url(self) -> str:
         return f"http://{self.config.host}:{self.port}"
+
+    @property
+    def origins(self) -> tuple[str, ...]:
+        """The Origins allowed to open the websocket (after :meth:`start`)."""
+        return self._origins
 
     @property
     def server(self) -> Any:
@@ -268,6 +298,16 @@ class Viewer:
             self._server = viser.ViserServer(
                 host=self.config.host, port=self.config.port, label=self.config.title, verbose=False
             )
+        self._origins = self.config.origins or default_origins(self.config.host, self.port)
+        try:
+            guard_origins(self._server, origin_checker(self._origins))
+        except RuntimeError:
+            with contextlib.redirect_stdout(io.StringIO()):
+                self._server.stop()
+            self._server = None
+            raise
+        self._server.on_client_connect(self._on_client_connect)
+        self._server.on_client_disconnect(self._on_client_disconnect)
         self._reset_scene_state()
         self._build_gui()
         self._running = True
@@ -275,7 +315,14 @@ class Viewer:
         if self.config.render_thread:
             self._thread = threading.Thread(target=self._loop, name="beaconloc-viewer", daemon=True)
             self._thread.start()
-        log.info("viewer at %s", self.url)
+        log.info(
+            "viewer at %s (%s; websocket Origins %s)",
+            self.url,
+            "read-only until a browser signs in with the API token"
+            if self.auth.required
+            else "open: no API token",
+            ", ".join(self._origins),
+        )
 
     def stop(self) -> None:
         """Stop rendering, undeclare the bus subscriptions, free the port (idempotent)."""
@@ -408,12 +455,15 @@ class Viewer:
             f"({x:.2f}, {y:.2f}) on {map_id}",
         )
 
-    def arm(self, action: ClickAction | None) -> None:
-        """The next click on the floor places a beacon / relocalizes (None: disarm)."""
+    def arm(self, action: ClickAction | None, client_id: int | None = None) -> None:
+        """The next click on the floor places a beacon / relocalizes (None: disarm).
+        ``client_id``: the connection that armed it (with a token, only its click runs
+        the action)."""
         server = self._server
         with self._state_lock:
             was = self.armed
             self.armed = action
+            self._armed_by = client_id if action is not None else None
         if server is None:
             return
         if action is not None and was is None:
@@ -451,6 +501,16 @@ class Viewer:
         return ActionResult(False, "no click action armed")
 
     def _on_click(self, event: Any) -> None:
+        client = event.client
+        cid = None if client is None else client.client_id
+        with self._state_lock:
+            owner = self._armed_by
+        if self.auth.required and (
+            not self.auth.allows(cid) or (owner is not None and cid != owner)
+        ):
+            what = "place a beacon" if self.armed == "beacon" else "relocalize"
+            self._refuse(client, f"{READ_ONLY} {what}")
+            return
         hit = floor_point(event.ray_origin, event.ray_direction)
         if hit is None:
             self._done(False, "that click missed the floor")
@@ -465,6 +525,12 @@ class Viewer:
         if handle is not None:
             handle.content = action_html(ok, message)
         return ActionResult(ok, message)
+
+    def _refuse(self, client: Any, message: str) -> None:
+        """A write from a connection that may not write: tell that connection only."""
+        cid = None if client is None else client.client_id
+        log.warning("viewer: refused a write from connection %s: %s", cid, message)
+        self._notify(client, ActionResult(False, message))
 
     def _notify(self, client: Any, result: ActionResult) -> None:
         if client is None:
@@ -489,6 +555,9 @@ class Viewer:
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
+        """The shared panel: status, the robot selector, view controls, layers, history;
+        and the write controls too when no token is configured (with one, each signed-in
+        connection gets its own, see :meth:`_on_client_connect`)."""
         server = self._server
         gui = server.gui
         gui.configure_theme(dark_mode=True, show_share_button=False, brand_color=(66, 165, 245))
@@ -496,15 +565,15 @@ class Viewer:
         room = self._room()
         server.initial_camera.position, server.initial_camera.look_at = _home_camera(room)
         g = self.gui
+        open_ = not self.auth.required
         g["status"] = gui.add_html(status_html([], None, 0, 0.0))
-        with gui.add_folder("Robot"):
+        with gui.add_folder("Robot") as folder:
+            g["robot_folder"] = folder
             g["robot"] = gui.add_dropdown("robot", (NO_ROBOT,), initial_value=NO_ROBOT)
             g["follow"] = gui.add_checkbox("camera follows", False)
             g["home"] = gui.add_button("home view")
-            g["reloc_global"] = gui.add_button("relocalize (global)")
-            g["reloc_radius"] = gui.add_number("circle radius (m)", 1.0, min=0.05, step=0.05)
-            g["reloc_circle"] = gui.add_button("relocalize in circle: click floor")
-            g["kidnap"] = gui.add_button("kidnap (random pose)")
+            if open_:
+                self._add_robot_actions(gui, g)
         with gui.add_folder("Layers"):
             for name in LAYERS:
                 g[f"layer_{name}"] = gui.add_checkbox(name, True)
@@ -513,18 +582,40 @@ class Viewer:
             )
             g["density"] = gui.add_checkbox("shade by density", True)
             g["map"] = gui.add_dropdown("map", (AUTO_MAP,), initial_value=AUTO_MAP)
-        with gui.add_folder("Place beacon"):
-            g["beacon_id"] = gui.add_text("id (blank: auto)", "")
-            g["beacon_kind"] = gui.add_dropdown("kind", ("ir", "radio"), initial_value="ir")
-            g["beacon_radius"] = gui.add_number("radius (m)", 1.0, min=0.05, step=0.05)
-            g["beacon_z"] = gui.add_number("mount height (m)", cfg.default_beacon_z, step=0.1)
-            g["place"] = gui.add_button("place beacon: click floor")
+        if open_:
+            with gui.add_folder("Place beacon"):
+                self._add_beacon_form(gui, g)
         with gui.add_folder("History"):
             g["history"] = gui.add_slider(
                 "history (s ago)", min=0.0, max=cfg.history_s, step=0.5, initial_value=0.0
             )
         g["action"] = gui.add_html("")
         self._wire_gui()
+        if open_:
+            self._wire_writes(g)
+
+    def _add_robot_actions(self, gui: Any, h: dict[str, Any]) -> None:
+        h["reloc_global"] = gui.add_button("relocalize (global)")
+        h["reloc_radius"] = gui.add_number(
+            "circle radius (m)", 1.0, min=0.05, max=GUI_MAX_RADIUS_M, step=0.05
+        )
+        h["reloc_circle"] = gui.add_button("relocalize in circle: click floor")
+        h["kidnap"] = gui.add_button("kidnap (random pose)")
+
+    def _add_beacon_form(self, gui: Any, h: dict[str, Any]) -> None:
+        h["beacon_id"] = gui.add_text("id (blank: auto)", "")
+        h["beacon_kind"] = gui.add_dropdown("kind", ("ir", "radio"), initial_value="ir")
+        h["beacon_radius"] = gui.add_number(
+            "radius (m)", 1.0, min=0.05, max=GUI_MAX_RADIUS_M, step=0.05
+        )
+        h["beacon_z"] = gui.add_number(
+            "mount height (m)",
+            self.config.default_beacon_z,
+            min=0.0,
+            max=GUI_MAX_HEIGHT_M,
+            step=0.1,
+        )
+        h["place"] = gui.add_button("place beacon: click floor")
 
     def _wire_gui(self) -> None:
         g = self.gui
@@ -545,31 +636,116 @@ class Viewer:
 
         on("robot", set_robot)
         on("follow", set_follow)
-        on("reloc_radius", lambda v: setattr(self, "relocalize_radius", float(v)))
         for name in LAYERS:
             on(f"layer_{name}", set_layer(name))
         on("heading", lambda v: setattr(self, "heading_mode", v))
         on("density", lambda v: setattr(self, "density_shading", bool(v)))
         on("map", lambda v: setattr(self, "map_choice", v))
-        on("beacon_id", lambda v: setattr(self, "beacon_id", str(v)))
-        on("beacon_kind", lambda v: setattr(self, "beacon_kind", v))
-        on("beacon_radius", lambda v: setattr(self, "beacon_radius", float(v)))
-        on("beacon_z", lambda v: setattr(self, "beacon_z", float(v)))
         on("history", lambda v: setattr(self, "seconds_ago", float(v)))
-
-        def clicked(name: str, fn: Callable[[], ActionResult | None]) -> None:
-            def handler(event: Any) -> None:
-                result = fn()
-                if result is not None:
-                    self._notify(event.client, result)
-
-            g[name].on_click(handler)
-
         g["home"].on_click(lambda _: self.home_view())  # no notification: the view says it
-        clicked("reloc_global", lambda: self.relocalize())
-        clicked("reloc_circle", lambda: self.arm("relocalize"))
-        clicked("kidnap", lambda: self.kidnap())
-        clicked("place", lambda: self.arm("beacon"))
+
+    def _wire_writes(self, h: dict[str, Any]) -> None:
+        """The write buttons of one form (the shared panel's, or one connection's): each
+        checks, server-side, that the connection pressing it may write, then takes the
+        form's values and runs the action."""
+
+        def write(name: str, what: str, fn: Callable[[int | None], ActionResult | None]) -> None:
+            def handler(event: Any) -> None:
+                client = event.client
+                cid = None if client is None else client.client_id
+                if not self.auth.allows(cid):
+                    self._refuse(client, f"{READ_ONLY} {what}")
+                    return
+                self._read_form(h)
+                result = fn(cid)
+                if result is not None:
+                    self._notify(client, result)
+
+            h[name].on_click(handler)
+
+        write("reloc_global", "relocalize", lambda _: self.relocalize())
+        write("reloc_circle", "relocalize", lambda cid: self.arm("relocalize", cid))
+        write("kidnap", "kidnap", lambda _: self.kidnap())
+        write("place", "place a beacon", lambda cid: self.arm("beacon", cid))
+
+    def _read_form(self, h: dict[str, Any]) -> None:
+        """The values of a write form, for the action it starts (viser casts them to the
+        handles' types; the service checks their ranges)."""
+        with self._state_lock:
+            self.relocalize_radius = float(h["reloc_radius"].value)
+            self.beacon_id = str(h["beacon_id"].value)
+            kind = h["beacon_kind"].value
+            self.beacon_kind = "radio" if kind == "radio" else "ir"
+            self.beacon_radius = float(h["beacon_radius"].value)
+            self.beacon_z = float(h["beacon_z"].value)
+
+    # --- per connection (only with a token)
+    def _on_client_connect(self, client: Any) -> None:
+        """A browser connected (viser's thread pool): with a token, give it the sign-in
+        field, in its own GUI (what it types is never sent to the other connections)."""
+        if not self.auth.required:
+            return
+        gui = client.gui
+        h: dict[str, Any] = {}
+        with gui.add_folder("Sign in", order=self._private_order()) as folder:
+            h["signin"] = folder
+            h["read_only"] = gui.add_html(
+                '<p style="font-size:0.85em;margin:0.2em 0.3em;opacity:0.8">read-only view: '
+                "paste the server's API token to relocalize, kidnap and place beacons</p>"
+            )
+            h["token"] = gui.add_text("API token", "")
+            h["unlock"] = gui.add_button("sign in")
+        h["unlock"].on_click(lambda event: self._unlock(event.client, h))
+        with self._state_lock:
+            self.client_gui[client.client_id] = h
+
+    def _on_client_disconnect(self, client: Any) -> None:
+        cid = client.client_id
+        self.auth.forget(cid)
+        with self._state_lock:
+            self.client_gui.pop(cid, None)
+            owned = self._armed_by == cid
+        if owned:
+            self.arm(None)
+
+    def _private_order(self) -> float | None:
+        """Where a connection's own folders go in the panel: after the Robot folder."""
+        folder = self.gui.get("robot_folder")
+        return None if folder is None else float(folder.order) + 0.5
+
+    def _unlock(self, client: Any, h: dict[str, Any]) -> None:
+        cid = client.client_id
+        attempt = str(h["token"].value)
+        h["token"].value = ""
+        if not self.auth.unlock(cid, attempt):
+            log.warning("viewer: a wrong API token from connection %d", cid)
+            self._notify(
+                client, ActionResult(False, "wrong token: not signed in, the view stays read-only")
+            )
+            return
+        log.info("viewer: connection %d signed in", cid)
+        gui = client.gui
+        h["signin"].remove()
+        with gui.add_folder("Robot actions", order=self._private_order()) as folder:
+            h["actions"] = folder
+            self._add_robot_actions(gui, h)
+            with gui.add_folder("Place beacon"):
+                self._add_beacon_form(gui, h)
+            h["signout"] = gui.add_button("sign out")
+        self._wire_writes(h)
+        h["signout"].on_click(lambda event: self._sign_out(event.client, h))
+        self._notify(client, ActionResult(True, "signed in: write controls unlocked"))
+
+    def _sign_out(self, client: Any, h: dict[str, Any]) -> None:
+        cid = client.client_id
+        self.auth.lock(cid)
+        with self._state_lock:
+            owned = self._armed_by == cid
+        if owned:
+            self.arm(None)
+        h["actions"].remove()
+        self._on_client_connect(client)
+        self._notify(client, ActionResult(True, "signed out: read-only"))
 
     # ------------------------------------------------------------------ rendering
     def _loop(self) -> None:
