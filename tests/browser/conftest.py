@@ -207,6 +207,7 @@ class LiveWorld:
         particles: int = 1000,
         strategy: Strategy = "full",
         render_hz: float = 10.0,
+        api_token: str | None = None,
     ) -> None:
         self.store = SqliteStore(tmp / "viewer.sqlite")
         self.service = LocalizationService(
@@ -219,7 +220,9 @@ class LiveWorld:
         self.config = paper_world(self.service)
         self.bus = InMemoryBus()
         self.bridge = BusBridge(self.bus, self.service, keys=KEYS, instance="test-server")
-        self.viewer = Viewer(self.service, ViewerConfig(port=0, render_hz=render_hz))
+        self.viewer = Viewer(
+            self.service, ViewerConfig(port=0, render_hz=render_hz), api_token=api_token
+        )
         self.viewer.start()
         self.viewer.connect_bus(self.bus.peer(), KEYS)
         self.robots: SimRobots | None = None
