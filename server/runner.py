@@ -190,6 +190,15 @@ def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
     ``viewer_origins`` allow-list."""
     if not settings.viewer:
         return None
+    if settings.protect_reads and settings.api_token is not None:
+        # Viser broadcasts one scene to every connection: it cannot keep poses and maps
+        # from a browser that has not signed in, so it would undo protect_reads.
+        log.error(
+            "the 3D viewer is not started: protect_reads is set and the viewer shows "
+            "poses and maps to every browser that reaches its port (set "
+            "BEACONLOC_VIEWER=false, or unset BEACONLOC_PROTECT_READS to serve it)"
+        )
+        return None
     from server.protocol.keys import Keys
     from web.viewer import Viewer, ViewerConfig
 

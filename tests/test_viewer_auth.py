@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import logging
 import os
 import socket
 import threading
@@ -15,7 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, TypeVar
 
 import msgspec
 import pytest
@@ -47,6 +48,7 @@ WRITE_BUTTONS = {
     "place beacon: click floor",
 }
 TIMEOUT = 30.0
+T = TypeVar("T")
 
 
 # --------------------------------------------------------------------------- the wire
@@ -106,18 +108,28 @@ class WireClient:
         self._thread.join(timeout=TIMEOUT)
 
     # --- waiting on what the server sent
-    def wait(self, pred: Callable[[dict[str, Any]], bool], what: str, start: int = 0) -> int:
-        """The index of the first message from ``start`` on that matches."""
+    def until(self, find: Callable[[], T | None], what: str) -> T:
+        """Wait until ``find()`` (called with the messages locked) returns something."""
         end = time.monotonic() + TIMEOUT
         with self._cond:
             while True:
-                for i in range(start, len(self.messages)):
-                    if pred(self.messages[i]):
-                        return i
+                found = find()
+                if found is not None:
+                    return found
                 left = end - time.monotonic()
                 if left <= 0 or self.closed is not None:
                     raise AssertionError(f"no {what} (closed: {self.closed})")
                 self._cond.wait(left)
+
+    def wait(self, pred: Callable[[dict[str, Any]], bool], what: str, start: int = 0) -> int:
+        """The index of the first message from ``start`` on that matches."""
+
+        def find() -> int | None:
+            return next(
+                (i for i in range(start, len(self.messages)) if pred(self.messages[i])), None
+            )
+
+        return self.until(find, what)
 
     def wait_closed(self) -> ConnectionClosed:
         end = time.monotonic() + TIMEOUT
@@ -155,10 +167,7 @@ class WireClient:
             ]
             return found[-1] if found else None
 
-        self.wait(lambda m: find() is not None, f"{kind} {label!r}")
-        uuid = find()
-        assert uuid is not None
-        return uuid
+        return self.until(find, f"{kind} {label!r}")
 
     def buttons(self) -> set[str]:
         """The labels of the buttons shown now."""
@@ -404,9 +413,13 @@ def test_with_a_token_a_connection_that_has_not_signed_in_cannot_write(stack: St
     assert stack.viewer.armed is None
 
 
-def test_a_signed_in_connection_relocalizes_kidnaps_and_places_beacons(stack: Stack) -> None:
+def test_a_signed_in_connection_relocalizes_kidnaps_and_places_beacons(
+    stack: Stack, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.DEBUG)
     a = stack.browser()
     assert "unlocked" in a.sign_in(TOKEN)
+    assert "signed in" in caplog.text and TOKEN not in caplog.text
     a.wait(lambda m: m["type"] == "GuiButtonMessage" and m["props"]["label"] in WRITE_BUTTONS, "")
     assert a.buttons() >= WRITE_BUTTONS and "sign in" not in a.buttons()
     (form,) = stack.viewer.client_gui.values()
@@ -452,6 +465,7 @@ def test_another_connection_stays_read_only_while_one_is_signed_in(stack: Stack)
     assert stack.beacons() == {"b0"}
     assert stack.relocalized == [] and stack.commands == []
     assert stack.viewer.armed == "beacon"
+    assert TOKEN not in repr(b.messages)  # what a typed never reached b
     mark = a.mark()
     a.floor_click(6.0, 2.0)
     assert "placed" in a.notification(mark, "b-a")
@@ -668,5 +682,17 @@ def test_the_runner_wires_the_token_and_origins_into_the_viewer(tmp_path: Path) 
             assert TOKEN not in repr(viewer.config)
         finally:
             viewer.stop()
+    finally:
+        store.close()
+
+
+def test_the_runner_does_not_serve_the_viewer_when_reads_need_the_token(tmp_path: Path) -> None:
+    from server.runner import _start_viewer
+    from server.settings import Settings
+
+    settings = Settings(viewer_port=0, api_token=TOKEN, protect_reads=True)  # type: ignore[arg-type]
+    store = SqliteStore(tmp_path / "p.sqlite")
+    try:
+        assert _start_viewer(settings, LocalizationService(store, ServiceConfig())) is None
     finally:
         store.close()

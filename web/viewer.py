@@ -25,6 +25,16 @@ floor (through :meth:`LocalizationService.create_beacon`, the REST API's code pa
 a history slider that shows the state up to ``history_s`` seconds back while the run
 goes on.
 
+Access (:mod:`web.auth`). A websocket whose ``Origin`` is not allowed (``origins``;
+default: the viewer's own address and its loopback names) is closed before it gets the
+scene or is read. With the API token (``api_token``), the shared panel has only the read
+controls (view, layers, robot selector, history); each browser connection signs in with
+the token in its own "Sign in" folder and then gets its own write controls (relocalize,
+kidnap, place beacon), and every write handler and armed floor click checks the calling
+connection server-side. The writes go through the service calls of their REST twins
+(``relocalize``, ``create_beacon``), which check the values; a refusal is shown to the
+connection with the service's message.
+
 Threads. :meth:`Viewer.on_snapshot` is the service listener: it runs on a filter worker
 and only stores the snapshot (O(1), under a short lock). A render thread at
 ``render_hz`` reads the newest state and updates the viser scene nodes in place; it
