@@ -272,7 +272,7 @@ def test_import_of_a_built_map_file_with_descriptors(client: TestClient, tmp_pat
 
     from server.protocol.mapfile import read_map_file  # the map build command's format
 
-    desc = base64.b64encode(bytes(range(16))).decode()
+    desc = base64.b64encode(bytes(range(128))).decode()  # a uint8 SIFT descriptor
     body = {
         "format": "beaconloc.map/1",
         "id": "sift",

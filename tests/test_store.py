@@ -215,15 +215,15 @@ def test_landmark_crud(store: SqliteStore) -> None:
     store.create_map(lab())
     batch = [
         LooseLandmark(id=7, x=1.5, y=-2.0, z=0.3, cov=np.array([[0.1, 0.01], [0.01, 0.2]])),
-        LandmarkRecord(id=2**63 - 1, x=0, y=0, observations=12, descriptor=b"\x00\xffdesc"),
-        LooseLandmark(id=0, x=np.float32(3.25), y=np.int64(4), descriptor=bytearray(b"ab")),
+        LandmarkRecord(id=2**63 - 1, x=0, y=0, observations=12, descriptor=b"\x00\xffde" * 32),
+        LooseLandmark(id=0, x=np.float32(3.25), y=np.int64(4), descriptor=bytearray(b"ab" * 64)),
     ]
     assert store.replace_landmarks("lab", batch) == 3
     got = store.get_landmarks("lab")
     assert [lm.id for lm in got] == [0, 7, 2**63 - 1]  # ordered by id
-    assert got[0] == LandmarkRecord(id=0, x=3.25, y=4.0, descriptor=b"ab")
+    assert got[0] == LandmarkRecord(id=0, x=3.25, y=4.0, descriptor=b"ab" * 64)
     assert got[1] == LandmarkRecord(id=7, x=1.5, y=-2.0, z=0.3, cov=(0.1, 0.01, 0.01, 0.2))
-    assert got[2].observations == 12 and got[2].descriptor == b"\x00\xffdesc"
+    assert got[2].observations == 12 and got[2].descriptor == b"\x00\xffde" * 32
     assert got[2].z is None and got[2].cov is None
     assert all(type(v) is float for lm in got for v in (lm.x, lm.y))
     assert store.count_landmarks("lab") == 3

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import base64
 import hmac
-from collections.abc import Callable, Sequence
+import json
+import logging
+from collections.abc import Callable, Coroutine, Sequence
 from typing import Annotated, Any
 
 import anyio
@@ -18,6 +20,7 @@ from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.routing import APIRoute
 
 from server.api import schemas as s
 from server.service.service import LocalizationService, UnknownRobot
@@ -33,6 +36,45 @@ from server.store.base import (
 )
 
 API_PREFIX = "/api/v1"
+log = logging.getLogger("beaconloc.api")
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise json.JSONDecodeError(f"duplicate key {key[:64]!r} in a JSON object", "", 0)
+        out[key] = value
+    return out
+
+
+def _no_constant(name: str) -> Any:
+    raise json.JSONDecodeError(f"{name} is not a JSON number", "", 0)
+
+
+class StrictJSONRequest(Request):
+    """A request whose JSON body refuses duplicate keys (the last would silently win) and
+    the non-standard constants ``NaN``/``Infinity``; FastAPI turns the error into a 422."""
+
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            body = await self.body()
+            self._json = json.loads(
+                body, object_pairs_hook=_no_duplicate_keys, parse_constant=_no_constant
+            )
+        return self._json
+
+
+class StrictJSONRoute(APIRoute):
+    """Routes that read their bodies through :class:`StrictJSONRequest`."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def strict(request: Request) -> Response:
+            return await handler(StrictJSONRequest(request.scope, request.receive))
+
+        return strict
 
 
 def _service(request: Request) -> LocalizationService:
@@ -139,7 +181,7 @@ def _beacon_public(map_id: str, b: BeaconRecord) -> s.BeaconPublic:
 
 
 # ---------------------------------------------------------------------- maps
-maps = APIRouter(prefix="/maps", tags=["maps"])
+maps = APIRouter(prefix="/maps", tags=["maps"], route_class=StrictJSONRoute)
 
 
 @maps.get("", response_model=s.MapList)
@@ -203,7 +245,7 @@ async def upload_landmarks(map_id: str, body: s.LandmarksUpload, svc: Service) -
 
 
 # ---------------------------------------------------------------------- beacons
-beacons = APIRouter(prefix="/maps/{map_id}/beacons", tags=["beacons"])
+beacons = APIRouter(prefix="/maps/{map_id}/beacons", tags=["beacons"], route_class=StrictJSONRoute)
 
 
 @beacons.get("", response_model=s.BeaconList)
@@ -256,7 +298,7 @@ async def delete_beacon(map_id: str, beacon_id: str, svc: Service) -> Response:
 
 
 # ---------------------------------------------------------------------- robots
-robots = APIRouter(prefix="/robots", tags=["robots"])
+robots = APIRouter(prefix="/robots", tags=["robots"], route_class=StrictJSONRoute)
 
 
 def _robot_public(st: Any) -> s.RobotPublic:
@@ -344,19 +386,20 @@ async def set_robot_map(robot_id: str, body: s.RobotMapSet, svc: Service) -> s.R
 
 @robots.post("/{robot_id}/relocalize", status_code=202)
 async def relocalize(robot_id: str, body: s.Relocalize, svc: Service) -> dict[str, str]:
+    # The schema refused fields that do not belong to the mode; pass only the mode's own.
     kwargs: dict[str, Any] = {}
-    if body.circle is not None:
+    if body.mode == "circle" and body.circle is not None:
         kwargs.update(center=(body.circle.x, body.circle.y), radius=body.circle.radius)
-    if body.polygon is not None:
+    elif body.mode == "polygon" and body.polygon is not None:
         kwargs["polygon"] = [(p[0], p[1]) for p in body.polygon]
-    if body.pose is not None:
+    elif body.mode == "pose" and body.pose is not None:
         kwargs.update(pose=tuple(body.pose), cov=body.cov)
     await run_sync(svc.relocalize, robot_id, body.mode, **kwargs)
     return {"status": "relocalizing", "mode": body.mode}
 
 
 # ---------------------------------------------------------------------- mapping
-mapping = APIRouter(prefix="/mapping", tags=["mapping"])
+mapping = APIRouter(prefix="/mapping", tags=["mapping"], route_class=StrictJSONRoute)
 
 
 def _mapping_public(st: Any) -> s.MappingPublic:
@@ -512,6 +555,37 @@ class BodyLimit:
         await self.app(scope, replay, send)
 
 
+class CatchAll:
+    """ASGI middleware: an exception no handler took becomes a JSON 500
+    ``{"detail": "internal error"}``, logged with its traceback, and is *not* re-raised
+    (Starlette's own last-resort handler re-raises, and uvicorn then closes the
+    connection, resetting the client's next request on it)."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracked(message: Any) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracked)
+        except Exception:
+            log.exception("internal error on %s %s", scope.get("method"), scope.get("path"))
+            if started:  # too late for a 500; the response is cut short
+                raise
+            response = JSONResponse(status_code=500, content={"detail": "internal error"})
+            await response(scope, receive, send)
+
+
 def create_app(
     service: LocalizationService,
     *,
@@ -558,6 +632,7 @@ def create_app(
         return response
 
     app.add_middleware(BodyLimit, max_bytes=max_body_bytes)  # before any read
+    app.add_middleware(CatchAll)  # outside the routes and the guard, inside CORS
     if cors_origins:  # outermost, so refusals carry the CORS headers too
         app.add_middleware(
             CORSMiddleware,
@@ -596,8 +671,12 @@ def create_app(
     async def _validation(_: Request, err: RequestValidationError) -> JSONResponse:
         parts = []
         for e in err.errors():
+            if e.get("type") == "json_invalid":
+                parts.append(f"body: invalid JSON: {e.get('ctx', {}).get('error', '')}")
+                continue
             where = ".".join(str(x) for x in e.get("loc", ()))
-            parts.append(f"{where}: {e.get('msg')}")
+            msg = str(e.get("msg", "")).removeprefix("Value error, ")
+            parts.append(f"{where}: {msg}")
         return JSONResponse(status_code=422, content={"detail": "; ".join(parts)})
 
     @app.get("/healthz", tags=["health"])

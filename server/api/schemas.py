@@ -5,55 +5,104 @@ Units: metres, radians, seconds; world frame. Covariances are row-major nested l
 
 from __future__ import annotations
 
-import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from server.protocol import bounds as b
 
 Id = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", examples=["lab-1"])]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 MAX_LANDMARKS = 100_000
 
+# Limits from server.protocol.bounds (one place for every input path); stated in the
+# OpenAPI document through the Field constraints.
+_C = b.MAX_COORDINATE_M
+Coordinate = Annotated[float, Field(ge=-_C, le=_C, allow_inf_nan=False, description="m")]
+BeaconRadius = Annotated[
+    float, Field(gt=0, le=b.MAX_BEACON_RADIUS_M, allow_inf_nan=False, description="m")
+]
+RegionRadius = Annotated[
+    float, Field(gt=0, le=b.MAX_REGION_RADIUS_M, allow_inf_nan=False, description="m")
+]
+TxPower = Annotated[
+    float,
+    Field(ge=b.TX_POWER_DBM[0], le=b.TX_POWER_DBM[1], allow_inf_nan=False, description="dBm"),
+]
+PathLossExponent = Annotated[
+    float,
+    Field(ge=b.PATH_LOSS_EXPONENT[0], le=b.PATH_LOSS_EXPONENT[1], allow_inf_nan=False),
+]
+SigmaDb = Annotated[
+    float, Field(ge=b.SIGMA_DB[0], le=b.SIGMA_DB[1], allow_inf_nan=False, description="dB")
+]
+Name = Annotated[str, Field(max_length=b.MAX_NAME_CHARS)]
+Room = Annotated[list[Coordinate], Field(min_length=4, max_length=4)]
+Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
+Pose = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+"""[x, y, theta]: x, y within the coordinate cap, |theta| <= MAX_ANGLE_RAD."""
+
+
+def _bounded(check: Any, field: str, value: Any) -> Any:
+    """Run a ``bounds`` check; its ``BoundsError`` (a ValueError) becomes pydantic's 422."""
+    return check(field, value) if value is not None else value
+
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Request bodies: unknown fields refused, and no coercion (``"1"`` or ``true`` is not
+    a number)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class LandmarkIn(Strict):
     id: Annotated[int, Field(ge=0, le=2**62)]
-    x: Finite
-    y: Finite
-    z: Finite | None = None
-    cov: Annotated[list[list[Finite]], Field(min_length=2, max_length=2)] | None = None
-    """2×2 xy covariance (m²)."""
-    observations: Annotated[int, Field(ge=0)] = 0
-    descriptor: Annotated[str, Field(max_length=4096)] | None = None
-    """Base64 of the landmark's visual descriptor (SIFT), where the map has one."""
+    x: Coordinate
+    y: Coordinate
+    z: Coordinate | None = None
+    cov: (
+        Annotated[
+            list[Annotated[list[Finite], Field(min_length=2, max_length=2)]],
+            Field(min_length=2, max_length=2),
+        ]
+        | None
+    ) = None
+    """2×2 xy covariance (m²): symmetric, positive semi-definite, variances ≤ (10 km)²."""
+    observations: Annotated[int, Field(ge=0, le=b.INT64_MAX)] = 0
+    descriptor: Annotated[str, Field(max_length=b.MAX_DESCRIPTOR_BASE64_CHARS)] | None = None
+    """Base64 of the landmark's SIFT descriptor (128 uint8 or 512 float32 bytes)."""
 
     @field_validator("cov")
     @classmethod
-    def _square(cls, v: list[list[float]] | None) -> list[list[float]] | None:
-        if v is not None and any(len(row) != 2 for row in v):
-            raise ValueError("cov must be a 2×2 matrix")
+    def _cov(cls, v: list[list[float]] | None) -> list[list[float]] | None:
+        _bounded(lambda f, c: b.check_cov(f, c, b.XY_VARIANCE_CAPS), "cov", v)
         return v
 
 
-class LandmarkPublic(LandmarkIn):
-    pass
+class LandmarkPublic(BaseModel):
+    """A stored landmark as it is (no input limits: a row an older version stored is
+    shown, not refused)."""
+
+    id: int
+    x: float
+    y: float
+    z: float | None = None
+    cov: list[list[float]] | None = None
+    observations: int = 0
+    descriptor: str | None = None
 
 
 class MapCreate(Strict):
     id: Id
-    name: str = Field("", max_length=200)
-    room: Annotated[list[Finite], Field(min_length=4, max_length=4)] | None = None
+    name: Name = ""
+    room: Room | None = None
     """[xmin, ymin, xmax, ymax] in metres; derived from the landmarks and beacons if absent."""
     landmarks: Annotated[list[LandmarkIn], Field(max_length=MAX_LANDMARKS)] = []
 
     @field_validator("room")
     @classmethod
     def _ordered(cls, v: list[float] | None) -> list[float] | None:
-        if v is not None and not (v[0] < v[2] and v[1] < v[3]):
-            raise ValueError("room must be [xmin, ymin, xmax, ymax] with xmin < xmax, ymin < ymax")
+        _bounded(b.check_room, "room", v)
         return v
 
 
@@ -85,53 +134,62 @@ class LandmarksUpload(Strict):
     landmarks: Annotated[list[LandmarkIn], Field(max_length=MAX_LANDMARKS)]
 
 
-class MapFileLandmark(BaseModel):
-    id: int
-    x: float
-    y: float
-    z: float | None = None
-    cov: list[list[float]] | None = None
-    observations: int = 0
-
-
 class MapFile(BaseModel):
-    """A map file from ``beaconloc map build`` (format ``beaconloc.map/1``)."""
+    """A map file from ``beaconloc map build`` (format ``beaconloc.map/1``); unknown
+    top-level keys are ignored, the same limits as ``MapCreate`` apply."""
 
+    model_config = ConfigDict(extra="ignore", strict=True)
     format: Literal["beaconloc.map/1"] = "beaconloc.map/1"
     id: Id
-    name: str = ""
-    frame: str = "world"
-    room: list[Finite] | None = None
-    source: str = ""
+    name: Name = ""
+    frame: Annotated[str, Field(min_length=1, max_length=b.MAX_FRAME_CHARS)] = "world"
+    room: Room | None = None
+    source: Annotated[str, Field(max_length=b.MAX_SOURCE_CHARS)] = ""
     landmarks: Annotated[list[LandmarkIn], Field(max_length=MAX_LANDMARKS)]
+
+    @field_validator("room")
+    @classmethod
+    def _ordered(cls, v: list[float] | None) -> list[float] | None:
+        _bounded(b.check_room, "room", v)
+        return v
 
 
 class BeaconCreate(Strict):
     id: Id
-    x: Finite
-    y: Finite
-    z: Finite | None = None
-    radius: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    x: Coordinate
+    y: Coordinate
+    z: Coordinate | None = None
+    radius: BeaconRadius
     kind: Literal["ir", "radio"] = "ir"
-    tx_power_dbm: Finite | None = None
-    path_loss_exponent: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
-    sigma_db: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    tx_power_dbm: TxPower | None = None
+    path_loss_exponent: PathLossExponent | None = None
+    sigma_db: SigmaDb | None = None
 
 
 class BeaconUpdate(Strict):
-    x: Finite | None = None
-    y: Finite | None = None
-    z: Finite | None = None
-    radius: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    x: Coordinate | None = None
+    y: Coordinate | None = None
+    z: Coordinate | None = None
+    radius: BeaconRadius | None = None
     kind: Literal["ir", "radio"] | None = None
-    tx_power_dbm: Finite | None = None
-    path_loss_exponent: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
-    sigma_db: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    tx_power_dbm: TxPower | None = None
+    path_loss_exponent: PathLossExponent | None = None
+    sigma_db: SigmaDb | None = None
 
 
-class BeaconPublic(BeaconCreate):
-    model_config = ConfigDict(extra="ignore")
+class BeaconPublic(BaseModel):
+    """A stored beacon as it is (no input limits: see ``LandmarkPublic``)."""
+
     map_id: str
+    id: str
+    x: float
+    y: float
+    z: float | None = None
+    radius: float
+    kind: Literal["ir", "radio"]
+    tx_power_dbm: float | None = None
+    path_loss_exponent: float | None = None
+    sigma_db: float | None = None
     created_at: float
     updated_at: float
 
@@ -194,56 +252,60 @@ class RobotMapSet(Strict):
 
 
 class Circle(Strict):
-    x: Finite
-    y: Finite
-    radius: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    x: Coordinate
+    y: Coordinate
+    radius: RegionRadius
+
+
+_MODE_FIELDS = {
+    "global": (),
+    "circle": ("circle",),
+    "polygon": ("polygon",),
+    "pose": ("pose", "cov"),
+}
 
 
 class Relocalize(Strict):
     """One of: ``{"mode": "global"}``; ``{"mode": "circle", "circle": {...}}``;
     ``{"mode": "polygon", "polygon": [[x, y], ...]}``; ``{"mode": "pose", "pose": [x, y,
-    theta], "cov": 3×3}`` (the initial-pose convention of nav2)."""
+    theta], "cov": 3×3}`` (the initial-pose convention of nav2). A field that does not
+    belong to the mode is refused. The region must overlap the robot's map (its room plus
+    a margin), which the service checks."""
 
     mode: Literal["global", "circle", "polygon", "pose"]
     circle: Circle | None = None
-    polygon: Annotated[list[list[Finite]], Field(min_length=3, max_length=1000)] | None = None
-    pose: Annotated[list[Finite], Field(min_length=3, max_length=3)] | None = None
-    cov: Annotated[list[list[Finite]], Field(min_length=3, max_length=3)] | None = None
+    polygon: Annotated[list[Point], Field(min_length=3, max_length=b.MAX_POLYGON_POINTS)] | None = (
+        None
+    )
+    pose: Pose | None = None
+    cov: (
+        Annotated[
+            list[Annotated[list[Finite], Field(min_length=3, max_length=3)]],
+            Field(min_length=3, max_length=3),
+        ]
+        | None
+    ) = None
+    """3×3 covariance of (x, y, theta): symmetric, positive semi-definite, bounded."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Relocalize:
+        wanted = _MODE_FIELDS[self.mode]
+        for name in ("circle", "polygon", "pose", "cov"):
+            given = getattr(self, name) is not None
+            if given and name not in wanted:
+                raise ValueError(f"{name}: does not belong to mode {self.mode!r}")
         if self.mode == "circle" and self.circle is None:
             raise ValueError("mode 'circle' needs 'circle': {x, y, radius}")
         if self.mode == "polygon":
-            if self.polygon is None or any(len(p) != 2 for p in self.polygon):
+            if self.polygon is None:
                 raise ValueError("mode 'polygon' needs 'polygon': [[x, y], ...] (≥ 3 points)")
-            xs = [p[0] for p in self.polygon]
-            ys = [p[1] for p in self.polygon]
-            area = 0.5 * abs(sum(xs[i] * ys[i - 1] - xs[i - 1] * ys[i] for i in range(len(xs))))
-            if area <= 1e-9:
-                raise ValueError("'polygon' has zero area")
+            b.check_polygon("polygon", self.polygon)
         if self.mode == "pose":
-            if self.pose is None or self.cov is None or any(len(r) != 3 for r in self.cov):
+            if self.pose is None or self.cov is None:
                 raise ValueError("mode 'pose' needs 'pose': [x, y, theta] and 'cov': 3×3")
-            c = self.cov
-            if any(abs(c[i][j] - c[j][i]) > 1e-9 for i in range(3) for j in range(3)):
-                raise ValueError("'cov' must be symmetric")
-            if not _positive_semidefinite(c):
-                raise ValueError("'cov' must be positive semi-definite")
+            b.check_pose("pose", self.pose)
+            b.check_cov("cov", self.cov, b.POSE_VARIANCE_CAPS)
         return self
-
-
-def _positive_semidefinite(c: list[list[float]]) -> bool:
-    a, b, d = c[0][0], c[0][1], c[1][1]
-    m2 = a * d - b * b
-    det = (
-        c[0][0] * (c[1][1] * c[2][2] - c[1][2] * c[2][1])
-        - c[0][1] * (c[1][0] * c[2][2] - c[1][2] * c[2][0])
-        + c[0][2] * (c[1][0] * c[2][1] - c[1][1] * c[2][0])
-    )
-    return (
-        a >= 0 and d >= 0 and c[2][2] >= 0 and m2 >= -1e-12 and det >= -1e-12 and math.isfinite(det)
-    )
 
 
 class Problem(BaseModel):
@@ -255,9 +317,15 @@ class Problem(BaseModel):
 class MappingStart(Strict):
     robot_id: Id
     map_id: Id
-    name: str = Field("", max_length=200)
-    start_pose: Annotated[list[Finite], Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
+    name: Name = ""
+    start_pose: Pose = [0.0, 0.0, 0.0]
     """[x, y, theta] of the robot when mapping starts (the map's anchor)."""
+
+    @field_validator("start_pose")
+    @classmethod
+    def _pose(cls, v: list[float]) -> list[float]:
+        b.check_pose("start_pose", v)
+        return v
 
 
 class MappingPublic(BaseModel):

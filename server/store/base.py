@@ -12,12 +12,14 @@ and checks what a single record cannot (landmark ids unique within a batch, etc.
 
 from __future__ import annotations
 
-import math
 import re
-from collections.abc import Sequence
-from dataclasses import dataclass
-from numbers import Integral, Real
-from typing import Literal, Protocol, runtime_checkable
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, fields
+from numbers import Integral
+from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
+
+from server.protocol import bounds
 
 Room = tuple[float, float, float, float]
 """Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` in metres, world frame."""
@@ -30,7 +32,7 @@ BeaconKind = Literal["ir", "radio"]
 ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 """Map and beacon ids: 1–64 characters from ``A–Z a–z 0–9 _ -``."""
 
-MAX_LANDMARK_ID = 2**63 - 1
+MAX_LANDMARK_ID = bounds.INT64_MAX
 """Landmark ids are stored as signed 64-bit integers."""
 
 BEACON_FIELDS_UPDATABLE = frozenset(
@@ -67,10 +69,21 @@ class SchemaVersionError(StoreError):
 
 
 # --------------------------------------------------------------------------- validation
+# The limits themselves live in ``server.protocol.bounds`` (shared with the REST schemas,
+# the service and the bus decoder); here they are applied and their errors become
+# ``InvalidRecord``.
 
 
 def _invalid(field: str, why: str) -> InvalidRecord:
     return InvalidRecord(f"{field}: {why}", field=field)
+
+
+@contextmanager
+def _as_invalid_record() -> Iterator[None]:
+    try:
+        yield
+    except bounds.BoundsError as err:
+        raise InvalidRecord(str(err), field=err.field) from None
 
 
 def check_id(field: str, value: object) -> str:
@@ -78,69 +91,38 @@ def check_id(field: str, value: object) -> str:
     if not isinstance(value, str):
         raise _invalid(field, f"must be a string, got {type(value).__name__}")
     if ID_PATTERN.fullmatch(value) is None:
-        raise _invalid(field, f"must match [A-Za-z0-9_-]{{1,64}}, got {value!r}")
+        raise _invalid(field, f"must match [A-Za-z0-9_-]{{1,64}}, got {value[:80]!r}")
     return value
 
 
 def _real(field: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real):
-        raise _invalid(field, f"must be a real number, got {type(value).__name__}")
-    out = float(value)
-    if not math.isfinite(out):
-        raise _invalid(field, f"must be finite, got {out!r}")
-    return out
+    with _as_invalid_record():
+        return bounds.check_real(field, value)
 
 
-def _real_or_none(field: str, value: object) -> float | None:
-    return None if value is None else _real(field, value)
+def _coordinate(field: str, value: object) -> float:
+    with _as_invalid_record():
+        return bounds.check_coordinate(field, value)
 
 
-def _positive_or_none(field: str, value: object) -> float | None:
-    out = _real_or_none(field, value)
-    if out is not None and out <= 0.0:
-        raise _invalid(field, f"must be > 0, got {out!r}")
-    return out
-
-
-def _str(field: str, value: object, *, nonempty: bool = False) -> str:
-    if not isinstance(value, str):
-        raise _invalid(field, f"must be a string, got {type(value).__name__}")
-    if nonempty and not value:
-        raise _invalid(field, "must not be empty")
-    return value
-
-
-def _floats(field: str, value: object, n: int) -> tuple[float, ...]:
-    """A length-``n`` sequence (or array, flattened) of finite reals, as a tuple."""
-    flat = getattr(value, "flat", None)  # numpy arrays of any shape
-    items = list(flat) if flat is not None else value
-    if isinstance(items, str | bytes) or not isinstance(items, Sequence):
-        raise _invalid(field, f"must be a sequence of {n} numbers, got {type(value).__name__}")
-    if len(items) != n:
-        raise _invalid(field, f"must have {n} numbers, got {len(items)}")
-    return tuple(_real(f"{field}[{k}]", v) for k, v in enumerate(items))
+def _coordinate_or_none(field: str, value: object) -> float | None:
+    return None if value is None else _coordinate(field, value)
 
 
 def check_room(field: str, value: object) -> Room | None:
-    """Validate ``(xmin, ymin, xmax, ymax)`` (metres): finite, ``xmin < xmax``, ``ymin < ymax``."""
+    """Validate ``(xmin, ymin, xmax, ymax)`` (metres): finite, within the coordinate cap,
+    ``xmin < xmax``, ``ymin < ymax``."""
     if value is None:
         return None
-    xmin, ymin, xmax, ymax = _floats(field, value, 4)
-    if not xmin < xmax:
-        raise _invalid(field, f"needs xmin < xmax, got xmin={xmin!r}, xmax={xmax!r}")
-    if not ymin < ymax:
-        raise _invalid(field, f"needs ymin < ymax, got ymin={ymin!r}, ymax={ymax!r}")
-    return (xmin, ymin, xmax, ymax)
+    with _as_invalid_record():
+        return bounds.check_room(field, value)
 
 
 def _check_cov(field: str, value: object) -> Cov2 | None:
     if value is None:
         return None
-    sxx, sxy, syx, syy = _floats(field, value, 4)
-    if sxx < 0.0 or syy < 0.0:
-        raise _invalid(field, f"variances must be >= 0, got σxx={sxx!r}, σyy={syy!r}")
-    if abs(sxy - syx) > 1e-9 * max(1.0, abs(sxx) + abs(syy)):
-        raise _invalid(field, f"must be symmetric, got σxy={sxy!r} != σyx={syx!r}")
+    with _as_invalid_record():
+        sxx, sxy, syx, syy = bounds.check_cov(field, value, bounds.XY_VARIANCE_CAPS)
     return (sxx, sxy, syx, syy)
 
 
@@ -171,10 +153,12 @@ class MapRecord:
 
     def __post_init__(self) -> None:
         check_id("map.id", self.id)
-        _str("map.name", self.name)
-        _str("map.frame", self.frame, nonempty=True)
+        with _as_invalid_record():
+            bounds.check_text("map.name", self.name, bounds.MAX_NAME_CHARS)
+            bounds.check_text("map.frame", self.frame, bounds.MAX_FRAME_CHARS, nonempty=True)
         _set(self, "room", check_room("map.room", self.room))
-        _str("map.source", self.source)
+        with _as_invalid_record():
+            bounds.check_text("map.source", self.source, bounds.MAX_SOURCE_CHARS)
         _set(self, "created_at", _real("map.created_at", self.created_at))
         _set(self, "updated_at", _real("map.updated_at", self.updated_at))
 
@@ -204,19 +188,23 @@ class LandmarkRecord:
         if not 0 <= lid <= MAX_LANDMARK_ID:
             raise _invalid("landmark.id", f"must be in [0, 2**63-1], got {lid}")
         _set(self, "id", lid)
-        _set(self, "x", _real("landmark.x", self.x))
-        _set(self, "y", _real("landmark.y", self.y))
-        _set(self, "z", _real_or_none("landmark.z", self.z))
+        _set(self, "x", _coordinate("landmark.x", self.x))
+        _set(self, "y", _coordinate("landmark.y", self.y))
+        _set(self, "z", _coordinate_or_none("landmark.z", self.z))
         _set(self, "cov", _check_cov("landmark.cov", self.cov))
         obs = self.observations
         if isinstance(obs, bool) or not isinstance(obs, Integral) or int(obs) < 0:
             raise _invalid("landmark.observations", f"must be an integer >= 0, got {obs!r}")
+        if int(obs) > bounds.INT64_MAX:
+            raise _invalid(
+                "landmark.observations",
+                f"must be <= 2**63-1 (a signed 64-bit integer), got {int(obs)}",
+            )
         _set(self, "observations", int(obs))
-        desc = self.descriptor
-        if desc is not None:
-            if not isinstance(desc, bytes | bytearray | memoryview):
-                raise _invalid("landmark.descriptor", f"must be bytes, got {type(desc).__name__}")
-            _set(self, "descriptor", bytes(desc))
+        if self.descriptor is not None:
+            with _as_invalid_record():
+                desc = bounds.check_descriptor("landmark.descriptor", self.descriptor)
+            _set(self, "descriptor", desc)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -245,24 +233,47 @@ class BeaconRecord:
 
     def __post_init__(self) -> None:
         check_id("beacon.id", self.id)
-        _set(self, "x", _real("beacon.x", self.x))
-        _set(self, "y", _real("beacon.y", self.y))
-        _set(self, "z", _real_or_none("beacon.z", self.z))
-        radius = _real("beacon.radius", self.radius)
-        if radius <= 0.0:
-            raise _invalid("beacon.radius", f"must be > 0, got {radius!r}")
-        _set(self, "radius", radius)
+        _set(self, "x", _coordinate("beacon.x", self.x))
+        _set(self, "y", _coordinate("beacon.y", self.y))
+        _set(self, "z", _coordinate_or_none("beacon.z", self.z))
+        with _as_invalid_record():
+            _set(self, "radius", bounds.check_radius("beacon.radius", self.radius))
         if self.kind not in ("ir", "radio"):
-            raise _invalid("beacon.kind", f"must be 'ir' or 'radio', got {self.kind!r}")
-        _set(self, "tx_power_dbm", _real_or_none("beacon.tx_power_dbm", self.tx_power_dbm))
-        _set(
-            self,
-            "path_loss_exponent",
-            _positive_or_none("beacon.path_loss_exponent", self.path_loss_exponent),
-        )
-        _set(self, "sigma_db", _positive_or_none("beacon.sigma_db", self.sigma_db))
+            raise _invalid("beacon.kind", f"must be 'ir' or 'radio', got {self.kind!r:.80}")
+        with _as_invalid_record():
+            for name, check in (
+                ("tx_power_dbm", bounds.check_tx_power),
+                ("path_loss_exponent", bounds.check_path_loss_exponent),
+                ("sigma_db", bounds.check_sigma_db),
+            ):
+                value = getattr(self, name)
+                _set(self, name, None if value is None else check(f"beacon.{name}", value))
         _set(self, "created_at", _real("beacon.created_at", self.created_at))
         _set(self, "updated_at", _real("beacon.updated_at", self.updated_at))
+
+
+R = TypeVar("R", MapRecord, LandmarkRecord, BeaconRecord)
+
+
+def stored_record(cls: type[R], **values: Any) -> R:
+    """A record as a store read it back, *without* validation: rows written by an older
+    version may break today's bounds, and a read must not fail on them. Callers that
+    use the values (the service's map models) check them with :func:`record_problem`."""
+    record = object.__new__(cls)
+    for f in fields(cls):
+        _set(record, f.name, values.get(f.name, f.default))
+    return record
+
+
+def record_problem(record: MapRecord | LandmarkRecord | BeaconRecord) -> InvalidRecord | None:
+    """Why ``record`` breaks today's bounds (the first problem found), or None."""
+    try:
+        type(record)(**{f.name: getattr(record, f.name) for f in fields(record)})
+    except InvalidRecord as err:
+        return err
+    except Exception as err:  # whatever an old row holds, report it
+        return InvalidRecord(f"{type(record).__name__}: {err}")
+    return None
 
 
 def check_landmark_batch(landmarks: object) -> list[LandmarkRecord]:

@@ -47,6 +47,7 @@ from .base import (
     check_count,
     check_landmark_batch,
     check_room,
+    stored_record,
 )
 
 MIGRATIONS: tuple[tuple[str, ...], ...] = (
@@ -121,10 +122,13 @@ _BEACON_COLS = (
 )
 
 
+# Rows are read back without validation (``stored_record``): a row an older version wrote
+# may break today's bounds, and reading it must not fail; the service checks what it uses.
 def _map_from_row(row: sqlite3.Row | tuple[Any, ...]) -> MapRecord:
     mid, name, frame, x0, y0, x1, y1, source, created, updated = row
     room = None if x0 is None else (x0, y0, x1, y1)
-    return MapRecord(
+    return stored_record(
+        MapRecord,
         id=mid,
         name=name,
         frame=frame,
@@ -138,7 +142,9 @@ def _map_from_row(row: sqlite3.Row | tuple[Any, ...]) -> MapRecord:
 def _landmark_from_row(row: tuple[Any, ...]) -> LandmarkRecord:
     lid, x, y, z, cxx, cxy, cyx, cyy, obs, desc = row
     cov = None if cxx is None else (cxx, cxy, cyx, cyy)
-    return LandmarkRecord(id=lid, x=x, y=y, z=z, cov=cov, observations=obs, descriptor=desc)
+    return stored_record(
+        LandmarkRecord, id=lid, x=x, y=y, z=z, cov=cov, observations=obs, descriptor=desc
+    )
 
 
 def _landmark_row(map_id: str, lm: LandmarkRecord) -> tuple[Any, ...]:
@@ -148,7 +154,8 @@ def _landmark_row(map_id: str, lm: LandmarkRecord) -> tuple[Any, ...]:
 
 def _beacon_from_row(row: tuple[Any, ...]) -> BeaconRecord:
     bid, x, y, z, radius, kind, tx, n, sigma, created, updated = row
-    return BeaconRecord(
+    return stored_record(
+        BeaconRecord,
         id=bid,
         x=x,
         y=y,
