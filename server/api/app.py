@@ -485,6 +485,10 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
         "# HELP beaconloc_queue_depth Messages waiting for a worker.",
         "# TYPE beaconloc_queue_depth gauge",
         f"beaconloc_queue_depth {m['queue_depth']}",
+        "# HELP beaconloc_stored_records_invalid Stored records (maps, landmarks, beacons)"
+        " that break the input bounds; logged on start and kept out of the filters.",
+        "# TYPE beaconloc_stored_records_invalid gauge",
+        f"beaconloc_stored_records_invalid {m['stored_records_invalid']}",
     ]
     for name, value in extra.items():
         lines += [f"# TYPE beaconloc_{name} gauge", f"beaconloc_{name} {value}"]

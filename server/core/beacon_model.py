@@ -105,22 +105,50 @@ def beacon_log_likelihood(
     for k in np.flatnonzero(relevant):
         bx, by = beacons.xy[k]
         d = np.hypot(x - bx, y - by)
-        if not beacons.is_radio[k]:
-            p = ir_detection_probability(d, beacons.radius[k], ir)
-            out += np.log(p if detected[k] else 1.0 - p)
-            continue
-        model = _radio_model_of(radio, beacons, int(k))
-        mu = model.mean_rssi(d)
-        thr = float(model.threshold_dbm(beacons.radius[k]))
-        if detected[k] and np.isfinite(rssi[k]):
-            z = (rssi[k] - mu) / model.sigma_db
-            like = np.exp(-0.5 * z * z) / (np.sqrt(2.0 * np.pi) * model.sigma_db)
-        else:
-            p_det = _normal_cdf((mu - thr) / model.sigma_db)
-            like = p_det if detected[k] else 1.0 - p_det
-        # The floor keeps one reflected or jammed reading from ruling out the true pose.
-        out += np.log((1.0 - radio.floor) * like + radio.floor * 0.1)
+        with np.errstate(all="ignore"):  # overflow is handled below, not warned about
+            if not beacons.is_radio[k]:
+                p = ir_detection_probability(d, beacons.radius[k], ir)
+                term = np.log(p if detected[k] else 1.0 - p)
+            else:
+                term = _radio_term(d, beacons, int(k), bool(detected[k]), rssi[k], radio)
+        # A beacon whose parameters make its likelihood overflow (or NaN) says nothing
+        # usable: it is left out rather than allowed to poison every weight.
+        if np.isfinite(term).all():
+            out += term
     return out
+
+
+def _radio_term(
+    d: FloatArray,
+    beacons: BeaconMap,
+    k: int,
+    detected: bool,
+    rssi: float,
+    radio: RadioBeaconModel,
+) -> FloatArray:
+    """Log-likelihood of radio beacon k's reading (or its absence) at distances ``d``."""
+    model = _radio_model_of(radio, beacons, k)
+    sigma = max(float(model.sigma_db), _MIN_SIGMA_DB)
+    if detected and np.isfinite(rssi):
+        z = (rssi - model.mean_rssi(d)) / sigma
+        like = np.exp(-0.5 * z * z) / (np.sqrt(2.0 * np.pi) * sigma)
+    else:
+        # mean RSSI minus threshold, with the transmit power cancelled out exactly (the
+        # difference of two huge powers would lose it, or be inf - inf)
+        margin = (
+            -10.0
+            * model.path_loss_exponent
+            * (np.log10(np.maximum(d, 0.1)) - np.log10(beacons.radius[k]))
+        )
+        p_det = _normal_cdf(margin / sigma)
+        like = p_det if detected else 1.0 - p_det
+    # The floor keeps one reflected or jammed reading from ruling out the true pose.
+    return np.log((1.0 - radio.floor) * like + radio.floor * 0.1)
+
+
+_MIN_SIGMA_DB = 1e-3
+"""RSSI noise below this (dB) is taken as this: no receiver resolves finer, and a σ near
+zero would overflow the Gaussian."""
 
 
 def _radio_model_of(default: RadioBeaconModel, beacons: BeaconMap, k: int) -> RadioBeaconModel:

@@ -287,12 +287,12 @@ def _flatten_square(field: str, value: object, n: int) -> tuple[float, ...]:
     if len(items) == n and all(
         isinstance(r, Sequence) and not isinstance(r, str | bytes) for r in items
     ):
-        if any(len(r) != n for r in items):  # type: ignore[arg-type]
+        if any(len(r) != n for r in items):
             raise BoundsError(field, f"must be a {n}×{n} matrix")
         return tuple(
             check_real(f"{field}[{i}][{j}]", v)
             for i, row in enumerate(items)
-            for j, v in enumerate(row)  # type: ignore[arg-type]
+            for j, v in enumerate(row)
         )
     if len(items) != n * n:
         raise BoundsError(field, f"must have {n * n} numbers, got {len(items)}")

@@ -22,6 +22,7 @@ import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
+from . import bounds
 from .keys import ID_PATTERN
 
 PROTOCOL_VERSION = 1
@@ -265,6 +266,20 @@ def _finite(name: str, value: float) -> None:
         raise ProtocolError(f"field {name!r}: {value} is not finite", "non_finite")
 
 
+def _capped(name: str, value: float | None, cap: float, unit: str) -> None:
+    """Finite and ``|value| ≤ cap`` (None passes: an optional field left out)."""
+    if value is None:
+        return
+    _finite(name, value)
+    if abs(value) > cap:
+        raise ProtocolError(f"field {name!r}: |{value:g}| exceeds {cap:g} {unit}")
+
+
+def _capped_array(name: str, values: NDArray[np.float64], cap: float, unit: str) -> None:
+    if len(values) and float(np.abs(values).max()) > cap:
+        raise ProtocolError(f"field {name!r}: a value beyond ±{cap:g} {unit}")
+
+
 def _validate(msg: Message) -> None:
     if msg.v != PROTOCOL_VERSION:
         raise ProtocolError(
@@ -278,10 +293,15 @@ def _validate(msg: Message) -> None:
         )
     if msg.seq < 0:
         raise ProtocolError(f"field 'seq': {msg.seq} is negative", "bad_seq")
+    if msg.seq > bounds.INT64_MAX:
+        raise ProtocolError(f"field 'seq': {msg.seq} exceeds 2**63-1", "bad_seq")
     _finite("t", msg.t)
+    # Global caps from server.protocol.bounds (the decoder knows no map).
+    C, A = bounds.MAX_COORDINATE_M, bounds.MAX_ANGLE_RAD
     if isinstance(msg, Odometry):
-        for name in ("dx", "dy", "dtheta"):
-            _finite(name, getattr(msg, name))
+        _capped("dx", msg.dx, C, "m")
+        _capped("dy", msg.dy, C, "m")
+        _capped("dtheta", msg.dtheta, A, "rad")
     elif isinstance(msg, LandmarkObservations):
         ids = i64_array("ids", msg.ids)
         ranges = f64_array("ranges", msg.ranges)
@@ -300,6 +320,8 @@ def _validate(msg: Message) -> None:
             raise ProtocolError("fields 'ranges'/'bearings' contain NaN or infinity", "non_finite")
         if (ranges < 0).any():
             raise ProtocolError("field 'ranges' has a negative range")
+        _capped_array("ranges", ranges, bounds.MAX_RANGE_M, "m")
+        _capped_array("bearings", bearings, A, "rad")
     elif isinstance(msg, BeaconObservations):
         rssi = f64_array("rssi", msg.rssi)
         if len(rssi) != len(msg.ids):
@@ -315,6 +337,13 @@ def _validate(msg: Message) -> None:
             raise ProtocolError(
                 "field 'rssi' contains infinity (use NaN for 'not measured')", "non_finite"
             )
+        lo, hi = bounds.RSSI_DBM
+        measured = rssi[~np.isnan(rssi)]
+        if len(measured) and (measured.min() < lo or measured.max() > hi):
+            raise ProtocolError(f"field 'rssi': a value outside {lo:g}..{hi:g} dBm")
+        for k, bid in enumerate(msg.ids):
+            if len(bid) > 64:
+                raise ProtocolError(f"field 'ids[{k}]': {len(bid)} characters exceed 64")
     elif isinstance(msg, VisualFeatures):
         if len(msg.points) % 12:
             raise ProtocolError(
@@ -332,13 +361,20 @@ def _validate(msg: Message) -> None:
                 f"expected {k * DESCRIPTOR_SIZE} ({DESCRIPTOR_SIZE} per feature)",
                 "length_mismatch",
             )
-        if not np.isfinite(np.frombuffer(msg.points, dtype="<f4")).all():
+        points = np.frombuffer(msg.points, dtype="<f4")
+        if not np.isfinite(points).all():
             raise ProtocolError("field 'points' contains NaN or infinity", "non_finite")
+        _capped_array("points", points.astype(np.float64), C, "m")
     elif isinstance(msg, Truth):
-        for name in ("x", "y", "theta"):
-            _finite(name, getattr(msg, name))
+        _capped("x", msg.x, C, "m")
+        _capped("y", msg.y, C, "m")
+        _capped("theta", msg.theta, A, "rad")
     elif isinstance(msg, PoseReport):
         if len(msg.mean) != 24 or len(msg.cov) != 72:
             raise ProtocolError("fields 'mean'/'cov' must hold 3 and 9 float64", "bad_array")
-    elif isinstance(msg, RobotCommand) and msg.kind not in ("kidnap",):
-        raise ProtocolError(f"field 'kind': {msg.kind!r} is not a known command")
+    elif isinstance(msg, RobotCommand):
+        if msg.kind not in ("kidnap",):
+            raise ProtocolError(f"field 'kind': {msg.kind[:64]!r} is not a known command")
+        _capped("x", msg.x, C, "m")
+        _capped("y", msg.y, C, "m")
+        _capped("theta", msg.theta, A, "rad")

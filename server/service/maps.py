@@ -51,6 +51,9 @@ class MapModel:
     visual: VisualMatcher | None = None
     """Descriptor matcher over the landmarks that carry SIFT descriptors, if any do; its
     index ids are landmark ids (map rows via ``landmarks.indices``)."""
+    declared_room: Room | None = None
+    """The room the map declares (None: it declares none and ``room`` is derived); the
+    service holds beacons and relocalize regions to it plus a margin."""
 
     @classmethod
     def build(
@@ -85,7 +88,7 @@ class MapModel:
             if len(landmark_descriptors) != len(lm):
                 raise ValueError("landmark_descriptors must have one entry per landmark")
             visual = visual_matcher(lm.ids, lm.xy, landmark_descriptors)
-        return cls(map_id, revision, lm, bm, room or derive_room(lm, bm), visual)
+        return cls(map_id, revision, lm, bm, room or derive_room(lm, bm), visual, room)
 
 
 def derive_room(landmarks: LandmarkMap, beacons: BeaconMap) -> Room:

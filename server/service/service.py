@@ -29,6 +29,7 @@ from server.core.ekf_slam import EkfSlam, EkfSlamConfig, chi2_quantile
 from server.core.localizer import Localizer, LocalizerConfig, Strategy, config_for_strategy
 from server.core.particles import gaussian_poses, uniform_in_disc, uniform_in_polygon
 from server.core.visual import visual_sensor
+from server.protocol import bounds
 from server.protocol.keys import check_id
 from server.protocol.messages import (
     BeaconObservations,
@@ -43,10 +44,14 @@ from server.service.session import RobotClock, RobotSession, Snapshot
 from server.store.base import (
     BeaconRecord,
     Conflict,
+    InvalidRecord,
     LandmarkRecord,
     MapRecord,
     NotFound,
     Store,
+    StoreError,
+    check_room,
+    record_problem,
 )
 
 log = logging.getLogger("beaconloc.service")
@@ -107,6 +112,30 @@ class RobotStatus:
 
 
 RelocalizeMode = Literal["global", "circle", "polygon", "pose"]
+_RELOCALIZE_ARGS: dict[str, tuple[str, ...]] = {
+    "global": (),
+    "circle": ("center", "radius"),
+    "polygon": ("polygon",),
+    "pose": ("pose", "cov"),
+}
+
+
+@dataclass(frozen=True, kw_only=True)
+class StoredProblem:
+    """A stored record that breaks today's bounds (written by an older version, or by
+    hand): reported, and kept out of the map models the filters use."""
+
+    map_id: str
+    kind: Literal["map", "landmark", "beacon"]
+    record_id: str
+    field: str | None
+    why: str
+
+    def __str__(self) -> str:
+        return (
+            f"stored {self.kind} {self.record_id!r} of map {self.map_id!r} is invalid "
+            f"({self.field or 'record'}): {self.why[:300]}"
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -252,10 +281,17 @@ class LocalizationService:
         self.steps = 0
         self.latency_s: list[float] = []
         self._started = False
+        self._invalid_stored: dict[str, int] = {}
+        self._reported: set[StoredProblem] = set()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        """Check the stored maps (:meth:`check_stored`), then start the workers."""
         if not self._started:
+            try:
+                self.check_stored()
+            except StoreError as err:  # the store may come back; readiness reports it
+                log.warning("stored maps not checked on start: %s", err)
             for w in self._workers:
                 w.start()
             self._started = True
@@ -479,8 +515,50 @@ class LocalizationService:
         cov: Sequence[Sequence[float]] | None = None,
     ) -> None:
         """Start the robot's filter over: globally, in a circle or polygon (uniform
-        headings), or around a pose with a 3×3 covariance (nav2's initial pose)."""
-        self._session(robot_id)
+        headings), or around a pose with a 3×3 covariance (nav2's initial pose).
+
+        Args:
+            mode: which of the regions below; an argument of another mode is refused.
+            center, radius: the circle (m, world frame); 0 < radius ≤ 10 km.
+            polygon: ≥ 3 (x, y) vertices (m) enclosing a positive area.
+            pose, cov: (x, y, θ) and its 3×3 covariance (m², rad²; symmetric, positive
+                semi-definite, bounded).
+
+        Every value is checked against ``server.protocol.bounds`` (the REST schema and
+        the viewer come through here), and the region must overlap the map's declared
+        room plus its margin: ``ValueError`` saying which argument and why.
+        """
+        session = self._session(robot_id)
+        given = {
+            "center": center,
+            "radius": radius,
+            "polygon": polygon,
+            "pose": pose,
+            "cov": cov,
+        }
+        if mode not in _RELOCALIZE_ARGS:
+            raise ValueError(f"mode: must be one of {', '.join(_RELOCALIZE_ARGS)}, got {mode!r}")
+        for name, value in given.items():
+            if value is not None and name not in _RELOCALIZE_ARGS[mode]:
+                raise ValueError(f"{name}: does not belong to mode {mode!r}")
+            if value is None and name in _RELOCALIZE_ARGS[mode]:
+                raise ValueError(f"{name}: mode {mode!r} needs it")
+        room = session.map.declared_room
+        if mode == "circle":
+            center = bounds.check_point("center", center)
+            radius = bounds.check_radius("radius", radius, bounds.MAX_REGION_RADIUS_M)
+            if room is not None:
+                bounds.check_disc_overlaps_room("circle", center, radius, room)
+        elif mode == "polygon":
+            polygon = bounds.check_polygon("polygon", polygon)
+            if room is not None:
+                bounds.check_polygon_overlaps_room("polygon", polygon, room)
+        elif mode == "pose":
+            pose = bounds.check_pose("pose", pose)
+            flat = bounds.check_cov("cov", cov, bounds.POSE_VARIANCE_CAPS)
+            cov = [list(flat[0:3]), list(flat[3:6]), list(flat[6:9])]
+            if room is not None:
+                bounds.check_in_room("pose", pose, room)
 
         def apply(worker: _Worker) -> None:
             session = worker.sessions[robot_id]
@@ -647,8 +725,12 @@ class LocalizationService:
         if cached is not None and cached.revision == revision:
             return cached
         record = self.store.get_map(map_id)
-        landmarks = self.store.get_landmarks(map_id)
-        beacons = self.store.list_beacons(map_id, limit=100_000)
+        room, landmarks, beacons, problems = _screen(
+            record,
+            self.store.get_landmarks(map_id),
+            self.store.list_beacons(map_id, limit=100_000),
+        )
+        self._report_stored(map_id, problems)
         model = MapModel.build(
             map_id,
             revision=revision,
@@ -659,7 +741,7 @@ class LocalizationService:
             beacon_xy=[(b.x, b.y) for b in beacons],
             beacon_radius=[b.radius for b in beacons],
             beacon_kind=[b.kind for b in beacons],
-            room=record.room,
+            room=room,
             beacon_radio_params=[
                 (_or_nan(b.tx_power_dbm), _or_nan(b.path_loss_exponent), _or_nan(b.sigma_db))
                 for b in beacons
@@ -668,6 +750,40 @@ class LocalizationService:
         with self._lock:
             self._models[map_id] = model
         return model
+
+    def _report_stored(self, map_id: str, problems: list[StoredProblem]) -> None:
+        """Log each invalid stored record once (per problem), and keep the per-map count
+        that ``/metrics`` shows as ``beaconloc_stored_records_invalid``."""
+        with self._lock:
+            self._invalid_stored[map_id] = len(problems)
+            new = [p for p in problems if p not in self._reported]
+            self._reported.update(new)
+        for p in new:
+            log.warning("%s; it is not used", p)
+
+    def check_stored(self) -> list[StoredProblem]:
+        """Check every stored map (metadata, landmarks, beacons) against today's bounds,
+        log each bad record, and build the map models without them. Run on start."""
+        problems: list[StoredProblem] = []
+        offset = 0
+        while True:
+            page = self.store.list_maps(limit=100, offset=offset)
+            if not page:
+                break
+            offset += len(page)
+            for m in page:
+                try:
+                    self.map_model(m.id)
+                except NotFound:  # deleted meanwhile
+                    continue
+                with self._lock:
+                    problems += [p for p in self._reported if p.map_id == m.id]
+        return problems
+
+    def stored_records_invalid(self) -> int:
+        """Stored records of the current maps that break the bounds (kept out of filters)."""
+        with self._lock:
+            return sum(n for m, n in self._invalid_stored.items() if m in self._models)
 
     def map_changed(self, map_id: str) -> None:
         """Push the stored map's new revision to every running filter on it, at once."""
@@ -690,14 +806,31 @@ class LocalizationService:
     # Write-through helpers used by the API: the store commits first (acknowledged =
     # durable), then running filters see the change.
     def create_beacon(self, map_id: str, record: BeaconRecord) -> BeaconRecord:
+        """Store a beacon (the record checked its own bounds) after checking that it stands
+        within the map's declared room plus its margin (``InvalidRecord`` if not)."""
+        self._check_beacon_in_room(map_id, record.x, record.y)
         out = self.store.create_beacon(map_id, record)
         self.map_changed(map_id)
         return out
 
     def update_beacon(self, map_id: str, beacon_id: str, **changes: object) -> BeaconRecord:
+        """Change a beacon; its new position is held to the map's room as on creation."""
+        if "x" in changes or "y" in changes:
+            current = self.store.get_beacon(map_id, beacon_id)
+            x, y = changes.get("x", current.x), changes.get("y", current.y)
+            if isinstance(x, int | float) and isinstance(y, int | float):  # else the store says
+                self._check_beacon_in_room(map_id, float(x), float(y))
         out = self.store.update_beacon(map_id, beacon_id, **changes)
         self.map_changed(map_id)
         return out
+
+    def _check_beacon_in_room(self, map_id: str, x: float, y: float) -> None:
+        room = _valid_room(self.store.get_map(map_id))
+        if room is not None:
+            try:
+                bounds.check_in_room("beacon", (x, y), room)
+            except bounds.BoundsError as err:
+                raise InvalidRecord(str(err), field="beacon.x") from None
 
     def delete_beacon(self, map_id: str, beacon_id: str) -> None:
         self.store.delete_beacon(map_id, beacon_id)
@@ -741,7 +874,63 @@ class LocalizationService:
             "queue_depth": sum(w.inbox.qsize() for w in self._workers),
             "worker_busy_seconds": [w.busy_s for w in self._workers],
             "session_counters": _sum_counters(robots),
+            "stored_records_invalid": self.stored_records_invalid(),
         }
+
+
+def _valid_room(record: MapRecord) -> bounds.Room | None:
+    """The map's declared room if it is within today's bounds, else None."""
+    try:
+        return check_room("map.room", record.room)
+    except InvalidRecord:
+        return None
+
+
+def _screen(
+    record: MapRecord, landmarks: list[LandmarkRecord], beacons: list[BeaconRecord]
+) -> tuple[bounds.Room | None, list[LandmarkRecord], list[BeaconRecord], list[StoredProblem]]:
+    """Split a stored map into what the filters may use and what breaks the bounds: the
+    declared room (None if absent or invalid), the valid landmarks and beacons (beacons
+    also within the room plus its margin), and one problem per bad record."""
+    problems: list[StoredProblem] = []
+
+    def problem(kind: Any, rid: object, err: InvalidRecord) -> None:
+        problems.append(
+            StoredProblem(
+                map_id=record.id, kind=kind, record_id=str(rid)[:64], field=err.field, why=str(err)
+            )
+        )
+
+    room = _valid_room(record)
+    err = record_problem(record)
+    if err is not None:
+        problem("map", record.id, err)
+    room_reported = err is not None and (err.field or "").startswith("map.room")
+    if record.room is not None and room is None and not room_reported:
+        try:  # a bad name hides a bad room from record_problem: report the room too
+            check_room("map.room", record.room)
+        except InvalidRecord as room_err:
+            problem("map", record.id, room_err)
+    good_landmarks = []
+    for lm in landmarks:
+        err = record_problem(lm)
+        if err is None:
+            good_landmarks.append(lm)
+        else:
+            problem("landmark", lm.id, err)
+    good_beacons = []
+    for b in beacons:
+        err = record_problem(b)
+        if err is None and room is not None:
+            try:
+                bounds.check_in_room("beacon", (b.x, b.y), room)
+            except bounds.BoundsError as out:
+                err = InvalidRecord(str(out), field="beacon.x")
+        if err is None:
+            good_beacons.append(b)
+        else:
+            problem("beacon", b.id, err)
+    return room, good_landmarks, good_beacons, problems
 
 
 def _or_nan(value: float | None) -> float:
