@@ -4,6 +4,7 @@ strings, and key expressions."""
 from __future__ import annotations
 
 import math
+import re
 from typing import Any, get_args
 
 import msgspec
@@ -375,3 +376,60 @@ def test_visual_features_inconsistent_sizes_are_rejected() -> None:
     huge = visual_fields(np.zeros((3000, 3)), np.zeros((3000, 128)))
     with pytest.raises(ProtocolError, match="exceed the limit"):
         decode(VisualFeatures, corrupt(msg, **huge))
+
+
+# --------------------------------------------------------------------------- bounds (issue 11)
+
+
+def _odom(**over: Any) -> Odometry:
+    return Odometry(
+        **{"robot_id": "r1", "seq": 1, "t": 1.0, "dx": 0.0, "dy": 0.0, "dtheta": 0.0, **over}
+    )
+
+
+def _landmarks(ranges: list[float], bearings: list[float]) -> LandmarkObservations:
+    ids = i64(range(len(ranges)))
+    return LandmarkObservations(
+        robot_id="r1", seq=1, t=1.0, ids=ids, ranges=f64(ranges), bearings=f64(bearings)
+    )
+
+
+@pytest.mark.parametrize(
+    ("message", "field"),
+    [
+        (_odom(dx=1e308), "dx"),
+        (_odom(dy=-2e4), "dy"),
+        (_odom(dtheta=1e300), "dtheta"),
+        (_landmarks([1e300], [0.0]), "ranges"),
+        (_landmarks([1.0], [1e300]), "bearings"),
+        (BeaconObservations(robot_id="r1", seq=1, t=1.0, ids=["b"], rssi=f64([-1e308])), "rssi"),
+        (
+            BeaconObservations(robot_id="r1", seq=1, t=1.0, ids=["b" * 10_000], rssi=f64([np.nan])),
+            "ids[0]",
+        ),
+        (Truth(robot_id="r1", seq=1, t=1.0, x=1e308, y=0.0, theta=0.0), "x"),
+        (RobotCommand(robot_id="r1", seq=1, t=1.0, kind="kidnap", x=0.0, y=-1e200, theta=0.0), "y"),
+        (
+            VisualFeatures(
+                robot_id="r1", seq=1, t=1.0, **visual_fields([[1e30, 0.0, 0.0]], np.zeros((1, 128)))
+            ),
+            "points",
+        ),
+    ],
+)
+def test_the_decoder_applies_the_global_caps(message: Message, field: str) -> None:
+    """The bus decoder knows no map, so it holds values to the global caps of
+    ``server.protocol.bounds`` (coordinates ±10 km, angles, RSSI, string lengths)."""
+    with pytest.raises(ProtocolError, match=re.escape(f"'{field}'")) as err:
+        decode(type(message), encode(message))
+    assert err.value.kind == "bad_value"
+
+
+def test_the_decoder_accepts_values_within_the_caps() -> None:
+    for message in (
+        _odom(dx=4.0, dy=-4.0, dtheta=3.1),
+        _landmarks([29_000.0], [-6.0]),
+        BeaconObservations(robot_id="r1", seq=1, t=1.0, ids=["b" * 64], rssi=f64([-120.0])),
+        Truth(robot_id="r1", seq=1, t=1.0, x=1e4, y=-1e4, theta=900.0),
+    ):
+        assert decode(type(message), encode(message)) == message

@@ -756,3 +756,105 @@ def test_concurrent_writes_from_four_threads_all_land(db_path: Path, shared: boo
     finally:
         for s in set(stores):
             s.close()
+
+
+# --------------------------------------------------------------------------- bounds (issue 11)
+
+
+@pytest.mark.parametrize(
+    ("make", "field", "why"),
+    [
+        (lambda: beacon(kind="radio", tx_power_dbm=-1e308), "beacon.tx_power_dbm", ">= -100 dBm"),
+        (
+            lambda: beacon(kind="radio", path_loss_exponent=1e308),
+            "beacon.path_loss_exponent",
+            "<= 6",
+        ),
+        (lambda: beacon(kind="radio", sigma_db=1e-300), "beacon.sigma_db", ">= 0.1 dB"),
+        (lambda: beacon(radius=1e299), "beacon.radius", "must be <= 100 m, got 1e+299"),
+        (lambda: beacon(radius=-5.0), "beacon.radius", "must be > 0"),
+        (lambda: beacon(x=1e308), "beacon.x", "must be <= 10000 m"),
+        (lambda: beacon(z=-2e4), "beacon.z", "must be >= -10000 m"),
+        (
+            lambda: LooseLandmark(id=1, x=0, y=0, observations=2**63),
+            "landmark.observations",
+            "2**63-1",
+        ),
+        (lambda: LooseLandmark(id=1, x=0, y=0, descriptor=b"abc"), "landmark.descriptor", "got 3"),
+        (
+            lambda: LooseLandmark(id=1, x=0, y=0, cov=(1e12, 1e3, 0.0, 1e12)),
+            "landmark.cov",
+            "variance",
+        ),
+        (
+            lambda: LooseLandmark(id=1, x=0, y=0, cov=(1e6, 1.0, 0.0, 1e6)),
+            "landmark.cov",
+            "symmetric",
+        ),
+        (
+            lambda: LooseLandmark(id=1, x=0, y=0, cov=(1.0, 2.0, 2.0, 1.0)),
+            "landmark.cov",
+            "positive semi-definite",
+        ),
+        (lambda: LooseLandmark(id=1, x=1e300, y=0), "landmark.x", "10000"),
+        (lambda: lab(name="n" * 10_000_000), "map.name", "at most 200 characters"),
+        (lambda: lab(source="s" * 1001), "map.source", "at most 1000 characters"),
+        (lambda: lab(frame="f" * 65), "map.frame", "at most 64 characters"),
+        (lambda: lab(room=(-1e308, -1e308, 1e308, 1e308)), "map.room[0]", "10000"),
+    ],
+)
+def test_records_hold_the_physical_and_storage_bounds(
+    make: Callable[[], object], field: str, why: str
+) -> None:
+    with pytest.raises(InvalidRecord) as err:
+        make()
+    assert err.value.field == field
+    assert str(err.value).startswith(f"{field}: ")
+    assert why in str(err.value)
+
+
+def test_records_accept_values_at_the_bounds() -> None:
+    b = beacon(kind="radio", tx_power_dbm=30, path_loss_exponent=1, sigma_db=20, radius=100)
+    assert (b.tx_power_dbm, b.path_loss_exponent, b.sigma_db, b.radius) == (30.0, 1.0, 20.0, 100.0)
+    lm = LandmarkRecord(id=1, x=-1e4, y=1e4, observations=2**63 - 1, descriptor=bytes(512))
+    assert lm.observations == 2**63 - 1
+    assert lab(name="n" * 200, room=(-1e4, -1e4, 1e4, 1e4)).room == (-1e4, -1e4, 1e4, 1e4)
+
+
+def test_rows_an_older_version_stored_read_back_without_failing(db_path: Path) -> None:
+    """A row that breaks today's bounds (written before them) is returned as stored, and
+    ``record_problem`` says what is wrong with it."""
+    from server.store.base import record_problem
+
+    s = SqliteStore(db_path)
+    s.create_map(lab(room=(0, 0, 10, 10)))
+    s.close()
+    with sqlite3.connect(db_path) as conn:
+        conn.execute(
+            "INSERT INTO beacons (map_id, id, x, y, radius, kind, tx_power_dbm, "
+            "path_loss_exponent, sigma_db, created_at, updated_at) "
+            "VALUES ('lab', 'old', 1, 2, 1e299, 'radio', -1e308, 1e308, 1e-300, 0, 0)"
+        )
+        conn.execute(
+            "INSERT INTO landmarks (map_id, id, x, y, observations, descriptor) "
+            "VALUES ('lab', 5, 0, 0, 3, x'010203')"
+        )
+        conn.execute("UPDATE maps SET name = ?", ("n" * 100_000,))
+    with SqliteStore(db_path) as s:
+        old = s.get_beacon("lab", "old")
+        assert old.radius == 1e299 and s.list_beacons("lab") == [old]
+        problem = record_problem(old)
+        assert problem is not None and problem.field == "beacon.radius"
+        (lm,) = s.get_landmarks("lab")
+        assert lm.descriptor == b"\x01\x02\x03"
+        assert getattr(record_problem(lm), "field", None) == "landmark.descriptor"
+        m = s.get_map("lab")
+        assert len(m.name) == 100_000 and s.list_maps() == [m]
+        assert getattr(record_problem(m), "field", None) == "map.name"
+        assert record_problem(s.get_map("lab")) is not None
+        with pytest.raises(InvalidRecord, match=r"beacon\.radius"):  # a change must fix it
+            s.update_beacon("lab", "old", x=3.0)
+        fixed = s.update_beacon(
+            "lab", "old", radius=5.0, tx_power_dbm=-40.0, path_loss_exponent=2.0, sigma_db=3.0
+        )
+        assert record_problem(fixed) is None

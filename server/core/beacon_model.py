@@ -129,17 +129,16 @@ def _radio_term(
     """Log-likelihood of radio beacon k's reading (or its absence) at distances ``d``."""
     model = _radio_model_of(radio, beacons, k)
     sigma = max(float(model.sigma_db), _MIN_SIGMA_DB)
+    slope = 10.0 * model.path_loss_exponent  # dB per decade of distance
+    if not (np.isfinite(slope) and slope > 0.0 and np.isfinite(model.tx_power_dbm)):
+        return np.zeros_like(d)  # no usable propagation law: the beacon says nothing
     if detected and np.isfinite(rssi):
         z = (rssi - model.mean_rssi(d)) / sigma
         like = np.exp(-0.5 * z * z) / (np.sqrt(2.0 * np.pi) * sigma)
     else:
         # mean RSSI minus threshold, with the transmit power cancelled out exactly (the
         # difference of two huge powers would lose it, or be inf - inf)
-        margin = (
-            -10.0
-            * model.path_loss_exponent
-            * (np.log10(np.maximum(d, 0.1)) - np.log10(beacons.radius[k]))
-        )
+        margin = -slope * (np.log10(np.maximum(d, 0.1)) - np.log10(beacons.radius[k]))
         p_det = _normal_cdf(margin / sigma)
         like = p_det if detected else 1.0 - p_det
     # The floor keeps one reflected or jammed reading from ruling out the true pose.

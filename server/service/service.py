@@ -132,9 +132,15 @@ class StoredProblem:
     why: str
 
     def __str__(self) -> str:
+        field = self.field or "record"
+        if self.kind == "map":
+            return (
+                f"stored map {self.map_id!r} breaks the bounds: {field}: {self.why[:300]}; "
+                "the filters do not use that field"
+            )
         return (
-            f"stored {self.kind} {self.record_id!r} of map {self.map_id!r} is invalid "
-            f"({self.field or 'record'}): {self.why[:300]}"
+            f"stored {self.kind} {self.record_id!r} of map {self.map_id!r} breaks the bounds: "
+            f"{field}: {self.why[:300]}; it is left out of the filters"
         )
 
 
@@ -759,7 +765,7 @@ class LocalizationService:
             new = [p for p in problems if p not in self._reported]
             self._reported.update(new)
         for p in new:
-            log.warning("%s; it is not used", p)
+            log.warning("%s", p)
 
     def check_stored(self) -> list[StoredProblem]:
         """Check every stored map (metadata, landmarks, beacons) against today's bounds,
@@ -895,9 +901,12 @@ def _screen(
     problems: list[StoredProblem] = []
 
     def problem(kind: Any, rid: object, err: InvalidRecord) -> None:
+        why = str(err)
+        if err.field is not None:
+            why = why.removeprefix(f"{err.field}: ")
         problems.append(
             StoredProblem(
-                map_id=record.id, kind=kind, record_id=str(rid)[:64], field=err.field, why=str(err)
+                map_id=record.id, kind=kind, record_id=str(rid)[:64], field=err.field, why=why
             )
         )
 
