@@ -21,6 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.routing import APIRoute
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.api import schemas as s
 from server.service.service import LocalizationService, UnknownRobot
@@ -59,9 +60,16 @@ class StrictJSONRequest(Request):
     async def json(self) -> Any:
         if not hasattr(self, "_json"):
             body = await self.body()
-            self._json = json.loads(
-                body, object_pairs_hook=_no_duplicate_keys, parse_constant=_no_constant
-            )
+            try:
+                text = body.decode("utf-8")
+            except UnicodeDecodeError as err:
+                raise json.JSONDecodeError(f"not UTF-8 ({err.reason})", "", err.start) from None
+            try:
+                self._json = json.loads(
+                    text, object_pairs_hook=_no_duplicate_keys, parse_constant=_no_constant
+                )
+            except RecursionError:
+                raise json.JSONDecodeError("nested too deeply", "", 0) from None
         return self._json
 
 
@@ -646,6 +654,24 @@ def create_app(
         )
     for router in (maps, beacons, robots, mapping):
         app.include_router(router, prefix=API_PREFIX, responses=ERROR_RESPONSES)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, err: StarletteHTTPException) -> Response:
+        headers = dict(err.headers or {})
+        if err.status_code == 405:  # Allow: every method of the path, not just one route's
+            path = request.url.path
+            methods = sorted(
+                m
+                for route in app.router.routes
+                if isinstance(route, APIRoute) and route.path_regex.match(path)
+                for m in route.methods or ()
+            )
+            headers["Allow"] = ", ".join(methods)
+        if err.status_code in (204, 304):
+            return Response(status_code=err.status_code, headers=headers)
+        return JSONResponse(
+            status_code=err.status_code, content={"detail": err.detail}, headers=headers
+        )
 
     @app.exception_handler(NotFound)
     async def _not_found(_: Request, err: NotFound) -> JSONResponse:
