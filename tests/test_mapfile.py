@@ -37,7 +37,7 @@ def sample(**overrides: Any) -> MapFile:
                 y=5.0,
                 cov=((1.0, 0.0), (0.0, 1.0)),
                 observations=3,
-                descriptor=bytes(range(32)),
+                descriptor=bytes(range(128)),  # a uint8 SIFT descriptor
             ),
         ),
     )
@@ -56,7 +56,10 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
     assert doc["format"] == FORMAT and doc["created_by"] == "beaconloc map build"
     assert doc["landmarks"][0]["cov"] == [[1e-4, 2e-6], [2e-6, 3e-4]]
     assert "descriptor" not in doc["landmarks"][0]  # absent when null
-    assert doc["landmarks"][2]["descriptor"] == "AAECAwQFBgcICQoLDA0ODxAREhMUFRYXGBkaGxwdHh8="
+    assert doc["landmarks"][2]["descriptor"] == (
+        "AAECAwQFBgcICQoLDA0ODxAREhMUFRYXGBkaGxwdHh8gISIjJCUmJygpKissLS4vMDEyMzQ1Njc4OTo7PD0+P0BB"
+        "QkNERUZHSElKS0xNTk9QUVJTVFVWV1hZWltcXV5fYGFiY2RlZmdoaWprbG1ub3BxcnN0dXZ3eHl6e3x9fn8="
+    )
     # "{", 7 header fields, '"landmarks": [', one line per landmark, "]", "}"
     assert len(path.read_text().splitlines()) == 1 + 7 + 1 + 3 + 2
     assert not list(tmp_path.glob(".*tmp*"))  # atomic write leaves no temporary
@@ -203,3 +206,27 @@ def test_the_writer_refuses_what_the_reader_would_reject(tmp_path: Path) -> None
     assert not list(tmp_path.iterdir())
     with pytest.raises(MapFileError, match="id"):
         write_map_file(tmp_path / "m.json", sample(id=""))
+
+
+@pytest.mark.parametrize(
+    ("doc", "field", "reason"),
+    [
+        (_lm(x=1e308), "landmarks[0].x", "within ±10000 m"),
+        (_lm(z=-2e4), "landmarks[0].z", "within ±10000 m"),
+        ({**_doc(), "room": [-1e308, -1e308, 1e308, 1e308]}, "room[0]", "within ±10000 m"),
+        (_lm(descriptor="AAAA"), "landmarks[0].descriptor", "got 3"),
+        (_lm(observations=2**63), "landmarks[0].observations", "2**63-1"),
+        (_lm(cov=[[1e12, 0], [0, 1e12]]), "landmarks[0].cov", "variances must be <="),
+        ({**_doc(), "name": "n" * 1_000_000}, "name", "at most 200 characters"),
+        ({**_doc(), "source": "s" * 1001}, "source", "at most 1000 characters"),
+    ],
+)
+def test_map_files_hold_the_same_bounds_as_the_rest_import(
+    tmp_path: Path, doc: object, field: str, reason: str
+) -> None:
+    """Issue 11: the map tools refuse what ``POST /maps/import`` refuses (one set of bounds)."""
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(MapFileError) as info:
+        read_map_file(path)
+    assert info.value.field == field and reason in info.value.reason, str(info.value)

@@ -17,15 +17,17 @@ One JSON object, UTF-8, world frame, metres::
       ]
     }
 
-Per landmark: ``id`` a unique integer in [0, 2^62]; ``x``, ``y`` finite; ``z`` finite or
-null; ``cov`` the 2 × 2 xy covariance (m², symmetric, positive semi-definite) or null;
-``observations`` the number of sightings, ≥ 0; ``descriptor`` (optional) the base64 of the
-landmark's descriptor bytes (uint8 descriptors as they are, float descriptors as little-endian
-float32; a SIFT descriptor is 128 uint8 or 512 float32 bytes), or null. The writer leaves
-``descriptor`` out when it is null. A map file is exactly what ``POST /api/v1/maps/import``
-accepts, descriptors included, so a visual map built offline can be served live. Unknown
-top-level keys are ignored; unknown landmark keys are errors (as in the REST API), which
-catches misspelt fields.
+Per landmark: ``id`` a unique integer in [0, 2^62]; ``x``, ``y`` finite and within ±10 km
+(``server.protocol.bounds``, as everywhere); ``z`` the same or null; ``cov`` the 2 × 2 xy
+covariance (m², symmetric, positive semi-definite, variances ≤ (10 km)²) or null;
+``observations`` the number of sightings, in [0, 2^63 - 1]; ``descriptor`` (optional) the
+base64 of the landmark's descriptor bytes (uint8 descriptors as they are, float descriptors
+as little-endian float32; a SIFT descriptor is 128 uint8 or 512 float32 bytes, the only
+lengths taken), or null. ``name`` is at most 200 characters, ``source`` at most 1000. The
+writer leaves ``descriptor`` out when it is null. A map file is exactly what
+``POST /api/v1/maps/import`` accepts, descriptors included, so a visual map built offline
+can be served live. Unknown top-level keys are ignored; unknown landmark keys are errors
+(as in the REST API), which catches misspelt fields.
 
 :func:`read_map_file` raises :class:`MapFileError` naming the file, the JSON line (syntax
 errors) or the field (e.g. ``landmarks[3].cov``) and the reason.
@@ -46,6 +48,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from . import bounds
 
 FORMAT = "beaconloc.map/1"
 CREATED_BY = "beaconloc map build"
@@ -186,9 +190,18 @@ class _Checker:
             raise self.fail(field, f"must be finite, got {value!r}")
         return float(value)
 
-    def string(self, value: object, field: str) -> str:
+    def coordinate(self, value: object, field: str) -> float:
+        """A number within the coordinate cap of ``bounds`` (what the REST import takes)."""
+        out = self.number(value, field)
+        if abs(out) > bounds.MAX_COORDINATE_M:
+            raise self.fail(field, f"must be within ±{bounds.MAX_COORDINATE_M:g} m, got {out:g}")
+        return out
+
+    def string(self, value: object, field: str, max_chars: int | None = None) -> str:
         if not isinstance(value, str):
             raise self.fail(field, f"must be a string, got {_kind(value)}")
+        if max_chars is not None and len(value) > max_chars:
+            raise self.fail(field, f"must be at most {max_chars} characters, got {len(value)}")
         return value
 
     def integer(self, value: object, field: str, lo: int, hi: int | None = None) -> int:
@@ -200,6 +213,8 @@ class _Checker:
         if value < lo or (hi is not None and value > hi):
             bound = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
             raise self.fail(field, f"must be {bound}, got {value}")
+        if value > bounds.INT64_MAX:  # what SQLite stores
+            raise self.fail(field, f"must be <= 2**63-1, got {value}")
         return int(value)
 
 
@@ -223,6 +238,8 @@ def _check_cov(c: _Checker, value: object, field: str) -> Cov2 | None:
     ):
         raise c.fail(field, "must be a 2×2 matrix [[sxx, sxy], [sxy, syy]]")
     m = [[c.number(value[i][j], f"{field}[{i}][{j}]") for j in range(2)] for i in range(2)]
+    if max(m[0][0], m[1][1]) > bounds.MAX_VARIANCE_M2:
+        raise c.fail(field, f"variances must be <= {bounds.MAX_VARIANCE_M2:g} m²")
     scale = max(abs(m[0][0]), abs(m[1][1]), 1e-300)
     if abs(m[0][1] - m[1][0]) > _COV_TOLERANCE * scale:
         raise c.fail(field, f"must be symmetric, got sxy={m[0][1]!r} and syx={m[1][0]!r}")
@@ -252,11 +269,16 @@ def _check_landmark(c: _Checker, value: object, k: int) -> MapLandmark:
             raw = base64.b64decode(text.encode("ascii"), validate=True)
         except (binascii.Error, UnicodeEncodeError):
             raise c.fail(f"{where}.descriptor", "is not valid base64") from None
+        if len(raw) not in bounds.DESCRIPTOR_SIZES:
+            raise c.fail(
+                f"{where}.descriptor",
+                f"must be 128 or 512 bytes (a SIFT descriptor as uint8 or float32), got {len(raw)}",
+            )
     return MapLandmark(
         id=c.integer(value["id"], f"{where}.id", 0, MAX_LANDMARK_ID),
-        x=c.number(value["x"], f"{where}.x"),
-        y=c.number(value["y"], f"{where}.y"),
-        z=None if z is None else c.number(z, f"{where}.z"),
+        x=c.coordinate(value["x"], f"{where}.x"),
+        y=c.coordinate(value["y"], f"{where}.y"),
+        z=None if z is None else c.coordinate(z, f"{where}.z"),
         cov=_check_cov(c, value.get("cov"), f"{where}.cov"),
         observations=c.integer(value.get("observations", 0), f"{where}.observations", 0),
         descriptor=raw,
@@ -285,7 +307,7 @@ def map_from_json(doc: object, *, file: str = "<map>") -> MapFile:
     if room_value is not None:
         if not isinstance(room_value, list) or len(room_value) != 4:
             raise c.fail("room", "must be null or [xmin, ymin, xmax, ymax]")
-        r = [c.number(v, f"room[{i}]") for i, v in enumerate(room_value)]
+        r = [c.coordinate(v, f"room[{i}]") for i, v in enumerate(room_value)]
         if not (r[0] < r[2] and r[1] < r[3]):
             raise c.fail("room", f"needs xmin < xmax and ymin < ymax, got {r}")
         room = (r[0], r[1], r[2], r[3])
@@ -307,11 +329,11 @@ def map_from_json(doc: object, *, file: str = "<map>") -> MapFile:
     known = {"format", "id", "name", "frame", "room", "source", "created_by", "landmarks"}
     return MapFile(
         id=map_id,
-        name=c.string(doc.get("name", ""), "name"),
+        name=c.string(doc.get("name", ""), "name", bounds.MAX_NAME_CHARS),
         frame=frame,
         room=room,
-        source=c.string(doc.get("source", ""), "source"),
-        created_by=c.string(doc.get("created_by", ""), "created_by"),
+        source=c.string(doc.get("source", ""), "source", bounds.MAX_SOURCE_CHARS),
+        created_by=c.string(doc.get("created_by", ""), "created_by", bounds.MAX_SOURCE_CHARS),
         landmarks=landmarks,
         extra={k: v for k, v in doc.items() if k not in known},
     )
