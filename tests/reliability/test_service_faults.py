@@ -244,13 +244,13 @@ def _bad_messages() -> list[tuple[str, str, bytes, tuple[str, str]]]:
         (
             "r1",
             "odom",
-            encode(Odometry(**good, dx=1e6, dy=0, dtheta=0)),
+            encode(Odometry(**good, dx=100.0, dy=0, dtheta=0)),  # within the decoder's cap
             ("implausible", "odometry_step"),
         ),
         (
             "r1",
             "landmarks",
-            encode(LandmarkObservations(**good, **{**lm3, "ranges": f64([1, 1e9, 1])})),
+            encode(LandmarkObservations(**good, **{**lm3, "ranges": f64([1, 5e3, 1])})),
             ("implausible", "landmark_range"),
         ),
         ("r2", "odom", encode(odo), ("robot_id_mismatch", "odom")),
