@@ -834,9 +834,9 @@ class LocalizationService:
         room = _valid_room(self.store.get_map(map_id))
         if room is not None:
             try:
-                bounds.check_in_room("beacon", (x, y), room)
+                bounds.check_in_room("beacon.position", (x, y), room)
             except bounds.BoundsError as err:
-                raise InvalidRecord(str(err), field="beacon.x") from None
+                raise InvalidRecord(str(err), field=err.field) from None
 
     def delete_beacon(self, map_id: str, beacon_id: str) -> None:
         self.store.delete_beacon(map_id, beacon_id)
@@ -932,9 +932,9 @@ def _screen(
         err = record_problem(b)
         if err is None and room is not None:
             try:
-                bounds.check_in_room("beacon", (b.x, b.y), room)
+                bounds.check_in_room("beacon.position", (b.x, b.y), room)
             except bounds.BoundsError as out:
-                err = InvalidRecord(str(out), field="beacon.x")
+                err = InvalidRecord(str(out), field=out.field)
         if err is None:
             good_beacons.append(b)
         else:
