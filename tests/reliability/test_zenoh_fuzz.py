@@ -139,8 +139,8 @@ def _fuzz_cases(
                     ("clock_jump", "forward" if far > 0 else "backward"),
                 )
             )
-        elif kind == 10:
-            msg = Odometry(**base, dx=float(rng.uniform(10, 1e9)), dy=0.0, dtheta=0.0)
+        elif kind == 10:  # over the 5 m step, under the decoder's 10 km cap
+            msg = Odometry(**base, dx=float(rng.uniform(10, 1e4)), dy=0.0, dtheta=0.0)
             out.append((KEYS.robot(rid, "odom"), encode(msg), ("implausible", "odometry_step")))
         elif kind == 11:  # an unknown robot: valid messages, but the server is full
             ghost = f"ghost-{int(rng.integers(20))}"
