@@ -259,3 +259,33 @@ def test_radio_beacon_uses_its_own_rssi_model_from_the_map() -> None:
         pos, own, np.array([True]), np.array([rssi]), ir=IrBeaconModel(), radio=default
     )
     assert abs(d[np.argmax(ll)] - 2.0) < 0.1
+
+
+def test_radio_likelihood_stays_finite_for_any_parameters() -> None:
+    """Issue 11 item 2: within the bounds (tx −100…30 dBm, exponent 1…6, σ 0.1…20 dB,
+    radius ≤ 100 m, ±10 km) and far outside them (tx −1e308, exponent 1e308, σ 1e-300)
+    the log-likelihood is finite for every particle: no NaN reaches the weights."""
+    rng = np.random.default_rng(0)
+    positions = np.vstack([rng.uniform(-10, 10, (200, 2)), [[3.0, 4.0], [1e4, -1e4]]])
+    corners = [
+        (tx, n, s, r)
+        for tx in (-100.0, 30.0)
+        for n in (1.0, 6.0)
+        for s in (0.1, 20.0)
+        for r in (0.01, 100.0)
+    ]
+    absurd = [(-1e308, 1e308, 1e-300, 5.0), (1e308, 1e-308, 1e308, 1e-300), (0.0, 0.0, 0.0, 1.0)]
+    for tx, n, sigma, radius in corners + absurd:
+        beacons = BeaconMap.from_arrays(
+            ("b",), [[3.0, 4.0]], [radius], ("radio",), [[tx, n, sigma]]
+        )
+        for detected, rssi in ((False, np.nan), (True, np.nan), (True, -200.0), (True, 50.0)):
+            out = beacon_log_likelihood(
+                positions,
+                beacons,
+                np.array([detected]),
+                np.array([rssi]),
+                ir=IrBeaconModel(),
+                radio=RadioBeaconModel(),
+            )
+            assert np.isfinite(out).all(), (tx, n, sigma, radius, detected, rssi)
