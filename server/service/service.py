@@ -699,6 +699,8 @@ class LocalizationService:
         confirmed landmarks, and every filter on the map picks them up at once.
         """
         check_id(robot_id)
+        start_pose = bounds.check_pose("start_pose", start_pose)
+        bounds.check_text("name", name, bounds.MAX_NAME_CHARS)
         try:
             self.store.get_map(map_id)
             existed = True

@@ -194,6 +194,18 @@ def test_mapping_start_pose_beyond_the_cap_is_refused(client: TestClient) -> Non
     refused(client.post(f"{API}/mapping", json=body), "start_pose")
 
 
+def test_the_service_checks_a_mapping_start_pose_as_rest_does(client: TestClient) -> None:
+    """The service call is the gate for every caller, not only the REST schema."""
+    svc: LocalizationService = client.app.state.service  # type: ignore[attr-defined]
+    for pose in ((1e308, 0.0, 0.0), (0.0, math.nan, 0.0), (0.0, 0.0, 1e300)):
+        with pytest.raises(ValueError, match=r"start_pose\["):
+            svc.start_mapping("r1", "lab", start_pose=pose)
+    with pytest.raises(ValueError, match="name"):
+        svc.start_mapping("r1", "new-map", name="n" * 10_000)
+    assert svc.mapping_sessions() == {}
+    assert client.get(f"{API}/maps/new-map").status_code == 404
+
+
 # --------------------------------------------------------------------------- strict JSON (item 7)
 
 
