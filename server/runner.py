@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -19,6 +20,8 @@ if TYPE_CHECKING:
     from web.viewer import Viewer
 
 log = logging.getLogger("beaconloc.server")
+SHUTDOWN_GRACE_S = 2
+"""Seconds that requests in flight get to finish after SIGTERM (the whole stop takes < 5 s)."""
 
 
 class BusHolder:
@@ -116,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
 
     from server.api.app import create_app
     from server.service.service import LocalizationService, ServiceConfig
+    from server.store.base import StoreError
     from server.store.sqlite import SqliteStore
 
     try:
@@ -126,7 +130,11 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    store = SqliteStore(settings.db_path)
+    try:  # the owner lock: a second server on this database stops here
+        store = SqliteStore(settings.db_path, owner=settings.instance)
+    except StoreError as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        return 1
     service = LocalizationService(
         store,
         ServiceConfig(
@@ -146,7 +154,8 @@ def run(args: argparse.Namespace) -> int:
     service.start()
     viewer = _start_viewer(settings, service)
     holder = BusHolder(settings, service, None if viewer is None else viewer.connect_bus)
-    token = None if settings.api_token is None else settings.api_token.get_secret_value()
+    # An empty token (compose passes ${BEACONLOC_API_TOKEN:-}) means none, not "".
+    token = None if settings.api_token is None else settings.api_token.get_secret_value() or None
     if token is None:
         log.warning("BEACONLOC_API_TOKEN is not set: mutating REST calls are open")
     app = create_app(
@@ -158,7 +167,15 @@ def run(args: argparse.Namespace) -> int:
         max_body_bytes=settings.max_body_bytes,
     )
     config = uvicorn.Config(
-        app, host=settings.http_host, port=settings.http_port, log_level="warning", access_log=False
+        app,
+        host=settings.http_host,
+        port=settings.http_port,
+        log_level="warning",
+        access_log=False,
+        # On SIGTERM/SIGINT, requests in flight get this long to finish before uvicorn
+        # cancels them; a store write already started still commits whole (the store
+        # closes after it), one not yet started never begins.
+        timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
     )
     server = uvicorn.Server(config)
     print(

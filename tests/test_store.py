@@ -35,7 +35,7 @@ from server.store import (
     Store,
     StoreError,
 )
-from server.store.sqlite import MIGRATIONS
+from server.store.sqlite import MIGRATIONS, StoreLocked
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -91,7 +91,7 @@ def run_child(code: str, *args: str, timeout: float = 30.0) -> subprocess.Comple
 def test_sqlite_store_satisfies_the_store_protocol(store: SqliteStore) -> None:
     assert isinstance(store, Store)
     assert store.ping()
-    assert store.schema_version() == SCHEMA_VERSION == 1
+    assert store.schema_version() == SCHEMA_VERSION == 2
 
 
 def test_map_crud_and_store_set_timestamps(store: SqliteStore) -> None:
@@ -641,7 +641,7 @@ def test_newer_schema_version_is_refused_with_a_clear_message(db_path: Path) -> 
         SqliteStore(db_path)
     message = str(err.value)
     assert str(db_path) in message
-    assert "schema version 7" in message and "up to 1" in message and "newer" in message
+    assert "schema version 7" in message and "up to 2" in message and "newer" in message
     raw = sqlite3.connect(db_path)
     assert raw.execute("PRAGMA user_version").fetchone()[0] == 7  # left untouched
     raw.close()
@@ -657,14 +657,14 @@ def test_migration_hook_applies_missing_steps_in_order(db_path: Path) -> None:
         ("UPDATE beacons SET note = 'v3:' || id", "CREATE INDEX beacons_note ON beacons(note)"),
     )
     with SqliteStore(db_path, migrations=v3) as s:
-        assert s.schema_version() == 3
+        assert s.schema_version() == SCHEMA_VERSION + 2
         assert s.get_beacon("lab", "b1").radius == 1.5  # data kept
     raw = sqlite3.connect(db_path)
     assert raw.execute("SELECT note FROM beacons").fetchall() == [("v3:b1",)]
     raw.close()
     with SqliteStore(db_path, migrations=v3) as s:  # already current: nothing re-applied
-        assert s.schema_version() == 3
-    with pytest.raises(SchemaVersionError, match="schema version 3"):
+        assert s.schema_version() == SCHEMA_VERSION + 2
+    with pytest.raises(SchemaVersionError, match=f"schema version {SCHEMA_VERSION + 2}"):
         SqliteStore(db_path)
 
 
@@ -674,7 +674,7 @@ def test_failed_migration_leaves_the_previous_version(db_path: Path) -> None:
     with pytest.raises(StoreError, match="schema migration failed"):
         SqliteStore(db_path, migrations=broken)
     with SqliteStore(db_path) as s:
-        assert s.schema_version() == 1
+        assert s.schema_version() == SCHEMA_VERSION
     raw = sqlite3.connect(db_path)
     tables = {r[0] for r in raw.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     raw.close()
@@ -756,3 +756,149 @@ def test_concurrent_writes_from_four_threads_all_land(db_path: Path, shared: boo
     finally:
         for s in set(stores):
             s.close()
+
+
+# --------------------------------------------------------------------------- ownership
+
+OWNER_CHILD = """
+import sys
+from server.store import SqliteStore
+s = SqliteStore(sys.argv[1], owner="child-server")
+print("owning", flush=True)
+sys.stdin.read()  # hold the lock until killed
+"""
+
+
+def test_one_owner_per_database_and_a_killed_owner_leaves_no_lock(db_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    child = subprocess.Popen(
+        [sys.executable, "-c", OWNER_CHILD, str(db_path)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "owning"
+        with pytest.raises(StoreLocked) as err:
+            SqliteStore(db_path, owner="second-server")
+        message = str(err.value)
+        assert str(db_path) in message and f"pid={child.pid}" in message
+        assert "owner=child-server" in message and "in use by another BeaconLoc server" in message
+        assert isinstance(err.value, StoreError)  # callers that catch StoreError see it too
+        with SqliteStore(db_path) as reader:  # tools and tests (no owner) still open it
+            assert reader.count_maps() == 0
+            reader.create_map(lab())
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+        for f in (child.stdin, child.stdout, child.stderr):
+            assert f is not None
+            f.close()
+    # kill -9 released it: the next owner starts, and its own close releases it again.
+    with SqliteStore(db_path, owner="next-server") as s:
+        assert [m.id for m in s.list_maps()] == ["lab"]
+    with SqliteStore(db_path, owner="after-close") as s:
+        assert s.count_maps() == 1
+        with pytest.raises(StoreLocked, match="owner=after-close"):
+            SqliteStore(db_path, owner="same-process-twice")
+    assert Path(f"{db_path}.lock").exists()  # the lock file stays; the kernel's lock is gone
+
+
+def test_a_refused_owner_leaves_the_owners_lock_as_it_was(db_path: Path) -> None:
+    lock = Path(f"{db_path}.lock")
+    with SqliteStore(db_path, owner="first"):
+        for _ in range(2):
+            with pytest.raises(StoreLocked, match="owner=first"):
+                SqliteStore(db_path, owner="second")
+        assert lock.read_text() == f"pid={os.getpid()} owner=first\n"
+    with SqliteStore(":memory:", owner="memory") as m:  # nothing to share, nothing locked
+        m.create_map(lab())
+
+
+# --------------------------------------------------------------------------- responsiveness
+
+
+def test_reads_of_other_maps_go_on_while_a_big_delete_is_in_progress(db_path: Path) -> None:
+    """A reader thread completes reads of another map, and ``ping``, between the start and
+    the end of a delete (held open by a progress handler until the reader says done)."""
+    with SqliteStore(db_path) as s:
+        s.create_map(lab("other"))
+        s.replace_landmarks("other", landmarks(range(50)))
+        s.create_map(lab("big"))
+        s.replace_landmarks("big", landmarks(range(5000)))
+        writer = s._conn
+        assert writer is not None
+        deleting, reader_done = threading.Event(), threading.Event()
+        in_delete = threading.Event()
+        read: list[int] = []
+        pinged: list[bool] = []
+
+        def trace(sql: str) -> None:
+            if sql.startswith("DELETE FROM maps"):
+                in_delete.set()
+
+        def progress() -> int:
+            if in_delete.is_set() and not deleting.is_set():
+                deleting.set()
+                reader_done.wait(timeout=60)  # the delete stays in progress meanwhile
+            return 0
+
+        def reader() -> None:
+            if deleting.wait(timeout=60):
+                read.append(len(s.get_landmarks("other")))
+                read.append(s.count_maps())
+                pinged.append(s.ping())
+            reader_done.set()
+
+        writer.set_trace_callback(trace)
+        writer.set_progress_handler(progress, 100)
+        t = threading.Thread(target=reader)
+        t.start()
+        try:
+            s.delete_map("big")
+        finally:
+            writer.set_progress_handler(None, 0)
+            writer.set_trace_callback(None)
+            t.join(timeout=60)
+        finished_before_delete_ended = reader_done.is_set() and read == [50, 2]
+        assert deleting.is_set(), "the delete never ran"
+        assert finished_before_delete_ended, read
+        assert pinged == [True]
+        assert s.count_maps() == 1 and s.count_landmarks("other") == 50
+
+
+def test_a_map_created_with_its_landmarks_is_all_or_nothing(store: SqliteStore) -> None:
+    made = store.create_map(lab("full"), landmarks(range(300)))
+    assert made.id == "full" and store.count_landmarks("full") == 300
+    bad = [*landmarks(range(10)), LooseLandmark(id=3, x=0.0, y=0.0)]  # id 3 twice
+    with pytest.raises((InvalidRecord, StoreError)):
+        store.create_map(lab("half"), bad)
+    assert [m.id for m in store.list_maps()] == ["full"]  # no map without its landmarks
+
+
+def test_schema_1_files_are_migrated_keeping_every_row_and_foreign_key(db_path: Path) -> None:
+    with SqliteStore(db_path, migrations=MIGRATIONS[:1]) as old:
+        old.create_map(lab("lab", name="n" * 100_000))
+        old.replace_landmarks("lab", landmarks(range(20)))
+        old.create_beacon("lab", beacon())
+        before = (old.list_maps(), old.get_landmarks("lab"), old.list_beacons("lab"))
+        rev = old.revision("lab")
+    with SqliteStore(db_path) as s:
+        assert s.schema_version() == SCHEMA_VERSION
+        assert (s.list_maps(), s.get_landmarks("lab"), s.list_beacons("lab")) == before
+        assert s.revision("lab") == rev
+        s.delete_map("lab")  # the cascade still holds after the rebuild
+        raw = sqlite3.connect(db_path)
+        try:
+            assert raw.execute("SELECT count(*) FROM landmarks").fetchone()[0] == 0
+            assert raw.execute("SELECT count(*) FROM beacons").fetchone()[0] == 0
+            sql = raw.execute("SELECT sql FROM sqlite_master WHERE name = 'maps'").fetchone()[0]
+            # A rowid table: the foreign-key check of a landmark insert reads the key's
+            # index, never the map's row (a 10 MB name made each insert read 10 MB).
+            assert "WITHOUT ROWID" not in sql
+        finally:
+            raw.close()
+        with pytest.raises(NotFound):
+            s.add_landmarks("lab", landmarks([1]))

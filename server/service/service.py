@@ -709,14 +709,7 @@ class LocalizationService:
         return n
 
     def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
-        out = self.store.create_map(record)
-        if landmarks:
-            try:
-                self.store.replace_landmarks(record.id, landmarks)
-            except Exception:
-                self.store.delete_map(record.id)  # all or nothing: no map without its landmarks
-                raise
-        return out
+        return self.store.create_map(record, landmarks)  # one transaction: all or nothing
 
     def delete_map(self, map_id: str) -> None:
         in_use = [s.robot_id for s in list(self._sessions.values()) if s.map.map_id == map_id]

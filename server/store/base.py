@@ -307,8 +307,9 @@ class Store(Protocol):
     """
 
     # maps
-    def create_map(self, record: MapRecord) -> MapRecord:
-        """Store a new map (timestamps set by the store). ``Conflict`` if the id exists."""
+    def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
+        """Store a new map with its ``landmarks``, atomically (timestamps set by the store).
+        ``Conflict`` if the id exists."""
         ...
 
     def get_map(self, map_id: str) -> MapRecord:

@@ -5,14 +5,24 @@ is one ``BEGIN IMMEDIATE … COMMIT`` transaction and returns only after the COM
 time the WAL has been fsynced — an acknowledged write survives a crash of the process or of
 the machine. Any error rolls the whole transaction back (all or nothing).
 
-Concurrency. One ``SqliteStore`` holds a single connection (``check_same_thread=False``)
-guarded by a ``threading.Lock``: calls from different threads are serialized, which is what
-SQLite does with writers anyway and keeps ``":memory:"`` databases (one per connection)
-working. Several processes (or several ``SqliteStore`` objects) may open the same file: WAL
-lets readers proceed while one writer writes, and writers wait for each other up to
+Concurrency. Writes go through one connection guarded by a ``threading.Lock`` (calls
+from different threads are serialized, which is what SQLite does with writers anyway).
+Reads use connections of their own (a small pool, one per concurrently reading thread),
+each read one transaction: in WAL mode a reader sees the last committed state and is never
+blocked by a write in progress, so a long write (replacing a 100k-landmark map) does not
+stall the reads of other maps, ``ping`` or ``/readyz``. A ``":memory:"`` database (one per
+connection) reads through the writer's connection instead. Several processes (or several
+``SqliteStore`` objects) may open the same file: writers wait for each other up to
 ``busy_timeout`` seconds before ``StoreError`` is raised. Do not share a store across
 ``fork()``; open one per process. To run several server instances on separate machines, use
 a client-server database behind the same ``Store`` interface.
+
+Ownership. ``SqliteStore(path, owner="...")`` (what the server does) also takes an
+exclusive ``flock`` on ``<path>.lock`` beside the database for the store's lifetime, so a
+second server on the same file refuses to start (``StoreLocked``, naming the file and the
+owner's pid and name). The kernel drops the lock when the process ends in any way, ``kill
+-9`` included: there is no stale pid file to clean up. Stores opened without ``owner``
+(tools, tests, read-only commands) take no lock.
 
 Schema. ``PRAGMA user_version`` holds the schema version. ``MIGRATIONS[k]`` is the list of
 SQL statements that upgrade version ``k`` to ``k + 1``; at open, the missing ones are applied
@@ -25,6 +35,8 @@ Units and frames are those of ``server.store.base``: metres, world frame, Unix s
 from __future__ import annotations
 
 import dataclasses
+import fcntl
+import os
 import sqlite3
 import threading
 import time
@@ -106,6 +118,33 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
         ) WITHOUT ROWID""",
         "INSERT INTO counters (name, value) VALUES ('revision', 0)",
     ),
+    # 1 -> 2: maps becomes a rowid table. As WITHOUT ROWID its whole row (a long name
+    # included) was the primary-key b-tree entry, and the foreign-key check of every
+    # landmark insert read it: 3 ms a row with a 10 MB name, minutes for a 100k map. Now
+    # the key is in its own index and the check never touches the row. (Run with foreign
+    # keys off, so dropping the old table cascades nothing; checked before the commit.)
+    (
+        """CREATE TABLE maps_v2 (
+            id          TEXT PRIMARY KEY NOT NULL,
+            name        TEXT NOT NULL,
+            frame       TEXT NOT NULL,
+            room_xmin   REAL,
+            room_ymin   REAL,
+            room_xmax   REAL,
+            room_ymax   REAL,
+            source      TEXT NOT NULL,
+            created_at  REAL NOT NULL,
+            updated_at  REAL NOT NULL,
+            revision    INTEGER NOT NULL,
+            CHECK ((room_xmin IS NULL AND room_ymin IS NULL
+                    AND room_xmax IS NULL AND room_ymax IS NULL)
+                OR (room_xmin < room_xmax AND room_ymin < room_ymax))
+        )""",
+        "INSERT INTO maps_v2 SELECT id, name, frame, room_xmin, room_ymin, room_xmax, room_ymax, "
+        "source, created_at, updated_at, revision FROM maps",
+        "DROP TABLE maps",
+        "ALTER TABLE maps_v2 RENAME TO maps",
+    ),
 )
 """``MIGRATIONS[k]`` upgrades schema version ``k`` to ``k + 1``. Append; never edit."""
 
@@ -173,12 +212,59 @@ def _lookup_id(field: str, value: object) -> str:
     return value
 
 
+class StoreLocked(StoreError):
+    """Another live process owns the database (``SqliteStore(..., owner=...)``)."""
+
+
+class _OwnerLock:
+    """An exclusive ``flock`` on ``<database>.lock``, held until :meth:`release`.
+
+    The file says who holds it (``pid=<pid> owner=<name>``) for the refusal's message; the
+    lock itself is the kernel's, released when the process dies however it dies.
+    """
+
+    def __init__(self, db_path: str, owner: str) -> None:
+        self.path = f"{db_path}.lock"
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by children
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _read_holder(fd)
+            os.close(fd)
+            raise StoreLocked(
+                f"{db_path} is in use by another BeaconLoc server ({holder or 'pid unknown'}; "
+                f"lock {self.path}). One server owns a database: stop that one, or give this "
+                "one another --db / BEACONLOC_DB_PATH."
+            ) from None
+        except OSError as exc:
+            os.close(fd)
+            raise StoreError(f"cannot lock {self.path}: {exc}") from exc
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid={os.getpid()} owner={owner}\n".encode(), 0)
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with suppress(OSError):  # the next owner overwrites the holder line
+                os.close(self._fd)  # closing the only descriptor releases the flock
+            self._fd = None
+
+
+def _read_holder(fd: int) -> str:
+    with suppress(OSError):
+        return os.pread(fd, 300, 0).decode(errors="replace").strip()
+    return ""
+
+
 class SqliteStore:
     """A ``Store`` on one SQLite file (or ``":memory:"``); see the module docstring.
 
     ``path``: the database file; missing parent directories are created. ``busy_timeout``:
     seconds a writer waits for another process's write lock before ``StoreError``.
     ``migrations``: the schema steps (defaults to ``MIGRATIONS``; overridable for tests).
+    ``owner``: the name of the server that owns the database; when given, the store takes
+    the database's owner lock (``StoreLocked`` if another process holds it), see the module
+    docstring. Tools and tests that only look leave it None.
     """
 
     def __init__(
@@ -187,31 +273,53 @@ class SqliteStore:
         *,
         busy_timeout: float = 5.0,
         migrations: Sequence[Sequence[str]] = MIGRATIONS,
+        owner: str | None = None,
     ) -> None:
         self._path = str(path)
         self._lock = threading.Lock()
         self._migrations = tuple(tuple(step) for step in migrations)
-        in_memory = self._path == ":memory:"
+        self._busy_timeout = busy_timeout
+        self._in_memory = in_memory = self._path == ":memory:"
+        self._readers: list[sqlite3.Connection] = []  # idle read connections
+        self._readers_lock = threading.Lock()
+        self._closed = False
+        self._owner_lock: _OwnerLock | None = None
         if not in_memory:
             Path(self._path).parent.mkdir(parents=True, exist_ok=True)
+            if owner is not None:
+                self._owner_lock = _OwnerLock(self._path, owner)
         try:
-            conn = sqlite3.connect(
+            conn = self._connect()
+        except BaseException:
+            self._release_owner()
+            raise
+        try:
+            self._configure(conn, busy_timeout, in_memory)
+            self._migrate(conn)
+            conn.execute("PRAGMA foreign_keys = ON")
+        except BaseException:
+            conn.close()
+            self._release_owner()
+            raise
+        self._conn: sqlite3.Connection | None = conn
+
+    # ------------------------------------------------------------------ opening
+
+    def _connect(self) -> sqlite3.Connection:
+        try:
+            return sqlite3.connect(
                 self._path,
-                timeout=busy_timeout,
+                timeout=self._busy_timeout,
                 isolation_level=None,  # autocommit; transactions are explicit BEGIN … COMMIT
                 check_same_thread=False,
             )
         except sqlite3.Error as exc:
             raise StoreError(f"cannot open SQLite database {self._path}: {exc}") from exc
-        try:
-            self._configure(conn, busy_timeout, in_memory)
-            self._migrate(conn)
-        except BaseException:
-            conn.close()
-            raise
-        self._conn: sqlite3.Connection | None = conn
 
-    # ------------------------------------------------------------------ opening
+    def _release_owner(self) -> None:
+        if self._owner_lock is not None:
+            self._owner_lock.release()
+            self._owner_lock = None
 
     def _configure(self, conn: sqlite3.Connection, busy_timeout: float, in_memory: bool) -> None:
         try:
@@ -224,7 +332,6 @@ class SqliteStore:
                     "is the file on a filesystem without shared-memory support?"
                 )
             conn.execute("PRAGMA synchronous = FULL")
-            conn.execute("PRAGMA foreign_keys = ON")
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"cannot open {self._path} as a SQLite database: {exc}") from exc
 
@@ -238,6 +345,9 @@ class SqliteStore:
             )
 
     def _migrate(self, conn: sqlite3.Connection) -> None:
+        # Foreign keys stay off while migrating (a step may rebuild a parent table; dropping
+        # the old one must not cascade) and are checked before each step commits.
+        conn.execute("PRAGMA foreign_keys = OFF")
         while True:
             try:
                 conn.execute("BEGIN IMMEDIATE")
@@ -249,6 +359,11 @@ class SqliteStore:
                         return
                     for statement in self._migrations[version]:
                         conn.execute(statement)
+                    broken = conn.execute("PRAGMA foreign_key_check").fetchall()
+                    if broken:
+                        raise sqlite3.IntegrityError(
+                            f"step {version} -> {version + 1} breaks foreign keys: {broken[:5]}"
+                        )
                     conn.execute(f"PRAGMA user_version = {version + 1}")
                     conn.execute("COMMIT")
                 except BaseException:
@@ -270,27 +385,64 @@ class SqliteStore:
             raise StoreError(f"store {self._path} is closed")
         return self._conn
 
+    def _take_reader(self) -> sqlite3.Connection:
+        with self._readers_lock:
+            if self._closed:
+                raise StoreError(f"store {self._path} is closed")
+            if self._readers:
+                return self._readers.pop()
+        conn = self._connect()
+        try:
+            conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout * 1000)}")
+            conn.execute("PRAGMA query_only = ON")
+        except sqlite3.Error as exc:
+            conn.close()
+            raise StoreError(f"{self._path}: {exc}") from exc
+        return conn
+
+    def _give_back(self, conn: sqlite3.Connection) -> None:
+        with self._readers_lock:
+            if not self._closed:
+                self._readers.append(conn)
+                return
+        conn.close()
+
     @contextmanager
     def _tx(self, *, write: bool) -> Iterator[sqlite3.Connection]:
-        """One transaction under the lock: committed on success, rolled back on any error.
+        """One transaction: committed on success, rolled back on any error.
 
-        Writes take SQLite's write lock up front (``BEGIN IMMEDIATE``) so that they wait for
-        other writers (``busy_timeout``) instead of failing half-way. ``sqlite3`` errors come
-        out as ``StoreError``.
+        Writes run on the writer connection under the lock and take SQLite's write lock up
+        front (``BEGIN IMMEDIATE``) so that they wait for other writers (``busy_timeout``)
+        instead of failing half-way. Reads run on a reader connection of their own (in a
+        ``":memory:"`` database, on the writer's under the lock). ``sqlite3`` errors come out
+        as ``StoreError``.
         """
-        with self._lock:
-            conn = self._live()
-            try:
-                conn.execute("BEGIN IMMEDIATE" if write else "BEGIN")
+        if write or self._in_memory:
+            with self._lock:
+                conn = self._live()
+                with self._transaction(conn, "BEGIN IMMEDIATE" if write else "BEGIN"):
+                    yield conn
+            return
+        conn = self._take_reader()
+        try:
+            with self._transaction(conn, "BEGIN"):
                 yield conn
-                conn.execute("COMMIT")
-            except BaseException as exc:
-                if conn.in_transaction:
-                    with suppress(sqlite3.Error):  # the original error is worth reporting
-                        conn.execute("ROLLBACK")
-                if isinstance(exc, sqlite3.Error):
-                    raise StoreError(f"{self._path}: {exc}") from exc
-                raise
+        finally:
+            self._give_back(conn)
+
+    @contextmanager
+    def _transaction(self, conn: sqlite3.Connection, begin: str) -> Iterator[None]:
+        try:
+            conn.execute(begin)
+            yield
+            conn.execute("COMMIT")
+        except BaseException as exc:
+            if conn.in_transaction:
+                with suppress(sqlite3.Error):  # the original error is worth reporting
+                    conn.execute("ROLLBACK")
+            if isinstance(exc, sqlite3.Error):
+                raise StoreError(f"{self._path}: {exc}") from exc
+            raise
 
     @staticmethod
     def _require_map(conn: sqlite3.Connection, map_id: str) -> None:
@@ -309,10 +461,12 @@ class SqliteStore:
 
     # ------------------------------------------------------------------ maps
 
-    def create_map(self, record: MapRecord) -> MapRecord:
-        """Store a new map with ``created_at = updated_at = now``. ``Conflict`` if it exists."""
+    def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
+        """Store a new map, with ``landmarks`` if given, in one transaction (all or nothing),
+        with ``created_at = updated_at = now``. ``Conflict`` if it exists."""
         if not isinstance(record, MapRecord):
             raise InvalidRecord("map: must be a MapRecord", field="map")
+        batch = check_landmark_batch(landmarks)
         now = time.time()
         rec = dataclasses.replace(record, created_at=now, updated_at=now)  # re-validates
         room = rec.room if rec.room is not None else (None, None, None, None)
@@ -323,6 +477,7 @@ class SqliteStore:
                 f"INSERT INTO maps ({_MAP_COLS}, revision) VALUES (?,?,?,?,?,?,?,?,?,?,0)",
                 (rec.id, rec.name, rec.frame, *room, rec.source, now, now),
             )
+            self._insert_landmarks(conn, rec.id, batch)
             self._touch(conn, rec.id, now)
         return rec
 
@@ -394,12 +549,18 @@ class SqliteStore:
         with self._tx(write=True) as conn:
             self._require_map(conn, map_id)
             conn.execute("DELETE FROM landmarks WHERE map_id = ?", (map_id,))
-            conn.executemany(
-                f"INSERT INTO landmarks (map_id, {_LANDMARK_COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                [_landmark_row(map_id, lm) for lm in batch],
-            )
+            self._insert_landmarks(conn, map_id, batch)
             self._touch(conn, map_id, time.time())
         return len(batch)
+
+    @staticmethod
+    def _insert_landmarks(
+        conn: sqlite3.Connection, map_id: str, batch: Sequence[LandmarkRecord]
+    ) -> None:
+        conn.executemany(
+            f"INSERT INTO landmarks (map_id, {_LANDMARK_COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+            (_landmark_row(map_id, lm) for lm in batch),
+        )
 
     def add_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
         """Add landmarks (atomic). ``Conflict`` naming the ids already in the map."""
@@ -564,30 +725,48 @@ class SqliteStore:
         return int(row[0])
 
     def ping(self, *, timeout: float = 2.0) -> bool:
-        """True if the database answers a query within ``timeout`` seconds. Never raises."""
-        if not self._lock.acquire(timeout=timeout):
-            return False
-        try:
-            if self._conn is None:
+        """True if the database answers a query within ``timeout`` seconds. Never raises.
+
+        On a file it asks through a reader connection, so a long write does not make it fail.
+        """
+        if self._in_memory:
+            if not self._lock.acquire(timeout=timeout):
                 return False
-            self._conn.execute("SELECT value FROM counters WHERE name = 'revision'").fetchone()
+            try:
+                if self._conn is None:
+                    return False
+                self._conn.execute("SELECT value FROM counters WHERE name = 'revision'").fetchone()
+                return True
+            except sqlite3.Error:
+                return False
+            finally:
+                self._lock.release()
+        try:
+            with self._tx(write=False) as conn:
+                conn.execute("SELECT value FROM counters WHERE name = 'revision'").fetchone()
             return True
-        except sqlite3.Error:
+        except StoreError:
             return False
-        finally:
-            self._lock.release()
 
     def schema_version(self) -> int:
         """The open database's schema version (``PRAGMA user_version``)."""
-        with self._lock:
-            return int(self._live().execute("PRAGMA user_version").fetchone()[0])
+        with self._tx(write=False) as conn:
+            return int(conn.execute("PRAGMA user_version").fetchone()[0])
 
     def close(self) -> None:
-        """Close the connection. Idempotent; later calls (except ``ping``) raise ``StoreError``."""
+        """Close the connections (after the write in progress, if any, has committed) and
+        release the owner lock. Idempotent; later calls (except ``ping``) raise
+        ``StoreError``."""
         with self._lock:
+            with self._readers_lock:
+                self._closed = True
+                idle, self._readers = self._readers, []
+            for conn in idle:
+                conn.close()
             if self._conn is not None:
                 self._conn.close()
                 self._conn = None
+            self._release_owner()
 
     def __enter__(self) -> SqliteStore:
         return self
