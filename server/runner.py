@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -185,15 +186,31 @@ def run(args: argparse.Namespace) -> int:
     )
     if viewer is not None:
         print(f"beaconloc server: 3D viewer {viewer.url}", flush=True)
+    previous = signal.signal(signal.SIGTERM, _terminated)
     try:
         server.run()
+    except _Terminated:
+        log.info("SIGTERM: the REST server stopped")
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if viewer is not None:
             viewer.stop()
         holder.close()
         service.stop()
-        store.close()
+        store.close()  # after the write in progress, if any, has committed
+        log.info("stopped: viewer, bus, workers and store closed")
     return 0
+
+
+class _Terminated(Exception):
+    """SIGTERM arrived (uvicorn re-raises it once its own graceful shutdown is done)."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    # uvicorn handles SIGTERM while serving, then restores this handler and raises the
+    # signal again; with the default handler the process would die there, before the bus,
+    # the workers and the store are closed (and the owner lock released in order).
+    raise _Terminated
 
 
 def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
