@@ -23,10 +23,17 @@ from typing import Any
 MAP_ID = "paper-world"
 
 
-def _free(port: int) -> bool:
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a server can listen on ``host:port`` now: nothing listens there.
+
+    The probe binds with ``SO_REUSEADDR``, as uvicorn and zenoh do, so the TIME_WAIT
+    sockets that the connections of a just-stopped demo leave behind (for up to a minute)
+    do not count as "in use"; a listener does.
+    """
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind(("127.0.0.1", port))
+            s.bind((host, port))
         except OSError:
             return False
     return True
@@ -120,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         (args.viewer_port, "--viewer-port"),
     )
     for port, what in ports:
-        if not _free(port):
+        if not port_free(port):
             print(f"error: port {port} ({what}) is in use; pick another", file=sys.stderr)
             return 2
     args.data.mkdir(parents=True, exist_ok=True)
