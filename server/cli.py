@@ -98,6 +98,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "EKF-SLAM update and predict time against landmark count",
     ),
+    "store": (
+        "server.experiments.bench_store",
+        "add_arguments",
+        "run",
+        "replace and delete a 100k-landmark map while another map is read: times, worst read",
+    ),
     "mrpt": (
         "server.experiments.bench_mrpt",
         "add_arguments",

@@ -67,3 +67,14 @@ def test_a_short_soak_reports_every_figure(tmp_path: Path) -> None:
     assert len(r.rss_samples) >= 4 and r.per_minute_p99_ms
     assert set(r.verdict) == {"p99_ms<=20", "dropped<=0.1%", "no_errors", "rss_bounded"}
     json.dumps(argparse.Namespace(**{"x": r.p99_ms}).__dict__)  # the figures are plain floats
+
+
+def test_bench_store_replaces_and_deletes_while_reading(capsys: pytest.CaptureFixture[str]) -> None:
+    assert (
+        main(["bench", "store", "--landmarks", "3000", "--runs", "1", "--name-bytes", "5000"]) == 0
+    )
+    out = capsys.readouterr().out
+    row = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert len(row) == 1, out
+    replace, validate, delete, worst, reads = (float(c) for c in row[0].strip("|").split("|"))
+    assert replace >= validate > 0 and delete > 0 and worst > 0 and reads >= 1, out
