@@ -38,6 +38,7 @@ def _certificates(d: Path) -> None:
         ("robot-r1", "robot-r1", "ext-client.cnf"),
         ("robot-r2", "robot-r2", "ext-client.cnf"),
         ("stranger", "stranger", "ext-client.cnf"),
+        ("operator", "beaconloc-operator", "ext-client.cnf"),
     ]:
         _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}-key.pem", "-out",
                  f"{name}.csr", "-subj", f"/CN={cn}", cwd=d)  # fmt: skip
@@ -63,6 +64,16 @@ class Inbox:
                     return True
             time.sleep(0.05)
         return False
+
+
+def wait_count(inbox: Inbox, key: str, n: int, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with inbox.lock:
+            if inbox.keys.count(key) >= n:
+                return True
+        time.sleep(0.05)
+    return False
 
 
 def _robot_session(d: Path, name: str, endpoint: str, monkeypatch: pytest.MonkeyPatch):
@@ -134,6 +145,45 @@ def test_the_tls_acl_router_config_admits_and_confines(
         time.sleep(0.5)
         assert at_server.keys.count("beaconloc/robot/r1/odom") == 1, at_server.keys
         assert at_server.keys.count("beaconloc/robot/r1/beacons") == 1, at_server.keys
+
+        # Commands (robot/<id>/cmd, the kidnap): only the server and the operator may send
+        # them; a robot receives its own only and can send none, not even to itself.
+        at_r1_cmd, at_r2_cmd = Inbox(), Inbox()
+        r1.declare_subscriber("beaconloc/robot/r1/cmd", at_r1_cmd)
+        r1.declare_subscriber("beaconloc/robot/r2/cmd", at_r1_cmd)  # denied: not its own
+        r2 = _robot_session(tmp_path, "robot-r2", endpoint, monkeypatch)
+        opened.append(r2)
+        r2.declare_subscriber("beaconloc/robot/r2/cmd", at_r2_cmd)
+        operator = _robot_session(tmp_path, "operator", endpoint, monkeypatch)
+        opened.append(operator)
+        # (Another session with r1's certificate: a session delivers its own puts to its
+        # own subscribers without the router, which is no one's business but its own.)
+        r1_forger = _robot_session(tmp_path, "robot-r1", endpoint, monkeypatch)
+        opened.append(r1_forger)
+        time.sleep(1.0)  # declarations travel
+        r1_forger.put("beaconloc/robot/r2/cmd", b"forged by r1")
+        r1_forger.put("beaconloc/robot/r1/cmd", b"forged by r1")
+        stranger.put("beaconloc/robot/r1/cmd", b"forged by a stranger")
+        operator.put("beaconloc/robot/r1/odom", b"forged by the operator")
+        operator.put("beaconloc/robot/r2/cmd", b"kidnap r2")
+        server.publish("beaconloc/robot/r1/cmd", b"kidnap r1")
+        assert at_r2_cmd.wait("beaconloc/robot/r2/cmd"), at_r2_cmd.keys
+        assert at_r1_cmd.wait("beaconloc/robot/r1/cmd"), at_r1_cmd.keys
+        r1.put("beaconloc/robot/r1/odom", b"marker")  # what came before it has arrived
+        assert wait_count(at_server, "beaconloc/robot/r1/odom", 2), at_server.keys
+        time.sleep(0.5)
+        assert at_r1_cmd.keys == ["beaconloc/robot/r1/cmd"], at_r1_cmd.keys  # the server's
+        assert at_r2_cmd.keys == ["beaconloc/robot/r2/cmd"], at_r2_cmd.keys  # the operator's
+        assert at_server.keys.count("beaconloc/robot/r1/odom") == 2, at_server.keys
+        server_cmds = Inbox()
+        server.subscribe("beaconloc/robot/*/cmd", server_cmds)
+        sync_marker = "beaconloc/robot/r1/beacons"
+        time.sleep(1.0)
+        r2.put("beaconloc/robot/r2/cmd", b"forged by r2")
+        r1.put(sync_marker, b"marker")
+        assert wait_count(at_server, sync_marker, 2), at_server.keys
+        time.sleep(0.5)
+        assert server_cmds.keys == [], server_cmds.keys
 
         # Without a client certificate, or without TLS, no session at all.
         for connect, tls in [
