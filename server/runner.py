@@ -54,7 +54,11 @@ class BusHolder:
                 root_ca=st.zenoh_tls_root_ca, cert=st.zenoh_tls_cert, key=st.zenoh_tls_key
             )
         try:
-            bus = ZenohBus.open(connect=list(st.zenoh_connect), tls=tls)
+            bus = ZenohBus.open(
+                connect=list(st.zenoh_connect),
+                tls=tls,
+                max_payload_bytes=st.zenoh_max_payload_bytes,
+            )
         except Exception as err:  # a bad endpoint string, say
             self.error = str(err)
             log.error("cannot open the Zenoh session: %s", err)

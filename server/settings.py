@@ -74,6 +74,13 @@ class Settings(BaseSettings):
     max_clock_jump_s: float = Field(
         30.0, gt=0, description="A robot time this far from the robot's latest is a clock jump."
     )
+    zenoh_max_payload_bytes: int = Field(
+        1 << 20,
+        ge=64 * 1024,
+        description="Largest Zenoh payload the server accepts (bytes); bigger ones are dropped "
+        "before decoding and counted as rejected 'oversize'. The largest valid message "
+        "(MAX_READINGS beacon ids, or MAX_FEATURES visual features) is about 0.3 MiB.",
+    )
     zenoh_tls_root_ca: str | None = Field(
         None, description="CA certificate (PEM) that the router's TLS certificate must chain to."
     )

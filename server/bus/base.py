@@ -31,13 +31,27 @@ class Closeable(Protocol):
 QueryHandler = Callable[[str], list[Sample]]
 """Called with the query's key expression; returns the replies (each with its own key)."""
 
+OversizeHandler = Callable[[str, int], None]
+"""Called with the key and the payload size (bytes) of a sample that a subscription
+dropped for being larger than its bus's ``max_payload_bytes``."""
+
 
 class Bus(Protocol):
     def publish(self, key: str, payload: bytes, *, encoding: str = "") -> None:
         """Publish one sample on a concrete key."""
 
-    def subscribe(self, key_expr: str, callback: Callable[[Sample], None]) -> Closeable:
-        """Call ``callback`` for every sample published on a key matching ``key_expr``."""
+    def subscribe(
+        self,
+        key_expr: str,
+        callback: Callable[[Sample], None],
+        *,
+        on_oversize: OversizeHandler | None = None,
+    ) -> Closeable:
+        """Call ``callback`` for every sample published on a key matching ``key_expr``.
+
+        A sample whose payload is over the bus's ``max_payload_bytes`` (if it has one) is
+        dropped before its payload is copied or reaches ``callback``; ``on_oversize(key,
+        size)`` hears of it."""
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         """Answer queries intersecting ``key_expr`` with ``handler``'s samples."""

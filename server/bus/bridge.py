@@ -1,7 +1,9 @@
 """Connects a :class:`~server.bus.base.Bus` to the localization service.
 
-Subscribes to every robot's ``odom``, ``landmarks`` and ``beacons`` (raw payloads go to
-the service's worker queues: the bus thread only enqueues), watches robot liveliness,
+Subscribes to every robot's ``odom``, ``landmarks``, ``beacons`` and ``features`` (raw
+payloads go to the service's worker queues: the bus thread only enqueues; a payload over
+the bus's ``max_payload_bytes`` is dropped by the bus and counted as rejected
+``oversize``), watches robot liveliness,
 publishes each new estimate on ``robot/<id>/pose``, answers pose queries, and holds this
 server's liveliness token.
 """
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 
 import numpy as np
 
@@ -54,7 +57,11 @@ class BusBridge:
         self._decls: list[Closeable] = []
         self._lock = threading.Lock()
         for topic in INPUT_TOPICS:
-            self._decls.append(bus.subscribe(keys.all_robots(topic), self._on_sample))
+            self._decls.append(
+                bus.subscribe(
+                    keys.all_robots(topic), self._on_sample, on_oversize=self._oversize_of(topic)
+                )
+            )
         self._decls.append(bus.watch_liveliness(keys.all_robots("alive"), self._on_alive))
         self._decls.append(bus.queryable(keys.all_robots("pose"), self._on_query))
         self._decls.append(bus.liveliness_token(keys.server_alive(instance)))
@@ -70,6 +77,13 @@ class BusBridge:
             return
         robot_id, topic = parsed
         self.service.ingest(robot_id, topic, sample.payload)
+
+    def _oversize_of(self, topic: str) -> Callable[[str, int], None]:
+        def on_oversize(key: str, size: int) -> None:
+            # The bus dropped the payload, over its cap: never copied, never queued.
+            self.service.reject("oversize", topic, f"key {key[:200]!r}: payload of {size} bytes")
+
+        return on_oversize
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_robot(key)

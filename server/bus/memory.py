@@ -21,7 +21,7 @@ from collections import deque
 from collections.abc import Callable
 
 from . import keyexpr
-from .base import Closeable, QueryHandler, Sample
+from .base import Closeable, OversizeHandler, QueryHandler, Sample
 
 __all__ = ["InMemoryBus", "InMemoryHub"]
 
@@ -61,10 +61,15 @@ class _Decl:
 
 class _Subscriber(_Decl):
     def __init__(
-        self, owner: InMemoryBus, key_expr: str, callback: Callable[[Sample], None]
+        self,
+        owner: InMemoryBus,
+        key_expr: str,
+        callback: Callable[[Sample], None],
+        on_oversize: OversizeHandler | None = None,
     ) -> None:
         super().__init__(owner, key_expr)
         self.callback = callback
+        self.on_oversize = on_oversize
 
 
 class _Queryable(_Decl):
@@ -122,17 +127,27 @@ class _Watcher(_Decl):
 class InMemoryBus:
     """A :class:`~server.bus.base.Bus` whose network is an :class:`InMemoryHub`."""
 
-    def __init__(self, hub: InMemoryHub | None = None) -> None:
+    def __init__(
+        self, hub: InMemoryHub | None = None, *, max_payload_bytes: int | None = None
+    ) -> None:
         self.hub = hub if hub is not None else InMemoryHub()
+        self.max_payload_bytes = max_payload_bytes
+        """Samples larger than this are dropped by this bus's subscriptions (None: no cap)."""
         self._lock = threading.Lock()
         self._decls: dict[int, _Decl] = {}
         self._closed = False
         self._published = 0
         self._received = 0
+        self._oversize = 0
 
-    def peer(self) -> InMemoryBus:
+    def peer(self, *, max_payload_bytes: int | None = None) -> InMemoryBus:
         """A new bus on the same hub (another "session" on the same router)."""
-        return InMemoryBus(self.hub)
+        return InMemoryBus(self.hub, max_payload_bytes=max_payload_bytes)
+
+    @property
+    def dropped_oversize(self) -> int:
+        """Samples this bus's subscriptions dropped for their size."""
+        return self._oversize
 
     @property
     def published(self) -> int:
@@ -162,6 +177,10 @@ class InMemoryBus:
         for sub in targets:
             if sub.closed:
                 continue
+            cap = sub.owner.max_payload_bytes
+            if cap is not None and len(sample.payload) > cap:
+                sub.owner._drop_oversize(sub.on_oversize, key, len(sample.payload))
+                continue
             with sub.owner._lock:
                 sub.owner._received += 1
             try:
@@ -169,11 +188,26 @@ class InMemoryBus:
             except Exception:
                 logger.exception("subscriber callback for %r failed on %r", sub.key_expr, key)
 
-    def subscribe(self, key_expr: str, callback: Callable[[Sample], None]) -> Closeable:
+    def subscribe(
+        self,
+        key_expr: str,
+        callback: Callable[[Sample], None],
+        *,
+        on_oversize: OversizeHandler | None = None,
+    ) -> Closeable:
         keyexpr.validate(key_expr)
-        sub = _Subscriber(self, key_expr, callback)
+        sub = _Subscriber(self, key_expr, callback, on_oversize)
         self._declare(sub)
         return sub
+
+    def _drop_oversize(self, on_oversize: OversizeHandler | None, key: str, size: int) -> None:
+        with self._lock:
+            self._oversize += 1
+        if on_oversize is not None:
+            try:
+                on_oversize(key, size)
+            except Exception:
+                logger.exception("oversize callback failed on %r", key)
 
     # -- query/reply -----------------------------------------------------------------------
 

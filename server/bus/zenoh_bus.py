@@ -14,7 +14,9 @@ reaches zenoh's thread.
 Semantics shared with :class:`~server.bus.memory.InMemoryBus`: invalid key expressions
 raise ValueError before anything reaches zenoh; after :meth:`ZenohBus.close`, publishing
 or declaring raises RuntimeError; an empty encoding string is sent as zenoh's default
-(``zenoh/bytes``) and received back as ``""``.
+(``zenoh/bytes``) and received back as ``""``; with ``max_payload_bytes`` set, a sample
+over it is dropped by every subscription before its payload leaves zenoh's buffer (the
+subscription's ``on_oversize(key, size)`` hears of it).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 import zenoh
 
 from . import keyexpr
-from .base import Closeable, QueryHandler, Sample
+from .base import Closeable, OversizeHandler, QueryHandler, Sample
 
 __all__ = ["DEFAULT_CONNECT", "ZenohBus", "at_shutdown", "zenoh_config"]
 
@@ -191,8 +193,12 @@ class _Declaration:
 class ZenohBus:
     """A :class:`~server.bus.base.Bus` on a zenoh session (which it owns and closes)."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, *, max_payload_bytes: int | None = None) -> None:
         self._session = session
+        self.max_payload_bytes = max_payload_bytes
+        """Samples larger than this are dropped by this bus's subscriptions before their
+        payload is copied out of zenoh (None: no cap)."""
+        self._oversize = 0
         self._lock = threading.Lock()
         self._count_lock = threading.Lock()
         self._closed = False
@@ -218,13 +224,15 @@ class ZenohBus:
         listen: Sequence[str] = (),
         wait_for_router: bool = True,
         tls: TlsFiles | None = None,
+        max_payload_bytes: int | None = None,
     ) -> ZenohBus:
         """Open a session (see :func:`zenoh_config`); in client mode with
-        ``wait_for_router`` this blocks until the router at ``connect`` is reachable."""
+        ``wait_for_router`` this blocks until the router at ``connect`` is reachable.
+        ``max_payload_bytes``: the subscriptions' payload cap (see :class:`ZenohBus`)."""
         cfg = zenoh_config(
             mode=mode, connect=connect, listen=listen, wait_for_router=wait_for_router, tls=tls
         )
-        return cls(zenoh.open(cfg))
+        return cls(zenoh.open(cfg), max_payload_bytes=max_payload_bytes)
 
     @property
     def session(self) -> zenoh.Session:
@@ -239,6 +247,11 @@ class ZenohBus:
     def received(self) -> int:
         """Samples delivered to this bus's subscribers."""
         return self._received
+
+    @property
+    def dropped_oversize(self) -> int:
+        """Samples this bus's subscriptions dropped for their size."""
+        return self._oversize
 
     @property
     def closed(self) -> bool:
@@ -272,9 +285,16 @@ class ZenohBus:
                 self._publishers[key] = pub
             return pub
 
-    def subscribe(self, key_expr: str, callback: Callable[[Sample], None]) -> Closeable:
+    def subscribe(
+        self,
+        key_expr: str,
+        callback: Callable[[Sample], None],
+        *,
+        on_oversize: OversizeHandler | None = None,
+    ) -> Closeable:
         keyexpr.validate(key_expr)
         decl = _Declaration(self, "subscriber", key_expr)
+        cap = self.max_payload_bytes
 
         def on_sample(zs: zenoh.Sample) -> None:
             if decl.closed:
@@ -282,6 +302,13 @@ class ZenohBus:
             try:
                 if zs.kind != zenoh.SampleKind.PUT:
                     return  # deletions are not part of this bus
+                if cap is not None and (size := len(zs.payload)) > cap:
+                    # Dropped before to_bytes(): the payload is never copied into Python.
+                    with self._count_lock:
+                        self._oversize += 1
+                    if on_oversize is not None:
+                        on_oversize(str(zs.key_expr), size)
+                    return
                 sample = _to_sample(zs)
                 with self._count_lock:
                     self._received += 1
