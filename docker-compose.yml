@@ -9,6 +9,10 @@
 # The variables interpolated here are on purpose never named like the BEACONLOC_* settings
 # that the processes read (BEACONLOC_ZENOH_CONNECT, BEACONLOC_DB_PATH, ...): a developer's
 # shell set up for a local run cannot leak its loopback addresses into the containers.
+# Secrets are the exception: BEACONLOC_API_TOKEN, from the shell or from an .env file beside
+# this one (`echo BEACONLOC_API_TOKEN=$(openssl rand -hex 32) > .env`), is given as it is
+# to the server (which then wants it on every write) and to setup (which sends it); unset
+# or empty, the REST API stays open, as without compose.
 # tests/integration/compose/ validates this file against the Compose Specification and runs
 # it as local processes (tests/integration/compose/local.py).
 
@@ -44,6 +48,7 @@ services:
       BEACONLOC_DB_PATH: ${BEACONLOC_DATA_DIR:-/data}/beaconloc.db
       BEACONLOC_DEFAULT_MAP: ${BEACONLOC_MAP:-paper-world}
       BEACONLOC_LOG_LEVEL: ${BEACONLOC_SERVER_LOG_LEVEL:-INFO}
+      BEACONLOC_API_TOKEN: ${BEACONLOC_API_TOKEN:-}
     volumes:
       - beaconloc-data:${BEACONLOC_DATA_DIR:-/data}
     ports:
@@ -68,6 +73,8 @@ services:
     <<: *beaconloc
     restart: "no"
     entrypoint: ["python", "-m", "deploy.register_world"]
+    environment:
+      BEACONLOC_API_TOKEN: ${BEACONLOC_API_TOKEN:-}  # sent on its REST writes
     command:
       - --api
       - http://${BEACONLOC_SERVER_HOST:-server}:${BEACONLOC_SERVER_REST_PORT:-8080}/api/v1

@@ -1,5 +1,6 @@
-"""Zenoh fuzz: over 10,000 malformed payloads on robot keys while two real simulated
-robots localize through a real router and a real server process.
+"""Zenoh fuzz: over 10,000 malformed payloads (a few of 8 MiB, over the bus's payload cap)
+on robot keys while two real simulated robots localize through a real router and a real
+server process.
 
 The server must stay up, count every bad message that reached it in ``/metrics`` by
 reason and kind (exactly), log each kind once per 10 s at most, and the real robots'
@@ -102,7 +103,9 @@ def _fuzz_cases(
             msg = LandmarkObservations(
                 **base, ids=i64([0, 1, 2]), ranges=b"\x00" * (1 << 19), bearings=f64([0.0] * 3)
             )
-            if i % 140 == 6:  # a few of these (they are large); the rest short
+            if i % 1400 == 6:  # 8 MiB: over the bus's payload cap, dropped before decoding
+                out.append((key, rng.bytes(8 << 20), ("oversize", topic)))
+            elif i % 140 == 6:  # a few of these (they are large); the rest short
                 out.append(
                     (KEYS.robot(rid, "landmarks"), encode(msg), ("malformed", "length_mismatch"))
                 )

@@ -41,6 +41,11 @@ CLIENT_VARIABLES = frozenset({"BEACONLOC_ZENOH_CONNECT", "BEACONLOC_ZENOH_LISTEN
 """Read by the clients (clients/transport.py) and the router (server/bus/router.py)."""
 FILE_VARIABLES = frozenset({"BEACONLOC_CONFIG_FILE"})
 """Read by server/settings.py itself (the optional config file)."""
+SECRET_VARIABLES = frozenset({"BEACONLOC_API_TOKEN"})
+"""Secrets: interpolated under their own name on purpose (the same token in the operator's
+shell or ``.env`` and in the stack), never with a value written in the file."""
+SECRET_USERS = {"BEACONLOC_API_TOKEN": ("server", "setup")}
+"""The services each secret must reach: the server checks the token, setup sends it."""
 PENDING_SETTINGS = {"BEACONLOC_VIEWER_PORT": "viewer_port"}
 """Set in docker-compose.yml ahead of the setting that reads it (the viewer, being built):
 accepted while ``Settings`` lacks the field, checked like any other once it has it."""
@@ -591,7 +596,13 @@ def default_problems(raw: Mapping[str, Any]) -> list[str]:
     for ref in references(raw):
         if ref.op not in (":-", "-"):
             out.append(f"{ref.where}: ${{{ref.name}}} has no default (write ${{{ref.name}:-...}})")
-        if ref.name in settings:
+        if ref.name in SECRET_VARIABLES:
+            if ref.arg:
+                out.append(
+                    f"{ref.where}: the secret {ref.name} has a default written in the file "
+                    f"(write ${{{ref.name}:-}})"
+                )
+        elif ref.name in settings:
             out.append(
                 f"{ref.where}: ${{{ref.name}}} is interpolated from the host, but {ref.name} "
                 "is also read by the processes: a local value would leak into the containers"
@@ -629,6 +640,28 @@ def problems(path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None) ->
         if is_zenoh(svc):
             out += _zenoh_problems(name, svc, compose_dir)
     out += _cross_problems(services, programs)
+    out += secret_problems(raw)
+    return out
+
+
+def secret_problems(raw: Mapping[str, Any]) -> list[str]:
+    """Each secret reaches the services that need it, from the host, not from the file."""
+    out = []
+    services = raw.get("services") or {}
+    for secret, users in SECRET_USERS.items():
+        for name in users:
+            env = service_environment(services.get(name) or {})
+            value = env.get(secret)
+            if value is None:
+                out.append(
+                    f"services.{name}.environment: no {secret} (write "
+                    f"{secret}: ${{{secret}:-}} so that the host's value reaches it)"
+                )
+            elif value != f"${{{secret}:-}}":
+                out.append(
+                    f"services.{name}.environment.{secret}: {value!r} is not the host's value "
+                    f"(write ${{{secret}:-}}; never a secret in the file)"
+                )
     return out
 
 

@@ -1,0 +1,65 @@
+"""``BEACONLOC_API_TOKEN`` from the host (the shell, or the ``.env`` file Compose reads)
+reaches the ``server`` and the ``setup`` services of docker-compose.yml, and nothing else;
+the file holds no secret of its own. Run as local processes: the server then refuses
+writes without the token, and setup, which sends it, registers the world."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from deploy.register_world import http as with_token
+from server.demo import http
+
+from . import composefile as cf
+from .local import LocalCompose
+from .test_compose_breakage import broken_copy
+
+TOKEN = "compose-secret-3f9a1c"
+SECRET = "BEACONLOC_API_TOKEN"
+
+
+def test_the_token_reaches_the_server_and_setup_and_only_them() -> None:
+    given = cf.load(env={SECRET: TOKEN})["services"]
+    for name in ("server", "setup"):
+        assert cf.service_environment(given[name]).get(SECRET) == TOKEN, name
+    for name in set(given) - {"server", "setup"}:
+        assert SECRET not in cf.service_environment(given[name]), name
+    unset = cf.load()["services"]  # not set on the host: empty, which the server reads as none
+    assert {cf.service_environment(unset[n])[SECRET] for n in ("server", "setup")} == {""}
+    assert cf.secret_problems(cf.load_raw()) == []
+    assert cf.settings_problems("server", cf.service_environment(given["server"])) == []
+
+
+def test_a_secret_written_in_the_file_or_not_passed_is_reported(tmp_path: Path) -> None:
+    baked = broken_copy(tmp_path, f"{SECRET}: ${{{SECRET}:-}}", f"{SECRET}: ${{{SECRET}:-hunter2}}")
+    problems = cf.problems(baked)
+    assert any(
+        "the secret BEACONLOC_API_TOKEN has a default written in the file" in p for p in problems
+    ), problems
+    missing = broken_copy(
+        tmp_path, f"      {SECRET}: ${{{SECRET}:-}}  # sent on its REST writes\n", ""
+    )
+    problems = cf.problems(missing)
+    assert (
+        "services.setup.environment: no BEACONLOC_API_TOKEN (write BEACONLOC_API_TOKEN: "
+        "${BEACONLOC_API_TOKEN:-} so that the host's value reaches it)" in problems
+    ), problems
+
+
+def test_with_a_token_the_stack_wants_it_and_setup_sends_it(tmp_path: Path) -> None:
+    stack = LocalCompose(tmp_path / "run", variables={SECRET: TOKEN})
+    try:
+        stack.up()  # setup must complete successfully: its writes carried the token
+        assert stack.procs["setup"].returncode == 0, stack.log("setup")
+        api = stack.plans["tests"].env["BEACONLOC_TEST_API"]
+        status, body = http("GET", f"{api}/maps/paper-world")
+        assert status == 200 and len(body["landmarks"]) == 20, body
+        beacon = {"id": "no-token", "x": 1.0, "y": 1.0, "radius": 0.5, "kind": "ir"}
+        status, _ = http("POST", f"{api}/maps/paper-world/beacons", beacon)
+        assert status == 401  # the server got the token: writes without it are refused
+        beacon["id"] = "with-token"
+        status, _ = with_token("POST", f"{api}/maps/paper-world/beacons", beacon, token=TOKEN)
+        assert status == 201
+    finally:
+        stack.close()
+    assert TOKEN not in stack.log("server")  # never logged
