@@ -902,3 +902,30 @@ def test_schema_1_files_are_migrated_keeping_every_row_and_foreign_key(db_path: 
             raw.close()
         with pytest.raises(NotFound):
             s.add_landmarks("lab", landmarks([1]))
+
+
+def test_concurrent_reads_share_a_bounded_pool_of_connections(store: SqliteStore) -> None:
+    store.create_map(lab())
+    store.replace_landmarks("lab", landmarks(range(200)))
+    n = sqlite_mod.MAX_READERS * 3
+    start = threading.Barrier(n)
+    counts: list[int] = []
+    errors: list[BaseException] = []
+
+    def read() -> None:
+        try:
+            start.wait(timeout=60)
+            for _ in range(5):
+                counts.append(len(store.get_landmarks("lab")))
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=read) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert not errors and counts == [200] * (5 * n), errors
+    assert len(store._readers) <= sqlite_mod.MAX_READERS  # idle ones, kept for reuse
+    store.close()
+    assert store._readers == []

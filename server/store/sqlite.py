@@ -7,15 +7,16 @@ the machine. Any error rolls the whole transaction back (all or nothing).
 
 Concurrency. Writes go through one connection guarded by a ``threading.Lock`` (calls
 from different threads are serialized, which is what SQLite does with writers anyway).
-Reads use connections of their own (a small pool, one per concurrently reading thread),
-each read one transaction: in WAL mode a reader sees the last committed state and is never
-blocked by a write in progress, so a long write (replacing a 100k-landmark map) does not
-stall the reads of other maps, ``ping`` or ``/readyz``. A ``":memory:"`` database (one per
-connection) reads through the writer's connection instead. Several processes (or several
-``SqliteStore`` objects) may open the same file: writers wait for each other up to
-``busy_timeout`` seconds before ``StoreError`` is raised. Do not share a store across
-``fork()``; open one per process. To run several server instances on separate machines, use
-a client-server database behind the same ``Store`` interface.
+Reads use connections of their own (a pool of up to ``MAX_READERS``, one per concurrently
+reading thread), each read one transaction: in WAL mode a reader sees the last committed
+state and is never blocked by a write in progress, so a long write (replacing a
+100k-landmark map) does not stall the reads of other maps, ``ping`` or ``/readyz``. A
+``":memory:"`` database (one per connection) reads through the writer's connection
+instead. Several processes (or several ``SqliteStore`` objects) may open the same file:
+writers wait for each other up to ``busy_timeout`` seconds before ``StoreError`` is raised.
+Do not share a store across ``fork()``; open one per process. To run several server
+instances on separate machines, use a client-server database behind the same ``Store``
+interface.
 
 Ownership. ``SqliteStore(path, owner="...")`` (what the server does) also takes an
 exclusive ``flock`` on ``<path>.lock`` beside the database for the store's lifetime, so a
@@ -151,6 +152,10 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
 SCHEMA_VERSION = len(MIGRATIONS)
 """The schema version this code writes (and the newest it can open)."""
 
+MAX_READERS = 8
+"""Read connections a store opens at most (each has its own page cache); more concurrent
+reads wait for a free one."""
+
 _MAP_COLS = (
     "id, name, frame, room_xmin, room_ymin, room_xmax, room_ymax, source, created_at, updated_at"
 )
@@ -282,6 +287,7 @@ class SqliteStore:
         self._in_memory = in_memory = self._path == ":memory:"
         self._readers: list[sqlite3.Connection] = []  # idle read connections
         self._readers_lock = threading.Lock()
+        self._reader_slots = threading.BoundedSemaphore(MAX_READERS)
         self._closed = False
         self._owner_lock: _OwnerLock | None = None
         if not in_memory:
@@ -385,30 +391,41 @@ class SqliteStore:
             raise StoreError(f"store {self._path} is closed")
         return self._conn
 
-    def _take_reader(self) -> sqlite3.Connection:
-        with self._readers_lock:
-            if self._closed:
-                raise StoreError(f"store {self._path} is closed")
-            if self._readers:
-                return self._readers.pop()
-        conn = self._connect()
+    def _take_reader(self, timeout: float | None = None) -> sqlite3.Connection:
+        """A read connection of the pool (at most ``MAX_READERS`` at once: more readers
+        wait for one, up to ``timeout`` seconds if given, then ``StoreError``)."""
+        if not self._reader_slots.acquire(timeout=timeout):
+            raise StoreError(f"{self._path}: no read connection free within {timeout} s")
         try:
-            conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout * 1000)}")
-            conn.execute("PRAGMA query_only = ON")
-        except sqlite3.Error as exc:
-            conn.close()
-            raise StoreError(f"{self._path}: {exc}") from exc
-        return conn
+            with self._readers_lock:
+                if self._closed:
+                    raise StoreError(f"store {self._path} is closed")
+                if self._readers:
+                    return self._readers.pop()
+            conn = self._connect()
+            try:
+                conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout * 1000)}")
+                conn.execute("PRAGMA query_only = ON")
+            except sqlite3.Error as exc:
+                conn.close()
+                raise StoreError(f"{self._path}: {exc}") from exc
+            return conn
+        except BaseException:
+            self._reader_slots.release()
+            raise
 
     def _give_back(self, conn: sqlite3.Connection) -> None:
-        with self._readers_lock:
-            if not self._closed:
-                self._readers.append(conn)
-                return
-        conn.close()
+        try:
+            with self._readers_lock:
+                if not self._closed:
+                    self._readers.append(conn)
+                    return
+            conn.close()
+        finally:
+            self._reader_slots.release()
 
     @contextmanager
-    def _tx(self, *, write: bool) -> Iterator[sqlite3.Connection]:
+    def _tx(self, *, write: bool, timeout: float | None = None) -> Iterator[sqlite3.Connection]:
         """One transaction: committed on success, rolled back on any error.
 
         Writes run on the writer connection under the lock and take SQLite's write lock up
@@ -423,7 +440,7 @@ class SqliteStore:
                 with self._transaction(conn, "BEGIN IMMEDIATE" if write else "BEGIN"):
                     yield conn
             return
-        conn = self._take_reader()
+        conn = self._take_reader(timeout)
         try:
             with self._transaction(conn, "BEGIN"):
                 yield conn
@@ -742,7 +759,7 @@ class SqliteStore:
             finally:
                 self._lock.release()
         try:
-            with self._tx(write=False) as conn:
+            with self._tx(write=False, timeout=timeout) as conn:
                 conn.execute("SELECT value FROM counters WHERE name = 'revision'").fetchone()
             return True
         except StoreError:
