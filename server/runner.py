@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -23,6 +24,10 @@ if TYPE_CHECKING:
 log = logging.getLogger("beaconloc.server")
 SHUTDOWN_GRACE_S = 2
 """Seconds that requests in flight get to finish after SIGTERM (the whole stop takes < 5 s)."""
+SHUTDOWN_DEADLINE_S = 4.0
+"""After SIGTERM/SIGINT the process exits by this time at the latest, even if a request's
+thread is still busy (uvicorn cannot cancel one) or closing takes longer: SQLite keeps a
+write that has not committed out of the file whole, and nothing acknowledged is lost."""
 
 
 class BusHolder:
@@ -182,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
         # closes after it), one not yet started never begins.
         timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
     )
-    server = uvicorn.Server(config)
+    server = _make_server(config)
     print(
         f"beaconloc server: REST http://{settings.http_host}:{settings.http_port}/api/v1 "
         f"(docs at /docs), db {settings.db_path}, zenoh {', '.join(settings.zenoh_connect)}",
@@ -204,6 +209,35 @@ def run(args: argparse.Namespace) -> int:
         store.close()  # after the write in progress, if any, has committed
         log.info("stopped: viewer, bus, workers and store closed")
     return 0
+
+
+def _make_server(config: Any) -> Any:
+    """uvicorn's server, with a deadline on the whole stop once a signal has arrived."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        deadline: threading.Timer | None = None
+
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if self.deadline is None:
+                code = 130 if sig == signal.SIGINT else 0
+                self.deadline = threading.Timer(SHUTDOWN_DEADLINE_S, _exit_now, args=(sig, code))
+                self.deadline.daemon = True
+                self.deadline.start()
+            super().handle_exit(sig, frame)
+
+    return Server(config)
+
+
+def _exit_now(sig: int, code: int) -> None:
+    log.warning(
+        "%s: still stopping after %.1f s; exiting now (a write in progress, if any, is "
+        "left out whole)",
+        signal.Signals(sig).name,
+        SHUTDOWN_DEADLINE_S,
+    )
+    logging.shutdown()
+    os._exit(code)
 
 
 class _Terminated(Exception):

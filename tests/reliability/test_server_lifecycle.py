@@ -1,6 +1,8 @@
 """The server process's life on its database: one owner per SQLite file (a second server
 refuses to start; a ``kill -9`` of the first frees the file at once), and SIGTERM during
-a big write stops the server cleanly with the write whole or absent, never half-written.
+a big write stops the server with exit code 0 (after closing in order, or at the 4 s
+deadline when a request's thread is still busy) and the write whole or absent, never
+half-written.
 
 Real processes over loopback: a router, ``python -m server server`` on a temporary file.
 """
@@ -18,6 +20,7 @@ import pytest
 
 from server.demo import http as call
 from server.experiments.stack import LocalStack, free_port
+from server.runner import SHUTDOWN_DEADLINE_S
 from tests.support import wait_for
 
 pytestmark = pytest.mark.slow
@@ -111,7 +114,10 @@ def test_sigterm_during_a_big_import_stops_cleanly_and_leaves_it_whole_or_absent
     # grace period (say, while streaming the 100k-landmark reply).
     cancelled = log.count("CancelledError: Task cancelled, timeout graceful shutdown exceeded")
     assert log.count("Traceback") == cancelled, log
-    assert "stopped: viewer, bus, workers and store closed" in log, log
+    closed = "stopped: viewer, bus, workers and store closed" in log
+    forced = f"SIGTERM: still stopping after {SHUTDOWN_DEADLINE_S:.1f} s; exiting now" in log
+    assert closed or forced, log
+    print("closed in order" if closed else "exited at the deadline")
     stack.procs.pop("server")
 
     stack.start_server()  # restart on the same file: the owner lock was released
