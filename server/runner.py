@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
+import sys
 import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -19,6 +22,12 @@ if TYPE_CHECKING:
     from web.viewer import Viewer
 
 log = logging.getLogger("beaconloc.server")
+SHUTDOWN_GRACE_S = 2
+"""Seconds that requests in flight get to finish after SIGTERM (the whole stop takes < 5 s)."""
+SHUTDOWN_DEADLINE_S = 4.0
+"""After SIGTERM/SIGINT the process exits by this time at the latest, even if a request's
+thread is still busy (uvicorn cannot cancel one) or closing takes longer: SQLite keeps a
+write that has not committed out of the file whole, and nothing acknowledged is lost."""
 
 
 class BusHolder:
@@ -50,7 +59,11 @@ class BusHolder:
                 root_ca=st.zenoh_tls_root_ca, cert=st.zenoh_tls_cert, key=st.zenoh_tls_key
             )
         try:
-            bus = ZenohBus.open(connect=list(st.zenoh_connect), tls=tls)
+            bus = ZenohBus.open(
+                connect=list(st.zenoh_connect),
+                tls=tls,
+                max_payload_bytes=st.zenoh_max_payload_bytes,
+            )
         except Exception as err:  # a bad endpoint string, say
             self.error = str(err)
             log.error("cannot open the Zenoh session: %s", err)
@@ -116,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
 
     from server.api.app import create_app
     from server.service.service import LocalizationService, ServiceConfig
+    from server.store.base import StoreError
     from server.store.sqlite import SqliteStore
 
     try:
@@ -126,7 +140,11 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    store = SqliteStore(settings.db_path)
+    try:  # the owner lock: a second server on this database stops here
+        store = SqliteStore(settings.db_path, owner=settings.instance)
+    except StoreError as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        return 1
     service = LocalizationService(
         store,
         ServiceConfig(
@@ -146,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     service.start()
     viewer = _start_viewer(settings, service)
     holder = BusHolder(settings, service, None if viewer is None else viewer.connect_bus)
-    token = None if settings.api_token is None else settings.api_token.get_secret_value()
+    token = api_token(settings)
     if token is None:
         log.warning("BEACONLOC_API_TOKEN is not set: mutating REST calls are open")
     app = create_app(
@@ -158,9 +176,17 @@ def run(args: argparse.Namespace) -> int:
         max_body_bytes=settings.max_body_bytes,
     )
     config = uvicorn.Config(
-        app, host=settings.http_host, port=settings.http_port, log_level="warning", access_log=False
+        app,
+        host=settings.http_host,
+        port=settings.http_port,
+        log_level="warning",
+        access_log=False,
+        # On SIGTERM/SIGINT, requests in flight get this long to finish before uvicorn
+        # cancels them; a store write already started still commits whole (the store
+        # closes after it), one not yet started never begins.
+        timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
     )
-    server = uvicorn.Server(config)
+    server = _make_server(config)
     print(
         f"beaconloc server: REST http://{settings.http_host}:{settings.http_port}/api/v1 "
         f"(docs at /docs), db {settings.db_path}, zenoh {', '.join(settings.zenoh_connect)}",
@@ -173,15 +199,68 @@ def run(args: argparse.Namespace) -> int:
             else "open: no API token"
         )
         print(f"beaconloc server: 3D viewer {viewer.url} ({access})", flush=True)
+    previous = signal.signal(signal.SIGTERM, _terminated)
     try:
         server.run()
+    except _Terminated:
+        log.info("SIGTERM: the REST server stopped")
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if viewer is not None:
             viewer.stop()
         holder.close()
         service.stop()
-        store.close()
+        store.close()  # after the write in progress, if any, has committed
+        log.info("stopped: viewer, bus, workers and store closed")
     return 0
+
+
+def _make_server(config: Any) -> Any:
+    """uvicorn's server, with a deadline on the whole stop once a signal has arrived."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        deadline: threading.Timer | None = None
+
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if self.deadline is None:
+                code = 130 if sig == signal.SIGINT else 0
+                self.deadline = threading.Timer(SHUTDOWN_DEADLINE_S, _exit_now, args=(sig, code))
+                self.deadline.daemon = True
+                self.deadline.start()
+            super().handle_exit(sig, frame)
+
+    return Server(config)
+
+
+def _exit_now(sig: int, code: int) -> None:
+    log.warning(
+        "%s: still stopping after %.1f s; exiting now (a write in progress, if any, is "
+        "left out whole)",
+        signal.Signals(sig).name,
+        SHUTDOWN_DEADLINE_S,
+    )
+    logging.shutdown()
+    os._exit(code)
+
+
+class _Terminated(Exception):
+    """SIGTERM arrived (uvicorn re-raises it once its own graceful shutdown is done)."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    # uvicorn handles SIGTERM while serving, then restores this handler and raises the
+    # signal again; with the default handler the process would die there, before the bus,
+    # the workers and the store are closed (and the owner lock released in order).
+    raise _Terminated
+
+
+def api_token(settings: Settings) -> str | None:
+    """The API token that REST and the viewer both require, or None when the API is open.
+    An empty token (compose passes ``${BEACONLOC_API_TOKEN:-}``) means none, not ""."""
+    if settings.api_token is None:
+        return None
+    return settings.api_token.get_secret_value() or None
 
 
 def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
@@ -190,7 +269,7 @@ def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
     ``viewer_origins`` allow-list."""
     if not settings.viewer:
         return None
-    if settings.protect_reads and settings.api_token is not None:
+    if settings.protect_reads and api_token(settings) is not None:
         # Viser broadcasts one scene to every connection: it cannot keep poses and maps
         # from a browser that has not signed in, so it would undo protect_reads.
         log.error(
@@ -202,7 +281,7 @@ def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
     from server.protocol.keys import Keys
     from web.viewer import Viewer, ViewerConfig
 
-    token = None if settings.api_token is None else settings.api_token.get_secret_value()
+    token = api_token(settings)
     viewer = Viewer(
         service,
         ViewerConfig(

@@ -696,3 +696,19 @@ def test_the_runner_does_not_serve_the_viewer_when_reads_need_the_token(tmp_path
         assert _start_viewer(settings, LocalizationService(store, ServiceConfig())) is None
     finally:
         store.close()
+
+
+def test_an_empty_token_leaves_rest_and_the_viewer_open_alike() -> None:
+    """Compose passes ``${BEACONLOC_API_TOKEN:-}``: an empty token is no token for both
+    REST and the viewer (never a password that an empty sign-in would match)."""
+    from pydantic import SecretStr
+
+    from server.runner import api_token
+    from server.settings import Settings
+
+    assert api_token(Settings(api_token=SecretStr(""))) is None
+    assert api_token(Settings(api_token=None)) is None
+    assert api_token(Settings(api_token=SecretStr("s3cret"))) == "s3cret"
+    empty = ViewerAuth("")
+    assert not empty.required
+    assert ViewerAuth("s3cret").required

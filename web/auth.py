@@ -48,7 +48,7 @@ class ViewerAuth:
     """
 
     def __init__(self, token: str | None = None) -> None:
-        self._token = None if token is None else token.encode()
+        self._token = token.encode() if token else None  # "" is no token, never a password
         self._unlocked: set[int] = set()
         self._failures: dict[int, int] = {}
         self._lock = threading.Lock()

@@ -1000,14 +1000,7 @@ class LocalizationService:
         return n
 
     def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
-        out = self.store.create_map(record)
-        if landmarks:
-            try:
-                self.store.replace_landmarks(record.id, landmarks)
-            except Exception:
-                self.store.delete_map(record.id)  # all or nothing: no map without its landmarks
-                raise
-        return out
+        return self.store.create_map(record, landmarks)  # one transaction: all or nothing
 
     def map_users(self, map_id: str) -> tuple[list[str], list[str]]:
         """``(robots, mappers)``: the robots localizing on ``map_id`` and those whose
