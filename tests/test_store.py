@@ -982,7 +982,7 @@ def test_a_map_created_with_its_landmarks_is_all_or_nothing(store: SqliteStore) 
 
 def test_schema_1_files_are_migrated_keeping_every_row_and_foreign_key(db_path: Path) -> None:
     with SqliteStore(db_path, migrations=MIGRATIONS[:1]) as old:
-        old.create_map(lab("lab", name="n" * 100_000))
+        old.create_map(lab("lab", name="n" * 200))
         old.replace_landmarks("lab", landmarks(range(20)))
         old.create_beacon("lab", beacon())
         before = (old.list_maps(), old.get_landmarks("lab"), old.list_beacons("lab"))

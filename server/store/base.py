@@ -323,8 +323,11 @@ def check_landmark_batch(landmarks: object) -> list[LandmarkRecord]:
     for k, lm in enumerate(landmarks):
         if not isinstance(lm, LandmarkRecord):
             raise _invalid(f"landmarks[{k}]", f"must be a LandmarkRecord, got {type(lm).__name__}")
-        # Re-validate: a record may have been altered behind the frozen dataclass's back.
-        LandmarkRecord(**{f: getattr(lm, f) for f in _LANDMARK_FIELDS})
+        # Re-validate: a record may have been altered behind the frozen dataclass's back
+        # (record_problem's quick path first: rebuilding 100k records took seconds).
+        err = record_problem(lm)
+        if err is not None:
+            raise err
         if lm.id in seen:
             raise _invalid(f"landmarks[{k}].id", f"duplicate landmark id {lm.id} in the batch")
         seen.add(lm.id)
