@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sqlite3
 import sys
 import tempfile
 import threading
@@ -78,7 +79,14 @@ def one_run(
     store = SqliteStore(path, owner="bench")
     try:
         store.create_map(MapRecord(id="other", name="other"), _landmarks(1000, rng))
-        store.create_map(MapRecord(id="big", name="n" * name_bytes), _landmarks(n, rng))
+        store.create_map(MapRecord(id="big", name="big"), _landmarks(n, rng))
+        if name_bytes > 0:  # as an older version, without today's 200-character bound, stored it
+            raw = sqlite3.connect(path)
+            try:
+                with raw:
+                    raw.execute("UPDATE maps SET name = ? WHERE id = 'big'", ("n" * name_bytes,))
+            finally:
+                raw.close()
         new = _landmarks(n, rng, shift=0.5)
         t0 = time.perf_counter()
         check_landmark_batch(new)
