@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -168,6 +167,7 @@ def test_duplicates_late_and_out_of_order_are_counted_not_applied(stack, world) 
     robot.odom(20, seq=25)
     robot.odom(21, seq=24)  # an unseen but lower seq: out of order, still integrated
     wait_for(lambda: service.robot("r2").counters["received"] >= 64)
+    service.wait_idle()  # received is counted first: let the last one finish
     c = service.robot("r2").counters
     assert c["duplicates"] == 1, c
     assert c["late_observations"] == 1, c
@@ -176,14 +176,14 @@ def test_duplicates_late_and_out_of_order_are_counted_not_applied(stack, world) 
 
 
 def test_frames_wait_for_odometry_then_apply_in_time_order(tmp_path, world) -> None:
-    with make_stack(tmp_path, world, hold_s=5.0) as (service, _, robot_bus):
+    with make_stack(tmp_path, world, hold_s=60.0) as (service, _, robot_bus):
         robot = Robot(robot_bus, "r3", world)
         robot.run(5)
         wait_for(lambda: t_of(service, "r3") == robot.t(4))
         # Step 5 arrives observation-first: the frame waits for its odometry.
         robot.landmarks(5)
         robot.beacons(5)
-        time.sleep(0.2)
+        service.wait_idle()  # both handled
         assert t_of(service, "r3") == robot.t(4)
         assert service.robot("r3").counters["applied_frames"] == 5
         robot.odom(5)
@@ -193,7 +193,7 @@ def test_frames_wait_for_odometry_then_apply_in_time_order(tmp_path, world) -> N
 def test_a_waiting_frame_is_applied_before_the_next_odometry(tmp_path, world) -> None:
     """A frame still waiting for its beacons when the next step's odometry arrives is
     applied first: its readings are taken at its own pose, never at the moved one."""
-    with make_stack(tmp_path, world, hold_s=5.0) as (service, _, robot_bus):
+    with make_stack(tmp_path, world, hold_s=60.0) as (service, _, robot_bus):
         robot = Robot(robot_bus, "r4", world)
         robot.run(5)
         wait_for(lambda: t_of(service, "r4") == robot.t(4))
@@ -204,8 +204,8 @@ def test_a_waiting_frame_is_applied_before_the_next_odometry(tmp_path, world) ->
         session.localizer.step = lambda *a: (calls.append("step"), step(*a))[1]  # type: ignore[method-assign]
         robot.odom(5)
         robot.landmarks(5)  # its beacons never come
-        time.sleep(0.2)
-        assert t_of(service, "r4") == robot.t(4)  # waiting (hold 5 s)
+        service.wait_idle()
+        assert t_of(service, "r4") == robot.t(4)  # waiting (hold 60 s)
         robot.odom(6)
         wait_for(lambda: t_of(service, "r4") == robot.t(5))
         assert calls == ["predict", "step", "predict"]

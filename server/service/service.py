@@ -205,7 +205,8 @@ class _Worker(threading.Thread):
         now = self.service.clock()
         for session in self.sessions.values():
             if session.pending_frames():
-                self.service._publish(session.release(now))
+                t0 = time.perf_counter()
+                self.service._applied(session.release(now), t0)
             if session.online and now - session.last_seen > self.service.config.offline_after_s:
                 session.online = False
                 log.info(
@@ -363,9 +364,15 @@ class LocalizationService:
             snaps = session.on_features(msg, received)
         else:
             snaps = session.on_beacons(msg, received)
+        self._applied(snaps, t0)
+
+    def _applied(self, snaps: Sequence[Snapshot], t0: float) -> None:
+        """Count the filter updates ``snaps`` (begun at ``perf_counter()`` ``t0``), then
+        publish them; frames released by the hold timer are counted like the others."""
         if snaps:
-            self.step_s_sum += time.perf_counter() - t0
-            self.steps += len(snaps)
+            with self._lock:
+                self.step_s_sum += time.perf_counter() - t0
+                self.steps += len(snaps)
         self._publish(snaps)
 
     def _publish(self, snaps: Sequence[Snapshot]) -> None:
@@ -440,6 +447,19 @@ class LocalizationService:
                 session.last_seen = self.clock()
 
         self._worker_of(robot_id).inbox.put(("call", apply, Future()))
+
+    def wait_idle(self, timeout: float = 60.0) -> None:
+        """Return once every worker has handled everything queued before this call (a
+        no-op queued to each worker, waited for): the counters, poses and metrics then
+        include all of that work. TimeoutError after ``timeout`` s."""
+        futures: list[Future[None]] = []
+        for w in self._workers:
+            fut: Future[None] = Future()
+            w.inbox.put(("call", lambda worker: None, fut))
+            futures.append(fut)
+        end = time.monotonic() + timeout
+        for fut in futures:
+            fut.result(timeout=max(0.0, end - time.monotonic()))
 
     # ------------------------------------------------------------------ control
     def _call(self, robot_id: str, fn: Callable[[_Worker], Any], timeout: float = 10.0) -> Any:

@@ -55,6 +55,7 @@ def test_clock_jumps_forward_and_backward_are_rejected_not_integrated(
         robot.step(61, t=robot.t(61) - 86_400.0)
         robot.step(62, t=1e15)
         wait_for(lambda: service.robot("r1").counters["clock_jumps"] == 9)
+        service.wait_idle()  # the messages after the counted one, too
         assert service.pose("r1") is before  # nothing was integrated
         kinds = service.metrics()["messages_rejected_by_kind"]
         assert kinds[("clock_jump", "forward")] == 6 and kinds[("clock_jump", "backward")] == 3
@@ -103,6 +104,7 @@ def test_forged_timestamps_never_move_a_live_robot_clock(tmp_path: Path, world: 
                 bus.publish(KEYS.robot("r1", "odom"), encode(msg))
             clock.advance(0.5)
         wait_for(lambda: applied(service, "r1") == 150)
+        service.wait_idle()  # the messages after the counted one, too
         c = service.robot("r1").counters
         assert c["clock_resets"] == 0 and c["clock_jumps"] == 150 * 8, c
         assert c["applied_odometry"] == 150
@@ -121,6 +123,7 @@ def test_a_silent_robot_goes_offline_is_not_stepped_and_is_forgotten(
             busy.run(1)
             clock.advance(0.1)
         wait_for(lambda: applied(service, "quiet") == 80 and applied(service, "busy") == 80)
+        service.wait_idle()  # a frame is counted after it is applied: read once all is done
         steps = service.metrics()["filter_updates"]
         session = service._session("quiet")
         assert len(session.trajectory) == 50  # bounded by trajectory_length
@@ -131,6 +134,7 @@ def test_a_silent_robot_goes_offline_is_not_stepped_and_is_forgotten(
         assert service.robot("busy").online
         # busy's last frames may still be in its worker's queue: wait for them
         wait_for(lambda: applied(service, "busy") == 100, what="busy's frames")
+        service.wait_idle()
         assert service.robot("quiet").counters["applied_frames"] == 80  # never stepped again
         assert service.metrics()["filter_updates"] == steps + 20
         assert session.pending_frames() == 0 and len(session.trajectory) == 50
@@ -142,6 +146,41 @@ def test_a_silent_robot_goes_offline_is_not_stepped_and_is_forgotten(
         assert service.metrics()["robots_forgotten"] == 1
         assert sum(len(w.sessions) for w in service._workers) == 1
         assert service.robot_ids() == ["busy"]
+
+
+def test_a_frame_released_by_the_hold_timer_counts_as_a_filter_update(
+    tmp_path: Path, world: Scenario
+) -> None:
+    """A frame whose beacons never come is applied by the worker's tick after ``hold_s``;
+    that update is counted in ``filter_updates`` like one applied on arrival."""
+    clock = ManualClock()
+    with make_stack(tmp_path, world, clock) as (service, bus):
+        robot = Robot(bus, "r1", world)
+        robot.run(5)
+        wait_for(lambda: applied(service, "r1") == 5)
+        k = robot.k
+        robot.bus.publish(
+            KEYS.robot("r1", "odom"),
+            encode(Odometry(robot_id="r1", seq=k, t=robot.t(k), dx=0.0, dy=0.0, dtheta=0.0)),
+        )
+        o = world.observations
+        sel = o.step == k
+        landmarks = LandmarkObservations(
+            robot_id="r1",
+            seq=k,
+            t=robot.t(k),
+            ids=i64(o.landmark_id[sel]),
+            ranges=f64(o.range[sel]),
+            bearings=f64(o.bearing[sel]),
+        )
+        robot.bus.publish(KEYS.robot("r1", "landmarks"), encode(landmarks))  # no beacons
+        service.wait_idle()
+        assert applied(service, "r1") == 5  # the frame waits for its beacons
+        clock.advance(1.0)  # past hold_s: the next tick applies it incomplete
+        wait_for(lambda: applied(service, "r1") == 6, what="the held frame applied")
+        service.wait_idle()
+        assert service.robot("r1").counters["incomplete_frames"] == 1
+        assert service.metrics()["filter_updates"] == 6
 
 
 def test_unknown_robots_beyond_the_cap_are_rejected(tmp_path: Path, world: Scenario) -> None:
