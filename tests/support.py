@@ -1,24 +1,50 @@
 """Helpers shared by the service tests (tests/test_service.py) and the reliability tests:
-a seeded world's map in a real SQLite store, and polling for a condition."""
+a seeded world's map in a real SQLite store, and polling for a condition (the one
+``wait_for`` of the suite, with a timeout generous enough for a busy machine)."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from server.protocol.scenario import Scenario
 from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
 from server.store.sqlite import SqliteStore
 
+WAIT_S = 60.0
+"""The longest a test waits for a condition: an upper bound for a loaded machine (a
+condition normally holds within milliseconds), never a speed a test measures."""
 
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
+T = TypeVar("T")
+
+
+def wait_for(
+    cond: Callable[[], T],
+    timeout: float = WAIT_S,
+    what: str = "condition",
+    *,
+    every: float = 0.02,
+    retry: tuple[type[Exception], ...] = (),
+) -> T:
+    """Poll ``cond`` every ``every`` s until it returns something truthy, and return that.
+    An exception of a ``retry`` type counts as not yet (a server restarting, say).
+    AssertionError naming ``what`` and ``cond``'s last value after ``timeout`` s."""
     end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.005)
-    raise AssertionError(f"{what}: not reached in {timeout} s")
+    while True:
+        last: object
+        try:
+            value = cond()
+        except retry as err:
+            last = err
+        else:
+            if value:
+                return value
+            last = value
+        if time.monotonic() >= end:
+            raise AssertionError(f"{what}: not reached in {timeout:g} s (last: {last!r})")
+        time.sleep(every)
 
 
 def make_store(path: Path, world: Scenario, *, beacons: bool = True) -> SqliteStore:

@@ -220,8 +220,9 @@ class LocalCompose:
 
     # ------------------------------------------------------------------ processes
 
-    def order(self) -> list[str]:
-        """The enabled services, every one after what it depends on."""
+    def order(self, *services: str) -> list[str]:
+        """The enabled services (or ``services`` and what they depend on), every one after
+        what it depends on."""
         done: list[str] = []
         visiting: set[str] = set()
 
@@ -238,20 +239,20 @@ class LocalCompose:
             visiting.discard(name)
             done.append(name)
 
-        for name, plan in self.plans.items():
-            if plan.enabled:
-                visit(name, ())
+        for name in services or [n for n, plan in self.plans.items() if plan.enabled]:
+            visit(name, ())
         return done
 
-    def up(self) -> LocalCompose:
-        """Start every enabled service in order, honouring depends_on, then wait until each
-        long-running one is up (like ``docker compose up --wait``). Stops all on failure."""
+    def up(self, *services: str, wait: bool = True) -> LocalCompose:
+        """Start every enabled service (or ``services`` and what they depend on) in order,
+        honouring depends_on, then (unless not ``wait``) wait until each long-running one
+        is up (like ``docker compose up --wait``). Stops all on failure."""
         try:
-            for name in self.order():
+            for name in self.order(*services):
                 for dep, condition in self.plans[name].depends_on.items():
                     self._satisfy(dep, condition, name)
                 self.start(name)
-            for name in self.started:
+            for name in self.started if wait else ():
                 if self.procs[name].poll() is None:
                     self.wait_up(name)
         except BaseException:
@@ -343,6 +344,10 @@ class LocalCompose:
                     f"\n{self.log(name)}"
                 )
             time.sleep(0.25)
+
+    def probe(self, name: str) -> tuple[bool, str]:
+        """Service ``name``'s healthcheck (or port check) once: (passed, its last line)."""
+        return self._probe(name)
 
     def _probe(self, name: str) -> tuple[bool, str]:
         plan = self.plans[name]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -14,6 +13,8 @@ from server.bus.zenoh_bus import ZenohBus
 from server.demo import http
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, Truth, decode, f64_array
+from tests import support
+from tests.support import WAIT_S
 
 from .local import LocalCompose
 
@@ -38,20 +39,13 @@ class Target:
         return self.stack is not None
 
 
-def wait_for(check: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:
-    """Poll ``check`` until it returns something truthy; AssertionError after ``timeout``."""
-    end = time.monotonic() + timeout
-    last: Any = None
-    while True:
-        try:
-            last = check()
-        except OSError as err:  # the server restarting, say
-            last = err
-        if last and not isinstance(last, Exception):
-            return last
-        if time.monotonic() >= end:
-            raise AssertionError(f"{what}: not within {timeout:g} s (last: {last!r})")
-        time.sleep(every)
+def wait_for(
+    check: Callable[[], Any], timeout: float = WAIT_S, what: str = "condition", every: float = 0.2
+) -> Any:
+    """Poll ``check`` until it returns something truthy (an OSError, the server restarting
+    say, counts as not yet); AssertionError after ``timeout``. The suite's one
+    :func:`tests.support.wait_for`, polling less often (these checks are HTTP or Zenoh)."""
+    return support.wait_for(check, timeout, what, every=every, retry=(OSError,))
 
 
 class Tracker:
@@ -107,4 +101,4 @@ class Tracker:
             s.close()
 
 
-__all__ = ["KEYS", "Target", "Tracker", "http", "wait_for"]
+__all__ = ["KEYS", "WAIT_S", "Target", "Tracker", "http", "wait_for"]

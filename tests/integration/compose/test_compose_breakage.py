@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.support import wait_for
+
 from . import composefile as cf
 from .local import LaunchError, LocalCompose
 
@@ -88,12 +90,20 @@ def test_a_server_without_its_router_address_fails_the_checks_and_never_gets_hea
     ), problems
     if not port_free(7447):
         pytest.skip("something listens on 127.0.0.1:7447, where the broken server would look")
-    stack = LocalCompose(tmp_path / "run", compose_file=path, health_timeout_s=6.0)
-    with pytest.raises(LaunchError) as err:
-        stack.up()
+    stack = LocalCompose(tmp_path / "run", compose_file=path)
+    try:
+        stack.up("server", wait=False)  # and what it needs; not setup, which waits on it
+        # however long the start takes on a busy machine, the server comes to answer its
+        # healthcheck with 503 (/readyz: the store is up, the bus is not) ...
+        wait_for(lambda: "503" in stack.probe("server")[1], what="the server answering 503")
+        # ... and stays unhealthy
+        with pytest.raises(LaunchError) as err:
+            stack.wait_up("server", timeout=3.0)
+    finally:
+        stack.close()
     message = str(err.value)
-    assert "service server was not healthy (its healthcheck) within 6 s" in message
-    assert "503" in message  # /readyz: the store is up, the bus is not
+    assert "service server was not healthy (its healthcheck) within 3 s" in message
+    assert "503" in message
     assert not any(stack.running(n) for n in stack.started)
 
 

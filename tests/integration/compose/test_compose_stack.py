@@ -19,7 +19,7 @@ from server.bus.zenoh_bus import ZenohBus
 from server.protocol.messages import PoseReport, RobotCommand, decode, encode, encoding_of
 
 from .local import LocalCompose
-from .support import KEYS, Target, Tracker, http, wait_for
+from .support import KEYS, WAIT_S, Target, Tracker, http, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -99,18 +99,18 @@ def test_the_viewer_is_served_on_its_port(target: Target) -> None:
         with urllib.request.urlopen(f"{target.viewer}/", timeout=3.0) as resp:
             return resp.status == 200 and b"<html" in resp.read(4096).lower()
 
-    wait_for(page, 20.0, f"the viewer at {target.viewer}")
+    wait_for(page, WAIT_S, f"the viewer at {target.viewer}")
 
 
 def test_every_robot_localizes_with_its_pose_on_rest_and_zenoh(
     target: Target, bus: ZenohBus, tracker: Tracker
 ) -> None:
     for rid in target.robots:
-        wait_for(lambda rid=rid: rest_pose(target, rid), 30.0, f"a REST pose of {rid}")
+        wait_for(lambda rid=rid: rest_pose(target, rid), WAIT_S, f"a REST pose of {rid}")
     for rid in target.robots:
         wait_for(
             lambda rid=rid: tracker.tracking(rid, TRACKING_M, TRACKING_N),
-            30.0,
+            WAIT_S,
             f"{rid} tracking within {TRACKING_M} m of the truth "
             f"(last errors {[round(e, 3) for _, e in tracker.errors(rid)[-TRACKING_N:]]})",
         )
@@ -135,16 +135,17 @@ def _kidnap(bus: ZenohBus, robot_id: str, pose: tuple[float, float, float]) -> N
 
 def test_a_kidnapped_robot_recovers(target: Target, bus: ZenohBus, tracker: Tracker) -> None:
     rid = target.robots[0]
-    wait_for(lambda: tracker.tracking(rid, TRACKING_M, TRACKING_N), 30.0, f"{rid} tracking")
+    wait_for(lambda: tracker.tracking(rid, TRACKING_M, TRACKING_N), WAIT_S, f"{rid} tracking")
     latest = tracker.latest_truth(rid)
     assert latest is not None
     t_before, here = latest
     goal = max(KIDNAP_TARGETS, key=lambda p: float(np.hypot(p[0] - here[0], p[1] - here[1])))
     jumped_at = None
-    for _ in range(5):  # a command published before the route is known may be lost: resend
-        _kidnap(bus, rid, goal)
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end and jumped_at is None:
+    give_up = time.monotonic() + WAIT_S
+    while jumped_at is None and time.monotonic() < give_up:
+        _kidnap(bus, rid, goal)  # a command published before the route is known may be lost
+        resend = time.monotonic() + 1.5
+        while time.monotonic() < resend and jumped_at is None:
             near = [
                 t
                 for t, p in tracker.truths_since(rid, t_before)
@@ -152,14 +153,12 @@ def test_a_kidnapped_robot_recovers(target: Target, bus: ZenohBus, tracker: Trac
             ]
             jumped_at = near[0] if near else None
             time.sleep(0.05)
-        if jumped_at is not None:
-            break
     assert jumped_at is not None, f"{rid} never reached the kidnap pose {goal}"
     jump = float(np.hypot(goal[0] - here[0], goal[1] - here[1]))
     assert jump > 3.0
     recovered = wait_for(
         lambda: tracker.tracking(rid, TRACKING_M, TRACKING_N, since=jumped_at),
-        20.0,
+        WAIT_S,
         f"{rid} recovering from a {jump:.1f} m kidnap "
         f"(errors since: {[round(e, 2) for _, e in tracker.errors(rid, jumped_at)][-20:]})",
     )
@@ -198,7 +197,7 @@ def test_a_restarted_server_keeps_every_map_and_beacon(
         for rid in target.robots:  # the robots are picked up again
             wait_for(
                 lambda rid=rid: (rest_pose(target, rid) or {}).get("t", -1) > times[rid],
-                20.0,
+                WAIT_S,
                 f"a new pose of {rid} after the server restart",
             )
     finally:
@@ -231,7 +230,7 @@ def test_localization_resumes_after_a_router_restart(
     with ZenohBus.open(connect=[target.zenoh], wait_for_router=False) as fresh:
         replies = wait_for(
             lambda: fresh.get(KEYS.robot(target.robots[0], "pose"), timeout=2.0),
-            10.0,
+            WAIT_S,
             "the pose queryable after the router restart",
         )
         assert decode(PoseReport, replies[0].payload).robot_id == target.robots[0]
