@@ -23,14 +23,15 @@ T = TypeVar("T")
 def wait_for(
     cond: Callable[[], T],
     timeout: float = WAIT_S,
-    what: str = "condition",
+    what: str | Callable[[], str] = "condition",
     *,
     every: float = 0.02,
     retry: tuple[type[Exception], ...] = (),
 ) -> T:
     """Poll ``cond`` every ``every`` s until it returns something truthy, and return that.
     An exception of a ``retry`` type counts as not yet (a server restarting, say).
-    AssertionError naming ``what`` and ``cond``'s last value after ``timeout`` s."""
+    AssertionError naming ``what`` (a callable: called then, for the state at the time)
+    and ``cond``'s last value after ``timeout`` s."""
     end = time.monotonic() + timeout
     while True:
         last: object
@@ -43,7 +44,8 @@ def wait_for(
                 return value
             last = value
         if time.monotonic() >= end:
-            raise AssertionError(f"{what}: not reached in {timeout:g} s (last: {last!r})")
+            said = what() if callable(what) else what
+            raise AssertionError(f"{said}: not reached in {timeout:g} s (last: {last!r})")
         time.sleep(every)
 
 

@@ -10,7 +10,7 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -20,18 +20,10 @@ from server.bus import keyexpr as kx
 from server.bus.memory import InMemoryBus
 from server.bus.router import DEFAULT_LISTEN, ENV_LISTEN, listen_endpoints, run_router
 from server.bus.zenoh_bus import ZenohBus, zenoh_config
+from tests.support import WAIT_S, wait_for
 
 AnyBus = InMemoryBus | ZenohBus
-WAIT = 3.0  # the longest any poll waits; normally a few milliseconds
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
+WAIT = WAIT_S  # the longest any poll waits; normally a few milliseconds
 
 
 def sync(publisher: Bus, subscriber: Bus) -> None:
@@ -73,9 +65,7 @@ class Inbox:
         return [s.key for s in self.items]
 
     def wait_count(self, n: int) -> list[Sample]:
-        assert wait_for(lambda: len(self.items) >= n), (
-            f"got {self.seen_keys()}, expected {n} samples"
-        )
+        wait_for(lambda: len(self.items) >= n, what=lambda: f"{n} samples (got {self.seen_keys()})")
         return self.items
 
 
@@ -94,7 +84,7 @@ class Events:
             return list(self._items)
 
     def wait_for(self, event: tuple[str, bool]) -> None:
-        assert wait_for(lambda: event in self.items), f"no {event} in {self.items}"
+        wait_for(lambda: event in self.items, what=lambda: f"{event} (got {self.items})")
 
 
 # -- fixtures -------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import ast
 import socket
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -35,6 +35,7 @@ from server.service.service import LocalizationService, ServiceConfig
 from server.service.session import Snapshot
 from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
 from server.store.sqlite import SqliteStore
+from tests.support import wait_for
 from web import geometry as geo
 from web.history import History
 from web.viewer import (
@@ -72,15 +73,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.01)
-    raise AssertionError("condition not reached in time")
 
 
 def snapshot(

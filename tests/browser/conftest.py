@@ -39,6 +39,7 @@ from server.protocol.messages import (
 from server.service.service import LocalizationService, ServiceConfig
 from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
 from server.store.sqlite import SqliteStore
+from tests.support import wait_for
 from web.viewer import Viewer, ViewerConfig
 
 MAP_ID = "paper-world"
@@ -193,7 +194,7 @@ class SimRobots:
     def stop(self) -> None:
         self._stop.set()
         if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
+            self._thread.join(timeout=60.0)
         self._decl.close()
 
 
@@ -233,13 +234,11 @@ class LiveWorld:
         robots.start()
         return robots
 
-    def wait_robots(self, ids: list[str], timeout: float = 20.0) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if all(self.viewer.history.latest(r) is not None for r in ids):
-                return
-            time.sleep(0.05)
-        raise AssertionError(f"no snapshots for {ids} within {timeout} s")
+    def wait_robots(self, ids: list[str]) -> None:
+        wait_for(
+            lambda: all(self.viewer.history.latest(r) is not None for r in ids),
+            what=f"snapshots of {ids}",
+        )
 
     def close(self) -> None:
         if self.robots is not None:

@@ -10,13 +10,14 @@ import io
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS, LiveWorld
+from tests.support import WAIT_S, wait_for
 
 pytestmark = [
     pytest.mark.browser,
@@ -49,15 +50,6 @@ def dismiss_notices(pg: object) -> None:
         "document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
     )
     time.sleep(0.5)  # the closing animation
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = 15.0, what: str = "condition") -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"{what} not reached within {timeout} s")
 
 
 def scene_pixels(png: bytes) -> np.ndarray:
@@ -121,7 +113,7 @@ def test_the_page_connects_and_the_canvas_renders(world: LiveWorld, page: object
     assert pg.locator("canvas").count() >= 1  # type: ignore[attr-defined]
     wait_for(lambda: world.viewer.render_passes > 10, what="render passes")
     # Software WebGL on a busy machine can take a while over its first full frame.
-    end = time.monotonic() + 15.0
+    end = time.monotonic() + WAIT_S
     while True:
         img = scene_pixels(capture(pg, "canvas"))
         bg = background(img)
@@ -141,7 +133,7 @@ def test_the_robot_selector_lists_the_running_robots(world: LiveWorld, page: obj
     select = pg.get_by_label("robot", exact=True)  # type: ignore[attr-defined]
     select.click()
     options = pg.get_by_role("option")  # type: ignore[attr-defined]
-    options.first.wait_for(timeout=5_000)
+    options.first.wait_for(timeout=WAIT_S * 1000)
     names = sorted(options.nth(i).inner_text().strip() for i in range(options.count()))
     assert names == ["r1", "r2", "r3"]
     options.nth(names.index("r2")).click()  # pick r2 ...
@@ -170,9 +162,9 @@ def still_scene(world: LiveWorld) -> None:
     viewer, robots = world.viewer, world.robots
     assert robots is not None
     assert viewer.kidnap("r2").ok  # over the bus, to the simulated robot
-    time.sleep(1.0)
+    time.sleep(1.0)  # for the picture: r2 moves on a while from the kidnap pose
     robots.stop()
-    time.sleep(0.3)  # the last frames are applied
+    world.service.wait_idle()  # the last frames are applied
     r1, r3 = viewer.history.latest("r1"), viewer.history.latest("r3")
     assert r1 is not None and r3 is not None
     viewer.relocalize_radius = 2.0
@@ -187,23 +179,32 @@ def still_scene(world: LiveWorld) -> None:
             ),
             what=f"{rid}'s estimate after the relocalization",
         )
-    for _ in range(50):  # until no snapshot arrives for 0.5 s
-        count = viewer.history.snapshots_received
-        time.sleep(0.5)
-        if viewer.history.snapshots_received == count:
-            break
+    world.service.wait_idle()  # every frame sent is applied: no snapshot comes any more
     latest = viewer.history.latest("r1")
     assert latest is not None and latest.position_std > 0.5, "r1's cloud should be spread"
     passes = viewer.render_passes
     wait_for(lambda: viewer.render_passes > passes + 3, what="render passes")
-    time.sleep(0.8)  # the browser draws the last updates
     world.still = True  # type: ignore[attr-defined]
 
 
+def settle(pg: object) -> None:
+    """Until the browser has drawn the last updates: two screenshots half a second apart
+    that agree (the scene is still), or ``WAIT_S`` (the assertions that follow decide)."""
+    end = time.monotonic() + WAIT_S
+    last = scene_pixels(pg.screenshot())  # type: ignore[attr-defined]
+    while time.monotonic() < end:
+        time.sleep(0.5)
+        now = scene_pixels(pg.screenshot())  # type: ignore[attr-defined]
+        if changed(last, now) < 50:
+            return
+        last = now
+
+
 def quiet_page(world: LiveWorld, pg: object) -> None:
-    """The still scene with no notification over it."""
+    """The still scene with no notification over it, drawn."""
     still_scene(world)
     dismiss_notices(pg)
+    settle(pg)
 
 
 def test_a_screenshot_of_the_scene_for_the_docs(world: LiveWorld, page: object) -> None:
@@ -237,7 +238,7 @@ def test_toggling_the_particle_layer_changes_the_rendered_pixels(
         wait_for(lambda: viewer.layers["particles"] is on, what=f"particles layer {on}")
         passes = viewer.render_passes
         wait_for(lambda: viewer.render_passes > passes + 2, what="render passes")
-        time.sleep(0.8)
+        settle(pg)
 
     with_particles = shot("particles-on")
     toggle(False)
