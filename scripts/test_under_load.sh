@@ -76,7 +76,7 @@ for i in $(seq 1 "$runs"); do
   summary+=("$line")
   echo "$line"
   grep -E '^(FAILED|ERROR) ' "$log" | sed 's/^/    /'
-  grep -E '^=+ .*(passed|failed|error).* in ' "$log" | tail -1 | sed 's/^/    /'
+  grep -E '[0-9]+ (passed|failed|errors?)\b.* in [0-9.]+s' "$log" | tail -1 | sed 's/^/    /'
 done
 
 echo

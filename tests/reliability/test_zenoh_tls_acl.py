@@ -17,6 +17,7 @@ import zenoh
 
 from server.bus.zenoh_bus import TlsFiles, ZenohBus
 from server.experiments.stack import free_port
+from tests.support import wait_for
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
 
@@ -55,14 +56,13 @@ class Inbox:
         with self.lock:
             self.keys.append(str(getattr(sample, "key", getattr(sample, "key_expr", ""))))
 
-    def wait(self, key: str, timeout: float = 5.0) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            with self.lock:
-                if key in self.keys:
-                    return True
-            time.sleep(0.05)
-        return False
+    def count(self, key: str) -> int:
+        with self.lock:
+            return self.keys.count(key)
+
+    def wait(self, key: str) -> bool:
+        wait_for(lambda: self.count(key) > 0, what=lambda: f"{key} (got {self.keys})")
+        return True
 
 
 def _robot_session(d: Path, name: str, endpoint: str, monkeypatch: pytest.MonkeyPatch):
@@ -105,11 +105,11 @@ def test_the_tls_acl_router_config_admits_and_confines(
         at_r1 = Inbox()
         r1.declare_subscriber("beaconloc/robot/r1/pose", at_r1)
         r1.declare_subscriber("beaconloc/robot/r2/pose", at_r1)  # denied: not its own
-        time.sleep(1.0)  # declarations travel
-
-        # A robot publishes its own readings; the server gets them.
-        r1.put("beaconloc/robot/r1/odom", b"o")
-        assert at_server.wait("beaconloc/robot/r1/odom"), at_server.keys
+        # A robot publishes its own readings; the server gets them. Resent until one
+        # arrives (declarations travel): r1's subscriptions, declared before, are then in
+        # place too.
+        odom = "beaconloc/robot/r1/odom"
+        wait_for(lambda: r1.put(odom, b"o") or at_server.count(odom), what="odom", every=0.1)
         # It cannot speak for another robot, nor forge a pose.
         r1.put("beaconloc/robot/r2/odom", b"forged")
         r1.put("beaconloc/robot/r1/pose", b"forged")
@@ -119,6 +119,7 @@ def test_the_tls_acl_router_config_admits_and_confines(
         assert at_r1.wait("beaconloc/robot/r1/pose"), at_r1.keys
         r1.put("beaconloc/robot/r1/landmarks", b"l")  # a marker: what came before has arrived
         assert at_server.wait("beaconloc/robot/r1/landmarks"), at_server.keys
+        odom_sent = at_server.count(odom)  # every resent one has arrived too
         time.sleep(0.5)
         assert "beaconloc/robot/r2/odom" not in at_server.keys, at_server.keys
         assert at_server.keys.count("beaconloc/robot/r1/pose") == 1  # the server's own only
@@ -132,7 +133,7 @@ def test_the_tls_acl_router_config_admits_and_confines(
         r1.put("beaconloc/robot/r1/beacons", b"marker")
         assert at_server.wait("beaconloc/robot/r1/beacons")
         time.sleep(0.5)
-        assert at_server.keys.count("beaconloc/robot/r1/odom") == 1, at_server.keys
+        assert at_server.count(odom) == odom_sent, at_server.keys  # the stranger's: none
         assert at_server.keys.count("beaconloc/robot/r1/beacons") == 1, at_server.keys
 
         # Without a client certificate, or without TLS, no session at all.
