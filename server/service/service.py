@@ -203,8 +203,11 @@ class _Worker(threading.Thread):
 
     def _tick(self) -> None:
         now = self.service.clock()
+        # A frame's missing part may be among the messages still queued (a busy machine
+        # falls behind by more than hold_s): frames wait until the inbox is empty.
+        release = self.inbox.empty()
         for session in self.sessions.values():
-            if session.pending_frames():
+            if release and session.pending_frames():
                 t0 = time.perf_counter()
                 self.service._applied(session.release(now), t0)
             if session.online and now - session.last_seen > self.service.config.offline_after_s:

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import pytest
 
+from server.demo import http
 from server.experiments.stack import free_port
+from tests.support import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -78,7 +80,9 @@ def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
             assert demo.poll() is None, "".join(out)
         else:
             raise AssertionError("demo did not come up:\n" + "".join(out))
-        time.sleep(3.0)  # let the robots publish a few frames
+        # the robots have published a few frames: r1 has a pose
+        pose_url = f"http://127.0.0.1:{port}/api/v1/robots/r1/pose"
+        wait_for(lambda: http("GET", pose_url)[0] == 200, what=pose_url, retry=(OSError,))
         steps = readme_steps()
         assert len(steps) >= 2
         results = []

@@ -2,26 +2,33 @@
 
 from __future__ import annotations
 
-import time
-
 from server.bus.zenoh_bus import ZenohBus
 from server.demo import MAP_ID, http, register_world
 from server.experiments.stack import LocalStack as Stack
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, decode
 from tests.integration.tracking import TrackRecorder
+from tests.support import WAIT_S, wait_for
 
 KEYS = Keys()
 
 
-def wait_pose(stack: Stack, robot_id: str, timeout: float = 30.0) -> dict:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
+def wait_pose(stack: Stack, robot_id: str) -> dict:
+    def pose() -> dict | None:
         status, body = http("GET", f"{stack.api}/robots/{robot_id}/pose")
-        if status == 200:
-            return body
-        time.sleep(0.2)
-    raise AssertionError(f"no pose for {robot_id}: {stack.log('server')}\n{stack.log('robots')}")
+        return body if status == 200 else None
+
+    body: dict = wait_for(
+        pose,
+        what=lambda: f"a pose of {robot_id}: {stack.log('server')}\n{stack.log('robots')}",
+        every=0.2,
+    )
+    return body
+
+
+def counters(stack: Stack, robot_id: str) -> dict:
+    counters: dict = http("GET", f"{stack.api}/robots/{robot_id}")[1]["counters"]
+    return counters
 
 
 def test_poses_reach_rest_and_zenoh_and_track_the_truth(stack: Stack) -> None:
@@ -33,11 +40,12 @@ def test_poses_reach_rest_and_zenoh_and_track_the_truth(stack: Stack) -> None:
     try:
         stack.start("robots", "robots", "--count", "1", "--connect", stack.endpoint, "--rate", "3")
         wait_pose(stack, "r1")
-        time.sleep(12.0)  # ~36 s of robot time at 3× real time
+        # ~30 s of robot time (10 s at 3× real time; as long as it takes on a busy machine)
+        wait_for(lambda: len(track.errors()) >= 300, 3 * WAIT_S, "300 matched poses", every=0.5)
         # REST and the Zenoh queryable agree on the latest pose.
         status, rest = http("GET", f"{stack.api}/robots/r1/pose")
         assert status == 200 and rest["map_id"] == MAP_ID
-        replies = bus.get(KEYS.robot("r1", "pose"), timeout=3.0)
+        replies = bus.get(KEYS.robot("r1", "pose"), timeout=10.0)
         assert len(replies) == 1
         queried = decode(PoseReport, replies[0].payload)
         assert queried.robot_id == "r1" and queried.t >= rest["t"] - 1.0
@@ -59,13 +67,10 @@ def test_registering_a_beacon_through_rest_changes_the_filter(stack: Stack) -> N
     register_world(stack.api, 20, 0)  # the map without beacons
     stack.start("robots", "robots", "--count", "1", "--connect", stack.endpoint, "--rate", "3")
     wait_pose(stack, "r1")
-    time.sleep(3.0)
-    before = http("GET", f"{stack.api}/robots/r1")[1]["counters"]
-    assert before["unknown_beacon_detections"] > 0 and before["beacon_detections_used"] == 0
+    wait_for(lambda: counters(stack, "r1")["unknown_beacon_detections"] > 0, what="detections")
+    assert counters(stack, "r1")["beacon_detections_used"] == 0
     register_world(stack.api, 20, 6)  # now the beacons, through REST
-    time.sleep(3.0)
-    after = http("GET", f"{stack.api}/robots/r1")[1]["counters"]
-    assert after["beacon_detections_used"] > 0
+    wait_for(lambda: counters(stack, "r1")["beacon_detections_used"] > 0, what="beacons used")
 
 
 def test_a_restarted_server_keeps_every_map_and_beacon(stack: Stack) -> None:

@@ -5,7 +5,6 @@ server and a simulated robot that renders its camera and publishes ``VisualFeatu
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 from server.bus.zenoh_bus import ZenohBus
@@ -13,6 +12,7 @@ from server.cli import main
 from server.demo import http, register_beacons
 from server.experiments.stack import LocalStack
 from tests.integration.tracking import TrackRecorder
+from tests.support import WAIT_S, wait_for
 
 MAP_ID = "visual-world"
 
@@ -44,10 +44,9 @@ def test_a_camera_robot_localizes_on_an_imported_visual_map(tmp_path: Path) -> N
             *("robots", "--count", "1", "--id-prefix", "c", "--connect", stack.endpoint),
             *("--rate", "2", "--camera"),
         )
-        end = time.monotonic() + 30.0
-        while time.monotonic() < end and http("GET", f"{stack.api}/robots/c1/pose")[0] != 200:
-            time.sleep(0.2)
-        time.sleep(15.0)  # ~30 s of robot time at 2× real time
+        wait_for(lambda: http("GET", f"{stack.api}/robots/c1/pose")[0] == 200, what="a pose")
+        # ~30 s of robot time (15 s at 2× real time; as long as it takes on a busy machine)
+        wait_for(lambda: len(track.errors()) >= 300, 3 * WAIT_S, "300 matched poses", every=0.5)
         robot = http("GET", f"{stack.api}/robots/c1")[1]
         counters = robot["counters"]
         assert counters["visual_frames"] > 20, stack.log("robots")

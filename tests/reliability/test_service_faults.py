@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
+import time
+from concurrent.futures import Future
 from pathlib import Path
 
 import msgspec
@@ -181,6 +184,37 @@ def test_a_frame_released_by_the_hold_timer_counts_as_a_filter_update(
         service.wait_idle()
         assert service.robot("r1").counters["incomplete_frames"] == 1
         assert service.metrics()["filter_updates"] == 6
+
+
+def test_a_worker_behind_by_more_than_the_hold_time_still_applies_whole_frames(
+    tmp_path: Path, world: Scenario
+) -> None:
+    """On a busy machine the worker falls behind: a frame whose beacons are still queued
+    when the hold time is up waits for them (not applied incomplete, its beacons late)."""
+    clock = ManualClock()
+    with make_stack(tmp_path, world, clock) as (service, bus):
+        robot = Robot(bus, "r1", world)
+        robot.run(5)
+        wait_for(lambda: applied(service, "r1") == 5)
+        worker = service._worker_of("r1")
+        go = threading.Event()
+        worker.inbox.put(("call", lambda _w: go.wait(60), Future()))  # the worker is busy
+        publish = robot.bus.publish
+        queued: list[tuple[str, bytes]] = []
+        robot.bus.publish = lambda key, payload, **kw: queued.append((key, payload))  # type: ignore[method-assign]
+        robot.run(1)  # odometry, landmarks, beacons of one step
+        robot.bus.publish = publish  # type: ignore[method-assign]
+        for key, payload in queued[:2]:
+            publish(key, payload)
+        # busy past a tick between the frame's landmarks and its beacons
+        worker.inbox.put(("call", lambda _w: time.sleep(0.2), Future()))
+        publish(*queued[2])
+        clock.advance(1.0)  # the frame's hold time is up by the service's clock
+        go.set()
+        wait_for(lambda: applied(service, "r1") == 6)
+        service.wait_idle()
+        c = service.robot("r1").counters
+        assert c["incomplete_frames"] == 0 and c["late_observations"] == 0, c
 
 
 def test_unknown_robots_beyond_the_cap_are_rejected(tmp_path: Path, world: Scenario) -> None:
