@@ -32,6 +32,9 @@ def counters(stack: Stack, robot_id: str) -> dict:
 
 
 def test_poses_reach_rest_and_zenoh_and_track_the_truth(stack: Stack) -> None:
+    # A frame waits up to 5 s for its other half (not 50 ms): on a busy machine the robots'
+    # process may pause between a step's landmarks and beacons; nothing may come late here
+    stack.extra_env["BEACONLOC_HOLD_S"] = "5"
     stack.start_router()
     stack.start_server()
     register_world(stack.api, 20, 6)

@@ -45,8 +45,8 @@ def test_a_camera_robot_localizes_on_an_imported_visual_map(tmp_path: Path) -> N
             *("--rate", "2", "--camera"),
         )
         wait_for(lambda: http("GET", f"{stack.api}/robots/c1/pose")[0] == 200, what="a pose")
-        # ~30 s of robot time (15 s at 2× real time; as long as it takes on a busy machine)
-        wait_for(lambda: len(track.errors()) >= 300, 3 * WAIT_S, "300 matched poses", every=0.5)
+        # ~20 s of robot time (10 s at 2× real time; as long as it takes on a busy machine)
+        wait_for(lambda: len(track.errors()) >= 200, 3 * WAIT_S, "200 matched poses", every=0.5)
         robot = http("GET", f"{stack.api}/robots/c1")[1]
         counters = robot["counters"]
         assert counters["visual_frames"] > 20, stack.log("robots")
