@@ -39,6 +39,7 @@ from server.protocol.messages import (
     f64_array,
     i64,
 )
+from tests.support import WAIT_S, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -210,11 +211,23 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
     ]
     try:
         stack.start("robots", "robots", "--count", "2", "--connect", stack.endpoint, "--rate", "1")
-        end = time.monotonic() + 40
-        while not all(any(k[0] == r for k in poses) for r in ROBOTS):
-            assert time.monotonic() < end, stack.log("server")
-            time.sleep(0.2)
-        time.sleep(8.0)  # converge, then a clean window
+
+        def matched_since(r: str, t0: float) -> list[tuple[float, float]]:
+            """(arrival, error) of ``r``'s poses that arrived since ``t0``, oldest first."""
+            with lock:
+                return sorted(
+                    (seen, float(np.hypot(*(mean - truths[rr, t]))))
+                    for (rr, t), (seen, mean) in poses.items()
+                    if rr == r and seen >= t0 and (rr, t) in truths
+                )
+
+        # converge, then a clean window: 8 s at 10 steps/s, however long that takes here
+        wait_for(
+            lambda: all(len(matched_since(r, -math.inf)) >= 80 for r in ROBOTS),
+            3 * WAIT_S,
+            lambda: f"80 matched poses of each robot: {stack.log('server')}",
+            every=0.2,
+        )
         fuzz_start = time.monotonic()
         before = {r: _robot(stack, r)["counters"] for r in ROBOTS}
         assert _metrics(stack) == {}, "rejections before the fuzz"
@@ -238,12 +251,18 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
                     wild["bad_key", "robot_key"] += 1
         assert refused >= 2, refused
         fuzz_end = time.monotonic()
-        time.sleep(8.0)  # the window after
+        # the window after: 6 s of poses at 10 steps/s, however long that takes here
+        wait_for(
+            lambda: all(len(matched_since(r, fuzz_end)) >= 60 for r in ROBOTS),
+            3 * WAIT_S,
+            "60 matched poses of each robot after the fuzz",
+            every=0.2,
+        )
 
         expected = Counter(exp for _, _, exp in cases) + wild
         n_random = expected.pop(RANDOM)
         n_sent = len(cases) + sum(wild.values())
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + WAIT_S
         while True:
             got = _metrics(stack)
             total = sum(got.values())
@@ -286,15 +305,11 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
                 for n in [1]
             )
             assert c["applied_frames"] > before[r]["applied_frames"] + 50, (c, before[r])
-        with lock:
-            matched = [
-                (r, seen, float(np.hypot(*(mean - truths[r, t]))))
-                for (r, t), (seen, mean) in poses.items()
-                if (r, t) in truths
-            ]
         for r in ROBOTS:
-            clean = [e for rr, s, e in matched if rr == r and fuzz_start - 6.0 <= s < fuzz_start]
-            fuzzed = [e for rr, s, e in matched if rr == r and fuzz_start <= s <= fuzz_end + 6.0]
+            before_fuzz = [e for seen, e in matched_since(r, -math.inf) if seen < fuzz_start]
+            clean = before_fuzz[-60:]  # the last 6 s (at 10 steps/s) before the fuzz
+            during = [e for seen, e in matched_since(r, fuzz_start) if seen <= fuzz_end]
+            fuzzed = during + [e for _, e in matched_since(r, fuzz_end)][:60]  # and 6 s after
             assert len(clean) > 30 and len(fuzzed) > 30, (r, len(clean), len(fuzzed))
             print(
                 f"{r}: mean error {np.mean(clean):.3f} m before, {np.mean(fuzzed):.3f} m during "
