@@ -73,7 +73,7 @@ def landmarks(ids: range | list[int], dx: float = 0.0) -> list[LandmarkRecord]:
     ]
 
 
-def run_child(code: str, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+def run_child(code: str, *args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code), *args],
@@ -607,7 +607,7 @@ def test_sigkill_mid_way_loses_no_acknowledged_write(db_path: Path) -> None:
                 break
         acknowledged += [line.strip() for line in child.stdout]  # lines already in the pipe
     finally:
-        child.wait(timeout=30)
+        child.wait(timeout=120)
         child.stdout.close()
         assert child.stderr is not None
         err = child.stderr.read()

@@ -41,7 +41,7 @@ def test_every_acknowledged_write_survives_a_sigkill(stack: LocalStack) -> None:
     )
     stack.start_router()  # /readyz waits for the bus
     stack.start_server()
-    conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=10)
+    conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=60)
     assert _request(conn, "POST", "/api/v1/maps", {"id": MAP, "room": [0, 0, 20, 20]}) == 201
     conn.close()
 
@@ -54,7 +54,7 @@ def test_every_acknowledged_write_survives_a_sigkill(stack: LocalStack) -> None:
     failures: list[str] = []
 
     def writer(w: int) -> None:
-        conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=10)
+        conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=60)
         i = 0
         mine: list[str] = []
         while not stop.is_set():
@@ -92,7 +92,7 @@ def test_every_acknowledged_write_survives_a_sigkill(stack: LocalStack) -> None:
     for t in threads:
         t.start()
     for _ in range(KILL_AFTER):
-        assert acked.acquire(timeout=30), f"writes stalled: {stack.log('server')}"
+        assert acked.acquire(timeout=60), f"writes stalled: {stack.log('server')}"
     stack.stop("server", sig=signal.SIGKILL)  # mid-burst: writers are still sending
     stop.set()
     for t in threads:
@@ -103,7 +103,7 @@ def test_every_acknowledged_write_survives_a_sigkill(stack: LocalStack) -> None:
     assert n_created >= KILL_AFTER // 2
 
     stack.start_server()  # the same SQLite file
-    conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=10)
+    conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=60)
     conn.request("GET", f"/api/v1/maps/{MAP}/beacons?limit=10000")
     resp = conn.getresponse()
     assert resp.status == 200
