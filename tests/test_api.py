@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from server.protocol.messages import (
 )
 from server.service.service import LocalizationService, ServiceConfig
 from server.store.sqlite import SqliteStore
+from tests.support import wait_for
 
 API = "/api/v1"
 LANDMARKS = [
@@ -164,13 +164,12 @@ def feed(client: TestClient, robot_id: str, steps: int) -> None:
             "beacons",
             encode(BeaconObservations(robot_id=robot_id, seq=k, t=t, ids=[], rssi=b"")),
         )
-    end = time.monotonic() + 10
-    while time.monotonic() < end:
+
+    def caught_up() -> bool:
         r = client.get(f"{API}/robots/{robot_id}/pose")
-        if r.status_code == 200 and abs(r.json()["t"] - (100.0 + 0.1 * (steps - 1))) < 1e-9:
-            return
-        time.sleep(0.01)
-    raise AssertionError("pose never caught up")
+        return r.status_code == 200 and abs(r.json()["t"] - (100.0 + 0.1 * (steps - 1))) < 1e-9
+
+    wait_for(caught_up, what="the pose of the last step")
 
 
 def test_robot_pose_trajectory_particles_and_relocalize(client: TestClient) -> None:

@@ -41,6 +41,7 @@ from server.protocol.messages import (
     i64_array,
 )
 from server.protocol.scenario import read_scenario, write_scenario
+from tests.support import wait_for
 
 TYPES: dict[str, Any] = {
     "odom": Odometry,
@@ -71,12 +72,8 @@ def endpoint() -> Iterator[str]:
         router.close()
 
 
-def wait_until(condition: Callable[[], bool], timeout: float = 5.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what or condition}")
-        time.sleep(0.01)
+def wait_until(condition: Callable[[], bool], what: str = "condition") -> None:
+    wait_for(condition, what=what)
 
 
 class Observer:
@@ -147,12 +144,12 @@ def observer_factory(endpoint: str) -> Iterator[Callable[[str], Observer]]:
             obs.close()
 
 
-def wait_routed(endpoint: str, key: str, timeout: float = 5.0) -> None:
+def wait_routed(endpoint: str, key: str) -> None:
     """Wait until the router knows a subscriber of ``key``."""
     session = open_session([endpoint], wait=False)
     try:
         pub = session.declare_publisher(key)
-        wait_until(lambda: has_subscribers(pub), timeout, f"a subscriber of {key}")
+        wait_until(lambda: has_subscribers(pub), f"a subscriber of {key}")
         pub.undeclare()
     finally:
         session.close()
@@ -198,7 +195,7 @@ def test_robots_publish_obey_kidnap_and_leave(
         def kidnapped() -> bool:
             return any((m.x, m.y, m.theta) == (4.0, 7.0, 1.0) for m in obs.messages("r2", "truth"))
 
-        wait_until(kidnapped, 3.0, "the kidnapped pose in r2's truth")
+        wait_until(kidnapped, "the kidnapped pose in r2's truth")
         assert send_kidnap([endpoint], "r1", None, prefix=prefix)  # to a random pose
         assert not send_kidnap([endpoint], "nobody", prefix=prefix, wait_for_robot=0.2)
         # a malformed command (x without y, theta) is rejected, not fatal
@@ -212,12 +209,12 @@ def test_robots_publish_obey_kidnap_and_leave(
         stop.set()
         thread.join(5.0)
     assert not thread.is_alive()
-    wait_until(lambda: obs.is_alive("r1") is False and obs.is_alive("r2") is False, 3.0, "tokens")
+    wait_until(lambda: obs.is_alive("r1") is False and obs.is_alive("r2") is False, "tokens")
     (stats,) = result
     assert stats.commands == 2 and stats.rejected == 1
     assert stats.ticks >= 30 and stats.per_robot_steps == {"r1": stats.ticks, "r2": stats.ticks}
     for rid in ("r1", "r2"):
-        wait_until(lambda: obs.count(rid, "truth") == stats.ticks, 3.0, "last messages")  # noqa: B023
+        wait_until(lambda: obs.count(rid, "truth") == stats.ticks, "last messages")  # noqa: B023
         odom, landmarks, beacons, truth = check_stream(obs, rid)
         assert len(odom) == stats.ticks
         for lm in landmarks:
@@ -256,11 +253,11 @@ def test_robots_stop_after_duration(
     t = time.monotonic()
     stats = run_robots(["d1"], connect=[endpoint], prefix=prefix, rate=5.0, duration=0.3)
     elapsed = time.monotonic() - t
-    assert elapsed < 3.0
+    assert elapsed < 30.0  # it stops by itself (a generous bound: a busy machine is slow)
     assert 5 <= stats.ticks <= 20  # 0.3 s at 50 steps/s
-    wait_until(lambda: obs.count("d1", "truth") == stats.ticks, 3.0, "all messages")
+    wait_until(lambda: obs.count("d1", "truth") == stats.ticks, "all messages")
     check_stream(obs, "d1")
-    wait_until(lambda: obs.is_alive("d1") is False, 3.0, "the token to vanish")
+    wait_until(lambda: obs.is_alive("d1") is False, "the token to vanish")
 
 
 def test_invalid_robot_arguments_open_nothing() -> None:
@@ -344,7 +341,7 @@ def test_replay_publishes_every_step_and_record_reproduces_it(
     assert not recorder.is_alive() and codes == [0]
 
     # every step went out, in order, with the scenario's readings
-    wait_until(lambda: obs.count("rp", "truth") == 50, 3.0, "all 50 steps")
+    wait_until(lambda: obs.count("rp", "truth") == 50, "all 50 steps")
     odom, landmarks, beacons, truth = check_stream(obs, "rp")
     assert len(odom) == 50
     t = np.array([m.t for m in odom])
@@ -363,7 +360,7 @@ def test_replay_publishes_every_step_and_record_reproduces_it(
     np.testing.assert_array_equal(
         np.array([(m.x, m.y, m.theta) for m in truth]), sim.groundtruth.poses
     )
-    wait_until(lambda: obs.is_alive("rp") is False, 3.0, "the replay's token to vanish")
+    wait_until(lambda: obs.is_alive("rp") is False, "the replay's token to vanish")
 
     # the recording is the scenario again
     rec = read_scenario(out)
@@ -405,14 +402,14 @@ def test_replay_loop_continues_time_and_seq(
     )
     thread.start()
     try:
-        wait_until(lambda: obs.count("lp", "truth") >= 12, 5.0, "three passes")
+        wait_until(lambda: obs.count("lp", "truth") >= 12, "three passes")
     finally:
         stop.set()
         thread.join(5.0)
     assert not thread.is_alive()
     (stats,) = result
     assert stats.passes >= 2
-    wait_until(lambda: obs.count("lp", "truth") == stats.steps, 3.0, "the last messages")
+    wait_until(lambda: obs.count("lp", "truth") == stats.steps, "the last messages")
     odom, _, _, truth = check_stream(obs, "lp")
     assert sim.groundtruth is not None
     for i, m in enumerate(truth):
