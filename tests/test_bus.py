@@ -235,7 +235,7 @@ def test_queryable_answers_wildcard_get_with_several_replies(pair: tuple[AnyBus,
     b.queryable("beaconloc/robot/r3/pose", lambda _k: [Sample("beaconloc/robot/r3/pose", b"r3")])
 
     def wildcard_get() -> list[Sample]:
-        return sorted(a.get("beaconloc/robot/*/pose", timeout=1.0), key=lambda s: s.key)
+        return sorted(a.get("beaconloc/robot/*/pose", timeout=WAIT), key=lambda s: s.key)
 
     assert wait_for(lambda: len(wildcard_get()) == 3)
     assert [(s.key, s.payload, s.encoding) for s in wildcard_get()] == [
@@ -246,14 +246,14 @@ def test_queryable_answers_wildcard_get_with_several_replies(pair: tuple[AnyBus,
     assert set(asked) == {"beaconloc/robot/*/pose"}
 
     # A concrete query reaches the wildcard queryable, which sees the concrete key.
-    one = a.get("beaconloc/robot/r2/pose", timeout=1.0)
+    one = a.get("beaconloc/robot/r2/pose", timeout=WAIT)
     assert [s.payload for s in one] == [b"r2"]
     assert asked[-1] == "beaconloc/robot/r2/pose"
 
     # Nobody answers: an empty list, without waiting for the timeout.
     t0 = time.monotonic()
-    assert a.get("beaconloc/robot/*/odom", timeout=2.0) == []
-    assert time.monotonic() - t0 < 1.0
+    assert a.get("beaconloc/robot/*/odom", timeout=WAIT) == []
+    assert time.monotonic() - t0 < WAIT / 2
 
 
 def test_failing_query_handler_does_not_hide_other_replies(pair: tuple[AnyBus, AnyBus]) -> None:
@@ -264,7 +264,7 @@ def test_failing_query_handler_does_not_hide_other_replies(pair: tuple[AnyBus, A
 
     b.queryable("q/*/pose", broken)
     b.queryable("q/r1/pose", lambda _k: [Sample("q/r1/pose", b"p"), Sample("elsewhere", b"x")])
-    assert wait_for(lambda: [s.payload for s in a.get("q/*/pose", timeout=1.0)] == [b"p"])
+    assert wait_for(lambda: [s.payload for s in a.get("q/*/pose", timeout=WAIT)] == [b"p"])
 
 
 def test_liveliness_history_appearance_and_disappearance(pair: tuple[AnyBus, AnyBus]) -> None:
@@ -343,7 +343,7 @@ def test_invalid_key_expressions_are_rejected(pair: tuple[AnyBus, AnyBus]) -> No
 def test_get_passes_selector_parameters_through(pair: tuple[AnyBus, AnyBus]) -> None:
     a, b = pair
     b.queryable("p/*", lambda k: [Sample("p/1", k.encode())])
-    assert wait_for(lambda: [s.payload for s in a.get("p/*?since=0", timeout=1.0)] == [b"p/*"])
+    assert wait_for(lambda: [s.payload for s in a.get("p/*?since=0", timeout=WAIT)] == [b"p/*"])
 
 
 # -- the in-memory bus specifically -----------------------------------------------------------

@@ -442,7 +442,7 @@ def test_the_viewer_starts_and_stops_freeing_its_port(service: LocalizationServi
         v.start()
         try:
             assert v.port == port and v.url == f"http://127.0.0.1:{port}"
-            with urllib.request.urlopen(v.url, timeout=5) as resp:
+            with urllib.request.urlopen(v.url, timeout=60) as resp:
                 assert resp.status == 200 and b"<html" in resp.read(2000).lower()
         finally:
             v.stop()

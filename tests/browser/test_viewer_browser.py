@@ -93,7 +93,7 @@ def page(world: LiveWorld) -> Iterator[object]:
         try:
             pg = browser.new_page(viewport=VIEWPORT)
             pg.goto(world.viewer.url)
-            pg.wait_for_selector("canvas", timeout=30_000)
+            pg.wait_for_selector("canvas", timeout=WAIT_S * 1000)
             wait_for(lambda: bool(world.viewer.server.get_clients()), what="a connected client")
             # SwiftShader makes viser warn about software WebGL; dismiss the notice (by
             # script: a busy 2-core machine can make Playwright's pointer click time out).

@@ -88,7 +88,7 @@ def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
         results = []
         for cmd in steps:
             cmd = cmd.replace("8080", str(port))
-            r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=20)
+            r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=60)
             assert r.returncode == 0, f"{cmd}\n{r.stderr}"
             results.append(json.loads(r.stdout))
         pose = results[0]

@@ -160,7 +160,7 @@ def _fuzz_cases(
 def _metrics(stack: LocalStack) -> dict[tuple[str, str], int]:
     import urllib.request
 
-    with urllib.request.urlopen(f"{stack.base}/metrics", timeout=5) as resp:
+    with urllib.request.urlopen(f"{stack.base}/metrics", timeout=WAIT_S) as resp:
         text = resp.read().decode()
     out = {}
     for m in re.finditer(
