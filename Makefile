@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo reproduce test lint typecheck unit bench clean
+.PHONY: demo reproduce test test-loaded lint typecheck unit bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,6 +22,10 @@ reproduce: $(STAMP)
 
 ## make test: lint, format check, type check, then the whole test suite
 test: $(STAMP) lint typecheck unit
+
+## make test-loaded: make test three times in a row beside two CPU-bound processes
+test-loaded: $(STAMP)
+	scripts/test_under_load.sh --make --runs 3 --hogs 2
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -11,7 +11,7 @@
 # --logs DIR where each run's output goes (default: a new directory under /tmp)
 # Without --make each run is `.venv/bin/python -m pytest --cov
 # --cov-report=term:skip-covered --durations=25 PYTEST_ARGS...` (what `make unit` runs).
-# The hogs are stopped on exit, however the script ends. Exit status 0 iff every run passed.
+# The hogs (and a run in progress) are stopped on exit, however the script ends. Exit status 0 iff every run passed.
 set -u
 
 runs=3
@@ -42,12 +42,14 @@ fi
 mkdir -p "$logs"
 
 hog_pids=()
-stop_hogs() {
+run_pid=""
+stop_all() {
+  [ -z "$run_pid" ] || kill "$run_pid" 2>/dev/null
   for pid in "${hog_pids[@]}"; do kill "$pid" 2>/dev/null; done
   for pid in "${hog_pids[@]}"; do wait "$pid" 2>/dev/null; done
   hog_pids=()
 }
-trap stop_hogs EXIT
+trap stop_all EXIT
 trap 'exit 130' INT TERM
 for _ in $(seq 1 "$hogs"); do
   python3 -c 'while True: pass' &
@@ -67,8 +69,11 @@ summary=()
 for i in $(seq 1 "$runs"); do
   log="$logs/run-$i.log"
   start=$(date +%s)
-  "${cmd[@]}" >"$log" 2>&1
+  "${cmd[@]}" >"$log" 2>&1 &  # waited for in the background, so that a signal stops it
+  run_pid=$!
+  wait "$run_pid"
   rc=$?
+  run_pid=""
   secs=$(( $(date +%s) - start ))
   result=$([ "$rc" -eq 0 ] && echo passed || echo "FAILED (exit $rc)")
   [ "$rc" -eq 0 ] || failed=$((failed + 1))
