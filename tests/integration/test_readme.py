@@ -7,14 +7,14 @@ import re
 import signal
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import pytest
 
 from server.demo import http
 from server.experiments.stack import free_port
-from tests.support import wait_for
+from tests.support import WAIT_S, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -68,18 +68,23 @@ def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
         stderr=subprocess.STDOUT,
         text=True,
     )
-    out = []
-    try:
-        end = time.monotonic() + 90
+    out: list[str] = []
+    up = threading.Event()
+
+    def read_output() -> None:  # all of it: a full pipe would block the demo
         assert demo.stdout is not None
-        while time.monotonic() < end:
-            line = demo.stdout.readline()
+        for line in demo.stdout:
             out.append(line)
             if "Ctrl-C stops everything" in line:
-                break
-            assert demo.poll() is None, "".join(out)
-        else:
-            raise AssertionError("demo did not come up:\n" + "".join(out))
+                up.set()
+
+    reader = threading.Thread(target=read_output, daemon=True)
+    reader.start()
+    try:
+        wait_for(
+            lambda: up.is_set() or demo.poll() is not None, 3 * WAIT_S, "the demo up", every=0.2
+        )
+        assert up.is_set(), "demo did not come up:\n" + "".join(out)
         # the robots have published a few frames: r1 has a pose
         pose_url = f"http://127.0.0.1:{port}/api/v1/robots/r1/pose"
         wait_for(lambda: http("GET", pose_url)[0] == 200, what=pose_url, retry=(OSError,))
@@ -98,8 +103,9 @@ def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
     finally:
         demo.send_signal(signal.SIGINT)
         try:
-            demo.wait(timeout=30)
+            demo.wait(timeout=WAIT_S)
         except subprocess.TimeoutExpired:
             demo.kill()
             demo.wait()
-    assert demo.returncode == 0
+        reader.join(timeout=WAIT_S)
+    assert demo.returncode == 0, "".join(out)[-4000:]
