@@ -1,9 +1,15 @@
 """Fixtures shared by the test folders: ``stack``, real processes on loopback
 (see server.experiments.stack). Hypothesis runs without its per-example deadline (200 ms
-by default): a busy machine must not fail a test for being slow."""
+by default): a busy machine must not fail a test for being slow.
+
+A run started in the background by a shell without job control (a CI step, a script's
+``&``) inherits SIGINT ignored, and so would every process it starts: the demo and the
+stack's processes, which the tests stop with SIGINT as Ctrl-C would, then run on until
+killed. The run restores SIGINT, so that they start with it."""
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,6 +20,9 @@ from server.experiments.stack import LocalStack
 
 settings.register_profile("beaconloc", deadline=None)
 settings.load_profile("beaconloc")
+
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
