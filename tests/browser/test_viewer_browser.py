@@ -92,6 +92,8 @@ def page(world: LiveWorld) -> Iterator[object]:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
             pg = browser.new_page(viewport=VIEWPORT)
+            # software WebGL beside other work: a screenshot can take over Playwright's 30 s
+            pg.set_default_timeout(2 * WAIT_S * 1000)
             pg.goto(world.viewer.url)
             pg.wait_for_selector("canvas", timeout=WAIT_S * 1000)
             wait_for(lambda: bool(world.viewer.server.get_clients()), what="a connected client")
