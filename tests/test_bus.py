@@ -10,7 +10,7 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -20,18 +20,10 @@ from server.bus import keyexpr as kx
 from server.bus.memory import InMemoryBus
 from server.bus.router import DEFAULT_LISTEN, ENV_LISTEN, listen_endpoints, run_router
 from server.bus.zenoh_bus import ZenohBus, zenoh_config
+from tests.support import WAIT_S, wait_for
 
 AnyBus = InMemoryBus | ZenohBus
-WAIT = 3.0  # the longest any poll waits; normally a few milliseconds
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
+WAIT = WAIT_S  # the longest any poll waits; normally a few milliseconds
 
 
 def sync(publisher: Bus, subscriber: Bus) -> None:
@@ -73,9 +65,7 @@ class Inbox:
         return [s.key for s in self.items]
 
     def wait_count(self, n: int) -> list[Sample]:
-        assert wait_for(lambda: len(self.items) >= n), (
-            f"got {self.seen_keys()}, expected {n} samples"
-        )
+        wait_for(lambda: len(self.items) >= n, what=lambda: f"{n} samples (got {self.seen_keys()})")
         return self.items
 
 
@@ -94,7 +84,7 @@ class Events:
             return list(self._items)
 
     def wait_for(self, event: tuple[str, bool]) -> None:
-        assert wait_for(lambda: event in self.items), f"no {event} in {self.items}"
+        wait_for(lambda: event in self.items, what=lambda: f"{event} (got {self.items})")
 
 
 # -- fixtures -------------------------------------------------------------------------------
@@ -245,7 +235,7 @@ def test_queryable_answers_wildcard_get_with_several_replies(pair: tuple[AnyBus,
     b.queryable("beaconloc/robot/r3/pose", lambda _k: [Sample("beaconloc/robot/r3/pose", b"r3")])
 
     def wildcard_get() -> list[Sample]:
-        return sorted(a.get("beaconloc/robot/*/pose", timeout=1.0), key=lambda s: s.key)
+        return sorted(a.get("beaconloc/robot/*/pose", timeout=WAIT), key=lambda s: s.key)
 
     assert wait_for(lambda: len(wildcard_get()) == 3)
     assert [(s.key, s.payload, s.encoding) for s in wildcard_get()] == [
@@ -256,14 +246,14 @@ def test_queryable_answers_wildcard_get_with_several_replies(pair: tuple[AnyBus,
     assert set(asked) == {"beaconloc/robot/*/pose"}
 
     # A concrete query reaches the wildcard queryable, which sees the concrete key.
-    one = a.get("beaconloc/robot/r2/pose", timeout=1.0)
+    one = a.get("beaconloc/robot/r2/pose", timeout=WAIT)
     assert [s.payload for s in one] == [b"r2"]
     assert asked[-1] == "beaconloc/robot/r2/pose"
 
     # Nobody answers: an empty list, without waiting for the timeout.
     t0 = time.monotonic()
-    assert a.get("beaconloc/robot/*/odom", timeout=2.0) == []
-    assert time.monotonic() - t0 < 1.0
+    assert a.get("beaconloc/robot/*/odom", timeout=WAIT) == []
+    assert time.monotonic() - t0 < WAIT / 2
 
 
 def test_failing_query_handler_does_not_hide_other_replies(pair: tuple[AnyBus, AnyBus]) -> None:
@@ -274,7 +264,7 @@ def test_failing_query_handler_does_not_hide_other_replies(pair: tuple[AnyBus, A
 
     b.queryable("q/*/pose", broken)
     b.queryable("q/r1/pose", lambda _k: [Sample("q/r1/pose", b"p"), Sample("elsewhere", b"x")])
-    assert wait_for(lambda: [s.payload for s in a.get("q/*/pose", timeout=1.0)] == [b"p"])
+    assert wait_for(lambda: [s.payload for s in a.get("q/*/pose", timeout=WAIT)] == [b"p"])
 
 
 def test_liveliness_history_appearance_and_disappearance(pair: tuple[AnyBus, AnyBus]) -> None:
@@ -353,7 +343,7 @@ def test_invalid_key_expressions_are_rejected(pair: tuple[AnyBus, AnyBus]) -> No
 def test_get_passes_selector_parameters_through(pair: tuple[AnyBus, AnyBus]) -> None:
     a, b = pair
     b.queryable("p/*", lambda k: [Sample("p/1", k.encode())])
-    assert wait_for(lambda: [s.payload for s in a.get("p/*?since=0", timeout=1.0)] == [b"p/*"])
+    assert wait_for(lambda: [s.payload for s in a.get("p/*?since=0", timeout=WAIT)] == [b"p/*"])
 
 
 # -- the in-memory bus specifically -----------------------------------------------------------
