@@ -275,7 +275,10 @@ def test_liveliness_history_appearance_and_disappearance(pair: tuple[AnyBus, Any
     b.watch_liveliness("beaconloc/robot/*/alive", events)
     events.wait_for(("beaconloc/robot/r1/alive", True))
 
-    r2 = b.liveliness_token("beaconloc/robot/r2/alive")
+    # From another session, as a robot's token comes: one declared on the watching session
+    # itself may reach it twice through Zenoh (locally and back through the router), and
+    # under load the second pair came after the first (seen in 2 of 6 loaded runs).
+    r2 = a.liveliness_token("beaconloc/robot/r2/alive")
     events.wait_for(("beaconloc/robot/r2/alive", True))
     r2.close()
     events.wait_for(("beaconloc/robot/r2/alive", False))
@@ -283,7 +286,7 @@ def test_liveliness_history_appearance_and_disappearance(pair: tuple[AnyBus, Any
 
     a.close()  # withdraws a's tokens
     events.wait_for(("beaconloc/robot/r1/alive", False))
-    time.sleep(0.05)
+    time.sleep(0.05)  # room for a stray event to show up (none may)
     assert events.items == [
         ("beaconloc/robot/r1/alive", True),
         ("beaconloc/robot/r2/alive", True),

@@ -387,6 +387,10 @@ class ZenohBus:
         return self._declare(decl, lambda: self._session.liveliness().declare_token(key))
 
     def watch_liveliness(self, key_expr: str, callback: Callable[[str, bool], None]) -> Closeable:
+        """Call ``callback(key, alive)`` for the tokens alive now and as they come and go.
+        Watch tokens of *other* sessions (robots and servers each declare their own): Zenoh
+        may deliver a token declared on this very session twice, locally and back through
+        the router."""
         keyexpr.validate(key_expr)
         decl = _Declaration(self, "liveliness watcher", key_expr)
 
