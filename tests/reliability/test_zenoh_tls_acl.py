@@ -171,11 +171,13 @@ def test_the_tls_acl_router_config_admits_and_confines(
         assert at_r2_cmd.wait("beaconloc/robot/r2/cmd"), at_r2_cmd.keys
         assert at_r1_cmd.wait("beaconloc/robot/r1/cmd"), at_r1_cmd.keys
         r1.put("beaconloc/robot/r1/odom", b"marker")  # what came before it has arrived
-        assert wait_count(at_server, "beaconloc/robot/r1/odom", 2), at_server.keys
+        # r1's own odometry so far (resent above until one arrived) and this marker; the
+        # operator's forged one must not be among them.
+        assert wait_count(at_server, odom, odom_sent + 1), at_server.keys
         time.sleep(0.5)
         assert at_r1_cmd.keys == ["beaconloc/robot/r1/cmd"], at_r1_cmd.keys  # the server's
         assert at_r2_cmd.keys == ["beaconloc/robot/r2/cmd"], at_r2_cmd.keys  # the operator's
-        assert at_server.keys.count("beaconloc/robot/r1/odom") == 2, at_server.keys
+        assert at_server.count(odom) == odom_sent + 1, at_server.keys
         server_cmds = Inbox()
         server.subscribe("beaconloc/robot/*/cmd", server_cmds)
         sync_marker = "beaconloc/robot/r1/beacons"
