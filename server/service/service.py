@@ -592,14 +592,22 @@ class LocalizationService:
         """Return once every worker has handled everything queued before this call (a
         no-op queued to each worker, waited for): the counters, poses and metrics then
         include all of that work. TimeoutError after ``timeout`` s."""
-        futures: list[Future[None]] = []
+        self._on_every_worker(lambda worker: None, wait=True, timeout=timeout)
+
+    def _on_every_worker(
+        self, fn: Callable[[_Worker], None], *, wait: bool, timeout: float = 10.0
+    ) -> None:
+        """Queue ``fn(worker)`` to every worker; with ``wait``, return once all have run it
+        (re-raising the first error; TimeoutError after ``timeout`` s in all)."""
+        futures: list[Future[Any]] = []
         for w in self._workers:
-            fut: Future[None] = Future()
-            w.inbox.put(("call", lambda worker: None, fut))
+            fut: Future[Any] = Future()
+            w.inbox.put(("call", fn, fut))
             futures.append(fut)
-        end = time.monotonic() + timeout
-        for fut in futures:
-            fut.result(timeout=max(0.0, end - time.monotonic()))
+        if wait:
+            end = time.monotonic() + timeout
+            for fut in futures:
+                fut.result(timeout=max(0.0, end - time.monotonic()))
 
     # ------------------------------------------------------------------ control
     def _call(self, robot_id: str, fn: Callable[[_Worker], Any], timeout: float = 10.0) -> Any:
@@ -972,17 +980,13 @@ class LocalizationService:
             model = self.map_model(map_id)
         except NotFound:
             return
-        for w in self._workers:
 
-            def apply(worker: _Worker, model: MapModel = model) -> None:
-                for session in worker.sessions.values():
-                    if session.map.map_id == model.map_id and session.unbound is None:
-                        session.rebind(model)
+        def apply(worker: _Worker) -> None:
+            for session in worker.sessions.values():
+                if session.map.map_id == model.map_id and session.unbound is None:
+                    session.rebind(model)
 
-            fut: Future[Any] = Future()
-            w.inbox.put(("call", apply, fut))
-            if self._started:
-                fut.result(timeout=10.0)
+        self._on_every_worker(apply, wait=self._started)
 
     # Write-through helpers used by the API: the store commits first (acknowledged =
     # durable), then running filters see the change.
@@ -1065,29 +1069,21 @@ class LocalizationService:
         on each robot's worker; returns the robots unbound, sorted."""
         reason = f"its map {map_id!r} was deleted; give it a map to localize again"
         out: list[str] = []
-        futures: list[Future[Any]] = []
-        for w in self._workers:
 
-            def apply(worker: _Worker) -> None:
-                for session in worker.sessions.values():
-                    cancel = session.mapper is not None and session.mapping_map_id == map_id
-                    if cancel:
-                        session.mapper = None
-                        session.mapping_map_id = None
-                        with self._lock:
-                            self._mapping.pop(session.robot_id, None)
-                    if session.unbound is None and session.map.map_id == map_id:
-                        session.unbind(reason)  # which also ends any mapping session
-                        with self._lock:
-                            self._mapping.pop(session.robot_id, None)
-                        out.append(session.robot_id)
+        def apply(worker: _Worker) -> None:
+            for session in worker.sessions.values():
+                if session.unbound is None and session.map.map_id == map_id:
+                    session.unbind(reason)  # which also ends any mapping session
+                    out.append(session.robot_id)
+                elif session.mapper is not None and session.mapping_map_id == map_id:
+                    session.mapper = None  # a session mapping into it from another map
+                    session.mapping_map_id = None
+                else:
+                    continue
+                with self._lock:
+                    self._mapping.pop(session.robot_id, None)
 
-            fut: Future[Any] = Future()
-            w.inbox.put(("call", apply, fut))
-            futures.append(fut)
-        if self._started:
-            for fut in futures:
-                fut.result(timeout=10.0)
+        self._on_every_worker(apply, wait=self._started)
         return sorted(out)
 
     # ------------------------------------------------------------------ metrics
