@@ -405,9 +405,7 @@ class Localizer:
         cos_sin: tuple[FloatArray, FloatArray] | None = (np.cos(poses[:, 2]), np.sin(poses[:, 2]))
 
         # --- weight (Table 1, step 2)
-        keep = readings.index >= 0
-        if readings.z.shape[0] and not np.isfinite(readings.z).all():
-            keep &= np.isfinite(readings.z).all(axis=1)
+        keep = (readings.index >= 0) & np.isfinite(readings.z).all(axis=1)
         index, z = readings.index[keep], readings.z[keep]
         lm_xy = self.landmarks.xy[index]
         ll = np.zeros(n)

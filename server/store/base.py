@@ -342,9 +342,6 @@ def check_count(field: str, value: object) -> int:
     return int(value)
 
 
-_LANDMARK_FIELDS = ("id", "x", "y", "z", "cov", "observations", "descriptor")
-
-
 # --------------------------------------------------------------------------- interface
 
 
