@@ -104,6 +104,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "replace and delete a 100k-landmark map while another map is read: times, worst read",
     ),
+    "merge": (
+        "server.experiments.bench_merge",
+        "add_arguments",
+        "run",
+        "merging a mapping session's landmarks into a stored map, against their sizes",
+    ),
     "mrpt": (
         "server.experiments.bench_mrpt",
         "add_arguments",

@@ -78,3 +78,20 @@ def test_bench_store_replaces_and_deletes_while_reading(capsys: pytest.CaptureFi
     assert len(row) == 1, out
     replace, validate, delete, worst, reads = (float(c) for c in row[0].strip("|").split("|"))
     assert replace >= validate > 0 and delete > 0 and worst > 0 and reads >= 1, out
+
+
+def test_bench_merge_reports_each_size_and_the_merge_keeps_every_map_landmark(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["bench", "merge", "--runs", "1"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert len(rows) == 3, out
+    for row in rows:
+        n_map, n_session, ms, matched, added, kept = (
+            float(c.replace(",", "")) for c in row.strip("|").split("|")
+        )
+        assert ms > 0, out
+        assert matched + added == n_session, out  # every session landmark fused or added
+        assert matched + kept == n_map, out  # every map landmark fused or kept
+        assert matched >= n_session // 2 * 0.9, out  # the noisy copies are found again
