@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     print("| replace s (whole call) | of which validation s | delete s | worst read ms | reads |")
     print("|---|---|---|---|---|")
     print(
-        f"| {med[0]:.2f} | {med[1]:.2f} | {med[2]:.2f} | {med[3] * 1e3:.1f} "
+        f"| {med[0]:.3f} | {med[1]:.3f} | {med[2]:.3f} | {med[3] * 1e3:.1f} "
         f"| {int(np.median(reads))} |"
     )
     print(f"worst read over all runs: {np.nanmax(a[:, 3]) * 1e3:.1f} ms")
