@@ -92,6 +92,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "REST under load (wrk) on GET /robots/{id}/pose: requests/s and p99",
     ),
+    "worlds": (
+        "server.experiments.bench_worlds",
+        "add_arguments",
+        "run",
+        "every strategy on N generated worlds against an achievable floor: errors, false locks",
+    ),
     "ekf": (
         "server.experiments.bench_ekf",
         "add_arguments",

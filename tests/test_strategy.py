@@ -126,10 +126,30 @@ def test_full_respreads_only_when_the_cloud_contradicts_the_detection() -> None:
     consistent = make("full")
     consistent.reset(cross_cloud((4.0, 4.0), 0.9))
     assert consistent.step(None, NO_READINGS, detect(0)).respread is None
-    # The same spread far from the detected beacon: the detection contradicts the cloud.
+    # The same spread far from the detected beacon: the detection contradicts the cloud --
+    # on two consecutive steps (one detection may be false), and then half the particles
+    # are re-drawn in the scope; the rest of the cloud stays, to be weighed by what follows.
     wrong = make("full")
     wrong.reset(cross_cloud((9.0, 6.0), 0.9))
+    assert wrong.step(None, NO_READINGS, detect(0)).respread is None
     assert wrong.step(None, NO_READINGS, detect(0)).respread == "b0"
+    p = wrong.poses
+    assert p is not None
+    inside = np.hypot(p[:, 0] - 4.0, p[:, 1] - 4.0) <= 1.0
+    assert inside.sum() == len(p) // 2
+
+
+def test_full_does_not_respread_a_cloud_that_explains_the_landmark_readings() -> None:
+    # A detection of a beacon the cloud is far from, while the cloud explains what the
+    # landmark sensor sees: the detection is the odd one out (a false detection).
+    truth = np.array([9.0, 6.0, 0.3])
+    readings = LandmarkReadings(index=np.arange(3), z=measure(truth, LANDMARKS.xy))
+    cloud = cross_cloud((9.0, 6.0), 1.5)
+    cloud[::4] = truth  # the cloud is wide (std > r/2) but holds the true pose
+    loc = make("full")
+    loc.reset(cloud)
+    for _ in range(4):
+        assert loc.step(None, readings, detect(0)).respread is None
 
 
 def test_kld_switch_adapts_the_particle_count() -> None:
@@ -193,8 +213,12 @@ def test_full_strategy_recovers_a_lost_filter_from_readings() -> None:
     loc = make("full", n=1000)
     loc.reset(np.tile([14.0, 10.0, -2.0], (1000, 1)))  # confidently wrong
     readings = LandmarkReadings(index=np.arange(3), z=z)
-    first = loc.step(np.zeros(3), readings, detect())
-    assert first.injected > 0
+    # Injection waits for three surprising frames in a row (one may be clutter).
+    assert [loc.step(np.zeros(3), readings, detect()).injected > 0 for _ in range(3)] == [
+        False,
+        False,
+        True,
+    ]
     for _ in range(5):
         res = loc.step(np.zeros(3), readings, detect())
     assert np.hypot(*(res.estimate.mean[:2] - truth[:2])) < 0.1

@@ -62,7 +62,12 @@ from .particles import (
     uniform_in_disc,
     uniform_in_room,
 )
-from .recovery import AugmentedMcl, observation_fit, sample_poses_from_readings
+from .recovery import (
+    AugmentedMcl,
+    explained_readings,
+    observation_fit,
+    sample_poses_from_readings,
+)
 from .resampling import normalize_log_weights, systematic_resample
 
 FloatArray = NDArray[np.float64]
@@ -108,6 +113,18 @@ class LocalizerConfig:
     reset_fit_threshold: float = float(np.exp(-6.0))
     """Sensor resetting replaces particles while the per-reading fit is below this."""
     max_reset_fraction: float = 0.5
+    reset_after_frames: int = 1
+    """Particles are injected (sensor resetting, augmented MCL) only once this many
+    consecutive frames with readings were *surprising*: the best particle explains fewer
+    than half of the frame's readings (each within the 99.9 % gate of the sensor noise).
+    1 reacts to a single frame -- to one clutter reading too."""
+    respread_after: int = 1
+    """(b) fires only once its condition has held on this many consecutive steps."""
+    respread_fraction: float = 1.0
+    """(b) re-draws this fraction of the particles in the scope (the rest are resampled
+    from the cloud); 1.0 is the paper's rule (all of them)."""
+    respread_yields_to_landmarks: bool = False
+    """(b) does not fire on a step whose landmark readings the cloud explains."""
     kld: KldConfig | None = None
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
@@ -137,6 +154,10 @@ def config_for_strategy(
             sensor_resetting=True,
             mode_estimate=True,
             respread_max_inside=0.5,
+            reset_after_frames=3,
+            respread_after=2,
+            respread_fraction=0.5,
+            respread_yields_to_landmarks=True,
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 
@@ -218,6 +239,9 @@ class Localizer:
         """Id of the beacon detected most recently (a seed region of last resort)."""
         self._region: tuple[Room, str] | None = None
         self._beacon_ok: BoolArray = np.zeros(0, dtype=bool)
+        self._surprise_streak = 0
+        """Consecutive frames with readings that the cloud did not explain."""
+        self._respread_streak = 0
         self._check_maps()
 
     # ------------------------------------------------------------------ seeding
@@ -239,6 +263,8 @@ class Localizer:
         )
         self._fit_ema = None
         self._cos_sin = None
+        self._surprise_streak = 0
+        self._respread_streak = 0
 
     def _initialize(self, beacons: BeaconReadings) -> str:
         n = self.config.n_particles
@@ -410,10 +436,14 @@ class Localizer:
         lm_xy = self.landmarks.xy[index]
         ll = np.zeros(n)
         fit = None
+        explained = True
         if z.shape[0] > 0:
             ll = log_likelihood(poses, lm_xy, z, cfg.sensor, cos_sin=cos_sin)
             fit = observation_fit(ll, z.shape[0], cfg.sensor)
             self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
+            best = poses[int(np.argmax(ll))]
+            explained = 2 * explained_readings(best, lm_xy, z, cfg.sensor) >= z.shape[0]
+            self._surprise_streak = 0 if explained else self._surprise_streak + 1
         detected_any = bool(beacons.detected.any())
         if cfg.beacon_likelihood and len(self.beacons) > 0:
             ll = ll + beacon_log_likelihood(
@@ -441,6 +471,8 @@ class Localizer:
             if cfg.sensor_resetting and fit < cfg.reset_fit_threshold:
                 srl = cfg.max_reset_fraction * (1.0 - fit / cfg.reset_fit_threshold)
                 inject_fraction = max(inject_fraction, srl)
+        if self._surprise_streak < cfg.reset_after_frames:
+            inject_fraction = 0.0  # the readings have not contradicted the cloud for long
         n_target = cfg.n_particles
         n_inject = round(min(inject_fraction, cfg.max_reset_fraction) * n_target)
 
@@ -475,14 +507,21 @@ class Localizer:
         self._cos_sin = cos_sin
         # --- (b) consistency control
         respread = None
+        wants_respread = False
+        k = -1
         if cfg.beacon_respread and detected_any and reseeded is None:
             k = self._detected_beacon(beacons, near=est.mean)
-            if est.position_std > cfg.respread_threshold * float(
-                self.beacons.radius[k]
-            ) and self._contradicts(k, n_inject):
-                self._respread(k)
-                self._cos_sin = None
-                respread = self.beacons.ids[k]
+            wants_respread = (
+                est.position_std > cfg.respread_threshold * float(self.beacons.radius[k])
+                and self._contradicts(k, n_inject)
+                and not (cfg.respread_yields_to_landmarks and fit is not None and explained)
+            )
+        self._respread_streak = self._respread_streak + 1 if wants_respread else 0
+        if wants_respread and self._respread_streak >= cfg.respread_after:
+            self._respread(k, cfg.respread_fraction)
+            self._cos_sin = None
+            self._respread_streak = 0
+            respread = self.beacons.ids[k]
 
         health = (
             Health.LOST
@@ -518,14 +557,20 @@ class Localizer:
         inside = np.hypot(*(self.poses[:, :2] - self.beacons.xy[k]).T) <= self.beacons.radius[k]
         return float(np.exp(self.log_w)[inside].sum()) <= limit
 
-    def _respread(self, k: int) -> None:
-        """Re-draw every particle uniformly in beacon k's scope, headings from the old set."""
+    def _respread(self, k: int, fraction: float = 1.0) -> None:
+        """Re-draw ``fraction`` of the particles uniformly in beacon k's scope, headings from
+        the old set; the others are resampled from the old set (all of them re-drawn at 1.0,
+        the paper's rule)."""
         assert self.poses is not None
         n = self.config.n_particles
         w = np.exp(self.log_w)
-        heading_idx = systematic_resample(w, n, self.rng)
-        xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
-        self.poses = as_particles(np.column_stack([xy, self.poses[heading_idx, 2]]))
+        m = n if fraction >= 1.0 else max(1, round(fraction * n))
+        idx = systematic_resample(w, n, self.rng)
+        heading_idx = idx[self.rng.permutation(n)[:m]]
+        xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), m, self.rng)
+        drawn = np.column_stack([xy, self.poses[heading_idx, 2]])
+        kept = self.poses[idx[: n - m]] if m < n else np.zeros((0, 3))
+        self.poses = as_particles(np.concatenate([kept, drawn]))
         self.log_w = np.full(n, -np.log(n))
 
     def _injection_poses(

@@ -43,6 +43,28 @@ def observation_fit(
     return float(np.exp((best - n_readings * peak_log_likelihood(sensor)) / n_readings))
 
 
+GATE_D2 = 13.8155
+"""The 99.9 % quantile of the chi-square distribution with 2 degrees of freedom."""
+
+
+def explained_readings(
+    pose: FloatArray, landmarks_xy: FloatArray, z: FloatArray, sensor: RangeBearingSensor
+) -> int:
+    """How many of the readings (K, 2) one pose (3,) explains: those whose normalized
+    residual d² (range and bearing) is within the 99.9 % gate, :data:`GATE_D2`.
+
+    A clutter reading, or a landmark misread, is one unexplained reading among explained
+    ones; a pose that explains none of the frame's readings is where the robot is not.
+    """
+    if z.shape[0] == 0:
+        return 0
+    dx = landmarks_xy[:, 0] - pose[0]
+    dy = landmarks_xy[:, 1] - pose[1]
+    er = (np.hypot(dx, dy) - z[:, 0]) / sensor.sigma_range
+    eb = np.angle(np.exp(1j * (np.arctan2(dy, dx) - pose[2] - z[:, 1]))) / sensor.sigma_bearing
+    return int(np.count_nonzero(er * er + eb * eb <= GATE_D2))
+
+
 @dataclass
 class AugmentedMcl:
     """Slow/fast fit averages; :meth:`update` returns the injection fraction.

@@ -1,0 +1,530 @@
+"""``beaconloc bench worlds``: every strategy on N generated worlds, read against a floor.
+
+World ``S + i`` (i < N) comes from :func:`clients.sim.worlds.draw_world`, simulated with noise
+seed 0 for 2500 steps (the paper's sensor and odometry noise). On each world:
+
+- ``none`` (2000 particles, uniform start, beacons ignored), ``paper`` (2000, the paper's
+  strategy control), ``full`` (2000, with beacons, filter seeds 0..K-1), ``full-nb`` (2000,
+  the beacons withheld, seeds 0..K-1), ``full-800`` (800, with beacons);
+- a kidnap run of ``full`` with and without beacons: the same world kidnapped at a random
+  step of its middle half (:func:`draw_world` with ``kidnap=True``), run for 45 s after it;
+- the floor (:data:`FLOORS`): (a) ``full`` with 50,000 particles and (b) the EKF given the
+  true start and the true associations (:mod:`server.service.baseline`). A world's floor
+  is the lower of the two, figure by figure. It is cached under ``--cache`` by world, steps
+  and a digest of the estimator's and the generator's sources, so it is recomputed only
+  when either changes.
+
+Per run, over its steps: mean, median, p95 and max position error; the fraction of steps
+over 0.5 m and over 1 m; **false locks**: steps k where the error exceeds 1 m although it
+was at most 0.5 m at some step of the second before, and step k is informative (>= 2
+landmarks truly in view, or -- for a run that uses beacons -- the robot inside the scope of
+a beacon detected at that step), not within 10 s after a kidnap. Kidnap recovery is Fox's
+criterion (:func:`server.core.metrics.converged_step`: 0.45 m held for 10 s).
+
+The table reports averages over worlds of the per-world figures (max: the worst world),
+with mean and p95 as ratios to the floor's; worlds built to alias have their own rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.sim.worlds import draw_world, generate
+from server.core.metrics import converged_step, position_errors
+from server.protocol.scenario import Scenario
+from server.service.evaluate import evaluate, prepare
+
+STEPS = 2500
+KIDNAP_TAIL_STEPS = 450
+"""A kidnap run lasts until 45 s after the kidnap (30 s to recover and 10 s held, and more)."""
+LOCK_ERROR_M = 1.0
+LOCK_FROM_M = 0.5
+LOCK_WINDOW_S = 1.0
+KIDNAP_GRACE_S = 10.0
+FLOOR_PARTICLES = 50_000
+FLOORS = ("floor-pf", "floor-ekf")
+
+
+@dataclass(frozen=True)
+class Run:
+    """One filter run of a world: ``key`` names the table row."""
+
+    key: str
+    strategy: str
+    particles: int
+    beacons: bool
+    seed: int = 0
+    kidnap: bool = False
+
+
+def world_runs(n_seeds: int, has_beacons: bool, particles: int = 2000) -> list[Run]:
+    runs = [
+        Run("none", "none", particles, False),
+        Run("paper", "paper", particles, True),
+        *(Run("full", "full", particles, True, s) for s in range(n_seeds)),
+        Run("full-800", "full", 800, True),
+        Run("kidnap-full", "full", particles, True, kidnap=True),
+    ]
+    if has_beacons:  # without beacons on the map, withholding them changes nothing
+        runs += [Run("full-nb", "full", particles, False, s) for s in range(n_seeds)]
+        runs.append(Run("kidnap-full-nb", "full", particles, False, kidnap=True))
+    return runs
+
+
+def world_scenario(world_seed: int, *, steps: int, kidnap: bool) -> Scenario:
+    spec = draw_world(world_seed, n_steps=steps, kidnap=kidnap)
+    if kidnap:
+        k = spec.kidnap_steps[0]
+        spec = replace(spec, n_steps=min(steps, k + KIDNAP_TAIL_STEPS))
+    return generate(spec, 0)
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def informative_steps(scenario: Scenario, *, beacons: bool) -> np.ndarray:
+    """(T,) bool: >= 2 landmarks truly in view, or inside a detected beacon's scope."""
+    assert scenario.groundtruth is not None
+    truth = scenario.groundtruth.poses
+    obs = scenario.observations
+    s = scenario.sensor
+    rows = {int(i): k for k, i in enumerate(scenario.landmarks.ids)}
+    lm = scenario.landmarks.xyz[[rows.get(int(i), 0) for i in obs.landmark_id], :2]
+    g = lm - truth[obs.step, :2]
+    r = np.hypot(g[:, 0], g[:, 1])
+    b = np.mod(np.arctan2(g[:, 1], g[:, 0]) - truth[obs.step, 2] + np.pi, 2 * np.pi) - np.pi
+    in_view = (r <= s.max_range) & (r >= s.min_range) & (np.abs(b) <= np.deg2rad(s.fov_deg) / 2)
+    count = np.bincount(obs.step[in_view], minlength=scenario.n_steps)
+    out = count >= 2
+    if beacons and len(scenario.beacons.ids):
+        det = scenario.detections
+        idx = {bid: k for k, bid in enumerate(scenario.beacons.ids)}
+        k = np.array([idx[bid] for bid in det.beacon_id], dtype=np.int64)
+        if k.size:
+            d = np.hypot(*(scenario.beacons.xy[k] - truth[det.step, :2]).T)
+            inside = d <= scenario.beacons.radius[k]
+            out[det.step[inside]] = True
+    return out
+
+
+def false_locks(errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: list[int]) -> list[int]:
+    """Steps of false locks (see the module docstring)."""
+    window = max(1, round(LOCK_WINDOW_S / dt))
+    grace = round(KIDNAP_GRACE_S / dt)
+    n = errors.shape[0]
+    low = errors <= LOCK_FROM_M
+    # recent_low[k]: some step in [k - window, k) had error <= LOCK_FROM_M
+    c = np.concatenate(([0], np.cumsum(low)))
+    ks = np.arange(n)
+    recent_low = (c[ks] - c[np.maximum(ks - window, 0)]) > 0
+    bad = (errors > LOCK_ERROR_M) & recent_low & informative
+    bad[0] = False
+    for k in kidnaps:
+        bad[k : k + grace + 1] = False
+    # one event per excursion: the first bad step after the error was last low
+    steps = np.flatnonzero(bad)
+    events: list[int] = []
+    for k in steps.tolist():
+        if not events or low[events[-1] : k].any():
+            events.append(k)
+    return events
+
+
+def score(errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: list[int]) -> dict[str, Any]:
+    locks = false_locks(errors, informative, dt=dt, kidnaps=kidnaps)
+    out: dict[str, Any] = {
+        "mean": float(errors.mean()),
+        "median": float(np.median(errors)),
+        "p95": float(np.percentile(errors, 95)),
+        "max": float(errors.max()),
+        "over_0_5": float((errors > 0.5).mean()),
+        "over_1": float((errors > 1.0).mean()),
+        "false_locks": len(locks),
+        "false_lock_steps": locks,
+        "informative": float(informative.mean()),
+    }
+    if kidnaps:
+        c = converged_step(errors, dt=dt, start=kidnaps[0])
+        out["recovery_s"] = None if c is None else (c - kidnaps[0]) * dt
+    return out
+
+
+# --------------------------------------------------------------------------- jobs
+
+
+def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
+    """One run of one world, scored (executed in a worker process)."""
+    scenario = world_scenario(world_seed, steps=steps, kidnap=run.kidnap)
+    assert scenario.groundtruth is not None
+    prepared = prepare(scenario)
+    t0 = time.perf_counter()
+    if run.strategy == "ekf":
+        from server.service.baseline import evaluate_ekf
+
+        _, trace = evaluate_ekf(prepared)
+    else:
+        _, trace = evaluate(
+            prepared,
+            strategy=run.strategy,  # type: ignore[arg-type]
+            n_particles=run.particles,
+            seed=run.seed,
+            use_beacons=run.beacons,
+        )
+    wall = time.perf_counter() - t0
+    errors = position_errors(trace.mean, scenario.groundtruth.poses)
+    kidnaps = [int(k) for k in scenario.meta.get("kidnap_steps", [])]
+    informative = informative_steps(scenario, beacons=run.beacons)
+    out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps)
+    out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall)
+    out["errors"] = np.round(errors, 4).astype(np.float32).tolist() if not run.kidnap else None
+    return out
+
+
+def floor_digest() -> str:
+    """Digest of the sources a floor depends on: the estimator's core and the generator."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    for pattern in ("server/core/*.py", "server/service/evaluate.py", "server/service/baseline.py",
+                    "clients/sim/*.py"):
+        for p in sorted(root.glob(pattern)):
+            h.update(p.name.encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def floor_runs() -> list[Run]:
+    return [
+        Run("floor-pf", "full", FLOOR_PARTICLES, True),
+        Run("floor-ekf", "ekf", 0, False),
+    ]
+
+
+# --------------------------------------------------------------------------- summary
+
+ROWS = (
+    ("none", "none, 2000"),
+    ("paper", "paper, 2000"),
+    ("full", "full, 2000, beacons"),
+    ("full-800", "full, 800, beacons"),
+    ("full-nb", "full, 2000, no beacons"),
+    ("floor-pf", "floor (a): full, 50,000"),
+    ("floor-ekf", "floor (b): EKF, true start"),
+    ("floor", "floor: the lower of (a), (b)"),
+)
+
+
+def per_world(results: list[dict[str, Any]]) -> dict[int, dict[str, list[dict[str, Any]]]]:
+    out: dict[int, dict[str, list[dict[str, Any]]]] = {}
+    for r in results:
+        out.setdefault(r["world"], {}).setdefault(r["key"], []).append(r)
+    for runs in out.values():
+        if "full-nb" not in runs:  # a world without beacons: withholding them is a no-op
+            runs["full-nb"] = runs["full"]
+            runs["kidnap-full-nb"] = runs.get("kidnap-full", [])
+        floors = [runs[k][0] for k in FLOORS if k in runs]
+        if floors:
+            runs["floor"] = [
+                {
+                    "mean": min(f["mean"] for f in floors),
+                    "p95": min(f["p95"] for f in floors),
+                    "median": min(f["median"] for f in floors),
+                    "max": min(f["max"] for f in floors),
+                    "over_0_5": min(f["over_0_5"] for f in floors),
+                    "over_1": min(f["over_1"] for f in floors),
+                    "false_locks": min(f["false_locks"] for f in floors),
+                }
+            ]
+    return out
+
+
+def summarize(worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict[int, bool]) -> dict[str, Any]:
+    summary: dict[str, Any] = {}
+    for group, want in (("worlds", False), ("aliasing", True)):
+        ids = [w for w in worlds if aliasing[w] == want]
+        rows: dict[str, Any] = {}
+        for key, _ in ROWS:
+            have = [w for w in ids if key in worlds[w]]
+            if not have:
+                continue
+            # per world: the mean over its seeds
+            def avg(field: str, key: str = key, have: list[int] = have) -> np.ndarray:
+                return np.array([np.mean([r[field] for r in worlds[w][key]]) for w in have])
+
+            mean, p95 = avg("mean"), avg("p95")
+            row = {
+                "worlds": len(have),
+                "mean": float(mean.mean()),
+                "median": float(avg("median").mean()),
+                "p95": float(p95.mean()),
+                "max": float(avg("max").max()),
+                "over_0_5": float(avg("over_0_5").mean()),
+                "over_1": float(avg("over_1").mean()),
+                "false_locks": int(sum(sum(r["false_locks"] for r in worlds[w][key]) for w in have)),
+                "worlds_with_false_locks": int(
+                    sum(any(r["false_locks"] for r in worlds[w][key]) for w in have)
+                ),
+            }
+            floor_w = [w for w in have if "floor" in worlds[w]]
+            if floor_w and key != "floor":
+                fm = np.array([worlds[w]["floor"][0]["mean"] for w in floor_w])
+                fp = np.array([worlds[w]["floor"][0]["p95"] for w in floor_w])
+                sm = np.array([np.mean([r["mean"] for r in worlds[w][key]]) for w in floor_w])
+                sp = np.array([np.mean([r["p95"] for r in worlds[w][key]]) for w in floor_w])
+                row["mean_over_floor"] = float(sm.mean() / fm.mean())
+                row["p95_over_floor"] = float(sp.mean() / fp.mean())
+                ratio = sm / np.maximum(fm, 1e-9)
+                row["world_ratio_median"] = float(np.median(ratio))
+                row["world_ratio_max"] = float(ratio.max())
+                row["worst_world"] = int(floor_w[int(np.argmax(ratio))])
+            rows[key] = row
+        summary[group] = rows
+    # beacons never worse than no beacons, world by world (mean over seeds)
+    violations = []
+    compared = 0
+    for w, runs in worlds.items():
+        if aliasing[w] or runs["full-nb"] is runs["full"]:
+            continue
+        compared += 1
+        b = float(np.mean([r["mean"] for r in runs["full"]]))
+        nb = float(np.mean([r["mean"] for r in runs["full-nb"]]))
+        if b > max(nb * 1.05, nb + 0.01):
+            violations.append({"world": w, "beacons": b, "no_beacons": nb})
+    summary["beacons_vs_none"] = {"compared": compared, "worse": violations}
+    kid: dict[str, Any] = {}
+    for key, limit in (("kidnap-full", 5.0), ("kidnap-full-nb", 30.0)):
+        times = [
+            r.get("recovery_s")
+            for w, runs in worlds.items()
+            for r in runs.get(key, [])
+            if not aliasing[w]
+        ]
+        ok = [t for t in times if t is not None and t <= limit]
+        finite = sorted(t for t in times if t is not None)
+        kid[key] = {
+            "worlds": len(times),
+            "limit_s": limit,
+            "recovered_within": len(ok),
+            "never": sum(t is None for t in times),
+            "median_s": float(np.median(finite)) if finite else None,
+            "p95_s": float(np.percentile(finite, 95)) if finite else None,
+        }
+    summary["kidnap"] = kid
+    return summary
+
+
+def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) -> str:
+    lines = [
+        f"{count} generated worlds (world seeds {seed}..{seed + count - 1}), 2500 steps, paper "
+        f"sensor and odometry noise; `full` and `full-nb` averaged over {n_seeds} filter seeds.",
+        "",
+        "| worlds | strategy | mean | ×floor | median | p95 | ×floor | max | >0.5 m | >1 m | "
+        "false locks (worlds) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for group, name in (("worlds", "random"), ("aliasing", "built to alias")):
+        rows = summary[group]
+        for key, label in ROWS:
+            r = rows.get(key)
+            if r is None:
+                continue
+            fm = f"{r['mean_over_floor']:.2f}" if "mean_over_floor" in r else "—"
+            fp = f"{r['p95_over_floor']:.2f}" if "p95_over_floor" in r else "—"
+            lines.append(
+                f"| {name} ({r['worlds']}) | {label} | {r['mean']:.3f} m | {fm} | "
+                f"{r['median']:.3f} m | {r['p95']:.3f} m | {fp} | {r['max']:.2f} m | "
+                f"{100 * r['over_0_5']:.1f} % | {100 * r['over_1']:.1f} % | "
+                f"{r['false_locks']} ({r['worlds_with_false_locks']}) |"
+            )
+    bv = summary["beacons_vs_none"]
+    lines += [
+        "",
+        f"Beacons worse than none (mean over seeds, by more than 5 % or 0.01 m): "
+        f"{len(bv['worse'])} of {bv['compared']} worlds with beacons"
+        + (
+            ": " + ", ".join(
+                f"world {v['world']} {v['beacons']:.3f} vs {v['no_beacons']:.3f} m"
+                for v in bv["worse"]
+            )
+            if bv["worse"]
+            else "."
+        ),
+    ]
+    for key, label in (("kidnap-full", "with beacons"), ("kidnap-full-nb", "without beacons")):
+        k = summary["kidnap"][key]
+        med = "—" if k["median_s"] is None else f"{k['median_s']:.1f} s"
+        p95 = "—" if k["p95_s"] is None else f"{k['p95_s']:.1f} s"
+        lines.append(
+            f"Kidnap, {label}: recovered within {k['limit_s']:.0f} s on {k['recovered_within']} "
+            f"of {k['worlds']} worlds (never: {k['never']}); median {med}, p95 {p95}."
+        )
+    return "\n".join(lines)
+
+
+def plot(worlds: dict[int, dict[str, list[dict[str, Any]]]], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    ids = sorted(worlds)
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for key, label in ROWS:
+        if key == "floor" or not all(key in worlds[w] for w in ids):
+            continue
+        ys = [np.mean([r["mean"] for r in worlds[w][key]]) for w in ids]
+        ax.plot(range(len(ids)), ys, ".", label=label, alpha=0.8)
+    if all("floor" in worlds[w] for w in ids):
+        ax.plot(range(len(ids)), [worlds[w]["floor"][0]["mean"] for w in ids], "k_", ms=10, label="floor")
+    ax.set_yscale("log")
+    ax.set_xlabel("world (sorted by seed)")
+    ax.set_ylabel("mean position error, m")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = out / "worlds_mean_error.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    written.append(path)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, label in ROWS:
+        errs = [
+            np.asarray(r["errors"])
+            for w in ids
+            for r in worlds[w].get(key, [])[:1]
+            if r.get("errors") is not None
+        ]
+        if not errs:
+            continue
+        e = np.sort(np.concatenate(errs))
+        ax.plot(e, np.linspace(0, 1, e.size), label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("position error, m")
+    ax.set_ylabel("fraction of steps")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "worlds_error_cdf.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    written.append(path)
+    return written
+
+
+# --------------------------------------------------------------------------- command
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--count", type=int, default=100, help="number of worlds")
+    p.add_argument("--seed", type=int, default=0, help="first world seed")
+    p.add_argument("--seeds", type=int, default=3, help="filter seeds of full and full-nb")
+    p.add_argument("--steps", type=int, default=STEPS, help="steps per world")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--out", type=Path, default=Path("results/worlds"), help="results folder")
+    p.add_argument(
+        "--cache", type=Path, default=None, help="floor cache folder (default OUT/floor-cache)"
+    )
+    p.add_argument("--no-floor", action="store_true", help="skip the floor (no ratios)")
+    p.add_argument(
+        "--ekf-floor-only",
+        action="store_true",
+        help="floor (b) only: the EKF, without the 50,000-particle run",
+    )
+    p.add_argument("--only", nargs="+", metavar="KEY", help="run only these rows' runs")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    for flag, value, least in (
+        ("--count", args.count, 1),
+        ("--seeds", args.seeds, 1),
+        ("--steps", args.steps, 200),
+        ("--jobs", args.jobs, 1),
+        ("--seed", args.seed, 0),
+    ):
+        if value < least:
+            print(f"error: {flag} must be at least {least}, got {value}", file=sys.stderr)
+            return 2
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    cache: Path = args.cache or out / "floor-cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    digest = floor_digest()
+    seeds = range(args.seed, args.seed + args.count)
+    specs = {w: draw_world(w, n_steps=args.steps) for w in seeds}
+    aliasing = {w: s.aliasing for w, s in specs.items()}
+    jobs: list[tuple[int, Run]] = []
+    for w in seeds:
+        jobs += [(w, r) for r in world_runs(args.seeds, specs[w].n_beacons > 0)]
+    if args.only:
+        jobs = [(w, r) for w, r in jobs if r.key in args.only]
+    results: list[dict[str, Any]] = []
+    floor_jobs: list[tuple[int, Run, Path]] = []
+    if not args.no_floor:
+        for w in seeds:
+            for r in floor_runs():
+                if args.ekf_floor_only and r.key == "floor-pf":
+                    continue
+                path = cache / f"{r.key}-w{w}-n{args.steps}-{digest}.json"
+                if path.exists():
+                    results.append(json.loads(path.read_text()))
+                else:
+                    floor_jobs.append((w, r, path))
+    t0 = time.perf_counter()
+    bench_s = 0.0
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        # the floor's long runs first, so that they do not trail at the end
+        futures = {pool.submit(run_job, w, r, args.steps): (w, r, p) for w, r, p in floor_jobs}
+        futures.update({pool.submit(run_job, w, r, args.steps): (w, r, None) for w, r in jobs})
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="run"):
+            result = fut.result()
+            _, r, path = futures[fut]
+            if path is not None:
+                path.write_text(json.dumps(result))
+            else:
+                bench_s += result["wall_s"]
+            results.append(result)
+    wall = time.perf_counter() - t0
+    worlds = per_world(results)
+    summary = summarize(worlds, aliasing)
+    table = markdown(summary, count=args.count, seed=args.seed, n_seeds=args.seeds)
+    timing = (
+        f"wall {wall:.0f} s with {args.jobs} workers ({len(floor_jobs)} floor runs computed, "
+        f"{sum(1 for r in results if r['key'] in FLOORS) - len(floor_jobs)} from the cache); "
+        f"the {len(jobs)} strategy runs took {bench_s:.0f} s of CPU "
+        f"(≈ {bench_s / args.jobs / 60:.1f} min on {args.jobs} workers without the floor)"
+    )
+    (out / "worlds.md").write_text(table + "\n\n" + timing + "\n")
+    slim = [{k: v for k, v in r.items() if k != "errors"} for r in results]
+    (out / "worlds.json").write_text(
+        json.dumps(
+            {
+                "count": args.count,
+                "seed": args.seed,
+                "steps": args.steps,
+                "wall_s": wall,
+                "summary": summary,
+                "worlds": {str(w): specs[w].describe() for w in seeds},
+                "runs": slim,
+            },
+            indent=1,
+        )
+    )
+    if not args.no_plots:
+        written = plot(worlds, out)
+        print("plots: " + ", ".join(str(p) for p in written))
+    print(table)
+    print(timing)
+    print(f"wrote {out / 'worlds.md'} and {out / 'worlds.json'}")
+    return 0
