@@ -11,6 +11,7 @@ from server.core.localizer import STRATEGIES
 from server.core.maps import LandmarkMap
 from server.protocol.mapfile import MapFileError, read_map_file
 from server.protocol.scenario import Scenario, ScenarioError, read_scenario
+from server.service.baseline import evaluate_ekf
 from server.service.evaluate import evaluate, prepare
 
 
@@ -19,9 +20,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, default=1000, help="particle count")
     p.add_argument(
         "--strategy",
-        choices=STRATEGIES,
+        choices=(*STRATEGIES, "ekf"),
         default="full",
-        help="none: plain MCL; paper: the paper's strategy control; full: the project's best",
+        help="none: plain MCL; paper: the paper's strategy control; full: the project's best; "
+        "ekf: the textbook EKF baseline, started at the true pose with the readings' true ids "
+        "(ignores --particles, --seed and --no-beacons)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the filter's random draws")
     p.add_argument(
@@ -66,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {args.scenario} has no groundtruth.csv to score against", file=sys.stderr)
         return 2
     if args.pipeline == "visual":
+        if args.strategy == "ekf":
+            print("error: --strategy ekf runs on --pipeline ideal only", file=sys.stderr)
+            return 2
         try:
             metrics = _evaluate_visual(args, scenario)
         except (ValueError, MapFileError, OSError) as err:
@@ -80,8 +86,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 2
         landmarks = LandmarkMap.from_arrays(ids, xy)
+    prepared = prepare(scenario, landmarks=landmarks)
+    if args.strategy == "ekf":
+        metrics, _ = evaluate_ekf(prepared, sensor_sigma_scale=args.sensor_sigma_scale)
+        if args.map is not None:
+            metrics["map_file"] = str(args.map)
+        return _print(metrics, args.json)
     metrics, _ = evaluate(
-        prepare(scenario, landmarks=landmarks),
+        prepared,
         strategy=args.strategy,
         n_particles=args.particles,
         seed=args.seed,
