@@ -113,6 +113,12 @@ def test_a_bearing_across_pi_is_a_small_innovation() -> None:
     assert abs(float(wrap_angle(ekf.state().mean[2]))) < 0.01
 
 
+def test_nees_normalizes_the_error_and_wraps_the_heading() -> None:
+    ekf = EkfLocalizer(EkfConfig(), LANDMARKS)
+    ekf.reset([1.0, 0.0, np.pi - 0.1], np.diag([1.0, 4.0, 0.25]))
+    assert ekf.nees([0.0, 2.0, -np.pi + 0.1]) == pytest.approx(1.0 + 1.0 + 0.04 / 0.25)
+
+
 def test_state_reports_the_spread_along_the_major_axis() -> None:
     ekf = EkfLocalizer(EkfConfig(), LANDMARKS)
     c, s = np.cos(0.3), np.sin(0.3)
