@@ -61,7 +61,10 @@ def test_full_recovers_from_kidnapping() -> None:
     truth = prepared.scenario.groundtruth
     assert truth is not None
     assert np.hypot(*(truth.poses[400, :2] - truth.poses[399, :2])) > 1.0  # a real jump
-    assert trace.health[400] == "lost"  # the readings at the kidnap fit no particle
-    assert trace.injected is not None and trace.injected[400] > 0  # sensor resetting
+    # The readings at the kidnap fit no particle: no longer tracking at once, and lost --
+    # with sensor resetting -- once three frames in a row have contradicted the cloud.
+    assert trace.health[400] != "tracking"
+    assert trace.health[402] == "lost"
+    assert trace.injected is not None and trace.injected[402] > 0
     errors = position_errors(trace.mean, truth.poses)
     assert np.median(errors[-200:]) < 0.1

@@ -139,6 +139,18 @@ def test_full_respreads_only_when_the_cloud_contradicts_the_detection() -> None:
     assert inside.sum() == len(p) // 2
 
 
+def test_full_keeps_a_trusted_cloud_until_three_frames_contradict_it() -> None:
+    truth = np.array([7.0, 4.0, 0.6])
+    readings = LandmarkReadings(index=np.arange(3), z=measure(truth, LANDMARKS.xy))
+    loc = make("full", n=1000)
+    loc.reset(np.tile(truth, (1000, 1)))
+    assert loc.step(np.zeros(3), readings, detect()).injected == 0  # explained: trusted
+    moved = np.array([12.0, 9.0, -2.0])  # kidnapped: the readings now contradict the cloud
+    kidnapped = LandmarkReadings(index=np.arange(3), z=measure(moved, LANDMARKS.xy))
+    injected = [loc.step(np.zeros(3), kidnapped, detect()).injected > 0 for _ in range(3)]
+    assert injected == [False, False, True]
+
+
 def test_full_does_not_respread_a_cloud_that_explains_the_landmark_readings() -> None:
     # A detection of a beacon the cloud is far from, while the cloud explains what the
     # landmark sensor sees: the detection is the odd one out (a false detection).
@@ -213,12 +225,9 @@ def test_full_strategy_recovers_a_lost_filter_from_readings() -> None:
     loc = make("full", n=1000)
     loc.reset(np.tile([14.0, 10.0, -2.0], (1000, 1)))  # confidently wrong
     readings = LandmarkReadings(index=np.arange(3), z=z)
-    # Injection waits for three surprising frames in a row (one may be clutter).
-    assert [loc.step(np.zeros(3), readings, detect()).injected > 0 for _ in range(3)] == [
-        False,
-        False,
-        True,
-    ]
+    # A cloud that has never explained a reading has nothing to keep: injection at once.
+    first = loc.step(np.zeros(3), readings, detect())
+    assert first.injected > 0
     for _ in range(5):
         res = loc.step(np.zeros(3), readings, detect())
     assert np.hypot(*(res.estimate.mean[:2] - truth[:2])) < 0.1

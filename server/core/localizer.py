@@ -69,6 +69,7 @@ from .recovery import (
     sample_poses_from_readings,
 )
 from .resampling import normalize_log_weights, systematic_resample
+from .se2 import compose
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -241,6 +242,11 @@ class Localizer:
         self._beacon_ok: BoolArray = np.zeros(0, dtype=bool)
         self._surprise_streak = 0
         """Consecutive frames with readings that the cloud did not explain."""
+        self._trusted = False
+        """Whether a particle of the cloud has explained a frame's readings since it was
+        seeded (until then, a low fit injects at once: there is no track to keep)."""
+        self._anchor: FloatArray | None = None
+        """The last reported pose moved by the odometry since (the mode estimate's prior)."""
         self._respread_streak = 0
         self._check_maps()
 
@@ -265,6 +271,8 @@ class Localizer:
         self._cos_sin = None
         self._surprise_streak = 0
         self._respread_streak = 0
+        self._trusted = False
+        self._anchor = None
 
     def _initialize(self, beacons: BeaconReadings) -> str:
         n = self.config.n_particles
@@ -368,6 +376,8 @@ class Localizer:
             self.poses, odometry, self.config.odometry, self.rng, cos_sin=self._cos_sin
         )
         self._cos_sin = None
+        if self._anchor is not None:
+            self._anchor = compose(self._anchor, odometry)
         return True
 
     def relocalize(self, poses: FloatArray | None) -> None:
@@ -441,8 +451,15 @@ class Localizer:
             ll = log_likelihood(poses, lm_xy, z, cfg.sensor, cos_sin=cos_sin)
             fit = observation_fit(ll, z.shape[0], cfg.sensor)
             self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
-            best = poses[int(np.argmax(ll))]
-            explained = 2 * explained_readings(best, lm_xy, z, cfg.sensor) >= z.shape[0]
+            if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
+                prior = estimate_weighted(poses, np.exp(self.log_w), cos_sin=cos_sin)
+                tight, either = explained_readings(
+                    poses[int(np.argmax(ll))], prior.mean, prior.cov, lm_xy, z, cfg.sensor
+                )
+                explained = 2 * either >= z.shape[0]
+                # trust is earned by a particle that explains the frame, not by a belief
+                # so wide that it explains anything
+                self._trusted = self._trusted or 2 * tight >= z.shape[0]
             self._surprise_streak = 0 if explained else self._surprise_streak + 1
         detected_any = bool(beacons.detected.any())
         if cfg.beacon_likelihood and len(self.beacons) > 0:
@@ -471,8 +488,10 @@ class Localizer:
             if cfg.sensor_resetting and fit < cfg.reset_fit_threshold:
                 srl = cfg.max_reset_fraction * (1.0 - fit / cfg.reset_fit_threshold)
                 inject_fraction = max(inject_fraction, srl)
-        if self._surprise_streak < cfg.reset_after_frames:
-            inject_fraction = 0.0  # the readings have not contradicted the cloud for long
+        if self._trusted and self._surprise_streak < cfg.reset_after_frames:
+            # a cloud that has explained readings before is kept until the readings have
+            # contradicted it for a while (a fresh cloud has nothing to keep)
+            inject_fraction = 0.0
         n_target = cfg.n_particles
         n_inject = round(min(inject_fraction, cfg.max_reset_fraction) * n_target)
 
@@ -533,6 +552,10 @@ class Localizer:
                 config=cfg.health,
             )
         )
+        if self._surprise_streak >= max(cfg.reset_after_frames, 1):
+            health = Health.LOST  # the readings have contradicted the cloud for a while
+        elif not explained and health is Health.TRACKING:
+            health = Health.UNCERTAIN
         return StepResult(
             estimate=est,
             health=health,
@@ -617,8 +640,11 @@ class Localizer:
             w = np.full(n, 1.0 / n)
         est = estimate_weighted(self.poses, w, cos_sin=cos_sin)
         if not self.config.mode_estimate or est.position_std < 0.3:
+            self._anchor = est.mean
             return est
-        return mode_estimate(self.poses, self.log_w, full=est)
+        est = mode_estimate(self.poses, self.log_w, full=est, anchor=self._anchor)
+        self._anchor = est.mean
+        return est
 
 
 def _finite_estimate(est: PoseEstimate) -> bool:
@@ -630,12 +656,31 @@ def _finite_estimate(est: PoseEstimate) -> bool:
     )
 
 
+MODE_SWITCH_RATIO = 2.0
+"""The mode estimate leaves the cluster it reported last only for one this many times
+heavier."""
+UNIMODAL_M = 0.5
+"""A mode within this distance of the cloud's mean is the mean's own cluster: the mean
+(the minimum-mean-square estimate) is reported."""
+
+
 def mode_estimate(
-    poses: FloatArray, log_w: FloatArray, *, full: PoseEstimate, cell: float = 0.5
+    poses: FloatArray,
+    log_w: FloatArray,
+    *,
+    full: PoseEstimate,
+    cell: float = 0.5,
+    anchor: FloatArray | None = None,
 ) -> PoseEstimate:
     """Estimate from the densest mode: the weighted mean of the particles within 1.5 cells
-    of the heaviest cell of a ``cell``-metre grid, refined once around that mean. The
-    spread, covariance and ESS stay those of the whole set (they describe the belief)."""
+    of the heaviest cell of a ``cell``-metre grid, refined twice around that mean. The
+    spread, covariance and ESS stay those of the whole set (they describe the belief).
+
+    ``anchor`` (3,) is the pose reported last, moved by the odometry since: its cluster
+    is kept unless the heaviest one weighs :data:`MODE_SWITCH_RATIO` times more (no
+    flipping between two clusters of about equal weight). A mode within
+    :data:`UNIMODAL_M` of the cloud's mean gives the mean (``full``) itself.
+    """
     w = np.exp(normalize_log_weights(log_w))
     ij = np.floor(poses[:, :2] / cell).astype(np.int64)
     ij -= ij.min(axis=0)
@@ -644,11 +689,29 @@ def mode_estimate(
     best = int(np.argmax(np.bincount(flat, weights=w)))
     centre = (np.array([best // ncols, best % ncols]) + 0.5) * cell
     centre = centre + np.floor(poses[:, :2].min(axis=0) / cell) * cell
+    mode = _refine(poses, w, centre, cell)
+    if mode is None:
+        return full
+    if anchor is not None and np.hypot(*(mode[0][:2] - anchor[:2])) > 3.0 * cell:
+        kept = _refine(poses, w, np.asarray(anchor[:2], dtype=np.float64), cell)
+        if kept is not None and MODE_SWITCH_RATIO * kept[1] >= mode[1]:
+            mode = kept
+    if np.hypot(*(mode[0][:2] - full.mean[:2])) <= UNIMODAL_M:
+        return full
+    return replace(full, mean=mode[0])
+
+
+def _refine(
+    poses: FloatArray, w: FloatArray, centre: FloatArray, cell: float
+) -> tuple[FloatArray, float] | None:
+    """The weighted mean pose (3,) of the particles within 1.5 cells of ``centre``,
+    re-centred twice, and their total weight; None if they weigh nothing."""
     for _ in range(2):
         near = np.hypot(*(poses[:, :2] - centre).T) <= 1.5 * cell
         wn = w[near]
-        if wn.sum() <= 0.0:
-            return full
-        centre = (wn[:, None] * poses[near, :2]).sum(axis=0) / wn.sum()
+        total = float(wn.sum())
+        if total <= 0.0:
+            return None
+        centre = (wn[:, None] * poses[near, :2]).sum(axis=0) / total
     heading = float(np.arctan2(wn @ np.sin(poses[near, 2]), wn @ np.cos(poses[near, 2])))
-    return replace(full, mean=np.array([centre[0], centre[1], heading]))
+    return np.array([centre[0], centre[1], heading]), total

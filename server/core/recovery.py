@@ -48,21 +48,51 @@ GATE_D2 = 13.8155
 
 
 def explained_readings(
-    pose: FloatArray, landmarks_xy: FloatArray, z: FloatArray, sensor: RangeBearingSensor
-) -> int:
-    """How many of the readings (K, 2) one pose (3,) explains: those whose normalized
-    residual d² (range and bearing) is within the 99.9 % gate, :data:`GATE_D2`.
+    best: FloatArray,
+    mean: FloatArray,
+    cov: FloatArray,
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    sensor: RangeBearingSensor,
+) -> tuple[int, int]:
+    """How many of the readings (K, 2) the cloud explains: (by its best particle, by
+    either test).
 
-    A clutter reading, or a landmark misread, is one unexplained reading among explained
-    ones; a pose that explains none of the frame's readings is where the robot is not.
+    A reading is explained if the cloud's best particle ``best`` (3,) predicts it within
+    the 99.9 % gate of the sensor noise (:data:`GATE_D2`), or if the cloud's moment-matched
+    Gaussian (``mean`` (3,), ``cov`` (3, 3)) does: innovation ν = z - h(mean) against
+    S = H cov Hᵀ + R. The first test serves a compact cloud, the second a wide one (after a
+    stretch without landmarks no particle need sit within the sensor's centimetres of the
+    truth, yet the belief holds it). A clutter reading or a misread is one unexplained
+    reading among explained ones; a cloud that explains none of a frame's readings is not
+    where the robot is.
     """
     if z.shape[0] == 0:
-        return 0
-    dx = landmarks_xy[:, 0] - pose[0]
-    dy = landmarks_xy[:, 1] - pose[1]
-    er = (np.hypot(dx, dy) - z[:, 0]) / sensor.sigma_range
-    eb = np.angle(np.exp(1j * (np.arctan2(dy, dx) - pose[2] - z[:, 1]))) / sensor.sigma_bearing
-    return int(np.count_nonzero(er * er + eb * eb <= GATE_D2))
+        return 0, 0
+    R = np.diag([sensor.sigma_range**2, sensor.sigma_bearing**2])
+    ok = np.zeros(z.shape[0], dtype=bool)
+    for pose, P in ((best, None), (mean, cov)):
+        dx = landmarks_xy[:, 0] - pose[0]
+        dy = landmarks_xy[:, 1] - pose[1]
+        q = np.maximum(dx * dx + dy * dy, 1e-12)
+        r = np.sqrt(q)
+        nu_r = z[:, 0] - r
+        nu_b = np.mod(z[:, 1] - (np.arctan2(dy, dx) - pose[2]) + np.pi, 2.0 * np.pi) - np.pi
+        if P is None:
+            d2 = nu_r**2 / R[0, 0] + nu_b**2 / R[1, 1]
+        else:
+            H = np.zeros((z.shape[0], 2, 3))
+            H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
+            H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+            S = H @ P @ H.transpose(0, 2, 1) + R
+            det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+            d2 = (
+                S[:, 1, 1] * nu_r**2 - 2.0 * S[:, 0, 1] * nu_r * nu_b + S[:, 0, 0] * nu_b**2
+            ) / np.maximum(det, 1e-300)
+        ok |= d2 <= GATE_D2
+        if P is None:
+            tight = int(np.count_nonzero(ok))
+    return tight, int(np.count_nonzero(ok))
 
 
 @dataclass

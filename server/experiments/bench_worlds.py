@@ -229,7 +229,7 @@ def per_world(results: list[dict[str, Any]]) -> dict[int, dict[str, list[dict[st
     for r in results:
         out.setdefault(r["world"], {}).setdefault(r["key"], []).append(r)
     for runs in out.values():
-        if "full-nb" not in runs:  # a world without beacons: withholding them is a no-op
+        if "full-nb" not in runs and "full" in runs:  # no beacons: withholding them is a no-op
             runs["full-nb"] = runs["full"]
             runs["kidnap-full-nb"] = runs.get("kidnap-full", [])
         floors = [runs[k][0] for k in FLOORS if k in runs]
@@ -293,7 +293,7 @@ def summarize(worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict
     violations = []
     compared = 0
     for w, runs in worlds.items():
-        if aliasing[w] or runs["full-nb"] is runs["full"]:
+        if aliasing[w] or "full" not in runs or runs["full-nb"] is runs["full"]:
             continue
         compared += 1
         b = float(np.mean([r["mean"] for r in runs["full"]]))
