@@ -6,6 +6,7 @@ import json
 import math
 import tempfile
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -126,6 +127,9 @@ def assert_scenarios_equal(a: Scenario, b: Scenario) -> None:
     assert a.meta == b.meta
     np.testing.assert_array_equal(a.landmarks.ids, b.landmarks.ids, strict=True)
     np.testing.assert_array_equal(a.landmarks.xyz, b.landmarks.xyz, strict=True)
+    assert (a.landmarks.appearance is None) == (b.landmarks.appearance is None)
+    if a.landmarks.appearance is not None and b.landmarks.appearance is not None:
+        np.testing.assert_array_equal(a.landmarks.appearance, b.landmarks.appearance, strict=True)
     assert a.beacons.ids == b.beacons.ids and a.beacons.kind == b.beacons.kind
     np.testing.assert_array_equal(a.beacons.xy, b.beacons.xy, strict=True)
     np.testing.assert_array_equal(a.beacons.radius, b.beacons.radius, strict=True)
@@ -301,6 +305,40 @@ def test_write_omits_z_column_when_no_z_is_known(tmp_path: Path) -> None:
     s = read_scenario(make_dir(tmp_path / "in", landmarks__csv="id,x,y\n0,1,2\n1,3,4\n2,5,1\n"))
     write_scenario(tmp_path / "out", s)
     assert (tmp_path / "out" / "landmarks.csv").read_text().splitlines()[0] == "id,x,y"
+
+
+def test_landmarks_without_appearance_column_are_all_unique(tmp_path: Path) -> None:
+    assert read_scenario(make_dir(tmp_path / "s")).landmarks.appearance is None
+
+
+def test_appearance_column_is_read_and_an_empty_cell_is_the_own_id(tmp_path: Path) -> None:
+    text = "id,x,y,appearance\n0,1.0,2.0,7\n1,3.0,4.0,\n2,5.0,1.0,7\n"
+    s = read_scenario(make_dir(tmp_path / "s", landmarks__csv=text))
+    assert s.landmarks.appearance is not None
+    np.testing.assert_array_equal(s.landmarks.appearance, [7, 1, 7], strict=True)
+    assert s.landmarks.appearance.dtype == np.int64
+
+
+def test_appearance_round_trips_and_is_written_only_when_set(tmp_path: Path) -> None:
+    text = "id,x,y,z,appearance\n0,1.0,2.0,0.5,1\n1,3.0,4.0,,1\n2,5.0,1.0,1.5,\n"
+    s = read_scenario(make_dir(tmp_path / "in", landmarks__csv=text))
+    write_scenario(tmp_path / "out", s)
+    lines = (tmp_path / "out" / "landmarks.csv").read_text().splitlines()
+    assert lines[0] == "id,x,y,z,appearance" and lines[3].endswith(",2")
+    assert_scenarios_equal(s, read_scenario(tmp_path / "out"))
+    unique = Scenario(**{**s.__dict__, "landmarks": replace(s.landmarks, appearance=None)})
+    write_scenario(tmp_path / "plain", unique)
+    header = (tmp_path / "plain" / "landmarks.csv").read_text().splitlines()[0]
+    assert header == "id,x,y,z"
+    assert read_scenario(tmp_path / "plain").landmarks.appearance is None
+
+
+def test_write_rejects_appearance_of_wrong_length_or_sign(tmp_path: Path) -> None:
+    s = read_scenario(make_dir(tmp_path / "in"))
+    for bad, match in (([0, 1], "appearance has shape"), ([0, -1, 2], "non-negative")):
+        lm = replace(s.landmarks, appearance=np.array(bad, dtype=np.int64))
+        with pytest.raises(ValueError, match=match):
+            write_scenario(tmp_path / "out", Scenario(**{**s.__dict__, "landmarks": lm}))
 
 
 def test_write_rejects_meta_repeating_a_core_key(tmp_path: Path) -> None:
@@ -492,6 +530,19 @@ def test_negative_landmark_id(tmp_path: Path) -> None:
     expect_error(
         with_file(tmp_path, "landmarks.csv", text), "landmarks.csv", 3, "landmark id -1 is negative"
     )
+
+
+@pytest.mark.parametrize(
+    ("cell", "reason"),
+    [
+        ("1.5", "column 'appearance': '1.5' is not an integer"),
+        ("x", "column 'appearance': 'x' is not an integer"),
+        ("-2", "column 'appearance': appearance -2 is negative"),
+    ],
+)
+def test_bad_appearance(tmp_path: Path, cell: str, reason: str) -> None:
+    text = f"id,x,y,appearance\n0,1.0,2.0,0\n1,3.0,4.0,{cell}\n2,5.0,1.0,\n"
+    expect_error(with_file(tmp_path, "landmarks.csv", text), "landmarks.csv", 3, reason)
 
 
 def test_duplicate_beacon_id(tmp_path: Path) -> None:

@@ -6,12 +6,20 @@ increment (dx, dy, dtheta) is expressed in the frame of the pose it starts from.
 
 Files (extra columns and extra files are ignored):
 
-``landmarks.csv``          ``id,x,y`` and an optional ``z``; ``id`` a non-negative integer.
+``landmarks.csv``          ``id,x,y`` and optional ``z`` and ``appearance``; ``id`` a
+                           non-negative integer. ``appearance`` (a non-negative integer; an
+                           empty cell means the landmark's own id) says which landmarks look
+                           alike: landmarks sharing a value are copies of one appearance (the
+                           same poster twice), which a sensor cannot tell apart. Without the
+                           column every landmark is unique.
 ``beacons.csv``            ``id,x,y,radius,kind``; ``kind`` is ``ir`` or ``radio``; optional file.
 ``groundtruth.csv``        ``step,t,x,y,theta``: true pose at each step; optional file.
 ``odometry.csv``           ``step,dx,dy,dtheta``: noisy increment from pose k-1 to pose k in the
                            robot frame of pose k-1; step 0 is zeros; one row per step.
 ``observations.csv``       ``step,landmark_id,range,bearing``: zero or more readings at pose k.
+                           ``landmark_id`` is the landmark truly seen (ground truth); where
+                           landmarks share an appearance, a filter must be given only the
+                           appearance (see ``server.service.evaluate.prepare``).
 ``beacon_detections.csv``  ``step,beacon_id`` and an optional ``rssi`` (dBm); optional file.
 ``scenario.json``          at least ``dt``, ``n_steps``, ``room`` = [xmin, ymin, xmax, ymax],
                            ``sensor`` {max_range, min_range, fov_deg, sigma_range,
@@ -72,10 +80,16 @@ class OdometrySpec:
 
 @dataclass(frozen=True, kw_only=True)
 class Landmarks:
-    """``ids``: shape (L,), int64. ``xyz``: shape (L, 3) in the world frame; z is NaN if unknown."""
+    """``ids``: shape (L,), int64. ``xyz``: shape (L, 3) in the world frame; z is NaN if unknown.
+
+    ``appearance``: shape (L,), int64, or None when every landmark is unique. Landmarks with
+    equal values look alike (a reading cannot say which of them it saw); a unique landmark
+    has its own id as its value.
+    """
 
     ids: IntArray
     xyz: FloatArray
+    appearance: IntArray | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -357,10 +371,11 @@ def _read_json(
 
 
 def _read_landmarks(directory: Path) -> Landmarks:
-    table = _read_table(directory, LANDMARKS_CSV, ("id", "x", "y"), ("z",))
+    table = _read_table(directory, LANDMARKS_CSV, ("id", "x", "y"), ("z", "appearance"))
     assert table is not None
     ids: list[int] = []
     xyz: list[tuple[float, float, float]] = []
+    appearance: list[int] = []
     first_line: dict[int, int] = {}
     for line, row in table.rows:
         lid = table.integer(line, row, "id")
@@ -374,11 +389,20 @@ def _read_landmarks(directory: Path) -> Landmarks:
         x = table.number(line, row, "x")
         y = table.number(line, row, "y")
         z = table.optional_number(line, row, "z")
+        if table.has("appearance"):
+            if table.cell(row, "appearance") == "":
+                appearance.append(lid)
+            else:
+                a = table.integer(line, row, "appearance")
+                if a < 0:
+                    raise table.error(line, f"column 'appearance': appearance {a} is negative")
+                appearance.append(a)
         ids.append(lid)
         xyz.append((x, y, z))
     return Landmarks(
         ids=np.array(ids, dtype=np.int64),
         xyz=np.array(xyz, dtype=np.float64).reshape(len(xyz), 3),
+        appearance=np.array(appearance, dtype=np.int64) if table.has("appearance") else None,
     )
 
 
@@ -604,7 +628,8 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
 
     Floats are written with repr precision, so :func:`read_scenario` returns identical
     arrays. beacons.csv and beacon_detections.csv are always written (header only if empty);
-    the ``z`` and ``rssi`` columns only if some value is finite (NaN is an empty cell).
+    the ``z`` and ``rssi`` columns only if some value is finite (NaN is an empty cell), the
+    ``appearance`` column only if ``landmarks.appearance`` is set.
     groundtruth.csv is written only if present, and a stale one is removed otherwise.
     Raises ValueError if arrays have inconsistent shapes or ``meta`` repeats a core key.
     """
@@ -619,6 +644,10 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     n_lm, n_bc, n_obs, n_det = len(lm.ids), len(bc.ids), len(obs.step), len(det.step)
     _check_shape("odometry", scenario.odometry, (n, 3))
     _check_shape("landmarks.xyz", lm.xyz, (n_lm, 3))
+    if lm.appearance is not None:
+        _check_shape("landmarks.appearance", lm.appearance, (n_lm,))
+        if (np.asarray(lm.appearance) < 0).any():
+            raise ValueError("landmarks.appearance must be non-negative")
     _check_shape("beacons.xy", bc.xy, (n_bc, 2))
     _check_shape("beacons.radius", bc.radius, (n_bc,))
     if len(bc.kind) != n_bc:
@@ -652,6 +681,9 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     if np.isfinite(lm.xyz[:, 2]).any():
         lm_header.append("z")
         lm_columns.append(_fmt(lm.xyz[:, 2]))
+    if lm.appearance is not None:
+        lm_header.append("appearance")
+        lm_columns.append(_ints(lm.appearance))
     _write_csv(root / LANDMARKS_CSV, lm_header, lm_columns)
 
     _write_csv(
