@@ -9,6 +9,11 @@ sigma_b = 1 deg (the bearing term in von Mises form, κ = 1/σ_b²). The likelih
 mixture of that Gaussian with a uniform floor over the sensor's range × field of view,
 so that a wrong match or a clutter reading costs a bounded amount instead of
 annihilating every particle.
+
+A reading whose landmark is ambiguous (it looks like several landmarks of the map: the
+same poster twice) has one row per candidate landmark; its likelihood is the equal-weight
+mixture over those rows, ``p(z | x) = (1/C) Σ_c p(z | x, l_c)`` (see
+:func:`mixture_log_likelihood`).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from .se2 import wrap_angle
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 _TWO_PI = 2.0 * np.pi
@@ -224,3 +230,56 @@ def peak_log_likelihood(sensor: RangeBearingSensor) -> float:
     """Log-likelihood of one reading at zero residual (the mixture's maximum)."""
     log_gauss, log_floor = _log_terms(sensor)
     return log_gauss if log_floor is None else float(np.logaddexp(log_gauss, log_floor))
+
+
+def group_rows(reading: IntArray) -> tuple[IntArray, IntArray, IntArray]:
+    """Rows grouped by the reading they belong to: ``(order (M,), starts (G,), counts (G,))``.
+
+    ``reading``: (M,) any integers; rows with equal values are one reading. After sorting
+    the rows by ``order`` (stable), reading g is rows ``starts[g] : starts[g] + counts[g]``;
+    readings come in increasing value of ``reading``.
+    """
+    order = np.argsort(reading, kind="stable")
+    ordered = reading[order]
+    if ordered.shape[0] == 0:
+        return order, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    starts = np.flatnonzero(np.concatenate([[True], ordered[1:] != ordered[:-1]]))
+    counts = np.diff(np.append(starts, ordered.shape[0]))
+    return order, starts, counts
+
+
+def group_log_mean_exp(ll: FloatArray, starts: IntArray, counts: IntArray) -> FloatArray:
+    """``log(mean(exp(ll)))`` over each group of columns: (N, M) -> (N, G).
+
+    ``ll``'s columns are sorted by group (see :func:`group_rows`); stable for any finite
+    values (the group's maximum is factored out), -inf where a group is all -inf."""
+    mx = np.maximum.reduceat(ll, starts, axis=1)
+    mx = np.where(np.isfinite(mx), mx, 0.0)
+    column_group = np.repeat(np.arange(starts.shape[0]), counts)
+    total = np.add.reduceat(np.exp(ll - mx[:, column_group]), starts, axis=1)
+    with np.errstate(divide="ignore"):
+        return np.asarray(mx + np.log(total) - np.log(counts))
+
+
+def mixture_log_likelihood(
+    poses: FloatArray,
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    reading: IntArray,
+    sensor: RangeBearingSensor,
+    *,
+    cos_sin: tuple[FloatArray, FloatArray] | None = None,
+) -> tuple[FloatArray, int]:
+    """Joint log-likelihood of readings with ambiguous landmarks: ``((N,), G readings)``.
+
+    Rows (M of them) are as in :func:`log_likelihood`; rows sharing a value of ``reading``
+    (M,) are the hypotheses of one reading (the same z, different candidate landmarks).
+    Each reading contributes ``log((1/C) Σ_c p(z | x, l_c))`` over its C rows; readings are
+    independent. With every value distinct this is :func:`log_likelihood` (computed by
+    it, so bit for bit).
+    """
+    order, starts, counts = group_rows(reading)
+    if starts.shape[0] == reading.shape[0]:
+        return log_likelihood(poses, landmarks_xy, z, sensor, cos_sin=cos_sin), z.shape[0]
+    llm = log_likelihood_matrix(poses, landmarks_xy[order], z[order], sensor, cos_sin=cos_sin)
+    return group_log_mean_exp(llm, starts, counts).sum(axis=1), int(starts.shape[0])

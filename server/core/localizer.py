@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_log_likelihood
 from .health import Health, HealthConfig, classify_health
 from .kld import KldConfig, kld_resample
-from .landmark_model import RangeBearingSensor, log_likelihood
+from .landmark_model import RangeBearingSensor, log_likelihood, mixture_log_likelihood
 from .maps import BeaconMap, LandmarkMap, Room
 from .motion import OdometryNoise, sample_motion_model
 from .particles import (
@@ -143,10 +143,24 @@ def config_for_strategy(
 
 @dataclass(frozen=True, kw_only=True)
 class LandmarkReadings:
-    """One step's landmark readings. ``index``: (K,) rows of the LandmarkMap; ``z``: (K, 2)."""
+    """One step's landmark readings. ``index``: (K,) rows of the LandmarkMap; ``z``: (K, 2).
+
+    ``reading``: (K,) or None. None: each row is a reading of its own landmark. Set: rows
+    with equal values are the hypotheses of one reading whose landmark is ambiguous (it
+    looks like several landmarks of the map), each with the same z and one candidate
+    landmark; the reading's likelihood is the equal-weight mixture over them.
+    """
 
     index: IntArray
     z: FloatArray
+    reading: IntArray | None = None
+
+    def __post_init__(self) -> None:
+        if self.reading is not None and np.shape(self.reading) != np.shape(self.index):
+            raise ValueError(
+                f"LandmarkReadings.reading has shape {np.shape(self.reading)}, "
+                f"expected {np.shape(self.index)} (one value per row of index)"
+            )
 
     @classmethod
     def empty(cls) -> LandmarkReadings:
@@ -378,7 +392,8 @@ class Localizer:
             odometry: (3,) increment (dx, dy, dθ) in the robot frame since the last
                 step; None for no motion. A non-finite increment is dropped.
             readings: this step's landmark readings (rows of the map, range-bearing);
-                rows < 0 and non-finite readings are ignored.
+                rows < 0 and non-finite readings are ignored; ``readings.reading`` groups
+                the rows of ambiguous readings (see :class:`LandmarkReadings`).
             beacons: this step's beacon detections, one entry per beacon of the map.
 
         The returned estimate is always finite: an unusable cloud is re-seeded first
@@ -407,12 +422,17 @@ class Localizer:
         # --- weight (Table 1, step 2)
         keep = (readings.index >= 0) & np.isfinite(readings.z).all(axis=1)
         index, z = readings.index[keep], readings.z[keep]
+        reading = None if readings.reading is None else readings.reading[keep]
         lm_xy = self.landmarks.xy[index]
         ll = np.zeros(n)
         fit = None
         if z.shape[0] > 0:
-            ll = log_likelihood(poses, lm_xy, z, cfg.sensor, cos_sin=cos_sin)
-            fit = observation_fit(ll, z.shape[0], cfg.sensor)
+            if reading is None:
+                ll = log_likelihood(poses, lm_xy, z, cfg.sensor, cos_sin=cos_sin)
+                n_readings = z.shape[0]
+            else:
+                ll, n_readings = self._ambiguous_log_likelihood(poses, lm_xy, z, reading, cos_sin)
+            fit = observation_fit(ll, n_readings, cfg.sensor)
             self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
         detected_any = bool(beacons.detected.any())
         if cfg.beacon_likelihood and len(self.beacons) > 0:
@@ -450,7 +470,7 @@ class Localizer:
         ess = 1.0 / float(np.dot(w, w))
         if n_inject > 0:
             keep_idx = systematic_resample(w, n_target - n_inject, self.rng)
-            new = self._injection_poses(n_inject, lm_xy, z, beacons)
+            new = self._injection_poses(n_inject, lm_xy, z, beacons, reading=reading)
             self.poses = as_particles(np.concatenate([poses[keep_idx], new]))
             self.log_w = np.full(n_target, -np.log(n_target))
             cos_sin = None
@@ -528,11 +548,30 @@ class Localizer:
         self.poses = as_particles(np.column_stack([xy, self.poses[heading_idx, 2]]))
         self.log_w = np.full(n, -np.log(n))
 
+    def _ambiguous_log_likelihood(
+        self,
+        poses: FloatArray,
+        lm_xy: FloatArray,
+        z: FloatArray,
+        reading: IntArray,
+        cos_sin: tuple[FloatArray, FloatArray] | None,
+    ) -> tuple[FloatArray, int]:
+        """Joint log-likelihood (N,) of readings whose rows are grouped by ``reading``
+        (see :class:`LandmarkReadings`), and how many readings there are."""
+        return mixture_log_likelihood(poses, lm_xy, z, reading, self.config.sensor, cos_sin=cos_sin)
+
     def _injection_poses(
-        self, n: int, lm_xy: FloatArray, z: FloatArray, beacons: BeaconReadings
+        self,
+        n: int,
+        lm_xy: FloatArray,
+        z: FloatArray,
+        beacons: BeaconReadings,
+        *,
+        reading: IntArray | None = None,
     ) -> FloatArray:
         """Poses for recovery: from the readings (sensor resetting) when there are any,
-        else uniform in a detected beacon's scope, else uniform over the room."""
+        else uniform in a detected beacon's scope, else uniform over the room. ``reading``
+        groups ambiguous readings' rows (see :class:`LandmarkReadings`)."""
         cfg = self.config
         if cfg.sensor_resetting and z.shape[0] > 0:
             region = self._region
@@ -555,7 +594,7 @@ class Localizer:
                 return extra
 
             return sample_poses_from_readings(
-                lm_xy, z, cfg.sensor, n, self.rng, extra_log_weight=cues
+                lm_xy, z, cfg.sensor, n, self.rng, extra_log_weight=cues, reading=reading
             )
         k = self._detected_beacon(beacons, near=None) if cfg.beacon_init else -1
         if k >= 0:

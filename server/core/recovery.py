@@ -9,7 +9,8 @@ change scale with the number of readings in view.
 Sensor resetting (Lenser & Veloso 2000; Mixture-MCL, Thrun et al. 2001) draws new
 particles from the poses that the current readings allow: one landmark seen at range r
 and bearing b puts the robot on a circle of radius r around it with heading fixed by b;
-a second reading (or a beacon's scope) picks the right arc.
+a second reading (or a beacon's scope) picks the right arc. A reading of an ambiguous
+landmark (several look alike) puts the robot on a circle around each of them.
 """
 
 from __future__ import annotations
@@ -20,10 +21,17 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .landmark_model import RangeBearingSensor, log_likelihood_matrix, peak_log_likelihood
+from .landmark_model import (
+    RangeBearingSensor,
+    group_log_mean_exp,
+    group_rows,
+    log_likelihood_matrix,
+    peak_log_likelihood,
+)
 from .resampling import normalize_log_weights, systematic_resample
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 def observation_fit(
@@ -76,6 +84,8 @@ def reading_candidates(
     sensor: RangeBearingSensor,
     n_candidates: int,
     rng: np.random.Generator,
+    *,
+    reading: IntArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Candidate poses (M, 3) drawn from the readings, with importance log-weights (M,).
 
@@ -90,7 +100,25 @@ def reading_candidates(
 
     With one reading the weights are uniform. The caller may add log-weights for other
     cues (a beacon's scope, the room) before normalizing and resampling.
+
+    Ambiguous landmarks: with ``reading`` (K,), rows sharing a value are the C_g candidate
+    landmarks of one reading g (G readings in all), whose likelihood is the mixture
+    ``m_g(x) = (1/C_g) Σ_{c∈g} p(z_c | x, l_c)``. A candidate then picks a reading g
+    uniformly, one of its rows c uniformly, and proceeds from l_c as above, so the
+    proposal density is ``(1/G) Σ_g (1/C_g) Σ_{c∈g} p(z_c | x, l_c) / (2π r_c)``
+    (``= (1/2πG) Σ_g m_g(x) / r_g`` when a reading's rows share z), and the weight towards
+    ``Π_g m_g(x)`` is
+
+        log w = Σ_g log m_g(x) - logsumexp_rows(log p(z_c | x, l_c) - log r_c - log C_g(c))
+
+    (+ const). Every value distinct is the case above (and draws exactly as it does).
     """
+    if reading is not None:
+        order, starts, counts = group_rows(reading)
+        if starts.shape[0] < reading.shape[0]:
+            return _ambiguous_candidates(
+                landmarks_xy[order], z[order], starts, counts, sensor, n_candidates, rng
+            )
     k = z.shape[0]
     m = n_candidates
     anchor = rng.integers(0, k, size=m)
@@ -110,6 +138,35 @@ def reading_candidates(
     return poses, llm.sum(axis=1) - log_proposal_sum
 
 
+def _ambiguous_candidates(
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    starts: IntArray,
+    counts: IntArray,
+    sensor: RangeBearingSensor,
+    m: int,
+    rng: np.random.Generator,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`reading_candidates` for rows sorted by reading (see :func:`group_rows`)."""
+    g = rng.integers(0, starts.shape[0], size=m)
+    anchor = starts[g] + rng.integers(0, counts[g])
+    r = np.maximum(z[anchor, 0] + sensor.sigma_range * rng.standard_normal(m), 0.0)
+    b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
+    phi = np.pi - 2.0 * np.pi * rng.random(m)
+    poses = np.empty((m, 3))
+    poses[:, 0] = landmarks_xy[anchor, 0] - r * np.cos(phi)
+    poses[:, 1] = landmarks_xy[anchor, 1] - r * np.sin(phi)
+    poses[:, 2] = np.mod(phi - b + np.pi, 2.0 * np.pi) - np.pi
+    if starts.shape[0] == 1:
+        return poses, np.zeros(m)
+    llm = log_likelihood_matrix(poses, landmarks_xy, z, sensor)
+    row_count = np.repeat(counts, counts)
+    log_proposal = llm - np.log(np.maximum(z[:, 0], 1e-3)) - np.log(row_count)
+    mx = log_proposal.max(axis=1)
+    log_proposal_sum = mx + np.log(np.exp(log_proposal - mx[:, None]).sum(axis=1))
+    return poses, group_log_mean_exp(llm, starts, counts).sum(axis=1) - log_proposal_sum
+
+
 def sample_poses_from_readings(
     landmarks_xy: FloatArray,
     z: FloatArray,
@@ -119,13 +176,15 @@ def sample_poses_from_readings(
     *,
     extra_log_weight: Callable[[FloatArray], FloatArray] | None = None,
     n_candidates: int = 4096,
+    reading: IntArray | None = None,
 ) -> FloatArray:
     """Draw n poses (n, 3) from ``p(x | z) ∝ p(z | x)`` under a uniform prior.
 
     ``extra_log_weight(candidates (M, 3)) -> (M,)`` adds other cues (e.g. the scope of a
-    detected beacon, or -inf outside the room).
+    detected beacon, or -inf outside the room). ``reading``: which rows are hypotheses of
+    one reading (see :func:`reading_candidates`).
     """
-    poses, log_q = reading_candidates(landmarks_xy, z, sensor, n_candidates, rng)
+    poses, log_q = reading_candidates(landmarks_xy, z, sensor, n_candidates, rng, reading=reading)
     if extra_log_weight is not None:
         log_q = log_q + extra_log_weight(poses)
     w = np.exp(normalize_log_weights(log_q))

@@ -25,6 +25,7 @@ from server.core.motion import OdometryNoise
 from server.protocol.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -37,24 +38,38 @@ class PreparedScenario:
     readings: list[LandmarkReadings]
     detections: list[BeaconReadings]
     unknown_landmark_readings: int
+    ambiguous_readings: int = 0
+    """Readings whose landmark looks like more than one landmark of the map."""
 
 
 def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> PreparedScenario:
     """Cut ``scenario`` into per-step filter inputs. ``landmarks`` replaces the scenario's
     true landmarks with another map (e.g. one built by EKF-SLAM); readings of landmarks
-    that map lacks count as ``unknown_landmark_readings`` and are ignored."""
+    that map lacks count as ``unknown_landmark_readings`` and are ignored.
+
+    When the scenario's landmarks have an ``appearance``, the filter is told only what a
+    reading looks like: each observation becomes one reading with a hypothesis row for
+    every landmark of the map of that appearance (``LandmarkReadings.reading`` groups
+    them; a map landmark the scenario does not list is unique). Observations with more
+    than one hypothesis count as ``ambiguous_readings``; a step without any gets plain
+    readings (``reading=None``)."""
     lm = landmarks or LandmarkMap.from_arrays(scenario.landmarks.ids, scenario.landmarks.xyz[:, :2])
     b = scenario.beacons
     beacons = BeaconMap.from_arrays(b.ids, b.xy, b.radius, b.kind)
     n = scenario.n_steps
     obs = scenario.observations
-    rows = lm.indices(obs.landmark_id)
     z = np.column_stack([obs.range, obs.bearing])
     bounds = np.searchsorted(obs.step, np.arange(n + 1))
-    readings = [
-        LandmarkReadings(index=rows[bounds[k] : bounds[k + 1]], z=z[bounds[k] : bounds[k + 1]])
-        for k in range(n)
-    ]
+    ambiguous = 0
+    if scenario.landmarks.appearance is None:
+        rows = lm.indices(obs.landmark_id)
+        unknown = int((rows < 0).sum())
+        readings = [
+            LandmarkReadings(index=rows[bounds[k] : bounds[k + 1]], z=z[bounds[k] : bounds[k + 1]])
+            for k in range(n)
+        ]
+    else:
+        readings, unknown, ambiguous = _ambiguous_readings(scenario, lm, z, bounds)
     det = scenario.detections
     detected = np.zeros((n, len(beacons)), dtype=bool)
     rssi = np.full((n, len(beacons)), np.nan)
@@ -70,8 +85,42 @@ def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> Prep
         beacons=beacons,
         readings=readings,
         detections=detections,
-        unknown_landmark_readings=int((rows < 0).sum()),
+        unknown_landmark_readings=unknown,
+        ambiguous_readings=ambiguous,
     )
+
+
+def _ambiguous_readings(
+    scenario: Scenario, lm: LandmarkMap, z: FloatArray, bounds: IntArray
+) -> tuple[list[LandmarkReadings], int, int]:
+    """Per-step readings where each observation lists every map landmark of its
+    appearance (see :func:`prepare`); with the counts of unknown and ambiguous ones."""
+    true = scenario.landmarks
+    assert true.appearance is not None
+    appearance_of = dict(zip(true.ids.tolist(), true.appearance.tolist(), strict=True))
+    rows_of: dict[int, list[int]] = {}
+    for row, lid in enumerate(lm.ids.tolist()):
+        rows_of.setdefault(appearance_of.get(lid, lid), []).append(row)
+    hypotheses = [
+        rows_of.get(appearance_of[lid], [-1]) for lid in scenario.observations.landmark_id.tolist()
+    ]
+    unknown = sum(h[0] < 0 for h in hypotheses)
+    ambiguous = sum(len(h) > 1 for h in hypotheses)
+    readings: list[LandmarkReadings] = []
+    for k in range(scenario.n_steps):
+        lo, hi = int(bounds[k]), int(bounds[k + 1])
+        step_rows = hypotheses[lo:hi]
+        counts = np.array([len(h) for h in step_rows], dtype=np.int64)
+        index = np.array([r for h in step_rows for r in h], dtype=np.int64)
+        group = np.repeat(np.arange(lo, hi, dtype=np.int64), counts)
+        readings.append(
+            LandmarkReadings(
+                index=index,
+                z=z[group],
+                reading=group if bool((counts > 1).any()) else None,
+            )
+        )
+    return readings, unknown, ambiguous
 
 
 def base_config(scenario: Scenario) -> LocalizerConfig:
@@ -229,5 +278,6 @@ def evaluate(
             h: trace.health.count(h) / len(trace.health) for h in ("tracking", "uncertain", "lost")
         },
         unknown_landmark_readings=prepared.unknown_landmark_readings,
+        ambiguous_readings=prepared.ambiguous_readings,
     )
     return out, trace
