@@ -360,10 +360,11 @@ def test_uniform_start_splits_over_both_modes_until_a_unique_landmark_resolves(
     cue_from = 900  # the robot passes the cue once a lap, at steps ~950-1080 here
     sc = symmetric_world(1200, 3, cue_from=cue_from)
     err, std, truth, mirror = run_world(sc, seed=seed, start_at_truth=False)
-    # At the first readings sensor resetting draws from every hypothesis: both explanations
-    # hold weight and the spread says so (how the weight splits is left to chance: the
-    # smaller share measured 0.04-0.39 over seeds 0-5).
-    assert min(truth[0], mirror[0]) > 0.02 and std[0] > 3.0
+    # Sensor resetting draws from every hypothesis: within the first 10 s both explanations
+    # hold weight at once (how the weight splits, and when, is left to chance: a fresh
+    # cloud injects at its first readings, which may be a single landmark's ring).
+    both = np.minimum(truth[:101], mirror[:101])
+    assert both.max() > 0.02 and std[: int(np.argmax(both)) + 1].max() > 3.0
     # Once the unique landmark is in view, only the truth survives (on every seed,
     # including those that had settled on the mirror).
     assert err[cue_from + 200 :].max() < 0.2
@@ -384,13 +385,13 @@ def test_uniform_start_stays_bimodal_until_the_cue() -> None:
         assert std[100:cue_from].min() > 1.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known failure mode (issue 12): after 8 s without readings, sensor resetting "
-    "draws half its particles at the mirror pose, and the mirror cluster can win over "
-    "the cloud that was tracking",
-)
 def test_tracking_through_blackouts_stays_on_the_true_mode() -> None:
+    # Was a failure mode (issue 12): after 8 s without readings the first readings
+    # collapsed the wide cloud onto a few offset particles (0.2 m off at a 3 cm spread);
+    # the next readings then went unexplained, sensor resetting drew half its particles
+    # at the mirror, and the mirror won (max error 9 m on seed 0). Fixed by tempering
+    # the likelihood (LocalizerConfig.temper_ess_fraction) and by keeping a trusted cloud
+    # until three frames contradict it.
     sc = symmetric_world(1500, 3)
     for seed in (0, 1, 2):
         err, _, _, _ = run_world(sc, seed=seed, start_at_truth=True, blackouts=(400, 900))

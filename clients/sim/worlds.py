@@ -592,9 +592,6 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         },
         "longest_blind_s": longest_blind_stretch(observations, spec.n_steps) * spec.dt,
     }
-    appearance = appearance_of(spec)
-    if appearance is not None:
-        meta["appearance"] = appearance.tolist()
     return Scenario(
         dt=spec.dt,
         n_steps=spec.n_steps,
@@ -609,7 +606,7 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         odometry_noise=OdometrySpec(
             sigma_xy=config.sigma_xy, sigma_theta_deg=config.sigma_theta_deg
         ),
-        landmarks=Landmarks(ids=ids, xyz=xyz),
+        landmarks=Landmarks(ids=ids, xyz=xyz, appearance=appearance_of(spec)),
         beacons=beacons,
         odometry=noisy_odometry(increments, config, odo_rng),
         observations=observations,

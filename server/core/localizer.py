@@ -124,6 +124,13 @@ class LocalizerConfig:
     respread_fraction: float = 1.0
     """(b) re-draws this fraction of the particles in the scope (the rest are resampled
     from the cloud); 1.0 is the paper's rule (all of them)."""
+    temper_ess_fraction: float | None = None
+    """If set, a step whose likelihood would leave an ESS below this fraction of the
+    particles is tempered (progressive correction, Oudjane & Musso 2000): its
+    log-likelihood is scaled by the β in (0, 1] that keeps the ESS at that fraction. A
+    sensor of centimetres on a cloud of metres (after a stretch without landmarks)
+    otherwise collapses the cloud onto the few particles nearest the truth, offset and
+    over-confident; the readings of the next steps finish the correction."""
     respread_yields_to_landmarks: bool = False
     """(b) does not fire on a step whose landmark readings the cloud explains."""
     kld: KldConfig | None = None
@@ -159,6 +166,7 @@ def config_for_strategy(
             respread_after=2,
             respread_fraction=0.5,
             respread_yields_to_landmarks=True,
+            temper_ess_fraction=0.05,
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 
@@ -256,6 +264,8 @@ class Localizer:
         self._beacon_ok: BoolArray = np.zeros(0, dtype=bool)
         self._surprise_streak = 0
         """Consecutive frames with readings that the cloud did not explain."""
+        self._unexplained: dict[int, int] = {}
+        """Map row -> consecutive frames in which its reading went unexplained."""
         self._trusted = False
         """Whether a particle of the cloud has explained a frame's readings since it was
         seeded (until then, a low fit injects at once: there is no track to keep)."""
@@ -287,6 +297,7 @@ class Localizer:
         self._respread_streak = 0
         self._trusted = False
         self._anchor = None
+        self._unexplained = {}
 
     def _initialize(self, beacons: BeaconReadings) -> str:
         n = self.config.n_particles
@@ -476,10 +487,14 @@ class Localizer:
                 tight, either = explained_readings(
                     poses[int(np.argmax(ll))], prior.mean, prior.cov, lm_xy, z, cfg.sensor
                 )
-                explained = 2 * either >= z.shape[0]
+                # (with ambiguous readings a row is one hypothesis: count per reading)
+                n_either = min(int(either.sum()), n_readings)
+                explained = 2 * n_either >= n_readings
                 # trust is earned by a particle that explains the frame, not by a belief
                 # so wide that it explains anything
-                self._trusted = self._trusted or 2 * tight >= z.shape[0]
+                self._trusted = self._trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
+                persistent = self._track_unexplained(index, either, reading)
+                explained = explained and not persistent
             self._surprise_streak = 0 if explained else self._surprise_streak + 1
         detected_any = bool(beacons.detected.any())
         if cfg.beacon_likelihood and len(self.beacons) > 0:
@@ -491,6 +506,8 @@ class Localizer:
                 ir=cfg.ir,
                 radio=cfg.radio,
             )
+        if cfg.temper_ess_fraction is not None and fit is not None:
+            ll = ll * tempering(self.log_w, ll, cfg.temper_ess_fraction)
         log_w = self.log_w + ll
         if np.isfinite(log_w.max()):
             self.log_w = normalize_log_weights(log_w)
@@ -589,6 +606,31 @@ class Localizer:
         )
 
     # ------------------------------------------------------------------ parts
+    def _track_unexplained(
+        self, index: IntArray, explained: BoolArray, reading: IntArray | None
+    ) -> bool:
+        """Count, per landmark, the consecutive frames in which its reading went
+        unexplained; True if one has reached ``reset_after_frames`` (a landmark the cloud
+        keeps failing to explain is evidence, where one clutter reading is not).
+
+        With ambiguous readings a reading counts as explained if any of its hypotheses is,
+        under the key of its first row."""
+        if reading is None:
+            keys, ok = index, explained
+        else:
+            order = np.argsort(reading, kind="stable")
+            r = reading[order]
+            first = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+            keys = index[order][first]
+            ok = np.logical_or.reduceat(explained[order], first)
+        streaks = self._unexplained
+        fresh = {}
+        for key, good in zip(keys.tolist(), ok.tolist(), strict=True):
+            if not good:
+                fresh[key] = streaks.get(key, 0) + 1
+        self._unexplained = fresh
+        return any(v >= self.config.reset_after_frames for v in fresh.values())
+
     def _contradicts(self, k: int, n_inject: int) -> bool:
         """Whether the cloud contradicts beacon k's detection enough to re-spread."""
         limit = self.config.respread_max_inside
@@ -684,6 +726,31 @@ class Localizer:
         est = mode_estimate(self.poses, self.log_w, full=est, anchor=self._anchor)
         self._anchor = est.mean
         return est
+
+
+def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
+    """The largest β in (0, 1] with ESS(log_w + β ll) >= ``ess_fraction`` × N, to 1/64 in
+    log2 β (β = 1 when the full likelihood keeps the ESS there). Non-finite weights give
+    1: the caller's own guard handles them."""
+    n = log_w.shape[0]
+    target = ess_fraction * n
+
+    def ess(beta: float) -> float:
+        lw = log_w + beta * ll
+        lw = lw - lw.max()
+        w = np.exp(lw)
+        return float(w.sum() ** 2 / np.dot(w, w))
+
+    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()) or ess(1.0) >= target:
+        return 1.0
+    lo, hi = -20.0, 0.0  # log2 β: the ESS at β = 2^-20 is that of the prior, about N
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if ess(2.0**mid) >= target:
+            lo = mid
+        else:
+            hi = mid
+    return float(2.0**lo)
 
 
 def _finite_estimate(est: PoseEstimate) -> bool:

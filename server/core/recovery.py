@@ -31,6 +31,7 @@ from .landmark_model import (
 from .resampling import normalize_log_weights, systematic_resample
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 
 
@@ -62,9 +63,9 @@ def explained_readings(
     landmarks_xy: FloatArray,
     z: FloatArray,
     sensor: RangeBearingSensor,
-) -> tuple[int, int]:
-    """How many of the readings (K, 2) the cloud explains: (by its best particle, by
-    either test).
+) -> tuple[BoolArray, BoolArray]:
+    """Which of the readings (K, 2) the cloud explains: (by its best particle, by either
+    test), each (K,) bool.
 
     A reading is explained if the cloud's best particle ``best`` (3,) predicts it within
     the 99.9 % gate of the sensor noise (:data:`GATE_D2`), or if the cloud's moment-matched
@@ -76,7 +77,7 @@ def explained_readings(
     where the robot is.
     """
     if z.shape[0] == 0:
-        return 0, 0
+        return np.zeros(0, dtype=bool), np.zeros(0, dtype=bool)
     R = np.diag([sensor.sigma_range**2, sensor.sigma_bearing**2])
     ok = np.zeros(z.shape[0], dtype=bool)
     for pose, P in ((best, None), (mean, cov)):
@@ -99,8 +100,8 @@ def explained_readings(
             ) / np.maximum(det, 1e-300)
         ok |= d2 <= GATE_D2
         if P is None:
-            tight = int(np.count_nonzero(ok))
-    return tight, int(np.count_nonzero(ok))
+            tight = ok.copy()
+    return tight, ok
 
 
 @dataclass
