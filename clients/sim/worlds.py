@@ -112,7 +112,12 @@ class WorldSpec:
     def room(self) -> Rect:
         """Bounding box of the free space: the room a map declares."""
         r = np.asarray(self.free)
-        return (float(r[:, 0].min()), float(r[:, 1].min()), float(r[:, 2].max()), float(r[:, 3].max()))
+        return (
+            float(r[:, 0].min()),
+            float(r[:, 1].min()),
+            float(r[:, 2].max()),
+            float(r[:, 3].max()),
+        )
 
     def describe(self) -> str:
         """One line, e.g. ``'L room, 40 clustered landmarks, stops, 6 mixed beacons r 0.5-2.1'``."""
@@ -120,8 +125,7 @@ class WorldSpec:
         r = (
             ""
             if not radii
-            else f" r {min(radii):.1f}"
-            + ("" if max(radii) == min(radii) else f"-{max(radii):.1f}")
+            else f" r {min(radii):.1f}" + ("" if max(radii) == min(radii) else f"-{max(radii):.1f}")
         )
         return (
             f"{self.shape} room, {self.n_landmarks} {self.landmark_layout} landmarks, "
@@ -227,7 +231,9 @@ def in_free(xy: FloatArray, free: tuple[Rect, ...], margin: float = 0.0) -> np.n
     return ok
 
 
-def _uniform_free(free: tuple[Rect, ...], rng: np.random.Generator, margin: float) -> tuple[float, float]:
+def _uniform_free(
+    free: tuple[Rect, ...], rng: np.random.Generator, margin: float
+) -> tuple[float, float]:
     """A point uniform over the free space shrunk by ``margin`` (rejection from the box)."""
     x0, y0, x1, y1 = (
         min(r[0] for r in free),
@@ -417,12 +423,11 @@ def drive_program(
             i = 0
         kind, a, b = actions[i]
         lin, omega = 0.0, 0.0
-        if kind == "goto":
-            if math.hypot(a - x, b - y) < WAYPOINT_TOLERANCE:
-                i += 1
-                if i >= len(actions) and repeat:
-                    i = 0
-                kind, a, b = actions[min(i, len(actions) - 1)]
+        if kind == "goto" and math.hypot(a - x, b - y) < WAYPOINT_TOLERANCE:
+            i += 1
+            if i >= len(actions) and repeat:
+                i = 0
+            kind, a, b = actions[min(i, len(actions) - 1)]
         if kind == "goto":
             err = wrap_scalar(math.atan2(b - y, a - x) - theta)
             omega = max(-MAX_TURN_RATE, min(MAX_TURN_RATE, HEADING_GAIN * err))
@@ -552,7 +557,8 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         np.random.default_rng(s) for s in np.random.SeedSequence([spec.seed, 13]).spawn(3)
     )
     kidnap_rng, odo_rng, sensor_rng, det_rng, clutter_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence([noise_seed, spec.seed, 14]).spawn(5)
+        np.random.default_rng(s)
+        for s in np.random.SeedSequence([noise_seed, spec.seed, 14]).spawn(5)
     )
     config = sim_config(spec)
     xyz = landmark_positions(spec, layout_rng)
@@ -611,7 +617,7 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         odometry=noisy_odometry(increments, config, odo_rng),
         observations=observations,
         detections=beacon_detections(poses, beacons, config, det_rng),
-        groundtruth=GroundTruth(t=np.arange(spec.n_steps) * spec.dt, poses=poses),
+        groundtruth=GroundTruth(t=np.arange(spec.n_steps, dtype=np.float64) * spec.dt, poses=poses),
         meta=meta,
     )
 

@@ -118,7 +118,9 @@ def informative_steps(scenario: Scenario, *, beacons: bool) -> np.ndarray:
     return out
 
 
-def false_locks(errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: list[int]) -> list[int]:
+def false_locks(
+    errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: list[int]
+) -> list[int]:
     """Steps of false locks (see the module docstring)."""
     window = max(1, round(LOCK_WINDOW_S / dt))
     grace = round(KIDNAP_GRACE_S / dt)
@@ -141,7 +143,9 @@ def false_locks(errors: np.ndarray, informative: np.ndarray, *, dt: float, kidna
     return events
 
 
-def score(errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: list[int]) -> dict[str, Any]:
+def score(
+    errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: list[int]
+) -> dict[str, Any]:
     locks = false_locks(errors, informative, dt=dt, kidnaps=kidnaps)
     out: dict[str, Any] = {
         "mean": float(errors.mean()),
@@ -155,8 +159,12 @@ def score(errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: li
         "informative": float(informative.mean()),
     }
     if kidnaps:
-        c = converged_step(errors, dt=dt, start=kidnaps[0])
-        out["recovery_s"] = None if c is None else (c - kidnaps[0]) * dt
+        k = kidnaps[0]
+        c = converged_step(errors, dt=dt, start=k)
+        out["recovery_s"] = None if c is None else (c - k) * dt
+        # the first step from which the data could tell where the robot went
+        seen = np.flatnonzero(informative[k:])
+        out["first_informative_s"] = None if seen.size == 0 else float(seen[0]) * dt
     return out
 
 
@@ -172,17 +180,17 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     if run.strategy == "ekf":
         from server.service.baseline import evaluate_ekf
 
-        _, trace = evaluate_ekf(prepared)
+        mean = evaluate_ekf(prepared)[1].mean
     else:
-        _, trace = evaluate(
+        mean = evaluate(
             prepared,
             strategy=run.strategy,  # type: ignore[arg-type]
             n_particles=run.particles,
             seed=run.seed,
             use_beacons=run.beacons,
-        )
+        )[1].mean
     wall = time.perf_counter() - t0
-    errors = position_errors(trace.mean, scenario.groundtruth.poses)
+    errors = position_errors(mean, scenario.groundtruth.poses)
     kidnaps = [int(k) for k in scenario.meta.get("kidnap_steps", [])]
     informative = informative_steps(scenario, beacons=run.beacons)
     out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps)
@@ -195,8 +203,12 @@ def floor_digest() -> str:
     """Digest of the sources a floor depends on: the estimator's core and the generator."""
     root = Path(__file__).resolve().parents[2]
     h = hashlib.sha256()
-    for pattern in ("server/core/*.py", "server/service/evaluate.py", "server/service/baseline.py",
-                    "clients/sim/*.py"):
+    for pattern in (
+        "server/core/*.py",
+        "server/service/evaluate.py",
+        "server/service/baseline.py",
+        "clients/sim/*.py",
+    ):
         for p in sorted(root.glob(pattern)):
             h.update(p.name.encode())
             h.update(p.read_bytes())
@@ -248,7 +260,9 @@ def per_world(results: list[dict[str, Any]]) -> dict[int, dict[str, list[dict[st
     return out
 
 
-def summarize(worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict[int, bool]) -> dict[str, Any]:
+def summarize(
+    worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict[int, bool]
+) -> dict[str, Any]:
     summary: dict[str, Any] = {}
     for group, want in (("worlds", False), ("aliasing", True)):
         ids = [w for w in worlds if aliasing[w] == want]
@@ -257,6 +271,7 @@ def summarize(worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict
             have = [w for w in ids if key in worlds[w]]
             if not have:
                 continue
+
             # per world: the mean over its seeds
             def avg(field: str, key: str = key, have: list[int] = have) -> np.ndarray:
                 return np.array([np.mean([r[field] for r in worlds[w][key]]) for w in have])
@@ -270,7 +285,9 @@ def summarize(worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict
                 "max": float(avg("max").max()),
                 "over_0_5": float(avg("over_0_5").mean()),
                 "over_1": float(avg("over_1").mean()),
-                "false_locks": int(sum(sum(r["false_locks"] for r in worlds[w][key]) for w in have)),
+                "false_locks": int(
+                    sum(sum(r["false_locks"] for r in worlds[w][key]) for w in have)
+                ),
                 "worlds_with_false_locks": int(
                     sum(any(r["false_locks"] for r in worlds[w][key]) for w in have)
                 ),
@@ -311,6 +328,15 @@ def summarize(worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict
         ]
         ok = [t for t in times if t is not None and t <= limit]
         finite = sorted(t for t in times if t is not None)
+        # the filter's own delay: from the first informative step after the kidnap
+        delays = [
+            None
+            if r.get("recovery_s") is None
+            else r["recovery_s"] - (r.get("first_informative_s") or 0.0)
+            for w, runs in worlds.items()
+            for r in runs.get(key, [])
+            if not aliasing[w]
+        ]
         kid[key] = {
             "worlds": len(times),
             "limit_s": limit,
@@ -318,6 +344,15 @@ def summarize(worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict
             "never": sum(t is None for t in times),
             "median_s": float(np.median(finite)) if finite else None,
             "p95_s": float(np.percentile(finite, 95)) if finite else None,
+            "within_after_informative": sum(d is not None and d <= limit for d in delays),
+            "blind_after_kidnap_s_max": max(
+                (
+                    r.get("first_informative_s") or 0.0
+                    for runs in worlds.values()
+                    for r in runs.get(key, [])
+                ),
+                default=0.0,
+            ),
         }
     summary["kidnap"] = kid
     return summary
@@ -329,8 +364,8 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
         f"sensor and odometry noise; `full` and `full-nb` averaged over {n_seeds} filter seeds.",
         "",
         "| worlds | strategy | mean | ×floor | median | p95 | ×floor | max | >0.5 m | >1 m | "
-        "false locks (worlds) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "false locks (worlds) | world mean/floor: median, max |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for group, name in (("worlds", "random"), ("aliasing", "built to alias")):
         rows = summary[group]
@@ -344,7 +379,13 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
                 f"| {name} ({r['worlds']}) | {label} | {r['mean']:.3f} m | {fm} | "
                 f"{r['median']:.3f} m | {r['p95']:.3f} m | {fp} | {r['max']:.2f} m | "
                 f"{100 * r['over_0_5']:.1f} % | {100 * r['over_1']:.1f} % | "
-                f"{r['false_locks']} ({r['worlds_with_false_locks']}) |"
+                f"{r['false_locks']} ({r['worlds_with_false_locks']}) | "
+                + (
+                    f"{r['world_ratio_median']:.2f}, {r['world_ratio_max']:.1f} "
+                    f"(world {r['worst_world']}) |"
+                    if "world_ratio_median" in r
+                    else "— |"
+                )
             )
     bv = summary["beacons_vs_none"]
     lines += [
@@ -352,7 +393,8 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
         f"Beacons worse than none (mean over seeds, by more than 5 % or 0.01 m): "
         f"{len(bv['worse'])} of {bv['compared']} worlds with beacons"
         + (
-            ": " + ", ".join(
+            ": "
+            + ", ".join(
                 f"world {v['world']} {v['beacons']:.3f} vs {v['no_beacons']:.3f} m"
                 for v in bv["worse"]
             )
@@ -366,7 +408,10 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
         p95 = "—" if k["p95_s"] is None else f"{k['p95_s']:.1f} s"
         lines.append(
             f"Kidnap, {label}: recovered within {k['limit_s']:.0f} s on {k['recovered_within']} "
-            f"of {k['worlds']} worlds (never: {k['never']}); median {med}, p95 {p95}."
+            f"of {k['worlds']} worlds (never: {k['never']}); median {med}, p95 {p95}; "
+            f"within {k['limit_s']:.0f} s of the first informative step after the kidnap on "
+            f"{k['within_after_informative']} (the longest wait for one: "
+            f"{k['blind_after_kidnap_s_max']:.1f} s)."
         )
     return "\n".join(lines)
 
@@ -386,7 +431,13 @@ def plot(worlds: dict[int, dict[str, list[dict[str, Any]]]], out: Path) -> list[
         ys = [np.mean([r["mean"] for r in worlds[w][key]]) for w in ids]
         ax.plot(range(len(ids)), ys, ".", label=label, alpha=0.8)
     if all("floor" in worlds[w] for w in ids):
-        ax.plot(range(len(ids)), [worlds[w]["floor"][0]["mean"] for w in ids], "k_", ms=10, label="floor")
+        ax.plot(
+            range(len(ids)),
+            [worlds[w]["floor"][0]["mean"] for w in ids],
+            "k_",
+            ms=10,
+            label="floor",
+        )
     ax.set_yscale("log")
     ax.set_xlabel("world (sorted by seed)")
     ax.set_ylabel("mean position error, m")
@@ -485,13 +536,15 @@ def run(args: argparse.Namespace) -> int:
     bench_s = 0.0
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         # the floor's long runs first, so that they do not trail at the end
-        futures = {pool.submit(run_job, w, r, args.steps): (w, r, p) for w, r, p in floor_jobs}
+        futures: dict[Any, tuple[int, Run, Path | None]] = {
+            pool.submit(run_job, w, r, args.steps): (w, r, p) for w, r, p in floor_jobs
+        }
         futures.update({pool.submit(run_job, w, r, args.steps): (w, r, None) for w, r in jobs})
         for fut in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="run"):
             result = fut.result()
-            _, r, path = futures[fut]
-            if path is not None:
-                path.write_text(json.dumps(result))
+            _, r, where = futures[fut]
+            if where is not None:
+                where.write_text(json.dumps(result))
             else:
                 bench_s += result["wall_s"]
             results.append(result)
