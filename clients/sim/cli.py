@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 from clients.sim.config import BEACON_KINDS, SimConfig
 from clients.sim.world import simulate
-from server.protocol.scenario import write_scenario
+from server.protocol.scenario import Scenario, write_scenario
 
 if TYPE_CHECKING:  # the camera (and OpenCV) is imported only when --camera asks for it
     from clients.camera.render import CameraModel, Lighting
@@ -93,6 +93,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.dropout_rate,
         metavar="P",
         help="probability a visible landmark is not reported",
+    )
+    parser.add_argument(
+        "--world",
+        type=int,
+        default=None,
+        metavar="W",
+        help="write generated world W (clients.sim.worlds: random room, landmarks, path, "
+        "beacons and faults) instead of the paper layout; --seed stays the noise seed and "
+        "--steps the length; the layout and fault options do not apply",
     )
     parser.add_argument(
         "--kidnap-step",
@@ -174,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
         camera_setup = _camera_setup(args, config) if args.camera else None
         if not args.camera and (args.dark_region or args.frame_every != DEFAULT_FRAME_EVERY):
             raise ValueError("--dark-region and --frame-every need --camera")
-        scenario = simulate(config, args.seed)
+        scenario = _generated(args) if args.world is not None else simulate(config, args.seed)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -212,6 +221,40 @@ def run(args: argparse.Namespace) -> int:
         summary += f", {n} camera frames ({time.perf_counter() - t0:.1f} s)"
     print(summary)
     return 0
+
+
+def _generated(args: argparse.Namespace) -> Scenario:
+    """The scenario of ``--world`` (ValueError if combined with options it ignores)."""
+    from dataclasses import replace
+
+    from clients.sim.worlds import draw_world, generate
+
+    defaults = SimConfig()
+    ignored = [
+        flag
+        for flag, value, default in (
+            ("--landmarks", args.landmarks, defaults.n_landmarks),
+            ("--beacons", args.beacons, defaults.n_beacons),
+            ("--layout-seed", args.layout_seed, defaults.layout_seed),
+            ("--beacon-kind", args.beacon_kind, defaults.beacon_kind),
+            ("--beacon-radius", args.beacon_radius, defaults.beacon_radius),
+            ("--miss-rate", args.miss_rate, defaults.miss_rate),
+            ("--false-rate", args.false_rate, defaults.false_rate),
+            ("--outlier-rate", args.outlier_rate, defaults.outlier_rate),
+            ("--dropout-rate", args.dropout_rate, defaults.dropout_rate),
+            ("--camera", args.camera, False),
+        )
+        if value != default
+    ]
+    if ignored:
+        raise ValueError(f"--world draws its own layout and faults: drop {', '.join(ignored)}")
+    spec = draw_world(args.world, n_steps=args.steps)
+    if args.kidnap_step:
+        spec = replace(spec, kidnap_steps=tuple(sorted(set(args.kidnap_step))))
+        for k in spec.kidnap_steps:
+            if not 1 <= k < spec.n_steps:
+                raise ValueError(f"kidnap step {k} outside [1, {spec.n_steps})")
+    return generate(spec, args.seed)
 
 
 class _CameraSetup(NamedTuple):

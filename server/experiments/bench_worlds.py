@@ -16,7 +16,8 @@ seed 0 for 2500 steps (the paper's sensor and odometry noise). On each world:
 
 Per run, over its steps: mean, median, p95 and max position error; the fraction of steps
 over 0.5 m and over 1 m; **false locks**: steps k where the error exceeds 1 m although it
-was at most 0.5 m at some step of the second before, and step k is informative (>= 2
+was at most 0.5 m one second before (the error grew past 1 m within 1 s, from a pose the
+filter had), and step k is informative (>= 2
 landmarks truly in view, or -- for a run that uses beacons -- the robot inside the scope of
 a beacon detected at that step), not within 10 s after a kidnap. Kidnap recovery is Fox's
 criterion (:func:`server.core.metrics.converged_step`: 0.45 m held for 10 s).
@@ -126,12 +127,9 @@ def false_locks(
     grace = round(KIDNAP_GRACE_S / dt)
     n = errors.shape[0]
     low = errors <= LOCK_FROM_M
-    # recent_low[k]: some step in [k - window, k) had error <= LOCK_FROM_M
-    c = np.concatenate(([0], np.cumsum(low)))
-    ks = np.arange(n)
-    recent_low = (c[ks] - c[np.maximum(ks - window, 0)]) > 0
-    bad = (errors > LOCK_ERROR_M) & recent_low & informative
-    bad[0] = False
+    was_low = np.zeros(n, dtype=bool)  # the error was <= LOCK_FROM_M one window before
+    was_low[window:] = low[:-window] if n > window else was_low[window:]
+    bad = (errors > LOCK_ERROR_M) & was_low & informative
     for k in kidnaps:
         bad[k : k + grace + 1] = False
     # one event per excursion: the first bad step after the error was last low

@@ -1,0 +1,232 @@
+"""Generated worlds (clients.sim.worlds) and the scoring of ``beaconloc bench worlds``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.sim.worlds import (
+    BEACON_KINDS,
+    LANDMARK_LAYOUTS,
+    SHAPES,
+    TRAJECTORIES,
+    WAYPOINT_MARGIN,
+    draw_world,
+    generate,
+    in_free,
+    with_kidnap,
+)
+from server.cli import main
+from server.experiments.bench_worlds import (
+    Run,
+    false_locks,
+    informative_steps,
+    run_job,
+    score,
+)
+from server.protocol.scenario import read_scenario, write_scenario
+
+SPECS = [draw_world(seed) for seed in range(80)]
+
+
+def test_worlds_vary_as_stated() -> None:
+    assert {s.shape for s in SPECS} == set(SHAPES)
+    assert {s.landmark_layout for s in SPECS} == set(LANDMARK_LAYOUTS)
+    assert {s.trajectory for s in SPECS} == set(TRAJECTORIES)
+    assert {s.beacon_kind for s in SPECS} == set(BEACON_KINDS)
+    assert {s.beacon_layout for s in SPECS} == {"path", "uniform", "corners"}
+    counts = [s.n_landmarks for s in SPECS]
+    assert min(counts) >= 10 and max(counts) <= 100 and max(counts) - min(counts) > 50
+    radii = [r for s in SPECS for r in s.beacon_radius]
+    assert min(radii) >= 0.5 and max(radii) <= 3.0 and max(radii) - min(radii) > 2.0
+    assert {s.n_beacons for s in SPECS} >= {0, 10}
+    for name, top in (
+        ("miss_rate", 0.15),
+        ("false_rate", 0.01),
+        ("outlier_rate", 0.05),
+        ("dropout_rate", 0.2),
+        ("clutter_rate", 0.1),
+    ):
+        values = [getattr(s, name) for s in SPECS]
+        assert min(values) >= 0.0 and max(values) <= top and max(values) > top / 2
+    # only rectangular rooms alias, and some do
+    assert all(s.shape == "rect" for s in SPECS if s.aliasing)
+    assert any(s.aliasing for s in SPECS)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 5, 13])
+def test_a_world_is_a_valid_scenario_inside_its_free_space(seed: int, tmp_path: Path) -> None:
+    spec = draw_world(seed, n_steps=1200)
+    sc = generate(spec, 3)
+    write_scenario(tmp_path, sc)
+    back = read_scenario(tmp_path)
+    assert back.n_steps == 1200 and back.meta["world_seed"] == seed
+    assert np.array_equal(back.observations.landmark_id, sc.observations.landmark_id)
+    assert back.groundtruth is not None and sc.groundtruth is not None
+    assert np.allclose(back.groundtruth.poses, sc.groundtruth.poses)
+    poses = sc.groundtruth.poses
+    # the robot stays in free space (a turn may take it a little past a waypoint margin)
+    assert in_free(poses[:, :2], spec.free, 0.0).all()
+    assert in_free(sc.landmarks.xyz[:, :2], spec.free, 0.0).all()
+    assert in_free(sc.beacons.xy, spec.free, 0.0).all()
+    assert len(sc.landmarks.ids) == spec.n_landmarks
+    assert len(sc.beacons.ids) == spec.n_beacons
+    assert sc.room == spec.room
+
+
+def test_worlds_are_deterministic_and_a_shorter_run_is_a_prefix() -> None:
+    spec = draw_world(21)
+    a, b = generate(spec, 4), generate(spec, 4)
+    assert a.groundtruth is not None and b.groundtruth is not None
+    assert np.array_equal(a.groundtruth.poses, b.groundtruth.poses)
+    assert np.array_equal(a.odometry, b.odometry)
+    short = generate(replace(spec, n_steps=900), 4)
+    assert short.groundtruth is not None
+    assert np.array_equal(short.groundtruth.poses, a.groundtruth.poses[:900])
+    assert np.array_equal(short.landmarks.xyz, a.landmarks.xyz)
+    assert np.array_equal(short.beacons.xy, a.beacons.xy)
+    other = generate(spec, 5)  # another noise seed: same world, other noise
+    assert np.array_equal(other.landmarks.xyz, a.landmarks.xyz)
+    assert not np.array_equal(other.odometry, a.odometry)
+
+
+def test_stops_and_spins_stand_still_while_turning() -> None:
+    spec = next(s for s in (draw_world(w, trajectory="stops") for w in range(40)))
+    sc = generate(spec, 0)
+    assert sc.groundtruth is not None
+    poses = sc.groundtruth.poses
+    moved = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    turned = np.abs(np.angle(np.exp(1j * np.diff(poses[:, 2]))))
+    assert (moved < 1e-9).sum() > 20  # stops and spins
+    assert ((moved < 1e-9) & (turned > 0.05)).sum() > 10  # spins in place
+
+
+def test_a_kidnap_jumps_and_the_odometry_reports_the_driven_motion() -> None:
+    spec = with_kidnap(draw_world(3, n_steps=1000), 600)
+    sc = generate(spec, 0)
+    assert sc.groundtruth is not None
+    poses = sc.groundtruth.poses
+    assert np.hypot(*(poses[600, :2] - poses[599, :2])) > 1.0
+    assert abs(sc.odometry[600, 0]) < 0.1  # one step of driving, not the jump
+    assert sc.meta["kidnap_steps"] == [600]
+    assert in_free(poses[600:601, :2], spec.free, WAYPOINT_MARGIN).all()
+    with pytest.raises(ValueError, match="kidnap step"):
+        with_kidnap(spec, 0)
+
+
+def test_a_symmetric_world_pairs_landmarks_by_appearance() -> None:
+    spec = draw_world(0, landmark_layout="symmetric", shape="rect")
+    sc = generate(spec, 0)
+    xy, half = sc.landmarks.xyz[:, :2], spec.n_landmarks // 2
+    x0, y0, x1, y1 = spec.room
+    assert np.allclose(xy[:half] + xy[half:], [x0 + x1, y0 + y1])  # 180° about the centre
+    appearance = sc.landmarks.appearance
+    assert appearance is not None
+    assert np.array_equal(appearance[:half], appearance[half:])
+    assert len(set(appearance.tolist())) == half
+    with pytest.raises(ValueError, match="rectangular"):
+        draw_world(0, landmark_layout="symmetric", shape="L")
+
+
+def test_bad_world_arguments_are_refused() -> None:
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError, match="world seed"):
+            draw_world(bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="shape"):
+        draw_world(0, shape="round")
+    with pytest.raises(ValueError, match="noise seed"):
+        generate(draw_world(0), -2)
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def test_a_false_lock_is_a_fast_jump_on_an_informative_step() -> None:
+    dt = 0.1
+    errors = np.full(300, 0.05)
+    errors[100:120] = 3.0  # a jump of 3 m from a good track: a false lock
+    errors[200:260] = np.linspace(0.05, 2.0, 60)  # a drift over 6 s: not a lock
+    informative = np.ones(300, dtype=bool)
+    assert false_locks(errors, informative, dt=dt, kidnaps=[]) == [100]
+    # not on an uninformative step (nothing told the filter where it was)
+    quiet = informative.copy()
+    quiet[95:125] = False
+    assert false_locks(errors, quiet, dt=dt, kidnaps=[]) == []
+    # not in the 10 s after a kidnap
+    assert false_locks(errors, informative, dt=dt, kidnaps=[50]) == []
+    s = score(errors, informative, dt=dt, kidnaps=[])
+    assert s["false_locks"] == 1 and s["max"] == 3.0
+    assert s["over_1"] == pytest.approx((20 + (errors[200:260] > 1.0).sum()) / 300)
+
+
+def test_informative_steps_count_landmarks_truly_in_view_and_beacon_scopes() -> None:
+    sc = generate(draw_world(1, n_steps=600), 0)
+    with_b = informative_steps(sc, beacons=True)
+    without = informative_steps(sc, beacons=False)
+    assert without.any()
+    assert (with_b | ~without).all()  # beacons only add informative steps
+    counts = np.bincount(sc.observations.step, minlength=sc.n_steps)
+    assert not without[counts < 2].any()
+
+
+# --------------------------------------------------------------------------- the filter
+
+
+@pytest.mark.parametrize("world", [1004, 1011, 1013])
+def test_beacons_never_make_full_worse_than_no_beacons(world: int) -> None:
+    """The issue's rule, world by world: the mean error over 3 seeds with beacons is at
+    most 5 % or 0.01 m (the larger) above the mean without. Before the fixes of issue 12
+    these three were worse with beacons (2500 steps, filter seed 0: 0.167 vs 0.015,
+    0.213 vs 0.118 and 0.141 vs 0.048 m)."""
+    with_b = np.mean(
+        [run_job(world, Run("b", "full", 2000, True, s), 1500)["mean"] for s in range(3)]
+    )
+    without = np.mean(
+        [run_job(world, Run("n", "full", 2000, False, s), 1500)["mean"] for s in range(3)]
+    )
+    assert with_b <= max(1.05 * without, without + 0.01), (with_b, without)
+
+
+def test_a_world_built_to_alias_does_not_false_lock_with_beacons() -> None:
+    """World 1138: 56 landmarks in mirrored pairs that look alike, 10 IR beacons. Without
+    beacons the filter settles on the mirror half the time (nothing tells the two apart);
+    with them it must find the truth and keep it."""
+    assert draw_world(1138).aliasing
+    out = run_job(1138, Run("full", "full", 2000, True), 2500)
+    assert out["false_locks"] == 0
+    assert out["p95"] < 0.1
+
+
+def test_bench_worlds_command_writes_its_table(tmp_path: Path) -> None:
+    out = tmp_path / "w"
+    rc = main(
+        [
+            "bench",
+            "worlds",
+            "--count",
+            "2",
+            "--seed",
+            "5",
+            "--seeds",
+            "1",
+            "--steps",
+            "300",
+            "--ekf-floor-only",
+            "--jobs",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    table = (out / "worlds.md").read_text()
+    assert "full, 2000, beacons" in table and "floor (b)" in table
+    data = json.loads((out / "worlds.json").read_text())
+    assert data["count"] == 2 and data["summary"]["worlds"]["full"]["worlds"] >= 1
+    assert (out / "worlds_mean_error.png").stat().st_size > 1000
+    assert list((out / "floor-cache").glob("floor-ekf-w5-*.json"))
+    assert main(["bench", "worlds", "--count", "0", "--out", str(out)]) == 2
