@@ -205,7 +205,8 @@ def floor_digest() -> str:
         "server/core/*.py",
         "server/service/evaluate.py",
         "server/service/baseline.py",
-        "clients/sim/*.py",
+        "server/protocol/scenario.py",
+        *(f"clients/sim/{m}.py" for m in ("worlds", "sensors", "config", "geometry", "trajectory")),
     ):
         for p in sorted(root.glob(pattern)):
             h.update(p.name.encode())
@@ -230,7 +231,7 @@ ROWS = (
     ("full-nb", "full, 2000, no beacons"),
     ("floor-pf", "floor (a): full, 50,000"),
     ("floor-ekf", "floor (b): EKF, true start"),
-    ("floor", "floor: the lower of (a), (b)"),
+    ("floor", "floor: the lower of (a) and (b) (of those computed)"),
 )
 
 
@@ -262,8 +263,13 @@ def summarize(
     worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict[int, bool]
 ) -> dict[str, Any]:
     summary: dict[str, Any] = {}
-    for group, want in (("worlds", False), ("aliasing", True)):
-        ids = [w for w in worlds if aliasing[w] == want]
+    with_pf = {w for w, runs in worlds.items() if "floor-pf" in runs}
+    groups = (
+        ("worlds", [w for w in worlds if not aliasing[w]]),
+        ("whole-floor", [w for w in worlds if not aliasing[w] and w in with_pf]),
+        ("aliasing", [w for w in worlds if aliasing[w]]),
+    )
+    for group, ids in groups:
         rows: dict[str, Any] = {}
         for key, _ in ROWS:
             have = [w for w in ids if key in worlds[w]]
@@ -365,7 +371,16 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
         "false locks (worlds) | world mean/floor: median, max |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for group, name in (("worlds", "random"), ("aliasing", "built to alias")):
+    partial = summary["whole-floor"].get("full", {}).get("worlds", 0) != summary["worlds"].get(
+        "full", {}
+    ).get("worlds", 0)
+    for group, name in (
+        ("worlds", "random"),
+        ("whole-floor", "random, floor (a) computed"),
+        ("aliasing", "built to alias"),
+    ):
+        if group == "whole-floor" and not partial:
+            continue
         rows = summary[group]
         for key, label in ROWS:
             r = rows.get(key)
@@ -484,6 +499,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-floor", action="store_true", help="skip the floor (no ratios)")
     p.add_argument(
+        "--floor-pf-worlds",
+        type=int,
+        default=None,
+        metavar="K",
+        help="compute floor (a), the 50,000-particle run, on the first K worlds only (about "
+        "3 CPU-minutes per world here); the others take floor (b) alone, and the table "
+        "gives the K worlds with the whole floor on lines of their own",
+    )
+    p.add_argument(
         "--ekf-floor-only",
         action="store_true",
         help="floor (b) only: the EKF, without the 50,000-particle run",
@@ -523,7 +547,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_floor:
         for w in seeds:
             for r in floor_runs():
-                if args.ekf_floor_only and r.key == "floor-pf":
+                if r.key == "floor-pf" and (
+                    args.ekf_floor_only
+                    or (args.floor_pf_worlds is not None and w >= args.seed + args.floor_pf_worlds)
+                ):
                     continue
                 path = cache / f"{r.key}-w{w}-n{args.steps}-{digest}.json"
                 if path.exists():
