@@ -58,6 +58,13 @@ def test_worlds_vary_as_stated() -> None:
     assert any(s.aliasing for s in SPECS)
 
 
+def test_every_world_of_the_first_two_hundred_generates() -> None:
+    # world 70 once asked for 87 landmarks along 56 m of wall, more than fit 0.5 m apart
+    for seed in range(200):
+        spec = draw_world(seed, n_steps=100)
+        assert len(generate(spec, 0).landmarks.ids) == spec.n_landmarks
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2, 5, 13])
 def test_a_world_is_a_valid_scenario_inside_its_free_space(seed: int, tmp_path: Path) -> None:
     spec = draw_world(seed, n_steps=1200)

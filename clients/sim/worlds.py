@@ -10,7 +10,8 @@ noise stay the paper's (0.008 m, 1 deg; 0.005 m, 2 deg per step); everything els
   L-shaped room (two wings 5-7 m wide, 14-22 m long), or a ring corridor (3-4 m wide bands
   around a block, 18-26 m by 12-18 m).
 - **Landmarks** (10-100): ``uniform`` over the free space; ``clustered`` (2-5 Gaussian
-  clusters of sd 0.6-1.5 m); ``walls`` (0.2-0.5 m inside a wall); ``sparse`` (uniform on one
+  clusters of sd 0.6-1.5 m); ``walls`` (0.2-0.5 m inside a wall, at most 1.2 per metre
+  of wall); ``sparse`` (uniform on one
   side of a random line only, so the robot crosses long stretches with nothing in view);
   ``symmetric`` (rectangular rooms only: pairs placed 180 deg apart about the room's centre
   -- a world built to alias; the layout name says so, see :attr:`WorldSpec.aliasing`).
@@ -169,6 +170,8 @@ def draw_world(
     n_landmarks = int(np.clip(round(float(rng.uniform(10, 100)) * min(1.0, area / 200.0)), 10, 100))
     if layout == "symmetric":
         n_landmarks += n_landmarks % 2
+    if layout == "walls":  # what the wall bands hold at MIN_LANDMARK_SPACING (about 1.5 / m)
+        n_landmarks = min(n_landmarks, int(WALL_LANDMARKS_PER_M * _wall_length(free)))
     n_beacons = int(rng.integers(0, 11))
     one_radius = bool(rng.random() < 0.6)
     radii = (
@@ -199,6 +202,15 @@ def draw_world(
     if kidnap:  # drawn last: a kidnap changes nothing else of the world
         spec = replace(spec, kidnap_steps=(int(rng.integers(n_steps // 4, 3 * n_steps // 4)),))
     return spec
+
+
+WALL_LANDMARKS_PER_M = 1.2
+"""At most this many landmarks per metre of wall in the ``walls`` layout (random placement
+0.5 m apart in a 0.3 m band jams at about 1.5 per metre)."""
+
+
+def _wall_length(free: tuple[Rect, ...]) -> float:
+    return sum(2.0 * ((r[2] - r[0]) + (r[3] - r[1])) for r in free)
 
 
 def _draw_free_space(shape: str, rng: np.random.Generator) -> tuple[Rect, ...]:

@@ -13,12 +13,24 @@ presets of :func:`config_for_strategy` are the ones the experiments compare:
            (b) consistency control: when the position spread exceeds a threshold (half the
                beacon radius) and a beacon is detected, the particles are re-spread
                uniformly inside that beacon's scope.
-``full``   the most accurate combination the project has: (a), and (b) only when the
-           cloud contradicts the detection, beacon detections and non-detections as a
-           likelihood, sensor resetting and augmented-MCL injection, and a mode-seeking
-           estimate for multi-modal clouds. KLD-adaptive sampling (``kld=KldConfig()``) is
-           a switch of its own: measured on the Table 2 world it saves time at 2000
-           particles but costs accuracy, so ``full`` leaves it off.
+``full``   the most accurate combination the project has: (a); (b) only when the cloud
+           contradicts the detection on two steps in a row and does not explain that
+           step's landmark readings, and then for half the particles; beacon detections
+           and non-detections as a likelihood; sensor resetting and augmented-MCL
+           injection, for a trusted cloud only after three surprising frames in a row;
+           a tempered likelihood that never leaves the ESS below 5 %; and a mode-seeking
+           estimate for multi-modal clouds that keeps its cluster unless another is twice
+           as heavy. KLD-adaptive sampling (``kld=KldConfig()``) is a switch of its own:
+           measured on the Table 2 world it saves time at 2000 particles but costs
+           accuracy, so ``full`` leaves it off.
+
+Surprise and trust (issue 12: what may overrule a cloud that was tracking). A frame with
+readings is *surprising* when the cloud explains fewer than half of them
+(:func:`~server.core.recovery.explained_readings`: by its best particle, or by its
+moment-matched Gaussian), or when one landmark has gone unexplained in
+``reset_after_frames`` frames in a row. A cloud is *trusted* once a particle has explained
+a frame. A trusted cloud is reset only after ``reset_after_frames`` surprising frames in a
+row; a fresh one (seeded, re-seeded or reset) as soon as the fit is poor.
 
 Reading of the paper's ambiguous sentence. §4.3 says that after the re-spread "its new
 mean position is the same as the last mean position". We read it as: the particles are
