@@ -42,6 +42,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "run",
         "landmark maps: build one from a scenario with EKF-SLAM",
     ),
+    "import": (
+        "server.experiments.import_cmd",
+        "add_arguments",
+        "run",
+        "import a recorded dataset (UTIAS MRCLAM) as a scenario",
+    ),
     "evaluate": (
         "server.experiments.evaluate_cmd",
         "add_arguments",

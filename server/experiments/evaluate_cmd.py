@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any
 
@@ -12,7 +13,13 @@ from server.core.maps import LandmarkMap
 from server.protocol.mapfile import MapFileError, read_map_file
 from server.protocol.scenario import Scenario, ScenarioError, read_scenario
 from server.service.baseline import evaluate_ekf
-from server.service.evaluate import evaluate, prepare
+from server.service.evaluate import (
+    DEFAULT_START_SIGMA_THETA_RAD,
+    DEFAULT_START_SIGMA_XY_M,
+    StartPose,
+    evaluate,
+    prepare,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=(*STRATEGIES, "ekf"),
         default="full",
         help="none: plain MCL; paper: the paper's strategy control; full: the project's best; "
-        "ekf: the textbook EKF baseline, started at the true pose with the readings' true ids "
+        "ekf: the textbook EKF baseline with the readings' true ids, started at the true "
+        "pose (1 cm, 1 deg) or at --start-pose/--start-truth with --start-sigma "
         "(ignores --particles, --seed and --no-beacons)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the filter's random draws")
@@ -35,6 +43,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=1.0,
         help="multiply the filter's range and bearing sigmas (the scenario's are the truth)",
+    )
+    p.add_argument(
+        "--odometry-sigma-scale",
+        type=float,
+        default=1.0,
+        help="multiply the filter's odometry sigmas (dx, dy and dtheta per step)",
+    )
+    start = p.add_mutually_exclusive_group()
+    start.add_argument(
+        "--start-pose",
+        metavar="X,Y,THETA_DEG",
+        help="start the filter around this known pose (m, m, degrees; write "
+        "--start-pose=-1,2,90 for a negative x) instead of its uniform or beacon start; "
+        "for ekf, instead of the true step-0 pose",
+    )
+    start.add_argument(
+        "--start-truth",
+        action="store_true",
+        help="start around the scenario's step-0 ground-truth pose (shorthand for --start-pose)",
+    )
+    p.add_argument(
+        "--start-sigma",
+        metavar="SXY,STHETA_DEG",
+        help="spread of a known start: sigma of x and y (m) and of the heading (degrees) "
+        f"[default: {DEFAULT_START_SIGMA_XY_M:g},{math.degrees(DEFAULT_START_SIGMA_THETA_RAD):g}]",
     )
     p.add_argument(
         "--map",
@@ -57,8 +90,25 @@ def run(args: argparse.Namespace) -> int:
     if args.particles < 1:
         print("error: --particles must be at least 1", file=sys.stderr)
         return 2
-    if not args.sensor_sigma_scale > 0:
-        print("error: --sensor-sigma-scale must be positive", file=sys.stderr)
+    for flag, value in (
+        ("--sensor-sigma-scale", args.sensor_sigma_scale),
+        ("--odometry-sigma-scale", args.odometry_sigma_scale),
+    ):
+        if not (math.isfinite(value) and value > 0):
+            print(f"error: {flag} must be a finite positive number, got {value}", file=sys.stderr)
+            return 2
+    if args.start_sigma is not None and args.start_pose is None and not args.start_truth:
+        print("error: --start-sigma needs --start-pose or --start-truth", file=sys.stderr)
+        return 2
+    try:
+        sigma_xy, sigma_theta = (
+            (DEFAULT_START_SIGMA_XY_M, DEFAULT_START_SIGMA_THETA_RAD)
+            if args.start_sigma is None
+            else _start_sigma(args.start_sigma)
+        )
+        start_pose = None if args.start_pose is None else _start_pose(args.start_pose)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
     try:
         scenario = read_scenario(args.scenario)
@@ -68,9 +118,19 @@ def run(args: argparse.Namespace) -> int:
     if scenario.groundtruth is None:
         print(f"error: {args.scenario} has no groundtruth.csv to score against", file=sys.stderr)
         return 2
+    if args.start_truth:
+        start_pose = [float(v) for v in scenario.groundtruth.poses[0]]
+    start = None if start_pose is None else StartPose.of(start_pose, sigma_xy, sigma_theta)
     if args.pipeline == "visual":
         if args.strategy == "ekf":
             print("error: --strategy ekf runs on --pipeline ideal only", file=sys.stderr)
+            return 2
+        if start is not None or args.odometry_sigma_scale != 1.0:
+            print(
+                "error: --start-pose, --start-truth and --odometry-sigma-scale run on "
+                "--pipeline ideal only",
+                file=sys.stderr,
+            )
             return 2
         try:
             metrics = _evaluate_visual(args, scenario)
@@ -88,7 +148,13 @@ def run(args: argparse.Namespace) -> int:
         landmarks = LandmarkMap.from_arrays(ids, xy)
     prepared = prepare(scenario, landmarks=landmarks)
     if args.strategy == "ekf":
-        metrics, _ = evaluate_ekf(prepared, sensor_sigma_scale=args.sensor_sigma_scale)
+        metrics, _ = evaluate_ekf(
+            prepared,
+            start_pose=None if start is None else start.pose,
+            start_cov=None if start is None else start.covariance(),
+            sensor_sigma_scale=args.sensor_sigma_scale,
+            odometry_sigma_scale=args.odometry_sigma_scale,
+        )
         if args.map is not None:
             metrics["map_file"] = str(args.map)
         return _print(metrics, args.json)
@@ -99,10 +165,39 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         use_beacons=False if args.no_beacons else None,
         sensor_sigma_scale=args.sensor_sigma_scale,
+        odometry_sigma_scale=args.odometry_sigma_scale,
+        start=start,
     )
     if args.map is not None:
         metrics["map_file"] = str(args.map)
     return _print(metrics, args.json)
+
+
+def _numbers(text: str, count: int, flag: str, what: str) -> list[float]:
+    parts = text.split(",")
+    if len(parts) != count:
+        raise ValueError(f"{flag} takes {what}, got {text!r}")
+    try:
+        values = [float(part) for part in parts]
+    except ValueError:
+        raise ValueError(f"{flag} takes {what}, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{flag} must be finite numbers, got {text!r}")
+    return values
+
+
+def _start_pose(text: str) -> list[float]:
+    """``X,Y,THETA_DEG`` as (x, y, theta rad)."""
+    x, y, theta_deg = _numbers(text, 3, "--start-pose", "X,Y,THETA_DEG (m, m, degrees)")
+    return [x, y, math.radians(theta_deg)]
+
+
+def _start_sigma(text: str) -> tuple[float, float]:
+    """``SXY,STHETA_DEG`` as (sigma_xy m, sigma_theta rad), both positive."""
+    sxy, stheta_deg = _numbers(text, 2, "--start-sigma", "SXY,STHETA_DEG (m, degrees)")
+    if not (sxy > 0 and stheta_deg > 0):
+        raise ValueError(f"--start-sigma must be positive, got {text!r}")
+    return sxy, math.radians(stheta_deg)
 
 
 def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:

@@ -190,7 +190,8 @@ def _check_time(file: str, t: FloatArray, lines: IntArray) -> None:
         raise MrclamError(
             file,
             int(lines[i]),
-            f"time goes backwards ({t[i]!r} after {t[i - 1]!r} on line {int(lines[i - 1])})",
+            f"time goes backwards ({float(t[i])!r} after {float(t[i - 1])!r} "
+            f"on line {int(lines[i - 1])})",
         )
 
 
@@ -359,8 +360,9 @@ def read_mrclam(
         raise MrclamError(
             odo_file,
             None,
-            f"odometry ({odo[0, 0]!r}..{odo[-1, 0]!r} s) and {gt_file} "
-            f"({gt[0, 0]!r}..{gt[-1, 0]!r} s) overlap for less than one step of {dt} s",
+            f"odometry ({float(odo[0, 0])!r}..{float(odo[-1, 0])!r} s) and {gt_file} "
+            f"({float(gt[0, 0])!r}..{float(gt[-1, 0])!r} s) overlap for less than one step "
+            f"of {dt} s",
         )
     n_steps = math.floor((t_end - t0) / dt + 1e-9) + 1
     t_rel = np.arange(n_steps, dtype=np.float64) * dt
@@ -382,7 +384,7 @@ def read_mrclam(
     bad_range = np.flatnonzero(meas[:, 2] < 0)
     if bad_range.size:
         i = int(bad_range[0])
-        raise MrclamError(meas_file, int(meas_lines[i]), f"range {meas[i, 2]!r} is negative")
+        raise MrclamError(meas_file, int(meas_lines[i]), f"range {float(meas[i, 2])!r} is negative")
     is_robot = np.isin(subject, list(ROBOT_SUBJECTS))
     is_landmark = np.isin(subject, list(landmark_ids))
     step_f = (meas[:, 0] - t0) / dt

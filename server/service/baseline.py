@@ -22,7 +22,7 @@ from server.core.landmark_model import RangeBearingSensor
 from server.core.localizer import LandmarkReadings
 from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
 from server.core.se2 import wrap_angle
-from server.service.evaluate import PreparedScenario, base_config
+from server.service.evaluate import PreparedScenario, base_config, scaled_config
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -52,17 +52,27 @@ class EkfTrace:
     """(T,) readings the gate rejected at each step."""
 
 
-def ekf_config(prepared: PreparedScenario, *, sensor_sigma_scale: float = 1.0) -> EkfConfig:
+def ekf_config(
+    prepared: PreparedScenario,
+    *,
+    sensor_sigma_scale: float = 1.0,
+    odometry_sigma_scale: float = 1.0,
+) -> EkfConfig:
     """The EKF's models from the scenario's declared sensors: the same prior knowledge
-    :func:`~server.service.evaluate.base_config` gives the particle filter."""
-    base = base_config(prepared.scenario)
+    :func:`~server.service.evaluate.base_config` gives the particle filter, with the
+    same sigma scales as :func:`~server.service.evaluate.evaluate`."""
+    base = scaled_config(
+        base_config(prepared.scenario),
+        sensor_sigma_scale=sensor_sigma_scale,
+        odometry_sigma_scale=odometry_sigma_scale,
+    )
     s = base.sensor
     sensor = RangeBearingSensor(
         max_range=s.max_range,
         min_range=s.min_range,
         fov=s.fov,
-        sigma_range=s.sigma_range * sensor_sigma_scale,
-        sigma_bearing=s.sigma_bearing * sensor_sigma_scale,
+        sigma_range=s.sigma_range,
+        sigma_bearing=s.sigma_bearing,
         outlier_prob=s.outlier_prob,
     )
     return EkfConfig(odometry=base.odometry, sensor=sensor)
@@ -147,26 +157,38 @@ def nees_per_step(trace: EkfTrace, truth: FloatArray) -> FloatArray:
 def evaluate_ekf(
     prepared: PreparedScenario,
     *,
+    start_pose: ArrayLike | None = None,
     start_cov: ArrayLike | None = None,
     sensor_sigma_scale: float = 1.0,
+    odometry_sigma_scale: float = 1.0,
 ) -> tuple[dict[str, Any], EkfTrace]:
-    """Run the EKF from the true start and return (metrics as a JSON-ready dict, the trace).
+    """Run the EKF from the true start (or ``start_pose``, with ``start_cov``) and return
+    (metrics as a JSON-ready dict, the trace).
 
     The keys are :func:`~server.service.evaluate.evaluate`'s where they apply (the
     trajectory metrics, ``kidnap_recovery_s`` when the scenario has kidnaps, the step
     times, ``wall_s``), with ``strategy`` "ekf", and ``p95_position_error_m``,
     ``accepted_readings``, ``rejected_readings`` (by the gate) and ``nees`` (the mean over
     the steps of the pose NEES, 3 for a consistent filter). ``sensor_sigma_scale`` widens
-    the filter's range and bearing sigmas, as in ``evaluate``.
+    the filter's range and bearing sigmas and ``odometry_sigma_scale`` its odometry
+    sigmas, as in ``evaluate``.
     """
     sc = prepared.scenario
     if sc.groundtruth is None:
         raise ValueError("the scenario has no groundtruth.csv: nothing to score against")
-    if not sensor_sigma_scale > 0:
-        raise ValueError(f"sensor_sigma_scale must be positive, got {sensor_sigma_scale}")
-    config = ekf_config(prepared, sensor_sigma_scale=sensor_sigma_scale)
+    for name, value in (
+        ("sensor_sigma_scale", sensor_sigma_scale),
+        ("odometry_sigma_scale", odometry_sigma_scale),
+    ):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and positive, got {value!r}")
+    config = ekf_config(
+        prepared,
+        sensor_sigma_scale=sensor_sigma_scale,
+        odometry_sigma_scale=odometry_sigma_scale,
+    )
     t0 = time.perf_counter()
-    trace = run_ekf(prepared, start_cov=start_cov, config=config)
+    trace = run_ekf(prepared, start_pose=start_pose, start_cov=start_cov, config=config)
     wall = time.perf_counter() - t0
     truth = sc.groundtruth.poses
     out: dict[str, Any] = asdict(trajectory_metrics(trace.mean, truth, dt=sc.dt))
@@ -180,6 +202,8 @@ def evaluate_ekf(
         p95_position_error_m=float(np.percentile(errors, 95)),
         beacons_used=False,
         sensor_sigma_scale=sensor_sigma_scale,
+        odometry_sigma_scale=odometry_sigma_scale,
+        start="truth" if start_pose is None else "pose",
         step_ms_mean=float(trace.step_ms.mean()),
         step_ms_median=float(np.median(trace.step_ms)),
         wall_s=wall,

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from server.core.beacon_model import IrBeaconModel, RadioBeaconModel
 from server.core.landmark_model import RangeBearingSensor
@@ -26,6 +27,47 @@ from server.protocol.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+DEFAULT_START_SIGMA_XY_M = 0.1
+DEFAULT_START_SIGMA_THETA_RAD = float(np.deg2rad(5.0))
+"""Spread of a known start (``evaluate(start_pose=...)``): 0.1 m and 5 deg."""
+
+
+@dataclass(frozen=True)
+class StartPose:
+    """A known start: the filter's particles are drawn from N(pose, diag(sxy², sxy², sθ²))."""
+
+    pose: FloatArray
+    """(3,) world-frame (x, y, theta)."""
+    sigma_xy: float = DEFAULT_START_SIGMA_XY_M
+    sigma_theta: float = DEFAULT_START_SIGMA_THETA_RAD
+
+    @classmethod
+    def of(
+        cls,
+        pose: ArrayLike,
+        sigma_xy: float = DEFAULT_START_SIGMA_XY_M,
+        sigma_theta: float = DEFAULT_START_SIGMA_THETA_RAD,
+    ) -> StartPose:
+        """Validated: a finite (3,) pose and finite sigmas, sigma_xy > 0 and sigma_theta > 0."""
+        p = np.asarray(pose, dtype=np.float64).reshape(-1)
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise ValueError(f"start pose must be 3 finite numbers x, y, theta, got {pose!r}")
+        for name, value in (("sigma_xy", sigma_xy), ("sigma_theta", sigma_theta)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"start {name} must be finite and positive, got {value!r}")
+        return cls(pose=p, sigma_xy=float(sigma_xy), sigma_theta=float(sigma_theta))
+
+    def covariance(self) -> FloatArray:
+        return np.diag([self.sigma_xy**2, self.sigma_xy**2, self.sigma_theta**2])
+
+    def sample(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """(n, 3) particles around the pose, headings wrapped to (-pi, pi]."""
+        poses = self.pose + rng.standard_normal((n, 3)) * np.array(
+            [self.sigma_xy, self.sigma_xy, self.sigma_theta]
+        )
+        poses[:, 2] = np.mod(poses[:, 2] + np.pi, 2.0 * np.pi) - np.pi
+        return poses
 
 
 @dataclass(frozen=True)
@@ -155,6 +197,32 @@ def base_config(scenario: Scenario) -> LocalizerConfig:
     )
 
 
+def scaled_config(
+    base: LocalizerConfig, *, sensor_sigma_scale: float = 1.0, odometry_sigma_scale: float = 1.0
+) -> LocalizerConfig:
+    """``base`` with its range and bearing sigmas times ``sensor_sigma_scale`` and its
+    odometry sigmas times ``odometry_sigma_scale``."""
+    if sensor_sigma_scale != 1.0:
+        base = replace(
+            base,
+            sensor=replace(
+                base.sensor,
+                sigma_range=base.sensor.sigma_range * sensor_sigma_scale,
+                sigma_bearing=base.sensor.sigma_bearing * sensor_sigma_scale,
+            ),
+        )
+    if odometry_sigma_scale != 1.0:
+        base = replace(
+            base,
+            odometry=replace(
+                base.odometry,
+                sigma_xy=base.odometry.sigma_xy * odometry_sigma_scale,
+                sigma_theta=base.odometry.sigma_theta * odometry_sigma_scale,
+            ),
+        )
+    return base
+
+
 @dataclass
 class RunTrace:
     """Per-step record of one filter run. Arrays have n_steps rows."""
@@ -176,17 +244,24 @@ def run(
     *,
     seed: int,
     use_beacons: bool = True,
+    start: StartPose | None = None,
 ) -> RunTrace:
-    """Run the filter over every step. With use_beacons False the beacons are withheld."""
+    """Run the filter over every step. With use_beacons False the beacons are withheld.
+    ``start`` seeds the particles around a known pose instead of the filter's own start
+    (uniform, or at a detected beacon); they are drawn first from the filter's generator."""
     sc = prepared.scenario
     beacons = prepared.beacons if use_beacons else BeaconMap.empty()
+    rng = np.random.default_rng(seed)
+    start_poses = None if start is None else start.sample(config.n_particles, rng)
     loc = Localizer(
         config,
         landmarks=prepared.landmarks,
         beacons=beacons,
         room=sc.room,
-        rng=np.random.default_rng(seed),
+        rng=rng,
     )
+    if start_poses is not None:
+        loc.reset(start_poses)
     n = sc.n_steps
     no_beacons = BeaconReadings.none_detected(0)
     mean = np.zeros((n, 3))
@@ -232,36 +307,43 @@ def evaluate(
     seed: int,
     use_beacons: bool | None = None,
     sensor_sigma_scale: float = 1.0,
+    odometry_sigma_scale: float = 1.0,
+    start: StartPose | None = None,
 ) -> tuple[dict[str, Any], RunTrace]:
     """Run ``strategy`` and return (metrics as a JSON-ready dict, the trace).
 
     ``use_beacons`` defaults to False for ``none`` and True otherwise.
     ``sensor_sigma_scale`` widens the filter's landmark likelihood (the scenario's
     sigmas stay the truth): a diagnostic for over-confident likelihoods.
+    ``odometry_sigma_scale`` does the same for the motion model's sigmas (real odometry's
+    errors are correlated; a per-step sigma understates them). ``start`` starts the
+    filter around a known pose (see :func:`run`) instead of its own uniform/beacon start.
     """
     sc = prepared.scenario
     if sc.groundtruth is None:
         raise ValueError("the scenario has no groundtruth.csv: nothing to score against")
+    for name, value in (
+        ("sensor_sigma_scale", sensor_sigma_scale),
+        ("odometry_sigma_scale", odometry_sigma_scale),
+    ):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and positive, got {value!r}")
     beacons_on = (strategy != "none") if use_beacons is None else use_beacons
-    base = base_config(sc)
-    if sensor_sigma_scale != 1.0:
-        base = replace(
-            base,
-            sensor=replace(
-                base.sensor,
-                sigma_range=base.sensor.sigma_range * sensor_sigma_scale,
-                sigma_bearing=base.sensor.sigma_bearing * sensor_sigma_scale,
-            ),
-        )
+    base = scaled_config(
+        base_config(sc),
+        sensor_sigma_scale=sensor_sigma_scale,
+        odometry_sigma_scale=odometry_sigma_scale,
+    )
     config = config_for_strategy(strategy, n_particles, base=base)
     t0 = time.perf_counter()
-    trace = run(prepared, config, seed=seed, use_beacons=beacons_on)
+    trace = run(prepared, config, seed=seed, use_beacons=beacons_on, start=start)
     wall = time.perf_counter() - t0
     m = trajectory_metrics(trace.mean, sc.groundtruth.poses, dt=sc.dt)
     out: dict[str, Any] = asdict(m)
+    errors = position_errors(trace.mean, sc.groundtruth.poses)
+    out["p95_position_error_m"] = float(np.percentile(errors, 95))
     kidnaps = [int(k) for k in sc.meta.get("kidnap_steps", [])]
     if kidnaps:
-        errors = position_errors(trace.mean, sc.groundtruth.poses)
         out["kidnap_recovery_s"] = kidnap_recovery_times(errors, kidnaps, dt=sc.dt)
     out.update(
         strategy=strategy,
@@ -269,6 +351,8 @@ def evaluate(
         seed=seed,
         beacons_used=beacons_on and len(prepared.beacons) > 0,
         sensor_sigma_scale=sensor_sigma_scale,
+        odometry_sigma_scale=odometry_sigma_scale,
+        start="uniform" if start is None else "pose",
         step_ms_mean=float(trace.step_ms.mean()),
         step_ms_median=float(np.median(trace.step_ms)),
         wall_s=wall,
