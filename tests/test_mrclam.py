@@ -100,7 +100,8 @@ def test_time_base_barcodes_and_dropped_readings(dataset: Path) -> None:
     # steps every 0.1 s from 0.03 s to the last odometry time 1.05 s (ground truth runs on)
     assert sc.n_steps == 11 and report.n_steps == 11
     assert report.duration_s == pytest.approx(1.0)
-    np.testing.assert_allclose(sc.groundtruth.t, 0.1 * np.arange(11)) if sc.groundtruth else None
+    assert sc.groundtruth is not None
+    np.testing.assert_allclose(sc.groundtruth.t, 0.1 * np.arange(11))
     assert sc.meta["source"]["t0_unix_s"] == pytest.approx(T0)
     # landmarks keep their subject numbers; barcodes 63/81/7 became subjects 6/7/8
     assert sc.landmarks.ids.tolist() == [6, 7, 8]
@@ -351,7 +352,7 @@ def test_real_dataset_6_imports_into_a_valid_scenario(robot: int, tmp_path: Path
     assert set(sc.observations.landmark_id.tolist()) <= set(range(6, 21))
     assert report["robot_readings_dropped"] > 100  # the robots see each other
     assert report["readings_kept"] == len(sc.observations.step) > 1000
-    # the integrated commands follow Vicon: over 10 s the dead reckoning stays within 0.5 m
+    # the integrated commands follow Vicon: the per-step and 1 s residuals are millimetres
     est, _ = read_mrclam(REAL, robot, estimate_noise=True)
     assert est.meta["noise"] == "estimated against ground truth"
     assert est.odometry_noise.sigma_xy < 0.005
