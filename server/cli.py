@@ -104,6 +104,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "every strategy on N generated worlds against an achievable floor: errors, false locks",
     ),
+    "real": (
+        "server.experiments.bench_real",
+        "add_arguments",
+        "run",
+        "a recorded MRCLAM dataset: full, none and the textbook EKF on every robot, one table",
+    ),
     "ekf": (
         "server.experiments.bench_ekf",
         "add_arguments",

@@ -1,0 +1,207 @@
+"""``beaconloc bench real DATASET_DIR``: every robot of a recorded MRCLAM dataset, the
+particle filter beside its textbook-EKF peer, in one table.
+
+Per robot present (``RobotN_Odometry.dat``), imported as :func:`server.protocol.mrclam.
+read_mrclam` does (nominal noise, or ``--estimate-noise``): ``full`` from a uniform start
+and from the true start (σ 0.1 m, 5°), ``none`` from a uniform start, each over
+``--seeds`` filter seeds, and the EKF from the true start. Per run: mean, median, p95 and
+max position error, mean heading error, **jumps** (steps where the estimate moves more
+than 1 m), **bad jumps** (such a step while the error before it was under 0.3 m and a
+landmark was read in the last second) and the median step time. The table shows the
+range over seeds (worst seed last); a PNG per robot shows the truth, the EKF and
+``full`` from a uniform start (seed 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.protocol.mrclam import MrclamError, read_mrclam
+from server.service.baseline import evaluate_ekf
+from server.service.evaluate import StartPose, evaluate, prepare
+
+JUMP_M = 1.0
+BAD_JUMP_FROM_M = 0.3
+RECENT_READING_S = 1.0
+RUNS = (
+    ("full, uniform start", "full", False),
+    ("full, true start", "full", True),
+    ("none, uniform start", "none", False),
+)
+
+
+def robots_in(dataset: Path) -> list[int]:
+    """The robot numbers with an odometry file in ``dataset``, ascending."""
+    found = [re.fullmatch(r"Robot(\d+)_Odometry\.dat", p.name) for p in dataset.iterdir()]
+    return sorted(int(m.group(1)) for m in found if m)
+
+
+def jumps(mean: np.ndarray, errors: np.ndarray, read: np.ndarray, dt: float) -> tuple[int, int]:
+    """(jumps, bad jumps) of an estimated trajectory (see the module docstring)."""
+    step = np.hypot(*np.diff(mean[:, :2], axis=0).T)
+    at = np.flatnonzero(step > JUMP_M) + 1
+    window = max(1, round(RECENT_READING_S / dt))
+    c = np.concatenate(([0], np.cumsum(read)))
+    recent = (c[at] - c[np.maximum(at - window, 0)]) > 0
+    bad = (errors[at - 1] < BAD_JUMP_FROM_M) & recent
+    return int(at.size), int(bad.sum())
+
+
+def score(prepared: Any, mean: np.ndarray, step_ms: np.ndarray) -> dict[str, float | int]:
+    sc = prepared.scenario
+    truth = sc.groundtruth.poses
+    errors = np.hypot(*(mean[:, :2] - truth[:, :2]).T)
+    heading = np.abs(np.angle(np.exp(1j * (mean[:, 2] - truth[:, 2]))))
+    read = np.bincount(sc.observations.step, minlength=sc.n_steps) > 0
+    n_jumps, n_bad = jumps(mean, errors, read, sc.dt)
+    return {
+        "mean": float(errors.mean()),
+        "median": float(np.median(errors)),
+        "p95": float(np.percentile(errors, 95)),
+        "max": float(errors.max()),
+        "heading_deg": float(np.degrees(heading.mean())),
+        "jumps": n_jumps,
+        "bad_jumps": n_bad,
+        "ms_per_step": float(np.median(step_ms)),
+    }
+
+
+def bench_robot(
+    dataset: Path, robot: int, *, seeds: int, particles: int, estimate_noise: bool
+) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Any]]:
+    scenario, report = read_mrclam(dataset, robot, estimate_noise=estimate_noise)
+    prepared = prepare(scenario)
+    assert scenario.groundtruth is not None
+    truth0 = scenario.groundtruth.poses[0]
+    rows: dict[str, list[dict[str, Any]]] = {}
+    traces: dict[str, Any] = {"truth": scenario.groundtruth.poses}
+    for label, strategy, known in RUNS:
+        for seed in range(seeds):
+            _, trace = evaluate(
+                prepared,
+                strategy=strategy,  # type: ignore[arg-type]
+                n_particles=particles,
+                seed=seed,
+                start=StartPose.of(truth0) if known else None,
+            )
+            rows.setdefault(label, []).append(score(prepared, trace.mean, trace.step_ms))
+            if seed == 0 and label == RUNS[0][0]:
+                traces["full"] = trace.mean
+    _, ekf = evaluate_ekf(prepared)
+    rows["ekf, true start"] = [score(prepared, ekf.mean, ekf.step_ms)]
+    traces["ekf"] = ekf.mean
+    traces["landmarks"] = scenario.landmarks.xyz[:, :2]
+    traces["report"] = report
+    return rows, traces
+
+
+def _cell(runs: list[dict[str, Any]], key: str, fmt: str) -> str:
+    values = [r[key] for r in runs]
+    if len(values) == 1 or min(values) == max(values):
+        return format(values[0], fmt)
+    return f"{format(min(values), fmt)}–{format(max(values), fmt)}"
+
+
+def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> str:
+    lines = [
+        title,
+        "",
+        "| robot | run | mean m | median m | p95 m | max m | heading ° | jumps > 1 m | bad jumps "
+        "| ms/step |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for robot, rows in table.items():
+        for label, runs in rows.items():
+            lines.append(
+                f"| {robot} | {label} | {_cell(runs, 'mean', '.3f')} | "
+                f"{_cell(runs, 'median', '.3f')} | {_cell(runs, 'p95', '.3f')} | "
+                f"{_cell(runs, 'max', '.2f')} | {_cell(runs, 'heading_deg', '.1f')} | "
+                f"{_cell(runs, 'jumps', 'd')} | {_cell(runs, 'bad_jumps', 'd')} | "
+                f"{_cell(runs, 'ms_per_step', '.2f')} |"
+            )
+    return "\n".join(lines)
+
+
+def plot(traces: dict[str, Any], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(*traces["truth"][:, :2].T, color="k", lw=0.8, label="Vicon")
+    ax.plot(*traces["ekf"][:, :2].T, color="tab:green", lw=0.6, label="EKF, true start")
+    ax.plot(*traces["full"][:, :2].T, color="tab:red", lw=0.6, label="full, uniform start")
+    lm = traces["landmarks"]
+    ax.scatter(lm[:, 0], lm[:, 1], marker="D", s=16, color="tab:blue", label="landmarks")
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", metavar="DATASET_DIR", type=Path, help="an MRCLAM dataset directory")
+    p.add_argument("--seeds", type=int, default=3, help="filter seeds per particle-filter run")
+    p.add_argument("--particles", type=int, default=1000, help="particle count")
+    p.add_argument(
+        "--estimate-noise",
+        action="store_true",
+        help="import with sigmas estimated against the ground truth (an analysis option)",
+    )
+    p.add_argument("--robot", type=int, action="append", help="only this robot (repeatable)")
+    p.add_argument("--out", type=Path, default=Path("results/real"), help="results folder")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.seeds < 1 or args.particles < 1:
+        print("error: --seeds and --particles must be at least 1", file=sys.stderr)
+        return 2
+    dataset: Path = args.dataset
+    if not dataset.is_dir():
+        print(f"error: {dataset} is not a directory", file=sys.stderr)
+        return 2
+    robots = args.robot or robots_in(dataset)
+    if not robots:
+        print(f"error: {dataset} holds no RobotN_Odometry.dat", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    table: dict[int, dict[str, list[dict[str, Any]]]] = {}
+    for robot in robots:
+        try:
+            rows, traces = bench_robot(
+                dataset,
+                robot,
+                seeds=args.seeds,
+                particles=args.particles,
+                estimate_noise=args.estimate_noise,
+            )
+        except MrclamError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        table[robot] = rows
+        if not args.no_plots:
+            path = args.out / f"robot{robot}.png"
+            plot(traces, path, f"{dataset.name}, robot {robot}")
+            print(f"plot: {path}")
+    noise = "sigmas estimated against the ground truth" if args.estimate_noise else "nominal sigmas"
+    title = (
+        f"{dataset.name}, {args.particles} particles, {args.seeds} seeds (range over seeds), "
+        f"{noise}."
+    )
+    text = markdown(table, title)
+    (args.out / "real.md").write_text(text + "\n")
+    (args.out / "real.json").write_text(json.dumps({str(k): v for k, v in table.items()}, indent=1))
+    print(text)
+    print(f"wrote {args.out / 'real.md'} and {args.out / 'real.json'}")
+    return 0

@@ -1,0 +1,56 @@
+"""``beaconloc bench real``: jumps counted as documented, and the table on a dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.cli import main
+from server.experiments.bench_real import jumps, robots_in
+from tests.test_mrclam import REAL, make_dataset
+
+
+def test_jumps_and_bad_jumps() -> None:
+    mean = np.zeros((60, 3))
+    mean[20:, 0] = 2.0  # a 2 m jump at step 20 ...
+    mean[40:, 0] = 4.5  # ... and another at step 40
+    errors = np.full(60, 0.1)
+    errors[30:] = 0.5  # the second jump starts from an error of 0.5 m: not "bad"
+    read = np.zeros(60, dtype=bool)
+    read[15] = True  # a reading 0.5 s before the first jump
+    assert jumps(mean, errors, read, dt=0.1) == (2, 1)
+    read[:] = False  # nothing read in the last second: not "bad" either
+    assert jumps(mean, errors, read, dt=0.1) == (2, 0)
+
+
+def test_bench_real_on_a_synthetic_dataset(tmp_path: Path) -> None:
+    dataset = make_dataset(tmp_path / "MRCLAM_Test")
+    assert robots_in(dataset) == [1]
+    out = tmp_path / "out"
+    args = ["bench", "real", str(dataset), "--seeds", "1", "--particles", "50", "--out", str(out)]
+    assert main(args) == 0
+    table = (out / "real.md").read_text()
+    for label in ("full, uniform start", "full, true start", "none, uniform start", "ekf"):
+        assert label in table
+    data = json.loads((out / "real.json").read_text())
+    assert set(data) == {"1"} and len(data["1"]["full, uniform start"]) == 1
+    assert (out / "robot1.png").stat().st_size > 1000
+    assert main(["bench", "real", str(tmp_path / "absent")]) == 2
+    assert main(["bench", "real", str(out)]) == 2  # no RobotN_Odometry.dat there
+
+
+@pytest.mark.skipif(
+    not (REAL / "Barcodes.dat").is_file(),
+    reason=f"MRCLAM dataset 6 not found at {REAL} (set BEACONLOC_MRCLAM_DIR)",
+)
+def test_bench_real_on_dataset_6_robot_1(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    args = ["bench", "real", str(REAL), "--robot", "1", "--seeds", "1", "--particles", "300"]
+    assert main([*args, "--no-plots", "--out", str(out)]) == 0
+    rows = json.loads((out / "real.json").read_text())["1"]
+    ekf = rows["ekf, true start"][0]
+    assert 0.05 < ekf["mean"] < 0.4  # the EKF tracks the real robot (0.16 m measured)
+    assert rows["full, true start"][0]["mean"] < 0.5
