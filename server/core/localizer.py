@@ -26,11 +26,12 @@ presets of :func:`config_for_strategy` are the ones the experiments compare:
 
 Surprise and trust (issue 12: what may overrule a cloud that was tracking). A frame with
 readings is *surprising* when the cloud explains fewer than half of them
-(:func:`~server.core.recovery.explained_readings`: by its best particle, or by its
-moment-matched Gaussian), or when one landmark has gone unexplained in
-``reset_after_frames`` frames in a row. A cloud is *trusted* once a particle has explained
-a frame. A trusted cloud is reset only after ``reset_after_frames`` surprising frames in a
-row; a fresh one (seeded, re-seeded or reset) as soon as the fit is poor.
+(:func:`~server.core.recovery.explained_by_pose` of its best particle, or
+:func:`~server.core.recovery.explained_by_gaussian` of its moment-matched Gaussian), or
+when one landmark has gone unexplained in ``reset_after_frames`` frames in a row. A cloud
+is *trusted* once a particle has explained a frame. A trusted cloud is reset only after
+``reset_after_frames`` surprising frames in a row; a fresh one (seeded, re-seeded or
+reset) as soon as the fit is poor.
 
 Reading of the paper's ambiguous sentence. §4.3 says that after the re-spread "its new
 mean position is the same as the last mean position". We read it as: the particles are
@@ -76,7 +77,8 @@ from .particles import (
 )
 from .recovery import (
     AugmentedMcl,
-    explained_readings,
+    explained_by_gaussian,
+    explained_by_pose,
     observation_fit,
     sample_poses_from_readings,
 )
@@ -495,10 +497,16 @@ class Localizer:
             fit = observation_fit(ll, n_readings, cfg.sensor)
             self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
             if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
-                prior = estimate_weighted(poses, np.exp(self.log_w), cos_sin=cos_sin)
-                tight, either = explained_readings(
-                    poses[int(np.argmax(ll))], prior.mean, prior.cov, lm_xy, z, cfg.sensor
-                )
+                tight = explained_by_pose(poses[int(np.argmax(ll))], lm_xy, z, cfg.sensor)
+                either = tight
+                if (
+                    not tight.all()
+                ):  # the cloud's Gaussian may explain what its best particle does not
+                    prior = estimate_weighted(poses, np.exp(self.log_w), cos_sin=cos_sin)
+                    either = tight.copy()
+                    either[~tight] = explained_by_gaussian(
+                        prior.mean, prior.cov, lm_xy[~tight], z[~tight], cfg.sensor
+                    )
                 # (with ambiguous readings a row is one hypothesis: count per reading)
                 n_either = min(int(either.sum()), n_readings)
                 explained = 2 * n_either >= n_readings

@@ -26,9 +26,11 @@ from .landmark_model import (
     group_log_mean_exp,
     group_rows,
     log_likelihood_matrix,
+    measure,
     peak_log_likelihood,
 )
 from .resampling import normalize_log_weights, systematic_resample
+from .se2 import wrap_angle
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -56,52 +58,51 @@ GATE_D2 = 13.8155
 """The 99.9 % quantile of the chi-square distribution with 2 degrees of freedom."""
 
 
-def explained_readings(
-    best: FloatArray,
+def explained_by_pose(
+    pose: FloatArray, landmarks_xy: FloatArray, z: FloatArray, sensor: RangeBearingSensor
+) -> BoolArray:
+    """Which readings (K, 2) one pose (3,) predicts within the 99.9 % gate of the sensor
+    noise (:data:`GATE_D2`): (K,) bool."""
+    nu = z - measure(pose, landmarks_xy)
+    nu[:, 1] = wrap_angle(nu[:, 1])
+    d2 = (nu[:, 0] / sensor.sigma_range) ** 2 + (nu[:, 1] / sensor.sigma_bearing) ** 2
+    return np.asarray(d2 <= GATE_D2)
+
+
+def explained_by_gaussian(
     mean: FloatArray,
     cov: FloatArray,
     landmarks_xy: FloatArray,
     z: FloatArray,
     sensor: RangeBearingSensor,
-) -> tuple[BoolArray, BoolArray]:
-    """Which of the readings (K, 2) the cloud explains: (by its best particle, by either
-    test), each (K,) bool.
+) -> BoolArray:
+    """Which readings (K, 2) a Gaussian belief (``mean`` (3,), ``cov`` (3, 3)) predicts
+    within the gate: innovation ν = z - h(mean) against S = H cov Hᵀ + R. (K,) bool.
 
-    A reading is explained if the cloud's best particle ``best`` (3,) predicts it within
-    the 99.9 % gate of the sensor noise (:data:`GATE_D2`), or if the cloud's moment-matched
-    Gaussian (``mean`` (3,), ``cov`` (3, 3)) does: innovation ν = z - h(mean) against
-    S = H cov Hᵀ + R. The first test serves a compact cloud, the second a wide one (after a
-    stretch without landmarks no particle need sit within the sensor's centimetres of the
-    truth, yet the belief holds it). A clutter reading or a misread is one unexplained
-    reading among explained ones; a cloud that explains none of a frame's readings is not
-    where the robot is.
+    With :func:`explained_by_pose` of the cloud's best particle this tells which readings
+    the cloud explains: the pose test serves a compact cloud, this one a cloud decimetres
+    wide (after a stretch without landmarks no particle need sit within the sensor's
+    centimetres of the truth, yet the belief holds it). A clutter reading or a misread is
+    one unexplained reading among explained ones; a cloud that explains none of a frame's
+    readings is not where the robot is.
     """
-    if z.shape[0] == 0:
-        return np.zeros(0, dtype=bool), np.zeros(0, dtype=bool)
-    R = np.diag([sensor.sigma_range**2, sensor.sigma_bearing**2])
-    ok = np.zeros(z.shape[0], dtype=bool)
-    for pose, P in ((best, None), (mean, cov)):
-        dx = landmarks_xy[:, 0] - pose[0]
-        dy = landmarks_xy[:, 1] - pose[1]
-        q = np.maximum(dx * dx + dy * dy, 1e-12)
-        r = np.sqrt(q)
-        nu_r = z[:, 0] - r
-        nu_b = np.mod(z[:, 1] - (np.arctan2(dy, dx) - pose[2]) + np.pi, 2.0 * np.pi) - np.pi
-        if P is None:
-            d2 = nu_r**2 / R[0, 0] + nu_b**2 / R[1, 1]
-        else:
-            H = np.zeros((z.shape[0], 2, 3))
-            H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-            H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
-            S = H @ P @ H.transpose(0, 2, 1) + R
-            det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-            d2 = (
-                S[:, 1, 1] * nu_r**2 - 2.0 * S[:, 0, 1] * nu_r * nu_b + S[:, 0, 0] * nu_b**2
-            ) / np.maximum(det, 1e-300)
-        ok |= d2 <= GATE_D2
-        if P is None:
-            tight = ok.copy()
-    return tight, ok
+    nu = z - measure(mean, landmarks_xy)
+    nu[:, 1] = wrap_angle(nu[:, 1])
+    dx = landmarks_xy[:, 0] - mean[0]
+    dy = landmarks_xy[:, 1] - mean[1]
+    q = np.maximum(dx * dx + dy * dy, 1e-12)
+    r = np.sqrt(q)
+    H = np.zeros((z.shape[0], 2, 3))  # jacobian_measurement's H_x, for every landmark
+    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
+    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    S = H @ cov @ H.transpose(0, 2, 1) + np.diag([sensor.sigma_range**2, sensor.sigma_bearing**2])
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    d2 = (
+        S[:, 1, 1] * nu[:, 0] ** 2
+        - 2.0 * S[:, 0, 1] * nu[:, 0] * nu[:, 1]
+        + S[:, 0, 0] * nu[:, 1] ** 2
+    ) / np.maximum(det, 1e-300)
+    return np.asarray(d2 <= GATE_D2)
 
 
 @dataclass
