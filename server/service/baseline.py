@@ -18,11 +18,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from server.core.ekf_localizer import EkfConfig, EkfLocalizer
-from server.core.landmark_model import RangeBearingSensor
 from server.core.localizer import LandmarkReadings
 from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
 from server.core.se2 import wrap_angle
-from server.service.evaluate import PreparedScenario, base_config, scaled_config
+from server.service.evaluate import PreparedScenario, base_config, readings_by_id, scaled_config
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -66,30 +65,15 @@ def ekf_config(
         sensor_sigma_scale=sensor_sigma_scale,
         odometry_sigma_scale=odometry_sigma_scale,
     )
-    s = base.sensor
-    sensor = RangeBearingSensor(
-        max_range=s.max_range,
-        min_range=s.min_range,
-        fov=s.fov,
-        sigma_range=s.sigma_range,
-        sigma_bearing=s.sigma_bearing,
-        outlier_prob=s.outlier_prob,
-    )
-    return EkfConfig(odometry=base.odometry, sensor=sensor)
+    return EkfConfig(odometry=base.odometry, sensor=base.sensor)
 
 
 def true_id_readings(prepared: PreparedScenario) -> list[LandmarkReadings]:
     """Per-step readings (n_steps entries) with each reading's map row taken from its own
-    landmark id in ``scenario.observations`` (row -1 where the map lacks the id)."""
-    sc = prepared.scenario
-    obs = sc.observations
-    rows = prepared.landmarks.indices(obs.landmark_id)
-    z = np.column_stack([obs.range, obs.bearing]).astype(np.float64)
-    bounds = np.searchsorted(obs.step, np.arange(sc.n_steps + 1))
-    return [
-        LandmarkReadings(index=rows[bounds[k] : bounds[k + 1]], z=z[bounds[k] : bounds[k + 1]])
-        for k in range(sc.n_steps)
-    ]
+    landmark id in ``scenario.observations`` (row -1 where the map lacks the id), whatever
+    ``prepare`` made of them (in a world built to alias it tells the filter only the
+    appearance; the EKF baseline is given the true associations)."""
+    return readings_by_id(prepared.scenario, prepared.landmarks)[0]
 
 
 def run_ekf(
@@ -176,12 +160,6 @@ def evaluate_ekf(
     sc = prepared.scenario
     if sc.groundtruth is None:
         raise ValueError("the scenario has no groundtruth.csv: nothing to score against")
-    for name, value in (
-        ("sensor_sigma_scale", sensor_sigma_scale),
-        ("odometry_sigma_scale", odometry_sigma_scale),
-    ):
-        if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be finite and positive, got {value!r}")
     config = ekf_config(
         prepared,
         sensor_sigma_scale=sensor_sigma_scale,

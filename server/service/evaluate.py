@@ -99,18 +99,13 @@ def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> Prep
     b = scenario.beacons
     beacons = BeaconMap.from_arrays(b.ids, b.xy, b.radius, b.kind)
     n = scenario.n_steps
-    obs = scenario.observations
-    z = np.column_stack([obs.range, obs.bearing])
-    bounds = np.searchsorted(obs.step, np.arange(n + 1))
     ambiguous = 0
     if scenario.landmarks.appearance is None:
-        rows = lm.indices(obs.landmark_id)
-        unknown = int((rows < 0).sum())
-        readings = [
-            LandmarkReadings(index=rows[bounds[k] : bounds[k + 1]], z=z[bounds[k] : bounds[k + 1]])
-            for k in range(n)
-        ]
+        readings, unknown = readings_by_id(scenario, lm)
     else:
+        obs = scenario.observations
+        z = np.column_stack([obs.range, obs.bearing])
+        bounds = np.searchsorted(obs.step, np.arange(n + 1))
         readings, unknown, ambiguous = _ambiguous_readings(scenario, lm, z, bounds)
     det = scenario.detections
     detected = np.zeros((n, len(beacons)), dtype=bool)
@@ -130,6 +125,20 @@ def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> Prep
         unknown_landmark_readings=unknown,
         ambiguous_readings=ambiguous,
     )
+
+
+def readings_by_id(scenario: Scenario, lm: LandmarkMap) -> tuple[list[LandmarkReadings], int]:
+    """Per-step readings (n_steps entries), each matched to the map row of its own landmark
+    id (-1 where ``lm`` lacks it), and how many such unknown readings there are."""
+    obs = scenario.observations
+    rows = lm.indices(obs.landmark_id)
+    z = np.column_stack([obs.range, obs.bearing]).astype(np.float64)
+    bounds = np.searchsorted(obs.step, np.arange(scenario.n_steps + 1))
+    readings = [
+        LandmarkReadings(index=rows[bounds[k] : bounds[k + 1]], z=z[bounds[k] : bounds[k + 1]])
+        for k in range(scenario.n_steps)
+    ]
+    return readings, int((rows < 0).sum())
 
 
 def _ambiguous_readings(
@@ -201,7 +210,14 @@ def scaled_config(
     base: LocalizerConfig, *, sensor_sigma_scale: float = 1.0, odometry_sigma_scale: float = 1.0
 ) -> LocalizerConfig:
     """``base`` with its range and bearing sigmas times ``sensor_sigma_scale`` and its
-    odometry sigmas times ``odometry_sigma_scale``."""
+    odometry sigmas times ``odometry_sigma_scale`` (each finite and positive, else
+    ValueError)."""
+    for name, value in (
+        ("sensor_sigma_scale", sensor_sigma_scale),
+        ("odometry_sigma_scale", odometry_sigma_scale),
+    ):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and positive, got {value!r}")
     if sensor_sigma_scale != 1.0:
         base = replace(
             base,
@@ -322,12 +338,6 @@ def evaluate(
     sc = prepared.scenario
     if sc.groundtruth is None:
         raise ValueError("the scenario has no groundtruth.csv: nothing to score against")
-    for name, value in (
-        ("sensor_sigma_scale", sensor_sigma_scale),
-        ("odometry_sigma_scale", odometry_sigma_scale),
-    ):
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be finite and positive, got {value!r}")
     beacons_on = (strategy != "none") if use_beacons is None else use_beacons
     base = scaled_config(
         base_config(sc),
