@@ -81,6 +81,22 @@ def beacon_layout(config: SimConfig) -> Beacons:
     )
 
 
+def sensor_spec(config: SimConfig) -> SensorSpec:
+    """The landmark sensor a scenario of ``config`` declares."""
+    return SensorSpec(
+        max_range=config.max_range,
+        min_range=config.min_range,
+        fov_deg=config.fov_deg,
+        sigma_range=config.sigma_range,
+        sigma_bearing_deg=config.sigma_bearing_deg,
+    )
+
+
+def odometry_spec(config: SimConfig) -> OdometrySpec:
+    """The per-step odometry noise a scenario of ``config`` declares."""
+    return OdometrySpec(sigma_xy=config.sigma_xy, sigma_theta_deg=config.sigma_theta_deg)
+
+
 def scenario_meta(config: SimConfig, seed: int) -> dict[str, Any]:
     """The extra ``scenario.json`` keys describing how the scenario was generated."""
     return {
@@ -126,16 +142,8 @@ def simulate(config: SimConfig, seed: int) -> Scenario:
         dt=config.dt,
         n_steps=config.n_steps,
         room=(xmin, ymin, xmax, ymax),
-        sensor=SensorSpec(
-            max_range=config.max_range,
-            min_range=config.min_range,
-            fov_deg=config.fov_deg,
-            sigma_range=config.sigma_range,
-            sigma_bearing_deg=config.sigma_bearing_deg,
-        ),
-        odometry_noise=OdometrySpec(
-            sigma_xy=config.sigma_xy, sigma_theta_deg=config.sigma_theta_deg
-        ),
+        sensor=sensor_spec(config),
+        odometry_noise=odometry_spec(config),
         landmarks=landmarks,
         beacons=beacons,
         odometry=noisy_odometry(increments, config, odometry_rng),
@@ -150,4 +158,11 @@ def simulate(config: SimConfig, seed: int) -> Scenario:
     )
 
 
-__all__ = ["beacon_layout", "landmark_layout", "scenario_meta", "simulate"]
+__all__ = [
+    "beacon_layout",
+    "landmark_layout",
+    "odometry_spec",
+    "scenario_meta",
+    "sensor_spec",
+    "simulate",
+]

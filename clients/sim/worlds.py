@@ -43,16 +43,15 @@ from typing import Any
 import numpy as np
 
 from clients.sim.config import SimConfig
-from clients.sim.geometry import FloatArray, relative_pose, wrap_scalar
+from clients.sim.geometry import FloatArray, relative_pose, wrap_angle, wrap_scalar
 from clients.sim.sensors import beacon_detections, landmark_readings, noisy_odometry
+from clients.sim.world import odometry_spec, sensor_spec
 from server.protocol.scenario import (
     Beacons,
     GroundTruth,
     Landmarks,
     Observations,
-    OdometrySpec,
     Scenario,
-    SensorSpec,
 )
 
 Rect = tuple[float, float, float, float]
@@ -614,16 +613,8 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         dt=spec.dt,
         n_steps=spec.n_steps,
         room=room,
-        sensor=SensorSpec(
-            max_range=config.max_range,
-            min_range=config.min_range,
-            fov_deg=config.fov_deg,
-            sigma_range=config.sigma_range,
-            sigma_bearing_deg=config.sigma_bearing_deg,
-        ),
-        odometry_noise=OdometrySpec(
-            sigma_xy=config.sigma_xy, sigma_theta_deg=config.sigma_theta_deg
-        ),
+        sensor=sensor_spec(config),
+        odometry_noise=odometry_spec(config),
         landmarks=Landmarks(ids=ids, xyz=xyz, appearance=appearance_of(spec)),
         beacons=beacons,
         odometry=noisy_odometry(increments, config, odo_rng),
@@ -657,8 +648,7 @@ def _with_clutter(
     # keep only clutter naming a landmark that is not in view (else it is an outlier)
     g = landmark_xy[lm] - poses[steps, :2]
     true_r = np.hypot(g[:, 0], g[:, 1])
-    true_b = np.arctan2(g[:, 1], g[:, 0]) - poses[steps, 2]
-    true_b = np.mod(true_b + math.pi, 2 * math.pi) - math.pi
+    true_b = wrap_angle(np.arctan2(g[:, 1], g[:, 0]) - poses[steps, 2])
     hidden = (true_r > config.max_range) | (np.abs(true_b) > half)
     step = np.concatenate([obs.step, steps[hidden]])
     order = np.argsort(step, kind="stable")
@@ -672,13 +662,10 @@ def _with_clutter(
 
 def longest_blind_stretch(obs: Observations, n_steps: int) -> int:
     """The longest run of consecutive steps with no landmark reading at all."""
-    seen = np.zeros(n_steps, dtype=bool)
-    seen[obs.step] = True
-    best = run = 0
-    for s in seen:
-        run = 0 if s else run + 1
-        best = max(best, run)
-    return best
+    seen = np.zeros(n_steps + 2, dtype=bool)
+    seen[0] = seen[-1] = True  # sentinels: a blind run may start or end the run
+    seen[obs.step + 1] = True
+    return int(np.diff(np.flatnonzero(seen)).max()) - 1
 
 
 def _spec_json(spec: WorldSpec) -> dict[str, Any]:
