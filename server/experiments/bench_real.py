@@ -23,9 +23,10 @@ from typing import Any
 
 import numpy as np
 
+from server.core.metrics import heading_errors, position_errors
 from server.protocol.mrclam import MrclamError, read_mrclam
 from server.service.baseline import evaluate_ekf
-from server.service.evaluate import StartPose, evaluate, prepare
+from server.service.evaluate import PreparedScenario, StartPose, evaluate, prepare
 
 JUMP_M = 1.0
 BAD_JUMP_FROM_M = 0.3
@@ -54,11 +55,14 @@ def jumps(mean: np.ndarray, errors: np.ndarray, read: np.ndarray, dt: float) -> 
     return int(at.size), int(bad.sum())
 
 
-def score(prepared: Any, mean: np.ndarray, step_ms: np.ndarray) -> dict[str, float | int]:
+def score(
+    prepared: PreparedScenario, mean: np.ndarray, step_ms: np.ndarray
+) -> dict[str, float | int]:
     sc = prepared.scenario
+    assert sc.groundtruth is not None
     truth = sc.groundtruth.poses
-    errors = np.hypot(*(mean[:, :2] - truth[:, :2]).T)
-    heading = np.abs(np.angle(np.exp(1j * (mean[:, 2] - truth[:, 2]))))
+    errors = position_errors(mean, truth)
+    heading = heading_errors(mean, truth)
     read = np.bincount(sc.observations.step, minlength=sc.n_steps) > 0
     n_jumps, n_bad = jumps(mean, errors, read, sc.dt)
     return {
