@@ -677,13 +677,6 @@ def _spec_json(spec: WorldSpec) -> dict[str, Any]:
     return out
 
 
-def generated_world(
-    seed: int, noise_seed: int = 0, *, n_steps: int = 2500, kidnap: bool = False
-) -> Scenario:
-    """:func:`generate` of :func:`draw_world`: the scenario of world ``seed``."""
-    return generate(draw_world(seed, n_steps=n_steps, kidnap=kidnap), noise_seed)
-
-
 def with_kidnap(spec: WorldSpec, step: int) -> WorldSpec:
     """``spec`` kidnapped at ``step`` (1 <= step < n_steps)."""
     if not 1 <= step < spec.n_steps:
@@ -696,7 +689,6 @@ __all__ = [
     "appearance_of",
     "draw_world",
     "generate",
-    "generated_world",
     "in_free",
     "longest_blind_stretch",
     "with_kidnap",
