@@ -16,6 +16,7 @@ from server.core.localizer import (
     config_for_strategy,
 )
 from server.core.maps import BeaconMap, LandmarkMap
+from server.core.particles import uniform_in_disc
 from server.core.recovery import AugmentedMcl, sample_poses_from_readings
 
 ROOM = (0.0, 0.0, 16.0, 12.0)
@@ -322,3 +323,65 @@ def test_radio_likelihood_stays_finite_for_any_parameters() -> None:
                 radio=RadioBeaconModel(),
             )
             assert np.isfinite(out).all(), (tx, n, sigma, radius, detected, rssi)
+
+
+def test_mode_estimate_reports_the_mean_of_a_diffuse_cloud_and_a_mode_of_two() -> None:
+    """Issue 12: a cloud spread over a beacon's disc has a densest cell that wanders from
+    step to step; the estimate must not wander with it. Two compact clusters still give
+    the heavier one, not the empty middle."""
+    rng = np.random.default_rng(5)
+    n = 4000
+    loc = make("full", n=n)
+    centre = np.array([8.0, 6.0])
+    disc = np.column_stack([uniform_in_disc(centre, 1.7, n, rng), rng.uniform(-3, 3, n)])
+    estimates = []
+    for seed in range(5):
+        loc.reset(disc)
+        loc.rng = np.random.default_rng(seed)
+        estimates.append(loc.step(np.zeros(3), NO_READINGS, detect()).estimate.mean[:2])
+    assert np.hypot(*(np.array(estimates) - centre).T).max() < 0.15
+
+    left = np.column_stack([rng.normal(3.0, 0.1, 2400), rng.normal(6.0, 0.1, 2400)])
+    right = np.column_stack([rng.normal(12.0, 0.1, 1600), rng.normal(6.0, 0.1, 1600)])
+    two = np.column_stack([np.concatenate([left, right]), np.zeros(n)])
+    loc.reset(two)
+    est = loc.step(np.zeros(3), NO_READINGS, detect()).estimate
+    assert np.hypot(*(est.mean[:2] - [3.0, 6.0])) < 0.1  # the heavier cluster
+    assert est.position_std > 2.0  # while the spread still describes the whole belief
+
+
+def test_sensor_resetting_draws_nothing_from_a_reading_that_contradicts_the_beacon() -> None:
+    """A clutter reading that no pose inside the detected beacon's scope explains does not
+    re-seed an untrusted cloud (issue 12: it threw the cloud 8 m away); a reading that
+    fits the scope still does."""
+    rng = np.random.default_rng(2)
+    inside = np.array([4.0, 4.0, 0.0])
+    n = 1000
+    # headings all wrong by 1.5 rad, so that no particle explains either reading
+    start = np.column_stack([uniform_in_disc(inside[:2], 1.0, n, rng), np.full(n, -1.5)])
+    lm = LANDMARKS.xy[0:1]  # (8, 6): 4.5 m from the beacon b0 at (4, 4)
+    for r, expect_inject in ((1.0, False), (float(measure(inside, lm)[0, 0]), True)):
+        loc = make("full", n=n)
+        loc.reset(start.copy())
+        z = np.array([[r, 0.0]])
+        res = loc.step(np.zeros(3), LandmarkReadings(index=np.array([0]), z=z), detect(0))
+        assert (res.injected > 0) is expect_inject
+        p = loc.poses
+        assert p is not None
+        in_scope = np.hypot(*(p[:, :2] - BEACONS.xy[0]).T) <= 1.0 + 0.2
+        assert in_scope.mean() > 0.9
+
+
+def test_min_support_is_relative_to_the_cues_not_their_absolute_level() -> None:
+    rng = np.random.default_rng(4)
+    sensor = RangeBearingSensor()
+    lm = np.array([[10.0, 3.0]])
+    z = np.array([[2.0, 0.0]])
+    far = sample_poses_from_readings(
+        lm, z, sensor, 100, rng, extra_log_weight=lambda c: np.full(len(c), -8.0), min_support=0.05
+    )
+    assert far.shape == (0, 3)
+    near = sample_poses_from_readings(
+        lm, z, sensor, 100, rng, extra_log_weight=lambda c: np.zeros(len(c)), min_support=0.05
+    )
+    assert near.shape == (100, 3)

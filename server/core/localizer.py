@@ -19,10 +19,11 @@ presets of :func:`config_for_strategy` are the ones the experiments compare:
            and non-detections as a likelihood; sensor resetting and augmented-MCL
            injection, for a trusted cloud only after three surprising frames in a row;
            a tempered likelihood that never leaves the ESS below 5 %; and a mode-seeking
-           estimate for multi-modal clouds that keeps its cluster unless another is twice
-           as heavy. KLD-adaptive sampling (``kld=KldConfig()``) is a switch of its own:
-           measured on the Table 2 world it saves time at 2000 particles but costs
-           accuracy, so ``full`` leaves it off.
+           estimate for multi-modal clouds (not for diffuse ones) that keeps its cluster
+           unless another is twice as heavy; sensor resetting that draws nothing from a
+           single reading the detected beacons contradict. KLD-adaptive sampling
+           (``kld=KldConfig()``) is a switch of its own: measured on the Table 2 world it
+           saves time at 2000 particles but costs accuracy, so ``full`` leaves it off.
 
 Surprise and trust (issue 12: what may overrule a cloud that was tracking). A frame with
 readings is *surprising* when the cloud explains fewer than half of them
@@ -128,6 +129,12 @@ class LocalizerConfig:
     reset_fit_threshold: float = float(np.exp(-6.0))
     """Sensor resetting replaces particles while the per-reading fit is below this."""
     max_reset_fraction: float = 0.5
+    injection_min_support: float = 0.0
+    """Sensor resetting from a frame of one reading draws nothing when less than this share
+    of the reading's candidate poses is supported by the beacon cues (see
+    :func:`sample_poses_from_readings`): a clutter reading that no pose inside the detected
+    beacon's scope explains does not re-seed the cloud. Two or more readings are not
+    checked: when they agree on a pose they overrule a (false) detection. 0 disables it."""
     reset_after_frames: int = 1
     """Particles are injected (sensor resetting, augmented MCL) only once this many
     consecutive frames with readings were *surprising*: the best particle explains fewer
@@ -181,6 +188,7 @@ def config_for_strategy(
             respread_fraction=0.5,
             respread_yields_to_landmarks=True,
             temper_ess_fraction=0.05,
+            injection_min_support=0.05,
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 
@@ -556,9 +564,14 @@ class Localizer:
         resampled = False
         w = np.exp(self.log_w)
         ess = 1.0 / float(np.dot(w, w))
-        if n_inject > 0:
+        new = (
+            self._injection_poses(n_inject, lm_xy, z, beacons, reading=reading)
+            if n_inject > 0
+            else None
+        )
+        n_inject = 0 if new is None else new.shape[0]  # none if the readings contradict
+        if new is not None and n_inject > 0:
             keep_idx = systematic_resample(w, n_target - n_inject, self.rng)
-            new = self._injection_poses(n_inject, lm_xy, z, beacons, reading=reading)
             self.poses = as_particles(np.concatenate([poses[keep_idx], new]))
             self.log_w = np.full(n_target, -np.log(n_target))
             cos_sin = None
@@ -706,6 +719,8 @@ class Localizer:
         if cfg.sensor_resetting and z.shape[0] > 0:
             region = self._region
 
+            n_readings = z.shape[0] if reading is None else np.unique(reading).size
+
             def cues(candidates: FloatArray) -> FloatArray:
                 extra = (
                     np.zeros(candidates.shape[0])
@@ -713,18 +728,36 @@ class Localizer:
                     else np.where(in_room(candidates[:, :2], region[0]), 0.0, -np.inf)
                 )
                 if cfg.beacon_likelihood and len(self.beacons) > 0:
-                    extra = extra + beacon_log_likelihood(
-                        candidates[:, :2],
+                    # beacon_log_likelihood is exact up to a constant over the positions
+                    # it is given; evaluated beside the cloud's own positions and made
+                    # relative to the best of them, a candidate's cue says how much worse
+                    # the beacons find it than the poses the filter holds now (about 0
+                    # where it is as good), which is what min_support compares
+                    assert self.poses is not None
+                    ref = self.poses[:: max(1, self.poses.shape[0] // 256), :2]
+                    m = candidates.shape[0]
+                    ll = beacon_log_likelihood(
+                        np.concatenate([candidates[:, :2], ref]),
                         self.beacons,
                         beacons.detected,
                         beacons.rssi,
                         ir=cfg.ir,
                         radio=cfg.radio,
                     )
+                    extra = extra + (ll[:m] - ll[m:].max())
                 return extra
 
             return sample_poses_from_readings(
-                lm_xy, z, cfg.sensor, n, self.rng, extra_log_weight=cues, reading=reading
+                lm_xy,
+                z,
+                cfg.sensor,
+                n,
+                self.rng,
+                extra_log_weight=cues,
+                reading=reading,
+                # one reading fits a circle of poses and cannot overrule a detection;
+                # two or more that agree on a pose can (a false detection)
+                min_support=cfg.injection_min_support if n_readings < 2 else 0.0,
             )
         k = self._detected_beacon(beacons, near=None) if cfg.beacon_init else -1
         if k >= 0:
@@ -788,6 +821,16 @@ heavier."""
 UNIMODAL_M = 0.5
 """A mode within this distance of the cloud's mean is the mean's own cluster: the mean
 (the minimum-mean-square estimate) is reported."""
+DIFFUSE_RATIO = 0.5
+"""A cloud whose mean has at least this share of the mode's weight around it (within the
+same 1.5 cells) is diffuse rather than multi-modal: the mean is reported. (Issue 12: a
+cloud spread over a beacon's disc has a "densest cell" that wanders from step to step,
+and the estimate jumped metres with it.) Only for clouds up to :data:`DIFFUSE_MAX_STD_M`
+of spread: the mean of a cloud spread over the room (a lost filter) is the room's centre,
+where its densest cell is at least sometimes right."""
+DIFFUSE_MAX_STD_M = 1.5
+"""The largest spread the :data:`DIFFUSE_RATIO` rule applies to: a beacon disc of radius 3 m
+(the largest the generator draws) has a spread of 1.5 m."""
 
 
 def mode_estimate(
@@ -805,7 +848,9 @@ def mode_estimate(
     ``anchor`` (3,) is the pose reported last, moved by the odometry since: its cluster
     is kept unless the heaviest one weighs :data:`MODE_SWITCH_RATIO` times more (no
     flipping between two clusters of about equal weight). A mode within
-    :data:`UNIMODAL_M` of the cloud's mean gives the mean (``full``) itself.
+    :data:`UNIMODAL_M` of the cloud's mean gives the mean (``full``) itself, and so does a
+    diffuse cloud: one whose mean has at least :data:`DIFFUSE_RATIO` of the mode's weight
+    around it.
     """
     w = np.exp(normalize_log_weights(log_w))
     ij = np.floor(poses[:, :2] / cell).astype(np.int64)
@@ -824,6 +869,10 @@ def mode_estimate(
             mode = kept
     if np.hypot(*(mode[0][:2] - full.mean[:2])) <= UNIMODAL_M:
         return full
+    if full.position_std <= DIFFUSE_MAX_STD_M:
+        near_mean = np.hypot(*(poses[:, :2] - full.mean[:2]).T) <= 1.5 * cell
+        if float(w[near_mean].sum()) >= DIFFUSE_RATIO * mode[1]:
+            return full  # a diffuse cloud, not several modes: its mean is in the thick of it
     return replace(full, mean=mode[0])
 
 

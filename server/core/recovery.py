@@ -231,15 +231,28 @@ def sample_poses_from_readings(
     extra_log_weight: Callable[[FloatArray], FloatArray] | None = None,
     n_candidates: int = 4096,
     reading: IntArray | None = None,
+    min_support: float = 0.0,
 ) -> FloatArray:
     """Draw n poses (n, 3) from ``p(x | z) ∝ p(z | x)`` under a uniform prior.
 
     ``extra_log_weight(candidates (M, 3)) -> (M,)`` adds other cues (e.g. the scope of a
     detected beacon, or -inf outside the room). ``reading``: which rows are hypotheses of
     one reading (see :func:`reading_candidates`).
+
+    ``min_support``: the share of the readings' candidates that the other cues support,
+    ``Σ q·e^extra / Σ q`` (the cues are log-probabilities, at most about 0), below which
+    the readings contradict those cues (a clutter reading far from a detected beacon's
+    scope): then no pose is drawn and a (0, 3) array is returned.
     """
     poses, log_q = reading_candidates(landmarks_xy, z, sensor, n_candidates, rng, reading=reading)
     if extra_log_weight is not None:
-        log_q = log_q + extra_log_weight(poses)
+        extra = extra_log_weight(poses)
+        if min_support > 0.0:
+            q = np.exp(normalize_log_weights(log_q))
+            with np.errstate(over="ignore"):
+                support = float(q @ np.exp(np.minimum(extra, 0.0)))
+            if not support >= min_support:
+                return np.zeros((0, 3))
+        log_q = log_q + extra
     w = np.exp(normalize_log_weights(log_q))
     return poses[systematic_resample(w, n, rng)]

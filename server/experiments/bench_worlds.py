@@ -19,7 +19,9 @@ over 0.5 m and over 1 m; **false locks**: steps k where the error exceeds 1 m al
 was at most 0.5 m one second before (the error grew past 1 m within 1 s, from a pose the
 filter had), and step k is informative (>= 2
 landmarks truly in view, or -- for a run that uses beacons -- the robot inside the scope of
-a beacon detected at that step), not within 10 s after a kidnap. Kidnap recovery is Fox's
+a beacon detected at that step), not within 10 s after a kidnap; *confident* false locks
+are those where the filter's reported spread was at most 0.5 m (:data:`CONFIDENT_STD_M`).
+Kidnap recovery is Fox's
 criterion (:func:`server.core.metrics.converged_step`: 0.45 m held for 10 s).
 
 The table reports averages over worlds of the per-world figures (max: the worst world),
@@ -53,6 +55,11 @@ LOCK_ERROR_M = 1.0
 LOCK_FROM_M = 0.5
 LOCK_WINDOW_S = 1.0
 KIDNAP_GRACE_S = 10.0
+CONFIDENT_STD_M = 0.5
+"""A false lock is *confident* when the filter's reported position spread at that step is at
+most this: it claimed half a metre while off by more than a metre. A lock with a wider
+spread is an excursion the filter itself reported as uncertain (a cloud spread over a
+beacon's disc of radius 1.5 m has a spread of 0.75 m and an expected error of 1 m)."""
 FLOOR_PARTICLES = 50_000
 FLOORS = ("floor-pf", "floor-ekf")
 
@@ -142,9 +149,17 @@ def false_locks(
 
 
 def score(
-    errors: np.ndarray, informative: np.ndarray, *, dt: float, kidnaps: list[int]
+    errors: np.ndarray,
+    informative: np.ndarray,
+    *,
+    dt: float,
+    kidnaps: list[int],
+    spread: np.ndarray | None = None,
 ) -> dict[str, Any]:
+    """Figures of one run; ``spread`` (T,) the filter's reported position spread, if it
+    has one, splits the false locks into confident ones and the rest."""
     locks = false_locks(errors, informative, dt=dt, kidnaps=kidnaps)
+    confident = locks if spread is None else [k for k in locks if spread[k] <= CONFIDENT_STD_M]
     out: dict[str, Any] = {
         "mean": float(errors.mean()),
         "median": float(np.median(errors)),
@@ -154,6 +169,7 @@ def score(
         "over_1": float((errors > 1.0).mean()),
         "false_locks": len(locks),
         "false_lock_steps": locks,
+        "confident_false_locks": len(confident),
         "informative": float(informative.mean()),
     }
     if kidnaps:
@@ -178,20 +194,21 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     if run.strategy == "ekf":
         from server.service.baseline import evaluate_ekf
 
-        mean = evaluate_ekf(prepared)[1].mean
+        trace: Any = evaluate_ekf(prepared)[1]
     else:
-        mean = evaluate(
+        trace = evaluate(
             prepared,
             strategy=run.strategy,  # type: ignore[arg-type]
             n_particles=run.particles,
             seed=run.seed,
             use_beacons=run.beacons,
-        )[1].mean
+        )[1]
+    mean, spread = trace.mean, trace.position_std
     wall = time.perf_counter() - t0
     errors = position_errors(mean, scenario.groundtruth.poses)
     kidnaps = [int(k) for k in scenario.meta.get("kidnap_steps", [])]
     informative = informative_steps(scenario, beacons=run.beacons)
-    out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps)
+    out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps, spread=spread)
     out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall)
     out["errors"] = np.round(errors, 4).astype(np.float32).tolist() if not run.kidnap else None
     return out
@@ -254,6 +271,9 @@ def per_world(results: list[dict[str, Any]]) -> dict[int, dict[str, list[dict[st
                     "over_0_5": min(f["over_0_5"] for f in floors),
                     "over_1": min(f["over_1"] for f in floors),
                     "false_locks": min(f["false_locks"] for f in floors),
+                    "confident_false_locks": min(
+                        f.get("confident_false_locks", f["false_locks"]) for f in floors
+                    ),
                 }
             ]
     return out
@@ -294,6 +314,14 @@ def summarize(
                 ),
                 "worlds_with_false_locks": int(
                     sum(any(r["false_locks"] for r in worlds[w][key]) for w in have)
+                ),
+                "confident_false_locks": int(
+                    sum(
+                        sum(
+                            r.get("confident_false_locks", r["false_locks"]) for r in worlds[w][key]
+                        )
+                        for w in have
+                    )
                 ),
             }
             floor_w = [w for w in have if "floor" in worlds[w]]
@@ -368,7 +396,7 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
         f"sensor and odometry noise; `full` and `full-nb` averaged over {n_seeds} filter seeds.",
         "",
         "| worlds | strategy | mean | ×floor | median | p95 | ×floor | max | >0.5 m | >1 m | "
-        "false locks (worlds) | world mean/floor: median, max |",
+        "false locks (worlds), confident | world mean/floor: median, max |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     partial = summary["whole-floor"].get("full", {}).get("worlds", 0) != summary["worlds"].get(
@@ -392,7 +420,8 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
                 f"| {name} ({r['worlds']}) | {label} | {r['mean']:.3f} m | {fm} | "
                 f"{r['median']:.3f} m | {r['p95']:.3f} m | {fp} | {r['max']:.2f} m | "
                 f"{100 * r['over_0_5']:.1f} % | {100 * r['over_1']:.1f} % | "
-                f"{r['false_locks']} ({r['worlds_with_false_locks']}) | "
+                f"{r['false_locks']} ({r['worlds_with_false_locks']}), "
+                f"{r['confident_false_locks']} | "
                 + (
                     f"{r['world_ratio_median']:.2f}, {r['world_ratio_max']:.1f} "
                     f"(world {r['worst_world']}) |"
