@@ -457,3 +457,131 @@ def test_chi2_quantiles() -> None:
     assert lo == pytest.approx(0.2158, abs=1e-4) and hi == pytest.approx(9.3484, abs=1e-4)
     assert chi2_quantile(0.99, 2) == pytest.approx(-2 * np.log(0.01), rel=1e-9)
     assert chi2_quantile(0.5, 200) == pytest.approx(199.33, abs=0.01)
+
+
+# --------------------------------------------------------------------------- robust updates
+
+
+def _d2(ekf: EkfSlam, z: np.ndarray, lid: int) -> float:
+    """d² of one reading (2,) against landmark ``lid``: νᵀ (H P Hᵀ + R)⁻¹ ν."""
+    h, H = ekf.measurement_jacobian([lid])
+    S = H @ ekf.P @ H.T + ekf.R
+    nu = z - h
+    nu[1] = wrap_angle(nu[1])
+    return float(nu @ np.linalg.solve(S, nu))
+
+
+def test_robust_update_equals_the_gaussian_one_inside_the_threshold() -> None:
+    cfg = EkfSlamConfig(robust_d2=chi2_quantile(0.95, 2))
+    plain, robust = filter_with(LANDMARKS), filter_with(LANDMARKS, config=replace_cfg(cfg))
+    z = measure(np.zeros(3), LANDMARKS[:1]) + np.array([[0.004, 0.005]])
+    assert _d2(plain, z[0], 0) < cfg.robust_d2  # type: ignore[operator]
+    plain.update(SlamReadings(z, [0]))
+    robust.update(SlamReadings(z, [0]))
+    assert np.allclose(robust.state, plain.state, atol=1e-12)
+    assert np.allclose(robust.covariance, plain.covariance, atol=1e-15)
+
+
+def replace_cfg(cfg: EkfSlamConfig) -> EkfSlamConfig:
+    """``cfg`` on the textbook filter of these tests (one pass, no FEJ)."""
+    return EkfSlamConfig(
+        iterations=1, first_estimates=False, robust_d2=cfg.robust_d2, id_gate=cfg.id_gate
+    )
+
+
+def test_robust_update_caps_the_pull_of_an_outlier() -> None:
+    """A reading 0.3 m long (d² in the hundreds) moves the Gaussian filter by most of that;
+    the robust one treats it as if its noise were d² / robust_d2 times larger, so it moves
+    the state a fraction as far, and its covariance still shrinks (the reading is used, not
+    rejected)."""
+    robust_d2 = chi2_quantile(0.95, 2)
+    plain = filter_with(LANDMARKS)
+    robust = filter_with(LANDMARKS, config=replace_cfg(EkfSlamConfig(robust_d2=robust_d2)))
+    z = measure(np.zeros(3), LANDMARKS[:1]) + np.array([[0.3, 0.0]])
+    d2 = _d2(plain, z[0], 0)
+    assert d2 > 100
+    x0, P0 = robust.state, robust.covariance
+    assert np.allclose(plain.state, x0)
+    plain.update(SlamReadings(z, [0]))
+    res = robust.update(SlamReadings(z, [0]))
+    assert res.kind.tolist() == [BY_ID]
+    moved_plain = np.linalg.norm(plain.state - x0)
+    moved_robust = np.linalg.norm(robust.state - x0)
+    assert moved_robust < 0.2 * moved_plain
+    assert np.all(np.diag(robust.covariance) <= np.diag(P0) + 1e-15)
+
+
+def test_robust_update_keeps_a_landmark_estimate_under_wrong_id_outliers() -> None:
+    """One landmark read 200 times from a fixed, well-known pose, 10% of the readings
+    replaced by another landmark's (the wrong id): the Gaussian estimate is dragged toward
+    the impostor, the robust one stays within a few centimetres."""
+    rng = np.random.default_rng(4)
+    truth, impostor = np.array([[3.0, 0.4]]), np.array([[2.2, -0.6]])
+    errs = {}
+    for name, cfg in (("plain", TEXTBOOK), ("robust", replace_cfg(EkfSlamConfig(robust_d2=5.99)))):
+        ekf = EkfSlam(odometry=ODOMETRY, sensor=SENSOR, start_cov=np.eye(3) * 1e-12, config=cfg)
+        ekf.update(SlamReadings(measure(np.zeros(3), truth), [0]))
+        draws = np.random.default_rng(rng.integers(1 << 31))
+        for _ in range(200):
+            src = impostor if draws.random() < 0.1 else truth
+            z = measure(np.zeros(3), src) + draws.normal(0, [0.008, 0.017], (1, 2))
+            ekf.update(SlamReadings(z, [0]))
+        errs[name] = float(np.linalg.norm(ekf.landmarks().xy[0] - truth[0]))
+    assert errs["plain"] > 0.05
+    assert errs["robust"] < 0.02 and errs["robust"] < errs["plain"] / 3
+
+
+# --------------------------------------------------------------------------- clustered landmarks
+
+
+def test_exclusive_birth_starts_the_unmapped_neighbour_of_a_mapped_landmark() -> None:
+    """Well localized, with only A mapped: the readings of A and of its unmapped neighbour B
+    0.3 m away both fall near A. A frame reads a landmark once, so once A is taken the
+    other reading is B's: it starts a landmark (plain JCBB rejects it and never maps B)."""
+    z = measure(np.zeros(3), CLOSE)
+    plain = filter_with(CLOSE[:1], config=EkfSlamConfig())
+    assert plain.update(SlamReadings(z, [-1, -1])).kind.tolist() == [BY_GATE, REJECTED]
+    ekf = filter_with(CLOSE[:1], config=EkfSlamConfig(exclusive_birth=True))
+    res = ekf.update(SlamReadings(z, [-1, -1]))
+    assert res.kind.tolist() == [BY_GATE, NEW] and res.landmark_id.tolist() == [0, 1]
+    assert np.linalg.norm(ekf.landmarks().xy[1] - CLOSE[1]) < 0.05
+    # A lone reading near A (nothing else in its frame) is still only rejected.
+    lone = filter_with(CLOSE[:1], config=EkfSlamConfig(exclusive_birth=True))
+    assert lone.update(SlamReadings(z[1:], [-1])).kind.tolist() == [REJECTED]
+    assert lone.n_landmarks == 1
+    # Uncertain, neither reading is matched (either could be A), so neither is born.
+    unsure = filter_with(CLOSE[:1], config=EkfSlamConfig(exclusive_birth=True))
+    _uncertain(unsure, 16)
+    assert unsure.update(SlamReadings(z, [-1, -1])).kind.tolist() == [REJECTED, REJECTED]
+    assert unsure.n_landmarks == 1
+
+
+def test_ambiguity_margin_decides_between_hypotheses_by_joint_nis() -> None:
+    """One reading exactly at A, with B 0.3 m away also inside the gate: plain JCBB calls
+    it ambiguous; with a margin, B's NIS is more than the margin above A's, so it is A's.
+    With a margin larger than that difference it stays ambiguous."""
+    z = measure(np.zeros(3), CLOSE[:1])
+
+    def unsure(margin: float | None) -> EkfSlam:
+        ekf = filter_with(CLOSE, config=EkfSlamConfig(ambiguity_margin=margin))
+        _uncertain(ekf, 1)
+        return ekf
+
+    probe = unsure(None)
+    d2_a, d2_b = _d2(probe, z[0], 0), _d2(probe, z[0], 1)
+    assert d2_a < 0.5 and 4.0 < d2_b < CHI2_GATE  # both gated, B clearly worse
+    assert probe.update(SlamReadings(z, [-1])).kind.tolist() == [REJECTED]
+    decided = unsure(4.0).update(SlamReadings(z, [-1]))
+    assert decided.kind.tolist() == [BY_GATE] and decided.landmark_id.tolist() == [0]
+    wide = unsure(d2_b + 1.0).update(SlamReadings(z, [-1]))
+    assert wide.kind.tolist() == [REJECTED]
+
+
+CHI2_GATE = EkfSlamConfig().gate
+
+
+def test_robust_and_clustered_options_are_validated() -> None:
+    with pytest.raises(ValueError, match="robust_d2"):
+        EkfSlamConfig(robust_d2=0.0)
+    with pytest.raises(ValueError, match="ambiguity_margin"):
+        EkfSlamConfig(ambiguity_margin=-1.0)

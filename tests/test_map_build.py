@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -14,13 +15,19 @@ from server.cli import main
 from server.core.ekf_slam import BY_GATE, NEW, REJECTED
 from server.experiments import bench_ekf
 from server.experiments.map_build import (
+    MAP_BUILD_CONFIG,
     add_map_arguments,
     association_error_rate,
+    build_config,
+    build_map,
     match_landmarks,
     rigid_align,
     run,
+    score,
 )
 from server.protocol.mapfile import read_map_file
+from server.protocol.mrclam import read_mrclam
+from server.protocol.scenario import read_scenario
 
 REQUIRED_KEYS = {
     "landmark_rmse_m",
@@ -212,3 +219,86 @@ def test_the_cli_entries_for_the_lead_wire_up(
     assert "| 10 | 23 |" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         cli.main(["map"])  # the subcommand is required
+
+
+def test_map_build_options_choose_the_filter() -> None:
+    assert MAP_BUILD_CONFIG.robust_d2 is not None and MAP_BUILD_CONFIG.id_gate is not None
+    assert build_config() == MAP_BUILD_CONFIG
+    plain = build_config(gaussian=True)
+    assert plain.robust_d2 is None and plain.id_gate is None and plain.first_estimates
+    textbook = build_config(textbook=True)
+    assert not textbook.first_estimates and textbook.iterations == 1
+    assert textbook.robust_d2 is None  # the comparison baseline stays the plain EKF
+    clustered = build_config(clustered=True)
+    assert clustered.exclusive_birth and clustered.ambiguity_margin is not None
+
+
+def test_robust_default_survives_wrong_id_outliers(tmp_path: Path) -> None:
+    """Outlier readings keep their landmark's id (server.sim: a reading replaced by
+    clutter): the plain Gaussian filter trusts them and diverges, the default does not."""
+    out = tmp_path / "outliers"
+    args = ["simulate", str(out), "--seed", "2", "--outlier-rate", "0.05", "--steps", "1500"]
+    assert main(args) == 0
+    scenario = read_scenario(out)
+    rmse = {}
+    for name, config in (("default", None), ("gaussian", build_config(gaussian=True))):
+        ekf, trace = build_map(scenario, config=config)
+        rmse[name] = score(scenario, ekf, trace, unknown_ids=False)["landmark_rmse_m"]
+    assert rmse["default"] < 0.15
+    assert rmse["gaussian"] > 2 * rmse["default"]
+
+
+# --------------------------------------------------------------------------- the real data
+
+
+def _real_dataset() -> Path:
+    """BEACONLOC_MRCLAM_DIR, else ``shared/datasets/mrclam/MRCLAM_Dataset6`` beside the
+    repository (as tests/test_mrclam.py finds it)."""
+    if "BEACONLOC_MRCLAM_DIR" in os.environ:
+        return Path(os.environ["BEACONLOC_MRCLAM_DIR"])
+    here = Path(__file__).resolve()
+    candidates = [
+        p / "shared" / "datasets" / "mrclam" / "MRCLAM_Dataset6" for p in here.parents[2:4]
+    ]
+    return next((c for c in candidates if c.is_dir()), candidates[0])
+
+
+REAL = _real_dataset()
+needs_real = pytest.mark.skipif(
+    not (REAL / "Barcodes.dat").is_file(),
+    reason=f"MRCLAM dataset 6 not found at {REAL} (set BEACONLOC_MRCLAM_DIR)",
+)
+
+
+@needs_real
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", [1, 2])
+@pytest.mark.parametrize("estimate_noise", [False, True])
+def test_real_robots_known_ids_map_does_not_diverge(robot: int, estimate_noise: bool) -> None:
+    """Dataset 6, known ids, anchored at the step-0 ground truth (measured: anchored RMSE
+    0.15-0.45 m, of which a 4-5 degree rotation of the whole map on the nominal-noise runs;
+    after rigid alignment 0.06-0.08 m). Every landmark is mapped, the shape is right, the
+    path never leaves by metres."""
+    scenario, _ = read_mrclam(REAL, robot, estimate_noise=estimate_noise)
+    ekf, trace = build_map(scenario)
+    m = score(scenario, ekf, trace, unknown_ids=False)
+    assert m["landmarks_mapped"] == 15
+    assert m["landmark_rmse_aligned_m"] <= 0.09
+    assert m["landmark_rmse_m"] <= (0.16 if estimate_noise else 0.5)
+    assert m["path_max_error_m"] < 1.6 and m["heading_mean_error_deg"] < 10.0
+
+
+@needs_real
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", [1, 2])
+def test_real_robots_unknown_ids_clustered_association_is_better(robot: int) -> None:
+    """With ids withheld, MRCLAM's landmarks (clusters 0.18-0.28 m apart) defeat plain JCBB
+    (34-45% of matched readings wrong, nominal noise); ``--clustered`` cuts that, though
+    not yet to the issue's 10% (measured 25-30%)."""
+    scenario, _ = read_mrclam(REAL, robot)
+    rates = {}
+    for clustered in (False, True):
+        ekf, trace = build_map(scenario, unknown_ids=True, config=build_config(clustered=clustered))
+        rates[clustered] = score(scenario, ekf, trace, unknown_ids=True)["association_error_rate"]
+    assert rates[True] < rates[False] - 0.05
+    assert rates[True] < 0.35

@@ -123,6 +123,21 @@ class EkfSlamConfig:
     EKF, re-linearized once at the posterior; P still updates once); ``first_estimates``
     (FEJ) and ``fej_compensation`` (FEJ mismatch noise) as in the module docstring;
     ``odometry_inflation`` multiplies Q (1: the declared sigmas, which are the simulator's).
+
+    Robustness: with ``robust_d2`` set, a matched reading whose d² against the prior exceeds
+    it enters the update with its noise R scaled by d² / robust_d2, so that no reading pulls
+    harder than one at d² = robust_d2 would (an M-estimator with the Cauchy-like weight
+    w = robust_d2 / d²; heavy-tailed real readings and outliers that carry a wrong id). None:
+    the plain Gaussian update.
+
+    Clustered landmarks (readings without id): ``ambiguity_margin`` lets the joint search
+    decide between equally large hypotheses by their joint NIS: hypotheses more than this
+    above the best one are dropped before the pairings they all share are kept (None: every
+    equally large hypothesis counts, so any disagreement leaves a reading unmatched).
+    ``exclusive_birth``: a frame reads each landmark at most once, so an unmatched reading
+    whose every plausible landmark (d² up to ``new_landmark_gate``) is taken by another
+    reading of the same frame is of a landmark not yet in the map, and starts one
+    (tentative, like any new landmark) instead of being rejected.
     """
 
     gate: float = CHI2_2DOF_99
@@ -138,6 +153,9 @@ class EkfSlamConfig:
     first_estimates: bool = True
     fej_compensation: bool = True
     max_hypotheses: int = 2000
+    robust_d2: float | None = None
+    ambiguity_margin: float | None = None
+    exclusive_birth: bool = False
 
     def __post_init__(self) -> None:
         if not self.gate > 0:
@@ -160,6 +178,10 @@ class EkfSlamConfig:
             raise ValueError(f"max_hypotheses must be >= 1, got {self.max_hypotheses}")
         if self.visibility_margin < 0:
             raise ValueError(f"visibility_margin must be >= 0, got {self.visibility_margin}")
+        if self.robust_d2 is not None and not self.robust_d2 > 0:
+            raise ValueError(f"robust_d2 must be > 0 or None, got {self.robust_d2}")
+        if self.ambiguity_margin is not None and not self.ambiguity_margin >= 0:
+            raise ValueError(f"ambiguity_margin must be >= 0 or None, got {self.ambiguity_margin}")
 
 
 def _as_descriptor(value: object, where: str) -> Descriptor | None:
@@ -617,6 +639,14 @@ class EkfSlam:
             for j in flat:
                 counts[j] = counts.get(j, 0) + 1
             return [c[0] if len(c) == 1 and counts[c[0]] == 1 else -1 for c in candidates]
+        margin = self.config.ambiguity_margin
+        if margin is not None and len(best) > 1:
+            nis = [
+                self._joint_nis(z, [(a, j) for a, j in enumerate(h) if j >= 0], z_hat, H_all)
+                for h in best
+            ]
+            lowest = min(nis)
+            best = [h for h, v in zip(best, nis, strict=True) if v <= lowest + margin]
         for a in range(k):
             choices = {h[a] for h in best}
             if len(choices) == 1:
@@ -683,6 +713,8 @@ class EkfSlam:
                 inside = np.flatnonzero(free[a] < cfg.gate)
                 candidates.append(inside[np.argsort(free[a, inside])].tolist())
             pairs = self._joint_assignment(readings.z[unknown], candidates, z_hat, H_all)
+            taken = claimed.copy()
+            taken[[j for j in pairs if j >= 0]] = True
             for a, i in enumerate(unknown.tolist()):
                 j = pairs[a]
                 if j >= 0:
@@ -690,6 +722,8 @@ class EkfSlam:
                     row[i], kind[i], d2_out[i] = j, BY_GATE, free[a, j]
                 elif best[a] > cfg.new_landmark_gate:
                     kind[i] = NEW
+                elif cfg.exclusive_birth and taken[du[a] <= cfg.new_landmark_gate].all():
+                    kind[i] = NEW  # every plausible landmark is another reading's
         return row, kind, d2_out
 
     # ------------------------------------------------------------------ update
@@ -713,7 +747,10 @@ class EkfSlam:
         matched = np.flatnonzero(row >= 0)
         nis, dof = math.nan, 2 * int(matched.size)
         if matched.size:
-            nis = self._correct(row[matched], readings.z[matched])
+            scale = np.ones(matched.size)
+            if self.config.robust_d2 is not None:
+                scale = np.maximum(1.0, d2[matched] / self.config.robust_d2)
+            nis = self._correct(row[matched], readings.z[matched], scale)
             self._obs[row[matched]] += 1
         landmark_id = np.full(len(readings), -1, dtype=np.int64)
         landmark_id[matched] = self._ids[row[matched]]
@@ -792,9 +829,10 @@ class EkfSlam:
             F[1, 2] = new[0] - self._p_lin[0]
         return F, G
 
-    def _correct(self, rows: IntArray, z: FloatArray) -> float:
+    def _correct(self, rows: IntArray, z: FloatArray, scale: FloatArray | None = None) -> float:
         """The stacked (iterated) EKF update with readings ``z`` (k, 2) of landmark ``rows``
-        (k,). Returns the NIS νᵀ S⁻¹ ν at the prior.
+        (k,), reading a's noise R times ``scale[a]`` (default 1). Returns the NIS νᵀ S⁻¹ ν at
+        the prior (with the scaled noise).
 
         Iterated EKF: x_{i+1} = x₀ + K_i (z − h(x_i) − H_i (x₀ − x_i)), K_i = P H_iᵀ S_i⁻¹;
         only the 3 + 2k touched entries are re-linearized, each pass costs O(n k).
@@ -806,7 +844,7 @@ class EkfSlam:
         P_cc = P_c[cols]
         x0 = self._x[cols].copy()
         z_flat = z.ravel()
-        R = np.kron(np.eye(k), self.R)
+        R = np.kron(np.diag(np.ones(k) if scale is None else scale), self.R)
         x_i = x0.copy()
         nis = math.nan
         for it in range(self.config.iterations):

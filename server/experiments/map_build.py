@@ -23,7 +23,7 @@ import re
 import sys
 import time
 from collections import Counter, defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from server.core.ekf_slam import (
     EkfSlamConfig,
     SlamReadings,
     chi2_interval,
+    chi2_quantile,
 )
 from server.core.se2 import wrap_angle
 from server.protocol.mapfile import MapFile, write_map_file
@@ -48,6 +49,22 @@ IntArray = NDArray[np.int64]
 
 NEES_MASS = 0.95
 """The NEES and NIS bands hold this probability mass (two-sided)."""
+
+ROBUST_MASS = 0.95
+"""A reading beyond this χ²(2) quantile of its innovation is down-weighted (``robust_d2``)."""
+
+MAP_BUILD_CONFIG = EkfSlamConfig(
+    robust_d2=chi2_quantile(ROBUST_MASS, 2),
+    id_gate=EkfSlamConfig().new_landmark_gate,
+)
+"""The filter ``map build`` runs by default: real readings have heavy tails and wrong-id
+outliers, so a reading past the 95% χ²(2) quantile pulls no harder than one at it, and a
+reading with an id that lies beyond the new-landmark gate (d² 40: no plausible match) is
+not used. On clean simulated data both rarely fire."""
+
+CLUSTERED_MARGIN = 4.0
+"""``--clustered``: joint hypotheses more than this in joint NIS above the best one are
+dropped (a likelihood ratio of e² ≈ 7.4)."""
 
 
 @dataclass
@@ -103,7 +120,9 @@ def build_map(
     unknown_ids: bool = False,
     config: EkfSlamConfig | None = None,
 ) -> tuple[EkfSlam, BuildTrace]:
-    """Run EKF-SLAM over every step of ``scenario``; return the filter and the trace."""
+    """Run EKF-SLAM over every step of ``scenario``; return the filter and the trace.
+    ``config`` None is :data:`MAP_BUILD_CONFIG`."""
+    config = MAP_BUILD_CONFIG if config is None else config
     ekf = make_filter(scenario, start_pose=start_pose, config=config)
     n = scenario.n_steps
     obs = scenario.observations
@@ -424,9 +443,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "compatibility",
     )
     p.add_argument(
+        "--clustered",
+        action="store_true",
+        help="with --unknown-ids, for landmarks standing closer than the readings' spread: "
+        "decide between joint hypotheses by joint NIS, and start a landmark from a reading "
+        "whose every candidate another reading of its frame has taken",
+    )
+    p.add_argument(
+        "--gaussian",
+        action="store_true",
+        help="plain Gaussian updates: no down-weighting of large innovations, no gate on "
+        "readings with ids",
+    )
+    p.add_argument(
         "--textbook-ekf",
         action="store_true",
-        help="plain EKF for comparison: no first-estimates Jacobians, no iterated update",
+        help="plain EKF for comparison: no first-estimates Jacobians, no iterated update, "
+        "Gaussian updates",
     )
     p.add_argument(
         "--pipeline",
@@ -451,6 +484,22 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_arguments(build)
+
+
+def build_config(
+    *, textbook: bool = False, gaussian: bool = False, clustered: bool = False
+) -> EkfSlamConfig:
+    """The filter of ``map build``'s options: :data:`MAP_BUILD_CONFIG`, then ``textbook``
+    (no FEJ, one pass, Gaussian: the baseline as it was), ``gaussian`` (no robust weighting
+    or id gate) and ``clustered`` (NIS margin between hypotheses, exclusive birth)."""
+    config = MAP_BUILD_CONFIG
+    if textbook:
+        config = replace(config, first_estimates=False, iterations=1)
+    if gaussian or textbook:
+        config = replace(config, robust_d2=None, id_gate=None)
+    if clustered:
+        config = replace(config, ambiguity_margin=CLUSTERED_MARGIN, exclusive_birth=True)
+    return config
 
 
 def _fail(message: str) -> int:
@@ -479,7 +528,9 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(err))
     if args.pipeline == "visual":
         return _run_visual(args, scenario, start, output, map_id, png)
-    config = EkfSlamConfig(first_estimates=False, iterations=1) if args.textbook_ekf else None
+    config = build_config(
+        textbook=args.textbook_ekf, gaussian=args.gaussian, clustered=args.clustered
+    )
     ekf, trace = build_map(scenario, start_pose=start, unknown_ids=args.unknown_ids, config=config)
     mf = map_file_from_filter(
         ekf, map_id=map_id, name=args.name, room=scenario.room, source=str(args.scenario)
@@ -490,6 +541,8 @@ def run(args: argparse.Namespace) -> int:
     metrics = score(scenario, ekf, trace, unknown_ids=args.unknown_ids)
     metrics["map_file"] = str(output)
     metrics["filter"] = "textbook EKF" if args.textbook_ekf else "FEJ iterated EKF"
+    metrics["robust"] = config.robust_d2 is not None
+    metrics["clustered"] = args.clustered
     return _print(metrics, args.json)
 
 
