@@ -35,6 +35,13 @@ the larger ``new_landmark_gate`` from every landmark starts a new one; one in be
 rejected. Descriptors, when given, restrict the candidates to landmarks whose descriptor is
 close enough.
 
+Robust updates (``robust_d2``): a matched reading whose prior d² exceeds the threshold
+enters with its R scaled by d² / threshold, so heavy tails and outliers that carry a wrong
+id pull no harder than a reading at the threshold. For clustered landmarks without ids,
+``ambiguity_margin`` ranks equally large joint hypotheses by joint NIS and
+``exclusive_birth`` starts a landmark from a reading whose plausible matches are all taken
+by other readings of its frame (a frame reads a landmark once).
+
 Upkeep: a landmark is *tentative* until it has been sighted ``confirm_after`` times; a
 tentative landmark predicted visible in ``delete_after`` frames after its creation without
 reaching that count is deleted (its rows and columns leave x and P).

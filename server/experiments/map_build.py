@@ -7,6 +7,14 @@ scenario has one, else the origin, unless ``--start-pose`` says otherwise. With
 ``--unknown-ids`` the readings' landmark ids are withheld, so association must work from
 geometry alone; the ids are still used afterwards to score the association.
 
+The filter is :data:`MAP_BUILD_CONFIG`: robust updates (a reading past the 95% χ²(2)
+quantile of its innovation is down-weighted, one with an id beyond the new-landmark gate is
+not used), which real readings with heavy tails and wrong-id outliers need; ``--gaussian``
+turns them off. ``--clustered`` adds, for landmarks that stand closer together than the
+readings' spread (MRCLAM's clusters), a joint-NIS margin between association hypotheses and
+the birth of a landmark from a reading whose every plausible match another reading of its
+frame has taken.
+
 The map file (``beaconloc.map/1``, :mod:`server.protocol.mapfile`) holds the confirmed
 landmarks. Where the scenario has ground truth the command also scores the run: landmark
 RMSE (landmarks matched by id, or by nearest true landmark when ids were withheld), the same
