@@ -24,6 +24,7 @@ from server.cli import main
 from server.experiments.bench_worlds import (
     Run,
     false_locks,
+    floor_sources,
     informative_steps,
     run_job,
     score,
@@ -167,6 +168,15 @@ def test_a_false_lock_is_a_fast_jump_on_an_informative_step() -> None:
     assert false_locks(errors, informative, dt=dt, kidnaps=[50]) == []
     s = score(errors, informative, dt=dt, kidnaps=[])
     assert s["false_locks"] == 1 and s["max"] == 3.0
+    # confident: the filter reported a spread of at most 0.5 m at the lock step
+    spread = np.full(300, 0.2)
+    assert (
+        score(errors, informative, dt=dt, kidnaps=[], spread=spread)["confident_false_locks"] == 1
+    )
+    spread[100] = 0.8
+    assert (
+        score(errors, informative, dt=dt, kidnaps=[], spread=spread)["confident_false_locks"] == 0
+    )
     assert s["over_1"] == pytest.approx((20 + (errors[200:260] > 1.0).sum()) / 300)
 
 
@@ -237,3 +247,21 @@ def test_bench_worlds_command_writes_its_table(tmp_path: Path) -> None:
     assert (out / "worlds_mean_error.png").stat().st_size > 1000
     assert list((out / "floor-cache").glob("floor-ekf-w5-*.json"))
     assert main(["bench", "worlds", "--count", "0", "--out", str(out)]) == 2
+
+
+def test_the_floor_digest_follows_the_imports_of_the_floor_runs() -> None:
+    root = Path(__file__).resolve().parents[1]
+    names = {p.relative_to(root).as_posix() for p in floor_sources(root)}
+    # what a floor run executes: both estimators, the scenario format, the generator
+    assert {
+        "server/core/localizer.py",
+        "server/core/ekf_localizer.py",
+        "server/core/recovery.py",
+        "server/protocol/scenario.py",
+        "clients/sim/worlds.py",
+        "clients/sim/sensors.py",
+        "server/core/__init__.py",
+    } <= names
+    # and not what it never imports (a SLAM change must not recompute every floor)
+    assert "server/core/ekf_slam.py" not in names
+    assert "server/experiments/map_build.py" not in names

@@ -31,6 +31,7 @@ with mean and p95 as ratios to the floor's; worlds built to alias have their own
 from __future__ import annotations
 
 import argparse
+import ast
 import hashlib
 import json
 import os
@@ -214,20 +215,54 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     return out
 
 
+FLOOR_ROOTS = (
+    "server/service/evaluate.py",
+    "server/service/baseline.py",
+    "clients/sim/worlds.py",
+)
+"""The modules a floor run executes; :func:`floor_digest` follows their imports."""
+
+
+def floor_sources(root: Path) -> list[Path]:
+    """The project's source files that :data:`FLOOR_ROOTS` import, directly or not (the
+    estimators, the scenario format and the world generator; not, say, the SLAM filter)."""
+    seen: dict[Path, None] = {}
+    todo = [root / r for r in FLOOR_ROOTS]
+    while todo:
+        path = todo.pop()
+        if path in seen or not path.is_file():
+            continue
+        seen[path] = None
+        package = path.relative_to(root).parent.parts
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names: list[tuple[str, ...]] = []
+            if isinstance(node, ast.ImportFrom):
+                base = package[: len(package) - node.level + 1] if node.level else ()
+                mod = (*base, *(node.module or "").split(".")) if node.module else base
+                names = [tuple(p for p in mod if p)]
+                names += [(*names[0], alias.name) for alias in node.names]  # submodules
+            elif isinstance(node, ast.Import):
+                names = [tuple(alias.name.split(".")) for alias in node.names]
+            for parts in names:
+                if parts and parts[0] in ("server", "clients"):
+                    todo += [root.joinpath(*parts).with_suffix(".py"), root.joinpath(*parts)]
+    files = {p for p in seen if p.suffix == ".py"}
+    for p in list(files):  # importing a module runs its packages' __init__ first
+        for parent in p.relative_to(root).parents:
+            init = root / parent / "__init__.py"
+            if parent.parts and init.is_file():
+                files.add(init)
+    return sorted(files)
+
+
 def floor_digest() -> str:
-    """Digest of the sources a floor depends on: the estimator's core and the generator."""
+    """Digest of the sources a floor depends on (:func:`floor_sources`): a change to any of
+    them recomputes the floor, a change elsewhere does not."""
     root = Path(__file__).resolve().parents[2]
     h = hashlib.sha256()
-    for pattern in (
-        "server/core/*.py",
-        "server/service/evaluate.py",
-        "server/service/baseline.py",
-        "server/protocol/scenario.py",
-        *(f"clients/sim/{m}.py" for m in ("worlds", "sensors", "config", "geometry", "trajectory")),
-    ):
-        for p in sorted(root.glob(pattern)):
-            h.update(p.name.encode())
-            h.update(p.read_bytes())
+    for p in floor_sources(root):
+        h.update(p.relative_to(root).as_posix().encode())
+        h.update(p.read_bytes())
     return h.hexdigest()[:12]
 
 
