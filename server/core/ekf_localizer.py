@@ -61,11 +61,12 @@ class EkfConfig:
     """Models and numerical guards of :class:`EkfLocalizer`.
 
     odometry: per-step increment noise (Q = ``odometry.covariance()``); sensor: the
-    range-bearing sensor (R = ``sensor.covariance()``; its ``outlier_prob`` and geometry are
-    not used); gate_chi2: a reading whose innovation d² exceeds this is rejected (default
-    the 0.999 quantile of χ²(2); ``inf`` accepts everything); min_cov: floor of the
-    covariance's eigenvalues (m², rad²), which keeps P positive definite after many
-    confident updates.
+    range-bearing sensor (R = ``sensor.covariance()``, or with ``sigma_range_per_m`` > 0
+    each reading's ``sensor.reading_covariances`` at its measured range; its
+    ``outlier_prob`` and geometry are not used); gate_chi2: a reading whose innovation d²
+    exceeds this is rejected (default the 0.999 quantile of χ²(2); ``inf`` accepts
+    everything); min_cov: floor of the covariance's eigenvalues (m², rad²), which keeps P
+    positive definite after many confident updates.
     """
 
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
@@ -84,6 +85,7 @@ class EkfConfig:
             ("odometry.sigma_theta", o.sigma_theta),
             ("sensor.sigma_range", s.sigma_range),
             ("sensor.sigma_bearing", s.sigma_bearing),
+            ("sensor.sigma_range_per_m", s.sigma_range_per_m),
         ):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"EkfConfig.{name} must be finite and >= 0, got {value}")
@@ -164,7 +166,10 @@ class EkfLocalizer:
         accepted = rejected = 0
         x, P, R = self.x, self.P, self._R
         gate = self.config.gate_chi2
+        per_reading = self.config.sensor.sigma_range_per_m != 0.0
         for k in np.flatnonzero(usable):
+            if per_reading:
+                R = self.config.sensor.reading_covariances(z_all[k, :1])[0]
             lm = self._xy[index[k]]
             z_hat = measure(x, lm[None, :])[0]
             if z_hat[0] < _MIN_RANGE:

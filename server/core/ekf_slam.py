@@ -12,7 +12,8 @@ previous pose and noise e ~ N(0, Q) on u (Q from :class:`~server.core.motion.Odo
     P_rr ← F P_rr Fᵀ + G Q Gᵀ,    P_rl ← F P_rl      (landmark blocks unchanged: O(n))
 
 Correction (eq. 4) with k matched readings stacked into z (2k,), R = diag(σ_r², σ_b²) per
-reading, H = ∂h/∂x (2k, n; only the robot and the k landmark columns are non-zero)::
+reading (σ_r at the reading's measured range, ``RangeBearingSensor.range_sigmas``),
+H = ∂h/∂x (2k, n; only the robot and the k landmark columns are non-zero)::
 
     ν = wrap(z − h(x)),  S = H P Hᵀ + R,  K = P Hᵀ S⁻¹,  x ← x + K ν
     P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ                  (Joseph form)
@@ -329,7 +330,8 @@ class EkfSlam:
         self.Q = odometry.covariance() * self.config.odometry_inflation
         """Odometry increment noise covariance (3, 3)."""
         self.R = sensor.covariance()
-        """Range-bearing noise covariance per reading (2, 2)."""
+        """Range-bearing noise covariance per reading (2, 2) (at zero range: with
+        ``sensor.sigma_range_per_m`` > 0 a reading's own is :meth:`_reading_R`'s)."""
         self._x = np.array([pose[0], pose[1], float(wrap_angle(pose[2]))])
         self._P = cov.copy()
         self._work = np.empty((0, 0))
@@ -443,6 +445,23 @@ class EkfSlam:
 
     # ------------------------------------------------------------------ association
 
+    def _reading_R(self, z: FloatArray) -> FloatArray:
+        """R (2, 2) of one reading z (2,): its range sigma at its measured range."""
+        if self.sensor.sigma_range_per_m == 0.0:
+            return self.R
+        return self.sensor.reading_covariances(z[:1])[0]
+
+    def _stacked_R(self, z: FloatArray) -> FloatArray:
+        """Block-diagonal R (2k, 2k) of readings z (k, 2)."""
+        k = z.shape[0]
+        if self.sensor.sigma_range_per_m == 0.0:
+            return np.kron(np.eye(k), self.R)
+        R = np.zeros((2 * k, 2 * k))
+        i = np.arange(k)
+        R[2 * i, 2 * i] = self.sensor.range_sigmas(z[:, 0]) ** 2
+        R[2 * i + 1, 2 * i + 1] = self.sensor.sigma_bearing**2
+        return R
+
     def _innovation_covariances(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Predicted readings ẑ (L, 2), innovation covariances S (L, 2, 2) and Jacobians
         H (L, 2, 5) of every landmark: S_j = H_j P_j H_jᵀ + R with H_j = [H_x | H_l] at the
@@ -540,7 +559,7 @@ class EkfSlam:
         for b in range(m):
             H[2 * b : 2 * b + 2, :3] = H_all[rows[b], :, :3]
             H[2 * b : 2 * b + 2, 3 + 2 * b : 5 + 2 * b] = H_all[rows[b], :, 3:]
-        S = H @ self._P[np.ix_(cols, cols)] @ H.T + np.kron(np.eye(m), self.R)
+        S = H @ self._P[np.ix_(cols, cols)] @ H.T + self._stacked_R(z[a_idx])
         nu = (z[a_idx] - z_hat[rows]).ravel()
         nu = _wrap_bearing_rows(nu)
         return float(nu @ np.linalg.solve(S, nu))
@@ -640,11 +659,16 @@ class EkfSlam:
             # d²_ij = ν_ijᵀ S_j⁻¹ ν_ij for every reading i and landmark j: (K, L)
             nu_r = readings.z[:, 0, None] - z_hat[None, :, 0]
             nu_b = wrap_angle(readings.z[:, 1, None] - z_hat[None, :, 1])
+            s00 = S[None, :, 0, 0]
+            if self.sensor.sigma_range_per_m != 0.0:  # R's range term per reading (K, L)
+                var_r = self.sensor.range_sigmas(readings.z[:, 0]) ** 2
+                s00 = (S[:, 0, 0] - self.R[0, 0])[None, :] + var_r[:, None]
+                det = s00 * S[None, :, 1, 1] - (S[:, 0, 1] * S[:, 1, 0])[None, :]
             d2 = (
                 S[None, :, 1, 1] * nu_r * nu_r
                 - (S[None, :, 0, 1] + S[None, :, 1, 0]) * nu_r * nu_b
-                + S[None, :, 0, 0] * nu_b * nu_b
-            ) / det[None, :]
+                + s00 * nu_b * nu_b
+            ) / det
         else:
             d2 = np.zeros((k, 0))
         claimed = np.zeros(n_l, dtype=bool)
@@ -806,7 +830,7 @@ class EkfSlam:
         P_cc = P_c[cols]
         x0 = self._x[cols].copy()
         z_flat = z.ravel()
-        R = np.kron(np.eye(k), self.R)
+        R = self._stacked_R(z)
         x_i = x0.copy()
         nis = math.nan
         for it in range(self.config.iterations):
@@ -859,7 +883,7 @@ class EkfSlam:
                 G_x[0, 2] = -(xy[a, 1] - self._p_lin[1])
                 G_x[1, 2] = xy[a, 0] - self._p_lin[0]
             G_X[2 * a : 2 * a + 2] = G_x
-            noise[2 * a : 2 * a + 2, 2 * a : 2 * a + 2] = G_z @ self.R @ G_z.T
+            noise[2 * a : 2 * a + 2, 2 * a : 2 * a + 2] = G_z @ self._reading_R(z[a]) @ G_z.T
         P_lx = G_X @ self._P[:3, :]  # (2m, n)
         P_new = np.empty((n + 2 * m, n + 2 * m))
         P_new[:n, :n] = self._P

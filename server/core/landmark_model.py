@@ -5,7 +5,10 @@ A reading ``z = (r, b)`` of landmark ``l = (lx, ly)`` from pose ``x = (px, py, t
     r = ‖l - p‖,   b = atan2(ly - py, lx - px) - theta    (wrapped)
 
 The sensor is the paper's RGB-D camera (§5.1): r ≤ 6 m, |b| ≤ 45 deg, sigma_r = 0.008 m,
-sigma_b = 1 deg (the bearing term in von Mises form, κ = 1/σ_b²). The likelihood is a
+sigma_b = 1 deg (the bearing term in von Mises form, κ = 1/σ_b²). A real camera's range
+noise grows with range; ``sigma_range_per_m`` models that: a reading of measured range r
+has range sigma ``hypot(sigma_range, sigma_range_per_m * r)`` (evaluated at the measured
+range, so one value per reading, the same for every particle). The likelihood is a
 mixture of that Gaussian with a uniform floor over the sensor's range × field of view,
 so that a wrong match or a clutter reading costs a bounded amount instead of
 annihilating every particle.
@@ -37,6 +40,9 @@ class RangeBearingSensor:
     """Sensor geometry and noise. ``fov`` is the full horizontal field of view (rad).
 
     ``outlier_prob`` is the weight of the uniform component of the likelihood mixture.
+    ``sigma_range_per_m``: the range-proportional part of the range noise (m per m); a
+    reading of measured range r has range sigma ``hypot(sigma_range, sigma_range_per_m
+    * r)`` (see :meth:`range_sigmas`). 0, the default, is a fixed ``sigma_range``.
     """
 
     max_range: float = 6.0
@@ -45,10 +51,27 @@ class RangeBearingSensor:
     sigma_range: float = 0.008
     sigma_bearing: float = float(np.deg2rad(1.0))
     outlier_prob: float = 0.05
+    sigma_range_per_m: float = 0.0
 
     def covariance(self) -> FloatArray:
-        """Measurement noise covariance R of (r, b), shape (2, 2)."""
+        """Measurement noise covariance R of (r, b) at zero range, shape (2, 2) (the
+        covariance of every reading when ``sigma_range_per_m`` is 0)."""
         return np.diag([self.sigma_range**2, self.sigma_bearing**2])
+
+    def range_sigmas(self, measured_range: ArrayLike) -> FloatArray:
+        """Range sigma of readings of measured range r (any shape, m): ``hypot(sigma_range,
+        sigma_range_per_m * r)``, the same shape; exactly ``sigma_range`` when
+        ``sigma_range_per_m`` is 0."""
+        r = np.asarray(measured_range, dtype=np.float64)
+        return np.asarray(np.hypot(self.sigma_range, self.sigma_range_per_m * r))
+
+    def reading_covariances(self, measured_range: ArrayLike) -> FloatArray:
+        """Covariance R of (r, b) of readings of measured range r (K,): shape (K, 2, 2)."""
+        sr = self.range_sigmas(np.reshape(measured_range, -1))
+        out = np.zeros((sr.shape[0], 2, 2))
+        out[:, 0, 0] = sr * sr
+        out[:, 1, 1] = self.sigma_bearing**2
+        return out
 
     def uniform_log_density(self) -> float:
         """Log density of the uniform clutter component over range × bearing."""
@@ -158,37 +181,60 @@ def _mahalanobis_sq(
     cos_e /= np.maximum(r, f32(1e-9))
     er = r - zr
     d2 = er * er
-    d2 *= f32(1.0 / sensor.sigma_range**2)
+    if sensor.sigma_range_per_m == 0.0:
+        d2 *= f32(1.0 / sensor.sigma_range**2)
+    else:  # one sigma per reading, at its measured range
+        d2 *= (1.0 / sensor.range_sigmas(z[:, 0]) ** 2).astype(f32)[:, None]
     one_minus = f32(1.0) - cos_e
     one_minus *= f32(2.0 / sensor.sigma_bearing**2)
     d2 += one_minus
     return d2
 
 
-def _log_terms(sensor: RangeBearingSensor) -> tuple[float, float | None]:
-    """log of the Gaussian's peak density (times 1-ε) and of the uniform floor (or None)."""
-    log_gauss = float(
-        np.log1p(-sensor.outlier_prob) - np.log(_TWO_PI * sensor.sigma_range * sensor.sigma_bearing)
-    )
+def _log_terms(
+    sensor: RangeBearingSensor, measured_range: FloatArray | None = None
+) -> tuple[float | FloatArray, float | None]:
+    """log of the Gaussian's peak density (times 1-ε) and of the uniform floor (or None).
+
+    The peak is a float, or with ``sigma_range_per_m`` > 0 and ``measured_range`` (K,)
+    given, one per reading (K,) (its range sigma depends on its measured range).
+    """
+    log_norm = np.log1p(-sensor.outlier_prob)
+    if sensor.sigma_range_per_m == 0.0 or measured_range is None:
+        log_gauss: float | FloatArray = float(
+            log_norm - np.log(_TWO_PI * sensor.sigma_range * sensor.sigma_bearing)
+        )
+    else:
+        sr = sensor.range_sigmas(measured_range)
+        log_gauss = np.asarray(log_norm - np.log(_TWO_PI * sr * sensor.sigma_bearing))
     if sensor.outlier_prob <= 0.0:
         return log_gauss, None
     return log_gauss, float(np.log(sensor.outlier_prob) + sensor.uniform_log_density())
 
 
-def _per_reading_log(d2: NDArray[np.float32], sensor: RangeBearingSensor) -> NDArray[np.float32]:
-    """``log((1-ε) N + ε U)`` per entry of d² (K, N), float32."""
-    log_gauss, log_floor = _log_terms(sensor)
+def _per_reading_log(
+    d2: NDArray[np.float32], sensor: RangeBearingSensor, measured_range: FloatArray
+) -> NDArray[np.float32]:
+    """``log((1-ε) N + ε U)`` per entry of d² (K, N), float32; ``measured_range`` (K,)."""
+    log_gauss, log_floor = _log_terms(sensor, measured_range)
     if log_floor is None:
         out = d2 * np.float32(-0.5)
-        out += np.float32(log_gauss)
+        out += _column(log_gauss)
         return out
     # log(g e^{-d²/2} + f) = log f + log1p((g/f) e^{-d²/2}); the shift keeps float32 in range.
     t = d2 * np.float32(-0.5)
-    t += np.float32(log_gauss - log_floor)
+    t += _column(log_gauss - log_floor)
     np.exp(t, out=t)
     np.log1p(t, out=t)
     t += np.float32(log_floor)
     return t
+
+
+def _column(value: float | FloatArray) -> np.float32 | NDArray[np.float32]:
+    """A float32 scalar, or a per-reading (K,) array as a float32 column (K, 1)."""
+    if isinstance(value, float):
+        return np.float32(value)
+    return np.asarray(value, dtype=np.float32)[:, None]
 
 
 def log_likelihood_matrix(
@@ -208,7 +254,7 @@ def log_likelihood_matrix(
     cos and sin of the headings, each (N,).
     """
     d2 = _mahalanobis_sq(poses, landmarks_xy, z, sensor, cos_sin)
-    return _per_reading_log(d2, sensor).T.astype(np.float64)
+    return _per_reading_log(d2, sensor, z[:, 0]).T.astype(np.float64)
 
 
 def log_likelihood(
@@ -223,13 +269,25 @@ def log_likelihood(
     if z.shape[0] == 0:
         return np.zeros(poses.shape[0])
     d2 = _mahalanobis_sq(poses, landmarks_xy, z, sensor, cos_sin)
-    return np.asarray(_per_reading_log(d2, sensor).sum(axis=0, dtype=np.float64))
+    return np.asarray(_per_reading_log(d2, sensor, z[:, 0]).sum(axis=0, dtype=np.float64))
 
 
 def peak_log_likelihood(sensor: RangeBearingSensor) -> float:
-    """Log-likelihood of one reading at zero residual (the mixture's maximum)."""
+    """Log-likelihood of one reading at zero residual (the mixture's maximum), with the
+    range sigma ``sigma_range`` (a reading at zero range; every reading when
+    ``sigma_range_per_m`` is 0)."""
     log_gauss, log_floor = _log_terms(sensor)
+    assert isinstance(log_gauss, float)
     return log_gauss if log_floor is None else float(np.logaddexp(log_gauss, log_floor))
+
+
+def peak_log_likelihoods(sensor: RangeBearingSensor, measured_range: ArrayLike) -> FloatArray:
+    """:func:`peak_log_likelihood` of readings of measured range r (K,): shape (K,)."""
+    r = np.reshape(np.asarray(measured_range, dtype=np.float64), -1)
+    if sensor.sigma_range_per_m == 0.0:
+        return np.full(r.shape[0], peak_log_likelihood(sensor))
+    log_gauss, log_floor = _log_terms(sensor, r)
+    return np.asarray(log_gauss if log_floor is None else np.logaddexp(log_gauss, log_floor))
 
 
 def group_rows(reading: IntArray) -> tuple[IntArray, IntArray, IntArray]:

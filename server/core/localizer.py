@@ -502,7 +502,9 @@ class Localizer:
                 n_readings = z.shape[0]
             else:
                 ll, n_readings = self._ambiguous_log_likelihood(poses, lm_xy, z, reading, cos_sin)
-            fit = observation_fit(ll, n_readings, cfg.sensor)
+            fit = observation_fit(
+                ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading
+            )
             self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
             if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
                 tight = explained_by_pose(poses[int(np.argmax(ll))], lm_xy, z, cfg.sensor)

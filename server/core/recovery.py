@@ -28,6 +28,7 @@ from .landmark_model import (
     log_likelihood_matrix,
     measure,
     peak_log_likelihood,
+    peak_log_likelihoods,
 )
 from .resampling import normalize_log_weights, systematic_resample
 from .se2 import wrap_angle
@@ -38,12 +39,22 @@ IntArray = NDArray[np.int64]
 
 
 def observation_fit(
-    joint_log_likelihood: FloatArray, n_readings: int, sensor: RangeBearingSensor
+    joint_log_likelihood: FloatArray,
+    n_readings: int,
+    sensor: RangeBearingSensor,
+    *,
+    measured_range: FloatArray | None = None,
+    reading: IntArray | None = None,
 ) -> float:
     """Per-reading fit q in (0, 1] of the best particle to this step's readings.
 
-    ``q = exp((max_i log p(z | x_i) - K log p_peak) / K)``: the geometric-mean ratio of the
-    best particle's likelihood to the best one a reading can have. Near e^-1 to e^-3 when
+    ``q = exp((max_i log p(z | x_i) - Σ_k log p_peak,k) / K)``: the geometric-mean ratio of
+    the best particle's likelihood to the best one the readings can have. With a
+    range-dependent range sigma (``sensor.sigma_range_per_m`` > 0) a reading's peak depends
+    on its measured range: pass ``measured_range`` (M,) of the rows (and ``reading`` (M,)
+    for ambiguous rows, see :func:`~.landmark_model.mixture_log_likelihood`: a reading's
+    rows share its z, so its peak is their mean); without it every peak is
+    :func:`~.landmark_model.peak_log_likelihood`'s. Near e^-1 to e^-3 when
     some particle sits at the true pose (each residual 1-2σ); about e^-12 for the paper's
     sensor when every reading falls on the uniform floor, i.e. when no particle explains
     them. Using the best particle rather than the weighted mean keeps q independent of
@@ -51,7 +62,16 @@ def observation_fit(
     noise although the cloud still holds the truth.
     """
     best = float(np.max(joint_log_likelihood))
-    return float(np.exp((best - n_readings * peak_log_likelihood(sensor)) / n_readings))
+    if measured_range is None or sensor.sigma_range_per_m == 0.0:
+        peak = n_readings * peak_log_likelihood(sensor)
+    else:
+        rows = peak_log_likelihoods(sensor, measured_range)
+        if reading is None:
+            peak = float(rows.sum())
+        else:
+            order, starts, counts = group_rows(reading)
+            peak = float((np.add.reduceat(rows[order], starts) / counts).sum())
+    return float(np.exp((best - peak) / n_readings))
 
 
 GATE_D2 = 13.8155
@@ -62,10 +82,11 @@ def explained_by_pose(
     pose: FloatArray, landmarks_xy: FloatArray, z: FloatArray, sensor: RangeBearingSensor
 ) -> BoolArray:
     """Which readings (K, 2) one pose (3,) predicts within the 99.9 % gate of the sensor
-    noise (:data:`GATE_D2`): (K,) bool."""
+    noise (:data:`GATE_D2`; each reading's range sigma at its measured range): (K,) bool."""
     nu = z - measure(pose, landmarks_xy)
     nu[:, 1] = wrap_angle(nu[:, 1])
-    d2 = (nu[:, 0] / sensor.sigma_range) ** 2 + (nu[:, 1] / sensor.sigma_bearing) ** 2
+    sr = sensor.range_sigmas(z[:, 0])
+    d2 = (nu[:, 0] / sr) ** 2 + (nu[:, 1] / sensor.sigma_bearing) ** 2
     return np.asarray(d2 <= GATE_D2)
 
 
@@ -77,7 +98,8 @@ def explained_by_gaussian(
     sensor: RangeBearingSensor,
 ) -> BoolArray:
     """Which readings (K, 2) a Gaussian belief (``mean`` (3,), ``cov`` (3, 3)) predicts
-    within the gate: innovation ν = z - h(mean) against S = H cov Hᵀ + R. (K,) bool.
+    within the gate: innovation ν = z - h(mean) against S = H cov Hᵀ + R, R per reading
+    (:meth:`~.landmark_model.RangeBearingSensor.reading_covariances`). (K,) bool.
 
     With :func:`explained_by_pose` of the cloud's best particle this tells which readings
     the cloud explains: the pose test serves a compact cloud, this one a cloud decimetres
@@ -95,7 +117,7 @@ def explained_by_gaussian(
     H = np.zeros((z.shape[0], 2, 3))  # jacobian_measurement's H_x, for every landmark
     H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
     H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
-    S = H @ cov @ H.transpose(0, 2, 1) + np.diag([sensor.sigma_range**2, sensor.sigma_bearing**2])
+    S = H @ cov @ H.transpose(0, 2, 1) + sensor.reading_covariances(z[:, 0])
     det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
     d2 = (
         S[:, 1, 1] * nu[:, 0] ** 2
@@ -145,7 +167,7 @@ def reading_candidates(
 
     landmarks_xy: (K, 2) the map landmark of each reading; z: (K, 2) (range, bearing).
     Each candidate picks one reading k at random (the *anchor*), perturbs its range and
-    bearing by the sensor noise and a uniform world bearing phi, which gives the position
+    bearing by the sensor noise (the range sigma at its measured range) and a uniform world bearing phi, which gives the position
     ``l_k - r (cos phi, sin phi)`` and the heading ``phi - b``. In pose space that proposal
     has density ``(1/K) Σ_k p(z_k | x) / (2π r_k)`` (the Jacobian of (r, phi, b) → (x, y,
     theta) is r), so the importance weight towards ``Π_k p(z_k | x)`` is
@@ -176,7 +198,8 @@ def reading_candidates(
     k = z.shape[0]
     m = n_candidates
     anchor = rng.integers(0, k, size=m)
-    r = np.maximum(z[anchor, 0] + sensor.sigma_range * rng.standard_normal(m), 0.0)
+    r_z = z[anchor, 0]
+    r = np.maximum(r_z + sensor.range_sigmas(r_z) * rng.standard_normal(m), 0.0)
     b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
     phi = np.pi - 2.0 * np.pi * rng.random(m)  # world bearing from robot to landmark
     poses = np.empty((m, 3))
@@ -204,7 +227,8 @@ def _ambiguous_candidates(
     """:func:`reading_candidates` for rows sorted by reading (see :func:`group_rows`)."""
     g = rng.integers(0, starts.shape[0], size=m)
     anchor = starts[g] + rng.integers(0, counts[g])
-    r = np.maximum(z[anchor, 0] + sensor.sigma_range * rng.standard_normal(m), 0.0)
+    r_z = z[anchor, 0]
+    r = np.maximum(r_z + sensor.range_sigmas(r_z) * rng.standard_normal(m), 0.0)
     b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
     phi = np.pi - 2.0 * np.pi * rng.random(m)
     poses = np.empty((m, 3))
