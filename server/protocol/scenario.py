@@ -25,6 +25,10 @@ Files (extra columns and extra files are ignored):
                            ``sensor`` {max_range, min_range, fov_deg, sigma_range,
                            sigma_bearing_deg}, ``odometry`` {sigma_xy, sigma_theta_deg}.
                            ``fov_deg`` is the full horizontal field of view (90 = +-45 deg).
+                           ``sensor`` may also hold ``sigma_range_per_m`` (m per m, finite,
+                           >= 0, default 0): a reading of measured range r then has range
+                           sigma ``hypot(sigma_range, sigma_range_per_m * r)`` (a camera's
+                           range noise grows with range).
 
 A malformed scenario raises :class:`ScenarioError`, whose message names the file, the line
 (1-based, the header is line 1) and the problem.
@@ -68,6 +72,9 @@ class SensorSpec:
     fov_deg: float = 90.0
     sigma_range: float = 0.008
     sigma_bearing_deg: float = 1.0
+    sigma_range_per_m: float = 0.0
+    """Range-proportional range noise: a reading of measured range r has range sigma
+    ``hypot(sigma_range, sigma_range_per_m * r)``; optional in the file (default 0)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -162,6 +169,8 @@ ANGLE_TOLERANCE = 1e-9
 
 _CORE_KEYS = ("dt", "n_steps", "room", "sensor", "odometry")
 _SENSOR_KEYS = ("max_range", "min_range", "fov_deg", "sigma_range", "sigma_bearing_deg")
+_SENSOR_OPTIONAL = {"sigma_range_per_m": 0.0}
+"""Optional sensor keys and their defaults; written only when not the default."""
 _ODOMETRY_KEYS = ("sigma_xy", "sigma_theta_deg")
 _INT_RE = re.compile(r"[+-]?[0-9]+")
 
@@ -353,11 +362,17 @@ def _read_json(
 
     sensor_obj = _json_object(doc, "sensor")
     s = {key: _json_number(sensor_obj, key, "sensor ") for key in _SENSOR_KEYS}
+    for key, default in _SENSOR_OPTIONAL.items():
+        s[key] = _json_number(sensor_obj, key, "sensor ") if key in sensor_obj else default
     _json_check(s["min_range"] >= 0, "sensor 'min_range' must be >= 0")
     _json_check(s["max_range"] > s["min_range"], "sensor 'max_range' must exceed 'min_range'")
     _json_check(0 < s["fov_deg"] <= 360, "sensor 'fov_deg' must be in (0, 360]")
     _json_check(s["sigma_range"] >= 0, "sensor 'sigma_range' must be >= 0")
     _json_check(s["sigma_bearing_deg"] >= 0, "sensor 'sigma_bearing_deg' must be >= 0")
+    _json_check(
+        s["sigma_range_per_m"] >= 0,
+        f"sensor 'sigma_range_per_m' must be >= 0, got {s['sigma_range_per_m']!r}",
+    )
     sensor = SensorSpec(**s)
 
     odometry_obj = _json_object(doc, "odometry")
@@ -623,6 +638,17 @@ def _check_shape(name: str, array: FloatArray | IntArray, shape: tuple[int, ...]
         raise ValueError(f"{name} has shape {np.shape(array)}, expected {shape}")
 
 
+def _sensor_doc(sensor: SensorSpec) -> dict[str, float]:
+    doc = {key: float(getattr(sensor, key)) for key in _SENSOR_KEYS}
+    for key, default in _SENSOR_OPTIONAL.items():
+        value = float(getattr(sensor, key))
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"sensor.{key} must be finite and >= 0, got {value!r}")
+        if value != default:
+            doc[key] = value
+    return doc
+
+
 def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     """Write ``scenario`` into ``directory`` (created if missing) in the format above.
 
@@ -631,6 +657,7 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     the ``z`` and ``rssi`` columns only if some value is finite (NaN is an empty cell), the
     ``appearance`` column only if ``landmarks.appearance`` is set.
     groundtruth.csv is written only if present, and a stale one is removed otherwise.
+    The sensor's optional ``sigma_range_per_m`` is written only when it is not 0.
     Raises ValueError if arrays have inconsistent shapes or ``meta`` repeats a core key.
     """
     root = Path(directory)
@@ -670,7 +697,7 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
         "dt": float(scenario.dt),
         "n_steps": int(n),
         "room": [float(v) for v in scenario.room],
-        "sensor": {key: float(getattr(scenario.sensor, key)) for key in _SENSOR_KEYS},
+        "sensor": _sensor_doc(scenario.sensor),
         "odometry": {key: float(getattr(scenario.odometry_noise, key)) for key in _ODOMETRY_KEYS},
     }
     doc.update(scenario.meta)

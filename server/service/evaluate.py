@@ -200,6 +200,7 @@ def base_config(scenario: Scenario) -> LocalizerConfig:
             fov=float(np.deg2rad(s.fov_deg)),
             sigma_range=s.sigma_range,
             sigma_bearing=float(np.deg2rad(s.sigma_bearing_deg)),
+            sigma_range_per_m=s.sigma_range_per_m,
         ),
         ir=ir,
         radio=radio,
@@ -209,9 +210,9 @@ def base_config(scenario: Scenario) -> LocalizerConfig:
 def scaled_config(
     base: LocalizerConfig, *, sensor_sigma_scale: float = 1.0, odometry_sigma_scale: float = 1.0
 ) -> LocalizerConfig:
-    """``base`` with its range and bearing sigmas times ``sensor_sigma_scale`` and its
-    odometry sigmas times ``odometry_sigma_scale`` (each finite and positive, else
-    ValueError)."""
+    """``base`` with its range and bearing sigmas (both range terms) times
+    ``sensor_sigma_scale`` and its odometry sigmas times ``odometry_sigma_scale`` (each
+    finite and positive, else ValueError)."""
     for name, value in (
         ("sensor_sigma_scale", sensor_sigma_scale),
         ("odometry_sigma_scale", odometry_sigma_scale),
@@ -225,6 +226,7 @@ def scaled_config(
                 base.sensor,
                 sigma_range=base.sensor.sigma_range * sensor_sigma_scale,
                 sigma_bearing=base.sensor.sigma_bearing * sensor_sigma_scale,
+                sigma_range_per_m=base.sensor.sigma_range_per_m * sensor_sigma_scale,
             ),
         )
     if odometry_sigma_scale != 1.0:
