@@ -37,14 +37,20 @@ How the scenario is made (:func:`read_mrclam`):
   longest kept range rounded up to 0.5 m, ``fov_deg`` twice the widest kept bearing rounded
   up to 5 deg, ``min_range`` 0.
 - **Noise.** By default nominal, never from the ground truth (a real user has none):
-  :data:`NOMINAL_SIGMA_RANGE_M`, :data:`NOMINAL_SIGMA_BEARING_DEG`, and odometry sigmas per
+  :data:`NOMINAL_SIGMA_RANGE_M` plus :data:`NOMINAL_SIGMA_RANGE_PER_M` of the range
+  (``sigma_range_per_m``: a camera's range noise grows with range),
+  :data:`NOMINAL_SIGMA_BEARING_DEG`, and odometry sigmas per
   step of :data:`NOMINAL_ODOMETRY_XY_PER_M` per metre and
   :data:`NOMINAL_ODOMETRY_THETA_PER_RAD` per radian of the 95th-percentile commanded
   increment of a step, with floors :data:`MIN_SIGMA_XY_M` and :data:`MIN_SIGMA_THETA_DEG`.
   ``meta["noise"]`` is ``"nominal"``. With ``estimate_noise=True`` the sigmas are estimated
   against the ground truth instead (an analysis option; ``meta["noise"]`` is ``"estimated
-  against ground truth"``): range and bearing as robust sigmas (1.4826 x MAD) of the
-  residuals at the true pose interpolated at each reading's own time; odometry as the
+  against ground truth"``): bearing as the robust sigma (1.4826 x MAD) of the residuals
+  at the true pose interpolated at each reading's own time; range as the two terms of
+  ``sigma(r)² = sigma_range² + (sigma_range_per_m r)²`` fitted by non-negative weighted
+  least squares to the robust sigmas (1.4826 x the median absolute deviation from the
+  overall median) of the residuals in :data:`RANGE_BINS` equal-count bins of measured
+  range (``meta["noise_detail"]["range_bins"]``); odometry as the
   larger of the robust sigma of the per-step increment residuals and that of the 1 s
   (non-overlapping window) residuals divided by sqrt(steps per window), which is what a
   per-step sigma must be for independent noise to explain the 1 s error.
@@ -89,6 +95,12 @@ ROOM_MARGIN_M = 1.0
 GAP_REPORT_S = 0.5
 """Command gaps longer than this are counted in :class:`ImportReport` (they hold anyway)."""
 NOMINAL_SIGMA_RANGE_M = 0.10
+NOMINAL_SIGMA_RANGE_PER_M = 0.05
+"""Nominal range-proportional range noise: 5 % of the range, a round relative error for a
+camera that ranges a target from its apparent size (the relative range error is the
+relative error of the size in pixels, a pixel or so on a target tens of pixels tall). A
+reading of range r has sigma ``hypot(NOMINAL_SIGMA_RANGE_M, 0.05 r)``: 0.10 m up to about
+1 m, 0.27 m at 5 m. Not fitted to the ground truth."""
 NOMINAL_SIGMA_BEARING_DEG = 2.5
 NOMINAL_ODOMETRY_XY_PER_M = 0.2
 """Nominal odometry sigma of dx and dy: 0.2 m per metre driven (commanded velocities, no
@@ -97,6 +109,10 @@ NOMINAL_ODOMETRY_THETA_PER_RAD = 0.2
 MIN_SIGMA_XY_M = 0.005
 MIN_SIGMA_THETA_DEG = 1.0
 MAD_TO_SIGMA = 1.4826
+RANGE_BINS = 10
+"""Equal-count bins of measured range for the estimated range noise (fewer when there are
+fewer than :data:`MIN_BIN_READINGS` readings a bin)."""
+MIN_BIN_READINGS = 30
 
 BARCODES = "Barcodes.dat"
 LANDMARKS = "Landmark_Groundtruth.dat"
@@ -424,10 +440,11 @@ def read_mrclam(
         sigmas, noise = _estimated_noise(
             landmarks, gt, observations, meas[keep, 0][order], odometry, truth, dt
         )
-        sigma_range, sigma_bearing_deg, sigma_xy, sigma_theta_deg = sigmas
+        sigma_range, sigma_range_per_m, sigma_bearing_deg, sigma_xy, sigma_theta_deg = sigmas
         label = "estimated against ground truth"
     else:
         sigma_range, sigma_bearing_deg = NOMINAL_SIGMA_RANGE_M, NOMINAL_SIGMA_BEARING_DEG
+        sigma_range_per_m = NOMINAL_SIGMA_RANGE_PER_M
         step_dist = np.hypot(odometry[1:, 0], odometry[1:, 1])
         step_turn = np.abs(odometry[1:, 2])
         p95_dist = float(np.percentile(step_dist, 95)) if step_dist.size else 0.0
@@ -439,6 +456,7 @@ def read_mrclam(
         label = "nominal"
         noise = {
             "range_sigma_m": NOMINAL_SIGMA_RANGE_M,
+            "range_sigma_per_m": NOMINAL_SIGMA_RANGE_PER_M,
             "bearing_sigma_deg": NOMINAL_SIGMA_BEARING_DEG,
             "odometry_xy_per_m": NOMINAL_ODOMETRY_XY_PER_M,
             "odometry_theta_per_rad": NOMINAL_ODOMETRY_THETA_PER_RAD,
@@ -468,6 +486,7 @@ def read_mrclam(
             fov_deg=fov_deg,
             sigma_range=float(sigma_range),
             sigma_bearing_deg=float(sigma_bearing_deg),
+            sigma_range_per_m=float(sigma_range_per_m),
         ),
         odometry_noise=OdometrySpec(
             sigma_xy=float(sigma_xy), sigma_theta_deg=float(sigma_theta_deg)
@@ -493,9 +512,9 @@ def _estimated_noise(
     odometry: FloatArray,
     truth: FloatArray,
     dt: float,
-) -> tuple[tuple[float, float, float, float], dict[str, Any]]:
-    """(sigma_range, sigma_bearing_deg, sigma_xy, sigma_theta_deg) against the ground truth,
-    and the figures behind them (see the module docstring)."""
+) -> tuple[tuple[float, float, float, float, float], dict[str, Any]]:
+    """(sigma_range, sigma_range_per_m, sigma_bearing_deg, sigma_xy, sigma_theta_deg)
+    against the ground truth, and the figures behind them (see the module docstring)."""
     if observations.landmark_id.size == 0:
         raise ValueError("no landmark readings to estimate the sensor noise from")
     pose = interpolate_poses(gt[:, 0], gt[:, 1:], reading_t)
@@ -504,7 +523,9 @@ def _estimated_noise(
     dx, dy = lm[:, 0] - pose[:, 0], lm[:, 1] - pose[:, 1]
     range_res = observations.range - np.hypot(dx, dy)
     bearing_res = _wrap(observations.bearing - (np.arctan2(dy, dx) - pose[:, 2]))
-    sigma_range = _robust_sigma(range_res)
+    sigma_range_overall = _robust_sigma(range_res)
+    sigma_range, sigma_range_per_m, bins = range_noise_terms(observations.range, range_res)
+    range_sigmas = np.hypot(sigma_range, sigma_range_per_m * observations.range)
     sigma_bearing = _robust_sigma(bearing_res)
 
     true_inc = np.zeros_like(odometry)
@@ -538,15 +559,78 @@ def _estimated_noise(
     sigma_theta = max(step_theta, win_theta, 1e-6)
     detail = {
         "range_sigma_m": sigma_range,
+        "range_sigma_per_m": sigma_range_per_m,
+        "range_sigma_overall_m": sigma_range_overall,
+        "range_bins": bins,
         "range_bias_m": float(np.median(range_res)),
-        "range_beyond_3_sigma": float(np.mean(np.abs(range_res) > 3 * sigma_range)),
+        "range_beyond_3_sigma": float(np.mean(np.abs(range_res) > 3 * range_sigmas)),
         "bearing_sigma_deg": math.degrees(sigma_bearing),
         "bearing_bias_deg": math.degrees(float(np.median(bearing_res))),
         "odometry_step_sigma_xy_m": step_xy,
         "odometry_step_sigma_theta_deg": math.degrees(step_theta),
         "odometry_1s_sigma_xy_m_per_sqrt_step": win_xy,
         "odometry_1s_sigma_theta_deg_per_sqrt_step": math.degrees(win_theta),
-        "method": "robust sigma (1.4826 x MAD); odometry the larger of per-step and 1 s / sqrt(n)",
+        "method": (
+            "robust sigma (1.4826 x MAD); range sigma(r)^2 = a^2 + (b r)^2 by non-negative "
+            "least squares on the robust sigmas of range bins; odometry the larger of "
+            "per-step and 1 s / sqrt(n)"
+        ),
     }
-    sigmas = (sigma_range, math.degrees(sigma_bearing), sigma_xy, math.degrees(sigma_theta))
+    sigmas = (
+        sigma_range,
+        sigma_range_per_m,
+        math.degrees(sigma_bearing),
+        sigma_xy,
+        math.degrees(sigma_theta),
+    )
     return sigmas, detail
+
+
+def range_noise_terms(
+    measured_range: FloatArray, residuals: FloatArray
+) -> tuple[float, float, list[dict[str, float]]]:
+    """``(sigma_range, sigma_range_per_m, bins)`` of range residuals (M,) against their
+    measured ranges (M,): ``sigma(r)² = a² + (b r)²`` fitted to the robust sigma of each
+    equal-count bin of measured range (1.4826 x the median absolute deviation from the
+    overall median, so a bias that varies with range counts as noise), by least squares
+    weighted by the bin counts with a, b >= 0. ``bins``: per bin its median range, robust
+    sigma and count."""
+    r = np.asarray(measured_range, dtype=np.float64)
+    res = np.asarray(residuals, dtype=np.float64)
+    if r.size == 0:
+        return math.nan, math.nan, []
+    n_bins = max(1, min(RANGE_BINS, r.size // MIN_BIN_READINGS))
+    order = np.argsort(r, kind="stable")
+    center = float(np.median(res))
+    bins: list[dict[str, float]] = []
+    for part in np.array_split(order, n_bins):
+        bins.append(
+            {
+                "range_m": float(np.median(r[part])),
+                "sigma_m": float(MAD_TO_SIGMA * np.median(np.abs(res[part] - center))),
+                "count": float(part.size),
+            }
+        )
+    w = np.array([b["count"] for b in bins])
+    x = np.array([b["range_m"] for b in bins]) ** 2
+    y = np.array([b["sigma_m"] for b in bins]) ** 2
+    a2, b2 = _nonnegative_line(x, y, w)
+    return math.sqrt(a2), math.sqrt(b2), bins
+
+
+def _nonnegative_line(x: FloatArray, y: FloatArray, w: FloatArray) -> tuple[float, float]:
+    """Weighted least squares ``y ≈ a + b x`` with a, b >= 0 (two parameters: the
+    unconstrained fit, else the better of the two one-parameter fits on the boundary)."""
+    sw = float(w.sum())
+    xm, ym = float(w @ x) / sw, float(w @ y) / sw
+    sxx = float(w @ (x - xm) ** 2)
+    if sxx > 0:
+        b = float(w @ ((x - xm) * (y - ym))) / sxx
+        a = ym - b * xm
+        if a >= 0 and b >= 0:
+            return a, b
+    candidates = [(max(ym, 0.0), 0.0)]  # b = 0: the weighted mean
+    wxx = float(w @ (x * x))
+    if wxx > 0:
+        candidates.append((0.0, max(float(w @ (x * y)) / wxx, 0.0)))  # a = 0
+    return min(candidates, key=lambda ab: float(w @ (y - ab[0] - ab[1] * x) ** 2))
