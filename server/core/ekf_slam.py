@@ -823,7 +823,6 @@ class EkfSlam:
         Iterated EKF: x_{i+1} = x₀ + K_i (z − h(x_i) − H_i (x₀ − x_i)), K_i = P H_iᵀ S_i⁻¹;
         only the 3 + 2k touched entries are re-linearized, each pass costs O(n k).
         """
-        k = rows.shape[0]
         cols = self._touched(rows)
         P = self._P
         P_c = P[:, cols]  # P Eᵀ (n, 3 + 2k), E selecting the touched entries
