@@ -16,7 +16,9 @@ from server.protocol.mrclam import (
     MAD_TO_SIGMA,
     NOMINAL_SIGMA_BEARING_DEG,
     NOMINAL_SIGMA_RANGE_M,
+    NOMINAL_SIGMA_RANGE_PER_M,
     MrclamError,
+    range_noise_terms,
     read_mrclam,
 )
 from server.protocol.scenario import read_scenario
@@ -184,11 +186,16 @@ def test_default_noise_is_nominal_and_estimated_noise_says_so(
     sc, _ = read_mrclam(dataset, 1)
     assert sc.meta["noise"] == "nominal"
     assert sc.sensor.sigma_range == NOMINAL_SIGMA_RANGE_M
+    assert sc.sensor.sigma_range_per_m == NOMINAL_SIGMA_RANGE_PER_M == 0.05
+    assert sc.meta["noise_detail"]["range_sigma_per_m"] == NOMINAL_SIGMA_RANGE_PER_M
     assert sc.sensor.sigma_bearing_deg == NOMINAL_SIGMA_BEARING_DEG
     est, _ = read_mrclam(dataset, 1, estimate_noise=True)
     assert est.meta["noise"] == "estimated against ground truth"
-    # the range residuals are exactly +-0.05 m: median 0, MAD 0.05
+    # the range residuals are exactly +-0.05 m: median 0, MAD 0.05; 8 readings make one
+    # range bin, so no range-proportional term
     assert est.sensor.sigma_range == pytest.approx(MAD_TO_SIGMA * 0.05, rel=1e-6)
+    assert est.sensor.sigma_range_per_m == 0.0
+    assert len(est.meta["noise_detail"]["range_bins"]) == 1
     assert est.sensor.sigma_bearing_deg < 1e-4  # bearings exact
     assert est.meta["citation"].startswith("K. Y. K. Leung")
     out = tmp_path / "est"
@@ -205,6 +212,31 @@ def test_default_noise_is_nominal_and_estimated_noise_says_so(
     }
     back = read_scenario(out)
     assert back.sensor.sigma_range == pytest.approx(MAD_TO_SIGMA * 0.05, rel=1e-6)
+    nominal = tmp_path / "nominal"
+    assert main(["import", "mrclam", str(dataset), "--robot", "1", str(nominal)]) == 0
+    assert json.loads((nominal / "scenario.json").read_text())["sensor"][
+        "sigma_range_per_m"
+    ] == pytest.approx(NOMINAL_SIGMA_RANGE_PER_M)
+    assert read_scenario(nominal).sensor.sigma_range_per_m == NOMINAL_SIGMA_RANGE_PER_M
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "tol_a"),
+    # over 20 seeds the intercept is off by up to 0.036, 0.041, 0.004 and 0.023 (it is
+    # poorly determined where the range term dominates), the per-metre term by < 0.0025
+    [(0.05, 0.04, 0.045), (0.0, 0.06, 0.05), (0.08, 0.0, 0.006), (0.10, 0.05, 0.03)],
+)
+def test_range_noise_terms_recover_a_range_proportional_noise(
+    a: float, b: float, tol_a: float
+) -> None:
+    rng = np.random.default_rng(17)
+    r = rng.uniform(0.8, 7.0, 20000)
+    res = 0.03 + rng.standard_normal(r.size) * np.hypot(a, b * r)  # a constant bias is ignored
+    sigma_range, per_m, bins = range_noise_terms(r, res)
+    assert len(bins) == 10 and sum(x["count"] for x in bins) == r.size
+    assert sigma_range == pytest.approx(a, abs=tol_a)
+    assert per_m == pytest.approx(b, abs=0.004)
+    assert sigma_range >= 0 and per_m >= 0
 
 
 def _replace_line(path: Path, line: int, text: str) -> None:
@@ -357,3 +389,5 @@ def test_real_dataset_6_imports_into_a_valid_scenario(robot: int, tmp_path: Path
     assert est.meta["noise"] == "estimated against ground truth"
     assert est.odometry_noise.sigma_xy < 0.005
     assert 0.03 < est.sensor.sigma_range < 0.3 and est.sensor.sigma_bearing_deg < 3.0
+    # the camera's range noise grows with range (robot 1 about 1 cm/m, robot 2 about 5 cm/m)
+    assert 0.005 < est.sensor.sigma_range_per_m < 0.1

@@ -663,6 +663,18 @@ def _json_set(value: object, *path: str) -> Callable[[dict[str, object]], None]:
         (_json_set("6", "sensor", "max_range"), "sensor 'max_range' must be a number"),
         (_json_set(0.05, "sensor", "max_range"), "'max_range' must exceed 'min_range'"),
         (_json_set(-1.0, "odometry", "sigma_xy"), "odometry 'sigma_xy' must be >= 0"),
+        (
+            _json_set(-0.01, "sensor", "sigma_range_per_m"),
+            "sensor 'sigma_range_per_m' must be >= 0, got -0.01",
+        ),
+        (
+            _json_set("0.05", "sensor", "sigma_range_per_m"),
+            "sensor 'sigma_range_per_m' must be a number, got str",
+        ),
+        (
+            _json_set(True, "sensor", "sigma_range_per_m"),
+            "sensor 'sigma_range_per_m' must be a number, got bool",
+        ),
     ],
 )
 def test_bad_scenario_json(
@@ -681,3 +693,41 @@ def test_bad_scenario_json(
 def test_json_nan_is_rejected_for_core_numbers(tmp_path: Path) -> None:
     text = json.dumps(JSON_DOC).replace('"dt": 0.1', '"dt": NaN')
     expect_error(with_file(tmp_path, "scenario.json", text), "scenario.json", None, "finite")
+
+
+def test_sigma_range_per_m_is_optional_and_defaults_to_zero(tmp_path: Path) -> None:
+    assert read_scenario(make_dir(tmp_path / "s")).sensor.sigma_range_per_m == 0.0
+
+
+def test_sigma_range_per_m_round_trips_and_is_written_only_when_set(tmp_path: Path) -> None:
+    scenario = read_scenario(make_dir(tmp_path / "a"))
+    write_scenario(tmp_path / "b", scenario)
+    written = json.loads((tmp_path / "b/scenario.json").read_text())
+    assert "sigma_range_per_m" not in written["sensor"]
+    per_m = replace(scenario, sensor=replace(scenario.sensor, sigma_range_per_m=0.0437))
+    write_scenario(tmp_path / "c", per_m)
+    doc = json.loads((tmp_path / "c/scenario.json").read_text())
+    assert doc["sensor"]["sigma_range_per_m"] == 0.0437
+    again = read_scenario(tmp_path / "c")
+    assert again.sensor == per_m.sensor
+
+
+@pytest.mark.parametrize("text", ["NaN", "Infinity", "-Infinity"])
+def test_sigma_range_per_m_must_be_finite(tmp_path: Path, text: str) -> None:
+    doc = json.dumps(JSON_DOC).replace(
+        '"sigma_bearing_deg": 1.0', f'"sigma_bearing_deg": 1.0, "sigma_range_per_m": {text}'
+    )
+    expect_error(
+        with_file(tmp_path, "scenario.json", doc),
+        "scenario.json",
+        None,
+        "sensor 'sigma_range_per_m' must be finite",
+    )
+
+
+@pytest.mark.parametrize("value", [-0.1, math.nan, math.inf])
+def test_write_rejects_a_bad_sigma_range_per_m(tmp_path: Path, value: float) -> None:
+    scenario = read_scenario(make_dir(tmp_path / "a"))
+    bad = replace(scenario, sensor=replace(scenario.sensor, sigma_range_per_m=value))
+    with pytest.raises(ValueError, match="sigma_range_per_m must be finite and >= 0"):
+        write_scenario(tmp_path / "b", bad)

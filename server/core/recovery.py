@@ -169,9 +169,9 @@ def reading_candidates(
     Each candidate picks one reading k at random (the *anchor*), perturbs its range and
     bearing by the sensor noise (the range sigma at its measured range) and a uniform
     world bearing phi, which gives the position ``l_k - r (cos phi, sin phi)`` and the
-    heading ``phi - b``. In pose space that proposal
-    has density ``(1/K) Σ_k p(z_k | x) / (2π r_k)`` (the Jacobian of (r, phi, b) → (x, y,
-    theta) is r), so the importance weight towards ``Π_k p(z_k | x)`` is
+    heading ``phi - b``. In pose space that proposal has density ``(1/K) Σ_k p(z_k | x) /
+    (2π r_k)`` (the Jacobian of (r, phi, b) → (x, y, theta) is r), so the importance weight
+    towards ``Π_k p(z_k | x)`` is
 
         log w = Σ_k log p(z_k | x) - logsumexp_k(log p(z_k | x) - log r_k)   (+ const).
 

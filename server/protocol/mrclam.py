@@ -50,7 +50,8 @@ How the scenario is made (:func:`read_mrclam`):
   ``sigma(r)² = sigma_range² + (sigma_range_per_m r)²`` fitted by non-negative weighted
   least squares to the robust sigmas (1.4826 x the median absolute deviation from the
   overall median) of the residuals in :data:`RANGE_BINS` equal-count bins of measured
-  range (``meta["noise_detail"]["range_bins"]``); odometry as the
+  range, against each bin's mean squared range (``meta["noise_detail"]["range_bins"]``;
+  see :func:`range_noise_terms`); odometry as the
   larger of the robust sigma of the per-step increment residuals and that of the 1 s
   (non-overlapping window) residuals divided by sqrt(steps per window), which is what a
   per-step sigma must be for independent noise to explain the 1 s error.
@@ -592,9 +593,10 @@ def range_noise_terms(
     """``(sigma_range, sigma_range_per_m, bins)`` of range residuals (M,) against their
     measured ranges (M,): ``sigma(r)² = a² + (b r)²`` fitted to the robust sigma of each
     equal-count bin of measured range (1.4826 x the median absolute deviation from the
-    overall median, so a bias that varies with range counts as noise), by least squares
-    weighted by the bin counts with a, b >= 0. ``bins``: per bin its median range, robust
-    sigma and count."""
+    overall median, so a bias that varies with range counts as noise) against the bin's
+    mean squared range, by least squares weighted by the bin counts with a, b >= 0 (where
+    the range term dominates, a is poorly determined: a few cm on 20 000 readings).
+    ``bins``: per bin its median range, robust sigma and count."""
     r = np.asarray(measured_range, dtype=np.float64)
     res = np.asarray(residuals, dtype=np.float64)
     if r.size == 0:
@@ -603,7 +605,9 @@ def range_noise_terms(
     order = np.argsort(r, kind="stable")
     center = float(np.median(res))
     bins: list[dict[str, float]] = []
+    mean_r2: list[float] = []
     for part in np.array_split(order, n_bins):
+        mean_r2.append(float(np.mean(r[part] ** 2)))
         bins.append(
             {
                 "range_m": float(np.median(r[part])),
@@ -611,9 +615,9 @@ def range_noise_terms(
                 "count": float(part.size),
             }
         )
-    w = np.array([b["count"] for b in bins])
-    x = np.array([b["range_m"] for b in bins]) ** 2
+    x = np.array(mean_r2)
     y = np.array([b["sigma_m"] for b in bins]) ** 2
+    w = np.array([b["count"] for b in bins])
     a2, b2 = _nonnegative_line(x, y, w)
     return math.sqrt(a2), math.sqrt(b2), bins
 
