@@ -455,7 +455,7 @@ class EkfSlam:
         """Block-diagonal R (2k, 2k) of readings z (k, 2)."""
         k = z.shape[0]
         if self.sensor.sigma_range_per_m == 0.0:
-            return np.kron(np.eye(k), self.R)
+            return np.asarray(np.kron(np.eye(k), self.R), dtype=np.float64)
         R = np.zeros((2 * k, 2 * k))
         i = np.arange(k)
         R[2 * i, 2 * i] = self.sensor.range_sigmas(z[:, 0]) ** 2
