@@ -179,6 +179,35 @@ def test_wildcard_subscription_gets_matching_keys_only(pair: tuple[AnyBus, AnyBu
     assert wait_for(lambda: b.received - received0 == 3 + 1 + 1 + 6)
 
 
+def test_one_publishers_samples_on_several_subscriptions_arrive_in_publication_order(
+    pair: tuple[AnyBus, AnyBus],
+) -> None:
+    """A robot publishes odom, landmarks and beacons of a step in that order; the server has
+    one subscription per topic. Their callbacks must see the samples in publication order
+    across the subscriptions (zenoh-python's default runs each subscription's callback on
+    a thread of its own, which reordered them under load: a step's beacons handled after
+    the next step's odometry, dropped as late)."""
+    a, b = pair
+    order: list[bytes] = []
+    lock = threading.Lock()
+
+    def record(sample: Sample) -> None:
+        with lock:
+            order.append(sample.payload)
+
+    for topic in ("odom", "landmarks", "beacons"):
+        b.subscribe(f"order/robot/r1/{topic}", record)
+    sync(a, b)
+    sent = []
+    for step in range(600):
+        for topic in ("odom", "landmarks", "beacons"):
+            payload = f"{step}:{topic}".encode()
+            a.publish(f"order/robot/r1/{topic}", payload)
+            sent.append(payload)
+    assert wait_for(lambda: len(order) == len(sent))
+    assert order == sent
+
+
 def test_closed_subscription_stops_delivery(pair: tuple[AnyBus, AnyBus]) -> None:
     a, b = pair
     kept, dropped = Inbox(), Inbox()

@@ -16,7 +16,9 @@ raise ValueError before anything reaches zenoh; after :meth:`ZenohBus.close`, pu
 or declaring raises RuntimeError; an empty encoding string is sent as zenoh's default
 (``zenoh/bytes``) and received back as ``""``; with ``max_payload_bytes`` set, a sample
 over it is dropped by every subscription before its payload leaves zenoh's buffer (the
-subscription's ``on_oversize(key, size)`` hears of it).
+subscription's ``on_oversize(key, size)`` hears of it); one publisher's samples reach
+the callbacks of every subscription in the order they were published (subscription
+callbacks run on the receiving Zenoh thread, not on a thread per subscription).
 """
 
 from __future__ import annotations
@@ -316,7 +318,13 @@ class ZenohBus:
             except Exception:
                 logger.exception("subscriber callback for %r failed", key_expr)
 
-        return self._declare(decl, lambda: self._session.declare_subscriber(key_expr, on_sample))
+        # indirect=False: the callback runs on the Zenoh thread that received the sample.
+        # zenoh-python's default gives each subscription a Python thread of its own, and
+        # then one publisher's samples on two subscriptions (a robot's beacons, then its
+        # next odometry) reach their callbacks in either order. Callbacks here only hand
+        # the sample on (a queue put, a counter), so the network thread is not held up.
+        handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        return self._declare(decl, lambda: self._session.declare_subscriber(key_expr, handler))
 
     # -- query/reply -----------------------------------------------------------------------
 
