@@ -1,13 +1,17 @@
 """Helpers shared by the service tests (tests/test_service.py) and the reliability tests:
 a seeded world's map in a real SQLite store, and polling for a condition (the one
-``wait_for`` of the suite, with a timeout generous enough for a busy machine)."""
+``wait_for`` of the suite, with a timeout generous enough for a busy machine); and where
+the real-data tests find UTIAS MRCLAM dataset 6 (:data:`MRCLAM_DIR`, :data:`needs_mrclam`)."""
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
+
+import pytest
 
 from server.protocol.scenario import Scenario
 from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
@@ -70,3 +74,24 @@ def make_store(path: Path, world: Scenario, *, beacons: bool = True) -> SqliteSt
                 BeaconRecord(id=bid, x=float(xy[0]), y=float(xy[1]), radius=float(r), kind="ir"),
             )
     return store
+
+
+def _mrclam_dir() -> Path:
+    """BEACONLOC_MRCLAM_DIR, else ``shared/datasets/mrclam/MRCLAM_Dataset6`` beside the
+    repository (``parents[2]`` of this file in a checkout at /work/main; one level up in a
+    worktree)."""
+    if "BEACONLOC_MRCLAM_DIR" in os.environ:
+        return Path(os.environ["BEACONLOC_MRCLAM_DIR"])
+    here = Path(__file__).resolve()
+    candidates = [
+        p / "shared" / "datasets" / "mrclam" / "MRCLAM_Dataset6" for p in here.parents[2:4]
+    ]
+    return next((c for c in candidates if c.is_dir()), candidates[0])
+
+
+MRCLAM_DIR = _mrclam_dir()
+"""UTIAS MRCLAM dataset 6 (real recorded robots), for the tests that read it."""
+needs_mrclam = pytest.mark.skipif(
+    not (MRCLAM_DIR / "Barcodes.dat").is_file(),
+    reason=f"MRCLAM dataset 6 not found at {MRCLAM_DIR} (set BEACONLOC_MRCLAM_DIR)",
+)

@@ -6,11 +6,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from server.cli import main
 from server.experiments.bench_real import jumps, robots_in
-from tests.test_mrclam import REAL, make_dataset
+from tests.support import MRCLAM_DIR as REAL
+from tests.support import needs_mrclam
+from tests.test_mrclam import make_dataset
 
 
 def test_jumps_and_bad_jumps() -> None:
@@ -42,10 +43,7 @@ def test_bench_real_on_a_synthetic_dataset(tmp_path: Path) -> None:
     assert main(["bench", "real", str(out)]) == 2  # no RobotN_Odometry.dat there
 
 
-@pytest.mark.skipif(
-    not (REAL / "Barcodes.dat").is_file(),
-    reason=f"MRCLAM dataset 6 not found at {REAL} (set BEACONLOC_MRCLAM_DIR)",
-)
+@needs_mrclam
 def test_bench_real_on_dataset_6_robot_1(tmp_path: Path) -> None:
     out = tmp_path / "out"
     args = ["bench", "real", str(REAL), "--robot", "1", "--seeds", "1", "--particles", "300"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from server.experiments.map_build import (
 from server.protocol.mapfile import read_map_file
 from server.protocol.mrclam import read_mrclam
 from server.protocol.scenario import read_scenario
+from tests.support import MRCLAM_DIR, needs_mrclam
 
 REQUIRED_KEYS = {
     "landmark_rmse_m",
@@ -251,26 +251,10 @@ def test_robust_default_survives_wrong_id_outliers(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- the real data
 
 
-def _real_dataset() -> Path:
-    """BEACONLOC_MRCLAM_DIR, else ``shared/datasets/mrclam/MRCLAM_Dataset6`` beside the
-    repository (as tests/test_mrclam.py finds it)."""
-    if "BEACONLOC_MRCLAM_DIR" in os.environ:
-        return Path(os.environ["BEACONLOC_MRCLAM_DIR"])
-    here = Path(__file__).resolve()
-    candidates = [
-        p / "shared" / "datasets" / "mrclam" / "MRCLAM_Dataset6" for p in here.parents[2:4]
-    ]
-    return next((c for c in candidates if c.is_dir()), candidates[0])
+REAL = MRCLAM_DIR
 
 
-REAL = _real_dataset()
-needs_real = pytest.mark.skipif(
-    not (REAL / "Barcodes.dat").is_file(),
-    reason=f"MRCLAM dataset 6 not found at {REAL} (set BEACONLOC_MRCLAM_DIR)",
-)
-
-
-@needs_real
+@needs_mrclam
 @pytest.mark.slow
 @pytest.mark.parametrize("robot", [1, 2])
 @pytest.mark.parametrize("estimate_noise", [False, True])
@@ -288,7 +272,7 @@ def test_real_robots_known_ids_map_does_not_diverge(robot: int, estimate_noise: 
     assert m["path_max_error_m"] < 1.6 and m["heading_mean_error_deg"] < 10.0
 
 
-@needs_real
+@needs_mrclam
 @pytest.mark.slow
 @pytest.mark.parametrize("robot", [1, 2])
 def test_real_robots_unknown_ids_association_errors_stay_bounded(robot: int) -> None:
@@ -304,7 +288,7 @@ def test_real_robots_unknown_ids_association_errors_stay_bounded(robot: int) -> 
         assert rate < 0.45, (clustered, rate)
 
 
-@needs_real
+@needs_mrclam
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,

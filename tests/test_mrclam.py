@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ from server.protocol.mrclam import (
     read_mrclam,
 )
 from server.protocol.scenario import read_scenario
+from tests.support import MRCLAM_DIR, needs_mrclam
 
 HEADER = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\r\n# test data\r\n"
 """Two comment lines: the first data line of every synthetic file is line 3."""
@@ -353,25 +353,10 @@ def test_too_short_an_overlap_is_an_error(dataset: Path) -> None:
 # --------------------------------------------------------------------------- the real data
 
 
-def _real_dataset() -> Path:
-    """BEACONLOC_MRCLAM_DIR, else ``shared/datasets/mrclam/MRCLAM_Dataset6`` beside the
-    repository (``parents[2]`` of this file in /work/main; one level up in a worktree)."""
-    if "BEACONLOC_MRCLAM_DIR" in os.environ:
-        return Path(os.environ["BEACONLOC_MRCLAM_DIR"])
-    here = Path(__file__).resolve()
-    candidates = [
-        p / "shared" / "datasets" / "mrclam" / "MRCLAM_Dataset6" for p in here.parents[2:4]
-    ]
-    return next((c for c in candidates if c.is_dir()), candidates[0])
+REAL = MRCLAM_DIR
 
 
-REAL = _real_dataset()
-
-
-@pytest.mark.skipif(
-    not (REAL / "Barcodes.dat").is_file(),
-    reason=f"MRCLAM dataset 6 not found at {REAL} (set BEACONLOC_MRCLAM_DIR)",
-)
+@needs_mrclam
 @pytest.mark.parametrize("robot", [1, 2])
 def test_real_dataset_6_imports_into_a_valid_scenario(robot: int, tmp_path: Path) -> None:
     out = tmp_path / f"robot{robot}"

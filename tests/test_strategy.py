@@ -372,7 +372,8 @@ def test_sensor_resetting_draws_nothing_from_a_reading_that_contradicts_the_beac
         assert in_scope.mean() > 0.9
 
 
-def test_min_support_is_relative_to_the_cues_not_their_absolute_level() -> None:
+def test_min_support_draws_nothing_when_the_cues_rule_out_the_readings() -> None:
+    """The share is of the readings' own candidates: cues of e^-8 everywhere leave none."""
     rng = np.random.default_rng(4)
     sensor = RangeBearingSensor()
     lm = np.array([[10.0, 3.0]])

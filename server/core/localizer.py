@@ -566,13 +566,10 @@ class Localizer:
         resampled = False
         w = np.exp(self.log_w)
         ess = 1.0 / float(np.dot(w, w))
-        new = (
-            self._injection_poses(n_inject, lm_xy, z, beacons, reading=reading)
-            if n_inject > 0
-            else None
-        )
-        n_inject = 0 if new is None else new.shape[0]  # none if the readings contradict
-        if new is not None and n_inject > 0:
+        if n_inject > 0:  # fewer (none) when the readings contradict the beacons
+            new = self._injection_poses(n_inject, lm_xy, z, beacons, reading=reading)
+            n_inject = new.shape[0]
+        if n_inject > 0:
             keep_idx = systematic_resample(w, n_target - n_inject, self.rng)
             self.poses = as_particles(np.concatenate([poses[keep_idx], new]))
             self.log_w = np.full(n_target, -np.log(n_target))

@@ -274,8 +274,7 @@ def sample_poses_from_readings(
         extra = extra_log_weight(poses)
         if min_support > 0.0:
             q = np.exp(normalize_log_weights(log_q))
-            with np.errstate(over="ignore"):
-                support = float(q @ np.exp(np.minimum(extra, 0.0)))
+            support = float(q @ np.exp(np.minimum(extra, 0.0)))
             if not support >= min_support:
                 return np.zeros((0, 3))
         log_q = log_q + extra
