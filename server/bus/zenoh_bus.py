@@ -321,8 +321,9 @@ class ZenohBus:
         # indirect=False: the callback runs on the Zenoh thread that received the sample.
         # zenoh-python's default gives each subscription a Python thread of its own, and
         # then one publisher's samples on two subscriptions (a robot's beacons, then its
-        # next odometry) reach their callbacks in either order. Callbacks here only hand
-        # the sample on (a queue put, a counter), so the network thread is not held up.
+        # next odometry) reach their callbacks in either order. The callbacks on this bus
+        # are short (the service bridge queues the payload; the viewer decodes a small
+        # message into its history), so the network thread is not held up.
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
         return self._declare(decl, lambda: self._session.declare_subscriber(key_expr, handler))
 
