@@ -15,6 +15,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from beaconloc.evaluate import base_config, prepare
 from clients.sim import SimConfig, simulate
 from clients.sim.sensors import landmark_readings
 from server.core.landmark_model import (
@@ -36,7 +37,6 @@ from server.core.localizer import (
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.recovery import reading_candidates, sample_poses_from_readings
 from server.protocol.scenario import Landmarks, Observations, Scenario
-from server.service.evaluate import base_config, prepare
 
 SENSOR = RangeBearingSensor(min_range=0.1)
 NO_BEACONS = BeaconReadings.none_detected(0)

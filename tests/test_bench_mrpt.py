@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from beaconloc.experiments import bench_mrpt as bm
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
-from server.experiments import bench_mrpt as bm
 from server.protocol.scenario import Scenario
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from server.cli import main
+from beaconloc.cli import main
 
 REQUIRED_KEYS = {
     "mean_position_error_m",
@@ -47,7 +47,7 @@ def scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_entry_point_lists_commands() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "server", "--help"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "beaconloc", "--help"], capture_output=True, text=True, check=True
     )
     for cmd in ("simulate", "evaluate", "reproduce", "bench"):
         assert cmd in out.stdout

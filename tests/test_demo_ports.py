@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import socket
 
-from server.demo import port_free
+from beaconloc.demo import port_free
 
 
 def _plain_bind_fails(port: int) -> bool:

@@ -11,17 +11,17 @@ from typing import Any
 import numpy as np
 import pytest
 
+from beaconloc.baseline import EkfTrace, evaluate_ekf, run_ekf
+from beaconloc.cli import main
+from beaconloc.evaluate import PreparedScenario, prepare
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
-from server.cli import main
 from server.core.ekf_localizer import CHI2_2DOF_999, EkfConfig, EkfLocalizer
 from server.core.landmark_model import RangeBearingSensor, measure
 from server.core.localizer import LandmarkReadings
 from server.core.maps import LandmarkMap
 from server.core.motion import OdometryNoise
 from server.core.se2 import compose, wrap_angle
-from server.service.baseline import EkfTrace, evaluate_ekf, run_ekf
-from server.service.evaluate import PreparedScenario, prepare
 
 LANDMARKS = LandmarkMap.from_arrays([10, 11, 12], [[3.0, 0.5], [4.0, -1.0], [2.0, 2.0]])
 START_COV = np.diag([0.05**2, 0.05**2, np.deg2rad(3.0) ** 2])

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.cli import main
+from beaconloc.baseline import evaluate_ekf
+from beaconloc.cli import main
+from beaconloc.evaluate import StartPose, base_config, evaluate, prepare, scaled_config
 from server.core.localizer import config_for_strategy
 from server.protocol.scenario import read_scenario
-from server.service.baseline import evaluate_ekf
-from server.service.evaluate import StartPose, base_config, evaluate, prepare, scaled_config
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 
+from beaconloc.evaluate import PreparedScenario, base_config, prepare
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.core.health import Health, HealthConfig, classify_health
@@ -26,7 +27,6 @@ from server.core.localizer import (
 )
 from server.core.maps import BeaconMap, LandmarkMap, Room
 from server.core.particles import gaussian_poses, uniform_in_disc
-from server.service.evaluate import PreparedScenario, base_config, prepare
 
 HUGE = 1e308
 

@@ -7,10 +7,10 @@ fails when the filter gets worse, not when a seed is unlucky.
 import numpy as np
 import pytest
 
+from beaconloc.evaluate import evaluate, prepare
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.core.metrics import position_errors
-from server.service.evaluate import evaluate, prepare
 
 
 @pytest.fixture(scope="module")

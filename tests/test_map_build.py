@@ -10,10 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.cli import main
-from server.core.ekf_slam import BY_GATE, NEW, REJECTED
-from server.experiments import bench_ekf
-from server.experiments.map_build import (
+from beaconloc.cli import main
+from beaconloc.experiments import bench_ekf
+from beaconloc.experiments.map_build import (
     MAP_BUILD_CONFIG,
     add_map_arguments,
     association_error_rate,
@@ -24,6 +23,7 @@ from server.experiments.map_build import (
     run,
     score,
 )
+from server.core.ekf_slam import BY_GATE, NEW, REJECTED
 from server.protocol.mapfile import read_map_file
 from server.protocol.mrclam import read_mrclam
 from server.protocol.scenario import read_scenario
@@ -51,7 +51,7 @@ def scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def map_cli(argv: list[str]) -> int:
-    """``beaconloc map ...`` as server/cli.py wires it (a ``map`` parser, then ``run``)."""
+    """``beaconloc map ...`` as beaconloc/cli.py wires it (a ``map`` parser, then ``run``)."""
     parser = argparse.ArgumentParser(prog="beaconloc map")
     add_map_arguments(parser)
     return run(parser.parse_args(argv))
@@ -197,19 +197,19 @@ def test_the_cli_entries_for_the_lead_wire_up(
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """The exact ``server/cli.py`` entries this module documents: ``map build`` and
+    """The exact ``beaconloc/cli.py`` entries this module documents: ``map build`` and
     ``bench ekf`` (set here, so the test holds before and after they are added)."""
-    from server import cli
+    from beaconloc import cli
 
     monkeypatch.setitem(
         cli.COMMANDS,
         "map",
-        ("server.experiments.map_build", "add_map_arguments", "run", "landmark maps (EKF-SLAM)"),
+        ("beaconloc.experiments.map_build", "add_map_arguments", "run", "landmark maps (EKF-SLAM)"),
     )
     monkeypatch.setitem(
         cli.BENCH,
         "ekf",
-        ("server.experiments.bench_ekf", "add_arguments", "run", "EKF-SLAM time vs landmarks"),
+        ("beaconloc.experiments.bench_ekf", "add_arguments", "run", "EKF-SLAM time vs landmarks"),
     )
     monkeypatch.setattr(bench_ekf, "_pin_one_core", lambda: "not pinned")
     out = tmp_path / "m.json"

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.cli import main
+from beaconloc.cli import main
 from server.protocol.mrclam import (
     MAD_TO_SIGMA,
     NOMINAL_SIGMA_BEARING_DEG,

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.cli import main
+from beaconloc.cli import main
+from beaconloc.evaluate import base_config, scaled_config
 from server.core.ekf_localizer import EkfConfig, EkfLocalizer
 from server.core.ekf_slam import EkfSlam
 from server.core.landmark_model import (
@@ -33,7 +34,6 @@ from server.core.recovery import (
 )
 from server.core.se2 import wrap_angle
 from server.protocol.scenario import read_scenario
-from server.service.evaluate import base_config, scaled_config
 
 FIXED = RangeBearingSensor(sigma_range=0.10, sigma_bearing=np.deg2rad(2.5))
 GROWING = replace(FIXED, sigma_range_per_m=0.05)

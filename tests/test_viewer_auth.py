@@ -664,7 +664,7 @@ def test_viewer_auth() -> None:
 
 
 def test_the_runner_wires_the_token_and_origins_into_the_viewer(tmp_path: Path) -> None:
-    from server.runner import _start_viewer
+    from beaconloc.runner import _start_viewer
     from server.settings import Settings
 
     settings = Settings(
@@ -687,7 +687,7 @@ def test_the_runner_wires_the_token_and_origins_into_the_viewer(tmp_path: Path) 
 
 
 def test_the_runner_does_not_serve_the_viewer_when_reads_need_the_token(tmp_path: Path) -> None:
-    from server.runner import _start_viewer
+    from beaconloc.runner import _start_viewer
     from server.settings import Settings
 
     settings = Settings(viewer_port=0, api_token=TOKEN, protect_reads=True)  # type: ignore[arg-type]
@@ -703,7 +703,7 @@ def test_an_empty_token_leaves_rest_and_the_viewer_open_alike() -> None:
     REST and the viewer (never a password that an empty sign-in would match)."""
     from pydantic import SecretStr
 
-    from server.runner import api_token
+    from beaconloc.runner import api_token
     from server.settings import Settings
 
     assert api_token(Settings(api_token=SecretStr(""))) is None

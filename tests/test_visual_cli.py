@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from beaconloc.cli import main
+from beaconloc.experiments.visual import to_world, visual_map_from_file
 from clients.camera import make_scene, render
 from clients.camera.frames import load_camera
 from clients.camera.frontend import extract
-from server.cli import main
 from server.core.visual import DescriptorIndex, VisualMatcher
-from server.experiments.visual import to_world, visual_map_from_file
 from server.protocol.mapfile import read_map_file
 from server.protocol.scenario import read_scenario
 

@@ -8,15 +8,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.sim.config import SimConfig
-from clients.sim.world import simulate
-from server.experiments.visual import (
+from beaconloc.experiments.visual import (
     FrameSet,
     build_visual_map,
     localize_visual,
     run_metrics,
     visual_map_of,
 )
+from clients.sim.config import SimConfig
+from clients.sim.world import simulate
 from server.protocol.scenario import Scenario
 
 

@@ -9,6 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from beaconloc.cli import main
+from beaconloc.experiments.bench_worlds import (
+    Run,
+    false_locks,
+    floor_sources,
+    informative_steps,
+    run_job,
+    score,
+)
 from clients.sim.worlds import (
     BEACON_KINDS,
     LANDMARK_LAYOUTS,
@@ -19,15 +28,6 @@ from clients.sim.worlds import (
     generate,
     in_free,
     with_kidnap,
-)
-from server.cli import main
-from server.experiments.bench_worlds import (
-    Run,
-    false_locks,
-    floor_sources,
-    informative_steps,
-    run_job,
-    score,
 )
 from server.protocol.scenario import read_scenario, write_scenario
 
@@ -264,4 +264,4 @@ def test_the_floor_digest_follows_the_imports_of_the_floor_runs() -> None:
     } <= names
     # and not what it never imports (a SLAM change must not recompute every floor)
     assert "server/core/ekf_slam.py" not in names
-    assert "server/experiments/map_build.py" not in names
+    assert "beaconloc/experiments/map_build.py" not in names

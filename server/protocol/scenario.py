@@ -19,7 +19,7 @@ Files (extra columns and extra files are ignored):
 ``observations.csv``       ``step,landmark_id,range,bearing``: zero or more readings at pose k.
                            ``landmark_id`` is the landmark truly seen (ground truth); where
                            landmarks share an appearance, a filter must be given only the
-                           appearance (see ``server.service.evaluate.prepare``).
+                           appearance (see ``beaconloc.evaluate.prepare``).
 ``beacon_detections.csv``  ``step,beacon_id`` and an optional ``rssi`` (dBm); optional file.
 ``scenario.json``          at least ``dt``, ``n_steps``, ``room`` = [xmin, ymin, xmax, ymax],
                            ``sensor`` {max_range, min_range, fov_deg, sigma_range,

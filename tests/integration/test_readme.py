@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from server.demo import http
-from server.experiments.stack import free_port
+from beaconloc.demo import http
+from beaconloc.experiments.stack import free_port
 from tests.support import WAIT_S, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,7 +53,7 @@ def test_demo_then_the_readme_curl_steps_work(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "server",
+            "beaconloc",
             "demo",
             "--port",
             str(port),

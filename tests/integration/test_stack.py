@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from beaconloc.demo import MAP_ID, http, register_world
+from beaconloc.experiments.stack import LocalStack as Stack
 from server.bus.zenoh_bus import ZenohBus
-from server.demo import MAP_ID, http, register_world
-from server.experiments.stack import LocalStack as Stack
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, decode
 from tests.integration.tracking import TrackRecorder

@@ -7,10 +7,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from beaconloc.cli import main
+from beaconloc.demo import http, register_beacons
+from beaconloc.experiments.stack import LocalStack
 from server.bus.zenoh_bus import ZenohBus
-from server.cli import main
-from server.demo import http, register_beacons
-from server.experiments.stack import LocalStack
 from tests.integration.tracking import TrackRecorder
 from tests.support import WAIT_S, wait_for
 

@@ -434,11 +434,11 @@ def test_one_absurd_radio_beacon_does_not_change_robots_that_never_detect_it() -
     model; the likelihood leaves it out instead of poisoning every weight."""
     from dataclasses import replace
 
+    from beaconloc.evaluate import evaluate, prepare
     from clients.sim.config import SimConfig
     from clients.sim.world import simulate
     from server.core.localizer import BeaconReadings
     from server.core.maps import BeaconMap
-    from server.service.evaluate import evaluate, prepare
 
     prepared = prepare(simulate(SimConfig(n_landmarks=20, n_beacons=4, n_steps=150), 7))
     b = prepared.beacons

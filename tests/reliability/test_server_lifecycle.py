@@ -4,7 +4,7 @@ a big write stops the server with exit code 0 (after closing in order, or at the
 deadline when a request's thread is still busy) and the write whole or absent, never
 half-written.
 
-Real processes over loopback: a router, ``python -m server server`` on a temporary file.
+Real processes over loopback: a router, ``python -m beaconloc server`` on a temporary file.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from server.demo import http as call
-from server.experiments.stack import LocalStack, free_port
-from server.runner import SHUTDOWN_DEADLINE_S
+from beaconloc.demo import http as call
+from beaconloc.experiments.stack import LocalStack, free_port
+from beaconloc.runner import SHUTDOWN_DEADLINE_S
 from tests.support import wait_for
 
 pytestmark = pytest.mark.slow

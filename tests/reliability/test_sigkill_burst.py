@@ -12,7 +12,7 @@ import threading
 
 import pytest
 
-from server.experiments.stack import LocalStack
+from beaconloc.experiments.stack import LocalStack
 
 pytestmark = pytest.mark.slow
 

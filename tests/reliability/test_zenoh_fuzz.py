@@ -20,11 +20,11 @@ import msgspec
 import numpy as np
 import pytest
 
+from beaconloc.demo import http, register_world
+from beaconloc.experiments.stack import LocalStack
 from server.bus.bridge import INPUT_TOPICS
 from server.bus.keyexpr import intersects
 from server.bus.zenoh_bus import ZenohBus
-from server.demo import http, register_world
-from server.experiments.stack import LocalStack
 from server.protocol.keys import Keys
 from server.protocol.messages import (
     MAX_READINGS,

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from beaconloc.experiments.stack import LocalStack
 from server.bus.zenoh_bus import ZenohBus
-from server.experiments.stack import LocalStack
 from server.protocol.keys import Keys
 from tests.support import wait_for
 

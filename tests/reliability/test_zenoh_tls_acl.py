@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from beaconloc.experiments.stack import free_port
 from server.bus.zenoh_bus import TlsFiles, ZenohBus
-from server.experiments.stack import free_port
 from tests.support import wait_for
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")

@@ -401,7 +401,7 @@ def zenohd_parser() -> argparse.ArgumentParser:
 
 
 def beaconloc_parser() -> argparse.ArgumentParser:
-    from server.cli import build_parser
+    from beaconloc.cli import build_parser
 
     return build_parser()
 
@@ -456,7 +456,7 @@ def program_of(name: str, svc: Mapping[str, Any]) -> Program:
             if missing:
                 raise ValueError(f"service {name}: pytest paths do not exist: {missing}")
             return Program("pytest", argv[3:], None, module)
-        if module == "server":
+        if module == "beaconloc":
             kind, args, make = "beaconloc", argv[3:], beaconloc_parser
         else:
             try:

@@ -5,7 +5,7 @@ variables it is given) and starts, for every enabled service in ``depends_on`` o
 service's *own* command and environment as a process on this machine:
 
 * **What runs.** A service built from this repository runs the Dockerfile's ENTRYPOINT
-  (``beaconloc``, here ``python -m server``) with the service's ``command``; an
+  (``beaconloc``, here ``python -m beaconloc``) with the service's ``command``; an
   ``entrypoint`` of ``python ...`` runs with this interpreter. The ``eclipse/zenoh`` image
   cannot run here: its ``--config`` file is found through the service's bind mount and
   loaded with the zenoh package (which rejects a bad file), and its listen endpoints are
@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from server.experiments.stack import free_port
+from beaconloc.experiments.stack import free_port
 
 from . import composefile as cf
 
@@ -159,7 +159,7 @@ class LocalCompose:
         if not argv:
             raise LaunchError(f"service {name}: runs nothing (no entrypoint and no command)")
         if argv[0] == "beaconloc":
-            return [sys.executable, "-m", "server", *argv[1:]]
+            return [sys.executable, "-m", "beaconloc", *argv[1:]]
         if argv[0] in ("python", "python3"):
             return [sys.executable, *argv[1:]]
         if argv[0] == "sh":
@@ -194,7 +194,7 @@ class LocalCompose:
                 if proto != "tcp":
                     raise LaunchError(f"service {name}: cannot serve {ep} locally (TCP only)")
                 listen += ["--listen", f"tcp/127.0.0.1:{self.ports[(name, port)]}"]
-            argv = [sys.executable, "-m", "server", "router", *listen]
+            argv = [sys.executable, "-m", "beaconloc", "router", *listen]
         else:
             argv = self._program(name, [self.map_value(name, a) for a in cf.full_argv(svc)])
         mapped_health = None
@@ -308,7 +308,7 @@ class LocalCompose:
     def shown(self, name: str) -> str:
         """The command of service ``name`` as the compose file says it (``beaconloc ...``)."""
         argv = self.plans[name].argv
-        if argv[:3] == [sys.executable, "-m", "server"]:
+        if argv[:3] == [sys.executable, "-m", "beaconloc"]:
             return " ".join(["beaconloc", *argv[3:]])
         if argv[:1] == [sys.executable]:
             return " ".join(["python", *argv[1:]])

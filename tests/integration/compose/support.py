@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from beaconloc.demo import http
 from server.bus.zenoh_bus import ZenohBus
-from server.demo import http
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, Truth, decode, f64_array
 from tests import support

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from beaconloc.demo import http
 from deploy.register_world import http as with_token
-from server.demo import http
 
 from . import composefile as cf
 from .local import LocalCompose

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from beaconloc.evaluate import evaluate, prepare
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
-from server.service.evaluate import evaluate, prepare
 
 
 @dataclass(frozen=True)
@@ -73,8 +73,8 @@ def run_job(
     if strategy == "full" and pipeline:
         # The paper's whole pipeline: an EKF-SLAM mapping run (its own noise, seed + 1000)
         # builds the map; the same localization run is scored on that map.
+        from beaconloc.experiments.map_build import build_map
         from server.core.maps import LandmarkMap
-        from server.experiments.map_build import build_map
 
         mapping_run = simulate(
             SimConfig(n_landmarks=case.landmarks, n_beacons=N_BEACONS, n_steps=steps),
@@ -266,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
         )
     )
     if not args.no_figures:
-        from server.experiments.figures import write_figures
+        from beaconloc.experiments.figures import write_figures
 
         traces = {(r["case"], r["strategy"]): r["trace"] for r in results if "trace" in r}
         written = write_figures(traces, cases, args.out)

@@ -1,7 +1,7 @@
 """``beaconloc bench soak``: the whole stack under a steady load for a long time.
 
 Router, server and one process simulating N robots at 10 Hz, all on this machine over
-loopback (``server.experiments.stack``), for ``--duration`` seconds after a warm-up. This
+loopback (``beaconloc.experiments.stack``), for ``--duration`` seconds after a warm-up. This
 command subscribes to every robot's ``landmarks`` and ``pose`` keys and measures, per
 observation frame, the time from the landmark message to the server's pose for the same
 robot and robot time (as ``bench service`` does). Every ``--sample`` seconds it records
@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from server.demo import http
-from server.experiments.bench_service import LatencyProbe, _cpu_seconds, start_server_and_robots
-from server.experiments.stack import LocalStack
+from beaconloc.demo import http
+from beaconloc.experiments.bench_service import LatencyProbe, _cpu_seconds, start_server_and_robots
+from beaconloc.experiments.stack import LocalStack
 
 P99_TARGET_MS = 20.0
 DROPPED_TARGET_PCT = 0.1

@@ -9,7 +9,7 @@ seed 0 for 2500 steps (the paper's sensor and odometry noise). On each world:
 - a kidnap run of ``full`` with and without beacons: the same world kidnapped at a random
   step of its middle half (:func:`draw_world` with ``kidnap=True``), run for 45 s after it;
 - the floor (:data:`FLOORS`): (a) ``full`` with 50,000 particles and (b) the EKF given the
-  true start and the true associations (:mod:`server.service.baseline`). A world's floor
+  true start and the true associations (:mod:`beaconloc.baseline`). A world's floor
   is the lower of the two, figure by figure. It is cached under ``--cache`` by world, steps
   and a digest of the estimator's and the generator's sources, so it is recomputed only
   when either changes.
@@ -44,10 +44,10 @@ from typing import Any
 
 import numpy as np
 
+from beaconloc.evaluate import evaluate, prepare
 from clients.sim.worlds import draw_world, generate
 from server.core.metrics import converged_step, position_errors
 from server.protocol.scenario import Scenario
-from server.service.evaluate import evaluate, prepare
 
 STEPS = 2500
 KIDNAP_TAIL_STEPS = 450
@@ -193,7 +193,7 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     prepared = prepare(scenario)
     t0 = time.perf_counter()
     if run.strategy == "ekf":
-        from server.service.baseline import evaluate_ekf
+        from beaconloc.baseline import evaluate_ekf
 
         trace: Any = evaluate_ekf(prepared)[1]
     else:
@@ -216,8 +216,8 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
 
 
 FLOOR_ROOTS = (
-    "server/service/evaluate.py",
-    "server/service/baseline.py",
+    "beaconloc/evaluate.py",
+    "beaconloc/baseline.py",
     "clients/sim/worlds.py",
 )
 """The modules a floor run executes; :func:`floor_digest` follows their imports."""
@@ -244,7 +244,7 @@ def floor_sources(root: Path) -> list[Path]:
             elif isinstance(node, ast.Import):
                 names = [tuple(alias.name.split(".")) for alias in node.names]
             for parts in names:
-                if parts and parts[0] in ("server", "clients"):
+                if parts and parts[0] in ("beaconloc", "server", "clients"):
                     todo += [root.joinpath(*parts).with_suffix(".py"), root.joinpath(*parts)]
     files = {p for p in seen if p.suffix == ".py"}
     for p in list(files):  # importing a module runs its packages' __init__ first

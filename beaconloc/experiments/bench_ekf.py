@@ -16,10 +16,10 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
+from beaconloc.experiments.bench import _pin_one_core
 from server.core.ekf_slam import EkfSlam, SlamReadings
 from server.core.landmark_model import RangeBearingSensor, measure
 from server.core.motion import OdometryNoise, motion_model
-from server.experiments.bench import _pin_one_core
 
 IN_VIEW = np.array([[3.0, 0.5], [4.0, -1.0], [5.0, 1.5], [2.5, -0.8], [3.5, 2.0]])
 """The five landmarks ahead of the robot that every timed update reads (ids 0-4)."""

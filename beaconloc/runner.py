@@ -19,6 +19,13 @@ from typing import TYPE_CHECKING, Any
 from server.settings import Settings
 
 if TYPE_CHECKING:
+    from types import FrameType
+
+    import uvicorn
+
+    from server.bus.bridge import BusBridge
+    from server.bus.zenoh_bus import ZenohBus
+    from server.service.service import LocalizationService
     from web.viewer import Viewer
 
 log = logging.getLogger("beaconloc.server")
@@ -35,13 +42,16 @@ class BusHolder:
     then calls ``on_connect(bus)`` (the viewer subscribes there)."""
 
     def __init__(
-        self, settings: Settings, service: Any, on_connect: Callable[[Any], None] | None = None
+        self,
+        settings: Settings,
+        service: LocalizationService,
+        on_connect: Callable[[ZenohBus], None] | None = None,
     ) -> None:
         self.settings = settings
         self.service = service
         self.on_connect = on_connect
-        self.bus: Any = None
-        self.bridge: Any = None
+        self.bus: ZenohBus | None = None
+        self.bridge: BusBridge | None = None
         self.error: str | None = None
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._open, name="beaconloc-bus", daemon=True)
@@ -215,14 +225,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _make_server(config: Any) -> Any:
+def _make_server(config: uvicorn.Config) -> uvicorn.Server:
     """uvicorn's server, with a deadline on the whole stop once a signal has arrived."""
     import uvicorn
 
     class Server(uvicorn.Server):
         deadline: threading.Timer | None = None
 
-        def handle_exit(self, sig: int, frame: Any) -> None:
+        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
             if self.deadline is None:
                 code = 130 if sig == signal.SIGINT else 0
                 self.deadline = threading.Timer(SHUTDOWN_DEADLINE_S, _exit_now, args=(sig, code))
@@ -263,7 +273,7 @@ def api_token(settings: Settings) -> str | None:
     return settings.api_token.get_secret_value() or None
 
 
-def _start_viewer(settings: Settings, service: Any) -> Viewer | None:
+def _start_viewer(settings: Settings, service: LocalizationService) -> Viewer | None:
     """The 3D viewer on ``http_host:viewer_port`` (None if disabled or it cannot start),
     behind the API token (read-only until a browser signs in with it) and the
     ``viewer_origins`` allow-list."""

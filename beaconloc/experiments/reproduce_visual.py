@@ -31,7 +31,8 @@ from pathlib import Path
 from statistics import mean
 from typing import Any
 
-from server.experiments.visual import (
+from beaconloc.evaluate import evaluate, prepare
+from beaconloc.experiments.visual import (
     build_visual_map,
     extract_frames,
     localize_visual,
@@ -41,7 +42,6 @@ from server.experiments.visual import (
     visual_map_of,
 )
 from server.protocol.scenario import read_scenario
-from server.service.evaluate import evaluate, prepare
 
 DARK_REGION = (10.5, 0.0, 16.0, 12.0, 0.08)
 """The dark part of the room: xmin, ymin, xmax, ymax, light gain. It holds the loop's whole

@@ -13,13 +13,13 @@ from collections.abc import Sequence
 # name -> (module, its add-arguments function, its run function, help)
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "demo": (
-        "server.demo",
+        "beaconloc.demo",
         "add_arguments",
         "run",
         "router, server and three robots; Ctrl-C stops",
     ),
     "router": ("server.bus.router", "add_arguments", "run", "a Zenoh router (local stand-in)"),
-    "server": ("server.runner", "add_arguments", "run", "the localization server (REST + bus)"),
+    "server": ("beaconloc.runner", "add_arguments", "run", "the localization server (REST + bus)"),
     "robot": ("clients.robot", "add_robot_arguments", "run_robot", "one simulated robot, live"),
     "robots": ("clients.robot", "add_robots_arguments", "run_robots_cmd", "N simulated robots"),
     "kidnap": ("clients.robot", "add_kidnap_arguments", "run_kidnap", "teleport a simulated robot"),
@@ -37,31 +37,31 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "simulate a robot in the paper's world and write a scenario",
     ),
     "map": (
-        "server.experiments.map_build",
+        "beaconloc.experiments.map_build",
         "add_map_arguments",
         "run",
         "landmark maps: build one from a scenario with EKF-SLAM",
     ),
     "import": (
-        "server.experiments.import_cmd",
+        "beaconloc.experiments.import_cmd",
         "add_arguments",
         "run",
         "import a recorded dataset (UTIAS MRCLAM) as a scenario",
     ),
     "evaluate": (
-        "server.experiments.evaluate_cmd",
+        "beaconloc.experiments.evaluate_cmd",
         "add_arguments",
         "run",
         "run the filter over a scenario and score it",
     ),
     "reproduce": (
-        "server.experiments.reproduce",
+        "beaconloc.experiments.reproduce",
         "add_arguments",
         "run",
         "reproduce the paper's Table 2 and Figs. 11, 13, 14 over many seeds",
     ),
     "reproduce-visual": (
-        "server.experiments.reproduce_visual",
+        "beaconloc.experiments.reproduce_visual",
         "add_arguments",
         "run",
         "the visual pipeline end to end: camera, SIFT, EKF-SLAM map, localization, lit vs dark",
@@ -69,67 +69,67 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
 }
 BENCH: dict[str, tuple[str, str, str, str]] = {
     "frontend": (
-        "server.experiments.bench_frontend",
+        "beaconloc.experiments.bench_frontend",
         "add_arguments",
         "run",
         "visual front end per frame: SIFT extract + matching against a built map (one core)",
     ),
     "pf": (
-        "server.experiments.bench",
+        "beaconloc.experiments.bench",
         "add_arguments",
         "run",
         "particle-filter step time against particle count",
     ),
     "service": (
-        "server.experiments.bench_service",
+        "beaconloc.experiments.bench_service",
         "add_arguments",
         "run",
         "sensor→pose latency, drops and CPU of router + server + N robots",
     ),
     "soak": (
-        "server.experiments.bench_soak",
+        "beaconloc.experiments.bench_soak",
         "add_arguments",
         "run",
         "router + server + N robots at 10 Hz for a long run: latency, drops, memory, errors",
     ),
     "rest": (
-        "server.experiments.bench_rest",
+        "beaconloc.experiments.bench_rest",
         "add_arguments",
         "run",
         "REST under load (wrk) on GET /robots/{id}/pose: requests/s and p99",
     ),
     "worlds": (
-        "server.experiments.bench_worlds",
+        "beaconloc.experiments.bench_worlds",
         "add_arguments",
         "run",
         "every strategy on N generated worlds against an achievable floor: errors, false locks",
     ),
     "real": (
-        "server.experiments.bench_real",
+        "beaconloc.experiments.bench_real",
         "add_arguments",
         "run",
         "a recorded MRCLAM dataset: full, none and the textbook EKF on every robot, one table",
     ),
     "ekf": (
-        "server.experiments.bench_ekf",
+        "beaconloc.experiments.bench_ekf",
         "add_arguments",
         "run",
         "EKF-SLAM update and predict time against landmark count",
     ),
     "store": (
-        "server.experiments.bench_store",
+        "beaconloc.experiments.bench_store",
         "add_arguments",
         "run",
         "replace and delete a 100k-landmark map while another map is read: times, worst read",
     ),
     "merge": (
-        "server.experiments.bench_merge",
+        "beaconloc.experiments.bench_merge",
         "add_arguments",
         "run",
         "merging a mapping session's landmarks into a stored map, against their sizes",
     ),
     "mrpt": (
-        "server.experiments.bench_mrpt",
+        "beaconloc.experiments.bench_mrpt",
         "add_arguments",
         "run",
         "landmark RMSE of our EKF-SLAM beside MRPT's kf-slam on the same scenarios",
@@ -149,17 +149,23 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The whole parser; given ``argv``, only the command that ``argv`` names is wired.
+
+    Wiring a command imports its module (zenoh, OpenCV, viser...), so ``main`` wires just
+    the chosen one and ``beaconloc --help`` imports none: the other commands are listed
+    with their help line and parse nothing."""
     fmt = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="beaconloc", description=__doc__, formatter_class=fmt)
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    words = None if argv is None else [a for a in argv if not a.startswith("-")]
     for name, spec in COMMANDS.items():
-        _add(sub, name, spec, fmt)
+        _add(sub, name, spec, fmt, wire=words is None or words[:1] == [name])
     bench = sub.add_parser("bench", help="benchmarks", description="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
     for name, spec in BENCH.items():
-        _add(bench_sub, name, spec, fmt)
+        _add(bench_sub, name, spec, fmt, wire=words is None or words[:2] == ["bench", name])
     return parser
 
 
@@ -168,12 +174,15 @@ def _add(
     name: str,
     spec: tuple[str, str, str, str],
     fmt: type[argparse.HelpFormatter],
+    *,
+    wire: bool,
 ) -> None:
     module, add_fn, run_fn, help_text = spec
     p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=fmt)
-    mod = importlib.import_module(module)
-    getattr(mod, add_fn)(p)
-    p.set_defaults(_run=getattr(mod, run_fn))
+    if wire:
+        mod = importlib.import_module(module)
+        getattr(mod, add_fn)(p)
+        p.set_defaults(_run=getattr(mod, run_fn))
 
 
 def _version() -> str:
@@ -186,7 +195,7 @@ def _version() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser(sys.argv[1:] if argv is None else argv).parse_args(argv)
     try:
         return int(args._run(args))
     except KeyboardInterrupt:

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from beaconloc.experiments.stack import LocalStack
 from server.bus.base import Sample
-from server.experiments.stack import LocalStack
 from server.protocol.messages import LandmarkObservations, PoseReport, decode
 
 FloatArray = NDArray[np.float64]
@@ -142,7 +142,7 @@ def start_server_and_robots(stack: LocalStack, n_robots: int, rate_hz: float) ->
     """The server with the paper world (20 landmarks, 6 beacons) and one process
     simulating ``n_robots`` robots at ``rate_hz`` frames per second each (the router is
     up already, so that a :class:`LatencyProbe` can subscribe before the first frame)."""
-    from server.demo import register_world
+    from beaconloc.demo import register_world
 
     stack.start_server()
     register_world(stack.api, 20, 6)

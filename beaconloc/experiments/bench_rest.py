@@ -126,10 +126,10 @@ def _python_load(
 
 
 def bench(*, tool: str, connections: int, threads: int, duration: float, tmp: Path) -> RestResult:
-    from server.demo import http as http_json
-    from server.demo import register_world
-    from server.experiments.bench_service import _cpu_seconds
-    from server.experiments.stack import LocalStack
+    from beaconloc.demo import http as http_json
+    from beaconloc.demo import register_world
+    from beaconloc.experiments.bench_service import _cpu_seconds
+    from beaconloc.experiments.stack import LocalStack
 
     stack = LocalStack(tmp, extra_env={"BEACONLOC_VIEWER": "false"})
     try:

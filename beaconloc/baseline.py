@@ -1,5 +1,5 @@
 """The textbook EKF baseline over a recorded scenario: started at the true pose, with the
-readings' true landmark ids, scored like :func:`server.service.evaluate.evaluate`.
+readings' true landmark ids, scored like :func:`beaconloc.evaluate.evaluate`.
 
 It is the independent estimator of a world's achievable floor (issue 12) and the peer of
 every real-data figure (issue 13). Its readings are cut from ``scenario.observations``
@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from beaconloc.evaluate import PreparedScenario, base_config, readings_by_id, scaled_config
 from server.core.ekf_localizer import EkfConfig, EkfLocalizer
 from server.core.localizer import LandmarkReadings
 from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
 from server.core.se2 import wrap_angle
-from server.service.evaluate import PreparedScenario, base_config, readings_by_id, scaled_config
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -36,7 +36,7 @@ DEFAULT_START_COV = np.diag([START_SIGMA_XY_M**2, START_SIGMA_XY_M**2, START_SIG
 class EkfTrace:
     """Per-step record of one EKF run; arrays have n_steps rows. ``mean``, ``std``,
     ``position_std`` and ``step_ms`` mean what they mean in
-    :class:`~server.service.evaluate.RunTrace`."""
+    :class:`~beaconloc.evaluate.RunTrace`."""
 
     mean: FloatArray
     cov: FloatArray
@@ -58,8 +58,8 @@ def ekf_config(
     odometry_sigma_scale: float = 1.0,
 ) -> EkfConfig:
     """The EKF's models from the scenario's declared sensors: the same prior knowledge
-    :func:`~server.service.evaluate.base_config` gives the particle filter, with the
-    same sigma scales as :func:`~server.service.evaluate.evaluate`."""
+    :func:`~beaconloc.evaluate.base_config` gives the particle filter, with the
+    same sigma scales as :func:`~beaconloc.evaluate.evaluate`."""
     base = scaled_config(
         base_config(prepared.scenario),
         sensor_sigma_scale=sensor_sigma_scale,
@@ -149,7 +149,7 @@ def evaluate_ekf(
     """Run the EKF from the true start (or ``start_pose``, with ``start_cov``) and return
     (metrics as a JSON-ready dict, the trace).
 
-    The keys are :func:`~server.service.evaluate.evaluate`'s where they apply (the
+    The keys are :func:`~beaconloc.evaluate.evaluate`'s where they apply (the
     trajectory metrics, ``kidnap_recovery_s`` when the scenario has kidnaps, the step
     times, ``wall_s``), with ``strategy`` "ekf", and ``p95_position_error_m``,
     ``accepted_readings``, ``rejected_readings`` (by the gate) and ``nees`` (the mean over

@@ -8,18 +8,18 @@ import math
 import sys
 from typing import Any
 
-from server.core.localizer import STRATEGIES
-from server.core.maps import LandmarkMap
-from server.protocol.mapfile import MapFileError, read_map_file
-from server.protocol.scenario import Scenario, ScenarioError, read_scenario
-from server.service.baseline import evaluate_ekf
-from server.service.evaluate import (
+from beaconloc.baseline import evaluate_ekf
+from beaconloc.evaluate import (
     DEFAULT_START_SIGMA_THETA_RAD,
     DEFAULT_START_SIGMA_XY_M,
     StartPose,
     evaluate,
     prepare,
 )
+from server.core.localizer import STRATEGIES
+from server.core.maps import LandmarkMap
+from server.protocol.mapfile import MapFileError, read_map_file
+from server.protocol.scenario import Scenario, ScenarioError, read_scenario
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -201,7 +201,7 @@ def _start_sigma(text: str) -> tuple[float, float]:
 
 
 def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:
-    from server.experiments.visual import (
+    from beaconloc.experiments.visual import (
         build_visual_map,
         extract_frames,
         localize_visual,

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
+from beaconloc.baseline import evaluate_ekf
+from beaconloc.evaluate import PreparedScenario, StartPose, evaluate, prepare
 from server.core.metrics import heading_errors, position_errors
 from server.protocol.mrclam import MrclamError, read_mrclam
-from server.service.baseline import evaluate_ekf
-from server.service.evaluate import PreparedScenario, StartPose, evaluate, prepare
 
 JUMP_M = 1.0
 BAD_JUMP_FROM_M = 0.3

@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         "BEACONLOC_DB_PATH": str(args.data / "beaconloc.db"),
         "BEACONLOC_DEFAULT_MAP": MAP_ID,
     }
-    py = [sys.executable, "-m", "server"]
+    py = [sys.executable, "-m", "beaconloc"]
     procs: list[subprocess.Popen[bytes]] = []
     try:
         procs.append(subprocess.Popen([*py, "router", "--listen", endpoint], env=env))

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from beaconloc.evaluate import base_config
 from server.core.ekf_slam import (
     BY_GATE,
     BY_ID,
@@ -50,7 +51,6 @@ from server.core.ekf_slam import (
 from server.core.se2 import wrap_angle
 from server.protocol.mapfile import MapFile, write_map_file
 from server.protocol.scenario import Scenario, ScenarioError, read_scenario
-from server.service.evaluate import base_config
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -563,7 +563,7 @@ def _run_visual(
     png: Path | None,
 ) -> int:
     """``map build --pipeline visual``: EKF-SLAM on the SIFT features of the frames."""
-    from server.experiments.visual import (
+    from beaconloc.experiments.visual import (
         build_visual_map,
         extract_frames,
         map_score,

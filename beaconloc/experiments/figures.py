@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from server.experiments.reproduce import Case
+    from beaconloc.experiments.reproduce import Case
 
 FIGURE_FILES = {
     "t2-800": "fig13_landmarks20_particles800.png",

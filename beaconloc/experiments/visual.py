@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from beaconloc.evaluate import base_config, prepare
 from server.core.ekf_slam import EkfSlam, EkfSlamConfig, chi2_quantile
 from server.core.landmark_model import RangeBearingSensor, inverse_measure
 from server.core.localizer import (
@@ -52,7 +53,6 @@ from server.core.visual import (
     visual_sensor,
 )
 from server.protocol.scenario import Scenario
-from server.service.evaluate import base_config, prepare
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from server.demo import http
+from beaconloc.demo import http
 
 
 def free_port() -> int:
@@ -60,7 +60,7 @@ class LocalStack:
         self.tmp.mkdir(parents=True, exist_ok=True)
         with open(self.tmp / f"{name}.log", "ab") as log:
             p = subprocess.Popen(
-                [sys.executable, "-m", "server", *args], env=self.env(), stdout=log, stderr=log
+                [sys.executable, "-m", "beaconloc", *args], env=self.env(), stdout=log, stderr=log
             )
         self.procs[name] = p
         return p

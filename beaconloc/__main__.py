@@ -1,0 +1,5 @@
+import sys
+
+from beaconloc.cli import main
+
+sys.exit(main())
