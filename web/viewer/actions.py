@@ -1,0 +1,317 @@
+"""The write actions: the only code of the viewer that changes anything (relocalize,
+kidnap, place a beacon), and the one path that reaches them from a browser.
+
+Every write from a browser goes through :meth:`Actions.wire_writes` (the write buttons)
+or :meth:`Actions.on_click` (an armed floor click): each checks, server-side, that the
+calling connection may write (:class:`web.auth.ViewerAuth`) before it runs the action.
+The actions call the service calls of their REST twins (``relocalize``,
+``create_beacon``), which check the values; a refusal is shown to the connection with the
+service's message. With an API token, each connection signs in here, in its own "Sign in"
+folder, and then gets its own write controls.
+
+The methods (:meth:`Actions.relocalize`, :meth:`Actions.kidnap`, ...) are the server's
+own calls and check nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from server.protocol.messages import RobotCommand, encode, encoding_of
+from server.service.service import UnknownRobot
+from server.store.base import BeaconRecord, StoreError
+from web.viewer.base import Part
+from web.viewer.config import READ_ONLY, ActionResult, ClickAction
+from web.viewer.status import action_html
+
+if TYPE_CHECKING:
+    from web.viewer.app import Viewer
+
+log = logging.getLogger("beaconloc.viewer")
+
+
+def floor_point(
+    origin: tuple[float, float, float] | None, direction: tuple[float, float, float] | None
+) -> tuple[float, float] | None:
+    """Where a ray meets the floor z = 0 (None if it never does)."""
+    if origin is None or direction is None:
+        return None
+    oz, dz = float(origin[2]), float(direction[2])
+    if abs(dz) < 1e-9:
+        return None
+    s = -oz / dz
+    if s < 0:
+        return None
+    return (float(origin[0] + s * direction[0]), float(origin[1] + s * direction[1]))
+
+
+class Actions(Part):
+    """The viewer's write actions and the guarded path to them from the browsers.
+
+    Args:
+        viewer: The composing viewer: its ``auth`` says who may write, its GUI state
+            (``selected_robot``, ``relocalize_radius``, ``beacon_*``) fills in what an
+            action leaves out.
+    """
+
+    def __init__(self, viewer: Viewer) -> None:
+        super().__init__(viewer)
+        self._cmd_seq = 0
+        self._armed_by: int | None = None
+        """The connection that armed the click action (None: the server itself)."""
+
+    def relocalize(
+        self, robot_id: str | None = None, center: tuple[float, float] | None = None
+    ) -> ActionResult:
+        """Relocalize ``robot_id`` (default: the selected robot) globally, or uniformly in
+        a circle of ``relocalize_radius`` around ``center``."""
+        rid = robot_id or self.viewer.selected_robot
+        if rid is None:
+            return self._done(False, "no robot selected")
+        try:
+            if center is None:
+                self.service.relocalize(rid, "global")
+                return self._done(True, f"{rid}: relocalizing globally")
+            r = self.viewer.relocalize_radius
+            self.service.relocalize(rid, "circle", center=center, radius=r)
+            return self._done(
+                True, f"{rid}: relocalizing within {r:g} m of ({center[0]:.2f}, {center[1]:.2f})"
+            )
+        except (UnknownRobot, TimeoutError, ValueError) as err:
+            return self._done(False, f"{rid}: relocalize failed: {err}")
+
+    def kidnap(self, robot_id: str | None = None) -> ActionResult:
+        """Send a simulated robot a kidnap command (teleport to a random free pose)."""
+        rid = robot_id or self.viewer.selected_robot
+        if rid is None:
+            return self._done(False, "no robot selected")
+        bus = self.viewer._bus
+        if bus is None:
+            return self._done(False, "kidnap needs the bus, which is not connected")
+        with self.viewer._state_lock:
+            seq = self._cmd_seq
+            self._cmd_seq += 1
+        cmd = RobotCommand(robot_id=rid, seq=seq, t=time.time(), kind="kidnap")
+        try:
+            bus.publish(
+                self.viewer._keys.robot(rid, "cmd"), encode(cmd), encoding=encoding_of(RobotCommand)
+            )
+        except Exception as err:
+            return self._done(False, f"{rid}: kidnap not sent: {err}")
+        return self._done(True, f"{rid}: kidnap sent (a simulated robot jumps to a random pose)")
+
+    def place_beacon(self, x: float, y: float) -> ActionResult:
+        """Register a beacon at (x, y) on the shown map with the GUI's id, kind, radius and
+        height, through ``service.create_beacon`` (what ``POST /maps/{id}/beacons`` does)."""
+        map_id = self.viewer.map_scene.current_map()
+        if map_id is None:
+            return self._done(False, "no map to place a beacon on")
+        bid = self.viewer.beacon_id.strip() or self._free_beacon_id(map_id)
+        try:
+            record = BeaconRecord(
+                id=bid,
+                x=float(x),
+                y=float(y),
+                z=float(self.viewer.beacon_z),
+                radius=float(self.viewer.beacon_radius),
+                kind=self.viewer.beacon_kind,
+            )
+            self.service.create_beacon(map_id, record)
+        except (StoreError, ValueError) as err:
+            return self._done(False, f"beacon {bid} not placed: {err}")
+        self.viewer.map_scene.redraw_soon()  # redraw the beacons on the next pass
+        return self._done(
+            True,
+            f"beacon {bid} ({self.viewer.beacon_kind}, r {self.viewer.beacon_radius:g} m) "
+            f"placed at "
+            f"({x:.2f}, {y:.2f}) on {map_id}",
+        )
+
+    def arm(self, action: ClickAction | None, client_id: int | None = None) -> None:
+        """The next click on the floor places a beacon / relocalizes (None: disarm).
+        ``client_id``: the connection that armed it (with a token, only its click runs
+        the action)."""
+        server = self.server
+        with self.viewer._state_lock:
+            was = self.viewer.armed
+            self.viewer.armed = action
+            self._armed_by = client_id if action is not None else None
+        if server is None:
+            return
+        if action is not None and was is None:
+            server.scene.on_click()(self.on_click)
+        elif action is None and was is not None:
+            server.scene.remove_click_callback(self.on_click)
+        if action is not None:
+            what = "place the beacon" if action == "beacon" else "relocalize around"
+            self._done(True, f"click the floor to {what}")
+
+    def floor_click(self, x: float, y: float) -> ActionResult:
+        """Run the armed action at floor point (x, y) and disarm."""
+        action = self.viewer.armed
+        self.arm(None)
+        if action == "beacon":
+            return self.place_beacon(x, y)
+        if action == "relocalize":
+            return self.relocalize(center=(x, y))
+        return ActionResult(False, "no click action armed")
+
+    def on_click(self, event: Any) -> None:
+        client = event.client
+        cid = None if client is None else client.client_id
+        with self.viewer._state_lock:
+            owner = self._armed_by
+        if self.viewer.auth.required and (
+            not self.viewer.auth.allows(cid) or (owner is not None and cid != owner)
+        ):
+            what = "place a beacon" if self.viewer.armed == "beacon" else "relocalize"
+            self._refuse(client, f"{READ_ONLY} {what}")
+            return
+        hit = floor_point(event.ray_origin, event.ray_direction)
+        if hit is None:
+            self._done(False, "that click missed the floor")
+            return
+        result = self.floor_click(*hit)
+        self._notify(event.client, result)
+
+    def _done(self, ok: bool, message: str) -> ActionResult:
+        self.viewer.last_action = message
+        (log.info if ok else log.warning)("viewer: %s", message)
+        handle = self.viewer.gui.get("action")
+        if handle is not None:
+            handle.content = action_html(ok, message)
+        return ActionResult(ok, message)
+
+    def _refuse(self, client: Any, message: str) -> None:
+        """A write from a connection that may not write: tell that connection only."""
+        cid = None if client is None else client.client_id
+        log.warning("viewer: refused a write from connection %s: %s", cid, message)
+        self._notify(client, ActionResult(False, message))
+
+    def _notify(self, client: Any, result: ActionResult) -> None:
+        if client is None:
+            return
+        with contextlib.suppress(Exception):
+            client.add_notification(
+                "BeaconLoc" if result.ok else "BeaconLoc: failed",
+                result.message,
+                auto_close_seconds=4.0,
+                color="green" if result.ok else "red",
+            )
+
+    def _free_beacon_id(self, map_id: str) -> str:
+        try:
+            taken = {b.id for b in self.service.store.list_beacons(map_id, limit=100_000)}
+        except StoreError:
+            taken = set()
+        k = 1
+        while f"b-view{k}" in taken:
+            k += 1
+        return f"b-view{k}"
+
+    def wire_writes(self, h: dict[str, Any]) -> None:
+        """The write buttons of one form (the shared panel's, or one connection's): each
+        checks, server-side, that the connection pressing it may write, then takes the
+        form's values and runs the action."""
+
+        def write(name: str, what: str, fn: Callable[[int | None], ActionResult | None]) -> None:
+            def handler(event: Any) -> None:
+                client = event.client
+                cid = None if client is None else client.client_id
+                if not self.viewer.auth.allows(cid):
+                    self._refuse(client, f"{READ_ONLY} {what}")
+                    return
+                self._read_form(h)
+                result = fn(cid)
+                if result is not None:
+                    self._notify(client, result)
+
+            h[name].on_click(handler)
+
+        write("reloc_global", "relocalize", lambda _: self.relocalize())
+        write("reloc_circle", "relocalize", lambda cid: self.arm("relocalize", cid))
+        write("kidnap", "kidnap", lambda _: self.kidnap())
+        write("place", "place a beacon", lambda cid: self.arm("beacon", cid))
+
+    def _read_form(self, h: dict[str, Any]) -> None:
+        """The values of a write form, for the action it starts (viser casts them to the
+        handles' types; the service checks their ranges)."""
+        with self.viewer._state_lock:
+            self.viewer.relocalize_radius = float(h["reloc_radius"].value)
+            self.viewer.beacon_id = str(h["beacon_id"].value)
+            kind = h["beacon_kind"].value
+            self.viewer.beacon_kind = "radio" if kind == "radio" else "ir"
+            self.viewer.beacon_radius = float(h["beacon_radius"].value)
+            self.viewer.beacon_z = float(h["beacon_z"].value)
+
+    # --- per connection (only with a token)
+    def on_client_connect(self, client: Any) -> None:
+        """A browser connected (viser's thread pool): with a token, give it the sign-in
+        field, in its own GUI (what it types is never sent to the other connections)."""
+        if not self.viewer.auth.required:
+            return
+        gui = client.gui
+        h: dict[str, Any] = {}
+        with gui.add_folder("Sign in", order=self._private_order()) as folder:
+            h["signin"] = folder
+            h["read_only"] = gui.add_html(
+                '<p style="font-size:0.85em;margin:0.2em 0.3em;opacity:0.8">read-only view: '
+                "paste the server's API token to relocalize, kidnap and place beacons</p>"
+            )
+            h["token"] = gui.add_text("API token", "")
+            h["unlock"] = gui.add_button("sign in")
+        h["unlock"].on_click(lambda event: self._unlock(event.client, h))
+        with self.viewer._state_lock:
+            self.viewer.client_gui[client.client_id] = h
+
+    def on_client_disconnect(self, client: Any) -> None:
+        cid = client.client_id
+        self.viewer.auth.forget(cid)
+        with self.viewer._state_lock:
+            self.viewer.client_gui.pop(cid, None)
+            owned = self._armed_by == cid
+        if owned:
+            self.arm(None)
+
+    def _private_order(self) -> float | None:
+        """Where a connection's own folders go in the panel: after the Robot folder."""
+        folder = self.viewer.gui.get("robot_folder")
+        return None if folder is None else float(folder.order) + 0.5
+
+    def _unlock(self, client: Any, h: dict[str, Any]) -> None:
+        cid = client.client_id
+        attempt = str(h["token"].value)
+        h["token"].value = ""
+        if not self.viewer.auth.unlock(cid, attempt):
+            log.warning("viewer: a wrong API token from connection %d", cid)
+            self._notify(
+                client, ActionResult(False, "wrong token: not signed in, the view stays read-only")
+            )
+            return
+        log.info("viewer: connection %d signed in", cid)
+        gui = client.gui
+        h["signin"].remove()
+        with gui.add_folder("Robot actions", order=self._private_order()) as folder:
+            h["actions"] = folder
+            self.viewer.panel.add_robot_actions(gui, h)
+            with gui.add_folder("Place beacon"):
+                self.viewer.panel.add_beacon_form(gui, h)
+            h["signout"] = gui.add_button("sign out")
+        self.wire_writes(h)
+        h["signout"].on_click(lambda event: self._sign_out(event.client, h))
+        self._notify(client, ActionResult(True, "signed in: write controls unlocked"))
+
+    def _sign_out(self, client: Any, h: dict[str, Any]) -> None:
+        cid = client.client_id
+        self.viewer.auth.lock(cid)
+        with self.viewer._state_lock:
+            owned = self._armed_by == cid
+        if owned:
+            self.arm(None)
+        h["actions"].remove()
+        self.on_client_connect(client)
+        self._notify(client, ActionResult(True, "signed out: read-only"))

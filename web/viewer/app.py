@@ -1,0 +1,388 @@
+"""The viewer's lifecycle and render loop: :class:`Viewer` owns the viser server and the
+render thread, takes the inputs (the service's snapshots, the bus's true poses and beacon
+detections), and composes the parts that draw and act (see :mod:`web.viewer`)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from server.bus.base import Bus, Closeable, Sample
+from server.protocol.keys import Keys
+from server.protocol.messages import BeaconObservations, ProtocolError, Truth, decode
+from server.service.service import LocalizationService
+from server.service.session import Snapshot
+from server.store.base import BeaconKind
+from web.auth import ViewerAuth, default_origins, guard_origins, origin_checker
+from web.history import History
+from web.viewer.actions import Actions
+from web.viewer.camera import Camera
+from web.viewer.config import (
+    AUTO_MAP,
+    LAYERS,
+    ActionResult,
+    ClickAction,
+    HeadingMode,
+    ViewerConfig,
+)
+from web.viewer.map_scene import MapScene
+from web.viewer.mapping_scene import MappingScene
+from web.viewer.panel import Panel
+from web.viewer.robot_scene import RobotScene
+
+log = logging.getLogger("beaconloc.viewer")
+
+
+class Viewer:
+    """The viser viewer of one :class:`LocalizationService` (see the module docstring).
+
+    ``map_id``: the map to show (None: the GUI's choice, else the service's default map,
+    else the map of the first robot, else the only map). Call :meth:`start` to serve it,
+    :meth:`connect_bus` once a bus is open (true poses, beacon detections, kidnap), and
+    :meth:`stop` at the end.
+
+    ``api_token``: the REST API's token. Set, the shared panel has only read controls;
+    each browser connection signs in with the token (a per-connection field) to get its
+    own write controls, and every write handler refuses a connection that has not (see
+    :mod:`web.auth`). None: every connection may write, as without a token on REST. The
+    methods (:meth:`relocalize`, :meth:`kidnap`, :meth:`place_beacon`, ...) are the
+    server's own calls and check nothing.
+    """
+
+    def __init__(
+        self,
+        service: LocalizationService,
+        config: ViewerConfig | None = None,
+        *,
+        map_id: str | None = None,
+        keys: Keys | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        api_token: str | None = None,
+    ) -> None:
+        self.service = service
+        self.auth = ViewerAuth(api_token)
+        self.config = config or ViewerConfig()
+        self.fixed_map = map_id
+        self.clock = clock
+        self.history = History(
+            seconds=self.config.history_s,
+            max_snapshots=self.config.max_snapshots,
+            max_path=max(self.config.path_points, 1),
+            mapping_keep_s=self.config.mapping_keep_s,
+            clock=clock,
+        )
+        self._listening = False
+        self._running = False
+        self._server: Any = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._render_lock = threading.RLock()
+        self._state_lock = threading.Lock()
+        self._bus: Bus | None = None
+        self._keys = keys or Keys()
+        self._decls: list[Closeable] = []
+        # scene bookkeeping (render thread, under _render_lock)
+        self.nodes: dict[str, Any] = {}
+        """Every scene node the viewer made, by name (for tests and tools)."""
+        self._layer_state: dict[str, bool] = {}
+        # GUI state (set by callbacks, read by the render pass)
+        self.layers: dict[str, bool] = dict.fromkeys(LAYERS, True)
+        self.heading_mode: HeadingMode = "arrows"
+        self.density_shading = True
+        self.seconds_ago = 0.0
+        self.selected_robot: str | None = None
+        self.follow = False
+        self.map_choice = AUTO_MAP
+        self.armed: ClickAction | None = None
+        self.beacon_radius = 1.0
+        self.beacon_kind: BeaconKind = "ir"
+        self.beacon_z = self.config.default_beacon_z
+        self.beacon_id = ""
+        self.relocalize_radius = 1.0
+        self.last_action = ""
+        self.render_passes = 0
+        self.render_errors = 0
+        self.last_render_ms = 0.0
+        self.gui: dict[str, Any] = {}
+        """The GUI handles by name (for tests)."""
+        self.client_gui: dict[int, dict[str, Any]] = {}
+        """Per connection (viser client id): its own GUI handles (sign-in and, once
+        signed in, write controls; only with a token)."""
+        self._origins: tuple[str, ...] = ()
+        # the parts, each with its own state (and scene nodes)
+        self.map_scene = MapScene(self)
+        self.robot_scene = RobotScene(self)
+        self.mapping_scene = MappingScene(self)
+        self.panel = Panel(self)
+        self.camera = Camera(self)
+        self.actions = Actions(self)
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    @property
+    def port(self) -> int:
+        """The port actually bound (after :meth:`start`)."""
+        if self._server is None:
+            return self.config.port
+        return int(self._server.get_port())
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.config.host}:{self.port}"
+
+    @property
+    def origins(self) -> tuple[str, ...]:
+        """The Origins allowed to open the websocket (after :meth:`start`)."""
+        return self._origins
+
+    @property
+    def server(self) -> Any:
+        """The :class:`viser.ViserServer` (None until started)."""
+        return self._server
+
+    def start(self) -> None:
+        """Serve the viewer and start the render thread (idempotent)."""
+        if self._running:
+            return
+        import viser
+
+        if not self._listening:
+            self.service.add_listener(self.on_snapshot)
+            self._listening = True
+        ws_log = logging.getLogger("websockets")
+        if ws_log.level == logging.NOTSET:  # one INFO line per browser connection is noise
+            ws_log.setLevel(logging.WARNING)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner
+            self._server = viser.ViserServer(
+                host=self.config.host, port=self.config.port, label=self.config.title, verbose=False
+            )
+        self._origins = self.config.origins or default_origins(self.config.host, self.port)
+        try:
+            guard_origins(self._server, origin_checker(self._origins))
+        except RuntimeError:
+            with contextlib.redirect_stdout(io.StringIO()):
+                self._server.stop()
+            self._server = None
+            raise
+        self._server.on_client_connect(self.actions.on_client_connect)
+        self._server.on_client_disconnect(self.actions.on_client_disconnect)
+        self._reset_scene_state()
+        self.panel.build()
+        self._running = True
+        self._stop.clear()
+        if self.config.render_thread:
+            self._thread = threading.Thread(target=self._loop, name="beaconloc-viewer", daemon=True)
+            self._thread.start()
+        log.info(
+            "viewer at %s (%s; websocket Origins %s)",
+            self.url,
+            "read-only until a browser signs in with the API token"
+            if self.auth.required
+            else "open: no API token",
+            ", ".join(self._origins),
+        )
+
+    def stop(self) -> None:
+        """Stop rendering, undeclare the bus subscriptions, free the port (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for d in reversed(self._decls):
+            try:
+                d.close()
+            except Exception:
+                log.debug("undeclaring failed", exc_info=True)
+        self._decls.clear()
+        self._bus = None
+        if self._server is not None:
+            with self._render_lock, contextlib.redirect_stdout(io.StringIO()):
+                self._server.stop()
+            self._server = None
+        self._running = False
+
+    def __enter__(self) -> Viewer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ inputs
+    def on_snapshot(self, snap: Snapshot) -> None:
+        """The service listener (a filter worker's thread): store and return, O(1)."""
+        self.history.add_snapshot(snap)
+
+    def on_truth(self, msg: Truth) -> None:
+        self.history.add_truth(msg.robot_id, msg.t, msg.x, msg.y, msg.theta)
+
+    def on_beacon_detections(self, msg: BeaconObservations) -> None:
+        self.history.add_detections(list(msg.ids))
+
+    def on_sample(self, sample: Sample) -> None:
+        """A bus sample of ``robot/<id>/truth`` or ``robot/<id>/beacons`` (bus thread)."""
+        parsed = self._keys.parse_robot(sample.key)
+        if parsed is None:
+            return
+        robot_id, topic = parsed
+        try:
+            if topic == "truth":
+                truth = decode(Truth, sample.payload)
+                if truth.robot_id == robot_id:
+                    self.on_truth(truth)
+            elif topic == "beacons":
+                obs = decode(BeaconObservations, sample.payload)
+                if obs.robot_id == robot_id:
+                    self.on_beacon_detections(obs)
+        except ProtocolError:
+            return  # the service counts malformed input; the viewer just ignores it
+
+    def connect_bus(self, bus: Bus, keys: Keys | None = None) -> None:
+        """Subscribe to every robot's ``truth`` and ``beacons`` and send commands on
+        ``bus`` (called once the bus is open; any thread)."""
+        if keys is not None:
+            self._keys = keys
+        self._decls.append(bus.subscribe(self._keys.all_robots("truth"), self.on_sample))
+        self._decls.append(bus.subscribe(self._keys.all_robots("beacons"), self.on_sample))
+        self._bus = bus
+
+    # ------------------------------------------------------------------ the parts' calls
+    # The public calls of the parts, kept on the viewer (the server, the tests and tools
+    # call them here).
+    def relocalize(
+        self, robot_id: str | None = None, center: tuple[float, float] | None = None
+    ) -> ActionResult:
+        """See :meth:`Actions.relocalize <web.viewer.actions.Actions.relocalize>`."""
+        return self.actions.relocalize(robot_id, center)
+
+    def kidnap(self, robot_id: str | None = None) -> ActionResult:
+        """See :meth:`Actions.kidnap <web.viewer.actions.Actions.kidnap>`."""
+        return self.actions.kidnap(robot_id)
+
+    def place_beacon(self, x: float, y: float) -> ActionResult:
+        """See :meth:`Actions.place_beacon <web.viewer.actions.Actions.place_beacon>`."""
+        return self.actions.place_beacon(x, y)
+
+    def arm(self, action: ClickAction | None, client_id: int | None = None) -> None:
+        """See :meth:`Actions.arm <web.viewer.actions.Actions.arm>`."""
+        self.actions.arm(action, client_id)
+
+    def floor_click(self, x: float, y: float) -> ActionResult:
+        """See :meth:`Actions.floor_click <web.viewer.actions.Actions.floor_click>`."""
+        return self.actions.floor_click(x, y)
+
+    def _on_click(self, event: Any) -> None:
+        """An armed floor click from a browser (see :meth:`Actions.on_click
+        <web.viewer.actions.Actions.on_click>`)."""
+        self.actions.on_click(event)
+
+    def home_view(self) -> ActionResult:
+        """See :meth:`Camera.home_view <web.viewer.camera.Camera.home_view>`."""
+        return self.camera.home_view()
+
+    def current_map(self) -> str | None:
+        """See :meth:`MapScene.current_map <web.viewer.map_scene.MapScene.current_map>`."""
+        return self.map_scene.current_map()
+
+    def lit_beacons(self) -> set[str]:
+        """See :meth:`MapScene.lit_beacons <web.viewer.map_scene.MapScene.lit_beacons>`."""
+        return self.map_scene.lit_beacons()
+
+    def mapping_sessions(self) -> dict[str, str]:
+        """See :meth:`MappingScene.mapping_sessions
+        <web.viewer.mapping_scene.MappingScene.mapping_sessions>`."""
+        return self.mapping_scene.mapping_sessions()
+
+    def mapping_rows(self, now: float | None = None) -> list[str]:
+        """See :meth:`MappingScene.mapping_rows
+        <web.viewer.mapping_scene.MappingScene.mapping_rows>`."""
+        return self.mapping_scene.mapping_rows(now)
+
+    @property
+    def mapped_map(self) -> str | None:
+        """The map the last finished mapping session stored (auto mode shows it)."""
+        return self.mapping_scene.mapped_map
+
+    # ------------------------------------------------------------------ rendering
+    def _loop(self) -> None:
+        period = 1.0 / self.config.render_hz
+        while not self._stop.is_set():
+            t0 = time.perf_counter()
+            try:
+                self.history.trim()
+                server = self._server
+                watched = server is not None and bool(server.get_clients())
+                if watched or not self.config.idle_without_clients:
+                    self.render_once()
+            except Exception:
+                self.render_errors += 1
+                if self.render_errors <= 3 or self.render_errors % 100 == 0:
+                    log.exception("viewer render pass failed (%d so far)", self.render_errors)
+            self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+
+    def render_once(self) -> float:
+        """One render pass: bring every scene node up to date. Returns its duration (ms)."""
+        t0 = time.perf_counter()
+        with self._render_lock:
+            server = self._server
+            if server is None:
+                return 0.0
+            now = self.clock()
+            with server.atomic():
+                self.mapping_scene.update_sessions(now)
+                self.map_scene.update(now)
+                self._update_layers()
+                self.robot_scene.update(now)
+                self.mapping_scene.update(now)
+                self.map_scene.update_lights()
+                self.panel.update_status(now)
+                self.camera.update()
+        self.render_passes += 1
+        self.last_render_ms = (time.perf_counter() - t0) * 1e3
+        return self.last_render_ms
+
+    def _reset_scene_state(self) -> None:
+        self.nodes.clear()
+        self.robot_scene.reset()
+        self.map_scene.reset()
+        self.panel.reset()
+        self.mapping_scene.reset()
+        self._layer_state = {}
+        self.gui = {}
+        self.armed = None
+        server = self._server
+        # No shadow maps: little to see on a flat floor, and they double the browser's work.
+        server.scene.configure_default_lights(True, cast_shadow=False)
+        roots = ("/map", "/landmarks", "/beacons", "/particles", "/robots", "/paths", "/truth")
+        for name in (*roots, "/mapping"):
+            self.nodes[name] = server.scene.add_frame(name, show_axes=False)
+
+    def _update_layers(self) -> None:
+        wanted = {
+            "/particles": self.layers["particles"],
+            "/landmarks": self.layers["landmarks"],
+            "/beacons": self.layers["beacons"],
+            "/paths": self.layers["paths"],
+            "/truth": self.layers["truth"],
+            "/mapping": self.layers["mapping"],
+        }
+        for name, on in wanted.items():
+            if self._layer_state.get(name) != on:
+                self.nodes[name].visible = on
+                self._layer_state[name] = on
+        labels = self.layers["labels"]
+        if self._layer_state.get("labels") != labels:
+            self._layer_state["labels"] = labels
+            beacons = self.map_scene.beacons
+            for bid in beacons:
+                beacons[bid][1][f"/beacons/{bid}/label"].visible = labels
+            for nodes in self.robot_scene.robots.values():
+                nodes.handles["label"].visible = labels and nodes.visible

@@ -1,0 +1,205 @@
+"""The robots' scene part: per robot, in its own colour, the particle cloud (shaded by
+local density) with heading arrows or heading as height (Fig. 8), the estimated pose with
+its 2σ ellipse, label and path, and the true pose and path when its simulator publishes
+``truth``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from server.service.session import Snapshot
+from web import geometry as geo
+from web.viewer.base import ScenePart
+
+if TYPE_CHECKING:
+    from web.viewer.app import Viewer
+
+
+@dataclass
+class _RobotNodes:
+    """The scene nodes of one robot and what they last showed."""
+
+    colour: geo.RGB
+    handles: dict[str, Any] = field(default_factory=dict)
+    seq: int = -1
+    mode: tuple[Any, ...] = ()
+    label: str = ""
+    path_at: float = -math.inf
+    path_t: float = math.nan
+    truth_path_at: float = -math.inf
+    visible: bool = True
+
+
+class RobotScene(ScenePart):
+    """Every robot's scene nodes under ``/particles``, ``/robots``, ``/paths`` and ``/truth``.
+
+    Args:
+        viewer: The composing viewer (its ``seconds_ago``, ``layers``, ``heading_mode``
+            and ``density_shading`` choose what is drawn).
+    """
+
+    def __init__(self, viewer: Viewer) -> None:
+        super().__init__(viewer)
+        self.robots: dict[str, _RobotNodes] = {}
+        """Robot id → its scene nodes and what they last showed."""
+
+    def reset(self) -> None:
+        """Forget every node (a new viser server: the viewer starts)."""
+        self.robots.clear()
+
+    def update(self, now: float) -> None:
+        shown = self.viewer.map_scene.map_key
+        map_id = shown[0] if shown is not None else None
+        ids = self.history.robot_ids()
+        self.viewer.panel.update_robot_options(ids)
+        ago = self.viewer.seconds_ago
+        for rid in ids:
+            snap = self.history.at(rid, ago, now)
+            if snap is None:
+                continue
+            nodes = self.robots.get(rid)
+            if nodes is None:
+                nodes = self.robots[rid] = self._make_robot(rid, snap)
+            show = map_id is None or snap.map_id == map_id
+            if show != nodes.visible:
+                nodes.visible = show
+                for key, handle in nodes.handles.items():
+                    handle.visible = show and (key != "label" or self.viewer.layers["labels"])
+            if show:
+                self._draw_robot(rid, nodes, snap, now)
+
+    def _make_robot(self, rid: str, snap: Snapshot) -> _RobotNodes:
+        scene = self.server.scene
+        colour = geo.robot_colour(self.history.colour_index(rid))
+        nodes = _RobotNodes(colour=colour)
+        pts = geo.particle_points(snap.particles, 0.03, False)
+        h = nodes.handles
+        h["cloud"] = self._add(
+            f"/particles/{rid}/cloud",
+            scene.add_point_cloud,
+            points=pts,
+            colors=colour,
+            point_size=self.config.particle_size,
+            point_shape="circle",
+            precision="float32",
+        )
+        h["headings"] = self._add(
+            f"/particles/{rid}/headings",
+            scene.add_line_segments,
+            points=geo.heading_segments(snap.particles, 0.03, self.config.heading_length, 1),
+            colors=geo.dim(colour, 0.8),
+            thickness=0.012,
+        )
+        verts, faces = geo.arrow_mesh()
+        h["pose"] = self._add(
+            f"/robots/{rid}/pose",
+            scene.add_mesh_simple,
+            vertices=verts,
+            faces=faces,
+            color=geo.lighten(colour, 0.1),
+            side="double",
+            flat_shading=True,
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        h["ellipse"] = self._add(
+            f"/robots/{rid}/ellipse",
+            scene.add_line_segments,
+            points=geo.closed_segments(geo.circle_xy((0.0, 0.0), 0.1), 0.04),
+            colors=geo.lighten(colour, 0.3),
+            thickness=0.03,
+        )
+        h["label"] = self._add(
+            f"/robots/{rid}/label",
+            scene.add_label,
+            text=rid,
+            position=(0.0, 0.0, 0.6),
+            anchor="bottom-center",
+            visible=self.viewer.layers["labels"],
+        )
+        h["path"] = self._add(
+            f"/paths/{rid}/estimate",
+            scene.add_line_segments,
+            points=np.zeros((1, 2, 3), dtype=np.float32),
+            colors=colour,
+            thickness=0.03,
+        )
+        outline = geo.closed_segments(geo.arrow_outline(0.55, 0.4), 0.13)
+        h["truth"] = self._add(
+            f"/truth/{rid}/pose",
+            scene.add_line_segments,
+            points=outline,
+            colors=(250, 250, 250),
+            thickness=0.03,
+            visible=False,
+        )
+        h["truth_path"] = self._add(
+            f"/truth/{rid}/path",
+            scene.add_line_segments,
+            points=np.zeros((1, 2, 3), dtype=np.float32),
+            colors=(225, 225, 225),
+            thickness=0.015,
+            visible=False,
+        )
+        return nodes
+
+    def _draw_robot(self, rid: str, nodes: _RobotNodes, snap: Snapshot, now: float) -> None:
+        cfg = self.config
+        h = nodes.handles
+        mode = (
+            self.viewer.heading_mode,
+            self.viewer.density_shading,
+            self.viewer.layers["particles"],
+        )
+        if snap.seq != nodes.seq or mode != nodes.mode:
+            fig8 = self.viewer.heading_mode == "height (Fig. 8)"
+            if self.viewer.layers["particles"]:
+                cloud = h["cloud"]
+                pts = geo.particle_points(snap.particles, 0.03, fig8)
+                if self.viewer.density_shading:
+                    colours = geo.density_colours(snap.particles[:, :2], nodes.colour)
+                else:
+                    colours = np.array(nodes.colour, dtype=np.uint8)
+                cloud.points = pts
+                cloud.colors = colours
+                arrows = self.viewer.heading_mode == "arrows"
+                if arrows:
+                    h["headings"].points = geo.heading_segments(
+                        snap.particles, 0.03, cfg.heading_length, cfg.heading_arrows
+                    )
+                if h["headings"].visible != arrows:
+                    h["headings"].visible = arrows
+            x, y, theta = (float(v) for v in snap.mean)
+            h["pose"].position = (x, y, 0.0)
+            h["pose"].wxyz = geo.yaw_wxyz(theta)
+            h["ellipse"].points = geo.closed_segments(geo.ellipse_xy(snap.mean, snap.cov), 0.04)
+            h["label"].position = (x, y, 0.55)
+            text = f"{rid} · {snap.health}"
+            if text != nodes.label:
+                h["label"].text = text
+                nodes.label = text
+            nodes.seq = snap.seq
+            nodes.mode = mode
+        path_due = now - nodes.path_at >= 1.0 / cfg.path_hz
+        if path_due and self.viewer.layers["paths"] and snap.t != nodes.path_t:
+            self._set_path(h["path"], self.history.path(rid, snap.t, cfg.path_points), 0.02)
+            nodes.path_at = now
+            nodes.path_t = snap.t
+        truth = self.history.truth_at(rid, snap.t)
+        if truth is None:
+            if h["truth"].visible:
+                h["truth"].visible = False
+                h["truth_path"].visible = False
+            return
+        h["truth"].position = (truth[1], truth[2], 0.0)
+        h["truth"].wxyz = geo.yaw_wxyz(truth[3])
+        if not h["truth"].visible:
+            h["truth"].visible = True
+        if self.viewer.layers["truth"] and now - nodes.truth_path_at >= 1.0 / cfg.path_hz:
+            true_xy = self.history.truth_path(rid, snap.t, cfg.path_points)
+            self._set_path(h["truth_path"], true_xy, 0.01)
+            nodes.truth_path_at = now
