@@ -68,7 +68,18 @@ class Actions(Part):
         self, robot_id: str | None = None, center: tuple[float, float] | None = None
     ) -> ActionResult:
         """Relocalize ``robot_id`` (default: the selected robot) globally, or uniformly in
-        a circle of ``relocalize_radius`` around ``center``."""
+        a circle of ``relocalize_radius`` around ``center``, through
+        ``service.relocalize`` (what the REST relocalize call does).
+
+        Args:
+            robot_id: The robot to relocalize (None: the GUI's selected robot).
+            center: Centre (x, y) of the circle in the world frame (metres); None: a
+                global relocalization.
+
+        Returns:
+            What happened, as the panel shows it (``ok`` False: no robot selected, an
+            unknown robot, or values the service refused).
+        """
         rid = robot_id or self.viewer.selected_robot
         if rid is None:
             return self._done(False, "no robot selected")
@@ -85,7 +96,15 @@ class Actions(Part):
             return self._done(False, f"{rid}: relocalize failed: {err}")
 
     def kidnap(self, robot_id: str | None = None) -> ActionResult:
-        """Send a simulated robot a kidnap command (teleport to a random free pose)."""
+        """Send a simulated robot a kidnap command (teleport to a random free pose): a
+        :class:`RobotCommand` on ``robot/<id>/cmd`` over the connected bus.
+
+        Args:
+            robot_id: The robot to kidnap (None: the GUI's selected robot).
+
+        Returns:
+            What happened (``ok`` False: no robot selected, no bus, or publishing failed).
+        """
         rid = robot_id or self.viewer.selected_robot
         if rid is None:
             return self._done(False, "no robot selected")
@@ -106,7 +125,16 @@ class Actions(Part):
 
     def place_beacon(self, x: float, y: float) -> ActionResult:
         """Register a beacon at (x, y) on the shown map with the GUI's id, kind, radius and
-        height, through ``service.create_beacon`` (what ``POST /maps/{id}/beacons`` does)."""
+        height, through ``service.create_beacon`` (what ``POST /maps/{id}/beacons`` does).
+
+        Args:
+            x: Beacon position, world frame (metres).
+            y: Beacon position, world frame (metres).
+
+        Returns:
+            What happened (``ok`` False: no map on show, or a record the store or the
+            service refused, e.g. a taken id, with its message).
+        """
         map_id = self.viewer.map_scene.current_map()
         if map_id is None:
             return self._done(False, "no map to place a beacon on")
@@ -127,14 +155,17 @@ class Actions(Part):
         return self._done(
             True,
             f"beacon {bid} ({self.viewer.beacon_kind}, r {self.viewer.beacon_radius:g} m) "
-            f"placed at "
-            f"({x:.2f}, {y:.2f}) on {map_id}",
+            f"placed at ({x:.2f}, {y:.2f}) on {map_id}",
         )
 
     def arm(self, action: ClickAction | None, client_id: int | None = None) -> None:
         """The next click on the floor places a beacon / relocalizes (None: disarm).
-        ``client_id``: the connection that armed it (with a token, only its click runs
-        the action)."""
+
+        Args:
+            action: ``"beacon"`` or ``"relocalize"``; None disarms.
+            client_id: The viser client id of the connection that armed it (with a
+                token, only its click runs the action); None: the server itself.
+        """
         server = self.server
         with self.viewer._state_lock:
             was = self.viewer.armed
@@ -151,7 +182,15 @@ class Actions(Part):
             self._done(True, f"click the floor to {what}")
 
     def floor_click(self, x: float, y: float) -> ActionResult:
-        """Run the armed action at floor point (x, y) and disarm."""
+        """Run the armed action at floor point (x, y) and disarm.
+
+        Args:
+            x: The floor point, world frame (metres).
+            y: The floor point, world frame (metres).
+
+        Returns:
+            What the action did (``ok`` False if none was armed).
+        """
         action = self.viewer.armed
         self.arm(None)
         if action == "beacon":
@@ -161,6 +200,14 @@ class Actions(Part):
         return ActionResult(False, "no click action armed")
 
     def on_click(self, event: Any) -> None:
+        """A click in the scene while an action is armed (viser's thread pool): with a
+        token, refused unless the connection has signed in and is the one that armed it;
+        else the ray's floor point runs the action.
+
+        Args:
+            event: viser's scene pointer event: ``client`` (None: not from a browser),
+                ``ray_origin`` and ``ray_direction``, each (3,), world frame.
+        """
         client = event.client
         cid = None if client is None else client.client_id
         with self.viewer._state_lock:

@@ -39,19 +39,30 @@ log = logging.getLogger("beaconloc.viewer")
 
 
 class Viewer:
-    """The viser viewer of one :class:`LocalizationService` (see the module docstring).
+    """The viser viewer of one :class:`LocalizationService` (see :mod:`web.viewer`).
 
-    ``map_id``: the map to show (None: the GUI's choice, else the service's default map,
-    else the map of the first robot, else the only map). Call :meth:`start` to serve it,
-    :meth:`connect_bus` once a bus is open (true poses, beacon detections, kidnap), and
-    :meth:`stop` at the end.
+    Call :meth:`start` to serve it, :meth:`connect_bus` once a bus is open (true poses,
+    beacon detections, kidnap), and :meth:`stop` at the end.
 
-    ``api_token``: the REST API's token. Set, the shared panel has only read controls;
-    each browser connection signs in with the token (a per-connection field) to get its
-    own write controls, and every write handler refuses a connection that has not (see
-    :mod:`web.auth`). None: every connection may write, as without a token on REST. The
-    methods (:meth:`relocalize`, :meth:`kidnap`, :meth:`place_beacon`, ...) are the
-    server's own calls and check nothing.
+    The viewer owns the viser server, the render thread and the GUI state (set by the
+    panel's callbacks, read by the render pass); its parts draw and act:
+    :attr:`map_scene`, :attr:`robot_scene`, :attr:`mapping_scene` (each with its own scene
+    nodes), :attr:`panel`, :attr:`camera` and :attr:`actions` (the only writes).
+
+    Args:
+        service: The service whose robots, maps and mapping sessions are shown; the
+            viewer listens to its snapshots and writes through its calls.
+        config: The tunables (None: the defaults).
+        map_id: The map to show (None: the GUI's choice, else the service's default map,
+            else the map of the first robot, else the only map).
+        keys: The bus key layout (None: the default :class:`Keys`).
+        clock: Monotonic seconds, for the history and the render pass (tests pass a fake).
+        api_token: The REST API's token. Set, the shared panel has only read controls;
+            each browser connection signs in with the token (a per-connection field) to
+            get its own write controls, and every write handler refuses a connection that
+            has not (see :mod:`web.auth`). None: every connection may write, as without a
+            token on REST. The methods (:meth:`relocalize`, :meth:`kidnap`,
+            :meth:`place_beacon`, ...) are the server's own calls and check nothing.
     """
 
     def __init__(
@@ -149,7 +160,14 @@ class Viewer:
         return self._server
 
     def start(self) -> None:
-        """Serve the viewer and start the render thread (idempotent)."""
+        """Serve the viewer and start the render thread (idempotent): listen to the
+        service, open the viser server on ``config.host:config.port`` behind the Origin
+        check, make the scene's root frames and build the shared panel.
+
+        Raises:
+            RuntimeError: The websocket's Origin check could not be installed (the port is
+                freed again).
+        """
         if self._running:
             return
         import viser
@@ -329,7 +347,13 @@ class Viewer:
             self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
 
     def render_once(self) -> float:
-        """One render pass: bring every scene node up to date. Returns its duration (ms)."""
+        """One render pass: bring every scene node up to date (the render thread calls
+        it at ``render_hz`` while a browser watches; without a render thread, call it
+        yourself).
+
+        Returns:
+            The pass's duration in milliseconds (0.0 if the viewer is not started).
+        """
         t0 = time.perf_counter()
         with self._render_lock:
             server = self._server

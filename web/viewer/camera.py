@@ -56,6 +56,8 @@ class Camera(Part):
         return ActionResult(True, "home view")
 
     def update(self) -> None:
+        """With "camera follows" on, move every browser's camera with the selected
+        robot's estimate (render thread)."""
         rid = self.viewer.selected_robot
         if not self.viewer.follow or rid is None:
             self.follow_target = None

@@ -70,6 +70,8 @@ class MapScene(ScenePart):
         return maps[0].id if len(maps) == 1 else None
 
     def room(self) -> tuple[float, float, float, float]:
+        """The room of the map on show, (xmin, ymin, xmax, ymax) in the world frame
+        (metres); 16 m × 12 m from the origin if there is none."""
         map_id = self.current_map()
         if map_id is not None:
             with contextlib.suppress(NotFound):
@@ -78,6 +80,12 @@ class MapScene(ScenePart):
         return (0.0, 0.0, 16.0, 12.0)
 
     def update(self, now: float) -> None:
+        """Check the map on show at most every ``map_check_s`` and redraw it when it or
+        its store revision changed (render thread).
+
+        Args:
+            now: The viewer's clock (seconds).
+        """
         if now - self._map_checked < self.config.map_check_s:
             return
         self._map_checked = now
@@ -228,6 +236,8 @@ class MapScene(ScenePart):
         self._lit = set()  # re-apply the lit state to new nodes
 
     def update_lights(self) -> None:
+        """Light the beacons some robot detected within ``lit_s`` (at the history
+        position), dim the others (render thread)."""
         lit = self.history.lit(self.config.lit_s, self.viewer.seconds_ago) & set(self.beacons)
         if lit == self._lit:
             return

@@ -74,7 +74,11 @@ class MappingScene(ScenePart):
 
     def update_sessions(self, now: float) -> None:
         """Poll the service's running sessions (a dict copy, never a worker call); a
-        session that ended and stored its map makes that map the auto choice."""
+        session that ended and stored its map makes that map the auto choice.
+
+        Args:
+            now: The viewer's clock (seconds).
+        """
         active = self.service.mapping_sessions()
         for rid, map_id in active.items():
             known = self._mapping_revision.get(rid)
@@ -94,6 +98,13 @@ class MappingScene(ScenePart):
         self._mapped_pending = pending
 
     def update(self, now: float) -> None:
+        """Draw each running session's EKF at the history position (live: only the
+        sessions still running); a finished session's nodes go, its map shows (render
+        thread).
+
+        Args:
+            now: The viewer's clock (seconds).
+        """
         ago = self.viewer.seconds_ago
         drawn: set[str] = set()
         for rid in self.history.robot_ids():

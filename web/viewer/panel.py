@@ -56,7 +56,9 @@ class Panel(Part):
     def build(self) -> None:
         """The shared panel: status, the robot selector, view controls, layers, history;
         and the write controls too when no token is configured (with one, each signed-in
-        connection gets its own, see :meth:`_on_client_connect`)."""
+        connection gets its own, see :meth:`Actions.on_client_connect
+        <web.viewer.actions.Actions.on_client_connect>`). Called once per viser server,
+        by :meth:`Viewer.start`; the handles go in :attr:`Viewer.gui`."""
         server = self.server
         gui = server.gui
         gui.configure_theme(dark_mode=True, show_share_button=False, brand_color=(66, 165, 245))
@@ -94,6 +96,14 @@ class Panel(Part):
             self.viewer.actions.wire_writes(g)
 
     def add_robot_actions(self, gui: Any, h: dict[str, Any]) -> None:
+        """The robot write controls (relocalize, kidnap) of a form; wired by
+        :meth:`Actions.wire_writes <web.viewer.actions.Actions.wire_writes>`.
+
+        Args:
+            gui: The viser GUI to add them to: the shared ``server.gui`` or one
+                connection's ``client.gui``.
+            h: The form's handles by name, filled in here.
+        """
         h["reloc_global"] = gui.add_button("relocalize (global)")
         h["reloc_radius"] = gui.add_number(
             "circle radius (m)", 1.0, min=0.05, max=GUI_MAX_RADIUS_M, step=0.05
@@ -102,6 +112,12 @@ class Panel(Part):
         h["kidnap"] = gui.add_button("kidnap (random pose)")
 
     def add_beacon_form(self, gui: Any, h: dict[str, Any]) -> None:
+        """The place-beacon fields and button of a form (see :meth:`add_robot_actions`).
+
+        Args:
+            gui: The viser GUI to add them to.
+            h: The form's handles by name, filled in here.
+        """
         h["beacon_id"] = gui.add_text("id (blank: auto)", "")
         h["beacon_kind"] = gui.add_dropdown("kind", ("ir", "radio"), initial_value="ir")
         h["beacon_radius"] = gui.add_number(
@@ -144,6 +160,7 @@ class Panel(Part):
         g["home"].on_click(lambda _: self.viewer.home_view())  # no notification: the view says it
 
     def update_map_options(self) -> None:
+        """The map selector's options: auto and the stored maps (render thread)."""
         handle = self.viewer.gui.get("map")
         if handle is None:
             return
@@ -159,6 +176,11 @@ class Panel(Part):
                 handle.value = AUTO_MAP
 
     def update_robot_options(self, ids: list[str]) -> None:
+        """The robot selector's options, and the selected robot if it changed.
+
+        Args:
+            ids: The robots the history knows, in their order.
+        """
         handle = self.viewer.gui.get("robot")
         options = tuple(ids) if ids else (NO_ROBOT,)
         if handle is None or options == self._robot_options:
@@ -170,6 +192,11 @@ class Panel(Part):
         self.viewer.selected_robot = None if handle.value == NO_ROBOT else handle.value
 
     def update_status(self, now: float) -> None:
+        """The status table, at most ``status_hz`` times a second (render thread).
+
+        Args:
+            now: The viewer's clock (seconds).
+        """
         if now - self._status_at < 1.0 / self.config.status_hz:
             return
         self._status_at = now

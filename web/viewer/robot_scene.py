@@ -52,6 +52,12 @@ class RobotScene(ScenePart):
         self.robots.clear()
 
     def update(self, now: float) -> None:
+        """Draw every robot the history knows at the history position; a robot on
+        another map than the one shown is hidden (render thread).
+
+        Args:
+            now: The viewer's clock (seconds).
+        """
         shown = self.viewer.map_scene.map_key
         map_id = shown[0] if shown is not None else None
         ids = self.history.robot_ids()
