@@ -24,8 +24,9 @@ from server.core.localizer import (
     StepResult,
     config_for_strategy,
 )
-from server.core.maps import BeaconMap, LandmarkMap, Room
+from server.core.maps import BeaconMap, LandmarkMap
 from server.core.particles import gaussian_poses, uniform_in_disc
+from server.core.types import Room
 from server.service.evaluate import PreparedScenario, base_config, prepare
 
 HUGE = 1e308

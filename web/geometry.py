@@ -12,7 +12,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from server.core.types import FloatArray, Room
+
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 RGB = tuple[int, int, int]
@@ -101,7 +102,7 @@ def circle_xy(center: tuple[float, float], radius: float, n: int = 64) -> FloatA
     return np.column_stack([center[0] + radius * np.cos(a), center[1] + radius * np.sin(a)])
 
 
-def room_xy(room: tuple[float, float, float, float]) -> FloatArray:
+def room_xy(room: Room) -> FloatArray:
     xmin, ymin, xmax, ymax = room
     return np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]], dtype=np.float64)
 

@@ -14,12 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from numpy.typing import NDArray
 
 from .maps import BeaconMap
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
+from .types import BoolArray, FloatArray
 
 
 @dataclass(frozen=True, kw_only=True)

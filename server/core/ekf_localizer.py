@@ -37,7 +37,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .landmark_model import RangeBearingSensor, jacobian_measurement, measure
 from .localizer import LandmarkReadings
@@ -45,8 +45,7 @@ from .maps import LandmarkMap
 from .motion import OdometryNoise, jacobian_motion, motion_model
 from .particles import PoseEstimate
 from .se2 import wrap_angle
-
-FloatArray = NDArray[np.float64]
+from .types import FloatArray
 
 CHI2_2DOF_999 = 13.815510557964274
 """The 0.999 quantile of χ²(2), ``-2 ln(0.001)``: the default innovation gate."""

@@ -12,12 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from .resampling import systematic_resample
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.intp]
+from .types import FloatArray, IndexArray, IntArray
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -31,7 +28,7 @@ class KldConfig:
     n_min: int = 200
 
 
-def kld_sample_count(k: NDArray[np.int64] | int, epsilon: float, z_quantile: float) -> FloatArray:
+def kld_sample_count(k: IntArray | int, epsilon: float, z_quantile: float) -> FloatArray:
     """n(k) above for each bin count k (k ≤ 1 gives 1)."""
     kk = np.maximum(np.asarray(k, dtype=np.float64) - 1.0, 1e-12)
     a = 2.0 / (9.0 * kk)
@@ -41,7 +38,7 @@ def kld_sample_count(k: NDArray[np.int64] | int, epsilon: float, z_quantile: flo
 
 def kld_resample(
     poses: FloatArray, w: FloatArray, n_max: int, config: KldConfig, rng: np.random.Generator
-) -> IntArray:
+) -> IndexArray:
     """Resample with an adaptive count in [config.n_min, n_max]; returns the indices.
 
     Draws n_max systematic indices in random order and keeps the shortest prefix whose

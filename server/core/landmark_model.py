@@ -27,10 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .se2 import wrap_angle
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
+from .types import BoolArray, FloatArray, IntArray
 
 _TWO_PI = 2.0 * np.pi
 

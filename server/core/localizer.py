@@ -59,13 +59,12 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
 from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_log_likelihood
 from .health import Health, HealthConfig, classify_health
 from .kld import KldConfig, kld_resample
 from .landmark_model import RangeBearingSensor, log_likelihood, mixture_log_likelihood
-from .maps import BeaconMap, LandmarkMap, Room
+from .maps import BeaconMap, LandmarkMap
 from .motion import OdometryNoise, sample_motion_model
 from .particles import (
     PoseEstimate,
@@ -85,10 +84,7 @@ from .recovery import (
 )
 from .resampling import normalize_log_weights, systematic_resample
 from .se2 import compose
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
+from .types import BoolArray, FloatArray, IntArray, Room
 
 SEED_MARGIN_M = 1.0
 """Margin (m) about the landmarks' bounding box when it stands in for the room."""

@@ -32,9 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .ekf_slam import chi2_quantile
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
+from .types import FloatArray, IntArray
 
 MAX_LANDMARK_ID = 2**62
 """Largest landmark id handed out (the REST schema's bound)."""

@@ -5,14 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
-
-Room = tuple[float, float, float, float]
-"""Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` in metres."""
+from .types import BoolArray, FloatArray, IntArray
+from .types import Room as Room  # re-exported: server.service.maps imports it from here
 
 
 @dataclass(frozen=True)

@@ -10,11 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from .se2 import wrap_angle
-
-FloatArray = NDArray[np.float64]
+from .types import FloatArray
 
 CONVERGED_ERROR_M = 0.45
 CONVERGED_HOLD_S = 10.0

@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from .se2 import wrap_angle
+from .types import FloatArray
 
-FloatArray = NDArray[np.float64]
 _TWO_PI = 2.0 * np.pi
 
 

@@ -8,12 +8,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from .maps import Room
 from .resampling import normalize_log_weights
+from .types import BoolArray, FloatArray, IndexArray, Room
 
-FloatArray = NDArray[np.float64]
 _TWO_PI = 2.0 * np.pi
 
 
@@ -79,7 +77,7 @@ def estimate_weighted(
     )
 
 
-def gather(poses: FloatArray, idx: NDArray[np.intp]) -> FloatArray:
+def gather(poses: FloatArray, idx: IndexArray) -> FloatArray:
     """``poses[idx]`` as a column-major (n, 3) array (contiguous coordinate rows)."""
     return np.ascontiguousarray(poses.T[:, idx]).T
 
@@ -117,7 +115,7 @@ def uniform_headings(n: int, rng: np.random.Generator) -> FloatArray:
     return np.pi - 2.0 * np.pi * rng.random(n)
 
 
-def in_room(positions: FloatArray, room: Room) -> NDArray[np.bool_]:
+def in_room(positions: FloatArray, room: Room) -> BoolArray:
     """Which positions (N, 2) lie inside the room: (N,) bool."""
     xmin, ymin, xmax, ymax = room
     return np.asarray(
@@ -155,7 +153,7 @@ def uniform_in_polygon(
     raise ValueError("polygon too thin to sample")
 
 
-def points_in_polygon(points: FloatArray, vertices: FloatArray) -> NDArray[np.bool_]:
+def points_in_polygon(points: FloatArray, vertices: FloatArray) -> BoolArray:
     """Even-odd rule: which points (N, 2) lie inside the polygon (V, 2). (N,) bool."""
     px, py = points[:, 0, None], points[:, 1, None]
     x0, y0 = vertices[:, 0], vertices[:, 1]

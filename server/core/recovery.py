@@ -19,7 +19,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from .landmark_model import (
     RangeBearingSensor,
@@ -32,10 +31,7 @@ from .landmark_model import (
 )
 from .resampling import normalize_log_weights, systematic_resample
 from .se2 import wrap_angle
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
-IntArray = NDArray[np.int64]
+from .types import BoolArray, FloatArray, IntArray
 
 
 def observation_fit(

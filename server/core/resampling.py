@@ -6,10 +6,8 @@ All take normalized weights ``w`` of shape (N,) (sum 1) and return ``n`` indices
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.intp]
+from .types import FloatArray, IndexArray
 
 
 def normalize_log_weights(log_w: FloatArray) -> FloatArray:
@@ -36,7 +34,7 @@ def effective_sample_size(log_w: FloatArray) -> float:
     return float(1.0 / np.dot(w, w))
 
 
-def systematic_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:
+def systematic_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IndexArray:
     """Systematic resampling: one uniform offset u, n evenly spaced pointers (u + j)/n.
 
     Particle i is drawn ``ceil(n C_i - u) - ceil(n C_{i-1} - u)`` times, where C is the
@@ -56,7 +54,7 @@ def systematic_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntA
     return np.repeat(np.arange(w.shape[0], dtype=np.intp), counts)
 
 
-def stratified_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:
+def stratified_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IndexArray:
     """Stratified resampling: one uniform pointer in each of n equal strata."""
     positions = (rng.random(n) + np.arange(n)) / n
     cumulative = np.cumsum(w)
@@ -64,7 +62,7 @@ def stratified_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntA
     return np.searchsorted(cumulative, positions, side="right").astype(np.intp)
 
 
-def multinomial_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IntArray:
+def multinomial_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IndexArray:
     """Multinomial resampling: n independent draws (the textbook baseline)."""
     cumulative = np.cumsum(w)
     cumulative[-1] = 1.0

@@ -8,9 +8,9 @@ axes, so one call handles a single pose or a whole particle set of shape (N, 3).
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
+from .types import FloatArray
 
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:

@@ -32,10 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 from .ekf_slam import EkfSlam, SlamReadings
 from .landmark_model import RangeBearingSensor, inverse_measure
 from .se2 import wrap_angle
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
+from .types import BoolArray, FloatArray, IntArray
 
 SIFT_SIZE = 128
 VISUAL_SIGMA_RANGE = 0.05
@@ -139,7 +136,7 @@ def match_descriptors(
     *,
     ratio: float = 0.8,
     max_distance: float = 0.7,
-    allowed: NDArray[np.bool_] | None = None,
+    allowed: BoolArray | None = None,
 ) -> tuple[IntArray, IntArray, FloatArray]:
     """Match unit descriptors ``query`` (K, D) to ``table`` (M, D).
 

@@ -57,12 +57,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from server.core.types import FloatArray, IntArray
 from server.protocol.scenario import Scenario, read_scenario
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 KF_SLAM = "kf-slam"
 MISSING = (

@@ -21,13 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
 from server.bus.base import Sample
+from server.core.types import FloatArray
 from server.experiments.stack import LocalStack
 from server.protocol.messages import LandmarkObservations, PoseReport, decode
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass

@@ -48,12 +48,10 @@ from server.core.ekf_slam import (
     chi2_quantile,
 )
 from server.core.se2 import wrap_angle
+from server.core.types import FloatArray, IntArray
 from server.protocol.mapfile import MapFile, write_map_file
 from server.protocol.scenario import Scenario, ScenarioError, read_scenario
 from server.service.evaluate import base_config
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 NEES_MASS = 0.95
 """The NEES and NIS bands hold this probability mass (two-sided)."""

@@ -43,6 +43,7 @@ from server.core.localizer import (
 )
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.metrics import position_errors, trajectory_metrics
+from server.core.types import FloatArray, IntArray
 from server.core.visual import (
     DescriptorIndex,
     MatcherConfig,
@@ -53,9 +54,6 @@ from server.core.visual import (
 )
 from server.protocol.scenario import Scenario
 from server.service.evaluate import base_config, prepare
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 WRONG_MATCH_M = 0.3
 """A match whose feature truly lies farther than this from its landmark is wrong, m."""

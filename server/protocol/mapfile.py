@@ -47,9 +47,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from . import bounds
+from .scenario import FloatArray, IntArray
 
 FORMAT = "beaconloc.map/1"
 CREATED_BY = "beaconloc map build"
@@ -161,7 +162,7 @@ class MapFile:
             landmarks=landmarks,
         )
 
-    def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    def arrays(self) -> tuple[IntArray, FloatArray, FloatArray]:
         """``(ids (L,) int64, xy (L, 2), cov (L, 2, 2))``; a missing cov is NaN."""
         n = len(self.landmarks)
         ids = np.array([lm.id for lm in self.landmarks], dtype=np.int64)

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from . import bounds
 from .keys import ID_PATTERN
+from .scenario import FloatArray, IntArray
 
 PROTOCOL_VERSION = 1
 MAX_READINGS = 4096
@@ -231,7 +232,7 @@ def i64(values: Any) -> bytes:
 
 def visual_arrays(
     msg: VisualFeatures,
-) -> tuple[NDArray[np.float64], NDArray[np.uint8]]:
+) -> tuple[FloatArray, NDArray[np.uint8]]:
     """``(points (K, 3) float64, descriptors (K, 128) uint8)`` of a validated message."""
     points = np.frombuffer(msg.points, dtype="<f4").reshape(-1, 3).astype(np.float64)
     desc = np.frombuffer(msg.descriptors, dtype=np.uint8).reshape(-1, DESCRIPTOR_SIZE).copy()
@@ -245,7 +246,7 @@ def visual_fields(points: Any, descriptors: Any) -> dict[str, bytes]:
     return {"points": pts.tobytes(), "descriptors": desc.tobytes()}
 
 
-def f64_array(name: str, raw: bytes) -> NDArray[np.float64]:
+def f64_array(name: str, raw: bytes) -> FloatArray:
     if len(raw) % 8:
         raise ProtocolError(
             f"field {name!r}: {len(raw)} bytes is not a whole number of float64", "bad_array"
@@ -253,7 +254,7 @@ def f64_array(name: str, raw: bytes) -> NDArray[np.float64]:
     return np.frombuffer(raw, dtype="<f8").astype(np.float64)
 
 
-def i64_array(name: str, raw: bytes) -> NDArray[np.int64]:
+def i64_array(name: str, raw: bytes) -> IntArray:
     if len(raw) % 8:
         raise ProtocolError(
             f"field {name!r}: {len(raw)} bytes is not a whole number of int64", "bad_array"
@@ -275,7 +276,7 @@ def _capped(name: str, value: float | None, cap: float, unit: str) -> None:
         raise ProtocolError(f"field {name!r}: |{value:g}| exceeds {cap:g} {unit}")
 
 
-def _capped_array(name: str, values: NDArray[np.float64], cap: float, unit: str) -> None:
+def _capped_array(name: str, values: FloatArray, cap: float, unit: str) -> None:
     if len(values) and float(np.abs(values).max()) > cap:
         raise ProtocolError(f"field {name!r}: a value beyond ±{cap:g} {unit}")
 

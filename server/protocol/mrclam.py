@@ -69,21 +69,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from server.protocol.scenario import (
     BeaconDetections,
     Beacons,
+    FloatArray,
     GroundTruth,
+    IntArray,
     Landmarks,
     Observations,
     OdometrySpec,
     Scenario,
     SensorSpec,
 )
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 CITATION = (
     'K. Y. K. Leung, Y. Halpern, T. D. Barfoot, H. H. T. Liu, "The UTIAS Multi-Robot '

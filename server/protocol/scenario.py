@@ -49,7 +49,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+"""float64 array. The protocol's own aliases, used by every protocol module (the protocol
+does not import the core); clients may import them from here."""
 IntArray = NDArray[np.int64]
+"""int64 array (ids, steps)."""
 
 
 class ScenarioError(ValueError):
