@@ -13,12 +13,11 @@ from server.core.ekf_slam import (
     EkfSlam,
     EkfSlamConfig,
     SlamReadings,
-    chi2_interval,
-    chi2_quantile,
 )
 from server.core.landmark_model import RangeBearingSensor, jacobian_measurement, measure
 from server.core.motion import OdometryNoise, motion_model
 from server.core.se2 import wrap_angle
+from server.core.stats import chi2_interval, chi2_quantile
 
 EPS = 1e-6
 SENSOR = RangeBearingSensor()  # the paper's: 6 m, ±45°, 0.008 m, 1°
@@ -450,13 +449,6 @@ def test_empty_frame_leaves_the_state_alone_and_bearings_are_wrapped() -> None:
     assert res.dof == 0 and np.isnan(res.nis)
     assert np.array_equal(ekf.state, x) and np.array_equal(ekf.covariance, P)
     assert SlamReadings([[1.0, 3 * np.pi]]).z[0, 1] == pytest.approx(np.pi)
-
-
-def test_chi2_quantiles() -> None:
-    lo, hi = chi2_interval(3)
-    assert lo == pytest.approx(0.2158, abs=1e-4) and hi == pytest.approx(9.3484, abs=1e-4)
-    assert chi2_quantile(0.99, 2) == pytest.approx(-2 * np.log(0.01), rel=1e-9)
-    assert chi2_quantile(0.5, 200) == pytest.approx(199.33, abs=0.01)
 
 
 # --------------------------------------------------------------------------- robust updates

@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.core.ekf_slam import chi2_quantile
 from server.core.map_merge import (
     MapLandmarks,
     MergeConfig,
@@ -17,6 +16,7 @@ from server.core.map_merge import (
     merge_landmarks,
     usable_cov,
 )
+from server.core.stats import chi2_quantile
 
 
 def grid_map(n: int = 20, sigma: float = 0.05) -> MapLandmarks:

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .ekf_slam import chi2_quantile
+from .stats import chi2_quantile
 from .types import FloatArray, IntArray
 
 MAX_LANDMARK_ID = 2**62

@@ -44,10 +44,9 @@ from server.core.ekf_slam import (
     EkfSlam,
     EkfSlamConfig,
     SlamReadings,
-    chi2_interval,
-    chi2_quantile,
 )
 from server.core.se2 import wrap_angle
+from server.core.stats import chi2_interval, chi2_quantile
 from server.core.types import FloatArray, IntArray
 from server.protocol.mapfile import MapFile, write_map_file
 from server.protocol.scenario import Scenario, ScenarioError, read_scenario

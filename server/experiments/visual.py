@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server.core.ekf_slam import EkfSlam, EkfSlamConfig, chi2_quantile
+from server.core.ekf_slam import EkfSlam, EkfSlamConfig
 from server.core.landmark_model import RangeBearingSensor, inverse_measure
 from server.core.localizer import (
     BeaconReadings,
@@ -43,6 +43,7 @@ from server.core.localizer import (
 )
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.metrics import position_errors, trajectory_metrics
+from server.core.stats import chi2_quantile
 from server.core.types import FloatArray, IntArray
 from server.core.visual import (
     DescriptorIndex,
@@ -325,7 +326,7 @@ def map_score(vmap: VisualMap, build: VisualBuild, scenario: Scenario) -> dict[s
     if gt is not None:
         e = position_errors(build.poses, gt.poses)
         out["mapping_path_mean_error_m"] = float(e.mean())
-        from server.core.ekf_slam import chi2_interval
+        from server.core.stats import chi2_interval
 
         lo, hi = chi2_interval(3)
         ok = np.isfinite(build.nees)
