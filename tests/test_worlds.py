@@ -263,5 +263,5 @@ def test_the_floor_digest_follows_the_imports_of_the_floor_runs() -> None:
         "server/core/__init__.py",
     } <= names
     # and not what it never imports (a SLAM change must not recompute every floor)
-    assert "server/core/ekf_slam.py" not in names
+    assert not [n for n in names if n.startswith("server/core/ekf_slam")]  # the package
     assert "server/experiments/map_build.py" not in names
