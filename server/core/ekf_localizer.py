@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .landmark_model import RangeBearingSensor, jacobian_measurement, measure
-from .localizer import LandmarkReadings
+from .localizer_io import LandmarkReadings
 from .maps import LandmarkMap
 from .motion import OdometryNoise, jacobian_motion, motion_model
 from .particles import PoseEstimate

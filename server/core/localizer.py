@@ -55,17 +55,23 @@ increments and landmark readings are dropped before they reach the particles.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Literal
-
 import numpy as np
 
-from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_log_likelihood
-from .health import Health, HealthConfig, classify_health
-from .kld import KldConfig, kld_resample
-from .landmark_model import RangeBearingSensor, log_likelihood, mixture_log_likelihood
-from .maps import BeaconMap, LandmarkMap
-from .motion import OdometryNoise, sample_motion_model
+from .beacon_model import beacon_log_likelihood
+from .health import Health, classify_health
+from .kld import kld_resample
+from .landmark_model import log_likelihood, mixture_log_likelihood
+from .localizer_config import STRATEGIES as STRATEGIES
+from .localizer_config import LocalizerConfig as LocalizerConfig
+from .localizer_config import Strategy as Strategy
+from .localizer_config import config_for_strategy as config_for_strategy
+from .localizer_io import BeaconReadings as BeaconReadings
+from .localizer_io import LandmarkReadings as LandmarkReadings
+from .localizer_io import StepResult as StepResult
+from .localizer_state import SEED_MARGIN_M as SEED_MARGIN_M
+from .localizer_state import LocalizerState
+from .modes import mode_estimate as mode_estimate
+from .motion import sample_motion_model
 from .particles import (
     PoseEstimate,
     as_particles,
@@ -73,10 +79,8 @@ from .particles import (
     gather,
     in_room,
     uniform_in_disc,
-    uniform_in_room,
 )
 from .recovery import (
-    AugmentedMcl,
     explained_by_gaussian,
     explained_by_pose,
     observation_fit,
@@ -84,171 +88,10 @@ from .recovery import (
 )
 from .resampling import normalize_log_weights, systematic_resample
 from .se2 import compose
-from .types import BoolArray, FloatArray, IntArray, Room
-
-SEED_MARGIN_M = 1.0
-"""Margin (m) about the landmarks' bounding box when it stands in for the room."""
-
-Strategy = Literal["none", "paper", "full"]
-STRATEGIES: tuple[Strategy, ...] = ("none", "paper", "full")
+from .types import BoolArray, FloatArray, IntArray
 
 
-@dataclass(frozen=True, kw_only=True)
-class LocalizerConfig:
-    """Every tunable of the filter. Defaults are the ``paper`` preset at 1000 particles."""
-
-    n_particles: int = 1000
-    odometry: OdometryNoise = field(default_factory=OdometryNoise)
-    sensor: RangeBearingSensor = field(default_factory=RangeBearingSensor)
-    ir: IrBeaconModel = field(default_factory=IrBeaconModel)
-    radio: RadioBeaconModel = field(default_factory=RadioBeaconModel)
-    resample_ess_fraction: float = 0.5
-    """Resample when ESS < this fraction of the particle count."""
-
-    beacon_init: bool = True
-    """(a) initialize inside a detected beacon's disc."""
-    beacon_respread: bool = True
-    """(b) consistency control: re-spread inside a detected beacon's scope."""
-    respread_threshold: float = 0.5
-    """(b) fires when position_std > respread_threshold × the beacon's radius."""
-    respread_max_inside: float | None = None
-    """If set, (b) also needs the cloud to contradict the detection: at most this fraction
-    of the weight inside the beacon's scope (and no injection on the same step). None is
-    the paper's rule."""
-
-    beacon_likelihood: bool = False
-    """Weight particles by beacon detections and non-detections."""
-    augmented_mcl: bool = False
-    alpha_slow: float = 0.001
-    alpha_fast: float = 0.1
-    sensor_resetting: bool = False
-    reset_fit_threshold: float = float(np.exp(-6.0))
-    """Sensor resetting replaces particles while the per-reading fit is below this."""
-    max_reset_fraction: float = 0.5
-    injection_min_support: float = 0.0
-    """Sensor resetting from a frame of one reading draws nothing when less than this share
-    of the reading's candidate poses is supported by the beacon cues (see
-    :func:`sample_poses_from_readings`): a clutter reading that no pose inside the detected
-    beacon's scope explains does not re-seed the cloud. Two or more readings are not
-    checked: when they agree on a pose they overrule a (false) detection. 0 disables it."""
-    reset_after_frames: int = 1
-    """Particles are injected (sensor resetting, augmented MCL) only once this many
-    consecutive frames with readings were *surprising*: the best particle explains fewer
-    than half of the frame's readings (each within the 99.9 % gate of the sensor noise).
-    1 reacts to a single frame -- to one clutter reading too."""
-    respread_after: int = 1
-    """(b) fires only once its condition has held on this many consecutive steps."""
-    respread_fraction: float = 1.0
-    """(b) re-draws this fraction of the particles in the scope (the rest are resampled
-    from the cloud); 1.0 is the paper's rule (all of them)."""
-    temper_ess_fraction: float | None = None
-    """If set, a step whose likelihood would leave an ESS below this fraction of the
-    particles is tempered (progressive correction, Oudjane & Musso 2000): its
-    log-likelihood is scaled by the β in (0, 1] that keeps the ESS at that fraction. A
-    sensor of centimetres on a cloud of metres (after a stretch without landmarks)
-    otherwise collapses the cloud onto the few particles nearest the truth, offset and
-    over-confident; the readings of the next steps finish the correction."""
-    respread_yields_to_landmarks: bool = False
-    """(b) does not fire on a step whose landmark readings the cloud explains."""
-    kld: KldConfig | None = None
-    mode_estimate: bool = False
-    """Report the mean of the densest mode instead of the global mean when spread."""
-    health: HealthConfig = field(default_factory=HealthConfig)
-    max_coordinate: float = 1e6
-    """A particle with a coordinate (m; rad for the heading) larger than this in magnitude
-    is invalid, as is a room or beacon reaching past it: far beyond any indoor map, and
-    small enough that the cloud's covariance never overflows."""
-
-
-def config_for_strategy(
-    strategy: Strategy, n_particles: int, *, base: LocalizerConfig | None = None
-) -> LocalizerConfig:
-    """The preset for ``strategy`` (see the module docstring) with ``n_particles``."""
-    cfg = replace(base or LocalizerConfig(), n_particles=n_particles)
-    if strategy == "none":
-        return replace(cfg, beacon_init=False, beacon_respread=False, beacon_likelihood=False)
-    if strategy == "paper":
-        return replace(cfg, beacon_init=True, beacon_respread=True, beacon_likelihood=False)
-    if strategy == "full":
-        return replace(
-            cfg,
-            beacon_init=True,
-            beacon_respread=True,
-            beacon_likelihood=True,
-            augmented_mcl=True,
-            sensor_resetting=True,
-            mode_estimate=True,
-            respread_max_inside=0.5,
-            reset_after_frames=3,
-            respread_after=2,
-            respread_fraction=0.5,
-            respread_yields_to_landmarks=True,
-            temper_ess_fraction=0.05,
-            injection_min_support=0.05,
-        )
-    raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
-
-
-@dataclass(frozen=True, kw_only=True)
-class LandmarkReadings:
-    """One step's landmark readings. ``index``: (K,) rows of the LandmarkMap; ``z``: (K, 2).
-
-    ``reading``: (K,) or None. None: each row is a reading of its own landmark. Set: rows
-    with equal values are the hypotheses of one reading whose landmark is ambiguous (it
-    looks like several landmarks of the map), each with the same z and one candidate
-    landmark; the reading's likelihood is the equal-weight mixture over them.
-    """
-
-    index: IntArray
-    z: FloatArray
-    reading: IntArray | None = None
-
-    def __post_init__(self) -> None:
-        if self.reading is not None and np.shape(self.reading) != np.shape(self.index):
-            raise ValueError(
-                f"LandmarkReadings.reading has shape {np.shape(self.reading)}, "
-                f"expected {np.shape(self.index)} (one value per row of index)"
-            )
-
-    @classmethod
-    def empty(cls) -> LandmarkReadings:
-        return cls(index=np.zeros(0, dtype=np.int64), z=np.zeros((0, 2)))
-
-
-@dataclass(frozen=True, kw_only=True)
-class BeaconReadings:
-    """One step's beacon readings: ``detected`` (B,) bool; ``rssi`` (B,) dBm, NaN if none."""
-
-    detected: BoolArray
-    rssi: FloatArray
-
-    @classmethod
-    def none_detected(cls, n_beacons: int) -> BeaconReadings:
-        return cls(detected=np.zeros(n_beacons, dtype=bool), rssi=np.full(n_beacons, np.nan))
-
-
-@dataclass(frozen=True, kw_only=True)
-class StepResult:
-    """What one step produced. ``estimate`` is the reported pose (see the module doc)."""
-
-    estimate: PoseEstimate
-    health: Health
-    n_particles: int
-    fit: float | None
-    """Per-reading fit of this step's landmark readings (None without readings)."""
-    initialized: str | None = None
-    """'room' or 'beacon:<id>' on the step that seeded the particles."""
-    respread: str | None = None
-    """'<beacon id>' when consistency control re-spread the particles this step."""
-    reseeded: str | None = None
-    """Why the particle set was unusable this step (non-finite, empty, all weights zero)
-    and was re-seeded (``initialized`` says where); the step then reports ``lost``."""
-    injected: int = 0
-    """Particles replaced by sensor resetting or random injection."""
-    resampled: bool = False
-
-
-class Localizer:
+class Localizer(LocalizerState):
     """One robot's particle filter. Mutable; not thread-safe; every draw uses ``rng``.
 
     landmarks and beacons are the map; room bounds the uniform start. Particles are
@@ -256,156 +99,7 @@ class Localizer:
     step's detections) or by :meth:`reset`.
     """
 
-    def __init__(
-        self,
-        config: LocalizerConfig,
-        *,
-        landmarks: LandmarkMap,
-        beacons: BeaconMap,
-        room: Room,
-        rng: np.random.Generator,
-    ) -> None:
-        self.config = config
-        self.landmarks = landmarks
-        self.beacons = beacons
-        self.room = room
-        self.rng = rng
-        self.poses: FloatArray | None = None
-        self.log_w: FloatArray = np.zeros(0)
-        self._mcl = AugmentedMcl(alpha_slow=config.alpha_slow, alpha_fast=config.alpha_fast)
-        self._fit_ema: float | None = None
-        self._cos_sin: tuple[FloatArray, FloatArray] | None = None
-        """cos and sin of the current particles' headings, when known."""
-        self._last_beacon: str | None = None
-        """Id of the beacon detected most recently (a seed region of last resort)."""
-        self._region: tuple[Room, str] | None = None
-        self._beacon_ok: BoolArray = np.zeros(0, dtype=bool)
-        self._surprise_streak = 0
-        """Consecutive frames with readings that the cloud did not explain."""
-        self._unexplained: dict[int, int] = {}
-        """Map row -> consecutive frames in which its reading went unexplained."""
-        self._trusted = False
-        """Whether a particle of the cloud has explained a frame's readings since it was
-        seeded (until then, a low fit injects at once: there is no track to keep)."""
-        self._anchor: FloatArray | None = None
-        """The last reported pose moved by the odometry since (the mode estimate's prior)."""
-        self._respread_streak = 0
-        self._check_maps()
-
-    # ------------------------------------------------------------------ seeding
-    def reset(self, poses: FloatArray | None = None) -> None:
-        """Seed with ``poses`` (N, 3), or forget the particles (re-seeded on the next step).
-
-        Headings outside (-π, π] are wrapped; poses that are unusable anyway (non-finite,
-        too far) are kept as given and re-seeded by the next :meth:`step`."""
-        self.poses = None if poses is None else as_particles(poses)
-        if self.poses is not None and self.poses.shape[0] > 0:
-            theta = self.poses[:, 2]
-            out = np.abs(theta) > np.pi
-            if out.any():
-                theta[out] = np.mod(theta[out] + np.pi, 2.0 * np.pi) - np.pi
-        n = 0 if poses is None else len(poses)
-        self.log_w = np.full(n, -np.log(max(n, 1)))
-        self._mcl = AugmentedMcl(
-            alpha_slow=self.config.alpha_slow, alpha_fast=self.config.alpha_fast
-        )
-        self._fit_ema = None
-        self._cos_sin = None
-        self._surprise_streak = 0
-        self._respread_streak = 0
-        self._trusted = False
-        self._anchor = None
-        self._unexplained = {}
-
-    def _initialize(self, beacons: BeaconReadings) -> str:
-        n = self.config.n_particles
-        k = self._detected_beacon(beacons, near=None) if self.config.beacon_init else -1
-        if k >= 0:
-            poses = self._in_beacon_disc(k, n)
-            label = f"beacon:{self.beacons.ids[k]}"
-        else:
-            poses, label = self.seed_region(n)
-        self.reset(poses)
-        return label
-
-    def _in_beacon_disc(self, k: int, n: int) -> FloatArray:
-        """n poses uniform in beacon k's scope, uniform headings: (n, 3)."""
-        xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
-        return np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
-
-    def seed_region(self, n: int) -> tuple[FloatArray, str]:
-        """n poses (n, 3) uniform over where the robot can be, with where that was: the
-        map's room (``'room'``); if the room is unusable (not finite, no area, or past
-        ``max_coordinate``), the landmarks' bounding box plus 1 m (``'landmarks'``); if no
-        landmark is usable either, the disc of the beacon detected last
-        (``'beacon:<id>'``); failing all of these, the 2 m square about the origin (the
-        room of an empty map, ``'origin'``)."""
-        if self._region is not None:
-            box, label = self._region
-            return uniform_in_room(box, n, self.rng), label
-        k = -1 if self._last_beacon is None else self.beacons.index(self._last_beacon)
-        if k >= 0 and self._beacon_ok[k]:
-            return self._in_beacon_disc(k, n), f"beacon:{self.beacons.ids[k]}"
-        return uniform_in_room((-1.0, -1.0, 1.0, 1.0), n, self.rng), "origin"
-
-    def _check_maps(self) -> None:
-        """Where the filter may seed (see :meth:`seed_region`) and which beacons' discs it
-        may seed in (finite, within ``max_coordinate``); recomputed when the maps change."""
-        lim = self.config.max_coordinate
-        room = np.asarray(self.room, dtype=np.float64)
-        if (
-            room.shape == (4,)
-            and bool(np.all(np.abs(room) <= lim))
-            and room[0] < room[2]
-            and room[1] < room[3]
-        ):
-            self._region = (self.room, "room")
-        else:
-            xy = self.landmarks.xy
-            xy = xy[np.all(np.abs(xy) <= lim - SEED_MARGIN_M, axis=1)]
-            if xy.shape[0]:
-                lo, hi = xy.min(axis=0) - SEED_MARGIN_M, xy.max(axis=0) + SEED_MARGIN_M
-                self._region = (
-                    (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
-                    "landmarks",
-                )
-            else:
-                self._region = None
-        b = self.beacons
-        self._beacon_ok = np.asarray(
-            np.all(np.abs(b.xy) <= lim, axis=1) & (b.radius > 0.0) & (b.radius <= lim)
-        ).reshape(len(b))
-
-    def unusable(self) -> str | None:
-        """Why the current particle set cannot be used, or None if it can (see the module
-        docstring). O(N): two reductions over the poses, one over the weights."""
-        poses = self.poses
-        if poses is None:
-            return None  # not seeded yet: the next step seeds it
-        if poses.shape[0] == 0 or self.log_w.shape[0] != poses.shape[0]:
-            return "empty particle set"
-        lim = self.config.max_coordinate
-        if not (float(poses.max()) <= lim and float(poses.min()) >= -lim):  # NaN fails too
-            return "non-finite or out-of-range particles"
-        return None if np.isfinite(self.log_w.max()) else "non-finite or all-zero weights"
-
-    def _detected_beacon(self, beacons: BeaconReadings, near: FloatArray | None) -> int:
-        """Row of the detected beacon to use: the one nearest ``near``, else the smallest
-        (among those whose disc is usable)."""
-        rows = np.flatnonzero(beacons.detected & self._beacon_ok)
-        if rows.size == 0:
-            return -1
-        if near is None:
-            return int(rows[np.argmin(self.beacons.radius[rows])])
-        d = np.hypot(*(self.beacons.xy[rows] - near[:2]).T)
-        return int(rows[np.argmin(d)])
-
     # ------------------------------------------------------------------ the step
-    @property
-    def initialized(self) -> bool:
-        """Whether the particles exist (they are seeded on the first :meth:`step`)."""
-        return self.poses is not None
-
     def predict(self, odometry: FloatArray) -> bool:
         """Motion update alone (for odometry that arrives between observations).
 
@@ -422,28 +116,6 @@ class Localizer:
         if self._anchor is not None:
             self._anchor = compose(self._anchor, odometry)
         return True
-
-    def relocalize(self, poses: FloatArray | None) -> None:
-        """Start over: from ``poses`` (N, 3) (a region or an initial pose, drawn by the
-        caller), or with None from scratch on the next step (uniform over the room, or in
-        a detected beacon's disc, as the strategy says)."""
-        self.reset(poses)
-
-    def set_maps(
-        self,
-        *,
-        landmarks: LandmarkMap | None = None,
-        beacons: BeaconMap | None = None,
-        room: Room | None = None,
-    ) -> None:
-        """Swap the map under a running filter (a beacon registered, a map edited)."""
-        if landmarks is not None:
-            self.landmarks = landmarks
-        if beacons is not None:
-            self.beacons = beacons
-        if room is not None:
-            self.room = room
-        self._check_maps()
 
     def step(
         self,
@@ -808,80 +480,3 @@ def _finite_estimate(est: PoseEstimate) -> bool:
         and np.isfinite(est.position_std)
         and np.isfinite(est.heading_std)
     )
-
-
-MODE_SWITCH_RATIO = 2.0
-"""The mode estimate leaves the cluster it reported last only for one this many times
-heavier."""
-UNIMODAL_M = 0.5
-"""A mode within this distance of the cloud's mean is the mean's own cluster: the mean
-(the minimum-mean-square estimate) is reported."""
-DIFFUSE_RATIO = 0.5
-"""A cloud whose mean has at least this share of the mode's weight around it (within the
-same 1.5 cells) is diffuse rather than multi-modal: the mean is reported. (Issue 12: a
-cloud spread over a beacon's disc has a "densest cell" that wanders from step to step,
-and the estimate jumped metres with it.) Only for clouds up to :data:`DIFFUSE_MAX_STD_M`
-of spread: the mean of a cloud spread over the room (a lost filter) is the room's centre,
-where its densest cell is at least sometimes right."""
-DIFFUSE_MAX_STD_M = 1.5
-"""The largest spread the :data:`DIFFUSE_RATIO` rule applies to: a beacon disc of radius 3 m
-(the largest the generator draws) has a spread of 1.5 m."""
-
-
-def mode_estimate(
-    poses: FloatArray,
-    log_w: FloatArray,
-    *,
-    full: PoseEstimate,
-    cell: float = 0.5,
-    anchor: FloatArray | None = None,
-) -> PoseEstimate:
-    """Estimate from the densest mode: the weighted mean of the particles within 1.5 cells
-    of the heaviest cell of a ``cell``-metre grid, refined twice around that mean. The
-    spread, covariance and ESS stay those of the whole set (they describe the belief).
-
-    ``anchor`` (3,) is the pose reported last, moved by the odometry since: its cluster
-    is kept unless the heaviest one weighs :data:`MODE_SWITCH_RATIO` times more (no
-    flipping between two clusters of about equal weight). A mode within
-    :data:`UNIMODAL_M` of the cloud's mean gives the mean (``full``) itself, and so does a
-    diffuse cloud: one whose mean has at least :data:`DIFFUSE_RATIO` of the mode's weight
-    around it.
-    """
-    w = np.exp(normalize_log_weights(log_w))
-    ij = np.floor(poses[:, :2] / cell).astype(np.int64)
-    ij -= ij.min(axis=0)
-    ncols = int(ij[:, 1].max()) + 1
-    flat = ij[:, 0] * ncols + ij[:, 1]
-    best = int(np.argmax(np.bincount(flat, weights=w)))
-    centre = (np.array([best // ncols, best % ncols]) + 0.5) * cell
-    centre = centre + np.floor(poses[:, :2].min(axis=0) / cell) * cell
-    mode = _refine(poses, w, centre, cell)
-    if mode is None:
-        return full
-    if anchor is not None and np.hypot(*(mode[0][:2] - anchor[:2])) > 3.0 * cell:
-        kept = _refine(poses, w, np.asarray(anchor[:2], dtype=np.float64), cell)
-        if kept is not None and MODE_SWITCH_RATIO * kept[1] >= mode[1]:
-            mode = kept
-    if np.hypot(*(mode[0][:2] - full.mean[:2])) <= UNIMODAL_M:
-        return full
-    if full.position_std <= DIFFUSE_MAX_STD_M:
-        near_mean = np.hypot(*(poses[:, :2] - full.mean[:2]).T) <= 1.5 * cell
-        if float(w[near_mean].sum()) >= DIFFUSE_RATIO * mode[1]:
-            return full  # a diffuse cloud, not several modes: its mean is in the thick of it
-    return replace(full, mean=mode[0])
-
-
-def _refine(
-    poses: FloatArray, w: FloatArray, centre: FloatArray, cell: float
-) -> tuple[FloatArray, float] | None:
-    """The weighted mean pose (3,) of the particles within 1.5 cells of ``centre``,
-    re-centred twice, and their total weight; None if they weigh nothing."""
-    for _ in range(2):
-        near = np.hypot(*(poses[:, :2] - centre).T) <= 1.5 * cell
-        wn = w[near]
-        total = float(wn.sum())
-        if total <= 0.0:
-            return None
-        centre = (wn[:, None] * poses[near, :2]).sum(axis=0) / total
-    heading = float(np.arctan2(wn @ np.sin(poses[near, 2]), wn @ np.cos(poses[near, 2])))
-    return np.array([centre[0], centre[1], heading]), total

@@ -1,0 +1,115 @@
+"""The tuning of :class:`~server.core.localizer.Localizer` (:class:`LocalizerConfig`) and the
+strategy presets the experiments compare (:func:`config_for_strategy`; the strategies are
+described in the :mod:`server.core.localizer` docstring)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from .beacon_model import IrBeaconModel, RadioBeaconModel
+from .health import HealthConfig
+from .kld import KldConfig
+from .landmark_model import RangeBearingSensor
+from .motion import OdometryNoise
+
+Strategy = Literal["none", "paper", "full"]
+STRATEGIES: tuple[Strategy, ...] = ("none", "paper", "full")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LocalizerConfig:
+    """Every tunable of the filter. Defaults are the ``paper`` preset at 1000 particles."""
+
+    n_particles: int = 1000
+    odometry: OdometryNoise = field(default_factory=OdometryNoise)
+    sensor: RangeBearingSensor = field(default_factory=RangeBearingSensor)
+    ir: IrBeaconModel = field(default_factory=IrBeaconModel)
+    radio: RadioBeaconModel = field(default_factory=RadioBeaconModel)
+    resample_ess_fraction: float = 0.5
+    """Resample when ESS < this fraction of the particle count."""
+
+    beacon_init: bool = True
+    """(a) initialize inside a detected beacon's disc."""
+    beacon_respread: bool = True
+    """(b) consistency control: re-spread inside a detected beacon's scope."""
+    respread_threshold: float = 0.5
+    """(b) fires when position_std > respread_threshold × the beacon's radius."""
+    respread_max_inside: float | None = None
+    """If set, (b) also needs the cloud to contradict the detection: at most this fraction
+    of the weight inside the beacon's scope (and no injection on the same step). None is
+    the paper's rule."""
+
+    beacon_likelihood: bool = False
+    """Weight particles by beacon detections and non-detections."""
+    augmented_mcl: bool = False
+    alpha_slow: float = 0.001
+    alpha_fast: float = 0.1
+    sensor_resetting: bool = False
+    reset_fit_threshold: float = float(np.exp(-6.0))
+    """Sensor resetting replaces particles while the per-reading fit is below this."""
+    max_reset_fraction: float = 0.5
+    injection_min_support: float = 0.0
+    """Sensor resetting from a frame of one reading draws nothing when less than this share
+    of the reading's candidate poses is supported by the beacon cues (see
+    :func:`sample_poses_from_readings`): a clutter reading that no pose inside the detected
+    beacon's scope explains does not re-seed the cloud. Two or more readings are not
+    checked: when they agree on a pose they overrule a (false) detection. 0 disables it."""
+    reset_after_frames: int = 1
+    """Particles are injected (sensor resetting, augmented MCL) only once this many
+    consecutive frames with readings were *surprising*: the best particle explains fewer
+    than half of the frame's readings (each within the 99.9 % gate of the sensor noise).
+    1 reacts to a single frame -- to one clutter reading too."""
+    respread_after: int = 1
+    """(b) fires only once its condition has held on this many consecutive steps."""
+    respread_fraction: float = 1.0
+    """(b) re-draws this fraction of the particles in the scope (the rest are resampled
+    from the cloud); 1.0 is the paper's rule (all of them)."""
+    temper_ess_fraction: float | None = None
+    """If set, a step whose likelihood would leave an ESS below this fraction of the
+    particles is tempered (progressive correction, Oudjane & Musso 2000): its
+    log-likelihood is scaled by the β in (0, 1] that keeps the ESS at that fraction. A
+    sensor of centimetres on a cloud of metres (after a stretch without landmarks)
+    otherwise collapses the cloud onto the few particles nearest the truth, offset and
+    over-confident; the readings of the next steps finish the correction."""
+    respread_yields_to_landmarks: bool = False
+    """(b) does not fire on a step whose landmark readings the cloud explains."""
+    kld: KldConfig | None = None
+    mode_estimate: bool = False
+    """Report the mean of the densest mode instead of the global mean when spread."""
+    health: HealthConfig = field(default_factory=HealthConfig)
+    max_coordinate: float = 1e6
+    """A particle with a coordinate (m; rad for the heading) larger than this in magnitude
+    is invalid, as is a room or beacon reaching past it: far beyond any indoor map, and
+    small enough that the cloud's covariance never overflows."""
+
+
+def config_for_strategy(
+    strategy: Strategy, n_particles: int, *, base: LocalizerConfig | None = None
+) -> LocalizerConfig:
+    """The preset for ``strategy`` (see the module docstring) with ``n_particles``."""
+    cfg = replace(base or LocalizerConfig(), n_particles=n_particles)
+    if strategy == "none":
+        return replace(cfg, beacon_init=False, beacon_respread=False, beacon_likelihood=False)
+    if strategy == "paper":
+        return replace(cfg, beacon_init=True, beacon_respread=True, beacon_likelihood=False)
+    if strategy == "full":
+        return replace(
+            cfg,
+            beacon_init=True,
+            beacon_respread=True,
+            beacon_likelihood=True,
+            augmented_mcl=True,
+            sensor_resetting=True,
+            mode_estimate=True,
+            respread_max_inside=0.5,
+            reset_after_frames=3,
+            respread_after=2,
+            respread_fraction=0.5,
+            respread_yields_to_landmarks=True,
+            temper_ess_fraction=0.05,
+            injection_min_support=0.05,
+        )
+    raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")

@@ -1,0 +1,196 @@
+"""The particle set of a :class:`~server.core.localizer.Localizer`, its maps, and where it
+is seeded: the constructor, :meth:`LocalizerState.reset`, the seed regions and the checks of
+the maps and of the cloud.
+
+:class:`LocalizerState` is the base class of the Localizer (its constructor is the
+Localizer's), not used alone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .localizer_config import LocalizerConfig
+from .localizer_io import BeaconReadings
+from .maps import BeaconMap, LandmarkMap
+from .particles import as_particles, uniform_in_disc, uniform_in_room
+from .recovery import AugmentedMcl
+from .types import BoolArray, FloatArray, Room
+
+SEED_MARGIN_M = 1.0
+"""Margin (m) about the landmarks' bounding box when it stands in for the room."""
+
+
+class LocalizerState:
+    """The particles, maps and seeding of :class:`~server.core.localizer.Localizer`."""
+
+    def __init__(
+        self,
+        config: LocalizerConfig,
+        *,
+        landmarks: LandmarkMap,
+        beacons: BeaconMap,
+        room: Room,
+        rng: np.random.Generator,
+    ) -> None:
+        self.config = config
+        self.landmarks = landmarks
+        self.beacons = beacons
+        self.room = room
+        self.rng = rng
+        self.poses: FloatArray | None = None
+        self.log_w: FloatArray = np.zeros(0)
+        self._mcl = AugmentedMcl(alpha_slow=config.alpha_slow, alpha_fast=config.alpha_fast)
+        self._fit_ema: float | None = None
+        self._cos_sin: tuple[FloatArray, FloatArray] | None = None
+        """cos and sin of the current particles' headings, when known."""
+        self._last_beacon: str | None = None
+        """Id of the beacon detected most recently (a seed region of last resort)."""
+        self._region: tuple[Room, str] | None = None
+        self._beacon_ok: BoolArray = np.zeros(0, dtype=bool)
+        self._surprise_streak = 0
+        """Consecutive frames with readings that the cloud did not explain."""
+        self._unexplained: dict[int, int] = {}
+        """Map row -> consecutive frames in which its reading went unexplained."""
+        self._trusted = False
+        """Whether a particle of the cloud has explained a frame's readings since it was
+        seeded (until then, a low fit injects at once: there is no track to keep)."""
+        self._anchor: FloatArray | None = None
+        """The last reported pose moved by the odometry since (the mode estimate's prior)."""
+        self._respread_streak = 0
+        self._check_maps()
+
+    # ------------------------------------------------------------------ seeding
+    def reset(self, poses: FloatArray | None = None) -> None:
+        """Seed with ``poses`` (N, 3), or forget the particles (re-seeded on the next step).
+
+        Headings outside (-π, π] are wrapped; poses that are unusable anyway (non-finite,
+        too far) are kept as given and re-seeded by the next :meth:`step`."""
+        self.poses = None if poses is None else as_particles(poses)
+        if self.poses is not None and self.poses.shape[0] > 0:
+            theta = self.poses[:, 2]
+            out = np.abs(theta) > np.pi
+            if out.any():
+                theta[out] = np.mod(theta[out] + np.pi, 2.0 * np.pi) - np.pi
+        n = 0 if poses is None else len(poses)
+        self.log_w = np.full(n, -np.log(max(n, 1)))
+        self._mcl = AugmentedMcl(
+            alpha_slow=self.config.alpha_slow, alpha_fast=self.config.alpha_fast
+        )
+        self._fit_ema = None
+        self._cos_sin = None
+        self._surprise_streak = 0
+        self._respread_streak = 0
+        self._trusted = False
+        self._anchor = None
+        self._unexplained = {}
+
+    def _initialize(self, beacons: BeaconReadings) -> str:
+        n = self.config.n_particles
+        k = self._detected_beacon(beacons, near=None) if self.config.beacon_init else -1
+        if k >= 0:
+            poses = self._in_beacon_disc(k, n)
+            label = f"beacon:{self.beacons.ids[k]}"
+        else:
+            poses, label = self.seed_region(n)
+        self.reset(poses)
+        return label
+
+    def _in_beacon_disc(self, k: int, n: int) -> FloatArray:
+        """n poses uniform in beacon k's scope, uniform headings: (n, 3)."""
+        xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
+        return np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
+
+    def seed_region(self, n: int) -> tuple[FloatArray, str]:
+        """n poses (n, 3) uniform over where the robot can be, with where that was: the
+        map's room (``'room'``); if the room is unusable (not finite, no area, or past
+        ``max_coordinate``), the landmarks' bounding box plus 1 m (``'landmarks'``); if no
+        landmark is usable either, the disc of the beacon detected last
+        (``'beacon:<id>'``); failing all of these, the 2 m square about the origin (the
+        room of an empty map, ``'origin'``)."""
+        if self._region is not None:
+            box, label = self._region
+            return uniform_in_room(box, n, self.rng), label
+        k = -1 if self._last_beacon is None else self.beacons.index(self._last_beacon)
+        if k >= 0 and self._beacon_ok[k]:
+            return self._in_beacon_disc(k, n), f"beacon:{self.beacons.ids[k]}"
+        return uniform_in_room((-1.0, -1.0, 1.0, 1.0), n, self.rng), "origin"
+
+    def _check_maps(self) -> None:
+        """Where the filter may seed (see :meth:`seed_region`) and which beacons' discs it
+        may seed in (finite, within ``max_coordinate``); recomputed when the maps change."""
+        lim = self.config.max_coordinate
+        room = np.asarray(self.room, dtype=np.float64)
+        if (
+            room.shape == (4,)
+            and bool(np.all(np.abs(room) <= lim))
+            and room[0] < room[2]
+            and room[1] < room[3]
+        ):
+            self._region = (self.room, "room")
+        else:
+            xy = self.landmarks.xy
+            xy = xy[np.all(np.abs(xy) <= lim - SEED_MARGIN_M, axis=1)]
+            if xy.shape[0]:
+                lo, hi = xy.min(axis=0) - SEED_MARGIN_M, xy.max(axis=0) + SEED_MARGIN_M
+                self._region = (
+                    (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
+                    "landmarks",
+                )
+            else:
+                self._region = None
+        b = self.beacons
+        self._beacon_ok = np.asarray(
+            np.all(np.abs(b.xy) <= lim, axis=1) & (b.radius > 0.0) & (b.radius <= lim)
+        ).reshape(len(b))
+
+    def unusable(self) -> str | None:
+        """Why the current particle set cannot be used, or None if it can (see the module
+        docstring). O(N): two reductions over the poses, one over the weights."""
+        poses = self.poses
+        if poses is None:
+            return None  # not seeded yet: the next step seeds it
+        if poses.shape[0] == 0 or self.log_w.shape[0] != poses.shape[0]:
+            return "empty particle set"
+        lim = self.config.max_coordinate
+        if not (float(poses.max()) <= lim and float(poses.min()) >= -lim):  # NaN fails too
+            return "non-finite or out-of-range particles"
+        return None if np.isfinite(self.log_w.max()) else "non-finite or all-zero weights"
+
+    def _detected_beacon(self, beacons: BeaconReadings, near: FloatArray | None) -> int:
+        """Row of the detected beacon to use: the one nearest ``near``, else the smallest
+        (among those whose disc is usable)."""
+        rows = np.flatnonzero(beacons.detected & self._beacon_ok)
+        if rows.size == 0:
+            return -1
+        if near is None:
+            return int(rows[np.argmin(self.beacons.radius[rows])])
+        d = np.hypot(*(self.beacons.xy[rows] - near[:2]).T)
+        return int(rows[np.argmin(d)])
+
+    @property
+    def initialized(self) -> bool:
+        """Whether the particles exist (they are seeded on the first :meth:`step`)."""
+        return self.poses is not None
+
+    def relocalize(self, poses: FloatArray | None) -> None:
+        """Start over: from ``poses`` (N, 3) (a region or an initial pose, drawn by the
+        caller), or with None from scratch on the next step (uniform over the room, or in
+        a detected beacon's disc, as the strategy says)."""
+        self.reset(poses)
+
+    def set_maps(
+        self,
+        *,
+        landmarks: LandmarkMap | None = None,
+        beacons: BeaconMap | None = None,
+        room: Room | None = None,
+    ) -> None:
+        """Swap the map under a running filter (a beacon registered, a map edited)."""
+        if landmarks is not None:
+            self.landmarks = landmarks
+        if beacons is not None:
+            self.beacons = beacons
+        if room is not None:
+            self.room = room
+        self._check_maps()
