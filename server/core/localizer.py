@@ -78,7 +78,6 @@ from .particles import (
     estimate_weighted,
     gather,
     in_room,
-    uniform_in_disc,
 )
 from .recovery import (
     explained_by_gaussian,
@@ -121,7 +120,7 @@ class Localizer(LocalizerState):
         self,
         odometry: FloatArray | None,
         readings: LandmarkReadings,
-        beacons: BeaconReadings,
+        detections: BeaconReadings,
     ) -> StepResult:
         """Predict, weight, recover, resample; returns the step's estimate and health.
 
@@ -131,7 +130,7 @@ class Localizer(LocalizerState):
             readings: this step's landmark readings (rows of the map, range-bearing);
                 rows < 0 and non-finite readings are ignored; ``readings.reading`` groups
                 the rows of ambiguous readings (see :class:`LandmarkReadings`).
-            beacons: this step's beacon detections, one entry per beacon of the map.
+            detections: this step's beacon detections, one entry per beacon of the map.
 
         The returned estimate is always finite: an unusable cloud is re-seeded first
         (see the module docstring and ``StepResult.reseeded``).
@@ -139,18 +138,18 @@ class Localizer(LocalizerState):
         cfg = self.config
         initialized = None
         reseeded = None
-        if beacons.detected.any():
-            k = self._detected_beacon(beacons, near=None)
+        if detections.detected.any():
+            k = self._detected_beacon(detections, near=None)
             if k >= 0:
                 self._last_beacon = self.beacons.ids[k]
         if self.poses is None:
-            initialized = self._initialize(beacons)
+            initialized = self._initialize(detections)
         else:
             if odometry is not None:
                 self.predict(odometry)
             reseeded = self.unusable()
             if reseeded is not None:
-                initialized = self._initialize(beacons)
+                initialized = self._initialize(detections)
         poses = self.poses
         assert poses is not None
         n = poses.shape[0]
@@ -194,13 +193,13 @@ class Localizer(LocalizerState):
                 persistent = self._track_unexplained(index, either, reading)
                 explained = explained and not persistent
             self._surprise_streak = 0 if explained else self._surprise_streak + 1
-        detected_any = bool(beacons.detected.any())
+        detected_any = bool(detections.detected.any())
         if cfg.beacon_likelihood and len(self.beacons) > 0:
             ll = ll + beacon_log_likelihood(
                 poses[:, :2],
                 self.beacons,
-                beacons.detected,
-                beacons.rssi,
+                detections.detected,
+                detections.rssi,
                 ir=cfg.ir,
                 radio=cfg.radio,
             )
@@ -211,7 +210,7 @@ class Localizer(LocalizerState):
             self.log_w = normalize_log_weights(log_w)
         else:  # a NaN or +inf weight, or every particle ruled out: start over
             reseeded = reseeded or "non-finite or all-zero weights"
-            initialized = self._initialize(beacons)
+            initialized = self._initialize(detections)
             assert self.poses is not None
             poses, n, cos_sin, fit = self.poses, self.poses.shape[0], None, None
 
@@ -235,7 +234,7 @@ class Localizer(LocalizerState):
         w = np.exp(self.log_w)
         ess = 1.0 / float(np.dot(w, w))
         if n_inject > 0:  # fewer (none) when the readings contradict the beacons
-            new = self._injection_poses(n_inject, lm_xy, z, beacons, reading=reading)
+            new = self._injection_poses(n_inject, lm_xy, z, detections, reading=reading)
             n_inject = new.shape[0]
         if n_inject > 0:
             keep_idx = systematic_resample(w, n_target - n_inject, self.rng)
@@ -257,7 +256,7 @@ class Localizer(LocalizerState):
         est = self._estimate(cos_sin, None if resampled else w)
         if not _finite_estimate(est):  # a last guard: never report a non-finite pose
             reseeded = reseeded or "non-finite estimate"
-            initialized = self._initialize(beacons)
+            initialized = self._initialize(detections)
             cos_sin = None
             est = self._estimate(None, None)
         self._cos_sin = cos_sin
@@ -266,7 +265,7 @@ class Localizer(LocalizerState):
         wants_respread = False
         k = -1
         if cfg.beacon_respread and detected_any and reseeded is None:
-            k = self._detected_beacon(beacons, near=est.mean)
+            k = self._detected_beacon(detections, near=est.mean)
             wants_respread = (
                 est.position_std > cfg.respread_threshold * float(self.beacons.radius[k])
                 and self._contradicts(k, n_inject)
@@ -352,8 +351,7 @@ class Localizer(LocalizerState):
         m = n if fraction >= 1.0 else max(1, round(fraction * n))
         idx = systematic_resample(w, n, self.rng)
         heading_idx = idx[self.rng.permutation(n)[:m]]
-        xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), m, self.rng)
-        drawn = np.column_stack([xy, self.poses[heading_idx, 2]])
+        drawn = self._in_beacon_disc(k, m, headings=self.poses[heading_idx, 2])
         kept = self.poses[idx[: n - m]] if m < n else np.zeros((0, 3))
         self.poses = as_particles(np.concatenate([kept, drawn]))
         self.log_w = np.full(n, -np.log(n))
@@ -375,7 +373,7 @@ class Localizer(LocalizerState):
         n: int,
         lm_xy: FloatArray,
         z: FloatArray,
-        beacons: BeaconReadings,
+        detections: BeaconReadings,
         *,
         reading: IntArray | None = None,
     ) -> FloatArray:
@@ -406,8 +404,8 @@ class Localizer(LocalizerState):
                     ll = beacon_log_likelihood(
                         np.concatenate([candidates[:, :2], ref]),
                         self.beacons,
-                        beacons.detected,
-                        beacons.rssi,
+                        detections.detected,
+                        detections.rssi,
                         ir=cfg.ir,
                         radio=cfg.radio,
                     )
@@ -426,10 +424,7 @@ class Localizer(LocalizerState):
                 # two or more that agree on a pose can (a false detection)
                 min_support=cfg.injection_min_support if n_readings < 2 else 0.0,
             )
-        k = self._detected_beacon(beacons, near=None) if cfg.beacon_init else -1
-        if k >= 0:
-            return self._in_beacon_disc(k, n)
-        return self.seed_region(n)[0]
+        return self._seed(detections, n)[0]
 
     def _estimate(
         self, cos_sin: tuple[FloatArray, FloatArray] | None, w: FloatArray | None

@@ -13,7 +13,7 @@ import numpy as np
 from .localizer_config import LocalizerConfig
 from .localizer_io import BeaconReadings
 from .maps import BeaconMap, LandmarkMap
-from .particles import as_particles, uniform_in_disc, uniform_in_room
+from .particles import as_particles, uniform_headings, uniform_in_disc, uniform_in_room
 from .recovery import AugmentedMcl
 from .types import BoolArray, FloatArray, Room
 
@@ -62,7 +62,11 @@ class LocalizerState:
 
     # ------------------------------------------------------------------ seeding
     def reset(self, poses: FloatArray | None = None) -> None:
-        """Seed with ``poses`` (N, 3), or forget the particles (re-seeded on the next step).
+        """Start over: seed with ``poses`` (N, 3), world frame (a region or an initial pose,
+        drawn by the caller), or with None forget the particles, which the next
+        :meth:`step` seeds from scratch (uniform over the room, or in a detected beacon's
+        disc, as the strategy says). The recovery streaks, the trust and the mode
+        estimate's anchor start over too.
 
         Headings outside (-π, π] are wrapped; poses that are unusable anyway (non-finite,
         too far) are kept as given and re-seeded by the next :meth:`step`."""
@@ -85,21 +89,31 @@ class LocalizerState:
         self._anchor = None
         self._unexplained = {}
 
-    def _initialize(self, beacons: BeaconReadings) -> str:
-        n = self.config.n_particles
-        k = self._detected_beacon(beacons, near=None) if self.config.beacon_init else -1
-        if k >= 0:
-            poses = self._in_beacon_disc(k, n)
-            label = f"beacon:{self.beacons.ids[k]}"
-        else:
-            poses, label = self.seed_region(n)
+    def relocalize(self, poses: FloatArray | None) -> None:
+        """:meth:`reset`, under the name the service calls it by."""
+        self.reset(poses)
+
+    def _initialize(self, detections: BeaconReadings) -> str:
+        poses, label = self._seed(detections, self.config.n_particles)
         self.reset(poses)
         return label
 
-    def _in_beacon_disc(self, k: int, n: int) -> FloatArray:
-        """n poses uniform in beacon k's scope, uniform headings: (n, 3)."""
+    def _seed(self, detections: BeaconReadings, n: int) -> tuple[FloatArray, str]:
+        """n poses (n, 3) where the strategy starts, with where that was: uniform in the
+        detected beacon's disc (``'beacon:<id>'``) with ``beacon_init``, else uniform over
+        :meth:`seed_region`."""
+        k = self._detected_beacon(detections, near=None) if self.config.beacon_init else -1
+        if k >= 0:
+            return self._in_beacon_disc(k, n), f"beacon:{self.beacons.ids[k]}"
+        return self.seed_region(n)
+
+    def _in_beacon_disc(self, k: int, n: int, headings: FloatArray | None = None) -> FloatArray:
+        """n poses (n, 3) uniform in beacon k's scope, with ``headings`` (n,) or, if None,
+        uniform headings (drawn after the positions)."""
         xy = uniform_in_disc(self.beacons.xy[k], float(self.beacons.radius[k]), n, self.rng)
-        return np.column_stack([xy, np.pi - 2.0 * np.pi * self.rng.random(n)])
+        if headings is None:
+            headings = uniform_headings(n, self.rng)
+        return np.column_stack([xy, headings])
 
     def seed_region(self, n: int) -> tuple[FloatArray, str]:
         """n poses (n, 3) uniform over where the robot can be, with where that was: the
@@ -157,10 +171,10 @@ class LocalizerState:
             return "non-finite or out-of-range particles"
         return None if np.isfinite(self.log_w.max()) else "non-finite or all-zero weights"
 
-    def _detected_beacon(self, beacons: BeaconReadings, near: FloatArray | None) -> int:
+    def _detected_beacon(self, detections: BeaconReadings, near: FloatArray | None) -> int:
         """Row of the detected beacon to use: the one nearest ``near``, else the smallest
         (among those whose disc is usable)."""
-        rows = np.flatnonzero(beacons.detected & self._beacon_ok)
+        rows = np.flatnonzero(detections.detected & self._beacon_ok)
         if rows.size == 0:
             return -1
         if near is None:
@@ -172,12 +186,6 @@ class LocalizerState:
     def initialized(self) -> bool:
         """Whether the particles exist (they are seeded on the first :meth:`step`)."""
         return self.poses is not None
-
-    def relocalize(self, poses: FloatArray | None) -> None:
-        """Start over: from ``poses`` (N, 3) (a region or an initial pose, drawn by the
-        caller), or with None from scratch on the next step (uniform over the room, or in
-        a detected beacon's disc, as the strategy says)."""
-        self.reset(poses)
 
     def set_maps(
         self,

@@ -29,6 +29,7 @@ from .landmark_model import (
     peak_log_likelihood,
     peak_log_likelihoods,
 )
+from .particles import uniform_headings
 from .resampling import normalize_log_weights, systematic_resample
 from .se2 import wrap_angle
 from .types import BoolArray, FloatArray, IntArray
@@ -198,7 +199,7 @@ def reading_candidates(
     r_z = z[anchor, 0]
     r = np.maximum(r_z + sensor.range_sigmas(r_z) * rng.standard_normal(m), 0.0)
     b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
-    phi = np.pi - 2.0 * np.pi * rng.random(m)  # world bearing from robot to landmark
+    phi = uniform_headings(m, rng)  # world bearing from robot to landmark
     poses = np.empty((m, 3))
     poses[:, 0] = landmarks_xy[anchor, 0] - r * np.cos(phi)
     poses[:, 1] = landmarks_xy[anchor, 1] - r * np.sin(phi)
@@ -227,7 +228,7 @@ def _ambiguous_candidates(
     r_z = z[anchor, 0]
     r = np.maximum(r_z + sensor.range_sigmas(r_z) * rng.standard_normal(m), 0.0)
     b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
-    phi = np.pi - 2.0 * np.pi * rng.random(m)
+    phi = uniform_headings(m, rng)  # world bearing from robot to landmark
     poses = np.empty((m, 3))
     poses[:, 0] = landmarks_xy[anchor, 0] - r * np.cos(phi)
     poses[:, 1] = landmarks_xy[anchor, 1] - r * np.sin(phi)
