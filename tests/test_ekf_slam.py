@@ -409,6 +409,7 @@ def test_landmark_out_of_view_is_not_counted_as_missed() -> None:
         ([[np.nan, 0.1]], [0], "range and bearing must be finite"),
         ([[2.0, np.inf]], [0], "must be finite"),
         ([[-1.0, 0.1]], [0], "must be > 0"),
+        ([[0.0, 0.1]], [0], "must be > 0"),  # a zero range too (the docstring said ≥ 0)
         ([2.0, 0.1], None, "shape (K, 2)"),
         ([[2.0, 0.1, 0.0]], None, "shape (K, 2)"),
         ([[2.0, 0.1]], [0, 1], "ids must have shape (1,)"),

@@ -93,9 +93,17 @@ from .types import BoolArray, FloatArray, IntArray
 class Localizer(LocalizerState):
     """One robot's particle filter. Mutable; not thread-safe; every draw uses ``rng``.
 
-    landmarks and beacons are the map; room bounds the uniform start. Particles are
-    created on the first :meth:`step` (so the paper's beacon initialization can see that
-    step's detections) or by :meth:`reset`.
+    Particles are created on the first :meth:`step` (so the paper's beacon initialization
+    can see that step's detections) or by :meth:`reset`.
+
+    Args:
+        config: Every tunable of the filter (:func:`config_for_strategy` gives the presets).
+        landmarks: The map's point landmarks: ids (L,) and positions (L, 2), world frame.
+        beacons: The map's beacons: ids (B,), mount positions (B, 2) on the floor, world
+            frame, and scope radii (B,) in metres. Each step's detections are in its order.
+        room: Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` of the uniform start, metres,
+            world frame.
+        rng: The generator of every draw (the filter never uses the global RNG).
     """
 
     # ------------------------------------------------------------------ the step
@@ -122,18 +130,25 @@ class Localizer(LocalizerState):
         readings: LandmarkReadings,
         detections: BeaconReadings,
     ) -> StepResult:
-        """Predict, weight, recover, resample; returns the step's estimate and health.
+        """Predict, weight, recover, resample: one time step of the filter.
 
         Args:
-            odometry: (3,) increment (dx, dy, dθ) in the robot frame since the last
-                step; None for no motion. A non-finite increment is dropped.
-            readings: this step's landmark readings (rows of the map, range-bearing);
-                rows < 0 and non-finite readings are ignored; ``readings.reading`` groups
-                the rows of ambiguous readings (see :class:`LandmarkReadings`).
-            detections: this step's beacon detections, one entry per beacon of the map.
+            odometry: Increment (dx, dy, dθ) since the last step, in the robot frame of the
+                previous pose, metres and radians. Shape (3,); None for no motion. A
+                non-finite increment is dropped.
+            readings: This step's landmark readings: ``index`` (K,) rows of the landmark
+                map, ``z`` (K, 2) range (m) and bearing (rad, robot frame). Rows < 0 and
+                non-finite readings are ignored; ``readings.reading`` (K,) groups the rows
+                of ambiguous readings (see :class:`LandmarkReadings`).
+            detections: This step's beacon detections: ``detected`` (B,) bool and ``rssi``
+                (B,) dBm, NaN where none; one entry per beacon of the map, in its order.
 
-        The returned estimate is always finite: an unusable cloud is re-seeded first
-        (see the module docstring and ``StepResult.reseeded``).
+        Returns:
+            What the step produced (:class:`StepResult`): the reported pose estimate
+            (``mean`` (3,) and ``cov`` (3, 3), world frame), its health, and what the step
+            did (seeded, re-spread, re-seeded, injected, resampled). The estimate is
+            always finite: an unusable cloud is re-seeded first (see the module docstring
+            and ``StepResult.reseeded``).
         """
         cfg = self.config
         initialized = None

@@ -26,15 +26,27 @@ from .upkeep import MapUpkeep
 class EkfSlam(JointAssociation, MapUpkeep):
     """EKF-SLAM over a planar robot pose and 2-D point landmarks (see the module docstring).
 
-    ``start_pose``: (3,) world frame; ``start_cov``: (3, 3), default 1e-12 I (a pose that
-    anchors the map). The filter never samples, reads clocks or does I/O.
+    The filter never samples, reads clocks or does I/O; it starts with no landmarks.
+
+    Args:
+        odometry: Noise of the odometry increments (Q; times ``config.odometry_inflation``).
+        sensor: The range-bearing sensor: its noise (R) and field of view.
+        start_pose: The robot's start pose (x, y, θ), world frame, metres and radians.
+            Shape (3,).
+        start_cov: Its covariance, shape (3, 3), symmetric positive semi-definite; None
+            is 1e-12 I (a pose that anchors the map).
+        config: Association, upkeep and estimation switches; None is ``EkfSlamConfig()``.
     """
 
     # ------------------------------------------------------------------ predict
 
     def predict(self, u: ArrayLike) -> None:
-        """Propagate with the odometry increment ``u`` = (dx, dy, dθ), robot frame of the
-        previous pose: x_r ← x_r ⊕ u, P_rr ← F P_rr Fᵀ + G Q Gᵀ, P_rl ← F P_rl. O(n).
+        """Propagate with the odometry increment ``u``: x_r ← x_r ⊕ u,
+        P_rr ← F P_rr Fᵀ + G Q Gᵀ, P_rl ← F P_rl. O(n).
+
+        Args:
+            u: Increment (dx, dy, dθ) in the robot frame of the previous pose, metres and
+                radians. Shape (3,), finite (else ValueError).
 
         F = ∂f/∂x_r and G = ∂f/∂u from :func:`~server.core.motion.jacobian_motion`; with
         ``first_estimates`` the heading column of F is J (p̂_{k+1|k} − p̂_{k|k−1}), between
@@ -57,6 +69,19 @@ class EkfSlam(JointAssociation, MapUpkeep):
 
     def update(self, readings: SlamReadings) -> UpdateResult:
         """Correct with one frame of readings; initialize new landmarks; upkeep the map.
+
+        Args:
+            readings: One frame of K readings at the current (predicted) pose, validated:
+                ``z`` (K, 2) range (m) and bearing (rad, robot frame), ``ids`` (K,) the
+                landmark id or -1 when unknown, ``descriptors`` K entries (None where
+                there is none). Anything but :class:`SlamReadings` raises TypeError.
+
+        Returns:
+            What the update did (:class:`UpdateResult`): per reading (K,), the id of the
+            landmark it was matched to or created (-1: rejected), its outcome (REJECTED,
+            BY_ID, BY_GATE, NEW) and its d² against the prior; the NIS of the stacked
+            update with its dof (2 × matched readings); the ids of the tentative landmarks
+            deleted after this frame.
 
         Matched readings are stacked into one update (S is 2k × 2k). The covariance uses the
         Joseph form because it holds for any gain K (here the iterated gain with the FEJ
@@ -129,8 +154,16 @@ class EkfSlam(JointAssociation, MapUpkeep):
         return h, H, dH
 
     def measurement_jacobian(self, landmark_ids: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """The filter's stacked readings model at the current state: ``(h (2k,), H (2k, n))``
-        for landmarks ``landmark_ids`` (k,), with the FEJ heading columns when enabled."""
+        """The filter's stacked readings model at the current state.
+
+        Args:
+            landmark_ids: Ids of k landmarks in the state (ValueError otherwise). Shape (k,).
+
+        Returns:
+            ``(h, H)``: the predicted readings h (2k,), range and bearing (robot frame) per
+            landmark, and their Jacobian H = ∂h/∂x (2k, n), with the FEJ heading columns
+            when ``first_estimates`` is on.
+        """
         wanted = [int(i) for i in np.asarray(landmark_ids).ravel()]
         missing = [i for i in wanted if i not in self._row]
         if missing:
@@ -143,7 +176,15 @@ class EkfSlam(JointAssociation, MapUpkeep):
         return h, H
 
     def motion_jacobians(self, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """The filter's ``(F, G)`` (each (3, 3)) for odometry ``u`` at the current state."""
+        """The filter's motion Jacobians at the current state.
+
+        Args:
+            u: Odometry increment (dx, dy, dθ), robot frame of the current pose. Shape (3,).
+
+        Returns:
+            ``(F, G)``: F = ∂f/∂x_r and G = ∂f/∂u, each (3, 3), with the FEJ heading column
+            of F when ``first_estimates`` is on (see :meth:`predict`).
+        """
         d = np.asarray(u, dtype=np.float64)
         F, G = jacobian_motion(self._x[:3], d)
         if self.config.first_estimates:

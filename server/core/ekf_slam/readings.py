@@ -57,9 +57,13 @@ def _as_descriptor(value: object, where: str) -> Descriptor | None:
 class SlamReadings:
     """One frame of landmark readings, validated on construction (ValueError).
 
-    ``z``: (K, 2) range (m, ≥ 0) and bearing (rad, robot frame, wrapped on entry);
-    ``ids``: (K,) int64, the landmark id or -1 when unknown; ``descriptors``: K entries,
-    each None or a descriptor (bytes or a 1-D array, see :data:`Descriptor`).
+    Args:
+        z: Range (m, > 0) and bearing (rad, robot frame; wrapped on entry) of K readings,
+            finite. Shape (K, 2); stored as float64.
+        ids: The landmark id of each reading, or -1 when unknown. Shape (K,), integers
+            ≥ -1, stored as int64; None: every id unknown.
+        descriptors: K entries, each None or a descriptor (bytes or a 1-D array, see
+            :data:`Descriptor`), stored as a tuple; None: no descriptors.
     """
 
     z: FloatArray

@@ -114,7 +114,13 @@ class FilterState:
         return self._P[:3, :3].copy()
 
     def landmarks(self) -> LandmarkEstimates:
-        """Every landmark in the state, tentative ones included (filter by ``confirmed``)."""
+        """Every landmark in the state, tentative ones included (filter by ``confirmed``).
+
+        Returns:
+            The map part of the state (:class:`LandmarkEstimates`): ids (L,), positions
+            (L, 2) and covariances (L, 2, 2) in the world frame, sightings (L,), whether
+            each is confirmed (L,), and the descriptors (L entries).
+        """
         n_l = self.n_landmarks
         rows = 3 + 2 * np.arange(n_l)
         cov = np.empty((n_l, 2, 2))
@@ -132,7 +138,14 @@ class FilterState:
         )
 
     def nees(self, true_pose: ArrayLike) -> float:
-        """NEES of the robot pose, eᵀ P_rr⁻¹ e with e = true − x_r (heading wrapped); 3 dof."""
+        """NEES of the robot pose, eᵀ P_rr⁻¹ e with e = true − x_r (heading wrapped).
+
+        Args:
+            true_pose: The true pose (x, y, θ), world frame. Shape (3,).
+
+        Returns:
+            The NEES, χ²(3)-distributed when the filter is consistent.
+        """
         t = np.asarray(true_pose, dtype=np.float64)
         if t.shape != (3,):
             raise ValueError(f"true_pose must have shape (3,), got {t.shape}")
