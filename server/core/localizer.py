@@ -51,6 +51,11 @@ once (in a detected beacon's disc as the strategy says, else over the room, see
 :meth:`Localizer.seed_region`), reports the fresh cloud as ``lost`` and names the reason in
 ``StepResult.reseeded``. So every estimate a step returns is finite. Non-finite odometry
 increments and landmark readings are dropped before they reach the particles.
+
+The parts live beside this module, which re-exports their public names:
+:mod:`.localizer_config` (LocalizerConfig, the presets), :mod:`.localizer_io` (what a step
+takes and returns), :mod:`.localizer_state` (the constructor, reset and the seeding) and
+:mod:`.modes` (the mode estimate).
 """
 
 from __future__ import annotations
