@@ -25,8 +25,9 @@ from server.core.localizer import (
     StepResult,
     config_for_strategy,
 )
-from server.core.maps import BeaconMap, LandmarkMap, Room
+from server.core.maps import BeaconMap, LandmarkMap
 from server.core.particles import gaussian_poses, uniform_in_disc
+from server.core.types import Room
 
 HUGE = 1e308
 

@@ -31,10 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .ekf_slam import chi2_quantile
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
+from .stats import chi2_quantile
+from .types import FloatArray, IntArray
 
 MAX_LANDMARK_ID = 2**62
 """Largest landmark id handed out (the REST schema's bound)."""
