@@ -313,6 +313,31 @@ def test_check_id_accepts_valid_ids() -> None:
         assert check_id(good) == good
 
 
+@pytest.mark.parametrize("bad", ["r1\n", "\nr1", "r1\r\n"])
+def test_one_id_rule_refuses_a_trailing_newline(bad: str) -> None:
+    # The protocol's rule used to be re.match with "$", which let "r1\n" through while
+    # the store (fullmatch) refused it; the store's rule won, for every id.
+    from server.store.base import InvalidRecord
+    from server.store.base import check_id as store_check_id
+
+    with pytest.raises(ValueError, match="robot id"):
+        check_id(bad)
+    with pytest.raises(InvalidRecord, match="must match") as err:
+        store_check_id("map.id", bad)
+    assert err.value.field == "map.id"
+    assert Keys().parse_robot(f"beaconloc/robot/{bad}/odom") is None
+    raw = encode(Odometry(robot_id="r1", seq=0, t=0.0, dx=0.0, dy=0.0, dtheta=0.0))
+    payload = raw.replace(b"\xa2r1", b"\xa3r1\n")
+    with pytest.raises(ProtocolError) as perr:
+        decode(Odometry, payload)
+    assert perr.value.kind == "bad_robot_id"
+
+
+def test_check_id_refuses_a_non_string() -> None:
+    with pytest.raises(ValueError, match="must be a string"):
+        check_id(7, "beacon id")  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize("bad", ["", "/", "a/", "/a", "a//b", "a/*", "**", "a$b", "a?", "a#b"])
 def test_keys_reject_bad_prefixes(bad: str) -> None:
     with pytest.raises(ValueError, match="prefix"):

@@ -25,15 +25,27 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+"""Robot, server, map and beacon ids: 1–64 characters from ``A–Z a–z 0–9 _ -``, the
+whole string (use :func:`is_valid_id`: ``re.match`` with ``$`` would let a trailing
+newline through)."""
 DEFAULT_PREFIX = "beaconloc"
 ROBOT_TOPICS = ("odom", "landmarks", "beacons", "features", "truth", "pose", "cmd", "alive")
 
 
+def is_valid_id(value: object) -> bool:
+    """Whether ``value`` is a string made entirely of 1–64 of ``[A-Za-z0-9_-]`` (the one
+    id rule of BeaconLoc: key chunks, message ``robot_id``, stored map and beacon ids)."""
+    return isinstance(value, str) and ID_PATTERN.fullmatch(value) is not None
+
+
 def check_id(value: str, what: str = "robot id") -> str:
-    """Return ``value`` if it is a valid id, else raise ValueError saying why."""
-    if not ID_PATTERN.match(value):
-        raise ValueError(f"{what} {value!r} must match [A-Za-z0-9_-]{{1,64}}")
+    """Return ``value`` if it is a valid id (:func:`is_valid_id`), else raise ValueError
+    saying why (``what`` names the id in the message)."""
+    if not isinstance(value, str):
+        raise ValueError(f"{what} must be a string, got {type(value).__name__}")
+    if not is_valid_id(value):
+        raise ValueError(f"{what} {value[:80]!r} must match [A-Za-z0-9_-]{{1,64}}")
     return value
 
 
@@ -72,6 +84,6 @@ class Keys:
         if not key.startswith(head):
             return None
         rest = key[len(head) :].split("/")
-        if len(rest) != 2 or rest[1] not in ROBOT_TOPICS or not ID_PATTERN.match(rest[0]):
+        if len(rest) != 2 or rest[1] not in ROBOT_TOPICS or not is_valid_id(rest[0]):
             return None
         return rest[0], rest[1]

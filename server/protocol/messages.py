@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import bounds
-from .keys import ID_PATTERN
+from .keys import is_valid_id
 
 PROTOCOL_VERSION = 1
 MAX_READINGS = 4096
@@ -287,7 +287,7 @@ def _validate(msg: Message) -> None:
             f"(expected {PROTOCOL_VERSION})",
             "bad_version",
         )
-    if not ID_PATTERN.match(msg.robot_id):
+    if not is_valid_id(msg.robot_id):
         raise ProtocolError(
             f"field 'robot_id': {msg.robot_id!r} must match [A-Za-z0-9_-]{{1,64}}", "bad_robot_id"
         )
