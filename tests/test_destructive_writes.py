@@ -244,10 +244,10 @@ def test_deleting_a_map_in_use_is_refused_unless_forced_then_robots_are_unbound(
 
     # Its messages are not stepped on the deleted map: counted as rejected, no_map.
     no_map = service.rejected.get("no_map", 0)
-    updates = service.metrics()["filter_updates"]
+    updates = service.metrics().filter_updates
     r1.run(5)
     wait_for(lambda: service.rejected.get("no_map", 0) == no_map + 15, 30.0, "15 no_map")
-    assert service.metrics()["filter_updates"] == updates
+    assert service.metrics().filter_updates == updates
     assert service.pose("r1") is None
     metrics = client.get("/metrics").text
     assert 'beaconloc_messages_rejected_total{reason="no_map",kind="odom"}' in metrics

@@ -237,7 +237,7 @@ def test_malformed_and_mismatched_messages_are_rejected_without_harm(stack, worl
     )
     good.run(50)
     wait_for(lambda: t_of(service, "good") == good.t(99))
-    rejected = service.metrics()["messages_rejected"]
+    rejected = service.metrics().messages_rejected
     assert rejected["malformed"] == 2 and rejected["robot_id_mismatch"] == 1
     with pytest.raises(UnknownRobot):
         service.robot("bad")

@@ -11,8 +11,8 @@ import base64
 import hmac
 import json
 import logging
-from collections.abc import Callable, Coroutine, Sequence
-from typing import Annotated, Any
+from collections.abc import Awaitable, Callable, Coroutine, Sequence
+from typing import Annotated, Any, ParamSpec, TypeVar
 
 import anyio
 import numpy as np
@@ -22,9 +22,12 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.routing import APIRoute
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.api import schemas as s
-from server.service.service import LocalizationService, UnknownRobot
+from server.service.catalogue import MapCatalogue
+from server.service.mapping import MappingStatus
+from server.service.service import LocalizationService, RobotStatus, UnknownRobot
 from server.service.session import Snapshot
 from server.store.base import (
     BeaconRecord,
@@ -38,6 +41,8 @@ from server.store.base import (
 
 API_PREFIX = "/api/v1"
 log = logging.getLogger("beaconloc.api")
+P = ParamSpec("P")
+T = TypeVar("T")
 
 
 def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
@@ -93,7 +98,7 @@ def _service(request: Request) -> LocalizationService:
 Service = Annotated[LocalizationService, Depends(_service)]
 
 
-async def run_sync(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+async def run_sync(fn: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
     """Run blocking work (store I/O, waiting for a worker) off the event loop."""
     return await anyio.to_thread.run_sync(lambda: fn(*args, **kwargs))
 
@@ -156,16 +161,17 @@ def _landmark_public(lm: LandmarkRecord) -> s.LandmarkPublic:
     )
 
 
-def _map_summary(svc: LocalizationService, m: MapRecord) -> s.MapSummary:
+def _map_summary(maps: MapCatalogue, m: MapRecord) -> s.MapSummary:
+    info = maps.info(m)
     return s.MapSummary(
         id=m.id,
         name=m.name,
         frame=m.frame,
         room=None if m.room is None else list(m.room),
         source=m.source,
-        landmark_count=svc.store.count_landmarks(m.id),
-        beacon_count=svc.store.count_beacons(m.id),
-        revision=svc.store.revision(m.id),
+        landmark_count=info.landmark_count,
+        beacon_count=info.beacon_count,
+        revision=info.revision,
         created_at=m.created_at,
         updated_at=m.updated_at,
     )
@@ -198,19 +204,20 @@ async def list_maps(
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
 ) -> s.MapList:
-    def work() -> s.MapList:
-        items = [_map_summary(svc, m) for m in svc.store.list_maps(limit=limit, offset=offset)]
-        return s.MapList(items=items, total=svc.store.count_maps(), limit=limit, offset=offset)
+    maps = svc.catalogue
 
-    result: s.MapList = await run_sync(work)
-    return result
+    def work() -> s.MapList:
+        items = [_map_summary(maps, m) for m in maps.maps(limit=limit, offset=offset)]
+        return s.MapList(items=items, total=maps.count_maps(), limit=limit, offset=offset)
+
+    return await run_sync(work)
 
 
 @maps.post("", response_model=s.MapPublic, status_code=201)
 async def create_map(body: s.MapCreate, svc: Service) -> s.MapPublic:
     record = MapRecord(id=body.id, name=body.name, room=_room(body.room))
     landmarks = [_landmark_record(lm) for lm in body.landmarks]
-    await run_sync(svc.create_map, record, landmarks)
+    await run_sync(svc.catalogue.create_map, record, landmarks)
     return await read_map(body.id, svc)
 
 
@@ -223,20 +230,22 @@ async def import_map(body: s.MapFile, svc: Service) -> s.MapPublic:
         room=_room(body.room),
         source=body.source,
     )
-    await run_sync(svc.create_map, record, [_landmark_record(lm) for lm in body.landmarks])
+    await run_sync(
+        svc.catalogue.create_map, record, [_landmark_record(lm) for lm in body.landmarks]
+    )
     return await read_map(body.id, svc)
 
 
 @maps.get("/{map_id}", response_model=s.MapPublic)
 async def read_map(map_id: str, svc: Service) -> s.MapPublic:
+    maps = svc.catalogue
+
     def work() -> s.MapPublic:
-        m = svc.store.get_map(map_id)
-        summary = _map_summary(svc, m)
-        lms = [_landmark_public(lm) for lm in svc.store.get_landmarks(map_id)]
+        summary = _map_summary(maps, maps.get_map(map_id))
+        lms = [_landmark_public(lm) for lm in maps.landmarks(map_id)]
         return s.MapPublic(**summary.model_dump(), landmarks=lms)
 
-    result: s.MapPublic = await run_sync(work)
-    return result
+    return await run_sync(work)
 
 
 @maps.delete("/{map_id}", status_code=204)
@@ -259,15 +268,15 @@ async def delete_map(
     ``health: "unbound"`` and ``unbound_reason``; they have no pose; their messages are
     rejected and counted as ``no_map`` until ``PUT /robots/{id}/map`` binds them again.
     """
-    await run_sync(lambda: svc.delete_map(map_id, force=force))
+    await run_sync(svc.catalogue.delete_map, map_id, force=force)
     return Response(status_code=204)
 
 
 @maps.put("/{map_id}/landmarks", response_model=s.MapSummary)
 async def upload_landmarks(map_id: str, body: s.LandmarksUpload, svc: Service) -> s.MapSummary:
-    await run_sync(svc.replace_landmarks, map_id, [_landmark_record(lm) for lm in body.landmarks])
-    result: s.MapSummary = await run_sync(lambda: _map_summary(svc, svc.store.get_map(map_id)))
-    return result
+    maps = svc.catalogue
+    await run_sync(maps.replace_landmarks, map_id, [_landmark_record(lm) for lm in body.landmarks])
+    return await run_sync(lambda: _map_summary(maps, maps.get_map(map_id)))
 
 
 # ---------------------------------------------------------------------- beacons
@@ -281,30 +290,30 @@ async def list_beacons(
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
     offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
 ) -> s.BeaconList:
+    maps = svc.catalogue
+
     def work() -> s.BeaconList:
-        svc.store.get_map(map_id)  # 404 for an unknown map
-        items = svc.store.list_beacons(map_id, limit=limit, offset=offset)
+        items = maps.beacons(map_id, limit=limit, offset=offset)  # 404 for an unknown map
         return s.BeaconList(
             items=[_beacon_public(map_id, b) for b in items],
-            total=svc.store.count_beacons(map_id),
+            total=maps.count_beacons(map_id),
             limit=limit,
             offset=offset,
         )
 
-    result: s.BeaconList = await run_sync(work)
-    return result
+    return await run_sync(work)
 
 
 @beacons.post("", response_model=s.BeaconPublic, status_code=201)
 async def create_beacon(map_id: str, body: s.BeaconCreate, svc: Service) -> s.BeaconPublic:
     record = BeaconRecord(**body.model_dump())
-    out: BeaconRecord = await run_sync(svc.create_beacon, map_id, record)
+    out = await run_sync(svc.catalogue.create_beacon, map_id, record)
     return _beacon_public(map_id, out)
 
 
 @beacons.get("/{beacon_id}", response_model=s.BeaconPublic)
 async def read_beacon(map_id: str, beacon_id: str, svc: Service) -> s.BeaconPublic:
-    out: BeaconRecord = await run_sync(svc.store.get_beacon, map_id, beacon_id)
+    out = await run_sync(svc.catalogue.beacon, map_id, beacon_id)
     return _beacon_public(map_id, out)
 
 
@@ -313,13 +322,13 @@ async def update_beacon(
     map_id: str, beacon_id: str, body: s.BeaconUpdate, svc: Service
 ) -> s.BeaconPublic:
     changes = body.model_dump(exclude_unset=True)
-    out: BeaconRecord = await run_sync(svc.update_beacon, map_id, beacon_id, **changes)
+    out = await run_sync(svc.catalogue.update_beacon, map_id, beacon_id, **changes)
     return _beacon_public(map_id, out)
 
 
 @beacons.delete("/{beacon_id}", status_code=204)
 async def delete_beacon(map_id: str, beacon_id: str, svc: Service) -> Response:
-    await run_sync(svc.delete_beacon, map_id, beacon_id)
+    await run_sync(svc.catalogue.delete_beacon, map_id, beacon_id)
     return Response(status_code=204)
 
 
@@ -327,12 +336,12 @@ async def delete_beacon(map_id: str, beacon_id: str, svc: Service) -> Response:
 robots = APIRouter(prefix="/robots", tags=["robots"], route_class=StrictJSONRoute)
 
 
-def _robot_public(st: Any) -> s.RobotPublic:
+def _robot_public(st: RobotStatus) -> s.RobotPublic:
     return s.RobotPublic(
         robot_id=st.robot_id,
         online=st.online,
         map_id=st.map_id,
-        health=st.health,
+        health=st.health,  # type: ignore[arg-type]
         last_seen=st.last_seen,
         counters=st.counters,
         pose=None if st.pose is None else pose_public(st.pose),
@@ -414,14 +423,27 @@ async def set_robot_map(robot_id: str, body: s.RobotMapSet, svc: Service) -> s.R
 @robots.post("/{robot_id}/relocalize", status_code=202)
 async def relocalize(robot_id: str, body: s.Relocalize, svc: Service) -> dict[str, str]:
     # The schema refused fields that do not belong to the mode; pass only the mode's own.
-    kwargs: dict[str, Any] = {}
+    center: tuple[float, float] | None = None
+    radius: float | None = None
+    polygon: list[tuple[float, float]] | None = None
+    pose: tuple[float, float, float] | None = None
+    cov: list[list[float]] | None = None
     if body.mode == "circle" and body.circle is not None:
-        kwargs.update(center=(body.circle.x, body.circle.y), radius=body.circle.radius)
+        center, radius = (body.circle.x, body.circle.y), body.circle.radius
     elif body.mode == "polygon" and body.polygon is not None:
-        kwargs["polygon"] = [(p[0], p[1]) for p in body.polygon]
+        polygon = [(p[0], p[1]) for p in body.polygon]
     elif body.mode == "pose" and body.pose is not None:
-        kwargs.update(pose=tuple(body.pose), cov=body.cov)
-    await run_sync(svc.relocalize, robot_id, body.mode, **kwargs)
+        pose, cov = (body.pose[0], body.pose[1], body.pose[2]), body.cov
+    await run_sync(
+        svc.relocalize,
+        robot_id,
+        body.mode,
+        center=center,
+        radius=radius,
+        polygon=polygon,
+        pose=pose,
+        cov=cov,
+    )
     return {"status": "relocalizing", "mode": body.mode}
 
 
@@ -429,7 +451,7 @@ async def relocalize(robot_id: str, body: s.Relocalize, svc: Service) -> dict[st
 mapping = APIRouter(prefix="/mapping", tags=["mapping"], route_class=StrictJSONRoute)
 
 
-def _mapping_public(st: Any) -> s.MappingPublic:
+def _mapping_public(st: MappingStatus) -> s.MappingPublic:
     return s.MappingPublic(
         robot_id=st.robot_id,
         map_id=st.map_id,
@@ -482,7 +504,7 @@ async def finish_mapping(
     ``map_landmarks`` say what was stored.
     """
     existing = None if body is None else body.existing
-    st = await run_sync(lambda: svc.finish_mapping(robot_id, save=True, existing=existing))
+    st = await run_sync(svc.finish_mapping, robot_id, save=True, existing=existing)
     return _mapping_public(st)
 
 
@@ -498,19 +520,19 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
         "# HELP beaconloc_messages_received_total Bus messages accepted, by topic.",
         "# TYPE beaconloc_messages_received_total counter",
     ]
-    for topic, n in m["messages_received"].items():
+    for topic, n in m.messages_received.items():
         lines.append(f'beaconloc_messages_received_total{{topic="{topic}"}} {n}')
     lines += [
         "# HELP beaconloc_messages_rejected_total Bus messages refused, by reason and kind.",
         "# TYPE beaconloc_messages_rejected_total counter",
     ]
-    for (reason, kind), n in sorted(m["messages_rejected_by_kind"].items()):
+    for (reason, kind), n in sorted(m.messages_rejected_by_kind.items()):
         lines.append(f'beaconloc_messages_rejected_total{{reason="{reason}",kind="{kind}"}} {n}')
-    counters = m["session_counters"]
+    counters = m.session_counters
     dropped = (
         counters.get("late_observations", 0)
         + counters.get("duplicates", 0)
-        + sum(m["messages_rejected"].values())
+        + sum(m.messages_rejected.values())
     )
     lines += [
         "# HELP beaconloc_messages_dropped_total Messages not applied (late, duplicate, rejected).",
@@ -524,22 +546,22 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
     lines += [
         "# HELP beaconloc_filter_update_seconds Time spent in filter updates.",
         "# TYPE beaconloc_filter_update_seconds summary",
-        f"beaconloc_filter_update_seconds_sum {m['filter_update_seconds_sum']:.6f}",
-        f"beaconloc_filter_update_seconds_count {m['filter_updates']}",
+        f"beaconloc_filter_update_seconds_sum {m.filter_update_seconds_sum:.6f}",
+        f"beaconloc_filter_update_seconds_count {m.filter_updates}",
         "# HELP beaconloc_robots Robots known to this server, by state.",
         "# TYPE beaconloc_robots gauge",
-        f'beaconloc_robots{{state="online"}} {m["robots_online"]}',
-        f'beaconloc_robots{{state="offline"}} {m["robots_offline"]}',
+        f'beaconloc_robots{{state="online"}} {m.robots_online}',
+        f'beaconloc_robots{{state="offline"}} {m.robots_offline}',
         "# HELP beaconloc_robots_forgotten_total Robots dropped after a long silence.",
         "# TYPE beaconloc_robots_forgotten_total counter",
-        f"beaconloc_robots_forgotten_total {m['robots_forgotten']}",
+        f"beaconloc_robots_forgotten_total {m.robots_forgotten}",
         "# HELP beaconloc_queue_depth Messages waiting for a worker.",
         "# TYPE beaconloc_queue_depth gauge",
-        f"beaconloc_queue_depth {m['queue_depth']}",
+        f"beaconloc_queue_depth {m.queue_depth}",
         "# HELP beaconloc_stored_records_invalid Stored records (maps, landmarks, beacons)"
         " that break the input bounds; logged on start and kept out of the filters.",
         "# TYPE beaconloc_stored_records_invalid gauge",
-        f"beaconloc_stored_records_invalid {m['stored_records_invalid']}",
+        f"beaconloc_stored_records_invalid {m.stored_records_invalid}",
     ]
     for name, value in extra.items():
         lines += [f"# TYPE beaconloc_{name} gauge", f"beaconloc_{name} {value}"]
@@ -566,14 +588,14 @@ class BodyLimit:
     """ASGI middleware: 413 for a body over ``max_bytes``, whether it declares its length
     (refused before it is read) or streams it in chunks (refused once the count passes)."""
 
-    def __init__(self, app: Any, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
         self.app = app
         self.max_bytes = max_bytes
 
     def _detail(self) -> str:
         return f"request body over the limit of {self.max_bytes} bytes"
 
-    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -600,7 +622,7 @@ class BodyLimit:
                 break
         replayed = False
 
-        async def replay() -> Any:
+        async def replay() -> Message:
             nonlocal replayed
             if not replayed:
                 replayed = True
@@ -616,16 +638,16 @@ class CatchAll:
     (Starlette's own last-resort handler re-raises, and uvicorn then closes the
     connection, resetting the client's next request on it)."""
 
-    def __init__(self, app: Any) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
 
-    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         started = False
 
-        async def tracked(message: Any) -> None:
+        async def tracked(message: Message) -> None:
             nonlocal started
             if message["type"] == "http.response.start":
                 started = True
@@ -668,7 +690,9 @@ def create_app(
     expected = None if api_token is None else api_token.encode()
 
     @app.middleware("http")
-    async def _guard(request: Request, call_next: Callable[[Request], Any]) -> Response:
+    async def _guard(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
         needs_token = request.url.path.startswith(API_PREFIX) and (
             request.method in MUTATING or (protect_reads and request.method != "OPTIONS")
         )
@@ -758,7 +782,7 @@ def create_app(
 
     @app.get("/readyz", tags=["health"])
     async def readyz() -> JSONResponse:
-        store_ok = await run_sync(service.store.ping)
+        store_ok = await run_sync(service.catalogue.ping)
         bus_ok = bus_connected()
         ok = bool(store_ok and bus_ok)
         return JSONResponse(

@@ -1,6 +1,7 @@
 """Connects a :class:`~server.bus.base.Bus` to the localization service.
 
-Subscribes to every robot's ``odom``, ``landmarks``, ``beacons`` and ``features`` (raw
+Subscribes to every robot's inbound topics (:data:`server.protocol.topics.INPUT_TOPICS`:
+``odom``, ``landmarks``, ``beacons`` and ``features``; raw
 payloads go to the service's worker queues: the bus thread only enqueues; a payload over
 the bus's ``max_payload_bytes`` is dropped by the bus and counted as rejected
 ``oversize``), watches robot liveliness,
@@ -20,15 +21,16 @@ from server.bus.base import Bus, Closeable, Sample
 from server.bus.keyexpr import intersects
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, encode, encoding_of, f64
+from server.protocol.topics import INPUT_TOPICS
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
 
 log = logging.getLogger("beaconloc.bridge")
 POSE_ENCODING = encoding_of(PoseReport)
-INPUT_TOPICS = ("odom", "landmarks", "beacons", "features")
 
 
 def pose_report(snap: Snapshot) -> PoseReport:
+    """The bus message of an estimate."""
     return PoseReport(
         robot_id=snap.robot_id,
         seq=snap.seq,

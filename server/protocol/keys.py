@@ -16,37 +16,21 @@ key                                   direction                  payload (``mess
 ``<prefix>/server/<instance>/alive``  liveliness token           (none)
 ====================================  =========================  ==========================
 
-Robot ids and instance names match ``[A-Za-z0-9_-]{1,64}``: no ``/``, ``*``, ``$`` or
-``?``, which would change a key expression's meaning.
+Robot ids and instance names match ``[A-Za-z0-9_-]{1,64}`` (the one id rule,
+:mod:`server.protocol.ids`): no ``/``, ``*``, ``$`` or ``?``, which would change a key
+expression's meaning. The topics and their message types are :mod:`server.protocol.topics`.
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
-ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
-"""Robot, server, map and beacon ids: 1–64 characters from ``A–Z a–z 0–9 _ -``, the
-whole string (use :func:`is_valid_id`: ``re.match`` with ``$`` would let a trailing
-newline through)."""
+from .ids import ID_PATTERN, check_id, is_valid_id
+from .topics import ROBOT_TOPICS
+
+__all__ = ["DEFAULT_PREFIX", "ID_PATTERN", "ROBOT_TOPICS", "Keys", "check_id", "is_valid_id"]
+
 DEFAULT_PREFIX = "beaconloc"
-ROBOT_TOPICS = ("odom", "landmarks", "beacons", "features", "truth", "pose", "cmd", "alive")
-
-
-def is_valid_id(value: object) -> bool:
-    """Whether ``value`` is a string made entirely of 1–64 of ``[A-Za-z0-9_-]`` (the one
-    id rule of BeaconLoc: key chunks, message ``robot_id``, stored map and beacon ids)."""
-    return isinstance(value, str) and ID_PATTERN.fullmatch(value) is not None
-
-
-def check_id(value: str, what: str = "robot id") -> str:
-    """Return ``value`` if it is a valid id (:func:`is_valid_id`), else raise ValueError
-    saying why (``what`` names the id in the message)."""
-    if not isinstance(value, str):
-        raise ValueError(f"{what} must be a string, got {type(value).__name__}")
-    if not is_valid_id(value):
-        raise ValueError(f"{what} {value[:80]!r} must match [A-Za-z0-9_-]{{1,64}}")
-    return value
 
 
 @dataclass(frozen=True)

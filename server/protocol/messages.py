@@ -16,6 +16,7 @@ Units and frames are those of ``docs/conventions.md``: metres, radians, world fr
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import msgspec
@@ -23,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import bounds
-from .keys import is_valid_id
+from .ids import is_valid_id
 
 PROTOCOL_VERSION = 1
 MAX_READINGS = 4096
@@ -204,19 +205,96 @@ def encode(message: Message) -> bytes:
     return _encoder.encode(message)
 
 
-def decode(message_type: type[M], payload: bytes) -> M:
-    """Decode and validate ``payload`` as ``message_type``; raise :class:`ProtocolError`."""
+def _decode_struct(message_type: type[M], payload: bytes) -> M:
     dec = _decoders.get(message_type)
     if dec is None:
         dec = _decoders[message_type] = msgspec.msgpack.Decoder(message_type)
     try:
-        msg = dec.decode(payload)
+        msg: M = dec.decode(payload)
     except msgspec.ValidationError as err:  # well-formed MessagePack, wrong fields
         raise ProtocolError(f"{message_type.__name__}: {err}", "invalid_field") from None
     except msgspec.DecodeError as err:
         raise ProtocolError(f"{message_type.__name__}: {err}", "undecodable") from None
+    return msg
+
+
+def decode(message_type: type[M], payload: bytes) -> M:
+    """Decode and validate ``payload`` as ``message_type``; raise :class:`ProtocolError`."""
+    msg = _decode_struct(message_type, payload)
     _validate(msg)
     return msg
+
+
+def decode_message(message_type: type[Message], payload: bytes) -> Message:
+    """:func:`decode` for a type known only at run time (e.g. from a topic table)."""
+    msg: Message = _decode_struct(message_type, payload)  # type: ignore[type-var]
+    _validate(msg)
+    return msg
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkFrame:
+    """A validated :class:`LandmarkObservations` with its arrays decoded once.
+
+    ``ids``: (K,) int64 map landmark ids (-1: unknown); ``ranges``: (K,) float64 metres;
+    ``bearings``: (K,) float64 radians in the robot frame. The arrays are read-only
+    copies, safe to share between the plausibility check, the filter and the mapper.
+    """
+
+    message: LandmarkObservations
+    ids: NDArray[np.int64]
+    ranges: NDArray[np.float64]
+    bearings: NDArray[np.float64]
+
+    @property
+    def robot_id(self) -> str:
+        return self.message.robot_id
+
+    @property
+    def seq(self) -> int:
+        return self.message.seq
+
+    @property
+    def t(self) -> float:
+        return self.message.t
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def decode_landmarks(payload: bytes) -> LandmarkFrame:
+    """Decode and validate a :class:`LandmarkObservations` payload into its
+    :class:`LandmarkFrame` (the arrays parsed once); raise :class:`ProtocolError`."""
+    msg = _decode_struct(LandmarkObservations, payload)
+    _validate_header(msg)
+    return landmark_frame(msg)
+
+
+def landmark_frame(msg: LandmarkObservations) -> LandmarkFrame:
+    """The arrays of ``msg``, validated (lengths, count, finite, ranges ≥ 0, the global
+    caps of :mod:`server.protocol.bounds`); :class:`ProtocolError` saying which is wrong."""
+    ids = i64_array("ids", msg.ids)
+    ranges = f64_array("ranges", msg.ranges)
+    bearings = f64_array("bearings", msg.bearings)
+    if not (len(ids) == len(ranges) == len(bearings)):
+        raise ProtocolError(
+            f"fields 'ids', 'ranges', 'bearings' have {len(ids)}, {len(ranges)}, "
+            f"{len(bearings)} elements; they must be equal",
+            "length_mismatch",
+        )
+    if len(ids) > MAX_READINGS:
+        raise ProtocolError(
+            f"{len(ids)} readings exceed the limit of {MAX_READINGS}", "too_many_readings"
+        )
+    if not (np.isfinite(ranges).all() and np.isfinite(bearings).all()):
+        raise ProtocolError("fields 'ranges'/'bearings' contain NaN or infinity", "non_finite")
+    if (ranges < 0).any():
+        raise ProtocolError("field 'ranges' has a negative range")
+    _capped_array("ranges", ranges, bounds.MAX_RANGE_M, "m")
+    _capped_array("bearings", bearings, bounds.MAX_ANGLE_RAD, "rad")
+    for array in (ids, ranges, bearings):
+        array.setflags(write=False)
+    return LandmarkFrame(message=msg, ids=ids, ranges=ranges, bearings=bearings)
 
 
 def f64(values: Any) -> bytes:
@@ -280,7 +358,7 @@ def _capped_array(name: str, values: NDArray[np.float64], cap: float, unit: str)
         raise ProtocolError(f"field {name!r}: a value beyond ±{cap:g} {unit}")
 
 
-def _validate(msg: Message) -> None:
+def _validate_header(msg: Message) -> None:
     if msg.v != PROTOCOL_VERSION:
         raise ProtocolError(
             f"{type(msg).__name__}: protocol version {msg.v} is not supported "
@@ -296,6 +374,10 @@ def _validate(msg: Message) -> None:
     if msg.seq > bounds.INT64_MAX:
         raise ProtocolError(f"field 'seq': {msg.seq} exceeds 2**63-1", "bad_seq")
     _finite("t", msg.t)
+
+
+def _validate(msg: Message) -> None:
+    _validate_header(msg)
     # Global caps from server.protocol.bounds (the decoder knows no map).
     C, A = bounds.MAX_COORDINATE_M, bounds.MAX_ANGLE_RAD
     if isinstance(msg, Odometry):
@@ -303,25 +385,7 @@ def _validate(msg: Message) -> None:
         _capped("dy", msg.dy, C, "m")
         _capped("dtheta", msg.dtheta, A, "rad")
     elif isinstance(msg, LandmarkObservations):
-        ids = i64_array("ids", msg.ids)
-        ranges = f64_array("ranges", msg.ranges)
-        bearings = f64_array("bearings", msg.bearings)
-        if not (len(ids) == len(ranges) == len(bearings)):
-            raise ProtocolError(
-                f"fields 'ids', 'ranges', 'bearings' have {len(ids)}, {len(ranges)}, "
-                f"{len(bearings)} elements; they must be equal",
-                "length_mismatch",
-            )
-        if len(ids) > MAX_READINGS:
-            raise ProtocolError(
-                f"{len(ids)} readings exceed the limit of {MAX_READINGS}", "too_many_readings"
-            )
-        if not (np.isfinite(ranges).all() and np.isfinite(bearings).all()):
-            raise ProtocolError("fields 'ranges'/'bearings' contain NaN or infinity", "non_finite")
-        if (ranges < 0).any():
-            raise ProtocolError("field 'ranges' has a negative range")
-        _capped_array("ranges", ranges, bounds.MAX_RANGE_M, "m")
-        _capped_array("bearings", bearings, A, "rad")
+        landmark_frame(msg)
     elif isinstance(msg, BeaconObservations):
         rssi = f64_array("rssi", msg.rssi)
         if len(rssi) != len(msg.ids):

@@ -42,13 +42,13 @@ from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, S
 from server.core.visual import mapping_readings, visual_sensor
 from server.protocol.messages import (
     BeaconObservations,
-    LandmarkObservations,
+    LandmarkFrame,
     Odometry,
     VisualFeatures,
     f64_array,
-    i64_array,
     visual_arrays,
 )
+from server.protocol.topics import topic_of
 from server.service.maps import MapModel
 
 FloatArray = NDArray[np.float64]
@@ -132,9 +132,11 @@ class Counters:
 
 @dataclass
 class _Frame:
+    """One observation frame's parts, each field named after the topic that carries it."""
+
     t: float
     first_seen: float
-    landmarks: LandmarkObservations | None = None
+    landmarks: LandmarkFrame | None = None
     beacons: BeaconObservations | None = None
     features: VisualFeatures | None = None
 
@@ -302,7 +304,7 @@ class RobotSession:
         self._odom_t = max(self._odom_t, msg.t)
         return out + self.release(now)
 
-    def on_landmarks(self, msg: LandmarkObservations, now: float) -> list[Snapshot]:
+    def on_landmarks(self, msg: LandmarkFrame, now: float) -> list[Snapshot]:
         return self._on_observation(msg, now)
 
     def on_features(self, msg: VisualFeatures, now: float) -> list[Snapshot]:
@@ -323,28 +325,17 @@ class RobotSession:
         return self._on_observation(msg, now)
 
     def _on_observation(
-        self, msg: LandmarkObservations | BeaconObservations | VisualFeatures, now: float
+        self, msg: LandmarkFrame | BeaconObservations | VisualFeatures, now: float
     ) -> list[Snapshot]:
         self.counters.received += 1
         self.last_seen = now
-        if isinstance(msg, LandmarkObservations):
-            topic = "landmarks"
-        elif isinstance(msg, VisualFeatures):
-            topic = "features"
-        else:
-            topic = "beacons"
+        topic = topic_of(msg)
         if not self._check_seq(topic, msg.seq):
             return []
         if msg.t <= self._applied_t + T_EPS:  # its frame's time has been applied already
             self.counters.late_observations += 1
             return []
-        frame = self._frame(msg.t, now)
-        if isinstance(msg, LandmarkObservations):
-            frame.landmarks = msg
-        elif isinstance(msg, VisualFeatures):
-            frame.features = msg
-        else:
-            frame.beacons = msg
+        setattr(self._frame(msg.t, now), topic, msg)  # _Frame's fields are the topics
         return self.release(now)
 
     def _frame(self, t: float, now: float) -> _Frame:
@@ -383,15 +374,9 @@ class RobotSession:
         readings = LandmarkReadings.empty()
         z = np.zeros((0, 2))
         if frame.landmarks is not None:
-            ids = i64_array("ids", frame.landmarks.ids)
-            rows = self.map.landmarks.indices(ids)
+            rows = self.map.landmarks.indices(frame.landmarks.ids)
             self.counters.unknown_landmark_readings += int((rows < 0).sum())
-            z = np.column_stack(
-                [
-                    f64_array("ranges", frame.landmarks.ranges),
-                    f64_array("bearings", frame.landmarks.bearings),
-                ]
-            )
+            z = np.column_stack([frame.landmarks.ranges, frame.landmarks.bearings])
             readings = LandmarkReadings(index=rows, z=z)
         features = None if frame.features is None else visual_arrays(frame.features)
         if features is not None:
@@ -412,7 +397,7 @@ class RobotSession:
             beacons = BeaconReadings(detected=detected, rssi=rssi)
         if self.mapper is not None and frame.landmarks is not None:
             try:
-                self.mapper.update(SlamReadings(z, i64_array("ids", frame.landmarks.ids)))
+                self.mapper.update(SlamReadings(z, frame.landmarks.ids))
                 self.mapping_frames += 1
             except ValueError:  # a frame the mapper refuses costs that frame only
                 self.counters.mapping_rejected_frames += 1

@@ -18,7 +18,8 @@ from dataclasses import dataclass, fields
 from numbers import Integral
 from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
 
-from server.protocol import bounds, keys
+from server.protocol import bounds
+from server.protocol import ids as id_rule
 
 Room = tuple[float, float, float, float]
 """Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` in metres, world frame."""
@@ -28,9 +29,9 @@ Cov2 = tuple[float, float, float, float]
 
 BeaconKind = Literal["ir", "radio"]
 
-ID_PATTERN = keys.ID_PATTERN
+ID_PATTERN = id_rule.ID_PATTERN
 """Map and beacon ids: 1–64 characters from ``A–Z a–z 0–9 _ -`` (the rule of
-:func:`server.protocol.keys.is_valid_id`)."""
+:func:`server.protocol.ids.is_valid_id`)."""
 
 MAX_LANDMARK_ID = bounds.INT64_MAX
 """Landmark ids are stored as signed 64-bit integers."""
@@ -88,11 +89,11 @@ def _as_invalid_record() -> Iterator[None]:
 
 def check_id(field: str, value: object) -> str:
     """Return ``value`` if it is a valid map/beacon id (the protocol's one id rule,
-    :func:`server.protocol.keys.check_id`), else raise ``InvalidRecord`` naming ``field``."""
+    :func:`server.protocol.ids.check_id`), else raise ``InvalidRecord`` naming ``field``."""
     if not isinstance(value, str):
         raise _invalid(field, f"must be a string, got {type(value).__name__}")
     try:
-        return keys.check_id(value, field)
+        return id_rule.check_id(value, field)
     except ValueError:
         raise _invalid(field, f"must match [A-Za-z0-9_-]{{1,64}}, got {value[:80]!r}") from None
 

@@ -28,6 +28,7 @@ from server.protocol.messages import (
 )
 from server.protocol.scenario import Scenario
 from server.service.service import UnknownRobot
+from server.service.workers import Call
 
 from .support import KEYS, ManualClock, Robot, error_of, make_stack, wait_for
 
@@ -60,7 +61,7 @@ def test_clock_jumps_forward_and_backward_are_rejected_not_integrated(
         wait_for(lambda: service.robot("r1").counters["clock_jumps"] == 9)
         service.wait_idle()  # the messages after the counted one, too
         assert service.pose("r1") is before  # nothing was integrated
-        kinds = service.metrics()["messages_rejected_by_kind"]
+        kinds = service.metrics().messages_rejected_by_kind
         assert kinds[("clock_jump", "forward")] == 6 and kinds[("clock_jump", "backward")] == 3
         robot.k = 63
         robot.run(100)  # back on its own clock: it goes on as if nothing happened
@@ -127,7 +128,7 @@ def test_a_silent_robot_goes_offline_is_not_stepped_and_is_forgotten(
             clock.advance(0.1)
         wait_for(lambda: applied(service, "quiet") == 80 and applied(service, "busy") == 80)
         service.wait_idle()  # a frame is counted after it is applied: read once all is done
-        steps = service.metrics()["filter_updates"]
+        steps = service.metrics().filter_updates
         session = service._session("quiet")
         assert len(session.trajectory) == 50  # bounded by trajectory_length
         for _ in range(20):  # 'quiet' falls silent; 'busy' goes on
@@ -139,14 +140,14 @@ def test_a_silent_robot_goes_offline_is_not_stepped_and_is_forgotten(
         wait_for(lambda: applied(service, "busy") == 100, what="busy's frames")
         service.wait_idle()
         assert service.robot("quiet").counters["applied_frames"] == 80  # never stepped again
-        assert service.metrics()["filter_updates"] == steps + 20
+        assert service.metrics().filter_updates == steps + 20
         assert session.pending_frames() == 0 and len(session.trajectory) == 50
         clock.advance(61.0)
         busy.run(1)
         wait_for(lambda: "quiet" not in service.robot_ids(), what="quiet forgotten")
         with pytest.raises(UnknownRobot):
             service.robot("quiet")
-        assert service.metrics()["robots_forgotten"] == 1
+        assert service.metrics().robots_forgotten == 1
         assert sum(len(w.sessions) for w in service._workers) == 1
         assert service.robot_ids() == ["busy"]
 
@@ -183,7 +184,7 @@ def test_a_frame_released_by_the_hold_timer_counts_as_a_filter_update(
         wait_for(lambda: applied(service, "r1") == 6, what="the held frame applied")
         service.wait_idle()
         assert service.robot("r1").counters["incomplete_frames"] == 1
-        assert service.metrics()["filter_updates"] == 6
+        assert service.metrics().filter_updates == 6
 
 
 def test_a_worker_behind_by_more_than_the_hold_time_still_applies_whole_frames(
@@ -198,7 +199,7 @@ def test_a_worker_behind_by_more_than_the_hold_time_still_applies_whole_frames(
         wait_for(lambda: applied(service, "r1") == 5)
         worker = service._worker_of("r1")
         go = threading.Event()
-        worker.inbox.put(("call", lambda _w: go.wait(60), Future()))  # the worker is busy
+        worker.inbox.put(Call(lambda _w: go.wait(60), Future()))  # the worker is busy
         publish = robot.bus.publish
         queued: list[tuple[str, bytes]] = []
         robot.bus.publish = lambda key, payload, **kw: queued.append((key, payload))  # type: ignore[method-assign]
@@ -207,7 +208,7 @@ def test_a_worker_behind_by_more_than_the_hold_time_still_applies_whole_frames(
         for key, payload in queued[:2]:
             publish(key, payload)
         # busy past a tick between the frame's landmarks and its beacons
-        worker.inbox.put(("call", lambda _w: time.sleep(0.2), Future()))
+        worker.inbox.put(Call(lambda _w: time.sleep(0.2), Future()))
         publish(*queued[2])
         clock.advance(1.0)  # the frame's hold time is up by the service's clock
         go.set()
@@ -222,7 +223,7 @@ def test_unknown_robots_beyond_the_cap_are_rejected(tmp_path: Path, world: Scena
         robots = [Robot(bus, f"x{i}", world) for i in range(30)]
         for r in robots:
             r.run(3)
-        wait_for(lambda: service.metrics()["messages_rejected"].get("robot_limit", 0) == 26 * 9)
+        wait_for(lambda: service.metrics().messages_rejected.get("robot_limit", 0) == 26 * 9)
         assert len(service.robot_ids()) == 4
         assert sum(len(w.sessions) for w in service._workers) == 4
 
@@ -348,7 +349,7 @@ def test_every_kind_of_bad_message_is_counted_by_kind_and_logged_once(
                 wait_for(lambda: sum(service.rejected.values()) >= len(cases))
         wait_for(lambda: applied(service, "r1") == 30 + repeat)
         wait_for(lambda: sum(service.rejected.values()) == repeat * len(cases))
-        by_kind = service.metrics()["messages_rejected_by_kind"]
+        by_kind = service.metrics().messages_rejected_by_kind
         expected: dict[tuple[str, str], int] = {}
         for *_, key in cases:
             expected[key] = expected.get(key, 0) + repeat

@@ -20,7 +20,6 @@ import msgspec
 import numpy as np
 import pytest
 
-from server.bus.bridge import INPUT_TOPICS
 from server.bus.keyexpr import intersects
 from server.bus.zenoh_bus import ZenohBus
 from server.demo import http, register_world
@@ -40,6 +39,7 @@ from server.protocol.messages import (
     f64_array,
     i64,
 )
+from server.protocol.topics import INPUT_TOPICS
 from tests.support import WAIT_S, wait_for
 
 pytestmark = pytest.mark.slow

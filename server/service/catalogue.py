@@ -1,0 +1,410 @@
+"""The map catalogue: stored maps, their landmarks and beacons, and the rules around them.
+
+Writes go through the store first (acknowledged = durable), then every running filter
+on the map sees the new revision. The catalogue also holds the map each robot was told
+to localize on, the *default-map rule* (the configured default, else the only stored
+map), the rule that a map in use is not deleted unless forced, and the screening of
+stored records that break today's bounds (reported, and kept out of the filters).
+
+It is handed callables for what only the service knows (who uses a map, pushing a model
+to the workers, unbinding a deleted map's robots), not the service. The REST API and the
+viewer read maps, beacons and landmarks through the public methods here.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+from server.protocol import bounds
+from server.service.maps import MapModel
+from server.store.base import (
+    BeaconRecord,
+    Conflict,
+    InvalidRecord,
+    LandmarkRecord,
+    MapRecord,
+    NotFound,
+    Store,
+    check_room,
+    record_problem,
+)
+
+log = logging.getLogger("beaconloc.service")
+
+ProblemKind = Literal["map", "landmark", "beacon"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class StoredProblem:
+    """A stored record that breaks today's bounds (written by an older version, or by
+    hand): reported, and kept out of the map models the filters use."""
+
+    map_id: str
+    kind: ProblemKind
+    record_id: str
+    field: str | None
+    why: str
+
+    def __str__(self) -> str:
+        field = self.field or "record"
+        if self.kind == "map":
+            return (
+                f"stored map {self.map_id!r} breaks the bounds: {field}: {self.why[:300]}; "
+                "the filters do not use that field"
+            )
+        return (
+            f"stored {self.kind} {self.record_id!r} of map {self.map_id!r} breaks the bounds: "
+            f"{field}: {self.why[:300]}; it is left out of the filters"
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapInfo:
+    """A stored map's record with its landmark and beacon counts and store revision."""
+
+    record: MapRecord
+    landmark_count: int
+    beacon_count: int
+    revision: int
+
+
+MapUsers = Callable[[str], tuple[list[str], list[str]]]
+"""``users(map_id)`` → ``(robots localizing on it, robots whose mapping session builds it)``."""
+
+
+class MapCatalogue:
+    """The stored maps as the service and its API see them.
+
+    Args:
+        store: the persistence backend.
+        default_map: the configured default map id (None: the only stored map, if one).
+        users: who uses a map (:data:`MapUsers`).
+        changed: pushes a map's new model to every filter on it.
+        deleted: unbinds the robots of a deleted map and cancels its mapping sessions;
+            returns the robots unbound, sorted.
+    """
+
+    def __init__(
+        self,
+        store: Store,
+        *,
+        default_map: str | None,
+        users: MapUsers,
+        changed: Callable[[MapModel], None],
+        deleted: Callable[[str], list[str]],
+    ) -> None:
+        self.store = store
+        self.configured_default = default_map
+        self._users = users
+        self._changed = changed
+        self._deleted = deleted
+        self._lock = threading.Lock()
+        self._models: dict[str, MapModel] = {}
+        self._robot_maps: dict[str, str] = {}
+        self._invalid_stored: dict[str, int] = {}
+        self._reported: set[StoredProblem] = set()
+
+    # ------------------------------------------------------------------ which map
+    def default_map(self) -> str | None:
+        """The map a new robot localizes on: the configured default, else the only stored
+        map (None when there are none or several)."""
+        if self.configured_default is not None:
+            return self.configured_default
+        maps = self.store.list_maps(limit=2)
+        return maps[0].id if len(maps) == 1 else None
+
+    def map_for(self, robot_id: str) -> str | None:
+        """The map ``robot_id`` was given (:meth:`assign`), else :meth:`default_map`."""
+        return self._robot_maps.get(robot_id) or self.default_map()
+
+    def assign(self, robot_id: str, map_id: str) -> None:
+        """Remember that ``robot_id`` localizes on ``map_id`` (until the map is deleted)."""
+        self._robot_maps[robot_id] = map_id
+
+    # ------------------------------------------------------------------ reads
+    def maps(self, *, limit: int = 100, offset: int = 0) -> list[MapRecord]:
+        """Stored maps, a page of at most ``limit`` from ``offset`` (in id order)."""
+        return self.store.list_maps(limit=limit, offset=offset)
+
+    def map_ids(self, limit: int = 100) -> list[str]:
+        """The ids of the first ``limit`` stored maps."""
+        return [m.id for m in self.store.list_maps(limit=limit)]
+
+    def count_maps(self) -> int:
+        return self.store.count_maps()
+
+    def get_map(self, map_id: str) -> MapRecord:
+        """The stored map record (``NotFound`` for an unknown map)."""
+        return self.store.get_map(map_id)
+
+    def info(self, record: MapRecord) -> MapInfo:
+        """``record`` with its counts and revision (``NotFound`` if deleted meanwhile)."""
+        return MapInfo(
+            record=record,
+            landmark_count=self.store.count_landmarks(record.id),
+            beacon_count=self.store.count_beacons(record.id),
+            revision=self.store.revision(record.id),
+        )
+
+    def revision(self, map_id: str) -> int:
+        """The store revision of ``map_id`` (it moves on every write to the map)."""
+        return self.store.revision(map_id)
+
+    def landmarks(self, map_id: str) -> list[LandmarkRecord]:
+        """Every stored landmark of ``map_id``, as stored (unscreened)."""
+        return self.store.get_landmarks(map_id)
+
+    def count_landmarks(self, map_id: str) -> int:
+        return self.store.count_landmarks(map_id)
+
+    def beacons(self, map_id: str, *, limit: int = 1000, offset: int = 0) -> list[BeaconRecord]:
+        """A page of the stored beacons of ``map_id`` (``NotFound`` for an unknown map)."""
+        self.store.get_map(map_id)
+        return self.store.list_beacons(map_id, limit=limit, offset=offset)
+
+    def count_beacons(self, map_id: str) -> int:
+        return self.store.count_beacons(map_id)
+
+    def beacon(self, map_id: str, beacon_id: str) -> BeaconRecord:
+        return self.store.get_beacon(map_id, beacon_id)
+
+    def ping(self) -> bool:
+        """Whether the store answers (for ``/readyz``)."""
+        return self.store.ping()
+
+    # ------------------------------------------------------------------ models
+    def map_model(self, map_id: str) -> MapModel:
+        """The current revision of a stored map (cached until the store's revision moves)."""
+        revision = self.store.revision(map_id)  # NotFound for an unknown map
+        with self._lock:
+            cached = self._models.get(map_id)
+        if cached is not None and cached.revision == revision:
+            return cached
+        record = self.store.get_map(map_id)
+        room, landmarks, beacons, problems = _screen(
+            record,
+            self.store.get_landmarks(map_id),
+            self.store.list_beacons(map_id, limit=100_000),
+        )
+        self._report_stored(map_id, problems)
+        model = MapModel.build(
+            map_id,
+            revision=revision,
+            landmark_ids=[lm.id for lm in landmarks],
+            landmark_xy=[(lm.x, lm.y) for lm in landmarks],
+            landmark_descriptors=[lm.descriptor for lm in landmarks],
+            beacon_ids=[b.id for b in beacons],
+            beacon_xy=[(b.x, b.y) for b in beacons],
+            beacon_radius=[b.radius for b in beacons],
+            beacon_kind=[b.kind for b in beacons],
+            room=room,
+            beacon_radio_params=[
+                (_or_nan(b.tx_power_dbm), _or_nan(b.path_loss_exponent), _or_nan(b.sigma_db))
+                for b in beacons
+            ],
+        )
+        with self._lock:
+            self._models[map_id] = model
+        return model
+
+    def _report_stored(self, map_id: str, problems: list[StoredProblem]) -> None:
+        """Log each invalid stored record once (per problem), and keep the per-map count
+        that ``/metrics`` shows as ``beaconloc_stored_records_invalid``."""
+        with self._lock:
+            self._invalid_stored[map_id] = len(problems)
+            new = [p for p in problems if p not in self._reported]
+            self._reported.update(new)
+        for p in new:
+            log.warning("%s", p)
+
+    def check_stored(self) -> list[StoredProblem]:
+        """Check every stored map (metadata, landmarks, beacons) against today's bounds,
+        log each bad record, and build the map models without them."""
+        problems: list[StoredProblem] = []
+        offset = 0
+        while True:
+            page = self.store.list_maps(limit=100, offset=offset)
+            if not page:
+                break
+            offset += len(page)
+            for m in page:
+                try:
+                    self.map_model(m.id)
+                except NotFound:  # deleted meanwhile
+                    continue
+                with self._lock:
+                    problems += [p for p in self._reported if p.map_id == m.id]
+        return problems
+
+    def stored_records_invalid(self) -> int:
+        """Stored records of the current maps that break the bounds (kept out of filters)."""
+        with self._lock:
+            return sum(n for m, n in self._invalid_stored.items() if m in self._models)
+
+    def map_changed(self, map_id: str) -> None:
+        """Push the stored map's new revision to every running filter on it, at once."""
+        try:
+            model = self.map_model(map_id)
+        except NotFound:
+            return
+        self._changed(model)
+
+    # ------------------------------------------------------------------ writes
+    def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
+        return self.store.create_map(record, landmarks)  # one transaction: all or nothing
+
+    def ensure_map(self, map_id: str, name: str) -> bool:
+        """Whether ``map_id`` existed; if not, it is created empty, named ``name``."""
+        try:
+            self.store.get_map(map_id)
+            return True
+        except NotFound:
+            self.store.create_map(MapRecord(id=map_id, name=name))
+            return False
+
+    def create_beacon(self, map_id: str, record: BeaconRecord) -> BeaconRecord:
+        """Store a beacon (the record checked its own bounds) after checking that it stands
+        within the map's declared room plus its margin (``InvalidRecord`` if not)."""
+        self._check_beacon_in_room(map_id, record.x, record.y)
+        out = self.store.create_beacon(map_id, record)
+        self.map_changed(map_id)
+        return out
+
+    def update_beacon(self, map_id: str, beacon_id: str, **changes: object) -> BeaconRecord:
+        """Change a beacon; its new position is held to the map's room as on creation."""
+        if "x" in changes or "y" in changes:
+            current = self.store.get_beacon(map_id, beacon_id)
+            x, y = changes.get("x", current.x), changes.get("y", current.y)
+            if isinstance(x, int | float) and isinstance(y, int | float):  # else the store says
+                self._check_beacon_in_room(map_id, float(x), float(y))
+        out = self.store.update_beacon(map_id, beacon_id, **changes)
+        self.map_changed(map_id)
+        return out
+
+    def _check_beacon_in_room(self, map_id: str, x: float, y: float) -> None:
+        room = _valid_room(self.store.get_map(map_id))
+        if room is not None:
+            try:
+                bounds.check_in_room("beacon.position", (x, y), room)
+            except bounds.BoundsError as err:
+                raise InvalidRecord(str(err), field=err.field) from None
+
+    def delete_beacon(self, map_id: str, beacon_id: str) -> None:
+        self.store.delete_beacon(map_id, beacon_id)
+        self.map_changed(map_id)
+
+    def replace_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
+        """Store ``landmarks`` in place of the map's; returns how many were stored."""
+        n = self.store.replace_landmarks(map_id, landmarks)
+        self.map_changed(map_id)
+        return n
+
+    def map_users(self, map_id: str) -> tuple[list[str], list[str]]:
+        """``(robots, mappers)``: the robots localizing on ``map_id`` and those whose
+        mapping session builds it, each sorted (a cheap read; never waits for a worker)."""
+        return self._users(map_id)
+
+    def delete_map(self, map_id: str, *, force: bool = False) -> list[str]:
+        """Delete the map with its landmarks and beacons; returns the robots unbound.
+
+        ``Conflict`` naming its users while robots localize on it or mapping sessions
+        build it, unless ``force``: then, once the store has deleted it, the ``deleted``
+        hook unbinds them. ``NotFound`` for an unknown map.
+        """
+        robots, mappers = self.map_users(map_id)
+        if (robots or mappers) and not force:
+            self.store.get_map(map_id)  # an unknown map is a 404, not a conflict
+            raise Conflict(_in_use(map_id, robots, mappers))
+        self.store.delete_map(map_id)
+        with self._lock:
+            self._models.pop(map_id, None)
+            for rid in [r for r, m in self._robot_maps.items() if m == map_id]:
+                del self._robot_maps[rid]
+        unbound = self._deleted(map_id)
+        if unbound:
+            log.warning("map %s deleted (forced); robots %s unbound", map_id, unbound)
+        return unbound
+
+
+def _in_use(map_id: str, robots: list[str], mappers: list[str]) -> str:
+    def names(ids: list[str]) -> str:
+        shown = ", ".join(repr(r) for r in ids[:20])
+        return shown + (f" and {len(ids) - 20} more" if len(ids) > 20 else "")
+
+    parts = []
+    if robots:
+        parts.append(f"robots {names(robots)} localize on it")
+    if mappers:
+        parts.append(f"mapping sessions of {names(mappers)} build it")
+    return (
+        f"map {map_id!r} is in use: {'; '.join(parts)}. Give those robots another map and "
+        "finish or cancel the mapping sessions first, or force the deletion (force=true), "
+        "which cancels the mapping sessions and leaves the robots unbound (no map, no pose) "
+        "until they are given a map."
+    )
+
+
+def _valid_room(record: MapRecord) -> bounds.Room | None:
+    """The map's declared room if it is within today's bounds, else None."""
+    try:
+        return check_room("map.room", record.room)
+    except InvalidRecord:
+        return None
+
+
+def _screen(
+    record: MapRecord, landmarks: list[LandmarkRecord], beacons: list[BeaconRecord]
+) -> tuple[bounds.Room | None, list[LandmarkRecord], list[BeaconRecord], list[StoredProblem]]:
+    """Split a stored map into what the filters may use and what breaks the bounds: the
+    declared room (None if absent or invalid), the valid landmarks and beacons (beacons
+    also within the room plus its margin), and one problem per bad record."""
+    problems: list[StoredProblem] = []
+
+    def problem(kind: ProblemKind, rid: object, err: InvalidRecord) -> None:
+        why = str(err)
+        if err.field is not None:
+            why = why.removeprefix(f"{err.field}: ")
+        problems.append(
+            StoredProblem(
+                map_id=record.id, kind=kind, record_id=str(rid)[:64], field=err.field, why=why
+            )
+        )
+
+    room = _valid_room(record)
+    err = record_problem(record)
+    if err is not None:
+        problem("map", record.id, err)
+    room_reported = err is not None and (err.field or "").startswith("map.room")
+    if record.room is not None and room is None and not room_reported:
+        try:  # a bad name hides a bad room from record_problem: report the room too
+            check_room("map.room", record.room)
+        except InvalidRecord as room_err:
+            problem("map", record.id, room_err)
+    good_landmarks = []
+    for lm in landmarks:
+        err = record_problem(lm)
+        if err is None:
+            good_landmarks.append(lm)
+        else:
+            problem("landmark", lm.id, err)
+    good_beacons = []
+    for b in beacons:
+        err = record_problem(b)
+        if err is None and room is not None:
+            try:
+                bounds.check_in_room("beacon.position", (b.x, b.y), room)
+            except bounds.BoundsError as out:
+                err = InvalidRecord(str(out), field=out.field)
+        if err is None:
+            good_beacons.append(b)
+        else:
+            problem("beacon", b.id, err)
+    return room, good_landmarks, good_beacons, problems
+
+
+def _or_nan(value: float | None) -> float:
+    return float("nan") if value is None else float(value)
