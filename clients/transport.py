@@ -24,6 +24,7 @@ from typing import Any
 
 import zenoh
 
+from server.protocol import zenoh_config
 from server.protocol.keys import DEFAULT_PREFIX, Keys
 from server.protocol.messages import Message, encode, encoding_of
 
@@ -31,16 +32,12 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 CONNECT_ENV = "BEACONLOC_ZENOH_CONNECT"
 """Environment variable: comma-separated router endpoints, used when no --connect is given."""
 
-TLS_ENV = {
-    "BEACONLOC_ZENOH_TLS_ROOT_CA": "root_ca_certificate",
-    "BEACONLOC_ZENOH_TLS_CERT": "connect_certificate",
-    "BEACONLOC_ZENOH_TLS_KEY": "connect_private_key",
-}
+TLS_ENV = zenoh_config.TLS_ENV
 """Environment variables naming the PEM files of a ``tls/...`` link: the CA that signed
 the router's certificate, and this client's certificate and key under mutual TLS."""
 
-RETRY_PERIOD_INIT_MS = 200
-RETRY_PERIOD_MAX_MS = 1000
+RETRY_PERIOD_INIT_MS = zenoh_config.RETRY_PERIOD_INIT_MS
+RETRY_PERIOD_MAX_MS = zenoh_config.RETRY_PERIOD_MAX_MS
 """While waiting for the router, reconnect attempts start 0.2 s apart and back off to 1 s."""
 
 
@@ -49,34 +46,23 @@ class SessionAborted(RuntimeError):
 
 
 def client_config(connect: Sequence[str], *, wait: bool = True) -> zenoh.Config:
-    """The Zenoh configuration of a client session to the routers at ``connect``.
+    """The Zenoh configuration of a client session to the routers at ``connect``: the
+    server's own (:func:`server.protocol.zenoh_config.session_config`), with the TLS
+    files of the ``BEACONLOC_ZENOH_TLS_*`` environment variables.
 
     With ``wait`` the session keeps trying to connect until a router answers
     (``connect/timeout_ms: -1``); without it, opening fails at once if none is reachable.
+    ValueError without an endpoint, or for a TLS certificate without its key.
     """
-    endpoints = [str(e).strip() for e in connect if str(e).strip()]
-    if not endpoints:
-        raise ValueError("no Zenoh endpoint to connect to (e.g. tcp/127.0.0.1:7447)")
+    items = zenoh_config.session_config(
+        mode="client",
+        connect=connect,
+        wait_for_router=wait,
+        tls=zenoh_config.TlsFiles.from_env(os.environ),
+    )
     config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("client"))
-    config.insert_json5("connect/endpoints", json.dumps(endpoints))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("scouting/gossip/enabled", "false")
-    for env, key in TLS_ENV.items():
-        path = os.environ.get(env)
-        if path:
-            config.insert_json5(f"transport/link/tls/{key}", json.dumps(path))
-    if os.environ.get("BEACONLOC_ZENOH_TLS_CERT"):  # else Zenoh does not send the certificate
-        config.insert_json5("transport/link/tls/enable_mtls", "true")
-    if wait:
-        config.insert_json5("connect/timeout_ms", "-1")
-        config.insert_json5("connect/exit_on_failure", "false")
-        config.insert_json5(
-            "connect/retry",
-            json.dumps(
-                {"period_init_ms": RETRY_PERIOD_INIT_MS, "period_max_ms": RETRY_PERIOD_MAX_MS}
-            ),
-        )
+    for key, value in items:
+        config.insert_json5(key, json.dumps(value))
     return config
 
 

@@ -484,6 +484,70 @@ def test_zenoh_config_is_explicit() -> None:
         zenoh_config(mode="client")
 
 
+def _as_json(cfg: zenoh.Config, keys: list[str]) -> dict[str, object]:
+    return {k: json.loads(cfg.get_json(k)) for k in keys}
+
+
+CONFIG_KEYS = [
+    "mode",
+    "connect/endpoints",
+    "listen/endpoints",
+    "scouting/multicast/enabled",
+    "scouting/gossip/enabled",
+    "connect/timeout_ms",
+    "connect/exit_on_failure",
+    "connect/retry",
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/enable_mtls",
+]
+
+
+def test_server_and_clients_build_one_zenoh_client_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The two copies had diverged: only the clients turned gossip scouting off and
+    # stopped exiting on failure while waiting; only the server retried a lost router
+    # when not waiting. Both now apply server.protocol.zenoh_config.session_config.
+    from clients.transport import client_config
+    from server.bus.zenoh_bus import TlsFiles
+
+    for env in (
+        "BEACONLOC_ZENOH_TLS_ROOT_CA",
+        "BEACONLOC_ZENOH_TLS_CERT",
+        "BEACONLOC_ZENOH_TLS_KEY",
+    ):
+        monkeypatch.delenv(env, raising=False)
+    for wait in (True, False):
+        server = zenoh_config(connect=["tcp/10.0.0.5:7447"], wait_for_router=wait)
+        client = client_config(["tcp/10.0.0.5:7447"], wait=wait)
+        assert _as_json(server, CONFIG_KEYS) == _as_json(client, CONFIG_KEYS)
+        assert json.loads(server.get_json("scouting/gossip/enabled")) is False
+        retry = json.loads(server.get_json("connect/retry"))
+        assert (retry["period_init_ms"], retry["period_max_ms"]) == (200, 1000)
+    assert json.loads(client_config(["tcp/h:7447"]).get_json("connect/exit_on_failure")) is False
+    monkeypatch.setenv("BEACONLOC_ZENOH_TLS_ROOT_CA", "/tls/ca.pem")
+    monkeypatch.setenv("BEACONLOC_ZENOH_TLS_CERT", "/tls/r1.pem")
+    monkeypatch.setenv("BEACONLOC_ZENOH_TLS_KEY", "/tls/r1-key.pem")
+    tls = TlsFiles(root_ca="/tls/ca.pem", cert="/tls/r1.pem", key="/tls/r1-key.pem")
+    server = zenoh_config(connect=["tls/h:7447"], tls=tls)
+    client = client_config(["tls/h:7447"])
+    assert _as_json(server, CONFIG_KEYS) == _as_json(client, CONFIG_KEYS)
+    assert json.loads(client.get_json("transport/link/tls/enable_mtls")) is True
+    # A certificate without its key: the server's TlsFiles always refused it; the
+    # clients used to send the certificate with mTLS on and no key (the server's rule won).
+    monkeypatch.delenv("BEACONLOC_ZENOH_TLS_KEY")
+    with pytest.raises(ValueError, match="needs its key"):
+        client_config(["tls/h:7447"])
+
+
+def test_zenoh_router_config_keeps_gossip() -> None:
+    router_cfg = zenoh_config(mode="router", listen=["tcp/0.0.0.0:7447"])
+    default = zenoh.Config()
+    assert router_cfg.get_json("scouting/gossip/enabled") == default.get_json(
+        "scouting/gossip/enabled"
+    )
+
+
 def test_zenoh_open_without_router_fails_fast_when_not_waiting() -> None:
     t0 = time.monotonic()
     with pytest.raises(zenoh.ZError):

@@ -458,3 +458,27 @@ def test_the_decoder_accepts_values_within_the_caps() -> None:
         Truth(robot_id="r1", seq=1, t=1.0, x=1e4, y=-1e4, theta=900.0),
     ):
         assert decode(type(message), encode(message)) == message
+
+
+def test_session_config_is_plain_data() -> None:
+    from server.protocol.zenoh_config import TlsFiles, session_config
+
+    items = dict(session_config(connect=[" tcp/h:7447 ", ""], wait_for_router=False))
+    assert items["mode"] == "client"
+    assert items["connect/endpoints"] == ["tcp/h:7447"]
+    assert items["scouting/multicast/enabled"] is False
+    assert items["scouting/gossip/enabled"] is False
+    assert "connect/timeout_ms" not in items and "connect/retry" in items
+    waiting = dict(session_config(connect=["tcp/h:7447"]))
+    assert waiting["connect/timeout_ms"] == -1 and waiting["connect/exit_on_failure"] is False
+    router = dict(session_config(mode="router", listen=["tcp/0.0.0.0:7447"]))
+    assert "scouting/gossip/enabled" not in router and "connect/retry" not in router
+    with pytest.raises(ValueError, match="connect endpoint"):
+        session_config(connect=[" "])
+    with pytest.raises(ValueError, match="mode"):
+        session_config(mode="server", connect=["tcp/h:7447"])
+    assert TlsFiles.from_env({}) is None
+    assert TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_ROOT_CA": ""}) is None
+    assert TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_ROOT_CA": "ca.pem"}) == TlsFiles("ca.pem")
+    with pytest.raises(ValueError, match="key"):
+        TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_KEY": "k.pem"})

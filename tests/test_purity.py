@@ -71,3 +71,12 @@ def test_server_layers_below_the_harness_never_import_clients() -> None:
                 if mod.split(".")[0] == "clients":
                     problems.append(f"{path.relative_to(ROOT)}:{line} imports {mod}")
     assert not problems, "\n".join(problems)
+
+
+def test_protocol_imports_no_transport() -> None:
+    problems = []
+    for path in sorted((ROOT / "server" / "protocol").rglob("*.py")):
+        for line, mod in _imports(path):
+            if mod.split(".")[0] in HEAVY:
+                problems.append(f"{path.relative_to(ROOT)}:{line} imports {mod}")
+    assert not problems, "\n".join(problems)

@@ -28,21 +28,42 @@ import logging
 import threading
 import weakref
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
+from server.protocol.zenoh_config import (
+    DEFAULT_CONNECT,
+    MODES,
+    ConfigItems,
+    TlsFiles,
+    session_config,
+)
+
 from . import keyexpr
 from .base import Closeable, OversizeHandler, QueryHandler, Sample
 
-__all__ = ["DEFAULT_CONNECT", "ZenohBus", "at_shutdown", "zenoh_config"]
+__all__ = [
+    "DEFAULT_CONNECT",
+    "MODES",
+    "TlsFiles",
+    "ZenohBus",
+    "apply_config",
+    "at_shutdown",
+    "zenoh_config",
+]
 
 logger = logging.getLogger("beaconloc.bus")
 
-DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
-MODES = ("client", "peer", "router")
 _DEFAULT_ENCODING = str(zenoh.Encoding.ZENOH_BYTES)
+
+
+def apply_config(items: ConfigItems) -> zenoh.Config:
+    """A ``zenoh.Config`` with the ``(key, JSON value)`` pairs of ``items`` inserted."""
+    cfg = zenoh.Config()
+    for key, value in items:
+        cfg.insert_json5(key, json.dumps(value))
+    return cfg
 
 
 def zenoh_config(
@@ -53,61 +74,27 @@ def zenoh_config(
     wait_for_router: bool = True,
     tls: TlsFiles | None = None,
 ) -> zenoh.Config:
-    """A zenoh configuration with explicit endpoints and multicast scouting off.
+    """The zenoh configuration of :func:`server.protocol.zenoh_config.session_config`
+    (the clients' too): explicit endpoints, multicast scouting off.
 
-    ``mode``: "client" (the normal case: talk to the router at ``connect``), "peer" or
-    "router". In client mode with ``wait_for_router``, opening the session waits (forever)
-    for the router instead of failing at once when it is not up yet. ``tls`` names the
-    certificate files for ``tls/<host>:<port>`` endpoints (see ``deploy/zenoh/``).
+    Args:
+        mode: "client" (the normal case: talk to the router at ``connect``), "peer" or
+            "router".
+        connect: endpoints to connect to; a client needs one.
+        listen: endpoints to listen on.
+        wait_for_router: in client mode, opening the session waits (forever) for the
+            router instead of failing at once when it is not up yet.
+        tls: the certificate files for ``tls/<host>:<port>`` endpoints (see
+            ``deploy/zenoh/``).
+
+    Returns:
+        The configuration. ValueError for an unknown mode or a client without endpoints.
     """
-    if mode not in MODES:
-        raise ValueError(f"zenoh mode {mode!r} must be one of {MODES}")
-    if mode == "client" and not connect:
-        raise ValueError("a zenoh client needs at least one connect endpoint (tcp/<host>:7447)")
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if mode == "client" and wait_for_router:
-        cfg.insert_json5("connect/timeout_ms", "-1")
-    if mode == "client":  # after losing the router, try again soon (0.2 s, backing off to 1 s)
-        cfg.insert_json5(
-            "connect/retry",
-            json.dumps({"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}),
+    return apply_config(
+        session_config(
+            mode=mode, connect=connect, listen=listen, wait_for_router=wait_for_router, tls=tls
         )
-    if tls is not None:
-        for key, value in tls.config_items():
-            cfg.insert_json5(key, json.dumps(value))
-    return cfg
-
-
-@dataclass(frozen=True)
-class TlsFiles:
-    """PEM files of a client's TLS link to the router: ``root_ca`` verifies the router's
-    certificate; ``cert`` and ``key`` (both or neither) identify this client under mutual
-    TLS, where the router's access control can tell clients apart by certificate name."""
-
-    root_ca: str | None = None
-    cert: str | None = None
-    key: str | None = None
-
-    def __post_init__(self) -> None:
-        if (self.cert is None) != (self.key is None):
-            raise ValueError("TLS: a client certificate needs its key, and a key its certificate")
-
-    def config_items(self) -> list[tuple[str, object]]:
-        base = "transport/link/tls/"
-        out: list[tuple[str, object]] = []
-        if self.root_ca is not None:
-            out.append((base + "root_ca_certificate", self.root_ca))
-        if self.cert is not None and self.key is not None:
-            out += [
-                (base + "connect_certificate", self.cert),
-                (base + "connect_private_key", self.key),
-                (base + "enable_mtls", True),  # else Zenoh does not send the certificate
-            ]
-        return out
+    )
 
 
 # -- shutdown hook ----------------------------------------------------------------------------
