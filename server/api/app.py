@@ -673,13 +673,27 @@ def create_app(
     max_body_bytes: int = 16 * 1024 * 1024,
     cors_origins: Sequence[str] = (),
 ) -> FastAPI:
-    """The API over ``service``. ``bus_connected`` feeds ``/readyz``.
+    """Build the REST API over ``service`` (no module globals: one app per service).
 
-    With ``api_token`` set, every mutating call under ``/api/v1`` needs
-    ``Authorization: Bearer <token>`` (401 when it is missing or malformed, 403 when it
-    is wrong; compared in constant time), and so do reads when ``protect_reads``.
-    Bodies over ``max_body_bytes`` get 413. CORS is closed unless ``cors_origins`` names
-    origins.
+    Routes: maps, beacons, robots and mapping sessions under ``/api/v1`` (maps, beacons
+    and landmarks through ``service.catalogue``, robots through the service's methods);
+    ``/healthz``, ``/readyz`` and ``/metrics`` at the root; OpenAPI at ``/docs``.
+    Positions in requests and responses are metres and radians in the map's world frame.
+
+    Args:
+        service: the localization service the routes call (started or not).
+        bus_connected: whether the bus is up, for ``/readyz`` (with the store's ping).
+        extra_metrics: more gauges for ``/metrics``, ``{name: value}``, each shown as
+            ``beaconloc_<name>``.
+        api_token: when set, every mutating call under ``/api/v1`` needs
+            ``Authorization: Bearer <token>`` (401 when it is missing or malformed, 403
+            when it is wrong; compared in constant time).
+        protect_reads: with ``api_token``, reads under ``/api/v1`` need the token too.
+        max_body_bytes: request bodies over this many bytes get 413.
+        cors_origins: origins allowed cross-origin calls; CORS is closed when empty.
+
+    Returns:
+        The FastAPI app; every 4xx body is ``{"detail": "..."}``.
     """
     app = FastAPI(
         title="BeaconLoc",

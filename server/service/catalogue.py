@@ -99,6 +99,7 @@ class MapCatalogue:
     ) -> None:
         self.store = store
         self.configured_default = default_map
+        """The configured default map (None: the rule falls back to :meth:`only_map`)."""
         self._users = users
         self._changed = changed
         self._deleted = deleted
@@ -114,6 +115,10 @@ class MapCatalogue:
         map (None when there are none or several)."""
         if self.configured_default is not None:
             return self.configured_default
+        return self.only_map()
+
+    def only_map(self) -> str | None:
+        """The id of the only stored map (None when there are none or several)."""
         maps = self.store.list_maps(limit=2)
         return maps[0].id if len(maps) == 1 else None
 

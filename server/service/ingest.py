@@ -1,4 +1,5 @@
-"""Ingestion: a raw bus payload decoded, checked for plausibility, or rejected and counted.
+"""Ingestion: a raw bus payload decoded, checked, and fed to its robot's session on the
+robot's worker, or rejected and counted.
 
 Rejections are counted by ``reason`` and by ``(reason, kind)``, both from fixed sets
 (they label ``/metrics``), and logged at most once per kind every 10 s. Messages that
@@ -10,12 +11,17 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from server.protocol.messages import LandmarkFrame, Odometry, ProtocolError
+from server.protocol.messages import LandmarkFrame, Odometry, ProtocolError, VisualFeatures
 from server.protocol.topics import INBOUND, Inbound, decode_inbound
+from server.service.config import ServiceConfig
+from server.service.robots import RobotRegistry
+from server.service.session import RobotSession, Snapshot
+from server.service.workers import Payload, Worker
 
 log = logging.getLogger("beaconloc.service")
 
@@ -113,3 +119,82 @@ def decode_payload(
         counts.reject("implausible", implausible, f"robot {robot_id!r} {topic} at t={msg.t}")
         return None
     return msg
+
+
+class Ingest:
+    """Handles the payloads on a robot's worker: decode (:func:`decode_payload`), find or
+    create the robot's session (within each worker's share of ``max_robots``), vet the
+    robot's clock, feed the session and hand the resulting snapshots to ``applied``
+    (with the ``perf_counter()`` the update began at).
+
+    Args:
+        config: the service's limits.
+        registry: the robots' sessions.
+        per_worker: sessions each worker holds at most.
+        applied: counts and publishes the snapshots of an update.
+    """
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        registry: RobotRegistry,
+        per_worker: int,
+        applied: Callable[[Sequence[Snapshot], float], None],
+    ) -> None:
+        self.config = config
+        self.registry = registry
+        self.per_worker = per_worker
+        self.applied = applied
+        self.counts = IngestCounts()
+        self.limits = Plausibility(
+            max_odometry_step_m=config.max_odometry_step_m, max_range_m=config.max_range_m
+        )
+
+    def process(self, worker: Worker, item: Payload) -> None:
+        """Handle one payload (on ``worker``, the robot's own)."""
+        robot_id, topic, received = item.robot_id, item.topic, item.received
+        reject = self.counts.reject
+        msg = decode_payload(self.counts, self.limits, robot_id, topic, item.payload)
+        if msg is None:
+            return
+        session = worker.sessions.get(robot_id)
+        if session is None:
+            if len(worker.sessions) >= self.per_worker:
+                reject(
+                    "robot_limit",
+                    topic,
+                    f"robot {robot_id!r}: {self.config.max_robots} robots already",
+                )
+                return
+            session = self.registry.create(worker, robot_id)
+        if session is None:
+            reject("no_map", topic, f"robot {robot_id!r}: no map to localize on")
+            return
+        if session.unbound is not None:  # its map was deleted: seen, but fed nothing
+            session.last_seen = received
+            reject("no_map", topic, f"robot {robot_id!r}: {session.unbound}")
+            return
+        jump = session.check_clock(msg.t, received)
+        if jump is not None:
+            reject(
+                "clock_jump",
+                jump,
+                f"robot {robot_id!r} {topic}: t={msg.t} is over {self.config.max_clock_jump_s} s "
+                f"from its latest {session.clock.last_t}",
+            )
+            return
+        self.counts.received[topic] += 1
+        session.online = True
+        t0 = time.perf_counter()
+        self.applied(_feed(session, msg, received), t0)
+
+
+def _feed(session: RobotSession, msg: Inbound, received: float) -> list[Snapshot]:
+    """Hand a decoded message to the session method of its type."""
+    if isinstance(msg, Odometry):
+        return session.on_odometry(msg, received)
+    if isinstance(msg, LandmarkFrame):
+        return session.on_landmarks(msg, received)
+    if isinstance(msg, VisualFeatures):
+        return session.on_features(msg, received)
+    return session.on_beacons(msg, received)

@@ -24,6 +24,7 @@ from server.protocol import bounds
 from server.protocol.ids import check_id
 from server.service.catalogue import MapCatalogue
 from server.service.maps import sift_descriptor
+from server.service.robots import UnknownRobot
 from server.service.session import RobotSession
 from server.service.workers import Worker, WorkerPool
 from server.store.base import Conflict, LandmarkRecord, NotFound
@@ -32,10 +33,6 @@ log = logging.getLogger("beaconloc.service")
 
 ExistingLandmarks = Literal["replace", "merge"]
 """What finishing a mapping session does to a map that already has landmarks."""
-
-
-class UnknownRobot(LookupError):
-    """No robot with that id has been seen (or it has no mapping session)."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -18,84 +18,33 @@ from __future__ import annotations
 import logging
 import threading
 import time
-import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 
-from server.core.localizer import Localizer, LocalizerConfig, Strategy, config_for_strategy
 from server.core.seeding import seed_poses
 from server.protocol.ids import check_id
-from server.protocol.messages import LandmarkFrame, Odometry, VisualFeatures
-from server.protocol.topics import Inbound
 from server.service.catalogue import MapCatalogue, StoredProblem
-from server.service.ingest import IngestCounts, Plausibility, decode_payload
-from server.service.mapping import ExistingLandmarks, MappingSessions, MappingStatus, UnknownRobot
+from server.service.config import ServiceConfig
+from server.service.ingest import Ingest
+from server.service.mapping import ExistingLandmarks, MappingSessions, MappingStatus
 from server.service.maps import MapModel
 from server.service.metrics import ServiceMetrics, sum_counters
 from server.service.relocalize import RelocalizeMode, relocalize_region
-from server.service.session import RobotClock, RobotSession, Snapshot
+from server.service.robots import UNBOUND, RobotRegistry, RobotStatus, UnknownRobot
+from server.service.session import RobotSession, Snapshot
 from server.service.workers import (
     Payload,
     Worker,
     WorkerHooks,
     WorkerPool,
     WorkerTiming,
+    per_worker_limit,
 )
-from server.store.base import BeaconRecord, LandmarkRecord, MapRecord, NotFound, Store, StoreError
+from server.store.base import BeaconRecord, LandmarkRecord, MapRecord, Store, StoreError
 
 log = logging.getLogger("beaconloc.service")
-
-
-@dataclass(frozen=True, kw_only=True)
-class ServiceConfig:
-    """Service tunables (the server's settings fill these in)."""
-
-    strategy: Strategy = "full"
-    n_particles: int = 1000
-    default_map: str | None = None
-    """Map new robots localize on; None: the only map if exactly one exists."""
-    workers: int = 1
-    hold_s: float = 0.05
-    trajectory_length: int = 3000
-    particle_sample: int = 500
-    offline_after_s: float = 5.0
-    """A robot silent this long is marked offline (liveliness may say so sooner)."""
-    seed: int | None = None
-    """Seed of every filter's RNG (with the robot id); None: fresh entropy."""
-    max_robots: int = 1000
-    """Sessions this server holds at most; messages of further robots are rejected."""
-    forget_after_s: float = 3600.0
-    """An offline robot silent this long is forgotten (its session and memory freed)."""
-    max_clock_jump_s: float = 30.0
-    """A message this far (s, robot time) from the robot's latest is a clock jump."""
-    clock_reset_after: int = 20
-    """Consecutive messages on a new robot clock (and 1 s of wall time) that reset it."""
-    max_odometry_step_m: float = 5.0
-    """Odometry increments larger than this (m, or π rad in heading) are rejected."""
-    max_range_m: float = 1000.0
-    """Landmark ranges beyond this (m) are rejected as implausible."""
-    base: LocalizerConfig = field(default_factory=LocalizerConfig)
-
-
-UNBOUND = "unbound"
-"""The health of a robot whose map was deleted under it (it has no map and no pose)."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class RobotStatus:
-    """``map_id`` None and ``health`` :data:`UNBOUND` (with ``unbound_reason``) for a
-    robot whose map was deleted: it is fed nothing until it is given a map again."""
-
-    robot_id: str
-    online: bool
-    map_id: str | None
-    health: str | None
-    last_seen: float
-    counters: dict[str, int]
-    pose: Snapshot | None
-    unbound_reason: str | None = None
 
 
 class LocalizationService:
@@ -114,20 +63,6 @@ class LocalizationService:
         self.config = config
         self.clock = clock
         self._listeners: list[Callable[[Snapshot], None]] = []
-        self.counts = IngestCounts()
-        self._limits = Plausibility(
-            max_odometry_step_m=config.max_odometry_step_m, max_range_m=config.max_range_m
-        )
-        hooks = WorkerHooks(
-            process=self._process, applied=self._applied, forget=self._forget, clock=self._now
-        )
-        timing = WorkerTiming(
-            hold_s=config.hold_s,
-            offline_after_s=config.offline_after_s,
-            forget_after_s=config.forget_after_s,
-        )
-        self._pool = WorkerPool(config.workers, hooks, timing)
-        self._workers = self._pool.workers
         self.catalogue = MapCatalogue(
             store,
             default_map=config.default_map,
@@ -136,12 +71,30 @@ class LocalizationService:
             deleted=self._unbind,
         )
         """The maps, beacons and landmarks (the API's and the viewer's way to them)."""
-        self.mapping = MappingSessions(
-            self._pool, self.catalogue, config.base, self._create_session
+        self.registry = RobotRegistry(config, self.catalogue)
+        """The robots' sessions by id."""
+        self._per_worker = per_worker_limit(config.max_robots, config.workers)
+        self._ingest = Ingest(config, self.registry, self._per_worker, self._applied)
+        self.counts = self._ingest.counts
+        """Messages received and rejected."""
+        hooks = WorkerHooks(
+            process=self._ingest.process,
+            applied=self._applied,
+            forget=self.registry.forget,
+            clock=self._now,
         )
-        self._sessions: dict[str, RobotSession] = {}
+        timing = WorkerTiming(
+            hold_s=config.hold_s,
+            offline_after_s=config.offline_after_s,
+            forget_after_s=config.forget_after_s,
+        )
+        self._pool = WorkerPool(config.workers, hooks, timing)
+        self._workers = self._pool.workers
+        self.mapping = MappingSessions(
+            self._pool, self.catalogue, config.base, self.registry.create
+        )
+        """The running mapping sessions."""
         self._lock = threading.Lock()
-        self.forgotten = 0
         self.step_s_sum = 0.0
         self.steps = 0
         self._started = False
@@ -166,7 +119,7 @@ class LocalizationService:
             self._started = True
 
     def stop(self) -> None:
-        """Stop the workers (each finishes the item in hand); queued work is dropped."""
+        """Stop the workers, once each has handled what was queued before (≤ 5 s each)."""
         if self._started:
             self._pool.stop()
             self._started = False
@@ -194,48 +147,6 @@ class LocalizationService:
         label metrics) and log ``detail``, at most once per kind every 10 s."""
         self.counts.reject(reason, kind, detail)
 
-    def _forget(self, robot_id: str) -> None:
-        with self._lock:
-            self._sessions.pop(robot_id, None)
-            self.forgotten += 1
-        log.info("robot %s forgotten after %.0f s offline", robot_id, self.config.forget_after_s)
-
-    def _process(self, worker: Worker, item: Payload) -> None:
-        robot_id, topic, received = item.robot_id, item.topic, item.received
-        msg = decode_payload(self.counts, self._limits, robot_id, topic, item.payload)
-        if msg is None:
-            return
-        session = worker.sessions.get(robot_id)
-        if session is None:
-            if len(worker.sessions) >= self._pool.per_worker_limit(self.config.max_robots):
-                self.reject(
-                    "robot_limit",
-                    topic,
-                    f"robot {robot_id!r}: {self.config.max_robots} robots already",
-                )
-                return
-            session = self._create_session(worker, robot_id)
-        if session is None:
-            self.reject("no_map", topic, f"robot {robot_id!r}: no map to localize on")
-            return
-        if session.unbound is not None:  # its map was deleted: seen, but fed nothing
-            session.last_seen = received
-            self.reject("no_map", topic, f"robot {robot_id!r}: {session.unbound}")
-            return
-        jump = session.check_clock(msg.t, received)
-        if jump is not None:
-            self.reject(
-                "clock_jump",
-                jump,
-                f"robot {robot_id!r} {topic}: t={msg.t} is over {self.config.max_clock_jump_s} s "
-                f"from its latest {session.clock.last_t}",
-            )
-            return
-        self.counts.received[topic] += 1
-        session.online = True
-        t0 = time.perf_counter()
-        self._applied(_feed(session, msg, received), t0)
-
     def _applied(self, snaps: Sequence[Snapshot], t0: float) -> None:
         """Count the filter updates ``snaps`` (begun at ``perf_counter()`` ``t0``), then
         publish them; frames released by the hold timer are counted like the others."""
@@ -250,43 +161,6 @@ class LocalizationService:
                 except Exception:
                     log.exception("snapshot listener failed")
 
-    def _create_session(self, worker: Worker, robot_id: str) -> RobotSession | None:
-        map_id = self.catalogue.map_for(robot_id)
-        if map_id is None:
-            return None
-        try:
-            model = self.catalogue.map_model(map_id)
-        except NotFound:
-            return None
-        session = RobotSession(
-            robot_id,
-            localizer=self._new_localizer(robot_id, model),
-            map_model=model,
-            hold_s=self.config.hold_s,
-            trajectory_length=self.config.trajectory_length,
-            particle_sample=self.config.particle_sample,
-            clock=RobotClock(
-                max_jump_s=self.config.max_clock_jump_s, adopt_after=self.config.clock_reset_after
-            ),
-        )
-        worker.sessions[robot_id] = session
-        with self._lock:
-            self._sessions[robot_id] = session
-        log.info("robot %s appeared; localizing on map %s", robot_id, map_id)
-        return session
-
-    def _new_localizer(self, robot_id: str, model: MapModel) -> Localizer:
-        cfg = config_for_strategy(
-            self.config.strategy, self.config.n_particles, base=self.config.base
-        )
-        if self.config.seed is None:
-            rng = np.random.default_rng()
-        else:
-            rng = np.random.default_rng([self.config.seed, zlib.crc32(robot_id.encode())])
-        return Localizer(
-            cfg, landmarks=model.landmarks, beacons=model.beacons, room=model.room, rng=rng
-        )
-
     def robot_liveliness(self, robot_id: str, alive: bool) -> None:
         """A robot's liveliness token appeared (``alive``) or vanished: mark it online or
         offline on its worker (a new robot gets a session). A bad id is counted as
@@ -299,9 +173,8 @@ class LocalizationService:
 
         def apply(worker: Worker) -> None:
             session = worker.sessions.get(robot_id)
-            limit = self._pool.per_worker_limit(self.config.max_robots)
-            if session is None and alive and len(worker.sessions) < limit:
-                session = self._create_session(worker, robot_id)
+            if session is None and alive and len(worker.sessions) < self._per_worker:
+                session = self.registry.create(worker, robot_id)
             if session is not None:
                 session.online = alive
                 session.last_seen = self.clock()
@@ -319,11 +192,7 @@ class LocalizationService:
         return self._pool.call(robot_id, fn, timeout)
 
     def _session(self, robot_id: str) -> RobotSession:
-        with self._lock:
-            session = self._sessions.get(robot_id)
-        if session is None:
-            raise UnknownRobot(f"robot {robot_id!r} has not been seen")
-        return session
+        return self.registry.session(robot_id)
 
     def set_robot_map(self, robot_id: str, map_id: str) -> None:
         """Localize ``robot_id`` on ``map_id`` from now on (relocalizing globally).
@@ -459,32 +328,17 @@ class LocalizationService:
     # ------------------------------------------------------------------ reads
     def robot_ids(self) -> list[str]:
         """The ids of the robots this server holds a session for, sorted."""
-        with self._lock:
-            return sorted(self._sessions)
+        return self.registry.ids()
 
     def robot(self, robot_id: str) -> RobotStatus:
         """A robot's state now (``UnknownRobot`` if it has not been seen).
 
         Returns:
-            Its status: online, map, health, last seen (Unix s), session counters and
-            latest pose (None before its first update or while unbound).
+            Its status: online, map, health (:data:`UNBOUND` while its map is deleted),
+            last seen (Unix s), session counters and latest pose (None before its first
+            update or while unbound).
         """
-        s = self._session(robot_id)
-        unbound = s.unbound
-        if unbound is not None:
-            health: str | None = UNBOUND
-        else:
-            health = None if s.latest is None else s.latest.health
-        return RobotStatus(
-            robot_id=robot_id,
-            online=s.online,
-            map_id=None if unbound is not None else s.map.map_id,
-            health=health,
-            last_seen=s.last_seen,
-            counters=s.counters.as_dict(),
-            pose=None if unbound is not None else s.latest,
-            unbound_reason=unbound,
-        )
+        return self.registry.status(robot_id)
 
     def robots(self) -> list[RobotStatus]:
         """:meth:`robot` of every robot, by id."""
@@ -545,12 +399,7 @@ class LocalizationService:
             ``(robots, mappers)``: the robots localizing on it and those whose mapping
             session builds it, each sorted.
         """
-        with self._lock:
-            sessions = list(self._sessions.values())
-        mappers = self.mapping.builders(map_id)
-        robots = sorted(
-            s.robot_id for s in sessions if s.unbound is None and s.map.map_id == map_id
-        )
+        robots, mappers = self.registry.on_map(map_id), self.mapping.builders(map_id)
         return robots, mappers
 
     def _push_model(self, model: MapModel) -> None:
@@ -589,14 +438,13 @@ class LocalizationService:
         Returns:
             A :class:`~server.service.metrics.ServiceMetrics` of copies.
         """
-        with self._lock:
-            robots = list(self._sessions.values())
+        robots = self.registry.sessions()
         counts = self.counts
         return ServiceMetrics(
             messages_received=dict(counts.received),
             messages_rejected=dict(counts.rejected),
             messages_rejected_by_kind=dict(counts.rejected_kinds),
-            robots_forgotten=self.forgotten,
+            robots_forgotten=self.registry.forgotten,
             robots_online=sum(1 for s in robots if s.online),
             robots_offline=sum(1 for s in robots if not s.online),
             filter_updates=self.steps,
@@ -606,17 +454,6 @@ class LocalizationService:
             session_counters=sum_counters(robots),
             stored_records_invalid=self.catalogue.stored_records_invalid(),
         )
-
-
-def _feed(session: RobotSession, msg: Inbound, received: float) -> list[Snapshot]:
-    """Hand a decoded message to the session method of its type."""
-    if isinstance(msg, Odometry):
-        return session.on_odometry(msg, received)
-    if isinstance(msg, LandmarkFrame):
-        return session.on_landmarks(msg, received)
-    if isinstance(msg, VisualFeatures):
-        return session.on_features(msg, received)
-    return session.on_beacons(msg, received)
 
 
 __all__ = [

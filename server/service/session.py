@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,6 +50,7 @@ from server.protocol.messages import (
 )
 from server.protocol.topics import topic_of
 from server.service.maps import MapModel
+from server.service.ordering import RobotClock, SeqTracker
 
 FloatArray = NDArray[np.float64]
 T_EPS = 1e-6
@@ -145,66 +146,6 @@ class _Frame:
         return self.landmarks is not None or self.features is not None
 
 
-@dataclass
-class _SeqTracker:
-    """Recent sequence numbers of one topic (duplicates and reordering)."""
-
-    last: int = -1
-    recent: deque[int] = field(default_factory=lambda: deque(maxlen=64))
-    recent_set: set[int] = field(default_factory=set)
-
-    def classify(self, seq: int) -> str:
-        """'new', 'duplicate' or 'out_of_order' (and records the seq)."""
-        if seq in self.recent_set:
-            return "duplicate"
-        if len(self.recent) == self.recent.maxlen:
-            self.recent_set.discard(self.recent[0])
-        self.recent.append(seq)
-        self.recent_set.add(seq)
-        if seq < self.last:
-            return "out_of_order"
-        self.last = seq
-        return "new"
-
-
-@dataclass
-class RobotClock:
-    """Guards a session against a robot clock that jumps.
-
-    A message whose ``t`` lies more than ``max_jump_s`` from the latest accepted time
-    (either way) is a *jump* and is rejected. A robot whose clock really was reset (a
-    reboot, a resync) keeps sending in its new time base: once ``adopt_after`` messages
-    in a row, spanning at least ``adopt_wall_s`` of wall time, agree with each other and
-    no message of the old time base came in between, the new time base is adopted (a
-    *reset*). A live robot's own messages cancel any candidate, so stray or forged
-    timestamps can never move its clock.
-    """
-
-    max_jump_s: float = 30.0
-    adopt_after: int = 20
-    adopt_wall_s: float = 1.0
-    last_t: float | None = None
-    _cand_t: float | None = None
-    _cand_n: int = 0
-    _cand_since: float = 0.0
-
-    def check(self, t: float, now: float) -> str | None:
-        """None (accept), "forward"/"backward" (reject: a jump) or "reset" (adopt t)."""
-        if self.last_t is None or abs(t - self.last_t) <= self.max_jump_s:
-            self.last_t = t if self.last_t is None else max(self.last_t, t)
-            self._cand_t, self._cand_n = None, 0
-            return None
-        if self._cand_t is not None and abs(t - self._cand_t) <= self.max_jump_s:
-            self._cand_n += 1
-            self._cand_t = max(self._cand_t, t)
-        else:
-            self._cand_t, self._cand_n, self._cand_since = t, 1, now
-        if self._cand_n >= self.adopt_after and now - self._cand_since >= self.adopt_wall_s:
-            self.last_t, self._cand_t, self._cand_n = self._cand_t, None, 0
-            return "reset"
-        return "forward" if t > self.last_t else "backward"
-
-
 class RobotSession:
     """Feeds one robot's messages to its :class:`Localizer` in time order."""
 
@@ -231,7 +172,7 @@ class RobotSession:
         """(t, x, y, theta) of each update, oldest first."""
         self.online = True
         self.last_seen = 0.0
-        self._seq: dict[str, _SeqTracker] = {}
+        self._seq: dict[str, SeqTracker] = {}
         self._frames: dict[float, _Frame] = {}
         self._odom_t = -math.inf
         self._applied_t = -math.inf
@@ -274,7 +215,7 @@ class RobotSession:
         return verdict
 
     def _check_seq(self, topic: str, seq: int) -> bool:
-        kind = self._seq.setdefault(topic, _SeqTracker()).classify(seq)
+        kind = self._seq.setdefault(topic, SeqTracker()).classify(seq)
         if kind == "duplicate":
             self.counters.duplicates += 1
             return False

@@ -155,6 +155,11 @@ def _describe(item: Payload | Call) -> str:
     return f"a call of {getattr(item.fn, '__qualname__', item.fn)!r}"
 
 
+def per_worker_limit(max_robots: int, workers: int) -> int:
+    """Each of ``workers`` holds its share of ``max_robots`` (sessions are per worker)."""
+    return -(-max_robots // max(1, workers))
+
+
 class WorkerPool:
     """``n`` workers; a robot's work goes to ``workers[crc32(robot_id) % n]``."""
 
@@ -203,10 +208,6 @@ class WorkerPool:
             end = time.monotonic() + timeout
             for fut in futures:
                 fut.result(timeout=max(0.0, end - time.monotonic()))
-
-    def per_worker_limit(self, max_robots: int) -> int:
-        """Each worker holds its share of ``max_robots`` (sessions are per worker)."""
-        return -(-max_robots // len(self.workers))
 
     def queue_depth(self) -> int:
         return sum(w.inbox.qsize() for w in self.workers)
