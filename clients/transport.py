@@ -28,17 +28,9 @@ from server.protocol import zenoh_config
 from server.protocol.keys import DEFAULT_PREFIX, Keys
 from server.protocol.messages import Message, encode, encoding_of
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_CONNECT = zenoh_config.DEFAULT_CONNECT[0]
 CONNECT_ENV = "BEACONLOC_ZENOH_CONNECT"
 """Environment variable: comma-separated router endpoints, used when no --connect is given."""
-
-TLS_ENV = zenoh_config.TLS_ENV
-"""Environment variables naming the PEM files of a ``tls/...`` link: the CA that signed
-the router's certificate, and this client's certificate and key under mutual TLS."""
-
-RETRY_PERIOD_INIT_MS = zenoh_config.RETRY_PERIOD_INIT_MS
-RETRY_PERIOD_MAX_MS = zenoh_config.RETRY_PERIOD_MAX_MS
-"""While waiting for the router, reconnect attempts start 0.2 s apart and back off to 1 s."""
 
 
 class SessionAborted(RuntimeError):
