@@ -125,7 +125,13 @@ class LocalizationService:
             self._started = False
 
     def add_listener(self, callback: Callable[[Snapshot], None]) -> None:
-        """Call ``callback(snapshot)`` after every update (on a worker thread; be quick)."""
+        """Call ``callback(snapshot)`` after every filter update.
+
+        Args:
+            callback: takes the update's :class:`~server.service.session.Snapshot`
+                (immutable; mean (3,) and particles (M, 3) in the world frame). It runs on
+                the robot's worker thread: be quick; an exception is logged, not raised.
+        """
         self._listeners.append(callback)
 
     # ------------------------------------------------------------------ ingestion
@@ -143,8 +149,13 @@ class LocalizationService:
         self._pool.put(Payload(robot_id, topic, payload, self.clock()))
 
     def reject(self, reason: str, kind: str, detail: str) -> None:
-        """Count a refused message by ``reason`` and ``kind`` (both from fixed sets: they
-        label metrics) and log ``detail``, at most once per kind every 10 s."""
+        """Count a refused message and log it, at most once per kind every 10 s.
+
+        Args:
+            reason: why (``oversize``, ``bad_key``, ...; a fixed set: it labels metrics).
+            kind: what (a topic, a protocol problem kind; a fixed set too).
+            detail: the log line's text (cut to 300 characters).
+        """
         self.counts.reject(reason, kind, detail)
 
     def _applied(self, snaps: Sequence[Snapshot], t0: float) -> None:
@@ -162,9 +173,12 @@ class LocalizationService:
                     log.exception("snapshot listener failed")
 
     def robot_liveliness(self, robot_id: str, alive: bool) -> None:
-        """A robot's liveliness token appeared (``alive``) or vanished: mark it online or
-        offline on its worker (a new robot gets a session). A bad id is counted as
-        rejected ``bad_key``."""
+        """A robot's liveliness token appeared or vanished (queued to its worker).
+
+        Args:
+            robot_id: the token's robot; a bad id is counted as rejected ``bad_key``.
+            alive: True: online (a new robot gets a session); False: offline.
+        """
         try:
             check_id(robot_id)
         except ValueError:
@@ -184,7 +198,11 @@ class LocalizationService:
     def wait_idle(self, timeout: float = 60.0) -> None:
         """Return once every worker has handled everything queued before this call (a
         no-op queued to each worker, waited for): the counters, poses and metrics then
-        include all of that work. TimeoutError after ``timeout`` s."""
+        include all of that work.
+
+        Args:
+            timeout: seconds to wait in all (TimeoutError after).
+        """
         self._pool.on_every(lambda worker: None, wait=True, timeout=timeout)
 
     # ------------------------------------------------------------------ control
