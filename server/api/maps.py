@@ -1,0 +1,228 @@
+"""The REST routes of maps (``/api/v1/maps``) and their beacons
+(``/api/v1/maps/{map_id}/beacons``), through ``service.catalogue``. Positions are metres
+in the map's world frame."""
+
+from __future__ import annotations
+
+import base64
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
+
+from server.api import schemas as s
+from server.api.deps import Service, run_sync
+from server.api.http import StrictJSONRoute
+from server.service.catalogue import MapCatalogue
+from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
+
+
+def _room(values: list[float] | None) -> tuple[float, float, float, float] | None:
+    if values is None:
+        return None
+    if len(values) != 4:
+        raise ValueError(f"room: needs 4 numbers [xmin, ymin, xmax, ymax], got {len(values)}")
+    return (values[0], values[1], values[2], values[3])
+
+
+def _landmark_record(lm: s.LandmarkIn) -> LandmarkRecord:
+    cov = None if lm.cov is None else tuple(v for row in lm.cov for v in row)
+    if lm.descriptor is not None:
+        try:
+            descriptor = base64.b64decode(lm.descriptor, validate=True)
+        except ValueError:
+            raise ValueError(f"landmark {lm.id}: 'descriptor' is not valid base64") from None
+        return LandmarkRecord(
+            id=lm.id,
+            x=lm.x,
+            y=lm.y,
+            z=lm.z,
+            cov=cov,  # type: ignore[arg-type]
+            observations=lm.observations,
+            descriptor=descriptor,
+        )
+    return LandmarkRecord(id=lm.id, x=lm.x, y=lm.y, z=lm.z, cov=cov, observations=lm.observations)  # type: ignore[arg-type]
+
+
+def _landmark_public(lm: LandmarkRecord) -> s.LandmarkPublic:
+    cov = None if lm.cov is None else [[lm.cov[0], lm.cov[1]], [lm.cov[2], lm.cov[3]]]
+    descriptor = None if lm.descriptor is None else base64.b64encode(lm.descriptor).decode()
+    return s.LandmarkPublic(
+        id=lm.id,
+        x=lm.x,
+        y=lm.y,
+        z=lm.z,
+        cov=cov,
+        observations=lm.observations,
+        descriptor=descriptor,
+    )
+
+
+def _map_summary(maps: MapCatalogue, m: MapRecord) -> s.MapSummary:
+    info = maps.info(m)
+    return s.MapSummary(
+        id=m.id,
+        name=m.name,
+        frame=m.frame,
+        room=None if m.room is None else list(m.room),
+        source=m.source,
+        landmark_count=info.landmark_count,
+        beacon_count=info.beacon_count,
+        revision=info.revision,
+        created_at=m.created_at,
+        updated_at=m.updated_at,
+    )
+
+
+def _beacon_public(map_id: str, b: BeaconRecord) -> s.BeaconPublic:
+    return s.BeaconPublic(
+        map_id=map_id,
+        id=b.id,
+        x=b.x,
+        y=b.y,
+        z=b.z,
+        radius=b.radius,
+        kind=b.kind,
+        tx_power_dbm=b.tx_power_dbm,
+        path_loss_exponent=b.path_loss_exponent,
+        sigma_db=b.sigma_db,
+        created_at=b.created_at,
+        updated_at=b.updated_at,
+    )
+
+
+# ---------------------------------------------------------------------- maps
+maps = APIRouter(prefix="/maps", tags=["maps"], route_class=StrictJSONRoute)
+
+
+@maps.get("", response_model=s.MapList)
+async def list_maps(
+    svc: Service,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
+) -> s.MapList:
+    maps = svc.catalogue
+
+    def work() -> s.MapList:
+        items = [_map_summary(maps, m) for m in maps.maps(limit=limit, offset=offset)]
+        return s.MapList(items=items, total=maps.count_maps(), limit=limit, offset=offset)
+
+    return await run_sync(work)
+
+
+@maps.post("", response_model=s.MapPublic, status_code=201)
+async def create_map(body: s.MapCreate, svc: Service) -> s.MapPublic:
+    record = MapRecord(id=body.id, name=body.name, room=_room(body.room))
+    landmarks = [_landmark_record(lm) for lm in body.landmarks]
+    await run_sync(svc.catalogue.create_map, record, landmarks)
+    return await read_map(body.id, svc)
+
+
+@maps.post("/import", response_model=s.MapPublic, status_code=201)
+async def import_map(body: s.MapFile, svc: Service) -> s.MapPublic:
+    record = MapRecord(
+        id=body.id,
+        name=body.name,
+        frame=body.frame,
+        room=_room(body.room),
+        source=body.source,
+    )
+    await run_sync(
+        svc.catalogue.create_map, record, [_landmark_record(lm) for lm in body.landmarks]
+    )
+    return await read_map(body.id, svc)
+
+
+@maps.get("/{map_id}", response_model=s.MapPublic)
+async def read_map(map_id: str, svc: Service) -> s.MapPublic:
+    maps = svc.catalogue
+
+    def work() -> s.MapPublic:
+        summary = _map_summary(maps, maps.get_map(map_id))
+        lms = [_landmark_public(lm) for lm in maps.landmarks(map_id)]
+        return s.MapPublic(**summary.model_dump(), landmarks=lms)
+
+    return await run_sync(work)
+
+
+@maps.delete("/{map_id}", status_code=204)
+async def delete_map(
+    map_id: str,
+    svc: Service,
+    force: Annotated[
+        bool,
+        Query(
+            description="delete even while robots localize on the map or mapping sessions "
+            "build it: the sessions are cancelled and the robots unbound"
+        ),
+    ] = False,
+) -> Response:
+    """Delete a map with its landmarks and beacons.
+
+    Refused with 409 while robots localize on it or mapping sessions build it (the
+    detail names them), unless ``force=true``. Forced, its mapping sessions are cancelled
+    and its robots are *unbound*: ``GET /robots/{id}`` shows ``map_id: null``,
+    ``health: "unbound"`` and ``unbound_reason``; they have no pose; their messages are
+    rejected and counted as ``no_map`` until ``PUT /robots/{id}/map`` binds them again.
+    """
+    await run_sync(svc.catalogue.delete_map, map_id, force=force)
+    return Response(status_code=204)
+
+
+@maps.put("/{map_id}/landmarks", response_model=s.MapSummary)
+async def upload_landmarks(map_id: str, body: s.LandmarksUpload, svc: Service) -> s.MapSummary:
+    maps = svc.catalogue
+    await run_sync(maps.replace_landmarks, map_id, [_landmark_record(lm) for lm in body.landmarks])
+    return await run_sync(lambda: _map_summary(maps, maps.get_map(map_id)))
+
+
+# ---------------------------------------------------------------------- beacons
+beacons = APIRouter(prefix="/maps/{map_id}/beacons", tags=["beacons"], route_class=StrictJSONRoute)
+
+
+@beacons.get("", response_model=s.BeaconList)
+async def list_beacons(
+    map_id: str,
+    svc: Service,
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
+) -> s.BeaconList:
+    maps = svc.catalogue
+
+    def work() -> s.BeaconList:
+        items = maps.beacons(map_id, limit=limit, offset=offset)  # 404 for an unknown map
+        return s.BeaconList(
+            items=[_beacon_public(map_id, b) for b in items],
+            total=maps.count_beacons(map_id),
+            limit=limit,
+            offset=offset,
+        )
+
+    return await run_sync(work)
+
+
+@beacons.post("", response_model=s.BeaconPublic, status_code=201)
+async def create_beacon(map_id: str, body: s.BeaconCreate, svc: Service) -> s.BeaconPublic:
+    record = BeaconRecord(**body.model_dump())
+    out = await run_sync(svc.catalogue.create_beacon, map_id, record)
+    return _beacon_public(map_id, out)
+
+
+@beacons.get("/{beacon_id}", response_model=s.BeaconPublic)
+async def read_beacon(map_id: str, beacon_id: str, svc: Service) -> s.BeaconPublic:
+    out = await run_sync(svc.catalogue.beacon, map_id, beacon_id)
+    return _beacon_public(map_id, out)
+
+
+@beacons.patch("/{beacon_id}", response_model=s.BeaconPublic)
+async def update_beacon(
+    map_id: str, beacon_id: str, body: s.BeaconUpdate, svc: Service
+) -> s.BeaconPublic:
+    changes = body.model_dump(exclude_unset=True)
+    out = await run_sync(svc.catalogue.update_beacon, map_id, beacon_id, **changes)
+    return _beacon_public(map_id, out)
+
+
+@beacons.delete("/{beacon_id}", status_code=204)
+async def delete_beacon(map_id: str, beacon_id: str, svc: Service) -> Response:
+    await run_sync(svc.catalogue.delete_beacon, map_id, beacon_id)
+    return Response(status_code=204)
