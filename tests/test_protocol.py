@@ -313,6 +313,31 @@ def test_check_id_accepts_valid_ids() -> None:
         assert check_id(good) == good
 
 
+@pytest.mark.parametrize("bad", ["r1\n", "\nr1", "r1\r\n"])
+def test_one_id_rule_refuses_a_trailing_newline(bad: str) -> None:
+    # The protocol's rule used to be re.match with "$", which let "r1\n" through while
+    # the store (fullmatch) refused it; the store's rule won, for every id.
+    from server.store.base import InvalidRecord
+    from server.store.base import check_id as store_check_id
+
+    with pytest.raises(ValueError, match="robot id"):
+        check_id(bad)
+    with pytest.raises(InvalidRecord, match="must match") as err:
+        store_check_id("map.id", bad)
+    assert err.value.field == "map.id"
+    assert Keys().parse_robot(f"beaconloc/robot/{bad}/odom") is None
+    raw = encode(Odometry(robot_id="r1", seq=0, t=0.0, dx=0.0, dy=0.0, dtheta=0.0))
+    payload = raw.replace(b"\xa2r1", b"\xa3r1\n")
+    with pytest.raises(ProtocolError) as perr:
+        decode(Odometry, payload)
+    assert perr.value.kind == "bad_robot_id"
+
+
+def test_check_id_refuses_a_non_string() -> None:
+    with pytest.raises(ValueError, match="must be a string"):
+        check_id(7, "beacon id")  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize("bad", ["", "/", "a/", "/a", "a//b", "a/*", "**", "a$b", "a?", "a#b"])
 def test_keys_reject_bad_prefixes(bad: str) -> None:
     with pytest.raises(ValueError, match="prefix"):
@@ -433,3 +458,27 @@ def test_the_decoder_accepts_values_within_the_caps() -> None:
         Truth(robot_id="r1", seq=1, t=1.0, x=1e4, y=-1e4, theta=900.0),
     ):
         assert decode(type(message), encode(message)) == message
+
+
+def test_session_config_is_plain_data() -> None:
+    from server.protocol.zenoh_config import TlsFiles, session_config
+
+    items = dict(session_config(connect=[" tcp/h:7447 ", ""], wait_for_router=False))
+    assert items["mode"] == "client"
+    assert items["connect/endpoints"] == ["tcp/h:7447"]
+    assert items["scouting/multicast/enabled"] is False
+    assert items["scouting/gossip/enabled"] is False
+    assert "connect/timeout_ms" not in items and "connect/retry" in items
+    waiting = dict(session_config(connect=["tcp/h:7447"]))
+    assert waiting["connect/timeout_ms"] == -1 and waiting["connect/exit_on_failure"] is False
+    router = dict(session_config(mode="router", listen=["tcp/0.0.0.0:7447"]))
+    assert "scouting/gossip/enabled" not in router and "connect/retry" not in router
+    with pytest.raises(ValueError, match="connect endpoint"):
+        session_config(connect=[" "])
+    with pytest.raises(ValueError, match="mode"):
+        session_config(mode="server", connect=["tcp/h:7447"])
+    assert TlsFiles.from_env({}) is None
+    assert TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_ROOT_CA": ""}) is None
+    assert TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_ROOT_CA": "ca.pem"}) == TlsFiles("ca.pem")
+    with pytest.raises(ValueError, match="key"):
+        TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_KEY": "k.pem"})

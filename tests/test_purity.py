@@ -123,3 +123,12 @@ def test_the_package_rules_catch_a_wrong_import(
     (tmp_path / "web" / "ok.py").parent.mkdir(parents=True, exist_ok=True)
     (tmp_path / "web" / "ok.py").write_text("from server.core import se2\nfrom . import ok\n")
     assert package_violations(tmp_path) == [expected]
+
+
+def test_protocol_imports_no_transport() -> None:
+    problems = []
+    for path in sorted((ROOT / "server" / "protocol").rglob("*.py")):
+        for line, mod in _imports(path):
+            if mod.split(".")[0] in HEAVY:
+                problems.append(f"{path.relative_to(ROOT)}:{line} imports {mod}")
+    assert not problems, "\n".join(problems)

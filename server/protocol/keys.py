@@ -16,25 +16,21 @@ key                                   direction                  payload (``mess
 ``<prefix>/server/<instance>/alive``  liveliness token           (none)
 ====================================  =========================  ==========================
 
-Robot ids and instance names match ``[A-Za-z0-9_-]{1,64}``: no ``/``, ``*``, ``$`` or
-``?``, which would change a key expression's meaning.
+Robot ids and instance names match ``[A-Za-z0-9_-]{1,64}`` (the one id rule,
+:mod:`server.protocol.ids`): no ``/``, ``*``, ``$`` or ``?``, which would change a key
+expression's meaning. The topics and their message types are :mod:`server.protocol.topics`.
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+from .ids import ID_PATTERN, check_id, is_valid_id
+from .topics import ROBOT_TOPICS
+
+__all__ = ["DEFAULT_PREFIX", "ID_PATTERN", "ROBOT_TOPICS", "Keys", "check_id", "is_valid_id"]
+
 DEFAULT_PREFIX = "beaconloc"
-ROBOT_TOPICS = ("odom", "landmarks", "beacons", "features", "truth", "pose", "cmd", "alive")
-
-
-def check_id(value: str, what: str = "robot id") -> str:
-    """Return ``value`` if it is a valid id, else raise ValueError saying why."""
-    if not ID_PATTERN.match(value):
-        raise ValueError(f"{what} {value!r} must match [A-Za-z0-9_-]{{1,64}}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -72,6 +68,6 @@ class Keys:
         if not key.startswith(head):
             return None
         rest = key[len(head) :].split("/")
-        if len(rest) != 2 or rest[1] not in ROBOT_TOPICS or not ID_PATTERN.match(rest[0]):
+        if len(rest) != 2 or rest[1] not in ROBOT_TOPICS or not is_valid_id(rest[0]):
             return None
         return rest[0], rest[1]

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,14 +42,15 @@ from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, S
 from server.core.visual import mapping_readings, visual_sensor
 from server.protocol.messages import (
     BeaconObservations,
-    LandmarkObservations,
+    LandmarkFrame,
     Odometry,
     VisualFeatures,
     f64_array,
-    i64_array,
     visual_arrays,
 )
+from server.protocol.topics import topic_of
 from server.service.maps import MapModel
+from server.service.ordering import RobotClock, SeqTracker
 
 FloatArray = NDArray[np.float64]
 T_EPS = 1e-6
@@ -132,75 +133,17 @@ class Counters:
 
 @dataclass
 class _Frame:
+    """One observation frame's parts, each field named after the topic that carries it."""
+
     t: float
     first_seen: float
-    landmarks: LandmarkObservations | None = None
+    landmarks: LandmarkFrame | None = None
     beacons: BeaconObservations | None = None
     features: VisualFeatures | None = None
 
     @property
     def has_readings(self) -> bool:
         return self.landmarks is not None or self.features is not None
-
-
-@dataclass
-class _SeqTracker:
-    """Recent sequence numbers of one topic (duplicates and reordering)."""
-
-    last: int = -1
-    recent: deque[int] = field(default_factory=lambda: deque(maxlen=64))
-    recent_set: set[int] = field(default_factory=set)
-
-    def classify(self, seq: int) -> str:
-        """'new', 'duplicate' or 'out_of_order' (and records the seq)."""
-        if seq in self.recent_set:
-            return "duplicate"
-        if len(self.recent) == self.recent.maxlen:
-            self.recent_set.discard(self.recent[0])
-        self.recent.append(seq)
-        self.recent_set.add(seq)
-        if seq < self.last:
-            return "out_of_order"
-        self.last = seq
-        return "new"
-
-
-@dataclass
-class RobotClock:
-    """Guards a session against a robot clock that jumps.
-
-    A message whose ``t`` lies more than ``max_jump_s`` from the latest accepted time
-    (either way) is a *jump* and is rejected. A robot whose clock really was reset (a
-    reboot, a resync) keeps sending in its new time base: once ``adopt_after`` messages
-    in a row, spanning at least ``adopt_wall_s`` of wall time, agree with each other and
-    no message of the old time base came in between, the new time base is adopted (a
-    *reset*). A live robot's own messages cancel any candidate, so stray or forged
-    timestamps can never move its clock.
-    """
-
-    max_jump_s: float = 30.0
-    adopt_after: int = 20
-    adopt_wall_s: float = 1.0
-    last_t: float | None = None
-    _cand_t: float | None = None
-    _cand_n: int = 0
-    _cand_since: float = 0.0
-
-    def check(self, t: float, now: float) -> str | None:
-        """None (accept), "forward"/"backward" (reject: a jump) or "reset" (adopt t)."""
-        if self.last_t is None or abs(t - self.last_t) <= self.max_jump_s:
-            self.last_t = t if self.last_t is None else max(self.last_t, t)
-            self._cand_t, self._cand_n = None, 0
-            return None
-        if self._cand_t is not None and abs(t - self._cand_t) <= self.max_jump_s:
-            self._cand_n += 1
-            self._cand_t = max(self._cand_t, t)
-        else:
-            self._cand_t, self._cand_n, self._cand_since = t, 1, now
-        if self._cand_n >= self.adopt_after and now - self._cand_since >= self.adopt_wall_s:
-            self.last_t, self._cand_t, self._cand_n = self._cand_t, None, 0
-            return "reset"
-        return "forward" if t > self.last_t else "backward"
 
 
 class RobotSession:
@@ -229,7 +172,7 @@ class RobotSession:
         """(t, x, y, theta) of each update, oldest first."""
         self.online = True
         self.last_seen = 0.0
-        self._seq: dict[str, _SeqTracker] = {}
+        self._seq: dict[str, SeqTracker] = {}
         self._frames: dict[float, _Frame] = {}
         self._odom_t = -math.inf
         self._applied_t = -math.inf
@@ -272,7 +215,7 @@ class RobotSession:
         return verdict
 
     def _check_seq(self, topic: str, seq: int) -> bool:
-        kind = self._seq.setdefault(topic, _SeqTracker()).classify(seq)
+        kind = self._seq.setdefault(topic, SeqTracker()).classify(seq)
         if kind == "duplicate":
             self.counters.duplicates += 1
             return False
@@ -302,7 +245,7 @@ class RobotSession:
         self._odom_t = max(self._odom_t, msg.t)
         return out + self.release(now)
 
-    def on_landmarks(self, msg: LandmarkObservations, now: float) -> list[Snapshot]:
+    def on_landmarks(self, msg: LandmarkFrame, now: float) -> list[Snapshot]:
         return self._on_observation(msg, now)
 
     def on_features(self, msg: VisualFeatures, now: float) -> list[Snapshot]:
@@ -323,28 +266,17 @@ class RobotSession:
         return self._on_observation(msg, now)
 
     def _on_observation(
-        self, msg: LandmarkObservations | BeaconObservations | VisualFeatures, now: float
+        self, msg: LandmarkFrame | BeaconObservations | VisualFeatures, now: float
     ) -> list[Snapshot]:
         self.counters.received += 1
         self.last_seen = now
-        if isinstance(msg, LandmarkObservations):
-            topic = "landmarks"
-        elif isinstance(msg, VisualFeatures):
-            topic = "features"
-        else:
-            topic = "beacons"
+        topic = topic_of(msg)
         if not self._check_seq(topic, msg.seq):
             return []
         if msg.t <= self._applied_t + T_EPS:  # its frame's time has been applied already
             self.counters.late_observations += 1
             return []
-        frame = self._frame(msg.t, now)
-        if isinstance(msg, LandmarkObservations):
-            frame.landmarks = msg
-        elif isinstance(msg, VisualFeatures):
-            frame.features = msg
-        else:
-            frame.beacons = msg
+        setattr(self._frame(msg.t, now), topic, msg)  # _Frame's fields are the topics
         return self.release(now)
 
     def _frame(self, t: float, now: float) -> _Frame:
@@ -383,15 +315,9 @@ class RobotSession:
         readings = LandmarkReadings.empty()
         z = np.zeros((0, 2))
         if frame.landmarks is not None:
-            ids = i64_array("ids", frame.landmarks.ids)
-            rows = self.map.landmarks.indices(ids)
+            rows = self.map.landmarks.indices(frame.landmarks.ids)
             self.counters.unknown_landmark_readings += int((rows < 0).sum())
-            z = np.column_stack(
-                [
-                    f64_array("ranges", frame.landmarks.ranges),
-                    f64_array("bearings", frame.landmarks.bearings),
-                ]
-            )
+            z = np.column_stack([frame.landmarks.ranges, frame.landmarks.bearings])
             readings = LandmarkReadings(index=rows, z=z)
         features = None if frame.features is None else visual_arrays(frame.features)
         if features is not None:
@@ -412,7 +338,7 @@ class RobotSession:
             beacons = BeaconReadings(detected=detected, rssi=rssi)
         if self.mapper is not None and frame.landmarks is not None:
             try:
-                self.mapper.update(SlamReadings(z, i64_array("ids", frame.landmarks.ids)))
+                self.mapper.update(SlamReadings(z, frame.landmarks.ids))
                 self.mapping_frames += 1
             except ValueError:  # a frame the mapper refuses costs that frame only
                 self.counters.mapping_rejected_frames += 1
