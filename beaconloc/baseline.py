@@ -15,16 +15,14 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from beaconloc.evaluate import PreparedScenario, base_config, readings_by_id, scaled_config
 from server.core.ekf_localizer import EkfConfig, EkfLocalizer
 from server.core.localizer import LandmarkReadings
 from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
 from server.core.se2 import wrap_angle
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
+from server.core.types import FloatArray, IntArray
 
 START_SIGMA_XY_M = 0.01
 START_SIGMA_THETA_RAD = float(np.deg2rad(1.0))

@@ -23,10 +23,8 @@ from server.core.localizer import (
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
 from server.core.motion import OdometryNoise
+from server.core.types import FloatArray, IntArray
 from server.protocol.scenario import Scenario
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 DEFAULT_START_SIGMA_XY_M = 0.1
 DEFAULT_START_SIGMA_THETA_RAD = float(np.deg2rad(5.0))

@@ -31,8 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from clients.camera.render import CameraModel
+from server.protocol.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 F32 = NDArray[np.float32]
 
 DESCRIPTOR_SIZE = 128

@@ -30,8 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from clients.camera.scene import Scene
+from server.protocol.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 F32 = NDArray[np.float32]
 
 DEPTH_SIGMA_A = 0.0012

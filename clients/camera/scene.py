@@ -29,8 +29,8 @@ from numpy.typing import NDArray
 from clients.camera import textures
 from clients.sim.config import PAPER_ROOM, PAPER_WAYPOINTS, SimConfig
 from clients.sim.trajectory import drive
+from server.protocol.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 Image = NDArray[np.uint8]
 
 LIGHT_DIRECTION = (0.6, 0.8)

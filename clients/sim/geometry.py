@@ -8,9 +8,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from server.protocol.types import FloatArray
 
 TWO_PI = 2.0 * math.pi
 

@@ -36,7 +36,8 @@ from clients.sim.geometry import FloatArray, relative_pose, wrap_angle, wrap_sca
 from clients.sim.sensors import beacon_detections, landmark_readings
 from clients.sim.trajectory import Pose, advance, kidnap_pose, start_pose
 from clients.sim.world import beacon_layout, landmark_layout
-from server.protocol.scenario import Beacons, IntArray, Landmarks
+from server.protocol.scenario import Beacons, Landmarks
+from server.protocol.types import IntArray
 
 if TYPE_CHECKING:  # OpenCV is loaded only by robots that have a camera
     from clients.camera.frontend import Features

@@ -13,7 +13,8 @@ import numpy as np
 
 from clients.sim.config import SimConfig
 from clients.sim.geometry import FloatArray, wrap_angle
-from server.protocol.scenario import BeaconDetections, Beacons, IntArray, Observations
+from server.protocol.scenario import BeaconDetections, Beacons, Observations
+from server.protocol.types import IntArray
 
 CHUNK_STEPS = 2048
 """Landmark readings are computed for this many steps at a time (bounded memory)."""

@@ -8,7 +8,6 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .types import BoolArray, FloatArray, IntArray
-from .types import Room as Room  # re-exported: server.service.maps imports it from here
 
 
 @dataclass(frozen=True)

@@ -11,11 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from .particles import gaussian_poses, uniform_headings, uniform_in_disc, uniform_in_polygon
-
-FloatArray = NDArray[np.float64]
+from .types import FloatArray
 
 
 @dataclass(frozen=True)

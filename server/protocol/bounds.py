@@ -19,6 +19,8 @@ import math
 from collections.abc import Sequence
 from numbers import Integral, Real
 
+from .types import Room
+
 # ----------------------------------------------------------------------------- limits
 
 MAX_COORDINATE_M = 10_000.0
@@ -234,9 +236,6 @@ def check_point(field: str, value: object) -> tuple[float, float]:
     """An ``(x, y)`` position (m) within the coordinate cap."""
     x, y = check_numbers(field, value, 2)
     return (check_coordinate(f"{field}[0]", x), check_coordinate(f"{field}[1]", y))
-
-
-Room = tuple[float, float, float, float]
 
 
 def check_room(field: str, value: object) -> Room:

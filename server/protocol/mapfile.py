@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import bounds
-from .scenario import FloatArray, IntArray
+from .types import FloatArray, IntArray
 
 FORMAT = "beaconloc.map/1"
 CREATED_BY = "beaconloc map build"

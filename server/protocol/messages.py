@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from . import bounds
 from .ids import is_valid_id
-from .scenario import FloatArray, IntArray
+from .types import FloatArray, IntArray
 
 PROTOCOL_VERSION = 1
 MAX_READINGS = 4096

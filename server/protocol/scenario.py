@@ -46,13 +46,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
-"""float64 array. The protocol's own aliases, used by every protocol module (the protocol
-does not import the core); clients may import them from here."""
-IntArray = NDArray[np.int64]
-"""int64 array (ids, steps)."""
+from .types import FloatArray, IntArray
 
 
 class ScenarioError(ValueError):

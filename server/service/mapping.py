@@ -16,9 +16,10 @@ from typing import Literal
 
 import numpy as np
 
-from server.core.ekf_slam import EkfSlam, EkfSlamConfig, chi2_quantile
+from server.core.ekf_slam import EkfSlam, EkfSlamConfig
 from server.core.localizer import LocalizerConfig
 from server.core.map_merge import MapLandmarks, MergeResult, merge_landmarks
+from server.core.stats import chi2_quantile
 from server.core.visual import visual_sensor
 from server.protocol import bounds
 from server.protocol.ids import check_id

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.core.maps import BeaconMap, LandmarkMap, Room
+from server.core.maps import BeaconMap, LandmarkMap
+from server.core.types import Room
 from server.core.visual import SIFT_SIZE, DescriptorIndex, VisualMatcher
 
 ROOM_MARGIN_M = 1.0

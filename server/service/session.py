@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, LandmarkEstimates, SlamReadings
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
+from server.core.types import FloatArray
 from server.core.visual import mapping_readings, visual_sensor
 from server.protocol.messages import (
     BeaconObservations,
@@ -52,7 +53,6 @@ from server.protocol.topics import topic_of
 from server.service.maps import MapModel
 from server.service.ordering import RobotClock, SeqTracker
 
-FloatArray = NDArray[np.float64]
 T_EPS = 1e-6
 """Two message times closer than this (s) are the same time."""
 
@@ -144,6 +144,15 @@ class _Frame:
     @property
     def has_readings(self) -> bool:
         return self.landmarks is not None or self.features is not None
+
+    def put(self, msg: LandmarkFrame | BeaconObservations | VisualFeatures) -> None:
+        """File ``msg`` as this frame's part of its kind (a later one replaces it)."""
+        if isinstance(msg, LandmarkFrame):
+            self.landmarks = msg
+        elif isinstance(msg, BeaconObservations):
+            self.beacons = msg
+        else:
+            self.features = msg
 
 
 class RobotSession:
@@ -276,7 +285,7 @@ class RobotSession:
         if msg.t <= self._applied_t + T_EPS:  # its frame's time has been applied already
             self.counters.late_observations += 1
             return []
-        setattr(self._frame(msg.t, now), topic, msg)  # _Frame's fields are the topics
+        self._frame(msg.t, now).put(msg)
         return self.release(now)
 
     def _frame(self, t: float, now: float) -> _Frame:

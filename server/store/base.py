@@ -20,9 +20,7 @@ from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
 
 from server.protocol import bounds
 from server.protocol import ids as id_rule
-
-Room = tuple[float, float, float, float]
-"""Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` in metres, world frame."""
+from server.protocol.types import Room
 
 Cov2 = tuple[float, float, float, float]
 """Row-major 2×2 xy covariance ``(σxx, σxy, σyx, σyy)`` in m², world frame."""

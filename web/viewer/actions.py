@@ -252,7 +252,7 @@ class Actions(Part):
 
     def _free_beacon_id(self, map_id: str) -> str:
         try:
-            taken = {b.id for b in self.service.store.list_beacons(map_id, limit=100_000)}
+            taken = {b.id for b in self.service.catalogue.beacons(map_id, limit=100_000)}
         except StoreError:
             taken = set()
         k = 1

@@ -62,12 +62,12 @@ class MapScene(ScenePart):
             return self.viewer.map_choice
         if self.viewer.mapping_scene.mapped_map is not None:
             return self.viewer.mapping_scene.mapped_map
-        if self.service.config.default_map is not None:
-            return self.service.config.default_map
+        catalogue = self.service.catalogue
+        if catalogue.configured_default is not None:
+            return catalogue.configured_default
         for snap in self.history.latest_all().values():
             return snap.map_id
-        maps = self.service.store.list_maps(limit=2)
-        return maps[0].id if len(maps) == 1 else None
+        return catalogue.only_map()
 
     def room(self) -> tuple[float, float, float, float]:
         """The room of the map on show, (xmin, ymin, xmax, ymax) in the world frame
@@ -94,7 +94,7 @@ class MapScene(ScenePart):
         if map_id is None:
             return
         try:
-            key = (map_id, self.service.store.revision(map_id))
+            key = (map_id, self.service.catalogue.revision(map_id))
         except NotFound:
             mapping = self.viewer.mapping_scene
             if map_id == mapping.mapped_map:  # deleted since: back to the usual choice
@@ -136,7 +136,7 @@ class MapScene(ScenePart):
             colors=(200, 205, 215),
             thickness=0.05,
         )
-        records = self.service.store.get_landmarks(map_id)
+        records = self.service.catalogue.landmarks(map_id)
         if records:
             pts = np.array(
                 [(r.x, r.y, cfg.default_landmark_z if r.z is None else r.z) for r in records],
@@ -167,7 +167,7 @@ class MapScene(ScenePart):
         else:
             for name in ("/landmarks/points", "/landmarks/stems"):
                 self._remove(name)
-        self._draw_beacons(self.service.store.list_beacons(map_id, limit=100_000))
+        self._draw_beacons(self.service.catalogue.beacons(map_id, limit=100_000))
         if first:
             cam = self.server.initial_camera
             cam.position, cam.look_at = home_camera((xmin, ymin, xmax, ymax))

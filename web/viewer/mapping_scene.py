@@ -68,7 +68,7 @@ class MappingScene(ScenePart):
 
     def _revision(self, map_id: str) -> int:
         try:
-            return self.service.store.revision(map_id)
+            return self.service.catalogue.revision(map_id)
         except NotFound:
             return -1
 

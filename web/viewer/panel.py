@@ -165,7 +165,7 @@ class Panel(Part):
         if handle is None:
             return
         try:
-            ids = tuple(m.id for m in self.service.store.list_maps(limit=100))
+            ids = tuple(self.service.catalogue.map_ids(100))
         except StoreError:
             return
         options = (AUTO_MAP, *ids)

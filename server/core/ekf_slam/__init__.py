@@ -73,7 +73,6 @@ joint compatibility), :mod:`.upkeep` (new, confirmed and deleted landmarks),
 (:class:`EkfSlamConfig`). The χ² helpers are in :mod:`server.core.stats`.
 """
 
-from ..stats import chi2_cdf, chi2_interval, chi2_quantile
 from .config import CHI2_2DOF_99, EkfSlamConfig
 from .filter import EkfSlam
 from .readings import (
@@ -101,9 +100,4 @@ __all__ = [
     "LandmarkEstimates",
     "SlamReadings",
     "UpdateResult",
-    # Temporary: server/service/service.py imports chi2_quantile from here; the χ² helpers
-    # live in server.core.stats (remove these three once the service imports them there).
-    "chi2_cdf",
-    "chi2_interval",
-    "chi2_quantile",
 ]
