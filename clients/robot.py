@@ -16,7 +16,9 @@ frame costs about 30 ms of the loop's thread (render + extract, ``beaconloc benc
 token ``<prefix>/robot/<id>/alive`` and obeys :class:`RobotCommand` messages on
 ``<prefix>/robot/<id>/cmd`` (kind ``kidnap``: teleport at the next step to (x, y, theta),
 or to a random free pose when all three are omitted).
-"""
+
+One file over 500 lines on purpose: three commands (robot, robots, kidnap) over one robot
+loop and its publisher."""
 
 from __future__ import annotations
 

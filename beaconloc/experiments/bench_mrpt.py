@@ -37,7 +37,9 @@ mean error computed here.
 Scoring. Landmark RMSE against the true landmarks, matched by id (:func:`match_landmarks`,
 as ``map build`` does): ours over its confirmed landmarks, MRPT's over every landmark in its
 state (``kf-slam`` has no tentative landmarks).
-"""
+
+One file over 500 lines on purpose: one comparison, most of it the writer of MRPT's binary
+rawlog format, which nothing else uses."""
 
 from __future__ import annotations
 

@@ -26,7 +26,9 @@ criterion (:func:`server.core.metrics.converged_step`: 0.45 m held for 10 s).
 
 The table reports averages over worlds of the per-world figures (max: the worst world),
 with mean and p95 as ratios to the floor's; worlds built to alias have their own rows.
-"""
+
+One file over 500 lines on purpose: one command (the runs, their scoring, the floor cache
+and the report) whose parts change together whenever a figure's definition does."""
 
 from __future__ import annotations
 

@@ -20,7 +20,9 @@ landmarks. Where the scenario has ground truth the command also scores the run: 
 RMSE (landmarks matched by id, or by nearest true landmark when ids were withheld), the same
 after the best rigid 2-D alignment, trajectory errors, the fraction of steps whose pose NEES
 lies in the 95% χ²(3) band, NIS statistics and the association error rate.
-"""
+
+One file over 500 lines on purpose: one command (`map build` and its scoring against the
+ground truth), its options and its report."""
 
 from __future__ import annotations
 

@@ -19,7 +19,9 @@ is *wrong* when the feature's true world point (its robot-frame point placed at 
 pose) is more than :data:`WRONG_MATCH_M` from the origin of the landmark it matched (from
 the landmark's estimate, for a map without origins): a wrong identity, not map error.
 ``map_error_*`` is the distance from each landmark's estimate to its origin.
-"""
+
+One file over 500 lines on purpose: the visual pipeline's stages in the order they run
+(features, map, localization), each consuming the previous one's output."""
 
 from __future__ import annotations
 

@@ -32,7 +32,11 @@ noise stay the paper's (0.008 m, 1 deg; 0.005 m, 2 deg per step); everything els
 
 The stream of each part comes from ``SeedSequence(seed).spawn``, so a world does not change
 when another part's ranges are edited. No code is shared with the estimator.
-"""
+
+One file over 500 lines on purpose: a world is defined by the order in which one RNG stream
+is drawn (layout, landmarks, beacons, faults, trajectory), and the benchmark's floors are
+cached per world; keeping the whole draw in one file keeps that order readable top to
+bottom."""
 
 from __future__ import annotations
 

@@ -58,7 +58,10 @@ How the scenario is made (:func:`read_mrclam`):
 
 A malformed or incomplete directory raises :class:`MrclamError`, whose message names the
 file, the line (1-based, counting comment lines) and the problem.
-"""
+
+One file over 500 lines on purpose: one importer of one dataset format (parsing, barcode
+mapping, exact integration of the commands, step assignment, noise estimation), each step
+feeding the next."""
 
 from __future__ import annotations
 

@@ -32,7 +32,10 @@ Files (extra columns and extra files are ignored):
 
 A malformed scenario raises :class:`ScenarioError`, whose message names the file, the line
 (1-based, the header is line 1) and the problem.
-"""
+
+One file over 500 lines on purpose: the format's reader and writer stand side by side, with
+the error messages that name file and line, so that a change to one file of the format
+changes both directions in one place."""
 
 from __future__ import annotations
 
