@@ -153,3 +153,32 @@ def test_evaluate_on_a_map_built_by_ekf_slam(
     broken.write_text('{"format": "beaconloc.map/1", "id": "x", "landmarks": [{"id": 1}]}')
     assert main(["evaluate", str(scenario_dir), "--map", str(broken)]) == 2
     assert "broken.json" in capsys.readouterr().err
+
+
+def test_help_loads_no_subcommand_module_and_version_is_printed() -> None:
+    code = (
+        "import sys\n"
+        "from beaconloc.cli import main\n"
+        "try:\n"
+        "    main(['--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "heavy = [m for m in ('zenoh', 'cv2', 'viser', 'numpy', 'fastapi') if m in sys.modules]\n"
+        "print('LOADED', ','.join(heavy))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().endswith("LOADED"), out.stdout
+    version = subprocess.run(
+        [sys.executable, "-m", "beaconloc", "--version"], capture_output=True, text=True, check=True
+    )
+    assert version.stdout.startswith("beaconloc ")
+
+
+def test_only_the_chosen_command_is_wired() -> None:
+    from beaconloc.cli import build_parser
+
+    args = build_parser(["bench", "pf", "--steps", "3"]).parse_args(["bench", "pf", "--steps", "3"])
+    assert args.steps == 3 and callable(args._run)
+    # a command that was not chosen is listed but not wired: it has no run function
+    other = build_parser(["simulate"]).parse_args(["evaluate"])
+    assert not hasattr(other, "_run")
