@@ -17,6 +17,9 @@ COPY beaconloc ./beaconloc
 COPY server ./server
 COPY clients ./clients
 COPY web ./web
+# The ROS 2 interface package: its .msg files are the types the server registers.
+COPY beaconloc_msgs ./beaconloc_msgs
+ENV BEACONLOC_MSGS_DIR=/app/beaconloc_msgs/msg
 RUN pip install . \
     && rm -rf build ./*.egg-info \
     && useradd --system --user-group --uid 10001 --create-home --home-dir /home/beaconloc beaconloc \

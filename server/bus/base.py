@@ -15,11 +15,14 @@ from typing import Protocol
 
 @dataclass(frozen=True)
 class Sample:
-    """One message: its concrete key, payload bytes and encoding string."""
+    """One message: its concrete key, payload bytes and encoding string; ``attachment``:
+    the bytes a publisher attached beside the payload (None: none), e.g. rmw_zenoh's
+    sequence number, source timestamp and publisher gid (:mod:`server.bus.ros2`)."""
 
     key: str
     payload: bytes
     encoding: str = ""
+    attachment: bytes | None = None
 
 
 class Closeable(Protocol):
@@ -37,8 +40,10 @@ dropped for being larger than its bus's ``max_payload_bytes``."""
 
 
 class Bus(Protocol):
-    def publish(self, key: str, payload: bytes, *, encoding: str = "") -> None:
-        """Publish one sample on a concrete key."""
+    def publish(
+        self, key: str, payload: bytes, *, encoding: str = "", attachment: bytes | None = None
+    ) -> None:
+        """Publish one sample on a concrete key (with ``attachment`` bytes, if given)."""
 
     def subscribe(
         self,

@@ -165,11 +165,15 @@ class InMemoryBus:
 
     # -- pub/sub ---------------------------------------------------------------------------
 
-    def publish(self, key: str, payload: bytes, *, encoding: str = "") -> None:
+    def publish(
+        self, key: str, payload: bytes, *, encoding: str = "", attachment: bytes | None = None
+    ) -> None:
         if not keyexpr.is_concrete(key):
             raise ValueError(f"cannot publish on {key!r}: the key must be concrete")
         self._check_open()
-        sample = Sample(key, bytes(payload), encoding)
+        sample = Sample(
+            key, bytes(payload), encoding, None if attachment is None else bytes(attachment)
+        )
         with self._lock:
             self._published += 1
         with self.hub.lock:

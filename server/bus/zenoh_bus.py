@@ -158,7 +158,13 @@ def _encoding_str(encoding: zenoh.Encoding | None) -> str:
 
 
 def _to_sample(zs: zenoh.Sample) -> Sample:
-    return Sample(str(zs.key_expr), zs.payload.to_bytes(), _encoding_str(zs.encoding))
+    attachment = zs.attachment
+    return Sample(
+        str(zs.key_expr),
+        zs.payload.to_bytes(),
+        _encoding_str(zs.encoding),
+        None if attachment is None else attachment.to_bytes(),
+    )
 
 
 class _Declaration:
@@ -228,6 +234,11 @@ class ZenohBus:
         return self._session
 
     @property
+    def zid(self) -> str:
+        """This session's Zenoh id (hex), as rmw_zenoh's liveliness tokens carry it."""
+        return str(self._session.info.zid())
+
+    @property
     def published(self) -> int:
         """Samples published through this bus."""
         return self._published
@@ -248,12 +259,14 @@ class ZenohBus:
 
     # -- pub/sub ---------------------------------------------------------------------------
 
-    def publish(self, key: str, payload: bytes, *, encoding: str = "") -> None:
+    def publish(
+        self, key: str, payload: bytes, *, encoding: str = "", attachment: bytes | None = None
+    ) -> None:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publisher(key)
         try:
-            pub.put(payload, encoding=encoding or None)
+            pub.put(payload, encoding=encoding or None, attachment=attachment)
         except zenoh.ZError:
             self._check_open()
             raise

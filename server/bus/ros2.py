@@ -1,0 +1,412 @@
+"""ROS 2 robots on the bus: the rmw_zenoh adapter of the localization service (issue 16).
+
+A ROS 2 robot whose ``rmw_zenoh_cpp`` connects to the same Zenoh router as this server
+is served without a bridge process. Per configured robot namespace ``<ns>`` (robot id:
+the namespace without its ``/``, e.g. ``/robot1`` → ``robot1``):
+
+===========================  =============================================  ==========
+topic                        type                                           direction
+===========================  =============================================  ==========
+``<ns>/odom``                ``nav_msgs/msg/Odometry``                      in
+``<ns>/landmarks``           ``beaconloc_msgs/msg/LandmarkReadings``        in
+``<ns>/beacons``             ``beaconloc_msgs/msg/BeaconDetections``        in
+``<ns>/initialpose``         ``geometry_msgs/msg/PoseWithCovarianceStamped``  in
+``<ns>/amcl_pose``           ``geometry_msgs/msg/PoseWithCovarianceStamped``  out
+``<ns>/particle_cloud``      ``nav2_msgs/msg/ParticleCloud``                out
+``/tf`` (``tf_topic``)       ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
+===========================  =============================================  ==========
+
+* Inbound messages are turned into the service's own messages and go through
+  :meth:`LocalizationService.ingest` — the native path's decoding, bounds, plausibility
+  checks and rejection counting. Odometry poses become increments aligned with the
+  readings' stamps (:mod:`server.protocol.ros2.odometry`). A payload that is no CDR of its
+  type is rejected ``malformed/undecodable``; a key whose type hash is not this server's
+  ``bad_key/ros2_type_hash``.
+* ``initialpose`` (RViz's "2D Pose Estimate") relocalizes through
+  :meth:`LocalizationService.relocalize` in mode ``pose`` — the same checks as REST; a
+  refused one is counted ``refused/initialpose``. It is a write: restrict who may publish
+  on ``<domain>/<ns>/initialpose/**`` with the router's ACL.
+* Outbound, after each estimate: ``amcl_pose`` (the 6×6 covariance filled from the 3×3
+  of (x, y, yaw)), ``particle_cloud`` (at most ``max_particles``, equal weights) and the
+  ``map → odom`` transform (REP-105: the estimate composed with the inverse of the odometry
+  pose at the estimate's time) on ``/tf``.
+* Liveliness tokens declare one node (``node_name``, namespace ``/``) with a subscription
+  or publisher token per topic, so ``ros2 node list`` / ``ros2 topic list`` on the robot
+  see it. A robot counts as online while a publisher token of its ``<ns>/odom`` is alive.
+
+Samples carry rmw_zenoh's attachment (per-publisher sequence number, source timestamp
+and a 16-byte gid). QoS: subscriptions reliable, volatile, keep-last 10; publishers the
+same, ``/tf`` keep-last 100 (tf2's broadcaster's).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from server.bus.base import Bus, Closeable, Sample
+from server.protocol.messages import Odometry, encode
+from server.protocol.ros2 import cdr, convert, wire
+from server.protocol.ros2 import interfaces as it
+from server.protocol.ros2.odometry import OdometryAligner
+from server.protocol.ros2.typehash import type_hash
+from server.service.service import LocalizationService
+from server.service.session import Snapshot
+
+log = logging.getLogger("beaconloc.ros2")
+
+SUB_QOS = wire.Qos(depth=10)
+PUB_QOS = wire.Qos(depth=10)
+TF_QOS = wire.Qos(depth=100)
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """What the adapter serves. Frame ids may hold ``{robot}`` (the robot id), e.g.
+    ``{robot}/odom`` when several robots share one ``/tf``."""
+
+    namespaces: tuple[str, ...]
+    domain_id: int = 0
+    node_name: str = "beaconloc"
+    map_frame: str = "map"
+    odom_frame: str = "odom"
+    tf_topic: str = "/tf"
+    max_particles: int = 500
+
+
+def robot_id_of(namespace: str) -> str:
+    """The robot id of a namespace: ``/robot1`` → ``robot1``, ``/fleet/r1`` → ``fleet_r1``
+    (ValueError for the root namespace)."""
+    ns = wire.normalize_namespace(namespace)
+    if ns == "/":
+        raise ValueError("a robot namespace cannot be '/'")
+    return ns.strip("/").replace("/", "_")
+
+
+@dataclass
+class _Endpoint:
+    """One publisher or subscription: its topic, type, data key and token."""
+
+    fq_name: str
+    type_name: str
+    key: str
+    token: wire.Token
+    gid: bytes
+    seq: int = 0
+
+
+class _Robot:
+    """One ROS robot's state in the adapter (touched on the bus thread, the worker's
+    listener thread and the initial-pose thread: guarded by ``lock``)."""
+
+    def __init__(self, robot_id: str, namespace: str) -> None:
+        self.id = robot_id
+        self.namespace = namespace
+        self.lock = threading.Lock()
+        self.odometry = OdometryAligner()
+        self.seq = {"odom": 0, "landmarks": 0, "beacons": 0}
+        self.odom_publishers: set[str] = set()
+
+    def next_seq(self, topic: str) -> int:
+        self.seq[topic] += 1
+        return self.seq[topic]
+
+
+class Ros2Adapter:
+    """Serves ROS 2 robots (rmw_zenoh) on ``bus`` until :meth:`close`.
+
+    Args:
+        bus: a bus whose publish takes attachments (:class:`~server.bus.zenoh_bus.ZenohBus`,
+            :class:`~server.bus.memory.InMemoryBus`).
+        service: the localization service (its ingest, relocalize and listeners).
+        config: namespaces, domain, node name, frames.
+        zid: this session's Zenoh id (hex), named in the liveliness tokens.
+        clock: the wall clock (Unix s) of the attachments' source timestamps.
+    """
+
+    def __init__(
+        self,
+        bus: Bus,
+        service: LocalizationService,
+        config: Ros2Config,
+        *,
+        zid: str,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.bus = bus
+        self.service = service
+        self.config = config
+        self.clock = clock
+        self.zid = zid
+        self._decls: list[Closeable] = []
+        self._robots: dict[str, _Robot] = {}
+        self._by_odom_topic: dict[str, _Robot] = {}
+        self._pubs: dict[tuple[str, str], _Endpoint] = {}
+        self._entity_ids = iter(range(1, 1 << 62))
+        self._closed = False
+        self._publish_lock = threading.Lock()
+        self._initial: queue.Queue[tuple[_Robot, Any] | None] = queue.Queue(maxsize=64)
+        node = wire.Token(
+            domain_id=config.domain_id,
+            zid=zid,
+            node_id="0",
+            entity_id="0",
+            kind=wire.NODE,
+            namespace="/",
+            node_name=wire.check_name(config.node_name, "node name"),
+        )
+        self._node = node
+        self._decls.append(bus.liveliness_token(node.key()))
+        handlers: dict[str, tuple[str, Callable[[_Robot, Any], None]]] = {
+            "odom": (it.ODOMETRY, self._on_odometry),
+            "landmarks": (it.LANDMARK_READINGS, self._on_landmarks),
+            "beacons": (it.BEACON_DETECTIONS, self._on_beacons),
+            "initialpose": (it.POSE_WITH_COVARIANCE_STAMPED, self._on_initial_pose),
+        }
+        for namespace in config.namespaces:
+            robot = _Robot(robot_id_of(namespace), wire.normalize_namespace(namespace))
+            if robot.id in self._robots:
+                raise ValueError(f"namespace {namespace!r}: robot {robot.id!r} twice")
+            self._robots[robot.id] = robot
+            self._by_odom_topic[wire.fully_qualified(robot.namespace, "odom")] = robot
+            for topic, (type_name, handler) in handlers.items():
+                self._subscribe(robot, topic, type_name, handler)
+            self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, PUB_QOS)
+            self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PUB_QOS)
+            if not config.tf_topic.startswith("/"):  # a relative tf topic: one per robot
+                self._publisher(robot, config.tf_topic, it.TF_MESSAGE, TF_QOS)
+        if self._robots and config.tf_topic.startswith("/"):
+            # one /tf publisher for every robot (one publisher per topic and node)
+            first = next(iter(self._robots.values()))
+            self._publisher(first, config.tf_topic, it.TF_MESSAGE, TF_QOS, shared=True)
+        self._decls.append(
+            bus.watch_liveliness(wire.domain_tokens(config.domain_id), self._on_token)
+        )
+        self._thread = threading.Thread(
+            target=self._initial_poses, name="beaconloc-ros2-initialpose", daemon=True
+        )
+        self._thread.start()
+        service.add_listener(self._on_snapshot)
+
+    # ------------------------------------------------------------------ declarations
+    def _endpoint(
+        self, kind: str, fq_name: str, type_name: str, qos: wire.Qos
+    ) -> tuple[wire.Token, str]:
+        token = wire.Token(
+            domain_id=self.config.domain_id,
+            zid=self.zid,
+            node_id=self._node.node_id,
+            entity_id=str(next(self._entity_ids)),
+            kind=kind,
+            namespace="/",
+            node_name=self._node.node_name,
+            topic=fq_name,
+            type_name=type_name,
+            type_hash=type_hash(type_name),
+            qos=qos,
+        )
+        self._decls.append(self.bus.liveliness_token(token.key()))
+        key = wire.topic_key(self.config.domain_id, fq_name, type_name, type_hash(type_name))
+        return token, key
+
+    def _subscribe(
+        self,
+        robot: _Robot,
+        topic: str,
+        type_name: str,
+        handler: Callable[[_Robot, Any], None],
+    ) -> None:
+        fq = wire.fully_qualified(robot.namespace, topic)
+        _token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, SUB_QOS)
+        any_hash = key.rsplit("/", 1)[0] + "/*"
+        expected = type_hash(type_name)
+
+        def on_sample(sample: Sample) -> None:
+            if self._closed:
+                return
+            got = sample.key.rsplit("/", 1)[-1]
+            if got != expected:
+                self.service.reject(
+                    "bad_key", "ros2_type_hash", f"{sample.key[:200]!r}: expected {expected}"
+                )
+                return
+            try:
+                msg = cdr.decode(sample.payload, type_name)
+            except cdr.CdrError as err:
+                self.service.reject("malformed", "undecodable", f"robot {robot.id!r} {fq}: {err}")
+                return
+            handler(robot, msg)
+
+        self._decls.append(self.bus.subscribe(any_hash, on_sample))
+
+    def _publisher(
+        self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos, *, shared: bool = False
+    ) -> None:
+        fq = wire.fully_qualified(robot.namespace, topic)
+        token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos)
+        endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()))
+        self._pubs["*" if shared else robot.id, topic] = endpoint
+
+    def _publish(self, endpoint: _Endpoint, message: Any) -> None:
+        payload = cdr.encode(message, endpoint.type_name)
+        with self._publish_lock:  # estimates of robots on two workers: one seq order
+            endpoint.seq += 1
+            stamp = int(self.clock() * 1e9)
+            attachment = wire.Attachment(endpoint.seq, stamp, endpoint.gid).encode()
+            self.bus.publish(endpoint.key, payload, attachment=attachment)
+
+    # ------------------------------------------------------------------ inbound
+    def _on_odometry(self, robot: _Robot, msg: Any) -> None:
+        t = convert.stamp_seconds(msg.header.stamp)
+        pose = convert.planar(msg.pose.pose)
+        with robot.lock:
+            steps = robot.odometry.odometry(t, pose)
+            payloads = [
+                encode(
+                    Odometry(
+                        robot_id=robot.id,
+                        seq=robot.next_seq("odom"),
+                        t=s.t,
+                        dx=s.dx,
+                        dy=s.dy,
+                        dtheta=s.dtheta,
+                    )
+                )
+                for s in steps
+            ]
+        for payload in payloads:
+            self.service.ingest(robot.id, "odom", payload)
+
+    def _on_landmarks(self, robot: _Robot, msg: Any) -> None:
+        with robot.lock:
+            out = convert.landmark_observations(msg, robot.id, robot.next_seq("landmarks"))
+            robot.odometry.reading(out.t)
+        self.service.ingest(robot.id, "landmarks", encode(out))
+
+    def _on_beacons(self, robot: _Robot, msg: Any) -> None:
+        with robot.lock:
+            out = convert.beacon_observations(msg, robot.id, robot.next_seq("beacons"))
+            robot.odometry.reading(out.t)
+        self.service.ingest(robot.id, "beacons", encode(out))
+
+    def _on_initial_pose(self, robot: _Robot, msg: Any) -> None:
+        # relocalize waits for the robot's worker: not on the bus's thread
+        try:
+            self._initial.put_nowait((robot, msg))
+        except queue.Full:
+            self.service.reject("refused", "initialpose", f"robot {robot.id!r}: too many queued")
+
+    def _initial_poses(self) -> None:
+        while True:
+            item = self._initial.get()
+            if item is None:
+                return
+            robot, msg = item
+            try:
+                self.relocalize(robot.id, msg)
+            except Exception as err:
+                self.service.reject("refused", "initialpose", f"robot {robot.id!r}: {err}")
+
+    def relocalize(self, robot_id: str, msg: Any) -> None:
+        """Relocalize ``robot_id`` at a ``PoseWithCovarianceStamped`` (in the map frame),
+        through the service's validated path. ValueError (a bad pose, covariance or
+        frame) or UnknownRobot (a robot not seen yet)."""
+        initial = convert.initial_pose(msg)
+        frame = self._frame(self.config.map_frame, robot_id)
+        if initial.frame_id not in ("", frame):
+            raise ValueError(f"initialpose in frame {initial.frame_id!r}, expected {frame!r}")
+        self.service.relocalize(
+            robot_id,
+            "pose",
+            pose=initial.pose,
+            cov=[[float(v) for v in row] for row in initial.cov],
+        )
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        try:
+            token = wire.parse_token(key)
+        except wire.WireError:
+            return
+        if token.kind != wire.PUBLISHER or token.zid == self.zid or token.topic is None:
+            return
+        robot = self._by_odom_topic.get(token.topic)
+        if robot is None:
+            return
+        with robot.lock:
+            before = bool(robot.odom_publishers)
+            if alive:
+                robot.odom_publishers.add(key)
+            else:
+                robot.odom_publishers.discard(key)
+            now = bool(robot.odom_publishers)
+        if now != before:
+            self.service.robot_liveliness(robot.id, now)
+
+    # ------------------------------------------------------------------ outbound
+    def _frame(self, template: str, robot_id: str) -> str:
+        return template.replace("{robot}", robot_id)
+
+    def _on_snapshot(self, snap: Snapshot) -> None:
+        if self._closed:
+            return
+        robot = self._robots.get(snap.robot_id)
+        if robot is None:
+            return
+        try:
+            self._publish_estimate(robot, snap)
+        except Exception:
+            log.exception("publishing the ROS estimate of %s failed", snap.robot_id)
+
+    def _publish_estimate(self, robot: _Robot, snap: Snapshot) -> None:
+        cfg = self.config
+        map_frame = self._frame(cfg.map_frame, robot.id)
+        mean = [float(v) for v in np.asarray(snap.mean)[:3]]
+        self._publish(
+            self._pubs[robot.id, "amcl_pose"],
+            convert.pose_with_covariance_stamped(snap.t, map_frame, mean, snap.cov),
+        )
+        particles = np.asarray(snap.particles).reshape(-1, 3)
+        if len(particles) > cfg.max_particles:
+            particles = particles[np.linspace(0, len(particles) - 1, cfg.max_particles).astype(int)]
+        self._publish(
+            self._pubs[robot.id, "particle_cloud"],
+            convert.particle_cloud(snap.t, map_frame, particles),
+        )
+        with robot.lock:
+            odom_pose = robot.odometry.pose_at(snap.t)
+        if odom_pose is not None:
+            correction = convert.map_to_odom(mean, odom_pose)
+            transform = convert.transform_stamped(
+                snap.t, map_frame, self._frame(cfg.odom_frame, robot.id), correction
+            )
+            tf = self._pubs.get((robot.id, cfg.tf_topic)) or self._pubs["*", cfg.tf_topic]
+            self._publish(tf, convert.tf_message([transform]))
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def robot_ids(self) -> Sequence[str]:
+        return tuple(self._robots)
+
+    def close(self) -> None:
+        """Undeclare everything (tokens last) and stop the initial-pose thread."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(queue.Full):
+            self._initial.put_nowait(None)
+        self._thread.join(5)
+        decls = sorted(self._decls, key=lambda d: "token" in repr(d))
+        for d in decls:
+            try:
+                d.close()
+            except Exception:
+                log.exception("undeclaring failed")
+        self._decls.clear()

@@ -1,0 +1,100 @@
+"""The ROS 2 message types BeaconLoc speaks, in one :class:`rosbags` type store.
+
+* The standard types (``std_msgs``, ``geometry_msgs``, ``nav_msgs``, ``tf2_msgs``, ...)
+  come from rosbags' ROS 2 Jazzy store (:data:`ROS_DISTRO`).
+* ``nav2_msgs/msg/Particle`` and ``nav2_msgs/msg/ParticleCloud`` (which rosbags lacks)
+  are registered from their ``.msg`` text, :data:`NAV2_MSGS` (ros-navigation/navigation2,
+  ``nav2_msgs/msg/Particle.msg`` and ``ParticleCloud.msg``).
+* The project's own ``beaconloc_msgs`` are registered from the ``.msg`` files of the ROS
+  interface package at the top of the repository (:data:`BEACONLOC_MSGS_DIR`): one text
+  for the ROS build and for this server.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Final
+
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+ROS_DISTRO: Final = Stores.ROS2_JAZZY
+"""The standard definitions: Jazzy's (the first distribution with RIHS01 type hashes)."""
+
+NAV2_MSGS: Final[dict[str, str]] = {
+    "nav2_msgs/msg/Particle": (
+        "# This represents an individual particle with weight produced by a particle filter\n"
+        "\n"
+        "geometry_msgs/Pose pose\n"
+        "\n"
+        "float64 weight\n"
+    ),
+    "nav2_msgs/msg/ParticleCloud": (
+        "# This represents a particle cloud containing particle poses and weights\n"
+        "\n"
+        "std_msgs/Header header\n"
+        "\n"
+        "# Array of particles in the cloud\n"
+        "Particle[] particles\n"
+    ),
+}
+"""The ``.msg`` texts of nav2_msgs' particle cloud (navigation2, ``nav2_msgs/msg/``)."""
+
+ENV_MSGS_DIR: Final = "BEACONLOC_MSGS_DIR"
+"""Overrides where the ``beaconloc_msgs/msg`` files are read from."""
+
+BEACONLOC_MSGS_DIR: Final = Path(__file__).resolve().parents[3] / "beaconloc_msgs" / "msg"
+"""``beaconloc_msgs/msg/`` of the repository (the ROS interface package)."""
+
+BEACONLOC_PACKAGE: Final = "beaconloc_msgs"
+
+LANDMARK_READINGS: Final = "beaconloc_msgs/msg/LandmarkReadings"
+BEACON_DETECTIONS: Final = "beaconloc_msgs/msg/BeaconDetections"
+ODOMETRY: Final = "nav_msgs/msg/Odometry"
+POSE_WITH_COVARIANCE_STAMPED: Final = "geometry_msgs/msg/PoseWithCovarianceStamped"
+PARTICLE_CLOUD: Final = "nav2_msgs/msg/ParticleCloud"
+TF_MESSAGE: Final = "tf2_msgs/msg/TFMessage"
+
+
+def msgs_dir() -> Path:
+    """Where the ``beaconloc_msgs`` ``.msg`` files are (``BEACONLOC_MSGS_DIR`` or the
+    repository's ``beaconloc_msgs/msg``)."""
+    override = os.environ.get(ENV_MSGS_DIR)
+    return Path(override) if override else BEACONLOC_MSGS_DIR
+
+
+def beaconloc_msg_texts(directory: Path | None = None) -> dict[str, str]:
+    """``{"beaconloc_msgs/msg/<Name>": text}`` for every ``<Name>.msg`` of the package.
+
+    Raises FileNotFoundError when the directory holds no ``.msg`` file."""
+    where = directory if directory is not None else msgs_dir()
+    texts = {
+        f"{BEACONLOC_PACKAGE}/msg/{path.stem}": path.read_text(encoding="utf-8")
+        for path in sorted(where.glob("*.msg"))
+    }
+    if not texts:
+        raise FileNotFoundError(f"no beaconloc_msgs .msg files in {where}")
+    return texts
+
+
+def msg_texts() -> dict[str, str]:
+    """Every ``.msg`` text registered on top of the standard store, by type name."""
+    return {**NAV2_MSGS, **beaconloc_msg_texts()}
+
+
+@lru_cache(maxsize=1)
+def typestore() -> Typestore:
+    """The process's type store: Jazzy's standard types plus :func:`msg_texts`."""
+    store = get_typestore(ROS_DISTRO)
+    types = {}
+    for name, text in msg_texts().items():
+        types.update(get_types_from_msg(text, name))
+    store.register(types)
+    return store
+
+
+def known(type_name: str) -> bool:
+    """True if ``type_name`` (``pkg/msg/Name``) is in :func:`typestore`."""
+    return type_name in typestore().fielddefs
