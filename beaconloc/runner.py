@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     import uvicorn
 
     from server.bus.bridge import BusBridge
+    from server.bus.ros2 import Ros2Adapter
     from server.bus.zenoh_bus import ZenohBus
     from server.service.service import LocalizationService
     from web.viewer import Viewer
@@ -52,6 +53,7 @@ class BusHolder:
         self.on_connect = on_connect
         self.bus: ZenohBus | None = None
         self.bridge: BusBridge | None = None
+        self.ros2: Ros2Adapter | None = None
         self.error: str | None = None
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._open, name="beaconloc-bus", daemon=True)
@@ -85,6 +87,11 @@ class BusHolder:
         self.bridge = BusBridge(
             bus, self.service, keys=Keys(self.settings.key_prefix), instance=self.settings.instance
         )
+        if st.ros2_namespaces:  # ROS 2 robots (rmw_zenoh) on the same bus
+            try:
+                self.ros2 = _ros2_adapter(st, self.service, bus)
+            except Exception:  # e.g. the beaconloc_msgs files are missing
+                log.exception("the ROS 2 adapter did not start")
         if self.on_connect is not None:
             try:
                 self.on_connect(bus)
@@ -98,10 +105,29 @@ class BusHolder:
 
     def close(self) -> None:
         self._closed.set()
+        if self.ros2 is not None:
+            self.ros2.close()
         if self.bridge is not None:
             self.bridge.close()
         if self.bus is not None:
             self.bus.close()
+
+
+def _ros2_adapter(st: Settings, service: LocalizationService, bus: ZenohBus) -> Ros2Adapter:
+    """The ROS 2 adapter of ``st.ros2_namespaces`` on ``bus``."""
+    from server.bus.ros2 import Ros2Adapter, Ros2Config
+
+    config = Ros2Config(
+        namespaces=tuple(st.ros2_namespaces),
+        domain_id=st.ros2_domain,
+        map_frame=st.ros2_map_frame,
+        odom_frame=st.ros2_odom_frame,
+    )
+    adapter = Ros2Adapter(bus, service, config, zid=bus.zid)
+    log.info(
+        "ROS 2 (rmw_zenoh, domain %d): robots %s", st.ros2_domain, ", ".join(adapter.robot_ids)
+    )
+    return adapter
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -104,8 +104,32 @@ class Settings(BaseSettings):
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Origins allowed by CORS (none by default)."
     )
+    ros2_namespaces: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description=(
+            "Namespaces of the ROS 2 robots (rmw_zenoh) served on the bus, e.g. "
+            "/robot1,/robot2 (robot ids robot1, robot2); empty: no ROS 2 adapter."
+        ),
+    )
+    ros2_domain: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID of the ROS 2 robots.")
+    ros2_map_frame: str = Field("map", description="ROS frame id of the map ({robot}: its id).")
+    ros2_odom_frame: str = Field(
+        "odom", description="ROS frame id of a robot's odometry ({robot}: its id)."
+    )
 
-    @field_validator("zenoh_connect", "cors_origins", "viewer_origins", mode="before")
+    @field_validator("ros2_namespaces", mode="after")
+    @classmethod
+    def _namespaces(cls, value: list[str]) -> list[str]:
+        from server.protocol.ros2.wire import normalize_namespace
+
+        out = [normalize_namespace(ns) for ns in value]
+        if "/" in out:
+            raise ValueError("a ROS 2 robot namespace cannot be '/'")
+        return out
+
+    @field_validator(
+        "zenoh_connect", "cors_origins", "viewer_origins", "ros2_namespaces", mode="before"
+    )
     @classmethod
     def _split(cls, value: object) -> object:
         if isinstance(value, str):

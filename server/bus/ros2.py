@@ -153,6 +153,8 @@ class Ros2Adapter:
         self._entity_ids = iter(range(1, 1 << 62))
         self._closed = False
         self._publish_lock = threading.Lock()
+        self.initial_poses = 0
+        """Initial poses applied (relocalizations)."""
         self._initial: queue.Queue[tuple[_Robot, Any] | None] = queue.Queue(maxsize=64)
         node = wire.Token(
             domain_id=config.domain_id,
@@ -312,6 +314,7 @@ class Ros2Adapter:
             robot, msg = item
             try:
                 self.relocalize(robot.id, msg)
+                self.initial_poses += 1
             except Exception as err:
                 self.service.reject("refused", "initialpose", f"robot {robot.id!r}: {err}")
 

@@ -1,0 +1,368 @@
+"""The ROS 2 adapter (server/bus/ros2.py) on the in-memory bus: a robot that speaks only
+ROS 2 (rmw_zenoh keys, CDR, attachments) is localized like a native one, gets nav2-style
+outputs back, relocalizes through ``initialpose`` and shows up in the ROS graph."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from clients.sim.config import SimConfig
+from clients.sim.world import simulate
+from server.bus.base import Sample
+from server.bus.bridge import BusBridge
+from server.bus.memory import InMemoryBus
+from server.bus.ros2 import Ros2Adapter, Ros2Config, robot_id_of
+from server.protocol.keys import Keys
+from server.protocol.messages import (
+    BeaconObservations,
+    LandmarkObservations,
+    Odometry,
+    encode,
+    f64,
+    i64,
+)
+from server.protocol.ros2 import cdr, convert, wire
+from server.protocol.ros2 import interfaces as it
+from server.protocol.ros2.typehash import type_hash
+from server.protocol.scenario import Scenario
+from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
+from tests.support import make_store, wait_for
+
+NS = "/robot1"
+ROBOT = "robot1"
+ZID = "0123456789abcdef0123456789abcdef"
+T0 = 1000.0
+
+
+@pytest.fixture(scope="module")
+def world() -> Scenario:
+    return simulate(SimConfig(n_landmarks=20, n_beacons=6, n_steps=300), 11)
+
+
+def key(topic: str, type_name: str, *, ns: str = NS, domain: int = 0) -> str:
+    return wire.topic_key(domain, wire.fully_qualified(ns, topic), type_name, type_hash(type_name))
+
+
+class RosRobot:
+    """A robot speaking only rmw_zenoh: its odometry driver integrates the scenario's
+    increments into poses in ``odom``; readings and detections as beaconloc_msgs."""
+
+    def __init__(self, bus: Any, world: Scenario, *, ns: str = NS, domain: int = 0) -> None:
+        self.bus, self.world, self.ns, self.domain = bus, world, ns, domain
+        self.pose = (0.0, 0.0, 0.0)
+        self.k = 0
+        self.seq = 0
+        self.gid = bytes(16)
+
+    def t(self, k: int) -> float:
+        return T0 + k * self.world.dt
+
+    def put(self, topic: str, type_name: str, msg: Any) -> None:
+        self.seq += 1
+        attachment = wire.Attachment(self.seq, 0, self.gid).encode()
+        self.bus.publish(
+            key(topic, type_name, ns=self.ns, domain=self.domain),
+            cdr.encode(msg, type_name),
+            attachment=attachment,
+        )
+
+    def step(self) -> None:
+        k, w = self.k, self.world
+        self.pose = convert.compose(self.pose, tuple(w.odometry[k]))
+        t = self.t(k)
+        self.put("odom", it.ODOMETRY, convert.odometry_msg(t, "odom", "base_link", self.pose))
+        o = w.observations
+        sel = o.step == k
+        self.put(
+            "landmarks",
+            it.LANDMARK_READINGS,
+            convert.landmark_readings_msg(
+                t, "base_link", o.landmark_id[sel], o.range[sel], o.bearing[sel]
+            ),
+        )
+        d = w.detections
+        ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
+        self.put(
+            "beacons",
+            it.BEACON_DETECTIONS,
+            convert.beacon_detections_msg(t, "base_link", ids, [math.nan] * len(ids)),
+        )
+        self.k += 1
+
+
+class NativeRobot:
+    """The same scenario through the native protocol (tests/test_service.py's robot)."""
+
+    def __init__(self, bus: Any, world: Scenario) -> None:
+        self.bus, self.world, self.k = bus, world, 0
+        self.keys = Keys()
+
+    def step(self) -> None:
+        k, w = self.k, self.world
+        t = T0 + k * w.dt
+        dx, dy, dth = w.odometry[k]
+        pub = self.bus.publish
+        pub(
+            self.keys.robot(ROBOT, "odom"),
+            encode(Odometry(robot_id=ROBOT, seq=k, t=t, dx=dx, dy=dy, dtheta=dth)),
+        )
+        o = w.observations
+        sel = o.step == k
+        msg = LandmarkObservations(
+            robot_id=ROBOT,
+            seq=k,
+            t=t,
+            ids=i64(o.landmark_id[sel]),
+            ranges=f64(o.range[sel]),
+            bearings=f64(o.bearing[sel]),
+        )
+        pub(self.keys.robot(ROBOT, "landmarks"), encode(msg))
+        d = w.detections
+        ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
+        beacons = BeaconObservations(
+            robot_id=ROBOT, seq=k, t=t, ids=ids, rssi=f64([np.nan] * len(ids))
+        )
+        pub(self.keys.robot(ROBOT, "beacons"), encode(beacons))
+        self.k += 1
+
+
+@contextlib.contextmanager
+def make_service(tmp_path: Path, world: Scenario, **config: Any) -> Iterator[LocalizationService]:
+    store = make_store(tmp_path / "db.sqlite", world)
+    service = LocalizationService(
+        store,
+        ServiceConfig(
+            **{"n_particles": 500, "seed": 1, "default_map": "paper", "hold_s": 5.0, **config}
+        ),
+    )
+    service.start()
+    try:
+        yield service
+    finally:
+        service.stop()
+        store.close()
+
+
+@pytest.fixture
+def ros(
+    request: pytest.FixtureRequest, tmp_path: Path, world: Scenario
+) -> Iterator[tuple[LocalizationService, InMemoryBus, Ros2Adapter]]:
+    """(service, the robot's bus, the adapter) with the adapter serving /robot1 on domain 0
+    (``@pytest.mark.parametrize("ros", [config], indirect=True)``: service config)."""
+    config = getattr(request, "param", {})
+    with make_service(tmp_path, world, **config) as service:
+        server_bus = InMemoryBus()
+        robot_bus = server_bus.peer()
+        adapter = Ros2Adapter(server_bus, service, Ros2Config(namespaces=(NS,)), zid=ZID)
+        try:
+            yield service, robot_bus, adapter
+        finally:
+            adapter.close()
+            robot_bus.close()
+            server_bus.close()
+
+
+def pose_of(service: LocalizationService) -> Any:
+    """The robot's latest estimate, None before it (or the robot) exists."""
+    try:
+        return service.pose(ROBOT)
+    except UnknownRobot:
+        return None
+
+
+def errors(service: LocalizationService, world: Scenario, n: int, run: Any) -> list[float]:
+    """Mean position error after each of ``n`` steps of ``run`` (waiting for each)."""
+    assert world.groundtruth is not None
+    out = []
+    for k in range(n):
+        run()
+        snap = wait_for(
+            lambda k=k: (
+                (s := pose_of(service)) is not None and s.t >= T0 + k * world.dt - 1e-6 and s
+            ),
+            what=f"the estimate of step {k}",
+        )
+        out.append(float(np.hypot(*(snap.mean[:2] - world.groundtruth.poses[k, :2]))))
+    return out
+
+
+def test_robot_ids_of_namespaces() -> None:
+    assert robot_id_of("/robot1") == "robot1"
+    assert robot_id_of("fleet/r1/") == "fleet_r1"
+    with pytest.raises(ValueError):
+        robot_id_of("/")
+
+
+def test_a_ros_only_robot_localizes_as_accurately_as_a_native_one(tmp_path, world) -> None:
+    n = 200
+    with make_service(tmp_path / "native", world) as service:
+        server_bus = InMemoryBus()
+        bridge = BusBridge(server_bus, service, keys=Keys(), instance="test")
+        native = NativeRobot(server_bus.peer(), world)
+        native_errors = errors(service, world, n, native.step)
+        bridge.close()
+    with make_service(tmp_path / "ros", world) as service:
+        server_bus = InMemoryBus()
+        adapter = Ros2Adapter(server_bus, service, Ros2Config(namespaces=(NS,)), zid=ZID)
+        robot = RosRobot(server_bus.peer(), world)
+        ros_errors = errors(service, world, n, robot.step)
+        rejected = dict(service.rejected)
+        adapter.close()
+    assert rejected == {}
+    print(
+        f"steady-state mean error: native {np.mean(native_errors[n // 5 :]):.4f} m, "
+        f"ROS 2 {np.mean(ros_errors[n // 5 :]):.4f} m"
+    )
+    steady_native = float(np.mean(native_errors[n // 5 :]))
+    steady_ros = float(np.mean(ros_errors[n // 5 :]))
+    assert steady_ros <= 0.2, f"steady-state mean error {steady_ros:.3f} m"
+    assert steady_ros <= 1.1 * steady_native + 1e-3, (steady_ros, steady_native)
+
+
+def test_outputs_are_nav2_style_with_rmw_attachments(ros, world) -> None:
+    service, bus, _ = ros
+    got: dict[str, list[Sample]] = {"amcl_pose": [], "particle_cloud": [], "tf": []}
+    bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), got["amcl_pose"].append)
+    bus.subscribe(key("particle_cloud", it.PARTICLE_CLOUD), got["particle_cloud"].append)
+    bus.subscribe(key("/tf", it.TF_MESSAGE), got["tf"].append)
+    robot = RosRobot(bus, world)
+    for _ in range(30):
+        robot.step()
+    wait_for(lambda: all(len(v) >= 30 for v in got.values()), what="30 of each output")
+    snap = pose_of(service)
+    assert snap is not None
+    amcl = cdr.decode(got["amcl_pose"][-1].payload, it.POSE_WITH_COVARIANCE_STAMPED)
+    assert amcl.header.frame_id == "map"
+    assert convert.stamp_seconds(amcl.header.stamp) == pytest.approx(snap.t)
+    assert convert.planar(amcl.pose.pose) == pytest.approx(tuple(snap.mean), abs=1e-9)
+    np.testing.assert_allclose(convert.cov3_from_cov6(amcl.pose.covariance), snap.cov)
+    cloud = cdr.decode(got["particle_cloud"][-1].payload, it.PARTICLE_CLOUD)
+    assert 0 < len(cloud.particles) <= 500
+    assert sum(p.weight for p in cloud.particles) == pytest.approx(1.0)
+    tf = cdr.decode(got["tf"][-1].payload, it.TF_MESSAGE)
+    (transform,) = tf.transforms
+    assert (transform.header.frame_id, transform.child_frame_id) == ("map", "odom")
+    correction = (
+        transform.transform.translation.x,
+        transform.transform.translation.y,
+        convert.yaw_of(transform.transform.rotation),
+    )
+    # map → odom applied to the robot's odometry pose gives the estimate (REP-105)
+    assert convert.compose(correction, robot.pose) == pytest.approx(tuple(snap.mean), abs=1e-6)
+    for samples in got.values():
+        atts = [wire.Attachment.decode(s.attachment or b"") for s in samples]
+        assert [a.sequence_number for a in atts] == list(range(1, len(atts) + 1))
+        assert len({a.gid for a in atts}) == 1 and len(atts[0].gid) == 16
+        assert all(a.source_timestamp_ns > 1_600_000_000 * 10**9 for a in atts)
+
+
+def test_the_graph_shows_a_beaconloc_node_and_robot_liveliness(ros, world) -> None:
+    service, bus, _ = ros
+    tokens: dict[str, bool] = {}
+    bus.watch_liveliness(wire.domain_tokens(0), lambda k, alive: tokens.__setitem__(k, alive))
+    parsed = [wire.parse_token(k) for k, alive in tokens.items() if alive]
+    nodes = [t for t in parsed if t.kind == wire.NODE]
+    assert [(t.node_name, t.namespace, t.zid) for t in nodes] == [("beaconloc", "/", ZID)]
+    subs = {t.topic: t for t in parsed if t.kind == wire.SUBSCRIPTION}
+    pubs = {t.topic: t for t in parsed if t.kind == wire.PUBLISHER}
+    assert set(subs) == {
+        "/robot1/odom",
+        "/robot1/landmarks",
+        "/robot1/beacons",
+        "/robot1/initialpose",
+    }
+    assert set(pubs) == {"/robot1/amcl_pose", "/robot1/particle_cloud", "/tf"}
+    assert subs["/robot1/odom"].type_name == it.ODOMETRY
+    assert subs["/robot1/odom"].type_hash == type_hash(it.ODOMETRY)
+    assert pubs["/tf"].qos == wire.Qos(depth=100)
+    assert len({t.entity_id for t in parsed}) == len(parsed)
+    # the robot's odometry publisher token makes it online; its withdrawal offline
+    driver = wire.Token(
+        0,
+        "ffff",
+        "0",
+        "1",
+        wire.PUBLISHER,
+        NS,
+        "driver",
+        topic="/robot1/odom",
+        type_name=it.ODOMETRY,
+        type_hash=type_hash(it.ODOMETRY),
+        qos=wire.Qos(depth=10),
+    )
+    token = bus.liveliness_token(driver.key())
+    RosRobot(bus, world).step()
+    wait_for(lambda: service.robots() and service.robot(ROBOT).online, what="robot online")
+    token.close()
+    wait_for(lambda: not service.robot(ROBOT).online, what="robot offline")
+
+
+def test_bad_ros_input_is_counted_like_native_input(ros, world) -> None:
+    service, bus, _ = ros
+    robot = RosRobot(bus, world)
+    robot.step()
+    wrong_hash = key("odom", it.ODOMETRY).rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64
+    bus.publish(wrong_hash, b"\x00\x01\x00\x00")
+    bus.publish(key("landmarks", it.LANDMARK_READINGS), b"\x00\x01\x00\x00garbage")
+    # a NaN range passes CDR but not the service's own validation
+    nan = convert.landmark_readings_msg(T0 + 5, "base_link", [1], [math.nan], [0.0])
+    robot.put("landmarks", it.LANDMARK_READINGS, nan)
+    wait_for(lambda: sum(service.rejected.values()) >= 3, what="three rejections")
+    assert service.rejected == {"bad_key": 1, "malformed": 2}
+
+
+# the plain filter: no recovery moves the particles back before the test looks
+@pytest.mark.parametrize("ros", [{"strategy": "none"}], indirect=True)
+def test_initialpose_relocalizes_through_the_validated_path(ros, world) -> None:
+    service, bus, adapter = ros
+    robot = RosRobot(bus, world)
+    for _ in range(5):
+        robot.step()
+    wait_for(lambda: (s := pose_of(service)) is not None and s.t >= robot.t(4) - 1e-6)
+    cov = np.diag([0.01, 0.01, 0.005])
+    assert world.groundtruth is not None
+    truth = world.groundtruth.poses[4]
+    target = (float(truth[0]) + 1.5, float(truth[1]), float(truth[2]))
+    msg = convert.pose_with_covariance_stamped(robot.t(4), "map", target, cov)
+    robot.put("initialpose", it.POSE_WITH_COVARIANCE_STAMPED, msg)
+    wait_for(lambda: adapter.initial_poses == 1, what="the initial pose applied")
+    robot.step()  # an estimate after the relocalization
+    snap = wait_for(
+        lambda: (s := pose_of(service)) is not None and s.t >= robot.t(5) - 1e-6 and s,
+        what="the estimate after the initial pose",
+    )
+    moved = np.asarray(target[:2]) + (world.groundtruth.poses[5, :2] - truth[:2])
+    assert np.hypot(*(snap.mean[:2] - moved)) < 0.5  # it went there
+    assert np.hypot(*(snap.mean[:2] - world.groundtruth.poses[5, :2])) > 1.0
+    far = convert.pose_with_covariance_stamped(robot.t(5), "map", (1e6, 0.0, 0.0), cov)
+    robot.put("initialpose", it.POSE_WITH_COVARIANCE_STAMPED, far)
+    other = convert.pose_with_covariance_stamped(robot.t(5), "odom", target, cov)
+    robot.put("initialpose", it.POSE_WITH_COVARIANCE_STAMPED, other)
+    wait_for(lambda: service.rejected.get("refused", 0) >= 2, what="two refused initial poses")
+    assert service.rejected == {"refused": 2}
+    assert adapter.initial_poses == 1
+
+
+def test_settings_name_the_ros2_robots_and_domain(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pydantic import ValidationError
+
+    from server.settings import Settings
+
+    monkeypatch.setenv("BEACONLOC_ROS2_NAMESPACES", "/robot1, robot2/")
+    monkeypatch.setenv("BEACONLOC_ROS2_DOMAIN", "7")
+    st = Settings.load()
+    assert (st.ros2_namespaces, st.ros2_domain) == (["/robot1", "/robot2"], 7)
+    assert Settings.load(ros2_namespaces='["/a"]').ros2_namespaces == ["/a"]
+    for bad in ("/", "/robot 1"):
+        monkeypatch.setenv("BEACONLOC_ROS2_NAMESPACES", bad)
+        with pytest.raises(ValidationError):
+            Settings.load()
+    monkeypatch.delenv("BEACONLOC_ROS2_NAMESPACES")
+    assert Settings.load().ros2_namespaces == []
