@@ -46,7 +46,13 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "beaconloc.experiments.import_cmd",
         "add_arguments",
         "run",
-        "import a recorded dataset (UTIAS MRCLAM) as a scenario",
+        "import a recorded dataset (UTIAS MRCLAM, rosbag2) as a scenario",
+    ),
+    "export": (
+        "beaconloc.experiments.rosbag_cmd",
+        "add_export_arguments",
+        "run_export",
+        "export a scenario (as a rosbag2 bag)",
     ),
     "evaluate": (
         "beaconloc.experiments.evaluate_cmd",

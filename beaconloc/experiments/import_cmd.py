@@ -1,4 +1,5 @@
-"""``beaconloc import mrclam DATASET_DIR --robot N OUT_DIR``: a recorded dataset as a scenario."""
+"""``beaconloc import mrclam DATASET_DIR --robot N OUT_DIR``: a recorded dataset as a scenario
+(``beaconloc import rosbag BAG OUT_DIR``: :mod:`beaconloc.experiments.rosbag_cmd`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from beaconloc.experiments import rosbag_cmd
 from server.protocol.mrclam import MrclamError, read_mrclam
 from server.protocol.scenario import SCENARIO_JSON, write_scenario
 
@@ -35,9 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "option; scenario.json says so) instead of writing the nominal ones",
     )
     m.add_argument("--force", action="store_true", help="overwrite an existing scenario")
+    rosbag_cmd.add_import_parser(sub)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.format == "rosbag":
+        return rosbag_cmd.run_import(args)
     if not (math.isfinite(args.dt) and args.dt > 0):
         print(f"error: --dt must be a positive number of seconds, got {args.dt}", file=sys.stderr)
         return 2
