@@ -120,6 +120,7 @@ def _ros2_adapter(st: Settings, service: LocalizationService, bus: ZenohBus) -> 
     config = Ros2Config(
         namespaces=tuple(st.ros2_namespaces),
         domain_id=st.ros2_domain,
+        node_name=st.ros2_node_name,
         map_frame=st.ros2_map_frame,
         odom_frame=st.ros2_odom_frame,
     )

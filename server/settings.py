@@ -112,6 +112,11 @@ class Settings(BaseSettings):
         ),
     )
     ros2_domain: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID of the ROS 2 robots.")
+    ros2_node_name: str = Field(
+        "beaconloc",
+        pattern=r"^[A-Za-z_][A-Za-z0-9_]*$",
+        description="The ROS node this server shows as (one per server or shard).",
+    )
     ros2_map_frame: str = Field("map", description="ROS frame id of the map ({robot}: its id).")
     ros2_odom_frame: str = Field(
         "odom", description="ROS frame id of a robot's odometry ({robot}: its id)."

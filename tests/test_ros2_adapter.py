@@ -304,6 +304,16 @@ def test_the_graph_shows_a_beaconloc_node_and_robot_liveliness(ros, world) -> No
     wait_for(lambda: not service.robot(ROBOT).online, what="robot offline")
 
 
+def test_an_oversize_ros_payload_is_counted(tmp_path, world) -> None:
+    with make_service(tmp_path, world) as service:
+        server_bus = InMemoryBus()
+        capped = server_bus.peer(max_payload_bytes=1000)
+        adapter = Ros2Adapter(capped, service, Ros2Config(namespaces=(NS,)), zid=ZID)
+        server_bus.publish(key("landmarks", it.LANDMARK_READINGS), bytes(2000))
+        assert service.rejected == {"oversize": 1}
+        adapter.close()
+
+
 def test_bad_ros_input_is_counted_like_native_input(ros, world) -> None:
     service, bus, _ = ros
     robot = RosRobot(bus, world)
@@ -360,6 +370,9 @@ def test_settings_name_the_ros2_robots_and_domain(monkeypatch: pytest.MonkeyPatc
     st = Settings.load()
     assert (st.ros2_namespaces, st.ros2_domain) == (["/robot1", "/robot2"], 7)
     assert Settings.load(ros2_namespaces='["/a"]').ros2_namespaces == ["/a"]
+    assert Settings.load().ros2_node_name == "beaconloc"
+    with pytest.raises(ValidationError):
+        Settings.load(ros2_node_name="shard/1")
     for bad in ("/", "/robot 1"):
         monkeypatch.setenv("BEACONLOC_ROS2_NAMESPACES", bad)
         with pytest.raises(ValidationError):

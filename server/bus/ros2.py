@@ -247,7 +247,10 @@ class Ros2Adapter:
                 return
             handler(robot, msg)
 
-        self._decls.append(self.bus.subscribe(any_hash, on_sample))
+        def on_oversize(key: str, size: int) -> None:
+            self.service.reject("oversize", topic, f"key {key[:200]!r}: payload of {size} bytes")
+
+        self._decls.append(self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize))
 
     def _publisher(
         self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos, *, shared: bool = False
