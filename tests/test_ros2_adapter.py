@@ -196,8 +196,9 @@ def errors(service: LocalizationService, world: Scenario, n: int, run: Any) -> l
 def test_robot_ids_of_namespaces() -> None:
     assert robot_id_of("/robot1") == "robot1"
     assert robot_id_of("fleet/r1/") == "fleet_r1"
-    with pytest.raises(ValueError):
-        robot_id_of("/")
+    for bad in ("/", "/" + "r" * 65):
+        with pytest.raises(ValueError):
+            robot_id_of(bad)
 
 
 def test_a_ros_only_robot_localizes_as_accurately_as_a_native_one(tmp_path, world) -> None:

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from server.bus.base import Bus, Closeable, Sample
+from server.protocol.ids import check_id
 from server.protocol.messages import Odometry, encode
 from server.protocol.ros2 import cdr, convert, wire
 from server.protocol.ros2 import interfaces as it
@@ -88,7 +89,7 @@ def robot_id_of(namespace: str) -> str:
     ns = wire.normalize_namespace(namespace)
     if ns == "/":
         raise ValueError("a robot namespace cannot be '/'")
-    return ns.strip("/").replace("/", "_")
+    return check_id(ns.strip("/").replace("/", "_"), f"robot id of namespace {ns!r}")
 
 
 @dataclass
