@@ -62,10 +62,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .batch import predict_batch, step_batch
+from .batch import tempering as tempering
 from .beacon_model import beacon_log_likelihood
-from .health import Health, classify_health
-from .kld import kld_resample
-from .landmark_model import log_likelihood, mixture_log_likelihood
+from .landmark_model import mixture_log_likelihood
 from .localizer_config import STRATEGIES as STRATEGIES
 from .localizer_config import LocalizerConfig as LocalizerConfig
 from .localizer_config import Strategy as Strategy
@@ -76,22 +76,16 @@ from .localizer_io import StepResult as StepResult
 from .localizer_state import SEED_MARGIN_M as SEED_MARGIN_M
 from .localizer_state import LocalizerState
 from .modes import mode_estimate as mode_estimate
-from .motion import sample_motion_model
 from .particles import (
     PoseEstimate,
     as_particles,
     estimate_weighted,
-    gather,
     in_room,
 )
 from .recovery import (
-    explained_by_gaussian,
-    explained_by_pose,
-    observation_fit,
     sample_poses_from_readings,
 )
-from .resampling import normalize_log_weights, systematic_resample
-from .se2 import compose
+from .resampling import systematic_resample
 from .types import BoolArray, FloatArray, IntArray
 
 
@@ -119,15 +113,7 @@ class Localizer(LocalizerState):
         exist there is nothing to move, and the increment is dropped; so is a non-finite
         one. Returns whether the increment was applied.
         """
-        if self.poses is None or not np.isfinite(odometry).all():
-            return False
-        self.poses = sample_motion_model(
-            self.poses, odometry, self.config.odometry, self.rng, cos_sin=self._cos_sin
-        )
-        self._cos_sin = None
-        if self._anchor is not None:
-            self._anchor = compose(self._anchor, odometry)
-        return True
+        return predict_batch([self], [odometry])[0]
 
     def step(
         self,
@@ -155,174 +141,7 @@ class Localizer(LocalizerState):
             always finite: an unusable cloud is re-seeded first (see the module docstring
             and ``StepResult.reseeded``).
         """
-        cfg = self.config
-        initialized = None
-        reseeded = None
-        if detections.detected.any():
-            k = self._detected_beacon(detections, near=None)
-            if k >= 0:
-                self._last_beacon = self.beacons.ids[k]
-        if self.poses is None:
-            initialized = self._initialize(detections)
-        else:
-            if odometry is not None:
-                self.predict(odometry)
-            reseeded = self.unusable()
-            if reseeded is not None:
-                initialized = self._initialize(detections)
-        poses = self.poses
-        assert poses is not None
-        n = poses.shape[0]
-        cos_sin: tuple[FloatArray, FloatArray] | None = (np.cos(poses[:, 2]), np.sin(poses[:, 2]))
-
-        # --- weight (Table 1, step 2)
-        keep = (readings.index >= 0) & np.isfinite(readings.z).all(axis=1)
-        index, z = readings.index[keep], readings.z[keep]
-        reading = None if readings.reading is None else readings.reading[keep]
-        lm_xy = self.landmarks.xy[index]
-        ll = np.zeros(n)
-        fit = None
-        explained = True
-        if z.shape[0] > 0:
-            if reading is None:
-                ll = log_likelihood(poses, lm_xy, z, cfg.sensor, cos_sin=cos_sin)
-                n_readings = z.shape[0]
-            else:
-                ll, n_readings = self._ambiguous_log_likelihood(poses, lm_xy, z, reading, cos_sin)
-            fit = observation_fit(
-                ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading
-            )
-            self._fit_ema = fit if self._fit_ema is None else 0.7 * self._fit_ema + 0.3 * fit
-            if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
-                tight = explained_by_pose(poses[int(np.argmax(ll))], lm_xy, z, cfg.sensor)
-                either = tight
-                if (
-                    not tight.all()
-                ):  # the cloud's Gaussian may explain what its best particle does not
-                    prior = estimate_weighted(poses, np.exp(self.log_w), cos_sin=cos_sin)
-                    either = tight.copy()
-                    either[~tight] = explained_by_gaussian(
-                        prior.mean, prior.cov, lm_xy[~tight], z[~tight], cfg.sensor
-                    )
-                # (with ambiguous readings a row is one hypothesis: count per reading)
-                n_either = min(int(either.sum()), n_readings)
-                explained = 2 * n_either >= n_readings
-                # trust is earned by a particle that explains the frame, not by a belief
-                # so wide that it explains anything
-                self._trusted = self._trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
-                persistent = self._track_unexplained(index, either, reading)
-                explained = explained and not persistent
-            self._surprise_streak = 0 if explained else self._surprise_streak + 1
-        detected_any = bool(detections.detected.any())
-        if cfg.beacon_likelihood and len(self.beacons) > 0:
-            ll = ll + beacon_log_likelihood(
-                poses[:, :2],
-                self.beacons,
-                detections.detected,
-                detections.rssi,
-                ir=cfg.ir,
-                radio=cfg.radio,
-            )
-        if cfg.temper_ess_fraction is not None and fit is not None:
-            ll = ll * tempering(self.log_w, ll, cfg.temper_ess_fraction)
-        log_w = self.log_w + ll
-        if np.isfinite(log_w.max()):
-            self.log_w = normalize_log_weights(log_w)
-        else:  # a NaN or +inf weight, or every particle ruled out: start over
-            reseeded = reseeded or "non-finite or all-zero weights"
-            initialized = self._initialize(detections)
-            assert self.poses is not None
-            poses, n, cos_sin, fit = self.poses, self.poses.shape[0], None, None
-
-        # --- recovery: how many particles to replace
-        inject_fraction = 0.0
-        if fit is not None:
-            if cfg.augmented_mcl:
-                inject_fraction = self._mcl.update(fit)
-            if cfg.sensor_resetting and fit < cfg.reset_fit_threshold:
-                srl = cfg.max_reset_fraction * (1.0 - fit / cfg.reset_fit_threshold)
-                inject_fraction = max(inject_fraction, srl)
-        if self._trusted and self._surprise_streak < cfg.reset_after_frames:
-            # a cloud that has explained readings before is kept until the readings have
-            # contradicted it for a while (a fresh cloud has nothing to keep)
-            inject_fraction = 0.0
-        n_target = cfg.n_particles
-        n_inject = round(min(inject_fraction, cfg.max_reset_fraction) * n_target)
-
-        # --- resample (Table 1, second loop), with injection where asked
-        resampled = False
-        w = np.exp(self.log_w)
-        ess = 1.0 / float(np.dot(w, w))
-        if n_inject > 0:  # fewer (none) when the readings contradict the beacons
-            new = self._injection_poses(n_inject, lm_xy, z, detections, reading=reading)
-            n_inject = new.shape[0]
-        if n_inject > 0:
-            keep_idx = systematic_resample(w, n_target - n_inject, self.rng)
-            self.poses = as_particles(np.concatenate([poses[keep_idx], new]))
-            self.log_w = np.full(n_target, -np.log(n_target))
-            cos_sin = None
-            resampled = True
-        elif ess < cfg.resample_ess_fraction * n:
-            if cfg.kld is not None:
-                idx = kld_resample(poses, w, n_target, cfg.kld, self.rng)
-            else:
-                idx = systematic_resample(w, n_target, self.rng)
-            self.poses = gather(poses, idx)
-            self.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
-            assert cos_sin is not None
-            cos_sin = (cos_sin[0][idx], cos_sin[1][idx])
-            resampled = True
-
-        est = self._estimate(cos_sin, None if resampled else w)
-        if not _finite_estimate(est):  # a last guard: never report a non-finite pose
-            reseeded = reseeded or "non-finite estimate"
-            initialized = self._initialize(detections)
-            cos_sin = None
-            est = self._estimate(None, None)
-        self._cos_sin = cos_sin
-        # --- (b) consistency control
-        respread = None
-        wants_respread = False
-        k = -1
-        if cfg.beacon_respread and detected_any and reseeded is None:
-            k = self._detected_beacon(detections, near=est.mean)
-            wants_respread = (
-                est.position_std > cfg.respread_threshold * float(self.beacons.radius[k])
-                and self._contradicts(k, n_inject)
-                and not (cfg.respread_yields_to_landmarks and fit is not None and explained)
-            )
-        self._respread_streak = self._respread_streak + 1 if wants_respread else 0
-        if wants_respread and self._respread_streak >= cfg.respread_after:
-            self._respread(k, cfg.respread_fraction)
-            self._cos_sin = None
-            self._respread_streak = 0
-            respread = self.beacons.ids[k]
-
-        health = (
-            Health.LOST
-            if reseeded is not None
-            else classify_health(
-                position_std=est.position_std,
-                fit=self._fit_ema,
-                ess_fraction=est.ess / max(self.log_w.shape[0], 1),
-                config=cfg.health,
-            )
-        )
-        if self._surprise_streak >= max(cfg.reset_after_frames, 1):
-            health = Health.LOST  # the readings have contradicted the cloud for a while
-        elif not explained and health is Health.TRACKING:
-            health = Health.UNCERTAIN
-        return StepResult(
-            estimate=est,
-            health=health,
-            n_particles=int(self.log_w.shape[0]),
-            fit=fit,
-            initialized=initialized,
-            respread=respread,
-            reseeded=reseeded,
-            injected=n_inject,
-            resampled=resampled,
-        )
+        return step_batch([self], [odometry], [readings], [detections])[0]
 
     # ------------------------------------------------------------------ parts
     def _track_unexplained(
@@ -454,44 +273,16 @@ class Localizer(LocalizerState):
         if w is None:
             n = self.log_w.shape[0]
             w = np.full(n, 1.0 / n)
-        est = estimate_weighted(self.poses, w, cos_sin=cos_sin)
+        return self._report(estimate_weighted(self.poses, w, cos_sin=cos_sin))
+
+    def _report(self, est: PoseEstimate) -> PoseEstimate:
+        """The pose to report from the current set's estimate ``est``: the mean of its
+        densest mode where the strategy asks for it and the cloud is spread, else ``est``;
+        it becomes the mode estimate's anchor."""
+        assert self.poses is not None
         if not self.config.mode_estimate or est.position_std < 0.3:
             self._anchor = est.mean
             return est
         est = mode_estimate(self.poses, self.log_w, full=est, anchor=self._anchor)
         self._anchor = est.mean
         return est
-
-
-def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
-    """The largest β in (0, 1] with ESS(log_w + β ll) >= ``ess_fraction`` × N, to 1/64 in
-    log2 β (β = 1 when the full likelihood keeps the ESS there). Non-finite weights give
-    1: the caller's own guard handles them."""
-    n = log_w.shape[0]
-    target = ess_fraction * n
-
-    def ess(beta: float) -> float:
-        lw = log_w + beta * ll
-        lw = lw - lw.max()
-        w = np.exp(lw)
-        return float(w.sum() ** 2 / np.dot(w, w))
-
-    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()) or ess(1.0) >= target:
-        return 1.0
-    lo, hi = -20.0, 0.0  # log2 β: the ESS at β = 2^-20 is that of the prior, about N
-    for _ in range(10):
-        mid = 0.5 * (lo + hi)
-        if ess(2.0**mid) >= target:
-            lo = mid
-        else:
-            hi = mid
-    return float(2.0**lo)
-
-
-def _finite_estimate(est: PoseEstimate) -> bool:
-    return bool(
-        np.isfinite(est.mean).all()
-        and np.isfinite(est.cov).all()
-        and np.isfinite(est.position_std)
-        and np.isfinite(est.heading_std)
-    )

@@ -1,0 +1,494 @@
+"""One filter step for many robots: :func:`step_batch` (issue 15).
+
+:meth:`Localizer.step <server.core.localizer.Localizer.step>` is a batch of one through
+this module, so there is one filter path. The step is the one the
+:mod:`server.core.localizer` docstring describes, taken in phases; each phase runs over
+every robot of the batch before the next one starts:
+
+1. seed the robots that have no particles yet; the motion update, batched
+   (:func:`~.batch_kernels.sample_motion_batch`); re-seed unusable clouds;
+2. the landmark likelihood, batched (:func:`~.batch_kernels.landmark_log_likelihood_batch`:
+   readings padded to the batch's largest count with a mask, each robot's landmarks
+   gathered from its own map, so robots on different maps share a batch);
+3. per robot: the fit, which readings the cloud explains, the surprise and trust
+   streaks, the beacon likelihood and the tempering;
+4. the weight normalization, the ESS, systematic resampling and the estimate, batched;
+5. per robot: recovery injection, re-spread (consistency control) and health.
+
+The batched phases run over *stacks*: the robots of one particle count (see
+:mod:`.batch_kernels`). What runs per robot, in Python, is the strategy state (beacon
+discs, re-spread, injection, surprise and trust, health, the mode estimate of a spread
+cloud) and the rare branches: ambiguous readings, a sensor without an outlier floor,
+KLD resampling, a cloud of no particles. Each robot draws from its own
+``numpy.random.Generator`` in the order it does stepped alone, so a robot's result in a
+batch is bit for bit the one it gets alone (``tests/test_batch.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .batch_kernels import (
+    estimate_batch,
+    landmark_log_likelihood_batch,
+    normalize_log_weights_batch,
+    pad_rows,
+    sample_motion_batch,
+    stack_poses,
+    systematic_resample_batch,
+)
+from .beacon_model import beacon_log_likelihood
+from .health import Health, classify_health
+from .kld import kld_resample
+from .landmark_model import group_rows, log_likelihood
+from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
+from .particles import PoseEstimate, as_particles, estimate_weighted
+from .recovery import explained_by_gaussian, explained_by_pose, observation_fit
+from .resampling import systematic_resample
+from .se2 import compose
+from .types import FloatArray, IntArray
+
+if TYPE_CHECKING:
+    from .localizer import Localizer
+
+
+@dataclass(eq=False)
+class _Work:
+    """One robot's part of a batched step: its inputs and what the step found so far."""
+
+    loc: Localizer
+    odometry: FloatArray | None
+    readings: LandmarkReadings
+    detections: BeaconReadings
+    initialized: str | None = None
+    reseeded: str | None = None
+    cos_sin: tuple[FloatArray, FloatArray] | None = None
+    index: IntArray | None = None
+    z: FloatArray | None = None
+    lm_xy: FloatArray | None = None
+    reading: IntArray | None = None
+    ll: FloatArray | None = None
+    n_readings: int = 0
+    fit: float | None = None
+    explained: bool = True
+    log_w: FloatArray | None = None
+    """The step's unnormalized log-weights."""
+    n_inject: int = 0
+    w: FloatArray | None = None
+    ess: float = 0.0
+    resampled: bool = False
+    estimate: PoseEstimate | None = None
+
+
+def step_batch(
+    localizers: Sequence[Localizer],
+    odometry: Sequence[FloatArray | None],
+    readings: Sequence[LandmarkReadings],
+    detections: Sequence[BeaconReadings],
+) -> list[StepResult]:
+    """Advance R robots' filters by one time step in one vectorized pass.
+
+    Robot r's result is exactly what ``localizers[r].step(odometry[r], readings[r],
+    detections[r])`` gives stepped alone (that method is this function on a batch of
+    one). The robots may have different maps, configurations and particle counts; the
+    batched kernels run over the robots of each particle count together.
+
+    Args:
+        localizers: R filters, each at most once; each is advanced in place and draws
+            from its own ``rng``.
+        odometry: R increments (dx, dy, dθ) since each robot's last step, (3,), robot
+            frame of its previous pose (metres, radians); None for no motion.
+        readings: R steps of landmark readings, each ``index`` (K_r,) rows of that robot's
+            landmark map and ``z`` (K_r, 2) range and bearing (robot frame); K_r may be 0.
+        detections: R steps of beacon detections, each ``detected`` (B_r,) and ``rssi``
+            (B_r,) in the order of that robot's beacon map.
+
+    Returns:
+        R :class:`~server.core.localizer_io.StepResult`, in the order of ``localizers``:
+        each robot's reported pose estimate (world frame), health and what its step did.
+    """
+    work = [
+        _Work(loc, odo, rd, det)
+        for loc, odo, rd, det in zip(localizers, odometry, readings, detections, strict=True)
+    ]
+    if len({id(w.loc) for w in work}) != len(work):
+        raise ValueError("step_batch: a filter appears twice in one batch")
+    moving, existing = [], []
+    for w in work:
+        loc = w.loc
+        if w.detections.detected.any():
+            k = loc._detected_beacon(w.detections, near=None)
+            if k >= 0:
+                loc._last_beacon = loc.beacons.ids[k]
+        if loc.poses is None:
+            w.initialized = loc._initialize(w.detections)
+            continue
+        existing.append(w)
+        if w.odometry is not None:
+            moving.append((loc, w.odometry))
+    predict_batch([loc for loc, _ in moving], [u for _, u in moving])
+    for w in existing:
+        w.reseeded = w.loc.unusable()
+        if w.reseeded is not None:
+            w.initialized = w.loc._initialize(w.detections)
+    for group in _by_count(work):
+        poses = stack_poses([w.loc.poses for w in group])  # type: ignore[misc]
+        cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        for r, w in enumerate(group):
+            w.cos_sin = (cos[r], sin[r])
+    _weigh_landmarks(work)
+    for w in work:
+        _observe(w)
+    _normalize(work)
+    for w in work:
+        _plan_recovery(w)
+    _resample(work)
+    _estimate(work)
+    return [_finish(w) for w in work]
+
+
+def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray]) -> list[bool]:
+    """The motion update alone for R filters (:meth:`Localizer.predict
+    <server.core.localizer.Localizer.predict>` is this on a batch of one).
+
+    Args:
+        localizers: R filters, each at most once.
+        odometry: R increments (dx, dy, dθ), (3,) each, robot frame of the previous pose.
+
+    Returns:
+        R flags: whether each increment was applied (not before the particles exist, nor
+        a non-finite increment).
+    """
+    applied = [
+        loc.poses is not None and bool(np.isfinite(u).all())
+        for loc, u in zip(localizers, odometry, strict=True)
+    ]
+    todo = [
+        (loc, np.asarray(u, dtype=np.float64))
+        for loc, u, a in zip(localizers, odometry, applied, strict=True)
+        if a
+    ]
+    groups: dict[int, list[tuple[Localizer, FloatArray]]] = {}
+    for loc, u in todo:
+        assert loc.poses is not None
+        groups.setdefault(loc.poses.shape[0], []).append((loc, u))
+    for group in groups.values():
+        locs = [loc for loc, _ in group]
+        poses = stack_poses([loc.poses for loc in locs])  # type: ignore[misc]
+        noise = np.empty_like(poses)
+        for r, loc in enumerate(locs):
+            loc.rng.standard_normal(out=noise[r])
+        sigmas = np.array(
+            [[c.sigma_xy, c.sigma_xy, c.sigma_theta] for c in (loc.config.odometry for loc in locs)]
+        )
+        moved = sample_motion_batch(
+            poses,
+            np.array([u for _, u in group]),
+            sigmas,
+            noise,
+            np.cos(poses[:, 2]),
+            np.sin(poses[:, 2]),
+        )
+        for r, (loc, u) in enumerate(group):
+            loc.poses = moved[r].T
+            loc._cos_sin = None
+            if loc._anchor is not None:
+                loc._anchor = compose(loc._anchor, u)
+    return applied
+
+
+def _by_count(work: Iterable[_Work]) -> list[list[_Work]]:
+    """The robots grouped by their particle count (the stacks of the batched phases)."""
+    groups: dict[int, list[_Work]] = {}
+    for w in work:
+        assert w.loc.poses is not None
+        groups.setdefault(w.loc.poses.shape[0], []).append(w)
+    return list(groups.values())
+
+
+def _weigh_landmarks(work: list[_Work]) -> None:
+    """Each robot's usable readings and their joint log-likelihood ``w.ll`` (N,)."""
+    batched = []
+    for w in work:
+        loc, rd = w.loc, w.readings
+        assert loc.poses is not None
+        keep = (rd.index >= 0) & np.isfinite(rd.z).all(axis=1)
+        w.index, w.z = rd.index[keep], rd.z[keep]
+        w.reading = None if rd.reading is None else rd.reading[keep]
+        w.lm_xy = loc.landmarks.xy[w.index]
+        n_rows = w.z.shape[0]
+        if n_rows == 0:
+            w.ll = np.zeros(loc.poses.shape[0])
+            continue
+        sensor = loc.config.sensor
+        distinct = w.reading is None or group_rows(w.reading)[1].shape[0] == n_rows
+        if distinct and sensor.outlier_prob > 0.0:
+            w.n_readings = n_rows
+            batched.append(w)
+        elif w.reading is None:
+            w.ll = log_likelihood(loc.poses, w.lm_xy, w.z, sensor, cos_sin=w.cos_sin)
+            w.n_readings = n_rows
+        else:
+            w.ll, w.n_readings = loc._ambiguous_log_likelihood(
+                loc.poses, w.lm_xy, w.z, w.reading, w.cos_sin
+            )
+    for group in _by_count(batched):
+        k = max(w.n_readings for w in group)
+        lm_xy, mask = pad_rows([w.lm_xy for w in group], k)  # type: ignore[misc]
+        z, _ = pad_rows([w.z for w in group], k)  # type: ignore[misc]
+        cs = [w.cos_sin for w in group]
+        ll = landmark_log_likelihood_batch(
+            stack_poses([w.loc.poses for w in group]),  # type: ignore[misc]
+            np.array([c[0] for c in cs]),  # type: ignore[index]
+            np.array([c[1] for c in cs]),  # type: ignore[index]
+            lm_xy,
+            z,
+            mask,
+            [w.loc.config.sensor for w in group],
+        )
+        for r, w in enumerate(group):
+            w.ll = ll[r]
+
+
+def _observe(w: _Work) -> None:
+    """The fit of the readings, what the cloud explains, the streaks, the beacon likelihood
+    and the tempering: the step's unnormalized log-weights ``w.log_w``."""
+    loc, cfg = w.loc, w.loc.config
+    poses, ll, z, lm_xy, reading = loc.poses, w.ll, w.z, w.lm_xy, w.reading
+    assert poses is not None and ll is not None and z is not None and lm_xy is not None
+    if z.shape[0] > 0:
+        n_readings = w.n_readings
+        fit = observation_fit(ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading)
+        w.fit = fit
+        loc._fit_ema = fit if loc._fit_ema is None else 0.7 * loc._fit_ema + 0.3 * fit
+        explained = True
+        if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
+            tight = explained_by_pose(poses[int(np.argmax(ll))], lm_xy, z, cfg.sensor)
+            either = tight
+            if not tight.all():  # the cloud's Gaussian may explain what its best particle does not
+                prior = estimate_weighted(poses, np.exp(loc.log_w), cos_sin=w.cos_sin)
+                either = tight.copy()
+                either[~tight] = explained_by_gaussian(
+                    prior.mean, prior.cov, lm_xy[~tight], z[~tight], cfg.sensor
+                )
+            # (with ambiguous readings a row is one hypothesis: count per reading)
+            n_either = min(int(either.sum()), n_readings)
+            explained = 2 * n_either >= n_readings
+            # trust is earned by a particle that explains the frame, not by a belief
+            # so wide that it explains anything
+            loc._trusted = loc._trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
+            assert w.index is not None
+            persistent = loc._track_unexplained(w.index, either, reading)
+            explained = explained and not persistent
+        w.explained = explained
+        loc._surprise_streak = 0 if explained else loc._surprise_streak + 1
+    if cfg.beacon_likelihood and len(loc.beacons) > 0:
+        ll = ll + beacon_log_likelihood(
+            poses[:, :2],
+            loc.beacons,
+            w.detections.detected,
+            w.detections.rssi,
+            ir=cfg.ir,
+            radio=cfg.radio,
+        )
+    if cfg.temper_ess_fraction is not None and w.fit is not None:
+        ll = ll * tempering(loc.log_w, ll, cfg.temper_ess_fraction)
+    w.log_w = loc.log_w + ll
+
+
+def _normalize(work: list[_Work]) -> None:
+    """Normalize the log-weights (batched); a cloud whose weights are all zero, NaN or
+    +inf starts over (re-seeded)."""
+    finite = []
+    for w in work:
+        assert w.log_w is not None
+        if np.isfinite(w.log_w.max()):
+            finite.append(w)
+        else:  # a NaN or +inf weight, or every particle ruled out: start over
+            w.reseeded = w.reseeded or "non-finite or all-zero weights"
+            w.initialized = w.loc._initialize(w.detections)
+            w.cos_sin, w.fit = None, None
+    for group in _by_count(finite):
+        log_w = normalize_log_weights_batch(np.array([w.log_w for w in group]))
+        weights = np.exp(log_w)
+        ess = 1.0 / np.vecdot(weights, weights)
+        for r, w in enumerate(group):
+            w.loc.log_w, w.w, w.ess = log_w[r], weights[r], float(ess[r])
+    for w in work:
+        if w.w is None:
+            w.w = np.exp(w.loc.log_w)
+            w.ess = 1.0 / float(np.dot(w.w, w.w))
+
+
+def _plan_recovery(w: _Work) -> None:
+    """How many particles to replace (sensor resetting, augmented MCL): ``w.n_inject``."""
+    loc, cfg, fit = w.loc, w.loc.config, w.fit
+    inject_fraction = 0.0
+    if fit is not None:
+        if cfg.augmented_mcl:
+            inject_fraction = loc._mcl.update(fit)
+        if cfg.sensor_resetting and fit < cfg.reset_fit_threshold:
+            srl = cfg.max_reset_fraction * (1.0 - fit / cfg.reset_fit_threshold)
+            inject_fraction = max(inject_fraction, srl)
+    if loc._trusted and loc._surprise_streak < cfg.reset_after_frames:
+        # a cloud that has explained readings before is kept until the readings have
+        # contradicted it for a while (a fresh cloud has nothing to keep)
+        inject_fraction = 0.0
+    w.n_inject = round(min(inject_fraction, cfg.max_reset_fraction) * cfg.n_particles)
+
+
+def _resample(work: list[_Work]) -> None:
+    """Resample (Table 1, second loop), with injection where asked; systematic resampling
+    of robots of one particle count to one target count is batched."""
+    batched: dict[tuple[int, int], list[tuple[_Work, float]]] = {}
+    for w in work:
+        loc, cfg = w.loc, w.loc.config
+        poses, weights = loc.poses, w.w
+        assert poses is not None and weights is not None
+        n, n_target = poses.shape[0], cfg.n_particles
+        if w.n_inject > 0:  # fewer (none) when the readings contradict the beacons
+            assert w.lm_xy is not None and w.z is not None
+            new = loc._injection_poses(w.n_inject, w.lm_xy, w.z, w.detections, reading=w.reading)
+            w.n_inject = new.shape[0]
+            if w.n_inject > 0:
+                keep_idx = systematic_resample(weights, n_target - w.n_inject, loc.rng)
+                loc.poses = as_particles(np.concatenate([poses[keep_idx], new]))
+                loc.log_w = np.full(n_target, -np.log(n_target))
+                w.cos_sin, w.resampled = None, True
+                continue
+        if w.ess < cfg.resample_ess_fraction * n:
+            assert w.cos_sin is not None
+            w.resampled = True
+            if cfg.kld is not None:
+                idx = kld_resample(poses, weights, n_target, cfg.kld, loc.rng)
+                _gathered(w, poses.T[:, idx], idx)
+            else:
+                batched.setdefault((n, n_target), []).append((w, loc.rng.random()))
+    for (_, n_target), group in batched.items():
+        idx = systematic_resample_batch(
+            np.array([w.w for w, _ in group]), n_target, np.array([u for _, u in group])
+        )
+        poses = np.take_along_axis(
+            stack_poses([w.loc.poses for w, _ in group]),  # type: ignore[misc]
+            idx[:, None, :],
+            axis=2,
+        )
+        for r, (w, _) in enumerate(group):
+            _gathered(w, poses[r], idx[r])
+
+
+def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:
+    """Install resampled particles ``poses`` (3, n) drawn by indices ``idx`` (n,)."""
+    assert w.cos_sin is not None
+    w.loc.poses = np.ascontiguousarray(poses).T
+    w.loc.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
+    w.cos_sin = (w.cos_sin[0][idx], w.cos_sin[1][idx])
+
+
+def _estimate(work: list[_Work]) -> None:
+    """The estimate of each robot's set (batched), moved to its densest mode when the
+    strategy says so (per robot)."""
+    for group in _by_count(work):
+        poses = stack_poses([w.loc.poses for w in group])  # type: ignore[misc]
+        weights = np.empty((len(group), poses.shape[2]))
+        for r, w in enumerate(group):
+            n = w.loc.log_w.shape[0]
+            weights[r] = np.full(n, 1.0 / n) if w.resampled else w.w
+        ests = estimate_batch(poses, weights, np.cos(poses[:, 2]), np.sin(poses[:, 2]))
+        for w, est in zip(group, ests, strict=True):
+            w.estimate = w.loc._report(est)
+
+
+def _finish(w: _Work) -> StepResult:
+    """The last guard, consistency control (b) and health: the robot's StepResult."""
+    loc, cfg, det = w.loc, w.loc.config, w.detections
+    est = w.estimate
+    assert est is not None
+    reseeded, initialized, cos_sin = w.reseeded, w.initialized, w.cos_sin
+    if not _finite_estimate(est):  # a last guard: never report a non-finite pose
+        reseeded = reseeded or "non-finite estimate"
+        initialized = loc._initialize(det)
+        cos_sin = None
+        est = loc._estimate(None, None)
+    loc._cos_sin = cos_sin
+    # --- (b) consistency control
+    respread = None
+    wants_respread = False
+    k = -1
+    if cfg.beacon_respread and bool(det.detected.any()) and reseeded is None:
+        k = loc._detected_beacon(det, near=est.mean)
+        wants_respread = (
+            est.position_std > cfg.respread_threshold * float(loc.beacons.radius[k])
+            and loc._contradicts(k, w.n_inject)
+            and not (cfg.respread_yields_to_landmarks and w.fit is not None and w.explained)
+        )
+    loc._respread_streak = loc._respread_streak + 1 if wants_respread else 0
+    if wants_respread and loc._respread_streak >= cfg.respread_after:
+        loc._respread(k, cfg.respread_fraction)
+        loc._cos_sin = None
+        loc._respread_streak = 0
+        respread = loc.beacons.ids[k]
+
+    health = (
+        Health.LOST
+        if reseeded is not None
+        else classify_health(
+            position_std=est.position_std,
+            fit=loc._fit_ema,
+            ess_fraction=est.ess / max(loc.log_w.shape[0], 1),
+            config=cfg.health,
+        )
+    )
+    if loc._surprise_streak >= max(cfg.reset_after_frames, 1):
+        health = Health.LOST  # the readings have contradicted the cloud for a while
+    elif not w.explained and health is Health.TRACKING:
+        health = Health.UNCERTAIN
+    return StepResult(
+        estimate=est,
+        health=health,
+        n_particles=int(loc.log_w.shape[0]),
+        fit=w.fit,
+        initialized=initialized,
+        respread=respread,
+        reseeded=reseeded,
+        injected=w.n_inject,
+        resampled=w.resampled,
+    )
+
+
+def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
+    """The largest β in (0, 1] with ESS(log_w + β ll) >= ``ess_fraction`` × N, to 1/64 in
+    log2 β (β = 1 when the full likelihood keeps the ESS there). Non-finite weights give
+    1: the caller's own guard handles them."""
+    n = log_w.shape[0]
+    target = ess_fraction * n
+
+    def ess(beta: float) -> float:
+        lw = log_w + beta * ll
+        lw = lw - lw.max()
+        w = np.exp(lw)
+        return float(w.sum() ** 2 / np.dot(w, w))
+
+    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()) or ess(1.0) >= target:
+        return 1.0
+    lo, hi = -20.0, 0.0  # log2 β: the ESS at β = 2^-20 is that of the prior, about N
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if ess(2.0**mid) >= target:
+            lo = mid
+        else:
+            hi = mid
+    return float(2.0**lo)
+
+
+def _finite_estimate(est: PoseEstimate) -> bool:
+    return bool(
+        np.isfinite(est.mean).all()
+        and np.isfinite(est.cov).all()
+        and np.isfinite(est.position_std)
+        and np.isfinite(est.heading_std)
+    )
