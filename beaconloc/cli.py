@@ -80,6 +80,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "particle-filter step time against particle count",
     ),
+    "batch": (
+        "beaconloc.experiments.bench_batch",
+        "add_arguments",
+        "run",
+        "filter CPU per robot-frame: K robots stepped one by one against one batched call",
+    ),
     "service": (
         "beaconloc.experiments.bench_service",
         "add_arguments",
