@@ -26,9 +26,9 @@ batch is bit for bit the one it gets alone (``tests/test_batch.py``).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
@@ -54,6 +54,8 @@ from .types import FloatArray, IntArray
 
 if TYPE_CHECKING:
     from .localizer import Localizer
+
+_T = TypeVar("_T")
 
 
 @dataclass(eq=False)
@@ -172,11 +174,7 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
         for loc, u, a in zip(localizers, odometry, applied, strict=True)
         if a
     ]
-    groups: dict[int, list[tuple[Localizer, FloatArray]]] = {}
-    for loc, u in todo:
-        assert loc.poses is not None
-        groups.setdefault(loc.poses.shape[0], []).append((loc, u))
-    for group in groups.values():
+    for group in _stacks(todo, lambda t: (t[0].poses.shape[0],)):  # type: ignore[union-attr]
         locs = [loc for loc, _ in group]
         poses = stack_poses([loc.poses for loc in locs])  # type: ignore[misc]
         noise = np.empty_like(poses)
@@ -201,13 +199,35 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
     return applied
 
 
+STACK_PARTICLES = 4096
+"""The batched kernels run over stacks of at most this many particles in all (and at least
+one robot): a stack's temporaries stay in the core's cache, where a stack of every robot
+of a large batch would make each kernel wait on memory (measured: 64 robots of 1000
+particles in one stack cost twice the time per robot of stacks of 8)."""
+
+
+def _stacks(items: Iterable[_T], key: Callable[[_T], tuple[int, ...]]) -> list[list[_T]]:
+    """``items`` grouped by ``key`` (its first entry the particle count) and cut into
+    stacks of at most :data:`STACK_PARTICLES` particles: the stacks of the batched phases."""
+    groups: dict[tuple[int, ...], list[_T]] = {}
+    for item in items:
+        groups.setdefault(key(item), []).append(item)
+    return [
+        group[i : i + size]
+        for k, group in groups.items()
+        for size in [max(1, STACK_PARTICLES // max(k[0], 1))]
+        for i in range(0, len(group), size)
+    ]
+
+
+def _count(w: _Work) -> tuple[int]:
+    assert w.loc.poses is not None
+    return (w.loc.poses.shape[0],)
+
+
 def _by_count(work: Iterable[_Work]) -> list[list[_Work]]:
-    """The robots grouped by their particle count (the stacks of the batched phases)."""
-    groups: dict[int, list[_Work]] = {}
-    for w in work:
-        assert w.loc.poses is not None
-        groups.setdefault(w.loc.poses.shape[0], []).append(w)
-    return list(groups.values())
+    """The robots in stacks of one particle count (see :func:`_stacks`)."""
+    return _stacks(work, _count)
 
 
 def _weigh_landmarks(work: list[_Work]) -> None:
@@ -344,7 +364,7 @@ def _plan_recovery(w: _Work) -> None:
 def _resample(work: list[_Work]) -> None:
     """Resample (Table 1, second loop), with injection where asked; systematic resampling
     of robots of one particle count to one target count is batched."""
-    batched: dict[tuple[int, int], list[tuple[_Work, float]]] = {}
+    batched: list[tuple[_Work, float]] = []
     for w in work:
         loc, cfg = w.loc, w.loc.config
         poses, weights = loc.poses, w.w
@@ -367,8 +387,9 @@ def _resample(work: list[_Work]) -> None:
                 idx = kld_resample(poses, weights, n_target, cfg.kld, loc.rng)
                 _gathered(w, poses.T[:, idx], idx)
             else:
-                batched.setdefault((n, n_target), []).append((w, loc.rng.random()))
-    for (_, n_target), group in batched.items():
+                batched.append((w, loc.rng.random()))
+    for group in _stacks(batched, lambda t: (t[0].loc.poses.shape[0], t[0].loc.config.n_particles)):  # type: ignore[union-attr]
+        n_target = group[0][0].loc.config.n_particles
         idx = systematic_resample_batch(
             np.array([w.w for w, _ in group]), n_target, np.array([u for _, u in group])
         )

@@ -19,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .landmark_model import RangeBearingSensor, _log_terms
 from .particles import PoseEstimate
@@ -117,6 +118,9 @@ def landmark_log_likelihood_batch(
         assert log_floor is not None, "outlier_prob must be > 0 in a batch"
         shift[r] = np.asarray(log_gauss - log_floor, dtype=f32)
         floor[r] = f32(log_floor)
+    # One value for the whole batch where every robot has the same (the common case): a
+    # scalar operand is several times faster than a broadcast column, and exact the same.
+    factor, kap, sh, fl = (_scalar_if_uniform(a) for a in (inv_sr2, kappa2, shift, floor))
     # The squared residuals (landmark_model._mahalanobis_sq), (R, K, N).
     x = poses[:, 0].astype(f32)[:, None, :]
     y = poses[:, 1].astype(f32)[:, None, :]
@@ -138,18 +142,24 @@ def landmark_log_likelihood_batch(
     cos_e /= np.maximum(rr, f32(1e-9))
     er = rr - zr
     d2 = er * er
-    d2 *= inv_sr2[:, :, None]
+    d2 *= factor if np.isscalar(factor) else factor[:, :, None]  # type: ignore[index]
     one_minus = f32(1.0) - cos_e
-    one_minus *= kappa2
+    one_minus *= kap
     d2 += one_minus
     # The per-reading log of the mixture (landmark_model._per_reading_log).
     t = d2 * f32(-0.5)
-    t += shift[:, :, None]
+    t += sh if np.isscalar(sh) else sh[:, :, None]  # type: ignore[index]
     np.exp(t, out=t)
     np.log1p(t, out=t)
-    t += floor
+    t += fl
     t[~mask] = 0.0
     return np.asarray(t.sum(axis=1, dtype=np.float64))
+
+
+def _scalar_if_uniform(a: NDArray[np.float32]) -> np.float32 | NDArray[np.float32]:
+    """``a``'s one value if all its entries are equal, else ``a``."""
+    first = a.flat[0]
+    return first if bool((a == first).all()) else a
 
 
 def normalize_log_weights_batch(log_w: FloatArray) -> FloatArray:
