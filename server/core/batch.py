@@ -34,6 +34,7 @@ import numpy as np
 
 from .batch_kernels import (
     estimate_batch,
+    ir_beacon_log_likelihood_batch,
     landmark_log_likelihood_batch,
     normalize_log_weights_batch,
     pad_rows,
@@ -74,6 +75,7 @@ class _Work:
     lm_xy: FloatArray | None = None
     reading: IntArray | None = None
     ll: FloatArray | None = None
+    beacon_ll: FloatArray | None = None
     n_readings: int = 0
     fit: float | None = None
     explained: bool = True
@@ -143,8 +145,10 @@ def step_batch(
         for r, w in enumerate(group):
             w.cos_sin = (cos[r], sin[r])
     _weigh_landmarks(work)
+    _weigh_beacons(work)
     for w in work:
         _observe(w)
+    _temper(work)
     _normalize(work)
     for w in work:
         _plan_recovery(w)
@@ -191,11 +195,16 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
             np.cos(poses[:, 2]),
             np.sin(poses[:, 2]),
         )
-        for r, (loc, u) in enumerate(group):
+        for r, loc in enumerate(locs):
             loc.poses = moved[r].T
             loc._cos_sin = None
-            if loc._anchor is not None:
-                loc._anchor = compose(loc._anchor, u)
+    anchored = [(loc, u) for loc, u in todo if loc._anchor is not None]
+    if anchored:  # the mode estimate's prior moves with the odometry
+        moved_anchors = compose(
+            np.array([loc._anchor for loc, _ in anchored]), np.array([u for _, u in anchored])
+        )
+        for (loc, _), anchor in zip(anchored, moved_anchors, strict=True):
+            loc._anchor = anchor
     return applied
 
 
@@ -274,6 +283,36 @@ def _weigh_landmarks(work: list[_Work]) -> None:
             w.ll = ll[r]
 
 
+def _weigh_beacons(work: list[_Work]) -> None:
+    """The beacon likelihood ``w.beacon_ll`` (N,) of the robots whose strategy uses it:
+    batched where the beacons near a robot's particles are IR discs, else per robot."""
+    todo = [w for w in work if w.loc.config.beacon_likelihood and len(w.loc.beacons) > 0]
+    alone = []
+    for group in _by_count(todo):
+        ll = ir_beacon_log_likelihood_batch(
+            stack_poses([w.loc.poses for w in group]),  # type: ignore[misc]
+            [w.loc.beacons for w in group],
+            [w.detections.detected for w in group],
+            [w.loc.config.ir for w in group],
+        )
+        if ll is None:
+            alone.extend(group)
+            continue
+        for r, w in enumerate(group):
+            w.beacon_ll = ll[r]
+    for w in alone:
+        assert w.loc.poses is not None
+        cfg = w.loc.config
+        w.beacon_ll = beacon_log_likelihood(
+            w.loc.poses[:, :2],
+            w.loc.beacons,
+            w.detections.detected,
+            w.detections.rssi,
+            ir=cfg.ir,
+            radio=cfg.radio,
+        )
+
+
 def _observe(w: _Work) -> None:
     """The fit of the readings, what the cloud explains, the streaks, the beacon likelihood
     and the tempering: the step's unnormalized log-weights ``w.log_w``."""
@@ -306,18 +345,31 @@ def _observe(w: _Work) -> None:
             explained = explained and not persistent
         w.explained = explained
         loc._surprise_streak = 0 if explained else loc._surprise_streak + 1
-    if cfg.beacon_likelihood and len(loc.beacons) > 0:
-        ll = ll + beacon_log_likelihood(
-            poses[:, :2],
-            loc.beacons,
-            w.detections.detected,
-            w.detections.rssi,
-            ir=cfg.ir,
-            radio=cfg.radio,
-        )
-    if cfg.temper_ess_fraction is not None and w.fit is not None:
-        ll = ll * tempering(loc.log_w, ll, cfg.temper_ess_fraction)
-    w.log_w = loc.log_w + ll
+    if w.beacon_ll is not None:
+        ll = ll + w.beacon_ll
+    w.ll = ll
+
+
+def _temper(work: list[_Work]) -> None:
+    """Temper the likelihood where the strategy asks and the full one would leave the ESS
+    below its fraction (see :func:`tempering`: the ESS at β = 1 is batched, the search for
+    β runs per robot); the step's unnormalized log-weights ``w.log_w``."""
+    todo = [w for w in work if w.loc.config.temper_ess_fraction is not None and w.fit is not None]
+    for group in _by_count(todo):
+        log_w = np.array([w.loc.log_w for w in group])
+        ll = np.array([w.ll for w in group])
+        finite = np.isfinite(ll).all(axis=1) & np.isfinite(log_w).all(axis=1)
+        lw = log_w + 1.0 * ll
+        lw = lw - lw.max(axis=1)[:, None]
+        weights = np.exp(lw)
+        ess = weights.sum(axis=1) ** 2 / np.vecdot(weights, weights)
+        for r, w in enumerate(group):
+            frac = w.loc.config.temper_ess_fraction
+            assert frac is not None and w.ll is not None
+            if finite[r] and not ess[r] >= frac * log_w.shape[1]:
+                w.ll = w.ll * tempering(w.loc.log_w, w.ll, frac)
+    for w in work:
+        w.log_w = w.loc.log_w + w.ll
 
 
 def _normalize(work: list[_Work]) -> None:

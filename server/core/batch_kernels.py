@@ -21,9 +21,11 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from .beacon_model import IrBeaconModel
 from .landmark_model import RangeBearingSensor, _log_terms
+from .maps import BeaconMap
 from .particles import PoseEstimate
-from .types import BoolArray, FloatArray, IndexArray
+from .types import BoolArray, FloatArray, IndexArray, IntArray
 
 _TWO_PI = 2.0 * np.pi
 _F32 = np.float32
@@ -241,3 +243,69 @@ def pad_rows(rows: Sequence[FloatArray], k: int) -> tuple[FloatArray, BoolArray]
         out[r, : a.shape[0]] = a
         mask[r, : a.shape[0]] = True
     return out, mask
+
+
+def ir_beacon_log_likelihood_batch(
+    poses: FloatArray,
+    beacons: Sequence[BeaconMap],
+    detected: Sequence[BoolArray],
+    models: Sequence[IrBeaconModel],
+) -> FloatArray | None:
+    """:func:`~server.core.beacon_model.beacon_log_likelihood` of R robots whose beacons
+    near their particles are all IR beacons (discs); None if a robot has a radio beacon
+    near its particles (the caller weighs that robot alone).
+
+    Args:
+        poses: (R, 3, N) particles, world frame.
+        beacons: R beacon maps (B_r beacons each, world frame).
+        detected: R detection flags (B_r,), in each map's order.
+        models: R IR detection models.
+
+    Returns:
+        (R, N) log-likelihoods of each robot's detections and non-detections, up to a
+        constant per robot: an IR disc clear of every particle is skipped, and so is a
+        beacon whose likelihood is not finite.
+    """
+    x, y = poses[:, 0], poses[:, 1]
+    lo_x, hi_x, lo_y, hi_y = x.min(axis=1), x.max(axis=1), y.min(axis=1), y.max(axis=1)
+    rows: list[IntArray] = []
+    for r, b in enumerate(beacons):
+        # Distance from each beacon to the particles' bounding box.
+        gap = np.hypot(
+            np.maximum(np.maximum(lo_x[r] - b.xy[:, 0], b.xy[:, 0] - hi_x[r]), 0.0),
+            np.maximum(np.maximum(lo_y[r] - b.xy[:, 1], b.xy[:, 1] - hi_y[r]), 0.0),
+        )
+        relevant = b.is_radio | (gap <= b.radius + 20.0 * models[r].edge_width)
+        if b.is_radio[relevant].any():
+            return None
+        rows.append(np.flatnonzero(relevant))
+    out = np.zeros(x.shape)
+    n_slots = max((k.shape[0] for k in rows), default=0)
+    if n_slots == 0:
+        return out
+    # slot j of robot r is its j-th relevant beacon (or padding, which adds 0)
+    used = np.zeros((len(rows), n_slots), dtype=bool)
+    bxy = np.zeros((len(rows), n_slots, 2))
+    radius = np.ones((len(rows), n_slots))
+    det = np.zeros((len(rows), n_slots), dtype=bool)
+    for r, k in enumerate(rows):
+        used[r, : k.shape[0]] = True
+        bxy[r, : k.shape[0]] = beacons[r].xy[k]
+        radius[r, : k.shape[0]] = beacons[r].radius[k]
+        det[r, : k.shape[0]] = detected[r][k]
+    edge = np.array([m.edge_width for m in models])[:, None]
+    hit = np.array([1.0 - m.miss_rate for m in models])[:, None]
+    false = np.array([m.false_rate for m in models])[:, None]
+    for j in range(n_slots):
+        d = np.hypot(x - bxy[:, j, 0, None], y - bxy[:, j, 1, None])
+        with np.errstate(all="ignore"):  # overflow is handled below, not warned about
+            # beacon_model.ir_detection_probability
+            arg = np.clip((radius[:, j, None] - d) / edge, -50.0, 50.0)
+            inside = 1.0 / (1.0 + np.exp(-arg))
+            p = inside * hit + (1.0 - inside) * false
+            term = np.log(np.where(det[:, j, None], p, 1.0 - p))
+        # A beacon whose parameters make its likelihood overflow (or NaN) says nothing
+        # usable: it is left out rather than allowed to poison every weight.
+        ok = used[:, j] & np.isfinite(term).all(axis=1)
+        out += np.where(ok[:, None], term, 0.0)
+    return out
