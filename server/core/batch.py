@@ -265,6 +265,7 @@ def _weigh_landmarks(work: list[_Work]) -> None:
             w.ll, w.n_readings = loc._ambiguous_log_likelihood(
                 loc.poses, w.lm_xy, w.z, w.reading, w.cos_sin
             )
+    batched.sort(key=lambda w: w.n_readings)  # (less padding in each stack)
     for group in _by_count(batched):
         k = max(w.n_readings for w in group)
         lm_xy, mask = pad_rows([w.lm_xy for w in group], k)  # type: ignore[misc]

@@ -25,7 +25,7 @@ from .beacon_model import IrBeaconModel
 from .landmark_model import RangeBearingSensor, _log_terms
 from .maps import BeaconMap
 from .particles import PoseEstimate
-from .types import BoolArray, FloatArray, IndexArray, IntArray
+from .types import BoolArray, FloatArray, IndexArray
 
 _TWO_PI = 2.0 * np.pi
 _F32 = np.float32
@@ -104,25 +104,7 @@ def landmark_log_likelihood_batch(
         (R, N) float64; 0 for a robot without readings.
     """
     f32 = _F32
-    n_robots, k = mask.shape
-    inv_sr2 = np.empty((n_robots, k), dtype=f32)
-    kappa2 = np.empty((n_robots, 1, 1), dtype=f32)
-    shift = np.empty((n_robots, k), dtype=f32)
-    floor = np.empty((n_robots, 1, 1), dtype=f32)
-    for r, sensor in enumerate(sensors):
-        zr_r = z[r, :, 0]
-        if sensor.sigma_range_per_m == 0.0:
-            inv_sr2[r] = f32(1.0 / sensor.sigma_range**2)
-        else:  # one sigma per reading, at its measured range
-            inv_sr2[r] = (1.0 / sensor.range_sigmas(zr_r) ** 2).astype(f32)
-        kappa2[r] = f32(2.0 / sensor.sigma_bearing**2)
-        log_gauss, log_floor = _log_terms(sensor, zr_r)
-        assert log_floor is not None, "outlier_prob must be > 0 in a batch"
-        shift[r] = np.asarray(log_gauss - log_floor, dtype=f32)
-        floor[r] = f32(log_floor)
-    # One value for the whole batch where every robot has the same (the common case): a
-    # scalar operand is several times faster than a broadcast column, and exact the same.
-    factor, kap, sh, fl = (_scalar_if_uniform(a) for a in (inv_sr2, kappa2, shift, floor))
+    factor, kap, sh, fl = _sensor_terms(sensors, z[:, :, 0])
     # The squared residuals (landmark_model._mahalanobis_sq), (R, K, N).
     x = poses[:, 0].astype(f32)[:, None, :]
     y = poses[:, 1].astype(f32)[:, None, :]
@@ -156,6 +138,43 @@ def landmark_log_likelihood_batch(
     t += fl
     t[~mask] = 0.0
     return np.asarray(t.sum(axis=1, dtype=np.float64))
+
+
+def _sensor_terms(
+    sensors: Sequence[RangeBearingSensor], measured_range: FloatArray
+) -> tuple[np.float32 | NDArray[np.float32], ...]:
+    """The likelihood's per-robot constants, float32: 1/σ_r² (R, K), 2/σ_b² (R, 1, 1), the
+    log peak over the log floor (R, K) and the log floor (R, 1, 1), each one scalar where
+    every robot has the same (the common case: a scalar operand is several times faster
+    than a broadcast column, and exactly the same)."""
+    f32 = _F32
+    first = sensors[0]
+    if first.sigma_range_per_m == 0.0 and all(s == first for s in sensors):
+        log_gauss, log_floor = _log_terms(first)
+        assert log_floor is not None, "outlier_prob must be > 0 in a batch"
+        return (
+            f32(1.0 / first.sigma_range**2),
+            f32(2.0 / first.sigma_bearing**2),
+            f32(log_gauss - log_floor),
+            f32(log_floor),
+        )
+    n_robots, k = measured_range.shape
+    inv_sr2 = np.empty((n_robots, k), dtype=f32)
+    kappa2 = np.empty((n_robots, 1, 1), dtype=f32)
+    shift = np.empty((n_robots, k), dtype=f32)
+    floor = np.empty((n_robots, 1, 1), dtype=f32)
+    for r, sensor in enumerate(sensors):
+        zr_r = measured_range[r]
+        if sensor.sigma_range_per_m == 0.0:
+            inv_sr2[r] = f32(1.0 / sensor.sigma_range**2)
+        else:  # one sigma per reading, at its measured range
+            inv_sr2[r] = (1.0 / sensor.range_sigmas(zr_r) ** 2).astype(f32)
+        kappa2[r] = f32(2.0 / sensor.sigma_bearing**2)
+        log_gauss, log_floor = _log_terms(sensor, zr_r)
+        assert log_floor is not None, "outlier_prob must be > 0 in a batch"
+        shift[r] = np.asarray(log_gauss - log_floor, dtype=f32)
+        floor[r] = f32(log_floor)
+    return tuple(_scalar_if_uniform(a) for a in (inv_sr2, kappa2, shift, floor))
 
 
 def _scalar_if_uniform(a: NDArray[np.float32]) -> np.float32 | NDArray[np.float32]:
@@ -268,17 +287,24 @@ def ir_beacon_log_likelihood_batch(
     """
     x, y = poses[:, 0], poses[:, 1]
     lo_x, hi_x, lo_y, hi_y = x.min(axis=1), x.max(axis=1), y.min(axis=1), y.max(axis=1)
-    rows: list[IntArray] = []
-    for r, b in enumerate(beacons):
-        # Distance from each beacon to the particles' bounding box.
-        gap = np.hypot(
-            np.maximum(np.maximum(lo_x[r] - b.xy[:, 0], b.xy[:, 0] - hi_x[r]), 0.0),
-            np.maximum(np.maximum(lo_y[r] - b.xy[:, 1], b.xy[:, 1] - hi_y[r]), 0.0),
-        )
-        relevant = b.is_radio | (gap <= b.radius + 20.0 * models[r].edge_width)
-        if b.is_radio[relevant].any():
-            return None
-        rows.append(np.flatnonzero(relevant))
+    # Distance from each beacon to its robot's particles' bounding box, all robots' beacons
+    # in one array.
+    counts = [len(b) for b in beacons]
+    owner = np.repeat(np.arange(len(beacons)), counts)
+    bx = np.concatenate([b.xy[:, 0] for b in beacons])
+    by = np.concatenate([b.xy[:, 1] for b in beacons])
+    gap = np.hypot(
+        np.maximum(np.maximum(lo_x[owner] - bx, bx - hi_x[owner]), 0.0),
+        np.maximum(np.maximum(lo_y[owner] - by, by - hi_y[owner]), 0.0),
+    )
+    edges = np.array([m.edge_width for m in models])
+    is_radio = np.concatenate([b.is_radio for b in beacons])
+    radii = np.concatenate([b.radius for b in beacons])
+    relevant = is_radio | (gap <= radii + 20.0 * edges[owner])
+    if is_radio[relevant].any():
+        return None
+    starts = np.cumsum([0, *counts])
+    rows = [np.flatnonzero(relevant[starts[r] : starts[r + 1]]) for r in range(len(beacons))]
     out = np.zeros(x.shape)
     n_slots = max((k.shape[0] for k in rows), default=0)
     if n_slots == 0:
