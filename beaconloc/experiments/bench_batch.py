@@ -83,7 +83,8 @@ def time_paths(
         make_robot(i, n_particles, strategy, repeats * (steps + warm)) for i in range(n_robots)
     ]
     alone, batch = [r[0] for r in robots], [r[1] for r in robots]
-    t_alone, t_batch = [], []
+    t_alone: list[float] = []
+    t_batch: list[float] = []
     k = 0
     for _ in range(repeats):
         for path in ("alone", "batch"):
@@ -106,6 +107,7 @@ def time_paths(
                     (t_alone if path == "alone" else t_batch).append(dt)
         k += steps + warm
     for a, b in zip(alone, batch, strict=True):  # the two paths stepped the same filters
+        assert a.poses is not None and b.poses is not None
         assert np.array_equal(a.poses, b.poses), "batched and one-by-one results differ"
     return np.array(t_alone), np.array(t_batch)
 

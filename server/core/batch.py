@@ -370,6 +370,7 @@ def _temper(work: list[_Work]) -> None:
             if finite[r] and not ess[r] >= frac * log_w.shape[1]:
                 w.ll = w.ll * tempering(w.loc.log_w, w.ll, frac)
     for w in work:
+        assert w.ll is not None
         w.log_w = w.loc.log_w + w.ll
 
 
