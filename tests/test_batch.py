@@ -11,14 +11,12 @@ import pytest
 
 from server.core.batch import predict_batch, step_batch
 from server.core.batch_kernels import (
-    estimate_batch,
+    ir_beacon_log_likelihood_batch,
     landmark_log_likelihood_batch,
-    normalize_log_weights_batch,
     pad_rows,
-    sample_motion_batch,
     stack_poses,
-    systematic_resample_batch,
 )
+from server.core.beacon_model import IrBeaconModel, beacon_log_likelihood
 from server.core.kld import KldConfig
 from server.core.landmark_model import RangeBearingSensor, log_likelihood, measure, visible
 from server.core.localizer import (
@@ -30,9 +28,14 @@ from server.core.localizer import (
     config_for_strategy,
 )
 from server.core.maps import BeaconMap, LandmarkMap
-from server.core.motion import OdometryNoise, motion_model, sample_motion_model
-from server.core.particles import estimate_weighted
-from server.core.resampling import normalize_log_weights, systematic_resample
+from server.core.motion import OdometryNoise, motion_model, sample_motion_batch, sample_motion_model
+from server.core.particles import estimate_batch, estimate_weighted
+from server.core.resampling import (
+    normalize_log_weights,
+    normalize_log_weights_batch,
+    systematic_resample,
+    systematic_resample_batch,
+)
 
 Frame = tuple[np.ndarray | None, LandmarkReadings, BeaconReadings]
 
@@ -256,3 +259,39 @@ def test_kernels_equal_the_single_robot_functions() -> None:
             alone.heading_std,
             alone.ess,
         )
+
+
+def test_ir_beacon_kernel_equals_beacon_log_likelihood() -> None:
+    g = np.random.default_rng(5)
+    n_robots, n = 4, 300
+    poses = [np.asfortranarray(g.normal([3.0, 3.0, 0.0], 1.5, (n, 3))) for _ in range(n_robots)]
+    maps = [
+        BeaconMap.from_arrays(
+            tuple(f"b{i}" for i in range(k)),
+            g.uniform(0, 8, (k, 2)),
+            g.uniform(0.5, 3, k),
+            ("ir",) * k,
+        )
+        for k in (1, 3, 0, 5)
+    ]
+    detected = [g.random(len(b)) < 0.5 for b in maps]
+    models = [IrBeaconModel(), IrBeaconModel(miss_rate=0.2, false_rate=0.05, edge_width=0.1)] * 2
+    got = ir_beacon_log_likelihood_batch(stack_poses(poses), maps, detected, models)
+    assert got is not None
+    for r in range(n_robots):
+        alone = beacon_log_likelihood(
+            poses[r][:, :2],
+            maps[r],
+            detected[r],
+            np.full(len(maps[r]), np.nan),
+            ir=models[r],
+            radio=LocalizerConfig().radio,
+        )
+        assert np.array_equal(got[r], alone)
+    radio = BeaconMap.from_arrays(("r",), [[3.0, 3.0]], [2.0], ("radio",))
+    assert (
+        ir_beacon_log_likelihood_batch(
+            stack_poses(poses[:1]), [radio], [np.ones(1, bool)], models[:1]
+        )
+        is None
+    )

@@ -26,37 +26,37 @@ batch is bit for bit the one it gets alone (``tests/test_batch.py``).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .batch_kernels import (
-    estimate_batch,
     ir_beacon_log_likelihood_batch,
     landmark_log_likelihood_batch,
-    normalize_log_weights_batch,
     pad_rows,
-    sample_motion_batch,
     stack_poses,
-    systematic_resample_batch,
 )
+from .batch_stacks import STACK_PARTICLES as STACK_PARTICLES
+from .batch_stacks import predict_batch as predict_batch
+from .batch_stacks import stacks
 from .beacon_model import beacon_log_likelihood
 from .health import Health, classify_health
 from .kld import kld_resample
 from .landmark_model import group_rows, log_likelihood
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
-from .particles import PoseEstimate, as_particles, estimate_weighted
+from .particles import PoseEstimate, as_particles, estimate_batch, estimate_weighted
 from .recovery import explained_by_gaussian, explained_by_pose, observation_fit
-from .resampling import systematic_resample
-from .se2 import compose
+from .resampling import (
+    normalize_log_weights_batch,
+    systematic_resample,
+    systematic_resample_batch,
+)
 from .types import FloatArray, IntArray
 
 if TYPE_CHECKING:
     from .localizer import Localizer
-
-_T = TypeVar("_T")
 
 
 @dataclass(eq=False)
@@ -157,78 +157,6 @@ def step_batch(
     return [_finish(w) for w in work]
 
 
-def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray]) -> list[bool]:
-    """The motion update alone for R filters (:meth:`Localizer.predict
-    <server.core.localizer.Localizer.predict>` is this on a batch of one).
-
-    Args:
-        localizers: R filters, each at most once.
-        odometry: R increments (dx, dy, dθ), (3,) each, robot frame of the previous pose.
-
-    Returns:
-        R flags: whether each increment was applied (not before the particles exist, nor
-        a non-finite increment).
-    """
-    applied = [
-        loc.poses is not None and bool(np.isfinite(u).all())
-        for loc, u in zip(localizers, odometry, strict=True)
-    ]
-    todo = [
-        (loc, np.asarray(u, dtype=np.float64))
-        for loc, u, a in zip(localizers, odometry, applied, strict=True)
-        if a
-    ]
-    for group in _stacks(todo, lambda t: (t[0].poses.shape[0],)):  # type: ignore[union-attr]
-        locs = [loc for loc, _ in group]
-        poses = stack_poses([loc.poses for loc in locs])  # type: ignore[misc]
-        noise = np.empty_like(poses)
-        for r, loc in enumerate(locs):
-            loc.rng.standard_normal(out=noise[r])
-        sigmas = np.array(
-            [[c.sigma_xy, c.sigma_xy, c.sigma_theta] for c in (loc.config.odometry for loc in locs)]
-        )
-        moved = sample_motion_batch(
-            poses,
-            np.array([u for _, u in group]),
-            sigmas,
-            noise,
-            np.cos(poses[:, 2]),
-            np.sin(poses[:, 2]),
-        )
-        for r, loc in enumerate(locs):
-            loc.poses = moved[r].T
-            loc._cos_sin = None
-    anchored = [(loc, u) for loc, u in todo if loc._anchor is not None]
-    if anchored:  # the mode estimate's prior moves with the odometry
-        moved_anchors = compose(
-            np.array([loc._anchor for loc, _ in anchored]), np.array([u for _, u in anchored])
-        )
-        for (loc, _), anchor in zip(anchored, moved_anchors, strict=True):
-            loc._anchor = anchor
-    return applied
-
-
-STACK_PARTICLES = 4096
-"""The batched kernels run over stacks of at most this many particles in all (and at least
-one robot): a stack's temporaries stay in the core's cache, where a stack of every robot
-of a large batch would make each kernel wait on memory (measured: 64 robots of 1000
-particles in one stack cost twice the time per robot of stacks of 8)."""
-
-
-def _stacks(items: Iterable[_T], key: Callable[[_T], tuple[int, ...]]) -> list[list[_T]]:
-    """``items`` grouped by ``key`` (its first entry the particle count) and cut into
-    stacks of at most :data:`STACK_PARTICLES` particles: the stacks of the batched phases."""
-    groups: dict[tuple[int, ...], list[_T]] = {}
-    for item in items:
-        groups.setdefault(key(item), []).append(item)
-    return [
-        group[i : i + size]
-        for k, group in groups.items()
-        for size in [max(1, STACK_PARTICLES // max(k[0], 1))]
-        for i in range(0, len(group), size)
-    ]
-
-
 def _count(w: _Work) -> tuple[int]:
     assert w.loc.poses is not None
     return (w.loc.poses.shape[0],)
@@ -236,7 +164,7 @@ def _count(w: _Work) -> tuple[int]:
 
 def _by_count(work: Iterable[_Work]) -> list[list[_Work]]:
     """The robots in stacks of one particle count (see :func:`_stacks`)."""
-    return _stacks(work, _count)
+    return stacks(work, _count)
 
 
 def _weigh_landmarks(work: list[_Work]) -> None:
@@ -442,7 +370,7 @@ def _resample(work: list[_Work]) -> None:
                 _gathered(w, poses.T[:, idx], idx)
             else:
                 batched.append((w, loc.rng.random()))
-    for group in _stacks(batched, lambda t: (t[0].loc.poses.shape[0], t[0].loc.config.n_particles)):  # type: ignore[union-attr]
+    for group in stacks(batched, lambda t: (t[0].loc.poses.shape[0], t[0].loc.config.n_particles)):  # type: ignore[union-attr]
         n_target = group[0][0].loc.config.n_particles
         idx = systematic_resample_batch(
             np.array([w.w for w, _ in group]), n_target, np.array([u for _, u in group])

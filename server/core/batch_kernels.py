@@ -22,10 +22,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .beacon_model import IrBeaconModel
-from .landmark_model import RangeBearingSensor, _log_terms
+from .landmark_model import (
+    RangeBearingSensor,
+    _log_terms,
+    mahalanobis_sq_batch,
+    mixture_log_batch,
+)
 from .maps import BeaconMap
-from .particles import PoseEstimate
-from .types import BoolArray, FloatArray, IndexArray
+from .types import BoolArray, FloatArray
 
 _TWO_PI = 2.0 * np.pi
 _F32 = np.float32
@@ -36,42 +40,6 @@ def stack_poses(poses: Sequence[FloatArray]) -> FloatArray:
     out = np.empty((len(poses), 3, poses[0].shape[0]))
     for r, p in enumerate(poses):
         out[r] = p.T
-    return out
-
-
-def sample_motion_batch(
-    poses: FloatArray,
-    odometry: FloatArray,
-    sigmas: FloatArray,
-    noise: FloatArray,
-    cos: FloatArray,
-    sin: FloatArray,
-) -> FloatArray:
-    """Draw ``x_k ~ p(x_k | x_{k-1}, u)`` for every particle of R robots (Table 1, step 1).
-
-    Args:
-        poses: (R, 3, N) particles at k-1, world frame.
-        odometry: (R, 3) each robot's increment (dx, dy, dθ), robot frame of pose k-1.
-        sigmas: (R, 3) each robot's noise sigmas (σ_xy, σ_xy, σ_θ) (its ``OdometryNoise``).
-        noise: (R, 3, N) standard normal draws, each robot's from its own generator (as
-            :func:`~server.core.motion.sample_motion_model` draws them); overwritten.
-        cos, sin: (R, N) cos and sin of the headings at k-1.
-
-    Returns:
-        (R, 3, N) the moved particles, headings wrapped into (-π, π].
-    """
-    e = noise
-    for i in range(3):
-        e[:, i] *= sigmas[:, i, None]
-        e[:, i] += odometry[:, i, None]
-    out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + cos * e[:, 0] - sin * e[:, 1]
-    out[:, 1] = poses[:, 1] + sin * e[:, 0] + cos * e[:, 1]
-    t = poses[:, 2] + e[:, 2]
-    # Cheap wrap into (-pi, pi]: the increment is small, so one fold suffices.
-    t -= _TWO_PI * (t > np.pi)
-    t += _TWO_PI * (t <= -np.pi)
-    out[:, 2] = t
     return out
 
 
@@ -103,39 +71,9 @@ def landmark_log_likelihood_batch(
     Returns:
         (R, N) float64; 0 for a robot without readings.
     """
-    f32 = _F32
     factor, kap, sh, fl = _sensor_terms(sensors, z[:, :, 0])
-    # The squared residuals (landmark_model._mahalanobis_sq), (R, K, N).
-    x = poses[:, 0].astype(f32)[:, None, :]
-    y = poses[:, 1].astype(f32)[:, None, :]
-    c = cos.astype(f32)[:, None, :]
-    s = sin.astype(f32)[:, None, :]
-    lm = landmarks_xy.astype(f32)
-    zr = z[:, :, 0].astype(f32)[:, :, None]
-    cb = np.cos(z[:, :, 1]).astype(f32)[:, :, None]
-    sb = np.sin(z[:, :, 1]).astype(f32)[:, :, None]
-    dx = lm[:, :, 0, None] - x
-    dy = lm[:, :, 1, None] - y
-    rr = np.sqrt(dx * dx + dy * dy)
-    u = dx * c
-    u += dy * s
-    v = dy * c
-    v -= dx * s
-    cos_e = u * cb
-    cos_e += v * sb
-    cos_e /= np.maximum(rr, f32(1e-9))
-    er = rr - zr
-    d2 = er * er
-    d2 *= factor if np.isscalar(factor) else factor[:, :, None]  # type: ignore[index]
-    one_minus = f32(1.0) - cos_e
-    one_minus *= kap
-    d2 += one_minus
-    # The per-reading log of the mixture (landmark_model._per_reading_log).
-    t = d2 * f32(-0.5)
-    t += sh if np.isscalar(sh) else sh[:, :, None]  # type: ignore[index]
-    np.exp(t, out=t)
-    np.log1p(t, out=t)
-    t += fl
+    d2 = mahalanobis_sq_batch(poses, cos, sin, landmarks_xy, z, _cell(factor), kap)
+    t = mixture_log_batch(d2, _cell(sh), fl)
     t[~mask] = 0.0
     return np.asarray(t.sum(axis=1, dtype=np.float64))
 
@@ -177,81 +115,17 @@ def _sensor_terms(
     return tuple(_scalar_if_uniform(a) for a in (inv_sr2, kappa2, shift, floor))
 
 
+def _cell(a: np.float32 | NDArray[np.float32]) -> np.float32 | NDArray[np.float32]:
+    """A per-reading constant (R, K) as a column (R, K, 1) (a scalar as it is)."""
+    if isinstance(a, np.ndarray):
+        return a[:, :, None]
+    return a
+
+
 def _scalar_if_uniform(a: NDArray[np.float32]) -> np.float32 | NDArray[np.float32]:
     """``a``'s one value if all its entries are equal, else ``a``."""
     first = a.flat[0]
     return first if bool((a == first).all()) else a
-
-
-def normalize_log_weights_batch(log_w: FloatArray) -> FloatArray:
-    """Shift each row of log-weights (R, N) so that its logsumexp is 0; every row must
-    have a finite maximum (:func:`~server.core.resampling.normalize_log_weights`)."""
-    m = log_w.max(axis=1)
-    return np.asarray(log_w - (m + np.log(np.exp(log_w - m[:, None]).sum(axis=1)))[:, None])
-
-
-def systematic_resample_batch(w: FloatArray, n: int, u: FloatArray) -> IndexArray:
-    """Systematic resampling of R weight rows (R, N) (each normalized) to n particles each,
-    robot r with the uniform offset ``u[r]`` (drawn from its own generator): (R, n)
-    indices, each row sorted (:func:`~server.core.resampling.systematic_resample`)."""
-    n_robots, n_in = w.shape
-    cumulative = np.cumsum(w, axis=1)
-    cumulative *= n
-    cumulative -= u[:, None]
-    upto = np.ceil(cumulative).astype(np.intp)
-    np.minimum(upto, n, out=upto)  # round-off in the total weight
-    upto[:, -1] = n
-    counts = np.empty_like(upto)
-    counts[:, 0] = upto[:, 0]
-    np.subtract(upto[:, 1:], upto[:, :-1], out=counts[:, 1:])
-    rows = np.tile(np.arange(n_in, dtype=np.intp), n_robots)
-    return np.repeat(rows, counts.ravel()).reshape(n_robots, n)
-
-
-def estimate_batch(
-    poses: FloatArray, w: FloatArray, cos: FloatArray, sin: FloatArray
-) -> list[PoseEstimate]:
-    """:func:`~server.core.particles.estimate_weighted` of R weighted particle sets.
-
-    Args:
-        poses: (R, 3, N) particles, world frame.
-        w: (R, N) normalized weights (each row sums to 1).
-        cos, sin: (R, N) cos and sin of the headings.
-
-    Returns:
-        R estimates: mean (3,) with the circular mean heading, covariance (3, 3) with the
-        heading residuals wrapped about it, the spread along the major axis, the circular
-        heading std and the ESS.
-    """
-    x, y, theta = poses[:, 0], poses[:, 1], poses[:, 2]
-    mx, my = np.vecdot(w, x), np.vecdot(w, y)
-    sin_m, cos_m = np.vecdot(w, sin), np.vecdot(w, cos)
-    ww = np.vecdot(w, w)
-    mt = [float(np.arctan2(float(a), float(b))) for a, b in zip(sin_m, cos_m, strict=True)]
-    e = np.empty_like(poses)
-    np.subtract(x, mx[:, None], out=e[:, 0])
-    np.subtract(y, my[:, None], out=e[:, 1])
-    np.subtract(theta, np.array(mt)[:, None], out=e[:, 2])
-    e[:, 2] -= _TWO_PI * np.round(e[:, 2] * (1.0 / _TWO_PI))
-    cov = np.matmul(e * w[:, None, :], e.transpose(0, 2, 1))
-    out = []
-    for r in range(poses.shape[0]):
-        c = cov[r]
-        a, b, cc = c[0, 0], c[0, 1], c[1, 1]
-        lam_max = 0.5 * (a + cc) + np.sqrt(max(0.25 * (a - cc) ** 2 + b * b, 0.0))
-        sm, cm = float(sin_m[r]), float(cos_m[r])
-        resultant = min(np.hypot(sm, cm), 1.0)
-        heading_std = float(np.sqrt(-2.0 * np.log(resultant))) if resultant > 0.0 else np.pi
-        out.append(
-            PoseEstimate(
-                mean=np.array([float(mx[r]), float(my[r]), mt[r]]),
-                cov=c,
-                position_std=float(np.sqrt(max(lam_max, 0.0))),
-                heading_std=heading_std,
-                ess=float(1.0 / float(ww[r])),
-            )
-        )
-    return out
 
 
 def pad_rows(rows: Sequence[FloatArray], k: int) -> tuple[FloatArray, BoolArray]:

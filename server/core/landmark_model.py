@@ -153,20 +153,48 @@ def _mahalanobis_sq(
     observed one. Evaluated in float32 with readings along the first axis, which is ~3.5×
     faster than float64 here and changes a log-likelihood by < 0.01 nats.
     """
+    c, s = (np.cos(poses[:, 2]), np.sin(poses[:, 2])) if cos_sin is None else cos_sin
+    if sensor.sigma_range_per_m == 0.0:
+        factor: Scale = np.float32(1.0 / sensor.sigma_range**2)
+    else:  # one sigma per reading, at its measured range
+        factor = (1.0 / sensor.range_sigmas(z[:, 0]) ** 2).astype(np.float32)[None, :, None]
+    kappa2 = np.float32(2.0 / sensor.sigma_bearing**2)
+    return mahalanobis_sq_batch(
+        poses.T[None], c[None], s[None], landmarks_xy[None], z[None], factor, kappa2
+    )[0]
+
+
+Scale = np.float32 | NDArray[np.float32]
+"""A float32 constant of the likelihood: one scalar, or one per robot and reading (R, K, 1)
+or per robot (R, 1, 1) (broadcast against the (R, K, N) residuals)."""
+
+
+def mahalanobis_sq_batch(
+    poses: FloatArray,
+    cos: FloatArray,
+    sin: FloatArray,
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    inv_range_var: Scale,
+    kappa2: Scale,
+) -> NDArray[np.float32]:
+    """:func:`_mahalanobis_sq` of R robots at once: shape (R, K, N), float32.
+
+    poses (R, 3, N) (coordinate rows, world frame) with the cos and sin (R, N) of their
+    headings; landmarks_xy (R, K, 2) and z (R, K, 2) each robot's matched landmarks and
+    readings; ``inv_range_var`` 1/σ_r² and ``kappa2`` 2/σ_b² (see :data:`Scale`).
+    """
     f32 = np.float32
-    x = poses[:, 0].astype(f32)
-    y = poses[:, 1].astype(f32)
-    if cos_sin is None:
-        c = np.cos(poses[:, 2]).astype(f32)
-        s = np.sin(poses[:, 2]).astype(f32)
-    else:
-        c, s = cos_sin[0].astype(f32), cos_sin[1].astype(f32)
+    x = poses[:, 0].astype(f32)[:, None, :]
+    y = poses[:, 1].astype(f32)[:, None, :]
+    c = cos.astype(f32)[:, None, :]
+    s = sin.astype(f32)[:, None, :]
     lm = landmarks_xy.astype(f32)
-    zr = z[:, 0].astype(f32)[:, None]
-    cb = np.cos(z[:, 1]).astype(f32)[:, None]
-    sb = np.sin(z[:, 1]).astype(f32)[:, None]
-    dx = lm[:, 0, None] - x
-    dy = lm[:, 1, None] - y
+    zr = z[:, :, 0].astype(f32)[:, :, None]
+    cb = np.cos(z[:, :, 1]).astype(f32)[:, :, None]
+    sb = np.sin(z[:, :, 1]).astype(f32)[:, :, None]
+    dx = lm[:, :, 0, None] - x
+    dy = lm[:, :, 1, None] - y
     r = np.sqrt(dx * dx + dy * dy)
     # Robot-frame direction (u, v) = R(theta)^T d; cos Δb = (u cb + v sb) / r.
     u = dx * c
@@ -178,14 +206,25 @@ def _mahalanobis_sq(
     cos_e /= np.maximum(r, f32(1e-9))
     er = r - zr
     d2 = er * er
-    if sensor.sigma_range_per_m == 0.0:
-        d2 *= f32(1.0 / sensor.sigma_range**2)
-    else:  # one sigma per reading, at its measured range
-        d2 *= (1.0 / sensor.range_sigmas(z[:, 0]) ** 2).astype(f32)[:, None]
+    d2 *= inv_range_var
     one_minus = f32(1.0) - cos_e
-    one_minus *= f32(2.0 / sensor.sigma_bearing**2)
+    one_minus *= kappa2
     d2 += one_minus
     return d2
+
+
+def mixture_log_batch(
+    d2: NDArray[np.float32], shift: Scale, log_floor: Scale
+) -> NDArray[np.float32]:
+    """``log((1-ε) N + ε U)`` of squared residuals d² (R, K, N): (R, K, N) float32, given
+    ``shift`` = log peak - log floor and the log floor (see :data:`Scale`)."""
+    # log(g e^{-d²/2} + f) = log f + log1p((g/f) e^{-d²/2}); the shift keeps float32 in range.
+    t = d2 * np.float32(-0.5)
+    t += shift
+    np.exp(t, out=t)
+    np.log1p(t, out=t)
+    t += log_floor
+    return t
 
 
 def _log_terms(
@@ -218,13 +257,7 @@ def _per_reading_log(
         out = d2 * np.float32(-0.5)
         out += _column(log_gauss)
         return out
-    # log(g e^{-d²/2} + f) = log f + log1p((g/f) e^{-d²/2}); the shift keeps float32 in range.
-    t = d2 * np.float32(-0.5)
-    t += _column(log_gauss - log_floor)
-    np.exp(t, out=t)
-    np.log1p(t, out=t)
-    t += np.float32(log_floor)
-    return t
+    return mixture_log_batch(d2[None], _column(log_gauss - log_floor), np.float32(log_floor))[0]
 
 
 def _column(value: float | FloatArray) -> np.float32 | NDArray[np.float32]:

@@ -75,22 +75,43 @@ def sample_motion_model(
     cos and sin of their headings, each (N,). Returns a new (N, 3) array.
     """
     d = np.asarray(u, dtype=np.float64)
-    n = poses.shape[0]
-    e = rng.standard_normal((3, n))
-    e[0] *= noise.sigma_xy
-    e[0] += d[0]
-    e[1] *= noise.sigma_xy
-    e[1] += d[1]
-    e[2] *= noise.sigma_theta
-    e[2] += d[2]
-    theta = poses[:, 2]
-    c, s = (np.cos(theta), np.sin(theta)) if cos_sin is None else cos_sin
+    e = rng.standard_normal((3, poses.shape[0]))
+    c, s = (np.cos(poses[:, 2]), np.sin(poses[:, 2])) if cos_sin is None else cos_sin
+    sigmas = np.array([[noise.sigma_xy, noise.sigma_xy, noise.sigma_theta]])
     # Column-major (N, 3): each coordinate is one contiguous row of a (3, N) block, which
     # is what every vectorized pass over the particles reads.
-    out = np.empty((3, n)).T
-    out[:, 0] = poses[:, 0] + c * e[0] - s * e[1]
-    out[:, 1] = poses[:, 1] + s * e[0] + c * e[1]
-    t = theta + e[2]
+    return sample_motion_batch(poses.T[None], d[None], sigmas, e[None], c[None], s[None])[0].T
+
+
+def sample_motion_batch(
+    poses: FloatArray,
+    odometry: FloatArray,
+    sigmas: FloatArray,
+    noise: FloatArray,
+    cos: FloatArray,
+    sin: FloatArray,
+) -> FloatArray:
+    """Draw ``x_k ~ p(x_k | x_{k-1}, u)`` for every particle of R robots (Table 1, step 1).
+
+    Args:
+        poses: (R, 3, N) particles at k-1, world frame.
+        odometry: (R, 3) each robot's increment (dx, dy, dθ), robot frame of pose k-1.
+        sigmas: (R, 3) each robot's noise sigmas (σ_xy, σ_xy, σ_θ) (its ``OdometryNoise``).
+        noise: (R, 3, N) standard normal draws, each robot's from its own generator (as
+            :func:`~server.core.motion.sample_motion_model` draws them); overwritten.
+        cos, sin: (R, N) cos and sin of the headings at k-1.
+
+    Returns:
+        (R, 3, N) the moved particles, headings wrapped into (-π, π].
+    """
+    e = noise
+    for i in range(3):
+        e[:, i] *= sigmas[:, i, None]
+        e[:, i] += odometry[:, i, None]
+    out = np.empty_like(poses)
+    out[:, 0] = poses[:, 0] + cos * e[:, 0] - sin * e[:, 1]
+    out[:, 1] = poses[:, 1] + sin * e[:, 0] + cos * e[:, 1]
+    t = poses[:, 2] + e[:, 2]
     # Cheap wrap into (-pi, pi]: the increment is small, so one fold suffices.
     t -= _TWO_PI * (t > np.pi)
     t += _TWO_PI * (t <= -np.pi)

@@ -53,28 +53,54 @@ def estimate_weighted(
     cos_sin: tuple[FloatArray, FloatArray] | None = None,
 ) -> PoseEstimate:
     """:func:`estimate` from normalized weights ``w`` (N,) (sum 1)."""
+    c, s = (np.cos(poses[:, 2]), np.sin(poses[:, 2])) if cos_sin is None else cos_sin
+    return estimate_batch(poses.T[None], w[None], c[None], s[None])[0]
+
+
+def estimate_batch(
+    poses: FloatArray, w: FloatArray, cos: FloatArray, sin: FloatArray
+) -> list[PoseEstimate]:
+    """:func:`~server.core.particles.estimate_weighted` of R weighted particle sets.
+
+    Args:
+        poses: (R, 3, N) particles, world frame.
+        w: (R, N) normalized weights (each row sums to 1).
+        cos, sin: (R, N) cos and sin of the headings.
+
+    Returns:
+        R estimates: mean (3,) with the circular mean heading, covariance (3, 3) with the
+        heading residuals wrapped about it, the spread along the major axis, the circular
+        heading std and the ESS.
+    """
     x, y, theta = poses[:, 0], poses[:, 1], poses[:, 2]
-    c, s = (np.cos(theta), np.sin(theta)) if cos_sin is None else cos_sin
-    mx, my = float(w @ x), float(w @ y)
-    sin_m, cos_m = float(w @ s), float(w @ c)
-    mt = float(np.arctan2(sin_m, cos_m))
-    e = np.empty((3, poses.shape[0]))
-    np.subtract(x, mx, out=e[0])
-    np.subtract(y, my, out=e[1])
-    np.subtract(theta, mt, out=e[2])
-    e[2] -= _TWO_PI * np.round(e[2] * (1.0 / _TWO_PI))
-    cov = (e * w) @ e.T
-    a, b, cc = cov[0, 0], cov[0, 1], cov[1, 1]
-    lam_max = 0.5 * (a + cc) + np.sqrt(max(0.25 * (a - cc) ** 2 + b * b, 0.0))
-    resultant = min(np.hypot(sin_m, cos_m), 1.0)
-    heading_std = float(np.sqrt(-2.0 * np.log(resultant))) if resultant > 0.0 else np.pi
-    return PoseEstimate(
-        mean=np.array([mx, my, mt]),
-        cov=cov,
-        position_std=float(np.sqrt(max(lam_max, 0.0))),
-        heading_std=heading_std,
-        ess=float(1.0 / np.dot(w, w)),
-    )
+    mx, my = np.vecdot(w, x), np.vecdot(w, y)
+    sin_m, cos_m = np.vecdot(w, sin), np.vecdot(w, cos)
+    ww = np.vecdot(w, w)
+    mt = [float(np.arctan2(float(a), float(b))) for a, b in zip(sin_m, cos_m, strict=True)]
+    e = np.empty_like(poses)
+    np.subtract(x, mx[:, None], out=e[:, 0])
+    np.subtract(y, my[:, None], out=e[:, 1])
+    np.subtract(theta, np.array(mt)[:, None], out=e[:, 2])
+    e[:, 2] -= _TWO_PI * np.round(e[:, 2] * (1.0 / _TWO_PI))
+    cov = np.matmul(e * w[:, None, :], e.transpose(0, 2, 1))
+    out = []
+    for r in range(poses.shape[0]):
+        c = cov[r]
+        a, b, cc = c[0, 0], c[0, 1], c[1, 1]
+        lam_max = 0.5 * (a + cc) + np.sqrt(max(0.25 * (a - cc) ** 2 + b * b, 0.0))
+        sm, cm = float(sin_m[r]), float(cos_m[r])
+        resultant = min(np.hypot(sm, cm), 1.0)
+        heading_std = float(np.sqrt(-2.0 * np.log(resultant))) if resultant > 0.0 else np.pi
+        out.append(
+            PoseEstimate(
+                mean=np.array([float(mx[r]), float(my[r]), mt[r]]),
+                cov=c,
+                position_std=float(np.sqrt(max(lam_max, 0.0))),
+                heading_std=heading_std,
+                ess=float(1.0 / float(ww[r])),
+            )
+        )
+    return out
 
 
 def gather(poses: FloatArray, idx: IndexArray) -> FloatArray:

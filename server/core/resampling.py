@@ -12,10 +12,16 @@ from .types import FloatArray, IndexArray
 
 def normalize_log_weights(log_w: FloatArray) -> FloatArray:
     """Shift log-weights so that ``logsumexp(log_w) == 0``."""
-    m = float(np.max(log_w))
-    if not np.isfinite(m):
+    if not np.isfinite(np.max(log_w)):
         return np.full_like(log_w, -np.log(log_w.shape[0]))
-    return log_w - (m + np.log(np.exp(log_w - m).sum()))
+    return normalize_log_weights_batch(log_w[None])[0]
+
+
+def normalize_log_weights_batch(log_w: FloatArray) -> FloatArray:
+    """Shift each row of log-weights (R, N) so that its logsumexp is 0; every row must
+    have a finite maximum (:func:`~server.core.resampling.normalize_log_weights`)."""
+    m = log_w.max(axis=1)
+    return np.asarray(log_w - (m + np.log(np.exp(log_w - m[:, None]).sum(axis=1)))[:, None])
 
 
 def logsumexp(values: FloatArray) -> float:
@@ -41,17 +47,25 @@ def systematic_resample(w: FloatArray, n: int, rng: np.random.Generator) -> Inde
     cumulative weight: an O(N) count-and-repeat instead of a binary search per pointer.
     The output is sorted by particle index.
     """
-    u = rng.random()
-    cumulative = np.cumsum(w)
+    return systematic_resample_batch(w[None], n, np.array([rng.random()]))[0]
+
+
+def systematic_resample_batch(w: FloatArray, n: int, u: FloatArray) -> IndexArray:
+    """Systematic resampling of R weight rows (R, N) (each normalized) to n particles each,
+    robot r with the uniform offset ``u[r]`` (drawn from its own generator): (R, n)
+    indices, each row sorted (:func:`~server.core.resampling.systematic_resample`)."""
+    n_robots, n_in = w.shape
+    cumulative = np.cumsum(w, axis=1)
     cumulative *= n
-    cumulative -= u
+    cumulative -= u[:, None]
     upto = np.ceil(cumulative).astype(np.intp)
     np.minimum(upto, n, out=upto)  # round-off in the total weight
-    upto[-1] = n
+    upto[:, -1] = n
     counts = np.empty_like(upto)
-    counts[0] = upto[0]
-    np.subtract(upto[1:], upto[:-1], out=counts[1:])
-    return np.repeat(np.arange(w.shape[0], dtype=np.intp), counts)
+    counts[:, 0] = upto[:, 0]
+    np.subtract(upto[:, 1:], upto[:, :-1], out=counts[:, 1:])
+    rows = np.tile(np.arange(n_in, dtype=np.intp), n_robots)
+    return np.repeat(rows, counts.ravel()).reshape(n_robots, n)
 
 
 def stratified_resample(w: FloatArray, n: int, rng: np.random.Generator) -> IndexArray:
