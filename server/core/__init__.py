@@ -4,6 +4,7 @@ Every function that samples takes a ``numpy.random.Generator``. Frames and units
 those of :mod:`server.core.se2`: world frame, metres, radians in (-pi, pi].
 """
 
+from .batch import step_batch as step_batch
 from .localizer import (
     STRATEGIES as STRATEGIES,
 )

@@ -55,7 +55,8 @@ increments and landmark readings are dropped before they reach the particles.
 The parts live beside this module, which re-exports their public names:
 :mod:`.localizer_config` (LocalizerConfig, the presets), :mod:`.localizer_io` (what a step
 takes and returns), :mod:`.localizer_state` (the constructor, reset and the seeding) and
-:mod:`.modes` (the mode estimate).
+:mod:`.modes` (the mode estimate). The step itself is :func:`.batch.step_batch` (one step
+for many robots, issue 15) on a batch of one: there is one filter path.
 """
 
 from __future__ import annotations
@@ -111,7 +112,8 @@ class Localizer(LocalizerState):
 
         ``odometry``: (3,) increment (dx, dy, dθ) in the robot frame. Before the particles
         exist there is nothing to move, and the increment is dropped; so is a non-finite
-        one. Returns whether the increment was applied.
+        one. Returns whether the increment was applied
+        (:func:`~server.core.batch.predict_batch` on a batch of one).
         """
         return predict_batch([self], [odometry])[0]
 
@@ -121,7 +123,8 @@ class Localizer(LocalizerState):
         readings: LandmarkReadings,
         detections: BeaconReadings,
     ) -> StepResult:
-        """Predict, weight, recover, resample: one time step of the filter.
+        """Predict, weight, recover, resample: one time step of the filter
+        (:func:`~server.core.batch.step_batch` on a batch of one).
 
         Args:
             odometry: Increment (dx, dy, dθ) since the last step, in the robot frame of the
