@@ -37,6 +37,7 @@ from .batch_kernels import (
     landmark_log_likelihood_batch,
     pad_rows,
     stack_poses,
+    stack_rows,
 )
 from .batch_stacks import STACK_PARTICLES as STACK_PARTICLES
 from .batch_stacks import predict_batch as predict_batch
@@ -201,8 +202,8 @@ def _weigh_landmarks(work: list[_Work]) -> None:
         cs = [w.cos_sin for w in group]
         ll = landmark_log_likelihood_batch(
             stack_poses([w.loc.poses for w in group]),  # type: ignore[misc]
-            np.array([c[0] for c in cs]),  # type: ignore[index]
-            np.array([c[1] for c in cs]),  # type: ignore[index]
+            stack_rows([c[0] for c in cs]),  # type: ignore[index]
+            stack_rows([c[1] for c in cs]),  # type: ignore[index]
             lm_xy,
             z,
             mask,
@@ -218,6 +219,9 @@ def _weigh_beacons(work: list[_Work]) -> None:
     todo = [w for w in work if w.loc.config.beacon_likelihood and len(w.loc.beacons) > 0]
     alone = []
     for group in _by_count(todo):
+        if len(group) == 1:  # (the kernel's own setup costs more than it saves)
+            alone.extend(group)
+            continue
         ll = ir_beacon_log_likelihood_batch(
             stack_poses([w.loc.poses for w in group]),  # type: ignore[misc]
             [w.loc.beacons for w in group],
@@ -285,9 +289,9 @@ def _temper(work: list[_Work]) -> None:
     β runs per robot); the step's unnormalized log-weights ``w.log_w``."""
     todo = [w for w in work if w.loc.config.temper_ess_fraction is not None and w.fit is not None]
     for group in _by_count(todo):
-        log_w = np.array([w.loc.log_w for w in group])
-        ll = np.array([w.ll for w in group])
-        finite = np.isfinite(ll).all(axis=1) & np.isfinite(log_w).all(axis=1)
+        log_w = stack_rows([w.loc.log_w for w in group])
+        ll = stack_rows([w.ll for w in group])  # type: ignore[misc]
+        finite = np.asarray(np.isfinite(ll).all(axis=1) & np.isfinite(log_w).all(axis=1))
         lw = log_w + 1.0 * ll
         lw = lw - lw.max(axis=1)[:, None]
         weights = np.exp(lw)
@@ -315,7 +319,7 @@ def _normalize(work: list[_Work]) -> None:
             w.initialized = w.loc._initialize(w.detections)
             w.cos_sin, w.fit = None, None
     for group in _by_count(finite):
-        log_w = normalize_log_weights_batch(np.array([w.log_w for w in group]))
+        log_w = normalize_log_weights_batch(stack_rows([w.log_w for w in group]))  # type: ignore[misc]
         weights = np.exp(log_w)
         ess = 1.0 / np.vecdot(weights, weights)
         for r, w in enumerate(group):
@@ -373,7 +377,9 @@ def _resample(work: list[_Work]) -> None:
     for group in stacks(batched, lambda t: (t[0].loc.poses.shape[0], t[0].loc.config.n_particles)):  # type: ignore[union-attr]
         n_target = group[0][0].loc.config.n_particles
         idx = systematic_resample_batch(
-            np.array([w.w for w, _ in group]), n_target, np.array([u for _, u in group])
+            stack_rows([w.w for w, _ in group]),  # type: ignore[misc]
+            n_target,
+            np.array([u for _, u in group]),
         )
         poses = np.take_along_axis(
             stack_poses([w.loc.poses for w, _ in group]),  # type: ignore[misc]

@@ -35,8 +35,16 @@ _TWO_PI = 2.0 * np.pi
 _F32 = np.float32
 
 
+def stack_rows(rows: Sequence[FloatArray]) -> FloatArray:
+    """R arrays of one shape S as one (R, *S) array: a copy, or for one array a view."""
+    return rows[0][None] if len(rows) == 1 else np.array(rows)
+
+
 def stack_poses(poses: Sequence[FloatArray]) -> FloatArray:
-    """R particle arrays (N, 3) of one count N as one stacked (R, 3, N) block (a copy)."""
+    """R particle arrays (N, 3) of one count N as one stacked (R, 3, N) block: a copy, or
+    for one column-major array a view of it (the kernels do not write their inputs)."""
+    if len(poses) == 1 and poses[0].T.flags.c_contiguous:
+        return poses[0].T[None]
     out = np.empty((len(poses), 3, poses[0].shape[0]))
     for r, p in enumerate(poses):
         out[r] = p.T
@@ -130,6 +138,8 @@ def _scalar_if_uniform(a: NDArray[np.float32]) -> np.float32 | NDArray[np.float3
 
 def pad_rows(rows: Sequence[FloatArray], k: int) -> tuple[FloatArray, BoolArray]:
     """R arrays (K_r, 2) as one zero-padded (R, k, 2) array and its mask (R, k)."""
+    if len(rows) == 1 and rows[0].shape[0] == k:
+        return rows[0][None], np.ones((1, k), dtype=bool)
     out = np.zeros((len(rows), k, 2))
     mask = np.zeros((len(rows), k), dtype=bool)
     for r, a in enumerate(rows):

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
-from .batch_kernels import stack_poses
+from .batch_kernels import stack_poses, stack_rows
 from .motion import sample_motion_batch
 from .se2 import compose
 from .types import FloatArray
@@ -54,13 +54,14 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
         sigmas = np.array(
             [[c.sigma_xy, c.sigma_xy, c.sigma_theta] for c in (loc.config.odometry for loc in locs)]
         )
+        cached = [loc._cos_sin for loc in locs]
+        if all(c is not None for c in cached):  # (they are exactly those of the headings)
+            cos = stack_rows([c[0] for c in cached])  # type: ignore[index]
+            sin = stack_rows([c[1] for c in cached])  # type: ignore[index]
+        else:
+            cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         moved = sample_motion_batch(
-            poses,
-            np.array([u for _, u in group]),
-            sigmas,
-            noise,
-            np.cos(poses[:, 2]),
-            np.sin(poses[:, 2]),
+            poses, stack_rows([u for _, u in group]), sigmas, noise, cos, sin
         )
         for r, loc in enumerate(locs):
             loc.poses = moved[r].T
@@ -68,7 +69,8 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
     anchored = [(loc, u) for loc, u in todo if loc._anchor is not None]
     if anchored:  # the mode estimate's prior moves with the odometry
         moved_anchors = compose(
-            np.array([loc._anchor for loc, _ in anchored]), np.array([u for _, u in anchored])
+            stack_rows([loc._anchor for loc, _ in anchored]),  # type: ignore[misc]
+            stack_rows([u for _, u in anchored]),
         )
         for (loc, _), anchor in zip(anchored, moved_anchors, strict=True):
             loc._anchor = anchor
@@ -85,6 +87,9 @@ particles in one stack cost twice the time per robot of stacks of 8)."""
 def stacks(items: Iterable[_T], key: Callable[[_T], tuple[int, ...]]) -> list[list[_T]]:
     """``items`` grouped by ``key`` (its first entry the particle count) and cut into
     stacks of at most :data:`STACK_PARTICLES` particles: the stacks of the batched phases."""
+    items = list(items)
+    if len(items) <= 1:
+        return [items] if items else []
     groups: dict[tuple[int, ...], list[_T]] = {}
     for item in items:
         groups.setdefault(key(item), []).append(item)
