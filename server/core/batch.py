@@ -403,11 +403,15 @@ def _estimate(work: list[_Work]) -> None:
     strategy says so (per robot)."""
     for group in _by_count(work):
         poses = stack_poses([w.loc.poses for w in group])  # type: ignore[misc]
-        weights = np.empty((len(group), poses.shape[2]))
-        for r, w in enumerate(group):
-            n = w.loc.log_w.shape[0]
-            weights[r] = np.full(n, 1.0 / n) if w.resampled else w.w
-        ests = estimate_batch(poses, weights, np.cos(poses[:, 2]), np.sin(poses[:, 2]))
+        n = poses.shape[2]
+        weights = stack_rows([np.full(n, 1.0 / n) if w.resampled else w.w for w in group])  # type: ignore[misc]
+        cached = [w.cos_sin for w in group]
+        if all(c is not None for c in cached):  # (they are exactly those of the headings)
+            cos = stack_rows([c[0] for c in cached])  # type: ignore[index]
+            sin = stack_rows([c[1] for c in cached])  # type: ignore[index]
+        else:
+            cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        ests = estimate_batch(poses, weights, cos, sin)
         for w, est in zip(group, ests, strict=True):
             w.estimate = w.loc._report(est)
 

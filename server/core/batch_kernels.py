@@ -82,7 +82,8 @@ def landmark_log_likelihood_batch(
     factor, kap, sh, fl = _sensor_terms(sensors, z[:, :, 0])
     d2 = mahalanobis_sq_batch(poses, cos, sin, landmarks_xy, z, _cell(factor), kap)
     t = mixture_log_batch(d2, _cell(sh), fl)
-    t[~mask] = 0.0
+    if not mask.all():
+        t[~mask] = 0.0
     return np.asarray(t.sum(axis=1, dtype=np.float64))
 
 
@@ -95,7 +96,7 @@ def _sensor_terms(
     than a broadcast column, and exactly the same)."""
     f32 = _F32
     first = sensors[0]
-    if first.sigma_range_per_m == 0.0 and all(s == first for s in sensors):
+    if first.sigma_range_per_m == 0.0 and all(s is first or s == first for s in sensors):
         log_gauss, log_floor = _log_terms(first)
         assert log_floor is not None, "outlier_prob must be > 0 in a batch"
         return (

@@ -64,7 +64,9 @@ def systematic_resample_batch(w: FloatArray, n: int, u: FloatArray) -> IndexArra
     counts = np.empty_like(upto)
     counts[:, 0] = upto[:, 0]
     np.subtract(upto[:, 1:], upto[:, :-1], out=counts[:, 1:])
-    rows = np.tile(np.arange(n_in, dtype=np.intp), n_robots)
+    rows = np.arange(n_in, dtype=np.intp)
+    if n_robots > 1:
+        rows = np.tile(rows, n_robots)
     return np.repeat(rows, counts.ravel()).reshape(n_robots, n)
 
 
