@@ -381,13 +381,9 @@ def _resample(work: list[_Work]) -> None:
             n_target,
             np.array([u for _, u in group]),
         )
-        poses = np.take_along_axis(
-            stack_poses([w.loc.poses for w, _ in group]),  # type: ignore[misc]
-            idx[:, None, :],
-            axis=2,
-        )
         for r, (w, _) in enumerate(group):
-            _gathered(w, poses[r], idx[r])
+            assert w.loc.poses is not None
+            _gathered(w, w.loc.poses.T[:, idx[r]], idx[r])
 
 
 def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:

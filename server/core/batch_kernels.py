@@ -31,7 +31,6 @@ from .landmark_model import (
 from .maps import BeaconMap
 from .types import BoolArray, FloatArray
 
-_TWO_PI = 2.0 * np.pi
 _F32 = np.float32
 
 

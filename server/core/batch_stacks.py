@@ -48,9 +48,12 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
     for group in stacks(todo, lambda t: (t[0].poses.shape[0],)):  # type: ignore[union-attr]
         locs = [loc for loc, _ in group]
         poses = stack_poses([loc.poses for loc in locs])  # type: ignore[misc]
-        noise = np.empty_like(poses)
-        for r, loc in enumerate(locs):
-            loc.rng.standard_normal(out=noise[r])
+        if len(locs) == 1:
+            noise = locs[0].rng.standard_normal(poses.shape[1:])[None]
+        else:
+            noise = np.empty_like(poses)
+            for r, loc in enumerate(locs):
+                loc.rng.standard_normal(out=noise[r])
         sigmas = np.array(
             [[c.sigma_xy, c.sigma_xy, c.sigma_theta] for c in (loc.config.odometry for loc in locs)]
         )

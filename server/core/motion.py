@@ -105,9 +105,10 @@ def sample_motion_batch(
         (R, 3, N) the moved particles, headings wrapped into (-π, π].
     """
     e = noise
+    one = e.shape[0] == 1  # (scalar operands for one robot: faster, and the same)
     for i in range(3):
-        e[:, i] *= sigmas[:, i, None]
-        e[:, i] += odometry[:, i, None]
+        e[:, i] *= sigmas[0, i] if one else sigmas[:, i, None]
+        e[:, i] += odometry[0, i] if one else odometry[:, i, None]
     out = np.empty_like(poses)
     out[:, 0] = poses[:, 0] + cos * e[:, 0] - sin * e[:, 1]
     out[:, 1] = poses[:, 1] + sin * e[:, 0] + cos * e[:, 1]
