@@ -1,27 +1,20 @@
 """One filter step for many robots: :func:`step_batch` (issue 15).
 
-:meth:`Localizer.step <server.core.localizer.Localizer.step>` is a batch of one through
-this module, so there is one filter path. The step is the one the
-:mod:`server.core.localizer` docstring describes, taken in phases; each phase runs over
-every robot of the batch before the next one starts:
-
-1. seed the robots that have no particles yet; the motion update, batched
-   (:func:`~.batch_kernels.sample_motion_batch`); re-seed unusable clouds;
-2. the landmark likelihood, batched (:func:`~.batch_kernels.landmark_log_likelihood_batch`:
-   readings padded to the batch's largest count with a mask, each robot's landmarks
-   gathered from its own map, so robots on different maps share a batch);
-3. per robot: the fit, which readings the cloud explains, the surprise and trust
-   streaks, the beacon likelihood and the tempering;
-4. the weight normalization, the ESS, systematic resampling and the estimate, batched;
-5. per robot: recovery injection, re-spread (consistency control) and health.
-
-The batched phases run over *stacks*: the robots of one particle count (see
-:mod:`.batch_kernels`). What runs per robot, in Python, is the strategy state (beacon
-discs, re-spread, injection, surprise and trust, health, the mode estimate of a spread
-cloud) and the rare branches: ambiguous readings, a sensor without an outlier floor,
-KLD resampling, a cloud of no particles. Each robot draws from its own
-``numpy.random.Generator`` in the order it does stepped alone, so a robot's result in a
-batch is bit for bit the one it gets alone (``tests/test_batch.py``).
+:meth:`Localizer.step <server.core.localizer.Localizer.step>` is this on a batch of one:
+there is one filter path. The step (the :mod:`server.core.localizer` docstring describes
+it) runs in phases, each over every robot before the next starts. Batched: the motion
+update (:func:`~.batch_stacks.predict_batch`), the landmark likelihood (readings padded to
+the stack's largest count with a mask, landmarks gathered from each robot's own map, so
+robots on different maps share a batch), the IR beacon likelihood, which readings the
+best particle explains, the tempering's ESS test, the normalization and ESS, systematic
+resampling and the estimate. Per robot, in Python: the strategy state (beacon discs,
+re-spread, injection, surprise and trust, health, the mode estimate of a spread cloud)
+and the rare branches (ambiguous readings, a sensor without an outlier floor, a radio
+beacon near the cloud, KLD resampling, the search for the tempering's β, re-seeding).
+The batched phases run over stacks of robots of one particle count
+(:mod:`.batch_stacks`). Each robot draws from its own ``numpy.random.Generator`` in the
+order it does stepped alone, so its result in a batch is bit for bit the one it gets
+alone (``tests/test_batch.py``).
 """
 
 from __future__ import annotations
@@ -38,6 +31,7 @@ from .batch_kernels import (
     pad_rows,
     stack_poses,
     stack_rows,
+    tempering,
 )
 from .batch_stacks import STACK_PARTICLES as STACK_PARTICLES
 from .batch_stacks import predict_batch as predict_batch
@@ -47,14 +41,20 @@ from .health import Health, classify_health
 from .kld import kld_resample
 from .landmark_model import group_rows, log_likelihood
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
-from .particles import PoseEstimate, as_particles, estimate_batch, estimate_weighted
-from .recovery import explained_by_gaussian, explained_by_pose, observation_fit
+from .particles import (
+    PoseEstimate,
+    as_particles,
+    estimate_batch,
+    estimate_weighted,
+    finite_estimate,
+)
+from .recovery import explained_by_gaussian, explained_by_pose_batch, observation_fit
 from .resampling import (
     normalize_log_weights_batch,
     systematic_resample,
     systematic_resample_batch,
 )
-from .types import FloatArray, IntArray
+from .types import BoolArray, FloatArray, IntArray
 
 if TYPE_CHECKING:
     from .localizer import Localizer
@@ -76,6 +76,7 @@ class _Work:
     lm_xy: FloatArray | None = None
     reading: IntArray | None = None
     ll: FloatArray | None = None
+    tight: BoolArray | None = None
     beacon_ll: FloatArray | None = None
     n_readings: int = 0
     fit: float | None = None
@@ -147,6 +148,7 @@ def step_batch(
             w.cos_sin = (cos[r], sin[r])
     _weigh_landmarks(work)
     _weigh_beacons(work)
+    _explain(work)
     for w in work:
         _observe(w)
     _temper(work)
@@ -246,6 +248,34 @@ def _weigh_beacons(work: list[_Work]) -> None:
         )
 
 
+def _explain(work: list[_Work]) -> None:
+    """Which readings the best particle explains (``w.tight``, batched over the robots
+    whose strategy asks)."""
+    todo = [
+        w
+        for w in work
+        if w.z is not None
+        and w.z.shape[0] > 0
+        and (w.loc.config.reset_after_frames > 1 or w.loc.config.respread_yields_to_landmarks)
+    ]
+    if not todo:
+        return
+    best, lms, zs = [], [], []
+    for w in todo:
+        assert w.loc.poses is not None and w.ll is not None
+        assert w.lm_xy is not None and w.z is not None
+        best.append(w.loc.poses[int(np.argmax(w.ll))])
+        lms.append(w.lm_xy)
+        zs.append(w.z)
+    k = max(z.shape[0] for z in zs)
+    lm_xy, _ = pad_rows(lms, k)
+    z, _ = pad_rows(zs, k)
+    sensors = [w.loc.config.sensor for w in todo]
+    tight = explained_by_pose_batch(stack_rows(best), lm_xy, z, sensors)
+    for r, w in enumerate(todo):
+        w.tight = tight[r, : zs[r].shape[0]]
+
+
 def _observe(w: _Work) -> None:
     """The fit of the readings, what the cloud explains, the streaks, the beacon likelihood
     and the tempering: the step's unnormalized log-weights ``w.log_w``."""
@@ -259,7 +289,8 @@ def _observe(w: _Work) -> None:
         loc._fit_ema = fit if loc._fit_ema is None else 0.7 * loc._fit_ema + 0.3 * fit
         explained = True
         if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
-            tight = explained_by_pose(poses[int(np.argmax(ll))], lm_xy, z, cfg.sensor)
+            tight = w.tight
+            assert tight is not None
             either = tight
             if not tight.all():  # the cloud's Gaussian may explain what its best particle does not
                 prior = estimate_weighted(poses, np.exp(loc.log_w), cos_sin=w.cos_sin)
@@ -418,7 +449,7 @@ def _finish(w: _Work) -> StepResult:
     est = w.estimate
     assert est is not None
     reseeded, initialized, cos_sin = w.reseeded, w.initialized, w.cos_sin
-    if not _finite_estimate(est):  # a last guard: never report a non-finite pose
+    if not finite_estimate(est):  # a last guard: never report a non-finite pose
         reseeded = reseeded or "non-finite estimate"
         initialized = loc._initialize(det)
         cos_sin = None
@@ -466,38 +497,4 @@ def _finish(w: _Work) -> StepResult:
         reseeded=reseeded,
         injected=w.n_inject,
         resampled=w.resampled,
-    )
-
-
-def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
-    """The largest β in (0, 1] with ESS(log_w + β ll) >= ``ess_fraction`` × N, to 1/64 in
-    log2 β (β = 1 when the full likelihood keeps the ESS there). Non-finite weights give
-    1: the caller's own guard handles them."""
-    n = log_w.shape[0]
-    target = ess_fraction * n
-
-    def ess(beta: float) -> float:
-        lw = log_w + beta * ll
-        lw = lw - lw.max()
-        w = np.exp(lw)
-        return float(w.sum() ** 2 / np.dot(w, w))
-
-    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()) or ess(1.0) >= target:
-        return 1.0
-    lo, hi = -20.0, 0.0  # log2 β: the ESS at β = 2^-20 is that of the prior, about N
-    for _ in range(10):
-        mid = 0.5 * (lo + hi)
-        if ess(2.0**mid) >= target:
-            lo = mid
-        else:
-            hi = mid
-    return float(2.0**lo)
-
-
-def _finite_estimate(est: PoseEstimate) -> bool:
-    return bool(
-        np.isfinite(est.mean).all()
-        and np.isfinite(est.cov).all()
-        and np.isfinite(est.position_std)
-        and np.isfinite(est.heading_std)
     )

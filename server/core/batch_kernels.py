@@ -219,3 +219,28 @@ def ir_beacon_log_likelihood_batch(
         ok = used[:, j] & np.isfinite(term).all(axis=1)
         out += np.where(ok[:, None], term, 0.0)
     return out
+
+
+def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
+    """The largest β in (0, 1] with ESS(log_w + β ll) >= ``ess_fraction`` × N, to 1/64 in
+    log2 β (β = 1 when the full likelihood keeps the ESS there). Non-finite weights give
+    1: the caller's own guard handles them."""
+    n = log_w.shape[0]
+    target = ess_fraction * n
+
+    def ess(beta: float) -> float:
+        lw = log_w + beta * ll
+        lw = lw - lw.max()
+        w = np.exp(lw)
+        return float(w.sum() ** 2 / np.dot(w, w))
+
+    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()) or ess(1.0) >= target:
+        return 1.0
+    lo, hi = -20.0, 0.0  # log2 β: the ESS at β = 2^-20 is that of the prior, about N
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if ess(2.0**mid) >= target:
+            lo = mid
+        else:
+            hi = mid
+    return float(2.0**lo)

@@ -64,7 +64,7 @@ from __future__ import annotations
 import numpy as np
 
 from .batch import predict_batch, step_batch
-from .batch import tempering as tempering
+from .batch_kernels import tempering as tempering
 from .beacon_model import beacon_log_likelihood
 from .landmark_model import mixture_log_likelihood
 from .localizer_config import STRATEGIES as STRATEGIES

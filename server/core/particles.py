@@ -103,6 +103,16 @@ def estimate_batch(
     return out
 
 
+def finite_estimate(est: PoseEstimate) -> bool:
+    """Whether every number of ``est`` is finite (a step never reports one that is not)."""
+    return bool(
+        np.isfinite(est.mean).all()
+        and np.isfinite(est.cov).all()
+        and np.isfinite(est.position_std)
+        and np.isfinite(est.heading_std)
+    )
+
+
 def gather(poses: FloatArray, idx: IndexArray) -> FloatArray:
     """``poses[idx]`` as a column-major (n, 3) array (contiguous coordinate rows)."""
     return np.ascontiguousarray(poses.T[:, idx]).T

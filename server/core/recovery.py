@@ -15,7 +15,7 @@ landmark (several look alike) puts the robot on a circle around each of them.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,10 +80,40 @@ def explained_by_pose(
 ) -> BoolArray:
     """Which readings (K, 2) one pose (3,) predicts within the 99.9 % gate of the sensor
     noise (:data:`GATE_D2`; each reading's range sigma at its measured range): (K,) bool."""
-    nu = z - measure(pose, landmarks_xy)
-    nu[:, 1] = wrap_angle(nu[:, 1])
-    sr = sensor.range_sigmas(z[:, 0])
-    d2 = (nu[:, 0] / sr) ** 2 + (nu[:, 1] / sensor.sigma_bearing) ** 2
+    return explained_by_pose_batch(pose[None], landmarks_xy[None], z[None], [sensor])[0]
+
+
+def explained_by_pose_batch(
+    poses: FloatArray,
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    sensors: Sequence[RangeBearingSensor],
+) -> BoolArray:
+    """:func:`explained_by_pose` for R robots at once.
+
+    Args:
+        poses: (R, 3) one pose per robot (its best particle), world frame.
+        landmarks_xy: (R, K, 2) each robot's matched landmarks, world frame (padded rows
+            give values to ignore).
+        z: (R, K, 2) its readings: range (m), bearing (rad, robot frame).
+        sensors: R sensor models.
+
+    Returns:
+        (R, K) bool: which readings each pose predicts within the gate.
+    """
+    # z - measure(pose, landmarks_xy), per robot
+    dx = landmarks_xy[..., 0] - poses[:, 0, None]
+    dy = landmarks_xy[..., 1] - poses[:, 1, None]
+    nu_r = z[..., 0] - np.hypot(dx, dy)
+    nu_b = wrap_angle(z[..., 1] - wrap_angle(np.arctan2(dy, dx) - poses[:, 2, None]))
+    first = sensors[0]
+    if all(s is first or s == first for s in sensors):
+        sr: FloatArray | float = first.range_sigmas(z[..., 0])
+        sb: FloatArray | float = first.sigma_bearing
+    else:
+        sr = np.stack([s.range_sigmas(z[r, :, 0]) for r, s in enumerate(sensors)])
+        sb = np.array([s.sigma_bearing for s in sensors])[:, None]
+    d2 = (nu_r / sr) ** 2 + (nu_b / sb) ** 2
     return np.asarray(d2 <= GATE_D2)
 
 
