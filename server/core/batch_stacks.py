@@ -83,8 +83,9 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
 STACK_PARTICLES = 4096
 """The batched kernels run over stacks of at most this many particles in all (and at least
 one robot): a stack's temporaries stay in the core's cache, where a stack of every robot
-of a large batch would make each kernel wait on memory (measured: 64 robots of 1000
-particles in one stack cost twice the time per robot of stacks of 8)."""
+of a large batch would make each kernel wait on memory (measured: the landmark likelihood
+of 64 robots × 1000 particles × 7 readings in one stack, 185 µs per robot; of one robot,
+88 µs; ``beaconloc bench batch`` at 16 and 64 robots is fastest with stacks of 1-4k)."""
 
 
 def stacks(items: Iterable[_T], key: Callable[[_T], tuple[int, ...]]) -> list[list[_T]]:
