@@ -1,0 +1,500 @@
+"""One filter step for many robots: :func:`step_batch` (issue 15).
+
+:meth:`Localizer.step <server.core.localizer.Localizer.step>` is this on a batch of one:
+there is one filter path. The step (the :mod:`server.core.localizer` docstring describes
+it) runs in phases, each over every robot before the next starts. Batched: the motion
+update (:func:`~.batch_stacks.predict_batch`), the landmark likelihood (readings padded to
+the stack's largest count with a mask, landmarks gathered from each robot's own map, so
+robots on different maps share a batch), the IR beacon likelihood, which readings the
+best particle explains, the tempering's ESS test, the normalization and ESS, systematic
+resampling and the estimate. Per robot, in Python: the strategy state (beacon discs,
+re-spread, injection, surprise and trust, health, the mode estimate of a spread cloud)
+and the rare branches (ambiguous readings, a sensor without an outlier floor, a radio
+beacon near the cloud, KLD resampling, the search for the tempering's β, re-seeding).
+The batched phases run over stacks of robots of one particle count
+(:mod:`.batch_stacks`). Each robot draws from its own ``numpy.random.Generator`` in the
+order it does stepped alone, so its result in a batch is bit for bit the one it gets
+alone (``tests/test_batch.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .batch_kernels import (
+    ir_beacon_log_likelihood_batch,
+    landmark_log_likelihood_batch,
+    pad_rows,
+    stack_poses,
+    stack_rows,
+    tempering,
+)
+from .batch_stacks import STACK_PARTICLES as STACK_PARTICLES
+from .batch_stacks import predict_batch as predict_batch
+from .batch_stacks import stacks
+from .beacon_model import beacon_log_likelihood
+from .health import Health, classify_health
+from .kld import kld_resample
+from .landmark_model import group_rows, log_likelihood
+from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
+from .particles import (
+    PoseEstimate,
+    as_particles,
+    estimate_batch,
+    estimate_weighted,
+    finite_estimate,
+)
+from .recovery import explained_by_gaussian, explained_by_pose_batch, observation_fit
+from .resampling import (
+    normalize_log_weights_batch,
+    systematic_resample,
+    systematic_resample_batch,
+)
+from .types import BoolArray, FloatArray, IntArray
+
+if TYPE_CHECKING:
+    from .localizer import Localizer
+
+
+@dataclass(eq=False)
+class _Work:
+    """One robot's part of a batched step: its inputs and what the step found so far."""
+
+    loc: Localizer
+    odometry: FloatArray | None
+    readings: LandmarkReadings
+    detections: BeaconReadings
+    initialized: str | None = None
+    reseeded: str | None = None
+    cos_sin: tuple[FloatArray, FloatArray] | None = None
+    index: IntArray | None = None
+    z: FloatArray | None = None
+    lm_xy: FloatArray | None = None
+    reading: IntArray | None = None
+    ll: FloatArray | None = None
+    tight: BoolArray | None = None
+    beacon_ll: FloatArray | None = None
+    n_readings: int = 0
+    fit: float | None = None
+    explained: bool = True
+    log_w: FloatArray | None = None
+    """The step's unnormalized log-weights."""
+    n_inject: int = 0
+    w: FloatArray | None = None
+    ess: float = 0.0
+    resampled: bool = False
+    estimate: PoseEstimate | None = None
+
+
+def step_batch(
+    localizers: Sequence[Localizer],
+    odometry: Sequence[FloatArray | None],
+    readings: Sequence[LandmarkReadings],
+    detections: Sequence[BeaconReadings],
+) -> list[StepResult]:
+    """Advance R robots' filters by one time step in one vectorized pass.
+
+    Robot r's result is exactly what ``localizers[r].step(odometry[r], readings[r],
+    detections[r])`` gives stepped alone (that method is this function on a batch of
+    one). The robots may have different maps, configurations and particle counts; the
+    batched kernels run over the robots of each particle count together.
+
+    Args:
+        localizers: R filters, each at most once; each is advanced in place and draws
+            from its own ``rng``.
+        odometry: R increments (dx, dy, dθ) since each robot's last step, (3,), robot
+            frame of its previous pose (metres, radians); None for no motion.
+        readings: R steps of landmark readings, each ``index`` (K_r,) rows of that robot's
+            landmark map and ``z`` (K_r, 2) range and bearing (robot frame); K_r may be 0.
+        detections: R steps of beacon detections, each ``detected`` (B_r,) and ``rssi``
+            (B_r,) in the order of that robot's beacon map.
+
+    Returns:
+        R :class:`~server.core.localizer_io.StepResult`, in the order of ``localizers``:
+        each robot's reported pose estimate (world frame), health and what its step did.
+    """
+    work = [
+        _Work(loc, odo, rd, det)
+        for loc, odo, rd, det in zip(localizers, odometry, readings, detections, strict=True)
+    ]
+    if len({id(w.loc) for w in work}) != len(work):
+        raise ValueError("step_batch: a filter appears twice in one batch")
+    moving, existing = [], []
+    for w in work:
+        loc = w.loc
+        if w.detections.detected.any():
+            k = loc._detected_beacon(w.detections, near=None)
+            if k >= 0:
+                loc._last_beacon = loc.beacons.ids[k]
+        if loc.poses is None:
+            w.initialized = loc._initialize(w.detections)
+            continue
+        existing.append(w)
+        if w.odometry is not None:
+            moving.append((loc, w.odometry))
+    predict_batch([loc for loc, _ in moving], [u for _, u in moving])
+    for w in existing:
+        w.reseeded = w.loc.unusable()
+        if w.reseeded is not None:
+            w.initialized = w.loc._initialize(w.detections)
+    for group in _by_count(work):
+        poses = stack_poses([w.loc.poses for w in group])  # type: ignore[misc]
+        cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        for r, w in enumerate(group):
+            w.cos_sin = (cos[r], sin[r])
+    _weigh_landmarks(work)
+    _weigh_beacons(work)
+    _explain(work)
+    for w in work:
+        _observe(w)
+    _temper(work)
+    _normalize(work)
+    for w in work:
+        _plan_recovery(w)
+    _resample(work)
+    _estimate(work)
+    return [_finish(w) for w in work]
+
+
+def _count(w: _Work) -> tuple[int]:
+    assert w.loc.poses is not None
+    return (w.loc.poses.shape[0],)
+
+
+def _by_count(work: Iterable[_Work]) -> list[list[_Work]]:
+    """The robots in stacks of one particle count (see :func:`_stacks`)."""
+    return stacks(work, _count)
+
+
+def _weigh_landmarks(work: list[_Work]) -> None:
+    """Each robot's usable readings and their joint log-likelihood ``w.ll`` (N,)."""
+    batched = []
+    for w in work:
+        loc, rd = w.loc, w.readings
+        assert loc.poses is not None
+        keep = (rd.index >= 0) & np.isfinite(rd.z).all(axis=1)
+        w.index, w.z = rd.index[keep], rd.z[keep]
+        w.reading = None if rd.reading is None else rd.reading[keep]
+        w.lm_xy = loc.landmarks.xy[w.index]
+        n_rows = w.z.shape[0]
+        if n_rows == 0:
+            w.ll = np.zeros(loc.poses.shape[0])
+            continue
+        sensor = loc.config.sensor
+        distinct = w.reading is None or group_rows(w.reading)[1].shape[0] == n_rows
+        if distinct and sensor.outlier_prob > 0.0:
+            w.n_readings = n_rows
+            batched.append(w)
+        elif w.reading is None:
+            w.ll = log_likelihood(loc.poses, w.lm_xy, w.z, sensor, cos_sin=w.cos_sin)
+            w.n_readings = n_rows
+        else:
+            w.ll, w.n_readings = loc._ambiguous_log_likelihood(
+                loc.poses, w.lm_xy, w.z, w.reading, w.cos_sin
+            )
+    batched.sort(key=lambda w: w.n_readings)  # (less padding in each stack)
+    for group in _by_count(batched):
+        k = max(w.n_readings for w in group)
+        lm_xy, mask = pad_rows([w.lm_xy for w in group], k)  # type: ignore[misc]
+        z, _ = pad_rows([w.z for w in group], k)  # type: ignore[misc]
+        cs = [w.cos_sin for w in group]
+        ll = landmark_log_likelihood_batch(
+            stack_poses([w.loc.poses for w in group]),  # type: ignore[misc]
+            stack_rows([c[0] for c in cs]),  # type: ignore[index]
+            stack_rows([c[1] for c in cs]),  # type: ignore[index]
+            lm_xy,
+            z,
+            mask,
+            [w.loc.config.sensor for w in group],
+        )
+        for r, w in enumerate(group):
+            w.ll = ll[r]
+
+
+def _weigh_beacons(work: list[_Work]) -> None:
+    """The beacon likelihood ``w.beacon_ll`` (N,) of the robots whose strategy uses it:
+    batched where the beacons near a robot's particles are IR discs, else per robot."""
+    todo = [w for w in work if w.loc.config.beacon_likelihood and len(w.loc.beacons) > 0]
+    alone = []
+    for group in _by_count(todo):
+        if len(group) == 1:  # (the kernel's own setup costs more than it saves)
+            alone.extend(group)
+            continue
+        ll = ir_beacon_log_likelihood_batch(
+            stack_poses([w.loc.poses for w in group]),  # type: ignore[misc]
+            [w.loc.beacons for w in group],
+            [w.detections.detected for w in group],
+            [w.loc.config.ir for w in group],
+        )
+        if ll is None:
+            alone.extend(group)
+            continue
+        for r, w in enumerate(group):
+            w.beacon_ll = ll[r]
+    for w in alone:
+        assert w.loc.poses is not None
+        cfg = w.loc.config
+        w.beacon_ll = beacon_log_likelihood(
+            w.loc.poses[:, :2],
+            w.loc.beacons,
+            w.detections.detected,
+            w.detections.rssi,
+            ir=cfg.ir,
+            radio=cfg.radio,
+        )
+
+
+def _explain(work: list[_Work]) -> None:
+    """Which readings the best particle explains (``w.tight``, batched over the robots
+    whose strategy asks)."""
+    todo = [
+        w
+        for w in work
+        if w.z is not None
+        and w.z.shape[0] > 0
+        and (w.loc.config.reset_after_frames > 1 or w.loc.config.respread_yields_to_landmarks)
+    ]
+    if not todo:
+        return
+    best, lms, zs = [], [], []
+    for w in todo:
+        assert w.loc.poses is not None and w.ll is not None
+        assert w.lm_xy is not None and w.z is not None
+        best.append(w.loc.poses[int(np.argmax(w.ll))])
+        lms.append(w.lm_xy)
+        zs.append(w.z)
+    k = max(z.shape[0] for z in zs)
+    lm_xy, _ = pad_rows(lms, k)
+    z, _ = pad_rows(zs, k)
+    sensors = [w.loc.config.sensor for w in todo]
+    tight = explained_by_pose_batch(stack_rows(best), lm_xy, z, sensors)
+    for r, w in enumerate(todo):
+        w.tight = tight[r, : zs[r].shape[0]]
+
+
+def _observe(w: _Work) -> None:
+    """The fit of the readings, what the cloud explains, the streaks, the beacon likelihood
+    and the tempering: the step's unnormalized log-weights ``w.log_w``."""
+    loc, cfg = w.loc, w.loc.config
+    poses, ll, z, lm_xy, reading = loc.poses, w.ll, w.z, w.lm_xy, w.reading
+    assert poses is not None and ll is not None and z is not None and lm_xy is not None
+    if z.shape[0] > 0:
+        n_readings = w.n_readings
+        fit = observation_fit(ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading)
+        w.fit = fit
+        loc._fit_ema = fit if loc._fit_ema is None else 0.7 * loc._fit_ema + 0.3 * fit
+        explained = True
+        if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
+            tight = w.tight
+            assert tight is not None
+            either = tight
+            if not tight.all():  # the cloud's Gaussian may explain what its best particle does not
+                prior = estimate_weighted(poses, np.exp(loc.log_w), cos_sin=w.cos_sin)
+                either = tight.copy()
+                either[~tight] = explained_by_gaussian(
+                    prior.mean, prior.cov, lm_xy[~tight], z[~tight], cfg.sensor
+                )
+            # (with ambiguous readings a row is one hypothesis: count per reading)
+            n_either = min(int(either.sum()), n_readings)
+            explained = 2 * n_either >= n_readings
+            # trust is earned by a particle that explains the frame, not by a belief
+            # so wide that it explains anything
+            loc._trusted = loc._trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
+            assert w.index is not None
+            persistent = loc._track_unexplained(w.index, either, reading)
+            explained = explained and not persistent
+        w.explained = explained
+        loc._surprise_streak = 0 if explained else loc._surprise_streak + 1
+    if w.beacon_ll is not None:
+        ll = ll + w.beacon_ll
+    w.ll = ll
+
+
+def _temper(work: list[_Work]) -> None:
+    """Temper the likelihood where the strategy asks and the full one would leave the ESS
+    below its fraction (see :func:`tempering`: the ESS at β = 1 is batched, the search for
+    β runs per robot); the step's unnormalized log-weights ``w.log_w``."""
+    todo = [w for w in work if w.loc.config.temper_ess_fraction is not None and w.fit is not None]
+    for group in _by_count(todo):
+        log_w = stack_rows([w.loc.log_w for w in group])
+        ll = stack_rows([w.ll for w in group])  # type: ignore[misc]
+        finite = np.asarray(np.isfinite(ll).all(axis=1) & np.isfinite(log_w).all(axis=1))
+        lw = log_w + 1.0 * ll
+        lw = lw - lw.max(axis=1)[:, None]
+        weights = np.exp(lw)
+        ess = weights.sum(axis=1) ** 2 / np.vecdot(weights, weights)
+        for r, w in enumerate(group):
+            frac = w.loc.config.temper_ess_fraction
+            assert frac is not None and w.ll is not None
+            if finite[r] and not ess[r] >= frac * log_w.shape[1]:
+                w.ll = w.ll * tempering(w.loc.log_w, w.ll, frac)
+    for w in work:
+        assert w.ll is not None
+        w.log_w = w.loc.log_w + w.ll
+
+
+def _normalize(work: list[_Work]) -> None:
+    """Normalize the log-weights (batched); a cloud whose weights are all zero, NaN or
+    +inf starts over (re-seeded)."""
+    finite = []
+    for w in work:
+        assert w.log_w is not None
+        if np.isfinite(w.log_w.max()):
+            finite.append(w)
+        else:  # a NaN or +inf weight, or every particle ruled out: start over
+            w.reseeded = w.reseeded or "non-finite or all-zero weights"
+            w.initialized = w.loc._initialize(w.detections)
+            w.cos_sin, w.fit = None, None
+    for group in _by_count(finite):
+        log_w = normalize_log_weights_batch(stack_rows([w.log_w for w in group]))  # type: ignore[misc]
+        weights = np.exp(log_w)
+        ess = 1.0 / np.vecdot(weights, weights)
+        for r, w in enumerate(group):
+            w.loc.log_w, w.w, w.ess = log_w[r], weights[r], float(ess[r])
+    for w in work:
+        if w.w is None:
+            w.w = np.exp(w.loc.log_w)
+            w.ess = 1.0 / float(np.dot(w.w, w.w))
+
+
+def _plan_recovery(w: _Work) -> None:
+    """How many particles to replace (sensor resetting, augmented MCL): ``w.n_inject``."""
+    loc, cfg, fit = w.loc, w.loc.config, w.fit
+    inject_fraction = 0.0
+    if fit is not None:
+        if cfg.augmented_mcl:
+            inject_fraction = loc._mcl.update(fit)
+        if cfg.sensor_resetting and fit < cfg.reset_fit_threshold:
+            srl = cfg.max_reset_fraction * (1.0 - fit / cfg.reset_fit_threshold)
+            inject_fraction = max(inject_fraction, srl)
+    if loc._trusted and loc._surprise_streak < cfg.reset_after_frames:
+        # a cloud that has explained readings before is kept until the readings have
+        # contradicted it for a while (a fresh cloud has nothing to keep)
+        inject_fraction = 0.0
+    w.n_inject = round(min(inject_fraction, cfg.max_reset_fraction) * cfg.n_particles)
+
+
+def _resample(work: list[_Work]) -> None:
+    """Resample (Table 1, second loop), with injection where asked; systematic resampling
+    of robots of one particle count to one target count is batched."""
+    batched: list[tuple[_Work, float]] = []
+    for w in work:
+        loc, cfg = w.loc, w.loc.config
+        poses, weights = loc.poses, w.w
+        assert poses is not None and weights is not None
+        n, n_target = poses.shape[0], cfg.n_particles
+        if w.n_inject > 0:  # fewer (none) when the readings contradict the beacons
+            assert w.lm_xy is not None and w.z is not None
+            new = loc._injection_poses(w.n_inject, w.lm_xy, w.z, w.detections, reading=w.reading)
+            w.n_inject = new.shape[0]
+            if w.n_inject > 0:
+                keep_idx = systematic_resample(weights, n_target - w.n_inject, loc.rng)
+                loc.poses = as_particles(np.concatenate([poses[keep_idx], new]))
+                loc.log_w = np.full(n_target, -np.log(n_target))
+                w.cos_sin, w.resampled = None, True
+                continue
+        if w.ess < cfg.resample_ess_fraction * n:
+            assert w.cos_sin is not None
+            w.resampled = True
+            if cfg.kld is not None:
+                idx = kld_resample(poses, weights, n_target, cfg.kld, loc.rng)
+                _gathered(w, poses.T[:, idx], idx)
+            else:
+                batched.append((w, loc.rng.random()))
+    for group in stacks(batched, lambda t: (t[0].loc.poses.shape[0], t[0].loc.config.n_particles)):  # type: ignore[union-attr]
+        n_target = group[0][0].loc.config.n_particles
+        idx = systematic_resample_batch(
+            stack_rows([w.w for w, _ in group]),  # type: ignore[misc]
+            n_target,
+            np.array([u for _, u in group]),
+        )
+        for r, (w, _) in enumerate(group):
+            assert w.loc.poses is not None
+            _gathered(w, w.loc.poses.T[:, idx[r]], idx[r])
+
+
+def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:
+    """Install resampled particles ``poses`` (3, n) drawn by indices ``idx`` (n,)."""
+    assert w.cos_sin is not None
+    w.loc.poses = np.ascontiguousarray(poses).T
+    w.loc.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
+    w.cos_sin = (w.cos_sin[0][idx], w.cos_sin[1][idx])
+
+
+def _estimate(work: list[_Work]) -> None:
+    """The estimate of each robot's set (batched), moved to its densest mode when the
+    strategy says so (per robot)."""
+    for group in _by_count(work):
+        poses = stack_poses([w.loc.poses for w in group])  # type: ignore[misc]
+        n = poses.shape[2]
+        weights = stack_rows([np.full(n, 1.0 / n) if w.resampled else w.w for w in group])  # type: ignore[misc]
+        cached = [w.cos_sin for w in group]
+        if all(c is not None for c in cached):  # (they are exactly those of the headings)
+            cos = stack_rows([c[0] for c in cached])  # type: ignore[index]
+            sin = stack_rows([c[1] for c in cached])  # type: ignore[index]
+        else:
+            cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        ests = estimate_batch(poses, weights, cos, sin)
+        for w, est in zip(group, ests, strict=True):
+            w.estimate = w.loc._report(est)
+
+
+def _finish(w: _Work) -> StepResult:
+    """The last guard, consistency control (b) and health: the robot's StepResult."""
+    loc, cfg, det = w.loc, w.loc.config, w.detections
+    est = w.estimate
+    assert est is not None
+    reseeded, initialized, cos_sin = w.reseeded, w.initialized, w.cos_sin
+    if not finite_estimate(est):  # a last guard: never report a non-finite pose
+        reseeded = reseeded or "non-finite estimate"
+        initialized = loc._initialize(det)
+        cos_sin = None
+        est = loc._estimate(None, None)
+    loc._cos_sin = cos_sin
+    # --- (b) consistency control
+    respread = None
+    wants_respread = False
+    k = -1
+    if cfg.beacon_respread and bool(det.detected.any()) and reseeded is None:
+        k = loc._detected_beacon(det, near=est.mean)
+        wants_respread = (
+            est.position_std > cfg.respread_threshold * float(loc.beacons.radius[k])
+            and loc._contradicts(k, w.n_inject)
+            and not (cfg.respread_yields_to_landmarks and w.fit is not None and w.explained)
+        )
+    loc._respread_streak = loc._respread_streak + 1 if wants_respread else 0
+    if wants_respread and loc._respread_streak >= cfg.respread_after:
+        loc._respread(k, cfg.respread_fraction)
+        loc._cos_sin = None
+        loc._respread_streak = 0
+        respread = loc.beacons.ids[k]
+
+    health = (
+        Health.LOST
+        if reseeded is not None
+        else classify_health(
+            position_std=est.position_std,
+            fit=loc._fit_ema,
+            ess_fraction=est.ess / max(loc.log_w.shape[0], 1),
+            config=cfg.health,
+        )
+    )
+    if loc._surprise_streak >= max(cfg.reset_after_frames, 1):
+        health = Health.LOST  # the readings have contradicted the cloud for a while
+    elif not w.explained and health is Health.TRACKING:
+        health = Health.UNCERTAIN
+    return StepResult(
+        estimate=est,
+        health=health,
+        n_particles=int(loc.log_w.shape[0]),
+        fit=w.fit,
+        initialized=initialized,
+        respread=respread,
+        reseeded=reseeded,
+        injected=w.n_inject,
+        resampled=w.resampled,
+    )
