@@ -13,7 +13,7 @@ and checks what a single record cannot (landmark ids unique within a batch, etc.
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from numbers import Integral
@@ -333,6 +333,26 @@ def check_landmark_batch(landmarks: object) -> list[LandmarkRecord]:
         seen.add(lm.id)
         out.append(lm)
     return out
+
+
+def check_lookup_id(field: str, value: object) -> str:
+    """Return ``value`` if it can name a stored map or beacon (any string: ids that today's
+    pattern rejects may have been stored by an older version), else ``InvalidRecord``."""
+    if not isinstance(value, str):
+        raise InvalidRecord(f"{field}: must be a string, got {type(value).__name__}", field=field)
+    return value
+
+
+def check_beacon_changes(changes: Mapping[str, object]) -> None:
+    """``InvalidRecord`` naming the first key of ``changes`` that ``Store.update_beacon``
+    may not change (see ``BEACON_FIELDS_UPDATABLE``); the values are checked by the record."""
+    for key in changes:
+        if key not in BEACON_FIELDS_UPDATABLE:
+            allowed = ", ".join(sorted(BEACON_FIELDS_UPDATABLE))
+            raise InvalidRecord(
+                f"beacon.{key}: cannot be changed by update_beacon (updatable: {allowed})",
+                field=f"beacon.{key}",
+            )
 
 
 def check_count(field: str, value: object) -> int:

@@ -26,9 +26,10 @@ owner's pid and name). The kernel drops the lock when the process ends in any wa
 (tools, tests, read-only commands) take no lock.
 
 Schema. ``PRAGMA user_version`` holds the schema version. ``MIGRATIONS[k]`` is the list of
-SQL statements that upgrade version ``k`` to ``k + 1``; at open, the missing ones are applied
-in order, each in its own transaction together with its version bump. A file whose version
-is newer than ``len(MIGRATIONS)`` is refused with ``SchemaVersionError``.
+SQL statements that upgrade version ``k`` to ``k + 1``; at open, the runner shared with the
+other backends (``server.store.migrate``) applies the missing ones in order, each in its own
+transaction together with its version bump. A file whose version is newer than
+``len(MIGRATIONS)`` is refused with ``SchemaVersionError`` and left untouched.
 
 Units and frames are those of ``server.store.base``: metres, world frame, Unix seconds.
 """
@@ -44,10 +45,9 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import Any
 
+from . import rows
 from .base import (
-    BEACON_FIELDS_UPDATABLE,
     BeaconRecord,
     Conflict,
     InvalidRecord,
@@ -55,13 +55,14 @@ from .base import (
     MapRecord,
     NotFound,
     Room,
-    SchemaVersionError,
     StoreError,
+    check_beacon_changes,
     check_count,
     check_landmark_batch,
+    check_lookup_id,
     check_room,
-    stored_record,
 )
+from .migrate import check_version, migrate
 
 MIGRATIONS: tuple[tuple[str, ...], ...] = (
     # 0 -> 1: maps, landmarks, beacons and the store-wide revision counter.
@@ -157,71 +158,17 @@ MAX_READERS = 8
 """Read connections a store opens at most (each has its own page cache); more concurrent
 reads wait for a free one."""
 
-_MAP_COLS = (
-    "id, name, frame, room_xmin, room_ymin, room_xmax, room_ymax, source, created_at, updated_at"
-)
-_LANDMARK_COLS = "id, x, y, z, cov_xx, cov_xy, cov_yx, cov_yy, observations, descriptor"
-_BEACON_COLS = (
-    "id, x, y, z, radius, kind, tx_power_dbm, path_loss_exponent, sigma_db, created_at, updated_at"
-)
-
-
-# Rows are read back without validation (``stored_record``): a row an older version wrote
-# may break today's bounds, and reading it must not fail; the service checks what it uses.
-def _map_from_row(row: sqlite3.Row | tuple[Any, ...]) -> MapRecord:
-    mid, name, frame, x0, y0, x1, y1, source, created, updated = row
-    room = None if x0 is None else (x0, y0, x1, y1)
-    return stored_record(
-        MapRecord,
-        id=mid,
-        name=name,
-        frame=frame,
-        room=room,
-        source=source,
-        created_at=created,
-        updated_at=updated,
-    )
-
-
-def _landmark_from_row(row: tuple[Any, ...]) -> LandmarkRecord:
-    lid, x, y, z, cxx, cxy, cyx, cyy, obs, desc = row
-    cov = None if cxx is None else (cxx, cxy, cyx, cyy)
-    return stored_record(
-        LandmarkRecord, id=lid, x=x, y=y, z=z, cov=cov, observations=obs, descriptor=desc
-    )
-
-
-def _landmark_row(map_id: str, lm: LandmarkRecord) -> tuple[Any, ...]:
-    cov = lm.cov if lm.cov is not None else (None, None, None, None)
-    return (map_id, lm.id, lm.x, lm.y, lm.z, *cov, lm.observations, lm.descriptor)
-
-
-def _beacon_from_row(row: tuple[Any, ...]) -> BeaconRecord:
-    bid, x, y, z, radius, kind, tx, n, sigma, created, updated = row
-    return stored_record(
-        BeaconRecord,
-        id=bid,
-        x=x,
-        y=y,
-        z=z,
-        radius=radius,
-        kind=kind,
-        tx_power_dbm=tx,
-        path_loss_exponent=n,
-        sigma_db=sigma,
-        created_at=created,
-        updated_at=updated,
-    )
-
-
-def _beacon_values(b: BeaconRecord) -> tuple[Any, ...]:
-    return (b.x, b.y, b.z, b.radius, b.kind, b.tx_power_dbm, b.path_loss_exponent, b.sigma_db)
-
-
-def _lookup_id(field: str, value: object) -> str:
-    if not isinstance(value, str):
-        raise InvalidRecord(f"{field}: must be a string, got {type(value).__name__}", field=field)
-    return value
+# The rows of both SQL backends are the same (server.store.rows); the names stay this
+# module's own (a test replaces ``_landmark_row`` here to fail a write half-way).
+_MAP_COLS = rows.MAP_COLS
+_LANDMARK_COLS = rows.LANDMARK_COLS
+_BEACON_COLS = rows.BEACON_COLS
+_map_from_row = rows.map_from_row
+_landmark_from_row = rows.landmark_from_row
+_landmark_row = rows.landmark_row
+_beacon_from_row = rows.beacon_from_row
+_beacon_values = rows.beacon_values
+_lookup_id = check_lookup_id
 
 
 class StoreLocked(StoreError):
@@ -266,6 +213,43 @@ def _read_holder(fd: int) -> str:
     with suppress(OSError):
         return os.pread(fd, 300, 0).decode(errors="replace").strip()
     return ""
+
+
+class _SqliteMigration:
+    """The migration runner's view of a SQLite connection (see ``server.store.migrate``):
+    the version is ``PRAGMA user_version``, the lock SQLite's write lock."""
+
+    errors = (sqlite3.Error,)
+
+    def __init__(self, conn: sqlite3.Connection, where: str) -> None:
+        self.conn, self.where = conn, where
+
+    @contextmanager
+    def exclusive(self) -> Iterator[None]:
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+            self.conn.execute("COMMIT")
+        except BaseException:
+            if self.conn.in_transaction:
+                self.conn.execute("ROLLBACK")
+            raise
+
+    def version(self) -> int:
+        return int(self.conn.execute("PRAGMA user_version").fetchone()[0])
+
+    def execute(self, statement: str) -> None:
+        self.conn.execute(statement)
+
+    def verify(self, version: int) -> None:
+        broken = self.conn.execute("PRAGMA foreign_key_check").fetchall()
+        if broken:
+            raise sqlite3.IntegrityError(
+                f"step {version} -> {version + 1} breaks foreign keys: {broken[:5]}"
+            )
+
+    def set_version(self, version: int) -> None:
+        self.conn.execute(f"PRAGMA user_version = {int(version)}")
 
 
 class SqliteStore:
@@ -349,42 +333,13 @@ class SqliteStore:
             raise StoreError(f"cannot open {self._path} as a SQLite database: {exc}") from exc
 
     def _check_version(self, version: int) -> None:
-        known = len(self._migrations)
-        if version > known:
-            raise SchemaVersionError(
-                f"{self._path} has schema version {version}, but this BeaconLoc knows only "
-                f"versions up to {known}; it was written by a newer BeaconLoc. Upgrade "
-                "BeaconLoc to open it (the file was left untouched)."
-            )
+        check_version(self._path, version, len(self._migrations))
 
     def _migrate(self, conn: sqlite3.Connection) -> None:
         # Foreign keys stay off while migrating (a step may rebuild a parent table; dropping
         # the old one must not cascade) and are checked before each step commits.
         conn.execute("PRAGMA foreign_keys = OFF")
-        while True:
-            try:
-                conn.execute("BEGIN IMMEDIATE")
-                try:
-                    version = int(conn.execute("PRAGMA user_version").fetchone()[0])
-                    self._check_version(version)  # another process may have upgraded it
-                    if version == len(self._migrations):
-                        conn.execute("COMMIT")
-                        return
-                    for statement in self._migrations[version]:
-                        conn.execute(statement)
-                    broken = conn.execute("PRAGMA foreign_key_check").fetchall()
-                    if broken:
-                        raise sqlite3.IntegrityError(
-                            f"step {version} -> {version + 1} breaks foreign keys: {broken[:5]}"
-                        )
-                    conn.execute(f"PRAGMA user_version = {version + 1}")
-                    conn.execute("COMMIT")
-                except BaseException:
-                    if conn.in_transaction:
-                        conn.execute("ROLLBACK")
-                    raise
-            except sqlite3.Error as exc:
-                raise StoreError(f"{self._path}: schema migration failed: {exc}") from exc
+        migrate(_SqliteMigration(conn, self._path), self._migrations)
 
     # ------------------------------------------------------------------ plumbing
 
@@ -692,13 +647,7 @@ class SqliteStore:
         """Change some of ``BEACON_FIELDS_UPDATABLE`` (validated; None clears optional ones)."""
         _lookup_id("map_id", map_id)
         _lookup_id("beacon_id", beacon_id)
-        for key in changes:
-            if key not in BEACON_FIELDS_UPDATABLE:
-                allowed = ", ".join(sorted(BEACON_FIELDS_UPDATABLE))
-                raise InvalidRecord(
-                    f"beacon.{key}: cannot be changed by update_beacon (updatable: {allowed})",
-                    field=f"beacon.{key}",
-                )
+        check_beacon_changes(changes)
         with self._tx(write=True) as conn:
             current = self._select_beacon(conn, map_id, beacon_id)
             if not changes:
