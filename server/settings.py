@@ -58,6 +58,14 @@ class Settings(BaseSettings):
         ),
     )
     db_path: str = Field("data/beaconloc.db", description="SQLite file of maps and beacons.")
+    db_url: SecretStr | None = Field(
+        None,
+        description=(
+            "PostgreSQL database of maps and beacons, a libpq URL "
+            "(postgresql://user@host:port/db); when set it takes precedence over db_path, "
+            "and several servers may share it. Secret: it may hold a password."
+        ),
+    )
     default_map: str | None = Field(None, description="Map that new robots localize on.")
     strategy: Literal["none", "paper", "full"] = Field("full", description="Filter strategy.")
     particles: int = Field(1000, ge=10, le=1_000_000, description="Particles per robot.")

@@ -1,6 +1,9 @@
 """The map store: records, errors, atomicity, revisions, durability and concurrency.
 
-Everything runs on real SQLite files in ``tmp_path`` (plus one ``":memory:"`` check).
+The ``store`` and ``backend`` tests run on both backends (tests/store_backends.py): real
+SQLite files in ``tmp_path`` (plus one ``":memory:"`` check), and a database of its own on
+the session's PostgreSQL server (the ``pg_server`` fixture, tests/conftest.py). The tests
+named ``sqlite`` check what only SQLite has (its file, pragmas and one-owner lock).
 """
 
 from __future__ import annotations
@@ -21,7 +24,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-import server.store.sqlite as sqlite_mod
 from server.store import (
     SCHEMA_VERSION,
     BeaconRecord,
@@ -36,6 +38,7 @@ from server.store import (
     StoreError,
 )
 from server.store.sqlite import MIGRATIONS, StoreLocked
+from tests.store_backends import BACKENDS, Backend, make_backend, module_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,8 +53,22 @@ def db_path(tmp_path: Path) -> Path:
     return tmp_path / "beaconloc.db"
 
 
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest, tmp_path: Path) -> Backend:
+    """A fresh database of each backend (PostgreSQL: skipped, saying why, without one)."""
+    pg = request.getfixturevalue("pg_server") if request.param == "postgres" else None
+    return make_backend(request.param, tmp_path, pg)
+
+
 @pytest.fixture
-def store(db_path: Path) -> Iterator[SqliteStore]:
+def store(backend: Backend) -> Iterator[Store]:
+    s = backend.open()
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def sqlite_store(db_path: Path) -> Iterator[SqliteStore]:
     s = SqliteStore(db_path)
     yield s
     s.close()
@@ -88,13 +105,13 @@ def run_child(code: str, *args: str, timeout: float = 120.0) -> subprocess.Compl
 # --------------------------------------------------------------------------- maps
 
 
-def test_sqlite_store_satisfies_the_store_protocol(store: SqliteStore) -> None:
+def test_the_store_satisfies_the_store_protocol(store: Store) -> None:
     assert isinstance(store, Store)
     assert store.ping()
     assert store.schema_version() == SCHEMA_VERSION == 2
 
 
-def test_map_crud_and_store_set_timestamps(store: SqliteStore) -> None:
+def test_map_crud_and_store_set_timestamps(store: Store) -> None:
     before = time.time()
     created = store.create_map(
         lab(room=(0, 0, 12.5, 8), source="scenarios/lab.json", created_at=5.0, updated_at=6.0)
@@ -125,14 +142,14 @@ def test_map_crud_and_store_set_timestamps(store: SqliteStore) -> None:
         store.get_map("lab")
 
 
-def test_map_without_room_roundtrips(store: SqliteStore) -> None:
+def test_map_without_room_roundtrips(store: Store) -> None:
     store.create_map(lab(name=""))
     got = store.get_map("lab")
     assert got.room is None and got.name == ""
     assert store.update_map("lab", name="x").room is None
 
 
-def test_map_conflict_and_not_found_messages(store: SqliteStore) -> None:
+def test_map_conflict_and_not_found_messages(store: Store) -> None:
     store.create_map(lab())
     with pytest.raises(Conflict, match="map 'lab' already exists"):
         store.create_map(lab(name="another"))
@@ -155,7 +172,7 @@ def test_map_conflict_and_not_found_messages(store: SqliteStore) -> None:
             call()
 
 
-def test_update_map_validates(store: SqliteStore) -> None:
+def test_update_map_validates(store: Store) -> None:
     store.create_map(lab(room=(0, 0, 1, 1)))
     with pytest.raises(InvalidRecord, match=r"map\.room: needs xmin < xmax") as err:
         store.update_map("lab", room=(2, 0, 1, 1))
@@ -165,7 +182,7 @@ def test_update_map_validates(store: SqliteStore) -> None:
     assert store.get_map("lab").room == (0.0, 0.0, 1.0, 1.0)
 
 
-def test_list_maps_pagination_orders_by_id(store: SqliteStore) -> None:
+def test_list_maps_pagination_orders_by_id(store: Store) -> None:
     ids = [f"m{k:02d}" for k in range(25)] + ["A", "Z_last", "a-first"]
     for mid in reversed(ids):
         store.create_map(lab(mid))
@@ -183,7 +200,7 @@ def test_list_maps_pagination_orders_by_id(store: SqliteStore) -> None:
         store.list_maps(offset=-5)
 
 
-def test_delete_map_cascades_to_landmarks_and_beacons(store: SqliteStore, db_path: Path) -> None:
+def test_delete_map_cascades_to_landmarks_and_beacons(store: Store, backend: Backend) -> None:
     store.create_map(lab())
     store.create_map(lab("other"))
     store.replace_landmarks("lab", landmarks(range(5)))
@@ -194,14 +211,10 @@ def test_delete_map_cascades_to_landmarks_and_beacons(store: SqliteStore, db_pat
 
     store.delete_map("lab")
 
-    raw = sqlite3.connect(db_path)
-    try:
-        count = "SELECT count(*) FROM {} WHERE map_id = ?"
-        assert raw.execute(count.format("landmarks"), ("lab",)).fetchone()[0] == 0
-        assert raw.execute(count.format("beacons"), ("lab",)).fetchone()[0] == 0
-        assert raw.execute(count.format("landmarks"), ("other",)).fetchone()[0] == 3
-    finally:
-        raw.close()
+    count = "SELECT count(*) FROM {} WHERE map_id = ?"
+    assert backend.raw(count.format("landmarks"), ("lab",))[0][0] == 0
+    assert backend.raw(count.format("beacons"), ("lab",))[0][0] == 0
+    assert backend.raw(count.format("landmarks"), ("other",))[0][0] == 3
     store.create_map(lab())  # the same id again starts empty
     assert store.get_landmarks("lab") == []
     assert store.list_beacons("lab") == []
@@ -211,7 +224,7 @@ def test_delete_map_cascades_to_landmarks_and_beacons(store: SqliteStore, db_pat
 # --------------------------------------------------------------------------- landmarks
 
 
-def test_landmark_crud(store: SqliteStore) -> None:
+def test_landmark_crud(store: Store) -> None:
     store.create_map(lab())
     batch = [
         LooseLandmark(id=7, x=1.5, y=-2.0, z=0.3, cov=np.array([[0.1, 0.01], [0.01, 0.2]])),
@@ -238,7 +251,7 @@ def test_landmark_crud(store: SqliteStore) -> None:
     assert store.count_landmarks("lab") == 0
 
 
-def test_add_landmarks_conflict_is_atomic_and_names_ids(store: SqliteStore) -> None:
+def test_add_landmarks_conflict_is_atomic_and_names_ids(store: Store) -> None:
     store.create_map(lab())
     store.replace_landmarks("lab", landmarks([1, 2, 3]))
     rev = store.revision("lab")
@@ -249,7 +262,7 @@ def test_add_landmarks_conflict_is_atomic_and_names_ids(store: SqliteStore) -> N
     assert store.revision("lab") == rev
 
 
-def test_replace_landmarks_invalid_batch_keeps_old_landmarks(store: SqliteStore) -> None:
+def test_replace_landmarks_invalid_batch_keeps_old_landmarks(store: Store) -> None:
     store.create_map(lab())
     old = landmarks(range(5))
     store.replace_landmarks("lab", old)
@@ -270,20 +283,21 @@ def test_replace_landmarks_invalid_batch_keeps_old_landmarks(store: SqliteStore)
 
 
 def test_replace_landmarks_failure_inside_the_transaction_rolls_back(
-    store: SqliteStore, monkeypatch: pytest.MonkeyPatch
+    store: Store, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A failure after the old rows were deleted (mid-transaction) still leaves them intact."""
     store.create_map(lab())
     old = landmarks(range(5))
     store.replace_landmarks("lab", old)
-    real_row = sqlite_mod._landmark_row
+    backend_mod = module_of(store)
+    real_row = backend_mod._landmark_row
 
     def exploding_row(map_id: str, lm: LandmarkRecord) -> tuple[Any, ...]:
         if lm.id == 103:
             raise RuntimeError("disk on fire")
         return real_row(map_id, lm)
 
-    monkeypatch.setattr(sqlite_mod, "_landmark_row", exploding_row)
+    monkeypatch.setattr(backend_mod, "_landmark_row", exploding_row)
     with pytest.raises(RuntimeError, match="disk on fire"):
         store.replace_landmarks("lab", landmarks(range(100, 110)))
     monkeypatch.undo()
@@ -295,7 +309,7 @@ def test_replace_landmarks_failure_inside_the_transaction_rolls_back(
 # --------------------------------------------------------------------------- beacons
 
 
-def test_beacon_crud(store: SqliteStore) -> None:
+def test_beacon_crud(store: Store) -> None:
     store.create_map(lab())
     t0 = time.time()
     ir = store.create_beacon("lab", beacon("door", x=0.5, y=1, radius=2, created_at=1.0))
@@ -335,7 +349,7 @@ def test_beacon_crud(store: SqliteStore) -> None:
         store.update_beacon("lab", "ghost", x=1)
 
 
-def test_beacon_conflict_and_same_id_in_two_maps(store: SqliteStore) -> None:
+def test_beacon_conflict_and_same_id_in_two_maps(store: Store) -> None:
     store.create_map(lab())
     store.create_map(lab("hall"))
     store.create_beacon("lab", beacon("b1"))
@@ -346,7 +360,7 @@ def test_beacon_conflict_and_same_id_in_two_maps(store: SqliteStore) -> None:
     assert store.get_beacon("hall", "b1").x == 9.0
 
 
-def test_update_beacon_validates_and_leaves_the_record_alone(store: SqliteStore) -> None:
+def test_update_beacon_validates_and_leaves_the_record_alone(store: Store) -> None:
     store.create_map(lab())
     original = store.create_beacon("lab", beacon())
     rev = store.revision("lab")
@@ -369,7 +383,7 @@ def test_update_beacon_validates_and_leaves_the_record_alone(store: SqliteStore)
     assert store.revision("lab") == rev
 
 
-def test_list_beacons_pagination(store: SqliteStore) -> None:
+def test_list_beacons_pagination(store: Store) -> None:
     store.create_map(lab())
     ids = [f"b{k:03d}" for k in range(23)]
     for bid in reversed(ids):
@@ -446,7 +460,7 @@ def test_records_are_frozen_and_keyword_only() -> None:
         LandmarkRecord(1, 0.0, 0.0)  # type: ignore[call-arg]
 
 
-def test_store_revalidates_tampered_beacon(store: SqliteStore) -> None:
+def test_store_revalidates_tampered_beacon(store: Store) -> None:
     store.create_map(lab())
     rec = beacon()
     object.__setattr__(rec, "radius", -2.0)
@@ -458,7 +472,7 @@ def test_store_revalidates_tampered_beacon(store: SqliteStore) -> None:
 # --------------------------------------------------------------------------- revision
 
 
-def test_revision_increases_on_every_change_and_not_on_reads(store: SqliteStore) -> None:
+def test_revision_increases_on_every_change_and_not_on_reads(store: Store) -> None:
     store.create_map(lab())
     store.create_map(lab("other"))
     revs = [store.revision("lab")]
@@ -510,7 +524,7 @@ def test_revision_increases_on_every_change_and_not_on_reads(store: SqliteStore)
 # --------------------------------------------------------------------------- durability
 
 
-def _populate(s: SqliteStore) -> None:
+def _populate(s: Store) -> None:
     s.create_map(lab(room=(0, 0, 10, 6), source="scenarios/lab.json"))
     s.create_map(lab("hall", name="Hall"))
     s.replace_landmarks("lab", landmarks(range(40)))
@@ -520,8 +534,8 @@ def _populate(s: SqliteStore) -> None:
     s.delete_beacon("lab", "b4")
 
 
-def test_every_acknowledged_write_survives_close_and_reopen(db_path: Path) -> None:
-    with SqliteStore(db_path) as s:
+def test_every_acknowledged_write_survives_close_and_reopen(backend: Backend) -> None:
+    with backend.open() as s:
         _populate(s)
         snapshot = (
             s.list_maps(),
@@ -529,14 +543,15 @@ def test_every_acknowledged_write_survives_close_and_reopen(db_path: Path) -> No
             s.list_beacons("lab"),
             s.revision("lab"),
         )
-    with SqliteStore(db_path) as s:
+    with backend.open() as s:
         again = (s.list_maps(), s.get_landmarks("lab"), s.list_beacons("lab"), s.revision("lab"))
         assert again == snapshot
         assert s.get_beacon("lab", "b3").radius == 4.0
         assert s.count_beacons("lab") == 9
 
 
-def test_durability_settings(store: SqliteStore, db_path: Path) -> None:
+def test_sqlite_durability_settings(sqlite_store: SqliteStore) -> None:
+    store = sqlite_store
     conn = store._conn
     assert conn is not None
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
@@ -547,8 +562,8 @@ def test_durability_settings(store: SqliteStore, db_path: Path) -> None:
     assert not conn.in_transaction  # the method returned after COMMIT
 
 
-def test_second_process_writes_while_first_has_the_file_open(db_path: Path) -> None:
-    with SqliteStore(db_path) as s:
+def test_second_process_writes_while_first_has_the_database_open(backend: Backend) -> None:
+    with backend.open() as s:
         s.create_map(lab())
         s.replace_landmarks("lab", landmarks(range(3)))
         rev = s.revision("lab")
@@ -556,14 +571,14 @@ def test_second_process_writes_while_first_has_the_file_open(db_path: Path) -> N
         child = run_child(
             """
             import sys
-            from server.store import BeaconRecord, LandmarkRecord, SqliteStore
-            with SqliteStore(sys.argv[1]) as s:
+            from server.store import BeaconRecord, LandmarkRecord, open_database
+            with open_database(sys.argv[1]) as s:
                 s.create_beacon("lab", BeaconRecord(id="from-child", x=4, y=5, radius=2,
                                                     kind="radio", sigma_db=2.5))
                 s.add_landmarks("lab", [LandmarkRecord(id=99, x=1, y=2)])
                 print(s.revision("lab"))
             """,
-            str(db_path),
+            backend.target,
         )
         assert child.returncode == 0, child.stderr
         got = s.get_beacon("lab", "from-child")
@@ -571,14 +586,14 @@ def test_second_process_writes_while_first_has_the_file_open(db_path: Path) -> N
         assert [lm.id for lm in s.get_landmarks("lab")] == [0, 1, 2, 99]
         assert s.revision("lab") == int(child.stdout) > rev
         s.create_beacon("lab", beacon("from-parent"))  # and the first can still write
-    with SqliteStore(db_path) as s:
+    with backend.open() as s:
         assert [b.id for b in s.list_beacons("lab")] == ["from-child", "from-parent"]
 
 
 CRASH_CHILD = """
 import sys
-from server.store import BeaconRecord, SqliteStore
-s = SqliteStore(sys.argv[1])
+from server.store import BeaconRecord, open_database
+s = open_database(sys.argv[1])
 for k in range(200):
     bid = f"b{k:03d}"
     s.create_beacon("lab", BeaconRecord(id=bid, x=k * 0.1, y=1.0, radius=1.0, kind="ir"))
@@ -586,12 +601,12 @@ for k in range(200):
 """
 
 
-def test_sigkill_mid_way_loses_no_acknowledged_write(db_path: Path) -> None:
-    with SqliteStore(db_path) as s:
+def test_sigkill_mid_way_loses_no_acknowledged_write(backend: Backend) -> None:
+    with backend.open() as s:
         s.create_map(lab())
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     child = subprocess.Popen(
-        [sys.executable, "-c", CRASH_CHILD, str(db_path)],
+        [sys.executable, "-c", CRASH_CHILD, backend.target],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -615,12 +630,9 @@ def test_sigkill_mid_way_loses_no_acknowledged_write(db_path: Path) -> None:
     assert child.returncode == -signal.SIGKILL, f"child was not killed mid-way: {err}"
     assert 60 <= len(acknowledged) < 200
 
-    raw = sqlite3.connect(db_path)
-    try:
-        assert raw.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-    finally:
-        raw.close()
-    with SqliteStore(db_path) as s:
+    if backend.name == "sqlite":
+        assert backend.raw("PRAGMA integrity_check")[0][0] == "ok"
+    with backend.open() as s:
         stored = [b.id for b in s.list_beacons("lab")]
     assert set(acknowledged) <= set(stored), sorted(set(acknowledged) - set(stored))
     # Writes happen in order, so what is stored is a prefix (at most one unacknowledged extra).
@@ -631,57 +643,49 @@ def test_sigkill_mid_way_loses_no_acknowledged_write(db_path: Path) -> None:
 # --------------------------------------------------------------------------- schema
 
 
-def test_newer_schema_version_is_refused_with_a_clear_message(db_path: Path) -> None:
-    with SqliteStore(db_path) as s:
+def test_newer_schema_version_is_refused_with_a_clear_message(backend: Backend) -> None:
+    with backend.open() as s:
         s.create_map(lab())
-    raw = sqlite3.connect(db_path)
-    raw.execute("PRAGMA user_version = 7")
-    raw.close()
+    backend.set_version(7)
     with pytest.raises(SchemaVersionError) as err:
-        SqliteStore(db_path)
+        backend.open()
     message = str(err.value)
-    assert str(db_path) in message
+    assert backend.where in message
     assert "schema version 7" in message and "up to 2" in message and "newer" in message
-    raw = sqlite3.connect(db_path)
-    assert raw.execute("PRAGMA user_version").fetchone()[0] == 7  # left untouched
-    raw.close()
+    assert backend.stored_version() == 7  # left untouched
 
 
-def test_migration_hook_applies_missing_steps_in_order(db_path: Path) -> None:
-    with SqliteStore(db_path) as s:
+def test_migration_hook_applies_missing_steps_in_order(backend: Backend) -> None:
+    with backend.open() as s:
         s.create_map(lab())
         s.create_beacon("lab", beacon())
     v3 = (
-        *MIGRATIONS,
+        *backend.migrations,
         ("ALTER TABLE beacons ADD COLUMN note TEXT",),
         ("UPDATE beacons SET note = 'v3:' || id", "CREATE INDEX beacons_note ON beacons(note)"),
     )
-    with SqliteStore(db_path, migrations=v3) as s:
+    with backend.open(migrations=v3) as s:
         assert s.schema_version() == SCHEMA_VERSION + 2
         assert s.get_beacon("lab", "b1").radius == 1.5  # data kept
-    raw = sqlite3.connect(db_path)
-    assert raw.execute("SELECT note FROM beacons").fetchall() == [("v3:b1",)]
-    raw.close()
-    with SqliteStore(db_path, migrations=v3) as s:  # already current: nothing re-applied
+    assert backend.raw("SELECT note FROM beacons") == [("v3:b1",)]
+    with backend.open(migrations=v3) as s:  # already current: nothing re-applied
         assert s.schema_version() == SCHEMA_VERSION + 2
     with pytest.raises(SchemaVersionError, match=f"schema version {SCHEMA_VERSION + 2}"):
-        SqliteStore(db_path)
+        backend.open()
 
 
-def test_failed_migration_leaves_the_previous_version(db_path: Path) -> None:
-    SqliteStore(db_path).close()
-    broken = (*MIGRATIONS, ("CREATE TABLE extra (a INTEGER)", "THIS IS NOT SQL"))
+def test_failed_migration_leaves_the_previous_version(backend: Backend) -> None:
+    backend.open().close()
+    broken = (*backend.migrations, ("CREATE TABLE extra (a INTEGER)", "THIS IS NOT SQL"))
     with pytest.raises(StoreError, match="schema migration failed"):
-        SqliteStore(db_path, migrations=broken)
-    with SqliteStore(db_path) as s:
+        backend.open(migrations=broken)
+    with backend.open() as s:
         assert s.schema_version() == SCHEMA_VERSION
-    raw = sqlite3.connect(db_path)
-    tables = {r[0] for r in raw.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    raw.close()
-    assert "extra" not in tables
+    tables = backend.tables()
+    assert "extra" not in tables and "landmarks" in tables
 
 
-def test_a_file_that_is_not_a_database_is_refused(tmp_path: Path) -> None:
+def test_sqlite_a_file_that_is_not_a_database_is_refused(tmp_path: Path) -> None:
     bogus = tmp_path / "notes.db"
     bogus.write_bytes(b"this is not a database, just some text" * 100)
     with pytest.raises(StoreError, match="as a SQLite database"):
@@ -691,7 +695,7 @@ def test_a_file_that_is_not_a_database_is_refused(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- lifecycle
 
 
-def test_parent_directories_are_created_and_memory_works(tmp_path: Path) -> None:
+def test_sqlite_parent_directories_are_created_and_memory_works(tmp_path: Path) -> None:
     nested = tmp_path / "a" / "b" / "maps.db"
     with SqliteStore(str(nested)) as s:
         s.create_map(lab())
@@ -703,7 +707,7 @@ def test_parent_directories_are_created_and_memory_works(tmp_path: Path) -> None
         assert m.ping()
 
 
-def test_closed_store_refuses_calls(store: SqliteStore) -> None:
+def test_closed_store_refuses_calls(store: Store) -> None:
     store.create_map(lab())
     store.close()
     store.close()  # idempotent
@@ -720,12 +724,12 @@ def test_closed_store_refuses_calls(store: SqliteStore) -> None:
 
 
 @pytest.mark.parametrize("shared", [True, False], ids=["one-store", "store-per-thread"])
-def test_concurrent_writes_from_four_threads_all_land(db_path: Path, shared: bool) -> None:
-    """Four threads write at once, through one store or through four stores on one file."""
-    first = SqliteStore(db_path)
+def test_concurrent_writes_from_four_threads_all_land(backend: Backend, shared: bool) -> None:
+    """Four threads write at once, through one store or through four stores on one database."""
+    first = backend.open()
     first.create_map(lab())
     rev0 = first.revision("lab")
-    stores = [first] * 4 if shared else [first, *(SqliteStore(db_path) for _ in range(3))]
+    stores = [first] * 4 if shared else [first, *(backend.open() for _ in range(3))]
     errors: list[BaseException] = []
     start = threading.Barrier(4)
 
@@ -821,26 +825,26 @@ def test_records_accept_values_at_the_bounds() -> None:
     assert lab(name="n" * 200, room=(-1e4, -1e4, 1e4, 1e4)).room == (-1e4, -1e4, 1e4, 1e4)
 
 
-def test_rows_an_older_version_stored_read_back_without_failing(db_path: Path) -> None:
+def test_rows_an_older_version_stored_read_back_without_failing(backend: Backend) -> None:
     """A row that breaks today's bounds (written before them) is returned as stored, and
     ``record_problem`` says what is wrong with it."""
     from server.store.base import record_problem
 
-    s = SqliteStore(db_path)
+    s = backend.open()
     s.create_map(lab(room=(0, 0, 10, 10)))
     s.close()
-    with sqlite3.connect(db_path) as conn:
-        conn.execute(
-            "INSERT INTO beacons (map_id, id, x, y, radius, kind, tx_power_dbm, "
-            "path_loss_exponent, sigma_db, created_at, updated_at) "
-            "VALUES ('lab', 'old', 1, 2, 1e299, 'radio', -1e308, 1e308, 1e-300, 0, 0)"
-        )
-        conn.execute(
-            "INSERT INTO landmarks (map_id, id, x, y, observations, descriptor) "
-            "VALUES ('lab', 5, 0, 0, 3, x'010203')"
-        )
-        conn.execute("UPDATE maps SET name = ?", ("n" * 100_000,))
-    with SqliteStore(db_path) as s:
+    backend.raw(
+        "INSERT INTO beacons (map_id, id, x, y, radius, kind, tx_power_dbm, "
+        "path_loss_exponent, sigma_db, created_at, updated_at) "
+        "VALUES ('lab', 'old', 1, 2, 1e299, 'radio', -1e308, 1e308, 1e-300, 0, 0)"
+    )
+    backend.raw(
+        "INSERT INTO landmarks (map_id, id, x, y, observations, descriptor) "
+        "VALUES ('lab', 5, 0, 0, 3, ?)",
+        (b"\x01\x02\x03",),
+    )
+    backend.raw("UPDATE maps SET name = ?", ("n" * 100_000,))
+    with backend.open() as s:
         old = s.get_beacon("lab", "old")
         assert old.radius == 1e299 and s.list_beacons("lab") == [old]
         problem = record_problem(old)
@@ -871,7 +875,7 @@ sys.stdin.read()  # hold the lock until killed
 """
 
 
-def test_one_owner_per_database_and_a_killed_owner_leaves_no_lock(db_path: Path) -> None:
+def test_sqlite_one_owner_per_database_and_a_killed_owner_leaves_no_lock(db_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     child = subprocess.Popen(
         [sys.executable, "-c", OWNER_CHILD, str(db_path)],
@@ -908,7 +912,7 @@ def test_one_owner_per_database_and_a_killed_owner_leaves_no_lock(db_path: Path)
     assert Path(f"{db_path}.lock").exists()  # the lock file stays; the kernel's lock is gone
 
 
-def test_a_refused_owner_leaves_the_owners_lock_as_it_was(db_path: Path) -> None:
+def test_sqlite_a_refused_owner_leaves_the_owners_lock_as_it_was(db_path: Path) -> None:
     lock = Path(f"{db_path}.lock")
     with SqliteStore(db_path, owner="first"):
         for _ in range(2):
@@ -922,7 +926,9 @@ def test_a_refused_owner_leaves_the_owners_lock_as_it_was(db_path: Path) -> None
 # --------------------------------------------------------------------------- responsiveness
 
 
-def test_reads_of_other_maps_go_on_while_a_big_delete_is_in_progress(db_path: Path) -> None:
+def test_sqlite_reads_of_other_maps_go_on_while_a_big_delete_is_in_progress(
+    db_path: Path,
+) -> None:
     """A reader thread completes reads of another map, and ``ping``, between the start and
     the end of a delete (held open by a progress handler until the reader says done)."""
     with SqliteStore(db_path) as s:
@@ -971,7 +977,7 @@ def test_reads_of_other_maps_go_on_while_a_big_delete_is_in_progress(db_path: Pa
         assert s.count_maps() == 1 and s.count_landmarks("other") == 50
 
 
-def test_a_map_created_with_its_landmarks_is_all_or_nothing(store: SqliteStore) -> None:
+def test_a_map_created_with_its_landmarks_is_all_or_nothing(store: Store) -> None:
     made = store.create_map(lab("full"), landmarks(range(300)))
     assert made.id == "full" and store.count_landmarks("full") == 300
     bad = [*landmarks(range(10)), LooseLandmark(id=3, x=0.0, y=0.0)]  # id 3 twice
@@ -980,7 +986,9 @@ def test_a_map_created_with_its_landmarks_is_all_or_nothing(store: SqliteStore) 
     assert [m.id for m in store.list_maps()] == ["full"]  # no map without its landmarks
 
 
-def test_schema_1_files_are_migrated_keeping_every_row_and_foreign_key(db_path: Path) -> None:
+def test_sqlite_schema_1_files_are_migrated_keeping_every_row_and_foreign_key(
+    db_path: Path,
+) -> None:
     with SqliteStore(db_path, migrations=MIGRATIONS[:1]) as old:
         old.create_map(lab("lab", name="n" * 200))
         old.replace_landmarks("lab", landmarks(range(20)))
@@ -1006,10 +1014,11 @@ def test_schema_1_files_are_migrated_keeping_every_row_and_foreign_key(db_path: 
             s.add_landmarks("lab", landmarks([1]))
 
 
-def test_concurrent_reads_share_a_bounded_pool_of_connections(store: SqliteStore) -> None:
+def test_concurrent_reads_share_a_bounded_pool_of_connections(store: Store) -> None:
     store.create_map(lab())
     store.replace_landmarks("lab", landmarks(range(200)))
-    n = sqlite_mod.MAX_READERS * 3
+    max_readers = module_of(store).MAX_READERS
+    n = max_readers * 3
     start = threading.Barrier(n)
     counts: list[int] = []
     errors: list[BaseException] = []
@@ -1028,6 +1037,7 @@ def test_concurrent_reads_share_a_bounded_pool_of_connections(store: SqliteStore
     for t in threads:
         t.join(timeout=60)
     assert not errors and counts == [200] * (5 * n), errors
-    assert len(store._readers) <= sqlite_mod.MAX_READERS  # idle ones, kept for reuse
+    readers = store._readers  # type: ignore[attr-defined]
+    assert len(readers) <= max_readers  # idle ones, kept for reuse
     store.close()
-    assert store._readers == []
+    assert store._readers == []  # type: ignore[attr-defined]

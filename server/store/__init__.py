@@ -1,7 +1,10 @@
 """Persistence of maps, their landmarks and their beacons behind the ``Store`` interface.
 
-``SqliteStore`` keeps everything in one SQLite file; another database can implement the
-same ``Store`` protocol (see ``server.store.base``). Metres, world frame, Unix seconds.
+``SqliteStore`` keeps everything in one SQLite file (the embedded default); ``PostgresStore``
+(``server.store.postgres``) in a PostgreSQL database that several servers share. Both
+implement the ``Store`` protocol (``server.store.base``) with one schema and one migration
+runner (``server.store.migrate``); ``open_store(settings)`` picks one (``BEACONLOC_DB_URL``
+over ``BEACONLOC_DB_PATH``). Metres, world frame, Unix seconds.
 """
 
 from .base import BEACON_FIELDS_UPDATABLE as BEACON_FIELDS_UPDATABLE
@@ -17,5 +20,7 @@ from .base import Room as Room
 from .base import SchemaVersionError as SchemaVersionError
 from .base import Store as Store
 from .base import StoreError as StoreError
+from .factory import open_database as open_database
+from .factory import open_store as open_store
 from .sqlite import SCHEMA_VERSION as SCHEMA_VERSION
 from .sqlite import SqliteStore as SqliteStore

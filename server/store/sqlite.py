@@ -219,7 +219,7 @@ class _SqliteMigration:
     """The migration runner's view of a SQLite connection (see ``server.store.migrate``):
     the version is ``PRAGMA user_version``, the lock SQLite's write lock."""
 
-    errors = (sqlite3.Error,)
+    errors: tuple[type[BaseException], ...] = (sqlite3.Error,)
 
     def __init__(self, conn: sqlite3.Connection, where: str) -> None:
         self.conn, self.where = conn, where
