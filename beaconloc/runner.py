@@ -140,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     from server.api.app import create_app
     from server.service.service import LocalizationService, ServiceConfig
     from server.store.base import StoreError
-    from server.store.sqlite import SqliteStore
+    from server.store.factory import describe_store, open_store
 
     try:
         settings = Settings.load(**_overrides(args))
@@ -150,8 +150,8 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    try:  # the owner lock: a second server on this database stops here
-        store = SqliteStore(settings.db_path, owner=settings.instance)
+    try:  # SQLite's owner lock: a second server on that file stops here
+        store = open_store(settings)  # BEACONLOC_DB_URL (PostgreSQL) over BEACONLOC_DB_PATH
     except StoreError as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         return 1
@@ -199,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
     server = _make_server(config)
     print(
         f"beaconloc server: REST http://{settings.http_host}:{settings.http_port}/api/v1 "
-        f"(docs at /docs), db {settings.db_path}, zenoh {', '.join(settings.zenoh_connect)}",
+        f"(docs at /docs), db {describe_store(settings)}, "
+        f"zenoh {', '.join(settings.zenoh_connect)}",
         flush=True,
     )
     if viewer is not None:

@@ -1,7 +1,8 @@
-"""SIGKILL during a burst of beacon writes: a real server process on a real SQLite file,
-many concurrent authenticated REST writes (creates and updates), the server killed
-mid-burst, restarted on the same file: every write that got a 2xx is there. The server
-ran at DEBUG level; its token must not be in its log."""
+"""SIGKILL during a burst of beacon writes: a real server process on a real database (a
+SQLite file, or a PostgreSQL database through BEACONLOC_DB_URL), many concurrent
+authenticated REST writes (creates and updates), the server killed mid-burst, restarted on
+the same database: every write that got a 2xx is there. The server ran at DEBUG level; its
+token (and the database URL's password) must not be in its log."""
 
 from __future__ import annotations
 
@@ -35,10 +36,16 @@ def _request(conn: http.client.HTTPConnection, method: str, path: str, body: obj
     return resp.status
 
 
-def test_every_acknowledged_write_survives_a_sigkill(stack: LocalStack) -> None:
+@pytest.mark.parametrize("backend", ["sqlite", "postgres"])
+def test_every_acknowledged_write_survives_a_sigkill(
+    stack: LocalStack, backend: str, request: pytest.FixtureRequest
+) -> None:
     stack.extra_env.update(
         {"BEACONLOC_API_TOKEN": TOKEN, "BEACONLOC_LOG_LEVEL": "DEBUG", "BEACONLOC_VIEWER": "false"}
     )
+    if backend == "postgres":  # the URL takes precedence over the SQLite path
+        url = request.getfixturevalue("pg_server").new_database()
+        stack.extra_env["BEACONLOC_DB_URL"] = url.replace("beaconloc@", "beaconloc:pw-in-url@")
     stack.start_router()  # /readyz waits for the bus
     stack.start_server()
     conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=60)
@@ -102,7 +109,7 @@ def test_every_acknowledged_write_survives_a_sigkill(stack: LocalStack) -> None:
         n_created, n_acked = len(created), len(acked_x)
     assert n_created >= KILL_AFTER // 2
 
-    stack.start_server()  # the same SQLite file
+    stack.start_server()  # the same database
     conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=60)
     conn.request("GET", f"/api/v1/maps/{MAP}/beacons?limit=10000")
     resp = conn.getresponse()
@@ -121,3 +128,6 @@ def test_every_acknowledged_write_survives_a_sigkill(stack: LocalStack) -> None:
     log = (stack.tmp / "server.log").read_text(errors="replace")
     assert "DEBUG" in log or "INFO" in log
     assert TOKEN not in log
+    assert "pw-in-url" not in log
+    if backend == "postgres":
+        assert not (stack.tmp / "beaconloc.db").exists()  # the SQLite default was not used
