@@ -241,29 +241,49 @@ def test_reads_go_on_while_another_instance_holds_a_write(pg: Backend) -> None:
             other.close()
 
 
-def test_a_dropped_connection_is_replaced_and_loses_nothing(pg: Backend) -> None:
+def test_dropped_connections_are_replaced_at_the_next_call(pg: Backend) -> None:
+    """The server dropped every connection of the store (as a restart does): the next
+    write and read run on new connections, without an error."""
     with PostgresStore(pg.target, application_name="to-drop") as s:
         s.create_map(lab())
         s.count_maps()  # a reader connection in the pool too
-        pg.raw(
-            "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-            "WHERE application_name = 'to-drop'"
-        )
-        results: list[Any] = []
-        for _ in range(2):  # the first call on a dead connection may fail, whole
-            try:
-                results.append(s.create_beacon("lab", beacon("b1")))
-                break
-            except StoreError as err:
-                assert "b1" not in [r[0] for r in pg.raw("SELECT id FROM beacons")], err
-        assert len(results) == 1
-        for _ in range(2):
-            try:
-                assert [b.id for b in s.list_beacons("lab")] == ["b1"]
-                break
-            except StoreError:
-                continue
-        assert s.ping()
+        for k in range(2):
+            dropped = pg.raw(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                "WHERE application_name = 'to-drop'"
+            )
+            assert len(dropped) == 2  # the writer and the idle reader
+            s.create_beacon("lab", beacon(f"b{k}"))
+            assert [b.id for b in s.list_beacons("lab")] == [f"b{j}" for j in range(k + 1)]
+        assert s.ping() and s.revision("lab") > 1
+
+
+def test_a_write_cut_off_mid_transaction_is_a_store_error_and_changes_nothing(
+    pg: Backend,
+) -> None:
+    with PostgresStore(pg.target, application_name="cut-off") as s:
+        s.create_map(lab(), landmarks(range(5)))
+        rev = s.revision("lab")
+        real_row = postgres_mod._landmark_row
+
+        def drop_mid_way(map_id: str, lm: LandmarkRecord) -> tuple[Any, ...]:
+            if lm.id == 103:  # the old landmarks are deleted, the copy half-way
+                pg.raw(
+                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                    "WHERE application_name = 'cut-off' AND state <> 'idle'"
+                )
+            return real_row(map_id, lm)
+
+        postgres_mod._landmark_row = drop_mid_way
+        try:
+            with pytest.raises(StoreError):
+                s.replace_landmarks("lab", landmarks(range(100, 110)))
+        finally:
+            postgres_mod._landmark_row = real_row
+        assert [lm.id for lm in s.get_landmarks("lab")] == list(range(5))
+        assert s.revision("lab") == rev
+        s.add_landmarks("lab", landmarks([5]))  # and the store goes on
+        assert s.count_landmarks("lab") == 6
 
 
 def test_an_unreachable_database_is_a_store_error_without_the_password() -> None:

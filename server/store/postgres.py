@@ -18,7 +18,9 @@ every write to a map first locks the map's row (``FOR UPDATE``), so that writes 
 are serialized across instances (the id checks before an insert are exact), and takes the
 next value of the store-wide revision counter last (one row, locked until the commit), so
 that a map's revision strictly increases in commit order. A connection the server dropped
-(a restart) is replaced on the next call; the call that saw it fail raises ``StoreError``.
+(a restart) is replaced: found dead at a transaction's BEGIN (nothing of it sent yet), the
+transaction runs on a new connection; a call it fails later in raises ``StoreError`` and
+changed nothing, unless the failure hit its COMMIT (then the change may have been made).
 
 Schema. The one-row table ``beaconloc_schema`` holds the version; ``MIGRATIONS`` are this
 backend's steps, applied at open by the runner shared with SQLite (``server.store.migrate``)
@@ -32,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 
 import psycopg
@@ -122,11 +124,11 @@ class PostgresStore:
         """The database's URL without its password."""
         return self._where
 
-    def _connect(self, *, reader: bool = False) -> psycopg.Connection:
+    def _connect(self) -> psycopg.Connection:
         try:
             conn = psycopg.connect(
                 self._url,
-                autocommit=True,  # transactions are explicit: conn.transaction()
+                autocommit=True,  # transactions are explicit: BEGIN … COMMIT in _tx
                 connect_timeout=self._connect_timeout,
                 application_name=self._application_name,
             )
@@ -134,10 +136,6 @@ class PostgresStore:
             raise StoreError(f"cannot connect to PostgreSQL {self._where}: {exc}") from exc
         try:
             conn.execute("SET synchronous_commit = on")
-            conn.execute("SET TIME ZONE 'UTC'")
-            if reader:
-                conn.isolation_level = psycopg.IsolationLevel.REPEATABLE_READ
-                conn.read_only = True
         except psycopg.Error as exc:
             conn.close()
             raise StoreError(f"{self._where}: {exc}") from exc
@@ -149,6 +147,12 @@ class PostgresStore:
         if self._conn.broken or self._conn.closed:
             self._conn.close()
             self._conn = self._connect()  # the server restarted: a new session
+        return self._conn
+
+    def _new_writer(self) -> psycopg.Connection:
+        if self._conn is not None:
+            self._conn.close()  # kept until replaced: _live reconnects a closed one
+        self._conn = self._connect()
         return self._conn
 
     def _take_reader(self, timeout: float | None = None) -> psycopg.Connection:
@@ -163,7 +167,7 @@ class PostgresStore:
                     if not (conn.broken or conn.closed):
                         return conn
                     conn.close()
-            return self._connect(reader=True)
+            return self._connect()
         except BaseException:
             self._reader_slots.release()
             raise
@@ -171,7 +175,7 @@ class PostgresStore:
     def _give_back(self, conn: psycopg.Connection) -> None:
         try:
             with self._readers_lock:
-                if not self._closed and not conn.broken:
+                if not self._closed and not (conn.broken or conn.closed):
                     self._readers.append(conn)
                     return
             conn.close()
@@ -181,26 +185,63 @@ class PostgresStore:
     @contextmanager
     def _tx(self, *, write: bool, timeout: float | None = None) -> Iterator[psycopg.Connection]:
         """One transaction: committed on success, rolled back on any error; psycopg errors
-        come out as ``StoreError``. Writes on the writer connection under the lock, reads
-        on a reader connection of their own."""
+        come out as ``StoreError``. Writes on the writer connection under the lock
+        (``READ COMMITTED``: the row locks serialize them), reads on a reader connection of
+        their own (``REPEATABLE READ READ ONLY``: one snapshot for the whole read)."""
         if write:
             with self._lock:
-                conn = self._live()
-                with self._transaction(conn):
+                conn = self._begin(self._live(), "BEGIN", self._new_writer)
+                with self._finish(conn):
                     yield conn
             return
-        conn = self._take_reader(timeout)
+        held = [self._take_reader(timeout)]
+
+        def replace() -> psycopg.Connection:
+            held[0] = self._connect()
+            return held[0]
+
         try:
-            with self._transaction(conn):
+            conn = self._begin(held[0], "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", replace)
+            with self._finish(conn):
                 yield conn
         finally:
-            self._give_back(conn)
+            self._give_back(held[0])
+
+    def _begin(
+        self, conn: psycopg.Connection, begin: str, replace: Callable[[], psycopg.Connection]
+    ) -> psycopg.Connection:
+        """``begin`` on ``conn``; on a connection found dead there (the server restarted or
+        dropped it since its last use: nothing of this transaction was sent), once more on
+        a new connection from ``replace``."""
+        try:
+            conn.execute(begin)
+            return conn
+        except psycopg.Error as exc:
+            if not conn.broken:
+                raise StoreError(f"{self._where}: {exc}") from exc
+        conn.close()
+        fresh = replace()
+        try:
+            fresh.execute(begin)
+        except psycopg.Error as exc:
+            raise StoreError(f"{self._where}: {exc}") from exc
+        return fresh
 
     @contextmanager
-    def _transaction(self, conn: psycopg.Connection) -> Iterator[None]:
+    def _finish(self, conn: psycopg.Connection) -> Iterator[None]:
+        """COMMIT when the block ends normally (the method returns after it), ROLLBACK when
+        it raises; psycopg errors as ``StoreError``."""
         try:
-            with conn.transaction():
-                yield
+            yield
+        except BaseException as exc:
+            if not conn.broken:
+                with suppress(psycopg.Error):  # the original error is worth reporting
+                    conn.execute("ROLLBACK")
+            if isinstance(exc, psycopg.Error):
+                raise StoreError(f"{self._where}: {exc}") from exc
+            raise
+        try:
+            conn.execute("COMMIT")
         except psycopg.Error as exc:
             raise StoreError(f"{self._where}: {exc}") from exc
 
