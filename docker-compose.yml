@@ -1,5 +1,6 @@
-# BeaconLoc as a docker compose stack: the Zenoh router, the localization server, a one-shot
-# `setup` that registers the paper world's map and beacons through REST, and simulated robots.
+# BeaconLoc as a docker compose stack: the Zenoh router, PostgreSQL (the maps and beacons),
+# the localization server, a one-shot `setup` that registers the paper world's map and
+# beacons through REST, and simulated robots.
 #
 #   docker compose up --build -d                     # the stack; REST on 127.0.0.1:8080
 #   docker compose --profile test run --rm tests     # the integration suite against it
@@ -12,7 +13,10 @@
 # Secrets are the exception: BEACONLOC_API_TOKEN, from the shell or from an .env file beside
 # this one (`echo BEACONLOC_API_TOKEN=$(openssl rand -hex 32) > .env`), is given as it is
 # to the server (which then wants it on every write) and to setup (which sends it); unset
-# or empty, the REST API stays open, as without compose.
+# or empty, the REST API stays open, as without compose. BEACONLOC_DB_PASSWORD likewise
+# goes to postgres (its password) and to the server (libpq's PGPASSWORD); the database is
+# published on no host port and, unless BEACONLOC_DB_AUTH=scram-sha-256, trusts the compose
+# network, as the REST API without a token does.
 # tests/integration/compose/ validates this file against the Compose Specification and runs
 # it as local processes (tests/integration/compose/local.py).
 
@@ -37,6 +41,28 @@ services:
     environment:
       RUST_LOG: ${BEACONLOC_ZENOH_LOG:-info}
 
+  postgres:
+    image: ${BEACONLOC_POSTGRES_IMAGE:-postgres:15}
+    restart: unless-stopped
+    stop_signal: SIGINT  # PostgreSQL's fast shutdown (the image's own STOPSIGNAL)
+    environment:
+      POSTGRES_USER: beaconloc
+      POSTGRES_DB: beaconloc
+      POSTGRES_PASSWORD: ${BEACONLOC_DB_PASSWORD:-}
+      POSTGRES_HOST_AUTH_METHOD: ${BEACONLOC_DB_AUTH:-trust}
+      PGDATA: /var/lib/postgresql/data/pgdata
+    volumes:
+      - beaconloc-data:/var/lib/postgresql/data
+    expose:
+      - "5432"
+    healthcheck:
+      # Over TCP: while the image initializes the database its server listens on no port.
+      test: ["CMD", "pg_isready", "-h", "127.0.0.1", "-p", "5432", "-U", "beaconloc", "-d", "beaconloc"]
+      interval: 2s
+      timeout: 4s
+      retries: 30
+      start_period: 10s
+
   server:
     <<: *beaconloc
     command: ["server"]
@@ -45,12 +71,11 @@ services:
       BEACONLOC_HTTP_HOST: ${BEACONLOC_BIND:-0.0.0.0}
       BEACONLOC_HTTP_PORT: ${BEACONLOC_SERVER_REST_PORT:-8080}
       BEACONLOC_VIEWER_PORT: ${BEACONLOC_SERVER_VIEWER_PORT:-8081}
-      BEACONLOC_DB_PATH: ${BEACONLOC_DATA_DIR:-/data}/beaconloc.db
+      BEACONLOC_DB_URL: ${BEACONLOC_DATABASE:-postgresql://beaconloc@postgres:5432/beaconloc}
+      PGPASSWORD: ${BEACONLOC_DB_PASSWORD:-}
       BEACONLOC_DEFAULT_MAP: ${BEACONLOC_MAP:-paper-world}
       BEACONLOC_LOG_LEVEL: ${BEACONLOC_SERVER_LOG_LEVEL:-INFO}
       BEACONLOC_API_TOKEN: ${BEACONLOC_API_TOKEN:-}
-    volumes:
-      - beaconloc-data:${BEACONLOC_DATA_DIR:-/data}
     ports:
       - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_REST:-8080}:${BEACONLOC_SERVER_REST_PORT:-8080}"
       - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_VIEWER:-8081}:${BEACONLOC_SERVER_VIEWER_PORT:-8081}"
@@ -68,6 +93,8 @@ services:
     depends_on:
       zenoh:
         condition: service_started
+      postgres:
+        condition: service_healthy
 
   setup:
     <<: *beaconloc

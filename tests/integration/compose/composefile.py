@@ -8,7 +8,9 @@
 * :func:`problems` runs every check and returns what is wrong, one line each, naming the
   service and the key: the schema, each command against the real argument parser of the
   program it runs, the ``BEACONLOC_*`` variables against the server's settings, the
-  addresses against the services that listen on them, images, healthchecks and volumes.
+  addresses against the services that listen on them, images, healthchecks and volumes,
+  and the database: the server's ``BEACONLOC_DB_URL`` against the ``postgres`` service
+  (its user, database, data volume, healthcheck and authentication).
 """
 
 from __future__ import annotations
@@ -41,11 +43,16 @@ CLIENT_VARIABLES = frozenset({"BEACONLOC_ZENOH_CONNECT", "BEACONLOC_ZENOH_LISTEN
 """Read by the clients (clients/transport.py) and the router (server/bus/router.py)."""
 FILE_VARIABLES = frozenset({"BEACONLOC_CONFIG_FILE"})
 """Read by server/settings.py itself (the optional config file)."""
-SECRET_VARIABLES = frozenset({"BEACONLOC_API_TOKEN"})
+SECRET_VARIABLES = frozenset({"BEACONLOC_API_TOKEN", "BEACONLOC_DB_PASSWORD"})
 """Secrets: interpolated under their own name on purpose (the same token in the operator's
 shell or ``.env`` and in the stack), never with a value written in the file."""
-SECRET_USERS = {"BEACONLOC_API_TOKEN": ("server", "setup")}
-"""The services each secret must reach: the server checks the token, setup sends it."""
+SECRET_USERS = {
+    "BEACONLOC_API_TOKEN": {"server": "BEACONLOC_API_TOKEN", "setup": "BEACONLOC_API_TOKEN"},
+    "BEACONLOC_DB_PASSWORD": {"postgres": "POSTGRES_PASSWORD", "server": "PGPASSWORD"},
+}
+"""The services each secret must reach, and the variable it reaches each as: the server
+checks the token, setup sends it; postgres sets the database password, the server's libpq
+sends it."""
 PENDING_SETTINGS = {"BEACONLOC_VIEWER_PORT": "viewer_port"}
 """Set in docker-compose.yml ahead of the setting that reads it (the viewer, being built):
 accepted while ``Settings`` lacks the field, checked like any other once it has it."""
@@ -60,6 +67,10 @@ TEST_VARIABLES = frozenset(
 )
 """Read by tests/integration/compose/conftest.py; only the ``tests`` service may set them."""
 ZENOH_IMAGE = "eclipse/zenoh"
+POSTGRES_IMAGE = "postgres"
+"""The official PostgreSQL image (``docker.io/library/postgres``)."""
+POSTGRES_DATA = "/var/lib/postgresql/data"
+"""The image's default PGDATA."""
 BUS_COMMANDS = frozenset({"server", "robot", "robots", "kidnap", "replay", "record"})
 """beaconloc commands that need the Zenoh router."""
 LOOPBACK = ("localhost", "127.0.0.1", "::1", "[::1]")
@@ -309,6 +320,16 @@ def is_zenoh(svc: Mapping[str, Any]) -> bool:
     return image_of(svc).split(":")[0] == ZENOH_IMAGE
 
 
+def is_postgres(svc: Mapping[str, Any]) -> bool:
+    name = image_of(svc).split(":")[0]
+    return name.removeprefix("docker.io/").removeprefix("library/") == POSTGRES_IMAGE
+
+
+def postgres_data_dir(svc: Mapping[str, Any]) -> str:
+    """Where the postgres image keeps its cluster (``PGDATA``, by default its data dir)."""
+    return service_environment(svc).get("PGDATA") or POSTGRES_DATA
+
+
 def enabled(svc: Mapping[str, Any], profiles: tuple[str, ...] = ()) -> bool:
     wanted = svc.get("profiles") or []
     return not wanted or any(p in profiles for p in wanted)
@@ -430,7 +451,7 @@ def parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespac
 
 @dataclass
 class Program:
-    """What a service runs: ``kind`` is beaconloc, module, pytest or zenohd."""
+    """What a service runs: ``kind`` is beaconloc, module, pytest, zenohd or postgres."""
 
     kind: str
     args: list[str]
@@ -442,6 +463,8 @@ def program_of(name: str, svc: Mapping[str, Any]) -> Program:
     """Parse what ``svc`` runs with the real parser of its program; ValueError if it does
     not parse (the message names the service) or no parser is known for it."""
     argv = full_argv(svc)
+    if is_postgres(svc):
+        return Program("postgres", argv, None)  # the image's entrypoint: initdb, then postgres
     if is_zenoh(svc):
         kind, args, make = "zenohd", argv, zenohd_parser
     elif not argv:
@@ -649,17 +672,17 @@ def secret_problems(raw: Mapping[str, Any]) -> list[str]:
     out = []
     services = raw.get("services") or {}
     for secret, users in SECRET_USERS.items():
-        for name in users:
+        for name, key in users.items():
             env = service_environment(services.get(name) or {})
-            value = env.get(secret)
+            value = env.get(key)
             if value is None:
                 out.append(
-                    f"services.{name}.environment: no {secret} (write "
-                    f"{secret}: ${{{secret}:-}} so that the host's value reaches it)"
+                    f"services.{name}.environment: no {key} (write "
+                    f"{key}: ${{{secret}:-}} so that the host's value reaches it)"
                 )
             elif value != f"${{{secret}:-}}":
                 out.append(
-                    f"services.{name}.environment.{secret}: {value!r} is not the host's value "
+                    f"services.{name}.environment.{key}: {value!r} is not the host's value "
                     f"(write ${{{secret}:-}}; never a secret in the file)"
                 )
     return out
@@ -746,6 +769,95 @@ def _service_problems(
                         out.append(f"{where}: the router endpoint {ep} is not the zenoh service")
         if command == "server":
             out += _server_problems(name, svc, env, volumes)
+            out += _database_problems(name, svc, env, services, volumes)
+    if is_postgres(svc):
+        out += _postgres_problems(name, svc, volumes)
+    return out
+
+
+def postgres_url_parts(url: str) -> dict[str, str] | None:
+    """user, host, port and dbname of a ``postgresql://`` URL (None if it is not one)."""
+    m = re.fullmatch(
+        r"postgres(?:ql)?://(?:(?P<user>[^:@/]+)(?::[^@/]*)?@)?(?P<host>[^:/?]+)?"
+        r"(?::(?P<port>\d+))?(?:/(?P<dbname>[^?]*))?(?:\?.*)?",
+        url,
+    )
+    if m is None:
+        return None
+    return {k: v or "" for k, v in m.groupdict().items()}
+
+
+def _database_problems(
+    name: str,
+    svc: dict[str, Any],
+    env: Mapping[str, str | None],
+    services: dict[str, dict[str, Any]],
+    volumes: set[str],
+) -> list[str]:
+    """The server's BEACONLOC_DB_URL names a postgres service of this file, as its user and
+    database, and the server waits for it to be healthy."""
+    url = env.get("BEACONLOC_DB_URL")
+    if not url:
+        return []
+    where = f"services.{name}.environment.BEACONLOC_DB_URL"
+    parts = postgres_url_parts(url)
+    if parts is None:
+        return [f"{where}: {url.split('://')[0]}:// is not a postgresql:// URL"]
+    if ":" in url.split("://", 1)[1].split("@", 1)[0] and "@" in url:
+        return [f"{where}: a password in the URL (give it as PGPASSWORD from a secret)"]
+    db = services.get(parts["host"])
+    if db is None or not is_postgres(db):
+        return []  # an external database (the address check reports unknown service names)
+    out = []
+    db_env = service_environment(db)
+    user = db_env.get("POSTGRES_USER") or "postgres"
+    dbname = db_env.get("POSTGRES_DB") or user
+    if (parts["user"] or "") != user:
+        out.append(
+            f"{where}: user {parts['user']!r} is not {parts['host']}'s POSTGRES_USER {user!r}"
+        )
+    if parts["dbname"] != dbname:
+        out.append(
+            f"{where}: database {parts['dbname']!r} is not {parts['host']}'s POSTGRES_DB {dbname!r}"
+        )
+    if depends_on(svc).get(parts["host"]) != "service_healthy":
+        out.append(
+            f"services.{name}.depends_on: the server should wait for {parts['host']} to be "
+            "healthy (service_healthy): it refuses to start without its database"
+        )
+    return out
+
+
+def _postgres_problems(name: str, svc: dict[str, Any], volumes: set[str]) -> list[str]:
+    """The postgres service keeps its cluster on a named volume, is healthchecked over TCP,
+    and does not trust connections from a published port."""
+    out = []
+    where = f"services.{name}"
+    env = service_environment(svc)
+    data = postgres_data_dir(svc)
+    mounts = [m for m in service_volumes(svc) if m.kind == "volume" and m.source in volumes]
+    if not any(data == m.target.rstrip("/") or data.startswith(m.target.rstrip("/") + "/")
+               for m in mounts):  # fmt: skip
+        out.append(
+            f"{where}: PGDATA {data} is not on a named volume (mounted: "
+            f"{[m.target for m in mounts]}): the database would be lost with the container"
+        )
+    test = healthcheck_argv(svc)
+    if test is None:
+        out.append(f"{where}: no healthcheck (the server must wait until it accepts connections)")
+    elif test[0] != "pg_isready" or "-h" not in test:
+        out.append(
+            f"{where}.healthcheck: not `pg_isready -h 127.0.0.1` (over TCP: the image's "
+            "initialization runs a server on its socket only, which would pass too early)"
+        )
+    auth = env.get("POSTGRES_HOST_AUTH_METHOD") or "scram-sha-256"
+    if auth == "trust" and service_ports(svc):
+        out.append(f"{where}.ports: a database that trusts every connection is published")
+    if auth != "trust" and not (env.get("POSTGRES_PASSWORD") or env.get("POSTGRES_PASSWORD_FILE")):
+        out.append(
+            f"{where}.environment: POSTGRES_HOST_AUTH_METHOD {auth} without POSTGRES_PASSWORD: "
+            "the image refuses to initialize the database"
+        )
     return out
 
 
@@ -770,10 +882,12 @@ def _server_problems(
         )
     db = env.get("BEACONLOC_DB_PATH")
     mounts = [m for m in service_volumes(svc) if m.kind == "volume" and m.source in volumes]
-    if not db:
+    if env.get("BEACONLOC_DB_URL"):
+        pass  # PostgreSQL (it takes precedence): see _database_problems
+    elif not db:
         out.append(
-            f"{where}.environment: BEACONLOC_DB_PATH is not set: the database would be "
-            "data/beaconloc.db inside the container, lost with it"
+            f"{where}.environment: neither BEACONLOC_DB_URL nor BEACONLOC_DB_PATH is set: the "
+            "database would be data/beaconloc.db inside the container, lost with it"
         )
     elif not any(db.startswith(m.target.rstrip("/") + "/") for m in mounts):
         out.append(

@@ -9,7 +9,10 @@ service's *own* command and environment as a process on this machine:
   ``entrypoint`` of ``python ...`` runs with this interpreter. The ``eclipse/zenoh`` image
   cannot run here: its ``--config`` file is found through the service's bind mount and
   loaded with the zenoh package (which rejects a bad file), and its listen endpoints are
-  served by ``beaconloc router --listen tcp/127.0.0.1:<port>`` instead.
+  served by ``beaconloc router --listen tcp/127.0.0.1:<port>`` instead. The official
+  ``postgres`` image runs as its stand-in :mod:`.local_postgres` (Debian's PostgreSQL
+  binaries, initialized from the service's own ``POSTGRES_*`` and ``PGDATA``), and its
+  ``pg_isready`` healthcheck with Debian's ``pg_isready`` on the mapped port.
 * **Addresses.** Each port a service listens on in its container (``ports`` targets,
   ``expose``, a router's listen endpoints) gets a free port on 127.0.0.1. ``<service>:<port>``
   anywhere in an environment value or a command argument becomes ``127.0.0.1:<local port>``
@@ -20,8 +23,13 @@ service's *own* command and environment as a process on this machine:
   mount's to its source in the repository; an absolute path on no mount is an error (it
   would be lost with the container). The container's working directory is
   ``<workdir>/cwd``, with the repository on ``PYTHONPATH`` (the image has it in /app).
+  As root, a ``postgres`` service's volumes are temporary directories of the ``postgres``
+  user instead (PostgreSQL refuses to run as root, and that user cannot enter the root's
+  pytest directories); :meth:`LocalCompose.close` removes them.
 * **Environment.** This shell's ``BEACONLOC_*`` variables are dropped: a process sees only
   what the compose file gives it.
+* **Signals.** A service's ``stop_signal`` stops it (SIGTERM without one), then SIGKILL
+  after the grace period, as ``docker compose stop`` does.
 * **Health.** ``depends_on`` conditions are honoured: ``service_healthy`` runs the service's
   own healthcheck command (mapped like the rest) until it passes,
   ``service_completed_successfully`` waits for exit 0. A service without a healthcheck is
@@ -35,11 +43,14 @@ Every failure raises :class:`LaunchError` naming the service, with the tail of i
 from __future__ import annotations
 
 import os
+import pwd
 import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -47,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from beaconloc.experiments.stack import free_port
+from tests.pgserver import bin_dir as pg_bin_dir
 
 from . import composefile as cf
 
@@ -70,6 +82,7 @@ class Plan:
     tcp_ports: list[int]
     depends_on: dict[str, str]
     enabled: bool
+    stop_signal: int = signal.SIGTERM
 
 
 @dataclass
@@ -91,6 +104,7 @@ class LocalCompose:
             raise LaunchError(f"{self.compose_file}: {err}") from err
         self.services: dict[str, dict[str, Any]] = self.doc["services"]
         self.ports: dict[tuple[str, int], int] = {}
+        self._own_dirs: dict[tuple[str, str], Path] = {}  # a postgres service's volumes, as root
         for name, svc in self.services.items():
             try:
                 container_ports = cf.listen_ports(name, svc, self.compose_dir)
@@ -113,11 +127,23 @@ class LocalCompose:
         for m in cf.service_volumes(svc):
             if m.kind == "bind":
                 local = (self.compose_dir / m.source).resolve()
+            elif cf.is_postgres(svc) and os.geteuid() == 0:
+                local = self._postgres_dir(name, m.source)
             else:
                 local = self.workdir / "volumes" / (m.source or f"{name}-anonymous")
                 local.mkdir(parents=True, exist_ok=True)
             out.append((m.target.rstrip("/") or "/", local))
         return sorted(out, key=lambda t: -len(t[0]))
+
+    def _postgres_dir(self, name: str, volume: str) -> Path:
+        """A directory of the postgres user standing in for ``volume`` (as root)."""
+        key = (name, volume)
+        if key not in self._own_dirs:
+            path = Path(tempfile.mkdtemp(prefix=f"beaconloc-compose-{volume}-"))
+            pg = pwd.getpwnam("postgres")
+            os.chown(path, pg.pw_uid, pg.pw_gid)
+            self._own_dirs[key] = path
+        return self._own_dirs[key]
 
     def map_value(self, name: str, value: str, key: str = "") -> str:
         """``value`` of service ``name`` (an environment value or an argument) as it must
@@ -164,6 +190,18 @@ class LocalCompose:
             return [sys.executable, *argv[1:]]
         if argv[0] == "sh":
             return argv
+        if argv[0] == "pg_isready":  # the postgres image's client, on the mapped port
+            bins = pg_bin_dir()
+            if bins is None or not (bins / "pg_isready").exists():
+                raise LaunchError(f"service {name}: no pg_isready (apt-get install postgresql)")
+            args = list(argv[1:])
+            if "-p" in args[:-1]:
+                i = args.index("-p") + 1
+                local = self.ports.get((name, int(args[i])))
+                if local is None:
+                    raise LaunchError(f"service {name}: pg_isready -p {args[i]}: not its port")
+                args[i] = str(local)
+            return [str(bins / "pg_isready"), *args]
         raise LaunchError(f"service {name}: cannot run {argv[0]!r} on this machine")
 
     def _plan(self, name: str, svc: dict[str, Any]) -> Plan:
@@ -195,6 +233,13 @@ class LocalCompose:
                     raise LaunchError(f"service {name}: cannot serve {ep} locally (TCP only)")
                 listen += ["--listen", f"tcp/127.0.0.1:{self.ports[(name, port)]}"]
             argv = [sys.executable, "-m", "beaconloc", "router", *listen]
+        elif cf.is_postgres(svc):
+            env.setdefault("PGDATA", self.map_value(name, cf.POSTGRES_DATA, "PGDATA"))
+            port = self.ports.get((name, 5432))
+            if port is None:
+                raise LaunchError(f"service {name}: postgres listens on 5432: expose it")
+            module = "tests.integration.compose.local_postgres"
+            argv = [sys.executable, "-m", module, "--port", str(port)]
         else:
             argv = self._program(name, [self.map_value(name, a) for a in cf.full_argv(svc)])
         mapped_health = None
@@ -210,7 +255,16 @@ class LocalCompose:
             tcp_ports=[p for (s, _), p in self.ports.items() if s == name],
             depends_on=cf.depends_on(svc),
             enabled=cf.enabled(svc, self.profiles),
+            stop_signal=self._stop_signal(name, svc),
         )
+
+    @staticmethod
+    def _stop_signal(name: str, svc: Mapping[str, Any]) -> int:
+        text = str(svc.get("stop_signal") or "SIGTERM").upper()
+        try:
+            return int(signal.Signals[text if text.startswith("SIG") else f"SIG{text}"])
+        except KeyError:
+            raise LaunchError(f"service {name}: unknown stop_signal {text!r}") from None
 
     def environment(self, name: str) -> dict[str, str]:
         """The full environment of service ``name``'s process."""
@@ -372,14 +426,15 @@ class LocalCompose:
                 return False, f"127.0.0.1:{port}: {err}"
         return True, "ok"
 
-    def stop(self, name: str, sig: int = signal.SIGTERM) -> int | None:
-        """Stop service ``name``: ``sig``, then SIGKILL after the grace period."""
+    def stop(self, name: str, sig: int | None = None) -> int | None:
+        """Stop service ``name``: ``sig`` (by default its ``stop_signal``), then SIGKILL
+        after the grace period."""
         p = self.procs.get(name)
         if p is None:
             return None
         self._healthy.discard(name)
         if p.poll() is None:
-            p.send_signal(sig)
+            p.send_signal(self.plans[name].stop_signal if sig is None else sig)
             try:
                 p.wait(timeout=self.grace_s)
             except subprocess.TimeoutExpired:
@@ -390,7 +445,7 @@ class LocalCompose:
     def kill(self, name: str) -> int | None:
         return self.stop(name, signal.SIGKILL)
 
-    def restart(self, name: str, sig: int = signal.SIGTERM) -> None:
+    def restart(self, name: str, sig: int | None = None) -> None:
         """Stop service ``name`` and start it again (same ports, volumes and environment),
         then wait until it is up."""
         self.stop(name, sig)
@@ -411,7 +466,8 @@ class LocalCompose:
         return f"--- log of {name} (last {chars} chars) ---\n{text[-chars:]}"
 
     def close(self) -> None:
-        """Stop every process, the last started first."""
+        """Stop every process, the last started first; remove the postgres user's
+        directories that stood in for volumes (as root)."""
         for name in reversed(self.started):
             try:
                 self.stop(name)
@@ -419,6 +475,8 @@ class LocalCompose:
                 p = self.procs.get(name)
                 if p is not None and p.poll() is None:
                     p.kill()
+        for path in self._own_dirs.values():
+            shutil.rmtree(path, ignore_errors=True)
 
     def __enter__(self) -> LocalCompose:
         return self

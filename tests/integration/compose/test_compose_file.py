@@ -57,9 +57,10 @@ def test_the_schema_check_catches_a_misspelled_key(doc: dict) -> None:
 
 
 def test_the_services_are_the_stack(services: dict) -> None:
-    assert {"zenoh", "server", "setup", "robots", "tests"} <= set(services)
+    assert {"zenoh", "postgres", "server", "setup", "robots", "tests"} <= set(services)
     assert services["tests"]["profiles"] == ["test"]
-    assert all("profiles" not in services[n] for n in ("zenoh", "server", "setup", "robots"))
+    stack = ("zenoh", "postgres", "server", "setup", "robots")
+    assert all("profiles" not in services[n] for n in stack)
 
 
 def test_every_command_parses_with_the_parser_of_its_program(services: dict) -> None:
@@ -72,6 +73,7 @@ def test_every_command_parses_with_the_parser_of_its_program(services: dict) -> 
     assert setup.module == "deploy.register_world"
     assert setup.namespace.api == "http://server:8080/api/v1"
     assert setup.namespace.map_id == "paper-world"
+    assert progs["postgres"].kind == "postgres" and progs["postgres"].args == []  # the image's
     assert progs["zenoh"].kind == "zenohd"
     assert progs["zenoh"].namespace.config == "/etc/zenoh/router.json5"
     assert progs["tests"].kind == "pytest" and progs["tests"].args[0] == "tests/integration/compose"
@@ -107,7 +109,8 @@ def test_every_beaconloc_variable_is_a_setting_or_a_client_variable(services: di
     env = cf.service_environment(services["server"])
     assert env["BEACONLOC_ZENOH_CONNECT"] == "tcp/zenoh:7447"
     assert env["BEACONLOC_HTTP_HOST"] == "0.0.0.0"
-    assert env["BEACONLOC_DB_PATH"] == "/data/beaconloc.db"
+    assert env["BEACONLOC_DB_URL"] == "postgresql://beaconloc@postgres:5432/beaconloc"
+    assert "BEACONLOC_DB_PATH" not in env  # the URL would take precedence anyway
     assert env["BEACONLOC_VIEWER_PORT"] == "8081"
     assert cf.settings_problems("server", env) == []
 
@@ -128,6 +131,7 @@ def test_every_variable_has_a_default_and_none_is_a_setting_name() -> None:
     assert cf.default_problems(raw) == []
     names = {r.name for r in refs}
     assert "BEACONLOC_ZENOH_CONNECT" not in names and "BEACONLOC_DB_PATH" not in names
+    assert "BEACONLOC_DB_URL" not in names
 
 
 def test_the_interpolation_follows_compose() -> None:
@@ -147,21 +151,30 @@ def test_images_are_pinned_and_zenoh_is_the_python_packages_release(services: di
         image = svc["image"]
         assert re.fullmatch(r"[\w./-]+:[\w.-]+", image) and not image.endswith(":latest"), name
     assert services["zenoh"]["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
+    # the official image, at the major version of Debian's package that the tests run
+    assert services["postgres"]["image"] == "postgres:15"
     for name in ("server", "setup", "robots"):
         assert services[name]["build"] == {"context": ".", "target": "runtime"}
     assert services["tests"]["build"]["target"] == "test"
 
 
-def test_the_server_is_healthchecked_on_readyz_and_keeps_its_database_on_a_volume(
+def test_the_server_is_healthchecked_on_readyz_and_its_database_is_on_a_volume(
     doc: dict, services: dict
 ) -> None:
     server = services["server"]
     test = cf.healthcheck_argv(server)
     assert test is not None and test[0] == "python" and any("/readyz" in t for t in test)
-    mounts = cf.service_volumes(server)
-    assert cf.Mount("volume", "beaconloc-data", "/data", False) in mounts
+    db = services["postgres"]
+    mounts = cf.service_volumes(db)
+    assert cf.Mount("volume", "beaconloc-data", "/var/lib/postgresql/data", False) in mounts
+    assert cf.postgres_data_dir(db) == "/var/lib/postgresql/data/pgdata"  # on the volume
     assert "beaconloc-data" in doc["volumes"]
     assert {p.target for p in cf.service_ports(server)} == {8080, 8081}
+    assert cf.service_ports(db) == [] and db["expose"] == ["5432"]  # the compose network only
+    assert cf.healthcheck_argv(db) == [
+        "pg_isready", "-h", "127.0.0.1", "-p", "5432", "-U", "beaconloc", "-d", "beaconloc"
+    ]  # fmt: skip
+    assert cf.depends_on(server) == {"zenoh": "service_started", "postgres": "service_healthy"}
     assert cf.depends_on(services["setup"]) == {"server": "service_healthy"}
     assert cf.depends_on(services["robots"])["setup"] == "service_completed_successfully"
 

@@ -1,7 +1,10 @@
 """``BEACONLOC_API_TOKEN`` from the host (the shell, or the ``.env`` file Compose reads)
 reaches the ``server`` and the ``setup`` services of docker-compose.yml, and nothing else;
 the file holds no secret of its own. Run as local processes: the server then refuses
-writes without the token, and setup, which sends it, registers the world."""
+writes without the token, and setup, which sends it, registers the world.
+``BEACONLOC_DB_PASSWORD`` likewise reaches ``postgres`` (``POSTGRES_PASSWORD``) and the
+server (libpq's ``PGPASSWORD``) only; with it and ``BEACONLOC_DB_AUTH=scram-sha-256`` the
+database wants it, and the server, which sends it, comes up."""
 
 from __future__ import annotations
 
@@ -63,3 +66,41 @@ def test_with_a_token_the_stack_wants_it_and_setup_sends_it(tmp_path: Path) -> N
     finally:
         stack.close()
     assert TOKEN not in stack.log("server")  # never logged
+
+
+DB_PASSWORD = "db-secret-7c2e91"
+DB_SECRET = "BEACONLOC_DB_PASSWORD"
+
+
+def test_the_db_password_reaches_postgres_and_the_server_and_only_them() -> None:
+    given = cf.load(env={DB_SECRET: DB_PASSWORD})["services"]
+    users = {"postgres": "POSTGRES_PASSWORD", "server": "PGPASSWORD"}
+    for name, key in users.items():
+        assert cf.service_environment(given[name])[key] == DB_PASSWORD, name
+    for name in set(given) - set(users):
+        assert DB_PASSWORD not in cf.service_environment(given[name]).values(), name
+    unset = cf.load()["services"]
+    assert {cf.service_environment(unset[n])[k] for n, k in users.items()} == {""}
+    assert cf.problems(env={DB_SECRET: DB_PASSWORD}) == []
+
+
+def test_with_a_db_password_the_database_wants_it_and_the_server_sends_it(
+    tmp_path: Path,
+) -> None:
+    import psycopg
+    import pytest
+
+    stack = LocalCompose(
+        tmp_path / "run",
+        variables={DB_SECRET: DB_PASSWORD, "BEACONLOC_DB_AUTH": "scram-sha-256"},
+    )
+    try:
+        stack.up("server")  # healthy: /readyz says the store (and the bus) answer
+        port = stack.local_port("postgres", 5432)
+        url = f"postgresql://beaconloc@127.0.0.1:{port}/beaconloc"
+        with pytest.raises(psycopg.OperationalError, match="password"):
+            psycopg.connect(url, connect_timeout=5).close()  # no password: refused
+        psycopg.connect(url, password=DB_PASSWORD, connect_timeout=5).close()
+    finally:
+        stack.close()
+    assert DB_PASSWORD not in stack.log("server", chars=100_000)

@@ -1,6 +1,7 @@
 """The compose stack end to end: the same tests under ``docker compose --profile test run
 tests`` (targets from BEACONLOC_TEST_*) and here, against docker-compose.yml started as local
-processes (see conftest.py). The restart tests need to stop processes: local stack only.
+processes (see conftest.py). The restart tests (server, database, router) need to stop
+processes: local stack only.
 
 Order matters: the restart tests come last, and each test leaves the stack healthy.
 """
@@ -192,8 +193,12 @@ def test_a_restarted_server_keeps_every_map_and_beacon(
         local_stack.restart("server", signal.SIGKILL)  # no clean shutdown; same volume
         after = world_snapshot(target)
         assert after == before
-        db = local_stack.plans["server"].env["BEACONLOC_DB_PATH"]
-        assert db.startswith(str(local_stack.workdir / "volumes")), db
+        # the store is the postgres service, whose cluster is on its volume
+        url = local_stack.plans["server"].env["BEACONLOC_DB_URL"]
+        assert f"@127.0.0.1:{local_stack.local_port('postgres', 5432)}/" in url, url
+        pgdata = local_stack.plans["postgres"].env["PGDATA"]
+        volume = local_stack.map_value("postgres", "/var/lib/postgresql/data")
+        assert pgdata.startswith(volume + "/"), (pgdata, volume)
         for rid in target.robots:  # the robots are picked up again
             wait_for(
                 lambda rid=rid: (rest_pose(target, rid) or {}).get("t", -1) > times[rid],
@@ -202,6 +207,24 @@ def test_a_restarted_server_keeps_every_map_and_beacon(
             )
     finally:
         http("DELETE", f"{target.api}/maps/{probe['id']}")
+
+
+def test_a_restarted_database_keeps_everything_and_the_server_goes_on(
+    target: Target, local_stack: LocalCompose
+) -> None:
+    before = world_snapshot(target)
+    local_stack.restart("postgres")  # its stop_signal (fast shutdown), then up again
+    wait_for(
+        lambda: http("GET", f"{target.base}/readyz", timeout=3.0)[0] == 200,
+        WAIT_S,
+        "the server ready again after the database restart",
+    )
+    assert world_snapshot(target) == before
+    beacon = {"id": "after-db-restart", "x": 2.0, "y": 2.0, "radius": 0.5, "kind": "ir"}
+    status, body = http("POST", f"{target.api}/maps/{target.map_id}/beacons", beacon)
+    assert status == 201, body  # the server's next write runs on a new connection
+    status, body = http("DELETE", f"{target.api}/maps/{target.map_id}/beacons/after-db-restart")
+    assert status in (200, 204), body
 
 
 def test_localization_resumes_after_a_router_restart(
