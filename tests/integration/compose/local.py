@@ -25,7 +25,7 @@ service's *own* command and environment as a process on this machine:
   ``<workdir>/cwd``, with the repository on ``PYTHONPATH`` (the image has it in /app).
   As root, a ``postgres`` service's volumes are temporary directories of the ``postgres``
   user instead (PostgreSQL refuses to run as root, and that user cannot enter the root's
-  pytest directories); :meth:`LocalCompose.close` removes them.
+  pytest directories), made when the service starts; :meth:`LocalCompose.close` removes them.
 * **Environment.** This shell's ``BEACONLOC_*`` variables are dropped: a process sees only
   what the compose file gives it.
 * **Signals.** A service's ``stop_signal`` stops it (SIGTERM without one), then SIGKILL
@@ -42,6 +42,7 @@ Every failure raises :class:`LaunchError` naming the service, with the tail of i
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pwd
 import re
@@ -136,14 +137,20 @@ class LocalCompose:
         return sorted(out, key=lambda t: -len(t[0]))
 
     def _postgres_dir(self, name: str, volume: str) -> Path:
-        """A directory of the postgres user standing in for ``volume`` (as root)."""
+        """The directory of the postgres user that stands in for ``volume`` (as root): named
+        after the workdir, made when the service starts, removed by :meth:`close`."""
         key = (name, volume)
         if key not in self._own_dirs:
-            path = Path(tempfile.mkdtemp(prefix=f"beaconloc-compose-{volume}-"))
-            pg = pwd.getpwnam("postgres")
-            os.chown(path, pg.pw_uid, pg.pw_gid)
-            self._own_dirs[key] = path
+            tag = hashlib.sha1(str(self.workdir.resolve()).encode()).hexdigest()[:12]
+            self._own_dirs[key] = Path(tempfile.gettempdir()) / f"beaconloc-compose-{tag}-{volume}"
         return self._own_dirs[key]
+
+    def _make_own_dirs(self, name: str) -> None:
+        for (service, _), path in self._own_dirs.items():
+            if service == name and not path.exists():
+                path.mkdir(mode=0o700)
+                pg = pwd.getpwnam("postgres")
+                os.chown(path, pg.pw_uid, pg.pw_gid)
 
     def map_value(self, name: str, value: str, key: str = "") -> str:
         """``value`` of service ``name`` (an environment value or an argument) as it must
@@ -338,6 +345,7 @@ class LocalCompose:
 
     def start(self, name: str) -> subprocess.Popen[bytes]:
         plan = self.plans[name]
+        self._make_own_dirs(name)
         cwd = self.workdir / "cwd"
         logs = self.workdir / "logs"
         cwd.mkdir(parents=True, exist_ok=True)
