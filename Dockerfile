@@ -3,7 +3,8 @@
 # Nothing here assumes localhost: addresses come from BEACONLOC_* variables or flags (see
 # docker-compose.yml, which also holds the healthcheck). Two stages:
 #   runtime  the package installed with pip, run as the non-root user `beaconloc`
-#   test     runtime plus the dev extras and tests/ (the compose `tests` service)
+#   test     runtime plus the dev extras, Debian's postgresql and tests/ (the compose `tests`
+#            service)
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 FROM ${PYTHON_IMAGE} AS runtime
@@ -32,6 +33,11 @@ CMD ["--help"]
 
 FROM runtime AS test
 USER root
+# Debian's PostgreSQL: the compose suite runs docker-compose.yml's postgres service as a local
+# process too (tests/integration/compose/local_postgres.py), as on CI.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends postgresql \
+    && rm -rf /var/lib/apt/lists/*
 RUN pip install ".[dev]" && rm -rf build ./*.egg-info
 COPY tests ./tests
 COPY Dockerfile docker-compose.yml .dockerignore ./

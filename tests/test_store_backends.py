@@ -258,6 +258,28 @@ def test_dropped_connections_are_replaced_at_the_next_call(pg: Backend) -> None:
         assert s.ping() and s.revision("lab") > 1
 
 
+def test_ping_is_false_while_the_database_refuses_and_true_again_after(
+    pg: Backend, pg_server: PgServer
+) -> None:
+    dbname = pg.target.rsplit("/", 1)[1]
+    with PostgresStore(pg.target, application_name="pinger") as s:
+        assert s.ping()
+        pg_server.sql(f"ALTER DATABASE {dbname} ALLOW_CONNECTIONS false")
+        try:
+            pg_server.sql(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                "WHERE application_name = 'pinger'"
+            )
+            t0 = time.monotonic()
+            assert s.ping(timeout=1.0) is False  # never raises
+            assert time.monotonic() - t0 < 5.0
+            with pytest.raises(StoreError):
+                s.count_maps()
+        finally:
+            pg_server.sql(f"ALTER DATABASE {dbname} ALLOW_CONNECTIONS true")
+        assert s.ping() and s.count_maps() == 0
+
+
 def test_a_write_cut_off_mid_transaction_is_a_store_error_and_changes_nothing(
     pg: Backend,
 ) -> None:

@@ -32,6 +32,7 @@ Units and frames are those of ``server.store.base``: metres, world frame, Unix s
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -102,7 +103,7 @@ class PostgresStore:
     ) -> None:
         self._url = url
         self._where = redact(url)
-        self._connect_timeout = max(1, round(connect_timeout))
+        self._connect_timeout = max(1, math.ceil(connect_timeout))
         self._application_name = application_name[:63]
         self._lock = threading.Lock()
         self._readers: list[psycopg.Connection] = []  # idle read connections
@@ -124,12 +125,15 @@ class PostgresStore:
         """The database's URL without its password."""
         return self._where
 
-    def _connect(self) -> psycopg.Connection:
+    def _connect(self, timeout: float | None = None) -> psycopg.Connection:
+        """A new session; ``timeout`` (seconds, by default ``connect_timeout``) bounds the
+        wait for the server."""
+        wait = self._connect_timeout if timeout is None else max(1, math.ceil(timeout))
         try:
             conn = psycopg.connect(
                 self._url,
                 autocommit=True,  # transactions are explicit: BEGIN … COMMIT in _tx
-                connect_timeout=self._connect_timeout,
+                connect_timeout=wait,
                 application_name=self._application_name,
             )
         except psycopg.Error as exc:
@@ -167,7 +171,7 @@ class PostgresStore:
                     if not (conn.broken or conn.closed):
                         return conn
                     conn.close()
-            return self._connect()
+            return self._connect(timeout)
         except BaseException:
             self._reader_slots.release()
             raise
@@ -197,7 +201,7 @@ class PostgresStore:
         held = [self._take_reader(timeout)]
 
         def replace() -> psycopg.Connection:
-            held[0] = self._connect()
+            held[0] = self._connect(timeout)
             return held[0]
 
         try:
