@@ -6,10 +6,11 @@ Records, errors, revisions and validation are those of ``server.store.base``, ex
 ``SqliteStore`` gives them; the tables are the same, column for column.
 
 Durability. Every mutating method is one transaction and returns only after its COMMIT, with
-``synchronous_commit = on`` (the server has flushed the commit to its WAL on disk): an
-acknowledged write survives a crash of this process, of the database server or of its
-machine. Any error rolls the whole transaction back (all or nothing): a landmark replace
-deletes and inserts in one transaction, so that readers see the old set or the new one.
+``synchronous_commit = on`` (the server has flushed the commit to its WAL on disk, with
+PostgreSQL's default ``fsync = on``): an acknowledged write survives a crash of this
+process, of the database server or of its machine. Any error rolls the whole transaction
+back (all or nothing): a landmark replace deletes and inserts in one transaction, so that
+readers see the old set or the new one.
 
 Concurrency. Writes go through one connection guarded by a ``threading.Lock``; reads use
 connections of their own (a pool of up to ``MAX_READERS``), each read one ``REPEATABLE
@@ -21,6 +22,7 @@ that a map's revision strictly increases in commit order. A connection the serve
 (a restart) is replaced: found dead at a transaction's BEGIN (nothing of it sent yet), the
 transaction runs on a new connection; a call it fails later in raises ``StoreError`` and
 changed nothing, unless the failure hit its COMMIT (then the change may have been made).
+The connections and transactions are ``server.store.postgres_pool``'s.
 
 Schema. The one-row table ``beaconloc_schema`` holds the version; ``MIGRATIONS`` are this
 backend's steps, applied at open by the runner shared with SQLite (``server.store.migrate``)
@@ -32,11 +34,9 @@ Units and frames are those of ``server.store.base``: metres, world frame, Unix s
 from __future__ import annotations
 
 import dataclasses
-import math
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager, suppress
+from collections.abc import Sequence
+from contextlib import AbstractContextManager
 
 import psycopg
 
@@ -49,7 +49,6 @@ from .base import (
     MapRecord,
     NotFound,
     Room,
-    StoreError,
     check_beacon_changes,
     check_count,
     check_landmark_batch,
@@ -57,11 +56,10 @@ from .base import (
     check_room,
 )
 from .migrate import migrate
+from .postgres_pool import MAX_READERS as MAX_READERS
+from .postgres_pool import Connections
 from .postgres_schema import MIGRATIONS, PostgresMigration, redact
 from .postgres_schema import SCHEMA_VERSION as SCHEMA_VERSION
-
-MAX_READERS = 8
-"""Read connections a store opens at most; more concurrent reads wait for a free one."""
 
 # The row helpers are this module's names (a test replaces ``_landmark_row`` here).
 _MAP_COLS = rows.MAP_COLS
@@ -101,22 +99,17 @@ class PostgresStore:
         migrations: Sequence[Sequence[str]] = MIGRATIONS,
         application_name: str = "beaconloc",
     ) -> None:
-        self._url = url
         self._where = redact(url)
-        self._connect_timeout = max(1, math.ceil(connect_timeout))
-        self._application_name = application_name[:63]
-        self._lock = threading.Lock()
-        self._readers: list[psycopg.Connection] = []  # idle read connections
-        self._readers_lock = threading.Lock()
-        self._reader_slots = threading.BoundedSemaphore(MAX_READERS)
-        self._closed = False
-        conn = self._connect()
+        self._pool = Connections(
+            url, self._where, connect_timeout=connect_timeout, application_name=application_name
+        )
+        conn = self._pool.connect()
         try:
             migrate(PostgresMigration(conn, self._where), tuple(tuple(s) for s in migrations))
         except BaseException:
             conn.close()
             raise
-        self._conn: psycopg.Connection | None = conn
+        self._pool.start(conn)
 
     # ------------------------------------------------------------------ plumbing
 
@@ -125,129 +118,19 @@ class PostgresStore:
         """The database's URL without its password."""
         return self._where
 
-    def _connect(self, timeout: float | None = None) -> psycopg.Connection:
-        """A new session; ``timeout`` (seconds, by default ``connect_timeout``) bounds the
-        wait for the server."""
-        wait = self._connect_timeout if timeout is None else max(1, math.ceil(timeout))
-        try:
-            conn = psycopg.connect(
-                self._url,
-                autocommit=True,  # transactions are explicit: BEGIN … COMMIT in _tx
-                connect_timeout=wait,
-                application_name=self._application_name,
-            )
-        except psycopg.Error as exc:
-            raise StoreError(f"cannot connect to PostgreSQL {self._where}: {exc}") from exc
-        try:
-            conn.execute("SET synchronous_commit = on")
-        except psycopg.Error as exc:
-            conn.close()
-            raise StoreError(f"{self._where}: {exc}") from exc
-        return conn
+    def _tx(
+        self, *, write: bool, timeout: float | None = None
+    ) -> AbstractContextManager[psycopg.Connection]:
+        """One transaction (see ``Connections.tx``): committed on success, else rolled back."""
+        return self._pool.tx(write=write, timeout=timeout)
 
-    def _live(self) -> psycopg.Connection:
-        if self._closed or self._conn is None:
-            raise StoreError(f"store {self._where} is closed")
-        if self._conn.broken or self._conn.closed:
-            self._conn.close()
-            self._conn = self._connect()  # the server restarted: a new session
-        return self._conn
+    @property
+    def _conn(self) -> psycopg.Connection | None:
+        return self._pool.writer  # the writer (tests look at its settings)
 
-    def _new_writer(self) -> psycopg.Connection:
-        if self._conn is not None:
-            self._conn.close()  # kept until replaced: _live reconnects a closed one
-        self._conn = self._connect()
-        return self._conn
-
-    def _take_reader(self, timeout: float | None = None) -> psycopg.Connection:
-        if not self._reader_slots.acquire(timeout=timeout):
-            raise StoreError(f"{self._where}: no read connection free within {timeout} s")
-        try:
-            with self._readers_lock:
-                if self._closed:
-                    raise StoreError(f"store {self._where} is closed")
-                while self._readers:
-                    conn = self._readers.pop()
-                    if not (conn.broken or conn.closed):
-                        return conn
-                    conn.close()
-            return self._connect(timeout)
-        except BaseException:
-            self._reader_slots.release()
-            raise
-
-    def _give_back(self, conn: psycopg.Connection) -> None:
-        try:
-            with self._readers_lock:
-                if not self._closed and not (conn.broken or conn.closed):
-                    self._readers.append(conn)
-                    return
-            conn.close()
-        finally:
-            self._reader_slots.release()
-
-    @contextmanager
-    def _tx(self, *, write: bool, timeout: float | None = None) -> Iterator[psycopg.Connection]:
-        """One transaction: committed on success, rolled back on any error; psycopg errors
-        come out as ``StoreError``. Writes on the writer connection under the lock
-        (``READ COMMITTED``: the row locks serialize them), reads on a reader connection of
-        their own (``REPEATABLE READ READ ONLY``: one snapshot for the whole read)."""
-        if write:
-            with self._lock:
-                conn = self._begin(self._live(), "BEGIN", self._new_writer)
-                with self._finish(conn):
-                    yield conn
-            return
-        held = [self._take_reader(timeout)]
-
-        def replace() -> psycopg.Connection:
-            held[0] = self._connect(timeout)
-            return held[0]
-
-        try:
-            conn = self._begin(held[0], "BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY", replace)
-            with self._finish(conn):
-                yield conn
-        finally:
-            self._give_back(held[0])
-
-    def _begin(
-        self, conn: psycopg.Connection, begin: str, replace: Callable[[], psycopg.Connection]
-    ) -> psycopg.Connection:
-        """``begin`` on ``conn``; on a connection found dead there (the server restarted or
-        dropped it since its last use: nothing of this transaction was sent), once more on
-        a new connection from ``replace``."""
-        try:
-            conn.execute(begin)
-            return conn
-        except psycopg.Error as exc:
-            if not conn.broken:
-                raise StoreError(f"{self._where}: {exc}") from exc
-        conn.close()
-        fresh = replace()
-        try:
-            fresh.execute(begin)
-        except psycopg.Error as exc:
-            raise StoreError(f"{self._where}: {exc}") from exc
-        return fresh
-
-    @contextmanager
-    def _finish(self, conn: psycopg.Connection) -> Iterator[None]:
-        """COMMIT when the block ends normally (the method returns after it), ROLLBACK when
-        it raises; psycopg errors as ``StoreError``."""
-        try:
-            yield
-        except BaseException as exc:
-            if not conn.broken:
-                with suppress(psycopg.Error):  # the original error is worth reporting
-                    conn.execute("ROLLBACK")
-            if isinstance(exc, psycopg.Error):
-                raise StoreError(f"{self._where}: {exc}") from exc
-            raise
-        try:
-            conn.execute("COMMIT")
-        except psycopg.Error as exc:
-            raise StoreError(f"{self._where}: {exc}") from exc
+    @property
+    def _readers(self) -> list[psycopg.Connection]:
+        return self._pool.readers  # the idle readers (tests count them)
 
     @staticmethod
     def _require_map(conn: psycopg.Connection, map_id: str, *, lock: bool = False) -> None:
@@ -555,17 +438,7 @@ class PostgresStore:
     def close(self) -> None:
         """Close the connections (after the write in progress, if any, has committed).
         Idempotent; later calls (except ``ping``) raise ``StoreError``."""
-        with self._lock:
-            with self._readers_lock:
-                self._closed = True
-                idle, self._readers = self._readers, []
-            for conn in idle:
-                with suppress(psycopg.Error):
-                    conn.close()
-            if self._conn is not None:
-                with suppress(psycopg.Error):
-                    self._conn.close()
-                self._conn = None
+        self._pool.close()
 
     def __enter__(self) -> PostgresStore:
         return self
