@@ -31,7 +31,7 @@ from server.store.factory import describe_store
 from server.store.postgres import PostgresStore
 from server.store.sqlite import StoreLocked
 from tests.pgserver import PgServer
-from tests.store_backends import Backend
+from tests.store_backends import Backend, make_backend
 
 
 def lab(map_id: str = "lab") -> MapRecord:
@@ -78,6 +78,37 @@ def test_both_backends_have_the_same_versions_and_columns(tmp_path: Path, pg: Ba
             assert lite == pgcols, table
     finally:
         raw.close()
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgres"])
+def test_readers_see_a_landmark_replace_whole_or_not_at_all(
+    backend: str, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
+    """While one thread replaces the map's landmarks back and forth between two sets (the
+    new rows inserted after the old ones are deleted), another reads them: every read is
+    exactly one of the two sets, never a mix, a half or none."""
+    pg_server = request.getfixturevalue("pg_server") if backend == "postgres" else None
+    b = make_backend(backend, tmp_path, pg_server)
+    one, two = landmarks(range(0, 3000)), landmarks(range(5000, 8000))
+    sets = {frozenset(lm.id for lm in one), frozenset(lm.id for lm in two)}
+    with b.open() as s:
+        s.create_map(lab(), one)
+        stop = threading.Event()
+        seen: list[frozenset[int]] = []
+
+        def read() -> None:
+            while not stop.is_set():
+                seen.append(frozenset(lm.id for lm in s.get_landmarks("lab")))
+
+        reader = threading.Thread(target=read)
+        reader.start()
+        try:
+            for k in range(8):
+                s.replace_landmarks("lab", two if k % 2 == 0 else one)
+        finally:
+            stop.set()
+            reader.join(timeout=60)
+    assert seen and all(ids in sets for ids in seen), {len(ids) for ids in seen}
 
 
 # --------------------------------------------------------------------------- SQLite files
