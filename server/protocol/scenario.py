@@ -32,7 +32,10 @@ Files (extra columns and extra files are ignored):
 
 A malformed scenario raises :class:`ScenarioError`, whose message names the file, the line
 (1-based, the header is line 1) and the problem.
-"""
+
+One file over 500 lines on purpose: the format's reader and writer stand side by side, with
+the error messages that name file and line, so that a change to one file of the format
+changes both directions in one place."""
 
 from __future__ import annotations
 
@@ -46,13 +49,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
-"""float64 array. The protocol's own aliases, used by every protocol module (the protocol
-does not import the core); clients may import them from here."""
-IntArray = NDArray[np.int64]
-"""int64 array (ids, steps)."""
+from .types import FloatArray, IntArray
 
 
 class ScenarioError(ValueError):

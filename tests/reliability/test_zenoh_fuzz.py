@@ -22,7 +22,6 @@ import pytest
 
 from beaconloc.demo import http, register_world
 from beaconloc.experiments.stack import LocalStack
-from server.bus.bridge import INPUT_TOPICS
 from server.bus.keyexpr import intersects
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys
@@ -40,6 +39,7 @@ from server.protocol.messages import (
     f64_array,
     i64,
 )
+from server.protocol.topics import INPUT_TOPICS
 from tests.support import WAIT_S, wait_for
 
 pytestmark = pytest.mark.slow
