@@ -140,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         "BEACONLOC_HTTP_PORT": str(args.port),
         "BEACONLOC_VIEWER_PORT": str(args.viewer_port),
         "BEACONLOC_DB_PATH": str(args.data / "beaconloc.db"),
+        "BEACONLOC_DB_URL": "",  # the demo's own SQLite file, not a database the shell names
         "BEACONLOC_DEFAULT_MAP": MAP_ID,
     }
     py = [sys.executable, "-m", "beaconloc"]

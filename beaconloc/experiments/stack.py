@@ -50,6 +50,7 @@ class LocalStack:
             "BEACONLOC_ZENOH_CONNECT": self.endpoint,
             "BEACONLOC_HTTP_PORT": str(self.http_port),
             "BEACONLOC_DB_PATH": str(self.tmp / "beaconloc.db"),
+            "BEACONLOC_DB_URL": "",  # its own SQLite file unless a test sets a URL
             "BEACONLOC_DEFAULT_MAP": "paper-world",
             "BEACONLOC_SEED": "7",
             **self.extra_env,
