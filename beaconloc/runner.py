@@ -83,7 +83,11 @@ class BusHolder:
             return
         self.bus = bus
         self.bridge = BusBridge(
-            bus, self.service, keys=Keys(self.settings.key_prefix), instance=self.settings.instance
+            bus,
+            self.service,
+            keys=Keys(self.settings.key_prefix),
+            instance=self.settings.instance,
+            cluster=self.settings.cluster,
         )
         if self.on_connect is not None:
             try:

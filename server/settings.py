@@ -42,6 +42,11 @@ class Settings(BaseSettings):
         default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[:64],
         description="This server's name (its liveliness token).",
     )
+    cluster: str = Field(
+        "default",
+        description="Cluster id shared by the server instances of one deployment, which "
+        "share its robots (instances of other clusters on the same router stay apart).",
+    )
     http_host: str = Field("127.0.0.1", description="Address the REST API binds to.")
     http_port: int = Field(8080, ge=0, le=65535, description="Port of the REST API.")
     viewer: bool = Field(True, description="Serve the live 3D web viewer (viser).")
@@ -114,6 +119,13 @@ class Settings(BaseSettings):
                 return json.loads(text)
             return [v.strip() for v in text.split(",") if v.strip()]
         return value
+
+    @field_validator("cluster")
+    @classmethod
+    def _cluster_id(cls, value: str) -> str:
+        from server.protocol.ids import check_id
+
+        return check_id(value, "cluster id")
 
     @classmethod
     def load(cls, **overrides: Any) -> Settings:

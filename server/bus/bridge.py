@@ -7,20 +7,46 @@ the bus's ``max_payload_bytes`` is dropped by the bus and counted as rejected
 ``oversize``), watches robot liveliness,
 publishes each new estimate on ``robot/<id>/pose``, answers pose queries, and holds this
 server's liveliness token.
+
+Shards (:mod:`server.bus.shards`): the instances of one ``cluster`` share the robots by
+rendezvous hashing; this bridge handles only the robots its instance owns. Alone, it owns
+them all, exactly as a server without shards. Starting, it reads every robot's latest
+pose (the pose subscription, and a query of the owners' pose queryables *before* its own
+membership token is declared), so that a robot it comes to own starts from its last
+published pose and covariance (:meth:`LocalizationService.adopt`); a robot that moves
+away has its session dropped here (:meth:`LocalizationService.drop`). Poses carry the
+shard and its ownership epoch; the pose queryable answers only for owned robots.
+
+Subscriptions: the inbound wildcards ``robot/*/<topic>`` stay, and a sample of a robot
+owned elsewhere is dropped on its key before any decoding (counted in
+:attr:`BusBridge.not_owned`). The choice over per-robot subscriptions: robots without a
+liveliness token (replayers, foreign clients) keep working, and a lone server receives
+what it always did; the price is that every instance receives the whole fleet's inbound
+traffic, at the cost of a key check per sample (no copy beyond zenoh's, no decode).
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 import numpy as np
 
 from server.bus.base import Bus, Closeable, Sample
 from server.bus.keyexpr import intersects
+from server.bus.shards import Shards
 from server.protocol.keys import Keys
-from server.protocol.messages import PoseReport, encode, encoding_of, f64
+from server.protocol.messages import (
+    PoseReport,
+    ProtocolError,
+    decode,
+    encode,
+    encoding_of,
+    f64,
+    f64_array,
+)
 from server.protocol.topics import INPUT_TOPICS
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
@@ -29,8 +55,8 @@ log = logging.getLogger("beaconloc.bridge")
 POSE_ENCODING = encoding_of(PoseReport)
 
 
-def pose_report(snap: Snapshot) -> PoseReport:
-    """The bus message of an estimate."""
+def pose_report(snap: Snapshot, *, shard: str = "", epoch: int = 0) -> PoseReport:
+    """The bus message of an estimate, made by ``shard`` at ownership ``epoch``."""
     return PoseReport(
         robot_id=snap.robot_id,
         seq=snap.seq,
@@ -43,32 +69,67 @@ def pose_report(snap: Snapshot) -> PoseReport:
         n_particles=snap.n_particles,
         map_id=snap.map_id,
         server_time=snap.server_time,
+        shard=shard,
+        epoch=epoch,
     )
 
 
 class BusBridge:
-    """Wires ``bus`` and ``service`` together until :meth:`close`."""
+    """Wires ``bus`` and ``service`` together until :meth:`close`.
+
+    Args:
+        bus: the bus.
+        service: the localization service.
+        keys: the key expressions.
+        instance: this server's name (its liveliness tokens, the ``shard`` of its poses).
+        cluster: the cluster id its instances share (default "default").
+        clock: the wall clock (Unix s), for ownership epochs.
+    """
 
     def __init__(
-        self, bus: Bus, service: LocalizationService, *, keys: Keys, instance: str
+        self,
+        bus: Bus,
+        service: LocalizationService,
+        *,
+        keys: Keys,
+        instance: str,
+        cluster: str = "default",
+        clock: Callable[[], float] = time.time,
     ) -> None:
         self.bus = bus
         self.service = service
         self.keys = keys
+        self.instance = instance
         self.unparsable_keys = 0
+        self.not_owned = 0
+        """Inbound samples dropped for being of a robot another instance owns."""
         self._decls: list[Closeable] = []
         self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._closed = False
+        self.shards = Shards(
+            bus,
+            keys,
+            cluster=cluster,
+            instance=instance,
+            on_gained=self._gained,
+            on_lost=self._lost,
+            clock=clock,
+        )
+        self._decls.append(bus.subscribe(keys.all_robots("pose"), self._on_pose))
+        for sample in bus.get(keys.all_robots("pose")):
+            self._on_pose(sample)
+        self._decls.append(bus.watch_liveliness(keys.all_robots("alive"), self._on_alive))
+        self.shards.start()
         for topic in INPUT_TOPICS:
             self._decls.append(
                 bus.subscribe(
                     keys.all_robots(topic), self._on_sample, on_oversize=self._oversize_of(topic)
                 )
             )
-        self._decls.append(bus.watch_liveliness(keys.all_robots("alive"), self._on_alive))
         self._decls.append(bus.queryable(keys.all_robots("pose"), self._on_query))
         self._decls.append(bus.liveliness_token(keys.server_alive(instance)))
         service.add_listener(self._on_snapshot)
-        self._closed = False
 
     def _on_sample(self, sample: Sample) -> None:
         parsed = self.keys.parse_robot(sample.key)
@@ -78,6 +139,10 @@ class BusBridge:
             self.service.reject("bad_key", "robot_key", f"key {sample.key[:200]!r}")
             return
         robot_id, topic = parsed
+        if not self.shards.owns(robot_id):
+            with self._lock:
+                self.not_owned += 1
+            return
         self.service.ingest(robot_id, topic, sample.payload)
 
     def _oversize_of(self, topic: str) -> Callable[[str, int], None]:
@@ -89,16 +154,50 @@ class BusBridge:
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_robot(key)
-        if parsed is not None:
-            self.service.robot_liveliness(parsed[0], alive)
+        if parsed is None:
+            return
+        robot_id = parsed[0]
+        with self._lock:
+            if alive:
+                self._alive.add(robot_id)
+            else:
+                self._alive.discard(robot_id)
+        if self.shards.owns(robot_id):
+            self.service.robot_liveliness(robot_id, alive)
+
+    def _on_pose(self, sample: Sample) -> None:
+        try:
+            report = decode(PoseReport, sample.payload)
+        except ProtocolError:
+            return  # not ours to count: a foreign publisher's pose
+        if self.keys.parse_robot(sample.key) == (report.robot_id, "pose"):
+            self.shards.on_pose(report)
+
+    def _gained(self, robot_id: str, report: PoseReport | None) -> None:
+        """A robot became this instance's (under the shards' lock: only queue work)."""
+        if report is not None:
+            mean = [float(v) for v in f64_array("mean", report.mean)]
+            flat = [float(v) for v in f64_array("cov", report.cov)]
+            cov = [flat[0:3], flat[3:6], flat[6:9]]
+            self.service.adopt(robot_id, mean, cov, map_id=report.map_id)
+        with self._lock:
+            alive = robot_id in self._alive
+        if alive:
+            self.service.robot_liveliness(robot_id, True)
+
+    def _lost(self, robot_id: str) -> None:
+        self.service.drop(robot_id)
+
+    def _report(self, snap: Snapshot) -> PoseReport:
+        return pose_report(snap, shard=self.instance, epoch=self.shards.epoch(snap.robot_id))
 
     def _on_snapshot(self, snap: Snapshot) -> None:
-        if self._closed:
+        if self._closed or not self.shards.owns(snap.robot_id):
             return
         try:
             self.bus.publish(
                 self.keys.robot(snap.robot_id, "pose"),
-                encode(pose_report(snap)),
+                encode(self._report(snap)),
                 encoding=POSE_ENCODING,
             )
         except Exception:
@@ -108,11 +207,11 @@ class BusBridge:
         out = []
         for robot_id in self.service.robot_ids():
             key = self.keys.robot(robot_id, "pose")
-            if not intersects(key_expr, key):
+            if not intersects(key_expr, key) or not self.shards.owns(robot_id):
                 continue
             snap = self.service.pose(robot_id)
             if snap is not None:
-                out.append(Sample(key, encode(pose_report(snap)), POSE_ENCODING))
+                out.append(Sample(key, encode(self._report(snap)), POSE_ENCODING))
         return out
 
     def close(self) -> None:
@@ -123,3 +222,4 @@ class BusBridge:
             except Exception:
                 log.exception("undeclaring failed")
         self._decls.clear()
+        self.shards.close()

@@ -14,7 +14,13 @@ key                                   direction                  payload (``mess
 ``<prefix>/robot/<id>/cmd``           anyone → simulated robot   :class:`RobotCommand`
 ``<prefix>/robot/<id>/alive``         liveliness token           (none)
 ``<prefix>/server/<instance>/alive``  liveliness token           (none)
+``<prefix>/cluster/<c>/<instance>``   liveliness token; also a   (none; the queryable
+                                      queryable (membership)     replies with an empty
+                                                                 sample on its own key)
 ====================================  =========================  ==========================
+
+Cluster ids follow the id rule too; the instances holding a ``cluster/<c>/*`` token are
+the live members among which robots are shared (:mod:`server.protocol.rendezvous`).
 
 Robot ids and instance names match ``[A-Za-z0-9_-]{1,64}`` (the one id rule,
 :mod:`server.protocol.ids`): no ``/``, ``*``, ``$`` or ``?``, which would change a key
@@ -61,6 +67,25 @@ class Keys:
 
     def all_servers_alive(self) -> str:
         return f"{self.prefix}/server/*/alive"
+
+    def cluster_member(self, cluster: str, instance: str) -> str:
+        """The membership key of ``instance`` in ``cluster``."""
+        return (
+            f"{self.prefix}/cluster/{check_id(cluster, 'cluster id')}/"
+            f"{check_id(instance, 'server instance')}"
+        )
+
+    def cluster_members(self, cluster: str) -> str:
+        """Key expression matching every member of ``cluster``."""
+        return f"{self.prefix}/cluster/{check_id(cluster, 'cluster id')}/*"
+
+    def parse_cluster_member(self, cluster: str, key: str) -> str | None:
+        """The instance of a membership key of ``cluster`` under this prefix, or None."""
+        head = f"{self.prefix}/cluster/{cluster}/"
+        if not key.startswith(head):
+            return None
+        instance = key[len(head) :]
+        return instance if is_valid_id(instance) else None
 
     def parse_robot(self, key: str) -> tuple[str, str] | None:
         """``(robot_id, topic)`` of a robot key under this prefix, or None."""

@@ -134,6 +134,9 @@ class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
     ``mean``: "<f8" × 3 (x, y, theta); ``cov``: "<f8" × 9, the row-major 3×3 covariance;
     ``health``: "tracking" | "uncertain" | "lost"; ``map_id``: the map localized on;
     ``server_time``: the server's wall clock (Unix s) when the estimate was made.
+    ``shard``: the server instance that made it ("" from a server without shards);
+    ``epoch``: that instance's ownership epoch of the robot (0: none). Both optional
+    (added compatibly in version 1); a consumer keeps the report of the highest epoch.
     """
 
     v: int = PROTOCOL_VERSION
@@ -148,6 +151,8 @@ class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
     n_particles: int
     map_id: str
     server_time: float
+    shard: str = ""
+    epoch: int = 0
 
 
 class RobotCommand(msgspec.Struct, frozen=True, kw_only=True):
@@ -437,6 +442,12 @@ def _validate(msg: Message) -> None:
     elif isinstance(msg, PoseReport):
         if len(msg.mean) != 24 or len(msg.cov) != 72:
             raise ProtocolError("fields 'mean'/'cov' must hold 3 and 9 float64", "bad_array")
+        if msg.shard and not is_valid_id(msg.shard):
+            raise ProtocolError(
+                f"field 'shard': {msg.shard[:80]!r} must be empty or match [A-Za-z0-9_-]{{1,64}}"
+            )
+        if not 0 <= msg.epoch <= bounds.INT64_MAX:
+            raise ProtocolError(f"field 'epoch': {msg.epoch} is outside 0..2**63-1")
     elif isinstance(msg, RobotCommand):
         if msg.kind not in ("kidnap",):
             raise ProtocolError(f"field 'kind': {msg.kind[:64]!r} is not a known command")

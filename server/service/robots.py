@@ -101,6 +101,11 @@ class RobotRegistry:
             self.forgotten += 1
         log.info("robot %s forgotten after %.0f s offline", robot_id, self.config.forget_after_s)
 
+    def drop(self, robot_id: str) -> None:
+        """Drop a session its worker removed (the robot moved to another instance)."""
+        with self._lock:
+            self._sessions.pop(robot_id, None)
+
     def session(self, robot_id: str) -> RobotSession:
         """The robot's session (``UnknownRobot`` if it has not been seen)."""
         with self._lock:

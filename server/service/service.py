@@ -19,12 +19,14 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import replace
 
 import numpy as np
 
 from server.core.seeding import seed_poses
 from server.protocol.ids import check_id
+from server.service import handover
 from server.service.catalogue import MapCatalogue, StoredProblem
 from server.service.config import ServiceConfig
 from server.service.ingest import Ingest
@@ -273,6 +275,19 @@ class LocalizationService:
             loc.relocalize(seed_poses(region, loc.config.n_particles, loc.rng))
 
         self._pool.call(robot_id, apply)
+
+    def adopt(self, robot_id: str, mean: Sequence[float], cov: Sequence[Sequence[float]],
+              map_id: str | None = None) -> Future[object]:  # fmt: skip
+        """A robot moved here: start its filter from its published ``mean`` (3,) and ``cov``
+        (3, 3) on ``map_id`` (world frame; :func:`server.service.handover.adopt`, queued)."""
+        return handover.adopt(
+            self._pool, self.registry, check_id(robot_id), mean, cov,
+            clock=self.clock, per_worker=self._per_worker, map_id=map_id,
+        )  # fmt: skip
+
+    def drop(self, robot_id: str) -> Future[object]:
+        """A robot moved to another instance: drop its session here (queued)."""
+        return handover.drop(self._pool, self.registry, self.mapping, check_id(robot_id))
 
     # ------------------------------------------------------------------ mapping
     def start_mapping(
