@@ -1,0 +1,89 @@
+"""Two server instances share the robots over a real router; one is killed (SIGKILL) and
+the survivor takes its robots from their last published poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from beaconloc.demo import http
+from beaconloc.experiments.stack import LocalStack
+from server.bus.zenoh_bus import ZenohBus
+from tests.integration.fleet import FleetRecorder, Pose, TwoShards
+from tests.support import WAIT_S, wait_for
+
+pytestmark = pytest.mark.slow
+
+
+def test_a_killed_shards_robots_have_poses_again_from_the_survivor(stack: LocalStack) -> None:
+    fleet = TwoShards(stack, 6)
+    fleet.start()
+    survivor, victim = fleet.names
+    bus = ZenohBus.open(connect=[stack.endpoint])
+    rec = FleetRecorder(bus)
+    try:
+        moved = fleet.owned_by(victim)
+        kept = fleet.owned_by(survivor)
+        assert moved and kept
+
+        def logs() -> str:
+            return "\n".join(f"{n}: {stack.log(n)}" for n in (*fleet.names, "robots"))
+
+        # Each robot is localized by its owner, and only by it.
+        wait_for(
+            lambda: all(len(rec.of(r)) >= 60 for r in fleet.robots),
+            3 * WAIT_S,
+            lambda: f"60 poses per robot: {logs()}",
+            every=0.2,
+        )
+        for r in fleet.robots:
+            shards = {p.shard for p in rec.of(r)}
+            assert shards == {fleet_owner(fleet, r)}, (r, shards)
+        for name, robots in ((survivor, kept), (victim, moved)):
+            listed = http("GET", f"{fleet.api(name)}/robots")[1]["items"]
+            assert sorted(x["robot_id"] for x in listed) == sorted(robots), name
+
+        last = {r: rec.of(r)[-1] for r in moved}
+        fleet.kill(victim)
+
+        def first_from_survivor(r: str) -> Pose | None:
+            return next((p for p in rec.of(r) if p.shard == survivor and p.t > last[r].t), None)
+
+        wait_for(
+            lambda: all(first_from_survivor(r) for r in moved),
+            WAIT_S,
+            lambda: f"poses of {moved} from {survivor}: {logs()}",
+            every=0.05,
+        )
+        for r in moved:
+            first = first_from_survivor(r)
+            assert first is not None
+            newest_before = max(p.epoch for p in rec.of(r) if p.shard == victim)
+            assert first.epoch > newest_before
+            # Started from the published pose, not a global re-spread: near where it was
+            # (the robot drove on meanwhile, for the failover's time at the sim's rate).
+            gap = float(np.hypot(*(first.xy - last[r].xy)))
+            assert gap < 1.0, (r, gap, logs())
+        # The survivor holds every robot now; the fleet keeps tracking.
+        listed = http("GET", f"{fleet.api(survivor)}/robots")[1]["items"]
+        assert sorted(x["robot_id"] for x in listed) == sorted(fleet.robots)
+        wait_for(
+            lambda: all(len([p for p in rec.of(r) if p.t > last[r].t]) >= 30 for r in moved),
+            3 * WAIT_S,
+            lambda: f"30 poses after the hand-over: {logs()}",
+            every=0.2,
+        )
+        after = [
+            e
+            for r in moved
+            for p in rec.of(r)
+            if p.t > last[r].t and (e := rec.error(r, p)) is not None
+        ]
+        assert after and float(np.median(after)) < 0.5, np.median(after)
+    finally:
+        rec.close()
+        bus.close()
+
+
+def fleet_owner(fleet: TwoShards, robot_id: str) -> str:
+    return fleet.names[0] if robot_id in fleet.owned_by(fleet.names[0]) else fleet.names[1]
