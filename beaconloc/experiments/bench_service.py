@@ -7,6 +7,10 @@ measures, for each observation frame, the time from seeing the robot's landmark 
 to seeing the server's pose for the same robot and robot time ``t`` (:class:`LatencyProbe`,
 shared with ``bench soak``). A frame of the measured window whose pose never arrives counts
 as dropped. CPU is read from /proc.
+
+``--shards K``: K server instances of one cluster share the robots (each its own SQLite
+file and REST port, no viewer); the table then gives each shard's CPU, its share of the
+poses (from the reports' ``shard`` field) and its CPU per robot-frame.
 """
 
 from __future__ import annotations
@@ -40,6 +44,8 @@ class Result:
     p99_ms: float
     max_ms: float
     cpu_pct: dict[str, float]
+    poses_by_shard: dict[str, int] | None = None
+    wall_s: float = 0.0
 
     @property
     def meets_target(self) -> bool:
@@ -66,6 +72,8 @@ class LatencyProbe:
         self.measuring = threading.Event()
         self._obs: dict[tuple[str, float], float] = {}
         self._pose: dict[tuple[str, float], float] = {}
+        self.by_shard: dict[str, int] = {}
+        """Poses seen while measuring, by the reports' ``shard``."""
         self._lock = threading.Lock()
         self._bus = ZenohBus.open(connect=[endpoint])
         self._subs = [
@@ -87,6 +95,8 @@ class LatencyProbe:
         with self._lock:
             if self.measuring.is_set() or key in self._obs:
                 self._pose.setdefault(key, now)
+            if self.measuring.is_set():
+                self.by_shard[m.shard] = self.by_shard.get(m.shard, 0) + 1
 
     def close(self) -> None:
         for sub in self._subs:
@@ -157,6 +167,46 @@ def start_server_and_robots(stack: LocalStack, n_robots: int, rate_hz: float) ->
     )
 
 
+def shard_names(k: int) -> list[str]:
+    """The instance names of ``k`` shards (one: the usual single server, "server")."""
+    return ["server"] if k == 1 else [f"shard{i}" for i in range(1, k + 1)]
+
+
+def start_shards(stack: LocalStack, k: int) -> None:
+    """Start ``k`` server instances of one cluster on ``stack`` (``k`` = 1: the usual
+    server), each with the paper world registered."""
+    from beaconloc.demo import http, register_world
+    from beaconloc.experiments.stack import free_port
+
+    if k == 1:
+        stack.start_server()
+        register_world(stack.api, 20, 6)
+        return
+    for name in shard_names(k):
+        port = free_port()
+        stack.extra_env.update(
+            {
+                "BEACONLOC_INSTANCE": name,
+                "BEACONLOC_HTTP_PORT": str(port),
+                "BEACONLOC_DB_PATH": str(stack.tmp / f"{name}.db"),
+                "BEACONLOC_VIEWER": "false",
+            }
+        )
+        stack.start(name, "server")
+        base = f"http://127.0.0.1:{port}"
+        end = time.monotonic() + 60
+        while True:
+            try:
+                if http("GET", f"{base}/readyz", timeout=1.0)[0] == 200:
+                    break
+            except OSError:
+                pass
+            if time.monotonic() > end or stack.procs[name].poll() is not None:
+                raise RuntimeError(f"{name} not ready: {stack.log(name)}")
+            time.sleep(0.2)
+        register_world(f"{base}/api/v1", 20, 6)
+
+
 def run_one(
     n_robots: int,
     *,
@@ -166,15 +216,24 @@ def run_one(
     warmup: float,
     workers: int,
     tmp: Path,
+    shards: int = 1,
 ) -> Result:
-    stack = LocalStack(
-        tmp, extra_env={"BEACONLOC_PARTICLES": str(particles), "BEACONLOC_WORKERS": str(workers)}
-    )
+    env = {"BEACONLOC_PARTICLES": str(particles), "BEACONLOC_WORKERS": str(workers)}
+    if shards == 1:
+        env["BEACONLOC_INSTANCE"] = "server"  # the shard name its poses carry
+    stack = LocalStack(tmp, extra_env=env)
     probe = None
     try:
         stack.start_router()
         probe = LatencyProbe(stack.endpoint)
-        start_server_and_robots(stack, n_robots, rate_hz)
+        if shards == 1:
+            start_server_and_robots(stack, n_robots, rate_hz)
+        else:
+            start_shards(stack, shards)
+            stack.start(
+                "robots", "robots", "--count", str(n_robots), "--connect", stack.endpoint,
+                "--rate", str(rate_hz / 10.0),
+            )  # fmt: skip
         time.sleep(warmup)
         pids = {name: p.pid for name, p in stack.procs.items()}
         cpu0 = {name: _cpu_seconds(pid) for name, pid in pids.items()}
@@ -186,6 +245,7 @@ def run_one(
         cpu = {n: 100.0 * (_cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
         time.sleep(1.0)  # let the last poses arrive
         seen = probe.pairs()
+        by_shard = dict(probe.by_shard)
     finally:
         if probe is not None:
             probe.close()
@@ -202,6 +262,8 @@ def run_one(
         p99_ms=p99,
         max_ms=worst,
         cpu_pct=cpu,
+        poses_by_shard=by_shard,
+        wall_s=wall,
     )
 
 
@@ -212,22 +274,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=30.0, help="measured seconds per count")
     p.add_argument("--warmup", type=float, default=5.0, help="seconds before measuring")
     p.add_argument("--workers", type=int, default=1, help="server filter worker threads")
+    p.add_argument(
+        "--shards", type=int, default=1, help="server instances sharing the robots (one cluster)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     if min(args.robots) < 1 or args.rate <= 0 or args.duration <= 0 or args.particles < 10:
         print("error: --robots ≥ 1, --rate > 0, --duration > 0, --particles ≥ 10", file=sys.stderr)
         return 2
+    if args.shards < 1:
+        print("error: --shards ≥ 1", file=sys.stderr)
+        return 2
+    names = shard_names(args.shards)
     print(
         f"bench service: {args.rate:g} Hz per robot, {args.particles} particles, "
-        f"{args.duration:g} s measured after {args.warmup:g} s, {args.workers} worker(s); "
-        "target p99 ≤ 20 ms and ≤ 0.1% dropped"
+        f"{args.duration:g} s measured after {args.warmup:g} s, {args.workers} worker(s), "
+        f"{args.shards} shard(s); target p99 ≤ 20 ms and ≤ 0.1% dropped"
     )
+    servers = " / ".join(names)
     print(
         "| robots | frames | p50 ms | p99 ms | max ms | dropped "
-        "| CPU % server / router / robots | target |"
+        f"| CPU % {servers} / router / robots | poses by shard | CPU ms per robot-frame "
+        "by shard | target |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     best = None
     with tempfile.TemporaryDirectory(prefix="beaconloc-bench-") as tmp:
         for n in args.robots:
@@ -239,14 +310,28 @@ def run(args: argparse.Namespace) -> int:
                 warmup=args.warmup,
                 workers=args.workers,
                 tmp=Path(tmp) / f"n{n}",
+                shards=args.shards,
             )
-            cpu = " / ".join(f"{r.cpu_pct.get(k, 0.0):.0f}" for k in ("server", "router", "robots"))
+            cpu = " / ".join(f"{r.cpu_pct.get(k, 0.0):.0f}" for k in (*names, "router", "robots"))
+            by_shard = r.poses_by_shard or {}
+            poses = " / ".join(str(by_shard.get(k, 0)) for k in names)
+            per_frame = " / ".join(_cpu_ms_per_frame(r, k) for k in names)
             print(
                 f"| {n} | {r.frames} | {r.p50_ms:.1f} | {r.p99_ms:.1f} | {r.max_ms:.1f} | "
-                f"{r.dropped_pct:.2f}% | {cpu} | {'met' if r.meets_target else 'missed'} |",
+                f"{r.dropped_pct:.2f}% | {cpu} | {poses} | {per_frame} | "
+                f"{'met' if r.meets_target else 'missed'} |",
                 flush=True,
             )
             if r.meets_target:
                 best = n
     print(f"largest robot count meeting the target: {best if best is not None else 'none'}")
     return 0
+
+
+def _cpu_ms_per_frame(r: Result, name: str) -> str:
+    """A shard's CPU (ms) per pose it published while measuring (a single server's
+    reports carry the shard name "server")."""
+    poses = (r.poses_by_shard or {}).get(name, 0)
+    if not poses:
+        return "-"
+    return f"{r.cpu_pct.get(name, 0.0) / 100.0 * r.wall_s * 1000.0 / poses:.2f}"
