@@ -88,6 +88,7 @@ class BusHolder:
             keys=Keys(self.settings.key_prefix),
             instance=self.settings.instance,
             cluster=self.settings.cluster,
+            per_robot=self.settings.shard_subscriptions == "per_robot",
         )
         if self.on_connect is not None:
             try:

@@ -47,6 +47,13 @@ class Settings(BaseSettings):
         description="Cluster id shared by the server instances of one deployment, which "
         "share its robots (instances of other clusters on the same router stay apart).",
     )
+    shard_subscriptions: Literal["wildcard", "per_robot"] = Field(
+        "wildcard",
+        description="How a server subscribes to its robots' messages: 'wildcard' (every "
+        "robot's, those of robots owned by another instance dropped on the key; robots "
+        "without a liveliness token work) or 'per_robot' (only its own robots that hold a "
+        "liveliness token).",
+    )
     http_host: str = Field("127.0.0.1", description="Address the REST API binds to.")
     http_port: int = Field(8080, ge=0, le=65535, description="Port of the REST API.")
     viewer: bool = Field(True, description="Serve the live 3D web viewer (viser).")

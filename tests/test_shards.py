@@ -35,13 +35,23 @@ def world() -> Scenario:
 class Server:
     """One instance: a service on its own SQLite file and a bridge on ``bus``."""
 
-    def __init__(self, tmp: Path, world: Scenario, bus: InMemoryBus, name: str, cluster: str):
+    def __init__(
+        self,
+        tmp: Path,
+        world: Scenario,
+        bus: InMemoryBus,
+        name: str,
+        cluster: str,
+        per_robot: bool = False,
+    ):
         self.store = make_store(tmp / f"{name}.sqlite", world)
         cfg = ServiceConfig(n_particles=300, seed=1, default_map="paper")
         self.service = LocalizationService(self.store, cfg)
         self.service.start()
         self.bus = bus
-        self.bridge = BusBridge(bus, self.service, keys=KEYS, instance=name, cluster=cluster)
+        self.bridge = BusBridge(
+            bus, self.service, keys=KEYS, instance=name, cluster=cluster, per_robot=per_robot
+        )
 
     def close(self) -> None:
         self.bridge.close()
@@ -52,13 +62,13 @@ class Server:
 
 @contextlib.contextmanager
 def servers(
-    tmp: Path, world: Scenario, names: list[str], cluster: str = "default"
+    tmp: Path, world: Scenario, names: list[str], cluster: str = "default", per_robot: bool = False
 ) -> Iterator[tuple[InMemoryBus, list[Server]]]:
     hub = InMemoryBus()
     started: list[Server] = []
     try:
         for name in names:
-            started.append(Server(tmp, world, hub.peer(), name, cluster))
+            started.append(Server(tmp, world, hub.peer(), name, cluster, per_robot))
         yield hub, started
     finally:
         for s in started:
@@ -288,3 +298,29 @@ def test_adopting_from_a_pose_the_checks_refuse_keeps_a_global_spread(tmp_path, 
     finally:
         service.stop()
         store.close()
+
+
+def test_per_robot_subscriptions_follow_ownership_and_tokens(tmp_path, world) -> None:
+    with servers(tmp_path, world, ["a", "b"], per_robot=True) as (hub, (a, b)):
+        with_token = ROBOTS[:6]
+        tokens = {r: hub.liveliness_token(KEYS.robot(r, "alive")) for r in with_token}
+        subs = {s: s.bridge.robot_subs for s in (a, b)}
+        mine = {
+            s: [r for r in with_token if owner(r, ["a", "b"]) == s.bridge.instance] for s in (a, b)
+        }
+        for s, rs in subs.items():
+            assert rs is not None
+            wait_for(lambda rs=rs, s=s: rs.subscribed() == mine[s] and not rs.pending())
+        robots = [Robot(hub, r, world) for r in ROBOTS]  # r6, r7 hold no token
+        run(robots, 3)
+        settle([a, b])
+        assert a.service.robot_ids() == mine[a] and b.service.robot_ids() == mine[b]
+        assert a.bridge.not_owned == b.bridge.not_owned == 0  # nobody else's traffic came
+        tokens[mine[a][0]].close()  # a token goes: its subscriptions go
+        rs_a = subs[a]
+        assert rs_a is not None
+        wait_for(lambda: rs_a.subscribed() == mine[a][1:] and not rs_a.pending())
+        b.close()  # b's robots move to a, with their subscriptions
+        wait_for(lambda: rs_a.subscribed() == sorted(mine[a][1:] + mine[b]) and not rs_a.pending())
+        for t in tokens.values():
+            t.close()

@@ -17,12 +17,17 @@ published pose and covariance (:meth:`LocalizationService.adopt`); a robot that 
 away has its session dropped here (:meth:`LocalizationService.drop`). Poses carry the
 shard and its ownership epoch; the pose queryable answers only for owned robots.
 
-Subscriptions: the inbound wildcards ``robot/*/<topic>`` stay, and a sample of a robot
-owned elsewhere is dropped on its key before any decoding (counted in
-:attr:`BusBridge.not_owned`). The choice over per-robot subscriptions: robots without a
-liveliness token (replayers, foreign clients) keep working, and a lone server receives
-what it always did; the price is that every instance receives the whole fleet's inbound
-traffic, at the cost of a key check per sample (no copy beyond zenoh's, no decode).
+Subscriptions, two modes. The default (``per_robot=False``): the inbound wildcards
+``robot/*/<topic>`` stay, and a sample of a robot owned elsewhere is dropped on its key
+before any decoding (counted in :attr:`BusBridge.not_owned`). It is the default because
+robots without a liveliness token (replayers, foreign clients) keep working and a lone
+server receives what it always did; the price is that every instance receives the whole
+fleet's inbound traffic (a copy out of zenoh and a key check per sample, no decode).
+``per_robot=True`` (setting ``shard_subscriptions=per_robot``): no wildcards; each owned
+robot that holds a liveliness token gets subscriptions of its own
+(:mod:`server.bus.robot_subs`), declared when it becomes owned or its token appears and
+undeclared when it moves away or its token goes; a robot without a token is served by
+no instance in this mode.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import numpy as np
 
 from server.bus.base import Bus, Closeable, Sample
 from server.bus.keyexpr import intersects
+from server.bus.robot_subs import RobotSubscriptions
 from server.bus.shards import Shards
 from server.protocol.keys import Keys
 from server.protocol.messages import (
@@ -84,6 +90,8 @@ class BusBridge:
         instance: this server's name (its liveliness tokens, the ``shard`` of its poses).
         cluster: the cluster id its instances share (default "default").
         clock: the wall clock (Unix s), for ownership epochs.
+        per_robot: subscribe per owned robot with a token instead of the wildcards (see
+            the module doc).
     """
 
     def __init__(
@@ -95,6 +103,7 @@ class BusBridge:
         instance: str,
         cluster: str = "default",
         clock: Callable[[], float] = time.time,
+        per_robot: bool = False,
     ) -> None:
         self.bus = bus
         self.service = service
@@ -107,6 +116,9 @@ class BusBridge:
         self._lock = threading.Lock()
         self._alive: set[str] = set()
         self._closed = False
+        self.robot_subs: RobotSubscriptions | None = None
+        if per_robot:
+            self.robot_subs = RobotSubscriptions(bus, keys, self._on_sample, self._oversize_of)
         self.shards = Shards(
             bus,
             keys,
@@ -121,7 +133,7 @@ class BusBridge:
             self._on_pose(sample)
         self._decls.append(bus.watch_liveliness(keys.all_robots("alive"), self._on_alive))
         self.shards.start()
-        for topic in INPUT_TOPICS:
+        for topic in () if per_robot else INPUT_TOPICS:
             self._decls.append(
                 bus.subscribe(
                     keys.all_robots(topic), self._on_sample, on_oversize=self._oversize_of(topic)
@@ -164,6 +176,8 @@ class BusBridge:
                 self._alive.discard(robot_id)
         if self.shards.owns(robot_id):
             self.service.robot_liveliness(robot_id, alive)
+            if self.robot_subs is not None:
+                self.robot_subs.want(robot_id, alive)
 
     def _on_pose(self, sample: Sample) -> None:
         try:
@@ -184,8 +198,12 @@ class BusBridge:
             alive = robot_id in self._alive
         if alive:
             self.service.robot_liveliness(robot_id, True)
+            if self.robot_subs is not None:
+                self.robot_subs.want(robot_id, True)
 
     def _lost(self, robot_id: str) -> None:
+        if self.robot_subs is not None:
+            self.robot_subs.want(robot_id, False)
         self.service.drop(robot_id)
 
     def _report(self, snap: Snapshot) -> PoseReport:
@@ -222,4 +240,6 @@ class BusBridge:
             except Exception:
                 log.exception("undeclaring failed")
         self._decls.clear()
+        if self.robot_subs is not None:
+            self.robot_subs.close()
         self.shards.close()

@@ -84,8 +84,11 @@ class TwoShards:
     """A router, two servers (each its own SQLite file and REST port, one cluster) and
     the robots ``r1..rN`` of one simulator process, all on ``stack``."""
 
-    def __init__(self, stack: LocalStack, n_robots: int, rate: float = 2.0) -> None:
+    def __init__(
+        self, stack: LocalStack, n_robots: int, rate: float = 2.0, subscriptions: str = "wildcard"
+    ) -> None:
         self.stack = stack
+        self.subscriptions = subscriptions
         self.robots = [f"r{i}" for i in range(1, n_robots + 1)]
         self.names = shard_names(self.robots, max(1, n_robots // 3))
         self.ports = {name: free_port() for name in self.names}
@@ -105,6 +108,7 @@ class TwoShards:
                 "BEACONLOC_HTTP_PORT": str(self.ports[name]),
                 "BEACONLOC_DB_PATH": str(s.tmp / f"{name}.db"),
                 "BEACONLOC_VIEWER": "false",
+                "BEACONLOC_SHARD_SUBSCRIPTIONS": self.subscriptions,
             }
         )
         s.start(name, "server")
@@ -140,12 +144,14 @@ def p95(values: list[float]) -> float:
     return float(np.percentile(values, 95)) if values else float("nan")
 
 
-def measure_once(tmp: Path, n_robots: int) -> tuple[int, float, float, float]:  # pragma: no cover
+def measure_once(
+    tmp: Path, n_robots: int, subscriptions: str = "wildcard"
+) -> tuple[int, float, float, float]:  # pragma: no cover
     """One failover: ``(robots moved, seconds from kill -9 until every moved robot has a
     pose from the survivor, p95 error (m) over the 10 s of robot time before the kill,
     the same over the 10 s after)``."""
     stack = LocalStack(tmp)
-    fleet = TwoShards(stack, n_robots)
+    fleet = TwoShards(stack, n_robots, subscriptions=subscriptions)
     bus: ZenohBus | None = None
     try:
         fleet.start()
@@ -185,14 +191,16 @@ def measure_once(tmp: Path, n_robots: int) -> tuple[int, float, float, float]:  
         stack.close()
 
 
-def measure(n_robots: int = 6, runs: int = 3) -> None:  # pragma: no cover - a manual tool
+def measure(
+    n_robots: int = 6, runs: int = 3, subscriptions: str = "wildcard"
+) -> None:  # pragma: no cover - a manual tool
     """Print :func:`measure_once` of ``runs`` runs and the median time to poses again."""
     import tempfile
 
     gaps = []
     for run in range(runs):
         with tempfile.TemporaryDirectory() as tmp:
-            moved, gap, before, after = measure_once(Path(tmp), n_robots)
+            moved, gap, before, after = measure_once(Path(tmp), n_robots, subscriptions)
         gaps.append(gap)
         print(
             f"run {run}: {moved} of {n_robots} robots moved; poses again after "
@@ -206,4 +214,4 @@ if __name__ == "__main__":  # pragma: no cover
     import sys
 
     args = [int(a) for a in sys.argv[1:3]]
-    measure(*args)
+    measure(*args, *sys.argv[3:4])

@@ -15,8 +15,11 @@ from tests.support import WAIT_S, wait_for
 pytestmark = pytest.mark.slow
 
 
-def test_a_killed_shards_robots_have_poses_again_from_the_survivor(stack: LocalStack) -> None:
-    fleet = TwoShards(stack, 6)
+@pytest.mark.parametrize("subscriptions", ["wildcard", "per_robot"])
+def test_a_killed_shards_robots_have_poses_again_from_the_survivor(
+    stack: LocalStack, subscriptions: str
+) -> None:
+    fleet = TwoShards(stack, 6, subscriptions=subscriptions)
     fleet.start()
     survivor, victim = fleet.names
     bus = ZenohBus.open(connect=[stack.endpoint])
