@@ -324,3 +324,20 @@ def test_per_robot_subscriptions_follow_ownership_and_tokens(tmp_path, world) ->
         wait_for(lambda: rs_a.subscribed() == sorted(mine[a][1:] + mine[b]) and not rs_a.pending())
         for t in tokens.values():
             t.close()
+
+
+def test_a_robot_its_owner_had_lost_is_not_seeded_from_that_pose(tmp_path, world) -> None:
+    with servers(tmp_path, world, ["a", "b"]) as (hub, (a, b)):
+        theirs = [r for r in ROBOTS if owner(r, ["a", "b"]) == "b"]
+        lost_one, tracked_one = theirs[0], theirs[1]
+        for rid, health in ((lost_one, "lost"), (tracked_one, "tracking")):
+            hub.publish(
+                KEYS.robot(rid, "pose"),
+                encode(report(robot_id=rid, shard="b", epoch=7, health=health)),
+            )
+        adopted: list[str] = []
+        real = a.service.adopt
+        a.service.adopt = lambda rid, *args, **kw: adopted.append(rid) or real(rid, *args, **kw)  # type: ignore[method-assign]
+        b.close()
+        settle([a])
+        assert adopted == [tracked_one]

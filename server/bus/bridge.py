@@ -188,8 +188,9 @@ class BusBridge:
             self.shards.on_pose(report)
 
     def _gained(self, robot_id: str, report: PoseReport | None) -> None:
-        """A robot became this instance's (under the shards' lock: only queue work)."""
-        if report is not None:
+        """A robot became this instance's (under the shards' lock: only queue work). A
+        report of a robot its owner had lost is no start: the robot spreads globally."""
+        if report is not None and report.health != "lost":
             mean = [float(v) for v in f64_array("mean", report.mean)]
             flat = [float(v) for v in f64_array("cov", report.cov)]
             cov = [flat[0:3], flat[3:6], flat[6:9]]
