@@ -145,13 +145,13 @@ def p95(values: list[float]) -> float:
 
 
 def measure_once(
-    tmp: Path, n_robots: int, subscriptions: str = "wildcard"
+    tmp: Path, n_robots: int, subscriptions: str = "wildcard", rate: float = 2.0
 ) -> tuple[int, float, float, float]:  # pragma: no cover
     """One failover: ``(robots moved, seconds from kill -9 until every moved robot has a
     pose from the survivor, p95 error (m) over the 10 s of robot time before the kill,
     the same over the 10 s after)``."""
     stack = LocalStack(tmp)
-    fleet = TwoShards(stack, n_robots, subscriptions=subscriptions)
+    fleet = TwoShards(stack, n_robots, rate=rate, subscriptions=subscriptions)
     bus: ZenohBus | None = None
     try:
         fleet.start()
@@ -159,7 +159,7 @@ def measure_once(
         rec = FleetRecorder(bus)
         survivor, victim = fleet.names
         moved = fleet.owned_by(victim)
-        while not all(len(rec.of(r)) >= 300 for r in fleet.robots):
+        while not all(len(rec.of(r)) >= 150 * fleet.rate for r in fleet.robots):
             time.sleep(0.2)
         kill_t = time.monotonic()
         last_t = {r: rec.of(r)[-1].t for r in fleet.robots}
@@ -192,15 +192,17 @@ def measure_once(
 
 
 def measure(
-    n_robots: int = 6, runs: int = 3, subscriptions: str = "wildcard"
+    n_robots: int = 6, runs: int = 3, subscriptions: str = "wildcard", rate: float = 2.0
 ) -> None:  # pragma: no cover - a manual tool
-    """Print :func:`measure_once` of ``runs`` runs and the median time to poses again."""
+    """Print :func:`measure_once` of ``runs`` runs and the median time to poses again
+    (``python -m tests.integration.fleet N RUNS [wildcard|per_robot] [RATE]``; the servers
+    take ``BEACONLOC_PARTICLES`` and the other settings from the environment)."""
     import tempfile
 
     gaps = []
     for run in range(runs):
         with tempfile.TemporaryDirectory() as tmp:
-            moved, gap, before, after = measure_once(Path(tmp), n_robots, subscriptions)
+            moved, gap, before, after = measure_once(Path(tmp), n_robots, subscriptions, rate)
         gaps.append(gap)
         print(
             f"run {run}: {moved} of {n_robots} robots moved; poses again after "
@@ -213,5 +215,10 @@ def measure(
 if __name__ == "__main__":  # pragma: no cover
     import sys
 
-    args = [int(a) for a in sys.argv[1:3]]
-    measure(*args, *sys.argv[3:4])
+    a = sys.argv[1:]
+    measure(
+        int(a[0]) if a else 6,
+        int(a[1]) if len(a) > 1 else 3,
+        a[2] if len(a) > 2 else "wildcard",
+        float(a[3]) if len(a) > 3 else 2.0,
+    )
