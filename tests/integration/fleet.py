@@ -159,7 +159,7 @@ def measure_once(
         rec = FleetRecorder(bus)
         survivor, victim = fleet.names
         moved = fleet.owned_by(victim)
-        while not all(len(rec.of(r)) >= 150 * fleet.rate for r in fleet.robots):
+        while not all(len(rec.of(r)) >= 400 for r in fleet.robots):  # converged
             time.sleep(0.2)
         kill_t = time.monotonic()
         last_t = {r: rec.of(r)[-1].t for r in fleet.robots}
