@@ -126,9 +126,10 @@ class TwoShards:
             time.sleep(0.2)
         raise RuntimeError(f"server {name} not ready: {s.log(name)}")
 
-    def start(self) -> None:
+    def start(self, servers: tuple[str, ...] | None = None) -> None:
+        """The router, the ``servers`` (default both), then the robots."""
         self.stack.start_router()
-        for name in self.names:
+        for name in self.names if servers is None else servers:
             self.start_server(name)
         count = str(len(self.robots))
         rate = str(self.rate)

@@ -88,5 +88,56 @@ def test_a_killed_shards_robots_have_poses_again_from_the_survivor(
         bus.close()
 
 
+def test_a_joining_shard_takes_its_robots_from_their_published_poses(stack: LocalStack) -> None:
+    fleet = TwoShards(stack, 6)
+    first, joiner = fleet.names
+    fleet.start(servers=(first,))
+    bus = ZenohBus.open(connect=[stack.endpoint])
+    rec = FleetRecorder(bus)
+    try:
+
+        def logs() -> str:
+            return "\n".join(f"{n}: {stack.log(n)}" for n in (*fleet.names, "robots"))
+
+        wait_for(
+            lambda: all(len(rec.of(r)) >= 60 for r in fleet.robots),
+            3 * WAIT_S,
+            lambda: f"60 poses per robot from {first}: {logs()}",
+            every=0.2,
+        )
+        assert {p.shard for r in fleet.robots for p in rec.of(r)} == {first}
+        moving = fleet.owned_by(joiner)
+        fleet.start_server(joiner)
+        last = {r: rec.of(r)[-1] for r in moving}
+
+        def from_joiner(r: str) -> Pose | None:
+            return next((p for p in rec.of(r) if p.shard == joiner), None)
+
+        wait_for(
+            lambda: all(from_joiner(r) for r in moving),
+            WAIT_S,
+            lambda: f"poses of {moving} from {joiner}: {logs()}",
+            every=0.05,
+        )
+        for r in moving:
+            got = from_joiner(r)
+            assert got is not None
+            assert got.epoch > max(p.epoch for p in rec.of(r) if p.shard == first)
+            gap = float(np.hypot(*(got.xy - last[r].xy)))
+            assert gap < 1.0, (r, gap, logs())
+        wait_for(
+            lambda: (
+                sorted(x["robot_id"] for x in http("GET", f"{fleet.api(first)}/robots")[1]["items"])
+                == sorted(fleet.owned_by(first))
+            ),
+            WAIT_S,
+            lambda: f"{first} drops the robots that moved: {logs()}",
+            every=0.1,
+        )
+    finally:
+        rec.close()
+        bus.close()
+
+
 def fleet_owner(fleet: TwoShards, robot_id: str) -> str:
     return fleet.names[0] if robot_id in fleet.owned_by(fleet.names[0]) else fleet.names[1]
