@@ -80,6 +80,38 @@ def shard_names(robots: list[str], at_least: int) -> tuple[str, str]:
     raise AssertionError("unreachable")
 
 
+def seed_db(path: Path, n_landmarks: int = 20, n_beacons: int = 6) -> None:
+    """The map :func:`beaconloc.demo.register_world` creates, written straight into the
+    SQLite file at ``path`` before its server starts: an instance that joins a cluster
+    must have the maps already (as with a shared store), or the robots it gains cannot
+    start from their published poses."""
+    from beaconloc.demo import MAP_ID
+    from clients.sim.config import SimConfig
+    from clients.sim.world import beacon_layout, landmark_layout
+    from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
+    from server.store.sqlite import SqliteStore
+
+    cfg = SimConfig(n_landmarks=n_landmarks, n_beacons=n_beacons)
+    lm = landmark_layout(cfg)
+    b = beacon_layout(cfg)
+    store = SqliteStore(path)
+    try:
+        store.create_map(
+            MapRecord(id=MAP_ID, name="The paper's world", room=tuple(cfg.room)),  # type: ignore[arg-type]
+            [
+                LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1]), z=float(p[2]))
+                for i, p in zip(lm.ids, lm.xyz, strict=True)
+            ],
+        )
+        for bid, xy, r, kind in zip(b.ids, b.xy, b.radius, b.kind, strict=True):
+            store.create_beacon(
+                MAP_ID,
+                BeaconRecord(id=bid, x=float(xy[0]), y=float(xy[1]), radius=float(r), kind=kind),
+            )
+    finally:
+        store.close()
+
+
 class TwoShards:
     """A router, two servers (each its own SQLite file and REST port, one cluster) and
     the robots ``r1..rN`` of one simulator process, all on ``stack``."""
@@ -111,6 +143,7 @@ class TwoShards:
                 "BEACONLOC_SHARD_SUBSCRIPTIONS": self.subscriptions,
             }
         )
+        seed_db(s.tmp / f"{name}.db")
         s.start(name, "server")
         base = f"http://127.0.0.1:{self.ports[name]}"
         end = time.monotonic() + 60
