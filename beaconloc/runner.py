@@ -85,7 +85,12 @@ class BusHolder:
             return
         self.bus = bus
         self.bridge = BusBridge(
-            bus, self.service, keys=Keys(self.settings.key_prefix), instance=self.settings.instance
+            bus,
+            self.service,
+            keys=Keys(self.settings.key_prefix),
+            instance=self.settings.instance,
+            cluster=self.settings.cluster,
+            per_robot=self.settings.shard_subscriptions == "per_robot",
         )
         if st.ros2_namespaces:  # ROS 2 robots (rmw_zenoh) on the same bus
             try:
