@@ -195,6 +195,7 @@ def run(args: argparse.Namespace) -> int:
             default_map=settings.default_map,
             workers=settings.workers,
             hold_s=settings.hold_s,
+            batch_window_ms=settings.batch_window_ms,
             trajectory_length=settings.trajectory_length,
             offline_after_s=settings.offline_after_s,
             seed=settings.seed,

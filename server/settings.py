@@ -83,6 +83,15 @@ class Settings(BaseSettings):
     particles: int = Field(1000, ge=10, le=1_000_000, description="Particles per robot.")
     workers: int = Field(1, ge=1, le=64, description="Filter worker threads.")
     hold_s: float = Field(0.05, gt=0, description="Max wait for an incomplete frame (s).")
+    batch_window_ms: float = Field(
+        0.0,
+        ge=0,
+        le=1000,
+        description=(
+            "Frames of one worker's robots ready within this window (ms) are stepped in one "
+            "batched filter call (0: each frame at once)."
+        ),
+    )
     trajectory_length: int = Field(3000, ge=1, description="Poses kept per robot.")
     offline_after_s: float = Field(5.0, gt=0, description="Silence that marks a robot offline.")
     seed: int | None = Field(None, description="Seed of the filters' RNG (None: entropy).")

@@ -217,8 +217,13 @@ def run_one(
     workers: int,
     tmp: Path,
     shards: int = 1,
+    batch_window_ms: float = 0.0,
 ) -> Result:
-    env = {"BEACONLOC_PARTICLES": str(particles), "BEACONLOC_WORKERS": str(workers)}
+    env = {
+        "BEACONLOC_PARTICLES": str(particles),
+        "BEACONLOC_WORKERS": str(workers),
+        "BEACONLOC_BATCH_WINDOW_MS": str(batch_window_ms),
+    }
     if shards == 1:
         env["BEACONLOC_INSTANCE"] = "server"  # the shard name its poses carry
     stack = LocalStack(tmp, extra_env=env)
@@ -277,6 +282,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--shards", type=int, default=1, help="server instances sharing the robots (one cluster)"
     )
+    p.add_argument(
+        "--batch-window-ms",
+        type=float,
+        default=0.0,
+        help="the servers' batch_window_ms: frames ready within it are stepped in one call "
+        "(0: unbatched)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -290,7 +302,8 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"bench service: {args.rate:g} Hz per robot, {args.particles} particles, "
         f"{args.duration:g} s measured after {args.warmup:g} s, {args.workers} worker(s), "
-        f"{args.shards} shard(s); target p99 ≤ 20 ms and ≤ 0.1% dropped"
+        f"{args.shards} shard(s), batch window {args.batch_window_ms:g} ms; "
+        "target p99 ≤ 20 ms and ≤ 0.1% dropped"
     )
     servers = " / ".join(names)
     print(
@@ -311,6 +324,7 @@ def run(args: argparse.Namespace) -> int:
                 workers=args.workers,
                 tmp=Path(tmp) / f"n{n}",
                 shards=args.shards,
+                batch_window_ms=args.batch_window_ms,
             )
             cpu = " / ".join(f"{r.cpu_pct.get(k, 0.0):.0f}" for k in (*names, "router", "robots"))
             by_shard = r.poses_by_shard or {}

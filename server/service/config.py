@@ -17,6 +17,9 @@ class ServiceConfig:
     """Map new robots localize on; None: the only map if exactly one exists."""
     workers: int = 1
     hold_s: float = 0.05
+    batch_window_ms: float = 0.0
+    """Frames of one worker's robots that become ready within this window (ms) are
+    stepped in one batched call (``server.core.step_batch``); 0: each at once."""
     trajectory_length: int = 3000
     particle_sample: int = 500
     offline_after_s: float = 5.0

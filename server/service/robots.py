@@ -76,6 +76,7 @@ class RobotRegistry:
             particle_sample=cfg.particle_sample,
             clock=RobotClock(max_jump_s=cfg.max_clock_jump_s, adopt_after=cfg.clock_reset_after),
         )
+        session.batch = worker.batch
         worker.sessions[robot_id] = session
         with self._lock:
             self._sessions[robot_id] = session

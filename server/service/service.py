@@ -89,6 +89,7 @@ class LocalizationService:
             hold_s=config.hold_s,
             offline_after_s=config.offline_after_s,
             forget_after_s=config.forget_after_s,
+            batch_window_s=config.batch_window_ms / 1000.0,
         )
         self._pool = WorkerPool(config.workers, hooks, timing)
         self._workers = self._pool.workers

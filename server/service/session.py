@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -99,6 +100,29 @@ class Snapshot:
     injected: int = 0
     mapping: MappingSnapshot | None = None
     """The robot's mapping session after this update, while one runs."""
+
+
+class StepBatch(Protocol):
+    """Where a session defers its filter steps to be taken with other robots' (one
+    :func:`~server.core.batch.step_batch` call; :mod:`server.service.batching`)."""
+
+    def add(self, session: RobotSession, inputs: StepInputs) -> None: ...
+
+    def holds(self, session: RobotSession) -> bool: ...
+
+    def flush(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class StepInputs:
+    """One frame's filter step, prepared and waiting in a batch: the landmark readings and
+    beacon detections for the step, the frame's robot time ``t`` and the service time
+    ``now`` it was released at."""
+
+    readings: LandmarkReadings
+    beacons: BeaconReadings
+    t: float
+    now: float
 
 
 @dataclass
@@ -204,6 +228,9 @@ class RobotSession:
         """Whether the running mapping session's target map existed when it started."""
         self.unbound: str | None = None
         """Why this session has no map (its map was deleted), or None while it has one."""
+        self.batch: StepBatch | None = None
+        """The worker's batch this session's frames are stepped in (None: each frame is
+        stepped as soon as it is ready)."""
 
     # ----------------------------------------------------------------- messages
     def check_clock(self, t: float, now: float) -> str | None:
@@ -244,6 +271,7 @@ class RobotSession:
         # them first (complete or not), so that readings never meet a later pose.
         out = self.release(now, before=msg.t - T_EPS)
         u = np.array([msg.dx, msg.dy, msg.dtheta])
+        self.settle()
         if np.isfinite(u).all():
             self.localizer.predict(u)
             if self.mapper is not None:
@@ -266,6 +294,7 @@ class RobotSession:
     def _use_visual_model(self) -> None:
         """A robot that sends features is localized with the visual reading model (depth
         noise and keypoint jitter, not the ideal range-bearing sensor's sigmas)."""
+        self.settle()
         self._visual_model = True
         cfg = self.localizer.config
         self.localizer.config = replace(cfg, sensor=visual_sensor(cfg.sensor))
@@ -317,10 +346,13 @@ class RobotSession:
                     self._sends_beacons = False  # its first frame came without beacons
                 else:
                     self.counters.incomplete_frames += 1
-            out.append(self._apply(frame, now))
+            snap = self._apply(frame, now)
+            if snap is not None:
+                out.append(snap)
         return out
 
-    def _apply(self, frame: _Frame, now: float) -> Snapshot:
+    def _apply(self, frame: _Frame, now: float) -> Snapshot | None:
+        self.settle()  # a frame of this robot still waiting in the batch goes first
         readings = LandmarkReadings.empty()
         z = np.zeros((0, 2))
         if frame.landmarks is not None:
@@ -353,10 +385,23 @@ class RobotSession:
                 self.counters.mapping_rejected_frames += 1
         if self.mapper is not None and features is not None:
             self._map_features(self.mapper, *features)
-        result = self.localizer.step(None, readings, beacons)
         self._applied_t = max(self._applied_t, frame.t)
         self.counters.applied_frames += 1
+        if self.batch is not None:  # stepped with the other robots of its worker's batch
+            self.batch.add(self, StepInputs(readings=readings, beacons=beacons, t=frame.t, now=now))
+            return None
+        result = self.localizer.step(None, readings, beacons)
         return self._snapshot(result, frame.t, now)
+
+    def finish(self, inputs: StepInputs, result: StepResult) -> Snapshot:
+        """The snapshot of a step that a batch took for this session's ``inputs``."""
+        return self._snapshot(result, inputs.t, inputs.now)
+
+    def settle(self) -> None:
+        """Step the batch this session has a frame waiting in, if any (before anything
+        else touches the filter, so that its updates keep their time order)."""
+        if self.batch is not None and self.batch.holds(self):
+            self.batch.flush()
 
     @property
     def visual(self) -> bool:
@@ -465,6 +510,7 @@ class RobotSession:
     def rebind(self, map_model: MapModel) -> None:
         """Localize on another map (or a new revision of this one) from now on. An unbound
         session is bound again and starts over (globally), even on a map of the same id."""
+        self.settle()
         same_map = map_model.map_id == self.map.map_id and self.unbound is None
         self.map = map_model
         self.unbound = None
@@ -477,6 +523,7 @@ class RobotSession:
     def unbind(self, reason: str) -> None:
         """The session's map is gone: drop its estimate, its pending frames and any mapping
         session, and take no message until :meth:`rebind` (``reason`` says why)."""
+        self.settle()
         self.unbound = reason
         self.latest = None
         self.mapper = None

@@ -23,6 +23,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import TypeVar
 
+from server.service.batching import WorkerBatch
 from server.service.session import RobotSession, Snapshot
 
 log = logging.getLogger("beaconloc.service")
@@ -77,6 +78,9 @@ class WorkerTiming:
     hold_s: float
     offline_after_s: float
     forget_after_s: float
+    batch_window_s: float = 0.0
+    """How long a ready frame may wait for other robots' to be stepped with them in one
+    batch (:mod:`server.service.batching`); 0: every frame is stepped as soon as ready."""
 
 
 class Worker(threading.Thread):
@@ -89,20 +93,28 @@ class Worker(threading.Thread):
         self.inbox: queue.SimpleQueue[WorkItem] = queue.SimpleQueue()
         self.sessions: dict[str, RobotSession] = {}
         self.busy_s = 0.0
+        self.batch: WorkerBatch | None = (
+            WorkerBatch(timing.batch_window_s, hooks.applied) if timing.batch_window_s > 0 else None
+        )
+        """The steps deferred to be taken together (None: unbatched)."""
 
     def run(self) -> None:
         tick = self.timing.hold_s
         next_tick = time.monotonic() + tick
+        batch = self.batch
         while True:
-            timeout = max(0.0, next_tick - time.monotonic())
+            wake = next_tick if not batch else min(next_tick, batch.due())
+            timeout = max(0.0, wake - time.monotonic())
             item: WorkItem | None
             try:
                 item = self.inbox.get(timeout=timeout)
             except queue.Empty:
                 item = None
+            t0 = time.perf_counter()
+            if batch and self._flush_before(item):
+                self._flush()
             if isinstance(item, Stop):
                 return
-            t0 = time.perf_counter()
             if item is not None:
                 try:
                     self._handle(item)
@@ -111,7 +123,24 @@ class Worker(threading.Thread):
             if time.monotonic() >= next_tick:
                 self._tick()
                 next_tick = time.monotonic() + tick
+            if batch and time.monotonic() >= batch.due():
+                self._flush()
             self.busy_s += time.perf_counter() - t0
+
+    def _flush_before(self, item: WorkItem | None) -> bool:
+        """Whether the batch must be stepped before ``item``: a call or a stop (they may
+        read or change any session), a payload of a robot in the batch."""
+        if isinstance(item, Payload):
+            session = self.sessions.get(item.robot_id)
+            return session is not None and self.batch is not None and self.batch.holds(session)
+        return item is not None
+
+    def _flush(self) -> None:
+        if self.batch is not None:
+            try:
+                self.batch.flush()
+            except Exception:  # a listener's failure is logged by the service
+                log.exception("worker failed on a batched step")
 
     def _handle(self, item: Payload | Call) -> None:
         if isinstance(item, Payload):
@@ -138,6 +167,7 @@ class Worker(threading.Thread):
                     session.robot_id,
                     now - session.last_seen,
                 )
+        self._flush()  # the frames the hold timer released, in one batch
         forget = self.timing.forget_after_s
         stale = [
             rid

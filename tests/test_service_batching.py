@@ -1,0 +1,145 @@
+"""The service stepping its robots in batches (issue 15, part 1): each robot gets exactly
+the poses it gets stepped alone, whatever the batches it was stepped in."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.sim.config import SimConfig
+from clients.sim.world import simulate
+from server.protocol.messages import (
+    BeaconObservations,
+    LandmarkObservations,
+    Odometry,
+    encode,
+    f64,
+    i64,
+)
+from server.protocol.scenario import Scenario
+from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
+from server.service.session import Snapshot
+from server.store.base import LandmarkRecord, MapRecord
+from tests.support import make_store, wait_for
+
+ROBOTS = ["r1", "r2", "r3", "r4", "r5"]
+
+
+@pytest.fixture(scope="module")
+def world() -> Scenario:
+    return simulate(SimConfig(n_landmarks=20, n_beacons=6, n_steps=120), 11)
+
+
+def payloads(world: Scenario, robot_id: str, k: int) -> list[tuple[str, bytes]]:
+    """Robot ``robot_id``'s odometry, landmarks and beacons of step ``k``."""
+    t = 1000.0 + k * world.dt
+    dx, dy, dth = world.odometry[k]
+    o, d = world.observations, world.detections
+    sel = o.step == k
+    ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
+    return [
+        ("odom", encode(Odometry(robot_id=robot_id, seq=k, t=t, dx=dx, dy=dy, dtheta=dth))),
+        (
+            "landmarks",
+            encode(
+                LandmarkObservations(
+                    robot_id=robot_id,
+                    seq=k,
+                    t=t,
+                    ids=i64(o.landmark_id[sel]),
+                    ranges=f64(o.range[sel]),
+                    bearings=f64(o.bearing[sel]),
+                )
+            ),
+        ),
+        (
+            "beacons",
+            encode(
+                BeaconObservations(
+                    robot_id=robot_id, seq=k, t=t, ids=ids, rssi=f64([np.nan] * len(ids))
+                )
+            ),
+        ),
+    ]
+
+
+def run_fleet(
+    tmp_path: Path, world: Scenario, steps: int, **config: object
+) -> tuple[dict[str, list[Snapshot]], dict[str, dict[str, int]], LocalizationService]:
+    """Every robot's snapshots and counters after ``steps`` steps of ``world``, the robots'
+    messages interleaved step by step; robot r3 is on a second map (its landmarks only)."""
+    store = make_store(tmp_path / "db.sqlite", world)
+    store.create_map(MapRecord(id="other", name="landmarks only", room=world.room))
+    lm = world.landmarks
+    store.replace_landmarks(
+        "other",
+        [
+            LandmarkRecord(id=int(i), x=float(p[0]), y=float(p[1]))
+            for i, p in zip(lm.ids, lm.xyz, strict=True)
+        ],
+    )
+    cfg = ServiceConfig(**{"n_particles": 300, "seed": 3, "default_map": "paper", **config})  # type: ignore[arg-type]
+    service = LocalizationService(store, cfg, clock=lambda: 5000.0)  # the tests' clock
+    snaps: dict[str, list[Snapshot]] = defaultdict(list)
+    service.add_listener(lambda s: snaps[s.robot_id].append(s))
+    service.start()
+    try:
+        service.set_robot_map("r3", "other")
+        for k in range(steps):
+            for rid in ROBOTS:
+                for topic, payload in payloads(world, rid, k):
+                    service.ingest(rid, topic, payload)
+            if k % 7 == 3:  # a read between steps: the batch is stepped before it
+                service.wait_idle()
+        service.wait_idle()
+        counters = {rid: service.robot(rid).counters for rid in ROBOTS}
+    finally:
+        service.stop()
+        store.close()
+    return snaps, counters, service
+
+
+def test_batched_steps_give_each_robot_exactly_its_unbatched_poses(tmp_path, world) -> None:
+    steps = 40
+    alone, alone_counters, _ = run_fleet(tmp_path / "alone", world, steps)
+    # A window no test waits out: batches are stepped when a robot in one sends again,
+    # before a call and on the hold tick, never by the wall clock.
+    batched, batched_counters, service = run_fleet(
+        tmp_path / "batched", world, steps, batch_window_ms=600_000.0, hold_s=600.0
+    )
+    batch = service._workers[0].batch
+    assert batch is not None
+    assert batch.stepped == steps * len(ROBOTS)
+    assert batch.batches < batch.stepped / 3  # robots really were stepped together
+    assert batched_counters == alone_counters
+    for rid in ROBOTS:
+        a, b = alone[rid], batched[rid]
+        assert len(a) == len(b) == steps
+        for sa, sb in zip(a, b, strict=True):
+            assert (sa.seq, sa.t, sa.health, sa.map_id) == (sb.seq, sb.t, sb.health, sb.map_id)
+            assert np.array_equal(sa.mean, sb.mean)
+            assert np.array_equal(sa.cov, sb.cov)
+            assert np.array_equal(sa.particles, sb.particles)
+    assert {s.map_id for s in batched["r3"]} == {"other"}
+
+
+def test_a_robot_alone_is_stepped_once_its_window_passes(tmp_path, world) -> None:
+    store = make_store(tmp_path / "db.sqlite", world)
+    cfg = ServiceConfig(n_particles=300, seed=3, default_map="paper", batch_window_ms=2.0)
+    service = LocalizationService(store, cfg)
+    service.start()
+    try:
+        for k in range(3):
+            for topic, payload in payloads(world, "r1", k):
+                service.ingest("r1", topic, payload)
+        # no call flushes it: the window does
+        wait_for(
+            lambda: (p := service.pose("r1")) is not None and p.t == 1000.0 + 2 * world.dt,
+            retry=(UnknownRobot,),
+        )
+    finally:
+        service.stop()
+        store.close()
