@@ -143,3 +143,45 @@ def test_a_robot_alone_is_stepped_once_its_window_passes(tmp_path, world) -> Non
     finally:
         service.stop()
         store.close()
+
+
+def test_a_batched_frame_is_stepped_before_its_robots_next_odometry(
+    tmp_path, world, monkeypatch
+) -> None:
+    """The batched twin of test_service's waiting-frame test: a frame deferred to the
+    batch is stepped before the same robot's next odometry moves its particles."""
+    import server.service.batching as batching
+
+    store = make_store(tmp_path / "db.sqlite", world)
+    cfg = ServiceConfig(
+        n_particles=300, seed=3, default_map="paper", batch_window_ms=600_000.0, hold_s=600.0
+    )
+    service = LocalizationService(store, cfg, clock=lambda: 5000.0)
+    calls: list[str] = []
+    step_batch = batching.step_batch
+
+    def counted(locs, *rest):  # type: ignore[no-untyped-def]
+        calls.append(f"step {len(locs)}")
+        return step_batch(locs, *rest)
+
+    monkeypatch.setattr(batching, "step_batch", counted)
+    service.start()
+    try:
+        for rid in ("r1", "r2"):
+            for topic, payload in payloads(world, rid, 0):
+                service.ingest(rid, topic, payload)
+        service.wait_idle()
+        assert calls == ["step 2"]
+        session = service._session("r1")
+        predict = session.localizer.predict
+        session.localizer.predict = lambda u: (calls.append("predict"), predict(u))[1]  # type: ignore[method-assign]
+        calls.clear()
+        for topic, payload in payloads(world, "r1", 1):  # ready: deferred to the batch
+            service.ingest("r1", topic, payload)
+        service.ingest("r1", *payloads(world, "r1", 2)[0])  # r1's next odometry
+        service.wait_idle()
+        assert calls == ["predict", "step 1", "predict"]
+        assert service.pose("r1").t == 1000.0 + world.dt  # type: ignore[union-attr]
+    finally:
+        service.stop()
+        store.close()
