@@ -2,7 +2,7 @@
 ``batch_window_ms`` of each other, stepped in ONE :func:`server.core.step_batch` call.
 
 A session whose batch is set does not step its filter when a frame is ready: it prepares
-the step's inputs (:class:`~server.service.session.StepInputs`) and adds them here. The
+the step's inputs (:class:`StepInputs`) and adds them here. The
 worker flushes the batch once the window since its first frame has passed, before it runs
 any call (control, reads, ``wait_idle``), before a payload of a robot already in the
 batch, on its hold tick and when it stops; a session flushes it itself before anything
@@ -16,11 +16,28 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from server.core.batch import step_batch
-from server.service.session import RobotSession, Snapshot, StepInputs
+from server.core.localizer import BeaconReadings, LandmarkReadings
+
+if TYPE_CHECKING:
+    from server.service.session import RobotSession, Snapshot
 
 log = logging.getLogger("beaconloc.service")
+
+
+@dataclass(frozen=True)
+class StepInputs:
+    """One frame's filter step, prepared and waiting in a batch: the landmark readings and
+    beacon detections for the step, the frame's robot time ``t`` and the service time
+    ``now`` it was released at."""
+
+    readings: LandmarkReadings
+    beacons: BeaconReadings
+    t: float
+    now: float
 
 
 class WorkerBatch:
@@ -44,9 +61,27 @@ class WorkerBatch:
         self.batches = 0
         self.stepped = 0
 
-    def add(self, session: RobotSession, inputs: StepInputs) -> None:
-        """Defer ``session``'s step with ``inputs`` (at most one per session: it settles
-        before adding another)."""
+    def add(
+        self,
+        session: RobotSession,
+        readings: LandmarkReadings,
+        beacons: BeaconReadings,
+        *,
+        t: float,
+        now: float,
+    ) -> None:
+        """Defer ``session``'s step for its frame of robot time ``t`` (released at service
+        time ``now``), at most one per session (it settles before adding another).
+
+        Args:
+            session: the robot's session (this worker's).
+            readings: the step's landmark readings, ``index`` (K,) rows of the session's
+                landmark map and ``z`` (K, 2) range and bearing, robot frame.
+            beacons: the step's detections, (B,) in the order of the session's beacons.
+            t: the frame's robot time (s).
+            now: the service time (Unix s) the frame was released at.
+        """
+        inputs = StepInputs(readings=readings, beacons=beacons, t=t, now=now)
         if not self._items:
             self.opened = time.monotonic()
         self._items.append((session, inputs))
@@ -84,5 +119,5 @@ class WorkerBatch:
             return
         self.batches += 1
         self.stepped += len(items)
-        snaps = [s.finish(inp, r) for (s, inp), r in zip(items, results, strict=True)]
+        snaps = [s.finish(r, inp.t, inp.now) for (s, inp), r in zip(items, results, strict=True)]
         self.applied(snaps, t0)

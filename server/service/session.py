@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,6 +53,9 @@ from server.protocol.messages import (
 from server.protocol.topics import topic_of
 from server.service.maps import MapModel
 from server.service.ordering import RobotClock, SeqTracker
+
+if TYPE_CHECKING:
+    from server.service.batching import WorkerBatch
 
 T_EPS = 1e-6
 """Two message times closer than this (s) are the same time."""
@@ -100,29 +103,6 @@ class Snapshot:
     injected: int = 0
     mapping: MappingSnapshot | None = None
     """The robot's mapping session after this update, while one runs."""
-
-
-class StepBatch(Protocol):
-    """Where a session defers its filter steps to be taken with other robots' (one
-    :func:`~server.core.batch.step_batch` call; :mod:`server.service.batching`)."""
-
-    def add(self, session: RobotSession, inputs: StepInputs) -> None: ...
-
-    def holds(self, session: RobotSession) -> bool: ...
-
-    def flush(self) -> None: ...
-
-
-@dataclass(frozen=True)
-class StepInputs:
-    """One frame's filter step, prepared and waiting in a batch: the landmark readings and
-    beacon detections for the step, the frame's robot time ``t`` and the service time
-    ``now`` it was released at."""
-
-    readings: LandmarkReadings
-    beacons: BeaconReadings
-    t: float
-    now: float
 
 
 @dataclass
@@ -228,7 +208,7 @@ class RobotSession:
         """Whether the running mapping session's target map existed when it started."""
         self.unbound: str | None = None
         """Why this session has no map (its map was deleted), or None while it has one."""
-        self.batch: StepBatch | None = None
+        self.batch: WorkerBatch | None = None
         """The worker's batch this session's frames are stepped in (None: each frame is
         stepped as soon as it is ready)."""
 
@@ -388,14 +368,15 @@ class RobotSession:
         self._applied_t = max(self._applied_t, frame.t)
         self.counters.applied_frames += 1
         if self.batch is not None:  # stepped with the other robots of its worker's batch
-            self.batch.add(self, StepInputs(readings=readings, beacons=beacons, t=frame.t, now=now))
+            self.batch.add(self, readings, beacons, t=frame.t, now=now)
             return None
         result = self.localizer.step(None, readings, beacons)
         return self._snapshot(result, frame.t, now)
 
-    def finish(self, inputs: StepInputs, result: StepResult) -> Snapshot:
-        """The snapshot of a step that a batch took for this session's ``inputs``."""
-        return self._snapshot(result, inputs.t, inputs.now)
+    def finish(self, result: StepResult, t: float, now: float) -> Snapshot:
+        """The snapshot of the step a batch took for this session's frame of robot time
+        ``t``, released at service time ``now``."""
+        return self._snapshot(result, t, now)
 
     def settle(self) -> None:
         """Step the batch this session has a frame waiting in, if any (before anything
