@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from numbers import Integral
 from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
 
@@ -464,3 +464,18 @@ class Store(Protocol):
     def close(self) -> None:
         """Release the database. Idempotent; other methods raise ``StoreError`` afterwards."""
         ...
+
+
+def renamed_or_moved(
+    current: MapRecord, name: str | None, room: Room | None, now: float
+) -> tuple[MapRecord, tuple[float | None, ...]]:
+    """``current`` with the given ``name`` and (already checked) ``room`` where they are not
+    None, stamped ``now``; and the four room columns to store (None for no room). The one
+    merge rule of ``update_map`` for every backend."""
+    rec = replace(
+        current,
+        name=current.name if name is None else name,
+        room=current.room if room is None else room,
+        updated_at=now,
+    )
+    return rec, (rec.room if rec.room is not None else (None, None, None, None))

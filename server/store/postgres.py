@@ -54,6 +54,7 @@ from .base import (
     check_landmark_batch,
     check_lookup_id,
     check_room,
+    renamed_or_moved,
 )
 from .migrate import migrate
 from .postgres_pool import MAX_READERS as MAX_READERS
@@ -231,20 +232,13 @@ class PostgresStore:
             current = _map_from_row(row)
             if name is None and new_room is None:
                 return current
-            now = time.time()
-            rec = dataclasses.replace(
-                current,
-                name=current.name if name is None else name,
-                room=current.room if new_room is None else new_room,
-                updated_at=now,
-            )
-            room_cols = rec.room if rec.room is not None else (None, None, None, None)
+            rec, room_cols = renamed_or_moved(current, name, new_room, time.time())
             conn.execute(
                 "UPDATE maps SET name = %s, room_xmin = %s, room_ymin = %s, room_xmax = %s, "
                 "room_ymax = %s WHERE id = %s",
                 (rec.name, *room_cols, map_id),
             )
-            self._touch(conn, map_id, now)
+            self._touch(conn, map_id, rec.updated_at)
         return rec
 
     # ------------------------------------------------------------------ landmarks
