@@ -366,7 +366,6 @@ class RobotSession:
         if self.mapper is not None and features is not None:
             self._map_features(self.mapper, *features)
         self._applied_t = max(self._applied_t, frame.t)
-        self.counters.applied_frames += 1
         if self.batch is not None:  # stepped with the other robots of its worker's batch
             self.batch.add(self, readings, beacons, t=frame.t, now=now)
             return None
@@ -482,6 +481,8 @@ class RobotSession:
         )
         self.latest = snap
         self.trajectory.append((t, float(est.mean[0]), float(est.mean[1]), float(est.mean[2])))
+        # Counted once the pose is out, so that whoever sees the count sees the pose too.
+        self.counters.applied_frames += 1
         return snap
 
     # ----------------------------------------------------------------- control
