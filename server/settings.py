@@ -131,6 +131,14 @@ class Settings(BaseSettings):
             "/robot1,/robot2 (robot ids robot1, robot2); empty: no ROS 2 adapter."
         ),
     )
+    ros2: bool | None = Field(
+        None,
+        description=(
+            "Run the ROS 2 adapter: unset, it runs when ros2_namespaces names robots; "
+            "true runs it with none (add them at runtime through "
+            "PUT /api/v1/ros2/namespaces/...); false never."
+        ),
+    )
     ros2_domain: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID of the ROS 2 robots.")
     ros2_node_name: str = Field(
         "beaconloc",
@@ -145,12 +153,9 @@ class Settings(BaseSettings):
     @field_validator("ros2_namespaces", mode="after")
     @classmethod
     def _namespaces(cls, value: list[str]) -> list[str]:
-        from server.protocol.ros2.wire import normalize_namespace
+        from server.protocol.ros2.wire import check_robot_namespace
 
-        out = [normalize_namespace(ns) for ns in value]
-        if "/" in out:
-            raise ValueError("a ROS 2 robot namespace cannot be '/'")
-        return out
+        return [check_robot_namespace(ns) for ns in value]
 
     @field_validator(
         "zenoh_connect", "cors_origins", "viewer_origins", "ros2_namespaces", mode="before"

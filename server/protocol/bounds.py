@@ -56,6 +56,10 @@ reading says nothing about distance."""
 RSSI_DBM = (-200.0, 50.0)
 """A reported RSSI (dBm) on the bus; NaN means 'not measured'."""
 
+MAX_ROS2_NAMESPACE_CHARS = 256
+"""A ROS 2 robot namespace as given (settings, REST): its robot id has at most 64
+characters, so a longer one can only be padding or a mistake."""
+
 MAX_VARIANCE_M2 = MAX_COORDINATE_M**2
 """A position variance (m²): a standard deviation up to the coordinate cap."""
 

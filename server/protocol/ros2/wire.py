@@ -22,6 +22,9 @@ import struct
 from dataclasses import dataclass, field
 from typing import Final
 
+from server.protocol.bounds import MAX_ROS2_NAMESPACE_CHARS
+from server.protocol.ids import is_valid_id
+
 ADMIN_SPACE: Final = "@ros2_lv"
 NODE, PUBLISHER, SUBSCRIPTION, SERVICE, CLIENT = "NN", "MP", "MS", "SS", "SC"
 ENTITY_KINDS: Final = (NODE, PUBLISHER, SUBSCRIPTION, SERVICE, CLIENT)
@@ -69,6 +72,30 @@ def normalize_namespace(namespace: str) -> str:
     for c in chunks:
         check_name(c, "namespace chunk")
     return "/" + "/".join(chunks)
+
+
+def check_robot_namespace(namespace: str) -> str:
+    """The one check of a robot's namespace (settings, REST and the adapter): at most
+    ``MAX_ROS2_NAMESPACE_CHARS`` characters, ROS name chunks, not ``/``, and its robot id
+    (the chunks joined by ``_``) a valid id. Returns it normalized (``robot1/`` →
+    ``/robot1``), else WireError (a ValueError) saying why."""
+    if not isinstance(namespace, str):
+        raise WireError(f"a ROS 2 robot namespace must be a string, got {type(namespace).__name__}")
+    if len(namespace) > MAX_ROS2_NAMESPACE_CHARS:
+        raise WireError(
+            f"a ROS 2 robot namespace must be at most {MAX_ROS2_NAMESPACE_CHARS} characters, "
+            f"got {len(namespace)}"
+        )
+    ns = normalize_namespace(namespace)
+    if ns == "/":
+        raise WireError("a ROS 2 robot namespace cannot be '/'")
+    robot_id = ns.strip("/").replace("/", "_")
+    if not is_valid_id(robot_id):
+        raise WireError(
+            f"namespace {ns[:80]!r}: its robot id {robot_id[:80]!r} must match "
+            "[A-Za-z0-9_-]{1,64}"
+        )
+    return ns
 
 
 def fully_qualified(namespace: str, topic: str) -> str:
