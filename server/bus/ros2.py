@@ -83,12 +83,21 @@ class Ros2Config:
     max_particles: int = 500
 
 
+class NamespaceConflict(ValueError):
+    """The namespace, or another with the same robot id, is served already."""
+
+
+class NamespaceNotServed(KeyError):
+    """The namespace is not served."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
 def robot_id_of(namespace: str) -> str:
     """The robot id of a namespace: ``/robot1`` → ``robot1``, ``/fleet/r1`` → ``fleet_r1``
-    (ValueError for the root namespace)."""
-    ns = wire.normalize_namespace(namespace)
-    if ns == "/":
-        raise ValueError("a robot namespace cannot be '/'")
+    (ValueError for the root namespace or one :func:`wire.check_robot_namespace` refuses)."""
+    ns = wire.check_robot_namespace(namespace)
     return check_id(ns.strip("/").replace("/", "_"), f"robot id of namespace {ns!r}")
 
 
@@ -115,6 +124,9 @@ class _Robot:
         self.odometry = OdometryAligner()
         self.seq = {"odom": 0, "landmarks": 0, "beacons": 0}
         self.odom_publishers: set[str] = set()
+        self.decls: list[Closeable] = []
+        """Its subscriptions and its publishers' tokens (undeclared when it is removed)."""
+        self.removed = False
 
     def next_seq(self, topic: str) -> int:
         self.seq[topic] += 1
@@ -168,28 +180,17 @@ class Ros2Adapter:
         )
         self._node = node
         self._decls.append(bus.liveliness_token(node.key()))
-        handlers: dict[str, tuple[str, Callable[[_Robot, Any], None]]] = {
+        self._handlers: dict[str, tuple[str, Callable[[_Robot, Any], None]]] = {
             "odom": (it.ODOMETRY, self._on_odometry),
             "landmarks": (it.LANDMARK_READINGS, self._on_landmarks),
             "beacons": (it.BEACON_DETECTIONS, self._on_beacons),
             "initialpose": (it.POSE_WITH_COVARIANCE_STAMPED, self._on_initial_pose),
         }
+        self._ns_lock = threading.RLock()  # add/remove (REST threads) against each other
+        self._shared_tf: list[Closeable] = []  # the one /tf publisher's token, while robots
+        self._odom_tokens: dict[str, set[str]] = {}  # alive foreign publishers, by odom topic
         for namespace in config.namespaces:
-            robot = _Robot(robot_id_of(namespace), wire.normalize_namespace(namespace))
-            if robot.id in self._robots:
-                raise ValueError(f"namespace {namespace!r}: robot {robot.id!r} twice")
-            self._robots[robot.id] = robot
-            self._by_odom_topic[wire.fully_qualified(robot.namespace, "odom")] = robot
-            for topic, (type_name, handler) in handlers.items():
-                self._subscribe(robot, topic, type_name, handler)
-            self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, PUB_QOS)
-            self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PUB_QOS)
-            if not config.tf_topic.startswith("/"):  # a relative tf topic: one per robot
-                self._publisher(robot, config.tf_topic, it.TF_MESSAGE, TF_QOS)
-        if self._robots and config.tf_topic.startswith("/"):
-            # one /tf publisher for every robot (one publisher per topic and node)
-            first = next(iter(self._robots.values()))
-            self._publisher(first, config.tf_topic, it.TF_MESSAGE, TF_QOS, shared=True)
+            self.add_namespace(namespace)
         self._decls.append(
             bus.watch_liveliness(wire.domain_tokens(config.domain_id), self._on_token)
         )
@@ -199,9 +200,111 @@ class Ros2Adapter:
         self._thread.start()
         service.add_listener(self._on_snapshot)
 
+    # ------------------------------------------------------------------ namespaces
+    def add_namespace(self, namespace: str) -> str:
+        """Start serving the robot of ``namespace``: declare its subscriptions and its
+        publishers' graph tokens (and the shared ``/tf`` publisher with the first robot).
+
+        Args:
+            namespace: a ROS namespace, e.g. ``/robot1`` or ``fleet/r1/`` (normalized by
+                :func:`~server.protocol.ros2.wire.check_robot_namespace`).
+
+        Returns:
+            The robot id (``/robot1`` → ``robot1``). ValueError for a namespace that is
+            not a robot's; :class:`NamespaceConflict` (a ValueError) if it is served
+            already or another namespace has the same robot id.
+        """
+        ns = wire.check_robot_namespace(namespace)
+        robot = _Robot(robot_id_of(ns), ns)
+        with self._ns_lock:
+            if self._closed:
+                raise RuntimeError("the ROS 2 adapter is closed")
+            if robot.id in self._robots:
+                served = self._robots[robot.id].namespace
+                raise NamespaceConflict(
+                    f"namespace {ns!r} is served already"
+                    if served == ns
+                    else f"namespace {ns!r}: robot {robot.id!r} is served already as {served!r}"
+                )
+            cfg = self.config
+            try:
+                for topic, (type_name, handler) in self._handlers.items():
+                    self._subscribe(robot, topic, type_name, handler)
+                self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, PUB_QOS)
+                self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PUB_QOS)
+                if not cfg.tf_topic.startswith("/"):  # a relative tf topic: one per robot
+                    self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
+                elif not self._shared_tf:
+                    # one /tf publisher for every robot (one publisher per topic and node)
+                    self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS, shared=True)
+            except Exception:
+                robot.removed = True
+                self._undeclare(robot.decls)
+                raise
+            odom_topic = wire.fully_qualified(ns, "odom")
+            with robot.lock:
+                robot.odom_publishers = set(self._odom_tokens.get(odom_topic, ()))
+            self._robots[robot.id] = robot
+            self._by_odom_topic[odom_topic] = robot
+            online = bool(robot.odom_publishers)
+        if online:  # its driver was up before it was added
+            self.service.robot_liveliness(robot.id, True)
+        log.info("ROS 2: serving %s (robot %s)", ns, robot.id)
+        return robot.id
+
+    def remove_namespace(self, namespace: str) -> str:
+        """Stop serving the robot of ``namespace``: undeclare its subscriptions and its
+        graph tokens (the ``/tf`` publisher's with the last robot). The service keeps the
+        robot (its map, its last estimate); it is offline unless native messages come.
+
+        Args:
+            namespace: as given to :meth:`add_namespace` (normalized the same way).
+
+        Returns:
+            The robot id. ValueError for a bad namespace; :class:`NamespaceNotServed`
+            (a KeyError) if it is not served.
+        """
+        ns = wire.check_robot_namespace(namespace)
+        rid = robot_id_of(ns)
+        with self._ns_lock:
+            robot = self._robots.get(rid)
+            if robot is None or robot.namespace != ns:
+                raise NamespaceNotServed(f"namespace {ns!r} is not served")
+            robot.removed = True
+            del self._robots[rid]
+            self._by_odom_topic.pop(wire.fully_qualified(ns, "odom"), None)
+            for k in [k for k in self._pubs if k[0] == rid]:
+                del self._pubs[k]
+            self._undeclare(robot.decls)
+            if not self._robots and self._shared_tf:
+                self._pubs.pop(("*", self.config.tf_topic), None)
+                self._undeclare(self._shared_tf)
+            with robot.lock:
+                was_online = bool(robot.odom_publishers)
+                robot.odom_publishers.clear()
+        if was_online:
+            self.service.robot_liveliness(rid, False)
+        log.info("ROS 2: no longer serving %s (robot %s)", ns, rid)
+        return rid
+
+    @property
+    def namespaces(self) -> dict[str, str]:
+        """The namespaces served, ``{namespace: robot id}``, in the order they were added."""
+        with self._ns_lock:
+            return {r.namespace: r.id for r in self._robots.values()}
+
+    def _undeclare(self, decls: list[Closeable]) -> None:
+        """Close ``decls`` (data declarations first, tokens last) and empty the list."""
+        for d in sorted(decls, key=lambda d: "token" in repr(d)):
+            try:
+                d.close()
+            except Exception:
+                log.exception("undeclaring failed")
+        decls.clear()
+
     # ------------------------------------------------------------------ declarations
     def _endpoint(
-        self, kind: str, fq_name: str, type_name: str, qos: wire.Qos
+        self, kind: str, fq_name: str, type_name: str, qos: wire.Qos, decls: list[Closeable]
     ) -> tuple[wire.Token, str]:
         token = wire.Token(
             domain_id=self.config.domain_id,
@@ -216,7 +319,7 @@ class Ros2Adapter:
             type_hash=type_hash(type_name),
             qos=qos,
         )
-        self._decls.append(self.bus.liveliness_token(token.key()))
+        decls.append(self.bus.liveliness_token(token.key()))
         key = wire.topic_key(self.config.domain_id, fq_name, type_name, type_hash(type_name))
         return token, key
 
@@ -228,12 +331,12 @@ class Ros2Adapter:
         handler: Callable[[_Robot, Any], None],
     ) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
-        _token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, SUB_QOS)
+        _token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, SUB_QOS, robot.decls)
         any_hash = key.rsplit("/", 1)[0] + "/*"
         expected = type_hash(type_name)
 
         def on_sample(sample: Sample) -> None:
-            if self._closed:
+            if self._closed or robot.removed:
                 return
             got = sample.key.rsplit("/", 1)[-1]
             if got != expected:
@@ -251,13 +354,14 @@ class Ros2Adapter:
         def on_oversize(key: str, size: int) -> None:
             self.service.reject("oversize", topic, f"key {key[:200]!r}: payload of {size} bytes")
 
-        self._decls.append(self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize))
+        robot.decls.append(self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize))
 
     def _publisher(
         self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos, *, shared: bool = False
     ) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
-        token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos)
+        decls = self._shared_tf if shared else robot.decls
+        token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos, decls)
         endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()))
         self._pubs["*" if shared else robot.id, topic] = endpoint
 
@@ -344,7 +448,17 @@ class Ros2Adapter:
             return
         if token.kind != wire.PUBLISHER or token.zid == self.zid or token.topic is None:
             return
-        robot = self._by_odom_topic.get(token.topic)
+        if not token.topic.endswith("/odom"):
+            return
+        with self._ns_lock:  # kept for every odom topic: a robot added later is online
+            alive_keys = self._odom_tokens.setdefault(token.topic, set())
+            if alive:
+                alive_keys.add(key)
+            else:
+                alive_keys.discard(key)
+                if not alive_keys:
+                    del self._odom_tokens[token.topic]
+            robot = self._by_odom_topic.get(token.topic)
         if robot is None:
             return
         with robot.lock:
@@ -376,10 +490,10 @@ class Ros2Adapter:
         cfg = self.config
         map_frame = self._frame(cfg.map_frame, robot.id)
         mean = [float(v) for v in np.asarray(snap.mean)[:3]]
-        self._publish(
-            self._pubs[robot.id, "amcl_pose"],
-            convert.pose_with_covariance_stamped(snap.t, map_frame, mean, snap.cov),
-        )
+        amcl = self._pubs.get((robot.id, "amcl_pose"))
+        if amcl is None or robot.removed:  # removed meanwhile
+            return
+        self._publish(amcl, convert.pose_with_covariance_stamped(snap.t, map_frame, mean, snap.cov))
         particles = np.asarray(snap.particles).reshape(-1, 3)
         if len(particles) > cfg.max_particles:
             particles = particles[np.linspace(0, len(particles) - 1, cfg.max_particles).astype(int)]
@@ -410,10 +524,11 @@ class Ros2Adapter:
         with contextlib.suppress(queue.Full):
             self._initial.put_nowait(None)
         self._thread.join(5)
-        decls = sorted(self._decls, key=lambda d: "token" in repr(d))
-        for d in decls:
-            try:
-                d.close()
-            except Exception:
-                log.exception("undeclaring failed")
-        self._decls.clear()
+        with self._ns_lock:
+            decls = [d for r in self._robots.values() for d in r.decls]
+            decls += self._shared_tf + self._decls
+            for r in self._robots.values():
+                r.decls.clear()
+            self._shared_tf.clear()
+            self._decls.clear()
+            self._undeclare(decls)
