@@ -55,6 +55,7 @@ class BusHolder:
         self.bridge: BusBridge | None = None
         self.ros2: Ros2Adapter | None = None
         self.error: str | None = None
+        self.ros2_error: str | None = None
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._open, name="beaconloc-bus", daemon=True)
         self._thread.start()
@@ -92,10 +93,11 @@ class BusHolder:
             cluster=self.settings.cluster,
             per_robot=self.settings.shard_subscriptions == "per_robot",
         )
-        if st.ros2_namespaces:  # ROS 2 robots (rmw_zenoh) on the same bus
+        if ros2_enabled(st):  # ROS 2 robots (rmw_zenoh) on the same bus
             try:
                 self.ros2 = _ros2_adapter(st, self.service, bus)
-            except Exception:  # e.g. the beaconloc_msgs files are missing
+            except Exception as err:  # e.g. the beaconloc_msgs files are missing
+                self.ros2_error = f"the ROS 2 adapter did not start: {err}"
                 log.exception("the ROS 2 adapter did not start")
         if self.on_connect is not None:
             try:
@@ -108,6 +110,18 @@ class BusHolder:
     def connected(self) -> bool:
         return self.bridge is not None
 
+    def ros2_adapter(self) -> Ros2Adapter | str:
+        """The ROS 2 adapter, or why there is none (for the REST routes' 409)."""
+        from server.api.ros2 import ADAPTER_OFF
+
+        if self.ros2 is not None:
+            return self.ros2
+        if not ros2_enabled(self.settings):
+            return ADAPTER_OFF
+        if self.ros2_error is not None:
+            return self.ros2_error
+        return "the ROS 2 adapter is not running yet: the bus is not connected"
+
     def close(self) -> None:
         self._closed.set()
         if self.ros2 is not None:
@@ -116,6 +130,12 @@ class BusHolder:
             self.bridge.close()
         if self.bus is not None:
             self.bus.close()
+
+
+def ros2_enabled(st: Settings) -> bool:
+    """Whether the server runs the ROS 2 adapter (``BEACONLOC_ROS2``; unset: when
+    ``BEACONLOC_ROS2_NAMESPACES`` names robots)."""
+    return bool(st.ros2_namespaces) if st.ros2 is None else st.ros2
 
 
 def _ros2_adapter(st: Settings, service: LocalizationService, bus: ZenohBus) -> Ros2Adapter:
@@ -131,7 +151,9 @@ def _ros2_adapter(st: Settings, service: LocalizationService, bus: ZenohBus) -> 
     )
     adapter = Ros2Adapter(bus, service, config, zid=bus.zid)
     log.info(
-        "ROS 2 (rmw_zenoh, domain %d): robots %s", st.ros2_domain, ", ".join(adapter.robot_ids)
+        "ROS 2 (rmw_zenoh, domain %d): robots %s",
+        st.ros2_domain,
+        ", ".join(adapter.robot_ids) or "none yet (add them through REST)",
     )
     return adapter
 
@@ -216,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
         protect_reads=settings.protect_reads,
         cors_origins=settings.cors_origins,
         max_body_bytes=settings.max_body_bytes,
+        ros2=holder.ros2_adapter,
     )
     config = uvicorn.Config(
         app,

@@ -1,7 +1,8 @@
 """The REST API: ``create_app(service, ...)`` builds the FastAPI app (no module globals).
 
 Routes live under ``/api/v1`` (maps and beacons in :mod:`server.api.maps`, robots and
-mapping sessions in :mod:`server.api.robots`); ``/healthz``, ``/readyz`` and ``/metrics``
+mapping sessions in :mod:`server.api.robots`, the ROS 2 adapter's namespaces in
+:mod:`server.api.ros2`); ``/healthz``, ``/readyz`` and ``/metrics``
 here at the root; OpenAPI at ``/docs``. Every 4xx body is ``{"detail": "..."}`` saying
 what is wrong and where. Strict JSON bodies, the body limit and the last-resort 500 are
 :mod:`server.api.http`.
@@ -26,6 +27,8 @@ from server.api.deps import run_sync
 from server.api.http import BodyLimit, CatchAll
 from server.api.maps import beacons, maps
 from server.api.robots import mapping, robots
+from server.api.ros2 import ADAPTER_OFF, Ros2Source
+from server.api.ros2 import ros2 as ros2_routes
 from server.service.service import LocalizationService, UnknownRobot
 from server.store.base import Conflict, InvalidRecord, NotFound, StoreError
 
@@ -94,8 +97,8 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     for code, text in {
         401: "the token is missing or malformed (only with a token configured)",
         403: "the token is wrong",
-        404: "no such map, beacon, robot or mapping session",
-        409: "it exists already, or conflicts with the current state",
+        404: "no such map, beacon, robot, mapping session or ROS 2 namespace",
+        409: "it exists already, conflicts with the current state, or the ROS 2 adapter is off",
         413: "the request body is over the limit",
         422: "the request is not valid (the detail says which field and why)",
         503: "the store is unavailable",
@@ -113,6 +116,7 @@ def create_app(
     protect_reads: bool = False,
     max_body_bytes: int = 16 * 1024 * 1024,
     cors_origins: Sequence[str] = (),
+    ros2: Ros2Source = lambda: ADAPTER_OFF,
 ) -> FastAPI:
     """Build the REST API over ``service`` (no module globals: one app per service).
 
@@ -132,6 +136,10 @@ def create_app(
         protect_reads: with ``api_token``, reads under ``/api/v1`` need the token too.
         max_body_bytes: request bodies over this many bytes get 413.
         cors_origins: origins allowed cross-origin calls; CORS is closed when empty.
+        ros2: the ROS 2 adapter whose namespaces ``/api/v1/ros2/namespaces`` lists,
+            adds and removes, or a string saying why there is none (those routes then
+            answer 409 with it as the detail); called on each request, since the adapter
+            starts once the bus connects.
 
     Returns:
         The FastAPI app; every 4xx body is ``{"detail": "..."}``.
@@ -142,6 +150,7 @@ def create_app(
         description="Maps, beacons and robot poses of the BeaconLoc localization service.",
     )
     app.state.service = service
+    app.state.ros2 = ros2
     expected = None if api_token is None else api_token.encode()
 
     @app.middleware("http")
@@ -174,7 +183,7 @@ def create_app(
             allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
             allow_headers=["authorization", "content-type"],
         )
-    for router in (maps, beacons, robots, mapping):
+    for router in (maps, beacons, robots, mapping, ros2_routes):
         app.include_router(router, prefix=API_PREFIX, responses=ERROR_RESPONSES)
 
     @app.exception_handler(StarletteHTTPException)

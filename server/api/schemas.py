@@ -378,3 +378,21 @@ class MappingPublic(BaseModel):
     """After a finish: session landmarks new to the map."""
     kept: int = 0
     """After a merge: map landmarks the session did not see (kept unchanged)."""
+
+
+class Ros2Namespace(BaseModel):
+    """A robot namespace the ROS 2 adapter serves, and the robot id it localizes as."""
+
+    namespace: str
+    """Normalized: ``/robot1``, ``/fleet/r1``."""
+    robot_id: str
+    """The namespace without its ``/``, chunks joined by ``_``: ``robot1``, ``fleet_r1``."""
+
+
+class Ros2NamespaceList(BaseModel):
+    items: list[Ros2Namespace]
+    total: int
+    domain_id: int
+    """The ROS_DOMAIN_ID served."""
+    node_name: str
+    """The ROS node the server shows as."""
