@@ -1,0 +1,258 @@
+"""ROS 2 robot namespaces through REST (``/api/v1/ros2/namespaces``) over the in-memory
+bus: listed, added and removed at runtime; the adapter declares and undeclares the
+robot's subscriptions and graph tokens; a robot added this way localizes."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from clients.sim.config import SimConfig
+from clients.sim.world import simulate
+from server.api.app import create_app
+from server.bus.memory import InMemoryBus
+from server.bus.ros2 import NamespaceConflict, NamespaceNotServed, Ros2Adapter, Ros2Config
+from server.protocol.ros2 import cdr, wire
+from server.protocol.ros2 import interfaces as it
+from server.protocol.ros2.typehash import type_hash
+from server.protocol.scenario import Scenario
+from server.service.service import LocalizationService
+from tests.support import wait_for
+from tests.test_ros2_adapter import ZID, RosRobot, errors, key, make_service
+
+API = "/api/v1/ros2/namespaces"
+TOKEN = "ros2-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture(scope="module")
+def world() -> Scenario:
+    return simulate(SimConfig(n_landmarks=20, n_beacons=6, n_steps=300), 11)
+
+
+@pytest.fixture
+def stack(
+    tmp_path: Path, world: Scenario
+) -> Iterator[tuple[TestClient, LocalizationService, InMemoryBus, Ros2Adapter]]:
+    """(REST client with the token, service, the robots' bus, an adapter serving nothing)."""
+    with make_service(tmp_path, world) as service:
+        server_bus = InMemoryBus()
+        robot_bus = server_bus.peer()
+        adapter = Ros2Adapter(server_bus, service, Ros2Config(namespaces=()), zid=ZID)
+        app = create_app(service, api_token=TOKEN, ros2=lambda: adapter)
+        try:
+            with TestClient(app) as client:
+                yield client, service, robot_bus, adapter
+        finally:
+            adapter.close()
+            robot_bus.close()
+            server_bus.close()
+
+
+def graph(bus: InMemoryBus) -> dict[str, set[str]]:
+    """The topics of the beaconloc node's alive publisher and subscription tokens."""
+    tokens: dict[str, bool] = {}
+    watch = bus.watch_liveliness(wire.domain_tokens(0), lambda k, a: tokens.__setitem__(k, a))
+    watch.close()
+    out: dict[str, set[str]] = {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}
+    for k, alive in tokens.items():
+        t = wire.parse_token(k)
+        if alive and t.zid == ZID and t.kind in out and t.topic is not None:
+            out[t.kind].add(t.topic)
+    return out
+
+
+def test_namespaces_are_listed_added_and_removed(stack) -> None:
+    client, _service, bus, adapter = stack
+    r = client.get(API)
+    assert r.status_code == 200
+    assert r.json() == {"items": [], "total": 0, "domain_id": 0, "node_name": "beaconloc"}
+    assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}
+
+    r = client.put(f"{API}/robot1", headers=AUTH)
+    assert r.status_code == 201, r.text
+    assert r.json() == {"namespace": "/robot1", "robot_id": "robot1"}
+    r = client.put(f"{API}/robot1/", headers=AUTH)  # idempotent, normalized the same way
+    assert r.status_code == 200 and r.json()["namespace"] == "/robot1"
+    r = client.put(f"{API}/fleet/r1", headers=AUTH)
+    assert r.status_code == 201 and r.json() == {"namespace": "/fleet/r1", "robot_id": "fleet_r1"}
+    assert graph(bus) == {
+        wire.SUBSCRIPTION: {
+            f"{ns}/{t}"
+            for ns in ("/robot1", "/fleet/r1")
+            for t in ("odom", "landmarks", "beacons", "initialpose")
+        },
+        wire.PUBLISHER: {"/tf"}
+        | {f"{ns}/{t}" for ns in ("/robot1", "/fleet/r1") for t in ("amcl_pose", "particle_cloud")},
+    }
+    r = client.get(API)
+    assert [i["namespace"] for i in r.json()["items"]] == ["/robot1", "/fleet/r1"]
+    assert r.json()["total"] == 2
+
+    # another namespace with the same robot id
+    r = client.put(f"{API}/fleet_r1", headers=AUTH)
+    assert r.status_code == 409 and "fleet_r1" in r.json()["detail"], r.text
+
+    r = client.delete(f"{API}/robot1", headers=AUTH)
+    assert r.status_code == 200 and r.json() == {"namespace": "/robot1", "robot_id": "robot1"}
+    g = graph(bus)
+    assert not any(t.startswith("/robot1/") for t in g[wire.SUBSCRIPTION] | g[wire.PUBLISHER])
+    assert "/tf" in g[wire.PUBLISHER]  # still one robot
+    r = client.delete(f"{API}/robot1", headers=AUTH)
+    assert r.status_code == 404 and "/robot1" in r.json()["detail"]
+    assert client.delete(f"{API}/fleet/r1", headers=AUTH).status_code == 200
+    assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}  # /tf with the last
+    assert client.get(API).json()["items"] == []
+    assert adapter.namespaces == {}
+    # and back: the /tf publisher is declared again with the first robot
+    assert client.put(f"{API}/robot1", headers=AUTH).status_code == 201
+    assert "/tf" in graph(bus)[wire.PUBLISHER]
+
+
+@pytest.mark.parametrize(
+    ("path", "says"),
+    [
+        ("robot%201", "not a ROS name"),
+        ("1robot", "not a ROS name"),
+        ("r/" * 200, "at most 256"),
+        ("r" * 300, "at most 256"),
+        ("r" * 65, "[A-Za-z0-9_-]{1,64}"),
+        ("a/" + "b" * 63, "[A-Za-z0-9_-]{1,64}"),  # robot id a_bbb… of 65 characters
+        ("r%C3%A9", "not a ROS name"),
+        ("r%00", "not a ROS name"),
+    ],
+)
+def test_bad_namespaces_get_a_clear_422(stack, path: str, says: str) -> None:
+    client, _service, bus, adapter = stack
+    for method in (client.put, client.delete):
+        r = method(f"{API}/{path}", headers=AUTH)
+        assert r.status_code == 422, (path, r.status_code, r.text)
+        assert says in r.json()["detail"], r.text
+    assert adapter.namespaces == {}
+    assert graph(bus)[wire.SUBSCRIPTION] == set()
+
+
+def test_the_root_namespace_is_no_robot_namespace(stack) -> None:
+    client, *_ = stack
+    for path in ("%2F", "/"):
+        r = client.put(f"{API}/{path}", headers=AUTH)
+        assert r.status_code in (404, 405, 422), r.text
+        assert r.status_code != 201
+
+
+def test_writes_need_the_token(stack) -> None:
+    client, *_ = stack
+    assert client.get(API).status_code == 200  # reads open by default
+    for method in (client.put, client.delete):
+        r = method(f"{API}/robot1")
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+        r = method(f"{API}/robot1", headers={"Authorization": "Bearer wrong"})
+        assert r.status_code == 403
+    assert client.get(API).json()["items"] == []
+
+
+def test_without_the_adapter_the_routes_say_it_is_off(tmp_path: Path, world: Scenario) -> None:
+    with make_service(tmp_path, world) as service:
+        client = TestClient(create_app(service))  # no ros2=: the adapter is off
+        for method, url in (("GET", API), ("PUT", f"{API}/robot1"), ("DELETE", f"{API}/r")):
+            r = client.request(method, url)
+            assert r.status_code == 409, r.text
+            assert "ROS 2 adapter is off" in r.json()["detail"]
+            assert "BEACONLOC_ROS2" in r.json()["detail"]
+        client = TestClient(create_app(service, ros2=lambda: "not running yet: no bus"))
+        r = client.put(f"{API}/robot1")
+        assert (r.status_code, r.json()) == (409, {"detail": "not running yet: no bus"})
+
+
+def test_a_robot_added_through_rest_localizes_and_stops_when_removed(stack, world) -> None:
+    client, service, bus, _adapter = stack
+    robot = RosRobot(bus, world)
+    robot.step()  # before its namespace is served: nothing reaches the service
+    assert service.robot_ids() == []
+    assert client.put(f"{API}/robot1", headers=AUTH).status_code == 201
+    poses: list[Any] = []
+    bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), poses.append)
+    n = 80
+    errs = errors(service, world, n, robot.step)
+    steady = float(np.mean(errs[n // 4 :]))
+    assert steady <= 0.2, f"steady-state mean error {steady:.3f} m"
+    assert service.rejected == {}
+    wait_for(lambda: len(poses) >= n - 1, what="the amcl_pose outputs")
+    last = cdr.decode(poses[-1].payload, it.POSE_WITH_COVARIANCE_STAMPED)
+    assert last.header.frame_id == "map"
+
+    assert client.delete(f"{API}/robot1", headers=AUTH).status_code == 200
+    received = service.metrics().messages_received
+    before = (dict(received), len(poses), service.pose("robot1"))
+    for _ in range(5):
+        robot.step()
+    received = service.metrics().messages_received
+    assert (dict(received), len(poses), service.pose("robot1")) == before
+    assert service.robot("robot1").map_id == "paper"  # the service keeps the robot
+
+
+def test_a_driver_alive_before_the_namespace_is_added_makes_the_robot_online(stack, world) -> None:
+    client, service, bus, _adapter = stack
+    driver = wire.Token(
+        0,
+        "ffff",
+        "0",
+        "1",
+        wire.PUBLISHER,
+        "/robot1",
+        "driver",
+        topic="/robot1/odom",
+        type_name=it.ODOMETRY,
+        type_hash=type_hash(it.ODOMETRY),
+        qos=wire.Qos(depth=10),
+    )
+    token = bus.liveliness_token(driver.key())
+    assert client.put(f"{API}/robot1", headers=AUTH).status_code == 201
+    RosRobot(bus, world).step()
+    wait_for(lambda: service.robots() and service.robot("robot1").online, what="robot online")
+    assert client.delete(f"{API}/robot1", headers=AUTH).status_code == 200
+    wait_for(lambda: not service.robot("robot1").online, what="offline once not served")
+    token.close()
+
+
+def test_the_adapter_api_directly(tmp_path: Path, world: Scenario) -> None:
+    with make_service(tmp_path, world) as service:
+        bus = InMemoryBus()
+        adapter = Ros2Adapter(bus, service, Ros2Config(namespaces=("/a",)), zid=ZID)
+        assert adapter.add_namespace("b/") == "b"
+        assert adapter.namespaces == {"/a": "a", "/b": "b"}
+        with pytest.raises(NamespaceConflict):
+            adapter.add_namespace("/b")
+        with pytest.raises(NamespaceNotServed):
+            adapter.remove_namespace("/c")
+        with pytest.raises(ValueError):
+            adapter.add_namespace("/")
+        assert adapter.remove_namespace("/a") == "a"
+        assert adapter.robot_ids == ("b",)
+        adapter.close()
+        with pytest.raises(RuntimeError):
+            adapter.add_namespace("/d")
+        assert bus.closed is False
+        bus.close()
+
+
+def test_settings_use_the_same_namespace_check(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pydantic import ValidationError
+
+    from beaconloc.runner import ros2_enabled
+    from server.settings import Settings
+
+    for bad in ("/" + "r" * 65, "r" * 300, "/a/" + "b" * 63):
+        with pytest.raises(ValidationError, match=r"1,64|at most 256"):
+            Settings.load(ros2_namespaces=[bad])
+    assert not ros2_enabled(Settings.load())
+    assert ros2_enabled(Settings.load(ros2_namespaces="/robot1"))
+    monkeypatch.setenv("BEACONLOC_ROS2", "true")
+    assert ros2_enabled(Settings.load())
+    monkeypatch.setenv("BEACONLOC_ROS2", "false")
+    assert not ros2_enabled(Settings.load(ros2_namespaces="/robot1"))
