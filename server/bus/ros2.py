@@ -30,6 +30,9 @@ topic                        type                                           dire
   of (x, y, yaw)), ``particle_cloud`` (at most ``max_particles``, equal weights) and the
   ``map → odom`` transform (REP-105: the estimate composed with the inverse of the odometry
   pose at the estimate's time) on ``/tf``.
+* Namespaces can be added and removed while the adapter runs (:meth:`Ros2Adapter.add_namespace`,
+  :meth:`Ros2Adapter.remove_namespace`; REST ``/api/v1/ros2/namespaces``): a robot's
+  subscriptions and graph tokens are declared and undeclared with it.
 * Liveliness tokens declare one node (``node_name``, namespace ``/``) with a subscription
   or publisher token per topic, so ``ros2 node list`` / ``ros2 topic list`` on the robot
   see it. A robot counts as online while a publisher token of its ``<ns>/odom`` is alive.
