@@ -190,6 +190,9 @@ class Ros2Adapter:
             "initialpose": (it.POSE_WITH_COVARIANCE_STAMPED, self._on_initial_pose),
         }
         self._ns_lock = threading.RLock()  # add/remove (REST threads) against each other
+        # the odom topics' tokens and robots, against the bus's liveliness thread: held
+        # briefly, never across a bus call (a declaration may call back on another thread)
+        self._tokens_lock = threading.Lock()
         self._shared_tf: list[Closeable] = []  # the one /tf publisher's token, while robots
         self._odom_tokens: dict[str, set[str]] = {}  # alive foreign publishers, by odom topic
         for namespace in config.namespaces:
@@ -245,11 +248,11 @@ class Ros2Adapter:
                 self._undeclare(robot.decls)
                 raise
             odom_topic = wire.fully_qualified(ns, "odom")
-            with robot.lock:
+            with self._tokens_lock, robot.lock:
                 robot.odom_publishers = set(self._odom_tokens.get(odom_topic, ()))
-            self._robots[robot.id] = robot
-            self._by_odom_topic[odom_topic] = robot
-            online = bool(robot.odom_publishers)
+                self._robots[robot.id] = robot
+                self._by_odom_topic[odom_topic] = robot
+                online = bool(robot.odom_publishers)
         if online:  # its driver was up before it was added
             self.service.robot_liveliness(robot.id, True)
         log.info("ROS 2: serving %s (robot %s)", ns, robot.id)
@@ -273,18 +276,19 @@ class Ros2Adapter:
             robot = self._robots.get(rid)
             if robot is None or robot.namespace != ns:
                 raise NamespaceNotServed(f"namespace {ns!r} is not served")
-            robot.removed = True
-            del self._robots[rid]
-            self._by_odom_topic.pop(wire.fully_qualified(ns, "odom"), None)
+            with self._tokens_lock:
+                del self._robots[rid]
+                self._by_odom_topic.pop(wire.fully_qualified(ns, "odom"), None)
+            with robot.lock:
+                robot.removed = True
+                was_online = bool(robot.odom_publishers)
+                robot.odom_publishers.clear()
             for k in [k for k in self._pubs if k[0] == rid]:
                 del self._pubs[k]
             self._undeclare(robot.decls)
             if not self._robots and self._shared_tf:
                 self._pubs.pop(("*", self.config.tf_topic), None)
                 self._undeclare(self._shared_tf)
-            with robot.lock:
-                was_online = bool(robot.odom_publishers)
-                robot.odom_publishers.clear()
         if was_online:
             self.service.robot_liveliness(rid, False)
         log.info("ROS 2: no longer serving %s (robot %s)", ns, rid)
@@ -293,7 +297,7 @@ class Ros2Adapter:
     @property
     def namespaces(self) -> dict[str, str]:
         """The namespaces served, ``{namespace: robot id}``, in the order they were added."""
-        with self._ns_lock:
+        with self._tokens_lock:
             return {r.namespace: r.id for r in self._robots.values()}
 
     def _undeclare(self, decls: list[Closeable]) -> None:
@@ -453,7 +457,7 @@ class Ros2Adapter:
             return
         if not token.topic.endswith("/odom"):
             return
-        with self._ns_lock:  # kept for every odom topic: a robot added later is online
+        with self._tokens_lock:  # kept for every odom topic: a robot added later is online
             alive_keys = self._odom_tokens.setdefault(token.topic, set())
             if alive:
                 alive_keys.add(key)
@@ -465,6 +469,8 @@ class Ros2Adapter:
         if robot is None:
             return
         with robot.lock:
+            if robot.removed:
+                return
             before = bool(robot.odom_publishers)
             if alive:
                 robot.odom_publishers.add(key)
@@ -511,8 +517,9 @@ class Ros2Adapter:
             transform = convert.transform_stamped(
                 snap.t, map_frame, self._frame(cfg.odom_frame, robot.id), correction
             )
-            tf = self._pubs.get((robot.id, cfg.tf_topic)) or self._pubs["*", cfg.tf_topic]
-            self._publish(tf, convert.tf_message([transform]))
+            tf = self._pubs.get((robot.id, cfg.tf_topic)) or self._pubs.get(("*", cfg.tf_topic))
+            if tf is not None:  # None: the last robot was removed meanwhile
+                self._publish(tf, convert.tf_message([transform]))
 
     # ------------------------------------------------------------------ lifecycle
     @property
