@@ -256,3 +256,59 @@ def test_settings_use_the_same_namespace_check(monkeypatch: pytest.MonkeyPatch) 
     assert ros2_enabled(Settings.load())
     monkeypatch.setenv("BEACONLOC_ROS2", "false")
     assert not ros2_enabled(Settings.load(ros2_namespaces="/robot1"))
+
+
+@pytest.mark.slow
+def test_over_a_real_router_a_namespace_added_through_rest_is_served(
+    tmp_path: Path, world: Scenario
+) -> None:
+    """The adapter started with no namespaces (BEACONLOC_ROS2=true) on a real Zenoh
+    session; a robot's graph tokens and data follow PUT and DELETE."""
+    import json
+
+    import zenoh
+
+    from beaconloc.runner import _ros2_adapter
+    from server.bus.zenoh_bus import ZenohBus
+    from server.settings import Settings
+    from tests.test_bus import free_tcp_port
+
+    port = free_tcp_port()
+    config = zenoh.Config()
+    config.insert_json5("mode", '"router"')
+    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    router = zenoh.open(config)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with make_service(tmp_path, world) as service:
+        bus = ZenohBus.open([endpoint])
+        robot_bus = ZenohBus.open([endpoint])
+        adapter = _ros2_adapter(Settings(ros2=True), service, bus)
+        tokens: dict[str, bool] = {}
+        watch = robot_bus.watch_liveliness(
+            wire.domain_tokens(0), lambda k, a: tokens.__setitem__(k, a)
+        )
+
+        def served() -> set[str]:
+            parsed = [wire.parse_token(k) for k, a in tokens.items() if a]
+            return {t.topic for t in parsed if t.zid == bus.zid and t.topic is not None}
+
+        try:
+            client = TestClient(create_app(service, api_token=TOKEN, ros2=lambda: adapter))
+            assert client.get(API).json()["items"] == []
+            r = client.put(f"{API}/robot1", headers=AUTH)
+            assert r.status_code == 201, r.text
+            wait_for(lambda: "/robot1/odom" in served() and "/tf" in served(), what="tokens")
+            robot = RosRobot(robot_bus, world)
+            wait_for(
+                lambda: (robot.step(), service.pose("robot1") if service.robot_ids() else None)[1],
+                what="an estimate of the robot added through REST",
+            )
+            assert client.delete(f"{API}/robot1", headers=AUTH).status_code == 200
+            wait_for(lambda: served() == set(), what="its tokens undeclared")
+        finally:
+            watch.close()
+            adapter.close()
+            robot_bus.close()
+            bus.close()
+            router.close()
