@@ -71,7 +71,14 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
     client, _service, bus, adapter = stack
     r = client.get(API)
     assert r.status_code == 200
-    assert r.json() == {"items": [], "total": 0, "domain_id": 0, "node_name": "beaconloc"}
+    assert r.json() == {
+        "items": [],
+        "total": 0,
+        "limit": 1000,
+        "offset": 0,
+        "domain_id": 0,
+        "node_name": "beaconloc",
+    }
     assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}
 
     r = client.put(f"{API}/robot1", headers=AUTH)
@@ -93,6 +100,9 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
     r = client.get(API)
     assert [i["namespace"] for i in r.json()["items"]] == ["/robot1", "/fleet/r1"]
     assert r.json()["total"] == 2
+    r = client.get(API, params={"limit": 1, "offset": 1})
+    assert [i["namespace"] for i in r.json()["items"]] == ["/fleet/r1"]
+    assert client.get(API, params={"limit": 1001}).status_code == 422
 
     # another namespace with the same robot id
     r = client.put(f"{API}/fleet_r1", headers=AUTH)
@@ -234,6 +244,11 @@ def test_the_adapter_api_directly(tmp_path: Path, world: Scenario) -> None:
             adapter.add_namespace("/")
         assert adapter.remove_namespace("/a") == "a"
         assert adapter.robot_ids == ("b",)
+        few = Ros2Adapter(bus, service, Ros2Config((), max_namespaces=1), zid=ZID[::-1])
+        few.add_namespace("/x")
+        with pytest.raises(NamespaceConflict, match="1 namespaces are served already"):
+            few.add_namespace("/y")
+        few.close()
         adapter.close()
         with pytest.raises(RuntimeError):
             adapter.add_namespace("/d")

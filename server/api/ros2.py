@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 
 from server.api import schemas as s
 from server.api.deps import run_sync
@@ -32,6 +32,8 @@ ADAPTER_OFF = (
 
 
 def get_adapter(request: Request) -> Ros2Adapter:
+    """The running adapter, or HTTPException 409 saying why there is none. Called in the
+    routes' bodies (not as a dependency), so that a bad request is a 422 either way."""
     source: Ros2Source = request.app.state.ros2
     adapter = source()
     if isinstance(adapter, str):
@@ -39,7 +41,6 @@ def get_adapter(request: Request) -> Ros2Adapter:
     return adapter
 
 
-Adapter = Annotated[Ros2Adapter, Depends(get_adapter)]
 NamespacePath = Annotated[
     str,
     Path(
@@ -52,25 +53,32 @@ NamespacePath = Annotated[
 ros2 = APIRouter(prefix="/ros2", tags=["ros2"], route_class=StrictJSONRoute)
 
 
-def _listing(adapter: Ros2Adapter) -> s.Ros2NamespaceList:
-    items = [s.Ros2Namespace(namespace=ns, robot_id=rid) for ns, rid in adapter.namespaces.items()]
+def _listing(adapter: Ros2Adapter, limit: int, offset: int) -> s.Ros2NamespaceList:
+    served = list(adapter.namespaces.items())
+    items = [s.Ros2Namespace(namespace=ns, robot_id=rid) for ns, rid in served]
     return s.Ros2NamespaceList(
-        items=items,
+        items=items[offset : offset + limit],
         total=len(items),
+        limit=limit,
+        offset=offset,
         domain_id=adapter.config.domain_id,
         node_name=adapter.config.node_name,
     )
 
 
 @ros2.get("/namespaces", response_model=s.Ros2NamespaceList)
-async def list_namespaces(adapter: Adapter) -> s.Ros2NamespaceList:
+async def list_namespaces(
+    request: Request,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 1000,
+    offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
+) -> s.Ros2NamespaceList:
     """The robot namespaces the ROS 2 adapter serves, in the order they were added."""
-    return _listing(adapter)
+    return _listing(get_adapter(request), limit, offset)
 
 
 @ros2.put("/namespaces/{namespace:path}", response_model=s.Ros2Namespace, status_code=201)
 async def add_namespace(
-    namespace: NamespacePath, adapter: Adapter, response: Response
+    namespace: NamespacePath, request: Request, response: Response
 ) -> s.Ros2Namespace:
     """Serve the robot of a namespace from now on: subscribe to its ``odom``,
     ``landmarks``, ``beacons`` and ``initialpose``, publish its ``amcl_pose``,
@@ -84,8 +92,9 @@ async def add_namespace(
     Returns:
         ``{"namespace": "/robot1", "robot_id": "robot1"}``: 201 when added, 200 when it
         was served already (PUT is idempotent); 409 when another namespace has the same
-        robot id.
+        robot id, or when the adapter serves ``max_namespaces`` already.
     """
+    adapter = get_adapter(request)
     ns = check_robot_namespace(namespace)
     served = adapter.namespaces
     if ns in served:
@@ -99,7 +108,7 @@ async def add_namespace(
 
 
 @ros2.delete("/namespaces/{namespace:path}", response_model=s.Ros2Namespace)
-async def remove_namespace(namespace: NamespacePath, adapter: Adapter) -> s.Ros2Namespace:
+async def remove_namespace(namespace: NamespacePath, request: Request) -> s.Ros2Namespace:
     """Stop serving the robot of a namespace: its subscriptions and graph tokens are
     undeclared. The service keeps the robot (its map, its last estimate).
 
@@ -109,6 +118,7 @@ async def remove_namespace(namespace: NamespacePath, adapter: Adapter) -> s.Ros2
     Returns:
         The namespace removed and its robot id; 404 when it is not served.
     """
+    adapter = get_adapter(request)
     ns = check_robot_namespace(namespace)
     try:
         rid = await run_sync(adapter.remove_namespace, ns)

@@ -392,6 +392,8 @@ class Ros2Namespace(BaseModel):
 class Ros2NamespaceList(BaseModel):
     items: list[Ros2Namespace]
     total: int
+    limit: int
+    offset: int
     domain_id: int
     """The ROS_DOMAIN_ID served."""
     node_name: str

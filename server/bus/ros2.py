@@ -88,6 +88,8 @@ class Ros2Config:
     odom_frame: str = "odom"
     tf_topic: str = "/tf"
     max_particles: int = 500
+    max_namespaces: int = 1000
+    """Robot namespaces served at most (settings and runtime additions together)."""
 
 
 class NamespaceConflict(ValueError):
@@ -235,6 +237,11 @@ class Ros2Adapter:
                     f"namespace {ns!r} is served already"
                     if served == ns
                     else f"namespace {ns!r}: robot {robot.id!r} is served already as {served!r}"
+                )
+            if len(self._robots) >= self.config.max_namespaces:
+                raise NamespaceConflict(
+                    f"namespace {ns!r}: {self.config.max_namespaces} namespaces are served "
+                    "already (the most this adapter serves)"
                 )
             cfg = self.config
             try:
