@@ -1,8 +1,9 @@
 # BeaconLoc as a docker compose stack: the Zenoh router, PostgreSQL (the maps and beacons),
-# the localization server, a one-shot `setup` that registers the paper world's map and
-# beacons through REST, and simulated robots.
+# the localization server (one or more replicas), nginx in front of them, a one-shot `setup`
+# that registers the paper world's map and beacons through REST, and simulated robots.
 #
 #   docker compose up --build -d                     # the stack; REST on 127.0.0.1:8080
+#   docker compose up -d --scale server=3            # three servers sharing the robots
 #   docker compose --profile test run --rm tests     # the integration suite against it
 #   docker compose down                              # stop (add -v to drop the database)
 #
@@ -76,9 +77,11 @@ services:
       BEACONLOC_DEFAULT_MAP: ${BEACONLOC_MAP:-paper-world}
       BEACONLOC_LOG_LEVEL: ${BEACONLOC_SERVER_LOG_LEVEL:-INFO}
       BEACONLOC_API_TOKEN: ${BEACONLOC_API_TOKEN:-}
-    ports:
-      - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_REST:-8080}:${BEACONLOC_SERVER_REST_PORT:-8080}"
-      - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_VIEWER:-8081}:${BEACONLOC_SERVER_VIEWER_PORT:-8081}"
+    # No host port: the proxy publishes them, so that the service scales
+    # (`docker compose up --scale server=3`: the replicas share the robots as shards).
+    expose:
+      - "${BEACONLOC_SERVER_REST_PORT:-8080}"
+      - "${BEACONLOC_SERVER_VIEWER_PORT:-8081}"
     healthcheck:
       # Slim images have no curl: ask /readyz (store and bus up) with the standard library.
       test:
@@ -94,6 +97,28 @@ services:
       zenoh:
         condition: service_started
       postgres:
+        condition: service_healthy
+
+  proxy:
+    # One REST address and one viewer address for every server replica (round robin;
+    # deploy/nginx/beaconloc.conf.template says how replicas are followed).
+    image: ${BEACONLOC_PROXY_IMAGE:-nginx:1.27.3-alpine}
+    restart: unless-stopped
+    volumes:
+      - ./deploy/nginx:/etc/nginx/templates:ro
+    environment:
+      NGINX_ENTRYPOINT_LOCAL_RESOLVERS: "1"
+      NGINX_ENVSUBST_FILTER: "^(NGINX_LOCAL_RESOLVERS|REST_.*|VIEWER_.*)$$"
+      REST_PORT: "8080"
+      REST_UPSTREAM: server:${BEACONLOC_SERVER_REST_PORT:-8080}
+      REST_BODY_LIMIT: "16777216"  # the server's max_body_bytes (16 MiB)
+      VIEWER_PORT: "8081"
+      VIEWER_UPSTREAM: server:${BEACONLOC_SERVER_VIEWER_PORT:-8081}
+    ports:
+      - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_REST:-8080}:8080"
+      - "${BEACONLOC_PUBLISH_ADDR:-127.0.0.1}:${BEACONLOC_PUBLISH_VIEWER:-8081}:8081"
+    depends_on:
+      server:
         condition: service_healthy
 
   setup:
@@ -146,9 +171,13 @@ services:
       BEACONLOC_TEST_VIEWER: http://${BEACONLOC_SERVER_HOST:-server}:${BEACONLOC_SERVER_VIEWER_PORT:-8081}
       BEACONLOC_TEST_ROBOTS: ${BEACONLOC_ROBOTS:-3}
       BEACONLOC_TEST_MAP: ${BEACONLOC_MAP:-paper-world}
+      BEACONLOC_TEST_PROXY_API: http://proxy:8080/api/v1
+      BEACONLOC_TEST_PROXY_VIEWER: http://proxy:8081
     depends_on:
       server:
         condition: service_healthy
+      proxy:
+        condition: service_started
       setup:
         condition: service_completed_successfully
       robots:

@@ -63,12 +63,18 @@ TEST_VARIABLES = frozenset(
         "BEACONLOC_TEST_VIEWER",
         "BEACONLOC_TEST_ROBOTS",
         "BEACONLOC_TEST_MAP",
+        "BEACONLOC_TEST_PROXY_API",
+        "BEACONLOC_TEST_PROXY_VIEWER",
     }
 )
 """Read by tests/integration/compose/conftest.py; only the ``tests`` service may set them."""
 ZENOH_IMAGE = "eclipse/zenoh"
 POSTGRES_IMAGE = "postgres"
 """The official PostgreSQL image (``docker.io/library/postgres``)."""
+NGINX_IMAGE = "nginx"
+"""The official nginx image (``docker.io/library/nginx``), the REST and viewer proxy."""
+NGINX_TEMPLATES = "/etc/nginx/templates"
+"""Where the nginx image reads the ``*.template`` files it renders at start."""
 POSTGRES_DATA = "/var/lib/postgresql/data"
 """The image's default PGDATA."""
 BUS_COMMANDS = frozenset({"server", "robot", "robots", "kidnap", "replay", "record"})
@@ -325,6 +331,19 @@ def is_postgres(svc: Mapping[str, Any]) -> bool:
     return name.removeprefix("docker.io/").removeprefix("library/") == POSTGRES_IMAGE
 
 
+def is_nginx(svc: Mapping[str, Any]) -> bool:
+    name = image_of(svc).split(":")[0]
+    return name.removeprefix("docker.io/").removeprefix("library/") == NGINX_IMAGE
+
+
+def nginx_templates(svc: Mapping[str, Any], compose_dir: Path) -> Path | None:
+    """The local directory bind-mounted at the nginx image's template directory."""
+    for m in service_volumes(svc):
+        if m.kind == "bind" and m.target.rstrip("/") == NGINX_TEMPLATES:
+            return (compose_dir / m.source).resolve()
+    return None
+
+
 def postgres_data_dir(svc: Mapping[str, Any]) -> str:
     """Where the postgres image keeps its cluster (``PGDATA``, by default its data dir)."""
     return service_environment(svc).get("PGDATA") or POSTGRES_DATA
@@ -465,6 +484,8 @@ def program_of(name: str, svc: Mapping[str, Any]) -> Program:
     argv = full_argv(svc)
     if is_postgres(svc):
         return Program("postgres", argv, None)  # the image's entrypoint: initdb, then postgres
+    if is_nginx(svc):
+        return Program("nginx", argv, None)  # the image's entrypoint: templates, then nginx
     if is_zenoh(svc):
         kind, args, make = "zenohd", argv, zenohd_parser
     elif not argv:
@@ -662,6 +683,13 @@ def problems(path: Path = COMPOSE_FILE, env: Mapping[str, str] | None = None) ->
         out += _service_problems(name, svc, services, programs, listening, volumes, known)
         if is_zenoh(svc):
             out += _zenoh_problems(name, svc, compose_dir)
+        if is_nginx(svc):
+            out += _proxy_problems(name, svc, services, programs, compose_dir)
+    if not any(is_nginx(svc) for svc in services.values()):
+        out.append(
+            "no proxy service (nginx): the server's replicas publish no host port, so the "
+            "REST API and the viewer would be unreachable from the host"
+        )
     out += _cross_problems(services, programs)
     out += secret_problems(raw)
     return out
@@ -873,13 +901,24 @@ def _server_problems(
             "unreachable from the other containers and the published port (use 0.0.0.0)"
         )
     port = int(env.get("BEACONLOC_HTTP_PORT") or 8080)
-    if port not in {p.target for p in service_ports(svc)}:
-        out.append(f"{where}.ports: the REST port {port} (BEACONLOC_HTTP_PORT) is not published")
+    exposed = {p.target for p in service_ports(svc)}
+    exposed |= {int(str(e).split("/")[0]) for e in svc.get("expose") or []}
+    if port not in exposed:
+        out.append(f"{where}.expose: the REST port {port} (BEACONLOC_HTTP_PORT) is not exposed")
     viewer = env.get("BEACONLOC_VIEWER_PORT")
-    if viewer and int(viewer) not in {p.target for p in service_ports(svc)}:
+    if viewer and int(viewer) not in exposed:
         out.append(
-            f"{where}.ports: the viewer port {viewer} (BEACONLOC_VIEWER_PORT) is not published"
+            f"{where}.expose: the viewer port {viewer} (BEACONLOC_VIEWER_PORT) is not exposed"
         )
+    for p in service_ports(svc):
+        if p.published:
+            out.append(
+                f"{where}.ports: host port {p.published} is published: only one replica could "
+                "bind it, so `docker compose up --scale server=N` fails (publish the REST "
+                "and viewer ports through the proxy, expose them here)"
+            )
+    if svc.get("container_name"):
+        out.append(f"{where}.container_name: a fixed name allows one replica only (no --scale)")
     db = env.get("BEACONLOC_DB_PATH")
     mounts = [m for m in service_volumes(svc) if m.kind == "volume" and m.source in volumes]
     if env.get("BEACONLOC_DB_URL"):
@@ -899,6 +938,86 @@ def _server_problems(
         out.append(f"{where}: no healthcheck")
     elif not any("/readyz" in t for t in test):
         out.append(f"{where}.healthcheck: it does not ask /readyz (store and bus ready)")
+    return out
+
+
+TEMPLATE_VARIABLE = re.compile(r"\$\{([A-Z_][A-Z0-9_]*)\}")
+"""A variable the nginx image substitutes (nginx's own variables are lower case)."""
+NGINX_LISTEN = re.compile(r"^\s*listen\s+\$\{([A-Z_][A-Z0-9_]*)\}", re.M)
+
+
+def _servers(
+    services: Mapping[str, dict[str, Any]], programs: Mapping[str, Program]
+) -> dict[str, dict[str, str | None]]:
+    """The services that run ``beaconloc server``, with their environments."""
+    return {
+        n: service_environment(services[n])
+        for n, p in programs.items()
+        if p.kind == "beaconloc" and p.namespace is not None and p.namespace.command == "server"
+    }
+
+
+def _proxy_problems(
+    name: str,
+    svc: dict[str, Any],
+    services: dict[str, dict[str, Any]],
+    programs: dict[str, Program],
+    compose_dir: Path,
+) -> list[str]:
+    """The nginx proxy renders its templates from its own environment, listens on ports it
+    publishes, and passes to the REST (and viewer) port of the server service."""
+    out: list[str] = []
+    where = f"services.{name}"
+    env = service_environment(svc)
+    templates = nginx_templates(svc, compose_dir)
+    if templates is None:
+        return [f"{where}.volumes: no bind mount at {NGINX_TEMPLATES} (the proxy's templates)"]
+    found = sorted(templates.glob("*.template")) if templates.is_dir() else []
+    if not found:
+        return [f"{where}.volumes: {templates} holds no *.template for nginx to render"]
+    pattern = env.get("NGINX_ENVSUBST_FILTER") or ""
+    given = {k for k, v in env.items() if v is not None}
+    if env.get("NGINX_ENTRYPOINT_LOCAL_RESOLVERS"):
+        given.add("NGINX_LOCAL_RESOLVERS")  # set by the image's entrypoint
+    published = {p.target for p in service_ports(svc) if p.published}
+    for path in found:
+        text = path.read_text()
+        for var in sorted(set(TEMPLATE_VARIABLE.findall(text))):
+            if var not in given:
+                out.append(f"{where}.environment: {path.name} uses ${{{var}}}, which is not set")
+            elif pattern and not re.search(pattern, var):
+                out.append(
+                    f"{where}.environment.NGINX_ENVSUBST_FILTER: ${{{var}}} of {path.name} "
+                    "would not be substituted"
+                )
+        for var in NGINX_LISTEN.findall(text):
+            value = env.get(var) or ""
+            if not value.isdigit() or int(value) not in published:
+                out.append(
+                    f"{where}.ports: {path.name} listens on ${{{var}}} ({value or 'unset'}), "
+                    "which is not published"
+                )
+    servers = _servers(services, programs)
+    limit = env.get("REST_BODY_LIMIT")
+    if limit is not None:
+        from server.settings import Settings
+
+        for n, e in servers.items():
+            field = Settings.model_fields["max_body_bytes"]
+            want = int(e.get("BEACONLOC_MAX_BODY_BYTES") or field.default)
+            if limit != str(want):
+                out.append(
+                    f"{where}.environment.REST_BODY_LIMIT: {limit} bytes, but the server's "
+                    f"max_body_bytes is {want} ({n}): set them equal, so that a body is "
+                    "refused, with the same message, by whichever comes first"
+                )
+    rest_ports = {(n, int(e.get("BEACONLOC_HTTP_PORT") or 8080)) for n, e in servers.items()}
+    upstreams = {a for v in env.values() if v for a in addresses(v)}
+    if not upstreams & rest_ports:
+        out.append(
+            f"{where}.environment: no upstream is a server's REST port "
+            f"(want one of {sorted(f'{h}:{p}' for h, p in rest_ports)})"
+        )
     return out
 
 

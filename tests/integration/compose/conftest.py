@@ -3,7 +3,8 @@
 Under compose (the ``tests`` service) the targets come from the environment:
 ``BEACONLOC_TEST_API`` (``http://server:8080/api/v1``), ``BEACONLOC_TEST_ZENOH``
 (``tcp/zenoh:7447``), ``BEACONLOC_TEST_VIEWER`` (``http://server:8081``),
-``BEACONLOC_TEST_ROBOTS`` (how many robots r1..rN) and ``BEACONLOC_TEST_MAP``. Without
+``BEACONLOC_TEST_ROBOTS`` (how many robots r1..rN), ``BEACONLOC_TEST_MAP`` and the proxy's
+addresses, ``BEACONLOC_TEST_PROXY_API`` and ``BEACONLOC_TEST_PROXY_VIEWER``. Without
 ``BEACONLOC_TEST_API`` a session fixture starts the stack of docker-compose.yml as local
 processes (:mod:`.local`) and takes the same values from the ``tests`` service's own
 environment, mapped to the local addresses.
@@ -33,6 +34,8 @@ def _from_env(env: dict[str, str], stack: LocalCompose | None) -> Target:
             f"(got {api!r}, {zenoh!r})"
         )
     count = int(env.get("BEACONLOC_TEST_ROBOTS", "3"))
+    # Locally, the proxy runs only where nginx is installed (LocalCompose leaves it out).
+    proxy = env if stack is None or "proxy" in stack.started else {}
     return Target(
         api=api,
         zenoh=zenoh,
@@ -40,6 +43,8 @@ def _from_env(env: dict[str, str], stack: LocalCompose | None) -> Target:
         map_id=env.get("BEACONLOC_TEST_MAP", "paper-world"),
         stack=stack,
         viewer=env.get("BEACONLOC_TEST_VIEWER", "").rstrip("/"),
+        proxy_api=proxy.get("BEACONLOC_TEST_PROXY_API", "").rstrip("/"),
+        proxy_viewer=proxy.get("BEACONLOC_TEST_PROXY_VIEWER", "").rstrip("/"),
     )
 
 

@@ -53,6 +53,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,7 @@ from beaconloc.experiments.stack import free_port
 from tests.pgserver import bin_dir as pg_bin_dir
 
 from . import composefile as cf
+from .local_nginx import nginx_binary
 
 BIND_ANY = ("0.0.0.0", "::", "[::]")
 
@@ -84,6 +86,8 @@ class Plan:
     depends_on: dict[str, str]
     enabled: bool
     stop_signal: int = signal.SIGTERM
+    missing: str = ""
+    """Why this machine cannot run the service (then it is not started, unless required)."""
 
 
 @dataclass
@@ -212,6 +216,7 @@ class LocalCompose:
         raise LaunchError(f"service {name}: cannot run {argv[0]!r} on this machine")
 
     def _plan(self, name: str, svc: dict[str, Any]) -> Plan:
+        missing = ""
         env: dict[str, str] = {}
         for key, value in cf.service_environment(svc).items():
             if value is None:
@@ -247,6 +252,15 @@ class LocalCompose:
                 raise LaunchError(f"service {name}: postgres listens on 5432: expose it")
             module = "tests.integration.compose.local_postgres"
             argv = [sys.executable, "-m", module, "--port", str(port)]
+        elif cf.is_nginx(svc):
+            templates = cf.nginx_templates(svc, self.compose_dir)
+            if templates is None:
+                raise LaunchError(f"service {name}: no templates at {cf.NGINX_TEMPLATES}")
+            module = "tests.integration.compose.local_nginx"
+            argv = [sys.executable, "-m", module, "--templates", str(templates)]
+            argv += ["--workdir", str(self.workdir / f"nginx-{name}")]
+            if nginx_binary() is None:
+                missing = "no nginx on this machine (apt-get install nginx-light)"
         else:
             argv = self._program(name, [self.map_value(name, a) for a in cf.full_argv(svc)])
         mapped_health = None
@@ -263,6 +277,7 @@ class LocalCompose:
             depends_on=cf.depends_on(svc),
             enabled=cf.enabled(svc, self.profiles),
             stop_signal=self._stop_signal(name, svc),
+            missing=missing,
         )
 
     @staticmethod
@@ -300,9 +315,22 @@ class LocalCompose:
             visiting.discard(name)
             done.append(name)
 
-        for name in services or [n for n, plan in self.plans.items() if plan.enabled]:
+        for name in services or [n for n, plan in self.plans.items() if self._wanted(plan)]:
             visit(name, ())
         return done
+
+    def _wanted(self, plan: Plan) -> bool:
+        """Enabled, and runnable here (a service this machine lacks the program of is left
+        out, with a warning, unless ``BEACONLOC_TEST_<SERVICE>_REQUIRED`` is set)."""
+        if not plan.enabled:
+            return False
+        if plan.missing:
+            flag = f"BEACONLOC_TEST_{plan.name.upper()}_REQUIRED"
+            if os.environ.get(flag):
+                raise LaunchError(f"service {plan.name}: {plan.missing} ({flag} is set)")
+            warnings.warn(f"service {plan.name} not started: {plan.missing}", stacklevel=3)
+            return False
+        return True
 
     def up(self, *services: str, wait: bool = True) -> LocalCompose:
         """Start every enabled service (or ``services`` and what they depend on) in order,

@@ -29,6 +29,9 @@ class Target:
     map_id: str
     stack: LocalCompose | None
     viewer: str = ""
+    proxy_api: str = ""
+    """The REST API through the proxy (empty when the proxy does not run here)."""
+    proxy_viewer: str = ""
 
     @property
     def base(self) -> str:

@@ -227,3 +227,79 @@ def test_a_broken_setting_is_reported(
     if launch is not None:
         with pytest.raises(LaunchError, match=launch.replace("(", r"\(").replace(".", r"\.")):
             LocalCompose(tmp_path / "run", compose_file=path).up()
+
+
+SERVER_EXPOSE = """    expose:
+      - "${BEACONLOC_SERVER_REST_PORT:-8080}"
+      - "${BEACONLOC_SERVER_VIEWER_PORT:-8081}"
+    healthcheck:"""
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "wanted"),
+    [
+        (  # a host port on the server: a second replica could not bind it
+            SERVER_EXPOSE,
+            SERVER_EXPOSE.replace("    expose:", '    ports:\n      - "8080:8080"\n    expose:'),
+            "services.server.ports: host port 8080 is published: only one replica could bind it",
+        ),
+        (  # a fixed container name: one replica only
+            SERVER_EXPOSE,
+            "    container_name: beaconloc-server\n" + SERVER_EXPOSE,
+            "services.server.container_name: a fixed name allows one replica only",
+        ),
+        (  # the proxy passes to a port the server does not listen on
+            "REST_UPSTREAM: server:${BEACONLOC_SERVER_REST_PORT:-8080}",
+            "REST_UPSTREAM: server:9999",
+            "services.proxy.environment.REST_UPSTREAM: service server does not listen on port 9999",
+        ),
+        (  # a variable the template needs is missing
+            '      REST_BODY_LIMIT: "16777216"  # the server\'s max_body_bytes (16 MiB)\n',
+            "",
+            "beaconloc.conf.template uses ${REST_BODY_LIMIT}, which is not set",
+        ),
+        (  # the filter would leave a variable in the rendered file
+            'NGINX_ENVSUBST_FILTER: "^(NGINX_LOCAL_RESOLVERS|REST_.*|VIEWER_.*)$$"',
+            'NGINX_ENVSUBST_FILTER: "^(NGINX_LOCAL_RESOLVERS|REST_.*)$$"',
+            "FILTER: ${VIEWER_PORT} of beaconloc.conf.template would not be substituted",
+        ),
+        (  # the template listens on a port the proxy does not publish
+            'VIEWER_PORT: "8081"',
+            'VIEWER_PORT: "8082"',
+            "listens on ${VIEWER_PORT} (8082), which is not published",
+        ),
+        (  # the proxy's body limit is not the server's
+            'REST_BODY_LIMIT: "16777216"',
+            'REST_BODY_LIMIT: "1048576"',
+            "REST_BODY_LIMIT: 1048576 bytes, but the server's max_body_bytes is 16777216",
+        ),
+        (  # the templates are not mounted where the image reads them
+            "./deploy/nginx:/etc/nginx/templates:ro",
+            "./deploy/nginx:/etc/nginx/conf.d:ro",
+            "services.proxy.volumes: no bind mount at /etc/nginx/templates",
+        ),
+    ],
+    ids=[
+        "host-port",
+        "container-name",
+        "upstream-port",
+        "template-var",
+        "filter",
+        "listen",
+        "body-limit",
+        "mount",
+    ],
+)
+def test_a_stack_that_cannot_scale_or_proxy_is_reported(
+    tmp_path: Path, old: str, new: str, wanted: str
+) -> None:
+    problems = cf.problems(broken_copy(tmp_path, old, new))
+    assert any(wanted in p for p in problems), problems
+
+
+def test_without_a_proxy_the_unreachable_api_is_reported(tmp_path: Path) -> None:
+    text = cf.COMPOSE_FILE.read_text()
+    start, end = text.index("  proxy:\n"), text.index("  setup:\n")
+    path = broken_copy(tmp_path, text[start:end], "")
+    problems = cf.problems(path)
+    assert any(p.startswith("no proxy service (nginx)") for p in problems), problems

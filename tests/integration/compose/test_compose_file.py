@@ -57,9 +57,9 @@ def test_the_schema_check_catches_a_misspelled_key(doc: dict) -> None:
 
 
 def test_the_services_are_the_stack(services: dict) -> None:
-    assert {"zenoh", "postgres", "server", "setup", "robots", "tests"} <= set(services)
+    assert {"zenoh", "postgres", "server", "proxy", "setup", "robots", "tests"} <= set(services)
     assert services["tests"]["profiles"] == ["test"]
-    stack = ("zenoh", "postgres", "server", "setup", "robots")
+    stack = ("zenoh", "postgres", "server", "proxy", "setup", "robots")
     assert all("profiles" not in services[n] for n in stack)
 
 
@@ -169,7 +169,14 @@ def test_the_server_is_healthchecked_on_readyz_and_its_database_is_on_a_volume(
     assert cf.Mount("volume", "beaconloc-data", "/var/lib/postgresql/data", False) in mounts
     assert cf.postgres_data_dir(db) == "/var/lib/postgresql/data/pgdata"  # on the volume
     assert "beaconloc-data" in doc["volumes"]
-    assert {p.target for p in cf.service_ports(server)} == {8080, 8081}
+    # The replicas publish nothing (they scale); the proxy publishes REST and the viewer.
+    assert cf.service_ports(server) == [] and server["expose"] == ["8080", "8081"]
+    proxy = services["proxy"]
+    assert {(p.target, p.published) for p in cf.service_ports(proxy)} == {
+        (8080, "8080"),
+        (8081, "8081"),
+    }
+    assert cf.depends_on(proxy) == {"server": "service_healthy"}
     assert cf.service_ports(db) == [] and db["expose"] == ["5432"]  # the compose network only
     assert cf.healthcheck_argv(db) == [
         "pg_isready", "-h", "127.0.0.1", "-p", "5432", "-U", "beaconloc", "-d", "beaconloc"

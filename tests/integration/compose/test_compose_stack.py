@@ -8,9 +8,15 @@ Order matters: the restart tests come last, and each test leaves the stack healt
 
 from __future__ import annotations
 
+import base64
+import hashlib
+import json
 import math
+import os
 import signal
+import socket
 import time
+import urllib.error
 import urllib.request
 
 import numpy as np
@@ -101,6 +107,74 @@ def test_the_viewer_is_served_on_its_port(target: Target) -> None:
             return resp.status == 200 and b"<html" in resp.read(4096).lower()
 
     wait_for(page, WAIT_S, f"the viewer at {target.viewer}")
+
+
+def proxied(target: Target) -> Target:
+    if not target.proxy_api:
+        pytest.skip(
+            "the proxy does not run here: nginx is not installed (apt-get install nginx-light)"
+        )
+    return target
+
+
+def test_the_proxy_serves_the_rest_api_as_the_server_does(target: Target) -> None:
+    t = proxied(target)
+    wait_for(
+        lambda: http("GET", f"{t.proxy_api}/maps?limit=100", timeout=3.0)[0] == 200,
+        WAIT_S,
+        f"the REST API through the proxy at {t.proxy_api}",
+    )
+    direct = http("GET", f"{t.api}/maps/{t.map_id}/beacons?limit=100")
+    through = http("GET", f"{t.proxy_api}/maps/{t.map_id}/beacons?limit=100")
+    assert through == direct and direct[0] == 200
+    status, body = http("GET", f"{t.proxy_api}/maps/no-such-map")
+    assert status == 404 and "no-such-map" in str(body)  # the server's own error, passed on
+
+
+def test_the_proxy_refuses_an_oversize_body_as_the_server_does(target: Target) -> None:
+    """The proxy refuses a body over the server's limit before passing it on, with the
+    server's JSON error (not nginx's HTML page, nor a 502 from a reset)."""
+    t = proxied(target)
+    body = b'{"id": "' + b"x" * (16 * 1024 * 1024 + 1024) + b'"}'
+    req = urllib.request.Request(f"{t.proxy_api}/maps", data=body, method="POST")
+    req.add_header("content-type", "application/json")
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(req, timeout=30.0)
+    assert err.value.code == 413
+    assert err.value.headers.get_content_type() == "application/json"
+    assert json.loads(err.value.read()) == {
+        "detail": "request body over the limit of 16777216 bytes"
+    }  # word for word what the server says (server/api/http.py)
+
+
+def test_the_proxy_serves_the_viewer_and_upgrades_its_websocket(target: Target) -> None:
+    t = proxied(target)
+    host, _, port = t.proxy_viewer.removeprefix("http://").partition(":")
+
+    def page() -> bool:
+        with urllib.request.urlopen(f"{t.proxy_viewer}/", timeout=3.0) as resp:
+            return resp.status == 200 and b"<html" in resp.read(4096).lower()
+
+    wait_for(page, WAIT_S, f"the viewer through the proxy at {t.proxy_viewer}")
+    key = base64.b64encode(os.urandom(16)).decode()
+    with socket.create_connection((host, int(port or 80)), timeout=5.0) as sock:
+        sock.sendall(
+            (
+                f"GET / HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
+        head = sock.recv(4096).decode(errors="replace")
+    assert head.startswith("HTTP/1.1 101"), head
+    accept = base64.b64encode(
+        hashlib.sha1((key + "258EAFA5-E914-47DA-95CA-C5AB0DC85B11").encode()).digest()
+    ).decode()
+    headers = dict(
+        (k.strip().lower(), v.strip())
+        for k, _, v in (line.partition(":") for line in head.split("\r\n")[1:] if line)
+    )
+    assert headers.get("sec-websocket-accept") == accept, head  # viser's answer, passed on
 
 
 def test_every_robot_localizes_with_its_pose_on_rest_and_zenoh(
