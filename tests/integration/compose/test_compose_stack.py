@@ -21,6 +21,7 @@ import urllib.request
 
 import numpy as np
 import pytest
+import viser
 
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.messages import PoseReport, RobotCommand, decode, encode, encoding_of
@@ -147,34 +148,59 @@ def test_the_proxy_refuses_an_oversize_body_as_the_server_does(target: Target) -
     }  # word for word what the server says (server/api/http.py)
 
 
-def test_the_proxy_serves_the_viewer_and_upgrades_its_websocket(target: Target) -> None:
-    t = proxied(target)
+def first_frame_through(t: Target, origin: str) -> tuple[str, int, bytes]:
+    """Open a websocket to the viewer through the proxy with ``origin``: the handshake's
+    status line, then the opcode and payload of the first frame the viewer sends."""
     host, _, port = t.proxy_viewer.removeprefix("http://").partition(":")
+    key = base64.b64encode(os.urandom(16)).decode()
+    with socket.create_connection((host, int(port or 80)), timeout=10.0) as sock:
+        sock.sendall(
+            (
+                f"GET / HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                f"Sec-WebSocket-Version: 13\r\nOrigin: {origin}\r\n"
+                f"Sec-WebSocket-Protocol: viser-v{viser.__version__}\r\n\r\n"
+            ).encode()
+        )
+        data = b""
+        while b"\r\n\r\n" not in data or len(data) < data.index(b"\r\n\r\n") + 6:
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    head, _, rest = data.partition(b"\r\n\r\n")
+    text = head.decode(errors="replace")
+    accept = base64.b64encode(
+        hashlib.sha1((key + "258EAFA5-E914-47DA-95CA-C5AB0DC85B11").encode()).digest()
+    ).decode()
+    headers = dict(
+        (k.strip().lower(), v.strip())
+        for k, _, v in (line.partition(":") for line in text.split("\r\n")[1:] if line)
+    )
+    assert headers.get("sec-websocket-accept") == accept, text  # viser's answer, passed on
+    assert len(rest) >= 2, f"no frame after the handshake: {text}"
+    length = rest[1] & 0x7F
+    payload = rest[2 : 2 + length] if length < 126 else b""
+    return text.split("\r\n", 1)[0], rest[0] & 0x0F, payload
+
+
+def test_the_proxy_serves_the_viewer_and_its_websocket_with_the_origin_check(
+    target: Target,
+) -> None:
+    t = proxied(target)
 
     def page() -> bool:
         with urllib.request.urlopen(f"{t.proxy_viewer}/", timeout=3.0) as resp:
             return resp.status == 200 and b"<html" in resp.read(4096).lower()
 
     wait_for(page, WAIT_S, f"the viewer through the proxy at {t.proxy_viewer}")
-    key = base64.b64encode(os.urandom(16)).decode()
-    with socket.create_connection((host, int(port or 80)), timeout=5.0) as sock:
-        sock.sendall(
-            (
-                f"GET / HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\n"
-                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                "Sec-WebSocket-Version: 13\r\n\r\n"
-            ).encode()
-        )
-        head = sock.recv(4096).decode(errors="replace")
-    assert head.startswith("HTTP/1.1 101"), head
-    accept = base64.b64encode(
-        hashlib.sha1((key + "258EAFA5-E914-47DA-95CA-C5AB0DC85B11").encode()).digest()
-    ).decode()
-    headers = dict(
-        (k.strip().lower(), v.strip())
-        for k, _, v in (line.partition(":") for line in head.split("\r\n")[1:] if line)
-    )
-    assert headers.get("sec-websocket-accept") == accept, head  # viser's answer, passed on
+    # An Origin the server allows (its own address): the scene comes, in binary frames.
+    status, opcode, payload = first_frame_through(t, t.viewer)
+    assert status.startswith("HTTP/1.1 101") and opcode == 0x2, (status, opcode, payload)
+    # A foreign page's: closed with 1008 before anything of the scene is sent.
+    status, opcode, payload = first_frame_through(t, "http://evil.example")
+    assert status.startswith("HTTP/1.1 101") and opcode == 0x8, (status, opcode)
+    assert int.from_bytes(payload[:2], "big") == 1008
 
 
 def test_every_robot_localizes_with_its_pose_on_rest_and_zenoh(
