@@ -31,39 +31,26 @@ other backends (``server.store.migrate``) applies the missing ones in order, eac
 transaction together with its version bump. A file whose version is newer than
 ``len(MIGRATIONS)`` is refused with ``SchemaVersionError`` and left untouched.
 
+The methods of the ``Store`` interface are ``server.store.sql``'s, shared with PostgreSQL;
+this module is the file, its connections, transactions, owner lock and schema.
+
 Units and frames are those of ``server.store.base``: metres, world frame, Unix seconds.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import fcntl
 import os
 import sqlite3
 import threading
-import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from . import rows
-from .base import (
-    BeaconRecord,
-    Conflict,
-    InvalidRecord,
-    LandmarkRecord,
-    MapRecord,
-    NotFound,
-    Room,
-    StoreError,
-    check_beacon_changes,
-    check_count,
-    check_landmark_batch,
-    check_lookup_id,
-    check_room,
-    renamed_or_moved,
-)
+from .base import LandmarkRecord, StoreError
 from .migrate import check_version, migrate
+from .sql import SqlStore
 
 MIGRATIONS: tuple[tuple[str, ...], ...] = (
     # 0 -> 1: maps, landmarks, beacons and the store-wide revision counter.
@@ -159,17 +146,11 @@ MAX_READERS = 8
 """Read connections a store opens at most (each has its own page cache); more concurrent
 reads wait for a free one."""
 
-# The rows of both SQL backends are the same (server.store.rows); the names stay this
-# module's own (a test replaces ``_landmark_row`` here to fail a write half-way).
-_MAP_COLS = rows.MAP_COLS
+# The rows of both SQL backends are the same (server.store.rows); the bulk insert's row
+# maker is this module's name (a test replaces ``_landmark_row`` here to fail a write
+# half-way).
 _LANDMARK_COLS = rows.LANDMARK_COLS
-_BEACON_COLS = rows.BEACON_COLS
-_map_from_row = rows.map_from_row
-_landmark_from_row = rows.landmark_from_row
 _landmark_row = rows.landmark_row
-_beacon_from_row = rows.beacon_from_row
-_beacon_values = rows.beacon_values
-_lookup_id = check_lookup_id
 
 
 class StoreLocked(StoreError):
@@ -253,8 +234,10 @@ class _SqliteMigration:
         self.conn.execute(f"PRAGMA user_version = {int(version)}")
 
 
-class SqliteStore:
-    """A ``Store`` on one SQLite file (or ``":memory:"``); see the module docstring.
+class SqliteStore(SqlStore):
+    """A ``Store`` on one SQLite file (or ``":memory:"``); see the module docstring. The
+    methods of the interface are :class:`~server.store.sql.SqlStore`'s, over this class's
+    connections and transactions.
 
     ``path``: the database file; missing parent directories are created. ``busy_timeout``:
     seconds a writer waits for another process's write lock before ``StoreError``.
@@ -424,272 +407,15 @@ class SqliteStore:
                 raise StoreError(f"{self._path}: {exc}") from exc
             raise
 
-    @staticmethod
-    def _require_map(conn: sqlite3.Connection, map_id: str) -> None:
-        if conn.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
-            raise NotFound(f"map {map_id!r} not found")
-
-    @staticmethod
-    def _touch(conn: sqlite3.Connection, map_id: str, now: float) -> int:
-        """Give the map the next store-wide revision number and ``updated_at = now``."""
-        conn.execute("UPDATE counters SET value = value + 1 WHERE name = 'revision'")
-        rev = int(conn.execute("SELECT value FROM counters WHERE name = 'revision'").fetchone()[0])
-        conn.execute(
-            "UPDATE maps SET revision = ?, updated_at = ? WHERE id = ?", (rev, now, map_id)
-        )
-        return rev
-
-    # ------------------------------------------------------------------ maps
-
-    def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
-        """Store a new map, with ``landmarks`` if given, in one transaction (all or nothing),
-        with ``created_at = updated_at = now``. ``Conflict`` if it exists."""
-        if not isinstance(record, MapRecord):
-            raise InvalidRecord("map: must be a MapRecord", field="map")
-        batch = check_landmark_batch(landmarks)
-        now = time.time()
-        rec = dataclasses.replace(record, created_at=now, updated_at=now)  # re-validates
-        room = rec.room if rec.room is not None else (None, None, None, None)
-        with self._tx(write=True) as conn:
-            if conn.execute("SELECT 1 FROM maps WHERE id = ?", (rec.id,)).fetchone():
-                raise Conflict(f"map {rec.id!r} already exists")
-            conn.execute(
-                f"INSERT INTO maps ({_MAP_COLS}, revision) VALUES (?,?,?,?,?,?,?,?,?,?,0)",
-                (rec.id, rec.name, rec.frame, *room, rec.source, now, now),
-            )
-            self._insert_landmarks(conn, rec.id, batch)
-            self._touch(conn, rec.id, now)
-        return rec
-
-    def get_map(self, map_id: str) -> MapRecord:
-        """The map's metadata. ``NotFound`` if absent."""
-        _lookup_id("map_id", map_id)
-        with self._tx(write=False) as conn:
-            row = conn.execute(f"SELECT {_MAP_COLS} FROM maps WHERE id = ?", (map_id,)).fetchone()
-        if row is None:
-            raise NotFound(f"map {map_id!r} not found")
-        return _map_from_row(row)
-
-    def list_maps(self, *, limit: int = 100, offset: int = 0) -> list[MapRecord]:
-        """Maps ordered by id (code-point order), ``limit`` of them from ``offset``."""
-        lim, off = check_count("limit", limit), check_count("offset", offset)
-        with self._tx(write=False) as conn:
-            rows = conn.execute(
-                f"SELECT {_MAP_COLS} FROM maps ORDER BY id LIMIT ? OFFSET ?", (lim, off)
-            ).fetchall()
-        return [_map_from_row(r) for r in rows]
-
-    def count_maps(self) -> int:
-        """Number of maps."""
-        with self._tx(write=False) as conn:
-            return int(conn.execute("SELECT count(*) FROM maps").fetchone()[0])
-
-    def delete_map(self, map_id: str) -> None:
-        """Delete the map and (by cascade) its landmarks and beacons. ``NotFound`` if absent."""
-        _lookup_id("map_id", map_id)
-        with self._tx(write=True) as conn:
-            if conn.execute("DELETE FROM maps WHERE id = ?", (map_id,)).rowcount == 0:
-                raise NotFound(f"map {map_id!r} not found")
-
-    def update_map(
-        self, map_id: str, *, name: str | None = None, room: Room | None = None
-    ) -> MapRecord:
-        """Set the name and/or room (metres, world frame); None leaves a field unchanged."""
-        _lookup_id("map_id", map_id)
-        new_room = check_room("map.room", room)
-        with self._tx(write=True) as conn:
-            row = conn.execute(f"SELECT {_MAP_COLS} FROM maps WHERE id = ?", (map_id,)).fetchone()
-            if row is None:
-                raise NotFound(f"map {map_id!r} not found")
-            current = _map_from_row(row)
-            if name is None and new_room is None:
-                return current
-            rec, room_cols = renamed_or_moved(current, name, new_room, time.time())
-            conn.execute(
-                "UPDATE maps SET name = ?, room_xmin = ?, room_ymin = ?, room_xmax = ?, "
-                "room_ymax = ? WHERE id = ?",
-                (rec.name, *room_cols, map_id),
-            )
-            self._touch(conn, map_id, rec.updated_at)
-        return rec
-
-    # ------------------------------------------------------------------ landmarks
-
-    def replace_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
-        """Replace all the map's landmarks (atomic: on any error the old ones stay)."""
-        _lookup_id("map_id", map_id)
-        batch = check_landmark_batch(landmarks)
-        with self._tx(write=True) as conn:
-            self._require_map(conn, map_id)
-            conn.execute("DELETE FROM landmarks WHERE map_id = ?", (map_id,))
-            self._insert_landmarks(conn, map_id, batch)
-            self._touch(conn, map_id, time.time())
-        return len(batch)
-
-    @staticmethod
     def _insert_landmarks(
-        conn: sqlite3.Connection, map_id: str, batch: Sequence[LandmarkRecord]
+        self, conn: sqlite3.Connection, map_id: str, batch: Sequence[LandmarkRecord]
     ) -> None:
         conn.executemany(
             f"INSERT INTO landmarks (map_id, {_LANDMARK_COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
             (_landmark_row(map_id, lm) for lm in batch),
         )
 
-    def add_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
-        """Add landmarks (atomic). ``Conflict`` naming the ids already in the map."""
-        _lookup_id("map_id", map_id)
-        batch = check_landmark_batch(landmarks)
-        if not batch:
-            with self._tx(write=False) as conn:
-                self._require_map(conn, map_id)
-            return 0
-        with self._tx(write=True) as conn:
-            self._require_map(conn, map_id)
-            try:
-                conn.executemany(
-                    f"INSERT INTO landmarks (map_id, {_LANDMARK_COLS}) "
-                    "VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                    [_landmark_row(map_id, lm) for lm in batch],
-                )
-            except sqlite3.IntegrityError:
-                existing = {
-                    int(r[0])
-                    for r in conn.execute("SELECT id FROM landmarks WHERE map_id = ?", (map_id,))
-                }
-                dup = sorted(existing & {lm.id for lm in batch})
-                if not dup:
-                    raise
-                shown = ", ".join(map(str, dup[:20])) + (", …" if len(dup) > 20 else "")
-                raise Conflict(
-                    f"map {map_id!r} already has landmark id(s) {shown} ({len(dup)} in all); "
-                    "nothing was added"
-                ) from None
-            self._touch(conn, map_id, time.time())
-        return len(batch)
-
-    def get_landmarks(self, map_id: str) -> list[LandmarkRecord]:
-        """All the map's landmarks ordered by id."""
-        _lookup_id("map_id", map_id)
-        with self._tx(write=False) as conn:
-            self._require_map(conn, map_id)
-            rows = conn.execute(
-                f"SELECT {_LANDMARK_COLS} FROM landmarks WHERE map_id = ? ORDER BY id", (map_id,)
-            ).fetchall()
-        return [_landmark_from_row(r) for r in rows]
-
-    def count_landmarks(self, map_id: str) -> int:
-        """Number of landmarks in the map."""
-        _lookup_id("map_id", map_id)
-        with self._tx(write=False) as conn:
-            self._require_map(conn, map_id)
-            q = "SELECT count(*) FROM landmarks WHERE map_id = ?"
-            return int(conn.execute(q, (map_id,)).fetchone()[0])
-
-    # ------------------------------------------------------------------ beacons
-
-    def create_beacon(self, map_id: str, record: BeaconRecord) -> BeaconRecord:
-        """Add a beacon with ``created_at = updated_at = now``. ``Conflict`` if its id exists."""
-        _lookup_id("map_id", map_id)
-        if not isinstance(record, BeaconRecord):
-            raise InvalidRecord("beacon: must be a BeaconRecord", field="beacon")
-        now = time.time()
-        rec = dataclasses.replace(record, created_at=now, updated_at=now)  # re-validates
-        with self._tx(write=True) as conn:
-            self._require_map(conn, map_id)
-            q = "SELECT 1 FROM beacons WHERE map_id = ? AND id = ?"
-            if conn.execute(q, (map_id, rec.id)).fetchone():
-                raise Conflict(f"beacon {rec.id!r} already exists in map {map_id!r}")
-            conn.execute(
-                f"INSERT INTO beacons (map_id, {_BEACON_COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
-                (map_id, rec.id, *_beacon_values(rec), now, now),
-            )
-            self._touch(conn, map_id, now)
-        return rec
-
-    @staticmethod
-    def _select_beacon(conn: sqlite3.Connection, map_id: str, beacon_id: str) -> BeaconRecord:
-        row = conn.execute(
-            f"SELECT {_BEACON_COLS} FROM beacons WHERE map_id = ? AND id = ?", (map_id, beacon_id)
-        ).fetchone()
-        if row is None:
-            SqliteStore._require_map(conn, map_id)
-            raise NotFound(f"beacon {beacon_id!r} not found in map {map_id!r}")
-        return _beacon_from_row(row)
-
-    def get_beacon(self, map_id: str, beacon_id: str) -> BeaconRecord:
-        """One beacon. ``NotFound`` naming the map or the beacon that is absent."""
-        _lookup_id("map_id", map_id)
-        _lookup_id("beacon_id", beacon_id)
-        with self._tx(write=False) as conn:
-            return self._select_beacon(conn, map_id, beacon_id)
-
-    def list_beacons(
-        self, map_id: str, *, limit: int = 1000, offset: int = 0
-    ) -> list[BeaconRecord]:
-        """The map's beacons ordered by id (code-point order), ``limit`` from ``offset``."""
-        _lookup_id("map_id", map_id)
-        lim, off = check_count("limit", limit), check_count("offset", offset)
-        with self._tx(write=False) as conn:
-            self._require_map(conn, map_id)
-            rows = conn.execute(
-                f"SELECT {_BEACON_COLS} FROM beacons WHERE map_id = ? ORDER BY id LIMIT ? OFFSET ?",
-                (map_id, lim, off),
-            ).fetchall()
-        return [_beacon_from_row(r) for r in rows]
-
-    def update_beacon(self, map_id: str, beacon_id: str, **changes: object) -> BeaconRecord:
-        """Change some of ``BEACON_FIELDS_UPDATABLE`` (validated; None clears optional ones)."""
-        _lookup_id("map_id", map_id)
-        _lookup_id("beacon_id", beacon_id)
-        check_beacon_changes(changes)
-        with self._tx(write=True) as conn:
-            current = self._select_beacon(conn, map_id, beacon_id)
-            if not changes:
-                return current
-            now = time.time()
-            rec = dataclasses.replace(current, **changes, updated_at=now)  # type: ignore[arg-type]
-            conn.execute(
-                "UPDATE beacons SET x = ?, y = ?, z = ?, radius = ?, kind = ?, tx_power_dbm = ?, "
-                "path_loss_exponent = ?, sigma_db = ?, updated_at = ? WHERE map_id = ? AND id = ?",
-                (*_beacon_values(rec), now, map_id, beacon_id),
-            )
-            self._touch(conn, map_id, now)
-        return rec
-
-    def delete_beacon(self, map_id: str, beacon_id: str) -> None:
-        """Delete one beacon. ``NotFound`` naming the map or the beacon that is absent."""
-        _lookup_id("map_id", map_id)
-        _lookup_id("beacon_id", beacon_id)
-        with self._tx(write=True) as conn:
-            self._require_map(conn, map_id)
-            q = "DELETE FROM beacons WHERE map_id = ? AND id = ?"
-            if conn.execute(q, (map_id, beacon_id)).rowcount == 0:
-                raise NotFound(f"beacon {beacon_id!r} not found in map {map_id!r}")
-            self._touch(conn, map_id, time.time())
-
-    def count_beacons(self, map_id: str) -> int:
-        """Number of beacons in the map."""
-        _lookup_id("map_id", map_id)
-        with self._tx(write=False) as conn:
-            self._require_map(conn, map_id)
-            q = "SELECT count(*) FROM beacons WHERE map_id = ?"
-            return int(conn.execute(q, (map_id,)).fetchone()[0])
-
     # ------------------------------------------------------------------ housekeeping
-
-    def revision(self, map_id: str) -> int:
-        """The map's revision: a store-wide counter value taken by each change to the map.
-
-        It strictly increases with every change to the map's metadata, landmarks or beacons
-        (also when made by another process on the same file) and never on reads; a map
-        deleted and created again never repeats an earlier value.
-        """
-        _lookup_id("map_id", map_id)
-        with self._tx(write=False) as conn:
-            row = conn.execute("SELECT revision FROM maps WHERE id = ?", (map_id,)).fetchone()
-        if row is None:
-            raise NotFound(f"map {map_id!r} not found")
-        return int(row[0])
 
     def ping(self, *, timeout: float = 2.0) -> bool:
         """True if the database answers a query within ``timeout`` seconds. Never raises.
