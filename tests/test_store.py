@@ -262,6 +262,19 @@ def test_add_landmarks_conflict_is_atomic_and_names_ids(store: Store) -> None:
     assert store.revision("lab") == rev
 
 
+def test_add_landmarks_finds_conflicts_in_every_chunk_of_a_large_batch(store: Store) -> None:
+    """The id check looks ids up IN_CHUNK at a time: a conflict in a later chunk counts."""
+    from server.store.sql import IN_CHUNK
+
+    store.create_map(lab())
+    store.replace_landmarks("lab", landmarks([5, 2 * IN_CHUNK + 7]))
+    batch = landmarks(range(10, 10 + 3 * IN_CHUNK))  # 2 * IN_CHUNK + 7 is in the third chunk
+    with pytest.raises(Conflict, match=rf"landmark id\(s\) {2 * IN_CHUNK + 7} \(1 in all\)"):
+        store.add_landmarks("lab", batch)
+    assert store.count_landmarks("lab") == 2
+    assert store.add_landmarks("lab", landmarks(range(10, 10 + IN_CHUNK + 1))) == IN_CHUNK + 1
+
+
 def test_replace_landmarks_invalid_batch_keeps_old_landmarks(store: Store) -> None:
     store.create_map(lab())
     old = landmarks(range(5))

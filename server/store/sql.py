@@ -48,6 +48,8 @@ _MAP_COLS = rows.MAP_COLS
 _LANDMARK_COLS = rows.LANDMARK_COLS
 _BEACON_COLS = rows.BEACON_COLS
 _lookup_id = check_lookup_id
+IN_CHUNK = 500
+"""Ids per ``IN (...)`` query."""
 
 
 @cache
@@ -75,11 +77,15 @@ class SqlStore:
         raise NotImplementedError
 
     def _existing_landmark_ids(self, conn: Any, map_id: str, ids: Sequence[int]) -> list[int]:
-        """The ones of ``ids`` the map has already, in increasing order."""
-        have = {
-            int(r[0]) for r in self._run(conn, "SELECT id FROM landmarks WHERE map_id = ?", map_id)
-        }
-        return sorted(have & set(ids))
+        """The ones of ``ids`` the map has already, in increasing order: primary-key
+        lookups, ``IN_CHUNK`` ids a query (under SQLite's limit of bound variables)."""
+        found: list[int] = []
+        for k in range(0, len(ids), IN_CHUNK):
+            chunk = ids[k : k + IN_CHUNK]
+            marks = ",".join("?" * len(chunk))
+            q = f"SELECT id FROM landmarks WHERE map_id = ? AND id IN ({marks})"
+            found += [int(r[0]) for r in self._run(conn, q, map_id, *chunk)]
+        return sorted(found)
 
     # ------------------------------------------------------------------ helpers
 
