@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from beaconloc.defaults import DEFAULT_START_SIGMA_THETA_RAD, DEFAULT_START_SIGMA_XY_M
 from server.core.beacon_model import IrBeaconModel, RadioBeaconModel
 from server.core.landmark_model import RangeBearingSensor
 from server.core.localizer import (
@@ -25,10 +26,6 @@ from server.core.metrics import kidnap_recovery_times, position_errors, trajecto
 from server.core.motion import OdometryNoise
 from server.core.types import FloatArray, IntArray
 from server.protocol.scenario import Scenario
-
-DEFAULT_START_SIGMA_XY_M = 0.1
-DEFAULT_START_SIGMA_THETA_RAD = float(np.deg2rad(5.0))
-"""Spread of a known start (``evaluate(start_pose=...)``): 0.1 m and 5 deg."""
 
 
 @dataclass(frozen=True)

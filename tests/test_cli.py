@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from beaconloc.cli import main
@@ -172,6 +173,31 @@ def test_help_loads_no_subcommand_module_and_version_is_printed() -> None:
         [sys.executable, "-m", "beaconloc", "--version"], capture_output=True, text=True, check=True
     )
     assert version.stdout.startswith("beaconloc ")
+
+
+def test_evaluate_help_loads_no_estimation_code() -> None:
+    code = (
+        "import sys\n"
+        "from beaconloc.cli import main\n"
+        "try:\n"
+        "    main(['evaluate', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "heavy = [m for m in ('numpy', 'server.core', 'cv2') if m in sys.modules]\n"
+        "print('LOADED', ','.join(heavy))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "--start-sigma" in out.stdout and out.stdout.strip().endswith("LOADED"), out.stdout
+
+
+def test_the_light_defaults_are_the_filters() -> None:
+    import math
+
+    from beaconloc import defaults
+    from server.core.localizer import STRATEGIES
+
+    assert defaults.STRATEGY_NAMES == STRATEGIES
+    assert defaults.DEFAULT_START_SIGMA_THETA_RAD == float(np.deg2rad(5.0)) == math.radians(5)
 
 
 def test_only_the_chosen_command_is_wired() -> None:

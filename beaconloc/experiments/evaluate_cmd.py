@@ -6,20 +6,17 @@ import argparse
 import json
 import math
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from beaconloc.baseline import evaluate_ekf
-from beaconloc.evaluate import (
+# Only what the arguments need at the top: `beaconloc evaluate --help` loads no numpy.
+from beaconloc.defaults import (
     DEFAULT_START_SIGMA_THETA_RAD,
     DEFAULT_START_SIGMA_XY_M,
-    StartPose,
-    evaluate,
-    prepare,
+    STRATEGY_NAMES,
 )
-from server.core.localizer import STRATEGIES
-from server.core.maps import LandmarkMap
-from server.protocol.mapfile import MapFileError, read_map_file
-from server.protocol.scenario import Scenario, ScenarioError, read_scenario
+
+if TYPE_CHECKING:
+    from server.protocol.scenario import Scenario
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -27,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--particles", type=int, default=1000, help="particle count")
     p.add_argument(
         "--strategy",
-        choices=(*STRATEGIES, "ekf"),
+        choices=(*STRATEGY_NAMES, "ekf"),
         default="full",
         help="none: plain MCL; paper: the paper's strategy control; full: the project's best; "
         "ekf: the textbook EKF baseline with the readings' true ids, started at the true "
@@ -110,6 +107,12 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    from beaconloc.baseline import evaluate_ekf
+    from beaconloc.evaluate import StartPose, evaluate, prepare
+    from server.core.maps import LandmarkMap
+    from server.protocol.mapfile import MapFileError, read_map_file
+    from server.protocol.scenario import ScenarioError, read_scenario
+
     try:
         scenario = read_scenario(args.scenario)
     except (ScenarioError, FileNotFoundError) as err:
@@ -210,6 +213,7 @@ def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, 
         visual_map_from_file,
         visual_map_of,
     )
+    from server.protocol.mapfile import read_map_file
 
     frames = extract_frames(args.scenario)
     extra: dict[str, Any] = {}
