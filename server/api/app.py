@@ -24,13 +24,14 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.api import schemas as s
 from server.api.deps import run_sync
+from server.api.fleet import PROBLEMS, problem_of, validation_detail
 from server.api.http import BodyLimit, CatchAll
 from server.api.maps import beacons, maps
 from server.api.robots import mapping, robots
 from server.api.ros2 import ADAPTER_OFF, Ros2Source
 from server.api.ros2 import ros2 as ros2_routes
-from server.service.service import LocalizationService, UnknownRobot
-from server.store.base import Conflict, InvalidRecord, NotFound, StoreError
+from server.service.fleet import FleetDirectory, LocalFleet
+from server.service.service import LocalizationService
 
 API_PREFIX = "/api/v1"
 log = logging.getLogger("beaconloc.api")
@@ -117,6 +118,7 @@ def create_app(
     max_body_bytes: int = 16 * 1024 * 1024,
     cors_origins: Sequence[str] = (),
     ros2: Ros2Source = lambda: ADAPTER_OFF,
+    fleet: FleetDirectory | None = None,
 ) -> FastAPI:
     """Build the REST API over ``service`` (no module globals: one app per service).
 
@@ -140,6 +142,10 @@ def create_app(
             adds and removes, or a string saying why there is none (those routes then
             answer 409 with it as the detail); called on each request, since the adapter
             starts once the bus connects.
+        fleet: the other instances of the cluster (:mod:`server.service.fleet`): the
+            robot routes read robots owned elsewhere from their bus pose reports and
+            forward robot commands to their owners. None: this instance alone
+            (:class:`~server.service.fleet.LocalFleet`).
 
     Returns:
         The FastAPI app; every 4xx body is ``{"detail": "..."}``.
@@ -151,6 +157,7 @@ def create_app(
     )
     app.state.service = service
     app.state.ros2 = ros2
+    app.state.fleet = fleet if fleet is not None else LocalFleet()
     expected = None if api_token is None else api_token.encode()
 
     @app.middleware("http")
@@ -204,41 +211,16 @@ def create_app(
             status_code=err.status_code, content={"detail": err.detail}, headers=headers
         )
 
-    @app.exception_handler(NotFound)
-    async def _not_found(_: Request, err: NotFound) -> JSONResponse:
-        return JSONResponse(status_code=404, content={"detail": str(err)})
+    async def _problem(_: Request, err: Exception) -> JSONResponse:
+        status, detail = problem_of(err) or (500, "internal error")
+        return JSONResponse(status_code=status, content={"detail": detail})
 
-    @app.exception_handler(UnknownRobot)
-    async def _unknown_robot(_: Request, err: UnknownRobot) -> JSONResponse:
-        return JSONResponse(status_code=404, content={"detail": str(err.args[0])})
-
-    @app.exception_handler(Conflict)
-    async def _conflict(_: Request, err: Conflict) -> JSONResponse:
-        return JSONResponse(status_code=409, content={"detail": str(err)})
-
-    @app.exception_handler(InvalidRecord)
-    async def _invalid(_: Request, err: InvalidRecord) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": str(err)})
-
-    @app.exception_handler(ValueError)
-    async def _value(_: Request, err: ValueError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": str(err)})
-
-    @app.exception_handler(StoreError)
-    async def _store(_: Request, err: StoreError) -> JSONResponse:
-        return JSONResponse(status_code=503, content={"detail": f"store unavailable: {err}"})
+    for exc_type in PROBLEMS:  # one table, shared with forwarded commands
+        app.add_exception_handler(exc_type, _problem)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, err: RequestValidationError) -> JSONResponse:
-        parts = []
-        for e in err.errors():
-            if e.get("type") == "json_invalid":
-                parts.append(f"body: invalid JSON: {e.get('ctx', {}).get('error', '')}")
-                continue
-            where = ".".join(str(x) for x in e.get("loc", ()))
-            msg = str(e.get("msg", "")).removeprefix("Value error, ")
-            parts.append(f"{where}: {msg}")
-        return JSONResponse(status_code=422, content={"detail": "; ".join(parts)})
+        return JSONResponse(status_code=422, content={"detail": validation_detail(err.errors())})
 
     @app.get("/healthz", tags=["health"])
     async def healthz() -> dict[str, str]:

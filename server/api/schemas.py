@@ -227,6 +227,10 @@ class PosePublic(BaseModel):
     health: Literal["tracking", "uncertain", "lost"]
     n_particles: int
     map_id: str
+    shard: str | None = None
+    """The instance whose filter made this estimate (None: a server without shards)."""
+    epoch: int | None = None
+    """Its ownership epoch (from the bus pose report; None for this instance's own)."""
 
 
 class RobotPublic(BaseModel):
@@ -243,6 +247,10 @@ class RobotPublic(BaseModel):
     counters: dict[str, int]
     pose: PosePublic | None
     unbound_reason: str | None = None
+    shard: str | None = None
+    """The instance that localizes the robot (None: a server without shards). Read on
+    another instance, the robot comes from its newest bus pose report: ``counters`` is
+    empty and ``online`` says whether that instance is a live member."""
 
 
 class RobotList(BaseModel):

@@ -34,6 +34,10 @@ class Closeable(Protocol):
 QueryHandler = Callable[[str], list[Sample]]
 """Called with the query's key expression; returns the replies (each with its own key)."""
 
+RequestHandler = Callable[[str, bytes], list[Sample]]
+"""Called with the query's key expression and the payload the querier sent (``b""``:
+none); returns the replies (each with its own key)."""
+
 OversizeHandler = Callable[[str, int], None]
 """Called with the key and the payload size (bytes) of a sample that a subscription
 dropped for being larger than its bus's ``max_payload_bytes``."""
@@ -61,8 +65,15 @@ class Bus(Protocol):
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         """Answer queries intersecting ``key_expr`` with ``handler``'s samples."""
 
-    def get(self, selector: str, *, timeout: float = 2.0) -> list[Sample]:
-        """Query every queryable that intersects ``selector``; gather replies until timeout."""
+    def queryable_with_payload(self, key_expr: str, handler: RequestHandler) -> Closeable:
+        """Like :meth:`queryable`, but ``handler`` also gets the query's payload (a request
+        body: a query whose payload is over ``max_payload_bytes``, if set, is not answered)."""
+
+    def get(
+        self, selector: str, *, timeout: float = 2.0, payload: bytes | None = None
+    ) -> list[Sample]:
+        """Query every queryable that intersects ``selector`` (sending ``payload``, if
+        given); gather replies until timeout."""
 
     def liveliness_token(self, key: str) -> Closeable:
         """Declare this process alive on ``key`` until the token is closed or the process dies."""

@@ -21,7 +21,7 @@ from collections import deque
 from collections.abc import Callable
 
 from . import keyexpr
-from .base import Closeable, OversizeHandler, QueryHandler, Sample
+from .base import Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
 
 __all__ = ["InMemoryBus", "InMemoryHub"]
 
@@ -73,7 +73,7 @@ class _Subscriber(_Decl):
 
 
 class _Queryable(_Decl):
-    def __init__(self, owner: InMemoryBus, key_expr: str, handler: QueryHandler) -> None:
+    def __init__(self, owner: InMemoryBus, key_expr: str, handler: RequestHandler) -> None:
         super().__init__(owner, key_expr)
         self.handler = handler
 
@@ -216,14 +216,20 @@ class InMemoryBus:
     # -- query/reply -----------------------------------------------------------------------
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
+        return self.queryable_with_payload(key_expr, lambda key, _payload: handler(key))
+
+    def queryable_with_payload(self, key_expr: str, handler: RequestHandler) -> Closeable:
         keyexpr.validate(key_expr)
         q = _Queryable(self, key_expr, handler)
         self._declare(q)
         return q
 
-    def get(self, selector: str, *, timeout: float = 2.0) -> list[Sample]:
-        """Replies of every intersecting queryable, in declaration order. ``timeout`` is
-        accepted for compatibility: handlers run synchronously here."""
+    def get(
+        self, selector: str, *, timeout: float = 2.0, payload: bytes | None = None
+    ) -> list[Sample]:
+        """Replies of every intersecting queryable, in declaration order (each gets
+        ``payload``; one over ``max_payload_bytes`` of the answering bus is not answered).
+        ``timeout`` is accepted for compatibility: handlers run synchronously here."""
         key_expr, _params = keyexpr.split_selector(selector)
         self._check_open()
         with self.hub.lock:
@@ -234,8 +240,12 @@ class InMemoryBus:
         for q in targets:
             if q.closed:
                 continue
+            cap = q.owner.max_payload_bytes
+            if payload is not None and cap is not None and len(payload) > cap:
+                logger.warning("queryable %r: a query payload of %d bytes", q.key_expr, len(payload))
+                continue
             try:
-                answer = q.handler(key_expr)
+                answer = q.handler(key_expr, payload or b"")
             except Exception:
                 logger.exception("query handler for %r failed on %r", q.key_expr, key_expr)
                 continue

@@ -41,7 +41,7 @@ from server.protocol.zenoh_config import (
 )
 
 from . import keyexpr
-from .base import Closeable, OversizeHandler, QueryHandler, Sample
+from .base import Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
 
 __all__ = [
     "DEFAULT_CONNECT",
@@ -330,8 +330,14 @@ class ZenohBus:
     # -- query/reply -----------------------------------------------------------------------
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
+        return self.queryable_with_payload(key_expr, lambda key, _payload: handler(key))
+
+    def queryable_with_payload(self, key_expr: str, handler: RequestHandler) -> Closeable:
+        """A queryable whose ``handler`` gets the query's key expression and payload
+        (``b""``: none); a payload over ``max_payload_bytes`` gets an error reply, uncopied."""
         keyexpr.validate(key_expr)
         decl = _Declaration(self, "queryable", key_expr)
+        cap = self.max_payload_bytes
 
         def on_query(query: zenoh.Query) -> None:
             # The query must be dropped (finalized) promptly, or the querier waits for its
@@ -341,8 +347,12 @@ class ZenohBus:
                     if decl.closed:
                         return
                     asked = str(query.key_expr)
+                    zp = query.payload
+                    if cap is not None and zp is not None and len(zp) > cap:
+                        query.reply_err(f"query payload of {len(zp)} bytes over {cap}".encode())
+                        return
                     try:
-                        replies = handler(asked)
+                        replies = handler(asked, b"" if zp is None else zp.to_bytes())
                     except Exception as err:
                         logger.exception("query handler for %r failed on %r", key_expr, asked)
                         query.reply_err(f"{type(err).__name__}: {err}".encode())
@@ -361,10 +371,13 @@ class ZenohBus:
 
         return self._declare(decl, lambda: self._session.declare_queryable(key_expr, on_query))
 
-    def get(self, selector: str, *, timeout: float = 2.0) -> list[Sample]:
+    def get(
+        self, selector: str, *, timeout: float = 2.0, payload: bytes | None = None
+    ) -> list[Sample]:
         """Ask every intersecting queryable (``QueryTarget.ALL``, no consolidation: two
-        queryables answering on one key give two samples). Returns as soon as all have
-        answered, or at ``timeout`` with what has arrived. Error replies are logged."""
+        queryables answering on one key give two samples), sending ``payload`` if given.
+        Returns as soon as all have answered, or at ``timeout`` with what has arrived.
+        Error replies are logged."""
         keyexpr.split_selector(selector)
         self._check_open()
         try:
@@ -373,6 +386,7 @@ class ZenohBus:
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.ConsolidationMode.NONE,
                 timeout=timeout,
+                payload=payload,
             )
         except zenoh.ZError:
             self._check_open()
