@@ -24,8 +24,10 @@ if TYPE_CHECKING:
     import uvicorn
 
     from server.bus.bridge import BusBridge
+    from server.bus.forward import BusFleet
     from server.bus.ros2 import Ros2Adapter
     from server.bus.zenoh_bus import ZenohBus
+    from server.service.fleet import FleetHandle
     from server.service.service import LocalizationService
     from web.viewer import Viewer
 
@@ -39,20 +41,24 @@ write that has not committed out of the file whole, and nothing acknowledged is 
 
 
 class BusHolder:
-    """Opens the Zenoh bus in the background and wires it to the service once open;
-    then calls ``on_connect(bus)`` (the viewer subscribes there)."""
+    """Opens the Zenoh bus in the background and wires it to the service once open (and
+    ``fleet`` to the cluster: the other instances' robots and command forwarding); then
+    calls ``on_connect(bus)`` (the viewer subscribes there)."""
 
     def __init__(
         self,
         settings: Settings,
         service: LocalizationService,
         on_connect: Callable[[ZenohBus], None] | None = None,
+        fleet: FleetHandle | None = None,
     ) -> None:
         self.settings = settings
         self.service = service
         self.on_connect = on_connect
+        self.fleet = fleet
         self.bus: ZenohBus | None = None
         self.bridge: BusBridge | None = None
+        self.bus_fleet: BusFleet | None = None
         self.ros2: Ros2Adapter | None = None
         self.error: str | None = None
         self.ros2_error: str | None = None
@@ -61,7 +67,9 @@ class BusHolder:
         self._thread.start()
 
     def _open(self) -> None:
+        from server.api.robots import execute_command
         from server.bus.bridge import BusBridge
+        from server.bus.forward import BusFleet
         from server.bus.zenoh_bus import TlsFiles, ZenohBus
         from server.protocol.keys import Keys
 
@@ -93,6 +101,15 @@ class BusHolder:
             cluster=self.settings.cluster,
             per_robot=self.settings.shard_subscriptions == "per_robot",
         )
+        service = self.service
+        self.bus_fleet = BusFleet(
+            bus,
+            self.bridge.keys,
+            self.bridge.shards,
+            lambda rid, op, body: execute_command(service, rid, op, body),
+        )
+        if self.fleet is not None:
+            self.fleet.attach(self.bus_fleet)
         if ros2_enabled(st):  # ROS 2 robots (rmw_zenoh) on the same bus
             try:
                 self.ros2 = _ros2_adapter(st, self.service, bus)
@@ -122,8 +139,16 @@ class BusHolder:
             return self.ros2_error
         return "the ROS 2 adapter is not running yet: the bus is not connected"
 
+    def metrics(self) -> dict[str, float]:
+        """The forwarded-command counters, for ``/metrics`` (none before the bus)."""
+        return {} if self.bus_fleet is None else dict(self.bus_fleet.metrics())
+
     def close(self) -> None:
         self._closed.set()
+        if self.fleet is not None:
+            self.fleet.detach()
+        if self.bus_fleet is not None:
+            self.bus_fleet.close()
         if self.ros2 is not None:
             self.ros2.close()
         if self.bridge is not None:
@@ -192,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from server.api.app import create_app
+    from server.service.fleet import FleetHandle
     from server.service.service import LocalizationService, ServiceConfig
     from server.store.base import StoreError
     from server.store.factory import describe_store, open_store
@@ -227,8 +253,9 @@ def run(args: argparse.Namespace) -> int:
         ),
     )
     service.start()
-    viewer = _start_viewer(settings, service)
-    holder = BusHolder(settings, service, None if viewer is None else viewer.connect_bus)
+    fleet = FleetHandle()  # local until the bus connects
+    viewer = _start_viewer(settings, service, fleet)
+    holder = BusHolder(settings, service, None if viewer is None else viewer.connect_bus, fleet)
     token = api_token(settings)
     if token is None:
         log.warning("BEACONLOC_API_TOKEN is not set: mutating REST calls are open")
@@ -240,6 +267,8 @@ def run(args: argparse.Namespace) -> int:
         cors_origins=settings.cors_origins,
         max_body_bytes=settings.max_body_bytes,
         ros2=holder.ros2_adapter,
+        fleet=fleet,
+        extra_metrics=holder.metrics,
     )
     config = uvicorn.Config(
         app,
@@ -330,7 +359,9 @@ def api_token(settings: Settings) -> str | None:
     return settings.api_token.get_secret_value() or None
 
 
-def _start_viewer(settings: Settings, service: LocalizationService) -> Viewer | None:
+def _start_viewer(
+    settings: Settings, service: LocalizationService, fleet: FleetHandle | None = None
+) -> Viewer | None:
     """The 3D viewer on ``http_host:viewer_port`` (None if disabled or it cannot start),
     behind the API token (read-only until a browser signs in with it) and the
     ``viewer_origins`` allow-list."""
@@ -358,6 +389,7 @@ def _start_viewer(settings: Settings, service: LocalizationService) -> Viewer | 
         ),
         keys=Keys(settings.key_prefix),
         api_token=token,
+        fleet=fleet,
     )
     try:
         viewer.start()

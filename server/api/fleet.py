@@ -44,7 +44,7 @@ def _detail(err: BaseException) -> str:
     return str(err.args[0]) if err.args else str(err)
 
 
-PROBLEMS: dict[type[BaseException], tuple[int, Callable[[BaseException], str]]] = {
+PROBLEMS: dict[type[Exception], tuple[int, Callable[[BaseException], str]]] = {
     NotFound: (404, str),
     UnknownRobot: (404, _detail),
     Conflict: (409, str),

@@ -289,11 +289,15 @@ def _mapping_public(st: MappingStatus) -> s.MappingPublic:
     )
 
 
-def _start_mapping(svc: LocalizationService, robot_id: str, body: s.MappingStart) -> s.MappingPublic:
+def _start_mapping(
+    svc: LocalizationService, robot_id: str, body: s.MappingStart
+) -> s.MappingPublic:
     if body.robot_id != robot_id:  # a forwarded body names its own robot
         raise ValueError(f"robot_id: {body.robot_id!r} is not the command's robot {robot_id!r}")
     pose = (body.start_pose[0], body.start_pose[1], body.start_pose[2])
-    return _mapping_public(svc.start_mapping(robot_id, body.map_id, start_pose=pose, name=body.name))
+    return _mapping_public(
+        svc.start_mapping(robot_id, body.map_id, start_pose=pose, name=body.name)
+    )
 
 
 @mapping.post("", response_model=s.MappingPublic, status_code=201)
@@ -312,7 +316,9 @@ async def read_mapping(robot_id: str, svc: Service, fleet: Fleet) -> Any:
     return await run_command(COMMANDS, svc, fleet, robot_id, "mapping_status", None)
 
 
-def _finish(svc: LocalizationService, robot_id: str, body: s.MappingFinish | None) -> s.MappingPublic:
+def _finish(
+    svc: LocalizationService, robot_id: str, body: s.MappingFinish | None
+) -> s.MappingPublic:
     existing = None if body is None else body.existing
     return _mapping_public(svc.finish_mapping(robot_id, save=True, existing=existing))
 

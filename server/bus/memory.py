@@ -242,7 +242,9 @@ class InMemoryBus:
                 continue
             cap = q.owner.max_payload_bytes
             if payload is not None and cap is not None and len(payload) > cap:
-                logger.warning("queryable %r: a query payload of %d bytes", q.key_expr, len(payload))
+                logger.warning(
+                    "queryable %r: a query payload of %d bytes", q.key_expr, len(payload)
+                )
                 continue
             try:
                 answer = q.handler(key_expr, payload or b"")

@@ -156,6 +156,11 @@ class Shards:
         with self._lock:
             return self._reports.get(robot_id)
 
+    def reported(self) -> list[str]:
+        """The robots whose pose reports were seen on the bus, sorted."""
+        with self._lock:
+            return sorted(self._reports)
+
     # ------------------------------------------------------------------ inputs
     def on_pose(self, report: PoseReport) -> None:
         """A pose report from the bus (any shard's, this one's too): cached if its epoch is

@@ -30,6 +30,7 @@ COMMAND_OPS = (
 )
 """The robot commands an instance runs for another (the REST routes' names for them)."""
 
+
 @dataclass(frozen=True)
 class Owner:
     """Who localizes a robot: this instance (``local``), or the instance ``instance``."""

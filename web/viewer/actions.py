@@ -6,8 +6,10 @@ or :meth:`Actions.on_click` (an armed floor click): each checks, server-side, th
 calling connection may write (:class:`web.auth.ViewerAuth`) before it runs the action.
 The actions call the service calls of their REST twins (``relocalize``,
 ``create_beacon``), which check the values; a refusal is shown to the connection with the
-service's message. With an API token, each connection signs in here, in its own "Sign in"
-folder, and then gets its own write controls.
+service's message. A relocalize of a robot another instance owns is forwarded to it
+through the fleet directory, the REST call's own path. Kidnap is a message to the robot
+itself, so it reaches a robot whoever localizes it. With an API token, each connection
+signs in here, in its own "Sign in" folder, and then gets its own write controls.
 
 The methods (:meth:`Actions.relocalize`, :meth:`Actions.kidnap`, ...) are the server's
 own calls and check nothing.
@@ -16,6 +18,7 @@ own calls and check nothing.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -83,6 +86,9 @@ class Actions(Part):
         rid = robot_id or self.viewer.selected_robot
         if rid is None:
             return self._done(False, "no robot selected")
+        own = self.viewer.fleet.owner(rid)
+        if not own.local:
+            return self._relocalize_remote(rid, str(own.instance), center)
         try:
             if center is None:
                 self.service.relocalize(rid, "global")
@@ -94,6 +100,31 @@ class Actions(Part):
             )
         except (UnknownRobot, TimeoutError, ValueError) as err:
             return self._done(False, f"{rid}: relocalize failed: {err}")
+
+    def _relocalize_remote(
+        self, rid: str, owner: str, center: tuple[float, float] | None
+    ) -> ActionResult:
+        """Relocalize a robot another instance owns: the REST relocalize body, forwarded to
+        the owner (which checks it with the REST schema and runs ``service.relocalize``)."""
+        r = self.viewer.relocalize_radius
+        body: dict[str, Any] = {"mode": "global"}
+        if center is not None:
+            body = {"mode": "circle", "circle": {"x": center[0], "y": center[1], "radius": r}}
+        try:
+            raw = json.dumps(body, allow_nan=False).encode()
+        except ValueError as err:
+            return self._done(False, f"{rid}: relocalize failed: {err}")
+        reply = self.viewer.fleet.forward(rid, "relocalize", raw)
+        if reply.status != 202:
+            detail = reply.body.get("detail") if isinstance(reply.body, dict) else reply.body
+            return self._done(False, f"{rid}: relocalize failed on {owner}: {detail}")
+        if center is None:
+            return self._done(True, f"{rid}: relocalizing globally (on {owner})")
+        return self._done(
+            True,
+            f"{rid}: relocalizing within {r:g} m of ({center[0]:.2f}, {center[1]:.2f}) "
+            f"(on {owner})",
+        )
 
     def kidnap(self, robot_id: str | None = None) -> ActionResult:
         """Send a simulated robot a kidnap command (teleport to a random free pose): a

@@ -14,7 +14,14 @@ from typing import Any
 
 from server.bus.base import Bus, Closeable, Sample
 from server.protocol.keys import Keys
-from server.protocol.messages import BeaconObservations, ProtocolError, Truth, decode
+from server.protocol.messages import (
+    BeaconObservations,
+    PoseReport,
+    ProtocolError,
+    Truth,
+    decode,
+)
+from server.service.fleet import FleetDirectory, LocalFleet
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
 from server.store.base import BeaconKind
@@ -33,7 +40,7 @@ from web.viewer.config import (
 from web.viewer.map_scene import MapScene
 from web.viewer.mapping_scene import MappingScene
 from web.viewer.panel import Panel
-from web.viewer.robot_scene import RobotScene
+from web.viewer.robot_scene import RobotScene, remote_snapshot
 
 log = logging.getLogger("beaconloc.viewer")
 
@@ -63,6 +70,10 @@ class Viewer:
             has not (see :mod:`web.auth`). None: every connection may write, as without a
             token on REST. The methods (:meth:`relocalize`, :meth:`kidnap`,
             :meth:`place_beacon`, ...) are the server's own calls and check nothing.
+        fleet: The cluster's other instances (None: this server alone). With it, the
+            robots other instances localize are drawn from their bus pose reports (pose,
+            2σ ellipse, path; no particles), and a relocalize of one of them is forwarded
+            to its owner.
     """
 
     def __init__(
@@ -74,8 +85,10 @@ class Viewer:
         keys: Keys | None = None,
         clock: Callable[[], float] = time.monotonic,
         api_token: str | None = None,
+        fleet: FleetDirectory | None = None,
     ) -> None:
         self.service = service
+        self.fleet: FleetDirectory = fleet if fleet is not None else LocalFleet()
         self.auth = ViewerAuth(api_token)
         self.config = config or ViewerConfig()
         self.fixed_map = map_id
@@ -245,8 +258,17 @@ class Viewer:
     def on_beacon_detections(self, msg: BeaconObservations) -> None:
         self.history.add_detections(list(msg.ids))
 
+    def on_pose_report(self, report: PoseReport) -> None:
+        """A pose report from the bus: kept when another instance localizes the robot
+        (this instance's own robots come from its service, with their particles)."""
+        if self.fleet.owner(report.robot_id).local:
+            return
+        self.robot_scene.remote[report.robot_id] = report.shard
+        self.history.add_snapshot(remote_snapshot(report))
+
     def on_sample(self, sample: Sample) -> None:
-        """A bus sample of ``robot/<id>/truth`` or ``robot/<id>/beacons`` (bus thread)."""
+        """A bus sample of ``robot/<id>/truth``, ``robot/<id>/beacons`` or
+        ``robot/<id>/pose`` (bus thread)."""
         parsed = self._keys.parse_robot(sample.key)
         if parsed is None:
             return
@@ -260,16 +282,22 @@ class Viewer:
                 obs = decode(BeaconObservations, sample.payload)
                 if obs.robot_id == robot_id:
                     self.on_beacon_detections(obs)
+            elif topic == "pose":
+                report = decode(PoseReport, sample.payload)
+                if report.robot_id == robot_id:
+                    self.on_pose_report(report)
         except ProtocolError:
             return  # the service counts malformed input; the viewer just ignores it
 
     def connect_bus(self, bus: Bus, keys: Keys | None = None) -> None:
-        """Subscribe to every robot's ``truth`` and ``beacons`` and send commands on
-        ``bus`` (called once the bus is open; any thread)."""
+        """Subscribe to every robot's ``truth``, ``beacons`` and ``pose`` (the robots of
+        other instances) and send commands on ``bus`` (called once the bus is open; any
+        thread)."""
         if keys is not None:
             self._keys = keys
         self._decls.append(bus.subscribe(self._keys.all_robots("truth"), self.on_sample))
         self._decls.append(bus.subscribe(self._keys.all_robots("beacons"), self.on_sample))
+        self._decls.append(bus.subscribe(self._keys.all_robots("pose"), self.on_sample))
         self._bus = bus
 
     # ------------------------------------------------------------------ the parts' calls

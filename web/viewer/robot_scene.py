@@ -1,7 +1,9 @@
 """The robots' scene part: per robot, in its own colour, the particle cloud (shaded by
 local density) with heading arrows or heading as height (Fig. 8), the estimated pose with
 its 2σ ellipse, label and path, and the true pose and path when its simulator publishes
-``truth``."""
+``truth``. A robot another instance localizes comes from its bus pose report
+(:func:`remote_snapshot`): its pose, ellipse and path, its label naming that instance, and
+one particle at its mean."""
 
 from __future__ import annotations
 
@@ -11,12 +13,33 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from server.protocol.messages import PoseReport, f64_array
 from server.service.session import Snapshot
 from web import geometry as geo
 from web.viewer.base import ScenePart
 
 if TYPE_CHECKING:
     from web.viewer.app import Viewer
+
+
+def remote_snapshot(report: PoseReport) -> Snapshot:
+    """The snapshot of another instance's pose report, for the history: its mean and
+    covariance (world frame), one particle at the mean (the report carries none)."""
+    mean = f64_array("mean", report.mean)
+    return Snapshot(
+        robot_id=report.robot_id,
+        seq=report.seq,
+        t=report.t,
+        server_time=report.server_time,
+        mean=mean,
+        cov=f64_array("cov", report.cov).reshape(3, 3),
+        position_std=report.position_std,
+        heading_std=report.heading_std,
+        health=report.health,
+        n_particles=report.n_particles,
+        map_id=report.map_id,
+        particles=mean.reshape(1, 3),
+    )
 
 
 @dataclass
@@ -46,6 +69,9 @@ class RobotScene(ScenePart):
         super().__init__(viewer)
         self.robots: dict[str, _RobotNodes] = {}
         """Robot id → its scene nodes and what they last showed."""
+        self.remote: dict[str, str] = {}
+        """Robot id → the instance that last published it, for the robots of other
+        instances (set from the bus thread; shown in the label while it is remote)."""
 
     def reset(self) -> None:
         """Forget every node (a new viser server: the viewer starts)."""
@@ -184,7 +210,9 @@ class RobotScene(ScenePart):
             h["pose"].wxyz = geo.yaw_wxyz(theta)
             h["ellipse"].points = geo.closed_segments(geo.ellipse_xy(snap.mean, snap.cov), 0.04)
             h["label"].position = (x, y, 0.55)
-            text = f"{rid} · {snap.health}"
+            remote = not self.viewer.fleet.owner(rid).local
+            shard = self.remote.get(rid) if remote else None
+            text = f"{rid} · {snap.health}" + (f" · on {shard}" if shard else "")
             if text != nodes.label:
                 h["label"].text = text
                 nodes.label = text
