@@ -43,8 +43,9 @@ def test_a_killed_shards_robots_have_poses_again_from_the_survivor(
             shards = {p.shard for p in rec.of(r)}
             assert shards == {fleet_owner(fleet, r)}, (r, shards)
         for name, robots in ((survivor, kept), (victim, moved)):
-            listed = http("GET", f"{fleet.api(name)}/robots")[1]["items"]
-            assert sorted(x["robot_id"] for x in listed) == sorted(robots), name
+            listed = http("GET", f"{fleet.api(name)}/robots")[1]["items"]  # the whole fleet
+            assert sorted(x["robot_id"] for x in listed) == sorted(fleet.robots), name
+            assert sorted(x["robot_id"] for x in listed if x["shard"] == name) == sorted(robots)
 
         last = {r: rec.of(r)[-1] for r in moved}
         fleet.kill(victim)
@@ -69,7 +70,9 @@ def test_a_killed_shards_robots_have_poses_again_from_the_survivor(
             assert gap < 1.0, (r, gap, logs())
         # The survivor holds every robot now; the fleet keeps tracking.
         listed = http("GET", f"{fleet.api(survivor)}/robots")[1]["items"]
-        assert sorted(x["robot_id"] for x in listed) == sorted(fleet.robots)
+        assert sorted(x["robot_id"] for x in listed if x["shard"] == survivor) == sorted(
+            fleet.robots
+        )
         wait_for(
             lambda: all(len([p for p in rec.of(r) if p.t > last[r].t]) >= 30 for r in moved),
             3 * WAIT_S,
@@ -127,7 +130,11 @@ def test_a_joining_shard_takes_its_robots_from_their_published_poses(stack: Loca
             assert gap < 1.0, (r, gap, logs())
         wait_for(
             lambda: (
-                sorted(x["robot_id"] for x in http("GET", f"{fleet.api(first)}/robots")[1]["items"])
+                sorted(
+                    x["robot_id"]
+                    for x in http("GET", f"{fleet.api(first)}/robots")[1]["items"]
+                    if x["shard"] == first
+                )
                 == sorted(fleet.owned_by(first))
             ),
             WAIT_S,
