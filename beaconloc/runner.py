@@ -107,6 +107,7 @@ class BusHolder:
             self.bridge.keys,
             self.bridge.shards,
             lambda rid, op, body: execute_command(service, rid, op, body),
+            forget_after_s=st.forget_after_s,
         )
         if self.fleet is not None:
             self.fleet.attach(self.bus_fleet)

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from server.api.app import create_app
 from server.bus.base import Sample
-from server.bus.forward import NOT_OWNER, REPLY_ENCODING, command_key, encode_reply
+from server.bus.forward import NOT_OWNER, REPLY_ENCODING, BusFleet, command_key, encode_reply
 from server.protocol.messages import f64_array
 from server.protocol.rendezvous import owner
 from server.protocol.scenario import Scenario
@@ -78,6 +78,23 @@ def test_reads_on_the_non_owner_come_from_the_owners_pose_reports(tmp_path, worl
             r = inst.client.get(f"/api/v1/robots/{ghost_a}/pose")
             assert r.status_code == 404, r.text
         assert "instance 'a'" in b.client.get(f"/api/v1/robots/{ghost_a}").json()["detail"]
+        # A robot silent for longer than forget_after_s is no longer listed or read.
+        rep = b.bridge.shards.report(rid)
+        assert rep is not None
+        for later, known in ((5.0, True), (11.0, False)):
+            aged = BusFleet(
+                b.bus,
+                KEYS,
+                b.bridge.shards,
+                b.fleet.execute,
+                forget_after_s=10.0,
+                clock=lambda later=later: rep.server_time + later,
+            )
+            try:
+                assert (aged.report(rid) is not None) is known
+                assert aged.remote_robots() == ([rid] if known else [])
+            finally:
+                aged.close()
 
 
 def test_commands_on_the_non_owner_run_on_the_owner(tmp_path, world) -> None:

@@ -149,6 +149,10 @@ class BusFleet:
             service), for commands forwarded to this instance.
         timeout_s: how long :meth:`forward` waits for the owner.
         retry_s: the pause before asking again after a :data:`NOT_OWNER` reply.
+        forget_after_s: a remote robot whose newest report is older than this (by its
+            ``server_time``, Unix s) is no longer listed or read, as its owner forgets a
+            silent robot (None: never).
+        clock: the wall clock (Unix s).
     """
 
     def __init__(
@@ -160,7 +164,11 @@ class BusFleet:
         *,
         timeout_s: float = FORWARD_TIMEOUT_S,
         retry_s: float = 0.2,
+        forget_after_s: float | None = None,
+        clock: Callable[[], float] = time.time,
     ) -> None:
+        self.forget_after_s = forget_after_s
+        self.clock = clock
         self.bus = bus
         self.keys = keys
         self.shards = shards
@@ -196,11 +204,22 @@ class BusFleet:
         return Owner(local=who == self.instance, instance=who)
 
     def report(self, robot_id: str) -> PoseReport | None:
-        return self.shards.report(robot_id)
+        rep = self.shards.report(robot_id)
+        if rep is None or self._forgotten(rep):
+            return None
+        return rep
 
     def remote_robots(self) -> list[str]:
         members = self.shards.members()
-        return [r for r in self.shards.reported() if owner(r, members) != self.instance]
+        return [
+            r
+            for r in self.shards.reported()
+            if owner(r, members) != self.instance and self.report(r) is not None
+        ]
+
+    def _forgotten(self, rep: PoseReport) -> bool:
+        limit = self.forget_after_s
+        return limit is not None and self.clock() - rep.server_time > limit
 
     def alive(self, instance: str) -> bool:
         return instance in self.shards.members()

@@ -282,7 +282,7 @@ class Viewer:
                 obs = decode(BeaconObservations, sample.payload)
                 if obs.robot_id == robot_id:
                     self.on_beacon_detections(obs)
-            elif topic == "pose":
+            elif topic == "pose" and not self.fleet.owner(robot_id).local:
                 report = decode(PoseReport, sample.payload)
                 if report.robot_id == robot_id:
                     self.on_pose_report(report)
