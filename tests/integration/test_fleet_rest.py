@@ -145,3 +145,57 @@ def http_text(url: str) -> str:
 
     with urllib.request.urlopen(url, timeout=5.0) as resp:
         return str(resp.read().decode())
+
+
+def measure(n: int = 200) -> None:  # pragma: no cover - a manual tool
+    """Median latency of robot REST calls on the owner and on the non-owner (forwarded
+    or read from the bus), one stack, interleaved (``python -m
+    tests.integration.test_fleet_rest [N]``)."""
+    import statistics
+    import tempfile
+    import time
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        stack = LocalStack(Path(tmp))
+        fleet = TwoShards(stack, 4)
+        try:
+            fleet.start()
+            a, b = fleet.names
+            rid = fleet.owned_by(a)[0]
+            wait_for(
+                lambda: http("GET", f"{fleet.api(b)}/robots/{rid}/pose")[0] == 200,
+                3 * WAIT_S,
+                "a pose on the non-owner",
+            )
+            calls = {
+                "GET pose": ("GET", f"/robots/{rid}/pose", None),
+                "GET trajectory?limit=100": ("GET", f"/robots/{rid}/trajectory?limit=100", None),
+                "POST relocalize (circle)": (
+                    "POST",
+                    f"/robots/{rid}/relocalize",
+                    {"mode": "circle", "circle": {"x": 5.0, "y": 4.0, "radius": 50.0}},
+                ),
+            }
+            for what, (method, path, body) in calls.items():
+                ms: dict[str, list[float]] = {a: [], b: []}
+                for _ in range(n):
+                    for name in (a, b):
+                        t0 = time.perf_counter()
+                        status, _ = http(method, fleet.api(name) + path, body)
+                        ms[name].append((time.perf_counter() - t0) * 1e3)
+                        assert status in (200, 202), (what, name, status)
+                owner_ms, other_ms = statistics.median(ms[a]), statistics.median(ms[b])
+                print(
+                    f"{what}: owner {owner_ms:.2f} ms, non-owner {other_ms:.2f} ms "
+                    f"(x{other_ms / owner_ms:.2f}), median of {n}",
+                    flush=True,
+                )
+        finally:
+            stack.close()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    measure(int(sys.argv[1]) if len(sys.argv) > 1 else 200)
