@@ -102,7 +102,8 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         409: "it exists already, conflicts with the current state, or the ROS 2 adapter is off",
         413: "the request body is over the limit",
         422: "the request is not valid (the detail says which field and why)",
-        503: "the store is unavailable",
+        503: "the store is unavailable, or no owner of the robot answered (retry)",
+        504: "the instance that owns the robot did not answer in time (the detail names it)",
     }.items()
 }
 """Every /api/v1 operation may answer these, each with a ``{"detail": "..."}`` body."""
