@@ -64,10 +64,13 @@ def test_any_instance_answers_any_robot_call(stack: LocalStack) -> None:
         assert shards == {r: (a if r in fleet.owned_by(a) else b) for r in fleet.robots}
 
         # (b) A relocalize POSTed to the non-owner takes effect on the owner: its filter
-        # tracks the robot (a small spread), and after a global relocalize its reports
-        # show the spread of particles thrown over the room (or a beacon's scope).
+        # tracks the robot (a small spread), and the first report after a global
+        # relocalize shows particles thrown over the room (or a beacon's scope): a
+        # spread of about 0.5 m or more, health "lost", before the filter re-converges.
         wait_for(
-            lambda: all(r.position_std < 0.25 for r in reports.of(rid)[-5:]),
+            lambda: all(
+                r.position_std < 0.25 and r.health == "tracking" for r in reports.of(rid)[-5:]
+            ),
             3 * WAIT_S,
             lambda: f"{rid} tracked by {a}: {logs()}",
             every=0.2,
@@ -76,7 +79,10 @@ def test_any_instance_answers_any_robot_call(stack: LocalStack) -> None:
         status, body = http("POST", f"{fleet.api(b)}/robots/{rid}/relocalize", {"mode": "global"})
         assert status == 202 and body == {"status": "relocalizing", "mode": "global"}, body
         wait_for(
-            lambda: any(r.shard == a and r.position_std > 0.4 for r in reports.of(rid)[n_before:]),
+            lambda: any(
+                r.shard == a and (r.position_std > 0.4 or r.health != "tracking")
+                for r in reports.of(rid)[n_before:]
+            ),
             WAIT_S,
             lambda: f"{rid} spread out by the relocalize: {logs()}",
         )
