@@ -95,7 +95,7 @@ class BusHolder:
         )
         if ros2_enabled(st):  # ROS 2 robots (rmw_zenoh) on the same bus
             try:
-                self.ros2 = _ros2_adapter(st, self.service, bus)
+                self.ros2 = _ros2_adapter(st, self.service, bus, self.bridge)
             except Exception as err:  # e.g. the beaconloc_msgs files are missing
                 self.ros2_error = f"the ROS 2 adapter did not start: {err}"
                 log.exception("the ROS 2 adapter did not start")
@@ -138,22 +138,40 @@ def ros2_enabled(st: Settings) -> bool:
     return bool(st.ros2_namespaces) if st.ros2 is None else st.ros2
 
 
-def _ros2_adapter(st: Settings, service: LocalizationService, bus: ZenohBus) -> Ros2Adapter:
-    """The ROS 2 adapter of ``st.ros2_namespaces`` on ``bus``."""
+def ros2_node_name(st: Settings) -> str:
+    """The ROS node name of this server: ``BEACONLOC_ROS2_NODE_NAME`` if set; else
+    ``beaconloc`` for a server whose ``BEACONLOC_INSTANCE`` is not set (alone), and
+    ``beaconloc_<instance>`` (sanitized) for a shard, one whose instance is named."""
+    from server.bus.ros2 import node_name_of
+
+    return node_name_of(
+        st.instance if "instance" in st.model_fields_set else None, st.ros2_node_name
+    )
+
+
+def _ros2_adapter(
+    st: Settings, service: LocalizationService, bus: ZenohBus, bridge: BusBridge | None = None
+) -> Ros2Adapter:
+    """The ROS 2 adapter of ``st.ros2_namespaces`` on ``bus``; with ``bridge``, it serves
+    only the robots the bridge's instance owns (shards), as node ``/beaconloc`` alone or
+    ``/beaconloc_<instance>`` when ``st.instance`` is set (``st.ros2_node_name`` over
+    both)."""
     from server.bus.ros2 import Ros2Adapter, Ros2Config
 
     config = Ros2Config(
         namespaces=tuple(st.ros2_namespaces),
         domain_id=st.ros2_domain,
-        node_name=st.ros2_node_name,
+        node_name=ros2_node_name(st),
         map_frame=st.ros2_map_frame,
         odom_frame=st.ros2_odom_frame,
     )
-    adapter = Ros2Adapter(bus, service, config, zid=bus.zid)
+    adapter = Ros2Adapter(bus, service, config, zid=bus.zid, ownership=bridge)
     log.info(
-        "ROS 2 (rmw_zenoh, domain %d): robots %s",
+        "ROS 2 (rmw_zenoh, domain %d, node /%s): robots %s; served here: %s",
         st.ros2_domain,
-        ", ".join(adapter.robot_ids) or "none yet (add them through REST)",
+        config.node_name,
+        ", ".join(adapter.namespaces.values()) or "none yet (add them through REST)",
+        ", ".join(adapter.robot_ids) or "none",
     )
     return adapter
 

@@ -149,10 +149,11 @@ class Settings(BaseSettings):
         ),
     )
     ros2_domain: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID of the ROS 2 robots.")
-    ros2_node_name: str = Field(
-        "beaconloc",
+    ros2_node_name: str | None = Field(
+        None,
         pattern=r"^[A-Za-z_][A-Za-z0-9_]*$",
-        description="The ROS node this server shows as (one per server or shard).",
+        description="The ROS node this server shows as (one per server or shard); unset: "
+        "beaconloc, or beaconloc_<instance> for a shard (a server whose instance is set).",
     )
     ros2_map_frame: str = Field("map", description="ROS frame id of the map ({robot}: its id).")
     ros2_odom_frame: str = Field(

@@ -364,6 +364,7 @@ def test_initialpose_relocalizes_through_the_validated_path(ros, world) -> None:
 def test_settings_name_the_ros2_robots_and_domain(monkeypatch: pytest.MonkeyPatch) -> None:
     from pydantic import ValidationError
 
+    from beaconloc.runner import ros2_node_name
     from server.settings import Settings
 
     monkeypatch.setenv("BEACONLOC_ROS2_NAMESPACES", "/robot1, robot2/")
@@ -371,7 +372,11 @@ def test_settings_name_the_ros2_robots_and_domain(monkeypatch: pytest.MonkeyPatc
     st = Settings.load()
     assert (st.ros2_namespaces, st.ros2_domain) == (["/robot1", "/robot2"], 7)
     assert Settings.load(ros2_namespaces='["/a"]').ros2_namespaces == ["/a"]
-    assert Settings.load().ros2_node_name == "beaconloc"
+    monkeypatch.delenv("BEACONLOC_INSTANCE", raising=False)
+    monkeypatch.delenv("BEACONLOC_ROS2_NODE_NAME", raising=False)
+    assert ros2_node_name(Settings.load()) == "beaconloc"  # alone: today's /beaconloc
+    assert ros2_node_name(Settings.load(instance="shard-2")) == "beaconloc_shard_2"
+    assert ros2_node_name(Settings.load(instance="s1", ros2_node_name="loc")) == "loc"
     with pytest.raises(ValidationError):
         Settings.load(ros2_node_name="shard/1")
     for bad in ("/", "/robot 1"):

@@ -116,6 +116,7 @@ class BusBridge:
         self._lock = threading.Lock()
         self._alive: set[str] = set()
         self._closed = False
+        self._ownership_listeners: list[Callable[[str, bool], None]] = []
         self.robot_subs: RobotSubscriptions | None = None
         if per_robot:
             self.robot_subs = RobotSubscriptions(bus, keys, self._on_sample, self._oversize_of)
@@ -187,6 +188,23 @@ class BusBridge:
         if self.keys.parse_robot(sample.key) == (report.robot_id, "pose"):
             self.shards.on_pose(report)
 
+    def owns(self, robot_id: str) -> bool:
+        """Whether this instance owns ``robot_id`` (alone: every robot; thread-safe)."""
+        return self.shards.owns(robot_id)
+
+    def add_ownership_listener(self, listener: Callable[[str, bool], None]) -> None:
+        """Call ``listener(robot_id, owned)`` after a robot is gained (its hand-over
+        queued) or lost (its session dropped), e.g. the ROS 2 adapter's. It runs under the
+        shards' lock: it must only queue work."""
+        self._ownership_listeners.append(listener)
+
+    def _tell(self, robot_id: str, owned: bool) -> None:
+        for listener in self._ownership_listeners:
+            try:
+                listener(robot_id, owned)
+            except Exception:
+                log.exception("ownership listener failed")
+
     def _gained(self, robot_id: str, report: PoseReport | None) -> None:
         """A robot became this instance's (under the shards' lock: only queue work). A
         report of a robot its owner had lost is no start: the robot spreads globally."""
@@ -201,11 +219,13 @@ class BusBridge:
             self.service.robot_liveliness(robot_id, True)
             if self.robot_subs is not None:
                 self.robot_subs.want(robot_id, True)
+        self._tell(robot_id, True)
 
     def _lost(self, robot_id: str) -> None:
         if self.robot_subs is not None:
             self.robot_subs.want(robot_id, False)
         self.service.drop(robot_id)
+        self._tell(robot_id, False)
 
     def _report(self, snap: Snapshot) -> PoseReport:
         return pose_report(snap, shard=self.instance, epoch=self.shards.epoch(snap.robot_id))

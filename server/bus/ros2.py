@@ -36,6 +36,12 @@ topic                        type                                           dire
 * Liveliness tokens declare one node (``node_name``, namespace ``/``) with a subscription
   or publisher token per topic, so ``ros2 node list`` / ``ros2 topic list`` on the robot
   see it. A robot counts as online while a publisher token of its ``<ns>/odom`` is alive.
+* Shards (``ownership``: the :class:`~server.bus.bridge.BusBridge`): every shard may be
+  configured with the same namespaces; each serves (subscribes, publishes, declares the
+  graph tokens of) only the robots its instance owns, and follows ownership changes on a
+  thread of its own: a robot gained is declared (its filter already started from its last
+  published pose by the bridge), one lost undeclared. Each shard shows as its own node
+  (:func:`node_name_of`).
 
 Samples carry rmw_zenoh's attachment (per-publisher sequence number, source timestamp
 and a 16-byte gid). QoS: subscriptions reliable, volatile, keep-last 10; publishers the
@@ -51,11 +57,12 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -101,6 +108,29 @@ class NamespaceNotServed(KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""
+
+
+class Ownership(Protocol):
+    """Which robots this instance serves, and news of changes (the bus bridge's shards)."""
+
+    def owns(self, robot_id: str) -> bool:
+        """Whether this instance owns ``robot_id`` now (thread-safe)."""
+
+    def add_ownership_listener(self, listener: Callable[[str, bool], None]) -> None:
+        """Call ``listener(robot_id, owned)`` when a robot is gained or lost. It runs
+        under the ownership's lock, on any thread: it must only queue work."""
+
+
+def node_name_of(instance: str | None, configured: str | None = None) -> str:
+    """The ROS node name of a server: ``configured`` if given; else ``beaconloc`` for a
+    server alone (``instance`` None) and ``beaconloc_<instance>`` for a shard, the
+    instance's characters outside ``[A-Za-z0-9_]`` replaced by ``_`` (``s-1`` →
+    ``beaconloc_s_1``)."""
+    if configured:
+        return wire.check_name(configured, "node name")
+    if instance is None:
+        return "beaconloc"
+    return wire.check_name("beaconloc_" + re.sub(r"[^A-Za-z0-9_]", "_", instance), "node name")
 
 
 def robot_id_of(namespace: str) -> str:
@@ -152,6 +182,9 @@ class Ros2Adapter:
         config: namespaces, domain, node name, frames.
         zid: this session's Zenoh id (hex), named in the liveliness tokens.
         clock: the wall clock (Unix s) of the attachments' source timestamps.
+        ownership: with shards, which robots this instance owns (the bus bridge): only
+            those of the namespaces are served, and ownership changes are followed.
+            None: every namespace is served.
     """
 
     def __init__(
@@ -162,6 +195,7 @@ class Ros2Adapter:
         *,
         zid: str,
         clock: Callable[[], float] = time.time,
+        ownership: Ownership | None = None,
     ) -> None:
         self.bus = bus
         self.service = service
@@ -169,7 +203,13 @@ class Ros2Adapter:
         self.clock = clock
         self.zid = zid
         self._decls: list[Closeable] = []
+        self._ownership = ownership
+        self._configured: dict[str, str] = {}
+        """Every namespace configured, robot id → namespace (owned here or not)."""
         self._robots: dict[str, _Robot] = {}
+        """The robots served here now (their namespaces' robots this instance owns)."""
+        self.not_owned = 0
+        """Inbound samples dropped for being of a robot another instance owns."""
         self._by_odom_topic: dict[str, _Robot] = {}
         self._pubs: dict[tuple[str, str], _Endpoint] = {}
         self._entity_ids = iter(range(1, 1 << 62))
@@ -201,6 +241,14 @@ class Ros2Adapter:
         self._tokens_lock = threading.Lock()
         self._shared_tf: list[Closeable] = []  # the one /tf publisher's token, while robots
         self._odom_tokens: dict[str, set[str]] = {}  # alive foreign publishers, by odom topic
+        self._moves: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._mover: threading.Thread | None = None
+        if ownership is not None:  # before the namespaces: no gain between check and hook
+            ownership.add_ownership_listener(self._on_ownership)
+            self._mover = threading.Thread(
+                target=self._follow_ownership, name="beaconloc-ros2-ownership", daemon=True
+            )
+            self._mover.start()
         for namespace in config.namespaces:
             self.add_namespace(namespace)
         self._decls.append(
@@ -216,6 +264,8 @@ class Ros2Adapter:
     def add_namespace(self, namespace: str) -> str:
         """Start serving the robot of ``namespace``: declare its subscriptions and its
         publishers' graph tokens (and the shared ``/tf`` publisher with the first robot).
+        With shards, only if this instance owns the robot; otherwise the namespace is
+        kept, and served once the robot comes here.
 
         Args:
             namespace: a ROS namespace, e.g. ``/robot1`` or ``fleet/r1/`` (normalized by
@@ -227,47 +277,32 @@ class Ros2Adapter:
             already or another namespace has the same robot id.
         """
         ns = wire.check_robot_namespace(namespace)
-        robot = _Robot(robot_id_of(ns), ns)
+        rid = robot_id_of(ns)
         with self._ns_lock:
             if self._closed:
                 raise RuntimeError("the ROS 2 adapter is closed")
-            if robot.id in self._robots:
-                served = self._robots[robot.id].namespace
+            if rid in self._configured:
+                served = self._configured[rid]
                 raise NamespaceConflict(
                     f"namespace {ns!r} is served already"
                     if served == ns
-                    else f"namespace {ns!r}: robot {robot.id!r} is served already as {served!r}"
+                    else f"namespace {ns!r}: robot {rid!r} is served already as {served!r}"
                 )
-            if len(self._robots) >= self.config.max_namespaces:
+            if len(self._configured) >= self.config.max_namespaces:
                 raise NamespaceConflict(
                     f"namespace {ns!r}: {self.config.max_namespaces} namespaces are served "
                     "already (the most this adapter serves)"
                 )
-            cfg = self.config
-            try:
-                for topic, (type_name, handler) in self._handlers.items():
-                    self._subscribe(robot, topic, type_name, handler)
-                self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, PUB_QOS)
-                self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PUB_QOS)
-                if not cfg.tf_topic.startswith("/"):  # a relative tf topic: one per robot
-                    self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
-                elif not self._shared_tf:
-                    # one /tf publisher for every robot (one publisher per topic and node)
-                    self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS, shared=True)
-            except Exception:
-                robot.removed = True
-                self._undeclare(robot.decls)
-                raise
-            odom_topic = wire.fully_qualified(ns, "odom")
-            with self._tokens_lock, robot.lock:
-                robot.odom_publishers = set(self._odom_tokens.get(odom_topic, ()))
-                self._robots[robot.id] = robot
-                self._by_odom_topic[odom_topic] = robot
-                online = bool(robot.odom_publishers)
-        if online:  # its driver was up before it was added
-            self.service.robot_liveliness(robot.id, True)
-        log.info("ROS 2: serving %s (robot %s)", ns, robot.id)
-        return robot.id
+            if self._owns(rid):
+                self._activate(ns, rid)
+            self._configured[rid] = ns
+        log.info(
+            "ROS 2: serving %s (robot %s)%s",
+            ns,
+            rid,
+            "" if rid in self._robots else " once this instance owns it",
+        )
+        return rid
 
     def remove_namespace(self, namespace: str) -> str:
         """Stop serving the robot of ``namespace``: undeclare its subscriptions and its
@@ -284,22 +319,10 @@ class Ros2Adapter:
         ns = wire.check_robot_namespace(namespace)
         rid = robot_id_of(ns)
         with self._ns_lock:
-            robot = self._robots.get(rid)
-            if robot is None or robot.namespace != ns:
+            if self._configured.get(rid) != ns:
                 raise NamespaceNotServed(f"namespace {ns!r} is not served")
-            with self._tokens_lock:
-                del self._robots[rid]
-                self._by_odom_topic.pop(wire.fully_qualified(ns, "odom"), None)
-            with robot.lock:
-                robot.removed = True
-                was_online = bool(robot.odom_publishers)
-                robot.odom_publishers.clear()
-            for k in [k for k in self._pubs if k[0] == rid]:
-                del self._pubs[k]
-            self._undeclare(robot.decls)
-            if not self._robots and self._shared_tf:
-                self._pubs.pop(("*", self.config.tf_topic), None)
-                self._undeclare(self._shared_tf)
+            del self._configured[rid]
+            was_online = self._deactivate(rid)
         if was_online:
             self.service.robot_liveliness(rid, False)
         log.info("ROS 2: no longer serving %s (robot %s)", ns, rid)
@@ -307,9 +330,109 @@ class Ros2Adapter:
 
     @property
     def namespaces(self) -> dict[str, str]:
-        """The namespaces served, ``{namespace: robot id}``, in the order they were added."""
+        """The namespaces configured, ``{namespace: robot id}``, in the order they were
+        added (with shards: every shard's, served here or by another)."""
+        with self._ns_lock:
+            return {ns: rid for rid, ns in self._configured.items()}
+
+    @property
+    def served(self) -> dict[str, str]:
+        """The namespaces served here now, ``{namespace: robot id}`` (alone: all of them;
+        with shards: those whose robots this instance owns)."""
         with self._tokens_lock:
             return {r.namespace: r.id for r in self._robots.values()}
+
+    def _owns(self, robot_id: str) -> bool:
+        return self._ownership is None or self._ownership.owns(robot_id)
+
+    def _activate(self, ns: str, rid: str) -> None:
+        """Declare the robot's subscriptions and publishers (under ``_ns_lock``)."""
+        robot = _Robot(rid, ns)
+        cfg = self.config
+        try:
+            for topic, (type_name, handler) in self._handlers.items():
+                self._subscribe(robot, topic, type_name, handler)
+            self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, PUB_QOS)
+            self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PUB_QOS)
+            if not cfg.tf_topic.startswith("/"):  # a relative tf topic: one per robot
+                self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
+            elif not self._shared_tf:
+                # one /tf publisher for every robot (one publisher per topic and node)
+                self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS, shared=True)
+        except Exception:
+            robot.removed = True
+            for k in [k for k in self._pubs if k[0] == rid]:
+                del self._pubs[k]
+            self._undeclare(robot.decls)
+            if not self._robots and self._shared_tf:
+                self._pubs.pop(("*", self.config.tf_topic), None)
+                self._undeclare(self._shared_tf)
+            raise
+        odom_topic = wire.fully_qualified(ns, "odom")
+        with self._tokens_lock, robot.lock:
+            robot.odom_publishers = set(self._odom_tokens.get(odom_topic, ()))
+            self._robots[rid] = robot
+            self._by_odom_topic[odom_topic] = robot
+            online = bool(robot.odom_publishers)
+        if online:  # its driver was up before it was added (or came here)
+            self.service.robot_liveliness(rid, True)
+
+    def _deactivate(self, rid: str) -> bool:
+        """Undeclare the robot's subscriptions and publishers if it is served here (under
+        ``_ns_lock``); whether its odometry publisher had made it online."""
+        with self._tokens_lock:
+            robot = self._robots.pop(rid, None)
+            if robot is None:
+                return False
+            self._by_odom_topic.pop(wire.fully_qualified(robot.namespace, "odom"), None)
+        with robot.lock:
+            robot.removed = True
+            was_online = bool(robot.odom_publishers)
+            robot.odom_publishers.clear()
+        for k in [k for k in self._pubs if k[0] == rid]:
+            del self._pubs[k]
+        self._undeclare(robot.decls)
+        if not self._robots and self._shared_tf:
+            self._pubs.pop(("*", self.config.tf_topic), None)
+            self._undeclare(self._shared_tf)
+        return was_online
+
+    # ------------------------------------------------------------------ shards
+    def _on_ownership(self, robot_id: str, owned: bool) -> None:
+        # under the shards' lock: only queue (the thread reads the ownership itself)
+        if not self._closed:
+            self._moves.put(robot_id)
+
+    def _follow_ownership(self) -> None:
+        """Bring each robot whose ownership changed to its current state: declared if
+        it is configured and owned here, undeclared otherwise."""
+        while True:
+            rid = self._moves.get()
+            if rid is None:
+                return
+            try:
+                with self._ns_lock:
+                    if self._closed:
+                        return
+                    ns = self._configured.get(rid)
+                    owned = ns is not None and self._owns(rid)
+                    if ns is not None and owned and rid not in self._robots:
+                        self._activate(ns, rid)
+                        log.info("ROS 2: robot %s came here; serving %s", rid, ns)
+                    elif not owned and rid in self._robots:
+                        # the bridge dropped its session: no offline news for the service
+                        self._deactivate(rid)
+                        log.info("ROS 2: robot %s moved to another instance", rid)
+            except Exception:  # a closed bus, say: the robot stays as it was
+                log.exception("following the ownership of %s failed", rid)
+
+    def settled(self) -> bool:
+        """Whether every configured namespace is served exactly when its robot is owned
+        here (no ownership change waits to be applied)."""
+        with self._ns_lock:
+            return all(
+                (rid in self._robots) == self._owns(rid) for rid in self._configured
+            ) and all(rid in self._configured for rid in self._robots)
 
     def _undeclare(self, decls: list[Closeable]) -> None:
         """Close ``decls`` (data declarations first, tokens last) and empty the list."""
@@ -355,6 +478,10 @@ class Ros2Adapter:
 
         def on_sample(sample: Sample) -> None:
             if self._closed or robot.removed:
+                return
+            if not self._owns(robot.id):  # lost, its undeclaration still queued
+                with self._tokens_lock:
+                    self.not_owned += 1
                 return
             got = sample.key.rsplit("/", 1)[-1]
             if got != expected:
@@ -499,7 +626,7 @@ class Ros2Adapter:
         if self._closed:
             return
         robot = self._robots.get(snap.robot_id)
-        if robot is None:
+        if robot is None or not self._owns(robot.id):
             return
         try:
             self._publish_estimate(robot, snap)
@@ -535,16 +662,20 @@ class Ros2Adapter:
     # ------------------------------------------------------------------ lifecycle
     @property
     def robot_ids(self) -> Sequence[str]:
+        """The robots served here now (with shards: those owned here)."""
         return tuple(self._robots)
 
     def close(self) -> None:
-        """Undeclare everything (tokens last) and stop the initial-pose thread."""
+        """Undeclare everything (tokens last) and stop the adapter's threads."""
         if self._closed:
             return
         self._closed = True
         with contextlib.suppress(queue.Full):
             self._initial.put_nowait(None)
+        self._moves.put(None)
         self._thread.join(5)
+        if self._mover is not None:
+            self._mover.join(5)
         with self._ns_lock:
             decls = [d for r in self._robots.values() for d in r.decls]
             decls += self._shared_tf + self._decls
