@@ -47,9 +47,10 @@ Samples carry rmw_zenoh's attachment (per-publisher sequence number, source time
 and a 16-byte gid). QoS: subscriptions reliable, volatile, keep-last 10; publishers the
 same, ``/tf`` keep-last 100 (tf2's broadcaster's).
 
-(Over 500 lines: the robots' declarations, their runtime add/remove and the inbound and
-outbound handlers share one set of robots, publishers and locks; split across files, the
-lock order that keeps add/remove safe against the bus's threads would be too.)
+(Over 500 lines: the robots' declarations, their runtime add/remove, the following of
+shard ownership and the inbound and outbound handlers share one set of robots, publishers
+and locks; split across files, the lock order that keeps add/remove safe against the
+bus's threads would be too.)
 """
 
 from __future__ import annotations
