@@ -63,7 +63,8 @@ class Driver:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(10)
+        if self._thread.ident is not None:  # started
+            self._thread.join(10)
 
 
 class RosGraph:
@@ -74,7 +75,7 @@ class RosGraph:
         self._lock = threading.Lock()
         self.alive: set[str] = set()
         self.node_of_gid: dict[bytes, str] = {}
-        self.poses: dict[str, list[tuple[str, float, Any]]] = {ns: [] for ns in namespaces}
+        self.poses: dict[str, list[tuple[bytes, float, Any]]] = {ns: [] for ns in namespaces}
         self._decls = [bus.watch_liveliness(wire.domain_tokens(0), self._on_token)]
         for ns in namespaces:
             self._decls.append(
@@ -98,8 +99,7 @@ class RosGraph:
         gid = wire.Attachment.decode(s.attachment or b"").gid
         msg = cdr.decode(s.payload, it.POSE_WITH_COVARIANCE_STAMPED)
         with self._lock:
-            node = self.node_of_gid.get(gid, "?")
-            self.poses[ns].append((node, time.monotonic(), msg))
+            self.poses[ns].append((gid, time.monotonic(), msg))
 
     def nodes(self) -> list[str]:
         """The node names alive, sorted."""
@@ -118,8 +118,11 @@ class RosGraph:
         return out
 
     def of(self, ns: str) -> list[tuple[str, float, Any]]:
+        """``ns``'s ``amcl_pose`` messages so far, ``(sender's node name, received at,
+        message)`` (the node by the gid's token, which may come after the first sample;
+        "?" if none has come yet)."""
         with self._lock:
-            return list(self.poses[ns])
+            return [(self.node_of_gid.get(g, "?"), at, m) for g, at, m in self.poses[ns]]
 
     def close(self) -> None:
         for d in self._decls:

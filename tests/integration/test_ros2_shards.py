@@ -48,12 +48,24 @@ def test_each_shard_serves_its_ros_robots_and_the_other_takes_them_over(
     worlds = {r: simulate(SimConfig(n_steps=1500), seed) for seed, r in enumerate(fleet.robots)}
     robots = [RosRobot(bus, worlds[r], ns=ns) for r, ns in spaces.items()]
     tokens = [odom_token(bus, ns, i + 1) for i, ns in enumerate(spaces.values())]
-    driver = Driver(robots, rate=10.0).start()
 
     def logs() -> str:
         return "\n".join(f"{n}: {stack.log(n)}" for n in fleet.names)
 
+    def served_by(r: str, name: str) -> bool:
+        ends = graph.endpoint_nodes(spaces[r])
+        mine = {t.rsplit("/", 1)[1] for t, nodes in ends.items() if nodes == {node[name]}}
+        return mine == TOPICS and len(ends) == len(TOPICS)
+
+    driver = Driver(robots, rate=10.0)
     try:
+        # both shards up and settled: each robot's topics declared by its owner alone
+        wait_for(
+            lambda: all(served_by(r, owner_of[r]) for r in fleet.robots),
+            WAIT_S,
+            lambda: f"every robot served by its owner in the graph: {logs()}",
+        )
+        driver.start()
         wait_for(
             lambda: all(len(graph.of(ns)) >= 40 for ns in spaces.values()),
             3 * WAIT_S,
@@ -63,9 +75,7 @@ def test_each_shard_serves_its_ros_robots_and_the_other_takes_them_over(
         assert graph.nodes() == sorted(node.values())
         for r, ns in spaces.items():  # served by its owner only, in data and in the graph
             assert {n for n, _, _ in graph.of(ns)} == {node[owner_of[r]]}, r
-            ends = graph.endpoint_nodes(ns)
-            assert {t.rsplit("/", 1)[1] for t in ends} == TOPICS, (r, ends)
-            assert all(nodes == {node[owner_of[r]]} for nodes in ends.values()), (r, ends)
+            assert served_by(r, owner_of[r]), (r, graph.endpoint_nodes(ns))
         for name in fleet.names:  # every shard lists every namespace; robots: its own
             listing = http("GET", f"{fleet.api(name)}/ros2/namespaces")[1]
             assert [x["namespace"] for x in listing["items"]] == list(spaces.values())
@@ -100,11 +110,7 @@ def test_each_shard_serves_its_ros_robots_and_the_other_takes_them_over(
         wait_for(
             lambda: (
                 graph.nodes() == [node[survivor]]
-                and all(
-                    graph.endpoint_nodes(spaces[r]).keys() >= {f"{spaces[r]}/{t}" for t in TOPICS}
-                    and all(n == {node[survivor]} for n in graph.endpoint_nodes(spaces[r]).values())
-                    for r in fleet.robots
-                )
+                and all(served_by(r, survivor) for r in fleet.robots)
             ),
             WAIT_S,
             lambda: f"the graph has {survivor}'s node alone: {graph.nodes()}",
