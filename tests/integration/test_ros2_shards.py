@@ -7,6 +7,8 @@ near their last published pose."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -83,6 +85,7 @@ def test_each_shard_serves_its_ros_robots_and_the_other_takes_them_over(
             robots_of = http("GET", f"{fleet.api(name)}/robots")[1]["items"]
             assert sorted(x["robot_id"] for x in robots_of) == fleet.owned_by(name)
 
+        stopped_at = time.monotonic()
         if stop == "kill":
             fleet.kill(victim)
         else:
@@ -107,6 +110,8 @@ def test_each_shard_serves_its_ros_robots_and_the_other_takes_them_over(
             # started from the published pose, not a global re-spread: near where it was
             gap = float(np.hypot(*(xy(first) - xy(last))))
             assert gap < 1.0, (r, gap, logs())
+        back = max(p[1] for r in moved for p in from_survivor(r)[:1]) - stopped_at
+        print(f"{stop}: {len(moved)} ROS robots' amcl_pose from {survivor} after {back:.2f} s")
         wait_for(
             lambda: (
                 graph.nodes() == [node[survivor]]
