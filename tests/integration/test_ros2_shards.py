@@ -82,8 +82,10 @@ def test_each_shard_serves_its_ros_robots_and_the_other_takes_them_over(
             listing = http("GET", f"{fleet.api(name)}/ros2/namespaces")[1]
             assert [x["namespace"] for x in listing["items"]] == list(spaces.values())
             assert listing["node_name"] == node[name]
-            robots_of = http("GET", f"{fleet.api(name)}/robots")[1]["items"]
-            assert sorted(x["robot_id"] for x in robots_of) == fleet.owned_by(name)
+            robots_of = http("GET", f"{fleet.api(name)}/robots")[1]["items"]  # the whole fleet
+            assert sorted(x["robot_id"] for x in robots_of) == sorted(spaces)
+            mine = sorted(x["robot_id"] for x in robots_of if x["shard"] == name)
+            assert mine == fleet.owned_by(name)
 
         stopped_at = time.monotonic()
         if stop == "kill":
