@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     import uvicorn
 
     from server.bus.bridge import BusBridge
+    from server.bus.map_events import MapEvents
     from server.bus.ros2 import Ros2Adapter
     from server.bus.zenoh_bus import ZenohBus
     from server.service.service import LocalizationService
@@ -53,6 +54,7 @@ class BusHolder:
         self.on_connect = on_connect
         self.bus: ZenohBus | None = None
         self.bridge: BusBridge | None = None
+        self.map_events: MapEvents | None = None
         self.ros2: Ros2Adapter | None = None
         self.error: str | None = None
         self.ros2_error: str | None = None
@@ -62,6 +64,7 @@ class BusHolder:
 
     def _open(self) -> None:
         from server.bus.bridge import BusBridge
+        from server.bus.map_events import MapEvents
         from server.bus.zenoh_bus import TlsFiles, ZenohBus
         from server.protocol.keys import Keys
 
@@ -92,6 +95,13 @@ class BusHolder:
             instance=self.settings.instance,
             cluster=self.settings.cluster,
             per_robot=self.settings.shard_subscriptions == "per_robot",
+        )
+        self.map_events = MapEvents(  # map writes announced to, and applied from, the cluster
+            bus,
+            self.service.catalogue,
+            keys=Keys(self.settings.key_prefix),
+            cluster=self.settings.cluster,
+            instance=self.settings.instance,
         )
         if ros2_enabled(st):  # ROS 2 robots (rmw_zenoh) on the same bus
             try:
@@ -126,6 +136,8 @@ class BusHolder:
         self._closed.set()
         if self.ros2 is not None:
             self.ros2.close()
+        if self.map_events is not None:
+            self.map_events.close()
         if self.bridge is not None:
             self.bridge.close()
         if self.bus is not None:

@@ -17,6 +17,8 @@ key                                   direction                  payload (``mess
 ``<prefix>/cluster/<c>/<instance>``   liveliness token; also a   (none; the queryable
                                       queryable (membership)     replies with an empty
                                                                  sample on its own key)
+``<prefix>/cluster/<c>/events/maps``  server → the cluster's     :class:`~server.protocol.
+                                      other instances            map_events.MapChanged`
 ====================================  =========================  ==========================
 
 Cluster ids follow the id rule too; the instances holding a ``cluster/<c>/*`` token are
@@ -78,6 +80,11 @@ class Keys:
     def cluster_members(self, cluster: str) -> str:
         """Key expression matching every member of ``cluster``."""
         return f"{self.prefix}/cluster/{check_id(cluster, 'cluster id')}/*"
+
+    def cluster_map_events(self, cluster: str) -> str:
+        """The key of ``cluster``'s map change announcements (two chunks after the cluster
+        id, so that it never matches a member key ``cluster/<c>/*``)."""
+        return f"{self.prefix}/cluster/{check_id(cluster, 'cluster id')}/events/maps"
 
     def parse_cluster_member(self, cluster: str, key: str) -> str | None:
         """The instance of a membership key of ``cluster`` under this prefix, or None."""

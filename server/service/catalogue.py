@@ -9,6 +9,12 @@ stored records that break today's bounds (reported, and kept out of the filters)
 It is handed callables for what only the service knows (who uses a map, pushing a model
 to the workers, unbinding a deleted map's robots), not the service. The REST API and the
 viewer read maps, beacons and landmarks through the public methods here.
+
+Several instances on one store (:mod:`server.bus.map_events`): every committed write is
+handed to the write hooks (:meth:`MapCatalogue.add_write_hook`) with the map's new
+revision, and a write made by another instance is applied here by :meth:`MapCatalogue.reload`,
+exactly as a local one: re-read from the store, pushed to the filters on the map, or
+handled as a deletion. The catalogue itself knows no bus.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from server.protocol import bounds
+from server.protocol.map_events import MapChangeKind
 from server.service.maps import MapModel
 from server.store.base import (
     BeaconRecord,
@@ -29,6 +36,7 @@ from server.store.base import (
     MapRecord,
     NotFound,
     Store,
+    StoreError,
     check_room,
     record_problem,
 )
@@ -75,6 +83,15 @@ class MapInfo:
 MapUsers = Callable[[str], tuple[list[str], list[str]]]
 """``users(map_id)`` → ``(robots localizing on it, robots whose mapping session builds it)``."""
 
+WriteHook = Callable[[str, int, MapChangeKind], None]
+"""``hook(map_id, revision, kind)``: called after a write to the map committed; ``revision``
+is the map's store revision after it (0 for ``map_deleted``). Runs on the writer's thread:
+it must return quickly and not raise (an exception is logged, the write stands)."""
+
+ReloadOutcome = Literal["applied", "deleted", "current", "unused"]
+"""What :meth:`MapCatalogue.reload` did: pushed a newer revision to the filters, handled a
+deletion, found this instance already current, or found nothing here using the map."""
+
 
 class MapCatalogue:
     """The stored maps as the service and its API see them.
@@ -108,6 +125,7 @@ class MapCatalogue:
         self._robot_maps: dict[str, str] = {}
         self._invalid_stored: dict[str, int] = {}
         self._reported: set[StoredProblem] = set()
+        self._write_hooks: list[WriteHook] = []
 
     # ------------------------------------------------------------------ which map
     def default_map(self) -> str | None:
@@ -250,17 +268,96 @@ class MapCatalogue:
         with self._lock:
             return sum(n for m, n in self._invalid_stored.items() if m in self._models)
 
-    def map_changed(self, map_id: str) -> None:
-        """Push the stored map's new revision to every running filter on it, at once."""
+    def map_changed(self, map_id: str) -> int | None:
+        """Push the stored map's new revision to every running filter on it, at once;
+        returns that revision (None if the map is gone meanwhile)."""
         try:
             model = self.map_model(map_id)
         except NotFound:
-            return
+            return None
         self._changed(model)
+        return model.revision
+
+    # ------------------------------------------------------------------ other writers
+    def add_write_hook(self, hook: WriteHook) -> Callable[[], None]:
+        """Call ``hook(map_id, revision, kind)`` after every committed write made through
+        this catalogue (:data:`WriteHook`); returns the function that removes it."""
+        with self._lock:
+            self._write_hooks.append(hook)
+
+        def remove() -> None:
+            with self._lock:
+                if hook in self._write_hooks:
+                    self._write_hooks.remove(hook)
+
+        return remove
+
+    def _written(self, map_id: str, revision: int | None, kind: MapChangeKind) -> None:
+        with self._lock:
+            hooks = list(self._write_hooks)
+        if not hooks:
+            return
+        try:
+            if revision is None:
+                revision = 0 if kind == "map_deleted" else self.store.revision(map_id)
+        except (NotFound, StoreError):  # deleted meanwhile, or the store is away: the
+            return  # next write, or the other instances' periodic check, catches up
+        for hook in hooks:
+            try:
+                hook(map_id, revision, kind)
+            except Exception:
+                log.exception("the write hook failed for map %s", map_id)
+
+    def known_maps(self) -> dict[str, int]:
+        """The maps this instance holds a model of or has robots assigned to → the revision
+        of the model held (-1: none held)."""
+        with self._lock:
+            out = {m: -1 for m in self._robot_maps.values()}
+            out.update({m: model.revision for m, model in self._models.items()})
+        return out
+
+    def reload(self, map_id: str) -> ReloadOutcome:
+        """Apply a write that another instance made to ``map_id``, as a local write is
+        applied: re-read the map's revision from the store; a newer one is pushed to every
+        filter on the map (:meth:`map_changed`); a map gone from the store is handled as a
+        forced local delete (its robots unbound, its mapping sessions cancelled).
+
+        Args:
+            map_id: the map written elsewhere (a valid id).
+
+        Returns:
+            :data:`ReloadOutcome`. Raises ``StoreError`` if the store does not answer.
+        """
+        with self._lock:
+            cached = self._models.get(map_id)
+            assigned = map_id in self._robot_maps.values()
+        robots, mappers = self._users(map_id)
+        if cached is None and not assigned and not robots and not mappers:
+            return "unused"  # nothing here holds it; the next read goes to the store
+        try:
+            revision = self.store.revision(map_id)
+        except NotFound:
+            unbound = self._forget(map_id)
+            log.warning("map %s deleted by another instance; robots %s unbound", map_id, unbound)
+            return "deleted"
+        if cached is not None and cached.revision >= revision:
+            return "current"
+        self.map_changed(map_id)
+        return "applied"
+
+    def _forget(self, map_id: str) -> list[str]:
+        """A deleted map: drop its model and assignments, unbind its users."""
+        with self._lock:
+            self._models.pop(map_id, None)
+            for rid in [r for r, m in self._robot_maps.items() if m == map_id]:
+                del self._robot_maps[rid]
+        return self._deleted(map_id)
 
     # ------------------------------------------------------------------ writes
     def create_map(self, record: MapRecord, landmarks: Sequence[LandmarkRecord] = ()) -> MapRecord:
-        return self.store.create_map(record, landmarks)  # one transaction: all or nothing
+        out = self.store.create_map(record, landmarks)  # one transaction: all or nothing
+        self._written(out.id, None, "map_created")
+        return out
 
     def ensure_map(self, map_id: str, name: str) -> bool:
         """Whether ``map_id`` existed; if not, it is created empty, named ``name``."""
@@ -269,6 +366,7 @@ class MapCatalogue:
             return True
         except NotFound:
             self.store.create_map(MapRecord(id=map_id, name=name))
+            self._written(map_id, None, "map_created")
             return False
 
     def create_beacon(self, map_id: str, record: BeaconRecord) -> BeaconRecord:
@@ -276,7 +374,7 @@ class MapCatalogue:
         within the map's declared room plus its margin (``InvalidRecord`` if not)."""
         self._check_beacon_in_room(map_id, record.x, record.y)
         out = self.store.create_beacon(map_id, record)
-        self.map_changed(map_id)
+        self._written(map_id, self.map_changed(map_id), "beacon_created")
         return out
 
     def update_beacon(self, map_id: str, beacon_id: str, **changes: object) -> BeaconRecord:
@@ -287,7 +385,7 @@ class MapCatalogue:
             if isinstance(x, int | float) and isinstance(y, int | float):  # else the store says
                 self._check_beacon_in_room(map_id, float(x), float(y))
         out = self.store.update_beacon(map_id, beacon_id, **changes)
-        self.map_changed(map_id)
+        self._written(map_id, self.map_changed(map_id), "beacon_updated")
         return out
 
     def _check_beacon_in_room(self, map_id: str, x: float, y: float) -> None:
@@ -300,12 +398,12 @@ class MapCatalogue:
 
     def delete_beacon(self, map_id: str, beacon_id: str) -> None:
         self.store.delete_beacon(map_id, beacon_id)
-        self.map_changed(map_id)
+        self._written(map_id, self.map_changed(map_id), "beacon_deleted")
 
     def replace_landmarks(self, map_id: str, landmarks: Sequence[LandmarkRecord]) -> int:
         """Store ``landmarks`` in place of the map's; returns how many were stored."""
         n = self.store.replace_landmarks(map_id, landmarks)
-        self.map_changed(map_id)
+        self._written(map_id, self.map_changed(map_id), "landmarks_replaced")
         return n
 
     def map_users(self, map_id: str) -> tuple[list[str], list[str]]:
@@ -325,11 +423,8 @@ class MapCatalogue:
             self.store.get_map(map_id)  # an unknown map is a 404, not a conflict
             raise Conflict(_in_use(map_id, robots, mappers))
         self.store.delete_map(map_id)
-        with self._lock:
-            self._models.pop(map_id, None)
-            for rid in [r for r, m in self._robot_maps.items() if m == map_id]:
-                del self._robot_maps[rid]
-        unbound = self._deleted(map_id)
+        unbound = self._forget(map_id)
+        self._written(map_id, 0, "map_deleted")
         if unbound:
             log.warning("map %s deleted (forced); robots %s unbound", map_id, unbound)
         return unbound
