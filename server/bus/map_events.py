@@ -179,7 +179,9 @@ class MapEvents:
                 first = self.counts.malformed == 1
             if first:
                 log.warning(
-                    "malformed map announcement on %s (ignored; later ones are only counted): %s",
+                    "instance %s: malformed map announcement on %s (ignored; later ones are "
+                    "only counted): %s",
+                    self.instance,
                     sample.key[:200],
                     err,
                 )
