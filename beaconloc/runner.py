@@ -120,6 +120,12 @@ class BusHolder:
     def connected(self) -> bool:
         return self.bridge is not None
 
+    def metrics(self) -> dict[str, float]:
+        """The map events' counters for ``/metrics`` (``beaconloc_map_events_<name>``)."""
+        events = self.map_events
+        counts = {} if events is None else events.counts.as_dict()
+        return {f"map_events_{name}": float(n) for name, n in counts.items()}
+
     def ros2_adapter(self) -> Ros2Adapter | str:
         """The ROS 2 adapter, or why there is none (for the REST routes' 409)."""
         from server.api.ros2 import ADAPTER_OFF
@@ -247,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
     app = create_app(
         service,
         bus_connected=lambda: holder.connected,
+        extra_metrics=holder.metrics,
         api_token=token,
         protect_reads=settings.protect_reads,
         cors_origins=settings.cors_origins,
