@@ -240,6 +240,20 @@ def test_a_missed_announcement_is_caught_up_by_the_periodic_resync(
         assert b.events.counts.resyncs >= 2 and b.events.counts.received == 0
 
 
+def test_a_model_rebuilt_for_a_reader_does_not_hide_a_change_from_the_filters(
+    pair: Pair,
+) -> None:
+    b = pair.b
+    start_robot(b, "rb")
+    pair.store.create_beacon("paper", beacon("seen_by_viewer"))  # announced late, below
+    rev = pair.store.revision("paper")
+    assert b.service.map_model("paper").revision == rev  # the viewer's read rebuilds it
+    assert "seen_by_viewer" not in b.session_map("rb").beacons.ids  # nobody pushed it
+    forge(pair.hub_bus, "paper", rev)
+    wait_for(lambda: "seen_by_viewer" in b.session_map("rb").beacons.ids, what="the push")
+    assert b.events.counts.applied == 1 and b.events.counts.stale == 0
+
+
 def test_a_member_appearing_triggers_a_resync(pair: Pair) -> None:
     b = pair.b
     start_robot(b, "rb")

@@ -13,8 +13,9 @@ it as a local write is applied. The payload is never trusted beyond "map X chang
 
 - its own announcements (``origin`` is this instance) and those naming another cluster
   are ignored;
-- a revision no newer than the model held here is *stale* and skipped without a store
-  query (but a ``map_deleted``, which carries no revision, always asks the store);
+- a revision no newer than what every filter here has (:meth:`MapCatalogue.known_maps`)
+  is *stale* and skipped without a store query (but a ``map_deleted``, which carries no
+  revision, always asks the store);
 - a forged announcement costs at most one cheap store query (``revision(map_id)``):
   if the store disagrees, nothing changes;
 - a malformed one is counted (:attr:`MapEventCounts.malformed`) and logged once.
@@ -79,6 +80,7 @@ class MapEventCounts:
     current: int = 0
     unused: int = 0
     store_errors: int = 0
+    errors: int = 0
     resyncs: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -250,8 +252,8 @@ class MapEvents:
             self.counts.store_errors += 1
             log.warning("map %s not re-read (the next resync retries): %s", map_id, err)
             return
-        except Exception:
-            self.counts.store_errors += 1
+        except Exception:  # e.g. a worker that did not take the new model in time
+            self.counts.errors += 1
             log.exception("applying the change of map %s failed", map_id)
             return
         setattr(self.counts, outcome, getattr(self.counts, outcome) + 1)

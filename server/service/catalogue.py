@@ -126,6 +126,12 @@ class MapCatalogue:
         self._invalid_stored: dict[str, int] = {}
         self._reported: set[StoredProblem] = set()
         self._write_hooks: list[WriteHook] = []
+        self._push_lock = threading.Lock()
+        self._floor: dict[str, int] = {}
+        """Map → a revision every filter on it has at least: the first model built, then
+        each revision pushed (a model rebuilt for a reader, e.g. the viewer, does not
+        raise it: the filters were not given that one)."""
+        """Held while reading a map's newest model and pushing it (:meth:`map_changed`)."""
 
     # ------------------------------------------------------------------ which map
     def default_map(self) -> str | None:
@@ -231,7 +237,11 @@ class MapCatalogue:
             ],
         )
         with self._lock:
+            held = self._models.get(map_id)
+            if held is not None and held.revision > revision:
+                return held  # a newer one was built meanwhile (a concurrent write)
             self._models[map_id] = model
+            self._floor.setdefault(map_id, revision)
         return model
 
     def _report_stored(self, map_id: str, problems: list[StoredProblem]) -> None:
@@ -270,12 +280,17 @@ class MapCatalogue:
 
     def map_changed(self, map_id: str) -> int | None:
         """Push the stored map's new revision to every running filter on it, at once;
-        returns that revision (None if the map is gone meanwhile)."""
-        try:
-            model = self.map_model(map_id)
-        except NotFound:
-            return None
-        self._changed(model)
+        returns that revision (None if the map is gone meanwhile). Pushes are serialized,
+        each reading the newest revision, so that the filters receive revisions in order
+        (two writers, or a writer and :meth:`reload`, never leave an older one last)."""
+        with self._push_lock:
+            try:
+                model = self.map_model(map_id)
+            except NotFound:
+                return None
+            self._changed(model)
+            with self._lock:
+                self._floor[map_id] = max(self._floor.get(map_id, 0), model.revision)
         return model.revision
 
     # ------------------------------------------------------------------ other writers
@@ -309,11 +324,11 @@ class MapCatalogue:
                 log.exception("the write hook failed for map %s", map_id)
 
     def known_maps(self) -> dict[str, int]:
-        """The maps this instance holds a model of or has robots assigned to → the revision
-        of the model held (-1: none held)."""
+        """The maps this instance holds a model of or has robots assigned to → a revision
+        that every filter on it has at least (-1: none built yet)."""
         with self._lock:
             out = {m: -1 for m in self._robot_maps.values()}
-            out.update({m: model.revision for m, model in self._models.items()})
+            out.update(self._floor)
         return out
 
     def reload(self, map_id: str) -> ReloadOutcome:
@@ -329,10 +344,10 @@ class MapCatalogue:
             :data:`ReloadOutcome`. Raises ``StoreError`` if the store does not answer.
         """
         with self._lock:
-            cached = self._models.get(map_id)
+            floor = self._floor.get(map_id)
             assigned = map_id in self._robot_maps.values()
         robots, mappers = self._users(map_id)
-        if cached is None and not assigned and not robots and not mappers:
+        if floor is None and not assigned and not robots and not mappers:
             return "unused"  # nothing here holds it; the next read goes to the store
         try:
             revision = self.store.revision(map_id)
@@ -340,7 +355,7 @@ class MapCatalogue:
             unbound = self._forget(map_id)
             log.warning("map %s deleted by another instance; robots %s unbound", map_id, unbound)
             return "deleted"
-        if cached is not None and cached.revision >= revision:
+        if floor is not None and floor >= revision:
             return "current"
         self.map_changed(map_id)
         return "applied"
@@ -349,6 +364,7 @@ class MapCatalogue:
         """A deleted map: drop its model and assignments, unbind its users."""
         with self._lock:
             self._models.pop(map_id, None)
+            self._floor.pop(map_id, None)
             for rid in [r for r, m in self._robot_maps.items() if m == map_id]:
                 del self._robot_maps[rid]
         return self._deleted(map_id)

@@ -21,10 +21,16 @@ from fastapi.testclient import TestClient
 
 from beaconloc.runner import BusHolder
 from server.api.app import create_app
+from server.bus.base import Sample
 from server.bus.router import run_router
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys
-from server.protocol.map_events import MAP_CHANGED_ENCODING, MapChanged, encode_map_changed
+from server.protocol.map_events import (
+    MAP_CHANGED_ENCODING,
+    MapChanged,
+    decode_map_changed,
+    encode_map_changed,
+)
 from server.protocol.messages import BeaconObservations, Odometry, encode, f64
 from server.protocol.rendezvous import owner
 from server.service.service import LocalizationService, ServiceConfig
@@ -252,17 +258,26 @@ def measure(writes: int = 50) -> None:  # pragma: no cover - a manual tool
         with router() as endpoint, two_instances(pg.new_database(), endpoint) as c:
             events = c.b.holder.map_events
             assert events is not None
-            applied: list[tuple[float, int]] = []
+            applied: list[tuple[float, int, float]] = []
             lock = threading.Condition()
 
             def on_reload(map_id: str, outcome: str) -> None:
                 held = c.b.service.catalogue.known_maps().get(map_id, -1)
                 with lock:
-                    applied.append((time.perf_counter(), held))
+                    applied.append((time.perf_counter(), held, time.time()))
                     lock.notify_all()
 
             events.on_reload = on_reload
-            latency, call = [], []
+            announced: dict[int, float] = {}  # revision → the announcement's wall clock
+
+            def on_announcement(sample: Sample) -> None:
+                msg = decode_map_changed(sample.payload)
+                announced[msg.revision] = msg.t
+
+            sub = c.robot_bus.subscribe(KEYS.cluster_map_events(CLUSTER), on_announcement)
+            latency: list[float] = []
+            call: list[float] = []
+            hop: list[float] = []
             for i in range(writes):
                 t0 = time.perf_counter()
                 got = c.a.rest.patch(
@@ -273,19 +288,30 @@ def measure(writes: int = 50) -> None:  # pragma: no cover - a manual tool
                 rev = c.a.store.revision("hall")
                 end = time.monotonic() + WAIT_S
                 with lock:
-                    while not any(held >= rev for _t, held in applied):
+                    while not any(held >= rev for _t, held, _w in applied):
                         assert time.monotonic() < end, "not applied on b"
                         lock.wait(0.5)
-                    t1 = next(t for t, held in applied if held >= rev)
+                    t1, _held, wall1 = next(a for a in applied if a[1] >= rev)
                     applied.clear()
                 assert c.b.session_map(c.robot).revision >= rev
                 latency.append(t1 - t0)
                 call.append(t_call)
-            ms = np.array(latency) * 1000
+                if rev in announced:
+                    hop.append(wall1 - announced[rev])
+            sub.close()
+
+            def figures(seconds: list[float]) -> str:
+                ms = np.array(seconds) * 1000
+                return (
+                    f"median {np.median(ms):.1f}, p95 {np.percentile(ms, 95):.1f}, "
+                    f"max {ms.max():.1f}"
+                )
+
             print(
-                f"{writes} beacon writes on A's REST → applied on B (ms): median "
-                f"{np.median(ms):.1f}, p95 {np.percentile(ms, 95):.1f}, max {ms.max():.1f}; "
-                f"the REST call alone: median {np.median(call) * 1000:.1f} ms",
+                f"{writes} beacon writes through A's REST, one at a time (ms):\n"
+                f"  request start -> applied on B: {figures(latency)}\n"
+                f"  A's REST call alone:           {figures(call)}\n"
+                f"  announced -> applied on B:     {figures(hop)} ({len(hop)} matched)",
                 flush=True,
             )
     finally:
