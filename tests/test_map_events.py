@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +27,7 @@ from server.protocol.messages import Odometry, encode
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig
 from server.store.base import BeaconRecord, LandmarkRecord, MapRecord, Store
-from tests.support import make_store, wait_for
+from tests.support import WAIT_S, make_store, wait_for
 
 KEYS = Keys()
 CLUSTER = "c1"
@@ -169,10 +170,15 @@ def test_forged_announcements_do_no_harm(pair: Pair) -> None:
     b = pair.b
     start_robot(b, "rb")
     held = b.session_map("rb")
+    c = b.events.counts
+    wait_for(lambda: c.resyncs == 1, what="the resync at the start")
+    before = c.as_dict()
     forge(pair.hub_bus, "paper", 2**62)  # bogus revision: b asks the store, which disagrees
+    wait_for(lambda: c.current == before["current"] + 1, what="the bogus revision")
     forge(pair.hub_bus, "paper", 0, kind="map_deleted")  # the map is still stored
+    wait_for(lambda: c.current == before["current"] + 2, what="the bogus deletion")
     forge(pair.hub_bus, "nosuchmap", 10**9)  # not used here: not even a store query
-    wait_for(lambda: b.events.counts.current + b.events.counts.unused >= 3, what="the forgeries")
+    wait_for(lambda: c.unused == before["unused"] + 1, what="the unknown map")
     assert b.events.counts.applied == 0 and b.events.counts.deleted == 0
     assert b.session_map("rb") is held and b.service.registry.session("rb").unbound is None
     assert "paper" in b.service.catalogue.known_maps()
@@ -317,3 +323,38 @@ def test_the_write_hook_sees_every_catalogue_write_with_its_revision(pair: Pair)
     remove()
     cat.delete_map("m3")
     assert len(seen) == 7
+
+
+def test_queued_announcements_coalesce_per_map_and_overflow_asks_for_a_resync(
+    pair: Pair, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import server.bus.map_events as map_events
+
+    b, hub = pair.b, pair.hub_bus
+    start_robot(b, "rb")
+    c = b.events.counts
+    wait_for(lambda: c.resyncs == 1, what="the resync at the start")
+    monkeypatch.setattr(map_events, "MAX_PENDING", 2)
+    entered, gate = threading.Event(), threading.Event()
+
+    def hold(map_id: str, outcome: str) -> None:
+        entered.set()
+        gate.wait(WAIT_S)
+
+    b.events.on_reload = hold
+    forge(hub, "first", 1)  # b's thread re-reads it, then waits in the listener
+    assert entered.wait(WAIT_S)
+    before = c.as_dict()
+    for rev in (10**6, 10**6 + 2, 10**6 + 1):
+        forge(hub, "paper", rev)  # one queued entry
+    forge(hub, "other1", 5)  # the second
+    forge(hub, "other2", 5)  # over MAX_PENDING: dropped, a resync asked for instead
+    assert c.dropped == before["dropped"] + 1
+    gate.set()
+    # paper re-read once for three announcements (and not again for the resync, which
+    # finds it queued already); other1 not used here
+    wait_for(
+        lambda: (c.current, c.unused) == (before["current"] + 1, before["unused"] + 1),
+        what="the queued re-reads",
+    )
+    assert c.resyncs == before["resyncs"] + 1 and c.applied == before["applied"]

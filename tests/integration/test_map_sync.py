@@ -226,16 +226,13 @@ def test_forged_announcements_do_no_harm(cluster: Cluster) -> None:
     assert events is not None
     held = b.session_map(r)
     before = events.counts.as_dict()
+    c = events.counts
     forge(cluster.robot_bus, "hall", 2**62, "beacon_deleted")  # a bogus revision
+    wait_for(lambda: c.current == before["current"] + 1, what="the bogus revision")
     forge(cluster.robot_bus, "hall", 0, "map_deleted")  # the map is still stored
+    wait_for(lambda: c.current == before["current"] + 2, what="the bogus deletion")
     cluster.robot_bus.publish(KEYS.cluster_map_events(CLUSTER), b"\x93garbage")
-    wait_for(
-        lambda: (
-            events.counts.current >= before["current"] + 2
-            and events.counts.malformed == before["malformed"] + 1
-        ),
-        what="the forgeries looked at",
-    )
+    wait_for(lambda: c.malformed == before["malformed"] + 1, what="the garbage")
     assert events.counts.applied == before["applied"]
     assert events.counts.deleted == before["deleted"] == 0
     assert b.session_map(r) is held and b.service.robot(r).map_id == "hall"
