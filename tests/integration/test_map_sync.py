@@ -221,24 +221,34 @@ def test_a_map_deleted_on_a_disappears_on_b(cluster: Cluster) -> None:
 
 
 def test_forged_announcements_do_no_harm(cluster: Cluster) -> None:
-    b, r = cluster.b, cluster.robot
+    a, b, r = cluster.a, cluster.b, cluster.robot
     events = b.holder.map_events
     assert events is not None
     held = b.session_map(r)
-    before = events.counts.as_dict()
     c = events.counts
+    wait_for(lambda: c.resyncs >= 1, what="the resync at the start")
+    before = c.as_dict()  # (the periodic resync may count more "current" meanwhile)
     forge(cluster.robot_bus, "hall", 2**62, "beacon_deleted")  # a bogus revision
-    wait_for(lambda: c.current == before["current"] + 1, what="the bogus revision")
     forge(cluster.robot_bus, "hall", 0, "map_deleted")  # the map is still stored
-    wait_for(lambda: c.current == before["current"] + 2, what="the bogus deletion")
     cluster.robot_bus.publish(KEYS.cluster_map_events(CLUSTER), b"\x93garbage")
     wait_for(lambda: c.malformed == before["malformed"] + 1, what="the garbage")
-    assert events.counts.applied == before["applied"]
-    assert events.counts.deleted == before["deleted"] == 0
-    assert b.session_map(r) is held and b.service.robot(r).map_id == "hall"
+    wait_for(lambda: c.current >= before["current"] + 1, what="the forgeries looked at")
+    assert b.session_map(r) is held and c.applied == before["applied"]
+    # a real write after them: once b has it, b has handled everything queued before it
+    got = a.rest.post(
+        "/api/v1/maps/hall/beacons",
+        json={"id": "b7", "x": 5.0, "y": 5.0, "radius": 1.5, "kind": "ir"},
+        headers=AUTH,
+    )
+    assert got.status_code == 201, got.text
+    wait_for(lambda: "b7" in b.session_map(r).beacons.ids, what="b7 on b")
+    assert c.deleted == 0 and c.received >= before["received"] + 4
+    assert b.service.robot(r).map_id == "hall" and b.service.robot(r).health != "unbound"
+    used = b.service.robot(r).counters["beacon_detections_used"]
     wait_for(
         lambda: (
-            (cluster.step(["b0"]), b.service.robot(r).counters["beacon_detections_used"])[1] > 3
+            (cluster.step(["b0"]), b.service.robot(r).counters["beacon_detections_used"])[1]
+            > used + 2
         ),
         what="b keeps localizing",
         every=0.1,
