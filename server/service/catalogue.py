@@ -127,11 +127,11 @@ class MapCatalogue:
         self._reported: set[StoredProblem] = set()
         self._write_hooks: list[WriteHook] = []
         self._push_lock = threading.Lock()
+        """Held while reading a map's newest model and pushing it (:meth:`map_changed`)."""
         self._floor: dict[str, int] = {}
         """Map → a revision every filter on it has at least: the first model built, then
         each revision pushed (a model rebuilt for a reader, e.g. the viewer, does not
         raise it: the filters were not given that one)."""
-        """Held while reading a map's newest model and pushing it (:meth:`map_changed`)."""
 
     # ------------------------------------------------------------------ which map
     def default_map(self) -> str | None:
