@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 
     from server.bus.bridge import BusBridge
     from server.bus.forward import BusFleet
+    from server.bus.map_events import MapEvents
     from server.bus.ros2 import Ros2Adapter
     from server.bus.zenoh_bus import ZenohBus
     from server.service.fleet import FleetHandle
@@ -59,6 +60,7 @@ class BusHolder:
         self.bus: ZenohBus | None = None
         self.bridge: BusBridge | None = None
         self.bus_fleet: BusFleet | None = None
+        self.map_events: MapEvents | None = None
         self.ros2: Ros2Adapter | None = None
         self.error: str | None = None
         self.ros2_error: str | None = None
@@ -70,6 +72,7 @@ class BusHolder:
         from server.api.robots import execute_command
         from server.bus.bridge import BusBridge
         from server.bus.forward import BusFleet
+        from server.bus.map_events import MapEvents
         from server.bus.zenoh_bus import TlsFiles, ZenohBus
         from server.protocol.keys import Keys
 
@@ -111,6 +114,13 @@ class BusHolder:
         )
         if self.fleet is not None:
             self.fleet.attach(self.bus_fleet)
+        self.map_events = MapEvents(  # map writes announced to, and applied from, the cluster
+            bus,
+            self.service.catalogue,
+            keys=Keys(self.settings.key_prefix),
+            cluster=self.settings.cluster,
+            instance=self.settings.instance,
+        )
         if ros2_enabled(st):  # ROS 2 robots (rmw_zenoh) on the same bus
             try:
                 self.ros2 = _ros2_adapter(st, self.service, bus, self.bridge)
@@ -141,8 +151,13 @@ class BusHolder:
         return "the ROS 2 adapter is not running yet: the bus is not connected"
 
     def metrics(self) -> dict[str, float]:
-        """The forwarded-command counters, for ``/metrics`` (none before the bus)."""
-        return {} if self.bus_fleet is None else dict(self.bus_fleet.metrics())
+        """The forwarded-command counters and the map events' counters
+        (``beaconloc_map_events_<name>``), for ``/metrics`` (none before the bus)."""
+        out = {} if self.bus_fleet is None else dict(self.bus_fleet.metrics())
+        events = self.map_events
+        counts = {} if events is None else events.counts.as_dict()
+        out.update({f"map_events_{name}": float(n) for name, n in counts.items()})
+        return out
 
     def close(self) -> None:
         self._closed.set()
@@ -152,6 +167,8 @@ class BusHolder:
             self.bus_fleet.close()
         if self.ros2 is not None:
             self.ros2.close()
+        if self.map_events is not None:
+            self.map_events.close()
         if self.bridge is not None:
             self.bridge.close()
         if self.bus is not None:
@@ -281,13 +298,13 @@ def run(args: argparse.Namespace) -> int:
     app = create_app(
         service,
         bus_connected=lambda: holder.connected,
+        extra_metrics=holder.metrics,
         api_token=token,
         protect_reads=settings.protect_reads,
         cors_origins=settings.cors_origins,
         max_body_bytes=settings.max_body_bytes,
         ros2=holder.ros2_adapter,
         fleet=fleet,
-        extra_metrics=holder.metrics,
     )
     config = uvicorn.Config(
         app,
