@@ -115,6 +115,7 @@ def test_any_instance_answers_any_robot_call(stack: LocalStack) -> None:
         assert reply.status == 422 and "forwarded command" in reply.body["detail"], reply
         metrics = http_text(f"http://127.0.0.1:{fleet.ports[a]}/metrics")
         assert "beaconloc_forwarded_commands_rejected 1" in metrics
+        assert "beaconloc_map_events_" in metrics  # the runner serves both sets of counters
         # The robot is still localized by its owner, nowhere near the forged pose.
         n_now = len(rec.of(rid))
         wait_for(lambda: len(rec.of(rid)) > n_now + 2, WAIT_S, "poses after the forgery")
