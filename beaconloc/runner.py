@@ -253,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from server.api.app import create_app
-    from server.service.fleet import FleetHandle
+    from server.service.fleet import FleetHandle, robots_on
     from server.service.service import LocalizationService, ServiceConfig
     from server.store.base import StoreError
     from server.store.factory import describe_store, open_store
@@ -290,6 +290,8 @@ def run(args: argparse.Namespace) -> int:
     )
     service.start()
     fleet = FleetHandle()  # local until the bus connects
+    # A map in use on another instance is refused a delete without force, as one in use here.
+    service.catalogue.set_users_elsewhere(lambda map_id: robots_on(fleet, map_id))
     viewer = _start_viewer(settings, service, fleet)
     holder = BusHolder(settings, service, None if viewer is None else viewer.connect_bus, fleet)
     token = api_token(settings)

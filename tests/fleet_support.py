@@ -20,6 +20,7 @@ from server.bus.memory import InMemoryBus
 from server.protocol.keys import Keys
 from server.protocol.rendezvous import owner
 from server.protocol.scenario import Scenario
+from server.service.fleet import robots_on
 from server.service.service import LocalizationService, ServiceConfig
 from tests.reliability.support import Robot
 from tests.support import make_store, wait_for
@@ -54,6 +55,8 @@ class Instance:
             timeout_s=0.5,
             retry_s=0.01,
         )
+        fleet = self.fleet
+        self.service.catalogue.set_users_elsewhere(lambda map_id: robots_on(fleet, map_id))
         self.client = TestClient(create_app(self.service, fleet=self.fleet))
         self.robots: dict[str, Robot] = {}
 

@@ -209,3 +209,15 @@ def test_a_lone_app_without_a_directory_answers_as_before(tmp_path, world) -> No
         assert plain.get("/api/v1/robots/r9/pose").status_code == 404
         assert owner("r1", ["solo"]) == "solo"
         plain.close()
+
+
+def test_a_map_in_use_on_another_instance_is_not_deleted_without_force(tmp_path, world) -> None:
+    with instances(tmp_path, world) as (_hub, (a, b)):
+        rid = robot_owned_by(a, MEMBERS)
+        a.feed(rid, 5)  # localizes on 'paper' on a; b sees it in a's pose reports
+        r = b.client.delete("/api/v1/maps/paper")
+        assert r.status_code == 409 and repr(rid) in r.json()["detail"], r.text
+        assert b.client.get("/api/v1/maps/paper").status_code == 200  # nothing deleted
+        assert b.client.delete("/api/v1/maps/no-such-map").status_code == 404
+        r = b.client.delete("/api/v1/maps/paper", params={"force": "true"})
+        assert r.status_code == 204 and b.client.get("/api/v1/maps/paper").status_code == 404

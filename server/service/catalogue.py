@@ -126,6 +126,7 @@ class MapCatalogue:
         self._invalid_stored: dict[str, int] = {}
         self._reported: set[StoredProblem] = set()
         self._write_hooks: list[WriteHook] = []
+        self._users_elsewhere: Callable[[str], list[str]] = lambda _map_id: []
         self._push_lock = threading.Lock()
         """Held while reading a map's newest model and pushing it (:meth:`map_changed`)."""
         self._floor: dict[str, int] = {}
@@ -427,14 +428,23 @@ class MapCatalogue:
         mapping session builds it, each sorted (a cheap read; never waits for a worker)."""
         return self._users(map_id)
 
-    def delete_map(self, map_id: str, *, force: bool = False) -> list[str]:
-        """Delete the map with its landmarks and beacons; returns the robots unbound.
+    def set_users_elsewhere(self, users: Callable[[str], list[str]]) -> None:
+        """Where the robots that localize on a map on *other* instances of the cluster are
+        found (``users(map_id)``, sorted ids; with shards, their pose reports): a delete
+        without ``force`` is refused while there are any, as for this instance's own."""
+        self._users_elsewhere = users
 
-        ``Conflict`` naming its users while robots localize on it or mapping sessions
-        build it, unless ``force``: then, once the store has deleted it, the ``deleted``
-        hook unbinds them. ``NotFound`` for an unknown map.
+    def delete_map(self, map_id: str, *, force: bool = False) -> list[str]:
+        """Delete the map with its landmarks and beacons; returns the robots unbound here.
+
+        ``Conflict`` naming its users while robots localize on it (here or on another
+        instance of the cluster) or mapping sessions build it, unless ``force``: then,
+        once the store has deleted it, the ``deleted`` hook unbinds them (and the other
+        instances theirs, when the deletion reaches them). ``NotFound`` for an unknown map.
         """
         robots, mappers = self.map_users(map_id)
+        if not force:
+            robots = sorted({*robots, *self._users_elsewhere(map_id)})
         if (robots or mappers) and not force:
             self.store.get_map(map_id)  # an unknown map is a 404, not a conflict
             raise Conflict(_in_use(map_id, robots, mappers))

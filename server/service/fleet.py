@@ -136,3 +136,13 @@ class FleetHandle:
 
     def forward(self, robot_id: str, op: str, body: bytes) -> Reply:
         return self._get().forward(robot_id, op, body)
+
+
+def robots_on(fleet: FleetDirectory, map_id: str) -> list[str]:
+    """The robots another instance localizes on ``map_id``, by their newest pose reports
+    (those silent past the directory's forgetting time are not counted), sorted."""
+    return sorted(
+        r
+        for r in fleet.remote_robots()
+        if (rep := fleet.report(r)) is not None and rep.map_id == map_id
+    )
