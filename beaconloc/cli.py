@@ -92,6 +92,13 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "filter CPU per robot-frame: K robots stepped one by one against one batched call",
     ),
+    "worker": (
+        "beaconloc.experiments.bench_worker",
+        "add_arguments",
+        "run",
+        "the service's worker path (decode, session, filter, pose report) per robot-frame, "
+        "batched against unbatched, without the bus",
+    ),
     "service": (
         "beaconloc.experiments.bench_service",
         "add_arguments",

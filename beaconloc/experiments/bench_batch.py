@@ -118,6 +118,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--strategy", default="full", choices=["none", "paper", "full"])
     p.add_argument("--steps", type=int, default=40, help="timed frames per path and repeat")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="instead: where a batched robot-frame's time goes, by phase and kernel",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,6 +130,12 @@ def run(args: argparse.Namespace) -> int:
         print("error: --robots, --particles, --steps and --repeats must be ≥ 1", file=sys.stderr)
         return 2
     pinned = _pin_one_core()
+    if args.profile:
+        from beaconloc.experiments.bench_batch_profile import run_profile
+
+        print(f"bench batch --profile: {args.particles} particles, {args.strategy}, {pinned}")
+        run_profile(args.robots, args.particles, args.strategy, args.steps)
+        return 0
     print(
         f"bench batch: {args.particles} particles, strategy {args.strategy}, 3-7 landmarks in "
         f"view, CPU ms per robot-frame (median of {args.steps} frames × {args.repeats} "
