@@ -149,7 +149,9 @@ def test_a_batched_frame_is_stepped_before_its_robots_next_odometry(
     tmp_path, world, monkeypatch
 ) -> None:
     """The batched twin of test_service's waiting-frame test: a frame deferred to the
-    batch is stepped before the same robot's next odometry moves its particles."""
+    batch is stepped (with the increment before it) before the same robot's next
+    odometry moves its particles, and that increment, which no frame follows, is applied
+    alone when the batch is flushed."""
     import server.service.batching as batching
 
     store = make_store(tmp_path / "db.sqlite", world)
@@ -158,29 +160,34 @@ def test_a_batched_frame_is_stepped_before_its_robots_next_odometry(
     )
     service = LocalizationService(store, cfg, clock=lambda: 5000.0)
     calls: list[str] = []
-    step_batch = batching.step_batch
+    step_batch, predict_batch = batching.step_batch, batching.predict_batch
 
-    def counted(locs, *rest):  # type: ignore[no-untyped-def]
-        calls.append(f"step {len(locs)}")
-        return step_batch(locs, *rest)
+    def counted_step(locs, odometry, *rest):  # type: ignore[no-untyped-def]
+        moving = sum(u is not None for u in odometry)
+        calls.append(f"step {len(locs)}, {moving} moving")
+        return step_batch(locs, odometry, *rest)
 
-    monkeypatch.setattr(batching, "step_batch", counted)
+    def counted_predict(locs, odometry):  # type: ignore[no-untyped-def]
+        calls.append(f"predict {len(locs)}")
+        return predict_batch(locs, odometry)
+
+    monkeypatch.setattr(batching, "step_batch", counted_step)
+    monkeypatch.setattr(batching, "predict_batch", counted_predict)
     service.start()
     try:
         for rid in ("r1", "r2"):
             for topic, payload in payloads(world, rid, 0):
                 service.ingest(rid, topic, payload)
         service.wait_idle()
-        assert calls == ["step 2"]
-        session = service._session("r1")
-        predict = session.localizer.predict
-        session.localizer.predict = lambda u: (calls.append("predict"), predict(u))[1]  # type: ignore[method-assign]
+        assert calls == ["step 2, 2 moving"]
         calls.clear()
         for topic, payload in payloads(world, "r1", 1):  # ready: deferred to the batch
             service.ingest("r1", topic, payload)
         service.ingest("r1", *payloads(world, "r1", 2)[0])  # r1's next odometry
-        service.wait_idle()
-        assert calls == ["predict", "step 1", "predict"]
+        service.wait_idle()  # (a call: the batch is flushed before it)
+        session = service._session("r1")
+        assert calls == ["step 1, 1 moving", "predict 1"]
+        assert session.counters.applied_odometry == 3
         assert service.pose("r1").t == 1000.0 + world.dt  # type: ignore[union-attr]
     finally:
         service.stop()

@@ -2,13 +2,18 @@
 ``batch_window_ms`` of each other, stepped in ONE :func:`server.core.step_batch` call.
 
 A session whose batch is set does not step its filter when a frame is ready: it prepares
-the step's inputs (:class:`StepInputs`) and adds them here. The
-worker flushes the batch once the window since its first frame has passed, before it runs
-any call (control, reads, ``wait_idle``), before a payload of a robot already in the
+the step's inputs (:class:`StepInputs`) and adds them here. Its odometry increments wait
+here too (:meth:`WorkerBatch.add_odometry`): the increment before a frame is that frame's
+step's motion update (``step_batch`` gives a robot's increment and step, taken together,
+exactly what ``Localizer.predict`` then ``Localizer.step`` give), and one that no frame
+follows is applied alone, in one batched motion update, when the batch is flushed. The
+worker flushes the batch once the window since its first entry has passed, before it runs
+any call (control, reads, ``wait_idle``), before a payload of a robot whose frame is in the
 batch, on its hold tick and when it stops; a session flushes it itself before anything
-else touches its filter (odometry, another frame, a new map). So each robot's updates keep
-their time order, and since ``step_batch`` gives each robot bit for bit the result it gets
-stepped alone, a robot's poses do not depend on the batch it was stepped in.
+else touches its filter (another odometry increment, another frame, a new map). So each
+robot's updates keep their time order, and since ``step_batch`` gives each robot bit for
+bit the result it gets stepped alone, a robot's poses do not depend on the batch it was
+stepped in.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from server.core.batch import step_batch
+from server.core.batch import predict_batch, step_batch
 from server.core.localizer import BeaconReadings, LandmarkReadings
+from server.core.types import FloatArray
 
 if TYPE_CHECKING:
     from server.service.session import RobotSession, Snapshot
@@ -40,6 +46,16 @@ class StepInputs:
     now: float
 
 
+@dataclass
+class _Entry:
+    """A session's part of the batch: the odometry increment (3,) that its step starts
+    with (None: none), and the frame's step (None: the increment alone)."""
+
+    session: RobotSession
+    odometry: FloatArray | None = None
+    step: StepInputs | None = None
+
+
 class WorkerBatch:
     """The steps one worker has deferred, flushed together.
 
@@ -54,12 +70,32 @@ class WorkerBatch:
     ) -> None:
         self.window_s = window_s
         self.applied = applied
-        self._items: list[tuple[RobotSession, StepInputs]] = []
-        self._members: set[int] = set()
+        self._entries: dict[int, _Entry] = {}
+        """By ``id(session)``, in the order added."""
         self.opened = 0.0
-        """``time.monotonic()`` when the first step of the current batch was added."""
+        """``time.monotonic()`` when the first entry of the current batch was added."""
         self.batches = 0
+        """Flushes that stepped frames."""
         self.stepped = 0
+        """Frames stepped."""
+        self.moved = 0
+        """Odometry increments applied in a flush (with their frame's step or alone)."""
+
+    def _entry(self, session: RobotSession) -> _Entry:
+        if not self._entries:
+            self.opened = time.monotonic()
+        entry = self._entries.get(id(session))
+        if entry is None:
+            entry = self._entries[id(session)] = _Entry(session)
+        return entry
+
+    def add_odometry(self, session: RobotSession, odometry: FloatArray) -> None:
+        """Defer ``session``'s motion update by ``odometry`` (3,), a finite increment (dx,
+        dy, dθ) in the robot frame of the previous pose, to its next frame's step or the
+        flush (the session settles before adding a second)."""
+        entry = self._entry(session)
+        assert entry.odometry is None and entry.step is None, "settle the session first"
+        entry.odometry = odometry
 
     def add(
         self,
@@ -81,43 +117,57 @@ class WorkerBatch:
             t: the frame's robot time (s).
             now: the service time (Unix s) the frame was released at.
         """
-        inputs = StepInputs(readings=readings, beacons=beacons, t=t, now=now)
-        if not self._items:
-            self.opened = time.monotonic()
-        self._items.append((session, inputs))
-        self._members.add(id(session))
+        entry = self._entry(session)
+        assert entry.step is None, "settle the session first"
+        entry.step = StepInputs(readings=readings, beacons=beacons, t=t, now=now)
 
     def holds(self, session: RobotSession) -> bool:
-        return id(session) in self._members
+        """Whether a frame of ``session`` waits in the batch (an increment alone joins
+        the frame that follows it)."""
+        entry = self._entries.get(id(session))
+        return entry is not None and entry.step is not None
+
+    def involves(self, session: RobotSession) -> bool:
+        """Whether anything of ``session`` (a frame or an increment) waits in the batch."""
+        return id(session) in self._entries
 
     def __len__(self) -> int:
-        return len(self._items)
+        return len(self._entries)
 
     def due(self) -> float:
         """The ``time.monotonic()`` at which the batch must be flushed."""
         return self.opened + self.window_s
 
     def flush(self) -> None:
-        """Step every deferred robot in one ``step_batch`` call and hand the snapshots to
-        ``applied``. If the step fails, the batch's frames are lost (logged)."""
-        items = self._items
-        if not items:
+        """Step every deferred frame in one ``step_batch`` call (each with the increment
+        before it), apply the increments no frame followed in one ``predict_batch`` call,
+        and hand the snapshots to ``applied``. If the step fails, the batch's frames are
+        lost (logged)."""
+        entries = list(self._entries.values())
+        if not entries:
             return
-        self._items = []
-        self._members = set()
+        self._entries = {}
         t0 = time.perf_counter()
+        alone = [e for e in entries if e.step is None]
+        items = [(e.session, e.odometry, e.step) for e in entries if e.step is not None]
         try:
+            if alone:
+                predict_batch([e.session.localizer for e in alone], [e.odometry for e in alone])  # type: ignore[misc]
+                self.moved += len(alone)
+            if not items:
+                return
+            self.moved += sum(u is not None for _, u, _ in items)
             results = step_batch(
-                [s.localizer for s, _ in items],
-                [None] * len(items),
-                [inp.readings for _, inp in items],
-                [inp.beacons for _, inp in items],
+                [s.localizer for s, _, _ in items],
+                [u for _, u, _ in items],
+                [inp.readings for _, _, inp in items],
+                [inp.beacons for _, _, inp in items],
             )
         except Exception:
-            robots = ", ".join(s.robot_id for s, _ in items)
-            log.exception("batched step of %d robots failed (%s)", len(items), robots[:300])
+            robots = ", ".join(e.session.robot_id for e in entries)
+            log.exception("batched step of %d robots failed (%s)", len(entries), robots[:300])
             return
         self.batches += 1
         self.stepped += len(items)
-        snaps = [s.finish(r, inp.t, inp.now) for (s, inp), r in zip(items, results, strict=True)]
+        snaps = [s.finish(r, inp.t, inp.now) for (s, _, inp), r in zip(items, results, strict=True)]
         self.applied(snaps, t0)

@@ -253,7 +253,10 @@ class RobotSession:
         u = np.array([msg.dx, msg.dy, msg.dtheta])
         self.settle()
         if np.isfinite(u).all():
-            self.localizer.predict(u)
+            if self.batch is not None:  # the motion update of its next frame's batched step
+                self.batch.add_odometry(self, u)
+            else:
+                self.localizer.predict(u)
             if self.mapper is not None:
                 self.mapper.predict(u)
             self.counters.applied_odometry += 1
@@ -332,7 +335,8 @@ class RobotSession:
         return out
 
     def _apply(self, frame: _Frame, now: float) -> Snapshot | None:
-        self.settle()  # a frame of this robot still waiting in the batch goes first
+        if self.batch is not None and self.batch.holds(self):
+            self.batch.flush()  # a frame of this robot still waiting in the batch goes first
         readings = LandmarkReadings.empty()
         z = np.zeros((0, 2))
         if frame.landmarks is not None:
@@ -378,9 +382,10 @@ class RobotSession:
         return self._snapshot(result, t, now)
 
     def settle(self) -> None:
-        """Step the batch this session has a frame waiting in, if any (before anything
-        else touches the filter, so that its updates keep their time order)."""
-        if self.batch is not None and self.batch.holds(self):
+        """Step the batch this session has a frame or an odometry increment waiting in, if
+        any (before anything else touches the filter, so that its updates keep their time
+        order)."""
+        if self.batch is not None and self.batch.involves(self):
             self.batch.flush()
 
     @property
