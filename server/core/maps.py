@@ -17,9 +17,13 @@ class LandmarkMap:
     ids: IntArray
     xy: FloatArray
     _index: dict[int, int] = field(init=False, repr=False, compare=False)
+    _sorted: tuple[IntArray, IntArray] = field(init=False, repr=False, compare=False)
+    """The ids sorted (stably) and the row of each: the vectorized look-up of :meth:`indices`."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_index", {int(i): k for k, i in enumerate(self.ids)})
+        order = np.argsort(self.ids, kind="stable")
+        object.__setattr__(self, "_sorted", (self.ids[order], order.astype(np.int64)))
 
     @classmethod
     def from_arrays(cls, ids: ArrayLike, xy: ArrayLike) -> LandmarkMap:
@@ -29,8 +33,20 @@ class LandmarkMap:
         return int(self.ids.shape[0])
 
     def indices(self, ids: ArrayLike) -> IntArray:
-        """Row index of each id; -1 where the id is not in the map."""
-        return np.array([self._index.get(int(i), -1) for i in np.asarray(ids)], dtype=np.int64)
+        """Row index of each id (K,); -1 where the id is not in the map (an id the map
+        holds twice: its last row). One binary search for all K integer ids; a handful
+        (K ≤ 8, a range-bearing frame's usual count) by the dict, which is cheaper there
+        (measured: K = 4, 3.3 µs by the dict, 5.9 µs searched; K = 100, 25 / 6.8 µs;
+        K = 2000, 401 / 44 µs)."""
+        q = np.asarray(ids)
+        if q.dtype.kind not in "iu" or q.ndim != 1 or q.shape[0] <= 8:
+            return np.array([self._index.get(int(i), -1) for i in q.ravel()], dtype=np.int64)
+        keys, rows = self._sorted
+        if keys.shape[0] == 0:
+            return np.full(q.shape[0], -1, dtype=np.int64)
+        pos = np.searchsorted(keys, q, side="right") - 1  # the last key ≤ q (-1: none)
+        hit = keys[pos] == q  # (pos -1 reads the last key, which is > q: no hit)
+        return np.where(hit, rows[pos], -1)
 
 
 @dataclass(frozen=True)

@@ -243,14 +243,16 @@ class LandmarkFrame:
     """A validated :class:`LandmarkObservations` with its arrays decoded once.
 
     ``ids``: (K,) int64 map landmark ids (-1: unknown); ``ranges``: (K,) float64 metres;
-    ``bearings``: (K,) float64 radians in the robot frame. The arrays are read-only
-    copies, safe to share between the plausibility check, the filter and the mapper.
+    ``bearings``: (K,) float64 radians in the robot frame; ``z``: (K, 2) the same range and
+    bearing as the rows of the filter's readings. The arrays are read-only views of one
+    decoded block, safe to share between the plausibility check, the filter and the mapper.
     """
 
     message: LandmarkObservations
     ids: NDArray[np.int64]
     ranges: NDArray[np.float64]
     bearings: NDArray[np.float64]
+    z: NDArray[np.float64]
 
     @property
     def robot_id(self) -> str:
@@ -278,29 +280,48 @@ def decode_landmarks(payload: bytes) -> LandmarkFrame:
 
 def landmark_frame(msg: LandmarkObservations) -> LandmarkFrame:
     """The arrays of ``msg``, validated (lengths, count, finite, ranges ≥ 0, the global
-    caps of :mod:`server.protocol.bounds`); :class:`ProtocolError` saying which is wrong."""
-    ids = i64_array("ids", msg.ids)
-    ranges = f64_array("ranges", msg.ranges)
-    bearings = f64_array("bearings", msg.bearings)
-    if not (len(ids) == len(ranges) == len(bearings)):
+    caps of :mod:`server.protocol.bounds`); :class:`ProtocolError` saying which is wrong.
+
+    The ranges and bearings are decoded as one (2, K) block and checked by three
+    reductions over it, whatever K (no per-reading Python work); a frame that fails is
+    checked again field by field for the error's text."""
+    ids = _array("ids", msg.ids, "<i8", "int64")
+    n_r, n_b = len(msg.ranges), len(msg.bearings)
+    if n_r % 8 or n_b % 8:
+        name, raw = ("ranges", msg.ranges) if n_r % 8 else ("bearings", msg.bearings)
+        _array(name, raw, "<f8", "float64")  # raises
+    if not (len(ids) == n_r // 8 == n_b // 8):
         raise ProtocolError(
-            f"fields 'ids', 'ranges', 'bearings' have {len(ids)}, {len(ranges)}, "
-            f"{len(bearings)} elements; they must be equal",
+            f"fields 'ids', 'ranges', 'bearings' have {len(ids)}, {n_r // 8}, "
+            f"{n_b // 8} elements; they must be equal",
             "length_mismatch",
         )
-    if len(ids) > MAX_READINGS:
-        raise ProtocolError(
-            f"{len(ids)} readings exceed the limit of {MAX_READINGS}", "too_many_readings"
-        )
+    k = len(ids)
+    if k > MAX_READINGS:
+        raise ProtocolError(f"{k} readings exceed the limit of {MAX_READINGS}", "too_many_readings")
+    rb = np.frombuffer(msg.ranges + msg.bearings, dtype="<f8").reshape(2, k)
+    if k:
+        # One reduction: |range - R/2| ≤ R/2 and |bearing| ≤ A hold, with a margin for the
+        # subtraction's rounding, for every valid frame but one with a value within 1e-9
+        # of a cap; the max is NaN if a value is NaN and inf if one is infinite, and fails.
+        half = 0.5 * bounds.MAX_RANGE_M
+        r_dev, b_max = np.abs(rb - _RANGE_CENTRE).max(axis=1).tolist()
+        if not (r_dev < half * (1 - 1e-9) and b_max < bounds.MAX_ANGLE_RAD * (1 - 1e-9)):
+            _check_readings(rb[0], rb[1])  # the exact checks (raise if one fails)
+    return LandmarkFrame(message=msg, ids=ids, ranges=rb[0], bearings=rb[1], z=rb.T)
+
+
+_RANGE_CENTRE = np.array([[0.5 * bounds.MAX_RANGE_M], [0.0]])
+
+
+def _check_readings(ranges: FloatArray, bearings: FloatArray) -> None:
+    """The checks of a frame's readings one by one, in order (the first failing raises)."""
     if not (np.isfinite(ranges).all() and np.isfinite(bearings).all()):
         raise ProtocolError("fields 'ranges'/'bearings' contain NaN or infinity", "non_finite")
     if (ranges < 0).any():
         raise ProtocolError("field 'ranges' has a negative range")
     _capped_array("ranges", ranges, bounds.MAX_RANGE_M, "m")
     _capped_array("bearings", bearings, bounds.MAX_ANGLE_RAD, "rad")
-    for array in (ids, ranges, bearings):
-        array.setflags(write=False)
-    return LandmarkFrame(message=msg, ids=ids, ranges=ranges, bearings=bearings)
 
 
 def f64(values: Any) -> bytes:
@@ -330,19 +351,22 @@ def visual_fields(points: Any, descriptors: Any) -> dict[str, bytes]:
 
 
 def f64_array(name: str, raw: bytes) -> FloatArray:
-    if len(raw) % 8:
-        raise ProtocolError(
-            f"field {name!r}: {len(raw)} bytes is not a whole number of float64", "bad_array"
-        )
-    return np.frombuffer(raw, dtype="<f8").astype(np.float64)
+    """A writable float64 copy of the "<f8" bytes of field ``name``."""
+    return _array(name, raw, "<f8", "float64").astype(np.float64)
 
 
 def i64_array(name: str, raw: bytes) -> IntArray:
+    """A writable int64 copy of the "<i8" bytes of field ``name``."""
+    return _array(name, raw, "<i8", "int64").astype(np.int64)
+
+
+def _array(name: str, raw: bytes, dtype: str, what: str) -> NDArray[Any]:
+    """A read-only view of the bytes of field ``name`` as ``dtype`` (8 bytes each)."""
     if len(raw) % 8:
         raise ProtocolError(
-            f"field {name!r}: {len(raw)} bytes is not a whole number of int64", "bad_array"
+            f"field {name!r}: {len(raw)} bytes is not a whole number of {what}", "bad_array"
         )
-    return np.frombuffer(raw, dtype="<i8").astype(np.int64)
+    return np.frombuffer(raw, dtype=dtype)
 
 
 def _finite(name: str, value: float) -> None:
@@ -393,7 +417,7 @@ def _validate(msg: Message) -> None:
     elif isinstance(msg, LandmarkObservations):
         landmark_frame(msg)
     elif isinstance(msg, BeaconObservations):
-        rssi = f64_array("rssi", msg.rssi)
+        rssi = _array("rssi", msg.rssi, "<f8", "float64")
         if len(rssi) != len(msg.ids):
             raise ProtocolError(
                 f"field 'rssi' has {len(rssi)} values for {len(msg.ids)} ids", "length_mismatch"
@@ -403,17 +427,18 @@ def _validate(msg: Message) -> None:
                 f"{len(msg.ids)} detections exceed the limit of {MAX_READINGS}",
                 "too_many_readings",
             )
-        if np.isinf(rssi).any():
-            raise ProtocolError(
-                "field 'rssi' contains infinity (use NaN for 'not measured')", "non_finite"
-            )
-        lo, hi = bounds.RSSI_DBM
-        measured = rssi[~np.isnan(rssi)]
-        if len(measured) and (measured.min() < lo or measured.max() > hi):
-            raise ProtocolError(f"field 'rssi': a value outside {lo:g}..{hi:g} dBm")
-        for k, bid in enumerate(msg.ids):
-            if len(bid) > 64:
-                raise ProtocolError(f"field 'ids[{k}]': {len(bid)} characters exceed 64")
+        if len(rssi) and not np.isnan(rssi).all():  # (IR detections carry NaN only)
+            if np.isinf(rssi).any():
+                raise ProtocolError(
+                    "field 'rssi' contains infinity (use NaN for 'not measured')", "non_finite"
+                )
+            lo, hi = bounds.RSSI_DBM
+            measured = rssi[~np.isnan(rssi)]
+            if measured.min() < lo or measured.max() > hi:
+                raise ProtocolError(f"field 'rssi': a value outside {lo:g}..{hi:g} dBm")
+        if msg.ids and max(map(len, msg.ids)) > 64:
+            k, bid = next((k, b) for k, b in enumerate(msg.ids) if len(b) > 64)
+            raise ProtocolError(f"field 'ids[{k}]': {len(bid)} characters exceed 64")
     elif isinstance(msg, VisualFeatures):
         if len(msg.points) % 12:
             raise ProtocolError(

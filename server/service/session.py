@@ -342,7 +342,7 @@ class RobotSession:
         if frame.landmarks is not None:
             rows = self.map.landmarks.indices(frame.landmarks.ids)
             self.counters.unknown_landmark_readings += int((rows < 0).sum())
-            z = np.column_stack([frame.landmarks.ranges, frame.landmarks.bearings])
+            z = frame.landmarks.z
             readings = LandmarkReadings(index=rows, z=z)
         features = None if frame.features is None else visual_arrays(frame.features)
         if features is not None:
