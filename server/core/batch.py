@@ -177,8 +177,11 @@ def _weigh_landmarks(work: list[_Work]) -> None:
         loc, rd = w.loc, w.readings
         assert loc.poses is not None
         keep = (rd.index >= 0) & np.isfinite(rd.z).all(axis=1)
-        w.index, w.z = rd.index[keep], rd.z[keep]
-        w.reading = None if rd.reading is None else rd.reading[keep]
+        if keep.all():  # (the usual frame: no copies but of a non-C-ordered z)
+            w.index, w.z, w.reading = rd.index, np.ascontiguousarray(rd.z), rd.reading
+        else:
+            w.index, w.z = rd.index[keep], rd.z[keep]
+            w.reading = None if rd.reading is None else rd.reading[keep]
         w.lm_xy = loc.landmarks.xy[w.index]
         n_rows = w.z.shape[0]
         if n_rows == 0:
@@ -412,9 +415,25 @@ def _resample(work: list[_Work]) -> None:
             n_target,
             np.array([u for _, u in group]),
         )
-        for r, (w, _) in enumerate(group):
+        if len(group) == 1:
+            w = group[0][0]
             assert w.loc.poses is not None
-            _gathered(w, w.loc.poses.T[:, idx[r]], idx[r])
+            _gathered(w, w.loc.poses.T[:, idx[0]], idx[0])
+            continue
+        # one gather per stack: the robots' new particles are rows of one (R, 3, n) block
+        poses = np.take_along_axis(
+            stack_poses([w.loc.poses for w, _ in group]),  # type: ignore[misc]
+            idx[:, None, :],
+            axis=2,
+        )
+        cs = [w.cos_sin for w, _ in group]
+        cos = np.take_along_axis(stack_rows([c[0] for c in cs]), idx, axis=1)  # type: ignore[index]
+        sin = np.take_along_axis(stack_rows([c[1] for c in cs]), idx, axis=1)  # type: ignore[index]
+        log_n = -np.log(n_target)
+        for r, (w, _) in enumerate(group):
+            w.loc.poses = poses[r].T
+            w.loc.log_w = np.full(n_target, log_n)
+            w.cos_sin = (cos[r], sin[r])
 
 
 def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:
@@ -459,7 +478,13 @@ def _finish(w: _Work) -> StepResult:
     respread = None
     wants_respread = False
     k = -1
-    if cfg.beacon_respread and bool(det.detected.any()) and reseeded is None:
+    if (
+        cfg.beacon_respread
+        and reseeded is None
+        # (no beacon's disc is small enough for this spread to be re-spread: skip the search)
+        and not est.position_std <= cfg.respread_threshold * loc._min_radius
+        and bool(det.detected.any())
+    ):
         k = loc._detected_beacon(det, near=est.mean)
         wants_respread = (
             est.position_std > cfg.respread_threshold * float(loc.beacons.radius[k])

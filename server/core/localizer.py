@@ -156,6 +156,9 @@ class Localizer(LocalizerState):
 
         With ambiguous readings a reading counts as explained if any of its hypotheses is,
         under the key of its first row."""
+        if explained.all():  # (the usual frame: every streak ends)
+            self._unexplained = {}
+            return False
         if reading is None:
             keys, ok = index, explained
         else:

@@ -154,6 +154,8 @@ class LocalizerState:
             else:
                 self._region = None
         b = self.beacons
+        self._min_radius = float(b.radius.min()) if len(b) else np.inf
+        """The smallest scope radius on the map (m; NaN if one is NaN)."""
         self._beacon_ok = np.asarray(
             np.all(np.abs(b.xy) <= lim, axis=1) & (b.radius > 0.0) & (b.radius <= lim)
         ).reshape(len(b))
