@@ -405,7 +405,7 @@ def _resample(work: list[_Work]) -> None:
             w.resampled = True
             if cfg.kld is not None:
                 idx = kld_resample(poses, weights, n_target, cfg.kld, loc.rng)
-                _gathered(w, poses.T[:, idx], idx)
+                _gathered(w, np.take(poses.T, idx, axis=1), idx)
             else:
                 batched.append((w, loc.rng.random()))
     for group in stacks(batched, lambda t: (t[0].loc.poses.shape[0], t[0].loc.config.n_particles)):  # type: ignore[union-attr]
@@ -415,33 +415,18 @@ def _resample(work: list[_Work]) -> None:
             n_target,
             np.array([u for _, u in group]),
         )
-        if len(group) == 1:
-            w = group[0][0]
-            assert w.loc.poses is not None
-            _gathered(w, w.loc.poses.T[:, idx[0]], idx[0])
-            continue
-        # one gather per stack: the robots' new particles are rows of one (R, 3, n) block
-        poses = np.take_along_axis(
-            stack_poses([w.loc.poses for w, _ in group]),  # type: ignore[misc]
-            idx[:, None, :],
-            axis=2,
-        )
-        cs = [w.cos_sin for w, _ in group]
-        cos = np.take_along_axis(stack_rows([c[0] for c in cs]), idx, axis=1)  # type: ignore[index]
-        sin = np.take_along_axis(stack_rows([c[1] for c in cs]), idx, axis=1)  # type: ignore[index]
-        log_n = -np.log(n_target)
         for r, (w, _) in enumerate(group):
-            w.loc.poses = poses[r].T
-            w.loc.log_w = np.full(n_target, log_n)
-            w.cos_sin = (cos[r], sin[r])
+            assert w.loc.poses is not None
+            _gathered(w, np.take(w.loc.poses.T, idx[r], axis=1), idx[r])
 
 
 def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:
-    """Install resampled particles ``poses`` (3, n) drawn by indices ``idx`` (n,)."""
+    """Install resampled particles ``poses`` (3, n) drawn by indices ``idx`` (n,) (gathered
+    with ``np.take``: a fancy index of the (3, N) rows costs about four times as much)."""
     assert w.cos_sin is not None
     w.loc.poses = np.ascontiguousarray(poses).T
     w.loc.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
-    w.cos_sin = (w.cos_sin[0][idx], w.cos_sin[1][idx])
+    w.cos_sin = (w.cos_sin[0].take(idx), w.cos_sin[1].take(idx))
 
 
 def _estimate(work: list[_Work]) -> None:
