@@ -285,9 +285,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--batch-window-ms",
         type=float,
-        default=0.0,
+        nargs="+",
+        default=[0.0],
         help="the servers' batch_window_ms: frames ready within it are stepped in one call "
-        "(0: unbatched)",
+        "(0: unbatched); several: each robot count is run with each, in this order, and the "
+        "capacity and CPU per robot-frame of each window are compared in one table",
     )
 
 
@@ -295,57 +297,74 @@ def run(args: argparse.Namespace) -> int:
     if min(args.robots) < 1 or args.rate <= 0 or args.duration <= 0 or args.particles < 10:
         print("error: --robots ≥ 1, --rate > 0, --duration > 0, --particles ≥ 10", file=sys.stderr)
         return 2
-    if args.shards < 1:
-        print("error: --shards ≥ 1", file=sys.stderr)
+    if args.shards < 1 or min(args.batch_window_ms) < 0:
+        print("error: --shards ≥ 1, --batch-window-ms ≥ 0", file=sys.stderr)
         return 2
     names = shard_names(args.shards)
+    windows = list(args.batch_window_ms)
     print(
         f"bench service: {args.rate:g} Hz per robot, {args.particles} particles, "
         f"{args.duration:g} s measured after {args.warmup:g} s, {args.workers} worker(s), "
-        f"{args.shards} shard(s), batch window {args.batch_window_ms:g} ms; "
+        f"{args.shards} shard(s), batch window {' / '.join(f'{w:g}' for w in windows)} ms; "
         "target p99 ≤ 20 ms and ≤ 0.1% dropped"
     )
     servers = " / ".join(names)
     print(
-        "| robots | frames | p50 ms | p99 ms | max ms | dropped "
+        "| robots | window ms | frames | p50 ms | p99 ms | max ms | dropped "
         f"| CPU % {servers} / router / robots | poses by shard | CPU ms per robot-frame "
         "by shard | target |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    best = None
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    best: dict[float, int | None] = {w: None for w in windows}
+    per_frame: dict[float, list[float]] = {w: [] for w in windows}
     with tempfile.TemporaryDirectory(prefix="beaconloc-bench-") as tmp:
         for n in args.robots:
-            r = run_one(
-                n,
-                rate_hz=args.rate,
-                particles=args.particles,
-                duration=args.duration,
-                warmup=args.warmup,
-                workers=args.workers,
-                tmp=Path(tmp) / f"n{n}",
-                shards=args.shards,
-                batch_window_ms=args.batch_window_ms,
-            )
-            cpu = " / ".join(f"{r.cpu_pct.get(k, 0.0):.0f}" for k in (*names, "router", "robots"))
-            by_shard = r.poses_by_shard or {}
-            poses = " / ".join(str(by_shard.get(k, 0)) for k in names)
-            per_frame = " / ".join(_cpu_ms_per_frame(r, k) for k in names)
+            for w in windows:
+                r = run_one(
+                    n,
+                    rate_hz=args.rate,
+                    particles=args.particles,
+                    duration=args.duration,
+                    warmup=args.warmup,
+                    workers=args.workers,
+                    tmp=Path(tmp) / f"n{n}-w{w:g}",
+                    shards=args.shards,
+                    batch_window_ms=w,
+                )
+                cpu = " / ".join(
+                    f"{r.cpu_pct.get(k, 0.0):.0f}" for k in (*names, "router", "robots")
+                )
+                by_shard = r.poses_by_shard or {}
+                poses = " / ".join(str(by_shard.get(k, 0)) for k in names)
+                frame_ms = [_cpu_ms_per_frame(r, k) for k in names]
+                print(
+                    f"| {n} | {w:g} | {r.frames} | {r.p50_ms:.1f} | {r.p99_ms:.1f} | "
+                    f"{r.max_ms:.1f} | {r.dropped_pct:.2f}% | {cpu} | {poses} | "
+                    f"{' / '.join('-' if f is None else f'{f:.2f}' for f in frame_ms)} | "
+                    f"{'met' if r.meets_target else 'missed'} |",
+                    flush=True,
+                )
+                if r.meets_target:
+                    best[w] = n
+                if args.shards == 1 and frame_ms[0] is not None:
+                    per_frame[w].append(frame_ms[0])
+    for w in windows:
+        print(f"window {w:g} ms: largest robot count meeting the target: {best[w] or 'none'}")
+    if len(windows) > 1 and args.shards == 1 and all(per_frame[w] for w in windows):
+        first = windows[0]
+        for w in windows[1:]:
+            ratios = [b / a for a, b in zip(per_frame[first], per_frame[w], strict=True)]
             print(
-                f"| {n} | {r.frames} | {r.p50_ms:.1f} | {r.p99_ms:.1f} | {r.max_ms:.1f} | "
-                f"{r.dropped_pct:.2f}% | {cpu} | {poses} | {per_frame} | "
-                f"{'met' if r.meets_target else 'missed'} |",
-                flush=True,
+                f"server CPU per robot-frame, window {w:g} / window {first:g} ms, per robot "
+                f"count: {' '.join(f'{x:.2f}' for x in ratios)}"
             )
-            if r.meets_target:
-                best = n
-    print(f"largest robot count meeting the target: {best if best is not None else 'none'}")
     return 0
 
 
-def _cpu_ms_per_frame(r: Result, name: str) -> str:
+def _cpu_ms_per_frame(r: Result, name: str) -> float | None:
     """A shard's CPU (ms) per pose it published while measuring (a single server's
-    reports carry the shard name "server")."""
+    reports carry the shard name "server"); None without a pose."""
     poses = (r.poses_by_shard or {}).get(name, 0)
     if not poses:
-        return "-"
-    return f"{r.cpu_pct.get(name, 0.0) / 100.0 * r.wall_s * 1000.0 / poses:.2f}"
+        return None
+    return r.cpu_pct.get(name, 0.0) / 100.0 * r.wall_s * 1000.0 / poses
