@@ -126,6 +126,52 @@ def test_batched_steps_give_each_robot_exactly_its_unbatched_poses(tmp_path, wor
     assert {s.map_id for s in batched["r3"]} == {"other"}
 
 
+def test_odometry_faster_than_frames_gives_the_unbatched_poses(tmp_path, world) -> None:
+    """Three odometry messages per frame: an increment no frame has joined is applied
+    alone before the robot's next one (the batch is not flushed for it), the last joins
+    the frame's batched step; the poses equal the unbatched ones bit for bit."""
+
+    def split(rid: str, k: int) -> list[tuple[str, bytes]]:
+        odom, *rest = payloads(world, rid, k)
+        t = 1000.0 + k * world.dt
+        parts = [
+            encode(Odometry(robot_id=rid, seq=3 * k + j, t=t - (2 - j) * world.dt / 3,
+                            dx=d[0], dy=d[1], dtheta=d[2]))
+            for j, d in enumerate([world.odometry[k] / 3] * 3)
+        ]  # fmt: skip
+        del odom
+        return [("odom", p) for p in parts] + rest
+
+    def run(**config: object) -> tuple[dict[str, list[Snapshot]], LocalizationService]:
+        store = make_store(tmp_path / f"db{len(config)}.sqlite", world)
+        cfg = ServiceConfig(**{"n_particles": 300, "seed": 3, "default_map": "paper", **config})  # type: ignore[arg-type]
+        service = LocalizationService(store, cfg, clock=lambda: 5000.0)
+        snaps: dict[str, list[Snapshot]] = defaultdict(list)
+        service.add_listener(lambda s: snaps[s.robot_id].append(s))
+        service.start()
+        try:
+            for k in range(20):
+                for rid in ROBOTS:
+                    for topic, payload in split(rid, k):
+                        service.ingest(rid, topic, payload)
+            service.wait_idle()
+        finally:
+            service.stop()
+            store.close()
+        return snaps, service
+
+    alone, _ = run()
+    batched, service = run(batch_window_ms=600_000.0, hold_s=600.0)
+    batch = service._workers[0].batch
+    assert batch is not None and batch.stepped == 20 * len(ROBOTS)
+    assert batch.batches <= 21  # one per step (the robots' odometry did not flush it)
+    for rid in ROBOTS:
+        assert len(alone[rid]) == len(batched[rid]) == 20
+        for sa, sb in zip(alone[rid], batched[rid], strict=True):
+            assert sa.t == sb.t and np.array_equal(sa.particles, sb.particles)
+            assert np.array_equal(sa.mean, sb.mean) and np.array_equal(sa.cov, sb.cov)
+
+
 def test_a_robot_alone_is_stepped_once_its_window_passes(tmp_path, world) -> None:
     store = make_store(tmp_path / "db.sqlite", world)
     cfg = ServiceConfig(n_particles=300, seed=3, default_map="paper", batch_window_ms=2.0)

@@ -121,6 +121,16 @@ class WorkerBatch:
         assert entry.step is None, "settle the session first"
         entry.step = StepInputs(readings=readings, beacons=beacons, t=t, now=now)
 
+    def take_odometry(self, session: RobotSession) -> FloatArray | None:
+        """Take back ``session``'s increment that no frame has joined yet (None if there is
+        none, or a frame waits too): the session applies it alone before its next one, so
+        that a robot whose odometry outpaces its frames does not flush the whole batch."""
+        entry = self._entries.get(id(session))
+        if entry is None or entry.step is not None:
+            return None
+        del self._entries[id(session)]
+        return entry.odometry
+
     def holds(self, session: RobotSession) -> bool:
         """Whether a frame of ``session`` waits in the batch (an increment alone joins
         the frame that follows it)."""

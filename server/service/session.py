@@ -2,7 +2,9 @@
 
 Ordering rules (per robot, on the robot's clock ``t``):
 
-* Odometry is applied as soon as it arrives (a motion update). Odometry older than the
+* Odometry is applied as soon as it arrives (a motion update; with a worker batch, it
+  waits there to be the next frame's batched motion update, see
+  :mod:`server.service.batching`, which gives the same poses). Odometry older than the
   last applied observation is *late*: it is still integrated (increments nearly commute)
   and counted.
 * Landmark and beacon messages with the same ``t`` form one observation *frame*, applied
@@ -251,6 +253,10 @@ class RobotSession:
         # them first (complete or not), so that readings never meet a later pose.
         out = self.release(now, before=msg.t - T_EPS)
         u = np.array([msg.dx, msg.dy, msg.dtheta])
+        if self.batch is not None:  # its previous increment, if no frame has joined it
+            previous = self.batch.take_odometry(self)
+            if previous is not None:
+                self.localizer.predict(previous)
         self.settle()
         if np.isfinite(u).all():
             if self.batch is not None:  # the motion update of its next frame's batched step
