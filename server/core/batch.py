@@ -177,11 +177,10 @@ def _weigh_landmarks(work: list[_Work]) -> None:
         loc, rd = w.loc, w.readings
         assert loc.poses is not None
         keep = (rd.index >= 0) & np.isfinite(rd.z).all(axis=1)
-        if keep.all():  # (the usual frame: no copies but of a non-C-ordered z)
-            w.index, w.z, w.reading = rd.index, np.ascontiguousarray(rd.z), rd.reading
-        else:
-            w.index, w.z = rd.index[keep], rd.z[keep]
-            w.reading = None if rd.reading is None else rd.reading[keep]
+        every = bool(keep.all())  # (the usual frame: no copies but of a non-C-ordered z)
+        w.index = rd.index if every else rd.index[keep]
+        w.z = np.ascontiguousarray(rd.z) if every else rd.z[keep]
+        w.reading = rd.reading if rd.reading is None or every else rd.reading[keep]
         w.lm_xy = loc.landmarks.xy[w.index]
         n_rows = w.z.shape[0]
         if n_rows == 0:
@@ -405,7 +404,7 @@ def _resample(work: list[_Work]) -> None:
             w.resampled = True
             if cfg.kld is not None:
                 idx = kld_resample(poses, weights, n_target, cfg.kld, loc.rng)
-                _gathered(w, np.take(poses.T, idx, axis=1), idx)
+                _gathered(w, np.take(poses.T, idx, axis=1), idx)  # (4x cheaper than [:, idx])
             else:
                 batched.append((w, loc.rng.random()))
     for group in stacks(batched, lambda t: (t[0].loc.poses.shape[0], t[0].loc.config.n_particles)):  # type: ignore[union-attr]
@@ -421,8 +420,7 @@ def _resample(work: list[_Work]) -> None:
 
 
 def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:
-    """Install resampled particles ``poses`` (3, n) drawn by indices ``idx`` (n,) (gathered
-    with ``np.take``: a fancy index of the (3, N) rows costs about four times as much)."""
+    """Install resampled particles ``poses`` (3, n) drawn by indices ``idx`` (n,) (np.take)."""
     assert w.cos_sin is not None
     w.loc.poses = np.ascontiguousarray(poses).T
     w.loc.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
@@ -463,13 +461,9 @@ def _finish(w: _Work) -> StepResult:
     respread = None
     wants_respread = False
     k = -1
-    if (
-        cfg.beacon_respread
-        and reseeded is None
-        # (no beacon's disc is small enough for this spread to be re-spread: skip the search)
-        and not est.position_std <= cfg.respread_threshold * loc._min_radius
-        and bool(det.detected.any())
-    ):
+    # (a spread below every disc's threshold is never re-spread: no beacon search)
+    small = est.position_std <= cfg.respread_threshold * loc._min_radius
+    if cfg.beacon_respread and reseeded is None and not small and bool(det.detected.any()):
         k = loc._detected_beacon(det, near=est.mean)
         wants_respread = (
             est.position_std > cfg.respread_threshold * float(loc.beacons.radius[k])
