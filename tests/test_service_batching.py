@@ -126,6 +126,52 @@ def test_batched_steps_give_each_robot_exactly_its_unbatched_poses(tmp_path, wor
     assert {s.map_id for s in batched["r3"]} == {"other"}
 
 
+def test_odometry_faster_than_frames_gives_the_unbatched_poses(tmp_path, world) -> None:
+    """Three odometry messages per frame: an increment no frame has joined is applied
+    alone before the robot's next one (the batch is not flushed for it), the last joins
+    the frame's batched step; the poses equal the unbatched ones bit for bit."""
+
+    def split(rid: str, k: int) -> list[tuple[str, bytes]]:
+        odom, *rest = payloads(world, rid, k)
+        t = 1000.0 + k * world.dt
+        parts = [
+            encode(Odometry(robot_id=rid, seq=3 * k + j, t=t - (2 - j) * world.dt / 3,
+                            dx=d[0], dy=d[1], dtheta=d[2]))
+            for j, d in enumerate([world.odometry[k] / 3] * 3)
+        ]  # fmt: skip
+        del odom
+        return [("odom", p) for p in parts] + rest
+
+    def run(**config: object) -> tuple[dict[str, list[Snapshot]], LocalizationService]:
+        store = make_store(tmp_path / f"db{len(config)}.sqlite", world)
+        cfg = ServiceConfig(**{"n_particles": 300, "seed": 3, "default_map": "paper", **config})  # type: ignore[arg-type]
+        service = LocalizationService(store, cfg, clock=lambda: 5000.0)
+        snaps: dict[str, list[Snapshot]] = defaultdict(list)
+        service.add_listener(lambda s: snaps[s.robot_id].append(s))
+        service.start()
+        try:
+            for k in range(20):
+                for rid in ROBOTS:
+                    for topic, payload in split(rid, k):
+                        service.ingest(rid, topic, payload)
+            service.wait_idle()
+        finally:
+            service.stop()
+            store.close()
+        return snaps, service
+
+    alone, _ = run()
+    batched, service = run(batch_window_ms=600_000.0, hold_s=600.0)
+    batch = service._workers[0].batch
+    assert batch is not None and batch.stepped == 20 * len(ROBOTS)
+    assert batch.batches <= 21  # one per step (the robots' odometry did not flush it)
+    for rid in ROBOTS:
+        assert len(alone[rid]) == len(batched[rid]) == 20
+        for sa, sb in zip(alone[rid], batched[rid], strict=True):
+            assert sa.t == sb.t and np.array_equal(sa.particles, sb.particles)
+            assert np.array_equal(sa.mean, sb.mean) and np.array_equal(sa.cov, sb.cov)
+
+
 def test_a_robot_alone_is_stepped_once_its_window_passes(tmp_path, world) -> None:
     store = make_store(tmp_path / "db.sqlite", world)
     cfg = ServiceConfig(n_particles=300, seed=3, default_map="paper", batch_window_ms=2.0)
@@ -149,7 +195,9 @@ def test_a_batched_frame_is_stepped_before_its_robots_next_odometry(
     tmp_path, world, monkeypatch
 ) -> None:
     """The batched twin of test_service's waiting-frame test: a frame deferred to the
-    batch is stepped before the same robot's next odometry moves its particles."""
+    batch is stepped (with the increment before it) before the same robot's next
+    odometry moves its particles, and that increment, which no frame follows, is applied
+    alone when the batch is flushed."""
     import server.service.batching as batching
 
     store = make_store(tmp_path / "db.sqlite", world)
@@ -158,29 +206,34 @@ def test_a_batched_frame_is_stepped_before_its_robots_next_odometry(
     )
     service = LocalizationService(store, cfg, clock=lambda: 5000.0)
     calls: list[str] = []
-    step_batch = batching.step_batch
+    step_batch, predict_batch = batching.step_batch, batching.predict_batch
 
-    def counted(locs, *rest):  # type: ignore[no-untyped-def]
-        calls.append(f"step {len(locs)}")
-        return step_batch(locs, *rest)
+    def counted_step(locs, odometry, *rest):  # type: ignore[no-untyped-def]
+        moving = sum(u is not None for u in odometry)
+        calls.append(f"step {len(locs)}, {moving} moving")
+        return step_batch(locs, odometry, *rest)
 
-    monkeypatch.setattr(batching, "step_batch", counted)
+    def counted_predict(locs, odometry):  # type: ignore[no-untyped-def]
+        calls.append(f"predict {len(locs)}")
+        return predict_batch(locs, odometry)
+
+    monkeypatch.setattr(batching, "step_batch", counted_step)
+    monkeypatch.setattr(batching, "predict_batch", counted_predict)
     service.start()
     try:
         for rid in ("r1", "r2"):
             for topic, payload in payloads(world, rid, 0):
                 service.ingest(rid, topic, payload)
         service.wait_idle()
-        assert calls == ["step 2"]
-        session = service._session("r1")
-        predict = session.localizer.predict
-        session.localizer.predict = lambda u: (calls.append("predict"), predict(u))[1]  # type: ignore[method-assign]
+        assert calls == ["step 2, 2 moving"]
         calls.clear()
         for topic, payload in payloads(world, "r1", 1):  # ready: deferred to the batch
             service.ingest("r1", topic, payload)
         service.ingest("r1", *payloads(world, "r1", 2)[0])  # r1's next odometry
-        service.wait_idle()
-        assert calls == ["predict", "step 1", "predict"]
+        service.wait_idle()  # (a call: the batch is flushed before it)
+        session = service._session("r1")
+        assert calls == ["step 1, 1 moving", "predict 1"]
+        assert session.counters.applied_odometry == 3
         assert service.pose("r1").t == 1000.0 + world.dt  # type: ignore[union-attr]
     finally:
         service.stop()

@@ -2,7 +2,9 @@
 
 Ordering rules (per robot, on the robot's clock ``t``):
 
-* Odometry is applied as soon as it arrives (a motion update). Odometry older than the
+* Odometry is applied as soon as it arrives (a motion update; with a worker batch, it
+  waits there to be the next frame's batched motion update, see
+  :mod:`server.service.batching`, which gives the same poses). Odometry older than the
   last applied observation is *late*: it is still integrated (increments nearly commute)
   and counted.
 * Landmark and beacon messages with the same ``t`` form one observation *frame*, applied
@@ -251,9 +253,16 @@ class RobotSession:
         # them first (complete or not), so that readings never meet a later pose.
         out = self.release(now, before=msg.t - T_EPS)
         u = np.array([msg.dx, msg.dy, msg.dtheta])
+        if self.batch is not None:  # its previous increment, if no frame has joined it
+            previous = self.batch.take_odometry(self)
+            if previous is not None:
+                self.localizer.predict(previous)
         self.settle()
         if np.isfinite(u).all():
-            self.localizer.predict(u)
+            if self.batch is not None:  # the motion update of its next frame's batched step
+                self.batch.add_odometry(self, u)
+            else:
+                self.localizer.predict(u)
             if self.mapper is not None:
                 self.mapper.predict(u)
             self.counters.applied_odometry += 1
@@ -332,13 +341,14 @@ class RobotSession:
         return out
 
     def _apply(self, frame: _Frame, now: float) -> Snapshot | None:
-        self.settle()  # a frame of this robot still waiting in the batch goes first
+        if self.batch is not None and self.batch.holds(self):
+            self.batch.flush()  # a frame of this robot still waiting in the batch goes first
         readings = LandmarkReadings.empty()
         z = np.zeros((0, 2))
         if frame.landmarks is not None:
             rows = self.map.landmarks.indices(frame.landmarks.ids)
             self.counters.unknown_landmark_readings += int((rows < 0).sum())
-            z = np.column_stack([frame.landmarks.ranges, frame.landmarks.bearings])
+            z = frame.landmarks.z
             readings = LandmarkReadings(index=rows, z=z)
         features = None if frame.features is None else visual_arrays(frame.features)
         if features is not None:
@@ -378,9 +388,10 @@ class RobotSession:
         return self._snapshot(result, t, now)
 
     def settle(self) -> None:
-        """Step the batch this session has a frame waiting in, if any (before anything
-        else touches the filter, so that its updates keep their time order)."""
-        if self.batch is not None and self.batch.holds(self):
+        """Step the batch this session has a frame or an odometry increment waiting in, if
+        any (before anything else touches the filter, so that its updates keep their time
+        order)."""
+        if self.batch is not None and self.batch.involves(self):
             self.batch.flush()
 
     @property
