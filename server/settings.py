@@ -84,12 +84,14 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, le=64, description="Filter worker threads.")
     hold_s: float = Field(0.05, gt=0, description="Max wait for an incomplete frame (s).")
     batch_window_ms: float = Field(
-        0.0,
+        5.0,
         ge=0,
         le=1000,
         description=(
             "Frames of one worker's robots ready within this window (ms) are stepped in one "
-            "batched filter call (0: each frame at once)."
+            "batched filter call (0: each frame at once). 5 ms: from about 40 robots up the "
+            "only window that held the load without drops here; with a few robots, 0 gives "
+            "a few ms less latency."
         ),
     )
     trajectory_length: int = Field(3000, ge=1, description="Poses kept per robot.")
