@@ -9,15 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from beaconloc.experiments.bench_worker import step_payloads as payloads
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.protocol.messages import (
-    BeaconObservations,
-    LandmarkObservations,
     Odometry,
     encode,
-    f64,
-    i64,
 )
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
@@ -31,39 +28,6 @@ ROBOTS = ["r1", "r2", "r3", "r4", "r5"]
 @pytest.fixture(scope="module")
 def world() -> Scenario:
     return simulate(SimConfig(n_landmarks=20, n_beacons=6, n_steps=120), 11)
-
-
-def payloads(world: Scenario, robot_id: str, k: int) -> list[tuple[str, bytes]]:
-    """Robot ``robot_id``'s odometry, landmarks and beacons of step ``k``."""
-    t = 1000.0 + k * world.dt
-    dx, dy, dth = world.odometry[k]
-    o, d = world.observations, world.detections
-    sel = o.step == k
-    ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
-    return [
-        ("odom", encode(Odometry(robot_id=robot_id, seq=k, t=t, dx=dx, dy=dy, dtheta=dth))),
-        (
-            "landmarks",
-            encode(
-                LandmarkObservations(
-                    robot_id=robot_id,
-                    seq=k,
-                    t=t,
-                    ids=i64(o.landmark_id[sel]),
-                    ranges=f64(o.range[sel]),
-                    bearings=f64(o.bearing[sel]),
-                )
-            ),
-        ),
-        (
-            "beacons",
-            encode(
-                BeaconObservations(
-                    robot_id=robot_id, seq=k, t=t, ids=ids, rssi=f64([np.nan] * len(ids))
-                )
-            ),
-        ),
-    ]
 
 
 def run_fleet(
