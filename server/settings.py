@@ -165,9 +165,22 @@ class Settings(BaseSettings):
     @field_validator("ros2_namespaces", mode="after")
     @classmethod
     def _namespaces(cls, value: list[str]) -> list[str]:
+        # the adapter's rules (REST's additions go through them too): one namespace per
+        # robot id, so /fleet/r1 and /fleet_r1 (both robot fleet_r1) are refused here
+        from server.bus.ros2 import robot_id_of
         from server.protocol.ros2.wire import check_robot_namespace
 
-        return [check_robot_namespace(ns) for ns in value]
+        seen: dict[str, str] = {}  # robot id -> namespace
+        for ns in (check_robot_namespace(v) for v in value):
+            rid = robot_id_of(ns)
+            if rid in seen:
+                raise ValueError(
+                    f"namespace {ns!r} is listed twice"
+                    if seen[rid] == ns
+                    else f"namespace {ns!r}: robot {rid!r} is named already by {seen[rid]!r}"
+                )
+            seen[rid] = ns
+        return list(seen.values())
 
     @field_validator(
         "zenoh_connect", "cors_origins", "viewer_origins", "ros2_namespaces", mode="before"

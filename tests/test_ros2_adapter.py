@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -385,3 +386,43 @@ def test_settings_name_the_ros2_robots_and_domain(monkeypatch: pytest.MonkeyPatc
             Settings.load()
     monkeypatch.delenv("BEACONLOC_ROS2_NAMESPACES")
     assert Settings.load().ros2_namespaces == []
+
+
+class _OwnsAll:
+    """Shards' ownership that owns every robot (the adapter then starts its mover thread)."""
+
+    def __init__(self) -> None:
+        self.listeners: list[Any] = []
+
+    def owns(self, robot_id: str) -> bool:
+        return True
+
+    def add_ownership_listener(self, listener: Any) -> None:
+        self.listeners.append(listener)
+
+
+@pytest.mark.parametrize("ownership", [None, _OwnsAll()], ids=["alone", "shards"])
+def test_a_refused_namespace_at_start_leaves_nothing_declared(
+    tmp_path: Path, world: Scenario, ownership: Any
+) -> None:
+    """Two namespaces with one robot id (``/fleet/r1``, ``/fleet_r1``): the constructor
+    raises, and what it declared before (the node, the first robot's subscriptions and
+    tokens, the ownership thread) is gone: that robot's data no longer reaches the service."""
+    from server.bus.ros2 import NamespaceConflict
+
+    with make_service(tmp_path, world) as service:
+        bus = InMemoryBus()
+        config = Ros2Config(namespaces=("/fleet/r1", "/fleet_r1"))
+        with pytest.raises(NamespaceConflict, match="fleet_r1"):
+            Ros2Adapter(bus, service, config, zid=ZID, ownership=ownership)
+        assert bus.hub.subscribers == {} and bus.hub.alive() == [] and bus.hub.watchers == {}
+        assert bus._decls == {}
+        wait_for(
+            lambda: not [t for t in threading.enumerate() if t.name.startswith("beaconloc-ros2")],
+            what="the adapter's threads to end",
+        )
+        robot = RosRobot(bus.peer(), world, ns="/fleet/r1")
+        for _ in range(5):
+            robot.step()
+        assert service.robots() == [] and service.rejected == {}
+        bus.close()

@@ -265,6 +265,12 @@ def test_settings_use_the_same_namespace_check(monkeypatch: pytest.MonkeyPatch) 
     for bad in ("/" + "r" * 65, "r" * 300, "/a/" + "b" * 63):
         with pytest.raises(ValidationError, match=r"1,64|at most 256"):
             Settings.load(ros2_namespaces=[bad])
+    # one robot id, one namespace: the adapter's robot_id_of decides, as for REST (409)
+    with pytest.raises(ValidationError, match="robot 'fleet_r1' is named already by '/fleet/r1'"):
+        Settings.load(ros2_namespaces="/fleet/r1,/fleet_r1")
+    with pytest.raises(ValidationError, match="'/robot1' is listed twice"):
+        Settings.load(ros2_namespaces="/robot1,robot1/")
+    assert Settings.load(ros2_namespaces="/fleet/r1,/r1").ros2_namespaces == ["/fleet/r1", "/r1"]
     assert not ros2_enabled(Settings.load())
     assert ros2_enabled(Settings.load(ros2_namespaces="/robot1"))
     monkeypatch.setenv("BEACONLOC_ROS2", "true")

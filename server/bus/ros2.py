@@ -219,7 +219,7 @@ class Ros2Adapter:
         self.initial_poses = 0
         """Initial poses applied (relocalizations)."""
         self._initial: queue.Queue[tuple[_Robot, Any] | None] = queue.Queue(maxsize=64)
-        node = wire.Token(
+        self._node = wire.Token(
             domain_id=config.domain_id,
             zid=zid,
             node_id="0",
@@ -228,8 +228,6 @@ class Ros2Adapter:
             namespace="/",
             node_name=wire.check_name(config.node_name, "node name"),
         )
-        self._node = node
-        self._decls.append(bus.liveliness_token(node.key()))
         self._handlers: dict[str, tuple[str, Callable[[_Robot, Any], None]]] = {
             "odom": (it.ODOMETRY, self._on_odometry),
             "landmarks": (it.LANDMARK_READINGS, self._on_landmarks),
@@ -244,6 +242,20 @@ class Ros2Adapter:
         self._odom_tokens: dict[str, set[str]] = {}  # alive foreign publishers, by odom topic
         self._moves: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._mover: threading.Thread | None = None
+        self._thread: threading.Thread | None = None
+        try:
+            self._start(ownership)
+        except BaseException:
+            # a namespace refused (NamespaceConflict, a bad one) or a bus call failed:
+            # nothing declared so far stays live or keeps feeding the service
+            self.close()
+            raise
+
+    def _start(self, ownership: Ownership | None) -> None:
+        """Declare the node, the configured namespaces and the liveliness watch, start the
+        threads and listen to the service (:meth:`close` undoes what was done)."""
+        bus, config = self.bus, self.config
+        self._decls.append(bus.liveliness_token(self._node.key()))
         if ownership is not None:  # before the namespaces: no gain between check and hook
             ownership.add_ownership_listener(self._on_ownership)
             self._mover = threading.Thread(
@@ -259,7 +271,7 @@ class Ros2Adapter:
             target=self._initial_poses, name="beaconloc-ros2-initialpose", daemon=True
         )
         self._thread.start()
-        service.add_listener(self._on_snapshot)
+        self.service.add_listener(self._on_snapshot)
 
     # ------------------------------------------------------------------ namespaces
     def add_namespace(self, namespace: str) -> str:
@@ -674,7 +686,8 @@ class Ros2Adapter:
         with contextlib.suppress(queue.Full):
             self._initial.put_nowait(None)
         self._moves.put(None)
-        self._thread.join(5)
+        if self._thread is not None:
+            self._thread.join(5)
         if self._mover is not None:
             self._mover.join(5)
         with self._ns_lock:
