@@ -246,6 +246,34 @@ def test_a_missed_announcement_is_caught_up_by_the_periodic_resync(
         assert b.events.counts.resyncs >= 2 and b.events.counts.received == 0
 
 
+def test_the_periodic_resync_runs_while_announcements_keep_arriving(
+    tmp_path: Path, world: Scenario
+) -> None:
+    """A steady stream of announcements (each re-read queues the next one before b's
+    thread looks again, so something is always pending) must not starve the resync."""
+    with make_pair(tmp_path, world, resync_s=0.1) as pair:
+        b, hub = pair.b, pair.hub_bus
+        start_robot(b, "rb")
+        c = b.events.counts
+        wait_for(lambda: c.resyncs == 1, what="the resync at the start")
+        streaming = threading.Event()
+        streaming.set()
+
+        def next_announcement(map_id: str, outcome: str) -> None:
+            if streaming.is_set():  # a deletion is always re-read: never skipped as stale
+                forge(hub, "elsewhere", 1, kind="map_deleted")
+
+        b.events.on_reload = next_announcement
+        forge(hub, "elsewhere", 1, kind="map_deleted")
+        wait_for(lambda: c.received >= 3, what="the stream of announcements")
+        pair.store.create_beacon("paper", beacon("quiet"))  # behind everyone's back
+        try:
+            wait_for(lambda: c.resyncs >= 3, what=lambda: f"resyncs during the stream: {c}")
+            wait_for(lambda: "quiet" in b.session_map("rb").beacons.ids, what="the resync")
+        finally:
+            streaming.clear()
+
+
 def test_a_model_rebuilt_for_a_reader_does_not_hide_a_change_from_the_filters(
     pair: Pair,
 ) -> None:

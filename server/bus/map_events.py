@@ -230,7 +230,9 @@ class MapEvents:
                 if self._closed:
                     return
                 batch, self._pending = self._pending, {}
-                resync, self._resync = self._resync, False
+                # overdue while announcements kept the wait above from timing out
+                resync = self._resync or time.monotonic() >= next_resync
+                self._resync = False
             held = self.catalogue.known_maps()
             if resync:
                 next_resync = time.monotonic() + self.resync_s
