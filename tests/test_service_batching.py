@@ -202,3 +202,49 @@ def test_a_batched_frame_is_stepped_before_its_robots_next_odometry(
     finally:
         service.stop()
         store.close()
+
+
+@pytest.mark.parametrize("where", ["before", "after_motion"])
+def test_a_robot_whose_batched_step_fails_loses_only_its_own_frames(
+    tmp_path, world, monkeypatch, where
+) -> None:
+    """r3's step raises (it is the one robot on the beacon-less map "other"), before the
+    batched call touches any filter or after its motion update moved every robot: the
+    batch is stepped again robot by robot (those moved already without their increment),
+    the others get exactly their unbatched poses, and only r3's frames are lost (counted)."""
+    import server.core.batch as core_batch
+    import server.service.batching as batching
+
+    steps = 12
+    alone, _, _ = run_fleet(tmp_path / "alone", world, steps)
+    if where == "before":
+        real_step = batching.step_batch
+
+        def failing_step(locs, *rest):  # type: ignore[no-untyped-def]
+            if any(len(loc.beacons) == 0 for loc in locs):
+                raise FloatingPointError("r3's data breaks the step")
+            return real_step(locs, *rest)
+
+        monkeypatch.setattr(batching, "step_batch", failing_step)
+    else:
+        real_weigh = core_batch._weigh_landmarks
+
+        def failing_weigh(work):  # type: ignore[no-untyped-def]
+            if any(len(w.loc.beacons) == 0 for w in work):
+                raise FloatingPointError("r3's data breaks the step")
+            return real_weigh(work)
+
+        monkeypatch.setattr(core_batch, "_weigh_landmarks", failing_weigh)
+    batched, _, service = run_fleet(
+        tmp_path / "batched", world, steps, batch_window_ms=600_000.0, hold_s=600.0
+    )
+    batch = service._workers[0].batch
+    assert batch is not None
+    assert batched["r3"] == [] and batch.failed == steps
+    assert batch.stepped == steps * (len(ROBOTS) - 1)
+    for rid in ("r1", "r2", "r4", "r5"):
+        assert len(batched[rid]) == len(alone[rid]) == steps, rid
+        for sa, sb in zip(alone[rid], batched[rid], strict=True):
+            assert (sa.seq, sa.t) == (sb.seq, sb.t)
+            assert np.array_equal(sa.particles, sb.particles)
+            assert np.array_equal(sa.mean, sb.mean) and np.array_equal(sa.cov, sb.cov)

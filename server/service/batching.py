@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 from server.core.batch import predict_batch, step_batch
 from server.core.localizer import BeaconReadings, LandmarkReadings
+from server.core.localizer_io import StepResult
 from server.core.types import FloatArray
 
 if TYPE_CHECKING:
@@ -80,6 +81,8 @@ class WorkerBatch:
         """Frames stepped."""
         self.moved = 0
         """Odometry increments applied in a flush (with their frame's step or alone)."""
+        self.failed = 0
+        """Frames (or increments alone) lost to a robot's step that failed even alone."""
 
     def _entry(self, session: RobotSession) -> _Entry:
         if not self._entries:
@@ -151,33 +154,61 @@ class WorkerBatch:
     def flush(self) -> None:
         """Step every deferred frame in one ``step_batch`` call (each with the increment
         before it), apply the increments no frame followed in one ``predict_batch`` call,
-        and hand the snapshots to ``applied``. If the step fails, the batch's frames are
-        lost (logged)."""
+        and hand the snapshots to ``applied``. If that fails, each robot is stepped again
+        alone (a batch of one, the same path), so only a robot whose own step fails loses
+        its frame (logged, counted in :attr:`failed`); a robot whose particles the failed
+        call had moved already is stepped without its increment (not moved twice)."""
         entries = list(self._entries.values())
         if not entries:
             return
         self._entries = {}
         t0 = time.perf_counter()
-        alone = [e for e in entries if e.step is None]
-        items = [(e.session, e.odometry, e.step) for e in entries if e.step is not None]
+        before = [e.session.localizer.poses for e in entries]
         try:
-            if alone:
-                predict_batch([e.session.localizer for e in alone], [e.odometry for e in alone])  # type: ignore[misc]
-                self.moved += len(alone)
-            if not items:
-                return
-            self.moved += sum(u is not None for _, u, _ in items)
-            results = step_batch(
-                [s.localizer for s, _, _ in items],
-                [u for _, u, _ in items],
-                [inp.readings for _, _, inp in items],
-                [inp.beacons for _, _, inp in items],
-            )
+            done = self._step(entries)
         except Exception:
             robots = ", ".join(e.session.robot_id for e in entries)
-            log.exception("batched step of %d robots failed (%s)", len(entries), robots[:300])
+            log.exception(
+                "batched step of %d robots failed (%s); stepping each alone",
+                len(entries),
+                robots[:300],
+            )
+            done = []
+            for e, poses in zip(entries, before, strict=True):
+                untouched = e.session.localizer.poses is poses
+                retry = _Entry(e.session, e.odometry if untouched else None, e.step)
+                if retry.odometry is None and retry.step is None:
+                    continue  # its increment alone, applied by the failed call
+                try:
+                    done += self._step([retry])
+                except Exception:
+                    self.failed += 1
+                    log.exception(
+                        "the step of robot %s failed: its %s is lost",
+                        e.session.robot_id,
+                        "increment" if e.step is None else "frame",
+                    )
+        if not done:
             return
         self.batches += 1
-        self.stepped += len(items)
-        snaps = [s.finish(r, inp.t, inp.now) for (s, _, inp), r in zip(items, results, strict=True)]
-        self.applied(snaps, t0)
+        self.stepped += len(done)
+        self.applied([e.session.finish(r, e.step.t, e.step.now) for e, r in done], t0)  # type: ignore[union-attr]
+
+    def _step(self, entries: list[_Entry]) -> list[tuple[_Entry, StepResult]]:
+        """The increments alone in one ``predict_batch`` call, then the frames in one
+        ``step_batch`` call: the entries with frames and their results."""
+        alone = [e for e in entries if e.step is None]
+        items = [e for e in entries if e.step is not None]
+        if alone:
+            predict_batch([e.session.localizer for e in alone], [e.odometry for e in alone])  # type: ignore[misc]
+            self.moved += len(alone)
+        if not items:
+            return []
+        results = step_batch(
+            [e.session.localizer for e in items],
+            [e.odometry for e in items],
+            [e.step.readings for e in items],  # type: ignore[union-attr]
+            [e.step.beacons for e in items],  # type: ignore[union-attr]
+        )
+        self.moved += sum(e.odometry is not None for e in items)
+        return list(zip(items, results, strict=True))
