@@ -482,3 +482,32 @@ def test_session_config_is_plain_data() -> None:
     assert TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_ROOT_CA": "ca.pem"}) == TlsFiles("ca.pem")
     with pytest.raises(ValueError, match="key"):
         TlsFiles.from_env({"BEACONLOC_ZENOH_TLS_KEY": "k.pem"})
+
+
+@pytest.mark.parametrize(
+    ("fields", "where"),
+    [
+        ({"health": "exploded"}, "'health'"),
+        ({"health": "x" * 10_000}, "'health'"),
+        ({"mean": f64([math.nan, 0.0, 0.0])}, "'mean'/'cov'"),
+        ({"mean": f64([1e9, 0.0, 0.0])}, "'mean'"),
+        ({"cov": f64([math.inf] + [0.0] * 8)}, "'mean'/'cov'"),
+        ({"position_std": math.nan}, "'position_std'"),
+        ({"heading_std": -0.1}, "'heading_std'"),
+        ({"server_time": math.inf}, "'server_time'"),
+        ({"map_id": "m" * 65}, "'map_id'"),
+        ({"map_id": ""}, "'map_id'"),
+        ({"map_id": "a/b"}, "'map_id'"),
+        ({"n_particles": -1}, "'n_particles'"),
+        ({"n_particles": 10**7}, "'n_particles'"),
+    ],
+)
+def test_a_forged_pose_report_is_rejected(fields: dict[str, object], where: str) -> None:
+    reject(PoseReport, corrupt(examples()[6], **fields), where)
+
+
+def test_the_pose_report_health_set_is_the_filters() -> None:
+    from server.core.health import Health
+    from server.protocol.messages import POSE_HEALTH
+
+    assert set(POSE_HEALTH) == {h.value for h in Health}

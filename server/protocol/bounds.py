@@ -73,6 +73,9 @@ COV_SYMMETRY_TOLERANCE = 1e-9
 INT64_MAX = 2**63 - 1
 """Integers are stored as SQLite's signed 64-bit INTEGER: 0 ≤ n ≤ this."""
 
+MAX_PARTICLES = 1_000_000
+"""Particles per robot at most (the ``particles`` setting's cap; a pose report's count)."""
+
 MAX_NAME_CHARS = 200
 """A map's display name."""
 

@@ -36,6 +36,9 @@ DESCRIPTOR_SIZE = 128
 """Bytes per SIFT descriptor in :class:`VisualFeatures`."""
 
 
+POSE_HEALTH = ("tracking", "uncertain", "lost")
+"""The health a :class:`PoseReport` may carry (the filter's ``Health`` values)."""
+
 PROBLEM_KINDS = (
     "undecodable",
     "invalid_field",
@@ -465,17 +468,43 @@ def _validate(msg: Message) -> None:
         _capped("y", msg.y, C, "m")
         _capped("theta", msg.theta, A, "rad")
     elif isinstance(msg, PoseReport):
-        if len(msg.mean) != 24 or len(msg.cov) != 72:
-            raise ProtocolError("fields 'mean'/'cov' must hold 3 and 9 float64", "bad_array")
-        if msg.shard and not is_valid_id(msg.shard):
-            raise ProtocolError(
-                f"field 'shard': {msg.shard[:80]!r} must be empty or match [A-Za-z0-9_-]{{1,64}}"
-            )
-        if not 0 <= msg.epoch <= bounds.INT64_MAX:
-            raise ProtocolError(f"field 'epoch': {msg.epoch} is outside 0..2**63-1")
+        _validate_pose_report(msg)
     elif isinstance(msg, RobotCommand):
         if msg.kind not in ("kidnap",):
             raise ProtocolError(f"field 'kind': {msg.kind[:64]!r} is not a known command")
         _capped("x", msg.x, C, "m")
         _capped("y", msg.y, C, "m")
         _capped("theta", msg.theta, A, "rad")
+
+
+def _validate_pose_report(msg: PoseReport) -> None:
+    """Another instance's estimate, checked like a robot's input: it becomes REST answers
+    and the viewer's drawing on every instance."""
+    if len(msg.mean) != 24 or len(msg.cov) != 72:
+        raise ProtocolError("fields 'mean'/'cov' must hold 3 and 9 float64", "bad_array")
+    mean = np.frombuffer(msg.mean, dtype="<f8")
+    if not np.isfinite(mean).all() or not np.isfinite(np.frombuffer(msg.cov, "<f8")).all():
+        raise ProtocolError("fields 'mean'/'cov' contain NaN or infinity", "non_finite")
+    _capped_array("mean", mean[:2], bounds.MAX_COORDINATE_M, "m")
+    _capped("mean[2]", float(mean[2]), bounds.MAX_ANGLE_RAD, "rad")
+    for name, value in (("position_std", msg.position_std), ("heading_std", msg.heading_std)):
+        _finite(name, value)
+        if value < 0:
+            raise ProtocolError(f"field {name!r}: {value:g} is negative")
+    _finite("server_time", msg.server_time)
+    if msg.health not in POSE_HEALTH:
+        raise ProtocolError(
+            f"field 'health': {msg.health[:64]!r} is not one of {', '.join(POSE_HEALTH)}"
+        )
+    if not 0 <= msg.n_particles <= bounds.MAX_PARTICLES:
+        raise ProtocolError(
+            f"field 'n_particles': {msg.n_particles} is outside 0..{bounds.MAX_PARTICLES}"
+        )
+    if not is_valid_id(msg.map_id):
+        raise ProtocolError(f"field 'map_id': {msg.map_id[:80]!r} must match [A-Za-z0-9_-]{{1,64}}")
+    if msg.shard and not is_valid_id(msg.shard):
+        raise ProtocolError(
+            f"field 'shard': {msg.shard[:80]!r} must be empty or match [A-Za-z0-9_-]{{1,64}}"
+        )
+    if not 0 <= msg.epoch <= bounds.INT64_MAX:
+        raise ProtocolError(f"field 'epoch': {msg.epoch} is outside 0..2**63-1")
