@@ -72,6 +72,8 @@ class History:
         self._lock = threading.Lock()
         self._latest: dict[str, Snapshot] = {}
         self._tracks: dict[str, _Track] = {}
+        self._appeared = 0
+        """Tracks made so far (the next one's order of appearance)."""
         self._detections: dict[str, deque[float]] = {}
         self.snapshots_received = 0
 
@@ -83,9 +85,10 @@ class History:
                 snapshots=deque(maxlen=self.max_snapshots),
                 path=deque(maxlen=self.max_path),
                 truth=deque(maxlen=self.max_path),
-                index=len(self._tracks),
+                index=self._appeared,
                 mapping_path=deque(maxlen=self.max_path),
             )
+            self._appeared += 1
         return track
 
     def add_snapshot(self, snap: Snapshot) -> None:
@@ -124,6 +127,12 @@ class History:
                 if times is None:
                     times = self._detections[bid] = deque(maxlen=256)
                 times.append(now)
+
+    def forget(self, robot_id: str) -> None:
+        """Drop everything kept of ``robot_id`` (a remote robot the fleet forgot)."""
+        with self._lock:
+            self._latest.pop(robot_id, None)
+            self._tracks.pop(robot_id, None)
 
     # ----------------------------------------------------------------- readers
     def robot_ids(self) -> list[str]:

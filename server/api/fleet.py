@@ -44,7 +44,15 @@ def _detail(err: BaseException) -> str:
     return str(err.args[0]) if err.args else str(err)
 
 
+def _server_data(err: BaseException) -> str:
+    """A pydantic model built inside a route refused the server's own data (a bug or a
+    bad record, not the caller's input: request bodies fail before the route runs)."""
+    log.error("a response model refused server-side data: %s", str(err)[:500])
+    return "internal error: server-side data failed validation"
+
+
 PROBLEMS: dict[type[Exception], tuple[int, Callable[[BaseException], str]]] = {
+    ValidationError: (500, _server_data),  # a ValueError: listed before it
     NotFound: (404, str),
     UnknownRobot: (404, _detail),
     Conflict: (409, str),
@@ -120,9 +128,10 @@ def execute(
         args: Any = None
         if entry.schema is not None and not (entry.optional and body.strip() in (b"", b"null")):
             args = entry.schema.model_validate_json(body)
-        result = entry.run(service, robot_id, args)
     except ValidationError as err:
         return Reply(422, {"detail": validation_detail(err.errors(), "body")})
+    try:
+        result = entry.run(service, robot_id, args)
     except Exception as err:
         problem = problem_of(err)
         if problem is None:

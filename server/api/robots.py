@@ -16,14 +16,14 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse
-from pydantic import Field
+from pydantic import Field, ValidationError
 
 from server.api import schemas as s
 from server.api.deps import Service
 from server.api.fleet import Fleet, Op, execute, run_command
 from server.api.http import StrictJSONRoute
-from server.protocol.messages import PoseReport, f64_array
-from server.service.fleet import FleetDirectory, Reply
+from server.protocol.messages import PoseReport
+from server.service.fleet import FleetDirectory, Reply, report_snapshot
 from server.service.mapping import MappingStatus
 from server.service.service import LocalizationService, RobotStatus, UnknownRobot
 from server.service.session import Snapshot
@@ -50,24 +50,7 @@ def pose_public(snap: Snapshot, shard: str | None = None, epoch: int | None = No
 
 def report_pose(rep: PoseReport) -> s.PosePublic:
     """The REST pose of a bus pose report (another instance's estimate)."""
-    mean = f64_array("mean", rep.mean)
-    cov = f64_array("cov", rep.cov).reshape(3, 3)
-    return s.PosePublic(
-        robot_id=rep.robot_id,
-        t=rep.t,
-        server_time=rep.server_time,
-        x=float(mean[0]),
-        y=float(mean[1]),
-        theta=float(mean[2]),
-        cov=cov.tolist(),
-        position_std=rep.position_std,
-        heading_std=rep.heading_std,
-        health=rep.health,  # type: ignore[arg-type]
-        n_particles=rep.n_particles,
-        map_id=rep.map_id,
-        shard=rep.shard or None,
-        epoch=rep.epoch,
-    )
+    return pose_public(report_snapshot(rep), rep.shard or None, rep.epoch)
 
 
 # ---------------------------------------------------------------------- robots
@@ -140,6 +123,8 @@ async def list_robots(
             items.append(_status(svc, fleet, rid))
         except UnknownRobot:  # forgotten meanwhile
             continue
+        except ValidationError as err:  # one robot's bad report never fails the list
+            svc.reject("bad_pose_report", "unconvertible", f"robot {rid!r}: {str(err)[:200]}")
     return s.RobotList(items=items, total=len(ids), limit=limit, offset=offset)
 
 

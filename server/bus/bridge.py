@@ -183,8 +183,11 @@ class BusBridge:
     def _on_pose(self, sample: Sample) -> None:
         try:
             report = decode(PoseReport, sample.payload)
-        except ProtocolError:
-            return  # not ours to count: a foreign publisher's pose
+        except ProtocolError as err:  # dropped: never a fleet read's or a hand-over's
+            self.service.reject(
+                "bad_pose_report", err.kind, f"key {sample.key[:200]!r}: {str(err)[:200]}"
+            )
+            return
         if self.keys.parse_robot(sample.key) == (report.robot_id, "pose"):
             self.shards.on_pose(report)
 

@@ -16,7 +16,8 @@ import threading
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from server.protocol.messages import PoseReport
+from server.protocol.messages import PoseReport, f64_array
+from server.service.session import Snapshot
 
 COMMAND_OPS = (
     "relocalize",
@@ -38,6 +39,34 @@ class Owner:
     local: bool
     instance: str | None = None
     """The owner's instance name (None alone: no shards)."""
+
+
+def report_snapshot(report: PoseReport) -> Snapshot:
+    """The snapshot of another instance's (decoded, validated) pose report: the one
+    report→pose conversion of the REST reads and the viewer.
+
+    Args:
+        report: The report, as :func:`server.protocol.messages.decode` returned it.
+
+    Returns:
+        Its mean (x, y, θ; m, rad, world frame) and 3×3 covariance, and one particle at
+        the mean (a report carries no particles).
+    """
+    mean = f64_array("mean", report.mean)
+    return Snapshot(
+        robot_id=report.robot_id,
+        seq=report.seq,
+        t=report.t,
+        server_time=report.server_time,
+        mean=mean,
+        cov=f64_array("cov", report.cov).reshape(3, 3),
+        position_std=report.position_std,
+        heading_std=report.heading_std,
+        health=report.health,
+        n_particles=report.n_particles,
+        map_id=report.map_id,
+        particles=mean.reshape(1, 3),
+    )
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from server.protocol.messages import (
     Truth,
     decode,
 )
-from server.service.fleet import FleetDirectory, LocalFleet
+from server.service.fleet import FleetDirectory, LocalFleet, report_snapshot
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
 from server.store.base import BeaconKind
@@ -40,7 +40,7 @@ from web.viewer.config import (
 from web.viewer.map_scene import MapScene
 from web.viewer.mapping_scene import MappingScene
 from web.viewer.panel import Panel
-from web.viewer.robot_scene import RobotScene, remote_snapshot
+from web.viewer.robot_scene import RobotScene
 
 log = logging.getLogger("beaconloc.viewer")
 
@@ -71,7 +71,7 @@ class Viewer:
             token on REST. The methods (:meth:`relocalize`, :meth:`kidnap`,
             :meth:`place_beacon`, ...) are the server's own calls and check nothing.
         fleet: The cluster's other instances (None: this server alone). With it, the
-            robots other instances localize are drawn from their bus pose reports (pose,
+            robots other instances localize are drawn from its pose reports (pose,
             2σ ellipse, path; no particles), and a relocalize of one of them is forwarded
             to its owner.
     """
@@ -110,6 +110,8 @@ class Viewer:
         self._bus: Bus | None = None
         self._keys = keys or Keys()
         self._decls: list[Closeable] = []
+        self._remote_seen: dict[str, PoseReport] = {}
+        """Robot id → the directory's report last drawn (render thread)."""
         # scene bookkeeping (render thread, under _render_lock)
         self.nodes: dict[str, Any] = {}
         """Every scene node the viewer made, by name (for tests and tools)."""
@@ -258,17 +260,31 @@ class Viewer:
     def on_beacon_detections(self, msg: BeaconObservations) -> None:
         self.history.add_detections(list(msg.ids))
 
-    def on_pose_report(self, report: PoseReport) -> None:
-        """A pose report from the bus: kept when another instance localizes the robot
-        (this instance's own robots come from its service, with their particles)."""
-        if self.fleet.owner(report.robot_id).local:
-            return
-        self.robot_scene.remote[report.robot_id] = report.shard
-        self.history.add_snapshot(remote_snapshot(report))
+    def sync_remote(self) -> None:
+        """Draw the robots other instances localize from the fleet directory (its newest,
+        highest-epoch, not yet forgotten report of each) and prune those it no longer
+        lists (render thread, before the robots' pass). This instance's own robots come
+        from its service, with their particles."""
+        listed: dict[str, PoseReport] = {}
+        for rid in self.fleet.remote_robots():
+            rep = self.fleet.report(rid)
+            if rep is not None:
+                listed[rid] = rep
+        for rid, rep in listed.items():
+            if self._remote_seen.get(rid) is not rep:
+                self._remote_seen[rid] = rep
+                self.robot_scene.remote[rid] = rep.shard
+                self.history.add_snapshot(report_snapshot(rep))
+        for rid in [r for r in self._remote_seen if r not in listed]:
+            del self._remote_seen[rid]
+            if self.fleet.owner(rid).local:  # handed to this instance: its service draws it
+                self.robot_scene.remote.pop(rid, None)
+            else:
+                self.robot_scene.forget(rid)
+                self.history.forget(rid)
 
     def on_sample(self, sample: Sample) -> None:
-        """A bus sample of ``robot/<id>/truth``, ``robot/<id>/beacons`` or
-        ``robot/<id>/pose`` (bus thread)."""
+        """A bus sample of ``robot/<id>/truth`` or ``robot/<id>/beacons`` (bus thread)."""
         parsed = self._keys.parse_robot(sample.key)
         if parsed is None:
             return
@@ -282,22 +298,17 @@ class Viewer:
                 obs = decode(BeaconObservations, sample.payload)
                 if obs.robot_id == robot_id:
                     self.on_beacon_detections(obs)
-            elif topic == "pose" and not self.fleet.owner(robot_id).local:
-                report = decode(PoseReport, sample.payload)
-                if report.robot_id == robot_id:
-                    self.on_pose_report(report)
         except ProtocolError:
             return  # the service counts malformed input; the viewer just ignores it
 
     def connect_bus(self, bus: Bus, keys: Keys | None = None) -> None:
-        """Subscribe to every robot's ``truth``, ``beacons`` and ``pose`` (the robots of
-        other instances) and send commands on ``bus`` (called once the bus is open; any
-        thread)."""
+        """Subscribe to every robot's ``truth`` and ``beacons`` and send commands on
+        ``bus`` (called once the bus is open; any thread). The robots of other instances
+        come from the fleet directory (:meth:`sync_remote`)."""
         if keys is not None:
             self._keys = keys
         self._decls.append(bus.subscribe(self._keys.all_robots("truth"), self.on_sample))
         self._decls.append(bus.subscribe(self._keys.all_robots("beacons"), self.on_sample))
-        self._decls.append(bus.subscribe(self._keys.all_robots("pose"), self.on_sample))
         self._bus = bus
 
     # ------------------------------------------------------------------ the parts' calls
@@ -368,6 +379,9 @@ class Viewer:
                 watched = server is not None and bool(server.get_clients())
                 if watched or not self.config.idle_without_clients:
                     self.render_once()
+                else:
+                    with self._render_lock:
+                        self.sync_remote()
             except Exception:
                 self.render_errors += 1
                 if self.render_errors <= 3 or self.render_errors % 100 == 0:
@@ -389,6 +403,7 @@ class Viewer:
                 return 0.0
             now = self.clock()
             with server.atomic():
+                self.sync_remote()
                 self.mapping_scene.update_sessions(now)
                 self.map_scene.update(now)
                 self._update_layers()

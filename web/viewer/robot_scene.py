@@ -1,9 +1,10 @@
 """The robots' scene part: per robot, in its own colour, the particle cloud (shaded by
 local density) with heading arrows or heading as height (Fig. 8), the estimated pose with
 its 2σ ellipse, label and path, and the true pose and path when its simulator publishes
-``truth``. A robot another instance localizes comes from its bus pose report
-(:func:`remote_snapshot`): its pose, ellipse and path, its label naming that instance, and
-one particle at its mean."""
+``truth``. A robot another instance localizes comes from the fleet directory's newest pose
+report of it (:meth:`Viewer.sync_remote <web.viewer.app.Viewer.sync_remote>`): its pose,
+ellipse and path, its label naming that instance, and one particle at its mean; it is
+pruned once the directory no longer lists it."""
 
 from __future__ import annotations
 
@@ -13,33 +14,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from server.protocol.messages import PoseReport, f64_array
 from server.service.session import Snapshot
 from web import geometry as geo
 from web.viewer.base import ScenePart
 
 if TYPE_CHECKING:
     from web.viewer.app import Viewer
-
-
-def remote_snapshot(report: PoseReport) -> Snapshot:
-    """The snapshot of another instance's pose report, for the history: its mean and
-    covariance (world frame), one particle at the mean (the report carries none)."""
-    mean = f64_array("mean", report.mean)
-    return Snapshot(
-        robot_id=report.robot_id,
-        seq=report.seq,
-        t=report.t,
-        server_time=report.server_time,
-        mean=mean,
-        cov=f64_array("cov", report.cov).reshape(3, 3),
-        position_std=report.position_std,
-        heading_std=report.heading_std,
-        health=report.health,
-        n_particles=report.n_particles,
-        map_id=report.map_id,
-        particles=mean.reshape(1, 3),
-    )
 
 
 @dataclass
@@ -70,12 +50,21 @@ class RobotScene(ScenePart):
         self.robots: dict[str, _RobotNodes] = {}
         """Robot id → its scene nodes and what they last showed."""
         self.remote: dict[str, str] = {}
-        """Robot id → the instance that last published it, for the robots of other
-        instances (set from the bus thread; shown in the label while it is remote)."""
+        """Robot id → the instance whose report was drawn, for the robots the fleet
+        directory lists as other instances' (render thread; shown in the label)."""
 
     def reset(self) -> None:
         """Forget every node (a new viser server: the viewer starts)."""
         self.robots.clear()
+
+    def forget(self, robot_id: str) -> None:
+        """Remove the robot's scene nodes (a remote robot the directory no longer lists;
+        render thread)."""
+        self.remote.pop(robot_id, None)
+        nodes = self.robots.pop(robot_id, None)
+        if nodes is not None:
+            for handle in nodes.handles.values():
+                self._remove(str(handle.name))
 
     def update(self, now: float) -> None:
         """Draw every robot the history knows at the history position; a robot on
