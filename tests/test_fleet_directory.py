@@ -177,8 +177,7 @@ def test_the_viewer_draws_the_other_instances_robots_and_forwards_their_relocali
         viewer.start()
         try:
             viewer.connect_bus(b.bus, KEYS)
-            a.feed(rid, 6)
-            wait_for(lambda: viewer.history.latest(rid) is not None)
+            a.feed(rid, 6)  # waits for b's directory to hold a's report of it
             viewer.render_once()
             rep = b.bridge.shards.report(rid)
             assert rep is not None
