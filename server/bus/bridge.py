@@ -51,9 +51,9 @@ from server.protocol.messages import (
     encode,
     encoding_of,
     f64,
-    f64_array,
 )
 from server.protocol.topics import INPUT_TOPICS
+from server.service.fleet import report_snapshot
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
 
@@ -212,10 +212,8 @@ class BusBridge:
         """A robot became this instance's (under the shards' lock: only queue work). A
         report of a robot its owner had lost is no start: the robot spreads globally."""
         if report is not None and report.health != "lost":
-            mean = [float(v) for v in f64_array("mean", report.mean)]
-            flat = [float(v) for v in f64_array("cov", report.cov)]
-            cov = [flat[0:3], flat[3:6], flat[6:9]]
-            self.service.adopt(robot_id, mean, cov, map_id=report.map_id)
+            snap = report_snapshot(report)
+            self.service.adopt(robot_id, snap.mean.tolist(), snap.cov.tolist(), map_id=snap.map_id)
         with self._lock:
             alive = robot_id in self._alive
         if alive:
