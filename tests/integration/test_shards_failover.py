@@ -111,7 +111,6 @@ def test_a_joining_shard_takes_its_robots_from_their_published_poses(stack: Loca
         assert {p.shard for r in fleet.robots for p in rec.of(r)} == {first}
         moving = fleet.owned_by(joiner)
         fleet.start_server(joiner)
-        last = {r: rec.of(r)[-1] for r in moving}
 
         def from_joiner(r: str) -> Pose | None:
             return next((p for p in rec.of(r) if p.shard == joiner), None)
@@ -126,7 +125,10 @@ def test_a_joining_shard_takes_its_robots_from_their_published_poses(stack: Loca
             got = from_joiner(r)
             assert got is not None
             assert got.epoch > max(p.epoch for p in rec.of(r) if p.shard == first)
-            gap = float(np.hypot(*(got.xy - last[r].xy)))
+            # The hand-over's source: the first shard's last pose before the joiner's first
+            # (the joiner may gain the robot while start_server still waits for it).
+            before = [p for p in rec.of(r) if p.shard == first and p.received < got.received]
+            gap = float(np.hypot(*(got.xy - before[-1].xy)))
             assert gap < 1.0, (r, gap, logs())
         wait_for(
             lambda: (
