@@ -242,7 +242,7 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
         # Bad key expressions: Zenoh refuses malformed ones at the source; wildcard puts
         # are legal in Zenoh and fan out to every subscription they intersect, so they
         # reach the server once per input subscription (and must be counted there).
-        refused, wild = 0, Counter()
+        refused, wild, wild_poses = 0, Counter(), 0
         for key in WILD_KEYS:
             try:
                 fuzzer.session.put(key, b"x")
@@ -252,6 +252,8 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
             for topic in INPUT_TOPICS:
                 if intersects(key, KEYS.all_robots(topic)):
                     wild["bad_key", "robot_key"] += 1
+            if intersects(key, KEYS.all_robots("pose")):  # the bridge's pose-report cache
+                wild_poses += 1
         assert refused >= 2, refused
         fuzz_end = time.monotonic()
         # the window after: 6 s of poses at 10 steps/s, however long that takes here
@@ -264,7 +266,7 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
 
         expected = Counter(exp for _, _, exp in cases) + wild
         n_random = expected.pop(RANDOM)
-        n_sent = len(cases) + sum(wild.values())
+        n_sent = len(cases) + sum(wild.values()) + wild_poses
         deadline = time.monotonic() + WAIT_S
         while True:
             got = _metrics(stack)
@@ -275,6 +277,10 @@ def test_fuzzing_the_bus_harms_no_one(stack: LocalStack) -> None:
         assert stack.procs["server"].poll() is None, stack.log("server")
         assert http("GET", f"{stack.base}/readyz")[0] == 200
         assert total == n_sent, (total, n_sent, got)
+        # A wildcard put onto the pose topic is a forged pose report: dropped, counted.
+        assert sum(n for (reason, _), n in got.items() if reason == "bad_pose_report") == (
+            wild_poses
+        ), (wild_poses, got)
         for key, n in expected.items():
             if key == ("malformed", "undecodable"):
                 continue  # random bytes land here too
