@@ -111,6 +111,7 @@ class BusHolder:
             self.bridge.shards,
             lambda rid, op, body: execute_command(service, rid, op, body),
             forget_after_s=st.forget_after_s,
+            token=api_token(self.settings),  # commands signed and checked with the API's token
         )
         if self.fleet is not None:
             self.fleet.attach(self.bus_fleet)

@@ -5,6 +5,7 @@ the body validated by the REST schema; refused with a 422 that says why."""
 from __future__ import annotations
 
 import json
+import time
 
 import msgspec
 import numpy as np
@@ -37,12 +38,20 @@ def world() -> Scenario:
 
 
 def cmd(**fields: object) -> bytes:
-    base: dict[str, object] = {"v": 1, "robot_id": "r1", "op": "relocalize", "body": b"{}"}
+    base: dict[str, object] = {
+        "v": 1,
+        "robot_id": "r1",
+        "op": "relocalize",
+        "body": b"{}",
+        "deadline": time.time() + 30,
+    }
     return msgspec.msgpack.encode({**base, **fields})
 
 
 def test_a_command_round_trips() -> None:
-    c = FleetCommand(robot_id="r1", op="relocalize", body=b'{"mode":"global"}', origin="a")
+    c = FleetCommand(
+        robot_id="r1", op="relocalize", body=b'{"mode":"global"}', origin="a", deadline=1e9
+    )
     assert decode_command(encode_command(c)) == c
     assert command_key(KEYS, "c1", "a") == "beaconloc/cluster/c1/a/command"
     # One chunk below the membership key: membership queries (cluster/<c>/*) miss it.
@@ -60,9 +69,16 @@ def test_a_command_round_trips() -> None:
         (cmd(body="text, not bytes"), "not a FleetCommand"),
         (cmd(origin="a b"), "'origin'"),
         (cmd(body=b"x" * MAX_COMMAND_BYTES), "exceeds"),
+        (cmd(deadline=float("nan")), "'deadline'"),
+        (cmd(deadline=-1.0), "'deadline'"),
+        ({"v": 1, "robot_id": "r1", "op": "relocalize", "body": b"{}"}, "deadline"),
     ],
 )
-def test_a_bad_command_is_refused_saying_why(payload: bytes, match: str) -> None:
+def test_a_bad_command_is_refused_saying_why(
+    payload: bytes | dict[str, object], match: str
+) -> None:
+    if isinstance(payload, dict):
+        payload = msgspec.msgpack.encode(payload)
     with pytest.raises(ProtocolError, match=match):
         decode_command(payload)
 
@@ -106,7 +122,12 @@ def test_forged_commands_on_the_bus_are_refused_and_leave_the_robot_alone(tmp_pa
         ]
         for body in absurd:
             payload = encode_command(
-                FleetCommand(robot_id=rid, op="relocalize", body=json.dumps(body).encode())
+                FleetCommand(
+                    robot_id=rid,
+                    op="relocalize",
+                    body=json.dumps(body).encode(),
+                    deadline=time.time() + 30,
+                )
             )
             reply, who = ask(a, payload)
             assert reply.status == 422 and who == "a", (body, reply)
@@ -122,7 +143,12 @@ def test_forged_commands_on_the_bus_are_refused_and_leave_the_robot_alone(tmp_pa
         # The same path runs a valid command (so the refusals above were the values').
         ok = {"mode": "circle", "circle": {"x": 5.0, "y": 4.0, "radius": 0.3}}
         payload = encode_command(
-            FleetCommand(robot_id=rid, op="relocalize", body=json.dumps(ok).encode())
+            FleetCommand(
+                robot_id=rid,
+                op="relocalize",
+                body=json.dumps(ok).encode(),
+                deadline=time.time() + 30,
+            )
         )
         assert ask(a, payload)[0] == Reply(202, {"status": "relocalizing", "mode": "circle"})
         a.service.wait_idle()
@@ -131,7 +157,11 @@ def test_forged_commands_on_the_bus_are_refused_and_leave_the_robot_alone(tmp_pa
         # A command for a robot the instance does not own: "not owner", nothing run.
         assert a.fleet.executed == len(absurd) + 1  # each reached the REST schema
         other = robot_owned_by(b, ["a", "b"])
-        payload = encode_command(FleetCommand(robot_id=other, op="mapping_status", body=b"null"))
+        payload = encode_command(
+            FleetCommand(
+                robot_id=other, op="mapping_status", body=b"null", deadline=time.time() + 30
+            )
+        )
         reply, _ = ask(a, payload)
         assert reply.status == NOT_OWNER and repr("b") in reply.body["detail"]
         assert a.fleet.misdirected == 1 and a.fleet.executed == len(absurd) + 1

@@ -8,7 +8,9 @@ of chunks (including none).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -17,12 +19,15 @@ from typing import Protocol
 class Sample:
     """One message: its concrete key, payload bytes and encoding string; ``attachment``:
     the bytes a publisher attached beside the payload (None: none), e.g. rmw_zenoh's
-    sequence number, source timestamp and publisher gid (:mod:`server.bus.ros2`)."""
+    sequence number, source timestamp and publisher gid (:mod:`server.bus.ros2`).
+    ``error``: an error reply of a query (``get(..., with_errors=True)``), whose payload is
+    the queryable's error text (UTF-8)."""
 
     key: str
     payload: bytes
     encoding: str = ""
     attachment: bytes | None = None
+    error: bool = False
 
 
 class Closeable(Protocol):
@@ -65,15 +70,39 @@ class Bus(Protocol):
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         """Answer queries intersecting ``key_expr`` with ``handler``'s samples."""
 
-    def queryable_with_payload(self, key_expr: str, handler: RequestHandler) -> Closeable:
+    def queryable_with_payload(
+        self,
+        key_expr: str,
+        handler: RequestHandler,
+        *,
+        workers: int = 0,
+        busy: RequestHandler | None = None,
+    ) -> Closeable:
         """Like :meth:`queryable`, but ``handler`` also gets the query's payload (a request
-        body: a query whose payload is over ``max_payload_bytes``, if set, is not answered)."""
+        body: a query whose payload is over ``max_payload_bytes``, if set, gets an error
+        reply).
+
+        Args:
+            workers: 0: the queries run one at a time on the bus's thread for this
+                queryable (Zenoh's callback thread). N > 0: each query is handed to one of
+                N threads (a :class:`BoundedPool` with a backlog of ``4 N``) that replies
+                when the handler returns, so a slow query does not hold up the others.
+            busy: with ``workers``, answers at once (on the bus's thread) a query that
+                finds the pool and its backlog full (None: it gets an error reply).
+        """
 
     def get(
-        self, selector: str, *, timeout: float = 2.0, payload: bytes | None = None
+        self,
+        selector: str,
+        *,
+        timeout: float = 2.0,
+        payload: bytes | None = None,
+        with_errors: bool = False,
     ) -> list[Sample]:
         """Query every queryable that intersects ``selector`` (sending ``payload``, if
-        given); gather replies until timeout."""
+        given); gather replies until timeout (seconds). ``with_errors``: error replies
+        (a handler that raised, a payload over the queryable's cap) are returned too, as
+        samples with ``error=True``; without it they are logged and left out."""
 
     def liveliness_token(self, key: str) -> Closeable:
         """Declare this process alive on ``key`` until the token is closed or the process dies."""
@@ -84,3 +113,39 @@ class Bus(Protocol):
 
     def close(self) -> None:
         """Undeclare everything and close the session. Idempotent."""
+
+
+class BoundedPool:
+    """N threads and a bounded backlog for query handlers (``workers`` of
+    :meth:`Bus.queryable_with_payload`): :meth:`submit` refuses at once, rather than
+    queueing without bound, when ``workers + backlog`` queries are already in hand.
+
+    Args:
+        workers: the threads.
+        backlog: the queries that may wait for a thread (default ``4 * workers``).
+        name: the threads' name prefix.
+    """
+
+    def __init__(self, workers: int, backlog: int | None = None, name: str = "query") -> None:
+        if workers < 1:
+            raise ValueError(f"workers: {workers} must be at least 1")
+        self._slots = threading.BoundedSemaphore(
+            workers + (4 * workers if backlog is None else backlog)
+        )
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=name)
+
+    def submit(self, fn: Callable[[], object]) -> Future[object] | None:
+        """Run ``fn`` on a pool thread; None (nothing run) if the pool is full or shut."""
+        if not self._slots.acquire(blocking=False):
+            return None
+        try:
+            fut = self._pool.submit(fn)
+        except RuntimeError:  # shut down
+            self._slots.release()
+            return None
+        fut.add_done_callback(lambda _f: self._slots.release())
+        return fut
+
+    def shutdown(self) -> None:
+        """Stop taking queries; those already in hand still run (not waited for)."""
+        self._pool.shutdown(wait=False)

@@ -14,16 +14,32 @@ the op's REST schema before the service method runs (:func:`server.api.fleet.exe
 injected as ``execute``). A refused command gets a 422 saying what is wrong. A command for
 a robot the instance does not own gets :data:`NOT_OWNER` (the caller asks the new owner,
 after a hand-over). The caller (:meth:`BusFleet.forward`) turns no answer into 504 while
-the owner is a live member, 503 once it is not; it retries on :data:`NOT_OWNER`.
+the owner is a live member, 503 once it is not; it retries on :data:`NOT_OWNER`; an error
+reply (the owner's handler raised, the payload over its cap) or a reply signed by another
+instance than the one asked becomes 502 with the owner's text.
 
-The REST entry authenticated the caller; the bus itself is the trust boundary of the
-cluster (as for every other topic: deploy the router with TLS and access control).
+Every command carries a ``deadline`` (Unix s, the caller's clock: now + its timeout): the
+owner refuses one whose deadline has passed when it is about to run (:data:`EXPIRED`), so
+nothing runs after its caller gave up. The owner runs commands on a pool of
+:data:`COMMAND_WORKERS` threads (a slow command does not hold up the others); one that
+finds the pool and its backlog full is answered 503 at once.
+
+The REST entry authenticated the caller. With an API token (``api_token``), every command
+carries ``mac``, an HMAC-SHA256 keyed by :func:`command_key_of` (token) over
+:func:`canonical_bytes` (every field but the MAC), which the owner checks before anything
+else (refused with :data:`UNAUTHORIZED`): a bus client without the token cannot run
+commands, and the deadline bounds a replay. With no token (an open API) commands are
+accepted unsigned, as the REST API is open too; the bus is then the trust boundary of the
+cluster (deploy the router with TLS and access control, as for every other topic).
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -53,19 +69,34 @@ NOT_OWNER = 421
 FORWARD_TIMEOUT_S = 15.0
 """How long a caller waits for the owner (the owner's own calls wait up to 10 s for the
 robot's worker)."""
+EXPIRED = 504
+"""The reply status of a command whose ``deadline`` passed before it ran (not run; its
+caller has already answered 504)."""
+UNAUTHORIZED = 401
+"""The reply status of a command without a valid ``mac`` on an instance with a token."""
+MAX_DEADLINE_AHEAD_S = 120.0
+"""A command's deadline may be at most this far past the owner's clock (a larger one, a
+skewed clock or a forged one, is refused: the deadline bounds replays)."""
+COMMAND_WORKERS = 8
+"""The owner's threads for forwarded commands (each may wait up to 10 s for a worker)."""
+MAC_CONTEXT = b"beaconloc-fleet-command/1"
 ENCODING = "application/msgpack;beaconloc.FleetCommand/1"
 REPLY_ENCODING = "application/msgpack;beaconloc.FleetReply/1"
 
 
 class FleetCommand(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """A robot command forwarded to its owner. ``body``: the JSON arguments of the
-    command's REST route (``null``: none); ``origin``: the forwarding instance."""
+    command's REST route (``null``: none); ``origin``: the forwarding instance;
+    ``deadline``: when the caller stops waiting (Unix s); ``mac``: the HMAC-SHA256 of
+    :func:`canonical_bytes` (``b""``: unsigned, an instance without a token)."""
 
     v: int = FORWARD_VERSION
     robot_id: str
     op: str
     body: bytes
     origin: str = ""
+    deadline: float
+    mac: bytes = b""
 
 
 class FleetReply(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -91,11 +122,39 @@ def encode_command(cmd: FleetCommand) -> bytes:
     return _encoder.encode(cmd)
 
 
+def command_key_of(token: str) -> bytes:
+    """The MAC key of an instance whose API token is ``token``:
+    ``HMAC-SHA256(token, b"beaconloc-fleet-command/1")``."""
+    return hmac.new(token.encode(), MAC_CONTEXT, hashlib.sha256).digest()
+
+
+def canonical_bytes(cmd: FleetCommand) -> bytes:
+    """What a command's MAC covers: the MessagePack array
+    ``[v, robot_id, op, body, origin, deadline]`` (deadline a float64)."""
+    return _encoder.encode([cmd.v, cmd.robot_id, cmd.op, cmd.body, cmd.origin, float(cmd.deadline)])
+
+
+def sign(cmd: FleetCommand, key: bytes | None) -> FleetCommand:
+    """``cmd`` with its MAC under ``key`` (None: unsigned, unchanged)."""
+    if key is None:
+        return cmd
+    mac = hmac.new(key, canonical_bytes(cmd), hashlib.sha256).digest()
+    return msgspec.structs.replace(cmd, mac=mac)
+
+
+def verify(cmd: FleetCommand, key: bytes | None) -> bool:
+    """Whether ``cmd`` may run on an instance with MAC key ``key`` (None: any may)."""
+    if key is None:
+        return True
+    expected = hmac.new(key, canonical_bytes(cmd), hashlib.sha256).digest()
+    return hmac.compare_digest(cmd.mac, expected)
+
+
 def decode_command(payload: bytes) -> FleetCommand:
     """A forwarded command, checked (``ProtocolError`` saying which field and why)."""
     if len(payload) > MAX_COMMAND_BYTES:
         raise ProtocolError(
-            f"command of {len(payload)} bytes exceeds {MAX_COMMAND_BYTES}", "too_many_readings"
+            f"command of {len(payload)} bytes exceeds {MAX_COMMAND_BYTES}", "oversize"
         )
     try:
         cmd = _command_decoder.decode(payload)
@@ -112,6 +171,11 @@ def decode_command(payload: bytes) -> FleetCommand:
         raise ProtocolError(f"field 'op': {cmd.op[:64]!r} is not a known command")
     if cmd.origin and not is_valid_id(cmd.origin):
         raise ProtocolError(f"field 'origin': {cmd.origin[:80]!r} is not an instance name")
+    if not (math.isfinite(cmd.deadline) and cmd.deadline > 0):
+        kind = "bad_value" if math.isfinite(cmd.deadline) else "non_finite"
+        raise ProtocolError(f"field 'deadline': {cmd.deadline!r} is not a Unix time", kind)
+    if len(cmd.mac) > 64:
+        raise ProtocolError(f"field 'mac': {len(cmd.mac)} bytes (an HMAC-SHA256 has 32)")
     return cmd
 
 
@@ -152,7 +216,9 @@ class BusFleet:
         forget_after_s: a remote robot whose newest report is older than this (by its
             ``server_time``, Unix s) is no longer listed or read, as its owner forgets a
             silent robot (None: never).
-        clock: the wall clock (Unix s).
+        clock: the wall clock (Unix s): commands' deadlines.
+        token: the instance's API token (None: commands are neither signed nor checked).
+        workers: the threads that run forwarded commands here (:data:`COMMAND_WORKERS`).
     """
 
     def __init__(
@@ -166,7 +232,10 @@ class BusFleet:
         retry_s: float = 0.2,
         forget_after_s: float | None = None,
         clock: Callable[[], float] = time.time,
+        token: str | None = None,
+        workers: int = COMMAND_WORKERS,
     ) -> None:
+        self._mac_key = None if token is None else command_key_of(token)
         self.forget_after_s = forget_after_s
         self.clock = clock
         self.bus = bus
@@ -184,8 +253,15 @@ class BusFleet:
         """Commands for robots this instance does not own."""
         self.executed = 0
         """Commands run here for another instance."""
+        self.expired = 0
+        """Commands refused here because their deadline had passed."""
+        self.busy = 0
+        """Commands answered 503 because every worker was taken."""
         self._decl: Closeable | None = bus.queryable_with_payload(
-            command_key(keys, self.cluster, self.instance), self._on_command
+            command_key(keys, self.cluster, self.instance),
+            self._on_command,
+            workers=workers,
+            busy=self._on_busy,
         )
 
     def close(self) -> None:
@@ -234,12 +310,16 @@ class BusFleet:
                 return self.execute(robot_id, op, body)
             target = str(own.instance)
             asked.append(target)
-            cmd = FleetCommand(robot_id=robot_id, op=op, body=body, origin=self.instance)
+            deadline = self.clock() + self.timeout_s
+            cmd = FleetCommand(
+                robot_id=robot_id, op=op, body=body, origin=self.instance, deadline=deadline
+            )
             try:
                 samples = self.bus.get(
                     command_key(self.keys, self.cluster, target),
                     timeout=self.timeout_s,
-                    payload=encode_command(cmd),
+                    payload=encode_command(sign(cmd, self._mac_key)),
+                    with_errors=True,
                 )
             except Exception as err:
                 return Reply(503, {"detail": f"robot {robot_id!r}: the bus is unavailable: {err}"})
@@ -253,13 +333,23 @@ class BusFleet:
                         },
                     )
                 continue  # it left meanwhile: ask the new owner
+            if samples[0].error:
+                text = samples[0].payload[:500].decode("utf-8", "replace")
+                return Reply(502, {"detail": f"instance {target!r} failed the command: {text}"})
             try:
-                reply, _ = decode_reply(samples[0].payload)
+                reply, who = decode_reply(samples[0].payload)
             except ProtocolError as err:
                 return Reply(502, {"detail": f"instance {target!r} answered badly: {err}"})
+            if who != target:
+                log.warning("a reply to a command for %r signed %r, not %r", robot_id, who, target)
+                return Reply(
+                    502,
+                    {"detail": f"instance {target!r} was asked, but {who[:80]!r} answered"},
+                )
             if reply.status != NOT_OWNER:
                 return reply
-            time.sleep(self.retry_s * (attempt + 1))  # a hand-over under way
+            if attempt < 2:
+                time.sleep(self.retry_s * (attempt + 1))  # a hand-over under way
         return Reply(
             503,
             {
@@ -278,6 +368,22 @@ class BusFleet:
                 self.rejected += 1
             log.warning("refused a forwarded command (%d bytes): %s", len(payload), err)
             return [self._sample(me, Reply(422, {"detail": f"forwarded command: {err}"}))]
+        if not verify(cmd, self._mac_key):
+            with self._lock:
+                self.rejected += 1
+            log.warning("refused a forwarded command of %r from %r: bad MAC", cmd.op, cmd.origin)
+            what = "is unsigned" if not cmd.mac else "has a MAC that does not verify"
+            detail = f"forwarded command: it {what} (this instance has an API token)"
+            return [self._sample(me, Reply(UNAUTHORIZED, {"detail": detail}))]
+        now = self.clock()
+        if cmd.deadline - now > MAX_DEADLINE_AHEAD_S:
+            with self._lock:
+                self.rejected += 1
+            detail = (
+                f"forwarded command: field 'deadline' is {cmd.deadline - now:.0f} s ahead of "
+                f"this instance's clock (at most {MAX_DEADLINE_AHEAD_S:g})"
+            )
+            return [self._sample(me, Reply(422, {"detail": detail}))]
         who = owner(cmd.robot_id, self.shards.members())
         if who != self.instance:
             with self._lock:
@@ -286,19 +392,36 @@ class BusFleet:
                 f"instance {self.instance!r} does not own robot {cmd.robot_id!r} ({who!r} does)"
             )
             return [self._sample(me, Reply(NOT_OWNER, {"detail": detail}))]
+        late = now - cmd.deadline
+        if late >= 0:
+            with self._lock:
+                self.expired += 1
+            log.warning("%s of robot %s expired %.1f s before it ran", cmd.op, cmd.robot_id, late)
+            detail = f"{cmd.op} of robot {cmd.robot_id!r} expired before it ran (not run)"
+            return [self._sample(me, Reply(EXPIRED, {"detail": detail}))]
         with self._lock:
             self.executed += 1
         log.info("running %s of robot %s for instance %r", cmd.op, cmd.robot_id, cmd.origin)
         return [self._sample(me, self.execute(cmd.robot_id, cmd.op, cmd.body))]
 
+    def _on_busy(self, key: str, payload: bytes) -> list[Sample]:
+        with self._lock:
+            self.busy += 1
+        me = command_key(self.keys, self.cluster, self.instance)
+        detail = f"instance {self.instance!r} is busy with other forwarded commands; retry"
+        return [self._sample(me, Reply(503, {"detail": detail}))]
+
     def _sample(self, key: str, reply: Reply) -> Sample:
         return Sample(key, encode_reply(reply, self.instance), REPLY_ENCODING)
 
     def metrics(self) -> dict[str, Any]:
-        """Counters for ``/metrics``: commands run for others, refused, misdirected."""
+        """Counters for ``/metrics``: commands run for others, refused (codec, MAC,
+        deadline too far ahead), misdirected, expired, refused for want of a worker."""
         with self._lock:
             return {
                 "forwarded_commands_executed": self.executed,
                 "forwarded_commands_rejected": self.rejected,
                 "forwarded_commands_misdirected": self.misdirected,
+                "forwarded_commands_expired": self.expired,
+                "forwarded_commands_busy": self.busy,
             }

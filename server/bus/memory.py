@@ -4,7 +4,9 @@ Several :class:`InMemoryBus` objects on one :class:`InMemoryHub` behave like Zen
 on one router: ``a = InMemoryBus(); b = a.peer()``. Unlike Zenoh, everything is
 synchronous: :meth:`InMemoryBus.publish` returns after every matching subscriber's
 callback has run (on the publishing thread), :meth:`InMemoryBus.get` calls the handlers on
-the calling thread, and a liveliness change is reported before the call that caused it
+the calling thread (one query at a time per queryable, as Zenoh's single callback thread
+does; a queryable with ``workers`` runs them on its pool and ``get`` waits up to its
+timeout), and a liveliness change is reported before the call that caused it
 returns. No lock is held while user code runs, so callbacks may publish, subscribe or
 close freely. A callback that raises is logged (logger ``beaconloc.bus``) and does not
 stop other deliveries. Key expressions are checked and matched with Zenoh's rules
@@ -21,7 +23,7 @@ from collections import deque
 from collections.abc import Callable
 
 from . import keyexpr
-from .base import Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
+from .base import BoundedPool, Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
 
 __all__ = ["InMemoryBus", "InMemoryHub"]
 
@@ -73,9 +75,35 @@ class _Subscriber(_Decl):
 
 
 class _Queryable(_Decl):
-    def __init__(self, owner: InMemoryBus, key_expr: str, handler: RequestHandler) -> None:
+    def __init__(
+        self,
+        owner: InMemoryBus,
+        key_expr: str,
+        handler: RequestHandler,
+        workers: int = 0,
+        busy: RequestHandler | None = None,
+    ) -> None:
         super().__init__(owner, key_expr)
         self.handler = handler
+        self.busy = busy
+        self.pool = BoundedPool(workers, name="memory-query") if workers else None
+        self.serial = threading.RLock()  # Zenoh's one callback thread per queryable
+
+    def answer(self, key_expr: str, payload: bytes, timeout: float) -> list[Sample]:
+        """The handler's replies (raises what it raises; [] past ``timeout``)."""
+        if self.pool is None:
+            with self.serial:
+                return self.handler(key_expr, payload)
+        fut = self.pool.submit(lambda: self.handler(key_expr, payload))
+        if fut is None:
+            if self.busy is None:
+                raise RuntimeError(f"queryable {self.key_expr!r} is busy")
+            return self.busy(key_expr, payload)
+        try:
+            out: list[Sample] = fut.result(timeout)  # type: ignore[assignment]
+        except TimeoutError:
+            return []
+        return out
 
 
 class _Token(_Decl):
@@ -218,18 +246,31 @@ class InMemoryBus:
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         return self.queryable_with_payload(key_expr, lambda key, _payload: handler(key))
 
-    def queryable_with_payload(self, key_expr: str, handler: RequestHandler) -> Closeable:
+    def queryable_with_payload(
+        self,
+        key_expr: str,
+        handler: RequestHandler,
+        *,
+        workers: int = 0,
+        busy: RequestHandler | None = None,
+    ) -> Closeable:
         keyexpr.validate(key_expr)
-        q = _Queryable(self, key_expr, handler)
+        q = _Queryable(self, key_expr, handler, workers, busy)
         self._declare(q)
         return q
 
     def get(
-        self, selector: str, *, timeout: float = 2.0, payload: bytes | None = None
+        self,
+        selector: str,
+        *,
+        timeout: float = 2.0,
+        payload: bytes | None = None,
+        with_errors: bool = False,
     ) -> list[Sample]:
         """Replies of every intersecting queryable, in declaration order (each gets
-        ``payload``; one over ``max_payload_bytes`` of the answering bus is not answered).
-        ``timeout`` is accepted for compatibility: handlers run synchronously here."""
+        ``payload``; one over ``max_payload_bytes`` of the answering bus gets an error
+        reply, as a handler that raises does). ``timeout`` bounds the wait for a queryable
+        with ``workers``; the others run synchronously here."""
         key_expr, _params = keyexpr.split_selector(selector)
         self._check_open()
         with self.hub.lock:
@@ -242,14 +283,19 @@ class InMemoryBus:
                 continue
             cap = q.owner.max_payload_bytes
             if payload is not None and cap is not None and len(payload) > cap:
-                logger.warning(
-                    "queryable %r: a query payload of %d bytes", q.key_expr, len(payload)
-                )
+                text = f"query payload of {len(payload)} bytes over {cap}"
+                logger.warning("queryable %r: %s", q.key_expr, text)
+                if with_errors:
+                    replies.append(Sample(key_expr, text.encode(), error=True))
                 continue
             try:
-                answer = q.handler(key_expr, payload or b"")
-            except Exception:
+                answer = q.answer(key_expr, payload or b"", timeout)
+            except Exception as err:
                 logger.exception("query handler for %r failed on %r", q.key_expr, key_expr)
+                if with_errors:
+                    replies.append(
+                        Sample(key_expr, f"{type(err).__name__}: {err}".encode(), error=True)
+                    )
                 continue
             for sample in answer:
                 # Zenoh refuses replies outside the query (without ReplyKeyExpr.ANY).
@@ -350,6 +396,8 @@ class InMemoryBus:
                 self.hub.subscribers.pop(decl.id, None)
             elif isinstance(decl, _Queryable):
                 self.hub.queryables.pop(decl.id, None)
+                if decl.pool is not None:
+                    decl.pool.shutdown()
             elif isinstance(decl, _Watcher):
                 self.hub.watchers.pop(decl.id, None)
             elif isinstance(decl, _Token):

@@ -41,7 +41,7 @@ from server.protocol.zenoh_config import (
 )
 
 from . import keyexpr
-from .base import Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
+from .base import BoundedPool, Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
 
 __all__ = [
     "DEFAULT_CONNECT",
@@ -176,6 +176,7 @@ class _Declaration:
         self.key_expr = key_expr
         self.closed = False
         self.entity: Any = None  # the zenoh object with undeclare()
+        self.pool: BoundedPool | None = None  # a queryable's workers
 
     def close(self) -> None:
         self.bus._undeclare(self)
@@ -332,53 +333,91 @@ class ZenohBus:
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         return self.queryable_with_payload(key_expr, lambda key, _payload: handler(key))
 
-    def queryable_with_payload(self, key_expr: str, handler: RequestHandler) -> Closeable:
+    def queryable_with_payload(
+        self,
+        key_expr: str,
+        handler: RequestHandler,
+        *,
+        workers: int = 0,
+        busy: RequestHandler | None = None,
+    ) -> Closeable:
         """A queryable whose ``handler`` gets the query's key expression and payload
-        (``b""``: none); a payload over ``max_payload_bytes`` gets an error reply, uncopied."""
+        (``b""``: none); a payload over ``max_payload_bytes`` gets an error reply, uncopied.
+        With ``workers`` (see :meth:`Bus.queryable_with_payload
+        <server.bus.base.Bus.queryable_with_payload>`) zenoh's callback hands the query to
+        a :class:`~server.bus.base.BoundedPool` thread, which replies and then drops the
+        query (zenoh-python 1.x lets a ``Query`` be kept and answered from any thread; the
+        querier's reply stream ends when it is dropped)."""
         keyexpr.validate(key_expr)
         decl = _Declaration(self, "queryable", key_expr)
         cap = self.max_payload_bytes
+        pool = BoundedPool(workers, name=f"zenoh-query-{key_expr[-24:]}") if workers else None
+        decl.pool = pool
 
-        def on_query(query: zenoh.Query) -> None:
+        def send(query: zenoh.Query, asked: str, replies: list[Sample]) -> None:
+            for sample in replies:
+                try:
+                    query.reply(sample.key, sample.payload, encoding=sample.encoding or None)
+                except Exception:
+                    logger.exception("queryable %r could not reply on %r", key_expr, sample.key)
+
+        def answer(query: zenoh.Query, asked: str, payload: bytes) -> None:
             # The query must be dropped (finalized) promptly, or the querier waits for its
             # timeout: ``with query`` does that, whatever happens inside.
             try:
                 with query:
                     if decl.closed:
                         return
-                    asked = str(query.key_expr)
-                    zp = query.payload
-                    if cap is not None and zp is not None and len(zp) > cap:
-                        query.reply_err(f"query payload of {len(zp)} bytes over {cap}".encode())
-                        return
                     try:
-                        replies = handler(asked, b"" if zp is None else zp.to_bytes())
+                        replies = handler(asked, payload)
                     except Exception as err:
                         logger.exception("query handler for %r failed on %r", key_expr, asked)
                         query.reply_err(f"{type(err).__name__}: {err}".encode())
                         return
-                    for sample in replies:
-                        try:
-                            query.reply(
-                                sample.key, sample.payload, encoding=sample.encoding or None
-                            )
-                        except Exception:
-                            logger.exception(
-                                "queryable %r could not reply on %r", key_expr, sample.key
-                            )
+                    send(query, asked, replies)
+            except Exception:
+                logger.exception("queryable %r failed", key_expr)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                if decl.closed:
+                    query.drop()
+                    return
+                asked = str(query.key_expr)
+                zp = query.payload
+                if cap is not None and zp is not None and len(zp) > cap:
+                    with query:
+                        query.reply_err(f"query payload of {len(zp)} bytes over {cap}".encode())
+                    return
+                payload = b"" if zp is None else zp.to_bytes()
+                if pool is None:
+                    answer(query, asked, payload)
+                    return
+                if pool.submit(lambda: answer(query, asked, payload)) is None:
+                    with query:
+                        if busy is None:
+                            query.reply_err(f"queryable {key_expr!r} is busy".encode())
+                        else:
+                            send(query, asked, busy(asked, payload))
             except Exception:
                 logger.exception("queryable %r failed", key_expr)
 
         return self._declare(decl, lambda: self._session.declare_queryable(key_expr, on_query))
 
     def get(
-        self, selector: str, *, timeout: float = 2.0, payload: bytes | None = None
+        self,
+        selector: str,
+        *,
+        timeout: float = 2.0,
+        payload: bytes | None = None,
+        with_errors: bool = False,
     ) -> list[Sample]:
         """Ask every intersecting queryable (``QueryTarget.ALL``, no consolidation: two
         queryables answering on one key give two samples), sending ``payload`` if given.
         Returns as soon as all have answered, or at ``timeout`` with what has arrived.
-        Error replies are logged."""
-        keyexpr.split_selector(selector)
+        Error replies are logged, and returned as ``error=True`` samples (key: the
+        selector's key expression) with ``with_errors``."""
+        key_expr, _params = keyexpr.split_selector(selector)
         self._check_open()
         try:
             replies = self._session.get(
@@ -397,9 +436,12 @@ class ZenohBus:
             if ok is not None:
                 out.append(_to_sample(ok))
             elif reply.err is not None:
-                logger.warning(
-                    "query %r: error reply %r", selector, reply.err.payload.to_bytes()[:200]
-                )
+                text = reply.err.payload.to_bytes()
+                logger.warning("query %r: error reply %r", selector, text[:200])
+                if with_errors:
+                    out.append(
+                        Sample(key_expr, text, _encoding_str(reply.err.encoding), error=True)
+                    )
         return out
 
     # -- liveliness ------------------------------------------------------------------------
@@ -449,6 +491,8 @@ class ZenohBus:
         for decl in decls:
             decl.closed = True
             _undeclare_quietly(decl.entity, decl)
+            if decl.pool is not None:
+                decl.pool.shutdown()
         for pub in publishers:
             _undeclare_quietly(pub, "publisher")
         try:
@@ -495,6 +539,8 @@ class ZenohBus:
             decl.closed = True
             self._decls.discard(decl)
         _undeclare_quietly(decl.entity, decl)
+        if decl.pool is not None:
+            decl.pool.shutdown()
 
 
 def _undeclare_quietly(entity: Any, what: object) -> None:

@@ -46,6 +46,7 @@ PROBLEM_KINDS = (
     "bad_array",
     "length_mismatch",
     "too_many_readings",
+    "oversize",
     "bad_value",
 )
 """The kinds of :class:`ProtocolError` (a fixed set: metrics label them by kind)."""

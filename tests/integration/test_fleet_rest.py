@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -105,7 +106,12 @@ def test_any_instance_answers_any_robot_call(stack: LocalStack) -> None:
         # A forged command straight on the bus, absurd values: the owner refuses it.
         cov = [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]]
         absurd = {"mode": "pose", "pose": [1e12, -1e12, 0.0], "cov": cov}
-        forged = FleetCommand(robot_id=rid, op="relocalize", body=json.dumps(absurd).encode())
+        forged = FleetCommand(
+            robot_id=rid,
+            op="relocalize",
+            body=json.dumps(absurd).encode(),
+            deadline=time.time() + 30,
+        )
         replies = bus.get(command_key(KEYS, "default", a), payload=encode_command(forged))
         assert len(replies) == 1
         reply, who = decode_reply(replies[0].payload)
