@@ -76,6 +76,7 @@ class Bus(Protocol):
         handler: RequestHandler,
         *,
         workers: int = 0,
+        backlog: int | None = None,
         busy: RequestHandler | None = None,
     ) -> Closeable:
         """Like :meth:`queryable`, but ``handler`` also gets the query's payload (a request
@@ -85,8 +86,10 @@ class Bus(Protocol):
         Args:
             workers: 0: the queries run one at a time on the bus's thread for this
                 queryable (Zenoh's callback thread). N > 0: each query is handed to one of
-                N threads (a :class:`BoundedPool` with a backlog of ``4 N``) that replies
-                when the handler returns, so a slow query does not hold up the others.
+                N threads (a :class:`BoundedPool`) that replies when the handler returns,
+                so a slow query does not hold up the others.
+            backlog: with ``workers``, the queries that may wait for a thread (None:
+                ``4 * workers``).
             busy: with ``workers``, answers at once (on the bus's thread) a query that
                 finds the pool and its backlog full (None: it gets an error reply).
         """

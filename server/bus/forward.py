@@ -219,6 +219,8 @@ class BusFleet:
         clock: the wall clock (Unix s): commands' deadlines.
         token: the instance's API token (None: commands are neither signed nor checked).
         workers: the threads that run forwarded commands here (:data:`COMMAND_WORKERS`).
+        backlog: the commands that may wait for one of them (None: ``4 * workers``); a
+            command beyond is answered 503 at once.
     """
 
     def __init__(
@@ -234,6 +236,7 @@ class BusFleet:
         clock: Callable[[], float] = time.time,
         token: str | None = None,
         workers: int = COMMAND_WORKERS,
+        backlog: int | None = None,
     ) -> None:
         self._mac_key = None if token is None else command_key_of(token)
         self.forget_after_s = forget_after_s
@@ -261,6 +264,7 @@ class BusFleet:
             command_key(keys, self.cluster, self.instance),
             self._on_command,
             workers=workers,
+            backlog=backlog,
             busy=self._on_busy,
         )
 

@@ -81,12 +81,13 @@ class _Queryable(_Decl):
         key_expr: str,
         handler: RequestHandler,
         workers: int = 0,
+        backlog: int | None = None,
         busy: RequestHandler | None = None,
     ) -> None:
         super().__init__(owner, key_expr)
         self.handler = handler
         self.busy = busy
-        self.pool = BoundedPool(workers, name="memory-query") if workers else None
+        self.pool = BoundedPool(workers, backlog, name="memory-query") if workers else None
         self.serial = threading.RLock()  # Zenoh's one callback thread per queryable
 
     def answer(self, key_expr: str, payload: bytes, timeout: float) -> list[Sample]:
@@ -252,10 +253,11 @@ class InMemoryBus:
         handler: RequestHandler,
         *,
         workers: int = 0,
+        backlog: int | None = None,
         busy: RequestHandler | None = None,
     ) -> Closeable:
         keyexpr.validate(key_expr)
-        q = _Queryable(self, key_expr, handler, workers, busy)
+        q = _Queryable(self, key_expr, handler, workers, backlog, busy)
         self._declare(q)
         return q
 

@@ -339,6 +339,7 @@ class ZenohBus:
         handler: RequestHandler,
         *,
         workers: int = 0,
+        backlog: int | None = None,
         busy: RequestHandler | None = None,
     ) -> Closeable:
         """A queryable whose ``handler`` gets the query's key expression and payload
@@ -351,7 +352,7 @@ class ZenohBus:
         keyexpr.validate(key_expr)
         decl = _Declaration(self, "queryable", key_expr)
         cap = self.max_payload_bytes
-        pool = BoundedPool(workers, name=f"zenoh-query-{key_expr[-24:]}") if workers else None
+        pool = BoundedPool(workers, backlog, name="zenoh-query") if workers else None
         decl.pool = pool
 
         def send(query: zenoh.Query, asked: str, replies: list[Sample]) -> None:
