@@ -296,6 +296,56 @@ def test_failing_query_handler_does_not_hide_other_replies(pair: tuple[AnyBus, A
     assert wait_for(lambda: [s.payload for s in a.get("q/*/pose", timeout=WAIT)] == [b"p"])
 
 
+def test_a_queryable_with_workers_replies_off_its_thread_beside_a_slow_query(
+    pair: tuple[AnyBus, AnyBus],
+) -> None:
+    """Zenoh's callback hands each query to a pool thread that replies after the callback
+    returned (zenoh-python keeps the Query alive until it is dropped): a fast query is
+    answered while a slow one holds a worker; a full pool answers ``busy`` at once."""
+    a, b = pair
+    gate, started = threading.Event(), threading.Event()
+
+    def handler(key: str, payload: bytes) -> list[Sample]:
+        if payload == b"slow":
+            started.set()
+            assert gate.wait(WAIT)
+        return [Sample(key, b"done:" + payload)]
+
+    b.queryable_with_payload(
+        "w/q", handler, workers=2, backlog=0, busy=lambda k, _p: [Sample(k, b"busy")]
+    )
+    assert wait_for(lambda: a.get("w/q", timeout=WAIT, payload=b"ping") != [])
+    slow: list[list[Sample]] = []
+    t = threading.Thread(target=lambda: slow.append(a.get("w/q", timeout=WAIT, payload=b"slow")))
+    t.start()
+    try:
+        assert started.wait(WAIT)
+        assert [s.payload for s in a.get("w/q", timeout=WAIT, payload=b"fast")] == [b"done:fast"]
+        started.clear()
+        t2 = threading.Thread(target=lambda: a.get("w/q", timeout=WAIT, payload=b"slow"))
+        t2.start()
+        assert started.wait(WAIT)  # both workers held now
+        assert [s.payload for s in a.get("w/q", timeout=WAIT, payload=b"x")] == [b"busy"]
+    finally:
+        gate.set()
+    t.join(WAIT)
+    t2.join(WAIT)
+    assert [s.payload for s in slow[0]] == [b"done:slow"]
+
+
+def test_error_replies_are_returned_when_asked_for(pair: tuple[AnyBus, AnyBus]) -> None:
+    a, b = pair
+
+    def broken(_key: str, _payload: bytes) -> list[Sample]:
+        raise ValueError("no pose yet")
+
+    b.queryable_with_payload("e/q", broken)
+    got = wait_for(lambda: a.get("e/q", timeout=WAIT, with_errors=True))
+    assert [(s.error, s.key) for s in got] == [(True, "e/q")]
+    assert got[0].payload == b"ValueError: no pose yet"
+    assert a.get("e/q", timeout=WAIT) == []  # without: logged and left out
+
+
 def test_liveliness_history_appearance_and_disappearance(pair: tuple[AnyBus, AnyBus]) -> None:
     a, b = pair
     a.liveliness_token("beaconloc/robot/r1/alive")  # before anyone watches
