@@ -19,6 +19,10 @@ over it is dropped by every subscription before its payload leaves zenoh's buffe
 subscription's ``on_oversize(key, size)`` hears of it); one publisher's samples reach
 the callbacks of every subscription in the order they were published (subscription
 callbacks run on the receiving Zenoh thread, not on a thread per subscription).
+
+One file over 500 lines on purpose: the one adapter from the ``Bus`` interface to zenoh
+(sessions, subscriptions, queryables with their pools, liveliness), so that every use of
+zenoh's API, and its threading rules, is in one place.
 """
 
 from __future__ import annotations

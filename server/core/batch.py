@@ -15,6 +15,9 @@ The batched phases run over stacks of robots of one particle count
 (:mod:`.batch_stacks`). Each robot draws from its own ``numpy.random.Generator`` in the
 order it does stepped alone, so its result in a batch is bit for bit the one it gets
 alone (``tests/test_batch.py``).
+
+One file over 500 lines on purpose: the batched step's phases in the order they run,
+each next to the per-robot bookkeeping that keeps it bit-identical to a batch of one.
 """
 
 from __future__ import annotations

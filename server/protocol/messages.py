@@ -11,6 +11,9 @@ message's arrays of the same K. The Zenoh encoding of each sample is
 
 Units and frames are those of ``docs/conventions.md``: metres, radians, world frame.
 ``docs/protocol.md`` is the full reference for client authors.
+
+One file over 500 lines on purpose: the wire messages and their validation side by side,
+so that a field and its check are read and changed together.
 """
 
 from __future__ import annotations

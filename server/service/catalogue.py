@@ -15,6 +15,9 @@ handed to the write hooks (:meth:`MapCatalogue.add_write_hook`) with the map's n
 revision, and a write made by another instance is applied here by :meth:`MapCatalogue.reload`,
 exactly as a local one: re-read from the store, pushed to the filters on the map, or
 handled as a deletion. The catalogue itself knows no bus.
+
+One file over 500 lines on purpose: the map cache, its revision floor and the pushes to the
+filters are one consistency rule (what every filter on a map has), kept under one lock.
 """
 
 from __future__ import annotations

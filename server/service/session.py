@@ -28,6 +28,9 @@ Ordering rules (per robot, on the robot's clock ``t``):
   estimate and is fed nothing until :meth:`RobotSession.rebind` gives it a map.
 
 A session is not thread-safe: the service gives each robot to one worker thread.
+
+One file over 500 lines on purpose: one robot's state machine (ordering, clocks, binding,
+the filter, mapping), whose transitions read one another's fields.
 """
 
 from __future__ import annotations
