@@ -8,6 +8,7 @@ of chunks (including none).
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -152,3 +153,14 @@ class BoundedPool:
     def shutdown(self) -> None:
         """Stop taking queries; those already in hand still run (not waited for)."""
         self._pool.shutdown(wait=False)
+
+
+def close_all(decls: list[Closeable], log: logging.Logger) -> None:
+    """Close ``decls``, newest first, logging (not raising) each failure, and empty the
+    list: how every bus user undeclares what it declared."""
+    for d in reversed(decls):
+        try:
+            d.close()
+        except Exception:
+            log.exception("undeclaring failed")
+    decls.clear()

@@ -39,7 +39,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from server.bus.base import Bus, Closeable, Sample
+from server.bus.base import Bus, Closeable, Sample, close_all
 from server.bus.keyexpr import intersects
 from server.bus.robot_subs import RobotSubscriptions
 from server.bus.shards import Shards
@@ -256,12 +256,7 @@ class BusBridge:
 
     def close(self) -> None:
         self._closed = True
-        for d in reversed(self._decls):
-            try:
-                d.close()
-            except Exception:
-                log.exception("undeclaring failed")
-        self._decls.clear()
+        close_all(self._decls, log)
         if self.robot_subs is not None:
             self.robot_subs.close()
         self.shards.close()

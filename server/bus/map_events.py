@@ -38,7 +38,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
-from server.bus.base import Bus, Closeable, Sample
+from server.bus.base import Bus, Closeable, Sample, close_all
 from server.protocol.keys import Keys
 from server.protocol.map_events import (
     MAP_CHANGED_ENCODING,
@@ -283,11 +283,6 @@ class MapEvents:
                 return
             self._closed = True
             self._cond.notify()
-        for d in reversed(self._decls):
-            try:
-                d.close()
-            except Exception:
-                log.exception("undeclaring failed")
-        self._decls.clear()
+        close_all(self._decls, log)
         if self._thread is not threading.current_thread():
             self._thread.join(timeout)

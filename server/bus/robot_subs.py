@@ -15,7 +15,7 @@ import queue
 import threading
 from collections.abc import Callable
 
-from server.bus.base import Bus, Closeable, OversizeHandler, Sample
+from server.bus.base import Bus, Closeable, OversizeHandler, Sample, close_all
 from server.protocol.keys import Keys
 from server.protocol.topics import INPUT_TOPICS
 
@@ -103,8 +103,4 @@ class RobotSubscriptions:
             declared = list(self._declared.values())
             self._declared.clear()
         for subs in declared:
-            for sub in subs:
-                try:
-                    sub.close()
-                except Exception:
-                    log.exception("undeclaring failed")
+            close_all(subs, log)

@@ -67,7 +67,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from server.bus.base import Bus, Closeable, Sample
+from server.bus.base import Bus, Closeable, Sample, close_all
 from server.protocol.ids import check_id
 from server.protocol.messages import Odometry, encode
 from server.protocol.ros2 import cdr, convert, wire
@@ -449,12 +449,9 @@ class Ros2Adapter:
 
     def _undeclare(self, decls: list[Closeable]) -> None:
         """Close ``decls`` (data declarations first, tokens last) and empty the list."""
-        for d in sorted(decls, key=lambda d: "token" in repr(d)):
-            try:
-                d.close()
-            except Exception:
-                log.exception("undeclaring failed")
+        ordered = sorted(decls, key=lambda d: "token" not in repr(d))  # closed last to first
         decls.clear()
+        close_all(ordered, log)
 
     # ------------------------------------------------------------------ declarations
     def _endpoint(

@@ -32,7 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from server.bus.base import Bus, Closeable, Sample
+from server.bus.base import Bus, Closeable, Sample, close_all
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport
 from server.protocol.rendezvous import owner
@@ -119,12 +119,7 @@ class Shards:
         log.info("cluster %s: instance %s joined; members %s", self.cluster, self.instance, members)
 
     def close(self) -> None:
-        for d in reversed(self._decls):
-            try:
-                d.close()
-            except Exception:
-                log.exception("undeclaring failed")
-        self._decls.clear()
+        close_all(self._decls, log)
 
     # ------------------------------------------------------------------ reads
     def members(self) -> list[str]:
