@@ -28,6 +28,7 @@ from server.protocol.ros2.typehash import type_hash
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
 from server.settings import Settings
+from tests.integration.ros2_robot import sdk_publish_step
 from tests.support import make_store, wait_for
 from tests.test_bus import free_tcp_port
 from tests.test_ros2_protocol import sdk_definitions
@@ -151,22 +152,8 @@ def test_sdk_robot_drives_the_filter_and_hears_pose_and_tf(tmp_path, endpoint, s
         odom_poses: dict[float, tuple[float, float, float]] = {}
         for k in range(STEPS):
             t = T0 + k * world.dt
-            pose = convert.compose(pose, tuple(world.odometry[k]))
+            pose = sdk_publish_step(world, k, t, pose, odom, landmarks, beacons)
             odom_poses[round(t, 6)] = pose
-            m = convert.odometry_msg(t, "odom", "base_link", pose)
-            odom.publish(
-                header=m.header, child_frame_id=m.child_frame_id, pose=m.pose, twist=m.twist
-            )
-            o = world.observations
-            sel = o.step == k
-            r = convert.landmark_readings_msg(
-                t, "base_link", o.landmark_id[sel], o.range[sel], o.bearing[sel]
-            )
-            landmarks.publish(header=r.header, readings=r.readings)
-            d = world.detections
-            ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
-            b = convert.beacon_detections_msg(t, "base_link", ids, [math.nan] * len(ids))
-            beacons.publish(header=b.header, detections=b.detections)
             time.sleep(0.002)
         last = T0 + (STEPS - 1) * world.dt
         wait_for(

@@ -6,6 +6,7 @@ with the node that sent it (by the attachment's publisher gid)."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import Any
@@ -142,3 +143,31 @@ def world_error(world: Scenario, t0: float, msg: Any) -> float:
     assert world.groundtruth is not None
     k = round((stamp(msg) - t0) / world.dt)
     return float(np.hypot(*(xy(msg) - world.groundtruth.poses[k, :2])))
+
+
+def sdk_publish_step(
+    world: Scenario,
+    k: int,
+    t: float,
+    pose: tuple[float, float, float],
+    odom: Any,
+    landmarks: Any,
+    beacons: Any,
+) -> tuple[float, float, float]:
+    """Publish step ``k`` of ``world`` at stamp ``t`` through zenoh-ros2-sdk publishers:
+    the odometry pose advanced by the step's increment from ``pose`` (returned), then the
+    step's landmark readings and beacon detections, in frame ``base_link``."""
+    pose = convert.compose(pose, tuple(world.odometry[k]))
+    m = convert.odometry_msg(t, "odom", "base_link", pose)
+    odom.publish(header=m.header, child_frame_id=m.child_frame_id, pose=m.pose, twist=m.twist)
+    o = world.observations
+    sel = o.step == k
+    r = convert.landmark_readings_msg(
+        t, "base_link", o.landmark_id[sel], o.range[sel], o.bearing[sel]
+    )
+    landmarks.publish(header=r.header, readings=r.readings)
+    d = world.detections
+    ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
+    b = convert.beacon_detections_msg(t, "base_link", ids, [math.nan] * len(ids))
+    beacons.publish(header=b.header, detections=b.detections)
+    return pose

@@ -36,6 +36,7 @@ from server.protocol.ros2 import convert
 from server.protocol.ros2 import interfaces as it
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig
+from tests.integration.ros2_robot import sdk_publish_step
 from tests.support import WAIT_S, make_store, wait_for
 from tests.test_ros2_adapter import ROBOT, T0, NativeRobot
 from tests.test_ros2_live import endpoint, sdk  # noqa: F401 (fixtures: the router, the SDK)
@@ -165,21 +166,7 @@ def ros_run(tmp: Path, world: Scenario, lib: Any, port: int) -> tuple[float, int
             pose = (0.0, 0.0, 0.0)
             for k in range(STEPS):
                 t = T0 + k * world.dt
-                pose = convert.compose(pose, tuple(world.odometry[k]))
-                m = convert.odometry_msg(t, "odom", "base_link", pose)
-                odom.publish(
-                    header=m.header, child_frame_id=m.child_frame_id, pose=m.pose, twist=m.twist
-                )
-                o = world.observations
-                sel = o.step == k
-                r = convert.landmark_readings_msg(
-                    t, "base_link", o.landmark_id[sel], o.range[sel], o.bearing[sel]
-                )
-                landmarks.publish(header=r.header, readings=r.readings)
-                d = world.detections
-                ids = [b for s, b in zip(d.step, d.beacon_id, strict=True) if s == k]
-                b = convert.beacon_detections_msg(t, "base_link", ids, [math.nan] * len(ids))
-                beacons.publish(header=b.header, detections=b.detections)
+                pose = sdk_publish_step(world, k, t, pose, odom, landmarks, beacons)
                 out.wait(t, lambda k=k: f"ROS step {k}, {service.rejected}")
             rejected = dict(service.rejected)
         finally:
