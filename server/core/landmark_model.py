@@ -327,13 +327,16 @@ def group_rows(reading: IntArray) -> tuple[IntArray, IntArray, IntArray]:
     the rows by ``order`` (stable), reading g is rows ``starts[g] : starts[g] + counts[g]``;
     readings come in increasing value of ``reading``.
     """
-    order = np.argsort(reading, kind="stable")
+    # argsort and flatnonzero return the platform's index type (intp); the contract is int64
+    # (a no-op view where intp is int64). Each group ends where the next starts, the last at M.
+    order = np.argsort(reading, kind="stable").astype(np.int64, copy=False)
     ordered = reading[order]
     if ordered.shape[0] == 0:
         return order, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    starts = np.flatnonzero(np.concatenate([[True], ordered[1:] != ordered[:-1]]))
-    counts = np.diff(np.append(starts, ordered.shape[0]))
-    return order, starts, counts
+    is_start = np.concatenate([[True], ordered[1:] != ordered[:-1]])
+    starts = np.flatnonzero(is_start).astype(np.int64, copy=False)
+    ends = np.concatenate([starts[1:], np.array([ordered.shape[0]], dtype=np.int64)])
+    return order, starts, ends - starts
 
 
 def group_log_mean_exp(ll: FloatArray, starts: IntArray, counts: IntArray) -> FloatArray:
