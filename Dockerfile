@@ -2,9 +2,10 @@
 #   docker run --rm IMAGE server | robots --count 3 --connect tcp/zenoh:7447 | router ...
 # Nothing here assumes localhost: addresses come from BEACONLOC_* variables or flags (see
 # docker-compose.yml, which also holds the healthcheck). Two stages:
-#   runtime  the package installed with pip, run as the non-root user `beaconloc`
-#   test     runtime plus the dev extras, Debian's postgresql and tests/ (the compose `tests`
-#            service)
+#   runtime  the locked runtime set (requirements/runtime.lock, hashes checked) and the package,
+#            run as the non-root user `beaconloc`
+#   test     runtime plus the locked dev set (requirements/dev.lock), Debian's postgresql
+#            and tests/ (the compose `tests` service)
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 FROM ${PYTHON_IMAGE} AS runtime
@@ -13,6 +14,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
+COPY requirements ./requirements
+RUN pip install --require-hashes --no-deps -r requirements/runtime.lock
 COPY pyproject.toml README.md ./
 COPY beaconloc ./beaconloc
 COPY server ./server
@@ -21,7 +24,8 @@ COPY web ./web
 # The ROS 2 interface package: its .msg files are the types the server registers.
 COPY beaconloc_msgs ./beaconloc_msgs
 ENV BEACONLOC_MSGS_DIR=/app/beaconloc_msgs/msg
-RUN pip install . \
+RUN pip install --no-deps --no-build-isolation --no-index . \
+    && pip check \
     && rm -rf build ./*.egg-info \
     && useradd --system --user-group --uid 10001 --create-home --home-dir /home/beaconloc beaconloc \
     && mkdir -p /data \
@@ -41,7 +45,7 @@ USER root
 RUN apt-get update \
     && apt-get install -y --no-install-recommends postgresql \
     && rm -rf /var/lib/apt/lists/*
-RUN pip install ".[dev]" && rm -rf build ./*.egg-info
+RUN pip install --require-hashes --no-deps -r requirements/dev.lock && pip check
 COPY tests ./tests
 COPY Dockerfile docker-compose.yml .dockerignore ./
 USER beaconloc

@@ -213,7 +213,14 @@ def test_the_dockerfile_builds_a_non_root_image_with_beaconloc_as_entrypoint() -
     assert re.fullmatch(r"python:3\.11(\.\d+)?-slim(-\w+)?", runtime["from"]), runtime["from"]
     assert runtime["user"] not in ("root", "0", "")
     assert runtime["entrypoint"] == ["beaconloc"]
-    assert any(re.search(r"pip install \.(\s|$)", run) for run in runtime["run"])
+    # Exactly the locked set, hashes checked, then the package without resolving anything.
+    locked = r"pip install --require-hashes --no-deps -r requirements/{}\.lock(\s|$)"
+    assert any(re.search(locked.format("runtime"), run) for run in runtime["run"])
+    assert any(re.search(locked.format("dev"), run) for run in stages["test"]["run"])
+    package = r"pip install --no-deps --no-build-isolation --no-index \.(\s|$)"
+    assert any(re.search(package, run) for run in runtime["run"])
+    every_install = [r for st in stages.values() for r in st["run"] if "pip install" in r]
+    assert all("--no-deps" in run for run in every_install), every_install
     assert stages["test"]["user"] == runtime["user"]
     text = cf.DOCKERFILE.read_text()
     assert "HEALTHCHECK" not in text  # it is in docker-compose.yml
@@ -227,7 +234,8 @@ def test_the_dockerignore_keeps_local_state_out_of_the_image() -> None:
         if ln.strip() and not ln.startswith("#")
     }
     assert {".git", ".venv", "data", "**/__pycache__"} <= lines
-    copied = {"server", "clients", "web", "deploy", "tests", "pyproject.toml", "README.md"}
+    copied = {"server", "clients", "web", "deploy", "tests", "requirements", "pyproject.toml"}
+    copied |= {"README.md"}
     assert not copied & lines
 
 
