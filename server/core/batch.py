@@ -44,6 +44,7 @@ from .health import Health, classify_health
 from .kld import kld_resample
 from .landmark_model import group_rows, log_likelihood
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
+from .modes import Mode, is_ambiguous
 from .particles import (
     PoseEstimate,
     as_particles,
@@ -494,6 +495,9 @@ def _finish(w: _Work) -> StepResult:
         health = Health.LOST  # the readings have contradicted the cloud for a while
     elif not w.explained and health is Health.TRACKING:
         health = Health.UNCERTAIN
+    modes = (Mode(mean=est.mean, cov=est.cov, weight=1.0),)
+    if health is not Health.LOST and is_ambiguous(modes):
+        health = Health.AMBIGUOUS
     return StepResult(
         estimate=est,
         health=health,
@@ -504,4 +508,5 @@ def _finish(w: _Work) -> StepResult:
         reseeded=reseeded,
         injected=w.n_inject,
         resampled=w.resampled,
+        modes=modes,
     )

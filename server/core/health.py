@@ -1,4 +1,5 @@
-"""Health of a filter: tracking, uncertain or lost, from spread, fit and ESS."""
+"""Health of a filter: tracking, uncertain, ambiguous or lost, from spread, fit, ESS and
+the number of hypotheses that matter."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from enum import StrEnum
 class Health(StrEnum):
     TRACKING = "tracking"
     UNCERTAIN = "uncertain"
+    AMBIGUOUS = "ambiguous"
+    """More than one hypothesis weighs at least 0.1 (:func:`~.modes.is_ambiguous`)."""
     LOST = "lost"
 
 

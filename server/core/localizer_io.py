@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .health import Health
+from .modes import Mode
 from .particles import PoseEstimate
 from .types import BoolArray, FloatArray, IntArray
 
@@ -69,3 +70,6 @@ class StepResult:
     injected: int = 0
     """Particles replaced by sensor resetting or random injection."""
     resampled: bool = False
+    modes: tuple[Mode, ...] = ()
+    """The belief's hypotheses, heaviest first (at most :data:`~.modes.MAX_MODES`); the
+    reported ``estimate`` is the mean of the first, and its covariance covers them all."""

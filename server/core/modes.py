@@ -3,13 +3,59 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .particles import PoseEstimate
 from .resampling import normalize_log_weights
 from .types import FloatArray
+
+MAX_MODES = 8
+"""At most this many hypotheses are reported with a pose (the heaviest ones)."""
+AMBIGUOUS_WEIGHT = 0.1
+"""A belief with more than one mode of at least this weight is ``ambiguous``."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Mode:
+    """One hypothesis of a robot's belief: a cluster of particles, summarised.
+
+    mean: (3,) x, y (m) and the circular mean heading (rad), world frame; cov: (3, 3) of
+    the cluster's particles about ``mean`` (heading residuals wrapped); weight: the
+    cluster's share of the belief, in [0, 1] (the modes of one belief sum to at most 1).
+    """
+
+    mean: FloatArray
+    cov: FloatArray
+    weight: float
+
+    @property
+    def position_std(self) -> float:
+        """Spread along the mode's major axis (m): sqrt of the largest eigenvalue of its
+        2×2 position covariance."""
+        return float(np.sqrt(max(float(np.linalg.eigvalsh(self.cov[:2, :2])[-1]), 0.0)))
+
+
+def is_ambiguous(modes: Sequence[Mode]) -> bool:
+    """Whether more than one mode weighs at least :data:`AMBIGUOUS_WEIGHT`."""
+    return sum(1 for m in modes if m.weight >= AMBIGUOUS_WEIGHT) > 1
+
+
+def covering_cov(modes: Sequence[Mode], about: FloatArray) -> FloatArray:
+    """The second moment (3, 3) of the mixture of ``modes`` about the pose ``about`` (3,):
+    Σ_c w_c (P_c + d_c d_cᵀ), d_c = μ_c − about (heading wrapped), with the weights
+    normalized. It covers every mode: a mode far from ``about`` widens it."""
+    total = sum(m.weight for m in modes)
+    cov = np.zeros((3, 3))
+    if total <= 0.0:
+        return cov
+    for m in modes:
+        d = m.mean - about
+        d[2] = (d[2] + np.pi) % (2.0 * np.pi) - np.pi
+        cov += (m.weight / total) * (m.cov + np.outer(d, d))
+    return 0.5 * (cov + cov.T)
 
 MODE_SWITCH_RATIO = 2.0
 """The mode estimate leaves the cluster it reported last only for one this many times
