@@ -40,11 +40,19 @@ from .batch_stacks import STACK_PARTICLES as STACK_PARTICLES
 from .batch_stacks import predict_batch as predict_batch
 from .batch_stacks import stacks
 from .beacon_model import beacon_log_likelihood
+from .clusters import (
+    cluster_labels,
+    cluster_weights,
+    clustered_resample,
+    modes_of,
+    reweigh_clusters,
+    within_cluster_ess,
+)
 from .health import Health, classify_health
 from .kld import kld_resample
 from .landmark_model import group_rows, log_likelihood
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
-from .modes import Mode, is_ambiguous
+from .modes import MODE_SWITCH_RATIO, Mode, covering_cov, is_ambiguous
 from .particles import (
     PoseEstimate,
     as_particles,
@@ -54,6 +62,7 @@ from .particles import (
 )
 from .recovery import explained_by_gaussian, explained_by_pose_batch, observation_fit
 from .resampling import (
+    normalize_log_weights,
     normalize_log_weights_batch,
     systematic_resample,
     systematic_resample_batch,
@@ -92,6 +101,14 @@ class _Work:
     ess: float = 0.0
     resampled: bool = False
     estimate: PoseEstimate | None = None
+    prior_log_w: FloatArray | None = None
+    """The log-weights before this step's readings."""
+    clustered: tuple[IntArray, int] | None = None
+    """The clusters of the predicted particles (labels (N,), count), once found."""
+    labels: IntArray | None = None
+    """The cluster of each particle after resampling (clustered beliefs only)."""
+    n_clusters: int = 1
+    modes: tuple[Mode, ...] = ()
 
 
 def step_batch(
@@ -158,6 +175,7 @@ def step_batch(
     _temper(work)
     _normalize(work)
     for w in work:
+        _weigh_clusters(w)
         _plan_recovery(w)
     _resample(work)
     _estimate(work)
@@ -340,6 +358,7 @@ def _temper(work: list[_Work]) -> None:
                 w.ll = w.ll * tempering(w.loc.log_w, w.ll, frac)
     for w in work:
         assert w.ll is not None
+        w.prior_log_w = w.loc.log_w
         w.log_w = w.loc.log_w + w.ll
 
 
@@ -367,6 +386,40 @@ def _normalize(work: list[_Work]) -> None:
             w.ess = 1.0 / float(np.dot(w.w, w.w))
 
 
+def _weigh_clusters(w: _Work) -> None:
+    """Set the totals of a clustered belief's compact clusters by their Gaussian evidence
+    (:func:`~.clusters.reweigh_clusters`), on a step with landmark readings."""
+    loc, cc = w.loc, w.loc.config.clusters
+    if cc is None or w.fit is None or w.prior_log_w is None:
+        return
+    poses = loc.poses
+    assert poses is not None and w.w is not None and w.lm_xy is not None and w.z is not None
+    if w.prior_log_w.shape[0] != poses.shape[0]:
+        return  # (re-seeded in this step)
+    w.clustered = cluster_labels(poses, cc)
+    labels, n = w.clustered
+    if n < 2:
+        return
+    prior = np.exp(normalize_log_weights(w.prior_log_w))
+    new = reweigh_clusters(
+        poses,
+        prior,
+        w.w,
+        labels,
+        n,
+        lm_xy=w.lm_xy,
+        z=w.z,
+        sensor=loc.config.sensor,
+        reading=w.reading,
+        other_ll=w.beacon_ll,
+        config=cc,
+    )
+    if new is not w.w:
+        with np.errstate(divide="ignore"):
+            loc.log_w = np.log(new)
+        w.w, w.ess = new, 1.0 / float(np.dot(new, new))
+
+
 def _plan_recovery(w: _Work) -> None:
     """How many particles to replace (sensor resetting, augmented MCL): ``w.n_inject``."""
     loc, cfg, fit = w.loc, w.loc.config, w.fit
@@ -390,6 +443,9 @@ def _resample(work: list[_Work]) -> None:
     batched: list[tuple[_Work, float]] = []
     for w in work:
         loc, cfg = w.loc, w.loc.config
+        if cfg.clusters is not None:
+            _resample_clustered(w)
+            continue
         poses, weights = loc.poses, w.w
         assert poses is not None and weights is not None
         n, n_target = poses.shape[0], cfg.n_particles
@@ -423,6 +479,48 @@ def _resample(work: list[_Work]) -> None:
             _gathered(w, np.take(w.loc.poses.T, idx[r], axis=1), idx[r])
 
 
+def _resample_clustered(w: _Work) -> None:
+    """Resample a belief of several hypotheses inside its clusters (:mod:`.clusters`), with
+    injection where asked: the injected particles share the injected fraction of the
+    weight, the clusters the rest."""
+    loc, cfg = w.loc, w.loc.config
+    cc = cfg.clusters
+    poses, weights = loc.poses, w.w
+    assert cc is not None and poses is not None and weights is not None
+    n_target = cfg.n_particles
+    labels, n = w.clustered if w.clustered is not None else cluster_labels(poses, cc)
+    if w.n_inject > 0:
+        assert w.lm_xy is not None and w.z is not None
+        new = loc._injection_poses(w.n_inject, w.lm_xy, w.z, w.detections, reading=w.reading)
+        w.n_inject = new.shape[0]
+        if w.n_inject > 0:
+            idx, log_w, kept_labels = clustered_resample(
+                weights, labels, n, n_target - w.n_inject, loc.rng, cc
+            )
+            f = w.n_inject / n_target
+            loc.poses = as_particles(np.concatenate([poses[idx], new]))
+            loc.log_w = np.concatenate(
+                [log_w + np.log1p(-f), np.full(w.n_inject, np.log(f / w.n_inject))]
+            )
+            w.labels = np.concatenate([kept_labels, np.full(w.n_inject, n, dtype=np.int64)])
+            w.n_clusters, w.cos_sin, w.resampled = n + 1, None, True
+            return
+    total = cluster_weights(weights, labels, n)
+    prunable = bool((total < cc.prune_weight).any())
+    if (
+        prunable
+        or poses.shape[0] != n_target
+        or within_cluster_ess(weights, labels, n) < cfg.resample_ess_fraction * poses.shape[0]
+    ):
+        assert w.cos_sin is not None
+        idx, log_w, new_labels = clustered_resample(weights, labels, n, n_target, loc.rng, cc)
+        _gathered(w, np.take(poses.T, idx, axis=1), idx)
+        loc.log_w = log_w
+        labels = new_labels
+        w.resampled = True
+    w.labels, w.n_clusters = labels, n
+
+
 def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:
     """Install resampled particles ``poses`` (3, n) drawn by indices ``idx`` (n,) (np.take)."""
     assert w.cos_sin is not None
@@ -436,8 +534,7 @@ def _estimate(work: list[_Work]) -> None:
     strategy says so (per robot)."""
     for group in _by_count(work):
         poses = stack_poses([w.loc.poses for w in group])  # type: ignore[misc]
-        n = poses.shape[2]
-        weights = stack_rows([np.full(n, 1.0 / n) if w.resampled else w.w for w in group])  # type: ignore[misc]
+        weights = stack_rows([_weights_now(w) for w in group])
         cached = [w.cos_sin for w in group]
         if all(c is not None for c in cached):  # (they are exactly those of the headings)
             cos = stack_rows([c[0] for c in cached])  # type: ignore[index]
@@ -445,8 +542,52 @@ def _estimate(work: list[_Work]) -> None:
         else:
             cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         ests = estimate_batch(poses, weights, cos, sin)
-        for w, est in zip(group, ests, strict=True):
-            w.estimate = w.loc._report(est)
+        for r, (w, est) in enumerate(zip(group, ests, strict=True)):
+            if w.labels is not None and w.n_clusters > 1:
+                w.estimate = _report_modes(w, poses[r].T, weights[r], est)
+            else:
+                w.estimate = w.loc._report(est)
+                w.modes = (Mode(mean=w.estimate.mean, cov=w.estimate.cov, weight=1.0),)
+
+
+def _weights_now(w: _Work) -> FloatArray:
+    """The normalized weights (N,) of the robot's set after resampling."""
+    if not w.resampled:
+        assert w.w is not None
+        return w.w
+    if w.loc.config.clusters is not None:
+        return np.exp(w.loc.log_w)
+    n = w.loc.log_w.shape[0]
+    return np.full(n, 1.0 / n)
+
+
+def _report_modes(
+    w: _Work, poses: FloatArray, weights: FloatArray, est: PoseEstimate
+) -> PoseEstimate:
+    """The estimate of a belief of several clusters: the mean of the mode reported last
+    (moved by the odometry since) unless another weighs :data:`MODE_SWITCH_RATIO` times
+    more, else of the heaviest, with the covariance that covers every mode (``w.modes``,
+    heaviest first)."""
+    loc, cc = w.loc, w.loc.config.clusters
+    assert cc is not None and w.labels is not None
+    modes = modes_of(poses, weights, w.labels, w.n_clusters, cc)
+    best = modes[0]
+    anchor = loc._anchor
+    if anchor is not None and len(modes) > 1:
+        d = [float(np.hypot(*(m.mean[:2] - anchor[:2]))) for m in modes]
+        near = int(np.argmin(d))
+        if d[near] <= 3.0 * cc.cell_m and MODE_SWITCH_RATIO * modes[near].weight >= best.weight:
+            best = modes[near]
+    cov = covering_cov(modes, best.mean)
+    loc._anchor = best.mean
+    w.modes = tuple(modes)
+    return PoseEstimate(
+        mean=best.mean,
+        cov=cov,
+        position_std=float(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[-1]), 0.0))),
+        heading_std=float(np.sqrt(max(float(cov[2, 2]), 0.0))),
+        ess=est.ess,
+    )
 
 
 def _finish(w: _Work) -> StepResult:
@@ -491,13 +632,17 @@ def _finish(w: _Work) -> StepResult:
             config=cfg.health,
         )
     )
+    modes = (
+        w.modes
+        if w.modes and est is w.estimate
+        else (Mode(mean=est.mean, cov=est.cov, weight=1.0),)
+    )
     if loc._surprise_streak >= max(cfg.reset_after_frames, 1):
         health = Health.LOST  # the readings have contradicted the cloud for a while
+    elif reseeded is None and is_ambiguous(modes):
+        health = Health.AMBIGUOUS  # (whatever the covering spread says: the modes say why)
     elif not w.explained and health is Health.TRACKING:
         health = Health.UNCERTAIN
-    modes = (Mode(mean=est.mean, cov=est.cov, weight=1.0),)
-    if health is not Health.LOST and is_ambiguous(modes):
-        health = Health.AMBIGUOUS
     return StepResult(
         estimate=est,
         health=health,

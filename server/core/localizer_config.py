@@ -10,6 +10,7 @@ from typing import Literal
 import numpy as np
 
 from .beacon_model import IrBeaconModel, RadioBeaconModel
+from .clusters import ClusterConfig
 from .health import HealthConfig
 from .kld import KldConfig
 from .landmark_model import RangeBearingSensor
@@ -77,6 +78,12 @@ class LocalizerConfig:
     respread_yields_to_landmarks: bool = False
     """(b) does not fire on a step whose landmark readings the cloud explains."""
     kld: KldConfig | None = None
+    clusters: ClusterConfig | None = None
+    """If set, the belief is several hypotheses (:mod:`.clusters`): resampling draws inside
+    each cluster of particles and keeps its weight, and every step reports the modes with
+    a covariance that covers them all. None: one cloud, resampled as one (the published
+    ``paper`` and ``none``, and ``full`` until the clustered belief meets its targets:
+    ``replace(config_for_strategy("full", n), clusters=ClusterConfig())`` turns it on)."""
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
     health: HealthConfig = field(default_factory=HealthConfig)

@@ -57,6 +57,7 @@ def covering_cov(modes: Sequence[Mode], about: FloatArray) -> FloatArray:
         cov += (m.weight / total) * (m.cov + np.outer(d, d))
     return 0.5 * (cov + cov.T)
 
+
 MODE_SWITCH_RATIO = 2.0
 """The mode estimate leaves the cluster it reported last only for one this many times
 heavier."""
