@@ -70,6 +70,14 @@ def changed(a: np.ndarray, b: np.ndarray, threshold: int = 40) -> int:
     return int((np.abs(a - b).sum(axis=2) > threshold).sum())
 
 
+def blue_pixels(img: np.ndarray) -> int:
+    """Pixels of r1's colour (ROBOT_PALETTE[0], (66, 165, 245), shaded by density): blue well
+    above red and green. Nothing else in the scene is drawn in it (landmarks are white,
+    beacons orange and violet, the other robots red and green)."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return int(((b > 150) & (b - r > 80) & (b > g + 20)).sum())
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveWorld]:
     # The paper's strategy keeps visible clouds (``full`` shrinks them to centimetres in
@@ -248,6 +256,11 @@ def test_toggling_the_particle_layer_changes_the_rendered_pixels(
     toggle(True)
     again = shot("particles-on-again")
     off_diff = changed(with_particles, without)
-    on_diff = changed(with_particles, again)
     assert off_diff > 2000, f"hiding the particles changed only {off_diff} pixels"
-    assert on_diff < off_diff / 4, (on_diff, off_diff)
+    # Showing them again brings r1's cloud back. (Counted by colour, not compared pixel by
+    # pixel: the camera may settle by a fraction of a pixel between the shots, which moves
+    # every fine point of the scene; measured: 47,414 pixels differed between the two
+    # "on" shots of a CI run while r1's blue pixels were 9,677 and 9,219, and 506 "off".)
+    on, off, on_again = (blue_pixels(img) for img in (with_particles, without, again))
+    assert on > 2000 and off < on / 4, (on, off)
+    assert abs(on_again - on) < on / 4, (on, on_again)
