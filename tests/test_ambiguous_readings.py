@@ -18,6 +18,7 @@ import pytest
 from beaconloc.evaluate import base_config, prepare
 from clients.sim import SimConfig, simulate
 from clients.sim.sensors import landmark_readings
+from server.core.health import Health
 from server.core.landmark_model import (
     RangeBearingSensor,
     group_log_mean_exp,
@@ -32,6 +33,7 @@ from server.core.localizer import (
     LandmarkReadings,
     Localizer,
     LocalizerConfig,
+    StepResult,
     config_for_strategy,
 )
 from server.core.maps import BeaconMap, LandmarkMap
@@ -316,9 +318,10 @@ def run_world(
     start_at_truth: bool,
     n_particles: int = 2000,
     blackouts: tuple[int, ...] = (),
+    results: list[StepResult] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Run ``full`` without beacons; per step: error of the estimate, position_std,
-    weight near the truth and near its mirror."""
+    weight near the truth and near its mirror (and each step's result into ``results``)."""
     prepared = prepare(sc)
     assert sc.groundtruth is not None
     gt = sc.groundtruth.poses
@@ -339,6 +342,8 @@ def run_world(
         err[k] = np.hypot(*(res.estimate.mean[:2] - gt[k, :2]))
         std[k] = res.estimate.position_std
         truth_mass[k], mirror_mass[k] = mode_masses(loc, gt[k, :2])
+        if results is not None:
+            results.append(res)
     return err, std, truth_mass, mirror_mass
 
 
@@ -371,18 +376,33 @@ def test_uniform_start_splits_over_both_modes_until_a_unique_landmark_resolves(
     assert truth[cue_from + 200 :].min() > 0.95
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known failure mode (issue 12): the filter cannot hold two equally good modes; "
-    "within 5-10 s one wins at random, so the cloud looks confident before any cue "
-    "(on the mirror with position_std 0.03 m at step 850 on 3 of seeds 0-5)",
-)
 def test_uniform_start_stays_bimodal_until_the_cue() -> None:
+    # Was the known failure mode of one cloud (issue 12): within 5-10 s one mode won at
+    # random, and the filter looked confident before any cue (on the mirror with a spread
+    # of 0.03 m at step 850 on 3 of seeds 0-5). The clustered belief keeps both, reports
+    # both, and says it is ambiguous.
     cue_from = 600
     sc = symmetric_world(cue_from, 3, cue_from=cue_from)
     for seed in (0, 1, 2):
-        _, std, _, _ = run_world(sc, seed=seed, start_at_truth=False)
+        results: list[StepResult] = []
+        _, std, truth, mirror = run_world(sc, seed=seed, start_at_truth=False, results=results)
         assert std[100:cue_from].min() > 1.0
+        assert np.minimum(truth, mirror)[100:cue_from].min() > 0.1  # measured 0.2-0.5
+        held = results[100:cue_from]
+        assert all(len(r.modes) >= 2 for r in held)
+        assert sum(r.health is Health.AMBIGUOUS for r in held) >= 0.9 * len(held)
+
+
+def test_the_cue_resolves_a_bimodal_belief_onto_the_truth() -> None:
+    cue_from = 900  # the robot passes the cue once a lap, at steps ~950-1080 here
+    sc = symmetric_world(1200, 3, cue_from=cue_from)
+    for seed in (0, 2):  # (both stay bimodal until the cue)
+        results: list[StepResult] = []
+        err, _, truth, _ = run_world(sc, seed=seed, start_at_truth=False, results=results)
+        assert min(len(r.modes) for r in results[100:cue_from]) >= 2
+        assert err[cue_from + 200 :].max() < 0.2
+        assert truth[cue_from + 200 :].min() > 0.95
+        assert all(len(r.modes) == 1 for r in results[cue_from + 200 :])
 
 
 def test_tracking_through_blackouts_stays_on_the_true_mode() -> None:

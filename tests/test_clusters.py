@@ -13,7 +13,7 @@ from server.core.clusters import (
     cluster_labels,
     cluster_weights,
     clustered_resample,
-    gaussian_evidence,
+    comparison_sensor,
     modes_of,
     reweigh_clusters,
     within_cluster_ess,
@@ -125,40 +125,44 @@ def test_one_mode_is_not_ambiguous_and_a_light_second_one_is_not_either() -> Non
     assert not is_ambiguous([replace(one, weight=0.95), light])
 
 
-def test_gaussian_evidence_equals_the_mean_likelihood_of_many_samples() -> None:
-    # For a Gaussian hypothesis the innovation likelihood is (to first order) the expected
-    # likelihood of the readings over the hypothesis' poses: check it by Monte Carlo.
-    rng = np.random.default_rng(6)
-    sensor = RangeBearingSensor(sigma_range=0.05, sigma_bearing=np.deg2rad(3.0))
-    mean = np.array([1.0, 2.0, 0.4])
-    cov = np.diag([0.004, 0.002, 0.0002])  # (small enough for the linearization)
-    lm = np.array([[4.0, 3.0], [3.0, 5.0]])
-    z = measure(mean, lm) + np.array([[0.02, 0.01], [-0.03, 0.02]])
-    samples = rng.multivariate_normal(mean, cov, 200_000)
-    ll = log_likelihood(samples, lm, z, sensor)
-    mc = float(np.log(np.mean(np.exp(ll - ll.max()))) + ll.max())
-    assert gaussian_evidence(mean, cov, lm, z, sensor) == pytest.approx(mc, abs=0.1)
-
-
-def test_reweighing_splits_the_clusters_total_by_their_gaussians() -> None:
-    rng = np.random.default_rng(7)
+def test_the_comparison_sensor_blurs_the_sensor_to_the_resolution() -> None:
     sensor = RangeBearingSensor()
+    blurred = comparison_sensor(sensor, CC)
+    assert blurred.sigma_range == pytest.approx(np.hypot(sensor.sigma_range, CC.evidence_sigma_m))
+    assert blurred.sigma_bearing > sensor.sigma_bearing
+    assert blurred.outlier_prob == sensor.outlier_prob
+
+
+def test_clusters_that_both_explain_the_readings_keep_their_weights() -> None:
+    # Two hypotheses whose best particles fit equally: the particle evidence (here 3 : 1,
+    # as from a tighter cloud or a luckier draw) does not move their totals.
+    labels = np.repeat([0, 1], 100)
+    prior = np.full(200, 1.0 / 200)
+    post = np.concatenate([np.full(100, 0.75 / 100), np.full(100, 0.25 / 100)])
+    post[:100] *= np.linspace(0.5, 1.5, 100)
+    post[:100] *= 0.75 / post[:100].sum()
+    score = np.zeros(200)
+    score[[3, 150]] = 5.0
+    new = reweigh_clusters(prior, post, labels, 2, score)
+    assert np.isclose(new[:100].sum(), 0.5) and np.isclose(new[100:].sum(), 0.5)
+    # inside a cluster the particles keep their own relative weights
+    assert np.allclose(new[:100] / post[:100], new[0] / post[0])
+
+
+def test_a_cluster_whose_best_particle_fails_the_readings_loses_its_weight() -> None:
+    sensor = RangeBearingSensor()
+    rng = np.random.default_rng(7)
     lm = np.array([[3.0, 0.0]])
     a, b = blob(rng, (0, 0, 0), 300), blob(rng, (0, 6, 0), 300)
     poses = np.concatenate([a, b])
     labels, n = cluster_labels(poses, CC)
-    prior = np.full(600, 1.0 / 600)
     z = measure(np.array([0.0, 0.0, 0.0]), lm)  # read from the first blob's centre
-    post = np.full(600, 1.0 / 600)  # particle evidence that cannot tell them apart
-    new = reweigh_clusters(
-        poses, prior, post, labels, n, lm_xy=lm, z=z, sensor=sensor, reading=None,
-        other_ll=None, config=CC,
-    )  # fmt: skip
-    first = float(new[labels == labels[0]].sum())
-    assert first > 0.99 and np.isclose(new.sum(), 1.0)
-    # within a cluster the particles keep their own relative weights
-    ratio = new[labels == labels[0]] / post[labels == labels[0]]
-    assert np.allclose(ratio, ratio[0])
+    score = log_likelihood(poses, lm, z, comparison_sensor(sensor, CC))
+    even = np.full(600, 1.0 / 600)
+    new = reweigh_clusters(even, even, labels, n, score)
+    assert float(new[labels == labels[0]].sum()) > 0.99 and np.isclose(new.sum(), 1.0)
+    # one cluster: nothing to compare, the weights are the particles' own
+    assert reweigh_clusters(even, even, np.zeros(600, dtype=np.int64), 1, score) is even
 
 
 def test_a_clustered_filter_keeps_two_separated_hypotheses_and_says_ambiguous() -> None:

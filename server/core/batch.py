@@ -23,7 +23,7 @@ each next to the per-robot bookkeeping that keeps it bit-identical to a batch of
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -44,13 +44,22 @@ from .clusters import (
     cluster_labels,
     cluster_weights,
     clustered_resample,
+    comparison_sensor,
     modes_of,
     reweigh_clusters,
     within_cluster_ess,
 )
 from .health import Health, classify_health
+from .info_floor import (
+    counted,
+    deficit,
+    disc_information,
+    floor_covariance,
+    information,
+    seed_information,
+)
 from .kld import kld_resample
-from .landmark_model import group_rows, log_likelihood
+from .landmark_model import group_rows, log_likelihood, mixture_log_likelihood
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
 from .modes import MODE_SWITCH_RATIO, Mode, covering_cov, is_ambiguous
 from .particles import (
@@ -387,8 +396,9 @@ def _normalize(work: list[_Work]) -> None:
 
 
 def _weigh_clusters(w: _Work) -> None:
-    """Set the totals of a clustered belief's compact clusters by their Gaussian evidence
-    (:func:`~.clusters.reweigh_clusters`), on a step with landmark readings."""
+    """Set a clustered belief's cluster totals by their best particles' fit at the
+    comparison resolution (:func:`~.clusters.reweigh_clusters`), on a step with landmark
+    readings."""
     loc, cc = w.loc, w.loc.config.clusters
     if cc is None or w.fit is None or w.prior_log_w is None:
         return
@@ -400,20 +410,15 @@ def _weigh_clusters(w: _Work) -> None:
     labels, n = w.clustered
     if n < 2:
         return
+    sensor = comparison_sensor(loc.config.sensor, cc)
+    if w.reading is None:
+        score = log_likelihood(poses, w.lm_xy, w.z, sensor, cos_sin=w.cos_sin)
+    else:
+        score = mixture_log_likelihood(poses, w.lm_xy, w.z, w.reading, sensor, cos_sin=w.cos_sin)[0]
+    if w.beacon_ll is not None:
+        score = score + w.beacon_ll
     prior = np.exp(normalize_log_weights(w.prior_log_w))
-    new = reweigh_clusters(
-        poses,
-        prior,
-        w.w,
-        labels,
-        n,
-        lm_xy=w.lm_xy,
-        z=w.z,
-        sensor=loc.config.sensor,
-        reading=w.reading,
-        other_ll=w.beacon_ll,
-        config=cc,
-    )
+    new = reweigh_clusters(prior, w.w, labels, n, score)
     if new is not w.w:
         with np.errstate(divide="ignore"):
             loc.log_w = np.log(new)
@@ -443,8 +448,7 @@ def _resample(work: list[_Work]) -> None:
     batched: list[tuple[_Work, float]] = []
     for w in work:
         loc, cfg = w.loc, w.loc.config
-        if cfg.clusters is not None:
-            _resample_clustered(w)
+        if cfg.clusters is not None and _resample_clustered(w):
             continue
         poses, weights = loc.poses, w.w
         assert poses is not None and weights is not None
@@ -479,16 +483,20 @@ def _resample(work: list[_Work]) -> None:
             _gathered(w, np.take(w.loc.poses.T, idx[r], axis=1), idx[r])
 
 
-def _resample_clustered(w: _Work) -> None:
+def _resample_clustered(w: _Work) -> bool:
     """Resample a belief of several hypotheses inside its clusters (:mod:`.clusters`), with
     injection where asked: the injected particles share the injected fraction of the
-    weight, the clusters the rest."""
+    weight, the clusters the rest. False if the belief is one cluster, which the ordinary
+    (batched) path resamples: the clustered resampling of one cluster is the ordinary one."""
     loc, cfg = w.loc, w.loc.config
     cc = cfg.clusters
     poses, weights = loc.poses, w.w
     assert cc is not None and poses is not None and weights is not None
     n_target = cfg.n_particles
     labels, n = w.clustered if w.clustered is not None else cluster_labels(poses, cc)
+    w.labels, w.n_clusters = labels, n
+    if n == 1 and poses.shape[0] == n_target:
+        return False
     if w.n_inject > 0:
         assert w.lm_xy is not None and w.z is not None
         new = loc._injection_poses(w.n_inject, w.lm_xy, w.z, w.detections, reading=w.reading)
@@ -504,7 +512,7 @@ def _resample_clustered(w: _Work) -> None:
             )
             w.labels = np.concatenate([kept_labels, np.full(w.n_inject, n, dtype=np.int64)])
             w.n_clusters, w.cos_sin, w.resampled = n + 1, None, True
-            return
+            return True
     total = cluster_weights(weights, labels, n)
     prunable = bool((total < cc.prune_weight).any())
     if (
@@ -519,6 +527,7 @@ def _resample_clustered(w: _Work) -> None:
         labels = new_labels
         w.resampled = True
     w.labels, w.n_clusters = labels, n
+    return True
 
 
 def _gathered(w: _Work, poses: FloatArray, idx: IntArray) -> None:
@@ -590,6 +599,55 @@ def _report_modes(
     )
 
 
+def _apply_floor(w: _Work, est: PoseEstimate, *, fresh: bool) -> PoseEstimate:
+    """Count the step's evidence into the covariance floor (:mod:`.info_floor`) and, where
+    a one-cluster cloud has collapsed past the floor at the reported pose, jitter the
+    particles by the deficit and report it: the estimate with the deficit in its
+    covariance. A fresh cloud (seeded, re-spread) starts the count over, with its own
+    covariance as what it knew (a cloud seeded at a given pose knows that pose)."""
+    loc, cfg = w.loc, w.loc.config
+    fc = cfg.floor
+    assert fc is not None
+    n_landmarks = loc.landmarks.xy.shape[0]
+    counts = loc._floor_counts
+    if fresh or counts is None or counts.shape[0] != n_landmarks:
+        loc._floor_counts = np.zeros(n_landmarks)
+        loc._floor_seed = seed_information(est.cov, fc)
+        return est
+    if w.z is not None and w.z.shape[0] > 0 and w.lm_xy is not None and w.index is not None:
+        ok = counted(est.mean, est.cov, w.lm_xy, w.z, cfg.sensor, fc)
+        if w.reading is not None:  # an ambiguous reading counts where one candidate fits
+            _, inverse = np.unique(w.reading, return_inverse=True)
+            fits = np.bincount(inverse.reshape(-1), weights=ok.astype(np.float64))
+            ok &= fits[inverse.reshape(-1)] == 1.0
+        if ok.any():  # (a frame that teaches nothing leaves the memory as it is)
+            counts *= 1.0 - 1.0 / fc.memory_frames
+            np.add.at(counts, w.index[ok], 1.0)
+    if w.n_clusters > 1 or loc.poses is None:
+        return est
+    seen = np.flatnonzero(counts > 1e-3)
+    J = loc._floor_seed + information(est.mean, loc.landmarks.xy[seen], counts[seen], cfg.sensor)
+    k = loc._detected_beacon(w.detections, near=est.mean) if len(loc.beacons) else -1
+    if k >= 0:
+        J = J + disc_information(float(loc.beacons.radius[k]))
+    D = deficit(floor_covariance(J, fc), est.cov, fc)
+    if D is None:
+        return est
+    vals, vecs = np.linalg.eigh(D)
+    root = vecs * np.sqrt(np.maximum(vals, 0.0))
+    moved = loc.poses + loc.rng.standard_normal((loc.poses.shape[0], 3)) @ root.T
+    moved[:, 2] = (moved[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    loc.poses = moved
+    loc._cos_sin = None
+    cov = est.cov + D
+    return replace(
+        est,
+        cov=cov,
+        position_std=float(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[-1]), 0.0))),
+        heading_std=float(np.sqrt(est.heading_std**2 + float(D[2, 2]))),
+    )
+
+
 def _finish(w: _Work) -> StepResult:
     """The last guard, consistency control (b) and health: the robot's StepResult."""
     loc, cfg, det = w.loc, w.loc.config, w.detections
@@ -621,6 +679,9 @@ def _finish(w: _Work) -> StepResult:
         loc._cos_sin = None
         loc._respread_streak = 0
         respread = loc.beacons.ids[k]
+    if cfg.floor is not None:
+        fresh = initialized is not None or respread is not None
+        est = _apply_floor(w, est, fresh=fresh)
 
     health = (
         Health.LOST

@@ -21,15 +21,14 @@ each particle of it the weight W_c / n_c.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .landmark_model import RangeBearingSensor, group_rows
+from .landmark_model import RangeBearingSensor
 from .modes import Mode
 from .particles import estimate_weighted
 from .resampling import systematic_resample
-from .se2 import wrap_angle
 from .types import FloatArray, IntArray
 
 _TWO_PI = 2.0 * np.pi
@@ -64,10 +63,12 @@ class ClusterConfig:
     report_weight: float = 0.02
     """A cluster is reported as a mode of its own from this weight on; the lighter ones
     are reported together as one (wide) mode, so the modes cover every particle."""
-    min_evidence_particles: int = 20
-    """A cluster of at least this many particles whose spread is under
-    ``max_evidence_std_m`` is weighed by its Gaussian's evidence (:func:`reweigh_clusters`)."""
-    max_evidence_std_m: float = 1.0
+    evidence_sigma_m: float = 0.1
+    evidence_sigma_rad: float = float(np.deg2rad(2.0))
+    """The resolution (m of range, rad of bearing) at which hypotheses are compared
+    (:func:`reweigh_clusters`): two clusters that both explain the readings within it
+    are equally good; the finer detail of how well their particles happen to sit on a
+    sensor of millimetres is noise of the particle approximation, not evidence."""
 
 
 def cluster_labels(poses: FloatArray, config: ClusterConfig) -> tuple[IntArray, int]:
@@ -85,11 +86,18 @@ def cluster_labels(poses: FloatArray, config: ClusterConfig) -> tuple[IntArray, 
     cell, bins = config.cell_m, config.heading_bins
     x, y, theta = poses[:, 0], poses[:, 1], poses[:, 2]
     bin_rad = _TWO_PI / bins
-    it = np.floor((theta + np.pi) / bin_rad).astype(np.int64) % bins
-    # (a set within one cell along x and y and one heading bin is one cluster: every pair of
-    # its occupied cells touches; the usual tracking cloud ends here)
-    if float(np.ptp(x)) < cell and float(np.ptp(y)) < cell and _heading_span(it, bins) <= 1:
+    # (a set less than a cell wide along x and y and less than a bin of headings wide
+    # occupies cells that all touch: one cluster; the usual tracking cloud ends here)
+    if (
+        float(np.ptp(x)) < cell
+        and float(np.ptp(y)) < cell
+        and (
+            float(np.ptp(theta)) < bin_rad
+            or float(np.ptp(np.mod(theta, _TWO_PI))) < bin_rad  # (across ±π)
+        )
+    ):
         return np.zeros(n, dtype=np.int64), 1
+    it = np.floor((theta + np.pi) / bin_rad).astype(np.int64) % bins
     ix = np.floor(x / cell).astype(np.int64)
     iy = np.floor(y / cell).astype(np.int64)
     ix -= ix.min() - 1  # (>= 1: a neighbour at -1 still has a non-negative key)
@@ -114,22 +122,6 @@ def cluster_labels(poses: FloatArray, config: ClusterConfig) -> tuple[IntArray, 
     _, comp = np.unique(root, return_inverse=True)
     labels = comp[inverse.reshape(-1)]
     return labels.astype(np.int64, copy=False), int(comp.max()) + 1
-
-
-def _heading_span(it: IntArray, bins: int) -> int:
-    """How many heading bins beyond the first the occupied ones span, on the circle (0: one
-    bin); ``bins`` if they are spread around it."""
-    occupied = np.zeros(bins, dtype=bool)
-    occupied[it] = True
-    k = int(occupied.sum())
-    if k == bins:
-        return bins
-    # the span is the circle less its largest gap of empty bins
-    empty = np.flatnonzero(~occupied)
-    idx = np.concatenate([empty, empty + bins])
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) != 1) + 1)
-    gap = min(max(r.shape[0] for r in runs), bins - 1)
-    return bins - gap - 1
 
 
 def _components(m: int, a: IntArray, b: IntArray) -> IntArray:
@@ -277,126 +269,59 @@ def _mode(poses: FloatArray, w: FloatArray, mask: np.ndarray) -> Mode:
     return Mode(mean=est.mean, cov=est.cov, weight=weight)
 
 
-def gaussian_evidence(
-    mean: FloatArray,
-    cov: FloatArray,
-    lm_xy: FloatArray,
-    z: FloatArray,
-    sensor: RangeBearingSensor,
-    reading: IntArray | None = None,
-) -> float:
-    """log p(z | hypothesis) of a hypothesis N(mean, cov): each reading's innovation
-    likelihood N(z - h(mean); 0, H cov Hᵀ + R) in the sensor's mixture with its uniform
-    floor, summed over the readings (taken as independent given the pose).
-
-    A cluster's evidence estimated from its particles, the mean of their likelihoods, is
-    noisy when the sensor is much sharper than the particles' spacing, and biased towards
-    the cluster that has more particles near the peak: a lighter hypothesis that is given
-    fewer particles then explains the same readings less well, loses more weight, and is
-    starved (measured: 0.56 → 0.97 in 50 steps between two exactly symmetric modes). The
-    Gaussian's evidence depends on the cluster's moments, not on where its particles
-    happen to lie.
-
-    Args:
-        mean: (3,) the hypothesis' pose, world frame; cov: (3, 3) its covariance.
-        lm_xy: (K, 2) the landmarks read, world frame; z: (K, 2) the readings (range m,
-            bearing rad, robot frame).
-        sensor: The noise of the readings and the weight of the floor.
-        reading: (K,) or None: rows with equal values are the candidates of one
-            ambiguous reading (see :class:`~.localizer_io.LandmarkReadings`).
-    """
-    dx = lm_xy[:, 0] - mean[0]
-    dy = lm_xy[:, 1] - mean[1]
-    q = np.maximum(dx * dx + dy * dy, 1e-12)
-    r = np.sqrt(q)
-    # H (K, 2, 3) of h = (range, bearing) at the hypothesis' mean
-    H = np.zeros((z.shape[0], 2, 3))
-    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
-    S = H @ cov @ H.transpose(0, 2, 1) + sensor.reading_covariances(z[:, 0])
-    nu = np.column_stack([z[:, 0] - r, wrap_angle(z[:, 1] - (np.arctan2(dy, dx) - mean[2]))])
-    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-    inv00, inv11, inv01 = S[:, 1, 1] / det, S[:, 0, 0] / det, -S[:, 0, 1] / det
-    d2 = inv00 * nu[:, 0] ** 2 + 2.0 * inv01 * nu[:, 0] * nu[:, 1] + inv11 * nu[:, 1] ** 2
-    log_gauss = np.log1p(-sensor.outlier_prob) - 0.5 * d2 - np.log(_TWO_PI * np.sqrt(det))
-    if sensor.outlier_prob > 0.0:
-        log_floor = np.log(sensor.outlier_prob) + sensor.uniform_log_density()
-        log_gauss = np.logaddexp(log_gauss, log_floor)
-    if reading is None:
-        return float(log_gauss.sum())
-    # an ambiguous reading's likelihood is the equal-weight mixture over its rows
-    order, starts, counts = group_rows(reading)
-    ll = log_gauss[order]
-    top = np.maximum.reduceat(ll, starts)
-    sums = np.add.reduceat(np.exp(ll - np.repeat(top, counts)), starts)
-    return float((top + np.log(sums / counts)).sum())
+def comparison_sensor(sensor: RangeBearingSensor, config: ClusterConfig) -> RangeBearingSensor:
+    """``sensor`` blurred to the resolution at which hypotheses are compared: range sigma
+    ``hypot(sigma_range, evidence_sigma_m)``, bearing sigma ``hypot(sigma_bearing,
+    evidence_sigma_rad)``, the same floor."""
+    return replace(
+        sensor,
+        sigma_range=float(np.hypot(sensor.sigma_range, config.evidence_sigma_m)),
+        sigma_bearing=float(np.hypot(sensor.sigma_bearing, config.evidence_sigma_rad)),
+    )
 
 
 def reweigh_clusters(
-    poses: FloatArray,
     prior_w: FloatArray,
     post_w: FloatArray,
     labels: IntArray,
     n: int,
-    *,
-    lm_xy: FloatArray,
-    z: FloatArray,
-    sensor: RangeBearingSensor,
-    reading: IntArray | None,
-    other_ll: FloatArray | None,
-    config: ClusterConfig,
+    score_ll: FloatArray,
 ) -> FloatArray:
-    """The step's normalized weights (N,) with each compact cluster's total set by its
-    Gaussian evidence (:func:`gaussian_evidence` of the landmark readings, times the mean
-    of ``other_ll``'s likelihood over its prior particles) and the rest by its particles'.
+    """The step's normalized weights (N,), each cluster's total set by how well its best
+    particle explains the readings at the comparison resolution.
 
-    Inside a cluster the weights stay the particles' own (``post_w``). A cluster is
-    compact when it holds at least ``min_evidence_particles`` and its position spread is
-    under ``max_evidence_std_m``; a diffuse cluster or the pool of fragments has no useful
-    Gaussian and keeps its particle evidence.
+    Cluster c's total becomes W_c · max_{i∈c} exp(score_ll_i) (normalized over the
+    clusters); inside a cluster the weights stay the particles' own (``post_w``). The
+    particles' own evidence (the mean of their likelihoods) would compare the clusters'
+    representations, not their hypotheses: with a sensor of millimetres, the cluster whose
+    few centimetres of cloud happen to sit closer on the readings, or that is tighter,
+    gains, is given more particles, gains again — two exactly symmetric modes drifted from
+    0.56 : 0.44 to 0.97 : 0.03 in 50 steps (5 s), and a mode spread over 0.6 m lost 3 nats a
+    step to one of 0.2 m. The best particle's fit under a blurred sensor
+    (:func:`comparison_sensor`) is a profile likelihood of the hypothesis: equal for
+    hypotheses that both explain the readings within the resolution, decisive for one that
+    does not (a cue reading is a few centimetres from one mode's prediction and metres
+    from the other's: the floor).
 
     Args:
-        poses: (N, 3) the predicted particles; prior_w: (N,) their normalized weights
-            before this step's readings; post_w: (N,) after (the particle evidence).
-        labels: (N,) their clusters, n of them.
-        lm_xy, z: (K, 2) the landmarks read and the readings; sensor: their noise;
-            reading: their grouping into ambiguous readings, or None.
-        other_ll: (N,) the step's other log-likelihood terms (the beacons), or None.
+        prior_w: (N,) normalized weights before this step's readings; post_w: (N,) after.
+        labels: (N,) the particles' clusters, n of them.
+        score_ll: (N,) each particle's log-likelihood of the step's readings under the
+            comparison sensor (and the step's other terms, the beacons).
     """
     prior_total = cluster_weights(prior_w, labels, n)
     post_total = cluster_weights(post_w, labels, n)
-    counts = np.bincount(labels, minlength=n)
-    # log of each cluster's new total: the particle evidence, replaced where compact
-    log_total = np.log(np.maximum(post_total, 1e-300))
-    compact = np.flatnonzero(
-        (counts >= config.min_evidence_particles) & (prior_total > 0.0) & (post_total > 0.0)
-    )
-    if compact.shape[0] < 2:  # (one hypothesis: its total is the whole belief)
+    held = (prior_total > 0.0) & (post_total > 0.0)
+    if int(held.sum()) < 2:
         return post_w
-    replaced = []
-    log_new = []
-    for c in compact:
-        mask = labels == c
-        inner = prior_w[mask] / prior_total[c]
-        est = estimate_weighted(poses[mask], inner)
-        if est.position_std > config.max_evidence_std_m:
-            continue
-        ev = gaussian_evidence(est.mean, est.cov, lm_xy, z, sensor, reading)
-        if other_ll is not None:
-            o = other_ll[mask]
-            top = float(o.max())
-            ev += top + float(np.log(np.dot(inner, np.exp(o - top))))
-        replaced.append(int(c))
-        log_new.append(np.log(prior_total[c]) + ev)
-    if len(replaced) < 2:
-        return post_w
-    # The replaced clusters share the total weight the particles gave them, split by their
-    # Gaussian evidence (the others keep theirs): the hypotheses are compared with each
-    # other by their moments, while the belief's fit to the readings stays the particles'.
-    rep = np.asarray(replaced)
-    share = np.asarray(log_new) - max(log_new)
-    share = np.exp(share) / np.exp(share).sum()
-    log_total[rep] = np.log(np.maximum(post_total[rep].sum() * share, 1e-300))
-    scale = np.exp(log_total - np.log(np.maximum(post_total, 1e-300)))
+    best = np.full(n, -np.inf)
+    np.maximum.at(best, labels, score_ll)
+    with np.errstate(divide="ignore"):
+        log_total = np.where(held, np.log(prior_total) + best, -np.inf)
+    log_total -= log_total[held].max()
+    total = np.exp(log_total)
+    total /= total.sum()
+    scale = np.zeros(n)
+    scale[held] = total[held] / post_total[held]
     out = post_w * scale[labels]
     return out / out.sum()

@@ -12,6 +12,7 @@ import numpy as np
 from .beacon_model import IrBeaconModel, RadioBeaconModel
 from .clusters import ClusterConfig
 from .health import HealthConfig
+from .info_floor import FloorConfig
 from .kld import KldConfig
 from .landmark_model import RangeBearingSensor
 from .motion import OdometryNoise
@@ -84,6 +85,10 @@ class LocalizerConfig:
     a covariance that covers them all. None: one cloud, resampled as one (the published
     ``paper`` and ``none``, and ``full`` until the clustered belief meets its targets:
     ``replace(config_for_strategy("full", n), clusters=ClusterConfig())`` turns it on)."""
+    floor: FloorConfig | None = None
+    """If set, an EKF's covariance run on the same evidence is a floor under the cloud's
+    (:mod:`.info_floor`): where the cloud has collapsed past it, the deficit is added to
+    the reported covariance and as jitter to the particles. None: the cloud alone."""
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
     health: HealthConfig = field(default_factory=HealthConfig)
@@ -110,7 +115,8 @@ def config_for_strategy(
             beacon_likelihood=True,
             augmented_mcl=True,
             sensor_resetting=True,
-            mode_estimate=True,
+            clusters=ClusterConfig(),
+            floor=FloorConfig(),
             respread_max_inside=0.5,
             reset_after_frames=3,
             respread_after=2,

@@ -58,6 +58,11 @@ class LocalizerState:
         self._anchor: FloatArray | None = None
         """The last reported pose moved by the odometry since (the mode estimate's prior)."""
         self._respread_streak = 0
+        self._floor_counts: FloatArray | None = None
+        """Per landmark row, the recent readings the covariance floor counts
+        (:mod:`.info_floor`); None until the first step after a seed."""
+        self._floor_seed: FloatArray = np.zeros((3, 3))
+        """The information (3, 3) the cloud was seeded with (its covariance, inverted)."""
         self._check_maps()
 
     # ------------------------------------------------------------------ seeding
@@ -87,6 +92,7 @@ class LocalizerState:
         self._respread_streak = 0
         self._trusted = False
         self._anchor = None
+        self._floor_counts = None
         self._unexplained = {}
 
     def relocalize(self, poses: FloatArray | None) -> None:

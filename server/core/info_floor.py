@@ -1,0 +1,161 @@
+"""A floor under a particle cloud's covariance: what the readings so far can have taught.
+
+A particle filter's cloud can be far tighter than its evidence allows. Two landmarks
+0.18 m apart read from 6.5 m fix a robot's pose to an arc; the readings say almost nothing
+about where on the arc it is, yet resampling step after step leaves the cloud on a few
+ancestors at one point of it, 3 cm wide, wherever those happened to be (MRCLAM dataset 6,
+robot 1: 2 m and 17° off with a reported spread of 0.03 m). Nothing in the cloud can tell
+that it is over-confident: the spread it has lost is the spread it would need.
+
+The floor is a second account of the same evidence: the Fisher information that the
+recent readings carry about the pose, each landmark's readings counted (with a memory of
+``memory_frames`` frames) and all of them linearized anew at the pose the filter reports
+now, plus a detected beacon's disc as one position reading of its radius. Its inverse P is
+the Cramér-Rao bound of the linearized problem: no consistent belief is narrower. (An
+extended Kalman filter's covariance run beside the cloud is not: its linearization point
+jumps with the cloud, and the information it took along one direction at the old point
+is counted along another at the new one; measured: 2.2 m to 0.1 m along the arc above in
+one step.) Where the cloud's covariance C is much smaller than P in some direction, the
+cloud has collapsed further than the readings justify: :func:`deficit` is the part of P
+that C lacks there, which the filter adds to the reported covariance and as jitter to its
+particles (regularization, Musso, Oudjane and Le Gland 2001, with the bandwidth the
+evidence sets rather than the cloud's own), so that the cloud again spans the poses the
+readings allow and later readings can choose among them.
+
+Frames and units: P (3, 3) over (x, y, θ), world frame, metres and radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .landmark_model import RangeBearingSensor, jacobian_measurement, measure
+from .se2 import wrap_angle
+from .types import BoolArray, FloatArray
+
+CHI2_2DOF_999 = 13.815510557964274
+"""The 0.999 quantile of χ²(2): readings past it do not count as evidence."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FloorConfig:
+    """When the cloud counts as collapsed, and how long the floor remembers."""
+
+    ratio: float = 4.0
+    """The cloud is collapsed along a direction where the floor's variance is more than
+    this times the cloud's (a spread under half of what the readings allow)."""
+    min_deficit_m: float = 0.05
+    """A deficit of less than this (m of position std; the heading's in proportion, see
+    ``min_deficit_rad``) is left alone: tracking clouds differ from the Gaussian by that
+    much anyway."""
+    min_deficit_rad: float = float(np.deg2rad(1.0))
+    memory_frames: float = 30.0
+    """Each landmark's readings count with a memory of this many frames that teach
+    something (each such frame multiplies the counts by 1 - 1/memory_frames; a frame
+    without a usable reading leaves them): the readings of one landmark are not
+    independent forever (a biased landmark repeats its bias), and information taken at
+    poses left behind is worth less at this one."""
+    prior_std_m: float = 5.0
+    prior_std_rad: float = float(np.pi)
+    """A weak prior (std) so that P exists before any reading."""
+    gate_chi2: float = CHI2_2DOF_999
+
+
+def information(
+    pose: FloatArray,
+    lm_xy: FloatArray,
+    counts: FloatArray,
+    sensor: RangeBearingSensor,
+) -> FloatArray:
+    """Σ_l n_l H_lᵀ R_l⁻¹ H_l (3, 3): the information of ``counts`` (L,) readings of the
+    landmarks ``lm_xy`` (L, 2) about a pose at ``pose`` (3,), each with the sensor's noise
+    at the range it would be read from there (H is :func:`jacobian_measurement`'s)."""
+    dx = lm_xy[:, 0] - pose[0]
+    dy = lm_xy[:, 1] - pose[1]
+    q = np.maximum(dx * dx + dy * dy, 1e-12)
+    r = np.sqrt(q)
+    H = np.zeros((lm_xy.shape[0], 2, 3))
+    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
+    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    R = sensor.reading_covariances(r)
+    R_inv = np.zeros_like(R)
+    R_inv[:, 0, 0] = 1.0 / R[:, 0, 0]
+    R_inv[:, 1, 1] = 1.0 / R[:, 1, 1]
+    J = np.einsum("k,kai,kab,kbj->ij", counts, H, R_inv, H)
+    return np.asarray(0.5 * (J + J.T))
+
+
+def disc_information(radius: float) -> FloatArray:
+    """The information (3, 3) of a detection that puts the robot in a disc of ``radius``
+    (m): a position reading of std radius/2 along x and y (a uniform disc's spread)."""
+    if not radius > 0.0:
+        return np.zeros((3, 3))
+    return np.diag([4.0 / radius**2, 4.0 / radius**2, 0.0])
+
+
+def seed_information(cov: FloatArray, config: FloorConfig) -> FloatArray:
+    """What a freshly seeded cloud of covariance ``cov`` (3, 3) knows: its inverse, less
+    the weak prior (so that a cloud seeded over the room knows nothing)."""
+    prior = np.diag([config.prior_std_m**-2, config.prior_std_m**-2, config.prior_std_rad**-2])
+    reg = 0.5 * (cov + cov.T) + np.diag([1e-8, 1e-8, 1e-10])
+    J = np.linalg.inv(reg) - prior
+    vals, vecs = np.linalg.eigh(0.5 * (J + J.T))
+    return np.asarray((vecs * np.maximum(vals, 0.0)) @ vecs.T)
+
+
+def floor_covariance(J: FloatArray, config: FloorConfig) -> FloatArray:
+    """The floor P (3, 3): the inverse of the information ``J`` (3, 3) and the weak prior."""
+    prior = np.diag([config.prior_std_m**-2, config.prior_std_m**-2, config.prior_std_rad**-2])
+    P = np.linalg.inv(J + prior)
+    return np.asarray(0.5 * (P + P.T))
+
+
+def counted(
+    pose: FloatArray, cov: FloatArray, lm_xy: FloatArray, z: FloatArray,
+    sensor: RangeBearingSensor, config: FloorConfig,
+) -> BoolArray:  # fmt: skip
+    """Which readings (K,) count as evidence: those that a belief N(``pose``, ``cov``)
+    explains within the gate (a misread or a clutter reading teaches nothing; a row of an
+    ambiguous reading that names another candidate fails it too)."""
+    ok = np.zeros(z.shape[0], dtype=bool)
+    for k in range(z.shape[0]):
+        z_hat = measure(pose, lm_xy[k][None, :])[0]
+        if z_hat[0] < 1e-6:
+            continue
+        H, _ = jacobian_measurement(pose, lm_xy[k])
+        nu = z[k] - z_hat
+        nu[1] = wrap_angle(nu[1])
+        S = H @ cov @ H.T + sensor.reading_covariances(z[k : k + 1, 0])[0]
+        ok[k] = float(nu @ np.linalg.solve(S, nu)) <= config.gate_chi2
+    return ok
+
+
+def deficit(P: FloatArray, C: FloatArray, config: FloorConfig) -> FloatArray | None:
+    """What the cloud's covariance ``C`` (3, 3) lacks of the floor ``P`` (3, 3) where it
+    has collapsed, or None where it has not.
+
+    In the coordinates that whiten C, P's eigenvalues λ_i say how many times wider the
+    evidence allows the belief to be along each direction; the directions with
+    λ_i > ``ratio`` get (λ_i - 1) of C's variance there, mapped back: D (3, 3), PSD, with
+    C + D equal to P along them. None if no direction is collapsed, or if D is below
+    ``min_deficit_m`` and ``min_deficit_rad``."""
+    # whiten C (regularized: a cloud of identical particles has a singular C)
+    Cr = 0.5 * (C + C.T) + np.diag([1e-8, 1e-8, 1e-10])
+    vals, vecs = np.linalg.eigh(Cr)
+    W = vecs / np.sqrt(vals)  # C^-1/2 = W Wᵀ-ish: Wᵀ C W = I
+    Pw = W.T @ P @ W
+    lam, U = np.linalg.eigh(0.5 * (Pw + Pw.T))
+    over = lam > config.ratio
+    if not over.any():
+        return None
+    B = np.linalg.inv(W.T)  # maps whitened coordinates back: B Bᵀ = C
+    V = B @ U[:, over]
+    D = (V * (lam[over] - 1.0)) @ V.T
+    D = 0.5 * (D + D.T)
+    pos = float(np.sqrt(max(float(np.linalg.eigvalsh(D[:2, :2])[-1]), 0.0)))
+    head = float(np.sqrt(max(float(D[2, 2]), 0.0)))
+    if pos < config.min_deficit_m and head < config.min_deficit_rad:
+        return None
+    return D
