@@ -13,12 +13,14 @@ import pytest
 
 from server.protocol.keys import DEFAULT_PREFIX, ROBOT_TOPICS, Keys, check_id
 from server.protocol.messages import (
+    MAX_POSE_MODES,
     MAX_READINGS,
     PROTOCOL_VERSION,
     BeaconObservations,
     LandmarkObservations,
     Message,
     Odometry,
+    PoseMode,
     PoseReport,
     ProtocolError,
     RobotCommand,
@@ -77,7 +79,33 @@ def examples() -> list[Message]:
             **visual_fields([[2.0, 0.5, 1.2], [4.5, -1.0, 0.3]], np.arange(256) % 256),
         ),
         VisualFeatures(robot_id="r1", seq=6, t=1.4, points=b"", descriptors=b""),
+        ambiguous_report(),
     ]
+
+
+def pose_mode(xy: tuple[float, float], weight: float, *, var: float = 0.04) -> PoseMode:
+    return PoseMode(
+        mean=f64([xy[0], xy[1], 0.5]), cov=f64(np.diag([var, var, 0.01]).ravel()), weight=weight
+    )
+
+
+def ambiguous_report(**fields: Any) -> PoseReport:
+    """A report of two hypotheses of weight 0.5 each, 6 m apart."""
+    base: dict[str, Any] = {
+        "robot_id": "r1",
+        "seq": 13,
+        "t": 1.0,
+        "mean": f64([1.0, -2.0, 0.5]),
+        "cov": f64(np.diag([9.04, 0.04, 0.01]).ravel()),
+        "position_std": 3.0,
+        "heading_std": 0.1,
+        "health": "ambiguous",
+        "n_particles": 800,
+        "map_id": "paper-20",
+        "server_time": 1_700_000_000.5,
+        "modes": (pose_mode((1.0, -2.0), 0.5), pose_mode((7.0, -2.0), 0.5)),
+    }
+    return PoseReport(**{**base, **fields})
 
 
 def raw(message: Message) -> dict[str, Any]:
@@ -511,3 +539,65 @@ def test_the_pose_report_health_set_is_the_filters() -> None:
     from server.protocol.messages import POSE_HEALTH
 
     assert set(POSE_HEALTH) == {h.value for h in Health}
+
+
+def test_the_pose_mode_bound_is_the_filters() -> None:
+    from server.core.modes import MAX_MODES
+
+    assert MAX_POSE_MODES == MAX_MODES
+
+
+def test_an_ambiguous_report_round_trips_with_its_modes() -> None:
+    report = ambiguous_report()
+    got = decode(PoseReport, encode(report))
+    assert got == report and got.health == "ambiguous"
+    assert [f64_array("mean", m.mean)[0] for m in got.modes] == [1.0, 7.0]
+    assert raw(report)["modes"][1]["weight"] == 0.5  # a list of maps on the wire
+
+
+def test_a_pose_report_without_modes_still_decodes() -> None:
+    old = {k: v for k, v in raw(ambiguous_report()).items() if k != "modes"}
+    assert decode(PoseReport, msgspec.msgpack.encode(old)).modes == ()
+
+
+def _mode_map(**changes: Any) -> dict[str, Any]:
+    fields = msgspec.structs.asdict(pose_mode((1.0, -2.0), 0.5))
+    return {**fields, **changes}
+
+
+def _cov(**entries: float) -> bytes:
+    c = np.diag([0.04, 0.04, 0.01])
+    for name, value in entries.items():
+        c[int(name[1]), int(name[2])] = value
+    return f64(c.ravel())
+
+
+@pytest.mark.parametrize(
+    ("modes", "where"),
+    [
+        ([_mode_map()] * (MAX_POSE_MODES + 1), "`$.modes`"),
+        ([_mode_map(mean=f64([1.0, 2.0]))], "'modes[0].mean'/'modes[0].cov'"),
+        ([_mode_map(), _mode_map(cov=bytes(71))], "'modes[1].mean'/'modes[1].cov'"),
+        ([_mode_map(mean=f64([math.nan, 0.0, 0.0]))], "'modes[0].mean'/'modes[0].cov'"),
+        ([_mode_map(cov=_cov(c00=math.inf))], "'modes[0].mean'/'modes[0].cov'"),
+        ([_mode_map(mean=f64([1e9, 0.0, 0.0]))], "'modes[0].mean'"),
+        ([_mode_map(mean=f64([0.0, 0.0, 1e4]))], "'modes[0].mean[2]'"),
+        ([_mode_map(cov=_cov(c11=-0.01))], "'modes[0].cov': variance [1][1]"),
+        ([_mode_map(cov=_cov(c01=0.01))], "'modes[0].cov' is not symmetric"),
+        ([_mode_map(weight=math.nan)], "'modes[0].weight'"),
+        ([_mode_map(weight=-0.1)], "'modes[0].weight'"),
+        ([_mode_map(weight=1.5)], "'modes[0].weight'"),
+        ([_mode_map(weight=0.6), _mode_map(weight=0.6)], "'modes': the weights sum to 1.2"),
+        ([_mode_map(weight="half")], "`$.modes[0].weight`"),
+        ("none", "`$.modes`"),
+    ],
+)
+def test_a_forged_mode_is_rejected_naming_it(modes: object, where: str) -> None:
+    reject(PoseReport, corrupt(ambiguous_report(), modes=modes), where)
+
+
+def test_mode_weights_may_sum_to_one_within_rounding() -> None:
+    thirds = [_mode_map(weight=1 / 3 + 1e-7)] * 3
+    assert len(decode(PoseReport, corrupt(ambiguous_report(), modes=thirds)).modes) == 3
+    symmetric_enough = _mode_map(cov=_cov(c01=0.01, c10=0.01 + 1e-12))
+    assert decode(PoseReport, corrupt(ambiguous_report(), modes=[symmetric_enough])).modes

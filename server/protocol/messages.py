@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import msgspec
 import numpy as np
@@ -39,8 +39,13 @@ DESCRIPTOR_SIZE = 128
 """Bytes per SIFT descriptor in :class:`VisualFeatures`."""
 
 
-POSE_HEALTH = ("tracking", "uncertain", "lost")
+POSE_HEALTH = ("tracking", "uncertain", "ambiguous", "lost")
 """The health a :class:`PoseReport` may carry (the filter's ``Health`` values)."""
+MAX_POSE_MODES = 8
+"""Upper bound on the hypotheses one :class:`PoseReport` carries (the filter's
+``MAX_MODES``)."""
+MODE_WEIGHT_SUM_TOLERANCE = 1e-6
+"""The weights of one report's modes sum to at most 1 plus this (rounding)."""
 
 PROBLEM_KINDS = (
     "undecodable",
@@ -135,15 +140,32 @@ class Truth(msgspec.Struct, frozen=True, kw_only=True):
     theta: float
 
 
+class PoseMode(msgspec.Struct, frozen=True, kw_only=True):
+    """One hypothesis of a :class:`PoseReport`'s belief (a MessagePack map).
+
+    ``mean``: "<f8" × 3 (x, y, theta; m, rad, world frame); ``cov``: "<f8" × 9, the
+    row-major 3×3 covariance of the hypothesis about its mean (symmetric, variances ≥ 0);
+    ``weight``: its share of the belief, in [0, 1].
+    """
+
+    mean: bytes
+    cov: bytes
+    weight: float
+
+
 class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
     """The server's estimate after the last message it applied (robot time t).
 
-    ``mean``: "<f8" × 3 (x, y, theta); ``cov``: "<f8" × 9, the row-major 3×3 covariance;
-    ``health``: "tracking" | "uncertain" | "lost"; ``map_id``: the map localized on;
-    ``server_time``: the server's wall clock (Unix s) when the estimate was made.
-    ``shard``: the server instance that made it ("" from a server without shards);
+    ``mean``: "<f8" × 3 (x, y, theta), the best hypothesis's mean; ``cov``: "<f8" × 9, the
+    row-major 3×3 covariance of the whole belief about ``mean`` (it covers every mode);
+    ``health``: "tracking" | "uncertain" | "ambiguous" | "lost"; ``map_id``: the map
+    localized on; ``server_time``: the server's wall clock (Unix s) when the estimate was
+    made. ``shard``: the server instance that made it ("" from a server without shards);
     ``epoch``: that instance's ownership epoch of the robot (0: none). Both optional
     (added compatibly in version 1); a consumer keeps the report of the highest epoch.
+    ``modes``: the belief's hypotheses, heaviest first, at most :data:`MAX_POSE_MODES`,
+    weights summing to at most 1; optional (added compatibly in version 1; a report
+    without it has none).
     """
 
     v: int = PROTOCOL_VERSION
@@ -160,6 +182,7 @@ class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
     server_time: float
     shard: str = ""
     epoch: int = 0
+    modes: Annotated[tuple[PoseMode, ...], msgspec.Meta(max_length=MAX_POSE_MODES)] = ()
 
 
 class RobotCommand(msgspec.Struct, frozen=True, kw_only=True):
@@ -512,3 +535,45 @@ def _validate_pose_report(msg: PoseReport) -> None:
         )
     if not 0 <= msg.epoch <= bounds.INT64_MAX:
         raise ProtocolError(f"field 'epoch': {msg.epoch} is outside 0..2**63-1")
+    _validate_modes(msg.modes)
+
+
+def _validate_modes(modes: tuple[PoseMode, ...]) -> None:
+    """A report's hypotheses: at most :data:`MAX_POSE_MODES`, each mean like the report's,
+    each cov finite, symmetric (:data:`~server.protocol.bounds.COV_SYMMETRY_TOLERANCE`)
+    with variances ≥ 0, each weight in [0, 1], the weights summing to at most 1."""
+    if len(modes) > MAX_POSE_MODES:  # (the decoder's bound; kept for a built report)
+        raise ProtocolError(
+            f"field 'modes': {len(modes)} modes exceed the limit of {MAX_POSE_MODES}",
+            "too_many_readings",
+        )
+    total = 0.0
+    for k, mode in enumerate(modes):
+        where = f"modes[{k}]"
+        if len(mode.mean) != 24 or len(mode.cov) != 72:
+            raise ProtocolError(
+                f"fields '{where}.mean'/'{where}.cov' must hold 3 and 9 float64", "bad_array"
+            )
+        mean = np.frombuffer(mode.mean, dtype="<f8")
+        cov = np.frombuffer(mode.cov, dtype="<f8").reshape(3, 3)
+        if not np.isfinite(mean).all() or not np.isfinite(cov).all():
+            raise ProtocolError(
+                f"fields '{where}.mean'/'{where}.cov' contain NaN or infinity", "non_finite"
+            )
+        _capped_array(f"{where}.mean", mean[:2], bounds.MAX_COORDINATE_M, "m")
+        _capped(f"{where}.mean[2]", float(mean[2]), bounds.MAX_ANGLE_RAD, "rad")
+        diag = np.diag(cov)
+        if (diag < 0).any():
+            i = int(np.argmax(diag < 0))
+            raise ProtocolError(
+                f"field '{where}.cov': variance [{i}][{i}] = {diag[i]:g} is negative"
+            )
+        scale = max(1.0, float(np.abs(diag).max()))
+        if float(np.abs(cov - cov.T).max()) > bounds.COV_SYMMETRY_TOLERANCE * scale:
+            raise ProtocolError(f"field '{where}.cov' is not symmetric")
+        _finite(f"{where}.weight", mode.weight)
+        if not 0.0 <= mode.weight <= 1.0:
+            raise ProtocolError(f"field '{where}.weight': {mode.weight:g} is outside 0..1")
+        total += mode.weight
+    if total > 1.0 + MODE_WEIGHT_SUM_TOLERANCE:
+        raise ProtocolError(f"field 'modes': the weights sum to {total:.9g}, more than 1")
