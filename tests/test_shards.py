@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import msgspec
@@ -13,12 +14,14 @@ import pytest
 
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
-from server.bus.bridge import BusBridge
+from server.bus.bridge import BusBridge, pose_report
 from server.bus.memory import InMemoryBus
+from server.core.modes import Mode
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, ProtocolError, decode, encode, f64, f64_array
 from server.protocol.rendezvous import owner
 from server.protocol.scenario import Scenario
+from server.service.fleet import report_snapshot
 from server.service.service import LocalizationService, ServiceConfig
 from tests.reliability.support import Robot
 from tests.support import make_store, wait_for
@@ -133,6 +136,24 @@ def test_a_pose_report_without_shard_and_epoch_still_decodes() -> None:
     assert got.shard == "" and got.epoch == 0
     new = report(shard="a", epoch=5)
     assert decode(PoseReport, encode(new)) == new
+
+
+def test_a_snapshots_modes_cross_the_bus_and_come_back() -> None:
+    """Snapshot → PoseReport (the bridge) → bytes → Snapshot (the fleet directory's
+    conversion): the modes, their order and their arrays survive."""
+    cov = np.array([[0.04, 0.01, 0.0], [0.01, 0.09, 0.0], [0.0, 0.0, 0.02]])
+    modes = (
+        Mode(mean=np.array([1.0, 2.0, 0.5]), cov=cov, weight=0.6),
+        Mode(mean=np.array([7.0, 2.0, -0.5]), cov=2 * cov, weight=0.4),
+    )
+    snap = report_snapshot(report())
+    assert snap.modes == ()  # a report without modes
+    snap = replace(snap, health="ambiguous", modes=modes)
+    back = report_snapshot(decode(PoseReport, encode(pose_report(snap, shard="a", epoch=3))))
+    assert back.health == "ambiguous" and [m.weight for m in back.modes] == [0.6, 0.4]
+    for got, want in zip(back.modes, modes, strict=True):
+        np.testing.assert_array_equal(got.mean, want.mean)
+        np.testing.assert_array_equal(got.cov, want.cov)
 
 
 @pytest.mark.parametrize(

@@ -45,6 +45,7 @@ from server.bus.robot_subs import RobotSubscriptions
 from server.bus.shards import Shards
 from server.protocol.keys import Keys
 from server.protocol.messages import (
+    PoseMode,
     PoseReport,
     ProtocolError,
     decode,
@@ -62,7 +63,8 @@ POSE_ENCODING = encoding_of(PoseReport)
 
 
 def pose_report(snap: Snapshot, *, shard: str = "", epoch: int = 0) -> PoseReport:
-    """The bus message of an estimate, made by ``shard`` at ownership ``epoch``."""
+    """The bus message of an estimate, made by ``shard`` at ownership ``epoch``: the best
+    mode's mean, the covariance covering the belief, and every mode of the snapshot."""
     return PoseReport(
         robot_id=snap.robot_id,
         seq=snap.seq,
@@ -77,6 +79,10 @@ def pose_report(snap: Snapshot, *, shard: str = "", epoch: int = 0) -> PoseRepor
         server_time=snap.server_time,
         shard=shard,
         epoch=epoch,
+        modes=tuple(
+            PoseMode(mean=f64(m.mean), cov=f64(np.asarray(m.cov).reshape(9)), weight=m.weight)
+            for m in snap.modes
+        ),
     )
 
 
@@ -210,7 +216,12 @@ class BusBridge:
 
     def _gained(self, robot_id: str, report: PoseReport | None) -> None:
         """A robot became this instance's (under the shards' lock: only queue work). A
-        report of a robot its owner had lost is no start: the robot spreads globally."""
+        report of a robot its owner had lost is no start: the robot spreads globally.
+
+        The filter resumes from one Gaussian: the report's ``mean`` (the best mode's) and
+        ``cov`` (the covariance covering every mode). The other modes are not seeded as
+        clusters of their own; their spread is inside that covariance, so an ambiguous
+        robot resumes wide rather than sure of its best hypothesis."""
         if report is not None and report.health != "lost":
             snap = report_snapshot(report)
             self.service.adopt(robot_id, snap.mean.tolist(), snap.cov.tolist(), map_id=snap.map_id)

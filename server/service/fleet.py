@@ -16,6 +16,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from server.core.modes import Mode
 from server.protocol.messages import PoseReport, f64_array
 from server.service.session import Snapshot
 
@@ -49,10 +50,19 @@ def report_snapshot(report: PoseReport) -> Snapshot:
         report: The report, as :func:`server.protocol.messages.decode` returned it.
 
     Returns:
-        Its mean (x, y, θ; m, rad, world frame) and 3×3 covariance, and one particle at
-        the mean (a report carries no particles).
+        Its mean (x, y, θ; m, rad, world frame) and 3×3 covariance, its modes (none for a
+        report without them), and one particle at the mean (a report carries no
+        particles).
     """
     mean = f64_array("mean", report.mean)
+    modes = tuple(
+        Mode(
+            mean=f64_array(f"modes[{k}].mean", m.mean),
+            cov=f64_array(f"modes[{k}].cov", m.cov).reshape(3, 3),
+            weight=float(m.weight),
+        )
+        for k, m in enumerate(report.modes)
+    )
     return Snapshot(
         robot_id=report.robot_id,
         seq=report.seq,
@@ -66,6 +76,7 @@ def report_snapshot(report: PoseReport) -> Snapshot:
         n_particles=report.n_particles,
         map_id=report.map_id,
         particles=mean.reshape(1, 3),
+        modes=modes,
     )
 
 

@@ -45,8 +45,10 @@ def adopt(
         pool: the service's workers.
         registry: the robots' sessions (a new one is created on the robot's map).
         robot_id: the robot that moved to this instance.
-        mean: (3,) the last published (x, y, θ), world frame (m, rad).
-        cov: (3, 3) its covariance (m², rad²).
+        mean: (3,) the last published (x, y, θ), world frame (m, rad): the best mode's.
+        cov: (3, 3) the published covariance about it (m², rad²), which covers every
+            mode. The filter resumes from this one Gaussian: a hand-over keeps the best
+            mode and the spread of the others, not the others as clusters of their own.
         clock: the service clock (the session's ``last_seen``).
         per_worker: the sessions a worker holds at most.
         map_id: the map the previous owner localized it on: a new session starts on it

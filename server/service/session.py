@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, LandmarkEstimates, SlamReadings
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
+from server.core.modes import MAX_MODES, Mode
 from server.core.types import FloatArray
 from server.core.visual import mapping_readings, visual_sensor
 from server.protocol.messages import (
@@ -88,8 +89,12 @@ class MappingSnapshot:
 class Snapshot:
     """An immutable view of one robot's estimate after one update (safe to share).
 
-    mean: (3,) world frame; cov: (3, 3); particles: (M, 3) a subsample of the set.
-    ``t`` is the robot time of the update, ``server_time`` the wall clock (Unix s).
+    mean: (3,) world frame, the best hypothesis's mean; cov: (3, 3) about ``mean``,
+    covering every hypothesis; particles: (M, 3) a subsample of the set. ``modes``: the
+    belief's hypotheses (:class:`~server.core.modes.Mode`, world frame), heaviest first,
+    at most :data:`~server.core.modes.MAX_MODES` (empty only for a snapshot built from a
+    report that carried none). ``t`` is the robot time of the update, ``server_time`` the
+    wall clock (Unix s).
     """
 
     robot_id: str
@@ -108,6 +113,22 @@ class Snapshot:
     injected: int = 0
     mapping: MappingSnapshot | None = None
     """The robot's mapping session after this update, while one runs."""
+    modes: tuple[Mode, ...] = ()
+
+
+def snapshot_modes(result: StepResult) -> tuple[Mode, ...]:
+    """The hypotheses of a step, copied (a snapshot owns its arrays), heaviest first and
+    at most :data:`~server.core.modes.MAX_MODES`; a result without modes is its estimate
+    alone (one mode of weight 1)."""
+    modes = result.modes or (Mode(mean=result.estimate.mean, cov=result.estimate.cov, weight=1.0),)
+    return tuple(
+        Mode(
+            mean=np.array(m.mean, dtype=np.float64),
+            cov=np.array(m.cov, dtype=np.float64),
+            weight=float(m.weight),
+        )
+        for m in modes[:MAX_MODES]
+    )
 
 
 @dataclass
@@ -492,6 +513,7 @@ class RobotSession:
             respread=result.respread,
             injected=result.injected,
             mapping=self.mapping_snapshot(),
+            modes=snapshot_modes(result),
         )
         self.latest = snap
         self.trajectory.append((t, float(est.mean[0]), float(est.mean[1]), float(est.mean[2])))
