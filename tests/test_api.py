@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.api.app import create_app
+from server.core.modes import Mode, covering_cov
 from server.protocol.messages import (
     BeaconObservations,
     LandmarkObservations,
@@ -289,3 +291,41 @@ def test_import_of_a_built_map_file_with_descriptors(client: TestClient, tmp_pat
     bad = {**body, "id": "bad", "landmarks": [{**body["landmarks"][0], "descriptor": "%%%"}]}
     r = client.post(f"{API}/maps/import", json=bad)
     assert r.status_code == 422 and "base64" in r.json()["detail"]
+
+
+def two_modes() -> tuple[Mode, Mode]:
+    """Two hypotheses of weight 0.5 each, 6 m apart (a belief that fits two places)."""
+    cov = np.diag([0.04, 0.04, 0.01])
+    return (
+        Mode(mean=np.array([1.0, 1.0, 0.2]), cov=cov, weight=0.5),
+        Mode(mean=np.array([7.0, 1.0, 0.2]), cov=cov, weight=0.5),
+    )
+
+
+def test_a_pose_carries_its_modes_and_may_be_ambiguous(client: TestClient) -> None:
+    make_map(client)
+    feed(client, "r1", 10)
+    pose = client.get(f"{API}/robots/r1/pose").json()
+    (mode,) = pose["modes"]  # the filter's one hypothesis today: the estimate itself
+    assert mode["weight"] == 1.0
+    assert (mode["x"], mode["y"], mode["theta"]) == (pose["x"], pose["y"], pose["theta"])
+    assert np.asarray(mode["covariance"]).shape == (3, 3)
+    svc: LocalizationService = client.app.state.service  # type: ignore[attr-defined]
+    svc.wait_idle()
+    session = svc.registry.session("r1")
+    assert session.latest is not None
+    modes = two_modes()
+    cov = covering_cov(modes, modes[0].mean)
+    session.latest = replace(
+        session.latest, mean=modes[0].mean, cov=cov, health="ambiguous", modes=modes
+    )
+    pose = client.get(f"{API}/robots/r1/pose").json()
+    assert pose["health"] == "ambiguous" and (pose["x"], pose["y"]) == (1.0, 1.0)
+    assert pose["cov"][0][0] == pytest.approx(0.04 + 0.5 * 6.0**2)  # covers the far mode
+    assert [(m["x"], m["y"], m["weight"]) for m in pose["modes"]] == [(1, 1, 0.5), (7, 1, 0.5)]
+    assert pose["modes"][1]["covariance"] == np.diag([0.04, 0.04, 0.01]).tolist()
+    robot = client.get(f"{API}/robots/r1").json()
+    assert robot["health"] == "ambiguous" and len(robot["pose"]["modes"]) == 2
+    schema = client.get("/openapi.json").json()["components"]["schemas"]
+    assert "ambiguous" in schema["PosePublic"]["properties"]["health"]["enum"]
+    assert set(schema["ModePublic"]["properties"]) == {"x", "y", "theta", "covariance", "weight"}

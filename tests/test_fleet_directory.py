@@ -56,7 +56,7 @@ def test_reads_on_the_non_owner_come_from_the_owners_pose_reports(tmp_path, worl
         assert got.status_code == 200, got.text
         pose = got.json()
         assert pose["shard"] == "a" and pose["epoch"] > 0
-        for k in ("x", "y", "theta", "cov", "t", "health", "map_id", "n_particles"):
+        for k in ("x", "y", "theta", "cov", "t", "health", "map_id", "n_particles", "modes"):
             assert pose[k] == own[k], k
         robot = b.client.get(f"/api/v1/robots/{rid}").json()
         assert robot["shard"] == "a" and robot["online"] and robot["counters"] == {}

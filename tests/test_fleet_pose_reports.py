@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from server.bus.forward import BusFleet
-from server.protocol.messages import PoseReport, encode, f64, f64_array
+from server.protocol.messages import PoseMode, PoseReport, encode, f64, f64_array
 from server.protocol.scenario import Scenario
 from tests.fleet_support import KEYS, instances, make_world, robot_owned_by
 from web.viewer import Viewer, ViewerConfig
@@ -57,6 +57,42 @@ def test_forged_reports_are_dropped_and_the_fleet_list_still_answers(tmp_path, w
         for victim in forged:
             got = b.client.get(f"/api/v1/robots/{victim}/pose")
             assert got.status_code == (200 if victim == rid else 404), got.text
+        forger.close()
+
+
+def _mode(x: float, weight: float) -> PoseMode:
+    cov = f64(np.diag([0.04, 0.04, 0.01]).ravel())
+    return PoseMode(mean=f64([x, 2.0, 0.3]), cov=cov, weight=weight)
+
+
+def test_an_ambiguous_report_is_served_with_its_modes_and_a_forged_mode_never(
+    tmp_path, world
+) -> None:
+    with instances(tmp_path, world) as (hub, (a, b)):
+        rid = robot_owned_by(a, MEMBERS)
+        a.feed(rid, 4)
+        good = b.bridge.shards.report(rid)
+        assert good is not None and len(good.modes) == 1  # the owner's filter: one mode today
+        own = a.client.get(f"/api/v1/robots/{rid}/pose").json()
+        assert b.client.get(f"/api/v1/robots/{rid}/pose").json()["modes"] == own["modes"]
+        ambiguous, forged = (robot_owned_by(a, MEMBERS, skip=k) for k in (1, 2))
+        forger = hub.peer()
+        two = (_mode(2.0, 0.5), _mode(8.0, 0.5))
+        forger.publish(
+            KEYS.robot(ambiguous, "pose"), _forged(good, ambiguous, health="ambiguous", modes=two)
+        )
+        heavy = (_mode(2.0, 0.5), _mode(8.0, 0.6))  # the weights sum to 1.1
+        forger.publish(KEYS.robot(forged, "pose"), _forged(good, forged, modes=heavy))
+        assert b.service.rejected["bad_pose_report"] == 1
+        got = b.client.get(f"/api/v1/robots/{ambiguous}/pose")
+        assert got.status_code == 200, got.text
+        pose = got.json()
+        assert pose["health"] == "ambiguous" and pose["shard"] == good.shard
+        assert [(m["x"], m["weight"]) for m in pose["modes"]] == [(2.0, 0.5), (8.0, 0.5)]
+        assert pose["modes"][0]["covariance"] == np.diag([0.04, 0.04, 0.01]).tolist()
+        listed = {r["robot_id"]: r for r in b.client.get("/api/v1/robots").json()["items"]}
+        assert listed[ambiguous]["health"] == "ambiguous" and forged not in listed
+        assert b.client.get(f"/api/v1/robots/{forged}/pose").status_code == 404
         forger.close()
 
 

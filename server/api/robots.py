@@ -30,6 +30,8 @@ from server.service.session import Snapshot
 
 
 def pose_public(snap: Snapshot, shard: str | None = None, epoch: int | None = None) -> s.PosePublic:
+    """The REST pose of a snapshot: its best mode's mean, the covariance covering the
+    belief, and every mode."""
     return s.PosePublic(
         robot_id=snap.robot_id,
         t=snap.t,
@@ -45,6 +47,16 @@ def pose_public(snap: Snapshot, shard: str | None = None, epoch: int | None = No
         map_id=snap.map_id,
         shard=shard,
         epoch=epoch,
+        modes=[
+            s.ModePublic(
+                x=float(m.mean[0]),
+                y=float(m.mean[1]),
+                theta=float(m.mean[2]),
+                covariance=np.asarray(m.cov).tolist(),
+                weight=m.weight,
+            )
+            for m in snap.modes
+        ],
     )
 
 

@@ -10,6 +10,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from server.protocol import bounds as b
+from server.protocol.messages import MAX_POSE_MODES
 
 Id = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", examples=["lab-1"])]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -205,6 +206,26 @@ FiniteOut = Annotated[float, Field(allow_inf_nan=False)]
 """A finite number in a response (no range cap: outputs are not inputs)."""
 
 
+PoseHealth = Literal["tracking", "uncertain", "ambiguous", "lost"]
+"""A pose's health: ``ambiguous`` while more than one of its modes weighs at least 0.1."""
+Cov3 = Annotated[
+    list[Annotated[list[FiniteOut], Field(min_length=3, max_length=3)]],
+    Field(min_length=3, max_length=3),
+]
+"""A 3×3 covariance of (x, y, theta), row-major nested lists (m², m·rad, rad²)."""
+
+
+class ModePublic(BaseModel):
+    """One hypothesis of a robot's belief: its mean (x, y, theta; m, rad, world frame),
+    its 3×3 covariance about that mean, and its weight (its share of the belief, 0..1)."""
+
+    x: FiniteOut
+    y: FiniteOut
+    theta: FiniteOut
+    covariance: Cov3
+    weight: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+
+
 class PosePublic(BaseModel):
     """A robot's latest estimate. Every number is finite, never null: a filter whose
     particles went non-finite is re-seeded and reported ``lost`` instead (building this
@@ -217,20 +238,20 @@ class PosePublic(BaseModel):
     x: FiniteOut
     y: FiniteOut
     theta: FiniteOut
-    cov: Annotated[
-        list[Annotated[list[FiniteOut], Field(min_length=3, max_length=3)]],
-        Field(min_length=3, max_length=3),
-    ]
-    """3×3 covariance of (x, y, theta)."""
+    cov: Cov3
+    """3×3 covariance of (x, y, theta) about (x, y, theta): it covers every mode."""
     position_std: FiniteOut
     heading_std: FiniteOut
-    health: Literal["tracking", "uncertain", "lost"]
+    health: PoseHealth
     n_particles: int
     map_id: str
     shard: str | None = None
     """The instance whose filter made this estimate (None: a server without shards)."""
     epoch: int | None = None
     """Its ownership epoch (from the bus pose report; None for this instance's own)."""
+    modes: Annotated[list[ModePublic], Field(max_length=MAX_POSE_MODES)] = []
+    """The belief's hypotheses, heaviest first (at most 8); x, y, theta is the first's
+    mean. Empty only for another instance's report that carried none."""
 
 
 class RobotPublic(BaseModel):
@@ -242,7 +263,7 @@ class RobotPublic(BaseModel):
     robot_id: str
     online: bool
     map_id: str | None
-    health: Literal["tracking", "uncertain", "lost", "unbound"] | None
+    health: PoseHealth | Literal["unbound"] | None
     last_seen: float
     counters: dict[str, int]
     pose: PosePublic | None
