@@ -8,6 +8,7 @@ import contextlib
 import math
 import threading
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from server.bus.base import Sample
 from server.bus.bridge import BusBridge
 from server.bus.memory import InMemoryBus
 from server.bus.ros2 import Ros2Adapter, Ros2Config, robot_id_of
+from server.core.modes import Mode, covering_cov
 from server.protocol.keys import Keys
 from server.protocol.messages import (
     BeaconObservations,
@@ -263,6 +265,36 @@ def test_outputs_are_nav2_style_with_rmw_attachments(ros, world) -> None:
         assert [a.sequence_number for a in atts] == list(range(1, len(atts) + 1))
         assert len({a.gid for a in atts}) == 1 and len(atts[0].gid) == 16
         assert all(a.source_timestamp_ns > 1_600_000_000 * 10**9 for a in atts)
+
+
+def test_amcl_pose_of_an_ambiguous_belief_is_its_best_mode_with_the_covering_cov(
+    ros, world
+) -> None:
+    """nav2's amcl_pose has one pose: the best mode's mean, and the covariance of the whole
+    belief about it (so a far second mode shows as a wide covariance, never as certainty)."""
+    service, bus, adapter = ros
+    got: list[Sample] = []
+    bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), got.append)
+    robot = RosRobot(bus, world)
+    for _ in range(5):
+        robot.step()
+    wait_for(lambda: len(got) >= 5, what="5 amcl poses")
+    service.wait_idle()
+    snap = pose_of(service)
+    assert snap is not None
+    near = np.diag([0.01, 0.01, 0.005])
+    best = Mode(mean=np.asarray(snap.mean), cov=near, weight=0.6)
+    other = Mode(mean=snap.mean + np.array([4.0, 0.0, 0.0]), cov=near, weight=0.4)
+    cov = covering_cov((best, other), best.mean)
+    ambiguous = replace(snap, seq=snap.seq + 1, cov=cov, health="ambiguous", modes=(best, other))
+    n = len(got)
+    adapter._on_snapshot(ambiguous)  # the service's snapshot listener, as after a step
+    wait_for(lambda: len(got) > n, what="the ambiguous amcl pose")
+    amcl = cdr.decode(got[-1].payload, it.POSE_WITH_COVARIANCE_STAMPED)
+    assert convert.planar(amcl.pose.pose) == pytest.approx(tuple(best.mean), abs=1e-9)
+    cov3 = convert.cov3_from_cov6(amcl.pose.covariance)
+    np.testing.assert_allclose(cov3, cov)
+    assert cov3[0, 0] == pytest.approx(0.01 + 0.4 * 4.0**2)  # the far mode widens it
 
 
 def test_the_graph_shows_a_beaconloc_node_and_robot_liveliness(ros, world) -> None:
