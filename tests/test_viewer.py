@@ -4,6 +4,7 @@ the GUI actions (beacon placement through the service, relocalize, kidnap) and i
 from __future__ import annotations
 
 import ast
+import math
 import socket
 import time
 import urllib.request
@@ -18,6 +19,7 @@ import pytest
 
 from server.bus.base import Sample
 from server.bus.memory import InMemoryBus
+from server.core.modes import Mode, covering_cov
 from server.protocol.keys import Keys
 from server.protocol.messages import (
     BeaconObservations,
@@ -222,7 +224,8 @@ def test_a_render_pass_builds_the_map_beacons_and_one_cloud_per_robot(viewer: Vi
     assert clouds == ["/particles/r1/cloud", "/particles/r2/cloud", "/particles/r3/cloud"]
     for i in range(3):
         rid = f"r{i + 1}"
-        for name in (f"/robots/{rid}/pose", f"/robots/{rid}/ellipse", f"/paths/{rid}/estimate"):
+        ellipse = f"/robots/{rid}/modes/0/ellipse"
+        for name in (f"/robots/{rid}/pose", ellipse, f"/paths/{rid}/estimate"):
             assert name in names
         cloud = viewer.nodes[f"/particles/{rid}/cloud"]
         assert cloud.precision == "float32" and cloud.points.dtype == np.float32
@@ -471,6 +474,71 @@ def test_the_render_thread_idles_without_a_browser(service: LocalizationService)
 
 
 # --------------------------------------------------------------------------- geometry
+
+
+def ambiguous(snap: Snapshot) -> Snapshot:
+    """``snap`` as a belief of two modes of weight 0.5, at its mean and 4 m along +x."""
+    near = np.diag([0.04, 0.01, 0.01])
+    modes = (
+        Mode(mean=snap.mean, cov=near, weight=0.5),
+        Mode(mean=snap.mean + np.array([4.0, 0.0, 0.0]), cov=near, weight=0.5),
+    )
+    cov = covering_cov(modes, modes[0].mean)
+    return replace(snap, cov=cov, health="ambiguous", modes=modes)
+
+
+def test_an_ambiguous_robot_draws_one_ellipse_per_mode_with_its_weight(viewer: Viewer) -> None:
+    viewer.on_snapshot(ambiguous(snapshot("r1", 1, xy=(3.0, 4.0))))
+    viewer.render_once()
+    nodes = viewer.nodes
+    for k, x in enumerate((3.0, 7.0)):
+        ellipse = nodes[f"/robots/r1/modes/{k}/ellipse"]
+        assert ellipse.visible and ellipse.points.dtype == np.float32
+        np.testing.assert_allclose(ellipse.points[:, 0, :2].mean(axis=0), [x, 4.0], atol=1e-5)
+        assert nodes[f"/robots/r1/modes/{k}/weight"].text == "50 %"
+        assert nodes[f"/robots/r1/modes/{k}/weight"].visible
+    assert "/robots/r1/modes/2/ellipse" not in nodes
+    assert nodes["/robots/r1/label"].text == "r1 · ambiguous: 2 modes"
+    viewer.panel.update_status(time.time() + 10.0)
+    assert "ambiguous: 2 modes" in viewer.gui["status"].content
+    viewer.on_snapshot(snapshot("r1", 2, xy=(3.0, 4.0)))  # one mode again (no modes: the mean)
+    viewer.render_once()
+    assert nodes["/robots/r1/modes/0/ellipse"].visible
+    assert not nodes["/robots/r1/modes/1/ellipse"].visible
+    assert not nodes["/robots/r1/modes/0/weight"].visible  # one mode: no weight label
+    assert nodes["/robots/r1/label"].text == "r1 · tracking"
+
+
+def test_a_modes_ellipse_is_its_95_percent_position_region() -> None:
+    mean = np.array([1.0, 2.0, 0.3])
+    c = np.array([[4.0, 1.2], [1.2, 1.0]])
+    cov = np.zeros((3, 3))
+    cov[:2, :2], cov[2, 2] = c, 0.5  # the heading's variance is not drawn
+    segs = geo.mode_ellipse_segments(mean, cov, 0.04, n=96)
+    assert segs.shape == (96, 2, 3) and segs.dtype == np.float32
+    np.testing.assert_allclose(segs[1:, 0], segs[:-1, 1])  # a closed chain of segments
+    np.testing.assert_allclose(segs[0, 0], segs[-1, 1])
+    assert np.all(segs[:, :, 2] == np.float32(0.04))
+    d = segs[:, 0, :2].astype(np.float64) - mean[:2]
+    r2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(c), d)
+    # every vertex on the ellipse whose inside holds 95 % of a 2-D Gaussian
+    np.testing.assert_allclose(r2, geo.POSITION_95_SIGMA**2, rtol=1e-5)
+    assert 1.0 - math.exp(-(geo.POSITION_95_SIGMA**2) / 2.0) == pytest.approx(0.95)
+    inside = np.einsum(
+        "ni,ij,nj->n",
+        z := np.random.default_rng(0).multivariate_normal([0.0, 0.0], c, 20_000),
+        np.linalg.inv(c),
+        z,
+    )
+    assert np.mean(inside <= geo.POSITION_95_SIGMA**2) == pytest.approx(0.95, abs=0.01)
+    # its major axis is the covariance's leading eigenvector
+    values, vectors = np.linalg.eigh(c)
+    far = d[np.argmax(np.hypot(d[:, 0], d[:, 1]))]
+    assert abs(far @ vectors[:, 1]) == pytest.approx(np.hypot(*far), rel=1e-3)
+    assert np.hypot(*far) == pytest.approx(geo.POSITION_95_SIGMA * math.sqrt(values[1]), rel=1e-3)
+    assert geo.weight_text(0.5) == "50 %" and geo.weight_text(0.001) == "<1 %"
+    full, light = geo.mode_colour((90, 150, 240), 1.0), geo.mode_colour((90, 150, 240), 0.1)
+    assert sum(light) < sum(full)
 
 
 def test_the_covariance_ellipse_is_two_sigma() -> None:

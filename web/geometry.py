@@ -38,9 +38,20 @@ BEACON_COLOURS: dict[str, RGB] = {"ir": (255, 193, 7), "radio": (179, 136, 255)}
 HEALTH_COLOURS: dict[str, RGB] = {
     "tracking": (102, 187, 106),
     "uncertain": (255, 193, 7),
+    "ambiguous": (255, 145, 0),
     "lost": (239, 83, 80),
 }
-HEALTH_MARKS: dict[str, str] = {"tracking": "🟢", "uncertain": "🟡", "lost": "🔴"}
+HEALTH_MARKS: dict[str, str] = {
+    "tracking": "🟢",
+    "uncertain": "🟡",
+    "ambiguous": "🟠",
+    "lost": "🔴",
+}
+
+POSITION_95_SIGMA = math.sqrt(-2.0 * math.log(0.05))
+"""The Mahalanobis radius of a 2-D Gaussian's 95 % region (≈ 2.448): the squared radius
+r² of a 2-D Gaussian is χ² with 2 degrees of freedom, P(r² ≤ k) = 1 − exp(−k/2), so
+k = −2 ln 0.05 ≈ 5.991."""
 
 HEADING_HEIGHT_M = 2.0
 """Fig. 8 mode: a heading of -π is drawn at z = 0, +π at this height."""
@@ -117,6 +128,33 @@ def ellipse_xy(mean: FloatArray, cov: FloatArray, n_sigma: float = 2.0, n: int =
     unit = np.vstack([np.cos(a), np.sin(a)])  # (2, n)
     pts = (vectors * axes) @ unit
     return np.asarray(mean, dtype=np.float64)[:2, None].T + pts.T
+
+
+def mode_ellipse_segments(mean: FloatArray, cov: FloatArray, z: float, n: int = 48) -> F32:
+    """The 95 % position ellipse of one mode as closed segments at height z: (n, 2, 3)
+    float32, world frame.
+
+    Args:
+        mean: (3,) or (2,) the mode's mean (x, y[, θ]); m.
+        cov: (3, 3) or (2, 2) its covariance; only the x–y block is drawn (m²).
+        z: The height of the drawing (m).
+        n: Segments of the ellipse.
+    """
+    return closed_segments(ellipse_xy(mean, cov, POSITION_95_SIGMA, n), z)
+
+
+def mode_colour(colour: RGB, weight: float) -> RGB:
+    """A mode's ellipse colour: the robot's, lightened, and dimmed towards the dark
+    background as the mode's weight falls (line segments have no opacity): weight 1 is
+    the full colour, weight 0 a third of it."""
+    w = min(max(float(weight), 0.0), 1.0)
+    return dim(lighten(colour, 0.3), 1.0 / 3.0 + (2.0 / 3.0) * w)
+
+
+def weight_text(weight: float) -> str:
+    """A mode's weight as a label, e.g. ``"50 %"`` (below 1 %: ``"<1 %"``)."""
+    pct = round(100.0 * float(weight))
+    return "<1 %" if pct < 1 else f"{pct} %"
 
 
 def ellipses_segments(

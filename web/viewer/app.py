@@ -451,5 +451,4 @@ class Viewer:
             beacons = self.map_scene.beacons
             for bid in beacons:
                 beacons[bid][1][f"/beacons/{bid}/label"].visible = labels
-            for nodes in self.robot_scene.robots.values():
-                nodes.handles["label"].visible = labels and nodes.visible
+            self.robot_scene.show_labels(labels)

@@ -217,6 +217,7 @@ class Panel(Part):
                     online,
                     snap.position_std,
                     snap.n_particles,
+                    snap.modes,
                 )
             )
         map_id = self.viewer.map_scene.map_key[0] if self.viewer.map_scene.map_key else None

@@ -1,10 +1,12 @@
 """The robots' scene part: per robot, in its own colour, the particle cloud (shaded by
-local density) with heading arrows or heading as height (Fig. 8), the estimated pose with
-its 2σ ellipse, label and path, and the true pose and path when its simulator publishes
-``truth``. A robot another instance localizes comes from the fleet directory's newest pose
-report of it (:meth:`Viewer.sync_remote <web.viewer.app.Viewer.sync_remote>`): its pose,
-ellipse and path, its label naming that instance, and one particle at its mean; it is
-pruned once the directory no longer lists it."""
+local density) with heading arrows or heading as height (Fig. 8), the estimated pose (the
+best mode's mean) with its label and path, one 95 % position ellipse per mode of the
+belief (dimmed by the mode's weight, which a label beside it gives while there is more
+than one), and the true pose and path when its simulator publishes ``truth``. A robot
+another instance localizes comes from the fleet directory's newest pose report of it
+(:meth:`Viewer.sync_remote <web.viewer.app.Viewer.sync_remote>`): its pose, modes and
+path, its label naming that instance, and one particle at its mean; it is pruned once the
+directory no longer lists it."""
 
 from __future__ import annotations
 
@@ -14,9 +16,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from server.core.modes import Mode
 from server.service.session import Snapshot
 from web import geometry as geo
 from web.viewer.base import ScenePart
+from web.viewer.status import health_text
 
 if TYPE_CHECKING:
     from web.viewer.app import Viewer
@@ -35,6 +39,16 @@ class _RobotNodes:
     path_t: float = math.nan
     truth_path_at: float = -math.inf
     visible: bool = True
+    modes: list[tuple[Any, Any]] = field(default_factory=list)
+    """Per mode slot k: its ellipse and weight label nodes (made as modes first need them)."""
+    n_modes: int = 0
+    """How many of the slots show a mode now (the others are hidden)."""
+
+
+def shown_modes(snap: Snapshot) -> tuple[Mode, ...]:
+    """The modes a snapshot draws: its own, or its estimate as one mode of weight 1 (a
+    report without modes)."""
+    return snap.modes or (Mode(mean=snap.mean, cov=snap.cov, weight=1.0),)
 
 
 class RobotScene(ScenePart):
@@ -65,6 +79,15 @@ class RobotScene(ScenePart):
         if nodes is not None:
             for handle in nodes.handles.values():
                 self._remove(str(handle.name))
+            for ellipse, weight in nodes.modes:
+                self._remove(str(ellipse.name))
+                self._remove(str(weight.name))
+
+    def show_labels(self, on: bool) -> None:
+        """Show or hide every robot's labels (the ``labels`` layer; render thread)."""
+        for nodes in self.robots.values():
+            nodes.handles["label"].visible = on and nodes.visible
+            self._show_modes(nodes)
 
     def update(self, now: float) -> None:
         """Draw every robot the history knows at the history position; a robot on
@@ -90,6 +113,7 @@ class RobotScene(ScenePart):
                 nodes.visible = show
                 for key, handle in nodes.handles.items():
                     handle.visible = show and (key != "label" or self.viewer.layers["labels"])
+                self._show_modes(nodes)
             if show:
                 self._draw_robot(rid, nodes, snap, now)
 
@@ -127,13 +151,6 @@ class RobotScene(ScenePart):
             cast_shadow=False,
             receive_shadow=False,
         )
-        h["ellipse"] = self._add(
-            f"/robots/{rid}/ellipse",
-            scene.add_line_segments,
-            points=geo.closed_segments(geo.circle_xy((0.0, 0.0), 0.1), 0.04),
-            colors=geo.lighten(colour, 0.3),
-            thickness=0.03,
-        )
         h["label"] = self._add(
             f"/robots/{rid}/label",
             scene.add_label,
@@ -168,6 +185,53 @@ class RobotScene(ScenePart):
         )
         return nodes
 
+    def _draw_modes(self, rid: str, nodes: _RobotNodes, modes: tuple[Mode, ...]) -> None:
+        """One 95 % position ellipse per mode at z = 0.04, coloured by its weight; with
+        more than one mode, each weight as a label at the ellipse's far +y point."""
+        scene = self.server.scene
+        while len(nodes.modes) < len(modes):
+            k = len(nodes.modes)
+            ellipse = self._add(
+                f"/robots/{rid}/modes/{k}/ellipse",
+                scene.add_line_segments,
+                points=np.zeros((1, 2, 3), dtype=np.float32),
+                colors=geo.lighten(nodes.colour, 0.3),
+                thickness=0.03,
+            )
+            weight = self._add(
+                f"/robots/{rid}/modes/{k}/weight",
+                scene.add_label,
+                text="",
+                anchor="bottom-center",
+                visible=False,
+            )
+            nodes.modes.append((ellipse, weight))
+        for (ellipse, weight), mode in zip(nodes.modes, modes, strict=False):
+            segs = geo.mode_ellipse_segments(mode.mean, mode.cov, 0.04)
+            ellipse.points = segs
+            colour = np.array(geo.mode_colour(nodes.colour, mode.weight), dtype=np.uint8)
+            if not np.array_equal(ellipse.colors, colour):
+                ellipse.colors = colour
+            top = int(np.argmax(segs[:, 0, 1]))
+            weight.position = (float(segs[top, 0, 0]), float(segs[top, 0, 1]), 0.1)
+            text = geo.weight_text(mode.weight)
+            if weight.text != text:
+                weight.text = text
+        if len(modes) != nodes.n_modes:
+            nodes.n_modes = len(modes)
+            self._show_modes(nodes)
+
+    def _show_modes(self, nodes: _RobotNodes) -> None:
+        """The mode slots' visibility: the first ``n_modes`` ellipses while the robot is
+        shown; their weight labels too when there are several and labels are on."""
+        labels = self.viewer.layers["labels"] and nodes.n_modes > 1
+        for k, (ellipse, weight) in enumerate(nodes.modes):
+            on = nodes.visible and k < nodes.n_modes
+            if ellipse.visible != on:
+                ellipse.visible = on
+            if weight.visible != (on and labels):
+                weight.visible = on and labels
+
     def _draw_robot(self, rid: str, nodes: _RobotNodes, snap: Snapshot, now: float) -> None:
         cfg = self.config
         h = nodes.handles
@@ -197,11 +261,13 @@ class RobotScene(ScenePart):
             x, y, theta = (float(v) for v in snap.mean)
             h["pose"].position = (x, y, 0.0)
             h["pose"].wxyz = geo.yaw_wxyz(theta)
-            h["ellipse"].points = geo.closed_segments(geo.ellipse_xy(snap.mean, snap.cov), 0.04)
+            modes = shown_modes(snap)
+            self._draw_modes(rid, nodes, modes)
             h["label"].position = (x, y, 0.55)
             remote = not self.viewer.fleet.owner(rid).local
             shard = self.remote.get(rid) if remote else None
-            text = f"{rid} · {snap.health}" + (f" · on {shard}" if shard else "")
+            state = health_text(snap.health, modes)
+            text = f"{rid} · {state}" + (f" · on {shard}" if shard else "")
             if text != nodes.label:
                 h["label"].text = text
                 nodes.label = text

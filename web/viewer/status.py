@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import html
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
+from server.core.modes import AMBIGUOUS_WEIGHT, Mode
 from server.service.session import MappingSnapshot
 from web import geometry as geo
 from web.viewer.config import CONFIRMED_COLOUR, TENTATIVE_COLOUR
@@ -17,12 +19,29 @@ def _rgb(colour: geo.RGB) -> str:
     return f"rgb({colour[0]},{colour[1]},{colour[2]})"
 
 
+def health_text(health: str, modes: Sequence[Mode]) -> str:
+    """A robot's health in words: ``"ambiguous: 2 modes"`` while ambiguous (the modes
+    that weigh at least :data:`~server.core.modes.AMBIGUOUS_WEIGHT`, the ones that make it
+    so), else the health itself."""
+    if health != "ambiguous":
+        return health
+    n = sum(1 for m in modes if m.weight >= AMBIGUOUS_WEIGHT)
+    return f"ambiguous: {n} modes"
+
+
 def status_row(
-    robot_id: str, colour: geo.RGB, health: str, online: bool, std: float, n_particles: int
+    robot_id: str,
+    colour: geo.RGB,
+    health: str,
+    online: bool,
+    std: float,
+    n_particles: int,
+    modes: Sequence[Mode] = (),
 ) -> str:
-    """One robot's row of the status table (HTML; ids are ``[A-Za-z0-9_-]``)."""
+    """One robot's row of the status table (HTML; ids are ``[A-Za-z0-9_-]``); ``modes``
+    are its belief's (for the count of an ambiguous one)."""
     hc = _rgb(geo.HEALTH_COLOURS.get(health, (200, 200, 200)))
-    state = health + ("" if online else " (offline)")
+    state = health_text(health, modes) + ("" if online else " (offline)")
     return (
         f'<tr><td><span style="color:{_rgb(colour)}">&#9632;</span> <b>{html.escape(robot_id)}'
         f'</b></td><td style="color:{hc}">&#9679; {html.escape(state)}</td>'
