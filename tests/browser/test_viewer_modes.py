@@ -17,12 +17,12 @@ from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS, MAP_ID, LiveWorld
 from tests.browser.test_viewer_browser import (
     VIEWPORT,
     capture,
-    changed,
     dismiss_notices,
     scene_pixels,
     settle,
 )
 from tests.support import WAIT_S, wait_for
+from web import geometry as geo
 
 pytestmark = [
     pytest.mark.browser,
@@ -58,6 +58,13 @@ def ambiguous_snapshot() -> Snapshot:
         particles=particles,
         modes=modes,
     )
+
+
+def colour_pixels(img: np.ndarray, colour: geo.RGB) -> int:
+    """Pixels within 60 (summed over R, G, B) of ``colour``. Counted by colour, not
+    compared pixel by pixel: the camera may settle by a fraction of a pixel between two
+    shots, which moves every fine line of the scene."""
+    return int((np.abs(img - np.array(colour)).sum(axis=2) < 60).sum())
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +112,8 @@ def test_an_ambiguous_robot_draws_two_ellipses_with_their_weights(world: LiveWor
                 lambda: "ambiguous: 2 modes" in table.inner_text(),
                 what="'ambiguous: 2 modes' in the status table",
             )
-            # The browser draws the second ellipse: hiding it changes the pixels.
+            # The browser draws the second ellipse: hiding it takes about half of the
+            # ellipses' pixels away (the particles are hidden: their blue is near it).
             notices = pg.locator(".mantine-Notification-closeButton")
             end = time.monotonic() + 10.0
             while notices.count() == 0 and time.monotonic() < end:
@@ -115,11 +123,12 @@ def test_an_ambiguous_robot_draws_two_ellipses_with_their_weights(world: LiveWor
             passes = viewer.render_passes
             wait_for(lambda: viewer.render_passes > passes + 2, what="render passes")
             settle(pg)
-            both = scene_pixels(capture(pg, "modes-both"))
+            colour = geo.mode_colour(geo.robot_colour(viewer.history.colour_index(RID)), 0.5)
+            both = colour_pixels(scene_pixels(capture(pg, "modes-both")), colour)
             viewer.nodes[ellipses[1]].visible = False
             settle(pg)
-            one = scene_pixels(capture(pg, "modes-one"))
-            assert changed(both, one) > 200, "hiding the second ellipse changed too little"
+            one = colour_pixels(scene_pixels(capture(pg, "modes-one")), colour)
+            assert both > 300 and 0.2 * both < one < 0.8 * both, (both, one)
             assert viewer.render_errors == 0
         finally:
             browser.close()
