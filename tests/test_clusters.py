@@ -195,3 +195,37 @@ def test_a_clustered_filter_keeps_two_separated_hypotheses_and_says_ambiguous() 
     # the reported covariance covers both: the modes are 4 m apart
     assert last.estimate.position_std > 1.5
     assert {round(float(m.mean[0])) for m in last.modes} == {-2, 2}
+
+
+def test_every_step_of_a_clustered_run_makes_a_pose_report_that_decodes() -> None:
+    # The modes a real run reports pass the bus's checks (a weight that rounded to
+    # 1.0000000000000002 was refused as bad_pose_report on every step of every robot).
+    from server.bus.bridge import pose_report
+    from server.protocol.messages import PoseReport, decode, encode
+    from server.service.session import Snapshot, snapshot_modes
+
+    landmarks = LandmarkMap(ids=np.arange(4), xy=np.array([[4, 0], [-4, 0], [0, 4], [0, -4.0]]))
+    cfg = config_for_strategy("full", 500)
+    assert cfg.clusters is not None
+    rng = np.random.default_rng(9)
+    loc = Localizer(
+        cfg, landmarks=landmarks, beacons=BeaconMap.empty(), room=(-5, -5, 5, 5), rng=rng
+    )
+    truth = np.array([1.0, 0.5, 0.3])
+    multi = 0
+    for k in range(60):
+        z = measure(truth, landmarks.xy)
+        seen = np.abs(z[:, 1]) < np.pi / 4
+        readings = LandmarkReadings(index=np.flatnonzero(seen), z=z[seen])
+        res = loc.step(np.zeros(3), readings, BeaconReadings.none_detected(0))
+        multi += len(res.modes) > 1
+        snap = Snapshot(
+            robot_id="r1", seq=k + 1, t=0.1 * k, server_time=1.0, mean=res.estimate.mean,
+            cov=res.estimate.cov, position_std=res.estimate.position_std,
+            heading_std=res.estimate.heading_std, health=res.health.value,
+            n_particles=res.n_particles, map_id="m", particles=np.zeros((0, 3)),
+            modes=snapshot_modes(res),
+        )  # fmt: skip
+        back = decode(PoseReport, encode(pose_report(snap)))
+        assert len(back.modes) == len(res.modes)
+    assert multi > 0  # (the run did report several modes at some steps)

@@ -260,7 +260,7 @@ def _mode(poses: FloatArray, w: FloatArray, mask: np.ndarray) -> Mode:
     """The mode of the particles ``mask`` selects: their weighted mean, covariance and
     total weight."""
     wm = w[mask]
-    weight = float(wm.sum())
+    weight = min(float(wm.sum()), 1.0)  # (a sum of normalized weights may round past 1)
     if weight <= 0.0:
         sub = poses[mask]
         est = estimate_weighted(sub, np.full(sub.shape[0], 1.0 / sub.shape[0]))

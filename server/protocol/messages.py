@@ -572,7 +572,7 @@ def _validate_modes(modes: tuple[PoseMode, ...]) -> None:
         if float(np.abs(cov - cov.T).max()) > bounds.COV_SYMMETRY_TOLERANCE * scale:
             raise ProtocolError(f"field '{where}.cov' is not symmetric")
         _finite(f"{where}.weight", mode.weight)
-        if not 0.0 <= mode.weight <= 1.0:
+        if not 0.0 <= mode.weight <= 1.0 + MODE_WEIGHT_SUM_TOLERANCE:  # (rounding)
             raise ProtocolError(f"field '{where}.weight': {mode.weight:g} is outside 0..1")
         total += mode.weight
     if total > 1.0 + MODE_WEIGHT_SUM_TOLERANCE:
