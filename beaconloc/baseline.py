@@ -17,12 +17,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from beaconloc.evaluate import PreparedScenario, base_config, readings_by_id, scaled_config
+from beaconloc.evaluate import (
+    PreparedScenario,
+    base_config,
+    readings_by_id,
+    scaled_config,
+    trust_figures,
+)
 from server.core.ekf_localizer import EkfConfig, EkfLocalizer
 from server.core.localizer import LandmarkReadings
 from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
+from server.core.modes import Mode
 from server.core.se2 import wrap_angle
-from server.core.types import FloatArray, IntArray
+from server.core.types import BoolArray, FloatArray, IntArray
 
 START_SIGMA_XY_M = 0.01
 START_SIGMA_THETA_RAD = float(np.deg2rad(1.0))
@@ -48,6 +55,13 @@ class EkfTrace:
     rejected: IntArray
     """(T,) readings the gate rejected at each step."""
 
+    @property
+    def modes(self) -> list[tuple[Mode, ...]]:
+        """T beliefs of one mode each: the EKF's Gaussian (``mean``, ``cov``, weight 1)."""
+        return [
+            (Mode(mean=m, cov=c, weight=1.0),) for m, c in zip(self.mean, self.cov, strict=True)
+        ]
+
 
 def ekf_config(
     prepared: PreparedScenario,
@@ -72,6 +86,12 @@ def true_id_readings(prepared: PreparedScenario) -> list[LandmarkReadings]:
     ``prepare`` made of them (in a world built to alias it tells the filter only the
     appearance; the EKF baseline is given the true associations)."""
     return readings_by_id(prepared.scenario, prepared.landmarks)[0]
+
+
+def true_id_informative(prepared: PreparedScenario) -> BoolArray:
+    """(T,) bool: the steps at which the EKF is given a reading of a map landmark (its
+    informative steps; it reads no beacons)."""
+    return np.array([bool((r.index >= 0).any()) for r in true_id_readings(prepared)], dtype=bool)
 
 
 def run_ekf(
@@ -153,7 +173,9 @@ def evaluate_ekf(
     ``accepted_readings``, ``rejected_readings`` (by the gate) and ``nees`` (the mean over
     the steps of the pose NEES, 3 for a consistent filter). ``sensor_sigma_scale`` widens
     the filter's range and bearing sigmas and ``odometry_sigma_scale`` its odometry
-    sigmas, as in ``evaluate``.
+    sigmas, as in ``evaluate``. The trust figures (:func:`~beaconloc.evaluate.trust_figures`)
+    read the EKF's Gaussian as a belief of one mode, and the steps with a reading of a map
+    landmark (it reads no beacons) as the informative ones.
     """
     sc = prepared.scenario
     if sc.groundtruth is None:
@@ -173,6 +195,15 @@ def evaluate_ekf(
     if kidnaps:
         out["kidnap_recovery_s"] = kidnap_recovery_times(errors, kidnaps, dt=sc.dt)
     nees = nees_per_step(trace, truth)
+    out.update(
+        trust_figures(
+            t=sc.groundtruth.t,
+            truth=truth,
+            mean=trace.mean,
+            modes=trace.modes,
+            informative=true_id_informative(prepared),
+        )
+    )
     out.update(
         strategy="ekf",
         p95_position_error_m=float(np.percentile(errors, 95)),

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,9 +26,17 @@ from server.core.localizer import (
     config_for_strategy,
 )
 from server.core.maps import BeaconMap, LandmarkMap
-from server.core.metrics import kidnap_recovery_times, position_errors, trajectory_metrics
+from server.core.metrics import (
+    coverage95,
+    kidnap_recovery_times,
+    overconfident_s,
+    position_errors,
+    scored_steps,
+    trajectory_metrics,
+)
+from server.core.modes import Mode
 from server.core.motion import OdometryNoise
-from server.core.types import FloatArray, IntArray
+from server.core.types import BoolArray, FloatArray, IntArray
 from server.protocol.scenario import Scenario
 
 
@@ -249,6 +261,125 @@ class RunTrace:
     health: list[str]
     respread_steps: list[int] = field(default_factory=list)
     injected: NDArray[np.int64] | None = None
+    cov: FloatArray | None = None
+    """(T, 3, 3): the reported covariance per step (it covers every mode)."""
+    modes: list[tuple[Mode, ...]] = field(default_factory=list)
+    """T beliefs: the modes reported at each step, heaviest first."""
+    informative: BoolArray | None = None
+    """(T,) bool: the steps the filter was given a reading (:func:`readings_given`)."""
+
+
+def readings_given(prepared: PreparedScenario, *, use_beacons: bool) -> BoolArray:
+    """(T,) bool: the steps at which the filter is given any landmark reading of a map
+    landmark or (with ``use_beacons``) any beacon detection. The first of them starts the
+    clock of :func:`server.core.metrics.scored_steps`."""
+    out = np.array([bool((r.index >= 0).any()) for r in prepared.readings], dtype=bool)
+    if use_beacons:
+        out |= np.array([bool(d.detected.any()) for d in prepared.detections], dtype=bool)
+    return out
+
+
+def trust_figures(
+    *,
+    t: FloatArray,
+    truth: FloatArray,
+    mean: FloatArray,
+    modes: Sequence[Sequence[Mode]],
+    informative: BoolArray,
+) -> dict[str, Any]:
+    """How far a run's reported belief can be trusted, as a JSON-ready dict:
+    ``coverage95`` (:func:`~server.core.metrics.coverage95`, None if no step is scored),
+    ``coverage95_from_s`` (the time scoring starts, None likewise) and ``overconfident_s``
+    (:func:`~server.core.metrics.overconfident_s`, with the first mode's spread).
+
+    Args:
+        t: (T,) step times, s.
+        truth: (T, 3) true poses, world frame.
+        mean: (T, 3) reported poses, world frame.
+        modes: T beliefs, each its modes heaviest first (at least one per step).
+        informative: (T,) bool, :func:`readings_given`.
+    """
+    scored = scored_steps(t, informative)
+    hits = np.flatnonzero(scored)
+    spread = np.array([m[0].position_std for m in modes])
+    return {
+        "coverage95": coverage95(truth, modes, scored=scored),
+        "coverage95_from_s": float(t[hits[0]]) if hits.size else None,
+        "overconfident_s": overconfident_s(position_errors(mean, truth), spread, t),
+    }
+
+
+TRACE_COLUMNS = (
+    "t",
+    "truth_x",
+    "truth_y",
+    "truth_theta",
+    "x",
+    "y",
+    "theta",
+    "cxx",
+    "cxy",
+    "cxt",
+    "cyy",
+    "cyt",
+    "ctt",
+    "health",
+    "informative",
+    "n_modes",
+    "modes",
+)
+"""The columns of :func:`write_trace`."""
+
+
+def write_trace(
+    path: str | Path,
+    *,
+    t: FloatArray,
+    truth: FloatArray,
+    mean: FloatArray,
+    cov: FloatArray,
+    modes: Sequence[Sequence[Mode]],
+    informative: BoolArray,
+    health: Sequence[str] | None = None,
+) -> None:
+    """Write a run step by step as CSV (:data:`TRACE_COLUMNS`), enough to recompute its
+    trust figures elsewhere: ``t`` (s); the true and the reported pose (m, m, rad, world
+    frame); the six unique entries of the reported (3, 3) covariance (x, y, theta: m², m·rad,
+    rad²); ``health`` (empty for an estimator that reports none); ``informative`` (1 at a
+    step that gave the filter a reading, :func:`readings_given`); ``n_modes``; and
+    ``modes``, a JSON list of ``{"x", "y", "theta", "cov" (3×3 nested list), "weight"}``,
+    heaviest first. Floats are written with ``repr`` (they read back exactly).
+
+    Args:
+        t: (T,); truth, mean: (T, 3); cov: (T, 3, 3); modes: T beliefs;
+        informative: (T,) bool; health: T names, or None.
+    """
+    with Path(path).open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(TRACE_COLUMNS)
+        for k in range(t.shape[0]):
+            c = cov[k]
+            belief = [
+                {
+                    "x": float(m.mean[0]),
+                    "y": float(m.mean[1]),
+                    "theta": float(m.mean[2]),
+                    "cov": np.asarray(m.cov, dtype=np.float64).tolist(),
+                    "weight": float(m.weight),
+                }
+                for m in modes[k]
+            ]
+            w.writerow(
+                [
+                    *(repr(float(v)) for v in (t[k], *truth[k], *mean[k])),
+                    *(repr(float(c[i, j])) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2))),
+                    repr(float(c[2, 2])),
+                    "" if health is None else health[k],
+                    int(bool(informative[k])),
+                    len(belief),
+                    json.dumps(belief),
+                ]
+            )
 
 
 def run(
@@ -278,8 +409,10 @@ def run(
     n = sc.n_steps
     no_beacons = BeaconReadings.none_detected(0)
     mean = np.zeros((n, 3))
+    cov = np.zeros((n, 3, 3))
     std = np.zeros((n, 3))
     pos_std = np.zeros(n)
+    modes: list[tuple[Mode, ...]] = []
     n_particles = np.zeros(n, dtype=np.int64)
     injected = np.zeros(n, dtype=np.int64)
     step_ms = np.zeros(n)
@@ -293,8 +426,10 @@ def run(
         step_ms[k] = (time.perf_counter() - t0) * 1e3
         est = res.estimate
         mean[k] = est.mean
+        cov[k] = est.cov
         std[k] = np.sqrt(np.maximum(np.diag(est.cov), 0.0))
         pos_std[k] = est.position_std
+        modes.append(res.modes or (Mode(mean=est.mean, cov=est.cov, weight=1.0),))
         n_particles[k] = res.n_particles
         injected[k] = res.injected
         health.append(res.health.value)
@@ -309,6 +444,9 @@ def run(
         health=health,
         respread_steps=respread,
         injected=injected,
+        cov=cov,
+        modes=modes,
+        informative=readings_given(prepared, use_beacons=use_beacons),
     )
 
 
@@ -331,6 +469,7 @@ def evaluate(
     ``odometry_sigma_scale`` does the same for the motion model's sigmas (real odometry's
     errors are correlated; a per-step sigma understates them). ``start`` starts the
     filter around a known pose (see :func:`run`) instead of its own uniform/beacon start.
+    Beside the errors, the dict has the trust figures of :func:`trust_figures`.
     """
     sc = prepared.scenario
     if sc.groundtruth is None:
@@ -352,6 +491,16 @@ def evaluate(
     kidnaps = [int(k) for k in sc.meta.get("kidnap_steps", [])]
     if kidnaps:
         out["kidnap_recovery_s"] = kidnap_recovery_times(errors, kidnaps, dt=sc.dt)
+    assert trace.informative is not None
+    out.update(
+        trust_figures(
+            t=sc.groundtruth.t,
+            truth=sc.groundtruth.poses,
+            mean=trace.mean,
+            modes=trace.modes,
+            informative=trace.informative,
+        )
+    )
     out.update(
         strategy=strategy,
         particles=n_particles,

@@ -20,6 +20,9 @@ REQUIRED_KEYS = {
     "steps",
     "step_ms_mean",
     "wall_s",
+    "coverage95",
+    "coverage95_from_s",
+    "overconfident_s",
 }
 
 

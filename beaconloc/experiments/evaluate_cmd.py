@@ -81,6 +81,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "scenario first)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--trace",
+        metavar="FILE",
+        help="also write the run step by step to this CSV: time, true and reported pose, the "
+        "reported covariance, health, and the modes as JSON (to recompute coverage95 and "
+        "overconfident_s elsewhere); --pipeline ideal only",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from beaconloc.baseline import evaluate_ekf
-    from beaconloc.evaluate import StartPose, evaluate, prepare
+    from beaconloc.baseline import evaluate_ekf, true_id_informative
+    from beaconloc.evaluate import StartPose, evaluate, prepare, write_trace
     from server.core.maps import LandmarkMap
     from server.protocol.mapfile import MapFileError, read_map_file
     from server.protocol.scenario import ScenarioError, read_scenario
@@ -125,6 +132,9 @@ def run(args: argparse.Namespace) -> int:
         start_pose = [float(v) for v in scenario.groundtruth.poses[0]]
     start = None if start_pose is None else StartPose.of(start_pose, sigma_xy, sigma_theta)
     if args.pipeline == "visual":
+        if args.trace is not None:
+            print("error: --trace runs on --pipeline ideal only", file=sys.stderr)
+            return 2
         if args.strategy == "ekf":
             print("error: --strategy ekf runs on --pipeline ideal only", file=sys.stderr)
             return 2
@@ -151,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
         landmarks = LandmarkMap.from_arrays(ids, xy)
     prepared = prepare(scenario, landmarks=landmarks)
     if args.strategy == "ekf":
-        metrics, _ = evaluate_ekf(
+        metrics, ekf = evaluate_ekf(
             prepared,
             start_pose=None if start is None else start.pose,
             start_cov=None if start is None else start.covariance(),
@@ -160,8 +170,22 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.map is not None:
             metrics["map_file"] = str(args.map)
+        if args.trace is not None:
+            try:
+                write_trace(
+                    args.trace,
+                    t=scenario.groundtruth.t,
+                    truth=scenario.groundtruth.poses,
+                    mean=ekf.mean,
+                    cov=ekf.cov,
+                    modes=ekf.modes,
+                    informative=true_id_informative(prepared),
+                )
+            except OSError as err:
+                print(f"error: --trace: {err}", file=sys.stderr)
+                return 2
         return _print(metrics, args.json)
-    metrics, _ = evaluate(
+    metrics, trace = evaluate(
         prepared,
         strategy=args.strategy,
         n_particles=args.particles,
@@ -173,6 +197,22 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.map is not None:
         metrics["map_file"] = str(args.map)
+    if args.trace is not None:
+        assert trace.cov is not None and trace.informative is not None
+        try:
+            write_trace(
+                args.trace,
+                t=scenario.groundtruth.t,
+                truth=scenario.groundtruth.poses,
+                mean=trace.mean,
+                cov=trace.cov,
+                modes=trace.modes,
+                informative=trace.informative,
+                health=trace.health,
+            )
+        except OSError as err:
+            print(f"error: --trace: {err}", file=sys.stderr)
+            return 2
     return _print(metrics, args.json)
 
 
