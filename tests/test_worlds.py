@@ -17,6 +17,7 @@ from beaconloc.experiments.bench_worlds import (
     informative_steps,
     run_job,
     score,
+    trust_row,
 )
 from clients.sim.worlds import (
     BEACON_KINDS,
@@ -190,6 +191,20 @@ def test_informative_steps_count_landmarks_truly_in_view_and_beacon_scopes() -> 
     assert not without[counts < 2].any()
 
 
+def test_a_rows_trust_averages_coverage_over_worlds_and_counts_overconfident_runs() -> None:
+    world_a = [
+        {"coverage95": 0.9, "overconfident_s": 0.0},
+        {"coverage95": 0.7, "overconfident_s": 1.5},
+    ]  # mean over its seeds 0.8
+    world_b = [{"coverage95": 0.95, "overconfident_s": 1.0}]  # 1.0 s is not more than 1 s
+    world_c = [{"coverage95": None, "overconfident_s": 4.0}]  # nothing scored: no coverage
+    row = trust_row([world_a, world_b, world_c])
+    assert row["coverage95"] == pytest.approx(0.875)
+    assert row["coverage95_min"] == pytest.approx(0.8)
+    assert row["overconfident_runs"] == 2 and row["overconfident_s_max"] == 4.0
+    assert trust_row([[{"mean": 1.0}]]) == {}  # the floor's minimum row has none
+
+
 # --------------------------------------------------------------------------- the filter
 
 
@@ -242,8 +257,16 @@ def test_bench_worlds_command_writes_its_table(tmp_path: Path) -> None:
     assert rc == 0
     table = (out / "worlds.md").read_text()
     assert "full, 2000, beacons" in table and "floor (b)" in table
+    assert "coverage95 (worst world)" in table
     data = json.loads((out / "worlds.json").read_text())
     assert data["count"] == 2 and data["summary"]["worlds"]["full"]["worlds"] >= 1
+    for run in data["runs"]:
+        assert 0.0 <= run["coverage95"] <= 1.0 and run["overconfident_s"] >= 0.0
+    for key in ("full", "floor-ekf"):
+        row = data["summary"]["worlds"][key]
+        assert row["coverage95_min"] <= row["coverage95"] <= 1.0
+        assert row["overconfident_runs"] <= 2 * len(data["worlds"])
+    assert "overconfident_runs" in data["summary"]["kidnap"]["kidnap-full"]
     assert (out / "worlds_mean_error.png").stat().st_size > 1000
     assert list((out / "floor-cache").glob("floor-ekf-w5-*.json"))
     assert main(["bench", "worlds", "--count", "0", "--out", str(out)]) == 2

@@ -22,10 +22,16 @@ landmarks truly in view, or -- for a run that uses beacons -- the robot inside t
 a beacon detected at that step), not within 10 s after a kidnap; *confident* false locks
 are those where the filter's reported spread was at most 0.5 m (:data:`CONFIDENT_STD_M`).
 Kidnap recovery is Fox's
-criterion (:func:`server.core.metrics.converged_step`: 0.45 m held for 10 s).
+criterion (:func:`server.core.metrics.converged_step`: 0.45 m held for 10 s). Trust, per
+run (:func:`beaconloc.evaluate.trust_figures`): ``coverage95``, the share of steps from 1 s
+after the first that gave the filter a reading (any, unlike the informative steps above)
+whose truth lies in the union of the reported modes' 95 % position ellipses, and
+``overconfident_s``, the seconds off by more than 1 m and by more than 3 reported spreads.
 
 The table reports averages over worlds of the per-world figures (max: the worst world),
 with mean and p95 as ratios to the floor's; worlds built to alias have their own rows.
+Coverage is averaged over worlds beside its worst world's; over-confidence counts the runs
+over :data:`OVERCONFIDENT_RUN_S`, with the longest.
 
 One file over 500 lines on purpose: one command (the runs, their scoring, the floor cache
 and the report) whose parts change together whenever a figure's definition does."""
@@ -63,6 +69,8 @@ CONFIDENT_STD_M = 0.5
 most this: it claimed half a metre while off by more than a metre. A lock with a wider
 spread is an excursion the filter itself reported as uncertain (a cloud spread over a
 beacon's disc of radius 1.5 m has a spread of 0.75 m and an expected error of 1 m)."""
+OVERCONFIDENT_RUN_S = 1.0
+"""A run over-confident for longer than this (s) is counted in the summary."""
 FLOOR_PARTICLES = 50_000
 FLOORS = ("floor-pf", "floor-ekf")
 
@@ -194,18 +202,19 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     assert scenario.groundtruth is not None
     prepared = prepare(scenario)
     t0 = time.perf_counter()
+    trace: Any  # a RunTrace or an EkfTrace: both have mean and position_std
     if run.strategy == "ekf":
         from beaconloc.baseline import evaluate_ekf
 
-        trace: Any = evaluate_ekf(prepared)[1]
+        metrics, trace = evaluate_ekf(prepared)
     else:
-        trace = evaluate(
+        metrics, trace = evaluate(
             prepared,
             strategy=run.strategy,  # type: ignore[arg-type]
             n_particles=run.particles,
             seed=run.seed,
             use_beacons=run.beacons,
-        )[1]
+        )
     mean, spread = trace.mean, trace.position_std
     wall = time.perf_counter() - t0
     errors = position_errors(mean, scenario.groundtruth.poses)
@@ -213,6 +222,7 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     informative = informative_steps(scenario, beacons=run.beacons)
     out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps, spread=spread)
     out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall)
+    out.update({k: metrics[k] for k in ("coverage95", "overconfident_s")})
     out["errors"] = np.round(errors, 4).astype(np.float32).tolist() if not run.kidnap else None
     return out
 
@@ -316,6 +326,29 @@ def per_world(results: list[dict[str, Any]]) -> dict[int, dict[str, list[dict[st
     return out
 
 
+def trust_row(per_world_runs: list[list[dict[str, Any]]]) -> dict[str, Any]:
+    """The trust figures of a row from its runs, world by world: ``coverage95`` the mean
+    over worlds of each world's mean over its seeds, ``coverage95_min`` the worst world's
+    (both None if no run has one), ``overconfident_runs`` the runs over-confident for more
+    than :data:`OVERCONFIDENT_RUN_S` and ``overconfident_s_max`` the longest. Empty for a
+    row whose runs have no trust figures (the floor's figure-by-figure minimum)."""
+    runs = [r for rs in per_world_runs for r in rs]
+    if not any("overconfident_s" in r for r in runs):
+        return {}
+    cover = [
+        float(np.mean(c))
+        for rs in per_world_runs
+        if (c := [r["coverage95"] for r in rs if r.get("coverage95") is not None])
+    ]
+    over = [float(r["overconfident_s"]) for r in runs if "overconfident_s" in r]
+    return {
+        "coverage95": float(np.mean(cover)) if cover else None,
+        "coverage95_min": min(cover) if cover else None,
+        "overconfident_runs": sum(o > OVERCONFIDENT_RUN_S for o in over),
+        "overconfident_s_max": max(over),
+    }
+
+
 def summarize(
     worlds: dict[int, dict[str, list[dict[str, Any]]]], aliasing: dict[int, bool]
 ) -> dict[str, Any]:
@@ -361,6 +394,7 @@ def summarize(
                     )
                 ),
             }
+            row.update(trust_row([worlds[w][key] for w in have]))
             floor_w = [w for w in have if "floor" in worlds[w]]
             if floor_w and key != "floor":
                 fm = np.array([worlds[w]["floor"][0]["mean"] for w in floor_w])
@@ -422,6 +456,7 @@ def summarize(
                 ),
                 default=0.0,
             ),
+            **trust_row([runs.get(key, []) for w, runs in worlds.items() if not aliasing[w]]),
         }
     summary["kidnap"] = kid
     return summary
@@ -433,8 +468,9 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
         f"sensor and odometry noise; `full` and `full-nb` averaged over {n_seeds} filter seeds.",
         "",
         "| worlds | strategy | mean | ×floor | median | p95 | ×floor | max | >0.5 m | >1 m | "
-        "false locks (worlds), confident | world mean/floor: median, max |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "false locks (worlds), confident | world mean/floor: median, max | "
+        "coverage95 (worst world) | over-confident > 1 s: runs (max) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     partial = summary["whole-floor"].get("full", {}).get("worlds", 0) != summary["worlds"].get(
         "full", {}
@@ -465,6 +501,7 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
                     if "world_ratio_median" in r
                     else "— |"
                 )
+                + " {} | {} |".format(*_trust_cells(r))
             )
     bv = summary["beacons_vs_none"]
     lines += [
@@ -490,9 +527,28 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
             f"of {k['worlds']} worlds (never: {k['never']}); median {med}, p95 {p95}; "
             f"within {k['limit_s']:.0f} s of the first informative step after the kidnap on "
             f"{k['within_after_informative']} (the longest wait for one: "
-            f"{k['blind_after_kidnap_s_max']:.1f} s)."
+            f"{k['blind_after_kidnap_s_max']:.1f} s)"
+            + (
+                f"; coverage95 {_trust_cells(k)[0]}, over-confident for more than 1 s in "
+                f"{k['overconfident_runs']} runs (longest {k['overconfident_s_max']:.1f} s)."
+                if "overconfident_runs" in k
+                else "."
+            )
         )
     return "\n".join(lines)
+
+
+def _trust_cells(r: dict[str, Any]) -> tuple[str, str]:
+    """(coverage, over-confidence) cells of a summary row: "mean % (worst world %)" and
+    "runs over 1 s (longest s)"; dashes for a row without trust figures."""
+    if "overconfident_runs" not in r:
+        return "—", "—"
+    cover = (
+        "—"
+        if r["coverage95"] is None
+        else f"{100 * r['coverage95']:.1f} % ({100 * r['coverage95_min']:.1f} %)"
+    )
+    return cover, f"{r['overconfident_runs']} ({r['overconfident_s_max']:.1f} s)"
 
 
 def plot(worlds: dict[int, dict[str, list[dict[str, Any]]]], out: Path) -> list[Path]:
