@@ -36,8 +36,19 @@ def test_bench_real_on_a_synthetic_dataset(tmp_path: Path) -> None:
     table = (out / "real.md").read_text()
     for label in ("full, uniform start", "full, true start", "none, uniform start", "ekf"):
         assert label in table
+    assert "coverage95, mean (worst robot)" in table
     data = json.loads((out / "real.json").read_text())
-    assert set(data) == {"1"} and len(data["1"]["full, uniform start"]) == 1
+    assert set(data) == {"1", "summary"} and len(data["1"]["full, uniform start"]) == 1
+    for runs in data["1"].values():
+        assert 0.0 <= runs[0]["coverage95"] <= 1.0 and runs[0]["overconfident_s"] >= 0.0
+    summary = data["summary"]
+    assert set(summary) == set(data["1"])
+    ekf = summary["ekf, true start"]
+    assert ekf["robots"] == 1 and ekf["coverage95"] == ekf["coverage95_min"]
+    assert ekf["coverage95"] == data["1"]["ekf, true start"][0]["coverage95"]
+    none = summary["none, uniform start"]
+    assert none["overconfident_s_max"] == data["1"]["none, uniform start"][0]["overconfident_s"]
+    assert none["overconfident_runs"] == int(none["overconfident_s_max"] > 1.0)
     assert (out / "robot1.png").stat().st_size > 1000
     assert main(["bench", "real", str(tmp_path / "absent")]) == 2
     assert main(["bench", "real", str(out)]) == 2  # no RobotN_Odometry.dat there

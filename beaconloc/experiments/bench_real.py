@@ -7,9 +7,14 @@ and from the true start (σ 0.1 m, 5°), ``none`` from a uniform start, each ove
 ``--seeds`` filter seeds, and the EKF from the true start. Per run: mean, median, p95 and
 max position error, mean heading error, **jumps** (steps where the estimate moves more
 than 1 m), **bad jumps** (such a step while the error before it was under 0.3 m and a
-landmark was read in the last second) and the median step time. The table shows the
-range over seeds (worst seed last); a PNG per robot shows the truth, the EKF and
-``full`` from a uniform start (seed 0).
+landmark was read in the last second), the median step time, and how far the reported
+belief can be trusted (:func:`beaconloc.evaluate.trust_figures`): ``coverage95``, the share
+of steps from 1 s after the first reading whose truth lies in the union of the modes' 95 %
+position ellipses, and ``overconfident_s``, the seconds off by more than 1 m and by more
+than 3 reported spreads. The table shows the range over seeds (worst seed last); a second
+one gives per run, over the robots, the mean coverage (worst robot), the runs
+over-confident for more than 1 s and the longest; a PNG per robot shows the truth, the EKF
+and ``full`` from a uniform start (seed 0).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 
 from beaconloc.baseline import evaluate_ekf
 from beaconloc.evaluate import PreparedScenario, StartPose, evaluate, prepare
+from beaconloc.experiments.bench_worlds import OVERCONFIDENT_RUN_S, trust_row
 from server.core.metrics import heading_errors, position_errors
 from server.protocol.mrclam import MrclamError, read_mrclam
 
@@ -56,8 +62,10 @@ def jumps(mean: np.ndarray, errors: np.ndarray, read: np.ndarray, dt: float) -> 
 
 
 def score(
-    prepared: PreparedScenario, mean: np.ndarray, step_ms: np.ndarray
-) -> dict[str, float | int]:
+    prepared: PreparedScenario, mean: np.ndarray, step_ms: np.ndarray, metrics: dict[str, Any]
+) -> dict[str, float | int | None]:
+    """Figures of one run: its trajectory ``mean`` (T, 3), step times ``step_ms`` (T,) and
+    the trust figures taken from the run's ``evaluate`` (or ``evaluate_ekf``) ``metrics``."""
     sc = prepared.scenario
     assert sc.groundtruth is not None
     truth = sc.groundtruth.poses
@@ -74,6 +82,8 @@ def score(
         "jumps": n_jumps,
         "bad_jumps": n_bad,
         "ms_per_step": float(np.median(step_ms)),
+        "coverage95": metrics["coverage95"],
+        "overconfident_s": float(metrics["overconfident_s"]),
     }
 
 
@@ -88,29 +98,45 @@ def bench_robot(
     traces: dict[str, Any] = {"truth": scenario.groundtruth.poses}
     for label, strategy, known in RUNS:
         for seed in range(seeds):
-            _, trace = evaluate(
+            metrics, trace = evaluate(
                 prepared,
                 strategy=strategy,  # type: ignore[arg-type]
                 n_particles=particles,
                 seed=seed,
                 start=StartPose.of(truth0) if known else None,
             )
-            rows.setdefault(label, []).append(score(prepared, trace.mean, trace.step_ms))
+            rows.setdefault(label, []).append(score(prepared, trace.mean, trace.step_ms, metrics))
             if seed == 0 and label == RUNS[0][0]:
                 traces["full"] = trace.mean
-    _, ekf = evaluate_ekf(prepared)
-    rows["ekf, true start"] = [score(prepared, ekf.mean, ekf.step_ms)]
+    metrics, ekf = evaluate_ekf(prepared)
+    rows["ekf, true start"] = [score(prepared, ekf.mean, ekf.step_ms, metrics)]
     traces["ekf"] = ekf.mean
     traces["landmarks"] = scenario.landmarks.xyz[:, :2]
     traces["report"] = report
     return rows, traces
 
 
-def _cell(runs: list[dict[str, Any]], key: str, fmt: str) -> str:
-    values = [r[key] for r in runs]
+def _cell(runs: list[dict[str, Any]], key: str, fmt: str, scale: float = 1.0) -> str:
+    values = [r[key] if scale == 1.0 else scale * r[key] for r in runs if r.get(key) is not None]
+    if not values:
+        return "—"
     if len(values) == 1 or min(values) == max(values):
         return format(values[0], fmt)
     return f"{format(min(values), fmt)}–{format(max(values), fmt)}"
+
+
+def summarize(table: dict[int, dict[str, list[dict[str, Any]]]]) -> dict[str, dict[str, Any]]:
+    """Per run label, over the robots (:func:`~beaconloc.experiments.bench_worlds.trust_row`
+    with a robot for a world): ``robots``, ``coverage95`` (the mean over robots of each
+    robot's mean over seeds), ``coverage95_min`` (the worst robot's), ``overconfident_runs``
+    (runs over-confident for more than :data:`OVERCONFIDENT_RUN_S`) and
+    ``overconfident_s_max``."""
+    labels = list(dict.fromkeys(label for rows in table.values() for label in rows))
+    out: dict[str, dict[str, Any]] = {}
+    for label in labels:
+        per_robot = [rows[label] for rows in table.values() if label in rows]
+        out[label] = {"robots": len(per_robot), **trust_row(per_robot)}
+    return out
 
 
 def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> str:
@@ -118,8 +144,8 @@ def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> s
         title,
         "",
         "| robot | run | mean m | median m | p95 m | max m | heading ° | jumps > 1 m | bad jumps "
-        "| ms/step |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| ms/step | coverage95 % | over-confident s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for robot, rows in table.items():
         for label, runs in rows.items():
@@ -128,8 +154,28 @@ def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> s
                 f"{_cell(runs, 'median', '.3f')} | {_cell(runs, 'p95', '.3f')} | "
                 f"{_cell(runs, 'max', '.2f')} | {_cell(runs, 'heading_deg', '.1f')} | "
                 f"{_cell(runs, 'jumps', 'd')} | {_cell(runs, 'bad_jumps', 'd')} | "
-                f"{_cell(runs, 'ms_per_step', '.2f')} |"
+                f"{_cell(runs, 'ms_per_step', '.2f')} | "
+                f"{_cell(runs, 'coverage95', '.1f', 100.0)} | "
+                f"{_cell(runs, 'overconfident_s', '.1f')} |"
             )
+    lines += [
+        "",
+        f"| run | robots | coverage95, mean (worst robot) | over-confident > "
+        f"{OVERCONFIDENT_RUN_S:g} s: runs (longest) |",
+        "|---|---|---|---|",
+    ]
+    for label, row in summarize(table).items():
+        cover = (
+            "—"
+            if row.get("coverage95") is None
+            else f"{100 * row['coverage95']:.1f} % ({100 * row['coverage95_min']:.1f} %)"
+        )
+        over = (
+            f"{row['overconfident_runs']} ({row['overconfident_s_max']:.1f} s)"
+            if "overconfident_runs" in row
+            else "—"
+        )
+        lines.append(f"| {label} | {row['robots']} | {cover} | {over} |")
     return "\n".join(lines)
 
 
@@ -205,7 +251,9 @@ def run(args: argparse.Namespace) -> int:
     )
     text = markdown(table, title)
     (args.out / "real.md").write_text(text + "\n")
-    (args.out / "real.json").write_text(json.dumps({str(k): v for k, v in table.items()}, indent=1))
+    doc: dict[str, Any] = {str(k): v for k, v in table.items()}
+    doc["summary"] = summarize(table)
+    (args.out / "real.json").write_text(json.dumps(doc, indent=1))
     print(text)
     print(f"wrote {args.out / 'real.md'} and {args.out / 'real.json'}")
     return 0
