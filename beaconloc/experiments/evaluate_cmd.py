@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     from beaconloc.baseline import evaluate_ekf, true_id_informative
-    from beaconloc.evaluate import StartPose, evaluate, prepare, write_trace
+    from beaconloc.evaluate import StartPose, evaluate, prepare
     from server.core.maps import LandmarkMap
     from server.protocol.mapfile import MapFileError, read_map_file
     from server.protocol.scenario import ScenarioError, read_scenario
@@ -170,20 +170,15 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.map is not None:
             metrics["map_file"] = str(args.map)
-        if args.trace is not None:
-            try:
-                write_trace(
-                    args.trace,
-                    t=scenario.groundtruth.t,
-                    truth=scenario.groundtruth.poses,
-                    mean=ekf.mean,
-                    cov=ekf.cov,
-                    modes=ekf.modes,
-                    informative=true_id_informative(prepared),
-                )
-            except OSError as err:
-                print(f"error: --trace: {err}", file=sys.stderr)
-                return 2
+        if args.trace is not None and not _write_trace(
+            args.trace,
+            scenario,
+            mean=ekf.mean,
+            cov=ekf.cov,
+            modes=ekf.modes,
+            informative=true_id_informative(prepared),
+        ):
+            return 2
         return _print(metrics, args.json)
     metrics, trace = evaluate(
         prepared,
@@ -199,21 +194,32 @@ def run(args: argparse.Namespace) -> int:
         metrics["map_file"] = str(args.map)
     if args.trace is not None:
         assert trace.cov is not None and trace.informative is not None
-        try:
-            write_trace(
-                args.trace,
-                t=scenario.groundtruth.t,
-                truth=scenario.groundtruth.poses,
-                mean=trace.mean,
-                cov=trace.cov,
-                modes=trace.modes,
-                informative=trace.informative,
-                health=trace.health,
-            )
-        except OSError as err:
-            print(f"error: --trace: {err}", file=sys.stderr)
+        if not _write_trace(
+            args.trace,
+            scenario,
+            mean=trace.mean,
+            cov=trace.cov,
+            modes=trace.modes,
+            informative=trace.informative,
+            health=trace.health,
+        ):
             return 2
     return _print(metrics, args.json)
+
+
+def _write_trace(path: str, scenario: Scenario, **run: Any) -> bool:
+    """:func:`beaconloc.evaluate.write_trace` of a run of ``scenario`` (its ground truth
+    beside the run's arrays ``run``); False, with the error printed, if it cannot be
+    written."""
+    from beaconloc.evaluate import write_trace
+
+    assert scenario.groundtruth is not None
+    try:
+        write_trace(path, t=scenario.groundtruth.t, truth=scenario.groundtruth.poses, **run)
+    except OSError as err:
+        print(f"error: --trace: {err}", file=sys.stderr)
+        return False
+    return True
 
 
 def _numbers(text: str, count: int, flag: str, what: str) -> list[float]:
