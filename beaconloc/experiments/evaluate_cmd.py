@@ -81,6 +81,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "scenario first)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--trace",
+        metavar="FILE",
+        help="also write the run step by step to this CSV: time, true and reported pose, the "
+        "reported covariance, health, and the modes as JSON (to recompute coverage95 and "
+        "overconfident_s elsewhere); --pipeline ideal only",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from beaconloc.baseline import evaluate_ekf
+    from beaconloc.baseline import evaluate_ekf, true_id_informative
     from beaconloc.evaluate import StartPose, evaluate, prepare
     from server.core.maps import LandmarkMap
     from server.protocol.mapfile import MapFileError, read_map_file
@@ -125,6 +132,9 @@ def run(args: argparse.Namespace) -> int:
         start_pose = [float(v) for v in scenario.groundtruth.poses[0]]
     start = None if start_pose is None else StartPose.of(start_pose, sigma_xy, sigma_theta)
     if args.pipeline == "visual":
+        if args.trace is not None:
+            print("error: --trace runs on --pipeline ideal only", file=sys.stderr)
+            return 2
         if args.strategy == "ekf":
             print("error: --strategy ekf runs on --pipeline ideal only", file=sys.stderr)
             return 2
@@ -151,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
         landmarks = LandmarkMap.from_arrays(ids, xy)
     prepared = prepare(scenario, landmarks=landmarks)
     if args.strategy == "ekf":
-        metrics, _ = evaluate_ekf(
+        metrics, ekf = evaluate_ekf(
             prepared,
             start_pose=None if start is None else start.pose,
             start_cov=None if start is None else start.covariance(),
@@ -160,8 +170,17 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.map is not None:
             metrics["map_file"] = str(args.map)
+        if args.trace is not None and not _write_trace(
+            args.trace,
+            scenario,
+            mean=ekf.mean,
+            cov=ekf.cov,
+            modes=ekf.modes,
+            informative=true_id_informative(prepared),
+        ):
+            return 2
         return _print(metrics, args.json)
-    metrics, _ = evaluate(
+    metrics, trace = evaluate(
         prepared,
         strategy=args.strategy,
         n_particles=args.particles,
@@ -173,7 +192,34 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.map is not None:
         metrics["map_file"] = str(args.map)
+    if args.trace is not None:
+        assert trace.cov is not None and trace.informative is not None
+        if not _write_trace(
+            args.trace,
+            scenario,
+            mean=trace.mean,
+            cov=trace.cov,
+            modes=trace.modes,
+            informative=trace.informative,
+            health=trace.health,
+        ):
+            return 2
     return _print(metrics, args.json)
+
+
+def _write_trace(path: str, scenario: Scenario, **run: Any) -> bool:
+    """:func:`beaconloc.evaluate.write_trace` of a run of ``scenario`` (its ground truth
+    beside the run's arrays ``run``); False, with the error printed, if it cannot be
+    written."""
+    from beaconloc.evaluate import write_trace
+
+    assert scenario.groundtruth is not None
+    try:
+        write_trace(path, t=scenario.groundtruth.t, truth=scenario.groundtruth.poses, **run)
+    except OSError as err:
+        print(f"error: --trace: {err}", file=sys.stderr)
+        return False
+    return True
 
 
 def _numbers(text: str, count: int, flag: str, what: str) -> list[float]:
