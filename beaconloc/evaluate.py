@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from beaconloc.defaults import DEFAULT_START_SIGMA_THETA_RAD, DEFAULT_START_SIGMA_XY_M
 from server.core.beacon_model import IrBeaconModel, RadioBeaconModel
+from server.core.health import HEALTH_STATES
 from server.core.landmark_model import RangeBearingSensor
 from server.core.localizer import (
     BeaconReadings,
@@ -514,9 +515,7 @@ def evaluate(
         wall_s=wall,
         respreads=len(trace.respread_steps),
         mean_particles=float(trace.n_particles.mean()),
-        health_fraction={
-            h: trace.health.count(h) / len(trace.health) for h in ("tracking", "uncertain", "lost")
-        },
+        health_fraction={h: trace.health.count(h) / len(trace.health) for h in HEALTH_STATES},
         unknown_landmark_readings=prepared.unknown_landmark_readings,
         ambiguous_readings=prepared.ambiguous_readings,
     )

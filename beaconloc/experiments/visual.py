@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from beaconloc.evaluate import base_config, prepare
 from server.core.ekf_slam import EkfSlam, EkfSlamConfig
+from server.core.health import HEALTH_STATES
 from server.core.landmark_model import RangeBearingSensor, inverse_measure
 from server.core.localizer import (
     BeaconReadings,
@@ -484,9 +485,7 @@ def run_metrics(
         frontend_ms_mean=float(run.frontend_ms.mean()) if frames else 0.0,
         frontend_ms_median=float(np.median(run.frontend_ms)) if frames else 0.0,
         step_ms_mean=float(run.step_ms.mean()),
-        health_fraction={
-            h: run.health.count(h) / len(run.health) for h in ("tracking", "uncertain", "lost")
-        },
+        health_fraction={h: run.health.count(h) / len(run.health) for h in HEALTH_STATES},
     )
     if dark_regions:
         out.update(region_errors(run.mean, gt.poses, dark_regions))

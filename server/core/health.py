@@ -16,6 +16,10 @@ class Health(StrEnum):
     LOST = "lost"
 
 
+HEALTH_STATES: tuple[str, ...] = tuple(h.value for h in Health)
+"""Every health a step can report, by value ("tracking", "uncertain", "ambiguous", "lost")."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class HealthConfig:
     """Thresholds. ``fit`` is the smoothed per-reading fit of :func:`observation_fit`."""
