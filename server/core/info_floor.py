@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .landmark_model import RangeBearingSensor, jacobian_measurement, measure
+from .landmark_model import RangeBearingSensor
 from .se2 import wrap_angle
 from .types import BoolArray, FloatArray
 
@@ -112,6 +112,39 @@ def floor_covariance(J: FloatArray, config: FloorConfig) -> FloatArray:
     return np.asarray(0.5 * (P + P.T))
 
 
+def normalized_innovations(
+    pose: FloatArray,
+    cov: FloatArray,
+    lm_xy: FloatArray,
+    z: FloatArray,
+    sensor: RangeBearingSensor,
+) -> FloatArray:
+    """Each reading's normalized innovation squared (K,) under a belief N(``pose``,
+    ``cov``): νᵀ S⁻¹ ν with ν = z - h(pose) (bearing wrapped) and S = H cov Hᵀ + R, R the
+    sensor's at the measured range; χ²(2)-distributed when the belief and the sensor
+    model are right. A landmark at the pose itself has no bearing: +inf.
+
+    Args:
+        pose: (3,) and cov: (3, 3), world frame; lm_xy: (K, 2) the landmarks read;
+        z: (K, 2) the readings (range m, bearing rad, robot frame).
+    """
+    dx = lm_xy[:, 0] - pose[0]
+    dy = lm_xy[:, 1] - pose[1]
+    q = dx * dx + dy * dy
+    ok = q > 1e-12
+    q = np.where(ok, q, 1.0)
+    r = np.sqrt(q)
+    H = np.zeros((z.shape[0], 2, 3))
+    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
+    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    S = H @ cov @ H.transpose(0, 2, 1) + sensor.reading_covariances(z[:, 0])
+    nu0 = z[:, 0] - r
+    nu1 = wrap_angle(z[:, 1] - (np.arctan2(dy, dx) - pose[2]))
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    d2 = (S[:, 1, 1] * nu0**2 - 2.0 * S[:, 0, 1] * nu0 * nu1 + S[:, 0, 0] * nu1**2) / det
+    return np.where(ok, d2, np.inf)
+
+
 def counted(
     pose: FloatArray, cov: FloatArray, lm_xy: FloatArray, z: FloatArray,
     sensor: RangeBearingSensor, config: FloorConfig,
@@ -119,17 +152,7 @@ def counted(
     """Which readings (K,) count as evidence: those that a belief N(``pose``, ``cov``)
     explains within the gate (a misread or a clutter reading teaches nothing; a row of an
     ambiguous reading that names another candidate fails it too)."""
-    ok = np.zeros(z.shape[0], dtype=bool)
-    for k in range(z.shape[0]):
-        z_hat = measure(pose, lm_xy[k][None, :])[0]
-        if z_hat[0] < 1e-6:
-            continue
-        H, _ = jacobian_measurement(pose, lm_xy[k])
-        nu = z[k] - z_hat
-        nu[1] = wrap_angle(nu[1])
-        S = H @ cov @ H.T + sensor.reading_covariances(z[k : k + 1, 0])[0]
-        ok[k] = float(nu @ np.linalg.solve(S, nu)) <= config.gate_chi2
-    return ok
+    return np.asarray(normalized_innovations(pose, cov, lm_xy, z, sensor) <= config.gate_chi2)
 
 
 def deficit(P: FloatArray, C: FloatArray, config: FloorConfig) -> FloatArray | None:
