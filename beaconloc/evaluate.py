@@ -280,6 +280,14 @@ def readings_given(prepared: PreparedScenario, *, use_beacons: bool) -> BoolArra
     return out
 
 
+def reported_mode(modes: Sequence[Mode], mean: FloatArray) -> Mode:
+    """The mode whose mean is the reported pose ``mean`` (3,): the one nearest it (the
+    filter reports the mode it reported last unless another is much heavier, so it need
+    not be the heaviest, ``modes[0]``)."""
+    d = [float(np.hypot(*(m.mean[:2] - mean[:2]))) for m in modes]
+    return modes[int(np.argmin(d))]
+
+
 def trust_figures(
     *,
     t: FloatArray,
@@ -291,7 +299,8 @@ def trust_figures(
     """How far a run's reported belief can be trusted, as a JSON-ready dict:
     ``coverage95`` (:func:`~server.core.metrics.coverage95`, None if no step is scored),
     ``coverage95_from_s`` (the time scoring starts, None likewise) and ``overconfident_s``
-    (:func:`~server.core.metrics.overconfident_s`, with the first mode's spread).
+    (:func:`~server.core.metrics.overconfident_s`, with the spread of the mode being
+    reported: :func:`reported_mode`).
 
     Args:
         t: (T,) step times, s.
@@ -302,7 +311,9 @@ def trust_figures(
     """
     scored = scored_steps(t, informative)
     hits = np.flatnonzero(scored)
-    spread = np.array([m[0].position_std for m in modes])
+    spread = np.array(
+        [reported_mode(m, mu).position_std for m, mu in zip(modes, mean, strict=True)]
+    )
     return {
         "coverage95": coverage95(truth, modes, scored=scored),
         "coverage95_from_s": float(t[hits[0]]) if hits.size else None,

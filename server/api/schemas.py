@@ -250,8 +250,9 @@ class PosePublic(BaseModel):
     epoch: int | None = None
     """Its ownership epoch (from the bus pose report; None for this instance's own)."""
     modes: Annotated[list[ModePublic], Field(max_length=MAX_POSE_MODES)] = []
-    """The belief's hypotheses, heaviest first (at most 8); x, y, theta is the first's
-    mean. Empty only for another instance's report that carried none."""
+    """The belief's hypotheses, the reported one first, then the others heaviest first (at
+    most 8); x, y, theta is the first's mean. Empty only for another instance's report that
+    carried none."""
 
 
 class RobotPublic(BaseModel):

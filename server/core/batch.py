@@ -575,8 +575,8 @@ def _report_modes(
 ) -> PoseEstimate:
     """The estimate of a belief of several clusters: the mean of the mode reported last
     (moved by the odometry since) unless another weighs :data:`MODE_SWITCH_RATIO` times
-    more, else of the heaviest, with the covariance that covers every mode (``w.modes``,
-    heaviest first)."""
+    more, else of the heaviest, with the covariance that covers every mode (``w.modes``:
+    the reported mode first, then the others heaviest first)."""
     loc, cc = w.loc, w.loc.config.clusters
     assert cc is not None and w.labels is not None
     modes = modes_of(poses, weights, w.labels, w.n_clusters, cc)
@@ -589,7 +589,7 @@ def _report_modes(
             best = modes[near]
     cov = covering_cov(modes, best.mean)
     loc._anchor = best.mean
-    w.modes = tuple(modes)
+    w.modes = (best, *(m for m in modes if m is not best))  # (the reported mode first)
     return PoseEstimate(
         mean=best.mean,
         cov=cov,

@@ -71,5 +71,7 @@ class StepResult:
     """Particles replaced by sensor resetting or random injection."""
     resampled: bool = False
     modes: tuple[Mode, ...] = ()
-    """The belief's hypotheses, heaviest first (at most :data:`~.modes.MAX_MODES`); the
-    reported ``estimate`` is the mean of the first, and its covariance covers them all."""
+    """The belief's hypotheses (at most :data:`~.modes.MAX_MODES`): the mode reported
+    first (``estimate`` is its mean, with a covariance that covers them all; it is the
+    heaviest unless the mode reported last is still at least half as heavy), then the
+    others heaviest first."""

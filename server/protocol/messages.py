@@ -163,9 +163,9 @@ class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
     made. ``shard``: the server instance that made it ("" from a server without shards);
     ``epoch``: that instance's ownership epoch of the robot (0: none). Both optional
     (added compatibly in version 1); a consumer keeps the report of the highest epoch.
-    ``modes``: the belief's hypotheses, heaviest first, at most :data:`MAX_POSE_MODES`,
-    weights summing to at most 1; optional (added compatibly in version 1; a report
-    without it has none).
+    ``modes``: the belief's hypotheses, the reported one first, then the others heaviest
+    first, at most :data:`MAX_POSE_MODES`, weights summing to at most 1; optional (added
+    compatibly in version 1; a report without it has none).
     """
 
     v: int = PROTOCOL_VERSION

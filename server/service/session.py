@@ -91,10 +91,10 @@ class Snapshot:
 
     mean: (3,) world frame, the best hypothesis's mean; cov: (3, 3) about ``mean``,
     covering every hypothesis; particles: (M, 3) a subsample of the set. ``modes``: the
-    belief's hypotheses (:class:`~server.core.modes.Mode`, world frame), heaviest first,
-    at most :data:`~server.core.modes.MAX_MODES` (empty only for a snapshot built from a
-    report that carried none). ``t`` is the robot time of the update, ``server_time`` the
-    wall clock (Unix s).
+    belief's hypotheses (:class:`~server.core.modes.Mode`, world frame), the reported one
+    first, then the others heaviest first, at most :data:`~server.core.modes.MAX_MODES`
+    (empty only for a snapshot built from a report that carried none). ``t`` is the robot
+    time of the update, ``server_time`` the wall clock (Unix s).
     """
 
     robot_id: str
@@ -117,7 +117,7 @@ class Snapshot:
 
 
 def snapshot_modes(result: StepResult) -> tuple[Mode, ...]:
-    """The hypotheses of a step, copied (a snapshot owns its arrays), heaviest first and
+    """The hypotheses of a step, copied (a snapshot owns its arrays), in their order and
     at most :data:`~server.core.modes.MAX_MODES`; a result without modes is its estimate
     alone (one mode of weight 1)."""
     modes = result.modes or (Mode(mean=result.estimate.mean, cov=result.estimate.cov, weight=1.0),)
