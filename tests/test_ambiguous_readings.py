@@ -36,6 +36,7 @@ from server.core.localizer import (
     StepResult,
     config_for_strategy,
 )
+from server.core.localizer_config import with_clusters
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.recovery import reading_candidates, sample_poses_from_readings
 from server.protocol.scenario import Landmarks, Observations, Scenario
@@ -319,13 +320,17 @@ def run_world(
     n_particles: int = 2000,
     blackouts: tuple[int, ...] = (),
     results: list[StepResult] | None = None,
+    clustered: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Run ``full`` without beacons; per step: error of the estimate, position_std,
-    weight near the truth and near its mirror (and each step's result into ``results``)."""
+    """Run ``full`` without beacons (holding several hypotheses if ``clustered``); per step:
+    error of the estimate, position_std, weight near the truth and near its mirror (and
+    each step's result into ``results``)."""
     prepared = prepare(sc)
     assert sc.groundtruth is not None
     gt = sc.groundtruth.poses
     cfg = config_for_strategy("full", n_particles, base=base_config(sc))
+    if clustered:
+        cfg = with_clusters(cfg)
     rng = np.random.default_rng(seed)
     loc = Localizer(
         cfg, landmarks=prepared.landmarks, beacons=BeaconMap.empty(), room=sc.room, rng=rng
@@ -376,16 +381,30 @@ def test_uniform_start_splits_over_both_modes_until_a_unique_landmark_resolves(
     assert truth[cue_from + 200 :].min() > 0.95
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="known failure mode of one cloud (issue 12): full cannot hold two equally good "
+    "modes; within 5-10 s one wins at random, so the cloud looks confident before any cue "
+    "(on the mirror with position_std 0.03 m at step 850 on 3 of seeds 0-5). The clustered "
+    "belief holds both (the test below); full keeps one cloud until it is as good everywhere",
+)
+def test_one_cloud_stays_bimodal_until_the_cue() -> None:
+    cue_from = 600
+    sc = symmetric_world(cue_from, 3, cue_from=cue_from)
+    for seed in (0, 1, 2):
+        _, std, _, _ = run_world(sc, seed=seed, start_at_truth=False)
+        assert std[100:cue_from].min() > 1.0
+
+
 def test_uniform_start_stays_bimodal_until_the_cue() -> None:
-    # Was the known failure mode of one cloud (issue 12): within 5-10 s one mode won at
-    # random, and the filter looked confident before any cue (on the mirror with a spread
-    # of 0.03 m at step 850 on 3 of seeds 0-5). The clustered belief keeps both, reports
-    # both, and says it is ambiguous.
+    # The clustered belief keeps both modes, reports both, and says it is ambiguous.
     cue_from = 600
     sc = symmetric_world(cue_from, 3, cue_from=cue_from)
     for seed in (0, 1, 2):
         results: list[StepResult] = []
-        _, std, truth, mirror = run_world(sc, seed=seed, start_at_truth=False, results=results)
+        _, std, truth, mirror = run_world(
+            sc, seed=seed, start_at_truth=False, results=results, clustered=True
+        )
         assert std[100:cue_from].min() > 1.0
         assert np.minimum(truth, mirror)[100:cue_from].min() > 0.1  # measured 0.2-0.5
         held = results[100:cue_from]
@@ -398,7 +417,9 @@ def test_the_cue_resolves_a_bimodal_belief_onto_the_truth() -> None:
     sc = symmetric_world(1200, 3, cue_from=cue_from)
     for seed in (0, 2):  # (both stay bimodal until the cue)
         results: list[StepResult] = []
-        err, _, truth, _ = run_world(sc, seed=seed, start_at_truth=False, results=results)
+        err, _, truth, _ = run_world(
+            sc, seed=seed, start_at_truth=False, results=results, clustered=True
+        )
         assert min(len(r.modes) for r in results[100:cue_from]) >= 2
         assert err[cue_from + 200 :].max() < 0.2
         assert truth[cue_from + 200 :].min() > 0.95

@@ -21,6 +21,7 @@ from server.core.clusters import (
 from server.core.health import Health
 from server.core.landmark_model import RangeBearingSensor, log_likelihood, measure
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, config_for_strategy
+from server.core.localizer_config import with_clusters
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.modes import Mode, covering_cov, is_ambiguous
 
@@ -169,7 +170,7 @@ def test_a_clustered_filter_keeps_two_separated_hypotheses_and_says_ambiguous() 
     # Two landmarks whose readings are the same from two poses (a mirror image): a belief
     # seeded on both keeps both, reports both and calls itself ambiguous.
     landmarks = LandmarkMap(ids=np.array([0, 1]), xy=np.array([[5.0, 0.0], [-5.0, 0.0]]))
-    cfg = replace(config_for_strategy("full", 1000), clusters=CC)
+    cfg = with_clusters(config_for_strategy("full", 1000), CC)
     rng = np.random.default_rng(8)
     loc = Localizer(
         cfg, landmarks=landmarks, beacons=BeaconMap.empty(), room=(-6, -3, 6, 3), rng=rng
@@ -205,8 +206,7 @@ def test_every_step_of_a_clustered_run_makes_a_pose_report_that_decodes() -> Non
     from server.service.session import Snapshot, snapshot_modes
 
     landmarks = LandmarkMap(ids=np.arange(4), xy=np.array([[4, 0], [-4, 0], [0, 4], [0, -4.0]]))
-    cfg = config_for_strategy("full", 500)
-    assert cfg.clusters is not None
+    cfg = with_clusters(config_for_strategy("full", 500))
     rng = np.random.default_rng(9)
     loc = Localizer(
         cfg, landmarks=landmarks, beacons=BeaconMap.empty(), room=(-5, -5, 5, 5), rng=rng

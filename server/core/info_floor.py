@@ -43,20 +43,24 @@ CHI2_2DOF_999 = 13.815510557964274
 class FloorConfig:
     """When the cloud counts as collapsed, and how long the floor remembers."""
 
-    ratio: float = 4.0
+    ratio: float = 9.0
     """The cloud is collapsed along a direction where the floor's variance is more than
-    this times the cloud's (a spread under half of what the readings allow)."""
+    this times the cloud's (a spread under a third of what the readings allow; at 4, a
+    half, the floor also fired on clouds that were right to be that narrow and cost
+    accuracy on generated worlds with beacons: 0.353 m against 0.285 m over worlds
+    3000-3009)."""
     min_deficit_m: float = 0.05
     """A deficit of less than this (m of position std; the heading's in proportion, see
     ``min_deficit_rad``) is left alone: tracking clouds differ from the Gaussian by that
     much anyway."""
     min_deficit_rad: float = float(np.deg2rad(1.0))
-    memory_frames: float = 30.0
+    memory_frames: float = 200.0
     """Each landmark's readings count with a memory of this many frames that teach
     something (each such frame multiplies the counts by 1 - 1/memory_frames; a frame
     without a usable reading leaves them): the readings of one landmark are not
     independent forever (a biased landmark repeats its bias), and information taken at
-    poses left behind is worth less at this one."""
+    poses left behind is worth less at this one. (30 made the floor narrower than a
+    cloud that had rightly integrated a few hundred frames, and it jittered good tracks.)"""
     prior_std_m: float = 5.0
     prior_std_rad: float = float(np.pi)
     """A weak prior (std) so that P exists before any reading."""

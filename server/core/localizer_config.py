@@ -83,8 +83,9 @@ class LocalizerConfig:
     """If set, the belief is several hypotheses (:mod:`.clusters`): resampling draws inside
     each cluster of particles and keeps its weight, and every step reports the modes with
     a covariance that covers them all. None: one cloud, resampled as one (the published
-    ``paper`` and ``none``, and ``full`` until the clustered belief meets its targets:
-    ``replace(config_for_strategy("full", n), clusters=ClusterConfig())`` turns it on)."""
+    ``paper`` and ``none``, and ``full`` until the clustered belief is at least as good
+    on every figure of ``bench worlds`` (not yet: see the README); :func:`with_clusters`
+    turns it on)."""
     floor: FloorConfig | None = None
     """If set, an EKF's covariance run on the same evidence is a floor under the cloud's
     (:mod:`.info_floor`): where the cloud has collapsed past it, the deficit is added to
@@ -115,7 +116,7 @@ def config_for_strategy(
             beacon_likelihood=True,
             augmented_mcl=True,
             sensor_resetting=True,
-            clusters=ClusterConfig(),
+            mode_estimate=True,
             floor=FloorConfig(),
             respread_max_inside=0.5,
             reset_after_frames=3,
@@ -126,3 +127,11 @@ def config_for_strategy(
             injection_min_support=0.05,
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
+
+
+def with_clusters(
+    config: LocalizerConfig, clusters: ClusterConfig | None = None
+) -> LocalizerConfig:
+    """``config`` holding several hypotheses (:mod:`.clusters`): the clusters report the
+    modes, so the single cloud's mode-seeking estimate is off."""
+    return replace(config, clusters=clusters or ClusterConfig(), mode_estimate=False)

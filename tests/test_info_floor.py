@@ -1,0 +1,134 @@
+"""The covariance floor (server/core/info_floor.py): the information of the recent readings,
+the deficit of a collapsed cloud, and the arc that two close landmarks far away leave."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from server.core.info_floor import (
+    FloorConfig,
+    deficit,
+    disc_information,
+    floor_covariance,
+    information,
+    normalized_innovations,
+    seed_information,
+)
+from server.core.landmark_model import RangeBearingSensor, jacobian_measurement, measure
+from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer
+from server.core.localizer_config import config_for_strategy
+from server.core.maps import BeaconMap, LandmarkMap
+
+FC = FloorConfig()
+
+
+def test_information_is_the_sum_of_each_readings_fisher_information() -> None:
+    sensor = RangeBearingSensor(sigma_range_per_m=0.01)
+    pose = np.array([1.0, -0.5, 0.3])
+    lm = np.array([[4.0, 1.0], [2.0, 3.0], [-1.0, 2.0]])
+    counts = np.array([3.0, 1.0, 0.5])
+    expected = np.zeros((3, 3))
+    for n, xy in zip(counts, lm, strict=True):
+        H, _ = jacobian_measurement(pose, xy)
+        R = sensor.reading_covariances(measure(pose, xy[None, :])[0, :1])[0]
+        expected += n * H.T @ np.linalg.inv(R) @ H
+    np.testing.assert_allclose(information(pose, lm, counts, sensor), expected, rtol=1e-12)
+
+
+def test_two_close_landmarks_far_away_leave_one_direction_unknown() -> None:
+    sensor = RangeBearingSensor(sigma_range=0.05, sigma_bearing=np.deg2rad(2.0), max_range=8)
+    lm = np.array([[6.5, 0.0], [6.5, 0.18]])
+    J = information(np.zeros(3), lm, np.array([1.0, 1.0]), sensor)
+    stds = np.sqrt(np.linalg.eigvalsh(np.linalg.inv(J)))
+    assert stds[-1] > 2.0 > 0.1 > stds[1]  # one frame: metres along the arc, cm across
+    # along the arc: sideways with the heading turned to keep the bearings
+    _, vecs = np.linalg.eigh(np.linalg.inv(J))
+    along = vecs[:, -1] / vecs[1, -1]
+    assert along[2] == pytest.approx(-1.0 / 6.5, rel=0.05)
+
+
+def test_the_deficit_fills_a_collapsed_direction_up_to_the_floor() -> None:
+    P = np.diag([1.0, 0.01, 0.001])
+    C = np.diag([0.0004, 0.01, 0.001])  # 2 cm along x where the readings allow 1 m
+    D = deficit(P, C, FC)
+    assert D is not None
+    np.testing.assert_allclose(C + D, P, atol=1e-9)
+    assert deficit(P, np.diag([0.5, 0.01, 0.001]), FC) is None  # wider than P / ratio
+    assert deficit(P, P, FC) is None
+    # a singular cloud (every particle the same) is collapsed everywhere the floor is not
+    D0 = deficit(P, np.zeros((3, 3)), FC)
+    assert D0 is not None and np.allclose(D0, P, atol=1e-6)
+
+
+def test_a_seeded_cloud_knows_what_it_was_seeded_with() -> None:
+    tight = np.diag([0.01, 0.01, 0.001])
+    P = floor_covariance(seed_information(tight, FC), FC)
+    np.testing.assert_allclose(P, tight, rtol=1e-6)  # no jitter for a cloud seeded at a pose
+    wide = np.diag([FC.prior_std_m**2] * 2 + [FC.prior_std_rad**2])
+    assert np.allclose(seed_information(wide * 4.0, FC), 0.0)  # over the room: nothing
+
+
+def test_a_disc_is_a_position_reading_of_half_its_radius() -> None:
+    J = disc_information(2.0)
+    assert np.allclose(np.linalg.inv(J[:2, :2]), np.eye(2) * 1.0)
+    assert not disc_information(0.0).any()
+
+
+def test_normalized_innovations_are_chi2_under_a_right_model() -> None:
+    rng = np.random.default_rng(0)
+    sensor = RangeBearingSensor()
+    pose = np.array([0.0, 0.0, 0.2])
+    lm = rng.uniform(-5, 5, (4000, 2))
+    z = measure(pose, lm) + rng.normal(0.0, [sensor.sigma_range, sensor.sigma_bearing], (4000, 2))
+    d2 = normalized_innovations(pose, np.zeros((3, 3)), lm, z, sensor)
+    assert np.mean(d2) == pytest.approx(2.0, rel=0.1)  # χ²(2)
+    assert np.isinf(normalized_innovations(pose, np.zeros((3, 3)), pose[None, :2], z[:1], sensor))
+
+
+def arc_run(seed: int, *, floor: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A robot driving at two landmarks 0.18 m apart, 6.5 m ahead, from a uniform start:
+    per step the error and the reported spread."""
+    lm = LandmarkMap(ids=np.array([14, 15]), xy=np.array([[6.5, 0.0], [6.5, 0.18]]))
+    cfg = config_for_strategy("full", 1000)
+    sigma = np.array([0.05, np.deg2rad(2.0)])
+    cfg = replace(
+        cfg, sensor=replace(cfg.sensor, max_range=8.0, sigma_range=sigma[0], sigma_bearing=sigma[1])
+    )
+    if not floor:
+        cfg = replace(cfg, floor=None)
+    rng, noise = np.random.default_rng(seed), np.random.default_rng(100 + seed)
+    loc = Localizer(cfg, landmarks=lm, beacons=BeaconMap.empty(), room=(-4, -4, 4, 4), rng=rng)
+    truth = np.zeros(3)
+    err, std = np.zeros(160), np.zeros(160)
+    for k in range(160):
+        if k:
+            truth = truth + np.array([0.02, 0.0, 0.0])
+        z = measure(truth, lm.xy) + noise.normal(0.0, sigma, (2, 2))
+        res = loc.step(
+            np.array([0.02, 0.0, 0.0]) if k else None,
+            LandmarkReadings(index=np.array([0, 1]), z=z),
+            BeaconReadings.none_detected(0),
+        )
+        err[k] = np.hypot(*(res.estimate.mean[:2] - truth[:2]))
+        std[k] = res.estimate.position_std
+    return err, std
+
+
+def test_the_arc_keeps_its_spread_in_the_reported_covariance() -> None:
+    # Without the floor the cloud collapses to 2-4 cm at a point of the arc, metres off
+    # on 3 of these 5 seeds (measured: 349 over-confident steps of 800, reported spread
+    # 0.04 m); with it, the reported spread stays near what the readings allow (0.13 m)
+    # and the over-confident steps are 143.
+    over = {True: 0, False: 0}
+    spread = {True: [], False: []}
+    for seed in range(5):
+        for floor in (True, False):
+            err, std = arc_run(seed, floor=floor)
+            over[floor] += int(((err[20:] > 1.0) & (err[20:] > 3.0 * std[20:])).sum())
+            spread[floor].append(float(np.median(std[20:])))
+    assert over[False] > 200
+    assert over[True] < 0.5 * over[False]
+    assert np.median(spread[True]) > 2.0 * np.median(spread[False])
