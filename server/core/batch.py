@@ -623,7 +623,7 @@ def _apply_floor(w: _Work, est: PoseEstimate, *, fresh: bool) -> PoseEstimate:
         if ok.any():  # (a frame that teaches nothing leaves the memory as it is)
             counts *= 1.0 - 1.0 / fc.memory_frames
             np.add.at(counts, w.index[ok], 1.0)
-    if w.n_clusters > 1 or loc.poses is None:
+    if w.n_clusters > 1 or loc.poses is None or float(counts.sum()) < fc.min_counts:
         return est
     seen = np.flatnonzero(counts > 1e-3)
     J = loc._floor_seed + information(est.mean, loc.landmarks.xy[seen], counts[seen], cfg.sensor)

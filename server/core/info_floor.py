@@ -61,6 +61,16 @@ class FloorConfig:
     independent forever (a biased landmark repeats its bias), and information taken at
     poses left behind is worth less at this one. (30 made the floor narrower than a
     cloud that had rightly integrated a few hundred frames, and it jittered good tracks.)"""
+    min_counts: float = 10.0
+    """The floor applies once the counted readings (their decayed counts, summed) reach
+    this: before, it would be the weak prior more than evidence, and a cloud narrowed by
+    evidence the floor does not count (beacon non-detections, a reading the gate
+    refused) would be jittered by metres."""
+    max_deficit_m: float = 1.0
+    """At most this much position std is added in one step (the deficit scaled down to
+    it): the floor widens a collapsed cloud, it never throws it across the room (a robot
+    of the demo stack was jittered past 2 m, reported ``lost``, and its hand-over to
+    another shard started over from the whole room)."""
     prior_std_m: float = 5.0
     prior_std_rad: float = float(np.pi)
     """A weak prior (std) so that P exists before any reading."""
@@ -185,4 +195,6 @@ def deficit(P: FloatArray, C: FloatArray, config: FloorConfig) -> FloatArray | N
     head = float(np.sqrt(max(float(D[2, 2]), 0.0)))
     if pos < config.min_deficit_m and head < config.min_deficit_rad:
         return None
+    if pos > config.max_deficit_m:
+        D = D * (config.max_deficit_m / pos) ** 2
     return D
