@@ -93,9 +93,11 @@ class PreparedScenario:
 
 
 def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> PreparedScenario:
-    """Cut ``scenario`` into per-step filter inputs. ``landmarks`` replaces the scenario's
-    true landmarks with another map (e.g. one built by EKF-SLAM); readings of landmarks
-    that map lacks count as ``unknown_landmark_readings`` and are ignored.
+    """Cut ``scenario`` into per-step filter inputs. The filter is given the scenario's map
+    (``Scenario.filter_landmarks`` and ``filter_beacons``: its ``map_landmarks`` and
+    ``map_beacons`` where it has them, else the true ones). ``landmarks`` replaces that
+    landmark map with another (e.g. one built by EKF-SLAM); readings of landmarks the map
+    lacks count as ``unknown_landmark_readings`` and are ignored.
 
     When the scenario's landmarks have an ``appearance``, the filter is told only what a
     reading looks like: each observation becomes one reading with a hypothesis row for
@@ -103,8 +105,9 @@ def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> Prep
     them; a map landmark the scenario does not list is unique). Observations with more
     than one hypothesis count as ``ambiguous_readings``; a step without any gets plain
     readings (``reading=None``)."""
-    lm = landmarks or LandmarkMap.from_arrays(scenario.landmarks.ids, scenario.landmarks.xyz[:, :2])
-    b = scenario.beacons
+    given = scenario.filter_landmarks
+    lm = landmarks or LandmarkMap.from_arrays(given.ids, given.xyz[:, :2])
+    b = scenario.filter_beacons
     beacons = BeaconMap.from_arrays(b.ids, b.xy, b.radius, b.kind)
     n = scenario.n_steps
     ambiguous = 0

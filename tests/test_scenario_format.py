@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from beaconloc.evaluate import prepare
 from clients.sim import SimConfig, simulate
 from server.protocol.scenario import (
     BeaconDetections,
@@ -339,6 +340,40 @@ def test_write_rejects_appearance_of_wrong_length_or_sign(tmp_path: Path) -> Non
         lm = replace(s.landmarks, appearance=np.array(bad, dtype=np.int64))
         with pytest.raises(ValueError, match=match):
             write_scenario(tmp_path / "out", Scenario(**{**s.__dict__, "landmarks": lm}))
+
+
+def test_a_map_that_differs_from_the_world_is_read_written_and_given_to_the_filter(
+    tmp_path: Path,
+) -> None:
+    # the filter's map lacks landmark 2, has landmark 0 moved and beacon b1 elsewhere
+    given = make_dir(tmp_path / "in")
+    (given / "map_landmarks.csv").write_text("id,x,y\n0,1.5,2.0\n1,3.0,4.0\n")
+    (given / "map_beacons.csv").write_text("id,x,y,radius,kind\nb0,1,1,1.0,ir\nb1,6,5,2.0,radio\n")
+    s = read_scenario(given)
+    assert s.map_landmarks is not None and s.map_beacons is not None
+    np.testing.assert_array_equal(s.filter_landmarks.ids, [0, 1], strict=True)
+    assert s.filter_landmarks.xyz[0, 0] == 1.5 and s.landmarks.xyz[0, 0] == 1.0
+    assert s.filter_beacons.xy[1, 0] == 6.0 and s.beacons.xy[1, 0] == 5.0
+    write_scenario(tmp_path / "out", s)
+    back = read_scenario(tmp_path / "out")
+    assert back.map_landmarks is not None and back.map_beacons is not None
+    np.testing.assert_array_equal(back.map_landmarks.xyz, s.map_landmarks.xyz, strict=True)
+    np.testing.assert_array_equal(back.map_beacons.xy, s.map_beacons.xy, strict=True)
+    prepared = prepare(s)
+    assert prepared.landmarks.indices(np.array([0, 1, 2])).tolist() == [0, 1, -1]
+    assert prepared.unknown_landmark_readings == 1  # the one reading of landmark 2
+    assert prepared.beacons.xy[1, 0] == 6.0
+    # without the map files the filter is given the world; stale ones are removed
+    plain = Scenario(**{**s.__dict__, "map_landmarks": None, "map_beacons": None})
+    write_scenario(tmp_path / "out", plain)
+    assert not (tmp_path / "out" / "map_landmarks.csv").exists()
+    assert not (tmp_path / "out" / "map_beacons.csv").exists()
+    again = read_scenario(tmp_path / "out")
+    assert again.map_landmarks is None and again.filter_landmarks is again.landmarks
+    assert prepare(again).unknown_landmark_readings == 0
+    bad = make_dir(tmp_path / "bad")
+    (bad / "map_landmarks.csv").write_text("id,x,y\n0,1,2\n0,3,4\n")
+    expect_error(bad, "map_landmarks.csv", 3, "duplicate landmark id 0")
 
 
 def test_write_rejects_meta_repeating_a_core_key(tmp_path: Path) -> None:

@@ -21,6 +21,13 @@ Files (extra columns and extra files are ignored):
                            landmarks share an appearance, a filter must be given only the
                            appearance (see ``beaconloc.evaluate.prepare``).
 ``beacon_detections.csv``  ``step,beacon_id`` and an optional ``rssi`` (dBm); optional file.
+``map_landmarks.csv``      the landmark map a filter is given, when it differs from the world the
+                           robot senses (``landmarks.csv``): the columns of ``landmarks.csv``;
+                           optional file (absent: the filter is given ``landmarks.csv``). Its
+                           ids need not match: a reading of a landmark it lacks is unknown to
+                           the filter. ``scenario.json``'s ``faults`` says what differs.
+``map_beacons.csv``        likewise the beacon map a filter is given (the columns of
+                           ``beacons.csv``); optional file (absent: ``beacons.csv``).
 ``scenario.json``          at least ``dt``, ``n_steps``, ``room`` = [xmin, ymin, xmax, ymax],
                            ``sensor`` {max_range, min_range, fov_deg, sigma_range,
                            sigma_bearing_deg}, ``odometry`` {sigma_xy, sigma_theta_deg}.
@@ -154,6 +161,21 @@ class Scenario:
     groundtruth: GroundTruth | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     """Every other key of ``scenario.json`` (e.g. ``beacon_model``, ``seed``, ``layout``)."""
+    map_landmarks: Landmarks | None = None
+    """The landmark map a filter is given when it differs from ``landmarks`` (the world the
+    robot senses, which ``observations`` refer to); None: ``landmarks``."""
+    map_beacons: Beacons | None = None
+    """The beacon map a filter is given when it differs from ``beacons``; None: ``beacons``."""
+
+    @property
+    def filter_landmarks(self) -> Landmarks:
+        """The landmark map a filter is given: ``map_landmarks``, else ``landmarks``."""
+        return self.landmarks if self.map_landmarks is None else self.map_landmarks
+
+    @property
+    def filter_beacons(self) -> Beacons:
+        """The beacon map a filter is given: ``map_beacons``, else ``beacons``."""
+        return self.beacons if self.map_beacons is None else self.map_beacons
 
 
 SCENARIO_JSON = "scenario.json"
@@ -163,6 +185,8 @@ GROUNDTRUTH_CSV = "groundtruth.csv"
 ODOMETRY_CSV = "odometry.csv"
 OBSERVATIONS_CSV = "observations.csv"
 DETECTIONS_CSV = "beacon_detections.csv"
+MAP_LANDMARKS_CSV = "map_landmarks.csv"
+MAP_BEACONS_CSV = "map_beacons.csv"
 
 BEACON_KINDS = ("ir", "radio")
 ANGLE_TOLERANCE = 1e-9
@@ -386,9 +410,12 @@ def _read_json(
     return dt, n_steps, (xmin, ymin, xmax, ymax), sensor, odometry, meta
 
 
-def _read_landmarks(directory: Path) -> Landmarks:
-    table = _read_table(directory, LANDMARKS_CSV, ("id", "x", "y"), ("z", "appearance"))
-    assert table is not None
+def _read_landmarks(directory: Path, file: str = LANDMARKS_CSV) -> Landmarks | None:
+    table = _read_table(
+        directory, file, ("id", "x", "y"), ("z", "appearance"), required_file=file == LANDMARKS_CSV
+    )
+    if table is None:
+        return None
     ids: list[int] = []
     xyz: list[tuple[float, float, float]] = []
     appearance: list[int] = []
@@ -422,12 +449,10 @@ def _read_landmarks(directory: Path) -> Landmarks:
     )
 
 
-def _read_beacons(directory: Path) -> Beacons:
-    table = _read_table(
-        directory, BEACONS_CSV, ("id", "x", "y", "radius", "kind"), required_file=False
-    )
+def _read_beacons(directory: Path, file: str = BEACONS_CSV) -> Beacons | None:
+    table = _read_table(directory, file, ("id", "x", "y", "radius", "kind"), required_file=False)
     if table is None:
-        return Beacons(ids=(), xy=np.zeros((0, 2)), radius=np.zeros(0), kind=())
+        return None
     ids: list[str] = []
     xy: list[tuple[float, float]] = []
     radius: list[float] = []
@@ -585,7 +610,8 @@ def read_scenario(directory: str | Path) -> Scenario:
     """Read and validate the scenario in ``directory``; raise :class:`ScenarioError`.
 
     Files are checked in the order scenario.json, landmarks.csv, beacons.csv, odometry.csv,
-    groundtruth.csv, observations.csv, beacon_detections.csv; the first problem found is raised.
+    groundtruth.csv, observations.csv, beacon_detections.csv, map_landmarks.csv,
+    map_beacons.csv; the first problem found is raised.
     Columns are found by header name, in any order; rows of odometry.csv and groundtruth.csv
     may come in any order. A "step ... missing" error has no line (``err.line is None``).
     """
@@ -594,7 +620,10 @@ def read_scenario(directory: str | Path) -> Scenario:
         raise ScenarioError(str(root), None, "not a directory")
     dt, n_steps, room, sensor, odometry_noise, meta = _read_json(root)
     landmarks = _read_landmarks(root)
-    beacons = _read_beacons(root)
+    assert landmarks is not None  # a required file
+    beacons = _read_beacons(root) or Beacons(
+        ids=(), xy=np.zeros((0, 2)), radius=np.zeros(0), kind=()
+    )
     odometry = _read_odometry(root, n_steps)
     groundtruth = _read_groundtruth(root, n_steps)
     observations = _read_observations(root, n_steps, landmarks.ids)
@@ -612,6 +641,8 @@ def read_scenario(directory: str | Path) -> Scenario:
         detections=detections,
         groundtruth=groundtruth,
         meta=meta,
+        map_landmarks=_read_landmarks(root, MAP_LANDMARKS_CSV),
+        map_beacons=_read_beacons(root, MAP_BEACONS_CSV),
     )
 
 
@@ -650,6 +681,43 @@ def _sensor_doc(sensor: SensorSpec) -> dict[str, float]:
     return doc
 
 
+def _check_landmarks(name: str, lm: Landmarks) -> None:
+    n_lm = len(lm.ids)
+    _check_shape(f"{name}.xyz", lm.xyz, (n_lm, 3))
+    if lm.appearance is not None:
+        _check_shape(f"{name}.appearance", lm.appearance, (n_lm,))
+        if (np.asarray(lm.appearance) < 0).any():
+            raise ValueError(f"{name}.appearance must be non-negative")
+
+
+def _check_beacons(name: str, bc: Beacons) -> None:
+    n_bc = len(bc.ids)
+    _check_shape(f"{name}.xy", bc.xy, (n_bc, 2))
+    _check_shape(f"{name}.radius", bc.radius, (n_bc,))
+    if len(bc.kind) != n_bc:
+        raise ValueError(f"{name}.kind and {name}.ids differ in length")
+
+
+def _write_landmarks(path: Path, lm: Landmarks) -> None:
+    header = ["id", "x", "y"]
+    columns = [_ints(lm.ids), _fmt(lm.xyz[:, 0]), _fmt(lm.xyz[:, 1])]
+    if np.isfinite(lm.xyz[:, 2]).any():
+        header.append("z")
+        columns.append(_fmt(lm.xyz[:, 2]))
+    if lm.appearance is not None:
+        header.append("appearance")
+        columns.append(_ints(lm.appearance))
+    _write_csv(path, header, columns)
+
+
+def _write_beacons(path: Path, bc: Beacons) -> None:
+    _write_csv(
+        path,
+        ["id", "x", "y", "radius", "kind"],
+        [list(bc.ids), _fmt(bc.xy[:, 0]), _fmt(bc.xy[:, 1]), _fmt(bc.radius), list(bc.kind)],
+    )
+
+
 def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     """Write ``scenario`` into ``directory`` (created if missing) in the format above.
 
@@ -657,8 +725,9 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     arrays. beacons.csv and beacon_detections.csv are always written (header only if empty);
     the ``z`` and ``rssi`` columns only if some value is finite (NaN is an empty cell), the
     ``appearance`` column only if ``landmarks.appearance`` is set.
-    groundtruth.csv is written only if present, and a stale one is removed otherwise.
-    The sensor's optional ``sigma_range_per_m`` is written only when it is not 0.
+    groundtruth.csv, map_landmarks.csv and map_beacons.csv are written only if present, and a
+    stale one is removed otherwise. The sensor's optional ``sigma_range_per_m`` is written
+    only when it is not 0.
     Raises ValueError if arrays have inconsistent shapes or ``meta`` repeats a core key.
     """
     root = Path(directory)
@@ -669,17 +738,14 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
         scenario.observations,
         scenario.detections,
     )
-    n_lm, n_bc, n_obs, n_det = len(lm.ids), len(bc.ids), len(obs.step), len(det.step)
+    n_obs, n_det = len(obs.step), len(det.step)
     _check_shape("odometry", scenario.odometry, (n, 3))
-    _check_shape("landmarks.xyz", lm.xyz, (n_lm, 3))
-    if lm.appearance is not None:
-        _check_shape("landmarks.appearance", lm.appearance, (n_lm,))
-        if (np.asarray(lm.appearance) < 0).any():
-            raise ValueError("landmarks.appearance must be non-negative")
-    _check_shape("beacons.xy", bc.xy, (n_bc, 2))
-    _check_shape("beacons.radius", bc.radius, (n_bc,))
-    if len(bc.kind) != n_bc:
-        raise ValueError("beacons.kind and beacons.ids differ in length")
+    _check_landmarks("landmarks", lm)
+    _check_beacons("beacons", bc)
+    if scenario.map_landmarks is not None:
+        _check_landmarks("map_landmarks", scenario.map_landmarks)
+    if scenario.map_beacons is not None:
+        _check_beacons("map_beacons", scenario.map_beacons)
     for name in ("landmark_id", "range", "bearing"):
         _check_shape(f"observations.{name}", getattr(obs, name), (n_obs,))
     _check_shape("detections.rssi", det.rssi, (n_det,))
@@ -704,21 +770,16 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     doc.update(scenario.meta)
     (root / SCENARIO_JSON).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
 
-    lm_header = ["id", "x", "y"]
-    lm_columns = [_ints(lm.ids), _fmt(lm.xyz[:, 0]), _fmt(lm.xyz[:, 1])]
-    if np.isfinite(lm.xyz[:, 2]).any():
-        lm_header.append("z")
-        lm_columns.append(_fmt(lm.xyz[:, 2]))
-    if lm.appearance is not None:
-        lm_header.append("appearance")
-        lm_columns.append(_ints(lm.appearance))
-    _write_csv(root / LANDMARKS_CSV, lm_header, lm_columns)
-
-    _write_csv(
-        root / BEACONS_CSV,
-        ["id", "x", "y", "radius", "kind"],
-        [list(bc.ids), _fmt(bc.xy[:, 0]), _fmt(bc.xy[:, 1]), _fmt(bc.radius), list(bc.kind)],
-    )
+    _write_landmarks(root / LANDMARKS_CSV, lm)
+    _write_beacons(root / BEACONS_CSV, bc)
+    if scenario.map_landmarks is None:
+        (root / MAP_LANDMARKS_CSV).unlink(missing_ok=True)
+    else:
+        _write_landmarks(root / MAP_LANDMARKS_CSV, scenario.map_landmarks)
+    if scenario.map_beacons is None:
+        (root / MAP_BEACONS_CSV).unlink(missing_ok=True)
+    else:
+        _write_beacons(root / MAP_BEACONS_CSV, scenario.map_beacons)
 
     odo = scenario.odometry
     _write_csv(
