@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 from clients.sim.config import BEACON_KINDS, SimConfig
 from clients.sim.world import simulate
+from clients.sim.worlds import FAULTS
 from server.protocol.scenario import Scenario, write_scenario
 
 if TYPE_CHECKING:  # the camera (and OpenCV) is imported only when --camera asks for it
@@ -111,6 +112,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="K",
         help="kidnap the robot at step K (repeatable)",
     )
+    parser.add_argument(
+        "--world-fault",
+        default=None,
+        choices=FAULTS,
+        help="with --world: add this data fault (a wrong map or misread ids, drawn from the "
+        "world seed; recorded in scenario.json's faults); without it the world is clean",
+    )
     cam = parser.add_argument_group("camera (RGB-D frames, see clients.camera)")
     cam.add_argument(
         "--camera", action="store_true", help="also render RGB-D frames into OUT_DIR/camera"
@@ -183,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
         camera_setup = _camera_setup(args, config) if args.camera else None
         if not args.camera and (args.dark_region or args.frame_every != DEFAULT_FRAME_EVERY):
             raise ValueError("--dark-region and --frame-every need --camera")
+        if args.world_fault is not None and args.world is None:
+            raise ValueError("--world-fault needs --world")
         scenario = _generated(args) if args.world is not None else simulate(config, args.seed)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -248,7 +258,7 @@ def _generated(args: argparse.Namespace) -> Scenario:
     ]
     if ignored:
         raise ValueError(f"--world draws its own layout and faults: drop {', '.join(ignored)}")
-    spec = draw_world(args.world, n_steps=args.steps)
+    spec = draw_world(args.world, n_steps=args.steps, fault=args.world_fault)
     if args.kidnap_step:
         spec = replace(spec, kidnap_steps=tuple(sorted(set(args.kidnap_step))))
         for k in spec.kidnap_steps:

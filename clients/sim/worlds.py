@@ -29,6 +29,16 @@ noise stay the paper's (0.008 m, 1 deg; 0.005 m, 2 deg per step); everything els
   view) 0-0.1 per step.
 - **Kidnaps**: :func:`draw_world` with ``kidnap=True`` adds one at a random step in the middle
   half of the run; the robot lands at a random free pose and drives on.
+- **Data faults** (:data:`FAULTS`; :func:`draw_world` with ``fault=``, off by default): evidence
+  about the data, not about the pose. The map the filter is given (the scenario's
+  ``map_landmarks`` / ``map_beacons``) differs from the world the robot senses: two landmarks'
+  positions swapped (``map-swap``), one moved 1-2 m (``map-moved``), one or two missing, whose
+  readings keep ids the map lacks (``map-missing``), one beacon registered 1 m off its true
+  position (``beacon-off``); or the sensor misreads ids in bursts (``id-burst``): 2-4 bursts,
+  each up to 5 readings within 2 s reported with the id of another map landmark. Which
+  landmarks, how far and when come from the world seed alone (a stream of their own: the
+  clean world of the same seed is the same world, reading for reading); the scenario's
+  ``faults`` entry records what was injected and when (:func:`inject_fault`).
 
 The stream of each part comes from ``SeedSequence(seed).spawn``, so a world does not change
 when another part's ranges are edited. No code is shared with the estimator.
@@ -51,6 +61,7 @@ from clients.sim.geometry import FloatArray, relative_pose, wrap_angle, wrap_sca
 from clients.sim.sensors import beacon_detections, landmark_readings, noisy_odometry
 from clients.sim.world import odometry_spec, sensor_spec
 from server.protocol.scenario import (
+    BeaconDetections,
     Beacons,
     GroundTruth,
     Landmarks,
@@ -66,6 +77,13 @@ LANDMARK_LAYOUTS = ("uniform", "clustered", "walls", "sparse", "symmetric")
 TRAJECTORIES = ("loop", "waypoints", "stops")
 BEACON_LAYOUTS = ("path", "uniform", "corners")
 BEACON_KINDS = ("ir", "radio", "mixed")
+FAULTS = ("map-swap", "map-moved", "map-missing", "beacon-off", "id-burst")
+"""Data faults a world may carry (see the module docstring)."""
+BURST_S = 2.0
+"""A misread burst lasts this long (s)."""
+BURST_MAX_MISREADS = 5
+FAULT_MIN_READINGS = 10
+"""A landmark a map fault picks was read at least this often in the run (if any was)."""
 
 GENERATOR = "beaconloc worlds"
 WAYPOINT_MARGIN = 0.8
@@ -106,6 +124,8 @@ class WorldSpec:
     n_steps: int = 2500
     dt: float = 0.1
     kidnap_steps: tuple[int, ...] = ()
+    fault: str | None = None
+    """One of :data:`FAULTS`, or None: the clean world."""
 
     @property
     def aliasing(self) -> bool:
@@ -134,6 +154,7 @@ class WorldSpec:
         return (
             f"{self.shape} room, {self.n_landmarks} {self.landmark_layout} landmarks, "
             f"{self.trajectory}, {self.n_beacons} {self.beacon_kind} beacons{r}"
+            + ("" if self.fault is None else f", fault {self.fault}")
         )
 
 
@@ -148,8 +169,11 @@ def draw_world(
     shape: str | None = None,
     landmark_layout: str | None = None,
     trajectory: str | None = None,
+    fault: str | None = None,
 ) -> WorldSpec:
-    """The world of ``seed`` (>= 0); the keyword arguments pin one dimension."""
+    """The world of ``seed`` (>= 0); the keyword arguments pin one dimension. ``fault`` (one
+    of :data:`FAULTS`) adds a data fault, drawn by :func:`generate` from the seed; the same
+    seed without it is the clean world."""
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"world seed must be a non-negative integer, got {seed!r}")
     if n_steps < 100:
@@ -158,6 +182,7 @@ def draw_world(
         ("shape", shape, SHAPES),
         ("landmark_layout", landmark_layout, LANDMARK_LAYOUTS),
         ("trajectory", trajectory, TRAJECTORIES),
+        ("fault", fault, FAULTS),
     ):
         if value is not None and value not in allowed:
             raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
@@ -204,7 +229,7 @@ def draw_world(
     )
     if kidnap:  # drawn last: a kidnap changes nothing else of the world
         spec = replace(spec, kidnap_steps=(int(rng.integers(n_steps // 4, 3 * n_steps // 4)),))
-    return spec
+    return with_fault(spec, fault) if fault is not None else spec
 
 
 WALL_LANDMARKS_PER_M = 1.2
@@ -588,7 +613,9 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         kind=beacon_kinds(spec, beacon_rng),
     )
     observations = landmark_readings(poses, ids, xyz[:, :2], config, sensor_rng)
-    observations = _with_clutter(observations, poses, xyz[:, :2], spec, config, clutter_rng)
+    detections = beacon_detections(poses, beacons, config, det_rng)
+    fault = inject_fault(spec, xyz, ids, beacons, observations, detections)
+    observations = _with_clutter(fault.observations, poses, xyz[:, :2], spec, config, clutter_rng)
     room = spec.room
     meta = {
         "layout": "generated",
@@ -598,6 +625,7 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         "world": _spec_json(spec),
         "aliasing": spec.aliasing,
         "kidnap_steps": list(spec.kidnap_steps),
+        "faults": [] if fault.record is None else [fault.record],
         "beacon_model": {
             "ir": {"miss_rate": spec.miss_rate, "false_rate": spec.false_rate},
             "radio": {
@@ -623,10 +651,161 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
         beacons=beacons,
         odometry=noisy_odometry(increments, config, odo_rng),
         observations=observations,
-        detections=beacon_detections(poses, beacons, config, det_rng),
+        detections=detections,
         groundtruth=GroundTruth(t=np.arange(spec.n_steps, dtype=np.float64) * spec.dt, poses=poses),
         meta=meta,
+        map_landmarks=fault.map_landmarks,
+        map_beacons=fault.map_beacons,
     )
+
+
+# --------------------------------------------------------------------------- data faults
+
+
+@dataclass(frozen=True, kw_only=True)
+class InjectedFault:
+    """What :func:`inject_fault` changed: the filter's map (None: the world's), the readings
+    (misread ids) and the ``faults`` record of the scenario (None: the clean world)."""
+
+    map_landmarks: Landmarks | None
+    map_beacons: Beacons | None
+    observations: Observations
+    record: dict[str, Any] | None
+
+
+def inject_fault(
+    spec: WorldSpec,
+    xyz: FloatArray,
+    ids: np.ndarray,
+    beacons: Beacons,
+    observations: Observations,
+    detections: BeaconDetections,
+) -> InjectedFault:
+    """Apply ``spec.fault`` to the world's map or readings (see the module docstring).
+
+    Args:
+        xyz: (L, 3) true landmark positions, world frame; ``ids`` (L,) their ids.
+        beacons: the true beacons; ``detections`` their detections in the run.
+        observations: the true readings (before clutter), sorted by step.
+
+    The record: ``kind``, and for a map fault ``landmarks`` (ids) or ``beacon`` (id) with
+    ``world_xy`` and ``map_xy`` (rows in that order; a missing landmark has no map row) and,
+    for ``map-missing``, ``readings`` (how many true readings name them); for ``id-burst``,
+    ``bursts``: each ``start`` and ``end`` step (end exclusive) and its ``readings``, each
+    ``step``, ``true_id`` and ``reported_id``. Drawn from a stream of the world seed alone;
+    which readings a burst misreads are those the run has in its window."""
+    unchanged = InjectedFault(
+        map_landmarks=None, map_beacons=None, observations=observations, record=None
+    )
+    if spec.fault is None:
+        return unchanged
+    rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 15]))
+    landmarks = Landmarks(ids=ids, xyz=xyz, appearance=appearance_of(spec))
+    reads = np.bincount(observations.landmark_id, minlength=len(ids))
+    seen = np.flatnonzero(reads >= FAULT_MIN_READINGS)
+    if seen.size == 0:
+        seen = np.flatnonzero(reads == reads.max())
+    record: dict[str, Any] = {"kind": spec.fault}
+    if spec.fault == "map-swap":
+        a, b = _swap_pair(xyz, seen, rng)
+        moved = xyz.copy()
+        moved[[a, b], :2] = xyz[[b, a], :2]
+        record.update(landmarks=[int(ids[a]), int(ids[b])])
+        record.update(world_xy=xyz[[a, b], :2].tolist(), map_xy=moved[[a, b], :2].tolist())
+        return replace(unchanged, map_landmarks=replace(landmarks, xyz=moved), record=record)
+    if spec.fault == "map-moved":
+        a = int(rng.choice(seen))
+        d = float(rng.uniform(1.0, 2.0))
+        moved = xyz.copy()
+        moved[a, :2] = _offset_in_free(spec, xyz[a, :2], d, rng)
+        record.update(landmarks=[int(ids[a])], offset_m=d)
+        record.update(world_xy=[xyz[a, :2].tolist()], map_xy=[moved[a, :2].tolist()])
+        return replace(unchanged, map_landmarks=replace(landmarks, xyz=moved), record=record)
+    if spec.fault == "map-missing":
+        k = min(int(rng.integers(1, 3)), seen.size)
+        gone = np.sort(rng.choice(seen, k, replace=False))
+        keep = np.setdiff1d(np.arange(len(ids)), gone)
+        app = landmarks.appearance
+        record.update(landmarks=ids[gone].tolist(), world_xy=xyz[gone, :2].tolist(), map_xy=[])
+        record["readings"] = int(np.isin(observations.landmark_id, ids[gone]).sum())
+        kept = Landmarks(
+            ids=ids[keep], xyz=xyz[keep], appearance=None if app is None else app[keep]
+        )
+        return replace(unchanged, map_landmarks=kept, record=record)
+    if spec.fault == "beacon-off":
+        detected = sorted(set(detections.beacon_id))
+        bid = str(rng.choice(detected or list(beacons.ids)))
+        j = beacons.ids.index(bid)
+        xy = beacons.xy.copy()
+        xy[j] = _offset_in_free(spec, beacons.xy[j], BEACON_OFF_M, rng)
+        record.update(beacon=bid, offset_m=BEACON_OFF_M)
+        record.update(world_xy=[beacons.xy[j].tolist()], map_xy=[xy[j].tolist()])
+        return replace(unchanged, map_beacons=replace(beacons, xy=xy), record=record)
+    assert spec.fault == "id-burst"
+    observations, bursts = _misread_bursts(spec, ids, observations, rng)
+    record["bursts"] = bursts
+    return replace(unchanged, observations=observations, record=record)
+
+
+BEACON_OFF_M = 1.0
+"""How far the ``beacon-off`` fault registers its beacon from the true position (m)."""
+
+
+def _offset_in_free(
+    spec: WorldSpec, xy: FloatArray, d: float, rng: np.random.Generator
+) -> FloatArray:
+    """(2,) ``xy`` moved ``d`` m in a uniform direction that keeps it in free space (if one
+    of 100 draws does; else the last)."""
+    for _ in range(100):
+        phi = float(rng.uniform(-math.pi, math.pi))
+        out = xy + d * np.array([math.cos(phi), math.sin(phi)])
+        if in_free(out, spec.free, 0.0)[0]:
+            break
+    return out
+
+
+def _swap_pair(xyz: FloatArray, seen: np.ndarray, rng: np.random.Generator) -> tuple[int, int]:
+    """Two landmarks, the first read often, the second too if one is 1 m or more away (else
+    any such landmark): a swap that moves both by at least 1 m."""
+    for a in rng.permutation(seen).tolist():
+        d = np.hypot(*(xyz[:, :2] - xyz[a, :2]).T)
+        for pool in (np.intersect1d(seen, np.flatnonzero(d >= 1.0)), np.flatnonzero(d >= 1.0)):
+            if pool.size:
+                return int(a), int(rng.choice(pool))
+    raise RuntimeError("no two landmarks 1 m apart to swap")
+
+
+def _misread_bursts(
+    spec: WorldSpec, ids: np.ndarray, obs: Observations, rng: np.random.Generator
+) -> tuple[Observations, list[dict[str, Any]]]:
+    """``obs`` with 2-4 bursts of misread ids (see :func:`inject_fault`), and their records."""
+    window = max(1, round(BURST_S / spec.dt))
+    n = spec.n_steps
+    steps_with = np.unique(obs.step[(obs.step >= n // 10) & (obs.step < 9 * n // 10 - window)])
+    wanted = int(rng.integers(2, 5))
+    starts: list[int] = []
+    for k in rng.permutation(steps_with).tolist():
+        if len(starts) == wanted:
+            break
+        if all(abs(k - s) >= 2 * window for s in starts):
+            starts.append(int(k))
+    lids = obs.landmark_id.copy()
+    bursts: list[dict[str, Any]] = []
+    for start in sorted(starts):
+        rows = np.flatnonzero((obs.step >= start) & (obs.step < start + window))
+        m = min(int(rng.integers(3, BURST_MAX_MISREADS + 1)), rows.size)
+        readings = []
+        for row in np.sort(rng.choice(rows, m, replace=False)).tolist():
+            step = int(obs.step[row])
+            at_step = lids[obs.step == step]
+            others = np.setdiff1d(ids, at_step)  # not a landmark read at that step
+            if others.size == 0:
+                continue
+            true_id, reported = int(lids[row]), int(rng.choice(others))
+            lids[row] = reported
+            readings.append({"step": step, "true_id": true_id, "reported_id": reported})
+        bursts.append({"start": start, "end": start + window, "readings": readings})
+    return replace(obs, landmark_id=lids), bursts
 
 
 def _with_clutter(
@@ -681,6 +860,15 @@ def _spec_json(spec: WorldSpec) -> dict[str, Any]:
     return out
 
 
+def with_fault(spec: WorldSpec, fault: str | None) -> WorldSpec:
+    """``spec`` with the data fault ``fault`` (one of :data:`FAULTS`; None: the clean world)."""
+    if fault is not None and fault not in FAULTS:
+        raise ValueError(f"fault must be one of {FAULTS}, got {fault!r}")
+    if fault == "beacon-off" and spec.n_beacons == 0:
+        raise ValueError(f"world {spec.seed} has no beacon to register off its position")
+    return replace(spec, fault=fault)
+
+
 def with_kidnap(spec: WorldSpec, step: int) -> WorldSpec:
     """``spec`` kidnapped at ``step`` (1 <= step < n_steps)."""
     if not 1 <= step < spec.n_steps:
@@ -689,11 +877,15 @@ def with_kidnap(spec: WorldSpec, step: int) -> WorldSpec:
 
 
 __all__ = [
+    "FAULTS",
+    "InjectedFault",
     "WorldSpec",
     "appearance_of",
     "draw_world",
     "generate",
     "in_free",
+    "inject_fault",
     "longest_blind_stretch",
+    "with_fault",
     "with_kidnap",
 ]
