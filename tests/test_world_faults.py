@@ -1,14 +1,17 @@
 """Data faults of generated worlds (clients.sim.worlds): a map that differs from the world
-the robot senses, and bursts of misread landmark ids; each recorded as injected."""
+the robot senses, and bursts of misread landmark ids; each recorded as injected; and their
+rows in ``beaconloc bench worlds --faults``."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from beaconloc.evaluate import prepare
+from beaconloc.experiments.bench_worlds import burst_jumps, fault_times, score
 from clients.sim.worlds import BURST_MAX_MISREADS, FAULTS, draw_world, generate
 from server.protocol.scenario import Scenario, read_scenario, write_scenario
 
@@ -191,3 +194,61 @@ def test_simulate_writes_a_world_with_a_fault(tmp_path: Path) -> None:
     assert main(["simulate", str(out), "--force", "--world", "2"]) == 0
     assert not (out / "map_landmarks.csv").exists() and read_scenario(out).meta["faults"] == []
     assert main(["simulate", str(tmp_path / "p"), "--world-fault", "map-moved"]) == 2
+
+
+# --------------------------------------------------------------------------- the bench rows
+
+
+def test_a_burst_jump_is_an_error_past_one_metre_within_two_seconds_of_a_burst() -> None:
+    dt = 0.1
+    errors = np.full(400, 0.1)
+    errors[105:110] = 1.7  # 0.5 s after the burst at 100: a jump
+    errors[230] = 2.5  # 3 s after the burst at 200: too late to be its doing
+    errors[290:310] = 0.8
+    errors[310:315] = 1.4  # the burst at 310 starts from 0.8 m: not from a held track
+    errors[350:355] = 0.9  # under 1 m: no jump
+    starts = [100, 200, 310, 350]
+    assert burst_jumps(errors, starts, dt=dt) == [1.7]
+    s = score(errors, np.ones(400, dtype=bool), dt=dt, kidnaps=[], bursts=starts)
+    assert (s["bursts"], s["burst_jumps"], s["burst_jump_max"]) == (4, 1, 1.7)
+    assert s["burst_steps"] == starts
+    meta = generate(draw_world(0, n_steps=STEPS, fault="id-burst"), 0).meta
+    assert fault_times(meta) == [b["start"] for b in meta["faults"][0]["bursts"]]
+    assert fault_times(generate(draw_world(0, n_steps=STEPS), 0).meta) == []
+
+
+def test_bench_worlds_runs_the_fault_rows_against_the_clean_world(tmp_path: Path) -> None:
+    from beaconloc.cli import main
+
+    out = tmp_path / "f"
+    base = ["bench", "worlds", "--count", "2", "--seed", "0", "--seeds", "1", "--steps", "300",
+            "--no-floor", "--no-plots", "--jobs", "1", "--out", str(out)]  # fmt: skip
+    assert draw_world(0).n_beacons and draw_world(1).n_beacons  # beacon-off runs on both
+    assert main([*base, "--faults", "--only", "full", *FAULTS]) == 0
+    data = json.loads((out / "worlds.json").read_text())
+    table = (out / "worlds.md").read_text()
+    faults = data["summary"]["faults"]
+    assert list(faults) == list(FAULTS)
+    for key, row in faults.items():
+        assert f"| {key} | 2 |" in table
+        assert row["worlds"] == 2 and row["clean_worlds"] == 2
+        runs = [r for r in data["runs"] if r["key"] == key]
+        clean = [r for r in data["runs"] if r["key"] == "full"]
+        assert row["mean"] == pytest.approx(np.mean([r["mean"] for r in runs]))
+        assert row["clean_mean"] == pytest.approx(np.mean([r["mean"] for r in clean]))
+        assert row["mean_over_clean"] == pytest.approx(row["mean"] / row["clean_mean"])
+        assert 0.0 <= row["coverage95_min"] <= row["coverage95"] <= 1.0
+        assert 0 <= row["overconfident_runs"] <= 2
+        assert all(r["fault"] == key for r in runs)
+    assert faults["map-missing"]["unknown_landmark_readings"] > 0
+    assert faults["map-swap"]["unknown_landmark_readings"] == 0
+    burst = faults["id-burst"]
+    assert burst["bursts"] >= 4 and 0 <= burst["burst_jumps"] <= burst["bursts"]
+    for r in (r for r in data["runs"] if r["key"] == "id-burst"):
+        meta = generate(draw_world(r["world"], n_steps=300, fault="id-burst"), 0).meta
+        assert r["burst_steps"] == fault_times(meta)
+    assert "burst jumps past 1 m" in table
+    # off by default: the same command without --faults runs no fault row
+    assert main([*base, "--only", "full", *FAULTS]) == 0
+    data = json.loads((out / "worlds.json").read_text())
+    assert "faults" not in data["summary"] and {r["key"] for r in data["runs"]} == {"full"}

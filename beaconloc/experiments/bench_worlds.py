@@ -8,6 +8,10 @@ seed 0 for 2500 steps (the paper's sensor and odometry noise). On each world:
   the beacons withheld, seeds 0..K-1), ``full-800`` (800, with beacons);
 - a kidnap run of ``full`` with and without beacons: the same world kidnapped at a random
   step of its middle half (:func:`draw_world` with ``kidnap=True``), run for 45 s after it;
+- with ``--faults``, one run of ``full`` (2000, with beacons, seed 0) per data fault of
+  :data:`clients.sim.worlds.FAULTS` (:func:`fault_runs`): the same world with a wrong map
+  or with bursts of misread ids, read against the world's clean ``full`` run of seed 0
+  (:func:`fault_summary`; a burst's start steps come from the scenario's ``faults``);
 - the floor (:data:`FLOORS`): (a) ``full`` with 50,000 particles and (b) the EKF given the
   true start and the true associations (:mod:`beaconloc.baseline`). A world's floor
   is the lower of the two, figure by figure. It is cached under ``--cache`` by world, steps
@@ -53,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from beaconloc.evaluate import evaluate, prepare
-from clients.sim.worlds import draw_world, generate
+from clients.sim.worlds import BURST_S, FAULTS, draw_world, generate
 from server.core.metrics import converged_step, position_errors
 from server.protocol.scenario import Scenario
 
@@ -85,6 +89,16 @@ class Run:
     beacons: bool
     seed: int = 0
     kidnap: bool = False
+    fault: str | None = None
+    """A data fault of :data:`clients.sim.worlds.FAULTS` injected into the world."""
+
+
+def fault_runs(has_beacons: bool, particles: int = 2000) -> list[Run]:
+    """``full`` with beacons on the world with each data fault, one row per fault (the
+    clean reference is the world's ``full`` run of seed 0); ``beacon-off`` needs a beacon."""
+    return [
+        Run(f, "full", particles, True, fault=f) for f in FAULTS if f != "beacon-off" or has_beacons
+    ]
 
 
 def world_runs(n_seeds: int, has_beacons: bool, particles: int = 2000) -> list[Run]:
@@ -101,8 +115,10 @@ def world_runs(n_seeds: int, has_beacons: bool, particles: int = 2000) -> list[R
     return runs
 
 
-def world_scenario(world_seed: int, *, steps: int, kidnap: bool) -> Scenario:
-    spec = draw_world(world_seed, n_steps=steps, kidnap=kidnap)
+def world_scenario(
+    world_seed: int, *, steps: int, kidnap: bool, fault: str | None = None
+) -> Scenario:
+    spec = draw_world(world_seed, n_steps=steps, kidnap=kidnap, fault=fault)
     if kidnap:
         k = spec.kidnap_steps[0]
         spec = replace(spec, n_steps=min(steps, k + KIDNAP_TAIL_STEPS))
@@ -159,6 +175,30 @@ def false_locks(
     return events
 
 
+def burst_jumps(errors: np.ndarray, starts: list[int], *, dt: float) -> list[float]:
+    """The largest error within :data:`~clients.sim.worlds.BURST_S` after each burst start in
+    ``starts`` whose error passed 1 m there although it was under 0.5 m at the step before
+    (the jumps a burst of misread ids caused); one value per such burst, in m."""
+    window = max(1, round(BURST_S / dt))
+    out = []
+    for s in starts:
+        before = errors[max(s - 1, 0)]
+        after = float(errors[s : s + window].max(initial=0.0))
+        if before < LOCK_FROM_M and after > LOCK_ERROR_M:
+            out.append(after)
+    return out
+
+
+def fault_times(meta: dict[str, Any]) -> list[int]:
+    """The steps at which the scenario's recorded misread bursts start (``faults``)."""
+    return sorted(
+        int(b["start"])
+        for f in meta.get("faults", [])
+        if f.get("kind") == "id-burst"
+        for b in f["bursts"]
+    )
+
+
 def score(
     errors: np.ndarray,
     informative: np.ndarray,
@@ -166,9 +206,11 @@ def score(
     dt: float,
     kidnaps: list[int],
     spread: np.ndarray | None = None,
+    bursts: list[int] | None = None,
 ) -> dict[str, Any]:
     """Figures of one run; ``spread`` (T,) the filter's reported position spread, if it
-    has one, splits the false locks into confident ones and the rest."""
+    has one, splits the false locks into confident ones and the rest; ``bursts`` (the
+    steps misread bursts start at) adds the jumps they caused (:func:`burst_jumps`)."""
     locks = false_locks(errors, informative, dt=dt, kidnaps=kidnaps)
     confident = locks if spread is None else [k for k in locks if spread[k] <= CONFIDENT_STD_M]
     out: dict[str, Any] = {
@@ -183,6 +225,10 @@ def score(
         "confident_false_locks": len(confident),
         "informative": float(informative.mean()),
     }
+    if bursts is not None:
+        jumps = burst_jumps(errors, bursts, dt=dt)
+        out.update(bursts=len(bursts), burst_steps=list(bursts), burst_jumps=len(jumps))
+        out["burst_jump_max"] = max(jumps, default=None)
     if kidnaps:
         k = kidnaps[0]
         c = converged_step(errors, dt=dt, start=k)
@@ -198,7 +244,7 @@ def score(
 
 def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     """One run of one world, scored (executed in a worker process)."""
-    scenario = world_scenario(world_seed, steps=steps, kidnap=run.kidnap)
+    scenario = world_scenario(world_seed, steps=steps, kidnap=run.kidnap, fault=run.fault)
     assert scenario.groundtruth is not None
     prepared = prepare(scenario)
     t0 = time.perf_counter()
@@ -220,8 +266,10 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     errors = position_errors(mean, scenario.groundtruth.poses)
     kidnaps = [int(k) for k in scenario.meta.get("kidnap_steps", [])]
     informative = informative_steps(scenario, beacons=run.beacons)
-    out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps, spread=spread)
-    out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall)
+    bursts = fault_times(scenario.meta) if run.fault == "id-burst" else None
+    out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps, spread=spread, bursts=bursts)
+    out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall, fault=run.fault)
+    out["unknown_landmark_readings"] = prepared.unknown_landmark_readings
     out.update({k: metrics[k] for k in ("coverage95", "overconfident_s")})
     out["errors"] = np.round(errors, 4).astype(np.float32).tolist() if not run.kidnap else None
     return out
@@ -459,7 +507,71 @@ def summarize(
             **trust_row([runs.get(key, []) for w, runs in worlds.items() if not aliasing[w]]),
         }
     summary["kidnap"] = kid
+    faults = fault_summary(worlds)
+    if faults:
+        summary["faults"] = faults
     return summary
+
+
+FAULT_TARGET = 1.2
+"""The target of a data fault: a mean error at most this many times the same world's with
+a correct map and clean ids."""
+
+
+def fault_summary(worlds: dict[int, dict[str, list[dict[str, Any]]]]) -> dict[str, Any]:
+    """One row per data fault that ran (:func:`fault_runs`), over every world that ran it:
+    the averages over worlds of mean, p95 and > 1 m; ``clean_mean`` the same worlds' clean
+    ``full`` run of seed 0 (the fault run's filter seed) and ``mean_over_clean`` the ratio
+    of the two averages, with the median and worst world's own ratio and the number of
+    worlds over :data:`FAULT_TARGET` (None without clean runs); the false locks; for
+    ``id-burst`` the bursts, those that caused a jump past 1 m (:func:`burst_jumps`) and the
+    largest such error; the unknown readings (``map-missing``); and the trust figures."""
+    out: dict[str, Any] = {}
+    for key in FAULTS:
+        have = sorted(w for w in worlds if key in worlds[w])
+        if not have:
+            continue
+        runs = [worlds[w][key][0] for w in have]
+        mean = np.array([r["mean"] for r in runs])
+        row: dict[str, Any] = {
+            "worlds": len(have),
+            "mean": float(mean.mean()),
+            "p95": float(np.mean([r["p95"] for r in runs])),
+            "max": float(max(r["max"] for r in runs)),
+            "over_1": float(np.mean([r["over_1"] for r in runs])),
+            "false_locks": int(sum(r["false_locks"] for r in runs)),
+            "confident_false_locks": int(sum(r["confident_false_locks"] for r in runs)),
+            "unknown_landmark_readings": int(
+                sum(r.get("unknown_landmark_readings", 0) for r in runs)
+            ),
+        }
+        clean = {
+            w: c[0] for w in have if (c := [r for r in worlds[w].get("full", []) if r["seed"] == 0])
+        }
+        row["clean_worlds"] = len(clean)
+        row["clean_mean"] = row["mean_over_clean"] = None
+        if clean:
+            fm = np.array([worlds[w][key][0]["mean"] for w in clean])
+            cm = np.array([clean[w]["mean"] for w in clean])
+            ratio = fm / np.maximum(cm, 1e-9)
+            row.update(
+                clean_mean=float(cm.mean()),
+                mean_over_clean=float(fm.mean() / max(cm.mean(), 1e-9)),
+                world_ratio_median=float(np.median(ratio)),
+                world_ratio_max=float(ratio.max()),
+                worst_world=int(list(clean)[int(np.argmax(ratio))]),
+                worlds_over_target=int((ratio > FAULT_TARGET).sum()),
+            )
+        if any("bursts" in r for r in runs):
+            jumps = [r["burst_jump_max"] for r in runs if r.get("burst_jump_max") is not None]
+            row.update(
+                bursts=int(sum(r.get("bursts", 0) for r in runs)),
+                burst_jumps=int(sum(r.get("burst_jumps", 0) for r in runs)),
+                burst_jump_max=max(jumps, default=None),
+            )
+        row.update(trust_row([worlds[w][key] for w in have]))
+        out[key] = row
+    return out
 
 
 def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) -> str:
@@ -535,7 +647,53 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
                 else "."
             )
         )
+    if "faults" in summary:
+        lines += ["", *fault_markdown(summary["faults"])]
     return "\n".join(lines)
+
+
+def fault_markdown(faults: dict[str, Any]) -> list[str]:
+    """The table of the data-fault rows (:func:`fault_summary`)."""
+    lines = [
+        f"Data faults (`--faults`): `full`, 2000 particles, beacons, filter seed 0, against "
+        f"the same world clean (target: mean ≤ {FAULT_TARGET} × clean). A burst jump: the "
+        f"error passed {LOCK_ERROR_M:g} m within {BURST_S:g} s of a burst's start although it "
+        f"was under {LOCK_FROM_M:g} m before it.",
+        "",
+        "| fault | worlds | mean | clean | mean ÷ clean | world ratio: median, max | "
+        f"worlds > {FAULT_TARGET} × clean | p95 | max | >1 m | false locks, confident | "
+        "burst jumps past 1 m (bursts), max | unknown readings | coverage95 (worst world) | "
+        "over-confident > 1 s: runs (max) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key in FAULTS:
+        r = faults.get(key)
+        if r is None:
+            continue
+        if r["mean_over_clean"] is None:
+            clean = ratio = worlds = over = "—"
+        else:
+            clean = f"{r['clean_mean']:.3f} m"
+            ratio = f"{r['mean_over_clean']:.2f}"
+            worlds = (
+                f"{r['world_ratio_median']:.2f}, {r['world_ratio_max']:.2f} "
+                f"(world {r['worst_world']})"
+            )
+            over = f"{r['worlds_over_target']} of {r['clean_worlds']}"
+        if "bursts" in r:
+            top = r["burst_jump_max"]
+            jumps = f"{r['burst_jumps']} ({r['bursts']}), " + (
+                "—" if top is None else f"{top:.2f} m"
+            )
+        else:
+            jumps = "—"
+        lines.append(
+            f"| {key} | {r['worlds']} | {r['mean']:.3f} m | {clean} | {ratio} | {worlds} | "
+            f"{over} | {r['p95']:.3f} m | {r['max']:.2f} m | {100 * r['over_1']:.1f} % | "
+            f"{r['false_locks']}, {r['confident_false_locks']} | {jumps} | "
+            f"{r['unknown_landmark_readings']} | " + "{} | {} |".format(*_trust_cells(r))
+        )
+    return lines
 
 
 def _trust_cells(r: dict[str, Any]) -> tuple[str, str]:
@@ -635,6 +793,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="floor (b) only: the EKF, without the 50,000-particle run",
     )
     p.add_argument("--only", nargs="+", metavar="KEY", help="run only these rows' runs")
+    p.add_argument(
+        "--faults",
+        action="store_true",
+        help="also run the data-fault rows (map-swap, map-moved, map-missing, beacon-off, "
+        "id-burst: full, 2000, beacons, each against the world's clean full run of seed 0); "
+        "about 5 more runs a world, half as long again",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
 
@@ -662,6 +827,8 @@ def run(args: argparse.Namespace) -> int:
     jobs: list[tuple[int, Run]] = []
     for w in seeds:
         jobs += [(w, r) for r in world_runs(args.seeds, specs[w].n_beacons > 0)]
+        if args.faults:
+            jobs += [(w, r) for r in fault_runs(specs[w].n_beacons > 0)]
     if args.only:
         jobs = [(w, r) for w, r in jobs if r.key in args.only]
     results: list[dict[str, Any]] = []
