@@ -17,9 +17,11 @@ Files (extra columns and extra files are ignored):
 ``odometry.csv``           ``step,dx,dy,dtheta``: noisy increment from pose k-1 to pose k in the
                            robot frame of pose k-1; step 0 is zeros; one row per step.
 ``observations.csv``       ``step,landmark_id,range,bearing``: zero or more readings at pose k.
-                           ``landmark_id`` is the landmark truly seen (ground truth); where
-                           landmarks share an appearance, a filter must be given only the
-                           appearance (see ``beaconloc.evaluate.prepare``).
+                           ``landmark_id`` is the landmark truly seen (ground truth; a
+                           generated world's misread ids, recorded in ``scenario.json``'s
+                           ``faults``, excepted); where landmarks share an appearance, a
+                           filter must be given only the appearance (see
+                           ``beaconloc.evaluate.prepare``).
 ``beacon_detections.csv``  ``step,beacon_id`` and an optional ``rssi`` (dBm); optional file.
 ``map_landmarks.csv``      the landmark map a filter is given, when it differs from the world the
                            robot senses (``landmarks.csv``): the columns of ``landmarks.csv``;
