@@ -164,8 +164,13 @@ def test_faults_are_drawn_from_the_world_seed_and_survive_the_scenario_files(
 ) -> None:
     spec = draw_world(beacon_world(), n_steps=STEPS, fault="map-swap")
     assert generate(spec, 0).meta["faults"] == generate(spec, 0).meta["faults"]
-    # the noise seed changes the readings, not which landmarks the map swaps
-    assert generate(spec, 1).meta["faults"] == generate(spec, 0).meta["faults"]
+    # the noise seed changes the readings, not what a map fault changes
+    for fault in ("map-swap", "map-moved", "map-missing", "beacon-off"):
+        fspec = draw_world(spec.seed, n_steps=STEPS, fault=fault)
+        a, b = generate(fspec, 0), generate(fspec, 1)
+        assert not np.array_equal(a.odometry, b.odometry)
+        ra, rb = ({k: v for k, v in s.meta["faults"][0].items() if k != "readings"} for s in (a, b))
+        assert ra == rb
     others = {
         str(generate(draw_world(w, n_steps=STEPS, fault="map-swap"), 0).meta["faults"])
         for w in WORLDS

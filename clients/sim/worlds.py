@@ -61,7 +61,6 @@ from clients.sim.geometry import FloatArray, relative_pose, wrap_angle, wrap_sca
 from clients.sim.sensors import beacon_detections, landmark_readings, noisy_odometry
 from clients.sim.world import odometry_spec, sensor_spec
 from server.protocol.scenario import (
-    BeaconDetections,
     Beacons,
     GroundTruth,
     Landmarks,
@@ -614,7 +613,7 @@ def generate(spec: WorldSpec, noise_seed: int = 0) -> Scenario:
     )
     observations = landmark_readings(poses, ids, xyz[:, :2], config, sensor_rng)
     detections = beacon_detections(poses, beacons, config, det_rng)
-    fault = inject_fault(spec, xyz, ids, beacons, observations, detections)
+    fault = inject_fault(spec, xyz, ids, beacons, observations, poses, config)
     observations = _with_clutter(fault.observations, poses, xyz[:, :2], spec, config, clutter_rng)
     room = spec.room
     meta = {
@@ -679,21 +678,25 @@ def inject_fault(
     ids: np.ndarray,
     beacons: Beacons,
     observations: Observations,
-    detections: BeaconDetections,
+    poses: FloatArray,
+    config: SimConfig,
 ) -> InjectedFault:
     """Apply ``spec.fault`` to the world's map or readings (see the module docstring).
 
     Args:
         xyz: (L, 3) true landmark positions, world frame; ``ids`` (L,) their ids.
-        beacons: the true beacons; ``detections`` their detections in the run.
+        beacons: the true beacons; ``beacon-off`` picks one whose scope the path enters.
         observations: the true readings (before clutter), sorted by step.
+        poses: (n_steps, 3) true poses; a map fault picks landmarks truly in view from them
+            at least :data:`FAULT_MIN_READINGS` times (so not the noise seed's dropouts).
 
     The record: ``kind``, and for a map fault ``landmarks`` (ids) or ``beacon`` (id) with
     ``world_xy`` and ``map_xy`` (rows in that order; a missing landmark has no map row) and,
     for ``map-missing``, ``readings`` (how many true readings name them); for ``id-burst``,
     ``bursts``: each ``start`` and ``end`` step (end exclusive) and its ``readings``, each
-    ``step``, ``true_id`` and ``reported_id``. Drawn from a stream of the world seed alone;
-    which readings a burst misreads are those the run has in its window."""
+    ``step``, ``true_id`` and ``reported_id``. Drawn from a stream of the world seed alone
+    (a kidnap's landing, which the noise seed draws, changes what is in view); which
+    readings a burst misreads are those the run has in its window."""
     unchanged = InjectedFault(
         map_landmarks=None, map_beacons=None, observations=observations, record=None
     )
@@ -701,7 +704,7 @@ def inject_fault(
         return unchanged
     rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 15]))
     landmarks = Landmarks(ids=ids, xyz=xyz, appearance=appearance_of(spec))
-    reads = np.bincount(observations.landmark_id, minlength=len(ids))
+    reads = _steps_in_view(poses, xyz[:, :2], config)
     seen = np.flatnonzero(reads >= FAULT_MIN_READINGS)
     if seen.size == 0:
         seen = np.flatnonzero(reads == reads.max())
@@ -733,9 +736,10 @@ def inject_fault(
         )
         return replace(unchanged, map_landmarks=kept, record=record)
     if spec.fault == "beacon-off":
-        detected = sorted(set(detections.beacon_id))
-        bid = str(rng.choice(detected or list(beacons.ids)))
-        j = beacons.ids.index(bid)
+        near = np.hypot(*(poses[:, None, :2] - beacons.xy[None, :, :]).T).min(axis=1)
+        entered = np.flatnonzero(near <= beacons.radius)  # the robot enters its scope
+        j = int(rng.choice(entered if entered.size else np.arange(len(beacons.ids))))
+        bid = beacons.ids[j]
         xy = beacons.xy.copy()
         xy[j] = _offset_in_free(spec, beacons.xy[j], BEACON_OFF_M, rng)
         record.update(beacon=bid, offset_m=BEACON_OFF_M)
@@ -745,6 +749,16 @@ def inject_fault(
     observations, bursts = _misread_bursts(spec, ids, observations, rng)
     record["bursts"] = bursts
     return replace(unchanged, observations=observations, record=record)
+
+
+def _steps_in_view(poses: FloatArray, landmark_xy: FloatArray, config: SimConfig) -> np.ndarray:
+    """(L,) the number of poses (n, 3) each landmark (L, 2) is in the sensor's view from."""
+    g = landmark_xy[None, :, :] - poses[:, None, :2]
+    r = np.hypot(g[..., 0], g[..., 1])
+    b = wrap_angle(np.arctan2(g[..., 1], g[..., 0]) - poses[:, 2:3])
+    half = math.radians(config.fov_deg) / 2.0
+    view = (r >= config.min_range) & (r <= config.max_range) & (np.abs(b) <= half)
+    return view.sum(axis=0)
 
 
 BEACON_OFF_M = 1.0
