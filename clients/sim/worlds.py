@@ -82,7 +82,7 @@ BURST_S = 2.0
 """A misread burst lasts this long (s)."""
 BURST_MAX_MISREADS = 5
 FAULT_MIN_READINGS = 10
-"""A landmark a map fault picks was read at least this often in the run (if any was)."""
+"""A landmark a map fault picks is in view from at least this many true poses (if any is)."""
 
 GENERATOR = "beaconloc worlds"
 WAYPOINT_MARGIN = 0.8
