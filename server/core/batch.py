@@ -68,6 +68,7 @@ from .particles import (
     estimate_batch,
     estimate_weighted,
     finite_estimate,
+    position_spread,
 )
 from .recovery import explained_by_gaussian, explained_by_pose_batch, observation_fit
 from .resampling import (
@@ -593,7 +594,7 @@ def _report_modes(
     return PoseEstimate(
         mean=best.mean,
         cov=cov,
-        position_std=float(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[-1]), 0.0))),
+        position_std=position_spread(cov),
         heading_std=float(np.sqrt(max(float(cov[2, 2]), 0.0))),
         ess=est.ess,
     )
@@ -643,7 +644,7 @@ def _apply_floor(w: _Work, est: PoseEstimate, *, fresh: bool) -> PoseEstimate:
     return replace(
         est,
         cov=cov,
-        position_std=float(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[-1]), 0.0))),
+        position_std=position_spread(cov),
         heading_std=float(np.sqrt(est.heading_std**2 + float(D[2, 2]))),
     )
 

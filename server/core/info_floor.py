@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .landmark_model import RangeBearingSensor
+from .particles import position_spread
 from .se2 import wrap_angle
 from .types import BoolArray, FloatArray
 
@@ -109,20 +110,24 @@ def disc_information(radius: float) -> FloatArray:
     return np.diag([4.0 / radius**2, 4.0 / radius**2, 0.0])
 
 
+def _prior_information(config: FloorConfig) -> FloatArray:
+    """The weak prior's information (3, 3): ``prior_std_m`` along x and y, ``prior_std_rad``
+    of heading."""
+    return np.diag([config.prior_std_m**-2, config.prior_std_m**-2, config.prior_std_rad**-2])
+
+
 def seed_information(cov: FloatArray, config: FloorConfig) -> FloatArray:
     """What a freshly seeded cloud of covariance ``cov`` (3, 3) knows: its inverse, less
     the weak prior (so that a cloud seeded over the room knows nothing)."""
-    prior = np.diag([config.prior_std_m**-2, config.prior_std_m**-2, config.prior_std_rad**-2])
     reg = 0.5 * (cov + cov.T) + np.diag([1e-8, 1e-8, 1e-10])
-    J = np.linalg.inv(reg) - prior
+    J = np.linalg.inv(reg) - _prior_information(config)
     vals, vecs = np.linalg.eigh(0.5 * (J + J.T))
     return np.asarray((vecs * np.maximum(vals, 0.0)) @ vecs.T)
 
 
 def floor_covariance(J: FloatArray, config: FloorConfig) -> FloatArray:
     """The floor P (3, 3): the inverse of the information ``J`` (3, 3) and the weak prior."""
-    prior = np.diag([config.prior_std_m**-2, config.prior_std_m**-2, config.prior_std_rad**-2])
-    P = np.linalg.inv(J + prior)
+    P = np.linalg.inv(J + _prior_information(config))
     return np.asarray(0.5 * (P + P.T))
 
 
@@ -191,7 +196,7 @@ def deficit(P: FloatArray, C: FloatArray, config: FloorConfig) -> FloatArray | N
     V = B @ U[:, over]
     D = (V * (lam[over] - 1.0)) @ V.T
     D = 0.5 * (D + D.T)
-    pos = float(np.sqrt(max(float(np.linalg.eigvalsh(D[:2, :2])[-1]), 0.0)))
+    pos = position_spread(D)
     head = float(np.sqrt(max(float(D[2, 2]), 0.0)))
     if pos < config.min_deficit_m and head < config.min_deficit_rad:
         return None

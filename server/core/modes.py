@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .particles import PoseEstimate
+from .particles import PoseEstimate, position_spread
 from .resampling import normalize_log_weights
 from .types import FloatArray
 
@@ -35,7 +35,7 @@ class Mode:
     def position_std(self) -> float:
         """Spread along the mode's major axis (m): sqrt of the largest eigenvalue of its
         2×2 position covariance."""
-        return float(np.sqrt(max(float(np.linalg.eigvalsh(self.cov[:2, :2])[-1]), 0.0)))
+        return position_spread(self.cov)
 
 
 def is_ambiguous(modes: Sequence[Mode]) -> bool:

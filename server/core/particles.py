@@ -33,6 +33,12 @@ class PoseEstimate:
     ess: float
 
 
+def position_spread(cov: FloatArray) -> float:
+    """The spread along the major axis (m) of a pose covariance ``cov`` (3, 3): the sqrt of
+    the largest eigenvalue of its 2×2 position block (``PoseEstimate.position_std``)."""
+    return float(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[-1]), 0.0)))
+
+
 def estimate(
     poses: FloatArray,
     log_w: FloatArray,
