@@ -33,6 +33,7 @@ from server.core.metrics import (
     overconfident_s,
     position_errors,
     scored_steps,
+    silently_overconfident_s,
     trajectory_metrics,
 )
 from server.core.modes import Mode
@@ -298,12 +299,15 @@ def trust_figures(
     mean: FloatArray,
     modes: Sequence[Sequence[Mode]],
     informative: BoolArray,
+    health: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """How far a run's reported belief can be trusted, as a JSON-ready dict:
     ``coverage95`` (:func:`~server.core.metrics.coverage95`, None if no step is scored),
-    ``coverage95_from_s`` (the time scoring starts, None likewise) and ``overconfident_s``
+    ``coverage95_from_s`` (the time scoring starts, None likewise), ``overconfident_s``
     (:func:`~server.core.metrics.overconfident_s`, with the spread of the mode being
-    reported: :func:`reported_mode`).
+    reported: :func:`reported_mode`) and ``overconfident_tracking_s``, the part of it
+    whose health said ``tracking`` (:func:`~server.core.metrics.silently_overconfident_s`;
+    an estimator without a health, ``health`` None, never raises a flag: all of it).
 
     Args:
         t: (T,) step times, s.
@@ -311,16 +315,22 @@ def trust_figures(
         mean: (T, 3) reported poses, world frame.
         modes: T beliefs, each its modes heaviest first (at least one per step).
         informative: (T,) bool, :func:`readings_given`.
+        health: (T,) each step's health value, or None.
     """
     scored = scored_steps(t, informative)
     hits = np.flatnonzero(scored)
     spread = np.array(
         [reported_mode(m, mu).position_std for m, mu in zip(modes, mean, strict=True)]
     )
+    errors = position_errors(mean, truth)
+    over = overconfident_s(errors, spread, t)
     return {
         "coverage95": coverage95(truth, modes, scored=scored),
         "coverage95_from_s": float(t[hits[0]]) if hits.size else None,
-        "overconfident_s": overconfident_s(position_errors(mean, truth), spread, t),
+        "overconfident_s": over,
+        "overconfident_tracking_s": (
+            over if health is None else silently_overconfident_s(errors, spread, t, health)
+        ),
     }
 
 
@@ -514,6 +524,7 @@ def evaluate(
             mean=trace.mean,
             modes=trace.modes,
             informative=trace.informative,
+            health=trace.health,
         )
     )
     out.update(

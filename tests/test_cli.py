@@ -23,6 +23,7 @@ REQUIRED_KEYS = {
     "coverage95",
     "coverage95_from_s",
     "overconfident_s",
+    "overconfident_tracking_s",
 }
 
 

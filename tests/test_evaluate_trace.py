@@ -42,12 +42,13 @@ def _in_ellipse(px: float, py: float, mode: dict[str, object]) -> bool:
     return (d * dx * dx - 2 * b * dx * dy + a * dy * dy) / det <= CHI2_95
 
 
-def _recompute(rows: list[dict[str, str]]) -> tuple[float, float]:
-    """(coverage95, overconfident_s) from the trace's columns alone."""
+def _recompute(rows: list[dict[str, str]]) -> tuple[float, float, float]:
+    """(coverage95, overconfident_s, overconfident_tracking_s) from the trace's columns
+    alone."""
     t = [float(r["t"]) for r in rows]
     first = next(k for k, r in enumerate(rows) if r["informative"] == "1")
     covered = scored = 0
-    over = 0.0
+    over = silent = 0.0
     gaps = sorted(t[k + 1] - t[k] for k in range(len(t) - 1))
     median = (gaps[(len(gaps) - 1) // 2] + gaps[len(gaps) // 2]) / 2
     for k, r in enumerate(rows):
@@ -61,8 +62,11 @@ def _recompute(rows: list[dict[str, str]]) -> tuple[float, float]:
         (a, b), (_, d) = modes[0]["cov"][0][:2], modes[0]["cov"][1][:2]
         spread = math.sqrt((a + d) / 2 + math.sqrt(((a - d) / 2) ** 2 + b * b))
         if err > 1.0 and err > 3.0 * spread:
-            over += t[k + 1] - t[k] if k + 1 < len(t) else median
-    return covered / scored, over
+            lasts = t[k + 1] - t[k] if k + 1 < len(t) else median
+            over += lasts
+            # (the EKF reports no health: it never raises a flag)
+            silent += lasts if r["health"] in ("tracking", "") else 0.0
+    return covered / scored, over, silent
 
 
 @pytest.mark.parametrize("strategy", ["none", "full", "ekf"])
@@ -75,9 +79,10 @@ def test_the_trace_recomputes_the_json_figures(
     metrics = json.loads(capsys.readouterr().out)
     rows = _rows(trace)
     assert len(rows) == metrics["steps"] == 150
-    coverage, over = _recompute(rows)
+    coverage, over, silent = _recompute(rows)
     assert metrics["coverage95"] == pytest.approx(coverage, abs=1e-12)
     assert metrics["overconfident_s"] == pytest.approx(over, abs=1e-9)
+    assert metrics["overconfident_tracking_s"] == pytest.approx(silent, abs=1e-9)
     assert 0.0 <= metrics["coverage95"] <= 1.0
     first = next(r for r in rows if r["informative"] == "1")
     assert metrics["coverage95_from_s"] >= float(first["t"]) + 1.0 - 1e-9

@@ -12,6 +12,7 @@ from server.core.metrics import (
     inside_95,
     overconfident_s,
     scored_steps,
+    silently_overconfident_s,
     step_durations,
 )
 from server.core.modes import Mode
@@ -103,3 +104,19 @@ def test_overconfident_counts_the_seconds_off_by_a_metre_and_three_spreads() -> 
     assert overconfident_s(errors, spread, t) == pytest.approx(0.5)
     errors[39] = 5.0  # the last step lasts the median step, 0.1 s
     assert overconfident_s(errors, spread, t) == pytest.approx(0.6)
+
+
+def test_silent_overconfidence_counts_only_the_steps_that_claimed_tracking() -> None:
+    t = np.arange(40) * 0.1
+    errors = np.full(40, 0.2)
+    spread = np.full(40, 0.1)
+    errors[10:20] = 2.0  # 1 s over-confident by its spread
+    health = ["tracking"] * 40
+    health[10:13] = ["lost"] * 3  # 0.3 s of it flagged lost, 0.2 s ambiguous, 0.1 s uncertain
+    health[13:15] = ["ambiguous"] * 2
+    health[15] = "uncertain"
+    assert overconfident_s(errors, spread, t) == pytest.approx(1.0)
+    assert silently_overconfident_s(errors, spread, t, health) == pytest.approx(0.4)
+    assert silently_overconfident_s(errors, spread, t, ["lost"] * 40) == 0.0
+    with pytest.raises(ValueError, match="40 steps but 39 healths"):
+        silently_overconfident_s(errors, spread, t, health[:39])

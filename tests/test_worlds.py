@@ -193,15 +193,19 @@ def test_informative_steps_count_landmarks_truly_in_view_and_beacon_scopes() -> 
 
 def test_a_rows_trust_averages_coverage_over_worlds_and_counts_overconfident_runs() -> None:
     world_a = [
-        {"coverage95": 0.9, "overconfident_s": 0.0},
-        {"coverage95": 0.7, "overconfident_s": 1.5},
+        {"coverage95": 0.9, "overconfident_s": 0.0, "overconfident_tracking_s": 0.0},
+        {"coverage95": 0.7, "overconfident_s": 1.5, "overconfident_tracking_s": 0.5},
     ]  # mean over its seeds 0.8
-    world_b = [{"coverage95": 0.95, "overconfident_s": 1.0}]  # 1.0 s is not more than 1 s
-    world_c = [{"coverage95": None, "overconfident_s": 4.0}]  # nothing scored: no coverage
+    # 1.0 s is not more than 1 s
+    world_b = [{"coverage95": 0.95, "overconfident_s": 1.0, "overconfident_tracking_s": 1.0}]
+    # nothing scored: no coverage; a run without the tracking figure counts all of it
+    world_c = [{"coverage95": None, "overconfident_s": 4.0}]
     row = trust_row([world_a, world_b, world_c])
     assert row["coverage95"] == pytest.approx(0.875)
     assert row["coverage95_min"] == pytest.approx(0.8)
     assert row["overconfident_runs"] == 2 and row["overconfident_s_max"] == 4.0
+    assert row["overconfident_tracking_runs"] == 1
+    assert row["overconfident_tracking_s_max"] == 4.0
     assert trust_row([[{"mean": 1.0}]]) == {}  # the floor's minimum row has none
 
 

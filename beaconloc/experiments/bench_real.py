@@ -84,6 +84,7 @@ def score(
         "ms_per_step": float(np.median(step_ms)),
         "coverage95": metrics["coverage95"],
         "overconfident_s": float(metrics["overconfident_s"]),
+        "overconfident_tracking_s": float(metrics["overconfident_tracking_s"]),
     }
 
 
@@ -130,7 +131,8 @@ def summarize(table: dict[int, dict[str, list[dict[str, Any]]]]) -> dict[str, di
     with a robot for a world): ``robots``, ``coverage95`` (the mean over robots of each
     robot's mean over seeds), ``coverage95_min`` (the worst robot's), ``overconfident_runs``
     (runs over-confident for more than :data:`OVERCONFIDENT_RUN_S`) and
-    ``overconfident_s_max``."""
+    ``overconfident_s_max``, and the same while the health said ``tracking``
+    (``overconfident_tracking_runs``, ``overconfident_tracking_s_max``)."""
     labels = list(dict.fromkeys(label for rows in table.values() for label in rows))
     out: dict[str, dict[str, Any]] = {}
     for label in labels:
@@ -161,8 +163,8 @@ def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> s
     lines += [
         "",
         f"| run | robots | coverage95, mean (worst robot) | over-confident > "
-        f"{OVERCONFIDENT_RUN_S:g} s: runs (longest) |",
-        "|---|---|---|---|",
+        f"{OVERCONFIDENT_RUN_S:g} s: runs (longest) | of it while `tracking`: runs (longest) |",
+        "|---|---|---|---|---|",
     ]
     for label, row in summarize(table).items():
         cover = (
@@ -175,7 +177,12 @@ def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> s
             if "overconfident_runs" in row
             else "—"
         )
-        lines.append(f"| {label} | {row['robots']} | {cover} | {over} |")
+        silent = (
+            f"{row['overconfident_tracking_runs']} ({row['overconfident_tracking_s_max']:.1f} s)"
+            if "overconfident_tracking_runs" in row
+            else "—"
+        )
+        lines.append(f"| {label} | {row['robots']} | {cover} | {over} | {silent} |")
     return "\n".join(lines)
 
 

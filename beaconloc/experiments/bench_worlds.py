@@ -270,7 +270,9 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps, spread=spread, bursts=bursts)
     out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall, fault=run.fault)
     out["unknown_landmark_readings"] = prepared.unknown_landmark_readings
-    out.update({k: metrics[k] for k in ("coverage95", "overconfident_s")})
+    out.update(
+        {k: metrics[k] for k in ("coverage95", "overconfident_s", "overconfident_tracking_s")}
+    )
     out["errors"] = np.round(errors, 4).astype(np.float32).tolist() if not run.kidnap else None
     return out
 
@@ -378,7 +380,9 @@ def trust_row(per_world_runs: list[list[dict[str, Any]]]) -> dict[str, Any]:
     """The trust figures of a row from its runs, world by world: ``coverage95`` the mean
     over worlds of each world's mean over its seeds, ``coverage95_min`` the worst world's
     (both None if no run has one), ``overconfident_runs`` the runs over-confident for more
-    than :data:`OVERCONFIDENT_RUN_S` and ``overconfident_s_max`` the longest. Empty for a
+    than :data:`OVERCONFIDENT_RUN_S` and ``overconfident_s_max`` the longest, and
+    ``overconfident_tracking_runs``/``overconfident_tracking_s_max`` the same for the part
+    of it whose health said ``tracking`` (wrong and sure without a flag). Empty for a
     row whose runs have no trust figures (the floor's figure-by-figure minimum)."""
     runs = [r for rs in per_world_runs for r in rs]
     if not any("overconfident_s" in r for r in runs):
@@ -389,11 +393,18 @@ def trust_row(per_world_runs: list[list[dict[str, Any]]]) -> dict[str, Any]:
         if (c := [r["coverage95"] for r in rs if r.get("coverage95") is not None])
     ]
     over = [float(r["overconfident_s"]) for r in runs if "overconfident_s" in r]
+    silent = [
+        float(r.get("overconfident_tracking_s", r["overconfident_s"]))
+        for r in runs
+        if "overconfident_s" in r
+    ]
     return {
         "coverage95": float(np.mean(cover)) if cover else None,
         "coverage95_min": min(cover) if cover else None,
         "overconfident_runs": sum(o > OVERCONFIDENT_RUN_S for o in over),
         "overconfident_s_max": max(over),
+        "overconfident_tracking_runs": sum(o > OVERCONFIDENT_RUN_S for o in silent),
+        "overconfident_tracking_s_max": max(silent),
     }
 
 
@@ -581,7 +592,7 @@ def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) ->
         "",
         "| worlds | strategy | mean | ×floor | median | p95 | ×floor | max | >0.5 m | >1 m | "
         "false locks (worlds), confident | world mean/floor: median, max | "
-        "coverage95 (worst world) | over-confident > 1 s: runs (max) |",
+        "coverage95 (worst world) | over-confident > 1 s: runs (max); while `tracking` |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     partial = summary["whole-floor"].get("full", {}).get("worlds", 0) != summary["worlds"].get(
@@ -663,7 +674,7 @@ def fault_markdown(faults: dict[str, Any]) -> list[str]:
         "| fault | worlds | mean | clean | mean ÷ clean | world ratio: median, max | "
         f"worlds > {FAULT_TARGET} × clean | p95 | max | >1 m | false locks, confident | "
         "burst jumps past 1 m (bursts), max | unknown readings | coverage95 (worst world) | "
-        "over-confident > 1 s: runs (max) |",
+        "over-confident > 1 s: runs (max); while `tracking` |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in FAULTS:
@@ -698,7 +709,8 @@ def fault_markdown(faults: dict[str, Any]) -> list[str]:
 
 def _trust_cells(r: dict[str, Any]) -> tuple[str, str]:
     """(coverage, over-confidence) cells of a summary row: "mean % (worst world %)" and
-    "runs over 1 s (longest s)"; dashes for a row without trust figures."""
+    "runs over 1 s (longest s); of it while `tracking`: runs (longest s)"; dashes for a
+    row without trust figures."""
     if "overconfident_runs" not in r:
         return "—", "—"
     cover = (
@@ -706,7 +718,13 @@ def _trust_cells(r: dict[str, Any]) -> tuple[str, str]:
         if r["coverage95"] is None
         else f"{100 * r['coverage95']:.1f} % ({100 * r['coverage95_min']:.1f} %)"
     )
-    return cover, f"{r['overconfident_runs']} ({r['overconfident_s_max']:.1f} s)"
+    over = f"{r['overconfident_runs']} ({r['overconfident_s_max']:.1f} s)"
+    if "overconfident_tracking_runs" in r:
+        over += (
+            f"; tracking: {r['overconfident_tracking_runs']} "
+            f"({r['overconfident_tracking_s_max']:.1f} s)"
+        )
+    return cover, over
 
 
 def plot(worlds: dict[int, dict[str, list[dict[str, Any]]]], out: Path) -> list[Path]:

@@ -202,7 +202,9 @@ def overconfident_steps(errors: FloatArray, spread: FloatArray) -> BoolArray:
     )
 
 
-def overconfident_s(errors: FloatArray, spread: FloatArray, t: FloatArray) -> float:
+def overconfident_s(
+    errors: FloatArray, spread: FloatArray, t: FloatArray, *, among: BoolArray | None = None
+) -> float:
     """Seconds of :func:`overconfident_steps`, each weighted by its :func:`step_durations`
     (until the next step; the last step lasts the median step).
 
@@ -211,6 +213,32 @@ def overconfident_s(errors: FloatArray, spread: FloatArray, t: FloatArray) -> fl
         spread: (T,) the reported mode's position spread, m (its ``position_std``, the
             sqrt of the largest eigenvalue of its 2×2 position covariance).
         t: (T,) step times, s, ascending.
+        among: (T,) bool, if given: count only these steps (e.g. those whose health
+            claimed ``tracking``: :func:`silently_overconfident_s`).
     """
     bad = overconfident_steps(errors, spread)
+    if among is not None:
+        if among.shape != bad.shape:
+            raise ValueError(f"overconfident_s: {bad.shape[0]} steps but a mask of {among.shape}")
+        bad = bad & among
     return float(step_durations(t)[bad].sum())
+
+
+def silently_overconfident_s(
+    errors: FloatArray, spread: FloatArray, t: FloatArray, health: Sequence[str]
+) -> float:
+    """:func:`overconfident_s` counted only over the steps whose health said ``tracking``:
+    wrong and sure with no flag raised -- the case a robot acting on the pose cannot
+    tell. (A step reported ``lost``, ``ambiguous`` or ``uncertain`` is over-confident by
+    its spread but says so by its health.)
+
+    Args:
+        health: (T,) each step's health value ("tracking", "uncertain", "ambiguous",
+            "lost").
+    """
+    if len(health) != errors.shape[0]:
+        raise ValueError(
+            f"silently_overconfident_s: {errors.shape[0]} steps but {len(health)} healths"
+        )
+    tracking = np.array([h == "tracking" for h in health], dtype=bool)
+    return overconfident_s(errors, spread, t, among=tracking)
