@@ -21,7 +21,7 @@ each particle of it the weight W_c / n_c.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -273,11 +273,7 @@ def comparison_sensor(sensor: RangeBearingSensor, config: ClusterConfig) -> Rang
     """``sensor`` blurred to the resolution at which hypotheses are compared: range sigma
     ``hypot(sigma_range, evidence_sigma_m)``, bearing sigma ``hypot(sigma_bearing,
     evidence_sigma_rad)``, the same floor."""
-    return replace(
-        sensor,
-        sigma_range=float(np.hypot(sensor.sigma_range, config.evidence_sigma_m)),
-        sigma_bearing=float(np.hypot(sensor.sigma_bearing, config.evidence_sigma_rad)),
-    )
+    return sensor.blurred(config.evidence_sigma_m, config.evidence_sigma_rad)
 
 
 def reweigh_clusters(

@@ -21,7 +21,7 @@ mixture over those rows, ``p(z | x) = (1/C) Σ_c p(z | x, l_c)`` (see
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -49,6 +49,17 @@ class RangeBearingSensor:
     sigma_bearing: float = float(np.deg2rad(1.0))
     outlier_prob: float = 0.05
     sigma_range_per_m: float = 0.0
+
+    def blurred(self, sigma_m: float, sigma_rad: float) -> RangeBearingSensor:
+        """This sensor seen at a coarser resolution: range sigma ``hypot(sigma_range,
+        sigma_m)``, bearing sigma ``hypot(sigma_bearing, sigma_rad)``, all else the same (a
+        likelihood that compares poses decimetres apart by more than which one happens to
+        sit millimetres closer)."""
+        return replace(
+            self,
+            sigma_range=float(np.hypot(self.sigma_range, sigma_m)),
+            sigma_bearing=float(np.hypot(self.sigma_bearing, sigma_rad)),
+        )
 
     def covariance(self) -> FloatArray:
         """Measurement noise covariance R of (r, b) at zero range, shape (2, 2) (the

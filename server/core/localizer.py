@@ -257,10 +257,11 @@ class Localizer(LocalizerState):
                     extra = extra + (ll[:m] - ll[m:].max())
                 return extra
 
+            sensor = cfg.sensor if cfg.reset_blur is None else cfg.sensor.blurred(*cfg.reset_blur)
             return sample_poses_from_readings(
                 lm_xy,
                 z,
-                cfg.sensor,
+                sensor,
                 n,
                 self.rng,
                 extra_log_weight=cues,

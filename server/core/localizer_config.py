@@ -59,6 +59,16 @@ class LocalizerConfig:
     :func:`sample_poses_from_readings`): a clutter reading that no pose inside the detected
     beacon's scope explains does not re-seed the cloud. Two or more readings are not
     checked: when they agree on a pose they overrule a (false) detection. 0 disables it."""
+    reset_blur: tuple[float, float] | None = None
+    """If set, ``(m, rad)``: sensor resetting weighs its candidate poses with the sensor
+    blurred by these sigmas (:meth:`~.landmark_model.RangeBearingSensor.blurred`) instead of
+    the sensor itself. With a sensor of millimetres the candidates' importance weights have
+    an effective sample size of about one, and the injected particles are copies of the one
+    candidate that happened to fall closest: one point of the ring that a single reading
+    allows, or one of two mirror poses that ambiguous readings allow equally. Blurred, the
+    injected set spans every pose the readings allow at that resolution, and the frames
+    that follow (tempered, see ``temper_ess_fraction``) choose among them. None: the
+    sensor's own sigmas (the published strategies)."""
     reset_after_frames: int = 1
     """Particles are injected (sensor resetting, augmented MCL) only once this many
     consecutive frames with readings were *surprising*: the best particle explains fewer
@@ -125,6 +135,7 @@ def config_for_strategy(
             respread_yields_to_landmarks=True,
             temper_ess_fraction=0.05,
             injection_min_support=0.05,
+            reset_blur=(0.1, float(np.deg2rad(2.0))),
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 
@@ -133,5 +144,10 @@ def with_clusters(
     config: LocalizerConfig, clusters: ClusterConfig | None = None
 ) -> LocalizerConfig:
     """``config`` holding several hypotheses (:mod:`.clusters`): the clusters report the
-    modes, so the single cloud's mode-seeking estimate is off."""
-    return replace(config, clusters=clusters or ClusterConfig(), mode_estimate=False)
+    modes, so the single cloud's mode-seeking estimate is off, and sensor resetting weighs
+    its candidates with the sensor itself (``reset_blur`` None: on the symmetric world of
+    ``tests/test_ambiguous_readings.py`` the blurred candidates left the truth's cluster
+    0.05, 1.0 and 0.16 of the weight on seeds 0-2, against 0.2-0.5 without)."""
+    return replace(
+        config, clusters=clusters or ClusterConfig(), mode_estimate=False, reset_blur=None
+    )
