@@ -88,9 +88,10 @@ def test_normalized_innovations_are_chi2_under_a_right_model() -> None:
     assert np.isinf(normalized_innovations(pose, np.zeros((3, 3)), pose[None, :2], z[:1], sensor))
 
 
-def arc_run(seed: int, *, floor: bool) -> tuple[np.ndarray, np.ndarray]:
+def arc_run(seed: int, *, floor: bool, diffuse: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """A robot driving at two landmarks 0.18 m apart, 6.5 m ahead, from a uniform start:
-    per step the error and the reported spread."""
+    per step the error and the reported spread. ``diffuse`` False: without full's stronger
+    tempering of a diffuse cloud (``temper_ess_fraction_diffuse``)."""
     lm = LandmarkMap(ids=np.array([14, 15]), xy=np.array([[6.5, 0.0], [6.5, 0.18]]))
     cfg = config_for_strategy("full", 1000)
     sigma = np.array([0.05, np.deg2rad(2.0)])
@@ -99,6 +100,8 @@ def arc_run(seed: int, *, floor: bool) -> tuple[np.ndarray, np.ndarray]:
     )
     if not floor:
         cfg = replace(cfg, floor=None)
+    if not diffuse:
+        cfg = replace(cfg, temper_ess_fraction_diffuse=None)
     rng, noise = np.random.default_rng(seed), np.random.default_rng(100 + seed)
     loc = Localizer(cfg, landmarks=lm, beacons=BeaconMap.empty(), room=(-4, -4, 4, 4), rng=rng)
     truth = np.zeros(3)
@@ -117,18 +120,37 @@ def arc_run(seed: int, *, floor: bool) -> tuple[np.ndarray, np.ndarray]:
     return err, std
 
 
-def test_the_arc_keeps_its_spread_in_the_reported_covariance() -> None:
-    # Without the floor the cloud collapses to 2-4 cm at a point of the arc, metres off
-    # on 3 of these 5 seeds (measured: 349 over-confident steps of 800, reported spread
-    # 0.04 m); with it, the reported spread stays near what the readings allow (0.13 m)
-    # and the over-confident steps are 143.
-    over = {True: 0, False: 0}
-    spread = {True: [], False: []}
+def _arc_figures(**kw: bool) -> tuple[int, float]:
+    """(over-confident steps, median over seeds of the median reported spread) of
+    :func:`arc_run` over seeds 0-4, after the first 20 steps."""
+    over, spread = 0, []
     for seed in range(5):
-        for floor in (True, False):
-            err, std = arc_run(seed, floor=floor)
-            over[floor] += int(((err[20:] > 1.0) & (err[20:] > 3.0 * std[20:])).sum())
-            spread[floor].append(float(np.median(std[20:])))
-    assert over[False] > 200
-    assert over[True] < 0.5 * over[False]
-    assert np.median(spread[True]) > 2.0 * np.median(spread[False])
+        err, std = arc_run(seed, **kw)
+        over += int(((err[20:] > 1.0) & (err[20:] > 3.0 * std[20:])).sum())
+        spread.append(float(np.median(std[20:])))
+    return over, float(np.median(spread))
+
+
+def test_the_floor_keeps_the_arcs_spread_in_the_reported_covariance() -> None:
+    # The floor's own effect (without full's tempering of diffuse clouds): without the
+    # floor the cloud collapses to 2-4 cm at a point of the arc, metres off on 3 of these 5
+    # seeds (measured: 349 over-confident steps of 800, reported spread 0.04 m); with it,
+    # the reported spread stays near what the readings allow (0.13 m) and the
+    # over-confident steps are 143.
+    over_off, spread_off = _arc_figures(floor=False, diffuse=False)
+    over_on, spread_on = _arc_figures(floor=True, diffuse=False)
+    assert over_off > 200
+    assert over_on < 0.5 * over_off
+    assert spread_on > 2.0 * spread_off
+
+
+def test_full_keeps_the_arcs_spread_in_the_reported_covariance() -> None:
+    # full as configured (the floor and the stronger tempering of a diffuse cloud):
+    # measured 200 over-confident steps of 800 (seeds 1 and 3, 91 and 109; the floor alone
+    # had 143, tempering alone 224) and a median reported spread of 0.54 m. The two
+    # together do worse here than the floor alone; on generated worlds they do far better
+    # (see the README).
+    over_before, spread_before = _arc_figures(floor=False, diffuse=False)
+    over, spread = _arc_figures(floor=True)
+    assert over < 0.65 * over_before
+    assert spread > 3.0 * spread_before

@@ -362,14 +362,33 @@ def _temper(work: list[_Work]) -> None:
         weights = np.exp(lw)
         ess = weights.sum(axis=1) ** 2 / np.vecdot(weights, weights)
         for r, w in enumerate(group):
-            frac = w.loc.config.temper_ess_fraction
+            cfg = w.loc.config
+            frac = cfg.temper_ess_fraction
             assert frac is not None and w.ll is not None
-            if finite[r] and not ess[r] >= frac * log_w.shape[1]:
+            n = log_w.shape[1]
+            diffuse = cfg.temper_ess_fraction_diffuse
+            if diffuse is not None and diffuse > frac and not ess[r] >= diffuse * n:
+                assert w.loc.poses is not None
+                if prior_position_spread(w.loc.poses, w.loc.log_w) > cfg.diffuse_spread_m:
+                    frac = diffuse
+            if finite[r] and not ess[r] >= frac * n:
                 w.ll = w.ll * tempering(w.loc.log_w, w.ll, frac)
     for w in work:
         assert w.ll is not None
         w.prior_log_w = w.loc.log_w
         w.log_w = w.loc.log_w + w.ll
+
+
+def prior_position_spread(poses: FloatArray, log_w: FloatArray) -> float:
+    """The position spread (m, major axis) of particles ``poses`` (N, 3) under normalized
+    log-weights ``log_w`` (N,): :func:`~.particles.position_spread` of their weighted 2×2
+    covariance, without the heading's circular mean (tempering needs only the width)."""
+    w = np.exp(log_w - log_w.max())
+    w = w / w.sum()
+    xy = poses[:, :2]
+    d = xy - w @ xy
+    c = (d * w[:, None]).T @ d
+    return float(np.sqrt(max(float(np.linalg.eigvalsh(c)[-1]), 0.0)))
 
 
 def _normalize(work: list[_Work]) -> None:

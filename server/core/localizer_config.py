@@ -86,6 +86,17 @@ class LocalizerConfig:
     sensor of centimetres on a cloud of metres (after a stretch without landmarks)
     otherwise collapses the cloud onto the few particles nearest the truth, offset and
     over-confident; the readings of the next steps finish the correction."""
+    temper_ess_fraction_diffuse: float | None = None
+    """If set (above ``temper_ess_fraction``), the ESS fraction that tempering keeps
+    instead on a step whose prior cloud is diffuse: its position spread (major axis) above
+    ``diffuse_spread_m``. A cloud of metres read by a sensor of millimetres needs more
+    steps to settle than a tracking cloud: kept at 5 % ESS, it coalesced onto one point of
+    the ring a single reading allows, or onto one of two mirror poses, within about a
+    second, and reported that point as certain; a tracking cloud tempered as much loses
+    precision (on worlds 5000-5099, 50 % on every step: median error 0.081 m against 0.069
+    m with 50 % only past 0.3 m of spread)."""
+    diffuse_spread_m: float = 0.3
+    """The prior spread (m) past which ``temper_ess_fraction_diffuse`` applies."""
     respread_yields_to_landmarks: bool = False
     """(b) does not fire on a step whose landmark readings the cloud explains."""
     kld: KldConfig | None = None
@@ -134,6 +145,7 @@ def config_for_strategy(
             respread_fraction=0.5,
             respread_yields_to_landmarks=True,
             temper_ess_fraction=0.05,
+            temper_ess_fraction_diffuse=0.5,
             injection_min_support=0.05,
             reset_blur=(0.1, float(np.deg2rad(2.0))),
         )
@@ -147,7 +159,14 @@ def with_clusters(
     modes, so the single cloud's mode-seeking estimate is off, and sensor resetting weighs
     its candidates with the sensor itself (``reset_blur`` None: on the symmetric world of
     ``tests/test_ambiguous_readings.py`` the blurred candidates left the truth's cluster
-    0.05, 1.0 and 0.16 of the weight on seeds 0-2, against 0.2-0.5 without)."""
+    0.05, 1.0 and 0.16 of the weight on seeds 0-2, against 0.2-0.5 without) and tempers
+    every step alike (``temper_ess_fraction_diffuse`` None: a belief of two modes metres
+    apart is "diffuse" on every step, and so tempered, its modes collapsed to one on seed
+    1 there)."""
     return replace(
-        config, clusters=clusters or ClusterConfig(), mode_estimate=False, reset_blur=None
+        config,
+        clusters=clusters or ClusterConfig(),
+        mode_estimate=False,
+        reset_blur=None,
+        temper_ess_fraction_diffuse=None,
     )
