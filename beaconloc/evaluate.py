@@ -271,6 +271,9 @@ class RunTrace:
     """T beliefs: the modes reported at each step, heaviest first."""
     informative: BoolArray | None = None
     """(T,) bool: the steps the filter was given a reading (:func:`readings_given`)."""
+    flagged: dict[str, int] = field(default_factory=dict)
+    """The first step at which each landmark (``"landmark:<id>"``) or beacon
+    (``"beacon:<id>"``) was called disagreeing (:mod:`server.core.agreement`)."""
 
 
 def readings_given(prepared: PreparedScenario, *, use_beacons: bool) -> BoolArray:
@@ -433,6 +436,7 @@ def run(
     step_ms = np.zeros(n)
     health: list[str] = []
     respread: list[int] = []
+    flagged: dict[str, int] = {}
     for k in range(n):
         u = sc.odometry[k] if k > 0 else None
         det = prepared.detections[k] if use_beacons else no_beacons
@@ -450,6 +454,11 @@ def run(
         health.append(res.health.value)
         if res.respread is not None:
             respread.append(k)
+        if res.agreement is not None:
+            for lid in res.agreement.disagreeing_landmarks:
+                flagged.setdefault(f"landmark:{lid}", k)
+            for bid in res.agreement.disagreeing_beacons:
+                flagged.setdefault(f"beacon:{bid}", k)
     return RunTrace(
         mean=mean,
         std=std,
@@ -462,6 +471,7 @@ def run(
         cov=cov,
         modes=modes,
         informative=readings_given(prepared, use_beacons=use_beacons),
+        flagged=flagged,
     )
 
 

@@ -199,6 +199,50 @@ def fault_times(meta: dict[str, Any]) -> list[int]:
     )
 
 
+def fault_items(meta: dict[str, Any]) -> list[str]:
+    """The map entries a scenario's recorded map fault made wrong, as ``"landmark:<id>"`` or
+    ``"beacon:<id>"`` (a missing landmark is not on the map, so not among them)."""
+    out = []
+    for f in meta.get("faults", []):
+        if f.get("kind") in ("map-swap", "map-moved"):
+            out += [f"landmark:{int(i)}" for i in f["landmarks"]]
+        elif f.get("kind") == "beacon-off":
+            out.append(f"beacon:{f['beacon']}")
+    return out
+
+
+def flag_figures(
+    prepared: Any, flagged: dict[str, int], items: list[str], *, dt: float
+) -> dict[str, Any]:
+    """How the run's agreement tallies named the map's wrong entries ``items``
+    (:func:`fault_items`): ``flag_s``, the seconds from the first reading of a wrong entry
+    to the first step one was called disagreeing (None if none was); ``flags_right`` the
+    wrong entries named, ``flags_wrong`` the entries named that were right."""
+    sc = prepared.scenario
+    first_read: dict[str, int] = {}
+    for item in items:
+        kind, key = item.split(":", 1)
+        if kind == "landmark":
+            hit = np.flatnonzero(sc.observations.landmark_id == int(key))
+            steps = sc.observations.step[hit]
+        else:
+            k = prepared.beacons.index(key)
+            steps = np.array(
+                [i for i, d in enumerate(prepared.detections) if k >= 0 and d.detected[k]]
+            )
+        if steps.size:
+            first_read[item] = int(steps.min())
+    named = {i: flagged[i] for i in items if i in flagged}
+    out: dict[str, Any] = {
+        "flags_right": len(named),
+        "flags_wrong": len([i for i in flagged if i not in items]),
+        "flag_s": None,
+    }
+    if named and first_read:
+        out["flag_s"] = float((min(named.values()) - min(first_read.values())) * dt)
+    return out
+
+
 def score(
     errors: np.ndarray,
     informative: np.ndarray,
@@ -270,6 +314,10 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps, spread=spread, bursts=bursts)
     out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall, fault=run.fault)
     out["unknown_landmark_readings"] = prepared.unknown_landmark_readings
+    if run.strategy != "ekf":
+        items = fault_items(scenario.meta)
+        out.update(flag_figures(prepared, trace.flagged, items, dt=scenario.dt))
+        out["fault_items"] = len(items)
     out.update({k: metrics[k] for k in ("coverage95", "overconfident_s")})
     out["errors"] = np.round(errors, 4).astype(np.float32).tolist() if not run.kidnap else None
     return out
@@ -569,6 +617,17 @@ def fault_summary(worlds: dict[int, dict[str, list[dict[str, Any]]]]) -> dict[st
                 burst_jumps=int(sum(r.get("burst_jumps", 0) for r in runs)),
                 burst_jump_max=max(jumps, default=None),
             )
+        if any(r.get("fault_items") for r in runs):
+            flag_s = [r.get("flag_s") for r in runs if r.get("fault_items")]
+            named = [t for t in flag_s if t is not None]
+            row.update(
+                flag_worlds=len(flag_s),
+                flag_named=len(named),
+                flag_within_60s=int(sum(t <= 60.0 for t in named)),
+                flag_s_median=float(np.median(named)) if named else None,
+                flag_s_max=max(named, default=None),
+            )
+        row["flags_wrong"] = int(sum(r.get("flags_wrong", 0) for r in runs))
         row.update(trust_row([worlds[w][key] for w in have]))
         out[key] = row
     return out
@@ -663,8 +722,9 @@ def fault_markdown(faults: dict[str, Any]) -> list[str]:
         "| fault | worlds | mean | clean | mean ÷ clean | world ratio: median, max | "
         f"worlds > {FAULT_TARGET} × clean | p95 | max | >1 m | false locks, confident | "
         "burst jumps past 1 m (bursts), max | unknown readings | coverage95 (worst world) | "
-        "over-confident > 1 s: runs (max) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "over-confident > 1 s: runs (max) | named in health: worlds (within 60 s), "
+        "median, max s | right entries named wrongly |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in FAULTS:
         r = faults.get(key)
@@ -691,9 +751,21 @@ def fault_markdown(faults: dict[str, Any]) -> list[str]:
             f"| {key} | {r['worlds']} | {r['mean']:.3f} m | {clean} | {ratio} | {worlds} | "
             f"{over} | {r['p95']:.3f} m | {r['max']:.2f} m | {100 * r['over_1']:.1f} % | "
             f"{r['false_locks']}, {r['confident_false_locks']} | {jumps} | "
-            f"{r['unknown_landmark_readings']} | " + "{} | {} |".format(*_trust_cells(r))
+            f"{r['unknown_landmark_readings']} | "
+            + "{} | {} |".format(*_trust_cells(r))
+            + f" {_flag_cell(r)} | {r.get('flags_wrong', 0)} |"
         )
     return lines
+
+
+def _flag_cell(r: dict[str, Any]) -> str:
+    """ "named of worlds (within 60 s), median, max s" of a fault row, or a dash."""
+    if not r.get("flag_worlds"):
+        return "—"
+    cell = f"{r['flag_named']} of {r['flag_worlds']} ({r['flag_within_60s']})"
+    if r["flag_s_median"] is not None:
+        cell += f", {r['flag_s_median']:.1f}, {r['flag_s_max']:.1f} s"
+    return cell
 
 
 def _trust_cells(r: dict[str, Any]) -> tuple[str, str]:

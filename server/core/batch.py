@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from . import agreement as agreement_
 from .batch_kernels import (
     ir_beacon_log_likelihood_batch,
     landmark_log_likelihood_batch,
@@ -119,6 +120,11 @@ class _Work:
     """The cluster of each particle after resampling (clustered beliefs only)."""
     n_clusters: int = 1
     modes: tuple[Mode, ...] = ()
+    held: tuple[IntArray, FloatArray] | None = None
+    """Rows (map rows (D,), z (D, 2)) of disagreeing landmarks, left out (:mod:`.agreement`)."""
+    raw_detections: BeaconReadings | None = None
+    """The detections before a disagreeing beacon's were masked (:mod:`.agreement`)."""
+    summary: agreement_.AgreementSummary | None = None
 
 
 def step_batch(
@@ -157,6 +163,7 @@ def step_batch(
     moving, existing = [], []
     for w in work:
         loc = w.loc
+        _mask_beacons(w)
         if w.detections.detected.any():
             k = loc._detected_beacon(w.detections, near=None)
             if k >= 0:
@@ -189,7 +196,11 @@ def step_batch(
         _plan_recovery(w)
     _resample(work)
     _estimate(work)
-    return [_finish(w) for w in work]
+    results = [_finish(w) for w in work]
+    return [
+        r if w.summary is None else replace(r, agreement=w.summary)
+        for r, w in zip(results, work, strict=True)
+    ]
 
 
 def _count(w: _Work) -> tuple[int]:
@@ -209,6 +220,10 @@ def _weigh_landmarks(work: list[_Work]) -> None:
         loc, rd = w.loc, w.readings
         assert loc.poses is not None
         keep = (rd.index >= 0) & np.isfinite(rd.z).all(axis=1)
+        if loc.agreement is not None and rd.reading is None:  # (ambiguous ones: no tallies)
+            out = keep & loc.agreement.discounted(loc.landmarks.ids[np.where(keep, rd.index, 0)])
+            if out.any():
+                w.held, keep = (rd.index[out], rd.z[out]), keep & ~out
         every = bool(keep.all())  # (the usual frame: no copies but of a non-C-ordered z)
         w.index = rd.index if every else rd.index[keep]
         w.z = np.ascontiguousarray(rd.z) if every else rd.z[keep]
@@ -253,7 +268,8 @@ def _weigh_beacons(work: list[_Work]) -> None:
     """The beacon likelihood ``w.beacon_ll`` (N,) of the robots whose strategy uses it:
     batched where the beacons near a robot's particles are IR discs, else per robot."""
     todo = [w for w in work if w.loc.config.beacon_likelihood and len(w.loc.beacons) > 0]
-    alone = []
+    alone = [w for w in todo if w.raw_detections is not None]  # (a disagreeing beacon: below)
+    todo = [w for w in todo if w.raw_detections is None]
     for group in _by_count(todo):
         if len(group) == 1:  # (the kernel's own setup costs more than it saves)
             alone.extend(group)
@@ -272,13 +288,13 @@ def _weigh_beacons(work: list[_Work]) -> None:
     for w in alone:
         assert w.loc.poses is not None
         cfg = w.loc.config
+        beacons, det = w.loc.beacons, w.detections
+        kept = None if w.loc.agreement is None else w.loc.agreement.beacon_keep(beacons)
+        if kept is not None:  # a disagreeing beacon is no evidence
+            beacons = kept[0]
+            det = BeaconReadings(detected=det.detected[kept[1]], rssi=det.rssi[kept[1]])
         w.beacon_ll = beacon_log_likelihood(
-            w.loc.poses[:, :2],
-            w.loc.beacons,
-            w.detections.detected,
-            w.detections.rssi,
-            ir=cfg.ir,
-            radio=cfg.radio,
+            w.loc.poses[:, :2], beacons, det.detected, det.rssi, ir=cfg.ir, radio=cfg.radio
         )
 
 
@@ -316,16 +332,15 @@ def _observe(w: _Work) -> None:
     loc, cfg = w.loc, w.loc.config
     poses, ll, z, lm_xy, reading = loc.poses, w.ll, w.z, w.lm_xy, w.reading
     assert poses is not None and ll is not None and z is not None and lm_xy is not None
+    gated, held_reset = 0, False
     if z.shape[0] > 0:
         n_readings = w.n_readings
-        fit = observation_fit(ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading)
-        w.fit = fit
-        loc._fit_ema = fit if loc._fit_ema is None else 0.7 * loc._fit_ema + 0.3 * fit
         explained = True
         if cfg.reset_after_frames > 1 or cfg.respread_yields_to_landmarks:
             tight = w.tight
             assert tight is not None
             either = tight
+            prior = None
             if not tight.all():  # the cloud's Gaussian may explain what its best particle does not
                 prior = estimate_weighted(poses, np.exp(loc.log_w), cos_sin=w.cos_sin)
                 either = tight.copy()
@@ -335,17 +350,117 @@ def _observe(w: _Work) -> None:
             # (with ambiguous readings a row is one hypothesis: count per reading)
             n_either = min(int(either.sum()), n_readings)
             explained = 2 * n_either >= n_readings
+            trusted = loc._trusted
             # trust is earned by a particle that explains the frame, not by a belief
             # so wide that it explains anything
             loc._trusted = loc._trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
             assert w.index is not None
-            persistent = loc._track_unexplained(w.index, either, reading)
+            ag = loc.agreement
+            min_landmarks = 1 if ag is None or not trusted else ag.config.reset_min_landmarks
+            persistent = loc._track_unexplained(w.index, either, reading, min_landmarks)
             explained = explained and not persistent
+            if ag is not None and reading is None:
+                ll, gated, held_reset = _agree(w, either, ll, prior, trusted=trusted)
+                held_reset = held_reset and not explained
+                z, n_readings = w.z, w.n_readings
+                assert z is not None
+        fit = observation_fit(ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading)
+        w.fit = fit
+        loc._fit_ema = fit if loc._fit_ema is None else 0.7 * loc._fit_ema + 0.3 * fit
         w.explained = explained
-        loc._surprise_streak = 0 if explained else loc._surprise_streak + 1
+        surprising = not explained and not held_reset
+        loc._surprise_streak = loc._surprise_streak + 1 if surprising else 0
+    if loc.agreement is not None:
+        w.summary = loc.agreement.summary(
+            discounted=0 if w.held is None else int(w.held[0].shape[0]),
+            gated=gated,
+            held_reset=held_reset,
+        )
     if w.beacon_ll is not None:
         ll = ll + w.beacon_ll
     w.ll = ll
+
+
+def _agree(
+    w: _Work, either: BoolArray, ll: FloatArray, prior: PoseEstimate | None, *, trusted: bool
+) -> tuple[FloatArray, int, bool]:
+    """Count the frame into the robot's agreement tallies (:mod:`.agreement`) and gate out
+    a single reading the frame's other landmarks contradict: the log-likelihood (N,)
+    without the gated rows (``w.index``, ``w.z``, ``w.lm_xy`` lose them too), how many were
+    gated, and whether the frame falls short of re-seeding a trusted cloud (fewer than
+    ``reset_min_landmarks`` distinct landmarks and no detected beacon disagree)."""
+    loc, cfg = w.loc, w.loc.config
+    ag, poses = loc.agreement, loc.poses
+    assert ag is not None and poses is not None
+    assert w.index is not None and w.z is not None and w.lm_xy is not None
+    acfg = ag.config
+    ids = loc.landmarks.ids[w.index]
+    seen = agreement_.witnesses(ids, either)
+    held_ok = None
+    if w.held is not None:  # disagreeing landmarks: still compared with the belief
+        rows, hz = w.held
+        best = poses[int(np.argmax(ll))]
+        held_ok = explained_by_pose_batch(
+            best[None], loc.landmarks.xy[rows][None], hz[None], [cfg.sensor]
+        )[0]
+        if not held_ok.all():
+            if prior is None:
+                prior = estimate_weighted(poses, np.exp(loc.log_w), cos_sin=w.cos_sin)
+            held_ok[~held_ok] = explained_by_gaussian(
+                prior.mean, prior.cov, loc.landmarks.xy[rows][~held_ok], hz[~held_ok], cfg.sensor
+            )
+    if trusted:
+        ag.observe_landmarks(ids, either, witnessed_by=seen)
+        if held_ok is not None:
+            n_ok = np.full(held_ok.shape[0], np.unique(ids[either]).shape[0])
+            ag.observe_landmarks(loc.landmarks.ids[w.held[0]], held_ok, witnessed_by=n_ok)  # type: ignore[index]
+    beacon_disagrees = False
+    det = w.raw_detections if w.raw_detections is not None else w.detections
+    if det.detected.any() and len(loc.beacons):
+        wts = np.exp(loc.log_w)
+        pinned = trusted and np.unique(ids[either]).shape[0] >= 2
+        for k in np.flatnonzero(det.detected & ~loc.beacons.is_radio).tolist():
+            ok = agreement_.beacon_agrees(
+                poses[:, :2], wts, loc.beacons.xy[k], float(loc.beacons.radius[k]), acfg
+            )
+            flagged = ag.is_disagreeing_beacon(loc.beacons.ids[k])
+            beacon_disagrees = beacon_disagrees or (ok is not True and not flagged)
+            if pinned and ok is not None:
+                ag.observe_beacon(loc.beacons.ids[k], ok)
+    n_bad = np.unique(ids[~either]).shape[0]
+    held_reset = trusted and n_bad < acfg.reset_min_landmarks and not beacon_disagrees
+    gate = ~either & (seen >= acfg.gate_witnesses) if acfg.gate_witnesses > 0 else None
+    if gate is None or not gate.any():
+        return ll, 0, held_reset
+    ll = ll - log_likelihood(
+        poses,
+        w.lm_xy[gate],
+        w.z[gate],
+        cfg.sensor,
+        cos_sin=w.cos_sin,
+    )
+    keep = ~gate
+    w.index, w.z, w.lm_xy = w.index[keep], w.z[keep], w.lm_xy[keep]
+    w.n_readings = int(keep.sum())
+    return ll, int(gate.sum()), held_reset
+
+
+def _mask_beacons(w: _Work) -> None:
+    """Hide the detections of beacons the robot's tallies call disagreeing (they seed,
+    re-spread and weigh nothing; :func:`_weigh_beacons` leaves their likelihood out)."""
+    ag = w.loc.agreement
+    if ag is None:
+        return
+    kept = ag.beacon_keep(w.loc.beacons)
+    if kept is None or not w.detections.detected[~kept[1]].any():
+        if kept is not None:
+            w.raw_detections = w.detections  # (the sub-map path of the likelihood)
+        return
+    w.raw_detections = w.detections
+    w.detections = BeaconReadings(
+        detected=w.detections.detected & kept[1],
+        rssi=np.where(kept[1], w.detections.rssi, np.nan),
+    )
 
 
 def _temper(work: list[_Work]) -> None:

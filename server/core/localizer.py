@@ -148,11 +148,16 @@ class Localizer(LocalizerState):
 
     # ------------------------------------------------------------------ parts
     def _track_unexplained(
-        self, index: IntArray, explained: BoolArray, reading: IntArray | None
+        self,
+        index: IntArray,
+        explained: BoolArray,
+        reading: IntArray | None,
+        min_landmarks: int = 1,
     ) -> bool:
         """Count, per landmark, the consecutive frames in which its reading went
-        unexplained; True if one has reached ``reset_after_frames`` (a landmark the cloud
-        keeps failing to explain is evidence, where one clutter reading is not).
+        unexplained; True if ``min_landmarks`` of them have reached ``reset_after_frames``
+        (a landmark the cloud keeps failing to explain is evidence, where one clutter
+        reading is not; with :mod:`.agreement`, evidence about that landmark first).
 
         With ambiguous readings a reading counts as explained if any of its hypotheses is,
         under the key of its first row."""
@@ -173,7 +178,8 @@ class Localizer(LocalizerState):
             if not good:
                 fresh[key] = streaks.get(key, 0) + 1
         self._unexplained = fresh
-        return any(v >= self.config.reset_after_frames for v in fresh.values())
+        due = sum(v >= self.config.reset_after_frames for v in fresh.values())
+        return due >= max(min_landmarks, 1)
 
     def _contradicts(self, k: int, n_inject: int) -> bool:
         """Whether the cloud contradicts beacon k's detection enough to re-spread."""

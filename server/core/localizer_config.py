@@ -9,6 +9,7 @@ from typing import Literal
 
 import numpy as np
 
+from .agreement import AgreementConfig
 from .beacon_model import IrBeaconModel, RadioBeaconModel
 from .clusters import ClusterConfig
 from .health import HealthConfig
@@ -90,6 +91,12 @@ class LocalizerConfig:
     """If set, an EKF's covariance run on the same evidence is a floor under the cloud's
     (:mod:`.info_floor`): where the cloud has collapsed past it, the deficit is added to
     the reported covariance and as jitter to the particles. None: the cloud alone."""
+    agreement: AgreementConfig | None = None
+    """If set, the readings' agreement with the belief is kept per landmark and per beacon
+    (:mod:`.agreement`): a landmark or beacon that persistently disagrees is left out, a
+    single reading the frame's other landmarks contradict is gated out, and a trusted
+    cloud is re-seeded only when several landmarks or a beacon disagree with it. None: every
+    reading counts as it comes (the published ``paper`` and ``none``)."""
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
     health: HealthConfig = field(default_factory=HealthConfig)
@@ -125,6 +132,7 @@ def config_for_strategy(
             respread_yields_to_landmarks=True,
             temper_ess_fraction=0.05,
             injection_min_support=0.05,
+            agreement=AgreementConfig(),
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .agreement import AgreementSummary
 from .health import Health
 from .modes import Mode
 from .particles import PoseEstimate
@@ -75,3 +76,7 @@ class StepResult:
     first (``estimate`` is its mean, with a covariance that covers them all; it is the
     heaviest unless the mode reported last is still at least half as heavy), then the
     others heaviest first."""
+    agreement: AgreementSummary | None = None
+    """What the step learnt about the data (:mod:`.agreement`): the landmarks and beacons
+    whose readings disagree with the belief, and the readings left out; None where the
+    strategy keeps no tallies."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .agreement import AgreementState
 from .localizer_config import LocalizerConfig
 from .localizer_io import BeaconReadings
 from .maps import BeaconMap, LandmarkMap
@@ -63,6 +64,9 @@ class LocalizerState:
         (:mod:`.info_floor`); None until the first step after a seed."""
         self._floor_seed: FloatArray = np.zeros((3, 3))
         """The information (3, 3) the cloud was seeded with (its covariance, inverted)."""
+        self.agreement = None if config.agreement is None else AgreementState(config.agreement)
+        """The tallies of the readings' agreement with the belief (:mod:`.agreement`): they
+        are about the data, so a reset keeps them; a map edit drops those of what moved."""
         self._check_maps()
 
     # ------------------------------------------------------------------ seeding
@@ -203,6 +207,13 @@ class LocalizerState:
         room: Room | None = None,
     ) -> None:
         """Swap the map under a running filter (a beacon registered, a map edited)."""
+        if self.agreement is not None:
+            self.agreement.forget(
+                self.landmarks if landmarks is None else landmarks,
+                None if landmarks is None else self.landmarks,
+                self.beacons if beacons is None else beacons,
+                None if beacons is None else self.beacons,
+            )
         if landmarks is not None:
             self.landmarks = landmarks
         if beacons is not None:

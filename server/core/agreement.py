@@ -1,0 +1,288 @@
+"""Agreement of the data with the belief, per landmark and per beacon: evidence about the
+map and the sensor, not about the pose.
+
+A reading that the belief does not explain says one of two things: the pose is wrong, or
+the reading is (a misread id, a landmark or beacon that is not where the map says). The
+readings beside it in the same frame tell which. When other landmarks of the frame agree
+with the belief, a reading that disagrees is evidence against *its* landmark; when it is
+the frame's only reading, it is evidence of nothing. :class:`AgreementState` keeps, per
+landmark id and per beacon id, the *witnessed* readings (those taken while at least
+``min_witnesses`` other landmarks of the frame agreed, and the cloud was trusted), how
+many of them disagreed, and a decaying share of disagreement (a running mean over the
+first ``window`` witnessed readings, then an exponential average with that memory). A
+landmark or beacon whose share reaches ``flag_share`` over at least ``min_evidence``
+witnessed readings is *disagreeing*: its readings are left out of the likelihood, of the
+surprise count and of sensor resetting until its share falls back under ``clear_share``
+(its readings are still compared with the belief, so a landmark wrongly flagged, or
+fixed, agrees again).
+
+Two more rules (in :mod:`.batch`, with this module's figures): a single reading that no
+pose of the belief explains while ``gate_witnesses`` other landmarks of the frame do is
+left out of that frame's likelihood (a χ² gate, as the EKF has); and a cloud that was
+tracking is re-seeded (sensor resetting, injection) only on frames in which at least
+``reset_min_landmarks`` distinct landmarks disagree with it, or a detected beacon does:
+one landmark's readings alone never re-seed it.
+
+A detection of an IR beacon agrees when the cloud (before the frame's readings) holds at
+least ``beacon_inside`` of its weight inside the beacon's scope, and disagrees when it
+does not but holds that much within ``beacon_near_m`` of the scope (a registration a metre
+or two off); farther away it is a false detection and counts as neither. It is witnessed
+when at least two landmarks of the frame agree with the cloud (they pin the pose down).
+Non-detections are not counted (an IR beacon misses up to 15 % of the time), nor are radio
+beacons (an RSSI threshold under 3 dB of noise detects far past the nominal scope).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from .maps import BeaconMap, LandmarkMap
+from .types import BoolArray, FloatArray, IntArray
+
+MAX_ENTRIES = 32
+"""At most this many tallies in one step's :class:`AgreementSummary`."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class AgreementConfig:
+    """The tunables of :class:`AgreementState` (see the module docstring)."""
+
+    window: int = 20
+    """Memory of the decaying share, in witnessed readings."""
+    min_evidence: int = 5
+    """Witnessed readings of a landmark or beacon before it can be called disagreeing."""
+    flag_share: float = 0.6
+    clear_share: float = 0.3
+    min_witnesses: int = 1
+    """Other landmarks of the frame that must agree for a reading to be witnessed."""
+    gate_witnesses: int = 2
+    """A single unexplained reading is gated out of its frame's likelihood when at least
+    this many other landmarks of the frame agree (0: no gate)."""
+    reset_min_landmarks: int = 2
+    """Distinct landmarks that must disagree with a trusted cloud in a frame (unless a
+    detected beacon does) for the frame to count toward re-seeding it."""
+    beacon_inside: float = 0.05
+    """A detection agrees when the cloud holds at least this weight inside the scope."""
+    beacon_near_m: float = 2.0
+    """A detection disagrees only when the cloud is within this distance (m) of the scope's
+    edge (a registration off by a metre or two); a detection farther away is a false
+    detection, counted as neither."""
+    beacon_min_evidence: int = 10
+    """Witnessed detections before a beacon can be called disagreeing."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class AgreementEntry:
+    """One landmark's or beacon's tally after a step."""
+
+    kind: Literal["landmark", "beacon"]
+    id: int | str
+    """The landmark's id (int) or the beacon's (str)."""
+    readings: int
+    """Witnessed readings so far."""
+    disagreed: int
+    """Of those, how many the belief did not explain."""
+    share: float
+    """The decaying share of disagreeing readings, in [0, 1]."""
+    disagreeing: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class AgreementSummary:
+    """What one step learnt about the data (bounded: at most :data:`MAX_ENTRIES` each)."""
+
+    entries: tuple[AgreementEntry, ...] = ()
+    """The tallies this step changed (landmarks, then beacons)."""
+    disagreeing_landmarks: tuple[int, ...] = ()
+    """Every landmark id called disagreeing after this step."""
+    disagreeing_beacons: tuple[str, ...] = ()
+    discounted: int = 0
+    """Readings of disagreeing landmarks left out this step."""
+    gated: int = 0
+    """Single readings gated out of this step's likelihood."""
+    held_reset: bool = False
+    """The cloud did not explain the frame, but too few landmarks (and no beacon)
+    disagreed for it to count toward re-seeding."""
+
+
+@dataclass
+class _Tally:
+    readings: int = 0
+    disagreed: int = 0
+    share: float = 0.0
+    disagreeing: bool = False
+
+    def add(self, disagrees: bool, cfg: AgreementConfig, min_evidence: int) -> None:
+        self.readings += 1
+        self.disagreed += int(disagrees)
+        alpha = 1.0 / min(self.readings, cfg.window)
+        self.share += alpha * (float(disagrees) - self.share)
+        if self.disagreeing:
+            self.disagreeing = self.share > cfg.clear_share
+        else:
+            self.disagreeing = self.readings >= min_evidence and self.share >= cfg.flag_share
+
+
+@dataclass
+class AgreementState:
+    """One robot's tallies of its map's landmarks and beacons (mutable; see the module
+    docstring). Keyed by id, so a map edit keeps the tallies of unchanged entries."""
+
+    config: AgreementConfig
+    landmarks: dict[int, _Tally] = field(default_factory=dict)
+    beacons: dict[str, _Tally] = field(default_factory=dict)
+    _flagged_ids: frozenset[int] = frozenset()
+    _flagged_beacons: frozenset[str] = frozenset()
+    _changed: dict[tuple[str, int | str], None] = field(default_factory=dict)
+    _sub_maps: tuple[BeaconMap, BeaconMap, BoolArray] | None = None
+
+    # ------------------------------------------------------------------ queries
+    def discounted(self, ids: IntArray) -> BoolArray:
+        """(K,) bool: which of the landmark ids (K,) are disagreeing (their readings are
+        left out)."""
+        if not self._flagged_ids:
+            return np.zeros(ids.shape[0], dtype=bool)
+        return np.isin(ids, np.fromiter(self._flagged_ids, dtype=np.int64))
+
+    def is_disagreeing_beacon(self, beacon_id: str) -> bool:
+        return beacon_id in self._flagged_beacons
+
+    def beacon_keep(self, beacons: BeaconMap) -> tuple[BeaconMap, BoolArray] | None:
+        """The beacon map without the disagreeing beacons and the (B,) mask of the rows
+        kept, or None when none is disagreeing (cached per map)."""
+        if not self._flagged_beacons:
+            return None
+        cached = self._sub_maps
+        if cached is not None and cached[0] is beacons:
+            return cached[1], cached[2]
+        keep = np.array([b not in self._flagged_beacons for b in beacons.ids], dtype=bool)
+        rows = np.flatnonzero(keep)
+        assert beacons.radio_params is not None
+        sub = BeaconMap(
+            tuple(beacons.ids[k] for k in rows),
+            beacons.xy[rows],
+            beacons.radius[rows],
+            beacons.is_radio[rows],
+            beacons.radio_params[rows],
+        )
+        self._sub_maps = (beacons, sub, keep)
+        return sub, keep
+
+    # ------------------------------------------------------------------ updates
+    def observe_landmarks(
+        self, ids: IntArray, agrees: BoolArray, *, witnessed_by: IntArray
+    ) -> None:
+        """Count one frame's readings: ``ids`` (K,) landmark ids, ``agrees`` (K,) whether
+        the belief explains each, ``witnessed_by`` (K,) how many *other* landmarks of the
+        frame agree. Only readings with at least ``min_witnesses`` witnesses count."""
+        cfg = self.config
+        for lid, ok, n in zip(ids.tolist(), agrees.tolist(), witnessed_by.tolist(), strict=True):
+            if n < cfg.min_witnesses:
+                continue
+            tally = self.landmarks.get(lid)
+            if tally is None:
+                tally = self.landmarks[lid] = _Tally()
+            tally.add(not ok, cfg, cfg.min_evidence)
+            self._changed[("landmark", lid)] = None
+        self._flagged_ids = frozenset(k for k, t in self.landmarks.items() if t.disagreeing)
+
+    def observe_beacon(self, beacon_id: str, agrees: bool) -> None:
+        """Count one witnessed detection of a beacon."""
+        tally = self.beacons.get(beacon_id)
+        if tally is None:
+            tally = self.beacons[beacon_id] = _Tally()
+        was = tally.disagreeing
+        tally.add(not agrees, self.config, self.config.beacon_min_evidence)
+        self._changed[("beacon", beacon_id)] = None
+        if tally.disagreeing != was:
+            self._flagged_beacons = frozenset(k for k, t in self.beacons.items() if t.disagreeing)
+            self._sub_maps = None
+
+    def forget(
+        self,
+        landmarks: LandmarkMap,
+        old: LandmarkMap | None,
+        beacons: BeaconMap,
+        old_beacons: BeaconMap | None,
+    ) -> None:
+        """A map edit: drop the tallies of landmarks and beacons that moved, appeared or
+        went (the operator fixed them, or the map is another one)."""
+        if old is not None:
+            before = {
+                int(i): tuple(xy) for i, xy in zip(old.ids.tolist(), old.xy.tolist(), strict=True)
+            }
+            now = {
+                int(i): tuple(xy)
+                for i, xy in zip(landmarks.ids.tolist(), landmarks.xy.tolist(), strict=True)
+            }
+            for lid in list(self.landmarks):
+                if before.get(lid) != now.get(lid):
+                    del self.landmarks[lid]
+            self._flagged_ids = frozenset(k for k, t in self.landmarks.items() if t.disagreeing)
+        if old_beacons is not None:
+
+            def where(b: BeaconMap) -> dict[str, tuple[float, ...]]:
+                return {bid: (*b.xy[k].tolist(), float(b.radius[k])) for k, bid in enumerate(b.ids)}
+
+            before_b, now_b = where(old_beacons), where(beacons)
+            for bid in list(self.beacons):
+                if before_b.get(bid) != now_b.get(bid):
+                    del self.beacons[bid]
+            self._flagged_beacons = frozenset(k for k, t in self.beacons.items() if t.disagreeing)
+            self._sub_maps = None
+
+    def summary(self, *, discounted: int, gated: int, held_reset: bool) -> AgreementSummary:
+        """The step's :class:`AgreementSummary`; the changed tallies start over."""
+        entries = []
+        for kind, key in list(self._changed)[:MAX_ENTRIES]:
+            t = self.landmarks[key] if kind == "landmark" else self.beacons[key]  # type: ignore[index]
+            entries.append(
+                AgreementEntry(
+                    kind=kind,  # type: ignore[arg-type]
+                    id=key,
+                    readings=t.readings,
+                    disagreed=t.disagreed,
+                    share=t.share,
+                    disagreeing=t.disagreeing,
+                )
+            )
+        self._changed = {}
+        return AgreementSummary(
+            entries=tuple(entries),
+            disagreeing_landmarks=tuple(sorted(self._flagged_ids))[:MAX_ENTRIES],
+            disagreeing_beacons=tuple(sorted(self._flagged_beacons))[:MAX_ENTRIES],
+            discounted=discounted,
+            gated=gated,
+            held_reset=held_reset,
+        )
+
+
+def witnesses(ids: IntArray, agrees: BoolArray) -> IntArray:
+    """(K,) for each reading, how many *other* distinct landmarks among ``ids`` (K,) have
+    a reading that agrees (``agrees`` (K,))."""
+    agreeing = np.unique(ids[agrees])
+    total = agreeing.shape[0]
+    own = np.isin(ids, agreeing)
+    return np.asarray(total - own.astype(np.int64))
+
+
+def beacon_agrees(
+    positions: FloatArray,
+    weights: FloatArray,
+    center: FloatArray,
+    radius: float,
+    config: AgreementConfig,
+) -> bool | None:
+    """Whether a cloud (``positions`` (N, 2), normalized ``weights`` (N,)) agrees with a
+    detection of the IR beacon at ``center`` (2,) of scope ``radius`` (m): True when it
+    holds at least ``beacon_inside`` of its weight in the scope, False when it does not
+    but holds that much within ``beacon_near_m`` of it, None (no evidence: a false
+    detection) when it is farther."""
+    d2 = ((positions - center) ** 2).sum(axis=1)
+    if float(weights[d2 <= radius * radius].sum()) >= config.beacon_inside:
+        return True
+    near = radius + config.beacon_near_m
+    return False if float(weights[d2 <= near * near].sum()) >= config.beacon_inside else None
