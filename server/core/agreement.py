@@ -52,7 +52,7 @@ class AgreementConfig:
 
     window: int = 20
     """Memory of the decaying share, in witnessed readings."""
-    min_evidence: int = 5
+    min_evidence: int = 10
     """Witnessed readings of a landmark or beacon before it can be called disagreeing."""
     flag_share: float = 0.6
     clear_share: float = 0.3
