@@ -5,14 +5,18 @@ in the map's world frame."""
 from __future__ import annotations
 
 import base64
+import time
+from datetime import UTC, datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
 from server.api import schemas as s
 from server.api.deps import Service, run_sync
+from server.api.fleet import Fleet
 from server.api.http import StrictJSONRoute
 from server.service.catalogue import MapCatalogue
+from server.service.fleet import robots_on
 from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
 
 
@@ -140,6 +144,54 @@ async def read_map(map_id: str, svc: Service) -> s.MapPublic:
         summary = _map_summary(maps, maps.get_map(map_id))
         lms = [_landmark_public(lm) for lm in maps.landmarks(map_id)]
         return s.MapPublic(**summary.model_dump(), landmarks=lms)
+
+    return await run_sync(work)
+
+
+def _iso(t: float) -> str:
+    return datetime.fromtimestamp(t, UTC).isoformat(timespec="seconds")
+
+
+@maps.get("/{map_id}/health", response_model=s.MapHealth)
+async def read_map_health(map_id: str, svc: Service, fleet: Fleet) -> s.MapHealth:
+    """Which landmarks and beacons of the map the readings disagree with (a map error or a
+    misread id), merged over the robots this instance localizes on it. Robots that other
+    instances own are named, not gathered (``partial``)."""
+
+    def work() -> s.MapHealth:
+        entries, robots = svc.map_health(map_id)  # 404 for an unknown map
+        others = robots_on(fleet, map_id)
+        instances = sorted(
+            {rep.shard for r in others if (rep := fleet.report(r)) is not None and rep.shard}
+        )
+        items = [
+            s.MapHealthEntry(
+                kind=e.kind,  # type: ignore[arg-type]
+                id=e.id,
+                readings=e.readings,
+                disagreed=e.disagreed,
+                disagreeing_share=e.share,
+                disagreeing=e.disagreeing,
+                since=_iso(e.first_s),
+                disagreeing_since=None
+                if e.disagreeing_since_s is None
+                else _iso(e.disagreeing_since_s),
+                robots=list(e.robots),
+                disagreeing_robots=list(e.disagreeing_robots),
+                message=e.message,
+            )
+            for e in entries
+        ]
+        return s.MapHealth(
+            map_id=map_id,
+            server_time=_iso(time.time()),
+            disagreeing=sum(e.disagreeing for e in entries),
+            items=items,
+            robots=robots,
+            partial=bool(others),
+            other_robots=others,
+            instances=instances,
+        )
 
     return await run_sync(work)
 

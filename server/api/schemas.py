@@ -206,6 +206,47 @@ FiniteOut = Annotated[float, Field(allow_inf_nan=False)]
 """A finite number in a response (no range cap: outputs are not inputs)."""
 
 
+class MapHealthEntry(BaseModel):
+    """How the readings of one landmark or beacon agree with the robots' beliefs."""
+
+    kind: Literal["landmark", "beacon"]
+    id: str
+    readings: int
+    """Readings counted: taken while other landmarks of the same frame agreed with the
+    belief (so that a disagreement says something about this entry, not the pose)."""
+    disagreed: int
+    disagreeing_share: FiniteOut
+    """``disagreed / readings``, since ``since``."""
+    disagreeing: bool
+    """A robot's filter calls it disagreeing and leaves its readings out."""
+    since: str
+    """ISO 8601 (UTC, server clock): the first reading counted."""
+    disagreeing_since: str | None
+    """ISO 8601 (UTC): when it was called disagreeing (null while it agrees)."""
+    robots: list[str]
+    disagreeing_robots: list[str]
+    message: str
+
+
+class MapHealth(BaseModel):
+    """A map's health: its landmarks and beacons that the readings disagree with first."""
+
+    map_id: str
+    server_time: str
+    """ISO 8601 (UTC): when this answer was made."""
+    disagreeing: int
+    """How many entries are disagreeing."""
+    items: list[MapHealthEntry]
+    robots: list[str]
+    """The robots whose tallies are merged (those this instance localizes on the map)."""
+    partial: bool
+    """True when other instances of the cluster localize robots on this map: their
+    tallies are not in this answer (``other_robots``, ``instances``)."""
+    other_robots: list[str]
+    instances: list[str]
+    """The other instances that own ``other_robots``."""
+
+
 PoseHealth = Literal["tracking", "uncertain", "ambiguous", "lost"]
 """A pose's health: ``ambiguous`` while more than one of its modes weighs at least 0.1."""
 Cov3 = Annotated[

@@ -30,6 +30,7 @@ from server.service import handover
 from server.service.catalogue import MapCatalogue, StoredProblem
 from server.service.config import ServiceConfig
 from server.service.ingest import Ingest
+from server.service.map_health import EntryHealth, map_health
 from server.service.mapping import ExistingLandmarks, MappingSessions, MappingStatus
 from server.service.maps import MapModel
 from server.service.metrics import ServiceMetrics, sum_counters
@@ -398,6 +399,23 @@ class LocalizationService:
         return [p for p in points if p[0] >= since]
 
     # ------------------------------------------------------------------ maps
+    def map_health(self, map_id: str) -> tuple[list[EntryHealth], list[str]]:
+        """How the readings of the robots this instance localizes on ``map_id`` agree with
+        their beliefs, per landmark and beacon (:mod:`.map_health`; ``NotFound`` if the
+        map is not stored). A cheap read; never waits for a worker.
+
+        Returns:
+            ``(entries, robots)``: the tallied landmarks and beacons, the disagreeing ones
+            first, and the robots whose tallies they merge, sorted.
+        """
+        self.catalogue.get_map(map_id)
+        sessions = {
+            s.robot_id: s.agreement
+            for s in self.registry.sessions()
+            if s.unbound is None and s.map.map_id == map_id
+        }
+        return map_health(sessions), sorted(sessions)
+
     def map_model(self, map_id: str) -> MapModel:
         """The filters' model of a stored map (:meth:`MapCatalogue.map_model`)."""
         return self.catalogue.map_model(map_id)

@@ -57,6 +57,7 @@ from server.protocol.messages import (
     visual_arrays,
 )
 from server.protocol.topics import topic_of
+from server.service.map_health import AgreementRecord, Key, record_step
 from server.service.maps import MapModel
 from server.service.ordering import RobotClock, SeqTracker
 
@@ -234,6 +235,9 @@ class RobotSession:
         """Whether the running mapping session's target map existed when it started."""
         self.unbound: str | None = None
         """Why this session has no map (its map was deleted), or None while it has one."""
+        self.agreement: dict[Key, AgreementRecord] = {}
+        """This robot's tallies of its map's landmarks and beacons (:mod:`.map_health`),
+        replaced, never resized, while another thread may read them."""
         self.batch: WorkerBatch | None = None
         """The worker's batch this session's frames are stepped in (None: each frame is
         stepped as soon as it is ready)."""
@@ -516,6 +520,8 @@ class RobotSession:
             modes=snapshot_modes(result),
         )
         self.latest = snap
+        if result.agreement is not None:
+            self.agreement = record_step(self.agreement, result.agreement, now)
         self.trajectory.append((t, float(est.mean[0]), float(est.mean[1]), float(est.mean[2])))
         # Counted once the pose is out, so that whoever sees the count sees the pose too.
         self.counters.applied_frames += 1
@@ -536,6 +542,7 @@ class RobotSession:
             landmarks=map_model.landmarks, beacons=map_model.beacons, room=map_model.room
         )
         if not same_map:
+            self.agreement = {}
             self.localizer.relocalize(None)
 
     def unbind(self, reason: str) -> None:
@@ -547,4 +554,5 @@ class RobotSession:
         self.mapper = None
         self.mapping_map_id = None
         self._frames.clear()
+        self.agreement = {}
         self.localizer.relocalize(None)
