@@ -329,3 +329,92 @@ def test_a_pose_carries_its_modes_and_may_be_ambiguous(client: TestClient) -> No
     schema = client.get("/openapi.json").json()["components"]["schemas"]
     assert "ambiguous" in schema["PosePublic"]["properties"]["health"]["enum"]
     assert set(schema["ModePublic"]["properties"]) == {"x", "y", "theta", "covariance", "weight"}
+
+
+def feed_map_error(
+    client: TestClient, robot_id: str, steps: int, world: list[tuple[float, float]]
+) -> None:
+    """:func:`feed`'s stationary robot, its readings taken in ``world`` (the true landmark
+    positions), whatever the map says."""
+    svc: LocalizationService = client.app.state.service  # type: ignore[attr-defined]
+    truth = np.array([1.0, 1.0, 0.2])
+    lms = np.array(world)
+    for k in range(steps):
+        t = 100.0 + 0.1 * k
+        svc.ingest(
+            robot_id,
+            "odom",
+            encode(Odometry(robot_id=robot_id, seq=k, t=t, dx=0.0, dy=0.0, dtheta=0.0)),
+        )
+        d = lms - truth[:2]
+        msg = LandmarkObservations(
+            robot_id=robot_id,
+            seq=k,
+            t=t,
+            ids=i64(range(len(world))),
+            ranges=f64(np.hypot(d[:, 0], d[:, 1])),
+            bearings=f64(np.arctan2(d[:, 1], d[:, 0]) - truth[2]),
+        )
+        svc.ingest(robot_id, "landmarks", encode(msg))
+        svc.ingest(
+            robot_id,
+            "beacons",
+            encode(BeaconObservations(robot_id=robot_id, seq=k, t=t, ids=[], rssi=b"")),
+        )
+
+    def caught_up() -> bool:
+        r = client.get(f"{API}/robots/{robot_id}/pose")
+        return r.status_code == 200 and abs(r.json()["t"] - (100.0 + 0.1 * (steps - 1))) < 1e-9
+
+    wait_for(caught_up, what="the pose of the last step")
+
+
+def test_map_health_names_the_landmark_the_readings_disagree_with(client: TestClient) -> None:
+    assert client.get(f"{API}/maps/nope/health").status_code == 404
+    world = [(3.0, 1.0), (5.0, -2.0), (8.0, 4.0), (2.0, 6.0), (6.0, 1.5)]
+    wrong = list(world)
+    wrong[3] = (3.5, 6.0)  # landmark 3 is 1.5 m off on the map
+    r = client.post(
+        f"{API}/maps",
+        json={
+            "id": "lab",
+            "name": "Lab",
+            "room": [0, -3, 10, 8],
+            "landmarks": [{"id": i, "x": x, "y": y} for i, (x, y) in enumerate(wrong)],
+        },
+    )
+    assert r.status_code == 201, r.text
+    empty = client.get(f"{API}/maps/lab/health").json()
+    assert empty["items"] == [] and empty["disagreeing"] == 0 and not empty["partial"]
+    feed_map_error(client, "r1", 60, world)
+    health = client.get(f"{API}/maps/lab/health").json()
+    assert health["map_id"] == "lab" and health["robots"] == ["r1"]
+    assert health["disagreeing"] == 1 and not health["partial"] and health["instances"] == []
+    first = health["items"][0]
+    assert (first["kind"], first["id"], first["disagreeing"]) == ("landmark", "3", True)
+    assert first["readings"] >= 10 and first["disagreeing_share"] > 0.9
+    assert first["robots"] == ["r1"] and first["disagreeing_robots"] == ["r1"]
+    assert first["message"].startswith(
+        "landmark 3 disagrees with 100 % of the readings of it since "
+    )
+    assert first["since"].endswith("+00:00") and first["disagreeing_since"] is not None
+    assert all(not e["disagreeing"] for e in health["items"][1:])
+
+
+def test_map_health_is_a_read_guarded_like_the_others(tmp_path: Path) -> None:
+    store = SqliteStore(tmp_path / "reads.sqlite")
+    service = LocalizationService(store, ServiceConfig(n_particles=100, seed=0))
+    service.start()
+    app = create_app(service, api_token="s3cret-token", protect_reads=True)
+    auth = {"Authorization": "Bearer s3cret-token"}
+    with TestClient(app) as c:
+        assert c.post(f"{API}/maps", json={"id": "lab"}, headers=auth).status_code == 201
+        assert c.get(f"{API}/maps/lab/health").status_code == 401
+        assert (
+            c.get(f"{API}/maps/lab/health", headers={"Authorization": "Bearer x"}).status_code
+            == 403
+        )
+        assert c.get(f"{API}/maps/lab/health", headers=auth).status_code == 200
+        assert c.get(f"{API}/maps/nope/health", headers=auth).status_code == 404
+    service.stop()
+    store.close()
