@@ -399,6 +399,11 @@ def test_map_health_names_the_landmark_the_readings_disagree_with(client: TestCl
     )
     assert first["since"].endswith("+00:00") and first["disagreeing_since"] is not None
     assert all(not e["disagreeing"] for e in health["items"][1:])
+    # the operator fixes the map: landmark 3's tallies start over
+    body = {"landmarks": [{"id": i, "x": x, "y": y} for i, (x, y) in enumerate(world)]}
+    assert client.put(f"{API}/maps/lab/landmarks", json=body).status_code == 200
+    health = client.get(f"{API}/maps/lab/health").json()
+    assert health["disagreeing"] == 0 and all(e["id"] != "3" for e in health["items"])
 
 
 def test_map_health_is_a_read_guarded_like_the_others(tmp_path: Path) -> None:

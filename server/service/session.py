@@ -544,6 +544,12 @@ class RobotSession:
         if not same_map:
             self.agreement = {}
             self.localizer.relocalize(None)
+        elif (ag := self.localizer.agreement) is not None:  # (what moved starts over)
+            self.agreement = {
+                k: v
+                for k, v in self.agreement.items()
+                if (int(k[1]) in ag.landmarks if k[0] == "landmark" else k[1] in ag.beacons)
+            }
 
     def unbind(self, reason: str) -> None:
         """The session's map is gone: drop its estimate, its pending frames and any mapping
