@@ -153,10 +153,16 @@ def _iso(t: float) -> str:
 
 
 @maps.get("/{map_id}/health", response_model=s.MapHealth)
-async def read_map_health(map_id: str, svc: Service, fleet: Fleet) -> s.MapHealth:
+async def read_map_health(
+    map_id: str,
+    svc: Service,
+    fleet: Fleet,
+    limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
+) -> s.MapHealth:
     """Which landmarks and beacons of the map the readings disagree with (a map error or a
-    misread id), merged over the robots this instance localizes on it. Robots that other
-    instances own are named, not gathered (``partial``)."""
+    misread id), merged over the robots this instance localizes on it, the disagreeing
+    ones first (at most ``limit``). Robots that other instances own are named, not
+    gathered (``partial``)."""
 
     def work() -> s.MapHealth:
         entries, robots = svc.map_health(map_id)  # 404 for an unknown map
@@ -180,12 +186,14 @@ async def read_map_health(map_id: str, svc: Service, fleet: Fleet) -> s.MapHealt
                 disagreeing_robots=list(e.disagreeing_robots),
                 message=e.message,
             )
-            for e in entries
+            for e in entries[:limit]
         ]
         return s.MapHealth(
             map_id=map_id,
             server_time=_iso(time.time()),
             disagreeing=sum(e.disagreeing for e in entries),
+            total=len(entries),
+            limit=limit,
             items=items,
             robots=robots,
             partial=bool(others),

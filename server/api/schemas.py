@@ -236,6 +236,9 @@ class MapHealth(BaseModel):
     """ISO 8601 (UTC): when this answer was made."""
     disagreeing: int
     """How many entries are disagreeing."""
+    total: int
+    """How many entries there are (``items`` holds the first ``limit``)."""
+    limit: int
     items: list[MapHealthEntry]
     robots: list[str]
     """The robots whose tallies are merged (those this instance localizes on the map)."""
