@@ -21,7 +21,10 @@ pose of the belief explains while ``gate_witnesses`` other landmarks of the fram
 left out of that frame's likelihood (a χ² gate, as the EKF has); and a cloud that was
 tracking is re-seeded (sensor resetting, injection) only on frames in which at least
 ``reset_min_landmarks`` distinct landmarks disagree with it, or a detected beacon does:
-one landmark's readings alone never re-seed it.
+one landmark's readings alone never re-seed it. Frames with readings of look-alike
+landmarks (``LandmarkReadings.reading``) keep no tallies and keep the old rule: those
+readings fit every twin and pin no pose down, so beside them the one landmark the cloud
+cannot explain is the cue that tells the twins apart.
 
 A detection of an IR beacon agrees when the cloud (before the frame's readings) holds at
 least ``beacon_inside`` of its weight inside the beacon's scope, and disagrees when it

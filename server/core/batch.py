@@ -356,7 +356,12 @@ def _observe(w: _Work) -> None:
             loc._trusted = loc._trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
             assert w.index is not None
             ag = loc.agreement
-            min_landmarks = 1 if ag is None or not trusted else ag.config.reset_min_landmarks
+            # (readings of look-alike landmarks pin no pose down: beside them, one
+            # landmark that the cloud cannot explain is the cue that tells the twins apart)
+            alike = reading is not None
+            min_landmarks = (
+                1 if ag is None or not trusted or alike else ag.config.reset_min_landmarks
+            )
             persistent = loc._track_unexplained(w.index, either, reading, min_landmarks)
             explained = explained and not persistent
             if ag is not None and reading is None:
