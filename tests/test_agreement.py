@@ -198,3 +198,19 @@ def test_paper_and_none_keep_no_tallies() -> None:
     for strategy in ("paper", "none"):
         assert config_for_strategy(strategy, 100).agreement is None  # type: ignore[arg-type]
     assert config_for_strategy("full", 100).agreement == AgreementConfig()
+
+
+def test_an_empty_map_and_unknown_readings_step_as_before() -> None:
+    """A map without landmarks (a mapping session's new map) and readings it does not
+    hold (index -1): nothing to tally, nothing to look up."""
+    loc = Localizer(
+        config_for_strategy("full", 200),
+        landmarks=LandmarkMap.from_arrays(np.zeros(0, dtype=np.int64), np.zeros((0, 2))),
+        beacons=BeaconMap.empty(),
+        room=(0.0, 0.0, 5.0, 5.0),
+        rng=np.random.default_rng(0),
+    )
+    unknown = LandmarkReadings(index=np.array([-1, -1]), z=np.array([[1.0, 0.1], [2.0, -0.3]]))
+    for _ in range(3):
+        res = loc.step(None, unknown, BeaconReadings.none_detected(0))
+        assert res.agreement is not None and res.agreement.entries == ()

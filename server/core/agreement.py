@@ -150,6 +150,11 @@ class AgreementState:
             return np.zeros(ids.shape[0], dtype=bool)
         return np.isin(ids, np.fromiter(self._flagged_ids, dtype=np.int64))
 
+    @property
+    def any_disagreeing(self) -> bool:
+        """Whether some landmark is disagreeing (its readings are left out)."""
+        return bool(self._flagged_ids)
+
     def is_disagreeing_beacon(self, beacon_id: str) -> bool:
         return beacon_id in self._flagged_beacons
 

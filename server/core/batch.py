@@ -220,8 +220,11 @@ def _weigh_landmarks(work: list[_Work]) -> None:
         loc, rd = w.loc, w.readings
         assert loc.poses is not None
         keep = (rd.index >= 0) & np.isfinite(rd.z).all(axis=1)
-        if loc.agreement is not None and rd.reading is None:  # (ambiguous ones: no tallies)
-            out = keep & loc.agreement.discounted(loc.landmarks.ids[np.where(keep, rd.index, 0)])
+        ag = loc.agreement
+        if ag is not None and ag.any_disagreeing and rd.reading is None and keep.any():
+            lid = np.full(keep.shape[0], -1, dtype=np.int64)  # (ambiguous ones: no tallies)
+            lid[keep] = loc.landmarks.ids[rd.index[keep]]
+            out = keep & ag.discounted(lid)
             if out.any():
                 w.held, keep = (rd.index[out], rd.z[out]), keep & ~out
         every = bool(keep.all())  # (the usual frame: no copies but of a non-C-ordered z)
