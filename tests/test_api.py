@@ -392,10 +392,13 @@ def test_map_health_names_the_landmark_the_readings_disagree_with(client: TestCl
     assert health["disagreeing"] == 1 and not health["partial"] and health["instances"] == []
     first = health["items"][0]
     assert (first["kind"], first["id"], first["disagreeing"]) == ("landmark", "3", True)
-    assert first["readings"] >= 10 and first["disagreeing_share"] > 0.9
+    # (the share depends on how soon the cloud is trusted: 100 % on the filter before
+    # issue 23's tempering of diffuse clouds, 74 % with it; the verdict needs 60 %)
+    assert first["readings"] >= 10 and first["disagreeing_share"] > 0.6
     assert first["robots"] == ["r1"] and first["disagreeing_robots"] == ["r1"]
+    share = round(100 * first["disagreeing_share"])
     assert first["message"].startswith(
-        "landmark 3 disagrees with 100 % of the readings of it since "
+        f"landmark 3 disagrees with {share} % of the readings of it since "
     )
     assert first["since"].endswith("+00:00") and first["disagreeing_since"] is not None
     assert all(not e["disagreeing"] for e in health["items"][1:])
