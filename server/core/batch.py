@@ -510,8 +510,7 @@ def prior_position_spread(poses: FloatArray, log_w: FloatArray) -> float:
     w = w / w.sum()
     xy = poses[:, :2]
     d = xy - w @ xy
-    c = (d * w[:, None]).T @ d
-    return float(np.sqrt(max(float(np.linalg.eigvalsh(c)[-1]), 0.0)))
+    return position_spread((d * w[:, None]).T @ d)
 
 
 def _normalize(work: list[_Work]) -> None:
