@@ -37,8 +37,9 @@ beacons (an RSSI threshold under 3 dB of noise detects far past the nominal scop
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -77,9 +78,9 @@ class AgreementConfig:
     """Witnessed detections before a beacon can be called disagreeing."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class AgreementEntry:
-    """One landmark's or beacon's tally after a step."""
+class AgreementEntry(NamedTuple):
+    """One landmark's or beacon's tally after a step (a named tuple: one is made per
+    reading and step)."""
 
     kind: Literal["landmark", "beacon"]
     id: int | str
@@ -181,21 +182,29 @@ class AgreementState:
 
     # ------------------------------------------------------------------ updates
     def observe_landmarks(
-        self, ids: IntArray, agrees: BoolArray, *, witnessed_by: IntArray
+        self,
+        ids: IntArray | Sequence[int],
+        agrees: BoolArray | Sequence[bool],
+        *,
+        witnessed_by: IntArray | Sequence[int],
     ) -> None:
         """Count one frame's readings: ``ids`` (K,) landmark ids, ``agrees`` (K,) whether
         the belief explains each, ``witnessed_by`` (K,) how many *other* landmarks of the
         frame agree. Only readings with at least ``min_witnesses`` witnesses count."""
         cfg = self.config
-        for lid, ok, n in zip(ids.tolist(), agrees.tolist(), witnessed_by.tolist(), strict=True):
+        flips = False
+        for lid, ok, n in zip(_ints(ids), _ints(agrees), _ints(witnessed_by), strict=True):
             if n < cfg.min_witnesses:
                 continue
             tally = self.landmarks.get(lid)
             if tally is None:
                 tally = self.landmarks[lid] = _Tally()
+            was = tally.disagreeing
             tally.add(not ok, cfg, cfg.min_evidence)
+            flips = flips or tally.disagreeing != was
             self._changed[("landmark", lid)] = None
-        self._flagged_ids = frozenset(k for k, t in self.landmarks.items() if t.disagreeing)
+        if flips:
+            self._flagged_ids = frozenset(k for k, t in self.landmarks.items() if t.disagreeing)
 
     def observe_beacon(self, beacon_id: str, agrees: bool) -> None:
         """Count one witnessed detection of a beacon."""
@@ -248,14 +257,7 @@ class AgreementState:
         for kind, key in list(self._changed)[:MAX_ENTRIES]:
             t = self.landmarks[key] if kind == "landmark" else self.beacons[key]  # type: ignore[index]
             entries.append(
-                AgreementEntry(
-                    kind=kind,  # type: ignore[arg-type]
-                    id=key,
-                    readings=t.readings,
-                    disagreed=t.disagreed,
-                    share=t.share,
-                    disagreeing=t.disagreeing,
-                )
+                AgreementEntry(kind, key, t.readings, t.disagreed, t.share, t.disagreeing)  # type: ignore[arg-type]
             )
         self._changed = {}
         return AgreementSummary(
@@ -268,13 +270,37 @@ class AgreementState:
         )
 
 
+def _ints(a: IntArray | BoolArray | Sequence[int] | Sequence[bool]) -> list[int] | list[bool]:
+    return a.tolist() if isinstance(a, np.ndarray) else list(a)
+
+
+@dataclass(frozen=True, slots=True)
+class FrameCounts:
+    """One frame's readings counted by landmark (see :func:`frame_counts`)."""
+
+    witnessed_by: list[int]
+    """(K,) for each reading, how many *other* distinct landmarks of the frame agree."""
+    agreeing: int
+    """Distinct landmarks with a reading that agrees."""
+    disagreeing: int
+    """Distinct landmarks with a reading that disagrees."""
+
+
+def frame_counts(ids: IntArray, agrees: BoolArray) -> FrameCounts:
+    """Count a frame's readings of landmarks ``ids`` (K,) that the belief explains
+    (``agrees`` (K,)) by distinct landmark. (Python sets: a frame holds a few readings,
+    where NumPy's sorting ``unique`` costs ten times as much.)"""
+    lids, oks = ids.tolist(), agrees.tolist()
+    good = {i for i, ok in zip(lids, oks, strict=True) if ok}
+    bad = {i for i, ok in zip(lids, oks, strict=True) if not ok}
+    n = len(good)
+    return FrameCounts([n - (i in good) for i in lids], n, len(bad))
+
+
 def witnesses(ids: IntArray, agrees: BoolArray) -> IntArray:
     """(K,) for each reading, how many *other* distinct landmarks among ``ids`` (K,) have
     a reading that agrees (``agrees`` (K,))."""
-    agreeing = np.unique(ids[agrees])
-    total = agreeing.shape[0]
-    own = np.isin(ids, agreeing)
-    return np.asarray(total - own.astype(np.int64))
+    return np.array(frame_counts(ids, agrees).witnessed_by, dtype=np.int64)
 
 
 def beacon_agrees(

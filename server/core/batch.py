@@ -403,7 +403,7 @@ def _agree(
     assert w.index is not None and w.z is not None and w.lm_xy is not None
     acfg = ag.config
     ids = loc.landmarks.ids[w.index]
-    seen = agreement_.witnesses(ids, either)
+    counts = agreement_.frame_counts(ids, either)
     held_ok = None
     if w.held is not None:  # disagreeing landmarks: still compared with the belief
         rows, hz = w.held
@@ -418,15 +418,17 @@ def _agree(
                 prior.mean, prior.cov, loc.landmarks.xy[rows][~held_ok], hz[~held_ok], cfg.sensor
             )
     if trusted:
-        ag.observe_landmarks(ids, either, witnessed_by=seen)
+        ag.observe_landmarks(ids, either, witnessed_by=counts.witnessed_by)
         if held_ok is not None:
-            n_ok = np.full(held_ok.shape[0], np.unique(ids[either]).shape[0])
+            n_ok = [counts.agreeing] * held_ok.shape[0]
             ag.observe_landmarks(loc.landmarks.ids[w.held[0]], held_ok, witnessed_by=n_ok)  # type: ignore[index]
     beacon_disagrees = False
     det = w.raw_detections if w.raw_detections is not None else w.detections
-    if det.detected.any() and len(loc.beacons):
+    pinned = trusted and counts.agreeing >= 2
+    # (a beacon's verdict counts when the landmarks pin the cloud, or may hold a reset)
+    wanted = pinned or (trusted and counts.disagreeing < acfg.reset_min_landmarks)
+    if wanted and det.detected.any() and len(loc.beacons):
         wts = np.exp(loc.log_w)
-        pinned = trusted and np.unique(ids[either]).shape[0] >= 2
         for k in np.flatnonzero(det.detected & ~loc.beacons.is_radio).tolist():
             ok = agreement_.beacon_agrees(
                 poses[:, :2], wts, loc.beacons.xy[k], float(loc.beacons.radius[k]), acfg
@@ -435,10 +437,11 @@ def _agree(
             beacon_disagrees = beacon_disagrees or (ok is not True and not flagged)
             if pinned and ok is not None:
                 ag.observe_beacon(loc.beacons.ids[k], ok)
-    n_bad = np.unique(ids[~either]).shape[0]
-    held_reset = trusted and n_bad < acfg.reset_min_landmarks and not beacon_disagrees
-    gate = ~either & (seen >= acfg.gate_witnesses) if acfg.gate_witnesses > 0 else None
-    if gate is None or not gate.any():
+    held_reset = trusted and counts.disagreeing < acfg.reset_min_landmarks and not beacon_disagrees
+    if acfg.gate_witnesses <= 0 or counts.disagreeing == 0:
+        return ll, 0, held_reset
+    gate = ~either & (np.array(counts.witnessed_by) >= acfg.gate_witnesses)
+    if not gate.any():
         return ll, 0, held_reset
     ll = ll - log_likelihood(
         poses,
@@ -507,10 +510,12 @@ def prior_position_spread(poses: FloatArray, log_w: FloatArray) -> float:
     log-weights ``log_w`` (N,): :func:`~.particles.position_spread` of their weighted 2×2
     covariance, without the heading's circular mean (tempering needs only the width)."""
     w = np.exp(log_w - log_w.max())
-    w = w / w.sum()
-    xy = poses[:, :2]
-    d = xy - w @ xy
-    return position_spread((d * w[:, None]).T @ d)
+    w /= w.sum()
+    x, y = poses[:, 0], poses[:, 1]  # (strided columns: dot products, not a (N, 2) GEMM)
+    dx, dy = x - np.dot(w, x), y - np.dot(w, y)
+    wdx, wdy = w * dx, w * dy
+    sxy = float(np.dot(wdx, dy))
+    return position_spread(np.array([[np.dot(wdx, dx), sxy], [sxy, np.dot(wdy, dy)]]))
 
 
 def _normalize(work: list[_Work]) -> None:

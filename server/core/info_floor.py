@@ -91,15 +91,22 @@ def information(
     dy = lm_xy[:, 1] - pose[1]
     q = np.maximum(dx * dx + dy * dy, 1e-12)
     r = np.sqrt(q)
-    H = np.zeros((lm_xy.shape[0], 2, 3))
-    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
-    R = sensor.reading_covariances(r)
-    R_inv = np.zeros_like(R)
-    R_inv[:, 0, 0] = 1.0 / R[:, 0, 0]
-    R_inv[:, 1, 1] = 1.0 / R[:, 1, 1]
-    J = np.einsum("k,kai,kab,kbj->ij", counts, H, R_inv, H)
-    return np.asarray(0.5 * (J + J.T))
+    # R is diagonal: J = Σ n (H_rᵀ H_r / σ_r² + H_bᵀ H_b / σ_b²), H_r = (-dx, -dy, 0) / r
+    # and H_b = (dy / q, -dx / q, -1), written out (the 3 × 3 products of K small rows
+    # cost more in NumPy calls than in arithmetic)
+    g_r = counts / (q * sensor.range_sigmas(r) ** 2)
+    g_b = counts / sensor.sigma_bearing**2
+    g_bq = g_b / q
+    g_bqq = g_bq / q
+    xy = float(np.dot(g_r - g_bqq, dx * dy))
+    J = np.empty((3, 3))
+    J[0, 0] = np.dot(g_r, dx * dx) + np.dot(g_bqq, dy * dy)
+    J[1, 1] = np.dot(g_r, dy * dy) + np.dot(g_bqq, dx * dx)
+    J[2, 2] = np.sum(g_b)
+    J[0, 1] = J[1, 0] = xy
+    J[0, 2] = J[2, 0] = -np.dot(g_bq, dy)
+    J[1, 2] = J[2, 1] = np.dot(g_bq, dx)
+    return J
 
 
 def disc_information(radius: float) -> FloatArray:
@@ -174,6 +181,11 @@ def counted(
     return np.asarray(normalized_innovations(pose, cov, lm_xy, z, sensor) <= config.gate_chi2)
 
 
+_REG = np.diag([1e-8, 1e-8, 1e-10])
+"""Added to a cloud's covariance before it is whitened (a cloud of identical particles has
+a singular one)."""
+
+
 def deficit(P: FloatArray, C: FloatArray, config: FloorConfig) -> FloatArray | None:
     """What the cloud's covariance ``C`` (3, 3) lacks of the floor ``P`` (3, 3) where it
     has collapsed, or None where it has not.
@@ -184,7 +196,11 @@ def deficit(P: FloatArray, C: FloatArray, config: FloorConfig) -> FloatArray | N
     C + D equal to P along them. None if no direction is collapsed, or if D is below
     ``min_deficit_m`` and ``min_deficit_rad``."""
     # whiten C (regularized: a cloud of identical particles has a singular C)
-    Cr = 0.5 * (C + C.T) + np.diag([1e-8, 1e-8, 1e-10])
+    Cr = 0.5 * (C + C.T) + _REG
+    # The λ_i are the eigenvalues of Cr⁻¹ P (all positive): none exceeds their sum, so a
+    # cloud that is nowhere collapsed (a tracking one: the sum is about 3) costs one solve.
+    if float(np.trace(np.linalg.solve(Cr, P))) <= config.ratio:
+        return None
     vals, vecs = np.linalg.eigh(Cr)
     W = vecs / np.sqrt(vals)  # C^-1/2 = W Wᵀ-ish: Wᵀ C W = I
     Pw = W.T @ P @ W

@@ -187,8 +187,8 @@ class LocalizerState:
         """Row of the detected beacon to use: the one nearest ``near``, else the smallest
         (among those whose disc is usable)."""
         rows = np.flatnonzero(detections.detected & self._beacon_ok)
-        if rows.size == 0:
-            return -1
+        if rows.size <= 1:
+            return int(rows[0]) if rows.size else -1
         if near is None:
             return int(rows[np.argmin(self.beacons.radius[rows])])
         d = np.hypot(*(self.beacons.xy[rows] - near[:2]).T)

@@ -5,6 +5,7 @@ Particles are poses (N, 3) of (x, y, theta) in the world frame with log-weights 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +37,10 @@ class PoseEstimate:
 def position_spread(cov: FloatArray) -> float:
     """The spread along the major axis (m) of a pose covariance ``cov`` (3, 3): the sqrt of
     the largest eigenvalue of its 2×2 position block (``PoseEstimate.position_std``)."""
-    return float(np.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[-1]), 0.0)))
+    a, b, c = float(cov[0, 0]), 0.5 * (float(cov[0, 1]) + float(cov[1, 0])), float(cov[1, 1])
+    # (the 2 × 2 eigenvalue in closed form, as estimate_batch takes it; a NaN gives NaN)
+    lam = 0.5 * (a + c) + math.hypot(0.5 * (a - c), b)
+    return math.sqrt(lam) if lam > 0.0 else (lam if lam != lam else 0.0)
 
 
 def estimate(
