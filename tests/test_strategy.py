@@ -350,6 +350,28 @@ def test_mode_estimate_reports_the_mean_of_a_diffuse_cloud_and_a_mode_of_two() -
     assert est.position_std > 2.0  # while the spread still describes the whole belief
 
 
+def test_a_mode_is_reported_with_the_second_moment_of_the_belief_about_it() -> None:
+    """Issue 23: the mode estimate reports a point that is not the cloud's mean, so the
+    covariance it reports is the belief's spread about that point, C + d dᵀ, not about the
+    mean (a robot dead-reckoning on a curved cloud was 9.4 m off its reported mode with a
+    spread of 3.0 m about the mean; 3.9 m about the mode)."""
+    rng = np.random.default_rng(6)
+    loc = make("full", n=4000)
+    left = np.column_stack([rng.normal(3.0, 0.2, 3000), rng.normal(6.0, 0.2, 3000)])
+    right = np.column_stack([rng.normal(9.0, 0.2, 1000), rng.normal(6.0, 0.2, 1000)])
+    loc.reset(np.column_stack([np.concatenate([left, right]), rng.normal(0.0, 0.05, 4000)]))
+    est = loc.step(np.zeros(3), NO_READINGS, detect()).estimate
+    assert np.hypot(*(est.mean[:2] - [3.0, 6.0])) < 0.1  # the heavier cluster
+    poses = loc.poses
+    assert poses is not None
+    d = poses[:, :2] - est.mean[:2]
+    about_mode = d.T @ d / d.shape[0]  # (uniform weights: the step did not resample)
+    np.testing.assert_allclose(est.cov[:2, :2], about_mode, rtol=1e-6, atol=1e-9)
+    # 0.75 / 0.25 at 6 m: about the mean the spread is sqrt(0.1875) 6 = 2.6 m, about the
+    # reported mode sqrt(0.25) 6 = 3.0 m, so the minor mode is within 2 of its sigmas
+    assert est.position_std == pytest.approx(3.0, abs=0.1)
+
+
 def test_sensor_resetting_draws_nothing_from_a_reading_that_contradicts_the_beacon() -> None:
     """A clutter reading that no pose inside the detected beacon's scope explains does not
     re-seed an untrusted cloud (issue 12: it threw the cloud 8 m away); a reading that

@@ -86,7 +86,8 @@ def mode_estimate(
 ) -> PoseEstimate:
     """Estimate from the densest mode: the weighted mean of the particles within 1.5 cells
     of the heaviest cell of a ``cell``-metre grid, refined twice around that mean. The
-    spread, covariance and ESS stay those of the whole set (they describe the belief).
+    covariance is the whole set's second moment about that mean (:func:`about`: it
+    describes the belief as seen from the reported point); the ESS is the set's.
 
     ``anchor`` (3,) is the pose reported last, moved by the odometry since: its cluster
     is kept unless the heaviest one weighs :data:`MODE_SWITCH_RATIO` times more (no
@@ -116,7 +117,23 @@ def mode_estimate(
         near_mean = np.hypot(*(poses[:, :2] - full.mean[:2]).T) <= 1.5 * cell
         if float(w[near_mean].sum()) >= DIFFUSE_RATIO * mode[1]:
             return full  # a diffuse cloud, not several modes: its mean is in the thick of it
-    return replace(full, mean=mode[0])
+    return about(full, mode[0])
+
+
+def about(full: PoseEstimate, point: FloatArray) -> PoseEstimate:
+    """``full`` reported at ``point`` (3,): its second moment about that point, C + d dᵀ
+    with d the offset of the mean from it (heading wrapped), is the covariance (a mode
+    reported with the covariance about the mean is over-confident by the offset)."""
+    d = full.mean - point
+    d[2] = (d[2] + np.pi) % (2.0 * np.pi) - np.pi
+    cov = full.cov + np.outer(d, d)
+    return replace(
+        full,
+        mean=point,
+        cov=cov,
+        position_std=position_spread(cov),
+        heading_std=float(np.hypot(full.heading_std, d[2])),
+    )
 
 
 def _refine(
