@@ -15,6 +15,7 @@ from beaconloc.experiments.bench_worlds import (
     false_locks,
     floor_sources,
     informative_steps,
+    per_world,
     run_job,
     score,
     trust_row,
@@ -207,6 +208,19 @@ def test_a_rows_trust_averages_coverage_over_worlds_and_counts_overconfident_run
     assert row["overconfident_tracking_runs"] == 1
     assert row["overconfident_tracking_s_max"] == 4.0
     assert trust_row([[{"mean": 1.0}]]) == {}  # the floor's minimum row has none
+
+
+def test_full_stands_in_for_full_nb_only_on_a_world_without_beacons() -> None:
+    """Withholding beacons from a world that has none changes nothing, so its full run
+    is its full-nb run; a world with beacons whose full-nb was left out (``--only full``)
+    has no full-nb row, not full's figures under the no-beacons label."""
+    runs = [
+        {"world": 1, "key": "full", "mean": 0.2, "beacons_on_map": 0},
+        {"world": 2, "key": "full", "mean": 0.3, "beacons_on_map": 4},
+    ]
+    worlds = per_world(runs)
+    assert worlds[1]["full-nb"] is worlds[1]["full"]
+    assert "full-nb" not in worlds[2]
 
 
 # --------------------------------------------------------------------------- the filter

@@ -314,6 +314,7 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
     out = score(errors, informative, dt=scenario.dt, kidnaps=kidnaps, spread=spread, bursts=bursts)
     out.update(world=world_seed, key=run.key, seed=run.seed, wall_s=wall, fault=run.fault)
     out["unknown_landmark_readings"] = prepared.unknown_landmark_readings
+    out["beacons_on_map"] = len(prepared.beacons)
     if run.strategy != "ekf":
         items = fault_items(scenario.meta)
         out.update(flag_figures(prepared, trace.flagged, items, dt=scenario.dt))
@@ -402,7 +403,9 @@ def per_world(results: list[dict[str, Any]]) -> dict[int, dict[str, list[dict[st
     for r in results:
         out.setdefault(r["world"], {}).setdefault(r["key"], []).append(r)
     for runs in out.values():
-        if "full-nb" not in runs and "full" in runs:  # no beacons: withholding them is a no-op
+        if "full-nb" not in runs and "full" in runs and not runs["full"][0].get("beacons_on_map"):
+            # no beacons on the map: withholding them is a no-op (a world with beacons whose
+            # full-nb was left out by --only has no such row, rather than full's figures)
             runs["full-nb"] = runs["full"]
             runs["kidnap-full-nb"] = runs.get("kidnap-full", [])
         floors = [runs[k][0] for k in FLOORS if k in runs]
@@ -520,7 +523,7 @@ def summarize(
     violations = []
     compared = 0
     for w, runs in worlds.items():
-        if aliasing[w] or "full" not in runs or runs["full-nb"] is runs["full"]:
+        if aliasing[w] or "full" not in runs or runs.get("full-nb", runs["full"]) is runs["full"]:
             continue
         compared += 1
         b = float(np.mean([r["mean"] for r in runs["full"]]))
@@ -644,9 +647,11 @@ def fault_summary(worlds: dict[int, dict[str, list[dict[str, Any]]]]) -> dict[st
     return out
 
 
-def markdown(summary: dict[str, Any], *, count: int, seed: int, n_seeds: int) -> str:
+def markdown(
+    summary: dict[str, Any], *, count: int, seed: int, n_seeds: int, steps: int = STEPS
+) -> str:
     lines = [
-        f"{count} generated worlds (world seeds {seed}..{seed + count - 1}), 2500 steps, paper "
+        f"{count} generated worlds (world seeds {seed}..{seed + count - 1}), {steps} steps, paper "
         f"sensor and odometry noise; `full` and `full-nb` averaged over {n_seeds} filter seeds.",
         "",
         "| worlds | strategy | mean | ×floor | median | p95 | ×floor | max | >0.5 m | >1 m | "
@@ -955,7 +960,9 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     worlds = per_world(results)
     summary = summarize(worlds, aliasing)
-    table = markdown(summary, count=args.count, seed=args.seed, n_seeds=args.seeds)
+    table = markdown(
+        summary, count=args.count, seed=args.seed, n_seeds=args.seeds, steps=args.steps
+    )
     timing = (
         f"wall {wall:.0f} s with {args.jobs} workers ({len(floor_jobs)} floor runs computed, "
         f"{sum(1 for r in results if r['key'] in FLOORS) - len(floor_jobs)} from the cache); "
