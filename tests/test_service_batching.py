@@ -230,7 +230,7 @@ def test_a_robot_whose_batched_step_fails_loses_only_its_own_frames(
         real_weigh = core_batch._weigh_landmarks
 
         def failing_weigh(work):  # type: ignore[no-untyped-def]
-            if any(len(w.loc.beacons) == 0 for w in work):
+            if any(len(w.state.beacons) == 0 for w in work):
                 raise FloatingPointError("r3's data breaks the step")
             return real_weigh(work)
 

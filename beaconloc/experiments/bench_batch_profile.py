@@ -24,7 +24,7 @@ import server.core.batch_stacks as stacks_mod
 from beaconloc.experiments.bench_batch import make_robot
 
 PHASES = (
-    ("predict_batch", batch_mod),
+    ("predict_states", batch_mod),
     ("_weigh_landmarks", batch_mod),
     ("_weigh_beacons", batch_mod),
     ("_explain", batch_mod),
@@ -39,7 +39,7 @@ PHASES = (
 """The step's phases, each a module-level function that ``step_batch`` calls by name."""
 
 KERNELS = (
-    ("sample_motion_batch", stacks_mod, "predict_batch"),
+    ("sample_motion_batch", stacks_mod, "predict_states"),
     ("landmark_log_likelihood_batch", batch_mod, "_weigh_landmarks"),
     ("ir_beacon_log_likelihood_batch", batch_mod, "_weigh_beacons"),
     ("beacon_log_likelihood", batch_mod, "_weigh_beacons"),

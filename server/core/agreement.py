@@ -140,7 +140,9 @@ class AgreementState:
     beacons: dict[str, _Tally] = field(default_factory=dict)
     _flagged_ids: frozenset[int] = frozenset()
     _flagged_beacons: frozenset[str] = frozenset()
-    _changed: dict[tuple[str, int | str], None] = field(default_factory=dict)
+    _changed: dict[tuple[Literal["landmark"], int] | tuple[Literal["beacon"], str], None] = field(
+        default_factory=dict
+    )
     _sub_maps: tuple[BeaconMap, BeaconMap, BoolArray] | None = None
 
     # ------------------------------------------------------------------ queries
@@ -254,10 +256,15 @@ class AgreementState:
     def summary(self, *, discounted: int, gated: int, held_reset: bool) -> AgreementSummary:
         """The step's :class:`AgreementSummary`; the changed tallies start over."""
         entries = []
-        for kind, key in list(self._changed)[:MAX_ENTRIES]:
-            t = self.landmarks[key] if kind == "landmark" else self.beacons[key]  # type: ignore[index]
+        for changed in list(self._changed)[:MAX_ENTRIES]:
+            match changed:
+                case ("landmark", lid):
+                    t = self.landmarks[lid]
+                case ("beacon", bid):
+                    t = self.beacons[bid]
+            kind, key = changed
             entries.append(
-                AgreementEntry(kind, key, t.readings, t.disagreed, t.share, t.disagreeing)  # type: ignore[arg-type]
+                AgreementEntry(kind, key, t.readings, t.disagreed, t.share, t.disagreeing)
             )
         self._changed = {}
         return AgreementSummary(

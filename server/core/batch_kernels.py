@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from .beacon_model import IrBeaconModel
 from .landmark_model import (
     RangeBearingSensor,
-    _log_terms,
+    log_terms,
     mahalanobis_sq_batch,
     mixture_log_batch,
 )
@@ -96,7 +96,7 @@ def _sensor_terms(
     f32 = _F32
     first = sensors[0]
     if first.sigma_range_per_m == 0.0 and all(s is first or s == first for s in sensors):
-        log_gauss, log_floor = _log_terms(first)
+        log_gauss, log_floor = log_terms(first)
         assert log_floor is not None, "outlier_prob must be > 0 in a batch"
         return (
             f32(1.0 / first.sigma_range**2),
@@ -116,7 +116,7 @@ def _sensor_terms(
         else:  # one sigma per reading, at its measured range
             inv_sr2[r] = (1.0 / sensor.range_sigmas(zr_r) ** 2).astype(f32)
         kappa2[r] = f32(2.0 / sensor.sigma_bearing**2)
-        log_gauss, log_floor = _log_terms(sensor, zr_r)
+        log_gauss, log_floor = log_terms(sensor, zr_r)
         assert log_floor is not None, "outlier_prob must be > 0 in a batch"
         shift[r] = np.asarray(log_gauss - log_floor, dtype=f32)
         floor[r] = f32(log_floor)
@@ -219,28 +219,3 @@ def ir_beacon_log_likelihood_batch(
         ok = used[:, j] & np.isfinite(term).all(axis=1)
         out += np.where(ok[:, None], term, 0.0)
     return out
-
-
-def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
-    """The largest β in (0, 1] with ESS(log_w + β ll) >= ``ess_fraction`` × N, to 1/64 in
-    log2 β (β = 1 when the full likelihood keeps the ESS there). Non-finite weights give
-    1: the caller's own guard handles them."""
-    n = log_w.shape[0]
-    target = ess_fraction * n
-
-    def ess(beta: float) -> float:
-        lw = log_w + beta * ll
-        lw = lw - lw.max()
-        w = np.exp(lw)
-        return float(w.sum() ** 2 / np.dot(w, w))
-
-    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()) or ess(1.0) >= target:
-        return 1.0
-    lo, hi = -20.0, 0.0  # log2 β: the ESS at β = 2^-20 is that of the prior, about N
-    for _ in range(10):
-        mid = 0.5 * (lo + hi)
-        if ess(2.0**mid) >= target:
-            lo = mid
-        else:
-            hi = mid
-    return float(2.0**lo)

@@ -9,22 +9,22 @@ batch into them.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
-from typing import TYPE_CHECKING, TypeVar
+from typing import TypeVar
 
 import numpy as np
 
 from .batch_kernels import stack_poses, stack_rows
+from .filter_state import Cloud, FilterState, HasFilterState
 from .motion import sample_motion_batch
 from .se2 import compose
 from .types import FloatArray
 
-if TYPE_CHECKING:
-    from .localizer import Localizer
-
 _T = TypeVar("_T")
 
 
-def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray]) -> list[bool]:
+def predict_batch(
+    localizers: Sequence[HasFilterState], odometry: Sequence[FloatArray]
+) -> list[bool]:
     """The motion update alone for R filters (:meth:`Localizer.predict
     <server.core.localizer.Localizer.predict>` is this on a batch of one).
 
@@ -36,47 +36,55 @@ def predict_batch(localizers: Sequence[Localizer], odometry: Sequence[FloatArray
         R flags: whether each increment was applied (not before the particles exist, nor
         a non-finite increment).
     """
+    return predict_states([loc.state for loc in localizers], odometry)
+
+
+def predict_states(states: Sequence[FilterState], odometry: Sequence[FloatArray]) -> list[bool]:
+    """:func:`predict_batch` over the filters' states."""
     applied = [
-        loc.poses is not None and bool(np.isfinite(u).all())
-        for loc, u in zip(localizers, odometry, strict=True)
+        st.cloud is not None and bool(np.isfinite(u).all())
+        for st, u in zip(states, odometry, strict=True)
     ]
-    todo = [
-        (loc, np.asarray(u, dtype=np.float64))
-        for loc, u, a in zip(localizers, odometry, applied, strict=True)
-        if a
+    todo: list[tuple[FilterState, Cloud, FloatArray]] = [
+        (st, st.cloud, np.asarray(u, dtype=np.float64))
+        for st, u, a in zip(states, odometry, applied, strict=True)
+        if a and st.cloud is not None
     ]
-    for group in stacks(todo, lambda t: (t[0].poses.shape[0],)):  # type: ignore[union-attr]
-        locs = [loc for loc, _ in group]
-        poses = stack_poses([loc.poses for loc in locs])  # type: ignore[misc]
-        if len(locs) == 1:
-            noise = locs[0].rng.standard_normal(poses.shape[1:])[None]
+    for group in stacks(todo, lambda t: (t[1].poses.shape[0],)):
+        clouds = [c for _, c, _ in group]
+        poses = stack_poses([c.poses for c in clouds])
+        if len(group) == 1:
+            noise = group[0][0].rng.standard_normal(poses.shape[1:])[None]
         else:
             noise = np.empty_like(poses)
-            for r, loc in enumerate(locs):
-                loc.rng.standard_normal(out=noise[r])
+            for r, (st, _, _) in enumerate(group):
+                st.rng.standard_normal(out=noise[r])
         sigmas = np.array(
-            [[c.sigma_xy, c.sigma_xy, c.sigma_theta] for c in (loc.config.odometry for loc in locs)]
+            [
+                [c.sigma_xy, c.sigma_xy, c.sigma_theta]
+                for c in (st.config.odometry for st, _, _ in group)
+            ]
         )
-        cached = [loc._cos_sin for loc in locs]
+        cached = [c.cos_sin for c in clouds]
         if all(c is not None for c in cached):  # (they are exactly those of the headings)
-            cos = stack_rows([c[0] for c in cached])  # type: ignore[index]
-            sin = stack_rows([c[1] for c in cached])  # type: ignore[index]
+            cos = stack_rows([c[0] for c in cached if c is not None])
+            sin = stack_rows([c[1] for c in cached if c is not None])
         else:
             cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         moved = sample_motion_batch(
-            poses, stack_rows([u for _, u in group]), sigmas, noise, cos, sin
+            poses, stack_rows([u for _, _, u in group]), sigmas, noise, cos, sin
         )
-        for r, loc in enumerate(locs):
-            loc.poses = moved[r].T
-            loc._cos_sin = None
-    anchored = [(loc, u) for loc, u in todo if loc._anchor is not None]
+        for r, c in enumerate(clouds):
+            c.poses = moved[r].T
+            c.cos_sin = None
+    anchored = [(st, anchor, u) for st, _, u in todo if (anchor := st.anchor) is not None]
     if anchored:  # the mode estimate's prior moves with the odometry
         moved_anchors = compose(
-            stack_rows([loc._anchor for loc, _ in anchored]),  # type: ignore[misc]
-            stack_rows([u for _, u in anchored]),
+            stack_rows([anchor for _, anchor, _ in anchored]),
+            stack_rows([u for _, _, u in anchored]),
         )
-        for (loc, _), anchor in zip(anchored, moved_anchors, strict=True):
-            loc._anchor = anchor
+        for (st, _, _), anchor in zip(anchored, moved_anchors, strict=True):
+            st.anchor = anchor
     return applied
 
 

@@ -27,14 +27,14 @@ Frames and units: P (3, 3) over (x, y, θ), world frame, metres and radians.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .landmark_model import RangeBearingSensor
-from .particles import position_spread
+from .particles import PoseEstimate, position_spread
 from .se2 import wrap_angle
-from .types import BoolArray, FloatArray
+from .types import BoolArray, FloatArray, IntArray
 
 CHI2_2DOF_999 = 13.815510557964274
 """The 0.999 quantile of χ²(2): readings past it do not count as evidence."""
@@ -219,3 +219,77 @@ def deficit(P: FloatArray, C: FloatArray, config: FloorConfig) -> FloatArray | N
     if pos > config.max_deficit_m:
         D = D * (config.max_deficit_m / pos) ** 2
     return D
+
+
+@dataclass(eq=False)
+class FloorMemory:
+    """What the floor has counted since the cloud was seeded (one robot's, mutable)."""
+
+    counts: FloatArray | None = None
+    """Per landmark row (L,), the decayed count of its readings that taught something;
+    None until the first step after a seed."""
+    seed: FloatArray = field(default_factory=lambda: np.zeros((3, 3)))
+    """The information (3, 3) the cloud was seeded with (its covariance, inverted)."""
+
+
+def count_readings(
+    memory: FloorMemory,
+    est: PoseEstimate,
+    *,
+    n_landmarks: int,
+    index: IntArray | None,
+    lm_xy: FloatArray | None,
+    z: FloatArray | None,
+    reading: IntArray | None,
+    sensor: RangeBearingSensor,
+    config: FloorConfig,
+    fresh: bool,
+) -> FloatArray | None:
+    """Count a step's readings into ``memory``: the counts (L,) once there are any, or
+    None on a fresh cloud (seeded, re-spread), which starts the count over with its own
+    covariance ``est.cov`` as what it knew (a cloud seeded at a given pose knows that
+    pose).
+
+    Args:
+        est: The step's estimate (world frame), at which the readings are gated.
+        n_landmarks: L, the rows of the landmark map.
+        index: (K,) the map rows read; lm_xy: (K, 2) their positions; z: (K, 2) the
+            readings (range m, bearing rad, robot frame); reading: (K,) or None, the rows
+            of ambiguous readings (one counts where exactly one candidate fits).
+    """
+    counts = memory.counts
+    if fresh or counts is None or counts.shape[0] != n_landmarks:
+        memory.counts = np.zeros(n_landmarks)
+        memory.seed = seed_information(est.cov, config)
+        return None
+    if z is not None and z.shape[0] > 0 and lm_xy is not None and index is not None:
+        ok = counted(est.mean, est.cov, lm_xy, z, sensor, config)
+        if reading is not None:  # an ambiguous reading counts where one candidate fits
+            _, inverse = np.unique(reading, return_inverse=True)
+            fits = np.bincount(inverse.reshape(-1), weights=ok.astype(np.float64))
+            ok &= fits[inverse.reshape(-1)] == 1.0
+        if ok.any():  # (a frame that teaches nothing leaves the memory as it is)
+            counts *= 1.0 - 1.0 / config.memory_frames
+            np.add.at(counts, index[ok], 1.0)
+    return counts
+
+
+def floor_deficit(
+    memory: FloorMemory,
+    est: PoseEstimate,
+    landmarks_xy: FloatArray,
+    counts: FloatArray,
+    sensor: RangeBearingSensor,
+    config: FloorConfig,
+    *,
+    disc_radius: float | None,
+) -> FloatArray | None:
+    """The deficit (3, 3) of the cloud's covariance ``est.cov`` under the floor of what
+    ``memory`` has counted (``counts`` (L,) of the landmarks ``landmarks_xy`` (L, 2), the
+    seed's information, and a detected beacon's disc of ``disc_radius`` m), or None where
+    the cloud has not collapsed past it (:func:`deficit`)."""
+    seen = np.flatnonzero(counts > 1e-3)
+    J = memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
+    if disc_radius is not None:
+        J = J + disc_information(disc_radius)
+    return deficit(floor_covariance(J, config), est.cov, config)

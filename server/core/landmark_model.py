@@ -238,7 +238,7 @@ def mixture_log_batch(
     return t
 
 
-def _log_terms(
+def log_terms(
     sensor: RangeBearingSensor, measured_range: FloatArray | None = None
 ) -> tuple[float | FloatArray, float | None]:
     """log of the Gaussian's peak density (times 1-ε) and of the uniform floor (or None).
@@ -263,7 +263,7 @@ def _per_reading_log(
     d2: NDArray[np.float32], sensor: RangeBearingSensor, measured_range: FloatArray
 ) -> NDArray[np.float32]:
     """``log((1-ε) N + ε U)`` per entry of d² (K, N), float32; ``measured_range`` (K,)."""
-    log_gauss, log_floor = _log_terms(sensor, measured_range)
+    log_gauss, log_floor = log_terms(sensor, measured_range)
     if log_floor is None:
         out = d2 * np.float32(-0.5)
         out += _column(log_gauss)
@@ -317,7 +317,7 @@ def peak_log_likelihood(sensor: RangeBearingSensor) -> float:
     """Log-likelihood of one reading at zero residual (the mixture's maximum), with the
     range sigma ``sigma_range`` (a reading at zero range; every reading when
     ``sigma_range_per_m`` is 0)."""
-    log_gauss, log_floor = _log_terms(sensor)
+    log_gauss, log_floor = log_terms(sensor)
     assert isinstance(log_gauss, float)
     return log_gauss if log_floor is None else float(np.logaddexp(log_gauss, log_floor))
 
@@ -327,7 +327,7 @@ def peak_log_likelihoods(sensor: RangeBearingSensor, measured_range: ArrayLike) 
     r = np.reshape(np.asarray(measured_range, dtype=np.float64), -1)
     if sensor.sigma_range_per_m == 0.0:
         return np.full(r.shape[0], peak_log_likelihood(sensor))
-    log_gauss, log_floor = _log_terms(sensor, r)
+    log_gauss, log_floor = log_terms(sensor, r)
     return np.asarray(log_gauss if log_floor is None else np.logaddexp(log_gauss, log_floor))
 
 

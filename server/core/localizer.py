@@ -52,21 +52,30 @@ once (in a detected beacon's disc as the strategy says, else over the room, see
 ``StepResult.reseeded``. So every estimate a step returns is finite. Non-finite odometry
 increments and landmark readings are dropped before they reach the particles.
 
-The parts live beside this module, which re-exports their public names:
-:mod:`.localizer_config` (LocalizerConfig, the presets), :mod:`.localizer_io` (what a step
-takes and returns), :mod:`.localizer_state` (the constructor, reset and the seeding) and
-:mod:`.modes` (the mode estimate). The step itself is :func:`.batch.step_batch` (one step
-for many robots, issue 15) on a batch of one: there is one filter path.
+The filter is plain data, :class:`~.filter_state.FilterState` (``Localizer.state``): the
+particles (a :class:`~.filter_state.Cloud` once seeded, None before), the generator, the
+recovery streaks and trust, the estimate's anchor, the covariance floor's counts, the
+agreement tallies. The step is :func:`.batch.step_batch` (one step for many robots) on a
+batch of one: there is one filter path. It reads and writes the state through the
+strategy parts, each a few public functions over the state or narrower arguments, chosen
+by :class:`LocalizerConfig`: :mod:`.beacon_strategy` (seeding (a) and consistency control
+(b)), :mod:`.injection` (surprise, augmented MCL, sensor resetting), :mod:`.tempering`,
+:mod:`.modes` (the mode estimate) and :mod:`.clusters` (a belief of several hypotheses),
+:mod:`.info_floor` (the covariance floor) and :mod:`.agreement` (the readings' agreement
+with the belief). :mod:`.localizer_config` holds LocalizerConfig and the presets,
+:mod:`.localizer_io` what a step takes and returns.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from . import beacon_strategy
+from . import filter_state as filter_state_
+from .agreement import AgreementState
 from .batch import predict_batch, step_batch
-from .batch_kernels import tempering as tempering
-from .beacon_model import beacon_log_likelihood
-from .landmark_model import mixture_log_likelihood
+from .filter_state import SEED_MARGIN_M as SEED_MARGIN_M
+from .filter_state import FilterState as FilterState
 from .localizer_config import STRATEGIES as STRATEGIES
 from .localizer_config import LocalizerConfig as LocalizerConfig
 from .localizer_config import Strategy as Strategy
@@ -74,27 +83,18 @@ from .localizer_config import config_for_strategy as config_for_strategy
 from .localizer_io import BeaconReadings as BeaconReadings
 from .localizer_io import LandmarkReadings as LandmarkReadings
 from .localizer_io import StepResult as StepResult
-from .localizer_state import SEED_MARGIN_M as SEED_MARGIN_M
-from .localizer_state import LocalizerState
+from .maps import BeaconMap, LandmarkMap
 from .modes import mode_estimate as mode_estimate
-from .particles import (
-    PoseEstimate,
-    as_particles,
-    estimate_weighted,
-    in_room,
-)
-from .recovery import (
-    sample_poses_from_readings,
-)
-from .resampling import systematic_resample
-from .types import BoolArray, FloatArray, IntArray
+from .tempering import tempering as tempering
+from .types import FloatArray, Room
 
 
-class Localizer(LocalizerState):
+class Localizer:
     """One robot's particle filter. Mutable; not thread-safe; every draw uses ``rng``.
 
     Particles are created on the first :meth:`step` (so the paper's beacon initialization
-    can see that step's detections) or by :meth:`reset`.
+    can see that step's detections) or by :meth:`reset`. The filter's data is ``state``
+    (:class:`~.filter_state.FilterState`); the properties below are views of it.
 
     Args:
         config: Every tunable of the filter (:func:`config_for_strategy` gives the presets).
@@ -105,6 +105,127 @@ class Localizer(LocalizerState):
             world frame.
         rng: The generator of every draw (the filter never uses the global RNG).
     """
+
+    def __init__(
+        self,
+        config: LocalizerConfig,
+        *,
+        landmarks: LandmarkMap,
+        beacons: BeaconMap,
+        room: Room,
+        rng: np.random.Generator,
+    ) -> None:
+        self.state = filter_state_.new_state(
+            config, landmarks=landmarks, beacons=beacons, room=room, rng=rng
+        )
+
+    # ------------------------------------------------------------------ views of the state
+    @property
+    def config(self) -> LocalizerConfig:
+        return self.state.config
+
+    @config.setter
+    def config(self, config: LocalizerConfig) -> None:
+        self.state.config = config
+
+    @property
+    def rng(self) -> np.random.Generator:
+        return self.state.rng
+
+    @rng.setter
+    def rng(self, rng: np.random.Generator) -> None:
+        self.state.rng = rng
+
+    @property
+    def landmarks(self) -> LandmarkMap:
+        return self.state.landmarks
+
+    @landmarks.setter
+    def landmarks(self, landmarks: LandmarkMap) -> None:
+        self.state.landmarks = (
+            landmarks  # (as given: :meth:`set_maps` also re-derives the seed areas)
+        )
+
+    @property
+    def beacons(self) -> BeaconMap:
+        return self.state.beacons
+
+    @beacons.setter
+    def beacons(self, beacons: BeaconMap) -> None:
+        self.state.beacons = beacons  # (as given: :meth:`set_maps` also re-derives the seed areas)
+
+    @property
+    def room(self) -> Room:
+        return self.state.room
+
+    @room.setter
+    def room(self, room: Room) -> None:
+        self.state.room = room  # (as given: :meth:`set_maps` also re-derives the seed areas)
+
+    @property
+    def agreement(self) -> AgreementState | None:
+        """The tallies of the readings' agreement with the belief (:mod:`.agreement`)."""
+        return self.state.agreement
+
+    @property
+    def poses(self) -> FloatArray | None:
+        """The particles (N, 3), world frame; None before they are seeded."""
+        cloud = self.state.cloud
+        return None if cloud is None else cloud.poses
+
+    @property
+    def log_w(self) -> FloatArray:
+        """The particles' log-weights (N,); empty before they are seeded."""
+        cloud = self.state.cloud
+        return np.zeros(0) if cloud is None else cloud.log_w
+
+    @log_w.setter
+    def log_w(self, log_w: FloatArray) -> None:
+        cloud = self.state.cloud
+        if cloud is None:
+            raise ValueError("Localizer.log_w: the particles are not seeded yet")
+        cloud.log_w = log_w
+
+    @property
+    def initialized(self) -> bool:
+        """Whether the particles exist (they are seeded on the first :meth:`step`)."""
+        return self.state.cloud is not None
+
+    # ------------------------------------------------------------------ control
+    def reset(self, poses: FloatArray | None = None) -> None:
+        """Start over: seed with ``poses`` (N, 3), world frame (a region or an initial pose,
+        drawn by the caller), or with None forget the particles, which the next
+        :meth:`step` seeds from scratch (uniform over the room, or in a detected beacon's
+        disc, as the strategy says). The recovery streaks, the trust and the mode
+        estimate's anchor start over too (:func:`~.filter_state.reset`).
+
+        Headings outside (-π, π] are wrapped; poses that are unusable anyway (non-finite,
+        too far) are kept as given and re-seeded by the next :meth:`step`."""
+        filter_state_.reset(self.state, poses)
+
+    def relocalize(self, poses: FloatArray | None) -> None:
+        """:meth:`reset`, under the name the service calls it by."""
+        self.reset(poses)
+
+    def set_maps(
+        self,
+        *,
+        landmarks: LandmarkMap | None = None,
+        beacons: BeaconMap | None = None,
+        room: Room | None = None,
+    ) -> None:
+        """Swap the map under a running filter (a beacon registered, a map edited)."""
+        filter_state_.set_maps(self.state, landmarks=landmarks, beacons=beacons, room=room)
+
+    def seed_region(self, n: int) -> tuple[FloatArray, str]:
+        """n poses (n, 3) uniform over where the robot can be, with where that was
+        (:func:`~.beacon_strategy.seed_region`)."""
+        return beacon_strategy.seed_region(self.state, n)
+
+    def unusable(self) -> str | None:
+        """Why the current particle set cannot be used, or None if it can (see the module
+        docstring; :func:`~.filter_state.unusable`)."""
+        return filter_state_.unusable(self.state.cloud, self.state.config)
 
     # ------------------------------------------------------------------ the step
     def predict(self, odometry: FloatArray) -> bool:
@@ -145,157 +266,3 @@ class Localizer(LocalizerState):
             and ``StepResult.reseeded``).
         """
         return step_batch([self], [odometry], [readings], [detections])[0]
-
-    # ------------------------------------------------------------------ parts
-    def _track_unexplained(
-        self,
-        index: IntArray,
-        explained: BoolArray,
-        reading: IntArray | None,
-        min_landmarks: int = 1,
-    ) -> bool:
-        """Count, per landmark, the consecutive frames in which its reading went
-        unexplained; True if ``min_landmarks`` of them have reached ``reset_after_frames``
-        (a landmark the cloud keeps failing to explain is evidence, where one clutter
-        reading is not; with :mod:`.agreement`, evidence about that landmark first).
-
-        With ambiguous readings a reading counts as explained if any of its hypotheses is,
-        under the key of its first row."""
-        if explained.all():  # (the usual frame: every streak ends)
-            self._unexplained = {}
-            return False
-        if reading is None:
-            keys, ok = index, explained
-        else:
-            order = np.argsort(reading, kind="stable")
-            r = reading[order]
-            first = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
-            keys = index[order][first]
-            ok = np.logical_or.reduceat(explained[order], first)
-        streaks = self._unexplained
-        fresh = {}
-        for key, good in zip(keys.tolist(), ok.tolist(), strict=True):
-            if not good:
-                fresh[key] = streaks.get(key, 0) + 1
-        self._unexplained = fresh
-        due = sum(v >= self.config.reset_after_frames for v in fresh.values())
-        return due >= max(min_landmarks, 1)
-
-    def _contradicts(self, k: int, n_inject: int) -> bool:
-        """Whether the cloud contradicts beacon k's detection enough to re-spread."""
-        limit = self.config.respread_max_inside
-        if limit is None:
-            return True
-        if n_inject > 0:
-            return False
-        assert self.poses is not None
-        inside = np.hypot(*(self.poses[:, :2] - self.beacons.xy[k]).T) <= self.beacons.radius[k]
-        return float(np.exp(self.log_w)[inside].sum()) <= limit
-
-    def _respread(self, k: int, fraction: float = 1.0) -> None:
-        """Re-draw ``fraction`` of the particles uniformly in beacon k's scope, headings from
-        the old set; the others are resampled from the old set (all of them re-drawn at 1.0,
-        the paper's rule)."""
-        assert self.poses is not None
-        n = self.config.n_particles
-        w = np.exp(self.log_w)
-        m = n if fraction >= 1.0 else max(1, round(fraction * n))
-        idx = systematic_resample(w, n, self.rng)
-        heading_idx = idx[self.rng.permutation(n)[:m]]
-        drawn = self._in_beacon_disc(k, m, headings=self.poses[heading_idx, 2])
-        kept = self.poses[idx[: n - m]] if m < n else np.zeros((0, 3))
-        self.poses = as_particles(np.concatenate([kept, drawn]))
-        self.log_w = np.full(n, -np.log(n))
-
-    def _ambiguous_log_likelihood(
-        self,
-        poses: FloatArray,
-        lm_xy: FloatArray,
-        z: FloatArray,
-        reading: IntArray,
-        cos_sin: tuple[FloatArray, FloatArray] | None,
-    ) -> tuple[FloatArray, int]:
-        """Joint log-likelihood (N,) of readings whose rows are grouped by ``reading``
-        (see :class:`LandmarkReadings`), and how many readings there are."""
-        return mixture_log_likelihood(poses, lm_xy, z, reading, self.config.sensor, cos_sin=cos_sin)
-
-    def _injection_poses(
-        self,
-        n: int,
-        lm_xy: FloatArray,
-        z: FloatArray,
-        detections: BeaconReadings,
-        *,
-        reading: IntArray | None = None,
-    ) -> FloatArray:
-        """Poses for recovery: from the readings (sensor resetting) when there are any,
-        else uniform in a detected beacon's scope, else uniform over the room. ``reading``
-        groups ambiguous readings' rows (see :class:`LandmarkReadings`)."""
-        cfg = self.config
-        if cfg.sensor_resetting and z.shape[0] > 0:
-            region = self._region
-
-            n_readings = z.shape[0] if reading is None else np.unique(reading).size
-
-            def cues(candidates: FloatArray) -> FloatArray:
-                extra = (
-                    np.zeros(candidates.shape[0])
-                    if region is None
-                    else np.where(in_room(candidates[:, :2], region[0]), 0.0, -np.inf)
-                )
-                if cfg.beacon_likelihood and len(self.beacons) > 0:
-                    # beacon_log_likelihood is exact up to a constant over the positions
-                    # it is given; evaluated beside the cloud's own positions and made
-                    # relative to the best of them, a candidate's cue says how much worse
-                    # the beacons find it than the poses the filter holds now (about 0
-                    # where it is as good), which is what min_support compares
-                    assert self.poses is not None
-                    ref = self.poses[:: max(1, self.poses.shape[0] // 256), :2]
-                    m = candidates.shape[0]
-                    ll = beacon_log_likelihood(
-                        np.concatenate([candidates[:, :2], ref]),
-                        self.beacons,
-                        detections.detected,
-                        detections.rssi,
-                        ir=cfg.ir,
-                        radio=cfg.radio,
-                    )
-                    extra = extra + (ll[:m] - ll[m:].max())
-                return extra
-
-            sensor = cfg.sensor if cfg.reset_blur is None else cfg.sensor.blurred(*cfg.reset_blur)
-            return sample_poses_from_readings(
-                lm_xy,
-                z,
-                sensor,
-                n,
-                self.rng,
-                extra_log_weight=cues,
-                reading=reading,
-                # one reading fits a circle of poses and cannot overrule a detection;
-                # two or more that agree on a pose can (a false detection)
-                min_support=cfg.injection_min_support if n_readings < 2 else 0.0,
-            )
-        return self._seed(detections, n)[0]
-
-    def _estimate(
-        self, cos_sin: tuple[FloatArray, FloatArray] | None, w: FloatArray | None
-    ) -> PoseEstimate:
-        """Estimate of the current set; ``w`` its normalized weights (None: uniform)."""
-        assert self.poses is not None
-        if w is None:
-            n = self.log_w.shape[0]
-            w = np.full(n, 1.0 / n)
-        return self._report(estimate_weighted(self.poses, w, cos_sin=cos_sin))
-
-    def _report(self, est: PoseEstimate) -> PoseEstimate:
-        """The pose to report from the current set's estimate ``est``: the mean of its
-        densest mode where the strategy asks for it and the cloud is spread, else ``est``;
-        it becomes the mode estimate's anchor."""
-        assert self.poses is not None
-        if not self.config.mode_estimate or est.position_std < 0.3:
-            self._anchor = est.mean
-            return est
-        est = mode_estimate(self.poses, self.log_w, full=est, anchor=self._anchor)
-        self._anchor = est.mean
-        return est

@@ -133,3 +133,50 @@ def _refine(
         centre = (wn[:, None] * poses[near, :2]).sum(axis=0) / total
     heading = float(np.arctan2(wn @ np.sin(poses[near, 2]), wn @ np.cos(poses[near, 2])))
     return np.array([centre[0], centre[1], heading]), total
+
+
+REPORT_MODE_MIN_STD_M = 0.3
+"""A single cloud narrower than this (m of position spread) reports its mean: the
+mode-seeking estimate is for spread clouds."""
+
+
+def report(
+    est: PoseEstimate,
+    poses: FloatArray,
+    log_w: FloatArray,
+    *,
+    mode_seeking: bool,
+    anchor: FloatArray | None,
+) -> PoseEstimate:
+    """The pose to report of one cloud (``poses`` (N, 3), ``log_w`` (N,)) whose estimate
+    is ``est``: with ``mode_seeking`` and a spread cloud the :func:`mode_estimate` about
+    ``anchor`` (the pose reported last, moved by the odometry since), else ``est``. The
+    caller keeps the result's mean as the next anchor."""
+    if not mode_seeking or est.position_std < REPORT_MODE_MIN_STD_M:
+        return est
+    return mode_estimate(poses, log_w, full=est, anchor=anchor)
+
+
+def report_modes(
+    modes: Sequence[Mode], anchor: FloatArray | None, *, keep_within_m: float, ess: float
+) -> tuple[PoseEstimate, tuple[Mode, ...]]:
+    """The estimate of a belief of several ``modes`` (heaviest first): the mean of the
+    mode nearest ``anchor`` (the pose reported last, moved by the odometry since; within
+    ``keep_within_m``) unless another weighs :data:`MODE_SWITCH_RATIO` times more, else of
+    the heaviest, with the covariance that covers every mode and the belief's ``ess``; and
+    the modes with the reported one first, then the others heaviest first."""
+    best = modes[0]
+    if anchor is not None and len(modes) > 1:
+        d = [float(np.hypot(*(m.mean[:2] - anchor[:2]))) for m in modes]
+        near = int(np.argmin(d))
+        if d[near] <= keep_within_m and MODE_SWITCH_RATIO * modes[near].weight >= best.weight:
+            best = modes[near]
+    cov = covering_cov(modes, best.mean)
+    est = PoseEstimate(
+        mean=best.mean,
+        cov=cov,
+        position_std=position_spread(cov),
+        heading_std=float(np.sqrt(max(float(cov[2, 2]), 0.0))),
+        ess=ess,
+    )
+    return est, (best, *(m for m in modes if m is not best))
