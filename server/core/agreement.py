@@ -16,7 +16,7 @@ surprise count and of sensor resetting until its share falls back under ``clear_
 (its readings are still compared with the belief, so a landmark wrongly flagged, or
 fixed, agrees again).
 
-Two more rules (in :mod:`.batch`, with this module's figures): a single reading that no
+Two more rules (:func:`judge_frame`, which the batched step calls): a single reading that no
 pose of the belief explains while ``gate_witnesses`` other landmarks of the frame do is
 left out of that frame's likelihood (a χ² gate, as the EKF has); and a cloud that was
 tracking is re-seeded (sensor resetting, injection) only on frames in which at least
@@ -327,3 +327,61 @@ def beacon_agrees(
         return True
     near = radius + config.beacon_near_m
     return False if float(weights[d2 <= near * near].sum()) >= config.beacon_inside else None
+
+
+def judge_frame(
+    state: AgreementState,
+    ids: IntArray,
+    agrees: BoolArray,
+    *,
+    held: tuple[IntArray, BoolArray] | None,
+    trusted: bool,
+    beacons: BeaconMap,
+    detected: BoolArray,
+    poses: FloatArray,
+    log_w: FloatArray,
+) -> tuple[BoolArray | None, bool]:
+    """Count a frame into the tallies and judge it (the module docstring's two rules).
+
+    Args:
+        ids: (K,) the landmark ids of the frame's readings; agrees: (K,) whether the
+            belief explains each.
+        held: The readings of disagreeing landmarks left out of the frame, ``(ids (D,),
+            agrees (D,))``, still compared with the belief (so a landmark fixed agrees
+            again), or None.
+        trusted: Whether the cloud was trusted before the frame (only then are readings
+            counted).
+        beacons: The map's beacons; detected: (B,) this step's raw detections.
+        poses: (N, 3) the cloud before the frame's readings; log_w: (N,) its normalized
+            log-weights.
+
+    Returns:
+        ``(gate, held_reset)``: the rows (K,) to gate out of the frame's likelihood (single
+        readings the frame's other landmarks contradict), or None; and whether the frame
+        falls short of re-seeding a trusted cloud (fewer than ``reset_min_landmarks``
+        distinct landmarks and no detected beacon disagree).
+    """
+    acfg = state.config
+    counts = frame_counts(ids, agrees)
+    if trusted:
+        state.observe_landmarks(ids, agrees, witnessed_by=counts.witnessed_by)
+        if held is not None:
+            n_ok = [counts.agreeing] * held[1].shape[0]
+            state.observe_landmarks(held[0], held[1], witnessed_by=n_ok)
+    beacon_disagrees = False
+    pinned = trusted and counts.agreeing >= 2
+    # (a beacon's verdict counts when the landmarks pin the cloud, or may hold a reset)
+    wanted = pinned or (trusted and counts.disagreeing < acfg.reset_min_landmarks)
+    if wanted and detected.any() and len(beacons):
+        wts = np.exp(log_w)
+        for k in np.flatnonzero(detected & ~beacons.is_radio).tolist():
+            ok = beacon_agrees(poses[:, :2], wts, beacons.xy[k], float(beacons.radius[k]), acfg)
+            flagged = state.is_disagreeing_beacon(beacons.ids[k])
+            beacon_disagrees = beacon_disagrees or (ok is not True and not flagged)
+            if pinned and ok is not None:
+                state.observe_beacon(beacons.ids[k], ok)
+    held_reset = trusted and counts.disagreeing < acfg.reset_min_landmarks and not beacon_disagrees
+    if acfg.gate_witnesses <= 0 or counts.disagreeing == 0:
+        return None, held_reset
+    gate = ~agrees & (np.array(counts.witnessed_by) >= acfg.gate_witnesses)
+    return (gate if gate.any() else None), held_reset

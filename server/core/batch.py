@@ -52,18 +52,17 @@ from .clusters import (
     within_cluster_ess,
 )
 from .filter_state import Cloud, FilterState, HasFilterState, unusable
-from .health import Health, classify_health
+from .health import step_health
 from .kld import kld_resample
 from .landmark_model import group_rows, log_likelihood, mixture_log_likelihood
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
-from .modes import Mode, is_ambiguous, report, report_modes
+from .modes import Mode, report, report_modes
 from .particles import (
     PoseEstimate,
     as_particles,
     estimate_batch,
     estimate_weighted,
     finite_estimate,
-    position_spread,
 )
 from .recovery import explained_by_gaussian, explained_by_pose_batch, observation_fit
 from .resampling import (
@@ -420,17 +419,15 @@ def _agree(
     *,
     trusted: bool,
 ) -> tuple[FloatArray, int, bool]:
-    """Count the frame into the robot's agreement tallies ``ag`` (:mod:`.agreement`) and
-    gate out a single reading the frame's other landmarks contradict: the log-likelihood
-    (N,) without the gated rows (``w.index``, ``w.z``, ``w.lm_xy`` lose them too), how
-    many were gated, and whether the frame falls short of re-seeding a trusted cloud
-    (fewer than ``reset_min_landmarks`` distinct landmarks and no detected beacon
-    disagree)."""
+    """Count the frame into the robot's agreement tallies ``ag`` and gate out a single
+    reading the frame's other landmarks contradict (:func:`~.agreement.judge_frame`): the
+    log-likelihood (N,) without the gated rows (``w.index``, ``w.z``, ``w.lm_xy`` lose
+    them too), how many were gated, and whether the frame falls short of re-seeding a
+    trusted cloud."""
     st, cfg, cloud = w.state, w.state.config, w.cloud
-    poses, landmarks, beacons = cloud.poses, st.landmarks, st.beacons
-    acfg = ag.config
+    poses, landmarks = cloud.poses, st.landmarks
     ids = landmarks.ids[w.index]
-    counts = agreement_.frame_counts(ids, either)
+    held = None
     if w.held is not None:  # disagreeing landmarks: still compared with the belief
         rows, hz = w.held
         best = poses[int(np.argmax(ll))]
@@ -443,32 +440,20 @@ def _agree(
             held_ok[~held_ok] = explained_by_gaussian(
                 prior.mean, prior.cov, landmarks.xy[rows][~held_ok], hz[~held_ok], cfg.sensor
             )
-        if trusted:
-            ag.observe_landmarks(ids, either, witnessed_by=counts.witnessed_by)
-            n_ok = [counts.agreeing] * held_ok.shape[0]
-            ag.observe_landmarks(landmarks.ids[rows], held_ok, witnessed_by=n_ok)
-    elif trusted:
-        ag.observe_landmarks(ids, either, witnessed_by=counts.witnessed_by)
-    beacon_disagrees = False
+        held = (landmarks.ids[rows], held_ok)
     det = w.raw_detections if w.raw_detections is not None else w.detections
-    pinned = trusted and counts.agreeing >= 2
-    # (a beacon's verdict counts when the landmarks pin the cloud, or may hold a reset)
-    wanted = pinned or (trusted and counts.disagreeing < acfg.reset_min_landmarks)
-    if wanted and det.detected.any() and len(beacons):
-        wts = np.exp(cloud.log_w)
-        for k in np.flatnonzero(det.detected & ~beacons.is_radio).tolist():
-            ok = agreement_.beacon_agrees(
-                poses[:, :2], wts, beacons.xy[k], float(beacons.radius[k]), acfg
-            )
-            flagged = ag.is_disagreeing_beacon(beacons.ids[k])
-            beacon_disagrees = beacon_disagrees or (ok is not True and not flagged)
-            if pinned and ok is not None:
-                ag.observe_beacon(beacons.ids[k], ok)
-    held_reset = trusted and counts.disagreeing < acfg.reset_min_landmarks and not beacon_disagrees
-    if acfg.gate_witnesses <= 0 or counts.disagreeing == 0:
-        return ll, 0, held_reset
-    gate = ~either & (np.array(counts.witnessed_by) >= acfg.gate_witnesses)
-    if not gate.any():
+    gate, held_reset = agreement_.judge_frame(
+        ag,
+        ids,
+        either,
+        held=held,
+        trusted=trusted,
+        beacons=st.beacons,
+        detected=det.detected,
+        poses=poses,
+        log_w=cloud.log_w,
+    )
+    if gate is None:
         return ll, 0, held_reset
     ll = ll - log_likelihood(
         poses,
@@ -757,19 +742,9 @@ def _apply_floor(w: _Work, cloud: Cloud, est: PoseEstimate, *, fresh: bool) -> P
     )
     if D is None:
         return est
-    vals, vecs = np.linalg.eigh(D)
-    root = vecs * np.sqrt(np.maximum(vals, 0.0))
-    moved = cloud.poses + st.rng.standard_normal((cloud.poses.shape[0], 3)) @ root.T
-    moved[:, 2] = (moved[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
-    cloud.poses = moved
+    cloud.poses, est = info_floor.widen(cloud.poses, est, D, st.rng)
     cloud.cos_sin = None
-    cov = est.cov + D
-    return replace(
-        est,
-        cov=cov,
-        position_std=position_spread(cov),
-        heading_std=float(np.sqrt(est.heading_std**2 + float(D[2, 2]))),
-    )
+    return est
 
 
 def _finish(w: _Work) -> StepResult:
@@ -799,27 +774,21 @@ def _finish(w: _Work) -> StepResult:
         fresh = initialized is not None or respread is not None
         est = _apply_floor(w, cloud, est, fresh=fresh)
 
-    health = (
-        Health.LOST
-        if reseeded is not None
-        else classify_health(
-            position_std=est.position_std,
-            fit=st.fit_ema,
-            ess_fraction=est.ess / max(cloud.log_w.shape[0], 1),
-            config=cfg.health,
-        )
-    )
     modes = (
         w.modes
         if w.modes and est is w.estimate
         else (Mode(mean=est.mean, cov=est.cov, weight=1.0),)
     )
-    if st.surprise_streak >= max(cfg.reset_after_frames, 1):
-        health = Health.LOST  # the readings have contradicted the cloud for a while
-    elif reseeded is None and is_ambiguous(modes):
-        health = Health.AMBIGUOUS  # (whatever the covering spread says: the modes say why)
-    elif not w.explained and health is Health.TRACKING:
-        health = Health.UNCERTAIN
+    health = step_health(
+        reseeded=reseeded is not None,
+        position_std=est.position_std,
+        fit=st.fit_ema,
+        ess_fraction=est.ess / max(cloud.log_w.shape[0], 1),
+        surprised=st.surprise_streak >= max(cfg.reset_after_frames, 1),
+        modes=modes,
+        explained=w.explained,
+        config=cfg.health,
+    )
     return StepResult(
         estimate=est,
         health=health,

@@ -4,8 +4,11 @@ the number of hypotheses that matter."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+
+from .modes import Mode, is_ambiguous
 
 
 class Health(StrEnum):
@@ -53,3 +56,36 @@ def classify_health(
     ):
         return Health.TRACKING
     return Health.UNCERTAIN
+
+
+def step_health(
+    *,
+    reseeded: bool,
+    position_std: float,
+    fit: float | None,
+    ess_fraction: float,
+    surprised: bool,
+    modes: Sequence[Mode],
+    explained: bool,
+    config: HealthConfig,
+) -> Health:
+    """The health a step reports: ``lost`` on a ``reseeded`` step or while the readings
+    have contradicted the cloud for a while (``surprised``); else ``ambiguous`` when more
+    than one of the ``modes`` matters (whatever the covering spread says: the modes say
+    why); else :func:`classify_health` of the spread, the smoothed ``fit`` and the ESS,
+    ``uncertain`` rather than ``tracking`` on a step whose readings the cloud did not
+    explain."""
+    health = (
+        Health.LOST
+        if reseeded
+        else classify_health(
+            position_std=position_std, fit=fit, ess_fraction=ess_fraction, config=config
+        )
+    )
+    if surprised:
+        return Health.LOST
+    if not reseeded and is_ambiguous(modes):
+        return Health.AMBIGUOUS
+    if not explained and health is Health.TRACKING:
+        return Health.UNCERTAIN
+    return health

@@ -27,7 +27,7 @@ Frames and units: P (3, 3) over (x, y, θ), world frame, metres and radians.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -293,3 +293,22 @@ def floor_deficit(
     if disc_radius is not None:
         J = J + disc_information(disc_radius)
     return deficit(floor_covariance(J, config), est.cov, config)
+
+
+def widen(
+    poses: FloatArray, est: PoseEstimate, D: FloatArray, rng: np.random.Generator
+) -> tuple[FloatArray, PoseEstimate]:
+    """Widen a collapsed cloud by the deficit ``D`` (3, 3): its particles ``poses`` (N, 3)
+    jittered by N(0, D) (headings wrapped), and the estimate ``est`` with ``D`` added to
+    its covariance (and its spreads)."""
+    vals, vecs = np.linalg.eigh(D)
+    root = vecs * np.sqrt(np.maximum(vals, 0.0))
+    moved = poses + rng.standard_normal((poses.shape[0], 3)) @ root.T
+    moved[:, 2] = (moved[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    cov = est.cov + D
+    return moved, replace(
+        est,
+        cov=cov,
+        position_std=position_spread(cov),
+        heading_std=float(np.sqrt(est.heading_std**2 + float(D[2, 2]))),
+    )
