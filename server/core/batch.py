@@ -373,32 +373,19 @@ def _observe(w: _Work) -> None:
                 either[~tight] = explained_by_gaussian(
                     prior.mean, prior.cov, lm_xy[~tight], z[~tight], cfg.sensor
                 )
-            # (with ambiguous readings a row is one hypothesis: count per reading)
-            n_either = min(int(either.sum()), n_readings)
-            explained = 2 * n_either >= n_readings
             trusted = st.trusted
-            # trust is earned by a particle that explains the frame, not by a belief
-            # so wide that it explains anything
-            st.trusted = st.trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
-            ag = st.agreement
-            # (readings of look-alike landmarks pin no pose down: beside them, one
-            # landmark that the cloud cannot explain is the cue that tells the twins apart)
-            alike = reading is not None
-            min_landmarks = (
-                1 if ag is None or not trusted or alike else ag.config.reset_min_landmarks
+            explained = injection.frame_explained(
+                st, w.index, tight, either, reading, n_readings=n_readings
             )
-            persistent = injection.track_unexplained(st, w.index, either, reading, min_landmarks)
-            explained = explained and not persistent
+            ag = st.agreement
             if ag is not None and reading is None:
                 ll, gated, held_reset = _agree(w, ag, either, ll, prior, trusted=trusted)
                 held_reset = held_reset and not explained
                 z, n_readings = w.z, w.n_readings
         fit = observation_fit(ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading)
         w.fit = fit
-        st.fit_ema = fit if st.fit_ema is None else 0.7 * st.fit_ema + 0.3 * fit
         w.explained = explained
-        surprising = not explained and not held_reset
-        st.surprise_streak = st.surprise_streak + 1 if surprising else 0
+        injection.note_fit(st, fit, surprising=not explained and not held_reset)
     if st.agreement is not None:
         w.summary = st.agreement.summary(
             discounted=0 if w.held is None else int(w.held[0].shape[0]),

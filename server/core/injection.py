@@ -1,9 +1,11 @@
-"""Recovery over a :class:`~.filter_state.FilterState`: when a cloud counts as surprised,
-how many particles to replace (augmented MCL and sensor resetting, :mod:`.recovery`), and
-where the replacements come from.
+"""Recovery over a :class:`~.filter_state.FilterState`: whether the cloud explains a
+frame (and so whether it is surprised, and trusted), how many particles to replace
+(augmented MCL and sensor resetting, :mod:`.recovery`), and where the replacements come
+from.
 
-Reads the state's config, maps and cloud; writes its ``unexplained`` streaks and ``mcl``
-averages. Every draw uses the state's ``rng``.
+Reads the state's config, maps and cloud; writes its ``unexplained`` and surprise
+streaks, its trust, its smoothed fit and its ``mcl`` averages. Every draw uses the
+state's ``rng``.
 """
 
 from __future__ import annotations
@@ -55,6 +57,49 @@ def track_unexplained(
     state.unexplained = fresh
     due = sum(v >= state.config.reset_after_frames for v in fresh.values())
     return due >= max(min_landmarks, 1)
+
+
+def frame_explained(
+    state: FilterState,
+    index: IntArray,
+    tight: BoolArray,
+    either: BoolArray,
+    reading: IntArray | None,
+    *,
+    n_readings: int,
+) -> bool:
+    """Whether the cloud explains a frame of ``n_readings`` readings: at least half of them
+    explained (``either`` (K,): by its best particle or by its Gaussian) and no landmark
+    unexplained ``reset_after_frames`` frames in a row (:func:`track_unexplained`; with
+    agreement tallies and a trusted cloud, ``reset_min_landmarks`` landmarks). Updates
+    the state's streaks and its trust, which a particle that explains the frame
+    (``tight`` (K,): by the best particle) earns.
+
+    Args:
+        index: (K,) the map rows read; reading: (K,) or None, the rows of ambiguous
+            readings (a row is one hypothesis: counted per reading).
+    """
+    # (with ambiguous readings a row is one hypothesis: count per reading)
+    n_either = min(int(either.sum()), n_readings)
+    explained = 2 * n_either >= n_readings
+    trusted = state.trusted
+    # trust is earned by a particle that explains the frame, not by a belief
+    # so wide that it explains anything
+    state.trusted = state.trusted or 2 * min(int(tight.sum()), n_readings) >= n_readings
+    ag = state.agreement
+    # (readings of look-alike landmarks pin no pose down: beside them, one
+    # landmark that the cloud cannot explain is the cue that tells the twins apart)
+    alike = reading is not None
+    min_landmarks = 1 if ag is None or not trusted or alike else ag.config.reset_min_landmarks
+    persistent = track_unexplained(state, index, either, reading, min_landmarks)
+    return explained and not persistent
+
+
+def note_fit(state: FilterState, fit: float, *, surprising: bool) -> None:
+    """Count a frame's per-reading ``fit`` into the smoothed fit (health) and a
+    ``surprising`` frame into the surprise streak (a non-surprising one ends it)."""
+    state.fit_ema = fit if state.fit_ema is None else 0.7 * state.fit_ema + 0.3 * fit
+    state.surprise_streak = state.surprise_streak + 1 if surprising else 0
 
 
 def injection_count(state: FilterState, fit: float | None) -> int:

@@ -64,6 +64,25 @@ by :class:`LocalizerConfig`: :mod:`.beacon_strategy` (seeding (a) and consistenc
 :mod:`.info_floor` (the covariance floor) and :mod:`.agreement` (the readings' agreement
 with the belief). :mod:`.localizer_config` holds LocalizerConfig and the presets,
 :mod:`.localizer_io` what a step takes and returns.
+
+Which parts run is chosen by the configuration, each switch read in one place:
+
+========================================  ================================================
+``beacon_init``                           seeding in a detected beacon's disc
+                                          (:func:`.beacon_strategy.seed`)
+``beacon_respread``, ``respread_*``       consistency control
+                                          (:func:`.beacon_strategy.consistency_control`)
+``augmented_mcl``, ``sensor_resetting``   injection (:func:`.injection.injection_count`,
+                                          :func:`.injection.injection_poses`)
+``temper_ess_fraction``                   tempering (:func:`.tempering.tempered`)
+``mode_estimate``                         the mode-seeking estimate (:func:`.modes.report`)
+``clusters``                              several hypotheses (:mod:`.clusters`,
+                                          :func:`.modes.report_modes`)
+``kld``                                   KLD-adaptive resampling (:mod:`.kld`)
+``floor``                                 the covariance floor (:mod:`.info_floor`)
+``agreement``                             the agreement tallies
+                                          (:func:`.agreement.judge_frame`)
+========================================  ================================================
 """
 
 from __future__ import annotations
