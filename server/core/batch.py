@@ -44,12 +44,12 @@ from .batch_stacks import predict_states, stacks
 from .beacon_model import beacon_log_likelihood
 from .clusters import (
     cluster_labels,
-    cluster_weights,
     clustered_resample,
     comparison_sensor,
     modes_of,
+    resample_with_injection,
+    resampling_due,
     reweigh_clusters,
-    within_cluster_ess,
 )
 from .filter_state import Cloud, FilterState, HasFilterState, unusable
 from .health import step_health
@@ -603,23 +603,13 @@ def _resample_clustered(w: _Work) -> bool:
         )
         w.n_inject = new.shape[0]
         if w.n_inject > 0:
-            idx, log_w, kept_labels = clustered_resample(
-                weights, labels, n, n_target - w.n_inject, st.rng, cc
+            cloud.poses, cloud.log_w, w.labels = resample_with_injection(
+                weights, labels, n, poses, new, n_target, st.rng, cc
             )
-            f = w.n_inject / n_target
-            cloud.poses = as_particles(np.concatenate([poses[idx], new]))
-            cloud.log_w = np.concatenate(
-                [log_w + np.log1p(-f), np.full(w.n_inject, np.log(f / w.n_inject))]
-            )
-            w.labels = np.concatenate([kept_labels, np.full(w.n_inject, n, dtype=np.int64)])
             w.n_clusters, w.cos_sin, w.resampled = n + 1, None, True
             return True
-    total = cluster_weights(weights, labels, n)
-    prunable = bool((total < cc.prune_weight).any())
-    if (
-        prunable
-        or poses.shape[0] != n_target
-        or within_cluster_ess(weights, labels, n) < cfg.resample_ess_fraction * poses.shape[0]
+    if resampling_due(
+        weights, labels, n, n_target=n_target, ess_fraction=cfg.resample_ess_fraction, config=cc
     ):
         idx, log_w, new_labels = clustered_resample(weights, labels, n, n_target, st.rng, cc)
         _gathered(w, np.take(poses.T, idx, axis=1), idx)

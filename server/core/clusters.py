@@ -27,7 +27,7 @@ import numpy as np
 
 from .landmark_model import RangeBearingSensor
 from .modes import Mode
-from .particles import estimate_weighted
+from .particles import as_particles, estimate_weighted
 from .resampling import systematic_resample
 from .types import FloatArray, IntArray
 
@@ -211,6 +211,54 @@ def clustered_resample(
         logw_parts.append(np.full(drawn.shape[0], np.log(weight[k] / total_kept / budget[k])))
     idx = np.concatenate(idx_parts)
     return idx, np.concatenate(logw_parts), labels[idx]
+
+
+def resample_with_injection(
+    w: FloatArray,
+    labels: IntArray,
+    n: int,
+    poses: FloatArray,
+    new: FloatArray,
+    n_target: int,
+    rng: np.random.Generator,
+    config: ClusterConfig,
+) -> tuple[FloatArray, FloatArray, IntArray]:
+    """Resample inside clusters to ``n_target`` particles, ``new`` (M, 3), M > 0, of them
+    injected: the injected particles share the injected fraction M / n_target of the
+    weight, as a cluster of their own (label n), the clusters the rest.
+
+    Args:
+        w: (N,) normalized weights of ``poses`` (N, 3); labels: (N,) their clusters, n of
+            them (:func:`cluster_labels`).
+
+    Returns:
+        ``(poses (n_target, 3), log_w (n_target,), labels (n_target,))``.
+    """
+    m = new.shape[0]
+    idx, log_w, kept_labels = clustered_resample(w, labels, n, n_target - m, rng, config)
+    f = m / n_target
+    return (
+        as_particles(np.concatenate([poses[idx], new])),
+        np.concatenate([log_w + np.log1p(-f), np.full(m, np.log(f / m))]),
+        np.concatenate([kept_labels, np.full(m, n, dtype=np.int64)]),
+    )
+
+
+def resampling_due(
+    w: FloatArray, labels: IntArray, n: int, *, n_target: int, ess_fraction: float,
+    config: ClusterConfig,
+) -> bool:  # fmt: skip
+    """Whether a clustered belief (``w`` (N,) normalized weights, ``labels`` (N,) of n
+    clusters) is resampled: a cluster lighter than ``prune_weight`` to drop, a count other
+    than ``n_target``, or the clusters' summed ESS (:func:`within_cluster_ess`) below
+    ``ess_fraction`` of N."""
+    total = cluster_weights(w, labels, n)
+    prunable = bool((total < config.prune_weight).any())
+    return (
+        prunable
+        or w.shape[0] != n_target
+        or within_cluster_ess(w, labels, n) < ess_fraction * w.shape[0]
+    )
 
 
 def _largest_remainder(share: FloatArray, total: int) -> IntArray:
