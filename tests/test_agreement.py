@@ -63,6 +63,30 @@ def test_a_landmark_is_flagged_only_on_witnessed_disagreement_and_clears() -> No
     assert st.landmarks[11].share <= AgreementConfig().clear_share
 
 
+def test_only_corroborated_disagreement_names_a_landmark() -> None:
+    """Clutter under a landmark's id (it is out of view: a random range and bearing)
+    lands anywhere and never names it; a landmark that is elsewhere is read there again
+    and again, and is named after the same ten readings as without positions."""
+    rng = np.random.default_rng(3)
+    ids = np.array([11, 4, 5])
+    frame = np.array([False, True, True])
+    seen = witnesses(ids, frame)
+    radius = np.full(3, 0.3)
+    scattered = AgreementState(AgreementConfig())
+    for _ in range(40):
+        where = np.vstack([rng.uniform(-10, 10, 2), [[0.0, 0.0], [1.0, 1.0]]])
+        scattered.observe_landmarks(ids, frame, witnessed_by=seen, seen_at=where, radius=radius)
+    assert not scattered.discounted(ids).any()
+    assert scattered.landmarks[11].readings == 0  # (none of its readings counted)
+    moved = AgreementState(AgreementConfig())
+    for k in range(11):
+        where = np.vstack([np.array([6.0, 2.0]) + rng.normal(0, 0.05, 2), [[0.0, 0.0], [1.0, 1.0]]])
+        moved.observe_landmarks(ids, frame, witnessed_by=seen, seen_at=where, radius=radius)
+        # the first reading has nothing to corroborate it yet
+        assert moved.discounted(ids)[0] == (k == 10), k
+    np.testing.assert_array_equal(moved.discounted(ids), [True, False, False])
+
+
 def test_a_map_edit_forgets_the_tallies_of_what_moved() -> None:
     st = AgreementState(AgreementConfig())
     ids = np.array([0, 1, 2])

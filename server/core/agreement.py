@@ -14,7 +14,12 @@ landmark or beacon whose share reaches ``flag_share`` over at least ``min_eviden
 witnessed readings is *disagreeing*: its readings are left out of the likelihood, of the
 surprise count and of sensor resetting until its share falls back under ``clear_share``
 (its readings are still compared with the belief, so a landmark wrongly flagged, or
-fixed, agrees again).
+fixed, agrees again). A disagreeing reading counts only when it is *corroborated*: placed
+from the belief's best pose, it lands within a few sensor sigmas of where one of the
+landmark's recent disagreeing readings landed (``corroborate_sigmas``). A landmark that is
+not where the map says is read where it really is, again and again; clutter under its id
+(a false reading naming a landmark out of view) lands anywhere, and used to name landmarks
+that are rarely in view, whose first witnessed readings were mostly clutter.
 
 Two more rules (:func:`judge_frame`, which the batched step calls): a single reading that no
 pose of the belief explains while ``gate_witnesses`` other landmarks of the frame do is
@@ -37,12 +42,14 @@ beacons (an RSSI threshold under 3 dB of noise detects far past the nominal scop
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 import numpy as np
 
+from .landmark_model import RangeBearingSensor
 from .maps import BeaconMap, LandmarkMap
 from .types import BoolArray, FloatArray, IntArray
 
@@ -76,6 +83,17 @@ class AgreementConfig:
     detection, counted as neither."""
     beacon_min_evidence: int = 10
     """Witnessed detections before a beacon can be called disagreeing."""
+    corroborate_sigmas: float = 3.0
+    """A disagreeing reading counts against its landmark only where it is corroborated:
+    its apparent position (the reading placed from the belief's best pose) within this many
+    of the sensor's position sigmas at its range (at least ``corroborate_min_m``) of the
+    apparent position of one of the landmark's last ``corroborate_memory`` disagreeing
+    readings. A landmark that is not where the map says repeats where it is; clutter, a
+    reading under the id of a landmark out of view, scatters (it named right landmarks in 11
+    of 40 clean runs: ones rarely seen, whose first ten witnessed readings were mostly
+    clutter)."""
+    corroborate_min_m: float = 0.3
+    corroborate_memory: int = 8
 
 
 class AgreementEntry(NamedTuple):
@@ -118,6 +136,16 @@ class _Tally:
     disagreed: int = 0
     share: float = 0.0
     disagreeing: bool = False
+    seen_at: list[tuple[float, float]] = field(default_factory=list)
+    """Apparent positions of the last disagreeing readings (world frame, m)."""
+
+    def corroborated(self, xy: tuple[float, float], radius: float, memory: int) -> bool:
+        """Whether a disagreeing reading seen at ``xy`` lands within ``radius`` of an
+        earlier one (remembering it, at most ``memory``)."""
+        near = any(math.hypot(xy[0] - a, xy[1] - b) <= radius for a, b in self.seen_at)
+        self.seen_at.append(xy)
+        del self.seen_at[:-memory]
+        return near
 
     def add(self, disagrees: bool, cfg: AgreementConfig, min_evidence: int) -> None:
         self.readings += 1
@@ -189,18 +217,29 @@ class AgreementState:
         agrees: BoolArray | Sequence[bool],
         *,
         witnessed_by: IntArray | Sequence[int],
+        seen_at: FloatArray | None = None,
+        radius: FloatArray | None = None,
     ) -> None:
         """Count one frame's readings: ``ids`` (K,) landmark ids, ``agrees`` (K,) whether
         the belief explains each, ``witnessed_by`` (K,) how many *other* landmarks of the
-        frame agree. Only readings with at least ``min_witnesses`` witnesses count."""
+        frame agree. Only readings with at least ``min_witnesses`` witnesses count; with
+        ``seen_at`` (K, 2), each reading's apparent position (world frame, m), and
+        ``radius`` (K,), how far a corroborating one may be (m), a disagreeing reading
+        counts only where it is corroborated (``corroborate_sigmas``); without them, always."""
         cfg = self.config
         flips = False
-        for lid, ok, n in zip(_ints(ids), _ints(agrees), _ints(witnessed_by), strict=True):
+        for k, (lid, ok, n) in enumerate(
+            zip(_ints(ids), _ints(agrees), _ints(witnessed_by), strict=True)
+        ):
             if n < cfg.min_witnesses:
                 continue
             tally = self.landmarks.get(lid)
             if tally is None:
                 tally = self.landmarks[lid] = _Tally()
+            if not ok and seen_at is not None and radius is not None:
+                xy = (float(seen_at[k, 0]), float(seen_at[k, 1]))
+                if not tally.corroborated(xy, float(radius[k]), cfg.corroborate_memory):
+                    continue  # (clutter until another reading puts the landmark there too)
             was = tally.disagreeing
             tally.add(not ok, cfg, cfg.min_evidence)
             flips = flips or tally.disagreeing != was
@@ -329,17 +368,35 @@ def beacon_agrees(
     return False if float(weights[d2 <= near * near].sum()) >= config.beacon_inside else None
 
 
+def apparent_positions(
+    pose: FloatArray, z: FloatArray, sensor: RangeBearingSensor, config: AgreementConfig
+) -> tuple[FloatArray, FloatArray]:
+    """Where readings ``z`` (K, 2) (range m, bearing rad) place their landmarks from
+    ``pose`` (3,): (K, 2) world positions, and (K,) how far another reading of the same
+    landmark may land and still corroborate it (m: ``corroborate_sigmas`` times the
+    sensor's position sigma at that range, at least ``corroborate_min_m``)."""
+    r, b = z[:, 0], z[:, 1]
+    angle = pose[2] + b
+    xy = np.column_stack([pose[0] + r * np.cos(angle), pose[1] + r * np.sin(angle)])
+    sigma = np.hypot(sensor.range_sigmas(r), r * sensor.sigma_bearing)
+    radius = np.maximum(config.corroborate_sigmas * np.sqrt(2.0) * sigma, config.corroborate_min_m)
+    return xy, radius
+
+
 def judge_frame(
     state: AgreementState,
     ids: IntArray,
     agrees: BoolArray,
     *,
-    held: tuple[IntArray, BoolArray] | None,
+    held: tuple[IntArray, BoolArray, FloatArray] | None,
     trusted: bool,
     beacons: BeaconMap,
     detected: BoolArray,
     poses: FloatArray,
     log_w: FloatArray,
+    z: FloatArray | None = None,
+    best: FloatArray | None = None,
+    sensor: RangeBearingSensor | None = None,
 ) -> tuple[BoolArray | None, bool]:
     """Count a frame into the tallies and judge it (the module docstring's two rules).
 
@@ -347,13 +404,16 @@ def judge_frame(
         ids: (K,) the landmark ids of the frame's readings; agrees: (K,) whether the
             belief explains each.
         held: The readings of disagreeing landmarks left out of the frame, ``(ids (D,),
-            agrees (D,))``, still compared with the belief (so a landmark fixed agrees
-            again), or None.
+            agrees (D,), z (D, 2))``, still compared with the belief (so a landmark fixed
+            agrees again), or None.
         trusted: Whether the cloud was trusted before the frame (only then are readings
             counted).
         beacons: The map's beacons; detected: (B,) this step's raw detections.
         poses: (N, 3) the cloud before the frame's readings; log_w: (N,) its normalized
             log-weights.
+        z: (K, 2) the readings, ``best`` (3,) the pose that explains the frame best and
+            ``sensor``: with all three, a disagreeing reading counts only where corroborated
+            (:func:`apparent_positions`, ``corroborate_sigmas``).
 
     Returns:
         ``(gate, held_reset)``: the rows (K,) to gate out of the frame's likelihood (single
@@ -364,10 +424,20 @@ def judge_frame(
     acfg = state.config
     counts = frame_counts(ids, agrees)
     if trusted:
-        state.observe_landmarks(ids, agrees, witnessed_by=counts.witnessed_by)
+        where = radius = None
+        if best is not None and sensor is not None and z is not None and counts.disagreeing:
+            where, radius = apparent_positions(best, z, sensor, acfg)
+        state.observe_landmarks(
+            ids, agrees, witnessed_by=counts.witnessed_by, seen_at=where, radius=radius
+        )
         if held is not None:
             n_ok = [counts.agreeing] * held[1].shape[0]
-            state.observe_landmarks(held[0], held[1], witnessed_by=n_ok)
+            where = radius = None
+            if best is not None and sensor is not None and not held[1].all():
+                where, radius = apparent_positions(best, held[2], sensor, acfg)
+            state.observe_landmarks(
+                held[0], held[1], witnessed_by=n_ok, seen_at=where, radius=radius
+            )
     beacon_disagrees = False
     pinned = trusted and counts.agreeing >= 2
     # (a beacon's verdict counts when the landmarks pin the cloud, or may hold a reset)

@@ -427,7 +427,7 @@ def _agree(
             held_ok[~held_ok] = explained_by_gaussian(
                 prior.mean, prior.cov, landmarks.xy[rows][~held_ok], hz[~held_ok], cfg.sensor
             )
-        held = (landmarks.ids[rows], held_ok)
+        held = (landmarks.ids[rows], held_ok, hz)
     det = w.raw_detections if w.raw_detections is not None else w.detections
     gate, held_reset = agreement_.judge_frame(
         ag,
@@ -439,6 +439,9 @@ def _agree(
         detected=det.detected,
         poses=poses,
         log_w=cloud.log_w,
+        z=w.z,
+        best=poses[int(np.argmax(ll))],
+        sensor=cfg.sensor,
     )
     if gate is None:
         return ll, 0, held_reset
