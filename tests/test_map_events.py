@@ -128,7 +128,12 @@ def test_beacon_writes_on_a_reach_the_sessions_on_b(pair: Pair) -> None:
     assert model.revision == rev
     k = model.beacons.ids.index("new1")
     assert tuple(model.beacons.xy[k]) == (3.0, 4.0)
-    assert a.events.counts.published == 1 and b.events.counts.applied >= 1
+    # b handled a's announcement: it applied it, or found its map already at that revision
+    # (b's first resync, which a busy machine can run after a's write, re-read it first)
+    wait_for(lambda: b.events.counts.received >= 1, what="a's announcement on b")
+    c = b.events.counts
+    assert a.events.counts.published == 1 and c.applied + c.current >= 1
+    assert c.errors == 0 and c.store_errors == 0 and c.malformed == 0
 
     a.service.catalogue.update_beacon("paper", "new1", x=5.0)
     wait_for(
