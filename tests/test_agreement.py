@@ -75,13 +75,13 @@ def test_only_corroborated_disagreement_names_a_landmark() -> None:
     scattered = AgreementState(AgreementConfig())
     for _ in range(40):
         where = np.vstack([rng.uniform(-10, 10, 2), [[0.0, 0.0], [1.0, 1.0]]])
-        scattered.observe_landmarks(ids, frame, witnessed_by=seen, seen_at=where, radius=radius)
+        scattered.observe_landmarks(ids, frame, witnessed_by=seen, placed=(where, radius))
     assert not scattered.discounted(ids).any()
     assert scattered.landmarks[11].readings == 0  # (none of its readings counted)
     moved = AgreementState(AgreementConfig())
     for k in range(11):
         where = np.vstack([np.array([6.0, 2.0]) + rng.normal(0, 0.05, 2), [[0.0, 0.0], [1.0, 1.0]]])
-        moved.observe_landmarks(ids, frame, witnessed_by=seen, seen_at=where, radius=radius)
+        moved.observe_landmarks(ids, frame, witnessed_by=seen, placed=(where, radius))
         # the first reading has nothing to corroborate it yet
         assert moved.discounted(ids)[0] == (k == 10), k
     np.testing.assert_array_equal(moved.discounted(ids), [True, False, False])

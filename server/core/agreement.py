@@ -49,7 +49,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from .landmark_model import RangeBearingSensor
+from .landmark_model import RangeBearingSensor, inverse_measure
 from .maps import BeaconMap, LandmarkMap
 from .types import BoolArray, FloatArray, IntArray
 
@@ -217,15 +217,15 @@ class AgreementState:
         agrees: BoolArray | Sequence[bool],
         *,
         witnessed_by: IntArray | Sequence[int],
-        seen_at: FloatArray | None = None,
-        radius: FloatArray | None = None,
+        placed: tuple[FloatArray, FloatArray] | None = None,
     ) -> None:
         """Count one frame's readings: ``ids`` (K,) landmark ids, ``agrees`` (K,) whether
         the belief explains each, ``witnessed_by`` (K,) how many *other* landmarks of the
         frame agree. Only readings with at least ``min_witnesses`` witnesses count; with
-        ``seen_at`` (K, 2), each reading's apparent position (world frame, m), and
-        ``radius`` (K,), how far a corroborating one may be (m), a disagreeing reading
-        counts only where it is corroborated (``corroborate_sigmas``); without them, always."""
+        ``placed``, each reading's apparent position (K, 2) (world frame, m) and how far a
+        corroborating one may land (K,) (m, :func:`apparent_positions`), a disagreeing
+        reading counts only where it is corroborated (``corroborate_sigmas``); without,
+        always."""
         cfg = self.config
         flips = False
         for k, (lid, ok, n) in enumerate(
@@ -236,16 +236,23 @@ class AgreementState:
             tally = self.landmarks.get(lid)
             if tally is None:
                 tally = self.landmarks[lid] = _Tally()
-            if not ok and seen_at is not None and radius is not None:
-                xy = (float(seen_at[k, 0]), float(seen_at[k, 1]))
-                if not tally.corroborated(xy, float(radius[k]), cfg.corroborate_memory):
+            if not ok and placed is not None:
+                xy = (float(placed[0][k, 0]), float(placed[0][k, 1]))
+                if not tally.corroborated(xy, float(placed[1][k]), cfg.corroborate_memory):
                     continue  # (clutter until another reading puts the landmark there too)
             was = tally.disagreeing
             tally.add(not ok, cfg, cfg.min_evidence)
             flips = flips or tally.disagreeing != was
             self._changed[("landmark", lid)] = None
         if flips:
-            self._flagged_ids = frozenset(k for k, t in self.landmarks.items() if t.disagreeing)
+            self._reflag_landmarks()
+
+    def _reflag_landmarks(self) -> None:
+        self._flagged_ids = frozenset(k for k, t in self.landmarks.items() if t.disagreeing)
+
+    def _reflag_beacons(self) -> None:
+        self._flagged_beacons = frozenset(k for k, t in self.beacons.items() if t.disagreeing)
+        self._sub_maps = None
 
     def observe_beacon(self, beacon_id: str, agrees: bool) -> None:
         """Count one witnessed detection of a beacon."""
@@ -256,8 +263,7 @@ class AgreementState:
         tally.add(not agrees, self.config, self.config.beacon_min_evidence)
         self._changed[("beacon", beacon_id)] = None
         if tally.disagreeing != was:
-            self._flagged_beacons = frozenset(k for k, t in self.beacons.items() if t.disagreeing)
-            self._sub_maps = None
+            self._reflag_beacons()
 
     def forget(
         self,
@@ -279,7 +285,7 @@ class AgreementState:
             for lid in list(self.landmarks):
                 if before.get(lid) != now.get(lid):
                     del self.landmarks[lid]
-            self._flagged_ids = frozenset(k for k, t in self.landmarks.items() if t.disagreeing)
+            self._reflag_landmarks()
         if old_beacons is not None:
 
             def where(b: BeaconMap) -> dict[str, tuple[float, ...]]:
@@ -289,8 +295,7 @@ class AgreementState:
             for bid in list(self.beacons):
                 if before_b.get(bid) != now_b.get(bid):
                     del self.beacons[bid]
-            self._flagged_beacons = frozenset(k for k, t in self.beacons.items() if t.disagreeing)
-            self._sub_maps = None
+            self._reflag_beacons()
 
     def summary(self, *, discounted: int, gated: int, held_reset: bool) -> AgreementSummary:
         """The step's :class:`AgreementSummary`; the changed tallies start over."""
@@ -375,9 +380,8 @@ def apparent_positions(
     ``pose`` (3,): (K, 2) world positions, and (K,) how far another reading of the same
     landmark may land and still corroborate it (m: ``corroborate_sigmas`` times the
     sensor's position sigma at that range, at least ``corroborate_min_m``)."""
-    r, b = z[:, 0], z[:, 1]
-    angle = pose[2] + b
-    xy = np.column_stack([pose[0] + r * np.cos(angle), pose[1] + r * np.sin(angle)])
+    r = z[:, 0]
+    xy = inverse_measure(pose, z)
     sigma = np.hypot(sensor.range_sigmas(r), r * sensor.sigma_bearing)
     radius = np.maximum(config.corroborate_sigmas * np.sqrt(2.0) * sigma, config.corroborate_min_m)
     return xy, radius
@@ -394,9 +398,9 @@ def judge_frame(
     detected: BoolArray,
     poses: FloatArray,
     log_w: FloatArray,
-    z: FloatArray | None = None,
-    best: FloatArray | None = None,
-    sensor: RangeBearingSensor | None = None,
+    z: FloatArray,
+    best: FloatArray,
+    sensor: RangeBearingSensor,
 ) -> tuple[BoolArray | None, bool]:
     """Count a frame into the tallies and judge it (the module docstring's two rules).
 
@@ -412,7 +416,7 @@ def judge_frame(
         poses: (N, 3) the cloud before the frame's readings; log_w: (N,) its normalized
             log-weights.
         z: (K, 2) the readings, ``best`` (3,) the pose that explains the frame best and
-            ``sensor``: with all three, a disagreeing reading counts only where corroborated
+            ``sensor``: a disagreeing reading counts only where corroborated
             (:func:`apparent_positions`, ``corroborate_sigmas``).
 
     Returns:
@@ -424,20 +428,12 @@ def judge_frame(
     acfg = state.config
     counts = frame_counts(ids, agrees)
     if trusted:
-        where = radius = None
-        if best is not None and sensor is not None and z is not None and counts.disagreeing:
-            where, radius = apparent_positions(best, z, sensor, acfg)
-        state.observe_landmarks(
-            ids, agrees, witnessed_by=counts.witnessed_by, seen_at=where, radius=radius
-        )
+        placed = apparent_positions(best, z, sensor, acfg) if counts.disagreeing else None
+        state.observe_landmarks(ids, agrees, witnessed_by=counts.witnessed_by, placed=placed)
         if held is not None:
             n_ok = [counts.agreeing] * held[1].shape[0]
-            where = radius = None
-            if best is not None and sensor is not None and not held[1].all():
-                where, radius = apparent_positions(best, held[2], sensor, acfg)
-            state.observe_landmarks(
-                held[0], held[1], witnessed_by=n_ok, seen_at=where, radius=radius
-            )
+            placed = None if held[1].all() else apparent_positions(best, held[2], sensor, acfg)
+            state.observe_landmarks(held[0], held[1], witnessed_by=n_ok, placed=placed)
     beacon_disagrees = False
     pinned = trusted and counts.agreeing >= 2
     # (a beacon's verdict counts when the landmarks pin the cloud, or may hold a reset)

@@ -414,10 +414,10 @@ def _agree(
     st, cfg, cloud = w.state, w.state.config, w.cloud
     poses, landmarks = cloud.poses, st.landmarks
     ids = landmarks.ids[w.index]
+    best = poses[int(np.argmax(ll))]
     held = None
     if w.held is not None:  # disagreeing landmarks: still compared with the belief
         rows, hz = w.held
-        best = poses[int(np.argmax(ll))]
         held_ok = explained_by_pose_batch(
             best[None], landmarks.xy[rows][None], hz[None], [cfg.sensor]
         )[0]
@@ -440,7 +440,7 @@ def _agree(
         poses=poses,
         log_w=cloud.log_w,
         z=w.z,
-        best=poses[int(np.argmax(ll))],
+        best=best,
         sensor=cfg.sensor,
     )
     if gate is None:

@@ -25,6 +25,7 @@ from .localizer_config import LocalizerConfig
 from .maps import BeaconMap, LandmarkMap
 from .particles import as_particles
 from .recovery import AugmentedMcl
+from .se2 import wrap_angle
 from .types import BoolArray, FloatArray, Room
 
 SEED_MARGIN_M = 1.0
@@ -141,7 +142,7 @@ def reset(state: FilterState, poses: FloatArray | None) -> Cloud | None:
             theta = particles[:, 2]
             out = np.abs(theta) > np.pi
             if out.any():
-                theta[out] = np.mod(theta[out] + np.pi, 2.0 * np.pi) - np.pi
+                theta[out] = wrap_angle(theta[out])
         n = len(poses)
         state.cloud = Cloud(poses=particles, log_w=np.full(n, -np.log(max(n, 1))))
     cfg = state.config

@@ -304,7 +304,7 @@ def widen(
     vals, vecs = np.linalg.eigh(D)
     root = vecs * np.sqrt(np.maximum(vals, 0.0))
     moved = poses + rng.standard_normal((poses.shape[0], 3)) @ root.T
-    moved[:, 2] = (moved[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    moved[:, 2] = wrap_angle(moved[:, 2])
     cov = est.cov + D
     return moved, replace(
         est,

@@ -161,9 +161,8 @@ class Localizer:
 
     @landmarks.setter
     def landmarks(self, landmarks: LandmarkMap) -> None:
-        self.state.landmarks = (
-            landmarks  # (as given: :meth:`set_maps` also re-derives the seed areas)
-        )
+        # (as given: :meth:`set_maps` also re-derives the seed areas)
+        self.state.landmarks = landmarks
 
     @property
     def beacons(self) -> BeaconMap:

@@ -10,6 +10,7 @@ import numpy as np
 
 from .particles import PoseEstimate, position_spread
 from .resampling import normalize_log_weights
+from .se2 import wrap_angle
 from .types import FloatArray
 
 MAX_MODES = 8
@@ -53,7 +54,7 @@ def covering_cov(modes: Sequence[Mode], about: FloatArray) -> FloatArray:
         return cov
     for m in modes:
         d = m.mean - about
-        d[2] = (d[2] + np.pi) % (2.0 * np.pi) - np.pi
+        d[2] = float(wrap_angle(d[2]))
         cov += (m.weight / total) * (m.cov + np.outer(d, d))
     return 0.5 * (cov + cov.T)
 
@@ -125,7 +126,7 @@ def about(full: PoseEstimate, point: FloatArray) -> PoseEstimate:
     with d the offset of the mean from it (heading wrapped), is the covariance (a mode
     reported with the covariance about the mean is over-confident by the offset)."""
     d = full.mean - point
-    d[2] = (d[2] + np.pi) % (2.0 * np.pi) - np.pi
+    d[2] = float(wrap_angle(d[2]))
     cov = full.cov + np.outer(d, d)
     return replace(
         full,

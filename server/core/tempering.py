@@ -39,14 +39,17 @@ def tempered(
     ):
         frac = diffuse
     if finite and not ess_full >= frac * n:
-        return ll * tempering(log_w, ll, frac)
+        return ll * tempering(log_w, ll, frac, ess_at_one=ess_full)
     return ll
 
 
-def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
+def tempering(
+    log_w: FloatArray, ll: FloatArray, ess_fraction: float, *, ess_at_one: float | None = None
+) -> float:
     """The largest β in (0, 1] with ESS(log_w + β ll) >= ``ess_fraction`` × N, to 1/64 in
     log2 β (β = 1 when the full likelihood keeps the ESS there). Non-finite weights give
-    1: the caller's own guard handles them."""
+    1: the caller's own guard handles them. ``ess_at_one``: the ESS at β = 1 if the caller
+    has it (the batched step computes it for every robot at once)."""
     n = log_w.shape[0]
     target = ess_fraction * n
 
@@ -56,7 +59,9 @@ def tempering(log_w: FloatArray, ll: FloatArray, ess_fraction: float) -> float:
         w = np.exp(lw)
         return float(w.sum() ** 2 / np.dot(w, w))
 
-    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()) or ess(1.0) >= target:
+    if n == 0 or not (np.isfinite(ll).all() and np.isfinite(log_w).all()):
+        return 1.0
+    if (ess(1.0) if ess_at_one is None else ess_at_one) >= target:
         return 1.0
     lo, hi = -20.0, 0.0  # log2 β: the ESS at β = 2^-20 is that of the prior, about N
     for _ in range(10):
