@@ -64,7 +64,12 @@ from .particles import (
     estimate_weighted,
     finite_estimate,
 )
-from .recovery import explained_by_gaussian, explained_by_pose_batch, observation_fit
+from .recovery import (
+    explained_by_gaussian,
+    explained_by_pose_batch,
+    jointly_explained_by_gaussian,
+    observation_fit,
+)
 from .resampling import (
     normalize_log_weights,
     normalize_log_weights_batch,
@@ -373,6 +378,16 @@ def _observe(w: _Work) -> None:
                 either[~tight] = explained_by_gaussian(
                     prior.mean, prior.cov, lm_xy[~tight], z[~tight], cfg.sensor
                 )
+                loose = either & ~tight
+                if (
+                    cfg.joint_gate
+                    and reading is None
+                    and np.unique(w.index[loose]).size >= 2
+                    and not jointly_explained_by_gaussian(
+                        prior.mean, prior.cov, lm_xy[loose], z[loose], cfg.sensor
+                    )
+                ):
+                    either = tight
             trusted = st.trusted
             explained = injection.frame_explained(
                 st, w.index, tight, either, reading, n_readings=n_readings

@@ -61,8 +61,9 @@ def predict_states(states: Sequence[FilterState], odometry: Sequence[FloatArray]
                 st.rng.standard_normal(out=noise[r])
         sigmas = np.array(
             [
-                [c.sigma_xy, c.sigma_xy, c.sigma_theta]
-                for c in (st.config.odometry for st, _, _ in group)
+                np.array([c.odometry.sigma_xy, c.odometry.sigma_xy, c.odometry.sigma_theta])
+                * np.sqrt(c.odometry_inflation)
+                for c in (st.config for st, _, _ in group)
             ]
         )
         cached = [c.cos_sin for c in clouds]

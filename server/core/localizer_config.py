@@ -28,6 +28,13 @@ class LocalizerConfig:
 
     n_particles: int = 1000
     odometry: OdometryNoise = field(default_factory=OdometryNoise)
+    odometry_inflation: float = 1.0
+    """The particles move with the odometry's covariance times this (its sigmas times the
+    square root). 1: the declared sigmas. A cloud resampled every step holds fewer
+    distinct poses than the belief it stands for, and so spreads less than the odometry
+    does; and a stretch without landmarks ends wherever the odometry's random walk took
+    it, its worst excursion over the stretch well past the 2 σ the cloud holds at its
+    end. A little more spread than declared keeps the truth inside the cloud's tail."""
     sensor: RangeBearingSensor = field(default_factory=RangeBearingSensor)
     ir: IrBeaconModel = field(default_factory=IrBeaconModel)
     radio: RadioBeaconModel = field(default_factory=RadioBeaconModel)
@@ -70,6 +77,13 @@ class LocalizerConfig:
     injected set spans every pose the readings allow at that resolution, and the frames
     that follow (tempered, see ``temper_ess_fraction``) choose among them. None: the
     sensor's own sigmas (the published strategies)."""
+    joint_gate: bool = False
+    """Whether the readings that the cloud's Gaussian explains one by one (and its best
+    particle does not) must also be explained *together*
+    (:func:`~.recovery.jointly_explained_by_gaussian`) for the frame to count as
+    explained: two or more landmarks that each fit a belief a metre wide from metres
+    away, each by a different shift of the pose, say the belief is not where the robot
+    is."""
     reset_after_frames: int = 1
     """Particles are injected (sensor resetting, augmented MCL) only once this many
     consecutive frames with readings were *surprising*: the best particle explains fewer
@@ -148,6 +162,8 @@ def config_for_strategy(
             floor=FloorConfig(),
             respread_max_inside=0.5,
             reset_after_frames=3,
+            joint_gate=True,
+            odometry_inflation=1.25**2,
             respread_after=2,
             respread_fraction=0.5,
             respread_yields_to_landmarks=True,

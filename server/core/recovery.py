@@ -32,6 +32,7 @@ from .landmark_model import (
 from .particles import uniform_headings
 from .resampling import normalize_log_weights, systematic_resample
 from .se2 import wrap_angle
+from .stats import chi2_quantile
 from .types import BoolArray, FloatArray, IntArray
 
 
@@ -152,6 +153,58 @@ def explained_by_gaussian(
         + S[:, 0, 0] * nu[:, 1] ** 2
     ) / np.maximum(det, 1e-300)
     return np.asarray(d2 <= GATE_D2)
+
+
+def jointly_explained_by_gaussian(
+    mean: FloatArray,
+    cov: FloatArray,
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    sensor: RangeBearingSensor,
+    *,
+    mass: float = 0.999,
+) -> bool:
+    """Whether a Gaussian belief (``mean`` (3,), ``cov`` (3, 3)) predicts the readings
+    (K, 2) *together*: the stacked innovation ν (2K,) against S = H cov Hᵀ + R (2K × 2K)
+    within the ``mass`` quantile of χ²(2K).
+
+    :func:`explained_by_gaussian` asks each reading alone, and a belief a metre wide
+    explains every reading alone from metres away: each needs the pose to have moved a
+    different way, which the one pose cannot do. Together they are one question about
+    the pose. S⁻¹ by the Woodbury identity: R⁻¹ − R⁻¹H (cov⁻¹ + HᵀR⁻¹H)⁻¹ HᵀR⁻¹, with
+    cov regularized (a cloud collapsed in heading is still a Gaussian)."""
+    k = z.shape[0]
+    nu = z - measure(mean, landmarks_xy)
+    nu[:, 1] = wrap_angle(nu[:, 1])
+    dx = landmarks_xy[:, 0] - mean[0]
+    dy = landmarks_xy[:, 1] - mean[1]
+    q = np.maximum(dx * dx + dy * dy, 1e-12)
+    r = np.sqrt(q)
+    H = np.zeros((k, 2, 3))
+    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
+    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    R = sensor.reading_covariances(z[:, 0])
+    Ri = np.linalg.inv(R)  # (K, 2, 2)
+    RiH = Ri @ H  # (K, 2, 3)
+    Rinu = np.einsum("kij,kj->ki", Ri, nu)  # (K, 2)
+    HtRiH = np.einsum("kia,kib->ab", H, RiH)
+    HtRinu = np.einsum("kia,ki->a", H, Rinu)
+    P = cov + np.diag([1e-6, 1e-6, 1e-8])
+    M = np.linalg.inv(P) + HtRiH
+    d2 = float(np.einsum("ki,ki->", nu, Rinu) - HtRinu @ np.linalg.solve(M, HtRinu))
+    return d2 <= _chi2_gate(mass, 2 * k)
+
+
+_CHI2_GATES: dict[tuple[float, int], float] = {}
+
+
+def _chi2_gate(mass: float, dof: int) -> float:
+    """χ²(dof)'s ``mass`` quantile, computed once per pair (a bisection)."""
+    key = (mass, dof)
+    gate = _CHI2_GATES.get(key)
+    if gate is None:
+        gate = _CHI2_GATES[key] = chi2_quantile(mass, dof)
+    return gate
 
 
 @dataclass
