@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from server.bus.map_events import MapEvents
     from server.bus.ros2 import Ros2Adapter
     from server.bus.zenoh_bus import ZenohBus
+    from server.protocol.cluster_auth import ClusterKey
     from server.service.fleet import FleetHandle
     from server.service.service import LocalizationService
     from web.viewer import Viewer
@@ -96,6 +97,7 @@ class BusHolder:
             bus.close()
             return
         self.bus = bus
+        auth = cluster_key(st)
         self.bridge = BusBridge(
             bus,
             self.service,
@@ -103,6 +105,8 @@ class BusHolder:
             instance=self.settings.instance,
             cluster=self.settings.cluster,
             per_robot=self.settings.shard_subscriptions == "per_robot",
+            auth=auth,
+            trusted=st.trusted_bus,
         )
         service = self.service
         self.bus_fleet = BusFleet(
@@ -111,7 +115,7 @@ class BusHolder:
             self.bridge.shards,
             lambda rid, op, body: execute_command(service, rid, op, body),
             forget_after_s=st.forget_after_s,
-            token=api_token(self.settings),  # commands signed and checked with the API's token
+            auth=auth,  # commands and replies signed and checked with the cluster key
         )
         if self.fleet is not None:
             self.fleet.attach(self.bus_fleet)
@@ -121,6 +125,7 @@ class BusHolder:
             keys=Keys(self.settings.key_prefix),
             cluster=self.settings.cluster,
             instance=self.settings.instance,
+            auth=auth,
         )
         if ros2_enabled(st):  # ROS 2 robots (rmw_zenoh) on the same bus
             try:
@@ -267,6 +272,12 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    refused = check_cluster_settings(settings)
+    if refused is not None:
+        print(f"error: {refused}", file=sys.stderr, flush=True)
+        return 2
+    if cluster_key(settings) is None and settings.trusted_bus:
+        log.warning("BEACONLOC_TRUSTED_BUS: the cluster's own messages are not authenticated")
     try:  # SQLite's owner lock: a second server on that file stops here
         store = open_store(settings)  # BEACONLOC_DB_URL (PostgreSQL) over BEACONLOC_DB_PATH
     except StoreError as err:
@@ -388,6 +399,34 @@ def _terminated(signum: int, frame: object) -> None:
     # signal again; with the default handler the process would die there, before the bus,
     # the workers and the store are closed (and the owner lock released in order).
     raise _Terminated
+
+
+def cluster_key(settings: Settings) -> ClusterKey | None:
+    """The cluster key of ``settings`` (None if unset or empty; ``ValueError`` if short)."""
+    from server.protocol.cluster_auth import ClusterKey
+
+    if settings.cluster_key is None or not settings.cluster_key.get_secret_value():
+        return None
+    return ClusterKey(settings.cluster_key.get_secret_value())
+
+
+def check_cluster_settings(settings: Settings) -> str | None:
+    """Why a server with ``settings`` may not run, or None: a bad cluster key, or none on
+    a store meant for several instances (PostgreSQL) without ``trusted_bus``."""
+    try:
+        key = cluster_key(settings)
+    except ValueError as err:
+        return f"BEACONLOC_CLUSTER_KEY: {err}"
+    db_url = settings.db_url.get_secret_value() if settings.db_url is not None else ""
+    if key is None and db_url and not settings.trusted_bus:
+        return (
+            "a server on a shared PostgreSQL store (BEACONLOC_DB_URL) runs as one instance of a "
+            "cluster, and without a cluster key anyone on the bus can act as a member: set "
+            "BEACONLOC_CLUSTER_KEY (the same secret on every instance; e.g. python -c 'import "
+            "secrets; print(secrets.token_urlsafe(32))'), or BEACONLOC_TRUSTED_BUS=1 if no one "
+            "else can reach the bus"
+        )
+    return None
 
 
 def api_token(settings: Settings) -> str | None:

@@ -106,6 +106,24 @@ class Settings(BaseSettings):
         ),
     )
     protect_reads: bool = Field(False, description="Reads need the token too.")
+    cluster_key: SecretStr | None = Field(
+        None,
+        description=(
+            "The secret shared by the server instances of one cluster (at least 16 "
+            "characters), its own and not the API token: membership, pose reports, map "
+            "announcements, forwarded commands and their replies are authenticated with it. "
+            "A server on a PostgreSQL store (db_url, the store of several instances), or "
+            "one that sees another instance, needs it unless trusted_bus is set."
+        ),
+    )
+    trusted_bus: bool = Field(
+        False,
+        description=(
+            "Without a cluster key, run as a cluster anyway: believe every instance's "
+            "liveliness token and take unsigned pose reports, announcements and commands "
+            "(only for a bus nobody else can reach)."
+        ),
+    )
     max_body_bytes: int = Field(
         16 * 1024 * 1024, ge=1024, description="Largest REST request body (bytes; 413 above)."
     )

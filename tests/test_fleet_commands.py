@@ -1,7 +1,8 @@
 """What a forwarded command meets on its way (server.bus.forward.BusFleet on the in-memory
 bus, whose queryables run one query at a time unless given workers, as Zenoh's callback
-thread does): deadlines, concurrency, the owner's error replies, the command MAC under the
-API token, and replies signed by another instance than the one asked.
+thread does): deadlines, concurrency, the owner's error replies, the command MAC and nonce
+under the cluster key, replays, and replies forged or signed by another instance than the
+one asked.
 
 The instances here are bare fleet directories over a fixed membership with a recording
 ``execute``; tests/test_fleet_forward.py runs the real service behind them."""
@@ -18,19 +19,18 @@ import pytest
 from server.bus.base import Sample
 from server.bus.forward import (
     EXPIRED,
+    REPLAYED,
     REPLY_ENCODING,
     UNAUTHORIZED,
     BusFleet,
     FleetCommand,
     command_key,
-    command_key_of,
     decode_reply,
     encode_command,
     encode_reply,
-    sign,
-    verify,
 )
 from server.bus.memory import InMemoryBus
+from server.protocol.cluster_auth import ClusterKey
 from server.protocol.keys import Keys
 from server.protocol.rendezvous import owner
 from server.service.fleet import Reply
@@ -188,27 +188,36 @@ def test_a_command_over_the_owner_bus_cap_is_a_502(hub: InMemoryBus) -> None:
     assert reply.status == 502 and "over 64" in reply.body["detail"], reply
 
 
-def test_with_a_token_only_commands_signed_with_it_run(hub: InMemoryBus) -> None:
+KEY = ClusterKey("s3cret-cluster-key-0123")
+OTHER_KEY = ClusterKey("a-guessed-cluster-key-0")
+
+
+def test_with_a_cluster_key_only_commands_signed_with_it_run(hub: InMemoryBus) -> None:
     rec = Recorder()
-    b = fleet(hub, "b", rec, token="s3cret")
+    b = fleet(hub, "b", rec, auth=KEY)
     rid = ROBOTS_OF_B[0]
     unsigned = fleet(hub, "a", Recorder()).forward(rid, "cancel_mapping", b"null")
     assert unsigned.status == UNAUTHORIZED and "unsigned" in unsigned.body["detail"]
-    forged = fleet(hub, "c", Recorder(), token="guess").forward(rid, "cancel_mapping", b"null")
-    assert forged.status == UNAUTHORIZED and "does not verify" in forged.body["detail"]
+    forged = fleet(hub, "c", Recorder(), auth=OTHER_KEY).forward(rid, "cancel_mapping", b"null")
+    # the owner's 401 is signed with the real key, not the caller's: no authentic reply
+    assert forged.status == 502 and "cluster signature" in forged.body["detail"], forged
     assert rec.ran == [] and b.rejected == 2
-    ok = fleet(hub, "d", Recorder(), token="s3cret").forward(rid, "cancel_mapping", b"null")
+    ok = fleet(hub, "d", Recorder(), auth=KEY).forward(rid, "cancel_mapping", b"null")
     assert ok == Reply(200, {"robot_id": rid, "op": "cancel_mapping"})
     assert len(rec.ran) == 1
 
 
 def test_the_mac_covers_every_field() -> None:
-    key = command_key_of("s3cret")
-    cmd = sign(
-        FleetCommand(robot_id="r1", op="relocalize", body=b'{"mode":"global"}', deadline=1e9),
-        key,
+    cmd = KEY.sign(
+        FleetCommand(
+            robot_id="r1",
+            op="relocalize",
+            body=b'{"mode":"global"}',
+            deadline=1e9,
+            nonce=b"n" * 16,
+        )
     )
-    assert len(cmd.mac) == 32 and verify(cmd, key) and verify(cmd, None)
+    assert len(cmd.mac) == 32 and KEY.verify(cmd)
     import msgspec
 
     for change in (
@@ -217,12 +226,57 @@ def test_the_mac_covers_every_field() -> None:
         {"body": b'{"mode":"pose"}'},
         {"origin": "x"},
         {"deadline": 1e9 + 1},
+        {"nonce": b"m" * 16},
+        {"mac": cmd.mac[:-1] + bytes([cmd.mac[-1] ^ 1])},
     ):
-        assert not verify(msgspec.structs.replace(cmd, **change), key), change
-    assert not verify(cmd, command_key_of("other"))
+        assert not KEY.verify(msgspec.structs.replace(cmd, **change)), change
+    assert not OTHER_KEY.verify(cmd)
 
 
-def test_without_a_token_unsigned_commands_run(hub: InMemoryBus) -> None:
+def test_a_replayed_command_runs_once(hub: InMemoryBus) -> None:
+    """A bus client that overheard a signed command (a query reaches every matching
+    queryable) sends it again before its deadline: refused, not run."""
+    rec = Recorder()
+    b = fleet(hub, "b", rec, auth=KEY)
+    key = command_key(KEYS, "default", "b")
+    heard: list[bytes] = []
+    spy = hub.peer()
+    spy.queryable_with_payload(key, lambda _k, p: heard.append(p) or [])
+    rid = ROBOTS_OF_B[0]
+    ok = fleet(hub, "a", Recorder(), auth=KEY).forward(rid, "cancel_mapping", b"null")
+    assert ok.status == 200 and len(heard) == 1
+    for _ in range(3):
+        (answer,) = spy.get(key, payload=heard[0])
+        reply, who = decode_reply(answer.payload)
+        assert reply.status == REPLAYED and who == "b", reply
+    assert len(rec.ran) == 1 and b.replayed == 3
+
+
+def test_a_forged_reply_is_never_returned(hub: InMemoryBus) -> None:
+    """A bus client answering the owner's command key: its unsigned (or wrongly signed)
+    reply is refused; beside the owner's own, the owner's is taken; alone, 502."""
+    key = command_key(KEYS, "default", "b")
+    forger = hub.peer()
+    forged = forger.queryable_with_payload(
+        key,
+        lambda _k, _p: [
+            Sample(key, encode_reply(Reply(200, {"forged": 1}), "b"), REPLY_ENCODING),
+            Sample(key, encode_reply(Reply(200, {"forged": 2}), "b", auth=KEY), REPLY_ENCODING),
+        ],
+    )
+    rid = ROBOTS_OF_B[0]
+    a = fleet(hub, "a", Recorder(), auth=KEY)
+    alone = a.forward(rid, "cancel_mapping", b"null")
+    assert alone.status == 502 and "forged" not in alone.body, alone
+    rec = Recorder()
+    fleet(hub, "b", rec, auth=KEY)  # declared after the forger: its reply comes last
+    real = a.forward(rid, "cancel_mapping", b"null")
+    assert real == Reply(200, {"robot_id": rid, "op": "cancel_mapping"}) and len(rec.ran) == 1
+    assert a.bad_replies == 4
+    forged.close()
+
+
+def test_without_a_cluster_key_unsigned_commands_run(hub: InMemoryBus) -> None:
     rec = Recorder()
     fleet(hub, "b", rec)
     reply = fleet(hub, "a", Recorder()).forward(ROBOTS_OF_B[0], "cancel_mapping", b"null")

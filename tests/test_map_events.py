@@ -290,7 +290,10 @@ def test_a_model_rebuilt_for_a_reader_does_not_hide_a_change_from_the_filters(
     assert "seen_by_viewer" not in b.session_map("rb").beacons.ids  # nobody pushed it
     forge(pair.hub_bus, "paper", rev)
     wait_for(lambda: "seen_by_viewer" in b.session_map("rb").beacons.ids, what="the push")
-    assert b.events.counts.applied == 1 and b.events.counts.stale == 0
+    # (the re-check may come a moment later when the start's resync checked the map just
+    # before: MIN_RECHECK_S)
+    wait_for(lambda: b.events.counts.applied == 1, what=lambda: f"applied: {b.events.counts}")
+    assert b.events.counts.stale == 0
 
 
 def test_a_member_appearing_triggers_a_resync(pair: Pair) -> None:

@@ -35,7 +35,8 @@ def test_round_trip_is_a_plain_msgpack_map() -> None:
         msg = MapChanged(**{**GOOD, "kind": kind})
         raw = encode_map_changed(msg)
         assert decode_map_changed(raw) == msg
-        assert msgspec.msgpack.decode(raw) == {**GOOD, "kind": kind}  # any language's msgpack
+        # any language's msgpack; ``mac`` empty: unsigned (an instance without a key)
+        assert msgspec.msgpack.decode(raw) == {**GOOD, "kind": kind, "mac": b""}
     assert MAP_CHANGED_ENCODING == "application/msgpack;beaconloc.MapChanged/1"
 
 

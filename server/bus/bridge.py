@@ -43,6 +43,7 @@ from server.bus.base import Bus, Closeable, Sample, close_all
 from server.bus.keyexpr import intersects
 from server.bus.robot_subs import RobotSubscriptions
 from server.bus.shards import Shards
+from server.protocol.cluster_auth import ClusterKey
 from server.protocol.keys import Keys
 from server.protocol.messages import (
     PoseMode,
@@ -98,6 +99,9 @@ class BusBridge:
         clock: the wall clock (Unix s), for ownership epochs.
         per_robot: subscribe per owned robot with a token instead of the wildcards (see
             the module doc).
+        auth: the cluster key: members are challenged, pose reports signed and only
+            signed ones taken (:mod:`server.bus.shards`; None: neither).
+        trusted: without ``auth``, whether other instances' tokens are believed.
     """
 
     def __init__(
@@ -110,6 +114,8 @@ class BusBridge:
         cluster: str = "default",
         clock: Callable[[], float] = time.time,
         per_robot: bool = False,
+        auth: ClusterKey | None = None,
+        trusted: bool = True,
     ) -> None:
         self.bus = bus
         self.service = service
@@ -134,6 +140,8 @@ class BusBridge:
             on_gained=self._gained,
             on_lost=self._lost,
             clock=clock,
+            auth=auth,
+            trusted=trusted,
         )
         self._decls.append(bus.subscribe(keys.all_robots("pose"), self._on_pose))
         for sample in bus.get(keys.all_robots("pose")):
@@ -194,8 +202,14 @@ class BusBridge:
                 "bad_pose_report", err.kind, f"key {sample.key[:200]!r}: {str(err)[:200]}"
             )
             return
-        if self.keys.parse_robot(sample.key) == (report.robot_id, "pose"):
-            self.shards.on_pose(report)
+        if self.keys.parse_robot(sample.key) != (report.robot_id, "pose"):
+            return
+        why = self.shards.on_pose(report)
+        if why is not None:  # unsigned, forged, or from the future: never served
+            kind = why if why in ("unsigned", "forged") else "bad_value"
+            self.service.reject(
+                "bad_pose_report", kind, f"key {sample.key[:200]!r}: {why} (shard {report.shard!r})"
+            )
 
     def owns(self, robot_id: str) -> bool:
         """Whether this instance owns ``robot_id`` (alone: every robot; thread-safe)."""
@@ -240,7 +254,9 @@ class BusBridge:
         self._tell(robot_id, False)
 
     def _report(self, snap: Snapshot) -> PoseReport:
-        return pose_report(snap, shard=self.instance, epoch=self.shards.epoch(snap.robot_id))
+        return self.shards.sign(
+            pose_report(snap, shard=self.instance, epoch=self.shards.epoch(snap.robot_id))
+        )
 
     def _on_snapshot(self, snap: Snapshot) -> None:
         if self._closed or not self.shards.owns(snap.robot_id):

@@ -24,22 +24,25 @@ nothing runs after its caller gave up. The owner runs commands on a pool of
 :data:`COMMAND_WORKERS` threads (a slow command does not hold up the others); one that
 finds the pool and its backlog full is answered 503 at once.
 
-The REST entry authenticated the caller. With an API token (``api_token``), every command
-carries ``mac``, an HMAC-SHA256 keyed by :func:`command_key_of` (token) over
-:func:`canonical_bytes` (every field but the MAC), which the owner checks before anything
-else (refused with :data:`UNAUTHORIZED`): a bus client without the token cannot run
-commands, and the deadline bounds a replay. With no token (an open API) commands are
-accepted unsigned, as the REST API is open too; the bus is then the trust boundary of the
-cluster (deploy the router with TLS and access control, as for every other topic).
+The REST entry authenticated the caller; between servers, the cluster key does
+(:mod:`server.protocol.cluster_auth`, the one place of it). With a key (``auth``), every
+command carries a fresh random ``nonce`` and ``mac``, the key's HMAC of the command, which
+the owner checks before anything else (refused with :data:`UNAUTHORIZED`); the owner runs a
+nonce at most once (one seen before its deadline is refused with :data:`REPLAYED`, not run;
+the nonces are kept until their deadlines, at most :data:`MAX_NONCES`), so a command that a
+bus client overheard (a query reaches every matching queryable) cannot be run again. Each
+reply echoes the command's nonce and is signed too: the caller takes only a reply that
+verifies, for its own nonce, from the instance it asked; if none does (a reply forged by a
+bus client, unsigned or for another command), the REST caller gets 502. Without a key
+(a bus declared trusted), commands and replies are neither signed nor checked.
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import json
 import logging
 import math
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -49,6 +52,7 @@ import msgspec
 
 from server.bus.base import Bus, Closeable, Sample
 from server.bus.shards import Shards
+from server.protocol.cluster_auth import ClusterKey, NonceCache
 from server.protocol.ids import is_valid_id
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, ProtocolError
@@ -73,13 +77,18 @@ EXPIRED = 504
 """The reply status of a command whose ``deadline`` passed before it ran (not run; its
 caller has already answered 504)."""
 UNAUTHORIZED = 401
-"""The reply status of a command without a valid ``mac`` on an instance with a token."""
+"""The reply status of a command without a valid ``mac`` on an instance with a key."""
+REPLAYED = 409
+"""The reply status of a command whose nonce the owner has seen before (not run)."""
+NONCE_BYTES = 16
+MAX_NONCES = 65536
+"""The nonces an owner keeps at most (each until its command's deadline); past it, a
+command is answered 503 rather than a nonce forgotten early."""
 MAX_DEADLINE_AHEAD_S = 120.0
 """A command's deadline may be at most this far past the owner's clock (a larger one, a
 skewed clock or a forged one, is refused: the deadline bounds replays)."""
 COMMAND_WORKERS = 8
 """The owner's threads for forwarded commands (each may wait up to 10 s for a worker)."""
-MAC_CONTEXT = b"beaconloc-fleet-command/1"
 ENCODING = "application/msgpack;beaconloc.FleetCommand/1"
 REPLY_ENCODING = "application/msgpack;beaconloc.FleetReply/1"
 
@@ -87,8 +96,9 @@ REPLY_ENCODING = "application/msgpack;beaconloc.FleetReply/1"
 class FleetCommand(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """A robot command forwarded to its owner. ``body``: the JSON arguments of the
     command's REST route (``null``: none); ``origin``: the forwarding instance;
-    ``deadline``: when the caller stops waiting (Unix s); ``mac``: the HMAC-SHA256 of
-    :func:`canonical_bytes` (``b""``: unsigned, an instance without a token)."""
+    ``deadline``: when the caller stops waiting (Unix s); ``nonce``: random bytes the
+    owner runs at most once; ``mac``: its HMAC-SHA256 under the cluster key (``b""``:
+    unsigned, a cluster without a key)."""
 
     v: int = FORWARD_VERSION
     robot_id: str
@@ -96,16 +106,20 @@ class FleetCommand(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
     body: bytes
     origin: str = ""
     deadline: float
+    nonce: bytes = b""
     mac: bytes = b""
 
 
 class FleetReply(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """The owner's answer: the HTTP ``status`` and JSON ``body`` of the command."""
+    """The owner's answer: the HTTP ``status`` and JSON ``body`` of the command;
+    ``nonce``: the command's; ``mac``: its HMAC-SHA256 under the cluster key."""
 
     v: int = FORWARD_VERSION
     status: int
     body: bytes
     owner: str = ""
+    nonce: bytes = b""
+    mac: bytes = b""
 
 
 _command_decoder = msgspec.msgpack.Decoder(FleetCommand)
@@ -120,34 +134,6 @@ def command_key(keys: Keys, cluster: str, instance: str) -> str:
 
 def encode_command(cmd: FleetCommand) -> bytes:
     return _encoder.encode(cmd)
-
-
-def command_key_of(token: str) -> bytes:
-    """The MAC key of an instance whose API token is ``token``:
-    ``HMAC-SHA256(token, b"beaconloc-fleet-command/1")``."""
-    return hmac.new(token.encode(), MAC_CONTEXT, hashlib.sha256).digest()
-
-
-def canonical_bytes(cmd: FleetCommand) -> bytes:
-    """What a command's MAC covers: the MessagePack array
-    ``[v, robot_id, op, body, origin, deadline]`` (deadline a float64)."""
-    return _encoder.encode([cmd.v, cmd.robot_id, cmd.op, cmd.body, cmd.origin, float(cmd.deadline)])
-
-
-def sign(cmd: FleetCommand, key: bytes | None) -> FleetCommand:
-    """``cmd`` with its MAC under ``key`` (None: unsigned, unchanged)."""
-    if key is None:
-        return cmd
-    mac = hmac.new(key, canonical_bytes(cmd), hashlib.sha256).digest()
-    return msgspec.structs.replace(cmd, mac=mac)
-
-
-def verify(cmd: FleetCommand, key: bytes | None) -> bool:
-    """Whether ``cmd`` may run on an instance with MAC key ``key`` (None: any may)."""
-    if key is None:
-        return True
-    expected = hmac.new(key, canonical_bytes(cmd), hashlib.sha256).digest()
-    return hmac.compare_digest(cmd.mac, expected)
 
 
 def decode_command(payload: bytes) -> FleetCommand:
@@ -176,12 +162,28 @@ def decode_command(payload: bytes) -> FleetCommand:
         raise ProtocolError(f"field 'deadline': {cmd.deadline!r} is not a Unix time", kind)
     if len(cmd.mac) > 64:
         raise ProtocolError(f"field 'mac': {len(cmd.mac)} bytes (an HMAC-SHA256 has 32)")
+    if len(cmd.nonce) > 64:
+        raise ProtocolError(f"field 'nonce': {len(cmd.nonce)} bytes (at most 64)")
     return cmd
 
 
-def encode_reply(reply: Reply, owner_name: str) -> bytes:
+def encode_reply(
+    reply: Reply, owner_name: str, *, nonce: bytes = b"", auth: ClusterKey | None = None
+) -> bytes:
+    """An owner's reply to the command of ``nonce``, signed with ``auth`` (if given)."""
     body = json.dumps(reply.body, separators=(",", ":"), allow_nan=False).encode()
-    return _encoder.encode(FleetReply(status=reply.status, body=body, owner=owner_name))
+    rep = FleetReply(status=reply.status, body=body, owner=owner_name, nonce=nonce)
+    return _encoder.encode(rep if auth is None else auth.sign(rep))
+
+
+def decode_signed_reply(payload: bytes) -> FleetReply:
+    """An owner's reply as sent, its MAC unchecked (``ProtocolError`` if it is not one)."""
+    if len(payload) > MAX_REPLY_BYTES:
+        raise ProtocolError(f"reply of {len(payload)} bytes exceeds {MAX_REPLY_BYTES}")
+    try:
+        return _reply_decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as err:
+        raise ProtocolError(f"not a FleetReply: {err}", "undecodable") from err
 
 
 def decode_reply(payload: bytes) -> tuple[Reply, str]:
@@ -217,7 +219,8 @@ class BusFleet:
             ``server_time``, Unix s) is no longer listed or read, as its owner forgets a
             silent robot (None: never).
         clock: the wall clock (Unix s): commands' deadlines.
-        token: the instance's API token (None: commands are neither signed nor checked).
+        auth: the cluster key (None: commands and replies are neither signed nor
+            checked).
         workers: the threads that run forwarded commands here (:data:`COMMAND_WORKERS`).
         backlog: the commands that may wait for one of them (None: ``4 * workers``); a
             command beyond is answered 503 at once.
@@ -234,11 +237,12 @@ class BusFleet:
         retry_s: float = 0.2,
         forget_after_s: float | None = None,
         clock: Callable[[], float] = time.time,
-        token: str | None = None,
+        auth: ClusterKey | None = None,
         workers: int = COMMAND_WORKERS,
         backlog: int | None = None,
     ) -> None:
-        self._mac_key = None if token is None else command_key_of(token)
+        self.auth = auth
+        self._nonces = NonceCache(MAX_NONCES, clock)
         self.forget_after_s = forget_after_s
         self.clock = clock
         self.bus = bus
@@ -260,6 +264,10 @@ class BusFleet:
         """Commands refused here because their deadline had passed."""
         self.busy = 0
         """Commands answered 503 because every worker was taken."""
+        self.replayed = 0
+        """Commands refused for a nonce seen before (replays)."""
+        self.bad_replies = 0
+        """Replies to this instance's commands refused (unsigned, forged, another's)."""
         self._decl: Closeable | None = bus.queryable_with_payload(
             command_key(keys, self.cluster, self.instance),
             self._on_command,
@@ -316,13 +324,20 @@ class BusFleet:
             asked.append(target)
             deadline = self.clock() + self.timeout_s
             cmd = FleetCommand(
-                robot_id=robot_id, op=op, body=body, origin=self.instance, deadline=deadline
+                robot_id=robot_id,
+                op=op,
+                body=body,
+                origin=self.instance,
+                deadline=deadline,
+                nonce=secrets.token_bytes(NONCE_BYTES) if self.auth is not None else b"",
             )
+            if self.auth is not None:
+                cmd = self.auth.sign(cmd)
             try:
                 samples = self.bus.get(
                     command_key(self.keys, self.cluster, target),
                     timeout=self.timeout_s,
-                    payload=encode_command(sign(cmd, self._mac_key)),
+                    payload=encode_command(cmd),
                     with_errors=True,
                 )
             except Exception as err:
@@ -337,6 +352,17 @@ class BusFleet:
                         },
                     )
                 continue  # it left meanwhile: ask the new owner
+            if self.auth is not None:
+                samples = self._authentic(samples, target, cmd.nonce)
+                if not samples:
+                    log.warning("no authentic reply to a command for %r from %r", robot_id, target)
+                    return Reply(
+                        502,
+                        {
+                            "detail": f"instance {target!r} was asked, but no reply carried "
+                            "its cluster signature for this command"
+                        },
+                    )
             if samples[0].error:
                 text = samples[0].payload[:500].decode("utf-8", "replace")
                 return Reply(502, {"detail": f"instance {target!r} failed the command: {text}"})
@@ -362,6 +388,27 @@ class BusFleet:
             },
         )
 
+    def _authentic(self, samples: list[Sample], target: str, nonce: bytes) -> list[Sample]:
+        """The replies that ``target`` signed for the command of ``nonce`` (the first
+        one only), counting the others."""
+        assert self.auth is not None
+        good: list[tuple[bool, Sample]] = []
+        for s in samples:
+            if s.error:
+                continue
+            try:
+                rep = decode_signed_reply(s.payload)
+            except ProtocolError:
+                continue
+            if rep.owner == target and rep.nonce == nonce and self.auth.verify(rep):
+                # the owner's "replayed" answer to a copy a bus client sent it, passed on
+                # by that client, is authentic too: the answer to our own query goes first
+                good.append((rep.status == REPLAYED, s))
+        with self._lock:
+            self.bad_replies += len(samples) - len(good)
+        good.sort(key=lambda g: g[0])
+        return [s for _, s in good[:1]]
+
     # ------------------------------------------------------------------ queryable
     def _on_command(self, key: str, payload: bytes) -> list[Sample]:
         me = command_key(self.keys, self.cluster, self.instance)
@@ -372,13 +419,14 @@ class BusFleet:
                 self.rejected += 1
             log.warning("refused a forwarded command (%d bytes): %s", len(payload), err)
             return [self._sample(me, Reply(422, {"detail": f"forwarded command: {err}"}))]
-        if not verify(cmd, self._mac_key):
+        nonce = cmd.nonce
+        if self.auth is not None and not self.auth.verify(cmd):
             with self._lock:
                 self.rejected += 1
             log.warning("refused a forwarded command of %r from %r: bad MAC", cmd.op, cmd.origin)
             what = "is unsigned" if not cmd.mac else "has a MAC that does not verify"
-            detail = f"forwarded command: it {what} (this instance has an API token)"
-            return [self._sample(me, Reply(UNAUTHORIZED, {"detail": detail}))]
+            detail = f"forwarded command: it {what} (this cluster has a key)"
+            return [self._sample(me, Reply(UNAUTHORIZED, {"detail": detail}))]  # no nonce
         now = self.clock()
         if cmd.deadline - now > MAX_DEADLINE_AHEAD_S:
             with self._lock:
@@ -387,7 +435,7 @@ class BusFleet:
                 f"forwarded command: field 'deadline' is {cmd.deadline - now:.0f} s ahead of "
                 f"this instance's clock (at most {MAX_DEADLINE_AHEAD_S:g})"
             )
-            return [self._sample(me, Reply(422, {"detail": detail}))]
+            return [self._sample(me, Reply(422, {"detail": detail}), nonce)]
         who = owner(cmd.robot_id, self.shards.members())
         if who != self.instance:
             with self._lock:
@@ -395,28 +443,50 @@ class BusFleet:
             detail = (
                 f"instance {self.instance!r} does not own robot {cmd.robot_id!r} ({who!r} does)"
             )
-            return [self._sample(me, Reply(NOT_OWNER, {"detail": detail}))]
+            return [self._sample(me, Reply(NOT_OWNER, {"detail": detail}), nonce)]
         late = now - cmd.deadline
         if late >= 0:
             with self._lock:
                 self.expired += 1
             log.warning("%s of robot %s expired %.1f s before it ran", cmd.op, cmd.robot_id, late)
             detail = f"{cmd.op} of robot {cmd.robot_id!r} expired before it ran (not run)"
-            return [self._sample(me, Reply(EXPIRED, {"detail": detail}))]
+            return [self._sample(me, Reply(EXPIRED, {"detail": detail}), nonce)]
+        if self.auth is not None:
+            fresh = self._nonces.add(nonce, cmd.deadline) if len(nonce) >= NONCE_BYTES else False
+            if not fresh:
+                with self._lock:
+                    self.replayed += fresh is False
+                    self.busy += fresh is None
+                if fresh is None:
+                    detail = f"instance {self.instance!r} holds too many recent commands; retry"
+                    return [self._sample(me, Reply(503, {"detail": detail}), nonce)]
+                log.warning(
+                    "refused %s of robot %s from %r: its nonce was seen before (a replay)",
+                    cmd.op,
+                    cmd.robot_id,
+                    cmd.origin,
+                )
+                detail = f"{cmd.op} of robot {cmd.robot_id!r}: a replayed command (not run)"
+                return [self._sample(me, Reply(REPLAYED, {"detail": detail}), nonce)]
         with self._lock:
             self.executed += 1
         log.info("running %s of robot %s for instance %r", cmd.op, cmd.robot_id, cmd.origin)
-        return [self._sample(me, self.execute(cmd.robot_id, cmd.op, cmd.body))]
+        return [self._sample(me, self.execute(cmd.robot_id, cmd.op, cmd.body), nonce)]
 
     def _on_busy(self, key: str, payload: bytes) -> list[Sample]:
         with self._lock:
             self.busy += 1
         me = command_key(self.keys, self.cluster, self.instance)
         detail = f"instance {self.instance!r} is busy with other forwarded commands; retry"
-        return [self._sample(me, Reply(503, {"detail": detail}))]
+        try:
+            nonce = decode_command(payload).nonce
+        except ProtocolError:
+            nonce = b""
+        return [self._sample(me, Reply(503, {"detail": detail}), nonce)]
 
-    def _sample(self, key: str, reply: Reply) -> Sample:
-        return Sample(key, encode_reply(reply, self.instance), REPLY_ENCODING)
+    def _sample(self, key: str, reply: Reply, nonce: bytes = b"") -> Sample:
+        data = encode_reply(reply, self.instance, nonce=nonce, auth=self.auth)
+        return Sample(key, data, REPLY_ENCODING)
 
     def metrics(self) -> dict[str, Any]:
         """Counters for ``/metrics``: commands run for others, refused (codec, MAC,
@@ -428,4 +498,6 @@ class BusFleet:
                 "forwarded_commands_misdirected": self.misdirected,
                 "forwarded_commands_expired": self.expired,
                 "forwarded_commands_busy": self.busy,
+                "forwarded_commands_replayed": self.replayed,
+                "forwarded_replies_refused": self.bad_replies,
             }

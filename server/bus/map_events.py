@@ -16,8 +16,12 @@ it as a local write is applied. The payload is never trusted beyond "map X chang
 - a revision no newer than what every filter here has (:meth:`MapCatalogue.known_maps`)
   is *stale* and skipped without a store query (but a ``map_deleted``, which carries no
   revision, always asks the store);
-- a forged announcement costs at most one cheap store query (``revision(map_id)``):
-  if the store disagrees, nothing changes;
+- with a cluster key (``auth``), announcements are signed, and one that is not signed
+  with the key is counted (:attr:`MapEventCounts.unauthenticated`) and dropped;
+- each map is re-checked at most once every :data:`MIN_RECHECK_S` whatever asks for it
+  (announcements, resyncs): what arrives meanwhile is coalesced into the next check, so
+  a flood of announcements costs at most ``held maps / MIN_RECHECK_S`` cheap store
+  queries (``revision(map_id)``) per second, and if the store disagrees nothing changes;
 - a malformed one is counted (:attr:`MapEventCounts.malformed`) and logged once.
 
 Missed announcements. Zenoh drops what is published while a session is cut off from the
@@ -33,12 +37,14 @@ A map not held here needs nothing: the next read of it goes to the store.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 from server.bus.base import Bus, Closeable, Sample, close_all
+from server.protocol.cluster_auth import ClusterKey
 from server.protocol.keys import Keys
 from server.protocol.map_events import (
     MAP_CHANGED_ENCODING,
@@ -57,6 +63,10 @@ RESYNC_S = 5.0
 """Seconds between two re-checks of every held map by revision: the longest an instance
 stays stale after a missed announcement (with N held maps, N cheap queries per period)."""
 
+MIN_RECHECK_S = 0.25
+"""The shortest time between two re-checks of one map (announcements and resyncs coalesce
+into the next one): at most 4 store queries per held map per second."""
+
 MAX_PENDING = 4096
 """Distinct maps queued for a re-read at most; past it an announcement is dropped
 (counted) and a resync is asked for instead."""
@@ -73,6 +83,8 @@ class MapEventCounts:
     own: int = 0
     other_cluster: int = 0
     malformed: int = 0
+    unauthenticated: int = 0
+    deferred: int = 0
     dropped: int = 0
     stale: int = 0
     applied: int = 0
@@ -104,6 +116,8 @@ class MapEvents:
         resync_s: seconds between two re-checks of every held map by revision.
         clock: the wall clock (Unix s) stamped on announcements.
         on_reload: called with ``(map_id, outcome)`` after each re-read (tests, figures).
+        auth: the cluster key: announcements signed, and only signed ones taken (None:
+            neither).
     """
 
     def __init__(
@@ -117,7 +131,9 @@ class MapEvents:
         resync_s: float = RESYNC_S,
         clock: Callable[[], float] = time.time,
         on_reload: ReloadListener | None = None,
+        auth: ClusterKey | None = None,
     ) -> None:
+        self.auth = auth
         if not resync_s > 0:
             raise ValueError(f"resync_s must be > 0, got {resync_s!r}")
         self.bus = bus
@@ -156,6 +172,8 @@ class MapEvents:
             kind=kind,
             t=self.clock(),
         )
+        if self.auth is not None:
+            msg = self.auth.sign(msg)
         try:
             self.bus.publish(self.key, encode_map_changed(msg), encoding=MAP_CHANGED_ENCODING)
         except Exception as err:  # the bus is closing, say: the others' resync catches up
@@ -186,6 +204,18 @@ class MapEvents:
                     self.instance,
                     sample.key[:200],
                     err,
+                )
+            return
+        if self.auth is not None and not self.auth.verify(msg):
+            with self._cond:
+                self.counts.unauthenticated += 1
+                first = self.counts.unauthenticated == 1
+            if first:
+                log.warning(
+                    "instance %s: a map announcement not signed with the cluster key, from "
+                    "%r (ignored; later ones are only counted)",
+                    self.instance,
+                    msg.origin,
                 )
             return
         with self._cond:
@@ -219,14 +249,23 @@ class MapEvents:
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
         next_resync = time.monotonic() + self.resync_s
+        checked: dict[str, float] = {}  # map -> when it was last re-checked (monotonic)
+        deferred: dict[str, int | None] = {}  # maps asked for too soon after their check
         while True:
             with self._cond:
-                while not (self._closed or self._pending or self._resync):
-                    left = next_resync - time.monotonic()
+                while True:
+                    now = time.monotonic()
+                    due = min(
+                        (checked[m] + MIN_RECHECK_S for m in deferred if m in checked),
+                        default=math.inf,
+                    )
+                    if self._closed or self._pending or self._resync or due <= now:
+                        break
+                    left = next_resync - now
                     if left <= 0:
                         self._resync = True
                         break
-                    self._cond.wait(left)
+                    self._cond.wait(min(left, due - now))
                 if self._closed:
                     return
                 batch, self._pending = self._pending, {}
@@ -239,15 +278,27 @@ class MapEvents:
                 self.counts.resyncs += 1
                 for map_id in held:
                     batch.setdefault(map_id, None)
+            for map_id, revision in deferred.items():
+                _merge(batch, map_id, revision)
+            deferred = {}
+            now = time.monotonic()
+            for m in [m for m, t in checked.items() if now - t >= MIN_RECHECK_S]:
+                del checked[m]  # (bounded: only maps checked within the last interval)
             for map_id, revision in batch.items():
                 if self._closed:
                     return
                 if revision is not None and map_id in held and revision <= held[map_id]:
                     self.counts.stale += 1
                     continue
+                if map_id in checked:  # checked a moment ago: once more when its time comes
+                    self.counts.deferred += 1
+                    _merge(deferred, map_id, revision)
+                    continue
+                checked[map_id] = time.monotonic()
                 self._reload(map_id)
 
     def _reload(self, map_id: str) -> None:
+        """Re-check ``map_id`` against the store (one revision query; a re-read if newer)."""
         try:
             outcome = self.catalogue.reload(map_id)
         except StoreError as err:
@@ -286,3 +337,13 @@ class MapEvents:
         close_all(self._decls, log)
         if self._thread is not threading.current_thread():
             self._thread.join(timeout)
+
+
+def _merge(into: dict[str, int | None], map_id: str, revision: int | None) -> None:
+    """Coalesce a request to re-check ``map_id`` at ``revision`` (None: whatever the
+    revision, as a deletion or a resync asks) into ``into``."""
+    if map_id in into:
+        queued = into[map_id]
+        into[map_id] = None if queued is None or revision is None else max(queued, revision)
+    else:
+        into[map_id] = revision

@@ -14,7 +14,7 @@ Zenoh encoding ``application/msgpack;beaconloc.MapChanged/1``.
 from __future__ import annotations
 
 import math
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
 import msgspec
 
@@ -45,7 +45,9 @@ class MapChanged(msgspec.Struct, frozen=True, kw_only=True):
     announcements are ignored by it); ``map_id``: the map written; ``revision``: the map's
     store revision right after the write (``Store.revision``; 0 for ``map_deleted``, a
     deleted map has none); ``kind``: one of :data:`MAP_CHANGE_KINDS`; ``t``: the origin's
-    wall clock (Unix s) when it announced (for latency figures only, never for ordering).
+    wall clock (Unix s) when it announced (for latency figures only, never for ordering);
+    ``mac``: its HMAC-SHA256 under the cluster key (:mod:`server.protocol.cluster_auth`;
+    empty from an instance without one, which a receiver with a key ignores).
     """
 
     v: int = PROTOCOL_VERSION
@@ -55,6 +57,7 @@ class MapChanged(msgspec.Struct, frozen=True, kw_only=True):
     revision: int
     kind: str
     t: float
+    mac: Annotated[bytes, msgspec.Meta(max_length=64)] = b""
 
 
 MAP_CHANGED_ENCODING = encoding_of(MapChanged)

@@ -165,7 +165,9 @@ class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
     (added compatibly in version 1); a consumer keeps the report of the highest epoch.
     ``modes``: the belief's hypotheses, the reported one first, then the others heaviest
     first, at most :data:`MAX_POSE_MODES`, weights summing to at most 1; optional (added
-    compatibly in version 1; a report without it has none).
+    compatibly in version 1; a report without it has none). ``mac``: the HMAC-SHA256 of
+    the report under the cluster key (:mod:`server.protocol.cluster_auth`; empty from a
+    server without one); optional (added compatibly in version 1; clients may ignore it).
     """
 
     v: int = PROTOCOL_VERSION
@@ -183,6 +185,7 @@ class PoseReport(msgspec.Struct, frozen=True, kw_only=True):
     shard: str = ""
     epoch: int = 0
     modes: Annotated[tuple[PoseMode, ...], msgspec.Meta(max_length=MAX_POSE_MODES)] = ()
+    mac: Annotated[bytes, msgspec.Meta(max_length=64)] = b""
 
 
 class RobotCommand(msgspec.Struct, frozen=True, kw_only=True):
