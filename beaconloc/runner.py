@@ -157,9 +157,15 @@ class BusHolder:
         return "the ROS 2 adapter is not running yet: the bus is not connected"
 
     def metrics(self) -> dict[str, float]:
-        """The forwarded-command counters and the map events' counters
-        (``beaconloc_map_events_<name>``), for ``/metrics`` (none before the bus)."""
+        """The forwarded-command counters, the cluster's (members counted, members and pose
+        reports refused) and the map events' counters (``beaconloc_map_events_<name>``),
+        for ``/metrics`` (none before the bus)."""
         out = {} if self.bus_fleet is None else dict(self.bus_fleet.metrics())
+        if self.bridge is not None:
+            shards = self.bridge.shards
+            out["cluster_members"] = float(len(shards.members()))
+            out["cluster_members_refused"] = float(shards.refused_members)
+            out["pose_reports_refused"] = float(shards.refused_reports)
         events = self.map_events
         counts = {} if events is None else events.counts.as_dict()
         out.update({f"map_events_{name}": float(n) for name, n in counts.items()})

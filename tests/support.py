@@ -95,3 +95,7 @@ needs_mrclam = pytest.mark.skipif(
     not (MRCLAM_DIR / "Barcodes.dat").is_file(),
     reason=f"MRCLAM dataset 6 not found at {MRCLAM_DIR} (set BEACONLOC_MRCLAM_DIR)",
 )
+
+
+CLUSTER_KEY = "test-cluster-key-not-a-secret-0001"
+"""The cluster key of the tests' multi-instance clusters (BEACONLOC_CLUSTER_KEY)."""

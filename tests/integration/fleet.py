@@ -20,6 +20,7 @@ from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, Truth, decode, f64_array
 from server.protocol.rendezvous import owner
+from tests.support import CLUSTER_KEY
 
 KEYS = Keys()
 
@@ -117,9 +118,17 @@ class TwoShards:
     the robots ``r1..rN`` of one simulator process, all on ``stack``."""
 
     def __init__(
-        self, stack: LocalStack, n_robots: int, rate: float = 2.0, subscriptions: str = "wildcard"
+        self,
+        stack: LocalStack,
+        n_robots: int,
+        rate: float = 2.0,
+        subscriptions: str = "wildcard",
+        cluster_key: str | None = CLUSTER_KEY,
+        trusted_bus: bool = False,
     ) -> None:
         self.stack = stack
+        self.cluster_key = cluster_key
+        self.trusted_bus = trusted_bus
         self.subscriptions = subscriptions
         self.robots = [f"r{i}" for i in range(1, n_robots + 1)]
         self.names = shard_names(self.robots, max(1, n_robots // 3))
@@ -141,6 +150,8 @@ class TwoShards:
                 "BEACONLOC_DB_PATH": str(s.tmp / f"{name}.db"),
                 "BEACONLOC_VIEWER": "false",
                 "BEACONLOC_SHARD_SUBSCRIPTIONS": self.subscriptions,
+                "BEACONLOC_CLUSTER_KEY": self.cluster_key or "",
+                "BEACONLOC_TRUSTED_BUS": "1" if self.trusted_bus else "0",
             }
         )
         seed_db(s.tmp / f"{name}.db")

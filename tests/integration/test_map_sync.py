@@ -38,7 +38,7 @@ from server.settings import Settings
 from server.store.base import BeaconRecord, MapRecord
 from server.store.postgres import PostgresStore
 from tests.pgserver import PgServer
-from tests.support import WAIT_S, wait_for
+from tests.support import CLUSTER_KEY, WAIT_S, wait_for
 from tests.test_bus import free_tcp_port
 
 pytestmark = pytest.mark.slow
@@ -125,7 +125,11 @@ def two_instances(pg_url: str, endpoint: str) -> Iterator[Cluster]:
             service = LocalizationService(store, cfg)
             service.start()
             settings = Settings(
-                instance=name, cluster=CLUSTER, zenoh_connect=[endpoint], viewer=False
+                instance=name,
+                cluster=CLUSTER,
+                zenoh_connect=[endpoint],
+                viewer=False,
+                cluster_key=CLUSTER_KEY,  # type: ignore[arg-type]
             )
             holder = BusHolder(settings, service)
             app = create_app(service, api_token=TOKEN, extra_metrics=holder.metrics)
@@ -232,7 +236,8 @@ def test_forged_announcements_do_no_harm(cluster: Cluster) -> None:
     forge(cluster.robot_bus, "hall", 0, "map_deleted")  # the map is still stored
     cluster.robot_bus.publish(KEYS.cluster_map_events(CLUSTER), b"\x93garbage")
     wait_for(lambda: c.malformed == before["malformed"] + 1, what="the garbage")
-    wait_for(lambda: c.current >= before["current"] + 1, what="the forgeries looked at")
+    # unsigned with the cluster key: dropped before any store query
+    wait_for(lambda: c.unauthenticated == before["unauthenticated"] + 2, what="the forgeries")
     assert b.session_map(r) is held and c.applied == before["applied"]
     # a real write after them: once b has it, b has handled everything queued before it
     got = a.rest.post(
