@@ -472,14 +472,106 @@ def test_another_connection_stays_read_only_while_one_is_signed_in(stack: Stack)
     assert stack.beacons() == {"b0", "b-a"}
 
 
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
 def test_wrong_tokens_are_limited_per_connection(stack: Stack) -> None:
+    clock = FakeClock()
+    stack.viewer.auth.clock = clock
     a = stack.browser()
     for _ in range(MAX_FAILED_UNLOCKS):
         assert "wrong token" in a.sign_in("guess")
-    assert "wrong token" in a.sign_in(TOKEN)  # this connection has had its tries
+    said = a.sign_in(TOKEN)  # this connection has had its tries
+    assert "too many wrong tokens" in said and "reconnect" in said
     assert not WRITE_BUTTONS & a.buttons()
-    b = stack.browser()  # a new connection may try again
+    b = stack.browser()  # a new connection may try again, after its address's backoff
+    assert "try again in 1 s" in b.sign_in(TOKEN)
+    clock.now += 1.0
     assert "unlocked" in b.sign_in(TOKEN)
+
+
+def test_reconnecting_does_not_buy_more_guesses(
+    stack: Stack, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The attack: 5 guesses per connection, then a new connection, again and again.
+    Beyond the address's 5 misses, guesses wait a doubling backoff, and one refused by
+    it is never compared with the token; the warnings are rate-limited."""
+    clock = FakeClock()
+    auth = stack.viewer.auth
+    auth.clock = clock
+    compared: list[bytes] = []
+    real = __import__("hmac").compare_digest
+
+    def counting(a: bytes, b: bytes) -> bool:
+        compared.append(a)
+        return real(a, b)
+
+    monkeypatch.setattr("web.auth.hmac.compare_digest", counting)
+    caplog.set_level(logging.WARNING, logger="beaconloc.viewer")
+    said = []
+    for _ in range(4):  # 4 connections x 5 guesses, as fast as the wire allows
+        c = stack.browser()
+        said += [c.sign_in(f"guess{i}") for i in range(5)]
+        c.close()
+    assert len(compared) == 5 and auth.compared == 5 and auth.refused == 15
+    assert all("too many wrong tokens" in t for t in said[5:]), said
+    clock.now += 1.0  # the first backoff has passed: one more guess is compared ...
+    c = stack.browser()
+    assert "wrong token" in c.sign_in("guess")
+    assert len(compared) == 6
+    assert "try again in 2 s" in c.sign_in(TOKEN)  # ... then the backoff doubles
+    clock.now += 2.0
+    assert "unlocked" in c.sign_in(TOKEN) and len(compared) == 7
+    lines = [r for r in caplog.records if "token" in r.getMessage()]
+    assert 1 <= len(lines) <= 2, [r.getMessage() for r in lines]  # not one per guess
+
+
+def test_misses_from_every_address_together_are_limited() -> None:
+    from web.auth import SignInLimits
+
+    clock = FakeClock()
+    auth = ViewerAuth(TOKEN, SignInLimits(per_address=5, global_misses=8), clock=clock)
+    for cid in range(8):  # 8 addresses, one miss each
+        auth.remember_address(cid, f"10.0.0.{cid}")
+        assert not auth.sign_in(cid, "guess").limited
+    auth.remember_address(99, "10.0.1.1")
+    refused = auth.sign_in(99, TOKEN)  # a ninth address, even with the token: wait
+    assert refused.limited and 0 < refused.retry_after_s <= 60 and auth.compared == 8
+    clock.now += refused.retry_after_s
+    assert auth.sign_in(99, TOKEN).ok
+
+
+def test_the_address_table_is_bounded() -> None:
+    from web.auth import SignInLimits
+
+    auth = ViewerAuth(TOKEN, SignInLimits(addresses=3, global_misses=10**6))
+    for cid in range(100):
+        auth.remember_address(cid, f"10.0.{cid // 256}.{cid % 256}")
+        auth.sign_in(cid, "guess")
+    assert len(auth._by_address) == 3
+
+
+def test_a_rate_limited_log_says_how_many_lines_it_left_out(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from web.auth import RateLimitedLog
+
+    clock = FakeClock()
+    out = RateLimitedLog(logging.getLogger("beaconloc.test"), every_s=10.0, clock=clock)
+    caplog.set_level(logging.WARNING, logger="beaconloc.test")
+    assert out.warning("miss %d", 1) and not out.warning("miss %d", 2)
+    assert not out.warning("miss %d", 3)
+    clock.now += 10.0
+    assert out.warning("miss %d", 4)
+    assert [r.getMessage() for r in caplog.records] == [
+        "miss 1",
+        "miss 4 (2 similar lines left out)",
+    ]
 
 
 def test_a_disconnected_client_forgets_its_sign_in(stack: Stack) -> None:

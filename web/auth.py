@@ -15,6 +15,9 @@ Two independent checks, both server-side:
   unlocks that connection's write controls. Every write handler checks the calling
   connection server-side, so a hand-made message that presses a button the connection
   cannot see does nothing. A reload or a new tab is a new connection and signs in again.
+  Guesses are limited (:class:`SignInLimits`): per connection, per client address (with
+  a doubling backoff) and for the whole viewer; a guess beyond a limit is refused without
+  comparing it with the token, and the warnings it makes are rate-limited.
 
 Viser has no public hook into its websocket handshake; :func:`guard_origins` is the one
 place that reaches into its internals (and fails at start-up, closed, if they change).
@@ -26,7 +29,10 @@ import hmac
 import logging
 import socket
 import threading
+import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 log = logging.getLogger("beaconloc.viewer")
@@ -39,6 +45,46 @@ ORIGIN_REFUSED_CODE = 1008
 """The websocket close code of a refused Origin (policy violation)."""
 
 
+@dataclass(frozen=True)
+class SignInLimits:
+    """How many wrong tokens the viewer takes, across connections.
+
+    ``per_address``: misses one client address may make before each further guess waits
+    a backoff (``backoff_s``, doubling per miss, at most ``max_backoff_s``), forgotten
+    after ``forget_s`` without a miss; ``global_misses`` per ``global_window_s``: misses
+    from every address together, beyond which every guess waits for the window to move
+    (it limits a guesser with many addresses; an operator locked out meanwhile still has
+    the REST API, whose token checks are not limited here); ``addresses``: the client
+    addresses remembered at most (the oldest forgotten first).
+    """
+
+    per_address: int = 5
+    backoff_s: float = 1.0
+    max_backoff_s: float = 300.0
+    forget_s: float = 3600.0
+    global_misses: int = 30
+    global_window_s: float = 60.0
+    addresses: int = 4096
+
+
+@dataclass(frozen=True)
+class SignIn:
+    """The outcome of one guess: ``ok``; ``limited`` (refused without a comparison) and
+    ``retry_after_s`` (how long until a guess is compared again)."""
+
+    ok: bool
+    limited: bool = False
+    retry_after_s: float = 0.0
+
+
+class _Misses:
+    __slots__ = ("count", "last")
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.last = 0.0
+
+
 class ViewerAuth:
     """Which viewer connections (viser client ids) may write.
 
@@ -47,11 +93,25 @@ class ViewerAuth:
     token for it. Thread-safe (GUI callbacks run on viser's thread pool).
     """
 
-    def __init__(self, token: str | None = None) -> None:
+    def __init__(
+        self,
+        token: str | None = None,
+        limits: SignInLimits | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self._token = token.encode() if token else None  # "" is no token, never a password
+        self.limits = limits or SignInLimits()
+        self.clock = clock
         self._unlocked: set[int] = set()
         self._failures: dict[int, int] = {}
+        self._address: dict[int, str] = {}
+        self._by_address: OrderedDict[str, _Misses] = OrderedDict()
+        self._global: list[float] = []  # when the misses of the global window were made
         self._lock = threading.Lock()
+        self.compared = 0
+        """Guesses compared with the token."""
+        self.refused = 0
+        """Guesses refused by a limit, never compared."""
 
     @property
     def required(self) -> bool:
@@ -69,22 +129,66 @@ class ViewerAuth:
             return client_id in self._unlocked
 
     def unlock(self, client_id: int, attempt: str) -> bool:
-        """Compare ``attempt`` with the token in constant time; on a match ``client_id``
-        may write. False on a mismatch and, after :data:`MAX_FAILED_UNLOCKS` misses,
-        for every later attempt of that connection."""
-        if self._token is None:
-            return True
+        """Whether ``attempt`` signed connection ``client_id`` in (see :meth:`sign_in`)."""
+        return self.sign_in(client_id, attempt).ok
+
+    def remember_address(self, client_id: int, address: str) -> None:
+        """The client address (IP) of connection ``client_id``, for the per-address limit
+        (a connection without one counts as address ``"?"``)."""
         with self._lock:
-            if self._failures.get(client_id, 0) >= MAX_FAILED_UNLOCKS:
-                return False
+            self._address[client_id] = address
+
+    def sign_in(self, client_id: int, attempt: str) -> SignIn:
+        """Compare ``attempt`` with the token in constant time; on a match ``client_id``
+        may write. Refused without a comparison (``limited``) after
+        :data:`MAX_FAILED_UNLOCKS` misses of the connection, during its address's backoff,
+        or while the whole viewer is over its misses per window (:class:`SignInLimits`)."""
+        if self._token is None:
+            return SignIn(True)
+        lim = self.limits
+        with self._lock:
+            now = self.clock()
+            wait = self._wait(client_id, now)
+            if wait is not None:
+                self.refused += 1
+                return SignIn(False, limited=True, retry_after_s=wait)
+            self.compared += 1
         ok = hmac.compare_digest(attempt.encode(), self._token)
         with self._lock:
+            address = self._address.get(client_id, "?")
             if ok:
                 self._unlocked.add(client_id)
                 self._failures.pop(client_id, None)
-            else:
-                self._failures[client_id] = self._failures.get(client_id, 0) + 1
-        return ok
+                self._by_address.pop(address, None)
+                return SignIn(True)
+            self._failures[client_id] = self._failures.get(client_id, 0) + 1
+            misses = self._by_address.pop(address, None) or _Misses()
+            misses.count += 1
+            misses.last = now
+            self._by_address[address] = misses  # the most recent last
+            while len(self._by_address) > lim.addresses:
+                self._by_address.popitem(last=False)
+            self._global.append(now)
+            return SignIn(False, retry_after_s=self._wait(client_id, now) or 0.0)
+
+    def _wait(self, client_id: int, now: float) -> float | None:
+        """Seconds before a guess of ``client_id`` is compared (None: now). Under the lock."""
+        lim = self.limits
+        if self._failures.get(client_id, 0) >= MAX_FAILED_UNLOCKS:
+            return float("inf")  # this connection is done: reconnect
+        cut = now - lim.global_window_s
+        self._global = [t for t in self._global if t > cut]
+        waits = []
+        if len(self._global) >= lim.global_misses:
+            waits.append(self._global[-lim.global_misses] + lim.global_window_s - now)
+        misses = self._by_address.get(self._address.get(client_id, "?"))
+        if misses is not None and now - misses.last > lim.forget_s:
+            misses.count = 0
+        if misses is not None and misses.count >= lim.per_address:
+            backoff = min(lim.backoff_s * 2 ** (misses.count - lim.per_address), lim.max_backoff_s)
+            waits.append(misses.last + backoff - now)
+        wait = max(waits, default=0.0)
+        return wait if wait > 0 else None
 
     def lock(self, client_id: int) -> None:
         """Back to read-only (sign out)."""
@@ -96,6 +200,46 @@ class ViewerAuth:
         with self._lock:
             self._unlocked.discard(client_id)
             self._failures.pop(client_id, None)
+            self._address.pop(client_id, None)
+
+
+class RateLimitedLog:
+    """At most one log line per ``every_s`` (the first at once), then the count of those
+    left out, so that a flood of refusals cannot fill the log.
+
+    Args:
+        logger: where the lines go.
+        every_s: the shortest time between two lines.
+        clock: monotonic seconds.
+    """
+
+    def __init__(
+        self,
+        logger: logging.Logger,
+        every_s: float = 10.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.logger = logger
+        self.every_s = every_s
+        self.clock = clock
+        self._next = -float("inf")
+        self._left_out = 0
+        self._lock = threading.Lock()
+
+    def warning(self, msg: str, *args: object) -> bool:
+        """Log ``msg % args`` as a warning unless one was logged within ``every_s``;
+        whether it was."""
+        with self._lock:
+            now = self.clock()
+            if now < self._next:
+                self._left_out += 1
+                return False
+            left_out, self._left_out = self._left_out, 0
+            self._next = now + self.every_s
+        if left_out:
+            msg += f" ({left_out} similar lines left out)"
+        self.logger.warning(msg, *args)
+        return True
 
 
 def default_origins(host: str, port: int) -> tuple[str, ...]:
@@ -153,10 +297,15 @@ class _DropOriginRefused(logging.Filter):
 _FILTER = _DropOriginRefused()
 
 
-def guard_origins(server: Any, allowed: Callable[[str | None], bool]) -> None:
+def guard_origins(
+    server: Any,
+    allowed: Callable[[str | None], bool],
+    on_address: Callable[[int, str], None] | None = None,
+) -> None:
     """Refuse every websocket of viser ``server`` (a started :class:`viser.ViserServer`)
     whose handshake ``Origin`` fails ``allowed``: close it (code 1008) before viser
-    sends it anything or reads anything from it.
+    sends it anything or reads anything from it. ``on_address(client_id, ip)`` hears
+    the client address of each connection let in (the sign-in limits' key).
 
     How, in viser 1.1 (the only function here that touches its internals): its
     ``WebsockServer`` runs its connect hooks (``on_client_connect`` of
@@ -185,6 +334,9 @@ def guard_origins(server: Any, allowed: Callable[[str | None], bool]) -> None:
         values = connection.request.headers.get_all("Origin")
         origin = values[0] if len(values) == 1 else None
         if allowed(origin):
+            if on_address is not None:
+                remote = getattr(connection, "remote_address", None)
+                on_address(conn.client_id, str(remote[0]) if remote else "?")
             return
         state = states.pop(conn.client_id, None)
         live.pop(conn.client_id, None)

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 from server.protocol.messages import RobotCommand, encode, encoding_of
 from server.service.service import UnknownRobot
 from server.store.base import BeaconRecord, StoreError
+from web.auth import RateLimitedLog
 from web.viewer.base import Part
 from web.viewer.config import READ_ONLY, ActionResult, ClickAction
 from web.viewer.status import action_html
@@ -66,6 +67,8 @@ class Actions(Part):
         self._cmd_seq = 0
         self._armed_by: int | None = None
         """The connection that armed the click action (None: the server itself)."""
+        self._refusals = RateLimitedLog(log)
+        """Wrong and refused sign-ins: one line per 10 s at most."""
 
     def relocalize(
         self, robot_id: str | None = None, center: tuple[float, float] | None = None
@@ -364,11 +367,18 @@ class Actions(Part):
         cid = client.client_id
         attempt = str(h["token"].value)
         h["token"].value = ""
-        if not self.viewer.auth.unlock(cid, attempt):
-            log.warning("viewer: a wrong API token from connection %d", cid)
-            self._notify(
-                client, ActionResult(False, "wrong token: not signed in, the view stays read-only")
-            )
+        result = self.viewer.auth.sign_in(cid, attempt)
+        if not result.ok:
+            what = "refused (too many wrong tokens)" if result.limited else "a wrong API token"
+            self._refusals.warning("viewer: %s from connection %d", what, cid)
+            text = "wrong token: not signed in, the view stays read-only"
+            if result.limited:
+                text = "too many wrong tokens: not signed in" + (
+                    "; reconnect to try again"
+                    if result.retry_after_s == float("inf")
+                    else f"; try again in {result.retry_after_s:.0f} s"
+                )
+            self._notify(client, ActionResult(False, text))
             return
         log.info("viewer: connection %d signed in", cid)
         gui = client.gui

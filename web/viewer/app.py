@@ -199,7 +199,7 @@ class Viewer:
             )
         self._origins = self.config.origins or default_origins(self.config.host, self.port)
         try:
-            guard_origins(self._server, origin_checker(self._origins))
+            guard_origins(self._server, origin_checker(self._origins), self.auth.remember_address)
         except RuntimeError:
             with contextlib.redirect_stdout(io.StringIO()):
                 self._server.stop()
