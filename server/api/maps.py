@@ -137,7 +137,7 @@ async def import_map(body: s.MapFile, svc: Service) -> s.MapPublic:
 
 
 @maps.get("/{map_id}", response_model=s.MapPublic)
-async def read_map(map_id: str, svc: Service) -> s.MapPublic:
+async def read_map(map_id: s.PathText, svc: Service) -> s.MapPublic:
     maps = svc.catalogue
 
     def work() -> s.MapPublic:
@@ -154,7 +154,7 @@ def _iso(t: float) -> str:
 
 @maps.get("/{map_id}/health", response_model=s.MapHealth)
 async def read_map_health(
-    map_id: str,
+    map_id: s.PathText,
     svc: Service,
     fleet: Fleet,
     limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
@@ -206,7 +206,7 @@ async def read_map_health(
 
 @maps.delete("/{map_id}", status_code=204)
 async def delete_map(
-    map_id: str,
+    map_id: s.PathText,
     svc: Service,
     force: Annotated[
         bool,
@@ -229,7 +229,9 @@ async def delete_map(
 
 
 @maps.put("/{map_id}/landmarks", response_model=s.MapSummary)
-async def upload_landmarks(map_id: str, body: s.LandmarksUpload, svc: Service) -> s.MapSummary:
+async def upload_landmarks(
+    map_id: s.PathText, body: s.LandmarksUpload, svc: Service
+) -> s.MapSummary:
     maps = svc.catalogue
     await run_sync(maps.replace_landmarks, map_id, [_landmark_record(lm) for lm in body.landmarks])
     return await run_sync(lambda: _map_summary(maps, maps.get_map(map_id)))
@@ -241,7 +243,7 @@ beacons = APIRouter(prefix="/maps/{map_id}/beacons", tags=["beacons"], route_cla
 
 @beacons.get("", response_model=s.BeaconList)
 async def list_beacons(
-    map_id: str,
+    map_id: s.PathText,
     svc: Service,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
     offset: Annotated[int, Query(ge=0, le=2**31)] = 0,
@@ -261,21 +263,21 @@ async def list_beacons(
 
 
 @beacons.post("", response_model=s.BeaconPublic, status_code=201)
-async def create_beacon(map_id: str, body: s.BeaconCreate, svc: Service) -> s.BeaconPublic:
+async def create_beacon(map_id: s.PathText, body: s.BeaconCreate, svc: Service) -> s.BeaconPublic:
     record = BeaconRecord(**body.model_dump())
     out = await run_sync(svc.catalogue.create_beacon, map_id, record)
     return _beacon_public(map_id, out)
 
 
 @beacons.get("/{beacon_id}", response_model=s.BeaconPublic)
-async def read_beacon(map_id: str, beacon_id: str, svc: Service) -> s.BeaconPublic:
+async def read_beacon(map_id: s.PathText, beacon_id: s.PathText, svc: Service) -> s.BeaconPublic:
     out = await run_sync(svc.catalogue.beacon, map_id, beacon_id)
     return _beacon_public(map_id, out)
 
 
 @beacons.patch("/{beacon_id}", response_model=s.BeaconPublic)
 async def update_beacon(
-    map_id: str, beacon_id: str, body: s.BeaconUpdate, svc: Service
+    map_id: s.PathText, beacon_id: s.PathText, body: s.BeaconUpdate, svc: Service
 ) -> s.BeaconPublic:
     changes = body.model_dump(exclude_unset=True)
     out = await run_sync(svc.catalogue.update_beacon, map_id, beacon_id, **changes)
@@ -283,6 +285,6 @@ async def update_beacon(
 
 
 @beacons.delete("/{beacon_id}", status_code=204)
-async def delete_beacon(map_id: str, beacon_id: str, svc: Service) -> Response:
+async def delete_beacon(map_id: s.PathText, beacon_id: s.PathText, svc: Service) -> Response:
     await run_sync(svc.catalogue.delete_beacon, map_id, beacon_id)
     return Response(status_code=204)

@@ -7,7 +7,14 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
 
 from server.protocol import bounds as b
 from server.protocol.messages import MAX_POSE_MODES
@@ -37,7 +44,17 @@ PathLossExponent = Annotated[
 SigmaDb = Annotated[
     float, Field(ge=b.SIGMA_DB[0], le=b.SIGMA_DB[1], allow_inf_nan=False, description="dB")
 ]
-Name = Annotated[str, Field(max_length=b.MAX_NAME_CHARS)]
+
+
+def _storable(value: str) -> str:
+    return b.check_storable("text", value)
+
+
+Storable = AfterValidator(_storable)
+"""No character a store cannot hold (NUL, lone surrogates): 422, on both backends."""
+PathText = Annotated[str, Storable]
+"""A path parameter that reaches the store (a map or beacon id)."""
+Name = Annotated[str, Field(max_length=b.MAX_NAME_CHARS), Storable]
 Room = Annotated[list[Coordinate], Field(min_length=4, max_length=4)]
 Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 Pose = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
@@ -143,9 +160,9 @@ class MapFile(BaseModel):
     format: Literal["beaconloc.map/1"] = "beaconloc.map/1"
     id: Id
     name: Name = ""
-    frame: Annotated[str, Field(min_length=1, max_length=b.MAX_FRAME_CHARS)] = "world"
+    frame: Annotated[str, Field(min_length=1, max_length=b.MAX_FRAME_CHARS), Storable] = "world"
     room: Room | None = None
-    source: Annotated[str, Field(max_length=b.MAX_SOURCE_CHARS)] = ""
+    source: Annotated[str, Field(max_length=b.MAX_SOURCE_CHARS), Storable] = ""
     landmarks: Annotated[list[LandmarkIn], Field(max_length=MAX_LANDMARKS)]
 
     @field_validator("room")

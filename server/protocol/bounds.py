@@ -16,6 +16,7 @@ Standard library only (this package depends on nothing but the stdlib and the en
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from numbers import Integral, Real
 
@@ -181,13 +182,28 @@ def _int_text(n: int) -> str:
 
 
 def check_text(field: str, value: object, max_chars: int, *, nonempty: bool = False) -> str:
-    """A string of at most ``max_chars`` characters."""
+    """A string of at most ``max_chars`` characters that every store can hold
+    (:func:`check_storable`)."""
     if not isinstance(value, str):
         raise BoundsError(field, f"must be a string, got {type(value).__name__}")
     if nonempty and not value:
         raise BoundsError(field, "must not be empty")
     if len(value) > max_chars:
         raise BoundsError(field, f"must be at most {max_chars} characters, got {len(value)}")
+    return check_storable(field, value)
+
+
+_UNSTORABLE = re.compile("[\x00\ud800-\udfff]")
+
+
+def check_storable(field: str, value: str) -> str:
+    """``value`` unless it holds a character that a store cannot hold: NUL (PostgreSQL's
+    text refuses it; SQLite would keep it, so the two backends would disagree) or a lone
+    surrogate (U+D800..U+DFFF: not UTF-8). Any other Unicode is fine."""
+    bad = _UNSTORABLE.search(value)
+    if bad is not None:
+        what = "NUL" if bad.group() == "\x00" else f"a lone surrogate U+{ord(bad.group()):04X}"
+        raise BoundsError(field, f"cannot be stored: {what} at index {bad.start()}")
     return value
 
 
