@@ -77,6 +77,10 @@ services:
       BEACONLOC_DEFAULT_MAP: ${BEACONLOC_MAP:-paper-world}
       BEACONLOC_LOG_LEVEL: ${BEACONLOC_SERVER_LOG_LEVEL:-INFO}
       BEACONLOC_API_TOKEN: ${BEACONLOC_API_TOKEN:-}
+      # The servers' own secret (not the API token): the replicas prove it to each other
+      # and sign what they say on the bus. Required (a server on PostgreSQL refuses to
+      # start without it): put it in .env, see deploy/README.md.
+      BEACONLOC_CLUSTER_KEY: ${BEACONLOC_CLUSTER_KEY:-}
     # No host port: the proxy publishes them, so that the service scales
     # (`docker compose up --scale server=3`: the replicas share the robots as shards).
     expose:

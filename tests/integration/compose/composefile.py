@@ -43,16 +43,19 @@ CLIENT_VARIABLES = frozenset({"BEACONLOC_ZENOH_CONNECT", "BEACONLOC_ZENOH_LISTEN
 """Read by the clients (clients/transport.py) and the router (server/bus/router.py)."""
 FILE_VARIABLES = frozenset({"BEACONLOC_CONFIG_FILE"})
 """Read by server/settings.py itself (the optional config file)."""
-SECRET_VARIABLES = frozenset({"BEACONLOC_API_TOKEN", "BEACONLOC_DB_PASSWORD"})
+SECRET_VARIABLES = frozenset(
+    {"BEACONLOC_API_TOKEN", "BEACONLOC_DB_PASSWORD", "BEACONLOC_CLUSTER_KEY"}
+)
 """Secrets: interpolated under their own name on purpose (the same token in the operator's
 shell or ``.env`` and in the stack), never with a value written in the file."""
 SECRET_USERS = {
     "BEACONLOC_API_TOKEN": {"server": "BEACONLOC_API_TOKEN", "setup": "BEACONLOC_API_TOKEN"},
     "BEACONLOC_DB_PASSWORD": {"postgres": "POSTGRES_PASSWORD", "server": "PGPASSWORD"},
+    "BEACONLOC_CLUSTER_KEY": {"server": "BEACONLOC_CLUSTER_KEY"},
 }
 """The services each secret must reach, and the variable it reaches each as: the server
 checks the token, setup sends it; postgres sets the database password, the server's libpq
-sends it."""
+sends it; every server replica holds the cluster key."""
 PENDING_SETTINGS = {"BEACONLOC_VIEWER_PORT": "viewer_port"}
 """Set in docker-compose.yml ahead of the setting that reads it (the viewer, being built):
 accepted while ``Settings`` lacks the field, checked like any other once it has it."""

@@ -61,6 +61,7 @@ from typing import Any
 
 from beaconloc.experiments.stack import free_port
 from tests.pgserver import bin_dir as pg_bin_dir
+from tests.support import CLUSTER_KEY
 
 from . import composefile as cf
 from .local_nginx import nginx_binary
@@ -101,6 +102,9 @@ class LocalCompose:
     grace_s: float = 10.0
 
     def __post_init__(self) -> None:
+        # the operator's .env holds the cluster key (deploy/README.md); the tests' stacks
+        # get the tests' one unless a test passes its own
+        self.variables = {"BEACONLOC_CLUSTER_KEY": CLUSTER_KEY, **self.variables}
         self.workdir = Path(self.workdir)
         self.compose_dir = Path(self.compose_file).resolve().parent
         try:
