@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import secrets
 import sys
 import tempfile
 import threading
@@ -182,10 +183,12 @@ def start_shards(stack: LocalStack, k: int) -> None:
         stack.start_server()
         register_world(stack.api, 20, 6)
         return
+    key = secrets.token_urlsafe(32)  # the shards' cluster key, fresh for the run
     for name in shard_names(k):
         port = free_port()
         stack.extra_env.update(
             {
+                "BEACONLOC_CLUSTER_KEY": key,
                 "BEACONLOC_INSTANCE": name,
                 "BEACONLOC_HTTP_PORT": str(port),
                 "BEACONLOC_DB_PATH": str(stack.tmp / f"{name}.db"),
