@@ -17,8 +17,9 @@ it fails and its token lives. Without a key, a token is trusted (``trusted=True`
 the deployment vouches for) or, if not trusted, another instance is never counted (this
 one stays alone, owning every robot, and says why). Pose reports count only if signed
 with the key (when there is one), and only with an epoch and a time that are not from
-the future (:func:`~server.protocol.cluster_auth.check_epoch`). Alone, an instance owns every robot:
-exactly the behaviour of a server without shards.
+the future (:func:`~server.protocol.cluster_auth.check_epoch`).
+
+Alone, an instance owns every robot: exactly the behaviour of a server without shards.
 
 Ownership. A robot belongs to :func:`server.protocol.rendezvous.owner` of the live
 members. When the members change, every robot this instance knows of (from its
