@@ -163,7 +163,8 @@ def test_a_map_deleted_on_a_is_deleted_on_b(pair: Pair) -> None:
     wait_for(lambda: b.service.registry.session("rb").unbound is not None, what="rb unbound")
     assert "paper" in (b.service.registry.session("rb").unbound or "")
     assert "paper" not in b.service.catalogue.known_maps()
-    assert b.events.counts.deleted == 1
+    # (counted once the re-read returns, a moment after its effects show)
+    wait_for(lambda: b.events.counts.deleted == 1, what=lambda: f"counted: {b.events.counts}")
     # created again on a: a robot bound to it on b sees the new map, not the old model
     a.service.catalogue.create_map(MapRecord(id="paper", name="again", room=(0, 0, 10, 10)))
     b.service.set_robot_map("rb", "paper")

@@ -103,7 +103,9 @@ def test_any_instance_answers_any_robot_call(stack: LocalStack) -> None:
         status, body = http("POST", f"{fleet.api(b)}/robots/{ghost}/relocalize", {"mode": "global"})
         assert status == 404 and ghost in body["detail"], body
 
-        # A forged command straight on the bus, absurd values: the owner refuses it.
+        # A forged command straight on the bus, absurd values: the owner refuses it (it is
+        # not signed with the cluster key; the values' own refusal, 422, is
+        # tests/test_fleet_forward.py's).
         cov = [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]]
         absurd = {"mode": "pose", "pose": [1e12, -1e12, 0.0], "cov": cov}
         forged = FleetCommand(
@@ -115,12 +117,12 @@ def test_any_instance_answers_any_robot_call(stack: LocalStack) -> None:
         replies = bus.get(command_key(KEYS, "default", a), payload=encode_command(forged))
         assert len(replies) == 1
         reply, who = decode_reply(replies[0].payload)
-        assert reply.status == 422 and who == a and "pose" in reply.body["detail"], reply
+        assert reply.status == 401 and who == a and "unsigned" in reply.body["detail"], reply
         replies = bus.get(command_key(KEYS, "default", a), payload=b"\x81\xa1v\x07")
         reply, _ = decode_reply(replies[0].payload)
         assert reply.status == 422 and "forwarded command" in reply.body["detail"], reply
         metrics = http_text(f"http://127.0.0.1:{fleet.ports[a]}/metrics")
-        assert "beaconloc_forwarded_commands_rejected 1" in metrics
+        assert "beaconloc_forwarded_commands_rejected 2" in metrics
         assert "beaconloc_map_events_" in metrics  # the runner serves both sets of counters
         # The robot is still localized by its owner, nowhere near the forged pose.
         n_now = len(rec.of(rid))

@@ -14,6 +14,7 @@ import threading
 import pytest
 
 from beaconloc.experiments.stack import LocalStack
+from tests.support import CLUSTER_KEY
 
 pytestmark = pytest.mark.slow
 
@@ -46,6 +47,7 @@ def test_every_acknowledged_write_survives_a_sigkill(
     if backend == "postgres":  # the URL takes precedence over the SQLite path
         url = request.getfixturevalue("pg_server").new_database()
         stack.extra_env["BEACONLOC_DB_URL"] = url.replace("beaconloc@", "beaconloc:pw-in-url@")
+        stack.extra_env["BEACONLOC_CLUSTER_KEY"] = CLUSTER_KEY  # required on PostgreSQL
     stack.start_router()  # /readyz waits for the bus
     stack.start_server()
     conn = http.client.HTTPConnection("127.0.0.1", stack.http_port, timeout=60)
@@ -128,6 +130,7 @@ def test_every_acknowledged_write_survives_a_sigkill(
     log = (stack.tmp / "server.log").read_text(errors="replace")
     assert "DEBUG" in log or "INFO" in log
     assert TOKEN not in log
+    assert CLUSTER_KEY not in log
     assert "pw-in-url" not in log
     if backend == "postgres":
         assert not (stack.tmp / "beaconloc.db").exists()  # the SQLite default was not used
