@@ -163,7 +163,8 @@ def test_a_map_deleted_on_a_is_deleted_on_b(pair: Pair) -> None:
     wait_for(lambda: b.service.registry.session("rb").unbound is not None, what="rb unbound")
     assert "paper" in (b.service.registry.session("rb").unbound or "")
     assert "paper" not in b.service.catalogue.known_maps()
-    assert b.events.counts.deleted == 1
+    # (counted once the re-read returns, a moment after its effects show)
+    wait_for(lambda: b.events.counts.deleted == 1, what=lambda: f"counted: {b.events.counts}")
     # created again on a: a robot bound to it on b sees the new map, not the old model
     a.service.catalogue.create_map(MapRecord(id="paper", name="again", room=(0, 0, 10, 10)))
     b.service.set_robot_map("rb", "paper")
@@ -290,7 +291,10 @@ def test_a_model_rebuilt_for_a_reader_does_not_hide_a_change_from_the_filters(
     assert "seen_by_viewer" not in b.session_map("rb").beacons.ids  # nobody pushed it
     forge(pair.hub_bus, "paper", rev)
     wait_for(lambda: "seen_by_viewer" in b.session_map("rb").beacons.ids, what="the push")
-    assert b.events.counts.applied == 1 and b.events.counts.stale == 0
+    # (the re-check may come a moment later when the start's resync checked the map just
+    # before: MIN_RECHECK_S)
+    wait_for(lambda: b.events.counts.applied == 1, what=lambda: f"applied: {b.events.counts}")
+    assert b.events.counts.stale == 0
 
 
 def test_a_member_appearing_triggers_a_resync(pair: Pair) -> None:
