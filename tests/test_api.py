@@ -176,14 +176,16 @@ def feed(client: TestClient, robot_id: str, steps: int) -> None:
 
 def test_robot_pose_trajectory_particles_and_relocalize(client: TestClient) -> None:
     make_map(client)
-    feed(client, "r1", 20)
+    # 3 s of four exact readings from a uniform start: settled (at 2 s, 200 particles of
+    # `full` still report `uncertain` with a spread of 0.6 m, 6 cm off)
+    feed(client, "r1", 30)
     pose = client.get(f"{API}/robots/r1/pose").json()
     assert abs(pose["x"] - 1.0) < 0.05 and abs(pose["y"] - 1.0) < 0.05
     assert len(pose["cov"]) == 3 and pose["health"] in ("tracking", "uncertain", "lost")
     robots = client.get(f"{API}/robots").json()["items"]
     assert [r["robot_id"] for r in robots] == ["r1"] and robots[0]["online"]
-    traj = client.get(f"{API}/robots/r1/trajectory", params={"since": 101.0}).json()["points"]
-    assert all(p[0] >= 101.0 for p in traj) and len(traj) == 10
+    traj = client.get(f"{API}/robots/r1/trajectory", params={"since": 102.0}).json()["points"]
+    assert all(p[0] >= 102.0 for p in traj) and len(traj) == 10
     parts = client.get(f"{API}/robots/r1/particles", params={"n": 50}).json()["particles"]
     assert len(parts) == 50 and len(parts[0]) == 3
     r = client.post(
