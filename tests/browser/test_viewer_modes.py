@@ -90,21 +90,35 @@ def test_an_ambiguous_robot_draws_two_ellipses_with_their_weights(world: LiveWor
             pg.wait_for_selector("canvas", timeout=WAIT_S * 1000)
             wait_for(lambda: bool(viewer.server.get_clients()), what="a connected client")
             ellipses = [f"/robots/{RID}/modes/{k}/ellipse" for k in range(2)]
-            wait_for(lambda: all(n in viewer.nodes for n in ellipses), what="two mode ellipses")
-            # The scene the browser is sent: two visible ellipses, one around each mode,
-            # each labelled with its weight, and no third.
             scene = viewer.server.scene
-            for k, (x, y) in enumerate(CENTRES):
-                ellipse = scene.get_handle_by_name(ellipses[k])
-                assert ellipse is viewer.nodes[ellipses[k]] and ellipse.visible
-                ring = np.asarray(ellipse.points, dtype=np.float64)[:, 0, :2]
-                np.testing.assert_allclose(ring.mean(axis=0), [x, y], atol=1e-4)
-                radius = np.hypot(*(ring - [x, y]).T)
-                np.testing.assert_allclose(radius, 0.8 * np.sqrt(-2 * np.log(0.05)), rtol=1e-4)
-                weight = viewer.nodes[f"/robots/{RID}/modes/{k}/weight"]
-                assert weight.visible and weight.text == "50 %"
-            assert f"/robots/{RID}/modes/2/ellipse" not in viewer.nodes
-            assert viewer.nodes[f"/robots/{RID}/label"].text == f"{RID} · ambiguous: 2 modes"
+
+            def check_scene() -> None:
+                # The scene the browser is sent: two visible ellipses, one around each
+                # mode, each labelled with its weight, and no third.
+                for k, (x, y) in enumerate(CENTRES):
+                    ellipse = scene.get_handle_by_name(ellipses[k])
+                    assert ellipse is viewer.nodes[ellipses[k]] and ellipse.visible
+                    ring = np.asarray(ellipse.points, dtype=np.float64)[:, 0, :2]
+                    np.testing.assert_allclose(ring.mean(axis=0), [x, y], atol=1e-4)
+                    radius = np.hypot(*(ring - [x, y]).T)
+                    np.testing.assert_allclose(radius, 0.8 * np.sqrt(-2 * np.log(0.05)), rtol=1e-4)
+                    weight = viewer.nodes[f"/robots/{RID}/modes/{k}/weight"]
+                    assert weight.visible and weight.text == "50 %"
+                assert f"/robots/{RID}/modes/2/ellipse" not in viewer.nodes
+                assert viewer.nodes[f"/robots/{RID}/label"].text == f"{RID} · ambiguous: 2 modes"
+
+            def scene_done() -> bool:
+                check_scene()
+                return True
+
+            wait_for(lambda: all(n in viewer.nodes for n in ellipses), what="two mode ellipses")
+            # (a render pass adds a mode's nodes, then sets their points, weight and
+            # visibility: a check between the two would see an empty ellipse)
+            wait_for(
+                scene_done,
+                what="the two mode ellipses drawn and labelled",
+                retry=(AssertionError, KeyError),
+            )
             # The page's robot panel says so.
             table = pg.locator("table").first
             table.wait_for(timeout=WAIT_S * 1000)
