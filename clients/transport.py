@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import threading
 import time
@@ -25,12 +24,11 @@ from typing import Any
 import zenoh
 
 from server.protocol import zenoh_config
+from server.protocol.env import CONNECT_ENV, zenoh_env
 from server.protocol.keys import DEFAULT_PREFIX, Keys
 from server.protocol.messages import Message, encode, encoding_of
 
 DEFAULT_CONNECT = zenoh_config.DEFAULT_CONNECT[0]
-CONNECT_ENV = "BEACONLOC_ZENOH_CONNECT"
-"""Environment variable: comma-separated router endpoints, used when no --connect is given."""
 
 
 class SessionAborted(RuntimeError):
@@ -50,7 +48,7 @@ def client_config(connect: Sequence[str], *, wait: bool = True) -> zenoh.Config:
         mode="client",
         connect=connect,
         wait_for_router=wait,
-        tls=zenoh_config.TlsFiles.from_env(os.environ),
+        tls=zenoh_env().tls,
     )
     config = zenoh.Config()
     for key, value in items:
@@ -245,7 +243,8 @@ def add_connect_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help=f"Zenoh router endpoint (repeatable; default ${CONNECT_ENV}, comma-separated, "
+        help=f"Zenoh router endpoint (repeatable; default ${CONNECT_ENV}, a JSON list or "
+        "comma-separated, "
         f"or {DEFAULT_CONNECT})",
     )
     parser.add_argument(
@@ -255,10 +254,14 @@ def add_connect_arguments(parser: argparse.ArgumentParser) -> None:
 
 def connect_endpoints(values: Sequence[str] | None) -> list[str]:
     """The endpoints to connect to: ``values`` (each may be comma-separated), else the
-    ``BEACONLOC_ZENOH_CONNECT`` environment variable, else :data:`DEFAULT_CONNECT`."""
-    raw: Sequence[str] = values or [os.environ.get(CONNECT_ENV, "") or DEFAULT_CONNECT]
-    endpoints = [part.strip() for value in raw for part in value.split(",") if part.strip()]
-    return endpoints or [DEFAULT_CONNECT]
+    ``BEACONLOC_ZENOH_CONNECT`` environment variable (a JSON list or comma-separated, read
+    as the server reads it: :func:`server.protocol.env.split_list`), else
+    :data:`DEFAULT_CONNECT`."""
+    if values:
+        endpoints = [part.strip() for value in values for part in value.split(",")]
+    else:
+        endpoints = list(zenoh_env().connect)
+    return [e for e in endpoints if e.strip()] or [DEFAULT_CONNECT]
 
 
 def keys_from_args(args: argparse.Namespace) -> Keys:

@@ -17,6 +17,8 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from server.protocol.env import split_list
+
 
 def _file_values() -> dict[str, Any]:
     path = os.environ.get("BEACONLOC_CONFIG_FILE")
@@ -206,10 +208,7 @@ class Settings(BaseSettings):
     @classmethod
     def _split(cls, value: object) -> object:
         if isinstance(value, str):
-            text = value.strip()
-            if text.startswith("["):
-                return json.loads(text)
-            return [v.strip() for v in text.split(",") if v.strip()]
+            return split_list(value)  # as the clients read BEACONLOC_ZENOH_CONNECT
         return value
 
     @field_validator("cluster")

@@ -8,7 +8,6 @@ Clients (the server, robots, simulators, viewers) open client sessions connected
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 import threading
@@ -18,13 +17,15 @@ from typing import Any
 
 import zenoh
 
+from server.protocol.env import LISTEN_ENV, zenoh_env
+
 from .zenoh_bus import at_shutdown, zenoh_config
 
 __all__ = ["DEFAULT_LISTEN", "ENV_LISTEN", "add_arguments", "listen_endpoints", "run", "run_router"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-ENV_LISTEN = "BEACONLOC_ZENOH_LISTEN"
-"""Comma-separated endpoints, used when ``--listen`` is not given."""
+ENV_LISTEN = LISTEN_ENV
+"""Endpoints (JSON or comma-separated), used when ``--listen`` is not given."""
 
 
 def run_router(
@@ -68,11 +69,11 @@ def run_router(
 
 
 def listen_endpoints(cli: Sequence[str] | None) -> list[str]:
-    """``--listen`` values, else :data:`ENV_LISTEN` (comma-separated), else the default."""
+    """``--listen`` values, else :data:`ENV_LISTEN` (JSON or comma-separated), else the
+    default."""
     if cli:
         return list(cli)
-    env = [e.strip() for e in os.environ.get(ENV_LISTEN, "").split(",") if e.strip()]
-    return env or [DEFAULT_LISTEN]
+    return list(zenoh_env().listen) or [DEFAULT_LISTEN]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -82,7 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help=(
             f"zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default "
-            f"${ENV_LISTEN} (comma-separated) or {DEFAULT_LISTEN})"
+            f"${ENV_LISTEN} (JSON or comma-separated) or {DEFAULT_LISTEN})"
         ),
     )
 

@@ -12,13 +12,14 @@
 
 from __future__ import annotations
 
-import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Final
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
+
+from server.protocol.env import msgs_dir_override
 
 ROS_DISTRO: Final = Stores.ROS2_JAZZY
 """The standard definitions: Jazzy's (the first distribution with RIHS01 type hashes)."""
@@ -42,9 +43,6 @@ NAV2_MSGS: Final[dict[str, str]] = {
 }
 """The ``.msg`` texts of nav2_msgs' particle cloud (navigation2, ``nav2_msgs/msg/``)."""
 
-ENV_MSGS_DIR: Final = "BEACONLOC_MSGS_DIR"
-"""Overrides where the ``beaconloc_msgs/msg`` files are read from."""
-
 BEACONLOC_MSGS_DIR: Final = Path(__file__).resolve().parents[3] / "beaconloc_msgs" / "msg"
 """``beaconloc_msgs/msg/`` of the repository (the ROS interface package)."""
 
@@ -61,8 +59,7 @@ TF_MESSAGE: Final = "tf2_msgs/msg/TFMessage"
 def msgs_dir() -> Path:
     """Where the ``beaconloc_msgs`` ``.msg`` files are (``BEACONLOC_MSGS_DIR`` or the
     repository's ``beaconloc_msgs/msg``)."""
-    override = os.environ.get(ENV_MSGS_DIR)
-    return Path(override) if override else BEACONLOC_MSGS_DIR
+    return msgs_dir_override() or BEACONLOC_MSGS_DIR
 
 
 def beaconloc_msg_texts(directory: Path | None = None) -> dict[str, str]:
