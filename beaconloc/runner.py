@@ -16,7 +16,7 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from server.settings import Settings
+from server.settings import Settings, service_config
 
 if TYPE_CHECKING:
     from types import FrameType
@@ -266,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
 
     from server.api.app import create_app
     from server.service.fleet import FleetHandle, robots_on
-    from server.service.service import LocalizationService, ServiceConfig
+    from server.service.service import LocalizationService
     from server.store.base import StoreError
     from server.store.factory import describe_store, open_store
 
@@ -289,23 +289,7 @@ def run(args: argparse.Namespace) -> int:
     except StoreError as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         return 1
-    service = LocalizationService(
-        store,
-        ServiceConfig(
-            strategy=settings.strategy,
-            n_particles=settings.particles,
-            default_map=settings.default_map,
-            workers=settings.workers,
-            hold_s=settings.hold_s,
-            batch_window_ms=settings.batch_window_ms,
-            trajectory_length=settings.trajectory_length,
-            offline_after_s=settings.offline_after_s,
-            seed=settings.seed,
-            max_robots=settings.max_robots,
-            forget_after_s=settings.forget_after_s,
-            max_clock_jump_s=settings.max_clock_jump_s,
-        ),
-    )
+    service = LocalizationService(store, service_config(settings))
     service.start()
     fleet = FleetHandle()  # local until the bus connects
     # A map in use on another instance is refused a delete without force, as one in use here.

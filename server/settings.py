@@ -12,12 +12,15 @@ import os
 import socket
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from server.protocol.env import split_list
+
+if TYPE_CHECKING:
+    from server.service.config import ServiceConfig
 
 
 def _file_values() -> dict[str, Any]:
@@ -226,3 +229,35 @@ class Settings(BaseSettings):
             k: v for k, v in file_values.items() if f"BEACONLOC_{k.upper()}" not in os.environ
         }
         return cls(**{**from_file, **overrides})
+
+
+SERVICE_FIELDS: Final = {
+    "strategy": "strategy",
+    "n_particles": "particles",
+    "default_map": "default_map",
+    "workers": "workers",
+    "hold_s": "hold_s",
+    "batch_window_ms": "batch_window_ms",
+    "trajectory_length": "trajectory_length",
+    "offline_after_s": "offline_after_s",
+    "seed": "seed",
+    "max_robots": "max_robots",
+    "forget_after_s": "forget_after_s",
+    "max_clock_jump_s": "max_clock_jump_s",
+}
+"""The ``ServiceConfig`` fields that the settings fill in (→ the ``Settings`` field)."""
+
+DELIBERATE_DIFFERENCES: Final = {
+    "batch_window_ms": "a deployed server batches (5 ms holds the load of many robots); "
+    "a ServiceConfig built in code steps each frame at once unless it asks for a window",
+}
+"""``ServiceConfig`` fields whose default differs from the setting's on purpose (→ why).
+Every other field of :data:`SERVICE_FIELDS` has the setting's default."""
+
+
+def service_config(settings: Settings) -> ServiceConfig:
+    """The service's tunables of ``settings`` (:data:`SERVICE_FIELDS`); the rest keep
+    ``ServiceConfig``'s defaults."""
+    from server.service.config import ServiceConfig
+
+    return ServiceConfig(**{f: getattr(settings, s) for f, s in SERVICE_FIELDS.items()})

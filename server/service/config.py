@@ -9,7 +9,7 @@ from server.core.localizer import LocalizerConfig, Strategy
 
 @dataclass(frozen=True, kw_only=True)
 class ServiceConfig:
-    """Service tunables (the server's settings fill these in)."""
+    """Service tunables (``server.settings.service_config`` fills them in from the settings)."""
 
     strategy: Strategy = "full"
     n_particles: int = 1000
