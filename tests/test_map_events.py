@@ -320,9 +320,13 @@ def test_a_burst_of_writes_ends_at_the_last_revision_on_b(pair: Pair) -> None:
     assert len(b.session_map("rb").beacons.ids) == 6 + 20
     c = b.events.counts
     wait_for(lambda: c.received == 20, what="every announcement")
+    # the announcements are re-checked (at most once per MIN_RECHECK_S per map): applied,
+    # or found current when the start's resync, run late on a loaded machine, had already
+    # read the last revision (applied 0, current 1 in a fresh-clone CI run)
+    wait_for(lambda: c.applied + c.current >= 1, what=lambda: f"a re-check: {c}")
     # queued ones coalesce per map and those behind what b holds are skipped: at most
     # one re-read per announcement (plus the start's resync), never more
-    assert c.applied >= 1 and c.applied + c.current <= 20 + c.resyncs
+    assert c.applied + c.current <= 20 + c.resyncs and c.errors == 0
 
 
 def test_the_write_hook_sees_every_catalogue_write_with_its_revision(pair: Pair) -> None:
