@@ -42,6 +42,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
+from typing import Literal
 
 from server.bus.base import Bus, Closeable, Sample, close_all
 from server.protocol.cluster_auth import ClusterKey
@@ -177,14 +178,22 @@ class MapEvents:
         try:
             self.bus.publish(self.key, encode_map_changed(msg), encoding=MAP_CHANGED_ENCODING)
         except Exception as err:  # the bus is closing, say: the others' resync catches up
-            with self._cond:
-                self.counts.publish_failed += 1
-                first = self.counts.publish_failed == 1
+            first = self._count_first("publish_failed")
             say = log.warning if first else log.debug
             say("announcing %s of map %s failed: %s", kind, map_id, err)
             return
         with self._cond:
             self.counts.published += 1
+
+    def _count_first(
+        self, counter: Literal["publish_failed", "malformed", "unauthenticated"]
+    ) -> bool:
+        """Add one to ``counts.<counter>``; whether it was the first (said at warning
+        level, the later ones only counted)."""
+        with self._cond:
+            n = getattr(self.counts, counter) + 1
+            setattr(self.counts, counter, n)
+        return n == 1
 
     # ------------------------------------------------------------------ in
     def _on_sample(self, sample: Sample) -> None:
@@ -194,10 +203,7 @@ class MapEvents:
         try:
             msg = decode_map_changed(sample.payload)
         except ProtocolError as err:
-            with self._cond:
-                self.counts.malformed += 1
-                first = self.counts.malformed == 1
-            if first:
+            if self._count_first("malformed"):
                 log.warning(
                     "instance %s: malformed map announcement on %s (ignored; later ones are "
                     "only counted): %s",
@@ -207,10 +213,7 @@ class MapEvents:
                 )
             return
         if self.auth is not None and not self.auth.verify(msg):
-            with self._cond:
-                self.counts.unauthenticated += 1
-                first = self.counts.unauthenticated == 1
-            if first:
+            if self._count_first("unauthenticated"):
                 log.warning(
                     "instance %s: a map announcement not signed with the cluster key, from "
                     "%r (ignored; later ones are only counted)",

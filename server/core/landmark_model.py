@@ -126,6 +126,19 @@ def jacobian_measurement(pose: ArrayLike, landmark_xy: ArrayLike) -> tuple[Float
     return H_x, H_l
 
 
+def pose_jacobians(pose: FloatArray, landmarks_xy: FloatArray) -> FloatArray:
+    """:func:`jacobian_measurement`'s H_x for one pose (3,) and every landmark (K, 2):
+    (K, 2, 3). A landmark at the pose itself is taken as 1e-6 m away."""
+    dx = landmarks_xy[:, 0] - pose[0]
+    dy = landmarks_xy[:, 1] - pose[1]
+    q = np.maximum(dx * dx + dy * dy, 1e-12)
+    r = np.sqrt(q)
+    H = np.zeros((landmarks_xy.shape[0], 2, 3))
+    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
+    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    return H
+
+
 def inverse_measure(pose: ArrayLike, z: ArrayLike) -> FloatArray:
     """Landmark position ``g(x, z) = p + r (cos(θ+b), sin(θ+b))``: shape (..., 2)."""
     x = np.asarray(pose, dtype=np.float64)

@@ -28,6 +28,7 @@ from .landmark_model import (
     measure,
     peak_log_likelihood,
     peak_log_likelihoods,
+    pose_jacobians,
 )
 from .particles import uniform_headings
 from .resampling import normalize_log_weights, systematic_resample
@@ -136,15 +137,7 @@ def explained_by_gaussian(
     one unexplained reading among explained ones; a cloud that explains none of a frame's
     readings is not where the robot is.
     """
-    nu = z - measure(mean, landmarks_xy)
-    nu[:, 1] = wrap_angle(nu[:, 1])
-    dx = landmarks_xy[:, 0] - mean[0]
-    dy = landmarks_xy[:, 1] - mean[1]
-    q = np.maximum(dx * dx + dy * dy, 1e-12)
-    r = np.sqrt(q)
-    H = np.zeros((z.shape[0], 2, 3))  # jacobian_measurement's H_x, for every landmark
-    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    nu, H = _innovations(mean, landmarks_xy, z)
     S = H @ cov @ H.transpose(0, 2, 1) + sensor.reading_covariances(z[:, 0])
     det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
     d2 = (
@@ -153,6 +146,16 @@ def explained_by_gaussian(
         + S[:, 0, 0] * nu[:, 1] ** 2
     ) / np.maximum(det, 1e-300)
     return np.asarray(d2 <= GATE_D2)
+
+
+def _innovations(
+    mean: FloatArray, landmarks_xy: FloatArray, z: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The readings' innovations ν = z - h(mean) (K, 2), bearing wrapped, and the
+    measurement's Jacobians at ``mean`` (K, 2, 3) (:func:`~.landmark_model.pose_jacobians`)."""
+    nu = z - measure(mean, landmarks_xy)
+    nu[:, 1] = wrap_angle(nu[:, 1])
+    return nu, pose_jacobians(mean, landmarks_xy)
 
 
 def jointly_explained_by_gaussian(
@@ -174,15 +177,7 @@ def jointly_explained_by_gaussian(
     the pose. S⁻¹ by the Woodbury identity: R⁻¹ − R⁻¹H (cov⁻¹ + HᵀR⁻¹H)⁻¹ HᵀR⁻¹, with
     cov regularized (a cloud collapsed in heading is still a Gaussian)."""
     k = z.shape[0]
-    nu = z - measure(mean, landmarks_xy)
-    nu[:, 1] = wrap_angle(nu[:, 1])
-    dx = landmarks_xy[:, 0] - mean[0]
-    dy = landmarks_xy[:, 1] - mean[1]
-    q = np.maximum(dx * dx + dy * dy, 1e-12)
-    r = np.sqrt(q)
-    H = np.zeros((k, 2, 3))
-    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    nu, H = _innovations(mean, landmarks_xy, z)
     R = sensor.reading_covariances(z[:, 0])
     Ri = np.linalg.inv(R)  # (K, 2, 2)
     RiH = Ri @ H  # (K, 2, 3)
