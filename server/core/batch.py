@@ -78,6 +78,7 @@ from .resampling import (
 )
 from .tempering import tempered
 from .types import BoolArray, FloatArray, IntArray
+from .unseen import unseen_log_likelihood
 
 
 def _no_rows() -> FloatArray:
@@ -117,6 +118,8 @@ class _Work:
     """The readings' joint log-likelihood (N,) (then with the beacons', tempered)."""
     tight: BoolArray | None = None
     beacon_ll: FloatArray | None = None
+    unseen_ll: FloatArray | None = None
+    """The landmarks expected in view and not read (:mod:`.unseen`), (N,), if any."""
     n_readings: int = 0
     fit: float | None = None
     explained: bool = True
@@ -199,6 +202,7 @@ def step_batch(
         for r, w in enumerate(group):
             w.cos_sin = (cos[r], sin[r])
     _weigh_landmarks(work)
+    _weigh_unseen(work)
     _weigh_beacons(work)
     _explain(work)
     for w in work:
@@ -298,6 +302,28 @@ def _weigh_landmarks(work: list[_Work]) -> None:
         )
         for r, w in enumerate(group):
             w.ll = ll[r]
+
+
+def _weigh_unseen(work: list[_Work]) -> None:
+    """The negative information of each frame whose strategy asks (``w.unseen_ll``): the
+    landmarks a particle expects in view that the frame read none of, the landmarks its
+    readings name (every candidate of an ambiguous one, the discounted ones too) and those
+    its agreement tallies call disagreeing left out. A step without a frame of the landmark
+    sensor (``observed`` False) has none."""
+    for w in work:
+        cfg = w.state.config
+        if cfg.unseen is None or w.cos_sin is None or not w.readings.observed:
+            continue
+        landmarks = w.state.landmarks
+        read = np.zeros(landmarks.xy.shape[0], dtype=bool)
+        named = w.readings.index
+        read[named[(named >= 0) & (named < read.shape[0])]] = True
+        ag = w.state.agreement
+        if ag is not None and ag.any_disagreeing:
+            read |= ag.discounted(landmarks.ids)
+        w.unseen_ll = unseen_log_likelihood(
+            w.cloud.poses, w.cos_sin, landmarks.xy, read, cfg.sensor, cfg.unseen
+        )
 
 
 def _weigh_beacons(work: list[_Work]) -> None:
@@ -409,6 +435,8 @@ def _observe(w: _Work) -> None:
         )
     if w.beacon_ll is not None:
         ll = ll + w.beacon_ll
+    if w.unseen_ll is not None:
+        ll = ll + w.unseen_ll
     w.ll = ll
 
 

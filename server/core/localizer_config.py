@@ -17,6 +17,7 @@ from .info_floor import FloorConfig
 from .kld import KldConfig
 from .landmark_model import RangeBearingSensor
 from .motion import OdometryNoise
+from .unseen import UnseenConfig
 
 Strategy = Literal["none", "paper", "full"]
 STRATEGIES: tuple[Strategy, ...] = ("none", "paper", "full")
@@ -132,6 +133,10 @@ class LocalizerConfig:
     single reading the frame's other landmarks contradict is gated out, and a trusted
     cloud is re-seeded only when several landmarks or a beacon disagree with it. None: every
     reading counts as it comes (the published ``paper`` and ``none``)."""
+    unseen: UnseenConfig | None = None
+    """If set, a frame weighs each particle by the landmarks it expects in view and the
+    frame did not read (:mod:`.unseen`, negative information). None: only what is read
+    counts (the published ``paper`` and ``none``)."""
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
     health: HealthConfig = field(default_factory=HealthConfig)

@@ -22,11 +22,16 @@ class LandmarkReadings:
     with equal values are the hypotheses of one reading whose landmark is ambiguous (it
     looks like several landmarks of the map), each with the same z and one candidate
     landmark; the reading's likelihood is the equal-weight mixture over them.
+
+    ``observed``: whether the landmark sensor took this frame at all. A frame that read
+    nothing is evidence (the landmarks in view were not read: :mod:`.unseen`); a step
+    without one (beacons only, :meth:`no_frame`) is not.
     """
 
     index: IntArray
     z: FloatArray
     reading: IntArray | None = None
+    observed: bool = True
 
     def __post_init__(self) -> None:
         if self.reading is not None and np.shape(self.reading) != np.shape(self.index):
@@ -37,7 +42,13 @@ class LandmarkReadings:
 
     @classmethod
     def empty(cls) -> LandmarkReadings:
+        """A frame that read no landmark."""
         return cls(index=np.zeros(0, dtype=np.int64), z=np.zeros((0, 2)))
+
+    @classmethod
+    def no_frame(cls) -> LandmarkReadings:
+        """No frame of the landmark sensor on this step (it says nothing about landmarks)."""
+        return cls(index=np.zeros(0, dtype=np.int64), z=np.zeros((0, 2)), observed=False)
 
 
 @dataclass(frozen=True, kw_only=True)
