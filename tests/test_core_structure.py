@@ -4,6 +4,8 @@ and its modules import one another one way (no cycle)."""
 import ast
 from pathlib import Path
 
+from tests.structure import cycles as _cycles
+
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ROOT / "server" / "core"
 
@@ -63,41 +65,6 @@ def _core_imports(name: str, tree: ast.Module) -> set[str]:
 
 def _modules_names() -> list[str]:
     return [path.stem for path in CORE.glob("*.py")]
-
-
-def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """The strongly connected components of more than one module (Tarjan)."""
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on_stack: set[str] = set()
-    out: list[list[str]] = []
-
-    def visit(v: str) -> None:
-        index[v] = low[v] = len(index)
-        stack.append(v)
-        on_stack.add(v)
-        for u in sorted(graph[v]):
-            if u not in index:
-                visit(u)
-                low[v] = min(low[v], low[u])
-            elif u in on_stack:
-                low[v] = min(low[v], index[u])
-        if low[v] == index[v]:
-            comp = []
-            while True:
-                u = stack.pop()
-                on_stack.discard(u)
-                comp.append(u)
-                if u == v:
-                    break
-            if len(comp) > 1:
-                out.append(sorted(comp))
-
-    for v in sorted(graph):
-        if v not in index:
-            visit(v)
-    return out
 
 
 def test_the_core_modules_import_each_other_without_a_cycle() -> None:
