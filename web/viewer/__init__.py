@@ -42,24 +42,34 @@ idles while no browser is connected (a connecting browser gets the current state
 one period). GUI callbacks run on viser's thread pool; they set state and call the
 service, never touch scene nodes.
 
-Layout (one module per part, as viser splits its server into a scene and a GUI API):
+Layout (one module per part, as viser splits its server into a scene and a GUI API). The
+parts never see the viewer or each other: each is handed what it needs (the stage it
+draws on, the view-state record, the config, the history, the service's reads, the
+command port, a sibling's answer as a callable), and no part imports :mod:`web.viewer.app`.
 
 * :mod:`web.viewer.app`: :class:`Viewer`, the lifecycle and the render loop; it owns the
   viser server and the render thread, takes the inputs and composes the parts below;
-* :mod:`web.viewer.map_scene`: the map (grid, room, landmarks, beacons) and which map
-  is on show;
-* :mod:`web.viewer.robot_scene`: the robots (particles, pose, paths, truth);
+* :mod:`web.viewer.state`: :class:`ViewState`, the view-state record (layers, selection,
+  history position, the map on show, form values, the armed click) with its own lock;
+* :mod:`web.viewer.commands`: the command port, the viewer's only writes (relocalize,
+  here or forwarded to the owner; kidnap over the bus; place a beacon);
+* :mod:`web.viewer.map_scene`: the map (grid, room, landmarks, beacons), which map is on
+  show and the map selector's options;
+* :mod:`web.viewer.robot_scene`: the robots (particles, pose, paths, truth; the other
+  instances' robots from the fleet directory);
 * :mod:`web.viewer.mapping_scene`: the running mapping sessions;
 * :mod:`web.viewer.panel` and :mod:`web.viewer.status`: the shared GUI panel and its
-  HTML; :mod:`web.viewer.camera`: the home view and following a robot;
+  HTML; :mod:`web.viewer.forms`: the write forms' controls; :mod:`web.viewer.camera`:
+  the home view and following a robot;
 * :mod:`web.viewer.actions`: the write actions, and the one authenticated path from a
   browser to them;
 * :mod:`web.viewer.config` and :mod:`web.viewer.base`: the tunables and constants, and
-  what the parts share.
+  the stage the parts draw on.
 """
 
 from web.viewer.actions import floor_point
 from web.viewer.app import Viewer
+from web.viewer.commands import CommandFailed, Commands, NoBus, ServiceCommands
 from web.viewer.config import (
     AUTO_MAP,
     CONFIRMED_COLOUR,
@@ -77,6 +87,7 @@ from web.viewer.config import (
     HeadingMode,
     ViewerConfig,
 )
+from web.viewer.state import ViewState
 from web.viewer.status import action_html, mapping_row, status_html, status_row
 
 __all__ = [
@@ -93,7 +104,12 @@ __all__ = [
     "TENTATIVE_COLOUR",
     "ActionResult",
     "ClickAction",
+    "CommandFailed",
+    "Commands",
     "HeadingMode",
+    "NoBus",
+    "ServiceCommands",
+    "ViewState",
     "Viewer",
     "ViewerConfig",
     "action_html",

@@ -4,11 +4,12 @@ kidnap, place a beacon), and the one path that reaches them from a browser.
 Every write from a browser goes through :meth:`Actions.wire_writes` (the write buttons)
 or :meth:`Actions.on_click` (an armed floor click): each checks, server-side, that the
 calling connection may write (:class:`web.auth.ViewerAuth`) before it runs the action.
-The actions call the service calls of their REST twins (``relocalize``,
-``create_beacon``), which check the values; a refusal is shown to the connection with the
-service's message. A relocalize of a robot another instance owns is forwarded to it
-through the fleet directory, the REST call's own path. Kidnap is a message to the robot
-itself, so it reaches a robot whoever localizes it. With an API token, each connection
+The actions write through the command port (:mod:`web.viewer.commands`): the service
+calls of their REST twins (``relocalize``, ``create_beacon``), which check the values; a
+refusal is shown to the connection with the service's message. A relocalize of a robot
+another instance owns is forwarded to it through the fleet directory, the REST call's own
+path. Kidnap is a message to the robot itself, so it reaches a robot whoever localizes
+it. With an API token, each connection
 signs in here, in its own "Sign in" folder, and then gets its own write controls.
 
 The methods (:meth:`Actions.relocalize`, :meth:`Actions.kidnap`, ...) are the server's
@@ -18,22 +19,19 @@ own calls and check nothing.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
-import time
+import threading
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from server.protocol.messages import RobotCommand, encode, encoding_of
-from server.service.service import UnknownRobot
 from server.store.base import BeaconRecord, StoreError
-from web.auth import RateLimitedLog
-from web.viewer.base import Part
-from web.viewer.config import READ_ONLY, ActionResult, ClickAction
+from web.auth import RateLimitedLog, ViewerAuth
+from web.viewer.base import Stage
+from web.viewer.commands import CommandFailed, Commands, NoBus
+from web.viewer.config import READ_ONLY, ActionResult, ClickAction, ViewerConfig
+from web.viewer.forms import add_beacon_form, add_robot_actions
+from web.viewer.state import ViewState
 from web.viewer.status import action_html
-
-if TYPE_CHECKING:
-    from web.viewer.app import Viewer
 
 log = logging.getLogger("beaconloc.viewer")
 
@@ -53,20 +51,44 @@ def floor_point(
     return (float(origin[0] + s * direction[0]), float(origin[1] + s * direction[1]))
 
 
-class Actions(Part):
+class Actions:
     """The viewer's write actions and the guarded path to them from the browsers.
 
     Args:
-        viewer: The composing viewer: its ``auth`` says who may write, its GUI state
-            (``selected_robot``, ``relocalize_radius``, ``beacon_*``) fills in what an
-            action leaves out.
+        stage: The viser server (its floor clicks, while an action is armed) and the
+            shared panel's handles (``action`` shows what the last action did).
+        view: The view state: ``selected_robot``, ``relocalize_radius`` and ``beacon_*``
+            fill in what an action leaves out; ``armed`` is the click action.
+        commands: The port the writes go through.
+        auth: Who may write.
+        config: The tunables (the beacon form's first mount height).
+        current_map: The map on show (None: none), where a beacon is placed.
+        on_beacon_placed: Called after a beacon is stored (the map is redrawn soon).
     """
 
-    def __init__(self, viewer: Viewer) -> None:
-        super().__init__(viewer)
-        self._cmd_seq = 0
-        self._armed_by: int | None = None
-        """The connection that armed the click action (None: the server itself)."""
+    def __init__(
+        self,
+        stage: Stage,
+        view: ViewState,
+        commands: Commands,
+        auth: ViewerAuth,
+        config: ViewerConfig,
+        *,
+        current_map: Callable[[], str | None],
+        on_beacon_placed: Callable[[], None],
+    ) -> None:
+        self.stage = stage
+        self.view = view
+        self.commands = commands
+        self.auth = auth
+        self.config = config
+        self.current_map = current_map
+        self.on_beacon_placed = on_beacon_placed
+        self.client_gui: dict[int, dict[str, Any]] = {}
+        """Per connection (viser client id): its own GUI handles (sign-in and, once
+        signed in, write controls; only with a token)."""
+        self._lock = threading.Lock()
+        """Guards :attr:`client_gui` (connections come and go on viser's thread pool)."""
         self._refusals = RateLimitedLog(log)
         """Wrong and refused sign-ins: one line per 10 s at most."""
 
@@ -74,8 +96,8 @@ class Actions(Part):
         self, robot_id: str | None = None, center: tuple[float, float] | None = None
     ) -> ActionResult:
         """Relocalize ``robot_id`` (default: the selected robot) globally, or uniformly in
-        a circle of ``relocalize_radius`` around ``center``, through
-        ``service.relocalize`` (what the REST relocalize call does).
+        a circle of ``relocalize_radius`` around ``center``, through the command port
+        (what the REST relocalize call does, on the instance that owns the robot).
 
         Args:
             robot_id: The robot to relocalize (None: the GUI's selected robot).
@@ -86,52 +108,26 @@ class Actions(Part):
             What happened, as the panel shows it (``ok`` False: no robot selected, an
             unknown robot, or values the service refused).
         """
-        rid = robot_id or self.viewer.selected_robot
+        rid = robot_id or self.view.selected_robot
         if rid is None:
             return self._done(False, "no robot selected")
-        own = self.viewer.fleet.owner(rid)
-        if not own.local:
-            return self._relocalize_remote(rid, str(own.instance), center)
+        r = self.view.relocalize_radius
         try:
-            if center is None:
-                self.service.relocalize(rid, "global")
-                return self._done(True, f"{rid}: relocalizing globally")
-            r = self.viewer.relocalize_radius
-            self.service.relocalize(rid, "circle", center=center, radius=r)
-            return self._done(
-                True, f"{rid}: relocalizing within {r:g} m of ({center[0]:.2f}, {center[1]:.2f})"
-            )
-        except (UnknownRobot, TimeoutError, ValueError) as err:
-            return self._done(False, f"{rid}: relocalize failed: {err}")
-
-    def _relocalize_remote(
-        self, rid: str, owner: str, center: tuple[float, float] | None
-    ) -> ActionResult:
-        """Relocalize a robot another instance owns: the REST relocalize body, forwarded to
-        the owner (which checks it with the REST schema and runs ``service.relocalize``)."""
-        r = self.viewer.relocalize_radius
-        body: dict[str, Any] = {"mode": "global"}
-        if center is not None:
-            body = {"mode": "circle", "circle": {"x": center[0], "y": center[1], "radius": r}}
-        try:
-            raw = json.dumps(body, allow_nan=False).encode()
-        except ValueError as err:
-            return self._done(False, f"{rid}: relocalize failed: {err}")
-        reply = self.viewer.fleet.forward(rid, "relocalize", raw)
-        if reply.status != 202:
-            detail = reply.body.get("detail") if isinstance(reply.body, dict) else reply.body
-            return self._done(False, f"{rid}: relocalize failed on {owner}: {detail}")
+            owner = self.commands.relocalize(rid, center, r)
+        except CommandFailed as err:
+            where = "" if err.owner is None else f" on {err.owner}"
+            return self._done(False, f"{rid}: relocalize failed{where}: {err}")
+        on = "" if owner is None else f" (on {owner})"
         if center is None:
-            return self._done(True, f"{rid}: relocalizing globally (on {owner})")
+            return self._done(True, f"{rid}: relocalizing globally{on}")
         return self._done(
             True,
-            f"{rid}: relocalizing within {r:g} m of ({center[0]:.2f}, {center[1]:.2f}) "
-            f"(on {owner})",
+            f"{rid}: relocalizing within {r:g} m of ({center[0]:.2f}, {center[1]:.2f}){on}",
         )
 
     def kidnap(self, robot_id: str | None = None) -> ActionResult:
         """Send a simulated robot a kidnap command (teleport to a random free pose): a
-        :class:`RobotCommand` on ``robot/<id>/cmd`` over the connected bus.
+        ``RobotCommand`` on ``robot/<id>/cmd`` over the connected bus.
 
         Args:
             robot_id: The robot to kidnap (None: the GUI's selected robot).
@@ -139,27 +135,20 @@ class Actions(Part):
         Returns:
             What happened (``ok`` False: no robot selected, no bus, or publishing failed).
         """
-        rid = robot_id or self.viewer.selected_robot
+        rid = robot_id or self.view.selected_robot
         if rid is None:
             return self._done(False, "no robot selected")
-        bus = self.viewer._bus
-        if bus is None:
-            return self._done(False, "kidnap needs the bus, which is not connected")
-        with self.viewer._state_lock:
-            seq = self._cmd_seq
-            self._cmd_seq += 1
-        cmd = RobotCommand(robot_id=rid, seq=seq, t=time.time(), kind="kidnap")
         try:
-            bus.publish(
-                self.viewer._keys.robot(rid, "cmd"), encode(cmd), encoding=encoding_of(RobotCommand)
-            )
+            self.commands.kidnap(rid)
+        except NoBus as err:
+            return self._done(False, str(err))
         except Exception as err:
             return self._done(False, f"{rid}: kidnap not sent: {err}")
         return self._done(True, f"{rid}: kidnap sent (a simulated robot jumps to a random pose)")
 
     def place_beacon(self, x: float, y: float) -> ActionResult:
         """Register a beacon at (x, y) on the shown map with the GUI's id, kind, radius and
-        height, through ``service.create_beacon`` (what ``POST /maps/{id}/beacons`` does).
+        height, through the command port (what ``POST /maps/{id}/beacons`` does).
 
         Args:
             x: Beacon position, world frame (metres).
@@ -169,26 +158,27 @@ class Actions(Part):
             What happened (``ok`` False: no map on show, or a record the store or the
             service refused, e.g. a taken id, with its message).
         """
-        map_id = self.viewer.map_scene.current_map()
+        map_id = self.current_map()
         if map_id is None:
             return self._done(False, "no map to place a beacon on")
-        bid = self.viewer.beacon_id.strip() or self._free_beacon_id(map_id)
+        view = self.view
+        bid = view.beacon_id.strip() or self._free_beacon_id(map_id)
         try:
             record = BeaconRecord(
                 id=bid,
                 x=float(x),
                 y=float(y),
-                z=float(self.viewer.beacon_z),
-                radius=float(self.viewer.beacon_radius),
-                kind=self.viewer.beacon_kind,
+                z=float(view.beacon_z),
+                radius=float(view.beacon_radius),
+                kind=view.beacon_kind,
             )
-            self.service.create_beacon(map_id, record)
+            self.commands.create_beacon(map_id, record)
         except (StoreError, ValueError) as err:
             return self._done(False, f"beacon {bid} not placed: {err}")
-        self.viewer.map_scene.redraw_soon()  # redraw the beacons on the next pass
+        self.on_beacon_placed()  # redraw the beacons on the next pass
         return self._done(
             True,
-            f"beacon {bid} ({self.viewer.beacon_kind}, r {self.viewer.beacon_radius:g} m) "
+            f"beacon {bid} ({view.beacon_kind}, r {view.beacon_radius:g} m) "
             f"placed at ({x:.2f}, {y:.2f}) on {map_id}",
         )
 
@@ -200,11 +190,8 @@ class Actions(Part):
             client_id: The viser client id of the connection that armed it (with a
                 token, only its click runs the action); None: the server itself.
         """
-        server = self.server
-        with self.viewer._state_lock:
-            was = self.viewer.armed
-            self.viewer.armed = action
-            self._armed_by = client_id if action is not None else None
+        server = self.stage.server
+        was = self.view.arm(action, client_id)
         if server is None:
             return
         if action is not None and was is None:
@@ -225,7 +212,7 @@ class Actions(Part):
         Returns:
             What the action did (``ok`` False if none was armed).
         """
-        action = self.viewer.armed
+        action = self.view.armed
         self.arm(None)
         if action == "beacon":
             return self.place_beacon(x, y)
@@ -244,12 +231,11 @@ class Actions(Part):
         """
         client = event.client
         cid = None if client is None else client.client_id
-        with self.viewer._state_lock:
-            owner = self._armed_by
-        if self.viewer.auth.required and (
-            not self.viewer.auth.allows(cid) or (owner is not None and cid != owner)
+        owner = self.view.armed_owner()
+        if self.auth.required and (
+            not self.auth.allows(cid) or (owner is not None and cid != owner)
         ):
-            what = "place a beacon" if self.viewer.armed == "beacon" else "relocalize"
+            what = "place a beacon" if self.view.armed == "beacon" else "relocalize"
             self._refuse(client, f"{READ_ONLY} {what}")
             return
         hit = floor_point(event.ray_origin, event.ray_direction)
@@ -260,9 +246,9 @@ class Actions(Part):
         self._notify(event.client, result)
 
     def _done(self, ok: bool, message: str) -> ActionResult:
-        self.viewer.last_action = message
+        self.view.last_action = message
         (log.info if ok else log.warning)("viewer: %s", message)
-        handle = self.viewer.gui.get("action")
+        handle = self.stage.gui.get("action")
         if handle is not None:
             handle.content = action_html(ok, message)
         return ActionResult(ok, message)
@@ -286,7 +272,7 @@ class Actions(Part):
 
     def _free_beacon_id(self, map_id: str) -> str:
         try:
-            taken = {b.id for b in self.service.catalogue.beacons(map_id, limit=100_000)}
+            taken = self.commands.beacon_ids(map_id)
         except StoreError:
             taken = set()
         k = 1
@@ -303,7 +289,7 @@ class Actions(Part):
             def handler(event: Any) -> None:
                 client = event.client
                 cid = None if client is None else client.client_id
-                if not self.viewer.auth.allows(cid):
+                if not self.auth.allows(cid):
                     self._refuse(client, f"{READ_ONLY} {what}")
                     return
                 self._read_form(h)
@@ -321,19 +307,20 @@ class Actions(Part):
     def _read_form(self, h: dict[str, Any]) -> None:
         """The values of a write form, for the action it starts (viser casts them to the
         handles' types; the service checks their ranges)."""
-        with self.viewer._state_lock:
-            self.viewer.relocalize_radius = float(h["reloc_radius"].value)
-            self.viewer.beacon_id = str(h["beacon_id"].value)
-            kind = h["beacon_kind"].value
-            self.viewer.beacon_kind = "radio" if kind == "radio" else "ir"
-            self.viewer.beacon_radius = float(h["beacon_radius"].value)
-            self.viewer.beacon_z = float(h["beacon_z"].value)
+        kind = h["beacon_kind"].value
+        self.view.set_form(
+            relocalize_radius=float(h["reloc_radius"].value),
+            beacon_id=str(h["beacon_id"].value),
+            beacon_kind="radio" if kind == "radio" else "ir",
+            beacon_radius=float(h["beacon_radius"].value),
+            beacon_z=float(h["beacon_z"].value),
+        )
 
     # --- per connection (only with a token)
     def on_client_connect(self, client: Any) -> None:
         """A browser connected (viser's thread pool): with a token, give it the sign-in
         field, in its own GUI (what it types is never sent to the other connections)."""
-        if not self.viewer.auth.required:
+        if not self.auth.required:
             return
         gui = client.gui
         h: dict[str, Any] = {}
@@ -346,28 +333,27 @@ class Actions(Part):
             h["token"] = gui.add_text("API token", "")
             h["unlock"] = gui.add_button("sign in")
         h["unlock"].on_click(lambda event: self._unlock(event.client, h))
-        with self.viewer._state_lock:
-            self.viewer.client_gui[client.client_id] = h
+        with self._lock:
+            self.client_gui[client.client_id] = h
 
     def on_client_disconnect(self, client: Any) -> None:
         cid = client.client_id
-        self.viewer.auth.forget(cid)
-        with self.viewer._state_lock:
-            self.viewer.client_gui.pop(cid, None)
-            owned = self._armed_by == cid
-        if owned:
+        self.auth.forget(cid)
+        with self._lock:
+            self.client_gui.pop(cid, None)
+        if self.view.armed_owner() == cid:
             self.arm(None)
 
     def _private_order(self) -> float | None:
         """Where a connection's own folders go in the panel: after the Robot folder."""
-        folder = self.viewer.gui.get("robot_folder")
+        folder = self.stage.gui.get("robot_folder")
         return None if folder is None else float(folder.order) + 0.5
 
     def _unlock(self, client: Any, h: dict[str, Any]) -> None:
         cid = client.client_id
         attempt = str(h["token"].value)
         h["token"].value = ""
-        result = self.viewer.auth.sign_in(cid, attempt)
+        result = self.auth.sign_in(cid, attempt)
         if not result.ok:
             what = "refused (too many wrong tokens)" if result.limited else "a wrong API token"
             self._refusals.warning("viewer: %s from connection %d", what, cid)
@@ -385,9 +371,9 @@ class Actions(Part):
         h["signin"].remove()
         with gui.add_folder("Robot actions", order=self._private_order()) as folder:
             h["actions"] = folder
-            self.viewer.panel.add_robot_actions(gui, h)
+            add_robot_actions(gui, h)
             with gui.add_folder("Place beacon"):
-                self.viewer.panel.add_beacon_form(gui, h)
+                add_beacon_form(gui, h, self.config.default_beacon_z)
             h["signout"] = gui.add_button("sign out")
         self.wire_writes(h)
         h["signout"].on_click(lambda event: self._sign_out(event.client, h))
@@ -395,10 +381,8 @@ class Actions(Part):
 
     def _sign_out(self, client: Any, h: dict[str, Any]) -> None:
         cid = client.client_id
-        self.viewer.auth.lock(cid)
-        with self.viewer._state_lock:
-            owned = self._armed_by == cid
-        if owned:
+        self.auth.lock(cid)
+        if self.view.armed_owner() == cid:
             self.arm(None)
         h["actions"].remove()
         self.on_client_connect(client)

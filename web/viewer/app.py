@@ -10,39 +10,53 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Generic, TypeVar, cast, overload
 
 from server.bus.base import Bus, Closeable, Sample
 from server.protocol.keys import Keys
-from server.protocol.messages import (
-    BeaconObservations,
-    PoseReport,
-    ProtocolError,
-    Truth,
-    decode,
-)
-from server.service.fleet import FleetDirectory, LocalFleet, report_snapshot
+from server.protocol.messages import BeaconObservations, ProtocolError, Truth, decode
+from server.service.fleet import FleetDirectory, LocalFleet
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
 from server.store.base import BeaconKind
 from web.auth import ViewerAuth, default_origins, guard_origins, origin_checker
 from web.history import History
 from web.viewer.actions import Actions
+from web.viewer.base import Stage
 from web.viewer.camera import Camera
-from web.viewer.config import (
-    AUTO_MAP,
-    LAYERS,
-    ActionResult,
-    ClickAction,
-    HeadingMode,
-    ViewerConfig,
-)
+from web.viewer.commands import ServiceCommands
+from web.viewer.config import ActionResult, ClickAction, HeadingMode, ViewerConfig
 from web.viewer.map_scene import MapScene
 from web.viewer.mapping_scene import MappingScene
 from web.viewer.panel import Panel
 from web.viewer.robot_scene import RobotScene
+from web.viewer.state import ViewState
 
 log = logging.getLogger("beaconloc.viewer")
+
+T = TypeVar("T")
+
+
+class _ViewField(Generic[T]):
+    """A viewer attribute that is the view state's field of the same name (the server,
+    tests and tools read and set the GUI state on the viewer)."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, obj: None, objtype: type | None = None) -> _ViewField[T]: ...
+
+    @overload
+    def __get__(self, obj: Viewer, objtype: type | None = None) -> T: ...
+
+    def __get__(self, obj: Viewer | None, objtype: type | None = None) -> T | _ViewField[T]:
+        if obj is None:
+            return self
+        return cast(T, getattr(obj.view, self.name))
+
+    def __set__(self, obj: Viewer, value: T) -> None:
+        setattr(obj.view, self.name, value)
 
 
 class Viewer:
@@ -51,10 +65,14 @@ class Viewer:
     Call :meth:`start` to serve it, :meth:`connect_bus` once a bus is open (true poses,
     beacon detections, kidnap), and :meth:`stop` at the end.
 
-    The viewer owns the viser server, the render thread and the GUI state (set by the
-    panel's callbacks, read by the render pass); its parts draw and act:
-    :attr:`map_scene`, :attr:`robot_scene`, :attr:`mapping_scene` (each with its own scene
-    nodes), :attr:`panel`, :attr:`camera` and :attr:`actions` (the only writes).
+    The viewer owns the viser server (on :attr:`stage`), the render thread, the view state
+    (:attr:`view`: set by the panel's callbacks and the actions, read by the render pass;
+    its fields are also the viewer's attributes of the same name, e.g. ``layers``,
+    ``seconds_ago``, ``selected_robot``) and the command port (:attr:`commands`). Its
+    parts draw and act, each handed what it needs: :attr:`map_scene`,
+    :attr:`robot_scene`, :attr:`mapping_scene` (each with its own scene nodes),
+    :attr:`panel`, :attr:`camera` and :attr:`actions` (the only writes, through the
+    command port).
 
     Args:
         service: The service whose robots, maps and mapping sessions are shown; the
@@ -76,6 +94,24 @@ class Viewer:
             to its owner.
     """
 
+    # The view state's fields, as the viewer's attributes.
+    fixed_map: _ViewField[str | None] = _ViewField()
+    map_choice: _ViewField[str] = _ViewField()
+    mapped_map: _ViewField[str | None] = _ViewField()
+    layers: _ViewField[dict[str, bool]] = _ViewField()
+    heading_mode: _ViewField[HeadingMode] = _ViewField()
+    density_shading: _ViewField[bool] = _ViewField()
+    seconds_ago: _ViewField[float] = _ViewField()
+    selected_robot: _ViewField[str | None] = _ViewField()
+    follow: _ViewField[bool] = _ViewField()
+    armed: _ViewField[ClickAction | None] = _ViewField()
+    relocalize_radius: _ViewField[float] = _ViewField()
+    beacon_id: _ViewField[str] = _ViewField()
+    beacon_kind: _ViewField[BeaconKind] = _ViewField()
+    beacon_radius: _ViewField[float] = _ViewField()
+    beacon_z: _ViewField[float] = _ViewField()
+    last_action: _ViewField[str] = _ViewField()
+
     def __init__(
         self,
         service: LocalizationService,
@@ -90,63 +126,71 @@ class Viewer:
         self.service = service
         self.fleet: FleetDirectory = fleet if fleet is not None else LocalFleet()
         self.auth = ViewerAuth(api_token)
-        self.config = config or ViewerConfig()
-        self.fixed_map = map_id
+        self.config = cfg = config or ViewerConfig()
         self.clock = clock
         self.history = History(
-            seconds=self.config.history_s,
-            max_snapshots=self.config.max_snapshots,
-            max_path=max(self.config.path_points, 1),
-            mapping_keep_s=self.config.mapping_keep_s,
+            seconds=cfg.history_s,
+            max_snapshots=cfg.max_snapshots,
+            max_path=max(cfg.path_points, 1),
+            mapping_keep_s=cfg.mapping_keep_s,
             clock=clock,
         )
-        self._listening = False
-        self._running = False
-        self._server: Any = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-        self._render_lock = threading.RLock()
-        self._state_lock = threading.Lock()
-        self._bus: Bus | None = None
+        self.view = view = ViewState(fixed_map=map_id, beacon_z=cfg.default_beacon_z)
+        self.stage = stage = Stage()
         self._keys = keys or Keys()
-        self._decls: list[Closeable] = []
-        self._remote_seen: dict[str, PoseReport] = {}
-        """Robot id → the directory's report last drawn (render thread)."""
-        # scene bookkeeping (render thread, under _render_lock)
-        self.nodes: dict[str, Any] = {}
-        """Every scene node the viewer made, by name (for tests and tools)."""
-        self._layer_state: dict[str, bool] = {}
-        # GUI state (set by callbacks, read by the render pass)
-        self.layers: dict[str, bool] = dict.fromkeys(LAYERS, True)
-        self.heading_mode: HeadingMode = "arrows"
-        self.density_shading = True
-        self.seconds_ago = 0.0
-        self.selected_robot: str | None = None
-        self.follow = False
-        self.map_choice = AUTO_MAP
-        self.armed: ClickAction | None = None
-        self.beacon_radius = 1.0
-        self.beacon_kind: BeaconKind = "ir"
-        self.beacon_z = self.config.default_beacon_z
-        self.beacon_id = ""
-        self.relocalize_radius = 1.0
-        self.last_action = ""
+        self.commands = ServiceCommands(service, self.fleet, self._keys)
         self.render_passes = 0
         self.render_errors = 0
         self.last_render_ms = 0.0
-        self.gui: dict[str, Any] = {}
-        """The GUI handles by name (for tests)."""
-        self.client_gui: dict[int, dict[str, Any]] = {}
+        self._listening = False
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._render_lock = threading.RLock()
+        self._decls: list[Closeable] = []
+        self._origins: tuple[str, ...] = ()
+        self._layer_state: dict[str, bool] = {}
+        """Root frame (or "labels") → the visibility last applied (render thread)."""
+        # the parts, each handed what it needs (and with its own scene nodes)
+        self.map_scene = MapScene(stage, view, cfg, service, self.history)
+        self.robot_scene = RobotScene(stage, view, cfg, self.history, self.fleet)
+        self.mapping_scene = MappingScene(stage, view, cfg, service, self.history)
+        self.panel = Panel(
+            stage,
+            view,
+            cfg,
+            service,
+            self.history,
+            self.auth,
+            map_status=lambda: (self.map_scene.shown_map, len(self.map_scene.beacons)),
+            mapping_rows=self.mapping_scene.mapping_rows,
+        )
+        self.camera = Camera(stage, view, self.history, room=self.map_scene.room)
+        self.actions = Actions(
+            stage,
+            view,
+            self.commands,
+            self.auth,
+            cfg,
+            current_map=self.map_scene.current_map,
+            on_beacon_placed=self.map_scene.redraw_soon,
+        )
+
+    @property
+    def nodes(self) -> dict[str, Any]:
+        """Every scene node the viewer made, by name (for tests and tools)."""
+        return self.stage.nodes
+
+    @property
+    def gui(self) -> dict[str, Any]:
+        """The shared panel's GUI handles by name (for tests)."""
+        return self.stage.gui
+
+    @property
+    def client_gui(self) -> dict[int, dict[str, Any]]:
         """Per connection (viser client id): its own GUI handles (sign-in and, once
         signed in, write controls; only with a token)."""
-        self._origins: tuple[str, ...] = ()
-        # the parts, each with its own state (and scene nodes)
-        self.map_scene = MapScene(self)
-        self.robot_scene = RobotScene(self)
-        self.mapping_scene = MappingScene(self)
-        self.panel = Panel(self)
-        self.camera = Camera(self)
-        self.actions = Actions(self)
+        return self.actions.client_gui
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -156,9 +200,9 @@ class Viewer:
     @property
     def port(self) -> int:
         """The port actually bound (after :meth:`start`)."""
-        if self._server is None:
+        if self.stage.server is None:
             return self.config.port
-        return int(self._server.get_port())
+        return int(self.stage.server.get_port())
 
     @property
     def url(self) -> str:
@@ -172,7 +216,7 @@ class Viewer:
     @property
     def server(self) -> Any:
         """The :class:`viser.ViserServer` (None until started)."""
-        return self._server
+        return self.stage.server
 
     def start(self) -> None:
         """Serve the viewer and start the render thread (idempotent): listen to the
@@ -194,21 +238,26 @@ class Viewer:
         if ws_log.level == logging.NOTSET:  # one INFO line per browser connection is noise
             ws_log.setLevel(logging.WARNING)
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner
-            self._server = viser.ViserServer(
+            server = viser.ViserServer(
                 host=self.config.host, port=self.config.port, label=self.config.title, verbose=False
             )
+        self.stage.server = server
         self._origins = self.config.origins or default_origins(self.config.host, self.port)
         try:
-            guard_origins(self._server, origin_checker(self._origins), self.auth.remember_address)
+            guard_origins(server, origin_checker(self._origins), self.auth.remember_address)
         except RuntimeError:
             with contextlib.redirect_stdout(io.StringIO()):
-                self._server.stop()
-            self._server = None
+                server.stop()
+            self.stage.server = None
             raise
-        self._server.on_client_connect(self.actions.on_client_connect)
-        self._server.on_client_disconnect(self.actions.on_client_disconnect)
+        server.on_client_connect(self.actions.on_client_connect)
+        server.on_client_disconnect(self.actions.on_client_disconnect)
         self._reset_scene_state()
-        self.panel.build()
+        self.panel.build(self.map_scene.room())
+        gui = self.stage.gui
+        gui["home"].on_click(lambda _: self.home_view())  # no notification: the view says it
+        if not self.auth.required:
+            self.actions.wire_writes(gui)
         self._running = True
         self._stop.clear()
         if self.config.render_thread:
@@ -235,11 +284,11 @@ class Viewer:
             except Exception:
                 log.debug("undeclaring failed", exc_info=True)
         self._decls.clear()
-        self._bus = None
-        if self._server is not None:
+        self.commands.connect(None)
+        if self.stage.server is not None:
             with self._render_lock, contextlib.redirect_stdout(io.StringIO()):
-                self._server.stop()
-            self._server = None
+                self.stage.server.stop()
+            self.stage.server = None
         self._running = False
 
     def __enter__(self) -> Viewer:
@@ -261,27 +310,9 @@ class Viewer:
         self.history.add_detections(list(msg.ids))
 
     def sync_remote(self) -> None:
-        """Draw the robots other instances localize from the fleet directory (its newest,
-        highest-epoch, not yet forgotten report of each) and prune those it no longer
-        lists (render thread, before the robots' pass). This instance's own robots come
-        from its service, with their particles."""
-        listed: dict[str, PoseReport] = {}
-        for rid in self.fleet.remote_robots():
-            rep = self.fleet.report(rid)
-            if rep is not None:
-                listed[rid] = rep
-        for rid, rep in listed.items():
-            if self._remote_seen.get(rid) is not rep:
-                self._remote_seen[rid] = rep
-                self.robot_scene.remote[rid] = rep.shard
-                self.history.add_snapshot(report_snapshot(rep))
-        for rid in [r for r in self._remote_seen if r not in listed]:
-            del self._remote_seen[rid]
-            if self.fleet.owner(rid).local:  # handed to this instance: its service draws it
-                self.robot_scene.remote.pop(rid, None)
-            else:
-                self.robot_scene.forget(rid)
-                self.history.forget(rid)
+        """See :meth:`RobotScene.sync_remote <web.viewer.robot_scene.RobotScene.sync_remote>`
+        (render thread)."""
+        self.robot_scene.sync_remote()
 
     def on_sample(self, sample: Sample) -> None:
         """A bus sample of ``robot/<id>/truth`` or ``robot/<id>/beacons`` (bus thread)."""
@@ -309,7 +340,7 @@ class Viewer:
             self._keys = keys
         self._decls.append(bus.subscribe(self._keys.all_robots("truth"), self.on_sample))
         self._decls.append(bus.subscribe(self._keys.all_robots("beacons"), self.on_sample))
-        self._bus = bus
+        self.commands.connect(bus, self._keys)
 
     # ------------------------------------------------------------------ the parts' calls
     # The public calls of the parts, kept on the viewer (the server, the tests and tools
@@ -363,11 +394,6 @@ class Viewer:
         <web.viewer.mapping_scene.MappingScene.mapping_rows>`."""
         return self.mapping_scene.mapping_rows(now)
 
-    @property
-    def mapped_map(self) -> str | None:
-        """The map the last finished mapping session stored (auto mode shows it)."""
-        return self.mapping_scene.mapped_map
-
     # ------------------------------------------------------------------ rendering
     def _loop(self) -> None:
         period = 1.0 / self.config.render_hz
@@ -375,7 +401,7 @@ class Viewer:
             t0 = time.perf_counter()
             try:
                 self.history.trim()
-                server = self._server
+                server = self.stage.server
                 watched = server is not None and bool(server.get_clients())
                 if watched or not self.config.idle_without_clients:
                     self.render_once()
@@ -398,57 +424,60 @@ class Viewer:
         """
         t0 = time.perf_counter()
         with self._render_lock:
-            server = self._server
+            server = self.stage.server
             if server is None:
                 return 0.0
             now = self.clock()
             with server.atomic():
-                self.sync_remote()
-                self.mapping_scene.update_sessions(now)
+                self.robot_scene.sync_remote()
+                if self.mapping_scene.update_sessions(now):
+                    self.map_scene.redraw_soon()  # a session stored its map: draw it now
                 self.map_scene.update(now)
                 self._update_layers()
-                self.robot_scene.update(now)
+                ids = self.history.robot_ids()
+                self.panel.update_robot_options(ids)
+                self.robot_scene.update(now, ids, self.map_scene.shown_map)
                 self.mapping_scene.update(now)
                 self.map_scene.update_lights()
                 self.panel.update_status(now)
-                self.camera.update()
+                self.camera.update(self.robot_scene.robots)
         self.render_passes += 1
         self.last_render_ms = (time.perf_counter() - t0) * 1e3
         return self.last_render_ms
 
     def _reset_scene_state(self) -> None:
-        self.nodes.clear()
+        self.stage.nodes.clear()
         self.robot_scene.reset()
         self.map_scene.reset()
         self.panel.reset()
         self.mapping_scene.reset()
         self._layer_state = {}
-        self.gui = {}
-        self.armed = None
-        server = self._server
+        self.stage.gui.clear()
+        self.view.arm(None, None)
+        server = self.stage.server
+        nodes = self.stage.nodes
         # No shadow maps: little to see on a flat floor, and they double the browser's work.
         server.scene.configure_default_lights(True, cast_shadow=False)
         roots = ("/map", "/landmarks", "/beacons", "/particles", "/robots", "/paths", "/truth")
         for name in (*roots, "/mapping"):
-            self.nodes[name] = server.scene.add_frame(name, show_axes=False)
+            nodes[name] = server.scene.add_frame(name, show_axes=False)
 
     def _update_layers(self) -> None:
+        layers = self.view.layers
         wanted = {
-            "/particles": self.layers["particles"],
-            "/landmarks": self.layers["landmarks"],
-            "/beacons": self.layers["beacons"],
-            "/paths": self.layers["paths"],
-            "/truth": self.layers["truth"],
-            "/mapping": self.layers["mapping"],
+            "/particles": layers["particles"],
+            "/landmarks": layers["landmarks"],
+            "/beacons": layers["beacons"],
+            "/paths": layers["paths"],
+            "/truth": layers["truth"],
+            "/mapping": layers["mapping"],
         }
         for name, on in wanted.items():
             if self._layer_state.get(name) != on:
-                self.nodes[name].visible = on
+                self.stage.nodes[name].visible = on
                 self._layer_state[name] = on
-        labels = self.layers["labels"]
+        labels = layers["labels"]
         if self._layer_state.get("labels") != labels:
             self._layer_state["labels"] = labels
-            beacons = self.map_scene.beacons
-            for bid in beacons:
-                beacons[bid][1][f"/beacons/{bid}/label"].visible = labels
+            self.map_scene.show_labels(labels)
             self.robot_scene.show_labels(labels)

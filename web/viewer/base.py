@@ -1,68 +1,64 @@
-"""What the viewer's parts share: a handle on the :class:`~web.viewer.app.Viewer` that
-composes them, and (scene parts) the bookkeeping of the scene nodes they make.
+"""What the viewer's parts draw on: the :class:`Stage` (the viser server, every scene node
+by name, the shared panel's GUI handles by name), and the bookkeeping of the scene parts'
+nodes (:class:`ScenePart`).
 
-A part keeps its own state and its own scene nodes; the GUI state that callbacks set and
-render passes read (layers, history position, selected robot, form values) stays on the
-viewer, where every part and the tests see it. Every node a part makes is also listed in
-:attr:`Viewer.nodes` by name (for tests and tools).
+A part gets what it needs handed in by the viewer that composes it (the stage, the
+:class:`~web.viewer.state.ViewState`, the config, the history, the service's reads, the
+command port, a sibling's answer as a callable); it never sees the viewer or another
+part. A part keeps its own state and its own scene nodes; every node it makes is also
+listed in :attr:`Stage.nodes` by name (for tests and tools).
 """
 
 from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from web import geometry as geo
 
-if TYPE_CHECKING:
-    from server.service.service import LocalizationService
-    from web.history import History
-    from web.viewer.app import Viewer
-    from web.viewer.config import ViewerConfig
 
+@dataclass(eq=False)
+class Stage:
+    """The viser server the parts draw in and what they made on it.
 
-class Part:
-    """One part of a :class:`Viewer` (its scene parts, GUI panel, camera, write actions).
-
-    Args:
-        viewer: The viewer that composes this part; the part reads the viewer's config,
-            service, history and GUI state through it.
+    ``server`` is None until the viewer starts and after it stops; ``nodes`` and ``gui``
+    are cleared (never replaced) when it starts again.
     """
 
-    def __init__(self, viewer: Viewer) -> None:
-        self.viewer = viewer
+    server: Any = None
+    """The :class:`viser.ViserServer` (None while the viewer is not serving)."""
+    nodes: dict[str, Any] = field(default_factory=dict)
+    """Every scene node the parts made, by name (render thread)."""
+    gui: dict[str, Any] = field(default_factory=dict)
+    """The shared panel's GUI handles, by name."""
 
-    @property
-    def config(self) -> ViewerConfig:
-        return self.viewer.config
 
-    @property
-    def service(self) -> LocalizationService:
-        return self.viewer.service
+class ScenePart:
+    """A part that owns scene nodes (render thread, under the viewer's render lock).
 
-    @property
-    def history(self) -> History:
-        return self.viewer.history
+    Args:
+        stage: Where its nodes go (and are listed by name).
+    """
+
+    def __init__(self, stage: Stage) -> None:
+        self.stage = stage
 
     @property
     def server(self) -> Any:
-        """The viewer's :class:`viser.ViserServer` (None until started)."""
-        return self.viewer.server
-
-
-class ScenePart(Part):
-    """A part that owns scene nodes (render thread, under the viewer's render lock)."""
+        """The viser server (None until the viewer starts)."""
+        return self.stage.server
 
     def _add(self, name: str, factory: Callable[..., Any], **kwargs: Any) -> Any:
         handle = factory(name, **kwargs)
-        self.viewer.nodes[name] = handle
+        self.stage.nodes[name] = handle
         return handle
 
     def _remove(self, name: str) -> None:
-        handle = self.viewer.nodes.pop(name, None)
+        handle = self.stage.nodes.pop(name, None)
         if handle is not None:
             with contextlib.suppress(Exception):
                 handle.remove()

@@ -3,15 +3,14 @@ selected robot (the GUI's "camera follows")."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Container
 
 import numpy as np
 
-from web.viewer.base import Part
+from web.history import History
+from web.viewer.base import Stage
 from web.viewer.config import ActionResult
-
-if TYPE_CHECKING:
-    from web.viewer.app import Viewer
+from web.viewer.state import ViewState
 
 
 def home_camera(
@@ -26,49 +25,65 @@ def home_camera(
     return (tx, ymin - 0.33 * span, 0.55 * span), (tx, cy - 0.08 * span, 0.0)
 
 
-class Camera(Part):
+class Camera:
     """Every connected browser's camera (viser's ``client.camera``).
 
     Args:
-        viewer: The composing viewer (its ``follow`` and ``selected_robot`` say whom to
-            follow).
+        stage: The viser server whose clients' cameras move; its ``gui["follow"]`` is the
+            "camera follows" checkbox.
+        view: The view state: its ``follow`` and ``selected_robot`` say whom to follow,
+            its ``seconds_ago`` where; its ``follow_target`` is where the cameras last
+            moved to.
+        history: The snapshots (the followed robot's estimate).
+        room: The room of the map on show, (xmin, ymin, xmax, ymax) in the world frame
+            (metres), for the home view.
     """
 
-    def __init__(self, viewer: Viewer) -> None:
-        super().__init__(viewer)
-        self.follow_target: tuple[float, float] | None = None
-        """The robot position the cameras last moved to (None: not following yet)."""
+    def __init__(
+        self,
+        stage: Stage,
+        view: ViewState,
+        history: History,
+        room: Callable[[], tuple[float, float, float, float]],
+    ) -> None:
+        self.stage = stage
+        self.view = view
+        self.history = history
+        self.room = room
 
     def home_view(self) -> ActionResult:
         """Stop following and put every browser's camera back on the whole room."""
-        self.viewer.follow = False
-        self.follow_target = None
-        handle = self.viewer.gui.get("follow")
+        self.view.set_follow(False)
+        handle = self.stage.gui.get("follow")
         if handle is not None and handle.value:
             handle.value = False
-        server = self.server
+        server = self.stage.server
         if server is not None:
-            position, look_at = home_camera(self.viewer.map_scene.room())
+            position, look_at = home_camera(self.room())
             for client in server.get_clients().values():
                 with client.atomic():
                     client.camera.position = position  # moves look_at too: set it after
                     client.camera.look_at = look_at
         return ActionResult(True, "home view")
 
-    def update(self) -> None:
+    def update(self, drawn: Container[str]) -> None:
         """With "camera follows" on, move every browser's camera with the selected
-        robot's estimate (render thread)."""
-        rid = self.viewer.selected_robot
-        if not self.viewer.follow or rid is None:
-            self.follow_target = None
+        robot's estimate (render thread).
+
+        Args:
+            drawn: The robots the scene has drawn (only one of them is followed).
+        """
+        view = self.view
+        rid = view.selected_robot
+        if not view.follow or rid is None:
+            view.follow_target = None
             return
-        nodes = self.viewer.robot_scene.robots.get(rid)
-        snap = self.history.at(rid, self.viewer.seconds_ago)
-        if nodes is None or snap is None:
+        snap = self.history.at(rid, view.seconds_ago)
+        if rid not in drawn or snap is None:
             return
         x, y = float(snap.mean[0]), float(snap.mean[1])
-        prev = self.follow_target
-        for client in self.server.get_clients().values():
+        prev = view.follow_target
+        for client in self.stage.server.get_clients().values():
             cam = client.camera
             # viser moves look_at along with position: set position first, then look_at.
             if prev is None:
@@ -77,4 +92,4 @@ class Camera(Part):
             elif abs(x - prev[0]) + abs(y - prev[1]) > 1e-3:
                 step = np.array([x - prev[0], y - prev[1], 0.0])
                 cam.position = np.asarray(cam.position) + step
-        self.follow_target = (x, y)
+        view.follow_target = (x, y)

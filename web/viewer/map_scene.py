@@ -1,41 +1,58 @@
 """The map's scene part: the floor grid, the room outline, the landmarks and the beacons
 (lit while detected), and which map is on show (the default-map rule,
-:meth:`MapScene.current_map`)."""
+:meth:`MapScene.current_map`, and the map selector's options)."""
 
 from __future__ import annotations
 
 import contextlib
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from server.store.base import BeaconRecord, NotFound
+from server.service.service import LocalizationService
+from server.store.base import BeaconRecord, NotFound, StoreError
 from web import geometry as geo
-from web.viewer.base import ScenePart
+from web.history import History
+from web.viewer.base import ScenePart, Stage
 from web.viewer.camera import home_camera
-from web.viewer.config import AUTO_MAP
-
-if TYPE_CHECKING:
-    from web.viewer.app import Viewer
+from web.viewer.config import AUTO_MAP, ViewerConfig
+from web.viewer.state import ViewState
 
 
 class MapScene(ScenePart):
     """The map on show and its scene nodes under ``/map``, ``/landmarks`` and ``/beacons``.
 
     Args:
-        viewer: The composing viewer (its ``fixed_map``, ``map_choice`` and
-            ``seconds_ago`` choose what is drawn).
+        stage: Where the nodes go; its ``gui["map"]`` is the map selector.
+        view: The view state: its ``fixed_map``, ``map_choice`` and ``mapped_map`` choose
+            the map, its ``seconds_ago`` which beacons are lit. A mapped map deleted since
+            is cleared from it.
+        config: The tunables.
+        service: The service, read for the maps (catalogue, map models).
+        history: The snapshots (the first robot's map; the beacon detections).
     """
 
-    def __init__(self, viewer: Viewer) -> None:
-        super().__init__(viewer)
+    def __init__(
+        self,
+        stage: Stage,
+        view: ViewState,
+        config: ViewerConfig,
+        service: LocalizationService,
+        history: History,
+    ) -> None:
+        super().__init__(stage)
+        self.view = view
+        self.config = config
+        self.service = service
+        self.history = history
         self.beacons: dict[str, tuple[BeaconRecord, dict[str, Any]]] = {}
         """Beacon id → (the record drawn, its scene nodes by name)."""
         self.map_key: tuple[str, int] | None = None
         """(map id, store revision) last drawn (None: none yet)."""
         self._lit: set[str] = set()
         self._map_checked = -math.inf
+        self._map_options: tuple[str, ...] = ()
 
     def reset(self) -> None:
         """Forget every node (a new viser server: the viewer starts)."""
@@ -43,6 +60,12 @@ class MapScene(ScenePart):
         self._lit = set()
         self.map_key = None
         self._map_checked = -math.inf
+        self._map_options = ()
+
+    @property
+    def shown_map(self) -> str | None:
+        """The map last drawn (None: none yet)."""
+        return self.map_key[0] if self.map_key is not None else None
 
     def redraw_soon(self) -> None:
         """Check the map (and redraw it if it changed) on the next render pass."""
@@ -56,12 +79,13 @@ class MapScene(ScenePart):
         Returns:
             The map id, or None.
         """
-        if self.viewer.fixed_map is not None:
-            return self.viewer.fixed_map
-        if self.viewer.map_choice != AUTO_MAP:
-            return self.viewer.map_choice
-        if self.viewer.mapping_scene.mapped_map is not None:
-            return self.viewer.mapping_scene.mapped_map
+        view = self.view
+        if view.fixed_map is not None:
+            return view.fixed_map
+        if view.map_choice != AUTO_MAP:
+            return view.map_choice
+        if view.mapped_map is not None:
+            return view.mapped_map
         catalogue = self.service.catalogue
         if catalogue.configured_default is not None:
             return catalogue.configured_default
@@ -89,22 +113,42 @@ class MapScene(ScenePart):
         if now - self._map_checked < self.config.map_check_s:
             return
         self._map_checked = now
-        self.viewer.panel.update_map_options()
+        self.update_map_options()
         map_id = self.current_map()
         if map_id is None:
             return
         try:
             key = (map_id, self.service.catalogue.revision(map_id))
         except NotFound:
-            mapping = self.viewer.mapping_scene
-            if map_id == mapping.mapped_map:  # deleted since: back to the usual choice
-                mapping.mapped_map = None
+            if map_id == self.view.mapped_map:  # deleted since: back to the usual choice
+                self.view.mapped_map = None
             return
         if key == self.map_key:
             return
         first = self.map_key is None or self.map_key[0] != map_id
         self.map_key = key
         self._draw_map(map_id, first)
+
+    def update_map_options(self) -> None:
+        """The map selector's options: auto and the stored maps (render thread)."""
+        handle = self.stage.gui.get("map")
+        if handle is None:
+            return
+        try:
+            ids = tuple(self.service.catalogue.map_ids(100))
+        except StoreError:
+            return
+        options = (AUTO_MAP, *ids)
+        if options != self._map_options:
+            self._map_options = options
+            handle.options = options
+            if handle.value not in options:
+                handle.value = AUTO_MAP
+
+    def show_labels(self, on: bool) -> None:
+        """Show or hide the beacons' labels (the ``labels`` layer; render thread)."""
+        for bid, (_, handles) in self.beacons.items():
+            handles[f"/beacons/{bid}/label"].visible = on
 
     def _draw_map(self, map_id: str, first: bool) -> None:
         scene = self.server.scene
@@ -238,7 +282,7 @@ class MapScene(ScenePart):
     def update_lights(self) -> None:
         """Light the beacons some robot detected within ``lit_s`` (at the history
         position), dim the others (render thread)."""
-        lit = self.history.lit(self.config.lit_s, self.viewer.seconds_ago) & set(self.beacons)
+        lit = self.history.lit(self.config.lit_s, self.view.seconds_ago) & set(self.beacons)
         if lit == self._lit:
             return
         for bid in lit ^ self._lit:

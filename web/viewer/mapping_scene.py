@@ -8,24 +8,25 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from server.service.service import LocalizationService
 from server.service.session import MappingSnapshot, Snapshot
 from server.store.base import NotFound
 from web import geometry as geo
-from web.viewer.base import ScenePart
+from web.history import History
+from web.viewer.base import ScenePart, Stage
 from web.viewer.config import (
     CONFIRMED_COLOUR,
     EKF_POSE_COLOUR,
     MAPPED_MAP_WAIT_S,
     TENTATIVE_COLOUR,
+    ViewerConfig,
 )
+from web.viewer.state import ViewState
 from web.viewer.status import mapping_row
-
-if TYPE_CHECKING:
-    from web.viewer.app import Viewer
 
 
 @dataclass
@@ -42,20 +43,33 @@ class MappingScene(ScenePart):
     """The running mapping sessions and their scene nodes under ``/mapping``.
 
     Args:
-        viewer: The composing viewer (its ``seconds_ago`` and ``layers`` choose what is
-            drawn).
+        stage: Where the nodes go.
+        view: The view state: its ``seconds_ago`` and ``layers`` choose what is drawn; a
+            finished session's stored map becomes its ``mapped_map``.
+        config: The tunables.
+        service: The service, read for its running sessions and the maps' revisions.
+        history: The snapshots (each carries its session's EKF).
     """
 
-    def __init__(self, viewer: Viewer) -> None:
-        super().__init__(viewer)
+    def __init__(
+        self,
+        stage: Stage,
+        view: ViewState,
+        config: ViewerConfig,
+        service: LocalizationService,
+        history: History,
+    ) -> None:
+        super().__init__(stage)
+        self.view = view
+        self.config = config
+        self.service = service
+        self.history = history
         self._mappers: dict[str, _MappingNodes] = {}
         self._mapping_active: dict[str, str] = {}
         self._mapping_revision: dict[str, tuple[str, int]] = {}
         """Robot → (map, store revision when its session was first seen)."""
         self._mapped_pending: list[tuple[str, int, float]] = []
         """Ended sessions whose map may yet be stored: (map, revision at start, ended)."""
-        self.mapped_map: str | None = None
-        """The map the last finished mapping session stored (auto mode shows it)."""
 
     def reset(self) -> None:
         """Forget every node (a new viser server: the viewer starts); the sessions seen
@@ -72,12 +86,17 @@ class MappingScene(ScenePart):
         except NotFound:
             return -1
 
-    def update_sessions(self, now: float) -> None:
+    def update_sessions(self, now: float) -> bool:
         """Poll the service's running sessions (a dict copy, never a worker call); a
-        session that ended and stored its map makes that map the auto choice.
+        session that ended and stored its map makes that map the auto choice
+        (``view.mapped_map``).
 
         Args:
             now: The viewer's clock (seconds).
+
+        Returns:
+            Whether a session's map was found stored in this call (the map scene should
+            check its map now).
         """
         active = self.service.mapping_sessions()
         for rid, map_id in active.items():
@@ -89,13 +108,15 @@ class MappingScene(ScenePart):
             self._mapped_pending.append((map_id, revision, now))
         self._mapping_active = active
         pending = []
+        stored = False
         for map_id, revision, ended in self._mapped_pending:
             if self._revision(map_id) > revision:  # finish stored the landmarks
-                self.mapped_map = map_id
-                self.viewer.map_scene.redraw_soon()  # draw it in this pass
+                self.view.mapped_map = map_id
+                stored = True
             elif now - ended < MAPPED_MAP_WAIT_S:
                 pending.append((map_id, revision, ended))
         self._mapped_pending = pending
+        return stored
 
     def update(self, now: float) -> None:
         """Draw each running session's EKF at the history position (live: only the
@@ -105,7 +126,7 @@ class MappingScene(ScenePart):
         Args:
             now: The viewer's clock (seconds).
         """
-        ago = self.viewer.seconds_ago
+        ago = self.view.seconds_ago
         drawn: set[str] = set()
         for rid in self.history.robot_ids():
             snap = self.history.at(rid, ago, now)
@@ -116,7 +137,7 @@ class MappingScene(ScenePart):
             nodes = self._mappers.get(rid)
             if nodes is None:
                 nodes = self._mappers[rid] = self._make_mapping(rid)
-            if self.viewer.layers["mapping"]:
+            if self.view.layers["mapping"]:
                 self._draw_mapping(rid, nodes, snap, mapping, now)
         for rid in [r for r in self._mappers if r not in drawn]:  # finished: its map shows
             for name in self._mappers.pop(rid).handles:
@@ -218,6 +239,6 @@ class MappingScene(ScenePart):
         """The status panel's rows of the running mapping sessions."""
         rows = []
         for rid, map_id in self._mapping_active.items():
-            snap = self.history.at(rid, self.viewer.seconds_ago, now)
+            snap = self.history.at(rid, self.view.seconds_ago, now)
             rows.append(mapping_row(rid, map_id, None if snap is None else snap.mapping))
         return rows

@@ -4,26 +4,28 @@ best mode's mean) with its label and path, one 95 % position ellipse per mode of
 belief (dimmed by the mode's weight, which a label beside it gives while there is more
 than one), and the true pose and path when its simulator publishes ``truth``. A robot
 another instance localizes comes from the fleet directory's newest pose report of it
-(:meth:`Viewer.sync_remote <web.viewer.app.Viewer.sync_remote>`): its pose, modes and
-path, its label naming that instance, and one particle at its mean; it is pruned once the
-directory no longer lists it."""
+(:meth:`RobotScene.sync_remote`): its pose, modes and path, its label naming that
+instance, and one particle at its mean; it is pruned once the directory no longer lists
+it."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from server.core.modes import Mode
+from server.protocol.messages import PoseReport
+from server.service.fleet import FleetDirectory, report_snapshot
 from server.service.session import Snapshot
 from web import geometry as geo
-from web.viewer.base import ScenePart
+from web.history import History
+from web.viewer.base import ScenePart, Stage
+from web.viewer.config import ViewerConfig
+from web.viewer.state import ViewState
 from web.viewer.status import health_text
-
-if TYPE_CHECKING:
-    from web.viewer.app import Viewer
 
 
 @dataclass
@@ -55,21 +57,62 @@ class RobotScene(ScenePart):
     """Every robot's scene nodes under ``/particles``, ``/robots``, ``/paths`` and ``/truth``.
 
     Args:
-        viewer: The composing viewer (its ``seconds_ago``, ``layers``, ``heading_mode``
-            and ``density_shading`` choose what is drawn).
+        stage: Where the nodes go.
+        view: The view state: its ``seconds_ago``, ``layers``, ``heading_mode`` and
+            ``density_shading`` choose what is drawn.
+        config: The tunables.
+        history: The snapshots and true poses drawn; the other instances' robots are
+            added to it (:meth:`sync_remote`).
+        fleet: The cluster's directory: who owns a robot, the others' pose reports.
     """
 
-    def __init__(self, viewer: Viewer) -> None:
-        super().__init__(viewer)
+    def __init__(
+        self,
+        stage: Stage,
+        view: ViewState,
+        config: ViewerConfig,
+        history: History,
+        fleet: FleetDirectory,
+    ) -> None:
+        super().__init__(stage)
+        self.view = view
+        self.config = config
+        self.history = history
+        self.fleet = fleet
         self.robots: dict[str, _RobotNodes] = {}
         """Robot id → its scene nodes and what they last showed."""
         self.remote: dict[str, str] = {}
         """Robot id → the instance whose report was drawn, for the robots the fleet
         directory lists as other instances' (render thread; shown in the label)."""
+        self._remote_seen: dict[str, PoseReport] = {}
+        """Robot id → the directory's report last drawn (render thread)."""
 
     def reset(self) -> None:
         """Forget every node (a new viser server: the viewer starts)."""
         self.robots.clear()
+
+    def sync_remote(self) -> None:
+        """Draw the robots other instances localize from the fleet directory (its newest,
+        highest-epoch, not yet forgotten report of each) and prune those it no longer
+        lists (render thread, before the robots' pass). This instance's own robots come
+        from its service, with their particles."""
+        listed: dict[str, PoseReport] = {}
+        for rid in self.fleet.remote_robots():
+            rep = self.fleet.report(rid)
+            if rep is not None:
+                listed[rid] = rep
+        for rid, rep in listed.items():
+            if self._remote_seen.get(rid) is not rep:
+                self._remote_seen[rid] = rep
+                self.remote[rid] = rep.shard
+                self.history.add_snapshot(report_snapshot(rep))
+        for rid in [r for r in self._remote_seen if r not in listed]:
+            del self._remote_seen[rid]
+            if self.fleet.owner(rid).local:  # handed to this instance: its service draws it
+                self.remote.pop(rid, None)
+            else:
+                self.forget(rid)
+                self.history.forget(rid)
 
     def forget(self, robot_id: str) -> None:
         """Remove the robot's scene nodes (a remote robot the directory no longer lists;
@@ -89,18 +132,16 @@ class RobotScene(ScenePart):
             nodes.handles["label"].visible = on and nodes.visible
             self._show_modes(nodes)
 
-    def update(self, now: float) -> None:
-        """Draw every robot the history knows at the history position; a robot on
-        another map than the one shown is hidden (render thread).
+    def update(self, now: float, ids: list[str], map_id: str | None) -> None:
+        """Draw the robots at the history position; a robot on another map than the one
+        shown is hidden (render thread).
 
         Args:
             now: The viewer's clock (seconds).
+            ids: The robots the history knows, in their order.
+            map_id: The map on show (None: none yet; every robot is shown).
         """
-        shown = self.viewer.map_scene.map_key
-        map_id = shown[0] if shown is not None else None
-        ids = self.history.robot_ids()
-        self.viewer.panel.update_robot_options(ids)
-        ago = self.viewer.seconds_ago
+        ago = self.view.seconds_ago
         for rid in ids:
             snap = self.history.at(rid, ago, now)
             if snap is None:
@@ -112,7 +153,7 @@ class RobotScene(ScenePart):
             if show != nodes.visible:
                 nodes.visible = show
                 for key, handle in nodes.handles.items():
-                    handle.visible = show and (key != "label" or self.viewer.layers["labels"])
+                    handle.visible = show and (key != "label" or self.view.layers["labels"])
                 self._show_modes(nodes)
             if show:
                 self._draw_robot(rid, nodes, snap, now)
@@ -157,7 +198,7 @@ class RobotScene(ScenePart):
             text=rid,
             position=(0.0, 0.0, 0.6),
             anchor="bottom-center",
-            visible=self.viewer.layers["labels"],
+            visible=self.view.layers["labels"],
         )
         h["path"] = self._add(
             f"/paths/{rid}/estimate",
@@ -224,7 +265,7 @@ class RobotScene(ScenePart):
     def _show_modes(self, nodes: _RobotNodes) -> None:
         """The mode slots' visibility: the first ``n_modes`` ellipses while the robot is
         shown; their weight labels too when there are several and labels are on."""
-        labels = self.viewer.layers["labels"] and nodes.n_modes > 1
+        labels = self.view.layers["labels"] and nodes.n_modes > 1
         for k, (ellipse, weight) in enumerate(nodes.modes):
             on = nodes.visible and k < nodes.n_modes
             if ellipse.visible != on:
@@ -236,22 +277,22 @@ class RobotScene(ScenePart):
         cfg = self.config
         h = nodes.handles
         mode = (
-            self.viewer.heading_mode,
-            self.viewer.density_shading,
-            self.viewer.layers["particles"],
+            self.view.heading_mode,
+            self.view.density_shading,
+            self.view.layers["particles"],
         )
         if snap.seq != nodes.seq or mode != nodes.mode:
-            fig8 = self.viewer.heading_mode == "height (Fig. 8)"
-            if self.viewer.layers["particles"]:
+            fig8 = self.view.heading_mode == "height (Fig. 8)"
+            if self.view.layers["particles"]:
                 cloud = h["cloud"]
                 pts = geo.particle_points(snap.particles, 0.03, fig8)
-                if self.viewer.density_shading:
+                if self.view.density_shading:
                     colours = geo.density_colours(snap.particles[:, :2], nodes.colour)
                 else:
                     colours = np.array(nodes.colour, dtype=np.uint8)
                 cloud.points = pts
                 cloud.colors = colours
-                arrows = self.viewer.heading_mode == "arrows"
+                arrows = self.view.heading_mode == "arrows"
                 if arrows:
                     h["headings"].points = geo.heading_segments(
                         snap.particles, 0.03, cfg.heading_length, cfg.heading_arrows
@@ -264,7 +305,7 @@ class RobotScene(ScenePart):
             modes = shown_modes(snap)
             self._draw_modes(rid, nodes, modes)
             h["label"].position = (x, y, 0.55)
-            remote = not self.viewer.fleet.owner(rid).local
+            remote = not self.fleet.owner(rid).local
             shard = self.remote.get(rid) if remote else None
             state = health_text(snap.health, modes)
             text = f"{rid} · {state}" + (f" · on {shard}" if shard else "")
@@ -274,7 +315,7 @@ class RobotScene(ScenePart):
             nodes.seq = snap.seq
             nodes.mode = mode
         path_due = now - nodes.path_at >= 1.0 / cfg.path_hz
-        if path_due and self.viewer.layers["paths"] and snap.t != nodes.path_t:
+        if path_due and self.view.layers["paths"] and snap.t != nodes.path_t:
             self._set_path(h["path"], self.history.path(rid, snap.t, cfg.path_points), 0.02)
             nodes.path_at = now
             nodes.path_t = snap.t
@@ -288,7 +329,7 @@ class RobotScene(ScenePart):
         h["truth"].wxyz = geo.yaw_wxyz(truth[3])
         if not h["truth"].visible:
             h["truth"].visible = True
-        if self.viewer.layers["truth"] and now - nodes.truth_path_at >= 1.0 / cfg.path_hz:
+        if self.view.layers["truth"] and now - nodes.truth_path_at >= 1.0 / cfg.path_hz:
             true_xy = self.history.truth_path(rid, snap.t, cfg.path_points)
             self._set_path(h["truth_path"], true_xy, 0.01)
             nodes.truth_path_at = now
