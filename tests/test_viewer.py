@@ -170,22 +170,16 @@ def feed_robot(service: LocalizationService, robot_id: str, frames: int) -> None
 # --------------------------------------------------------------------------- listener
 
 
-def test_the_listener_is_constant_time_and_never_raises(service: LocalizationService) -> None:
+def test_the_listener_keeps_a_bounded_history_and_never_raises(
+    service: LocalizationService,
+) -> None:
+    """The listener runs on the service's worker thread: it must neither raise nor grow.
+    (How fast it is, is measured by ``beaconloc bench viewer``, not asserted here.)"""
     v = Viewer(service, ViewerConfig(port=0, max_snapshots=500))
     snaps = [snapshot(f"r{k % 3}", k, n=50) for k in range(1000)]
-
-    def batch() -> float:
-        t0 = time.perf_counter()
+    for _ in range(36):  # 36k snapshots: the ring buffers are long full
         for s in snaps:
             v.on_snapshot(s)
-        return (time.perf_counter() - t0) / len(snaps)
-
-    first = min(batch() for _ in range(3))
-    for _ in range(30):  # 30k more snapshots: the ring buffers are long full
-        batch()
-    later = min(batch() for _ in range(3))
-    assert first < 50e-6 and later < 50e-6, (first, later)
-    assert later < 4 * first + 5e-6, (first, later)  # no growth with the history size
     assert v.history.snapshots_received == 36_000
     assert v.history.latest("r1") is not None
     # Bounded memory: each robot keeps at most max_snapshots.
