@@ -1,16 +1,20 @@
 """A worker's batch of filter steps: the frames of its robots that became ready within
 ``batch_window_ms`` of each other, stepped in ONE :func:`server.core.step_batch` call.
 
-A session whose batch is set does not step its filter when a frame is ready: it prepares
-the step's inputs (:class:`StepInputs`) and adds them here. Its odometry increments wait
-here too (:meth:`WorkerBatch.add_odometry`): the increment before a frame is that frame's
+This is the one stepping path: a session never steps its filter itself. When a frame is
+ready it prepares the step's inputs (:class:`StepInputs`) and adds them here, through the
+narrow :class:`StepPort` it is handed (it never sees the batch); the step's result comes
+back to it through the worker (``RobotSession.finish``). A window of 0 steps a frame or an
+increment as soon as it is added (a batch of one). Its odometry increments wait here too
+(:meth:`WorkerBatch.add_odometry`): the increment before a frame is that frame's
 step's motion update (``step_batch`` gives a robot's increment and step, taken together,
 exactly what ``Localizer.predict`` then ``Localizer.step`` give), and one that no frame
 follows is applied alone, in one batched motion update, when the batch is flushed. The
 worker flushes the batch once the window since its first entry has passed, before it runs
 any call (control, reads, ``wait_idle``), before a payload of a robot whose frame is in the
-batch, on its hold tick and when it stops; a session flushes it itself before anything
-else touches its filter (another odometry increment, another frame, a new map). So each
+batch, on its hold tick and when it stops; a session has it flushed
+(:meth:`StepPort.settle`) before anything else touches its filter (another frame, a new
+map), and a robot's next increment flushes it if a frame of that robot waits. So each
 robot's updates keep their time order, and since ``step_batch`` gives each robot bit for
 bit the result it gets stepped alone, a robot's poses do not depend on the batch it was
 stepped in.
@@ -22,15 +26,12 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from server.core.batch import predict_batch, step_batch
-from server.core.localizer import BeaconReadings, LandmarkReadings
+from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer
 from server.core.localizer_io import StepResult
 from server.core.types import FloatArray
-
-if TYPE_CHECKING:
-    from server.service.session import RobotSession, Snapshot
 
 log = logging.getLogger("beaconloc.service")
 
@@ -47,32 +48,57 @@ class StepInputs:
     now: float
 
 
+@dataclass(frozen=True)
+class StepDone:
+    """A frame's step taken: the robot's id, the step's inputs and its result."""
+
+    robot_id: str
+    inputs: StepInputs
+    result: StepResult
+
+
+class StepPort(Protocol):
+    """What a session may do with its worker's batch (:class:`WorkerBatch`): defer its
+    filter's updates, and have its own deferred updates stepped before it touches its
+    filter again. Keyed by robot id; the localizer is the robot's
+    filter, which the step reads and writes."""
+
+    def add_odometry(self, robot_id: str, localizer: Localizer, odometry: FloatArray) -> None:
+        """Defer a motion update (see :meth:`WorkerBatch.add_odometry`)."""
+
+    def add(self, robot_id: str, localizer: Localizer, step: StepInputs) -> None:
+        """Defer a frame's step (see :meth:`WorkerBatch.add`)."""
+
+    def settle(self, robot_id: str, *, frame_only: bool = False) -> None:
+        """Step the batch if it holds anything of the robot (with ``frame_only``: a frame)."""
+
+
 @dataclass
 class _Entry:
-    """A session's part of the batch: the odometry increment (3,) that its step starts
-    with (None: none), and the frame's step (None: the increment alone)."""
+    """A robot's part of the batch: its filter, the odometry increment (3,) that its step
+    starts with (None: none), and the frame's step (None: the increment alone)."""
 
-    session: RobotSession
+    robot_id: str
+    localizer: Localizer
     odometry: FloatArray | None = None
     step: StepInputs | None = None
 
 
 class WorkerBatch:
-    """The steps one worker has deferred, flushed together.
+    """The steps one worker has deferred, flushed together (a :class:`StepPort`).
 
     Args:
-        window_s: how long (s, monotonic) the first step added may wait for others.
-        applied: counts and publishes a flush's snapshots (with the ``perf_counter()``
-            the step began at), as for a step taken at once.
+        window_s: how long (s, monotonic) the first step added may wait for others; 0:
+            a frame's step is taken as soon as it is added.
+        done: takes a flush's steps (with the ``perf_counter()`` the flush began at); the
+            worker hands each result to its robot's session and publishes the snapshots.
     """
 
-    def __init__(
-        self, window_s: float, applied: Callable[[Sequence[Snapshot], float], None]
-    ) -> None:
+    def __init__(self, window_s: float, done: Callable[[Sequence[StepDone], float], None]) -> None:
         self.window_s = window_s
-        self.applied = applied
-        self._entries: dict[int, _Entry] = {}
-        """By ``id(session)``, in the order added."""
+        self.done = done
+        self._entries: dict[str, _Entry] = {}
+        """By robot id, in the order added."""
         self.opened = 0.0
         """``time.monotonic()`` when the first entry of the current batch was added."""
         self.batches = 0
@@ -84,65 +110,67 @@ class WorkerBatch:
         self.failed = 0
         """Frames (or increments alone) lost to a robot's step that failed even alone."""
 
-    def _entry(self, session: RobotSession) -> _Entry:
+    def _entry(self, robot_id: str, localizer: Localizer) -> _Entry:
         if not self._entries:
             self.opened = time.monotonic()
-        entry = self._entries.get(id(session))
+        entry = self._entries.get(robot_id)
         if entry is None:
-            entry = self._entries[id(session)] = _Entry(session)
+            entry = self._entries[robot_id] = _Entry(robot_id, localizer)
+        assert entry.localizer is localizer, "one filter per robot"
         return entry
 
-    def add_odometry(self, session: RobotSession, odometry: FloatArray) -> None:
-        """Defer ``session``'s motion update by ``odometry`` (3,), a finite increment (dx,
-        dy, dθ) in the robot frame of the previous pose, to its next frame's step or the
-        flush (the session settles before adding a second)."""
-        entry = self._entry(session)
-        assert entry.odometry is None and entry.step is None, "settle the session first"
+    def add_odometry(self, robot_id: str, localizer: Localizer, odometry: FloatArray) -> None:
+        """Defer the motion update of ``robot_id``'s filter by ``odometry`` (3,), a finite
+        increment (dx, dy, dθ) in the robot frame of the previous pose, to its next frame's
+        step or the flush; with a window of 0 it is applied at once. A frame of the robot
+        waiting here is stepped first (the batch is flushed); an increment of it that no
+        frame has joined is applied alone first, so that a robot whose odometry outpaces
+        its frames does not flush the whole batch."""
+        entry = self._entries.get(robot_id)
+        if entry is not None and entry.step is not None:
+            self.flush()
+        elif entry is not None and entry.odometry is not None:
+            del self._entries[robot_id]
+            predict_batch([entry.localizer], [entry.odometry])  # (not a flush's: not counted)
+        entry = self._entry(robot_id, localizer)
         entry.odometry = odometry
+        if self.window_s <= 0:
+            self.flush()
 
-    def add(
-        self,
-        session: RobotSession,
-        readings: LandmarkReadings,
-        beacons: BeaconReadings,
-        *,
-        t: float,
-        now: float,
-    ) -> None:
-        """Defer ``session``'s step for its frame of robot time ``t`` (released at service
-        time ``now``), at most one per session (it settles before adding another).
+    def add(self, robot_id: str, localizer: Localizer, step: StepInputs) -> None:
+        """Defer the step of ``robot_id``'s filter for one frame, at most one per robot
+        (its session settles before adding another); with a window of 0 it is taken at
+        once (with the increment before it).
 
         Args:
-            session: the robot's session (this worker's).
-            readings: the step's landmark readings, ``index`` (K,) rows of the session's
-                landmark map and ``z`` (K, 2) range and bearing, robot frame.
-            beacons: the step's detections, (B,) in the order of the session's beacons.
-            t: the frame's robot time (s).
-            now: the service time (Unix s) the frame was released at.
+            robot_id: the robot (one of this worker's).
+            localizer: the robot's filter.
+            step: the step's readings (``index`` (K,) rows of the session's landmark map,
+                ``z`` (K, 2) range and bearing, robot frame), its detections ((B,), in the
+                order of the session's beacons), the frame's robot time and release time.
         """
-        entry = self._entry(session)
+        entry = self._entry(robot_id, localizer)
         assert entry.step is None, "settle the session first"
-        entry.step = StepInputs(readings=readings, beacons=beacons, t=t, now=now)
+        entry.step = step
+        if self.window_s <= 0:
+            self.flush()
 
-    def take_odometry(self, session: RobotSession) -> FloatArray | None:
-        """Take back ``session``'s increment that no frame has joined yet (None if there is
-        none, or a frame waits too): the session applies it alone before its next one, so
-        that a robot whose odometry outpaces its frames does not flush the whole batch."""
-        entry = self._entries.get(id(session))
-        if entry is None or entry.step is not None:
-            return None
-        del self._entries[id(session)]
-        return entry.odometry
-
-    def holds(self, session: RobotSession) -> bool:
-        """Whether a frame of ``session`` waits in the batch (an increment alone joins
+    def holds(self, robot_id: str) -> bool:
+        """Whether a frame of ``robot_id`` waits in the batch (an increment alone joins
         the frame that follows it)."""
-        entry = self._entries.get(id(session))
+        entry = self._entries.get(robot_id)
         return entry is not None and entry.step is not None
 
-    def involves(self, session: RobotSession) -> bool:
-        """Whether anything of ``session`` (a frame or an increment) waits in the batch."""
-        return id(session) in self._entries
+    def involves(self, robot_id: str) -> bool:
+        """Whether anything of ``robot_id`` (a frame or an increment) waits in the batch."""
+        return robot_id in self._entries
+
+    def settle(self, robot_id: str, *, frame_only: bool = False) -> None:
+        """Flush the batch if it holds a frame of ``robot_id`` or (unless ``frame_only``)
+        an increment of it: a session calls this before anything else touches its filter,
+        so that its updates keep their time order."""
+        if self.holds(robot_id) if frame_only else self.involves(robot_id):
+            self.flush()
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -154,7 +182,7 @@ class WorkerBatch:
     def flush(self) -> None:
         """Step every deferred frame in one ``step_batch`` call (each with the increment
         before it), apply the increments no frame followed in one ``predict_batch`` call,
-        and hand the snapshots to ``applied``. If that fails, each robot is stepped again
+        and hand the steps to ``done``. If that fails, each robot is stepped again
         alone (a batch of one, the same path), so only a robot whose own step fails loses
         its frame (logged, counted in :attr:`failed`); a robot whose particles the failed
         call had moved already is stepped without its increment (not moved twice)."""
@@ -163,11 +191,11 @@ class WorkerBatch:
             return
         self._entries = {}
         t0 = time.perf_counter()
-        before = [e.session.localizer.poses for e in entries]
+        before = [e.localizer.poses for e in entries]
         try:
             done = self._step(entries)
         except Exception:
-            robots = ", ".join(e.session.robot_id for e in entries)
+            robots = ", ".join(e.robot_id for e in entries)
             log.exception(
                 "batched step of %d robots failed (%s); stepping each alone",
                 len(entries),
@@ -175,8 +203,8 @@ class WorkerBatch:
             )
             done = []
             for e, poses in zip(entries, before, strict=True):
-                untouched = e.session.localizer.poses is poses
-                retry = _Entry(e.session, e.odometry if untouched else None, e.step)
+                untouched = e.localizer.poses is poses
+                retry = _Entry(e.robot_id, e.localizer, e.odometry if untouched else None, e.step)
                 if retry.odometry is None and retry.step is None:
                     continue  # its increment alone, applied by the failed call
                 try:
@@ -185,27 +213,37 @@ class WorkerBatch:
                     self.failed += 1
                     log.exception(
                         "the step of robot %s failed: its %s is lost",
-                        e.session.robot_id,
+                        e.robot_id,
                         "increment" if e.step is None else "frame",
                     )
         if not done:
             return
         self.batches += 1
         self.stepped += len(done)
-        self.applied([e.session.finish(r, e.step.t, e.step.now) for e, r in done], t0)  # type: ignore[union-attr]
+        self.done([StepDone(e.robot_id, e.step, r) for e, r in done], t0)  # type: ignore[arg-type]
 
     def _step(self, entries: list[_Entry]) -> list[tuple[_Entry, StepResult]]:
         """The increments alone in one ``predict_batch`` call, then the frames in one
         ``step_batch`` call: the entries with frames and their results."""
+        if self.window_s <= 0 and len(entries) == 1:
+            # no window: the filter's own methods, which are these calls on a batch of one
+            (e,) = entries
+            if e.step is None:
+                e.localizer.predict(e.odometry)  # type: ignore[arg-type]
+                self.moved += 1
+                return []
+            result = e.localizer.step(e.odometry, e.step.readings, e.step.beacons)
+            self.moved += e.odometry is not None
+            return [(e, result)]
         alone = [e for e in entries if e.step is None]
         items = [e for e in entries if e.step is not None]
         if alone:
-            predict_batch([e.session.localizer for e in alone], [e.odometry for e in alone])  # type: ignore[misc]
+            predict_batch([e.localizer for e in alone], [e.odometry for e in alone])  # type: ignore[misc]
             self.moved += len(alone)
         if not items:
             return []
         results = step_batch(
-            [e.session.localizer for e in items],
+            [e.localizer for e in items],
             [e.odometry for e in items],
             [e.step.readings for e in items],  # type: ignore[union-attr]
             [e.step.beacons for e in items],  # type: ignore[union-attr]

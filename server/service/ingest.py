@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +19,7 @@ from server.protocol.messages import LandmarkFrame, Odometry, ProtocolError, Vis
 from server.protocol.topics import INBOUND, Inbound, decode_inbound
 from server.service.config import ServiceConfig
 from server.service.robots import RobotRegistry
-from server.service.session import RobotSession, Snapshot
+from server.service.session import RobotSession
 from server.service.workers import Payload, Worker
 
 log = logging.getLogger("beaconloc.service")
@@ -124,14 +123,12 @@ def decode_payload(
 class Ingest:
     """Handles the payloads on a robot's worker: decode (:func:`decode_payload`), find or
     create the robot's session (within each worker's share of ``max_robots``), vet the
-    robot's clock, feed the session and hand the resulting snapshots to ``applied``
-    (with the ``perf_counter()`` the update began at).
+    robot's clock and feed the session (whose steps its worker's batch takes and publishes).
 
     Args:
         config: the service's limits.
         registry: the robots' sessions.
         per_worker: sessions each worker holds at most.
-        applied: counts and publishes the snapshots of an update.
     """
 
     def __init__(
@@ -139,12 +136,10 @@ class Ingest:
         config: ServiceConfig,
         registry: RobotRegistry,
         per_worker: int,
-        applied: Callable[[Sequence[Snapshot], float], None],
     ) -> None:
         self.config = config
         self.registry = registry
         self.per_worker = per_worker
-        self.applied = applied
         self.counts = IngestCounts()
         self.limits = Plausibility(
             max_odometry_step_m=config.max_odometry_step_m, max_range_m=config.max_range_m
@@ -185,16 +180,16 @@ class Ingest:
             return
         self.counts.received[topic] += 1
         session.online = True
-        t0 = time.perf_counter()
-        self.applied(_feed(session, msg, received), t0)
+        _feed(session, msg, received)
 
 
-def _feed(session: RobotSession, msg: Inbound, received: float) -> list[Snapshot]:
+def _feed(session: RobotSession, msg: Inbound, received: float) -> None:
     """Hand a decoded message to the session method of its type."""
     if isinstance(msg, Odometry):
-        return session.on_odometry(msg, received)
-    if isinstance(msg, LandmarkFrame):
-        return session.on_landmarks(msg, received)
-    if isinstance(msg, VisualFeatures):
-        return session.on_features(msg, received)
-    return session.on_beacons(msg, received)
+        session.on_odometry(msg, received)
+    elif isinstance(msg, LandmarkFrame):
+        session.on_landmarks(msg, received)
+    elif isinstance(msg, VisualFeatures):
+        session.on_features(msg, received)
+    else:
+        session.on_beacons(msg, received)

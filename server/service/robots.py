@@ -71,12 +71,12 @@ class RobotRegistry:
             robot_id,
             localizer=self._new_localizer(robot_id, model),
             map_model=model,
+            steps=worker.batch,
             hold_s=cfg.hold_s,
             trajectory_length=cfg.trajectory_length,
             particle_sample=cfg.particle_sample,
             clock=RobotClock(max_jump_s=cfg.max_clock_jump_s, adopt_after=cfg.clock_reset_after),
         )
-        session.batch = worker.batch
         worker.sessions[robot_id] = session
         with self._lock:
             self._sessions[robot_id] = session

@@ -77,7 +77,7 @@ class LocalizationService:
         self.registry = RobotRegistry(config, self.catalogue)
         """The robots' sessions by id."""
         self._per_worker = per_worker_limit(config.max_robots, config.workers)
-        self._ingest = Ingest(config, self.registry, self._per_worker, self._applied)
+        self._ingest = Ingest(config, self.registry, self._per_worker)
         self.counts = self._ingest.counts
         """Messages received and rejected."""
         hooks = WorkerHooks(

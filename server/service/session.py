@@ -2,8 +2,8 @@
 
 Ordering rules (per robot, on the robot's clock ``t``):
 
-* Odometry is applied as soon as it arrives (a motion update; with a worker batch, it
-  waits there to be the next frame's batched motion update, see
+* Odometry is applied as soon as it arrives (a motion update; within a batch window it
+  waits in the worker's batch to be the next frame's batched motion update, see
   :mod:`server.service.batching`, which gives the same poses). Odometry older than the
   last applied observation is *late*: it is still integrated (increments nearly commute)
   and counted.
@@ -27,7 +27,11 @@ Ordering rules (per robot, on the robot's clock ``t``):
 * A session whose map was deleted is *unbound* (:meth:`RobotSession.unbind`): it holds no
   estimate and is fed nothing until :meth:`RobotSession.rebind` gives it a map.
 
-A session is not thread-safe: the service gives each robot to one worker thread.
+A session never steps its filter itself: it hands each update's inputs to its worker's
+batch (the :class:`~server.service.batching.StepPort` it is given), which steps them, at
+once with a window of 0, and the worker hands the result back (:meth:`RobotSession.finish`),
+which makes the snapshot. A session is not thread-safe: the service gives each robot to
+one worker thread.
 
 One file over 500 lines on purpose: one robot's state machine (ordering, clocks, binding,
 the filter, mapping), whose transitions read one another's fields.
@@ -38,7 +42,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,12 +60,10 @@ from server.protocol.messages import (
     visual_arrays,
 )
 from server.protocol.topics import topic_of
+from server.service.batching import StepInputs, StepPort
 from server.service.map_health import AgreementRecord, Key, record_step
 from server.service.maps import MapModel
 from server.service.ordering import RobotClock, SeqTracker
-
-if TYPE_CHECKING:
-    from server.service.batching import WorkerBatch
 
 T_EPS = 1e-6
 """Two message times closer than this (s) are the same time."""
@@ -195,6 +196,7 @@ class RobotSession:
         *,
         localizer: Localizer,
         map_model: MapModel,
+        steps: StepPort,
         hold_s: float = 0.05,
         trajectory_length: int = 3000,
         particle_sample: int = 500,
@@ -238,9 +240,8 @@ class RobotSession:
         self.agreement: dict[Key, AgreementRecord] = {}
         """This robot's tallies of its map's landmarks and beacons (:mod:`.map_health`),
         replaced, never resized, while another thread may read them."""
-        self.batch: WorkerBatch | None = None
-        """The worker's batch this session's frames are stepped in (None: each frame is
-        stepped as soon as it is ready)."""
+        self._port = steps
+        """Where this session's filter updates are stepped (its worker's batch)."""
 
     # ----------------------------------------------------------------- messages
     def check_clock(self, t: float, now: float) -> str | None:
@@ -269,44 +270,36 @@ class RobotSession:
             self.counters.out_of_order += 1
         return True
 
-    def on_odometry(self, msg: Odometry, now: float) -> list[Snapshot]:
+    def on_odometry(self, msg: Odometry, now: float) -> None:
         self.counters.received += 1
         self.last_seen = now
         if not self._check_seq("odom", msg.seq):
-            return []
+            return
         self._sends_odometry = True
         if msg.t < self._applied_t - T_EPS:
             self.counters.late_odometry += 1
         # Frames older than this increment are taken at a pose it moves away from: apply
         # them first (complete or not), so that readings never meet a later pose.
-        out = self.release(now, before=msg.t - T_EPS)
+        self.release(now, before=msg.t - T_EPS)
         u = np.array([msg.dx, msg.dy, msg.dtheta])
-        if self.batch is not None:  # its previous increment, if no frame has joined it
-            previous = self.batch.take_odometry(self)
-            if previous is not None:
-                self.localizer.predict(previous)
-        self.settle()
-        if np.isfinite(u).all():
-            if self.batch is not None:  # the motion update of its next frame's batched step
-                self.batch.add_odometry(self, u)
-            else:
-                self.localizer.predict(u)
+        if np.isfinite(u).all():  # the motion update of its next frame's step
+            self._port.add_odometry(self.robot_id, self.localizer, u)
             if self.mapper is not None:
                 self.mapper.predict(u)
             self.counters.applied_odometry += 1
         else:  # it moves nothing, but its time still releases the frames it was awaited by
             self.counters.nonfinite_odometry += 1
         self._odom_t = max(self._odom_t, msg.t)
-        return out + self.release(now)
+        self.release(now)
 
-    def on_landmarks(self, msg: LandmarkFrame, now: float) -> list[Snapshot]:
-        return self._on_observation(msg, now)
+    def on_landmarks(self, msg: LandmarkFrame, now: float) -> None:
+        self._on_observation(msg, now)
 
-    def on_features(self, msg: VisualFeatures, now: float) -> list[Snapshot]:
+    def on_features(self, msg: VisualFeatures, now: float) -> None:
         """A camera frame's SIFT features: matched to the map's descriptors when applied."""
         if not self._visual_model:
             self._use_visual_model()
-        return self._on_observation(msg, now)
+        self._on_observation(msg, now)
 
     def _use_visual_model(self) -> None:
         """A robot that sends features is localized with the visual reading model (depth
@@ -316,23 +309,23 @@ class RobotSession:
         cfg = self.localizer.config
         self.localizer.config = replace(cfg, sensor=visual_sensor(cfg.sensor))
 
-    def on_beacons(self, msg: BeaconObservations, now: float) -> list[Snapshot]:
+    def on_beacons(self, msg: BeaconObservations, now: float) -> None:
         self._sends_beacons = True
-        return self._on_observation(msg, now)
+        self._on_observation(msg, now)
 
     def _on_observation(
         self, msg: LandmarkFrame | BeaconObservations | VisualFeatures, now: float
-    ) -> list[Snapshot]:
+    ) -> None:
         self.counters.received += 1
         self.last_seen = now
         topic = topic_of(msg)
         if not self._check_seq(topic, msg.seq):
-            return []
+            return
         if msg.t <= self._applied_t + T_EPS:  # its frame's time has been applied already
             self.counters.late_observations += 1
-            return []
+            return
         self._frame(msg.t, now).put(msg)
-        return self.release(now)
+        self.release(now)
 
     def _frame(self, t: float, now: float) -> _Frame:
         for key, frame in self._frames.items():
@@ -342,10 +335,9 @@ class RobotSession:
         return frame
 
     # ----------------------------------------------------------------- frames
-    def release(self, now: float, *, before: float = -math.inf) -> list[Snapshot]:
+    def release(self, now: float, *, before: float = -math.inf) -> None:
         """Apply every frame that is ready (or has waited ``hold_s``, or is older than
-        ``before``), oldest first."""
-        out: list[Snapshot] = []
+        ``before``), oldest first: hand its step to the batch."""
         for t in sorted(self._frames):
             frame = self._frames[t]
             # a camera robot's steps without a frame carry beacons only (its features
@@ -363,14 +355,11 @@ class RobotSession:
                     self._sends_beacons = False  # its first frame came without beacons
                 else:
                     self.counters.incomplete_frames += 1
-            snap = self._apply(frame, now)
-            if snap is not None:
-                out.append(snap)
-        return out
+            self._apply(frame, now)
 
-    def _apply(self, frame: _Frame, now: float) -> Snapshot | None:
-        if self.batch is not None and self.batch.holds(self):
-            self.batch.flush()  # a frame of this robot still waiting in the batch goes first
+    def _apply(self, frame: _Frame, now: float) -> None:
+        # a frame of this robot still waiting in the batch goes first
+        self._port.settle(self.robot_id, frame_only=True)
         readings = LandmarkReadings.empty()
         z = np.zeros((0, 2))
         if frame.landmarks is not None:
@@ -404,23 +393,19 @@ class RobotSession:
         if self.mapper is not None and features is not None:
             self._map_features(self.mapper, *features)
         self._applied_t = max(self._applied_t, frame.t)
-        if self.batch is not None:  # stepped with the other robots of its worker's batch
-            self.batch.add(self, readings, beacons, t=frame.t, now=now)
-            return None
-        result = self.localizer.step(None, readings, beacons)
-        return self._snapshot(result, frame.t, now)
+        step = StepInputs(readings=readings, beacons=beacons, t=frame.t, now=now)
+        self._port.add(self.robot_id, self.localizer, step)
 
     def finish(self, result: StepResult, t: float, now: float) -> Snapshot:
-        """The snapshot of the step a batch took for this session's frame of robot time
+        """The snapshot of the step the batch took for this session's frame of robot time
         ``t``, released at service time ``now``."""
         return self._snapshot(result, t, now)
 
     def settle(self) -> None:
-        """Step the batch this session has a frame or an odometry increment waiting in, if
-        any (before anything else touches the filter, so that its updates keep their time
+        """Step the batch if this session has a frame or an odometry increment waiting in
+        it (before anything else touches the filter, so that its updates keep their time
         order)."""
-        if self.batch is not None and self.batch.involves(self):
-            self.batch.flush()
+        self._port.settle(self.robot_id)
 
     @property
     def visual(self) -> bool:

@@ -23,7 +23,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import TypeVar
 
-from server.service.batching import WorkerBatch
+from server.service.batching import StepDone, WorkerBatch
 from server.service.session import RobotSession, Snapshot
 
 log = logging.getLogger("beaconloc.service")
@@ -80,7 +80,8 @@ class WorkerTiming:
     forget_after_s: float
     batch_window_s: float = 0.0
     """How long a ready frame may wait for other robots' to be stepped with them in one
-    batch (:mod:`server.service.batching`); 0: every frame is stepped as soon as ready."""
+    batch (:mod:`server.service.batching`); 0: every frame is stepped as soon as ready
+    (a batch of one, the same path)."""
 
 
 class Worker(threading.Thread):
@@ -93,10 +94,8 @@ class Worker(threading.Thread):
         self.inbox: queue.SimpleQueue[WorkItem] = queue.SimpleQueue()
         self.sessions: dict[str, RobotSession] = {}
         self.busy_s = 0.0
-        self.batch: WorkerBatch | None = (
-            WorkerBatch(timing.batch_window_s, hooks.applied) if timing.batch_window_s > 0 else None
-        )
-        """The steps deferred to be taken together (None: unbatched)."""
+        self.batch = WorkerBatch(timing.batch_window_s, self._done)
+        """Where its sessions' filter updates are stepped (the only place they are)."""
 
     def run(self) -> None:
         tick = self.timing.hold_s
@@ -132,15 +131,23 @@ class Worker(threading.Thread):
         read or change any session), a payload of a robot in the batch."""
         if isinstance(item, Payload):
             session = self.sessions.get(item.robot_id)
-            return session is not None and self.batch is not None and self.batch.holds(session)
+            return session is not None and self.batch.holds(session.robot_id)
         return item is not None
 
     def _flush(self) -> None:
-        if self.batch is not None:
-            try:
-                self.batch.flush()
-            except Exception:  # a listener's failure is logged by the service
-                log.exception("worker failed on a batched step")
+        try:
+            self.batch.flush()
+        except Exception:  # a listener's failure is logged by the service
+            log.exception("worker failed on a batched step")
+
+    def _done(self, steps: Sequence[StepDone], t0: float) -> None:
+        """Hand each step's result to its robot's session, then publish the snapshots."""
+        snaps = []
+        for d in steps:
+            session = self.sessions.get(d.robot_id)
+            if session is not None:  # (a session is dropped only after a flush)
+                snaps.append(session.finish(d.result, d.inputs.t, d.inputs.now))
+        self.hooks.applied(snaps, t0)
 
     def _handle(self, item: Payload | Call) -> None:
         if isinstance(item, Payload):
@@ -158,8 +165,7 @@ class Worker(threading.Thread):
         release = self.inbox.empty()
         for session in self.sessions.values():
             if release and session.pending_frames():
-                t0 = time.perf_counter()
-                self.hooks.applied(session.release(now), t0)
+                session.release(now)
             if session.online and now - session.last_seen > self.timing.offline_after_s:
                 session.online = False
                 log.info(
