@@ -1,3 +1,3 @@
-"""BeaconLoc's composition root: the CLI, the server process, the demo, experiments and benchmarks.
+"""BeaconLoc's composition root: the CLI, the server, the demo, the commands and the benchmarks.
 
 The only package that wires ``server``, ``clients`` and ``web`` together."""

@@ -8,7 +8,6 @@ processes; creates the paper world's map and registers its beacons through the R
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import socket
@@ -16,9 +15,9 @@ import subprocess
 import sys
 import time
 import urllib.error
-import urllib.request
 from pathlib import Path
-from typing import Any
+
+from beaconloc.http_client import http
 
 MAP_ID = "paper-world"
 
@@ -37,20 +36,6 @@ def port_free(port: int, host: str = "127.0.0.1") -> bool:
         except OSError:
             return False
     return True
-
-
-def http(method: str, url: str, body: Any = None, timeout: float = 5.0) -> tuple[int, Any]:
-    """One JSON request with the standard library; returns (status, decoded body)."""
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(url, data=data, method=method)
-    req.add_header("content-type", "application/json")
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as resp:
-            raw = resp.read()
-            return resp.status, json.loads(raw) if raw else None
-    except urllib.error.HTTPError as err:
-        raw = err.read()
-        return err.code, json.loads(raw) if raw else None
 
 
 def _name(p: subprocess.Popen[bytes]) -> str:

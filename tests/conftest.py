@@ -1,5 +1,5 @@
 """Fixtures shared by the test folders: ``stack``, real processes on loopback
-(see beaconloc.experiments.stack). Hypothesis runs without its per-example deadline (200 ms
+(see beaconloc.stack). Hypothesis runs without its per-example deadline (200 ms
 by default): a busy machine must not fail a test for being slow.
 
 A run started in the background by a shell without job control (a CI step, a script's
@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.stack import LocalStack
 from tests.pgserver import PgServer, find_problem
 
 settings.register_profile("beaconloc", deadline=None)

@@ -21,7 +21,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from beaconloc.experiments.stack import free_port
+from beaconloc.stack import free_port
 
 USER = "beaconloc"
 """The database superuser the tests connect as."""

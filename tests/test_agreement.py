@@ -9,8 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from beaconloc.bench.worlds import world_scenario
 from beaconloc.evaluate import prepare, run
-from beaconloc.experiments.bench_worlds import world_scenario
 from server.core.agreement import AgreementConfig, AgreementState, beacon_agrees, witnesses
 from server.core.landmark_model import measure
 from server.core.localizer import (

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from beaconloc.experiments import bench_mrpt as bm
+from beaconloc.bench import mrpt as bm
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.protocol.scenario import Scenario

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from beaconloc.bench.real import jumps, robots_in
 from beaconloc.cli import main
-from beaconloc.experiments.bench_real import jumps, robots_in
 from tests.support import MRCLAM_DIR as REAL
 from tests.support import needs_mrclam
 from tests.test_mrclam import make_dataset

@@ -118,3 +118,46 @@ def test_the_batched_step_does_not_import_the_localizer() -> None:
     mods = _modules()
     for name in ("batch", "batch_stacks", "batch_kernels"):
         assert "localizer" not in _core_imports(name, mods[name]), name
+
+
+def _package_imports(tops: tuple[str, ...]) -> dict[str, set[str]]:
+    """Every module of the packages ``tops`` with the modules of those packages that it
+    imports, anywhere in it (also under ``TYPE_CHECKING`` or inside a function). A
+    ``from p import x`` counts as importing ``p.x`` when that is a module, else ``p``."""
+    files = {}
+    for top in tops:
+        for path in (ROOT / top).rglob("*.py"):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            package = parts[-1] == "__init__"
+            files[".".join(parts[:-1] if package else parts)] = (path, package)
+
+    def known(name: str) -> str | None:
+        while name and name not in files:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for name, (path, package) in files.items():
+        here = name if package else name.rpartition(".")[0]
+        found: set[str | None] = set()
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                found |= {known(a.name) for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    up = here.split(".")[: len(here.split(".")) - node.level + 1]
+                    base = ".".join([*up, *([node.module] if node.module else [])])
+                else:
+                    base = node.module or ""
+                for a in node.names:
+                    sub = f"{base}.{a.name}"
+                    found.add(sub if sub in files else known(base))
+        graph[name] = {m for m in found if m is not None} - {name}
+    return graph
+
+
+def test_server_and_beaconloc_modules_import_each_other_without_a_cycle() -> None:
+    """The whole of ``server/`` and ``beaconloc/``, one module a node."""
+    graph = _package_imports(("server", "beaconloc"))
+    assert "beaconloc.bench.batch" in graph and "server.core.se2" in graph["server.core.motion"]
+    assert _cycles(graph) == []

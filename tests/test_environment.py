@@ -92,7 +92,7 @@ def test_only_the_listed_files_read_the_environment() -> None:
                 and id(node) not in copied
             ):
                 readers.setdefault(str(path.relative_to(ROOT)), []).append(node.lineno)
-    readers.pop("beaconloc/experiments/bench_frontend.py", None)  # sets OMP_NUM_THREADS
+    readers.pop("beaconloc/bench/frontend.py", None)  # sets OMP_NUM_THREADS
     assert set(readers) <= set(ENV_READERS), readers
 
 

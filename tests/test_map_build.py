@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from beaconloc.bench import ekf as bench_ekf
 from beaconloc.cli import main
-from beaconloc.experiments import bench_ekf
-from beaconloc.experiments.map_build import (
+from beaconloc.commands.map_build import (
     MAP_BUILD_CONFIG,
     add_map_arguments,
     association_error_rate,
@@ -180,7 +180,7 @@ def test_landmark_matching_and_rigid_alignment() -> None:
 def test_bench_ekf_runs(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(bench_ekf, "_pin_one_core", lambda: "not pinned")  # keep pytest free
+    monkeypatch.setattr(bench_ekf, "pin_one_core", lambda: "not pinned")  # keep pytest free
     t_predict, t_update = bench_ekf.time_ekf(30, 4)
     assert t_predict.shape == t_update.shape == (4,) and (t_update > 0).all()
     parser = argparse.ArgumentParser()
@@ -204,14 +204,14 @@ def test_the_cli_entries_for_the_lead_wire_up(
     monkeypatch.setitem(
         cli.COMMANDS,
         "map",
-        ("beaconloc.experiments.map_build", "add_map_arguments", "run", "landmark maps (EKF-SLAM)"),
+        ("beaconloc.commands.map_build", "add_map_arguments", "run", "landmark maps (EKF-SLAM)"),
     )
     monkeypatch.setitem(
         cli.BENCH,
         "ekf",
-        ("beaconloc.experiments.bench_ekf", "add_arguments", "run", "EKF-SLAM time vs landmarks"),
+        ("beaconloc.bench.ekf", "add_arguments", "run", "EKF-SLAM time vs landmarks"),
     )
-    monkeypatch.setattr(bench_ekf, "_pin_one_core", lambda: "not pinned")
+    monkeypatch.setattr(bench_ekf, "pin_one_core", lambda: "not pinned")
     out = tmp_path / "m.json"
     assert cli.main(["map", "build", str(scenario_dir), "-o", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["landmarks_mapped"] > 0

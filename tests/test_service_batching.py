@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from beaconloc.experiments.bench_worker import step_payloads as payloads
+from beaconloc.bench.worker import step_payloads as payloads
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.protocol.messages import (

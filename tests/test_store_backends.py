@@ -340,7 +340,7 @@ def test_a_write_cut_off_mid_transaction_is_a_store_error_and_changes_nothing(
 
 
 def test_an_unreachable_database_is_a_store_error_without_the_password() -> None:
-    from beaconloc.experiments.stack import free_port
+    from beaconloc.stack import free_port
 
     url = f"postgresql://robot:hunter2secret@127.0.0.1:{free_port()}/fleet"
     with pytest.raises(StoreError) as err:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from beaconloc.cli import main
-from beaconloc.experiments.visual import to_world, visual_map_from_file
+from beaconloc.visual import to_world, visual_map_from_file
 from clients.camera import make_scene, render
 from clients.camera.frames import load_camera
 from clients.camera.frontend import extract

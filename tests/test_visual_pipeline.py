@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from beaconloc.experiments.visual import (
+from beaconloc.visual import (
     FrameSet,
     build_visual_map,
     localize_visual,

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from beaconloc.bench.worlds import burst_jumps, fault_times, score
 from beaconloc.evaluate import prepare
-from beaconloc.experiments.bench_worlds import burst_jumps, fault_times, score
 from clients.sim.worlds import BURST_MAX_MISREADS, FAULTS, draw_world, generate
 from server.protocol.scenario import Scenario, read_scenario, write_scenario
 

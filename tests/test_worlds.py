@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from beaconloc.cli import main
-from beaconloc.experiments.bench_worlds import (
+from beaconloc.bench.worlds import (
     Run,
     false_locks,
     floor_sources,
@@ -20,6 +19,7 @@ from beaconloc.experiments.bench_worlds import (
     score,
     trust_row,
 )
+from beaconloc.cli import main
 from clients.sim.worlds import (
     BEACON_KINDS,
     LANDMARK_LAYOUTS,
@@ -305,4 +305,4 @@ def test_the_floor_digest_follows_the_imports_of_the_floor_runs() -> None:
     } <= names
     # and not what it never imports (a SLAM change must not recompute every floor)
     assert not [n for n in names if n.startswith("server/core/ekf_slam")]  # the package
-    assert "beaconloc/experiments/map_build.py" not in names
+    assert "beaconloc/commands/map_build.py" not in names

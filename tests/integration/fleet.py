@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from beaconloc.demo import http, register_world
-from beaconloc.experiments.stack import LocalStack, free_port
+from beaconloc.demo import register_world
+from beaconloc.http_client import http
+from beaconloc.stack import LocalStack, free_port
 from server.bus.base import Sample
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from beaconloc.demo import MAP_ID, http
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.stack import LocalStack
 from server.bus.base import Sample
 from server.bus.forward import (
     REPLAYED,

@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from beaconloc.demo import http
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.http_client import http
+from beaconloc.stack import LocalStack
 from server.bus.base import Sample
 from server.bus.forward import FleetCommand, command_key, decode_reply, encode_command
 from server.bus.zenoh_bus import ZenohBus

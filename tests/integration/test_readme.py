@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from beaconloc.demo import http
-from beaconloc.experiments.stack import free_port
+from beaconloc.http_client import http
+from beaconloc.stack import free_port
 from tests.support import WAIT_S, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]

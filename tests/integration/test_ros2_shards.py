@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from beaconloc.demo import http
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.http_client import http
+from beaconloc.stack import LocalStack
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.bus.zenoh_bus import ZenohBus

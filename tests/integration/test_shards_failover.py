@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from beaconloc.demo import http
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.http_client import http
+from beaconloc.stack import LocalStack
 from server.bus.zenoh_bus import ZenohBus
 from tests.integration.fleet import FleetRecorder, Pose, TwoShards
 from tests.support import WAIT_S, wait_for

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from beaconloc.demo import MAP_ID, http, register_world
-from beaconloc.experiments.stack import LocalStack as Stack
+from beaconloc.stack import LocalStack as Stack
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, decode

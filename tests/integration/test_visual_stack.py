@@ -8,8 +8,9 @@ import json
 from pathlib import Path
 
 from beaconloc.cli import main
-from beaconloc.demo import http, register_beacons
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.demo import register_beacons
+from beaconloc.http_client import http
+from beaconloc.stack import LocalStack
 from server.bus.zenoh_bus import ZenohBus
 from tests.integration.tracking import TrackRecorder
 from tests.support import WAIT_S, wait_for

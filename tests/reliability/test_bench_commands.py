@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from beaconloc.bench.rest import parse_wrk
+from beaconloc.bench.soak import soak
 from beaconloc.cli import build_parser, main
-from beaconloc.experiments.bench_rest import parse_wrk
-from beaconloc.experiments.bench_soak import soak
 
 WRK_OUTPUT = """Running 10s test @ http://127.0.0.1:41235/api/v1/robots/r1/pose
   1 threads and 8 connections

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from beaconloc.demo import http as call
-from beaconloc.experiments.stack import LocalStack, free_port
+from beaconloc.http_client import http as call
 from beaconloc.runner import SHUTDOWN_DEADLINE_S
+from beaconloc.stack import LocalStack, free_port
 from tests.support import wait_for
 
 pytestmark = pytest.mark.slow

@@ -13,7 +13,7 @@ import threading
 
 import pytest
 
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.stack import LocalStack
 from tests.support import CLUSTER_KEY
 
 pytestmark = pytest.mark.slow

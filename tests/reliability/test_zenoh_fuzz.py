@@ -20,8 +20,9 @@ import msgspec
 import numpy as np
 import pytest
 
-from beaconloc.demo import http, register_world
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.demo import register_world
+from beaconloc.http_client import http
+from beaconloc.stack import LocalStack
 from server.bus.keyexpr import intersects
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.stack import LocalStack
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys
 from tests.support import wait_for

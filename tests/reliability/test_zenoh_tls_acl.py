@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from beaconloc.experiments.stack import free_port
+from beaconloc.stack import free_port
 from server.bus.zenoh_bus import TlsFiles, ZenohBus
 from tests.support import wait_for
 

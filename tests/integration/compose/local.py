@@ -59,7 +59,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from beaconloc.experiments.stack import free_port
+from beaconloc.stack import free_port
 from tests.pgserver import bin_dir as pg_bin_dir
 from tests.support import CLUSTER_KEY
 

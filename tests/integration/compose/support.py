@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from beaconloc.demo import http
+from beaconloc.http_client import http
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, Truth, decode, f64_array

@@ -191,7 +191,7 @@ def test_the_healthcheck_command_fails_when_nothing_answers() -> None:
     stack suite, where the launcher runs this very command)."""
     import sys
 
-    from beaconloc.experiments.stack import free_port
+    from beaconloc.stack import free_port
 
     test = cf.healthcheck_argv(cf.load()["services"]["server"])
     assert test is not None

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from beaconloc.demo import http
+from beaconloc.http_client import http
 from deploy.register_world import http as with_token
 
 from . import composefile as cf

@@ -562,7 +562,7 @@ def _run_visual(
     png: Path | None,
 ) -> int:
     """``map build --pipeline visual``: EKF-SLAM on the SIFT features of the frames."""
-    from beaconloc.experiments.visual import (
+    from beaconloc.visual import (
         build_visual_map,
         extract_frames,
         map_score,

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from beaconloc.demo import http
+from beaconloc.http_client import http
 
 
 def free_port() -> int:

@@ -32,7 +32,7 @@ from statistics import mean
 from typing import Any
 
 from beaconloc.evaluate import evaluate, prepare
-from beaconloc.experiments.visual import (
+from beaconloc.visual import (
     build_visual_map,
     extract_frames,
     localize_visual,

@@ -16,7 +16,6 @@ poses (from the reports' ``shard`` field) and its CPU per robot-frame.
 from __future__ import annotations
 
 import argparse
-import os
 import secrets
 import sys
 import tempfile
@@ -27,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.bench.common import cpu_seconds
+from beaconloc.stack import LocalStack
 from server.bus.base import Sample
 from server.core.types import FloatArray
 from server.protocol.messages import LandmarkObservations, PoseReport, decode
@@ -51,11 +51,6 @@ class Result:
     @property
     def meets_target(self) -> bool:
         return self.p99_ms <= 20.0 and self.dropped_pct <= 0.1
-
-
-def _cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
 
 
 class LatencyProbe:
@@ -176,8 +171,9 @@ def shard_names(k: int) -> list[str]:
 def start_shards(stack: LocalStack, k: int) -> None:
     """Start ``k`` server instances of one cluster on ``stack`` (``k`` = 1: the usual
     server), each with the paper world registered."""
-    from beaconloc.demo import http, register_world
-    from beaconloc.experiments.stack import free_port
+    from beaconloc.demo import register_world
+    from beaconloc.http_client import http
+    from beaconloc.stack import free_port
 
     if k == 1:
         stack.start_server()
@@ -244,13 +240,13 @@ def run_one(
             )  # fmt: skip
         time.sleep(warmup)
         pids = {name: p.pid for name, p in stack.procs.items()}
-        cpu0 = {name: _cpu_seconds(pid) for name, pid in pids.items()}
+        cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         w0 = time.monotonic()
         probe.measuring.set()
         time.sleep(duration)
         probe.measuring.clear()
         wall = time.monotonic() - w0
-        cpu = {n: 100.0 * (_cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
+        cpu = {n: 100.0 * (cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
         time.sleep(1.0)  # let the last poses arrive
         seen = probe.pairs()
         by_shard = dict(probe.by_shard)

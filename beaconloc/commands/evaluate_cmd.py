@@ -250,7 +250,7 @@ def _start_sigma(text: str) -> tuple[float, float]:
 
 
 def _evaluate_visual(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any]:
-    from beaconloc.experiments.visual import (
+    from beaconloc.visual import (
         build_visual_map,
         extract_frames,
         localize_visual,

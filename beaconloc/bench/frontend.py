@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
 
-    from beaconloc.experiments.visual import build_visual_map, extract_frames, visual_map_of
+    from beaconloc.visual import build_visual_map, extract_frames, visual_map_of
     from clients.camera.frames import iter_frames, load_camera
     from clients.camera.frontend import extract
     from clients.sim.cli import main as simulate_main

@@ -1,5 +1,5 @@
 """``beaconloc import mrclam DATASET_DIR --robot N OUT_DIR``: a recorded dataset as a scenario
-(``beaconloc import rosbag BAG OUT_DIR``: :mod:`beaconloc.experiments.rosbag_cmd`)."""
+(``beaconloc import rosbag BAG OUT_DIR``: :mod:`beaconloc.commands.rosbag_cmd`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from beaconloc.experiments import rosbag_cmd
+from beaconloc.commands import rosbag_cmd
 from server.protocol.mrclam import MrclamError, read_mrclam
 from server.protocol.scenario import SCENARIO_JSON, write_scenario
 

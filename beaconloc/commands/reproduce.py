@@ -73,7 +73,7 @@ def run_job(
     if strategy == "full" and pipeline:
         # The paper's whole pipeline: an EKF-SLAM mapping run (its own noise, seed + 1000)
         # builds the map; the same localization run is scored on that map.
-        from beaconloc.experiments.map_build import build_map
+        from beaconloc.commands.map_build import build_map
         from server.core.maps import LandmarkMap
 
         mapping_run = simulate(
@@ -266,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
         )
     )
     if not args.no_figures:
-        from beaconloc.experiments.figures import write_figures
+        from beaconloc.commands.figures import write_figures
 
         traces = {(r["case"], r["strategy"]): r["trace"] for r in results if "trace" in r}
         written = write_figures(traces, cases, args.out)

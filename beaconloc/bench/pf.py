@@ -8,13 +8,13 @@ estimate). The process is pinned to one core. Figures are medians over the timed
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from dataclasses import replace
 
 import numpy as np
 
+from beaconloc.bench.common import pin_one_core
 from server.core.landmark_model import RangeBearingSensor, measure
 from server.core.localizer import (
     BeaconReadings,
@@ -24,15 +24,6 @@ from server.core.localizer import (
 )
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.motion import motion_model
-
-
-def _pin_one_core() -> str:
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return f"pinned to cpu {cpu}"
-    except (AttributeError, OSError):  # not Linux
-        return "not pinned"
 
 
 def time_steps(n_particles: int, strategy: str, steps: int, seed: int = 0) -> np.ndarray:
@@ -88,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     if min(args.particles) < 1 or args.steps < 0:
         print("error: --particles must be ≥ 1 and --steps ≥ 0", file=sys.stderr)
         return 2
-    pinned = _pin_one_core()
+    pinned = pin_one_core()
     print(f"bench pf: 5 landmarks in view, median of timed steps, {pinned}")
     header = "| particles | " + " | ".join(f"{s} ms/step (median)" for s in args.strategies) + " |"
     print(header)

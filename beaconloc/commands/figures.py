@@ -4,12 +4,25 @@ standard deviation of x, y, theta per step (blue, green, red, as in the paper)."
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from beaconloc.experiments.reproduce import Case
+
+class FigureCase(Protocol):
+    """What a figure needs of a case of ``reproduce`` (its ``Case``)."""
+
+    @property
+    def key(self) -> str: ...
+    @property
+    def figure(self) -> str: ...
+    @property
+    def landmarks(self) -> int: ...
+    @property
+    def particles(self) -> int: ...
+    @property
+    def beacons(self) -> bool: ...
+
 
 FIGURE_FILES = {
     "t2-800": "fig13_landmarks20_particles800.png",
@@ -51,7 +64,7 @@ def _panel(ax_traj: Any, ax_std: Any, trace: dict[str, Any], title: str) -> None
 
 
 def write_figures(
-    traces: dict[tuple[str, str], dict[str, Any]], cases: tuple[Case, ...], out: Path
+    traces: dict[tuple[str, str], dict[str, Any]], cases: tuple[FigureCase, ...], out: Path
 ) -> list[Path]:
     """One PNG per figure of the paper: rows are the strategies (and beacon settings)."""
     import matplotlib

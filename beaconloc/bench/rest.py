@@ -126,10 +126,10 @@ def _python_load(
 
 
 def bench(*, tool: str, connections: int, threads: int, duration: float, tmp: Path) -> RestResult:
-    from beaconloc.demo import http as http_json
+    from beaconloc.bench.common import cpu_seconds
     from beaconloc.demo import register_world
-    from beaconloc.experiments.bench_service import _cpu_seconds
-    from beaconloc.experiments.stack import LocalStack
+    from beaconloc.http_client import http as http_json
+    from beaconloc.stack import LocalStack
 
     stack = LocalStack(tmp, extra_env={"BEACONLOC_VIEWER": "false"})
     try:
@@ -144,7 +144,7 @@ def bench(*, tool: str, connections: int, threads: int, duration: float, tmp: Pa
                 raise RuntimeError(f"no pose for r1: {stack.log('server')}")
             time.sleep(0.2)
         pid = stack.procs["server"].pid
-        cpu0, w0 = _cpu_seconds(pid), time.monotonic()
+        cpu0, w0 = cpu_seconds(pid), time.monotonic()
         if tool == "wrk":
             cmd = ["wrk", f"-t{threads}", f"-c{connections}", f"-d{duration:g}s", "--latency"]
             out = subprocess.run(
@@ -153,7 +153,7 @@ def bench(*, tool: str, connections: int, threads: int, duration: float, tmp: Pa
             res = parse_wrk(out)
         else:
             res = _python_load("127.0.0.1", stack.http_port, path, connections, duration)
-        cpu = 100.0 * (_cpu_seconds(pid) - cpu0) / (time.monotonic() - w0)
+        cpu = 100.0 * (cpu_seconds(pid) - cpu0) / (time.monotonic() - w0)
         if stack.procs["server"].poll() is not None:
             raise RuntimeError(f"the server died under load: {stack.log('server')}")
     finally:

@@ -1,7 +1,7 @@
 """``beaconloc bench soak``: the whole stack under a steady load for a long time.
 
 Router, server and one process simulating N robots at 10 Hz, all on this machine over
-loopback (``beaconloc.experiments.stack``), for ``--duration`` seconds after a warm-up. This
+loopback (``beaconloc.stack``), for ``--duration`` seconds after a warm-up. This
 command subscribes to every robot's ``landmarks`` and ``pose`` keys and measures, per
 observation frame, the time from the landmark message to the server's pose for the same
 robot and robot time (as ``bench service`` does). Every ``--sample`` seconds it records
@@ -30,9 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from beaconloc.demo import http
-from beaconloc.experiments.bench_service import LatencyProbe, _cpu_seconds, start_server_and_robots
-from beaconloc.experiments.stack import LocalStack
+from beaconloc.bench.common import cpu_seconds
+from beaconloc.bench.service import LatencyProbe, start_server_and_robots
+from beaconloc.http_client import http
+from beaconloc.stack import LocalStack
 
 P99_TARGET_MS = 20.0
 DROPPED_TARGET_PCT = 0.1
@@ -46,7 +47,7 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def machine_cpu_seconds() -> float:
+def machinecpu_seconds() -> float:
     """CPU seconds spent busy on the whole machine (all cores), from /proc/stat."""
     fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
@@ -146,8 +147,8 @@ def soak(
         start_server_and_robots(stack, n_robots, rate_hz)
         time.sleep(warmup)
         pids = {name: p.pid for name, p in stack.procs.items()}
-        cpu0 = {name: _cpu_seconds(pid) for name, pid in pids.items()}
-        me0, machine0 = _cpu_seconds(os.getpid()), machine_cpu_seconds()
+        cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
+        me0, machine0 = cpu_seconds(os.getpid()), machinecpu_seconds()
         w0 = time.monotonic()
         t0 = time.perf_counter()
         probe.measuring.set()
@@ -176,9 +177,9 @@ def soak(
             time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
         probe.measuring.clear()
         wall = time.monotonic() - w0
-        cpu = {n: 100.0 * (_cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
-        cpu["bench"] = 100.0 * (_cpu_seconds(os.getpid()) - me0) / wall
-        other = 100.0 * (machine_cpu_seconds() - machine0) / wall - sum(cpu.values())
+        cpu = {n: 100.0 * (cpu_seconds(pid) - cpu0[n]) / wall for n, pid in pids.items()}
+        cpu["bench"] = 100.0 * (cpu_seconds(os.getpid()) - me0) / wall
+        other = 100.0 * (machinecpu_seconds() - machine0) / wall - sum(cpu.values())
         end_row = {"t_s": round(wall, 1)}
         end_row.update({f"rss_{n}": round(rss_mb(pid), 1) for n, pid in pids.items()})
         samples.append(end_row)

@@ -425,7 +425,7 @@ def mrpt_map(exe: str, work: Path, scenario: Scenario) -> MrptMap:
 
 
 def _rmse_by_id(ids: IntArray, xy: FloatArray, scenario: Scenario) -> tuple[float | None, float]:
-    from beaconloc.experiments.map_build import match_landmarks
+    from beaconloc.commands.map_build import match_landmarks
 
     est, tru = match_landmarks(
         ids, xy, scenario.landmarks.ids, scenario.landmarks.xyz[:, :2], by_id=True
@@ -438,7 +438,7 @@ def _rmse_by_id(ids: IntArray, xy: FloatArray, scenario: Scenario) -> tuple[floa
 
 def compare(exe: str, work: Path, scenario: Scenario) -> dict[str, Any]:
     """Both filters on one scenario: a JSON-ready dict."""
-    from beaconloc.experiments.map_build import build_map, score
+    from beaconloc.commands.map_build import build_map, score
 
     ekf, trace = build_map(scenario)
     ours = score(scenario, ekf, trace, unknown_ids=False)

@@ -16,7 +16,7 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from beaconloc.experiments.bench import _pin_one_core
+from beaconloc.bench.common import pin_one_core
 from server.core.ekf_slam import EkfSlam, SlamReadings
 from server.core.landmark_model import RangeBearingSensor, measure
 from server.core.motion import OdometryNoise, motion_model
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if min(args.landmarks) < 1 or args.steps < 0:
         print("error: --landmarks must be ≥ 1 and --steps ≥ 0", file=sys.stderr)
         return 2
-    pinned = _pin_one_core()
+    pinned = pin_one_core()
     mode = "unknown ids (Mahalanobis association)" if args.unknown_ids else "known ids"
     print(f"bench ekf: 5 readings per update, {mode}, median of timed steps, {pinned}")
     print("| landmarks | state size | update ms (median) | predict ms (median) |")

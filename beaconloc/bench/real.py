@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from beaconloc.baseline import evaluate_ekf
+from beaconloc.bench.worlds import OVERCONFIDENT_RUN_S, trust_row
 from beaconloc.evaluate import PreparedScenario, StartPose, evaluate, prepare
-from beaconloc.experiments.bench_worlds import OVERCONFIDENT_RUN_S, trust_row
 from server.core.metrics import heading_errors, position_errors
 from server.protocol.mrclam import MrclamError, read_mrclam
 
@@ -127,7 +127,7 @@ def _cell(runs: list[dict[str, Any]], key: str, fmt: str, scale: float = 1.0) ->
 
 
 def summarize(table: dict[int, dict[str, list[dict[str, Any]]]]) -> dict[str, dict[str, Any]]:
-    """Per run label, over the robots (:func:`~beaconloc.experiments.bench_worlds.trust_row`
+    """Per run label, over the robots (:func:`~beaconloc.bench.worlds.trust_row`
     with a robot for a world): ``robots``, ``coverage95`` (the mean over robots of each
     robot's mean over seeds), ``coverage95_min`` (the worst robot's), ``overconfident_runs``
     (runs over-confident for more than :data:`OVERCONFIDENT_RUN_S`) and

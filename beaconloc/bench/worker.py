@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from beaconloc.experiments.bench import _pin_one_core
+from beaconloc.bench.common import pin_one_core
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.bus.bridge import pose_report
@@ -191,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     if args.robots < 1 or min(args.per_batch) < 1 or args.steps < 1 or args.particles < 10:
         print("error: --robots, --per-batch, --steps ≥ 1, --particles ≥ 10", file=sys.stderr)
         return 2
-    pinned = _pin_one_core()
+    pinned = pin_one_core()
     if args.decode:
         us = time_decode(max(args.steps, 200))
         print(f"bench worker --decode: {us:.1f} µs per frame (odom, landmarks, beacons), {pinned}")
