@@ -47,6 +47,7 @@ from clients.transport import (
     payload_bytes,
     stop_on_signals,
 )
+from server.protocol.angles import wrap_angle
 from server.protocol.keys import DEFAULT_PREFIX, Keys, check_id
 from server.protocol.messages import (
     BeaconObservations,
@@ -111,9 +112,7 @@ def _wrapped(angles: np.ndarray) -> np.ndarray:
     outside = np.abs(a) > math.pi
     if not outside.any():
         return a
-    w = np.mod(a + math.pi, 2 * math.pi) - math.pi
-    w = np.where(w <= -math.pi, w + 2 * math.pi, w)
-    return np.where(outside, w, a)
+    return np.where(outside, wrap_angle(a), a)
 
 
 def _nearest_steps(times: np.ndarray, t: np.ndarray, tolerance: float) -> np.ndarray:

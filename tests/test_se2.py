@@ -1,11 +1,16 @@
 """Algebra of SE(2) over random batches: identity, inverse, composition, wrapping."""
 
+import ast
+import re
+from pathlib import Path
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from server.core import se2
+from server.protocol import angles as protocol_angles
 
 finite = st.floats(-50.0, 50.0, allow_nan=False)
 angles = st.floats(-10.0, 10.0, allow_nan=False)
@@ -94,3 +99,47 @@ def test_circular_mean_is_rotation_equivariant(offsets: np.ndarray, shift: float
     base = se2.circular_mean(offsets)
     shifted = se2.circular_mean(offsets + shift)
     assert abs(se2.wrap_angle(shifted - base - shift)) < 1e-9
+
+
+# The protocol layer's wrap (for the protocol and the clients, which may not import the
+# core) follows the same convention, bit for bit, as the core's.
+EDGES = np.array(
+    [
+        *(np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 2 * np.pi, -2 * np.pi, 0.0, -0.0, 1e-300),
+        *(-1e-300, np.nextafter(np.pi, 0.0), np.nextafter(-np.pi, 0.0), 7.0, -7.0, 1e6, -1e6),
+    ]
+)
+
+
+def test_every_wrap_maps_plus_and_minus_pi_to_pi() -> None:
+    for wrap in (se2.wrap_angle, protocol_angles.wrap_angle, protocol_angles.wrap_scalar):
+        assert float(wrap(np.pi)) == np.pi, wrap
+        assert float(wrap(-np.pi)) == np.pi, wrap
+        assert float(wrap(np.nextafter(-np.pi, 0.0))) == np.nextafter(-np.pi, 0.0), wrap
+
+
+@given(arrays(np.float64, st.integers(1, 20), elements=st.floats(-1e3, 1e3)))
+def test_the_protocol_wraps_are_the_cores_bit_for_bit(a: np.ndarray) -> None:
+    for x in (a, EDGES):
+        want = se2.wrap_angle(x)
+        assert np.array_equal(protocol_angles.wrap_angle(x), want)
+        scalars = np.array([protocol_angles.wrap_scalar(float(v)) for v in x])
+        assert scalars.tobytes() == want.tobytes()
+        assert np.all(want > -np.pi) and np.all(want <= np.pi)
+
+
+def test_the_wraps_are_the_cores_and_the_protocols_only() -> None:
+    """No layer defines an angle wrap of its own (a copy drifts to the other convention)."""
+    root = Path(__file__).resolve().parents[1]
+    found = sorted(
+        f"{path.relative_to(root).as_posix()}:{node.name}"
+        for top in ("server", "clients", "web", "beaconloc")
+        for path in (root / top).rglob("*.py")
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.FunctionDef) and re.fullmatch(r"_?wrap(_angle|_scalar)?", node.name)
+    )
+    assert found == [
+        "server/core/se2.py:wrap_angle",
+        "server/protocol/angles.py:wrap_angle",
+        "server/protocol/angles.py:wrap_scalar",
+    ]

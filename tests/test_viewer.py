@@ -20,6 +20,7 @@ import pytest
 from server.bus.base import Sample
 from server.bus.memory import InMemoryBus
 from server.core.modes import Mode, covering_cov
+from server.core.se2 import wrap_angle
 from server.protocol.keys import Keys
 from server.protocol.messages import (
     BeaconObservations,
@@ -277,7 +278,7 @@ def test_layers_heading_modes_and_the_robot_selector(viewer: Viewer) -> None:
     snap = viewer.history.latest("r1")
     assert snap is not None
     z = viewer.nodes["/particles/r1/cloud"].points[:, 2]
-    expected = (geo.wrap(snap.particles[:, 2]) + np.pi) * geo.HEADING_HEIGHT_M / (2 * np.pi)
+    expected = (wrap_angle(snap.particles[:, 2]) + np.pi) * geo.HEADING_HEIGHT_M / (2 * np.pi)
     np.testing.assert_allclose(z, expected, atol=1e-5)
     assert not headings.visible
 

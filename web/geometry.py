@@ -12,6 +12,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from server.core.se2 import wrap_angle
 from server.core.types import FloatArray, Room
 
 F32 = NDArray[np.float32]
@@ -82,11 +83,6 @@ def dim_array(colours: U8, factor: float) -> U8:
 def yaw_wxyz(theta: float) -> tuple[float, float, float, float]:
     """The quaternion (w, x, y, z) of a rotation by ``theta`` about +z."""
     return (math.cos(theta / 2.0), 0.0, 0.0, math.sin(theta / 2.0))
-
-
-def wrap(theta: FloatArray) -> FloatArray:
-    """Angles wrapped to [-π, π)."""
-    return (theta + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def polyline_segments(xy: FloatArray, z: float) -> F32:
@@ -228,7 +224,7 @@ def particle_points(particles: FloatArray, z: float, heading_height: bool) -> F3
     out = np.empty((p.shape[0], 3), dtype=np.float32)
     out[:, :2] = p[:, :2]
     if heading_height:
-        out[:, 2] = (wrap(p[:, 2]) + np.pi) * (HEADING_HEIGHT_M / (2.0 * np.pi))
+        out[:, 2] = (wrap_angle(p[:, 2]) + np.pi) * (HEADING_HEIGHT_M / (2.0 * np.pi))
     else:
         out[:, 2] = z
     return out

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from clients.camera import textures
 from clients.sim.config import PAPER_ROOM, PAPER_WAYPOINTS, SimConfig
 from clients.sim.trajectory import drive
+from server.protocol.angles import wrap_angle
 from server.protocol.types import FloatArray
 
 Image = NDArray[np.uint8]
@@ -282,7 +283,7 @@ def _visible_counts(
     rel = centers[None, :, :] - poses[:, None, :2]
     rng_ = np.hypot(rel[..., 0], rel[..., 1])
     bearing = np.arctan2(rel[..., 1], rel[..., 0]) - poses[:, None, 2]
-    bearing = np.abs((bearing + np.pi) % (2 * np.pi) - np.pi)
+    bearing = np.abs(wrap_angle(bearing))
     facing = (rel * normals[None, :, :]).sum(axis=2) < 0
     ok = (rng_ >= 0.8) & (rng_ <= max_range - 0.5) & (bearing <= math.radians(40)) & facing
     return np.asarray(ok.sum(axis=1), dtype=np.int64)

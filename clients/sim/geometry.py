@@ -1,32 +1,15 @@
-"""Tiny planar geometry helpers of the simulated world (deliberately not shared with the server).
+"""Tiny planar geometry helpers of the simulated world (deliberately not shared with the
+estimator; angles wrap with the protocol's :func:`~server.protocol.angles.wrap_angle`).
 
 Poses are (x, y, theta) in the world frame: x right, y up, theta counter-clockwise from +x.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from server.protocol.angles import wrap_angle
 from server.protocol.types import FloatArray
-
-TWO_PI = 2.0 * math.pi
-
-
-def wrap_angle(angle: FloatArray) -> FloatArray:
-    """Wrap angles (any shape, radians) to (-pi, pi]."""
-    wrapped = np.asarray(np.mod(np.asarray(angle, dtype=np.float64) + math.pi, TWO_PI) - math.pi)
-    return np.where(wrapped <= -math.pi, wrapped + TWO_PI, wrapped)
-
-
-def wrap_scalar(angle: float) -> float:
-    """Wrap one angle (radians) to (-pi, pi]."""
-    wrapped = math.fmod(angle + math.pi, TWO_PI)
-    if wrapped < 0.0:
-        wrapped += TWO_PI
-    wrapped -= math.pi
-    return math.pi if wrapped <= -math.pi else wrapped
 
 
 def relative_pose(start: FloatArray, end: FloatArray) -> FloatArray:

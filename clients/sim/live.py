@@ -32,10 +32,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from clients.sim.config import SimConfig
-from clients.sim.geometry import FloatArray, relative_pose, wrap_angle, wrap_scalar
+from clients.sim.geometry import FloatArray, relative_pose
 from clients.sim.sensors import beacon_detections, landmark_readings
 from clients.sim.trajectory import Pose, advance, kidnap_pose, start_pose
 from clients.sim.world import beacon_layout, landmark_layout
+from server.protocol.angles import wrap_angle, wrap_scalar
 from server.protocol.scenario import Beacons, Landmarks
 from server.protocol.types import IntArray
 

@@ -12,7 +12,8 @@ import math
 import numpy as np
 
 from clients.sim.config import SimConfig
-from clients.sim.geometry import FloatArray, wrap_angle
+from clients.sim.geometry import FloatArray
+from server.protocol.angles import wrap_angle
 from server.protocol.scenario import BeaconDetections, Beacons, Observations
 from server.protocol.types import IntArray
 

@@ -15,7 +15,8 @@ import math
 import numpy as np
 
 from clients.sim.config import SimConfig
-from clients.sim.geometry import FloatArray, relative_pose, wrap_scalar
+from clients.sim.geometry import FloatArray, relative_pose
+from server.protocol.angles import wrap_scalar
 
 Pose = tuple[float, float, float]
 

@@ -57,9 +57,10 @@ from typing import Any
 import numpy as np
 
 from clients.sim.config import SimConfig
-from clients.sim.geometry import FloatArray, relative_pose, wrap_angle, wrap_scalar
+from clients.sim.geometry import FloatArray, relative_pose
 from clients.sim.sensors import beacon_detections, landmark_readings, noisy_odometry
 from clients.sim.world import odometry_spec, sensor_spec
+from server.protocol.angles import wrap_angle, wrap_scalar
 from server.protocol.scenario import (
     Beacons,
     GroundTruth,

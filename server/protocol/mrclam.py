@@ -73,6 +73,7 @@ from typing import Any
 
 import numpy as np
 
+from server.protocol.angles import wrap_angle
 from server.protocol.scenario import (
     BeaconDetections,
     Beacons,
@@ -263,18 +264,12 @@ def _read_landmarks(directory: Path, subjects: set[int]) -> Landmarks:
 # --------------------------------------------------------------------------- geometry
 
 
-def _wrap(angle: FloatArray) -> FloatArray:
-    """Wrap to (-pi, pi]."""
-    out = np.mod(np.asarray(angle, dtype=np.float64) + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(out == -np.pi, np.pi, out)
-
-
 def _relative(a: FloatArray, b: FloatArray) -> FloatArray:
     """Pose b in the frame of pose a (both (..., 3)): the increment a -> b."""
     dx = b[..., 0] - a[..., 0]
     dy = b[..., 1] - a[..., 1]
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, _wrap(b[..., 2] - a[..., 2])], axis=-1)
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])], axis=-1)
 
 
 def integrate_commands(
@@ -318,7 +313,7 @@ def interpolate_poses(t: FloatArray, poses: FloatArray, at: FloatArray) -> Float
         [
             np.interp(at, t, poses[:, 0]),
             np.interp(at, t, poses[:, 1]),
-            _wrap(np.interp(at, t, heading)),
+            wrap_angle(np.interp(at, t, heading)),
         ]
     )
 
@@ -414,7 +409,7 @@ def read_mrclam(
         step=step[keep][order],
         landmark_id=subject[keep][order],
         range=meas[keep, 2][order].astype(np.float64),
-        bearing=_wrap(meas[keep, 3])[order],
+        bearing=wrap_angle(meas[keep, 3])[order],
     )
 
     report = ImportReport(
@@ -524,7 +519,7 @@ def _estimated_noise(
     lm = landmarks.xyz[[row[lid] for lid in observations.landmark_id.tolist()], :2]
     dx, dy = lm[:, 0] - pose[:, 0], lm[:, 1] - pose[:, 1]
     range_res = observations.range - np.hypot(dx, dy)
-    bearing_res = _wrap(observations.bearing - (np.arctan2(dy, dx) - pose[:, 2]))
+    bearing_res = wrap_angle(observations.bearing - (np.arctan2(dy, dx) - pose[:, 2]))
     sigma_range_overall = _robust_sigma(range_res)
     sigma_range, sigma_range_per_m, bins = range_noise_terms(observations.range, range_res)
     range_sigmas = np.hypot(sigma_range, sigma_range_per_m * observations.range)
@@ -533,7 +528,7 @@ def _estimated_noise(
     true_inc = np.zeros_like(odometry)
     true_inc[1:] = _relative(truth[:-1], truth[1:])
     step_res = odometry[1:] - true_inc[1:]
-    step_res[:, 2] = _wrap(step_res[:, 2])
+    step_res[:, 2] = wrap_angle(step_res[:, 2])
     step_xy = _robust_sigma(step_res[:, :2].ravel())
     step_theta = _robust_sigma(step_res[:, 2])
 
@@ -552,7 +547,7 @@ def _estimated_noise(
         odo_win = _relative(dead[ends - window], dead[ends])
         true_win = _relative(truth[ends - window], truth[ends])
         win_res = odo_win - true_win
-        win_res[:, 2] = _wrap(win_res[:, 2])
+        win_res[:, 2] = wrap_angle(win_res[:, 2])
         win_xy = _robust_sigma(win_res[:, :2].ravel()) / math.sqrt(window)
         win_theta = _robust_sigma(win_res[:, 2]) / math.sqrt(window)
     else:

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from server.protocol.angles import wrap_scalar
 from server.protocol.messages import (
     BeaconObservations,
     LandmarkObservations,
@@ -94,7 +95,7 @@ def compose(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float
     return (
         a[0] + c * b[0] - s * b[1],
         a[1] + s * b[0] + c * b[1],
-        wrap(a[2] + b[2]),
+        wrap_scalar(a[2] + b[2]),
     )
 
 
@@ -102,16 +103,11 @@ def between(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float
     """SE(2) ``a⁻¹ ⊕ b``: pose ``b`` in the frame of pose ``a`` (the increment from a to b)."""
     c, s = math.cos(a[2]), math.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
-    return (c * dx + s * dy, -s * dx + c * dy, wrap(b[2] - a[2]))
+    return (c * dx + s * dy, -s * dx + c * dy, wrap_scalar(b[2] - a[2]))
 
 
 def inverse(a: Sequence[float]) -> tuple[float, float, float]:
     return between(a, (0.0, 0.0, 0.0))
-
-
-def wrap(angle: float) -> float:
-    """``angle`` in [-π, π)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def interpolate(
@@ -123,7 +119,7 @@ def interpolate(
     return (
         a[0] + f * (b[0] - a[0]),
         a[1] + f * (b[1] - a[1]),
-        wrap(a[2] + f * wrap(b[2] - a[2])),
+        wrap_scalar(a[2] + f * wrap_scalar(b[2] - a[2])),
     )
 
 
