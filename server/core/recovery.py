@@ -272,18 +272,9 @@ def reading_candidates(
                 landmarks_xy[order], z[order], starts, counts, sensor, n_candidates, rng
             )
     k = z.shape[0]
-    m = n_candidates
-    anchor = rng.integers(0, k, size=m)
-    r_z = z[anchor, 0]
-    r = np.maximum(r_z + sensor.range_sigmas(r_z) * rng.standard_normal(m), 0.0)
-    b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
-    phi = uniform_headings(m, rng)  # world bearing from robot to landmark
-    poses = np.empty((m, 3))
-    poses[:, 0] = landmarks_xy[anchor, 0] - r * np.cos(phi)
-    poses[:, 1] = landmarks_xy[anchor, 1] - r * np.sin(phi)
-    poses[:, 2] = np.mod(phi - b + np.pi, 2.0 * np.pi) - np.pi
+    poses = _poses_from_anchors(landmarks_xy, z, rng.integers(0, k, size=n_candidates), sensor, rng)
     if k == 1:
-        return poses, np.zeros(m)
+        return poses, np.zeros(n_candidates)
     llm = log_likelihood_matrix(poses, landmarks_xy, z, sensor)
     log_proposal = llm - np.log(np.maximum(z[:, 0], 1e-3))
     mx = log_proposal.max(axis=1)
@@ -303,14 +294,7 @@ def _ambiguous_candidates(
     """:func:`reading_candidates` for rows sorted by reading (see :func:`group_rows`)."""
     g = rng.integers(0, starts.shape[0], size=m)
     anchor = starts[g] + rng.integers(0, counts[g])
-    r_z = z[anchor, 0]
-    r = np.maximum(r_z + sensor.range_sigmas(r_z) * rng.standard_normal(m), 0.0)
-    b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
-    phi = uniform_headings(m, rng)  # world bearing from robot to landmark
-    poses = np.empty((m, 3))
-    poses[:, 0] = landmarks_xy[anchor, 0] - r * np.cos(phi)
-    poses[:, 1] = landmarks_xy[anchor, 1] - r * np.sin(phi)
-    poses[:, 2] = np.mod(phi - b + np.pi, 2.0 * np.pi) - np.pi
+    poses = _poses_from_anchors(landmarks_xy, z, anchor, sensor, rng)
     if starts.shape[0] == 1:
         return poses, np.zeros(m)
     llm = log_likelihood_matrix(poses, landmarks_xy, z, sensor)
@@ -319,6 +303,29 @@ def _ambiguous_candidates(
     mx = log_proposal.max(axis=1)
     log_proposal_sum = mx + np.log(np.exp(log_proposal - mx[:, None]).sum(axis=1))
     return poses, group_log_mean_exp(llm, starts, counts).sum(axis=1) - log_proposal_sum
+
+
+def _poses_from_anchors(
+    landmarks_xy: FloatArray,
+    z: FloatArray,
+    anchor: IntArray,
+    sensor: RangeBearingSensor,
+    rng: np.random.Generator,
+) -> FloatArray:
+    """Poses (M, 3), one from each anchor row (M,) of the readings: its range and bearing
+    perturbed by the sensor noise (the range sigma at its measured range) and a uniform
+    world bearing phi from the robot to the row's landmark give the position
+    ``l - r (cos phi, sin phi)`` and the heading ``phi - b``."""
+    m = anchor.shape[0]
+    r_z = z[anchor, 0]
+    r = np.maximum(r_z + sensor.range_sigmas(r_z) * rng.standard_normal(m), 0.0)
+    b = z[anchor, 1] + sensor.sigma_bearing * rng.standard_normal(m)
+    phi = uniform_headings(m, rng)  # world bearing from robot to landmark
+    poses = np.empty((m, 3))
+    poses[:, 0] = landmarks_xy[anchor, 0] - r * np.cos(phi)
+    poses[:, 1] = landmarks_xy[anchor, 1] - r * np.sin(phi)
+    poses[:, 2] = wrap_angle(phi - b)
+    return poses
 
 
 def sample_poses_from_readings(
