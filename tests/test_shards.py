@@ -21,7 +21,7 @@ from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, ProtocolError, decode, encode, f64, f64_array
 from server.protocol.rendezvous import owner
 from server.protocol.scenario import Scenario
-from server.service.fleet import report_snapshot
+from server.service.fleet import remote_pose
 from server.service.service import LocalizationService, ServiceConfig
 from tests.reliability.support import Robot
 from tests.support import make_store, wait_for
@@ -146,10 +146,10 @@ def test_a_snapshots_modes_cross_the_bus_and_come_back() -> None:
         Mode(mean=np.array([1.0, 2.0, 0.5]), cov=cov, weight=0.6),
         Mode(mean=np.array([7.0, 2.0, -0.5]), cov=2 * cov, weight=0.4),
     )
-    snap = report_snapshot(report())
+    snap = remote_pose(report())
     assert snap.modes == ()  # a report without modes
     snap = replace(snap, health="ambiguous", modes=modes)
-    back = report_snapshot(decode(PoseReport, encode(pose_report(snap, shard="a", epoch=3))))
+    back = remote_pose(decode(PoseReport, encode(pose_report(snap, shard="a", epoch=3))))
     assert back.health == "ambiguous" and [m.weight for m in back.modes] == [0.6, 0.4]
     for got, want in zip(back.modes, modes, strict=True):
         np.testing.assert_array_equal(got.mean, want.mean)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from server.core.ekf_slam import LandmarkEstimates
+from server.service.fleet import RemotePose
 from server.service.session import Snapshot
 from web.geometry import FloatArray
 
@@ -112,6 +113,28 @@ class History:
             track.snapshots.append((now, kept))
             track.path.append((snap.t, float(snap.mean[0]), float(snap.mean[1])))
             self.snapshots_received += 1
+
+    def add_remote(self, pose: RemotePose) -> None:
+        """Another instance's estimate of a robot: kept as a snapshot with no particles
+        (its report carries none) and no mapping session, so the scenes draw its pose,
+        modes and path."""
+        self.add_snapshot(
+            Snapshot(
+                robot_id=pose.robot_id,
+                seq=pose.seq,
+                t=pose.t,
+                server_time=pose.server_time,
+                mean=pose.mean,
+                cov=pose.cov,
+                position_std=pose.position_std,
+                heading_std=pose.heading_std,
+                health=pose.health,
+                n_particles=pose.n_particles,
+                map_id=pose.map_id,
+                particles=np.empty((0, 3)),
+                modes=pose.modes,
+            )
+        )
 
     def add_truth(self, robot_id: str, t: float, x: float, y: float, theta: float) -> None:
         with self._lock:

@@ -23,15 +23,17 @@ from server.api.deps import Service
 from server.api.fleet import Fleet, Op, execute, run_command
 from server.api.http import StrictJSONRoute
 from server.protocol.messages import PoseReport
-from server.service.fleet import FleetDirectory, Reply, report_snapshot
+from server.service.fleet import FleetDirectory, RemotePose, Reply, remote_pose
 from server.service.mapping import MappingStatus
 from server.service.service import LocalizationService, RobotStatus, UnknownRobot
 from server.service.session import Snapshot
 
 
-def pose_public(snap: Snapshot, shard: str | None = None, epoch: int | None = None) -> s.PosePublic:
-    """The REST pose of a snapshot: its best mode's mean, the covariance covering the
-    belief, and every mode."""
+def pose_public(
+    snap: Snapshot | RemotePose, shard: str | None = None, epoch: int | None = None
+) -> s.PosePublic:
+    """The REST pose of a snapshot (or of another instance's estimate): its best mode's
+    mean, the covariance covering the belief, and every mode."""
     return s.PosePublic(
         robot_id=snap.robot_id,
         t=snap.t,
@@ -62,7 +64,8 @@ def pose_public(snap: Snapshot, shard: str | None = None, epoch: int | None = No
 
 def report_pose(rep: PoseReport) -> s.PosePublic:
     """The REST pose of a bus pose report (another instance's estimate)."""
-    return pose_public(report_snapshot(rep), rep.shard or None, rep.epoch)
+    pose = remote_pose(rep)
+    return pose_public(pose, pose.shard or None, pose.epoch)
 
 
 # ---------------------------------------------------------------------- robots

@@ -55,7 +55,7 @@ from server.protocol.messages import (
     f64,
 )
 from server.protocol.topics import INPUT_TOPICS
-from server.service.fleet import report_snapshot
+from server.service.fleet import remote_pose
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
 
@@ -237,8 +237,8 @@ class BusBridge:
         clusters of their own; their spread is inside that covariance, so an ambiguous
         robot resumes wide rather than sure of its best hypothesis."""
         if report is not None and report.health != "lost":
-            snap = report_snapshot(report)
-            self.service.adopt(robot_id, snap.mean.tolist(), snap.cov.tolist(), map_id=snap.map_id)
+            pose = remote_pose(report)
+            self.service.adopt(robot_id, pose.mean.tolist(), pose.cov.tolist(), map_id=pose.map_id)
         with self._lock:
             alive = robot_id in self._alive
         if alive:

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from server.core.modes import Mode
+from server.core.types import FloatArray
 from server.protocol.messages import PoseReport, f64_array
-from server.service.session import Snapshot
 
 COMMAND_OPS = (
     "relocalize",
@@ -42,41 +42,62 @@ class Owner:
     """The owner's instance name (None alone: no shards)."""
 
 
-def report_snapshot(report: PoseReport) -> Snapshot:
-    """The snapshot of another instance's (decoded, validated) pose report: the one
-    report→pose conversion of the REST reads and the viewer.
+@dataclass(frozen=True)
+class RemotePose:
+    """The newest estimate of a robot another instance localizes, as its pose report
+    carried it: what this instance knows of that robot (no particles, no mapping session).
+
+    ``mean``: (3,) x, y, θ (m, rad, world frame) of the best mode; ``cov``: (3, 3) the
+    covariance covering every mode; ``modes``: the belief's hypotheses (none for a report
+    without them); ``shard`` and ``epoch``: the instance that made it, at which ownership
+    epoch. ``t`` is the robot time, ``server_time`` the owner's wall clock (Unix s).
+    """
+
+    robot_id: str
+    seq: int
+    t: float
+    server_time: float
+    mean: FloatArray
+    cov: FloatArray
+    position_std: float
+    heading_std: float
+    health: str
+    n_particles: int
+    map_id: str
+    modes: tuple[Mode, ...]
+    shard: str
+    epoch: int
+
+
+def remote_pose(report: PoseReport) -> RemotePose:
+    """The estimate in another instance's (decoded, validated) pose report: the one
+    report→pose conversion of the REST reads, the bridge's hand-over and the viewer.
 
     Args:
         report: The report, as :func:`server.protocol.messages.decode` returned it.
-
-    Returns:
-        Its mean (x, y, θ; m, rad, world frame) and 3×3 covariance, its modes (none for a
-        report without them), and one particle at the mean (a report carries no
-        particles).
     """
-    mean = f64_array("mean", report.mean)
-    modes = tuple(
-        Mode(
-            mean=f64_array(f"modes[{k}].mean", m.mean),
-            cov=f64_array(f"modes[{k}].cov", m.cov).reshape(3, 3),
-            weight=float(m.weight),
-        )
-        for k, m in enumerate(report.modes)
-    )
-    return Snapshot(
+    return RemotePose(
         robot_id=report.robot_id,
         seq=report.seq,
         t=report.t,
         server_time=report.server_time,
-        mean=mean,
+        mean=f64_array("mean", report.mean),
         cov=f64_array("cov", report.cov).reshape(3, 3),
         position_std=report.position_std,
         heading_std=report.heading_std,
         health=report.health,
         n_particles=report.n_particles,
         map_id=report.map_id,
-        particles=mean.reshape(1, 3),
-        modes=modes,
+        modes=tuple(
+            Mode(
+                mean=f64_array(f"modes[{k}].mean", m.mean),
+                cov=f64_array(f"modes[{k}].cov", m.cov).reshape(3, 3),
+                weight=float(m.weight),
+            )
+            for k, m in enumerate(report.modes)
+        ),
+        shard=report.shard,
+        epoch=report.epoch,
     )
 
 

@@ -21,7 +21,7 @@ from server.protocol.messages import (
     Truth,
     decode,
 )
-from server.service.fleet import FleetDirectory, LocalFleet, report_snapshot
+from server.service.fleet import FleetDirectory, LocalFleet, remote_pose
 from server.service.service import LocalizationService
 from server.service.session import Snapshot
 from server.store.base import BeaconKind
@@ -274,7 +274,7 @@ class Viewer:
             if self._remote_seen.get(rid) is not rep:
                 self._remote_seen[rid] = rep
                 self.robot_scene.remote[rid] = rep.shard
-                self.history.add_snapshot(report_snapshot(rep))
+                self.history.add_remote(remote_pose(rep))
         for rid in [r for r in self._remote_seen if r not in listed]:
             del self._remote_seen[rid]
             if self.fleet.owner(rid).local:  # handed to this instance: its service draws it
