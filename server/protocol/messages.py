@@ -383,6 +383,74 @@ def visual_fields(points: Any, descriptors: Any) -> dict[str, bytes]:
     return {"points": pts.tobytes(), "descriptors": desc.tobytes()}
 
 
+@dataclass(frozen=True, eq=False)
+class BeaconFrame:
+    """A validated :class:`BeaconObservations` with its RSSI decoded once.
+
+    ``ids``: the K detected beacons' ids; ``rssi``: (K,) float64 dBm, NaN where a beacon
+    reports no signal strength (a read-only view of the message's bytes).
+    """
+
+    message: BeaconObservations
+    rssi: NDArray[np.float64]
+
+    @property
+    def ids(self) -> list[str]:
+        return self.message.ids
+
+    @property
+    def robot_id(self) -> str:
+        return self.message.robot_id
+
+    @property
+    def seq(self) -> int:
+        return self.message.seq
+
+    @property
+    def t(self) -> float:
+        return self.message.t
+
+    def __len__(self) -> int:
+        return len(self.message.ids)
+
+
+def decode_beacons(payload: bytes) -> BeaconFrame:
+    """Decode and validate a :class:`BeaconObservations` payload into its
+    :class:`BeaconFrame` (the RSSI parsed once); raise :class:`ProtocolError`."""
+    msg = _decode_struct(BeaconObservations, payload)
+    _validate_header(msg)
+    return beacon_frame(msg)
+
+
+def beacon_frame(msg: BeaconObservations) -> BeaconFrame:
+    """The RSSI of ``msg``, validated (one value per id, the count, no infinity, the dBm
+    bounds of :mod:`server.protocol.bounds`, id lengths); :class:`ProtocolError` saying
+    which is wrong."""
+    rssi = _array("rssi", msg.rssi, "<f8", "float64")
+    if len(rssi) != len(msg.ids):
+        raise ProtocolError(
+            f"field 'rssi' has {len(rssi)} values for {len(msg.ids)} ids", "length_mismatch"
+        )
+    if len(msg.ids) > MAX_READINGS:
+        raise ProtocolError(
+            f"{len(msg.ids)} detections exceed the limit of {MAX_READINGS}",
+            "too_many_readings",
+        )
+    if len(rssi) and not np.isnan(rssi).all():  # (IR detections carry NaN only)
+        if np.isinf(rssi).any():
+            raise ProtocolError(
+                "field 'rssi' contains infinity (use NaN for 'not measured')", "non_finite"
+            )
+        lo, hi = bounds.RSSI_DBM
+        measured = rssi[~np.isnan(rssi)]
+        if measured.min() < lo or measured.max() > hi:
+            raise ProtocolError(f"field 'rssi': a value outside {lo:g}..{hi:g} dBm")
+    if msg.ids and max(map(len, msg.ids)) > 64:
+        k, bid = next((k, b) for k, b in enumerate(msg.ids) if len(b) > 64)
+        raise ProtocolError(f"field 'ids[{k}]': {len(bid)} characters exceed 64")
+    return BeaconFrame(message=msg, rssi=rssi)
+
+
 def f64_array(name: str, raw: bytes) -> FloatArray:
     """A writable float64 copy of the "<f8" bytes of field ``name``."""
     return _array(name, raw, "<f8", "float64").astype(np.float64)
@@ -450,28 +518,7 @@ def _validate(msg: Message) -> None:
     elif isinstance(msg, LandmarkObservations):
         landmark_frame(msg)
     elif isinstance(msg, BeaconObservations):
-        rssi = _array("rssi", msg.rssi, "<f8", "float64")
-        if len(rssi) != len(msg.ids):
-            raise ProtocolError(
-                f"field 'rssi' has {len(rssi)} values for {len(msg.ids)} ids", "length_mismatch"
-            )
-        if len(msg.ids) > MAX_READINGS:
-            raise ProtocolError(
-                f"{len(msg.ids)} detections exceed the limit of {MAX_READINGS}",
-                "too_many_readings",
-            )
-        if len(rssi) and not np.isnan(rssi).all():  # (IR detections carry NaN only)
-            if np.isinf(rssi).any():
-                raise ProtocolError(
-                    "field 'rssi' contains infinity (use NaN for 'not measured')", "non_finite"
-                )
-            lo, hi = bounds.RSSI_DBM
-            measured = rssi[~np.isnan(rssi)]
-            if measured.min() < lo or measured.max() > hi:
-                raise ProtocolError(f"field 'rssi': a value outside {lo:g}..{hi:g} dBm")
-        if msg.ids and max(map(len, msg.ids)) > 64:
-            k, bid = next((k, b) for k, b in enumerate(msg.ids) if len(b) > 64)
-            raise ProtocolError(f"field 'ids[{k}]': {len(bid)} characters exceed 64")
+        beacon_frame(msg)
     elif isinstance(msg, VisualFeatures):
         if len(msg.points) % 12:
             raise ProtocolError(

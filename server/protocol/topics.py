@@ -24,6 +24,7 @@ from __future__ import annotations
 from typing import Final
 
 from .messages import (
+    BeaconFrame,
     BeaconObservations,
     LandmarkFrame,
     LandmarkObservations,
@@ -33,6 +34,7 @@ from .messages import (
     RobotCommand,
     Truth,
     VisualFeatures,
+    decode_beacons,
     decode_landmarks,
     decode_message,
 )
@@ -40,8 +42,8 @@ from .messages import (
 InboundMessage = Odometry | LandmarkObservations | BeaconObservations | VisualFeatures
 """A message the server takes from a robot."""
 
-Inbound = Odometry | LandmarkFrame | BeaconObservations | VisualFeatures
-"""An inbound message as the service handles it (landmark arrays decoded once)."""
+Inbound = Odometry | LandmarkFrame | BeaconFrame | VisualFeatures
+"""An inbound message as the service handles it (landmark arrays and RSSI decoded once)."""
 
 INBOUND: Final[dict[str, type[InboundMessage]]] = {
     "odom": Odometry,
@@ -68,21 +70,26 @@ _TOPIC_OF: Final[dict[type, str]] = {
     **{t: name for name, t in INBOUND.items()},
     **{t: name for name, t in OUTBOUND.items()},
     LandmarkFrame: "landmarks",
+    BeaconFrame: "beacons",
 }
 
 
-def topic_of(msg: Message | LandmarkFrame) -> str:
-    """The topic that carries ``msg`` (``LandmarkFrame`` → ``"landmarks"``)."""
+def topic_of(msg: Message | LandmarkFrame | BeaconFrame) -> str:
+    """The topic that carries ``msg`` (``LandmarkFrame`` → ``"landmarks"``, ``BeaconFrame``
+    → ``"beacons"``)."""
     return _TOPIC_OF[type(msg)]
 
 
 def decode_inbound(topic: str, payload: bytes) -> Inbound:
     """Decode and validate the payload of an inbound ``topic``; landmarks come back as a
-    :class:`LandmarkFrame`. ``KeyError`` for a topic not in :data:`INBOUND`;
+    :class:`LandmarkFrame` and beacons as a :class:`BeaconFrame` (arrays parsed once).
+    ``KeyError`` for a topic not in :data:`INBOUND`;
     :class:`~server.protocol.messages.ProtocolError` for a bad payload."""
     message_type = INBOUND[topic]
     if message_type is LandmarkObservations:
         return decode_landmarks(payload)
+    if message_type is BeaconObservations:
+        return decode_beacons(payload)
     msg = decode_message(message_type, payload)
-    assert isinstance(msg, Odometry | BeaconObservations | VisualFeatures)
+    assert isinstance(msg, Odometry | VisualFeatures)
     return msg

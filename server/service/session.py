@@ -52,11 +52,10 @@ from server.core.modes import MAX_MODES, Mode
 from server.core.types import FloatArray
 from server.core.visual import mapping_readings, visual_sensor
 from server.protocol.messages import (
-    BeaconObservations,
+    BeaconFrame,
     LandmarkFrame,
     Odometry,
     VisualFeatures,
-    f64_array,
     visual_arrays,
 )
 from server.protocol.topics import topic_of
@@ -170,18 +169,18 @@ class _Frame:
     t: float
     first_seen: float
     landmarks: LandmarkFrame | None = None
-    beacons: BeaconObservations | None = None
+    beacons: BeaconFrame | None = None
     features: VisualFeatures | None = None
 
     @property
     def has_readings(self) -> bool:
         return self.landmarks is not None or self.features is not None
 
-    def put(self, msg: LandmarkFrame | BeaconObservations | VisualFeatures) -> None:
+    def put(self, msg: LandmarkFrame | BeaconFrame | VisualFeatures) -> None:
         """File ``msg`` as this frame's part of its kind (a later one replaces it)."""
         if isinstance(msg, LandmarkFrame):
             self.landmarks = msg
-        elif isinstance(msg, BeaconObservations):
+        elif isinstance(msg, BeaconFrame):
             self.beacons = msg
         else:
             self.features = msg
@@ -309,12 +308,12 @@ class RobotSession:
         cfg = self.localizer.config
         self.localizer.config = replace(cfg, sensor=visual_sensor(cfg.sensor))
 
-    def on_beacons(self, msg: BeaconObservations, now: float) -> None:
+    def on_beacons(self, msg: BeaconFrame, now: float) -> None:
         self._sends_beacons = True
         self._on_observation(msg, now)
 
     def _on_observation(
-        self, msg: LandmarkFrame | BeaconObservations | VisualFeatures, now: float
+        self, msg: LandmarkFrame | BeaconFrame | VisualFeatures, now: float
     ) -> None:
         self.counters.received += 1
         self.last_seen = now
@@ -374,8 +373,7 @@ class RobotSession:
         if frame.beacons is not None:
             detected = beacons.detected.copy()
             rssi = beacons.rssi.copy()
-            values = f64_array("rssi", frame.beacons.rssi)
-            for bid, value in zip(frame.beacons.ids, values, strict=True):
+            for bid, value in zip(frame.beacons.ids, frame.beacons.rssi, strict=True):
                 k = self.map.beacons.index(bid)
                 if k < 0:
                     self.counters.unknown_beacon_detections += 1
