@@ -146,6 +146,8 @@ def run(args: argparse.Namespace) -> int:
                     endpoint,
                     "--rate",
                     str(args.rate),
+                    "--routes",
+                    "demo",
                 ],
                 env=env,
             )

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from clients.sim.config import BEACON_KINDS, SimConfig
+from clients.sim.config import BEACON_KINDS, DEMO_ROUTES, SimConfig
 from clients.sim.live import LiveRobot, LiveStep
 from clients.transport import (
     Publisher,
@@ -72,6 +72,14 @@ log = logging.getLogger(__name__)
 SPREAD_STEPS = 37
 SPREAD_CYCLE = 370
 """Robot i starts (i * SPREAD_STEPS) % SPREAD_CYCLE steps into the loop (bounded start-up)."""
+ROUTES: dict[str, tuple[tuple[tuple[float, float], ...], ...] | None] = {
+    "paper": None,
+    "demo": DEMO_ROUTES,
+}
+"""``robots --routes``: ``paper``, every robot drives the world's loop, robot i
+(i * SPREAD_STEPS) % SPREAD_CYCLE steps in; ``demo``, robot i drives route i % 3 of
+:data:`~clients.sim.config.DEMO_ROUTES` from that route's start (robots sharing a route
+spread along it the same way)."""
 PHASE_GROUPS = 10
 """Slots per tick over which the robots' messages are spread."""
 """Robot i (0-based) starts i * 37 steps (3.7 s) into the loop, so robots are spread out."""
@@ -212,6 +220,7 @@ def run_robots(
     duration: float | None = None,
     stop: threading.Event | None = None,
     camera: RobotCamera | None = None,
+    routes: Sequence[Sequence[tuple[float, float]]] | None = None,
 ) -> RunStats:
     """Run simulated robots on the bus until stopped; return what happened.
 
@@ -222,7 +231,11 @@ def run_robots(
     over the tick in PHASE_GROUPS slots (see the module docstring).
     Stops when ``stop`` is set, after ``duration`` wall seconds, or on SIGINT/SIGTERM (when
     called from the main thread); then undeclares the tokens and closes the session.
-    ``camera``: give every robot an RGB-D camera (see the module docstring).
+    ``camera``: give every robot an RGB-D camera (see the module docstring). ``routes``:
+    robot i drives ``routes[i % len(routes)]`` (waypoints, m, world frame) from its start,
+    robots sharing a route ``(i // len(routes)) * SPREAD_STEPS`` steps apart (None: every
+    robot the world's loop, as above); not with a camera, whose scene is laid out clear of
+    the world's loop only.
     Raises ValueError for invalid arguments (nothing is opened then).
     """
     ids = [check_id(r) for r in robot_ids]
@@ -236,13 +249,21 @@ def run_robots(
         raise ValueError(f"duration must be >= 0 s, got {duration!r}")
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
+    if routes is not None and camera is not None:
+        raise ValueError("robots with a camera drive the world's loop (its scene is clear of it)")
+    if routes is not None and not routes:
+        raise ValueError("routes must not be empty")
     keys = Keys(prefix)
     config = world_config(n_landmarks=n_landmarks, n_beacons=n_beacons, beacon_kind=beacon_kind)
     cameras = _cameras(camera, config, seed, len(ids)) if camera is not None else None
     robots: dict[str, LiveRobot] = {}
     for i, rid in enumerate(ids):
-        robot = LiveRobot(config, seed + i)
-        for _ in range((i * SPREAD_STEPS) % SPREAD_CYCLE):
+        if routes is None:
+            robot, ahead = LiveRobot(config, seed + i), i
+        else:
+            route = routes[i % len(routes)]
+            robot, ahead = LiveRobot(config, seed + i, route=route), i // len(routes)
+        for _ in range((ahead * SPREAD_STEPS) % SPREAD_CYCLE):
             robot.step()
         if cameras is not None:  # attached after the fast-forward: no frames rendered for it
             robot.camera = cameras[i]
@@ -487,6 +508,13 @@ def add_robots_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``beaconloc robots``: N simulated robots <id-prefix>1..<id-prefix>N."""
     parser.add_argument("--count", type=int, required=True, metavar="N", help="number of robots")
     parser.add_argument("--id-prefix", default="r", help="robot ids are <id-prefix>1..N")
+    parser.add_argument(
+        "--routes",
+        choices=tuple(ROUTES),
+        default="paper",
+        help="paper: all drive the world's loop, one behind the other; demo: three routes "
+        "across the room, each from its own start",
+    )
     _add_common_arguments(parser)
 
 
@@ -522,6 +550,7 @@ def _run(ids: list[str], args: argparse.Namespace) -> int:
             beacon_kind=args.beacon_kind,
             duration=args.duration,
             camera=camera,
+            routes=ROUTES[getattr(args, "routes", "paper")],
         )
     except (ValueError, zenoh.ZError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -145,3 +145,40 @@ def test_readings_within_range_and_field_of_view(kind: str) -> None:
             assert (s.rssi >= config.radio_threshold_dbm).all()
         n_detections += len(s.beacon_ids)
     assert n_readings > 1000 and n_detections > 20
+
+
+def test_the_demo_routes_stay_in_the_room_start_apart_and_one_passes_under_beacons() -> None:
+    """Three laps of each demo route, as the controller drives it (corners overshoot):
+    every pose at least 1 m inside the walls; the starts at least 4 m apart; the first
+    route under every beacon, and the world the same whatever the route."""
+    from clients.sim.config import DEMO_ROUTES
+
+    config = SimConfig()
+    xmin, ymin, xmax, ymax = config.room
+    beacons = beacon_layout(config)
+    starts = []
+    under: list[set[str]] = []
+    for route in DEMO_ROUTES:
+        robot = LiveRobot(config, 0, route=route)
+        np.testing.assert_array_equal(robot.beacons.xy, beacons.xy)
+        np.testing.assert_array_equal(robot.landmarks.xyz, landmark_layout(config).xyz)
+        steps = run(robot, 3 * 1100)  # a lap is at most 44 m at 0.04 m per step
+        poses = np.array([s.true_pose for s in steps])
+        assert poses[:, 0].min() >= xmin + 1.0 and poses[:, 0].max() <= xmax - 1.0, route
+        assert poses[:, 1].min() >= ymin + 1.0 and poses[:, 1].max() <= ymax - 1.0, route
+        # every waypoint is reached (the route is driven, not cut short)
+        for wx, wy in route:
+            assert np.hypot(poses[:, 0] - wx, poses[:, 1] - wy).min() < 0.35, (route, wx, wy)
+        starts.append(poses[0, :2])
+        d = np.hypot(poses[:, None, 0] - beacons.xy[:, 0], poses[:, None, 1] - beacons.xy[:, 1])
+        under.append(
+            {
+                bid
+                for bid, hit in zip(beacons.ids, (d <= beacons.radius).any(axis=0), strict=True)
+                if hit
+            }
+        )
+    assert (
+        min(float(np.hypot(*(a - b))) for i, a in enumerate(starts) for b in starts[i + 1 :]) >= 4.0
+    )
+    assert under[0] == set(beacons.ids)

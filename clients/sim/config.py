@@ -17,6 +17,17 @@ PAPER_WAYPOINTS: tuple[tuple[float, float], ...] = (
 )
 """The closed loop the robot drives, repeated; it starts at the first facing the second."""
 
+DEMO_ROUTES: tuple[tuple[tuple[float, float], ...], ...] = (
+    PAPER_WAYPOINTS,
+    ((12.0, 10.5), (5.0, 10.5), (5.0, 4.0), (11.0, 4.0)),
+    ((12.5, 3.5), (3.5, 8.5), (3.5, 3.5), (12.5, 8.5)),
+)
+"""Three routes across the paper room for robots that should not follow one another (the
+demo's): the paper loop, under all six beacons; a loop through the upper half and the
+middle, from the top right heading west; a figure eight over the room's centre, from the
+bottom right. Each starts at its first waypoint facing its second; every one stays at
+least 1 m from the walls (``tests/test_live_robot.py`` drives them)."""
+
 BEACON_KINDS = ("ir", "radio")
 
 LAYOUT_FIELDS = (

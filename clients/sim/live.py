@@ -26,7 +26,8 @@ features (``LiveStep.features``; None on the other steps and without a camera).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -77,15 +78,27 @@ class LiveRobot:
     """A simulated robot in the world of ``config``, noise seeded by ``seed`` (>= 0).
 
     ``config.n_steps`` is ignored (the robot runs forever); ``config.kidnap_steps`` are
-    honoured. ``camera``: an optional :class:`~clients.camera.live.LiveCamera` (its steps
+    honoured. ``route``: the closed loop of waypoints (x, y; m, world frame) the robot
+    drives, from the first facing the second (default ``config.waypoints``); the world
+    (landmarks, beacons, laid along ``config.waypoints``) is ``config``'s either way.
+    ``camera``: an optional :class:`~clients.camera.live.LiveCamera` (its steps
     then carry features). Not thread-safe: call :meth:`step` and :meth:`kidnap` from one
     thread (or under one lock).
     """
 
-    def __init__(self, config: SimConfig, seed: int, camera: LiveCamera | None = None) -> None:
+    def __init__(
+        self,
+        config: SimConfig,
+        seed: int,
+        camera: LiveCamera | None = None,
+        *,
+        route: Sequence[tuple[float, float]] | None = None,
+    ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self._config = config
+        self._drive = config if route is None else replace(config, waypoints=tuple(route))
+        """``config`` with the robot's route as its waypoints: what the controller drives."""
         self._seed = seed
         # The same four streams, in the same order, as simulate().
         self._kidnap_rng, self._odometry_rng, self._sensor_rng, self._beacon_rng = (
@@ -98,7 +111,7 @@ class LiveRobot:
             [config.sigma_xy, config.sigma_xy, math.radians(config.sigma_theta_deg)]
         )
         self._kidnap_steps = frozenset(config.kidnap_steps)
-        self._pose: Pose = start_pose(config)
+        self._pose: Pose = start_pose(self._drive)
         self._target = 1
         self._k = -1
         self._pending: Pose | str | None = None
@@ -162,7 +175,7 @@ class LiveRobot:
 
     def step(self) -> LiveStep:
         """Advance one step of ``dt`` and return what the robot senses there."""
-        config = self._config
+        config, drive = self._config, self._drive
         k = self._k + 1
         # Drawn at every step, including 0 (whose noise simulate() draws and discards).
         noise = self._odometry_rng.standard_normal(3)
@@ -171,16 +184,16 @@ class LiveRobot:
             odometry = np.zeros(3)
         else:
             previous = self._pose
-            driven, self._target = advance(config, previous, self._target)
+            driven, self._target = advance(drive, previous, self._target)
             pose = driven
             if k in self._kidnap_steps:
-                pose = kidnap_pose(config, self._kidnap_rng, config.waypoints[self._target])
+                pose = kidnap_pose(drive, self._kidnap_rng, drive.waypoints[self._target])
             increment = relative_pose(np.array([previous]), np.array([driven]))[0]
             odometry = increment + noise * self._sigma
             odometry[2] = wrap_angle(odometry[2:3])[0]
         pending, self._pending = self._pending, None
         if pending == _RANDOM:
-            pose = kidnap_pose(config, self._kidnap_rng, config.waypoints[self._target])
+            pose = kidnap_pose(drive, self._kidnap_rng, drive.waypoints[self._target])
         elif isinstance(pending, tuple):
             pose = pending
         self._pose = pose
