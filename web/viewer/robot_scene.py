@@ -18,7 +18,7 @@ import numpy as np
 
 from server.core.modes import Mode
 from server.protocol.messages import PoseReport
-from server.service.fleet import FleetDirectory, report_snapshot
+from server.service.fleet import FleetDirectory, remote_pose
 from server.service.session import Snapshot
 from web import geometry as geo
 from web.history import History
@@ -105,7 +105,7 @@ class RobotScene(ScenePart):
             if self._remote_seen.get(rid) is not rep:
                 self._remote_seen[rid] = rep
                 self.remote[rid] = rep.shard
-                self.history.add_snapshot(report_snapshot(rep))
+                self.history.add_remote(remote_pose(rep))
         for rid in [r for r in self._remote_seen if r not in listed]:
             del self._remote_seen[rid]
             if self.fleet.owner(rid).local:  # handed to this instance: its service draws it
