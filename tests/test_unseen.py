@@ -115,7 +115,9 @@ def test_absurd_settings_are_refused(kwargs: dict[str, float]) -> None:
         UnseenConfig(**kwargs)  # type: ignore[arg-type]
 
 
-def test_the_published_strategies_do_not_use_negative_information() -> None:
+def test_no_preset_uses_negative_information_yet() -> None:
+    """A switch (see the README: it reads a camera blackout as evidence, so not yet on)."""
+    assert config_for_strategy("full", 1000).unseen is None
     assert config_for_strategy("paper", 1000).unseen is None
     assert config_for_strategy("none", 1000).unseen is None
 

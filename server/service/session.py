@@ -359,7 +359,7 @@ class RobotSession:
     def _apply(self, frame: _Frame, now: float) -> None:
         # a frame of this robot still waiting in the batch goes first
         self._port.settle(self.robot_id, frame_only=True)
-        readings = LandmarkReadings.empty()
+        readings = LandmarkReadings.no_frame()  # (beacons alone: no frame of the camera)
         z = np.zeros((0, 2))
         if frame.landmarks is not None:
             rows = self.map.landmarks.indices(frame.landmarks.ids)
