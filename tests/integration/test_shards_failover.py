@@ -8,6 +8,7 @@ import pytest
 
 from beaconloc.http_client import http
 from beaconloc.stack import LocalStack
+from clients.sim.config import SimConfig
 from server.bus.zenoh_bus import ZenohBus
 from tests.integration.fleet import FleetRecorder, Pose, TwoShards
 from tests.support import WAIT_S, wait_for
@@ -16,6 +17,12 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.mark.parametrize("subscriptions", ["wildcard", "per_robot"])
+def _near(robot_dt: float) -> float:
+    """How far (m) a hand-over's first pose may be from the pose it was handed: 1 m, plus
+    what the robot can have driven in ``robot_dt`` s of its own clock meanwhile."""
+    return 1.0 + SimConfig().speed * max(robot_dt, 0.0)
+
+
 def test_a_killed_shards_robots_have_poses_again_from_the_survivor(
     stack: LocalStack, subscriptions: str
 ) -> None:
@@ -64,10 +71,11 @@ def test_a_killed_shards_robots_have_poses_again_from_the_survivor(
             assert first is not None
             newest_before = max(p.epoch for p in rec.of(r) if p.shard == victim)
             assert first.epoch > newest_before
-            # Started from the published pose, not a global re-spread: near where it was
-            # (the robot drove on meanwhile, for the failover's time at the sim's rate).
+            # Started from the published pose, not a global re-spread: near where it was,
+            # give or take how far the robot drove meanwhile (robot time, at the sim's
+            # speed: the failover takes longer on a busy machine, which is not the point).
             gap = float(np.hypot(*(first.xy - last[r].xy)))
-            assert gap < 1.0, (r, gap, logs())
+            assert gap < _near(first.t - last[r].t), (r, gap, first.t - last[r].t, logs())
         # The survivor holds every robot now; the fleet keeps tracking.
         listed = http("GET", f"{fleet.api(survivor)}/robots")[1]["items"]
         assert sorted(x["robot_id"] for x in listed if x["shard"] == survivor) == sorted(
@@ -129,7 +137,7 @@ def test_a_joining_shard_takes_its_robots_from_their_published_poses(stack: Loca
             # (the joiner may gain the robot while start_server still waits for it).
             before = [p for p in rec.of(r) if p.shard == first and p.received < got.received]
             gap = float(np.hypot(*(got.xy - before[-1].xy)))
-            assert gap < 1.0, (r, gap, logs())
+            assert gap < _near(got.t - before[-1].t), (r, gap, got.t - before[-1].t, logs())
         wait_for(
             lambda: (
                 sorted(
