@@ -26,6 +26,9 @@ x-beaconloc: &beaconloc
   build:
     context: .
     target: runtime
+    args:
+      # The Dockerfile's base (deploy/images/build-local.sh builds one from Debian).
+      PYTHON_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim-bookworm}
   init: true
   restart: unless-stopped
 

@@ -735,3 +735,40 @@ def test_matches_needs_a_concrete_key_and_split_selector() -> None:
     assert kx.is_concrete("a/b") and not kx.is_concrete("a/*")
     assert kx.split_selector("a/*?x=1;y=2") == ("a/*", "x=1;y=2")
     assert kx.split_selector("a/b") == ("a/b", "")
+
+
+def test_router_runs_on_a_zenohd_config_file_as_the_stand_in_image_does(tmp_path) -> None:
+    """``beaconloc router --config FILE`` (deploy/images/zenoh/): the stack's router.json5 is
+    read as zenohd reads it; here on a loopback port instead of 0.0.0.0:7447."""
+    from pathlib import Path
+
+    from server.bus.router import config_file
+
+    stack_file = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "router.json5"
+    assert config_file(str(stack_file))[1] == ["tcp/0.0.0.0:7447"]
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    text = stack_file.read_text().replace("tcp/0.0.0.0:7447", endpoint)
+    path = tmp_path / "router.json5"
+    path.write_text(text)
+    config, endpoints = config_file(str(path))
+    assert endpoints == [endpoint]
+    stop, opened = threading.Event(), threading.Event()
+    thread = threading.Thread(
+        target=run_router,
+        args=(endpoints,),
+        kwargs={"stop": stop, "on_open": lambda _eps: opened.set(), "config": config},
+        daemon=True,
+    )
+    thread.start()
+    try:
+        assert opened.wait(10), "router did not open"
+        got: list[bytes] = []
+        with ZenohBus.open([endpoint]) as a, ZenohBus.open([endpoint]) as b:
+            b.subscribe("t/config", lambda s: got.append(bytes(s.payload)))
+            wait_for(lambda: a.publish("t/config", b"x") or got, WAIT_S, "a sample via the router")
+    finally:
+        stop.set()
+        thread.join(5)
+    (tmp_path / "peer.json5").write_text(text.replace('"router"', '"peer"'))
+    with pytest.raises(ValueError, match="not 'router'"):
+        config_file(str(tmp_path / "peer.json5"))

@@ -154,7 +154,11 @@ def test_images_are_pinned_and_zenoh_is_the_python_packages_release(services: di
     # the official image, at the major version of Debian's package that the tests run
     assert services["postgres"]["image"] == "postgres:15"
     for name in ("server", "setup", "robots"):
-        assert services[name]["build"] == {"context": ".", "target": "runtime"}
+        assert services[name]["build"] == {
+            "context": ".",
+            "target": "runtime",
+            "args": {"PYTHON_IMAGE": "python:3.11-slim-bookworm"},  # the Dockerfile's default
+        }
     assert services["tests"]["build"]["target"] == "test"
 
 
