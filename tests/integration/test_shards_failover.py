@@ -16,13 +16,13 @@ from tests.support import WAIT_S, wait_for
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("subscriptions", ["wildcard", "per_robot"])
 def _near(robot_dt: float) -> float:
     """How far (m) a hand-over's first pose may be from the pose it was handed: 1 m, plus
     what the robot can have driven in ``robot_dt`` s of its own clock meanwhile."""
     return 1.0 + SimConfig().speed * max(robot_dt, 0.0)
 
 
+@pytest.mark.parametrize("subscriptions", ["wildcard", "per_robot"])
 def test_a_killed_shards_robots_have_poses_again_from_the_survivor(
     stack: LocalStack, subscriptions: str
 ) -> None:
