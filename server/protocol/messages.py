@@ -271,8 +271,26 @@ def decode_message(message_type: type[Message], payload: bytes) -> Message:
     return msg
 
 
+class _Decoded:
+    """A validated message with its arrays decoded once: its header read through."""
+
+    message: LandmarkObservations | BeaconObservations
+
+    @property
+    def robot_id(self) -> str:
+        return self.message.robot_id
+
+    @property
+    def seq(self) -> int:
+        return self.message.seq
+
+    @property
+    def t(self) -> float:
+        return self.message.t
+
+
 @dataclass(frozen=True, eq=False)
-class LandmarkFrame:
+class LandmarkFrame(_Decoded):
     """A validated :class:`LandmarkObservations` with its arrays decoded once.
 
     ``ids``: (K,) int64 map landmark ids (-1: unknown); ``ranges``: (K,) float64 metres;
@@ -286,18 +304,6 @@ class LandmarkFrame:
     ranges: NDArray[np.float64]
     bearings: NDArray[np.float64]
     z: NDArray[np.float64]
-
-    @property
-    def robot_id(self) -> str:
-        return self.message.robot_id
-
-    @property
-    def seq(self) -> int:
-        return self.message.seq
-
-    @property
-    def t(self) -> float:
-        return self.message.t
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -384,7 +390,7 @@ def visual_fields(points: Any, descriptors: Any) -> dict[str, bytes]:
 
 
 @dataclass(frozen=True, eq=False)
-class BeaconFrame:
+class BeaconFrame(_Decoded):
     """A validated :class:`BeaconObservations` with its RSSI decoded once.
 
     ``ids``: the K detected beacons' ids; ``rssi``: (K,) float64 dBm, NaN where a beacon
@@ -397,18 +403,6 @@ class BeaconFrame:
     @property
     def ids(self) -> list[str]:
         return self.message.ids
-
-    @property
-    def robot_id(self) -> str:
-        return self.message.robot_id
-
-    @property
-    def seq(self) -> int:
-        return self.message.seq
-
-    @property
-    def t(self) -> float:
-        return self.message.t
 
     def __len__(self) -> int:
         return len(self.message.ids)
