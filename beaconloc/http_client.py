@@ -11,15 +11,24 @@ import urllib.request
 from typing import Any
 
 
-def http(method: str, url: str, body: Any = None, timeout: float = 5.0) -> tuple[int, Any]:
-    """One JSON request with the standard library; returns (status, decoded body)."""
+def http(
+    method: str, url: str, body: Any = None, timeout: float = 5.0, *, token: str | None = None
+) -> tuple[int, Any]:
+    """One JSON request with the standard library; returns (status, decoded body). With
+    ``token``, sent as ``Authorization: Bearer``. An error body that is not JSON (a proxy's
+    HTML page, a plain-text 502) is returned as text rather than raised on."""
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url, data=data, method=method)
     req.add_header("content-type", "application/json")
+    if token:
+        req.add_header("authorization", f"Bearer {token}")
     try:
         with urllib.request.urlopen(req, timeout=timeout) as resp:
             raw = resp.read()
             return resp.status, json.loads(raw) if raw else None
     except urllib.error.HTTPError as err:
         raw = err.read()
-        return err.code, json.loads(raw) if raw else None
+        try:
+            return err.code, json.loads(raw) if raw else None
+        except ValueError:
+            return err.code, raw.decode(errors="replace")

@@ -454,7 +454,7 @@ def test_the_render_thread_idles_without_a_browser(service: LocalizationService)
     v.start()
     try:
         v.on_snapshot(snapshot("r1", 1))
-        time.sleep(0.3)
+        wait_for(lambda: v.loop_passes >= 5)  # the thread has gone round, idle
         assert v.render_passes == 0  # nobody watching: no work
     finally:
         v.stop()

@@ -27,8 +27,6 @@ import socket
 import subprocess
 import threading
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +35,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from beaconloc.http_client import http as call
 from server.bus.zenoh_bus import ZenohBus
 from tests.integration.compose.support import Target, Tracker, wait_for
 from tests.integration.compose.test_compose_stack import first_frame_through
@@ -164,27 +163,6 @@ class Stack:
             return self.compose_cmd("logs", "--no-color", "--tail", "60", service, timeout=60.0)
         except RuntimeError as err:
             return str(err)
-
-
-def call(
-    method: str, url: str, body: Any = None, token: str | None = None, timeout: float = 5.0
-) -> tuple[int, Any]:
-    """One JSON request; with ``token``, as ``Authorization: Bearer``."""
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(url, data=data, method=method)
-    req.add_header("content-type", "application/json")
-    if token:
-        req.add_header("authorization", f"Bearer {token}")
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as resp:
-            raw = resp.read()
-            return resp.status, json.loads(raw) if raw else None
-    except urllib.error.HTTPError as err:
-        raw = err.read()
-        try:
-            return err.code, json.loads(raw) if raw else None
-        except ValueError:
-            return err.code, raw.decode(errors="replace")
 
 
 def engine_env() -> dict[str, str]:

@@ -140,6 +140,8 @@ class Viewer:
         self._keys = keys or Keys()
         self.commands = ServiceCommands(service, self.fleet, self._keys)
         self.render_passes = 0
+        self.loop_passes = 0
+        """Times the render thread has gone round (rendering or, idle, not)."""
         self.render_errors = 0
         self.last_render_ms = 0.0
         self._listening = False
@@ -412,6 +414,7 @@ class Viewer:
                 self.render_errors += 1
                 if self.render_errors <= 3 or self.render_errors % 100 == 0:
                     log.exception("viewer render pass failed (%d so far)", self.render_errors)
+            self.loop_passes += 1
             self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
 
     def render_once(self) -> float:
