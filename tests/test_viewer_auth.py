@@ -559,7 +559,7 @@ def test_the_address_table_is_bounded() -> None:
 def test_a_rate_limited_log_says_how_many_lines_it_left_out(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    from web.auth import RateLimitedLog
+    from server.logs import RateLimitedLog
 
     clock = FakeClock()
     out = RateLimitedLog(logging.getLogger("beaconloc.test"), every_s=10.0, clock=clock)
@@ -572,6 +572,19 @@ def test_a_rate_limited_log_says_how_many_lines_it_left_out(
         "miss 1",
         "miss 4 (2 similar lines left out)",
     ]
+
+
+def test_a_rate_limited_log_limits_each_key_alone(caplog: pytest.LogCaptureFixture) -> None:
+    from server.logs import RateLimitedLog
+
+    clock = FakeClock()
+    out = RateLimitedLog(logging.getLogger("beaconloc.test"), every_s=10.0, clock=clock, max_keys=2)
+    caplog.set_level(logging.WARNING, logger="beaconloc.test")
+    assert out.warning("a %d", 1, key="a") and out.warning("b %d", 1, key="b")
+    assert not out.warning("a %d", 2, key="a")  # a flood of a hides no b
+    assert out.warning("c %d", 1, key="c")  # a third key forgets the oldest (a)
+    assert out.warning("a %d", 3, key="a")  # so a is logged again, its count forgotten
+    assert [r.getMessage() for r in caplog.records] == ["a 1", "b 1", "c 1", "a 3"]
 
 
 def test_a_disconnected_client_forgets_its_sign_in(stack: Stack) -> None:

@@ -203,45 +203,6 @@ class ViewerAuth:
             self._address.pop(client_id, None)
 
 
-class RateLimitedLog:
-    """At most one log line per ``every_s`` (the first at once), then the count of those
-    left out, so that a flood of refusals cannot fill the log.
-
-    Args:
-        logger: where the lines go.
-        every_s: the shortest time between two lines.
-        clock: monotonic seconds.
-    """
-
-    def __init__(
-        self,
-        logger: logging.Logger,
-        every_s: float = 10.0,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.logger = logger
-        self.every_s = every_s
-        self.clock = clock
-        self._next = -float("inf")
-        self._left_out = 0
-        self._lock = threading.Lock()
-
-    def warning(self, msg: str, *args: object) -> bool:
-        """Log ``msg % args`` as a warning unless one was logged within ``every_s``;
-        whether it was."""
-        with self._lock:
-            now = self.clock()
-            if now < self._next:
-                self._left_out += 1
-                return False
-            left_out, self._left_out = self._left_out, 0
-            self._next = now + self.every_s
-        if left_out:
-            msg += f" ({left_out} similar lines left out)"
-        self.logger.warning(msg, *args)
-        return True
-
-
 def default_origins(host: str, port: int) -> tuple[str, ...]:
     """The Origins a browser sends for pages of the viewer itself at ``host:port``: the
     host as configured and the loopback names; for a wildcard bind (``0.0.0.0``) the

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from server.logs import RateLimitedLog
 from server.protocol.messages import LandmarkFrame, Odometry, ProtocolError, VisualFeatures
 from server.protocol.topics import INBOUND, Inbound, decode_inbound
 from server.service.config import ServiceConfig
@@ -25,34 +25,12 @@ from server.service.workers import Payload, Worker
 log = logging.getLogger("beaconloc.service")
 
 
-class _RateLimitedLog:
-    """Logs each kind of problem at most once per ``period`` seconds, with the number of
-    the same kind left unlogged since its previous line."""
-
-    def __init__(self, period: float = 10.0) -> None:
-        self.period = period
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def warn(self, kind: str, message: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(kind, -1e9) < self.period:
-                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-                return
-            self._last[kind] = now
-            suppressed = self._suppressed.pop(kind, 0)
-        more = f" (and {suppressed} more of this kind since the last report)" if suppressed else ""
-        log.warning("rejected %s: %s%s", kind, message[:300], more)
-
-
 class IngestCounts:
     """Messages received (by topic) and rejected (by reason, and by reason and kind)."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._warn = _RateLimitedLog()
+        self._warn = RateLimitedLog(log)
         self.received: dict[str, int] = {t: 0 for t in INBOUND}
         """Messages handed to a session, by topic (each written by one worker at a time)."""
         self.rejected: dict[str, int] = {}
@@ -66,7 +44,7 @@ class IngestCounts:
         with self._lock:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.rejected_kinds[reason, kind] = self.rejected_kinds.get((reason, kind), 0) + 1
-        self._warn.warn(f"{reason}/{kind}", detail)
+        self._warn.warning("rejected %s: %s", kind, detail[:300], key=f"{reason}/{kind}")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -24,8 +24,9 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from server.logs import RateLimitedLog
 from server.store.base import BeaconRecord, StoreError
-from web.auth import RateLimitedLog, ViewerAuth
+from web.auth import ViewerAuth
 from web.viewer.base import Stage
 from web.viewer.commands import CommandFailed, Commands, NoBus
 from web.viewer.config import READ_ONLY, ActionResult, ClickAction, ViewerConfig
