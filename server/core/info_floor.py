@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .landmark_model import RangeBearingSensor
+from .landmark_model import RangeBearingSensor, pose_jacobians
 from .particles import PoseEstimate, position_spread
 from .se2 import wrap_angle
 from .types import BoolArray, FloatArray, IntArray
@@ -158,11 +158,8 @@ def normalized_innovations(
     dy = lm_xy[:, 1] - pose[1]
     q = dx * dx + dy * dy
     ok = q > 1e-12
-    q = np.where(ok, q, 1.0)
-    r = np.sqrt(q)
-    H = np.zeros((z.shape[0], 2, 3))
-    H[:, 0, 0], H[:, 0, 1] = -dx / r, -dy / r
-    H[:, 1, 0], H[:, 1, 1], H[:, 1, 2] = dy / q, -dx / q, -1.0
+    r = np.sqrt(np.where(ok, q, 1.0))
+    H = pose_jacobians(pose, lm_xy)
     S = H @ cov @ H.transpose(0, 2, 1) + sensor.reading_covariances(z[:, 0])
     nu0 = z[:, 0] - r
     nu1 = wrap_angle(z[:, 1] - (np.arctan2(dy, dx) - pose[2]))
