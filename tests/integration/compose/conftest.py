@@ -69,12 +69,13 @@ def target(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Target]:
 
 @pytest.fixture(scope="session")
 def local_stack(target: Target) -> LocalCompose:
-    """The local stack, for the tests that restart its processes (skipped under compose)."""
+    """The local stack, for the router restart that stops its process (skipped under
+    compose; test_compose_engine.py restarts the router container on a real engine)."""
     if target.stack is None:
         pytest.skip(
-            "restarting the server or the router needs the docker socket, which the tests "
+            "restarting the router needs the docker socket, which the tests "
             "container has not: run `pytest tests/integration/compose` on a machine without "
-            "BEACONLOC_TEST_API to run these against the stack started as local processes"
+            "BEACONLOC_TEST_API to run it against the stack started as local processes"
         )
     return target.stack
 

@@ -1,5 +1,11 @@
 """Run docker-compose.yml as local processes, where no Docker engine is at hand.
 
+Kept beside tests/integration/test_compose_engine.py, which runs the file on a real engine
+(built images, ``--scale``, container kills and restarts, ``down -v``) in CI: this replay is
+the fast path (about a minute, no images) that the compose suite, the broken-file launches
+and the database password's run use, and it fails, as the engine would, on a broken command,
+address, path or healthcheck.
+
 :class:`LocalCompose` reads the compose file (interpolated with the defaults, or the
 variables it is given) and starts, for every enabled service in ``depends_on`` order, the
 service's *own* command and environment as a process on this machine:
@@ -466,31 +472,20 @@ class LocalCompose:
                 return False, f"127.0.0.1:{port}: {err}"
         return True, "ok"
 
-    def stop(self, name: str, sig: int | None = None) -> int | None:
-        """Stop service ``name``: ``sig`` (by default its ``stop_signal``), then SIGKILL
-        after the grace period."""
+    def stop(self, name: str) -> int | None:
+        """Stop service ``name``: its ``stop_signal``, then SIGKILL after the grace period."""
         p = self.procs.get(name)
         if p is None:
             return None
         self._healthy.discard(name)
         if p.poll() is None:
-            p.send_signal(self.plans[name].stop_signal if sig is None else sig)
+            p.send_signal(self.plans[name].stop_signal)
             try:
                 p.wait(timeout=self.grace_s)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
         return p.returncode
-
-    def kill(self, name: str) -> int | None:
-        return self.stop(name, signal.SIGKILL)
-
-    def restart(self, name: str, sig: int | None = None) -> None:
-        """Stop service ``name`` and start it again (same ports, volumes and environment),
-        then wait until it is up."""
-        self.stop(name, sig)
-        self.start(name)
-        self.wait_up(name)
 
     def running(self, name: str) -> bool:
         p = self.procs.get(name)

@@ -1,9 +1,14 @@
-"""The compose stack end to end: the same tests under ``docker compose --profile test run
-tests`` (targets from BEACONLOC_TEST_*) and here, against docker-compose.yml started as local
-processes (see conftest.py). The restart tests (server, database, router) need to stop
-processes: local stack only.
+"""The compose stack end to end: the suite the ``tests`` service runs (``docker compose
+--profile test run tests``, targets from BEACONLOC_TEST_*), and here, without a Docker engine,
+the developers' fast path against docker-compose.yml started as local processes (conftest.py).
 
-Order matters: the restart tests come last, and each test leaves the stack healthy.
+Kept beside tests/integration/test_compose_engine.py, which covers on a real engine the stack
+coming up healthy, three robots within 0.3 m through the proxy, the token, three replicas, a
+killed replica, a database restart under writes, a router restart and ``down -v``: these
+check what it does not (the world setup registers, the viewer's own port, the proxy passing
+the server's errors, its 413 and the websocket's origin check, the Zenoh queryable, a kidnap,
+and, on the local stack only since it stops the router's process, poses resuming within the
+5 s the engine test only reports). Order matters: the router restart comes last.
 """
 
 from __future__ import annotations
@@ -13,7 +18,6 @@ import hashlib
 import json
 import math
 import os
-import signal
 import socket
 import time
 import urllib.error
@@ -50,31 +54,6 @@ def pose_times(target: Target) -> dict[str, float]:
         pose = rest_pose(target, rid)
         out[rid] = pose["t"] if pose else -math.inf
     return out
-
-
-def world_snapshot(target: Target) -> dict[str, dict]:
-    """Every map with its landmarks and beacons, as REST returns them."""
-    status, maps = http("GET", f"{target.api}/maps?limit=100")
-    assert status == 200, maps
-    out = {}
-    for m in maps["items"]:
-        status, full = http("GET", f"{target.api}/maps/{m['id']}")
-        assert status == 200, full
-        status, beacons = http("GET", f"{target.api}/maps/{m['id']}/beacons?limit=100")
-        assert status == 200, beacons
-        out[m["id"]] = {"summary": m, "map": full, "beacons": beacons["items"]}
-    return out
-
-
-def test_the_stack_comes_up_healthy(target: Target) -> None:
-    status, body = http("GET", f"{target.base}/readyz")
-    assert status == 200 and body == {"ready": True, "store": True, "bus": True}, body
-    assert http("GET", f"{target.base}/healthz") == (200, {"status": "ok"})
-    if target.stack is not None:
-        stack = target.stack
-        for name in ("zenoh", "server", "robots"):
-            assert stack.running(name), stack.log(name)
-        assert stack.returncode("setup") == 0, stack.log("setup")
 
 
 def test_the_world_is_registered_through_rest(target: Target) -> None:
@@ -272,59 +251,6 @@ def test_a_kidnapped_robot_recovers(target: Target, bus: ZenohBus, tracker: Trac
         f"{rid} kidnapped {jump:.1f} m: worst error after {max(e for _, e in errors):.2f} m, "
         f"tracking again {first_ok - jumped_at:.1f} s (robot time) after the jump"
     )
-
-
-def test_a_restarted_server_keeps_every_map_and_beacon(
-    target: Target, local_stack: LocalCompose
-) -> None:
-    probe = {
-        "id": "restart-probe",
-        "name": "written just before the server is killed",
-        "room": [0.0, 0.0, 4.0, 4.0],
-        "landmarks": [{"id": 0, "x": 1.0, "y": 1.0}, {"id": 1, "x": 3.0, "y": 2.5, "z": 0.4}],
-    }
-    beacon = {"id": "p0", "x": 2.0, "y": 2.0, "radius": 0.5, "kind": "radio"}
-    assert http("POST", f"{target.api}/maps", probe)[0] == 201
-    try:
-        status, body = http("POST", f"{target.api}/maps/{probe['id']}/beacons", beacon)
-        assert status == 201, body
-        before = world_snapshot(target)
-        times = pose_times(target)
-        local_stack.restart("server", signal.SIGKILL)  # no clean shutdown; same volume
-        after = world_snapshot(target)
-        assert after == before
-        # the store is the postgres service, whose cluster is on its volume
-        url = local_stack.plans["server"].env["BEACONLOC_DB_URL"]
-        assert f"@127.0.0.1:{local_stack.local_port('postgres', 5432)}/" in url, url
-        pgdata = local_stack.plans["postgres"].env["PGDATA"]
-        volume = local_stack.map_value("postgres", "/var/lib/postgresql/data")
-        assert pgdata.startswith(volume + "/"), (pgdata, volume)
-        for rid in target.robots:  # the robots are picked up again
-            wait_for(
-                lambda rid=rid: (rest_pose(target, rid) or {}).get("t", -1) > times[rid],
-                WAIT_S,
-                f"a new pose of {rid} after the server restart",
-            )
-    finally:
-        http("DELETE", f"{target.api}/maps/{probe['id']}")
-
-
-def test_a_restarted_database_keeps_everything_and_the_server_goes_on(
-    target: Target, local_stack: LocalCompose
-) -> None:
-    before = world_snapshot(target)
-    local_stack.restart("postgres")  # its stop_signal (fast shutdown), then up again
-    wait_for(
-        lambda: http("GET", f"{target.base}/readyz", timeout=3.0)[0] == 200,
-        WAIT_S,
-        "the server ready again after the database restart",
-    )
-    assert world_snapshot(target) == before
-    beacon = {"id": "after-db-restart", "x": 2.0, "y": 2.0, "radius": 0.5, "kind": "ir"}
-    status, body = http("POST", f"{target.api}/maps/{target.map_id}/beacons", beacon)
-    assert status == 201, body  # the server's next write runs on a new connection
-    status, body = http("DELETE", f"{target.api}/maps/{target.map_id}/beacons/after-db-restart")
-    assert status in (200, 204), body
 
 
 def test_localization_resumes_after_a_router_restart(
