@@ -1,17 +1,18 @@
 """``BEACONLOC_API_TOKEN`` from the host (the shell, or the ``.env`` file Compose reads)
 reaches the ``server`` and the ``setup`` services of docker-compose.yml, and nothing else;
-the file holds no secret of its own. Run as local processes: the server then refuses
-writes without the token, and setup, which sends it, registers the world.
-``BEACONLOC_DB_PASSWORD`` likewise reaches ``postgres`` (``POSTGRES_PASSWORD``) and the
-server (libpq's ``PGPASSWORD``) only; with it and ``BEACONLOC_DB_AUTH=scram-sha-256`` the
-database wants it, and the server, which sends it, comes up."""
+the file holds no secret of its own. ``BEACONLOC_DB_PASSWORD`` likewise reaches ``postgres``
+(``POSTGRES_PASSWORD``) and the server (libpq's ``PGPASSWORD``) only.
+
+The token's run is tests/integration/test_compose_engine.py's (a real engine, the token from
+``.env``: 401 without it, 201 with it, setup succeeding). The database password's is kept
+here, on the stack started as local processes, because the engine runs only the default
+``trust``: with ``BEACONLOC_DB_AUTH=scram-sha-256`` the database wants the password and the
+server, which sends it, comes up.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-
-from beaconloc.http_client import http
-from deploy.register_world import http as with_token
 
 from . import composefile as cf
 from .local import LocalCompose
@@ -47,25 +48,6 @@ def test_a_secret_written_in_the_file_or_not_passed_is_reported(tmp_path: Path) 
         "services.setup.environment: no BEACONLOC_API_TOKEN (write BEACONLOC_API_TOKEN: "
         "${BEACONLOC_API_TOKEN:-} so that the host's value reaches it)" in problems
     ), problems
-
-
-def test_with_a_token_the_stack_wants_it_and_setup_sends_it(tmp_path: Path) -> None:
-    stack = LocalCompose(tmp_path / "run", variables={SECRET: TOKEN})
-    try:
-        stack.up()  # setup must complete successfully: its writes carried the token
-        assert stack.procs["setup"].returncode == 0, stack.log("setup")
-        api = stack.plans["tests"].env["BEACONLOC_TEST_API"]
-        status, body = http("GET", f"{api}/maps/paper-world")
-        assert status == 200 and len(body["landmarks"]) == 20, body
-        beacon = {"id": "no-token", "x": 1.0, "y": 1.0, "radius": 0.5, "kind": "ir"}
-        status, _ = http("POST", f"{api}/maps/paper-world/beacons", beacon)
-        assert status == 401  # the server got the token: writes without it are refused
-        beacon["id"] = "with-token"
-        status, _ = with_token("POST", f"{api}/maps/paper-world/beacons", beacon, token=TOKEN)
-        assert status == 201
-    finally:
-        stack.close()
-    assert TOKEN not in stack.log("server")  # never logged
 
 
 DB_PASSWORD = "db-secret-7c2e91"
