@@ -11,6 +11,13 @@ own ``$variables`` left alone), sets ``NGINX_LOCAL_RESOLVERS`` from ``/etc/resol
 ``nginx.conf`` is the image's in substance (one ``http`` block including ``conf.d/*.conf``),
 with its paths under the work directory; as root the workers stay root, as the postgres
 stand-in's data, the root's pytest directories are not for the ``nobody`` user.
+
+Kept for the compose suite without an engine, the only place where the proxy's pass-through
+of the server's errors, its 413 and the websocket's origin check are checked. It runs one
+replica on 127.0.0.1, so nginx following replicas through Docker's DNS is
+test_compose_engine.py's (``--scale server=3`` behind the stand-in image
+deploy/images/nginx). Unlike that image (and the official one), it names 127.0.0.1 as the
+resolver when ``resolv.conf`` has none, where they would render an empty ``resolver``.
 """
 
 from __future__ import annotations

@@ -10,6 +10,14 @@ database; then it becomes ``postgres`` in the foreground on ``127.0.0.1:PORT`` (
 socket), so that the launcher's signals reach the server itself (SIGINT: fast shutdown,
 the image's STOPSIGNAL). As root it drops to the ``postgres`` user first (PostgreSQL refuses
 to run as root), and ``PGDATA`` must be a directory that user may enter.
+
+Kept for the compose suite without an engine, and because it is where the password path
+runs (``BEACONLOC_DB_AUTH=scram-sha-256``, and the refusal to initialize without a
+password): test_compose_engine.py runs the stand-in image deploy/images/postgres with the
+default ``trust`` only, and restarts it under writes. Unlike that image it has no
+``POSTGRES_INITDB_ARGS`` or ``/docker-entrypoint-initdb.d`` (the compose file uses neither),
+its cluster's locale is C (the image's C.UTF-8, the official image's en_US.utf8), and it
+listens on 127.0.0.1 only.
 """
 
 from __future__ import annotations

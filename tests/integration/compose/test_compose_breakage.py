@@ -1,5 +1,11 @@
 """Broken copies of docker-compose.yml: the checks and the local launcher must fail on
-each, and say what is wrong and where."""
+each, and say what is wrong and where.
+
+Kept whole: tests/integration/test_compose_engine.py runs only the intact file, and a broken
+one costs nothing here but an ``up`` (and often an image build) per case on an engine. The
+launcher's half keeps the local replay, the fast path without an engine, from starting (and
+passing) a file that the engine would refuse or run broken.
+"""
 
 from __future__ import annotations
 

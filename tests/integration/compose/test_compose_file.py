@@ -4,6 +4,11 @@ The file is validated against the Compose Specification's JSON schema (vendored 
 docker-compose 1.29.2 wheel on PyPI, see compose_spec.json.SOURCE.md); every command is
 parsed by the real parser of the program it runs (``beaconloc``'s, the setup module's,
 zenohd's options); every BEACONLOC_* variable must be a setting the processes read.
+
+Kept beside tests/integration/test_compose_engine.py: an engine runs a file with a variable
+nobody reads or an unpinned image without a word, and finds a command that does not parse
+only after an image build and an ``up``; these checks take a second and need no engine.
+Where docker-compose is installed (as in CI) ``docker-compose config`` checks the schema too.
 """
 
 from __future__ import annotations

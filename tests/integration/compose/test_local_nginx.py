@@ -1,4 +1,9 @@
-"""The nginx image's start-up steps as the local stand-in does them (envsubst, resolvers)."""
+"""The nginx image's start-up steps as the local stand-in does them (envsubst, resolvers).
+
+Kept while the local replay runs its proxy with local_nginx.py. On the engine the stand-in
+image's own entrypoint (deploy/images/nginx/docker-entrypoint.sh, sh and envsubst) renders
+the template, and test_compose_engine.py checks the result only through the proxy.
+"""
 
 from __future__ import annotations
 
