@@ -19,7 +19,8 @@
 # published on no host port and, unless BEACONLOC_DB_AUTH=scram-sha-256, trusts the compose
 # network, as the REST API without a token does.
 # tests/integration/compose/ validates this file against the Compose Specification and runs
-# it as local processes (tests/integration/compose/local.py).
+# it as local processes (tests/integration/compose/local.py, the path without an engine);
+# tests/integration/test_compose_engine.py runs it on a real Docker engine (CI).
 
 x-beaconloc: &beaconloc
   image: ${BEACONLOC_IMAGE:-beaconloc:0.1.0}
