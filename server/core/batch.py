@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import agreement as agreement_
-from . import beacon_strategy, info_floor, injection
+from . import beacon_evidence, beacon_strategy, info_floor, injection
 from .batch_kernels import (
     ir_beacon_log_likelihood_batch,
     landmark_log_likelihood_batch,
@@ -126,6 +126,9 @@ class _Work:
     log_w: FloatArray = field(default_factory=_no_weights)
     """The step's unnormalized log-weights."""
     n_inject: int = 0
+    contradicted: int = -1
+    """The row of a beacon whose detections contradict the cloud enough to inject a
+    competing hypothesis this step (:mod:`.beacon_evidence`), or -1."""
     w: FloatArray = field(default_factory=_no_weights)
     """The normalized weights (N,), once normalized."""
     normalized: bool = False
@@ -207,6 +210,7 @@ def step_batch(
     _explain(work)
     for w in work:
         _observe(w)
+        _weigh_evidence(w)
     _temper(work)
     _normalize(work)
     for w in work:
@@ -582,10 +586,36 @@ def _weigh_clusters(w: _Work) -> None:
         w.w, w.ess = new, 1.0 / float(np.dot(new, new))
 
 
+def _weigh_evidence(w: _Work) -> None:
+    """Sum the step's beacon detections that the cloud (before the step's readings)
+    contradicts (:mod:`.beacon_evidence`): ``w.contradicted``."""
+    st, cfg = w.state, w.state.config
+    ev = cfg.beacon_evidence
+    if ev is None or len(st.beacons) == 0 or w.initialized is not None:
+        return
+    if not st.beacon_evidence and not w.detections.detected.any():
+        return
+    w.contradicted = beacon_evidence.update(
+        st.beacon_evidence,
+        w.cloud.poses[:, :2],
+        w.cloud.log_w,
+        st.beacons,
+        w.detections.detected,
+        w.detections.rssi,
+        ir=cfg.ir,
+        radio=cfg.radio,
+        config=ev,
+    )
+
+
 def _plan_recovery(w: _Work) -> None:
-    """How many particles to replace (sensor resetting, augmented MCL): ``w.n_inject``
-    (:func:`~.injection.injection_count`)."""
+    """How many particles to replace (sensor resetting, augmented MCL,
+    :func:`~.injection.injection_count`; a competing hypothesis where the beacons
+    contradict the cloud, :mod:`.beacon_evidence`): ``w.n_inject``."""
     w.n_inject = injection.injection_count(w.state, w.fit)
+    ev = w.state.config.beacon_evidence
+    if w.contradicted >= 0 and ev is not None:
+        w.n_inject = max(w.n_inject, round(ev.inject_fraction * w.state.config.n_particles))
 
 
 def _resample(work: list[_Work]) -> None:
@@ -821,6 +851,7 @@ def _finish(w: _Work) -> StepResult:
         respread=respread,
         reseeded=reseeded,
         injected=w.n_inject,
+        contradicted=None if w.contradicted < 0 else st.beacons.ids[w.contradicted],
         resampled=w.resampled,
         modes=modes,
     )

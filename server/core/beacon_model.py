@@ -102,17 +102,34 @@ def beacon_log_likelihood(
     for k in np.flatnonzero(relevant):
         bx, by = beacons.xy[k]
         d = np.hypot(x - bx, y - by)
-        with np.errstate(all="ignore"):  # overflow is handled below, not warned about
-            if not beacons.is_radio[k]:
-                p = ir_detection_probability(d, beacons.radius[k], ir)
-                term = np.log(p if detected[k] else 1.0 - p)
-            else:
-                term = _radio_term(d, beacons, int(k), bool(detected[k]), rssi[k], radio)
+        term = beacon_term(
+            d, beacons, int(k), bool(detected[k]), float(rssi[k]), ir=ir, radio=radio
+        )
         # A beacon whose parameters make its likelihood overflow (or NaN) says nothing
         # usable: it is left out rather than allowed to poison every weight.
         if np.isfinite(term).all():
             out += term
     return out
+
+
+def beacon_term(
+    d: FloatArray,
+    beacons: BeaconMap,
+    k: int,
+    detected: bool,
+    rssi: float,
+    *,
+    ir: IrBeaconModel,
+    radio: RadioBeaconModel,
+) -> FloatArray:
+    """Log-likelihood of beacon k's reading (detected or not, with ``rssi`` dBm or NaN) at
+    distances ``d`` from it (any shape); may hold non-finite values for a beacon whose
+    parameters overflow (:func:`beacon_log_likelihood` leaves such a beacon out)."""
+    with np.errstate(all="ignore"):  # overflow is the caller's to handle, not warned about
+        if not beacons.is_radio[k]:
+            p = ir_detection_probability(d, beacons.radius[k], ir)
+            return np.log(p if detected else 1.0 - p)
+        return _radio_term(d, beacons, k, detected, rssi, radio)
 
 
 def _radio_term(

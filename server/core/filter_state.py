@@ -93,6 +93,9 @@ class FilterState:
     """The last reported pose moved by the odometry since (the mode estimate's prior)."""
     floor: FloorMemory = field(default_factory=FloorMemory)
     """What the covariance floor has counted since the cloud was seeded."""
+    beacon_evidence: dict[str, float] = field(default_factory=dict)
+    """Beacon id -> the nats by which its recent detections contradict the cloud
+    (:mod:`.beacon_evidence`)."""
     agreement: AgreementState | None = None
     """The tallies of the readings' agreement with the belief (:mod:`.agreement`): they
     are about the data, so a reset keeps them; a map edit drops those of what moved."""
@@ -154,6 +157,7 @@ def reset(state: FilterState, poses: FloatArray | None) -> Cloud | None:
     state.anchor = None
     state.floor = FloorMemory()
     state.unexplained = {}
+    state.beacon_evidence = {}
     return state.cloud
 
 

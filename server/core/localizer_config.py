@@ -10,6 +10,7 @@ from typing import Literal
 import numpy as np
 
 from .agreement import AgreementConfig
+from .beacon_evidence import BeaconEvidenceConfig
 from .beacon_model import IrBeaconModel, RadioBeaconModel
 from .clusters import ClusterConfig
 from .health import HealthConfig
@@ -137,6 +138,11 @@ class LocalizerConfig:
     """If set, a frame weighs each particle by the landmarks it expects in view and the
     frame did not read (:mod:`.unseen`, negative information). None: only what is read
     counts (the published ``paper`` and ``none``)."""
+    beacon_evidence: BeaconEvidenceConfig | None = None
+    """If set, beacon detections that the whole cloud contradicts are summed per beacon
+    (:mod:`.beacon_evidence`), and a competing hypothesis is injected where the readings
+    and the beacons agree once they outweigh a false detection. None: a detection far from
+    every particle changes nothing (the published ``paper`` and ``none``)."""
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
     health: HealthConfig = field(default_factory=HealthConfig)
@@ -177,6 +183,7 @@ def config_for_strategy(
             injection_min_support=0.05,
             reset_blur=(0.1, float(np.deg2rad(2.0))),
             agreement=AgreementConfig(),
+            beacon_evidence=BeaconEvidenceConfig(),
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 

@@ -81,6 +81,9 @@ class StepResult:
     and was re-seeded (``initialized`` says where); the step then reports ``lost``."""
     injected: int = 0
     """Particles replaced by sensor resetting or random injection."""
+    contradicted: str | None = None
+    """'<beacon id>' when that beacon's detections contradicted the cloud enough this step
+    to inject a competing hypothesis (:mod:`.beacon_evidence`)."""
     resampled: bool = False
     modes: tuple[Mode, ...] = ()
     """The belief's hypotheses (at most :data:`~.modes.MAX_MODES`): the mode reported

@@ -1,0 +1,177 @@
+"""Beacon detections that the whole cloud contradicts: evidence that the belief is wrong.
+
+The beacon likelihood reweighs particles against each other. A detection made while no
+particle is anywhere near the beacon's scope gives every particle the same (low)
+likelihood, so it changes no weight at all, and a cloud that is tight, explains its
+landmark readings and sits at the wrong place -- the mirror pose of a symmetric room, the
+old pose of a kidnapped robot whose new surroundings look alike -- stays there for as long
+as the landmarks allow, whatever the beacons say. The paper's re-spread (strategy
+control (b)) does not help either: it fires only once the cloud has spread past half the
+beacon's radius, and a wrong cloud that is tracking does not spread.
+
+What such a detection does say is how much better *some* pose would explain it than the
+belief does. For a detected beacon k this module counts, per detection,
+
+    c_k = log max_x L_k(x) - log Σ_i w_i L_k(x_i),
+
+the log-likelihood ratio between the best pose for the detection (inside the scope of an
+IR beacon: 1 - miss rate; at the distance its RSSI says, for a radio beacon) and the
+belief's own prediction of it (the prior weights ``w_i`` of the particles ``x_i``). A
+cloud that holds even 10 % of its weight in the scope scores about log 9; a cloud wholly
+outside an IR scope about log((1 - miss) / false_rate) ≈ 4.5. A step that does not detect
+an IR beacon scores the same ratio for the non-detection, log(miss) - log Σ_i w_i (1 -
+p_i): about log(0.05 / 0.99) ≈ -3 against a cloud outside the scope. The ratios are summed
+as a one-sided CUSUM (Page 1954) per beacon,
+
+    S_k ← max(0, S_k + c_k - drift),
+
+(a radio beacon's non-detection, whose ratio the RSSI threshold blurs, subtracts
+``decay`` instead), and when ``S_k`` reaches ``threshold`` the belief is contradicted:
+``inject_fraction`` of the particles are replaced by a competing hypothesis drawn where
+the readings and the beacons agree (:func:`~.injection.injection_poses`: from the frame's
+landmark readings, weighed by the beacons; uniform in the scope when the frame has none),
+and ``S_k`` starts again. The old cloud keeps the rest of the weight, and the readings
+that follow choose: the beacon's next detections favour the hypothesis inside its scope
+by the same ratio.
+
+Why it is safe: a false detection (at most 1 % of steps per beacon in the generated
+worlds) scores ``c`` once, and the non-detections around it take it back at once;
+reaching the threshold takes about three detections close together, which only a beacon
+truly in range gives (under false detections the sum drifts down, under a robot in the
+scope it climbs: the CUSUM's design). A beacon registered a metre off
+does reach it, but the injected hypothesis is drawn from the landmark readings, which put
+it where the cloud already is; and a beacon that keeps disagreeing with a well-pinned
+cloud is flagged by the agreement tallies (:mod:`.agreement`) and masked before this
+module sees its detections. A step without any detection costs nothing here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_term
+from .maps import BeaconMap
+from .resampling import normalize_log_weights
+from .types import BoolArray, FloatArray
+
+_PROBE_DISTANCES = np.geomspace(0.02, 100.0, 96)
+"""Distances (m) at which a detection's best likelihood is looked for (the term depends on
+the distance alone; inside an IR scope it is flat, for a radio beacon it peaks where the
+mean RSSI equals the reading)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class BeaconEvidenceConfig:
+    """The CUSUM of :mod:`.beacon_evidence` (see the module docstring); nats."""
+
+    drift: float = 0.5
+    """Subtracted per step: a belief that predicts a detection within e^drift of the best
+    pose adds nothing."""
+    decay: float = 0.1
+    """Lost per step without a detection of a radio beacon (1 nat a second at 10 Hz)."""
+    threshold: float = 10.0
+    """The sum at which the belief counts as contradicted (about three detections that
+    no particle explains)."""
+    inject_fraction: float = 0.25
+    """The share of the particles replaced by the competing hypothesis."""
+
+    def __post_init__(self) -> None:
+        for name in ("drift", "decay", "threshold"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.threshold <= 0.0:
+            raise ValueError(f"threshold must be > 0, got {self.threshold}")
+        if not 0.0 < self.inject_fraction <= 1.0:
+            raise ValueError(f"inject_fraction must be in (0, 1], got {self.inject_fraction}")
+
+
+def detection_surprise(
+    positions: FloatArray,
+    log_w: FloatArray,
+    beacons: BeaconMap,
+    k: int,
+    rssi: float,
+    *,
+    ir: IrBeaconModel,
+    radio: RadioBeaconModel,
+) -> float:
+    """``c_k`` of the module docstring for a detection of beacon ``k`` (with ``rssi`` dBm,
+    NaN if none): the best pose's log-likelihood of it minus the belief's (the particles'
+    ``positions`` (N, 2) with log-weights ``log_w`` (N,), normalized or not); 0.0 when the
+    beacon's terms are not finite (a beacon whose parameters say nothing usable)."""
+    if positions.shape[0] == 0:
+        return 0.0
+    d = np.hypot(*(positions - beacons.xy[k]).T)
+    term = beacon_term(d, beacons, k, True, rssi, ir=ir, radio=radio)
+    best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
+    if not (np.isfinite(term).all() and np.isfinite(best).all()):
+        return 0.0
+    w = np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
+    top = float(max(best.max(), term.max()))
+    predicted = float(w @ np.exp(term - top))
+    if predicted <= 0.0:
+        return float(top - term.max())  # (every particle underflows: the nearest one's gap)
+    return max(0.0, -float(np.log(predicted)))
+
+
+def non_detection_ratio(
+    positions: FloatArray, log_w: FloatArray, beacons: BeaconMap, k: int, *, ir: IrBeaconModel
+) -> float:
+    """The log-likelihood ratio of IR beacon ``k`` *not* detected, for a robot inside its
+    scope against the belief (``positions`` (N, 2), ``log_w`` (N,)): log(miss rate) - log
+    of the belief's probability of the miss (negative unless the belief is in the scope)."""
+    if positions.shape[0] == 0:
+        return 0.0
+    d = np.hypot(*(positions - beacons.xy[k]).T)
+    term = beacon_term(d, beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
+    inside = beacon_term(np.zeros(1), beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
+    if not (np.isfinite(term).all() and np.isfinite(inside).all()):
+        return 0.0
+    w = np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
+    return float(inside[0] - np.log(max(float(w @ np.exp(term)), 1e-300)))
+
+
+def update(
+    sums: dict[str, float],
+    positions: FloatArray,
+    log_w: FloatArray,
+    beacons: BeaconMap,
+    detected: BoolArray,
+    rssi: FloatArray,
+    *,
+    ir: IrBeaconModel,
+    radio: RadioBeaconModel,
+    config: BeaconEvidenceConfig,
+) -> int:
+    """Advance the per-beacon sums ``sums`` (beacon id -> nats; updated in place, zeros
+    dropped) by one step's ``detected`` (B,) and ``rssi`` (B,), judged against the cloud
+    before the step's readings (``positions`` (N, 2), ``log_w`` (N,)). Returns the row of a
+    beacon whose sum reached the threshold (its sum restarts; the smallest scope among
+    several), or -1."""
+    fired: list[int] = []
+    rows = {bid: k for k, bid in enumerate(beacons.ids)}
+    watched = {rows[bid] for bid in sums if bid in rows}
+    for k in sorted(watched | set(np.flatnonzero(detected).tolist())):
+        bid = beacons.ids[k]
+        if detected[k]:
+            c = detection_surprise(positions, log_w, beacons, k, float(rssi[k]), ir=ir, radio=radio)
+        elif beacons.is_radio[k]:
+            c = config.drift - config.decay
+        else:
+            c = non_detection_ratio(positions, log_w, beacons, k, ir=ir)
+        s = sums.get(bid, 0.0) + c - config.drift
+        sums[bid] = s
+        if s >= config.threshold:
+            fired.append(k)
+    for key in [key for key, v in sums.items() if v <= 0.0 or key not in rows]:
+        del sums[key]
+    if not fired:
+        return -1
+    k = min(fired, key=lambda r: float(beacons.radius[r]))
+    for r in fired:
+        sums.pop(beacons.ids[r], None)
+    return k
