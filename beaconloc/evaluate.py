@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from beaconloc.defaults import DEFAULT_START_SIGMA_THETA_RAD, DEFAULT_START_SIGMA_XY_M
+from beaconloc.overrides import apply_overrides
 from server.core.beacon_model import IrBeaconModel, RadioBeaconModel
 from server.core.health import HEALTH_STATES
 from server.core.landmark_model import RangeBearingSensor
@@ -495,6 +496,7 @@ def evaluate(
     sensor_sigma_scale: float = 1.0,
     odometry_sigma_scale: float = 1.0,
     start: StartPose | None = None,
+    overrides: Sequence[str] = (),
 ) -> tuple[dict[str, Any], RunTrace]:
     """Run ``strategy`` and return (metrics as a JSON-ready dict, the trace).
 
@@ -504,7 +506,9 @@ def evaluate(
     ``odometry_sigma_scale`` does the same for the motion model's sigmas (real odometry's
     errors are correlated; a per-step sigma understates them). ``start`` starts the
     filter around a known pose (see :func:`run`) instead of its own uniform/beacon start.
-    Beside the errors, the dict has the trust figures of :func:`trust_figures`.
+    ``overrides``: ``FIELD=VALUE`` settings applied to the preset
+    (:func:`~beaconloc.overrides.apply_overrides`; raises its ``OverrideError``). Beside
+    the errors, the dict has the trust figures of :func:`trust_figures`.
     """
     sc = prepared.scenario
     if sc.groundtruth is None:
@@ -515,7 +519,7 @@ def evaluate(
         sensor_sigma_scale=sensor_sigma_scale,
         odometry_sigma_scale=odometry_sigma_scale,
     )
-    config = config_for_strategy(strategy, n_particles, base=base)
+    config = apply_overrides(config_for_strategy(strategy, n_particles, base=base), overrides)
     t0 = time.perf_counter()
     trace = run(prepared, config, seed=seed, use_beacons=beacons_on, start=start)
     wall = time.perf_counter() - t0
@@ -545,6 +549,7 @@ def evaluate(
         sensor_sigma_scale=sensor_sigma_scale,
         odometry_sigma_scale=odometry_sigma_scale,
         start="uniform" if start is None else "pose",
+        overrides=list(overrides),
         step_ms_mean=float(trace.step_ms.mean()),
         step_ms_median=float(np.median(trace.step_ms)),
         wall_s=wall,

@@ -52,6 +52,11 @@ def test_bench_real_on_a_synthetic_dataset(tmp_path: Path) -> None:
     assert (out / "robot1.png").stat().st_size > 1000
     assert main(["bench", "real", str(tmp_path / "absent")]) == 2
     assert main(["bench", "real", str(out)]) == 2  # no RobotN_Odometry.dat there
+    # a preset's tunable changed from the command line, and said so in the results
+    assert main([*args, "--set", "beacon_evidence=off", "--no-plots"]) == 0
+    assert "--set beacon_evidence=off" in (out / "real.md").read_text()
+    assert json.loads((out / "real.json").read_text())["overrides"] == ["beacon_evidence=off"]
+    assert main([*args, "--set", "nonsense=1"]) == 2
 
 
 @needs_mrclam

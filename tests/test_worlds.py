@@ -288,6 +288,21 @@ def test_bench_worlds_command_writes_its_table(tmp_path: Path) -> None:
     assert (out / "worlds_mean_error.png").stat().st_size > 1000
     assert list((out / "floor-cache").glob("floor-ekf-w5-*.json"))
     assert main(["bench", "worlds", "--count", "0", "--out", str(out)]) == 2
+    assert main(["bench", "worlds", "--set", "nonsense=1", "--out", str(out)]) == 2
+
+
+def test_bench_worlds_runs_the_presets_with_the_settings_it_is_given(tmp_path: Path) -> None:
+    out = tmp_path / "set"
+    args = ["bench", "worlds", "--count", "1", "--seeds", "1", "--steps", "200", "--no-floor",
+            "--no-plots", "--jobs", "1", "--only", "full", "--out", str(out)]  # fmt: skip
+    assert main([*args, "--set", "beacon_evidence=off", "--set", "unseen=on"]) == 0
+    data = json.loads((out / "worlds.json").read_text())
+    assert data["overrides"] == ["beacon_evidence=off", "unseen=on"]
+    assert "--set beacon_evidence=off --set unseen=on" in (out / "worlds.md").read_text()
+    changed = [r["mean"] for r in data["runs"]]
+    assert main(args) == 0
+    data = json.loads((out / "worlds.json").read_text())
+    assert data["overrides"] == [] and [r["mean"] for r in data["runs"]] != changed
 
 
 def test_the_floor_digest_follows_the_imports_of_the_floor_runs() -> None:

@@ -23,11 +23,13 @@ import argparse
 import json
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from beaconloc import overrides as overrides_
 from beaconloc.baseline import evaluate_ekf
 from beaconloc.bench.worlds import OVERCONFIDENT_RUN_S, trust_row
 from beaconloc.evaluate import PreparedScenario, StartPose, evaluate, prepare
@@ -89,7 +91,13 @@ def score(
 
 
 def bench_robot(
-    dataset: Path, robot: int, *, seeds: int, particles: int, estimate_noise: bool
+    dataset: Path,
+    robot: int,
+    *,
+    seeds: int,
+    particles: int,
+    estimate_noise: bool,
+    overrides: Sequence[str] = (),
 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Any]]:
     scenario, report = read_mrclam(dataset, robot, estimate_noise=estimate_noise)
     prepared = prepare(scenario)
@@ -105,6 +113,7 @@ def bench_robot(
                 n_particles=particles,
                 seed=seed,
                 start=StartPose.of(truth0) if known else None,
+                overrides=overrides,
             )
             rows.setdefault(label, []).append(score(prepared, trace.mean, trace.step_ms, metrics))
             if seed == 0 and label == RUNS[0][0]:
@@ -218,11 +227,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=int, action="append", help="only this robot (repeatable)")
     p.add_argument("--out", type=Path, default=Path("results/real"), help="results folder")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    overrides_.add_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1 or args.particles < 1:
         print("error: --seeds and --particles must be at least 1", file=sys.stderr)
+        return 2
+    problem = overrides_.check(args.overrides)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     dataset: Path = args.dataset
     if not dataset.is_dir():
@@ -242,6 +256,7 @@ def run(args: argparse.Namespace) -> int:
                 seeds=args.seeds,
                 particles=args.particles,
                 estimate_noise=args.estimate_noise,
+                overrides=args.overrides,
             )
         except MrclamError as err:
             print(f"error: {err}", file=sys.stderr)
@@ -256,10 +271,14 @@ def run(args: argparse.Namespace) -> int:
         f"{dataset.name}, {args.particles} particles, {args.seeds} seeds (range over seeds), "
         f"{noise}."
     )
+    if args.overrides:
+        title += " Filter runs with --set " + " --set ".join(args.overrides) + "."
     text = markdown(table, title)
     (args.out / "real.md").write_text(text + "\n")
     doc: dict[str, Any] = {str(k): v for k, v in table.items()}
     doc["summary"] = summarize(table)
+    if args.overrides:  # (the other keys are the robots' and "summary")
+        doc["overrides"] = list(args.overrides)
     (args.out / "real.json").write_text(json.dumps(doc, indent=1))
     print(text)
     print(f"wrote {args.out / 'real.md'} and {args.out / 'real.json'}")

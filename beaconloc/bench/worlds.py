@@ -49,6 +49,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -56,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from beaconloc import overrides as overrides_
 from beaconloc.evaluate import evaluate, prepare
 from clients.sim.worlds import BURST_S, FAULTS, draw_world, generate
 from server.core.metrics import converged_step, position_errors
@@ -286,8 +288,9 @@ def score(
 # --------------------------------------------------------------------------- jobs
 
 
-def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
-    """One run of one world, scored (executed in a worker process)."""
+def run_job(world_seed: int, run: Run, steps: int, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """One run of one world, scored (executed in a worker process); ``overrides``: the
+    ``--set`` settings of the particle filters' presets."""
     scenario = world_scenario(world_seed, steps=steps, kidnap=run.kidnap, fault=run.fault)
     assert scenario.groundtruth is not None
     prepared = prepare(scenario)
@@ -304,6 +307,7 @@ def run_job(world_seed: int, run: Run, steps: int) -> dict[str, Any]:
             n_particles=run.particles,
             seed=run.seed,
             use_beacons=run.beacons,
+            overrides=overrides,
         )
     mean, spread = trace.mean, trace.position_std
     wall = time.perf_counter() - t0
@@ -896,6 +900,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "about 5 more runs a world, half as long again",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    overrides_.add_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -911,6 +916,10 @@ def run(args: argparse.Namespace) -> int:
         if value < least:
             print(f"error: {flag} must be at least {least}, got {value}", file=sys.stderr)
             return 2
+    problem = overrides_.check(args.overrides)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     cache: Path = args.cache or out / "floor-cache"
@@ -948,7 +957,9 @@ def run(args: argparse.Namespace) -> int:
         futures: dict[Any, tuple[int, Run, Path | None]] = {
             pool.submit(run_job, w, r, args.steps): (w, r, p) for w, r, p in floor_jobs
         }
-        futures.update({pool.submit(run_job, w, r, args.steps): (w, r, None) for w, r in jobs})
+        futures.update(
+            {pool.submit(run_job, w, r, args.steps, args.overrides): (w, r, None) for w, r in jobs}
+        )
         for fut in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="run"):
             result = fut.result()
             _, r, where = futures[fut]
@@ -969,6 +980,8 @@ def run(args: argparse.Namespace) -> int:
         f"the {len(jobs)} strategy runs took {bench_s:.0f} s of CPU "
         f"(≈ {bench_s / args.jobs / 60:.1f} min on {args.jobs} workers without the floor)"
     )
+    if args.overrides:
+        timing += "; filter runs with --set " + " --set ".join(args.overrides)
     (out / "worlds.md").write_text(table + "\n\n" + timing + "\n")
     slim = [{k: v for k, v in r.items() if k != "errors"} for r in results]
     (out / "worlds.json").write_text(
@@ -978,6 +991,7 @@ def run(args: argparse.Namespace) -> int:
                 "seed": args.seed,
                 "steps": args.steps,
                 "wall_s": wall,
+                "overrides": list(args.overrides),
                 "summary": summary,
                 "worlds": {str(w): specs[w].describe() for w in seeds},
                 "runs": slim,

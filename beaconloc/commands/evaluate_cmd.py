@@ -9,6 +9,7 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 # Only what the arguments need at the top: `beaconloc evaluate --help` loads no numpy.
+from beaconloc import overrides
 from beaconloc.defaults import (
     DEFAULT_START_SIGMA_THETA_RAD,
     DEFAULT_START_SIGMA_XY_M,
@@ -80,6 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "through the SIFT front end, matched to a visual map (--map, or one built from this "
         "scenario first)",
     )
+    overrides.add_argument(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
         "--trace",
@@ -101,6 +103,13 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(value) and value > 0):
             print(f"error: {flag} must be a finite positive number, got {value}", file=sys.stderr)
             return 2
+    problem = overrides.check(args.overrides)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    if args.overrides and args.strategy == "ekf":
+        print("error: --set changes a particle filter's preset, not the ekf", file=sys.stderr)
+        return 2
     if args.start_sigma is not None and args.start_pose is None and not args.start_truth:
         print("error: --start-sigma needs --start-pose or --start-truth", file=sys.stderr)
         return 2
@@ -189,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
         sensor_sigma_scale=args.sensor_sigma_scale,
         odometry_sigma_scale=args.odometry_sigma_scale,
         start=start,
+        overrides=args.overrides,
     )
     if args.map is not None:
         metrics["map_file"] = str(args.map)
