@@ -15,7 +15,7 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from server.bus import Bus, Sample
+from server.bus import Bus, PublisherOptions, Sample
 from server.bus import keyexpr as kx
 from server.bus.memory import InMemoryBus
 from server.bus.router import DEFAULT_LISTEN, ENV_LISTEN, listen_endpoints, run_router
@@ -206,6 +206,42 @@ def test_one_publishers_samples_on_several_subscriptions_arrive_in_publication_o
             sent.append(payload)
     assert wait_for(lambda: len(order) == len(sent))
     assert order == sent
+
+
+def test_a_history_subscription_gets_a_cached_publishers_latest_samples_at_once(
+    pair: tuple[AnyBus, AnyBus],
+) -> None:
+    """A publisher with a cache (rmw_zenoh's TRANSIENT_LOCAL) answers a subscription
+    declared after its samples with the latest ``cache`` of them, attachments included;
+    one declared with ``history`` but no cache behind it, or without ``history``, gets
+    nothing old."""
+    a, b = pair
+    cached = a.declare_publisher("hist/r1/pose", PublisherOptions(cache=2, heartbeat_s=0.5))
+    plain = a.declare_publisher("hist/r1/cloud", PublisherOptions(reliable=False, block=False))
+    early = Inbox()
+    b.subscribe("hist/r1/**", early)
+    sync(a, b)
+    for i in range(5):
+        cached.put(f"pose {i}".encode(), attachment=bytes([i]))
+        plain.put(f"cloud {i}".encode())
+    # every sample has gone past the router before the late subscriptions are declared
+    early.wait_count(10)
+    late, live, cloud = Inbox(), Inbox(), Inbox()
+    b.subscribe("hist/r1/pose", late, history=2)
+    b.subscribe("hist/r1/cloud", cloud, history=2)
+    got = late.wait_count(2)
+    assert [(s.payload, s.attachment) for s in got] == [(b"pose 3", b"\x03"), (b"pose 4", b"\x04")]
+    b.subscribe("hist/r1/pose", live)
+    sync(a, b)
+    cached.put(b"pose 5")
+    plain.put(b"cloud 5")
+    assert [s.payload for s in late.wait_count(3)][-1] == b"pose 5"
+    assert [s.payload for s in live.wait_count(1)] == [b"pose 5"]
+    assert [s.payload for s in cloud.wait_count(1)] == [b"cloud 5"]
+    cached.close()
+    cached.close()  # idempotent
+    with pytest.raises(RuntimeError):
+        cached.put(b"after close")
 
 
 def test_closed_subscription_stops_delivery(pair: tuple[AnyBus, AnyBus]) -> None:

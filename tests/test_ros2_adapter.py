@@ -17,10 +17,18 @@ import pytest
 
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
-from server.bus.base import Sample
+from server.bus.base import PublisherOptions, Sample
 from server.bus.bridge import BusBridge
 from server.bus.memory import InMemoryBus
-from server.bus.ros2 import Ros2Adapter, Ros2Config, robot_id_of
+from server.bus.ros2 import (
+    AMCL_POSE_QOS,
+    PARTICLE_CLOUD_QOS,
+    TF_QOS,
+    Ros2Adapter,
+    Ros2Config,
+    publisher_options,
+    robot_id_of,
+)
 from server.core.modes import Mode, covering_cov
 from server.protocol.keys import Keys
 from server.protocol.messages import (
@@ -265,6 +273,53 @@ def test_outputs_are_nav2_style_with_rmw_attachments(ros, world) -> None:
         assert [a.sequence_number for a in atts] == list(range(1, len(atts) + 1))
         assert len({a.gid for a in atts}) == 1 and len(atts[0].gid) == 16
         assert all(a.source_timestamp_ns > 1_600_000_000 * 10**9 for a in atts)
+
+
+def test_publishers_block_only_when_reliable_and_keep_all_as_rmw_zenohs() -> None:
+    """rmw_zenoh's ``PublisherData::make``: congestion control DROP unless RELIABLE +
+    KEEP_ALL; a TRANSIENT_LOCAL publisher keeps ``depth`` samples for late joiners, with a
+    sporadic 500 ms heartbeat when it is reliable."""
+    assert publisher_options(AMCL_POSE_QOS) == PublisherOptions(
+        reliable=True, block=False, cache=1, heartbeat_s=0.5
+    )
+    assert publisher_options(PARTICLE_CLOUD_QOS) == PublisherOptions(reliable=False, block=False)
+    assert publisher_options(TF_QOS) == PublisherOptions(reliable=True, block=False)
+    assert publisher_options(wire.Qos(history=wire.KEEP_ALL)).block
+    best_effort_all = wire.Qos(reliability=wire.BEST_EFFORT, history=wire.KEEP_ALL)
+    assert not publisher_options(best_effort_all).block
+    best_effort_latched = wire.Qos(reliability=wire.BEST_EFFORT, durability=wire.TRANSIENT_LOCAL)
+    assert publisher_options(best_effort_latched) == PublisherOptions(
+        reliable=False, block=False, cache=42, heartbeat_s=None
+    )
+
+
+def test_a_late_transient_local_subscriber_gets_the_last_amcl_pose_at_once(ros, world) -> None:
+    """nav2_amcl's QoS: ``amcl_pose`` reliable, transient local, depth 1 (a subscriber
+    that joins late, as nav2_simple_commander's does, gets the last pose without waiting
+    for the next estimate); ``particle_cloud`` best effort (SensorDataQoS)."""
+    service, bus, _ = ros
+    tokens: dict[str, bool] = {}
+    bus.watch_liveliness(wire.domain_tokens(0), lambda k, alive: tokens.__setitem__(k, alive))
+    pubs = {
+        t.topic: t
+        for t in (wire.parse_token(k) for k, alive in tokens.items() if alive)
+        if t.kind == wire.PUBLISHER
+    }
+    assert pubs["/robot1/amcl_pose"].qos == wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=1)
+    assert pubs["/robot1/particle_cloud"].qos == wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
+    early: list[Sample] = []
+    bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), early.append)
+    robot = RosRobot(bus, world)
+    for _ in range(5):
+        robot.step()
+    wait_for(lambda: len(early) >= 5, what="5 amcl poses")
+    service.wait_idle()
+    late: list[Sample] = []
+    bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), late.append, history=1)
+    assert [(s.payload, s.attachment) for s in late] == [(early[-1].payload, early[-1].attachment)]
+    cloud: list[Sample] = []
+    bus.subscribe(key("particle_cloud", it.PARTICLE_CLOUD), cloud.append, history=1)
+    assert cloud == []  # volatile: nothing kept for late joiners
 
 
 def test_amcl_pose_of_an_ambiguous_belief_is_its_best_mode_with_the_covering_cov(

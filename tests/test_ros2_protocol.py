@@ -262,7 +262,8 @@ def test_tokens_build_and_parse_as_rmw_zenohs_documented_examples() -> None:
     assert sub.kind == wire.SUBSCRIPTION and sub.topic == "/chatter"
     assert sub.type_name == "std_msgs/msg/String" and sub.type_hash == STRING_HASH
     assert sub.qos == wire.Qos(depth=10)
-    assert sub.key() == LISTENER_SUB
+    # ours writes the durability out (":2:"); otherwise the documented token exactly
+    assert sub.key() == LISTENER_SUB.replace("/::,10:", "/:2:,10:")
     built = wire.Token(
         domain_id=2,
         zid="8b20917502ee955ac4476e0266340d5c",
@@ -276,8 +277,9 @@ def test_tokens_build_and_parse_as_rmw_zenohs_documented_examples() -> None:
         type_hash=rihs01("std_msgs/msg/String"),
         qos=wire.Qos(depth=7),
     )
-    assert built.key() == TALKER_PUB
+    assert built.key() == TALKER_PUB.replace("/::,7:", "/:2:,7:")
     assert wire.parse_token(TALKER_PUB) == built
+    assert wire.parse_token(built.key()) == built
 
 
 def test_namespaced_tokens_and_bad_tokens() -> None:
@@ -296,7 +298,7 @@ def test_namespaced_tokens_and_bad_tokens() -> None:
     )
     assert tok.key() == (
         "@ros2_lv/0/ab/0/3/MP/%/%robot1/driver/%robot1%odom/nav_msgs::msg::dds_::Odometry_/"
-        "RIHS01_x/::,10:,:,:,,"
+        "RIHS01_x/:2:,10:,:,:,,"
     )
     assert wire.parse_token(tok.key()) == tok
     for bad in (
@@ -318,7 +320,11 @@ def test_namespaced_tokens_and_bad_tokens() -> None:
     ["2::,5:,:,:,,", "::,10:,:,:,,", "::,100:,:,:,,", ":1:,1:,:,:,,", ":1:,1000:,:10,0:,,"],
 )
 def test_qos_strings_round_trip(text: str) -> None:
-    assert wire.Qos.parse(text).keyexpr() == text
+    qos = wire.Qos.parse(text)
+    assert wire.Qos.parse(qos.keyexpr()) == qos
+    # ours differs from Jazzy's only in writing the durability out (2: volatile)
+    durability = text.split(":")[1]
+    assert qos.keyexpr() == text.replace(f":{durability}:", f":{qos.durability}:", 1)
 
 
 def test_qos_values_and_the_sdks_encoding() -> None:
@@ -327,9 +333,14 @@ def test_qos_values_and_the_sdks_encoding() -> None:
     assert wire.Qos.parse(":1:,1:,:,:,,") == wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=1)
     assert wire.Qos.parse("2::,5:,:,:,,").reliability == wire.BEST_EFFORT
     assert wire.Qos.parse(":1:,1000:,:10,0:,,").lifespan == (10, 0)
-    assert wire.Qos().keyexpr() == "::,:,:,:,,"
+    # an empty durability is read as VOLATILE (rmw_zenoh >= 0.2.3); ours is never empty,
+    # so a peer of before 0.2.3 (empty: TRANSIENT_LOCAL) reads it the same
+    assert wire.Qos.parse("::,10:,:,:,,").durability == wire.VOLATILE
+    assert wire.Qos().keyexpr() == ":2:,:,:,:,,"
+    assert wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=1).keyexpr() == ":1:,1:,:,:,,"
     for text in ("2::,5:,:,:,,", "::,10:,:,:,,", ":1:,1:,:,:,,", ":1:,1000:,:10,0:,,"):
-        assert QosProfile.decode(text).encode() == wire.Qos.parse(text).keyexpr()
+        ours = wire.Qos.parse(text).keyexpr()
+        assert QosProfile.decode(ours) == QosProfile.decode(text)
 
 
 # --------------------------------------------------------------------------- attachment

@@ -44,6 +44,39 @@ RequestHandler = Callable[[str, bytes], list[Sample]]
 """Called with the query's key expression and the payload the querier sent (``b""``:
 none); returns the replies (each with its own key)."""
 
+
+@dataclass(frozen=True)
+class PublisherOptions:
+    """How a declared publisher sends (:meth:`Bus.declare_publisher`).
+
+    Attributes:
+        reliable: Zenoh's reliable transport (else best effort).
+        block: congestion control BLOCK: a full link delays the put (and its caller);
+            False: DROP, the sample is dropped for a subscriber that cannot keep up.
+        cache: the latest samples kept for late joiners, answered to a subscription
+            declared with ``history`` (0: none kept).
+        heartbeat_s: with ``cache``, the period (s) of a sporadic heartbeat carrying the
+            last sequence number, so that history subscribers detect a missed last sample
+            (None: no heartbeat).
+    """
+
+    reliable: bool = True
+    block: bool = True
+    cache: int = 0
+    heartbeat_s: float | None = None
+
+
+class Publisher(Protocol):
+    """A declared publisher on one concrete key (:meth:`Bus.declare_publisher`)."""
+
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        """Send one sample (with ``attachment`` bytes, if given), kept in the cache if
+        the publisher has one."""
+
+    def close(self) -> None:
+        """Undeclare the publisher (its cache with it). Idempotent."""
+
+
 OversizeHandler = Callable[[str, int], None]
 """Called with the key and the payload size (bytes) of a sample that a subscription
 dropped for being larger than its bus's ``max_payload_bytes``."""
@@ -55,18 +88,25 @@ class Bus(Protocol):
     ) -> None:
         """Publish one sample on a concrete key (with ``attachment`` bytes, if given)."""
 
+    def declare_publisher(self, key: str, options: PublisherOptions) -> Publisher:
+        """A publisher of its own on the concrete ``key`` with ``options`` (reliability,
+        congestion control, a cache for late joiners), until it is closed."""
+
     def subscribe(
         self,
         key_expr: str,
         callback: Callable[[Sample], None],
         *,
         on_oversize: OversizeHandler | None = None,
+        history: int = 0,
     ) -> Closeable:
         """Call ``callback`` for every sample published on a key matching ``key_expr``.
 
         A sample whose payload is over the bus's ``max_payload_bytes`` (if it has one) is
         dropped before its payload is copied or reaches ``callback``; ``on_oversize(key,
-        size)`` hears of it."""
+        size)`` hears of it. ``history`` > 0: also receive, at once, up to that many of
+        the latest samples of every matching publisher with a cache
+        (:attr:`PublisherOptions.cache`), including publishers declared later."""
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         """Answer queries intersecting ``key_expr`` with ``handler``'s samples."""

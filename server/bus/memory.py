@@ -11,7 +11,10 @@ returns. No lock is held while user code runs, so callbacks may publish, subscri
 close freely. A callback that raises is logged (logger ``beaconloc.bus``) and does not
 stop other deliveries. Key expressions are checked and matched with Zenoh's rules
 (:mod:`server.bus.keyexpr`); invalid ones raise ValueError, as in :class:`ZenohBus`.
-After :meth:`InMemoryBus.close`, publishing or declaring raises RuntimeError.
+After :meth:`InMemoryBus.close`, publishing or declaring raises RuntimeError. A declared
+publisher's reliability and congestion control mean nothing here (delivery is a call); its
+cache is kept, and a subscription with ``history`` gets the cached samples of every
+matching publisher when it is declared, as zenoh-ext's advanced subscriber does.
 """
 
 from __future__ import annotations
@@ -23,7 +26,15 @@ from collections import deque
 from collections.abc import Callable
 
 from . import keyexpr
-from .base import BoundedPool, Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
+from .base import (
+    BoundedPool,
+    Closeable,
+    OversizeHandler,
+    PublisherOptions,
+    QueryHandler,
+    RequestHandler,
+    Sample,
+)
 
 __all__ = ["InMemoryBus", "InMemoryHub"]
 
@@ -39,6 +50,8 @@ class InMemoryHub:
         self.subscribers: dict[int, _Subscriber] = {}
         self.queryables: dict[int, _Queryable] = {}
         self.watchers: dict[int, _Watcher] = {}
+        self.publishers: dict[int, _Publisher] = {}
+        """Declared publishers (their caches answer history subscriptions)."""
         self.tokens: dict[str, int] = {}
         """Alive token keys → number of tokens declared on that key (across buses)."""
 
@@ -72,6 +85,26 @@ class _Subscriber(_Decl):
         super().__init__(owner, key_expr)
         self.callback = callback
         self.on_oversize = on_oversize
+
+
+class _Publisher(_Decl):
+    def __init__(self, owner: InMemoryBus, key: str, options: PublisherOptions) -> None:
+        super().__init__(owner, key)
+        self.options = options
+        self.cache: deque[Sample] = deque(maxlen=max(options.cache, 0) or None)
+        self.lock = threading.Lock()
+
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        if self.closed:
+            raise RuntimeError(f"publisher {self.key_expr!r} is closed")
+        sample = self.owner._deliver(self.key_expr, payload, "", attachment)
+        if self.options.cache > 0:
+            with self.lock:
+                self.cache.append(sample)
+
+    def cached(self) -> list[Sample]:
+        with self.lock:
+            return list(self.cache)
 
 
 class _Queryable(_Decl):
@@ -199,6 +232,17 @@ class InMemoryBus:
     ) -> None:
         if not keyexpr.is_concrete(key):
             raise ValueError(f"cannot publish on {key!r}: the key must be concrete")
+        self._deliver(key, payload, encoding, attachment)
+
+    def declare_publisher(self, key: str, options: PublisherOptions) -> _Publisher:
+        if not keyexpr.is_concrete(key):
+            raise ValueError(f"cannot publish on {key!r}: the key must be concrete")
+        pub = _Publisher(self, key, options)
+        self._declare(pub)
+        return pub
+
+    def _deliver(self, key: str, payload: bytes, encoding: str, attachment: bytes | None) -> Sample:
+        """Call every matching subscriber with the sample; returns it."""
         self._check_open()
         sample = Sample(
             key, bytes(payload), encoding, None if attachment is None else bytes(attachment)
@@ -220,6 +264,7 @@ class InMemoryBus:
                 sub.callback(sample)
             except Exception:
                 logger.exception("subscriber callback for %r failed on %r", sub.key_expr, key)
+        return sample
 
     def subscribe(
         self,
@@ -227,10 +272,22 @@ class InMemoryBus:
         callback: Callable[[Sample], None],
         *,
         on_oversize: OversizeHandler | None = None,
+        history: int = 0,
     ) -> Closeable:
         keyexpr.validate(key_expr)
         sub = _Subscriber(self, key_expr, callback, on_oversize)
         self._declare(sub)
+        if history > 0:
+            with self.hub.lock:
+                pubs = [
+                    p for p in self.hub.publishers.values() if keyexpr.matches(key_expr, p.key_expr)
+                ]
+            for pub in pubs:
+                for sample in pub.cached()[-history:]:
+                    try:
+                        callback(sample)
+                    except Exception:
+                        logger.exception("subscriber callback for %r failed", key_expr)
         return sub
 
     def _drop_oversize(self, on_oversize: OversizeHandler | None, key: str, size: int) -> None:
@@ -367,13 +424,15 @@ class InMemoryBus:
         if self._closed:
             raise RuntimeError("bus is closed")
 
-    def _declare(self, decl: _Subscriber | _Queryable) -> None:
+    def _declare(self, decl: _Subscriber | _Queryable | _Publisher) -> None:
         with self._lock:
             self._check_open()
             self._decls[decl.id] = decl
         with self.hub.lock:
             if isinstance(decl, _Subscriber):
                 self.hub.subscribers[decl.id] = decl
+            elif isinstance(decl, _Publisher):
+                self.hub.publishers[decl.id] = decl
             else:
                 self.hub.queryables[decl.id] = decl
 
@@ -396,6 +455,8 @@ class InMemoryBus:
         with self.hub.lock:
             if isinstance(decl, _Subscriber):
                 self.hub.subscribers.pop(decl.id, None)
+            elif isinstance(decl, _Publisher):
+                self.hub.publishers.pop(decl.id, None)
             elif isinstance(decl, _Queryable):
                 self.hub.queryables.pop(decl.id, None)
                 if decl.pool is not None:

@@ -44,8 +44,13 @@ topic                        type                                           dire
   (:func:`node_name_of`).
 
 Samples carry rmw_zenoh's attachment (per-publisher sequence number, source timestamp
-and a 16-byte gid). QoS: subscriptions reliable, volatile, keep-last 10; publishers the
-same, ``/tf`` keep-last 100 (tf2's broadcaster's).
+and a 16-byte gid). QoS, as nav2_amcl's: ``amcl_pose`` reliable, transient local, keep-last
+1 (a late subscriber gets the last pose at once: the publisher keeps it in a cache that
+answers transient-local subscriptions' queries, as rmw_zenoh's advanced publisher does);
+``particle_cloud`` best effort, keep-last 5 (``SensorDataQoS``); ``/tf`` reliable,
+keep-last 100 (tf2's broadcaster); subscriptions reliable, volatile, keep-last 10. As in
+rmw_zenoh, a publisher blocks on a full link only if it is reliable and keep-all (none of
+these): otherwise a subscriber that cannot keep up loses samples and slows no one.
 
 (Over 500 lines: the robots' declarations, their runtime add/remove, the following of
 shard ownership and the inbound and outbound handlers share one set of robots, publishers
@@ -62,12 +67,12 @@ import re
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
-from server.bus.base import Bus, Closeable, Sample, close_all
+from server.bus.base import Bus, Closeable, Publisher, PublisherOptions, Sample, close_all
 from server.protocol.ids import check_id
 from server.protocol.messages import Odometry, encode
 from server.protocol.ros2 import cdr, convert, wire
@@ -80,8 +85,29 @@ from server.service.session import Snapshot
 log = logging.getLogger("beaconloc.ros2")
 
 SUB_QOS = wire.Qos(depth=10)
-PUB_QOS = wire.Qos(depth=10)
+AMCL_POSE_QOS = wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=1)
+"""nav2_amcl's ``amcl_pose``: ``QoS(KeepLast(1)).transient_local().reliable()``."""
+PARTICLE_CLOUD_QOS = wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
+"""nav2_amcl's ``particle_cloud``: ``SensorDataQoS()``."""
 TF_QOS = wire.Qos(depth=100)
+"""tf2_ros's ``TransformBroadcaster``: reliable, volatile, keep-last 100."""
+HEARTBEAT_S = 0.5
+"""rmw_zenoh's sporadic heartbeat of a reliable transient-local publisher (500 ms)."""
+
+
+def publisher_options(qos: wire.Qos) -> PublisherOptions:
+    """How rmw_zenoh declares a publisher of ``qos`` (``PublisherData::make``): congestion
+    control BLOCK only for reliable + keep-all, DROP otherwise; a transient-local one keeps
+    its last ``depth`` samples for late joiners, and, reliable, sends a sporadic heartbeat
+    so that they detect a missed last sample."""
+    reliable = qos.reliability == wire.RELIABLE
+    transient = qos.durability == wire.TRANSIENT_LOCAL
+    return PublisherOptions(
+        reliable=reliable,
+        block=reliable and qos.history == wire.KEEP_ALL,
+        cache=qos.depth if transient else 0,
+        heartbeat_s=HEARTBEAT_S if transient and reliable else None,
+    )
 
 
 @dataclass(frozen=True)
@@ -143,14 +169,17 @@ def robot_id_of(namespace: str) -> str:
 
 @dataclass
 class _Endpoint:
-    """One publisher or subscription: its topic, type, data key and token."""
+    """One publisher: its topic, type, data key, token and bus publisher; ``lock`` orders
+    its sequence numbers (one robot's, never shared by robots)."""
 
     fq_name: str
     type_name: str
     key: str
     token: wire.Token
     gid: bytes
+    publisher: Publisher
     seq: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 class _Robot:
@@ -365,8 +394,8 @@ class Ros2Adapter:
         try:
             for topic, (type_name, handler) in self._handlers.items():
                 self._subscribe(robot, topic, type_name, handler)
-            self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, PUB_QOS)
-            self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PUB_QOS)
+            self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, AMCL_POSE_QOS)
+            self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PARTICLE_CLOUD_QOS)
             if not cfg.tf_topic.startswith("/"):  # a relative tf topic: one per robot
                 self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
             elif not self._shared_tf:
@@ -455,8 +484,9 @@ class Ros2Adapter:
 
     # ------------------------------------------------------------------ declarations
     def _endpoint(
-        self, kind: str, fq_name: str, type_name: str, qos: wire.Qos, decls: list[Closeable]
+        self, kind: str, fq_name: str, type_name: str, qos: wire.Qos
     ) -> tuple[wire.Token, str]:
+        """The graph token and the data key of an endpoint (nothing declared)."""
         token = wire.Token(
             domain_id=self.config.domain_id,
             zid=self.zid,
@@ -470,7 +500,6 @@ class Ros2Adapter:
             type_hash=type_hash(type_name),
             qos=qos,
         )
-        decls.append(self.bus.liveliness_token(token.key()))
         key = wire.topic_key(self.config.domain_id, fq_name, type_name, type_hash(type_name))
         return token, key
 
@@ -482,7 +511,7 @@ class Ros2Adapter:
         handler: Callable[[_Robot, Any], None],
     ) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
-        _token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, SUB_QOS, robot.decls)
+        token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, SUB_QOS)
         any_hash = key.rsplit("/", 1)[0] + "/*"
         expected = type_hash(type_name)
 
@@ -510,14 +539,19 @@ class Ros2Adapter:
             self.service.reject("oversize", topic, f"key {key[:200]!r}: payload of {size} bytes")
 
         robot.decls.append(self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize))
+        robot.decls.append(self.bus.liveliness_token(token.key()))
 
     def _publisher(
         self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos, *, shared: bool = False
     ) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
         decls = self._shared_tf if shared else robot.decls
-        token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos, decls)
-        endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()))
+        token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos)
+        # as rmw_zenoh: the publisher (and its cache) first, then its graph token
+        publisher = self.bus.declare_publisher(key, publisher_options(qos))
+        decls.append(publisher)
+        decls.append(self.bus.liveliness_token(token.key()))
+        endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()), publisher)
         self._pubs["*" if shared else robot.id, topic] = endpoint
 
     def _publish(self, endpoint: _Endpoint, message: Any) -> None:
@@ -526,7 +560,7 @@ class Ros2Adapter:
             endpoint.seq += 1
             stamp = int(self.clock() * 1e9)
             attachment = wire.Attachment(endpoint.seq, stamp, endpoint.gid).encode()
-            self.bus.publish(endpoint.key, payload, attachment=attachment)
+            endpoint.publisher.put(payload, attachment=attachment)
 
     # ------------------------------------------------------------------ inbound
     def _on_odometry(self, robot: _Robot, msg: Any) -> None:

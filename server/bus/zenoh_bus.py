@@ -32,9 +32,10 @@ import logging
 import threading
 import weakref
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
+import zenoh.ext
 
 from server.protocol.zenoh_config import (
     DEFAULT_CONNECT,
@@ -45,7 +46,15 @@ from server.protocol.zenoh_config import (
 )
 
 from . import keyexpr
-from .base import BoundedPool, Closeable, OversizeHandler, QueryHandler, RequestHandler, Sample
+from .base import (
+    BoundedPool,
+    Closeable,
+    OversizeHandler,
+    PublisherOptions,
+    QueryHandler,
+    RequestHandler,
+    Sample,
+)
 
 __all__ = [
     "DEFAULT_CONNECT",
@@ -190,6 +199,25 @@ class _Declaration:
         return f"<{self.what} {self.key_expr!r} {state}>"
 
 
+class _Publisher(_Declaration):
+    """A declared publisher (:meth:`ZenohBus.declare_publisher`): zenoh-ext's advanced
+    publisher when it has a cache, a plain one otherwise."""
+
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        if self.closed:
+            raise RuntimeError(f"publisher {self.key_expr!r} is closed")
+        try:
+            self.entity.put(payload, attachment=attachment)
+        except zenoh.ZError:
+            self.bus._check_open()
+            raise
+        with self.bus._count_lock:
+            self.bus._published += 1
+
+
+_D = TypeVar("_D", bound=_Declaration)
+
+
 class ZenohBus:
     """A :class:`~server.bus.base.Bus` on a zenoh session (which it owns and closes)."""
 
@@ -292,13 +320,54 @@ class ZenohBus:
                 self._publishers[key] = pub
             return pub
 
+    def declare_publisher(self, key: str, options: PublisherOptions) -> _Publisher:
+        """A publisher of ``key`` with ``options``. With a cache it is zenoh-ext's
+        advanced publisher, as rmw_zenoh declares a TRANSIENT_LOCAL one: the cache answers
+        the history queries of advanced subscribers (``subscribe(..., history=n)``), and
+        its liveliness makes it found by those declared before it
+        (``publisher_detection``)."""
+        if not keyexpr.is_concrete(key):
+            raise ValueError(f"cannot publish on {key!r}: the key must be concrete")
+        decl = _Publisher(self, "publisher", key)
+        cc = zenoh.CongestionControl
+        congestion = cc.BLOCK if options.block else cc.DROP
+        reliability = (
+            zenoh.Reliability.RELIABLE if options.reliable else zenoh.Reliability.BEST_EFFORT
+        )
+        if options.cache <= 0:
+            return self._declare(
+                decl,
+                lambda: self._session.declare_publisher(
+                    key, congestion_control=congestion, reliability=reliability
+                ),
+            )
+        # sequence numbers always (without them zenoh-ext wants the session's timestamping)
+        miss = zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=options.heartbeat_s)
+        return self._declare(
+            decl,
+            lambda: zenoh.ext.declare_advanced_publisher(
+                self._session,
+                key,
+                congestion_control=congestion,
+                reliability=reliability,
+                cache=zenoh.ext.CacheConfig(options.cache),
+                sample_miss_detection=miss,
+                publisher_detection=True,
+            ),
+        )
+
     def subscribe(
         self,
         key_expr: str,
         callback: Callable[[Sample], None],
         *,
         on_oversize: OversizeHandler | None = None,
+        history: int = 0,
     ) -> Closeable:
+        """See :meth:`Bus.subscribe <server.bus.base.Bus.subscribe>`. With ``history``,
+        zenoh-ext's advanced subscriber, as rmw_zenoh declares a TRANSIENT_LOCAL
+        subscription: it queries the caches of the matching advanced publishers (those
+        declared later too: ``detect_late_publishers``) for their latest samples."""
         keyexpr.validate(key_expr)
         decl = _Declaration(self, "subscriber", key_expr)
         cap = self.max_payload_bytes
@@ -330,6 +399,20 @@ class ZenohBus:
         # are short (the service bridge queues the payload; the viewer decodes a small
         # message into its history), so the network thread is not held up.
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        if history > 0:
+            return self._declare(
+                decl,
+                lambda: zenoh.ext.declare_advanced_subscriber(
+                    self._session,
+                    key_expr,
+                    handler,
+                    history=zenoh.ext.HistoryConfig(
+                        detect_late_publishers=True, max_samples=history
+                    ),
+                    recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                    subscriber_detection=True,
+                ),
+            )
         return self._declare(decl, lambda: self._session.declare_subscriber(key_expr, handler))
 
     # -- query/reply -----------------------------------------------------------------------
@@ -517,7 +600,7 @@ class ZenohBus:
         if self._closed:
             raise RuntimeError("bus is closed")
 
-    def _declare(self, decl: _Declaration, make: Callable[[], Any]) -> _Declaration:
+    def _declare(self, decl: _D, make: Callable[[], Any]) -> _D:
         # Declare outside the lock: zenoh may run callbacks (a watcher's history) before
         # returning, and those may call back into this bus.
         self._check_open()

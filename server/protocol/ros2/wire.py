@@ -9,7 +9,9 @@ the attachment (ros2/rmw_zenoh ``docs/design.md``).
   (publisher), ``MS`` (subscription), ``SS``/``SC`` (service server/client).
 * QoS: ``<reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,
   <ns>:<liveliness>,<lease s>,<ns>``, each value left empty when it is rmw_zenoh's
-  default (reliable, volatile, keep-last 42, infinite durations, automatic liveliness).
+  default (reliable, volatile, keep-last 42, infinite durations, automatic liveliness),
+  except the durability, which this server always writes: an empty one meant
+  TRANSIENT_LOCAL before rmw_zenoh 0.2.3 (Jazzy), VOLATILE since.
 * Attachment of every sample: int64 LE sequence number, int64 LE source timestamp (ns
   since the Unix epoch), uint8 gid length (16), the 16 gid bytes.
 """
@@ -191,7 +193,8 @@ class Qos:
     lease: tuple[int, int] | None = None
 
     def keyexpr(self) -> str:
-        """The compact form of a token, e.g. ``::,10:,:,:,,`` (depth 10, the rest default)."""
+        """The compact form of a token, e.g. ``:2:,10:,:,:,,`` (depth 10, the rest default;
+        the durability written out, so that every rmw_zenoh release reads it the same)."""
         d = Qos()
 
         def v(value: object, default: object) -> str:
@@ -205,7 +208,7 @@ class Qos:
         return ":".join(
             [
                 v(self.reliability, d.reliability),
-                v(self.durability, d.durability),
+                str(self.durability),
                 f"{v(self.history, d.history)},{v(self.depth, d.depth)}",
                 dur(self.deadline, d.deadline),
                 dur(self.lifespan, d.lifespan),
