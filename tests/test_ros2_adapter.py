@@ -44,7 +44,7 @@ from server.protocol.ros2 import interfaces as it
 from server.protocol.ros2.typehash import type_hash
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig, UnknownRobot
-from tests.support import make_store, wait_for
+from tests.support import WAIT_S, make_store, wait_for
 
 NS = "/robot1"
 ROBOT = "robot1"
@@ -320,6 +320,71 @@ def test_a_late_transient_local_subscriber_gets_the_last_amcl_pose_at_once(ros, 
     cloud: list[Sample] = []
     bus.subscribe(key("particle_cloud", it.PARTICLE_CLOUD), cloud.append, history=1)
     assert cloud == []  # volatile: nothing kept for late joiners
+
+
+class _StuckPublisherBus:
+    """An in-memory bus whose publishers on keys containing ``stuck`` block in ``put``
+    (as a put on a congested link would with BLOCK) until ``release`` is set."""
+
+    def __init__(self, bus: InMemoryBus, stuck: str) -> None:
+        self._bus, self._stuck = bus, stuck
+        self.entered, self.release = threading.Event(), threading.Event()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
+
+    def declare_publisher(self, key: str, options: PublisherOptions) -> Any:
+        pub = self._bus.declare_publisher(key, options)
+        if self._stuck not in key:
+            return pub
+        outer = self
+
+        class Stuck:
+            def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+                outer.entered.set()
+                outer.release.wait()
+                pub.put(payload, attachment=attachment)
+
+            def close(self) -> None:
+                pub.close()
+
+        return Stuck()
+
+
+def test_a_robot_stuck_writing_does_not_hold_up_another_robots_output(tmp_path, world) -> None:
+    """Two robots on two service workers; robot ``slow``'s particle-cloud put never
+    returns (until the end). robot ``fast``'s poses keep coming: no lock shared by the
+    robots is held while one of them writes to the bus."""
+    with make_service(tmp_path, world, workers=2) as service:
+        assert service._worker_of("slow") is not service._worker_of("fast")
+        hub = InMemoryBus()
+        bus = _StuckPublisherBus(hub, "/slow/particle_cloud/")
+        adapter = Ros2Adapter(
+            bus,  # type: ignore[arg-type]
+            service,
+            Ros2Config(namespaces=("/slow", "/fast")),
+            zid=ZID,
+        )
+        try:
+            peer = hub.peer()
+            fast: list[Sample] = []
+            peer.subscribe(
+                key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, ns="/fast"), fast.append
+            )
+            slow_robot, fast_robot = (
+                RosRobot(peer, world, ns="/slow"),
+                RosRobot(peer, world, ns="/fast"),
+            )
+            slow_robot.step()
+            assert bus.entered.wait(WAIT_S), "robot slow never wrote its cloud"
+            for k in range(5):
+                fast_robot.step()
+                wait_for(lambda k=k: len(fast) > k, what=f"robot fast's pose {k}")
+            assert not bus.release.is_set()
+        finally:
+            bus.release.set()
+            adapter.close()
+            hub.close()
 
 
 def test_amcl_pose_of_an_ambiguous_belief_is_its_best_mode_with_the_covering_cov(

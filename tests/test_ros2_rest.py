@@ -116,10 +116,10 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
     r = client.delete(f"{API}/robot1", headers=AUTH)
     assert r.status_code == 404 and "/robot1" in r.json()["detail"]
     assert client.delete(f"{API}/fleet/r1", headers=AUTH).status_code == 200
-    assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}  # /tf with the last
+    assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}  # /tf: each its own
     assert client.get(API).json()["items"] == []
     assert adapter.namespaces == {}
-    # and back: the /tf publisher is declared again with the first robot
+    # and back: its /tf publisher is declared again with the robot
     assert client.put(f"{API}/robot1", headers=AUTH).status_code == 201
     assert "/tf" in graph(bus)[wire.PUBLISHER]
 

@@ -244,7 +244,6 @@ class Ros2Adapter:
         self._pubs: dict[tuple[str, str], _Endpoint] = {}
         self._entity_ids = iter(range(1, 1 << 62))
         self._closed = False
-        self._publish_lock = threading.Lock()
         self.initial_poses = 0
         """Initial poses applied (relocalizations)."""
         self._initial: queue.Queue[tuple[_Robot, Any] | None] = queue.Queue(maxsize=64)
@@ -267,7 +266,6 @@ class Ros2Adapter:
         # the odom topics' tokens and robots, against the bus's liveliness thread: held
         # briefly, never across a bus call (a declaration may call back on another thread)
         self._tokens_lock = threading.Lock()
-        self._shared_tf: list[Closeable] = []  # the one /tf publisher's token, while robots
         self._odom_tokens: dict[str, set[str]] = {}  # alive foreign publishers, by odom topic
         self._moves: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._mover: threading.Thread | None = None
@@ -305,7 +303,7 @@ class Ros2Adapter:
     # ------------------------------------------------------------------ namespaces
     def add_namespace(self, namespace: str) -> str:
         """Start serving the robot of ``namespace``: declare its subscriptions and its
-        publishers' graph tokens (and the shared ``/tf`` publisher with the first robot).
+        publishers' graph tokens (its ``/tf`` publisher among them).
         With shards, only if this instance owns the robot; otherwise the namespace is
         kept, and served once the robot comes here.
 
@@ -348,7 +346,7 @@ class Ros2Adapter:
 
     def remove_namespace(self, namespace: str) -> str:
         """Stop serving the robot of ``namespace``: undeclare its subscriptions and its
-        graph tokens (the ``/tf`` publisher's with the last robot). The service keeps the
+        graph tokens (its ``/tf`` publisher's too). The service keeps the
         robot (its map, its last estimate); it is offline unless native messages come.
 
         Args:
@@ -396,19 +394,14 @@ class Ros2Adapter:
                 self._subscribe(robot, topic, type_name, handler)
             self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, AMCL_POSE_QOS)
             self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PARTICLE_CLOUD_QOS)
-            if not cfg.tf_topic.startswith("/"):  # a relative tf topic: one per robot
-                self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
-            elif not self._shared_tf:
-                # one /tf publisher for every robot (one publisher per topic and node)
-                self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS, shared=True)
+            # a /tf publisher of its own, even on a /tf shared by robots: no publisher (and
+            # no lock) is shared by two robots (rclcpp allows several per topic and node)
+            self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
         except Exception:
             robot.removed = True
             for k in [k for k in self._pubs if k[0] == rid]:
                 del self._pubs[k]
             self._undeclare(robot.decls)
-            if not self._robots and self._shared_tf:
-                self._pubs.pop(("*", self.config.tf_topic), None)
-                self._undeclare(self._shared_tf)
             raise
         odom_topic = wire.fully_qualified(ns, "odom")
         with self._tokens_lock, robot.lock:
@@ -434,9 +427,6 @@ class Ros2Adapter:
         for k in [k for k in self._pubs if k[0] == rid]:
             del self._pubs[k]
         self._undeclare(robot.decls)
-        if not self._robots and self._shared_tf:
-            self._pubs.pop(("*", self.config.tf_topic), None)
-            self._undeclare(self._shared_tf)
         return was_online
 
     # ------------------------------------------------------------------ shards
@@ -541,22 +531,24 @@ class Ros2Adapter:
         robot.decls.append(self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize))
         robot.decls.append(self.bus.liveliness_token(token.key()))
 
-    def _publisher(
-        self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos, *, shared: bool = False
-    ) -> None:
+    def _publisher(self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
-        decls = self._shared_tf if shared else robot.decls
+        decls = robot.decls
         token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos)
         # as rmw_zenoh: the publisher (and its cache) first, then its graph token
         publisher = self.bus.declare_publisher(key, publisher_options(qos))
         decls.append(publisher)
         decls.append(self.bus.liveliness_token(token.key()))
         endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()), publisher)
-        self._pubs["*" if shared else robot.id, topic] = endpoint
+        self._pubs[robot.id, topic] = endpoint
 
     def _publish(self, endpoint: _Endpoint, message: Any) -> None:
+        """Send ``message`` on one robot's ``endpoint``. Its lock orders the sequence
+        numbers of that endpoint only; no lock shared by robots is held while writing,
+        and the publisher drops rather than waits for a subscriber that cannot keep up
+        (:func:`publisher_options`)."""
         payload = cdr.encode(message, endpoint.type_name)
-        with self._publish_lock:  # estimates of robots on two workers: one seq order
+        with endpoint.lock:  # one robot's endpoint: its estimates, in order
             endpoint.seq += 1
             stamp = int(self.clock() * 1e9)
             attachment = wire.Attachment(endpoint.seq, stamp, endpoint.gid).encode()
@@ -675,6 +667,8 @@ class Ros2Adapter:
         try:
             self._publish_estimate(robot, snap)
         except Exception:
+            if robot.removed or self._closed:  # its publishers undeclared meanwhile
+                return
             log.exception("publishing the ROS estimate of %s failed", snap.robot_id)
 
     def _publish_estimate(self, robot: _Robot, snap: Snapshot) -> None:
@@ -699,8 +693,8 @@ class Ros2Adapter:
             transform = convert.transform_stamped(
                 snap.t, map_frame, self._frame(cfg.odom_frame, robot.id), correction
             )
-            tf = self._pubs.get((robot.id, cfg.tf_topic)) or self._pubs.get(("*", cfg.tf_topic))
-            if tf is not None:  # None: the last robot was removed meanwhile
+            tf = self._pubs.get((robot.id, cfg.tf_topic))
+            if tf is not None:  # None: the robot was removed meanwhile
                 self._publish(tf, convert.tf_message([transform]))
 
     # ------------------------------------------------------------------ lifecycle
@@ -723,9 +717,10 @@ class Ros2Adapter:
             self._mover.join(5)
         with self._ns_lock:
             decls = [d for r in self._robots.values() for d in r.decls]
-            decls += self._shared_tf + self._decls
+            decls += self._decls
             for r in self._robots.values():
+                with r.lock:  # no estimate published on what is being undeclared
+                    r.removed = True
                 r.decls.clear()
-            self._shared_tf.clear()
             self._decls.clear()
             self._undeclare(decls)

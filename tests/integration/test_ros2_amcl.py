@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import contextlib
 import queue
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,7 +26,7 @@ from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.bus.ros2 import Ros2Adapter, Ros2Config
 from server.bus.zenoh_bus import ZenohBus, zenoh_config
-from server.protocol.ros2 import cdr, wire
+from server.protocol.ros2 import cdr, convert, wire
 from server.protocol.ros2 import interfaces as it
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService
@@ -80,14 +82,20 @@ def transient_local_subscriber(s: zenoh.Session, key_expr: str, depth: int, got:
 
 @contextlib.contextmanager
 def served(
-    tmp: Path, world: Scenario, connect: str, **config: Any
+    tmp: Path,
+    world: Scenario,
+    connect: str,
+    namespaces: tuple[str, ...] = (NS,),
+    service: dict[str, Any] | None = None,
+    **config: Any,
 ) -> Iterator[tuple[LocalizationService, Ros2Adapter]]:
-    """The service and the ROS 2 adapter (serving ``NS``) on a Zenoh session."""
-    with make_service(tmp, world) as service:
+    """The service (``service``: its config) and the ROS 2 adapter (serving
+    ``namespaces``; ``config``: its config) on a Zenoh session."""
+    with make_service(tmp, world, **(service or {})) as svc:
         bus = ZenohBus.open([connect])
-        adapter = Ros2Adapter(bus, service, Ros2Config(namespaces=(NS,), **config), zid=bus.zid)
+        adapter = Ros2Adapter(bus, svc, Ros2Config(namespaces=namespaces, **config), zid=bus.zid)
         try:
-            yield service, adapter
+            yield svc, adapter
         finally:
             adapter.close()
             bus.close()
@@ -166,3 +174,85 @@ def test_without_the_cache_a_late_subscriber_gets_nothing(
             assert seq_early.sequence_number < 50, "the late subscriber never heard a cloud"
         late_sub.undeclare()
         early_sub.undeclare()
+
+
+def test_a_stalled_subscriber_does_not_delay_other_robots_poses(
+    tmp_path,
+    endpoint,  # noqa: F811
+    world,
+) -> None:
+    """A subscriber of robot1's particle clouds whose Zenoh thread is stuck (a process of
+    its own, :mod:`tests.integration.stalled_subscriber`) while both robots are served by
+    one adapter on one session. robot1's large clouds (16000 particles, about 1 MB each)
+    soon fill every buffer to it. With congestion control BLOCK, the router waits on the
+    full link, so the server's next put waits too, with every robot's output behind it,
+    until the router gives up on the stuck link after ``wait_before_close`` (5 s) and
+    closes it: the stuck session's liveliness token then vanishes. With rmw_zenoh's DROP
+    the router drops the clouds it cannot deliver, nothing waits and nothing is closed:
+    robot2's pose of every step comes (each waited for, a condition with a generous
+    timeout) while the stuck session stays connected throughout. No duration is
+    measured: what fails under BLOCK is the link closed (seen by liveliness, an event)."""
+    namespaces = ("/robot1", "/robot2")
+    cloud_key = key("particle_cloud", it.PARTICLE_CLOUD, ns="/robot1")
+    stuck = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tests.integration.stalled_subscriber",
+            endpoint,
+            cloud_key,
+            "test/stuck",
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    said: queue.Queue[str] = queue.Queue()
+    reader = threading.Thread(
+        target=lambda: [said.put(line.strip()) for line in stuck.stdout or ()], daemon=True
+    )
+    reader.start()
+    big = {"n_particles": 16000, "particle_sample": 16000}
+    try:
+        assert said.get(timeout=WAIT_S) == "ready"
+        with (
+            served(tmp_path, world, endpoint, namespaces, big, max_particles=16000) as (_s, _a),
+            ZenohBus.open([endpoint]) as robot_bus,
+            session(endpoint) as healthy_s,
+        ):
+            presence: queue.Queue[bool] = queue.Queue()
+            watch = healthy_s.liveliness().declare_subscriber(
+                "test/stuck",
+                lambda zs: presence.put(zs.kind == zenoh.SampleKind.PUT),
+                history=True,
+            )
+            assert presence.get(timeout=WAIT_S), "the stuck session's token never came"
+            healthy = Received()
+            poses = healthy_s.declare_subscriber(
+                key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, ns="/robot2"), healthy.put
+            )
+            robots = [RosRobot(robot_bus, world, ns=ns) for ns in namespaces]
+            n = len(world.odometry)
+            for k in range(n):
+                for r in robots:
+                    r.step()
+                t = robots[1].t(k)
+                while True:  # robot2's estimate of step k (each step gives one)
+                    payload, _att = healthy.next(f"robot2's amcl_pose of step {k}")
+                    msg = cdr.decode(payload, it.POSE_WITH_COVARIANCE_STAMPED)
+                    if convert.stamp_seconds(msg.header.stamp) >= t - 1e-6:
+                        break
+                if k == 0:
+                    assert said.get(timeout=WAIT_S) == "stalled"
+            assert stuck.poll() is None, "the stuck subscriber's process ended"
+            changes = [presence.get_nowait() for _ in range(presence.qsize())]
+            assert changes == [], f"the stuck subscriber's link was closed: {changes}"
+            print(f"{n} steps: robot2's poses all came while robot1's subscriber was stuck")
+            poses.undeclare()
+            watch.undeclare()
+    finally:
+        if stuck.stdin is not None:
+            stuck.stdin.close()
+        stuck.kill()
+        stuck.wait(WAIT_S)
