@@ -184,6 +184,19 @@ class Settings(BaseSettings):
     ros2_odom_frame: str = Field(
         "odom", description="ROS frame id of a robot's odometry ({robot}: its id)."
     )
+    ros2_transform_tolerance: float = Field(
+        1.0,
+        ge=0.0,
+        le=60.0,
+        description="Seconds map -> odom is post-dated by (nav2_amcl's transform_tolerance).",
+    )
+    ros2_tf_rate: float = Field(
+        10.0,
+        ge=0.0,
+        le=1000.0,
+        description="Republications of a robot's latest map -> odom per second between "
+        "estimates (0: only at estimates and odometry messages).",
+    )
 
     @field_validator("ros2_namespaces", mode="after")
     @classmethod

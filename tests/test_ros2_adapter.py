@@ -387,6 +387,86 @@ def test_a_robot_stuck_writing_does_not_hold_up_another_robots_output(tmp_path, 
             hub.close()
 
 
+def _tf_of(sample: Sample) -> tuple[float, tuple[float, float, float]]:
+    """(stamp, (x, y, yaw)) of a one-transform TFMessage sample."""
+    (tr,) = cdr.decode(sample.payload, it.TF_MESSAGE).transforms
+    corr = (
+        tr.transform.translation.x,
+        tr.transform.translation.y,
+        convert.yaw_of(tr.transform.rotation),
+    )
+    return convert.stamp_seconds(tr.header.stamp), corr
+
+
+def test_map_to_odom_is_post_dated_and_republished_between_estimates(tmp_path, world) -> None:
+    """As nav2_amcl's: the transform is stamped ``transform_tolerance`` after the estimate
+    (0.4 s here), and the latest one is republished on every odometry message (stamped
+    at it, plus the tolerance) and by the rate thread (here called by hand with a clock
+    of the test's: the robot's latest stamp advanced by the time since). Stamps only
+    increase."""
+    now = [100.0]
+    with make_service(tmp_path, world) as service:
+        server_bus = InMemoryBus()
+        config = Ros2Config(namespaces=(NS,), transform_tolerance=0.4, tf_rate_hz=0.0)
+        adapter = Ros2Adapter(server_bus, service, config, zid=ZID, monotonic=lambda: now[0])
+        try:
+            bus = server_bus.peer()
+            tfs: list[Sample] = []
+            bus.subscribe(key("/tf", it.TF_MESSAGE), tfs.append)
+            amcl: list[Sample] = []
+            bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), amcl.append)
+            robot = RosRobot(bus, world)
+            for _ in range(5):
+                robot.step()
+            wait_for(lambda: len(amcl) >= 5, what="5 estimates")
+            service.wait_idle()
+            last = pose_of(service)
+            assert last is not None and last.t == pytest.approx(robot.t(4))
+            stamp, corr = _tf_of(tfs[-1])
+            assert stamp == pytest.approx(robot.t(4) + 0.4, abs=1e-6)  # post-dated
+            assert convert.compose(corr, robot.pose) == pytest.approx(tuple(last.mean), abs=1e-6)
+            # no readings from here on: odometry only, each message republishes it
+            n = len(tfs)
+            pose = robot.pose
+            for k in range(5, 8):
+                pose = convert.compose(pose, tuple(world.odometry[k]))
+                msg = convert.odometry_msg(robot.t(k), "odom", "base_link", pose)
+                robot.put("odom", it.ODOMETRY, msg)
+            republished = [_tf_of(s) for s in tfs[n:]]
+            assert [st for st, _ in republished] == pytest.approx(
+                [robot.t(k) + 0.4 for k in range(5, 8)], abs=1e-6
+            )
+            assert all(c == pytest.approx(corr, abs=1e-12) for _, c in republished)
+            # the rate thread's call: nothing new until the clock moves on
+            assert adapter.republish_tf() == 0
+            now[0] += 0.25
+            assert adapter.republish_tf() == 1
+            stamp, again = _tf_of(tfs[-1])
+            assert stamp == pytest.approx(robot.t(7) + 0.25 + 0.4, abs=1e-6)
+            assert again == pytest.approx(corr, abs=1e-12)
+            stamps = [_tf_of(s)[0] for s in tfs]
+            assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+            assert service.rejected == {}
+        finally:
+            adapter.close()
+            server_bus.close()
+
+
+def test_transform_settings_are_checked() -> None:
+    from pydantic import ValidationError
+
+    from server.settings import Settings
+
+    assert Settings.load().ros2_transform_tolerance == 1.0  # nav2_amcl's default
+    assert Settings.load(ros2_tf_rate="20").ros2_tf_rate == 20.0
+    for bad in ({"ros2_transform_tolerance": "-1"}, {"ros2_tf_rate": "-1"}):
+        with pytest.raises(ValidationError):
+            Settings.load(**bad)
+    for bad_config in ({"transform_tolerance": math.nan}, {"tf_rate_hz": -1.0}):
+        with pytest.raises(ValueError):
+            Ros2Config(namespaces=(), **bad_config)
+
+
 def test_amcl_pose_of_an_ambiguous_belief_is_its_best_mode_with_the_covering_cov(
     ros, world
 ) -> None:

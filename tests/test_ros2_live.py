@@ -180,19 +180,31 @@ def test_sdk_robot_drives_the_filter_and_hears_pose_and_tf(tmp_path, endpoint, s
         steady = float(np.mean(err[len(err) // 5 :]))
         print(f"{len(poses)} poses, {len(tfs)} transforms, steady error {steady:.4f} m")
         assert steady <= 0.2, f"steady-state mean error {steady:.3f} m"
-        # and the map → odom transforms put the odometry pose on the estimate
-        by_stamp = {round(convert.stamp_seconds(m.header.stamp), 6): m for m in poses}
-        for tf in tfs[-20:]:
+        # and the map → odom transforms, post-dated by amcl's transform_tolerance (1 s),
+        # put the odometry pose on the estimate: each estimate's transform is stamped at
+        # least 1 s after it (later when the robot's next odometry, republishing the one
+        # before, came first: stamps only increase)
+        tolerance = settings.ros2_transform_tolerance
+        assert tolerance == 1.0
+        stamped = []
+        for tf in tfs:
             (tr,) = tf.transforms
             assert (tr.header.frame_id, tr.child_frame_id) == ("map", "odom")
-            t = round(convert.stamp_seconds(tr.header.stamp), 6)
             corr = (
                 tr.transform.translation.x,
                 tr.transform.translation.y,
                 convert.yaw_of(tr.transform.rotation),
             )
-            est = convert.planar(by_stamp[t].pose.pose)
-            assert convert.compose(corr, odom_poses[t]) == pytest.approx(est, abs=1e-6)
+            stamped.append((convert.stamp_seconds(tr.header.stamp), corr))
+        for m in poses[-20:]:
+            t = convert.stamp_seconds(m.header.stamp)
+            est = convert.planar(m.pose.pose)
+            placed = [
+                convert.compose(c, odom_poses[round(t, 6)])
+                for st, c in stamped
+                if st >= t + tolerance - 1e-6
+            ]
+            assert any(p == pytest.approx(est, abs=1e-6) for p in placed), (t, est)
         # RViz's "2D Pose Estimate": an initialpose from the SDK relocalizes the robot
         rviz = lib.ROS2Publisher(
             "/robot1/initialpose", it.POSE_WITH_COVARIANCE_STAMPED, node_name="rviz2", **common

@@ -29,7 +29,12 @@ topic                        type                                           dire
 * Outbound, after each estimate: ``amcl_pose`` (the 6×6 covariance filled from the 3×3
   of (x, y, yaw)), ``particle_cloud`` (at most ``max_particles``, equal weights) and the
   ``map → odom`` transform (REP-105: the estimate composed with the inverse of the odometry
-  pose at the estimate's time) on ``/tf``.
+  pose at the estimate's time) on ``/tf``. As nav2_amcl's, the transform is post-dated by
+  ``transform_tolerance``, and the latest one is republished between estimates: on every
+  odometry message (stamped at it) and ``tf_rate_hz`` times a second (stamped at the
+  robot's clock, its last stamp advanced by the time since), so tf2 lookups up to
+  ``transform_tolerance`` past the robot's latest message succeed. Per robot, the stamps
+  only increase (tf2 ignores a repeated stamp).
 * Namespaces can be added and removed while the adapter runs (:meth:`Ros2Adapter.add_namespace`,
   :meth:`Ros2Adapter.remove_namespace`; REST ``/api/v1/ros2/namespaces``): a robot's
   subscriptions and graph tokens are declared and undeclared with it.
@@ -62,6 +67,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import queue
 import re
 import threading
@@ -124,6 +130,18 @@ class Ros2Config:
     max_particles: int = 500
     max_namespaces: int = 1000
     """Robot namespaces served at most (settings and runtime additions together)."""
+    transform_tolerance: float = 1.0
+    """Seconds the ``map → odom`` transform is post-dated by (nav2_amcl's
+    ``transform_tolerance``, default 1.0)."""
+    tf_rate_hz: float = 10.0
+    """Republications of the latest ``map → odom`` per second between estimates (0: only
+    at estimates and odometry messages)."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.transform_tolerance) and self.transform_tolerance >= 0):
+            raise ValueError(f"transform_tolerance {self.transform_tolerance} must be >= 0")
+        if not (math.isfinite(self.tf_rate_hz) and 0 <= self.tf_rate_hz <= 1000):
+            raise ValueError(f"tf_rate_hz {self.tf_rate_hz} must be in [0, 1000]")
 
 
 class NamespaceConflict(ValueError):
@@ -196,6 +214,12 @@ class _Robot:
         self.decls: list[Closeable] = []
         """Its subscriptions and its publishers' tokens (undeclared when it is removed)."""
         self.removed = False
+        self.correction: tuple[float, float, float] | None = None
+        """The latest ``map → odom`` (x, y, yaw), None before the first estimate."""
+        self.clock_at: tuple[float, float] | None = None
+        """(the robot's latest stamp, this process's monotonic clock then)."""
+        self.tf_stamp = -math.inf
+        """The stamp of the latest ``map → odom`` published (the robot's clock)."""
 
     def next_seq(self, topic: str) -> int:
         self.seq[topic] += 1
@@ -212,6 +236,8 @@ class Ros2Adapter:
         config: namespaces, domain, node name, frames.
         zid: this session's Zenoh id (hex), named in the liveliness tokens.
         clock: the wall clock (Unix s) of the attachments' source timestamps.
+        monotonic: the clock (s) that advances a robot's latest stamp for the
+            ``map → odom`` republished between its messages.
         ownership: with shards, which robots this instance owns (the bus bridge): only
             those of the namespaces are served, and ownership changes are followed.
             None: every namespace is served.
@@ -225,12 +251,14 @@ class Ros2Adapter:
         *,
         zid: str,
         clock: Callable[[], float] = time.time,
+        monotonic: Callable[[], float] = time.monotonic,
         ownership: Ownership | None = None,
     ) -> None:
         self.bus = bus
         self.service = service
         self.config = config
         self.clock = clock
+        self.monotonic = monotonic
         self.zid = zid
         self._decls: list[Closeable] = []
         self._ownership = ownership
@@ -270,6 +298,8 @@ class Ros2Adapter:
         self._moves: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._mover: threading.Thread | None = None
         self._thread: threading.Thread | None = None
+        self._tf_stop = threading.Event()
+        self._tf_thread: threading.Thread | None = None
         try:
             self._start(ownership)
         except BaseException:
@@ -298,6 +328,11 @@ class Ros2Adapter:
             target=self._initial_poses, name="beaconloc-ros2-initialpose", daemon=True
         )
         self._thread.start()
+        if config.tf_rate_hz > 0:
+            self._tf_thread = threading.Thread(
+                target=self._republish_tf, name="beaconloc-ros2-tf", daemon=True
+            )
+            self._tf_thread.start()
         self.service.add_listener(self._on_snapshot)
 
     # ------------------------------------------------------------------ namespaces
@@ -559,6 +594,7 @@ class Ros2Adapter:
         t = convert.stamp_seconds(msg.header.stamp)
         pose = convert.planar(msg.pose.pose)
         with robot.lock:
+            robot.clock_at = (t, self.monotonic())
             steps = robot.odometry.odometry(t, pose)
             payloads = [
                 encode(
@@ -575,6 +611,7 @@ class Ros2Adapter:
             ]
         for payload in payloads:
             self.service.ingest(robot.id, "odom", payload)
+        self._publish_tf(robot, t, advance=False)
 
     def _on_landmarks(self, robot: _Robot, msg: Any) -> None:
         with robot.lock:
@@ -664,6 +701,9 @@ class Ros2Adapter:
         robot = self._robots.get(snap.robot_id)
         if robot is None or not self._owns(robot.id):
             return
+        with robot.lock:  # the robot's clock, for the republished transform
+            if robot.clock_at is None or snap.t > robot.clock_at[0]:
+                robot.clock_at = (snap.t, self.monotonic())
         try:
             self._publish_estimate(robot, snap)
         except Exception:
@@ -688,14 +728,60 @@ class Ros2Adapter:
         )
         with robot.lock:
             odom_pose = robot.odometry.pose_at(snap.t)
+            if odom_pose is not None:
+                robot.correction = convert.map_to_odom(mean, odom_pose)
         if odom_pose is not None:
-            correction = convert.map_to_odom(mean, odom_pose)
-            transform = convert.transform_stamped(
-                snap.t, map_frame, self._frame(cfg.odom_frame, robot.id), correction
-            )
-            tf = self._pubs.get((robot.id, cfg.tf_topic))
-            if tf is not None:  # None: the robot was removed meanwhile
-                self._publish(tf, convert.tf_message([transform]))
+            self._publish_tf(robot, snap.t, advance=True)
+
+    def _publish_tf(self, robot: _Robot, t: float, *, advance: bool) -> bool:
+        """Publish the robot's latest ``map → odom`` stamped ``t + transform_tolerance``
+        (the robot's clock). ``advance``: a new correction, published even if that stamp
+        is not past the last one (then 1 ns after it); otherwise only if it is. Whether
+        it was published."""
+        cfg = self.config
+        with robot.lock:
+            correction = robot.correction
+            if correction is None or robot.removed:
+                return False
+            stamp = t + cfg.transform_tolerance
+            if stamp <= robot.tf_stamp:
+                if not advance:
+                    return False
+                stamp = robot.tf_stamp + 1e-9
+            robot.tf_stamp = stamp
+        tf = self._pubs.get((robot.id, cfg.tf_topic))
+        if tf is None:  # the robot was removed meanwhile
+            return False
+        transform = convert.transform_stamped(
+            stamp,
+            self._frame(cfg.map_frame, robot.id),
+            self._frame(cfg.odom_frame, robot.id),
+            correction,
+        )
+        self._publish(tf, convert.tf_message([transform]))
+        return True
+
+    def republish_tf(self) -> int:
+        """Republish every robot's latest ``map → odom``, stamped at its clock now (its
+        latest stamp advanced by the ``monotonic`` time since) plus the tolerance; what
+        the ``tf_rate_hz`` thread calls. Returns how many were published."""
+        n = 0
+        for robot in list(self._robots.values()):
+            with robot.lock:
+                at = robot.clock_at
+            if at is None or not self._owns(robot.id):
+                continue
+            try:
+                n += self._publish_tf(robot, at[0] + (self.monotonic() - at[1]), advance=False)
+            except Exception:
+                if not (robot.removed or self._closed):
+                    log.exception("republishing map -> odom of %s failed", robot.id)
+        return n
+
+    def _republish_tf(self) -> None:
+        period = 1.0 / self.config.tf_rate_hz
+        while not self._tf_stop.wait(period):  # a steady rate, not a synchronization
+            self.republish_tf()
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -711,6 +797,9 @@ class Ros2Adapter:
         with contextlib.suppress(queue.Full):
             self._initial.put_nowait(None)
         self._moves.put(None)
+        self._tf_stop.set()
+        if self._tf_thread is not None:
+            self._tf_thread.join(5)
         if self._thread is not None:
             self._thread.join(5)
         if self._mover is not None:

@@ -10,6 +10,7 @@ a VOLATILE one is a plain subscriber."""
 from __future__ import annotations
 
 import contextlib
+import itertools
 import queue
 import subprocess
 import sys
@@ -256,3 +257,64 @@ def test_a_stalled_subscriber_does_not_delay_other_robots_poses(
             stuck.stdin.close()
         stuck.kill()
         stuck.wait(WAIT_S)
+
+
+def test_tf_carries_map_to_odom_post_dated_and_republished_while_no_readings_arrive(
+    tmp_path,
+    endpoint,  # noqa: F811
+    world,
+) -> None:
+    """After the last estimate nothing more is sent, yet ``/tf`` keeps carrying the latest
+    ``map → odom`` from the rate thread (50 Hz here), each stamped later than the one
+    before and at least ``transform_tolerance`` (1 s, amcl's default) after the last
+    estimate. Counted, not timed: the rate itself is checked with a test clock in
+    ``tests/test_ros2_adapter.py``."""
+    tf_key = key("/tf", it.TF_MESSAGE)
+    with (
+        served(tmp_path, world, endpoint, tf_rate_hz=50.0) as (service, _adapter),
+        ZenohBus.open([endpoint]) as robot_bus,
+        session(endpoint) as tf_s,
+    ):
+        got = Received()
+        sub = tf_s.declare_subscriber(tf_key, got.put)
+        amcl = Received()
+        amcl_sub = tf_s.declare_subscriber(
+            key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), amcl.put
+        )
+        robot = RosRobot(robot_bus, world)
+        robot.step()
+        amcl.next("the first estimate")
+        for _ in range(4):
+            robot.step()
+        for k in range(4):
+            amcl.next(f"estimate {k + 2}")
+        service.wait_idle()
+        last_t = robot.t(4)
+
+        def transform(sample: tuple[bytes, bytes | None]) -> tuple[float, tuple[float, ...]]:
+            (tr,) = cdr.decode(sample[0], it.TF_MESSAGE).transforms
+            assert (tr.header.frame_id, tr.child_frame_id) == ("map", "odom")
+            v = tr.transform
+            return convert.stamp_seconds(tr.header.stamp), (
+                v.translation.x,
+                v.translation.y,
+                v.rotation.z,
+                v.rotation.w,
+            )
+
+        # skip to the estimate's own transform, then count republications of it
+        stamp, latest = transform(got.next("the last estimate's transform"))
+        while stamp < last_t + 1.0 - 1e-6:
+            stamp, latest = transform(got.next("the last estimate's transform"))
+        seen = [stamp]
+        while len(seen) < 10:
+            st, corr = transform(got.next(f"republication {len(seen)}"))
+            if corr != latest:  # the last estimate's transform came after this one
+                latest = corr
+                seen = [st]
+                continue
+            seen.append(st)
+        assert all(b > a for a, b in itertools.pairwise(seen)), seen
+        assert min(seen) >= last_t + 1.0 - 1e-6
+        sub.undeclare()
+        amcl_sub.undeclare()
