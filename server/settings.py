@@ -184,6 +184,11 @@ class Settings(BaseSettings):
     ros2_odom_frame: str = Field(
         "odom", description="ROS frame id of a robot's odometry ({robot}: its id)."
     )
+    ros2_tf_topic: str = Field(
+        "tf",
+        description="The topic of map -> odom: relative (tf: /tf for the root robot, "
+        "<ns>/tf for a namespaced one, as nav2's bringup) or absolute (/tf, shared).",
+    )
     ros2_transform_tolerance: float = Field(
         1.0,
         ge=0.0,
@@ -197,6 +202,14 @@ class Settings(BaseSettings):
         description="Republications of a robot's latest map -> odom per second between "
         "estimates (0: only at estimates and odometry messages).",
     )
+
+    @field_validator("ros2_tf_topic", mode="after")
+    @classmethod
+    def _tf_topic(cls, value: str) -> str:
+        from server.protocol.ros2.wire import fully_qualified
+
+        fully_qualified("/", value)  # ROS name chunks (WireError, a ValueError, if not)
+        return value.strip()
 
     @field_validator("ros2_namespaces", mode="after")
     @classmethod

@@ -207,7 +207,8 @@ def errors(service: LocalizationService, world: Scenario, n: int, run: Any) -> l
 def test_robot_ids_of_namespaces() -> None:
     assert robot_id_of("/robot1") == "robot1"
     assert robot_id_of("fleet/r1/") == "fleet_r1"
-    for bad in ("/", "/" + "r" * 65):
+    assert robot_id_of("/") == robot_id_of("") == "root"  # nav2's single-robot layout
+    for bad in ("/" + "r" * 65, "/robot 1"):
         with pytest.raises(ValueError):
             robot_id_of(bad)
 
@@ -243,7 +244,7 @@ def test_outputs_are_nav2_style_with_rmw_attachments(ros, world) -> None:
     got: dict[str, list[Sample]] = {"amcl_pose": [], "particle_cloud": [], "tf": []}
     bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), got["amcl_pose"].append)
     bus.subscribe(key("particle_cloud", it.PARTICLE_CLOUD), got["particle_cloud"].append)
-    bus.subscribe(key("/tf", it.TF_MESSAGE), got["tf"].append)
+    bus.subscribe(key("tf", it.TF_MESSAGE), got["tf"].append)
     robot = RosRobot(bus, world)
     for _ in range(30):
         robot.step()
@@ -412,7 +413,7 @@ def test_map_to_odom_is_post_dated_and_republished_between_estimates(tmp_path, w
         try:
             bus = server_bus.peer()
             tfs: list[Sample] = []
-            bus.subscribe(key("/tf", it.TF_MESSAGE), tfs.append)
+            bus.subscribe(key("tf", it.TF_MESSAGE), tfs.append)
             amcl: list[Sample] = []
             bus.subscribe(key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED), amcl.append)
             robot = RosRobot(bus, world)
@@ -467,6 +468,83 @@ def test_transform_settings_are_checked() -> None:
             Ros2Config(namespaces=(), **bad_config)
 
 
+def test_a_root_robot_and_a_namespaced_one_with_nav2_bringup_defaults(tmp_path, world) -> None:
+    """nav2's single-robot bringup (no namespace: ``/odom``, ``/amcl_pose``, ``/tf``) and its
+    multi-robot one (``/robot2/amcl_pose``, ``/tf`` remapped to ``/robot2/tf``), each with
+    the default frames ``map`` and ``odom``, served side by side by one adapter with its
+    default config; each robot's map → odom puts its own odometry pose on its own
+    estimate."""
+    spaces = ("/", "/robot2")
+    with make_service(tmp_path, world) as service:
+        server_bus = InMemoryBus()
+        adapter = Ros2Adapter(server_bus, service, Ros2Config(namespaces=spaces), zid=ZID)
+        try:
+            assert adapter.namespaces == {"/": "root", "/robot2": "robot2"}
+            bus = server_bus.peer()
+            got: dict[str, dict[str, list[Sample]]] = {ns: {"amcl": [], "tf": []} for ns in spaces}
+            for ns in spaces:
+                amcl_key = key("amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, ns=ns)
+                bus.subscribe(amcl_key, got[ns]["amcl"].append)
+                bus.subscribe(key("tf", it.TF_MESSAGE, ns=ns), got[ns]["tf"].append)
+            robots = {ns: RosRobot(bus, world, ns=ns) for ns in spaces}
+            for _ in range(20):
+                for r in robots.values():
+                    r.step()
+            wait_for(lambda: all(len(g["amcl"]) >= 20 for g in got.values()), what="20 poses each")
+            service.wait_idle()
+            assert sorted(service.robot_ids()) == ["robot2", "root"]
+            for ns, rid, amcl_topic, tf_topic in (
+                ("/", "root", "/amcl_pose", "/tf"),
+                ("/robot2", "robot2", "/robot2/amcl_pose", "/robot2/tf"),
+            ):
+                assert wire.parse_topic_key(got[ns]["amcl"][-1].key).fq_name == amcl_topic
+                assert wire.parse_topic_key(got[ns]["tf"][-1].key).fq_name == tf_topic
+                snap = service.pose(rid)
+                amcl = cdr.decode(got[ns]["amcl"][-1].payload, it.POSE_WITH_COVARIANCE_STAMPED)
+                assert amcl.header.frame_id == "map"
+                (tr,) = cdr.decode(got[ns]["tf"][-1].payload, it.TF_MESSAGE).transforms
+                assert (tr.header.frame_id, tr.child_frame_id) == ("map", "odom")
+                _stamp, corr = _tf_of(got[ns]["tf"][-1])
+                placed = convert.compose(corr, robots[ns].pose)
+                assert placed == pytest.approx(tuple(snap.mean), abs=1e-6)
+                assert world.groundtruth is not None
+                assert np.hypot(*(snap.mean[:2] - world.groundtruth.poses[19, :2])) < 0.3
+            assert service.rejected == {}
+        finally:
+            adapter.close()
+            server_bus.close()
+
+
+def test_frame_templates_and_a_shared_tf(tmp_path, world) -> None:
+    """Robots sharing one absolute ``/tf`` need distinct frames: ``{namespace}/odom``
+    gives ``robot2/odom`` (and ``odom`` for the root robot), ``{robot}`` the robot id."""
+    config = Ros2Config(
+        namespaces=("/", "/fleet/r2"),
+        tf_topic="/tf",
+        map_frame="map",
+        odom_frame="{namespace}/odom",
+    )
+    with make_service(tmp_path, world) as service:
+        server_bus = InMemoryBus()
+        adapter = Ros2Adapter(server_bus, service, config, zid=ZID)
+        try:
+            assert adapter._frame(config.odom_frame, "fleet_r2") == "fleet/r2/odom"
+            assert adapter._frame(config.odom_frame, "root") == "odom"
+            assert adapter._frame("{robot}/base_link", "fleet_r2") == "fleet_r2/base_link"
+            bus = server_bus.peer()
+            tfs: list[Sample] = []
+            bus.subscribe(key("/tf", it.TF_MESSAGE), tfs.append)  # one topic for both
+            robot = RosRobot(bus, world, ns="/fleet/r2")
+            for _ in range(3):
+                robot.step()
+            wait_for(lambda: len(tfs) >= 1, what="a transform on /tf")
+            (tr,) = cdr.decode(tfs[-1].payload, it.TF_MESSAGE).transforms
+            assert (tr.header.frame_id, tr.child_frame_id) == ("map", "fleet/r2/odom")
+        finally:
+            adapter.close()
+            server_bus.close()
+
+
 def test_amcl_pose_of_an_ambiguous_belief_is_its_best_mode_with_the_covering_cov(
     ros, world
 ) -> None:
@@ -512,10 +590,10 @@ def test_the_graph_shows_a_beaconloc_node_and_robot_liveliness(ros, world) -> No
         "/robot1/beacons",
         "/robot1/initialpose",
     }
-    assert set(pubs) == {"/robot1/amcl_pose", "/robot1/particle_cloud", "/tf"}
+    assert set(pubs) == {"/robot1/amcl_pose", "/robot1/particle_cloud", "/robot1/tf"}
     assert subs["/robot1/odom"].type_name == it.ODOMETRY
     assert subs["/robot1/odom"].type_hash == type_hash(it.ODOMETRY)
-    assert pubs["/tf"].qos == wire.Qos(depth=100)
+    assert pubs["/robot1/tf"].qos == wire.Qos(depth=100)
     assert len({t.entity_id for t in parsed}) == len(parsed)
     # the robot's odometry publisher token makes it online; its withdrawal offline
     driver = wire.Token(
@@ -612,7 +690,9 @@ def test_settings_name_the_ros2_robots_and_domain(monkeypatch: pytest.MonkeyPatc
     assert ros2_node_name(Settings.load(instance="s1", ros2_node_name="loc")) == "loc"
     with pytest.raises(ValidationError):
         Settings.load(ros2_node_name="shard/1")
-    for bad in ("/", "/robot 1"):
+    monkeypatch.setenv("BEACONLOC_ROS2_NAMESPACES", "/, /robot2")  # a root robot too
+    assert Settings.load().ros2_namespaces == ["/", "/robot2"]
+    for bad in ("/robot 1", "/root, /"):  # /root and / are both robot "root"
         monkeypatch.setenv("BEACONLOC_ROS2_NAMESPACES", bad)
         with pytest.raises(ValidationError):
             Settings.load()

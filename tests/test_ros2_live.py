@@ -124,7 +124,7 @@ def test_sdk_robot_drives_the_filter_and_hears_pose_and_tf(tmp_path, endpoint, s
             )
         )
         ends.append(
-            lib.ROS2Subscriber("/tf", it.TF_MESSAGE, tfs.append, node_name="rviz", **common)
+            lib.ROS2Subscriber("/robot1/tf", it.TF_MESSAGE, tfs.append, node_name="rviz", **common)
         )
         odom = lib.ROS2Publisher(
             "/robot1/odom", it.ODOMETRY, node_name="driver", namespace=NS, **common
@@ -222,7 +222,7 @@ def test_sdk_robot_drives_the_filter_and_hears_pose_and_tf(tmp_path, endpoint, s
         )
         assert topics["/robot1/amcl_pose"] == [it.POSE_WITH_COVARIANCE_STAMPED]
         assert topics["/robot1/particle_cloud"] == [it.PARTICLE_CLOUD]
-        assert topics["/tf"] == [it.TF_MESSAGE]
+        assert topics["/robot1/tf"] == [it.TF_MESSAGE]  # nav2 bringup's <ns>/tf
         assert topics["/robot1/initialpose"] == [it.POSE_WITH_COVARIANCE_STAMPED]
         assert topics["/robot1/landmarks"] == [it.LANDMARK_READINGS]
     finally:

@@ -94,8 +94,11 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
             for ns in ("/robot1", "/fleet/r1")
             for t in ("odom", "landmarks", "beacons", "initialpose")
         },
-        wire.PUBLISHER: {"/tf"}
-        | {f"{ns}/{t}" for ns in ("/robot1", "/fleet/r1") for t in ("amcl_pose", "particle_cloud")},
+        wire.PUBLISHER: {
+            f"{ns}/{t}"
+            for ns in ("/robot1", "/fleet/r1")
+            for t in ("amcl_pose", "particle_cloud", "tf")
+        },
     }
     r = client.get(API)
     assert [i["namespace"] for i in r.json()["items"]] == ["/robot1", "/fleet/r1"]
@@ -112,16 +115,16 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
     assert r.status_code == 200 and r.json() == {"namespace": "/robot1", "robot_id": "robot1"}
     g = graph(bus)
     assert not any(t.startswith("/robot1/") for t in g[wire.SUBSCRIPTION] | g[wire.PUBLISHER])
-    assert "/tf" in g[wire.PUBLISHER]  # still one robot
+    assert "/fleet/r1/tf" in g[wire.PUBLISHER]  # still one robot
     r = client.delete(f"{API}/robot1", headers=AUTH)
     assert r.status_code == 404 and "/robot1" in r.json()["detail"]
     assert client.delete(f"{API}/fleet/r1", headers=AUTH).status_code == 200
-    assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}  # /tf: each its own
+    assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}
     assert client.get(API).json()["items"] == []
     assert adapter.namespaces == {}
-    # and back: its /tf publisher is declared again with the robot
+    # and back: its tf publisher is declared again with the robot
     assert client.put(f"{API}/robot1", headers=AUTH).status_code == 201
-    assert "/tf" in graph(bus)[wire.PUBLISHER]
+    assert "/robot1/tf" in graph(bus)[wire.PUBLISHER]
 
 
 @pytest.mark.parametrize(
@@ -147,12 +150,17 @@ def test_bad_namespaces_get_a_clear_422(stack, path: str, says: str) -> None:
     assert graph(bus)[wire.SUBSCRIPTION] == set()
 
 
-def test_the_root_namespace_is_no_robot_namespace(stack) -> None:
-    client, *_ = stack
-    for path in ("%2F", "/"):
-        r = client.put(f"{API}/{path}", headers=AUTH)
-        assert r.status_code in (404, 405, 422), r.text
-        assert r.status_code != 201
+def test_the_root_namespace_is_the_root_robot(stack) -> None:
+    """nav2's single-robot layout (``/amcl_pose``, ``/tf``): the namespace ``/``, written
+    ``%2F`` in the path (or left empty), is robot ``root``."""
+    client, _service, bus, _adapter = stack
+    r = client.put(f"{API}/%2F", headers=AUTH)
+    assert r.status_code == 201 and r.json() == {"namespace": "/", "robot_id": "root"}
+    assert {"/odom", "/initialpose"} <= graph(bus)[wire.SUBSCRIPTION]
+    assert {"/amcl_pose", "/particle_cloud", "/tf"} <= graph(bus)[wire.PUBLISHER]
+    r = client.put(f"{API}/", headers=AUTH)  # the same namespace: served already
+    assert r.status_code == 200 and r.json()["robot_id"] == "root", r.text
+    assert client.delete(f"{API}/%2F", headers=AUTH).json()["robot_id"] == "root"
 
 
 def test_writes_need_the_token(stack) -> None:
@@ -241,7 +249,9 @@ def test_the_adapter_api_directly(tmp_path: Path, world: Scenario) -> None:
         with pytest.raises(NamespaceNotServed):
             adapter.remove_namespace("/c")
         with pytest.raises(ValueError):
-            adapter.add_namespace("/")
+            adapter.add_namespace("/robot 1")
+        assert adapter.add_namespace("/") == "root"  # nav2's single-robot layout
+        assert adapter.remove_namespace("") == "root"
         assert adapter.remove_namespace("/a") == "a"
         assert adapter.robot_ids == ("b",)
         few = Ros2Adapter(bus, service, Ros2Config((), max_namespaces=1), zid=ZID[::-1])
@@ -319,7 +329,7 @@ def test_over_a_real_router_a_namespace_added_through_rest_is_served(
             assert client.get(API).json()["items"] == []
             r = client.put(f"{API}/robot1", headers=AUTH)
             assert r.status_code == 201, r.text
-            wait_for(lambda: "/robot1/odom" in served() and "/tf" in served(), what="tokens")
+            wait_for(lambda: "/robot1/odom" in served() and "/robot1/tf" in served(), what="tokens")
             robot = RosRobot(robot_bus, world)
             wait_for(
                 lambda: (robot.step(), service.pose("robot1") if service.robot_ids() else None)[1],

@@ -142,7 +142,7 @@ def drive(robots: list[RosRobot], steps: int, shards: list[Shard]) -> None:
         s.service.wait_idle()
 
 
-TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud"}
+TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud", "tf"}
 
 
 def assert_served_by(graph: Graph, robot_id: str, shard: Shard) -> None:
@@ -269,7 +269,7 @@ def test_namespaces_follow_ownership_and_foreign_samples_are_dropped(tmp_path, w
             wait_for(lambda: adapter.served == {"/r0": "r0", "/r2": "r2"}, what="r2 served")
             ownership.move("r0", False)
             wait_for(lambda: adapter.served == {"/r2": "r2"}, what="r0 no longer served")
-            assert topics_declared(bus) == {f"/r2/{t}" for t in TOPICS} | {"/tf"}
+            assert topics_declared(bus) == {f"/r2/{t}" for t in TOPICS}
             # ownership gone before its undeclaration ran: the sample is dropped, counted
             ownership.owned.discard("r2")
             RosRobot(robot_bus, world, ns="/r2").step()

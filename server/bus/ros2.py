@@ -2,7 +2,8 @@
 
 A ROS 2 robot whose ``rmw_zenoh_cpp`` connects to the same Zenoh router as this server
 is served without a bridge process. Per configured robot namespace ``<ns>`` (robot id:
-the namespace without its ``/``, e.g. ``/robot1`` → ``robot1``):
+the namespace without its ``/``, e.g. ``/robot1`` → ``robot1``; the root namespace ``/``,
+nav2's single-robot layout with ``/amcl_pose`` and ``/tf``, is robot ``root``):
 
 ===========================  =============================================  ==========
 topic                        type                                           direction
@@ -13,7 +14,7 @@ topic                        type                                           dire
 ``<ns>/initialpose``         ``geometry_msgs/msg/PoseWithCovarianceStamped``  in
 ``<ns>/amcl_pose``           ``geometry_msgs/msg/PoseWithCovarianceStamped``  out
 ``<ns>/particle_cloud``      ``nav2_msgs/msg/ParticleCloud``                out
-``/tf`` (``tf_topic``)       ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
+``<ns>/tf`` (``tf_topic``)   ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
 ===========================  =============================================  ==========
 
 * Inbound messages are turned into the service's own messages and go through
@@ -118,15 +119,20 @@ def publisher_options(qos: wire.Qos) -> PublisherOptions:
 
 @dataclass(frozen=True)
 class Ros2Config:
-    """What the adapter serves. Frame ids may hold ``{robot}`` (the robot id), e.g.
-    ``{robot}/odom`` when several robots share one ``/tf``."""
+    """What the adapter serves. The defaults are nav2 bringup's: frames ``map`` and
+    ``odom``, and ``tf`` relative to the robot's namespace (``/tf`` for the root robot of
+    a single-robot launch, ``<ns>/tf`` for a namespaced one, as nav2's multi-robot
+    launch remaps ``/tf`` to ``tf``). Frame ids are templates: ``{robot}`` (the robot id)
+    and ``{namespace}`` (the namespace without its leading ``/``; empty for the root),
+    e.g. ``{namespace}/odom`` when several robots share one absolute ``/tf``; the
+    result is stripped of leading and doubled ``/`` (tf2 frame ids have none)."""
 
     namespaces: tuple[str, ...]
     domain_id: int = 0
     node_name: str = "beaconloc"
     map_frame: str = "map"
     odom_frame: str = "odom"
-    tf_topic: str = "/tf"
+    tf_topic: str = "tf"
     max_particles: int = 500
     max_namespaces: int = 1000
     """Robot namespaces served at most (settings and runtime additions together)."""
@@ -179,10 +185,10 @@ def node_name_of(instance: str | None, configured: str | None = None) -> str:
 
 
 def robot_id_of(namespace: str) -> str:
-    """The robot id of a namespace: ``/robot1`` → ``robot1``, ``/fleet/r1`` → ``fleet_r1``
-    (ValueError for the root namespace or one :func:`wire.check_robot_namespace` refuses)."""
+    """The robot id of a namespace: ``/robot1`` → ``robot1``, ``/fleet/r1`` → ``fleet_r1``,
+    ``/`` → ``root`` (ValueError for one :func:`wire.check_robot_namespace` refuses)."""
     ns = wire.check_robot_namespace(namespace)
-    return check_id(ns.strip("/").replace("/", "_"), f"robot id of namespace {ns!r}")
+    return check_id(wire.namespace_robot_id(ns), f"robot id of namespace {ns!r}")
 
 
 @dataclass
@@ -693,7 +699,10 @@ class Ros2Adapter:
 
     # ------------------------------------------------------------------ outbound
     def _frame(self, template: str, robot_id: str) -> str:
-        return template.replace("{robot}", robot_id)
+        """A frame id of ``robot_id`` from a template (see :class:`Ros2Config`)."""
+        ns = self._configured.get(robot_id, "/")
+        text = template.replace("{robot}", robot_id).replace("{namespace}", ns.strip("/"))
+        return "/".join(c for c in text.split("/") if c)
 
     def _on_snapshot(self, snap: Snapshot) -> None:
         if self._closed:

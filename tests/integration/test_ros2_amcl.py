@@ -269,7 +269,7 @@ def test_tf_carries_map_to_odom_post_dated_and_republished_while_no_readings_arr
     before and at least ``transform_tolerance`` (1 s, amcl's default) after the last
     estimate. Counted, not timed: the rate itself is checked with a test clock in
     ``tests/test_ros2_adapter.py``."""
-    tf_key = key("/tf", it.TF_MESSAGE)
+    tf_key = key("tf", it.TF_MESSAGE)
     with (
         served(tmp_path, world, endpoint, tf_rate_hz=50.0) as (service, _adapter),
         ZenohBus.open([endpoint]) as robot_bus,

@@ -25,7 +25,7 @@ from tests.test_ros2_adapter import T0, RosRobot
 
 pytestmark = pytest.mark.slow
 
-TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud"}
+TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud", "tf"}
 
 
 @pytest.mark.parametrize("stop", ["kill", "close"])

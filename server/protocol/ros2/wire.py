@@ -76,11 +76,27 @@ def normalize_namespace(namespace: str) -> str:
     return "/" + "/".join(chunks)
 
 
+ROOT_NAMESPACE: Final = "/"
+ROOT_ROBOT_ID: Final = "root"
+"""The robot id of the robot served at the root namespace (nav2's single-robot layout:
+``/amcl_pose``, ``/initialpose``, ``/odom``)."""
+
+
+def namespace_robot_id(namespace: str) -> str:
+    """The robot id of a normalized namespace: its chunks joined by ``_`` (``/fleet/r1`` →
+    ``fleet_r1``), :data:`ROOT_ROBOT_ID` for ``/`` (unchecked: see
+    :func:`check_robot_namespace`)."""
+    if namespace == ROOT_NAMESPACE:
+        return ROOT_ROBOT_ID
+    return namespace.strip("/").replace("/", "_")
+
+
 def check_robot_namespace(namespace: str) -> str:
     """The one check of a robot's namespace (settings, REST and the adapter): at most
-    ``MAX_ROS2_NAMESPACE_CHARS`` characters, ROS name chunks, not ``/``, and its robot id
-    (the chunks joined by ``_``) a valid id. Returns it normalized (``robot1/`` →
-    ``/robot1``), else WireError (a ValueError) saying why."""
+    ``MAX_ROS2_NAMESPACE_CHARS`` characters, ROS name chunks (or none: ``/``, the root
+    robot of nav2's single-robot layout), and its robot id (:func:`namespace_robot_id`) a
+    valid id. Returns it normalized (``robot1/`` → ``/robot1``; ``""`` → ``/``), else
+    WireError (a ValueError) saying why."""
     if not isinstance(namespace, str):
         raise WireError(f"a ROS 2 robot namespace must be a string, got {type(namespace).__name__}")
     if len(namespace) > MAX_ROS2_NAMESPACE_CHARS:
@@ -89,9 +105,7 @@ def check_robot_namespace(namespace: str) -> str:
             f"got {len(namespace)}"
         )
     ns = normalize_namespace(namespace)
-    if ns == "/":
-        raise WireError("a ROS 2 robot namespace cannot be '/'")
-    robot_id = ns.strip("/").replace("/", "_")
+    robot_id = namespace_robot_id(ns)
     if not is_valid_id(robot_id):
         raise WireError(
             f"namespace {ns[:80]!r}: its robot id {robot_id[:80]!r} must match "
