@@ -365,6 +365,26 @@ def test_attachment_layout_and_the_sdks_encoding() -> None:
     assert wire.gid_of("a") != wire.gid_of("b") and len(wire.gid_of("a")) == 16
 
 
+# gids computed by rmw_zenoh's own simplified_xxhash3.cpp (ros2/rmw_zenoh rolling,
+# rmw_zenoh_cpp/src/detail/, compiled with g++ here, bytes as Entity's memcpy of low64
+# then high64 on x86_64): short, 17..128, 129..240 and long inputs
+RMW_ZENOH_GIDS = {
+    LISTENER_SUB: "76148a538308fe55a6c5375462ca1de6",
+    (
+        "@ros2_lv/0/0123456789abcdef0123456789abcdef/0/5/MP/%/%/beaconloc/%robot1%amcl_pose/"
+        "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/RIHS01_x/:1:,1:,:,:,,"
+    ): "f9830b5de5592a429758b09fe7a59878",
+    "a": "1f4e961eb632c6e63468f15a70af6fa9",
+    "": "7f498d4624c30160d8984701d306aa99",
+    "x" * 300: "5435c87d60b4d1a57abcd72aea375212",
+}
+
+
+@pytest.mark.parametrize(("token", "gid"), RMW_ZENOH_GIDS.items(), ids=lambda v: str(len(v)))
+def test_gids_are_rmw_zenohs_xxh3_128_of_the_token(token: str, gid: str) -> None:
+    assert wire.gid_of(token).hex() == gid
+
+
 # --------------------------------------------------------------------------- conversions
 
 

@@ -18,11 +18,12 @@ the attachment (ros2/rmw_zenoh ``docs/design.md``).
 
 from __future__ import annotations
 
-import hashlib
 import re
 import struct
 from dataclasses import dataclass, field
 from typing import Final
+
+import xxhash
 
 from server.protocol.bounds import MAX_ROS2_NAMESPACE_CHARS
 from server.protocol.ids import is_valid_id
@@ -393,7 +394,8 @@ class Attachment:
 
 
 def gid_of(token_key: str) -> bytes:
-    """A 16-byte publisher gid derived from its liveliness token. rmw_zenoh hashes the
-    token with XXH3-128; any stable 16 bytes unique per endpoint serve the receivers
-    (they compare gids, never recompute them), so this takes BLAKE2b-128."""
-    return hashlib.blake2b(token_key.encode(), digest_size=GID_SIZE).digest()
+    """The 16-byte gid of an entity, as rmw_zenoh derives it from its liveliness token
+    (``liveliness_utils.cpp``, ``Entity``): the XXH3-128 hash (seed 0) of the token's key
+    expression, its low 64 bits then its high 64 bits, each little-endian. So a sample's
+    ``message_info.publisher_gid`` equals what ``ros2 topic info -v`` shows for it."""
+    return xxhash.xxh3_128_intdigest(token_key.encode()).to_bytes(GID_SIZE, "little")
