@@ -545,6 +545,143 @@ def test_frame_templates_and_a_shared_tf(tmp_path, world) -> None:
             server_bus.close()
 
 
+def call(bus: Any, name: str, srv: str, request: Any, *, ns: str = NS, seq: int = 7) -> Any:
+    """Call a service as an rmw_zenoh client does (request CDR, 33-byte attachment); the
+    decoded response, or the error reply's text (str)."""
+    gid = bytes(range(16))
+    att = wire.Attachment(seq, 1, gid).encode()
+    k = wire.topic_key(0, wire.fully_qualified(ns, name), srv, type_hash(srv))
+    (reply,) = bus.get(
+        k, payload=cdr.encode(request, f"{srv}_Request"), attachment=att, with_errors=True
+    )
+    if reply.error:
+        return reply.payload.decode()
+    back = wire.Attachment.decode(reply.attachment or b"")
+    assert (back.sequence_number, back.gid) == (seq, gid)  # correlated as rmw_zenoh's
+    return cdr.decode(reply.payload, f"{srv}_Response")
+
+
+def empty(srv: str) -> Any:
+    return cdr.msg_class(f"{srv}_Request")(structure_needs_at_least_one_member=0)
+
+
+@pytest.mark.parametrize("ros", [{"strategy": "none"}], indirect=True)
+def test_amcls_services_answer_as_amcls_do(ros, world) -> None:
+    """waitUntilNav2Active's ``amcl/get_state`` says active; ChangeState deactivates and
+    activates; ``reinitialize_global_localization`` spreads the cloud over the map;
+    ``set_initial_pose`` relocalizes through the REST checks and refuses a NaN with
+    their words; ``request_nomotion_update`` is answered. Each is in the graph as an
+    rmw_zenoh service server."""
+    service, bus, adapter = ros
+    tokens: dict[str, bool] = {}
+    bus.watch_liveliness(wire.domain_tokens(0), lambda k, alive: tokens.__setitem__(k, alive))
+    servers = {
+        t.topic: t
+        for t in (wire.parse_token(k) for k, alive in tokens.items() if alive)
+        if t.kind == wire.SERVICE
+    }
+    assert {n: t.type_name for n, t in servers.items()} == {
+        "/robot1/amcl/get_state": it.GET_STATE,
+        "/robot1/amcl/change_state": it.CHANGE_STATE,
+        "/robot1/reinitialize_global_localization": it.EMPTY_SRV,
+        "/robot1/request_nomotion_update": it.EMPTY_SRV,
+        "/robot1/set_initial_pose": it.SET_INITIAL_POSE,
+    }
+    assert servers["/robot1/amcl/get_state"].type_hash == type_hash(it.GET_STATE)
+    robot = RosRobot(bus, world)
+    for _ in range(5):
+        robot.step()
+    wait_for(lambda: (s := pose_of(service)) is not None and s.t >= robot.t(4) - 1e-6)
+    state = call(bus, "amcl/get_state", it.GET_STATE, empty(it.GET_STATE)).current_state
+    assert (state.id, state.label) == (3, "active")
+    # deactivate: its inputs are dropped (no estimate), then activate again
+    transition = cdr.msg_class("lifecycle_msgs/msg/Transition")
+    req = cdr.msg_class(f"{it.CHANGE_STATE}_Request")
+    assert call(bus, "amcl/change_state", it.CHANGE_STATE, req(transition(id=4, label=""))).success
+    state = call(bus, "amcl/get_state", it.GET_STATE, empty(it.GET_STATE)).current_state
+    assert (state.id, state.label) == (2, "inactive")
+    robot.step()
+    service.wait_idle()
+    assert pose_of(service).t == pytest.approx(robot.t(4))
+    assert call(bus, "amcl/change_state", it.CHANGE_STATE, req(transition(id=3, label=""))).success
+    assert not call(
+        bus, "amcl/change_state", it.CHANGE_STATE, req(transition(id=1, label=""))
+    ).success
+    # set_initial_pose: REST's checks; a NaN refused with their words
+    assert world.groundtruth is not None
+    truth = world.groundtruth.poses[5]
+    cov = np.diag([0.01, 0.01, 0.005])
+    initial = cdr.msg_class(f"{it.SET_INITIAL_POSE}_Request")
+    pose = convert.pose_with_covariance_stamped(robot.t(5), "map", tuple(truth), cov)
+    call(bus, "set_initial_pose", it.SET_INITIAL_POSE, initial(pose=pose))
+    assert adapter.initial_poses == 1
+    robot.step()
+    snap = wait_for(
+        lambda: (s := pose_of(service)) is not None and s.t >= robot.t(6) - 1e-6 and s,
+        what="the estimate after set_initial_pose",
+    )
+    assert np.hypot(*(snap.mean[:2] - world.groundtruth.poses[6, :2])) < 0.3
+    assert snap.position_std < 1.0
+    bad = convert.pose_with_covariance_stamped(robot.t(6), "map", (math.nan, 0.0, 0.0), cov)
+    said = call(bus, "set_initial_pose", it.SET_INITIAL_POSE, initial(pose=bad))
+    with pytest.raises(ValueError) as rest:
+        service.relocalize(ROBOT, "pose", pose=(math.nan, 0.0, 0.0), cov=cov.tolist())
+    assert isinstance(said, str) and str(rest.value) in said
+    assert adapter.initial_poses == 1 and service.rejected == {"refused": 1}
+    # reinitialize_global_localization: the cloud over the whole map
+    call(bus, "reinitialize_global_localization", it.EMPTY_SRV, empty(it.EMPTY_SRV))
+    robot.step()
+    spread = wait_for(
+        lambda: (s := pose_of(service)) is not None and s.t >= robot.t(7) - 1e-6 and s,
+        what="the estimate after the global reinitialization",
+    )
+    assert spread.position_std > 2.0, spread.position_std  # the room is 16 m × 12 m
+    call(bus, "request_nomotion_update", it.EMPTY_SRV, empty(it.EMPTY_SRV))
+    assert adapter.service_calls == {
+        "amcl/get_state": 2,
+        "amcl/change_state": 3,
+        "reinitialize_global_localization": 1,
+        "set_initial_pose": 1,
+        "request_nomotion_update": 1,
+    }
+
+
+def test_service_type_hashes_are_computed_like_the_messages() -> None:
+    """The request and response hashes equal rosidl's generated ones for
+    lifecycle_msgs/srv/GetState; so does the service's own hash (over its request,
+    response and event), computed with the ServiceEventInfo of the distribution that
+    generated them (Kilted: ``uint8[16] client_gid``; Jazzy's is ``char[16]``, rosbags'
+    Jazzy store, which the server uses)."""
+    from rosbags.typesys.base import Nodetype
+
+    from server.protocol.ros2.interfaces import typestore
+    from server.protocol.ros2.typehash import rihs01
+
+    # rosidl_generator_c's get_state__description.c (lifecycle_msgs, Kilted)
+    assert rihs01(f"{it.GET_STATE}_Request") == (
+        "RIHS01_77a9c844e7975f15bc2221e8bbebafc4d118afb78c7f7071eef91f83f940f2f6"
+    )
+    assert rihs01(f"{it.GET_STATE}_Response") == (
+        "RIHS01_fe249babab472e42cb5653b5d6a6b0c42a003b0fdfb84851aea3fde08760b4f5"
+    )
+    store = typestore()
+    info = "service_msgs/msg/ServiceEventInfo"
+    consts, fields = store.fielddefs[info]
+    uint8_gid = (Nodetype.ARRAY, ((Nodetype.BASE, ("uint8", 0)), 16))
+    kilted = [(n, uint8_gid if n == "client_gid" else d) for n, d in fields]
+    store.fielddefs[info] = (consts, kilted)
+    try:
+        assert rihs01(it.GET_STATE) == (
+            "RIHS01_800a0a5aae599782b02932de0caf563f6dc4e7e94b794eadde075ba2cbef9795"
+        )
+    finally:
+        store.fielddefs[info] = (consts, fields)
+    assert type_hash(it.GET_STATE) == rihs01(it.GET_STATE)  # Jazzy's, as served
+    assert type_hash(it.GET_STATE) != (
+        "RIHS01_800a0a5aae599782b02932de0caf563f6dc4e7e94b794eadde075ba2cbef9795"
+    )
+
+
 def test_amcl_pose_of_an_ambiguous_belief_is_its_best_mode_with_the_covering_cov(
     ros, world
 ) -> None:

@@ -186,25 +186,32 @@ def test_sdk_robot_drives_the_filter_and_hears_pose_and_tf(tmp_path, endpoint, s
         # before, came first: stamps only increase)
         tolerance = settings.ros2_transform_tolerance
         assert tolerance == 1.0
-        stamped = []
-        for tf in tfs:
-            (tr,) = tf.transforms
-            assert (tr.header.frame_id, tr.child_frame_id) == ("map", "odom")
-            corr = (
-                tr.transform.translation.x,
-                tr.transform.translation.y,
-                convert.yaw_of(tr.transform.rotation),
-            )
-            stamped.append((convert.stamp_seconds(tr.header.stamp), corr))
-        for m in poses[-20:]:
-            t = convert.stamp_seconds(m.header.stamp)
-            est = convert.planar(m.pose.pose)
-            placed = [
-                convert.compose(c, odom_poses[round(t, 6)])
-                for st, c in stamped
-                if st >= t + tolerance - 1e-6
-            ]
-            assert any(p == pytest.approx(est, abs=1e-6) for p in placed), (t, est)
+
+        def placed_on_estimates() -> bool:
+            stamped = []
+            for tf in list(tfs):
+                (tr,) = tf.transforms
+                assert (tr.header.frame_id, tr.child_frame_id) == ("map", "odom")
+                corr = (
+                    tr.transform.translation.x,
+                    tr.transform.translation.y,
+                    convert.yaw_of(tr.transform.rotation),
+                )
+                stamped.append((convert.stamp_seconds(tr.header.stamp), corr))
+            for m in poses[-20:]:
+                t = convert.stamp_seconds(m.header.stamp)
+                est = convert.planar(m.pose.pose)
+                placed = [
+                    convert.compose(c, odom_poses[round(t, 6)])
+                    for st, c in stamped
+                    if st >= t + tolerance - 1e-6
+                ]
+                if not any(p == pytest.approx(est, abs=1e-6) for p in placed):
+                    return False
+            return True
+
+        # the last estimates' transforms may come after their poses (other publishers)
+        wait_for(placed_on_estimates, what="each estimate's map → odom")
         # RViz's "2D Pose Estimate": an initialpose from the SDK relocalizes the robot
         rviz = lib.ROS2Publisher(
             "/robot1/initialpose", it.POSE_WITH_COVARIANCE_STAMPED, node_name="rviz2", **common

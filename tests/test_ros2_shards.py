@@ -143,11 +143,19 @@ def drive(robots: list[RosRobot], steps: int, shards: list[Shard]) -> None:
 
 
 TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud", "tf"}
+ENDPOINTS = TOPICS | {
+    "amcl/get_state",
+    "amcl/change_state",
+    "reinitialize_global_localization",
+    "request_nomotion_update",
+    "set_initial_pose",
+}
+"""A served robot's topics and nav2_amcl's services, relative to its namespace."""
 
 
 def assert_served_by(graph: Graph, robot_id: str, shard: Shard) -> None:
     ends = graph.endpoints_of(robot_id)
-    assert {t.rsplit("/", 1)[1] for t in ends} == TOPICS, (robot_id, ends)
+    assert {t.removeprefix(f"/{robot_id}/") for t in ends} == ENDPOINTS, (robot_id, ends)
     assert all(nodes == {shard.node} for nodes in ends.values()), (robot_id, ends)
 
 
@@ -269,7 +277,7 @@ def test_namespaces_follow_ownership_and_foreign_samples_are_dropped(tmp_path, w
             wait_for(lambda: adapter.served == {"/r0": "r0", "/r2": "r2"}, what="r2 served")
             ownership.move("r0", False)
             wait_for(lambda: adapter.served == {"/r2": "r2"}, what="r0 no longer served")
-            assert topics_declared(bus) == {f"/r2/{t}" for t in TOPICS}
+            assert topics_declared(bus) == {f"/r2/{t}" for t in ENDPOINTS}
             # ownership gone before its undeclaration ran: the sample is dropped, counted
             ownership.owned.discard("r2")
             RosRobot(robot_bus, world, ns="/r2").step()

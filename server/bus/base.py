@@ -77,6 +77,10 @@ class Publisher(Protocol):
         """Undeclare the publisher (its cache with it). Idempotent."""
 
 
+ServiceHandler = Callable[[bytes, "bytes | None"], "tuple[bytes, bytes | None]"]
+"""Called with a request's payload and attachment; returns the reply's payload and
+attachment (rmw_zenoh's service server: :meth:`Bus.service`)."""
+
 OversizeHandler = Callable[[str, int], None]
 """Called with the key and the payload size (bytes) of a sample that a subscription
 dropped for being larger than its bus's ``max_payload_bytes``."""
@@ -135,6 +139,15 @@ class Bus(Protocol):
                 finds the pool and its backlog full (None: it gets an error reply).
         """
 
+    def service(
+        self, key: str, handler: ServiceHandler, *, pool: BoundedPool | None = None
+    ) -> Closeable:
+        """Answer every query on the concrete ``key`` with one reply on ``key``:
+        ``handler(payload, attachment)`` gives its payload and attachment (a handler that
+        raises gets an error reply). It runs on ``pool`` (shared by several services; a
+        full pool answers an error at once), or with None on the bus's thread (then it
+        must be quick)."""
+
     def get(
         self,
         selector: str,
@@ -142,11 +155,13 @@ class Bus(Protocol):
         timeout: float = 2.0,
         payload: bytes | None = None,
         with_errors: bool = False,
+        attachment: bytes | None = None,
     ) -> list[Sample]:
-        """Query every queryable that intersects ``selector`` (sending ``payload``, if
-        given); gather replies until timeout (seconds). ``with_errors``: error replies
-        (a handler that raised, a payload over the queryable's cap) are returned too, as
-        samples with ``error=True``; without it they are logged and left out."""
+        """Query every queryable that intersects ``selector`` (sending ``payload`` and
+        ``attachment``, if given); gather replies until timeout (seconds). ``with_errors``:
+        error replies (a handler that raised, a payload over the queryable's cap) are
+        returned too, as samples with ``error=True``; without it they are logged and left
+        out. Replies carry their attachments."""
 
     def liveliness_token(self, key: str) -> Closeable:
         """Declare this process alive on ``key`` until the token is closed or the process dies."""

@@ -34,6 +34,7 @@ from .base import (
     QueryHandler,
     RequestHandler,
     Sample,
+    ServiceHandler,
 )
 
 __all__ = ["InMemoryBus", "InMemoryHub"]
@@ -122,6 +123,8 @@ class _Queryable(_Decl):
         self.busy = busy
         self.pool = BoundedPool(workers, backlog, name="memory-query") if workers else None
         self.serial = threading.RLock()  # Zenoh's one callback thread per queryable
+        self.service: ServiceHandler | None = None
+        """A service's handler (:meth:`InMemoryBus.service`): replies with attachments."""
 
     def answer(self, key_expr: str, payload: bytes, timeout: float) -> list[Sample]:
         """The handler's replies (raises what it raises; [] past ``timeout``)."""
@@ -318,6 +321,18 @@ class InMemoryBus:
         self._declare(q)
         return q
 
+    def service(
+        self, key: str, handler: ServiceHandler, *, pool: BoundedPool | None = None
+    ) -> Closeable:
+        """A service on ``key``; its handler runs on the querying thread (``pool`` is
+        not used: :meth:`get` is synchronous here)."""
+        if not keyexpr.is_concrete(key):
+            raise ValueError(f"a service key must be concrete, not {key!r}")
+        q = _Queryable(self, key, lambda _k, _p: [])
+        q.service = handler
+        self._declare(q)
+        return q
+
     def get(
         self,
         selector: str,
@@ -325,6 +340,7 @@ class InMemoryBus:
         timeout: float = 2.0,
         payload: bytes | None = None,
         with_errors: bool = False,
+        attachment: bytes | None = None,
     ) -> list[Sample]:
         """Replies of every intersecting queryable, in declaration order (each gets
         ``payload``; one over ``max_payload_bytes`` of the answering bus gets an error
@@ -348,6 +364,10 @@ class InMemoryBus:
                     replies.append(Sample(key_expr, text.encode(), error=True))
                 continue
             try:
+                if q.service is not None:
+                    body, att = q.service(payload or b"", attachment)
+                    replies.append(Sample(q.key_expr, body, attachment=att))
+                    continue
                 answer = q.answer(key_expr, payload or b"", timeout)
             except Exception as err:
                 logger.exception("query handler for %r failed on %r", q.key_expr, key_expr)

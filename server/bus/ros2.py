@@ -79,7 +79,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from server.bus.base import Bus, Closeable, Publisher, PublisherOptions, Sample, close_all
+from server.bus.base import (
+    BoundedPool,
+    Bus,
+    Closeable,
+    Publisher,
+    PublisherOptions,
+    Sample,
+    close_all,
+)
 from server.protocol.ids import check_id
 from server.protocol.messages import Odometry, encode
 from server.protocol.ros2 import cdr, convert, wire
@@ -92,6 +100,11 @@ from server.service.session import Snapshot
 log = logging.getLogger("beaconloc.ros2")
 
 SUB_QOS = wire.Qos(depth=10)
+SERVICE_QOS = wire.Qos(depth=10)
+"""rmw's ``rmw_qos_profile_services_default``: reliable, volatile, keep-last 10."""
+PRIMARY_STATE_INACTIVE, PRIMARY_STATE_ACTIVE = 2, 3
+TRANSITION_ACTIVATE, TRANSITION_DEACTIVATE = 3, 4
+"""lifecycle_msgs' ids (``State.msg``, ``Transition.msg``)."""
 AMCL_POSE_QOS = wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=1)
 """nav2_amcl's ``amcl_pose``: ``QoS(KeepLast(1)).transient_local().reliable()``."""
 PARTICLE_CLOUD_QOS = wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
@@ -220,6 +233,9 @@ class _Robot:
         self.decls: list[Closeable] = []
         """Its subscriptions and its publishers' tokens (undeclared when it is removed)."""
         self.removed = False
+        self.active = True
+        """Its lifecycle state (``amcl/change_state``): inactive, its inputs are dropped
+        and no output is published."""
         self.correction: tuple[float, float, float] | None = None
         """The latest ``map → odom`` (x, y, yaw), None before the first estimate."""
         self.clock_at: tuple[float, float] | None = None
@@ -280,6 +296,10 @@ class Ros2Adapter:
         self._closed = False
         self.initial_poses = 0
         """Initial poses applied (relocalizations)."""
+        self.service_calls: dict[str, int] = {}
+        """Service requests answered, by service (``amcl/get_state``, ...)."""
+        self._service_pool = BoundedPool(2, 64, name="beaconloc-ros2-srv")
+        """The threads of the services that relocalize (they wait for a worker)."""
         self._initial: queue.Queue[tuple[_Robot, Any] | None] = queue.Queue(maxsize=64)
         self._node = wire.Token(
             domain_id=config.domain_id,
@@ -296,6 +316,15 @@ class Ros2Adapter:
             "beacons": (it.BEACON_DETECTIONS, self._on_beacons),
             "initialpose": (it.POSE_WITH_COVARIANCE_STAMPED, self._on_initial_pose),
         }
+        # nav2_amcl's services (its node's lifecycle ones under amcl/): name, type, handler,
+        # whether it waits for the robot's worker (then on the services' pool)
+        self._services: tuple[tuple[str, str, Callable[[_Robot, Any], Any], bool], ...] = (
+            ("amcl/get_state", it.GET_STATE, self._get_state, False),
+            ("amcl/change_state", it.CHANGE_STATE, self._change_state, False),
+            ("reinitialize_global_localization", it.EMPTY_SRV, self._global_localization, True),
+            ("request_nomotion_update", it.EMPTY_SRV, self._nomotion_update, False),
+            ("set_initial_pose", it.SET_INITIAL_POSE, self._set_initial_pose, True),
+        )
         self._ns_lock = threading.RLock()  # add/remove (REST threads) against each other
         # the odom topics' tokens and robots, against the bus's liveliness thread: held
         # briefly, never across a bus call (a declaration may call back on another thread)
@@ -438,6 +467,8 @@ class Ros2Adapter:
             # a /tf publisher of its own, even on a /tf shared by robots: no publisher (and
             # no lock) is shared by two robots (rclcpp allows several per topic and node)
             self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
+            for name, srv, handler, slow in self._services:
+                self._serve(robot, name, srv, handler, slow=slow)
         except Exception:
             robot.removed = True
             for k in [k for k in self._pubs if k[0] == rid]:
@@ -547,7 +578,7 @@ class Ros2Adapter:
         expected = type_hash(type_name)
 
         def on_sample(sample: Sample) -> None:
-            if self._closed or robot.removed:
+            if self._closed or robot.removed or not robot.active:
                 return
             if not self._owns(robot.id):  # lost, its undeclaration still queued
                 with self._tokens_lock:
@@ -582,6 +613,94 @@ class Ros2Adapter:
         decls.append(self.bus.liveliness_token(token.key()))
         endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()), publisher)
         self._pubs[robot.id, topic] = endpoint
+
+    def _serve(
+        self,
+        robot: _Robot,
+        name: str,
+        srv: str,
+        handler: Callable[[_Robot, Any], Any],
+        *,
+        slow: bool,
+    ) -> None:
+        """Declare the service ``name`` of ``robot`` (rmw_zenoh's layout: a queryable on
+        the service's data key, an ``SS`` token): a request's CDR is decoded as
+        ``<srv>_Request``, ``handler(robot, request)`` gives the ``<srv>_Response``, and
+        the reply's attachment is the request's (its sequence number and client gid,
+        with a new source timestamp), as rmw_zenoh's service server answers. A request
+        that is no CDR of its type, or that ``handler`` refuses (ValueError, as REST
+        refuses it), gets an error reply and is counted rejected."""
+        fq = wire.fully_qualified(robot.namespace, name)
+        token, key = self._endpoint(wire.SERVICE, fq, srv, SERVICE_QOS)
+
+        def answer(payload: bytes, attachment: bytes | None) -> tuple[bytes, bytes | None]:
+            if self._closed or robot.removed:
+                raise RuntimeError(f"{fq}: not served")
+            try:
+                request = cdr.decode(payload, f"{srv}_Request")
+                asked = wire.Attachment.decode(attachment or b"")
+            except (cdr.CdrError, wire.WireError) as err:
+                self.service.reject("malformed", "undecodable", f"{fq}: {err}")
+                raise
+            try:
+                response = handler(robot, request)
+            except Exception as err:
+                self.service.reject("refused", "service", f"robot {robot.id!r} {fq}: {err}")
+                raise
+            with self._tokens_lock:
+                self.service_calls[name] = self.service_calls.get(name, 0) + 1
+            reply = wire.Attachment(asked.sequence_number, int(self.clock() * 1e9), asked.gid)
+            return cdr.encode(response, f"{srv}_Response"), reply.encode()
+
+        pool = self._service_pool if slow else None
+        robot.decls.append(self.bus.service(key, answer, pool=pool))
+        robot.decls.append(self.bus.liveliness_token(token.key()))
+
+    def _get_state(self, robot: _Robot, _request: Any) -> Any:
+        """lifecycle_msgs/srv/GetState: ``active`` (amcl's state once brought up), or
+        ``inactive`` after a deactivate transition."""
+        state = cdr.msg_class("lifecycle_msgs/msg/State")
+        if robot.active:
+            current = state(id=PRIMARY_STATE_ACTIVE, label="active")
+        else:
+            current = state(id=PRIMARY_STATE_INACTIVE, label="inactive")
+        return cdr.msg_class(f"{it.GET_STATE}_Response")(current_state=current)
+
+    def _change_state(self, robot: _Robot, request: Any) -> Any:
+        """lifecycle_msgs/srv/ChangeState, as far as it makes sense here: ``activate``
+        and ``deactivate`` start and stop serving the robot's inputs and outputs (its
+        filter keeps its belief); any other transition fails (``success`` false)."""
+        transition = int(request.transition.id)
+        ok = transition in (TRANSITION_ACTIVATE, TRANSITION_DEACTIVATE)
+        if ok:
+            robot.active = transition == TRANSITION_ACTIVATE
+            log.info("ROS 2: robot %s %sactivated", robot.id, "" if robot.active else "de")
+        return cdr.msg_class(f"{it.CHANGE_STATE}_Response")(success=ok)
+
+    def _empty_response(self) -> Any:
+        return cdr.msg_class(f"{it.EMPTY_SRV}_Response")(structure_needs_at_least_one_member=0)
+
+    def _global_localization(self, robot: _Robot, _request: Any) -> Any:
+        """std_srvs/srv/Empty ``reinitialize_global_localization``: the particles spread
+        uniformly over the map (REST's relocalize mode ``global``)."""
+        self.service.relocalize(robot.id, "global")
+        return self._empty_response()
+
+    def _nomotion_update(self, robot: _Robot, _request: Any) -> Any:
+        """std_srvs/srv/Empty ``request_nomotion_update``: amcl updates its filter at the
+        next scan even without motion; this filter updates at every reading anyway, so
+        there is nothing to force: answered (and counted) at once."""
+        return self._empty_response()
+
+    def _set_initial_pose(self, robot: _Robot, request: Any) -> Any:
+        """nav2_msgs/srv/SetInitialPose: :meth:`relocalize`, the path of ``initialpose``
+        and of REST's relocalize (mode ``pose``), so a NaN or an out-of-bounds pose or
+        covariance is refused exactly as there."""
+        self.relocalize(robot.id, request.pose)
+        self.initial_poses += 1
+        return cdr.msg_class(f"{it.SET_INITIAL_POSE}_Response")(
+            structure_needs_at_least_one_member=0
+        )
 
     def _publish(self, endpoint: _Endpoint, message: Any) -> None:
         """Send ``message`` on one robot's ``endpoint``. Its lock orders the sequence
@@ -708,7 +827,7 @@ class Ros2Adapter:
         if self._closed:
             return
         robot = self._robots.get(snap.robot_id)
-        if robot is None or not self._owns(robot.id):
+        if robot is None or not robot.active or not self._owns(robot.id):
             return
         with robot.lock:  # the robot's clock, for the republished transform
             if robot.clock_at is None or snap.t > robot.clock_at[0]:
@@ -813,6 +932,7 @@ class Ros2Adapter:
             self._thread.join(5)
         if self._mover is not None:
             self._mover.join(5)
+        self._service_pool.shutdown()
         with self._ns_lock:
             decls = [d for r in self._robots.values() for d in r.decls]
             decls += self._decls

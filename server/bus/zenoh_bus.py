@@ -54,6 +54,7 @@ from .base import (
     QueryHandler,
     RequestHandler,
     Sample,
+    ServiceHandler,
 )
 
 __all__ = [
@@ -492,6 +493,49 @@ class ZenohBus:
 
         return self._declare(decl, lambda: self._session.declare_queryable(key_expr, on_query))
 
+    def service(
+        self, key: str, handler: ServiceHandler, *, pool: BoundedPool | None = None
+    ) -> Closeable:
+        """See :meth:`Bus.service <server.bus.base.Bus.service>`: the query is kept and
+        answered from ``pool``'s thread (or at once on zenoh's), then dropped."""
+        if not keyexpr.is_concrete(key):
+            raise ValueError(f"a service key must be concrete, not {key!r}")
+        decl = _Declaration(self, "queryable", key)
+        cap = self.max_payload_bytes
+
+        def answer(query: zenoh.Query, payload: bytes, attachment: bytes | None) -> None:
+            try:
+                with query:
+                    if decl.closed:
+                        return
+                    try:
+                        body, att = handler(payload, attachment)
+                    except Exception as err:
+                        query.reply_err(f"{type(err).__name__}: {err}".encode())
+                        return
+                    query.reply(key, body, attachment=att)
+            except Exception:
+                logger.exception("service %r failed", key)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                zp, za = query.payload, query.attachment
+                if decl.closed or (cap is not None and zp is not None and len(zp) > cap):
+                    with query:
+                        query.reply_err(b"request refused: closed or over the payload cap")
+                    return
+                payload = b"" if zp is None else zp.to_bytes()
+                att = None if za is None else za.to_bytes()
+                if pool is None:
+                    answer(query, payload, att)
+                elif pool.submit(lambda: answer(query, payload, att)) is None:
+                    with query:
+                        query.reply_err(f"service {key!r} is busy".encode())
+            except Exception:
+                logger.exception("service %r failed", key)
+
+        return self._declare(decl, lambda: self._session.declare_queryable(key, on_query))
+
     def get(
         self,
         selector: str,
@@ -499,6 +543,7 @@ class ZenohBus:
         timeout: float = 2.0,
         payload: bytes | None = None,
         with_errors: bool = False,
+        attachment: bytes | None = None,
     ) -> list[Sample]:
         """Ask every intersecting queryable (``QueryTarget.ALL``, no consolidation: two
         queryables answering on one key give two samples), sending ``payload`` if given.
@@ -514,6 +559,7 @@ class ZenohBus:
                 consolidation=zenoh.ConsolidationMode.NONE,
                 timeout=timeout,
                 payload=payload,
+                attachment=attachment,
             )
         except zenoh.ZError:
             self._check_open()

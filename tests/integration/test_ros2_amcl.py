@@ -29,6 +29,7 @@ from server.bus.ros2 import Ros2Adapter, Ros2Config
 from server.bus.zenoh_bus import ZenohBus, zenoh_config
 from server.protocol.ros2 import cdr, convert, wire
 from server.protocol.ros2 import interfaces as it
+from server.protocol.ros2.typehash import type_hash
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService
 from tests.support import WAIT_S
@@ -318,3 +319,45 @@ def test_tf_carries_map_to_odom_post_dated_and_republished_while_no_readings_arr
         assert min(seen) >= last_t + 1.0 - 1e-6
         sub.undeclare()
         amcl_sub.undeclare()
+
+
+def test_nav2_simple_commanders_get_state_is_answered_live(
+    tmp_path,
+    endpoint,  # noqa: F811
+    world,
+) -> None:
+    """``waitUntilNav2Active(localizer='amcl')`` calls ``amcl/get_state`` until it says
+    active: over a real router, a query written as rmw_zenoh's client sends it (CDR of
+    ``GetState_Request``, the 33-byte attachment) gets one reply on the service's key,
+    ``active``, whose attachment carries the request's sequence number and gid."""
+    srv = it.GET_STATE
+    name = wire.fully_qualified(NS, "amcl/get_state")
+    k = wire.topic_key(0, name, srv, type_hash(srv))
+    gid = bytes(range(16, 32))
+    request = cdr.msg_class(f"{srv}_Request")(structure_needs_at_least_one_member=0)
+    with (
+        served(tmp_path, world, endpoint) as (_service, _adapter),
+        session(endpoint) as client,
+    ):
+        tokens = [
+            str(r.ok.key_expr)
+            for r in client.liveliness().get(wire.domain_tokens(0), timeout=WAIT_S)
+            if r.ok is not None
+        ]
+        servers = [t for t in map(wire.parse_token, tokens) if t.kind == wire.SERVICE]
+        assert name in {t.topic for t in servers}
+        replies = list(
+            client.get(
+                k,
+                payload=cdr.encode(request, f"{srv}_Request"),
+                attachment=wire.Attachment(42, 1, gid).encode(),
+                timeout=WAIT_S,
+            )
+        )
+        assert len(replies) == 1 and replies[0].ok is not None, replies
+        ok = replies[0].ok
+        assert str(ok.key_expr) == k
+        state = cdr.decode(ok.payload.to_bytes(), f"{srv}_Response").current_state
+        assert (state.id, state.label) == (3, "active")
+        back = wire.Attachment.decode(ok.attachment.to_bytes())
+        assert (back.sequence_number, back.gid) == (42, gid)

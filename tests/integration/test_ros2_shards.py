@@ -26,6 +26,14 @@ from tests.test_ros2_adapter import T0, RosRobot
 pytestmark = pytest.mark.slow
 
 TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud", "tf"}
+ENDPOINTS = TOPICS | {
+    "amcl/get_state",
+    "amcl/change_state",
+    "reinitialize_global_localization",
+    "request_nomotion_update",
+    "set_initial_pose",
+}
+"""A served robot's topics and nav2_amcl's services, relative to its namespace."""
 
 
 @pytest.mark.parametrize("stop", ["kill", "close"])
@@ -56,8 +64,10 @@ def test_each_shard_serves_its_ros_robots_and_the_other_takes_them_over(
 
     def served_by(r: str, name: str) -> bool:
         ends = graph.endpoint_nodes(spaces[r])
-        mine = {t.rsplit("/", 1)[1] for t, nodes in ends.items() if nodes == {node[name]}}
-        return mine == TOPICS and len(ends) == len(TOPICS)
+        mine = {
+            t.removeprefix(spaces[r] + "/") for t, nodes in ends.items() if nodes == {node[name]}
+        }
+        return mine == ENDPOINTS and len(ends) == len(ENDPOINTS)
 
     driver = Driver(robots, rate=10.0)
     try:
