@@ -682,6 +682,67 @@ def test_service_type_hashes_are_computed_like_the_messages() -> None:
     )
 
 
+def test_laser_scans_are_counted_and_refused_visibly(ros, world) -> None:
+    """``<ns>/scan`` is subscribed as amcl does (SensorDataQoS), and each LaserScan is
+    counted and refused as ``unsupported/laser_scan`` (on ``/metrics``) until the filter
+    has a laser model; the robot's other inputs are untouched."""
+    service, bus, adapter = ros
+    scan = cdr.msg_class(it.LASER_SCAN)(
+        header=convert.header(T0, "base_scan"),
+        angle_min=-1.0,
+        angle_max=1.0,
+        angle_increment=0.5,
+        time_increment=0.0,
+        scan_time=0.1,
+        range_min=0.1,
+        range_max=10.0,
+        ranges=np.full(5, 2.0, dtype=np.float32),
+        intensities=np.zeros(0, dtype=np.float32),
+    )
+    robot = RosRobot(bus, world)
+    robot.put("scan", it.LASER_SCAN, scan)
+    robot.put("scan", it.LASER_SCAN, scan)
+    robot.step()
+    wait_for(lambda: pose_of(service) is not None, what="an estimate from the other inputs")
+    assert adapter.laser_scans == 2
+    assert service.rejected == {"unsupported": 2}
+    assert service.counts.rejected_kinds == {("unsupported", "laser_scan"): 2}
+
+
+def test_older_rmw_zenoh_peers_are_warned_about(ros, world, caplog) -> None:
+    """A sample with a labelled attachment (rmw_zenoh Jazzy 0.2.0-0.2.3) and a token
+    without type hashes (Humble's rmw_zenoh) are each warned about once, and listed; the
+    sample's data is still used."""
+    import logging
+
+    service, bus, adapter = ros
+    robot = RosRobot(bus, world)
+    msg = convert.odometry_msg(robot.t(0), "odom", "base_link", (0.0, 0.0, 0.0))
+    labelled = b"sequence_number" + bytes(8) + b"source_timestamp" + bytes(8) + bytes(17)
+    with caplog.at_level(logging.WARNING, logger="beaconloc.ros2"):
+        for _ in range(2):
+            bus.publish(key("odom", it.ODOMETRY), cdr.encode(msg, it.ODOMETRY), attachment=labelled)
+        humble = wire.Token(0, "beef", "0", "1", wire.NODE, "/", "rviz").key().replace(
+            "/NN/", "/MP/"
+        ) + (
+            "/%robot1%amcl_pose/geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/"
+            "TypeHashNotSupported/::,10:,:,:,,"
+        )
+        token = bus.liveliness_token(humble)
+    assert adapter.older_peers == {
+        key("odom", it.ODOMETRY): "a labelled attachment (rmw_zenoh < 0.2.4)",
+        "zid beef": "no type hashes (Humble's rmw_zenoh)",
+    }
+    warned = [
+        r.getMessage()
+        for r in caplog.records
+        if "older" in r.getMessage() or "speaks" in r.getMessage()
+    ]
+    assert len(warned) == 2 and all(">= 0.2.4" in w for w in warned), warned
+    token.close()
+    assert service.rejected == {}
+
+
 def test_amcl_pose_of_an_ambiguous_belief_is_its_best_mode_with_the_covering_cov(
     ros, world
 ) -> None:
@@ -726,7 +787,9 @@ def test_the_graph_shows_a_beaconloc_node_and_robot_liveliness(ros, world) -> No
         "/robot1/landmarks",
         "/robot1/beacons",
         "/robot1/initialpose",
+        "/robot1/scan",
     }
+    assert subs["/robot1/scan"].qos == wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
     assert set(pubs) == {"/robot1/amcl_pose", "/robot1/particle_cloud", "/robot1/tf"}
     assert subs["/robot1/odom"].type_name == it.ODOMETRY
     assert subs["/robot1/odom"].type_hash == type_hash(it.ODOMETRY)

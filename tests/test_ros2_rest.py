@@ -78,6 +78,9 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
         "offset": 0,
         "domain_id": 0,
         "node_name": "beaconloc",
+        "rmw_zenoh": "rmw_zenoh_cpp >= 0.2.4 (Jazzy), >= 0.6.0 (Rolling)",
+        "older_peers": {},
+        "laser_scans_refused": 0,
     }
     assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}
 
@@ -92,7 +95,7 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
         wire.SUBSCRIPTION: {
             f"{ns}/{t}"
             for ns in ("/robot1", "/fleet/r1")
-            for t in ("odom", "landmarks", "beacons", "initialpose")
+            for t in ("odom", "landmarks", "beacons", "initialpose", "scan")
         },
         wire.PUBLISHER: {
             f"{ns}/{t}"

@@ -142,7 +142,16 @@ def drive(robots: list[RosRobot], steps: int, shards: list[Shard]) -> None:
         s.service.wait_idle()
 
 
-TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud", "tf"}
+TOPICS = {
+    "odom",
+    "landmarks",
+    "beacons",
+    "initialpose",
+    "scan",
+    "amcl_pose",
+    "particle_cloud",
+    "tf",
+}
 ENDPOINTS = TOPICS | {
     "amcl/get_state",
     "amcl/change_state",

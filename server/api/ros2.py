@@ -18,7 +18,12 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from server.api import schemas as s
 from server.api.deps import run_sync
 from server.api.http import StrictJSONRoute
-from server.bus.ros2 import NamespaceConflict, NamespaceNotServed, Ros2Adapter
+from server.bus.ros2 import (
+    SUPPORTED_RMW_ZENOH,
+    NamespaceConflict,
+    NamespaceNotServed,
+    Ros2Adapter,
+)
 from server.protocol import bounds as b
 from server.protocol.ros2.wire import check_robot_namespace
 
@@ -63,6 +68,9 @@ def _listing(adapter: Ros2Adapter, limit: int, offset: int) -> s.Ros2NamespaceLi
         offset=offset,
         domain_id=adapter.config.domain_id,
         node_name=adapter.config.node_name,
+        rmw_zenoh=SUPPORTED_RMW_ZENOH,
+        older_peers=dict(adapter.older_peers),
+        laser_scans_refused=adapter.laser_scans,
     )
 
 

@@ -489,3 +489,9 @@ class Ros2NamespaceList(BaseModel):
     """The ROS_DOMAIN_ID served."""
     node_name: str
     """The ROS node the server shows as."""
+    rmw_zenoh: str
+    """The rmw_zenoh releases the adapter speaks."""
+    older_peers: dict[str, str]
+    """Peers seen speaking an older rmw_zenoh (their zid or key → why)."""
+    laser_scans_refused: int
+    """LaserScan messages received and refused (the filter has no laser model yet)."""

@@ -75,7 +75,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Final, Protocol
 
 import numpy as np
 
@@ -100,6 +100,11 @@ from server.service.session import Snapshot
 log = logging.getLogger("beaconloc.ros2")
 
 SUB_QOS = wire.Qos(depth=10)
+SCAN_QOS = wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
+"""nav2_amcl's scan subscription: ``SensorDataQoS()``."""
+SUPPORTED_RMW_ZENOH: Final = "rmw_zenoh_cpp >= 0.2.4 (Jazzy), >= 0.6.0 (Rolling)"
+"""The releases whose attachment (33 bytes: sequence number, timestamp, gid) this server
+speaks. Jazzy 0.2.0-0.2.3 sent a labelled attachment and throw on this one."""
 SERVICE_QOS = wire.Qos(depth=10)
 """rmw's ``rmw_qos_profile_services_default``: reliable, volatile, keep-last 10."""
 PRIMARY_STATE_INACTIVE, PRIMARY_STATE_ACTIVE = 2, 3
@@ -296,6 +301,11 @@ class Ros2Adapter:
         self._closed = False
         self.initial_poses = 0
         """Initial poses applied (relocalizations)."""
+        self.older_peers: dict[str, str] = {}
+        """Peers seen speaking an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH`: their
+        zid (or publisher key) → why (warned once each)."""
+        self.laser_scans = 0
+        """``LaserScan`` messages received and refused (no laser model yet)."""
         self.service_calls: dict[str, int] = {}
         """Service requests answered, by service (``amcl/get_state``, ...)."""
         self._service_pool = BoundedPool(2, 64, name="beaconloc-ros2-srv")
@@ -315,6 +325,7 @@ class Ros2Adapter:
             "landmarks": (it.LANDMARK_READINGS, self._on_landmarks),
             "beacons": (it.BEACON_DETECTIONS, self._on_beacons),
             "initialpose": (it.POSE_WITH_COVARIANCE_STAMPED, self._on_initial_pose),
+            "scan": (it.LASER_SCAN, self._on_scan),
         }
         # nav2_amcl's services (its node's lifecycle ones under amcl/): name, type, handler,
         # whether it waits for the robot's worker (then on the services' pool)
@@ -573,7 +584,8 @@ class Ros2Adapter:
         handler: Callable[[_Robot, Any], None],
     ) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
-        token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, SUB_QOS)
+        qos = SCAN_QOS if topic == "scan" else SUB_QOS
+        token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, qos)
         any_hash = key.rsplit("/", 1)[0] + "/*"
         expected = type_hash(type_name)
 
@@ -584,6 +596,8 @@ class Ros2Adapter:
                 with self._tokens_lock:
                     self.not_owned += 1
                 return
+            if sample.attachment is not None and len(sample.attachment) != wire.ATTACHMENT_SIZE:
+                self._older_peer(sample.key, "a labelled attachment (rmw_zenoh < 0.2.4)")
             got = sample.key.rsplit("/", 1)[-1]
             if got != expected:
                 self.service.reject(
@@ -784,11 +798,42 @@ class Ros2Adapter:
             cov=[[float(v) for v in row] for row in initial.cov],
         )
 
+    def _older_peer(self, who: str, why: str) -> None:
+        """Warn once about a peer that speaks an older rmw_zenoh (its samples still go
+        through; its subscribers may fail on this server's attachments)."""
+        with self._tokens_lock:
+            if who in self.older_peers or len(self.older_peers) >= 100:
+                return
+            self.older_peers[who] = why
+        log.warning(
+            "ROS 2: %s speaks %s; this server speaks %s: update it (its subscriptions "
+            "throw on this server's samples)",
+            who[:200],
+            why,
+            SUPPORTED_RMW_ZENOH,
+        )
+
+    def _on_scan(self, robot: _Robot, msg: Any) -> None:
+        """A ``sensor_msgs/LaserScan``: counted and refused, visibly (``/metrics``'
+        rejections ``unsupported/laser_scan``, this adapter's :attr:`laser_scans`), until
+        the filter has a laser model."""
+        with self._tokens_lock:
+            self.laser_scans += 1
+        self.service.reject(
+            "unsupported",
+            "laser_scan",
+            f"robot {robot.id!r}: a LaserScan of {len(msg.ranges)} ranges on "
+            f"{wire.fully_qualified(robot.namespace, 'scan')}: the filter has no laser "
+            "model yet, scans are not used",
+        )
+
     def _on_token(self, key: str, alive: bool) -> None:
         try:
             token = wire.parse_token(key)
         except wire.WireError:
             return
+        if alive and token.type_hash == "TypeHashNotSupported" and token.zid != self.zid:
+            self._older_peer(f"zid {token.zid}", "no type hashes (Humble's rmw_zenoh)")
         if token.kind != wire.PUBLISHER or token.zid == self.zid or token.topic is None:
             return
         if not token.topic.endswith("/odom"):

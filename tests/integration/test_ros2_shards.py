@@ -25,7 +25,16 @@ from tests.test_ros2_adapter import T0, RosRobot
 
 pytestmark = pytest.mark.slow
 
-TOPICS = {"odom", "landmarks", "beacons", "initialpose", "amcl_pose", "particle_cloud", "tf"}
+TOPICS = {
+    "odom",
+    "landmarks",
+    "beacons",
+    "initialpose",
+    "scan",
+    "amcl_pose",
+    "particle_cloud",
+    "tf",
+}
 ENDPOINTS = TOPICS | {
     "amcl/get_state",
     "amcl/change_state",
