@@ -12,6 +12,7 @@ topic                        type                                           dire
 ``<ns>/landmarks``           ``beaconloc_msgs/msg/LandmarkReadings``        in
 ``<ns>/beacons``             ``beaconloc_msgs/msg/BeaconDetections``        in
 ``<ns>/initialpose``         ``geometry_msgs/msg/PoseWithCovarianceStamped``  in
+``<ns>/scan``                ``sensor_msgs/msg/LaserScan`` (refused)         in
 ``<ns>/amcl_pose``           ``geometry_msgs/msg/PoseWithCovarianceStamped``  out
 ``<ns>/particle_cloud``      ``nav2_msgs/msg/ParticleCloud``                out
 ``<ns>/tf`` (``tf_topic``)   ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
@@ -30,12 +31,18 @@ topic                        type                                           dire
 * Outbound, after each estimate: ``amcl_pose`` (the 6×6 covariance filled from the 3×3
   of (x, y, yaw)), ``particle_cloud`` (at most ``max_particles``, equal weights) and the
   ``map → odom`` transform (REP-105: the estimate composed with the inverse of the odometry
-  pose at the estimate's time) on ``/tf``. As nav2_amcl's, the transform is post-dated by
+  pose at the estimate's time) on ``<ns>/tf``. As nav2_amcl's, the transform is post-dated by
   ``transform_tolerance``, and the latest one is republished between estimates: on every
   odometry message (stamped at it) and ``tf_rate_hz`` times a second (stamped at the
   robot's clock, its last stamp advanced by the time since), so tf2 lookups up to
   ``transform_tolerance`` past the robot's latest message succeed. Per robot, the stamps
   only increase (tf2 ignores a repeated stamp).
+* nav2_amcl's services, over queryables as rmw_zenoh serves them: ``<ns>/amcl/get_state``
+  and ``amcl/change_state`` (lifecycle), ``reinitialize_global_localization``,
+  ``request_nomotion_update`` and ``set_initial_pose`` (REST's relocalize checks).
+  ``LaserScan`` on ``<ns>/scan`` is counted and refused ``unsupported/laser_scan`` (no
+  laser model yet); peers of an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH` are
+  warned about (:attr:`Ros2Adapter.older_peers`).
 * Namespaces can be added and removed while the adapter runs (:meth:`Ros2Adapter.add_namespace`,
   :meth:`Ros2Adapter.remove_namespace`; REST ``/api/v1/ros2/namespaces``): a robot's
   subscriptions and graph tokens are declared and undeclared with it.
@@ -53,7 +60,7 @@ Samples carry rmw_zenoh's attachment (per-publisher sequence number, source time
 and a 16-byte gid). QoS, as nav2_amcl's: ``amcl_pose`` reliable, transient local, keep-last
 1 (a late subscriber gets the last pose at once: the publisher keeps it in a cache that
 answers transient-local subscriptions' queries, as rmw_zenoh's advanced publisher does);
-``particle_cloud`` best effort, keep-last 5 (``SensorDataQoS``); ``/tf`` reliable,
+``particle_cloud`` best effort, keep-last 5 (``SensorDataQoS``); ``tf`` reliable,
 keep-last 100 (tf2's broadcaster); subscriptions reliable, volatile, keep-last 10. As in
 rmw_zenoh, a publisher blocks on a full link only if it is reliable and keep-all (none of
 these): otherwise a subscriber that cannot keep up loses samples and slows no one.
@@ -384,7 +391,7 @@ class Ros2Adapter:
     # ------------------------------------------------------------------ namespaces
     def add_namespace(self, namespace: str) -> str:
         """Start serving the robot of ``namespace``: declare its subscriptions and its
-        publishers' graph tokens (its ``/tf`` publisher among them).
+        publishers' graph tokens (its ``tf`` publisher and services among them).
         With shards, only if this instance owns the robot; otherwise the namespace is
         kept, and served once the robot comes here.
 
@@ -427,7 +434,7 @@ class Ros2Adapter:
 
     def remove_namespace(self, namespace: str) -> str:
         """Stop serving the robot of ``namespace``: undeclare its subscriptions and its
-        graph tokens (its ``/tf`` publisher's too). The service keeps the
+        graph tokens (its ``tf`` publisher's and services' too). The service keeps the
         robot (its map, its last estimate); it is offline unless native messages come.
 
         Args:
