@@ -44,6 +44,43 @@ RequestHandler = Callable[[str, bytes], list[Sample]]
 """Called with the query's key expression and the payload the querier sent (``b""``:
 none); returns the replies (each with its own key)."""
 
+
+@dataclass(frozen=True)
+class PublisherOptions:
+    """How a declared publisher sends (:meth:`Bus.declare_publisher`).
+
+    Attributes:
+        reliable: Zenoh's reliable transport (else best effort).
+        block: congestion control BLOCK: a full link delays the put (and its caller);
+            False: DROP, the sample is dropped for a subscriber that cannot keep up.
+        cache: the latest samples kept for late joiners, answered to a subscription
+            declared with ``history`` (0: none kept).
+        heartbeat_s: with ``cache``, the period (s) of a sporadic heartbeat carrying the
+            last sequence number, so that history subscribers detect a missed last sample
+            (None: no heartbeat).
+    """
+
+    reliable: bool = True
+    block: bool = True
+    cache: int = 0
+    heartbeat_s: float | None = None
+
+
+class Publisher(Protocol):
+    """A declared publisher on one concrete key (:meth:`Bus.declare_publisher`)."""
+
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        """Send one sample (with ``attachment`` bytes, if given), kept in the cache if
+        the publisher has one."""
+
+    def close(self) -> None:
+        """Undeclare the publisher (its cache with it). Idempotent."""
+
+
+ServiceHandler = Callable[[bytes, "bytes | None"], "tuple[bytes, bytes | None]"]
+"""Called with a request's payload and attachment; returns the reply's payload and
+attachment (rmw_zenoh's service server: :meth:`Bus.service`)."""
+
 OversizeHandler = Callable[[str, int], None]
 """Called with the key and the payload size (bytes) of a sample that a subscription
 dropped for being larger than its bus's ``max_payload_bytes``."""
@@ -55,18 +92,25 @@ class Bus(Protocol):
     ) -> None:
         """Publish one sample on a concrete key (with ``attachment`` bytes, if given)."""
 
+    def declare_publisher(self, key: str, options: PublisherOptions) -> Publisher:
+        """A publisher of its own on the concrete ``key`` with ``options`` (reliability,
+        congestion control, a cache for late joiners), until it is closed."""
+
     def subscribe(
         self,
         key_expr: str,
         callback: Callable[[Sample], None],
         *,
         on_oversize: OversizeHandler | None = None,
+        history: int = 0,
     ) -> Closeable:
         """Call ``callback`` for every sample published on a key matching ``key_expr``.
 
         A sample whose payload is over the bus's ``max_payload_bytes`` (if it has one) is
         dropped before its payload is copied or reaches ``callback``; ``on_oversize(key,
-        size)`` hears of it."""
+        size)`` hears of it. ``history`` > 0: also receive, at once, up to that many of
+        the latest samples of every matching publisher with a cache
+        (:attr:`PublisherOptions.cache`), including publishers declared later."""
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         """Answer queries intersecting ``key_expr`` with ``handler``'s samples."""
@@ -95,6 +139,15 @@ class Bus(Protocol):
                 finds the pool and its backlog full (None: it gets an error reply).
         """
 
+    def service(
+        self, key: str, handler: ServiceHandler, *, pool: BoundedPool | None = None
+    ) -> Closeable:
+        """Answer every query on the concrete ``key`` with one reply on ``key``:
+        ``handler(payload, attachment)`` gives its payload and attachment (a handler that
+        raises gets an error reply). It runs on ``pool`` (shared by several services; a
+        full pool answers an error at once), or with None on the bus's thread (then it
+        must be quick)."""
+
     def get(
         self,
         selector: str,
@@ -102,11 +155,13 @@ class Bus(Protocol):
         timeout: float = 2.0,
         payload: bytes | None = None,
         with_errors: bool = False,
+        attachment: bytes | None = None,
     ) -> list[Sample]:
-        """Query every queryable that intersects ``selector`` (sending ``payload``, if
-        given); gather replies until timeout (seconds). ``with_errors``: error replies
-        (a handler that raised, a payload over the queryable's cap) are returned too, as
-        samples with ``error=True``; without it they are logged and left out."""
+        """Query every queryable that intersects ``selector`` (sending ``payload`` and
+        ``attachment``, if given); gather replies until timeout (seconds). ``with_errors``:
+        error replies (a handler that raised, a payload over the queryable's cap) are
+        returned too, as samples with ``error=True``; without it they are logged and left
+        out. Replies carry their attachments."""
 
     def liveliness_token(self, key: str) -> Closeable:
         """Declare this process alive on ``key`` until the token is closed or the process dies."""

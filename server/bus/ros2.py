@@ -2,7 +2,8 @@
 
 A ROS 2 robot whose ``rmw_zenoh_cpp`` connects to the same Zenoh router as this server
 is served without a bridge process. Per configured robot namespace ``<ns>`` (robot id:
-the namespace without its ``/``, e.g. ``/robot1`` → ``robot1``):
+the namespace without its ``/``, e.g. ``/robot1`` → ``robot1``; the root namespace ``/``,
+nav2's single-robot layout with ``/amcl_pose`` and ``/tf``, is robot ``root``):
 
 ===========================  =============================================  ==========
 topic                        type                                           direction
@@ -11,9 +12,10 @@ topic                        type                                           dire
 ``<ns>/landmarks``           ``beaconloc_msgs/msg/LandmarkReadings``        in
 ``<ns>/beacons``             ``beaconloc_msgs/msg/BeaconDetections``        in
 ``<ns>/initialpose``         ``geometry_msgs/msg/PoseWithCovarianceStamped``  in
+``<ns>/scan``                ``sensor_msgs/msg/LaserScan`` (refused)         in
 ``<ns>/amcl_pose``           ``geometry_msgs/msg/PoseWithCovarianceStamped``  out
 ``<ns>/particle_cloud``      ``nav2_msgs/msg/ParticleCloud``                out
-``/tf`` (``tf_topic``)       ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
+``<ns>/tf`` (``tf_topic``)   ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
 ===========================  =============================================  ==========
 
 * Inbound messages are turned into the service's own messages and go through
@@ -29,7 +31,18 @@ topic                        type                                           dire
 * Outbound, after each estimate: ``amcl_pose`` (the 6×6 covariance filled from the 3×3
   of (x, y, yaw)), ``particle_cloud`` (at most ``max_particles``, equal weights) and the
   ``map → odom`` transform (REP-105: the estimate composed with the inverse of the odometry
-  pose at the estimate's time) on ``/tf``.
+  pose at the estimate's time) on ``<ns>/tf``. As nav2_amcl's, the transform is post-dated by
+  ``transform_tolerance``, and the latest one is republished between estimates: on every
+  odometry message (stamped at it) and ``tf_rate_hz`` times a second (stamped at the
+  robot's clock, its last stamp advanced by the time since), so tf2 lookups up to
+  ``transform_tolerance`` past the robot's latest message succeed. Per robot, the stamps
+  only increase (tf2 ignores a repeated stamp).
+* nav2_amcl's services, over queryables as rmw_zenoh serves them: ``<ns>/amcl/get_state``
+  and ``amcl/change_state`` (lifecycle), ``reinitialize_global_localization``,
+  ``request_nomotion_update`` and ``set_initial_pose`` (REST's relocalize checks).
+  ``LaserScan`` on ``<ns>/scan`` is counted and refused ``unsupported/laser_scan`` (no
+  laser model yet); peers of an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH` are
+  warned about (:attr:`Ros2Adapter.older_peers`).
 * Namespaces can be added and removed while the adapter runs (:meth:`Ros2Adapter.add_namespace`,
   :meth:`Ros2Adapter.remove_namespace`; REST ``/api/v1/ros2/namespaces``): a robot's
   subscriptions and graph tokens are declared and undeclared with it.
@@ -44,8 +57,13 @@ topic                        type                                           dire
   (:func:`node_name_of`).
 
 Samples carry rmw_zenoh's attachment (per-publisher sequence number, source timestamp
-and a 16-byte gid). QoS: subscriptions reliable, volatile, keep-last 10; publishers the
-same, ``/tf`` keep-last 100 (tf2's broadcaster's).
+and a 16-byte gid). QoS, as nav2_amcl's: ``amcl_pose`` reliable, transient local, keep-last
+1 (a late subscriber gets the last pose at once: the publisher keeps it in a cache that
+answers transient-local subscriptions' queries, as rmw_zenoh's advanced publisher does);
+``particle_cloud`` best effort, keep-last 5 (``SensorDataQoS``); ``tf`` reliable,
+keep-last 100 (tf2's broadcaster); subscriptions reliable, volatile, keep-last 10. As in
+rmw_zenoh, a publisher blocks on a full link only if it is reliable and keep-all (none of
+these): otherwise a subscriber that cannot keep up loses samples and slows no one.
 
 (Over 500 lines: the robots' declarations, their runtime add/remove, the following of
 shard ownership and the inbound and outbound handlers share one set of robots, publishers
@@ -57,17 +75,26 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import queue
 import re
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Any, Final, Protocol
 
 import numpy as np
 
-from server.bus.base import Bus, Closeable, Sample, close_all
+from server.bus.base import (
+    BoundedPool,
+    Bus,
+    Closeable,
+    Publisher,
+    PublisherOptions,
+    Sample,
+    close_all,
+)
 from server.protocol.ids import check_id
 from server.protocol.messages import Odometry, encode
 from server.protocol.ros2 import cdr, convert, wire
@@ -80,24 +107,72 @@ from server.service.session import Snapshot
 log = logging.getLogger("beaconloc.ros2")
 
 SUB_QOS = wire.Qos(depth=10)
-PUB_QOS = wire.Qos(depth=10)
+SCAN_QOS = wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
+"""nav2_amcl's scan subscription: ``SensorDataQoS()``."""
+SUPPORTED_RMW_ZENOH: Final = "rmw_zenoh_cpp >= 0.2.4 (Jazzy), >= 0.6.0 (Rolling)"
+"""The releases whose attachment (33 bytes: sequence number, timestamp, gid) this server
+speaks. Jazzy 0.2.0-0.2.3 sent a labelled attachment and throw on this one."""
+SERVICE_QOS = wire.Qos(depth=10)
+"""rmw's ``rmw_qos_profile_services_default``: reliable, volatile, keep-last 10."""
+PRIMARY_STATE_INACTIVE, PRIMARY_STATE_ACTIVE = 2, 3
+TRANSITION_ACTIVATE, TRANSITION_DEACTIVATE = 3, 4
+"""lifecycle_msgs' ids (``State.msg``, ``Transition.msg``)."""
+AMCL_POSE_QOS = wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=1)
+"""nav2_amcl's ``amcl_pose``: ``QoS(KeepLast(1)).transient_local().reliable()``."""
+PARTICLE_CLOUD_QOS = wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
+"""nav2_amcl's ``particle_cloud``: ``SensorDataQoS()``."""
 TF_QOS = wire.Qos(depth=100)
+"""tf2_ros's ``TransformBroadcaster``: reliable, volatile, keep-last 100."""
+HEARTBEAT_S = 0.5
+"""rmw_zenoh's sporadic heartbeat of a reliable transient-local publisher (500 ms)."""
+
+
+def publisher_options(qos: wire.Qos) -> PublisherOptions:
+    """How rmw_zenoh declares a publisher of ``qos`` (``PublisherData::make``): congestion
+    control BLOCK only for reliable + keep-all, DROP otherwise; a transient-local one keeps
+    its last ``depth`` samples for late joiners, and, reliable, sends a sporadic heartbeat
+    so that they detect a missed last sample."""
+    reliable = qos.reliability == wire.RELIABLE
+    transient = qos.durability == wire.TRANSIENT_LOCAL
+    return PublisherOptions(
+        reliable=reliable,
+        block=reliable and qos.history == wire.KEEP_ALL,
+        cache=qos.depth if transient else 0,
+        heartbeat_s=HEARTBEAT_S if transient and reliable else None,
+    )
 
 
 @dataclass(frozen=True)
 class Ros2Config:
-    """What the adapter serves. Frame ids may hold ``{robot}`` (the robot id), e.g.
-    ``{robot}/odom`` when several robots share one ``/tf``."""
+    """What the adapter serves. The defaults are nav2 bringup's: frames ``map`` and
+    ``odom``, and ``tf`` relative to the robot's namespace (``/tf`` for the root robot of
+    a single-robot launch, ``<ns>/tf`` for a namespaced one, as nav2's multi-robot
+    launch remaps ``/tf`` to ``tf``). Frame ids are templates: ``{robot}`` (the robot id)
+    and ``{namespace}`` (the namespace without its leading ``/``; empty for the root),
+    e.g. ``{namespace}/odom`` when several robots share one absolute ``/tf``; the
+    result is stripped of leading and doubled ``/`` (tf2 frame ids have none)."""
 
     namespaces: tuple[str, ...]
     domain_id: int = 0
     node_name: str = "beaconloc"
     map_frame: str = "map"
     odom_frame: str = "odom"
-    tf_topic: str = "/tf"
+    tf_topic: str = "tf"
     max_particles: int = 500
     max_namespaces: int = 1000
     """Robot namespaces served at most (settings and runtime additions together)."""
+    transform_tolerance: float = 1.0
+    """Seconds the ``map → odom`` transform is post-dated by (nav2_amcl's
+    ``transform_tolerance``, default 1.0)."""
+    tf_rate_hz: float = 10.0
+    """Republications of the latest ``map → odom`` per second between estimates (0: only
+    at estimates and odometry messages)."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.transform_tolerance) and self.transform_tolerance >= 0):
+            raise ValueError(f"transform_tolerance {self.transform_tolerance} must be >= 0")
+        if not (math.isfinite(self.tf_rate_hz) and 0 <= self.tf_rate_hz <= 1000):
+            raise ValueError(f"tf_rate_hz {self.tf_rate_hz} must be in [0, 1000]")
 
 
 class NamespaceConflict(ValueError):
@@ -135,22 +210,25 @@ def node_name_of(instance: str | None, configured: str | None = None) -> str:
 
 
 def robot_id_of(namespace: str) -> str:
-    """The robot id of a namespace: ``/robot1`` → ``robot1``, ``/fleet/r1`` → ``fleet_r1``
-    (ValueError for the root namespace or one :func:`wire.check_robot_namespace` refuses)."""
+    """The robot id of a namespace: ``/robot1`` → ``robot1``, ``/fleet/r1`` → ``fleet_r1``,
+    ``/`` → ``root`` (ValueError for one :func:`wire.check_robot_namespace` refuses)."""
     ns = wire.check_robot_namespace(namespace)
-    return check_id(ns.strip("/").replace("/", "_"), f"robot id of namespace {ns!r}")
+    return check_id(wire.namespace_robot_id(ns), f"robot id of namespace {ns!r}")
 
 
 @dataclass
 class _Endpoint:
-    """One publisher or subscription: its topic, type, data key and token."""
+    """One publisher: its topic, type, data key, token and bus publisher; ``lock`` orders
+    its sequence numbers (one robot's, never shared by robots)."""
 
     fq_name: str
     type_name: str
     key: str
     token: wire.Token
     gid: bytes
+    publisher: Publisher
     seq: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 class _Robot:
@@ -167,6 +245,15 @@ class _Robot:
         self.decls: list[Closeable] = []
         """Its subscriptions and its publishers' tokens (undeclared when it is removed)."""
         self.removed = False
+        self.active = True
+        """Its lifecycle state (``amcl/change_state``): inactive, its inputs are dropped
+        and no output is published."""
+        self.correction: tuple[float, float, float] | None = None
+        """The latest ``map → odom`` (x, y, yaw), None before the first estimate."""
+        self.clock_at: tuple[float, float] | None = None
+        """(the robot's latest stamp, this process's monotonic clock then)."""
+        self.tf_stamp = -math.inf
+        """The stamp of the latest ``map → odom`` published (the robot's clock)."""
 
     def next_seq(self, topic: str) -> int:
         self.seq[topic] += 1
@@ -183,6 +270,8 @@ class Ros2Adapter:
         config: namespaces, domain, node name, frames.
         zid: this session's Zenoh id (hex), named in the liveliness tokens.
         clock: the wall clock (Unix s) of the attachments' source timestamps.
+        monotonic: the clock (s) that advances a robot's latest stamp for the
+            ``map → odom`` republished between its messages.
         ownership: with shards, which robots this instance owns (the bus bridge): only
             those of the namespaces are served, and ownership changes are followed.
             None: every namespace is served.
@@ -196,12 +285,14 @@ class Ros2Adapter:
         *,
         zid: str,
         clock: Callable[[], float] = time.time,
+        monotonic: Callable[[], float] = time.monotonic,
         ownership: Ownership | None = None,
     ) -> None:
         self.bus = bus
         self.service = service
         self.config = config
         self.clock = clock
+        self.monotonic = monotonic
         self.zid = zid
         self._decls: list[Closeable] = []
         self._ownership = ownership
@@ -215,9 +306,17 @@ class Ros2Adapter:
         self._pubs: dict[tuple[str, str], _Endpoint] = {}
         self._entity_ids = iter(range(1, 1 << 62))
         self._closed = False
-        self._publish_lock = threading.Lock()
         self.initial_poses = 0
         """Initial poses applied (relocalizations)."""
+        self.older_peers: dict[str, str] = {}
+        """Peers seen speaking an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH`: their
+        zid (or publisher key) → why (warned once each)."""
+        self.laser_scans = 0
+        """``LaserScan`` messages received and refused (no laser model yet)."""
+        self.service_calls: dict[str, int] = {}
+        """Service requests answered, by service (``amcl/get_state``, ...)."""
+        self._service_pool = BoundedPool(2, 64, name="beaconloc-ros2-srv")
+        """The threads of the services that relocalize (they wait for a worker)."""
         self._initial: queue.Queue[tuple[_Robot, Any] | None] = queue.Queue(maxsize=64)
         self._node = wire.Token(
             domain_id=config.domain_id,
@@ -233,16 +332,27 @@ class Ros2Adapter:
             "landmarks": (it.LANDMARK_READINGS, self._on_landmarks),
             "beacons": (it.BEACON_DETECTIONS, self._on_beacons),
             "initialpose": (it.POSE_WITH_COVARIANCE_STAMPED, self._on_initial_pose),
+            "scan": (it.LASER_SCAN, self._on_scan),
         }
+        # nav2_amcl's services (its node's lifecycle ones under amcl/): name, type, handler,
+        # whether it waits for the robot's worker (then on the services' pool)
+        self._services: tuple[tuple[str, str, Callable[[_Robot, Any], Any], bool], ...] = (
+            ("amcl/get_state", it.GET_STATE, self._get_state, False),
+            ("amcl/change_state", it.CHANGE_STATE, self._change_state, False),
+            ("reinitialize_global_localization", it.EMPTY_SRV, self._global_localization, True),
+            ("request_nomotion_update", it.EMPTY_SRV, self._nomotion_update, False),
+            ("set_initial_pose", it.SET_INITIAL_POSE, self._set_initial_pose, True),
+        )
         self._ns_lock = threading.RLock()  # add/remove (REST threads) against each other
         # the odom topics' tokens and robots, against the bus's liveliness thread: held
         # briefly, never across a bus call (a declaration may call back on another thread)
         self._tokens_lock = threading.Lock()
-        self._shared_tf: list[Closeable] = []  # the one /tf publisher's token, while robots
         self._odom_tokens: dict[str, set[str]] = {}  # alive foreign publishers, by odom topic
         self._moves: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._mover: threading.Thread | None = None
         self._thread: threading.Thread | None = None
+        self._tf_stop = threading.Event()
+        self._tf_thread: threading.Thread | None = None
         try:
             self._start(ownership)
         except BaseException:
@@ -271,12 +381,17 @@ class Ros2Adapter:
             target=self._initial_poses, name="beaconloc-ros2-initialpose", daemon=True
         )
         self._thread.start()
+        if config.tf_rate_hz > 0:
+            self._tf_thread = threading.Thread(
+                target=self._republish_tf, name="beaconloc-ros2-tf", daemon=True
+            )
+            self._tf_thread.start()
         self.service.add_listener(self._on_snapshot)
 
     # ------------------------------------------------------------------ namespaces
     def add_namespace(self, namespace: str) -> str:
         """Start serving the robot of ``namespace``: declare its subscriptions and its
-        publishers' graph tokens (and the shared ``/tf`` publisher with the first robot).
+        publishers' graph tokens (its ``tf`` publisher and services among them).
         With shards, only if this instance owns the robot; otherwise the namespace is
         kept, and served once the robot comes here.
 
@@ -319,7 +434,7 @@ class Ros2Adapter:
 
     def remove_namespace(self, namespace: str) -> str:
         """Stop serving the robot of ``namespace``: undeclare its subscriptions and its
-        graph tokens (the ``/tf`` publisher's with the last robot). The service keeps the
+        graph tokens (its ``tf`` publisher's and services' too). The service keeps the
         robot (its map, its last estimate); it is offline unless native messages come.
 
         Args:
@@ -365,21 +480,18 @@ class Ros2Adapter:
         try:
             for topic, (type_name, handler) in self._handlers.items():
                 self._subscribe(robot, topic, type_name, handler)
-            self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, PUB_QOS)
-            self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PUB_QOS)
-            if not cfg.tf_topic.startswith("/"):  # a relative tf topic: one per robot
-                self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
-            elif not self._shared_tf:
-                # one /tf publisher for every robot (one publisher per topic and node)
-                self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS, shared=True)
+            self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, AMCL_POSE_QOS)
+            self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PARTICLE_CLOUD_QOS)
+            # a /tf publisher of its own, even on a /tf shared by robots: no publisher (and
+            # no lock) is shared by two robots (rclcpp allows several per topic and node)
+            self._publisher(robot, cfg.tf_topic, it.TF_MESSAGE, TF_QOS)
+            for name, srv, handler, slow in self._services:
+                self._serve(robot, name, srv, handler, slow=slow)
         except Exception:
             robot.removed = True
             for k in [k for k in self._pubs if k[0] == rid]:
                 del self._pubs[k]
             self._undeclare(robot.decls)
-            if not self._robots and self._shared_tf:
-                self._pubs.pop(("*", self.config.tf_topic), None)
-                self._undeclare(self._shared_tf)
             raise
         odom_topic = wire.fully_qualified(ns, "odom")
         with self._tokens_lock, robot.lock:
@@ -405,9 +517,6 @@ class Ros2Adapter:
         for k in [k for k in self._pubs if k[0] == rid]:
             del self._pubs[k]
         self._undeclare(robot.decls)
-        if not self._robots and self._shared_tf:
-            self._pubs.pop(("*", self.config.tf_topic), None)
-            self._undeclare(self._shared_tf)
         return was_online
 
     # ------------------------------------------------------------------ shards
@@ -455,8 +564,9 @@ class Ros2Adapter:
 
     # ------------------------------------------------------------------ declarations
     def _endpoint(
-        self, kind: str, fq_name: str, type_name: str, qos: wire.Qos, decls: list[Closeable]
+        self, kind: str, fq_name: str, type_name: str, qos: wire.Qos
     ) -> tuple[wire.Token, str]:
+        """The graph token and the data key of an endpoint (nothing declared)."""
         token = wire.Token(
             domain_id=self.config.domain_id,
             zid=self.zid,
@@ -470,7 +580,6 @@ class Ros2Adapter:
             type_hash=type_hash(type_name),
             qos=qos,
         )
-        decls.append(self.bus.liveliness_token(token.key()))
         key = wire.topic_key(self.config.domain_id, fq_name, type_name, type_hash(type_name))
         return token, key
 
@@ -482,17 +591,20 @@ class Ros2Adapter:
         handler: Callable[[_Robot, Any], None],
     ) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
-        _token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, SUB_QOS, robot.decls)
+        qos = SCAN_QOS if topic == "scan" else SUB_QOS
+        token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, qos)
         any_hash = key.rsplit("/", 1)[0] + "/*"
         expected = type_hash(type_name)
 
         def on_sample(sample: Sample) -> None:
-            if self._closed or robot.removed:
+            if self._closed or robot.removed or not robot.active:
                 return
             if not self._owns(robot.id):  # lost, its undeclaration still queued
                 with self._tokens_lock:
                     self.not_owned += 1
                 return
+            if sample.attachment is not None and len(sample.attachment) != wire.ATTACHMENT_SIZE:
+                self._older_peer(sample.key, "a labelled attachment (rmw_zenoh < 0.2.4)")
             got = sample.key.rsplit("/", 1)[-1]
             if got != expected:
                 self.service.reject(
@@ -510,29 +622,125 @@ class Ros2Adapter:
             self.service.reject("oversize", topic, f"key {key[:200]!r}: payload of {size} bytes")
 
         robot.decls.append(self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize))
+        robot.decls.append(self.bus.liveliness_token(token.key()))
 
-    def _publisher(
-        self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos, *, shared: bool = False
-    ) -> None:
+    def _publisher(self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
-        decls = self._shared_tf if shared else robot.decls
-        token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos, decls)
-        endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()))
-        self._pubs["*" if shared else robot.id, topic] = endpoint
+        decls = robot.decls
+        token, key = self._endpoint(wire.PUBLISHER, fq, type_name, qos)
+        # as rmw_zenoh: the publisher (and its cache) first, then its graph token
+        publisher = self.bus.declare_publisher(key, publisher_options(qos))
+        decls.append(publisher)
+        decls.append(self.bus.liveliness_token(token.key()))
+        endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()), publisher)
+        self._pubs[robot.id, topic] = endpoint
+
+    def _serve(
+        self,
+        robot: _Robot,
+        name: str,
+        srv: str,
+        handler: Callable[[_Robot, Any], Any],
+        *,
+        slow: bool,
+    ) -> None:
+        """Declare the service ``name`` of ``robot`` (rmw_zenoh's layout: a queryable on
+        the service's data key, an ``SS`` token): a request's CDR is decoded as
+        ``<srv>_Request``, ``handler(robot, request)`` gives the ``<srv>_Response``, and
+        the reply's attachment is the request's (its sequence number and client gid,
+        with a new source timestamp), as rmw_zenoh's service server answers. A request
+        that is no CDR of its type, or that ``handler`` refuses (ValueError, as REST
+        refuses it), gets an error reply and is counted rejected."""
+        fq = wire.fully_qualified(robot.namespace, name)
+        token, key = self._endpoint(wire.SERVICE, fq, srv, SERVICE_QOS)
+
+        def answer(payload: bytes, attachment: bytes | None) -> tuple[bytes, bytes | None]:
+            if self._closed or robot.removed:
+                raise RuntimeError(f"{fq}: not served")
+            try:
+                request = cdr.decode(payload, f"{srv}_Request")
+                asked = wire.Attachment.decode(attachment or b"")
+            except (cdr.CdrError, wire.WireError) as err:
+                self.service.reject("malformed", "undecodable", f"{fq}: {err}")
+                raise
+            try:
+                response = handler(robot, request)
+            except Exception as err:
+                self.service.reject("refused", "service", f"robot {robot.id!r} {fq}: {err}")
+                raise
+            with self._tokens_lock:
+                self.service_calls[name] = self.service_calls.get(name, 0) + 1
+            reply = wire.Attachment(asked.sequence_number, int(self.clock() * 1e9), asked.gid)
+            return cdr.encode(response, f"{srv}_Response"), reply.encode()
+
+        pool = self._service_pool if slow else None
+        robot.decls.append(self.bus.service(key, answer, pool=pool))
+        robot.decls.append(self.bus.liveliness_token(token.key()))
+
+    def _get_state(self, robot: _Robot, _request: Any) -> Any:
+        """lifecycle_msgs/srv/GetState: ``active`` (amcl's state once brought up), or
+        ``inactive`` after a deactivate transition."""
+        state = cdr.msg_class("lifecycle_msgs/msg/State")
+        if robot.active:
+            current = state(id=PRIMARY_STATE_ACTIVE, label="active")
+        else:
+            current = state(id=PRIMARY_STATE_INACTIVE, label="inactive")
+        return cdr.msg_class(f"{it.GET_STATE}_Response")(current_state=current)
+
+    def _change_state(self, robot: _Robot, request: Any) -> Any:
+        """lifecycle_msgs/srv/ChangeState, as far as it makes sense here: ``activate``
+        and ``deactivate`` start and stop serving the robot's inputs and outputs (its
+        filter keeps its belief); any other transition fails (``success`` false)."""
+        transition = int(request.transition.id)
+        ok = transition in (TRANSITION_ACTIVATE, TRANSITION_DEACTIVATE)
+        if ok:
+            robot.active = transition == TRANSITION_ACTIVATE
+            log.info("ROS 2: robot %s %sactivated", robot.id, "" if robot.active else "de")
+        return cdr.msg_class(f"{it.CHANGE_STATE}_Response")(success=ok)
+
+    def _empty_response(self) -> Any:
+        return cdr.msg_class(f"{it.EMPTY_SRV}_Response")(structure_needs_at_least_one_member=0)
+
+    def _global_localization(self, robot: _Robot, _request: Any) -> Any:
+        """std_srvs/srv/Empty ``reinitialize_global_localization``: the particles spread
+        uniformly over the map (REST's relocalize mode ``global``)."""
+        self.service.relocalize(robot.id, "global")
+        return self._empty_response()
+
+    def _nomotion_update(self, robot: _Robot, _request: Any) -> Any:
+        """std_srvs/srv/Empty ``request_nomotion_update``: amcl updates its filter at the
+        next scan even without motion; this filter updates at every reading anyway, so
+        there is nothing to force: answered (and counted) at once."""
+        return self._empty_response()
+
+    def _set_initial_pose(self, robot: _Robot, request: Any) -> Any:
+        """nav2_msgs/srv/SetInitialPose: :meth:`relocalize`, the path of ``initialpose``
+        and of REST's relocalize (mode ``pose``), so a NaN or an out-of-bounds pose or
+        covariance is refused exactly as there."""
+        self.relocalize(robot.id, request.pose)
+        self.initial_poses += 1
+        return cdr.msg_class(f"{it.SET_INITIAL_POSE}_Response")(
+            structure_needs_at_least_one_member=0
+        )
 
     def _publish(self, endpoint: _Endpoint, message: Any) -> None:
+        """Send ``message`` on one robot's ``endpoint``. Its lock orders the sequence
+        numbers of that endpoint only; no lock shared by robots is held while writing,
+        and the publisher drops rather than waits for a subscriber that cannot keep up
+        (:func:`publisher_options`)."""
         payload = cdr.encode(message, endpoint.type_name)
-        with self._publish_lock:  # estimates of robots on two workers: one seq order
+        with endpoint.lock:  # one robot's endpoint: its estimates, in order
             endpoint.seq += 1
             stamp = int(self.clock() * 1e9)
             attachment = wire.Attachment(endpoint.seq, stamp, endpoint.gid).encode()
-            self.bus.publish(endpoint.key, payload, attachment=attachment)
+            endpoint.publisher.put(payload, attachment=attachment)
 
     # ------------------------------------------------------------------ inbound
     def _on_odometry(self, robot: _Robot, msg: Any) -> None:
         t = convert.stamp_seconds(msg.header.stamp)
         pose = convert.planar(msg.pose.pose)
         with robot.lock:
+            robot.clock_at = (t, self.monotonic())
             steps = robot.odometry.odometry(t, pose)
             payloads = [
                 encode(
@@ -549,6 +757,7 @@ class Ros2Adapter:
             ]
         for payload in payloads:
             self.service.ingest(robot.id, "odom", payload)
+        self._publish_tf(robot, t, advance=False)
 
     def _on_landmarks(self, robot: _Robot, msg: Any) -> None:
         with robot.lock:
@@ -596,11 +805,42 @@ class Ros2Adapter:
             cov=[[float(v) for v in row] for row in initial.cov],
         )
 
+    def _older_peer(self, who: str, why: str) -> None:
+        """Warn once about a peer that speaks an older rmw_zenoh (its samples still go
+        through; its subscribers may fail on this server's attachments)."""
+        with self._tokens_lock:
+            if who in self.older_peers or len(self.older_peers) >= 100:
+                return
+            self.older_peers[who] = why
+        log.warning(
+            "ROS 2: %s speaks %s; this server speaks %s: update it (its subscriptions "
+            "throw on this server's samples)",
+            who[:200],
+            why,
+            SUPPORTED_RMW_ZENOH,
+        )
+
+    def _on_scan(self, robot: _Robot, msg: Any) -> None:
+        """A ``sensor_msgs/LaserScan``: counted and refused, visibly (``/metrics``'
+        rejections ``unsupported/laser_scan``, this adapter's :attr:`laser_scans`), until
+        the filter has a laser model."""
+        with self._tokens_lock:
+            self.laser_scans += 1
+        self.service.reject(
+            "unsupported",
+            "laser_scan",
+            f"robot {robot.id!r}: a LaserScan of {len(msg.ranges)} ranges on "
+            f"{wire.fully_qualified(robot.namespace, 'scan')}: the filter has no laser "
+            "model yet, scans are not used",
+        )
+
     def _on_token(self, key: str, alive: bool) -> None:
         try:
             token = wire.parse_token(key)
         except wire.WireError:
             return
+        if alive and token.type_hash == "TypeHashNotSupported" and token.zid != self.zid:
+            self._older_peer(f"zid {token.zid}", "no type hashes (Humble's rmw_zenoh)")
         if token.kind != wire.PUBLISHER or token.zid == self.zid or token.topic is None:
             return
         if not token.topic.endswith("/odom"):
@@ -630,17 +870,25 @@ class Ros2Adapter:
 
     # ------------------------------------------------------------------ outbound
     def _frame(self, template: str, robot_id: str) -> str:
-        return template.replace("{robot}", robot_id)
+        """A frame id of ``robot_id`` from a template (see :class:`Ros2Config`)."""
+        ns = self._configured.get(robot_id, "/")
+        text = template.replace("{robot}", robot_id).replace("{namespace}", ns.strip("/"))
+        return "/".join(c for c in text.split("/") if c)
 
     def _on_snapshot(self, snap: Snapshot) -> None:
         if self._closed:
             return
         robot = self._robots.get(snap.robot_id)
-        if robot is None or not self._owns(robot.id):
+        if robot is None or not robot.active or not self._owns(robot.id):
             return
+        with robot.lock:  # the robot's clock, for the republished transform
+            if robot.clock_at is None or snap.t > robot.clock_at[0]:
+                robot.clock_at = (snap.t, self.monotonic())
         try:
             self._publish_estimate(robot, snap)
         except Exception:
+            if robot.removed or self._closed:  # its publishers undeclared meanwhile
+                return
             log.exception("publishing the ROS estimate of %s failed", snap.robot_id)
 
     def _publish_estimate(self, robot: _Robot, snap: Snapshot) -> None:
@@ -660,14 +908,60 @@ class Ros2Adapter:
         )
         with robot.lock:
             odom_pose = robot.odometry.pose_at(snap.t)
+            if odom_pose is not None:
+                robot.correction = convert.map_to_odom(mean, odom_pose)
         if odom_pose is not None:
-            correction = convert.map_to_odom(mean, odom_pose)
-            transform = convert.transform_stamped(
-                snap.t, map_frame, self._frame(cfg.odom_frame, robot.id), correction
-            )
-            tf = self._pubs.get((robot.id, cfg.tf_topic)) or self._pubs.get(("*", cfg.tf_topic))
-            if tf is not None:  # None: the last robot was removed meanwhile
-                self._publish(tf, convert.tf_message([transform]))
+            self._publish_tf(robot, snap.t, advance=True)
+
+    def _publish_tf(self, robot: _Robot, t: float, *, advance: bool) -> bool:
+        """Publish the robot's latest ``map → odom`` stamped ``t + transform_tolerance``
+        (the robot's clock). ``advance``: a new correction, published even if that stamp
+        is not past the last one (then 1 ns after it); otherwise only if it is. Whether
+        it was published."""
+        cfg = self.config
+        with robot.lock:
+            correction = robot.correction
+            if correction is None or robot.removed:
+                return False
+            stamp = t + cfg.transform_tolerance
+            if stamp <= robot.tf_stamp:
+                if not advance:
+                    return False
+                stamp = robot.tf_stamp + 1e-9
+            robot.tf_stamp = stamp
+        tf = self._pubs.get((robot.id, cfg.tf_topic))
+        if tf is None:  # the robot was removed meanwhile
+            return False
+        transform = convert.transform_stamped(
+            stamp,
+            self._frame(cfg.map_frame, robot.id),
+            self._frame(cfg.odom_frame, robot.id),
+            correction,
+        )
+        self._publish(tf, convert.tf_message([transform]))
+        return True
+
+    def republish_tf(self) -> int:
+        """Republish every robot's latest ``map → odom``, stamped at its clock now (its
+        latest stamp advanced by the ``monotonic`` time since) plus the tolerance; what
+        the ``tf_rate_hz`` thread calls. Returns how many were published."""
+        n = 0
+        for robot in list(self._robots.values()):
+            with robot.lock:
+                at = robot.clock_at
+            if at is None or not self._owns(robot.id):
+                continue
+            try:
+                n += self._publish_tf(robot, at[0] + (self.monotonic() - at[1]), advance=False)
+            except Exception:
+                if not (robot.removed or self._closed):
+                    log.exception("republishing map -> odom of %s failed", robot.id)
+        return n
+
+    def _republish_tf(self) -> None:
+        period = 1.0 / self.config.tf_rate_hz
+        while not self._tf_stop.wait(period):  # a steady rate, not a synchronization
+            self.republish_tf()
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -683,15 +977,20 @@ class Ros2Adapter:
         with contextlib.suppress(queue.Full):
             self._initial.put_nowait(None)
         self._moves.put(None)
+        self._tf_stop.set()
+        if self._tf_thread is not None:
+            self._tf_thread.join(5)
         if self._thread is not None:
             self._thread.join(5)
         if self._mover is not None:
             self._mover.join(5)
+        self._service_pool.shutdown()
         with self._ns_lock:
             decls = [d for r in self._robots.values() for d in r.decls]
-            decls += self._shared_tf + self._decls
+            decls += self._decls
             for r in self._robots.values():
+                with r.lock:  # no estimate published on what is being undeclared
+                    r.removed = True
                 r.decls.clear()
-            self._shared_tf.clear()
             self._decls.clear()
             self._undeclare(decls)

@@ -9,18 +9,21 @@ the attachment (ros2/rmw_zenoh ``docs/design.md``).
   (publisher), ``MS`` (subscription), ``SS``/``SC`` (service server/client).
 * QoS: ``<reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,
   <ns>:<liveliness>,<lease s>,<ns>``, each value left empty when it is rmw_zenoh's
-  default (reliable, volatile, keep-last 42, infinite durations, automatic liveliness).
+  default (reliable, volatile, keep-last 42, infinite durations, automatic liveliness),
+  except the durability, which this server always writes: an empty one meant
+  TRANSIENT_LOCAL before rmw_zenoh 0.2.3 (Jazzy), VOLATILE since.
 * Attachment of every sample: int64 LE sequence number, int64 LE source timestamp (ns
   since the Unix epoch), uint8 gid length (16), the 16 gid bytes.
 """
 
 from __future__ import annotations
 
-import hashlib
 import re
 import struct
 from dataclasses import dataclass, field
 from typing import Final
+
+import xxhash
 
 from server.protocol.bounds import MAX_ROS2_NAMESPACE_CHARS
 from server.protocol.ids import is_valid_id
@@ -74,11 +77,27 @@ def normalize_namespace(namespace: str) -> str:
     return "/" + "/".join(chunks)
 
 
+ROOT_NAMESPACE: Final = "/"
+ROOT_ROBOT_ID: Final = "root"
+"""The robot id of the robot served at the root namespace (nav2's single-robot layout:
+``/amcl_pose``, ``/initialpose``, ``/odom``)."""
+
+
+def namespace_robot_id(namespace: str) -> str:
+    """The robot id of a normalized namespace: its chunks joined by ``_`` (``/fleet/r1`` →
+    ``fleet_r1``), :data:`ROOT_ROBOT_ID` for ``/`` (unchecked: see
+    :func:`check_robot_namespace`)."""
+    if namespace == ROOT_NAMESPACE:
+        return ROOT_ROBOT_ID
+    return namespace.strip("/").replace("/", "_")
+
+
 def check_robot_namespace(namespace: str) -> str:
     """The one check of a robot's namespace (settings, REST and the adapter): at most
-    ``MAX_ROS2_NAMESPACE_CHARS`` characters, ROS name chunks, not ``/``, and its robot id
-    (the chunks joined by ``_``) a valid id. Returns it normalized (``robot1/`` →
-    ``/robot1``), else WireError (a ValueError) saying why."""
+    ``MAX_ROS2_NAMESPACE_CHARS`` characters, ROS name chunks (or none: ``/``, the root
+    robot of nav2's single-robot layout), and its robot id (:func:`namespace_robot_id`) a
+    valid id. Returns it normalized (``robot1/`` → ``/robot1``; ``""`` → ``/``), else
+    WireError (a ValueError) saying why."""
     if not isinstance(namespace, str):
         raise WireError(f"a ROS 2 robot namespace must be a string, got {type(namespace).__name__}")
     if len(namespace) > MAX_ROS2_NAMESPACE_CHARS:
@@ -87,9 +106,7 @@ def check_robot_namespace(namespace: str) -> str:
             f"got {len(namespace)}"
         )
     ns = normalize_namespace(namespace)
-    if ns == "/":
-        raise WireError("a ROS 2 robot namespace cannot be '/'")
-    robot_id = ns.strip("/").replace("/", "_")
+    robot_id = namespace_robot_id(ns)
     if not is_valid_id(robot_id):
         raise WireError(
             f"namespace {ns[:80]!r}: its robot id {robot_id[:80]!r} must match "
@@ -191,7 +208,8 @@ class Qos:
     lease: tuple[int, int] | None = None
 
     def keyexpr(self) -> str:
-        """The compact form of a token, e.g. ``::,10:,:,:,,`` (depth 10, the rest default)."""
+        """The compact form of a token, e.g. ``:2:,10:,:,:,,`` (depth 10, the rest default;
+        the durability written out, so that every rmw_zenoh release reads it the same)."""
         d = Qos()
 
         def v(value: object, default: object) -> str:
@@ -205,7 +223,7 @@ class Qos:
         return ":".join(
             [
                 v(self.reliability, d.reliability),
-                v(self.durability, d.durability),
+                str(self.durability),
                 f"{v(self.history, d.history)},{v(self.depth, d.depth)}",
                 dur(self.deadline, d.deadline),
                 dur(self.lifespan, d.lifespan),
@@ -376,7 +394,8 @@ class Attachment:
 
 
 def gid_of(token_key: str) -> bytes:
-    """A 16-byte publisher gid derived from its liveliness token. rmw_zenoh hashes the
-    token with XXH3-128; any stable 16 bytes unique per endpoint serve the receivers
-    (they compare gids, never recompute them), so this takes BLAKE2b-128."""
-    return hashlib.blake2b(token_key.encode(), digest_size=GID_SIZE).digest()
+    """The 16-byte gid of an entity, as rmw_zenoh derives it from its liveliness token
+    (``liveliness_utils.cpp``, ``Entity``): the XXH3-128 hash (seed 0) of the token's key
+    expression, its low 64 bits then its high 64 bits, each little-endian. So a sample's
+    ``message_info.publisher_gid`` equals what ``ros2 topic info -v`` shows for it."""
+    return xxhash.xxh3_128_intdigest(token_key.encode()).to_bytes(GID_SIZE, "little")
