@@ -38,11 +38,12 @@ Why it is safe: a false detection (at most 1 % of steps per beacon in the genera
 worlds) scores ``c`` once, and the non-detections around it take it back at once;
 reaching the threshold takes about three detections close together, which only a beacon
 truly in range gives (under false detections the sum drifts down, under a robot in the
-scope it climbs: the CUSUM's design). A beacon registered a metre off
-does reach it, but the injected hypothesis is drawn from the landmark readings, which put
-it where the cloud already is; and a beacon that keeps disagreeing with a well-pinned
-cloud is flagged by the agreement tallies (:mod:`.agreement`) and masked before this
-module sees its detections. A step without any detection costs nothing here.
+scope it climbs: the CUSUM's design). A cloud within ``near_m`` (2 m)
+of what a reading asks for scores nothing: a beacon registered a metre or two off is
+evidence about the map, which the agreement tallies weigh (:mod:`.agreement` flags such a
+beacon and masks it before this module sees its detections), not about the pose. (The
+first version, without this margin, fired on a beacon registered 1 m off and pulled a
+well-tracked cloud toward the wrong disc.) A step without any detection costs nothing here.
 """
 
 from __future__ import annotations
@@ -77,9 +78,15 @@ class BeaconEvidenceConfig:
     no particle explains)."""
     inject_fraction: float = 0.25
     """The share of the particles replaced by the competing hypothesis."""
+    near_m: float = 2.0
+    """A cloud within this distance of what a reading asks for is no evidence here: each
+    particle is judged as if the beacon were up to this much nearer it. A detection that
+    a cloud next to the scope does not explain says the beacon may be registered a metre
+    or two off, which is for the agreement tallies to weigh (:mod:`.agreement`, whose
+    ``beacon_near_m`` is the same 2 m); one far from every particle says the pose is wrong."""
 
     def __post_init__(self) -> None:
-        for name in ("drift", "decay", "threshold"):
+        for name in ("drift", "decay", "threshold", "near_m"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -98,14 +105,16 @@ def detection_surprise(
     *,
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
+    near_m: float = 0.0,
 ) -> float:
     """``c_k`` of the module docstring for a detection of beacon ``k`` (with ``rssi`` dBm,
     NaN if none): the best pose's log-likelihood of it minus the belief's (the particles'
-    ``positions`` (N, 2) with log-weights ``log_w`` (N,), normalized or not); 0.0 when the
-    beacon's terms are not finite (a beacon whose parameters say nothing usable)."""
+    ``positions`` (N, 2) with log-weights ``log_w`` (N,), normalized or not), each particle
+    taken ``near_m`` nearer the beacon; 0.0 when the beacon's terms are not finite (a
+    beacon whose parameters say nothing usable)."""
     if positions.shape[0] == 0:
         return 0.0
-    d = np.hypot(*(positions - beacons.xy[k]).T)
+    d = np.maximum(np.hypot(*(positions - beacons.xy[k]).T) - near_m, 0.0)
     term = beacon_term(d, beacons, k, True, rssi, ir=ir, radio=radio)
     best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
     if not (np.isfinite(term).all() and np.isfinite(best).all()):
@@ -119,14 +128,21 @@ def detection_surprise(
 
 
 def non_detection_ratio(
-    positions: FloatArray, log_w: FloatArray, beacons: BeaconMap, k: int, *, ir: IrBeaconModel
+    positions: FloatArray,
+    log_w: FloatArray,
+    beacons: BeaconMap,
+    k: int,
+    *,
+    ir: IrBeaconModel,
+    near_m: float = 0.0,
 ) -> float:
     """The log-likelihood ratio of IR beacon ``k`` *not* detected, for a robot inside its
-    scope against the belief (``positions`` (N, 2), ``log_w`` (N,)): log(miss rate) - log
-    of the belief's probability of the miss (negative unless the belief is in the scope)."""
+    scope against the belief (``positions`` (N, 2), ``log_w`` (N,), each particle taken
+    ``near_m`` nearer the beacon): log(miss rate) - log of the belief's probability of the
+    miss (negative unless the belief is in or next to the scope)."""
     if positions.shape[0] == 0:
         return 0.0
-    d = np.hypot(*(positions - beacons.xy[k]).T)
+    d = np.maximum(np.hypot(*(positions - beacons.xy[k]).T) - near_m, 0.0)
     term = beacon_term(d, beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
     inside = beacon_term(np.zeros(1), beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
     if not (np.isfinite(term).all() and np.isfinite(inside).all()):
@@ -153,16 +169,19 @@ def update(
     beacon whose sum reached the threshold (its sum restarts; the smallest scope among
     several), or -1."""
     fired: list[int] = []
+    near = config.near_m
     rows = {bid: k for k, bid in enumerate(beacons.ids)}
     watched = {rows[bid] for bid in sums if bid in rows}
     for k in sorted(watched | set(np.flatnonzero(detected).tolist())):
         bid = beacons.ids[k]
         if detected[k]:
-            c = detection_surprise(positions, log_w, beacons, k, float(rssi[k]), ir=ir, radio=radio)
+            c = detection_surprise(
+                positions, log_w, beacons, k, float(rssi[k]), ir=ir, radio=radio, near_m=near
+            )
         elif beacons.is_radio[k]:
             c = config.drift - config.decay
         else:
-            c = non_detection_ratio(positions, log_w, beacons, k, ir=ir)
+            c = non_detection_ratio(positions, log_w, beacons, k, ir=ir, near_m=near)
         s = sums.get(bid, 0.0) + c - config.drift
         sums[bid] = s
         if s >= config.threshold:
