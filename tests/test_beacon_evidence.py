@@ -44,6 +44,19 @@ def test_a_cloud_with_a_tenth_inside_scores_what_it_predicts() -> None:
     assert _surprise(xy) == pytest.approx(math.log(0.95 / predicted), abs=1e-3)
 
 
+def test_a_cloud_next_to_the_scope_is_no_evidence_about_the_pose() -> None:
+    """1.5 m outside the scope: a beacon registered a metre or two off (the agreement
+    tallies' question), not a wrong pose."""
+    beside = _cloud((2.0, 4.5))  # 2.5 m from the beacon, radius 1
+    lw = np.zeros(beside.shape[0])
+    assert detection_surprise(beside, lw, BEACONS, 0, math.nan, ir=IR, radio=RADIO) > 4.0
+    near = BeaconEvidenceConfig().near_m
+    assert near == 2.0
+    assert detection_surprise(
+        beside, lw, BEACONS, 0, math.nan, ir=IR, radio=RADIO, near_m=near
+    ) == pytest.approx(0.0, abs=1e-3)
+
+
 def test_a_radio_detection_scores_against_the_distance_its_rssi_says() -> None:
     rssi = float(RADIO.mean_rssi(np.array(1.0)))  # read as if 1 m away
     near = _surprise(_cloud((11.0, 2.0)), k=1, rssi=rssi)  # 1 m away: as good as it gets
