@@ -63,6 +63,19 @@ def test_a_radio_detection_scores_against_the_distance_its_rssi_says() -> None:
     far = _surprise(_cloud((10.0, 9.0)), k=1, rssi=rssi)  # 7 m away: 17 dB too weak
     assert near == pytest.approx(0.0, abs=0.05)
     assert far > 4.0
+    # with the 2 m margin a radio beacon's particles move toward the RSSI's distance, never
+    # past it: a cloud where the robot is stays no evidence (it was, when the margin only
+    # moved them nearer: a cloud 1 m away then "predicted" 20 dB too strong a reading)
+    lw = np.zeros(400)
+    for at in ((11.0, 2.0), (10.2, 2.0), (12.5, 2.0)):
+        got = detection_surprise(_cloud(at), lw, BEACONS, 1, rssi, ir=IR, radio=RADIO, near_m=2.0)
+        assert got == pytest.approx(0.0, abs=0.05), at
+    assert (
+        detection_surprise(
+            _cloud((10.0, 9.0)), lw, BEACONS, 1, rssi, ir=IR, radio=RADIO, near_m=2.0
+        )
+        > 3.0
+    )
 
 
 def _sums_after(steps: list[bool], xy: np.ndarray, cfg: BeaconEvidenceConfig) -> list[int]:

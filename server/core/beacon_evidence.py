@@ -80,7 +80,8 @@ class BeaconEvidenceConfig:
     """The share of the particles replaced by the competing hypothesis."""
     near_m: float = 2.0
     """A cloud within this distance of what a reading asks for is no evidence here: each
-    particle is judged as if the beacon were up to this much nearer it. A detection that
+    particle is judged as if the beacon were up to this much nearer or farther, whichever
+    fits the reading best. A detection that
     a cloud next to the scope does not explain says the beacon may be registered a metre
     or two off, which is for the agreement tallies to weigh (:mod:`.agreement`, whose
     ``beacon_near_m`` is the same 2 m); one far from every particle says the pose is wrong."""
@@ -110,14 +111,20 @@ def detection_surprise(
     """``c_k`` of the module docstring for a detection of beacon ``k`` (with ``rssi`` dBm,
     NaN if none): the best pose's log-likelihood of it minus the belief's (the particles'
     ``positions`` (N, 2) with log-weights ``log_w`` (N,), normalized or not), each particle
-    taken ``near_m`` nearer the beacon; 0.0 when the beacon's terms are not finite (a
-    beacon whose parameters say nothing usable)."""
+    judged at the distance within ``near_m`` of its own that fits the reading best (nearer
+    for an IR detection; for a radio one, toward the distance its RSSI says); 0.0 when
+    the beacon's terms are not finite (a beacon whose parameters say nothing usable)."""
     if positions.shape[0] == 0:
         return 0.0
-    d = np.maximum(np.hypot(*(positions - beacons.xy[k]).T) - near_m, 0.0)
-    term = beacon_term(d, beacons, k, True, rssi, ir=ir, radio=radio)
     best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
-    if not (np.isfinite(term).all() and np.isfinite(best).all()):
+    if not np.isfinite(best).all():
+        return 0.0
+    d = np.hypot(*(positions - beacons.xy[k]).T)
+    if near_m > 0.0:  # the distance within near_m of its own that fits the reading best
+        peak = float(_PROBE_DISTANCES[int(np.argmax(best))])
+        d = np.clip(peak, np.maximum(d - near_m, 0.0), d + near_m)
+    term = beacon_term(d, beacons, k, True, rssi, ir=ir, radio=radio)
+    if not np.isfinite(term).all():
         return 0.0
     w = np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
     top = float(max(best.max(), term.max()))
@@ -138,11 +145,11 @@ def non_detection_ratio(
 ) -> float:
     """The log-likelihood ratio of IR beacon ``k`` *not* detected, for a robot inside its
     scope against the belief (``positions`` (N, 2), ``log_w`` (N,), each particle taken
-    ``near_m`` nearer the beacon): log(miss rate) - log of the belief's probability of the
-    miss (negative unless the belief is in or next to the scope)."""
+    ``near_m`` farther from the beacon, where a miss fits it best): log(miss rate) - log
+    of the belief's probability of the miss (negative unless the belief is in the scope)."""
     if positions.shape[0] == 0:
         return 0.0
-    d = np.maximum(np.hypot(*(positions - beacons.xy[k]).T) - near_m, 0.0)
+    d = np.hypot(*(positions - beacons.xy[k]).T) + near_m  # (a miss fits best far away)
     term = beacon_term(d, beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
     inside = beacon_term(np.zeros(1), beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
     if not (np.isfinite(term).all() and np.isfinite(inside).all()):
