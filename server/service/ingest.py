@@ -44,7 +44,7 @@ class IngestCounts:
         with self._lock:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.rejected_kinds[reason, kind] = self.rejected_kinds.get((reason, kind), 0) + 1
-        self._warn.warning("rejected %s: %s", kind, detail[:300], key=f"{reason}/{kind}")
+        self._warn.warning("rejected %s/%s: %s", reason, kind, detail[:300], key=f"{reason}/{kind}")
 
 
 @dataclass(frozen=True, kw_only=True)
