@@ -48,12 +48,11 @@ well-tracked cloud toward the wrong disc.) A step without any detection costs no
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_term
+from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_term, ir_detection_probability
 from .maps import BeaconMap
 from .resampling import normalize_log_weights
 from .types import BoolArray, FloatArray
@@ -97,6 +96,10 @@ class BeaconEvidenceConfig:
             raise ValueError(f"inject_fraction must be in (0, 1], got {self.inject_fraction}")
 
 
+def _weights(log_w: FloatArray) -> FloatArray:
+    return np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
+
+
 def detection_surprise(
     positions: FloatArray,
     log_w: FloatArray,
@@ -107,13 +110,15 @@ def detection_surprise(
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
     near_m: float = 0.0,
+    weights: FloatArray | None = None,
 ) -> float:
     """``c_k`` of the module docstring for a detection of beacon ``k`` (with ``rssi`` dBm,
     NaN if none): the best pose's log-likelihood of it minus the belief's (the particles'
     ``positions`` (N, 2) with log-weights ``log_w`` (N,), normalized or not), each particle
     judged at the distance within ``near_m`` of its own that fits the reading best (nearer
     for an IR detection; for a radio one, toward the distance its RSSI says); 0.0 when
-    the beacon's terms are not finite (a beacon whose parameters say nothing usable)."""
+    the beacon's terms are not finite (a beacon whose parameters say nothing usable).
+    ``weights``: the normalized weights of ``log_w`` where the caller has them already."""
     if positions.shape[0] == 0:
         return 0.0
     best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
@@ -126,7 +131,7 @@ def detection_surprise(
     term = beacon_term(d, beacons, k, True, rssi, ir=ir, radio=radio)
     if not np.isfinite(term).all():
         return 0.0
-    w = np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
+    w = _weights(log_w) if weights is None else weights
     top = float(max(best.max(), term.max()))
     predicted = float(w @ np.exp(term - top))
     if predicted <= 0.0:
@@ -142,19 +147,23 @@ def non_detection_ratio(
     *,
     ir: IrBeaconModel,
     near_m: float = 0.0,
+    weights: FloatArray | None = None,
 ) -> float:
     """The log-likelihood ratio of IR beacon ``k`` *not* detected, for a robot inside its
     scope against the belief (``positions`` (N, 2), ``log_w`` (N,), each particle taken
     ``near_m`` farther from the beacon, where a miss fits it best): log(miss rate) - log
-    of the belief's probability of the miss (negative unless the belief is in the scope)."""
+    of the belief's probability of the miss (negative unless the belief is in the scope).
+    ``weights``: the normalized weights of ``log_w`` where the caller has them already."""
     if positions.shape[0] == 0:
         return 0.0
     d = np.hypot(*(positions - beacons.xy[k]).T) + near_m  # (a miss fits best far away)
-    term = beacon_term(d, beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
-    inside = beacon_term(np.zeros(1), beacons, k, False, math.nan, ir=ir, radio=RadioBeaconModel())
+    radius = beacons.radius[k]
+    with np.errstate(all="ignore"):  # (a disc whose parameters overflow: left out below)
+        term = np.log(1.0 - ir_detection_probability(d, radius, ir))
+        inside = np.log(1.0 - ir_detection_probability(np.zeros(1), radius, ir))
     if not (np.isfinite(term).all() and np.isfinite(inside).all()):
         return 0.0
-    w = np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
+    w = _weights(log_w) if weights is None else weights
     return float(inside[0] - np.log(max(float(w @ np.exp(term)), 1e-300)))
 
 
@@ -177,18 +186,22 @@ def update(
     several), or -1."""
     fired: list[int] = []
     near = config.near_m
+    w: FloatArray | None = None  # (normalized once, for every beacon judged this step)
     rows = {bid: k for k, bid in enumerate(beacons.ids)}
     watched = {rows[bid] for bid in sums if bid in rows}
     for k in sorted(watched | set(np.flatnonzero(detected).tolist())):
         bid = beacons.ids[k]
-        if detected[k]:
-            c = detection_surprise(
-                positions, log_w, beacons, k, float(rssi[k]), ir=ir, radio=radio, near_m=near
-            )
-        elif beacons.is_radio[k]:
+        if beacons.is_radio[k] and not detected[k]:
             c = config.drift - config.decay
         else:
-            c = non_detection_ratio(positions, log_w, beacons, k, ir=ir, near_m=near)
+            w = _weights(log_w) if w is None else w
+            if detected[k]:
+                c = detection_surprise(
+                    positions, log_w, beacons, k, float(rssi[k]), ir=ir, radio=radio,
+                    near_m=near, weights=w,
+                )  # fmt: skip
+            else:
+                c = non_detection_ratio(positions, log_w, beacons, k, ir=ir, near_m=near, weights=w)
         s = sums.get(bid, 0.0) + c - config.drift
         sums[bid] = s
         if s >= config.threshold:
