@@ -22,27 +22,9 @@ from tests.integration.fleet import TwoShards
 from tests.integration.ros2_robot import Driver, RosGraph, odom_token, stamp, world_error, xy
 from tests.support import WAIT_S, wait_for
 from tests.test_ros2_adapter import T0, RosRobot
+from tests.test_ros2_shards import ENDPOINTS
 
 pytestmark = pytest.mark.slow
-
-TOPICS = {
-    "odom",
-    "landmarks",
-    "beacons",
-    "initialpose",
-    "scan",
-    "amcl_pose",
-    "particle_cloud",
-    "tf",
-}
-ENDPOINTS = TOPICS | {
-    "amcl/get_state",
-    "amcl/change_state",
-    "reinitialize_global_localization",
-    "request_nomotion_update",
-    "set_initial_pose",
-}
-"""A served robot's topics and nav2_amcl's services, relative to its namespace."""
 
 
 @pytest.mark.parametrize("stop", ["kill", "close"])
