@@ -34,11 +34,15 @@ def _imports(path: Path) -> list[tuple[int, str]]:
 
 def test_core_imports_only_numpy_and_stdlib_math() -> None:
     allowed = {"numpy", "__future__", "dataclasses", "typing", "enum", "collections", "math"}
+    # OpenCV only where an algorithm needs it (DESIGN.md): the grid's distance transform.
+    opencv_allowed = {"grid.py"}
     banned_calls = {"time", "datetime", "random", "os", "socket", "threading", "pathlib", "io"}
     problems = []
     for path in sorted((ROOT / "server" / "core").rglob("*.py")):
         for line, mod in _imports(path):
             top = mod.split(".")[0]
+            if top == "cv2" and path.parent.name == "core" and path.name in opencv_allowed:
+                continue
             if top not in allowed:
                 problems.append(f"{path.relative_to(ROOT)}:{line} imports {mod}")
             if top in banned_calls:
