@@ -97,5 +97,24 @@ needs_mrclam = pytest.mark.skipif(
 )
 
 
+def _intel_log() -> Path:
+    """BEACONLOC_INTEL_LOG, else ``shared/datasets/carmen/intel/intel-corrected.log.gz``
+    beside the repository (as :func:`_mrclam_dir` looks for MRCLAM)."""
+    if "BEACONLOC_INTEL_LOG" in os.environ:
+        return Path(os.environ["BEACONLOC_INTEL_LOG"])
+    here = Path(__file__).resolve()
+    tail = Path("shared", "datasets", "carmen", "intel", "intel-corrected.log.gz")
+    candidates = [p / tail for p in here.parents[2:4]]
+    return next((c for c in candidates if c.is_file()), candidates[0])
+
+
+INTEL_LOG = _intel_log()
+"""The Intel Research Lab CARMEN log (corrected poses, 910 scans), for the tests that read it."""
+needs_intel = pytest.mark.skipif(
+    not INTEL_LOG.is_file(),
+    reason=f"the Intel CARMEN log is not at {INTEL_LOG} (set BEACONLOC_INTEL_LOG)",
+)
+
+
 CLUSTER_KEY = "test-cluster-key-not-a-secret-0001"
 """The cluster key of the tests' multi-instance clusters (BEACONLOC_CLUSTER_KEY)."""
