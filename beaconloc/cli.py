@@ -40,7 +40,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "beaconloc.commands.map_build",
         "add_map_arguments",
         "run",
-        "landmark maps: build one from a scenario with EKF-SLAM",
+        "maps: a landmark map from a scenario (EKF-SLAM), an occupancy grid from a laser log",
     ),
     "import": (
         "beaconloc.commands.import_cmd",

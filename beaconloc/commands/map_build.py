@@ -482,7 +482,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_map_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``map`` command group: subcommand ``build`` (run with :func:`run`)."""
+    """The ``map`` command group: subcommands ``build`` and ``grid``
+    (:mod:`beaconloc.commands.map_grid`), both run with :func:`run`."""
+    from beaconloc.commands import map_grid
+
     sub = p.add_subparsers(dest="map_command", required=True, metavar="MAP_COMMAND")
     build = sub.add_parser(
         "build",
@@ -491,6 +494,14 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_arguments(build)
+    grid = sub.add_parser(
+        "grid",
+        help="build an occupancy grid (nav2 map_server YAML + PGM) from a laser log with "
+        "known poses",
+        description=map_grid.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    map_grid.add_grid_arguments(grid)
 
 
 def build_config(
@@ -515,7 +526,11 @@ def _fail(message: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``map build`` (the only subcommand of ``map``)."""
+    """Run ``map build``, or ``map grid`` (:func:`beaconloc.commands.map_grid.run_grid`)."""
+    if getattr(args, "map_command", "build") == "grid":
+        from beaconloc.commands import map_grid
+
+        return map_grid.run_grid(args)
     output = Path(args.output)
     if not output.parent.is_dir():
         return _fail(f"cannot write {output}: directory {output.parent} does not exist")
