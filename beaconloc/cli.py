@@ -86,6 +86,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "particle-filter step time against particle count",
     ),
+    "laser": (
+        "beaconloc.bench.laser",
+        "add_arguments",
+        "run",
+        "likelihood-field laser model time per scan against particles and beams (one core)",
+    ),
     "batch": (
         "beaconloc.bench.batch",
         "add_arguments",

@@ -256,3 +256,12 @@ def test_oversize_images_and_files_are_refused(tmp_path: Path) -> None:
         decode_pgm(b"P5\n4 4\n255\n" + bytes(10))
     with pytest.raises(GridFileError, match="P2 holds 3 values, expected 4"):
         decode_pgm(b"P2\n2 2\n255\n0 0 0\n")
+
+
+def test_yaml_with_a_bom_and_crlf_reads_and_binary_does_not(tmp_path: Path) -> None:
+    write_p2(tmp_path / "m.pgm", [[0, 254]])
+    (tmp_path / "m.yaml").write_bytes(b"\xef\xbb\xbf" + _good_yaml().replace("\n", "\r\n").encode())
+    np.testing.assert_array_equal(read_grid_file(tmp_path / "m.yaml").cells, [[100, 0]])
+    (tmp_path / "m.yaml").write_bytes(b"image: \xff\n")
+    with pytest.raises(GridFileError, match="not UTF-8 text"):
+        read_grid_file(tmp_path / "m.yaml")

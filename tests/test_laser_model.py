@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -209,3 +210,25 @@ def test_the_true_pose_scores_best_on_a_room() -> None:
     offsets = np.array([[0, 0, 0], [0.3, 0, 0], [-0.3, 0, 0], [0, 0.3, 0], [0, 0, 0.087]])
     ll = log_likelihood(f, pose + offsets, sc, LikelihoodFieldConfig(max_beams=90))
     assert np.argmax(ll) == 0 and (ll[1:] < ll[0] - 5.0).all()
+
+
+def test_bench_laser_prints_a_row_per_size(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from beaconloc.bench import laser as bench_laser
+    from beaconloc.cli import main
+    from server.protocol.gridfile import GridMap, write_grid_file
+
+    monkeypatch.setattr(bench_laser, "pin_one_core", lambda: "not pinned")
+    argv = ["bench", "laser", "--particles", "10", "20", "--beams", "5", "--calls", "2"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "generated 40 m floor (800 x 800 cells" in out
+    assert "| 10 | 5 |" in out and "| 20 | 5 |" in out
+    g = one_wall_grid()
+    write_grid_file(
+        tmp_path / "m.yaml", GridMap(cells=g.cells, resolution=g.resolution, origin=g.origin)
+    )
+    assert main([*argv, "--map", str(tmp_path / "m.yaml")]) == 0
+    assert "(5 x 5 cells" in capsys.readouterr().out
+    assert main([*argv, "--map", str(tmp_path / "missing.yaml")]) == 1  # OSError: exit 1

@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -131,6 +130,8 @@ def distance_field(
     """
     if not (math.isfinite(max_distance) and max_distance > 0.0):
         raise ValueError(f"max_distance must be a positive number, got {max_distance!r}")
+    import cv2  # here, not at the top: importing the grid type should not load OpenCV
+
     h, w = grid.shape
     out = np.full((h + 2, w + 2), max_distance, dtype=np.float32)
     occupied = grid.occupied

@@ -524,7 +524,10 @@ def read_grid_file(path: str | Path) -> GridMap:
     """
     yaml_path = Path(path)
     file = str(yaml_path)
-    text = _read_capped(yaml_path, MAX_YAML_BYTES, file).decode("utf-8", errors="strict")
+    try:
+        text = _read_capped(yaml_path, MAX_YAML_BYTES, file).decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise GridFileError(file, f"not UTF-8 text: {err.reason} at byte {err.start}") from None
     meta = parse_map_yaml(text, file=file)
     image_path = _image_path(yaml_path, meta.image, file)
     data = _read_capped(image_path, MAX_IMAGE_BYTES, str(image_path))
