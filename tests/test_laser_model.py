@@ -232,3 +232,55 @@ def test_bench_laser_prints_a_row_per_size(
     assert main([*argv, "--map", str(tmp_path / "m.yaml")]) == 0
     assert "(5 x 5 cells" in capsys.readouterr().out
     assert main([*argv, "--map", str(tmp_path / "missing.yaml")]) == 1  # OSError: exit 1
+
+
+def test_moving_map_and_particles_together_leaves_the_likelihood_unchanged() -> None:
+    """The model depends on where the particles are relative to the map, not on the world
+    frame: a rigid motion applied to the grid's origin and to every particle changes no
+    log-likelihood (up to endpoints that float32 puts across a cell border), and a batch
+    scores each particle as it scores it alone."""
+    rng = np.random.default_rng(11)
+    cells = rng.choice(np.array([-1, 0, 100], dtype=np.int8), size=(40, 50), p=[0.1, 0.8, 0.1])
+    base = OccupancyGrid(cells=cells, resolution=0.1, origin=(0.0, 0.0, 0.0))
+    particles = np.column_stack(
+        [rng.uniform(1, 4, 200), rng.uniform(1, 3, 200), rng.uniform(-3, 3, 200)]
+    )
+    s = LaserScan.regular(
+        rng.uniform(0.2, 2.0, 90),
+        angle_min=-math.pi,
+        angle_increment=2 * math.pi / 90,
+        range_min=0.0,
+        range_max=5.0,
+        sensor_pose=(0.1, 0.05, 0.2),
+    )
+    ll = log_likelihood(distance_field(base), particles, s, CONFIG)
+    alone = [log_likelihood(distance_field(base), p[None], s, CONFIG)[0] for p in particles[:10]]
+    np.testing.assert_allclose(ll[:10], alone)
+    for tx, ty, yaw in [(3.0, -7.0, 0.0), (-120.0, 45.5, 1.1), (0.5, 0.25, -2.9)]:
+        c, sn = math.cos(yaw), math.sin(yaw)
+        moved = OccupancyGrid(cells=cells, resolution=0.1, origin=(tx, ty, yaw))
+        x, y = particles[:, 0], particles[:, 1]
+        moved_particles = np.column_stack(
+            [tx + c * x - sn * y, ty + sn * x + c * y, particles[:, 2] + yaw]
+        )
+        got = log_likelihood(distance_field(moved), moved_particles, s, CONFIG)
+        assert np.mean(np.isclose(got, ll, rtol=0, atol=1e-3)) > 0.97
+
+
+def test_bad_config_and_grid_are_refused() -> None:
+    with pytest.raises(ValueError, match="sigma_hit"):
+        LikelihoodFieldConfig(sigma_hit=0.0)
+    with pytest.raises(ValueError, match="not both 0"):
+        LikelihoodFieldConfig(z_hit=0.0, z_rand=0.0)
+    with pytest.raises(ValueError, match="max_beams"):
+        LikelihoodFieldConfig(max_beams=0)
+    with pytest.raises(ValueError, match="int8"):
+        OccupancyGrid(cells=np.zeros((2, 2), dtype=np.int16), resolution=0.1)
+    with pytest.raises(ValueError, match="resolution"):
+        OccupancyGrid(cells=np.zeros((2, 2), dtype=np.int8), resolution=float("nan"))
+    with pytest.raises(ValueError, match="max_distance"):
+        distance_field(one_wall_grid(), max_distance=0.0)
+    no_beams = log_likelihood(
+        distance_field(one_wall_grid()), np.zeros((3, 3)), scan([float("inf")], [0.0]), CONFIG
+    )
+    np.testing.assert_array_equal(no_beams, np.zeros(3))

@@ -120,10 +120,18 @@ def test_wall_cells_count_once_per_scan_and_no_return_beams_only_clear() -> None
     assert (nothing.log_odds == 0).all()
 
 
-def test_too_large_a_grid_is_refused() -> None:
+def test_bad_inputs_are_refused() -> None:
     ranges, angles = room_scans()
     with pytest.raises(ValueError, match="use a coarser resolution"):
         build_grid(POSES, ranges, angles, config=GridMappingConfig(max_cells_side=50))
+    with pytest.raises(ValueError, match="ranges must be"):
+        build_grid(POSES, ranges[:, :10], angles)
+    bad = POSES.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(ValueError, match="poses must be finite"):
+        build_grid(bad, ranges, angles)
+    with pytest.raises(ValueError, match="free_p < occupied_p"):
+        GridMappingConfig(free_p=0.7)
 
 
 def carmen_room_log(path: Path) -> None:

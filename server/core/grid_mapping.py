@@ -139,6 +139,10 @@ def build_grid(
     a = np.asarray(angles, dtype=np.float64).reshape(-1)
     if r.ndim != 2 or r.shape != (p.shape[0], a.shape[0]):
         raise ValueError(f"ranges must be (S, B) = ({p.shape[0]}, {a.shape[0]}), got {r.shape}")
+    if p.shape[0] == 0:
+        raise ValueError("needs at least one scan")
+    if not np.isfinite(p).all():
+        raise ValueError("poses must be finite")
     sensors = _sensor_poses(p, sensor_pose)
     hit, clear, length = _beams(r, config)
     reach = np.where(hit, r, np.where(clear, config.clear_range, 0.0))
@@ -163,7 +167,7 @@ def build_grid(
     l_free, l_occupied = np.float32(config.l_free), np.float32(config.l_occupied)
     clamp = np.float32(config.clamp)
     for k in range(p.shape[0]):
-        occupied = _cells(ex[k, hit[k]], ey[k, hit[k]], x0, y0, res, w)
+        occupied = _cells(ex[k, hit[k]], ey[k, hit[k]], x0, y0, res, (h, w))
         occupied = np.unique(occupied)
         n = np.floor(length[k] / step).astype(np.int64)
         total = int(n.sum())
@@ -173,7 +177,7 @@ def build_grid(
             t = (np.arange(total) - np.repeat(starts, n) + 0.5) * step
             fx = sensors[k, 0] + t * np.cos(ang[k, beam])
             fy = sensors[k, 1] + t * np.sin(ang[k, beam])
-            free = np.unique(_cells(fx, fy, x0, y0, res, w))
+            free = np.unique(_cells(fx, fy, x0, y0, res, (h, w)))
             free = free[~np.isin(free, occupied, assume_unique=True)]
             log_odds[free] = np.maximum(log_odds[free] + l_free, -clamp)
         log_odds[occupied] = np.minimum(log_odds[occupied] + l_occupied, clamp)
@@ -190,9 +194,12 @@ def build_grid(
     )
 
 
-def _cells(x: FloatArray, y: FloatArray, x0: float, y0: float, res: float, w: int) -> IntArray:
-    """Flat indices (row * w + col) of world points inside the grid (the grid spans them
-    all by construction)."""
-    col = np.floor((x - x0) / res).astype(np.int64)
-    row = np.floor((y - y0) / res).astype(np.int64)
+def _cells(
+    x: FloatArray, y: FloatArray, x0: float, y0: float, res: float, shape: tuple[int, int]
+) -> IntArray:
+    """Flat indices (row * w + col) of world points. The grid spans them all by
+    construction; the clip only guards against rounding at its edges."""
+    h, w = shape
+    col = np.clip(np.floor((x - x0) / res), 0, w - 1).astype(np.int64)
+    row = np.clip(np.floor((y - y0) / res), 0, h - 1).astype(np.int64)
     return row * w + col
