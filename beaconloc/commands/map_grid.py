@@ -28,25 +28,31 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
     defaults = GridMappingConfig()
     p.add_argument("log", metavar="LOG", help="a CARMEN log (.log, .clf, gzipped or not)")
     p.add_argument("--out", required=True, metavar="MAP.yaml", help="map YAML to write")
-    p.add_argument("--resolution", type=float, default=defaults.resolution, help="metres per cell")
+    p.add_argument(
+        "--resolution",
+        type=float,
+        default=defaults.resolution,
+        help="metres per cell (default: %(default)s)",
+    )
     p.add_argument(
         "--kind",
         choices=("auto", "corrected", "raw"),
         default="auto",
         help="corrected: FLASER poses are scan-matched; raw (.clf): they are odometry; "
-        "auto: told from the ODOM lines",
+        "auto: told from the ODOM lines (default: %(default)s)",
     )
     p.add_argument(
         "--max-usable-range",
         type=float,
         default=defaults.max_usable_range,
-        help="returns beyond this (m) only clear free space, as no-return beams do",
+        help="returns beyond this (m) only clear free space, as no-return beams do "
+        "(default: %(default)s)",
     )
     p.add_argument(
         "--clear-range",
         type=float,
         default=defaults.clear_range,
-        help="how far (m) a beam without a return clears free space",
+        help="how far (m) a beam without a return clears free space (default: %(default)s)",
     )
     p.add_argument("--png", action="store_true", help="write the image as PNG instead of PGM")
     p.add_argument("--json", action="store_true", help="print one JSON object")
