@@ -18,6 +18,7 @@ from server.protocol.messages import (
     PROTOCOL_VERSION,
     BeaconObservations,
     LandmarkObservations,
+    LaserScan,
     Message,
     Odometry,
     PoseMode,
@@ -29,6 +30,7 @@ from server.protocol.messages import (
     decode,
     encode,
     encoding_of,
+    f32,
     f64,
     f64_array,
     i64,
@@ -80,6 +82,19 @@ def examples() -> list[Message]:
         ),
         VisualFeatures(robot_id="r1", seq=6, t=1.4, points=b"", descriptors=b""),
         ambiguous_report(),
+        LaserScan(
+            robot_id="r1",
+            seq=2,
+            t=1.45,
+            ranges=f32([1.25, math.inf, 3.5]),
+            angle_min=-0.5,
+            angle_increment=0.5,
+            range_min=0.05,
+            range_max=12.0,
+            sensor_x=0.15,
+            sensor_y=0.0,
+            sensor_theta=0.0,
+        ),
     ]
 
 

@@ -100,6 +100,23 @@ may reach: beacons are mounted on and beyond walls, rooms are drawn roughly."""
 MAX_POLYGON_POINTS = 1000
 """Vertices of a relocalize polygon."""
 
+MAX_SCAN_BEAMS = 4096
+"""Beams in one laser scan at most: a 0.1 deg scanner over a full turn has 3600."""
+
+MAX_SCAN_RANGE_M = 1000.0
+"""A laser scan's ``range_max`` (m): indoor scanners reach 10-100 m, long-range outdoor
+ones a few hundred; past this a value is a unit mistake (mm for m)."""
+
+MAX_SENSOR_OFFSET_M = 10.0
+"""|x|, |y| (m) of a sensor's mount on the robot: further out it is not on the robot."""
+
+MAX_SCAN_ANGLE_RAD = 2.0 * math.pi
+"""|angle_min| and |sensor theta| (rad) of a laser scan: a direction, one turn either way."""
+
+SCAN_SPAN_TOLERANCE_RAD = 1e-5
+"""A scan's span |angle_increment| × (beams − 1) may exceed 2π by this much: a full-turn
+increment computed in float32 (as ROS's ``LaserScan`` carries it) rounds up by ~4e-7."""
+
 
 # ----------------------------------------------------------------------------- errors
 

@@ -6,7 +6,8 @@ version, :data:`PROTOCOL_VERSION`), ``robot_id``, ``seq`` (a per-robot, per-topi
 counter that starts anywhere and increases by one per message) and ``t`` (seconds on the
 robot's clock, the time the reading was taken). Arrays travel as raw little-endian
 bytes (``bin``): ``float64`` ("<f8") or ``int64`` ("<i8"), K elements each, all of one
-message's arrays of the same K. The Zenoh encoding of each sample is
+message's arrays of the same K (a :class:`LaserScan`'s ranges and a :class:`VisualFeatures`'
+points are ``float32``, "<f4"). The Zenoh encoding of each sample is
 ``application/msgpack;beaconloc.<Type>/<v>`` (see :func:`encoding_of`).
 
 Units and frames are those of ``docs/conventions.md``: metres, radians, world frame.
@@ -128,6 +129,36 @@ class VisualFeatures(msgspec.Struct, frozen=True, kw_only=True):
     descriptors: bytes
 
 
+class LaserScan(msgspec.Struct, frozen=True, kw_only=True):
+    """One 2-D laser scan taken at t (``robot/<id>/scan``), the fields of ROS's
+    ``sensor_msgs/LaserScan`` that a localizer reads, plus where the sensor sits.
+
+    ``ranges``: "<f4" × B (1 ≤ B ≤ :data:`~server.protocol.bounds.MAX_SCAN_BEAMS`), metres
+    from the sensor along beam i, each finite and ≥ 0 or +inf; a value above
+    ``range_max`` (+inf by convention) is "no return", one below ``range_min`` is a reading
+    the sensor itself calls invalid. Beam i points at ``angle_min + i * angle_increment``
+    (rad, sensor frame, counter-clockwise from the sensor's +x; a negative increment scans
+    clockwise); the span ``|angle_increment| * (B - 1)`` is at most 2π.
+    ``range_min`` < ``range_max`` (m) are the sensor's limits. ``sensor_x``, ``sensor_y``
+    (m) and ``sensor_theta`` (rad) are the sensor's pose in the robot frame (x forward,
+    y left): a beam's end in the robot frame is
+    ``(sensor_x + r cos(sensor_theta + a), sensor_y + r sin(sensor_theta + a))``.
+    """
+
+    v: int = PROTOCOL_VERSION
+    robot_id: str
+    seq: int
+    t: float
+    ranges: bytes
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    sensor_x: float
+    sensor_y: float
+    sensor_theta: float
+
+
 class Truth(msgspec.Struct, frozen=True, kw_only=True):
     """The simulator's true pose at t (for evaluation and the viewer, never the filter)."""
 
@@ -207,6 +238,7 @@ Message = (
     | LandmarkObservations
     | BeaconObservations
     | VisualFeatures
+    | LaserScan
     | Truth
     | PoseReport
     | RobotCommand
@@ -217,6 +249,7 @@ M = TypeVar(
     LandmarkObservations,
     BeaconObservations,
     VisualFeatures,
+    LaserScan,
     Truth,
     PoseReport,
     RobotCommand,
@@ -274,7 +307,7 @@ def decode_message(message_type: type[Message], payload: bytes) -> Message:
 class _Decoded:
     """A validated message with its arrays decoded once: its header read through."""
 
-    message: LandmarkObservations | BeaconObservations
+    message: LandmarkObservations | BeaconObservations | LaserScan
 
     @property
     def robot_id(self) -> str:
@@ -445,6 +478,118 @@ def beacon_frame(msg: BeaconObservations) -> BeaconFrame:
     return BeaconFrame(message=msg, rssi=rssi)
 
 
+@dataclass(frozen=True, eq=False)
+class ScanFrame(_Decoded):
+    """A validated :class:`LaserScan` with its beams decoded once.
+
+    ``ranges``: (B,) float32 metres (a read-only view of the message's bytes; +inf or any
+    value above ``range_max``: no return); ``angles``: (B,) float32 radians, beam i's
+    direction ``angle_min + i * angle_increment`` in the **sensor** frame (add
+    ``sensor_theta`` for the robot frame).
+    """
+
+    message: LaserScan
+    ranges: NDArray[np.float32]
+    angles: NDArray[np.float32]
+
+    @property
+    def range_min(self) -> float:
+        return self.message.range_min
+
+    @property
+    def range_max(self) -> float:
+        return self.message.range_max
+
+    @property
+    def sensor_pose(self) -> tuple[float, float, float]:
+        """``(x, y, theta)`` of the sensor in the robot frame (m, m, rad)."""
+        m = self.message
+        return (m.sensor_x, m.sensor_y, m.sensor_theta)
+
+    def __len__(self) -> int:
+        return len(self.ranges)
+
+
+def decode_scan(payload: bytes) -> ScanFrame:
+    """Decode and validate a :class:`LaserScan` payload into its :class:`ScanFrame` (the
+    beams parsed once); raise :class:`ProtocolError`."""
+    msg = _decode_struct(LaserScan, payload)
+    _validate_header(msg)
+    return scan_frame(msg)
+
+
+def scan_frame(msg: LaserScan) -> ScanFrame:
+    """The beams of ``msg``, validated: the beam count (1..``MAX_SCAN_BEAMS``), every range
+    finite and ≥ 0 or +inf (NaN and negative values refused), ``angle_min`` within ±2π,
+    ``angle_increment`` finite, non-zero and spanning at most 2π, 0 ≤ ``range_min`` <
+    ``range_max`` ≤ ``MAX_SCAN_RANGE_M``, the sensor's pose within ``MAX_SENSOR_OFFSET_M``
+    and ±2π (:mod:`server.protocol.bounds`); :class:`ProtocolError` naming the field.
+
+    The ranges are checked by one reduction (their minimum: NaN if one is NaN), whatever B;
+    a scan that fails is searched beam by beam for the error's text."""
+    if len(msg.ranges) % 4:
+        raise ProtocolError(
+            f"field 'ranges': {len(msg.ranges)} bytes is not a whole number of float32",
+            "bad_array",
+        )
+    b = len(msg.ranges) // 4
+    if b == 0:
+        raise ProtocolError("field 'ranges': a scan needs at least one beam", "bad_array")
+    if b > bounds.MAX_SCAN_BEAMS:
+        raise ProtocolError(
+            f"{b} beams exceed the limit of {bounds.MAX_SCAN_BEAMS}", "too_many_readings"
+        )
+    ranges = np.frombuffer(msg.ranges, dtype="<f4")
+    if not float(ranges.min()) >= 0.0:
+        _check_scan_ranges(ranges)  # raises
+    A = bounds.MAX_SCAN_ANGLE_RAD
+    _capped("angle_min", msg.angle_min, A, "rad")
+    _capped("angle_increment", msg.angle_increment, A, "rad")
+    if msg.angle_increment == 0.0:
+        raise ProtocolError("field 'angle_increment': must not be 0")
+    span = abs(msg.angle_increment) * (b - 1)
+    if span > 2.0 * math.pi + bounds.SCAN_SPAN_TOLERANCE_RAD:
+        raise ProtocolError(
+            f"field 'angle_increment': {b} beams {msg.angle_increment:g} rad apart span "
+            f"{span:.9g} rad, more than 2π"
+        )
+    _finite("range_min", msg.range_min)
+    _finite("range_max", msg.range_max)
+    if msg.range_min < 0.0:
+        raise ProtocolError(f"field 'range_min': {msg.range_min:g} is negative")
+    if not msg.range_min < msg.range_max:
+        raise ProtocolError(
+            f"field 'range_max': {msg.range_max:g} must exceed range_min {msg.range_min:g}"
+        )
+    if msg.range_max > bounds.MAX_SCAN_RANGE_M:
+        raise ProtocolError(
+            f"field 'range_max': {msg.range_max:g} exceeds {bounds.MAX_SCAN_RANGE_M:g} m"
+        )
+    _capped("sensor_x", msg.sensor_x, bounds.MAX_SENSOR_OFFSET_M, "m")
+    _capped("sensor_y", msg.sensor_y, bounds.MAX_SENSOR_OFFSET_M, "m")
+    _capped("sensor_theta", msg.sensor_theta, A, "rad")
+    angles = (msg.angle_min + msg.angle_increment * np.arange(b)).astype(np.float32)
+    angles.flags.writeable = False
+    return ScanFrame(message=msg, ranges=ranges, angles=angles)
+
+
+def _check_scan_ranges(ranges: NDArray[np.float32]) -> None:
+    """Raise for the first bad beam: NaN (``non_finite``), or negative, -inf included."""
+    nan = np.isnan(ranges)
+    if nan.any():
+        i = int(np.argmax(nan))
+        raise ProtocolError(
+            f"field 'ranges': beam {i} is NaN (send +inf for 'no return')", "non_finite"
+        )
+    i = int(np.argmax(ranges < 0))
+    raise ProtocolError(f"field 'ranges': beam {i} is negative ({float(ranges[i]):g} m)")
+
+
+def f32(values: Any) -> bytes:
+    """Little-endian float32 bytes of a 1-D sequence (a :class:`LaserScan`'s ranges)."""
+    return np.ascontiguousarray(values, dtype="<f4").tobytes()
+
+
 def f64_array(name: str, raw: bytes) -> FloatArray:
     """A writable float64 copy of the "<f8" bytes of field ``name``."""
     return _array(name, raw, "<f8", "float64").astype(np.float64)
@@ -534,6 +679,8 @@ def _validate(msg: Message) -> None:
         if not np.isfinite(points).all():
             raise ProtocolError("field 'points' contains NaN or infinity", "non_finite")
         _capped_array("points", points.astype(np.float64), C, "m")
+    elif isinstance(msg, LaserScan):
+        scan_frame(msg)
     elif isinstance(msg, Truth):
         _capped("x", msg.x, C, "m")
         _capped("y", msg.y, C, "m")

@@ -7,6 +7,7 @@ topic          message type                     direction
 ``landmarks``  :class:`LandmarkObservations`    robot → server (inbound)
 ``beacons``    :class:`BeaconObservations`      robot → server (inbound)
 ``features``   :class:`VisualFeatures`          robot → server (inbound)
+``scan``       :class:`LaserScan`               robot → server (not ingested yet)
 ``truth``      :class:`Truth`                   simulator → anyone
 ``pose``       :class:`PoseReport`              server → anyone
 ``cmd``        :class:`RobotCommand`            anyone → simulated robot
@@ -14,7 +15,9 @@ topic          message type                     direction
 =============  ===============================  ============================
 
 :data:`INBOUND` is what the server subscribes to and feeds its filters
-(``server.bus.bridge``, the service's decoder); :func:`topic_of` names a message's topic
+(``server.bus.bridge``, the service's decoder); :data:`NOT_INGESTED` holds the robot topics
+that robots may publish but the server does not subscribe to yet (``scan``: the laser model
+is not in the filter loop); :func:`topic_of` names a message's topic
 (the robot session files a frame's parts by it). ``server.protocol.keys`` builds the key
 expressions of :data:`ROBOT_TOPICS`.
 """
@@ -28,10 +31,12 @@ from .messages import (
     BeaconObservations,
     LandmarkFrame,
     LandmarkObservations,
+    LaserScan,
     Message,
     Odometry,
     PoseReport,
     RobotCommand,
+    ScanFrame,
     Truth,
     VisualFeatures,
     decode_beacons,
@@ -60,23 +65,30 @@ OUTBOUND: Final[dict[str, type[Message]]] = {
 }
 """The other topics that carry a message, → its type."""
 
+NOT_INGESTED: Final[dict[str, type[Message]]] = {
+    "scan": LaserScan,
+}
+"""Robot → server topics the server does not subscribe to yet, → their message type."""
+
 INPUT_TOPICS: Final = tuple(INBOUND)
 """The inbound topics: ``("odom", "landmarks", "beacons", "features")``."""
 
-ROBOT_TOPICS: Final = (*INBOUND, *OUTBOUND, "alive")
+ROBOT_TOPICS: Final = (*INBOUND, *NOT_INGESTED, *OUTBOUND, "alive")
 """Every topic under ``<prefix>/robot/<id>/``."""
 
 _TOPIC_OF: Final[dict[type, str]] = {
     **{t: name for name, t in INBOUND.items()},
+    **{t: name for name, t in NOT_INGESTED.items()},
     **{t: name for name, t in OUTBOUND.items()},
     LandmarkFrame: "landmarks",
     BeaconFrame: "beacons",
+    ScanFrame: "scan",
 }
 
 
-def topic_of(msg: Message | LandmarkFrame | BeaconFrame) -> str:
+def topic_of(msg: Message | LandmarkFrame | BeaconFrame | ScanFrame) -> str:
     """The topic that carries ``msg`` (``LandmarkFrame`` → ``"landmarks"``, ``BeaconFrame``
-    → ``"beacons"``)."""
+    → ``"beacons"``, ``ScanFrame`` → ``"scan"``)."""
     return _TOPIC_OF[type(msg)]
 
 
