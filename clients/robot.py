@@ -12,6 +12,12 @@ offset by i steps so that robots do not render in the same tick), runs the SIFT 
 (:mod:`clients.camera`) and publishes ``features`` (:class:`VisualFeatures`, robot-frame
 points and uint8 descriptors) after ``beacons``, before ``truth``, at that step's time. A
 frame costs about 30 ms of the loop's thread (render + extract, ``beaconloc bench camera``).
+With ``--lidar`` (off by default) each robot also scans the walls of its room with a
+ray-cast 2-D lidar (:mod:`clients.sim.lidar`; ``--lidar-beams`` beams over a full turn, up
+to 12 m, with range noise, dropouts and ``--lidar-people`` people walking about that the
+map does not hold) at ``--lidar-rate`` (10 Hz: every step) and publishes ``scan``
+(:class:`LaserScan`) after ``landmarks`` (or ``features``), before ``beacons``, at that
+step's time; the server does not subscribe to it yet. A 360-beam scan costs about 0.5 ms.
 ``seq`` counts from 0 per robot and topic. While running each robot holds the liveliness
 token ``<prefix>/robot/<id>/alive`` and obeys :class:`RobotCommand` messages on
 ``<prefix>/robot/<id>/cmd`` (kind ``kidnap``: teleport at the next step to (x, y, theta),
@@ -33,10 +39,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+import numpy as np
 import zenoh
 
 from clients.sim.config import BEACON_KINDS, DEMO_ROUTES, SimConfig
+from clients.sim.lidar import Lidar, LidarSpec, LiveLidar, draw_clutter, lidar_rng, scan_period
 from clients.sim.live import LiveRobot, LiveStep
+from clients.sim.walls import box_world
 from clients.transport import (
     Publisher,
     SessionAborted,
@@ -102,6 +111,19 @@ class RobotCamera:
     max_features: int = 150
 
 
+@dataclass(frozen=True, kw_only=True)
+class RobotLidar:
+    """The robots' lidar: ``beams`` over a full turn at ``rate_hz`` (at most one scan a
+    step), ``people`` people and ``boxes`` moved boxes (neither on the map) placed from
+    ``clutter_seed`` in the robots' room, the same for every robot."""
+
+    rate_hz: float = 10.0
+    beams: int = 360
+    people: int = 2
+    boxes: int = 0
+    clutter_seed: int = 0
+
+
 @dataclass
 class RunStats:
     """What :func:`run_robots` did: ticks run, late ticks, ticks dropped, commands obeyed
@@ -150,7 +172,7 @@ class _Outlet:
         self._publisher = publisher
         self._keys = {
             topic: keys.robot(robot_id, topic)
-            for topic in ("odom", "landmarks", "beacons", "features", "truth")
+            for topic in ("odom", "landmarks", "beacons", "features", "scan", "truth")
         }
         self._seq = dict.fromkeys(self._keys, 0)
 
@@ -162,9 +184,10 @@ class _Outlet:
     def publish(self, step: LiveStep, t: float) -> None:
         """Publish ``step`` with message time ``t`` (s): odom; then the landmark readings
         with ids (a robot without a camera) or the camera's features when the step has a
-        frame (a robot with one: it has no id oracle); then beacons, then truth. Features
-        go before the beacons of their step, so the server, which applies a step once its
-        beacons are in, always has them (one session keeps its publications in order)."""
+        frame (a robot with one: it has no id oracle); then the lidar's scan when the step
+        has one; then beacons, then truth. Features and scans go before the beacons of
+        their step, so the server, which applies a step once its beacons are in, always has
+        them (one session keeps its publications in order)."""
         rid, put = self.robot_id, self._publisher.put
         dx, dy, dtheta = (float(v) for v in step.odometry)
         put(
@@ -189,6 +212,11 @@ class _Outlet:
             put(
                 self._keys["features"],
                 features_message(step.features, robot_id=rid, seq=self._next("features"), t=t),
+            )
+        if step.scan is not None:
+            put(
+                self._keys["scan"],
+                step.scan.message(robot_id=rid, seq=self._next("scan"), t=t),
             )
         put(
             self._keys["beacons"],
@@ -221,6 +249,7 @@ def run_robots(
     stop: threading.Event | None = None,
     camera: RobotCamera | None = None,
     routes: Sequence[Sequence[tuple[float, float]]] | None = None,
+    lidar: RobotLidar | None = None,
 ) -> RunStats:
     """Run simulated robots on the bus until stopped; return what happened.
 
@@ -235,7 +264,8 @@ def run_robots(
     robot i drives ``routes[i % len(routes)]`` (waypoints, m, world frame) from its start,
     robots sharing a route ``(i // len(routes)) * SPREAD_STEPS`` steps apart (None: every
     robot the world's loop, as above); not with a camera, whose scene is laid out clear of
-    the world's loop only.
+    the world's loop only. ``lidar``: give every robot a lidar scanning the room's walls
+    (see the module docstring; None, the default: no scans).
     Raises ValueError for invalid arguments (nothing is opened then).
     """
     ids = [check_id(r) for r in robot_ids]
@@ -256,6 +286,7 @@ def run_robots(
     keys = Keys(prefix)
     config = world_config(n_landmarks=n_landmarks, n_beacons=n_beacons, beacon_kind=beacon_kind)
     cameras = _cameras(camera, config, seed, len(ids)) if camera is not None else None
+    lidars = _lidars(lidar, config, seed, len(ids)) if lidar is not None else None
     robots: dict[str, LiveRobot] = {}
     for i, rid in enumerate(ids):
         if routes is None:
@@ -267,6 +298,8 @@ def run_robots(
             robot.step()
         if cameras is not None:  # attached after the fast-forward: no frames rendered for it
             robot.camera = cameras[i]
+        if lidars is not None:  # the same: no scans drawn for the fast-forward
+            robot.lidar = lidars[i]
         robots[rid] = robot
 
     stop = stop if stop is not None else threading.Event()
@@ -339,6 +372,26 @@ def _cameras(camera: RobotCamera, config: SimConfig, seed: int, n: int) -> list[
         )
         for i in range(n)
     ]
+
+
+def _lidars(lidar: RobotLidar, config: SimConfig, seed: int, n: int) -> list[LiveLidar]:
+    """One :class:`LiveLidar` per robot in the room of ``config`` (its four walls), sharing
+    its clutter; robot i: noise seed ``seed + i``, scans offset by i steps. ValueError if
+    the lidar options are invalid."""
+    every, spec = _check_lidar(lidar, config.dt)
+    world = box_world(config.room)
+    clutter = draw_clutter(
+        world, np.random.default_rng(lidar.clutter_seed), n_people=lidar.people, n_boxes=lidar.boxes
+    )
+    scanner = Lidar(spec, world, clutter)
+    return [LiveLidar(scanner, lidar_rng(seed + i), scan_every=every, phase=i) for i in range(n)]
+
+
+def _check_lidar(lidar: RobotLidar, dt: float) -> tuple[int, LidarSpec]:
+    """Steps between scans and the scanner of ``lidar``; ValueError if invalid."""
+    if lidar.people < 0 or lidar.boxes < 0 or lidar.clutter_seed < 0:
+        raise ValueError("lidar people, boxes and clutter seed must be >= 0")
+    return scan_period(lidar.rate_hz, dt), LidarSpec(n_beams=lidar.beams)
 
 
 def _check_camera(camera: RobotCamera, dt: float) -> tuple[int, Lighting]:
@@ -479,6 +532,30 @@ def _add_common_arguments(parser: argparse.ArgumentParser) -> None:
     cam.add_argument(
         "--max-features", type=int, default=150, metavar="N", help="features per frame"
     )
+    lid = parser.add_argument_group("lidar (2-D laser scans on robot/<id>/scan)")
+    lid.add_argument("--lidar", action="store_true", help="scan the room's walls, publish scans")
+    lid.add_argument(
+        "--lidar-rate", type=float, default=10.0, metavar="HZ", help="scans per sim second"
+    )
+    lid.add_argument("--lidar-beams", type=int, default=360, metavar="N", help="beams per scan")
+    lid.add_argument(
+        "--lidar-people", type=int, default=2, metavar="N", help="people walking (not on the map)"
+    )
+    lid.add_argument(
+        "--lidar-boxes", type=int, default=0, metavar="N", help="moved boxes (not on the map)"
+    )
+
+
+def _lidar_from_args(args: argparse.Namespace) -> RobotLidar | None:
+    """The :class:`RobotLidar` of the options, None without ``--lidar``."""
+    if not args.lidar:
+        return None
+    return RobotLidar(
+        rate_hz=args.lidar_rate,
+        beams=args.lidar_beams,
+        people=args.lidar_people,
+        boxes=args.lidar_boxes,
+    )
 
 
 def _camera_from_args(args: argparse.Namespace) -> RobotCamera | None:
@@ -530,6 +607,9 @@ def _run(ids: list[str], args: argparse.Namespace) -> int:
         camera = _camera_from_args(args)
         if camera is not None:
             _check_camera(camera, config.dt)  # before connecting
+        lidar = _lidar_from_args(args)
+        if lidar is not None:
+            _check_lidar(lidar, config.dt)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -551,6 +631,7 @@ def _run(ids: list[str], args: argparse.Namespace) -> int:
             duration=args.duration,
             camera=camera,
             routes=ROUTES[getattr(args, "routes", "paper")],
+            lidar=lidar,
         )
     except (ValueError, zenoh.ZError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -611,6 +692,7 @@ def run_kidnap(args: argparse.Namespace) -> int:
 __all__ = [
     "SPREAD_STEPS",
     "RobotCamera",
+    "RobotLidar",
     "RunStats",
     "add_kidnap_arguments",
     "add_robot_arguments",

@@ -348,6 +348,39 @@ class Lidar:
         return Scan(ranges=r.astype(np.float32), true_ranges=true, spec=spec)
 
 
+class LiveLidar:
+    """A live robot's lidar (:class:`clients.sim.live.LiveRobot`): ``lidar`` scans on every
+    ``scan_every``-th step from step ``phase``, its noise from ``rng`` (one stream of its
+    own, :func:`lidar_rng`: the robot's other streams do not change with it)."""
+
+    def __init__(
+        self, lidar: Lidar, rng: np.random.Generator, *, scan_every: int = 1, phase: int = 0
+    ) -> None:
+        if scan_every < 1:
+            raise ValueError(f"scan_every must be >= 1, got {scan_every}")
+        self.lidar = lidar
+        self.scan_every = scan_every
+        self.phase = phase
+        self._rng = rng
+
+    def due(self, k: int) -> bool:
+        """Whether step ``k`` takes a scan."""
+        return (k - self.phase) % self.scan_every == 0
+
+    def capture(self, true_pose: Sequence[float] | FloatArray, t: float) -> Scan:
+        """A scan from the robot at ``true_pose`` (x, y, theta, world frame) at sim time
+        ``t`` (s)."""
+        return self.lidar.scan(true_pose, self._rng, t)
+
+
+def scan_period(rate_hz: float, dt: float) -> int:
+    """Steps of ``dt`` s between scans at ``rate_hz`` (at least 1: at most one scan a
+    step); ValueError if the rate is not a positive number."""
+    if not (rate_hz > 0 and math.isfinite(rate_hz)):
+        raise ValueError(f"lidar rate must be a positive number of Hz, got {rate_hz!r}")
+    return max(1, round(1.0 / (rate_hz * dt)))
+
+
 def lidar_rng(seed: int) -> np.random.Generator:
     """The lidar noise stream of noise seed ``seed``: the 6th child of
     ``SeedSequence(seed)``, independent of the simulator's four and the camera's fifth."""
@@ -364,8 +397,10 @@ __all__ = [
     "Clutter",
     "Lidar",
     "LidarSpec",
+    "LiveLidar",
     "Scan",
     "cast_rays",
     "draw_clutter",
     "lidar_rng",
+    "scan_period",
 ]

@@ -20,7 +20,11 @@ Agreement with :func:`clients.sim.simulate` for the same ``config`` and ``seed``
 
 With a :class:`clients.camera.live.LiveCamera`, the robot also renders its RGB-D camera at
 the true pose on the camera's steps and runs the SIFT front end; the step then carries the
-features (``LiveStep.features``; None on the other steps and without a camera).
+features (``LiveStep.features``; None on the other steps and without a camera). With a
+:class:`clients.sim.lidar.LiveLidar`, the robot scans its world's walls (and the people and
+boxes the map lacks) at the true pose on the lidar's steps (``LiveStep.scan``; None on the
+other steps and without a lidar). The lidar draws from a stream of its own: adding it
+changes none of the other readings.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from server.protocol.types import IntArray
 if TYPE_CHECKING:  # OpenCV is loaded only by robots that have a camera
     from clients.camera.frontend import Features
     from clients.camera.live import LiveCamera
+    from clients.sim.lidar import LiveLidar, Scan
 
 _RANDOM = "random"
 """Marker of a pending kidnap to a random free pose."""
@@ -60,6 +65,7 @@ class LiveStep:
     order. ``beacon_ids``: the B' detected beacons in beacon order; ``rssi``: shape (B',)
     dBm, NaN for IR beacons. ``true_pose``: shape (3,), (x, y, theta) world frame.
     ``features``: the camera's features at this step's true pose (robot frame), or None.
+    ``scan``: the lidar's scan at this step's true pose, or None.
     """
 
     k: int
@@ -72,6 +78,7 @@ class LiveStep:
     rssi: FloatArray
     true_pose: FloatArray
     features: Features | None = None
+    scan: Scan | None = None
 
 
 class LiveRobot:
@@ -82,7 +89,8 @@ class LiveRobot:
     drives, from the first facing the second (default ``config.waypoints``); the world
     (landmarks, beacons, laid along ``config.waypoints``) is ``config``'s either way.
     ``camera``: an optional :class:`~clients.camera.live.LiveCamera` (its steps
-    then carry features). Not thread-safe: call :meth:`step` and :meth:`kidnap` from one
+    then carry features); ``lidar``: an optional :class:`~clients.sim.lidar.LiveLidar` (its
+    steps then carry a scan). Not thread-safe: call :meth:`step` and :meth:`kidnap` from one
     thread (or under one lock).
     """
 
@@ -93,6 +101,7 @@ class LiveRobot:
         camera: LiveCamera | None = None,
         *,
         route: Sequence[tuple[float, float]] | None = None,
+        lidar: LiveLidar | None = None,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -116,6 +125,7 @@ class LiveRobot:
         self._k = -1
         self._pending: Pose | str | None = None
         self._camera = camera
+        self._lidar = lidar
 
     @property
     def camera(self) -> LiveCamera | None:
@@ -125,6 +135,15 @@ class LiveRobot:
     @camera.setter
     def camera(self, camera: LiveCamera | None) -> None:
         self._camera = camera
+
+    @property
+    def lidar(self) -> LiveLidar | None:
+        """The robot's lidar, or None; settable (e.g. after fast-forwarding without it)."""
+        return self._lidar
+
+    @lidar.setter
+    def lidar(self, lidar: LiveLidar | None) -> None:
+        self._lidar = lidar
 
     @property
     def config(self) -> SimConfig:
@@ -205,6 +224,10 @@ class LiveRobot:
         detections = beacon_detections(poses, self._beacons, config, self._beacon_rng)
         camera = self._camera
         features = camera.capture(poses[0]) if camera is not None and camera.due(k) else None
+        lidar = self._lidar
+        scan = (
+            lidar.capture(poses[0], k * config.dt) if lidar is not None and lidar.due(k) else None
+        )
         return LiveStep(
             k=k,
             t_sim=k * config.dt,
@@ -216,6 +239,7 @@ class LiveRobot:
             rssi=detections.rssi,
             true_pose=poses[0].copy(),
             features=features,
+            scan=scan,
         )
 
 
