@@ -3,6 +3,10 @@
 It shares no code with the estimator: it imports ``server.protocol`` only, never
 ``server.core`` or ``server.service``.
 
+Worlds with walls and a 2-D lidar live beside it: :mod:`clients.sim.walls` (floor plans as
+wall segments, generated layouts, their occupancy grid) and :mod:`clients.sim.lidar` (a
+ray-cast scanner with noise and unmapped obstacles, making ``LaserScan`` messages).
+
 The paper layout (the defaults of :class:`SimConfig`; the project's documented experiment
 world). Units are metres, seconds, radians unless named ``_deg``; world frame x right, y up.
 

@@ -272,11 +272,13 @@ def draw_clutter(
     n_boxes: int = 2,
     clearance: float = 0.6,
 ) -> Clutter:
-    """People and boxes in ``world``'s spaces, at least ``clearance`` m from its walls.
+    """People and boxes in ``world``'s spaces, drawn from ``rng``.
 
-    A person walks between two points of one space (the straight leg stays in it) at
-    0.5-1.4 m/s, radius 0.2-0.3 m (a body seen at lidar height). A box is 0.4-1.2 m by
-    0.4-0.8 m, either way round."""
+    A person walks between two points of one space at 0.5-1.4 m/s, the whole straight leg
+    at least ``clearance`` m from the walls (pillars included), a circle of radius 0.2-0.3 m
+    (a body seen at lidar height). A box is 0.4-1.2 m by 0.4-0.8 m, either way round, its
+    centre at least ``clearance`` + 0.6 m from the walls (so its sides, not always its
+    corners, keep ``clearance``). Raises ValueError when a space is too crowded for it."""
     starts, ends = [], []
     along = np.linspace(0.0, 1.0, 50)[:, None]
     for _ in range(n_people):
