@@ -108,7 +108,7 @@ def run_child(code: str, *args: str, timeout: float = 120.0) -> subprocess.Compl
 def test_the_store_satisfies_the_store_protocol(store: Store) -> None:
     assert isinstance(store, Store)
     assert store.ping()
-    assert store.schema_version() == SCHEMA_VERSION == 2
+    assert store.schema_version() == SCHEMA_VERSION == 3
 
 
 def test_map_crud_and_store_set_timestamps(store: Store) -> None:
@@ -664,7 +664,11 @@ def test_newer_schema_version_is_refused_with_a_clear_message(backend: Backend) 
         backend.open()
     message = str(err.value)
     assert backend.where in message
-    assert "schema version 7" in message and "up to 2" in message and "newer" in message
+    assert (
+        "schema version 7" in message
+        and f"up to {SCHEMA_VERSION}" in message
+        and "newer" in message
+    )
     assert backend.stored_version() == 7  # left untouched
 
 

@@ -65,7 +65,7 @@ def test_both_backends_have_the_same_versions_and_columns(tmp_path: Path, pg: Ba
         assert s.schema_version() == p.schema_version() == SCHEMA_VERSION
     raw = sqlite3.connect(db)
     try:
-        for table in ("maps", "landmarks", "beacons", "counters"):
+        for table in ("maps", "landmarks", "beacons", "counters", "grids"):
             lite = [r[1] for r in raw.execute(f"PRAGMA table_info({table})")]
             pgcols = [
                 r[0]

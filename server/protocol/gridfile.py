@@ -42,10 +42,12 @@ Standard library and numpy only.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import re
 import struct
+import tarfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -524,17 +526,33 @@ def read_grid_file(path: str | Path) -> GridMap:
     """
     yaml_path = Path(path)
     file = str(yaml_path)
-    try:
-        text = _read_capped(yaml_path, MAX_YAML_BYTES, file).decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        raise GridFileError(file, f"not UTF-8 text: {err.reason} at byte {err.start}") from None
-    meta = parse_map_yaml(text, file=file)
+    meta = decode_map_yaml(_read_capped(yaml_path, MAX_YAML_BYTES, file), file=file)
     image_path = _image_path(yaml_path, meta.image, file)
     data = _read_capped(image_path, MAX_IMAGE_BYTES, str(image_path))
+    return grid_from_image(meta, data, file=str(image_path))
+
+
+def decode_map_yaml(data: bytes, *, file: str = "<yaml>") -> MapYaml:
+    """The fields of a map YAML file's bytes (UTF-8, at most :data:`MAX_YAML_BYTES`)."""
+    if len(data) > MAX_YAML_BYTES:
+        raise GridFileError(file, f"file is larger than {MAX_YAML_BYTES} bytes")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise GridFileError(file, f"not UTF-8 text: {err.reason} at byte {err.start}") from None
+    return parse_map_yaml(text, file=file)
+
+
+def grid_from_image(meta: MapYaml, data: bytes, *, file: str = "<image>") -> GridMap:
+    """The grid of a parsed map YAML and its image file's bytes (PGM or PNG, told apart
+    by their first bytes); ``file`` names the image in errors. The one decoding of a map
+    file's image, for files on disk and uploads alike."""
+    if len(data) > MAX_IMAGE_BYTES:
+        raise GridFileError(file, f"file is larger than {MAX_IMAGE_BYTES} bytes")
     if data.startswith(_PNG_SIGNATURE):
-        img = decode_png(data, file=str(image_path))
+        img = decode_png(data, file=file)
     else:
-        img = decode_pgm(data, file=str(image_path))
+        img = decode_pgm(data, file=file)
     return GridMap(
         cells=cells_from_image(img, meta),
         resolution=meta.resolution,
@@ -542,6 +560,74 @@ def read_grid_file(path: str | Path) -> GridMap:
         mode=meta.mode,
         image=meta.image,
     )
+
+
+def check_grid(grid: GridMap, *, file: str = "grid") -> GridMap:
+    """``grid`` if it holds what a map file can: (H, W) int8 cells of -1..100, 1 to
+    :data:`MAX_CELLS_SIDE` a side, a resolution in :data:`RESOLUTION_M`, a finite origin
+    within the coordinate bounds and a mode of :data:`MODES`; else ``GridFileError``
+    naming ``file`` and the field."""
+    cells = np.asarray(grid.cells)
+    if cells.ndim != 2:
+        raise GridFileError(file, f"must be (H, W), got shape {cells.shape}", field="cells")
+    if cells.dtype != np.int8:
+        raise GridFileError(file, f"must be int8, got {cells.dtype}", field="cells")
+    _check_size(file, int(cells.shape[1]), int(cells.shape[0]))
+    lo, hi = int(cells.min()), int(cells.max())
+    if lo < UNKNOWN or hi > OCCUPIED:
+        raise GridFileError(
+            file, f"values must be -1 (unknown) or 0..100, got {lo}..{hi}", field="cells"
+        )
+    try:
+        bounds.check_range("resolution", grid.resolution, *RESOLUTION_M, "m")
+        bounds.check_pose("origin", grid.origin)
+    except bounds.BoundsError as err:
+        raise GridFileError(file, err.reason, field=err.field) from None
+    if grid.mode not in MODES:
+        raise GridFileError(
+            file, f"must be one of {', '.join(MODES)}, got {grid.mode!r:.40}", field="mode"
+        )
+    return grid
+
+
+def is_trinary(cells: Int8Array) -> bool:
+    """Whether every cell is -1, 0 or 100 (a map_saver trinary image keeps it exactly)."""
+    c = np.asarray(cells)
+    return bool(np.isin(c, (UNKNOWN, FREE, OCCUPIED)).all())
+
+
+def encode_grid_file(
+    grid: GridMap, image_name: str, *, image_format: str = "pgm", lossless: bool = False
+) -> tuple[str, bytes]:
+    """The map YAML (text) and the image file (bytes) of ``grid``, the YAML naming the
+    image ``image_name``. As map_saver writes in trinary mode; with ``lossless``, a grid
+    whose cells are not all -1, 0 and 100 is written in ``raw`` mode instead (pixel = cell
+    value, 255 for unknown), which reads back cell for cell."""
+    if image_format not in ("pgm", "png"):
+        raise ValueError(f"image_format must be 'pgm' or 'png', got {image_format!r}")
+    cells = np.asarray(grid.cells)
+    if cells.ndim != 2:
+        raise ValueError(f"cells must be (H, W), got shape {cells.shape}")
+    _check_size(image_name, int(cells.shape[1]), int(cells.shape[0]))
+    res = bounds.check_range("resolution", grid.resolution, *RESOLUTION_M, "m")
+    x, y, yaw = bounds.check_pose("origin", grid.origin)
+    raw = lossless and not is_trinary(cells)
+    if raw:
+        c = cells.astype(np.int16)
+        img = np.ascontiguousarray(np.where(c < 0, 255, c).astype(np.uint8)[::-1])
+    else:
+        img = image_from_cells(cells)
+    body = encode_pgm(img) if image_format == "pgm" else encode_png(img)
+    text = (
+        f"image: {image_name}\n"
+        f"mode: {'raw' if raw else 'trinary'}\n"
+        f"resolution: {res!r}\n"
+        f"origin: [{x!r}, {y!r}, {yaw!r}]\n"
+        "negate: 0\n"
+        f"occupied_thresh: {SAVE_OCCUPIED_THRESH}\n"
+        f"free_thresh: {SAVE_FREE_THRESH}\n"
+    )
+    return text, body
 
 
 def _read_capped(path: Path, cap: int, file: str) -> bytes:
@@ -570,24 +656,8 @@ def write_grid_file(path: str | Path, grid: GridMap, *, image_format: str = "pgm
     if image_format not in ("pgm", "png"):
         raise ValueError(f"image_format must be 'pgm' or 'png', got {image_format!r}")
     yaml_path = Path(path)
-    cells = np.asarray(grid.cells)
-    if cells.ndim != 2:
-        raise ValueError(f"cells must be (H, W), got shape {cells.shape}")
-    _check_size(str(yaml_path), int(cells.shape[1]), int(cells.shape[0]))
-    res = bounds.check_range("resolution", grid.resolution, *RESOLUTION_M, "m")
-    x, y, yaw = bounds.check_pose("origin", grid.origin)
-    img = image_from_cells(cells)
     image_path = yaml_path.with_name(yaml_path.name.rsplit(".", 1)[0] + "." + image_format)
-    body = encode_pgm(img) if image_format == "pgm" else encode_png(img)
-    text = (
-        f"image: {image_path.name}\n"
-        "mode: trinary\n"
-        f"resolution: {res!r}\n"
-        f"origin: [{x!r}, {y!r}, {yaw!r}]\n"
-        "negate: 0\n"
-        f"occupied_thresh: {SAVE_OCCUPIED_THRESH}\n"
-        f"free_thresh: {SAVE_FREE_THRESH}\n"
-    )
+    text, body = encode_grid_file(grid, image_path.name, image_format=image_format)
     _write_atomic(image_path, body)
     _write_atomic(yaml_path, text.encode())
     return image_path
@@ -600,3 +670,103 @@ def _write_atomic(target: Path, data: bytes) -> None:
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+# --------------------------------------------------------------------------- archives
+
+MAX_ARCHIVE_MEMBERS = 16
+"""Members of a map archive at most (a YAML, its image and a few stray files)."""
+
+MAX_ARCHIVE_BYTES = MAX_YAML_BYTES + MAX_IMAGE_BYTES + (1 << 20)
+"""A map archive at most, after gzip (a YAML, the largest image and tar's headers)."""
+
+_GZIP_MAGIC = b"\x1f\x8b"
+
+
+def read_grid_archive(data: bytes, *, file: str = "<archive>") -> GridMap:
+    """The grid of a tar archive (plain or gzip-compressed) that holds one map YAML
+    (``*.yaml`` or ``*.yml``) and the image it names, as ``tar c map.yaml map.pgm`` of
+    map_saver's output makes it. Folders in member names are ignored (``maps/lab.yaml``
+    names ``lab.pgm`` beside it). Nothing is written to disk; sizes are checked before
+    anything is inflated or read (:data:`MAX_ARCHIVE_BYTES`, :data:`MAX_YAML_BYTES`,
+    :data:`MAX_IMAGE_BYTES`, :data:`MAX_ARCHIVE_MEMBERS`).
+
+    Raises:
+        GridFileError: naming the archive (and the member) and what is wrong.
+    """
+    if data.startswith(_GZIP_MAGIC):
+        inflater = zlib.decompressobj(16 + zlib.MAX_WBITS)
+        try:
+            plain = inflater.decompress(data, MAX_ARCHIVE_BYTES + 1)
+        except zlib.error as err:
+            raise GridFileError(file, f"gzip data is corrupt: {err}") from None
+        if len(plain) > MAX_ARCHIVE_BYTES:
+            raise GridFileError(file, f"archive inflates past {MAX_ARCHIVE_BYTES} bytes")
+    else:
+        plain = data
+    if len(plain) > MAX_ARCHIVE_BYTES:
+        raise GridFileError(file, f"archive is larger than {MAX_ARCHIVE_BYTES} bytes")
+    members: dict[str, tarfile.TarInfo] = {}
+    try:
+        with tarfile.open(fileobj=io.BytesIO(plain), mode="r:") as tar:
+            for n, info in enumerate(tar):
+                if n >= MAX_ARCHIVE_MEMBERS:
+                    raise GridFileError(
+                        file, f"more than {MAX_ARCHIVE_MEMBERS} members (a YAML and its image)"
+                    )
+                if not info.isfile():
+                    continue
+                name = info.name.rsplit("/", 1)[-1]
+                if name.startswith("._"):
+                    continue  # macOS resource forks beside the real files
+                if name in members:
+                    raise GridFileError(file, f"holds two files named {name!r}")
+                members[name] = info
+            yamls = [m for m in members if m.endswith((".yaml", ".yml"))]
+            if len(yamls) != 1:
+                found = ", ".join(sorted(members)[:8]) or "no files"
+                raise GridFileError(
+                    file, f"must hold exactly one map YAML (*.yaml), found {len(yamls)} ({found})"
+                )
+            yaml_name = yamls[0]
+            meta = decode_map_yaml(
+                _member(tar, members[yaml_name], MAX_YAML_BYTES, f"{file}: {yaml_name}"),
+                file=f"{file}: {yaml_name}",
+            )
+            image_name = meta.image.rsplit("/", 1)[-1]
+            if image_name not in members:
+                raise GridFileError(
+                    f"{file}: {yaml_name}",
+                    f"names {meta.image!r}, which the archive does not hold",
+                    field="image",
+                )
+            where = f"{file}: {image_name}"
+            image = _member(tar, members[image_name], MAX_IMAGE_BYTES, where)
+    except tarfile.TarError as err:
+        raise GridFileError(file, f"not a tar archive: {err}") from None
+    return grid_from_image(meta, image, file=where)
+
+
+def _member(tar: tarfile.TarFile, info: tarfile.TarInfo, cap: int, file: str) -> bytes:
+    if info.size > cap:
+        raise GridFileError(file, f"file is larger than {cap} bytes")
+    fh = tar.extractfile(info)
+    if fh is None:
+        raise GridFileError(file, "cannot be read from the archive")
+    return fh.read(cap + 1)
+
+
+def grid_archive(grid: GridMap, name: str, *, image_format: str = "pgm") -> bytes:
+    """A tar archive of ``grid`` as map files: ``<name>.yaml`` and ``<name>.pgm`` (or
+    ``.png``), written losslessly (:func:`encode_grid_file`); ``tar xf`` gives files that
+    nav2's map_server and :func:`read_grid_file` read."""
+    image_name = f"{name}.{image_format}"
+    text, image = encode_grid_file(grid, image_name, image_format=image_format, lossless=True)
+    out = io.BytesIO()
+    with tarfile.open(fileobj=out, mode="w:", format=tarfile.USTAR_FORMAT) as tar:
+        for member, body in ((f"{name}.yaml", text.encode()), (image_name, image)):
+            info = tarfile.TarInfo(member)
+            info.size = len(body)
+            info.mode = 0o644
+            tar.addfile(info, io.BytesIO(body))
+    return out.getvalue()

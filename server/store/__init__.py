@@ -1,4 +1,4 @@
-"""Persistence of maps, their landmarks and their beacons behind the ``Store`` interface.
+"""Persistence of maps, their landmarks, beacons and occupancy grids behind the ``Store`` interface.
 
 ``SqliteStore`` keeps everything in one SQLite file (the embedded default); ``PostgresStore``
 (``server.store.postgres``) in a PostgreSQL database that several servers share. Both
@@ -12,12 +12,15 @@ from .base import BeaconKind as BeaconKind
 from .base import BeaconRecord as BeaconRecord
 from .base import Conflict as Conflict
 from .base import Cov2 as Cov2
+from .base import GridInfo as GridInfo
+from .base import GridRecord as GridRecord
 from .base import InvalidRecord as InvalidRecord
 from .base import LandmarkRecord as LandmarkRecord
 from .base import MapRecord as MapRecord
 from .base import NotFound as NotFound
 from .base import Room as Room
 from .base import SchemaVersionError as SchemaVersionError
+from .base import Stale as Stale
 from .base import Store as Store
 from .base import StoreError as StoreError
 from .factory import open_database as open_database

@@ -18,7 +18,9 @@ from dataclasses import dataclass, fields, replace
 from numbers import Integral
 from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
 
-from server.protocol import bounds
+import numpy as np
+
+from server.protocol import bounds, gridfile
 from server.protocol import ids as id_rule
 from server.protocol.types import Room
 
@@ -61,6 +63,11 @@ class InvalidRecord(StoreError, ValueError):
     def __init__(self, message: str, *, field: str | None = None) -> None:
         super().__init__(message)
         self.field = field
+
+
+class Stale(Conflict):
+    """A write named a revision (``If-Match``) that is no longer the current one; the
+    message says which revision is current. Nothing was written."""
 
 
 class SchemaVersionError(StoreError):
@@ -253,7 +260,96 @@ class BeaconRecord:
         _set(self, "updated_at", _real("beacon.updated_at", self.updated_at))
 
 
-R = TypeVar("R", MapRecord, LandmarkRecord, BeaconRecord)
+@dataclass(frozen=True, kw_only=True)
+class GridInfo:
+    """A map's occupancy grid without its cells (what a map summary shows).
+
+    ``width``, ``height``: cells (1..``gridfile.MAX_CELLS_SIDE``). ``resolution``: metres
+    per cell. ``origin``: ``(x, y, yaw)`` of the lower-left corner of cell (0, 0) in the
+    map's world frame (m, m, rad). ``mode``: how its image was read (``trinary``, ``scale``
+    or ``raw``, nav2 map_server's). ``revision``: the map's store revision when the grid was
+    last written (the grid's version, what a replacement must name). ``updated_at``: Unix
+    seconds, set by the store.
+    """
+
+    width: int
+    height: int
+    resolution: float
+    origin: tuple[float, float, float]
+    mode: str = "trinary"
+    revision: int = 0
+    updated_at: float = 0.0
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GridRecord(GridInfo):
+    """A map's occupancy grid: :class:`GridInfo` and ``cells``, ``height * width`` bytes of
+    int8 (-1 unknown, 0 free, 100 occupied, 1..99 between), row-major with row 0 the bottom
+    of the map (y-min), as :class:`server.protocol.gridfile.GridMap` holds them. Validated on
+    construction with the map files' own rule (``gridfile.check_grid``)."""
+
+    cells: bytes
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height", "revision"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, Integral):
+                raise _invalid(f"grid.{name}", f"must be an integer, got {type(v).__name__}")
+            _set(self, name, int(v))
+        if not isinstance(self.cells, bytes | bytearray | memoryview):
+            raise _invalid("grid.cells", f"must be bytes, got {type(self.cells).__name__}")
+        _set(self, "cells", bytes(self.cells))
+        w, h = self.width, self.height
+        side = gridfile.MAX_CELLS_SIDE
+        if not (1 <= w <= side and 1 <= h <= side):
+            raise _invalid("grid.size", f"must be 1..{side} cells a side, got {w} x {h}")
+        if len(self.cells) != w * h:
+            raise _invalid(
+                "grid.cells", f"must be width * height = {w * h} bytes, got {len(self.cells)}"
+            )
+        with _as_invalid_record():
+            _set(self, "origin", bounds.check_pose("grid.origin", self.origin))
+            _set(
+                self,
+                "resolution",
+                bounds.check_range("grid.resolution", self.resolution, *gridfile.RESOLUTION_M, "m"),
+            )
+        try:
+            gridfile.check_grid(self.to_grid(), file="grid")
+        except gridfile.GridFileError as err:
+            raise InvalidRecord(
+                f"grid.{err.field or 'cells'}: {err.reason}", field=f"grid.{err.field or 'cells'}"
+            ) from None
+        _set(self, "updated_at", _real("grid.updated_at", self.updated_at))
+
+    def to_grid(self) -> gridfile.GridMap:
+        """The grid as a ``GridMap`` (its cells a read-only view of ``cells``)."""
+        cells = np.frombuffer(self.cells, dtype=np.int8).reshape(self.height, self.width)
+        return gridfile.GridMap(
+            cells=cells, resolution=self.resolution, origin=self.origin, mode=self.mode
+        )
+
+    @classmethod
+    def from_grid(cls, grid: gridfile.GridMap) -> GridRecord:
+        """The record of ``grid`` (``InvalidRecord`` naming the field if it breaks a bound)."""
+        cells = np.asarray(grid.cells)
+        if cells.ndim != 2 or cells.dtype != np.int8:
+            raise _invalid("grid.cells", f"must be (H, W) int8, got {cells.dtype} {cells.shape}")
+        return cls(
+            width=int(cells.shape[1]),
+            height=int(cells.shape[0]),
+            resolution=grid.resolution,
+            origin=grid.origin,
+            mode=grid.mode,
+            cells=np.ascontiguousarray(cells).tobytes(),
+        )
+
+    def info(self) -> GridInfo:
+        """The record without its cells."""
+        return GridInfo(**{f.name: getattr(self, f.name) for f in fields(GridInfo)})
+
+
+R = TypeVar("R", MapRecord, LandmarkRecord, BeaconRecord, GridInfo)
 
 
 def stored_record(cls: type[R], **values: Any) -> R:
@@ -368,11 +464,12 @@ def check_count(field: str, value: object) -> int:
 
 @runtime_checkable
 class Store(Protocol):
-    """Maps, their landmarks and their beacons. Every method is thread-safe.
+    """Maps, their landmarks, their beacons and their occupancy grid. Every method is
+    thread-safe.
 
     Every mutating method is atomic (all or nothing) and returns only once the change is
     durable. Reads of a missing map raise ``NotFound``. ``revision(map_id)`` strictly
-    increases with every change to the map (its metadata, landmarks or beacons) and never
+    increases with every change to the map (its metadata, landmarks, beacons or grid) and never
     with a read, so a running filter can poll it cheaply to learn that its map changed.
     """
 
@@ -446,6 +543,29 @@ class Store(Protocol):
 
     def count_beacons(self, map_id: str) -> int:
         """Number of beacons in the map."""
+        ...
+
+    # occupancy grid (at most one per map)
+    def put_grid(
+        self, map_id: str, grid: GridRecord, *, if_revision: int | None = None
+    ) -> GridRecord:
+        """Store ``grid`` as the map's occupancy grid; returns it with its revision and
+        timestamp. A map that has a grid keeps it unless ``if_revision`` names that grid's
+        revision (``Conflict`` without one, ``Stale`` when it is not the current one)."""
+        ...
+
+    def get_grid(self, map_id: str) -> GridRecord:
+        """The map's grid with its cells. ``NotFound`` if the map or its grid is absent."""
+        ...
+
+    def grid_info(self, map_id: str) -> GridInfo | None:
+        """The map's grid without its cells, or None if it has none (``NotFound`` for an
+        unknown map)."""
+        ...
+
+    def delete_grid(self, map_id: str, *, if_revision: int | None = None) -> None:
+        """Delete the map's grid. ``NotFound`` if absent; ``Stale`` if ``if_revision`` is
+        given and is not the grid's revision."""
         ...
 
     # change tracking and housekeeping

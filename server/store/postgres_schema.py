@@ -77,6 +77,23 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
     # detail of SQLite's WITHOUT ROWID tables); PostgreSQL tables always keep the key in
     # an index of its own.
     (),
+    # 2 -> 3: a map's occupancy grid (SQLite's step 3; the cells zlib-compressed BYTEA).
+    (
+        """CREATE TABLE grids (
+            map_id      TEXT COLLATE "C" PRIMARY KEY NOT NULL
+                        REFERENCES maps(id) ON DELETE CASCADE,
+            width       INTEGER NOT NULL CHECK (width BETWEEN 1 AND 4096),
+            height      INTEGER NOT NULL CHECK (height BETWEEN 1 AND 4096),
+            resolution  DOUBLE PRECISION NOT NULL CHECK (resolution > 0),
+            origin_x    DOUBLE PRECISION NOT NULL,
+            origin_y    DOUBLE PRECISION NOT NULL,
+            origin_yaw  DOUBLE PRECISION NOT NULL,
+            mode        TEXT NOT NULL CHECK (mode IN ('trinary', 'scale', 'raw')),
+            revision    BIGINT NOT NULL,
+            updated_at  DOUBLE PRECISION NOT NULL,
+            cells_zlib  BYTEA NOT NULL
+        )""",
+    ),
 )
 """``MIGRATIONS[k]`` upgrades schema version ``k`` to ``k + 1``. Append; never edit. As long
 as ``server.store.sqlite.MIGRATIONS``: a version is the same schema in both backends."""

@@ -31,11 +31,14 @@ from . import rows
 from .base import (
     BeaconRecord,
     Conflict,
+    GridInfo,
+    GridRecord,
     InvalidRecord,
     LandmarkRecord,
     MapRecord,
     NotFound,
     Room,
+    Stale,
     check_beacon_changes,
     check_count,
     check_landmark_batch,
@@ -333,12 +336,83 @@ class SqlStore:
             self._require_map(conn, map_id)
             return self._count(conn, "SELECT count(*) FROM beacons WHERE map_id = ?", map_id)
 
+    # ------------------------------------------------------------------ grid
+
+    def _grid_revision(self, conn: Any, map_id: str) -> int | None:
+        row = self._run(conn, "SELECT revision FROM grids WHERE map_id = ?", map_id).fetchone()
+        return None if row is None else int(row[0])
+
+    def put_grid(
+        self, map_id: str, grid: GridRecord, *, if_revision: int | None = None
+    ) -> GridRecord:
+        """Store the map's occupancy grid (one transaction). A map without a grid takes one
+        freely (``if_revision``, if given, must then be 0); a grid already there is replaced
+        only when ``if_revision`` is its revision: ``Conflict`` without one (nothing is
+        overwritten by accident), ``Stale`` naming the current revision when it differs."""
+        _lookup_id("map_id", map_id)
+        if not isinstance(grid, GridRecord):
+            raise InvalidRecord("grid: must be a GridRecord", field="grid")
+        rec = dataclasses.replace(grid)  # re-validates (a record altered behind its back)
+        if if_revision is not None:
+            check_count("if_revision", if_revision)
+        values = rows.grid_values(rec)
+        with self._tx(write=True) as conn:
+            self._require_map(conn, map_id, lock=True)
+            current = self._grid_revision(conn, map_id)
+            _check_grid_precondition(map_id, current, if_revision, replacing=True)
+            now = time.time()
+            rev = self._touch(conn, map_id, now)
+            self._run(conn, "DELETE FROM grids WHERE map_id = ?", map_id)
+            self._run(
+                conn,
+                f"INSERT INTO grids (map_id, {rows.GRID_COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                *(map_id, *values[:7], rev, now, values[7]),
+            )
+        return dataclasses.replace(rec, revision=rev, updated_at=now)
+
+    def get_grid(self, map_id: str) -> GridRecord:
+        """The map's grid with its cells. ``NotFound`` for an unknown map or no grid."""
+        _lookup_id("map_id", map_id)
+        with self._tx(write=False) as conn:
+            q = f"SELECT {rows.GRID_COLS} FROM grids WHERE map_id = ?"
+            row = self._run(conn, q, map_id).fetchone()
+            if row is None:
+                self._require_map(conn, map_id)
+                raise NotFound(f"map {map_id!r} has no grid")
+        return rows.grid_from_row(map_id, row)
+
+    def grid_info(self, map_id: str) -> GridInfo | None:
+        """The map's grid without its cells (None: it has none; ``NotFound``: no map)."""
+        _lookup_id("map_id", map_id)
+        with self._tx(write=False) as conn:
+            q = f"SELECT {rows.GRID_INFO_COLS} FROM grids WHERE map_id = ?"
+            row = self._run(conn, q, map_id).fetchone()
+            if row is None:
+                self._require_map(conn, map_id)
+                return None
+        return rows.grid_info_from_row(row)
+
+    def delete_grid(self, map_id: str, *, if_revision: int | None = None) -> None:
+        """Delete the map's grid. ``NotFound`` if it has none; ``Stale`` if ``if_revision``
+        is given and is not the grid's revision."""
+        _lookup_id("map_id", map_id)
+        if if_revision is not None:
+            check_count("if_revision", if_revision)
+        with self._tx(write=True) as conn:
+            self._require_map(conn, map_id, lock=True)
+            current = self._grid_revision(conn, map_id)
+            if current is None:
+                raise NotFound(f"map {map_id!r} has no grid")
+            _check_grid_precondition(map_id, current, if_revision, replacing=False)
+            self._run(conn, "DELETE FROM grids WHERE map_id = ?", map_id)
+            self._touch(conn, map_id, time.time())
+
     # ------------------------------------------------------------------ housekeeping
 
     def revision(self, map_id: str) -> int:
         """The map's revision: a store-wide counter value taken by each change to the map.
 
-        It strictly increases with every change to the map's metadata, landmarks or beacons
+        It strictly increases with every change to the map's metadata, landmarks, beacons or grid
         (also when made by another process or server instance on the same database) and
         never on reads; a map deleted and created again never repeats an earlier value.
         """
@@ -348,3 +422,22 @@ class SqlStore:
         if row is None:
             raise NotFound(f"map {map_id!r} not found")
         return int(row[0])
+
+
+def _check_grid_precondition(
+    map_id: str, current: int | None, if_revision: int | None, *, replacing: bool
+) -> None:
+    """The rule of a grid write: ``current`` is the stored grid's revision (None: none)."""
+    if if_revision is None:
+        if current is not None and replacing:
+            raise Conflict(
+                f"map {map_id!r} has a grid already (revision {current}); replacing it "
+                f'must name that revision (REST: If-Match: "{current}"); nothing was written'
+            )
+        return
+    if (current or 0) != if_revision:
+        now = "no grid (revision 0)" if current is None else f"grid revision {current}"
+        raise Stale(
+            f"map {map_id!r} has {now}, not revision {if_revision}: it changed since it was "
+            "read; read it again; nothing was written"
+        )

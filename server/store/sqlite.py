@@ -136,6 +136,24 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
         "DROP TABLE maps",
         "ALTER TABLE maps_v2 RENAME TO maps",
     ),
+    # 2 -> 3: a map's occupancy grid (at most one; nav2 map_server's fields, the cells as
+    # zlib-compressed int8 bytes, row 0 the bottom). A rowid table: its row holds a blob
+    # of up to a few MiB, which must not be a key's b-tree entry.
+    (
+        """CREATE TABLE grids (
+            map_id      TEXT PRIMARY KEY NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+            width       INTEGER NOT NULL CHECK (width BETWEEN 1 AND 4096),
+            height      INTEGER NOT NULL CHECK (height BETWEEN 1 AND 4096),
+            resolution  REAL NOT NULL CHECK (resolution > 0),
+            origin_x    REAL NOT NULL,
+            origin_y    REAL NOT NULL,
+            origin_yaw  REAL NOT NULL,
+            mode        TEXT NOT NULL CHECK (mode IN ('trinary', 'scale', 'raw')),
+            revision    INTEGER NOT NULL,
+            updated_at  REAL NOT NULL,
+            cells_zlib  BLOB NOT NULL
+        )""",
+    ),
 )
 """``MIGRATIONS[k]`` upgrades schema version ``k`` to ``k + 1``. Append; never edit."""
 
