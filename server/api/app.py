@@ -100,6 +100,7 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         403: "the token is wrong",
         404: "no such map, beacon, robot, mapping session or ROS 2 namespace",
         409: "it exists already, conflicts with the current state, or the ROS 2 adapter is off",
+        412: "If-Match names a revision that is no longer the current one",
         413: "the request body is over the limit",
         422: "the request is not valid (the detail says which field and why)",
         503: "the store is unavailable, or no owner of the robot answered (retry)",

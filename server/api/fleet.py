@@ -26,7 +26,7 @@ from server.api.deps import run_sync
 from server.service.fleet import FleetDirectory, LocalFleet, Reply
 from server.service.robots import UnknownRobot
 from server.service.service import LocalizationService
-from server.store.base import Conflict, InvalidRecord, NotFound, StoreError
+from server.store.base import Conflict, InvalidRecord, NotFound, Stale, StoreError
 
 log = logging.getLogger("beaconloc.api")
 
@@ -55,6 +55,7 @@ PROBLEMS: dict[type[Exception], tuple[int, Callable[[BaseException], str]]] = {
     ValidationError: (500, _server_data),  # a ValueError: listed before it
     NotFound: (404, str),
     UnknownRobot: (404, _detail),
+    Stale: (412, str),
     Conflict: (409, str),
     InvalidRecord: (422, str),
     ValueError: (422, str),

@@ -1,23 +1,25 @@
-"""The REST routes of maps (``/api/v1/maps``) and their beacons
-(``/api/v1/maps/{map_id}/beacons``), through ``service.catalogue``. Positions are metres
-in the map's world frame."""
+"""The REST routes of maps (``/api/v1/maps``), their beacons
+(``/api/v1/maps/{map_id}/beacons``) and their occupancy grids (``/api/v1/maps/{map_id}/grid``),
+through ``service.catalogue``. Positions are metres in the map's world frame."""
 
 from __future__ import annotations
 
 import base64
+import re
 import time
 from datetime import UTC, datetime
-from typing import Annotated
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 
 from server.api import schemas as s
 from server.api.deps import Service, run_sync
 from server.api.fleet import Fleet
 from server.api.http import StrictJSONRoute
+from server.protocol import gridfile
 from server.service.catalogue import MapCatalogue
 from server.service.fleet import robots_on
-from server.store.base import BeaconRecord, LandmarkRecord, MapRecord
+from server.store.base import BeaconRecord, GridInfo, GridRecord, LandmarkRecord, MapRecord
 
 
 def _room(values: list[float] | None) -> tuple[float, float, float, float] | None:
@@ -74,6 +76,19 @@ def _map_summary(maps: MapCatalogue, m: MapRecord) -> s.MapSummary:
         revision=info.revision,
         created_at=m.created_at,
         updated_at=m.updated_at,
+        grid=None if info.grid is None else _grid_public(info.grid),
+    )
+
+
+def _grid_public(g: GridInfo) -> s.GridPublic:
+    return s.GridPublic(
+        width=g.width,
+        height=g.height,
+        resolution=g.resolution,
+        origin=list(g.origin),
+        mode=g.mode,
+        revision=g.revision,
+        updated_at=g.updated_at,
     )
 
 
@@ -235,6 +250,136 @@ async def upload_landmarks(
     maps = svc.catalogue
     await run_sync(maps.replace_landmarks, map_id, [_landmark_record(lm) for lm in body.landmarks])
     return await run_sync(lambda: _map_summary(maps, maps.get_map(map_id)))
+
+
+# ---------------------------------------------------------------------- grid
+_REVISION_TAG = re.compile(r'\s*(?:W/)?"?([0-9]{1,19})"?\s*')
+IfMatch = Annotated[
+    str | None,
+    Header(
+        alias="If-Match",
+        description='the grid\'s revision as its ETag gives it (`"12"`): required to replace '
+        "a grid, optional to delete one; 412 if it is no longer the current one",
+    ),
+]
+GRID_MEDIA = {
+    "tar": "application/x-tar",
+    "yaml": "application/yaml",
+    "pgm": "image/x-portable-graymap",
+    "png": "image/png",
+}
+_GRID_UPLOAD_BODY = {
+    "required": True,
+    "description": "a tar archive (plain or gzip) of nav2 map_server files: one map YAML "
+    "and the PGM or PNG image it names, e.g. `tar c map.yaml map.pgm` of map_saver's output",
+    "content": {
+        media: {"schema": {"type": "string", "format": "binary"}}
+        for media in ("application/x-tar", "application/gzip", "application/octet-stream")
+    },
+}
+
+
+def _if_match(value: str | None) -> int | None:
+    """The revision an ``If-Match`` header names (None without one); 422 for another form."""
+    if value is None:
+        return None
+    m = _REVISION_TAG.fullmatch(value)
+    if m is None:
+        raise ValueError(
+            f"If-Match: must name one grid revision as its ETag gives it (e.g. '\"12\"'), "
+            f"got {value[:40]!r}"
+        )
+    return int(m.group(1))
+
+
+def _etag(revision: int) -> dict[str, str]:
+    return {"ETag": f'"{revision}"'}
+
+
+@maps.put(
+    "/{map_id}/grid",
+    response_model=s.GridPublic,
+    openapi_extra={"requestBody": _GRID_UPLOAD_BODY},
+)
+async def upload_grid(
+    map_id: s.PathText, request: Request, svc: Service, if_match: IfMatch = None
+) -> Response:
+    """Store the map's occupancy grid from nav2 map_server files, sent as one tar archive
+    (plain or gzip): ``tar c map.yaml map.pgm | curl -X PUT --data-binary @- ...``. The
+    YAML's fields (resolution, origin, negate, thresholds, mode) are read as map_server
+    reads them; the image is PGM or PNG, at most 4096 cells a side. A map that has a grid
+    keeps it unless ``If-Match`` names its revision (409 without, 412 when stale). The
+    answer is the grid's fields, with its new revision as ``ETag``."""
+    revision = _if_match(if_match)
+    maps = svc.catalogue
+    await run_sync(maps.get_map, map_id)  # 404 before the body is parsed
+    body = await request.body()  # bounded by the app's body limit before it is read
+
+    def work() -> GridRecord:
+        grid = gridfile.read_grid_archive(body, file="grid upload")
+        return maps.put_grid(map_id, GridRecord.from_grid(grid), if_revision=revision)
+
+    out = await run_sync(work)
+    return Response(
+        content=_grid_public(out).model_dump_json(),
+        media_type="application/json",
+        headers=_etag(out.revision),
+    )
+
+
+@maps.get(
+    "/{map_id}/grid",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "the grid as nav2 map_server files (``format``)",
+            "content": {media: {} for media in GRID_MEDIA.values()},
+        }
+    },
+)
+async def download_grid(
+    map_id: s.PathText,
+    svc: Service,
+    format: Annotated[
+        Literal["tar", "yaml", "pgm", "png"],
+        Query(
+            description="tar: `<map>.yaml` and `<map>.pgm` in one archive; yaml: the YAML "
+            "alone (naming `<map>.pgm`); pgm, png: the image alone"
+        ),
+    ] = "tar",
+) -> Response:
+    """The map's occupancy grid as nav2 map_server files, written as map_saver writes
+    trinary maps (a grid with values between free and occupied in ``raw`` mode, so that
+    the cells read back exactly); ``ETag`` is its revision. Save it with
+    ``curl -o lab.tar ...`` and ``tar xf lab.tar``."""
+    grid = await run_sync(svc.catalogue.grid, map_id)
+    name = map_id
+
+    def work() -> bytes:
+        g = grid.to_grid()
+        if format == "tar":
+            return gridfile.grid_archive(g, name)
+        image_format = "png" if format == "png" else "pgm"
+        image_name = f"{name}.{image_format}"
+        text, image = gridfile.encode_grid_file(
+            g, image_name, image_format=image_format, lossless=True
+        )
+        return text.encode() if format == "yaml" else image
+
+    content = await run_sync(work)
+    headers = {
+        **_etag(grid.revision),
+        "Content-Disposition": f'attachment; filename="{name}.{format}"',
+    }
+    return Response(content=content, media_type=GRID_MEDIA[format], headers=headers)
+
+
+@maps.delete("/{map_id}/grid", status_code=204)
+async def delete_grid(map_id: s.PathText, svc: Service, if_match: IfMatch = None) -> Response:
+    """Delete the map's occupancy grid (its landmarks and beacons stay). With ``If-Match``,
+    only if that is still the grid's revision (412 otherwise)."""
+    await run_sync(svc.catalogue.delete_grid, map_id, if_revision=_if_match(if_match))
+    return Response(status_code=204)
 
 
 # ---------------------------------------------------------------------- beacons

@@ -124,6 +124,23 @@ class MapCreate(Strict):
         return v
 
 
+class GridPublic(BaseModel):
+    """A map's occupancy grid without its cells (``GET /maps/{id}/grid`` gives the files).
+
+    ``origin``: [x, y, yaw] of the lower-left corner of cell (0, 0), metres and radians in
+    the map's world frame; ``resolution``: metres per cell; ``mode``: how its image was
+    read (nav2 map_server's ``trinary``, ``scale`` or ``raw``); ``revision``: the grid's
+    version, which ``PUT`` and ``DELETE`` name in ``If-Match`` (also its ``ETag``)."""
+
+    width: int
+    height: int
+    resolution: float
+    origin: list[float]
+    mode: str
+    revision: int
+    updated_at: float
+
+
 class MapSummary(BaseModel):
     id: str
     name: str
@@ -135,6 +152,8 @@ class MapSummary(BaseModel):
     revision: int
     created_at: float
     updated_at: float
+    grid: GridPublic | None = None
+    """The map's occupancy grid, if it has one."""
 
 
 class MapPublic(MapSummary):

@@ -1,7 +1,7 @@
 """Map change announcements between the server instances of one cluster.
 
-After a write to a map (its metadata, landmarks or beacons) has committed to the shared
-store, the instance that made it publishes one :class:`MapChanged` on
+After a write to a map (its metadata, landmarks, beacons or occupancy grid) has committed to
+the shared store, the instance that made it publishes one :class:`MapChanged` on
 ``<prefix>/cluster/<c>/events/maps`` (:meth:`server.protocol.keys.Keys.cluster_map_events`).
 The announcement says only *which* map changed, to which store revision, how, and who
 wrote it: a receiver re-reads the map from the store (the store is the truth) and never
@@ -29,6 +29,8 @@ MapChangeKind = Literal[
     "beacon_created",
     "beacon_updated",
     "beacon_deleted",
+    "grid_replaced",
+    "grid_deleted",
 ]
 """What a write did to the map."""
 

@@ -34,6 +34,8 @@ from server.service.maps import MapModel
 from server.store.base import (
     BeaconRecord,
     Conflict,
+    GridInfo,
+    GridRecord,
     InvalidRecord,
     LandmarkRecord,
     MapRecord,
@@ -75,12 +77,14 @@ class StoredProblem:
 
 @dataclass(frozen=True, kw_only=True)
 class MapInfo:
-    """A stored map's record with its landmark and beacon counts and store revision."""
+    """A stored map's record with its landmark and beacon counts, store revision and grid
+    (without its cells; None if it has none)."""
 
     record: MapRecord
     landmark_count: int
     beacon_count: int
     revision: int
+    grid: GridInfo | None = None
 
 
 MapUsers = Callable[[str], tuple[list[str], list[str]]]
@@ -181,6 +185,7 @@ class MapCatalogue:
             landmark_count=self.store.count_landmarks(record.id),
             beacon_count=self.store.count_beacons(record.id),
             revision=self.store.revision(record.id),
+            grid=self.store.grid_info(record.id),
         )
 
     def revision(self, map_id: str) -> int:
@@ -425,6 +430,29 @@ class MapCatalogue:
         n = self.store.replace_landmarks(map_id, landmarks)
         self._written(map_id, self.map_changed(map_id), "landmarks_replaced")
         return n
+
+    def grid(self, map_id: str) -> GridRecord:
+        """The map's occupancy grid with its cells (``NotFound``: no map, or no grid)."""
+        return self.store.get_grid(map_id)
+
+    def grid_info(self, map_id: str) -> GridInfo | None:
+        """The map's occupancy grid without its cells, None if it has none."""
+        return self.store.grid_info(map_id)
+
+    def put_grid(
+        self, map_id: str, grid: GridRecord, *, if_revision: int | None = None
+    ) -> GridRecord:
+        """Store the map's occupancy grid; a grid already there is replaced only when
+        ``if_revision`` names its revision (``Conflict`` / ``Stale``, see the store)."""
+        out = self.store.put_grid(map_id, grid, if_revision=if_revision)
+        self._written(map_id, self.map_changed(map_id), "grid_replaced")
+        return out
+
+    def delete_grid(self, map_id: str, *, if_revision: int | None = None) -> None:
+        """Delete the map's occupancy grid (``NotFound`` if none; ``Stale`` if
+        ``if_revision`` is given and is not its revision)."""
+        self.store.delete_grid(map_id, if_revision=if_revision)
+        self._written(map_id, self.map_changed(map_id), "grid_deleted")
 
     def map_users(self, map_id: str) -> tuple[list[str], list[str]]:
         """``(robots, mappers)``: the robots localizing on ``map_id`` and those whose
