@@ -86,6 +86,10 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
         " that break the input bounds; logged on start and kept out of the filters.",
         "# TYPE beaconloc_stored_records_invalid gauge",
         f"beaconloc_stored_records_invalid {m.stored_records_invalid}",
+        "# HELP beaconloc_laser_scans_unused_total Laser scans validated and held for the"
+        " viewer but not used by the filter (no laser model in the service's loop yet).",
+        "# TYPE beaconloc_laser_scans_unused_total counter",
+        f"beaconloc_laser_scans_unused_total {m.laser_scans_unused}",
     ]
     for name, value in extra.items():
         lines += [f"# TYPE beaconloc_{name} gauge", f"beaconloc_{name} {value}"]

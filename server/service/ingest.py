@@ -4,6 +4,11 @@ robot's worker, or rejected and counted.
 Rejections are counted by ``reason`` and by ``(reason, kind)``, both from fixed sets
 (they label ``/metrics``), and logged at most once per kind every 10 s. Messages that
 pass are counted by topic once their robot's session takes them.
+
+Laser scans (topic :data:`SCAN_TOPIC`) take the same path, decoded by the bus's own
+:func:`~server.protocol.messages.decode_scan`, but the filter has no laser model in the
+service's loop yet: a valid scan is only held by its robot's session (the viewer draws
+it) and counted apart, :attr:`IngestCounts.scans_unused`, never as a received message.
 """
 
 from __future__ import annotations
@@ -15,7 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from server.logs import RateLimitedLog
-from server.protocol.messages import LandmarkFrame, Odometry, ProtocolError, VisualFeatures
+from server.protocol.messages import (
+    LandmarkFrame,
+    Odometry,
+    ProtocolError,
+    ScanFrame,
+    VisualFeatures,
+    decode_scan,
+)
 from server.protocol.topics import INBOUND, Inbound, decode_inbound
 from server.service.config import ServiceConfig
 from server.service.robots import RobotRegistry
@@ -23,6 +35,10 @@ from server.service.session import RobotSession
 from server.service.workers import Payload, Worker
 
 log = logging.getLogger("beaconloc.service")
+
+SCAN_TOPIC = "scan"
+"""The topic of laser scans (``server.protocol.topics.NOT_INGESTED``: decoded, checked
+and held, not fed to the filter)."""
 
 
 class IngestCounts:
@@ -37,6 +53,9 @@ class IngestCounts:
         """Messages refused before reaching a filter, by reason."""
         self.rejected_kinds: dict[tuple[str, str], int] = {}
         """The same, by (reason, kind)."""
+        self.scans_unused = 0
+        """Laser scans that passed every check and were held by their robot's session,
+        not used by the filter (each written by one worker at a time)."""
 
     def reject(self, reason: str, kind: str, detail: str) -> None:
         """Count a refused message by ``reason`` and ``kind`` and log ``detail``, at most
@@ -55,7 +74,7 @@ class Plausibility:
     max_odometry_step_m: float
     max_range_m: float
 
-    def problem(self, msg: Inbound) -> str | None:
+    def problem(self, msg: Inbound | ScanFrame) -> str | None:
         """The kind of implausibility of ``msg`` (``odometry_step``, ``landmark_range``),
         or None."""
         if isinstance(msg, Odometry):
@@ -72,15 +91,15 @@ class Plausibility:
 
 def decode_payload(
     counts: IngestCounts, limits: Plausibility, robot_id: str, topic: str, payload: bytes
-) -> Inbound | None:
+) -> Inbound | ScanFrame | None:
     """The decoded message of ``payload``, which ``robot_id`` sent on ``topic``; None
     (counted in ``counts`` as rejected ``unknown_topic``, ``malformed``,
     ``robot_id_mismatch`` or ``implausible``) if it must not reach the filter."""
-    if topic not in INBOUND:
+    if topic not in INBOUND and topic != SCAN_TOPIC:
         counts.reject("unknown_topic", "topic", f"robot {robot_id!r}: topic {topic[:64]!r}")
         return None
     try:
-        msg = decode_inbound(topic, payload)
+        msg = decode_scan(payload) if topic == SCAN_TOPIC else decode_inbound(topic, payload)
     except ProtocolError as err:
         counts.reject("malformed", err.kind, f"robot {robot_id!r} {topic}: {err}")
         return None
@@ -156,8 +175,12 @@ class Ingest:
                 f"from its latest {session.clock.last_t}",
             )
             return
-        self.counts.received[topic] += 1
         session.online = True
+        if isinstance(msg, ScanFrame):  # held for the viewer, not fed to the filter
+            self.counts.scans_unused += 1
+            session.on_scan(msg, received)
+            return
+        self.counts.received[topic] += 1
         _feed(session, msg, received)
 
 

@@ -31,6 +31,8 @@ class ServiceMetrics:
     worker_busy_seconds: list[float]
     session_counters: dict[str, int]
     stored_records_invalid: int
+    laser_scans_unused: int = 0
+    """Laser scans validated and held for the viewer, not used by the filter (yet)."""
 
 
 def sum_counters(sessions: Iterable[RobotSession]) -> dict[str, int]:

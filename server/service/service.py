@@ -147,7 +147,9 @@ class LocalizationService:
 
         Args:
             robot_id: the robot of the key the payload came on.
-            topic: the key's topic (one of :data:`server.protocol.topics.INBOUND`).
+            topic: the key's topic (one of :data:`server.protocol.topics.INBOUND`, or
+                ``"scan"``: a laser scan, checked and held for the viewer, not used by
+                the filter yet; :mod:`server.service.ingest`).
             payload: the MessagePack bytes, decoded and checked on the worker.
         """
         self._pool.put(Payload(robot_id, topic, payload, self.clock()))
@@ -505,6 +507,7 @@ class LocalizationService:
             worker_busy_seconds=self._pool.busy_seconds(),
             session_counters=sum_counters(robots),
             stored_records_invalid=self.catalogue.stored_records_invalid(),
+            laser_scans_unused=counts.scans_unused,
         )
 
 

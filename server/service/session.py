@@ -55,6 +55,7 @@ from server.protocol.messages import (
     BeaconFrame,
     LandmarkFrame,
     Odometry,
+    ScanFrame,
     VisualFeatures,
     visual_arrays,
 )
@@ -115,6 +116,9 @@ class Snapshot:
     mapping: MappingSnapshot | None = None
     """The robot's mapping session after this update, while one runs."""
     modes: tuple[Mode, ...] = ()
+    scan: ScanFrame | None = None
+    """The robot's latest laser scan when this update was made (robot frame; its own
+    ``t`` may be older than the update's). Shown by the viewer; not used by the filter."""
 
 
 def snapshot_modes(result: StepResult) -> tuple[Mode, ...]:
@@ -157,6 +161,9 @@ class Counters:
     clock_resets: int = 0
     nonfinite_odometry: int = 0
     reseeded_clouds: int = 0
+    laser_scans_unused: int = 0
+    """Laser scans received and held for the viewer (:attr:`RobotSession.latest_scan`),
+    not used by the filter: the service has no laser model in its loop yet."""
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -241,6 +248,9 @@ class RobotSession:
         replaced, never resized, while another thread may read them."""
         self._port = steps
         """Where this session's filter updates are stepped (its worker's batch)."""
+        self.latest_scan: ScanFrame | None = None
+        """The newest laser scan received (by robot time), held for the snapshots and the
+        viewer; the filter does not use scans yet."""
 
     # ----------------------------------------------------------------- messages
     def check_clock(self, t: float, now: float) -> str | None:
@@ -293,6 +303,17 @@ class RobotSession:
 
     def on_landmarks(self, msg: LandmarkFrame, now: float) -> None:
         self._on_observation(msg, now)
+
+    def on_scan(self, msg: ScanFrame, now: float) -> None:
+        """A laser scan (decoded and validated): kept as :attr:`latest_scan` if it is the
+        newest, for the snapshots that follow; counted ``laser_scans_unused``. It does not
+        step the filter (no laser model in the service's loop yet)."""
+        self.last_seen = now
+        if not self._check_seq("scan", msg.message.seq):
+            return
+        self.counters.laser_scans_unused += 1
+        if self.latest_scan is None or msg.message.t >= self.latest_scan.message.t:
+            self.latest_scan = msg
 
     def on_features(self, msg: VisualFeatures, now: float) -> None:
         """A camera frame's SIFT features: matched to the map's descriptors when applied."""
@@ -501,6 +522,7 @@ class RobotSession:
             injected=result.injected,
             mapping=self.mapping_snapshot(),
             modes=snapshot_modes(result),
+            scan=self.latest_scan,
         )
         self.latest = snap
         if result.agreement is not None:
