@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import struct
 import threading
 from collections.abc import Iterator
 from dataclasses import replace
@@ -30,6 +31,7 @@ from server.bus.ros2 import (
     robot_id_of,
 )
 from server.core.modes import Mode, covering_cov
+from server.protocol import bounds
 from server.protocol.keys import Keys
 from server.protocol.messages import (
     BeaconObservations,
@@ -682,31 +684,99 @@ def test_service_type_hashes_are_computed_like_the_messages() -> None:
     )
 
 
-def test_laser_scans_are_counted_and_refused_visibly(ros, world) -> None:
-    """``<ns>/scan`` is subscribed as amcl does (SensorDataQoS), and each LaserScan is
-    counted and refused as ``unsupported/laser_scan`` (on ``/metrics``) until the filter
-    has a laser model; the robot's other inputs are untouched."""
-    service, bus, adapter = ros
-    scan = cdr.msg_class(it.LASER_SCAN)(
-        header=convert.header(T0, "base_scan"),
-        angle_min=-1.0,
-        angle_max=1.0,
-        angle_increment=0.5,
-        time_increment=0.0,
-        scan_time=0.1,
-        range_min=0.1,
-        range_max=10.0,
-        ranges=np.full(5, 2.0, dtype=np.float32),
-        intensities=np.zeros(0, dtype=np.float32),
+def laser_scan_cdr(
+    t: float,
+    ranges: list[float],
+    *,
+    angle_min: float = -1.0,
+    angle_increment: float = 0.5,
+    range_min: float = 0.1,
+    range_max: float = 10.0,
+    frame_id: str = "base_scan",
+) -> bytes:
+    """A ``sensor_msgs/LaserScan`` as rmw_zenoh sends it, built by hand (XCDR1 little
+    endian; alignment counted from after the 4-byte encapsulation header)."""
+    sec, nanosec = divmod(round(t * 1e9), 1_000_000_000)
+    frame = frame_id.encode() + b"\0"
+    body = struct.pack("<iI", sec, nanosec) + struct.pack("<I", len(frame)) + frame
+    body += b"\0" * (-len(body) % 4)
+    angle_max = angle_min + angle_increment * (len(ranges) - 1)
+    body += struct.pack(
+        "<7f", angle_min, angle_max, angle_increment, 0.0, 0.1, range_min, range_max
     )
+    body += struct.pack(f"<I{len(ranges)}f", len(ranges), *ranges)
+    body += struct.pack("<I", 0)  # no intensities
+    return b"\x00\x01\x00\x00" + body
+
+
+def put_raw(bus: Any, topic: str, type_name: str, payload: bytes, seq: int) -> None:
+    attachment = wire.Attachment(seq, 0, bytes(16)).encode()
+    bus.publish(key(topic, type_name), payload, attachment=attachment)
+
+
+def test_laser_scans_reach_the_service_through_the_bus_decoder(ros, world) -> None:
+    """``<ns>/scan`` (subscribed as amcl does, SensorDataQoS) becomes the bus's ``scan``:
+    ROS's NaN (erroneous) becomes +inf (no return) and -inf (too close) 0.0; the robot's
+    snapshots carry the latest scan (the viewer's path), counted as received by the
+    adapter and as unused by the service, never as a message the filter used."""
+    service, bus, adapter = ros
     robot = RosRobot(bus, world)
-    robot.put("scan", it.LASER_SCAN, scan)
-    robot.put("scan", it.LASER_SCAN, scan)
     robot.step()
-    wait_for(lambda: pose_of(service) is not None, what="an estimate from the other inputs")
-    assert adapter.laser_scans == 2
-    assert service.rejected == {"unsupported": 2}
-    assert service.counts.rejected_kinds == {("unsupported", "laser_scan"): 2}
+    wait_for(lambda: pose_of(service) is not None, what="a first estimate")
+    raw = laser_scan_cdr(robot.t(0), [2.0, math.nan, -math.inf, math.inf, 3.5])
+    put_raw(bus, "scan", it.LASER_SCAN, raw, 100)
+    robot.step()
+    snap = wait_for(
+        lambda: (s := pose_of(service)) is not None and s.scan is not None and s,
+        what="a snapshot with the scan",
+    )
+    scan = snap.scan
+    assert scan.ranges.tolist() == [2.0, math.inf, 0.0, math.inf, 3.5]
+    np.testing.assert_allclose(scan.angles, [-1.0, -0.5, 0.0, 0.5, 1.0])
+    assert scan.message.t == pytest.approx(robot.t(0))
+    assert scan.sensor_pose == (0.0, 0.0, 0.0)
+    assert (scan.range_min, scan.range_max) == (pytest.approx(0.1), 10.0)
+    assert adapter.laser_scans == 1
+    m = service.metrics()
+    assert m.laser_scans_unused == 1 and "scan" not in m.messages_received
+    assert service.rejected == {}
+
+
+@pytest.mark.parametrize(
+    ("ranges", "fields", "kind"),
+    [
+        ([1.0, -0.5, 2.0], {}, "bad_value"),  # a negative range
+        ([1.0, 2.0], {"angle_increment": 0.0}, "bad_value"),
+        ([1.0, 2.0], {"range_min": 5.0, "range_max": 1.0}, "bad_value"),
+        ([1.0] * (bounds.MAX_SCAN_BEAMS + 1), {"angle_increment": 0.001}, "too_many_readings"),
+        ([], {}, "bad_array"),
+    ],
+)
+def test_bad_laser_scans_are_refused_by_the_bus_validation(
+    ros, world, ranges: list[float], fields: dict[str, float], kind: str
+) -> None:
+    """The same refusals as a native robot's ``scan`` (one validation: the bus decoder's),
+    counted ``malformed/<kind>``; the robot's other inputs are untouched."""
+    service, bus, adapter = ros
+    robot = RosRobot(bus, world)
+    robot.step()
+    wait_for(lambda: pose_of(service) is not None, what="a first estimate")
+    put_raw(bus, "scan", it.LASER_SCAN, laser_scan_cdr(robot.t(0), ranges, **fields), 100)
+    robot.step()
+    wait_for(lambda: service.rejected.get("malformed") == 1, what="the rejection")
+    assert adapter.laser_scans == 1
+    (got,) = service.counts.rejected_kinds
+    assert got[0] == "malformed" and got[1] == kind, got
+    assert service.metrics().laser_scans_unused == 0
+    assert pose_of(service).scan is None
+
+
+def test_a_payload_that_is_no_laser_scan_is_undecodable(ros, world) -> None:
+    service, bus, adapter = ros
+    put_raw(bus, "scan", it.LASER_SCAN, laser_scan_cdr(T0, [1.0, 2.0])[:30], 1)
+    wait_for(lambda: service.rejected.get("malformed") == 1, what="the rejection")
+    assert service.counts.rejected_kinds == {("malformed", "undecodable"): 1}
+    assert adapter.laser_scans == 0
 
 
 def test_older_rmw_zenoh_peers_are_warned_about(ros, world, caplog) -> None:

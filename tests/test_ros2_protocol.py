@@ -197,6 +197,22 @@ def test_cdr_round_trips_and_rejects_garbage() -> None:
         cdr.decode(raw[:9], it.LANDMARK_READINGS)
 
 
+def test_a_laser_scan_built_by_hand_is_rosbags_cdr_and_the_bus_message() -> None:
+    from server.protocol.messages import decode_scan, encode
+    from tests.test_ros2_adapter import laser_scan_cdr
+
+    raw = laser_scan_cdr(12.25, [1.5, float("nan"), 2.5], angle_min=-0.5)
+    msg = cdr.decode(raw, it.LASER_SCAN)
+    assert msg.header.frame_id == "base_scan" and msg.header.stamp.sec == 12
+    assert cdr.encode(msg, it.LASER_SCAN) == raw  # the layout is rosbags' own
+    out = convert.laser_scan(msg, "r1", 7, (0.2, -0.1, 0.5))
+    frame = decode_scan(encode(out))
+    assert frame.ranges.tolist() == [1.5, float("inf"), 2.5]
+    assert (out.robot_id, out.seq, out.t) == ("r1", 7, 12.25)
+    assert frame.sensor_pose == (0.2, -0.1, 0.5)
+    assert frame.angles.tolist() == [-0.5, 0.0, 0.5]
+
+
 # --------------------------------------------------------------------------- key expressions
 
 

@@ -80,7 +80,7 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
         "node_name": "beaconloc",
         "rmw_zenoh": "rmw_zenoh_cpp >= 0.2.4 (Jazzy), >= 0.6.0 (Rolling)",
         "older_peers": {},
-        "laser_scans_refused": 0,
+        "laser_scans_received": 0,
     }
     assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}
 

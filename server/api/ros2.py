@@ -70,7 +70,7 @@ def _listing(adapter: Ros2Adapter, limit: int, offset: int) -> s.Ros2NamespaceLi
         node_name=adapter.config.node_name,
         rmw_zenoh=SUPPORTED_RMW_ZENOH,
         older_peers=dict(adapter.older_peers),
-        laser_scans_refused=adapter.laser_scans,
+        laser_scans_received=adapter.laser_scans,
     )
 
 

@@ -512,5 +512,7 @@ class Ros2NamespaceList(BaseModel):
     """The rmw_zenoh releases the adapter speaks."""
     older_peers: dict[str, str]
     """Peers seen speaking an older rmw_zenoh (their zid or key → why)."""
-    laser_scans_refused: int
-    """LaserScan messages received and refused (the filter has no laser model yet)."""
+    laser_scans_received: int
+    """LaserScan messages received and handed to the service, which validates them and
+    holds the latest per robot for the viewer; the filter does not use them yet
+    (``beaconloc_laser_scans_unused_total`` on ``/metrics``)."""

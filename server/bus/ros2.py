@@ -12,7 +12,7 @@ topic                        type                                           dire
 ``<ns>/landmarks``           ``beaconloc_msgs/msg/LandmarkReadings``        in
 ``<ns>/beacons``             ``beaconloc_msgs/msg/BeaconDetections``        in
 ``<ns>/initialpose``         ``geometry_msgs/msg/PoseWithCovarianceStamped``  in
-``<ns>/scan``                ``sensor_msgs/msg/LaserScan`` (refused)         in
+``<ns>/scan``                ``sensor_msgs/msg/LaserScan`` (held, unused)    in
 ``<ns>/amcl_pose``           ``geometry_msgs/msg/PoseWithCovarianceStamped``  out
 ``<ns>/particle_cloud``      ``nav2_msgs/msg/ParticleCloud``                out
 ``<ns>/tf`` (``tf_topic``)   ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
@@ -40,9 +40,13 @@ topic                        type                                           dire
 * nav2_amcl's services, over queryables as rmw_zenoh serves them: ``<ns>/amcl/get_state``
   and ``amcl/change_state`` (lifecycle), ``reinitialize_global_localization``,
   ``request_nomotion_update`` and ``set_initial_pose`` (REST's relocalize checks).
-  ``LaserScan`` on ``<ns>/scan`` is counted and refused ``unsupported/laser_scan`` (no
-  laser model yet); peers of an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH` are
-  warned about (:attr:`Ros2Adapter.older_peers`).
+  A ``LaserScan`` on ``<ns>/scan`` becomes the bus's ``scan`` message
+  (:func:`~server.protocol.ros2.convert.laser_scan`) and goes to
+  :meth:`LocalizationService.ingest` like a native robot's, validated there by the bus
+  decoder; the service holds the latest for the viewer and counts it
+  (``beaconloc_laser_scans_unused_total``): the filter does not use scans yet. Peers of
+  an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH` are warned about
+  (:attr:`Ros2Adapter.older_peers`).
 * Namespaces can be added and removed while the adapter runs (:meth:`Ros2Adapter.add_namespace`,
   :meth:`Ros2Adapter.remove_namespace`; REST ``/api/v1/ros2/namespaces``): a robot's
   subscriptions and graph tokens are declared and undeclared with it.
@@ -167,6 +171,10 @@ class Ros2Config:
     tf_rate_hz: float = 10.0
     """Republications of the latest ``map → odom`` per second between estimates (0: only
     at estimates and odometry messages)."""
+    scan_sensor_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The laser's pose ``(x, y, theta)`` in the robot's base frame (m, m, rad), for every
+    robot's ``<ns>/scan``: a ``LaserScan`` does not carry it, and the adapter does not
+    read ``tf_static``."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.transform_tolerance) and self.transform_tolerance >= 0):
@@ -240,7 +248,7 @@ class _Robot:
         self.namespace = namespace
         self.lock = threading.Lock()
         self.odometry = OdometryAligner()
-        self.seq = {"odom": 0, "landmarks": 0, "beacons": 0}
+        self.seq = {"odom": 0, "landmarks": 0, "beacons": 0, "scan": 0}
         self.odom_publishers: set[str] = set()
         self.decls: list[Closeable] = []
         """Its subscriptions and its publishers' tokens (undeclared when it is removed)."""
@@ -312,7 +320,8 @@ class Ros2Adapter:
         """Peers seen speaking an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH`: their
         zid (or publisher key) → why (warned once each)."""
         self.laser_scans = 0
-        """``LaserScan`` messages received and refused (no laser model yet)."""
+        """``LaserScan`` messages received and handed to the service (which validates,
+        holds and counts them; the filter does not use them yet)."""
         self.service_calls: dict[str, int] = {}
         """Service requests answered, by service (``amcl/get_state``, ...)."""
         self._service_pool = BoundedPool(2, 64, name="beaconloc-ros2-srv")
@@ -821,18 +830,19 @@ class Ros2Adapter:
         )
 
     def _on_scan(self, robot: _Robot, msg: Any) -> None:
-        """A ``sensor_msgs/LaserScan``: counted and refused, visibly (``/metrics``'
-        rejections ``unsupported/laser_scan``, this adapter's :attr:`laser_scans`), until
-        the filter has a laser model."""
+        """A ``sensor_msgs/LaserScan``: the bus's ``scan`` message to the service's ingest,
+        which validates it with the bus decoder (a bad one is rejected and counted there,
+        as a native robot's), holds the latest for the viewer and counts it as unused: the
+        filter has no laser model in the service's loop yet. Its stamp splits the odometry
+        as a reading's does, so the stream is the one a native laser robot sends."""
+        with robot.lock:
+            out = convert.laser_scan(
+                msg, robot.id, robot.next_seq("scan"), self.config.scan_sensor_pose
+            )
+            robot.odometry.reading(out.t)
         with self._tokens_lock:
             self.laser_scans += 1
-        self.service.reject(
-            "unsupported",
-            "laser_scan",
-            f"robot {robot.id!r}: a LaserScan of {len(msg.ranges)} ranges on "
-            f"{wire.fully_qualified(robot.namespace, 'scan')}: the filter has no laser "
-            "model yet, scans are not used",
-        )
+        self.service.ingest(robot.id, "scan", encode(out))
 
     def _on_token(self, key: str, alive: bool) -> None:
         try:

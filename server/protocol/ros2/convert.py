@@ -15,6 +15,8 @@ from server.protocol.angles import wrap_scalar
 from server.protocol.messages import (
     BeaconObservations,
     LandmarkObservations,
+    LaserScan,
+    f32,
     f64,
     i64,
 )
@@ -148,6 +150,40 @@ def beacon_observations(msg: Any, robot_id: str, seq: int) -> BeaconObservations
         t=stamp_seconds(msg.header.stamp),
         ids=[str(d.id) for d in detections],
         rssi=f64([d.rssi for d in detections]),
+    )
+
+
+def laser_scan(
+    msg: Any, robot_id: str, seq: int, sensor_pose: Sequence[float] = (0.0, 0.0, 0.0)
+) -> LaserScan:
+    """The service's ``scan`` message of a ``sensor_msgs/msg/LaserScan``, unchecked: the
+    bus decoder (:func:`~server.protocol.messages.decode_scan`) validates it, as it does a
+    native robot's.
+
+    ROS's conventions become the bus's where they differ (REP 117): a NaN range (an
+    erroneous reading) becomes +inf, "no return", which a likelihood field skips as
+    nav2_amcl skips both; -inf ("too close to measure") becomes 0.0, below any
+    ``range_min`` > 0. ``angle_max`` is not carried: the beams are at ``angle_min + i *
+    angle_increment``, as nav2_amcl reads them. ``intensities``, ``time_increment`` and
+    ``scan_time`` are dropped. ``sensor_pose``: ``(x, y, theta)`` of the laser in the
+    robot's base frame (m, m, rad); the message does not carry it (tf does).
+    """
+    ranges = np.asarray(msg.ranges, dtype=np.float32).copy()
+    ranges[np.isnan(ranges)] = np.inf
+    ranges[np.isneginf(ranges)] = 0.0
+    x, y, theta = (float(v) for v in sensor_pose)
+    return LaserScan(
+        robot_id=robot_id,
+        seq=seq,
+        t=stamp_seconds(msg.header.stamp),
+        ranges=f32(ranges),
+        angle_min=float(msg.angle_min),
+        angle_increment=float(msg.angle_increment),
+        range_min=float(msg.range_min),
+        range_max=float(msg.range_max),
+        sensor_x=x,
+        sensor_y=y,
+        sensor_theta=theta,
     )
 
 
