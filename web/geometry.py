@@ -269,3 +269,108 @@ def shade_ramp(colour: RGB) -> U8:
     dark = base * 0.45
     bright = base + (255.0 - base) * 0.35
     return np.clip(dark + (bright - dark) * s, 0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- grids, scans
+
+GRID_OCCUPIED_AT = 65
+"""A cell value at or above this is drawn occupied (map_saver's trinary class)."""
+
+
+def occupied_cell_points(
+    cells: NDArray[np.int8],
+    resolution: float,
+    origin: tuple[float, float, float],
+    *,
+    z: float = 0.0,
+    max_points: int = 200_000,
+) -> tuple[F32, float]:
+    """The centres of the occupied cells of a grid, in the world frame, for a point cloud.
+
+    Args:
+        cells: (H, W) int8, row 0 the bottom (y-min) of the map, as
+            :class:`server.protocol.gridfile.GridMap` holds them; ``>= 65`` is occupied.
+        resolution: metres per cell.
+        origin: ``(x, y, yaw)`` of the lower-left corner of cell (0, 0) in the world frame.
+        z: the points' height (m).
+        max_points: at most this many points: past it, blocks of k × k cells (k the
+            smallest that fits) are drawn as one point where any of their cells is
+            occupied.
+
+    Returns:
+        ``(points, cell)``: (N, 3) float32 world positions and the drawn cell's side (m).
+    """
+    occ = np.asarray(cells) >= GRID_OCCUPIED_AT
+    k = 1
+    while int(occ.sum()) > max_points and k < max(occ.shape):
+        k *= 2
+        h, w = occ.shape
+        ph, pw = -h % 2, -w % 2
+        padded = np.pad(occ, ((0, ph), (0, pw)))
+        occ = np.asarray(
+            padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).any(axis=(1, 3))
+        )
+    rows, cols = np.nonzero(occ)
+    cell = float(resolution) * k
+    gx = (cols.astype(np.float64) + 0.5) * cell
+    gy = (rows.astype(np.float64) + 0.5) * cell
+    x0, y0, yaw = (float(v) for v in origin)
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = np.empty((len(rows), 3), dtype=np.float32)
+    pts[:, 0] = x0 + c * gx - s * gy
+    pts[:, 1] = y0 + s * gx + c * gy
+    pts[:, 2] = z
+    return pts, cell
+
+
+def grid_extent(
+    shape: tuple[int, int], resolution: float, origin: tuple[float, float, float]
+) -> Room:
+    """The world-frame bounding box ``(xmin, ymin, xmax, ymax)`` of a grid of ``shape``
+    (H, W) cells (its four corners, rotated by the origin's yaw)."""
+    h, w = shape
+    x0, y0, yaw = (float(v) for v in origin)
+    c, s = math.cos(yaw), math.sin(yaw)
+    gx = np.array([0.0, w, 0.0, w]) * resolution
+    gy = np.array([0.0, 0.0, h, h]) * resolution
+    xs, ys = x0 + c * gx - s * gy, y0 + s * gx + c * gy
+    return (float(xs.min()), float(ys.min()), float(xs.max()), float(ys.max()))
+
+
+def scan_points(
+    ranges: NDArray[np.float32],
+    angles: NDArray[np.float32],
+    range_min: float,
+    range_max: float,
+    sensor_pose: tuple[float, float, float],
+    robot_pose: tuple[float, float, float],
+    z: float = 0.05,
+) -> F32:
+    """The ends of a laser scan's beams in the world frame, drawn at ``z``.
+
+    Args:
+        ranges: (B,) metres along each beam; beams without a return (above ``range_max``,
+            +inf) or below ``range_min`` are left out.
+        angles: (B,) beam directions in the sensor frame (rad).
+        range_min, range_max: the sensor's limits (m).
+        sensor_pose: ``(x, y, theta)`` of the sensor in the robot frame.
+        robot_pose: ``(x, y, theta)`` of the robot in the world frame (the estimate).
+        z: the points' height (m).
+
+    Returns:
+        (N, 3) float32 world positions, N the beams with a return.
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    a = np.asarray(angles, dtype=np.float64)
+    ok = np.isfinite(r) & (r >= range_min) & (r <= range_max)
+    r, a = r[ok], a[ok]
+    sx, sy, st = (float(v) for v in sensor_pose)
+    px, py, pt = (float(v) for v in robot_pose)
+    bx = sx + r * np.cos(st + a)  # robot frame
+    by = sy + r * np.sin(st + a)
+    c, s = math.cos(pt), math.sin(pt)
+    pts = np.empty((len(r), 3), dtype=np.float32)
+    pts[:, 0] = px + c * bx - s * by
+    pts[:, 1] = py + s * bx + c * by
+    pts[:, 2] = z
+    return pts

@@ -461,7 +461,16 @@ class Viewer:
         nodes = self.stage.nodes
         # No shadow maps: little to see on a flat floor, and they double the browser's work.
         server.scene.configure_default_lights(True, cast_shadow=False)
-        roots = ("/map", "/landmarks", "/beacons", "/particles", "/robots", "/paths", "/truth")
+        roots = (
+            "/map",
+            "/landmarks",
+            "/beacons",
+            "/particles",
+            "/robots",
+            "/paths",
+            "/truth",
+            "/scan",
+        )
         for name in (*roots, "/mapping"):
             nodes[name] = server.scene.add_frame(name, show_axes=False)
 
@@ -474,6 +483,7 @@ class Viewer:
             "/paths": layers["paths"],
             "/truth": layers["truth"],
             "/mapping": layers["mapping"],
+            "/scan": layers["scan"],
         }
         for name, on in wanted.items():
             if self._layer_state.get(name) != on:

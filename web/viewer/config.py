@@ -12,7 +12,7 @@ HEADING_MODES: tuple[HeadingMode, ...] = ("arrows", "height (Fig. 8)", "off")
 ClickAction = Literal["beacon", "relocalize"]
 NO_ROBOT = "(no robots)"
 AUTO_MAP = "(auto)"
-LAYERS = ("particles", "landmarks", "beacons", "paths", "truth", "mapping", "labels")
+LAYERS = ("particles", "landmarks", "beacons", "paths", "truth", "mapping", "scan", "labels")
 CONFIRMED_COLOUR: geo.RGB = (118, 255, 3)
 TENTATIVE_COLOUR: geo.RGB = (255, 145, 0)
 EKF_POSE_COLOUR: geo.RGB = (255, 235, 59)
@@ -48,6 +48,10 @@ class ViewerConfig:
     default_landmark_z: float = 0.5
     default_beacon_z: float = 2.2
     map_check_s: float = 0.5
+    max_grid_points: int = 200_000
+    """Most points drawn for a map's occupancy grid (its occupied cells; coarser past it)."""
+    scan_point_size: float = 0.06
+    """Side of a laser scan's beam-end points (m)."""
     mapping_ellipses: int = 150
     """Most landmark ellipses drawn per mapping session (the largest ones)."""
     mapping_ellipse_points: int = 24

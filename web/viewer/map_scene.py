@@ -1,5 +1,6 @@
-"""The map's scene part: the floor grid, the room outline, the landmarks and the beacons
-(lit while detected), and which map is on show (the default-map rule,
+"""The map's scene part: the floor grid, the map's occupancy grid (its occupied cells, a
+float32 point cloud on the floor), the room outline, the landmarks and the beacons (lit
+while detected), and which map is on show (the default-map rule,
 :meth:`MapScene.current_map`, and the map selector's options)."""
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from web.viewer.state import ViewState
 
 
 class MapScene(ScenePart):
-    """The map on show and its scene nodes under ``/map``, ``/landmarks`` and ``/beacons``.
+    """The map on show and its scene nodes under ``/map`` (``/map/occupancy``: its
+    occupancy grid's occupied cells, when it has one), ``/landmarks`` and ``/beacons``.
 
     Args:
         stage: Where the nodes go; its ``gui["map"]`` is the map selector.
@@ -212,9 +214,47 @@ class MapScene(ScenePart):
             for name in ("/landmarks/points", "/landmarks/stems"):
                 self._remove(name)
         self._draw_beacons(self.service.catalogue.beacons(map_id, limit=100_000))
+        extent = self._draw_occupancy(map_id)
         if first:
+            view = (xmin, ymin, xmax, ymax)
+            if extent is not None:  # the room and the grid together
+                view = (
+                    min(xmin, extent[0]),
+                    min(ymin, extent[1]),
+                    max(xmax, extent[2]),
+                    max(ymax, extent[3]),
+                )
             cam = self.server.initial_camera
-            cam.position, cam.look_at = home_camera((xmin, ymin, xmax, ymax))
+            cam.position, cam.look_at = home_camera(view)
+
+    def _draw_occupancy(self, map_id: str) -> tuple[float, float, float, float] | None:
+        """The map's occupancy grid as the floor: one float32 point per occupied cell (at
+        most ``max_grid_points``, coarser blocks past it) at z = 0.01, square points one
+        cell wide. Returns the grid's world extent (None: the map has no grid)."""
+        try:
+            record = self.service.catalogue.grid(map_id)
+        except NotFound:  # no grid (or the map is gone meanwhile)
+            self._remove("/map/occupancy")
+            return None
+        grid = record.to_grid()
+        pts, cell = geo.occupied_cell_points(
+            grid.cells,
+            grid.resolution,
+            grid.origin,
+            z=0.01,
+            max_points=self.config.max_grid_points,
+        )
+        self._add(
+            "/map/occupancy",
+            self.server.scene.add_point_cloud,
+            points=pts,
+            colors=(225, 228, 235),
+            point_size=cell,
+            point_shape="square",
+            precision="float32",
+            point_shading="flat",
+        )
+        return geo.grid_extent(grid.shape, grid.resolution, grid.origin)
 
     def _draw_beacons(self, records: list[BeaconRecord]) -> None:
         scene = self.server.scene

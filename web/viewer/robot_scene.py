@@ -2,7 +2,8 @@
 local density) with heading arrows or heading as height (Fig. 8), the estimated pose (the
 best mode's mean) with its label and path, one 95 % position ellipse per mode of the
 belief (dimmed by the mode's weight, which a label beside it gives while there is more
-than one), and the true pose and path when its simulator publishes ``truth``. A robot
+than one), and the true pose and path when its simulator publishes ``truth``; for the
+selected robot, its latest laser scan (the beams' ends) at its estimated pose. A robot
 another instance localizes comes from the fleet directory's newest pose report of it
 (:meth:`RobotScene.sync_remote`): its pose, modes and path, its label naming that
 instance, and one particle at its mean; it is pruned once the directory no longer lists
@@ -54,7 +55,8 @@ def shown_modes(snap: Snapshot) -> tuple[Mode, ...]:
 
 
 class RobotScene(ScenePart):
-    """Every robot's scene nodes under ``/particles``, ``/robots``, ``/paths`` and ``/truth``.
+    """Every robot's scene nodes under ``/particles``, ``/robots``, ``/paths`` and
+    ``/truth``, and the selected robot's laser scan at ``/scan/points``.
 
     Args:
         stage: Where the nodes go.
@@ -86,10 +88,13 @@ class RobotScene(ScenePart):
         directory lists as other instances' (render thread; shown in the label)."""
         self._remote_seen: dict[str, PoseReport] = {}
         """Robot id → the directory's report last drawn (render thread)."""
+        self._scan_drawn: tuple[str, int, object] | None = None
+        """(robot, snapshot seq, scan) of the scan last drawn (None: none shown)."""
 
     def reset(self) -> None:
         """Forget every node (a new viser server: the viewer starts)."""
         self.robots.clear()
+        self._scan_drawn = None
 
     def sync_remote(self) -> None:
         """Draw the robots other instances localize from the fleet directory (its newest,
@@ -157,6 +162,46 @@ class RobotScene(ScenePart):
                 self._show_modes(nodes)
             if show:
                 self._draw_robot(rid, nodes, snap, now)
+        self._draw_scan(now, map_id)
+
+    def _draw_scan(self, now: float, map_id: str | None) -> None:
+        """The selected robot's latest laser scan (its snapshot's, at the history position)
+        as the ends of its beams with a return, placed by the snapshot's estimate: where
+        the scan falls on the map says how well the estimate fits it. Hidden when the
+        robot has no scan or is on another map than the one shown."""
+        rid = self.view.selected_robot
+        snap = None if rid is None else self.history.at(rid, self.view.seconds_ago, now)
+        scan = None if snap is None else snap.scan
+        if snap is None or scan is None or (map_id is not None and snap.map_id != map_id):
+            handle = self.stage.nodes.get("/scan/points")
+            if handle is not None and handle.visible:
+                handle.visible = False
+            self._scan_drawn = None
+            return
+        key = (snap.robot_id, snap.seq, scan)
+        if self._scan_drawn == key:
+            return
+        x, y, theta = (float(v) for v in snap.mean)
+        pts = geo.scan_points(
+            scan.ranges,
+            scan.angles,
+            scan.range_min,
+            scan.range_max,
+            scan.sensor_pose,
+            (x, y, theta),
+        )
+        nodes = self.robots.get(snap.robot_id)
+        colour = geo.lighten(nodes.colour, 0.35) if nodes is not None else (255, 255, 255)
+        self._add(
+            "/scan/points",
+            self.server.scene.add_point_cloud,
+            points=pts,
+            colors=colour,
+            point_size=self.config.scan_point_size,
+            point_shape="circle",
+            precision="float32",
+        )
+        self._scan_drawn = key
 
     def _make_robot(self, rid: str, snap: Snapshot) -> _RobotNodes:
         scene = self.server.scene
