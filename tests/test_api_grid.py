@@ -239,10 +239,18 @@ def test_bad_uploads_are_refused_naming_the_file_and_field(
     assert client.get(f"{API}/maps/lab").json()["grid"] is None
 
 
-def test_not_an_archive_says_what_to_send(client: TestClient) -> None:
+def test_not_an_archive_says_what_to_send(client: TestClient, tmp_path: Path) -> None:
     r = put(client, b"image: m.pgm\n")
     assert r.status_code == 422
     assert "grid upload: not a tar archive" in r.json()["detail"]
+    yaml_path, image = map_files(tmp_path, cells_of())
+    r = client.put(
+        f"{API}/maps/lab/grid",
+        files={"yaml": yaml_path.read_bytes(), "image": image.read_bytes()},
+        headers=AUTH,
+    )
+    assert r.status_code == 422 and "not a multipart form" in r.json()["detail"]
+    assert "tar c map.yaml map.pgm" in r.json()["detail"]
 
 
 def test_a_gzip_bomb_stops_at_the_cap(client: TestClient) -> None:

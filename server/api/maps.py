@@ -253,7 +253,7 @@ async def upload_landmarks(
 
 
 # ---------------------------------------------------------------------- grid
-_REVISION_TAG = re.compile(r'\s*(?:W/)?"?([0-9]{1,19})"?\s*')
+_REVISION_TAG = re.compile(r'\s*"?([0-9]{1,19})"?\s*')
 IfMatch = Annotated[
     str | None,
     Header(
@@ -311,6 +311,12 @@ async def upload_grid(
     keeps it unless ``If-Match`` names its revision (409 without, 412 when stale). The
     answer is the grid's fields, with its new revision as ``ETag``."""
     revision = _if_match(if_match)
+    if request.headers.get("content-type", "").startswith("multipart/"):
+        raise ValueError(
+            "grid upload: send one tar archive of the map YAML and its image as the body "
+            "(tar c map.yaml map.pgm | curl -X PUT --data-binary @- -H 'Content-Type: "
+            "application/x-tar' ...), not a multipart form"
+        )
     maps = svc.catalogue
     await run_sync(maps.get_map, map_id)  # 404 before the body is parsed
     body = await request.body()  # bounded by the app's body limit before it is read
