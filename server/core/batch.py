@@ -55,6 +55,8 @@ from .filter_state import Cloud, FilterState, HasFilterState, unusable
 from .health import step_health
 from .kld import kld_resample
 from .landmark_model import group_rows, log_likelihood, mixture_log_likelihood
+from .laser_map import scan_fit, scan_log_likelihood
+from .laser_model import LaserScan
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
 from .modes import Mode, report, report_modes
 from .particles import (
@@ -104,6 +106,8 @@ class _Work:
     odometry: FloatArray | None
     readings: LandmarkReadings
     detections: BeaconReadings
+    scan: LaserScan | None = None
+    """This step's laser scan, if any."""
     raw_detections: BeaconReadings | None = None
     """The detections before a disagreeing beacon's were masked (:mod:`.agreement`)."""
     initialized: str | None = None
@@ -120,6 +124,10 @@ class _Work:
     beacon_ll: FloatArray | None = None
     unseen_ll: FloatArray | None = None
     """The landmarks expected in view and not read (:mod:`.unseen`), (N,), if any."""
+    laser_ll: FloatArray | None = None
+    """The scan's log-likelihood (N,) (:mod:`.laser_map`), on a step with a usable scan."""
+    laser_beams: int = 0
+    """The beams the scan's log-likelihood used."""
     n_readings: int = 0
     fit: float | None = None
     explained: bool = True
@@ -153,6 +161,7 @@ def step_batch(
     odometry: Sequence[FloatArray | None],
     readings: Sequence[LandmarkReadings],
     detections: Sequence[BeaconReadings],
+    scans: Sequence[LaserScan | None] | None = None,
 ) -> list[StepResult]:
     """Advance R robots' filters by one time step in one vectorized pass.
 
@@ -170,27 +179,38 @@ def step_batch(
             landmark map and ``z`` (K_r, 2) range and bearing (robot frame); K_r may be 0.
         detections: R steps of beacon detections, each ``detected`` (B_r,) and ``rssi``
             (B_r,) in the order of that robot's beacon map.
+        scans: R laser scans (sensor frame; None for a robot without one this step), or
+            None: no robot has one. A scan is weighed only by a filter with a grid and
+            ``config.laser`` (:func:`_weigh_laser`).
 
     Returns:
         R :class:`~server.core.localizer_io.StepResult`, in the order of ``localizers``:
         each robot's reported pose estimate (world frame), health and what its step did.
     """
+    scan_of: Sequence[LaserScan | None] = [None] * len(localizers) if scans is None else scans
     inputs = list(
-        zip([loc.state for loc in localizers], odometry, readings, detections, strict=True)
+        zip(
+            [loc.state for loc in localizers],
+            odometry,
+            readings,
+            detections,
+            scan_of,
+            strict=True,
+        )
     )
-    if len({id(st) for st, _, _, _ in inputs}) != len(inputs):
+    if len({id(st) for st, _, _, _, _ in inputs}) != len(inputs):
         raise ValueError("step_batch: a filter appears twice in one batch")
     work: list[_Work] = []
     existing: list[_Work] = []
-    for st, odo, rd, det in inputs:
+    for st, odo, rd, det, scan in inputs:
         det, raw = _mask_beacons(st, det)
         beacon_strategy.note_detections(st, det)
         cloud = st.cloud
         if cloud is None:
             cloud, label = beacon_strategy.initialize(st, det)
-            work.append(_Work(st, cloud, odo, rd, det, raw, initialized=label))
+            work.append(_Work(st, cloud, odo, rd, det, scan, raw, initialized=label))
             continue
-        w = _Work(st, cloud, odo, rd, det, raw)
+        w = _Work(st, cloud, odo, rd, det, scan, raw)
         work.append(w)
         existing.append(w)
     moving = [(w.state, w.odometry) for w in existing if w.odometry is not None]
@@ -205,6 +225,7 @@ def step_batch(
         for r, w in enumerate(group):
             w.cos_sin = (cos[r], sin[r])
     _weigh_landmarks(work)
+    _weigh_laser(work)
     _weigh_unseen(work)
     _weigh_beacons(work)
     _explain(work)
@@ -308,6 +329,23 @@ def _weigh_landmarks(work: list[_Work]) -> None:
             w.ll = ll[r]
 
 
+def _weigh_laser(work: list[_Work]) -> None:
+    """The scan's log-likelihood ``w.laser_ll`` (N,) of each robot with a scan, a grid and
+    ``config.laser`` (the likelihood field, :func:`~.laser_map.scan_log_likelihood`; per
+    robot: one gather over particles × beams each). Beam skipping, where configured, acts
+    once the cloud is trusted (nav2_amcl: once it has converged)."""
+    for w in work:
+        st, scan = w.state, w.scan
+        cfg = st.config.laser
+        if scan is None or cfg is None or st.laser_map is None:
+            continue
+        ll, n_beams = scan_log_likelihood(
+            st.laser_map, w.cloud.poses, scan, cfg, converged=st.trusted
+        )
+        if n_beams > 0:
+            w.laser_ll, w.laser_beams = ll, n_beams
+
+
 def _weigh_unseen(work: list[_Work]) -> None:
     """The negative information of each frame whose strategy asks (``w.unseen_ll``): the
     landmarks a particle expects in view that the frame read none of, the landmarks its
@@ -394,6 +432,8 @@ def _observe(w: _Work) -> None:
     st, cfg = w.state, w.state.config
     poses, ll, z, lm_xy, reading = w.cloud.poses, w.ll, w.z, w.lm_xy, w.reading
     gated, held_reset = 0, False
+    fit: float | None = None
+    explained, surprising, n_fit = True, False, 0
     if z.shape[0] > 0:
         n_readings = w.n_readings
         explained = True
@@ -428,9 +468,14 @@ def _observe(w: _Work) -> None:
                 held_reset = held_reset and not explained
                 z, n_readings = w.z, w.n_readings
         fit = observation_fit(ll, n_readings, cfg.sensor, measured_range=z[:, 0], reading=reading)
+        surprising, n_fit = not explained and not held_reset, n_readings
+    if w.laser_ll is not None:
+        ll = ll + w.laser_ll
+        fit, explained, surprising = _observe_scan(w, fit, n_fit, explained, surprising)
+    if fit is not None:
         w.fit = fit
         w.explained = explained
-        injection.note_fit(st, fit, surprising=not explained and not held_reset)
+        injection.note_fit(st, fit, surprising=surprising)
     if st.agreement is not None:
         w.summary = st.agreement.summary(
             discounted=0 if w.held is None else int(w.held[0].shape[0]),
@@ -442,6 +487,34 @@ def _observe(w: _Work) -> None:
     if w.unseen_ll is not None:
         ll = ll + w.unseen_ll
     w.ll = ll
+
+
+def _observe_scan(
+    w: _Work, fit: float | None, n_fit: int, explained: bool, surprising: bool
+) -> tuple[float, bool, bool]:
+    """Count the scan in as a frame of readings, the landmark frame's way: its fit
+    (:func:`~.laser_map.scan_fit` of the particle the scan likes best) joins the landmark
+    readings' as a per-reading geometric mean (each beam one reading); the frame is
+    explained when the landmark readings are (if any) and at least half of the used
+    beams end near a wall from that particle; a scan that is not explained makes the
+    frame surprising. A particle that explains the scan earns the cloud's trust (as one
+    that explains a landmark frame does, :func:`~.injection.frame_explained`). Beams are
+    not tracked one by one (the landmark frame's per-landmark streaks): a beam is no
+    identity, and the one that hits a person now is another beam next step.
+
+    Returns (fit, explained, surprising) of the whole frame."""
+    st, cfg = w.state, w.state.config
+    assert w.laser_ll is not None and cfg.laser is not None and st.laser_map is not None
+    assert w.scan is not None
+    best = w.cloud.poses[int(np.argmax(w.laser_ll))]
+    scan_q, scan_ok, tight = scan_fit(st.laser_map, best, w.scan, cfg.laser)
+    st.trusted = st.trusted or tight
+    k = w.laser_beams
+    if fit is None:
+        joint = scan_q
+    else:
+        joint = float(np.exp((n_fit * np.log(fit) + k * np.log(scan_q)) / (n_fit + k)))
+    return joint, explained and scan_ok, surprising or not scan_ok
 
 
 def _agree(
@@ -578,6 +651,8 @@ def _weigh_clusters(w: _Work) -> None:
         score = mixture_log_likelihood(poses, w.lm_xy, w.z, w.reading, sensor, cos_sin=w.cos_sin)[0]
     if w.beacon_ll is not None:
         score = score + w.beacon_ll
+    if w.laser_ll is not None:
+        score = score + w.laser_ll
     prior = np.exp(normalize_log_weights(w.prior_log_w))
     new = reweigh_clusters(prior, w.w, labels, n, score)
     if new is not w.w:

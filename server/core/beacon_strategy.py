@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from .filter_state import Cloud, FilterState, reset
+from .laser_map import uniform_in_free
 from .localizer_io import BeaconReadings
 from .particles import (
     PoseEstimate,
@@ -58,13 +59,17 @@ def in_beacon_disc(
 
 
 def seed_region(state: FilterState, n: int) -> tuple[FloatArray, str]:
-    """n poses (n, 3) uniform over where the robot can be, with where that was: the map's
-    room (``'room'``); if the room is unusable (not finite, no area, or past
-    ``max_coordinate``), the landmarks' bounding box plus 1 m (``'landmarks'``); if no
-    landmark is usable either, the disc of the beacon detected last (``'beacon:<id>'``);
-    failing all of these, the 2 m square about the origin (the room of an empty map,
-    ``'origin'``)."""
+    """n poses (n, 3) uniform over where the robot can be, with where that was: the free
+    cells of the map's occupancy grid when it has one with a free cell (``'free space'``,
+    :func:`~.laser_map.uniform_in_free`); else the map's room (``'room'``); if the room is
+    unusable (not finite, no area, or past ``max_coordinate``), the landmarks' bounding box
+    plus 1 m (``'landmarks'``); if no landmark is usable either, the disc of the beacon
+    detected last (``'beacon:<id>'``); failing all of these, the 2 m square about the
+    origin (the room of an empty map, ``'origin'``)."""
     seeding = state.seeding
+    lmap = state.laser_map
+    if lmap is not None and lmap.n_free > 0:
+        return uniform_in_free(lmap, n, state.rng), "free space"
     if seeding.region is not None:
         box, label = seeding.region
         return uniform_in_room(box, n, state.rng), label

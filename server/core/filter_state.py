@@ -20,7 +20,9 @@ from typing import Protocol
 import numpy as np
 
 from .agreement import AgreementState
+from .grid import OccupancyGrid
 from .info_floor import FloorMemory
+from .laser_map import LaserMap, laser_map
 from .localizer_config import LocalizerConfig
 from .maps import BeaconMap, LandmarkMap
 from .particles import as_particles
@@ -72,6 +74,10 @@ class FilterState:
     room: Room
     rng: np.random.Generator
     seeding: SeedAreas
+    laser_map: LaserMap | None = None
+    """The occupancy grid with its distance field and free cells (:mod:`.laser_map`), or
+    None: the map has no grid. With one that has a free cell, a uniform start draws from
+    its free space instead of the room (:func:`~.beacon_strategy.seed_region`)."""
     cloud: Cloud | None = None
     """The particles; None until seeded."""
     mcl: AugmentedMcl
@@ -116,8 +122,10 @@ def new_state(
     beacons: BeaconMap,
     room: Room,
     rng: np.random.Generator,
+    grid: OccupancyGrid | None = None,
 ) -> FilterState:
-    """A filter on these maps, not seeded yet (its first step seeds it)."""
+    """A filter on these maps, not seeded yet (its first step seeds it). ``grid``'s
+    distance field is computed here, once (:func:`~.laser_map.laser_map`)."""
     return FilterState(
         config=config,
         landmarks=landmarks,
@@ -125,6 +133,7 @@ def new_state(
         room=room,
         rng=rng,
         seeding=seed_areas(config, landmarks, beacons, room),
+        laser_map=None if grid is None else laser_map(grid),
         mcl=AugmentedMcl(alpha_slow=config.alpha_slow, alpha_fast=config.alpha_fast),
         agreement=None if config.agreement is None else AgreementState(config.agreement),
     )
@@ -200,9 +209,11 @@ def set_maps(
     landmarks: LandmarkMap | None = None,
     beacons: BeaconMap | None = None,
     room: Room | None = None,
+    grid: OccupancyGrid | None = None,
 ) -> None:
     """Swap the maps under a running filter (a beacon registered, a map edited): the
-    agreement tallies of what moved are dropped, the seed areas recomputed."""
+    agreement tallies of what moved are dropped, the seed areas recomputed; a new ``grid``
+    gets its distance field computed."""
     if state.agreement is not None:
         state.agreement.forget(
             state.landmarks if landmarks is None else landmarks,
@@ -216,6 +227,8 @@ def set_maps(
         state.beacons = beacons
     if room is not None:
         state.room = room
+    if grid is not None:
+        state.laser_map = laser_map(grid)
     state.seeding = seed_areas(state.config, state.landmarks, state.beacons, state.room)
 
 

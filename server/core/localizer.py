@@ -95,6 +95,8 @@ from .agreement import AgreementState
 from .batch import predict_batch, step_batch
 from .filter_state import SEED_MARGIN_M as SEED_MARGIN_M
 from .filter_state import FilterState as FilterState
+from .grid import OccupancyGrid
+from .laser_model import LaserScan
 from .localizer_config import STRATEGIES as STRATEGIES
 from .localizer_config import LocalizerConfig as LocalizerConfig
 from .localizer_config import Strategy as Strategy
@@ -123,6 +125,9 @@ class Localizer:
         room: Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` of the uniform start, metres,
             world frame.
         rng: The generator of every draw (the filter never uses the global RNG).
+        grid: The map's occupancy grid, or None. Its distance field is computed once,
+            here; with ``config.laser`` set, each step's scan is weighed on it, and a
+            uniform start draws from its free cells instead of the room.
     """
 
     def __init__(
@@ -133,9 +138,10 @@ class Localizer:
         beacons: BeaconMap,
         room: Room,
         rng: np.random.Generator,
+        grid: OccupancyGrid | None = None,
     ) -> None:
         self.state = filter_state_.new_state(
-            config, landmarks=landmarks, beacons=beacons, room=room, rng=rng
+            config, landmarks=landmarks, beacons=beacons, room=room, rng=rng, grid=grid
         )
 
     # ------------------------------------------------------------------ views of the state
@@ -231,9 +237,12 @@ class Localizer:
         landmarks: LandmarkMap | None = None,
         beacons: BeaconMap | None = None,
         room: Room | None = None,
+        grid: OccupancyGrid | None = None,
     ) -> None:
         """Swap the map under a running filter (a beacon registered, a map edited)."""
-        filter_state_.set_maps(self.state, landmarks=landmarks, beacons=beacons, room=room)
+        filter_state_.set_maps(
+            self.state, landmarks=landmarks, beacons=beacons, room=room, grid=grid
+        )
 
     def seed_region(self, n: int) -> tuple[FloatArray, str]:
         """n poses (n, 3) uniform over where the robot can be, with where that was
@@ -261,6 +270,7 @@ class Localizer:
         odometry: FloatArray | None,
         readings: LandmarkReadings,
         detections: BeaconReadings,
+        scan: LaserScan | None = None,
     ) -> StepResult:
         """Predict, weight, recover, resample: one time step of the filter
         (:func:`~server.core.batch.step_batch` on a batch of one).
@@ -275,6 +285,8 @@ class Localizer:
                 of ambiguous readings (see :class:`LandmarkReadings`).
             detections: This step's beacon detections: ``detected`` (B,) bool and ``rssi``
                 (B,) dBm, NaN where none; one entry per beacon of the map, in its order.
+            scan: This step's laser scan (sensor frame), or None on a step without one.
+                Used when the filter has a grid and ``config.laser``.
 
         Returns:
             What the step produced (:class:`StepResult`): the reported pose estimate
@@ -283,4 +295,4 @@ class Localizer:
             always finite: an unusable cloud is re-seeded first (see the module docstring
             and ``StepResult.reseeded``).
         """
-        return step_batch([self], [odometry], [readings], [detections])[0]
+        return step_batch([self], [odometry], [readings], [detections], [scan])[0]

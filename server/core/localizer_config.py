@@ -17,6 +17,7 @@ from .health import HealthConfig
 from .info_floor import FloorConfig
 from .kld import KldConfig
 from .landmark_model import RangeBearingSensor
+from .laser_model import LikelihoodFieldConfig
 from .motion import OdometryNoise
 from .unseen import UnseenConfig
 
@@ -38,6 +39,11 @@ class LocalizerConfig:
     it, its worst excursion over the stretch well past the 2 σ the cloud holds at its
     end. A little more spread than declared keeps the truth inside the cloud's tail."""
     sensor: RangeBearingSensor = field(default_factory=RangeBearingSensor)
+    laser: LikelihoodFieldConfig | None = None
+    """If set, a step's laser scan is weighed by the likelihood field of the filter's grid
+    (:mod:`.laser_map`, :mod:`.laser_model`) and counts as a frame of readings, as a
+    landmark frame does (see :mod:`server.core.batch`). None, or a filter without a grid:
+    scans are ignored."""
     ir: IrBeaconModel = field(default_factory=IrBeaconModel)
     radio: RadioBeaconModel = field(default_factory=RadioBeaconModel)
     resample_ess_fraction: float = 0.5

@@ -1,0 +1,243 @@
+"""The laser as a sensor of the particle filter: a scan per step weighed on the map's grid,
+a uniform start over the grid's free space, and landmark-only runs left as they were."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from clients.sim.lidar import Lidar, LidarSpec
+from clients.sim.walls import WallWorld, box_walls, rasterize
+from server.core.grid import OccupancyGrid
+from server.core.laser_map import laser_map, uniform_in_free
+from server.core.laser_model import LaserScan, LikelihoodFieldConfig
+from server.core.localizer import (
+    BeaconReadings,
+    LandmarkReadings,
+    Localizer,
+    LocalizerConfig,
+    config_for_strategy,
+)
+from server.core.maps import BeaconMap, LandmarkMap
+from server.core.motion import OdometryNoise
+from server.core.se2 import wrap_angle
+
+ROOM = (0.0, 0.0, 6.0, 4.0)
+DT = 0.1
+
+
+def _world() -> WallWorld:
+    """A 6 m × 4 m room with two pillars and a stub of wall placed off every symmetry of
+    the room."""
+    walls = np.vstack(
+        [
+            box_walls(ROOM),
+            box_walls((1.2, 0.8, 1.8, 1.6)),
+            box_walls((3.4, 3.0, 3.8, 3.4)),
+            [[4.8, 0.0, 4.8, 1.0]],
+        ]
+    )
+    return WallWorld(name="box", segments=walls, outline=ROOM, spaces=(ROOM,))
+
+
+def _grid(world: WallWorld) -> OccupancyGrid:
+    g = rasterize(world, resolution=0.05)
+    return OccupancyGrid(cells=g.data, resolution=g.resolution, origin=g.origin)
+
+
+def _truth(n: int) -> np.ndarray:
+    """A loop about the room's centre at about 0.4 m/s, heading along the path."""
+    t = np.arange(n) * DT
+    w = 0.25
+    x = 3.0 + 2.0 * np.cos(w * t)
+    y = 2.0 + 1.2 * np.sin(w * t)
+    theta = np.arctan2(1.2 * np.cos(w * t), -2.0 * np.sin(w * t))
+    return np.column_stack([x, y, theta])
+
+
+def _increments(poses: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:
+    """Robot-frame increments from pose k-1 to pose k (row 0 zeros), with noise."""
+    d = np.diff(poses, axis=0)
+    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
+    u = np.column_stack(
+        [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap_angle(d[:, 2])]
+    )
+    u = u + rng.normal(0.0, sigma, u.shape) * np.array([1.0, 1.0, 0.5])
+    return np.vstack([np.zeros(3), u])
+
+
+@pytest.fixture(scope="module")
+def run_data() -> tuple[OccupancyGrid, np.ndarray, np.ndarray, list[LaserScan]]:
+    world = _world()
+    spec = LidarSpec(n_beams=180, range_max=8.0)
+    lidar = Lidar(spec, world)
+    rng = np.random.default_rng(11)
+    truth = _truth(300)
+    odo = _increments(truth, rng, 0.01)
+    scans = [
+        LaserScan.regular(
+            lidar.scan(p, rng).ranges,
+            angle_min=spec.angle_min,
+            angle_increment=spec.angle_increment,
+            range_min=spec.range_min,
+            range_max=spec.range_max,
+        )
+        for p in truth
+    ]
+    return _grid(world), truth, odo, scans
+
+
+def _config(strategy: str = "none", n: int = 500) -> LocalizerConfig:
+    base = LocalizerConfig(
+        odometry=OdometryNoise(sigma_xy=0.02, sigma_theta=0.02),
+        laser=LikelihoodFieldConfig(max_beams=30, sigma_hit=0.1),
+    )
+    return config_for_strategy(strategy, n, base=base)  # type: ignore[arg-type]
+
+
+def _run(
+    grid: OccupancyGrid,
+    odo: np.ndarray,
+    scans: list[LaserScan],
+    config: LocalizerConfig,
+    *,
+    seed: int,
+    start: np.ndarray | None = None,
+) -> tuple[np.ndarray, list[str | None]]:
+    rng = np.random.default_rng(seed)
+    loc = Localizer(
+        config,
+        landmarks=LandmarkMap.from_arrays(np.zeros(0, dtype=np.int64), np.zeros((0, 2))),
+        beacons=BeaconMap.empty(),
+        room=ROOM,
+        rng=rng,
+        grid=grid,
+    )
+    if start is not None:
+        poses = start + rng.normal(0.0, 1.0, (config.n_particles, 3)) * [0.1, 0.1, 0.05]
+        loc.reset(poses)
+    means, seeded = [], []
+    for k, scan in enumerate(scans):
+        res = loc.step(
+            odo[k] if k else None,
+            LandmarkReadings.no_frame(),
+            BeaconReadings.none_detected(0),
+            scan,
+        )
+        means.append(res.estimate.mean)
+        seeded.append(res.initialized)
+    return np.array(means), seeded
+
+
+def _errors(means: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    return np.hypot(*(means[:, :2] - truth[: len(means), :2]).T)
+
+
+@pytest.mark.parametrize("strategy", ["none", "full"])
+def test_tracking_from_a_known_start_stays_within_a_decimetre(run_data, strategy) -> None:
+    grid, truth, odo, scans = run_data
+    means, _ = _run(grid, odo, scans, _config(strategy), seed=2, start=truth[0])
+    err = _errors(means, truth)
+    assert err.max() < 0.15, (float(err.mean()), float(err.max()))
+    assert err.mean() < 0.06
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_uniform_start_over_free_space_converges(run_data, seed) -> None:
+    grid, truth, odo, scans = run_data
+    means, seeded = _run(grid, odo, scans, _config("full", 2000), seed=seed)
+    assert seeded[0] == "free space"
+    err = _errors(means, truth)
+    assert err[-100:].max() < 0.2, (int(np.argmax(err < 0.2)), float(err[-100:].max()))
+
+
+def test_free_space_seeding_never_draws_an_occupied_or_unknown_cell() -> None:
+    rng = np.random.default_rng(5)
+    cells = rng.choice(np.array([-1, 0, 0, 0, 50, 100], dtype=np.int8), size=(37, 23))
+    for origin in [(0.0, 0.0, 0.0), (-3.3, 1.7, 0.7), (2.0, -1.0, -2.5)]:
+        grid = OccupancyGrid(cells=cells, resolution=0.07, origin=origin)
+        lmap = laser_map(grid)
+        poses = uniform_in_free(lmap, 20000, np.random.default_rng(1))
+        uv = np.floor(grid.world_to_grid(poses[:, :2])).astype(np.int64)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < 23) & (uv[:, 1] >= 0) & (uv[:, 1] < 37)
+        assert inside.all()
+        assert (cells[uv[:, 1], uv[:, 0]] == 0).all()
+        assert np.all(np.abs(poses[:, 2]) <= np.pi)
+        # every free cell is reachable: about uniform over them
+        hits = np.bincount(uv[:, 1] * 23 + uv[:, 0], minlength=37 * 23)
+        assert (hits[(cells == 0).ravel()] > 0).mean() > 0.99
+
+
+def test_a_filter_with_a_grid_seeds_in_free_space_and_one_without_in_the_room() -> None:
+    cells = np.full((40, 60), -1, dtype=np.int8)
+    cells[10:20, 30:50] = 0  # free only here: x in [1.5, 2.5), y in [0.5, 1.0)
+    grid = OccupancyGrid(cells=cells, resolution=0.05)
+    cfg = _config("paper", 3000)
+    for g, label in ((grid, "free space"), (None, "room")):
+        loc = Localizer(
+            cfg,
+            landmarks=LandmarkMap.from_arrays(np.zeros(0, dtype=np.int64), np.zeros((0, 2))),
+            beacons=BeaconMap.empty(),
+            room=(0.0, 0.0, 3.0, 2.0),
+            rng=np.random.default_rng(0),
+            grid=g,
+        )
+        res = loc.step(None, LandmarkReadings.no_frame(), BeaconReadings.none_detected(0))
+        assert res.initialized == label
+        p = loc.poses
+        assert p is not None
+        if g is not None:
+            assert p[:, 0].min() >= 1.5 and p[:, 0].max() < 2.5
+            assert p[:, 1].min() >= 0.5 and p[:, 1].max() < 1.0
+
+
+def test_the_beacon_strategy_still_seeds_in_a_detected_beacons_disc_with_a_grid(run_data) -> None:
+    grid, _, _odo, scans = run_data
+    beacons = BeaconMap.from_arrays(["b"], [[3.0, 2.0]], [0.5], ["ir"])
+    loc = Localizer(
+        _config("paper", 1000),
+        landmarks=LandmarkMap.from_arrays(np.zeros(0, dtype=np.int64), np.zeros((0, 2))),
+        beacons=beacons,
+        room=ROOM,
+        rng=np.random.default_rng(0),
+        grid=grid,
+    )
+    det = BeaconReadings(detected=np.array([True]), rssi=np.array([np.nan]))
+    res = loc.step(None, LandmarkReadings.no_frame(), det, scans[0])
+    assert res.initialized == "beacon:b"
+    p = loc.poses
+    assert p is not None
+    assert np.hypot(p[:, 0] - 3.0, p[:, 1] - 2.0).max() <= 0.5 + 1e-9
+
+
+def test_a_scan_changes_nothing_without_a_grid_or_a_laser_config(run_data) -> None:
+    grid, _, odo, scans = run_data
+    landmarks = LandmarkMap.from_arrays([1, 2, 3], [[1.0, 1.0], [5.0, 3.0], [2.0, 3.5]])
+    beacons = BeaconMap.empty()
+    readings = LandmarkReadings(index=np.array([0, 1]), z=np.array([[2.0, 0.3], [2.5, -1.0]]))
+    cfg = replace(config_for_strategy("full", 300), laser=None)
+    out = []
+    for scan_on, g, c in (
+        (False, None, cfg),
+        (True, None, replace(cfg, laser=LikelihoodFieldConfig())),
+        (True, grid, cfg),
+    ):
+        loc = Localizer(
+            c, landmarks=landmarks, beacons=beacons, room=ROOM, rng=np.random.default_rng(4), grid=g
+        )
+        means = []
+        for k in range(20):
+            res = loc.step(
+                odo[k] if k else None,
+                readings,
+                BeaconReadings.none_detected(0),
+                scans[k] if scan_on else None,
+            )
+            means.append(res.estimate.mean)
+        out.append(np.array(means))
+    np.testing.assert_array_equal(out[0], out[1])
+    # (a grid without a laser config still seeds in free space, so only the readings'
+    # weighting is compared: the same as the room's start would give is not expected)
+    assert np.isfinite(out[2]).all()
