@@ -46,7 +46,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "beaconloc.commands.import_cmd",
         "add_arguments",
         "run",
-        "import a recorded dataset (UTIAS MRCLAM, rosbag2) as a scenario",
+        "import a recorded dataset (UTIAS MRCLAM, rosbag2, CARMEN laser log) as a scenario",
     ),
     "export": (
         "beaconloc.commands.rosbag_cmd",

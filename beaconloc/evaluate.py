@@ -17,8 +17,10 @@ from numpy.typing import ArrayLike, NDArray
 from beaconloc.defaults import DEFAULT_START_SIGMA_THETA_RAD, DEFAULT_START_SIGMA_XY_M
 from beaconloc.overrides import apply_overrides
 from server.core.beacon_model import IrBeaconModel, RadioBeaconModel
+from server.core.grid import OccupancyGrid
 from server.core.health import HEALTH_STATES
 from server.core.landmark_model import RangeBearingSensor
+from server.core.laser_model import LaserScan, LikelihoodFieldConfig
 from server.core.localizer import (
     BeaconReadings,
     LandmarkReadings,
@@ -92,6 +94,10 @@ class PreparedScenario:
     unknown_landmark_readings: int
     ambiguous_readings: int = 0
     """Readings whose landmark looks like more than one landmark of the map."""
+    grid: OccupancyGrid | None = None
+    """The scenario's occupancy grid (the filter's map for its scans), if any."""
+    scans: list[LaserScan | None] = field(default_factory=list)
+    """Per step, its laser scan or None (empty: the scenario has no scans)."""
 
 
 def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> PreparedScenario:
@@ -129,6 +135,7 @@ def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> Prep
             detected[step, k] = True
             rssi[step, k] = value
     detections = [BeaconReadings(detected=detected[k], rssi=rssi[k]) for k in range(n)]
+    grid, scans = _laser_inputs(scenario)
     return PreparedScenario(
         scenario=scenario,
         landmarks=lm,
@@ -137,7 +144,33 @@ def prepare(scenario: Scenario, *, landmarks: LandmarkMap | None = None) -> Prep
         detections=detections,
         unknown_landmark_readings=unknown,
         ambiguous_readings=ambiguous,
+        grid=grid,
+        scans=scans,
     )
+
+
+def _laser_inputs(scenario: Scenario) -> tuple[OccupancyGrid | None, list[LaserScan | None]]:
+    """The scenario's grid as the core's, and its scans per step (empty without scans)."""
+    g = scenario.grid
+    grid = (
+        None
+        if g is None
+        else OccupancyGrid(cells=g.cells, resolution=g.resolution, origin=g.origin)
+    )
+    laser, sc = scenario.laser, scenario.scans
+    if laser is None or sc is None:
+        return grid, []
+    scans: list[LaserScan | None] = [None] * scenario.n_steps
+    angles = laser.angles
+    for step, ranges in zip(sc.step.tolist(), sc.ranges, strict=True):
+        scans[step] = LaserScan(
+            ranges=ranges,
+            angles=angles,
+            range_min=laser.range_min,
+            range_max=laser.range_max,
+            sensor_pose=laser.sensor_pose,
+        )
+    return grid, scans
 
 
 def readings_by_id(scenario: Scenario, lm: LandmarkMap) -> tuple[list[LandmarkReadings], int]:
@@ -204,6 +237,7 @@ def base_config(scenario: Scenario) -> LocalizerConfig:
         sigma_db=float(radio_meta.get("sigma_db", 3.0)),
     )
     return LocalizerConfig(
+        laser=LikelihoodFieldConfig() if scenario.laser is not None else None,
         odometry=OdometryNoise(
             sigma_xy=o.sigma_xy, sigma_theta=float(np.deg2rad(o.sigma_theta_deg))
         ),
@@ -283,6 +317,8 @@ def readings_given(prepared: PreparedScenario, *, use_beacons: bool) -> BoolArra
     landmark or (with ``use_beacons``) any beacon detection. The first of them starts the
     clock of :func:`server.core.metrics.scored_steps`."""
     out = np.array([bool((r.index >= 0).any()) for r in prepared.readings], dtype=bool)
+    if prepared.scans and prepared.grid is not None:
+        out |= np.array([s is not None for s in prepared.scans], dtype=bool)
     if use_beacons:
         out |= np.array([bool(d.detected.any()) for d in prepared.detections], dtype=bool)
     return out
@@ -432,6 +468,7 @@ def run(
         beacons=beacons,
         room=sc.room,
         rng=rng,
+        grid=prepared.grid,
     )
     if start_poses is not None:
         loc.reset(start_poses)
@@ -452,7 +489,8 @@ def run(
         u = sc.odometry[k] if k > 0 else None
         det = prepared.detections[k] if use_beacons else no_beacons
         t0 = time.perf_counter()
-        res = loc.step(u, prepared.readings[k], det)
+        scan = prepared.scans[k] if prepared.scans else None
+        res = loc.step(u, prepared.readings[k], det, scan)
         step_ms[k] = (time.perf_counter() - t0) * 1e3
         est = res.estimate
         mean[k] = est.mean

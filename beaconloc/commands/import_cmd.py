@@ -1,5 +1,6 @@
 """``beaconloc import mrclam DATASET_DIR --robot N OUT_DIR``: a recorded dataset as a scenario
-(``beaconloc import rosbag BAG OUT_DIR``: :mod:`beaconloc.commands.rosbag_cmd`)."""
+(``beaconloc import rosbag BAG OUT_DIR``: :mod:`beaconloc.commands.rosbag_cmd`; ``beaconloc
+import carmen LOG OUT_DIR``: :mod:`beaconloc.commands.carmen_import`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from beaconloc.commands import rosbag_cmd
+from beaconloc.commands import carmen_import, rosbag_cmd
 from server.protocol.mrclam import MrclamError, read_mrclam
 from server.protocol.scenario import SCENARIO_JSON, write_scenario
 
@@ -38,11 +39,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     m.add_argument("--force", action="store_true", help="overwrite an existing scenario")
     rosbag_cmd.add_import_parser(sub)
+    carmen_import.add_import_parser(sub)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.format == "rosbag":
         return rosbag_cmd.run_import(args)
+    if args.format == "carmen":
+        return carmen_import.run_import(args)
     if not (math.isfinite(args.dt) and args.dt > 0):
         print(f"error: --dt must be a positive number of seconds, got {args.dt}", file=sys.stderr)
         return 2

@@ -38,6 +38,19 @@ Files (extra columns and extra files are ignored):
                            >= 0, default 0): a reading of measured range r then has range
                            sigma ``hypot(sigma_range, sigma_range_per_m * r)`` (a camera's
                            range noise grows with range).
+                           Optional: ``laser`` {angle_min, angle_increment, range_min,
+                           range_max, n_beams, sensor_pose = [x, y, theta]}, the scanner of
+                           ``scans.csv`` (beam k at ``angle_min + k * angle_increment``, rad,
+                           counter-clockwise in the sensor frame; the sensor at
+                           ``sensor_pose`` in the robot frame, m and rad; a range at or past
+                           ``range_max`` or at or below ``range_min`` is no return), and
+                           ``grid``, the name of a nav2 map_server YAML file in the scenario
+                           directory (:mod:`server.protocol.gridfile`): the occupancy grid a
+                           filter is given.
+``scans.csv``              ``step,ranges``: at most one laser scan per step, taken at pose k;
+                           ``ranges`` is ``n_beams`` numbers (m, >= 0) separated by single
+                           spaces, ``inf`` for no return. Optional file; present exactly when
+                           ``scenario.json`` has a ``laser`` block.
 
 A malformed scenario raises :class:`ScenarioError`, whose message names the file, the line
 (1-based, the header is line 1) and the problem.
@@ -58,7 +71,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from . import bounds
+from .gridfile import GridFileError, GridMap, read_grid_file, write_grid_file
 from .types import FloatArray, IntArray
 
 
@@ -147,6 +163,32 @@ class BeaconDetections:
 
 
 @dataclass(frozen=True, kw_only=True)
+class LaserSpec:
+    """The scanner of a scenario's scans (see the module docstring)."""
+
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    n_beams: int
+    sensor_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def angles(self) -> FloatArray:
+        """(n_beams,) the beams' bearings in the sensor frame (rad)."""
+        return self.angle_min + self.angle_increment * np.arange(self.n_beams, dtype=np.float64)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scans:
+    """The laser scans, sorted by step: ``step`` (S,) int64, distinct; ``ranges`` (S, B)
+    float32 m, +inf for no return."""
+
+    step: IntArray
+    ranges: NDArray[np.float32]
+
+
+@dataclass(frozen=True, kw_only=True)
 class Scenario:
     """A whole scenario in memory. ``odometry``: shape (n_steps, 3), row 0 is zeros."""
 
@@ -168,6 +210,12 @@ class Scenario:
     robot senses, which ``observations`` refer to); None: ``landmarks``."""
     map_beacons: Beacons | None = None
     """The beacon map a filter is given when it differs from ``beacons``; None: ``beacons``."""
+    laser: LaserSpec | None = None
+    """The scanner of ``scans``; None: the scenario has no scans."""
+    scans: Scans | None = None
+    """The laser scans (``scans.csv``), present exactly when ``laser`` is."""
+    grid: GridMap | None = None
+    """The occupancy grid a filter is given (the file ``scenario.json``'s ``grid`` names)."""
 
     @property
     def filter_landmarks(self) -> Landmarks:
@@ -189,12 +237,20 @@ OBSERVATIONS_CSV = "observations.csv"
 DETECTIONS_CSV = "beacon_detections.csv"
 MAP_LANDMARKS_CSV = "map_landmarks.csv"
 MAP_BEACONS_CSV = "map_beacons.csv"
+SCANS_CSV = "scans.csv"
+GRID_YAML = "map.yaml"
+"""The grid's file name :func:`write_scenario` uses."""
+MAX_SCAN_BEAMS = bounds.MAX_SCAN_BEAMS
+MAX_SCAN_RANGE_M = bounds.MAX_SCAN_RANGE_M
 
 BEACON_KINDS = ("ir", "radio")
 ANGLE_TOLERANCE = 1e-9
 """Angles in files may exceed pi in magnitude by this much (rounding of a wrapped value)."""
 
 _CORE_KEYS = ("dt", "n_steps", "room", "sensor", "odometry")
+_LASER_KEYS = ("angle_min", "angle_increment", "range_min", "range_max")
+_PARSED_KEYS = (*_CORE_KEYS, "laser", "grid")
+"""Keys :func:`read_scenario` reads into fields (the rest are ``meta``)."""
 _SENSOR_KEYS = ("max_range", "min_range", "fov_deg", "sigma_range", "sigma_bearing_deg")
 _SENSOR_OPTIONAL = {"sigma_range_per_m": 0.0}
 """Optional sensor keys and their defaults; written only when not the default."""
@@ -410,6 +466,98 @@ def _read_json(
 
     meta = {key: value for key, value in doc.items() if key not in _CORE_KEYS}
     return dt, n_steps, (xmin, ymin, xmax, ymax), sensor, odometry, meta
+
+
+def _read_laser(meta: dict[str, Any]) -> LaserSpec | None:
+    """The ``laser`` block of scenario.json (popped from ``meta``), or None."""
+    if "laser" not in meta:
+        return None
+    obj = meta.pop("laser")
+    _json_check(isinstance(obj, dict), "'laser' must be an object")
+    v = {key: _json_number(obj, key, "laser ") for key in _LASER_KEYS}
+    n = obj.get("n_beams")
+    _json_check(
+        isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= MAX_SCAN_BEAMS,
+        f"laser 'n_beams' must be an integer in [1, {MAX_SCAN_BEAMS}], got {n!r}",
+    )
+    assert isinstance(n, int)
+    _json_check(
+        0 <= v["range_min"] < v["range_max"] <= MAX_SCAN_RANGE_M,
+        f"laser needs 0 <= range_min < range_max <= {MAX_SCAN_RANGE_M:g}",
+    )
+    _json_check(
+        abs(v["angle_min"]) <= 2 * math.pi and 0 <= abs(v["angle_increment"]) <= 2 * math.pi,
+        "laser 'angle_min' and 'angle_increment' must be within 2 pi",
+    )
+    pose = obj.get("sensor_pose", [0.0, 0.0, 0.0])
+    _json_check(
+        isinstance(pose, list) and len(pose) == 3,
+        "laser 'sensor_pose' must be a list of 3 numbers [x, y, theta]",
+    )
+    sp = [_json_number({"v": x}, "v", "laser sensor_pose ") for x in pose]
+    _json_check(max(abs(sp[0]), abs(sp[1])) <= 100.0, "laser 'sensor_pose' is over 100 m off")
+    return LaserSpec(
+        angle_min=v["angle_min"],
+        angle_increment=v["angle_increment"],
+        range_min=v["range_min"],
+        range_max=v["range_max"],
+        n_beams=n,
+        sensor_pose=(sp[0], sp[1], sp[2]),
+    )
+
+
+def _read_grid(directory: Path, meta: dict[str, Any]) -> GridMap | None:
+    """The grid file scenario.json's ``grid`` names (popped from ``meta``), or None."""
+    if "grid" not in meta:
+        return None
+    name = meta.pop("grid")
+    _json_check(isinstance(name, str) and name != "", "'grid' must name a map YAML file")
+    assert isinstance(name, str)
+    path = (directory / name).resolve()
+    _json_check(
+        path.parent == directory.resolve() or directory.resolve() in path.parents,
+        f"'grid' must stay inside the scenario directory, got {name!r}",
+    )
+    try:
+        return read_grid_file(path)
+    except (GridFileError, OSError) as err:
+        raise ScenarioError(name, None, str(err)) from None
+
+
+def _read_scans(directory: Path, n_steps: int, laser: LaserSpec | None) -> Scans | None:
+    path = directory / SCANS_CSV
+    if laser is None:
+        if path.is_file():
+            raise ScenarioError(SCANS_CSV, None, "present, but scenario.json has no 'laser' block")
+        return None
+    table = _read_table(directory, SCANS_CSV, ("step", "ranges"))
+    assert table is not None
+    steps: list[int] = []
+    rows: list[NDArray[np.float32]] = []
+    first: dict[int, int] = {}
+    for line, row in table.rows:
+        step = table.step(line, row, n_steps)
+        if step in first:
+            raise table.error(line, f"step {step} has a second scan (first on line {first[step]})")
+        first[step] = line
+        text = table.cell(row, "ranges")
+        try:
+            r = np.array(text.split(" ") if text else [], dtype=np.float64)
+        except ValueError:
+            raise table.error(line, "column 'ranges': not numbers separated by spaces") from None
+        if r.shape[0] != laser.n_beams:
+            raise table.error(
+                line, f"column 'ranges': {r.shape[0]} ranges, laser 'n_beams' is {laser.n_beams}"
+            )
+        if np.isnan(r).any() or (r < 0).any() or (np.isfinite(r) & (r > MAX_SCAN_RANGE_M)).any():
+            raise table.error(
+                line, f"column 'ranges': ranges must be in [0, {MAX_SCAN_RANGE_M:g}] m or inf"
+            )
+        steps.append(step)
+        rows.append(r.astype(np.float32))
+    order = np.argsort(np.array(steps, dtype=np.int64), kind="stable")
+    ranges = np.stack(rows)[order] if rows else np.zeros((0, laser.n_beams), dtype=np.float32)
+    return Scans(step=np.array(steps, dtype=np.int64)[order], ranges=ranges)
 
 
 def _read_landmarks(directory: Path, file: str = LANDMARKS_CSV) -> Landmarks | None:
@@ -630,6 +778,9 @@ def read_scenario(directory: str | Path) -> Scenario:
     groundtruth = _read_groundtruth(root, n_steps)
     observations = _read_observations(root, n_steps, landmarks.ids)
     detections = _read_detections(root, n_steps, beacons.ids)
+    laser = _read_laser(meta)
+    grid = _read_grid(root, meta)
+    scans = _read_scans(root, n_steps, laser)
     return Scenario(
         dt=dt,
         n_steps=n_steps,
@@ -645,6 +796,9 @@ def read_scenario(directory: str | Path) -> Scenario:
         meta=meta,
         map_landmarks=_read_landmarks(root, MAP_LANDMARKS_CSV),
         map_beacons=_read_beacons(root, MAP_BEACONS_CSV),
+        laser=laser,
+        scans=scans,
+        grid=grid,
     )
 
 
@@ -757,7 +911,18 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
     if gt is not None:
         _check_shape("groundtruth.t", gt.t, (n,))
         _check_shape("groundtruth.poses", gt.poses, (n, 3))
-    clash = sorted(set(scenario.meta) & set(_CORE_KEYS))
+    if (scenario.laser is None) != (scenario.scans is None):
+        raise ValueError("laser and scans go together (both set or both None)")
+    if scenario.scans is not None and scenario.laser is not None:
+        sc = scenario.scans
+        if sc.ranges.ndim != 2 or sc.ranges.shape != (len(sc.step), scenario.laser.n_beams):
+            raise ValueError(f"scans.ranges has shape {sc.ranges.shape}, expected (S, n_beams)")
+        if (
+            np.unique(sc.step).shape[0] != len(sc.step)
+            or not ((sc.step >= 0) & (sc.step < n)).all()
+        ):
+            raise ValueError("scans.step must be distinct steps in [0, n_steps)")
+    clash = sorted(set(scenario.meta) & set(_PARSED_KEYS))
     if clash:
         raise ValueError(f"meta must not contain the core keys {clash}")
 
@@ -770,6 +935,16 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
         "odometry": {key: float(getattr(scenario.odometry_noise, key)) for key in _ODOMETRY_KEYS},
     }
     doc.update(scenario.meta)
+    if scenario.laser is not None:
+        las = scenario.laser
+        doc["laser"] = {
+            **{key: float(getattr(las, key)) for key in _LASER_KEYS},
+            "n_beams": int(las.n_beams),
+            "sensor_pose": [float(v) for v in las.sensor_pose],
+        }
+    if scenario.grid is not None:
+        doc["grid"] = GRID_YAML
+        write_grid_file(root / GRID_YAML, scenario.grid)
     (root / SCENARIO_JSON).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
 
     _write_landmarks(root / LANDMARKS_CSV, lm)
@@ -817,3 +992,20 @@ def write_scenario(directory: str | Path, scenario: Scenario) -> None:
         det_header.append("rssi")
         det_columns.append(_fmt(det.rssi))
     _write_csv(root / DETECTIONS_CSV, det_header, det_columns)
+
+    if scenario.scans is None:
+        (root / SCANS_CSV).unlink(missing_ok=True)
+    else:
+        _write_csv(
+            root / SCANS_CSV,
+            ["step", "ranges"],
+            [
+                _ints(scenario.scans.step),
+                [" ".join(_fmt32(r)) for r in scenario.scans.ranges],
+            ],
+        )
+
+
+def _fmt32(values: NDArray[np.float32]) -> list[str]:
+    """float32 ranges as the shortest strings that read back as the same float32."""
+    return [np.format_float_positional(x, unique=True, trim="-") for x in values]
