@@ -68,3 +68,31 @@ def test_bench_real_on_dataset_6_robot_1(tmp_path: Path) -> None:
     ekf = rows["ekf, true start"][0]
     assert 0.05 < ekf["mean"] < 0.4  # the EKF tracks the real robot (0.16 m measured)
     assert rows["full, true start"][0]["mean"] < 0.5
+
+
+def test_converged_at_needs_the_error_held_for_ten_seconds() -> None:
+    from beaconloc.bench.real import converged_at, excursions
+
+    t = np.arange(40) * 1.0
+    errors = np.full(40, 2.0)
+    errors[5:12] = 0.1  # 7 s under 0.3 m: not held long enough
+    errors[20:] = 0.1  # from 20 s to the end (19 s): converged at step 20
+    assert converged_at(errors, t) == 20
+    errors[30] = 1.5  # one excursion past 1 m after converging (then the hold is 10 s)
+    assert converged_at(errors, t) == 20 and excursions(errors, 20) == 1
+    assert converged_at(np.full(40, 0.5), t) is None
+
+
+def test_bench_real_on_an_imported_laser_log(tmp_path: Path) -> None:
+    from tests.test_carmen import CORRECTED, write
+
+    log = write(tmp_path, "intel.log", CORRECTED)
+    scenario = tmp_path / "intel"
+    assert main(["import", "carmen", str(log), str(scenario)]) == 0
+    out = tmp_path / "out"
+    args = ["bench", "real", str(scenario), "--seeds", "1", "--particles", "50", "--out", str(out)]
+    assert main(args) == 0
+    data = json.loads((out / "real.json").read_text())
+    assert set(data["1"]) == {"full, uniform start", "full, true start", "none, uniform start"}
+    assert "converged_s" in data["1"]["full, true start"][0]
+    assert (out / "robot1.png").is_file()

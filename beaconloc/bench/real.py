@@ -15,6 +15,14 @@ than 3 reported spreads. The table shows the range over seeds (worst seed last);
 one gives per run, over the robots, the mean coverage (worst robot), the runs
 over-confident for more than 1 s and the longest; a PNG per robot shows the truth, the EKF
 and ``full`` from a uniform start (seed 0).
+
+DATASET_DIR may also be one scenario directory (``scenario.json``, with ground truth), for
+instance a laser log imported by ``beaconloc import carmen``: the same runs on it, as one
+"robot" named after the directory, the EKF left out when the scenario has no landmarks (it
+would be dead reckoning), and the PNG drawn on the scenario's grid when it has one. Each run
+also reports **converged_s**, the time from the start after which the error stays under
+:data:`CONVERGED_M` for :data:`CONVERGED_HOLD_S` (None if never), and **excursions**, the
+stretches past :data:`JUMP_M` of error after that time.
 """
 
 from __future__ import annotations
@@ -35,10 +43,13 @@ from beaconloc.bench.worlds import OVERCONFIDENT_RUN_S, trust_row
 from beaconloc.evaluate import PreparedScenario, StartPose, evaluate, prepare
 from server.core.metrics import heading_errors, position_errors
 from server.protocol.mrclam import MrclamError, read_mrclam
+from server.protocol.scenario import SCENARIO_JSON, ScenarioError, read_scenario
 
 JUMP_M = 1.0
 BAD_JUMP_FROM_M = 0.3
 RECENT_READING_S = 1.0
+CONVERGED_M = 0.3
+CONVERGED_HOLD_S = 10.0
 RUNS = (
     ("full, uniform start", "full", False),
     ("full, true start", "full", True),
@@ -63,6 +74,33 @@ def jumps(mean: np.ndarray, errors: np.ndarray, read: np.ndarray, dt: float) -> 
     return int(at.size), int(bad.sum())
 
 
+def converged_at(errors: np.ndarray, t: np.ndarray) -> int | None:
+    """The first step from which the error stays under :data:`CONVERGED_M` for at least
+    :data:`CONVERGED_HOLD_S` of time (a stretch that reaches the run's end counts only if
+    it is that long), or None."""
+    ok = errors < CONVERGED_M
+    k = 0
+    n = ok.shape[0]
+    while k < n:
+        if not ok[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < n and ok[j + 1]:
+            j += 1
+        end = t[j + 1] if j + 1 < n else t[j]
+        if end - t[k] >= CONVERGED_HOLD_S:
+            return k
+        k = j + 1
+    return None
+
+
+def excursions(errors: np.ndarray, start: int) -> int:
+    """Stretches of error past :data:`JUMP_M` from step ``start`` on."""
+    bad = np.concatenate(([False], errors[start:] > JUMP_M))
+    return int(np.count_nonzero(bad[1:] & ~bad[:-1]))
+
+
 def score(
     prepared: PreparedScenario, mean: np.ndarray, step_ms: np.ndarray, metrics: dict[str, Any]
 ) -> dict[str, float | int | None]:
@@ -74,8 +112,14 @@ def score(
     errors = position_errors(mean, truth)
     heading = heading_errors(mean, truth)
     read = np.bincount(sc.observations.step, minlength=sc.n_steps) > 0
+    if sc.scans is not None:
+        read[sc.scans.step] = True
     n_jumps, n_bad = jumps(mean, errors, read, sc.dt)
+    t = sc.groundtruth.t
+    k = converged_at(errors, t)
     return {
+        "converged_s": None if k is None else float(t[k] - t[0]),
+        "excursions": excursions(errors, 0 if k is None else k),
         "mean": float(errors.mean()),
         "median": float(np.median(errors)),
         "p95": float(np.percentile(errors, 95)),
@@ -99,7 +143,10 @@ def bench_robot(
     estimate_noise: bool,
     overrides: Sequence[str] = (),
 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Any]]:
-    scenario, report = read_mrclam(dataset, robot, estimate_noise=estimate_noise)
+    if (dataset / SCENARIO_JSON).is_file():
+        scenario, report = read_scenario(dataset), None
+    else:
+        scenario, report = read_mrclam(dataset, robot, estimate_noise=estimate_noise)
     prepared = prepare(scenario)
     assert scenario.groundtruth is not None
     truth0 = scenario.groundtruth.poses[0]
@@ -118,10 +165,12 @@ def bench_robot(
             rows.setdefault(label, []).append(score(prepared, trace.mean, trace.step_ms, metrics))
             if seed == 0 and label == RUNS[0][0]:
                 traces["full"] = trace.mean
-    metrics, ekf = evaluate_ekf(prepared)
-    rows["ekf, true start"] = [score(prepared, ekf.mean, ekf.step_ms, metrics)]
-    traces["ekf"] = ekf.mean
+    if len(prepared.landmarks) > 0:
+        metrics, ekf = evaluate_ekf(prepared)
+        rows["ekf, true start"] = [score(prepared, ekf.mean, ekf.step_ms, metrics)]
+        traces["ekf"] = ekf.mean
     traces["landmarks"] = scenario.landmarks.xyz[:, :2]
+    traces["grid"] = scenario.grid
     traces["report"] = report
     return rows, traces
 
@@ -133,6 +182,13 @@ def _cell(runs: list[dict[str, Any]], key: str, fmt: str, scale: float = 1.0) ->
     if len(values) == 1 or min(values) == max(values):
         return format(values[0], fmt)
     return f"{format(min(values), fmt)}–{format(max(values), fmt)}"
+
+
+def _converged(runs: list[dict[str, Any]]) -> str:
+    """The range of ``converged_s`` over the runs, with how many never converged."""
+    never = sum(r.get("converged_s") is None for r in runs)
+    cell = _cell(runs, "converged_s", ".0f")
+    return cell if never == 0 else f"{cell} ({never}/{len(runs)} never)"
 
 
 def summarize(table: dict[int, dict[str, list[dict[str, Any]]]]) -> dict[str, dict[str, Any]]:
@@ -155,8 +211,8 @@ def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> s
         title,
         "",
         "| robot | run | mean m | median m | p95 m | max m | heading ° | jumps > 1 m | bad jumps "
-        "| ms/step | coverage95 % | over-confident s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| converged s | excursions > 1 m | ms/step | coverage95 % | over-confident s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for robot, rows in table.items():
         for label, runs in rows.items():
@@ -165,6 +221,7 @@ def markdown(table: dict[int, dict[str, list[dict[str, Any]]]], title: str) -> s
                 f"{_cell(runs, 'median', '.3f')} | {_cell(runs, 'p95', '.3f')} | "
                 f"{_cell(runs, 'max', '.2f')} | {_cell(runs, 'heading_deg', '.1f')} | "
                 f"{_cell(runs, 'jumps', 'd')} | {_cell(runs, 'bad_jumps', 'd')} | "
+                f"{_converged(runs)} | {_cell(runs, 'excursions', 'd')} | "
                 f"{_cell(runs, 'ms_per_step', '.2f')} | "
                 f"{_cell(runs, 'coverage95', '.1f', 100.0)} | "
                 f"{_cell(runs, 'overconfident_s', '.1f')} |"
@@ -202,11 +259,21 @@ def plot(traces: dict[str, Any], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(*traces["truth"][:, :2].T, color="k", lw=0.8, label="Vicon")
-    ax.plot(*traces["ekf"][:, :2].T, color="tab:green", lw=0.6, label="EKF, true start")
+    grid = traces.get("grid")
+    if grid is not None:
+        h, w = grid.shape
+        x0, y0, _ = grid.origin
+        shade = np.where(grid.cells >= 65, 0.0, np.where(grid.cells == 0, 1.0, 0.8))
+        extent = (x0, x0 + w * grid.resolution, y0, y0 + h * grid.resolution)
+        ax.imshow(shade, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent)
+    truth_label = "Vicon" if grid is None else "corrected poses"
+    ax.plot(*traces["truth"][:, :2].T, color="k", lw=0.8, label=truth_label)
+    if "ekf" in traces:
+        ax.plot(*traces["ekf"][:, :2].T, color="tab:green", lw=0.6, label="EKF, true start")
     ax.plot(*traces["full"][:, :2].T, color="tab:red", lw=0.6, label="full, uniform start")
     lm = traces["landmarks"]
-    ax.scatter(lm[:, 0], lm[:, 1], marker="D", s=16, color="tab:blue", label="landmarks")
+    if lm.shape[0]:
+        ax.scatter(lm[:, 0], lm[:, 1], marker="D", s=16, color="tab:blue", label="landmarks")
     ax.set_aspect("equal")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
@@ -216,7 +283,12 @@ def plot(traces: dict[str, Any], path: Path, title: str) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", metavar="DATASET_DIR", type=Path, help="an MRCLAM dataset directory")
+    p.add_argument(
+        "dataset",
+        metavar="DATASET_DIR",
+        type=Path,
+        help="an MRCLAM dataset directory, or one scenario directory with ground truth",
+    )
     p.add_argument("--seeds", type=int, default=3, help="filter seeds per particle-filter run")
     p.add_argument("--particles", type=int, default=1000, help="particle count")
     p.add_argument(
@@ -242,7 +314,8 @@ def run(args: argparse.Namespace) -> int:
     if not dataset.is_dir():
         print(f"error: {dataset} is not a directory", file=sys.stderr)
         return 2
-    robots = args.robot or robots_in(dataset)
+    one = (dataset / SCENARIO_JSON).is_file()
+    robots = [1] if one else (args.robot or robots_in(dataset))
     if not robots:
         print(f"error: {dataset} holds no RobotN_Odometry.dat", file=sys.stderr)
         return 2
@@ -258,13 +331,13 @@ def run(args: argparse.Namespace) -> int:
                 estimate_noise=args.estimate_noise,
                 overrides=args.overrides,
             )
-        except MrclamError as err:
+        except (MrclamError, ScenarioError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
         table[robot] = rows
         if not args.no_plots:
             path = args.out / f"robot{robot}.png"
-            plot(traces, path, f"{dataset.name}, robot {robot}")
+            plot(traces, path, dataset.name if one else f"{dataset.name}, robot {robot}")
             print(f"plot: {path}")
     noise = "sigmas estimated against the ground truth" if args.estimate_noise else "nominal sigmas"
     title = (
