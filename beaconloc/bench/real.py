@@ -55,6 +55,8 @@ RUNS = (
     ("full, true start", "full", True),
     ("none, uniform start", "none", False),
 )
+RUN_NAMES = ("full-uniform", "full-true", "none-uniform")
+"""``--runs`` names of :data:`RUNS`, in its order."""
 
 
 def robots_in(dataset: Path) -> list[int]:
@@ -142,6 +144,7 @@ def bench_robot(
     particles: int,
     estimate_noise: bool,
     overrides: Sequence[str] = (),
+    runs: Sequence[str] = RUN_NAMES,
 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Any]]:
     if (dataset / SCENARIO_JSON).is_file():
         scenario, report = read_scenario(dataset), None
@@ -152,7 +155,8 @@ def bench_robot(
     truth0 = scenario.groundtruth.poses[0]
     rows: dict[str, list[dict[str, Any]]] = {}
     traces: dict[str, Any] = {"truth": scenario.groundtruth.poses}
-    for label, strategy, known in RUNS:
+    chosen = [run for name, run in zip(RUN_NAMES, RUNS, strict=True) if name in runs]
+    for label, strategy, known in chosen:
         for seed in range(seeds):
             metrics, trace = evaluate(
                 prepared,
@@ -163,8 +167,8 @@ def bench_robot(
                 overrides=overrides,
             )
             rows.setdefault(label, []).append(score(prepared, trace.mean, trace.step_ms, metrics))
-            if seed == 0 and label == RUNS[0][0]:
-                traces["full"] = trace.mean
+            if seed == 0 and label == chosen[0][0]:
+                traces["full"], traces["label"] = trace.mean, label
     if len(prepared.landmarks) > 0:
         metrics, ekf = evaluate_ekf(prepared)
         rows["ekf, true start"] = [score(prepared, ekf.mean, ekf.step_ms, metrics)]
@@ -270,7 +274,8 @@ def plot(traces: dict[str, Any], path: Path, title: str) -> None:
     ax.plot(*traces["truth"][:, :2].T, color="k", lw=0.8, label=truth_label)
     if "ekf" in traces:
         ax.plot(*traces["ekf"][:, :2].T, color="tab:green", lw=0.6, label="EKF, true start")
-    ax.plot(*traces["full"][:, :2].T, color="tab:red", lw=0.6, label="full, uniform start")
+    if "full" in traces:
+        ax.plot(*traces["full"][:, :2].T, color="tab:red", lw=0.6, label=traces["label"])
     lm = traces["landmarks"]
     if lm.shape[0]:
         ax.scatter(lm[:, 0], lm[:, 1], marker="D", s=16, color="tab:blue", label="landmarks")
@@ -299,6 +304,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=int, action="append", help="only this robot (repeatable)")
     p.add_argument("--out", type=Path, default=Path("results/real"), help="results folder")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--runs",
+        nargs="+",
+        choices=RUN_NAMES,
+        default=list(RUN_NAMES),
+        help="which particle-filter runs (default: all)",
+    )
     overrides_.add_argument(p)
 
 
@@ -330,6 +342,7 @@ def run(args: argparse.Namespace) -> int:
                 particles=args.particles,
                 estimate_noise=args.estimate_noise,
                 overrides=args.overrides,
+                runs=args.runs,
             )
         except (MrclamError, ScenarioError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
