@@ -92,6 +92,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "run",
         "likelihood-field laser model time per scan against particles and beams (one core)",
     ),
+    "laser-twins": (
+        "beaconloc.bench.laser_twins",
+        "add_arguments",
+        "run",
+        "global localization with a lidar in two identical rooms, without and with beacons",
+    ),
     "batch": (
         "beaconloc.bench.batch",
         "add_arguments",

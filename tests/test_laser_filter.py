@@ -241,3 +241,15 @@ def test_a_scan_changes_nothing_without_a_grid_or_a_laser_config(run_data) -> No
     # (a grid without a laser config still seeds in free space, so only the readings'
     # weighting is compared: the same as the room's start would give is not expected)
     assert np.isfinite(out[2]).all()
+
+
+def test_bench_laser_twins_runs(capsys: pytest.CaptureFixture) -> None:
+    from beaconloc.cli import main
+
+    args = ["bench", "laser-twins", "--seeds", "1", "--seconds", "6", "--particles", "200"]
+    assert main([*args, "--json"]) == 0
+    import json
+
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc) == {"no beacons", "one beacon per room"}
+    assert doc["no beacons"]["summary"]["runs"] == 1
