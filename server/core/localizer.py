@@ -41,6 +41,20 @@ particle drawn from the previous set (so the heading belief survives), and the p
 *reported for that step* is the last (pre-spread) mean; the re-spread particles take
 over from the next step on. ``StepResult.respread`` marks such steps.
 
+Laser scans. A map may hold an occupancy grid beside its landmarks and beacons (the
+``grid`` of :class:`Localizer`; its distance field is computed once, when it is given).
+With ``LocalizerConfig.laser`` set, a step's scan (:class:`~.laser_model.LaserScan`, None
+on steps without one) is scored by the likelihood field (:mod:`.laser_map`) and its
+log-likelihood is added to the step's, exactly where a landmark frame's goes: the same
+tempering, resampling and injection follow. The scan counts as a frame of readings, each
+used beam one reading: its fit is the best particle's per-beam likelihood over the
+largest a beam can have (joined with the landmark readings' fit as a per-reading
+geometric mean when both come in one step), and the frame is explained (no surprise; trust
+earned) when that particle puts at least half of the beams within the 99.9 % gate of
+``sigma_hit`` of a wall. With a grid, a uniform start (and injection where it draws
+uniformly) covers the grid's free cells instead of the room's box; the beacon strategy
+(seeding in a detected beacon's disc, re-spreading past r/2) is unchanged.
+
 Position spread is ``PoseEstimate.position_std``: the standard deviation along the
 cloud's major axis, which is exactly r/2 for particles uniform in a disc of radius r.
 
