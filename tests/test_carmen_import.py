@@ -17,6 +17,7 @@ from beaconloc.commands.carmen_import import increments
 from beaconloc.evaluate import StartPose, evaluate, prepare
 from server.protocol.carmen import read_carmen
 from server.protocol.scenario import ScenarioError, read_scenario, write_scenario
+from tests.support import INTEL_LOG, needs_intel
 from tests.test_carmen import CORRECTED, RAW, write
 
 
@@ -98,3 +99,20 @@ def test_scans_round_trip_and_malformed_ones_name_the_line(tmp_path: Path) -> No
     write_scenario(again, replace(sc, laser=None, scans=None, grid=None))
     assert not (again / "scans.csv").exists()
     assert read_scenario(again).scans is None
+
+
+@needs_intel
+def test_the_intel_log_is_tracked_within_the_issues_targets(tmp_path: Path) -> None:
+    """From the known start, 2000 particles, 60 beams (the defaults): mean ≤ 0.10 m, p95 ≤
+    0.25 m, never past 1 m (the map is built from the same log's corrected poses)."""
+    out = tmp_path / "intel"
+    assert main(["import", "carmen", str(INTEL_LOG), str(out)]) == 0
+    prepared = prepare(read_scenario(out))
+    gt = prepared.scenario.groundtruth
+    assert gt is not None
+    metrics, _ = evaluate(
+        prepared, strategy="full", n_particles=2000, seed=0, start=StartPose.of(gt.poses[0])
+    )
+    assert metrics["mean_position_error_m"] <= 0.10
+    assert metrics["p95_position_error_m"] <= 0.25
+    assert metrics["max_position_error_m"] < 1.0
