@@ -704,9 +704,7 @@ def _resample(work: list[_Work]) -> None:
         poses, weights = cloud.poses, w.w
         n, n_target = poses.shape[0], cfg.n_particles
         if w.n_inject > 0:  # fewer (none) when the readings contradict the beacons
-            new = injection.injection_poses(
-                st, cloud, w.n_inject, w.lm_xy, w.z, w.detections, reading=w.reading
-            )
+            new = _injected(w, w.n_inject)
             w.n_inject = new.shape[0]
             if w.n_inject > 0:
                 keep_idx = systematic_resample(weights, n_target - w.n_inject, st.rng)
@@ -734,6 +732,36 @@ def _resample(work: list[_Work]) -> None:
             _gathered(w, np.take(w.cloud.poses.T, idx[r], axis=1), idx[r])
 
 
+LASER_RESET_OVERSAMPLE = 20
+"""Candidates per injected particle when a scan picks them (:func:`_injected`)."""
+
+
+def _injected(w: _Work, n: int) -> FloatArray:
+    """The poses (M, 3), M <= n, that recovery injects (:func:`~.injection.injection_poses`).
+    On a step whose scan was weighed and whose frame has no landmark reading (so the
+    injection draws from a region: a detected beacon's disc or the free space), the scan
+    picks them: :data:`LASER_RESET_OVERSAMPLE` × n candidates are drawn from the region and
+    n resampled by the scan's likelihood (sensor resetting for a laser). Uniform poses in a
+    1 m disc, headings uniform, put about one in a hundred thousand within a decimetre and
+    a few degrees of the truth: under a likelihood field of decimetres, drawn blindly they
+    die on the next scan whatever the beacon said."""
+    st, cfg = w.state, w.state.config
+    laser = cfg.laser
+    if w.laser_ll is None or w.z.shape[0] > 0 or laser is None or st.laser_map is None:
+        return injection.injection_poses(
+            st, w.cloud, n, w.lm_xy, w.z, w.detections, reading=w.reading
+        )
+    assert w.scan is not None
+    m = LASER_RESET_OVERSAMPLE * n
+    candidates = injection.injection_poses(st, w.cloud, m, w.lm_xy, w.z, w.detections)
+    if candidates.shape[0] == 0:
+        return candidates
+    ll, _ = scan_log_likelihood(st.laser_map, candidates, w.scan, laser)
+    p = np.exp(ll - ll.max())
+    idx = systematic_resample(p / p.sum(), n, st.rng)
+    return as_particles(candidates[idx])
+
+
 def _resample_clustered(w: _Work) -> bool:
     """Resample a belief of several hypotheses inside its clusters (:mod:`.clusters`), with
     injection where asked: the injected particles share the injected fraction of the
@@ -749,9 +777,7 @@ def _resample_clustered(w: _Work) -> bool:
     if n == 1 and poses.shape[0] == n_target:
         return False
     if w.n_inject > 0:
-        new = injection.injection_poses(
-            st, cloud, w.n_inject, w.lm_xy, w.z, w.detections, reading=w.reading
-        )
+        new = _injected(w, w.n_inject)
         w.n_inject = new.shape[0]
         if w.n_inject > 0:
             cloud.poses, cloud.log_w, w.labels = resample_with_injection(
