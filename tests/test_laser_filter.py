@@ -253,3 +253,17 @@ def test_bench_laser_twins_runs(capsys: pytest.CaptureFixture) -> None:
     doc = json.loads(capsys.readouterr().out)
     assert set(doc) == {"no beacons", "one beacon per room"}
     assert doc["no beacons"]["summary"]["runs"] == 1
+
+
+@pytest.mark.parametrize("seed", [3, 6])
+def test_twin_rooms_a_beacon_overrules_a_cloud_sure_of_the_wrong_room(seed) -> None:
+    """Two identical rooms, one IR beacon in each: on these seeds the filter is sure of the
+    wrong room before the first detection; the detection's injection, picked by the scan,
+    resolves it within 5 s (drawn blindly in the disc, it did not on either)."""
+    from beaconloc.bench.laser_twins import run_seed
+
+    out = run_seed(seed, beacons=True, particles=2000, seconds=60.0)
+    assert out["first_detection_s"] is not None
+    assert out["confidently_wrong_fraction"] > 0.1  # (wrong before the detection)
+    assert out["resolved_after_detection_s"] is not None
+    assert out["resolved_after_detection_s"] <= 5.0
