@@ -46,7 +46,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "beaconloc.commands.import_cmd",
         "add_arguments",
         "run",
-        "import a recorded dataset (UTIAS MRCLAM, rosbag2) as a scenario",
+        "import a recorded dataset (UTIAS MRCLAM, rosbag2, CARMEN laser log) as a scenario",
     ),
     "export": (
         "beaconloc.commands.rosbag_cmd",
@@ -91,6 +91,12 @@ BENCH: dict[str, tuple[str, str, str, str]] = {
         "add_arguments",
         "run",
         "likelihood-field laser model time per scan against particles and beams (one core)",
+    ),
+    "laser-twins": (
+        "beaconloc.bench.laser_twins",
+        "add_arguments",
+        "run",
+        "global localization with a lidar in two identical rooms, without and with beacons",
     ),
     "batch": (
         "beaconloc.bench.batch",

@@ -41,6 +41,20 @@ particle drawn from the previous set (so the heading belief survives), and the p
 *reported for that step* is the last (pre-spread) mean; the re-spread particles take
 over from the next step on. ``StepResult.respread`` marks such steps.
 
+Laser scans. A map may hold an occupancy grid beside its landmarks and beacons (the
+``grid`` of :class:`Localizer`; its distance field is computed once, when it is given).
+With ``LocalizerConfig.laser`` set, a step's scan (:class:`~.laser_model.LaserScan`, None
+on steps without one) is scored by the likelihood field (:mod:`.laser_map`) and its
+log-likelihood is added to the step's, exactly where a landmark frame's goes: the same
+tempering, resampling and injection follow. The scan counts as a frame of readings, each
+used beam one reading: its fit is the best particle's per-beam likelihood over the
+largest a beam can have (joined with the landmark readings' fit as a per-reading
+geometric mean when both come in one step), and the frame is explained (no surprise; trust
+earned) when that particle puts at least half of the beams within the 99.9 % gate of
+``sigma_hit`` of a wall. With a grid, a uniform start (and injection where it draws
+uniformly) covers the grid's free cells instead of the room's box; the beacon strategy
+(seeding in a detected beacon's disc, re-spreading past r/2) is unchanged.
+
 Position spread is ``PoseEstimate.position_std``: the standard deviation along the
 cloud's major axis, which is exactly r/2 for particles uniform in a disc of radius r.
 
@@ -95,6 +109,8 @@ from .agreement import AgreementState
 from .batch import predict_batch, step_batch
 from .filter_state import SEED_MARGIN_M as SEED_MARGIN_M
 from .filter_state import FilterState as FilterState
+from .grid import OccupancyGrid
+from .laser_model import LaserScan
 from .localizer_config import STRATEGIES as STRATEGIES
 from .localizer_config import LocalizerConfig as LocalizerConfig
 from .localizer_config import Strategy as Strategy
@@ -123,6 +139,9 @@ class Localizer:
         room: Axis-aligned bounds ``(xmin, ymin, xmax, ymax)`` of the uniform start, metres,
             world frame.
         rng: The generator of every draw (the filter never uses the global RNG).
+        grid: The map's occupancy grid, or None. Its distance field is computed once,
+            here; with ``config.laser`` set, each step's scan is weighed on it, and a
+            uniform start draws from its free cells instead of the room.
     """
 
     def __init__(
@@ -133,9 +152,10 @@ class Localizer:
         beacons: BeaconMap,
         room: Room,
         rng: np.random.Generator,
+        grid: OccupancyGrid | None = None,
     ) -> None:
         self.state = filter_state_.new_state(
-            config, landmarks=landmarks, beacons=beacons, room=room, rng=rng
+            config, landmarks=landmarks, beacons=beacons, room=room, rng=rng, grid=grid
         )
 
     # ------------------------------------------------------------------ views of the state
@@ -231,9 +251,12 @@ class Localizer:
         landmarks: LandmarkMap | None = None,
         beacons: BeaconMap | None = None,
         room: Room | None = None,
+        grid: OccupancyGrid | None = None,
     ) -> None:
         """Swap the map under a running filter (a beacon registered, a map edited)."""
-        filter_state_.set_maps(self.state, landmarks=landmarks, beacons=beacons, room=room)
+        filter_state_.set_maps(
+            self.state, landmarks=landmarks, beacons=beacons, room=room, grid=grid
+        )
 
     def seed_region(self, n: int) -> tuple[FloatArray, str]:
         """n poses (n, 3) uniform over where the robot can be, with where that was
@@ -261,6 +284,7 @@ class Localizer:
         odometry: FloatArray | None,
         readings: LandmarkReadings,
         detections: BeaconReadings,
+        scan: LaserScan | None = None,
     ) -> StepResult:
         """Predict, weight, recover, resample: one time step of the filter
         (:func:`~server.core.batch.step_batch` on a batch of one).
@@ -275,6 +299,8 @@ class Localizer:
                 of ambiguous readings (see :class:`LandmarkReadings`).
             detections: This step's beacon detections: ``detected`` (B,) bool and ``rssi``
                 (B,) dBm, NaN where none; one entry per beacon of the map, in its order.
+            scan: This step's laser scan (sensor frame), or None on a step without one.
+                Used when the filter has a grid and ``config.laser``.
 
         Returns:
             What the step produced (:class:`StepResult`): the reported pose estimate
@@ -283,4 +309,4 @@ class Localizer:
             always finite: an unusable cloud is re-seeded first (see the module docstring
             and ``StepResult.reseeded``).
         """
-        return step_batch([self], [odometry], [readings], [detections])[0]
+        return step_batch([self], [odometry], [readings], [detections], [scan])[0]
