@@ -15,7 +15,8 @@ covariance floor (:mod:`.info_floor`) ``floor``; the agreement tallies (:mod:`.a
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from enum import Enum
+from typing import Final, Protocol
 
 import numpy as np
 
@@ -107,6 +108,22 @@ class FilterState:
     are about the data, so a reset keeps them; a map edit drops those of what moved."""
 
 
+class KeepGrid(Enum):
+    """The type of :data:`KEEP_GRID`."""
+
+    KEEP = "keep"
+
+
+KEEP_GRID: Final = KeepGrid.KEEP
+""":func:`set_maps`'s default for ``grid``: the filter keeps the grid it has."""
+
+
+def _laser_map_of(grid: OccupancyGrid | LaserMap | None) -> LaserMap | None:
+    if grid is None or isinstance(grid, LaserMap):
+        return grid
+    return laser_map(grid)
+
+
 class HasFilterState(Protocol):
     """What the batched step takes: anything that holds a :class:`FilterState` (the
     :class:`~server.core.localizer.Localizer`)."""
@@ -122,10 +139,11 @@ def new_state(
     beacons: BeaconMap,
     room: Room,
     rng: np.random.Generator,
-    grid: OccupancyGrid | None = None,
+    grid: OccupancyGrid | LaserMap | None = None,
 ) -> FilterState:
     """A filter on these maps, not seeded yet (its first step seeds it). ``grid``'s
-    distance field is computed here, once (:func:`~.laser_map.laser_map`)."""
+    distance field is computed here, once (:func:`~.laser_map.laser_map`); a
+    :class:`~.laser_map.LaserMap` is used as given (several filters may share one)."""
     return FilterState(
         config=config,
         landmarks=landmarks,
@@ -133,7 +151,7 @@ def new_state(
         room=room,
         rng=rng,
         seeding=seed_areas(config, landmarks, beacons, room),
-        laser_map=None if grid is None else laser_map(grid),
+        laser_map=_laser_map_of(grid),
         mcl=AugmentedMcl(alpha_slow=config.alpha_slow, alpha_fast=config.alpha_fast),
         agreement=None if config.agreement is None else AgreementState(config.agreement),
     )
@@ -209,11 +227,12 @@ def set_maps(
     landmarks: LandmarkMap | None = None,
     beacons: BeaconMap | None = None,
     room: Room | None = None,
-    grid: OccupancyGrid | None = None,
+    grid: OccupancyGrid | LaserMap | KeepGrid | None = KEEP_GRID,
 ) -> None:
     """Swap the maps under a running filter (a beacon registered, a map edited): the
     agreement tallies of what moved are dropped, the seed areas recomputed; a new ``grid``
-    gets its distance field computed."""
+    gets its distance field computed (a :class:`~.laser_map.LaserMap` is used as given),
+    None removes the grid, :data:`KEEP_GRID` (the default) leaves it as it is."""
     if state.agreement is not None:
         state.agreement.forget(
             state.landmarks if landmarks is None else landmarks,
@@ -227,8 +246,8 @@ def set_maps(
         state.beacons = beacons
     if room is not None:
         state.room = room
-    if grid is not None:
-        state.laser_map = laser_map(grid)
+    if not isinstance(grid, KeepGrid):
+        state.laser_map = _laser_map_of(grid)
     state.seeding = seed_areas(state.config, state.landmarks, state.beacons, state.room)
 
 

@@ -107,9 +107,12 @@ from . import beacon_strategy
 from . import filter_state as filter_state_
 from .agreement import AgreementState
 from .batch import predict_batch, step_batch
+from .filter_state import KEEP_GRID as KEEP_GRID
 from .filter_state import SEED_MARGIN_M as SEED_MARGIN_M
 from .filter_state import FilterState as FilterState
+from .filter_state import KeepGrid as KeepGrid
 from .grid import OccupancyGrid
+from .laser_map import LaserMap as LaserMap
 from .laser_model import LaserScan
 from .localizer_config import STRATEGIES as STRATEGIES
 from .localizer_config import LocalizerConfig as LocalizerConfig
@@ -140,8 +143,10 @@ class Localizer:
             world frame.
         rng: The generator of every draw (the filter never uses the global RNG).
         grid: The map's occupancy grid, or None. Its distance field is computed once,
-            here; with ``config.laser`` set, each step's scan is weighed on it, and a
-            uniform start draws from its free cells instead of the room.
+            here (a :class:`~.laser_map.LaserMap`, the grid with its field, is used as
+            given: the filters of one map may share it); with ``config.laser`` set,
+            each step's scan is weighed on it, and a uniform start draws from its free
+            cells instead of the room.
     """
 
     def __init__(
@@ -152,7 +157,7 @@ class Localizer:
         beacons: BeaconMap,
         room: Room,
         rng: np.random.Generator,
-        grid: OccupancyGrid | None = None,
+        grid: OccupancyGrid | LaserMap | None = None,
     ) -> None:
         self.state = filter_state_.new_state(
             config, landmarks=landmarks, beacons=beacons, room=room, rng=rng, grid=grid
@@ -251,9 +256,10 @@ class Localizer:
         landmarks: LandmarkMap | None = None,
         beacons: BeaconMap | None = None,
         room: Room | None = None,
-        grid: OccupancyGrid | None = None,
+        grid: OccupancyGrid | LaserMap | KeepGrid | None = KEEP_GRID,
     ) -> None:
-        """Swap the map under a running filter (a beacon registered, a map edited)."""
+        """Swap the map under a running filter (a beacon registered, a map edited); an
+        argument left out keeps what the filter has (``grid=None`` removes the grid)."""
         filter_state_.set_maps(
             self.state, landmarks=landmarks, beacons=beacons, room=room, grid=grid
         )
