@@ -22,7 +22,7 @@ from server.protocol.messages import (
     encoding_of,
     f32,
 )
-from server.protocol.topics import INBOUND, NOT_INGESTED, topic_of
+from server.protocol.topics import INBOUND, decode_inbound, topic_of
 
 
 def scan(b: int = 4, **fields: Any) -> LaserScan:
@@ -202,8 +202,9 @@ def test_a_single_beam_may_have_any_small_increment() -> None:
 
 def test_the_key_and_topic() -> None:
     assert "scan" in ROBOT_TOPICS
-    assert dict(NOT_INGESTED) == {"scan": LaserScan}
-    assert "scan" not in INBOUND  # the server does not subscribe to it yet
+    assert INBOUND["scan"] is LaserScan  # the server subscribes to it
+    frame = decode_inbound("scan", encode(scan(3)))  # one decoder: decode_scan's
+    assert isinstance(frame, ScanFrame) and len(frame) == 3
     assert Keys().robot("r1", "scan") == "beaconloc/robot/r1/scan"
     assert Keys().parse_robot("beaconloc/robot/r1/scan") == ("r1", "scan")
     assert topic_of(scan()) == "scan" == topic_of(decode_scan(encode(scan())))

@@ -1,11 +1,16 @@
 """Laser scans into the service: decoded and validated by the bus's own decoder, held by the
-robot's session and carried by its snapshots (what the viewer draws), counted apart from
-the messages the filter uses, and refused like any bad message. The filter does not use
-them yet: the pose is the same with and without them."""
+robot's session and carried by its snapshots (what the viewer draws), and refused like any
+bad message. On a map with an occupancy grid they are readings of the robot's filter: a
+simulated laser robot (odometry and scans only) localizes on the bus; on a map without a
+grid they are held and counted apart (unused), and a grid written or deleted under a
+running robot is taken up at once."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -13,8 +18,15 @@ import pytest
 
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
+from server.bus.bridge import BusBridge
+from server.bus.memory import InMemoryBus
+from server.protocol.keys import Keys
 from server.protocol.messages import LaserScan, encode, f32
 from server.protocol.scenario import Scenario
+from server.service.service import LocalizationService, ServiceConfig
+from server.store.sqlite import SqliteStore
+from tests import laser_robot
+from tests.laser_robot import LaserRun, laser_run
 from tests.support import wait_for
 from tests.test_service import Robot, make_stack, t_of
 
@@ -58,7 +70,7 @@ def test_a_scan_is_held_in_the_snapshots_and_counted_apart(tmp_path: Path, world
         assert snap.scan.sensor_pose == (0.2, 0.0, 0.0)
         m = service.metrics()
         assert m.laser_scans_unused == 1
-        assert "scan" not in m.messages_received  # not pretended to be used
+        assert m.messages_received["scan"] == 0  # not pretended to be used
         assert m.session_counters["laser_scans_unused"] == 1
 
 
@@ -97,3 +109,140 @@ def test_an_older_or_repeated_scan_does_not_replace_the_newest(
         assert (
             service.metrics().laser_scans_unused == 3
         )  # every valid scan; the repeat also as a duplicate
+
+
+# -- a laser robot on a map with a grid ---------------------------------------------------
+
+KEYS = Keys()
+LASER_CONFIG = {"n_particles": 2000, "seed": 3, "default_map": "room"}
+
+
+@pytest.fixture(scope="module")
+def run() -> LaserRun:
+    return laser_run(300)
+
+
+@contextlib.contextmanager
+def laser_stack(
+    tmp_path: Path, *, grid: bool = True
+) -> Iterator[tuple[LocalizationService, InMemoryBus]]:
+    """The service on map ``room`` (with its grid unless ``grid`` is False), behind the
+    in-memory bus: (service, the robots' bus)."""
+    store = SqliteStore(tmp_path / "laser.sqlite")
+    laser_robot.store_room_map(store, grid=grid)
+    service = LocalizationService(store, ServiceConfig(**LASER_CONFIG))  # type: ignore[arg-type]
+    service.start()
+    server_bus = InMemoryBus()
+    robot_bus = server_bus.peer()
+    bridge = BusBridge(server_bus, service, keys=KEYS, instance="test")
+    try:
+        yield service, robot_bus
+    finally:
+        bridge.close()
+        service.stop()
+        robot_bus.close()
+        server_bus.close()
+        store.close()
+
+
+def drive(bus: InMemoryBus, robot_id: str, run: LaserRun, steps: range) -> None:
+    """Publish odometry, then the scan, of each step, as a laser robot does."""
+    for k in steps:
+        bus.publish(KEYS.robot(robot_id, "odom"), encode(run.odom_message(robot_id, k)))
+        bus.publish(KEYS.robot(robot_id, "scan"), encode(run.scan_message(robot_id, k)))
+
+
+def test_a_laser_robot_localizes_on_its_maps_grid_from_a_uniform_start(
+    tmp_path: Path, run: LaserRun
+) -> None:
+    with laser_stack(tmp_path) as (service, bus):
+        drive(bus, "r1", run, range(300))
+        # the last frame waits for odometry past it (or hold_s): wait for the one before
+        wait_for(lambda: t_of(service, "r1") is not None and t_of(service, "r1") >= run.t(298))
+        err = laser_robot.errors(service.trajectory("r1"), run)
+        assert err[-100:].max() < 0.15, (float(err[-100:].mean()), float(err[-100:].max()))
+        assert err[-100:].mean() < 0.06
+        c = service.robot("r1").counters
+        assert c["laser_scans_used"] >= 299 and c["laser_scans_unused"] == 0
+        assert c["applied_frames"] >= 299
+        m = service.metrics()
+        assert m.messages_received["scan"] == 300 and m.laser_scans_unused == 0
+        snap = service.pose("r1")
+        assert snap is not None and snap.scan is not None  # the viewer still draws it
+
+
+def test_a_robot_on_a_map_without_a_grid_keeps_its_scans_unused_and_says_why_once(
+    tmp_path: Path, run: LaserRun, caplog: pytest.LogCaptureFixture
+) -> None:
+    with (
+        caplog.at_level(logging.INFO, "beaconloc.service"),
+        laser_stack(tmp_path, grid=False) as (
+            service,
+            bus,
+        ),
+    ):
+        drive(bus, "r1", run, range(20))
+        service.wait_idle()
+        c = service.robot("r1").counters
+        assert c["laser_scans_unused"] == 20 and c["laser_scans_used"] == 0
+        assert service.metrics().laser_scans_unused == 20
+        assert service.metrics().messages_received["scan"] == 0
+        told = [r for r in caplog.records if "no occupancy grid" in r.getMessage()]
+        assert len(told) == 1 and "map room has no occupancy grid" in told[0].getMessage()
+        assert "PUT /api/v1/maps/room/grid" in told[0].getMessage()
+
+
+def test_a_grid_written_or_deleted_under_a_running_robot_is_taken_up(
+    tmp_path: Path, run: LaserRun
+) -> None:
+    with laser_stack(tmp_path, grid=False) as (service, bus):
+        drive(bus, "r1", run, range(10))
+        service.wait_idle()
+        assert service.robot("r1").counters["laser_scans_unused"] == 10
+        service.catalogue.put_grid("room", laser_robot.grid_record(laser_robot.world()))
+        drive(bus, "r1", run, range(10, 200))
+        wait_for(lambda: (t_of(service, "r1") or 0.0) >= run.t(198))
+        c = service.robot("r1").counters
+        assert c["laser_scans_unused"] == 10 and c["laser_scans_used"] >= 189
+        err = laser_robot.errors(service.trajectory("r1"), run)
+        assert err[-30:].max() < 0.25, float(err[-30:].max())
+        service.catalogue.delete_grid("room")
+        drive(bus, "r1", run, range(200, 210))
+        service.wait_idle()
+        assert service.robot("r1").counters["laser_scans_unused"] == 20
+
+
+def test_a_bad_scan_is_refused_naming_the_field_and_disturbs_no_other_robot(
+    tmp_path: Path, run: LaserRun, caplog: pytest.LogCaptureFixture
+) -> None:
+    with (
+        caplog.at_level(logging.WARNING, "beaconloc.service"),
+        laser_stack(tmp_path) as (
+            service,
+            bus,
+        ),
+    ):
+        drive(bus, "r1", run, range(150))
+        wait_for(lambda: (t_of(service, "r1") or 0.0) >= run.t(148))
+        bad = run.scan_message("r2", 0)
+        ranges = np.frombuffer(bad.ranges, "<f4").copy()
+        ranges[7] = np.nan
+        bus.publish(
+            KEYS.robot("r2", "scan"),
+            encode(msgspec_replace(bad, ranges=f32(ranges))),
+        )
+        drive(bus, "r1", run, range(150, 250))
+        wait_for(lambda: (t_of(service, "r1") or 0.0) >= run.t(248))
+        m = service.metrics()
+        assert m.messages_rejected_by_kind[("malformed", "non_finite")] == 1
+        said = [r.getMessage() for r in caplog.records if "rejected malformed" in r.getMessage()]
+        assert len(said) == 1 and "field 'ranges': beam 7 is NaN" in said[0], said
+        err = laser_robot.errors(service.trajectory("r1"), run)
+        assert err[-50:].max() < 0.25, float(err[-50:].max())
+        assert service.robot("r1").counters["laser_scans_used"] >= 249
+
+
+def msgspec_replace(msg: LaserScan, **changes: object) -> LaserScan:
+    import msgspec
+
+    return msgspec.structs.replace(msg, **changes)

@@ -87,7 +87,8 @@ def _prometheus(svc: LocalizationService, extra: dict[str, float]) -> str:
         "# TYPE beaconloc_stored_records_invalid gauge",
         f"beaconloc_stored_records_invalid {m.stored_records_invalid}",
         "# HELP beaconloc_laser_scans_unused_total Laser scans validated and held for the"
-        " viewer but not used by the filter (no laser model in the service's loop yet).",
+        " viewer but not used by the filter: their robot's map has no occupancy grid (used"
+        ' scans count in beaconloc_messages_received_total{topic="scan"}).',
         "# TYPE beaconloc_laser_scans_unused_total counter",
         f"beaconloc_laser_scans_unused_total {m.laser_scans_unused}",
     ]

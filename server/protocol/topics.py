@@ -7,7 +7,7 @@ topic          message type                     direction
 ``landmarks``  :class:`LandmarkObservations`    robot → server (inbound)
 ``beacons``    :class:`BeaconObservations`      robot → server (inbound)
 ``features``   :class:`VisualFeatures`          robot → server (inbound)
-``scan``       :class:`LaserScan`               robot → server (not ingested yet)
+``scan``       :class:`LaserScan`               robot → server (inbound)
 ``truth``      :class:`Truth`                   simulator → anyone
 ``pose``       :class:`PoseReport`              server → anyone
 ``cmd``        :class:`RobotCommand`            anyone → simulated robot
@@ -15,9 +15,8 @@ topic          message type                     direction
 =============  ===============================  ============================
 
 :data:`INBOUND` is what the server subscribes to and feeds its filters
-(``server.bus.bridge``, the service's decoder); :data:`NOT_INGESTED` holds the robot topics
-that robots may publish but the server does not subscribe to yet (``scan``: the laser model
-is not in the filter loop); :func:`topic_of` names a message's topic
+(``server.bus.bridge``, the service's decoder, :func:`decode_inbound`); :func:`topic_of`
+names a message's topic
 (the robot session files a frame's parts by it). ``server.protocol.keys`` builds the key
 expressions of :data:`ROBOT_TOPICS`.
 """
@@ -42,19 +41,22 @@ from .messages import (
     decode_beacons,
     decode_landmarks,
     decode_message,
+    decode_scan,
 )
 
-InboundMessage = Odometry | LandmarkObservations | BeaconObservations | VisualFeatures
+InboundMessage = Odometry | LandmarkObservations | BeaconObservations | VisualFeatures | LaserScan
 """A message the server takes from a robot."""
 
-Inbound = Odometry | LandmarkFrame | BeaconFrame | VisualFeatures
-"""An inbound message as the service handles it (landmark arrays and RSSI decoded once)."""
+Inbound = Odometry | LandmarkFrame | BeaconFrame | VisualFeatures | ScanFrame
+"""An inbound message as the service handles it (landmark arrays, RSSI and beams decoded
+once)."""
 
 INBOUND: Final[dict[str, type[InboundMessage]]] = {
     "odom": Odometry,
     "landmarks": LandmarkObservations,
     "beacons": BeaconObservations,
     "features": VisualFeatures,
+    "scan": LaserScan,
 }
 """Inbound topic → message type, in the order the server subscribes."""
 
@@ -65,20 +67,14 @@ OUTBOUND: Final[dict[str, type[Message]]] = {
 }
 """The other topics that carry a message, → its type."""
 
-NOT_INGESTED: Final[dict[str, type[Message]]] = {
-    "scan": LaserScan,
-}
-"""Robot → server topics the server does not subscribe to yet, → their message type."""
-
 INPUT_TOPICS: Final = tuple(INBOUND)
-"""The inbound topics: ``("odom", "landmarks", "beacons", "features")``."""
+"""The inbound topics: ``("odom", "landmarks", "beacons", "features", "scan")``."""
 
-ROBOT_TOPICS: Final = (*INBOUND, *NOT_INGESTED, *OUTBOUND, "alive")
+ROBOT_TOPICS: Final = (*INBOUND, *OUTBOUND, "alive")
 """Every topic under ``<prefix>/robot/<id>/``."""
 
 _TOPIC_OF: Final[dict[type, str]] = {
     **{t: name for name, t in INBOUND.items()},
-    **{t: name for name, t in NOT_INGESTED.items()},
     **{t: name for name, t in OUTBOUND.items()},
     LandmarkFrame: "landmarks",
     BeaconFrame: "beacons",
@@ -94,7 +90,8 @@ def topic_of(msg: Message | LandmarkFrame | BeaconFrame | ScanFrame) -> str:
 
 def decode_inbound(topic: str, payload: bytes) -> Inbound:
     """Decode and validate the payload of an inbound ``topic``; landmarks come back as a
-    :class:`LandmarkFrame` and beacons as a :class:`BeaconFrame` (arrays parsed once).
+    :class:`LandmarkFrame`, beacons as a :class:`BeaconFrame` and scans as a
+    :class:`ScanFrame` (arrays parsed once).
     ``KeyError`` for a topic not in :data:`INBOUND`;
     :class:`~server.protocol.messages.ProtocolError` for a bad payload."""
     message_type = INBOUND[topic]
@@ -102,6 +99,8 @@ def decode_inbound(topic: str, payload: bytes) -> Inbound:
         return decode_landmarks(payload)
     if message_type is BeaconObservations:
         return decode_beacons(payload)
+    if message_type is LaserScan:
+        return decode_scan(payload)
     msg = decode_message(message_type, payload)
     assert isinstance(msg, Odometry | VisualFeatures)
     return msg

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from server.core.batch import predict_batch, step_batch
+from server.core.laser_model import LaserScan
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer
 from server.core.localizer_io import StepResult
 from server.core.types import FloatArray
@@ -39,13 +40,15 @@ log = logging.getLogger("beaconloc.service")
 @dataclass(frozen=True)
 class StepInputs:
     """One frame's filter step, prepared and waiting in a batch: the landmark readings and
-    beacon detections for the step, the frame's robot time ``t`` and the service time
-    ``now`` it was released at."""
+    beacon detections for the step, the frame's robot time ``t``, the service time
+    ``now`` it was released at, and the frame's laser scan (sensor frame; None: none, or
+    the robot's map has no grid)."""
 
     readings: LandmarkReadings
     beacons: BeaconReadings
     t: float
     now: float
+    scan: LaserScan | None = None
 
 
 @dataclass(frozen=True)
@@ -147,7 +150,8 @@ class WorkerBatch:
             localizer: the robot's filter.
             step: the step's readings (``index`` (K,) rows of the session's landmark map,
                 ``z`` (K, 2) range and bearing, robot frame), its detections ((B,), in the
-                order of the session's beacons), the frame's robot time and release time.
+                order of the session's beacons), its scan (or None), the frame's robot
+                time and release time.
         """
         entry = self._entry(robot_id, localizer)
         assert entry.step is None, "settle the session first"
@@ -232,7 +236,7 @@ class WorkerBatch:
                 e.localizer.predict(e.odometry)  # type: ignore[arg-type]
                 self.moved += 1
                 return []
-            result = e.localizer.step(e.odometry, e.step.readings, e.step.beacons)
+            result = e.localizer.step(e.odometry, e.step.readings, e.step.beacons, e.step.scan)
             self.moved += e.odometry is not None
             return [(e, result)]
         alone = [e for e in entries if e.step is None]
@@ -247,6 +251,7 @@ class WorkerBatch:
             [e.odometry for e in items],
             [e.step.readings for e in items],  # type: ignore[union-attr]
             [e.step.beacons for e in items],  # type: ignore[union-attr]
+            [e.step.scan for e in items],  # type: ignore[union-attr]
         )
         self.moved += sum(e.odometry is not None for e in items)
         return list(zip(items, results, strict=True))

@@ -28,6 +28,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+
+from server.core.grid import OccupancyGrid
+from server.core.laser_map import LaserMap, laser_map
 from server.protocol import bounds
 from server.protocol.map_events import MapChangeKind
 from server.service.maps import MapModel
@@ -229,6 +233,7 @@ class MapCatalogue:
             self.store.list_beacons(map_id, limit=100_000),
         )
         self._report_stored(map_id, problems)
+        laser, grid_revision = self._laser_of(map_id, cached)
         model = MapModel.build(
             map_id,
             revision=revision,
@@ -244,6 +249,8 @@ class MapCatalogue:
                 (_or_nan(b.tx_power_dbm), _or_nan(b.path_loss_exponent), _or_nan(b.sigma_db))
                 for b in beacons
             ],
+            laser=laser,
+            grid_revision=grid_revision,
         )
         with self._lock:
             held = self._models.get(map_id)
@@ -252,6 +259,24 @@ class MapCatalogue:
             self._models[map_id] = model
             self._floor.setdefault(map_id, revision)
         return model
+
+    def _laser_of(self, map_id: str, cached: MapModel | None) -> tuple[LaserMap | None, int | None]:
+        """The map's grid ready for the filters, with its grid revision ((None, None)
+        without a grid): the cached model's while the grid has not been written since,
+        else built (its distance field computed) from the stored cells."""
+        info = self.store.grid_info(map_id)
+        if info is None:
+            return None, None
+        held = None if cached is None else cached.laser
+        if held is not None and cached is not None and cached.grid_revision == info.revision:
+            return held, info.revision
+        try:
+            record = self.store.get_grid(map_id)
+        except NotFound:  # deleted meanwhile
+            return None, None
+        cells = np.frombuffer(record.cells, dtype=np.int8).reshape(record.height, record.width)
+        grid = OccupancyGrid(cells=cells, resolution=record.resolution, origin=record.origin)
+        return laser_map(grid), record.revision
 
     def _report_stored(self, map_id: str, problems: list[StoredProblem]) -> None:
         """Log each invalid stored record once (per problem), and keep the per-map count

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from server.core.laser_model import LikelihoodFieldConfig
 from server.core.localizer import LocalizerConfig, Strategy
 
 
@@ -39,3 +40,7 @@ class ServiceConfig:
     max_range_m: float = 1000.0
     """Landmark ranges beyond this (m) are rejected as implausible."""
     base: LocalizerConfig = field(default_factory=LocalizerConfig)
+    laser: LikelihoodFieldConfig | None = field(default_factory=LikelihoodFieldConfig)
+    """The laser model of every filter (nav2_amcl's likelihood field and its defaults),
+    used for the scans of a robot whose map has an occupancy grid; None: scans are never
+    used (held for the viewer and counted unused). It replaces ``base.laser``."""

@@ -5,10 +5,11 @@ Rejections are counted by ``reason`` and by ``(reason, kind)``, both from fixed 
 (they label ``/metrics``), and logged at most once per kind every 10 s. Messages that
 pass are counted by topic once their robot's session takes them.
 
-Laser scans (topic :data:`SCAN_TOPIC`) take the same path, decoded by the bus's own
-:func:`~server.protocol.messages.decode_scan`, but the filter has no laser model in the
-service's loop yet: a valid scan is only held by its robot's session (the viewer draws
-it) and counted apart, :attr:`IngestCounts.scans_unused`, never as a received message.
+Laser scans (topic ``scan``) take the same path (one decoder, the bus's
+:func:`~server.protocol.topics.decode_inbound`). A valid scan of a robot whose map has an
+occupancy grid is a reading of its frame and counted received, as landmarks are; one of
+a robot whose map has none is only held by its session (the viewer draws it) and counted
+apart, :attr:`IngestCounts.scans_unused`, never as a received message.
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ from server.protocol.messages import (
     ProtocolError,
     ScanFrame,
     VisualFeatures,
-    decode_scan,
 )
 from server.protocol.topics import INBOUND, Inbound, decode_inbound
 from server.service.config import ServiceConfig
@@ -35,10 +35,6 @@ from server.service.session import RobotSession
 from server.service.workers import Payload, Worker
 
 log = logging.getLogger("beaconloc.service")
-
-SCAN_TOPIC = "scan"
-"""The topic of laser scans (``server.protocol.topics.NOT_INGESTED``: decoded, checked
-and held, not fed to the filter)."""
 
 
 class IngestCounts:
@@ -54,8 +50,9 @@ class IngestCounts:
         self.rejected_kinds: dict[tuple[str, str], int] = {}
         """The same, by (reason, kind)."""
         self.scans_unused = 0
-        """Laser scans that passed every check and were held by their robot's session,
-        not used by the filter (each written by one worker at a time)."""
+        """Laser scans that passed every check and were only held by their robot's
+        session, not used by its filter: its map has no occupancy grid (each written by
+        one worker at a time)."""
 
     def reject(self, reason: str, kind: str, detail: str) -> None:
         """Count a refused message by ``reason`` and ``kind`` and log ``detail``, at most
@@ -74,7 +71,7 @@ class Plausibility:
     max_odometry_step_m: float
     max_range_m: float
 
-    def problem(self, msg: Inbound | ScanFrame) -> str | None:
+    def problem(self, msg: Inbound) -> str | None:
         """The kind of implausibility of ``msg`` (``odometry_step``, ``landmark_range``),
         or None."""
         if isinstance(msg, Odometry):
@@ -91,15 +88,15 @@ class Plausibility:
 
 def decode_payload(
     counts: IngestCounts, limits: Plausibility, robot_id: str, topic: str, payload: bytes
-) -> Inbound | ScanFrame | None:
+) -> Inbound | None:
     """The decoded message of ``payload``, which ``robot_id`` sent on ``topic``; None
     (counted in ``counts`` as rejected ``unknown_topic``, ``malformed``,
     ``robot_id_mismatch`` or ``implausible``) if it must not reach the filter."""
-    if topic not in INBOUND and topic != SCAN_TOPIC:
+    if topic not in INBOUND:
         counts.reject("unknown_topic", "topic", f"robot {robot_id!r}: topic {topic[:64]!r}")
         return None
     try:
-        msg = decode_scan(payload) if topic == SCAN_TOPIC else decode_inbound(topic, payload)
+        msg = decode_inbound(topic, payload)
     except ProtocolError as err:
         counts.reject("malformed", err.kind, f"robot {robot_id!r} {topic}: {err}")
         return None
@@ -176,7 +173,7 @@ class Ingest:
             )
             return
         session.online = True
-        if isinstance(msg, ScanFrame):  # held for the viewer, not fed to the filter
+        if isinstance(msg, ScanFrame) and not session.uses_scans:  # held for the viewer
             self.counts.scans_unused += 1
             session.on_scan(msg, received)
             return
@@ -192,5 +189,7 @@ def _feed(session: RobotSession, msg: Inbound, received: float) -> None:
         session.on_landmarks(msg, received)
     elif isinstance(msg, VisualFeatures):
         session.on_features(msg, received)
+    elif isinstance(msg, ScanFrame):
+        session.on_scan(msg, received)
     else:
         session.on_beacons(msg, received)

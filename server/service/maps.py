@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.core.grid import OccupancyGrid
+from server.core.laser_map import LaserMap
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.types import Room
 from server.core.visual import SIFT_SIZE, DescriptorIndex, VisualMatcher
@@ -42,7 +44,8 @@ def visual_matcher(
 
 @dataclass(frozen=True)
 class MapModel:
-    """One map revision: landmarks, beacons and the room the uniform start covers."""
+    """One map revision: landmarks, beacons, the room the uniform start covers and the
+    occupancy grid, if the map has one."""
 
     map_id: str
     revision: int
@@ -55,6 +58,13 @@ class MapModel:
     declared_room: Room | None = None
     """The room the map declares (None: it declares none and ``room`` is derived); the
     service holds beacons and relocalize regions to it plus a margin."""
+    laser: LaserMap | None = None
+    """The map's occupancy grid with its distance field (computed once per grid revision
+    and shared, read-only, by every filter on the map); None: the map has no grid, and
+    its robots' laser scans are not used."""
+    grid_revision: int | None = None
+    """The store revision at which the grid was last written (None without a grid): a
+    new map revision with the same grid revision reuses :attr:`laser`."""
 
     @classmethod
     def build(
@@ -71,9 +81,13 @@ class MapModel:
         room: Room | None,
         beacon_radio_params: list[tuple[float, float, float]] | None = None,
         landmark_descriptors: Sequence[bytes | None] | None = None,
+        laser: LaserMap | None = None,
+        grid_revision: int | None = None,
     ) -> MapModel:
         """``beacon_radio_params``: per beacon (tx power dBm, path-loss exponent, sigma dB),
-        NaN where the filter's default applies."""
+        NaN where the filter's default applies. ``laser``: the grid ready for the filters
+        (:func:`server.core.laser_map.laser_map`); a map without a declared room derives
+        one that covers the grid too."""
         lm = LandmarkMap.from_arrays(
             np.asarray(landmark_ids, dtype=np.int64), np.asarray(landmark_xy).reshape(-1, 2)
         )
@@ -89,15 +103,41 @@ class MapModel:
             if len(landmark_descriptors) != len(lm):
                 raise ValueError("landmark_descriptors must have one entry per landmark")
             visual = visual_matcher(lm.ids, lm.xy, landmark_descriptors)
-        return cls(map_id, revision, lm, bm, room or derive_room(lm, bm), visual, room)
+        derived = room or derive_room(lm, bm, None if laser is None else laser.grid)
+        return cls(
+            map_id,
+            revision,
+            lm,
+            bm,
+            derived,
+            visual,
+            room,
+            laser=laser,
+            grid_revision=None if laser is None else grid_revision,
+        )
 
 
-def derive_room(landmarks: LandmarkMap, beacons: BeaconMap) -> Room:
-    """Bounding box of everything on the map plus a margin (a map without a room)."""
+def grid_corners(grid: OccupancyGrid) -> np.ndarray:
+    """The four corners (4, 2) of the grid's area in the world frame."""
+    h, w = grid.shape
+    x0, y0, yaw = grid.origin
+    u = np.array([0.0, w, w, 0.0]) * grid.resolution
+    v = np.array([0.0, 0.0, h, h]) * grid.resolution
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.column_stack([x0 + c * u - s * v, y0 + s * u + c * v])
+
+
+def derive_room(
+    landmarks: LandmarkMap, beacons: BeaconMap, grid: OccupancyGrid | None = None
+) -> Room:
+    """Bounding box of everything on the map (the grid's area included) plus a margin
+    (a map without a room)."""
     pts = [landmarks.xy]
     if len(beacons):
         r = beacons.radius[:, None]
         pts += [beacons.xy - r, beacons.xy + r]
+    if grid is not None:
+        pts.append(grid_corners(grid))
     allpts = np.concatenate(pts) if sum(len(p) for p in pts) else np.zeros((1, 2))
     lo = allpts.min(axis=0) - ROOM_MARGIN_M
     hi = allpts.max(axis=0) + ROOM_MARGIN_M

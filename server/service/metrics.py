@@ -32,7 +32,8 @@ class ServiceMetrics:
     session_counters: dict[str, int]
     stored_records_invalid: int
     laser_scans_unused: int = 0
-    """Laser scans validated and held for the viewer, not used by the filter (yet)."""
+    """Laser scans validated and held for the viewer only: their robot's map has no
+    occupancy grid (the scans a filter uses count in ``messages_received["scan"]``)."""
 
 
 def sum_counters(sessions: Iterable[RobotSession]) -> dict[str, int]:

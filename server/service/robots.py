@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 import threading
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -85,14 +85,21 @@ class RobotRegistry:
 
     def _new_localizer(self, robot_id: str, model: MapModel) -> Localizer:
         cfg = config_for_strategy(
-            self.config.strategy, self.config.n_particles, base=self.config.base
+            self.config.strategy,
+            self.config.n_particles,
+            base=replace(self.config.base, laser=self.config.laser),
         )
         if self.config.seed is None:
             rng = np.random.default_rng()
         else:
             rng = np.random.default_rng([self.config.seed, zlib.crc32(robot_id.encode())])
         return Localizer(
-            cfg, landmarks=model.landmarks, beacons=model.beacons, room=model.room, rng=rng
+            cfg,
+            landmarks=model.landmarks,
+            beacons=model.beacons,
+            room=model.room,
+            rng=rng,
+            grid=model.laser,
         )
 
     def forget(self, robot_id: str) -> None:

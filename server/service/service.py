@@ -147,9 +147,9 @@ class LocalizationService:
 
         Args:
             robot_id: the robot of the key the payload came on.
-            topic: the key's topic (one of :data:`server.protocol.topics.INBOUND`, or
-                ``"scan"``: a laser scan, checked and held for the viewer, not used by
-                the filter yet; :mod:`server.service.ingest`).
+            topic: the key's topic (one of :data:`server.protocol.topics.INBOUND`; a
+                ``"scan"`` is used by the filter when the robot's map has an occupancy
+                grid, else only held for the viewer: :mod:`server.service.ingest`).
             payload: the MessagePack bytes, decoded and checked on the worker.
         """
         self._pool.put(Payload(robot_id, topic, payload, self.clock()))

@@ -12,6 +12,12 @@ Ordering rules (per robot, on the robot's clock ``t``):
   (landmarks, plus beacons unless this robot's first frame came without them). A frame
   that stays incomplete is applied anyway after ``hold_s`` of wall time, so a lost
   message costs latency, not the update.
+* A laser scan is a reading of its frame, as landmarks are, when the robot's map has an
+  occupancy grid (and the service a laser model): a frame of landmarks, features or a
+  scan is complete with its beacons (a robot that sends both sends its scan before its
+  beacons, as the simulator does). A scan of a robot whose map has no grid is only held
+  for the viewer (:attr:`RobotSession.latest_scan`) and counted ``laser_scans_unused``
+  (logged once per map binding, saying why).
 * An observation older than the last applied frame is *late* and dropped (counted).
 * A message whose ``seq`` was already seen on its topic is a *duplicate* and dropped; one
   whose ``seq`` is lower than the last seen is *out of order* (counted, then handled by
@@ -39,6 +45,7 @@ the filter, mapping), whose transitions read one another's fields.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass, replace
@@ -47,6 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.core.ekf_slam import EkfSlam, LandmarkEstimates, SlamReadings
+from server.core.laser_model import LaserScan
 from server.core.localizer import BeaconReadings, LandmarkReadings, Localizer, StepResult
 from server.core.modes import MAX_MODES, Mode
 from server.core.types import FloatArray
@@ -64,6 +72,8 @@ from server.service.batching import StepInputs, StepPort
 from server.service.map_health import AgreementRecord, Key, record_step
 from server.service.maps import MapModel
 from server.service.ordering import RobotClock, SeqTracker
+
+log = logging.getLogger("beaconloc.service")
 
 T_EPS = 1e-6
 """Two message times closer than this (s) are the same time."""
@@ -117,8 +127,9 @@ class Snapshot:
     """The robot's mapping session after this update, while one runs."""
     modes: tuple[Mode, ...] = ()
     scan: ScanFrame | None = None
-    """The robot's latest laser scan when this update was made (robot frame; its own
-    ``t`` may be older than the update's). Shown by the viewer; not used by the filter."""
+    """The robot's latest laser scan when this update was made (sensor frame; its own
+    ``t`` may be older than the update's), for the viewer. Whether the filter used it is
+    the session's business (:attr:`Counters.laser_scans_used`)."""
 
 
 def snapshot_modes(result: StepResult) -> tuple[Mode, ...]:
@@ -161,12 +172,32 @@ class Counters:
     clock_resets: int = 0
     nonfinite_odometry: int = 0
     reseeded_clouds: int = 0
+    laser_scans_used: int = 0
+    """Laser scans taken as readings of a frame (also counted in ``received``): the
+    robot's map has an occupancy grid."""
     laser_scans_unused: int = 0
-    """Laser scans received and held for the viewer (:attr:`RobotSession.latest_scan`),
-    not used by the filter: the service has no laser model in its loop yet."""
+    """Laser scans held for the viewer (:attr:`RobotSession.latest_scan`) only: the
+    robot's map has no occupancy grid (or the service no laser model)."""
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
+
+
+Observation = LandmarkFrame | BeaconFrame | VisualFeatures | ScanFrame
+"""A part of an observation frame."""
+
+
+def core_scan(frame: ScanFrame) -> LaserScan:
+    """The filter's form of a bus scan (sensor frame; beam angles recomputed in float64)."""
+    m = frame.message
+    return LaserScan.regular(
+        frame.ranges,
+        angle_min=m.angle_min,
+        angle_increment=m.angle_increment,
+        range_min=m.range_min,
+        range_max=m.range_max,
+        sensor_pose=frame.sensor_pose,
+    )
 
 
 @dataclass
@@ -178,17 +209,20 @@ class _Frame:
     landmarks: LandmarkFrame | None = None
     beacons: BeaconFrame | None = None
     features: VisualFeatures | None = None
+    scan: ScanFrame | None = None
 
     @property
     def has_readings(self) -> bool:
-        return self.landmarks is not None or self.features is not None
+        return self.landmarks is not None or self.features is not None or self.scan is not None
 
-    def put(self, msg: LandmarkFrame | BeaconFrame | VisualFeatures) -> None:
+    def put(self, msg: Observation) -> None:
         """File ``msg`` as this frame's part of its kind (a later one replaces it)."""
         if isinstance(msg, LandmarkFrame):
             self.landmarks = msg
         elif isinstance(msg, BeaconFrame):
             self.beacons = msg
+        elif isinstance(msg, ScanFrame):
+            self.scan = msg
         else:
             self.features = msg
 
@@ -250,7 +284,9 @@ class RobotSession:
         """Where this session's filter updates are stepped (its worker's batch)."""
         self.latest_scan: ScanFrame | None = None
         """The newest laser scan received (by robot time), held for the snapshots and the
-        viewer; the filter does not use scans yet."""
+        viewer (used by the filter or not)."""
+        self._told_no_grid = False
+        """Whether the log said once, since the last binding, why scans go unused."""
 
     # ----------------------------------------------------------------- messages
     def check_clock(self, t: float, now: float) -> str | None:
@@ -304,15 +340,42 @@ class RobotSession:
     def on_landmarks(self, msg: LandmarkFrame, now: float) -> None:
         self._on_observation(msg, now)
 
-    def on_scan(self, msg: ScanFrame, now: float) -> None:
-        """A laser scan (decoded and validated): kept as :attr:`latest_scan` if it is the
-        newest, for the snapshots that follow; counted ``laser_scans_unused``. It does not
-        step the filter (no laser model in the service's loop yet)."""
-        self.last_seen = now
-        if not self._check_seq("scan", msg.message.seq):
-            return
-        self.counters.laser_scans_unused += 1
-        if self.latest_scan is None or msg.message.t >= self.latest_scan.message.t:
+    @property
+    def uses_scans(self) -> bool:
+        """Whether this robot's laser scans are readings of its filter: its map has an
+        occupancy grid and its filter a laser model."""
+        return self.map.laser is not None and self.localizer.config.laser is not None
+
+    def on_scan(self, msg: ScanFrame, now: float) -> bool:
+        """A laser scan (decoded and validated), kept as :attr:`latest_scan` if it is the
+        newest (for the snapshots and the viewer). With :attr:`uses_scans` it is a reading
+        of the frame at its time, ordered as landmarks are; otherwise it is only held and
+        counted ``laser_scans_unused`` (logged once per binding). Returns whether the
+        filter takes it."""
+        if not self.uses_scans:
+            self.last_seen = now
+            if not self._check_seq("scan", msg.seq):
+                return False
+            self.counters.laser_scans_unused += 1
+            self._hold_scan(msg)
+            if not self._told_no_grid:
+                self._told_no_grid = True
+                log.info(
+                    "robot %s sends laser scans, but its map %s has no occupancy grid: they "
+                    "are held for the viewer and counted unused (PUT /api/v1/maps/%s/grid "
+                    "to localize with them)",
+                    self.robot_id,
+                    self.map.map_id,
+                    self.map.map_id,
+                )
+            return False
+        if self._on_observation(msg, now):
+            self.counters.laser_scans_used += 1
+            self._hold_scan(msg)
+        return True
+
+    def _hold_scan(self, msg: ScanFrame) -> None:
+        if self.latest_scan is None or msg.t >= self.latest_scan.t:
             self.latest_scan = msg
 
     def on_features(self, msg: VisualFeatures, now: float) -> None:
@@ -333,19 +396,20 @@ class RobotSession:
         self._sends_beacons = True
         self._on_observation(msg, now)
 
-    def _on_observation(
-        self, msg: LandmarkFrame | BeaconFrame | VisualFeatures, now: float
-    ) -> None:
+    def _on_observation(self, msg: Observation, now: float) -> bool:
+        """File ``msg`` in the frame of its time and release what is ready; False if it
+        was dropped (a duplicate, or late)."""
         self.counters.received += 1
         self.last_seen = now
         topic = topic_of(msg)
         if not self._check_seq(topic, msg.seq):
-            return
+            return False
         if msg.t <= self._applied_t + T_EPS:  # its frame's time has been applied already
             self.counters.late_observations += 1
-            return
+            return False
         self._frame(msg.t, now).put(msg)
         self.release(now)
+        return True
 
     def _frame(self, t: float, now: float) -> _Frame:
         for key, frame in self._frames.items():
@@ -412,7 +476,8 @@ class RobotSession:
         if self.mapper is not None and features is not None:
             self._map_features(self.mapper, *features)
         self._applied_t = max(self._applied_t, frame.t)
-        step = StepInputs(readings=readings, beacons=beacons, t=frame.t, now=now)
+        scan = None if frame.scan is None or not self.uses_scans else core_scan(frame.scan)
+        step = StepInputs(readings=readings, beacons=beacons, t=frame.t, now=now, scan=scan)
         self._port.add(self.robot_id, self.localizer, step)
 
     def finish(self, result: StepResult, t: float, now: float) -> Snapshot:
@@ -543,8 +608,12 @@ class RobotSession:
         same_map = map_model.map_id == self.map.map_id and self.unbound is None
         self.map = map_model
         self.unbound = None
+        self._told_no_grid = False
         self.localizer.set_maps(
-            landmarks=map_model.landmarks, beacons=map_model.beacons, room=map_model.room
+            landmarks=map_model.landmarks,
+            beacons=map_model.beacons,
+            room=map_model.room,
+            grid=map_model.laser,  # (the same object while the grid is unchanged: kept)
         )
         if not same_map:
             self.agreement = {}
