@@ -14,6 +14,7 @@ import pytest
 from server.bus.bridge import BusBridge
 from server.bus.memory import InMemoryBus
 from server.bus.zenoh_bus import ZenohBus
+from server.protocol import bounds
 from server.protocol.keys import Keys
 from server.protocol.messages import (
     DESCRIPTOR_SIZE,
@@ -21,8 +22,10 @@ from server.protocol.messages import (
     MAX_READINGS,
     BeaconObservations,
     LandmarkObservations,
+    LaserScan,
     VisualFeatures,
     encode,
+    f32,
     f64,
     i64,
 )
@@ -125,6 +128,21 @@ def _largest_valid_messages() -> dict[str, bytes]:
                 t=1e9,
                 points=np.zeros((MAX_FEATURES, 3), "<f4").tobytes(),
                 descriptors=np.zeros((MAX_FEATURES, DESCRIPTOR_SIZE), np.uint8).tobytes(),
+            )
+        ),
+        "scan": encode(
+            LaserScan(
+                robot_id="r" * 64,
+                seq=2**62,
+                t=1e9,
+                ranges=f32(np.ones(bounds.MAX_SCAN_BEAMS)),
+                angle_min=-np.pi,
+                angle_increment=2 * np.pi / bounds.MAX_SCAN_BEAMS,
+                range_min=0.0,
+                range_max=bounds.MAX_SCAN_RANGE_M,
+                sensor_x=0.0,
+                sensor_y=0.0,
+                sensor_theta=0.0,
             )
         ),
     }

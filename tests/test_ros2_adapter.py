@@ -718,7 +718,8 @@ def test_laser_scans_reach_the_service_through_the_bus_decoder(ros, world) -> No
     """``<ns>/scan`` (subscribed as amcl does, SensorDataQoS) becomes the bus's ``scan``:
     ROS's NaN (erroneous) becomes +inf (no return) and -inf (too close) 0.0; the robot's
     snapshots carry the latest scan (the viewer's path), counted as received by the
-    adapter and as unused by the service, never as a message the filter used."""
+    adapter and, on this map without a grid, as unused by the service, never as a message
+    the filter used (a map with a grid: tests/test_ros2_laser.py)."""
     service, bus, adapter = ros
     robot = RosRobot(bus, world)
     robot.step()
@@ -738,7 +739,7 @@ def test_laser_scans_reach_the_service_through_the_bus_decoder(ros, world) -> No
     assert (scan.range_min, scan.range_max) == (pytest.approx(0.1), 10.0)
     assert adapter.laser_scans == 1
     m = service.metrics()
-    assert m.laser_scans_unused == 1 and "scan" not in m.messages_received
+    assert m.laser_scans_unused == 1 and m.messages_received["scan"] == 0  # no grid
     assert service.rejected == {}
 
 

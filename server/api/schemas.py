@@ -514,5 +514,5 @@ class Ros2NamespaceList(BaseModel):
     """Peers seen speaking an older rmw_zenoh (their zid or key → why)."""
     laser_scans_received: int
     """LaserScan messages received and handed to the service, which validates them and
-    holds the latest per robot for the viewer; the filter does not use them yet
-    (``beaconloc_laser_scans_unused_total`` on ``/metrics``)."""
+    uses them in the robot's filter when its map has an occupancy grid (else holds the
+    latest for the viewer, ``beaconloc_laser_scans_unused_total`` on ``/metrics``)."""

@@ -1,7 +1,7 @@
 """Connects a :class:`~server.bus.base.Bus` to the localization service.
 
 Subscribes to every robot's inbound topics (:data:`server.protocol.topics.INPUT_TOPICS`:
-``odom``, ``landmarks``, ``beacons`` and ``features``; raw
+``odom``, ``landmarks``, ``beacons``, ``features`` and ``scan``; raw
 payloads go to the service's worker queues: the bus thread only enqueues; a payload over
 the bus's ``max_payload_bytes`` is dropped by the bus and counted as rejected
 ``oversize``), watches robot liveliness,

@@ -12,7 +12,7 @@ topic                        type                                           dire
 ``<ns>/landmarks``           ``beaconloc_msgs/msg/LandmarkReadings``        in
 ``<ns>/beacons``             ``beaconloc_msgs/msg/BeaconDetections``        in
 ``<ns>/initialpose``         ``geometry_msgs/msg/PoseWithCovarianceStamped``  in
-``<ns>/scan``                ``sensor_msgs/msg/LaserScan`` (held, unused)    in
+``<ns>/scan``                ``sensor_msgs/msg/LaserScan``                  in
 ``<ns>/amcl_pose``           ``geometry_msgs/msg/PoseWithCovarianceStamped``  out
 ``<ns>/particle_cloud``      ``nav2_msgs/msg/ParticleCloud``                out
 ``<ns>/tf`` (``tf_topic``)   ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
@@ -43,8 +43,9 @@ topic                        type                                           dire
   A ``LaserScan`` on ``<ns>/scan`` becomes the bus's ``scan`` message
   (:func:`~server.protocol.ros2.convert.laser_scan`) and goes to
   :meth:`LocalizationService.ingest` like a native robot's, validated there by the bus
-  decoder; the service holds the latest for the viewer and counts it
-  (``beaconloc_laser_scans_unused_total``): the filter does not use scans yet. Peers of
+  decoder; on a map with an occupancy grid the robot's filter uses it, on one without
+  the service holds it for the viewer and counts it unused
+  (``beaconloc_laser_scans_unused_total``). Peers of
   an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH` are warned about
   (:attr:`Ros2Adapter.older_peers`).
 * Namespaces can be added and removed while the adapter runs (:meth:`Ros2Adapter.add_namespace`,
@@ -320,8 +321,8 @@ class Ros2Adapter:
         """Peers seen speaking an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH`: their
         zid (or publisher key) → why (warned once each)."""
         self.laser_scans = 0
-        """``LaserScan`` messages received and handed to the service (which validates,
-        holds and counts them; the filter does not use them yet)."""
+        """``LaserScan`` messages received and handed to the service (which validates
+        them, and uses them on a map with a grid or holds them unused)."""
         self.service_calls: dict[str, int] = {}
         """Service requests answered, by service (``amcl/get_state``, ...)."""
         self._service_pool = BoundedPool(2, 64, name="beaconloc-ros2-srv")
@@ -832,8 +833,8 @@ class Ros2Adapter:
     def _on_scan(self, robot: _Robot, msg: Any) -> None:
         """A ``sensor_msgs/LaserScan``: the bus's ``scan`` message to the service's ingest,
         which validates it with the bus decoder (a bad one is rejected and counted there,
-        as a native robot's), holds the latest for the viewer and counts it as unused: the
-        filter has no laser model in the service's loop yet. Its stamp splits the odometry
+        as a native robot's) and feeds it to the robot's filter when its map has a grid
+        (else holds it for the viewer, counted unused). Its stamp splits the odometry
         as a reading's does, so the stream is the one a native laser robot sends."""
         with robot.lock:
             out = convert.laser_scan(

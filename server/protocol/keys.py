@@ -7,8 +7,7 @@ key                                   direction                  payload (``mess
 ``<prefix>/robot/<id>/landmarks``     robot → server             :class:`LandmarkObservations`
 ``<prefix>/robot/<id>/beacons``       robot → server             :class:`BeaconObservations`
 ``<prefix>/robot/<id>/features``      robot → server             :class:`VisualFeatures`
-``<prefix>/robot/<id>/scan``          robot → server (not        :class:`LaserScan`
-                                      ingested yet)
+``<prefix>/robot/<id>/scan``          robot → server             :class:`LaserScan`
 ``<prefix>/robot/<id>/truth``         simulator → anyone         :class:`Truth` (never fed
                                                                  to the filter)
 ``<prefix>/robot/<id>/pose``          server → anyone; also a    :class:`PoseReport`
