@@ -52,14 +52,16 @@ def test_a_laser_robot_on_the_bus_is_localized_by_its_scans(stack: Stack) -> Non
         wait_for(lambda: len(track.errors()) >= 300, 3 * WAIT_S, "300 matched poses", every=0.5)
         errors = track.errors()
         steady = errors[len(errors) // 5 :]
-        assert steady.mean() <= 0.15, f"steady-state mean error {steady.mean():.3f} m"
+        assert steady.mean() <= 0.08, f"steady-state mean error {steady.mean():.3f} m"
+        assert steady.max() <= 0.3, f"steady-state worst error {steady.max():.3f} m"
         c = counters(stack, "r1")
         assert c["laser_scans_used"] >= 250 and c["laser_scans_unused"] == 0, c
         assert c["beacon_detections_used"] > 0 and c["late_observations"] == 0, c
         # the pose through REST, against the truth at its time
         status, rest = http("GET", f"{stack.api}/robots/r1/pose")
         assert status == 200 and rest["map_id"] == MAP_ID
-        truth = wait_for(lambda: track.truths.get(round(rest["t"], 6)), what="its truth")
+        truth = track.truths.get(round(rest["t"], 6))  # (published before the step)
+        assert truth is not None, "no truth at the pose's time"
         assert float(np.hypot(rest["x"] - truth[0], rest["y"] - truth[1])) < 0.3, rest
         metrics = urllib.request.urlopen(f"{stack.base}/metrics", timeout=30).read().decode()
         assert "beaconloc_laser_scans_unused_total 0" in metrics
