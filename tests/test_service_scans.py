@@ -124,13 +124,13 @@ def run() -> LaserRun:
 
 @contextlib.contextmanager
 def laser_stack(
-    tmp_path: Path, *, grid: bool = True
+    tmp_path: Path, *, grid: bool = True, **config: object
 ) -> Iterator[tuple[LocalizationService, InMemoryBus]]:
     """The service on map ``room`` (with its grid unless ``grid`` is False), behind the
     in-memory bus: (service, the robots' bus)."""
     store = SqliteStore(tmp_path / "laser.sqlite")
     laser_robot.store_room_map(store, grid=grid)
-    service = LocalizationService(store, ServiceConfig(**LASER_CONFIG))  # type: ignore[arg-type]
+    service = LocalizationService(store, ServiceConfig(**{**LASER_CONFIG, **config}))  # type: ignore[arg-type]
     service.start()
     server_bus = InMemoryBus()
     robot_bus = server_bus.peer()
@@ -240,6 +240,25 @@ def test_a_bad_scan_is_refused_naming_the_field_and_disturbs_no_other_robot(
         err = laser_robot.errors(service.trajectory("r1"), run)
         assert err[-50:].max() < 0.25, float(err[-50:].max())
         assert service.robot("r1").counters["laser_scans_used"] >= 249
+
+
+def test_laser_robots_stepped_together_in_batches_localize(tmp_path: Path, run: LaserRun) -> None:
+    """Scans take the worker's batch path: the frames of two robots ready within the
+    window are stepped in one step_batch call, and both robots localize. (Not compared
+    bit for bit with a run alone: seen here, a laser robot's first pose differs by about
+    1e-10 m between the first service run in a process and later identical ones, batched
+    or not, which landmark robots do not; the cause in the laser path is not found yet.)"""
+    with laser_stack(tmp_path, batch_window_ms=5.0) as (service, bus):
+        for k in range(200):  # two robots' steps interleaved: their frames batch together
+            drive(bus, "r1", run, range(k, k + 1))
+            drive(bus, "r2", run, range(k, k + 1))
+        wait_for(lambda: min(t_of(service, r) or 0.0 for r in ("r1", "r2")) >= run.t(198))
+        batch = service._workers[0].batch
+        assert batch.stepped >= 2 * 199 and batch.batches < batch.stepped  # some held two
+        for rid in ("r1", "r2"):
+            err = laser_robot.errors(service.trajectory(rid), run)
+            assert err[-50:].max() < 0.15, (rid, float(err[-50:].max()))
+            assert service.robot(rid).counters["laser_scans_used"] >= 199
 
 
 def msgspec_replace(msg: LaserScan, **changes: object) -> LaserScan:
