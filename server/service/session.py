@@ -17,7 +17,7 @@ Ordering rules (per robot, on the robot's clock ``t``):
   scan is complete with its beacons (a robot that sends both sends its scan before its
   beacons, as the simulator does). A scan of a robot whose map has no grid is only held
   for the viewer (:attr:`RobotSession.latest_scan`) and counted ``laser_scans_unused``
-  (logged once per map binding, saying why).
+  (logged once, saying why, until the robot's map or its grid changes).
 * An observation older than the last applied frame is *late* and dropped (counted).
 * A message whose ``seq`` was already seen on its topic is a *duplicate* and dropped; one
   whose ``seq`` is lower than the last seen is *out of order* (counted, then handled by
@@ -286,7 +286,8 @@ class RobotSession:
         """The newest laser scan received (by robot time), held for the snapshots and the
         viewer (used by the filter or not)."""
         self._told_no_grid = False
-        """Whether the log said once, since the last binding, why scans go unused."""
+        """Whether the log said, since the robot's map or its grid last changed, why its
+        scans go unused."""
 
     # ----------------------------------------------------------------- messages
     def check_clock(self, t: float, now: float) -> str | None:
@@ -350,8 +351,8 @@ class RobotSession:
         """A laser scan (decoded and validated), kept as :attr:`latest_scan` if it is the
         newest (for the snapshots and the viewer). With :attr:`uses_scans` it is a reading
         of the frame at its time, ordered as landmarks are; otherwise it is only held and
-        counted ``laser_scans_unused`` (logged once per binding). Returns whether the
-        filter takes it."""
+        counted ``laser_scans_unused`` (logged once until the map or its grid changes).
+        Returns whether the filter takes it."""
         if not self.uses_scans:
             self.last_seen = now
             if not self._check_seq("scan", msg.seq):
@@ -360,7 +361,7 @@ class RobotSession:
             self._hold_scan(msg)
             if not self._told_no_grid:
                 self._told_no_grid = True
-                log.info(
+                log.warning(
                     "robot %s sends laser scans, but its map %s has no occupancy grid: they "
                     "are held for the viewer and counted unused (PUT /api/v1/maps/%s/grid "
                     "to localize with them)",
@@ -606,9 +607,10 @@ class RobotSession:
         session is bound again and starts over (globally), even on a map of the same id."""
         self.settle()
         same_map = map_model.map_id == self.map.map_id and self.unbound is None
+        if not same_map or map_model.laser is not self.map.laser:
+            self._told_no_grid = False  # (another map, or its grid written or deleted)
         self.map = map_model
         self.unbound = None
-        self._told_no_grid = False
         self.localizer.set_maps(
             landmarks=map_model.landmarks,
             beacons=map_model.beacons,
