@@ -20,6 +20,9 @@ stacking of the headings' cos/sin.
 
 Timing wrappers cost about a microsecond per call, charged to the phase that makes the
 call; the table is a breakdown, the plain ``bench batch`` the figure to quote.
+
+With ``--baseline REV`` the plain table is measured on this tree and on revision REV,
+interleaved over ``--rounds`` runs of each (:mod:`beaconloc.bench.compare`).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import numpy as np
 
 import server.core.batch as batch_mod
 import server.core.batch_stacks as stacks_mod
+from beaconloc.bench import compare
 from beaconloc.bench.common import pin_one_core
 from server.core.landmark_model import RangeBearingSensor, measure
 from server.core.localizer import (
@@ -248,12 +252,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="instead: where a batched robot-frame's time goes, by phase and kernel",
     )
+    compare.add_arguments(p)
+
+
+def baseline_argv(args: argparse.Namespace) -> list[str]:
+    """The command line of one run under ``--baseline``: options every revision takes."""
+    return [
+        "bench",
+        "batch",
+        "--robots",
+        *(str(n) for n in args.robots),
+        "--particles",
+        str(args.particles),
+        "--strategy",
+        args.strategy,
+        "--steps",
+        str(args.steps),
+        "--repeats",
+        str(args.repeats),
+    ]
 
 
 def run(args: argparse.Namespace) -> int:
     if min(args.robots) < 1 or args.particles < 1 or args.steps < 1 or args.repeats < 1:
         print("error: --robots, --particles, --steps and --repeats must be ≥ 1", file=sys.stderr)
         return 2
+    if args.baseline is not None:
+        if args.profile:
+            print("error: --profile does not go with --baseline", file=sys.stderr)
+            return 2
+        return compare.run(args, baseline_argv(args))
     pinned = pin_one_core()
     if args.profile:
         print(f"bench batch --profile: {args.particles} particles, {args.strategy}, {pinned}")

@@ -3,6 +3,9 @@
 The filter tracks a robot moving through a field of landmarks with five in view, so every
 step does the full work (motion sampling, weighting, resampling when the ESS asks for it,
 estimate). The process is pinned to one core. Figures are medians over the timed steps.
+
+With ``--baseline REV`` the same table is measured on this tree and on revision REV,
+interleaved over ``--rounds`` runs of each (:mod:`beaconloc.bench.compare`).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from beaconloc.bench import compare
 from beaconloc.bench.common import pin_one_core
 from server.core.landmark_model import RangeBearingSensor, measure
 from server.core.localizer import (
@@ -73,12 +77,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--strategies", nargs="+", default=["paper", "full"], choices=["none", "paper", "full"]
     )
     p.add_argument("--steps", type=int, default=0, help="timed steps per size (default: by size)")
+    compare.add_arguments(p)
+
+
+def baseline_argv(args: argparse.Namespace) -> list[str]:
+    """The command line of one run under ``--baseline``: options every revision takes."""
+    return [
+        "bench",
+        "pf",
+        "--particles",
+        *(str(n) for n in args.particles),
+        "--strategies",
+        *args.strategies,
+        "--steps",
+        str(args.steps),
+    ]
 
 
 def run(args: argparse.Namespace) -> int:
     if min(args.particles) < 1 or args.steps < 0:
         print("error: --particles must be ≥ 1 and --steps ≥ 0", file=sys.stderr)
         return 2
+    if args.baseline is not None:
+        return compare.run(args, baseline_argv(args))
     pinned = pin_one_core()
     print(f"bench pf: 5 landmarks in view, median of timed steps, {pinned}")
     header = "| particles | " + " | ".join(f"{s} ms/step (median)" for s in args.strategies) + " |"
