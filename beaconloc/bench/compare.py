@@ -416,12 +416,16 @@ def compare(
     return lines
 
 
-def run(args: argparse.Namespace, bench_argv: Sequence[str]) -> int:
+def run(args: argparse.Namespace, bench_argv: Sequence[str], *, tree: Path | None = None) -> int:
     """The ``--baseline`` path of a benchmark's ``run``: prints the report; 0, or 2 with
-    a one-line reason on stderr when the comparison cannot be made."""
+    the reason on stderr when the comparison cannot be made."""
     try:
         lines = compare(
-            bench_argv, rev=args.baseline, rounds=args.rounds, allow_dirty=args.allow_dirty
+            bench_argv,
+            rev=args.baseline,
+            rounds=args.rounds,
+            tree=tree,
+            allow_dirty=args.allow_dirty,
         )
     except CompareError as err:
         print(f"error: {err}", file=sys.stderr)
