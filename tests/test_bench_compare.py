@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from beaconloc.bench import batch, compare, pf
+from beaconloc.bench import batch, compare, pf, service
 from beaconloc.cli import build_parser
 
 FAKE_MAIN = """\
@@ -318,6 +318,34 @@ def test_parse_table_reads_the_old_pf_and_batch_tables() -> None:
     assert b.cells[("64", "batched / one by one")] == 0.52
 
 
+OLD_SERVICE = """\
+bench service: 10 Hz per robot, 1000 particles, 10 s measured after 4 s, 1 worker(s), 1 \
+shard(s), batch window 0 / 5 ms; target p99 ≤ 20 ms and ≤ 0.1% dropped
+| robots | window ms | frames | p50 ms | p99 ms | max ms | dropped | CPU % server / router / \
+robots | poses by shard | CPU ms per robot-frame by shard | target |
+|---|---|---|---|---|---|---|---|---|---|---|
+| 80 | 0 | 8000 | 40.2 | 164.0 | 230.1 | 0.25% | 98 / 12 / 40 | 7980 | 1.55 | missed |
+| 80 | 5 | 8000 | 6.1 | 26.0 | 41.0 | 0.00% | 91 / 12 / 40 | 8000 | 1.22 | missed |
+window 0 ms: largest robot count meeting the target: none
+"""
+
+
+def test_parse_table_keys_service_rows_by_robots_and_window() -> None:
+    t = compare.parse_table(OLD_SERVICE, key_columns=2)
+    assert t.key == "robots | window ms"
+    assert t.cells[("80 | 0", "p99 ms")] == 164.0
+    assert t.cells[("80 | 5", "dropped")] == 0.0
+    assert t.cells[("80 | 5", "CPU ms per robot-frame by shard")] == 1.22
+    assert ("80 | 0", "target") not in t.cells
+    assert ("80 | 0", "CPU % server / router / robots") not in t.cells  # several figures
+    cells = compare.summarize([t], [t])
+    head, sep, *rows = compare.format_table(t.key, cells, 1)
+    assert head.startswith("| robots | window ms | figure |")
+    assert sep == "|---|---|---|---|---|---|"
+    assert "| 80 | 5 | dropped | 0.000 | 0.000 | - |" in rows
+    assert "| 80 | 0 | p99 ms | 164.000 | 164.000 | 1.00 |" in rows
+
+
 def test_parse_table_keeps_the_first_table_and_skips_words() -> None:
     text = "intro\n| k | a | b |\n|---|---|---|\n| 1 | 2.5 | n/a |\n\n"
     text += "| k | a |\n|---|---|\n| 9 | 9 |\n"
@@ -359,6 +387,13 @@ def test_summarize_pairs_rounds_and_takes_medians() -> None:
     [
         (pf, ["bench", "pf", "--particles", "1000", "2000", "--strategies", "full"]),
         (batch, ["bench", "batch", "--robots", "1", "64", "--particles", "500", "--steps", "7"]),
+        (
+            service,
+            [
+                *("bench", "service", "--robots", "20", "80", "--duration", "2.5"),
+                *("--batch-window-ms", "0", "5"),
+            ],
+        ),
     ],
 )
 def test_the_runs_get_the_same_options(module: object, argv: list[str]) -> None:
@@ -367,8 +402,8 @@ def test_the_runs_get_the_same_options(module: object, argv: list[str]) -> None:
     child = module.baseline_argv(args)  # type: ignore[attr-defined]
     assert "--baseline" not in child and "--rounds" not in child
     again = vars(parser.parse_args(child))
-    for key in ("particles", "strategies", "steps", "robots", "strategy", "repeats"):
-        assert again.get(key) == vars(args).get(key)
+    measured = {k: v for k, v in vars(args).items() if k not in ("baseline", "rounds", "_run")}
+    assert {k: again[k] for k in measured} == measured
     assert again["baseline"] is None
 
 

@@ -122,11 +122,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def parse_table(text: str) -> Table:
+def parse_table(text: str, *, key_columns: int = 1) -> Table:
     """The first Markdown table in ``text``: header, separator, rows.
 
-    Cells that are not numbers are left out; thousands separators ("1,000") are allowed
-    in numbers and kept as written in row keys. Raises CompareError if there is no table.
+    A row's key is its first ``key_columns`` cells (joined by " | ", so that the key
+    stays that many columns of the report). Cells that are not numbers are left out; a
+    number may have thousands separators ("1,000") and a trailing "%". Raises
+    CompareError if there is no table.
     """
     rows: list[list[str]] = []
     notes: list[str] = []
@@ -143,15 +145,16 @@ def parse_table(text: str) -> Table:
             notes.append(s)
     if len(rows) < 2:
         raise CompareError("no Markdown table with rows in the benchmark's output")
-    key, *columns = rows[0]
+    k = key_columns
+    columns = rows[0][k:]
     out: dict[tuple[str, str], float] = {}
     for row in rows[1:]:
-        for col, cell in zip(columns, row[1:], strict=False):
+        for col, cell in zip(columns, row[k:], strict=False):
             try:
-                out[(row[0], col)] = float(cell.replace(",", ""))
+                out[(" | ".join(row[:k]), col)] = float(cell.replace(",", "").removesuffix("%"))
             except ValueError:
                 continue
-    return Table(key=key, columns=tuple(columns), cells=out, notes=tuple(notes))
+    return Table(key=" | ".join(rows[0][:k]), columns=tuple(columns), cells=out, notes=tuple(notes))
 
 
 def round_order(rounds: int) -> list[str]:
@@ -200,16 +203,17 @@ def left_out(current: Sequence[Table], baseline: Sequence[Table], cells: Sequenc
 
 
 def format_table(key: str, cells: Sequence[Cell], rounds: int) -> list[str]:
-    """The report's Markdown table: one row per cell."""
+    """The report's Markdown table: one row per cell ("-" for a ratio without a round
+    whose baseline figure is non-zero)."""
     lines = [
         f"| {key} | figure | current (median) | baseline (median) | "
         f"current ÷ baseline (median of {rounds} rounds) |",
-        "|---|---|---|---|---|",
+        "|" + "---|" * (key.count(" | ") + 5),
     ]
     for c in cells:
+        ratio = f"{c.ratio_median:.2f}" if c.ratios else "-"
         lines.append(
-            f"| {c.row} | {c.column} | {c.current_median:.3f} | {c.baseline_median:.3f} | "
-            f"{c.ratio_median:.2f} |"
+            f"| {c.row} | {c.column} | {c.current_median:.3f} | {c.baseline_median:.3f} | {ratio} |"
         )
     return lines
 
@@ -360,6 +364,7 @@ def compare(
     rounds: int,
     tree: Path | None = None,
     allow_dirty: bool = False,
+    key_columns: int = 1,
     progress: bool = True,
 ) -> list[str]:
     """Run ``beaconloc bench_argv...`` ``rounds`` times on ``tree`` (default: this one)
@@ -372,6 +377,7 @@ def compare(
         rounds: runs per tree, ≥ 1.
         tree: the current code's checkout (its top directory).
         allow_dirty: measure ``tree`` although tracked files have uncommitted changes.
+        key_columns: how many of the table's first columns name a configuration.
         progress: write a line per run to stderr.
 
     Raises CompareError (git, the revision, a failed run, tables with nothing in common).
@@ -392,7 +398,7 @@ def compare(
                 print(f"round {i // 2 + 1}/{rounds}: {label}", file=sys.stderr, flush=True)
             out = run_tree(trees[label], bench_argv, label=label)
             try:
-                tables[label].append(parse_table(out))
+                tables[label].append(parse_table(out, key_columns=key_columns))
             except CompareError as err:
                 raise CompareError(f"the {label} run's output: {err}") from None
     load_end = os.getloadavg()[0]
@@ -416,7 +422,13 @@ def compare(
     return lines
 
 
-def run(args: argparse.Namespace, bench_argv: Sequence[str], *, tree: Path | None = None) -> int:
+def run(
+    args: argparse.Namespace,
+    bench_argv: Sequence[str],
+    *,
+    tree: Path | None = None,
+    key_columns: int = 1,
+) -> int:
     """The ``--baseline`` path of a benchmark's ``run``: prints the report; 0, or 2 with
     the reason on stderr when the comparison cannot be made."""
     try:
@@ -426,6 +438,7 @@ def run(args: argparse.Namespace, bench_argv: Sequence[str], *, tree: Path | Non
             rounds=args.rounds,
             tree=tree,
             allow_dirty=args.allow_dirty,
+            key_columns=key_columns,
         )
     except CompareError as err:
         print(f"error: {err}", file=sys.stderr)

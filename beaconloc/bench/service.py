@@ -11,6 +11,10 @@ as dropped. CPU is read from /proc.
 ``--shards K``: K server instances of one cluster share the robots (each its own SQLite
 file and REST port, no viewer); the table then gives each shard's CPU, its share of the
 poses (from the reports' ``shard`` field) and its CPU per robot-frame.
+
+With ``--baseline REV`` the same table is measured on this tree and on revision REV,
+interleaved over ``--rounds`` runs of each (:mod:`beaconloc.bench.compare`); a row is a
+robot count and a batch window, and the figures compared are its numeric cells.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from beaconloc.bench import compare
 from beaconloc.bench.common import cpu_seconds
 from beaconloc.stack import LocalStack
 from server.bus.base import Sample
@@ -290,6 +295,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(0: unbatched); several: each robot count is run with each, in this order, and the "
         "capacity and CPU per robot-frame of each window are compared in one table",
     )
+    compare.add_arguments(p)
+
+
+def baseline_argv(args: argparse.Namespace) -> list[str]:
+    """The command line of one run under ``--baseline``: options every revision takes."""
+    return [
+        "bench",
+        "service",
+        "--robots",
+        *(str(n) for n in args.robots),
+        "--rate",
+        f"{args.rate:g}",
+        "--particles",
+        str(args.particles),
+        "--duration",
+        f"{args.duration:g}",
+        "--warmup",
+        f"{args.warmup:g}",
+        "--workers",
+        str(args.workers),
+        "--shards",
+        str(args.shards),
+        "--batch-window-ms",
+        *(f"{w:g}" for w in args.batch_window_ms),
+    ]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -299,6 +329,8 @@ def run(args: argparse.Namespace) -> int:
     if args.shards < 1 or min(args.batch_window_ms) < 0:
         print("error: --shards ≥ 1, --batch-window-ms ≥ 0", file=sys.stderr)
         return 2
+    if args.baseline is not None:
+        return compare.run(args, baseline_argv(args), key_columns=2)
     names = shard_names(args.shards)
     windows = list(args.batch_window_ms)
     print(
