@@ -111,9 +111,9 @@ def test_runs_alternate_and_report_the_median_of_per_round_ratios(
     ratio = statistics.median(c / b for c, b in zip(current, baseline, strict=True))
     assert ratio != pytest.approx(statistics.median(current) / statistics.median(baseline))
     row = f"| 1,000 | full ms/step (median) | {statistics.median(current):.3f} | "
-    row += f"{statistics.median(baseline):.3f} | {ratio:.2f} |"
+    row += f"{statistics.median(baseline):.3f} | {ratio:.2f} | 0.25 0.67 0.42 |"
     assert row in lines
-    assert "| 2,000 | x | 1.000 | 1.000 | 1.00 |" in lines
+    assert "| 2,000 | x | 1.000 | 1.000 | 1.00 | 1.00 1.00 1.00 |" in lines
     assert any("current ÷ baseline (median of 3 rounds)" in line for line in lines)
     assert any(line.startswith("baseline: ") and " old" in line for line in lines)
     assert "both say: bench pf: a fake, pinned to nothing" in lines
@@ -160,7 +160,7 @@ def test_a_dirty_tree_is_refused_unless_allowed(repo: Path, tmp_path: Path) -> N
     assert not (tmp_path / "log").exists()
     lines = compare.compare(ARGV, rev="old", rounds=1, tree=repo, allow_dirty=True, progress=False)
     assert any(line.endswith("+ uncommitted changes") for line in lines)
-    assert "| 1,000 | full ms/step (median) | 3.000 | 8.000 | 0.38 |" in lines
+    assert "| 1,000 | full ms/step (median) | 3.000 | 8.000 | 0.38 | 0.38 |" in lines
     _assert_clean(repo, tmp_path)
 
 
@@ -269,7 +269,7 @@ def test_figures_only_one_tree_prints_are_named(repo: Path, tmp_path: Path) -> N
     _write(repo, name="new", value=2.0, extra="y")
     _commit(repo, "new column")
     lines = compare.compare(ARGV, rev="old", rounds=1, tree=repo, progress=False)
-    assert "| 2,000 | y | 1.000 | 1.000 | 1.00 |" not in lines
+    assert "| 2,000 | y | 1.000 | 1.000 | 1.00 | 1.00 |" not in lines
     assert "only in current runs: 1,000 y, 2,000 y; only in baseline runs: 1,000 x, 2,000 x" in (
         lines
     )
@@ -341,9 +341,9 @@ def test_parse_table_keys_service_rows_by_robots_and_window() -> None:
     cells = compare.summarize([t], [t])
     head, sep, *rows = compare.format_table(t.key, cells, 1)
     assert head.startswith("| robots | window ms | figure |")
-    assert sep == "|---|---|---|---|---|---|"
-    assert "| 80 | 5 | dropped | 0.000 | 0.000 | - |" in rows
-    assert "| 80 | 0 | p99 ms | 164.000 | 164.000 | 1.00 |" in rows
+    assert sep == "|---|---|---|---|---|---|---|"
+    assert "| 80 | 5 | dropped | 0.000 | 0.000 | - | - |" in rows
+    assert "| 80 | 0 | p99 ms | 164.000 | 164.000 | 1.00 | 1.00 |" in rows
 
 
 def test_parse_table_keeps_the_first_table_and_skips_words() -> None:
@@ -376,7 +376,10 @@ def test_summarize_pairs_rounds_and_takes_medians() -> None:
     assert (c.current_median, c.baseline_median) == (2, 2)
     assert c.ratios == (0.5, 1.5, 0.25)
     assert c.ratio_median == 0.5
-    assert compare.format_table("k", cells, 3)[2] == "| 1 | a | 2.000 | 2.000 | 0.50 |"
+    assert (
+        compare.format_table("k", cells, 3)[2]
+        == "| 1 | a | 2.000 | 2.000 | 0.50 | 0.50 1.50 0.25 |"
+    )
     other = compare.Table(key="k", columns=("b",), cells={("1", "b"): 1.0})
     with pytest.raises(compare.CompareError, match="shares no figure"):
         compare.summarize([table(1)], [other])

@@ -203,17 +203,19 @@ def left_out(current: Sequence[Table], baseline: Sequence[Table], cells: Sequenc
 
 
 def format_table(key: str, cells: Sequence[Cell], rounds: int) -> list[str]:
-    """The report's Markdown table: one row per cell ("-" for a ratio without a round
-    whose baseline figure is non-zero)."""
+    """The report's Markdown table: one row per cell, with the ratios of the rounds in
+    their order ("-" for a ratio without a round whose baseline figure is non-zero)."""
     lines = [
         f"| {key} | figure | current (median) | baseline (median) | "
-        f"current ÷ baseline (median of {rounds} rounds) |",
-        "|" + "---|" * (key.count(" | ") + 5),
+        f"current ÷ baseline (median of {rounds} rounds) | ratio by round |",
+        "|" + "---|" * (key.count(" | ") + 6),
     ]
     for c in cells:
         ratio = f"{c.ratio_median:.2f}" if c.ratios else "-"
+        by_round = " ".join(f"{r:.2f}" for r in c.ratios) or "-"
         lines.append(
-            f"| {c.row} | {c.column} | {c.current_median:.3f} | {c.baseline_median:.3f} | {ratio} |"
+            f"| {c.row} | {c.column} | {c.current_median:.3f} | {c.baseline_median:.3f} | "
+            f"{ratio} | {by_round} |"
         )
     return lines
 
