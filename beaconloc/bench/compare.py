@@ -7,13 +7,16 @@ rounds 1, 3, 5...), so that a change of the machine's load falls on both alike. 
 is its own process: the same interpreter (this one, so the same venv), ``PYTHONPATH`` and
 working directory set to its tree, and the venv's editable-install finder switched off, so
 that no module of one tree is imported by the other (checked: a run that imported a project
-module from outside its tree fails).
+module from outside its tree fails). The processes a run starts itself (``bench service``'s
+router, server and robots) inherit its ``PYTHONPATH`` and directory, which come before the
+editable install, so they too import the tree's packages.
 
 A run is the tree's own ``python -m beaconloc bench NAME ...``, given only options that both
 revisions take, and the parent reads its Markdown table: the one format every revision of
-``bench pf`` and ``bench batch`` prints. A cell is one figure of one configuration (a
-row, a column); the report gives, per cell, the median over the rounds of each tree and
-the median of the per-round ratios current ÷ baseline (below 1: the current code is faster).
+``bench pf``, ``bench batch`` and ``bench service`` prints. A cell is one figure of one
+configuration (a row, a column); the report gives, per cell, the median over the rounds of
+each tree, the median of the per-round ratios current ÷ baseline (below 1: the current code
+is faster) and every round's ratio.
 """
 
 from __future__ import annotations
@@ -66,9 +69,9 @@ class CompareError(Exception):
 class Table:
     """One run's Markdown table.
 
-    ``key`` is the first header cell (what a row is: "particles", "robots K"),
-    ``columns`` the other header cells, ``cells`` each numeric cell by (row key, column)
-    in the table's order."""
+    ``key`` is the header of the key columns (what a row is: "particles", "robots K",
+    "robots | window ms"), ``columns`` the other header cells, ``cells`` each numeric
+    cell by (row key, column) in the table's order."""
 
     key: str
     columns: tuple[str, ...]
