@@ -265,6 +265,22 @@ def test_ctrl_c_during_a_run_removes_the_worktree(
     _assert_clean(repo, tmp_path)
 
 
+def test_a_worktree_git_cannot_remove_is_deleted_and_pruned(
+    repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = compare.git
+
+    def no_remove(where: Path, *args: str) -> str:
+        if args[:2] == ("worktree", "remove"):
+            raise compare.CompareError("git worktree remove: refused (test)")
+        return real(where, *args)
+
+    monkeypatch.setattr(compare, "git", no_remove)
+    with compare.worktree(repo, "old") as tree:
+        assert (tree / "NAME").read_text() == "old"
+    _assert_clean(repo, tmp_path)
+
+
 def test_figures_only_one_tree_prints_are_named(repo: Path, tmp_path: Path) -> None:
     _write(repo, name="new", value=2.0, extra="y")
     _commit(repo, "new column")

@@ -278,18 +278,22 @@ def resolve(tree: Path, rev: str) -> str:
 @contextlib.contextmanager
 def worktree(repo: Path, commit: str) -> Iterator[Path]:
     """``commit`` checked out (detached) in a new temporary directory, yielded; the
-    worktree is removed and pruned on the way out, whatever ends the block."""
+    worktree is removed on the way out, whatever ends the block. Only if git could not
+    remove it (and still lists it) are its files deleted and git's list pruned."""
     tmp = Path(tempfile.mkdtemp(prefix="beaconloc-baseline-"))
     path = tmp / "tree"
     try:
         git(repo, "worktree", "add", "--detach", "--quiet", str(path), commit)
         yield path
     finally:
-        with contextlib.suppress(CompareError):
+        try:
             git(repo, "worktree", "remove", "--force", str(path))
+        except CompareError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            with contextlib.suppress(CompareError):
+                if str(path) in git(repo, "worktree", "list", "--porcelain"):
+                    git(repo, "worktree", "prune")
         shutil.rmtree(tmp, ignore_errors=True)
-        with contextlib.suppress(CompareError):
-            git(repo, "worktree", "prune")
 
 
 @contextlib.contextmanager
