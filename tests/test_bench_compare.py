@@ -434,5 +434,7 @@ def test_batch_profile_does_not_go_with_a_baseline(capsys: pytest.CaptureFixture
 
 def test_child_environment_pins_the_tree(tmp_path: Path) -> None:
     env = compare.child_env(tmp_path)
-    assert env["PYTHONPATH"] == str(tmp_path) == env["BEACONLOC_TREE"]
-    assert compare.child_command(["bench", "pf"])[0] == sys.executable
+    assert env["PYTHONPATH"] == str(tmp_path)
+    command = compare.child_command(tmp_path, ["bench", "pf"])
+    assert command[0] == sys.executable and command[-2:] == ["bench", "pf"]
+    assert f"tree = os.path.realpath({str(tmp_path)!r})" in command[2]

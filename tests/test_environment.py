@@ -35,6 +35,7 @@ NOT_FROM_SETTINGS = {
     "max_odometry_step_m",
     "max_range_m",
     "base",
+    "laser",  # nav2's likelihood-field defaults; no setting yet (README, ROS 2 section)
 }
 """``ServiceConfig`` fields that no setting fills in (their defaults are the only ones)."""
 

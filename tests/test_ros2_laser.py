@@ -73,6 +73,8 @@ def test_a_ros2_laser_robot_is_localized_by_its_laser_scans(tmp_path: Path, run:
             )
             put_raw(bus, "scan", it.LASER_SCAN, raw, 2 * k + 1)
         wait_for(lambda: (s := pose_of(service)) is not None and s.t >= run.t(n - 2) - 1e-6)
+        # (the last scan may still be on its way through the bus when that pose is out)
+        wait_for(lambda: service.robot(ROBOT).counters["laser_scans_used"] >= n)
         assert adapter.laser_scans == n
         err = laser_robot.errors(service.trajectory(ROBOT), run)
         assert err[-80:].max() < 0.15, (float(err[-80:].mean()), float(err[-80:].max()))

@@ -39,7 +39,7 @@ PROJECT_PACKAGES = ("beaconloc", "beaconloc_msgs", "clients", "server", "web")
 
 CHILD_PRELUDE = """\
 import os, runpy, sys
-tree = os.path.realpath(os.environ["BEACONLOC_TREE"])
+tree = os.path.realpath({tree!r})
 def ours(x):
     return not getattr(x, "__module__", "").startswith("__editable__")
 sys.meta_path[:] = [f for f in sys.meta_path if ours(f)]
@@ -318,15 +318,17 @@ def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
 # -- running --------------------------------------------------------------------------
 
 
-def child_command(bench_argv: Sequence[str]) -> list[str]:
-    """The command line of one run: this interpreter, the prelude, ``bench_argv``."""
-    return [sys.executable, "-c", CHILD_PRELUDE.format(packages=PROJECT_PACKAGES), *bench_argv]
+def child_command(tree: Path, bench_argv: Sequence[str]) -> list[str]:
+    """The command line of one run on ``tree``: this interpreter, the prelude (which
+    imports the project's packages from ``tree`` only), ``bench_argv``."""
+    prelude = CHILD_PRELUDE.format(tree=str(tree), packages=PROJECT_PACKAGES)
+    return [sys.executable, "-c", prelude, *bench_argv]
 
 
 def child_env(tree: Path) -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(tree)
-    env["BEACONLOC_TREE"] = str(tree)
+    """The environment of a run on ``tree``: this one, with ``PYTHONPATH`` the tree and
+    without ``PYTHONSAFEPATH``."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     env.pop("PYTHONSAFEPATH", None)
     return env
 
@@ -335,7 +337,7 @@ def run_tree(tree: Path, bench_argv: Sequence[str], *, label: str) -> str:
     """One run of ``beaconloc`` with ``bench_argv`` on ``tree``: its stdout. CompareError
     with the end of its stderr if it fails."""
     proc = subprocess.run(
-        child_command(bench_argv),
+        child_command(tree, bench_argv),
         cwd=tree,
         env=child_env(tree),
         capture_output=True,

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from server.core.grid_mapping import GridMappingConfig, build_grid
+from server.protocol.angles import wrap_angle
 from server.protocol.carmen import CarmenError, CarmenLog, read_carmen
 from server.protocol.gridfile import MAX_CELLS_SIDE, GridFileError, GridMap, read_grid_file
 from server.protocol.scenario import (
@@ -49,16 +50,14 @@ DEFAULT_SIGMA_THETA_DEG = 3.0
 ROOM_MARGIN_M = 2.0
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.asarray(np.pi - np.mod(np.pi - a, 2.0 * np.pi))
-
-
 def increments(poses: np.ndarray) -> np.ndarray:
     """(S, 3) robot-frame increments from pose k-1 to pose k of ``poses`` (S, 3); row 0
     zeros."""
     d = np.diff(poses, axis=0)
     c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
-    u = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], _wrap(d[:, 2])])
+    u = np.column_stack(
+        [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap_angle(d[:, 2])]
+    )
     return np.vstack([np.zeros((1, 3)), u])
 
 
@@ -88,7 +87,7 @@ def scenario_from_log(
     truth = None
     if log.reference is not None:
         truth = log.reference.copy()
-        truth[:, 2] = _wrap(truth[:, 2])
+        truth[:, 2] = wrap_angle(truth[:, 2])
     meta: dict[str, Any] = {
         "source": "carmen",
         "log": source,
