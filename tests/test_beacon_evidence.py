@@ -183,3 +183,33 @@ def test_only_full_weighs_the_evidence() -> None:
     assert config_for_strategy("full", 1000).beacon_evidence == BeaconEvidenceConfig()
     assert config_for_strategy("paper", 1000).beacon_evidence is None
     assert config_for_strategy("none", 1000).beacon_evidence is None
+
+
+def test_a_detection_known_to_score_nothing_is_not_computed_and_would_score_nothing() -> None:
+    """The shortcut of :func:`update` (a cloud judged at the detection's peak, whose ``c``
+    is 0 up to rounding and whose sum restarts below zero anyway) holds where it is taken:
+    the computed surprise is within the bound; a cloud far from the scope does not take
+    it, and the memoized probe is the computed one."""
+    from server.core import beacon_evidence as be
+
+    rng = np.random.default_rng(5)
+    taken = 0
+    for _ in range(400):
+        k = int(rng.integers(2))
+        xy = BEACONS.xy[k] + rng.normal(0.0, 2.0, 2) + rng.normal(0.0, 0.3, (200, 2))
+        lw = rng.normal(0.0, 3.0, 200)
+        rssi = float(RADIO.mean_rssi(np.array(rng.uniform(0.5, 5.0)))) if k else math.nan
+        if be._surprise_is_nil(xy, BEACONS, k, rssi, ir=IR, radio=RADIO, near_m=2.0):
+            taken += 1
+            got = detection_surprise(xy, lw, BEACONS, k, rssi, ir=IR, radio=RADIO, near_m=2.0)
+            assert 0.0 <= got <= be._NEGLIGIBLE_NATS
+    assert 50 < taken < 400
+    assert not be._surprise_is_nil(
+        _cloud((8.0, 8.0)), BEACONS, 0, math.nan, ir=IR, radio=RADIO, near_m=2.0
+    )
+    best = be.beacon_term(be._PROBE_DISTANCES, BEACONS, 0, True, math.nan, ir=IR, radio=RADIO)
+    assert be.probe_best(BEACONS, 0, math.nan, ir=IR, radio=RADIO) == (
+        True,
+        float(best.max()),
+        float(be._PROBE_DISTANCES[int(np.argmax(best))]),
+    )

@@ -48,6 +48,7 @@ well-tracked cloud toward the wrong disc.) A step without any detection costs no
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +101,49 @@ def _weights(log_w: FloatArray) -> FloatArray:
     return np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
 
 
+_PROBE_MEMO: dict[tuple[object, ...], tuple[bool, float, float]] = {}
+"""The memo of :func:`probe_best` (cleared when it reaches :data:`_PROBE_MEMO_MAX` entries)."""
+_PROBE_MEMO_MAX = 1024
+
+
+def probe_best(
+    beacons: BeaconMap,
+    k: int,
+    rssi: float,
+    *,
+    ir: IrBeaconModel,
+    radio: RadioBeaconModel,
+) -> tuple[bool, float, float]:
+    """The best pose's side of a detection of beacon ``k`` (``rssi`` dBm, NaN if none):
+    whether its log-likelihood is finite at every probe distance, the largest of them and
+    the probe distance where it peaks (the nearest, among equal ones).
+
+    They depend on the beacon's row (kind, radius, RSSI model), the models and ``rssi``,
+    never on the cloud, and an IR beacon is detected step after step: they are memoized
+    (the same floats as computed afresh; the memo is a pure function's, keyed by every
+    input it reads). A radio detection with an RSSI value, which changes every step, is
+    computed each time."""
+    key: tuple[object, ...] | None
+    if not beacons.is_radio[k]:
+        key = (False, float(beacons.radius[k]), ir)
+    elif math.isnan(rssi):
+        params = beacons.radio_params
+        row = b"" if params is None else params[k].tobytes()
+        key = (True, float(beacons.radius[k]), row, radio)
+    else:
+        key = None
+    got = None if key is None else _PROBE_MEMO.get(key)
+    if got is None:
+        best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
+        finite = bool(np.isfinite(best).all())
+        got = (finite, float(best.max()), float(_PROBE_DISTANCES[int(np.argmax(best))]))
+        if key is not None:
+            if len(_PROBE_MEMO) >= _PROBE_MEMO_MAX:
+                _PROBE_MEMO.clear()
+            _PROBE_MEMO[key] = got
+    return got
+
+
 def detection_surprise(
     positions: FloatArray,
     log_w: FloatArray,
@@ -121,18 +165,17 @@ def detection_surprise(
     ``weights``: the normalized weights of ``log_w`` where the caller has them already."""
     if positions.shape[0] == 0:
         return 0.0
-    best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
-    if not np.isfinite(best).all():
+    finite, best, peak = probe_best(beacons, k, rssi, ir=ir, radio=radio)
+    if not finite:
         return 0.0
     d = np.hypot(*(positions - beacons.xy[k]).T)
     if near_m > 0.0:  # the distance within near_m of its own that fits the reading best
-        peak = float(_PROBE_DISTANCES[int(np.argmax(best))])
         d = np.clip(peak, np.maximum(d - near_m, 0.0), d + near_m)
     term = beacon_term(d, beacons, k, True, rssi, ir=ir, radio=radio)
     if not np.isfinite(term).all():
         return 0.0
     w = _weights(log_w) if weights is None else weights
-    top = float(max(best.max(), term.max()))
+    top = float(max(best, term.max()))
     predicted = float(w @ np.exp(term - top))
     if predicted <= 0.0:
         return float(top - term.max())  # (every particle underflows: the nearest one's gap)
@@ -167,6 +210,43 @@ def non_detection_ratio(
     return float(inside[0] - np.log(max(float(w @ np.exp(term)), 1e-300)))
 
 
+_NEGLIGIBLE_NATS = 1e-9
+"""A bound on ``c`` when every particle is judged at the detection's peak distance: the
+exact value is 0 up to rounding (each term is the peak's, the normalized weights sum to 1
+within 1e-12), so a sum that starts this far below ``drift`` ends below zero whatever it is."""
+
+
+def _surprise_is_nil(
+    positions: FloatArray,
+    beacons: BeaconMap,
+    k: int,
+    rssi: float,
+    *,
+    ir: IrBeaconModel,
+    radio: RadioBeaconModel,
+    near_m: float,
+) -> bool:
+    """Whether :func:`detection_surprise` of this detection is 0 up to rounding
+    (:data:`_NEGLIGIBLE_NATS`), known without computing it: the beacon's terms are not
+    finite (it returns 0.0), or every particle is within ``near_m`` of the distance where
+    the detection's likelihood peaks, so each is judged at the peak itself (checked on
+    the cloud's bounding box, with a margin past rounding). That is the usual step of a
+    cloud that tracks near a detected IR beacon: it sits in the scope, within ``near_m``
+    of the nearest probe distance."""
+    if positions.shape[0] == 0:
+        return True
+    finite, _, peak = probe_best(beacons, k, rssi, ir=ir, radio=radio)
+    if not finite:
+        return True
+    x, y = positions[:, 0], positions[:, 1]
+    lo_x, hi_x, lo_y, hi_y = float(x.min()), float(x.max()), float(y.min()), float(y.max())
+    bx, by = float(beacons.xy[k, 0]), float(beacons.xy[k, 1])
+    far = math.hypot(max(abs(lo_x - bx), abs(hi_x - bx)), max(abs(lo_y - by), abs(hi_y - by)))
+    gap = math.hypot(max(lo_x - bx, bx - hi_x, 0.0), max(lo_y - by, by - hi_y, 0.0))
+    margin = 1e-9 * (1.0 + far)  # (NaN or inf in the box: False below)
+    return far + margin <= peak + near_m and gap - margin >= peak - near_m
+
+
 def update(
     sums: dict[str, float],
     positions: FloatArray,
@@ -191,8 +271,17 @@ def update(
     watched = {rows[bid] for bid in sums if bid in rows}
     for k in sorted(watched | set(np.flatnonzero(detected).tolist())):
         bid = beacons.ids[k]
+        before = sums.get(bid, 0.0)
         if beacons.is_radio[k] and not detected[k]:
             c = config.drift - config.decay
+        elif (
+            detected[k]
+            and before + _NEGLIGIBLE_NATS < config.drift
+            and _surprise_is_nil(
+                positions, beacons, k, float(rssi[k]), ir=ir, radio=radio, near_m=near
+            )
+        ):  # (the usual step near a detected beacon: no weights, no c to compute)
+            c = 0.0  # (the sum ends below zero, and is dropped, whatever c this small is)
         else:
             w = _weights(log_w) if w is None else w
             if detected[k]:
@@ -202,7 +291,7 @@ def update(
                 )  # fmt: skip
             else:
                 c = non_detection_ratio(positions, log_w, beacons, k, ir=ir, near_m=near, weights=w)
-        s = sums.get(bid, 0.0) + c - config.drift
+        s = before + c - config.drift
         sums[bid] = s
         if s >= config.threshold:
             fired.append(k)
