@@ -154,3 +154,35 @@ def test_full_keeps_the_arcs_spread_in_the_reported_covariance() -> None:
     over, spread = _arc_figures(floor=True)
     assert over < 0.65 * over_before
     assert spread > 3.0 * spread_before
+
+
+def test_the_floats_first_answers_are_numpys_where_they_answer() -> None:
+    """The floor's answers in Python floats (:data:`~server.core.info_floor.FAST_MAX_ROWS`)
+    are taken only where rounding cannot change them: the gate's verdicts are
+    :func:`counted`'s, and a cloud called surely not collapsed has no deficit; a collapsed
+    one is left to NumPy."""
+    from server.core import info_floor as F
+
+    rng = np.random.default_rng(3)
+    sensor = RangeBearingSensor(sigma_range_per_m=0.01)
+    answered = 0
+    for _ in range(300):
+        pose = rng.uniform(-2.0, 2.0, 3)
+        a = rng.normal(0.0, rng.choice([0.01, 0.1, 1.0]), (3, 3))
+        cov = a @ a.T
+        lm = rng.uniform(-6.0, 6.0, (int(rng.integers(1, 9)), 2))
+        z = measure(pose, lm) + rng.normal(0.0, 3.0 * np.array([0.02, 0.02]), (lm.shape[0], 2))
+        fast = F._counted_fast(pose, cov, lm, z, sensor, FC)
+        if fast is not None:
+            answered += 1
+            np.testing.assert_array_equal(fast, F.counted(pose, cov, lm, z, sensor, FC))
+        counts = rng.uniform(0.0, 50.0, lm.shape[0])
+        J = information(pose, lm, counts, sensor)
+        rough = F._information_fast(pose, lm, counts, sensor, np.zeros((3, 3)))
+        np.testing.assert_allclose(rough, J, rtol=1e-9, atol=1e-9)
+        for C in (cov, cov * 1e-6):
+            if F._surely_not_collapsed(rough, C, FC):
+                assert deficit(floor_covariance(J, FC), C, FC) is None
+    assert answered > 250
+    P = np.diag([1.0, 0.01, 0.001])
+    assert not F._surely_not_collapsed(np.linalg.inv(P).tolist(), np.diag([4e-4, 0.01, 0.001]), FC)

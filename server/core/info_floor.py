@@ -27,6 +27,7 @@ Frames and units: P (3, 3) over (x, y, θ), world frame, metres and radians.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -120,7 +121,12 @@ def disc_information(radius: float) -> FloatArray:
 def _prior_information(config: FloorConfig) -> FloatArray:
     """The weak prior's information (3, 3): ``prior_std_m`` along x and y, ``prior_std_rad``
     of heading."""
-    return np.diag([config.prior_std_m**-2, config.prior_std_m**-2, config.prior_std_rad**-2])
+    return np.diag(_prior_diagonal(config))
+
+
+def _prior_diagonal(config: FloorConfig) -> list[float]:
+    """The diagonal of :func:`_prior_information` (the same floats)."""
+    return [config.prior_std_m**-2, config.prior_std_m**-2, config.prior_std_rad**-2]
 
 
 def seed_information(cov: FloatArray, config: FloorConfig) -> FloatArray:
@@ -178,7 +184,8 @@ def counted(
     return np.asarray(normalized_innovations(pose, cov, lm_xy, z, sensor) <= config.gate_chi2)
 
 
-_REG = np.diag([1e-8, 1e-8, 1e-10])
+_REG_DIAGONAL = (1e-8, 1e-8, 1e-10)
+_REG = np.diag(_REG_DIAGONAL)
 """Added to a cloud's covariance before it is whitened (a cloud of identical particles has
 a singular one)."""
 
@@ -260,7 +267,9 @@ def count_readings(
         memory.seed = seed_information(est.cov, config)
         return None
     if z is not None and z.shape[0] > 0 and lm_xy is not None and index is not None:
-        ok = counted(est.mean, est.cov, lm_xy, z, sensor, config)
+        ok = _counted_fast(est.mean, est.cov, lm_xy, z, sensor, config)
+        if ok is None:  # (a reading at the gate, or too many for floats: NumPy decides)
+            ok = counted(est.mean, est.cov, lm_xy, z, sensor, config)
         if reading is not None:  # an ambiguous reading counts where one candidate fits
             _, inverse = np.unique(reading, return_inverse=True)
             fits = np.bincount(inverse.reshape(-1), weights=ok.astype(np.float64))
@@ -286,10 +295,174 @@ def floor_deficit(
     seed's information, and a detected beacon's disc of ``disc_radius`` m), or None where
     the cloud has not collapsed past it (:func:`deficit`)."""
     seen = np.flatnonzero(counts > 1e-3)
-    J = memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
+    exact: FloatArray | None = None
+    if seen.shape[0] <= FAST_MAX_ROWS:  # (a few landmarks: in floats first)
+        rough = _information_fast(est.mean, landmarks_xy[seen], counts[seen], sensor, memory.seed)
+    else:
+        exact = memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
+        rough = exact.tolist()
+    if disc_radius is not None and disc_radius > 0.0:
+        rough[0][0] += 4.0 / disc_radius**2
+        rough[1][1] += 4.0 / disc_radius**2
+    if _surely_not_collapsed(rough, est.cov, config):
+        return None  # (the usual step: the cloud is far wider than the floor)
+    J = (
+        exact
+        if exact is not None
+        else memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
+    )
     if disc_radius is not None:
         J = J + disc_information(disc_radius)
     return deficit(floor_covariance(J, config), est.cov, config)
+
+
+FAST_MAX_ROWS = 16
+"""Up to this many rows (readings to gate, landmarks to count), the floor's usual answers
+are first found in Python floats (:func:`_counted_fast`, :func:`_surely_not_collapsed`): a
+few rows cost more in NumPy calls than in arithmetic. They decide only where rounding
+cannot change the answer; elsewhere NumPy does, as it always did, so the results are the
+same floats."""
+
+
+def _counted_fast(
+    pose: FloatArray, cov: FloatArray, lm_xy: FloatArray, z: FloatArray,
+    sensor: RangeBearingSensor, config: FloorConfig,
+) -> BoolArray | None:  # fmt: skip
+    """:func:`counted` in Python floats, or None where it might not agree: more than
+    :data:`FAST_MAX_ROWS` readings, a landmark at the pose, a bearing innovation within
+    1e-6 rad of ±π (where wrapping could flip its sign), an innovation covariance S that
+    is nearly singular, or a normalized innovation within 1e-5 (relative) of the gate. The
+    same formulas as :func:`normalized_innovations` in another order of rounding: each
+    differs from NumPy's by far less than that margin."""
+    if z.shape[0] > FAST_MAX_ROWS:
+        return None
+    px, py, pt = pose.tolist()
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = cov.tolist()
+    sigma_r, per_m, var_b = sensor.sigma_range, sensor.sigma_range_per_m, sensor.sigma_bearing**2
+    gate = config.gate_chi2
+    out = []
+    for (lx, ly), (zr, zb) in zip(lm_xy.tolist(), z.tolist(), strict=True):
+        dx, dy = lx - px, ly - py
+        q = dx * dx + dy * dy
+        if not q > 1e-12:
+            return None
+        r = math.sqrt(q)
+        h0, h1 = -dx / r, -dy / r  # H = [[h0, h1, 0], [g0, g1, -1]]
+        g0, g1 = dy / q, -dx / q
+        s00 = h0 * (c00 * h0 + c01 * h1) + h1 * (c10 * h0 + c11 * h1)
+        s01 = h0 * (c00 * g0 + c01 * g1 - c02) + h1 * (c10 * g0 + c11 * g1 - c12)
+        s10 = g0 * (c00 * h0 + c01 * h1) + g1 * (c10 * h0 + c11 * h1) - (c20 * h0 + c21 * h1)
+        s11 = (
+            g0 * (c00 * g0 + c01 * g1 - c02)
+            + g1 * (c10 * g0 + c11 * g1 - c12)
+            - (c20 * g0 + c21 * g1 - c22)
+        )
+        sr = math.hypot(sigma_r, per_m * zr)
+        s00 += sr * sr
+        s11 += var_b
+        nu0 = zr - r
+        nu1 = (zb - (math.atan2(dy, dx) - pt) + math.pi) % (2.0 * math.pi) - math.pi
+        det = s00 * s11 - s01 * s10
+        if not (abs(nu1) < math.pi - 1e-6 and det > 1e-8 * s00 * s11):
+            return None
+        d2 = (s11 * nu0 * nu0 - 2.0 * s01 * nu0 * nu1 + s00 * nu1 * nu1) / det
+        if not abs(d2 - gate) > 1e-5 * (gate + abs(d2)):
+            return None  # (NaN too)
+        out.append(d2 <= gate)
+    return np.array(out, dtype=bool)
+
+
+def _information_fast(
+    pose: FloatArray,
+    lm_xy: FloatArray,
+    counts: FloatArray,
+    sensor: RangeBearingSensor,
+    base: FloatArray,
+) -> list[list[float]]:
+    """``base`` (3, 3) plus :func:`information` of a few landmarks, in Python floats
+    (3 × 3 nested lists; rounded otherwise than NumPy's)."""
+    px, py = float(pose[0]), float(pose[1])
+    sigma_r, per_m = sensor.sigma_range, sensor.sigma_range_per_m
+    var_b = sensor.sigma_bearing**2
+    (j00, j01, j02), (_, j11, j12), (_, _, j22) = base.tolist()
+    for (lx, ly), n in zip(lm_xy.tolist(), counts.tolist(), strict=True):
+        dx, dy = lx - px, ly - py
+        q = max(dx * dx + dy * dy, 1e-12)
+        sr = math.hypot(sigma_r, per_m * math.sqrt(q))
+        g_r = n / (q * sr * sr)
+        g_b = n / var_b
+        g_bq = g_b / q
+        g_bqq = g_bq / q
+        j00 += g_r * dx * dx + g_bqq * dy * dy
+        j11 += g_r * dy * dy + g_bqq * dx * dx
+        j01 += (g_r - g_bqq) * dx * dy
+        j02 -= g_bq * dy
+        j12 += g_bq * dx
+        j22 += g_b
+    return [[j00, j01, j02], [j01, j11, j12], [j02, j12, j22]]
+
+
+def _cholesky3(a: list[list[float]]) -> tuple[float, ...] | None:
+    """The lower Cholesky factor (l00, l10, l11, l20, l21, l22) of a symmetric 3 × 3
+    matrix ``a`` (its lower triangle read), or None unless it is clearly positive definite
+    (a pivot not above 1e-12 of its diagonal entry, or not finite)."""
+    l00 = a[0][0]
+    if not l00 > 0.0 or not math.isfinite(l00):
+        return None
+    l00 = math.sqrt(l00)
+    l10 = a[1][0] / l00
+    l20 = a[2][0] / l00
+    p11 = a[1][1] - l10 * l10
+    if not (p11 > 1e-12 * a[1][1] and math.isfinite(p11)):
+        return None
+    l11 = math.sqrt(p11)
+    l21 = (a[2][1] - l20 * l10) / l11
+    p22 = a[2][2] - l20 * l20 - l21 * l21
+    if not (p22 > 1e-12 * a[2][2] and math.isfinite(p22)):
+        return None
+    return l00, l10, l11, l20, l21, math.sqrt(p22)
+
+
+def _lower_inverse(
+    l00: float, l10: float, l11: float, l20: float, l21: float, l22: float
+) -> tuple[float, ...]:
+    """The inverse (i00, i10, i11, i20, i21, i22) of a lower triangular 3 × 3 matrix."""
+    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    i10 = -l10 * i00 * i11
+    i21 = -l21 * i11 * i22
+    i20 = -(l20 * i00 + l21 * i10) * i22
+    return i00, i10, i11, i20, i21, i22
+
+
+def _surely_not_collapsed(J: list[list[float]], C: FloatArray, config: FloorConfig) -> bool:
+    """Whether :func:`deficit` of the floor of information ``J`` (3 × 3 lists, without the
+    weak prior) and the cloud's covariance ``C`` (3, 3) is certainly None, found in floats:
+    the sum of the λ_i, trace(Cr⁻¹ P) = ‖Lc⁻¹ Lm⁻ᵀ‖²_F (Cr = Lc Lcᵀ the regularized C,
+    P⁻¹ = Lm Lmᵀ = J + prior), a sum of squares that rounding moves by far less than the
+    factor 2 asked of it here (at most half of ``ratio``; a tracking cloud is at about 3,
+    the bench's at 0.03). False where that is not certain (or a factor is not clearly
+    positive definite): then NumPy decides, as it always did."""
+    prior = _prior_diagonal(config)
+    m = [[J[i][j] + (prior[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
+    c = C.tolist()
+    reg = _REG_DIAGONAL
+    cr = [
+        [0.5 * (c[i][j] + c[j][i]) + (reg[i] if i == j else 0.0) for j in range(3)]
+        for i in range(3)
+    ]
+    lc, lm = _cholesky3(cr), _cholesky3(m)
+    if lc is None or lm is None:
+        return False
+    a00, a10, a11, a20, a21, a22 = _lower_inverse(*lc)
+    b00, b10, b11, b20, b21, b22 = _lower_inverse(*lm)
+    # X = Lc⁻¹ (Lm⁻¹)ᵀ: X_ij = Σ_k a_ik b_jk (both lower triangular)
+    x = (
+        a00 * b00, a00 * b10, a00 * b20,
+        a10 * b00, a10 * b10 + a11 * b11, a10 * b20 + a11 * b21,
+        a20 * b00, a20 * b10 + a21 * b11, a20 * b20 + a21 * b21 + a22 * b22,
+    )  # fmt: skip
+    t = math.fsum(v * v for v in x)
+    return t <= 0.5 * config.ratio
 
 
 def widen(
