@@ -21,6 +21,7 @@ from server.core.localizer import (
 )
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.metrics import position_errors
+from server.core.particles import bounding_box
 
 TRUTH = np.array([1.0, 1.0, 0.2])
 WORLD_XY = np.array([[3.0, 1.0], [5.0, -2.0], [8.0, 4.0], [2.0, 6.0], [6.0, 1.5]])
@@ -108,6 +109,15 @@ def test_a_beacon_detection_agrees_inside_disagrees_near_and_is_clutter_far() ->
     assert beacon_agrees(cloud, w, np.array([0.3, 0.0]), 0.5, cfg) is True
     assert beacon_agrees(cloud, w, np.array([1.5, 0.0]), 0.5, cfg) is False
     assert beacon_agrees(cloud, w, np.array([9.0, 0.0]), 0.5, cfg) is None
+    # told the cloud's bounding box, the same verdicts (a cloud wholly in the scope is
+    # not measured particle by particle)
+    box = bounding_box(cloud)
+    for center in ([0.0, 0.0], [0.3, 0.0], [1.5, 0.0], [9.0, 0.0]):
+        for weights in (w, np.full(100, 0.004)):
+            c = np.array(center)
+            assert beacon_agrees(cloud, weights, c, 0.5, cfg, box=box) is beacon_agrees(
+                cloud, weights, c, 0.5, cfg
+            )
 
 
 # ---------------------------------------------------------------------- the filter

@@ -89,3 +89,24 @@ def test_kld_count_grows_with_bins_and_adapts() -> None:
     n_tight = len(kld_resample(tight, w, 5000, cfg, rng))
     n_wide = len(kld_resample(wide, w, 5000, cfg, rng))
     assert n_tight < 200 and n_wide == 5000
+
+
+def test_a_clouds_box_bounds_its_spread_and_its_distances() -> None:
+    """The bounding box's bounds (:func:`~server.core.particles.box_spread_bound`,
+    :func:`~server.core.particles.box_distances`) hold for any weighting of the particles
+    in it: the tempering and the beacon tests skip work by them."""
+    from server.core.particles import bounding_box, box_distances, box_spread_bound
+    from server.core.tempering import prior_position_spread
+
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        poses = rng.normal(rng.uniform(-5, 5, 3), rng.uniform(0.01, 2.0, 3), (300, 3))
+        log_w = rng.normal(0.0, rng.choice([0.0, 1.0, 10.0]), 300)
+        log_w -= np.log(np.exp(log_w).sum())
+        box = bounding_box(poses[:, :2])
+        assert prior_position_spread(poses, log_w) <= box_spread_bound(box)
+        xy = rng.uniform(-8, 8, 2)
+        near, far = box_distances(box, xy)
+        d = np.hypot(*(poses[:, :2] - xy).T)
+        assert near <= d.min() + 1e-12 and d.max() <= far + 1e-12
+    assert np.isnan(box_distances(bounding_box(np.zeros((0, 2))), np.zeros(2))[1])

@@ -51,6 +51,7 @@ import numpy as np
 
 from .landmark_model import RangeBearingSensor, inverse_measure
 from .maps import BeaconMap, LandmarkMap
+from .particles import BOX_MARGIN, Box, box_distances
 from .types import BoolArray, FloatArray, IntArray
 
 MAX_ENTRIES = 32
@@ -360,12 +361,19 @@ def beacon_agrees(
     center: FloatArray,
     radius: float,
     config: AgreementConfig,
+    box: Box | None = None,
 ) -> bool | None:
     """Whether a cloud (``positions`` (N, 2), normalized ``weights`` (N,)) agrees with a
     detection of the IR beacon at ``center`` (2,) of scope ``radius`` (m): True when it
     holds at least ``beacon_inside`` of its weight in the scope, False when it does not
     but holds that much within ``beacon_near_m`` of it, None (no evidence: a false
-    detection) when it is farther."""
+    detection) when it is farther. ``box``: the positions' bounding box, where the caller
+    has it: a cloud wholly in the scope (the usual step at a detected beacon) then holds
+    all of its weight there, the very sum of the weights that the test below takes."""
+    if box is not None:
+        _, far = box_distances(box, center)
+        if far * (1.0 + BOX_MARGIN) + BOX_MARGIN <= radius:  # (NaN: False)
+            return True if float(weights.sum()) >= config.beacon_inside else None
     d2 = ((positions - center) ** 2).sum(axis=1)
     if float(weights[d2 <= radius * radius].sum()) >= config.beacon_inside:
         return True
@@ -401,6 +409,7 @@ def judge_frame(
     z: FloatArray,
     best: FloatArray,
     sensor: RangeBearingSensor,
+    box: Box | None = None,
 ) -> tuple[BoolArray | None, bool]:
     """Count a frame into the tallies and judge it (the module docstring's two rules).
 
@@ -418,6 +427,7 @@ def judge_frame(
         z: (K, 2) the readings, ``best`` (3,) the pose that explains the frame best and
             ``sensor``: a disagreeing reading counts only where corroborated
             (:func:`apparent_positions`, ``corroborate_sigmas``).
+        box: The bounding box of ``poses``' positions, where the caller has it.
 
     Returns:
         ``(gate, held_reset)``: the rows (K,) to gate out of the frame's likelihood (single
@@ -441,7 +451,9 @@ def judge_frame(
     if wanted and detected.any() and len(beacons):
         wts = np.exp(log_w)
         for k in np.flatnonzero(detected & ~beacons.is_radio).tolist():
-            ok = beacon_agrees(poses[:, :2], wts, beacons.xy[k], float(beacons.radius[k]), acfg)
+            ok = beacon_agrees(
+                poses[:, :2], wts, beacons.xy[k], float(beacons.radius[k]), acfg, box=box
+            )
             flagged = state.is_disagreeing_beacon(beacons.ids[k])
             beacon_disagrees = beacon_disagrees or (ok is not True and not flagged)
             if pinned and ok is not None:

@@ -60,8 +60,10 @@ from .laser_model import LaserScan
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
 from .modes import Mode, report, report_modes
 from .particles import (
+    Box,
     PoseEstimate,
     as_particles,
+    bounding_box,
     estimate_batch,
     estimate_weighted,
     finite_estimate,
@@ -154,6 +156,9 @@ class _Work:
     held: tuple[IntArray, FloatArray] | None = None
     """Rows (map rows (D,), z (D, 2)) of disagreeing landmarks, left out (:mod:`.agreement`)."""
     summary: agreement_.AgreementSummary | None = None
+    box: tuple[FloatArray, Box] | None = None
+    """The particle poses (N, 3) and the bounding box of their positions, once found
+    (:func:`_box`)."""
 
 
 def step_batch(
@@ -244,6 +249,16 @@ def step_batch(
         r if w.summary is None else replace(r, agreement=w.summary)
         for r, w in zip(results, work, strict=True)
     ]
+
+
+def _box(w: _Work) -> Box:
+    """The bounding box of the robot's particle positions (:func:`~.particles.bounding_box`),
+    found once per cloud: the beacon likelihood, the beacon evidence, the agreement's
+    beacon test and the tempering's spread test all read it."""
+    poses = w.cloud.poses
+    if w.box is None or w.box[0] is not poses:
+        w.box = (poses, bounding_box(poses[:, :2]))
+    return w.box[1]
 
 
 def _count(w: _Work) -> tuple[int]:
@@ -397,7 +412,13 @@ def _weigh_beacons(work: list[_Work]) -> None:
             beacons = kept[0]
             det = BeaconReadings(detected=det.detected[kept[1]], rssi=det.rssi[kept[1]])
         w.beacon_ll = beacon_log_likelihood(
-            w.cloud.poses[:, :2], beacons, det.detected, det.rssi, ir=cfg.ir, radio=cfg.radio
+            w.cloud.poses[:, :2],
+            beacons,
+            det.detected,
+            det.rssi,
+            ir=cfg.ir,
+            radio=cfg.radio,
+            box=_box(w),
         )
 
 
@@ -562,6 +583,7 @@ def _agree(
         z=w.z,
         best=best,
         sensor=cfg.sensor,
+        box=_box(w),
     )
     if gate is None:
         return ll, 0, held_reset
@@ -599,6 +621,7 @@ def _temper(work: list[_Work]) -> None:
                 w.state.config,
                 ess_full=ess[r],
                 finite=bool(finite[r]),
+                box=_box(w),
             )
     for w in work:
         w.prior_log_w = w.cloud.log_w
@@ -680,6 +703,7 @@ def _weigh_evidence(w: _Work) -> None:
         ir=cfg.ir,
         radio=cfg.radio,
         config=ev,
+        box=_box(w),
     )
 
 

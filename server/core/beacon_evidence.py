@@ -55,6 +55,7 @@ import numpy as np
 
 from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_term, ir_detection_probability
 from .maps import BeaconMap
+from .particles import BOX_MARGIN, Box, bounding_box, box_distances
 from .resampling import normalize_log_weights
 from .types import BoolArray, FloatArray
 
@@ -225,6 +226,7 @@ def _surprise_is_nil(
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
     near_m: float,
+    box: Box | None = None,
 ) -> bool:
     """Whether :func:`detection_surprise` of this detection is 0 up to rounding
     (:data:`_NEGLIGIBLE_NATS`), known without computing it: the beacon's terms are not
@@ -232,19 +234,15 @@ def _surprise_is_nil(
     the detection's likelihood peaks, so each is judged at the peak itself (checked on
     the cloud's bounding box, with a margin past rounding). That is the usual step of a
     cloud that tracks near a detected IR beacon: it sits in the scope, within ``near_m``
-    of the nearest probe distance."""
+    of the nearest probe distance. ``box``: the positions' bounding box, if known."""
     if positions.shape[0] == 0:
         return True
     finite, _, peak = probe_best(beacons, k, rssi, ir=ir, radio=radio)
     if not finite:
         return True
-    x, y = positions[:, 0], positions[:, 1]
-    lo_x, hi_x, lo_y, hi_y = float(x.min()), float(x.max()), float(y.min()), float(y.max())
-    bx, by = float(beacons.xy[k, 0]), float(beacons.xy[k, 1])
-    far = math.hypot(max(abs(lo_x - bx), abs(hi_x - bx)), max(abs(lo_y - by), abs(hi_y - by)))
-    gap = math.hypot(max(lo_x - bx, bx - hi_x, 0.0), max(lo_y - by, by - hi_y, 0.0))
-    margin = 1e-9 * (1.0 + far)  # (NaN or inf in the box: False below)
-    return far + margin <= peak + near_m and gap - margin >= peak - near_m
+    near, far = box_distances(bounding_box(positions) if box is None else box, beacons.xy[k])
+    margin = BOX_MARGIN * (1.0 + far)
+    return far + margin <= peak + near_m and near - margin >= peak - near_m  # (NaN: False)
 
 
 def update(
@@ -258,12 +256,13 @@ def update(
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
     config: BeaconEvidenceConfig,
+    box: Box | None = None,
 ) -> int:
     """Advance the per-beacon sums ``sums`` (beacon id -> nats; updated in place, zeros
     dropped) by one step's ``detected`` (B,) and ``rssi`` (B,), judged against the cloud
-    before the step's readings (``positions`` (N, 2), ``log_w`` (N,)). Returns the row of a
-    beacon whose sum reached the threshold (its sum restarts; the smallest scope among
-    several), or -1."""
+    before the step's readings (``positions`` (N, 2), ``log_w`` (N,); ``box``: their
+    bounding box, where the caller has it). Returns the row of a beacon whose sum reached
+    the threshold (its sum restarts; the smallest scope among several), or -1."""
     fired: list[int] = []
     near = config.near_m
     w: FloatArray | None = None  # (normalized once, for every beacon judged this step)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .maps import BeaconMap
+from .particles import Box
 from .types import BoolArray, FloatArray
 
 
@@ -75,6 +76,7 @@ def beacon_log_likelihood(
     *,
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
+    box: Box | None = None,
 ) -> FloatArray:
     """Log-likelihood of one step's beacon readings for each particle, up to a constant:
     shape (N,).
@@ -84,14 +86,15 @@ def beacon_log_likelihood(
     the map counts: a detection pulls particles into its scope, a non-detection pushes
     them out of it. An IR beacon whose disc (plus its soft edge) is clear of every
     particle adds the same constant to all of them, so it is skipped: the result is
-    exact up to an additive constant, which normalized weights ignore.
+    exact up to an additive constant, which normalized weights ignore. ``box``: the
+    positions' bounding box (x min, x max, y min, y max), where the caller has it.
     """
     n = positions.shape[0]
-    out = np.zeros(n)
     if len(beacons) == 0 or n == 0:
-        return out
+        return np.zeros(n)
+    out: FloatArray | None = None
     x, y = positions[:, 0], positions[:, 1]
-    lo_x, hi_x, lo_y, hi_y = x.min(), x.max(), y.min(), y.max()
+    lo_x, hi_x, lo_y, hi_y = (x.min(), x.max(), y.min(), y.max()) if box is None else box
     # Distance from each beacon to the particles' bounding box.
     gap = np.hypot(
         np.maximum(np.maximum(lo_x - beacons.xy[:, 0], beacons.xy[:, 0] - hi_x), 0.0),
@@ -108,8 +111,8 @@ def beacon_log_likelihood(
         # A beacon whose parameters make its likelihood overflow (or NaN) says nothing
         # usable: it is left out rather than allowed to poison every weight.
         if np.isfinite(term).all():
-            out += term
-    return out
+            out = term if out is None else out + term  # (the first: 0 + term is term)
+    return np.zeros(n) if out is None else out
 
 
 def beacon_term(

@@ -43,6 +43,44 @@ def position_spread(cov: FloatArray) -> float:
     return math.sqrt(lam) if lam > 0.0 else (lam if lam != lam else 0.0)
 
 
+Box = tuple[float, float, float, float]
+"""A bounding box of particle positions: (x min, x max, y min, y max), metres."""
+
+BOX_MARGIN = 1e-9
+"""The relative margin past rounding that a test on a :data:`Box` keeps (its distances are
+found otherwise than each particle's, so they may differ from those in the last digit)."""
+
+
+def bounding_box(positions: FloatArray) -> Box:
+    """The :data:`Box` of ``positions`` (N, 2); NaN where a coordinate is NaN, or where
+    there is no particle (every test on it then fails)."""
+    if positions.shape[0] == 0:
+        return (math.nan,) * 4
+    x, y = positions[:, 0], positions[:, 1]
+    return float(x.min()), float(x.max()), float(y.min()), float(y.max())
+
+
+def box_distances(box: Box, xy: FloatArray) -> tuple[float, float]:
+    """The least and the largest distance (m) from the point ``xy`` (2,) to the ``box``:
+    each particle in it is that far or farther, and that near or nearer (up to rounding:
+    see :data:`BOX_MARGIN`); NaN for a box that is not finite."""
+    lo_x, hi_x, lo_y, hi_y = box
+    bx, by = float(xy[0]), float(xy[1])
+    near = math.hypot(max(lo_x - bx, bx - hi_x, 0.0), max(lo_y - by, by - hi_y, 0.0))
+    far = math.hypot(max(abs(lo_x - bx), abs(hi_x - bx)), max(abs(lo_y - by), abs(hi_y - by)))
+    if not math.isfinite(far):
+        return math.nan, math.nan
+    return near, far
+
+
+def box_spread_bound(box: Box) -> float:
+    """An upper bound (m) on the position spread (:func:`position_spread`) of any weighting
+    of particles in ``box``: the variance along an axis is at most a quarter of the square
+    of the box's width along it (Popoviciu), and the major axis's at most their sum."""
+    lo_x, hi_x, lo_y, hi_y = box
+    return 0.5 * math.hypot(hi_x - lo_x, hi_y - lo_y)
+
+
 def estimate(
     poses: FloatArray,
     log_w: FloatArray,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .localizer_config import LocalizerConfig
-from .particles import position_spread
+from .particles import BOX_MARGIN, Box, box_spread_bound, position_spread
 from .types import FloatArray
 
 
@@ -22,11 +22,15 @@ def tempered(
     *,
     ess_full: float,
     finite: bool,
+    box: Box | None = None,
 ) -> FloatArray:
     """The step's log-likelihood ``ll`` (N,) of a cloud (``poses`` (N, 3), normalized
     ``log_w`` (N,)), tempered where ``config`` asks and the full one leaves the ESS
     (``ess_full``, at β = 1) below its fraction; ``finite``: whether ``ll`` and ``log_w``
-    are finite (else the caller's own guard handles them, and ``ll`` is kept)."""
+    are finite (else the caller's own guard handles them, and ``ll`` is kept). ``box``:
+    the positions' bounding box, where the caller has it: a cloud whose box is too small
+    to hold a spread past ``diffuse_spread_m`` (:func:`~.particles.box_spread_bound`, the
+    usual tracking cloud) is not diffuse, and its spread is not computed."""
     frac = config.temper_ess_fraction
     assert frac is not None
     n = log_w.shape[0]
@@ -35,6 +39,10 @@ def tempered(
         diffuse is not None
         and diffuse > frac
         and not ess_full >= diffuse * n
+        and not (
+            box is not None
+            and box_spread_bound(box) * (1.0 + BOX_MARGIN) + BOX_MARGIN < config.diffuse_spread_m
+        )
         and prior_position_spread(poses, log_w) > config.diffuse_spread_m
     ):
         frac = diffuse
