@@ -18,7 +18,10 @@ def wrap_angle(angle: ArrayLike) -> FloatArray:
     a = np.asarray(angle, dtype=np.float64)
     wrapped = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
     # mod maps odd multiples of pi to -pi; the convention is (-pi, pi].
-    return np.where(wrapped <= -np.pi, wrapped + 2.0 * np.pi, wrapped)
+    if wrapped.ndim == 0:
+        return np.where(wrapped <= -np.pi, wrapped + 2.0 * np.pi, wrapped)
+    np.add(wrapped, 2.0 * np.pi, out=wrapped, where=wrapped <= -np.pi)  # (in place: cheaper)
+    return wrapped
 
 
 def compose(T_a_b: ArrayLike, T_b_c: ArrayLike) -> FloatArray:
@@ -27,8 +30,11 @@ def compose(T_a_b: ArrayLike, T_b_c: ArrayLike) -> FloatArray:
     bc = np.asarray(T_b_c, dtype=np.float64)
     c, s = np.cos(ab[..., 2]), np.sin(ab[..., 2])
     x = ab[..., 0] + c * bc[..., 0] - s * bc[..., 1]
-    y = ab[..., 1] + s * bc[..., 0] + c * bc[..., 1]
-    return np.stack([x, y, wrap_angle(ab[..., 2] + bc[..., 2])], axis=-1)
+    out = np.empty(x.shape + (3,))  # (np.stack's result, without its per-call cost)
+    out[..., 0] = x
+    out[..., 1] = ab[..., 1] + s * bc[..., 0] + c * bc[..., 1]
+    out[..., 2] = wrap_angle(ab[..., 2] + bc[..., 2])
+    return out
 
 
 def inverse(T_a_b: ArrayLike) -> FloatArray:
