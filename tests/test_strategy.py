@@ -408,3 +408,34 @@ def test_min_support_draws_nothing_when_the_cues_rule_out_the_readings() -> None
         lm, z, sensor, 100, rng, extra_log_weight=lambda c: np.zeros(len(c)), min_support=0.05
     )
     assert near.shape == (100, 3)
+
+
+def test_the_beacons_weighed_are_found_alike_in_floats_and_by_numpy() -> None:
+    """:func:`~server.core.beacon_model._relevant_rows` answers a few beacons in Python
+    floats: the same rows as NumPy's test of every beacon (a map of more takes that)."""
+    from server.core import beacon_model as bm
+
+    rng = np.random.default_rng(7)
+    ir = bm.IrBeaconModel()
+    for _ in range(300):
+        n = int(rng.integers(1, 6))
+        kinds = tuple(str(k) for k in rng.choice(["ir", "radio"], n, p=[0.8, 0.2]))
+        beacons = BeaconMap.from_arrays(
+            tuple(f"b{i}" for i in range(n)),
+            rng.uniform(-5, 5, (n, 2)),
+            rng.uniform(0.3, 3, n),
+            kinds,
+        )
+        lo_x, lo_y = rng.uniform(-6, 4, 2)
+        box = (
+            float(lo_x),
+            float(lo_x + rng.uniform(0, 2)),
+            float(lo_y),
+            float(lo_y + rng.uniform(0, 2)),
+        )
+        many = BeaconMap.from_arrays(
+            beacons.ids * 9, np.tile(beacons.xy, (9, 1)), np.tile(beacons.radius, 9), kinds * 9
+        )
+        assert len(many) > bm._FEW_BEACONS
+        by_numpy = [r for r in bm._relevant_rows(many, *box, ir) if r < n]
+        assert bm._relevant_rows(beacons, *box, ir) == by_numpy

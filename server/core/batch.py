@@ -609,7 +609,7 @@ def _temper(work: list[_Work]) -> None:
         log_w = stack_rows([w.cloud.log_w for w in group])
         ll = stack_rows([w.ll for w in group])
         finite = np.asarray(np.isfinite(ll).all(axis=1) & np.isfinite(log_w).all(axis=1))
-        lw = log_w + 1.0 * ll
+        lw = log_w + ll  # (β = 1)
         lw = lw - lw.max(axis=1)[:, None]
         weights = np.exp(lw)
         ess = weights.sum(axis=1) ** 2 / np.vecdot(weights, weights)

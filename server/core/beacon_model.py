@@ -11,6 +11,7 @@ threshold follows from the scope radius: ``threshold = tx_power - 10 n log10(r)`
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -95,14 +96,8 @@ def beacon_log_likelihood(
     out: FloatArray | None = None
     x, y = positions[:, 0], positions[:, 1]
     lo_x, hi_x, lo_y, hi_y = (x.min(), x.max(), y.min(), y.max()) if box is None else box
-    # Distance from each beacon to the particles' bounding box.
-    gap = np.hypot(
-        np.maximum(np.maximum(lo_x - beacons.xy[:, 0], beacons.xy[:, 0] - hi_x), 0.0),
-        np.maximum(np.maximum(lo_y - beacons.xy[:, 1], beacons.xy[:, 1] - hi_y), 0.0),
-    )
-    reach = beacons.radius + 20.0 * ir.edge_width
-    relevant = beacons.is_radio | (gap <= reach)
-    for k in np.flatnonzero(relevant):
+    relevant = _relevant_rows(beacons, float(lo_x), float(hi_x), float(lo_y), float(hi_y), ir)
+    for k in relevant:
         bx, by = beacons.xy[k]
         d = np.hypot(x - bx, y - by)
         term = beacon_term(
@@ -113,6 +108,46 @@ def beacon_log_likelihood(
         if np.isfinite(term).all():
             out = term if out is None else out + term  # (the first: 0 + term is term)
     return np.zeros(n) if out is None else out
+
+
+_FEW_BEACONS = 8
+"""Up to this many beacons, which of them are relevant is found in Python floats first
+(:func:`_relevant_rows`): a few rows cost more in NumPy calls than in arithmetic."""
+
+
+def _relevant_rows(
+    beacons: BeaconMap, lo_x: float, hi_x: float, lo_y: float, hi_y: float, ir: IrBeaconModel
+) -> list[int]:
+    """The rows of the beacons that :func:`beacon_log_likelihood` weighs: every radio
+    beacon and each IR beacon whose disc plus soft edge reaches the particles' bounding
+    box (x from ``lo_x`` to ``hi_x``, y from ``lo_y`` to ``hi_y``). For a few beacons in
+    Python floats, unless a box or beacon is not finite or a distance is within rounding
+    of its reach: then by NumPy (the same verdicts either way)."""
+    edge = 20.0 * ir.edge_width
+    if len(beacons) <= _FEW_BEACONS and math.isfinite(lo_x + hi_x + lo_y + hi_y):
+        rows: list[int] = []
+        for k, ((bx, by), radius, radio) in enumerate(
+            zip(
+                beacons.xy.tolist(), beacons.radius.tolist(), beacons.is_radio.tolist(), strict=True
+            )
+        ):
+            if radio:
+                rows.append(k)
+                continue
+            near = math.hypot(max(lo_x - bx, bx - hi_x, 0.0), max(lo_y - by, by - hi_y, 0.0))
+            reach = radius + edge
+            if not abs(near - reach) > 1e-9 * (1.0 + reach):  # (or not finite)
+                break
+            if near <= reach:
+                rows.append(k)
+        else:
+            return rows
+    # Distance from each beacon to the particles' bounding box.
+    gap = np.hypot(
+        np.maximum(np.maximum(lo_x - beacons.xy[:, 0], beacons.xy[:, 0] - hi_x), 0.0),
+        np.maximum(np.maximum(lo_y - beacons.xy[:, 1], beacons.xy[:, 1] - hi_y), 0.0),
+    )
+    return np.flatnonzero(beacons.is_radio | (gap <= beacons.radius + edge)).tolist()
 
 
 def beacon_term(

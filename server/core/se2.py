@@ -30,7 +30,7 @@ def compose(T_a_b: ArrayLike, T_b_c: ArrayLike) -> FloatArray:
     bc = np.asarray(T_b_c, dtype=np.float64)
     c, s = np.cos(ab[..., 2]), np.sin(ab[..., 2])
     x = ab[..., 0] + c * bc[..., 0] - s * bc[..., 1]
-    out = np.empty(x.shape + (3,))  # (np.stack's result, without its per-call cost)
+    out = np.empty((*x.shape, 3))  # (np.stack's result, without its per-call cost)
     out[..., 0] = x
     out[..., 1] = ab[..., 1] + s * bc[..., 0] + c * bc[..., 1]
     out[..., 2] = wrap_angle(ab[..., 2] + bc[..., 2])
