@@ -257,8 +257,30 @@ def log_terms(
     """log of the Gaussian's peak density (times 1-ε) and of the uniform floor (or None).
 
     The peak is a float, or with ``sigma_range_per_m`` > 0 and ``measured_range`` (K,)
-    given, one per reading (K,) (its range sigma depends on its measured range).
+    given, one per reading (K,) (its range sigma depends on its measured range). The
+    floats of a sensor are memoized (every step asks them of the same sensor).
     """
+    if sensor.sigma_range_per_m == 0.0 or measured_range is None:
+        got = _LOG_TERMS.get(sensor)
+        if got is None:
+            got = _log_terms(sensor, None)
+            if len(_LOG_TERMS) >= _MEMO_MAX:
+                _LOG_TERMS.clear()
+            _LOG_TERMS[sensor] = got
+        return got
+    return _log_terms(sensor, measured_range)
+
+
+_LOG_TERMS: dict[RangeBearingSensor, tuple[float | FloatArray, float | None]] = {}
+"""The memo of :func:`log_terms` by sensor (a frozen dataclass: its fields are the key)."""
+_MEMO_MAX = 256
+"""A memo of this module is cleared when it reaches this many sensors."""
+
+
+def _log_terms(
+    sensor: RangeBearingSensor, measured_range: FloatArray | None
+) -> tuple[float | FloatArray, float | None]:
+    """:func:`log_terms`, computed."""
     log_norm = np.log1p(-sensor.outlier_prob)
     if sensor.sigma_range_per_m == 0.0 or measured_range is None:
         log_gauss: float | FloatArray = float(
@@ -329,10 +351,20 @@ def log_likelihood(
 def peak_log_likelihood(sensor: RangeBearingSensor) -> float:
     """Log-likelihood of one reading at zero residual (the mixture's maximum), with the
     range sigma ``sigma_range`` (a reading at zero range; every reading when
-    ``sigma_range_per_m`` is 0)."""
-    log_gauss, log_floor = log_terms(sensor)
-    assert isinstance(log_gauss, float)
-    return log_gauss if log_floor is None else float(np.logaddexp(log_gauss, log_floor))
+    ``sigma_range_per_m`` is 0; memoized by sensor)."""
+    got = _PEAKS.get(sensor)
+    if got is None:
+        log_gauss, log_floor = log_terms(sensor)
+        assert isinstance(log_gauss, float)
+        got = log_gauss if log_floor is None else float(np.logaddexp(log_gauss, log_floor))
+        if len(_PEAKS) >= _MEMO_MAX:
+            _PEAKS.clear()
+        _PEAKS[sensor] = got
+    return got
+
+
+_PEAKS: dict[RangeBearingSensor, float] = {}
+"""The memo of :func:`peak_log_likelihood` by sensor."""
 
 
 def peak_log_likelihoods(sensor: RangeBearingSensor, measured_range: ArrayLike) -> FloatArray:
