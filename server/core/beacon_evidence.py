@@ -266,24 +266,24 @@ def update(
     fired: list[int] = []
     near = config.near_m
     w: FloatArray | None = None  # (normalized once, for every beacon judged this step)
-    rows = {bid: k for k, bid in enumerate(beacons.ids)}
-    watched = {rows[bid] for bid in sums if bid in rows}
-    for k in sorted(watched | set(np.flatnonzero(detected).tolist())):
+    seen = detected.tolist()
+    watched = {k for bid in sums if (k := beacons.index(bid)) >= 0}
+    for k in sorted(watched.union(k for k, d in enumerate(seen) if d)):
         bid = beacons.ids[k]
         before = sums.get(bid, 0.0)
-        if beacons.is_radio[k] and not detected[k]:
+        if not seen[k] and beacons.is_radio[k]:
             c = config.drift - config.decay
         elif (
-            detected[k]
+            seen[k]
             and before + _NEGLIGIBLE_NATS < config.drift
             and _surprise_is_nil(
-                positions, beacons, k, float(rssi[k]), ir=ir, radio=radio, near_m=near
+                positions, beacons, k, float(rssi[k]), ir=ir, radio=radio, near_m=near, box=box
             )
         ):  # (the usual step near a detected beacon: no weights, no c to compute)
             c = 0.0  # (the sum ends below zero, and is dropped, whatever c this small is)
         else:
             w = _weights(log_w) if w is None else w
-            if detected[k]:
+            if seen[k]:
                 c = detection_surprise(
                     positions, log_w, beacons, k, float(rssi[k]), ir=ir, radio=radio,
                     near_m=near, weights=w,
@@ -294,7 +294,7 @@ def update(
         sums[bid] = s
         if s >= config.threshold:
             fired.append(k)
-    for key in [key for key, v in sums.items() if v <= 0.0 or key not in rows]:
+    for key in [key for key, v in sums.items() if v <= 0.0 or beacons.index(key) < 0]:
         del sums[key]
     if not fired:
         return -1
