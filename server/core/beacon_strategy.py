@@ -30,7 +30,15 @@ from .types import FloatArray
 def detected_beacon(state: FilterState, detections: BeaconReadings, near: FloatArray | None) -> int:
     """Row of the detected beacon to use: the one nearest ``near`` (3,), else the
     smallest (among those whose disc is usable); -1 if none is detected."""
-    rows = np.flatnonzero(detections.detected & state.seeding.beacon_ok)
+    ok, detected = state.seeding.beacon_ok, detections.detected
+    if ok.shape[0] <= 8 and ok.shape == detected.shape:  # (a few: as lists, the same rows)
+        pairs = zip(detected.tolist(), ok.tolist(), strict=True)
+        found = [k for k, (d, usable) in enumerate(pairs) if d and usable]
+        if len(found) <= 1:
+            return found[0] if found else -1
+        rows = np.array(found)
+    else:
+        rows = np.flatnonzero(detected & ok)
     if rows.size <= 1:
         return int(rows[0]) if rows.size else -1
     if near is None:
