@@ -402,23 +402,24 @@ def _information_fast(
     return [[j00, j01, j02], [j01, j11, j12], [j02, j12, j22]]
 
 
-def _cholesky3(a: list[list[float]]) -> tuple[float, ...] | None:
-    """The lower Cholesky factor (l00, l10, l11, l20, l21, l22) of a symmetric 3 × 3
-    matrix ``a`` (its lower triangle read), or None unless it is clearly positive definite
-    (a pivot not above 1e-12 of its diagonal entry, or not finite)."""
-    l00 = a[0][0]
-    if not l00 > 0.0 or not math.isfinite(l00):
+def _cholesky3(
+    a00: float, a10: float, a11: float, a20: float, a21: float, a22: float
+) -> tuple[float, float, float, float, float, float] | None:
+    """The lower Cholesky factor (l00, l10, l11, l20, l21, l22) of the symmetric 3 × 3
+    matrix of lower triangle ``a``, or None unless it is clearly positive definite (a
+    pivot not above 1e-12 of its diagonal entry, or not finite)."""
+    if not (a00 > 0.0 and math.isfinite(a00)):
         return None
-    l00 = math.sqrt(l00)
-    l10 = a[1][0] / l00
-    l20 = a[2][0] / l00
-    p11 = a[1][1] - l10 * l10
-    if not (p11 > 1e-12 * a[1][1] and math.isfinite(p11)):
+    l00 = math.sqrt(a00)
+    l10 = a10 / l00
+    l20 = a20 / l00
+    p11 = a11 - l10 * l10
+    if not (p11 > 1e-12 * a11 and math.isfinite(p11)):
         return None
     l11 = math.sqrt(p11)
-    l21 = (a[2][1] - l20 * l10) / l11
-    p22 = a[2][2] - l20 * l20 - l21 * l21
-    if not (p22 > 1e-12 * a[2][2] and math.isfinite(p22)):
+    l21 = (a21 - l20 * l10) / l11
+    p22 = a22 - l20 * l20 - l21 * l21
+    if not (p22 > 1e-12 * a22 and math.isfinite(p22)):
         return None
     return l00, l10, l11, l20, l21, math.sqrt(p22)
 
@@ -442,26 +443,27 @@ def _surely_not_collapsed(J: list[list[float]], C: FloatArray, config: FloorConf
     factor 2 asked of it here (at most half of ``ratio``; a tracking cloud is at about 3,
     the bench's at 0.03). False where that is not certain (or a factor is not clearly
     positive definite): then NumPy decides, as it always did."""
-    prior = _prior_diagonal(config)
-    m = [[J[i][j] + (prior[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
-    c = C.tolist()
-    reg = _REG_DIAGONAL
-    cr = [
-        [0.5 * (c[i][j] + c[j][i]) + (reg[i] if i == j else 0.0) for j in range(3)]
-        for i in range(3)
-    ]
-    lc, lm = _cholesky3(cr), _cholesky3(m)
+    p0, p1, p2 = _prior_diagonal(config)
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C.tolist()
+    r0, r1, r2 = _REG_DIAGONAL
+    lc = _cholesky3(
+        c00 + r0, 0.5 * (c10 + c01), c11 + r1, 0.5 * (c20 + c02), 0.5 * (c21 + c12), c22 + r2
+    )
+    lm = _cholesky3(J[0][0] + p0, J[1][0], J[1][1] + p1, J[2][0], J[2][1], J[2][2] + p2)
     if lc is None or lm is None:
         return False
     a00, a10, a11, a20, a21, a22 = _lower_inverse(*lc)
     b00, b10, b11, b20, b21, b22 = _lower_inverse(*lm)
-    # X = Lc⁻¹ (Lm⁻¹)ᵀ: X_ij = Σ_k a_ik b_jk (both lower triangular)
-    x = (
-        a00 * b00, a00 * b10, a00 * b20,
-        a10 * b00, a10 * b10 + a11 * b11, a10 * b20 + a11 * b21,
-        a20 * b00, a20 * b10 + a21 * b11, a20 * b20 + a21 * b21 + a22 * b22,
+    # X = Lc⁻¹ (Lm⁻¹)ᵀ: X_ij = Σ_k a_ik b_jk (both lower triangular); t = ‖X‖²_F
+    x11 = a10 * b10 + a11 * b11
+    x12 = a10 * b20 + a11 * b21
+    x21 = a20 * b10 + a21 * b11
+    x22 = a20 * b20 + a21 * b21 + a22 * b22
+    t = (
+        (a00 * b00) ** 2 + (a00 * b10) ** 2 + (a00 * b20) ** 2
+        + (a10 * b00) ** 2 + x11 * x11 + x12 * x12
+        + (a20 * b00) ** 2 + x21 * x21 + x22 * x22
     )  # fmt: skip
-    t = math.fsum(v * v for v in x)
     return t <= 0.5 * config.ratio
 
 
