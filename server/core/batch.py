@@ -25,7 +25,7 @@ each next to the per-robot bookkeeping that keeps it bit-identical to a batch of
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -244,11 +244,7 @@ def step_batch(
         _plan_recovery(w)
     _resample(work)
     _estimate(work)
-    results = [_finish(w) for w in work]
-    return [
-        r if w.summary is None else replace(r, agreement=w.summary)
-        for r, w in zip(results, work, strict=True)
-    ]
+    return [_finish(w) for w in work]
 
 
 def _box(w: _Work) -> Box:
@@ -979,4 +975,5 @@ def _finish(w: _Work) -> StepResult:
         contradicted=None if w.contradicted < 0 else st.beacons.ids[w.contradicted],
         resampled=w.resampled,
         modes=modes,
+        agreement=w.summary,
     )
