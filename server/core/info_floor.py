@@ -294,23 +294,28 @@ def floor_deficit(
     ``memory`` has counted (``counts`` (L,) of the landmarks ``landmarks_xy`` (L, 2), the
     seed's information, and a detected beacon's disc of ``disc_radius`` m), or None where
     the cloud has not collapsed past it (:func:`deficit`)."""
-    seen = np.flatnonzero(counts > 1e-3)
     exact: FloatArray | None = None
-    if seen.shape[0] <= FAST_MAX_ROWS:  # (a few landmarks: in floats first)
-        rough = _information_fast(est.mean, landmarks_xy[seen], counts[seen], sensor, memory.seed)
+    seen: IntArray | None = None
+    if counts.shape[0] <= FAST_MAX_ROWS:  # (a small map: in floats first, as it is)
+        rough = _information_fast(est.mean, landmarks_xy, counts, sensor, memory.seed)
     else:
-        exact = memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
-        rough = exact.tolist()
+        seen = np.flatnonzero(counts > 1e-3)
+        if seen.shape[0] <= FAST_MAX_ROWS:  # (a few landmarks counted: likewise)
+            rough = _information_fast(
+                est.mean, landmarks_xy[seen], counts[seen], sensor, memory.seed
+            )
+        else:
+            exact = memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
+            rough = exact.tolist()
     if disc_radius is not None and disc_radius > 0.0:
         rough[0][0] += 4.0 / disc_radius**2
         rough[1][1] += 4.0 / disc_radius**2
     if _surely_not_collapsed(rough, est.cov, config):
         return None  # (the usual step: the cloud is far wider than the floor)
-    J = (
-        exact
-        if exact is not None
-        else memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
-    )
+    if exact is None:
+        seen = np.flatnonzero(counts > 1e-3) if seen is None else seen
+        exact = memory.seed + information(est.mean, landmarks_xy[seen], counts[seen], sensor)
+    J = exact
     if disc_radius is not None:
         J = J + disc_information(disc_radius)
     return deficit(floor_covariance(J, config), est.cov, config)
@@ -379,13 +384,16 @@ def _information_fast(
     sensor: RangeBearingSensor,
     base: FloatArray,
 ) -> list[list[float]]:
-    """``base`` (3, 3) plus :func:`information` of a few landmarks, in Python floats
-    (3 × 3 nested lists; rounded otherwise than NumPy's)."""
+    """``base`` (3, 3) plus :func:`information` of a few landmarks, those whose count is
+    above 1e-3 (as :func:`floor_deficit` takes them), in Python floats (3 × 3 nested
+    lists; rounded otherwise than NumPy's)."""
     px, py = float(pose[0]), float(pose[1])
     sigma_r, per_m = sensor.sigma_range, sensor.sigma_range_per_m
     var_b = sensor.sigma_bearing**2
     (j00, j01, j02), (_, j11, j12), (_, _, j22) = base.tolist()
     for (lx, ly), n in zip(lm_xy.tolist(), counts.tolist(), strict=True):
+        if not n > 1e-3:
+            continue
         dx, dy = lx - px, ly - py
         q = max(dx * dx + dy * dy, 1e-12)
         sr = math.hypot(sigma_r, per_m * math.sqrt(q))
