@@ -257,6 +257,11 @@ def _box(w: _Work) -> Box:
     return w.box[1]
 
 
+def _known_box(w: _Work) -> Box | None:
+    """The robot's :func:`_box` if this step has found it already, else None."""
+    return w.box[1] if w.box is not None and w.box[0] is w.cloud.poses else None
+
+
 def _count(w: _Work) -> tuple[int]:
     return (w.cloud.poses.shape[0],)
 
@@ -579,7 +584,7 @@ def _agree(
         z=w.z,
         best=best,
         sensor=cfg.sensor,
-        box=_box(w),
+        box=_box(w) if det.detected.any() else None,  # (read only for a detection)
     )
     if gate is None:
         return ll, 0, held_reset
@@ -617,7 +622,7 @@ def _temper(work: list[_Work]) -> None:
                 w.state.config,
                 ess_full=ess[r],
                 finite=bool(finite[r]),
-                box=_box(w),
+                box=_known_box(w),
             )
     for w in work:
         w.prior_log_w = w.cloud.log_w
@@ -699,7 +704,7 @@ def _weigh_evidence(w: _Work) -> None:
         ir=cfg.ir,
         radio=cfg.radio,
         config=ev,
-        box=_box(w),
+        box=_box(w) if w.detections.detected.any() else _known_box(w),
     )
 
 
