@@ -25,7 +25,7 @@ each next to the per-robot bookkeeping that keeps it bit-identical to a batch of
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -60,8 +60,10 @@ from .laser_model import LaserScan
 from .localizer_io import BeaconReadings, LandmarkReadings, StepResult
 from .modes import Mode, report, report_modes
 from .particles import (
+    Box,
     PoseEstimate,
     as_particles,
+    bounding_box,
     estimate_batch,
     estimate_weighted,
     finite_estimate,
@@ -154,6 +156,9 @@ class _Work:
     held: tuple[IntArray, FloatArray] | None = None
     """Rows (map rows (D,), z (D, 2)) of disagreeing landmarks, left out (:mod:`.agreement`)."""
     summary: agreement_.AgreementSummary | None = None
+    box: tuple[FloatArray, Box] | None = None
+    """The particle poses (N, 3) and the bounding box of their positions, once found
+    (:func:`_box`)."""
 
 
 def step_batch(
@@ -239,11 +244,22 @@ def step_batch(
         _plan_recovery(w)
     _resample(work)
     _estimate(work)
-    results = [_finish(w) for w in work]
-    return [
-        r if w.summary is None else replace(r, agreement=w.summary)
-        for r, w in zip(results, work, strict=True)
-    ]
+    return [_finish(w) for w in work]
+
+
+def _box(w: _Work) -> Box:
+    """The bounding box of the robot's particle positions (:func:`~.particles.bounding_box`),
+    found once per cloud: the beacon likelihood, the beacon evidence, the agreement's
+    beacon test and the tempering's spread test all read it."""
+    poses = w.cloud.poses
+    if w.box is None or w.box[0] is not poses:
+        w.box = (poses, bounding_box(poses[:, :2]))
+    return w.box[1]
+
+
+def _known_box(w: _Work) -> Box | None:
+    """The robot's :func:`_box` if this step has found it already, else None."""
+    return w.box[1] if w.box is not None and w.box[0] is w.cloud.poses else None
 
 
 def _count(w: _Work) -> tuple[int]:
@@ -397,7 +413,13 @@ def _weigh_beacons(work: list[_Work]) -> None:
             beacons = kept[0]
             det = BeaconReadings(detected=det.detected[kept[1]], rssi=det.rssi[kept[1]])
         w.beacon_ll = beacon_log_likelihood(
-            w.cloud.poses[:, :2], beacons, det.detected, det.rssi, ir=cfg.ir, radio=cfg.radio
+            w.cloud.poses[:, :2],
+            beacons,
+            det.detected,
+            det.rssi,
+            ir=cfg.ir,
+            radio=cfg.radio,
+            box=_box(w),
         )
 
 
@@ -562,6 +584,7 @@ def _agree(
         z=w.z,
         best=best,
         sensor=cfg.sensor,
+        box=_box(w) if det.detected.any() else None,  # (read only for a detection)
     )
     if gate is None:
         return ll, 0, held_reset
@@ -587,7 +610,7 @@ def _temper(work: list[_Work]) -> None:
         log_w = stack_rows([w.cloud.log_w for w in group])
         ll = stack_rows([w.ll for w in group])
         finite = np.asarray(np.isfinite(ll).all(axis=1) & np.isfinite(log_w).all(axis=1))
-        lw = log_w + 1.0 * ll
+        lw = log_w + ll  # (β = 1)
         lw = lw - lw.max(axis=1)[:, None]
         weights = np.exp(lw)
         ess = weights.sum(axis=1) ** 2 / np.vecdot(weights, weights)
@@ -599,6 +622,7 @@ def _temper(work: list[_Work]) -> None:
                 w.state.config,
                 ess_full=ess[r],
                 finite=bool(finite[r]),
+                box=_known_box(w),
             )
     for w in work:
         w.prior_log_w = w.cloud.log_w
@@ -680,6 +704,7 @@ def _weigh_evidence(w: _Work) -> None:
         ir=cfg.ir,
         radio=cfg.radio,
         config=ev,
+        box=_box(w) if w.detections.detected.any() else _known_box(w),
     )
 
 
@@ -955,4 +980,5 @@ def _finish(w: _Work) -> StepResult:
         contradicted=None if w.contradicted < 0 else st.beacons.ids[w.contradicted],
         resampled=w.resampled,
         modes=modes,
+        agreement=w.summary,
     )

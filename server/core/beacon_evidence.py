@@ -48,12 +48,14 @@ well-tracked cloud toward the wrong disc.) A step without any detection costs no
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .beacon_model import IrBeaconModel, RadioBeaconModel, beacon_term, ir_detection_probability
 from .maps import BeaconMap
+from .particles import BOX_MARGIN, Box, bounding_box, box_distances
 from .resampling import normalize_log_weights
 from .types import BoolArray, FloatArray
 
@@ -100,6 +102,49 @@ def _weights(log_w: FloatArray) -> FloatArray:
     return np.exp(normalize_log_weights(np.asarray(log_w, dtype=float)))
 
 
+_PROBE_MEMO: dict[tuple[object, ...], tuple[bool, float, float]] = {}
+"""The memo of :func:`probe_best` (cleared when it reaches :data:`_PROBE_MEMO_MAX` entries)."""
+_PROBE_MEMO_MAX = 1024
+
+
+def probe_best(
+    beacons: BeaconMap,
+    k: int,
+    rssi: float,
+    *,
+    ir: IrBeaconModel,
+    radio: RadioBeaconModel,
+) -> tuple[bool, float, float]:
+    """The best pose's side of a detection of beacon ``k`` (``rssi`` dBm, NaN if none):
+    whether its log-likelihood is finite at every probe distance, the largest of them and
+    the probe distance where it peaks (the nearest, among equal ones).
+
+    They depend on the beacon's row (kind, radius, RSSI model), the models and ``rssi``,
+    never on the cloud, and an IR beacon is detected step after step: they are memoized
+    (the same floats as computed afresh; the memo is a pure function's, keyed by every
+    input it reads). A radio detection with an RSSI value, which changes every step, is
+    computed each time."""
+    key: tuple[object, ...] | None
+    if not beacons.is_radio[k]:
+        key = (False, float(beacons.radius[k]), ir)
+    elif math.isnan(rssi):
+        params = beacons.radio_params
+        row = b"" if params is None else params[k].tobytes()
+        key = (True, float(beacons.radius[k]), row, radio)
+    else:
+        key = None
+    got = None if key is None else _PROBE_MEMO.get(key)
+    if got is None:
+        best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
+        finite = bool(np.isfinite(best).all())
+        got = (finite, float(best.max()), float(_PROBE_DISTANCES[int(np.argmax(best))]))
+        if key is not None:
+            if len(_PROBE_MEMO) >= _PROBE_MEMO_MAX:
+                _PROBE_MEMO.clear()
+            _PROBE_MEMO[key] = got
+    return got
+
+
 def detection_surprise(
     positions: FloatArray,
     log_w: FloatArray,
@@ -121,18 +166,17 @@ def detection_surprise(
     ``weights``: the normalized weights of ``log_w`` where the caller has them already."""
     if positions.shape[0] == 0:
         return 0.0
-    best = beacon_term(_PROBE_DISTANCES, beacons, k, True, rssi, ir=ir, radio=radio)
-    if not np.isfinite(best).all():
+    finite, best, peak = probe_best(beacons, k, rssi, ir=ir, radio=radio)
+    if not finite:
         return 0.0
     d = np.hypot(*(positions - beacons.xy[k]).T)
     if near_m > 0.0:  # the distance within near_m of its own that fits the reading best
-        peak = float(_PROBE_DISTANCES[int(np.argmax(best))])
         d = np.clip(peak, np.maximum(d - near_m, 0.0), d + near_m)
     term = beacon_term(d, beacons, k, True, rssi, ir=ir, radio=radio)
     if not np.isfinite(term).all():
         return 0.0
     w = _weights(log_w) if weights is None else weights
-    top = float(max(best.max(), term.max()))
+    top = float(max(best, term.max()))
     predicted = float(w @ np.exp(term - top))
     if predicted <= 0.0:
         return float(top - term.max())  # (every particle underflows: the nearest one's gap)
@@ -167,6 +211,40 @@ def non_detection_ratio(
     return float(inside[0] - np.log(max(float(w @ np.exp(term)), 1e-300)))
 
 
+_NEGLIGIBLE_NATS = 1e-9
+"""A bound on ``c`` when every particle is judged at the detection's peak distance: the
+exact value is 0 up to rounding (each term is the peak's, the normalized weights sum to 1
+within 1e-12), so a sum that starts this far below ``drift`` ends below zero whatever it is."""
+
+
+def _surprise_is_nil(
+    positions: FloatArray,
+    beacons: BeaconMap,
+    k: int,
+    rssi: float,
+    *,
+    ir: IrBeaconModel,
+    radio: RadioBeaconModel,
+    near_m: float,
+    box: Box | None = None,
+) -> bool:
+    """Whether :func:`detection_surprise` of this detection is 0 up to rounding
+    (:data:`_NEGLIGIBLE_NATS`), known without computing it: the beacon's terms are not
+    finite (it returns 0.0), or every particle is within ``near_m`` of the distance where
+    the detection's likelihood peaks, so each is judged at the peak itself (checked on
+    the cloud's bounding box, with a margin past rounding). That is the usual step of a
+    cloud that tracks near a detected IR beacon: it sits in the scope, within ``near_m``
+    of the nearest probe distance. ``box``: the positions' bounding box, if known."""
+    if positions.shape[0] == 0:
+        return True
+    finite, _, peak = probe_best(beacons, k, rssi, ir=ir, radio=radio)
+    if not finite:
+        return True
+    near, far = box_distances(bounding_box(positions) if box is None else box, beacons.xy[k])
+    margin = BOX_MARGIN * (1.0 + far)
+    return far + margin <= peak + near_m and near - margin >= peak - near_m  # (NaN: False)
+
+
 def update(
     sums: dict[str, float],
     positions: FloatArray,
@@ -178,35 +256,45 @@ def update(
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
     config: BeaconEvidenceConfig,
+    box: Box | None = None,
 ) -> int:
     """Advance the per-beacon sums ``sums`` (beacon id -> nats; updated in place, zeros
     dropped) by one step's ``detected`` (B,) and ``rssi`` (B,), judged against the cloud
-    before the step's readings (``positions`` (N, 2), ``log_w`` (N,)). Returns the row of a
-    beacon whose sum reached the threshold (its sum restarts; the smallest scope among
-    several), or -1."""
+    before the step's readings (``positions`` (N, 2), ``log_w`` (N,); ``box``: their
+    bounding box, where the caller has it). Returns the row of a beacon whose sum reached
+    the threshold (its sum restarts; the smallest scope among several), or -1."""
     fired: list[int] = []
     near = config.near_m
     w: FloatArray | None = None  # (normalized once, for every beacon judged this step)
-    rows = {bid: k for k, bid in enumerate(beacons.ids)}
-    watched = {rows[bid] for bid in sums if bid in rows}
-    for k in sorted(watched | set(np.flatnonzero(detected).tolist())):
+    seen = detected.tolist()
+    watched = {k for bid in sums if (k := beacons.index(bid)) >= 0}
+    for k in sorted(watched.union(k for k, d in enumerate(seen) if d)):
         bid = beacons.ids[k]
-        if beacons.is_radio[k] and not detected[k]:
+        before = sums.get(bid, 0.0)
+        if not seen[k] and beacons.is_radio[k]:
             c = config.drift - config.decay
+        elif (
+            seen[k]
+            and before + _NEGLIGIBLE_NATS < config.drift
+            and _surprise_is_nil(
+                positions, beacons, k, float(rssi[k]), ir=ir, radio=radio, near_m=near, box=box
+            )
+        ):  # (the usual step near a detected beacon: no weights, no c to compute)
+            c = 0.0  # (the sum ends below zero, and is dropped, whatever c this small is)
         else:
             w = _weights(log_w) if w is None else w
-            if detected[k]:
+            if seen[k]:
                 c = detection_surprise(
                     positions, log_w, beacons, k, float(rssi[k]), ir=ir, radio=radio,
                     near_m=near, weights=w,
                 )  # fmt: skip
             else:
                 c = non_detection_ratio(positions, log_w, beacons, k, ir=ir, near_m=near, weights=w)
-        s = sums.get(bid, 0.0) + c - config.drift
+        s = before + c - config.drift
         sums[bid] = s
         if s >= config.threshold:
             fired.append(k)
-    for key in [key for key, v in sums.items() if v <= 0.0 or key not in rows]:
+    for key in [key for key, v in sums.items() if v <= 0.0 or beacons.index(key) < 0]:
         del sums[key]
     if not fired:
         return -1

@@ -11,11 +11,13 @@ threshold follows from the scope radius: ``threshold = tx_power - 10 n log10(r)`
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .maps import BeaconMap
+from .particles import Box
 from .types import BoolArray, FloatArray
 
 
@@ -75,6 +77,7 @@ def beacon_log_likelihood(
     *,
     ir: IrBeaconModel,
     radio: RadioBeaconModel,
+    box: Box | None = None,
 ) -> FloatArray:
     """Log-likelihood of one step's beacon readings for each particle, up to a constant:
     shape (N,).
@@ -84,22 +87,17 @@ def beacon_log_likelihood(
     the map counts: a detection pulls particles into its scope, a non-detection pushes
     them out of it. An IR beacon whose disc (plus its soft edge) is clear of every
     particle adds the same constant to all of them, so it is skipped: the result is
-    exact up to an additive constant, which normalized weights ignore.
+    exact up to an additive constant, which normalized weights ignore. ``box``: the
+    positions' bounding box (x min, x max, y min, y max), where the caller has it.
     """
     n = positions.shape[0]
-    out = np.zeros(n)
     if len(beacons) == 0 or n == 0:
-        return out
+        return np.zeros(n)
+    out: FloatArray | None = None
     x, y = positions[:, 0], positions[:, 1]
-    lo_x, hi_x, lo_y, hi_y = x.min(), x.max(), y.min(), y.max()
-    # Distance from each beacon to the particles' bounding box.
-    gap = np.hypot(
-        np.maximum(np.maximum(lo_x - beacons.xy[:, 0], beacons.xy[:, 0] - hi_x), 0.0),
-        np.maximum(np.maximum(lo_y - beacons.xy[:, 1], beacons.xy[:, 1] - hi_y), 0.0),
-    )
-    reach = beacons.radius + 20.0 * ir.edge_width
-    relevant = beacons.is_radio | (gap <= reach)
-    for k in np.flatnonzero(relevant):
+    lo_x, hi_x, lo_y, hi_y = (x.min(), x.max(), y.min(), y.max()) if box is None else box
+    relevant = _relevant_rows(beacons, float(lo_x), float(hi_x), float(lo_y), float(hi_y), ir)
+    for k in relevant:
         bx, by = beacons.xy[k]
         d = np.hypot(x - bx, y - by)
         term = beacon_term(
@@ -108,8 +106,48 @@ def beacon_log_likelihood(
         # A beacon whose parameters make its likelihood overflow (or NaN) says nothing
         # usable: it is left out rather than allowed to poison every weight.
         if np.isfinite(term).all():
-            out += term
-    return out
+            out = term if out is None else out + term  # (the first: 0 + term is term)
+    return np.zeros(n) if out is None else out
+
+
+_FEW_BEACONS = 8
+"""Up to this many beacons, which of them are relevant is found in Python floats first
+(:func:`_relevant_rows`): a few rows cost more in NumPy calls than in arithmetic."""
+
+
+def _relevant_rows(
+    beacons: BeaconMap, lo_x: float, hi_x: float, lo_y: float, hi_y: float, ir: IrBeaconModel
+) -> list[int]:
+    """The rows of the beacons that :func:`beacon_log_likelihood` weighs: every radio
+    beacon and each IR beacon whose disc plus soft edge reaches the particles' bounding
+    box (x from ``lo_x`` to ``hi_x``, y from ``lo_y`` to ``hi_y``). For a few beacons in
+    Python floats, unless a box or beacon is not finite or a distance is within rounding
+    of its reach: then by NumPy (the same verdicts either way)."""
+    edge = 20.0 * ir.edge_width
+    if len(beacons) <= _FEW_BEACONS and math.isfinite(lo_x + hi_x + lo_y + hi_y):
+        rows: list[int] = []
+        for k, ((bx, by), radius, radio) in enumerate(
+            zip(
+                beacons.xy.tolist(), beacons.radius.tolist(), beacons.is_radio.tolist(), strict=True
+            )
+        ):
+            if radio:
+                rows.append(k)
+                continue
+            near = math.hypot(max(lo_x - bx, bx - hi_x, 0.0), max(lo_y - by, by - hi_y, 0.0))
+            reach = radius + edge
+            if not abs(near - reach) > 1e-9 * (1.0 + reach):  # (or not finite)
+                break
+            if near <= reach:
+                rows.append(k)
+        else:
+            return rows
+    # Distance from each beacon to the particles' bounding box.
+    gap = np.hypot(
+        np.maximum(np.maximum(lo_x - beacons.xy[:, 0], beacons.xy[:, 0] - hi_x), 0.0),
+        np.maximum(np.maximum(lo_y - beacons.xy[:, 1], beacons.xy[:, 1] - hi_y), 0.0),
+    )
+    return np.flatnonzero(beacons.is_radio | (gap <= beacons.radius + edge)).tolist()
 
 
 def beacon_term(
