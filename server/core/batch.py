@@ -52,7 +52,7 @@ from .clusters import (
     reweigh_clusters,
 )
 from .filter_state import Cloud, FilterState, HasFilterState, unusable
-from .health import step_health
+from .health import Health, lost_estimate, step_health
 from .kld import kld_resample
 from .landmark_model import group_rows, log_likelihood, mixture_log_likelihood
 from .laser_map import scan_fit, scan_log_likelihood
@@ -943,6 +943,10 @@ def _finish(w: _Work) -> StepResult:
         explained=w.explained,
         config=cfg.health,
     )
+    region = st.seeding.region
+    if health is Health.LOST and cfg.lost_prior is not None and region is not None:
+        est = lost_estimate(est, region[0], cfg.lost_prior)
+        modes = (Mode(mean=est.mean, cov=est.cov, weight=1.0),)
     return StepResult(
         estimate=est,
         health=health,

@@ -5,10 +5,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
+import numpy as np
+
 from .modes import Mode, is_ambiguous
+from .particles import PoseEstimate, position_spread
+from .types import Room
 
 
 class Health(StrEnum):
@@ -89,3 +93,29 @@ def step_health(
     if not explained and health is Health.TRACKING:
         return Health.UNCERTAIN
     return health
+
+
+def lost_estimate(est: PoseEstimate, region: Room, eps: float) -> PoseEstimate:
+    """``est`` reported as the mixture of the cloud it summarises (weight 1 - ``eps``) and
+    the uniform prior over ``region`` (x0, y0, x1, y1; weight ``eps``), about the same
+    pose. The mixture's second moment about ``est.mean`` is
+
+        (1 - ε) C + ε (U + d dᵀ),   U = diag(w²/12, h²/12, π²/3),  d = region centre - mean
+
+    (the heading uniform on the circle, whose squared residual about any heading averages
+    π²/3). The report adds ε C back, C + ε (U + d dᵀ), so that it is never narrower than
+    the cloud: a cloud re-seeded over the whole room is already as wide as the prior, and
+    the mixture's moment would shrink it. The position spread is that covariance's; the
+    circular heading spread is the mixture's (a uniform heading's resultant length is 0,
+    so the mixture's is (1 - ε) times the cloud's). With ε = 0.1 in a 20 m room the spread
+    is at least 1.8 m."""
+    if not 0.0 < eps < 1.0:
+        raise ValueError(f"lost_estimate: eps must be in (0, 1), got {eps}")
+    x0, y0, x1, y1 = region
+    d = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0]) - est.mean
+    d[2] = 0.0  # (the heading's residual is in U: a uniform heading has no centre)
+    u = np.diag([(x1 - x0) ** 2 / 12.0, (y1 - y0) ** 2 / 12.0, math.pi**2 / 3.0])
+    cov = est.cov + eps * (u + np.outer(d, d))
+    resultant = (1.0 - eps) * math.exp(-0.5 * est.heading_std**2)
+    heading_std = math.sqrt(-2.0 * math.log(resultant)) if resultant > 0.0 else math.pi
+    return replace(est, cov=cov, position_std=position_spread(cov), heading_std=heading_std)

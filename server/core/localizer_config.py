@@ -151,6 +151,15 @@ class LocalizerConfig:
     every particle changes nothing (the published ``paper`` and ``none``)."""
     mode_estimate: bool = False
     """Report the mean of the densest mode instead of the global mean when spread."""
+    lost_prior: float | None = None
+    """If set, ε in (0, 1): a step whose health is ``lost`` reports its belief as the
+    mixture of the cloud (weight 1 - ε) and the uniform prior over the seeding region
+    (weight ε) -- the same pose, with the mixture's covariance about it, never narrower
+    than the cloud's (:func:`~.health.lost_estimate`). A filter that says it is lost says so in its
+    covariance too: the cloud it has is, by its own health, likely to be wrong, and a
+    consumer that reads only the covariance (nav2 reads ``amcl_pose``'s) would otherwise
+    take a tight cloud at the wrong place for a sure pose. The particles are not touched.
+    None: the cloud's own covariance (the published ``paper`` and ``none``)."""
     health: HealthConfig = field(default_factory=HealthConfig)
     max_coordinate: float = 1e6
     """A particle with a coordinate (m; rad for the heading) larger than this in magnitude
