@@ -115,3 +115,15 @@ def test_only_the_report_of_a_lost_step_changes(world: PreparedScenario) -> None
             np.testing.assert_array_equal(b.modes[0].cov, b.estimate.cov)
         else:
             np.testing.assert_array_equal(a.estimate.cov, b.estimate.cov)
+
+
+def test_full_reports_a_lost_step_wider_and_the_other_presets_do_not() -> None:
+    assert config_for_strategy("full", 100).lost_prior == 0.1
+    assert config_for_strategy("paper", 100).lost_prior is None
+    assert config_for_strategy("none", 100).lost_prior is None
+
+
+@pytest.mark.parametrize("eps", [0.0, 1.0, 1.5, -0.1, float("nan")])
+def test_a_lost_prior_outside_the_open_unit_interval_is_refused_at_once(eps: float) -> None:
+    with pytest.raises(ValueError, match="lost_prior must be in"):
+        replace(config_for_strategy("full", 100), lost_prior=eps)

@@ -166,6 +166,10 @@ class LocalizerConfig:
     is invalid, as is a room or beacon reaching past it: far beyond any indoor map, and
     small enough that the cloud's covariance never overflows."""
 
+    def __post_init__(self) -> None:
+        if self.lost_prior is not None and not 0.0 < self.lost_prior < 1.0:
+            raise ValueError(f"lost_prior must be in (0, 1) or None, got {self.lost_prior}")
+
 
 def config_for_strategy(
     strategy: Strategy, n_particles: int, *, base: LocalizerConfig | None = None
@@ -199,6 +203,7 @@ def config_for_strategy(
             reset_blur=(0.1, float(np.deg2rad(2.0))),
             agreement=AgreementConfig(),
             beacon_evidence=BeaconEvidenceConfig(),
+            lost_prior=0.1,
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 
