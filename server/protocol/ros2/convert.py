@@ -154,7 +154,12 @@ def beacon_observations(msg: Any, robot_id: str, seq: int) -> BeaconObservations
 
 
 def laser_scan(
-    msg: Any, robot_id: str, seq: int, sensor_pose: Sequence[float] = (0.0, 0.0, 0.0)
+    msg: Any,
+    robot_id: str,
+    seq: int,
+    sensor_pose: Sequence[float] = (0.0, 0.0, 0.0),
+    *,
+    mirrored: bool = False,
 ) -> LaserScan:
     """The service's ``scan`` message of a ``sensor_msgs/msg/LaserScan``, unchecked: the
     bus decoder (:func:`~server.protocol.messages.decode_scan`) validates it, as it does a
@@ -167,18 +172,22 @@ def laser_scan(
     angle_increment``, as nav2_amcl reads them. ``intensities``, ``time_increment`` and
     ``scan_time`` are dropped. ``sensor_pose``: ``(x, y, theta)`` of the laser in the
     robot's base frame (m, m, rad); the message does not carry it (tf does).
+    ``mirrored``: the laser is upside down (its z axis down): beam ``i``, at ``angle_min
+    + i * angle_increment`` in the laser's frame, is at minus that about the sensor's
+    heading, so both angles are negated (nav2_amcl's inverted laser).
     """
     ranges = np.asarray(msg.ranges, dtype=np.float32).copy()
     ranges[np.isnan(ranges)] = np.inf
     ranges[np.isneginf(ranges)] = 0.0
     x, y, theta = (float(v) for v in sensor_pose)
+    sign = -1.0 if mirrored else 1.0
     return LaserScan(
         robot_id=robot_id,
         seq=seq,
         t=stamp_seconds(msg.header.stamp),
         ranges=f32(ranges),
-        angle_min=float(msg.angle_min),
-        angle_increment=float(msg.angle_increment),
+        angle_min=sign * float(msg.angle_min),
+        angle_increment=sign * float(msg.angle_increment),
         range_min=float(msg.range_min),
         range_max=float(msg.range_max),
         sensor_x=x,
