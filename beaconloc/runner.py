@@ -219,6 +219,7 @@ def _ros2_adapter(
         node_name=ros2_node_name(st),
         map_frame=st.ros2_map_frame,
         odom_frame=st.ros2_odom_frame,
+        base_frame=st.ros2_base_frame,
         tf_topic=st.ros2_tf_topic,
         transform_tolerance=st.ros2_transform_tolerance,
         tf_rate_hz=st.ros2_tf_rate,

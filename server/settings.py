@@ -184,6 +184,11 @@ class Settings(BaseSettings):
     ros2_odom_frame: str = Field(
         "odom", description="ROS frame id of a robot's odometry ({robot}: its id)."
     )
+    ros2_base_frame: str = Field(
+        "base_link",
+        description="ROS frame id of a robot's base ({robot}: its id): its laser's pose on "
+        "it is taken from tf, base frame -> the scan's frame.",
+    )
     ros2_tf_topic: str = Field(
         "tf",
         description="The topic of map -> odom: relative (tf: /tf for the root robot, "

@@ -859,8 +859,12 @@ def test_the_graph_shows_a_beaconloc_node_and_robot_liveliness(ros, world) -> No
         "/robot1/beacons",
         "/robot1/initialpose",
         "/robot1/scan",
+        "/robot1/tf",
+        "/robot1/tf_static",
     }
     assert subs["/robot1/scan"].qos == wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
+    assert subs["/robot1/tf"].qos == wire.Qos(depth=100)  # tf2's listener
+    assert subs["/robot1/tf_static"].qos == wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=100)
     assert set(pubs) == {"/robot1/amcl_pose", "/robot1/particle_cloud", "/robot1/tf"}
     assert subs["/robot1/odom"].type_name == it.ODOMETRY
     assert subs["/robot1/odom"].type_hash == type_hash(it.ODOMETRY)

@@ -81,6 +81,8 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
         "rmw_zenoh": "rmw_zenoh_cpp >= 0.2.4 (Jazzy), >= 0.6.0 (Rolling)",
         "older_peers": {},
         "laser_scans_received": 0,
+        "scan_pose_from_tf": 0,
+        "scan_pose_from_setting": 0,
     }
     assert graph(bus) == {wire.PUBLISHER: set(), wire.SUBSCRIPTION: set()}
 
@@ -95,7 +97,7 @@ def test_namespaces_are_listed_added_and_removed(stack) -> None:
         wire.SUBSCRIPTION: {
             f"{ns}/{t}"
             for ns in ("/robot1", "/fleet/r1")
-            for t in ("odom", "landmarks", "beacons", "initialpose", "scan")
+            for t in ("odom", "landmarks", "beacons", "initialpose", "scan", "tf", "tf_static")
         },
         wire.PUBLISHER: {
             f"{ns}/{t}"

@@ -151,6 +151,7 @@ TOPICS = {
     "amcl_pose",
     "particle_cloud",
     "tf",
+    "tf_static",
 }
 ENDPOINTS = TOPICS | {
     "amcl/get_state",

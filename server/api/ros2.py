@@ -71,6 +71,8 @@ def _listing(adapter: Ros2Adapter, limit: int, offset: int) -> s.Ros2NamespaceLi
         rmw_zenoh=SUPPORTED_RMW_ZENOH,
         older_peers=dict(adapter.older_peers),
         laser_scans_received=adapter.laser_scans,
+        scan_pose_from_tf=adapter.scan_pose_from_tf,
+        scan_pose_from_setting=adapter.scan_pose_from_setting,
     )
 
 

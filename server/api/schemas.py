@@ -516,3 +516,9 @@ class Ros2NamespaceList(BaseModel):
     """LaserScan messages received and handed to the service, which validates them and
     uses them in the robot's filter when its map has an occupancy grid (else holds the
     latest for the viewer, ``beaconloc_laser_scans_unused_total`` on ``/metrics``)."""
+    scan_pose_from_tf: int
+    """Of those, the scans whose laser pose on the robot came from tf (base frame → the
+    scan's ``header.frame_id``)."""
+    scan_pose_from_setting: int
+    """The scans whose laser pose was the ``scan_sensor_pose`` fallback (tf did not join
+    their frame to the base frame yet)."""

@@ -104,6 +104,7 @@ from server.protocol.ids import check_id
 from server.protocol.messages import Odometry, encode
 from server.protocol.ros2 import cdr, convert, wire
 from server.protocol.ros2 import interfaces as it
+from server.protocol.ros2 import tf as tfs
 from server.protocol.ros2.odometry import OdometryAligner
 from server.protocol.ros2.typehash import type_hash
 from server.service.service import LocalizationService
@@ -128,6 +129,13 @@ PARTICLE_CLOUD_QOS = wire.Qos(reliability=wire.BEST_EFFORT, depth=5)
 """nav2_amcl's ``particle_cloud``: ``SensorDataQoS()``."""
 TF_QOS = wire.Qos(depth=100)
 """tf2_ros's ``TransformBroadcaster``: reliable, volatile, keep-last 100."""
+TF_SUB_QOS = wire.Qos(depth=100)
+"""tf2_ros's ``TransformListener`` on ``tf``: ``DynamicListenerQoS``, reliable, volatile,
+keep-last 100."""
+TF_STATIC_SUB_QOS = wire.Qos(durability=wire.TRANSIENT_LOCAL, depth=100)
+"""tf2_ros's ``TransformListener`` on ``tf_static``: ``StaticListenerQoS``, reliable,
+transient local, keep-last 100 (a late joiner gets the static transforms published before
+it: rmw_zenoh's advanced subscriber queries the publishers' caches)."""
 HEARTBEAT_S = 0.5
 """rmw_zenoh's sporadic heartbeat of a reliable transient-local publisher (500 ms)."""
 
@@ -172,10 +180,13 @@ class Ros2Config:
     tf_rate_hz: float = 10.0
     """Republications of the latest ``map → odom`` per second between estimates (0: only
     at estimates and odometry messages)."""
+    base_frame: str = "base_link"
+    """The robot's base frame (nav2_amcl's ``base_frame_id``; a template as the others):
+    the frame a laser's pose on the robot is taken in, from tf."""
     scan_sensor_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """The laser's pose ``(x, y, theta)`` in the robot's base frame (m, m, rad), for every
-    robot's ``<ns>/scan``: a ``LaserScan`` does not carry it, and the adapter does not
-    read ``tf_static``."""
+    """The fallback pose ``(x, y, theta)`` of the laser in the robot's base frame (m, m,
+    rad), for a ``<ns>/scan`` whose frame tf does not join to ``base_frame`` (yet): a
+    ``LaserScan`` does not carry its pose; ``tf_static`` and ``tf`` do."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.transform_tolerance) and self.transform_tolerance >= 0):
@@ -263,6 +274,11 @@ class _Robot:
         """(the robot's latest stamp, this process's monotonic clock then)."""
         self.tf_stamp = -math.inf
         """The stamp of the latest ``map → odom`` published (the robot's clock)."""
+        self.tf = tfs.TfTree()
+        """Its own frames' latest transforms, from ``tf_static`` and ``tf``."""
+        self.scan_pose_source: str | None = None
+        """Where its laser's pose came from at its latest scan (``tf``, ``setting``),
+        logged when it changes."""
 
     def next_seq(self, topic: str) -> int:
         self.seq[topic] += 1
@@ -323,6 +339,16 @@ class Ros2Adapter:
         self.laser_scans = 0
         """``LaserScan`` messages received and handed to the service (which validates
         them, and uses them on a map with a grid or holds them unused)."""
+        self.scan_pose_from_tf = 0
+        """Scans whose laser pose on the robot came from tf (base frame → scan frame)."""
+        self.scan_pose_from_setting = 0
+        """Scans whose laser pose was the ``scan_sensor_pose`` fallback: tf did not (yet)
+        join their frame to the base frame."""
+        self.tf_messages = 0
+        """``TFMessage`` samples kept (``tf_static`` and ``tf``; refused ones are counted
+        rejected ``malformed/tf`` or ``refused/tf``)."""
+        self._own_gids: set[bytes] = set()
+        """The gids of this adapter's publishers (its own ``map → odom`` is not read back)."""
         self.service_calls: dict[str, int] = {}
         """Service requests answered, by service (``amcl/get_state``, ...)."""
         self._service_pool = BoundedPool(2, 64, name="beaconloc-ros2-srv")
@@ -490,6 +516,15 @@ class Ros2Adapter:
         try:
             for topic, (type_name, handler) in self._handlers.items():
                 self._subscribe(robot, topic, type_name, handler)
+            # the robot's own frames (where its laser is), as tf2's listener subscribes
+            self._subscribe(robot, cfg.tf_topic, it.TF_MESSAGE, self._on_tf, qos=TF_SUB_QOS)
+            self._subscribe(
+                robot,
+                cfg.tf_topic + "_static",
+                it.TF_MESSAGE,
+                self._on_tf,
+                qos=TF_STATIC_SUB_QOS,
+            )
             self._publisher(robot, "amcl_pose", it.POSE_WITH_COVARIANCE_STAMPED, AMCL_POSE_QOS)
             self._publisher(robot, "particle_cloud", it.PARTICLE_CLOUD, PARTICLE_CLOUD_QOS)
             # a /tf publisher of its own, even on a /tf shared by robots: no publisher (and
@@ -499,8 +534,7 @@ class Ros2Adapter:
                 self._serve(robot, name, srv, handler, slow=slow)
         except Exception:
             robot.removed = True
-            for k in [k for k in self._pubs if k[0] == rid]:
-                del self._pubs[k]
+            self._drop_publishers(rid)
             self._undeclare(robot.decls)
             raise
         odom_topic = wire.fully_qualified(ns, "odom")
@@ -511,6 +545,13 @@ class Ros2Adapter:
             online = bool(robot.odom_publishers)
         if online:  # its driver was up before it was added (or came here)
             self.service.robot_liveliness(rid, True)
+
+    def _drop_publishers(self, rid: str) -> None:
+        """Forget the robot's publishers (and their gids)."""
+        for k in [k for k in self._pubs if k[0] == rid]:
+            endpoint = self._pubs.pop(k)
+            with self._tokens_lock:
+                self._own_gids.discard(endpoint.gid)
 
     def _deactivate(self, rid: str) -> bool:
         """Undeclare the robot's subscriptions and publishers if it is served here (under
@@ -524,8 +565,7 @@ class Ros2Adapter:
             robot.removed = True
             was_online = bool(robot.odom_publishers)
             robot.odom_publishers.clear()
-        for k in [k for k in self._pubs if k[0] == rid]:
-            del self._pubs[k]
+        self._drop_publishers(rid)
         self._undeclare(robot.decls)
         return was_online
 
@@ -599,15 +639,29 @@ class Ros2Adapter:
         topic: str,
         type_name: str,
         handler: Callable[[_Robot, Any], None],
+        *,
+        qos: wire.Qos | None = None,
     ) -> None:
+        """Subscribe ``robot`` to ``topic`` as rmw_zenoh does (``qos``: by default
+        ``SUB_QOS``, ``SCAN_QOS`` for ``scan``): ``handler(robot, msg)`` gets each decoded
+        message. A transient-local ``qos`` is an advanced subscription that queries the
+        publishers' caches for their last ``depth`` samples (late joiners). ``tf``
+        topics (type ``TFMessage``) are kept while the robot is inactive (they are its
+        shape, not inputs), and this adapter's own samples on them are dropped."""
         fq = wire.fully_qualified(robot.namespace, topic)
-        qos = SCAN_QOS if topic == "scan" else SUB_QOS
+        if qos is None:
+            qos = SCAN_QOS if topic == "scan" else SUB_QOS
+        is_tf = type_name == it.TF_MESSAGE
+        kind = "tf" if is_tf else topic
+        history = qos.depth if qos.durability == wire.TRANSIENT_LOCAL else 0
         token, key = self._endpoint(wire.SUBSCRIPTION, fq, type_name, qos)
         any_hash = key.rsplit("/", 1)[0] + "/*"
         expected = type_hash(type_name)
 
         def on_sample(sample: Sample) -> None:
-            if self._closed or robot.removed or not robot.active:
+            if self._closed or robot.removed or not (robot.active or is_tf):
+                return
+            if is_tf and self._from_self(sample):
                 return
             if not self._owns(robot.id):  # lost, its undeclaration still queued
                 with self._tokens_lock:
@@ -629,10 +683,23 @@ class Ros2Adapter:
             handler(robot, msg)
 
         def on_oversize(key: str, size: int) -> None:
-            self.service.reject("oversize", topic, f"key {key[:200]!r}: payload of {size} bytes")
+            self.service.reject("oversize", kind, f"key {key[:200]!r}: payload of {size} bytes")
 
-        robot.decls.append(self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize))
+        robot.decls.append(
+            self.bus.subscribe(any_hash, on_sample, on_oversize=on_oversize, history=history)
+        )
         robot.decls.append(self.bus.liveliness_token(token.key()))
+
+    def _from_self(self, sample: Sample) -> bool:
+        """Whether ``sample`` was sent by one of this adapter's publishers (its gid)."""
+        if sample.attachment is None or len(sample.attachment) != wire.ATTACHMENT_SIZE:
+            return False
+        try:
+            gid = wire.Attachment.decode(sample.attachment).gid
+        except wire.WireError:
+            return False
+        with self._tokens_lock:
+            return gid in self._own_gids
 
     def _publisher(self, robot: _Robot, topic: str, type_name: str, qos: wire.Qos) -> None:
         fq = wire.fully_qualified(robot.namespace, topic)
@@ -644,6 +711,8 @@ class Ros2Adapter:
         decls.append(self.bus.liveliness_token(token.key()))
         endpoint = _Endpoint(fq, type_name, key, token, wire.gid_of(token.key()), publisher)
         self._pubs[robot.id, topic] = endpoint
+        with self._tokens_lock:
+            self._own_gids.add(endpoint.gid)
 
     def _serve(
         self,
@@ -830,19 +899,103 @@ class Ros2Adapter:
             SUPPORTED_RMW_ZENOH,
         )
 
+    def _on_tf(self, robot: _Robot, msg: Any) -> None:
+        """A ``TFMessage`` of ``tf_static`` or ``tf``: its transforms, validated
+        (:func:`~server.protocol.ros2.tf.edges_of`; a bad message is refused whole and
+        counted ``malformed/tf``), become the robot's latest of each child frame; those
+        placing its map or odometry frame (``map → odom``, the localization's own
+        output) are not kept. Frames past the robot's cap: ``refused/tf``."""
+        try:
+            edges = tfs.edges_of(msg)
+        except Exception as err:  # TfError, or a field rosbags decoded oddly
+            self.service.reject("malformed", "tf", f"robot {robot.id!r}: TFMessage: {err}")
+            return
+        skip = {self._frame(self.config.map_frame, robot.id)}
+        skip.add(self._frame(self.config.odom_frame, robot.id))
+        edges = [e for e in edges if e.child not in skip]
+        if not edges:
+            return
+        try:
+            with robot.lock:
+                robot.tf.update(edges)
+        except tfs.TfError as err:
+            self.service.reject("refused", "tf", f"robot {robot.id!r}: TFMessage: {err}")
+            return
+        with self._tokens_lock:
+            self.tf_messages += 1
+
+    def _scan_mount(self, robot: _Robot, frame: str) -> tuple[tfs.Mount, str | None]:
+        """The laser's mount on the robot for a scan in ``frame`` (under its lock): from
+        tf, ``(mount, None)``; else the ``scan_sensor_pose`` fallback and why tf did not
+        give it. :class:`~server.protocol.ros2.tf.Tilted` if tf puts the laser tilted."""
+        base = self._frame(self.config.base_frame, robot.id)
+        try:
+            name = tfs.frame_id(frame, "the scan's header.frame_id")
+            return tfs.planar_mount(robot.tf.lookup(base, name)), None
+        except (tfs.TfError, tfs.NoChain) as err:
+            x, y, yaw = (float(v) for v in self.config.scan_sensor_pose)
+            return tfs.Mount(x, y, yaw), f"{err} (base frame {base!r})"
+
     def _on_scan(self, robot: _Robot, msg: Any) -> None:
         """A ``sensor_msgs/LaserScan``: the bus's ``scan`` message to the service's ingest,
         which validates it with the bus decoder (a bad one is rejected and counted there,
         as a native robot's) and feeds it to the robot's filter when its map has a grid
         (else holds it for the viewer, counted unused). Its stamp splits the odometry
-        as a reading's does, so the stream is the one a native laser robot sends."""
+        as a reading's does, so the stream is the one a native laser robot sends.
+
+        The laser's pose on the robot is the planar projection of tf's base frame →
+        ``header.frame_id`` (:meth:`_scan_mount`); upside down, the beam angles are
+        mirrored; tilted, the scan is refused (``refused/scan_tilted``). Until tf joins
+        the two frames, ``scan_sensor_pose`` (counted ``scan_pose_from_setting``)."""
+        frame = str(msg.header.frame_id)
         with robot.lock:
-            out = convert.laser_scan(
-                msg, robot.id, robot.next_seq("scan"), self.config.scan_sensor_pose
+            try:
+                mount, why = self._scan_mount(robot, frame)
+            except tfs.Tilted as err:
+                tilted: str | None = str(err)
+            else:
+                tilted = None
+                out = convert.laser_scan(
+                    msg,
+                    robot.id,
+                    robot.next_seq("scan"),
+                    (mount.x, mount.y, mount.yaw),
+                    mirrored=mount.inverted,
+                )
+                robot.odometry.reading(out.t)
+                source = "tf" if why is None else "setting"
+                changed = source != robot.scan_pose_source
+                robot.scan_pose_source = source
+        if tilted is not None:
+            self.service.reject(
+                "refused", "scan_tilted", f"robot {robot.id!r}: laser {frame[:80]!r}: {tilted}"
             )
-            robot.odometry.reading(out.t)
+            return
         with self._tokens_lock:
             self.laser_scans += 1
+            if why is None:
+                self.scan_pose_from_tf += 1
+            else:
+                self.scan_pose_from_setting += 1
+        if changed and why is not None:
+            log.warning(
+                "ROS 2: robot %s: the laser's pose on the robot is scan_sensor_pose %s "
+                "until tf joins its frame to the base frame: %s",
+                robot.id,
+                tuple(self.config.scan_sensor_pose),
+                why[:300],
+            )
+        elif changed:
+            log.info(
+                "ROS 2: robot %s: the laser's pose on the robot from tf (%s): x %.3f m, "
+                "y %.3f m, yaw %.3f rad%s",
+                robot.id,
+                frame[:80],
+                mount.x,
+                mount.y,
+                mount.yaw,
+                ", upside down (beam angles mirrored)" if mount.inverted else "",
+            )
         self.service.ingest(robot.id, "scan", encode(out))
 
     def _on_token(self, key: str, alive: bool) -> None:
