@@ -91,8 +91,9 @@ async def add_namespace(
     namespace: NamespacePath, request: Request, response: Response
 ) -> s.Ros2Namespace:
     """Serve the robot of a namespace from now on: subscribe to its ``odom``,
-    ``landmarks``, ``beacons`` and ``initialpose``, publish its ``amcl_pose``,
-    ``particle_cloud`` and ``map → odom``, and show them in the ROS graph.
+    ``landmarks``, ``beacons``, ``initialpose``, ``scan``, ``tf`` and ``tf_static``,
+    publish its ``amcl_pose``, ``particle_cloud`` and ``map → odom``, and show them in the
+    ROS graph.
 
     Args:
         namespace: the robot's ROS namespace (path), e.g. ``robot1`` for ``/robot1``;

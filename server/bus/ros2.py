@@ -13,6 +13,7 @@ topic                        type                                           dire
 ``<ns>/beacons``             ``beaconloc_msgs/msg/BeaconDetections``        in
 ``<ns>/initialpose``         ``geometry_msgs/msg/PoseWithCovarianceStamped``  in
 ``<ns>/scan``                ``sensor_msgs/msg/LaserScan``                  in
+``<ns>/tf_static``, ``tf``   ``tf2_msgs/msg/TFMessage``: the robot's frames  in
 ``<ns>/amcl_pose``           ``geometry_msgs/msg/PoseWithCovarianceStamped``  out
 ``<ns>/particle_cloud``      ``nav2_msgs/msg/ParticleCloud``                out
 ``<ns>/tf`` (``tf_topic``)   ``tf2_msgs/msg/TFMessage``: ``map → odom``     out
@@ -45,7 +46,12 @@ topic                        type                                           dire
   :meth:`LocalizationService.ingest` like a native robot's, validated there by the bus
   decoder; on a map with an occupancy grid the robot's filter uses it, on one without
   the service holds it for the viewer and counts it unused
-  (``beaconloc_laser_scans_unused_total``). Peers of
+  (``beaconloc_laser_scans_unused_total``). The laser's pose on the robot is tf's
+  ``base_frame`` → the scan's ``header.frame_id``, from the robot's ``tf_static``
+  (``tf_topic`` + ``_static``, transient local: a late joiner gets the static transforms)
+  and ``tf`` (:mod:`server.protocol.ros2.tf`); until they join the two frames, the
+  ``scan_sensor_pose`` setting (counted :attr:`Ros2Adapter.scan_pose_from_setting`).
+  Peers of
   an older rmw_zenoh than :data:`SUPPORTED_RMW_ZENOH` are warned about
   (:attr:`Ros2Adapter.older_peers`).
 * Namespaces can be added and removed while the adapter runs (:meth:`Ros2Adapter.add_namespace`,
