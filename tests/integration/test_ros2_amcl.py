@@ -32,9 +32,10 @@ from server.protocol.ros2 import interfaces as it
 from server.protocol.ros2.typehash import type_hash
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService
-from tests.support import WAIT_S
-from tests.test_ros2_adapter import NS, RosRobot, key, make_service
+from tests.support import WAIT_S, wait_for
+from tests.test_ros2_adapter import NS, RosRobot, key, laser_scan_cdr, make_service
 from tests.test_ros2_live import endpoint  # noqa: F401 (fixture: the router)
+from tests.test_ros2_tf import LASER, tf_message_cdr
 
 pytestmark = pytest.mark.slow
 
@@ -361,3 +362,44 @@ def test_nav2_simple_commanders_get_state_is_answered_live(
         assert (state.id, state.label) == (3, "active")
         back = wire.Attachment.decode(ok.attachment.to_bytes())
         assert (back.sequence_number, back.gid) == (42, gid)
+
+
+def static_broadcaster(s: zenoh.Session, key_expr: str) -> Any:
+    """tf2_ros's ``StaticTransformBroadcaster`` as rmw_zenoh declares its publisher
+    (RELIABLE + TRANSIENT_LOCAL, depth 1): zenoh-ext's advanced publisher with a cache of
+    one sample, sample-miss detection by heartbeat and publisher detection."""
+    return zenoh.ext.declare_advanced_publisher(
+        s,
+        key_expr,
+        cache=zenoh.ext.CacheConfig(1),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=0.5),
+        publisher_detection=True,
+    )
+
+
+def test_a_tf_static_published_before_the_server_places_its_laser_live(
+    tmp_path,
+    endpoint,  # noqa: F811
+    world,
+) -> None:
+    """robot_state_publisher's ``tf_static`` (base_link → laser, x 0.2 m, yaw 0.5 rad) put
+    once, before the adapter starts: the adapter's transient-local subscription (an
+    advanced subscriber on the topic's key for any type hash) gets it from the robot's
+    cache, so the first scan's sensor pose on the robot is tf's, not the setting's."""
+    with session(endpoint) as robot_s, ZenohBus.open([endpoint]) as robot_bus:
+        pub = static_broadcaster(robot_s, key("tf_static", it.TF_MESSAGE))
+        pub.put(tf_message_cdr([LASER]), attachment=wire.Attachment(1, 0, bytes(16)).encode())
+        with served(tmp_path, world, endpoint, scan_sensor_pose=(0.05, 0.0, 0.0)) as (
+            service,
+            adapter,
+        ):
+            wait_for(lambda: adapter.tf_messages >= 1, what="the cached tf_static")
+            robot = RosRobot(robot_bus, world)
+            robot.step()
+            raw = laser_scan_cdr(robot.t(0), [1.0, 2.0, 3.0], frame_id="laser")
+            attachment = wire.Attachment(9, 0, bytes(16)).encode()
+            robot_bus.publish(key("scan", it.LASER_SCAN), raw, attachment=attachment)
+            wait_for(lambda: adapter.laser_scans >= 1, what="the scan at the adapter")
+            assert (adapter.scan_pose_from_tf, adapter.scan_pose_from_setting) == (1, 0)
+            assert service.rejected == {}
+        pub.undeclare()
