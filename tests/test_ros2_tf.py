@@ -18,6 +18,7 @@ import pytest
 
 from clients.sim.config import SimConfig
 from clients.sim.world import simulate
+from server.bus.base import Sample
 from server.bus.memory import InMemoryBus
 from server.bus.ros2 import (
     TF_STATIC_SUB_QOS,
@@ -227,11 +228,15 @@ def test_a_two_link_chain_composes_static_and_dynamic_transforms(
     robot's odom → base_link (dynamic) above them changes nothing, the latest dynamic one
     is used, and ``map → odom`` (the adapter's own, and anyone's) is never kept."""
     with served(tmp_path, world, monkeypatch) as (service, r, ad, scans):
+        heard: list[Sample] = []
+        r.bus.subscribe(key("tf", it.TF_MESSAGE), heard.append)
         robot = r.robots[NS]
         for _ in range(3):
             robot.step()  # estimates: the adapter publishes map -> odom on /robot1/tf
         wait_for(lambda: pose_of(service) is not None, what="a first estimate")
-        wait_for(lambda: ad._robots[ROBOT].tf_stamp > -math.inf, what="a map -> odom")
+        wait_for(lambda: len(heard) >= 1, what="a map -> odom")
+        assert ad.tf_messages == 0  # its own samples: dropped by their gid, not decoded
+        assert ad._from_self(heard[0])
         r.tf([("base_link", "mount", (0.1, 0.05, 0.0), q_rpy(yaw=0.3))])
         r.tf([("mount", "laser", (0.0, 0.0, 0.3), q_rpy(yaw=0.9))], static=False)
         r.tf([("mount", "laser", (0.1, 0.0, 0.3), q_rpy(yaw=0.2))], static=False)  # latest
