@@ -71,6 +71,8 @@ def _listing(adapter: Ros2Adapter, limit: int, offset: int) -> s.Ros2NamespaceLi
         rmw_zenoh=SUPPORTED_RMW_ZENOH,
         older_peers=dict(adapter.older_peers),
         laser_scans_received=adapter.laser_scans,
+        scan_pose_from_tf=adapter.scan_pose_from_tf,
+        scan_pose_from_setting=adapter.scan_pose_from_setting,
     )
 
 
@@ -89,8 +91,9 @@ async def add_namespace(
     namespace: NamespacePath, request: Request, response: Response
 ) -> s.Ros2Namespace:
     """Serve the robot of a namespace from now on: subscribe to its ``odom``,
-    ``landmarks``, ``beacons`` and ``initialpose``, publish its ``amcl_pose``,
-    ``particle_cloud`` and ``map → odom``, and show them in the ROS graph.
+    ``landmarks``, ``beacons``, ``initialpose``, ``scan``, ``tf`` and ``tf_static``,
+    publish its ``amcl_pose``, ``particle_cloud`` and ``map → odom``, and show them in the
+    ROS graph.
 
     Args:
         namespace: the robot's ROS namespace (path), e.g. ``robot1`` for ``/robot1``;
