@@ -356,7 +356,9 @@ def test_a_mode_is_reported_with_the_second_moment_of_the_belief_about_it() -> N
     mean (a robot dead-reckoning on a curved cloud was 9.4 m off its reported mode with a
     spread of 3.0 m about the mean; 3.9 m about the mode)."""
     rng = np.random.default_rng(6)
-    loc = make("full", n=4000)
+    # (a belief 6 m wide is lost, and full reports a lost step wider still, with the room's
+    # prior: tests/test_lost_estimate.py; here the mode's own moment is the subject)
+    loc = make("full", n=4000, lost_prior=None)
     left = np.column_stack([rng.normal(3.0, 0.2, 3000), rng.normal(6.0, 0.2, 3000)])
     right = np.column_stack([rng.normal(9.0, 0.2, 1000), rng.normal(6.0, 0.2, 1000)])
     loc.reset(np.column_stack([np.concatenate([left, right]), rng.normal(0.0, 0.05, 4000)]))
