@@ -9,17 +9,20 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from server.protocol.bounds import MAX_SCAN_BEAMS, MAX_SCAN_RANGE_M
 from server.protocol.env import split_list
 
 if TYPE_CHECKING:
+    from server.core.laser_model import LikelihoodFieldConfig
     from server.service.config import ServiceConfig
 
 
@@ -33,6 +36,29 @@ def _file_values() -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ValueError(f"{p}: the config file must hold a table/object of settings")
     return data
+
+
+def _variables(*settings: str) -> str:
+    """``laser_z_hit (BEACONLOC_LASER_Z_HIT), ...``: a setting as the config file and the
+    environment name it."""
+    return ", ".join(f"{s} (BEACONLOC_{s.upper()})" for s in settings)
+
+
+LASER_FIELDS: Final = {
+    "z_hit": "laser_z_hit",
+    "z_rand": "laser_z_rand",
+    "sigma_hit": "laser_sigma_hit",
+    "max_beams": "laser_max_beams",
+    "laser_max_range": "laser_max_range",
+    "laser_min_range": "laser_min_range",
+    "combine": "laser_combine",
+    "beam_skip": "laser_beam_skip",
+    "beam_skip_distance": "laser_beam_skip_distance",
+    "beam_skip_threshold": "laser_beam_skip_threshold",
+    "beam_skip_error_threshold": "laser_beam_skip_error_threshold",
+}
+"""The ``LikelihoodFieldConfig`` fields (``ServiceConfig.laser``) that the settings fill in
+(→ the ``Settings`` field): all of them, with its defaults."""
 
 
 class Settings(BaseSettings):
@@ -208,6 +234,121 @@ class Settings(BaseSettings):
         "estimates (0: only at estimates and odometry messages).",
     )
 
+    # The laser model (nav2_amcl's likelihood field, its parameter names after laser_ and
+    # its defaults: LikelihoodFieldConfig's). The bounds of one value are here; what the
+    # model itself refuses (z_hit and z_rand both 0) is its own check, run by _laser.
+    laser_z_hit: float = Field(
+        0.5,
+        le=1.0,
+        allow_inf_nan=False,
+        description="Weight of the laser beams' Gaussian hit term (amcl's z_hit; 0 to 1, "
+        "not 0 together with laser_z_rand).",
+    )
+    laser_z_rand: float = Field(
+        0.5,
+        le=1.0,
+        allow_inf_nan=False,
+        description="Weight of the laser beams' uniform random term (amcl's z_rand; 0 to 1).",
+    )
+    laser_sigma_hit: float = Field(
+        0.2,
+        ge=0.001,
+        le=10.0,
+        allow_inf_nan=False,
+        description="Standard deviation (m) of the hit term around the nearest wall "
+        "(amcl's sigma_hit; 0.001 to 10).",
+    )
+    laser_max_beams: int = Field(
+        60,
+        ge=1,
+        le=MAX_SCAN_BEAMS,
+        description="Beams of a scan the filter weighs at most, evenly spread, first and "
+        f"last included (amcl's max_beams; 1 to {MAX_SCAN_BEAMS}, a scan's largest count).",
+    )
+    laser_max_range: float | None = Field(
+        None,
+        gt=0.0,
+        le=MAX_SCAN_RANGE_M,
+        allow_inf_nan=False,
+        description="Readings at or beyond this range (m) are not weighed, if it is below "
+        "the scan's range_max (amcl's laser_max_range; unset: the scan's own, as amcl's -1).",
+    )
+    laser_min_range: float | None = Field(
+        None,
+        ge=0.0,
+        le=MAX_SCAN_RANGE_M,
+        allow_inf_nan=False,
+        description="Readings at or below this range (m) are not weighed, if it is above "
+        "the scan's range_min (amcl's laser_min_range; unset: the scan's own, as amcl's "
+        "-1); below laser_max_range.",
+    )
+    laser_combine: Literal["prob", "amcl"] = Field(
+        "prob",
+        description="How the beams' likelihoods make the scan's: 'prob', their product "
+        "(amcl's laser_model_type likelihood_field_prob), or 'amcl', amcl's "
+        "log(1 + sum of cubes) (laser_model_type likelihood_field).",
+    )
+    laser_beam_skip: bool = Field(
+        False,
+        description="Beam skipping once the filter has converged: a beam that too few "
+        "particles put near a wall is left out for all (amcl's do_beamskip).",
+    )
+    laser_beam_skip_distance: float = Field(
+        0.5,
+        gt=0.0,
+        le=10.0,
+        allow_inf_nan=False,
+        description="A beam's endpoint this near a wall (m) agrees with the map "
+        "(amcl's beam_skip_distance).",
+    )
+    laser_beam_skip_threshold: float = Field(
+        0.3,
+        ge=0.0,
+        le=1.0,
+        allow_inf_nan=False,
+        description="A beam is kept when more than this share of the particles agree on "
+        "it (amcl's beam_skip_threshold).",
+    )
+    laser_beam_skip_error_threshold: float = Field(
+        0.9,
+        ge=0.0,
+        le=1.0,
+        allow_inf_nan=False,
+        description="If at least this share of the beams would be skipped, every beam is "
+        "used: the filter has probably converged to a wrong pose "
+        "(amcl's beam_skip_error_threshold).",
+    )
+
+    def laser_config(self) -> LikelihoodFieldConfig:
+        """The laser model of these settings (:data:`LASER_FIELDS`)."""
+        from server.core.laser_model import LikelihoodFieldConfig
+
+        return LikelihoodFieldConfig(**{f: getattr(self, s) for f, s in LASER_FIELDS.items()})
+
+    @field_validator(*LASER_FIELDS.values(), mode="after")
+    @classmethod
+    def _laser(cls, value: object, info: ValidationInfo) -> object:
+        # the laser model's checks, in one place: the value with the laser settings
+        # validated before it (declaration order; the model's defaults for the rest), so
+        # that a pair (z_hit and z_rand, the two ranges) is judged at its second member;
+        # the model refuses what it refuses (LikelihoodFieldConfig.__post_init__)
+        from server.core.laser_model import LikelihoodFieldConfig
+
+        given = {s: info.data[s] for s in LASER_FIELDS.values() if s in info.data}
+        given[str(info.field_name)] = value
+        lo, hi = given.get("laser_min_range"), given.get("laser_max_range")
+        if isinstance(lo, int | float) and isinstance(hi, int | float) and not lo < hi:
+            raise ValueError(
+                f"{_variables('laser_min_range', 'laser_max_range')}: the minimum range "
+                f"must be below the maximum, got {lo:g} and {hi:g}"
+            )
+        try:
+            LikelihoodFieldConfig(**{f: given[s] for f, s in LASER_FIELDS.items() if s in given})
+        except ValueError as err:
+            named = [s for f, s in LASER_FIELDS.items() if re.search(rf"\b{f}\b", str(err))]
+            raise ValueError(f"{_variables(*(named or [str(info.field_name)]))}: {err}") from None
+        return value
+
     @field_validator("ros2_tf_topic", mode="after")
     @classmethod
     def _tf_topic(cls, value: str) -> str:
@@ -287,8 +428,11 @@ Every other field of :data:`SERVICE_FIELDS` has the setting's default."""
 
 
 def service_config(settings: Settings) -> ServiceConfig:
-    """The service's tunables of ``settings`` (:data:`SERVICE_FIELDS`); the rest keep
-    ``ServiceConfig``'s defaults."""
+    """The service's tunables of ``settings`` (:data:`SERVICE_FIELDS`, and the laser model
+    of :data:`LASER_FIELDS`); the rest keep ``ServiceConfig``'s defaults."""
     from server.service.config import ServiceConfig
 
-    return ServiceConfig(**{f: getattr(settings, s) for f, s in SERVICE_FIELDS.items()})
+    return ServiceConfig(
+        **{f: getattr(settings, s) for f, s in SERVICE_FIELDS.items()},
+        laser=settings.laser_config(),
+    )

@@ -12,10 +12,17 @@ import pytest
 
 from clients.transport import client_config, connect_endpoints
 from server.bus.router import listen_endpoints
+from server.core.laser_model import LikelihoodFieldConfig
 from server.protocol import env
 from server.protocol.zenoh_config import TlsFiles
 from server.service.config import ServiceConfig
-from server.settings import DELIBERATE_DIFFERENCES, SERVICE_FIELDS, Settings, service_config
+from server.settings import (
+    DELIBERATE_DIFFERENCES,
+    LASER_FIELDS,
+    SERVICE_FIELDS,
+    Settings,
+    service_config,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CODE = ("server", "clients", "web", "beaconloc", "deploy")
@@ -35,7 +42,6 @@ NOT_FROM_SETTINGS = {
     "max_odometry_step_m",
     "max_range_m",
     "base",
-    "laser",  # nav2's likelihood-field defaults; no setting yet (README, ROS 2 section)
 }
 """``ServiceConfig`` fields that no setting fills in (their defaults are the only ones)."""
 
@@ -109,9 +115,13 @@ def test_every_variable_is_documented() -> None:
     assert not missing, f"not in README.md, deploy/README.md or docs/: {missing}"
 
 
+FROM_LASER_SETTINGS = {"laser"}
+"""``ServiceConfig`` fields that the ``laser_*`` settings fill in (:data:`LASER_FIELDS`)."""
+
+
 def test_service_config_defaults_are_the_settings_defaults() -> None:
     fields = {f.name: f for f in dataclasses.fields(ServiceConfig)}
-    assert set(fields) == set(SERVICE_FIELDS) | NOT_FROM_SETTINGS
+    assert set(fields) == set(SERVICE_FIELDS) | FROM_LASER_SETTINGS | NOT_FROM_SETTINGS
     assert set(DELIBERATE_DIFFERENCES) <= set(SERVICE_FIELDS)
     defaults = ServiceConfig()
     settings = Settings.model_construct()  # defaults only: no environment, no file
@@ -121,6 +131,16 @@ def test_service_config_defaults_are_the_settings_defaults() -> None:
             assert ours != theirs, f"{field} is listed as different but agrees"
         else:
             assert ours == theirs, f"ServiceConfig.{field}={ours!r}, Settings.{setting}={theirs!r}"
+    # the laser model: every field of it is a setting, with its defaults (nav2_amcl's)
+    assert {f.name for f in dataclasses.fields(LikelihoodFieldConfig)} == set(LASER_FIELDS)
+    laser = defaults.laser
+    assert laser == LikelihoodFieldConfig()
+    for field, setting in LASER_FIELDS.items():
+        ours, theirs = getattr(laser, field), getattr(settings, setting)
+        assert ours == theirs, (
+            f"LikelihoodFieldConfig.{field}={ours!r}, Settings.{setting}={theirs!r}"
+        )
+    assert service_config(Settings()).laser == laser
 
 
 def test_service_config_copies_every_setting() -> None:
@@ -137,10 +157,25 @@ def test_service_config_copies_every_setting() -> None:
         max_robots=4,
         forget_after_s=9.0,
         max_clock_jump_s=3.0,
+        laser_z_hit=0.9,
+        laser_z_rand=0.1,
+        laser_sigma_hit=0.1,
+        laser_max_beams=30,
+        laser_max_range=12.0,
+        laser_min_range=0.3,
+        laser_combine="amcl",
+        laser_beam_skip=True,
+        laser_beam_skip_distance=0.4,
+        laser_beam_skip_threshold=0.25,
+        laser_beam_skip_error_threshold=0.8,
     )
     config = service_config(settings)
     for field, setting in SERVICE_FIELDS.items():
         assert getattr(config, field) == getattr(settings, setting)
+    assert config.laser is not None
+    for field, setting in LASER_FIELDS.items():
+        assert getattr(config.laser, field) == getattr(settings, setting)
+        assert getattr(config.laser, field) != getattr(LikelihoodFieldConfig(), field), field
 
 
 TWO = '["tcp/zenoh:7447","tcp/b:7447"]'
