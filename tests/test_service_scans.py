@@ -8,8 +8,10 @@ running robot is taken up at once."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,10 +22,12 @@ from clients.sim.config import SimConfig
 from clients.sim.world import simulate
 from server.bus.bridge import BusBridge
 from server.bus.memory import InMemoryBus
+from server.core.laser_model import LikelihoodFieldConfig
 from server.protocol.keys import Keys
 from server.protocol.messages import LaserScan, encode, f32
 from server.protocol.scenario import Scenario
 from server.service.service import LocalizationService, ServiceConfig
+from server.settings import Settings, service_config
 from server.store.sqlite import SqliteStore
 from tests import laser_robot
 from tests.laser_robot import LaserRun, laser_run
@@ -259,6 +263,30 @@ def test_laser_robots_stepped_together_in_batches_localize(tmp_path: Path, run: 
             err = laser_robot.errors(service.trajectory(rid), run)
             assert err[-50:].max() < 0.15, (rid, float(err[-50:].max()))
             assert service.robot(rid).counters["laser_scans_used"] >= 199
+
+
+def test_the_laser_settings_reach_the_running_filters(
+    tmp_path: Path, run: LaserRun, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The server's ServiceConfig is built from its settings (``service_config``): the
+    laser model of BEACONLOC_LASER_* is the one every robot's filter weighs scans with."""
+    for k in list(os.environ):
+        if k.startswith("BEACONLOC_"):
+            monkeypatch.delenv(k)
+    monkeypatch.setenv("BEACONLOC_LASER_MAX_BEAMS", "30")
+    monkeypatch.setenv("BEACONLOC_LASER_SIGMA_HIT", "0.15")
+    monkeypatch.setenv("BEACONLOC_LASER_BEAM_SKIP", "true")
+    settings = Settings.load(particles=2000, seed=3, default_map="room")
+    config = service_config(settings)
+    expected = LikelihoodFieldConfig(max_beams=30, sigma_hit=0.15, beam_skip=True)
+    assert config.laser == expected
+    fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    with laser_stack(tmp_path, **fields) as (service, bus):
+        drive(bus, "r1", run, range(60))
+        wait_for(lambda: t_of(service, "r1") is not None and t_of(service, "r1") >= run.t(58))
+        localizer = service._worker_of("r1").sessions["r1"].localizer  # type: ignore[attr-defined]
+        assert localizer.config.laser == expected
+        assert service.robot("r1").counters["laser_scans_used"] >= 59
 
 
 def msgspec_replace(msg: LaserScan, **changes: object) -> LaserScan:
