@@ -214,9 +214,17 @@ def test_a_static_transform_published_after_the_first_scans_places_the_later_one
         assert got[:2] == [pytest.approx(SETTING)] * 2
         assert got[2:] == [pytest.approx((0.2, 0.0, 0.5))] * 2
         assert (ad.scan_pose_from_setting, ad.scan_pose_from_tf) == (2, 2)
-        warned = [rec.getMessage() for rec in caplog.records if rec.levelno == logging.WARNING]
+        warned = [  # (the adapter's own: the service warns apart that the map has no grid)
+            rec.getMessage()
+            for rec in caplog.records
+            if rec.levelno == logging.WARNING and rec.name == "beaconloc.ros2"
+        ]
         assert len(warned) == 1 and "no transform of frame 'laser'" in warned[0], warned
-        told = [rec.getMessage() for rec in caplog.records if "from tf" in rec.getMessage()]
+        told = [
+            rec.getMessage()
+            for rec in caplog.records
+            if rec.name == "beaconloc.ros2" and "from tf" in rec.getMessage()
+        ]
         assert len(told) == 1, told
         assert service.rejected == {}
 
