@@ -56,6 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import bounds
+from .mapfile import LocatedFileError
 
 MAX_CELLS_SIDE = 4096
 """Width and height of a grid image at most (cells)."""
@@ -88,20 +89,8 @@ Int8Array = NDArray[np.int8]
 UInt8Array = NDArray[np.uint8]
 
 
-class GridFileError(ValueError):
-    """A malformed grid map. ``str(err)`` reads ``"<file>[ line <n>][: <field>]: <reason>"``."""
-
-    def __init__(
-        self, file: str, reason: str, *, field: str | None = None, line: int | None = None
-    ) -> None:
-        self.file = file
-        self.field = field
-        self.line = line
-        self.reason = reason
-        where = file if line is None else f"{file} line {line}"
-        if field is not None:
-            where = f"{where}: {field}"
-        super().__init__(f"{where}: {reason}")
+class GridFileError(LocatedFileError):
+    """A malformed grid map (:class:`~.mapfile.LocatedFileError`)."""
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

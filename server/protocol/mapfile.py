@@ -62,8 +62,10 @@ _LANDMARK_KEYS = {"id", "x", "y", "z", "cov", "observations", "descriptor"}
 _COV_TOLERANCE = 1e-9
 
 
-class MapFileError(ValueError):
-    """A malformed map file. ``str(err)`` reads ``"<file>[ line <n>][: <field>]: <reason>"``."""
+class LocatedFileError(ValueError):
+    """A malformed file, located: ``str(err)`` reads ``"<file>[ line <n>][: <field>]:
+    <reason>"``. The base of the map files' and the grid files' errors (neither is the
+    other's: a caller catches the one it reads)."""
 
     def __init__(
         self, file: str, reason: str, *, field: str | None = None, line: int | None = None
@@ -76,6 +78,10 @@ class MapFileError(ValueError):
         if field is not None:
             where = f"{where}: {field}"
         super().__init__(f"{where}: {reason}")
+
+
+class MapFileError(LocatedFileError):
+    """A malformed map file (:class:`LocatedFileError`)."""
 
 
 Cov2 = tuple[tuple[float, float], tuple[float, float]]
