@@ -237,6 +237,7 @@ def test_a_stalled_subscriber_does_not_delay_other_robots_poses(
             )
             robots = [RosRobot(robot_bus, world, ns=ns) for ns in namespaces]
             n = len(world.odometry)
+            stalled_at: int | None = None
             for k in range(n):
                 for r in robots:
                     r.step()
@@ -246,12 +247,22 @@ def test_a_stalled_subscriber_does_not_delay_other_robots_poses(
                     msg = cdr.decode(payload, it.POSE_WITH_COVARIANCE_STAMPED)
                     if convert.stamp_seconds(msg.header.stamp) >= t - 1e-6:
                         break
-                if k == 0:
-                    assert said.get(timeout=WAIT_S) == "stalled"
+                if stalled_at is None and not said.empty():
+                    assert said.get_nowait() == "stalled"
+                    stalled_at = k
+            # The first clouds may go out before the stuck session's subscription has reached
+            # the server's session (ci at ff50a92: step 0's did), so the stall is seen at
+            # the first cloud delivered, not necessarily step 0's; waited for, not timed.
+            if stalled_at is None:
+                assert said.get(timeout=WAIT_S) == "stalled", "the stuck subscriber never stalled"
+                stalled_at = n
+            assert stalled_at <= n // 4, (
+                f"the subscriber stalled only at step {stalled_at} of {n}: too few steps tested"
+            )
             assert stuck.poll() is None, "the stuck subscriber's process ended"
             changes = [presence.get_nowait() for _ in range(presence.qsize())]
             assert changes == [], f"the stuck subscriber's link was closed: {changes}"
-            print(f"{n} steps: robot2's poses all came while robot1's subscriber was stuck")
+            print(f"{n} steps: robot2's poses all came; robot1's stuck from step {stalled_at}")
             poses.undeclare()
             watch.undeclare()
     finally:
