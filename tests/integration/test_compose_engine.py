@@ -401,8 +401,9 @@ def test_a_killed_replicas_robots_get_poses_from_another(stack: Stack) -> None:
     victim = shards[victim_host]
     orphans = [rid for rid, o in by_owner.items() if o and o.split("-")[0] == victim_host]
     last_t = {rid: (rest_pose(stack, rid) or {}).get("t", -math.inf) for rid in orphans}
+    killed = time.monotonic()  # from the command, not its return (it returns once it is dead)
     stack.dock("kill", victim)
-    killed = time.monotonic()
+    kill_took = time.monotonic() - killed
     took: dict[str, float] = {}
     for rid in orphans:
 
@@ -420,7 +421,7 @@ def test_a_killed_replicas_robots_get_poses_from_another(stack: Stack) -> None:
     report(
         f"engine: `docker kill` of replica {victim_host}: its robots "
         + ", ".join(f"{r} posed by another replica {t:.2f} s after" for r, t in took.items())
-        + " (the issue's bound: 2 s)"
+        + f" the command (which returned after {kill_took:.2f} s; the issue's bound: 2 s)"
     )
     # the killed replica comes back (restart: unless-stopped) or is started again
     stack.compose_cmd("up", "-d", "--no-build", "--no-recreate", "--scale", f"server={REPLICAS}")
