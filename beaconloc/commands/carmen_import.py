@@ -26,12 +26,12 @@ from typing import Any
 
 import numpy as np
 
+from beaconloc.commands.outdir import add_force, holds_scenario
 from server.core.grid_mapping import GridMappingConfig, build_grid
 from server.protocol.angles import wrap_angle
 from server.protocol.carmen import CarmenError, CarmenLog, read_carmen
 from server.protocol.gridfile import MAX_CELLS_SIDE, GridFileError, GridMap, read_grid_file
 from server.protocol.scenario import (
-    SCENARIO_JSON,
     BeaconDetections,
     Beacons,
     GroundTruth,
@@ -164,13 +164,12 @@ def add_import_parser(sub: Any) -> None:
         default=DEFAULT_SIGMA_THETA_DEG,
         help="nominal odometry heading sigma (deg)",
     )
-    c.add_argument("--force", action="store_true", help="overwrite an existing scenario")
+    add_force(c)
 
 
 def run_import(args: argparse.Namespace) -> int:
     out = Path(args.out_dir)
-    if (out / SCENARIO_JSON).exists() and not args.force:
-        print(f"error: {out} already holds a scenario; pass --force to overwrite", file=sys.stderr)
+    if holds_scenario(out, args.force):
         return 2
     for name in ("resolution", "sigma_xy", "sigma_theta_deg"):
         value = getattr(args, name)

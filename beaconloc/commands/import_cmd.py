@@ -11,8 +11,9 @@ import sys
 from pathlib import Path
 
 from beaconloc.commands import carmen_import, rosbag_cmd
+from beaconloc.commands.outdir import add_force, holds_scenario
 from server.protocol.mrclam import MrclamError, read_mrclam
-from server.protocol.scenario import SCENARIO_JSON, write_scenario
+from server.protocol.scenario import write_scenario
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="estimate the sensor and odometry sigmas against the ground truth (an analysis "
         "option; scenario.json says so) instead of writing the nominal ones",
     )
-    m.add_argument("--force", action="store_true", help="overwrite an existing scenario")
+    add_force(m)
     rosbag_cmd.add_import_parser(sub)
     carmen_import.add_import_parser(sub)
 
@@ -54,8 +55,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --robot must be 1-5 (MRCLAM's robots), got {args.robot}", file=sys.stderr)
         return 2
     out = Path(args.out_dir)
-    if (out / SCENARIO_JSON).exists() and not args.force:
-        print(f"error: {out} already holds a scenario; pass --force to overwrite", file=sys.stderr)
+    if holds_scenario(out, args.force):
         return 2
     try:
         scenario, report = read_mrclam(

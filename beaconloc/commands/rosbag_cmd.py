@@ -9,7 +9,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from server.protocol.scenario import SCENARIO_JSON, ScenarioError, read_scenario, write_scenario
+from beaconloc.commands.outdir import add_force, holds_scenario
+from server.protocol.scenario import ScenarioError, read_scenario, write_scenario
 
 
 def add_export_arguments(p: argparse.ArgumentParser) -> None:
@@ -79,15 +80,14 @@ def add_import_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         metavar="SCENARIO_DIR",
         help="take the room, sensor, noise, landmarks and beacons from this scenario",
     )
-    r.add_argument("--force", action="store_true", help="overwrite an existing scenario")
+    add_force(r)
 
 
 def run_import(args: argparse.Namespace) -> int:
     from server.protocol.ros2.bag import BagError, read_bag
 
     out = Path(args.out_dir)
-    if (out / SCENARIO_JSON).exists() and not args.force:
-        print(f"error: {out} already holds a scenario; pass --force to overwrite", file=sys.stderr)
+    if holds_scenario(out, args.force):
         return 2
     try:
         like = read_scenario(args.like) if args.like else None
