@@ -14,7 +14,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
-COPY requirements ./requirements
+# Only the lock before its install, so that no other change rebuilds the image's slowest layer.
+COPY requirements/runtime.lock ./requirements/runtime.lock
 RUN pip install --require-hashes --no-deps -r requirements/runtime.lock
 COPY pyproject.toml README.md ./
 COPY beaconloc ./beaconloc
@@ -45,6 +46,7 @@ USER root
 RUN apt-get update \
     && apt-get install -y --no-install-recommends postgresql \
     && rm -rf /var/lib/apt/lists/*
+COPY requirements/dev.lock ./requirements/dev.lock
 RUN pip install --require-hashes --no-deps -r requirements/dev.lock && pip check
 COPY tests ./tests
 COPY Dockerfile docker-compose.yml .dockerignore ./

@@ -361,7 +361,8 @@ def enabled(svc: Mapping[str, Any], profiles: tuple[str, ...] = ()) -> bool:
 
 
 def dockerfile_stages(path: Path = DOCKERFILE) -> dict[str, dict[str, Any]]:
-    """Per stage: its FROM (with ARG defaults resolved), USER, ENTRYPOINT, CMD, RUN lines."""
+    """Per stage: its FROM (with ARG defaults resolved), USER, ENTRYPOINT, CMD, RUN lines,
+    and its COPY and RUN instructions in order (``steps``: ``(word, rest)``)."""
     text = re.sub(r"\\\n", " ", path.read_text())
     args: dict[str, str] = {}
     stages: dict[str, dict[str, Any]] = {}
@@ -388,6 +389,7 @@ def dockerfile_stages(path: Path = DOCKERFILE) -> dict[str, dict[str, Any]]:
                 "entrypoint": parent["entrypoint"] if parent else None,
                 "cmd": parent["cmd"] if parent else None,
                 "run": [],
+                "steps": [],
             }
             stages[name] = current
         elif current is not None and word == "USER":
@@ -397,6 +399,9 @@ def dockerfile_stages(path: Path = DOCKERFILE) -> dict[str, dict[str, Any]]:
             current[word.lower()] = value
         elif current is not None and word == "RUN":
             current["run"].append(rest)
+            current["steps"].append((word, rest))
+        elif current is not None and word == "COPY":
+            current["steps"].append((word, rest))
     return stages
 
 

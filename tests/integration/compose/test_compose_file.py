@@ -236,6 +236,19 @@ def test_the_dockerfile_builds_a_non_root_image_with_beaconloc_as_entrypoint() -
     assert not re.search(r"localhost|127\.0\.0\.1", text.split("FROM", 1)[1])
 
 
+def test_the_locked_installs_copy_only_their_lock_file_before_them() -> None:
+    """The runtime image's slowest layer (pip installing the locked set, 12+ minutes with
+    nothing cached under vfs) is rebuilt whenever a file copied before it changes: only the
+    lock it installs may be copied before it, so that editing requirements/debian.txt or
+    build.in keeps the layer cached. (The test stage's dev install comes after the package,
+    so it is rebuilt with any change to the code; the engine stage does not build it.)"""
+    steps = cf.dockerfile_stages()["runtime"]["steps"]
+    at = next(i for i, (w, r) in enumerate(steps) if w == "RUN" and "runtime.lock" in r)
+    before = [r.split() for w, r in steps[:at] if w == "COPY"]
+    sources = [src for argv in before for src in argv[:-1] if not src.startswith("--")]
+    assert sources == ["requirements/runtime.lock"], before
+
+
 def test_the_dockerignore_keeps_local_state_out_of_the_image() -> None:
     lines = {
         ln.strip()
