@@ -27,6 +27,8 @@ import socket
 import subprocess
 import threading
 import time
+import urllib.error
+import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -341,6 +343,43 @@ def test_a_write_needs_the_api_token_from_the_env_file(stack: Stack) -> None:
     assert call("DELETE", f"{url}/token-probe", token=stack.token)[0] == 204
 
 
+def test_the_proxy_passes_the_servers_refusals_on(stack: Stack) -> None:
+    """Through nginx on the engine, as the local replay checks them: a missing map's 404 is
+    the server's own JSON; a body over the server's limit is refused by nginx with the
+    server's JSON 413 (not nginx's HTML page, nor a 502 from a reset); a foreign page's
+    websocket is upgraded and then closed with 1008 before any of the scene is sent."""
+    status, body = call("GET", f"{stack.api}/maps/no-such-map")
+    assert status == 404 and "no-such-map" in str(body), (status, body)
+    oversize = b'{"id": "' + b"x" * (16 * 1024 * 1024 + 1024) + b'"}'
+    req = urllib.request.Request(f"{stack.api}/maps", data=oversize, method="POST")
+    req.add_header("content-type", "application/json")
+    req.add_header("authorization", f"Bearer {stack.token}")
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(req, timeout=60.0)
+    assert err.value.code == 413
+    assert err.value.headers.get_content_type() == "application/json"
+    assert json.loads(err.value.read()) == {
+        "detail": "request body over the limit of 16777216 bytes"
+    }
+    status, opcode, payload = first_frame_through(viewer_target(stack), "http://evil.example")
+    assert status.startswith("HTTP/1.1 101") and opcode == 0x8, (status, opcode)
+    assert int.from_bytes(payload[:2], "big") == 1008
+
+
+def viewer_target(stack: Stack) -> Target:
+    """The stack as :func:`first_frame_through` takes it (the viewer through the proxy)."""
+    return Target(
+        api=stack.api,
+        zenoh=stack.zenoh,
+        robots=ROBOTS,
+        map_id=MAP_ID,
+        stack=None,
+        viewer=stack.viewer,
+        proxy_api=stack.api,
+        proxy_viewer=stack.viewer,
+    )
+
+
 # -- three replicas ---------------------------------------------------------------------------
 
 
@@ -370,16 +409,7 @@ def test_three_replicas_share_the_robots_behind_the_proxy(stack: Stack, tracker:
     assert statuses == [200] * len(statuses), statuses
     assert all(len(a) == 1 for a in answers.values()), answers
     # The viewer's websocket through nginx: upgraded (101), the scene's first binary frame.
-    target = Target(
-        api=stack.api,
-        zenoh=stack.zenoh,
-        robots=ROBOTS,
-        map_id=MAP_ID,
-        stack=None,
-        viewer=stack.viewer,
-        proxy_api=stack.api,
-        proxy_viewer=stack.viewer,
-    )
+    target = viewer_target(stack)
     # The Origin a browser sends from the stack's default viewer address (127.0.0.1:8081),
     # which the server allows (its own port, loopback names); here the port is a free one.
     status, opcode, _ = first_frame_through(target, "http://127.0.0.1:8081")
