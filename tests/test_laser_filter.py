@@ -8,8 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from clients.sim.lidar import Lidar, LidarSpec
-from clients.sim.walls import WallWorld, box_walls, rasterize
+from clients.sim.walls import rasterize
 from server.core.grid import OccupancyGrid
 from server.core.laser_map import laser_map, uniform_in_free
 from server.core.laser_model import LaserScan, LikelihoodFieldConfig
@@ -22,71 +21,32 @@ from server.core.localizer import (
 )
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.motion import OdometryNoise
-from server.core.se2 import wrap_angle
-
-ROOM = (0.0, 0.0, 6.0, 4.0)
-DT = 0.1
+from tests import laser_robot
+from tests.laser_robot import ROOM
 
 
-def _world() -> WallWorld:
-    """A 6 m × 4 m room with two pillars and a stub of wall placed off every symmetry of
-    the room."""
-    walls = np.vstack(
-        [
-            box_walls(ROOM),
-            box_walls((1.2, 0.8, 1.8, 1.6)),
-            box_walls((3.4, 3.0, 3.8, 3.4)),
-            [[4.8, 0.0, 4.8, 1.0]],
-        ]
-    )
-    return WallWorld(name="box", segments=walls, outline=ROOM, spaces=(ROOM,))
-
-
-def _grid(world: WallWorld) -> OccupancyGrid:
-    g = rasterize(world, resolution=0.05)
+def _grid() -> OccupancyGrid:
+    """The laser robot's room (:mod:`tests.laser_robot`) as the filter's occupancy grid."""
+    g = rasterize(laser_robot.world(), resolution=0.05)
     return OccupancyGrid(cells=g.data, resolution=g.resolution, origin=g.origin)
-
-
-def _truth(n: int) -> np.ndarray:
-    """A loop about the room's centre at about 0.4 m/s, heading along the path."""
-    t = np.arange(n) * DT
-    w = 0.25
-    x = 3.0 + 2.0 * np.cos(w * t)
-    y = 2.0 + 1.2 * np.sin(w * t)
-    theta = np.arctan2(1.2 * np.cos(w * t), -2.0 * np.sin(w * t))
-    return np.column_stack([x, y, theta])
-
-
-def _increments(poses: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:
-    """Robot-frame increments from pose k-1 to pose k (row 0 zeros), with noise."""
-    d = np.diff(poses, axis=0)
-    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
-    u = np.column_stack(
-        [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap_angle(d[:, 2])]
-    )
-    u = u + rng.normal(0.0, sigma, u.shape) * np.array([1.0, 1.0, 0.5])
-    return np.vstack([np.zeros(3), u])
 
 
 @pytest.fixture(scope="module")
 def run_data() -> tuple[OccupancyGrid, np.ndarray, np.ndarray, list[LaserScan]]:
-    world = _world()
-    spec = LidarSpec(n_beams=180, range_max=8.0)
-    lidar = Lidar(spec, world)
-    rng = np.random.default_rng(11)
-    truth = _truth(300)
-    odo = _increments(truth, rng, 0.01)
+    """The laser robot's loop: the grid, the truth, the odometry and the scans (the filter's
+    own scan type, from the messages the service would receive)."""
+    run = laser_robot.laser_run(300, seed=11)
     scans = [
         LaserScan.regular(
-            lidar.scan(p, rng).ranges,
-            angle_min=spec.angle_min,
-            angle_increment=spec.angle_increment,
-            range_min=spec.range_min,
-            range_max=spec.range_max,
+            np.frombuffer(m.ranges, dtype="<f4").astype(float),  # as on the bus: float32 LE
+            angle_min=m.angle_min,
+            angle_increment=m.angle_increment,
+            range_min=m.range_min,
+            range_max=m.range_max,
         )
-        for p in truth
+        for m in run.scans
     ]
-    return _grid(world), truth, odo, scans
+    return _grid(), run.truth, run.odometry, scans
 
 
 def _config(strategy: str = "none", n: int = 500) -> LocalizerConfig:
