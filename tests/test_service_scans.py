@@ -169,8 +169,9 @@ def test_a_laser_robot_localizes_on_its_maps_grid_from_a_uniform_start(
         c = service.robot("r1").counters
         assert c["laser_scans_used"] >= 299 and c["laser_scans_unused"] == 0
         assert c["applied_frames"] >= 299
-        m = service.metrics()
-        assert m.messages_received["scan"] == 300 and m.laser_scans_unused == 0
+        # the last scan may still be in the inbox (ci at 54cd898: 299 counted): waited for
+        wait_for(lambda: service.metrics().messages_received["scan"] == 300)
+        assert service.metrics().laser_scans_unused == 0
         snap = service.pose("r1")
         assert snap is not None and snap.scan is not None  # the viewer still draws it
 
