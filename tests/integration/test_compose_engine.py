@@ -27,8 +27,6 @@ import socket
 import subprocess
 import threading
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +37,12 @@ import pytest
 
 from beaconloc.http_client import http as call
 from server.bus.zenoh_bus import ZenohBus
-from tests.integration.compose.support import Target, Tracker, wait_for
+from tests.integration.compose.support import (
+    Target,
+    Tracker,
+    assert_oversize_body_refused,
+    wait_for,
+)
 from tests.integration.compose.test_compose_stack import first_frame_through
 
 pytestmark = pytest.mark.slow
@@ -350,17 +353,7 @@ def test_the_proxy_passes_the_servers_refusals_on(stack: Stack) -> None:
     websocket is upgraded and then closed with 1008 before any of the scene is sent."""
     status, body = call("GET", f"{stack.api}/maps/no-such-map")
     assert status == 404 and "no-such-map" in str(body), (status, body)
-    oversize = b'{"id": "' + b"x" * (16 * 1024 * 1024 + 1024) + b'"}'
-    req = urllib.request.Request(f"{stack.api}/maps", data=oversize, method="POST")
-    req.add_header("content-type", "application/json")
-    req.add_header("authorization", f"Bearer {stack.token}")
-    with pytest.raises(urllib.error.HTTPError) as err:
-        urllib.request.urlopen(req, timeout=60.0)
-    assert err.value.code == 413
-    assert err.value.headers.get_content_type() == "application/json"
-    assert json.loads(err.value.read()) == {
-        "detail": "request body over the limit of 16777216 bytes"
-    }
+    assert_oversize_body_refused(stack.api, stack.token)
     status, opcode, payload = first_frame_through(viewer_target(stack), "http://evil.example")
     assert status.startswith("HTTP/1.1 101") and opcode == 0x8, (status, opcode)
     assert int.from_bytes(payload[:2], "big") == 1008

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import threading
+import urllib.error
+import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -105,3 +108,22 @@ class Tracker:
 
 
 __all__ = ["KEYS", "WAIT_S", "Target", "Tracker", "http", "wait_for"]
+
+
+def assert_oversize_body_refused(api: str, token: str | None = None) -> None:
+    """A POST to ``api``/maps with a body over the server's 16 MiB limit is refused with 413
+    and the server's own JSON error, word for word (server/api/http.py), whether the server
+    or a proxy in front of it refuses it (not nginx's HTML page, nor a 502 from a reset)."""
+    body = b'{"id": "' + b"x" * (16 * 1024 * 1024 + 1024) + b'"}'
+    req = urllib.request.Request(f"{api}/maps", data=body, method="POST")
+    req.add_header("content-type", "application/json")
+    if token is not None:
+        req.add_header("authorization", f"Bearer {token}")
+    try:
+        urllib.request.urlopen(req, timeout=60.0)
+    except urllib.error.HTTPError as err:
+        assert err.code == 413, err.code
+        assert err.headers.get_content_type() == "application/json"
+        assert json.loads(err.read()) == {"detail": "request body over the limit of 16777216 bytes"}
+    else:
+        raise AssertionError(f"an oversize body to {api}/maps was accepted")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import base64
 import hashlib
-import json
 import math
 import os
 import socket
@@ -31,7 +30,7 @@ from server.bus.zenoh_bus import ZenohBus
 from server.protocol.messages import PoseReport, RobotCommand, decode, encode, encoding_of
 
 from .local import LocalCompose
-from .support import KEYS, WAIT_S, Target, Tracker, http, wait_for
+from .support import KEYS, WAIT_S, Target, Tracker, assert_oversize_body_refused, http, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -114,17 +113,7 @@ def test_the_proxy_serves_the_rest_api_as_the_server_does(target: Target) -> Non
 def test_the_proxy_refuses_an_oversize_body_as_the_server_does(target: Target) -> None:
     """The proxy refuses a body over the server's limit before passing it on, with the
     server's JSON error (not nginx's HTML page, nor a 502 from a reset)."""
-    t = proxied(target)
-    body = b'{"id": "' + b"x" * (16 * 1024 * 1024 + 1024) + b'"}'
-    req = urllib.request.Request(f"{t.proxy_api}/maps", data=body, method="POST")
-    req.add_header("content-type", "application/json")
-    with pytest.raises(urllib.error.HTTPError) as err:
-        urllib.request.urlopen(req, timeout=30.0)
-    assert err.value.code == 413
-    assert err.value.headers.get_content_type() == "application/json"
-    assert json.loads(err.value.read()) == {
-        "detail": "request body over the limit of 16777216 bytes"
-    }  # word for word what the server says (server/api/http.py)
+    assert_oversize_body_refused(proxied(target).proxy_api)
 
 
 def first_frame_through(t: Target, origin: str) -> tuple[str, int, bytes]:
