@@ -99,7 +99,7 @@ def _run(world: PreparedScenario, lost_prior: float | None) -> tuple[list, list[
 
 def test_only_the_report_of_a_lost_step_changes(world: PreparedScenario) -> None:
     plain, plain_clouds = _run(world, None)
-    wide, wide_clouds = _run(world, 0.1)
+    wide, wide_clouds = _run(world, 0.5)
     lost = [k for k, r in enumerate(plain) if r.health is Health.LOST]
     assert lost, "the moved cloud was never reported lost: the test says nothing"
     for k, (a, b) in enumerate(zip(plain, wide, strict=True)):
@@ -107,8 +107,8 @@ def test_only_the_report_of_a_lost_step_changes(world: PreparedScenario) -> None
         np.testing.assert_array_equal(a.estimate.mean, b.estimate.mean)
         assert a.health is b.health
         if a.health is Health.LOST:
-            # a 20 m-wide room at eps = 0.1: the spread is metres, and the one mode says it
-            assert b.estimate.position_std > 1.0
+            # a 20 m-wide room at eps = 0.5: the spread is metres, and the one mode says it
+            assert b.estimate.position_std > 4.0
             assert b.estimate.position_std >= a.estimate.position_std
             assert np.linalg.eigvalsh(b.estimate.cov - a.estimate.cov).min() > 0.0
             assert len(b.modes) == 1
@@ -118,7 +118,7 @@ def test_only_the_report_of_a_lost_step_changes(world: PreparedScenario) -> None
 
 
 def test_full_reports_a_lost_step_wider_and_the_other_presets_do_not() -> None:
-    assert config_for_strategy("full", 100).lost_prior == 0.1
+    assert config_for_strategy("full", 100).lost_prior == 0.5
     assert config_for_strategy("paper", 100).lost_prior is None
     assert config_for_strategy("none", 100).lost_prior is None
 

@@ -159,6 +159,8 @@ class LocalizerConfig:
     covariance too: the cloud it has is, by its own health, likely to be wrong, and a
     consumer that reads only the covariance (nav2 reads ``amcl_pose``'s) would otherwise
     take a tight cloud at the wrong place for a sure pose. The particles are not touched.
+    ``full`` uses 0.5: on held-out generated worlds 70 % of ``lost`` steps are more than
+    1 m off, and 0.1 left lost clouds 3 × their spread from the truth after a kidnap.
     None: the cloud's own covariance (the published ``paper`` and ``none``)."""
     health: HealthConfig = field(default_factory=HealthConfig)
     max_coordinate: float = 1e6
@@ -203,7 +205,7 @@ def config_for_strategy(
             reset_blur=(0.1, float(np.deg2rad(2.0))),
             agreement=AgreementConfig(),
             beacon_evidence=BeaconEvidenceConfig(),
-            lost_prior=0.1,
+            lost_prior=0.5,
         )
     raise ValueError(f"unknown strategy {strategy!r}; expected one of {STRATEGIES}")
 
