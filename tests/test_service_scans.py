@@ -169,7 +169,7 @@ def test_a_laser_robot_localizes_on_its_maps_grid_from_a_uniform_start(
         c = service.robot("r1").counters
         assert c["laser_scans_used"] >= 299 and c["laser_scans_unused"] == 0
         assert c["applied_frames"] >= 299
-        # the last scan may still be in the inbox (ci at 54cd898: 299 counted): waited for
+        # the last scan may still be in the inbox (ci at 79fcc5e: 299 counted): waited for
         wait_for(lambda: service.metrics().messages_received["scan"] == 300)
         assert service.metrics().laser_scans_unused == 0
         snap = service.pose("r1")

@@ -508,15 +508,26 @@ def test_poses_resume_after_the_router_restarts(stack: Stack) -> None:
     started = time.monotonic()
     stack.dock("restart", "--time", "5", router)
     restarted = time.monotonic()
-    took = {}
-    for rid in ROBOTS:
-        wait_for(
-            lambda rid=rid: (rest_pose(stack, rid) or {}).get("t", -math.inf) > frozen[rid] + 1.0,
-            WAIT_S,
-            f"new poses of {rid} after the router restart\n{stack.logs('zenoh')}",
-            every=0.05,
-        )
-        took[rid] = time.monotonic() - restarted
+    took: dict[str, float] = {}
+
+    def all_back() -> bool:  # every robot asked each round, so each time is its own
+        for rid in ROBOTS:
+            if rid not in took and (rest_pose(stack, rid) or {}).get("t", -math.inf) > (
+                frozen[rid] + 1.0
+            ):
+                took[rid] = time.monotonic() - restarted
+        return len(took) == len(ROBOTS)
+
+    wait_for(
+        all_back,
+        WAIT_S,
+        lambda: (
+            f"new poses of {sorted(set(ROBOTS) - set(took))} after the router restart\n"
+            f"{stack.logs('zenoh')}"
+        ),
+        every=0.05,
+    )
+    took = {rid: took[rid] for rid in ROBOTS}
     report(
         f"engine: `docker restart zenoh` ({restarted - started:.1f} s): poses again "
         + ", ".join(f"{r} {t:.2f} s" for r, t in took.items())

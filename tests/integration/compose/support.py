@@ -46,7 +46,10 @@ class Target:
 
 
 def wait_for(
-    check: Callable[[], Any], timeout: float = WAIT_S, what: str = "condition", every: float = 0.2
+    check: Callable[[], Any],
+    timeout: float = WAIT_S,
+    what: str | Callable[[], str] = "condition",
+    every: float = 0.2,
 ) -> Any:
     """Poll ``check`` until it returns something truthy (an OSError, the server restarting
     say, counts as not yet); AssertionError after ``timeout``. The suite's one
