@@ -21,6 +21,8 @@ from server.core.localizer import (
 )
 from server.core.maps import BeaconMap, LandmarkMap
 from server.core.motion import OdometryNoise
+from server.protocol.messages import scan_frame
+from server.service.session import core_scan
 from tests import laser_robot
 from tests.laser_robot import ROOM
 
@@ -33,19 +35,10 @@ def _grid() -> OccupancyGrid:
 
 @pytest.fixture(scope="module")
 def run_data() -> tuple[OccupancyGrid, np.ndarray, np.ndarray, list[LaserScan]]:
-    """The laser robot's loop: the grid, the truth, the odometry and the scans (the filter's
-    own scan type, from the messages the service would receive)."""
+    """The laser robot's loop: the grid, the truth, the odometry and the scans, validated
+    and converted from the bus messages as the service does (``scan_frame``, ``core_scan``)."""
     run = laser_robot.laser_run(300, seed=11)
-    scans = [
-        LaserScan.regular(
-            np.frombuffer(m.ranges, dtype="<f4").astype(float),  # as on the bus: float32 LE
-            angle_min=m.angle_min,
-            angle_increment=m.angle_increment,
-            range_min=m.range_min,
-            range_max=m.range_max,
-        )
-        for m in run.scans
-    ]
+    scans = [core_scan(scan_frame(m)) for m in run.scans]
     return _grid(), run.truth, run.odometry, scans
 
 
