@@ -16,6 +16,7 @@ from beaconloc.http_client import http
 from server.bus.zenoh_bus import ZenohBus
 from server.protocol.keys import Keys
 from server.protocol.messages import PoseReport, Truth, decode, f64_array
+from server.settings import Settings
 from tests import support
 from tests.support import WAIT_S
 
@@ -110,14 +111,13 @@ class Tracker:
             s.close()
 
 
-__all__ = ["KEYS", "WAIT_S", "Target", "Tracker", "http", "wait_for"]
-
-
 def assert_oversize_body_refused(api: str, token: str | None = None) -> None:
-    """A POST to ``api``/maps with a body over the server's 16 MiB limit is refused with 413
-    and the server's own JSON error, word for word (server/api/http.py), whether the server
-    or a proxy in front of it refuses it (not nginx's HTML page, nor a 502 from a reset)."""
-    body = b'{"id": "' + b"x" * (16 * 1024 * 1024 + 1024) + b'"}'
+    """A POST to ``api``/maps with a body over the server's limit (BEACONLOC_MAX_BODY_BYTES,
+    16 MiB by default, which the stacks run) is refused with 413 and the server's own JSON
+    error, word for word (server/api/http.py), whether the server or a proxy in front of it
+    refuses it (not nginx's HTML page, nor a 502 from a reset)."""
+    limit = Settings.model_fields["max_body_bytes"].default
+    body = b'{"id": "' + b"x" * (limit + 1024) + b'"}'
     req = urllib.request.Request(f"{api}/maps", data=body, method="POST")
     req.add_header("content-type", "application/json")
     if token is not None:
@@ -127,6 +127,17 @@ def assert_oversize_body_refused(api: str, token: str | None = None) -> None:
     except urllib.error.HTTPError as err:
         assert err.code == 413, err.code
         assert err.headers.get_content_type() == "application/json"
-        assert json.loads(err.read()) == {"detail": "request body over the limit of 16777216 bytes"}
+        assert json.loads(err.read()) == {"detail": f"request body over the limit of {limit} bytes"}
     else:
         raise AssertionError(f"an oversize body to {api}/maps was accepted")
+
+
+__all__ = [
+    "KEYS",
+    "WAIT_S",
+    "Target",
+    "Tracker",
+    "assert_oversize_body_refused",
+    "http",
+    "wait_for",
+]
